@@ -1,0 +1,28 @@
+"""The project's own exception types. Every error a user can cause derives from Da4adError and
+carries a one-line message naming the file, field or topic at fault and what was expected."""
+
+from __future__ import annotations
+
+
+class Da4adError(Exception):
+    """Base class: the CLI prints ``str(err)`` on one line and exits non-zero."""
+
+
+class ConfigError(Da4adError):
+    """A config file is missing, unreadable, or fails validation (unknown key, wrong type...)."""
+
+
+class LogError(Da4adError):
+    """An MCAP log cannot be read or written: truncated, corrupt, empty, unknown schema."""
+
+
+class SchemaError(LogError):
+    """A topic we need carries a schema we cannot decode."""
+
+
+class MapError(Da4adError):
+    """A map database is missing, of another schema version, or inconsistent."""
+
+
+class InputError(Da4adError):
+    """A bad argument or record handed to a library call (wrong shape, NaN, wrong units)."""
