@@ -1,0 +1,798 @@
+"""Typed records <-> message bytes: ROS 2 CDR (write and read) and Foxglove protobuf (read).
+
+One encoder per ROS 2 type we write and one decoder per schema we read. Encoders and decoders
+are plain functions; the decoders get a :class:`DecodeContext` holding what a single message
+cannot know by itself (the log's datum for GNSS, the static transforms for camera extrinsics,
+the latest CameraInfo per camera for CameraFrame.info).
+
+Hot paths: ``sensor_msgs/msg/Imu`` and ``nav_msgs/msg/Odometry`` are encoded and decoded with
+``struct`` directly (fixed layout after the strings, little-endian CDR); every other type goes
+through rosbags' generated CDR (de)serializers. The fast decoders check the exact byte length and
+fall back to rosbags on anything unexpected (big-endian CDR, trailing data).
+
+Conventions at the ROS boundary:
+- Header stamp = record ``stamp_ns`` (int ns); on reading, a zero header stamp is replaced by the
+  MCAP log time (foreign drivers leave stamps empty) except for transforms.
+- Cameras: frames are written with ``header.frame_id = CameraInfo.frame_id`` (by default
+  ``camera_<name>``); on reading, the camera name is the frame_id without its ``camera_`` prefix
+  (the whole frame_id when it has none). ``T_body_camera`` is not part of
+  ``sensor_msgs/CameraInfo``: it travels on ``/tf_static`` (``base_link`` -> camera frame) and the
+  reader resolves it from there (NaN (4, 4) with a warning when the tree lacks it).
+- Odometry: ROS gives the twist in ``child_frame_id``; our PoseStamped keeps linear velocity in
+  ``frame_id`` (world), so the writer rotates it into the body and the reader rotates it back.
+- Covariances: an all-zero ROS covariance means "unknown" and reads back as None; an unknown
+  NavSatFix covariance (type 0) reads back as NaN (3, 3).
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .errors import InputError, LogError, SchemaError
+from .geodesy import Datum, geodetic_to_enu
+from .records import (CameraFrame, CameraInfo, GnssFix, ImuSample, LidarScan, PoseStamped,
+                      StaticTransform)
+from . import schemas as S
+
+log = logging.getLogger(__name__)
+
+NS = 1_000_000_000
+MAX_STAMP_NS = (2**31) * NS - 1  # builtin_interfaces/Time.sec is int32
+WORLD_FRAME = "map"
+BODY_FRAME = "base_link"
+CAMERA_PREFIX = "camera_"
+_CDR_LE = b"\x00\x01\x00\x00"  # encapsulation header: CDR, little-endian, no options
+
+
+@dataclass(frozen=True, slots=True)
+class Diagnostic:
+    """One diagnostic_msgs/DiagnosticStatus. level: 0 OK, 1 WARN, 2 ERROR, 3 STALE."""
+
+    stamp_ns: int
+    name: str
+    level: int
+    message: str
+    values: dict[str, str]
+    hardware_id: str = ""
+
+
+# --------------------------------------------------------------------------- small helpers
+
+def check_stamp(stamp_ns: int, what: str) -> int:
+    """An int ns stamp that ROS Time and MCAP log time can both hold, else InputError."""
+    if isinstance(stamp_ns, (bool, float)) or not isinstance(stamp_ns, (int, np.integer)):
+        raise InputError(f"{what}: stamp_ns must be an int (ns), got {type(stamp_ns).__name__}")
+    value = int(stamp_ns)
+    if not 0 <= value <= MAX_STAMP_NS:
+        raise InputError(f"{what}: stamp_ns must be in [0, {MAX_STAMP_NS}] ns, got {value}")
+    return value
+
+
+def as_vector(value: Any, n: int, what: str, dtype: Any = np.float64) -> np.ndarray:
+    """``value`` as a flat (n,) array of ``dtype``, else InputError naming ``what``."""
+    try:
+        arr = np.asarray(value, dtype=dtype)
+    except (TypeError, ValueError):
+        raise InputError(f"{what}: expected {n} numbers, got {type(value).__name__}") from None
+    if arr.size != n:
+        raise InputError(f"{what}: expected {n} values, got shape {arr.shape}")
+    return arr.reshape(n)
+
+
+def as_unit_quaternion(q: Any, what: str) -> np.ndarray:
+    """(4,) quaternion (x, y, z, w) of norm 1 within 1e-6, else InputError. Not renormalized,
+    so it round-trips bit for bit."""
+    arr = as_vector(q, 4, what)
+    norm = float(np.linalg.norm(arr))
+    if not abs(norm - 1.0) < 1e-6:
+        raise InputError(f"{what}: expected a unit quaternion (x, y, z, w), norm is {norm:.6g}")
+    return arr
+
+
+def as_rigid(T: Any, what: str) -> np.ndarray:
+    """(4, 4) rigid transform (orthonormal rotation, det +1, last row 0 0 0 1), else InputError."""
+    arr = np.asarray(T, dtype=np.float64)
+    if arr.shape != (4, 4):
+        raise InputError(f"{what}: expected a (4, 4) transform, got shape {arr.shape}")
+    R = arr[:3, :3]
+    if (not np.all(np.isfinite(arr)) or not np.allclose(arr[3], [0, 0, 0, 1], atol=1e-9)
+            or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0):
+        raise InputError(f"{what}: not a rigid transform (rotation must be orthonormal with "
+                         "det +1, last row 0 0 0 1)")
+    return arr
+
+
+def _stamp_pair(stamp_ns: int) -> tuple[int, int]:
+    return stamp_ns // NS, stamp_ns % NS
+
+
+def _msg(typename: str, **fields: Any) -> Any:
+    return S.typestore().types[typename](**fields)
+
+
+def _header(stamp_ns: int, frame_id: str) -> Any:
+    sec, nsec = _stamp_pair(stamp_ns)
+    return _msg("std_msgs/msg/Header", stamp=_msg("builtin_interfaces/msg/Time", sec=sec,
+                                                   nanosec=nsec), frame_id=frame_id)
+
+
+def _serialize(msg: Any, typename: str) -> bytes:
+    return bytes(S.typestore().serialize_cdr(msg, typename))
+
+
+def _vec3(v: np.ndarray) -> Any:
+    return _msg("geometry_msgs/msg/Vector3", x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+
+def _quat(q: np.ndarray) -> Any:
+    return _msg("geometry_msgs/msg/Quaternion", x=float(q[0]), y=float(q[1]), z=float(q[2]),
+                w=float(q[3]))
+
+
+def _cdr_string(text: str, what: str) -> bytes:
+    raw = text.encode("utf-8")
+    if b"\x00" in raw:
+        raise InputError(f"{what}: frame id {text!r} contains a NUL byte")
+    return raw + b"\x00"
+
+
+def transform_matrix(translation: np.ndarray, quaternion_xyzw: np.ndarray) -> np.ndarray:
+    """(4, 4) T from a translation (3,) m and a quaternion (x, y, z, w)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(quaternion_xyzw).as_matrix()
+    T[:3, 3] = translation
+    return T
+
+
+def camera_name_from_frame(frame_id: str) -> str:
+    """``camera_front`` -> ``front``; a frame id without the prefix is the name itself."""
+    return frame_id[len(CAMERA_PREFIX):] if frame_id.startswith(CAMERA_PREFIX) else frame_id
+
+
+# --------------------------------------------------------------------------- encoders (write)
+
+@dataclass(frozen=True, slots=True)
+class _FastLayout:
+    """struct layout of a CDR message: fixed numbers after one or two header strings."""
+
+    pack: Callable[..., bytes]
+    size: int
+
+
+def _imu_struct(frame: bytes) -> struct.Struct:
+    # offsets count from the end of the 4-byte encapsulation header (CDR alignment origin)
+    pad = (-(12 + len(frame))) % 8
+    return struct.Struct(f"<4siII{len(frame)}s{pad}x37d")
+
+
+def _odom_struct(frame: bytes, child: bytes) -> struct.Struct:
+    end1 = 12 + len(frame)
+    pad1 = (-end1) % 4
+    end2 = end1 + pad1 + 4 + len(child)
+    pad2 = (-end2) % 8
+    return struct.Struct(f"<4siII{len(frame)}s{pad1}xI{len(child)}s{pad2}x85d")
+
+
+_struct_cache: dict[tuple[str, bytes, bytes], struct.Struct] = {}
+
+
+def _cached_struct(kind: str, frame: bytes, child: bytes = b"") -> struct.Struct:
+    key = (kind, frame, child)
+    st = _struct_cache.get(key)
+    if st is None:
+        st = _imu_struct(frame) if kind == "imu" else _odom_struct(frame, child)
+        _struct_cache[key] = st
+    return st
+
+
+def encode_imu(sample: ImuSample, gyro_var: float, accel_var: float) -> bytes:
+    """sensor_msgs/Imu: rates and specific force with diagonal covariances (rad^2/s^2, m^2/s^4);
+    orientation unknown (orientation_covariance[0] = -1, as the message definition asks)."""
+    stamp = check_stamp(sample.stamp_ns, "ImuSample")
+    w = as_vector(sample.angular_velocity, 3, "ImuSample.angular_velocity")
+    a = as_vector(sample.linear_acceleration, 3, "ImuSample.linear_acceleration")
+    for name, var in (("gyro_var", gyro_var), ("accel_var", accel_var)):
+        if not (np.isfinite(var) and var >= 0.0):
+            raise InputError(f"write_imu: {name} must be a finite variance >= 0, got {var!r}")
+    frame = _cdr_string(sample.frame_id, "ImuSample.frame_id")
+    sec, nsec = _stamp_pair(stamp)
+    g, acc = float(gyro_var), float(accel_var)
+    return _cached_struct("imu", frame).pack(
+        _CDR_LE, sec, nsec, len(frame), frame,
+        0.0, 0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+        float(w[0]), float(w[1]), float(w[2]), g, 0.0, 0.0, 0.0, g, 0.0, 0.0, 0.0, g,
+        float(a[0]), float(a[1]), float(a[2]), acc, 0.0, 0.0, 0.0, acc, 0.0, 0.0, 0.0, acc)
+
+
+def _pose_covariance(cov: np.ndarray | None, what: str) -> np.ndarray:
+    if cov is None:
+        return np.zeros(36)  # all zeros: "unknown" by ROS convention
+    arr = np.asarray(cov, dtype=np.float64)
+    if arr.shape != (6, 6):
+        raise InputError(f"{what}: covariance must be (6, 6), got shape {arr.shape}")
+    return arr.reshape(36)
+
+
+def _pose_parts(pose: PoseStamped, what: str) -> tuple[int, np.ndarray, np.ndarray]:
+    stamp = check_stamp(pose.stamp_ns, what)
+    p = as_vector(pose.position, 3, f"{what}.position")
+    q = as_unit_quaternion(pose.orientation, f"{what}.orientation")
+    return stamp, p, q
+
+
+def encode_odometry(pose: PoseStamped, twist_covariance: np.ndarray | None = None) -> bytes:
+    """nav_msgs/Odometry from a PoseStamped: pose + 6x6 covariance (x, y, z, roll, pitch, yaw),
+    twist in child_frame_id as ROS specifies (linear velocity rotated from frame_id into the
+    body; absent velocities are written as zeros).
+
+    twist_covariance: optional (6, 6) over (v in frame_id, w in child_frame_id), the same
+    convention as the record; the writer rotates its linear block into the body frame.
+    """
+    stamp, p, q = _pose_parts(pose, "Odometry")
+    v_world = (np.zeros(3) if pose.linear_velocity is None
+               else as_vector(pose.linear_velocity, 3, "PoseStamped.linear_velocity"))
+    w_body = (np.zeros(3) if pose.angular_velocity is None
+              else as_vector(pose.angular_velocity, 3, "PoseStamped.angular_velocity"))
+    R = Rotation.from_quat(q).as_matrix()
+    v_body = R.T @ v_world
+    cov = _pose_covariance(pose.covariance, "Odometry pose")
+    if twist_covariance is None:
+        tcov = np.zeros(36)
+    else:
+        tc = np.asarray(twist_covariance, dtype=np.float64)
+        if tc.shape != (6, 6):
+            raise InputError(f"Odometry: twist_covariance must be (6, 6), got shape {tc.shape}")
+        J = np.eye(6)
+        J[:3, :3] = R.T
+        tcov = (J @ tc @ J.T).reshape(36)
+    frame = _cdr_string(pose.frame_id, "PoseStamped.frame_id")
+    child = _cdr_string(pose.child_frame_id, "PoseStamped.child_frame_id")
+    sec, nsec = _stamp_pair(stamp)
+    return _cached_struct("odom", frame, child).pack(
+        _CDR_LE, sec, nsec, len(frame), frame, len(child), child,
+        *p.tolist(), *q.tolist(), *cov.tolist(), *v_body.tolist(), *w_body.tolist(),
+        *tcov.tolist())
+
+
+def encode_pose_with_covariance(pose: PoseStamped) -> bytes:
+    """geometry_msgs/PoseWithCovarianceStamped (the child frame is implicit in ROS)."""
+    stamp, p, q = _pose_parts(pose, "PoseWithCovarianceStamped")
+    cov = _pose_covariance(pose.covariance, "PoseWithCovarianceStamped")
+    msg = _msg(S.POSE_WITH_COVARIANCE_STAMPED, header=_header(stamp, pose.frame_id),
+               pose=_msg("geometry_msgs/msg/PoseWithCovariance",
+                         pose=_msg("geometry_msgs/msg/Pose",
+                                   position=_msg("geometry_msgs/msg/Point", x=float(p[0]),
+                                                 y=float(p[1]), z=float(p[2])),
+                                   orientation=_quat(q)),
+                         covariance=cov))
+    return _serialize(msg, S.POSE_WITH_COVARIANCE_STAMPED)
+
+
+def encode_compressed_image(frame: CameraFrame, quality: int = 90, fmt: str = "jpeg") -> bytes:
+    """sensor_msgs/CompressedImage, JPEG (lossy, ``quality`` 1-100) or PNG (lossless)."""
+    stamp = check_stamp(frame.stamp_ns, f"CameraFrame {frame.camera}")
+    img = np.asarray(frame.image)
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        raise InputError(f"CameraFrame {frame.camera}: image must be (H, W, 3) uint8 RGB, got "
+                         f"{img.dtype} {img.shape}")
+    if fmt == "jpeg":
+        if not 1 <= int(quality) <= 100:
+            raise InputError(f"write_image: jpeg_quality must be in [1, 100], got {quality}")
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
+                               [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    elif fmt == "png":
+        ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    else:
+        raise InputError(f"write_image: format must be 'jpeg' or 'png', got {fmt!r}")
+    if not ok:
+        raise InputError(f"CameraFrame {frame.camera}: OpenCV could not encode the image")
+    frame_id = frame.info.frame_id if frame.info is not None else CAMERA_PREFIX + frame.camera
+    msg = _msg(S.COMPRESSED_IMAGE, header=_header(stamp, frame_id), format=fmt,
+               data=np.asarray(buf, dtype=np.uint8).reshape(-1))
+    return _serialize(msg, S.COMPRESSED_IMAGE)
+
+
+def encode_camera_info(info: CameraInfo, stamp_ns: int) -> bytes:
+    """sensor_msgs/CameraInfo: K, D (plumb_bob for 5 coefficients, rational_polynomial for 8),
+    R = I, P = [K | 0]. The extrinsics go on /tf_static, not here."""
+    stamp = check_stamp(stamp_ns, f"CameraInfo {info.name}")
+    K = np.asarray(info.K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise InputError(f"CameraInfo {info.name}: K must be (3, 3), got shape {K.shape}")
+    D = np.asarray(info.distortion, dtype=np.float64).reshape(-1)
+    model = {5: "plumb_bob", 8: "rational_polynomial"}.get(D.size, "")
+    if not model:
+        raise InputError(f"CameraInfo {info.name}: distortion must have 5 or 8 coefficients, "
+                         f"got {D.size}")
+    if int(info.width) <= 0 or int(info.height) <= 0:
+        raise InputError(f"CameraInfo {info.name}: width and height must be > 0")
+    P = np.zeros((3, 4))
+    P[:, :3] = K
+    roi = _msg("sensor_msgs/msg/RegionOfInterest", x_offset=0, y_offset=0, height=0, width=0,
+               do_rectify=False)
+    msg = _msg(S.CAMERA_INFO, header=_header(stamp, info.frame_id), height=int(info.height),
+               width=int(info.width), distortion_model=model, d=D, k=K.reshape(9),
+               r=np.eye(3).reshape(9), p=P.reshape(12), binning_x=0, binning_y=0, roi=roi)
+    return _serialize(msg, S.CAMERA_INFO)
+
+
+# PointCloud2 layout we write: x, y, z, intensity float32, ring uint16, 18 bytes per point.
+_CLOUD_DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "ring"],
+                         "formats": ["<f4", "<f4", "<f4", "<f4", "<u2"],
+                         "offsets": [0, 4, 8, 12, 16], "itemsize": 18})
+_POINTFIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+
+
+def encode_pointcloud(scan: LidarScan) -> bytes:
+    """sensor_msgs/PointCloud2 (height 1, unordered): x, y, z, intensity float32 + ring uint16."""
+    stamp = check_stamp(scan.stamp_ns, "LidarScan")
+    pts = np.asarray(scan.points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InputError(f"LidarScan: points must be (N, 3), got shape {pts.shape}")
+    n = pts.shape[0]
+    intensity = np.asarray(scan.intensity).reshape(-1)
+    ring = np.asarray(scan.ring).reshape(-1)
+    if intensity.size != n or ring.size != n:
+        raise InputError(f"LidarScan: intensity and ring must have N={n} values, got "
+                         f"{intensity.size} and {ring.size}")
+    cloud = np.empty(n, dtype=_CLOUD_DTYPE)
+    cloud["x"], cloud["y"], cloud["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+    cloud["intensity"] = intensity
+    cloud["ring"] = ring
+    fields = [_msg("sensor_msgs/msg/PointField", name=name, offset=off, datatype=dt, count=1)
+              for name, off, dt in (("x", 0, 7), ("y", 4, 7), ("z", 8, 7),
+                                    ("intensity", 12, 7), ("ring", 16, 4))]
+    msg = _msg(S.POINT_CLOUD2, header=_header(stamp, scan.frame_id), height=1, width=n,
+               fields=fields, is_bigendian=False, point_step=_CLOUD_DTYPE.itemsize,
+               row_step=_CLOUD_DTYPE.itemsize * n,
+               data=cloud.view(np.uint8).reshape(-1),
+               is_dense=bool(np.all(np.isfinite(pts))))
+    return _serialize(msg, S.POINT_CLOUD2)
+
+
+def encode_navsatfix(fix: GnssFix, lat: float, lon: float, alt: float) -> bytes:
+    """sensor_msgs/NavSatFix with the ENU covariance (type KNOWN), service GPS."""
+    stamp = check_stamp(fix.stamp_ns, "GnssFix")
+    cov = np.asarray(fix.covariance, dtype=np.float64)
+    if cov.shape != (3, 3):
+        raise InputError(f"GnssFix: covariance must be (3, 3) m^2 ENU, got shape {cov.shape}")
+    status = int(fix.status)
+    if not -1 <= status <= 2:
+        raise InputError(f"GnssFix: status must be -1, 0, 1 or 2, got {status}")
+    msg = _msg(S.NAV_SAT_FIX, header=_header(stamp, fix.frame_id),
+               status=_msg("sensor_msgs/msg/NavSatStatus", status=status, service=1),
+               latitude=float(lat), longitude=float(lon), altitude=float(alt),
+               position_covariance=cov.reshape(9), position_covariance_type=3)
+    return _serialize(msg, S.NAV_SAT_FIX)
+
+
+def encode_tf(transforms: list[StaticTransform]) -> bytes:
+    """tf2_msgs/TFMessage, one TransformStamped per StaticTransform (T_parent_child)."""
+    items = []
+    for i, tf in enumerate(transforms):
+        what = f"StaticTransform[{i}] {tf.parent}->{tf.child}"
+        stamp = check_stamp(tf.stamp_ns, what)
+        T = as_rigid(tf.T_parent_child, what)
+        q = Rotation.from_matrix(T[:3, :3]).as_quat()
+        items.append(_msg("geometry_msgs/msg/TransformStamped",
+                          header=_header(stamp, tf.parent), child_frame_id=tf.child,
+                          transform=_msg("geometry_msgs/msg/Transform",
+                                         translation=_vec3(T[:3, 3]), rotation=_quat(q))))
+    return _serialize(_msg(S.TF_MESSAGE, transforms=items), S.TF_MESSAGE)
+
+
+def encode_diagnostics(stamp_ns: int, name: str, level: int, message: str,
+                       values: dict[str, str], hardware_id: str = "") -> bytes:
+    """diagnostic_msgs/DiagnosticArray holding one DiagnosticStatus."""
+    stamp = check_stamp(stamp_ns, f"diagnostics {name}")
+    if int(level) not in (0, 1, 2, 3):
+        raise InputError(f"diagnostics {name}: level must be 0 OK, 1 WARN, 2 ERROR or 3 STALE, "
+                         f"got {level}")
+    kvs = []
+    for k, v in values.items():
+        if not isinstance(k, str) or not isinstance(v, str):
+            raise InputError(f"diagnostics {name}: values must be str -> str, got "
+                             f"{type(k).__name__} -> {type(v).__name__} for {k!r}")
+        kvs.append(_msg("diagnostic_msgs/msg/KeyValue", key=k, value=v))
+    status = _msg("diagnostic_msgs/msg/DiagnosticStatus", level=int(level), name=name,
+                  message=message, hardware_id=hardware_id, values=kvs)
+    return _serialize(_msg(S.DIAGNOSTIC_ARRAY, header=_header(stamp, ""), status=[status]),
+                      S.DIAGNOSTIC_ARRAY)
+
+
+# --------------------------------------------------------------------------- decoders (read)
+
+@dataclass(slots=True)
+class DecodeContext:
+    """What decoding needs beyond one message. ``static``: (parent, child) -> StaticTransform;
+    ``camera_infos``: camera name -> latest CameraInfo; ``datum``: ENU origin or None."""
+
+    source: str
+    datum: Datum | None = None
+    static: dict[tuple[str, str], StaticTransform] = field(default_factory=dict)
+    camera_infos: dict[str, CameraInfo] = field(default_factory=dict)
+    _warned: set[str] = field(default_factory=set)
+
+    def warn_once(self, key: str, text: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            log.warning("%s: %s", self.source, text)
+
+    def add_transform(self, tf: StaticTransform) -> None:
+        self.static[(tf.parent, tf.child)] = tf
+
+    def lookup(self, target: str, source: str) -> np.ndarray | None:
+        """T_target_source (4, 4) through the static tree (edges usable both ways), or None."""
+        if target == source:
+            return np.eye(4)
+        edges: dict[str, list[tuple[str, np.ndarray]]] = {}
+        for (parent, child), tf in self.static.items():
+            edges.setdefault(parent, []).append((child, tf.T_parent_child))
+            edges.setdefault(child, []).append((parent, np.linalg.inv(tf.T_parent_child)))
+        # breadth-first from target; T accumulates T_target_node
+        frontier: list[tuple[str, np.ndarray]] = [(target, np.eye(4))]
+        seen = {target}
+        while frontier:
+            nxt = []
+            for node, T in frontier:
+                for other, T_node_other in edges.get(node, []):
+                    if other in seen:
+                        continue
+                    T_other = T @ T_node_other
+                    if other == source:
+                        return T_other
+                    seen.add(other)
+                    nxt.append((other, T_other))
+            frontier = nxt
+        return None
+
+
+Decoder = Callable[[bytes, int, DecodeContext], Any]
+
+
+def _stamp_ns(sec: int, nsec: int, log_time: int) -> int:
+    stamp = int(sec) * NS + int(nsec)
+    return stamp if stamp != 0 else log_time
+
+
+def _header_stamp(header: Any, log_time: int) -> int:
+    return _stamp_ns(header.stamp.sec, header.stamp.nanosec, log_time)
+
+
+def _deserialize(data: bytes, typename: str) -> Any:
+    return S.typestore().deserialize_cdr(data, typename)
+
+
+def _covariance6(values: np.ndarray) -> np.ndarray | None:
+    cov = np.array(values, dtype=np.float64).reshape(6, 6)
+    return None if not np.any(cov) else cov
+
+
+_HEAD = struct.Struct("<iII")
+_U32 = struct.Struct("<I")
+
+
+def decode_imu(data: bytes, log_time: int, ctx: DecodeContext) -> ImuSample:
+    """sensor_msgs/Imu -> ImuSample (fast struct path, rosbags for anything unusual)."""
+    if data[:2] == b"\x00\x01" and len(data) >= 16:
+        sec, nsec, slen = _HEAD.unpack_from(data, 4)
+        end = 12 + slen
+        start = 4 + end + (-end) % 8
+        if slen >= 1 and start + 296 <= len(data) <= start + 299 and data[15 + slen] == 0:
+            vals = np.frombuffer(data, "<f8", 37, start)
+            return ImuSample(_stamp_ns(sec, nsec, log_time), vals[13:16].copy(),
+                             vals[25:28].copy(), data[16:15 + slen].decode("utf-8"))
+    msg = _deserialize(data, S.IMU)
+    w, a = msg.angular_velocity, msg.linear_acceleration
+    return ImuSample(_header_stamp(msg.header, log_time), np.array([w.x, w.y, w.z]),
+                     np.array([a.x, a.y, a.z]), msg.header.frame_id)
+
+
+def _odometry_record(stamp: int, frame: str, child: str, vals: np.ndarray) -> PoseStamped:
+    # vals: 85 doubles = position 3, quaternion 4, pose cov 36, twist 6, twist cov 36
+    q = vals[3:7].copy()
+    v_body = vals[43:46]
+    R = Rotation.from_quat(q).as_matrix() if np.any(q) else np.eye(3)
+    return PoseStamped(stamp, vals[0:3].copy(), q, frame, child, R @ v_body,
+                       vals[46:49].copy(), _covariance6(vals[7:43]))
+
+
+def decode_odometry(data: bytes, log_time: int, ctx: DecodeContext) -> PoseStamped:
+    """nav_msgs/Odometry -> PoseStamped (linear velocity rotated back into frame_id)."""
+    if data[:2] == b"\x00\x01" and len(data) >= 16:
+        sec, nsec, slen = _HEAD.unpack_from(data, 4)
+        end1 = 12 + slen
+        o2 = 4 + end1 + (-end1) % 4
+        if slen >= 1 and o2 + 4 <= len(data):
+            (clen,) = _U32.unpack_from(data, o2)
+            end2 = o2 - 4 + 4 + clen
+            start = 4 + end2 + (-end2) % 8
+            if (clen >= 1 and start + 680 <= len(data) <= start + 683
+                    and data[15 + slen] == 0 and data[o2 + 3 + clen] == 0):
+                vals = np.frombuffer(data, "<f8", 85, start)
+                return _odometry_record(_stamp_ns(sec, nsec, log_time),
+                                        data[16:15 + slen].decode("utf-8"),
+                                        data[o2 + 4:o2 + 3 + clen].decode("utf-8"), vals)
+    msg = _deserialize(data, S.ODOMETRY)
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    v, w = msg.twist.twist.linear, msg.twist.twist.angular
+    vals = np.concatenate([[p.x, p.y, p.z, q.x, q.y, q.z, q.w], msg.pose.covariance,
+                           [v.x, v.y, v.z, w.x, w.y, w.z], msg.twist.covariance])
+    return _odometry_record(_header_stamp(msg.header, log_time), msg.header.frame_id,
+                            msg.child_frame_id, vals)
+
+
+def decode_pose_with_covariance(data: bytes, log_time: int, ctx: DecodeContext) -> PoseStamped:
+    """geometry_msgs/PoseWithCovarianceStamped -> PoseStamped (child frame: base_link)."""
+    msg = _deserialize(data, S.POSE_WITH_COVARIANCE_STAMPED)
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    return PoseStamped(_header_stamp(msg.header, log_time), np.array([p.x, p.y, p.z]),
+                       np.array([q.x, q.y, q.z, q.w]), msg.header.frame_id, BODY_FRAME,
+                       covariance=_covariance6(msg.pose.covariance))
+
+
+def _decode_image_bytes(buf: np.ndarray | bytes, what: str) -> np.ndarray:
+    arr = np.frombuffer(buf, dtype=np.uint8) if isinstance(buf, (bytes, bytearray)) else buf
+    bgr = cv2.imdecode(np.ascontiguousarray(arr, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"{what}: OpenCV cannot decode the image data ({arr.size} bytes)")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _camera_frame(stamp: int, frame_id: str, image: np.ndarray,
+                  ctx: DecodeContext) -> CameraFrame:
+    name = camera_name_from_frame(frame_id)
+    return CameraFrame(stamp, name, image, ctx.camera_infos.get(name))
+
+
+def decode_compressed_image(data: bytes, log_time: int, ctx: DecodeContext) -> CameraFrame:
+    """sensor_msgs/CompressedImage -> CameraFrame with an RGB uint8 (H, W, 3) image."""
+    msg = _deserialize(data, S.COMPRESSED_IMAGE)
+    image = _decode_image_bytes(msg.data, "CompressedImage")
+    return _camera_frame(_header_stamp(msg.header, log_time), msg.header.frame_id, image, ctx)
+
+
+def camera_info_record(name: str, frame_id: str, width: int, height: int, K: np.ndarray,
+                       D: np.ndarray, ctx: DecodeContext) -> CameraInfo:
+    """A CameraInfo with T_body_camera resolved from the static transforms in ``ctx``."""
+    T = ctx.lookup(BODY_FRAME, frame_id)
+    if T is None:
+        ctx.warn_once(f"tf:{frame_id}", f"no static transform {BODY_FRAME} -> {frame_id}: "
+                      f"CameraInfo {name!r} gets a NaN T_body_camera")
+        T = np.full((4, 4), np.nan)
+    return CameraInfo(name, int(width), int(height), np.array(K, dtype=np.float64).reshape(3, 3),
+                      T, np.array(D, dtype=np.float64), frame_id)
+
+
+def decode_camera_info(data: bytes, log_time: int, ctx: DecodeContext) -> CameraInfo:
+    """sensor_msgs/CameraInfo -> CameraInfo; also remembered in ctx for later CameraFrames."""
+    msg = _deserialize(data, S.CAMERA_INFO)
+    frame_id = msg.header.frame_id
+    info = camera_info_record(camera_name_from_frame(frame_id), frame_id, msg.width, msg.height,
+                              msg.k, msg.d, ctx)
+    ctx.camera_infos[info.name] = info
+    return info
+
+
+def decode_pointcloud(data: bytes, log_time: int, ctx: DecodeContext) -> LidarScan:
+    """sensor_msgs/PointCloud2 -> LidarScan; needs float x, y, z; intensity and ring are optional
+    (zeros when absent) and cast to float32 / uint16."""
+    msg = _deserialize(data, S.POINT_CLOUD2)
+    endian = ">" if msg.is_bigendian else "<"
+    names, formats, offsets = [], [], []
+    for f in msg.fields:
+        if f.datatype not in _POINTFIELD_TYPES:
+            raise ValueError(f"PointCloud2 field {f.name!r} has unknown datatype {f.datatype}")
+        names.append(f.name)
+        base = endian + _POINTFIELD_TYPES[f.datatype]
+        formats.append(base if f.count <= 1 else (base, (f.count,)))
+        offsets.append(f.offset)
+    for required in ("x", "y", "z"):
+        if required not in names:
+            raise ValueError(f"PointCloud2 lacks field {required!r} (has {names})")
+    step, width, height = int(msg.point_step), int(msg.width), int(msg.height)
+    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
+    raw = np.asarray(msg.data, dtype=np.uint8)
+    if raw.size < height * msg.row_step or msg.row_step < width * step:
+        raise ValueError(f"PointCloud2 data has {raw.size} bytes, expected {height} rows of "
+                         f"{msg.row_step} bytes with {width} points of {step} bytes")
+    rows = raw[:height * msg.row_step].reshape(height, msg.row_step)[:, :width * step]
+    cloud = np.ascontiguousarray(rows).reshape(-1).view(dtype)
+    points = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=1).astype(np.float32)
+    n = points.shape[0]
+    intensity = (cloud["intensity"].astype(np.float32) if "intensity" in names
+                 else np.zeros(n, np.float32))
+    ring = cloud["ring"].astype(np.uint16) if "ring" in names else np.zeros(n, np.uint16)
+    return LidarScan(_header_stamp(msg.header, log_time), points, intensity, ring,
+                     msg.header.frame_id)
+
+
+def _gnss_record(stamp: int, frame_id: str, lat: float, lon: float, alt: float,
+                 cov9: Any, cov_type: int, status: int, ctx: DecodeContext) -> GnssFix:
+    if ctx.datum is None:
+        ctx.warn_once("datum", "no datum (metadata da4ad.datum) and none given: GnssFix.position "
+                      "is NaN")
+        position = np.full(3, np.nan)
+    else:
+        position = geodetic_to_enu(lat, lon, alt, ctx.datum)
+    cov = (np.full((3, 3), np.nan) if int(cov_type) == 0
+           else np.array(cov9, dtype=np.float64).reshape(3, 3))
+    return GnssFix(stamp, position, cov, float(lat), float(lon), float(alt), int(status),
+                   frame_id)
+
+
+def decode_navsatfix(data: bytes, log_time: int, ctx: DecodeContext) -> GnssFix:
+    """sensor_msgs/NavSatFix -> GnssFix (ENU position through the datum)."""
+    msg = _deserialize(data, S.NAV_SAT_FIX)
+    return _gnss_record(_header_stamp(msg.header, log_time), msg.header.frame_id, msg.latitude,
+                        msg.longitude, msg.altitude, msg.position_covariance,
+                        msg.position_covariance_type, msg.status.status, ctx)
+
+
+def decode_tf(data: bytes, log_time: int, ctx: DecodeContext) -> tuple[StaticTransform, ...]:
+    """tf2_msgs/TFMessage -> one StaticTransform per TransformStamped (header stamp kept)."""
+    msg = _deserialize(data, S.TF_MESSAGE)
+    out = []
+    for ts in msg.transforms:
+        t, r = ts.transform.translation, ts.transform.rotation
+        T = transform_matrix(np.array([t.x, t.y, t.z]), np.array([r.x, r.y, r.z, r.w]))
+        out.append(StaticTransform(ts.header.frame_id, ts.child_frame_id, T,
+                                   int(ts.header.stamp.sec) * NS + int(ts.header.stamp.nanosec)))
+    return tuple(out)
+
+
+def decode_diagnostics(data: bytes, log_time: int, ctx: DecodeContext) -> tuple[Diagnostic, ...]:
+    """diagnostic_msgs/DiagnosticArray -> one Diagnostic per status."""
+    msg = _deserialize(data, S.DIAGNOSTIC_ARRAY)
+    stamp = _header_stamp(msg.header, log_time)
+    return tuple(Diagnostic(stamp, st.name, int(st.level), st.message,
+                            {kv.key: kv.value for kv in st.values}, st.hardware_id)
+                 for st in msg.status)
+
+
+# Foxglove protobuf ----------------------------------------------------------------------------
+
+def _fox_stamp(ts: Any, log_time: int) -> int:
+    return _stamp_ns(ts.seconds, ts.nanos, log_time)
+
+
+def _fox_parse(data: bytes, name: str) -> Any:
+    msg = S.FOXGLOVE_TYPES[name]()
+    msg.ParseFromString(data)
+    return msg
+
+
+def decode_fox_compressed_image(data: bytes, log_time: int, ctx: DecodeContext) -> CameraFrame:
+    msg = _fox_parse(data, S.FOXGLOVE_COMPRESSED_IMAGE)
+    image = _decode_image_bytes(msg.data, "foxglove.CompressedImage")
+    return _camera_frame(_fox_stamp(msg.timestamp, log_time), msg.frame_id, image, ctx)
+
+
+_RAW_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8UC1": 1, "8UC3": 3}
+
+
+def decode_fox_raw_image(data: bytes, log_time: int, ctx: DecodeContext) -> CameraFrame:
+    """foxglove.RawImage (8-bit encodings: rgb8, bgr8, rgba8, bgra8, mono8) -> RGB (H, W, 3)."""
+    msg = _fox_parse(data, S.FOXGLOVE_RAW_IMAGE)
+    enc = msg.encoding
+    if enc not in _RAW_CHANNELS:
+        raise ValueError(f"unsupported RawImage encoding {enc!r} (supported: "
+                         f"{sorted(_RAW_CHANNELS)})")
+    ch, h, w = _RAW_CHANNELS[enc], int(msg.height), int(msg.width)
+    step = int(msg.step) or w * ch
+    if step < w * ch or len(msg.data) < h * step:
+        raise ValueError(f"RawImage data has {len(msg.data)} bytes, expected {h} rows of "
+                         f"{step} bytes for {w}x{h} {enc}")
+    rows = np.frombuffer(msg.data, np.uint8, h * step).reshape(h, step)[:, :w * ch]
+    img = rows.reshape(h, w, ch)
+    if enc in ("bgr8", "8UC3"):
+        img = img[:, :, ::-1]
+    elif enc == "rgba8":
+        img = img[:, :, :3]
+    elif enc == "bgra8":
+        img = img[:, :, 2::-1]
+    elif ch == 1:
+        img = np.repeat(img, 3, axis=2)
+    return _camera_frame(_fox_stamp(msg.timestamp, log_time), msg.frame_id,
+                         np.ascontiguousarray(img), ctx)
+
+
+def decode_fox_location_fix(data: bytes, log_time: int, ctx: DecodeContext) -> GnssFix:
+    msg = _fox_parse(data, S.FOXGLOVE_LOCATION_FIX)
+    cov = list(msg.position_covariance)
+    cov_type = int(msg.position_covariance_type) if len(cov) == 9 else 0
+    # foxglove.LocationFix has no fix status: a message is a fix (0)
+    return _gnss_record(_fox_stamp(msg.timestamp, log_time), msg.frame_id, msg.latitude,
+                        msg.longitude, msg.altitude, cov if len(cov) == 9 else np.zeros(9),
+                        cov_type, 0, ctx)
+
+
+def decode_fox_pose_in_frame(data: bytes, log_time: int, ctx: DecodeContext) -> PoseStamped:
+    msg = _fox_parse(data, S.FOXGLOVE_POSE_IN_FRAME)
+    p, q = msg.pose.position, msg.pose.orientation
+    return PoseStamped(_fox_stamp(msg.timestamp, log_time), np.array([p.x, p.y, p.z]),
+                       np.array([q.x, q.y, q.z, q.w]), msg.frame_id, BODY_FRAME)
+
+
+def _fox_transform(msg: Any) -> StaticTransform:
+    t, r = msg.translation, msg.rotation
+    T = transform_matrix(np.array([t.x, t.y, t.z]), np.array([r.x, r.y, r.z, r.w]))
+    return StaticTransform(msg.parent_frame_id, msg.child_frame_id, T,
+                           int(msg.timestamp.seconds) * NS + int(msg.timestamp.nanos))
+
+
+def decode_fox_frame_transform(data: bytes, log_time: int,
+                               ctx: DecodeContext) -> tuple[StaticTransform, ...]:
+    return (_fox_transform(_fox_parse(data, S.FOXGLOVE_FRAME_TRANSFORM)),)
+
+
+def decode_fox_frame_transforms(data: bytes, log_time: int,
+                                ctx: DecodeContext) -> tuple[StaticTransform, ...]:
+    msg = _fox_parse(data, S.FOXGLOVE_FRAME_TRANSFORMS)
+    return tuple(_fox_transform(t) for t in msg.transforms)
+
+
+ROS2_DECODERS: dict[str, Decoder] = {
+    S.IMU: decode_imu,
+    S.COMPRESSED_IMAGE: decode_compressed_image,
+    S.CAMERA_INFO: decode_camera_info,
+    S.POINT_CLOUD2: decode_pointcloud,
+    S.NAV_SAT_FIX: decode_navsatfix,
+    S.ODOMETRY: decode_odometry,
+    S.POSE_WITH_COVARIANCE_STAMPED: decode_pose_with_covariance,
+    S.TF_MESSAGE: decode_tf,
+    S.DIAGNOSTIC_ARRAY: decode_diagnostics,
+}
+
+FOXGLOVE_DECODERS: dict[str, Decoder] = {
+    S.FOXGLOVE_COMPRESSED_IMAGE: decode_fox_compressed_image,
+    S.FOXGLOVE_RAW_IMAGE: decode_fox_raw_image,
+    S.FOXGLOVE_LOCATION_FIX: decode_fox_location_fix,
+    S.FOXGLOVE_POSE_IN_FRAME: decode_fox_pose_in_frame,
+    S.FOXGLOVE_FRAME_TRANSFORM: decode_fox_frame_transform,
+    S.FOXGLOVE_FRAME_TRANSFORMS: decode_fox_frame_transforms,
+}
+
+IMAGE_SCHEMAS = frozenset({S.COMPRESSED_IMAGE, S.FOXGLOVE_COMPRESSED_IMAGE, S.FOXGLOVE_RAW_IMAGE})
+CAMERA_INFO_SCHEMAS = frozenset({S.CAMERA_INFO})
+TRANSFORM_SCHEMAS = frozenset({S.TF_MESSAGE, S.FOXGLOVE_FRAME_TRANSFORM,
+                               S.FOXGLOVE_FRAME_TRANSFORMS})
+
+
+def decoder_for(topic: str, schema_name: str, schema_encoding: str, message_encoding: str,
+                schema_data: bytes, source: str) -> Decoder | None:
+    """The decoder for a channel, None when we do not know its schema.
+
+    A ros2msg schema whose text differs in layout from the standard definition of its type is
+    a SchemaError (decoding it with the standard layout would give wrong numbers).
+    """
+    if message_encoding == S.MESSAGE_ENCODING_CDR and schema_encoding == S.SCHEMA_ENCODING_ROS2:
+        decoder = ROS2_DECODERS.get(schema_name)
+        if decoder is None:
+            return None
+        try:
+            text = schema_data.decode("utf-8")
+        except UnicodeDecodeError:
+            text = ""
+        if not S.schema_matches_standard(schema_name, text):
+            raise SchemaError(f"{source}: topic {topic}: schema {schema_name} differs from the "
+                              "standard ROS 2 definition; cannot decode it")
+        return decoder
+    if message_encoding == S.ENCODING_PROTOBUF and schema_encoding == S.ENCODING_PROTOBUF:
+        return FOXGLOVE_DECODERS.get(schema_name)
+    return None
+
+
+def decode_error(source: str, topic: str, log_time: int, schema_name: str,
+                 err: BaseException) -> LogError:
+    """The one-line LogError for a message that does not decode."""
+    reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+    return LogError(f"{source}: {topic} at log time {log_time} ns: cannot decode {schema_name} "
+                    f"message: {reason}")
