@@ -201,7 +201,7 @@ def _decompress(compression: str, data: bytes, size: int) -> bytes:
     return out
 
 
-def _chunk_records(f: Any, offset: int, body: bytes, wanted: set[int] | None,
+def _chunk_records(offset: int, body: bytes, wanted: set[int] | None,
                    start_ns: int | None, end_ns: int | None,
                    on_schema: Callable[[Schema], None] | None = None,
                    on_channel: Callable[[Channel], None] | None = None) -> list[RawMessage]:
@@ -492,7 +492,7 @@ class LogReader:
                         raise _Damage(pos, f"bad {Opcode(op).name.lower()} record "
                                            f"({err or type(err).__name__})") from None
                     if op == Opcode.CHUNK:
-                        msgs = _chunk_records(f, pos, body, None, start_ns, end_ns,
+                        msgs = _chunk_records(pos, body, None, start_ns, end_ns,
                                               add_schema, add_channel)
                         for log_time, cid, data in msgs:
                             try:
@@ -536,7 +536,7 @@ class LogReader:
                         op, length = _REC_HEAD.unpack_from(body, 0)
                         if op != Opcode.CHUNK or length != ref.length - 9:
                             raise _Damage(ref.offset, "the chunk index points at no chunk")
-                        msgs = _chunk_records(f, ref.offset, body[9:], wanted, start_ns, end_ns)
+                        msgs = _chunk_records(ref.offset, body[9:], wanted, start_ns, end_ns)
                     except _Damage as dmg:
                         raise self._error(f"corrupt chunk at byte {dmg.offset}: "
                                           f"{dmg.reason}") from None
@@ -665,7 +665,8 @@ class LogReader:
                 raise
             except Exception as err:  # untrusted bytes: any decoder failure is this message's
                 if self.recover:
-                    self.skipped_messages += emit
+                    if emit:
+                        self.skipped_messages += 1
                     continue
                 raise C.decode_error(str(self.path), ch.topic, log_time, ch.schema_name,
                                      err) from None

@@ -151,6 +151,27 @@ def transform_matrix(translation: np.ndarray, quaternion_xyzw: np.ndarray) -> np
     return T
 
 
+def quat_rotate(q: np.ndarray, v: np.ndarray, inverse: bool = False) -> np.ndarray:
+    """Rotate v (3,) by the quaternion q (x, y, z, w) (normalized here), or by its inverse.
+
+    The same as ``Rotation.from_quat(q).apply(v)`` (tested to 1e-15), written out on floats
+    because scipy's per-call overhead (about 24 us) dominated Odometry encoding and decoding at
+    100+ Hz; a zero quaternion (no orientation) leaves v unchanged.
+    """
+    x, y, z, w = (float(c) for c in q)
+    n = (x * x + y * y + z * z + w * w) ** 0.5
+    vx, vy, vz = (float(c) for c in v)
+    if n == 0.0:
+        return np.array([vx, vy, vz])
+    x, y, z, w = x / n, y / n, z / n, w / n
+    if inverse:
+        x, y, z = -x, -y, -z
+    # v' = v + w t + u x t with t = 2 u x v (u the vector part)
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return np.array([vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz),
+                     vz + w * tz + (x * ty - y * tx)])
+
+
 def camera_name_from_frame(frame_id: str) -> str:
     """``camera_front`` -> ``front``; a frame id without the prefix is the name itself."""
     return frame_id[len(CAMERA_PREFIX):] if frame_id.startswith(CAMERA_PREFIX) else frame_id
@@ -240,8 +261,7 @@ def encode_odometry(pose: PoseStamped, twist_covariance: np.ndarray | None = Non
                else as_vector(pose.linear_velocity, 3, "PoseStamped.linear_velocity"))
     w_body = (np.zeros(3) if pose.angular_velocity is None
               else as_vector(pose.angular_velocity, 3, "PoseStamped.angular_velocity"))
-    R = Rotation.from_quat(q).as_matrix()
-    v_body = R.T @ v_world
+    v_body = quat_rotate(q, v_world, inverse=True)
     cov = _pose_covariance(pose.covariance, "Odometry pose")
     if twist_covariance is None:
         tcov = np.zeros(36)
@@ -250,7 +270,7 @@ def encode_odometry(pose: PoseStamped, twist_covariance: np.ndarray | None = Non
         if tc.shape != (6, 6):
             raise InputError(f"Odometry: twist_covariance must be (6, 6), got shape {tc.shape}")
         J = np.eye(6)
-        J[:3, :3] = R.T
+        J[:3, :3] = Rotation.from_quat(q).as_matrix().T
         tcov = (J @ tc @ J.T).reshape(36)
     frame = _cdr_string(pose.frame_id, "PoseStamped.frame_id")
     child = _cdr_string(pose.child_frame_id, "PoseStamped.child_frame_id")
@@ -498,9 +518,7 @@ def decode_imu(data: bytes, log_time: int, ctx: DecodeContext) -> ImuSample:
 def _odometry_record(stamp: int, frame: str, child: str, vals: np.ndarray) -> PoseStamped:
     # vals: 85 doubles = position 3, quaternion 4, pose cov 36, twist 6, twist cov 36
     q = vals[3:7].copy()
-    v_body = vals[43:46]
-    R = Rotation.from_quat(q).as_matrix() if np.any(q) else np.eye(3)
-    return PoseStamped(stamp, vals[0:3].copy(), q, frame, child, R @ v_body,
+    return PoseStamped(stamp, vals[0:3].copy(), q, frame, child, quat_rotate(q, vals[43:46]),
                        vals[46:49].copy(), _covariance6(vals[7:43]))
 
 

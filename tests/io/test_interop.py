@@ -241,3 +241,20 @@ def test_foxglove_writer_output_is_plain_protobuf_mcap(tmp_path, h) -> None:
     got = [r for _t, r in LogReader(path).messages()]
     assert [p.position[0] for p in got] == [0.0, 1.0, 2.0]
     assert LogReader(path).summary().complete is True
+
+
+def test_evo_reads_trajectories_from_our_mcap(full_log, h) -> None:
+    """evo's path for ``evo_ape mcap LOG /ref /est``: rosbags' rosbag2 Reader on the bare file."""
+    from evo.tools.file_interface import read_bag_trajectory
+    from rosbags.rosbag2 import Reader
+
+    with Reader(full_log.path) as bag:
+        gt = read_bag_trajectory(bag, h.TOPIC_GT)
+        est = read_bag_trajectory(bag, h.TOPIC_POSE)
+    want = full_log.records[h.TOPIC_GT]
+    assert gt.num_poses == len(want) and est.num_poses == len(full_log.records[h.TOPIC_POSE])
+    np.testing.assert_allclose(gt.timestamps, [p.stamp_ns / 1e9 for p in want], rtol=0,
+                               atol=1e-6)  # evo keeps float seconds
+    np.testing.assert_array_equal(gt.positions_xyz, [p.position for p in want])
+    np.testing.assert_array_equal(gt.orientations_quat_wxyz[:, [1, 2, 3, 0]],
+                                  [p.orientation for p in want])

@@ -297,3 +297,62 @@ def test_other_chunk_compressions(tmp_path, h, compression) -> None:
     got = [r for _t, r in LogReader(path).messages()]
     assert [r.stamp_ns for r in got] == [s.stamp_ns for s in samples]
     np.testing.assert_array_equal(got[-1].linear_acceleration, samples[-1].linear_acceleration)
+
+
+@pytest.mark.parametrize("frame", ["", "i", "imu", "imu_link", "imu_link_x", "a" * 17])
+def test_fast_cdr_paths_agree_with_rosbags(frame) -> None:
+    """The struct encoders/decoders of Imu and Odometry against rosbags' generated CDR, for
+    frame ids of every alignment."""
+    from da4ad.io import ros_convert as C
+
+    store = S.typestore()
+    ctx = C.DecodeContext("test")
+    rng = np.random.default_rng(len(frame))
+    s = ImuSample(1_234_567_890_123, rng.normal(size=3), rng.normal(size=3), frame)
+    raw = C.encode_imu(s, 0.5, 0.25)
+    ref = store.deserialize_cdr(raw, S.IMU)
+    assert ref.header.frame_id == frame and ref.header.stamp.nanosec == 567_890_123
+    assert [ref.angular_velocity.x, ref.angular_velocity.y, ref.angular_velocity.z] == \
+        s.angular_velocity.tolist()
+    assert raw == bytes(store.serialize_cdr(ref, S.IMU))  # byte-identical to rosbags
+    back = C.decode_imu(raw, 0, ctx)
+    assert back.frame_id == frame and back.stamp_ns == s.stamp_ns
+    np.testing.assert_array_equal(back.linear_acceleration, s.linear_acceleration)
+
+    q = Rotation.from_euler("xyz", rng.normal(size=3)).as_quat()
+    pose = PoseStamped(s.stamp_ns, rng.normal(size=3), q, frame or "map", frame[::-1],
+                       rng.normal(size=3), rng.normal(size=3), np.diag(rng.uniform(1, 2, 6)))
+    raw = C.encode_odometry(pose, np.diag(rng.uniform(1, 2, 6)))
+    ref = store.deserialize_cdr(raw, S.ODOMETRY)
+    assert (ref.header.frame_id, ref.child_frame_id) == (pose.frame_id, pose.child_frame_id)
+    assert raw == bytes(store.serialize_cdr(ref, S.ODOMETRY))
+    back = C.decode_odometry(raw, 0, ctx)
+    assert (back.frame_id, back.child_frame_id) == (pose.frame_id, pose.child_frame_id)
+    np.testing.assert_array_equal(back.position, pose.position)
+    np.testing.assert_array_equal(back.covariance, pose.covariance)
+    np.testing.assert_allclose(back.linear_velocity, pose.linear_velocity, atol=1e-12)
+    # big-endian CDR (legal, rare) takes the rosbags path and gives the same records
+    big = bytes(store.serialize_cdr(ref, S.ODOMETRY, little_endian=False))
+    assert big[:2] == b"\x00\x00"
+    slow = C.decode_odometry(big, 0, ctx)
+    np.testing.assert_array_equal(slow.position, back.position)
+    np.testing.assert_array_equal(slow.covariance, back.covariance)
+    np.testing.assert_array_equal(slow.linear_velocity, back.linear_velocity)
+    big_imu = bytes(store.serialize_cdr(store.deserialize_cdr(C.encode_imu(s, 0.5, 0.25), S.IMU),
+                                        S.IMU, little_endian=False))
+    np.testing.assert_array_equal(C.decode_imu(big_imu, 0, ctx).angular_velocity,
+                                  s.angular_velocity)
+
+
+def test_quat_rotate_matches_scipy() -> None:
+    from da4ad.io.ros_convert import quat_rotate
+
+    rng = np.random.default_rng(2)
+    rots = Rotation.random(200, random_state=3)
+    for q, v in zip(rots.as_quat(), rng.normal(size=(200, 3))):
+        r = Rotation.from_quat(q)
+        np.testing.assert_allclose(quat_rotate(q, v), r.apply(v), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(quat_rotate(q, v, inverse=True), r.inv().apply(v), rtol=0,
+                                   atol=1e-14)
+        np.testing.assert_allclose(quat_rotate(3.0 * q, v), r.apply(v), atol=1e-14)
+    np.testing.assert_array_equal(quat_rotate(np.zeros(4), [1.0, 2.0, 3.0]), [1.0, 2.0, 3.0])
