@@ -356,3 +356,12 @@ def test_quat_rotate_matches_scipy() -> None:
                                    atol=1e-14)
         np.testing.assert_allclose(quat_rotate(3.0 * q, v), r.apply(v), atol=1e-14)
     np.testing.assert_array_equal(quat_rotate(np.zeros(4), [1.0, 2.0, 3.0]), [1.0, 2.0, 3.0])
+
+
+def test_empty_lidar_scan_round_trips(tmp_path, h) -> None:
+    path = tmp_path / "empty_scan.mcap"
+    with LogWriter(path) as w:
+        w.write_lidar("/l", LidarScan(h.T0, np.zeros((0, 3), np.float32), np.zeros(0, np.float32),
+                                      np.zeros(0, np.uint16)))
+    (_t, scan), = LogReader(path).messages()
+    assert scan.points.shape == (0, 3) and scan.intensity.shape == (0,) and scan.ring.size == 0
