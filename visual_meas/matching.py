@@ -1,0 +1,384 @@
+"""DA4AD weighted feature matching (WFM), the paper's section "Weighted Feature Matching", with
+the L3-Net head: cost volume, per-cell net, marginalization over keypoints, softmax, marginals,
+expectation, and a three-level coarse-to-fine cascade.
+
+Read top-down: ``default_conf``, the input/output records, :class:`WFM` (the cascade), one
+level of it (:meth:`WFM.match_level`), the per-cell net.
+
+One level, for a batch of B samples, N map keypoints (3-D world points with D-dim descriptors of
+that level's scale s) and M = n_x * n_y * n_yaw candidate offsets (dx, dy, dyaw) in the body
+frame of the prior (T_world_cand = T_world_prior @ T(dx, dy, dyaw)), centred on the previous
+level's estimate:
+
+1. every keypoint is projected into every online camera under every candidate
+   (tensors (B, M, N), no Python loop over keypoints or candidates; a loop over the <= 3 cameras);
+2. the camera's descriptor map at scale s is sampled bilinearly there (``grid_sample``,
+   ``align_corners=False``, pixel-centre convention of :mod:`.geometry`);
+3. cost scalar per keypoint and candidate: the total L2 distance ||f_online - f_map||_2;
+4. the per-cell net Conv3D(8,1,1)-Conv3D(8,1,1)-Conv3D(1,1,1) (channels, kernel, stride) maps
+   each scalar to P(p, dT). With kernel 1 and stride 1 it acts on every cell alone, so the
+   volume layout only has to put the scalar on the channel axis;
+5. masking: a keypoint is valid for a candidate in a camera when it lies in front of it
+   (depth > min_depth_m) and projects inside the image. Its cost for that candidate is the mean
+   over the cameras where it is valid; a keypoint valid in no camera is left out of that
+   candidate's average (weight 0), so each candidate averages over the keypoints it can see.
+   A candidate that sees no keypoint gets probability 0; if no candidate sees any, the volume is
+   uniform (which any variance-based N/A check then rejects);
+6. marginalization over keypoints: "weighted" (weights = map attention, for training with FPS)
+   or "reduce" (plain average, for online use with WFPS), configurable per call. Averaging the
+   costs and averaging per-keypoint log-probabilities log softmax(-P(p, .)) before
+   renormalizing give the same volume (the per-keypoint log-normalizers are constants), so
+   the L3-Net variant needs no extra mode;
+7. probability volume softmax(-cost) over all M cells (low cost = high probability); marginals
+   P(dx), P(dy), P(dyaw); offset = expectation; covariance E[x x^T] - mu mu^T of the volume,
+   and the per-axis marginal variances.
+
+Everything is differentiable: gradients reach the online descriptor maps through grid_sample,
+the map descriptors and attention weights through the cost, and the per-cell nets.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from da4ad.io.errors import InputError
+from da4ad.io.records import CameraInfo
+
+from .geometry import points_in_body, project_candidates_to_grid, sample_at_grid
+
+default_conf: dict[str, Any] = {
+    # Cascade levels, coarse to fine. scale: the LFE scale whose keypoints and descriptor maps
+    # the level uses; n_x, n_y, n_yaw: grid nodes per axis; range_*: half-width of the grid
+    # (nodes from -range to +range inclusive), in m, m and degrees. Yaw ranges of the finer
+    # levels are wider than their translation ranges: one cell is s / fx rad (2.4 deg at s = 8,
+    # fx = 192), so the coarse level leaves about 0.3 deg of yaw error that a +-0.5 deg / +-0.15
+    # deg cascade cannot recover (measured on the synthetic test scenes: final yaw RMS 0.13 deg
+    # with +-0.5/+-0.15, 0.04 deg with +-1.0/+-0.3).
+    "levels": (
+        {"scale": 8, "n_x": 11, "n_y": 11, "n_yaw": 11, "range_x_m": 2.0, "range_y_m": 2.0, "range_yaw_deg": 2.0},
+        {"scale": 4, "n_x": 11, "n_y": 11, "n_yaw": 11, "range_x_m": 0.5, "range_y_m": 0.5, "range_yaw_deg": 1.0},
+        {"scale": 2, "n_x": 11, "n_y": 11, "n_yaw": 11, "range_x_m": 0.15, "range_y_m": 0.15, "range_yaw_deg": 0.3},
+    ),
+    # Marginalization over keypoints: "weighted" (attention-weighted average, training) or
+    # "reduce" (plain average, online). A call may override it.
+    "marginalization": "reduce",
+    # Per-cell net: "conv3d" (the paper's three 1x1x1 Conv3D layers, one net per level) or
+    # "identity" (cost = cost_gain * distance, no parameters; for tests and ablations).
+    "cell_net": "conv3d",
+    # Slope of the untrained cost map (identity) / average slope over distances [0, 2] of the
+    # monotone initialization of the conv3d net. Sets how peaked softmax(-cost) starts.
+    "cost_gain": 100.0,
+    # Keypoints closer than this along the optical axis (m) count as behind the camera.
+    "min_depth_m": 0.5,
+    # Stop gradients through the centre a level inherits from the previous level's estimate.
+    "detach_centres": True,
+    # Added under the square root of the L2 distance so its gradient stays finite at 0.
+    "distance_eps": 1e-8,
+    # Seed of the per-cell nets' initialization (torch's global RNG is left untouched).
+    "init_seed": 0,
+}
+
+MARGINALIZATIONS = ("weighted", "reduce")
+CELL_NETS = ("conv3d", "identity")
+LEVEL_KEYS = ("scale", "n_x", "n_y", "n_yaw", "range_x_m", "range_y_m", "range_yaw_deg")
+
+
+@dataclass
+class KeypointSet:
+    """Map keypoints of one scale, batched (padded to N, with a mask).
+
+    points_world (B, N, 3) float64 m (world ENU); descriptors (B, N, D); weights (B, N) attention
+    in [0, 1] or None (= all ones); mask (B, N) bool, False on padding.
+    """
+
+    points_world: torch.Tensor
+    descriptors: torch.Tensor
+    weights: torch.Tensor | None
+    mask: torch.Tensor
+
+    @staticmethod
+    def stack(points_world: Sequence[np.ndarray | torch.Tensor],
+              descriptors: Sequence[np.ndarray | torch.Tensor],
+              weights: Sequence[np.ndarray | torch.Tensor] | None = None,
+              device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> "KeypointSet":
+        """Batch per-sample arrays (N_b, 3), (N_b, D), (N_b,) by zero padding to max N_b.
+        Tensors keep their autograd graph (training passes sampled map descriptors)."""
+        B = len(points_world)
+        if B == 0 or len(descriptors) != B or (weights is not None and len(weights) != B):
+            raise InputError("KeypointSet.stack: need one points, descriptors (and weights) entry per sample")
+        pts = [torch.as_tensor(p, dtype=torch.float64, device=device) for p in points_world]
+        des = [torch.as_tensor(d, device=device).to(dtype) for d in descriptors]
+        for b, (p, d) in enumerate(zip(pts, des)):
+            if p.ndim != 2 or p.shape[1] != 3 or d.ndim != 2 or d.shape[0] != p.shape[0]:
+                raise InputError(f"KeypointSet.stack: sample {b}: points (N, 3) and descriptors (N, D) "
+                                 f"expected, got {tuple(p.shape)} and {tuple(d.shape)}")
+        pad = nn.utils.rnn.pad_sequence
+        mask = pad([torch.ones(p.shape[0], dtype=torch.bool, device=device) for p in pts], batch_first=True)
+        w = None
+        if weights is not None:
+            w = pad([torch.as_tensor(x, device=device).to(dtype).reshape(-1) for x in weights], batch_first=True)
+        return KeypointSet(pad(pts, batch_first=True), pad(des, batch_first=True), w, mask)
+
+
+@dataclass
+class OnlineCamera:
+    """One online camera: its CameraInfo and its descriptor maps {s: (B, D, H/s, W/s)}."""
+
+    info: CameraInfo
+    descriptors: dict[int, torch.Tensor]
+
+    @staticmethod
+    def from_lfe(info: CameraInfo, lfe_out: dict[int, tuple[torch.Tensor, torch.Tensor]]) -> "OnlineCamera":
+        """Take the descriptor maps out of an LFE output {s: (desc, heat)}."""
+        return OnlineCamera(info, {s: dh[0] for s, dh in lfe_out.items()})
+
+
+@dataclass
+class LevelResult:
+    """The output of one cascade level (B samples, grid n_x x n_y x n_yaw).
+
+    centre (B, 3): the offset the grid is centred on; axes: (B, n_x) m, (B, n_y) m, (B, n_yaw) rad,
+    the absolute offsets of the nodes; prob (B, n_x, n_y, n_yaw), sums to 1; marginals:
+    (B, n_x), (B, n_y), (B, n_yaw); offset (B, 3) the expectation (m, m, rad); covariance
+    (B, 3, 3) E[x x^T] - mu mu^T; marginal_variances (B, 3) (= its diagonal, from the marginals);
+    cost (B, n_x, n_y, n_yaw) the marginalized cost; visible (B, n_x, n_y, n_yaw) int: keypoints
+    valid for each candidate.
+    """
+
+    scale: int
+    centre: torch.Tensor
+    axes: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+    prob: torch.Tensor
+    marginals: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+    offset: torch.Tensor
+    covariance: torch.Tensor
+    marginal_variances: torch.Tensor
+    cost: torch.Tensor
+    visible: torch.Tensor
+
+
+@dataclass
+class CascadeResult:
+    """All levels, coarse to fine; the final estimate is the last level's."""
+
+    levels: list[LevelResult]
+
+    @property
+    def offset(self) -> torch.Tensor:
+        """(B, 3) final (dx, dy, dyaw) in the prior's body frame (m, m, rad)."""
+        return self.levels[-1].offset
+
+    @property
+    def covariance(self) -> torch.Tensor:
+        """(B, 3, 3) covariance of the final level's probability volume."""
+        return self.levels[-1].covariance
+
+
+class WFM(nn.Module):
+    """The cascade of matching levels with one per-cell net per level.
+
+    forward(keypoints, cameras, T_world_prior) with keypoints {s: KeypointSet} (one set per level
+    scale; all cameras' keypoints of the map frame together), cameras: the online cameras, each
+    with descriptor maps at the level scales, T_world_prior (B, 4, 4) -> CascadeResult.
+    """
+
+    def __init__(self, conf: dict[str, Any] | None = None) -> None:
+        super().__init__()
+        self.conf = conf = {**default_conf, **(conf or {})}
+        unknown = set(conf) - set(default_conf)
+        if unknown:
+            raise ValueError(f"WFM conf: unknown keys {sorted(unknown)}; valid: {sorted(default_conf)}")
+        check_choice("marginalization", conf["marginalization"], MARGINALIZATIONS)
+        check_choice("cell_net", conf["cell_net"], CELL_NETS)
+        if not conf["levels"]:
+            raise ValueError("WFM conf levels: at least one level needed")
+        for i, lv in enumerate(conf["levels"]):
+            if set(lv) != set(LEVEL_KEYS):
+                raise ValueError(f"WFM conf levels[{i}]: keys {sorted(lv)}; expected exactly {sorted(LEVEL_KEYS)}")
+            if min(lv["n_x"], lv["n_y"], lv["n_yaw"]) < 2:
+                raise ValueError(f"WFM conf levels[{i}]: every axis needs >= 2 nodes")
+        self.levels = [dict(lv) for lv in conf["levels"]]
+        gain = float(conf["cost_gain"])
+        if conf["cell_net"] == "conv3d":
+            self.cell_nets = nn.ModuleList(CellNet(gain, int(conf["init_seed"]) + i) for i in range(len(self.levels)))
+        else:
+            self.cell_nets = nn.ModuleList(IdentityCell(gain) for _ in self.levels)
+
+    def forward(self, keypoints: dict[int, KeypointSet], cameras: Sequence[OnlineCamera],
+                T_world_prior: torch.Tensor, marginalization: str | None = None,
+                initial_offset: torch.Tensor | None = None) -> CascadeResult:
+        """Run the cascade; initial_offset (B, 3) centres the first level (default zeros)."""
+        B = T_world_prior.shape[0]
+        centre = initial_offset if initial_offset is not None else T_world_prior.new_zeros(B, 3)
+        results = []
+        for i in range(len(self.levels)):
+            if self.conf["detach_centres"]:
+                centre = centre.detach()
+            res = self.match_level(i, keypoints, cameras, T_world_prior, centre, marginalization)
+            results.append(res)
+            centre = res.offset
+        return CascadeResult(results)
+
+    def grid(self, level: int, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Relative node values of a level: (n_x,) m, (n_y,) m, (n_yaw,) rad, each symmetric about 0."""
+        lv = self.levels[level]
+        mk = lambda r, n: torch.linspace(-r, r, int(n), dtype=dtype, device=device)  # noqa: E731
+        return (mk(lv["range_x_m"], lv["n_x"]), mk(lv["range_y_m"], lv["n_y"]),
+                mk(math.radians(lv["range_yaw_deg"]), lv["n_yaw"]))
+
+    def match_level(self, level: int, keypoints: dict[int, KeypointSet], cameras: Sequence[OnlineCamera],
+                    T_world_prior: torch.Tensor, centre: torch.Tensor,
+                    marginalization: str | None = None) -> LevelResult:
+        """One level: cost volume around centre (B, 3) -> LevelResult."""
+        mode = marginalization or self.conf["marginalization"]
+        check_choice("marginalization", mode, MARGINALIZATIONS)
+        scale = int(self.levels[level]["scale"])
+        kps = self._keypoints(keypoints, scale)
+        dtype = kps.descriptors.dtype
+        gx, gy, gyaw = self.grid(level, dtype, kps.descriptors.device)
+        n = (gx.numel(), gy.numel(), gyaw.numel())
+        rel = torch.stack(torch.meshgrid(gx, gy, gyaw, indexing="ij"), dim=-1).reshape(-1, 3)  # (M, 3)
+        centre = centre.to(dtype)
+        offsets = centre[:, None, :] + rel[None]  # (B, M, 3)
+        cost, valid = self.keypoint_costs(level, kps, cameras, T_world_prior, offsets)  # (B, M, N)
+
+        w = kps.mask.to(dtype) if mode == "reduce" or kps.weights is None else kps.weights * kps.mask
+        W = torch.where(valid, w[:, None, :], torch.zeros((), dtype=dtype, device=w.device))  # (B, M, N)
+        total = W.sum(-1)  # (B, M)
+        seen = total > 0
+        vol_cost = (W * cost).sum(-1) / total.clamp_min(torch.finfo(dtype).tiny)
+        logits = torch.where(seen, -vol_cost, torch.full_like(vol_cost, -1e30))
+        prob = torch.softmax(logits, dim=-1)  # all cells unseen -> all logits equal -> uniform
+        B = prob.shape[0]
+        prob3 = prob.reshape(B, *n)
+        px, py, pyaw = prob3.sum((2, 3)), prob3.sum((1, 3)), prob3.sum((1, 2))
+        axes = (centre[:, 0:1] + gx, centre[:, 1:2] + gy, centre[:, 2:3] + gyaw)
+        mean_rel = torch.stack([(p * g).sum(-1) for p, g in zip((px, py, pyaw), (gx, gy, gyaw))], dim=-1)
+        d = rel[None] - mean_rel[:, None, :]  # (B, M, 3) deviations from the mean
+        cov = torch.einsum("bm,bmi,bmj->bij", prob, d, d)
+        var = torch.stack([(p * (g - m[:, None]) ** 2).sum(-1)
+                           for p, g, m in zip((px, py, pyaw), (gx, gy, gyaw), mean_rel.unbind(-1))], dim=-1)
+        return LevelResult(scale, centre, axes, prob3, (px, py, pyaw), centre + mean_rel, cov, var,
+                           vol_cost.reshape(B, *n), valid.sum(-1).reshape(B, *n))
+
+    def keypoint_costs(self, level: int, kps: KeypointSet, cameras: Sequence[OnlineCamera],
+                       T_world_prior: torch.Tensor, offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-cell net output P(p, dT) for every keypoint at arbitrary offsets.
+
+        offsets (B, M, 3) (m, m, rad) in the prior's body frame -> cost (B, M, N) (mean over the
+        cameras that see the keypoint; 0 where none does) and valid (B, M, N) bool (seen by at
+        least one camera, and not padding). The similarity loss calls it with M = 1, the truth.
+        """
+        if not cameras:
+            raise InputError("WFM: no online camera given")
+        scale = int(self.levels[level]["scale"])
+        dtype = kps.descriptors.dtype
+        B, N, _ = kps.points_world.shape
+        if T_world_prior.shape != (B, 4, 4):
+            raise InputError(f"WFM: T_world_prior must be ({B}, 4, 4), got {tuple(T_world_prior.shape)}")
+        # float64 for the world -> prior-body step (large ENU coordinates), float32 after it
+        p_body = points_in_body(kps.points_world, T_world_prior.to(torch.float64)).to(dtype)
+        offsets = offsets.to(dtype)
+        cell = self.cell_nets[level]
+        zero = torch.zeros((), dtype=dtype, device=p_body.device)
+        cost_sum, count = None, None
+        for cam in cameras:
+            fmap = cam.descriptors.get(scale)
+            if fmap is None:
+                raise InputError(f"WFM: camera {cam.info.name!r} has no descriptor map at scale {scale}")
+            if fmap.shape[0] != B or fmap.shape[1] != kps.descriptors.shape[-1]:
+                raise InputError(f"WFM: camera {cam.info.name!r} scale {scale}: descriptor map "
+                                 f"{tuple(fmap.shape)} does not fit B={B}, D={kps.descriptors.shape[-1]}")
+            grid, ok = project_candidates_to_grid(p_body, offsets, cam.info, float(self.conf["min_depth_m"]))
+            ok = ok & kps.mask[:, None, :]  # (B, M, N)
+            f_on = sample_at_grid(fmap, grid)  # (B, D, M, N)
+            diff = f_on - kps.descriptors.permute(0, 2, 1)[:, :, None, :]
+            # in place when no gradient is recorded: the (B, D, M, N) temporaries dominate the
+            # CPU time through allocation alone (measured 4.2 -> 1.2 ms for M N = 170k)
+            sq = diff.square_() if not diff.requires_grad else diff * diff
+            dist = torch.sqrt(sq.sum(1) + float(self.conf["distance_eps"]))  # (B, M, N)
+            c = torch.where(ok, cell(dist), zero)
+            cost_sum = c if cost_sum is None else cost_sum + c
+            count = ok.to(dtype) if count is None else count + ok.to(dtype)
+        valid = count > 0
+        return cost_sum / count.clamp_min(1.0), valid
+
+    def _keypoints(self, keypoints: dict[int, KeypointSet], scale: int) -> KeypointSet:
+        kps = keypoints.get(scale)
+        if kps is None:
+            raise InputError(f"WFM: no map keypoints at scale {scale} (have {sorted(keypoints)})")
+        return kps
+
+
+def check_choice(name: str, value: str, valid: tuple[str, ...]) -> None:
+    """ValueError naming the option and its valid values when value is not one of them."""
+    if value not in valid:
+        raise ValueError(f"WFM {name}: {value!r} is not one of {valid}")
+
+
+class CellNet(nn.Module):
+    """The per-cell net Conv3D(8,1,1)-Conv3D(8,1,1)-Conv3D(1,1,1) with ReLUs between.
+
+    forward(dist) maps any-shaped distances (...) to costs of the same shape: the distances become
+    the single input channel of a (1, 1, L, 1, 1) volume, which a 1x1x1 kernel treats cell by
+    cell, so the result equals applying it to the (n_x, n_y, n_yaw) volume of each keypoint.
+
+    Initialization (seeded): increasing in the distance, so an untrained matcher already prefers
+    candidates whose descriptors agree. Layer 1 has positive weights and negative thresholds
+    (every channel active on distances >= 0), layers 2-3 positive weights, so every ReLU input is
+    a positive combination: the map starts linear and increasing on [0, 2], scaled to slope
+    ``gain`` and shifted so that f(0) = 0 (a convex start was measured worse: it flattens the
+    volume near the optimum). Random parts of the weights and thresholds make the channels differ,
+    so training can bend the map channel by channel.
+    """
+
+    def __init__(self, gain: float, seed: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Conv3d(1, 8, 1, 1), nn.ReLU(), nn.Conv3d(8, 8, 1, 1), nn.ReLU(),
+                                 nn.Conv3d(8, 1, 1, 1))
+        g = torch.Generator().manual_seed(seed)
+        c1, c2, c3 = self.net[0], self.net[2], self.net[4]
+        with torch.no_grad():
+            c1.weight.copy_((1.0 + 0.1 * torch.rand(8, generator=g)).view(8, 1, 1, 1, 1))
+            c1.bias.copy_(torch.linspace(0.05, 0.5, 8) + 0.05 * torch.rand(8, generator=g))
+            c2.weight.copy_((0.5 * torch.eye(8) + 0.05 * torch.rand(8, 8, generator=g)).view(8, 8, 1, 1, 1))
+            c2.bias.zero_()
+            c3.weight.copy_((0.1 * (1.0 + torch.rand(8, generator=g))).view(1, 8, 1, 1, 1))
+            c3.bias.zero_()
+            probe = self(torch.tensor([0.0, 2.0]))
+            c3.weight.mul_(2.0 * gain / float(probe[1] - probe[0]))
+            c3.bias.copy_(-self(torch.tensor([0.0])))
+
+    def forward(self, dist: torch.Tensor) -> torch.Tensor:
+        """dist (...) -> cost (...), evaluated as the per-cell matrix products that a 1x1x1
+        Conv3D is (same weights, same result as :meth:`forward_conv3d`; about 14x faster on CPU
+        than oneDNN's conv3d on these thin volumes)."""
+        c1, c2, c3 = self.net[0], self.net[2], self.net[4]
+        x = dist.reshape(1, -1)  # channels first: (8, L) products are 7x faster than (L, 8)
+        h = torch.addmm(c1.bias[:, None], c1.weight.view(8, 1), x).relu_()  # relu_ is autograd-safe
+        h = torch.addmm(c2.bias[:, None], c2.weight.view(8, 8), h).relu_()
+        return torch.addmm(c3.bias[:, None], c3.weight.view(1, 8), h).reshape(dist.shape)
+
+    def forward_conv3d(self, dist: torch.Tensor) -> torch.Tensor:
+        """The literal Conv3D evaluation (reference for :meth:`forward`)."""
+        return self.net(dist.reshape(1, 1, -1, 1, 1)).reshape(dist.shape)
+
+
+class IdentityCell(nn.Module):
+    """The documented bypass of the per-cell net: cost = gain * distance (no parameters)."""
+
+    def __init__(self, gain: float) -> None:
+        super().__init__()
+        self.gain = gain
+
+    def forward(self, dist: torch.Tensor) -> torch.Tensor:
+        """dist (...) -> gain * dist (...)."""
+        return self.gain * dist

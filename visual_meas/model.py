@@ -1,0 +1,248 @@
+"""DA4AD local feature embedding (LFE): an FPN-like encoder-decoder with descriptor and attention
+heads at scales 2, 4 and 8, as in the paper's section "Local Feature Embedding".
+
+Read top-down: ``default_conf`` (every key commented), then :class:`LFE` (the whole network),
+then its building blocks, then the safe weight I/O (safetensors, never pickle).
+
+Architecture (paper, Fig. 3a; channel widths are ours, chosen for speed on 2 CPU cores):
+
+- Encoder, 17 convolutional layers in 4 stages. Stage 1: two 3x3 convs at full resolution.
+  Stages 2-4: a stride-2 3x3 conv followed by two residual blocks of two 3x3 convs each
+  (1 + 2 * 2 = 5 layers per stage), so stage k has stride 2^(k-1): stages 2, 3, 4 sit at the
+  output scales 2, 4, 8. 2 + 3 * 5 = 17. Residual blocks keep their width, so no 1x1 shortcut
+  conv is needed and the encoder holds exactly 17 convolutions.
+- Decoder: a 1x1 conv on stage 4 starts the top level (scale 8); each finer level is the
+  element-wise AVERAGE of the bilinearly upsampled coarser level and a 1x1 lateral projection of
+  the encoder stage of the same resolution (the projection makes the widths agree so that the
+  average is defined).
+- Heads, one pair per scale s: a descriptor head (3x3 conv, ReLU, 1x1 conv to D = 8, then
+  per-pixel L2 normalization) and an attention head (3x3 conv, ReLU, 1x1 conv to 1, sigmoid).
+
+Why the descriptors are L2-normalized per pixel: the matcher scores a candidate pose by the
+total L2 distance between map and online descriptors. With unit descriptors that distance lies
+in [0, 2] whatever the image, so (i) the per-cell net of the matcher sees a bounded, comparable
+input, (ii) the similarity loss cannot be satisfied trivially by shrinking every descriptor
+towards zero, and (iii) a global gain change of the features (exposure, contrast) does not change
+the cost.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from da4ad.io.errors import InputError
+
+default_conf: dict[str, Any] = {
+    # Output widths of encoder stages 1..4 (stage k has stride 2^(k-1)). Small on purpose: one
+    # 384x192 image must embed in about 20-40 ms on 2 CPU threads.
+    "encoder_channels": (8, 16, 32, 64),
+    # Width of every decoder level; laterals project encoder features to it so the element-wise
+    # average of upsampled and lateral features is defined.
+    "decoder_channels": 32,
+    # Hidden width of the 3x3 conv that starts each head.
+    "head_channels": 16,
+    # D of the paper: the descriptor dimension.
+    "descriptor_dim": 8,
+    # Output scales; a subset of (2, 4, 8) (the decoder levels that exist).
+    "scales": (2, 4, 8),
+    # Normalization after each encoder conv: "batch" (BatchNorm2d), "group" (GroupNorm with
+    # groups of 4 channels, batch-size independent) or "none".
+    "norm": "batch",
+    # Per-pixel L2 normalization of descriptors (see the module docstring for why).
+    "normalize_descriptors": True,
+    # Input normalization applied inside the network: (x - mean) / std per RGB channel, with x
+    # in [0, 1].
+    "mean": (0.485, 0.456, 0.406),
+    "std": (0.229, 0.224, 0.225),
+    # Seed of the weight initialization (torch's global RNG is left untouched).
+    "init_seed": 0,
+}
+
+NORMS = ("batch", "group", "none")
+SCALES = (2, 4, 8)
+
+
+class LFE(nn.Module):
+    """The local feature embedding network.
+
+    forward(image) with image (B, 3, H, W) float RGB in [0, 1], H and W divisible by 8, returns
+    ``{s: (desc, heat)}`` for s in conf["scales"], with desc (B, D, H/s, W/s) (unit L2 norm per
+    pixel when conf["normalize_descriptors"]) and heat (B, 1, H/s, W/s) in [0, 1].
+    """
+
+    def __init__(self, conf: dict[str, Any] | None = None) -> None:
+        super().__init__()
+        self.conf = conf = {**default_conf, **(conf or {})}
+        unknown = set(conf) - set(default_conf)
+        if unknown:
+            raise ValueError(f"LFE conf: unknown keys {sorted(unknown)}; valid: {sorted(default_conf)}")
+        if conf["norm"] not in NORMS:
+            raise ValueError(f"LFE conf norm: {conf['norm']!r} is not one of {NORMS}")
+        scales = tuple(int(s) for s in conf["scales"])
+        if not scales or any(s not in SCALES for s in scales) or len(set(scales)) != len(scales):
+            raise ValueError(f"LFE conf scales: {conf['scales']!r}; use distinct values from {SCALES}")
+        if len(conf["encoder_channels"]) != 4:
+            raise ValueError("LFE conf encoder_channels: expected 4 widths (stages 1..4)")
+        self.scales = scales
+        c1, c2, c3, c4 = (int(c) for c in conf["encoder_channels"])
+        d, h, dim = int(conf["decoder_channels"]), int(conf["head_channels"]), int(conf["descriptor_dim"])
+        norm = conf["norm"]
+
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(conf["init_seed"]))
+            self.encoder = nn.ModuleList([
+                nn.Sequential(conv_norm_relu(3, c1, 1, norm), conv_norm_relu(c1, c1, 1, norm)),
+                encoder_stage(c1, c2, norm),
+                encoder_stage(c2, c3, norm),
+                encoder_stage(c3, c4, norm),
+            ])
+            self.top = nn.Conv2d(c4, d, 1)  # the decoder's "2D convolutional layer" on stage 4
+            self.lateral = nn.ModuleDict({"4": nn.Conv2d(c3, d, 1), "2": nn.Conv2d(c2, d, 1)})
+            self.desc_heads = nn.ModuleDict({str(s): head(d, h, dim) for s in scales})
+            self.heat_heads = nn.ModuleDict({str(s): head(d, h, 1) for s in scales})
+            for m in self.modules():
+                if isinstance(m, nn.Conv2d):
+                    nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+                    nn.init.zeros_(m.bias)
+            for hh in self.heat_heads.values():
+                nn.init.zeros_(hh[-1].bias)  # heat starts near sigmoid(0) = 0.5 everywhere
+        self.register_buffer("mean", torch.tensor(conf["mean"], dtype=torch.float32).view(1, 3, 1, 1))
+        self.register_buffer("std", torch.tensor(conf["std"], dtype=torch.float32).view(1, 3, 1, 1))
+
+    def forward(self, image: torch.Tensor) -> dict[int, tuple[torch.Tensor, torch.Tensor]]:
+        """image (B, 3, H, W) in [0, 1] -> {s: (desc (B, D, H/s, W/s), heat (B, 1, H/s, W/s))}."""
+        if image.ndim != 4 or image.shape[1] != 3 or image.shape[2] % 8 or image.shape[3] % 8:
+            raise InputError(f"LFE input: expected (B, 3, H, W) with H, W divisible by 8, got {tuple(image.shape)}")
+        x = (image - self.mean) / self.std
+        feats = []  # encoder outputs at strides 1, 2, 4, 8
+        for stage in self.encoder:
+            x = stage(x)
+            feats.append(x)
+        levels = {8: self.top(feats[3])}
+        for s, enc in ((4, feats[2]), (2, feats[1])):
+            up = F.interpolate(levels[2 * s], size=enc.shape[-2:], mode="bilinear", align_corners=False)
+            levels[s] = 0.5 * (up + self.lateral[str(s)](enc))  # the paper's element-wise average
+        out = {}
+        for s in self.scales:
+            desc = self.desc_heads[str(s)](levels[s])
+            if self.conf["normalize_descriptors"]:
+                # x / |x| via rsqrt of a channel sum: F.normalize's strided norm is ~50x slower
+                # on CPU for NCHW maps with few channels.
+                desc = desc * torch.rsqrt((desc * desc).sum(1, keepdim=True).clamp_min(1e-12))
+            heat = torch.sigmoid(self.heat_heads[str(s)](levels[s]))
+            out[s] = (desc, heat)
+        return out
+
+
+def conv_norm_relu(cin: int, cout: int, stride: int, norm: str) -> nn.Sequential:
+    """3x3 conv (padding 1) + normalization + ReLU: one encoder layer."""
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1), make_norm(norm, cout), nn.ReLU(inplace=True))
+
+
+def make_norm(norm: str, channels: int) -> nn.Module:
+    """The normalization layer named by conf["norm"] (Identity for "none")."""
+    if norm == "batch":
+        return nn.BatchNorm2d(channels)
+    if norm == "group":
+        return nn.GroupNorm(max(1, channels // 4), channels)
+    if norm == "none":
+        return nn.Identity()
+    raise ValueError(f"norm {norm!r} is not one of {NORMS}")
+
+
+class ResidualBlock(nn.Module):
+    """Two 3x3 convs with an identity shortcut (ResNet basic block), width preserved."""
+
+    def __init__(self, channels: int, norm: str) -> None:
+        super().__init__()
+        self.conv1 = conv_norm_relu(channels, channels, 1, norm)
+        self.conv2 = nn.Conv2d(channels, channels, 3, 1, 1)
+        self.norm2 = make_norm(norm, channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B, C, h, w) -> (B, C, h, w)."""
+        return F.relu(x + self.norm2(self.conv2(self.conv1(x))))
+
+
+def encoder_stage(cin: int, cout: int, norm: str) -> nn.Sequential:
+    """Stages 2-4: a stride-2 conv and two residual blocks (5 conv layers), halving resolution."""
+    return nn.Sequential(conv_norm_relu(cin, cout, 2, norm), ResidualBlock(cout, norm), ResidualBlock(cout, norm))
+
+
+def head(cin: int, hidden: int, cout: int) -> nn.Sequential:
+    """A head: 3x3 conv + ReLU + 1x1 conv (activation applied by the caller)."""
+    return nn.Sequential(nn.Conv2d(cin, hidden, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(hidden, cout, 1))
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+@torch.inference_mode()
+def measure_latency(model: LFE, height: int = 192, width: int = 384, batch: int = 1,
+                    repeats: int = 20, warmup: int = 3, device: str = "cpu") -> dict[str, float]:
+    """Median and best wall time (ms) of one eval-mode forward pass on a random image batch."""
+    model = model.to(device).eval()
+    x = torch.rand(batch, 3, height, width, generator=torch.Generator().manual_seed(0)).to(device)
+    times = []
+    for i in range(warmup + repeats):
+        if device != "cpu":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        model(x)
+        if device != "cpu":
+            torch.cuda.synchronize()
+        if i >= warmup:
+            times.append((time.perf_counter() - t0) * 1e3)
+    times.sort()
+    return {"median_ms": times[len(times) // 2], "best_ms": times[0]}
+
+
+# ---- weights: safetensors only (no pickle, so loading a file cannot run code) -----------------
+
+def save_weights(module: nn.Module, path: str | Path, conf: dict[str, Any] | None = None) -> None:
+    """Write module.state_dict() as safetensors, with conf (JSON) in the metadata."""
+    from safetensors.torch import save_file
+
+    state = {k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()}
+    save_file(state, str(path), metadata={"conf": json.dumps(conf or {}, default=list)})
+
+
+def load_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Read (state_dict, conf) written by :func:`save_weights`. Anything that is not a
+    safetensors file (a pickle included) is refused with an InputError naming the file."""
+    from safetensors import SafetensorError, safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: weights file not found")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            state = {k: f.get_tensor(k) for k in f.keys()}
+            meta = f.metadata() or {}
+    except (SafetensorError, OSError, ValueError) as err:
+        raise InputError(f"{path}: not a safetensors weights file ({err})") from None
+    try:
+        conf = json.loads(meta.get("conf", "{}"))
+    except json.JSONDecodeError:
+        raise InputError(f"{path}: metadata 'conf' is not valid JSON") from None
+    return state, conf
+
+
+def load_lfe(path: str | Path) -> LFE:
+    """An eval-mode LFE rebuilt from its conf and weights in a safetensors file."""
+    state, conf = load_weights(path)
+    model = LFE(conf)
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as err:
+        raise InputError(f"{path}: weights do not fit the LFE conf ({str(err).splitlines()[0]})") from None
+    return model.eval()
