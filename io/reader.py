@@ -7,11 +7,14 @@ ImuSample, CameraFrame, CameraInfo, LidarScan, GnssFix, PoseStamped, StaticTrans
 channels, the decoder chosen by schema name and encoding (see :mod:`da4ad.io.ros_convert` for the
 conventions: header stamps, camera names from ``camera_<name>`` frame ids, twist frames).
 
-The MCAP container is parsed here with ``struct`` over whole chunks (mcap's record classes for
-the rare records): the summary's chunk index selects the chunks a query needs (topics, time
-window), chunks are merged by log time, every chunk's CRC is checked. This is several times faster
-than mcap's per-record reader, and it lets every fault be reported as one LogError line naming
-the file, the byte offset and what is wrong, never a raw struct.error or ZstdError.
+The MCAP container is read by the ``mcap`` library (1.6): its seeking reader
+(``SeekingReader.iter_messages(topics, starting_at, ending_before, log_time_order=True)``, chunk
+CRCs validated) selects the chunks a query needs through the summary's chunk index and merges
+them by log time; ``iter_metadata`` reads the metadata; its ``StreamReader`` (CRCs validated)
+reads files in file order. This module adds what mcap leaves out: the summary section's CRC
+check, a diagnosis of where a damaged file stops, and the mapping of every mcap, ``struct``,
+``zstandard`` or lz4 exception onto one LogError line naming the file, the byte offset and what
+is wrong.
 
 Faults. Empty file, not an MCAP, truncated, unfinished (no footer), corrupt summary or chunk (CRC,
 decompression, bad record) -> LogError at open or when the iteration reaches the damage.
@@ -24,23 +27,25 @@ skipped and counted in ``skipped_messages``.
 
 from __future__ import annotations
 
-import heapq
 import io as _stdio
 import logging
 import os
-import struct
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, BinaryIO, Callable, Iterable, Iterator
 
-import lz4.frame
 import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
+from mcap.exceptions import UnsupportedCompressionError
 from mcap.opcode import Opcode
-from mcap.records import (Channel, Chunk, ChunkIndex, DataEnd, Metadata, MetadataIndex, Schema,
-                          Statistics)
+from mcap.reader import FOOTER_SIZE, SeekingReader
+from mcap.records import (Channel, Chunk, DataEnd, Footer, McapRecord, Message, MessageIndex,
+                          Metadata, Schema, Statistics)
+from mcap.stream_reader import (MAGIC_SIZE, CRCValidationError, StreamReader, breakup_chunk,
+                                read_magic)
+from mcap.summary import Summary
 
 from . import ros_convert as C
 from .errors import Da4adError, LogError, SchemaError
@@ -51,18 +56,13 @@ from .writer import LOG_METADATA, TF_STATIC_TOPIC
 log = logging.getLogger(__name__)
 
 MAGIC = b"\x89MCAP0\r\n"
-_FOOTER_RECORD = 1 + 8 + 20  # opcode, length, summary_start, summary_offset_start, summary_crc
-_REC_HEAD = struct.Struct("<BQ")
-_MSG_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log time, publish time
-_FOOTER = struct.Struct("<BQQQI")
-_VALID_OPCODES = frozenset(int(op) for op in Opcode)
-
-RawMessage = tuple[int, int, bytes]  # (log time ns, channel id, CDR/protobuf bytes)
+_COMPRESSIONS = frozenset({"", "zstd", "lz4"})  # mcap 1.6 reads any other name as uncompressed
 _TF_DECODERS = (C.decode_tf, C.decode_fox_frame_transform, C.decode_fox_frame_transforms)
 
 
 class _Damage(Exception):
-    """Internal: the container is damaged at ``offset``; ``reason`` says how."""
+    """Internal: the data section is damaged at byte ``offset``; ``reason`` is the one-line text
+    (it names the offset itself)."""
 
     def __init__(self, offset: int, reason: str) -> None:
         super().__init__(reason)
@@ -72,6 +72,8 @@ class _Damage(Exception):
 
 @dataclass(frozen=True, slots=True)
 class _Chan:
+    """A channel with its schema resolved: what choosing a decoder needs."""
+
     id: int
     topic: str
     message_encoding: str
@@ -80,21 +82,24 @@ class _Chan:
     schema_data: bytes
 
 
-@dataclass(frozen=True, slots=True)
-class _ChunkRef:
-    offset: int
-    length: int
-    start_time: int
-    end_time: int
-    index_offsets: dict[int, int]  # channel id -> offset of its MessageIndex record
-
-
 @dataclass(slots=True)
 class _Index:
+    """The summary section as mcap parsed it, checked, with the channels resolved."""
+
+    summary: Summary
     channels: dict[int, _Chan]
-    chunks: list[_ChunkRef]
-    statistics: Statistics | None
-    metadata_offsets: list[tuple[int, int, str]]  # (offset, length, name)
+
+
+class _IndexedReader(SeekingReader):
+    """mcap's seeking reader over the summary read and checked once at open (mcap would re-read
+    it for every query, and never checks the summary CRC)."""
+
+    def __init__(self, stream: BinaryIO, summary: Summary) -> None:
+        super().__init__(stream, validate_crcs=True)
+        self._checked = summary
+
+    def get_summary(self) -> Summary:
+        return self._checked
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,11 +175,32 @@ def format_info(info: LogInfo) -> str:
     return "\n".join(lines)
 
 
-# --------------------------------------------------------------------------- container parsing
+# --------------------------------------------------------------------------- mcap boundary
 
-def _parse(cls: Any, body: bytes) -> Any:
-    """An mcap record class read from its body bytes."""
-    return cls.read(ReadDataStream(_stdio.BytesIO(body)))
+def _why(err: BaseException) -> str:
+    """An exception as a short text (mcap's EndOfFile carries no message)."""
+    text = str(err).splitlines()[0] if str(err) else ""
+    return text or type(err).__name__
+
+
+def _opcode_name(op: int) -> str:
+    try:
+        return Opcode(op).name.lower()
+    except ValueError:
+        return f"unknown (opcode {op:#04x})"
+
+
+def _chunk_fault(err: BaseException) -> str:
+    """What is wrong with a chunk mcap failed to read (the CRC, the decompression or a record)."""
+    if isinstance(err, CRCValidationError):
+        return (f"chunk fails its CRC check (stored {err.expected:#010x}, computed "
+                f"{err.actual:#010x})")
+    # lz4.frame raises RuntimeError on bad input
+    if isinstance(err, (zstandard.ZstdError, RuntimeError, UnsupportedCompressionError)):
+        return f"chunk does not decompress ({_why(err)})"
+    if isinstance(err, KeyError):  # the seeking reader looks each message's channel up
+        return f"chunk holds a message on channel id {err.args[0]}, unknown to the summary"
+    return f"chunk holds a bad record ({_why(err)})"  # struct.error, EndOfFile, bad UTF-8
 
 
 def _chan_from(channel: Channel, schemas: dict[int, Schema]) -> _Chan:
@@ -187,70 +213,11 @@ def _chan_from(channel: Channel, schemas: dict[int, Schema]) -> _Chan:
                  bytes(schema.data) if schema else b"")
 
 
-def _decompress(compression: str, data: bytes, size: int) -> bytes:
-    if compression == "zstd":
-        out = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-    elif compression == "lz4":
-        out = lz4.frame.decompress(data)
-    elif compression == "":
-        out = data
-    else:
-        raise ValueError(f"unsupported chunk compression {compression!r}")
-    if len(out) != size:
-        raise ValueError(f"chunk decompresses to {len(out)} bytes, its header says {size}")
-    return out
-
-
-def _chunk_records(offset: int, body: bytes, wanted: set[int] | None,
-                   start_ns: int | None, end_ns: int | None,
-                   on_schema: Callable[[Schema], None] | None = None,
-                   on_channel: Callable[[Channel], None] | None = None) -> list[RawMessage]:
-    """Decompress and CRC-check one chunk body (the record at ``offset``), return its messages
-    (filtered by channel id and [start_ns, end_ns)). Raises _Damage."""
-    try:
-        chunk = _parse(Chunk, body)
-        data = _decompress(chunk.compression, chunk.data, chunk.uncompressed_size)
-    except Exception as err:  # zstd, lz4 (RuntimeError), mcap EndOfFile, struct: all damage
-        raise _Damage(offset, f"chunk does not decompress ({err or type(err).__name__})") from None
-    if chunk.uncompressed_crc != 0:
-        crc = zlib.crc32(data)
-        if crc != chunk.uncompressed_crc:
-            raise _Damage(offset, f"chunk fails its CRC check (stored {chunk.uncompressed_crc:#010x}"
-                                  f", computed {crc:#010x})")
-    out: list[RawMessage] = []
-    pos, total = 0, len(data)
-    unpack = _MSG_HEAD.unpack_from
-    lo = -1 if start_ns is None else start_ns
-    hi = (1 << 64) if end_ns is None else end_ns
-    try:
-        while pos < total:
-            op, length = _REC_HEAD.unpack_from(data, pos)
-            end = pos + 9 + length
-            if end > total:
-                raise ValueError(f"record at chunk byte {pos} overruns the chunk")
-            if op == Opcode.MESSAGE:
-                _, _, cid, _seq, log_time, _pub = unpack(data, pos)
-                if (wanted is None or cid in wanted) and lo <= log_time < hi:
-                    out.append((log_time, cid, data[pos + 31:end]))
-            elif op == Opcode.SCHEMA and on_schema is not None:
-                on_schema(_parse(Schema, data[pos + 9:end]))
-            elif op == Opcode.CHANNEL and on_channel is not None:
-                on_channel(_parse(Channel, data[pos + 9:end]))
-            pos = end
-    except Da4adError:  # a callback's SchemaError is not damage
-        raise
-    except Exception as err:  # struct, ValueError, mcap EndOfFile, bad UTF-8: all damage
-        raise _Damage(offset, f"bad record inside the chunk ({err or type(err).__name__})"
-                      ) from None
-    return out
-
-
-def _read_exact(f: Any, offset: int, n: int) -> bytes:
+def _one_record(f: BinaryIO, offset: int) -> McapRecord | None:
+    """The first record mcap's StreamReader yields from byte ``offset`` on (it skips record
+    types it does not know, so callers check the type)."""
     f.seek(offset)
-    data = f.read(n)
-    if len(data) != n:
-        raise _Damage(offset, f"needs {n} bytes but the file ends at byte {offset + len(data)}")
-    return data
+    return next(StreamReader(f, skip_magic=True).records, None)
 
 
 # --------------------------------------------------------------------------- the reader
@@ -277,7 +244,6 @@ class LogReader:
         self.skipped_messages = 0
         self.recovery_note = ""
         self._index: _Index | None = None
-        self._index_error: LogError | None = None
         self._metadata: dict[str, dict[str, str]] | None = None
         self._static: list[StaticTransform] | None = None
         self._camera_infos: dict[str, CameraInfo] | None = None
@@ -294,10 +260,9 @@ class LogReader:
                            "the MCAP magic)")
         try:
             self._index = self._read_index()
-        except LogError as err:
+        except LogError:
             if not recover:
-                raise
-            self._index_error = err
+                raise  # recover mode reads the data section without the index
 
     def __enter__(self) -> "LogReader":
         return self
@@ -305,7 +270,7 @@ class LogReader:
     def __exit__(self, *exc: object) -> None:
         return None
 
-    def _open(self) -> Any:
+    def _open(self) -> BinaryIO:
         try:
             return open(self.path, "rb")
         except OSError as err:
@@ -318,241 +283,200 @@ class LogReader:
     # -- index
 
     def _read_index(self) -> _Index | None:
-        """Footer + summary section -> channels, chunk index, statistics. None when the file is
-        finished but has no summary (it is then read linearly)."""
-        size = self.size
+        """Footer and summary section (parsed by mcap, CRC-checked here) -> channels, chunk
+        index, statistics. None when the file is finished but has no summary (it is then read
+        in file order)."""
+        footer_at = self.size - MAGIC_SIZE - FOOTER_SIZE
         with self._open() as f:
-            if size < len(MAGIC) * 2 + _FOOTER_RECORD:
-                raise self._error(f"truncated MCAP: only {size} bytes")
-            f.seek(size - len(MAGIC) - _FOOTER_RECORD)
-            tail = f.read(_FOOTER_RECORD + len(MAGIC))
-            op, length, summary_start, _summary_offset_start, summary_crc = _FOOTER.unpack_from(
-                tail, 0)
-            if tail[-len(MAGIC):] != MAGIC or op != Opcode.FOOTER or length != 20:
-                raise self._error(self._diagnose_end(f))
-            if summary_start == 0:
+            footer: McapRecord | None = None
+            if footer_at >= MAGIC_SIZE:
+                try:
+                    f.seek(-MAGIC_SIZE, os.SEEK_END)
+                    read_magic(ReadDataStream(f))
+                    footer = _one_record(f, footer_at)
+                except Exception:  # no closing magic or no footer: diagnosed below
+                    footer = None
+            if not isinstance(footer, Footer):
+                raise self._error("no MCAP footer" if self.recover else self._diagnose_end(f))
+            if footer.summary_start == 0:
                 return None
-            footer_at = size - len(MAGIC) - _FOOTER_RECORD
-            if not len(MAGIC) <= summary_start <= footer_at:
-                raise self._error(f"corrupt MCAP footer: summary start {summary_start} outside "
-                                  "the file")
-            f.seek(summary_start)
-            summary = f.read(footer_at - summary_start)
-            if summary_crc != 0:
-                crc = zlib.crc32(tail[:1 + 8 + 16], zlib.crc32(summary))
-                if crc != summary_crc:
+            if not MAGIC_SIZE <= footer.summary_start <= footer_at:
+                raise self._error(f"corrupt MCAP footer: summary start {footer.summary_start} "
+                                  "outside the file")
+            if footer.summary_crc != 0:
+                # the CRC covers the summary section and the footer up to its crc field
+                f.seek(footer.summary_start)
+                crc = zlib.crc32(f.read(footer_at + 1 + 8 + 16 - footer.summary_start))
+                if crc != footer.summary_crc:
                     raise self._error("corrupt MCAP: the summary section fails its CRC check")
             try:
-                return self._parse_summary(summary)
+                f.seek(0)
+                summary = SeekingReader(f).get_summary()
+                if summary is None:
+                    raise ValueError("the footer names no summary")
+                return self._check_summary(summary, footer.summary_start)
             except Exception as err:  # any parse failure of the summary is corruption
-                raise self._error(f"corrupt MCAP summary ({err or type(err).__name__})") from None
+                raise self._error(f"corrupt MCAP summary ({_why(err)})") from None
 
-    def _parse_summary(self, summary: bytes) -> _Index:
-        schemas: dict[int, Schema] = {}
-        channels: list[Channel] = []
-        chunks: list[_ChunkRef] = []
-        stats: Statistics | None = None
-        metadata: list[tuple[int, int, str]] = []
-        pos = 0
-        while pos < len(summary):
-            op, length = _REC_HEAD.unpack_from(summary, pos)
-            body = summary[pos + 9:pos + 9 + length]
-            if len(body) != length:
-                raise ValueError(f"summary record at byte {pos} overruns the section")
-            if op == Opcode.SCHEMA:
-                s = _parse(Schema, body)
-                schemas[s.id] = s
-            elif op == Opcode.CHANNEL:
-                channels.append(_parse(Channel, body))
-            elif op == Opcode.CHUNK_INDEX:
-                ci: ChunkIndex = _parse(ChunkIndex, body)
-                chunks.append(_ChunkRef(ci.chunk_start_offset, ci.chunk_length,
-                                        ci.message_start_time, ci.message_end_time,
-                                        dict(ci.message_index_offsets)))
-            elif op == Opcode.STATISTICS:
-                stats = _parse(Statistics, body)
-            elif op == Opcode.METADATA_INDEX:
-                mi: MetadataIndex = _parse(MetadataIndex, body)
-                metadata.append((mi.offset, mi.length, mi.name))
-            pos += 9 + length
-        chans = {c.id: _chan_from(c, schemas) for c in channels}
-        for ref in chunks:
-            if ref.offset + ref.length > self.size:
-                raise ValueError(f"chunk index points past the end of the file ({ref.offset})")
-        return _Index(chans, chunks, stats, metadata)
+    def _check_summary(self, summary: Summary, summary_start: int) -> _Index:
+        """What mcap takes on trust: schema ids, chunk extents, channel ids, compressions."""
+        chans = {cid: _chan_from(c, summary.schemas) for cid, c in summary.channels.items()}
+        for ci in summary.chunk_indexes:
+            where = f"chunk index of the chunk at byte {ci.chunk_start_offset}"
+            if ci.chunk_start_offset + ci.chunk_length > summary_start:
+                raise ValueError(f"{where} points past the data section")
+            if ci.compression not in _COMPRESSIONS:
+                raise ValueError(f"{where}: unsupported chunk compression {ci.compression!r}")
+            unknown = sorted(set(ci.message_index_offsets) - chans.keys())
+            if unknown:
+                raise ValueError(f"{where} names unknown channel id(s) {unknown}")
+        return _Index(summary, chans)
 
-    def _diagnose_end(self, f: Any) -> str:
-        """Why the file has no footer: walk the top-level records to where they stop."""
-        pos = len(MAGIC)
+    def _diagnose_end(self, f: BinaryIO) -> str:
+        """Why the file has no valid footer: where mcap's StreamReader stops reading it (an
+        error path: it reads the file once, without decompressing chunks)."""
+        f.seek(0)
+        pos = MAGIC_SIZE
+        footer_at: int | None = None
+        try:
+            for rec in StreamReader(f, emit_chunks=True).records:  # structure only, no CRCs
+                if isinstance(rec, Footer):
+                    footer_at = pos
+                pos = f.tell()
+        except Exception as err:
+            if footer_at is None:
+                return self._damage_at(f, pos, err).reason
+        if footer_at is not None and footer_at + FOOTER_SIZE + MAGIC_SIZE != self.size:
+            return f"corrupt MCAP: a footer at byte {footer_at} is not at the end of the file"
+        return "corrupt MCAP: the footer is not followed by the closing magic"
+
+    def _damage_at(self, f: BinaryIO, pos: int, err: BaseException) -> _Damage:
+        """Name the damage mcap met reading the top-level record at byte ``pos``."""
+        if isinstance(err, CRCValidationError) and isinstance(err.record, DataEnd):
+            return _Damage(pos, "corrupt MCAP: the data section fails its CRC check (damage "
+                                "outside the chunks)")
+        f.seek(pos)
+        head = f.read(9)
+        if not head:
+            return _Damage(pos, f"unfinished MCAP: the records end cleanly at byte {pos} with "
+                                "no summary or footer (unfinished writer)")
+        if len(head) < 9:
+            return _Damage(pos, f"truncated MCAP: the file ends at byte {self.size} inside the "
+                                f"record header at byte {pos}")
+        fields = ReadDataStream(_stdio.BytesIO(head))
+        op, length = fields.read1(), fields.read8()
+        name = _opcode_name(op)
+        if pos + 9 + length > self.size:
+            return _Damage(pos, f"truncated MCAP: the {name} record at byte {pos} needs {length} "
+                                f"bytes but the file ends at byte {self.size}")
+        return _Damage(pos, f"corrupt MCAP: bad {name} record at byte {pos} ({_why(err)})")
+
+    # -- file-order reading (recover mode, files without a summary or chunk index)
+
+    def _records(self, f: BinaryIO, chunks: bool) -> Iterator[tuple[int, McapRecord]]:
+        """``(offset, record)`` of the data section in file order, read by mcap's StreamReader
+        with CRC validation; ``offset`` is the top-level record's (the chunk's for the records
+        inside one). A chunk's records come only after its CRC held; chunks are skipped whole
+        when not ``chunks``. Ends at DataEnd (its data-section CRC checked); raises _Damage."""
+        f.seek(0)
+        records = StreamReader(f, emit_chunks=True, validate_crcs=True).records
+        pos = MAGIC_SIZE
         while True:
-            f.seek(pos)
-            head = f.read(9)
-            if len(head) == 0:
-                return (f"unfinished MCAP: the records end cleanly at byte {pos} with no summary "
-                        "or footer (the writer never finished)")
-            if len(head) < 9:
-                return (f"truncated MCAP: the file ends at byte {self.size} inside the record "
-                        f"header at byte {pos}")
-            op, length = _REC_HEAD.unpack(head)
-            if op not in _VALID_OPCODES:
-                return f"corrupt MCAP: invalid record opcode {op:#04x} at byte {pos}"
-            if pos + 9 + length > self.size:
-                name = Opcode(op).name.lower()
-                return (f"truncated MCAP: the {name} record at byte {pos} needs {length} bytes "
-                        f"but the file ends at byte {self.size}")
-            if op == Opcode.FOOTER:
-                return f"corrupt MCAP: a footer at byte {pos} is not at the end of the file"
-            pos += 9 + length
-
-    def _require_index(self) -> _Index | None:
-        if self._index_error is not None:
-            raise self._index_error
-        return self._index
-
-    # -- linear scan (recover mode, files without a summary)
+            try:
+                rec = next(records)
+            except StopIteration:
+                return
+            except Exception as err:  # EndOfFile, struct.error, CRCValidationError, bad UTF-8
+                raise self._damage_at(f, pos, err) from None
+            if isinstance(rec, Chunk):
+                if chunks:
+                    try:
+                        if rec.compression not in _COMPRESSIONS:
+                            raise UnsupportedCompressionError(rec.compression)
+                        inner = breakup_chunk(rec, validate_crc=True)
+                    except Exception as err:  # zstd, lz4, CRC, struct, EndOfFile: damage
+                        raise _Damage(pos, f"corrupt chunk at byte {pos}: {_chunk_fault(err)}"
+                                      ) from None
+                    for item in inner:
+                        yield pos, item
+            elif isinstance(rec, (DataEnd, Footer)):
+                return
+            else:
+                yield pos, rec
+            pos = f.tell()
 
     def _scan(self, wanted_topics: set[str] | None, start_ns: int | None, end_ns: int | None,
               on_channel: Callable[[_Chan], None] | None = None, read_messages: bool = True,
               on_metadata: Callable[[Metadata], None] | None = None,
               on_damage: Callable[[_Damage], None] | None = None
               ) -> Iterator[tuple[int, _Chan, bytes]]:
-        """Top-level records in file order. Yields (log time, channel, data) of wanted messages
-        chunk by chunk, a chunk only after its CRC held. On damage: calls ``on_damage`` and stops
-        (recover) or raises LogError."""
+        """(log time, channel, data) of the wanted messages in [start_ns, end_ns), file order.
+        On damage: calls ``on_damage`` and stops (recover) or raises LogError."""
         schemas: dict[int, Schema] = {}
         chans: dict[int, _Chan] = {}
         lo = -1 if start_ns is None else start_ns
         hi = (1 << 64) if end_ns is None else end_ns
-
-        def add_schema(s: Schema) -> None:
-            schemas[s.id] = s
-
-        def add_channel(c: Channel) -> None:
-            if c.id not in chans:
-                ch = _chan_from(c, schemas)
-                chans[c.id] = ch
-                if on_channel is not None:
-                    on_channel(ch)
-
-        def take(cid: int) -> bool:
-            ch = chans.get(cid)
-            if ch is None:
-                raise ValueError(f"message on unknown channel id {cid}")
-            return wanted_topics is None or ch.topic in wanted_topics
-
         with self._open() as f:
-            pos = len(MAGIC)
-            f.seek(pos)
-            crc = zlib.crc32(MAGIC)
             try:
-                while True:
-                    head = f.read(9)
-                    if len(head) == 0:
-                        raise _Damage(pos, "the file ends without a data-end record "
-                                           "(unfinished writer)")
-                    if len(head) < 9:
-                        raise _Damage(pos, f"truncated: the file ends at byte {self.size}")
-                    op, length = _REC_HEAD.unpack(head)
-                    if op not in _VALID_OPCODES:
-                        raise _Damage(pos, f"invalid record opcode {op:#04x}")
-                    if pos + 9 + length > self.size:
-                        raise _Damage(pos, f"truncated: the {Opcode(op).name.lower()} record "
-                                           f"needs {length} bytes but the file ends at byte "
-                                           f"{self.size}")
-                    if op == Opcode.CHUNK and not read_messages:
-                        f.seek(length, os.SEEK_CUR)
-                        crc = None  # a skipped body cannot be checked
-                        pos += 9 + length
-                        continue
-                    body = f.read(length)
-                    if op == Opcode.DATA_END:
-                        end = _parse(DataEnd, body)
-                        if crc is not None and end.data_section_crc not in (0, crc):
-                            raise _Damage(pos, "the data section fails its CRC check (damage "
-                                               "outside the chunks)")
-                        return
-                    if crc is not None:
-                        crc = zlib.crc32(body, zlib.crc32(head, crc))
-                    try:
-                        if op == Opcode.SCHEMA:
-                            add_schema(_parse(Schema, body))
-                        elif op == Opcode.CHANNEL:
-                            add_channel(_parse(Channel, body))
-                        elif op == Opcode.METADATA and on_metadata is not None:
-                            on_metadata(_parse(Metadata, body))
-                        elif op == Opcode.MESSAGE and read_messages:
-                            cid, _seq, log_time = struct.unpack_from("<HIQ", body, 0)
-                            if take(cid) and lo <= log_time < hi:
-                                yield log_time, chans[cid], body[22:]
-                        elif op == Opcode.FOOTER:
-                            return
-                    except (_Damage, Da4adError):
-                        raise
-                    except Exception as err:  # any parse failure of a record body is damage
-                        raise _Damage(pos, f"bad {Opcode(op).name.lower()} record "
-                                           f"({err or type(err).__name__})") from None
-                    if op == Opcode.CHUNK:
-                        msgs = _chunk_records(pos, body, None, start_ns, end_ns,
-                                              add_schema, add_channel)
-                        for log_time, cid, data in msgs:
-                            try:
-                                keep = take(cid)
-                            except ValueError as err:
-                                raise _Damage(pos, str(err)) from None
-                            if keep:
-                                yield log_time, chans[cid], data
-                    pos += 9 + length
+                for pos, rec in self._records(f, read_messages):
+                    kind = type(rec)
+                    if kind is Message:
+                        if not read_messages:
+                            continue
+                        ch = chans.get(rec.channel_id)
+                        if ch is None:
+                            raise _Damage(pos, f"corrupt MCAP: a message at byte {pos} is on "
+                                               f"unknown channel id {rec.channel_id}")
+                        if ((wanted_topics is None or ch.topic in wanted_topics)
+                                and lo <= rec.log_time < hi):
+                            yield rec.log_time, ch, rec.data
+                    elif kind is Schema:
+                        schemas[rec.id] = rec
+                    elif kind is Channel and rec.id not in chans:
+                        try:
+                            ch = _chan_from(rec, schemas)
+                        except ValueError as err:
+                            raise _Damage(pos, f"corrupt MCAP at byte {pos}: {err}") from None
+                        chans[rec.id] = ch
+                        if on_channel is not None:
+                            on_channel(ch)
+                    elif kind is Metadata and on_metadata is not None:
+                        on_metadata(rec)
             except _Damage as dmg:
                 if on_damage is None:
-                    raise self._error(f"damaged at byte {dmg.offset}: {dmg.reason}") from None
+                    raise self._error(dmg.reason) from None
                 on_damage(dmg)
 
     # -- indexed, time-ordered iteration
 
-    def _iter_indexed(self, index: _Index, wanted: set[int], start_ns: int | None,
-                      end_ns: int | None) -> Iterator[tuple[int, int, bytes]]:
-        """Messages of the ``wanted`` channels in [start_ns, end_ns), merged by log time (ties in
-        file order). Only chunks that hold a wanted channel and overlap the window are read."""
-        refs = []
-        for ref in index.chunks:
-            if start_ns is not None and ref.end_time < start_ns:
-                continue
-            if end_ns is not None and ref.start_time >= end_ns:
-                continue
-            if ref.index_offsets and not (wanted & ref.index_offsets.keys()):
-                continue
-            refs.append(ref)
-        refs.sort(key=lambda r: (r.start_time, r.offset))
-        heap: list[tuple[int, int, int, bytes]] = []
-        seq = 0
-        i = 0
+    def _iter_indexed(self, index: _Index, chans: dict[int, _Chan], start_ns: int | None,
+                      end_ns: int | None) -> Iterator[tuple[int, _Chan, bytes]]:
+        """(log time, channel, data) of the channels ``chans`` in [start_ns, end_ns), by log
+        time (ties in file order): mcap's seeking reader, which reads only the chunks that hold
+        one of their topics and overlap the window, checks each chunk's CRC, and merges
+        overlapping chunks."""
+        topics = {ch.topic for ch in chans.values()}
         with self._open() as f:
-            while i < len(refs) or heap:
-                if i < len(refs) and (not heap or refs[i].start_time <= heap[0][0]):
-                    ref = refs[i]
-                    i += 1
-                    try:
-                        body = _read_exact(f, ref.offset, ref.length)
-                        op, length = _REC_HEAD.unpack_from(body, 0)
-                        if op != Opcode.CHUNK or length != ref.length - 9:
-                            raise _Damage(ref.offset, "the chunk index points at no chunk")
-                        msgs = _chunk_records(ref.offset, body[9:], wanted, start_ns, end_ns)
-                    except _Damage as dmg:
-                        raise self._error(f"corrupt chunk at byte {dmg.offset}: "
-                                          f"{dmg.reason}") from None
-                    if not msgs:
-                        continue
-                    ordered = all(msgs[k][0] <= msgs[k + 1][0] for k in range(len(msgs) - 1))
-                    if (not heap and ordered
-                            and (i == len(refs) or refs[i].start_time > msgs[-1][0])):
-                        yield from msgs  # the common case: chunks do not overlap in time
-                        continue
-                    for log_time, cid, data in msgs:
-                        heapq.heappush(heap, (log_time, seq, cid, data))
-                        seq += 1
-                    continue
-                log_time, _, cid, data = heapq.heappop(heap)
-                yield log_time, cid, data
+            try:
+                messages = _IndexedReader(f, index.summary).iter_messages(
+                    topics=topics, starting_at=start_ns, ending_before=end_ns,
+                    log_time_order=True)
+                for _schema, channel, msg in messages:
+                    ch = chans.get(channel.id)
+                    if ch is not None:  # another channel on a wanted topic
+                        yield msg.log_time, ch, msg.data
+            except Exception as err:  # only mcap raises here: the chunk it was reading
+                raise self._error(self._chunk_damage(index, f.tell(), err)) from None
+
+    @staticmethod
+    def _chunk_damage(index: _Index, at: int, err: BaseException) -> str:
+        """The fault text for a chunk mcap's seeking reader failed on. mcap reads a chunk whole
+        before taking it apart, so the file position ``at`` lies inside or at the end of the
+        chunk at fault."""
+        for ci in index.summary.chunk_indexes:
+            if ci.chunk_start_offset < at <= ci.chunk_start_offset + ci.chunk_length:
+                return f"corrupt chunk at byte {ci.chunk_start_offset}: {_chunk_fault(err)}"
+        return f"corrupt MCAP data near byte {at} ({_why(err)})"
 
     # -- public API
 
@@ -586,14 +510,14 @@ class LogReader:
                            f"({start_ns})")
         if self.recover:
             return self._messages_recover(wanted_topics, start_ns, end_ns)
-        index = self._require_index()
-        if index is None or not index.chunks:  # no summary, or messages outside chunks
+        index = self._index
+        if index is None or not index.summary.chunk_indexes:  # no summary, or no chunks
             return self._messages_linear(wanted_topics, start_ns, end_ns)
         plan = self._plan(list(index.channels.values()), wanted_topics)
-        ctx = self._context({plan_ch[1].schema_name for plan_ch in plan.values()})
+        ctx = self._context({ch.schema_name for _dec, ch in plan.values()})
         return self._decode_stream(
-            ((t, plan[cid][1], data) for t, cid, data in
-             self._iter_indexed(index, set(plan), start_ns, end_ns)),
+            self._iter_indexed(index, {cid: ch for cid, (_dec, ch) in plan.items()}, start_ns,
+                               end_ns),
             {cid: (dec, True) for cid, (dec, _) in plan.items()}, ctx, counting=False)
 
     def _plan(self, chans: list[_Chan], wanted_topics: set[str] | None
@@ -758,25 +682,20 @@ class LogReader:
             return dict(self._metadata)
         found: dict[str, dict[str, str]] = {}
         index = self._index
+        read = 0
         if index is not None:
             with self._open() as f:
-                for offset, length, name in index.metadata_offsets:
-                    try:
-                        body = _read_exact(f, offset, length)
-                        op, _ = _REC_HEAD.unpack_from(body, 0)
-                        if op != Opcode.METADATA:
-                            raise _Damage(offset, "metadata index points at no metadata record")
-                        md = _parse(Metadata, body[9:])
-                    except _Damage as dmg:
-                        raise self._error(f"corrupt metadata {name!r} at byte {dmg.offset}: "
-                                          f"{dmg.reason}") from None
-                    except Exception as err:
-                        raise self._error(f"corrupt metadata {name!r} at byte {offset} "
-                                          f"({err or type(err).__name__})") from None
-                    found[md.name] = dict(md.metadata)
-        else:  # no summary, or recover mode with an unreadable one: walk the file
-            if not self.recover:
-                self._require_index()
+                try:
+                    for md in _IndexedReader(f, index.summary).iter_metadata():
+                        found[md.name] = dict(md.metadata)
+                        read += 1
+                except Exception as err:  # mcap's McapError, EndOfFile, struct.error, UTF-8
+                    if not self.recover:
+                        mi = index.summary.metadata_indexes[read]  # mcap reads them in order
+                        raise self._error(f"corrupt metadata record {mi.name!r} at byte "
+                                          f"{mi.offset} ({_why(err)})") from None
+                    index = None  # recover: take what a scan finds before the damage
+        if index is None:  # no summary, or recover mode with an unreadable one: walk the file
             for _ in self._scan(set(), None, None, read_messages=False,
                                 on_metadata=lambda md: found.__setitem__(md.name,
                                                                          dict(md.metadata)),
@@ -833,20 +752,16 @@ class LogReader:
         order otherwise (recover mode stops quietly at damage)."""
         ctx = ctx or C.DecodeContext(str(self.path), None)
         index = self._index if not self.recover else None
-        if index is not None and not index.chunks:
+        if index is not None and not index.summary.chunk_indexes:
             index = None  # an unchunked file: only a scan finds its messages
         decoders: dict[int, tuple[C.Decoder, bool]] = {}
         if index is not None:
             chans = {c.id: c for c in index.channels.values() if select(c)}
             decoders = {cid: (dec, True) for cid, c in chans.items()
                         if (dec := self._decoder(c)) is not None}
-            raw: Iterable[tuple[int, _Chan, bytes]] = (
-                (t, chans[cid], d) for t, cid, d in
-                self._iter_indexed(index, set(decoders), None, None))
+            raw: Iterable[tuple[int, _Chan, bytes]] = self._iter_indexed(
+                index, {cid: chans[cid] for cid in decoders}, None, None)
         else:
-            if not self.recover:
-                self._require_index()
-
             def on_channel(ch: _Chan) -> None:
                 if select(ch) and (dec := self._decoder(ch)) is not None:
                     decoders[ch.id] = (dec, True)
@@ -866,64 +781,63 @@ class LogReader:
         scan of the file in recover mode (when the summary is unreadable) and for files without
         a summary."""
         index = self._index
-        if (index is not None and index.statistics is not None
-                and (index.chunks or index.statistics.message_count == 0)):
-            return self._summary_indexed(index, index.statistics)
-        if index is None and not self.recover:
-            self._require_index()
+        stats = None if index is None else index.summary.statistics
+        if (index is not None and stats is not None
+                and (index.summary.chunk_indexes or stats.message_count == 0)):
+            try:
+                return self._summary_indexed(index, stats)
+            except LogError:
+                if not self.recover:
+                    raise  # recover: a damaged message index or metadata record -> a scan
         return self._summary_scan()
 
     def _summary_indexed(self, index: _Index, stats: Statistics) -> LogInfo:
+        """The LogInfo from the summary's statistics, channel spans from the message indexes."""
         topics: dict[str, TopicInfo] = {}
         with self._open() as f:
             for ch in index.channels.values():
                 count = int(stats.channel_message_counts.get(ch.id, 0))
-                first, last = self._channel_span(f, index, ch.id) if count else (None, None)
+                first, last = self._channel_span(f, index, ch) if count else (None, None)
                 _merge_topic(topics, ch, count, first, last)
         total = int(stats.message_count)
         return LogInfo(self.path, self.size, topics, total,
                        int(stats.message_start_time) if total else None,
                        int(stats.message_end_time) if total else None, self.metadata())
 
-    def _channel_span(self, f: Any, index: _Index, cid: int) -> tuple[int | None, int | None]:
+    def _channel_span(self, f: BinaryIO, index: _Index, ch: _Chan
+                      ) -> tuple[int | None, int | None]:
         """First and last log time of a channel from the message indexes of the chunks holding
         it (only the earliest and latest chunks are read)."""
-        holders = [r for r in index.chunks if cid in r.index_offsets]
-        if not holders:
-            return self._channel_span_by_reading(f, index, cid)
+        holders = [ci for ci in index.summary.chunk_indexes if ch.id in ci.message_index_offsets]
+        if not holders:  # chunks without message indexes: read the channel's messages
+            times = [t for t, _, _ in self._iter_indexed(index, {ch.id: ch}, None, None)]
+            return (min(times), max(times)) if times else (None, None)
         first: int | None = None
-        for ref in sorted(holders, key=lambda r: r.start_time):
-            if first is not None and ref.start_time > first:
+        for ci in sorted(holders, key=lambda c: c.message_start_time):
+            if first is not None and ci.message_start_time > first:
                 break
-            times = self._index_times(f, ref, cid)
-            if times.size:
-                first = int(times.min()) if first is None else min(first, int(times.min()))
+            times = self._index_times(f, ci.message_index_offsets[ch.id], ch.id)
+            if times:
+                first = min(times) if first is None else min(first, min(times))
         last: int | None = None
-        for ref in sorted(holders, key=lambda r: r.end_time, reverse=True):
-            if last is not None and ref.end_time < last:
+        for ci in sorted(holders, key=lambda c: c.message_end_time, reverse=True):
+            if last is not None and ci.message_end_time < last:
                 break
-            times = self._index_times(f, ref, cid)
-            if times.size:
-                last = int(times.max()) if last is None else max(last, int(times.max()))
+            times = self._index_times(f, ci.message_index_offsets[ch.id], ch.id)
+            if times:
+                last = max(times) if last is None else max(last, max(times))
         return first, last
 
-    def _index_times(self, f: Any, ref: _ChunkRef, cid: int) -> np.ndarray:
-        offset = ref.index_offsets[cid]
+    def _index_times(self, f: BinaryIO, offset: int, cid: int) -> list[int]:
+        """Log times of channel ``cid``'s MessageIndex record at ``offset`` (read by mcap)."""
         try:
-            head = _read_exact(f, offset, 9 + 6)
-            op, length, ch, nbytes = struct.unpack("<BQHI", head)
-            if op != Opcode.MESSAGE_INDEX or ch != cid or nbytes % 16 or nbytes + 6 != length:
-                raise _Damage(offset, "bad message index record")
-            entries = np.frombuffer(_read_exact(f, offset + 15, nbytes), "<u8").reshape(-1, 2)
-        except _Damage as dmg:
-            raise self._error(f"corrupt message index at byte {dmg.offset}: {dmg.reason}"
-                              ) from None
-        return entries[:, 0]
-
-    def _channel_span_by_reading(self, f: Any, index: _Index, cid: int
-                                 ) -> tuple[int | None, int | None]:
-        times = [t for t, _, _ in self._iter_indexed(index, {cid}, None, None)]
-        return (min(times), max(times)) if times else (None, None)
+            rec = _one_record(f, offset)
+        except Exception as err:  # EndOfFile, struct.error, RecordLengthLimitExceeded
+            raise self._error(f"corrupt message index at byte {offset} ({_why(err)})") from None
+        if not isinstance(rec, MessageIndex) or rec.channel_id != cid:
+            raise self._error(f"corrupt message index at byte {offset}: not the message index "
+                              f"of channel {cid}")
+        return [t for t, _offset in rec.records]
 
     def _summary_scan(self) -> LogInfo:
         counts: dict[int, list[int]] = {}
