@@ -1,0 +1,141 @@
+"""One updater per measurement type (OpenVINS style), each exposing ``update(state, measurement)``.
+
+An updater turns its measurement into a :class:`Linearization` (residual, Jacobian w.r.t. the
+error state, measurement covariance) at the current state; :class:`Gate` decides with a
+chi-square test whether to use it; :func:`apply_updates` stacks the accepted ones into one
+Joseph-form EKF update (the filter applies all measurements of one epoch together).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Any
+
+import numpy as np
+from scipy.stats import chi2
+
+from ..config import GateConfig
+from ..state import State
+from ..state_helper import ekf_update
+
+
+class Outcome(IntEnum):
+    """What became of one measurement."""
+
+    ACCEPTED = 0
+    REJECTED = 1  # failed the chi-square gate
+    NOT_AVAILABLE = 2  # the sensor said N/A (DA4AD's check, GNSS without fix)
+    INVALID = 3  # non-finite values or an impossible covariance
+    SKIPPED = 4  # not applicable now (e.g. the non-holonomic constraint at standstill)
+
+
+@dataclass(frozen=True, slots=True)
+class UpdateResult:
+    """The outcome of one measurement: kind, stamp (int ns), outcome, NIS and its dof."""
+
+    kind: str
+    stamp_ns: int
+    outcome: Outcome
+    nis: float = math.nan
+    dof: int = 0
+
+
+@dataclass(slots=True)
+class Linearization:
+    """residual (m,) = z - h(x) (angles wrapped), H (m, n) w.r.t. the error state, R (m, m)."""
+
+    kind: str
+    stamp_ns: int
+    residual: np.ndarray
+    H: np.ndarray
+    R: np.ndarray
+
+
+class Gate:
+    """Chi-square (Mahalanobis) gate: accept when r^T S^-1 r <= chi2.ppf(probability, m)."""
+
+    def __init__(self, config: GateConfig) -> None:
+        self.enabled = config.enabled
+        self.probability = config.probability
+        self._thresholds: dict[int, float] = {}
+
+    def threshold(self, dof: int) -> float:
+        """The gate for ``dof`` dimensions (cached chi2.ppf)."""
+        value = self._thresholds.get(dof)
+        if value is None:
+            value = float(chi2.ppf(self.probability, dof))
+            self._thresholds[dof] = value
+        return value
+
+    def check(self, lin: Linearization, P: np.ndarray) -> tuple[bool, float, np.ndarray]:
+        """(accepted, NIS, S) for a linearization against the covariance P."""
+        S = lin.H @ P @ lin.H.T + lin.R
+        try:
+            nis = float(lin.residual @ np.linalg.solve(S, lin.residual))
+        except np.linalg.LinAlgError:
+            return False, math.inf, S
+        if not math.isfinite(nis):
+            return False, math.inf, S
+        accepted = (not self.enabled) or nis <= self.threshold(lin.residual.shape[0])
+        return accepted, nis, S
+
+
+def floor_diagonal(R: np.ndarray, floor: tuple[float, ...] | np.ndarray) -> np.ndarray:
+    """R with its diagonal raised to at least ``floor`` (so an overconfident sensor cannot
+    shrink the gate until everything is rejected)."""
+    R = R.copy()
+    idx = np.arange(R.shape[0])
+    R[idx, idx] = np.maximum(R[idx, idx], np.asarray(floor, dtype=float)[: R.shape[0]])
+    return R
+
+
+def apply_updates(state: State, lins: list[Linearization],
+                  S_blocks: list[np.ndarray] | None = None) -> None:
+    """One EKF update with the accepted linearizations stacked (block-diagonal R)."""
+    if not lins:
+        return
+    if len(lins) == 1:
+        lin = lins[0]
+        ekf_update(state, lin.H, lin.residual, lin.R, None if S_blocks is None else S_blocks[0])
+        return
+    H = np.concatenate([lin.H for lin in lins])
+    r = np.concatenate([lin.residual for lin in lins])
+    m = r.shape[0]
+    R = np.zeros((m, m))
+    i = 0
+    for lin in lins:
+        k = lin.residual.shape[0]
+        R[i:i + k, i:i + k] = lin.R
+        i += k
+    ekf_update(state, H, r, R)
+
+
+class BaseUpdater:
+    """Common ``update`` for updaters: linearize, gate, apply."""
+
+    kind = "base"
+
+    def __init__(self, gate: GateConfig) -> None:
+        self.gate = Gate(gate)
+
+    def linearize(self, state: State, measurement: Any) -> Linearization | UpdateResult:
+        """The linearization at ``state``, or an UpdateResult when there is nothing to use."""
+        raise NotImplementedError
+
+    def update(self, state: State, measurement: Any) -> UpdateResult:
+        """Linearize, gate and (if accepted) update ``state`` in place."""
+        lin = self.linearize(state, measurement)
+        if isinstance(lin, UpdateResult):
+            return lin
+        return self.gate_and_apply(state, lin)
+
+    def gate_and_apply(self, state: State, lin: Linearization) -> UpdateResult:
+        """Gate one linearization and apply it when accepted."""
+        accepted, nis, S = self.gate.check(lin, state.P)
+        dof = lin.residual.shape[0]
+        if not accepted:
+            return UpdateResult(self.kind, lin.stamp_ns, Outcome.REJECTED, nis, dof)
+        ekf_update(state, lin.H, lin.residual, lin.R, S)
+        return UpdateResult(self.kind, lin.stamp_ns, Outcome.ACCEPTED, nis, dof)

@@ -1,0 +1,116 @@
+# Fusion defaults: the ESKF with DA4AD (x, y, yaw), GNSS, road-plane and non-holonomic updates.
+# Every key is validated (unknown keys, wrong types and negative sigmas are errors naming the key).
+estimator: eskf                        # eskf | smoother (GTSAM IncrementalFixedLagSmoother)
+
+imu:                                   # continuous-time noise model (Kalibr / OpenVINS units)
+  accelerometer_noise_density: 2.0e-3  # m/s^2/sqrt(Hz)   white noise on the specific force
+  gyroscope_noise_density: 1.7e-4      # rad/s/sqrt(Hz)   white noise on the body rate
+  accelerometer_random_walk: 3.0e-4    # m/s^3/sqrt(Hz)   accelerometer bias random walk
+  gyroscope_random_walk: 2.0e-5        # rad/s^2/sqrt(Hz) gyroscope bias random walk
+
+propagation:
+  integration: rk4                     # midpoint | rk4 (Simpson on the world acceleration)
+  gravity: 9.80665                     # m/s^2, world gravity is (0, 0, -gravity) in ENU
+  estimate_gravity: false              # true: 18-dim error state with dg
+  gravity_sigma: 0.02                  # m/s^2, initial std per axis when estimated
+  batch_size: 32                       # IMU samples buffered before a propagation batch
+
+time:
+  history_s: 2.0                       # s of states and samples kept for rewinds
+  max_measurement_delay_s: 1.0         # s; older measurements are dropped (counted)
+  max_imu_gap_s: 0.05                  # s; longer gaps between IMU samples are bridged, counted
+  max_time_jump_s: 1.0                 # s; a larger jump (either way) resets the filter
+  max_extrapolation_s: 0.2             # s past the newest sample that state_at may predict
+  processing_delay_s: 0.0              # s of the newest IMU held back from batch processing, so
+                                       # measurements up to this late need no rewind (outputs lag)
+
+init:
+  mode: auto                           # auto (from the first fixes) | given (call initialize())
+  alignment: auto                      # auto | static | moving
+  alignment_window_s: 0.5              # s of IMU averaged for gravity direction and gyro bias
+  static_accel_std: 0.05               # m/s^2; below this accel std (and gyro below) = at rest
+  static_gyro_max: 0.01                # rad/s
+  static_max_speed: 0.5                # m/s; fixes moving faster (beyond 3 sigma) = not at rest
+  max_fix_interval_s: 0.5              # s between consecutive fixes of the start
+  fixes: 3                             # consistent fixes before starting (an outlier among
+                                       # them is caught by the smooth-motion test); >= 2 unless
+                                       # alignment is static
+  max_init_acceleration: 4.0           # m/s^2, slack of that test
+  max_init_yaw_rate: 1.0               # rad/s, slack of that test
+  min_speed_for_heading: 1.0           # m/s; a GNSS-only start needs this speed for the heading
+  initial_height: 0.0                  # m, z when neither a height map nor GNSS gives one
+  sigmas:                              # initial standard deviations
+    position_xy: 0.5                   # m (when the fix has no covariance)
+    position_z: 0.3                    # m
+    velocity_static: 0.05              # m/s
+    velocity_moving: 1.0               # m/s
+    roll_pitch_static: 0.005           # rad
+    roll_pitch_moving: 0.03            # rad
+    yaw: 0.05                          # rad (GNSS heading from motion)
+    accel_bias: 0.05                   # m/s^2
+    gyro_bias: 2.0e-3                  # rad/s
+    gyro_bias_static: 5.0e-4           # rad/s after averaging the gyro at rest
+
+visual:                                # DA4AD: absolute x, y, yaw = prior composed with offset
+  enabled: true
+  inflation: 1.0                       # multiplies the covariance rotated into the world
+  variance_floor: [1.0e-4, 1.0e-4, 1.0e-6]   # m^2, m^2, rad^2 (diagonal of R)
+  gate:
+    enabled: true
+    probability: 0.999                 # gate = chi2.ppf(probability, 3) = 16.27
+
+gnss:
+  enabled: true
+  use_z: false                         # also fuse the height
+  lever_arm: [0.0, 0.0, 0.0]           # m, antenna in the body frame (FLU)
+  inflation: 1.0
+  variance_floor: [1.0e-4, 1.0e-4, 1.0e-4]   # m^2
+  gate:
+    enabled: true
+    probability: 0.999
+
+height:                                # road-plane pseudo-measurements
+  enabled: true
+  body_height: 0.0                     # m, body origin above the road surface
+  sigma: 0.05                          # m
+  level_enabled: true                  # body z axis along the road normal
+  level_sigma: 0.02                    # rad
+  plane_height: 0.0                    # m, road height when no height map is given
+  gradient_step: 0.5                   # m, central difference of a plain height function
+  interval_s: 0.2                      # s between pseudo-updates without absolute measurements
+                                       # (they also come with every absolute measurement)
+  gate:
+    enabled: true
+    probability: 0.9999
+
+nonholonomic:                          # zero lateral / vertical velocity (rear axle point)
+  enabled: true
+  sigma_lateral: 0.05                  # m/s
+  sigma_vertical: 0.05                 # m/s
+  lever_arm: [0.0, 0.0, 0.0]           # m, the constrained point in the body frame
+  min_speed: 0.0                       # m/s; below it the constraint is skipped
+  interval_s: 0.2                      # s, as for height
+  gate:
+    enabled: true
+    probability: 0.9999
+
+status:                                # Apollo MSF-like status per epoch
+  valid_position_std: 0.3              # m
+  valid_yaw_std: 0.1                   # rad
+  ok_position_std: 1.0                 # m
+  ok_yaw_std: 0.2                      # rad
+  stable_after_updates: 3              # accepted absolute updates before OK / VALID
+
+reinit:
+  max_consecutive_rejections: 10       # absolute measurements rejected in a row -> reinit
+  divergence_position_std: 50.0        # m, horizontal std beyond this -> NOT_INIT
+  divergence_yaw_std: 1.0              # rad
+
+smoother:                              # used when estimator: smoother
+  lag_s: 2.0                           # s of keyframes in the window
+  relinearize_threshold: 0.01          # ISAM2 relinearization threshold
+  relinearize_skip: 1
+  factorization: QR                    # QR | CHOLESKY (QR avoids IndeterminateSystem early on)
+  integration_covariance: 1.0e-8       # m^2/s^2... preintegration integration noise
+  bias_acc_omega_int: 1.0e-5           # preintegration bias initial covariance
+  max_keyframe_interval_s: 0.5         # s; IMU-only keyframes when no measurement comes

@@ -1,0 +1,218 @@
+"""Typed configs of the fusion layer, one block per component (OpenVINS-style options structs).
+
+Loaded from ``configs/fusion/*.yaml`` through :func:`da4ad.io.config.load_config`, which names the
+file and the dotted key in every error. Every model forbids unknown keys (``StrictModel``); noise
+densities, sigmas and variances are validated as positive / non-negative so that a negative
+variance is a ``ConfigError`` and not a NaN ten minutes into a replay.
+
+Units are SI and are repeated in the YAML comments: densities per sqrt(Hz), sigmas in the unit of
+the quantity, probabilities in (0, 1), times in seconds (converted to int ns by the filter).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, model_validator
+
+from da4ad.io.config import StrictModel, load_config, packaged_config
+
+PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+NonNegativeFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+Probability = Annotated[float, Field(gt=0.0, lt=1.0)]
+Vector3 = tuple[float, float, float]
+PositiveVector3 = tuple[PositiveFloat, PositiveFloat, PositiveFloat]
+NonNegativeVector3 = tuple[NonNegativeFloat, NonNegativeFloat, NonNegativeFloat]
+
+DEFAULT_CONFIG = "fusion/default.yaml"
+
+
+class ImuNoiseConfig(StrictModel):
+    """IMU noise model (Kalibr / OpenVINS convention: continuous-time densities)."""
+
+    accelerometer_noise_density: PositiveFloat = 2.0e-3  # m/s^2/sqrt(Hz)
+    gyroscope_noise_density: PositiveFloat = 1.7e-4  # rad/s/sqrt(Hz)
+    accelerometer_random_walk: PositiveFloat = 3.0e-4  # m/s^3/sqrt(Hz)
+    gyroscope_random_walk: PositiveFloat = 2.0e-5  # rad/s^2/sqrt(Hz)
+
+
+class PropagationConfig(StrictModel):
+    """Nominal integration scheme, gravity, and batching of IMU samples."""
+
+    integration: Literal["midpoint", "rk4"] = "rk4"
+    gravity: PositiveFloat = 9.80665  # m/s^2, magnitude; world gravity is (0, 0, -gravity) in ENU
+    estimate_gravity: bool = False  # True: 18-dim error state with dg
+    gravity_sigma: PositiveFloat = 0.02  # m/s^2, initial std of each gravity component
+    batch_size: Annotated[int, Field(ge=1, le=10000)] = 32  # IMU samples buffered per propagation
+
+
+class TimeConfig(StrictModel):
+    """History, delays, gaps and jumps (robot_localization's smooth_lagged_data, Apollo's max delay)."""
+
+    history_s: PositiveFloat = 2.0  # s of states and IMU samples kept for rewinds
+    max_measurement_delay_s: PositiveFloat = 1.0  # s; older measurements are dropped (counted)
+    max_imu_gap_s: PositiveFloat = 0.05  # s; a longer IMU gap is bridged and counted
+    max_time_jump_s: PositiveFloat = 1.0  # s; a larger forward/backward jump resets the filter
+    max_extrapolation_s: NonNegativeFloat = 0.2  # s past the newest IMU sample state_at may predict
+    processing_delay_s: NonNegativeFloat = 0.0  # s of newest IMU held back from batch processing
+
+    @model_validator(mode="after")
+    def _delay_within_history(self) -> "TimeConfig":
+        if self.max_measurement_delay_s > self.history_s:
+            raise ValueError("max_measurement_delay_s must not exceed history_s")
+        if self.max_imu_gap_s >= self.max_time_jump_s:
+            raise ValueError("max_imu_gap_s must be smaller than max_time_jump_s")
+        if self.processing_delay_s >= self.history_s:
+            raise ValueError("processing_delay_s must be smaller than history_s")
+        return self
+
+
+class InitialSigmas(StrictModel):
+    """Initial standard deviations of the error state (used where the fix gives none)."""
+
+    position_xy: PositiveFloat = 0.5  # m
+    position_z: PositiveFloat = 0.3  # m
+    velocity_static: PositiveFloat = 0.05  # m/s, when the alignment found the vehicle at rest
+    velocity_moving: PositiveFloat = 1.0  # m/s, velocity from two fixes
+    roll_pitch_static: PositiveFloat = 0.005  # rad, gravity-aligned at rest
+    roll_pitch_moving: PositiveFloat = 0.03  # rad, accelerations bias the gravity direction
+    yaw: PositiveFloat = 0.05  # rad, when the fix has no yaw covariance (GNSS heading)
+    accel_bias: PositiveFloat = 0.05  # m/s^2
+    gyro_bias: PositiveFloat = 2.0e-3  # rad/s
+    gyro_bias_static: PositiveFloat = 5.0e-4  # rad/s, after averaging the gyro at rest
+
+
+class InitConfig(StrictModel):
+    """Initialization: the first pose and the alignment of roll / pitch / velocity / gyro bias."""
+
+    mode: Literal["auto", "given"] = "auto"  # given: wait for Eskf.initialize()
+    alignment: Literal["auto", "static", "moving"] = "auto"
+    alignment_window_s: PositiveFloat = 0.5  # s of IMU averaged for gravity / gyro bias
+    static_accel_std: PositiveFloat = 0.05  # m/s^2; accel std below this (and gyro below) = at rest
+    static_gyro_max: PositiveFloat = 0.01  # rad/s
+    static_max_speed: PositiveFloat = 0.5  # m/s; two fixes farther apart than this (+ 3 sigma) = moving
+    max_fix_interval_s: PositiveFloat = 0.5  # s between consecutive fixes of the start
+    fixes: Annotated[int, Field(ge=1, le=10)] = 3  # consistent fixes needed (>= 2 unless static)
+    max_init_acceleration: PositiveFloat = 4.0  # m/s^2, slack of the fix consistency test
+    max_init_yaw_rate: PositiveFloat = 1.0  # rad/s, slack of the fix consistency test
+    min_speed_for_heading: PositiveFloat = 1.0  # m/s; GNSS-only heading needs this speed
+    initial_height: float = 0.0  # m, z when neither a height map nor GNSS gives one
+    sigmas: InitialSigmas = InitialSigmas()
+
+
+class GateConfig(StrictModel):
+    """Chi-square gating of one measurement type."""
+
+    enabled: bool = True
+    probability: Probability = 0.999  # the gate is chi2.ppf(probability, dof)
+
+
+class VisualConfig(StrictModel):
+    """The DA4AD 3-DoF measurement: x, y, yaw = prior composed with the offset."""
+
+    enabled: bool = True
+    inflation: PositiveFloat = 1.0  # multiplies the covariance rotated into the world
+    variance_floor: NonNegativeVector3 = (1.0e-4, 1.0e-4, 1.0e-6)  # m^2, m^2, rad^2 (diagonal)
+    gate: GateConfig = GateConfig()
+
+
+class GnssConfig(StrictModel):
+    """GNSS position with its covariance and the antenna lever arm."""
+
+    enabled: bool = True
+    use_z: bool = False  # also fuse the height
+    lever_arm: Vector3 = (0.0, 0.0, 0.0)  # m, antenna position in the body frame (FLU)
+    inflation: PositiveFloat = 1.0
+    variance_floor: NonNegativeVector3 = (1.0e-4, 1.0e-4, 1.0e-4)  # m^2
+    gate: GateConfig = GateConfig()
+
+
+class HeightConfig(StrictModel):
+    """Road-plane pseudo-measurement: z = map height at (x, y) + body height; body z = road normal."""
+
+    enabled: bool = True
+    body_height: float = 0.0  # m, body origin above the road surface
+    sigma: PositiveFloat = 0.05  # m, height of the body origin above the road
+    level_enabled: bool = True
+    level_sigma: PositiveFloat = 0.02  # rad, roll / pitch relative to the road plane
+    plane_height: float = 0.0  # m, road height when no height function is given
+    gradient_step: PositiveFloat = 0.5  # m, central-difference step of the map height gradient
+    interval_s: PositiveFloat = 0.2  # s between pseudo-updates when no absolute measurement comes
+    gate: GateConfig = GateConfig(probability=0.9999)
+
+
+class NonholonomicConfig(StrictModel):
+    """Zero lateral and vertical velocity of a point on the rear axle (optional)."""
+
+    enabled: bool = True
+    sigma_lateral: PositiveFloat = 0.05  # m/s
+    sigma_vertical: PositiveFloat = 0.05  # m/s
+    lever_arm: Vector3 = (0.0, 0.0, 0.0)  # m, the constrained point in the body frame
+    min_speed: NonNegativeFloat = 0.0  # m/s; below it the constraint is skipped
+    interval_s: PositiveFloat = 0.2  # s between pseudo-updates when no absolute measurement comes
+    gate: GateConfig = GateConfig(probability=0.9999)
+
+
+class StatusConfig(StrictModel):
+    """Apollo MSF-like status thresholds (std = sqrt of the worst horizontal eigenvalue)."""
+
+    valid_position_std: PositiveFloat = 0.3  # m
+    valid_yaw_std: PositiveFloat = 0.1  # rad
+    ok_position_std: PositiveFloat = 1.0  # m
+    ok_yaw_std: PositiveFloat = 0.2  # rad
+    stable_after_updates: Annotated[int, Field(ge=0)] = 3  # accepted absolute updates before OK
+
+    @model_validator(mode="after")
+    def _valid_tighter_than_ok(self) -> "StatusConfig":
+        if self.valid_position_std > self.ok_position_std or self.valid_yaw_std > self.ok_yaw_std:
+            raise ValueError("valid_* thresholds must not exceed ok_* thresholds")
+        return self
+
+
+class ReinitConfig(StrictModel):
+    """When to give up on the current estimate."""
+
+    max_consecutive_rejections: Annotated[int, Field(ge=1)] = 10  # absolute measurements in a row
+    divergence_position_std: PositiveFloat = 50.0  # m, a larger horizontal std resets the filter
+    divergence_yaw_std: PositiveFloat = 1.0  # rad
+
+
+class SmootherConfig(StrictModel):
+    """GTSAM IncrementalFixedLagSmoother (estimator: smoother)."""
+
+    lag_s: PositiveFloat = 2.0  # s of keyframes kept in the window
+    relinearize_threshold: PositiveFloat = 0.01  # ISAM2 relinearization threshold (tangent units)
+    relinearize_skip: Annotated[int, Field(ge=1)] = 1
+    factorization: Literal["QR", "CHOLESKY"] = "QR"  # QR avoids IndeterminateSystem early on
+    integration_covariance: PositiveFloat = 1.0e-8  # (m/s^2)^2 s, preintegration position noise
+    bias_acc_omega_int: PositiveFloat = 1.0e-5  # preintegration bias init covariance
+    max_keyframe_interval_s: PositiveFloat = 0.5  # s; an IMU-only keyframe after this long
+
+
+class FusionConfig(StrictModel):
+    """Everything the estimators read."""
+
+    estimator: Literal["eskf", "smoother"] = "eskf"
+    imu: ImuNoiseConfig = ImuNoiseConfig()
+    propagation: PropagationConfig = PropagationConfig()
+    time: TimeConfig = TimeConfig()
+    init: InitConfig = InitConfig()
+    visual: VisualConfig = VisualConfig()
+    gnss: GnssConfig = GnssConfig()
+    height: HeightConfig = HeightConfig()
+    nonholonomic: NonholonomicConfig = NonholonomicConfig()
+    status: StatusConfig = StatusConfig()
+    reinit: ReinitConfig = ReinitConfig()
+    smoother: SmootherConfig = SmootherConfig()
+
+
+def load_fusion_config(path: str | Path | None = None,
+                       overrides: dict[str, Any] | None = None) -> FusionConfig:
+    """Load a fusion config; ``None`` loads the packaged ``configs/fusion/default.yaml``.
+
+    Raises ConfigError naming the file and the dotted key (unknown key, wrong type, negative
+    variance, inconsistent thresholds).
+    """
+    return load_config(FusionConfig, packaged_config(DEFAULT_CONFIG) if path is None else path,
+                       overrides)

@@ -1,0 +1,658 @@
+"""The error-state Kalman filter with its streaming API: IMU propagation, DA4AD / GNSS updates,
+road-plane and non-holonomic pseudo-updates, history with rewind and replay, gating, status,
+reinitialization.
+
+Processing model. Inputs are buffered: IMU samples go into the IMU log, absolute measurements
+into the measurement log. Processing runs lazily (when ``propagation.batch_size`` IMU samples
+are pending, or when a state is asked for) and walks forward from the newest record in
+*segments*: a segment ends at the next measurement stamp (an interpolated node when it falls
+between IMU samples), at the IMU epoch where the next pseudo-update is due, or at the newest
+sample. Each segment is propagated in one batch (:class:`Propagator`), then every measurement
+at its end is linearized, gated (chi-square per type) and the accepted ones applied as one
+Joseph-form update. A measurement older than the newest record rewinds: the records from its
+stamp on are dropped and the segments re-run, so a lagged measurement gives the same result as
+in-order processing. Fused outputs go to the callbacks once per IMU epoch, in time order, when
+an epoch is first processed (the causal estimate); ``state_at`` answers with the current best.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from da4ad.io.errors import InputError
+from da4ad.io.records import FilterStatus, FusedState, GnssFix, ImuSample, VisualMeasurement
+
+from .config import FusionConfig, load_fusion_config
+from .estimator import Diagnostics, EpochCallback, status_of
+from .history import Aux, ImuLog, MeasurementLog, Record, interpolate
+from .initializer import Fix, align, consistent, initial_state
+from .propagator import Propagator, PropagatorOptions
+from .so3 import quaternion_from_rotation, rotation_from_quaternion, yaw_jacobian, yaw_of
+from .state import (BASE_DIM, GRAVITY_DIM, IDX_G, IDX_TH, IDX_V, NOM_BA, NOM_BG, NOM_P, NOM_R,
+                    NOM_V, State)
+from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult, apply_updates
+from .updaters.gnss import GnssUpdater
+from .updaters.height import HeightMap, HeightUpdater, LevelUpdater
+from .updaters.nonholonomic import BodyRate, NonholonomicUpdater
+from .updaters.visual import VisualUpdater, check_shapes
+
+_MAX_SEGMENT = 256  # IMU samples per propagation batch at most (bounds memory per record)
+_ABSOLUTE = ("visual", "gnss")
+_STATUS = tuple(FilterStatus(i) for i in range(4))
+_JUMP_CONFIRM = 10  # consecutive stale IMU samples that mean the clock jumped back
+
+
+def _ns(seconds: float) -> int:
+    return int(round(seconds * 1e9))
+
+
+def _gate(updater: BaseUpdater, state: State, measurement: object,
+          results: list[UpdateResult], lins: list[Linearization]) -> bool | None:
+    """Linearize and gate one measurement against the prior; record the outcome and keep the
+    linearization when accepted. Returns accepted, or None when there was nothing to gate."""
+    lin = updater.linearize(state, measurement)
+    if isinstance(lin, UpdateResult):
+        results.append(lin)
+        return None
+    ok, nis, _ = updater.gate.check(lin, state.P)
+    results.append(UpdateResult(updater.kind, lin.stamp_ns,
+                                Outcome.ACCEPTED if ok else Outcome.REJECTED, nis,
+                                lin.residual.shape[0]))
+    if ok:
+        lins.append(lin)
+    return ok
+
+
+class Eskf:
+    """Error-state Kalman filter (Sola 2017) fusing IMU with DA4AD, GNSS and road constraints.
+
+    config: the fusion config (default: the packaged default.yaml); height_map: the road
+    surface for the height / level pseudo-measurements (default: the plane
+    ``height.plane_height``); callbacks receive one FusedState per IMU epoch.
+    """
+
+    def __init__(self, config: FusionConfig | None = None, height_map: HeightMap | None = None,
+                 callbacks: list[EpochCallback] | None = None) -> None:
+        self.config = config if config is not None else load_fusion_config()
+        c = self.config
+        self.height_map = height_map
+        self.propagator = Propagator(PropagatorOptions.from_config(c.imu, c.propagation))
+        self.dim = GRAVITY_DIM if c.propagation.estimate_gravity else BASE_DIM
+        self.visual = VisualUpdater(c.visual)
+        self.gnss = GnssUpdater(c.gnss)
+        self.height = HeightUpdater(c.height, height_map)
+        self.level = LevelUpdater(c.height, height_map)
+        self.nonholonomic = NonholonomicUpdater(c.nonholonomic)
+        self._history_ns = _ns(c.time.history_s)
+        self._max_delay_ns = _ns(c.time.max_measurement_delay_s)
+        self._max_gap_ns = _ns(c.time.max_imu_gap_s)
+        self._max_jump_ns = _ns(c.time.max_time_jump_s)
+        self._max_extrapolation_ns = _ns(c.time.max_extrapolation_s)
+        self._hold_ns = _ns(c.time.processing_delay_s)
+        intervals = [c.height.interval_s] if c.height.enabled else []
+        intervals += [c.nonholonomic.interval_s] if c.nonholonomic.enabled else []
+        self._pseudo_ns = _ns(min(intervals)) if intervals else None
+        self._callbacks: list[EpochCallback] = list(callbacks or [])
+        self._diag = Diagnostics()
+        self._imu = ImuLog()
+        self._log = MeasurementLog()
+        self._records: list[Record] = []
+        self._t1s: list[int] = []  # end stamps of the records (for bisect)
+        self._archived: list[UpdateResult] = []
+        self._emitted_ns = -(1 << 62)
+        self._pending_imu = 0
+        self._stale = 0
+        self._out_pending: list[tuple[Record, np.ndarray]] = []
+        self._fixes: list[Fix] = []  # fixes waiting for the initializer
+
+    # ------------------------------------------------------------------ streaming API
+    def add_callback(self, callback: EpochCallback) -> None:
+        """Call ``callback(FusedState)`` once per fused IMU epoch (in time order)."""
+        self._callbacks.append(callback)
+
+    @property
+    def initialized(self) -> bool:
+        return bool(self._records)
+
+    @property
+    def diagnostics(self) -> Diagnostics:
+        """A snapshot of the counters."""
+        return self._diag.copy()
+
+    def update_results(self) -> list[UpdateResult]:
+        """Final outcome (with NIS) of every measurement and pseudo-measurement used so far."""
+        live = [r for rec in self._records for r in rec.results]
+        return self._archived + live
+
+    def feed_imu(self, sample: ImuSample) -> None:
+        """One IMU sample. Non-finite samples are rejected, duplicates dropped, late samples
+        inserted (rewinding when already processed past), gaps counted, jumps reset."""
+        w = np.asarray(sample.angular_velocity, dtype=float)
+        a = np.asarray(sample.linear_acceleration, dtype=float)
+        if w.shape != (3,) or a.shape != (3,):
+            raise InputError(f"ImuSample at {sample.stamp_ns} ns: expected angular_velocity and "
+                             f"linear_acceleration of shape (3,), got {w.shape} and {a.shape}")
+        d = self._diag
+        d.imu_received += 1
+        if not math.isfinite(float(w.sum()) + float(a.sum())):
+            d.imu_nonfinite += 1
+            return
+        t = int(sample.stamp_ns)
+        newest = self._imu.newest
+        if newest is not None:
+            if t <= newest:
+                if self._imu.contains(t):
+                    d.imu_duplicates += 1
+                    return
+                if (self._imu.oldest is not None and t < self._imu.oldest) or \
+                        (self._records and t <= self._t1s[0]) or newest - t > self._max_jump_ns:
+                    # One stale sample is dropped; a run of them is a clock jumping back.
+                    self._stale += 1
+                    if self._stale < _JUMP_CONFIRM:
+                        d.imu_too_old += 1
+                        return
+                    d.imu_too_old -= _JUMP_CONFIRM - 1  # they were the new timeline
+                    self._time_jump()
+                else:
+                    d.imu_out_of_order += 1
+                    self._imu.insert(t, w, a)
+                    if self._records and t <= self._t1s[-1]:
+                        self._rewind(t)
+                    else:
+                        self._pending_imu += 1
+                    return
+            else:
+                self._stale = 0
+                gap = t - newest
+                if gap > self._max_jump_ns:
+                    self._time_jump()
+                elif gap > self._max_gap_ns:
+                    d.imu_gaps += 1
+                    d.max_imu_gap_s = max(d.max_imu_gap_s, gap * 1e-9)
+        self._imu.append(t, w, a)
+        self._pending_imu += 1
+        if not self._records:
+            ic = self.config.init
+            self._imu.prune_before(t - _ns(ic.alignment_window_s + ic.max_fix_interval_s + 1.0))
+            self._try_initialize()
+        elif self._pending_imu >= self.config.propagation.batch_size:
+            self._run(t - self._hold_ns, partial=False)
+
+    def feed_visual(self, meas: VisualMeasurement) -> None:
+        """One DA4AD result. N/A: counted, predict only. Late results rewind."""
+        check_shapes(meas)
+        self._diag.visual_received += 1
+        if not meas.available:
+            self._diag.visual_not_available += 1
+            return
+        if not self._records:
+            self._diag.measurements_before_init += 1
+            zr = self.visual.measurement(meas)
+            if zr is not None:
+                z, C = zr
+                self._offer_fix(Fix(int(meas.stamp_ns), np.array([z[0], z[1], math.nan]),
+                                    np.diag([C[0, 0], C[1, 1], math.nan]), float(z[2]), C,
+                                    "visual"))
+            return
+        self._add_measurement(int(meas.stamp_ns), "visual", meas)
+
+    def feed_gnss(self, fix: GnssFix) -> None:
+        """One GNSS fix (ENU position and covariance); status < 0 (no fix) is counted."""
+        self._diag.gnss_received += 1
+        if fix.status < 0:
+            self._diag.gnss_not_available += 1
+            return
+        if not self._records:
+            self._diag.measurements_before_init += 1
+            pos = np.asarray(fix.position, dtype=float)
+            cov = np.asarray(fix.covariance, dtype=float)
+            if pos.shape == (3,) and cov.shape == (3, 3) and np.isfinite(pos).all():
+                self._offer_fix(Fix(int(fix.stamp_ns), pos.copy(), cov.copy(), None, None, "gnss"))
+            return
+        self._add_measurement(int(fix.stamp_ns), "gnss", fix)
+
+    def initialize(self, stamp_ns: int, position: np.ndarray, orientation: np.ndarray,
+                   velocity: np.ndarray | None = None,
+                   covariance: np.ndarray | None = None) -> None:
+        """Start (or restart) from a given pose: position (3,) m world, orientation (4,)
+        quaternion (x, y, z, w) of T_world_body, velocity (3,) m/s world (default 0),
+        covariance (15, 15) or (18, 18) over the error state (default from init.sigmas)."""
+        position = np.asarray(position, dtype=float)
+        orientation = np.asarray(orientation, dtype=float)
+        if position.shape != (3,) or orientation.shape != (4,) or \
+                not (np.isfinite(position).all() and np.isfinite(orientation).all()):
+            raise InputError("initialize: position must be 3 finite numbers and orientation a "
+                             "finite quaternion (x, y, z, w)")
+        v = np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float)
+        R = rotation_from_quaternion(orientation / np.linalg.norm(orientation))
+        if covariance is None:
+            s = self.config.init.sigmas
+            sig = [s.position_xy] * 2 + [s.position_z] + [s.velocity_moving] * 3 + \
+                [s.roll_pitch_moving] * 2 + [s.yaw] + [s.accel_bias] * 3 + [s.gyro_bias] * 3
+            if self.dim == GRAVITY_DIM:
+                sig += [self.config.propagation.gravity_sigma] * 3
+            P = np.diag(np.square(sig))
+        else:
+            P = np.array(covariance, dtype=float)
+            if P.shape == (BASE_DIM, BASE_DIM) and self.dim == GRAVITY_DIM:
+                P = np.pad(P, (0, 3))
+                P[IDX_G, IDX_G] = self.config.propagation.gravity_sigma ** 2 * np.eye(3)
+            if P.shape != (self.dim, self.dim) or not np.isfinite(P).all():
+                raise InputError(f"initialize: covariance must be finite ({self.dim}, "
+                                 f"{self.dim}), got {P.shape}")
+        g = np.array([0.0, 0.0, -self.config.propagation.gravity])
+        state = State(int(stamp_ns), position.copy(), v, R, np.zeros(3), np.zeros(3), g,
+                      0.5 * (P + P.T))
+        self._reset_records()
+        self._start(state)
+
+    def flush(self) -> None:
+        """Process every buffered IMU sample and every measurement they cover."""
+        if self._records:
+            self._run()
+
+    def latest(self) -> FusedState | None:
+        """The newest estimate (after processing everything buffered), None before init."""
+        if not self._records:
+            return None
+        self._run()
+        rec = self._records[-1]
+        return self._fused(rec.end, rec.end_aux)
+
+    def state_at(self, stamp_ns: int) -> FusedState:
+        """The estimate at ``stamp_ns``: inside the history (between IMU epochs by a partial
+        step), or up to time.max_extrapolation_s past the newest sample (holding the last
+        reading). Raises InputError outside that span or before initialization."""
+        if not self._records:
+            raise InputError(f"state_at({stamp_ns}): the filter is not initialized yet")
+        self._run()
+        t = int(stamp_ns)
+        last = self._records[-1]
+        if t >= last.t1:
+            if t - last.t1 > self._max_extrapolation_ns:
+                raise InputError(f"state_at({t}): {(t - last.t1) * 1e-9:.3f} s past the newest "
+                                 f"state (limit time.max_extrapolation_s = "
+                                 f"{self.config.time.max_extrapolation_s} s)")
+            if t == last.t1:
+                return self._fused(last.end, last.end_aux)
+            reading = last.readings[-1]
+            return self._fused(self._step(last.end, reading, reading, t), last.end_aux)
+        if t < self._t1s[0]:
+            raise InputError(f"state_at({t}): older than the history (oldest {self._t1s[0]} ns; "
+                             f"time.history_s = {self.config.time.history_s} s)")
+        rec = self._records[bisect.bisect_left(self._t1s, t)]
+        if t == rec.t1:
+            return self._fused(rec.end, rec.end_aux)
+        assert rec.block is not None
+        stamps = rec.block.stamps
+        i = int(np.searchsorted(stamps, t))  # stamps[i-1] < t <= stamps[i]
+        if int(stamps[i]) == t:
+            return self._fused(rec.block.state(i), rec.start_aux)
+        base = rec.start if i == 0 else rec.block.state(i - 1)
+        r1 = interpolate(base.stamp_ns, rec.readings[i], int(stamps[i]), rec.readings[i + 1], t)
+        return self._fused(self._step(base, rec.readings[i], r1, t), rec.start_aux)
+
+    # ------------------------------------------------------------------ internals: input
+    def _add_measurement(self, t: int, kind: str, payload: object) -> None:
+        newest = self._imu.newest
+        if t <= self._t1s[0] or (newest is not None and newest - t > self._max_delay_ns):
+            self._diag.measurements_too_old += 1
+            return
+        self._log.add(t, kind, payload)
+        if t <= self._t1s[-1]:
+            self._rewind(t)
+
+    def _time_jump(self) -> None:
+        """A jump beyond time.max_time_jump_s: forget everything, wait for a new start."""
+        self._diag.time_jumps += 1
+        self._reset_records()
+        self._imu = ImuLog()
+        self._pending_imu = 0
+
+    def _reset_records(self) -> None:
+        for rec in self._records:
+            self._archived.extend(rec.results)
+        self._records.clear()
+        self._t1s.clear()
+        self._log.clear()
+        self._fixes.clear()
+
+    def _offer_fix(self, fix: Fix) -> None:
+        if self.config.init.mode != "auto":
+            return
+        self._fixes.append(fix)
+        self._fixes.sort(key=lambda f: f.stamp_ns)
+        del self._fixes[:-max(self.config.init.fixes, 2) - 2]
+        self._try_initialize()
+
+    def _try_initialize(self) -> None:
+        """Initialize from the newest usable fix once the IMU covers its stamp."""
+        if not self._fixes or self.config.init.mode != "auto":
+            return
+        newest = self._imu.newest
+        if newest is None:
+            return
+        ic = self.config.init
+        window_ns = _ns(ic.alignment_window_s)
+        need = max(ic.fixes, 1 if ic.alignment == "static" else 2)
+        usable = [f for f in self._fixes if f.stamp_ns <= newest]  # the IMU has reached them
+        if len(usable) < need:
+            return
+        fixes = usable[-need:]
+        if not consistent(fixes, ic):
+            self._drop_fix(fixes[0])  # an outlier or a stale fix: wait for the next one
+            return
+        fix = fixes[-1]
+        t = self._imu.times
+        sel = (t >= fix.stamp_ns - window_ns) & (t <= fix.stamp_ns)
+        if int(sel.sum()) < 2:
+            return
+        rd = self._imu.readings[sel]
+        alignment = align(rd[:, :3], rd[:, 3:], ic)
+        previous = fixes[-2] if len(fixes) > 1 else None
+        state = initial_state(fix, previous, alignment, self.config, self.height_map)
+        if state is None:
+            self._drop_fix(fixes[0])
+            return
+        self._fixes.clear()
+        self._start(state)
+
+    def _drop_fix(self, fix: Fix) -> None:
+        self._fixes = [f for f in self._fixes if f is not fix]
+
+    def _start(self, state: State) -> None:
+        """Create the initial record at the state's stamp and process what is buffered."""
+        t = state.stamp_ns
+        reading = self._imu.reading_at(t)
+        if reading is None:
+            reading = np.concatenate([np.zeros(3), -state.R.T @ state.g])
+        aux = Aux(0, 0, t, t)
+        at_epoch = self._imu.contains(t)  # the start is an IMU epoch: it is an output too
+        rec = Record(t, t, state, aux, None, reading[None, :], state, aux,
+                     np.array([at_epoch]))
+        self._records.append(rec)
+        self._t1s.append(t)
+        self._diag.initializations += 1
+        self._emitted_ns = max(self._emitted_ns, t - 1)
+        self._emit(rec)
+        self._log.prune_through(t)
+        self._run()
+
+    def _rewind(self, t: int) -> None:
+        """Drop the records ending at or after ``t`` (never the first) and re-run."""
+        dropped = 0
+        while len(self._records) > 1 and self._t1s[-1] >= t:
+            rec = self._records.pop()
+            self._t1s.pop()
+            for result in rec.results:
+                self._diag.count(result, -1)
+            if rec.block is not None:
+                dropped += int(rec.epoch_mask.sum())
+        self._diag.rewinds += 1
+        self._diag.reprocessed_samples += dropped
+        self._diag.imu_used -= dropped
+        self._run()
+
+    # ------------------------------------------------------------------ internals: processing
+    def _run(self, limit_ns: int | None = None, partial: bool = True) -> None:
+        """Process forward from the newest record through the buffered IMU samples (those up
+        to ``limit_ns`` when given), then emit the new epochs and prune the history. With
+        ``partial`` False a trailing stretch shorter than a batch that ends at no measurement
+        is left for later (batch-triggered runs)."""
+        while self._records:
+            if not self._segment(limit_ns, partial):
+                break
+        if self._records:
+            times = self._imu.times
+            self._pending_imu = times.shape[0] - int(np.searchsorted(times, self._t1s[-1], "right"))
+        else:
+            self._pending_imu = 0
+        self._flush_outputs()
+        self._prune()
+
+    def _segment(self, limit_ns: int | None, partial: bool) -> bool:
+        """Process one segment; False when nothing more can be processed now."""
+        rec = self._records[-1]
+        state, aux, t_cur = rec.end, rec.end_aux, rec.t1
+        times = self._imu.times
+        n_imu = times.shape[0]
+        if limit_ns is not None:
+            n_imu = int(np.searchsorted(times, limit_ns, side="right"))
+        i = int(np.searchsorted(times, t_cur, side="right"))
+        if i >= n_imu:
+            return False
+        log = self._log.entries
+        ptr = self._log.first_after(t_cur)
+        t_meas = log[ptr].stamp_ns if ptr < len(log) else None
+        bound = n_imu if t_meas is None else \
+            min(n_imu, int(np.searchsorted(times, t_meas, side="right")))
+        hi = min(bound, i + _MAX_SEGMENT)
+        if self._pseudo_ns is not None:
+            due = int(np.searchsorted(times, aux.last_pseudo_ns + self._pseudo_ns, side="left"))
+            hi = min(hi, max(due + 1, i + 1))
+        interp = (t_meas is not None and hi == bound and bound < n_imu
+                  and (hi == i or int(times[hi - 1]) < t_meas))
+        if hi == i and not interp:
+            return False
+        if partial is False and hi == n_imu and not interp and hi - i < _MAX_SEGMENT and \
+                (t_meas is None or int(times[hi - 1]) < t_meas) and \
+                (self._pseudo_ns is None or int(times[hi - 1]) < aux.last_pseudo_ns + self._pseudo_ns) \
+                and hi - i < self.config.propagation.batch_size:
+            return False  # only the newest samples are left: wait for more (fewer, longer batches)
+        stamps = times[i:hi]
+        readings = np.empty((hi - i + 2 if interp else hi - i + 1, 6))
+        readings[0] = rec.readings[-1]
+        readings[1:hi - i + 1] = self._imu.readings[i:hi]
+        mask = np.ones(hi - i + (1 if interp else 0), dtype=bool)
+        if interp:
+            assert t_meas is not None
+            readings[-1] = interpolate(int(times[hi - 1]) if hi > i else t_cur,
+                                       readings[-2], int(times[hi]),
+                                       self._imu.readings[hi], t_meas)
+            stamps = np.append(stamps, t_meas)
+            mask[-1] = False
+        block = self.propagator.propagate(state, stamps, readings[:, :3], readings[:, 3:])
+        end = block.state(-1)
+        t_end = end.stamp_ns
+        new_aux, results, end = self._update_at(end, aux, readings[-1], ptr, t_end)
+        self._diag.imu_used += int(mask.sum())
+        new = Record(t_cur, t_end, state, aux, block, readings, end, new_aux, mask, results)
+        if not self._healthy(end):
+            self._diag.divergence_resets += 1
+            for result in results:
+                self._diag.count(result)
+            self._archived.extend(results)
+            self._reset_records()
+            return False
+        self._records.append(new)
+        self._t1s.append(t_end)
+        for result in results:
+            self._diag.count(result)
+        self._emit(new)
+        return True
+
+    def _update_at(self, state: State, aux: Aux, reading: np.ndarray, ptr: int,
+                   t_end: int) -> tuple[Aux, list[UpdateResult], State]:
+        """All measurements at ``t_end`` (log entries from ``ptr``) plus the pseudo-updates
+        when due: linearize at the propagated state, gate each, apply the accepted together."""
+        log = self._log.entries
+        lins: list[Linearization] = []
+        results: list[UpdateResult] = []
+        rejected_absolute: list[object] = []
+        absolute_seen = False
+        while ptr < len(log) and log[ptr].stamp_ns == t_end:
+            entry = log[ptr]
+            ptr += 1
+            updater = self.visual if entry.kind == "visual" else self.gnss
+            if not (self.config.visual.enabled if entry.kind == "visual"
+                    else self.config.gnss.enabled):
+                results.append(UpdateResult(entry.kind, t_end, Outcome.SKIPPED))
+                continue
+            absolute_seen = True
+            if _gate(updater, state, entry.payload, results, lins) is False:
+                rejected_absolute.append(entry.payload)
+        pseudo_due = self._pseudo_ns is not None and (
+            absolute_seen or t_end >= aux.last_pseudo_ns + self._pseudo_ns)
+        if pseudo_due:
+            c = self.config
+            pseudo = []
+            if c.height.enabled:
+                pseudo.append((self.height, t_end))
+                if c.height.level_enabled:
+                    pseudo.append((self.level, t_end))
+            if c.nonholonomic.enabled:
+                pseudo.append((self.nonholonomic, BodyRate(t_end, reading[:3])))
+            for updater, meas in pseudo:
+                _gate(updater, state, meas, results, lins)
+            aux = replace(aux, last_pseudo_ns=t_end)
+        if lins:
+            state = state.copy()
+            apply_updates(state, lins)
+        accepted_abs = sum(1 for lin in lins if lin.kind in _ABSOLUTE)
+        if accepted_abs:
+            aux = replace(aux, rejections_in_row=0,
+                          absolute_updates=aux.absolute_updates + accepted_abs,
+                          last_absolute_ns=t_end)
+        elif rejected_absolute:
+            aux = replace(aux, rejections_in_row=aux.rejections_in_row + len(rejected_absolute))
+            if aux.rejections_in_row >= self.config.reinit.max_consecutive_rejections:
+                state = self._reinit_from(state, rejected_absolute[-1])
+                aux = Aux(0, 0, t_end, t_end)
+                self._diag.reinitializations += 1
+        return aux, results, state
+
+    def _reinit_from(self, state: State, payload: object) -> State:
+        """Reset the pose to an absolute measurement the gate kept rejecting (Apollo-style
+        reinitialization); velocity rotates with the yaw change, biases are kept, the
+        correlations of the reset components are dropped."""
+        s = state.copy()
+        P = s.P
+        sig = self.config.init.sigmas
+        if isinstance(payload, VisualMeasurement):
+            zr = self.visual.measurement(payload)
+            if zr is None:
+                return state
+            z, C = zr
+            dyaw = float(z[2]) - float(yaw_of(s.R))
+            c, sn = math.cos(dyaw), math.sin(dyaw)
+            Rz = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
+            s.R = Rz @ s.R
+            s.v = Rz @ s.v
+            s.p = np.array([z[0], z[1], s.p[2]])
+            idx = np.r_[0:2, IDX_TH]
+            keep_th = P[IDX_TH, IDX_TH].copy()
+            P[idx, :] = 0.0
+            P[:, idx] = 0.0
+            P[0:2, 0:2] = C[:2, :2]
+            axis = s.R.T @ np.array([0.0, 0.0, 1.0])
+            P[IDX_TH, IDX_TH] = keep_th + np.outer(axis, axis) * C[2, 2]
+        else:
+            assert isinstance(payload, GnssFix)
+            m = self.gnss.rows
+            s.p = s.p.copy()
+            s.p[:m] = np.asarray(payload.position, dtype=float)[:m] - (s.R @ self.gnss.lever_arm)[:m]
+            P[:m, :] = 0.0
+            P[:, :m] = 0.0
+            P[:m, :m] = np.asarray(payload.covariance, dtype=float)[:m, :m] * self.gnss.inflation
+        P[IDX_V, IDX_V] += sig.velocity_moving ** 2 * np.eye(3)
+        s.P = 0.5 * (P + P.T)
+        return s
+
+    def _healthy(self, state: State) -> bool:
+        """False when the state is non-finite or its covariance beyond the divergence bounds."""
+        P = state.P
+        if not (np.isfinite(P).all() and np.isfinite(state.p).all() and np.isfinite(state.v).all()
+                and np.isfinite(state.R).all()):
+            return False
+        rc = self.config.reinit
+        a, b, c = P[0, 0], P[0, 1], P[1, 1]
+        lam = 0.5 * (a + c) + math.sqrt(0.25 * (a - c) ** 2 + b * b)
+        J = yaw_jacobian(state.R)
+        yaw_var = float(J @ P[IDX_TH, IDX_TH] @ J)
+        return lam < rc.divergence_position_std ** 2 and yaw_var < rc.divergence_yaw_std ** 2
+
+    def _step(self, base: State, r0: np.ndarray, r1: np.ndarray, t: int) -> State:
+        """Propagate ``base`` by one partial step to ``t`` with readings r0 (at base) and r1."""
+        readings = np.stack([r0, r1])
+        block = self.propagator.propagate(base, np.array([t]), readings[:, :3], readings[:, 3:])
+        return block.state(-1)
+
+    def _prune(self) -> None:
+        """Forget records and samples older than time.history_s (keep at least one record)."""
+        if not self._records:
+            return
+        horizon = self._t1s[-1] - self._history_ns
+        k = 0
+        while k < len(self._records) - 1 and self._t1s[k + 1] < horizon:
+            k += 1
+        if k:
+            for rec in self._records[:k]:
+                self._archived.extend(rec.results)
+            del self._records[:k]
+            del self._t1s[:k]
+        self._log.prune_through(self._t1s[0])
+        self._imu.prune_before(self._records[0].t1)
+
+    # ------------------------------------------------------------------ internals: output
+    def _stable(self, aux: Aux) -> bool:
+        return aux.absolute_updates >= self.config.status.stable_after_updates
+
+    def _fused(self, state: State, aux: Aux) -> FusedState:
+        status = status_of(self.config.status, state.P[None], state.R[None], self._stable(aux))
+        return state.to_fused(FilterStatus(int(status[0])))
+
+    def _emit(self, rec: Record) -> None:
+        """Queue the record's new IMU epochs for the callbacks (the causal estimate)."""
+        stamps = rec.block.stamps if rec.block is not None else np.array([rec.t1])
+        new = rec.epoch_mask & (stamps > self._emitted_ns)
+        idx = np.flatnonzero(new)
+        if idx.shape[0] == 0:
+            return
+        self._diag.epochs += int(idx.shape[0])
+        self._emitted_ns = int(stamps[idx[-1]])
+        if self._callbacks:
+            self._out_pending.append((rec, idx))
+
+    def _flush_outputs(self) -> None:
+        """Build the queued FusedStates in one batch and call the callbacks."""
+        if not self._out_pending:
+            return
+        pending, self._out_pending = self._out_pending, []
+        stamps, nominal, covs, stable = [], [], [], []
+        for rec, idx in pending:
+            block = rec.block
+            if block is None:  # the initial record
+                stamps.append(np.array([rec.t1]))
+                nominal.append(rec.end.pack()[None])
+                covs.append(rec.end.P[None])
+                stable.append(np.array([self._stable(rec.end_aux)]))
+                continue
+            last = idx == block.stamps.shape[0] - 1  # the segment's end carries the update
+            if (~last).any():
+                P = block.covariances()[idx]
+            else:
+                P = np.empty((idx.shape[0], self.dim, self.dim))
+            nom = block.nominal[idx]
+            P[last] = rec.end.P
+            nom[last] = rec.end.pack()
+            stamps.append(block.stamps[idx])
+            nominal.append(nom)
+            covs.append(P)
+            stable.append(np.where(last, self._stable(rec.end_aux), self._stable(rec.start_aux)))
+        t = np.concatenate(stamps)
+        nom = np.concatenate(nominal)
+        P = np.concatenate(covs)
+        R = nom[:, NOM_R].reshape(-1, 3, 3)
+        status = status_of(self.config.status, P, R, np.concatenate(stable))
+        quats = quaternion_from_rotation(R)
+        P15 = np.ascontiguousarray(P[:, :BASE_DIM, :BASE_DIM])
+        for k in range(t.shape[0]):
+            row = nom[k]
+            fused = FusedState(int(t[k]), row[NOM_P], row[NOM_V], quats[k], row[NOM_BA],
+                               row[NOM_BG], P15[k], _STATUS[status[k]])
+            for cb in self._callbacks:
+                cb(fused)

@@ -1,0 +1,198 @@
+"""The filter's bounded memory: the IMU log, the measurement log, and the records of processed
+segments (each ends in a full state), which together allow a late measurement to rewind the
+filter and re-propagate (robot_localization's smooth_lagged_data)."""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .propagator import PropagationBlock
+from .state import State
+from .updaters import UpdateResult
+
+
+class ImuLog:
+    """Time-sorted IMU samples: stamps (int64 ns) and readings (6,) = (gyro rad/s, accel m/s^2).
+
+    Appending is O(1) amortized (a growing array), insertion of a late sample O(n) (rare);
+    pruning drops the oldest samples."""
+
+    def __init__(self, capacity: int = 4096) -> None:
+        self._t = np.empty(capacity, dtype=np.int64)
+        self._d = np.empty((capacity, 6))
+        self._start = 0
+        self._end = 0
+
+    def __len__(self) -> int:
+        return self._end - self._start
+
+    @property
+    def times(self) -> np.ndarray:
+        """(n,) int64 ns, a view."""
+        return self._t[self._start:self._end]
+
+    @property
+    def readings(self) -> np.ndarray:
+        """(n, 6) gyro, accel, a view."""
+        return self._d[self._start:self._end]
+
+    @property
+    def newest(self) -> int | None:
+        return int(self._t[self._end - 1]) if self._end > self._start else None
+
+    @property
+    def oldest(self) -> int | None:
+        return int(self._t[self._start]) if self._end > self._start else None
+
+    def _make_room(self) -> None:
+        n = self._end - self._start
+        if self._end < self._t.shape[0]:
+            return
+        cap = self._t.shape[0]
+        if n > cap // 2:
+            cap *= 2
+        t = np.empty(cap, dtype=np.int64)
+        d = np.empty((cap, 6))
+        t[:n] = self._t[self._start:self._end]
+        d[:n] = self._d[self._start:self._end]
+        self._t, self._d, self._start, self._end = t, d, 0, n
+
+    def append(self, stamp_ns: int, gyro: np.ndarray, accel: np.ndarray) -> None:
+        """Add a sample newer than every stored one."""
+        self._make_room()
+        self._t[self._end] = stamp_ns
+        self._d[self._end, :3] = gyro
+        self._d[self._end, 3:] = accel
+        self._end += 1
+
+    def contains(self, stamp_ns: int) -> bool:
+        """True when a sample with exactly this stamp is stored."""
+        t = self.times
+        i = int(np.searchsorted(t, stamp_ns))
+        return i < t.shape[0] and int(t[i]) == stamp_ns
+
+    def insert(self, stamp_ns: int, gyro: np.ndarray, accel: np.ndarray) -> None:
+        """Add a sample anywhere in time order (a late, out-of-order sample)."""
+        self._make_room()
+        i = self._start + int(np.searchsorted(self.times, stamp_ns))
+        self._t[i + 1:self._end + 1] = self._t[i:self._end].copy()
+        self._d[i + 1:self._end + 1] = self._d[i:self._end].copy()
+        self._t[i] = stamp_ns
+        self._d[i, :3] = gyro
+        self._d[i, 3:] = accel
+        self._end += 1
+
+    def prune_before(self, stamp_ns: int) -> None:
+        """Drop samples older than ``stamp_ns`` but keep the last one before it (the reading
+        at the start of the oldest record may interpolate from it)."""
+        i = int(np.searchsorted(self.times, stamp_ns)) - 1
+        if i > 0:
+            self._start += i
+
+    def clear_before_last(self) -> None:
+        """Keep only the newest sample."""
+        if self._end > self._start:
+            self._start = self._end - 1
+
+    def reading_at(self, stamp_ns: int) -> np.ndarray | None:
+        """The reading at ``stamp_ns`` (6,), linear between the neighbours; a stamp outside the
+        stored span gives the nearest end sample (zero-order hold); None when empty."""
+        t = self.times
+        if t.shape[0] == 0:
+            return None
+        i = int(np.searchsorted(t, stamp_ns))
+        d = self.readings
+        if i < t.shape[0] and int(t[i]) == stamp_ns:
+            return d[i].copy()
+        if i == 0:
+            return d[0].copy()
+        if i == t.shape[0]:
+            return d[-1].copy()
+        return interpolate(int(t[i - 1]), d[i - 1], int(t[i]), d[i], stamp_ns)
+
+
+def interpolate(t0: int, r0: np.ndarray, t1: int, r1: np.ndarray, t: int) -> np.ndarray:
+    """Linear interpolation of readings (6,) between stamps t0 < t1 at t."""
+    w = (t - t0) / (t1 - t0)
+    return (1.0 - w) * r0 + w * r1
+
+
+@dataclass(frozen=True, slots=True)
+class Aux:
+    """Bookkeeping that must rewind with the state: consecutive rejections of absolute
+    measurements, accepted absolute updates since (re)initialization, the time of the last
+    pseudo-update and of the last accepted absolute update (int ns)."""
+
+    rejections_in_row: int
+    absolute_updates: int
+    last_pseudo_ns: int
+    last_absolute_ns: int
+
+
+@dataclass(slots=True)
+class Record:
+    """One processed segment (t0, t1]: the propagation block (None for the initial record),
+    the readings (N+1, 6) at t0 and at each block stamp, the state after the updates at t1,
+    the aux at both ends, which block stamps are IMU epochs, and the update results."""
+
+    t0: int
+    t1: int
+    start: State
+    start_aux: Aux
+    block: PropagationBlock | None
+    readings: np.ndarray
+    end: State
+    end_aux: Aux
+    epoch_mask: np.ndarray
+    results: list[UpdateResult] = field(default_factory=list)
+
+
+@dataclass(slots=True)
+class Entry:
+    """A measurement in the log: stamp (int ns), arrival order, kind, and the record."""
+
+    stamp_ns: int
+    seq: int
+    kind: str
+    payload: Any
+
+
+class MeasurementLog:
+    """Absolute measurements sorted by (stamp, arrival), kept while they may be re-applied."""
+
+    def __init__(self) -> None:
+        self.entries: list[Entry] = []
+        self._keys: list[tuple[int, int]] = []
+        self._seq = 0
+
+    def add(self, stamp_ns: int, kind: str, payload: Any) -> Entry:
+        """Insert in time order (stable for equal stamps)."""
+        entry = Entry(int(stamp_ns), self._seq, kind, payload)
+        self._seq += 1
+        key = (entry.stamp_ns, entry.seq)
+        i = bisect.bisect_right(self._keys, key)
+        self._keys.insert(i, key)
+        self.entries.insert(i, entry)
+        return entry
+
+    def first_after(self, stamp_ns: int) -> int:
+        """Index of the first entry with stamp > stamp_ns."""
+        return bisect.bisect_right(self._keys, (int(stamp_ns), 1 << 62))
+
+    def prune_through(self, stamp_ns: int) -> None:
+        """Drop entries with stamp <= stamp_ns (they can never be re-applied)."""
+        i = self.first_after(stamp_ns)
+        if i:
+            del self.entries[:i]
+            del self._keys[:i]
+
+    def clear(self) -> None:
+        self.entries.clear()
+        self._keys.clear()
+
+    def __len__(self) -> int:
+        return len(self.entries)

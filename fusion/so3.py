@@ -1,0 +1,144 @@
+"""Small SO(3) helpers the library does not offer, vectorized over leading axes.
+
+Rotations themselves (exp, log, quaternions) go through ``scipy.spatial.transform.Rotation``;
+what lives here is the algebra around them: the skew matrix, the right Jacobian, yaw and its
+exact derivative with respect to a local (body-side) angular error ``R = R_hat Exp(dtheta)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+TWO_PI = 2.0 * np.pi
+_EYE3 = np.eye(3)
+
+
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
+    """Wrap radians into [-pi, pi)."""
+    out = np.mod(np.asarray(angle, dtype=float) + np.pi, TWO_PI) - np.pi
+    return float(out) if out.ndim == 0 else out
+
+
+# skew(v).reshape(9) == v @ _SKEW_BASIS: one small matmul instead of six scattered writes.
+_SKEW_BASIS = np.zeros((3, 9))
+_SKEW_BASIS[0, 7], _SKEW_BASIS[0, 5] = 1.0, -1.0
+_SKEW_BASIS[1, 2], _SKEW_BASIS[1, 6] = 1.0, -1.0
+_SKEW_BASIS[2, 3], _SKEW_BASIS[2, 1] = 1.0, -1.0
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """[v]x for v (..., 3) -> (..., 3, 3), so that skew(a) @ b = cross(a, b)."""
+    v = np.asarray(v, dtype=float)
+    return (v @ _SKEW_BASIS).reshape(v.shape[:-1] + (3, 3))
+
+
+def exp_so3(phi: np.ndarray) -> np.ndarray:
+    """Exp(phi) for rotation vectors phi (..., 3) rad -> rotation matrices (..., 3, 3)."""
+    phi = np.asarray(phi, dtype=float)
+    flat = Rotation.from_rotvec(phi.reshape(-1, 3)).as_matrix()
+    return flat.reshape(phi.shape[:-1] + (3, 3))
+
+
+def log_so3(R: np.ndarray) -> np.ndarray:
+    """Log(R) for rotation matrices (..., 3, 3) -> rotation vectors (..., 3) rad."""
+    R = np.asarray(R, dtype=float)
+    flat = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec()
+    return flat.reshape(R.shape[:-2] + (3,))
+
+
+def right_jacobian(phi: np.ndarray) -> np.ndarray:
+    """Right Jacobian Jr(phi) of SO(3), (..., 3) -> (..., 3, 3).
+
+    Exp(phi + d) = Exp(phi) Exp(Jr(phi) d) to first order in d.
+    Jr = I - c1 [phi]x + c2 [phi]x^2, c1 = (1 - cos t)/t^2, c2 = (t - sin t)/t^3. Below
+    0.05 rad (every IMU step) the Taylor series to t^6 is exact to rounding and has no 0/0.
+    """
+    phi = np.asarray(phi, dtype=float)
+    t2 = np.einsum("...i,...i->...", phi, phi)
+    if t2.size == 0 or t2.max() < 0.05 ** 2:
+        c1 = 0.5 + t2 * (-1.0 / 24.0 + t2 * (1.0 / 720.0 - t2 / 40320.0))
+        c2 = 1.0 / 6.0 + t2 * (-1.0 / 120.0 + t2 * (1.0 / 5040.0 - t2 / 362880.0))
+    else:
+        small = t2 < 0.05 ** 2
+        t = np.sqrt(np.where(small, 1.0, t2))
+        c1 = np.where(small, 0.5 + t2 * (-1.0 / 24.0 + t2 * (1.0 / 720.0 - t2 / 40320.0)),
+                      (1.0 - np.cos(t)) / (t * t))
+        c2 = np.where(small, 1.0 / 6.0 + t2 * (-1.0 / 120.0 + t2 * (1.0 / 5040.0 - t2 / 362880.0)),
+                      (t - np.sin(t)) / (t * t * t))
+    K = skew(phi)
+    return np.eye(3) - c1[..., None, None] * K + c2[..., None, None] * (K @ K)
+
+
+def exp_and_right_jacobian(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exp(phi) and Jr(phi) together for rotation vectors phi (N, 3) -> two (N, 3, 3).
+
+    Both are I + x [phi]x + y [phi]x^2 with shared coefficients (Exp: x = sin t / t,
+    y = (1 - cos t)/t^2; Jr: x = -(1 - cos t)/t^2, y = (t - sin t)/t^3), so one skew matrix and
+    one square serve both; IMU steps (t < 0.05 rad) use the Taylor series, exact to rounding.
+    Larger angles go through scipy's exponential and :func:`right_jacobian`.
+    """
+    phi = np.asarray(phi, dtype=float)
+    t2 = np.einsum("ij,ij->i", phi, phi)
+    if t2.size and t2.max() >= 0.05 ** 2:
+        return exp_so3(phi), right_jacobian(phi)
+    K = skew(phi)
+    K2 = K @ K
+    sinc = 1.0 + t2 * (-1.0 / 6.0 + t2 * (1.0 / 120.0 - t2 / 5040.0))
+    c1 = 0.5 + t2 * (-1.0 / 24.0 + t2 * (1.0 / 720.0 - t2 / 40320.0))
+    c2 = 1.0 / 6.0 + t2 * (-1.0 / 120.0 + t2 * (1.0 / 5040.0 - t2 / 362880.0))
+    c1 = c1[:, None, None]
+    c1K2 = c1 * K2
+    exp = c1K2 + sinc[:, None, None] * K
+    exp += _EYE3
+    jr = c2[:, None, None] * K2 - c1 * K
+    jr += _EYE3
+    return exp, jr
+
+
+def yaw_of(R: np.ndarray) -> np.ndarray | float:
+    """Yaw (ZYX Euler, rad) of T_world_body rotation matrices (..., 3, 3)."""
+    R = np.asarray(R)
+    return np.arctan2(R[..., 1, 0], R[..., 0, 0])
+
+
+def yaw_jacobian(R: np.ndarray) -> np.ndarray:
+    """d yaw / d dtheta for R = R_hat Exp(dtheta): (..., 3, 3) -> (..., 3).
+
+    yaw = atan2(R10, R00). With R = R_hat (I + [dtheta]x), the first column changes by
+    R_hat (0, dtheta_z, -dtheta_y), so dR_i0 = R_i1 dtheta_z - R_i2 dtheta_y and
+    d yaw = (R00 dR10 - R10 dR00) / (R00^2 + R10^2):
+        d yaw / d dtheta = (0, R10 R02 - R00 R12, R00 R11 - R10 R01) / (R00^2 + R10^2).
+    On level ground this is (0, 0, 1); with roll / pitch it is exact, not the small-angle row.
+    """
+    R = np.asarray(R, dtype=float)
+    r00, r10 = R[..., 0, 0], R[..., 1, 0]
+    den = r00 * r00 + r10 * r10
+    out = np.zeros(R.shape[:-2] + (3,))
+    out[..., 1] = (r10 * R[..., 0, 2] - r00 * R[..., 1, 2]) / den
+    out[..., 2] = (r00 * R[..., 1, 1] - r10 * R[..., 0, 1]) / den
+    return out
+
+
+def rotation_from_quaternion(q: np.ndarray) -> np.ndarray:
+    """Quaternion(s) (..., 4) as (x, y, z, w) -> rotation matrices (..., 3, 3)."""
+    q = np.asarray(q, dtype=float)
+    return Rotation.from_quat(q.reshape(-1, 4)).as_matrix().reshape(q.shape[:-1] + (3, 3))
+
+
+def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) -> quaternions (..., 4) (x, y, z, w), w >= 0."""
+    R = np.asarray(R, dtype=float)
+    q = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat(canonical=True)
+    return q.reshape(R.shape[:-2] + (4,))
+
+
+def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """T_world_body rotation from ZYX Euler angles (rad): R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    return Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_matrix()
+
+
+def rpy_of(R: np.ndarray) -> np.ndarray:
+    """(roll, pitch, yaw) rad of a rotation matrix (3, 3) (ZYX Euler)."""
+    yaw, pitch, roll = Rotation.from_matrix(R).as_euler("ZYX")
+    return np.array([roll, pitch, yaw])

@@ -1,0 +1,81 @@
+"""The filter state as data only (OpenVINS style): no math beyond copying and layout.
+
+Nominal state (Sola 2017): position p (3,) m world ENU, velocity v (3,) m/s world ENU,
+orientation R (3, 3) of T_world_body (body FLU; kept as a matrix because propagation composes
+rotations per IMU sample, exported as a quaternion (x, y, z, w)), accelerometer bias ba (3,)
+m/s^2 and gyroscope bias bg (3,) rad/s in the body frame, gravity g (3,) m/s^2 world (fixed
+unless estimated).
+
+Error state [dp, dv, dtheta, dba, dbg (, dg)]: 15 or 18 dims, with the local angular error
+R_true = R Exp(dtheta). P is the covariance of that error state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from da4ad.io.records import FilterStatus, FusedState
+
+from .so3 import quaternion_from_rotation
+
+# Error-state layout.
+IDX_P = slice(0, 3)
+IDX_V = slice(3, 6)
+IDX_TH = slice(6, 9)
+IDX_BA = slice(9, 12)
+IDX_BG = slice(12, 15)
+IDX_G = slice(15, 18)
+BASE_DIM = 15
+GRAVITY_DIM = 18
+
+# Layout of a packed nominal vector (history rows): p, v, R row-major, ba, bg, g.
+NOM_P = slice(0, 3)
+NOM_V = slice(3, 6)
+NOM_R = slice(6, 15)
+NOM_BA = slice(15, 18)
+NOM_BG = slice(18, 21)
+NOM_G = slice(21, 24)
+NOMINAL_SIZE = 24
+
+
+@dataclass(slots=True)
+class State:
+    """Nominal state plus error covariance at one instant ``stamp_ns`` (int ns)."""
+
+    stamp_ns: int
+    p: np.ndarray
+    v: np.ndarray
+    R: np.ndarray
+    ba: np.ndarray
+    bg: np.ndarray
+    g: np.ndarray
+    P: np.ndarray
+
+    @property
+    def dim(self) -> int:
+        """Error-state dimension: 15, or 18 when gravity is estimated."""
+        return int(self.P.shape[0])
+
+    def copy(self) -> "State":
+        """A deep copy (arrays copied)."""
+        return State(self.stamp_ns, self.p.copy(), self.v.copy(), self.R.copy(), self.ba.copy(),
+                     self.bg.copy(), self.g.copy(), self.P.copy())
+
+    def pack(self) -> np.ndarray:
+        """The nominal state as one (24,) row (layout NOM_*)."""
+        return np.concatenate([self.p, self.v, self.R.reshape(9), self.ba, self.bg, self.g])
+
+    @staticmethod
+    def unpack(stamp_ns: int, row: np.ndarray, P: np.ndarray) -> "State":
+        """Inverse of :meth:`pack` (copies)."""
+        row = np.array(row, dtype=float)
+        return State(int(stamp_ns), row[NOM_P], row[NOM_V], row[NOM_R].reshape(3, 3),
+                     row[NOM_BA], row[NOM_BG], row[NOM_G], np.array(P, dtype=float))
+
+    def to_fused(self, status: FilterStatus) -> FusedState:
+        """The io record (15x15 covariance: the gravity block, if any, is left out)."""
+        return FusedState(self.stamp_ns, self.p.copy(), self.v.copy(),
+                          quaternion_from_rotation(self.R), self.ba.copy(), self.bg.copy(),
+                          self.P[:BASE_DIM, :BASE_DIM].copy(), status)

@@ -1,0 +1,70 @@
+"""Stateless covariance math on a :class:`State` (OpenVINS's StateHelper): the EKF update in
+Joseph form, injection of the error into the nominal state, the ESKF reset, symmetrization.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .so3 import exp_so3, skew
+from .state import IDX_BA, IDX_BG, IDX_G, IDX_P, IDX_TH, IDX_V, State
+
+
+def symmetrize(P: np.ndarray) -> np.ndarray:
+    """(P + P^T) / 2, in place for a (n, n) array; returns P."""
+    P += P.T
+    P *= 0.5
+    return P
+
+
+def inject(state: State, dx: np.ndarray) -> None:
+    """Add the error estimate dx (n,) to the nominal state in place (R <- R Exp(dtheta))."""
+    state.p = state.p + dx[IDX_P]
+    state.v = state.v + dx[IDX_V]
+    state.R = state.R @ exp_so3(dx[IDX_TH])
+    state.ba = state.ba + dx[IDX_BA]
+    state.bg = state.bg + dx[IDX_BG]
+    if state.dim > IDX_G.start:
+        state.g = state.g + dx[IDX_G]
+
+
+def reset_jacobian(dtheta: np.ndarray, dim: int) -> np.ndarray:
+    """ESKF reset Jacobian G = diag(I, I, I - [dtheta/2]x, I, I(, I)) (dim, dim) (Sola eq. 287)."""
+    G = np.eye(dim)
+    G[IDX_TH, IDX_TH] -= skew(0.5 * np.asarray(dtheta, dtype=float))
+    return G
+
+
+def apply_reset(P: np.ndarray, dtheta: np.ndarray) -> None:
+    """P <- G P G^T in place, touching only the angular rows / columns (G is I elsewhere)."""
+    Gth = np.eye(3) - skew(0.5 * np.asarray(dtheta, dtype=float))
+    P[IDX_TH, :] = Gth @ P[IDX_TH, :]
+    P[:, IDX_TH] = P[:, IDX_TH] @ Gth.T
+
+
+def innovation_covariance(P: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """S = H P H^T + R, (m, m)."""
+    return H @ P @ H.T + R
+
+
+def ekf_update(state: State, H: np.ndarray, residual: np.ndarray, R: np.ndarray,
+               S: np.ndarray | None = None) -> np.ndarray:
+    """One EKF update on ``state`` in place; returns the injected error dx (n,).
+
+    H (m, n) Jacobian of the measurement w.r.t. the error state, residual (m,) = z - h(x)
+    (angles already wrapped), R (m, m) measurement covariance, S optional precomputed
+    innovation covariance. Joseph form (I - KH) P (I - KH)^T + K R K^T keeps P positive
+    semi-definite under rounding; then injection, reset, symmetrization.
+    """
+    P = state.P
+    PHt = P @ H.T
+    if S is None:
+        S = H @ PHt + R
+    K = np.linalg.solve(S, PHt.T).T  # S symmetric: K = P H^T S^-1
+    dx = K @ residual
+    IKH = np.eye(P.shape[0]) - K @ H
+    P_new = IKH @ P @ IKH.T + K @ R @ K.T
+    inject(state, dx)
+    apply_reset(P_new, dx[IDX_TH])
+    state.P = symmetrize(P_new)
+    return dx

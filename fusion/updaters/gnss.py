@@ -1,0 +1,52 @@
+"""GNSS position (x, y, optionally z) in the world, with the antenna lever arm.
+
+h(x) = p + R l (l: antenna position in the body frame); with R = R_hat Exp(dtheta),
+dh/ddp = I and dh/ddtheta = -R [l]x. The fix's own covariance (ENU, m^2) times the inflation,
+floored, is R.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from da4ad.io.errors import InputError
+from da4ad.io.records import GnssFix
+
+from ..config import GnssConfig
+from ..so3 import skew
+from ..state import IDX_P, IDX_TH, State
+from . import BaseUpdater, Linearization, Outcome, UpdateResult, floor_diagonal
+
+
+class GnssUpdater(BaseUpdater):
+    """GNSS position update."""
+
+    kind = "gnss"
+
+    def __init__(self, config: GnssConfig) -> None:
+        super().__init__(config.gate)
+        self.rows = 3 if config.use_z else 2
+        self.lever_arm = np.asarray(config.lever_arm, dtype=float)
+        self.inflation = config.inflation
+        self.floor = np.asarray(config.variance_floor, dtype=float)
+
+    def linearize(self, state: State, fix: GnssFix) -> Linearization | UpdateResult:
+        """Residual, Jacobian and covariance at ``state``, or the no-fix / invalid outcome."""
+        pos = np.asarray(fix.position, dtype=float)
+        cov = np.asarray(fix.covariance, dtype=float)
+        if pos.shape != (3,) or cov.shape != (3, 3):
+            raise InputError(f"GnssFix: expected position (3,) and covariance (3, 3), got "
+                             f"{pos.shape} and {cov.shape}")
+        if fix.status < 0:
+            return UpdateResult(self.kind, fix.stamp_ns, Outcome.NOT_AVAILABLE)
+        m = self.rows
+        R = floor_diagonal(cov[:m, :m] * self.inflation, self.floor)
+        if not (np.isfinite(pos[:m]).all() and np.isfinite(R).all()) or \
+                np.linalg.eigvalsh(0.5 * (R + R.T))[0] <= 0.0:
+            return UpdateResult(self.kind, fix.stamp_ns, Outcome.INVALID)
+        Rl = state.R @ self.lever_arm
+        H = np.zeros((m, state.dim))
+        H[:, IDX_P] = np.eye(3)[:m]
+        H[:, IDX_TH] = (-state.R @ skew(self.lever_arm))[:m]
+        r = pos[:m] - (state.p + Rl)[:m]
+        return Linearization(self.kind, fix.stamp_ns, r, H, 0.5 * (R + R.T))

@@ -1,0 +1,92 @@
+"""The DA4AD 3-DoF measurement: absolute x, y, yaw in the world.
+
+The measurement record carries the prior pose (px, py, pyaw) the localizer searched around and
+the offset (dx, dy, dyaw) it found, in the prior's body frame. The absolute pose is the prior
+composed with the offset:
+    x = px + cos(pyaw) dx - sin(pyaw) dy,  y = py + sin(pyaw) dx + cos(pyaw) dy,
+    yaw = wrap(pyaw + dyaw),
+and its covariance R = J C J^T * inflation with J = blockdiag(Rz(pyaw), 1) (the prior is a
+known constant, so only the offset's uncertainty counts), then a variance floor.
+
+The prediction is h(x) = (p_x, p_y, yaw(R)); with the local angular error R = R_hat Exp(dtheta)
+the Jacobian is exact: rows e_x, e_y on dp and the yaw row of :func:`so3.yaw_jacobian` on
+dtheta (not just (0, 0, 1), which holds only on level ground).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from da4ad.io.errors import InputError
+from da4ad.io.records import VisualMeasurement
+
+from ..config import VisualConfig
+from ..so3 import wrap_angle, yaw_jacobian, yaw_of
+from ..state import IDX_TH, State
+from . import BaseUpdater, Linearization, Outcome, UpdateResult, floor_diagonal
+
+
+def absolute_pose(meas: VisualMeasurement) -> tuple[np.ndarray, np.ndarray]:
+    """(z (3,) = (x m, y m, yaw rad) in the world, C_world (3, 3)) of a measurement, before
+    inflation and floor."""
+    px, py, pyaw = (float(v) for v in meas.prior)
+    dx, dy, dyaw = (float(v) for v in meas.offset)
+    c, s = math.cos(pyaw), math.sin(pyaw)
+    z = np.array([px + c * dx - s * dy, py + s * dx + c * dy, wrap_angle(pyaw + dyaw)])
+    J = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    C = J @ np.asarray(meas.covariance, dtype=float) @ J.T
+    return z, 0.5 * (C + C.T)
+
+
+def check_shapes(meas: VisualMeasurement) -> None:
+    """Raise InputError when a VisualMeasurement has wrong shapes (a programming error)."""
+    for name, shape in (("prior", (3,)), ("offset", (3,)), ("covariance", (3, 3))):
+        value = np.shape(getattr(meas, name))
+        if value != shape:
+            raise InputError(f"VisualMeasurement.{name}: expected shape {shape}, got {value}")
+
+
+class VisualUpdater(BaseUpdater):
+    """DA4AD absolute (x, y, yaw) update."""
+
+    kind = "visual"
+
+    def __init__(self, config: VisualConfig) -> None:
+        super().__init__(config.gate)
+        self.inflation = config.inflation
+        self.floor = np.asarray(config.variance_floor, dtype=float)
+
+    def measurement(self, meas: VisualMeasurement) -> tuple[np.ndarray, np.ndarray] | None:
+        """(z, R) in the world with inflation and floor; None when not usable."""
+        z, C = absolute_pose(meas)
+        if not (np.isfinite(z).all() and np.isfinite(C).all()):
+            return None
+        R = floor_diagonal(C * self.inflation, self.floor)
+        if np.linalg.eigvalsh(R)[0] <= 0.0:
+            return None
+        return z, R
+
+    def linearize(self, state: State, meas: VisualMeasurement) -> Linearization | UpdateResult:
+        """Residual, Jacobian and covariance at ``state``, or the N/A / invalid outcome."""
+        check_shapes(meas)
+        if not meas.available:
+            return UpdateResult(self.kind, meas.stamp_ns, Outcome.NOT_AVAILABLE)
+        zr = self.measurement(meas)
+        if zr is None:
+            return UpdateResult(self.kind, meas.stamp_ns, Outcome.INVALID)
+        z, R = zr
+        return linearize_pose2(self.kind, meas.stamp_ns, state, z, R)
+
+
+def linearize_pose2(kind: str, stamp_ns: int, state: State, z: np.ndarray,
+                    R: np.ndarray) -> Linearization:
+    """The (x, y, yaw) linearization of a world-frame 3-DoF pose measurement z with cov R."""
+    H = np.zeros((3, state.dim))
+    H[0, 0] = 1.0
+    H[1, 1] = 1.0
+    H[2, IDX_TH] = yaw_jacobian(state.R)
+    r = np.array([z[0] - state.p[0], z[1] - state.p[1],
+                  wrap_angle(z[2] - float(yaw_of(state.R)))])
+    return Linearization(kind, stamp_ns, r, H, R)

@@ -1,0 +1,110 @@
+"""Shared helpers of the fusion tests: an analytic constant-twist trajectory, simulated drives
+turned into fusion datasets, and a fusion config matched to the simulated IMU."""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+
+from da4ad.fusion.config import FusionConfig, load_fusion_config
+from da4ad.fusion.dataset import Dataset, Truth
+from da4ad.fusion.so3 import right_jacobian, skew
+from da4ad.fusion.synthetic import SyntheticVisualOptions, synthetic_visual
+from da4ad.fusion.updaters.height import FunctionHeightMap
+from da4ad.io.records import ImuSample
+from da4ad.sim.imu import ImuNoise, simulate_imu_arrays
+from da4ad.sim.trajectory import GRAVITY, Trajectory, demo_trajectory
+
+G_WORLD = np.array([0.0, 0.0, -GRAVITY])
+
+
+class ConstantTwist:
+    """Constant body velocity v_b (m/s) and body rate w (rad/s) from (p0, R0): exact
+    kinematics R(t) = R0 Exp(w t), p(t) = p0 + R0 t Jl(w t) v_b (Jl = Jr^T)."""
+
+    def __init__(self, v_body: np.ndarray, w_body: np.ndarray, p0: np.ndarray,
+                 R0: np.ndarray) -> None:
+        self.v, self.w, self.p0, self.R0 = (np.asarray(x, dtype=float) for x in
+                                            (v_body, w_body, p0, R0))
+
+    def pose(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(p (3,), v world (3,), R (3, 3)) at t seconds."""
+        from da4ad.fusion.so3 import exp_so3
+        phi = self.w * t_s
+        R = self.R0 @ exp_so3(phi)
+        Jl = right_jacobian(phi).T
+        p = self.p0 + self.R0 @ (t_s * Jl @ self.v)
+        return p, R @ self.v, R
+
+    def imu(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(gyro (N, 3), accel (N, 3)): w, and the specific force w x v_b + R^T (0, 0, g)."""
+        from da4ad.fusion.so3 import exp_so3
+        n = len(t_s)
+        R = self.R0 @ exp_so3(self.w[None] * np.asarray(t_s)[:, None])
+        f = np.cross(self.w, self.v)[None] - np.einsum("nji,j->ni", R, G_WORLD)
+        return np.tile(self.w, (n, 1)), f
+
+
+def matched_config(**overrides: Any) -> FusionConfig:
+    """The default fusion config with the IMU model of the simulator's default ImuNoise."""
+    noise = ImuNoise()
+    base: dict[str, Any] = {
+        "imu": {"accelerometer_noise_density": noise.accelerometer_noise_density,
+                "gyroscope_noise_density": noise.gyroscope_noise_density,
+                "accelerometer_random_walk": noise.accelerometer_random_walk,
+                "gyroscope_random_walk": noise.gyroscope_random_walk},
+        "init": {"sigmas": {"accel_bias": max(noise.accelerometer_bias_std, 1e-3) * 1.5,
+                            "gyro_bias": max(noise.gyroscope_bias_std, 1e-5) * 1.5}},
+    }
+    from da4ad.io.config import deep_merge
+    return load_fusion_config(overrides=deep_merge(base, overrides))
+
+
+@lru_cache(maxsize=8)
+def trajectory(duration_s: float, seed: int) -> Trajectory:
+    return demo_trajectory(duration_s, seed)
+
+
+def height_map(traj: Trajectory) -> FunctionHeightMap:
+    route = traj.route
+    return FunctionHeightMap(route.ground_height, route.ground_gradient)
+
+
+def drive_dataset(duration_s: float, seed: int, noise: ImuNoise | None = None,
+                  visual: SyntheticVisualOptions | None = None, rate_hz: float = 200.0,
+                  camera_hz: float = 10.0, delay_s: float = 0.03,
+                  traj_seed: int | None = None,
+                  clip_s: float | None = None) -> tuple[Dataset, Trajectory]:
+    """A simulated drive as a fusion Dataset: IMU from the simulator (seeded), synthetic DA4AD
+    measurements at camera_hz (first 0.05 s after the start), arriving delay_s late; only the
+    first clip_s seconds when given (the demo drive itself is longer than duration_s)."""
+    traj = trajectory(duration_s, seed if traj_seed is None else traj_seed)
+    t, gyro, accel, _ = simulate_imu_arrays(traj, rate_hz, noise or ImuNoise(), seed=seed)
+    end_ns = traj.end_ns if clip_s is None else min(traj.end_ns,
+                                                     traj.start_ns + int(round(clip_s * 1e9)))
+    keep = t <= end_ns
+    imu = [ImuSample(int(t[k]), gyro[k], accel[k]) for k in np.flatnonzero(keep)]
+    cam_t = np.arange(traj.start_ns + int(0.05e9), end_ns, int(round(1e9 / camera_hz)))
+    s = traj.sample(cam_t)
+    vis = synthetic_visual(cam_t, s.position, s.rotation.as_matrix(),
+                           visual or SyntheticVisualOptions(), seed=seed + 1000)
+    tt = np.arange(traj.start_ns, end_ns + int(0.01e9), int(0.01e9))
+    ts = traj.sample(tt)
+    truth = Truth(tt, ts.position, ts.rotation.as_quat())
+    ds = Dataset(imu, vis.measurements, truth, height_map=height_map(traj),
+                 visual_delay_ns=int(round(delay_s * 1e9)), name=f"drive{seed}")
+    ds.outlier_indices = vis.outlier_indices  # type: ignore[attr-defined]
+    return ds, traj
+
+
+def skew_np(v: np.ndarray) -> np.ndarray:
+    return skew(np.asarray(v, dtype=float))
+
+
+def angle_between(R1: np.ndarray, R2: np.ndarray) -> float:
+    """Rotation angle (rad) of R1^T R2."""
+    c = (np.trace(R1.T @ R2) - 1.0) / 2.0
+    return math.acos(max(-1.0, min(1.0, c)))

@@ -1,0 +1,85 @@
+"""Fusion configs: the packaged presets load; bad keys, types and variances name key and file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from pydantic import BaseModel
+
+from da4ad.fusion.config import FusionConfig, load_fusion_config
+from da4ad.fusion.estimator import make_estimator
+from da4ad.io.config import packaged_config, read_yaml
+from da4ad.io.errors import ConfigError
+
+PRESETS = ["fusion/default.yaml", "fusion/smoother.yaml"]
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_presets_load_and_cover_every_key(preset):
+    path = packaged_config(preset)
+    cfg = load_fusion_config(path)
+    assert isinstance(cfg, FusionConfig)
+    # Every key of the model is spelled out in the default file (documented with units).
+    if preset.endswith("default.yaml"):
+        data = read_yaml(path)
+
+        def keys(model, prefix=""):
+            for name, field in type(model).model_fields.items():
+                value = getattr(model, name)
+                if isinstance(value, BaseModel):
+                    yield from keys(value, prefix + name + ".")
+                else:
+                    yield prefix + name
+
+        for dotted in keys(cfg):
+            node = data
+            for part in dotted.split("."):
+                assert part in node, f"{dotted} missing from {preset}"
+                node = node[part]
+
+
+def test_default_text_has_units_in_comments():
+    text = packaged_config("fusion/default.yaml").read_text()
+    for line in text.splitlines():
+        if any(k in line for k in ("noise_density:", "random_walk:", "sigma:", "_s:")):
+            assert "#" in line, line
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "fusion.yaml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("text, key", [
+    ("imu:\n  accelerometer_noise_densty: 1.0e-3\n", "imu.accelerometer_noise_densty"),
+    ("imu:\n  gyroscope_noise_density: -1.0e-4\n", "imu.gyroscope_noise_density"),
+    ("visual:\n  variance_floor: [1.0e-4, -1.0, 1.0e-6]\n", "visual.variance_floor.1"),
+    ("height:\n  sigma: 0.0\n", "height.sigma"),
+    ("visual:\n  gate: {probability: 1.5}\n", "visual.gate.probability"),
+    ("propagation:\n  integration: euler\n", "propagation.integration"),
+    ("propagation:\n  batch_size: many\n", "propagation.batch_size"),
+    ("time:\n  history_s: 0.5\n  max_measurement_delay_s: 1.0\n", "time"),
+    ("estimator: ukf\n", "estimator"),
+])
+def test_bad_values_name_key_and_file(tmp_path, text, key):
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as err:
+        load_fusion_config(path)
+    msg = str(err.value)
+    assert str(path) in msg and f": {key}:" in msg, msg
+
+
+def test_missing_file_and_overrides(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_fusion_config(tmp_path / "nope.yaml")
+    cfg = load_fusion_config(overrides={"visual": {"inflation": 2.5}})
+    assert cfg.visual.inflation == 2.5
+    # The schema's defaults are the default file's values.
+    assert load_fusion_config() == FusionConfig()
+
+
+def test_factory_picks_the_estimator():
+    from da4ad.fusion.eskf import Eskf
+    assert isinstance(make_estimator(load_fusion_config()), Eskf)

@@ -1,0 +1,95 @@
+"""A small Monte-Carlo (8 runs x 30 s of the simulator's IMU, synthetic DA4AD measurements with
+10 % N/A, 3 gross outliers and a 5 s N/A gap): ANEES inside the chi-square bounds, NIS
+consistent, outliers rejected, the gap inside its own 3 sigma, fused error well below the
+measurement error. bench/fusion_consistency.py runs the full version (M = 50)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from da4ad.fusion.consistency import anees_bounds, chi2_interval, gate
+from da4ad.fusion.dataset import evaluate, run_dataset, visual_errors
+from da4ad.fusion.eskf import Eskf
+from da4ad.fusion.synthetic import SyntheticVisualOptions
+from da4ad.fusion.updaters import Outcome
+from fusion_testkit import drive_dataset, matched_config
+
+RUNS = 8
+GAP = (15.0, 5.0)  # s after the first measurement, N/A throughout
+
+
+@pytest.fixture(scope="module")
+def monte_carlo():
+    opts = SyntheticVisualOptions(na_fraction=0.1, outliers=3, na_gaps=(GAP,))
+    cfg = matched_config()
+    runs = []
+    for r in range(RUNS):
+        ds, _ = drive_dataset(30.0, seed=100 + r, visual=opts, traj_seed=7, clip_s=30.0)
+        res = run_dataset(Eskf(cfg, ds.height_map), ds)
+        runs.append((ds, res, evaluate(res.outputs, ds.truth)))
+    return runs
+
+
+def test_anees_inside_chi2_bounds(monte_carlo):
+    n = min(len(ev.pose2_nees) for _, _, ev in monte_carlo)
+    anees = np.mean([ev.pose2_nees[:n] for _, _, ev in monte_carlo], axis=0)
+    lo, hi = anees_bounds(3, RUNS)
+    assert (lo, hi) == pytest.approx((1.55, 4.92), abs=0.01)
+    epochs = np.arange(600, n, 10)  # after 3 s, every 50 ms
+    assert lo < anees[epochs].mean() < hi
+    inside = np.mean((anees[epochs] >= lo) & (anees[epochs] <= hi))
+    assert inside > 0.85  # 0.95 if perfectly consistent, epochs are correlated
+
+
+def test_nis_consistent(monte_carlo):
+    nis = np.array([u.nis for _, res, _ in monte_carlo for u in res.update_results
+                    if u.kind == "visual" and u.outcome == Outcome.ACCEPTED])
+    assert len(nis) > 1500
+    lo, hi = anees_bounds(3, len(nis))
+    truncation = 0.05  # the 99.9 % gate cuts the tail: the mean drops by about this much
+    assert lo - truncation < nis.mean() < hi
+    a, b = chi2_interval(3, 0.95)
+    assert 0.92 < np.mean((nis >= a) & (nis <= b)) < 0.98
+
+
+def test_outliers_rejected(monte_carlo):
+    g = gate(3, matched_config().visual.gate.probability)
+    for ds, res, _ in monte_carlo:
+        start = res.outputs[0].stamp_ns
+        outliers = {ds.visual[i].stamp_ns for i in ds.outlier_indices
+                    if ds.visual[i].stamp_ns > start}
+        by_stamp = {u.stamp_ns: u for u in res.update_results if u.kind == "visual"}
+        for t in outliers:
+            assert by_stamp[t].outcome == Outcome.REJECTED and by_stamp[t].nis > g
+        rejected = sum(1 for u in by_stamp.values() if u.outcome == Outcome.REJECTED)
+        assert rejected - len(outliers) <= 2  # false alarms at a 99.9 % gate
+        assert res.diagnostics.reinitializations == 0
+
+
+def test_na_gap_stays_inside_its_own_three_sigma(monte_carlo):
+    for ds, res, ev in monte_carlo:
+        first = ds.visual[0].stamp_ns
+        rel = (ev.stamps_ns - first) * 1e-9
+        in_gap = (rel >= GAP[0]) & (rel < GAP[0] + GAP[1] + 0.1)
+        assert in_gap.sum() > 900
+        assert ev.sigma_ratio[in_gap].max() < 3.0
+        assert np.abs(ev.errors[in_gap, :2]).max() < 0.5
+        # The horizontal std (worst direction) grows through the gap and shrinks after it.
+        s = np.sqrt(np.linalg.eigvalsh(ev.pose2_cov[:, :2, :2])[:, 1])
+        k0, k1 = np.flatnonzero(in_gap)[[0, -1]]
+        assert s[k1] > 2 * s[k0]
+        assert s[k1 + 400] < 0.5 * s[k1]
+
+
+def test_fused_error_well_below_measurement_error(monte_carlo):
+    """Outside the N/A gap (tested above) the fused horizontal RMS is at most 0.7 x the
+    measurements' own RMS (outliers left out of the latter, not of the filter's input)."""
+    ratios = []
+    for ds, res, ev in monte_carlo:
+        meas = visual_errors(ds.visual, ds.truth, skip=set(ds.outlier_indices.tolist()))
+        rel = (ev.stamps_ns - ds.visual[0].stamp_ns) * 1e-9
+        keep = (rel > 3.0) & ~((rel >= GAP[0]) & (rel < GAP[0] + GAP[1] + 1.0))
+        fused = float(np.sqrt(np.mean(np.sum(ev.errors[keep, :2] ** 2, axis=1))))
+        ratios.append(fused / meas.horizontal_rms)
+    assert max(ratios) <= 0.7, ratios
