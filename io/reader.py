@@ -50,7 +50,7 @@ from mcap.summary import Summary
 from . import ros_convert as C
 from .errors import Da4adError, LogError, SchemaError
 from .geodesy import DATUM_METADATA, Datum
-from .records import CameraInfo, StaticTransform
+from .records import CameraInfo, DecodeFailure, StaticTransform
 from .writer import LOG_METADATA, TF_STATIC_TOPIC
 
 log = logging.getLogger(__name__)
@@ -230,15 +230,23 @@ class LogReader:
         recover: read damaged or unfinished files in file order, keeping every complete,
             CRC-valid chunk up to the first damage (see module docstring).
         datum: ENU origin for GnssFix.position; default: the log's ``da4ad.datum`` metadata.
+        bad_messages: what a message that does not decode does: "raise" a LogError (default;
+            recover mode skips instead), "skip" it (counted in ``skipped_messages``), or
+            "report" it as a ``(topic, DecodeFailure)`` pair (counted too), so a replay can mark
+            that frame N/A and go on.
 
     Raises LogError at construction for a missing, empty, non-MCAP, truncated, unfinished or
     corrupt-summary file (in recover mode only for missing, empty or non-MCAP files).
     """
 
     def __init__(self, path: str | Path, recover: bool = False, *,
-                 datum: Datum | tuple[float, float, float] | None = None) -> None:
+                 datum: Datum | tuple[float, float, float] | None = None,
+                 bad_messages: str = "raise") -> None:
         self.path = Path(path)
         self.recover = recover
+        if bad_messages not in ("raise", "skip", "report"):
+            raise ValueError(f"bad_messages must be 'raise', 'skip' or 'report', got {bad_messages!r}")
+        self.bad_messages = "skip" if recover and bad_messages == "raise" else bad_messages
         self._datum_override = Datum.coerce(datum)
         self.recovered_messages = 0
         self.skipped_messages = 0
@@ -588,12 +596,15 @@ class LogReader:
             except Da4adError:
                 raise
             except Exception as err:  # untrusted bytes: any decoder failure is this message's
-                if self.recover:
-                    if emit:
-                        self.skipped_messages += 1
-                    continue
-                raise C.decode_error(str(self.path), ch.topic, log_time, ch.schema_name,
-                                     err) from None
+                if self.bad_messages == "raise":
+                    raise C.decode_error(str(self.path), ch.topic, log_time, ch.schema_name,
+                                         err) from None
+                if emit:
+                    self.skipped_messages += 1
+                    if self.bad_messages == "report":
+                        yield ch.topic, DecodeFailure(log_time, ch.topic, ch.schema_name,
+                                                      str(err) or type(err).__name__)
+                continue
             if counting and emit:
                 self.recovered_messages += 1
             if type(out) is tuple:

@@ -158,6 +158,17 @@ class VisualMeasurement:
                                  dict(timings or {}))
 
 
+@dataclass(frozen=True, slots=True)
+class DecodeFailure:
+    """A message that did not decode (garbage bytes, an undecodable image, NaN where none may
+    be), handed on instead of raising when the reader is asked to report bad messages."""
+
+    stamp_ns: int
+    topic: str
+    schema: str
+    reason: str
+
+
 class FilterStatus(IntEnum):
     """Per-epoch status, after Apollo MSF."""
 

@@ -14,7 +14,7 @@ from mcap.writer import Writer
 from da4ad.io import schemas as S
 from da4ad.io.errors import LogError, SchemaError
 from da4ad.io.reader import LogReader
-from da4ad.io.records import ImuSample
+from da4ad.io.records import DecodeFailure, ImuSample
 from da4ad.io.ros_convert import encode_imu
 from da4ad.io.writer import LogWriter
 
@@ -265,3 +265,23 @@ def test_other_exceptions_finish_the_file_too(tmp_path, h) -> None:
     assert info.message_count == 1 and info.metadata["da4ad.log"]["reason"] == "RuntimeError"
     with pytest.raises(LogError, match="after the log was closed"):
         w.write_imu(h.TOPIC_IMU, ImuSample(h.T0, np.zeros(3), np.ones(3)), 0.0, 0.0)
+
+
+def test_bad_messages_can_be_reported_and_the_stream_goes_on(tmp_path, h) -> None:
+    path = tmp_path / "garbage_report.mcap"
+    rng = np.random.default_rng(6)
+    imu = S.ros2_msgdef(S.IMU)
+    _file_with_channels(path, h, [("/imu", S.IMU, imu, good_imu(h)),
+                                  ("/imu2", S.IMU, imu, rng.bytes(37)),
+                                  ("/imu3", S.IMU, imu, good_imu(h, 2))])
+    reader = LogReader(path, bad_messages="report")
+    out = list(reader.messages())
+    assert [t for t, _ in out] == ["/imu", "/imu2", "/imu3"]
+    failure = out[1][1]
+    assert isinstance(failure, DecodeFailure)
+    assert failure.stamp_ns == h.T0 + 1 and failure.topic == "/imu2" and failure.reason
+    assert reader.skipped_messages == 1
+    skipping = LogReader(path, bad_messages="skip")
+    assert [t for t, _ in skipping.messages()] == ["/imu", "/imu3"]
+    with pytest.raises(ValueError, match="bad_messages"):
+        LogReader(path, bad_messages="ignore")
