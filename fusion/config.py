@@ -185,8 +185,7 @@ class SmootherConfig(StrictModel):
     relinearize_threshold: PositiveFloat = 0.01  # ISAM2 relinearization threshold (tangent units)
     relinearize_skip: Annotated[int, Field(ge=1)] = 1
     factorization: Literal["QR", "CHOLESKY"] = "QR"  # QR avoids IndeterminateSystem early on
-    integration_covariance: PositiveFloat = 1.0e-8  # (m/s^2)^2 s, preintegration position noise
-    bias_acc_omega_int: PositiveFloat = 1.0e-5  # preintegration bias init covariance
+    integration_covariance: PositiveFloat = 1.0e-8  # m^2/s^4/Hz, preintegration's integration noise
     max_keyframe_interval_s: PositiveFloat = 0.5  # s; an IMU-only keyframe after this long
 
 

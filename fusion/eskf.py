@@ -28,43 +28,25 @@ from da4ad.io.records import FilterStatus, FusedState, GnssFix, ImuSample, Visua
 
 from .config import FusionConfig, load_fusion_config
 from .estimator import Diagnostics, EpochCallback, status_of
-from .history import Aux, ImuLog, MeasurementLog, Record, interpolate
-from .initializer import Fix, align, consistent, initial_state
+from .history import Aux, ImuIntake, ImuLog, MeasurementLog, Record, Verdict, interpolate
+from .initializer import Fix, Initializer, gnss_fix, visual_fix
 from .propagator import Propagator, PropagatorOptions
 from .so3 import quaternion_from_rotation, rotation_from_quaternion, yaw_jacobian, yaw_of
 from .state import (BASE_DIM, GRAVITY_DIM, IDX_G, IDX_TH, IDX_V, NOM_BA, NOM_BG, NOM_P, NOM_R,
                     NOM_V, State)
-from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult, apply_updates
+from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult, gate_and_update
 from .updaters.gnss import GnssUpdater
-from .updaters.height import HeightMap, HeightUpdater, LevelUpdater
+from .updaters.height import HeightMap, HeightUpdater, LevelUpdater, road_model
 from .updaters.nonholonomic import BodyRate, NonholonomicUpdater
-from .updaters.visual import VisualUpdater, check_shapes
+from .updaters.visual import PreparedPose2, VisualUpdater, check_shapes
 
 _MAX_SEGMENT = 256  # IMU samples per propagation batch at most (bounds memory per record)
 _ABSOLUTE = ("visual", "gnss")
 _STATUS = tuple(FilterStatus(i) for i in range(4))
-_JUMP_CONFIRM = 10  # consecutive stale IMU samples that mean the clock jumped back
 
 
 def _ns(seconds: float) -> int:
     return int(round(seconds * 1e9))
-
-
-def _gate(updater: BaseUpdater, state: State, measurement: object,
-          results: list[UpdateResult], lins: list[Linearization]) -> bool | None:
-    """Linearize and gate one measurement against the prior; record the outcome and keep the
-    linearization when accepted. Returns accepted, or None when there was nothing to gate."""
-    lin = updater.linearize(state, measurement)
-    if isinstance(lin, UpdateResult):
-        results.append(lin)
-        return None
-    ok, nis, _ = updater.gate.check(lin, state.P)
-    results.append(UpdateResult(updater.kind, lin.stamp_ns,
-                                Outcome.ACCEPTED if ok else Outcome.REJECTED, nis,
-                                lin.residual.shape[0]))
-    if ok:
-        lins.append(lin)
-    return ok
 
 
 class Eskf:
@@ -84,8 +66,9 @@ class Eskf:
         self.dim = GRAVITY_DIM if c.propagation.estimate_gravity else BASE_DIM
         self.visual = VisualUpdater(c.visual)
         self.gnss = GnssUpdater(c.gnss)
-        self.height = HeightUpdater(c.height, height_map)
-        self.level = LevelUpdater(c.height, height_map)
+        road = road_model(c.height, height_map)
+        self.height = HeightUpdater(c.height, road=road)
+        self.level = LevelUpdater(c.height, road=road)
         self.nonholonomic = NonholonomicUpdater(c.nonholonomic)
         self._history_ns = _ns(c.time.history_s)
         self._max_delay_ns = _ns(c.time.max_measurement_delay_s)
@@ -105,9 +88,9 @@ class Eskf:
         self._archived: list[UpdateResult] = []
         self._emitted_ns = -(1 << 62)
         self._pending_imu = 0
-        self._stale = 0
+        self._intake = ImuIntake(self._max_gap_ns, self._max_jump_ns)
         self._out_pending: list[tuple[Record, np.ndarray]] = []
-        self._fixes: list[Fix] = []  # fixes waiting for the initializer
+        self._init = Initializer(c, height_map)
 
     # ------------------------------------------------------------------ streaming API
     def add_callback(self, callback: EpochCallback) -> None:
@@ -131,48 +114,20 @@ class Eskf:
     def feed_imu(self, sample: ImuSample) -> None:
         """One IMU sample. Non-finite samples are rejected, duplicates dropped, late samples
         inserted (rewinding when already processed past), gaps counted, jumps reset."""
-        w = np.asarray(sample.angular_velocity, dtype=float)
-        a = np.asarray(sample.linear_acceleration, dtype=float)
-        if w.shape != (3,) or a.shape != (3,):
-            raise InputError(f"ImuSample at {sample.stamp_ns} ns: expected angular_velocity and "
-                             f"linear_acceleration of shape (3,), got {w.shape} and {a.shape}")
-        d = self._diag
-        d.imu_received += 1
-        if not math.isfinite(float(w.sum()) + float(a.sum())):
-            d.imu_nonfinite += 1
+        verdict, t, w, a = self._intake.check(self._imu, sample,
+                                              self._t1s[0] if self._records else None,
+                                              self._diag)
+        if verdict == Verdict.DROP:
             return
-        t = int(sample.stamp_ns)
-        newest = self._imu.newest
-        if newest is not None:
-            if t <= newest:
-                if self._imu.contains(t):
-                    d.imu_duplicates += 1
-                    return
-                if (self._imu.oldest is not None and t < self._imu.oldest) or \
-                        (self._records and t <= self._t1s[0]) or newest - t > self._max_jump_ns:
-                    # One stale sample is dropped; a run of them is a clock jumping back.
-                    self._stale += 1
-                    if self._stale < _JUMP_CONFIRM:
-                        d.imu_too_old += 1
-                        return
-                    d.imu_too_old -= _JUMP_CONFIRM - 1  # they were the new timeline
-                    self._time_jump()
-                else:
-                    d.imu_out_of_order += 1
-                    self._imu.insert(t, w, a)
-                    if self._records and t <= self._t1s[-1]:
-                        self._rewind(t)
-                    else:
-                        self._pending_imu += 1
-                    return
+        if verdict == Verdict.INSERT:
+            self._imu.insert(t, w, a)
+            if self._records and t <= self._t1s[-1]:
+                self._rewind(t)
             else:
-                self._stale = 0
-                gap = t - newest
-                if gap > self._max_jump_ns:
-                    self._time_jump()
-                elif gap > self._max_gap_ns:
-                    d.imu_gaps += 1
-                    d.max_imu_gap_s = max(d.max_imu_gap_s, gap * 1e-9)
+                self._pending_imu += 1
+            return
+        if verdict == Verdict.JUMP:
+            self._time_jump()
         self._imu.append(t, w, a)
         self._pending_imu += 1
         if not self._records:
@@ -191,14 +146,19 @@ class Eskf:
             return
         if not self._records:
             self._diag.measurements_before_init += 1
-            zr = self.visual.measurement(meas)
-            if zr is not None:
-                z, C = zr
-                self._offer_fix(Fix(int(meas.stamp_ns), np.array([z[0], z[1], math.nan]),
-                                    np.diag([C[0, 0], C[1, 1], math.nan]), float(z[2]), C,
-                                    "visual"))
+            fix = visual_fix(self.visual, meas)
+            if fix is not None:
+                self._offer_fix(fix)
             return
-        self._add_measurement(int(meas.stamp_ns), "visual", meas)
+        if not self.config.visual.enabled:
+            self._diag.skipped["visual"] += 1
+            return
+        prepared = self.visual.prepare(meas)
+        if isinstance(prepared, UpdateResult):  # non-finite or impossible covariance
+            self._diag.count(prepared)
+            self._archived.append(prepared)
+            return
+        self._add_measurement(int(meas.stamp_ns), "visual", prepared)
 
     def feed_gnss(self, fix: GnssFix) -> None:
         """One GNSS fix (ENU position and covariance); status < 0 (no fix) is counted."""
@@ -208,10 +168,12 @@ class Eskf:
             return
         if not self._records:
             self._diag.measurements_before_init += 1
-            pos = np.asarray(fix.position, dtype=float)
-            cov = np.asarray(fix.covariance, dtype=float)
-            if pos.shape == (3,) and cov.shape == (3, 3) and np.isfinite(pos).all():
-                self._offer_fix(Fix(int(fix.stamp_ns), pos.copy(), cov.copy(), None, None, "gnss"))
+            start = gnss_fix(fix)
+            if start is not None:
+                self._offer_fix(start)
+            return
+        if not self.config.gnss.enabled:
+            self._diag.skipped["gnss"] += 1
             return
         self._add_measurement(int(fix.stamp_ns), "gnss", fix)
 
@@ -308,7 +270,6 @@ class Eskf:
 
     def _time_jump(self) -> None:
         """A jump beyond time.max_time_jump_s: forget everything, wait for a new start."""
-        self._diag.time_jumps += 1
         self._reset_records()
         self._imu = ImuLog()
         self._pending_imu = 0
@@ -319,50 +280,17 @@ class Eskf:
         self._records.clear()
         self._t1s.clear()
         self._log.clear()
-        self._fixes.clear()
+        self._init.clear()
 
     def _offer_fix(self, fix: Fix) -> None:
-        if self.config.init.mode != "auto":
-            return
-        self._fixes.append(fix)
-        self._fixes.sort(key=lambda f: f.stamp_ns)
-        del self._fixes[:-max(self.config.init.fixes, 2) - 2]
-        self._try_initialize()
+        if self.config.init.mode == "auto":
+            self._init.add(fix)
+            self._try_initialize()
 
     def _try_initialize(self) -> None:
-        """Initialize from the newest usable fix once the IMU covers its stamp."""
-        if not self._fixes or self.config.init.mode != "auto":
-            return
-        newest = self._imu.newest
-        if newest is None:
-            return
-        ic = self.config.init
-        window_ns = _ns(ic.alignment_window_s)
-        need = max(ic.fixes, 1 if ic.alignment == "static" else 2)
-        usable = [f for f in self._fixes if f.stamp_ns <= newest]  # the IMU has reached them
-        if len(usable) < need:
-            return
-        fixes = usable[-need:]
-        if not consistent(fixes, ic):
-            self._drop_fix(fixes[0])  # an outlier or a stale fix: wait for the next one
-            return
-        fix = fixes[-1]
-        t = self._imu.times
-        sel = (t >= fix.stamp_ns - window_ns) & (t <= fix.stamp_ns)
-        if int(sel.sum()) < 2:
-            return
-        rd = self._imu.readings[sel]
-        alignment = align(rd[:, :3], rd[:, 3:], ic)
-        previous = fixes[-2] if len(fixes) > 1 else None
-        state = initial_state(fix, previous, alignment, self.config, self.height_map)
-        if state is None:
-            self._drop_fix(fixes[0])
-            return
-        self._fixes.clear()
-        self._start(state)
-
-    def _drop_fix(self, fix: Fix) -> None:
-        self._fixes = [f for f in self._fixes if f is not fix]
+        state = self._init.try_start(self._imu)
+        if state is not None:
+            self._start(state)
 
     def _start(self, state: State) -> None:
         """Create the initial record at the state's stamp and process what is buffered."""
@@ -480,26 +408,26 @@ class Eskf:
         """All measurements at ``t_end`` (log entries from ``ptr``) plus the pseudo-updates
         when due: linearize at the propagated state, gate each, apply the accepted together."""
         log = self._log.entries
-        lins: list[Linearization] = []
+        items: list[tuple[BaseUpdater, Linearization]] = []
+        payloads: list[object] = []
         results: list[UpdateResult] = []
-        rejected_absolute: list[object] = []
         absolute_seen = False
         while ptr < len(log) and log[ptr].stamp_ns == t_end:
             entry = log[ptr]
             ptr += 1
-            updater = self.visual if entry.kind == "visual" else self.gnss
-            if not (self.config.visual.enabled if entry.kind == "visual"
-                    else self.config.gnss.enabled):
-                results.append(UpdateResult(entry.kind, t_end, Outcome.SKIPPED))
-                continue
             absolute_seen = True
-            if _gate(updater, state, entry.payload, results, lins) is False:
-                rejected_absolute.append(entry.payload)
-        pseudo_due = self._pseudo_ns is not None and (
-            absolute_seen or t_end >= aux.last_pseudo_ns + self._pseudo_ns)
-        if pseudo_due:
+            updater = self.visual if entry.kind == "visual" else self.gnss
+            lin = updater.linearize(state, entry.payload)  # type: ignore[arg-type]
+            if isinstance(lin, UpdateResult):
+                results.append(lin)
+            else:
+                items.append((updater, lin))
+                payloads.append(entry.payload)
+        n_absolute = len(items)
+        if self._pseudo_ns is not None and (
+                absolute_seen or t_end >= aux.last_pseudo_ns + self._pseudo_ns):
             c = self.config
-            pseudo = []
+            pseudo: list[tuple[BaseUpdater, object]] = []
             if c.height.enabled:
                 pseudo.append((self.height, t_end))
                 if c.height.level_enabled:
@@ -507,20 +435,25 @@ class Eskf:
             if c.nonholonomic.enabled:
                 pseudo.append((self.nonholonomic, BodyRate(t_end, reading[:3])))
             for updater, meas in pseudo:
-                _gate(updater, state, meas, results, lins)
+                lin = updater.linearize(state, meas)  # type: ignore[arg-type]
+                if isinstance(lin, UpdateResult):
+                    results.append(lin)
+                else:
+                    items.append((updater, lin))
             aux = replace(aux, last_pseudo_ns=t_end)
-        if lins:
-            state = state.copy()
-            apply_updates(state, lins)
-        accepted_abs = sum(1 for lin in lins if lin.kind in _ABSOLUTE)
+        state, gated = gate_and_update(state, items)
+        results.extend(gated)
+        accepted_abs = sum(1 for g in gated[:n_absolute] if g.outcome == Outcome.ACCEPTED)
+        rejected = [p for p, g in zip(payloads, gated[:n_absolute])
+                    if g.outcome == Outcome.REJECTED]
         if accepted_abs:
             aux = replace(aux, rejections_in_row=0,
                           absolute_updates=aux.absolute_updates + accepted_abs,
                           last_absolute_ns=t_end)
-        elif rejected_absolute:
-            aux = replace(aux, rejections_in_row=aux.rejections_in_row + len(rejected_absolute))
+        elif rejected:
+            aux = replace(aux, rejections_in_row=aux.rejections_in_row + len(rejected))
             if aux.rejections_in_row >= self.config.reinit.max_consecutive_rejections:
-                state = self._reinit_from(state, rejected_absolute[-1])
+                state = self._reinit_from(state, rejected[-1])
                 aux = Aux(0, 0, t_end, t_end)
                 self._diag.reinitializations += 1
         return aux, results, state
@@ -532,11 +465,8 @@ class Eskf:
         s = state.copy()
         P = s.P
         sig = self.config.init.sigmas
-        if isinstance(payload, VisualMeasurement):
-            zr = self.visual.measurement(payload)
-            if zr is None:
-                return state
-            z, C = zr
+        if isinstance(payload, PreparedPose2):
+            z, C = payload.z, payload.R
             dyaw = float(z[2]) - float(yaw_of(s.R))
             c, sn = math.cos(dyaw), math.sin(dyaw)
             Rz = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])

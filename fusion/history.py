@@ -5,10 +5,15 @@ filter and re-propagate (robot_localization's smooth_lagged_data)."""
 from __future__ import annotations
 
 import bisect
+import math
 from dataclasses import dataclass, field
+from enum import IntEnum
 from typing import Any
 
 import numpy as np
+
+from da4ad.io.errors import InputError
+from da4ad.io.records import ImuSample
 
 from .propagator import PropagationBlock
 from .state import State
@@ -113,6 +118,72 @@ class ImuLog:
         if i == t.shape[0]:
             return d[-1].copy()
         return interpolate(int(t[i - 1]), d[i - 1], int(t[i]), d[i], stamp_ns)
+
+
+class Verdict(IntEnum):
+    """What to do with an incoming IMU sample."""
+
+    APPEND = 0  # newer than everything: append
+    INSERT = 1  # late but inside the history: insert in time order
+    DROP = 2  # NaN, duplicate or too old: counted and dropped
+    JUMP = 3  # the clock jumped: reset, then append
+
+
+class ImuIntake:
+    """Checks of incoming IMU samples shared by the estimators (counts go to ``diag``).
+
+    A forward gap beyond max_jump_ns is a jump; one stale sample (older than the history or
+    than max_jump_ns before the newest) is dropped, ``confirm`` stale samples in a row are a
+    clock that jumped back (the last one starts the new timeline)."""
+
+    def __init__(self, max_gap_ns: int, max_jump_ns: int, confirm: int = 10) -> None:
+        self.max_gap_ns = max_gap_ns
+        self.max_jump_ns = max_jump_ns
+        self.confirm = confirm
+        self._stale = 0
+
+    def check(self, log: ImuLog, sample: ImuSample, oldest_allowed: int | None,
+              diag: Any) -> tuple[Verdict, int, np.ndarray, np.ndarray]:
+        """(verdict, stamp, gyro, accel); raises InputError on wrong shapes."""
+        w = np.asarray(sample.angular_velocity, dtype=float)
+        a = np.asarray(sample.linear_acceleration, dtype=float)
+        if w.shape != (3,) or a.shape != (3,):
+            raise InputError(f"ImuSample at {sample.stamp_ns} ns: expected angular_velocity and "
+                             f"linear_acceleration of shape (3,), got {w.shape} and {a.shape}")
+        diag.imu_received += 1
+        t = int(sample.stamp_ns)
+        if not math.isfinite(float(w.sum()) + float(a.sum())):
+            diag.imu_nonfinite += 1
+            return Verdict.DROP, t, w, a
+        newest = log.newest
+        if newest is None:
+            return Verdict.APPEND, t, w, a
+        if t <= newest:
+            if log.contains(t):
+                diag.imu_duplicates += 1
+                return Verdict.DROP, t, w, a
+            oldest = log.oldest
+            if (oldest is not None and t < oldest) or newest - t > self.max_jump_ns or \
+                    (oldest_allowed is not None and t <= oldest_allowed):
+                self._stale += 1
+                if self._stale < self.confirm:
+                    diag.imu_too_old += 1
+                    return Verdict.DROP, t, w, a
+                diag.imu_too_old -= self.confirm - 1  # they were the new timeline
+                diag.time_jumps += 1
+                self._stale = 0
+                return Verdict.JUMP, t, w, a
+            diag.imu_out_of_order += 1
+            return Verdict.INSERT, t, w, a
+        self._stale = 0
+        gap = t - newest
+        if gap > self.max_jump_ns:
+            diag.time_jumps += 1
+            return Verdict.JUMP, t, w, a
+        if gap > self.max_gap_ns:
+            diag.imu_gaps += 1
+            diag.max_imu_gap_s = max(diag.max_imu_gap_s, gap * 1e-9)
+        return Verdict.APPEND, t, w, a
 
 
 def interpolate(t0: int, r0: np.ndarray, t1: int, r1: np.ndarray, t: int) -> np.ndarray:

@@ -20,11 +20,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from da4ad.io.records import GnssFix, VisualMeasurement
+
 from .config import FusionConfig, InitConfig
+from .history import ImuLog
 from .so3 import rotation_from_rpy
 from .state import (BASE_DIM, GRAVITY_DIM, IDX_BA, IDX_BG, IDX_G, IDX_TH, IDX_V,
                     State)
 from .updaters.height import HeightMap, road_at
+from .updaters.visual import VisualUpdater
 
 
 @dataclass(frozen=True, slots=True)
@@ -180,3 +184,72 @@ def initial_state(fix: Fix, previous: Fix | None, alignment: Alignment, config: 
         P[IDX_G, IDX_G] = config.propagation.gravity_sigma ** 2 * np.eye(3)
     return State(int(fix.stamp_ns), np.array([x, y, z]), velocity, R, np.zeros(3), bg, g,
                  0.5 * (P + P.T))
+
+
+def visual_fix(updater: VisualUpdater, meas: VisualMeasurement) -> Fix | None:
+    """A DA4AD result as a start fix (x, y, yaw with its world covariance), None if unusable."""
+    zr = updater.measurement(meas)
+    if zr is None:
+        return None
+    z, C = zr
+    return Fix(int(meas.stamp_ns), np.array([z[0], z[1], math.nan]),
+               np.diag([C[0, 0], C[1, 1], math.nan]), float(z[2]), C, "visual")
+
+
+def gnss_fix(fix: GnssFix) -> Fix | None:
+    """A GNSS fix as a start fix (no yaw), None if unusable."""
+    pos = np.asarray(fix.position, dtype=float)
+    cov = np.asarray(fix.covariance, dtype=float)
+    if pos.shape != (3,) or cov.shape != (3, 3) or not np.isfinite(pos).all():
+        return None
+    return Fix(int(fix.stamp_ns), pos.copy(), cov.copy(), None, None, "gnss")
+
+
+class Initializer:
+    """Collects start fixes and, once the IMU covers them, produces the first state."""
+
+    def __init__(self, config: FusionConfig, height_map: HeightMap | None) -> None:
+        self.config = config
+        self.height_map = height_map
+        self.fixes: list[Fix] = []
+
+    def clear(self) -> None:
+        self.fixes.clear()
+
+    def add(self, fix: Fix) -> None:
+        """Keep a fix (time-sorted, the newest few)."""
+        self.fixes.append(fix)
+        self.fixes.sort(key=lambda f: f.stamp_ns)
+        del self.fixes[:-max(self.config.init.fixes, 2) - 2]
+
+    def _drop(self, fix: Fix) -> None:
+        self.fixes = [f for f in self.fixes if f is not fix]
+
+    def try_start(self, imu: ImuLog) -> State | None:
+        """The first state from the newest consistent fixes the IMU has reached, or None."""
+        newest = imu.newest
+        if not self.fixes or newest is None:
+            return None
+        ic = self.config.init
+        need = max(ic.fixes, 1 if ic.alignment == "static" else 2)
+        usable = [f for f in self.fixes if f.stamp_ns <= newest]
+        if len(usable) < need:
+            return None
+        fixes = usable[-need:]
+        if not consistent(fixes, ic):
+            self._drop(fixes[0])  # an outlier or a stale fix: wait for the next one
+            return None
+        fix = fixes[-1]
+        t = imu.times
+        sel = (t >= fix.stamp_ns - int(round(ic.alignment_window_s * 1e9))) & (t <= fix.stamp_ns)
+        if int(sel.sum()) < 2:
+            return None
+        rd = imu.readings[sel]
+        alignment = align(rd[:, :3], rd[:, 3:], ic)
+        previous = fixes[-2] if len(fixes) > 1 else None
+        state = initial_state(fix, previous, alignment, self.config, self.height_map)
+        if state is None:
+            self._drop(fixes[0])
+            return None
+        self.fixes.clear()
+        return state

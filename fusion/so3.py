@@ -7,6 +7,8 @@ exact derivative with respect to a local (body-side) angular error ``R = R_hat E
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -118,6 +120,14 @@ def yaw_jacobian(R: np.ndarray) -> np.ndarray:
     out[..., 1] = (r10 * R[..., 0, 2] - r00 * R[..., 1, 2]) / den
     out[..., 2] = (r00 * R[..., 1, 1] - r10 * R[..., 0, 1]) / den
     return out
+
+
+def yaw_and_jacobian(R: np.ndarray) -> tuple[float, float, float]:
+    """(yaw, d yaw/d dtheta_y, d yaw/d dtheta_z) of one rotation matrix (3, 3), in plain floats
+    (the per-measurement hot path; same formula as :func:`yaw_jacobian`, whose x entry is 0)."""
+    (r00, r01, r02), (r10, r11, r12) = R[0].tolist(), R[1].tolist()
+    den = r00 * r00 + r10 * r10
+    return (math.atan2(r10, r00), (r10 * r02 - r00 * r12) / den, (r00 * r11 - r10 * r01) / den)
 
 
 def rotation_from_quaternion(q: np.ndarray) -> np.ndarray:

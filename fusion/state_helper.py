@@ -48,16 +48,18 @@ def innovation_covariance(P: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.nda
 
 
 def ekf_update(state: State, H: np.ndarray, residual: np.ndarray, R: np.ndarray,
-               S: np.ndarray | None = None) -> np.ndarray:
+               S: np.ndarray | None = None, PHt: np.ndarray | None = None) -> np.ndarray:
     """One EKF update on ``state`` in place; returns the injected error dx (n,).
 
     H (m, n) Jacobian of the measurement w.r.t. the error state, residual (m,) = z - h(x)
-    (angles already wrapped), R (m, m) measurement covariance, S optional precomputed
-    innovation covariance. Joseph form (I - KH) P (I - KH)^T + K R K^T keeps P positive
-    semi-definite under rounding; then injection, reset, symmetrization.
+    (angles already wrapped), R (m, m) measurement covariance; S = H P H^T + R and
+    PHt = P H^T may be passed when already computed. Joseph form
+    (I - KH) P (I - KH)^T + K R K^T keeps P positive semi-definite under rounding; then
+    injection, reset, symmetrization.
     """
     P = state.P
-    PHt = P @ H.T
+    if PHt is None:
+        PHt = P @ H.T
     if S is None:
         S = H @ PHt + R
     K = np.linalg.solve(S, PHt.T).T  # S symmetric: K = P H^T S^-1

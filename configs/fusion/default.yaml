@@ -111,6 +111,5 @@ smoother:                              # used when estimator: smoother
   relinearize_threshold: 0.01          # ISAM2 relinearization threshold
   relinearize_skip: 1
   factorization: QR                    # QR | CHOLESKY (QR avoids IndeterminateSystem early on)
-  integration_covariance: 1.0e-8       # m^2/s^2... preintegration integration noise
-  bias_acc_omega_int: 1.0e-5           # preintegration bias initial covariance
+  integration_covariance: 1.0e-8       # m^2/s^4/Hz, preintegration's integration noise
   max_keyframe_interval_s: 0.5         # s; IMU-only keyframes when no measurement comes

@@ -91,14 +91,59 @@ def floor_diagonal(R: np.ndarray, floor: tuple[float, ...] | np.ndarray) -> np.n
     return R
 
 
-def apply_updates(state: State, lins: list[Linearization],
-                  S_blocks: list[np.ndarray] | None = None) -> None:
-    """One EKF update with the accepted linearizations stacked (block-diagonal R)."""
+def gate_and_update(state: State, items: list[tuple["BaseUpdater", Linearization]]
+                    ) -> tuple[State, list[UpdateResult]]:
+    """Gate several linearizations against the same prior and apply the accepted ones as one
+    stacked Joseph-form update (block-diagonal R).
+
+    All NIS come from one solve with the block-diagonal part of S = H P H^T + R (the blocks
+    decouple), the gain from S restricted to the accepted rows. Returns the updated state (a
+    new object when anything was accepted, else ``state`` itself) and the results in order.
+    """
+    if not items:
+        return state, []
+    lins = [lin for _, lin in items]
+    sizes = [lin.residual.shape[0] for lin in lins]
+    starts = np.cumsum([0] + sizes[:-1])
+    H = np.concatenate([lin.H for lin in lins]) if len(lins) > 1 else lins[0].H
+    r = np.concatenate([lin.residual for lin in lins]) if len(lins) > 1 else lins[0].residual
+    m = r.shape[0]
+    PHt = state.P @ H.T
+    S = H @ PHt
+    Rb = np.zeros((m, m))
+    Sbd = np.zeros((m, m))
+    for lin, i, k in zip(lins, starts, sizes):
+        Rb[i:i + k, i:i + k] = lin.R
+    S += Rb
+    for i, k in zip(starts, sizes):
+        Sbd[i:i + k, i:i + k] = S[i:i + k, i:i + k]
+    try:
+        nis = np.add.reduceat(r * np.linalg.solve(Sbd, r), starts)
+    except np.linalg.LinAlgError:
+        nis = np.full(len(lins), math.inf)
+    results = []
+    rows = []
+    for (updater, lin), i, k, value in zip(items, starts, sizes, nis.tolist()):
+        ok = math.isfinite(value) and (not updater.gate.enabled or
+                                       value <= updater.gate.threshold(k))
+        results.append(UpdateResult(updater.kind, lin.stamp_ns,
+                                    Outcome.ACCEPTED if ok else Outcome.REJECTED, value, k))
+        if ok:
+            rows.extend(range(i, i + k))
+    if not rows:
+        return state, results
+    out = state.copy()
+    if len(rows) == m:
+        ekf_update(out, H, r, Rb, S, PHt)
+    else:
+        idx = np.array(rows)
+        ekf_update(out, H[idx], r[idx], Rb[np.ix_(idx, idx)], S[np.ix_(idx, idx)], PHt[:, idx])
+    return out, results
+
+
+def apply_updates(state: State, lins: list[Linearization]) -> None:
+    """One EKF update with the linearizations stacked (block-diagonal R), no gating."""
     if not lins:
-        return
-    if len(lins) == 1:
-        lin = lins[0]
-        ekf_update(state, lin.H, lin.residual, lin.R, None if S_blocks is None else S_blocks[0])
         return
     H = np.concatenate([lin.H for lin in lins])
     r = np.concatenate([lin.residual for lin in lins])

@@ -14,13 +14,13 @@ centimetre-level position error: negligible, and leaving it out keeps H exact fo
 
 from __future__ import annotations
 
+import math
 from typing import Callable, Protocol
 
 import numpy as np
 
 from ..config import HeightConfig
-from ..so3 import skew
-from ..state import IDX_P, IDX_TH, State
+from ..state import IDX_TH, State
 from . import BaseUpdater, Linearization, Outcome, UpdateResult
 
 
@@ -80,26 +80,54 @@ def road_at(height_map: HeightMap, x: float, y: float) -> tuple[float, np.ndarra
     return z, np.array([float(np.asarray(gx).reshape(-1)[0]), float(np.asarray(gy).reshape(-1)[0])])
 
 
+class RoadModel:
+    """A height map queried at one point at a time, remembering the last query (the height and
+    level updaters of one epoch ask for the same point)."""
+
+    def __init__(self, height_map: HeightMap) -> None:
+        self.map = height_map
+        self._key: tuple[float, float] | None = None
+        self._value: tuple[float, np.ndarray] = (0.0, np.zeros(2))
+
+    def at(self, x: float, y: float) -> tuple[float, np.ndarray]:
+        """(height m, gradient (2,)) at (x, y)."""
+        key = (x, y)
+        if key != self._key:
+            self._value = road_at(self.map, x, y)
+            self._key = key
+        return self._value
+
+
+def road_model(config: HeightConfig, height_map: HeightMap | None) -> RoadModel:
+    """The road of the height / level updaters: the map, or the configured plane."""
+    return RoadModel(height_map if height_map is not None else PlaneHeightMap(config.plane_height))
+
+
 class HeightUpdater(BaseUpdater):
     """p_z - H(p_x, p_y) = body_height, sigma in m."""
 
     kind = "height"
 
-    def __init__(self, config: HeightConfig, height_map: HeightMap | None = None) -> None:
+    def __init__(self, config: HeightConfig, height_map: HeightMap | None = None,
+                 road: RoadModel | None = None) -> None:
         super().__init__(config.gate)
-        self.map = height_map if height_map is not None else PlaneHeightMap(config.plane_height)
+        self.road = road if road is not None else road_model(config, height_map)
         self.body_height = config.body_height
-        self.variance = config.sigma ** 2
+        self._R = np.array([[config.sigma ** 2]])
 
     def linearize(self, state: State, stamp_ns: int) -> Linearization | UpdateResult:
         """The height row at ``state``."""
-        z_road, grad = road_at(self.map, float(state.p[0]), float(state.p[1]))
-        if not (np.isfinite(z_road) and np.isfinite(grad).all()):
+        x, y, z = state.p.tolist()
+        z_road, grad = self.road.at(x, y)
+        gx, gy = grad.tolist()
+        if not math.isfinite(z_road + gx + gy):
             return UpdateResult(self.kind, stamp_ns, Outcome.INVALID)
         H = np.zeros((1, state.dim))
-        H[0, IDX_P] = (-grad[0], -grad[1], 1.0)
-        r = np.array([self.body_height - (float(state.p[2]) - z_road)])
-        return Linearization(self.kind, stamp_ns, r, H, np.array([[self.variance]]))
+        H[0, 0] = -gx
+        H[0, 1] = -gy
+        H[0, 2] = 1.0
+        r = np.array([self.body_height - (z - z_road)])
+        return Linearization(self.kind, stamp_ns, r, H, self._R)
 
 
 class LevelUpdater(BaseUpdater):
@@ -107,19 +135,26 @@ class LevelUpdater(BaseUpdater):
 
     kind = "level"
 
-    def __init__(self, config: HeightConfig, height_map: HeightMap | None = None) -> None:
+    def __init__(self, config: HeightConfig, height_map: HeightMap | None = None,
+                 road: RoadModel | None = None) -> None:
         super().__init__(config.gate)
-        self.map = height_map if height_map is not None else PlaneHeightMap(config.plane_height)
-        self.variance = config.level_sigma ** 2
+        self.road = road if road is not None else road_model(config, height_map)
+        self._R = config.level_sigma ** 2 * np.eye(2)
 
     def linearize(self, state: State, stamp_ns: int) -> Linearization | UpdateResult:
-        """The two level rows at ``state``."""
-        _, grad = road_at(self.map, float(state.p[0]), float(state.p[1]))
-        if not np.isfinite(grad).all():
+        """The two level rows at ``state``: residual -(m_x, m_y), H = rows 0, 1 of [m]x."""
+        x, y = state.p[:2].tolist()
+        _, grad = self.road.at(x, y)
+        gx, gy = grad.tolist()
+        if not math.isfinite(gx + gy):
             return UpdateResult(self.kind, stamp_ns, Outcome.INVALID)
-        n = np.array([-grad[0], -grad[1], 1.0])
-        n /= np.linalg.norm(n)
-        m = state.R.T @ n
+        n = np.array([-gx, -gy, 1.0]) / math.sqrt(gx * gx + gy * gy + 1.0)
+        mx, my, mz = (state.R.T @ n).tolist()
         H = np.zeros((2, state.dim))
-        H[:, IDX_TH] = skew(m)[:2]
-        return Linearization(self.kind, stamp_ns, -m[:2], H, self.variance * np.eye(2))
+        t = IDX_TH.start
+        # [m]x rows 0, 1: (0, -mz, my), (mz, 0, -mx)
+        H[0, t + 1] = -mz
+        H[0, t + 2] = my
+        H[1, t] = mz
+        H[1, t + 2] = -mx
+        return Linearization(self.kind, stamp_ns, np.array([-mx, -my]), H, self._R)

@@ -39,14 +39,21 @@ class NonholonomicUpdater(BaseUpdater):
 
     def linearize(self, state: State, rate: BodyRate) -> Linearization | UpdateResult:
         """The two constraint rows at ``state``."""
-        if self.min_speed > 0.0 and float(np.linalg.norm(state.v)) < self.min_speed:
+        v = state.v
+        if self.min_speed > 0.0 and float(np.sqrt(v @ v)) < self.min_speed:
             return UpdateResult(self.kind, rate.stamp_ns, Outcome.SKIPPED)
         Rt = state.R.T
-        u_rot = Rt @ state.v
-        w = np.asarray(rate.gyro, dtype=float) - state.bg
-        u = u_rot + np.cross(w, self.lever_arm)
+        u_rot = Rt @ v
+        # w x l = -[l]x w, w = w_m - b_g
+        u = u_rot - self._skew_l @ (np.asarray(rate.gyro, dtype=float) - state.bg)
+        ux, uy, uz = u_rot.tolist()
         H = np.zeros((2, state.dim))
         H[:, IDX_V] = Rt[1:]
-        H[:, IDX_TH] = skew(u_rot)[1:]
+        t = IDX_TH.start
+        # [u_rot]x rows 1, 2: (uz, 0, -ux), (-uy, ux, 0)
+        H[0, t] = uz
+        H[0, t + 2] = -ux
+        H[1, t] = -uy
+        H[1, t + 1] = ux
         H[:, IDX_BG] = self._skew_l[1:]
         return Linearization(self.kind, rate.stamp_ns, -u[1:], H, self.R)

@@ -16,6 +16,7 @@ dtheta (not just (0, 0, 1), which holds only on level ground).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -23,7 +24,7 @@ from da4ad.io.errors import InputError
 from da4ad.io.records import VisualMeasurement
 
 from ..config import VisualConfig
-from ..so3 import wrap_angle, yaw_jacobian, yaw_of
+from ..so3 import wrap_angle, yaw_and_jacobian
 from ..state import IDX_TH, State
 from . import BaseUpdater, Linearization, Outcome, UpdateResult, floor_diagonal
 
@@ -68,25 +69,46 @@ class VisualUpdater(BaseUpdater):
             return None
         return z, R
 
-    def linearize(self, state: State, meas: VisualMeasurement) -> Linearization | UpdateResult:
-        """Residual, Jacobian and covariance at ``state``, or the N/A / invalid outcome."""
+    def prepare(self, meas: VisualMeasurement) -> "PreparedPose2 | UpdateResult":
+        """Check and compose a measurement once (the filter may re-linearize it on rewinds)."""
         check_shapes(meas)
         if not meas.available:
             return UpdateResult(self.kind, meas.stamp_ns, Outcome.NOT_AVAILABLE)
         zr = self.measurement(meas)
         if zr is None:
             return UpdateResult(self.kind, meas.stamp_ns, Outcome.INVALID)
-        z, R = zr
-        return linearize_pose2(self.kind, meas.stamp_ns, state, z, R)
+        return PreparedPose2(int(meas.stamp_ns), zr[0], zr[1], meas)
+
+    def linearize(self, state: State, meas: "VisualMeasurement | PreparedPose2"
+                  ) -> Linearization | UpdateResult:
+        """Residual, Jacobian and covariance at ``state``, or the N/A / invalid outcome."""
+        prepared = meas if isinstance(meas, PreparedPose2) else self.prepare(meas)
+        if isinstance(prepared, UpdateResult):
+            return prepared
+        return linearize_pose2(self.kind, prepared.stamp_ns, state, prepared.z, prepared.R)
+
+
+@dataclass(frozen=True, slots=True)
+class PreparedPose2:
+    """A checked world-frame (x, y, yaw) measurement z (3,) with covariance R (3, 3)."""
+
+    stamp_ns: int
+    z: np.ndarray
+    R: np.ndarray
+    source: VisualMeasurement
 
 
 def linearize_pose2(kind: str, stamp_ns: int, state: State, z: np.ndarray,
                     R: np.ndarray) -> Linearization:
-    """The (x, y, yaw) linearization of a world-frame 3-DoF pose measurement z with cov R."""
+    """The (x, y, yaw) linearization of a world-frame 3-DoF pose measurement z with cov R:
+    rows e_x, e_y on dp and the exact yaw row on dtheta (whose x entry is zero)."""
+    yaw, jy, jz = yaw_and_jacobian(state.R)
     H = np.zeros((3, state.dim))
     H[0, 0] = 1.0
     H[1, 1] = 1.0
-    H[2, IDX_TH] = yaw_jacobian(state.R)
-    r = np.array([z[0] - state.p[0], z[1] - state.p[1],
-                  wrap_angle(z[2] - float(yaw_of(state.R)))])
+    H[2, IDX_TH.start + 1] = jy
+    H[2, IDX_TH.start + 2] = jz
+    zx, zy, zyaw = z.tolist()
+    px, py = state.p[:2].tolist()
+    r = np.array([zx - px, zy - py, (zyaw - yaw + math.pi) % (2.0 * math.pi) - math.pi])
     return Linearization(kind, stamp_ns, r, H, R)

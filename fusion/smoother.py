@@ -1,0 +1,537 @@
+"""A GTSAM fixed-lag smoother behind the same streaming interface as the ESKF.
+
+Keyframes sit at every DA4AD / GNSS stamp (an N/A result still makes an IMU-only keyframe) and
+at least every ``smoother.max_keyframe_interval_s``. Between keyframes a CombinedImuFactor
+(preintegrated IMU with bias random walk); on a keyframe the DA4AD 3-DoF factor (x, y, yaw),
+GNSS and the road-plane / non-holonomic factors, each a ``gtsam.CustomFactor`` whose error and
+Jacobians come from the very updaters the ESKF uses (so both estimators share one measurement
+model), gated against the IMU prediction with the same chi-square gates.
+``gtsam.IncrementalFixedLagSmoother`` (ISAM2, QR by default) keeps ``smoother.lag_s`` seconds.
+
+Outputs: the causal estimate at every IMU epoch (keyframe estimates right after their update,
+IMU epochs in between predicted from the previous keyframe with the ESKF's propagator), and
+``smoothed_trajectory()``: each keyframe's estimate as it leaves the window (or at the end).
+Covariances come from ISAM2's joint marginal of the keyframe's pose, velocity and bias.
+Latency: measurements are applied in time order; one arriving after its keyframe was built
+is dropped (counted), so set ``time.processing_delay_s`` to the localizer's latency.
+"""
+
+from __future__ import annotations
+
+import bisect
+import heapq
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from da4ad.io.errors import InputError
+from da4ad.io.records import FilterStatus, FusedState, GnssFix, ImuSample, VisualMeasurement
+
+from .config import FusionConfig, load_fusion_config
+from .estimator import Diagnostics, EpochCallback, status_of
+from .history import ImuIntake, ImuLog, Verdict
+from .initializer import Initializer, gnss_fix, visual_fix
+from .propagator import Propagator, PropagatorOptions
+from .so3 import rotation_from_quaternion
+from .state import BASE_DIM, IDX_BA, IDX_BG, IDX_P, IDX_TH, IDX_V, State
+from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult
+from .updaters.gnss import GnssUpdater
+from .updaters.height import HeightMap, HeightUpdater, LevelUpdater, road_model
+from .updaters.nonholonomic import BodyRate, NonholonomicUpdater
+from .updaters.visual import VisualUpdater, check_shapes
+
+
+def _ns(seconds: float) -> int:
+    return int(round(seconds * 1e9))
+
+
+@dataclass(slots=True)
+class _Keyframe:
+    """A keyframe: index, stamp, the IMU reading there, and its current state estimate."""
+
+    k: int
+    stamp_ns: int
+    reading: np.ndarray
+    state: State
+    absolute_updates: int
+
+
+def _to_gtsam_tangent(H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split a Jacobian w.r.t. [dp_world, dv, dtheta, dba, dbg] into the keyframe variables'
+    tangents: Pose3 [omega, v_body] (dp_world = R v_body), velocity, bias [acc, gyro]. The
+    rotation enters the caller (needs R)."""
+    return H[:, IDX_TH], H[:, IDX_V], np.concatenate([H[:, IDX_BA], H[:, IDX_BG]], axis=1)
+
+
+class FixedLagSmoother:
+    """GTSAM IncrementalFixedLagSmoother with DA4AD, GNSS and road factors (see module doc)."""
+
+    def __init__(self, config: FusionConfig | None = None, height_map: HeightMap | None = None,
+                 callbacks: list[EpochCallback] | None = None) -> None:
+        self.config = config if config is not None else load_fusion_config()
+        c = self.config
+        if c.propagation.estimate_gravity:
+            raise InputError("smoother: propagation.estimate_gravity is not supported (use eskf)")
+        self.height_map = height_map
+        self.propagator = Propagator(PropagatorOptions.from_config(c.imu, c.propagation))
+        self.visual = VisualUpdater(c.visual)
+        self.gnss = GnssUpdater(c.gnss)
+        road = road_model(c.height, height_map)
+        self.height = HeightUpdater(c.height, road=road)
+        self.level = LevelUpdater(c.height, road=road)
+        self.nonholonomic = NonholonomicUpdater(c.nonholonomic)
+        self._callbacks = list(callbacks or [])
+        self._diag = Diagnostics()
+        self._imu = ImuLog()
+        self._intake = ImuIntake(_ns(c.time.max_imu_gap_s), _ns(c.time.max_time_jump_s))
+        self._init = Initializer(c, height_map)
+        self._hold_ns = _ns(c.time.processing_delay_s)
+        self._history_ns = _ns(c.time.history_s)
+        self._max_kf_ns = _ns(c.smoother.max_keyframe_interval_s)
+        self._pending: list[tuple[int, int, str, object]] = []  # (stamp, seq, kind, payload)
+        self._seq = 0
+        self._results: list[UpdateResult] = []
+        self._keyframes: list[_Keyframe] = []
+        self._kf_stamps: list[int] = []
+        self._smoothed: dict[int, FusedState] = {}
+        self._emitted_ns = -(1 << 62)
+        self._params = self._imu_params()
+        self._smoother: gtsam.IncrementalFixedLagSmoother | None = None
+
+    # ------------------------------------------------------------------ streaming API
+    def add_callback(self, callback: EpochCallback) -> None:
+        self._callbacks.append(callback)
+
+    @property
+    def diagnostics(self) -> Diagnostics:
+        return self._diag.copy()
+
+    def update_results(self) -> list[UpdateResult]:
+        return list(self._results)
+
+    def feed_imu(self, sample: ImuSample) -> None:
+        """One IMU sample (checks as in the ESKF; late samples before the newest keyframe are
+        dropped, since keyframes are final)."""
+        oldest = self._kf_stamps[-1] if self._kf_stamps else None
+        verdict, t, w, a = self._intake.check(self._imu, sample, oldest, self._diag)
+        if verdict == Verdict.DROP:
+            return
+        if verdict == Verdict.JUMP:
+            self._reset()
+        if verdict == Verdict.INSERT:
+            self._imu.insert(t, w, a)
+        else:
+            self._imu.append(t, w, a)
+        if not self._keyframes:
+            self._try_start()
+        else:
+            self._advance(t - self._hold_ns)
+
+    def feed_visual(self, meas: VisualMeasurement) -> None:
+        check_shapes(meas)
+        self._diag.visual_received += 1
+        if not meas.available:
+            self._diag.visual_not_available += 1
+        if not self._keyframes:
+            if meas.available:
+                self._diag.measurements_before_init += 1
+                fix = visual_fix(self.visual, meas)
+                if fix is not None and self.config.init.mode == "auto":
+                    self._init.add(fix)
+                    self._try_start()
+            return
+        self._queue(int(meas.stamp_ns), "visual", meas)
+
+    def feed_gnss(self, fix: GnssFix) -> None:
+        self._diag.gnss_received += 1
+        if fix.status < 0:
+            self._diag.gnss_not_available += 1
+            return
+        if not self._keyframes:
+            self._diag.measurements_before_init += 1
+            start = gnss_fix(fix)
+            if start is not None and self.config.init.mode == "auto":
+                self._init.add(start)
+                self._try_start()
+            return
+        self._queue(int(fix.stamp_ns), "gnss", fix)
+
+    def initialize(self, stamp_ns: int, position: np.ndarray, orientation: np.ndarray,
+                   velocity: np.ndarray | None = None,
+                   covariance: np.ndarray | None = None) -> None:
+        """Start from a given pose (see Eskf.initialize)."""
+        s = self.config.init.sigmas
+        P = np.diag(np.square([s.position_xy] * 2 + [s.position_z] + [s.velocity_moving] * 3 +
+                              [s.roll_pitch_moving] * 2 + [s.yaw] + [s.accel_bias] * 3 +
+                              [s.gyro_bias] * 3)) if covariance is None else \
+            np.array(covariance, dtype=float)
+        if P.shape != (BASE_DIM, BASE_DIM) or not np.isfinite(P).all():
+            raise InputError(f"initialize: covariance must be finite (15, 15), got {P.shape}")
+        q = np.asarray(orientation, dtype=float)
+        state = State(int(stamp_ns), np.asarray(position, dtype=float).copy(),
+                      np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float),
+                      rotation_from_quaternion(q / np.linalg.norm(q)), np.zeros(3), np.zeros(3),
+                      np.array([0.0, 0.0, -self.config.propagation.gravity]), P)
+        self._reset()
+        self._start(state)
+
+    def flush(self) -> None:
+        """Build every keyframe the IMU covers, then emit the epochs after the last one as
+        predicted from it (the causal estimate)."""
+        if not self._keyframes:
+            return
+        self._advance(None)
+        kf = self._keyframes[-1]
+        newest = self._imu.newest
+        if newest is None or newest <= max(kf.stamp_ns, self._emitted_ns):
+            return
+        stamps, readings, mask = self._readings(kf.stamp_ns, kf.reading, newest)
+        block = self.propagator.propagate(kf.state, stamps, readings[:, :3], readings[:, 3:])
+        outs = [self._fused(block.state(int(i)), kf.absolute_updates)
+                for i in np.flatnonzero(mask & (stamps > self._emitted_ns))]
+        if outs:
+            self._emitted_ns = outs[-1].stamp_ns
+        self._emit(outs)
+
+    def latest(self) -> FusedState | None:
+        if not self._keyframes:
+            return None
+        self.flush()
+        newest = self._imu.newest
+        t = self._keyframes[-1].stamp_ns if newest is None else max(newest,
+                                                                    self._keyframes[-1].stamp_ns)
+        return self.state_at(t)
+
+    def state_at(self, stamp_ns: int) -> FusedState:
+        """The estimate at ``stamp_ns``: the latest (smoothed) estimate of the keyframe at or
+        before it, propagated through the IMU log."""
+        if not self._keyframes:
+            raise InputError(f"state_at({stamp_ns}): the smoother is not initialized yet")
+        t = int(stamp_ns)
+        i = bisect.bisect_right(self._kf_stamps, t) - 1
+        if i < 0:
+            raise InputError(f"state_at({t}): older than the history (oldest keyframe "
+                             f"{self._kf_stamps[0]} ns)")
+        kf = self._keyframes[i]
+        newest = self._imu.newest or kf.stamp_ns
+        if t > newest + _ns(self.config.time.max_extrapolation_s):
+            raise InputError(f"state_at({t}): {(t - newest) * 1e-9:.3f} s past the newest IMU "
+                             f"sample (limit time.max_extrapolation_s)")
+        state = kf.state if t == kf.stamp_ns else self._predict(kf, t)[-1]
+        return self._fused(state, kf.absolute_updates)
+
+    def smoothed_trajectory(self) -> list[FusedState]:
+        """Every keyframe's smoothed estimate (final for those that left the window)."""
+        self._record_window()
+        return [self._smoothed[k] for k in sorted(self._smoothed)]
+
+    # ------------------------------------------------------------------ internals
+    def _imu_params(self) -> gtsam.PreintegrationCombinedParams:
+        c = self.config
+        p = gtsam.PreintegrationCombinedParams.MakeSharedU(c.propagation.gravity)
+        p.setAccelerometerCovariance(np.eye(3) * c.imu.accelerometer_noise_density ** 2)
+        p.setGyroscopeCovariance(np.eye(3) * c.imu.gyroscope_noise_density ** 2)
+        p.setIntegrationCovariance(np.eye(3) * c.smoother.integration_covariance)
+        p.setBiasAccCovariance(np.eye(3) * c.imu.accelerometer_random_walk ** 2)
+        p.setBiasOmegaCovariance(np.eye(3) * c.imu.gyroscope_random_walk ** 2)
+        return p
+
+    def _reset(self) -> None:
+        self._smoother = None
+        self._keyframes.clear()
+        self._kf_stamps.clear()
+        self._pending.clear()
+        self._init.clear()
+
+    def _queue(self, t: int, kind: str, payload: object) -> None:
+        if t <= self._kf_stamps[-1] or t < self._kf_stamps[0]:
+            self._diag.measurements_too_old += 1
+            return
+        heapq.heappush(self._pending, (t, self._seq, kind, payload))
+        self._seq += 1
+
+    def _try_start(self) -> None:
+        state = self._init.try_start(self._imu)
+        if state is not None:
+            self._start(state)
+
+    def _start(self, state: State) -> None:
+        sc = self.config.smoother
+        params = gtsam.ISAM2Params()
+        params.setFactorization(sc.factorization)
+        params.relinearizeSkip = sc.relinearize_skip
+        params.setRelinearizeThreshold(sc.relinearize_threshold)
+        self._smoother = gtsam.IncrementalFixedLagSmoother(sc.lag_s, params)
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        pose, vel, bias = _to_gtsam(state)
+        T = _pose_tangent_map(state.R)
+        graph.add(gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Gaussian.Covariance(
+            T @ state.P[:9, :9][np.ix_(_POSE_IDX, _POSE_IDX)] @ T.T)))
+        graph.add(gtsam.PriorFactorVector(V(0), vel, gtsam.noiseModel.Gaussian.Covariance(
+            state.P[IDX_V, IDX_V])))
+        graph.add(gtsam.PriorFactorConstantBias(B(0), bias, gtsam.noiseModel.Gaussian.Covariance(
+            state.P[9:15, 9:15])))
+        values.insert(X(0), pose)
+        values.insert(V(0), vel)
+        values.insert(B(0), bias)
+        ts = state.stamp_ns * 1e-9
+        self._smoother.update(graph, values, {X(0): ts, V(0): ts, B(0): ts})
+        reading = self._imu.reading_at(state.stamp_ns)
+        if reading is None:
+            reading = np.concatenate([np.zeros(3), -state.R.T @ state.g])
+        kf = _Keyframe(0, state.stamp_ns, reading, state, 0)
+        self._keyframes.append(kf)
+        self._kf_stamps.append(state.stamp_ns)
+        self._diag.initializations += 1
+        self._emitted_ns = max(self._emitted_ns, state.stamp_ns - 1)
+        if self._imu.contains(state.stamp_ns):
+            self._emit([self._fused(state, 0)])
+        self._advance(None if self._imu.newest is None else self._imu.newest - self._hold_ns)
+
+    def _advance(self, limit_ns: int | None) -> None:
+        """Build keyframes in time order while the IMU covers them (up to ``limit_ns``)."""
+        newest = self._imu.newest
+        if newest is None:
+            return
+        limit = newest if limit_ns is None else min(limit_ns, newest)
+        while self._keyframes:
+            last = self._keyframes[-1]
+            t_next = last.stamp_ns + self._max_kf_ns
+            if self._pending and self._pending[0][0] < t_next:
+                t_next = self._pending[0][0]
+            if t_next > limit:
+                break
+            batch = []
+            while self._pending and self._pending[0][0] == t_next:
+                batch.append(heapq.heappop(self._pending))
+            self._keyframe(t_next, [(kind, payload) for _, _, kind, payload in batch])
+
+    def _readings(self, t0: int, r0: np.ndarray, t1: int) -> tuple[np.ndarray, np.ndarray,
+                                                                   np.ndarray]:
+        """Stamps (N,) of the IMU samples in (t0, t1] plus t1 itself, and readings (N+1, 6)
+        from t0 on (interpolated at t1 when it falls between samples), mask of IMU epochs."""
+        times = self._imu.times
+        i0 = int(np.searchsorted(times, t0, side="right"))
+        i1 = int(np.searchsorted(times, t1, side="right"))
+        stamps = times[i0:i1]
+        readings = [r0[None], self._imu.readings[i0:i1]]
+        mask = np.ones(i1 - i0, dtype=bool)
+        if i1 == i0 or int(times[i1 - 1]) != t1:
+            r1 = self._imu.reading_at(t1)
+            assert r1 is not None
+            stamps = np.append(stamps, t1)
+            readings.append(r1[None])
+            mask = np.append(mask, False)
+        return stamps, np.concatenate(readings), mask
+
+    def _predict(self, kf: _Keyframe, t1: int) -> list[State]:
+        """States at the IMU epochs in (kf, t1] (and t1), predicted from the keyframe."""
+        stamps, readings, _ = self._readings(kf.stamp_ns, kf.reading, t1)
+        block = self.propagator.propagate(kf.state, stamps, readings[:, :3], readings[:, 3:])
+        return [block.state(i) for i in range(len(stamps))]
+
+    def _keyframe(self, t1: int, measurements: list[tuple[str, object]]) -> None:
+        """Preintegrate to t1, gate and add the factors, update the smoother, emit."""
+        assert self._smoother is not None
+        last = self._keyframes[-1]
+        k = last.k + 1
+        stamps, readings, mask = self._readings(last.stamp_ns, last.reading, t1)
+        block = self.propagator.propagate(last.state, stamps, readings[:, :3], readings[:, 3:])
+        predicted = block.state(-1)
+        pim = gtsam.PreintegratedCombinedMeasurements(self._params, _to_gtsam(last.state)[2])
+        dt = np.diff(np.concatenate([[last.stamp_ns], stamps])) * 1e-9
+        mid = 0.5 * (readings[:-1] + readings[1:])
+        for j in range(len(dt)):
+            if dt[j] > 0:
+                pim.integrateMeasurement(mid[j, 3:], mid[j, :3], float(dt[j]))
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
+        results: list[UpdateResult] = []
+        accepted_absolute = 0
+        for kind, payload in measurements:
+            if kind == "visual" and not payload.available:  # type: ignore[attr-defined]
+                continue  # an IMU-only keyframe
+            updater: BaseUpdater = self.visual if kind == "visual" else self.gnss
+            if kind == "visual":  # check and compose once, not in every relinearization
+                payload = self.visual.prepare(payload)  # type: ignore[arg-type]
+                if isinstance(payload, UpdateResult):
+                    results.append(payload)
+                    continue
+            if self._add_factor(graph, k, updater, predicted, payload, results):
+                accepted_absolute += 1
+        c = self.config
+        if c.height.enabled:
+            self._add_factor(graph, k, self.height, predicted, t1, results)
+            if c.height.level_enabled:
+                self._add_factor(graph, k, self.level, predicted, t1, results)
+        if c.nonholonomic.enabled:
+            self._add_factor(graph, k, self.nonholonomic, predicted,
+                             BodyRate(t1, readings[-1, :3]), results)
+        values = gtsam.Values()
+        pose, vel, bias = _to_gtsam(predicted)
+        values.insert(X(k), pose)
+        values.insert(V(k), vel)
+        values.insert(B(k), bias)
+        ts = t1 * 1e-9
+        self._record_leaving(ts - c.smoother.lag_s)
+        self._smoother.update(graph, values, {X(k): ts, V(k): ts, B(k): ts})
+        estimate = self._smoother.calculateEstimate()
+        state = self._state_from(estimate, k, t1, self._joint_covariance(estimate, k))
+        for r in results:
+            self._diag.count(r)
+        self._results.extend(results)
+        kf = _Keyframe(k, t1, readings[-1], state, last.absolute_updates + accepted_absolute)
+        self._keyframes.append(kf)
+        self._kf_stamps.append(t1)
+        self._prune()
+        # Causal outputs: the epochs before t1 as predicted, t1 as updated.
+        outs = []
+        for i in np.flatnonzero(mask & (stamps > self._emitted_ns)):
+            s = state if int(stamps[i]) == t1 else block.state(int(i))
+            outs.append(self._fused(s, kf.absolute_updates if s is state else
+                                    last.absolute_updates))
+        if outs:
+            self._emitted_ns = outs[-1].stamp_ns
+        self._emit(outs)
+
+    def _add_factor(self, graph: gtsam.NonlinearFactorGraph, k: int, updater: BaseUpdater,
+                    predicted: State, measurement: object, results: list[UpdateResult]) -> bool:
+        """Gate against the IMU prediction, then add the updater's model as a CustomFactor."""
+        lin = updater.linearize(predicted, measurement)
+        if isinstance(lin, UpdateResult):
+            results.append(lin)
+            return False
+        ok, nis, _ = updater.gate.check(lin, predicted.P)
+        dof = lin.residual.shape[0]
+        results.append(UpdateResult(updater.kind, lin.stamp_ns,
+                                    Outcome.ACCEPTED if ok else Outcome.REJECTED, nis, dof))
+        if not ok:
+            return False
+        graph.add(gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(lin.R),
+                                     [X(k), V(k), B(k)],
+                                     _error_function(updater, measurement, predicted)))
+        return updater.kind in ("visual", "gnss")
+
+    def _joint_covariance(self, estimate: gtsam.Values, k: int) -> np.ndarray:
+        """Joint marginal of (X, V, B) of keyframe k as our 15x15 error covariance."""
+        assert self._smoother is not None
+        try:
+            marg = gtsam.Marginals(self._smoother.getFactors(), estimate)
+            J = marg.jointMarginalCovariance(gtsam.KeyVector([X(k), V(k), B(k)])).fullMatrix()
+        except RuntimeError:
+            J = np.zeros((15, 15))
+            J[:6, :6] = self._smoother.marginalCovariance(X(k))
+            J[6:9, 6:9] = self._smoother.marginalCovariance(V(k))
+            J[9:, 9:] = self._smoother.marginalCovariance(B(k))
+        R = estimate.atPose3(X(k)).rotation().matrix()
+        # gtsam order [omega, v_body, vel, ba, bg] -> ours [dp_world, dv, dtheta, dba, dbg].
+        T = np.zeros((15, 15))
+        T[IDX_P, 3:6] = R
+        T[IDX_TH, 0:3] = np.eye(3)
+        T[IDX_V, 6:9] = np.eye(3)
+        T[9:15, 9:15] = np.eye(6)
+        P = T @ J @ T.T
+        return 0.5 * (P + P.T)
+
+    def _state_from(self, estimate: gtsam.Values, k: int, t: int, P: np.ndarray) -> State:
+        pose = estimate.atPose3(X(k))
+        bias = estimate.atConstantBias(B(k))
+        return State(t, np.array(pose.translation()), np.array(estimate.atVector(V(k))),
+                     pose.rotation().matrix(), np.array(bias.accelerometer()),
+                     np.array(bias.gyroscope()),
+                     np.array([0.0, 0.0, -self.config.propagation.gravity]), P)
+
+    def _record_leaving(self, horizon_s: float) -> None:
+        """Store the final smoothed estimate of the keyframes about to leave the window."""
+        if self._smoother is None:
+            return
+        estimate = None
+        for kf in self._keyframes:
+            if kf.stamp_ns * 1e-9 < horizon_s and kf.k not in self._smoothed:
+                if estimate is None:
+                    estimate = self._smoother.calculateEstimate()
+                if not estimate.exists(X(kf.k)):
+                    continue
+                P = self._joint_covariance(estimate, kf.k)
+                state = self._state_from(estimate, kf.k, kf.stamp_ns, P)
+                kf.state = state
+                self._smoothed[kf.k] = self._fused(state, kf.absolute_updates)
+
+    def _record_window(self) -> None:
+        """Smoothed estimates of the keyframes still in the window (current values)."""
+        if self._smoother is None:
+            return
+        estimate = self._smoother.calculateEstimate()
+        for kf in self._keyframes:
+            if kf.k in self._smoothed or not estimate.exists(X(kf.k)):
+                continue
+            state = self._state_from(estimate, kf.k, kf.stamp_ns, kf.state.P)
+            self._smoothed[kf.k] = self._fused(state, kf.absolute_updates)
+
+    def _prune(self) -> None:
+        horizon = self._kf_stamps[-1] - max(self._history_ns,
+                                            _ns(self.config.smoother.lag_s))
+        n = 0
+        while n < len(self._keyframes) - 1 and self._kf_stamps[n + 1] < horizon:
+            n += 1
+        if n:
+            del self._keyframes[:n]
+            del self._kf_stamps[:n]
+        self._imu.prune_before(self._kf_stamps[0])
+
+    def _fused(self, state: State, absolute_updates: int) -> FusedState:
+        stable = absolute_updates >= self.config.status.stable_after_updates
+        status = status_of(self.config.status, state.P[None], state.R[None], stable)
+        return state.to_fused(FilterStatus(int(status[0])))
+
+    def _emit(self, outs: list[FusedState]) -> None:
+        self._diag.epochs += len(outs)
+        self._diag.imu_used += len(outs)
+        for o in outs:
+            for cb in self._callbacks:
+                cb(o)
+
+
+_POSE_IDX = np.r_[IDX_TH, IDX_P]  # our (dtheta, dp) rows in gtsam's Pose3 order
+
+
+def _pose_tangent_map(R: np.ndarray) -> np.ndarray:
+    """(omega, v_body) = T (dtheta, dp_world): v_body = R^T dp."""
+    T = np.zeros((6, 6))
+    T[:3, :3] = np.eye(3)
+    T[3:, 3:] = R.T
+    return T
+
+
+def _to_gtsam(state: State) -> tuple[gtsam.Pose3, np.ndarray, gtsam.imuBias.ConstantBias]:
+    return (gtsam.Pose3(gtsam.Rot3(state.R), state.p.copy()), state.v.copy(),
+            gtsam.imuBias.ConstantBias(state.ba.copy(), state.bg.copy()))
+
+
+def _error_function(updater: BaseUpdater, measurement: object, template: State):
+    """A CustomFactor error over (X, V, B): e = h(x) - z = -residual of the updater's model;
+    Jacobians from the updater's H mapped to gtsam's tangents (dp_world = R v_body)."""
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None
+              ) -> np.ndarray:
+        keys = this.keys()
+        pose = values.atPose3(keys[0])
+        bias = values.atConstantBias(keys[2])
+        R = pose.rotation().matrix()
+        state = State(template.stamp_ns, np.array(pose.translation()),
+                      np.array(values.atVector(keys[1])), R, np.array(bias.accelerometer()),
+                      np.array(bias.gyroscope()), template.g, template.P)
+        lin = updater.linearize(state, measurement)
+        assert isinstance(lin, Linearization)
+        if H is not None:
+            Hth, Hv, Hb = _to_gtsam_tangent(lin.H)
+            H[0] = np.concatenate([Hth, lin.H[:, IDX_P] @ R], axis=1)
+            H[1] = Hv
+            H[2] = Hb
+        return -lin.residual
+
+    return error
+

@@ -1,0 +1,180 @@
+"""Noise-model tuning: search R inflation, IMU densities and gate probabilities that minimize
+the horizontal error while keeping the filter consistent (NEES), on datasets with ground truth
+(simulated drives or logs turned into :class:`Dataset`). ``da4ad tune`` calls :func:`tune`.
+
+Objective of a candidate: the mean over datasets of the fused horizontal RMS, times a penalty
+when the mean (x, y, yaw) NEES per degree of freedom leaves [1 / nees_tolerance,
+nees_tolerance] (a consistent filter has 1; real data often needs a wide tolerance, Monte-Carlo
+simulation a tight one). Search: coordinate descent over log-spaced multipliers, a few rounds,
+every configuration evaluated at most once, deterministic.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import yaml
+
+from da4ad.io.config import deep_merge, validate
+from da4ad.io.errors import ConfigError, InputError
+
+from .config import FusionConfig
+from .dataset import Dataset, evaluate, run_dataset
+from .eskf import Eskf
+
+
+@dataclass(frozen=True)
+class TuneSpace:
+    """Values tried per parameter: multipliers of the base config's visual inflation and IMU
+    noise densities, absolute gate probabilities (visual gate), and the number of rounds."""
+
+    inflation: tuple[float, ...] = (0.5, 0.7, 1.0, 1.4, 2.0, 3.0)
+    accelerometer_noise_scale: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
+    gyroscope_noise_scale: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
+    gate_probability: tuple[float, ...] = (0.99, 0.999, 0.9999)
+    rounds: int = 2
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One evaluated setting: parameters, mean horizontal RMS (m), mean NEES per dof, score."""
+
+    params: tuple[tuple[str, float], ...]
+    horizontal_rms: float
+    nees_per_dof: float
+    score: float
+    consistent: bool
+
+
+@dataclass
+class TuneReport:
+    """What the search did: baseline, best, every evaluation, the datasets' names."""
+
+    baseline: Candidate
+    best: Candidate
+    evaluated: list[Candidate] = field(default_factory=list)
+    datasets: list[str] = field(default_factory=list)
+    nees_tolerance: float = 2.0
+    tuned_values: dict[str, float] = field(default_factory=dict)
+
+    def text(self) -> str:
+        """A short human-readable report (parameters as multipliers of the base config, the
+        gate as a probability; then the tuned config's values)."""
+        def fmt(c: Candidate) -> str:
+            p = ", ".join(f"{k}={v:g}" if k == "gate_probability" else f"{k} x{v:g}"
+                          for k, v in c.params)
+            return (f"{p}: horizontal RMS {c.horizontal_rms:.4f} m, NEES/dof "
+                    f"{c.nees_per_dof:.2f}{'' if c.consistent else ' (inconsistent)'}")
+        lines = [f"tuned on {len(self.datasets)} dataset(s): {', '.join(self.datasets)}",
+                 f"consistency band: NEES/dof in [{1 / self.nees_tolerance:.2f}, "
+                 f"{self.nees_tolerance:.2f}]",
+                 f"baseline  {fmt(self.baseline)}", f"best      {fmt(self.best)}",
+                 f"evaluations: {len(self.evaluated)}"]
+        lines += [f"tuned {k}: {v:g}" for k, v in self.tuned_values.items()]
+        return "\n".join(lines)
+
+
+def _apply(base: FusionConfig, params: dict[str, float]) -> FusionConfig:
+    """The base config with the candidate's parameters."""
+    imu = base.imu
+    override: dict[str, Any] = {
+        "visual": {"inflation": base.visual.inflation * params["inflation"],
+                   "gate": {"probability": params["gate_probability"]}},
+        "imu": {"accelerometer_noise_density":
+                imu.accelerometer_noise_density * params["accelerometer_noise_scale"],
+                "gyroscope_noise_density":
+                imu.gyroscope_noise_density * params["gyroscope_noise_scale"]},
+    }
+    return validate(FusionConfig, deep_merge(base.model_dump(), override), "tuning candidate")
+
+
+def score_config(config: FusionConfig, datasets: Sequence[Dataset], start_s: float,
+                 nees_tolerance: float) -> tuple[float, float, float, bool]:
+    """(score, mean horizontal RMS m, mean NEES per dof, consistent) of a config."""
+    rms, nees = [], []
+    for ds in datasets:
+        res = run_dataset(Eskf(config, ds.height_map), ds)
+        if not res.outputs:
+            return math.inf, math.inf, math.inf, False
+        start = res.outputs[0].stamp_ns + int(round(start_s * 1e9))
+        ev = evaluate(res.outputs, ds.truth, start_ns=start)
+        rms.append(ev.horizontal_rms)
+        nees.append(ev.mean_nees / 3.0)
+    h = sum(rms) / len(rms)
+    n = sum(nees) / len(nees)
+    excess = abs(math.log(n)) - math.log(nees_tolerance) if n > 0 and math.isfinite(n) else math.inf
+    consistent = excess <= 0.0
+    score = h * (1.0 + 10.0 * max(excess, 0.0))
+    return score, h, n, consistent
+
+
+def tune(datasets: Sequence[Dataset], base_config: FusionConfig,
+         space: TuneSpace | None = None, nees_tolerance: float = 2.0,
+         start_s: float = 2.0) -> tuple[FusionConfig, TuneReport]:
+    """Search the noise parameters on ``datasets`` (each with truth); returns the best config
+    and the report. start_s: seconds after the first output left out of the scores."""
+    if not datasets:
+        raise InputError("tune: no datasets given")
+    if nees_tolerance < 1.0:
+        raise InputError(f"tune: nees_tolerance must be >= 1, got {nees_tolerance}")
+    space = space or TuneSpace()
+    grid: dict[str, tuple[float, ...]] = {
+        "inflation": space.inflation,
+        "accelerometer_noise_scale": space.accelerometer_noise_scale,
+        "gyroscope_noise_scale": space.gyroscope_noise_scale,
+        "gate_probability": space.gate_probability,
+    }
+    for name, values in grid.items():
+        if not values:
+            raise InputError(f"tune: the search space for {name} is empty")
+    cache: dict[tuple[tuple[str, float], ...], Candidate] = {}
+    order: list[Candidate] = []
+
+    def evaluate_params(params: dict[str, float]) -> Candidate:
+        key = tuple(sorted(params.items()))
+        if key not in cache:
+            s, h, n, ok = score_config(_apply(base_config, params), datasets, start_s,
+                                       nees_tolerance)
+            cache[key] = Candidate(key, h, n, s, ok)
+            order.append(cache[key])
+        return cache[key]
+
+    current = {"inflation": 1.0, "accelerometer_noise_scale": 1.0,
+               "gyroscope_noise_scale": 1.0,
+               "gate_probability": base_config.visual.gate.probability}
+    baseline = evaluate_params(current)
+    best = baseline
+    for _ in range(space.rounds):
+        improved = False
+        for name, values in grid.items():
+            for value in values:
+                cand = evaluate_params({**current, name: value})
+                if cand.score < best.score - 1e-12:
+                    best, improved = cand, True
+            current = dict(best.params)
+        if not improved:
+            break
+    tuned = _apply(base_config, dict(best.params))
+    values = {"visual.inflation": tuned.visual.inflation,
+              "visual.gate.probability": tuned.visual.gate.probability,
+              "imu.accelerometer_noise_density": tuned.imu.accelerometer_noise_density,
+              "imu.gyroscope_noise_density": tuned.imu.gyroscope_noise_density}
+    report = TuneReport(baseline, best, order, [d.name for d in datasets], nees_tolerance,
+                        values)
+    return tuned, report
+
+
+def save_config(config: FusionConfig, path: str | Path, header: str = "") -> Path:
+    """Write a config as YAML (loadable by load_fusion_config); ``header`` becomes comments."""
+    path = Path(path)
+    text = "".join(f"# {line}\n" for line in header.splitlines())
+    text += "# Units as in configs/fusion/default.yaml.\n"
+    text += yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
+    try:
+        path.write_text(text, encoding="utf-8")
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot write config ({err.strerror or err})") from None
+    return path

@@ -1,0 +1,40 @@
+"""tune(): an overconfident base config is tuned back to consistency; the result saves and
+loads; bad input is refused."""
+
+from __future__ import annotations
+
+import pytest
+
+from da4ad.fusion.config import load_fusion_config
+from da4ad.fusion.synthetic import SyntheticVisualOptions
+from da4ad.fusion.tuning import TuneSpace, save_config, tune
+from da4ad.io.errors import InputError
+from fusion_testkit import drive_dataset, matched_config
+
+
+def test_tune_restores_consistency_and_saves(tmp_path):
+    ds, _ = drive_dataset(30.0, seed=21, visual=SyntheticVisualOptions(na_fraction=0.1, outliers=1),
+                          clip_s=10.0)
+    # DA4AD's covariance taken 5x too small (inflation 0.2): overconfident, NEES far above 1.
+    base = matched_config(visual={"inflation": 0.2})
+    space = TuneSpace(inflation=(1.0, 2.5, 5.0, 10.0), accelerometer_noise_scale=(1.0,),
+                      gyroscope_noise_scale=(1.0,), gate_probability=(0.999,), rounds=2)
+    tuned, report = tune([ds], base, space, nees_tolerance=1.5)
+    assert not report.baseline.consistent and report.baseline.nees_per_dof > 1.5
+    assert report.best.consistent
+    assert tuned.visual.inflation == pytest.approx(0.2 * dict(report.best.params)["inflation"])
+    assert tuned.visual.inflation >= 0.5
+    assert len(report.evaluated) == 4  # every candidate once, the repeat round from the cache
+    assert "horizontal RMS" in report.text() and ds.name in report.text()
+    path = save_config(tuned, tmp_path / "tuned.yaml", header=report.text())
+    assert load_fusion_config(path) == tuned
+
+
+def test_tune_refuses_bad_input():
+    with pytest.raises(InputError, match="no datasets"):
+        tune([], load_fusion_config())
+    ds, _ = drive_dataset(30.0, seed=21, clip_s=3.0)
+    with pytest.raises(InputError, match="nees_tolerance"):
+        tune([ds], load_fusion_config(), nees_tolerance=0.5)
+    with pytest.raises(InputError, match="inflation"):
+        tune([ds], load_fusion_config(), TuneSpace(inflation=()))
