@@ -29,10 +29,10 @@ from da4ad.io.records import FilterStatus, FusedState, GnssFix, ImuSample, Visua
 from .config import FusionConfig, load_fusion_config
 from .estimator import Diagnostics, EpochCallback, status_of
 from .history import Aux, ImuIntake, ImuLog, MeasurementLog, Record, Verdict, interpolate
-from .initializer import Fix, Initializer, gnss_fix, visual_fix
+from .initializer import Fix, Initializer, given_state, gnss_fix, visual_fix
 from .propagator import Propagator, PropagatorOptions
-from .so3 import quaternion_from_rotation, rotation_from_quaternion, yaw_jacobian, yaw_of
-from .state import (BASE_DIM, GRAVITY_DIM, IDX_G, IDX_TH, IDX_V, NOM_BA, NOM_BG, NOM_P, NOM_R,
+from .so3 import quaternion_from_rotation, yaw_jacobian, yaw_of
+from .state import (BASE_DIM, GRAVITY_DIM, IDX_TH, IDX_V, NOM_BA, NOM_BG, NOM_P, NOM_R,
                     NOM_V, State)
 from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult, gate_and_update
 from .updaters.gnss import GnssUpdater
@@ -183,32 +183,7 @@ class Eskf:
         """Start (or restart) from a given pose: position (3,) m world, orientation (4,)
         quaternion (x, y, z, w) of T_world_body, velocity (3,) m/s world (default 0),
         covariance (15, 15) or (18, 18) over the error state (default from init.sigmas)."""
-        position = np.asarray(position, dtype=float)
-        orientation = np.asarray(orientation, dtype=float)
-        if position.shape != (3,) or orientation.shape != (4,) or \
-                not (np.isfinite(position).all() and np.isfinite(orientation).all()):
-            raise InputError("initialize: position must be 3 finite numbers and orientation a "
-                             "finite quaternion (x, y, z, w)")
-        v = np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float)
-        R = rotation_from_quaternion(orientation / np.linalg.norm(orientation))
-        if covariance is None:
-            s = self.config.init.sigmas
-            sig = [s.position_xy] * 2 + [s.position_z] + [s.velocity_moving] * 3 + \
-                [s.roll_pitch_moving] * 2 + [s.yaw] + [s.accel_bias] * 3 + [s.gyro_bias] * 3
-            if self.dim == GRAVITY_DIM:
-                sig += [self.config.propagation.gravity_sigma] * 3
-            P = np.diag(np.square(sig))
-        else:
-            P = np.array(covariance, dtype=float)
-            if P.shape == (BASE_DIM, BASE_DIM) and self.dim == GRAVITY_DIM:
-                P = np.pad(P, (0, 3))
-                P[IDX_G, IDX_G] = self.config.propagation.gravity_sigma ** 2 * np.eye(3)
-            if P.shape != (self.dim, self.dim) or not np.isfinite(P).all():
-                raise InputError(f"initialize: covariance must be finite ({self.dim}, "
-                                 f"{self.dim}), got {P.shape}")
-        g = np.array([0.0, 0.0, -self.config.propagation.gravity])
-        state = State(int(stamp_ns), position.copy(), v, R, np.zeros(3), np.zeros(3), g,
-                      0.5 * (P + P.T))
+        state = given_state(self.config, stamp_ns, position, orientation, velocity, covariance)
         self._reset_records()
         self._start(state)
 

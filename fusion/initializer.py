@@ -20,11 +20,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from da4ad.io.errors import InputError
 from da4ad.io.records import GnssFix, VisualMeasurement
 
 from .config import FusionConfig, InitConfig
 from .history import ImuLog
-from .so3 import rotation_from_rpy
+from .so3 import rotation_from_quaternion, rotation_from_rpy
 from .state import (BASE_DIM, GRAVITY_DIM, IDX_BA, IDX_BG, IDX_G, IDX_TH, IDX_V,
                     State)
 from .updaters.height import HeightMap, road_at
@@ -253,3 +254,37 @@ class Initializer:
             return None
         self.fixes.clear()
         return state
+
+
+def given_state(config: FusionConfig, stamp_ns: int, position: np.ndarray,
+                orientation: np.ndarray, velocity: np.ndarray | None = None,
+                covariance: np.ndarray | None = None) -> State:
+    """The first state from a given pose: position (3,) m world, orientation (4,) quaternion
+    (x, y, z, w) of T_world_body, velocity (3,) m/s world (default 0), covariance (15, 15) or
+    (18, 18) when gravity is estimated (default from init.sigmas). InputError when malformed."""
+    position = np.asarray(position, dtype=float)
+    orientation = np.asarray(orientation, dtype=float)
+    if position.shape != (3,) or orientation.shape != (4,) or \
+            not (np.isfinite(position).all() and np.isfinite(orientation).all()):
+        raise InputError("initialize: position must be 3 finite numbers and orientation a "
+                         "finite quaternion (x, y, z, w)")
+    v = np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float)
+    R = rotation_from_quaternion(orientation / np.linalg.norm(orientation))
+    dim = GRAVITY_DIM if config.propagation.estimate_gravity else BASE_DIM
+    gravity_var = config.propagation.gravity_sigma ** 2
+    if covariance is None:
+        s = config.init.sigmas
+        sig = [s.position_xy] * 2 + [s.position_z] + [s.velocity_moving] * 3 + \
+            [s.roll_pitch_moving] * 2 + [s.yaw] + [s.accel_bias] * 3 + [s.gyro_bias] * 3
+        P = np.diag(np.square(sig + [math.sqrt(gravity_var)] * (dim - BASE_DIM)))
+    else:
+        P = np.array(covariance, dtype=float)
+        if P.shape == (BASE_DIM, BASE_DIM) and dim == GRAVITY_DIM:
+            P = np.pad(P, (0, 3))
+            P[IDX_G, IDX_G] = gravity_var * np.eye(3)
+        if P.shape != (dim, dim) or not np.isfinite(P).all():
+            raise InputError(f"initialize: covariance must be finite ({dim}, {dim}), got "
+                             f"{P.shape}")
+    g = np.array([0.0, 0.0, -config.propagation.gravity])
+    return State(int(stamp_ns), position.copy(), v, R, np.zeros(3), np.zeros(3), g,
+                 0.5 * (P + P.T))

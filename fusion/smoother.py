@@ -32,10 +32,9 @@ from da4ad.io.records import FilterStatus, FusedState, GnssFix, ImuSample, Visua
 from .config import FusionConfig, load_fusion_config
 from .estimator import Diagnostics, EpochCallback, status_of
 from .history import ImuIntake, ImuLog, Verdict
-from .initializer import Initializer, gnss_fix, visual_fix
+from .initializer import Initializer, given_state, gnss_fix, visual_fix
 from .propagator import Propagator, PropagatorOptions
-from .so3 import rotation_from_quaternion
-from .state import BASE_DIM, IDX_BA, IDX_BG, IDX_P, IDX_TH, IDX_V, State
+from .state import IDX_BA, IDX_BG, IDX_P, IDX_TH, IDX_V, State
 from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult
 from .updaters.gnss import GnssUpdater
 from .updaters.height import HeightMap, HeightUpdater, LevelUpdater, road_model
@@ -162,18 +161,7 @@ class FixedLagSmoother:
                    velocity: np.ndarray | None = None,
                    covariance: np.ndarray | None = None) -> None:
         """Start from a given pose (see Eskf.initialize)."""
-        s = self.config.init.sigmas
-        P = np.diag(np.square([s.position_xy] * 2 + [s.position_z] + [s.velocity_moving] * 3 +
-                              [s.roll_pitch_moving] * 2 + [s.yaw] + [s.accel_bias] * 3 +
-                              [s.gyro_bias] * 3)) if covariance is None else \
-            np.array(covariance, dtype=float)
-        if P.shape != (BASE_DIM, BASE_DIM) or not np.isfinite(P).all():
-            raise InputError(f"initialize: covariance must be finite (15, 15), got {P.shape}")
-        q = np.asarray(orientation, dtype=float)
-        state = State(int(stamp_ns), np.asarray(position, dtype=float).copy(),
-                      np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float),
-                      rotation_from_quaternion(q / np.linalg.norm(q)), np.zeros(3), np.zeros(3),
-                      np.array([0.0, 0.0, -self.config.propagation.gravity]), P)
+        state = given_state(self.config, stamp_ns, position, orientation, velocity, covariance)
         self._reset()
         self._start(state)
 

@@ -11,7 +11,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.stats import chi2
 
 from da4ad.fusion.config import GateConfig, GnssConfig, HeightConfig, NonholonomicConfig, VisualConfig
-from da4ad.fusion.so3 import exp_so3, rotation_from_rpy, yaw_jacobian, yaw_of
+from da4ad.fusion.so3 import rotation_from_rpy, yaw_jacobian, yaw_of
 from da4ad.fusion.state import BASE_DIM, State
 from da4ad.fusion.state_helper import ekf_update, inject
 from da4ad.fusion.updaters import Gate, Linearization, Outcome, floor_diagonal
@@ -41,11 +41,6 @@ def numeric_jacobian(h, state: State, eps: float = 1e-6) -> np.ndarray:
         inject(minus, -d)
         cols.append((h(plus) - h(minus)) / (2 * eps))
     return np.column_stack(cols)
-
-
-def prediction(lin_fn, state: State) -> np.ndarray:
-    """h(x) recovered from a linearization: z - residual with z fixed by a reference state."""
-    return lin_fn(state)
 
 
 def check_jacobian(updater, meas, state: State, h) -> None:
@@ -80,7 +75,6 @@ def test_visual_jacobian_numeric():
     state = tilted_state()
     up = VisualUpdater(VisualConfig())
     meas = visual_meas([3.1, -2.1, 0.69], [0.1, 0.05, 0.01])
-    z, _ = absolute_pose(meas)
     check_jacobian(up, meas, state,
                    lambda s: np.array([s.p[0], s.p[1], yaw_of(s.R)]))
 

@@ -1,0 +1,178 @@
+"""Speed of the fusion core (issue 4, section 4), as ratios measured in the same run.
+
+1. IMU propagation, microseconds per sample averaged over a replay of a simulated drive (200 Hz
+   IMU, 10 Hz DA4AD arriving 30 ms late): the time spent in Propagator.propagate (nominal state
+   at every sample, covariance exact at each segment end) divided by the samples propagated.
+   References on the same samples: gtsam's PreintegratedCombinedMeasurements.
+   integrateMeasurement (C++ through its Python binding) and filterpy's EKF predict on a
+   15-state with F given. Targets from the issue: <= 10 us, i.e. <= 6.25x gtsam (1.6 us) and
+   <= 1.79x filterpy (5.6 us) on the issue's machine.
+2. A fusion-only replay of precomputed measurements: real-time factor with and without
+   per-epoch outputs (FusedState with covariance at every IMU epoch), the smoother on a clip.
+
+Each figure is the best of --repeats interleaved rounds (the machine is shared; the best round
+is the least disturbed). CPU time is printed beside wall time.
+
+    .venv/bin/python bench/fusion_speed.py [--seconds 60] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import gtsam
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "fusion"))
+
+from da4ad.fusion.dataset import Dataset, run_dataset  # noqa: E402
+from da4ad.fusion.eskf import Eskf  # noqa: E402
+from da4ad.fusion.propagator import Propagator  # noqa: E402
+from da4ad.fusion.smoother import FixedLagSmoother  # noqa: E402
+from fusion_testkit import drive_dataset, matched_config  # noqa: E402  (shared with the tests)
+
+
+class Timed:
+    """Accumulates wall and CPU time and samples of Propagator.propagate calls."""
+
+    def __init__(self) -> None:
+        self.wall = self.cpu = 0.0
+        self.samples = 0
+        self._orig = Propagator.propagate
+
+    def __enter__(self) -> "Timed":
+        orig, acc = self._orig, self
+
+        def propagate(prop, state, stamps, gyro, accel):
+            w0, c0 = time.perf_counter(), time.process_time()
+            out = orig(prop, state, stamps, gyro, accel)
+            acc.wall += time.perf_counter() - w0
+            acc.cpu += time.process_time() - c0
+            acc.samples += len(stamps)
+            return out
+
+        Propagator.propagate = propagate  # type: ignore[method-assign]
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        Propagator.propagate = self._orig  # type: ignore[method-assign]
+
+
+def feed(f: Eskf, ds: Dataset) -> None:
+    """Arrival-order replay without collecting outputs."""
+    j = 0
+    vis, delay = ds.visual, ds.visual_delay_ns
+    for s in ds.imu:
+        while j < len(vis) and vis[j].stamp_ns + delay <= s.stamp_ns:
+            f.feed_visual(vis[j])
+            j += 1
+        f.feed_imu(s)
+    f.flush()
+
+
+def clock(fn) -> tuple[float, float]:
+    w0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - w0, time.process_time() - c0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--smoother-seconds", type=float, default=20.0)
+    args = ap.parse_args()
+    ds, _ = drive_dataset(60.0, seed=1, clip_s=args.seconds)
+    cfg = matched_config()
+    n = len(ds.imu)
+    acc = np.array([s.linear_acceleration for s in ds.imu])
+    gyr = np.array([s.angular_velocity for s in ds.imu])
+    dt = 1.0 / 200.0
+    params = gtsam.PreintegrationCombinedParams.MakeSharedU(cfg.propagation.gravity)
+    params.setAccelerometerCovariance(np.eye(3) * cfg.imu.accelerometer_noise_density ** 2)
+    params.setGyroscopeCovariance(np.eye(3) * cfg.imu.gyroscope_noise_density ** 2)
+    params.setIntegrationCovariance(np.eye(3) * 1e-8)
+    F = Eskf(cfg).propagator.step_jacobians(  # a realistic F for filterpy
+        Eskf(cfg).propagator.integrate(_state(cfg), np.full(1, dt), gyr[:2], acc[:2]))[0]
+
+    best: dict[str, tuple[float, float]] = {}
+
+    def keep(name: str, wall: float, cpu: float) -> None:
+        if name not in best or wall < best[name][0]:
+            best[name] = (wall, cpu)
+
+    for _ in range(args.repeats):
+        with Timed() as t:
+            f = Eskf(cfg, ds.height_map)
+            w, c = clock(lambda: feed(f, ds))
+        keep("replay", w, c)
+        keep("propagate", t.wall / t.samples, t.cpu / t.samples)
+
+        pim = gtsam.PreintegratedCombinedMeasurements(params, gtsam.imuBias.ConstantBias())
+
+        def run_gtsam() -> None:
+            for k in range(n):
+                if k % 20 == 0:
+                    pim.resetIntegration()
+                pim.integrateMeasurement(acc[k], gyr[k], dt)
+
+        w, c = clock(run_gtsam)
+        keep("gtsam", w / n, c / n)
+        ekf = ExtendedKalmanFilter(dim_x=15, dim_z=3)
+        ekf.F = F
+        ekf.Q = np.eye(15) * 1e-9
+
+        def run_filterpy() -> None:
+            for _ in range(n):
+                ekf.predict()
+
+        w, c = clock(run_filterpy)
+        keep("filterpy", w / n, c / n)
+        outputs: list = []
+        f = Eskf(cfg, ds.height_map)
+        f.add_callback(outputs.append)
+        w, c = clock(lambda: feed(f, ds))
+        keep("replay_outputs", w, c)
+
+    us = {k: (v[0] * 1e6, v[1] * 1e6) for k, v in best.items()}
+    p, g, fp = us["propagate"], us["gtsam"], us["filterpy"]
+    print(f"IMU propagation over a {args.seconds:.0f} s replay ({n} samples at 200 Hz, 10 Hz "
+          f"DA4AD, best of {args.repeats}):")
+    print(f"  ours (rk4, covariance exact per segment) {p[0]:6.2f} us/sample wall "
+          f"({p[1]:.2f} CPU)")
+    print(f"  gtsam integrateMeasurement               {g[0]:6.2f} us/sample wall "
+          f"({g[1]:.2f} CPU)")
+    print(f"  filterpy EKF predict (15-state, F given) {fp[0]:6.2f} us/sample wall "
+          f"({fp[1]:.2f} CPU)")
+    print(f"  ratio ours / gtsam    {p[0] / g[0]:.2f} (target <= {10 / 1.6:.2f})")
+    print(f"  ratio ours / filterpy {p[0] / fp[0]:.2f} (target <= {10 / 5.6:.2f})")
+    print(f"  -> on the issue's machine (gtsam 1.6 us): ours ~ {1.6 * p[0] / g[0]:.1f} us/sample; "
+          f"(filterpy 5.6 us): ~ {5.6 * p[0] / fp[0]:.1f} us/sample (target 10)")
+    for name, label in (("replay", "no outputs collected"),
+                        ("replay_outputs", "a FusedState per IMU epoch")):
+        w, c = best[name]
+        print(f"fusion-only replay ({label}): {args.seconds / w:6.1f}x real time wall "
+              f"({args.seconds / c:.1f}x CPU), {w / n * 1e6:.1f} us per IMU sample all-in "
+              f"(target >= 500x)")
+    clip, _ = drive_dataset(60.0, seed=1, clip_s=args.smoother_seconds)
+    sm = FixedLagSmoother(matched_config(estimator="smoother",
+                                         time={"processing_delay_s": 0.1}), clip.height_map)
+    w, c = clock(lambda: run_dataset(sm, clip))
+    print(f"smoother replay ({args.smoother_seconds:.0f} s clip, lag "
+          f"{cfg.smoother.lag_s} s): {args.smoother_seconds / w:.1f}x real time wall")
+
+
+def _state(cfg):
+    from da4ad.fusion.so3 import rotation_from_rpy
+    from da4ad.fusion.state import State
+    return State(0, np.zeros(3), np.array([10.0, 0.0, 0.0]), rotation_from_rpy(0.01, 0.02, 0.3),
+                 np.zeros(3), np.zeros(3), np.array([0.0, 0.0, -cfg.propagation.gravity]),
+                 np.eye(15) * 1e-4)
+
+
+if __name__ == "__main__":
+    main()
