@@ -10,8 +10,9 @@
 2. A fusion-only replay of precomputed measurements: real-time factor with and without
    per-epoch outputs (FusedState with covariance at every IMU epoch), the smoother on a clip.
 
-Each figure is the best of --repeats interleaved rounds (the machine is shared; the best round
-is the least disturbed). CPU time is printed beside wall time.
+The propagation blocks of one replay are recorded and re-timed in isolation, interleaved with
+the references; each figure is the best of --repeats rounds (the machine is shared; the best
+round is the least disturbed). CPU time is printed beside wall time.
 
     .venv/bin/python bench/fusion_speed.py [--seconds 60] [--repeats 3]
 """
@@ -36,24 +37,19 @@ from da4ad.fusion.smoother import FixedLagSmoother  # noqa: E402
 from fusion_testkit import drive_dataset, matched_config  # noqa: E402  (shared with the tests)
 
 
-class Timed:
-    """Accumulates wall and CPU time and samples of Propagator.propagate calls."""
+class Recorder:
+    """Records the arguments of every Propagator.propagate call of a replay."""
 
     def __init__(self) -> None:
-        self.wall = self.cpu = 0.0
-        self.samples = 0
+        self.calls: list[tuple] = []
         self._orig = Propagator.propagate
 
-    def __enter__(self) -> "Timed":
-        orig, acc = self._orig, self
+    def __enter__(self) -> "Recorder":
+        orig, calls = self._orig, self.calls
 
         def propagate(prop, state, stamps, gyro, accel):
-            w0, c0 = time.perf_counter(), time.process_time()
-            out = orig(prop, state, stamps, gyro, accel)
-            acc.wall += time.perf_counter() - w0
-            acc.cpu += time.process_time() - c0
-            acc.samples += len(stamps)
-            return out
+            calls.append((prop, state.copy(), np.array(stamps), gyro.copy(), accel.copy()))
+            return orig(prop, state, stamps, gyro, accel)
 
         Propagator.propagate = propagate  # type: ignore[method-assign]
         return self
@@ -83,7 +79,7 @@ def clock(fn) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--smoother-seconds", type=float, default=20.0)
     args = ap.parse_args()
     ds, _ = drive_dataset(60.0, seed=1, clip_s=args.seconds)
@@ -105,33 +101,39 @@ def main() -> None:
         if name not in best or wall < best[name][0]:
             best[name] = (wall, cpu)
 
-    for _ in range(args.repeats):
-        with Timed() as t:
-            f = Eskf(cfg, ds.height_map)
-            w, c = clock(lambda: feed(f, ds))
-        keep("replay", w, c)
-        keep("propagate", t.wall / t.samples, t.cpu / t.samples)
+    with Recorder() as rec:  # the propagation blocks of one replay, to re-time in isolation
+        feed(Eskf(cfg, ds.height_map), ds)
+    samples = sum(len(c[2]) for c in rec.calls)
+    pim = gtsam.PreintegratedCombinedMeasurements(params, gtsam.imuBias.ConstantBias())
+    ekf = ExtendedKalmanFilter(dim_x=15, dim_z=3)
+    ekf.F = F
+    ekf.Q = np.eye(15) * 1e-9
 
-        pim = gtsam.PreintegratedCombinedMeasurements(params, gtsam.imuBias.ConstantBias())
+    def run_ours() -> None:
+        for prop, state, stamps, gyro, accel in rec.calls:
+            Propagator.propagate(prop, state, stamps, gyro, accel)
 
-        def run_gtsam() -> None:
-            for k in range(n):
-                if k % 20 == 0:
-                    pim.resetIntegration()
-                pim.integrateMeasurement(acc[k], gyr[k], dt)
+    def run_gtsam() -> None:
+        for k in range(n):
+            if k % 20 == 0:
+                pim.resetIntegration()
+            pim.integrateMeasurement(acc[k], gyr[k], dt)
 
+    def run_filterpy() -> None:
+        for _ in range(n):
+            ekf.predict()
+
+    for _ in range(args.repeats):  # short interleaved rounds: the least disturbed one counts
+        w, c = clock(run_ours)
+        keep("propagate", w / samples, c / samples)
         w, c = clock(run_gtsam)
         keep("gtsam", w / n, c / n)
-        ekf = ExtendedKalmanFilter(dim_x=15, dim_z=3)
-        ekf.F = F
-        ekf.Q = np.eye(15) * 1e-9
-
-        def run_filterpy() -> None:
-            for _ in range(n):
-                ekf.predict()
-
         w, c = clock(run_filterpy)
         keep("filterpy", w / n, c / n)
+    for _ in range(max(1, args.repeats // 3)):
+        f = Eskf(cfg, ds.height_map)
+        w, c = clock(lambda: feed(f, ds))
+        keep("replay", w, c)
         outputs: list = []
         f = Eskf(cfg, ds.height_map)
         f.add_callback(outputs.append)
@@ -140,8 +142,9 @@ def main() -> None:
 
     us = {k: (v[0] * 1e6, v[1] * 1e6) for k, v in best.items()}
     p, g, fp = us["propagate"], us["gtsam"], us["filterpy"]
-    print(f"IMU propagation over a {args.seconds:.0f} s replay ({n} samples at 200 Hz, 10 Hz "
-          f"DA4AD, best of {args.repeats}):")
+    print(f"IMU propagation over a {args.seconds:.0f} s replay ({samples} samples propagated in "
+          f"{len(rec.calls)} batches, 200 Hz IMU, 10 Hz DA4AD; best of {args.repeats} "
+          f"interleaved rounds):")
     print(f"  ours (rk4, covariance exact per segment) {p[0]:6.2f} us/sample wall "
           f"({p[1]:.2f} CPU)")
     print(f"  gtsam integrateMeasurement               {g[0]:6.2f} us/sample wall "

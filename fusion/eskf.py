@@ -31,7 +31,7 @@ from .estimator import Diagnostics, EpochCallback, status_of
 from .history import Aux, ImuIntake, ImuLog, MeasurementLog, Record, Verdict, interpolate
 from .initializer import Fix, Initializer, given_state, gnss_fix, visual_fix
 from .propagator import Propagator, PropagatorOptions
-from .so3 import quaternion_from_rotation, yaw_jacobian, yaw_of
+from .so3 import quaternion_from_rotation, yaw_and_jacobian, yaw_of
 from .state import (BASE_DIM, GRAVITY_DIM, IDX_TH, IDX_V, NOM_BA, NOM_BG, NOM_P, NOM_R,
                     NOM_V, State)
 from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult, gate_and_update
@@ -114,13 +114,13 @@ class Eskf:
     def feed_imu(self, sample: ImuSample) -> None:
         """One IMU sample. Non-finite samples are rejected, duplicates dropped, late samples
         inserted (rewinding when already processed past), gaps counted, jumps reset."""
-        verdict, t, w, a = self._intake.check(self._imu, sample,
+        verdict, t, reading = self._intake.check(self._imu, sample,
                                               self._t1s[0] if self._records else None,
                                               self._diag)
         if verdict == Verdict.DROP:
             return
         if verdict == Verdict.INSERT:
-            self._imu.insert(t, w, a)
+            self._imu.insert(t, reading)
             if self._records and t <= self._t1s[-1]:
                 self._rewind(t)
             else:
@@ -128,7 +128,7 @@ class Eskf:
             return
         if verdict == Verdict.JUMP:
             self._time_jump()
-        self._imu.append(t, w, a)
+        self._imu.append(t, reading)
         self._pending_imu += 1
         if not self._records:
             ic = self.config.init
@@ -470,14 +470,15 @@ class Eskf:
     def _healthy(self, state: State) -> bool:
         """False when the state is non-finite or its covariance beyond the divergence bounds."""
         P = state.P
-        if not (np.isfinite(P).all() and np.isfinite(state.p).all() and np.isfinite(state.v).all()
-                and np.isfinite(state.R).all()):
+        if not math.isfinite(float(P.sum()) + float(state.p.sum()) + float(state.v.sum())
+                             + float(state.R.sum())):
             return False
         rc = self.config.reinit
         a, b, c = P[0, 0], P[0, 1], P[1, 1]
         lam = 0.5 * (a + c) + math.sqrt(0.25 * (a - c) ** 2 + b * b)
-        J = yaw_jacobian(state.R)
-        yaw_var = float(J @ P[IDX_TH, IDX_TH] @ J)
+        _, jy, jz = yaw_and_jacobian(state.R)
+        t = IDX_TH.start
+        yaw_var = jy * jy * P[t + 1, t + 1] + 2 * jy * jz * P[t + 1, t + 2] + jz * jz * P[t + 2, t + 2]
         return lam < rc.divergence_position_std ** 2 and yaw_var < rc.divergence_yaw_std ** 2
 
     def _step(self, base: State, r0: np.ndarray, r1: np.ndarray, t: int) -> State:

@@ -66,12 +66,12 @@ class ImuLog:
         d[:n] = self._d[self._start:self._end]
         self._t, self._d, self._start, self._end = t, d, 0, n
 
-    def append(self, stamp_ns: int, gyro: np.ndarray, accel: np.ndarray) -> None:
-        """Add a sample newer than every stored one."""
-        self._make_room()
+    def append(self, stamp_ns: int, reading: list[float]) -> None:
+        """Add a sample newer than every stored one; reading = 6 floats (gyro, accel)."""
+        if self._end == self._t.shape[0]:
+            self._make_room()
         self._t[self._end] = stamp_ns
-        self._d[self._end, :3] = gyro
-        self._d[self._end, 3:] = accel
+        self._d[self._end] = reading
         self._end += 1
 
     def contains(self, stamp_ns: int) -> bool:
@@ -80,15 +80,14 @@ class ImuLog:
         i = int(np.searchsorted(t, stamp_ns))
         return i < t.shape[0] and int(t[i]) == stamp_ns
 
-    def insert(self, stamp_ns: int, gyro: np.ndarray, accel: np.ndarray) -> None:
+    def insert(self, stamp_ns: int, reading: list[float]) -> None:
         """Add a sample anywhere in time order (a late, out-of-order sample)."""
         self._make_room()
         i = self._start + int(np.searchsorted(self.times, stamp_ns))
         self._t[i + 1:self._end + 1] = self._t[i:self._end].copy()
         self._d[i + 1:self._end + 1] = self._d[i:self._end].copy()
         self._t[i] = stamp_ns
-        self._d[i, :3] = gyro
-        self._d[i, 3:] = accel
+        self._d[i] = reading
         self._end += 1
 
     def prune_before(self, stamp_ns: int) -> None:
@@ -143,47 +142,49 @@ class ImuIntake:
         self._stale = 0
 
     def check(self, log: ImuLog, sample: ImuSample, oldest_allowed: int | None,
-              diag: Any) -> tuple[Verdict, int, np.ndarray, np.ndarray]:
-        """(verdict, stamp, gyro, accel); raises InputError on wrong shapes."""
-        w = np.asarray(sample.angular_velocity, dtype=float)
-        a = np.asarray(sample.linear_acceleration, dtype=float)
+              diag: Any) -> tuple[Verdict, int, list[float]]:
+        """(verdict, stamp, reading: 6 floats gyro then accel); InputError on wrong shapes."""
+        w, a = sample.angular_velocity, sample.linear_acceleration
+        if not (isinstance(w, np.ndarray) and isinstance(a, np.ndarray)):
+            w, a = np.asarray(w, dtype=float), np.asarray(a, dtype=float)
         if w.shape != (3,) or a.shape != (3,):
             raise InputError(f"ImuSample at {sample.stamp_ns} ns: expected angular_velocity and "
                              f"linear_acceleration of shape (3,), got {w.shape} and {a.shape}")
         diag.imu_received += 1
         t = int(sample.stamp_ns)
-        if not math.isfinite(float(w.sum()) + float(a.sum())):
+        reading = w.tolist() + a.tolist()
+        if not math.isfinite(sum(reading)):
             diag.imu_nonfinite += 1
-            return Verdict.DROP, t, w, a
-        newest = log.newest
-        if newest is None:
-            return Verdict.APPEND, t, w, a
+            return Verdict.DROP, t, reading
+        if log._end == log._start:
+            return Verdict.APPEND, t, reading
+        newest = int(log._t[log._end - 1])
         if t <= newest:
             if log.contains(t):
                 diag.imu_duplicates += 1
-                return Verdict.DROP, t, w, a
+                return Verdict.DROP, t, reading
             oldest = log.oldest
             if (oldest is not None and t < oldest) or newest - t > self.max_jump_ns or \
                     (oldest_allowed is not None and t <= oldest_allowed):
                 self._stale += 1
                 if self._stale < self.confirm:
                     diag.imu_too_old += 1
-                    return Verdict.DROP, t, w, a
+                    return Verdict.DROP, t, reading
                 diag.imu_too_old -= self.confirm - 1  # they were the new timeline
                 diag.time_jumps += 1
                 self._stale = 0
-                return Verdict.JUMP, t, w, a
+                return Verdict.JUMP, t, reading
             diag.imu_out_of_order += 1
-            return Verdict.INSERT, t, w, a
+            return Verdict.INSERT, t, reading
         self._stale = 0
         gap = t - newest
         if gap > self.max_jump_ns:
             diag.time_jumps += 1
-            return Verdict.JUMP, t, w, a
+            return Verdict.JUMP, t, reading
         if gap > self.max_gap_ns:
             diag.imu_gaps += 1
             diag.max_imu_gap_s = max(diag.max_imu_gap_s, gap * 1e-9)
-        return Verdict.APPEND, t, w, a
+        return Verdict.APPEND, t, reading
 
 
 def interpolate(t0: int, r0: np.ndarray, t1: int, r1: np.ndarray, t: int) -> np.ndarray:

@@ -18,6 +18,7 @@ recursion P <- F P F^T + Q per sample, so P is available at every IMU epoch.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Callable
 
 import numpy as np
 
@@ -57,31 +58,59 @@ class PropagatorOptions:
 class PropagationBlock:
     """The result of propagating through N IMU steps.
 
-    stamps (N,) int ns; nominal (N, 24) rows (layout NOM_*); P_end (n, n) the covariance after
-    the last step. The per-epoch covariances are computed on demand (:meth:`covariances`) from
-    the start covariance and the segment's integration, exactly as the step recursion would.
+    stamps (N,) int ns; P_end (n, n) the covariance after the last step; the nominal states
+    come from the segment's integration (``nominal``: packed (N, 24) rows, layout NOM_*,
+    built on first use). The per-epoch covariances are computed on demand
+    (:meth:`covariances`) from the start covariance and the segment, exactly as the step
+    recursion would.
     """
 
     stamps: np.ndarray
-    nominal: np.ndarray
     P_end: np.ndarray
     propagator: "Propagator"
-    P_start: np.ndarray
+    start: State
     segment: "Segment"
     potentials: "Potentials"
+    R_end: np.ndarray
     _covs: np.ndarray | None = None
+    _nominal: np.ndarray | None = None
+
+    @property
+    def nominal(self) -> np.ndarray:
+        """(N, 24) packed nominal rows after each step (cached)."""
+        if self._nominal is None:
+            seg, N = self.segment, self.stamps.shape[0]
+            nom = np.empty((N, NOMINAL_SIZE))
+            nom[:, NOM_P] = seg.p[1:]
+            nom[:, NOM_V] = seg.v[1:]
+            nom[:, NOM_R] = seg.R[1:].reshape(N, 9)
+            nom[-1, NOM_R] = self.R_end.reshape(9)
+            nom[:, NOM_BA] = self.start.ba
+            nom[:, NOM_BG] = self.start.bg
+            nom[:, NOM_G] = self.start.g
+            self._nominal = nom
+        return self._nominal
 
     def covariances(self) -> np.ndarray:
         """(N, n, n) covariance after each step (cached; the last equals P_end)."""
         if self._covs is None:
-            self._covs = self.propagator.epoch_covariances(self.P_start, self.segment,
+            self._covs = self.propagator.epoch_covariances(self.start.P, self.segment,
                                                            self.potentials)
         return self._covs
 
     def state(self, i: int) -> State:
         """The State after step i (copies); i = -1 is the end."""
-        P = self.P_end if i in (-1, len(self.stamps) - 1) else self.covariances()[i]
-        return State.unpack(int(self.stamps[i]), self.nominal[i], P)
+        N = self.stamps.shape[0]
+        if i < 0:
+            i += N
+        seg, st = self.segment, self.start
+        if i == N - 1:
+            return State(int(self.stamps[i]), seg.p[N].copy(), seg.v[N].copy(),
+                         self.R_end.copy(), st.ba.copy(), st.bg.copy(), st.g.copy(),
+                         self.P_end.copy())
+        return State(int(self.stamps[i]), seg.p[i + 1].copy(), seg.v[i + 1].copy(),
+                     seg.R[i + 1].copy(), st.ba.copy(), st.bg.copy(), st.g.copy(),
+                     self.covariances()[i].copy())
 
 
 class Propagator:
@@ -104,6 +133,18 @@ class Propagator:
         self._Q1[IDX_TH, IDX_TH] = options.gyroscope_noise_density ** 2 * _EYE3
         self._Q1[IDX_BA, IDX_BA] = options.accelerometer_random_walk ** 2 * _EYE3
         self._Q1[IDX_BG, IDX_BG] = options.gyroscope_random_walk ** 2 * _EYE3
+        # Square-root factor columns: sqrt(dt) * (base + dt * base_p) (see noise_factors).
+        self._sqrt_base = np.zeros((1, 1, n))
+        self._sqrt_base_p = np.zeros((1, 1, n))
+        sa = options.accelerometer_noise_density
+        self._sqrt_base_p[0, 0, IDX_P] = sa / np.sqrt(3.0)
+        self._sqrt_base[0, 0, IDX_V] = 0.5 * sa
+        self._sqrt_base[0, 0, IDX_TH] = options.gyroscope_noise_density
+        self._sqrt_base[0, 0, IDX_BA] = options.accelerometer_random_walk
+        self._sqrt_base[0, 0, IDX_BG] = options.gyroscope_random_walk
+        self._mix = 0.5 * np.sqrt(3.0) * sa
+        c0, cm, c1, d0, dm = self._weights()
+        self._bias_weights = np.array([[c0, cm, c1], [d0, dm, 0.0]])
 
     def process_noise(self, dt: np.ndarray) -> np.ndarray:
         """Discrete process noise Q for step lengths dt (N,) s -> (N, n, n)."""
@@ -149,9 +190,12 @@ class Propagator:
         tv = _prefix(np.concatenate([dtc, dvs], axis=1))  # t_n and sum of dvs, (N+1, 4)
         t = tv[:, 0]
         v = tv[:, 1:] + state.v + t[:, None] * g
+        node = np.empty((N + 1, 7))
+        node[:, 0] = t
+        node[:, 4:] = v
         # p_{k+1} = p_k + v_k dt + dps_k + g dt^2 / 2
-        p = _prefix(v[:-1] * dtc + dps + (0.5 * dtc * dtc) * g) + state.p
-        return Segment(dt, t, p, v, R, Rm, dR, dR_half, Jr, a_hat, a_mid, dvs, dps, g)
+        node[:, 1:4] = _prefix(v[:-1] * dtc + dps + (0.5 * dtc * dtc) * g) + state.p
+        return Segment(dt, node, R, Rm, dR, dR_half, Jr, a_hat, a_mid, dvs, dps, g)
 
     def step_jacobians(self, seg: "Segment") -> np.ndarray:
         """Per-step transition matrices F_k (N, n, n): the exact Jacobian of one integration
@@ -216,27 +260,29 @@ class Propagator:
         B = seg.Jr * np.concatenate([-dt3, -0.5 * dt3])  # B1 (full step), Bm (half step)
         S = skew(np.concatenate([seg.a_mid, seg.dvs, seg.dps] + ([seg.a_hat[1:]] if c1 else [])))
         if c1:  # RK4 also needs the end-of-step rotation term
-            Fbg = -(np.concatenate([Rm, R1]) @ np.concatenate([S[:N], S[3 * N:]])) @ np.concatenate([B[N:], B[:N]])
-            Fbg_m, Fbg_1 = Fbg[:N], Fbg[N:]
-            Vg = dt3 * (cm * Fbg_m + c1 * Fbg_1)
-            Va = -dt3 * (cm * Rm + c0 * (R0 + R1))
-            Pa = -(dt3 * dt3) * (d0 * R0 + dm * Rm)
+            Fbg = -(np.stack([Rm, R1]) @ S.reshape(4, N, 3, 3)[_MID_END]) @ B.reshape(2, N, 3, 3)[_HALF_FULL]
+            Fbg_m = Fbg[0]
+            Vg = dt3 * (cm * Fbg_m + c1 * Fbg[1])
+            # Va = -dt (c0 R0 + cm Rm + c1 R1), Pa = -dt^2 (d0 R0 + dm Rm) in one product
+            VP = (self._bias_weights @ np.stack([R0, Rm, R1]).reshape(3, N * 9)).reshape(2, N, 3, 3)
+            Va = -dt3 * VP[0]
+            Pa = -(dt3 * dt3) * VP[1]
         else:
             Fbg_m = -(Rm @ S[:N]) @ B[N:]
             Vg = dt3 * Fbg_m
             Va = -dt3 * Rm
             Pa = -(dm * dt3 * dt3) * Rm
         Pg = (dm * dt3 * dt3) * Fbg_m
-        level1 = _prefix(np.concatenate([(R1 @ B[:N]).reshape(N, 9), Va.reshape(N, 9)], axis=1))
-        G = level1[:, :9].reshape(N + 1, 3, 3)
-        cVa = level1[:, 9:].reshape(N + 1, 3, 3)
-        SG = np.concatenate([S[N:2 * N], S[2 * N:3 * N]]) @ np.concatenate([G[:-1], G[:-1]])
-        level2 = _prefix(np.concatenate([(dt3 * cVa[:-1] + Pa).reshape(N, 9),
-                                         (Vg - SG[:N]).reshape(N, 9)], axis=1))
-        cPa = level2[:, :9].reshape(N + 1, 3, 3)
-        W = level2[:, 9:].reshape(N + 1, 3, 3)
-        X = _prefix((dt3 * W[:-1] + Pg - SG[N:]).reshape(N, 9)).reshape(N + 1, 3, 3)
-        return Potentials(G, cVa, cPa, W, X)
+        packed = np.empty((N + 1, 45))  # columns: G, Va, Pa, W, X (3x3 each, row-major)
+        packed[:, :18] = _prefix(np.concatenate([(R1 @ B[:N]).reshape(N, 9), Va.reshape(N, 9)],
+                                                axis=1))
+        pot = packed.reshape(N + 1, 5, 3, 3)
+        G, cVa = pot[:, 0], pot[:, 1]
+        SG = S[N:3 * N].reshape(2, N, 3, 3) @ G[:-1]  # [dvs]x G, [dps]x G
+        packed[:, 18:36] = _prefix(np.concatenate([(dt3 * cVa[:-1] + Pa).reshape(N, 9),
+                                                   (Vg - SG[0]).reshape(N, 9)], axis=1))
+        packed[:, 36:] = _prefix((dt3 * pot[:-1, 3] + Pg - SG[1]).reshape(N, 9))
+        return Potentials(pot)
 
     def transitions(self, seg: "Segment", pot: "Potentials", k: np.ndarray,
                     j: np.ndarray) -> np.ndarray:
@@ -246,28 +292,30 @@ class Propagator:
         because every block is a difference of node potentials)."""
         n = self.options.dim
         M = k.shape[0]
-        tau = seg.t[k] - seg.t[j]
-        tc = tau[:, None]
-        t3 = tau[:, None, None]
+        nj = seg.node[j]
+        d = seg.node[k] - nj  # tau, p_k - p_j, v_k - v_j
+        tau = d[:, :1]
+        t3 = tau[:, :, None]
         g = seg.g
-        vj = seg.v[j]
-        b = seg.v[k] - vj - tc * g
-        a = seg.p[k] - seg.p[j] - vj * tc - (0.5 * tc * tc) * g
+        b = d[:, 4:] - tau * g
+        a = d[:, 1:4] - nj[:, 4:] * tau - (0.5 * tau * tau) * g
         Sab = skew(np.concatenate([a, b]))
-        Rj, Gj, Wj, Vaj = seg.R[j], pot.G[j], pot.W[j], pot.Va[j]
-        RkT = seg.R[k].transpose(0, 2, 1)
+        Pj = pot.all[j]
+        dP = pot.all[k] - Pj  # dG, dVa, dPa, dW, dX
+        Rj = seg.R[j]
         # [a]x R_j, [a]x G_j, [b]x R_j, [b]x G_j in one batched product.
-        prod = Sab[_quad_index(M)] @ np.concatenate([Rj, Gj, Rj, Gj])
+        prod = Sab[_quad_index(M)] @ np.concatenate([Rj, Pj[:, 0], Rj, Pj[:, 0]])
+        th = seg.R[k].transpose(0, 2, 1)[_pair_stack(M)] @ np.concatenate([Rj, dP[:, 0]])
         Phi = _identity_stack(M, n)
         Phi[:, IDX_P, IDX_V] = t3 * _EYE3
         Phi[:, IDX_P, IDX_TH] = -prod[:M]
         Phi[:, IDX_V, IDX_TH] = -prod[2 * M:3 * M]
-        Phi[:, IDX_TH, IDX_TH] = RkT @ Rj
-        Phi[:, IDX_V, IDX_BA] = pot.Va[k] - Vaj
-        Phi[:, IDX_P, IDX_BA] = pot.Pa[k] - pot.Pa[j] - t3 * Vaj
-        Phi[:, IDX_TH, IDX_BG] = RkT @ (pot.G[k] - Gj)
-        Phi[:, IDX_V, IDX_BG] = pot.W[k] - Wj + prod[3 * M:]
-        Phi[:, IDX_P, IDX_BG] = pot.X[k] - pot.X[j] - t3 * Wj + prod[M:2 * M]
+        Phi[:, IDX_TH, IDX_TH] = th[:M]
+        Phi[:, IDX_V, IDX_BA] = dP[:, 1]
+        Phi[:, IDX_P, IDX_BA] = dP[:, 2] - t3 * Pj[:, 1]
+        Phi[:, IDX_TH, IDX_BG] = th[M:]
+        Phi[:, IDX_V, IDX_BG] = dP[:, 3] + prod[3 * M:]
+        Phi[:, IDX_P, IDX_BG] = dP[:, 4] - t3 * Pj[:, 3] + prod[M:2 * M]
         if n == GRAVITY_DIM:
             Phi[:, IDX_V, IDX_G] = t3 * _EYE3
             Phi[:, IDX_P, IDX_G] = (0.5 * t3 * t3) * _EYE3
@@ -278,19 +326,11 @@ class Propagator:
 
         Returns (scale (N, 1, n), mix (N, 1, 1)) with Phi L_k = Phi * scale, plus
         mix * Phi[:, :, v] added to the p columns (the Cholesky factor of the 2x2 block
-        sigma_a^2 [[dt^3/3, dt^2/2], [dt^2/2, dt]] of the position / velocity noise)."""
-        o = self.options
-        n = o.dim
-        sdt = np.sqrt(dt)
-        scale = np.zeros((dt.shape[0], 1, n))
-        sa = o.accelerometer_noise_density
-        scale[:, 0, IDX_P] = (sa / np.sqrt(3.0) * dt * sdt)[:, None]  # l11 = sqrt(dt^3/3)
-        scale[:, 0, IDX_V] = (0.5 * sa * sdt)[:, None]  # l22 = sqrt(dt - l21^2) = sqrt(dt)/2
-        scale[:, 0, IDX_TH] = (o.gyroscope_noise_density * sdt)[:, None]
-        scale[:, 0, IDX_BA] = (o.accelerometer_random_walk * sdt)[:, None]
-        scale[:, 0, IDX_BG] = (o.gyroscope_random_walk * sdt)[:, None]
-        mix = (0.5 * np.sqrt(3.0) * sa * sdt)[:, None, None]  # l21 = (dt^2/2) / l11
-        return scale, mix
+        sigma_a^2 [[dt^3/3, dt^2/2], [dt^2/2, dt]] of the position / velocity noise:
+        l11 = sigma_a sqrt(dt^3/3), l21 = sigma_a sqrt(3 dt)/2, l22 = sigma_a sqrt(dt)/2)."""
+        sdt = np.sqrt(dt)[:, None, None]
+        scale = sdt * (self._sqrt_base + dt[:, None, None] * self._sqrt_base_p)
+        return scale, self._mix * sdt
 
     def propagate(self, state: State, stamps: np.ndarray, gyro: np.ndarray,
                   accel: np.ndarray) -> PropagationBlock:
@@ -320,17 +360,10 @@ class Propagator:
         P = Phi[0] @ state.P @ Phi[0].T + BL @ BL.T
         P += P.T
         P *= 0.5
-        nominal = np.empty((N, NOMINAL_SIZE))
-        nominal[:, NOM_P] = seg.p[1:]
-        nominal[:, NOM_V] = seg.v[1:]
-        nominal[:, NOM_R] = seg.R[1:].reshape(N, 9)
         R_last = seg.R[-1]
         # One orthonormalization step on the last rotation keeps rounding from accumulating.
-        nominal[-1, NOM_R] = (1.5 * R_last - 0.5 * R_last @ R_last.T @ R_last).reshape(9)
-        nominal[:, NOM_BA] = state.ba
-        nominal[:, NOM_BG] = state.bg
-        nominal[:, NOM_G] = state.g
-        return PropagationBlock(stamps, nominal, P, self, state.P, seg, pot)
+        R_end = 1.5 * R_last - 0.5 * R_last @ R_last.T @ R_last
+        return PropagationBlock(stamps, P, self, state, seg, pot, R_end)
 
     def epoch_covariances(self, P0: np.ndarray, seg: "Segment", pot: "Potentials") -> np.ndarray:
         """Covariances after every step (N, n, n):
@@ -352,11 +385,19 @@ class Propagator:
         return covs
 
 
-_PREFIX_CACHE: dict[int, np.ndarray] = {}
-_PAIR_CACHE: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-_QUAD_CACHE: dict[int, np.ndarray] = {}
-_END_CACHE: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-_EYE_CACHE: dict[tuple[int, int], np.ndarray] = {}
+_MID_END = np.array([0, 3])  # rows a_mid and a_hat[1:] of the stacked skew matrices
+_HALF_FULL = np.array([1, 0])  # Bm then B1
+_CACHE: dict[tuple, Any] = {}  # small constant arrays per batch size (index sets, L, I)
+
+
+def _cached(key: tuple, make: Callable[[], Any]) -> Any:
+    """A per-size constant, built once (bounded: batch sizes repeat)."""
+    value = _CACHE.get(key)
+    if value is None:
+        value = make()
+        if len(_CACHE) < 16384:
+            _CACHE[key] = value
+    return value
 
 
 def _prefix(x: np.ndarray) -> np.ndarray:
@@ -365,67 +406,45 @@ def _prefix(x: np.ndarray) -> np.ndarray:
     A strictly lower-triangular matrix of ones beats np.cumsum on these small stacked blocks
     (one BLAS call for many columns)."""
     N = x.shape[0]
-    L = _PREFIX_CACHE.get(N)
-    if L is None:
-        L = np.tril(np.ones((N + 1, N)), -1)
-        if len(_PREFIX_CACHE) < 4096:
-            _PREFIX_CACHE[N] = L
-    return L @ x
+    return _cached(("prefix", N), lambda: np.tril(np.ones((N + 1, N)), -1)) @ x
 
 
 def _quad_index(M: int) -> np.ndarray:
     """Rows [0..M, 0..M, M..2M, M..2M] of a (2M, ...) stack."""
-    idx = _QUAD_CACHE.get(M)
-    if idx is None:
-        idx = np.r_[0:M, 0:M, M:2 * M, M:2 * M]
-        if len(_QUAD_CACHE) < 4096:
-            _QUAD_CACHE[M] = idx
-    return idx
+    return _cached(("quad", M), lambda: np.r_[0:M, 0:M, M:2 * M, M:2 * M])
+
+
+def _pair_stack(M: int) -> np.ndarray:
+    """Rows [0..M, 0..M] of an (M, ...) stack."""
+    return _cached(("pair", M), lambda: np.r_[0:M, 0:M])
 
 
 def _identity_stack(M: int, n: int) -> np.ndarray:
     """A fresh (M, n, n) stack of identities (copied from a cached template)."""
-    eye = _EYE_CACHE.get((M, n))
-    if eye is None:
-        eye = np.tile(np.eye(n), (M, 1, 1))
-        if len(_EYE_CACHE) < 1024:
-            _EYE_CACHE[(M, n)] = eye
-    return eye.copy()
+    return _cached(("eye", M, n), lambda: np.tile(np.eye(n), (M, 1, 1))).copy()
 
 
 def _end_pairs(N: int) -> tuple[np.ndarray, np.ndarray]:
     """Node pairs (N, 0), (N, 1), ..., (N, N): the transitions to the end of a segment."""
-    pair = _END_CACHE.get(N)
-    if pair is None:
-        pair = (np.full(N + 1, N), np.arange(N + 1))
-        if len(_END_CACHE) < 4096:
-            _END_CACHE[N] = pair
-    return pair
+    return _cached(("end", N), lambda: (np.full(N + 1, N), np.arange(N + 1)))
 
 
 def _pair_indices(N: int) -> tuple[np.ndarray, np.ndarray]:
-    """(1..N, zeros(N)) node indices, cached per N."""
-    pair = _PAIR_CACHE.get(N)
-    if pair is None:
-        pair = (np.arange(1, N + 1), np.zeros(N, dtype=np.int64))
-        if len(_PAIR_CACHE) < 4096:
-            _PAIR_CACHE[N] = pair
-    return pair
+    """(1..N, zeros(N)) node indices: transitions from the start, and back to it."""
+    return _cached(("start", N), lambda: (np.arange(1, N + 1), np.zeros(N, dtype=np.int64)))
 
 
 @dataclass(slots=True)
 class Segment:
-    """Nominal integration of N steps; node 0 is the start. Shapes: dt (N,) s, t (N+1,) s since
-    node 0, p, v (N+1, 3), R (N+1, 3, 3), Rm / dR / dR_half (N, 3, 3) (rotation at the step
-    middles, step increment, half increment), Jr (2N, 3, 3) right Jacobians of the full then the
-    half step rotations, a_hat (N+1, 3) and a_mid (N, 3)
-    bias-corrected specific force (body), dvs / dps (N, 3) the world specific-force parts of
-    the velocity and position increments, g (3,)."""
+    """Nominal integration of N steps; node 0 is the start. Shapes: dt (N,) s, node (N+1, 7)
+    rows (t s since node 0, p m, v m/s), R (N+1, 3, 3), Rm / dR / dR_half (N, 3, 3) (rotation
+    at the step middles, step increment, half increment), Jr (2N, 3, 3) right Jacobians of the
+    full then the half step rotations, a_hat (N+1, 3) and a_mid (N, 3) bias-corrected
+    specific force (body), dvs / dps (N, 3) the world specific-force parts of the velocity and
+    position increments, g (3,)."""
 
     dt: np.ndarray
-    t: np.ndarray
-    p: np.ndarray
-    v: np.ndarray
+    node: np.ndarray
     R: np.ndarray
     Rm: np.ndarray
     dR: np.ndarray
@@ -437,13 +456,42 @@ class Segment:
     dps: np.ndarray
     g: np.ndarray
 
+    @property
+    def t(self) -> np.ndarray:
+        return self.node[:, 0]
+
+    @property
+    def p(self) -> np.ndarray:
+        return self.node[:, 1:4]
+
+    @property
+    def v(self) -> np.ndarray:
+        return self.node[:, 4:7]
+
 
 @dataclass(slots=True)
 class Potentials:
-    """Node potentials (N+1, 3, 3) of :meth:`Propagator.potentials`."""
+    """Node potentials of :meth:`Propagator.potentials`, packed: all (N+1, 5, 3, 3) holds
+    G, Va, Pa, W, X per node."""
 
-    G: np.ndarray
-    Va: np.ndarray
-    Pa: np.ndarray
-    W: np.ndarray
-    X: np.ndarray
+    all: np.ndarray
+
+    @property
+    def G(self) -> np.ndarray:
+        return self.all[:, 0]
+
+    @property
+    def Va(self) -> np.ndarray:
+        return self.all[:, 1]
+
+    @property
+    def Pa(self) -> np.ndarray:
+        return self.all[:, 2]
+
+    @property
+    def W(self) -> np.ndarray:
+        return self.all[:, 3]
+
+    @property
+    def X(self) -> np.ndarray:
+        return self.all[:, 4]

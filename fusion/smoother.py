@@ -114,15 +114,15 @@ class FixedLagSmoother:
         """One IMU sample (checks as in the ESKF; late samples before the newest keyframe are
         dropped, since keyframes are final)."""
         oldest = self._kf_stamps[-1] if self._kf_stamps else None
-        verdict, t, w, a = self._intake.check(self._imu, sample, oldest, self._diag)
+        verdict, t, reading = self._intake.check(self._imu, sample, oldest, self._diag)
         if verdict == Verdict.DROP:
             return
         if verdict == Verdict.JUMP:
             self._reset()
         if verdict == Verdict.INSERT:
-            self._imu.insert(t, w, a)
+            self._imu.insert(t, reading)
         else:
-            self._imu.append(t, w, a)
+            self._imu.append(t, reading)
         if not self._keyframes:
             self._try_start()
         else:

@@ -42,6 +42,25 @@ def exp_so3(phi: np.ndarray) -> np.ndarray:
     return flat.reshape(phi.shape[:-1] + (3, 3))
 
 
+def exp_single(phi: np.ndarray) -> np.ndarray:
+    """Exp of one rotation vector (3,) -> (3, 3) by Rodrigues' formula (the EKF injection's
+    hot path; scipy's per-call overhead is ten times the arithmetic). Same result as
+    :func:`exp_so3` to rounding (tested)."""
+    x, y, z = phi.tolist()
+    t2 = x * x + y * y + z * z
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    if t2 < 1.0e-4:  # series, no 0/0; error below 2e-16 here
+        a = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
+        b = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
+    else:
+        t = math.sqrt(t2)
+        a = math.sin(t) / t
+        b = (1.0 - math.cos(t)) / t2
+    out = b * (K @ K) + a * K
+    out += _EYE3
+    return out
+
+
 def log_so3(R: np.ndarray) -> np.ndarray:
     """Log(R) for rotation matrices (..., 3, 3) -> rotation vectors (..., 3) rad."""
     R = np.asarray(R, dtype=float)
@@ -86,9 +105,14 @@ def exp_and_right_jacobian(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return exp_so3(phi), right_jacobian(phi)
     K = skew(phi)
     K2 = K @ K
-    sinc = 1.0 + t2 * (-1.0 / 6.0 + t2 * (1.0 / 120.0 - t2 / 5040.0))
-    c1 = 0.5 + t2 * (-1.0 / 24.0 + t2 * (1.0 / 720.0 - t2 / 40320.0))
-    c2 = 1.0 / 6.0 + t2 * (-1.0 / 120.0 + t2 * (1.0 / 5040.0 - t2 / 362880.0))
+    if t2.max() < 1.0e-4:  # t < 0.01 rad (an IMU step): the t^6 terms are below 2e-16
+        sinc = 1.0 + t2 * (-1.0 / 6.0 + t2 / 120.0)
+        c1 = 0.5 + t2 * (-1.0 / 24.0 + t2 / 720.0)
+        c2 = 1.0 / 6.0 + t2 * (-1.0 / 120.0 + t2 / 5040.0)
+    else:
+        sinc = 1.0 + t2 * (-1.0 / 6.0 + t2 * (1.0 / 120.0 - t2 / 5040.0))
+        c1 = 0.5 + t2 * (-1.0 / 24.0 + t2 * (1.0 / 720.0 - t2 / 40320.0))
+        c2 = 1.0 / 6.0 + t2 * (-1.0 / 120.0 + t2 * (1.0 / 5040.0 - t2 / 362880.0))
     c1 = c1[:, None, None]
     c1K2 = c1 * K2
     exp = c1K2 + sinc[:, None, None] * K

@@ -5,8 +5,9 @@ Joseph form, injection of the error into the nominal state, the ESKF reset, symm
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg import lapack
 
-from .so3 import exp_so3, skew
+from .so3 import exp_single, skew
 from .state import IDX_BA, IDX_BG, IDX_G, IDX_P, IDX_TH, IDX_V, State
 
 
@@ -21,7 +22,7 @@ def inject(state: State, dx: np.ndarray) -> None:
     """Add the error estimate dx (n,) to the nominal state in place (R <- R Exp(dtheta))."""
     state.p = state.p + dx[IDX_P]
     state.v = state.v + dx[IDX_V]
-    state.R = state.R @ exp_so3(dx[IDX_TH])
+    state.R = state.R @ exp_single(dx[IDX_TH])
     state.ba = state.ba + dx[IDX_BA]
     state.bg = state.bg + dx[IDX_BG]
     if state.dim > IDX_G.start:
@@ -40,6 +41,16 @@ def apply_reset(P: np.ndarray, dtheta: np.ndarray) -> None:
     Gth = np.eye(3) - skew(0.5 * np.asarray(dtheta, dtype=float))
     P[IDX_TH, :] = Gth @ P[IDX_TH, :]
     P[:, IDX_TH] = P[:, IDX_TH] @ Gth.T
+
+
+def spd_solve(S: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """S^-1 B for a symmetric positive-definite S (m, m) and B (m, k) by LAPACK's Cholesky
+    solve (dposv: a fraction of np.linalg.solve's overhead on these sizes); raises
+    np.linalg.LinAlgError when S is not positive definite."""
+    _, x, info = lapack.dposv(S, B)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"innovation covariance not positive definite (info {info})")
+    return x
 
 
 def innovation_covariance(P: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -62,7 +73,7 @@ def ekf_update(state: State, H: np.ndarray, residual: np.ndarray, R: np.ndarray,
         PHt = P @ H.T
     if S is None:
         S = H @ PHt + R
-    K = np.linalg.solve(S, PHt.T).T  # S symmetric: K = P H^T S^-1
+    K = spd_solve(S, PHt.T).T  # S symmetric positive definite: K = P H^T S^-1
     dx = K @ residual
     IKH = np.eye(P.shape[0]) - K @ H
     P_new = IKH @ P @ IKH.T + K @ R @ K.T

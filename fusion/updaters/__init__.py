@@ -18,7 +18,7 @@ from scipy.stats import chi2
 
 from ..config import GateConfig
 from ..state import State
-from ..state_helper import ekf_update
+from ..state_helper import ekf_update, spd_solve
 
 
 class Outcome(IntEnum):
@@ -73,7 +73,7 @@ class Gate:
         """(accepted, NIS, S) for a linearization against the covariance P."""
         S = lin.H @ P @ lin.H.T + lin.R
         try:
-            nis = float(lin.residual @ np.linalg.solve(S, lin.residual))
+            nis = float(lin.residual @ spd_solve(S, lin.residual))
         except np.linalg.LinAlgError:
             return False, math.inf, S
         if not math.isfinite(nis):
@@ -89,6 +89,13 @@ def floor_diagonal(R: np.ndarray, floor: tuple[float, ...] | np.ndarray) -> np.n
     idx = np.arange(R.shape[0])
     R[idx, idx] = np.maximum(R[idx, idx], np.asarray(floor, dtype=float)[: R.shape[0]])
     return R
+
+
+def _block_nis(S: np.ndarray, r: np.ndarray) -> float:
+    try:
+        return float(r @ spd_solve(S, r))
+    except np.linalg.LinAlgError:
+        return math.inf
 
 
 def gate_and_update(state: State, items: list[tuple["BaseUpdater", Linearization]]
@@ -118,9 +125,10 @@ def gate_and_update(state: State, items: list[tuple["BaseUpdater", Linearization
     for i, k in zip(starts, sizes):
         Sbd[i:i + k, i:i + k] = S[i:i + k, i:i + k]
     try:
-        nis = np.add.reduceat(r * np.linalg.solve(Sbd, r), starts)
-    except np.linalg.LinAlgError:
-        nis = np.full(len(lins), math.inf)
+        nis = np.add.reduceat(r * spd_solve(Sbd, r), starts)
+    except np.linalg.LinAlgError:  # a block is not positive definite: per block, to know which
+        nis = np.array([_block_nis(Sbd[i:i + k, i:i + k], r[i:i + k])
+                        for i, k in zip(starts, sizes)])
     results = []
     rows = []
     for (updater, lin), i, k, value in zip(items, starts, sizes, nis.tolist()):
@@ -133,11 +141,16 @@ def gate_and_update(state: State, items: list[tuple["BaseUpdater", Linearization
     if not rows:
         return state, results
     out = state.copy()
-    if len(rows) == m:
-        ekf_update(out, H, r, Rb, S, PHt)
-    else:
-        idx = np.array(rows)
-        ekf_update(out, H[idx], r[idx], Rb[np.ix_(idx, idx)], S[np.ix_(idx, idx)], PHt[:, idx])
+    try:
+        if len(rows) == m:
+            ekf_update(out, H, r, Rb, S, PHt)
+        else:
+            idx = np.array(rows)
+            ekf_update(out, H[idx], r[idx], Rb[np.ix_(idx, idx)], S[np.ix_(idx, idx)],
+                       PHt[:, idx])
+    except np.linalg.LinAlgError:  # the accepted blocks together are singular: apply none
+        return state, [UpdateResult(u.kind, u.stamp_ns, Outcome.INVALID, u.nis, u.dof)
+                       if u.outcome == Outcome.ACCEPTED else u for u in results]
     return out, results
 
 

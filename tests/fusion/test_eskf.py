@@ -299,3 +299,14 @@ def test_given_initialization(drive):
                                  if ds.imu[50].stamp_ns < m.stamp_ns < ds.imu[399].stamp_ns])
     out = f.latest()
     assert evaluate([out], ds.truth).horizontal_rms < 0.1
+
+
+def test_estimated_gravity_runs_the_18_state_filter(drive):
+    ds, _ = drive
+    cfg = matched_config(propagation={"estimate_gravity": True, "gravity": 9.78})  # 2.7 cm/s^2 off
+    f, outs = run_clip(ds, ds.imu[:1600], cfg=cfg)
+    assert f.dim == 18 and outs[-1].covariance.shape == (15, 15)
+    ev = evaluate(outs, ds.truth, start_ns=outs[0].stamp_ns + int(2e9))
+    assert ev.horizontal_rms < 0.05
+    g = f._records[-1].end.g
+    assert abs(np.linalg.norm(g) - 9.80665) < abs(9.78 - 9.80665)  # pulled towards the truth

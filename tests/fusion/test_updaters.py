@@ -207,3 +207,15 @@ def test_joseph_update_matches_filterpy_on_a_linear_case():
     np.testing.assert_allclose(np.concatenate([state.p, state.v]), kf.x[:, 0], atol=1e-12)
     np.testing.assert_allclose(state.P[:6, :6], kf.P, atol=1e-12)
     np.testing.assert_allclose(state.P, state.P.T, atol=0)
+
+
+def test_fast_rotation_helpers_match_scipy():
+    from da4ad.fusion.so3 import exp_single, exp_so3, yaw_and_jacobian
+    rng = np.random.default_rng(4)
+    for scale in (1e-9, 1e-3, 5e-3, 0.3, 2.5):
+        phi = rng.normal(size=3) * scale
+        np.testing.assert_allclose(exp_single(phi), exp_so3(phi), atol=2e-16 * 4)
+    R = rotation_from_rpy(0.2, -0.3, 2.0)
+    yaw, jy, jz = yaw_and_jacobian(R)
+    assert yaw == pytest.approx(float(yaw_of(R)))
+    np.testing.assert_allclose([0.0, jy, jz], yaw_jacobian(R), atol=1e-15)
