@@ -1,7 +1,12 @@
-"""``da4ad demo``: the main job on the embedded default.
+"""``da4ad demo``: the whole pipeline on the embedded default, from nothing.
 
-Today it simulates the mapping trial and one online trial of the default route (one camera) and
-prints what the logs hold; the replay stages (map, DA4AD, fusion, report) join as they land.
+1. simulate the mapping trial (noon, with LiDAR) and one online trial (afternoon, weeks later) of
+   the default route with one front camera;
+2. build the DA4AD map from the mapping trial (shipped weights);
+3. replay the online trial with the ESKF (IMU + DA4AD + GNSS), scoring the SIFT + PnP baseline on
+   the same priors;
+4. print the Table 1 summary (visual only, fused, baseline) and where the outputs and plots are.
+Stages whose outputs exist with the same settings are kept (hloc style), so a second run is fast.
 """
 
 from __future__ import annotations
@@ -10,8 +15,13 @@ import json
 import time
 from pathlib import Path
 
+from da4ad.metrics import AccuracyRow, markdown_table
+from da4ad.pipeline import load_replay_config
+from da4ad.replay import main as replay
 from da4ad.sim.config import load_sim_config
 from da4ad.sim.drive import main as simulate
+from da4ad.visual_meas.mapping import load_mapping_config, read_report
+from da4ad.visual_meas.mapping import main as build_map
 
 
 def format_manifest(manifest_path: Path) -> str:
@@ -30,11 +40,39 @@ def format_manifest(manifest_path: Path) -> str:
     return "\n".join(lines)
 
 
-def run_demo(out: Path, quick: bool = False) -> Path:
-    """Simulate the demo data (trial 0 maps, trial 1 is the online drive) and print the summary."""
-    cfg = load_sim_config()
+def run_demo(out: Path, quick: bool = False, online_trial: int = 1) -> Path:
+    """Run the demo into ``out``; returns the replay's metrics.json. ``quick``: 40 s clips."""
     t0 = time.perf_counter()
-    manifest = simulate(cfg, out / "logs", trials=[0, 1], duration_s=30.0 if quick else None)
+    timings: dict[str, float] = {}
+    cfg = load_sim_config()
+    duration = 40.0 if quick else None
+    manifest = simulate(cfg, out / "logs", trials=[0, online_trial], duration_s=duration)
+    timings["simulate"] = time.perf_counter() - t0
     print(format_manifest(manifest))
-    print(f"demo data in {out / 'logs'} ({time.perf_counter() - t0:.1f} s)")
-    return manifest
+    trials = {t["index"]: out / "logs" / t["path"] for t in json.loads(manifest.read_text())["trials"]}
+
+    t1 = time.perf_counter()
+    map_path = build_map(load_mapping_config(), trials[0], out / "map.db")
+    timings["build-map"] = time.perf_counter() - t1
+    print(read_report(map_path).text())
+
+    t2 = time.perf_counter()
+    rcfg = load_replay_config(None, {"outputs": {"baseline": True}})
+    metrics_path = replay(trials[online_trial], map_path, out / "replay", rcfg)
+    timings["replay"] = time.perf_counter() - t2
+
+    m = json.loads(metrics_path.read_text())
+    rows = {k: AccuracyRow(**{f: (float("nan") if v is None else v) for f, v in row.items()})
+            for k, row in m["table1"].items()}
+    print("\nTable 1 on the online trial "
+          f"({json.loads(manifest.read_text())['trials'][1]['condition']}, one camera):\n")
+    print(markdown_table(rows))
+    nees = m.get("fused_nees", {}).get("mean")
+    print(f"\nfused NEES (x, y, yaw) mean {nees if nees is None else round(nees, 2)} (consistent: 3); "
+          f"DA4AD N/A {m['visual_na_pct']:.1f} %; real-time factor of the replay "
+          f"{m['real_time_factor']:.2f}x")
+    print("stage wall times: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items())
+          + f"; total {time.perf_counter() - t0:.0f} s")
+    print(f"outputs: {out / 'replay'} (fused.mcap, fused_foxglove.mcap + foxglove_layout.json, fused.tum,"
+          f" metrics.json, report.md, trajectory.png, errors.png, availability.png, error_cdf.png)")
+    return metrics_path

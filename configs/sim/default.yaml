@@ -43,6 +43,14 @@ gnss:
   outage_duration_s: [2.0, 10.0]  # s
 
 camera_rate_hz: 10.0          # Hz
+lidar_rate_hz: 2.0            # Hz, scans logged per second (a 10 Hz sensor decimated: logs stay ~1 MB/s)
+lidar:
+  beams: 32                   # lasers
+  azimuth_steps: 1024         # firings per revolution
+  vertical_fov_deg: [-25.0, 15.0]  # deg, lowest / highest beam
+  range_noise_std_m: 0.02     # m
+  dropout_probability: 0.05
+  position_m: [0.0, 0.0, 1.9] # m, in the body frame (FLU)
 ground_truth_rate_hz: 100.0   # Hz
 jpeg_quality: 90
 

@@ -1,0 +1,272 @@
+"""The library object a host stack runs in its loop: IMU samples, camera frames and GNSS fixes
+in; fused states and DA4AD measurements out.
+
+    pipe = Pipeline.from_config("configs/replay/default.yaml", map_path="map.db")
+    pipe.on_state(lambda s: ...)            # a FusedState per IMU epoch
+    pipe.on_measurement(lambda m: ...)      # a VisualMeasurement per camera epoch
+    for each sensor message: pipe.feed_imu(sample) / pipe.feed_frames([frame, ...]) / pipe.feed_gnss(fix)
+    pipe.close()
+
+Each camera epoch: the estimator's predicted pose at the frame time is DA4AD's prior; the
+measurement is handed to the estimator only once the IMU stream has passed frame time plus its
+processing latency (measured, or fixed by config), as it would on a car, and the estimator applies
+it at the frame time (rewinding its history). Before the estimator is initialized the prior is
+bootstrapped from the newest GNSS fix (x, y) and the nearest map frame (heading, height, roll,
+pitch): a car on a mapped road points along it. No global state; logging through ``logging``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+from scipy.spatial.transform import Rotation
+
+from da4ad.fusion.config import FusionConfig, load_fusion_config
+from da4ad.fusion.estimator import Estimator, make_estimator
+from da4ad.io.config import StrictModel, load_config, packaged_config
+from da4ad.io.errors import InputError
+from da4ad.io.records import CameraFrame, FusedState, GnssFix, ImuSample, VisualMeasurement
+from da4ad.io.topics import TopicConfig
+from da4ad.visual_meas.baseline import SiftBaseline
+from da4ad.visual_meas.localizer import Localizer, LocalizerConfig, load_localizer_config
+
+log = logging.getLogger(__name__)
+
+
+class LatencyConfig(StrictModel):
+    mode: Literal["measured", "fixed", "none"] = "measured"  # how long DA4AD takes on the car
+    fixed_ms: float = Field(50.0, ge=0.0)  # ms, with mode: fixed
+    scale: float = Field(1.0, gt=0.0)  # measured latency times this (e.g. a slower target CPU)
+
+
+class OutputConfig(StrictModel):
+    baseline: bool = False  # also run the SIFT + PnP baseline on every camera epoch (same prior; scored, never fused)
+    foxglove: bool = True  # write fused_foxglove.mcap + a layout JSON
+    foxglove_images: bool = True  # camera images in the Foxglove file
+    plots: bool = True  # PNG plots
+    odometry_every: int = Field(1, ge=1)  # write every n-th fused epoch to fused.mcap / .tum
+
+
+class ReplayConfig(StrictModel):
+    """configs/replay/default.yaml documents every key."""
+
+    fusion: str = "default"  # a preset in configs/fusion/ or a YAML path
+    localizer: str = "localizer"  # a preset in configs/visual_meas/ or a YAML path
+    estimator: Literal["eskf", "smoother"] | None = None  # overrides fusion's estimator
+    cameras: list[str] = ["front"]
+    gnss: bool = True  # feed GNSS fixes to the estimator (and the bootstrap prior)
+    bootstrap_max_distance_m: float = Field(15.0, gt=0.0)  # m, map frame near the first GNSS fix
+    latency: LatencyConfig = LatencyConfig()
+    max_camera_gap_factor: float = Field(1.5, gt=1.0)  # a frame gap over this x period = missing frames
+    topics: TopicConfig = TopicConfig()
+    outputs: OutputConfig = OutputConfig()
+
+
+def _preset(kind: str, name_or_path: str) -> Path:
+    path = Path(name_or_path)
+    if path.suffix in (".yaml", ".yml"):
+        return path
+    return packaged_config(f"{kind}/{name_or_path}.yaml")
+
+
+def load_replay_config(path: str | Path | None = None, overrides: dict | None = None) -> ReplayConfig:
+    return load_config(ReplayConfig, path or packaged_config("replay/default.yaml"), overrides)
+
+
+def resolve_configs(config: ReplayConfig) -> tuple[FusionConfig, LocalizerConfig]:
+    """The fusion and localizer configs a replay config names (estimator override applied)."""
+    overrides = {"estimator": config.estimator} if config.estimator else None
+    fusion = load_fusion_config(_preset("fusion", config.fusion), overrides)
+    return fusion, load_localizer_config(_preset("visual_meas", config.localizer))
+
+
+def pose_matrix(position: np.ndarray, orientation: np.ndarray) -> np.ndarray:
+    """T_world_body (4, 4) from a position (3,) and a quaternion (x, y, z, w)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(orientation).as_matrix()
+    T[:3, 3] = position
+    return T
+
+
+def measured_pose(meas: VisualMeasurement) -> np.ndarray:
+    """(x, y, yaw) world of an available measurement: prior composed with the offset."""
+    x, y, yaw = meas.prior
+    dx, dy, dyaw = meas.offset
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([x + c * dx - s * dy, y + s * dx + c * dy,
+                     (yaw + dyaw + np.pi) % (2 * np.pi) - np.pi])
+
+
+def world_covariance(meas: VisualMeasurement) -> np.ndarray:
+    """The measurement's (x, y, yaw) covariance rotated from the prior's body frame into the world."""
+    c, s = np.cos(meas.prior[2]), np.sin(meas.prior[2])
+    J = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return J @ meas.covariance @ J.T
+
+
+@dataclass
+class PipelineCounters:
+    """Events of a run, for the report."""
+
+    camera_epochs: int = 0
+    missing_camera_frames: int = 0  # frames absent from the stream (gaps) or from a rig epoch
+    undecodable_images: int = 0
+    no_prior: int = 0  # camera epochs before any prior existed (no GNSS fix yet, no estimate)
+    prior_errors: int = 0  # the estimator could not give a prior at the frame time
+    na_reasons: dict[str, int] = field(default_factory=dict)
+
+
+class Pipeline:
+    """DA4AD + estimator for one vehicle. Build with :meth:`from_config` or from parts."""
+
+    def __init__(self, localizer: Localizer, estimator: Estimator, config: ReplayConfig,
+                 baseline: "SiftBaseline | None" = None) -> None:
+        self.localizer = localizer
+        self.baseline = baseline
+        self.baseline_measurements: list[VisualMeasurement] = []
+        self.estimator = estimator
+        self.config = config
+        self.counters = PipelineCounters()
+        self._pending: deque[tuple[int, VisualMeasurement]] = deque()
+        self._meas_callbacks: list[Callable[[VisualMeasurement], None]] = []
+        self._last_gnss: GnssFix | None = None
+        self._last_frame_ns: int | None = None
+        self._period_ns: int | None = None
+        self._newest_imu_ns: int | None = None
+
+    @classmethod
+    def from_config(cls, config: ReplayConfig | str | Path | None, map_path: str | Path,
+                    weights: str | Path | None = None) -> "Pipeline":
+        cfg = config if isinstance(config, ReplayConfig) else load_replay_config(config)
+        fusion_cfg, loc_cfg = resolve_configs(cfg)
+        localizer = Localizer(map_path, weights, loc_cfg)
+        baseline = SiftBaseline.load(map_path) if cfg.outputs.baseline else None
+        return cls(localizer, make_estimator(fusion_cfg), cfg, baseline)
+
+    # ---- outputs --------------------------------------------------------------------------------
+    def on_state(self, callback: Callable[[FusedState], None]) -> None:
+        """``callback(FusedState)`` once per fused IMU epoch, in time order."""
+        self.estimator.add_callback(callback)
+
+    def on_measurement(self, callback: Callable[[VisualMeasurement], None]) -> None:
+        """``callback(VisualMeasurement)`` once per camera epoch (N/A ones included)."""
+        self._meas_callbacks.append(callback)
+
+    # ---- inputs ---------------------------------------------------------------------------------
+    def feed_imu(self, sample: ImuSample) -> None:
+        self.estimator.feed_imu(sample)
+        if self._newest_imu_ns is None or sample.stamp_ns > self._newest_imu_ns:
+            self._newest_imu_ns = sample.stamp_ns
+        self._release(self._newest_imu_ns)
+
+    def feed_gnss(self, fix: GnssFix) -> None:
+        if not (np.all(np.isfinite(fix.position)) and np.all(np.isfinite(fix.covariance))):
+            self.counters.na_reasons["gnss fix with NaN"] = self.counters.na_reasons.get("gnss fix with NaN", 0) + 1
+            return
+        self._last_gnss = fix
+        if self.config.gnss:
+            self.estimator.feed_gnss(fix)
+
+    def feed_frames(self, frames: list[CameraFrame], missing: int = 0) -> VisualMeasurement:
+        """One camera epoch (one frame per camera, same stamp). ``missing``: cameras of the rig
+        that did not deliver (counted). Returns the measurement (also sent to the callbacks and,
+        after its latency, to the estimator)."""
+        if not frames:
+            raise InputError("feed_frames: no frame given")
+        stamp = int(frames[0].stamp_ns)
+        self.counters.camera_epochs += 1
+        self._count_gaps(stamp)
+        self.counters.missing_camera_frames += missing
+        prior, why = self._prior(stamp)
+        if prior is None:
+            meas = VisualMeasurement.unavailable(stamp, np.zeros(3), why, tuple(f.camera for f in frames))
+        else:
+            meas = self.localizer.localize(frames, prior)
+            if self.baseline is not None:
+                self.baseline_measurements.append(self.baseline.localize(frames, prior))
+        self._emit(meas)
+        return meas
+
+    def feed_unusable_frame(self, stamp_ns: int, reason: str) -> VisualMeasurement:
+        """A camera epoch whose image could not be used at all (e.g. undecodable): N/A."""
+        self.counters.camera_epochs += 1
+        self.counters.undecodable_images += 1
+        self._count_gaps(stamp_ns)
+        prior, _ = self._prior(stamp_ns)
+        p3 = np.zeros(3) if prior is None else np.array(
+            [prior[0, 3], prior[1, 3], np.arctan2(prior[1, 0], prior[0, 0])])
+        meas = VisualMeasurement.unavailable(stamp_ns, p3, reason)
+        self._emit(meas)
+        return meas
+
+    def flush(self) -> None:
+        """Hand every pending measurement to the estimator and process everything buffered."""
+        self._release(None)
+        self.estimator.flush()
+
+    def close(self) -> None:
+        self.flush()
+        self.localizer.close()
+
+    # ---- internals ------------------------------------------------------------------------------
+    def _count_gaps(self, stamp: int) -> None:
+        """Missing frames: gaps over max_camera_gap_factor x the camera period (the smallest
+        interval seen so far)."""
+        if self._last_frame_ns is not None:
+            dt = stamp - self._last_frame_ns
+            if dt > 0 and (self._period_ns is None or dt < self._period_ns):
+                self._period_ns = dt
+            elif self._period_ns and dt > self.config.max_camera_gap_factor * self._period_ns:
+                self.counters.missing_camera_frames += int(round(dt / self._period_ns)) - 1
+        self._last_frame_ns = stamp
+
+    def _prior(self, stamp: int) -> tuple[np.ndarray | None, str]:
+        if self.estimator.latest() is not None:
+            try:
+                s = self.estimator.state_at(stamp)
+                return pose_matrix(s.position, s.orientation), ""
+            except InputError as err:
+                self.counters.prior_errors += 1
+                log.debug("no prior from the estimator at %d: %s", stamp, err)
+        fix = self._last_gnss
+        if fix is None:
+            self.counters.no_prior += 1
+            return None, "no prior: the estimator is not initialized and no GNSS fix arrived yet"
+        frames = self.localizer.map.nearest_frames(float(fix.position[0]), float(fix.position[1]), k=1,
+                                                   max_distance_m=self.config.bootstrap_max_distance_m)
+        if not frames:
+            self.counters.no_prior += 1
+            return None, "no prior: no map frame near the first GNSS fix"
+        T = np.array(frames[0].T_world_body, dtype=float)
+        T[:2, 3] = fix.position[:2]
+        return T, ""
+
+    def _emit(self, meas: VisualMeasurement) -> None:
+        if not meas.available:
+            key = meas.reason.split(" (")[0]
+            self.counters.na_reasons[key] = self.counters.na_reasons.get(key, 0) + 1
+        for cb in self._meas_callbacks:
+            cb(meas)
+        lat = self.config.latency
+        if lat.mode == "none":
+            delay_ns = 0
+        elif lat.mode == "fixed":
+            delay_ns = int(lat.fixed_ms * 1e6)
+        else:
+            delay_ns = int(meas.timings.get("total_ms", 0.0) * lat.scale * 1e6)
+        self._pending.append((meas.stamp_ns + delay_ns, meas))
+        if self._newest_imu_ns is not None:
+            self._release(self._newest_imu_ns)
+
+    def _release(self, until_ns: int | None) -> None:
+        while self._pending and (until_ns is None or self._pending[0][0] <= until_ns):
+            _, meas = self._pending.popleft()
+            self.estimator.feed_visual(meas)
+

@@ -1,0 +1,245 @@
+"""Pipeline stage: replay an MCAP log against a map and write the fused trajectory.
+
+``main(log, map_path, out_dir, config, ...) -> Path`` streams the log in time order: IMU to the
+estimator, each camera epoch through DA4AD (prior = the estimator's prediction at the frame
+time, the measurement applied at the frame time after its latency), GNSS when configured. Ground
+truth is never an input: it is copied to the output and used to score. Outputs in OUT/:
+fused.mcap (ROS 2), fused_foxglove.mcap + foxglove_layout.json, fused.tum, measurements.csv,
+metrics.json, report.md and plots. Faults (missing or undecodable frames, IMU gaps, NaNs, a prior
+off the map) are counted, never fatal; Ctrl-C closes every output validly and still writes the
+metrics of what was processed.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
+
+from da4ad.fusion.so3 import yaw_jacobian
+from da4ad.fusion.state import IDX_P, IDX_TH
+from da4ad.io.errors import LogError
+from da4ad.io.reader import LogReader
+from da4ad.io.records import (CameraFrame, DecodeFailure, FusedState, GnssFix, ImuSample,
+                              PoseStamped, VisualMeasurement)
+from da4ad.io.writer import FoxgloveWriter, LogWriter, TumWriter
+
+from .foxglove import FoxgloveOutput
+from .pipeline import Pipeline, ReplayConfig, measured_pose, world_covariance
+from .report import ReplayRecord, write_report
+
+log = logging.getLogger(__name__)
+
+FUSED_TOPIC = "/da4ad/odometry"
+VISUAL_TOPIC = "/da4ad/visual_pose"
+DIAG_TOPIC = "/diagnostics"
+UNMEASURED_VAR = 1.0e6  # variance written for pose axes DA4AD does not measure (z, roll, pitch)
+
+
+def pose_covariance_6x6(P: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """ROS pose covariance over (x, y, z, rot_x, rot_y, rot_z) from the 15x15 error covariance:
+    the local (body) angular error rotated into the world frame, dtheta_world = R dtheta."""
+    J = np.zeros((6, 15))
+    J[:3, IDX_P] = np.eye(3)
+    J[3:, IDX_TH] = R
+    return J @ P[:15, :15] @ J.T
+
+
+@dataclass
+class Recorder:
+    """Arrays of a run, for metrics and plots (compact: a few floats per epoch)."""
+
+    t: list[int] = field(default_factory=list)
+    xyz: list[np.ndarray] = field(default_factory=list)
+    yaw: list[float] = field(default_factory=list)
+    cov3: list[np.ndarray] = field(default_factory=list)  # (x, y, yaw) covariance, world
+    status: list[int] = field(default_factory=list)
+    meas: list[VisualMeasurement] = field(default_factory=list)
+
+    def add_state(self, s: FusedState) -> None:
+        R = Rotation.from_quat(s.orientation).as_matrix()
+        J = np.zeros((3, s.covariance.shape[0]))
+        J[0, 0] = J[1, 1] = 1.0
+        J[2, IDX_TH] = yaw_jacobian(R)
+        self.t.append(s.stamp_ns)
+        self.xyz.append(np.asarray(s.position, float))
+        self.yaw.append(float(np.arctan2(R[1, 0], R[0, 0])))
+        self.cov3.append(J @ s.covariance @ J.T)
+        self.status.append(int(s.status))
+
+
+def _frame_groups(pending: dict[int, dict[str, CameraFrame]], before_ns: int | None
+                  ) -> list[tuple[int, dict[str, CameraFrame]]]:
+    """Pop rig epochs older than ``before_ns`` (all when None), oldest first."""
+    done = sorted(t for t in pending if before_ns is None or t < before_ns)
+    return [(t, pending.pop(t)) for t in done]
+
+
+def main(log_path: str | Path, map_path: str | Path, out_dir: str | Path,
+         config: ReplayConfig, weights: str | Path | None = None,
+         start_s: float | None = None, end_s: float | None = None, recover: bool = False,
+         progress: bool = True) -> Path:
+    """Replay ``log_path`` against ``map_path`` into ``out_dir``; returns the metrics.json path.
+    start_s / end_s: seconds after the log's first message (a window of the log)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    topics = config.topics
+    reader = LogReader(log_path, recover=recover, bad_messages="report")
+    channels = reader.channels()
+    image_topics = {topics.image.format(camera=c): c for c in config.cameras}
+    missing = [t for t in image_topics if t not in channels]
+    if missing:
+        raise LogError(f"{log_path}: camera topic(s) {', '.join(missing)} not in the log "
+                       f"(cameras {config.cameras}); it has: {', '.join(sorted(channels))}")
+    if topics.imu not in channels:
+        raise LogError(f"{log_path}: IMU topic {topics.imu} not in the log")
+    wanted = [topics.imu, *image_topics]
+    has_gnss = topics.gnss in channels
+    has_truth = topics.ground_truth in channels
+    wanted += [topics.gnss] * has_gnss + [topics.ground_truth] * has_truth
+    info = reader.summary()
+    t0_log = info.start_ns or 0
+    start_ns = None if start_s is None else t0_log + int(start_s * 1e9)
+    end_ns = None if end_s is None else t0_log + int(end_s * 1e9)
+
+    pipe = Pipeline.from_config(config, map_path, weights)
+    rec = Recorder()
+    truth: list[PoseStamped] = []
+    every = config.outputs.odometry_every
+    last_gyro = np.zeros(3)
+    t_wall0 = time.perf_counter()
+    first_ns: int | None = None
+    last_ns: int | None = None
+    interrupted = False
+    with LogWriter(out / "fused.mcap", datum=reader.datum) as fused, \
+            TumWriter(out / "fused.tum") as tum, \
+            FoxgloveWriter(out / "fused_foxglove.mcap") as fox_file:
+        fox = FoxgloveOutput(fox_file, enabled=config.outputs.foxglove,
+                             images=config.outputs.foxglove_images)
+        fused.write_tf_static(reader.static_transforms())
+
+        def on_state(s: FusedState) -> None:
+            rec.add_state(s)
+            if len(rec.t) % every:
+                return
+            R = Rotation.from_quat(s.orientation).as_matrix()
+            pose = PoseStamped(s.stamp_ns, s.position, s.orientation, "map", "base_link",
+                               s.velocity, last_gyro - s.gyro_bias, pose_covariance_6x6(s.covariance, R))
+            fused.write_odometry(FUSED_TOPIC, pose)
+            tum.write(s.stamp_ns, s.position, s.orientation)
+            fox.odometry(pose)
+
+        def on_measurement(m: VisualMeasurement) -> None:
+            rec.meas.append(m)
+            values = {"available": str(m.available).lower(), "reason": m.reason,
+                      "cameras": ",".join(m.cameras)}
+            values.update({k: f"{v:.2f}" for k, v in m.timings.items()})
+            fused.write_diagnostics(DIAG_TOPIC, m.stamp_ns, "da4ad/visual", 0 if m.available else 1,
+                                    "ok" if m.available else m.reason, values)
+            if m.available:
+                x, y, yaw = measured_pose(m)
+                C = world_covariance(m)
+                cov = np.diag([0, 0, UNMEASURED_VAR, UNMEASURED_VAR, UNMEASURED_VAR, 0]).astype(float)
+                idx = [0, 1, 5]
+                cov[np.ix_(idx, idx)] = C
+                z = float(pipe.estimator.latest().position[2]) if pipe.estimator.latest() else 0.0
+                q = Rotation.from_euler("z", yaw).as_quat()
+                p = PoseStamped(m.stamp_ns, np.array([x, y, z]), q, "map", "base_link", covariance=cov)
+                fused.write_pose_with_covariance(VISUAL_TOPIC, p)
+                fox.measurement(p)
+
+        pipe.on_state(on_state)
+        pipe.on_measurement(on_measurement)
+        pending: dict[int, dict[str, CameraFrame]] = {}
+        n_imu = sum(info.topics[t].message_count for t in [topics.imu] if t in info.topics)
+        bar = tqdm(total=n_imu, desc="replay", unit="imu", leave=False, mininterval=0.5,
+                   disable=not progress)
+        try:
+            for topic, msg in reader.messages(wanted, start_ns, end_ns):
+                stamp = getattr(msg, "stamp_ns", None)
+                if stamp is not None:
+                    first_ns = stamp if first_ns is None else first_ns
+                    last_ns = stamp if last_ns is None else max(last_ns, stamp)
+                if isinstance(msg, DecodeFailure):
+                    if topic in image_topics:
+                        pipe.feed_unusable_frame(msg.stamp_ns, f"undecodable image on {topic}")
+                    else:
+                        pipe.counters.na_reasons[f"undecodable message on {topic}"] = \
+                            pipe.counters.na_reasons.get(f"undecodable message on {topic}", 0) + 1
+                    continue
+                if isinstance(msg, ImuSample):
+                    # Rig epochs complete once the IMU has passed their stamp.
+                    for t, group in _frame_groups(pending, msg.stamp_ns):
+                        _feed_group(pipe, group, config.cameras, fox)
+                    last_gyro = np.asarray(msg.angular_velocity, float)
+                    pipe.feed_imu(msg)
+                    bar.update(1)
+                elif isinstance(msg, CameraFrame):
+                    pending.setdefault(msg.stamp_ns, {})[image_topics[topic]] = msg
+                    if len(pending[msg.stamp_ns]) == len(config.cameras):
+                        _feed_group(pipe, pending.pop(msg.stamp_ns), config.cameras, fox)
+                elif isinstance(msg, GnssFix):
+                    pipe.feed_gnss(msg)
+                elif isinstance(msg, PoseStamped) and topic == topics.ground_truth:
+                    truth.append(msg)
+                    fused.write_odometry(topics.ground_truth, msg)
+                    fox.truth(msg)
+            for _, group in _frame_groups(pending, None):
+                _feed_group(pipe, group, config.cameras, fox)
+            pipe.close()
+        except KeyboardInterrupt:
+            interrupted = True
+            log.warning("interrupted: closing the outputs of what was processed so far")
+            pipe.localizer.close()
+        finally:
+            bar.close()
+        fox.finish(out / "foxglove_layout.json", config.cameras)
+    wall = time.perf_counter() - t_wall0
+    _write_measurements_csv(out / "measurements.csv", rec.meas)
+    record = ReplayRecord.build(rec, truth, pipe, wall_s=wall,
+                                log_span_s=((last_ns or 0) - (first_ns or 0)) / 1e9,
+                                log_path=str(log_path), map_path=str(map_path),
+                                interrupted=interrupted, config=config)
+    metrics = write_report(out, record, plots_enabled=config.outputs.plots,
+                           map_xy=_map_positions(pipe))
+    if interrupted:
+        raise KeyboardInterrupt
+    return metrics
+
+
+def _feed_group(pipe: Pipeline, group: dict[str, CameraFrame], cameras: list[str],
+                fox: "FoxgloveOutput") -> None:
+    frames = [group[c] for c in cameras if c in group]
+    pipe.feed_frames(frames, missing=len(cameras) - len(frames))
+    for f in frames:
+        fox.image(f)
+
+
+def _map_positions(pipe: Pipeline) -> np.ndarray:
+    try:
+        ids = pipe.localizer.map.frame_ids()
+        return np.array([pipe.localizer.map.frame(i).T_world_body[:2, 3] for i in ids]) if ids else np.zeros((0, 2))
+    except Exception:  # the map is only decoration on the plot
+        return np.zeros((0, 2))
+
+
+def _write_measurements_csv(path: Path, meas: list[VisualMeasurement]) -> None:
+    tmp = path.with_suffix(".csv.partial")
+    with tmp.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["stamp_ns", "available", "reason", "prior_x", "prior_y", "prior_yaw",
+                    "dx", "dy", "dyaw", "var_dx", "var_dy", "var_dyaw", "total_ms"])
+        for m in meas:
+            var = np.diag(m.covariance) if m.available else [np.nan] * 3
+            w.writerow([m.stamp_ns, int(m.available), m.reason, *np.round(m.prior, 6),
+                        *np.round(m.offset, 6), *var, round(m.timings.get("total_ms", float("nan")), 3)])
+    tmp.replace(path)
+
+

@@ -1,0 +1,239 @@
+"""Pipeline stage: simulate trials of the route and write each as one ROS 2 MCAP log.
+
+``main(config, out_dir, ...) -> Path`` (hloc style) writes ``<out_dir>/<index>_<name>.mcap`` per
+trial and ``manifest.json``; a trial whose log already exists with the same settings is skipped.
+Messages are written in time order: IMU and ground truth at their rates, each camera frame with its
+CameraInfo, LiDAR scans, GNSS fixes, and /tf_static first. Header stamp = measurement time = log time.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from da4ad.io.errors import ConfigError
+from da4ad.io.records import CameraFrame, ImuSample, PoseStamped
+from da4ad.io.writer import LogWriter
+
+from .conditions import load_condition
+from .config import SimConfig
+from .gnss import simulate_gnss
+from .imu import simulate_imu_arrays
+from .lidar import Lidar
+from .render import Renderer
+from .route import Route, build_route
+from .town import Town, build_town
+from .trajectory import Trajectory, drive
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TrialSummary:
+    """What one simulated log holds."""
+
+    index: int
+    name: str
+    condition: str
+    seed: int
+    path: str
+    duration_s: float
+    distance_m: float
+    messages: dict[str, int] = field(default_factory=dict)
+    size_bytes: int = 0
+    wall_s: float = 0.0
+    skipped: bool = False
+    fingerprint: str = ""
+
+
+@dataclass
+class World:
+    """The static part shared by all trials: the route and the town built around it."""
+
+    route: Route
+    town: Town
+
+
+def build_world(cfg: SimConfig) -> World:
+    route = build_route(cfg.route, cfg.seed)
+    return World(route, build_town(route, cfg.town, cfg.seed + 1))
+
+
+def trial_trajectory(cfg: SimConfig, world: World, index: int) -> Trajectory:
+    """Trial ``index``'s ground-truth drive, starting at its own date."""
+    trial = cfg.trials[index]
+    start = cfg.start_utc_ns + int(trial.days_after_first * 86400e9)
+    return drive(world.route, cfg.drive, cfg.trial_seed(index), start_ns=start)
+
+
+def _fingerprint(cfg: SimConfig, index: int, cameras: list[str], duration_s: float | None) -> str:
+    blob = json.dumps([cfg.model_dump(mode="json"), index, cameras, duration_s], sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def simulate_trial(cfg: SimConfig, world: World, index: int, out_path: Path,
+                   cameras: list[str] | None = None, duration_s: float | None = None,
+                   renderer: Renderer | None = None, progress: bool = True) -> TrialSummary:
+    """Simulate trial ``index`` into ``out_path`` (written to a temporary name, renamed at the end;
+    Ctrl-C leaves a valid log of everything written so far)."""
+    if not 0 <= index < len(cfg.trials):
+        raise ConfigError(f"trials: no trial {index}; the config has {len(cfg.trials)} (0..{len(cfg.trials) - 1})")
+    trial = cfg.trials[index]
+    seed = cfg.trial_seed(index)
+    condition = load_condition(trial.condition)
+    infos = cfg.camera_infos(cameras)
+    traj = trial_trajectory(cfg, world, index)
+    t_end = traj.end_ns if duration_s is None else min(traj.end_ns, traj.start_ns + int(duration_s * 1e9))
+    scene = world.town.trial_scene(seed, condition)
+    renderer = renderer or Renderer(world.town, infos)
+    lidar = Lidar(cfg.lidar, renderer) if (trial.lidar or index == 0) else None
+    rng_frames = np.random.SeedSequence([seed, 1])
+    t0_wall = time.perf_counter()
+
+    imu_t, gyro, accel, _ = simulate_imu_arrays(traj, cfg.imu.rate_hz, cfg.imu.noise, seed + 1)
+    keep = imu_t <= t_end
+    imu_t, gyro, accel = imu_t[keep], gyro[keep], accel[keep]
+    gt_t = np.arange(traj.start_ns, t_end + 1, int(round(1e9 / cfg.ground_truth_rate_hz)), dtype=np.int64)
+    cam_t = np.arange(traj.start_ns, t_end + 1, int(round(1e9 / cfg.camera_rate_hz)), dtype=np.int64)
+    lidar_t = np.arange(traj.start_ns, t_end + 1, int(round(1e9 / cfg.lidar_rate_hz)), dtype=np.int64) \
+        if lidar is not None else np.zeros(0, np.int64)
+    gnss = [f for f in simulate_gnss(traj, cfg.gnss, seed + 2) if f.stamp_ns <= t_end] if cfg.gnss.enabled else []
+    gt = traj.sample(gt_t)
+
+    # One time-ordered schedule of (stamp, kind, index); ties keep the order of `kinds`.
+    kinds = ["imu", "gt", "gnss", "lidar", "camera"]
+    stamps = [imu_t, gt_t, np.array([f.stamp_ns for f in gnss], np.int64), lidar_t, cam_t]
+    sched_t = np.concatenate(stamps)
+    sched_k = np.concatenate([np.full(len(s), k) for k, s in enumerate(stamps)])
+    sched_i = np.concatenate([np.arange(len(s)) for s in stamps])
+    order = np.lexsort((sched_i, sched_k, sched_t))
+    counts = dict.fromkeys(["imu", "ground_truth", "gnss", "lidar", "camera"], 0)
+    topics = cfg.topics
+    gyro_var = cfg.imu.noise.gyroscope_noise_density**2 * cfg.imu.rate_hz
+    accel_var = cfg.imu.noise.accelerometer_noise_density**2 * cfg.imu.rate_hz
+    frame_seeds = rng_frames.generate_state(len(cam_t))
+
+    with LogWriter(out_path, datum=cfg.datum_lla) as writer:
+        writer.write_metadata("da4ad.trial", {
+            "index": str(index), "name": trial.name, "condition": trial.condition, "seed": str(seed),
+            "route_length_m": f"{world.route.length_m:.1f}", "cameras": ",".join(i.name for i in infos),
+            "fingerprint": _fingerprint(cfg, index, [i.name for i in infos], duration_s)})
+        writer.write_tf_static(cfg.static_transforms(infos), stamp_ns=int(traj.start_ns))
+        bar = tqdm(total=len(cam_t), desc=f"trial {index} {trial.name}", unit="frame",
+                   disable=not progress, leave=False)
+        for j in order:
+            kind, i = kinds[sched_k[j]], int(sched_i[j])
+            if kind == "imu":
+                writer.write_imu(topics.imu, ImuSample(int(imu_t[i]), gyro[i], accel[i]), gyro_var, accel_var)
+                counts["imu"] += 1
+            elif kind == "gt":
+                writer.write_odometry(topics.ground_truth, _gt_record(gt, i))
+                counts["ground_truth"] += 1
+            elif kind == "gnss":
+                writer.write_gnss(topics.gnss, gnss[i])
+                counts["gnss"] += 1
+            elif kind == "lidar":
+                T = traj.pose_matrix(int(lidar_t[i]))
+                scan = lidar.scan(T, int(lidar_t[i]), scene.instances_at(int(lidar_t[i])), seed + 3 + i)
+                writer.write_lidar(topics.lidar, scan)
+                counts["lidar"] += 1
+            else:
+                t = int(cam_t[i])
+                T = traj.pose_matrix(t)
+                views = renderer.render(T, condition, scene.instances_at(t), int(frame_seeds[i]))
+                for info in infos:
+                    rgb, _depth = views[info.name]
+                    writer.write_camera_info(topics.camera_info.format(camera=info.name), info, t)
+                    writer.write_image(topics.image.format(camera=info.name),
+                                       CameraFrame(t, info.name, rgb, info), cfg.jpeg_quality)
+                counts["camera"] += len(infos)
+                bar.update(1)
+        bar.close()
+    end_s = traj.sample(np.array([t_end]))
+    return TrialSummary(index, trial.name, trial.condition, seed, str(out_path),
+                        (t_end - traj.start_ns) / 1e9, float(end_s.u[0]), counts,
+                        out_path.stat().st_size, time.perf_counter() - t0_wall)
+
+
+def _gt_record(gt, i: int) -> PoseStamped:
+    return PoseStamped(int(gt.t_ns[i]), gt.position[i], gt.rotation[i].as_quat(), "map", "base_link",
+                       gt.velocity[i], gt.angular_velocity[i], None)
+
+
+def main(cfg: SimConfig, out_dir: Path, trials: list[int] | None = None,
+         cameras: list[str] | None = None, duration_s: float | None = None,
+         progress: bool = True) -> Path:
+    """Simulate the selected trials (default: all) into ``out_dir``; returns the manifest path.
+    Logs that already exist with the same settings (fingerprint in their metadata) are kept."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    trials = list(range(len(cfg.trials))) if trials is None else trials
+    cam_names = cfg.resolve_cameras(cameras)
+    world = build_world(cfg)
+    renderer = None
+    summaries: list[TrialSummary] = []
+    manifest_path = out_dir / "manifest.json"
+    for index in trials:
+        if not 0 <= index < len(cfg.trials):
+            raise ConfigError(f"--trials: no trial {index}; the config has {len(cfg.trials)} (0..{len(cfg.trials) - 1})")
+        trial = cfg.trials[index]
+        path = out_dir / f"{index:02d}_{trial.name}.mcap"
+        fp = _fingerprint(cfg, index, cam_names, duration_s)
+        existing = _existing_summary(manifest_path, index, fp)
+        if existing is not None and path.exists():
+            log.info("trial %d: %s exists with the same settings, skipped", index, path.name)
+            existing.skipped = True
+            summaries.append(existing)
+            continue
+        if renderer is None:
+            renderer = Renderer(world.town, cfg.camera_infos(cam_names))
+        s = simulate_trial(cfg, world, index, path, cam_names, duration_s, renderer, progress)
+        s.fingerprint = fp
+        summaries.append(s)
+        _write_manifest(manifest_path, cfg, world, cam_names, duration_s, summaries)
+    _write_manifest(manifest_path, cfg, world, cam_names, duration_s, summaries)
+    return manifest_path
+
+
+def _existing_summary(manifest: Path, index: int, fp: str) -> TrialSummary | None:
+    if not manifest.exists():
+        return None
+    try:
+        data = json.loads(manifest.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    for t in data.get("trials", []):
+        if t.get("index") == index and t.get("fingerprint") == fp:
+            fields = {k: t[k] for k in TrialSummary.__dataclass_fields__ if k in t}
+            return TrialSummary(**fields)
+    return None
+
+
+def _write_manifest(path: Path, cfg: SimConfig, world: World, cameras: list[str],
+                    duration_s: float | None, summaries: list[TrialSummary]) -> None:
+    trials = []
+    for s in summaries:
+        d = {k: getattr(s, k) for k in TrialSummary.__dataclass_fields__}
+        d["path"] = Path(s.path).name
+        d["mb_per_km"] = (s.size_bytes / 1e6) / max(s.distance_m / 1e3, 1e-9)
+        trials.append(d)
+    data = {
+        "seed": cfg.seed,
+        "route_length_m": world.route.length_m,
+        "intersections": len(world.route.intersections),
+        "cameras": cameras,
+        "duration_s": duration_s,
+        "datum_lla": list(cfg.datum_lla),
+        "topics": cfg.topics.model_dump(),
+        "trials": trials,
+    }
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    tmp.replace(path)
