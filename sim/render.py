@@ -1,0 +1,1101 @@
+"""Rasterized camera images and depth of the town (moderngl, headless EGL).
+
+One standalone OpenGL 3.3 context (Mesa llvmpipe on CPUs, the vendor driver on GPUs) holds the
+town's static triangles (one vertex buffer sorted by tile), the texture array, and the dynamic
+object templates. A frame is:
+
+1. static sun shadow map (re-rendered only when the car has moved ``shadow_recentre_m`` or the
+   sun changed) plus a small per-frame shadow map of the dynamic objects around the car;
+2. per camera: tiles within ``cull_radius_m`` that intersect the view frustum are drawn front to
+   back with one multi-draw-indirect call (opaque), then the foliage (alpha-cut), then the
+   instanced dynamic objects, then the sky behind everything;
+3. post-processing in numpy/cv2: exposure (fixed or automatic), filmic tone curve, lens fog
+   (blur + veil), vignetting, seeded sensor noise, 8-bit quantization.
+
+Projection convention (exact pinhole, pixel centres on integers): a point (x, y, z) in the
+camera's optical frame (x right, y down, z forward) lands at continuous pixel coordinates
+``u = fx * x / z + s * y / z + cx``, ``v = fy * y / z + cy``, and pixel (row r, column c) is
+the sample at (u, v) = (c, r); i.e. the OpenGL window coordinate is (u + 0.5, v + 0.5). The
+returned depth is the optical-frame z (metres) of the surface seen through that pixel centre,
++inf where only sky is seen. Depth is rendered as a float32 colour target from the
+perspective-correct interpolated view z, so it is exact up to float rounding.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import moderngl
+import numpy as np
+from pydantic import Field
+from scipy.spatial import cKDTree
+
+from da4ad.io.config import StrictModel
+from da4ad.io.errors import InputError
+from da4ad.io.records import CameraInfo
+
+from .conditions import Condition, kelvin_to_rgb
+from .textures import LAYER
+from .town import (GROUP_BRANCH, GROUP_DETAIL, GROUP_FOLIAGE, GROUP_FOLIAGE_FAR, GROUP_MAIN,
+                   MATERIAL_PROPS,
+                   PERSON_PIVOTS, VERTEX_FORMAT, Instance, Material, Town)
+
+
+class RenderConfig(StrictModel):
+    """Renderer settings (metres unless noted)."""
+
+    cull_radius_m: float = Field(150.0, gt=10.0)  # static tiles farther than this are not drawn
+    near_m: float = Field(0.1, gt=0.0)  # near clip plane
+    far_m: float = Field(600.0, gt=10.0)  # far clip plane
+    shadow_map_size: int = Field(2048, ge=256, le=8192)  # texels per edge, static shadow map
+    shadow_extent_m: float = Field(240.0, gt=20.0)  # ground square covered by the static map
+    shadow_recentre_m: float = Field(45.0, gt=1.0)  # re-render when the car is this far off centre
+    dynamic_shadow_size: int = Field(512, ge=0, le=4096)  # 0 disables dynamic-object shadows
+    dynamic_shadow_extent_m: float = Field(60.0, gt=5.0)
+    max_lights: int = Field(8, ge=0, le=16)  # nearest street lights lit at night
+    light_radius_m: float = Field(70.0, gt=1.0)  # street lights farther away are ignored
+    haze_density: float = Field(0.0012, ge=0.0)  # 1/m aerial perspective in clear air
+    instance_radius_m: float = Field(120.0, gt=1.0)  # dynamic objects farther away are skipped
+    detail_radius_m: float = Field(75.0, gt=1.0)  # small static details (markings, poles, signs)
+    branch_radius_m: float = Field(110.0, gt=1.0)  # bare branches (when crowns are sparse)
+    foliage_lod_m: float = Field(25.0, ge=0.0)  # beyond this, tiles use low-polygon crowns
+
+
+MAX_MATERIALS = 24
+_MAT_DEFINES = "\n".join(f"#define MAT_{m.name} {int(m)}" for m in Material)
+
+_INSTANCE_GLSL = """
+// Instanced objects: animate a pedestrian's limbs (bones 1-4 swing about hips/shoulders around
+// the object y axis), then apply the instance's model matrix (rows i_r0..i_r2).
+void instance_transform(inout vec3 p, inout vec3 n, int mat, float bone_f, vec4 r0, vec4 r1,
+                        vec4 r2, float phase) {
+    if (mat == MAT_PERSON) {
+        int bone = int(bone_f + 0.5);
+        if (bone > 0) {
+            float sgn = (bone == 1 || bone == 4) ? 1.0 : -1.0;
+            float a = sgn * (bone < 3 ? 0.42 : 0.35) * sin(phase);
+            vec3 pv = u_pivots[bone];
+            vec3 q = p - pv;
+            float c = cos(a), s = sin(a);
+            p = pv + vec3(c * q.x + s * q.z, q.y, -s * q.x + c * q.z);
+            n = vec3(c * n.x + s * n.z, n.y, -s * n.x + c * n.z);
+        }
+    }
+    vec4 p4 = vec4(p, 1.0);
+    p = vec3(dot(r0, p4), dot(r1, p4), dot(r2, p4));
+    n = normalize(vec3(dot(r0.xyz, n), dot(r1.xyz, n), dot(r2.xyz, n)));
+}
+"""
+
+# Sky radiance along a world direction (gradient, sun glow and disc, a cloud layer); used by
+# the sky pass and by reflections.
+_SKY_GLSL = """
+vec3 sky_color(vec3 d) {
+    float h = clamp(d.z, 0.0, 1.0);
+    vec3 c = mix(u_sky_hor, u_sky_zen, sqrt(h));
+    float sd = max(dot(d, u_sun_dir), 0.0);
+    c += u_sun_col * (0.15 * pow(sd, 6.0) + 6.0 * pow(sd, 400.0)) * (1.0 - u_cloud);
+    if (d.z > 0.02 && u_cloud > 0.0) {
+        vec2 cp = d.xy / d.z * 0.0035;
+        float cn = 0.65 * texture(u_tex, vec3(cp, NOISE_LAYER)).r
+                 + 0.35 * texture(u_tex, vec3(cp * 5.0, NOISE_LAYER)).g;
+        float cm = smoothstep(1.0 - u_cloud, 1.15 - 0.6 * u_cloud, cn);
+        c = mix(c, u_cloud_col * (0.85 + 0.3 * cn), cm * smoothstep(0.02, 0.2, d.z));
+    }
+    if (d.z < 0.0) c = u_sky_hor * 0.8;
+    return c;
+}
+"""
+
+_VS = """
+in vec3 in_pos; in vec3 in_nrm; in vec2 in_uv; in float in_layer; in float in_mat;
+in vec3 in_tint; in float in_aux;
+in vec4 i_r0; in vec4 i_r1; in vec4 i_r2; in vec4 i_ca; in vec4 i_cb;
+uniform mat4 u_vp;
+uniform vec3 u_pivots[5];
+out vec3 v_world; out vec3 v_nrm; out vec2 v_uv; out float v_aux;
+flat out vec3 v_tint; flat out float v_layer; flat out float v_mat; flat out vec4 v_cb;
+INSTANCE_GLSL
+void main() {
+    vec3 p = in_pos; vec3 n = in_nrm; vec3 tint = in_tint;
+    int mat = int(in_mat + 0.5);
+#ifdef INSTANCED
+    instance_transform(p, n, mat, in_aux, i_r0, i_r1, i_r2, i_ca.w);
+    if (mat == MAT_PERSON)
+        tint = in_tint.r > 1.5 ? i_cb.rgb : (in_tint.r > 0.5 ? i_ca.rgb : vec3(1.0));
+    else
+        tint = i_ca.rgb;
+    v_cb = i_cb;
+#else
+    v_cb = vec4(0.0);
+#endif
+    v_world = p; v_nrm = n; v_uv = in_uv; v_tint = tint; v_aux = in_aux;
+    v_layer = in_layer; v_mat = in_mat;
+    gl_Position = u_vp * vec4(p, 1.0);
+}
+"""
+
+_FS = """
+uniform sampler2DArray u_tex;
+uniform sampler2DShadow u_shadow;
+uniform sampler2DShadow u_dshadow;
+uniform mat4 u_light_vp; uniform mat4 u_dlight_vp;
+uniform float u_bias; uniform float u_dbias; uniform int u_use_dshadow;
+uniform vec3 u_cam;
+uniform vec3 u_sun_dir; uniform vec3 u_sun_col; uniform float u_shadow_strength;
+uniform vec3 u_amb;
+uniform vec3 u_sky_zen; uniform vec3 u_sky_hor; uniform float u_cloud; uniform vec3 u_cloud_col;
+uniform float u_fog; uniform vec3 u_fog_col;
+uniform float u_snow; uniform float u_wet;
+uniform vec3 u_foliage[4]; uniform int u_n_foliage; uniform float u_density;
+uniform float u_snow_aff[MAXMAT]; uniform float u_wet_aff[MAXMAT];
+uniform int u_night; uniform float u_window_frac;
+uniform int u_n_lights; uniform vec3 u_light_pos[16]; uniform vec3 u_light_col;
+uniform vec3 u_head_pos[2]; uniform vec3 u_head_dir; uniform vec3 u_head_col;
+uniform vec4 u_view_z;  // row 3 of world->optical: optical z = dot(u_view_z, (p, 1))
+in vec3 v_world; in vec3 v_nrm; in vec2 v_uv; in float v_aux;
+flat in vec3 v_tint; flat in float v_layer; flat in float v_mat; flat in vec4 v_cb;
+layout(location = 0) out vec4 o_col;
+layout(location = 1) out float o_depth;
+
+float hash12(vec2 p) {
+    vec3 p3 = fract(vec3(p.xyx) * 0.1031);
+    p3 += dot(p3, p3.yzx + 33.33);
+    return fract((p3.x + p3.y) * p3.z);
+}
+
+SKY_GLSL
+
+float shadow_vis(vec3 wp, vec3 n) {
+    float vis = 1.0;
+    vec3 p = wp + n * 0.06;
+    vec4 ls = u_light_vp * vec4(p, 1.0);
+    vec3 s = ls.xyz * 0.5 + 0.5;
+    if (s.x > 0.0 && s.x < 1.0 && s.y > 0.0 && s.y < 1.0)
+        vis = texture(u_shadow, vec3(s.xy, s.z - u_bias));
+    if (u_use_dshadow == 1) {
+        vec4 ld = u_dlight_vp * vec4(p, 1.0);
+        vec3 sd = ld.xyz * 0.5 + 0.5;
+        if (sd.x > 0.0 && sd.x < 1.0 && sd.y > 0.0 && sd.y < 1.0)
+            vis = min(vis, texture(u_dshadow, vec3(sd.xy, sd.z - u_dbias)));
+    }
+    return vis;
+}
+
+void main() {
+    int mat = int(v_mat + 0.5);
+    vec4 tx = texture(u_tex, vec3(v_uv, v_layer));
+#ifdef FOLIAGE
+    float keep = 1.0 - u_density + (fract(v_aux * 7.31) - 0.5) * 0.2;
+    if (tx.a < keep) discard;
+#endif
+    vec3 n = normalize(v_nrm);
+    if (!gl_FrontFacing) n = -n;
+    vec3 V = u_cam - v_world;
+    float dist = length(V);
+    V /= max(dist, 1e-4);
+    vec3 base = tx.rgb;
+    float tintable = (mat == MAT_FACADE || mat == MAT_CAR || mat == MAT_AWNING || mat == MAT_PERSON)
+                     ? step(0.9, tx.a) : 1.0;
+    vec3 tint = v_tint;
+    bool leafy = (mat == MAT_FOLIAGE || mat == MAT_FOLIAGE_FAR);
+    if (leafy && u_n_foliage > 0) {
+        int k = int(fract(v_aux) * float(u_n_foliage));
+        tint = u_foliage[min(k, u_n_foliage - 1)] * v_tint * 1.35;  // palette ~ final albedo
+    }
+    base *= mix(vec3(1.0), tint, tintable);
+    vec3 alb = base * base;  // sRGB-ish texture -> linear albedo
+    float spec = 0.0;        // mirror-like reflectance (Fresnel scaled)
+    float rough_spec = 0.0;  // sun highlight strength
+    bool glass = (mat == MAT_FACADE || mat == MAT_CAR) && tx.a < 0.1;
+    if (glass) { spec = 0.35; rough_spec = 1.0; }
+    if (mat == MAT_CAR && tx.a > 0.9) { spec = 0.06; rough_spec = 0.5; }
+    bool road = (mat == MAT_ROAD || mat == MAT_PAINT);
+    vec4 nz = vec4(0.5);
+    float wear = 0.5;
+#if defined(WET) || defined(SNOW)
+    nz = texture(u_tex, vec3(v_world.xy / 64.0, NOISE_LAYER));
+    wear = texture(u_tex, vec3(v_world.xy / 9.0, NOISE_LAYER)).g;
+#endif
+    bool lane_ok = road && v_aux < 50.0;
+    float lat = abs(v_aux);
+    // Wheel tracks: worn darker on dry roads, cleared of snow, filled with water when wet.
+    if (road) {  // large-scale tone variation hides the 4 m repetition of the asphalt texture
+        float big = texture(u_tex, vec3(v_world.xy / 48.0, NOISE_LAYER)).r;
+        alb *= 0.8 + 0.4 * big;
+    }
+    float track = 0.0;
+    if (lane_ok) {
+        float lw = LANE_W;
+        float q = mod(lat, lw) - lw * 0.5;          // offset from the lane centre
+        track = smoothstep(0.35, 0.1, abs(abs(q) - 0.8));
+        if (mat == MAT_ROAD) alb *= 1.0 - 0.12 * track;
+    }
+#ifdef WET
+    float wa = u_wet * u_wet_aff[mat] * smoothstep(0.3, 0.8, n.z);
+    if (wa > 0.0) {
+        float puddle = road ? smoothstep(0.25, 0.75, nz.a + 0.25 * wear - 0.2) * u_wet : 0.0;
+        puddle = max(puddle, road ? (1.0 - tx.a) * u_wet : 0.0);  // water in cracks
+        alb *= mix(1.0, 0.42, wa) * (1.0 - 0.55 * puddle);
+        spec = max(spec, wa * (0.18 + 0.8 * puddle));
+        rough_spec = max(rough_spec, wa * 2.0);
+    }
+#endif
+#ifdef SNOW
+    float sa = u_snow * u_snow_aff[mat];
+    if (sa > 0.0) {
+        float up = smoothstep(0.35, 0.85, n.z);
+        float cover = sa * up;
+        vec3 snow_tx = texture(u_tex, vec3(v_world.xy / 2.0, SNOW_LAYER)).rgb;
+        float patchy = smoothstep(0.15, 0.75, nz.g * 0.7 + wear * 0.5 + u_snow * 0.35);
+        if (road) cover *= patchy * (1.0 - 0.85 * track) * (lane_ok ? 1.0 : 0.6);
+        else cover *= mix(0.55, 1.0, patchy);
+        cover = clamp(cover * 1.4, 0.0, 1.0);
+        alb = mix(alb, snow_tx * snow_tx * 0.95, cover);
+        spec *= 1.0 - cover;
+    }
+#endif
+    // Lighting (linear HDR).
+    float ndl = max(dot(n, u_sun_dir), 0.0);
+    if (leafy) ndl = 0.35 + 0.65 * ndl;  // thin leaves transmit light
+    float vis = ndl > 0.0 ? shadow_vis(v_world, n) : 0.0;
+    vis = mix(1.0, vis, u_shadow_strength);
+    float hemi = 0.55 + 0.45 * n.z;
+    float occl = 1.0;
+    if (mat == MAT_FACADE || mat == MAT_WALL) occl = 0.75 + 0.25 * smoothstep(0.0, 6.0, v_world.z - GROUND_Z);
+    vec3 light = u_sun_col * ndl * vis + u_amb * hemi * occl;
+    vec3 emit = vec3(0.0);
+#ifdef NIGHT
+    for (int i = 0; i < u_n_lights; ++i) {
+        vec3 L = u_light_pos[i] - v_world;
+        float d2 = dot(L, L);
+        vec3 Ld = L * inversesqrt(d2);
+        float cone = smoothstep(-0.1, 0.6, Ld.z);  // lamps shine downwards
+        light += u_light_col * (max(dot(n, Ld), 0.0) * cone / (1.0 + d2));
+        if (spec > 0.0) {
+            vec3 H = normalize(Ld + V);
+            light += u_light_col * spec * 25.0 * pow(max(dot(n, H), 0.0), 60.0) * cone / (1.0 + d2);
+        }
+    }
+    for (int i = 0; i < 2; ++i) {
+        vec3 L = u_head_pos[i] - v_world;
+        float d2 = dot(L, L);
+        vec3 Ld = L * inversesqrt(d2);
+        float cone = smoothstep(0.88, 0.97, dot(-Ld, u_head_dir));
+        light += u_head_col * (max(dot(n, Ld), 0.0) * cone / (1.0 + d2));
+    }
+    if (glass && mat == MAT_FACADE) {
+        vec2 cell = floor(v_uv);
+        if (hash12(cell + vec2(v_aux * 131.0, v_aux * 71.0)) < u_window_frac)
+            emit += vec3(1.0, 0.72, 0.42) * (0.5 + 0.5 * hash12(cell * 3.1 + v_aux));
+    }
+    if (mat == MAT_LAMP && n.z < -0.5) emit += u_light_col * 6.0;
+    if (mat == MAT_SHOP_SIGN) emit += alb * 1.2;
+    if (mat == MAT_CAR && v_cb.w > 0.5) {
+        if (abs(tx.a - 0.5) < 0.06) emit += vec3(4.0, 3.8, 3.4);
+        if (abs(tx.a - 0.25) < 0.06) emit += vec3(2.0, 0.1, 0.05);
+    }
+#endif
+    if (mat == MAT_SIGNAL) {
+        float state = floor(hash12(floor(v_world.xy / 20.0)) * 2.0);  // red or green per junction
+        float lit = (int(v_aux + 0.5) == int(state) * 2) ? 1.0 : 0.03;
+        emit += v_tint * 3.0 * lit;
+    }
+    vec3 col = alb * light + emit;
+    // Specular: sky reflection with Schlick Fresnel, plus the sun highlight.
+    if (spec > 0.0) {
+        vec3 R = reflect(-V, n);
+        float fres = 0.04 + 0.96 * pow(1.0 - max(dot(n, V), 0.0), 5.0);
+        col += sky_color(R) * spec * fres * 1.5;
+        vec3 H = normalize(u_sun_dir + V);
+        col += u_sun_col * vis * rough_spec * 0.6 * pow(max(dot(n, H), 0.0), 120.0);
+    }
+    // Fog and aerial haze.
+    float f = exp(-u_fog * dist);
+    col = mix(u_fog_col, col, f);
+    o_col = vec4(col, 1.0);
+    o_depth = dot(u_view_z, vec4(v_world, 1.0));  // exact: affine in the interpolated position
+}
+"""
+
+_SKY_VS = """
+in vec2 in_xy;
+out vec2 v_xy;
+void main() { v_xy = in_xy; gl_Position = vec4(in_xy, 1.0, 1.0); }
+"""
+
+_SKY_FS = """
+uniform sampler2DArray u_tex;
+uniform mat3 u_ray;   // NDC (x, y, 1) -> world direction (unnormalized)
+uniform vec3 u_sun_dir; uniform vec3 u_sun_col;
+uniform vec3 u_sky_zen; uniform vec3 u_sky_hor; uniform float u_cloud; uniform vec3 u_cloud_col;
+uniform float u_fog; uniform vec3 u_fog_col;
+in vec2 v_xy;
+layout(location = 0) out vec4 o_col;
+layout(location = 1) out float o_depth;
+SKY_GLSL
+void main() {
+    vec3 d = normalize(u_ray * vec3(v_xy, 1.0));
+    vec3 c = sky_color(d);
+    // Fog hides the sky near the horizon (and all of it in dense fog).
+    float f = exp(-u_fog * 600.0 / max(d.z + 0.05, 0.05));
+    o_col = vec4(mix(u_fog_col, c, f), 1.0);
+    o_depth = uintBitsToFloat(0x7F800000u);  // +inf: no surface
+}
+"""
+
+_POST_FS = """
+uniform sampler2D u_hdr;
+uniform float u_gain; uniform float u_vig; uniform vec4 u_K; uniform vec2 u_size;
+uniform float u_lens; uniform float u_lod; uniform float u_noise; uniform uint u_seed;
+layout(location = 0) out vec4 o_col;
+uint pcg(uint v) {
+    uint state = v * 747796405u + 2891336453u;
+    uint word = ((state >> ((state >> 28u) + 4u)) ^ state) * 277803737u;
+    return (word >> 22u) ^ word;
+}
+// Approximately standard normal from one hash: the sum of four 8-bit uniforms (Irwin-Hall),
+// centred and scaled to unit variance (good to the tails that 8-bit images can show).
+float gauss(uint a) {
+    uint h = pcg(a);
+    float s = float(h & 255u) + float((h >> 8) & 255u) + float((h >> 16) & 255u) + float(h >> 24);
+    return (s / 255.0 - 2.0) * 1.7320508;
+}
+vec3 aces(vec3 x) {
+    return clamp((x * (2.51 * x + 0.03)) / (x * (2.43 * x + 0.59) + 0.14), 0.0, 1.0);
+}
+void main() {
+    ivec2 ij = ivec2(gl_FragCoord.xy);  // (column u, row v) of the image
+    vec3 c = texelFetch(u_hdr, ij, 0).rgb;
+    vec2 uv = (vec2(ij) + 0.5) / u_size;
+    vec3 glow = vec3(0.0);
+    if (u_lens > 0.0) {  // condensation: blur (mip taps) and a glowing veil
+        vec3 b = 0.5 * (textureLod(u_hdr, uv, u_lod).rgb + textureLod(u_hdr, uv, u_lod + 1.0).rgb);
+        glow = textureLod(u_hdr, uv, u_lod + 2.5).rgb;
+        c = mix(c, b, 0.9 * u_lens);
+    }
+    vec3 d = pow(aces(c * u_gain), vec3(1.0 / 2.2));
+    if (u_lens > 0.0) {
+        vec3 g = pow(aces(glow * u_gain), vec3(1.0 / 2.2));
+        d = d * (1.0 - 0.45 * u_lens) + (0.72 * 0.45) * u_lens + max(g - 0.55, 0.0) * 1.5 * u_lens;
+    }
+    vec2 xy = (vec2(ij) - u_K.zw) / u_K.xy;
+    float r2 = dot(xy, xy);
+    float cos4 = 1.0 / ((1.0 + r2) * (1.0 + r2));
+    d *= 1.0 - u_vig * (1.0 - cos4);
+    if (u_noise > 0.0) {
+        uint base = (uint(ij.y) * 8192u + uint(ij.x)) * 3u + pcg(u_seed);
+        vec3 n = vec3(gauss(base), gauss(base + 1u), gauss(base + 2u));
+        d += u_noise * n * sqrt(clamp(d, 0.02, 1.0));
+    }
+    o_col = vec4(clamp(d, 0.0, 1.0), 1.0);
+}
+"""
+
+_DEPTH_VS = """
+in vec3 in_pos; in vec2 in_uv; in float in_layer; in float in_mat; in float in_aux;
+in vec3 in_nrm;
+in vec4 i_r0; in vec4 i_r1; in vec4 i_r2; in vec4 i_ca;
+uniform mat4 u_vp; uniform vec4 u_view_z; uniform vec3 u_pivots[5];
+uniform vec3 u_origin;
+out vec2 v_uv; out float v_viewz; out vec3 v_nrm; out vec3 v_world;
+flat out float v_layer; flat out float v_mat; out float v_aux;
+INSTANCE_GLSL
+void main() {
+    vec3 p = in_pos; vec3 n = in_nrm;
+    int mat = int(in_mat + 0.5);
+#ifdef INSTANCED
+    instance_transform(p, n, mat, in_aux, i_r0, i_r1, i_r2, i_ca.w);
+#endif
+    v_uv = in_uv; v_layer = in_layer; v_mat = in_mat; v_aux = in_aux; v_nrm = n; v_world = p;
+    v_viewz = dot(u_view_z, vec4(p, 1.0));
+    gl_Position = u_vp * vec4(p, 1.0);
+}
+"""
+
+# Shadow and LiDAR depth passes: z only (shadow) or (view z, intensity) (LiDAR).
+_DEPTH_FS = """
+uniform sampler2DArray u_tex; uniform float u_density; uniform float u_refl[MAXMAT];
+uniform vec3 u_origin;
+in vec2 v_uv; in float v_viewz; in vec3 v_nrm; in vec3 v_world;
+flat in float v_layer; flat in float v_mat; in float v_aux;
+#ifdef LIDAR
+layout(location = 0) out vec2 o_out;
+#endif
+void main() {
+    int mat = int(v_mat + 0.5);
+#ifdef FOLIAGE
+    float a = texture(u_tex, vec3(v_uv, v_layer)).a;
+    float keep = 1.0 - u_density + (fract(v_aux * 7.31) - 0.5) * 0.2;
+    if (a < keep) discard;
+#endif
+#ifdef LIDAR
+    float r = u_refl[mat];
+    if (mat == MAT_FACADE || mat == MAT_CAR) {
+        float a2 = texture(u_tex, vec3(v_uv, v_layer)).a;
+        if (a2 < 0.1) r = 0.05;  // glass returns little
+    }
+    vec3 d = normalize(v_world - u_origin);
+    float inc = abs(dot(normalize(v_nrm), d));
+    o_out = vec2(v_viewz, r * (0.3 + 0.7 * inc));
+#endif
+}
+"""
+
+
+def _program_source(body: str, defines: dict[str, str | int | float]) -> str:
+    head = ["#version 330", _MAT_DEFINES, f"#define MAXMAT {MAX_MATERIALS}",
+            f"#define NOISE_LAYER {float(LAYER['noise'])}", f"#define SNOW_LAYER {float(LAYER['snow'])}"]
+    head += [f"#define {k} {v}" for k, v in defines.items()]
+    body = body.replace("INSTANCE_GLSL", _INSTANCE_GLSL).replace("SKY_GLSL", _SKY_GLSL)
+    return "\n".join(head) + "\n" + body
+
+
+def projection_matrix(cam: CameraInfo, near: float, far: float) -> np.ndarray:
+    """(4,4) OpenGL clip matrix from the camera's optical frame (see the module docstring:
+    image row v maps to window y = v + 0.5, so the framebuffer rows are image rows)."""
+    K = np.asarray(cam.K, float)
+    W, H = cam.width, cam.height
+    a = (far + near) / (far - near)
+    b = -2.0 * far * near / (far - near)
+    return np.array([
+        [2 * K[0, 0] / W, 2 * K[0, 1] / W, 2 * (K[0, 2] + 0.5) / W - 1, 0.0],
+        [0.0, 2 * K[1, 1] / H, 2 * (K[1, 2] + 0.5) / H - 1, 0.0],
+        [0.0, 0.0, a, b],
+        [0.0, 0.0, 1.0, 0.0]])
+
+
+def _look_ortho(direction: np.ndarray, centre: np.ndarray, corners: np.ndarray, margin: float
+                ) -> np.ndarray:
+    """(4,4) world -> clip orthographic matrix looking along ``direction`` (unit, towards the
+    scene) that contains ``corners`` (N,3) with ``margin`` metres of depth slack."""
+    f = direction / np.linalg.norm(direction)
+    up = np.array([0.0, 0.0, 1.0]) if abs(f[2]) < 0.95 else np.array([0.0, 1.0, 0.0])
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    V = np.eye(4)
+    V[0, :3], V[1, :3], V[2, :3] = r, u, -f
+    V[:3, 3] = -V[:3, :3] @ centre
+    pc = (V[:3, :3] @ (corners - centre).T).T
+    lo, hi = pc.min(0), pc.max(0)
+    z_near, z_far = -hi[2] - margin, -lo[2] + margin  # eye looks down -z
+    O = np.eye(4)
+    O[0, 0], O[0, 3] = 2 / (hi[0] - lo[0]), -(hi[0] + lo[0]) / (hi[0] - lo[0])
+    O[1, 1], O[1, 3] = 2 / (hi[1] - lo[1]), -(hi[1] + lo[1]) / (hi[1] - lo[1])
+    O[2, 2], O[2, 3] = -2 / (z_far - z_near), -(z_far + z_near) / (z_far - z_near)
+    return O @ V
+
+
+def camera_info(name: str, width: int, height: int, fx: float, fy: float | None = None,
+                cx: float | None = None, cy: float | None = None,
+                position_m: tuple[float, float, float] = (1.5, 0.0, 1.6), yaw_deg: float = 0.0,
+                pitch_deg: float = 5.0) -> CameraInfo:
+    """A CameraInfo mounted at ``position_m`` in the body frame (FLU), looking along body +x
+    turned by yaw (left positive) and pitched down by ``pitch_deg``; cx, cy default to the
+    image centre ((W-1)/2 would be the exact centre; we use W/2, H/2 as the config does)."""
+    from scipy.spatial.transform import Rotation
+
+    fy = fx if fy is None else fy
+    cx = width / 2 if cx is None else cx
+    cy = height / 2 if cy is None else cy
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    R0 = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # optical -> FLU axes
+    R = Rotation.from_euler("ZY", [np.radians(yaw_deg), np.radians(pitch_deg)]).as_matrix() @ R0
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = position_m
+    return CameraInfo(name, int(width), int(height), K, T)
+
+
+def _aces(x: np.ndarray) -> np.ndarray:
+    """Narkowicz's fit of the ACES filmic tone curve (linear HDR -> [0, 1])."""
+    return np.clip((x * (2.51 * x + 0.03)) / (x * (2.43 * x + 0.59) + 0.14), 0.0, 1.0)
+
+
+@dataclass
+class _CameraTarget:
+    info: CameraInfo
+    fbo: moderngl.Framebuffer  # HDR colour + optical z + depth buffer
+    color: moderngl.Texture  # RGBA16F linear HDR (mipmapped for exposure metering and lens blur)
+    depth: moderngl.Texture  # R32F optical z
+    out_fbo: moderngl.Framebuffer  # 8-bit display image after post-processing
+    proj: np.ndarray
+
+
+class Renderer:
+    """Renders camera images + depth of a :class:`~da4ad.sim.town.Town` (one GL context)."""
+
+    def __init__(self, town: Town, cameras: list[CameraInfo], config: RenderConfig | None = None,
+                 ctx: moderngl.Context | None = None) -> None:
+        self.town = town
+        self.cfg = config or RenderConfig()
+        self.ctx = ctx or moderngl.create_standalone_context(backend="egl")
+        with self.ctx:
+            self._init_resources(town, cameras)
+
+    def _init_resources(self, town: Town, cameras: list[CameraInfo]) -> None:
+        ctx = self.ctx
+        self.cameras = list(cameras)
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise InputError(f"renderer: camera names must be unique, got {names}")
+        mesh = town.mesh
+        self.mesh = mesh
+        self.vbo = ctx.buffer(mesh.vertices.tobytes())
+        self.identity_inst = ctx.buffer(np.array([1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 1, 1, 1, 0,
+                                                  0, 0, 0, 0], np.float32).tobytes())
+        tex = town.textures.images
+        self.tex = ctx.texture_array((tex.shape[2], tex.shape[1], tex.shape[0]), 4, tex.tobytes())
+        self.tex.build_mipmaps()
+        self.tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        self.tex.repeat_x = self.tex.repeat_y = True
+        self.templates = {k: ctx.buffer(v.tobytes()) for k, v in town.templates.items()}
+        self.template_vertices = {k: len(v) for k, v in town.templates.items()}
+        # Bounding radius of each template (for culling instances).
+        self.template_radius = {k: float(np.linalg.norm(v[:, :3], axis=1).max())
+                                for k, v in town.templates.items()}
+        self.inst_buf = ctx.buffer(reserve=20 * 4 * 4096, dynamic=True)
+        self.indirect = ctx.buffer(reserve=20 * (len(mesh.tiles) + 1), dynamic=True)
+        self.sky_vbo = ctx.buffer(np.array([-1, -1, 3, -1, -1, 3], np.float32).tobytes())
+        self._programs: dict[tuple, moderngl.Program] = {}
+        self._vaos: dict[tuple, moderngl.VertexArray] = {}
+        self.sky_prog = ctx.program(vertex_shader=_program_source(_SKY_VS, {}),
+                                    fragment_shader=_program_source(_SKY_FS, {}))
+        self.sky_vao = ctx.vertex_array(self.sky_prog, [(self.sky_vbo, "2f", "in_xy")])
+        self.post_prog = ctx.program(vertex_shader=_program_source(_SKY_VS, {}),
+                                     fragment_shader=_program_source(_POST_FS, {}))
+        self.post_vao = ctx.vertex_array(self.post_prog, [(self.sky_vbo, "2f", "in_xy")])
+        self.targets = {c.name: self._target(c) for c in self.cameras}
+        # Shadow maps.
+        n = self.cfg.shadow_map_size
+        self.shadow_tex = ctx.depth_texture((n, n))
+        self.shadow_tex.compare_func = "<="
+        self.shadow_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        self.shadow_tex.repeat_x = self.shadow_tex.repeat_y = False
+        self.shadow_fbo = ctx.framebuffer(depth_attachment=self.shadow_tex)
+        self._shadow_key: tuple | None = None
+        self._shadow_centre = np.zeros(3)
+        self.shadow_vp = np.eye(4)
+        self._shadow_bias = 0.0
+        m = max(self.cfg.dynamic_shadow_size, 1)
+        self.dshadow_tex = ctx.depth_texture((m, m))
+        self.dshadow_tex.compare_func = "<="
+        self.dshadow_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        self.dshadow_tex.repeat_x = self.dshadow_tex.repeat_y = False
+        self.dshadow_fbo = ctx.framebuffer(depth_attachment=self.dshadow_tex)
+        self.dshadow_vp = np.eye(4)
+        self._dshadow_bias = 0.0
+        self.light_tree = cKDTree(town.street_lights) if len(town.street_lights) else None
+        self.tile_centre = mesh.bounds.mean(1)
+        self.tile_radius = np.linalg.norm(mesh.bounds[:, 1] - mesh.bounds[:, 0], axis=1) / 2
+        self.ground_z = float(np.median(mesh.bounds[:, 0, 2]))
+        self.last_stats: dict[str, float] = {}
+
+    # -- resources --------------------------------------------------------------------------
+    def _target(self, cam: CameraInfo) -> _CameraTarget:
+        ctx = self.ctx
+        W, H = int(cam.width), int(cam.height)
+        if W <= 0 or H <= 0 or np.asarray(cam.K).shape != (3, 3):
+            raise InputError(f"camera {cam.name}: needs positive width/height and a 3x3 K")
+        color = ctx.texture((W, H), 4, dtype="f2")
+        color.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        color.repeat_x = color.repeat_y = False
+        depth = ctx.texture((W, H), 1, dtype="f4")
+        fbo = ctx.framebuffer([color, depth], ctx.depth_renderbuffer((W, H)))
+        out_fbo = ctx.framebuffer([ctx.texture((W, H), 4)])
+        return _CameraTarget(cam, fbo, color, depth, out_fbo,
+                             projection_matrix(cam, self.cfg.near_m, self.cfg.far_m))
+
+    def _program(self, kind: str, defines: tuple[tuple[str, str], ...]) -> moderngl.Program:
+        key = (kind, defines)
+        if key not in self._programs:
+            d = dict(defines)
+            d["LANE_W"] = f"{self.town.route.config.lane_width_m:.4f}"
+            d["GROUND_Z"] = f"{self.ground_z:.3f}"
+            if kind == "main":
+                vs, fs = _VS, _FS
+            else:
+                vs, fs = _DEPTH_VS, _DEPTH_FS
+            prog = self.ctx.program(vertex_shader=_program_source(vs, d),
+                                    fragment_shader=_program_source(fs, d))
+            self._programs[key] = prog
+            if "u_tex" in prog:
+                prog["u_tex"] = 0
+            if "u_shadow" in prog:
+                prog["u_shadow"] = 1
+            if "u_dshadow" in prog:
+                prog["u_dshadow"] = 2
+            if "u_pivots" in prog:
+                piv = np.zeros((5, 3), np.float32)
+                for b, p in PERSON_PIVOTS.items():
+                    piv[b] = p
+                prog["u_pivots"].write(piv.tobytes())
+            arr = np.zeros(MAX_MATERIALS, np.float32)
+            for name, idx in (("u_snow_aff", 0), ("u_wet_aff", 1), ("u_refl", 2)):
+                if name in prog:
+                    for m, props in MATERIAL_PROPS.items():
+                        arr[int(m)] = props[idx]
+                    prog[name].write(arr.tobytes())
+        return self._programs[key]
+
+    def _vao(self, prog_key: tuple, source: str) -> moderngl.VertexArray:
+        """VAO binding a program to the static buffer or a template (+ the instance buffer)."""
+        key = (prog_key, source)
+        if key not in self._vaos:
+            prog = self._program(*prog_key)
+            vbo = self.vbo if source == "static" else self.templates[source]
+            inst = self.identity_inst if source == "static" else self.inst_buf
+            names = ["in_pos", "in_nrm", "in_uv", "in_layer", "in_mat", "in_tint", "in_aux"]
+            fmt = VERTEX_FORMAT.split()
+            # Unused attributes are skipped with padding so the stride stays 56 bytes.
+            parts = []
+            for f, n in zip(fmt, names):
+                parts.append(f if n in prog else f"{int(f[0]) * 4}x")
+            attrs = [n for n in names if n in prog]
+            inames = ["i_r0", "i_r1", "i_r2", "i_ca", "i_cb"]
+            iparts = [("4f" if n in prog else "16x") for n in inames]
+            iattrs = [n for n in inames if n in prog]
+            content = [(vbo, " ".join(parts), *attrs)]
+            if iattrs:
+                content.append((inst, " ".join(iparts) + " /i", *iattrs))
+            self._vaos[key] = self.ctx.vertex_array(prog, content)
+        return self._vaos[key]
+
+    # -- culling ----------------------------------------------------------------------------
+    def _visible_tiles(self, vp: np.ndarray, eye: np.ndarray, radius: float) -> np.ndarray:
+        """Indices of tiles within ``radius`` of ``eye`` whose box meets the clip volume,
+        sorted front to back."""
+        d = np.linalg.norm(self.tile_centre[:, :2] - eye[:2], axis=1)
+        cand = np.flatnonzero(d - self.tile_radius < radius)
+        if not len(cand):
+            return cand
+        b = self.mesh.bounds[cand]
+        corners = np.stack([np.stack([b[:, i, 0], b[:, j, 1], b[:, k, 2]], -1)
+                            for i in (0, 1) for j in (0, 1) for k in (0, 1)], 1)  # (T,8,3)
+        c = np.einsum("ij,tkj->tki", vp[:, :3], corners) + vp[:, 3]
+        w = c[..., 3]
+        out = ((c[..., 0] < -w).all(1) | (c[..., 0] > w).all(1) | (c[..., 1] < -w).all(1) |
+               (c[..., 1] > w).all(1) | (c[..., 2] < -w).all(1) | (c[..., 2] > w).all(1))
+        vis = cand[~out]
+        return vis[np.argsort(d[np.searchsorted(cand, vis)])]
+
+    def _draw_static(self, prog_key: tuple, tiles: np.ndarray, group: int) -> int:
+        ranges = self.mesh.ranges[tiles, group]
+        ranges = ranges[ranges[:, 1] > 0]
+        if not len(ranges):
+            return 0
+        # moderngl reads 5 uint32 per command (stride 20) even for arrays; the 5th is unused.
+        cmd = np.zeros((len(ranges), 5), np.uint32)
+        cmd[:, 0] = ranges[:, 1]
+        cmd[:, 1] = 1
+        cmd[:, 2] = ranges[:, 0]
+        self.indirect.write(cmd.tobytes())
+        self._vao(prog_key, "static").render_indirect(self.indirect, moderngl.TRIANGLES,
+                                                     count=len(cmd))
+        return int(ranges[:, 1].sum()) // 3
+
+    def _instance_groups(self, instances: list[Instance], eye: np.ndarray, radius: float
+                         ) -> dict[str, np.ndarray]:
+        """Per template kind, the (N, 20) float32 instance rows within ``radius`` of eye:
+        the model matrix's top three rows (12), colour + walk phase (4), colour2 + lights (4)."""
+        if not instances:
+            return {}
+        pos = np.array([inst.T_world_object[:2, 3] for inst in instances])
+        near = np.flatnonzero(np.hypot(pos[:, 0] - eye[0], pos[:, 1] - eye[1]) <= radius)
+        groups: dict[str, list[int]] = {}
+        for k in near:
+            groups.setdefault(instances[k].kind, []).append(int(k))
+        out = {}
+        for kind, idx in groups.items():
+            if kind not in self.templates:
+                raise InputError(f"instance {instances[idx[0]].uid}: unknown kind {kind!r}; "
+                                 f"valid: {', '.join(sorted(self.templates))}")
+            rows = np.empty((len(idx), 20), np.float32)
+            for n, k in enumerate(idx):
+                inst = instances[k]
+                rows[n, 0:12] = inst.T_world_object[:3, :4].ravel()
+                rows[n, 12:15] = inst.color
+                rows[n, 15] = inst.phase
+                rows[n, 16:19] = inst.color2
+                rows[n, 19] = 1.0 if inst.lights else 0.0
+            out[kind] = rows
+        return out
+
+    def _draw_instances(self, prog_key: tuple, groups: dict[str, np.ndarray],
+                        vp: np.ndarray | None = None) -> int:
+        tris = 0
+        for kind, rows in groups.items():
+            if vp is not None:  # frustum-cull by bounding sphere centre (+ radius slack)
+                c = rows[:, [3, 7, 11]].astype(np.float64)
+                h = c @ vp[:, :3].T + vp[:, 3]
+                r = self.template_radius[kind]
+                keep = (h[:, 0] > -h[:, 3] - 3 * r) & (h[:, 0] < h[:, 3] + 3 * r) & \
+                    (h[:, 3] > -r)
+                rows = rows[keep]
+            if not len(rows):
+                continue
+            if rows.nbytes > self.inst_buf.size:
+                self.inst_buf.orphan(rows.nbytes * 2)
+            self.inst_buf.write(rows.tobytes())
+            self._vao(prog_key, kind).render(moderngl.TRIANGLES, instances=len(rows))
+            tris += len(rows) * self.template_vertices[kind] // 3
+        return tris
+
+    # -- shadows ----------------------------------------------------------------------------
+    def _update_shadows(self, cond: Condition, eye: np.ndarray, groups_all: list[Instance]
+                        ) -> None:
+        sun = cond.sun_direction
+        lit = cond.sun_elevation_deg > 0.5 and cond.shadow_strength > 0 and cond.sun_intensity > 0
+        if not lit:
+            return
+        key = (tuple(np.round(sun, 6)), round(cond.foliage_density, 4))
+        ctx = self.ctx
+        if self._shadow_key != key or np.linalg.norm(eye[:2] - self._shadow_centre[:2]) > \
+                self.cfg.shadow_recentre_m:
+            e = self.cfg.shadow_extent_m / 2
+            c = np.array([eye[0], eye[1], float(self.town.ground_height(eye[0], eye[1]))])
+            corners = np.array([[c[0] + sx * e, c[1] + sy * e, c[2] + z] for sx in (-1, 1)
+                                for sy in (-1, 1) for z in (-5.0, 35.0)])
+            vp = _look_ortho(-sun, c, corners, margin=200.0)
+            self.shadow_vp = vp
+            depth_range = 2.0 / abs(vp[2, 2]) if vp[2, 2] != 0 else 1.0
+            self._shadow_bias = 0.08 / depth_range
+            tiles = self._tiles_in_ortho(vp)
+            self.shadow_fbo.use()
+            ctx.viewport = (0, 0, self.cfg.shadow_map_size, self.cfg.shadow_map_size)
+            self.shadow_fbo.clear(depth=1.0)
+            ctx.disable(moderngl.CULL_FACE)
+            ctx.polygon_offset = (1.5, 2.0)
+            self._depth_pass_static(vp, tiles, cond, lidar=False)
+            ctx.polygon_offset = (0.0, 0.0)
+            self._shadow_key = key
+            self._shadow_centre = c
+
+    def _update_dynamic_shadow(self, cond: Condition, eye: np.ndarray,
+                               groups: dict[str, np.ndarray]) -> bool:
+        if self.cfg.dynamic_shadow_size <= 0 or not groups:
+            return False
+        if not (cond.sun_elevation_deg > 0.5 and cond.shadow_strength > 0 and cond.sun_intensity > 0):
+            return False
+        e = self.cfg.dynamic_shadow_extent_m / 2
+        c = np.array([eye[0], eye[1], float(self.town.ground_height(eye[0], eye[1]))])
+        corners = np.array([[c[0] + sx * e, c[1] + sy * e, c[2] + z] for sx in (-1, 1)
+                            for sy in (-1, 1) for z in (-3.0, 4.0)])
+        vp = _look_ortho(-cond.sun_direction, c, corners, margin=20.0)
+        self.dshadow_vp = vp
+        self._dshadow_bias = 0.05 / (2.0 / abs(vp[2, 2]))
+        ctx = self.ctx
+        self.dshadow_fbo.use()
+        m = self.cfg.dynamic_shadow_size
+        ctx.viewport = (0, 0, m, m)
+        self.dshadow_fbo.clear(depth=1.0)
+        ctx.disable(moderngl.CULL_FACE)
+        ctx.polygon_offset = (1.5, 2.0)
+        key = ("depth", (("INSTANCED", "1"),))
+        prog = self._program(*key)
+        prog["u_vp"].write(vp.T.astype(np.float32).tobytes())
+        self._draw_instances(key, groups)
+        ctx.polygon_offset = (0.0, 0.0)
+        return True
+
+    def _tiles_in_ortho(self, vp: np.ndarray) -> np.ndarray:
+        b = self.mesh.bounds
+        corners = np.stack([np.stack([b[:, i, 0], b[:, j, 1], b[:, k, 2]], -1)
+                            for i in (0, 1) for j in (0, 1) for k in (0, 1)], 1)
+        c = np.einsum("ij,tkj->tki", vp[:3, :3], corners) + vp[:3, 3]
+        out = ((c[..., 0] < -1).all(1) | (c[..., 0] > 1).all(1) | (c[..., 1] < -1).all(1) |
+               (c[..., 1] > 1).all(1))
+        return np.flatnonzero(~out)
+
+    def _depth_pass_static(self, vp: np.ndarray, tiles: np.ndarray, cond: Condition,
+                           lidar: bool, view_z: np.ndarray | None = None,
+                           origin: np.ndarray | None = None, lod_eye: np.ndarray | None = None,
+                           detail_radius_m: float | None = None) -> int:
+        """Draw static tiles with the depth (shadow) or LiDAR program. With ``lod_eye`` the
+        camera's level-of-detail rules apply (details near only, low-polygon far crowns);
+        without, everything is drawn at full detail (the rarely rendered shadow map)."""
+        tris = 0
+        base = (("LIDAR", "1"),) if lidar else ()
+        if lod_eye is not None:
+            d = np.linalg.norm(self.tile_centre[tiles, :2] - lod_eye[:2], axis=1) - \
+                self.tile_radius[tiles]
+        else:
+            d = np.zeros(len(tiles))
+        dr = self.cfg.detail_radius_m if detail_radius_m is None else detail_radius_m
+        passes = [(GROUP_MAIN, tiles), (GROUP_DETAIL, tiles[d < dr])]
+        if cond.foliage_density < 0.9:
+            passes.append((GROUP_BRANCH, tiles[d < self.cfg.branch_radius_m]))
+        if cond.foliage_density > 0.0:
+            near = d < self.cfg.foliage_lod_m
+            passes += [(GROUP_FOLIAGE, tiles[near]), (GROUP_FOLIAGE_FAR, tiles[~near])]
+        for group, tl in passes:
+            if not len(tl):
+                continue
+            foliage = group in (GROUP_FOLIAGE, GROUP_FOLIAGE_FAR) and cond.foliage_density < 0.95
+            key = ("depth", base + ((("FOLIAGE", "1"),) if foliage else ()))
+            prog = self._program(*key)
+            prog["u_vp"].write(vp.T.astype(np.float32).tobytes())
+            if "u_density" in prog:
+                prog["u_density"] = float(cond.foliage_density)
+            if view_z is not None and "u_view_z" in prog:
+                prog["u_view_z"].write(view_z.astype(np.float32).tobytes())
+            if origin is not None and "u_origin" in prog:
+                prog["u_origin"].write(origin.astype(np.float32).tobytes())
+            self.tex.use(0)
+            tris += self._draw_static(key, tl, group)
+        return tris
+
+    # -- main entry -------------------------------------------------------------------------
+    def _flags(self, cond: Condition) -> tuple[tuple[str, str], ...]:
+        f = []
+        if cond.night:
+            f.append(("NIGHT", "1"))
+        if cond.snow_coverage > 0:
+            f.append(("SNOW", "1"))
+        if cond.wet_road > 0:
+            f.append(("WET", "1"))
+        return tuple(f)
+
+    def _set_scene_uniforms(self, prog: moderngl.Program, cond: Condition, eye: np.ndarray,
+                            T_world_body: np.ndarray, use_dshadow: bool) -> None:
+        sun_on = cond.sun_elevation_deg > -2.0
+        sun_col = cond.sun_color * cond.sun_intensity * (1.0 if sun_on else 0.0)
+        # Near the horizon the sun dims and reddens through more air.
+        sun_col = sun_col * float(np.clip(np.sin(np.radians(cond.sun_elevation_deg)) * 6, 0, 1))
+        vals = {
+            "u_cam": eye, "u_sun_dir": cond.sun_direction, "u_sun_col": sun_col,
+            "u_shadow_strength": cond.shadow_strength if cond.sun_elevation_deg > 0.5 else 0.0,
+            "u_amb": np.asarray(cond.ambient_color) * cond.ambient_intensity,
+            "u_sky_zen": np.asarray(cond.sky_zenith_color), "u_sky_hor": np.asarray(cond.sky_horizon_color),
+            "u_cloud": cond.cloud_cover,
+            "u_cloud_col": np.asarray(cond.sky_horizon_color) * 0.6 + 0.4 * np.asarray(cond.ambient_color) * cond.ambient_intensity,
+            "u_fog": cond.fog_density + self.cfg.haze_density,
+            "u_fog_col": np.asarray(cond.fog_color) if cond.fog_density > 0 else np.asarray(cond.sky_horizon_color),
+            "u_snow": cond.snow_coverage, "u_wet": cond.wet_road,
+            "u_density": cond.foliage_density, "u_window_frac": cond.window_light_fraction,
+            "u_bias": self._shadow_bias, "u_dbias": self._dshadow_bias,
+            "u_use_dshadow": 1 if use_dshadow else 0,
+        }
+        for k, v in vals.items():
+            if k in prog:
+                if isinstance(v, np.ndarray):
+                    prog[k].write(v.astype(np.float32).tobytes())
+                else:
+                    prog[k] = v
+        if "u_foliage" in prog:
+            pal = np.zeros((4, 3), np.float32)
+            cols = np.asarray(cond.foliage_colors, np.float32)[:4]
+            pal[: len(cols)] = np.sqrt(np.clip(cols, 0, None))  # palette is linear; shader squares
+            prog["u_foliage"].write(pal.tobytes())
+            prog["u_n_foliage"] = len(cols)
+        if "u_light_vp" in prog:
+            prog["u_light_vp"].write(self.shadow_vp.T.astype(np.float32).tobytes())
+        if "u_dlight_vp" in prog:
+            prog["u_dlight_vp"].write(self.dshadow_vp.T.astype(np.float32).tobytes())
+        if cond.night and "u_n_lights" in prog:
+            n = 0
+            pos = np.zeros((16, 3), np.float32)
+            if self.light_tree is not None and self.cfg.max_lights > 0:
+                k = min(self.cfg.max_lights, len(self.town.street_lights))
+                d, idx = self.light_tree.query(eye, k=k)
+                idx = np.atleast_1d(idx)[np.atleast_1d(d) < self.cfg.light_radius_m]
+                n = len(idx)
+                pos[:n] = self.town.street_lights[idx]
+            prog["u_n_lights"] = n
+            prog["u_light_pos"].write(pos.tobytes())
+            prog["u_light_col"].write((cond.street_light_color * cond.street_light_intensity
+                                       ).astype(np.float32).tobytes())
+            R = T_world_body[:3, :3]
+            heads = np.array([T_world_body[:3, :3] @ np.array([2.3, s, 0.7]) + T_world_body[:3, 3]
+                              for s in (0.7, -0.7)], np.float32)
+            prog["u_head_pos"].write(heads.tobytes())
+            hd = R @ np.array([1.0, 0.0, -0.06])
+            prog["u_head_dir"].write((hd / np.linalg.norm(hd)).astype(np.float32).tobytes())
+            prog["u_head_col"].write((kelvin_to_rgb(4500.0) * cond.headlight_intensity
+                                      ).astype(np.float32).tobytes())
+
+    def render(self, T_world_body: np.ndarray, condition: Condition, instances: list[Instance],
+               frame_seed: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Images of every camera at body pose ``T_world_body`` (4,4).
+
+        Returns camera name -> (rgb (H,W,3) uint8, depth (H,W) float32 optical z in metres,
+        +inf for sky). Deterministic in (pose, condition, instances, frame_seed).
+        """
+        T_wb = np.asarray(T_world_body, float)
+        if T_wb.shape != (4, 4) or not np.isfinite(T_wb).all():
+            raise InputError("render: T_world_body must be a finite (4, 4) matrix")
+        with self.ctx:  # several renderers may live in one process: make ours current
+            return self._render(T_wb, condition, instances, frame_seed)
+
+    def _render(self, T_wb: np.ndarray, condition: Condition, instances: list[Instance],
+                frame_seed: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        ctx = self.ctx
+        eye_body = T_wb[:3, 3]
+        self._update_shadows(condition, eye_body, instances)
+        groups = self._instance_groups(instances, eye_body, self.cfg.instance_radius_m)
+        use_d = self._update_dynamic_shadow(condition, eye_body, groups)
+        flags = self._flags(condition)
+        dense = condition.foliage_density >= 0.95
+        out = {}
+        stats = {"triangles": 0, "tiles": 0}
+        for ci, (name, tgt) in enumerate(self.targets.items()):
+            cam = tgt.info
+            T_wc = T_wb @ np.asarray(cam.T_body_camera, float)
+            view = np.linalg.inv(T_wc)
+            vp = tgt.proj @ view
+            eye = T_wc[:3, 3]
+            W, H = cam.width, cam.height
+            tgt.fbo.use()
+            ctx.viewport = (0, 0, W, H)
+            tgt.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+            ctx.enable(moderngl.DEPTH_TEST)
+            ctx.depth_func = "<"
+            ctx.front_face = "cw"  # image rows run down the framebuffer, which mirrors winding
+            self.tex.use(0)
+            self.shadow_tex.use(1)
+            self.dshadow_tex.use(2)
+            tiles = self._visible_tiles(vp, eye, self.cfg.cull_radius_m)
+            d_tile = np.linalg.norm(self.tile_centre[tiles, :2] - eye[:2], axis=1) - \
+                self.tile_radius[tiles]
+            stats["tiles"] += len(tiles)
+            passes = [(GROUP_MAIN, tiles, flags, True),
+                      (GROUP_DETAIL, tiles[d_tile < self.cfg.detail_radius_m], flags, True)]
+            if condition.foliage_density < 0.9:
+                passes.append((GROUP_BRANCH, tiles[d_tile < self.cfg.branch_radius_m], flags, True))
+            if condition.foliage_density > 0.0:
+                # Full crowns are drawn opaque and back-face culled (cheap, early depth test);
+                # sparse crowns are alpha-cut and two-sided. Far tiles use low-polygon crowns.
+                ff = flags if dense else flags + (("FOLIAGE", "1"),)
+                near = d_tile < self.cfg.foliage_lod_m
+                passes.append((GROUP_FOLIAGE, tiles[near], ff, dense))
+                passes.append((GROUP_FOLIAGE_FAR, tiles[~near], ff, dense))
+            def main_program(pass_flags: tuple) -> tuple:
+                key = ("main", pass_flags)
+                prog = self._program(*key)
+                prog["u_vp"].write(vp.T.astype(np.float32).tobytes())
+                prog["u_view_z"].write(view[2].astype(np.float32).tobytes())
+                self._set_scene_uniforms(prog, condition, eye, T_wb, use_d)
+                return key
+
+            for group, tl, pass_flags, cull in passes:
+                (ctx.enable if cull else ctx.disable)(moderngl.CULL_FACE)
+                stats["triangles"] += self._draw_static(main_program(pass_flags), tl, group)
+            ctx.enable(moderngl.CULL_FACE)
+            stats["triangles"] += self._draw_instances(
+                main_program(flags + (("INSTANCED", "1"),)), groups, vp)
+            # Sky behind everything (depth test at the far plane).
+            ctx.disable(moderngl.CULL_FACE)
+            ctx.depth_func = "<="
+            sp = self.sky_prog
+            inv_p = np.linalg.inv(tgt.proj)
+            # World ray direction for NDC (x, y) on the far plane, as a 3x3 on (x, y, 1).
+            M = inv_p[:3, [0, 1, 3]] + inv_p[:3, [2]] * np.array([[0, 0, 1]])
+            sp["u_ray"].write((T_wc[:3, :3] @ M).T.astype(np.float32).tobytes())
+            self._set_scene_uniforms(sp, condition, eye, T_wb, False)
+            self.sky_vao.render(moderngl.TRIANGLES)
+            ctx.depth_func = "<"
+            ctx.disable(moderngl.DEPTH_TEST)
+            rgb = self._post(condition, tgt, (int(frame_seed) * 2654435761 + ci * 40503) & 0xFFFFFFFF)
+            ctx.enable(moderngl.DEPTH_TEST)
+            depth = np.frombuffer(tgt.depth.read(), np.float32).reshape(H, W).copy()
+            out[name] = (rgb, depth)
+        self.last_stats = stats
+        return out
+
+    # -- post-processing ----------------------------------------------------------------------
+    def exposure_gain(self, cond: Condition, tgt: _CameraTarget) -> float:
+        """Exposure multiplier: 2^EV (times a base) or, with auto exposure, the gain that brings
+        the mean display brightness of the frame (metered on mip level 2) to the target."""
+        gain = 2.0 ** cond.exposure_ev * 0.6
+        if not cond.auto_exposure:
+            return gain
+        W, H = tgt.info.width, tgt.info.height
+        lw, lh = max(W >> 2, 1), max(H >> 2, 1)
+        sub = np.frombuffer(tgt.color.read(level=2), np.float16).reshape(lh, lw, 4)[..., :3]
+        lum = np.nan_to_num(sub.astype(np.float32) @ np.array([0.2126, 0.7152, 0.0722], np.float32),
+                            posinf=60.0)
+        for _ in range(4):  # fixed point: scale until the mean display brightness hits target
+            m = float((_aces(lum * gain) ** (1 / 2.2)).mean())
+            gain *= float(np.clip((cond.auto_exposure_target / max(m, 1e-4)) ** 2.2, 0.25, 4.0))
+        return float(np.clip(gain, 0.02, 60.0))
+
+    def _post(self, cond: Condition, tgt: _CameraTarget, seed: int) -> np.ndarray:
+        """HDR -> display uint8 (H,W,3) on the GPU: exposure, ACES tone curve, lens fog (mip
+        blur + veil), cos^4 vignetting, seeded Gaussian sensor noise."""
+        tgt.color.build_mipmaps()
+        gain = self.exposure_gain(cond, tgt)
+        W, H = tgt.info.width, tgt.info.height
+        K = np.asarray(tgt.info.K, float)
+        p = self.post_prog
+        tgt.out_fbo.use()
+        self.ctx.viewport = (0, 0, W, H)
+        tgt.color.use(3)
+        p["u_hdr"] = 3
+        p["u_gain"] = gain
+        p["u_vig"] = float(cond.vignetting)
+        p["u_K"].write(np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float32).tobytes())
+        p["u_size"].write(np.array([W, H], np.float32).tobytes())
+        p["u_lens"] = float(cond.lens_fog)
+        p["u_lod"] = float(np.log2(max(W, 64) / 64.0) + 1.0 + 1.5 * cond.lens_fog)
+        # More gain (dark scenes) means more visible noise, as on a real sensor.
+        amp = cond.sensor_noise_std * float(np.sqrt(np.clip(gain / 0.6, 1.0, 25.0)))
+        p["u_noise"] = amp
+        p["u_seed"] = seed
+        self.post_vao.render(moderngl.TRIANGLES)
+        raw = tgt.out_fbo.read(components=3, alignment=1)
+        return np.frombuffer(raw, np.uint8).reshape(H, W, 3).copy()
+
+    # -- depth views for the LiDAR -----------------------------------------------------------
+    def depth_views(self, T_world_views: list[np.ndarray], K: np.ndarray, size: tuple[int, int],
+                    condition: Condition, instances: list[Instance], radius_m: float,
+                    detail_radius_m: float | None = None) -> np.ndarray:
+        """Render pinhole views (optical frames T_world_view (4,4)) with intrinsics K at
+        size (W, H): returns (V, H, W, 2) float32 (optical z m or +inf, LiDAR reflectivity)."""
+        with self.ctx:
+            return self._depth_views(T_world_views, K, size, condition, instances, radius_m,
+                                     detail_radius_m)
+
+    def _depth_views(self, T_world_views: list[np.ndarray], K: np.ndarray, size: tuple[int, int],
+                     condition: Condition, instances: list[Instance], radius_m: float,
+                     detail_radius_m: float | None) -> np.ndarray:
+        W, H = size
+        key = (W, H)
+        if getattr(self, "_lidar_key", None) != key:
+            self._lidar_tex = self.ctx.texture((W, H), 2, dtype="f4")
+            self._lidar_fbo = self.ctx.framebuffer([self._lidar_tex], self.ctx.depth_renderbuffer((W, H)))
+            self._lidar_key = key
+        cam = CameraInfo("lidar_view", W, H, np.asarray(K, float), np.eye(4))
+        P = projection_matrix(cam, self.cfg.near_m, self.cfg.far_m)
+        ctx = self.ctx
+        out = np.empty((len(T_world_views), H, W, 2), np.float32)
+        origin = T_world_views[0][:3, 3]
+        groups = self._instance_groups(instances, origin, radius_m + 10.0)
+        tris = 0
+        for v, T in enumerate(T_world_views):
+            view = np.linalg.inv(T)
+            vp = P @ view
+            self._lidar_fbo.use()
+            ctx.viewport = (0, 0, W, H)
+            self._lidar_fbo.clear(np.inf, 0.0, 0.0, 0.0, depth=1.0)
+            ctx.enable(moderngl.DEPTH_TEST)
+            ctx.depth_func = "<"
+            ctx.disable(moderngl.CULL_FACE)
+            tiles = self._visible_tiles(vp, T[:3, 3], radius_m)
+            tris += self._depth_pass_static(vp, tiles, condition, lidar=True, view_z=view[2],
+                                            origin=T[:3, 3], lod_eye=T[:3, 3],
+                                            detail_radius_m=detail_radius_m)
+            key_l = ("depth", (("LIDAR", "1"), ("INSTANCED", "1")))
+            prog = self._program(*key_l)
+            prog["u_vp"].write(vp.T.astype(np.float32).tobytes())
+            prog["u_view_z"].write(view[2].astype(np.float32).tobytes())
+            if "u_origin" in prog:
+                prog["u_origin"].write(T[:3, 3].astype(np.float32).tobytes())
+            tris += self._draw_instances(key_l, groups, vp)
+            out[v] = np.frombuffer(self._lidar_tex.read(), np.float32).reshape(H, W, 2)
+        self.last_stats = {"lidar_triangles": tris}
+        return out
+
+    def release(self) -> None:
+        """Free the GL context (the renderer is unusable afterwards)."""
+        self.ctx.release()
