@@ -8,14 +8,14 @@ imu:                                   # continuous-time noise model (Kalibr / O
   accelerometer_random_walk: 3.0e-4    # m/s^3/sqrt(Hz)   accelerometer bias random walk
   gyroscope_random_walk: 2.0e-5        # rad/s^2/sqrt(Hz) gyroscope bias random walk
 
-propagation:
+propagation:                           # nominal integration, gravity, batching
   integration: rk4                     # midpoint | rk4 (Simpson on the world acceleration)
   gravity: 9.80665                     # m/s^2, world gravity is (0, 0, -gravity) in ENU
   estimate_gravity: false              # true: 18-dim error state with dg
   gravity_sigma: 0.02                  # m/s^2, initial std per axis when estimated
   batch_size: 32                       # IMU samples buffered before a propagation batch
 
-time:
+time:                                  # history, delays, gaps, jumps
   history_s: 2.0                       # s of states and samples kept for rewinds
   max_measurement_delay_s: 1.0         # s; older measurements are dropped (counted)
   max_imu_gap_s: 0.05                  # s; longer gaps between IMU samples are bridged, counted
@@ -24,7 +24,7 @@ time:
   processing_delay_s: 0.0              # s of the newest IMU held back from batch processing, so
                                        # measurements up to this late need no rewind (outputs lag)
 
-init:
+init:                                  # first state and alignment
   mode: auto                           # auto (from the first fixes) | given (call initialize())
   alignment: auto                      # auto | static | moving
   alignment_window_s: 0.5              # s of IMU averaged for gravity direction and gyro bias
@@ -52,25 +52,25 @@ init:
     gyro_bias_static: 5.0e-4           # rad/s after averaging the gyro at rest
 
 visual:                                # DA4AD: absolute x, y, yaw = prior composed with offset
-  enabled: true
+  enabled: true                        # fuse DA4AD results
   inflation: 1.0                       # multiplies the covariance rotated into the world
   variance_floor: [1.0e-4, 1.0e-4, 1.0e-6]   # m^2, m^2, rad^2 (diagonal of R)
-  gate:
-    enabled: true
+  gate:                                # chi-square gate of this measurement type
+    enabled: true                      # apply the chi-square gate (false: accept every measurement)
     probability: 0.999                 # gate = chi2.ppf(probability, 3) = 16.27
 
-gnss:
-  enabled: true
+gnss:                                  # GNSS position (ENU) with its covariance
+  enabled: true                        # fuse GNSS results
   use_z: false                         # also fuse the height
   lever_arm: [0.0, 0.0, 0.0]           # m, antenna in the body frame (FLU)
-  inflation: 1.0
+  inflation: 1.0                       # multiplies the fix covariance (unitless)
   variance_floor: [1.0e-4, 1.0e-4, 1.0e-4]   # m^2
-  gate:
-    enabled: true
-    probability: 0.999
+  gate:                                # chi-square gate of this measurement type
+    enabled: true                      # apply the chi-square gate (false: accept every measurement)
+    probability: 0.999                 # gate = chi2.ppf(probability, dof)
 
 height:                                # road-plane pseudo-measurements
-  enabled: true
+  enabled: true                        # apply the height pseudo-measurement
   body_height: 0.0                     # m, body origin above the road surface
   sigma: 0.05                          # m
   level_enabled: true                  # body z axis along the road normal
@@ -79,20 +79,20 @@ height:                                # road-plane pseudo-measurements
   gradient_step: 0.5                   # m, central difference of a plain height function
   interval_s: 0.2                      # s between pseudo-updates without absolute measurements
                                        # (they also come with every absolute measurement)
-  gate:
-    enabled: true
-    probability: 0.9999
+  gate:                                # chi-square gate of this measurement type
+    enabled: true                      # apply the chi-square gate (false: accept every measurement)
+    probability: 0.9999                # gate = chi2.ppf(probability, dof)
 
 nonholonomic:                          # zero lateral / vertical velocity (rear axle point)
-  enabled: true
+  enabled: true                        # apply the nonholonomic pseudo-measurement
   sigma_lateral: 0.05                  # m/s
   sigma_vertical: 0.05                 # m/s
   lever_arm: [0.0, 0.0, 0.0]           # m, the constrained point in the body frame
   min_speed: 0.0                       # m/s; below it the constraint is skipped
   interval_s: 0.2                      # s, as for height
-  gate:
-    enabled: true
-    probability: 0.9999
+  gate:                                # chi-square gate of this measurement type
+    enabled: true                      # apply the chi-square gate (false: accept every measurement)
+    probability: 0.9999                # gate = chi2.ppf(probability, dof)
 
 status:                                # Apollo MSF-like status per epoch
   valid_position_std: 0.3              # m
@@ -101,7 +101,7 @@ status:                                # Apollo MSF-like status per epoch
   ok_yaw_std: 0.2                      # rad
   stable_after_updates: 3              # accepted absolute updates before OK / VALID
 
-reinit:
+reinit:                                # when to give up on the current estimate
   max_consecutive_rejections: 10       # absolute measurements rejected in a row -> reinit
   divergence_position_std: 50.0        # m, horizontal std beyond this -> NOT_INIT
   divergence_yaw_std: 1.0              # rad
@@ -109,7 +109,7 @@ reinit:
 smoother:                              # used when estimator: smoother
   lag_s: 2.0                           # s of keyframes in the window
   relinearize_threshold: 0.01          # ISAM2 relinearization threshold
-  relinearize_skip: 1
+  relinearize_skip: 1                  # relinearize every n-th update
   factorization: QR                    # QR | CHOLESKY (QR avoids IndeterminateSystem early on)
   integration_covariance: 1.0e-8       # m^2/s^4/Hz, preintegration's integration noise
   max_keyframe_interval_s: 0.5         # s; IMU-only keyframes when no measurement comes
