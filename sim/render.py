@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import moderngl
 import numpy as np
 from pydantic import Field
@@ -36,8 +37,8 @@ from da4ad.io.records import CameraInfo
 
 from .conditions import Condition, kelvin_to_rgb
 from .textures import LAYER
-from .town import (GROUP_BRANCH, GROUP_DETAIL, GROUP_FOLIAGE, GROUP_FOLIAGE_FAR, GROUP_MAIN,
-                   MATERIAL_PROPS,
+from .town import (CLASS_BUILDING, CLASS_GROUND, CLASS_OBJECT, CLASS_OTHER, GROUP_BRANCH,
+                   GROUP_DETAIL, GROUP_FOLIAGE, GROUP_FOLIAGE_FAR, GROUP_MAIN, MATERIAL_PROPS,
                    PERSON_PIVOTS, VERTEX_FORMAT, Instance, Material, Town)
 
 
@@ -50,8 +51,6 @@ class RenderConfig(StrictModel):
     shadow_map_size: int = Field(2048, ge=256, le=8192)  # texels per edge, static shadow map
     shadow_extent_m: float = Field(240.0, gt=20.0)  # ground square covered by the static map
     shadow_recentre_m: float = Field(45.0, gt=1.0)  # re-render when the car is this far off centre
-    dynamic_shadow_size: int = Field(512, ge=0, le=4096)  # 0 disables dynamic-object shadows
-    dynamic_shadow_extent_m: float = Field(60.0, gt=5.0)
     max_lights: int = Field(8, ge=0, le=16)  # nearest street lights lit at night
     light_radius_m: float = Field(70.0, gt=1.0)  # street lights farther away are ignored
     haze_density: float = Field(0.0012, ge=0.0)  # 1/m aerial perspective in clear air
@@ -113,7 +112,8 @@ in vec3 in_tint; in float in_aux;
 in vec4 i_r0; in vec4 i_r1; in vec4 i_r2; in vec4 i_ca; in vec4 i_cb;
 uniform mat4 u_vp;
 uniform vec3 u_pivots[5];
-out vec3 v_world; out vec3 v_nrm; out vec2 v_uv; out float v_aux;
+uniform vec3 u_cam; uniform float u_fog;
+out vec3 v_world; out vec3 v_nrm; out vec2 v_uv; out float v_aux; out float v_fog;
 flat out vec3 v_tint; flat out float v_layer; flat out float v_mat; flat out vec4 v_cb;
 INSTANCE_GLSL
 void main() {
@@ -131,32 +131,33 @@ void main() {
 #endif
     v_world = p; v_nrm = n; v_uv = in_uv; v_tint = tint; v_aux = in_aux;
     v_layer = in_layer; v_mat = in_mat;
+    v_fog = exp(-u_fog * distance(p, u_cam));  // fog transmittance, per vertex (smooth enough)
     gl_Position = u_vp * vec4(p, 1.0);
 }
 """
 
 _FS = """
+// One program per (material class, condition flags): llvmpipe runs a lean shader much faster
+// than one with every branch, so CLASS selects what is compiled in.
 uniform sampler2DArray u_tex;
 uniform sampler2DShadow u_shadow;
-uniform sampler2DShadow u_dshadow;
-uniform mat4 u_light_vp; uniform mat4 u_dlight_vp;
-uniform float u_bias; uniform float u_dbias; uniform int u_use_dshadow;
+uniform mat4 u_light_vp; uniform float u_bias;
 uniform vec3 u_cam;
 uniform vec3 u_sun_dir; uniform vec3 u_sun_col; uniform float u_shadow_strength;
 uniform vec3 u_amb;
-uniform vec3 u_sky_zen; uniform vec3 u_sky_hor; uniform float u_cloud; uniform vec3 u_cloud_col;
-uniform float u_fog; uniform vec3 u_fog_col;
+uniform vec3 u_sky_zen; uniform vec3 u_sky_hor;
+uniform vec3 u_fog_col;
 uniform float u_snow; uniform float u_wet;
 uniform vec3 u_foliage[4]; uniform int u_n_foliage; uniform float u_density;
-uniform float u_snow_aff[MAXMAT]; uniform float u_wet_aff[MAXMAT];
-uniform int u_night; uniform float u_window_frac;
+uniform float u_window_frac;
 uniform int u_n_lights; uniform vec3 u_light_pos[16]; uniform vec3 u_light_col;
 uniform vec3 u_head_pos[2]; uniform vec3 u_head_dir; uniform vec3 u_head_col;
 uniform vec4 u_view_z;  // row 3 of world->optical: optical z = dot(u_view_z, (p, 1))
-in vec3 v_world; in vec3 v_nrm; in vec2 v_uv; in float v_aux;
+in vec3 v_world; in vec3 v_nrm; in vec2 v_uv; in float v_aux; in float v_fog;
 flat in vec3 v_tint; flat in float v_layer; flat in float v_mat; flat in vec4 v_cb;
 layout(location = 0) out vec4 o_col;
 layout(location = 1) out float o_depth;
+const float SNOW_AFF[MAXMAT] = float[MAXMAT](SNOW_AFF_VALUES);
 
 float hash12(vec2 p) {
     vec3 p3 = fract(vec3(p.xyx) * 0.1031);
@@ -164,22 +165,8 @@ float hash12(vec2 p) {
     return fract((p3.x + p3.y) * p3.z);
 }
 
-SKY_GLSL
-
-float shadow_vis(vec3 wp, vec3 n) {
-    float vis = 1.0;
-    vec3 p = wp + n * 0.06;
-    vec4 ls = u_light_vp * vec4(p, 1.0);
-    vec3 s = ls.xyz * 0.5 + 0.5;
-    if (s.x > 0.0 && s.x < 1.0 && s.y > 0.0 && s.y < 1.0)
-        vis = texture(u_shadow, vec3(s.xy, s.z - u_bias));
-    if (u_use_dshadow == 1) {
-        vec4 ld = u_dlight_vp * vec4(p, 1.0);
-        vec3 sd = ld.xyz * 0.5 + 0.5;
-        if (sd.x > 0.0 && sd.x < 1.0 && sd.y > 0.0 && sd.y < 1.0)
-            vis = min(vis, texture(u_dshadow, vec3(sd.xy, sd.z - u_dbias)));
-    }
-    return vis;
+vec3 sky_simple(vec3 d) {  // reflections: the sky gradient without clouds
+    return mix(u_sky_hor, u_sky_zen, sqrt(clamp(d.z, 0.0, 1.0)));
 }
 
 void main() {
@@ -190,92 +177,104 @@ void main() {
     if (tx.a < keep) discard;
 #endif
     vec3 n = normalize(v_nrm);
-    if (!gl_FrontFacing) n = -n;
-    vec3 V = u_cam - v_world;
-    float dist = length(V);
-    V /= max(dist, 1e-4);
-    vec3 base = tx.rgb;
-    float tintable = (mat == MAT_FACADE || mat == MAT_CAR || mat == MAT_AWNING || mat == MAT_PERSON)
-                     ? step(0.9, tx.a) : 1.0;
+#if CLASS == CLASS_OTHER
+    if (!gl_FrontFacing) n = -n;  // two-sided foliage and signs
+#endif
     vec3 tint = v_tint;
+    float spec = 0.0;  // mirror-like reflectance
+    float rough = 0.0;  // sun highlight strength
+#if CLASS == CLASS_OTHER
     bool leafy = (mat == MAT_FOLIAGE || mat == MAT_FOLIAGE_FAR);
     if (leafy && u_n_foliage > 0) {
         int k = int(fract(v_aux) * float(u_n_foliage));
         tint = u_foliage[min(k, u_n_foliage - 1)] * v_tint * 1.35;  // palette ~ final albedo
     }
-    base *= mix(vec3(1.0), tint, tintable);
-    vec3 alb = base * base;  // sRGB-ish texture -> linear albedo
-    float spec = 0.0;        // mirror-like reflectance (Fresnel scaled)
-    float rough_spec = 0.0;  // sun highlight strength
-    bool glass = (mat == MAT_FACADE || mat == MAT_CAR) && tx.a < 0.1;
-    if (glass) { spec = 0.35; rough_spec = 1.0; }
-    if (mat == MAT_CAR && tx.a > 0.9) { spec = 0.06; rough_spec = 0.5; }
-    bool road = (mat == MAT_ROAD || mat == MAT_PAINT);
-    vec4 nz = vec4(0.5);
-    float wear = 0.5;
-#if defined(WET) || defined(SNOW)
-    nz = texture(u_tex, vec3(v_world.xy / 64.0, NOISE_LAYER));
-    wear = texture(u_tex, vec3(v_world.xy / 9.0, NOISE_LAYER)).g;
+    vec3 alb = tx.rgb * tint;
+#elif CLASS == CLASS_GROUND
+    vec3 alb = tx.rgb * tint;
+#else
+    // Facades and cars: alpha 1 marks tintable paint/wall, ~0.5 trim, 0 glass.
+    vec3 alb = tx.rgb * mix(vec3(1.0), tint, step(0.9, tx.a));
+    bool glass = tx.a < 0.1 && (mat == MAT_FACADE || mat == MAT_CAR);
+    if (glass) { spec = 0.35; rough = 1.0; }
+#if CLASS == CLASS_OBJECT
+    if (mat == MAT_CAR && tx.a > 0.9) { spec = 0.06; rough = 0.5; }
 #endif
+#endif
+    alb *= alb;  // sRGB-ish texture -> linear albedo
+#if CLASS == CLASS_GROUND
+    bool road = mat <= MAT_PAINT;
     bool lane_ok = road && v_aux < 50.0;
-    float lat = abs(v_aux);
-    // Wheel tracks: worn darker on dry roads, cleared of snow, filled with water when wet.
-    if (road) {  // large-scale tone variation hides the 4 m repetition of the asphalt texture
-        float big = texture(u_tex, vec3(v_world.xy / 48.0, NOISE_LAYER)).r;
-        alb *= 0.8 + 0.4 * big;
-    }
     float track = 0.0;
-    if (lane_ok) {
-        float lw = LANE_W;
-        float q = mod(lat, lw) - lw * 0.5;          // offset from the lane centre
-        track = smoothstep(0.35, 0.1, abs(abs(q) - 0.8));
-        if (mat == MAT_ROAD) alb *= 1.0 - 0.12 * track;
+    if (road) {  // large-scale tone variation hides the 4 m repetition of the asphalt
+        alb *= 0.8 + 0.4 * texture(u_tex, vec3(v_world.xy / 48.0, NOISE_LAYER)).r;
+        if (lane_ok) {  // wheel tracks: worn darker, cleared of snow, wetter
+            float q = mod(abs(v_aux), LANE_W) - LANE_W * 0.5;
+            track = smoothstep(0.35, 0.1, abs(abs(q) - 0.8));
+            if (mat == MAT_ROAD) alb *= 1.0 - 0.12 * track;
+        }
     }
-#ifdef WET
-    float wa = u_wet * u_wet_aff[mat] * smoothstep(0.3, 0.8, n.z);
-    if (wa > 0.0) {
-        float puddle = road ? smoothstep(0.25, 0.75, nz.a + 0.25 * wear - 0.2) * u_wet : 0.0;
-        puddle = max(puddle, road ? (1.0 - tx.a) * u_wet : 0.0);  // water in cracks
-        alb *= mix(1.0, 0.42, wa) * (1.0 - 0.55 * puddle);
-        spec = max(spec, wa * (0.18 + 0.8 * puddle));
-        rough_spec = max(rough_spec, wa * 2.0);
-    }
+#endif
+#if defined(SNOW) || (defined(WET) && CLASS == CLASS_GROUND)
+    vec4 nz = texture(u_tex, vec3(v_world.xy / 64.0, NOISE_LAYER));
+    float wear = texture(u_tex, vec3(v_world.xy / 9.0, NOISE_LAYER)).g;
+#endif
+#if defined(WET) && CLASS == CLASS_GROUND
+    float wa = u_wet * (mat <= MAT_PAINT ? 1.0 : (mat == MAT_GRASS ? 0.2 : 0.65))
+               * smoothstep(0.3, 0.8, n.z);
+    float puddle = road ? max(smoothstep(0.25, 0.75, nz.a + 0.25 * wear - 0.2), 1.0 - tx.a) * u_wet
+                        : 0.0;  // puddles, and water in cracks
+    alb *= mix(1.0, 0.42, wa) * (1.0 - 0.55 * puddle);
+    spec = wa * (0.18 + 0.8 * puddle);
+    rough = wa * 2.0;
 #endif
 #ifdef SNOW
-    float sa = u_snow * u_snow_aff[mat];
-    if (sa > 0.0) {
-        float up = smoothstep(0.35, 0.85, n.z);
-        float cover = sa * up;
-        vec3 snow_tx = texture(u_tex, vec3(v_world.xy / 2.0, SNOW_LAYER)).rgb;
-        float patchy = smoothstep(0.15, 0.75, nz.g * 0.7 + wear * 0.5 + u_snow * 0.35);
-        if (road) cover *= patchy * (1.0 - 0.85 * track) * (lane_ok ? 1.0 : 0.6);
-        else cover *= mix(0.55, 1.0, patchy);
-        cover = clamp(cover * 1.4, 0.0, 1.0);
-        alb = mix(alb, snow_tx * snow_tx * 0.95, cover);
-        spec *= 1.0 - cover;
-    }
+    float cover = u_snow * SNOW_AFF[mat] * smoothstep(0.35, 0.85, n.z);
+    float patchy = smoothstep(0.15, 0.75, nz.g * 0.7 + wear * 0.5 + u_snow * 0.35);
+#if CLASS == CLASS_GROUND
+    if (road) cover *= patchy * (1.0 - 0.85 * track) * (lane_ok ? 1.0 : 0.6);
+    else cover *= mix(0.55, 1.0, patchy);
+#else
+    cover *= mix(0.55, 1.0, patchy);
 #endif
-    // Lighting (linear HDR).
+    cover = clamp(cover * 1.4, 0.0, 1.0);
+    vec3 snow_tx = texture(u_tex, vec3(v_world.xy / 2.0, SNOW_LAYER)).rgb;
+    alb = mix(alb, snow_tx * snow_tx * 0.95, cover);
+    spec *= 1.0 - cover;
+#endif
+    // Lighting (linear HDR): sun with a shadow-map lookup, hemispheric sky light.
     float ndl = max(dot(n, u_sun_dir), 0.0);
+#if CLASS == CLASS_OTHER
     if (leafy) ndl = 0.35 + 0.65 * ndl;  // thin leaves transmit light
-    float vis = ndl > 0.0 ? shadow_vis(v_world, n) : 0.0;
+#endif
+    float vis = 1.0;
+    if (ndl > 0.0) {
+        vec4 ls = u_light_vp * vec4(v_world + n * 0.06, 1.0);
+        vec3 sp = ls.xyz * 0.5 + 0.5;
+        if (sp.x > 0.0 && sp.x < 1.0 && sp.y > 0.0 && sp.y < 1.0)
+            vis = texture(u_shadow, vec3(sp.xy, sp.z - u_bias));
+    }
     vis = mix(1.0, vis, u_shadow_strength);
     float hemi = 0.55 + 0.45 * n.z;
-    float occl = 1.0;
-    if (mat == MAT_FACADE || mat == MAT_WALL) occl = 0.75 + 0.25 * smoothstep(0.0, 6.0, v_world.z - GROUND_Z);
-    vec3 light = u_sun_col * ndl * vis + u_amb * hemi * occl;
+#if CLASS == CLASS_BUILDING
+    hemi *= 0.75 + 0.25 * smoothstep(0.0, 6.0, v_world.z - GROUND_Z);  // darker near the street
+#endif
+    vec3 light = u_sun_col * (ndl * vis) + u_amb * hemi;
     vec3 emit = vec3(0.0);
+#if defined(WET) || CLASS == CLASS_BUILDING || CLASS == CLASS_OBJECT
+    vec3 V = normalize(u_cam - v_world);
+#endif
 #ifdef NIGHT
     for (int i = 0; i < u_n_lights; ++i) {
         vec3 L = u_light_pos[i] - v_world;
         float d2 = dot(L, L);
         vec3 Ld = L * inversesqrt(d2);
-        float cone = smoothstep(-0.1, 0.6, Ld.z);  // lamps shine downwards
-        light += u_light_col * (max(dot(n, Ld), 0.0) * cone / (1.0 + d2));
-        if (spec > 0.0) {
-            vec3 H = normalize(Ld + V);
-            light += u_light_col * spec * 25.0 * pow(max(dot(n, H), 0.0), 60.0) * cone / (1.0 + d2);
-        }
+        float w = smoothstep(-0.1, 0.6, Ld.z) / (1.0 + d2);  // lamps shine downwards
+        light += u_light_col * (max(dot(n, Ld), 0.0) * w);
+#if defined(WET) || CLASS == CLASS_BUILDING || CLASS == CLASS_OBJECT
+        if (spec > 0.0)
+            light += u_light_col * (spec * 25.0 * pow(max(dot(n, normalize(Ld + V)), 0.0), 60.0) * w);
+#endif
     }
     for (int i = 0; i < 2; ++i) {
         vec3 L = u_head_pos[i] - v_world;
@@ -284,35 +283,38 @@ void main() {
         float cone = smoothstep(0.88, 0.97, dot(-Ld, u_head_dir));
         light += u_head_col * (max(dot(n, Ld), 0.0) * cone / (1.0 + d2));
     }
-    if (glass && mat == MAT_FACADE) {
+#if CLASS == CLASS_BUILDING
+    if (glass) {  // a share of the windows is lit
         vec2 cell = floor(v_uv);
         if (hash12(cell + vec2(v_aux * 131.0, v_aux * 71.0)) < u_window_frac)
             emit += vec3(1.0, 0.72, 0.42) * (0.5 + 0.5 * hash12(cell * 3.1 + v_aux));
     }
-    if (mat == MAT_LAMP && n.z < -0.5) emit += u_light_col * 6.0;
     if (mat == MAT_SHOP_SIGN) emit += alb * 1.2;
+#elif CLASS == CLASS_OTHER
+    if (mat == MAT_LAMP && n.z < -0.5) emit += u_light_col * 6.0;
+#elif CLASS == CLASS_OBJECT
     if (mat == MAT_CAR && v_cb.w > 0.5) {
         if (abs(tx.a - 0.5) < 0.06) emit += vec3(4.0, 3.8, 3.4);
         if (abs(tx.a - 0.25) < 0.06) emit += vec3(2.0, 0.1, 0.05);
     }
 #endif
+#endif
+#if CLASS == CLASS_OTHER
     if (mat == MAT_SIGNAL) {
         float state = floor(hash12(floor(v_world.xy / 20.0)) * 2.0);  // red or green per junction
-        float lit = (int(v_aux + 0.5) == int(state) * 2) ? 1.0 : 0.03;
-        emit += v_tint * 3.0 * lit;
+        emit += v_tint * 3.0 * ((int(v_aux + 0.5) == int(state) * 2) ? 1.0 : 0.03);
     }
+#endif
     vec3 col = alb * light + emit;
-    // Specular: sky reflection with Schlick Fresnel, plus the sun highlight.
-    if (spec > 0.0) {
-        vec3 R = reflect(-V, n);
-        float fres = 0.04 + 0.96 * pow(1.0 - max(dot(n, V), 0.0), 5.0);
-        col += sky_color(R) * spec * fres * 1.5;
-        vec3 H = normalize(u_sun_dir + V);
-        col += u_sun_col * vis * rough_spec * 0.6 * pow(max(dot(n, H), 0.0), 120.0);
+#if defined(WET) || CLASS == CLASS_BUILDING || CLASS == CLASS_OBJECT
+    if (spec > 0.0) {  // sky reflection with Schlick Fresnel, and the sun highlight
+        float c = 1.0 - max(dot(n, V), 0.0);
+        float c2 = c * c;
+        col += sky_simple(reflect(-V, n)) * (spec * (0.04 + 0.96 * c2 * c2 * c) * 1.5);
+        col += u_sun_col * (vis * rough * 0.6 * pow(max(dot(n, normalize(u_sun_dir + V)), 0.0), 120.0));
     }
-    // Fog and aerial haze.
-    float f = exp(-u_fog * dist);
-    col = mix(u_fog_col, col, f);
+#endif
+    col = mix(u_fog_col, col, v_fog);  // fog and aerial haze
     o_col = vec4(col, 1.0);
     o_depth = dot(u_view_z, vec4(v_world, 1.0));  // exact: affine in the interpolated position
 }
@@ -341,54 +343,6 @@ void main() {
     float f = exp(-u_fog * 600.0 / max(d.z + 0.05, 0.05));
     o_col = vec4(mix(u_fog_col, c, f), 1.0);
     o_depth = uintBitsToFloat(0x7F800000u);  // +inf: no surface
-}
-"""
-
-_POST_FS = """
-uniform sampler2D u_hdr;
-uniform float u_gain; uniform float u_vig; uniform vec4 u_K; uniform vec2 u_size;
-uniform float u_lens; uniform float u_lod; uniform float u_noise; uniform uint u_seed;
-layout(location = 0) out vec4 o_col;
-uint pcg(uint v) {
-    uint state = v * 747796405u + 2891336453u;
-    uint word = ((state >> ((state >> 28u) + 4u)) ^ state) * 277803737u;
-    return (word >> 22u) ^ word;
-}
-// Approximately standard normal from one hash: the sum of four 8-bit uniforms (Irwin-Hall),
-// centred and scaled to unit variance (good to the tails that 8-bit images can show).
-float gauss(uint a) {
-    uint h = pcg(a);
-    float s = float(h & 255u) + float((h >> 8) & 255u) + float((h >> 16) & 255u) + float(h >> 24);
-    return (s / 255.0 - 2.0) * 1.7320508;
-}
-vec3 aces(vec3 x) {
-    return clamp((x * (2.51 * x + 0.03)) / (x * (2.43 * x + 0.59) + 0.14), 0.0, 1.0);
-}
-void main() {
-    ivec2 ij = ivec2(gl_FragCoord.xy);  // (column u, row v) of the image
-    vec3 c = texelFetch(u_hdr, ij, 0).rgb;
-    vec2 uv = (vec2(ij) + 0.5) / u_size;
-    vec3 glow = vec3(0.0);
-    if (u_lens > 0.0) {  // condensation: blur (mip taps) and a glowing veil
-        vec3 b = 0.5 * (textureLod(u_hdr, uv, u_lod).rgb + textureLod(u_hdr, uv, u_lod + 1.0).rgb);
-        glow = textureLod(u_hdr, uv, u_lod + 2.5).rgb;
-        c = mix(c, b, 0.9 * u_lens);
-    }
-    vec3 d = pow(aces(c * u_gain), vec3(1.0 / 2.2));
-    if (u_lens > 0.0) {
-        vec3 g = pow(aces(glow * u_gain), vec3(1.0 / 2.2));
-        d = d * (1.0 - 0.45 * u_lens) + (0.72 * 0.45) * u_lens + max(g - 0.55, 0.0) * 1.5 * u_lens;
-    }
-    vec2 xy = (vec2(ij) - u_K.zw) / u_K.xy;
-    float r2 = dot(xy, xy);
-    float cos4 = 1.0 / ((1.0 + r2) * (1.0 + r2));
-    d *= 1.0 - u_vig * (1.0 - cos4);
-    if (u_noise > 0.0) {
-        uint base = (uint(ij.y) * 8192u + uint(ij.x)) * 3u + pcg(u_seed);
-        vec3 n = vec3(gauss(base), gauss(base + 1u), gauss(base + 2u));
-        d += u_noise * n * sqrt(clamp(d, 0.02, 1.0));
-    }
-    o_col = vec4(clamp(d, 0.0, 1.0), 1.0);
 }
 """
 
@@ -446,6 +400,14 @@ void main() {
 def _program_source(body: str, defines: dict[str, str | int | float]) -> str:
     head = ["#version 330", _MAT_DEFINES, f"#define MAXMAT {MAX_MATERIALS}",
             f"#define NOISE_LAYER {float(LAYER['noise'])}", f"#define SNOW_LAYER {float(LAYER['snow'])}"]
+    head += ["#define CLASS_GROUND 0", "#define CLASS_BUILDING 1", "#define CLASS_OTHER 2",
+             "#define CLASS_OBJECT 3"]
+    if "CLASS" not in defines:
+        head.append("#define CLASS 2")
+    aff = [0.0] * MAX_MATERIALS
+    for m, props in MATERIAL_PROPS.items():
+        aff[int(m)] = props[0]
+    head.append("#define SNOW_AFF_VALUES " + ", ".join(f"{a:.3f}" for a in aff))
     head += [f"#define {k} {v}" for k, v in defines.items()]
     body = body.replace("INSTANCE_GLSL", _INSTANCE_GLSL).replace("SKY_GLSL", _SKY_GLSL)
     return "\n".join(head) + "\n" + body
@@ -513,14 +475,26 @@ def _aces(x: np.ndarray) -> np.ndarray:
     return np.clip((x * (2.51 * x + 0.03)) / (x * (2.43 * x + 0.59) + 0.14), 0.0, 1.0)
 
 
+_HDR_MAX = 64.0
+_LUT_N = 4096
+# Display value for exposed HDR x, tabulated on sqrt(x) (fine steps in the shadows).
+_LUT = (_aces((np.linspace(0.0, 1.0, _LUT_N) ** 2) * _HDR_MAX) ** (1 / 2.2)).astype(np.float32)
+
+
+def _display(x: np.ndarray) -> np.ndarray:
+    """ACES tone curve and 2.2 display gamma of exposed linear HDR values (any shape)."""
+    idx = np.sqrt(np.clip(x, 0.0, _HDR_MAX) * np.float32(1.0 / _HDR_MAX)) * np.float32(_LUT_N - 1)
+    return _LUT[(idx + 0.5).astype(np.int32)]
+
+
 @dataclass
 class _CameraTarget:
     info: CameraInfo
     fbo: moderngl.Framebuffer  # HDR colour + optical z + depth buffer
-    color: moderngl.Texture  # RGBA16F linear HDR (mipmapped for exposure metering and lens blur)
+    color: moderngl.Texture  # RGBA16F linear HDR
     depth: moderngl.Texture  # R32F optical z
-    out_fbo: moderngl.Framebuffer  # 8-bit display image after post-processing
     proj: np.ndarray
+    falloff: np.ndarray  # (H, W, 1) float32: 1 - cos^4 of the pixel's field angle
 
 
 class Renderer:
@@ -563,9 +537,7 @@ class Renderer:
         self.sky_prog = ctx.program(vertex_shader=_program_source(_SKY_VS, {}),
                                     fragment_shader=_program_source(_SKY_FS, {}))
         self.sky_vao = ctx.vertex_array(self.sky_prog, [(self.sky_vbo, "2f", "in_xy")])
-        self.post_prog = ctx.program(vertex_shader=_program_source(_SKY_VS, {}),
-                                     fragment_shader=_program_source(_POST_FS, {}))
-        self.post_vao = ctx.vertex_array(self.post_prog, [(self.sky_vbo, "2f", "in_xy")])
+
         self.targets = {c.name: self._target(c) for c in self.cameras}
         # Shadow maps.
         n = self.cfg.shadow_map_size
@@ -578,17 +550,20 @@ class Renderer:
         self._shadow_centre = np.zeros(3)
         self.shadow_vp = np.eye(4)
         self._shadow_bias = 0.0
-        m = max(self.cfg.dynamic_shadow_size, 1)
-        self.dshadow_tex = ctx.depth_texture((m, m))
-        self.dshadow_tex.compare_func = "<="
-        self.dshadow_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
-        self.dshadow_tex.repeat_x = self.dshadow_tex.repeat_y = False
-        self.dshadow_fbo = ctx.framebuffer(depth_attachment=self.dshadow_tex)
-        self.dshadow_vp = np.eye(4)
-        self._dshadow_bias = 0.0
         self.light_tree = cKDTree(town.street_lights) if len(town.street_lights) else None
         self.tile_centre = mesh.bounds.mean(1)
         self.tile_radius = np.linalg.norm(mesh.bounds[:, 1] - mesh.bounds[:, 0], axis=1) / 2
+        b = mesh.bounds
+        self.tile_corners = np.stack([np.stack([b[:, i, 0], b[:, j, 1], b[:, k, 2]], -1)
+                                      for i in (0, 1) for j in (0, 1) for k in (0, 1)], 1)
+        self.tile_m = float(town.config.tile_m)
+        keys = mesh.tiles
+        self.grid_origin = keys.min(0) if len(keys) else np.zeros(2, np.int64)
+        size = (keys.max(0) - self.grid_origin + 1) if len(keys) else np.ones(2, np.int64)
+        self.tile_grid = np.full(tuple(int(v) for v in size), -1, np.int64)
+        if len(keys):
+            self.tile_grid[keys[:, 0] - self.grid_origin[0], keys[:, 1] - self.grid_origin[1]] = \
+                np.arange(len(keys))
         self.ground_z = float(np.median(mesh.bounds[:, 0, 2]))
         self.last_stats: dict[str, float] = {}
 
@@ -599,13 +574,14 @@ class Renderer:
         if W <= 0 or H <= 0 or np.asarray(cam.K).shape != (3, 3):
             raise InputError(f"camera {cam.name}: needs positive width/height and a 3x3 K")
         color = ctx.texture((W, H), 4, dtype="f2")
-        color.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
-        color.repeat_x = color.repeat_y = False
         depth = ctx.texture((W, H), 1, dtype="f4")
         fbo = ctx.framebuffer([color, depth], ctx.depth_renderbuffer((W, H)))
-        out_fbo = ctx.framebuffer([ctx.texture((W, H), 4)])
-        return _CameraTarget(cam, fbo, color, depth, out_fbo,
-                             projection_matrix(cam, self.cfg.near_m, self.cfg.far_m))
+        K = np.asarray(cam.K, float)
+        u, v = np.meshgrid(np.arange(W), np.arange(H))
+        r2 = ((u - K[0, 2]) / K[0, 0]) ** 2 + ((v - K[1, 2]) / K[1, 1]) ** 2
+        falloff = (1.0 - 1.0 / (1.0 + r2) ** 2).astype(np.float32)[..., None]
+        return _CameraTarget(cam, fbo, color, depth,
+                             projection_matrix(cam, self.cfg.near_m, self.cfg.far_m), falloff)
 
     def _program(self, kind: str, defines: tuple[tuple[str, str], ...]) -> moderngl.Program:
         key = (kind, defines)
@@ -624,8 +600,6 @@ class Renderer:
                 prog["u_tex"] = 0
             if "u_shadow" in prog:
                 prog["u_shadow"] = 1
-            if "u_dshadow" in prog:
-                prog["u_dshadow"] = 2
             if "u_pivots" in prog:
                 piv = np.zeros((5, 3), np.float32)
                 for b, p in PERSON_PIVOTS.items():
@@ -663,25 +637,41 @@ class Renderer:
         return self._vaos[key]
 
     # -- culling ----------------------------------------------------------------------------
-    def _visible_tiles(self, vp: np.ndarray, eye: np.ndarray, radius: float) -> np.ndarray:
+    def _tiles_near(self, eye: np.ndarray, radius: float) -> np.ndarray:
+        """Tiles whose bounding circle comes within ``radius`` of eye (grid window lookup)."""
+        t = self.tile_m
+        # Tiles' geometry can stick out of their grid square (a triangle belongs to the tile
+        # of its centroid): widen the window by one tile.
+        i0 = int(np.floor((eye[0] - radius) / t)) - 1 - self.grid_origin[0]
+        i1 = int(np.floor((eye[0] + radius) / t)) + 1 - self.grid_origin[0]
+        j0 = int(np.floor((eye[1] - radius) / t)) - 1 - self.grid_origin[1]
+        j1 = int(np.floor((eye[1] + radius) / t)) + 1 - self.grid_origin[1]
+        g = self.tile_grid[max(i0, 0):max(i1 + 1, 0), max(j0, 0):max(j1 + 1, 0)].ravel()
+        cand = g[g >= 0]
+        d = np.hypot(self.tile_centre[cand, 0] - eye[0], self.tile_centre[cand, 1] - eye[1])
+        return cand[d - self.tile_radius[cand] < radius]
+
+    def _visible_tiles(self, vp: np.ndarray, eye: np.ndarray, radius: float,
+                       near: np.ndarray | None = None) -> np.ndarray:
         """Indices of tiles within ``radius`` of ``eye`` whose box meets the clip volume,
-        sorted front to back."""
-        d = np.linalg.norm(self.tile_centre[:, :2] - eye[:2], axis=1)
-        cand = np.flatnonzero(d - self.tile_radius < radius)
+        sorted front to back. ``near``: a precomputed :meth:`_tiles_near` result."""
+        cand = self._tiles_near(eye, radius) if near is None else near
         if not len(cand):
             return cand
-        b = self.mesh.bounds[cand]
-        corners = np.stack([np.stack([b[:, i, 0], b[:, j, 1], b[:, k, 2]], -1)
-                            for i in (0, 1) for j in (0, 1) for k in (0, 1)], 1)  # (T,8,3)
-        c = np.einsum("ij,tkj->tki", vp[:, :3], corners) + vp[:, 3]
+        corners = self.tile_corners[cand]  # (T, 8, 3)
+        c = corners @ vp[:, :3].T + vp[:, 3]
         w = c[..., 3]
         out = ((c[..., 0] < -w).all(1) | (c[..., 0] > w).all(1) | (c[..., 1] < -w).all(1) |
                (c[..., 1] > w).all(1) | (c[..., 2] < -w).all(1) | (c[..., 2] > w).all(1))
         vis = cand[~out]
-        return vis[np.argsort(d[np.searchsorted(cand, vis)])]
+        d = np.hypot(self.tile_centre[vis, 0] - eye[0], self.tile_centre[vis, 1] - eye[1])
+        return vis[np.argsort(d, kind="stable")]
 
-    def _draw_static(self, prog_key: tuple, tiles: np.ndarray, group: int) -> int:
-        ranges = self.mesh.ranges[tiles, group]
+    def _draw_static(self, prog_key: tuple, tiles: np.ndarray, group: int,
+                     cls: int | None = None) -> int:
+        """Draw one group (one shading class of it, or all) of the tiles, in tile order."""
+        ranges = self.mesh.group_ranges(tiles, group) if cls is None else \
+            self.mesh.ranges[tiles, group, cls]
         ranges = ranges[ranges[:, 1] > 0]
         if not len(ranges):
             return 0
@@ -761,7 +751,8 @@ class Renderer:
             self.shadow_vp = vp
             depth_range = 2.0 / abs(vp[2, 2]) if vp[2, 2] != 0 else 1.0
             self._shadow_bias = 0.08 / depth_range
-            tiles = self._tiles_in_ortho(vp)
+            # Casters up to the map's corners plus long low-sun shadows reaching in.
+            tiles = self._tiles_in_ortho(vp, c, e * 1.5 + 150.0)
             self.shadow_fbo.use()
             ctx.viewport = (0, 0, self.cfg.shadow_map_size, self.cfg.shadow_map_size)
             self.shadow_fbo.clear(depth=1.0)
@@ -772,41 +763,12 @@ class Renderer:
             self._shadow_key = key
             self._shadow_centre = c
 
-    def _update_dynamic_shadow(self, cond: Condition, eye: np.ndarray,
-                               groups: dict[str, np.ndarray]) -> bool:
-        if self.cfg.dynamic_shadow_size <= 0 or not groups:
-            return False
-        if not (cond.sun_elevation_deg > 0.5 and cond.shadow_strength > 0 and cond.sun_intensity > 0):
-            return False
-        e = self.cfg.dynamic_shadow_extent_m / 2
-        c = np.array([eye[0], eye[1], float(self.town.ground_height(eye[0], eye[1]))])
-        corners = np.array([[c[0] + sx * e, c[1] + sy * e, c[2] + z] for sx in (-1, 1)
-                            for sy in (-1, 1) for z in (-3.0, 4.0)])
-        vp = _look_ortho(-cond.sun_direction, c, corners, margin=20.0)
-        self.dshadow_vp = vp
-        self._dshadow_bias = 0.05 / (2.0 / abs(vp[2, 2]))
-        ctx = self.ctx
-        self.dshadow_fbo.use()
-        m = self.cfg.dynamic_shadow_size
-        ctx.viewport = (0, 0, m, m)
-        self.dshadow_fbo.clear(depth=1.0)
-        ctx.disable(moderngl.CULL_FACE)
-        ctx.polygon_offset = (1.5, 2.0)
-        key = ("depth", (("INSTANCED", "1"),))
-        prog = self._program(*key)
-        prog["u_vp"].write(vp.T.astype(np.float32).tobytes())
-        self._draw_instances(key, groups)
-        ctx.polygon_offset = (0.0, 0.0)
-        return True
-
-    def _tiles_in_ortho(self, vp: np.ndarray) -> np.ndarray:
-        b = self.mesh.bounds
-        corners = np.stack([np.stack([b[:, i, 0], b[:, j, 1], b[:, k, 2]], -1)
-                            for i in (0, 1) for j in (0, 1) for k in (0, 1)], 1)
-        c = np.einsum("ij,tkj->tki", vp[:3, :3], corners) + vp[:3, 3]
+    def _tiles_in_ortho(self, vp: np.ndarray, eye: np.ndarray, radius: float) -> np.ndarray:
+        cand = self._tiles_near(eye, radius)
+        c = self.tile_corners[cand] @ vp[:3, :3].T + vp[:3, 3]
         out = ((c[..., 0] < -1).all(1) | (c[..., 0] > 1).all(1) | (c[..., 1] < -1).all(1) |
                (c[..., 1] > 1).all(1))
-        return np.flatnonzero(~out)
+        return cand[~out]
 
     def _depth_pass_static(self, vp: np.ndarray, tiles: np.ndarray, cond: Condition,
                            lidar: bool, view_z: np.ndarray | None = None,
@@ -857,43 +819,34 @@ class Renderer:
             f.append(("WET", "1"))
         return tuple(f)
 
-    def _set_scene_uniforms(self, prog: moderngl.Program, cond: Condition, eye: np.ndarray,
-                            T_world_body: np.ndarray, use_dshadow: bool) -> None:
+    def _scene_uniforms(self, cond: Condition, eye: np.ndarray, T_world_body: np.ndarray
+                        ) -> dict[str, bytes | int | float]:
+        """Every scene uniform of one frame and camera (values as bytes or scalars), computed
+        once and written to each program that declares it."""
+        f4 = lambda v: np.asarray(v, np.float32).tobytes()  # noqa: E731
         sun_on = cond.sun_elevation_deg > -2.0
-        sun_col = cond.sun_color * cond.sun_intensity * (1.0 if sun_on else 0.0)
-        # Near the horizon the sun dims and reddens through more air.
-        sun_col = sun_col * float(np.clip(np.sin(np.radians(cond.sun_elevation_deg)) * 6, 0, 1))
-        vals = {
-            "u_cam": eye, "u_sun_dir": cond.sun_direction, "u_sun_col": sun_col,
+        # Near the horizon the sun dims through more air (its colour comes from the preset).
+        sun_col = cond.sun_color * cond.sun_intensity * (1.0 if sun_on else 0.0) * \
+            float(np.clip(np.sin(np.radians(cond.sun_elevation_deg)) * 6, 0, 1))
+        amb = np.asarray(cond.ambient_color) * cond.ambient_intensity
+        vals: dict[str, bytes | int | float] = {
+            "u_cam": f4(eye), "u_sun_dir": f4(cond.sun_direction), "u_sun_col": f4(sun_col),
             "u_shadow_strength": cond.shadow_strength if cond.sun_elevation_deg > 0.5 else 0.0,
-            "u_amb": np.asarray(cond.ambient_color) * cond.ambient_intensity,
-            "u_sky_zen": np.asarray(cond.sky_zenith_color), "u_sky_hor": np.asarray(cond.sky_horizon_color),
+            "u_amb": f4(amb),
+            "u_sky_zen": f4(cond.sky_zenith_color), "u_sky_hor": f4(cond.sky_horizon_color),
             "u_cloud": cond.cloud_cover,
-            "u_cloud_col": np.asarray(cond.sky_horizon_color) * 0.6 + 0.4 * np.asarray(cond.ambient_color) * cond.ambient_intensity,
+            "u_cloud_col": f4(np.asarray(cond.sky_horizon_color) * 0.6 + 0.4 * amb),
             "u_fog": cond.fog_density + self.cfg.haze_density,
-            "u_fog_col": np.asarray(cond.fog_color) if cond.fog_density > 0 else np.asarray(cond.sky_horizon_color),
+            "u_fog_col": f4(cond.fog_color if cond.fog_density > 0 else cond.sky_horizon_color),
             "u_snow": cond.snow_coverage, "u_wet": cond.wet_road,
             "u_density": cond.foliage_density, "u_window_frac": cond.window_light_fraction,
-            "u_bias": self._shadow_bias, "u_dbias": self._dshadow_bias,
-            "u_use_dshadow": 1 if use_dshadow else 0,
+            "u_bias": self._shadow_bias, "u_light_vp": f4(self.shadow_vp.T),
         }
-        for k, v in vals.items():
-            if k in prog:
-                if isinstance(v, np.ndarray):
-                    prog[k].write(v.astype(np.float32).tobytes())
-                else:
-                    prog[k] = v
-        if "u_foliage" in prog:
-            pal = np.zeros((4, 3), np.float32)
-            cols = np.asarray(cond.foliage_colors, np.float32)[:4]
-            pal[: len(cols)] = np.sqrt(np.clip(cols, 0, None))  # palette is linear; shader squares
-            prog["u_foliage"].write(pal.tobytes())
-            prog["u_n_foliage"] = len(cols)
-        if "u_light_vp" in prog:
-            prog["u_light_vp"].write(self.shadow_vp.T.astype(np.float32).tobytes())
-        if "u_dlight_vp" in prog:
-            prog["u_dlight_vp"].write(self.dshadow_vp.T.astype(np.float32).tobytes())
-        if cond.night and "u_n_lights" in prog:
+        pal = np.zeros((4, 3), np.float32)
+        cols = np.asarray(cond.foliage_colors, np.float32)[:4]
+        pal[: len(cols)] = np.sqrt(np.clip(cols, 0, None))  # palette is linear; shader squares
+        vals["u_foliage"], vals["u_n_foliage"] = pal.tobytes(), len(cols)
+        if cond.night:
             n = 0
             pos = np.zeros((16, 3), np.float32)
             if self.light_tree is not None and self.cfg.max_lights > 0:
@@ -902,18 +855,23 @@ class Renderer:
                 idx = np.atleast_1d(idx)[np.atleast_1d(d) < self.cfg.light_radius_m]
                 n = len(idx)
                 pos[:n] = self.town.street_lights[idx]
-            prog["u_n_lights"] = n
-            prog["u_light_pos"].write(pos.tobytes())
-            prog["u_light_col"].write((cond.street_light_color * cond.street_light_intensity
-                                       ).astype(np.float32).tobytes())
-            R = T_world_body[:3, :3]
-            heads = np.array([T_world_body[:3, :3] @ np.array([2.3, s, 0.7]) + T_world_body[:3, 3]
-                              for s in (0.7, -0.7)], np.float32)
-            prog["u_head_pos"].write(heads.tobytes())
+            vals["u_n_lights"], vals["u_light_pos"] = n, pos.tobytes()
+            vals["u_light_col"] = f4(cond.street_light_color * cond.street_light_intensity)
+            R, t = T_world_body[:3, :3], T_world_body[:3, 3]
+            vals["u_head_pos"] = f4([R @ np.array([2.3, s_, 0.7]) + t for s_ in (0.7, -0.7)])
             hd = R @ np.array([1.0, 0.0, -0.06])
-            prog["u_head_dir"].write((hd / np.linalg.norm(hd)).astype(np.float32).tobytes())
-            prog["u_head_col"].write((kelvin_to_rgb(4500.0) * cond.headlight_intensity
-                                      ).astype(np.float32).tobytes())
+            vals["u_head_dir"] = f4(hd / np.linalg.norm(hd))
+            vals["u_head_col"] = f4(kelvin_to_rgb(4500.0) * cond.headlight_intensity)
+        return vals
+
+    @staticmethod
+    def _apply_uniforms(prog: moderngl.Program, vals: dict[str, bytes | int | float]) -> None:
+        for k, v in vals.items():
+            if k in prog:
+                if isinstance(v, bytes):
+                    prog[k].write(v)
+                else:
+                    prog[k] = v
 
     def render(self, T_world_body: np.ndarray, condition: Condition, instances: list[Instance],
                frame_seed: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -934,7 +892,6 @@ class Renderer:
         eye_body = T_wb[:3, 3]
         self._update_shadows(condition, eye_body, instances)
         groups = self._instance_groups(instances, eye_body, self.cfg.instance_radius_m)
-        use_d = self._update_dynamic_shadow(condition, eye_body, groups)
         flags = self._flags(condition)
         dense = condition.foliage_density >= 0.95
         out = {}
@@ -954,7 +911,6 @@ class Renderer:
             ctx.front_face = "cw"  # image rows run down the framebuffer, which mirrors winding
             self.tex.use(0)
             self.shadow_tex.use(1)
-            self.dshadow_tex.use(2)
             tiles = self._visible_tiles(vp, eye, self.cfg.cull_radius_m)
             d_tile = np.linalg.norm(self.tile_centre[tiles, :2] - eye[:2], axis=1) - \
                 self.tile_radius[tiles]
@@ -970,20 +926,26 @@ class Renderer:
                 near = d_tile < self.cfg.foliage_lod_m
                 passes.append((GROUP_FOLIAGE, tiles[near], ff, dense))
                 passes.append((GROUP_FOLIAGE_FAR, tiles[~near], ff, dense))
+            uni = self._scene_uniforms(condition, eye, T_wb)
+            uni["u_vp"] = vp.T.astype(np.float32).tobytes()
+            uni["u_view_z"] = view[2].astype(np.float32).tobytes()
+
             def main_program(pass_flags: tuple) -> tuple:
                 key = ("main", pass_flags)
-                prog = self._program(*key)
-                prog["u_vp"].write(vp.T.astype(np.float32).tobytes())
-                prog["u_view_z"].write(view[2].astype(np.float32).tobytes())
-                self._set_scene_uniforms(prog, condition, eye, T_wb, use_d)
+                self._apply_uniforms(self._program(*key), uni)
                 return key
 
-            for group, tl, pass_flags, cull in passes:
-                (ctx.enable if cull else ctx.disable)(moderngl.CULL_FACE)
-                stats["triangles"] += self._draw_static(main_program(pass_flags), tl, group)
+            # Dynamic objects first: they are near and occlude (early depth rejection), then
+            # per group buildings, other objects, and the ground last (mostly hidden).
             ctx.enable(moderngl.CULL_FACE)
             stats["triangles"] += self._draw_instances(
-                main_program(flags + (("INSTANCED", "1"),)), groups, vp)
+                main_program(flags + (("INSTANCED", "1"), ("CLASS", str(CLASS_OBJECT)))), groups, vp)
+            for group, tl, pass_flags, cull in passes:
+                (ctx.enable if cull else ctx.disable)(moderngl.CULL_FACE)
+                for cls in (CLASS_BUILDING, CLASS_OTHER, CLASS_GROUND):
+                    if self.mesh.ranges[tl, group, cls, 1].any():
+                        key = main_program(pass_flags + (("CLASS", str(cls)),))
+                        stats["triangles"] += self._draw_static(key, tl, group, cls)
             # Sky behind everything (depth test at the far plane).
             ctx.disable(moderngl.CULL_FACE)
             ctx.depth_func = "<="
@@ -992,59 +954,55 @@ class Renderer:
             # World ray direction for NDC (x, y) on the far plane, as a 3x3 on (x, y, 1).
             M = inv_p[:3, [0, 1, 3]] + inv_p[:3, [2]] * np.array([[0, 0, 1]])
             sp["u_ray"].write((T_wc[:3, :3] @ M).T.astype(np.float32).tobytes())
-            self._set_scene_uniforms(sp, condition, eye, T_wb, False)
+            self._apply_uniforms(sp, uni)
             self.sky_vao.render(moderngl.TRIANGLES)
             ctx.depth_func = "<"
-            ctx.disable(moderngl.DEPTH_TEST)
-            rgb = self._post(condition, tgt, (int(frame_seed) * 2654435761 + ci * 40503) & 0xFFFFFFFF)
-            ctx.enable(moderngl.DEPTH_TEST)
+            rgb = self._post(condition, tgt, np.random.default_rng([int(frame_seed) & 0xFFFFFFFF, ci]))
             depth = np.frombuffer(tgt.depth.read(), np.float32).reshape(H, W).copy()
             out[name] = (rgb, depth)
         self.last_stats = stats
         return out
 
     # -- post-processing ----------------------------------------------------------------------
-    def exposure_gain(self, cond: Condition, tgt: _CameraTarget) -> float:
+    def exposure_gain(self, cond: Condition, hdr: np.ndarray) -> float:
         """Exposure multiplier: 2^EV (times a base) or, with auto exposure, the gain that brings
-        the mean display brightness of the frame (metered on mip level 2) to the target."""
+        the mean display brightness of the frame (metered on a 4x subsample) to the target."""
         gain = 2.0 ** cond.exposure_ev * 0.6
         if not cond.auto_exposure:
             return gain
-        W, H = tgt.info.width, tgt.info.height
-        lw, lh = max(W >> 2, 1), max(H >> 2, 1)
-        sub = np.frombuffer(tgt.color.read(level=2), np.float16).reshape(lh, lw, 4)[..., :3]
-        lum = np.nan_to_num(sub.astype(np.float32) @ np.array([0.2126, 0.7152, 0.0722], np.float32),
-                            posinf=60.0)
+        lum = hdr[::4, ::4] @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+        lum = np.clip(np.nan_to_num(lum, nan=0.0, posinf=_HDR_MAX), 0.0, _HDR_MAX)
         for _ in range(4):  # fixed point: scale until the mean display brightness hits target
-            m = float((_aces(lum * gain) ** (1 / 2.2)).mean())
+            m = float(_display(lum * gain).mean())
             gain *= float(np.clip((cond.auto_exposure_target / max(m, 1e-4)) ** 2.2, 0.25, 4.0))
         return float(np.clip(gain, 0.02, 60.0))
 
-    def _post(self, cond: Condition, tgt: _CameraTarget, seed: int) -> np.ndarray:
-        """HDR -> display uint8 (H,W,3) on the GPU: exposure, ACES tone curve, lens fog (mip
-        blur + veil), cos^4 vignetting, seeded Gaussian sensor noise."""
-        tgt.color.build_mipmaps()
-        gain = self.exposure_gain(cond, tgt)
+    def _post(self, cond: Condition, tgt: _CameraTarget, rng: np.random.Generator) -> np.ndarray:
+        """HDR linear RGB -> display uint8 (H,W,3): exposure, ACES tone curve + 2.2 gamma
+        (one lookup table), lens fog (blur + veil + glow), cos^4 vignetting, Gaussian sensor
+        noise (seeded, stronger at high gain and in bright pixels like shot noise)."""
         W, H = tgt.info.width, tgt.info.height
-        K = np.asarray(tgt.info.K, float)
-        p = self.post_prog
-        tgt.out_fbo.use()
-        self.ctx.viewport = (0, 0, W, H)
-        tgt.color.use(3)
-        p["u_hdr"] = 3
-        p["u_gain"] = gain
-        p["u_vig"] = float(cond.vignetting)
-        p["u_K"].write(np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float32).tobytes())
-        p["u_size"].write(np.array([W, H], np.float32).tobytes())
-        p["u_lens"] = float(cond.lens_fog)
-        p["u_lod"] = float(np.log2(max(W, 64) / 64.0) + 1.0 + 1.5 * cond.lens_fog)
-        # More gain (dark scenes) means more visible noise, as on a real sensor.
-        amp = cond.sensor_noise_std * float(np.sqrt(np.clip(gain / 0.6, 1.0, 25.0)))
-        p["u_noise"] = amp
-        p["u_seed"] = seed
-        self.post_vao.render(moderngl.TRIANGLES)
-        raw = tgt.out_fbo.read(components=3, alignment=1)
-        return np.frombuffer(raw, np.uint8).reshape(H, W, 3).copy()
+        hdr = np.frombuffer(tgt.color.read(), np.float16).reshape(H, W, 4)[..., :3].astype(np.float32)
+        np.nan_to_num(hdr, copy=False, nan=0.0, posinf=_HDR_MAX, neginf=0.0)
+        gain = self.exposure_gain(cond, hdr)
+        x = hdr * np.float32(gain)
+        glow = None
+        if cond.lens_fog > 0:
+            k = cond.lens_fog
+            blur = cv2.GaussianBlur(x, (0, 0), sigmaX=1.0 + 0.012 * W * k)
+            glow = cv2.GaussianBlur(np.clip(x - 1.0, 0.0, None), (0, 0), sigmaX=0.05 * W)
+            x = (1 - 0.9 * k) * x + 0.9 * k * blur
+        d = _display(x)
+        if glow is not None:
+            k = cond.lens_fog
+            d = d * (1 - 0.45 * k) + np.float32(0.72 * 0.45 * k) + np.minimum(glow, 1.0) * (0.6 * k)
+        if cond.vignetting > 0:
+            d *= 1.0 - np.float32(cond.vignetting) * tgt.falloff
+        if cond.sensor_noise_std > 0:
+            amp = cond.sensor_noise_std * float(np.sqrt(np.clip(gain / 0.6, 1.0, 25.0)))
+            d += np.float32(amp) * rng.standard_normal(d.shape, dtype=np.float32) * \
+                np.sqrt(np.clip(d, 0.02, 1.0))
+        return (np.clip(d, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
     # -- depth views for the LiDAR -----------------------------------------------------------
     def depth_views(self, T_world_views: list[np.ndarray], K: np.ndarray, size: tuple[int, int],
@@ -1071,6 +1029,7 @@ class Renderer:
         out = np.empty((len(T_world_views), H, W, 2), np.float32)
         origin = T_world_views[0][:3, 3]
         groups = self._instance_groups(instances, origin, radius_m + 10.0)
+        near = self._tiles_near(origin, radius_m)
         tris = 0
         for v, T in enumerate(T_world_views):
             view = np.linalg.inv(T)
@@ -1081,7 +1040,7 @@ class Renderer:
             ctx.enable(moderngl.DEPTH_TEST)
             ctx.depth_func = "<"
             ctx.disable(moderngl.CULL_FACE)
-            tiles = self._visible_tiles(vp, T[:3, 3], radius_m)
+            tiles = self._visible_tiles(vp, T[:3, 3], radius_m, near)
             tris += self._depth_pass_static(vp, tiles, condition, lidar=True, view_z=view[2],
                                             origin=T[:3, 3], lod_eye=T[:3, 3],
                                             detail_radius_m=detail_radius_m)

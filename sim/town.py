@@ -103,6 +103,24 @@ MATERIAL_PROPS: dict[Material, tuple[float, float, float]] = {
 # camera), foliage crowns, bare branches (only when crowns are sparse).
 GROUP_MAIN, GROUP_DETAIL, GROUP_FOLIAGE, GROUP_BRANCH, GROUP_FOLIAGE_FAR = 0, 1, 2, 3, 4
 N_GROUPS = 5
+# Shading classes (each drawn with its own lean shader): ground, buildings, everything else
+# static, and the dynamic objects (instanced).
+CLASS_GROUND, CLASS_BUILDING, CLASS_OTHER, CLASS_OBJECT = 0, 1, 2, 3
+N_CLASSES = 4
+
+
+def material_class(mat: np.ndarray) -> np.ndarray:
+    """CLASS_* of material ids (any shape)."""
+    mat = np.asarray(mat)
+    out = np.full(mat.shape, CLASS_OTHER)
+    out[np.isin(mat, [Material.ROAD, Material.PAINT, Material.SIDEWALK, Material.CURB,
+                      Material.GRASS])] = CLASS_GROUND
+    out[np.isin(mat, [Material.FACADE, Material.WALL, Material.ROOF, Material.AWNING,
+                      Material.SHOP_SIGN])] = CLASS_BUILDING
+    out[np.isin(mat, [Material.CAR, Material.PERSON])] = CLASS_OBJECT
+    return out
+
+
 # Templates that are street-level detail (small at a distance).
 DETAIL_TEMPLATES = ("street_light", "bench", "bin", "bollards", "hydrant", "post_box",
                     "bus_stop", "traffic_light", "sign_")
@@ -112,7 +130,7 @@ class TownConfig(StrictModel):
     """How the town is furnished (metres unless noted)."""
 
     radius_m: float = Field(170.0, gt=20.0)  # grid cells whose centre is this close to the route are built
-    tile_m: float = Field(32.0, gt=8.0)  # culling tile edge
+    tile_m: float = Field(16.0, gt=4.0)  # culling tile edge
     texture_size: int = Field(512, ge=64, le=2048)  # texels per layer edge (power of two)
     road_grid_m: float = Field(8.0, gt=0.5)  # road surface tessellation
     skirt_grid_m: float = Field(25.0, gt=1.0)  # tessellation of the ground outside the blocks
@@ -526,10 +544,11 @@ class ParkingSpot:
 
 @dataclass(frozen=True)
 class StaticMesh:
-    """The town's static triangles sorted by tile and draw group. vertices: (V, 14) float32
-    (VERTEX_FORMAT). tiles: (T, 2) int tile coordinates; bounds: (T, 2, 3) AABB min/max (m);
-    ranges: (T, N_GROUPS, 2) int (first vertex, vertex count) per tile and group (GROUP_*).
-    Within the main group, buildings come first and the ground last (early depth rejection).
+    """The town's static triangles sorted by tile, draw group and shading class. vertices:
+    (V, 14) float32 (VERTEX_FORMAT). tiles: (T, 2) int tile coordinates; bounds: (T, 2, 3)
+    AABB min/max (m); ranges: (T, N_GROUPS, N_CLASSES, 2) int (first vertex, vertex count)
+    per tile, group (GROUP_*) and class (CLASS_*); a tile's classes are contiguous within a
+    group, so (ranges[t, g, 0, 0], ranges[t, g, :, 1].sum()) is the whole group.
     """
 
     vertices: np.ndarray
@@ -537,13 +556,10 @@ class StaticMesh:
     bounds: np.ndarray
     ranges: np.ndarray
 
-    @property
-    def opaque(self) -> np.ndarray:
-        return self.ranges[:, GROUP_MAIN]
-
-    @property
-    def foliage(self) -> np.ndarray:
-        return self.ranges[:, GROUP_FOLIAGE]
+    def group_ranges(self, tiles: np.ndarray, group: int) -> np.ndarray:
+        """(len(tiles), 2) (first vertex, count) of whole groups of the given tiles."""
+        r = self.ranges[tiles, group]
+        return np.stack([r[:, 0, 0], r[:, :, 1].sum(1)], -1)
 
     @property
     def triangles(self) -> int:
@@ -1033,12 +1049,8 @@ def _ground_skirt(route: Route, cfg: TownConfig, cells: list) -> np.ndarray:
     return quad_chunk(P, UV, LAYER["grass"], Material.GRASS, (0.95, 1.0, 0.9))
 
 
-_GROUND = (Material.ROAD, Material.PAINT, Material.SIDEWALK, Material.CURB, Material.GRASS)
-_OCCLUDERS = (Material.FACADE, Material.WALL, Material.ROOF)
-
-
 def _tile_sort(verts: np.ndarray, detail: np.ndarray, tile_m: float) -> StaticMesh:
-    """Sort triangles by (tile, group, priority) and record per-tile group ranges and bounds.
+    """Sort triangles by (tile, group, class) and record per-tile ranges and bounds.
     detail: (V/3,) bool per triangle."""
     tris = verts.reshape(-1, 3, VERTEX_FLOATS)
     mat = tris[:, 0, 9].astype(np.int64)
@@ -1047,31 +1059,25 @@ def _tile_sort(verts: np.ndarray, detail: np.ndarray, tile_m: float) -> StaticMe
     group = np.where(mat == Material.FOLIAGE, GROUP_FOLIAGE, group)
     group = np.where(mat == Material.BRANCH, GROUP_BRANCH, group)
     group = np.where(mat == Material.FOLIAGE_FAR, GROUP_FOLIAGE_FAR, group)
-    prio = np.where(np.isin(mat, _OCCLUDERS), 0, np.where(np.isin(mat, _GROUND), 2, 1))
+    cls = material_class(mat)
     cen = tris[:, :, 0:2].mean(1)
     tix = np.floor(cen / tile_m).astype(np.int64)
     keys = np.unique(tix, axis=0)
     tid = _lookup_rows(keys, tix)
-    order = np.lexsort((prio, group, tid))
-    tris, tid, group = tris[order], tid[order], group[order]
+    order = np.lexsort((cls, group, tid))
+    tris, tid = tris[order], tid[order]
+    key = (tid * N_GROUPS + group[order]) * N_CLASSES + cls[order]
     T = len(keys)
-    ranges = np.zeros((T, N_GROUPS, 2), np.int64)
-    bounds = np.zeros((T, 2, 3))
-    key = tid * N_GROUPS + group
-    for g in range(N_GROUPS):
-        k = np.arange(T) * N_GROUPS + g
-        a = np.searchsorted(key, k, side="left")
-        b = np.searchsorted(key, k, side="right")
-        ranges[:, g, 0] = 3 * a
-        ranges[:, g, 1] = 3 * (b - a)
+    want = np.arange(T * N_GROUPS * N_CLASSES)
+    a = np.searchsorted(key, want, side="left")
+    b = np.searchsorted(key, want, side="right")
+    ranges = np.stack([3 * a, 3 * (b - a)], -1).reshape(T, N_GROUPS, N_CLASSES, 2)
     starts = np.searchsorted(tid, np.arange(T), side="left")
-    ends = np.searchsorted(tid, np.arange(T), side="right")
     pts = tris[:, :, 0:3]
-    lo = np.minimum.reduceat(pts.min(1), starts, axis=0)
-    hi = np.maximum.reduceat(pts.max(1), starts, axis=0)
-    bounds[:, 0], bounds[:, 1] = lo, hi
-    del ends
-    return StaticMesh(np.ascontiguousarray(tris.reshape(-1, VERTEX_FLOATS)), keys, bounds, ranges)
+    bounds = np.stack([np.minimum.reduceat(pts.min(1), starts, axis=0),
+                       np.maximum.reduceat(pts.max(1), starts, axis=0)], 1)
+    return StaticMesh(np.ascontiguousarray(tris.reshape(-1, VERTEX_FLOATS)), keys, bounds,
+                      ranges.astype(np.int64))
 
 
 def _lookup_rows(keys: np.ndarray, rows: np.ndarray) -> np.ndarray:

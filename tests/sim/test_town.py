@@ -9,9 +9,9 @@ from da4ad.io.errors import ConfigError
 from da4ad.sim.conditions import Condition, condition_names, kelvin_to_rgb, load_condition
 from da4ad.sim.route import RouteConfig, build_route
 from da4ad.sim.textures import LAYERS, build_textures
-from da4ad.sim.town import (CAR_KINDS, GROUP_FOLIAGE, N_GROUPS, PERSON_KIND, Material, TownConfig,
-                            block_outline, build_town, object_templates, offset_closed,
-                            points_in_polygon, polygon_area)
+from da4ad.sim.town import (CAR_KINDS, GROUP_FOLIAGE, N_CLASSES, N_GROUPS, PERSON_KIND, Material,
+                            TownConfig, block_outline, build_town, material_class,
+                            object_templates, offset_closed, points_in_polygon, polygon_area)
 from da4ad.sim.trajectory import DriveConfig, drive
 
 SMALL = TownConfig(texture_size=64, radius_m=80.0)
@@ -63,16 +63,19 @@ def test_tile_ranges_partition_the_mesh_and_bounds_hold(town):
     assert r[0, 0] == 0
     assert np.array_equal(r[1:, 0], r[:-1, 0] + r[:-1, 1])  # contiguous, no overlap
     assert r[-1, 0] + r[-1, 1] == len(mesh.vertices)
-    assert mesh.ranges.shape[1] == N_GROUPS
+    assert mesh.ranges.shape[1:] == (N_GROUPS, N_CLASSES, 2)
     for t in range(0, len(mesh.tiles), 7):
         for g in range(N_GROUPS):
-            a, n = mesh.ranges[t, g]
+            a, n = mesh.group_ranges(np.array([t]), g)[0]
             p = mesh.vertices[a:a + n, :3]
             if n:
                 assert (p >= mesh.bounds[t, 0] - 1e-3).all() and (p <= mesh.bounds[t, 1] + 1e-3).all()
                 mats = mesh.vertices[a:a + n:3, 9].astype(int)
                 if g == GROUP_FOLIAGE:
                     assert (mats == Material.FOLIAGE).all()
+            for c in range(N_CLASSES):
+                a, n = mesh.ranges[t, g, c]
+                assert (material_class(mesh.vertices[a:a + n:3, 9].astype(int)) == c).all()
 
 
 def test_block_outline_is_exact_for_a_square_block():
