@@ -13,7 +13,7 @@ the four neighbouring pixel centres (exact for any plane, since 1/z is affine in
 nearest pixel is used where the four disagree (a depth edge); range = z / d_z (d_z: the optical
 z component of the unit beam direction). Then: no return beyond ``max_range_m`` or from the sky,
 Gaussian range noise, random dropouts; intensity from the hit material's reflectivity (lane paint
-and signs bright, asphalt and glass dark) times an incidence-angle factor.
+and signs bright, asphalt dark) times an incidence-angle factor.
 """
 
 from __future__ import annotations
@@ -113,6 +113,11 @@ class Lidar:
         self.idx = np.stack([base, base + 1, base + W, base + W + 1], -1)
         self.nearest = (self.view_of * H + np.clip(np.round(self.v).astype(int), 0, H - 1)) * W + \
             np.clip(np.round(self.u).astype(int), 0, W - 1)
+        # float32 copies for the per-scan arithmetic.
+        self.idx_cols = [np.ascontiguousarray(self.idx[:, k]) for k in range(4)]
+        self.fu32, self.fv32 = self.fu.astype(np.float32), self.fv.astype(np.float32)
+        self.inv_qz = (1.0 / self.qz).astype(np.float32)
+        self.directions32 = self.directions.astype(np.float32)
         self.last_stats: dict[str, float] = {}
 
     def scan(self, T_world_body: np.ndarray, t_ns: int, instances: list[Instance], seed: int,
@@ -135,29 +140,31 @@ class Lidar:
         img = self.renderer.depth_views(views, self.K, self.size, cond, instances,
                                         self.cfg.max_range_m, self.cfg.detail_radius_m)
         self.last_stats = dict(self.renderer.last_stats)
-        z_all = img[..., 0].ravel()
-        refl = img[..., 1].ravel()
-        zq = z_all[self.idx]  # (N, 4)
-        finite = np.isfinite(zq).all(1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / zq
-            fu, fv = self.fu, self.fv
-            inv_b = (inv[:, 0] * (1 - fu) + inv[:, 1] * fu) * (1 - fv) + \
-                (inv[:, 2] * (1 - fu) + inv[:, 3] * fu) * fv
-            # One plane across the four samples: small spread of 1/z (grazing ground changes by
-            # ~8 % per row) and no bilinear twist (for a plane 1/z is affine in (u, v)).
-            mean = inv.mean(1)
-            spread = (inv.max(1) - inv.min(1)) / mean
-            twist = np.abs(inv[:, 0] + inv[:, 3] - inv[:, 1] - inv[:, 2]) / mean
-            smooth = finite & (spread < 0.25) & (twist < 0.05)
-            z = np.where(smooth, 1.0 / inv_b, z_all[self.nearest])
-        r = z / self.qz
+        flat = img.reshape(-1, 2)
+        # Inverse depth of the four neighbours (sky: 1/inf = 0), as separate contiguous columns
+        # (reductions over a length-4 axis are slow in numpy).
+        q0, q1, q2, q3 = (np.reciprocal(flat[i, 0]) for i in self.idx_cols)
+        fu, fv = self.fu32, self.fv32
+        inv_b = (q0 + (q1 - q0) * fu) * (1 - fv) + (q2 + (q3 - q2) * fu) * fv
+        # One plane across the four samples: small spread of 1/z (grazing ground changes by
+        # ~8 % per row) and no bilinear twist (for a plane 1/z is affine in (u, v)).
+        lo = np.minimum(np.minimum(q0, q1), np.minimum(q2, q3))
+        hi = np.maximum(np.maximum(q0, q1), np.maximum(q2, q3))
+        mean = (q0 + q1 + q2 + q3) * np.float32(0.25)
+        twist = np.abs(q0 + q3 - q1 - q2)
+        smooth = (lo > 0) & (hi - lo < np.float32(0.25) * mean) & (twist < np.float32(0.05) * mean)
+        near = flat[self.nearest]
+        with np.errstate(divide="ignore"):
+            z = np.where(smooth, np.reciprocal(inv_b), near[:, 0])
+        r = z * self.inv_qz
         rng = np.random.default_rng(seed)
-        noise = rng.standard_normal(len(r)) * self.cfg.range_noise_std_m
-        drop = rng.random(len(r)) < self.cfg.dropout_probability
-        inten_noise = rng.standard_normal(len(r)) * self.cfg.intensity_noise_std
-        ok = np.isfinite(r) & (r <= self.cfg.max_range_m) & (r >= self.cfg.min_range_m) & ~drop
-        r = r[ok] + noise[ok]
-        pts = (self.directions[ok] * r[:, None]).astype(np.float32)
-        inten = np.clip(refl[self.nearest[ok]] * (1.0 + inten_noise[ok]), 0.0, 1.0).astype(np.float32)
-        return LidarScan(int(t_ns), pts, inten, self.ring[ok].copy(), self.cfg.frame_id)
+        n = len(r)
+        noise = rng.standard_normal(n, dtype=np.float32) * np.float32(self.cfg.range_noise_std_m)
+        drop = rng.random(n, dtype=np.float32) < self.cfg.dropout_probability
+        inten_noise = rng.standard_normal(n, dtype=np.float32) * np.float32(self.cfg.intensity_noise_std)
+        ok = (r <= self.cfg.max_range_m) & (r >= self.cfg.min_range_m) & ~drop  # inf fails
+        idx = np.flatnonzero(ok)
+        r = r[idx] + noise[idx]
+        pts = self.directions32[idx] * r[:, None]
+        inten = np.clip(near[idx, 1] * (1 + inten_noise[idx]), 0.0, 1.0)
+        return LidarScan(int(t_ns), pts, inten.astype(np.float32), self.ring[idx], self.cfg.frame_id)

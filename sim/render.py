@@ -39,7 +39,7 @@ from .conditions import Condition, kelvin_to_rgb
 from .textures import LAYER
 from .town import (CLASS_BUILDING, CLASS_GROUND, CLASS_OBJECT, CLASS_OTHER, GROUP_BRANCH,
                    GROUP_DETAIL, GROUP_FOLIAGE, GROUP_FOLIAGE_FAR, GROUP_MAIN, MATERIAL_PROPS,
-                   PERSON_PIVOTS, VERTEX_FORMAT, Instance, Material, Town)
+                   LOD_SUFFIX, PERSON_PIVOTS, VERTEX_FORMAT, Instance, Material, Town)
 
 
 class RenderConfig(StrictModel):
@@ -55,6 +55,7 @@ class RenderConfig(StrictModel):
     light_radius_m: float = Field(70.0, gt=1.0)  # street lights farther away are ignored
     haze_density: float = Field(0.0012, ge=0.0)  # 1/m aerial perspective in clear air
     instance_radius_m: float = Field(120.0, gt=1.0)  # dynamic objects farther away are skipped
+    instance_lod_m: float = Field(35.0, ge=0.0)  # farther objects use low-polygon templates
     detail_radius_m: float = Field(75.0, gt=1.0)  # small static details (markings, poles, signs)
     branch_radius_m: float = Field(110.0, gt=1.0)  # bare branches (when crowns are sparse)
     foliage_lod_m: float = Field(25.0, ge=0.0)  # beyond this, tiles use low-polygon crowns
@@ -351,8 +352,8 @@ in vec3 in_pos; in vec2 in_uv; in float in_layer; in float in_mat; in float in_a
 in vec3 in_nrm;
 in vec4 i_r0; in vec4 i_r1; in vec4 i_r2; in vec4 i_ca;
 uniform mat4 u_vp; uniform vec4 u_view_z; uniform vec3 u_pivots[5];
-uniform vec3 u_origin;
-out vec2 v_uv; out float v_viewz; out vec3 v_nrm; out vec3 v_world;
+uniform vec3 u_origin; uniform float u_refl[MAXMAT];
+out vec2 v_uv; out float v_viewz; out float v_refl;
 flat out float v_layer; flat out float v_mat; out float v_aux;
 INSTANCE_GLSL
 void main() {
@@ -361,17 +362,19 @@ void main() {
 #ifdef INSTANCED
     instance_transform(p, n, mat, in_aux, i_r0, i_r1, i_r2, i_ca.w);
 #endif
-    v_uv = in_uv; v_layer = in_layer; v_mat = in_mat; v_aux = in_aux; v_nrm = n; v_world = p;
+    v_uv = in_uv; v_layer = in_layer; v_mat = in_mat; v_aux = in_aux;
     v_viewz = dot(u_view_z, vec4(p, 1.0));
+    // LiDAR intensity: material reflectivity times an incidence factor (per vertex: it varies
+    // slowly, and the fragment shader stays minimal).
+    v_refl = u_refl[mat] * (0.3 + 0.7 * abs(dot(n, normalize(p - u_origin))));
     gl_Position = u_vp * vec4(p, 1.0);
 }
 """
 
 # Shadow and LiDAR depth passes: z only (shadow) or (view z, intensity) (LiDAR).
 _DEPTH_FS = """
-uniform sampler2DArray u_tex; uniform float u_density; uniform float u_refl[MAXMAT];
-uniform vec3 u_origin;
-in vec2 v_uv; in float v_viewz; in vec3 v_nrm; in vec3 v_world;
+uniform sampler2DArray u_tex; uniform float u_density;
+in vec2 v_uv; in float v_viewz; in float v_refl;
 flat in float v_layer; flat in float v_mat; in float v_aux;
 #ifdef LIDAR
 layout(location = 0) out vec2 o_out;
@@ -384,14 +387,7 @@ void main() {
     if (a < keep) discard;
 #endif
 #ifdef LIDAR
-    float r = u_refl[mat];
-    if (mat == MAT_FACADE || mat == MAT_CAR) {
-        float a2 = texture(u_tex, vec3(v_uv, v_layer)).a;
-        if (a2 < 0.1) r = 0.05;  // glass returns little
-    }
-    vec3 d = normalize(v_world - u_origin);
-    float inc = abs(dot(normalize(v_nrm), d));
-    o_out = vec2(v_viewz, r * (0.3 + 0.7 * inc));
+    o_out = vec2(v_viewz, v_refl);
 #endif
 }
 """
@@ -538,6 +534,7 @@ class Renderer:
                                     fragment_shader=_program_source(_SKY_FS, {}))
         self.sky_vao = ctx.vertex_array(self.sky_prog, [(self.sky_vbo, "2f", "in_xy")])
 
+
         self.targets = {c.name: self._target(c) for c in self.cameras}
         # Shadow maps.
         n = self.cfg.shadow_map_size
@@ -566,6 +563,8 @@ class Renderer:
                 np.arange(len(keys))
         self.ground_z = float(np.median(mesh.bounds[:, 0, 2]))
         self.last_stats: dict[str, float] = {}
+        self._noise_pool: np.ndarray | None = None
+        self._members: dict[int, dict[str, object]] = {}
 
     # -- resources --------------------------------------------------------------------------
     def _target(self, cam: CameraInfo) -> _CameraTarget:
@@ -579,9 +578,9 @@ class Renderer:
         K = np.asarray(cam.K, float)
         u, v = np.meshgrid(np.arange(W), np.arange(H))
         r2 = ((u - K[0, 2]) / K[0, 0]) ** 2 + ((v - K[1, 2]) / K[1, 1]) ** 2
-        falloff = (1.0 - 1.0 / (1.0 + r2) ** 2).astype(np.float32)[..., None]
+        fall = (1.0 - 1.0 / (1.0 + r2) ** 2).astype(np.float32)[..., None]
         return _CameraTarget(cam, fbo, color, depth,
-                             projection_matrix(cam, self.cfg.near_m, self.cfg.far_m), falloff)
+                             projection_matrix(cam, self.cfg.near_m, self.cfg.far_m), fall)
 
     def _program(self, kind: str, defines: tuple[tuple[str, str], ...]) -> moderngl.Program:
         key = (kind, defines)
@@ -692,15 +691,18 @@ class Renderer:
         if not instances:
             return {}
         pos = np.array([inst.T_world_object[:2, 3] for inst in instances])
-        near = np.flatnonzero(np.hypot(pos[:, 0] - eye[0], pos[:, 1] - eye[1]) <= radius)
+        dist = np.hypot(pos[:, 0] - eye[0], pos[:, 1] - eye[1])
         groups: dict[str, list[int]] = {}
-        for k in near:
-            groups.setdefault(instances[k].kind, []).append(int(k))
+        for k in np.flatnonzero(dist <= radius):
+            kind = instances[k].kind
+            if kind not in self.templates or kind.endswith(LOD_SUFFIX):
+                raise InputError(f"instance {instances[k].uid}: unknown kind {kind!r}; valid: "
+                                 f"{', '.join(sorted(t for t in self.templates if not t.endswith(LOD_SUFFIX)))}")
+            if dist[k] > self.cfg.instance_lod_m and kind + LOD_SUFFIX in self.templates:
+                kind += LOD_SUFFIX
+            groups.setdefault(kind, []).append(int(k))
         out = {}
         for kind, idx in groups.items():
-            if kind not in self.templates:
-                raise InputError(f"instance {instances[idx[0]].uid}: unknown kind {kind!r}; "
-                                 f"valid: {', '.join(sorted(self.templates))}")
             rows = np.empty((len(idx), 20), np.float32)
             for n, k in enumerate(idx):
                 inst = instances[k]
@@ -864,14 +866,18 @@ class Renderer:
             vals["u_head_col"] = f4(kelvin_to_rgb(4500.0) * cond.headlight_intensity)
         return vals
 
-    @staticmethod
-    def _apply_uniforms(prog: moderngl.Program, vals: dict[str, bytes | int | float]) -> None:
+    def _apply_uniforms(self, prog: moderngl.Program, vals: dict[str, bytes | int | float]) -> None:
+        # Member lookup by name is a linear scan in moderngl: cache each program's uniforms.
+        members = self._members.get(id(prog))
+        if members is None:
+            members = self._members[id(prog)] = {k: prog[k] for k in prog}
         for k, v in vals.items():
-            if k in prog:
+            u = members.get(k)
+            if u is not None:
                 if isinstance(v, bytes):
-                    prog[k].write(v)
+                    u.write(v)
                 else:
-                    prog[k] = v
+                    u.value = v
 
     def render(self, T_world_body: np.ndarray, condition: Condition, instances: list[Instance],
                frame_seed: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -971,19 +977,31 @@ class Renderer:
         if not cond.auto_exposure:
             return gain
         lum = hdr[::4, ::4] @ np.array([0.2126, 0.7152, 0.0722], np.float32)
-        lum = np.clip(np.nan_to_num(lum, nan=0.0, posinf=_HDR_MAX), 0.0, _HDR_MAX)
         for _ in range(4):  # fixed point: scale until the mean display brightness hits target
             m = float(_display(lum * gain).mean())
             gain *= float(np.clip((cond.auto_exposure_target / max(m, 1e-4)) ** 2.2, 0.25, 4.0))
         return float(np.clip(gain, 0.02, 60.0))
 
+    def _noise(self, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+        """Standard normal noise of ``shape``: a seeded random window of a fixed pool of 2^21
+        samples (drawing 200k fresh normals per frame costs more than rendering details)."""
+        n = int(np.prod(shape))
+        if self._noise_pool is None or len(self._noise_pool) < 2 * n:
+            self._noise_pool = np.random.default_rng(0x5EED).standard_normal(
+                max(1 << 21, 4 * n), dtype=np.float32)
+        start = int(rng.integers(0, len(self._noise_pool) - n))
+        return self._noise_pool[start:start + n].reshape(shape)
+
     def _post(self, cond: Condition, tgt: _CameraTarget, rng: np.random.Generator) -> np.ndarray:
-        """HDR linear RGB -> display uint8 (H,W,3): exposure, ACES tone curve + 2.2 gamma
-        (one lookup table), lens fog (blur + veil + glow), cos^4 vignetting, Gaussian sensor
-        noise (seeded, stronger at high gain and in bright pixels like shot noise)."""
+        """HDR linear RGB -> display uint8 (H,W,3): exposure, ACES tone curve + 2.2 gamma (one
+        lookup table), lens fog (blur + veil + glow), cos^4 vignetting, Gaussian sensor noise
+        (seeded; stronger at high gain and in bright pixels, like shot noise). numpy/cv2:
+        on llvmpipe a full-screen shader with these texture reads costs more."""
         W, H = tgt.info.width, tgt.info.height
-        hdr = np.frombuffer(tgt.color.read(), np.float16).reshape(H, W, 4)[..., :3].astype(np.float32)
-        np.nan_to_num(hdr, copy=False, nan=0.0, posinf=_HDR_MAX, neginf=0.0)
+        # The driver converts half floats to float32 while reading (cheaper than numpy).
+        hdr = np.frombuffer(tgt.fbo.read(components=3, attachment=0, dtype="f4"),
+                            np.float32).reshape(H, W, 3)
+        hdr = np.clip(hdr, 0.0, _HDR_MAX)  # also maps NaN to 0
         gain = self.exposure_gain(cond, hdr)
         x = hdr * np.float32(gain)
         glow = None
@@ -1000,8 +1018,7 @@ class Renderer:
             d *= 1.0 - np.float32(cond.vignetting) * tgt.falloff
         if cond.sensor_noise_std > 0:
             amp = cond.sensor_noise_std * float(np.sqrt(np.clip(gain / 0.6, 1.0, 25.0)))
-            d += np.float32(amp) * rng.standard_normal(d.shape, dtype=np.float32) * \
-                np.sqrt(np.clip(d, 0.02, 1.0))
+            d += np.float32(amp) * self._noise(d.shape, rng) * np.sqrt(np.clip(d, 0.02, 1.0))
         return (np.clip(d, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
     # -- depth views for the LiDAR -----------------------------------------------------------

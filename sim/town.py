@@ -743,10 +743,42 @@ def pedestrian_template() -> np.ndarray:
     return np.concatenate(chunks)
 
 
+LOD_SUFFIX = "_lod"  # far-distance version of a template: kind + LOD_SUFFIX
+
+
+def car_lod_template(kind: str) -> np.ndarray:
+    """The far version of a car: lower body and cabin as two boxes (18 triangles), paint and
+    window regions of the atlas, no wheels."""
+    prof, width, _, belt = _CAR_SHAPES[kind]
+    prof = np.array(prof, float)
+    hw = width / 2
+    x0, x1 = prof[:, 0].min(), prof[:, 0].max()
+    z0, z1 = prof[:, 1].min(), prof[:, 1].max()
+    cab = prof[prof[:, 1] > belt + 0.05]
+    c0, c1 = (cab[:, 0].min(), cab[:, 0].max()) if len(cab) >= 2 else (x0 * 0.6, x1 * 0.3)
+    lay = LAYER["car"]
+    body = box_chunk(np.array([x0, -hw, z0 - 0.15]), np.array([x1, hw, belt]), lay, Material.CAR,
+                     faces="xXyYZ")
+    body[:, 6:8] = _uv_region("paint", np.full(len(body), 0.5), np.full(len(body), 0.5))
+    cabin = box_chunk(np.array([c0, -hw * 0.92, belt]), np.array([c1, hw * 0.92, z1]), lay,
+                      Material.CAR, faces="xXyYZ")
+    cabin[:, 6:8] = _uv_region("side_windows", np.full(len(cabin), 0.5), np.full(len(cabin), 0.5))
+    return np.concatenate([body, cabin])
+
+
 def object_templates() -> dict[str, np.ndarray]:
-    """All dynamic-object templates by kind (vertex rows in the object frame)."""
+    """All dynamic-object templates by kind (vertex rows in the object frame), with their
+    low-polygon far versions under kind + LOD_SUFFIX."""
     out = {k: car_template(k) for k in CAR_KINDS}
+    out.update({k + LOD_SUFFIX: car_lod_template(k) for k in CAR_KINDS})
     out[PERSON_KIND] = pedestrian_template()
+    lay = LAYER["car"]
+    person_far = box_chunk(np.array([-0.12, -0.2, 0.0]), np.array([0.12, 0.2, 1.7]), lay,
+                           Material.PERSON, (1, 1, 1), tile=(1.0, 1.0), faces="xXyYZ")
+    u0, v0, u1, v1 = CAR_REGIONS["cloth"]
+    person_far[:, 6] = (u0 + u1) / 2
+    person_far[:, 7] = (v0 + v1) / 2
+    out[PERSON_KIND + LOD_SUFFIX] = person_far
     return out
 
 
@@ -2085,63 +2117,72 @@ class Scene:
             sel = np.hypot(p[:, 0] - near[0], p[:, 1] - near[1]) < radius
             idx, p, head = idx[sel], p[sel], head[sel]
         yaw = head + np.where(direction[idx] < 0, np.pi, 0.0)
+        Ts = ground_poses(route, p[:, 0], p[:, 1], yaw, m.scale[idx])
+        Ts[:, 2, 3] += m.z_offset
         out = []
         for n, k in enumerate(idx):
-            T = _ground_pose(route, p[n, 0], p[n, 1], float(yaw[n]), float(m.scale[k]))
-            T[2, 3] += m.z_offset
+            T = Ts[n]
             phase = float(u[k] / 0.75 * np.pi) if m.bounce else 0.0  # one stride = 1.5 m
             out.append(Instance(str(m.kind[k]), T, tuple(m.color[k]), tuple(m.color2[k]), phase,
                                 self.lights_on and not m.bounce, m.uid0 + int(k)))
         return out
 
     def _leaders_at(self, t: float) -> list[Instance]:
-        if not self.leaders:
+        active = [(n, ep) for n, ep in enumerate(self.leaders) if ep[0] <= t <= ep[1]]
+        if not active:
             return []
         route = self.town.route
+        u_e = float(self.ego.sample(self.start_ns + int(round(t * 1e9))).u[0])  # once per call
         out = []
-        for n, (t0, t1, g_near, g_far, kind, color) in enumerate(self.leaders):
-            if not t0 <= t <= t1:
-                continue
-            tau = (t - t0) / max(t1 - t0, 1e-9)
-            w = np.sin(np.pi * tau) ** 2  # far -> near -> far
-            gap = g_far + (g_near - g_far) * w
-            u_e = float(self.ego.sample(self.start_ns + int(t * 1e9)).u[0])
-            u = u_e + gap
+        for n, (t0, t1, g_near, g_far, kind, color) in active:
+            w = np.sin(np.pi * (t - t0) / max(t1 - t0, 1e-9)) ** 2  # far -> near -> far
+            u = u_e + g_far + (g_near - g_far) * w
             if u > route.length_m - 2:
                 continue
             xy, head, nrm = route.at(np.array([u]))
-            lat = float(np.interp(u, route.s, self.ego.lateral_offset))
-            p = xy[0] + nrm[0] * lat
+            p = xy[0] + nrm[0] * float(np.interp(u, route.s, self.ego.lateral_offset))
             T = _ground_pose(route, p[0], p[1], float(head[0]))
             out.append(Instance(kind, T, tuple(color), lights=self.lights_on, uid=300_000 + n))
         return out
 
     def _cross_at(self, t: float) -> list[Instance]:
-        route = self.town.route
-        out = []
-        for n, (start, d, tc, v, kind, color) in enumerate(self.cross):
-            dist = (t - tc) * v
-            if abs(dist) > 120.0:
-                continue
-            p = start + d * dist
-            T = _ground_pose(route, p[0], p[1], float(np.arctan2(d[1], d[0])))
-            out.append(Instance(kind, T, tuple(color), lights=self.lights_on, uid=400_000 + n))
-        return out
+        if not self.cross:
+            return []
+        if not hasattr(self, "_cross_arr"):
+            self._cross_arr = (np.array([c[0] for c in self.cross]), np.array([c[1] for c in self.cross]),
+                               np.array([c[2] for c in self.cross]), np.array([c[3] for c in self.cross]))
+        start, d, tc, v = self._cross_arr
+        dist = (t - tc) * v
+        idx = np.flatnonzero(np.abs(dist) <= 120.0)
+        if not len(idx):
+            return []
+        p = start[idx] + d[idx] * dist[idx, None]
+        Ts = ground_poses(self.town.route, p[:, 0], p[:, 1], np.arctan2(d[idx, 1], d[idx, 0]))
+        return [Instance(self.cross[k][4], Ts[n], tuple(self.cross[k][5]), lights=self.lights_on,
+                         uid=400_000 + int(k)) for n, k in enumerate(idx)]
+
+
+def ground_poses(route: Route, x: np.ndarray, y: np.ndarray, yaw: np.ndarray,
+                 scale: np.ndarray | float = 1.0) -> np.ndarray:
+    """(N,4,4) object poses standing on the terrain at (x, y) heading yaw, tilted with it."""
+    x, y, yaw = (np.atleast_1d(np.asarray(v, float)) for v in (x, y, yaw))
+    gx, gy = route.ground_gradient(x, y)
+    up = np.stack([-gx, -gy, np.ones_like(gx)], -1)
+    up /= np.linalg.norm(up, axis=1, keepdims=True)
+    f = np.stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)], -1)
+    f -= up * (f * up).sum(1, keepdims=True)
+    f /= np.linalg.norm(f, axis=1, keepdims=True)
+    left = np.cross(up, f)
+    T = np.zeros((len(x), 4, 4))
+    T[:, :3, :3] = np.stack([f, left, up], -1) * np.reshape(np.asarray(scale, float), (-1, 1, 1))
+    T[:, :3, 3] = np.stack([x, y, route.ground_height(x, y)], -1)
+    T[:, 3, 3] = 1.0
+    return T
 
 
 def _ground_pose(route: Route, x: float, y: float, yaw: float, scale: float = 1.0) -> np.ndarray:
-    """Object pose standing on the terrain at (x, y) heading yaw, tilted with the ground."""
-    gx, gy = route.ground_gradient(np.array([x]), np.array([y]))
-    up = np.array([-gx[0], -gy[0], 1.0])
-    up /= np.linalg.norm(up)
-    f = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-    f -= up * np.dot(f, up)
-    f /= np.linalg.norm(f)
-    left = np.cross(up, f)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([f, left, up], -1) * scale
-    T[:3, 3] = (x, y, float(route.ground_height(np.array([x]), np.array([y]))[0]))
-    return T
+    """One pose of :func:`ground_poses` (4,4)."""
+    return ground_poses(route, x, y, yaw, scale)[0]
 
 
 def _car_colors(rng: np.random.Generator, n: int) -> np.ndarray:
