@@ -760,7 +760,7 @@ class Renderer:
             self.shadow_fbo.clear(depth=1.0)
             ctx.disable(moderngl.CULL_FACE)
             ctx.polygon_offset = (1.5, 2.0)
-            self._depth_pass_static(vp, tiles, cond, lidar=False)
+            self._depth_pass_static(vp, tiles, cond, lidar=False, lod_eye=c)  # far: coarse casters
             ctx.polygon_offset = (0.0, 0.0)
             self._shadow_key = key
             self._shadow_centre = c

@@ -1229,11 +1229,11 @@ def static_templates(seed: int) -> dict[str, np.ndarray]:
             parts.append(transform_chunk(br, B))
         radius = np.array([r, r, r * rng.uniform(0.8, 1.1)])
         state = rng.bit_generator.state
-        crown = blob_chunk(rng, radius, 1, 0.18, LAYER["leaves"], Material.FOLIAGE)
+        crown = blob_chunk(rng, radius, 1, 0.3, LAYER["leaves"], Material.FOLIAGE)
         # The far version: same lumps on the 12 icosahedron corners (level 0 shares the first
         # 12 vertices of level 1, so the silhouette matches), 20 triangles instead of 80.
         rng.bit_generator.state = state
-        far = blob_chunk(rng, radius, 0, 0.18, LAYER["leaves"], Material.FOLIAGE_FAR)
+        far = blob_chunk(rng, radius, 0, 0.3, LAYER["leaves"], Material.FOLIAGE_FAR)
         C = np.eye(4)
         C[:3, 3] = (0, 0, height + r * 0.75)
         parts.append(transform_chunk(crown, C))
