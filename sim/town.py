@@ -766,12 +766,26 @@ def car_lod_template(kind: str) -> np.ndarray:
     return np.concatenate([body, cabin])
 
 
+def contact_shadow(x0: float, x1: float, y0: float, y1: float) -> np.ndarray:
+    """A dark quad 3 cm above the ground under an object: the ambient occlusion under cars
+    and feet that grounds them (there is no per-frame shadow map for dynamic objects). PERSON
+    material with a zero tint: untinted, never snow-covered, black atlas region."""
+    P = np.array([[[x0, y0, 0.03], [x1, y0, 0.03], [x1, y1, 0.03], [x0, y1, 0.03]]])
+    uv = _uv_region("underside", np.array([0.2, 0.8, 0.8, 0.2]), np.array([0.2, 0.2, 0.8, 0.8]))
+    return quad_chunk(P, uv[None], LAYER["car"], Material.PERSON, (0.0, 0.0, 0.0))
+
+
 def object_templates() -> dict[str, np.ndarray]:
     """All dynamic-object templates by kind (vertex rows in the object frame), with their
     low-polygon far versions under kind + LOD_SUFFIX."""
-    out = {k: car_template(k) for k in CAR_KINDS}
-    out.update({k + LOD_SUFFIX: car_lod_template(k) for k in CAR_KINDS})
-    out[PERSON_KIND] = pedestrian_template()
+    out = {}
+    for k in CAR_KINDS:
+        prof, width, _, _ = _CAR_SHAPES[k]
+        xs = [q[0] for q in prof]
+        shadow = contact_shadow(min(xs) - 0.15, max(xs) + 0.15, -width / 2 - 0.12, width / 2 + 0.12)
+        out[k] = np.concatenate([car_template(k), shadow])
+        out[k + LOD_SUFFIX] = np.concatenate([car_lod_template(k), shadow])
+    out[PERSON_KIND] = np.concatenate([pedestrian_template(), contact_shadow(-0.3, 0.3, -0.25, 0.25)])
     lay = LAYER["car"]
     person_far = box_chunk(np.array([-0.12, -0.2, 0.0]), np.array([0.12, 0.2, 1.7]), lay,
                            Material.PERSON, (1, 1, 1), tile=(1.0, 1.0), faces="xXyYZ")
