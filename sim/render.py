@@ -1,16 +1,23 @@
 """Rasterized camera images and depth of the town (moderngl, headless EGL).
 
 One standalone OpenGL 3.3 context (Mesa llvmpipe on CPUs, the vendor driver on GPUs) holds the
-town's static triangles (one vertex buffer sorted by tile), the texture array, and the dynamic
-object templates. A frame is:
+town's static triangles (one vertex buffer sorted by tile, draw group and shading class), the
+texture array, and the dynamic object templates. A frame is:
 
-1. static sun shadow map (re-rendered only when the car has moved ``shadow_recentre_m`` or the
-   sun changed) plus a small per-frame shadow map of the dynamic objects around the car;
-2. per camera: tiles within ``cull_radius_m`` that intersect the view frustum are drawn front to
-   back with one multi-draw-indirect call (opaque), then the foliage (alpha-cut), then the
-   instanced dynamic objects, then the sky behind everything;
-3. post-processing in numpy/cv2: exposure (fixed or automatic), filmic tone curve, lens fog
-   (blur + veil), vignetting, seeded sensor noise, 8-bit quantization.
+1. the static sun shadow map, re-rendered only when the car has moved ``shadow_recentre_m``
+   from its centre or the sun changed (dynamic objects get contact shadows instead);
+2. per camera: the instanced dynamic objects first (near occluders; low-polygon versions beyond
+   ``instance_lod_m``), then the tiles within ``cull_radius_m`` that meet the view frustum,
+   front to back, one multi-draw-indirect call per group and shading class: main geometry,
+   near-field details (markings, poles, signs, curbs, trunks) within ``detail_radius_m``, bare
+   branches when crowns are sparse, crowns (low-polygon beyond ``foliage_lod_m``; alpha-cut
+   when sparse); then the sky behind everything;
+3. post-processing in numpy/cv2: exposure (fixed or automatic), ACES tone curve, lens fog
+   (blur + veil + glow), vignetting, seeded sensor noise, 8-bit quantization.
+
+Every shading class (ground, buildings, other static, dynamic objects) and condition (night,
+snow, wet, sparse foliage) gets its own compiled program: llvmpipe runs a lean shader much
+faster than one general shader with every branch.
 
 Projection convention (exact pinhole, pixel centres on integers): a point (x, y, z) in the
 camera's optical frame (x right, y down, z forward) lands at continuous pixel coordinates
@@ -735,8 +742,9 @@ class Renderer:
         return tris
 
     # -- shadows ----------------------------------------------------------------------------
-    def _update_shadows(self, cond: Condition, eye: np.ndarray, groups_all: list[Instance]
-                        ) -> None:
+    def _update_shadows(self, cond: Condition, eye: np.ndarray) -> None:
+        """(Re-)render the static sun shadow map around ``eye`` when the sun or the foliage
+        changed or the car left the map's central area."""
         sun = cond.sun_direction
         lit = cond.sun_elevation_deg > 0.5 and cond.shadow_strength > 0 and cond.sun_intensity > 0
         if not lit:
@@ -896,7 +904,7 @@ class Renderer:
                 frame_seed: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         ctx = self.ctx
         eye_body = T_wb[:3, 3]
-        self._update_shadows(condition, eye_body, instances)
+        self._update_shadows(condition, eye_body)
         groups = self._instance_groups(instances, eye_body, self.cfg.instance_radius_m)
         flags = self._flags(condition)
         dense = condition.foliage_density >= 0.95
