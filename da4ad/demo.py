@@ -1,7 +1,8 @@
 """``da4ad demo``: the whole pipeline on the embedded default, from nothing.
 
 1. simulate the mapping trial (noon, with LiDAR) and one online trial (afternoon, weeks later) of
-   the default route with one front camera;
+   the default route with one front camera, over the route's held-out segment (its last 30 %, by
+   arc length: never trained on, see the weights' JSON);
 2. build the DA4AD map from the mapping trial (shipped weights);
 3. replay the online trial with the ESKF (IMU + DA4AD + GNSS), scoring the SIFT + PnP baseline on
    the same priors;
@@ -40,13 +41,16 @@ def format_manifest(manifest_path: Path) -> str:
     return "\n".join(lines)
 
 
+DEMO_SEGMENT = (0.7, 1.0)  # the held-out part of the route (train.yaml: split.held_out_fraction)
+
+
 def run_demo(out: Path, quick: bool = False, online_trial: int = 1) -> Path:
     """Run the demo into ``out``; returns the replay's metrics.json. ``quick``: 40 s clips."""
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     cfg = load_sim_config()
     duration = 40.0 if quick else None
-    manifest = simulate(cfg, out / "logs", trials=[0, online_trial], duration_s=duration)
+    manifest = simulate(cfg, out / "logs", trials=[0, online_trial], duration_s=duration, segment=DEMO_SEGMENT)
     timings["simulate"] = time.perf_counter() - t0
     print(format_manifest(manifest))
     trials = {t["index"]: out / "logs" / t["path"] for t in json.loads(manifest.read_text())["trials"]}

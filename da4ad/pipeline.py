@@ -26,6 +26,7 @@ from typing import Literal
 
 import numpy as np
 from pydantic import Field
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from da4ad.fusion.config import FusionConfig, load_fusion_config
@@ -69,7 +70,8 @@ class ReplayConfig(StrictModel):
     outputs: OutputConfig = OutputConfig()
 
 
-def _preset(kind: str, name_or_path: str) -> Path:
+def preset_path(kind: str, name_or_path: str) -> Path:
+    """A YAML path as given, or the packaged preset configs/<kind>/<name>.yaml."""
     path = Path(name_or_path)
     if path.suffix in (".yaml", ".yml"):
         return path
@@ -83,8 +85,8 @@ def load_replay_config(path: str | Path | None = None, overrides: dict | None = 
 def resolve_configs(config: ReplayConfig) -> tuple[FusionConfig, LocalizerConfig]:
     """The fusion and localizer configs a replay config names (estimator override applied)."""
     overrides = {"estimator": config.estimator} if config.estimator else None
-    fusion = load_fusion_config(_preset("fusion", config.fusion), overrides)
-    return fusion, load_localizer_config(_preset("visual_meas", config.localizer))
+    fusion = load_fusion_config(preset_path("fusion", config.fusion), overrides)
+    return fusion, load_localizer_config(preset_path("visual_meas", config.localizer))
 
 
 def pose_matrix(position: np.ndarray, orientation: np.ndarray) -> np.ndarray:
@@ -109,6 +111,41 @@ def world_covariance(meas: VisualMeasurement) -> np.ndarray:
     c, s = np.cos(meas.prior[2]), np.sin(meas.prior[2])
     J = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return J @ meas.covariance @ J.T
+
+
+class MapHeightMap:
+    """Road height from the map: a plane fitted to the body positions of the nearest map frames
+    (the mapping car rode on the road), its slope as the gradient. Satisfies fusion's HeightMap."""
+
+    def __init__(self, positions: np.ndarray, neighbours: int = 6) -> None:
+        """positions: (N, 3) world body positions of the map frames, N >= 3."""
+        if len(positions) < 3:
+            raise InputError(f"map height: need at least 3 map frames, the map has {len(positions)}")
+        self._xyz = np.asarray(positions, float)
+        self._tree = cKDTree(self._xyz[:, :2])
+        self._k = min(neighbours, len(positions))
+
+    @classmethod
+    def from_map(cls, mapdb) -> "MapHeightMap":
+        return cls(np.array([mapdb.frame(i).T_world_body[:3, 3] for i in mapdb.frame_ids()]))
+
+    def _plane(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """(N, 3) plane coefficients (a, b, c) of z = a (x - x0) + b (y - y0) + c around each query."""
+        q = np.column_stack([np.ravel(x), np.ravel(y)])
+        _, idx = self._tree.query(q, k=self._k)
+        nb = self._xyz[idx]  # (N, k, 3)
+        A = np.concatenate([nb[..., :2] - q[:, None, :], np.ones(nb.shape[:2] + (1,))], axis=-1)
+        # Ridge term: frames along a straight road leave the cross slope unobserved -> level.
+        AtA = np.einsum("nki,nkj->nij", A, A) + np.diag([1.0, 1.0, 0.0]) * 1e-1
+        Atz = np.einsum("nki,nk->ni", A, nb[..., 2])
+        return np.linalg.solve(AtA, Atz[..., None])[..., 0]
+
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return self._plane(x, y)[:, 2].reshape(np.shape(x))
+
+    def gradient(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = self._plane(x, y)
+        return c[:, 0].reshape(np.shape(x)), c[:, 1].reshape(np.shape(y))
 
 
 @dataclass
@@ -148,7 +185,8 @@ class Pipeline:
         fusion_cfg, loc_cfg = resolve_configs(cfg)
         localizer = Localizer(map_path, weights, loc_cfg)
         baseline = SiftBaseline.load(map_path) if cfg.outputs.baseline else None
-        return cls(localizer, make_estimator(fusion_cfg), cfg, baseline)
+        height = MapHeightMap.from_map(localizer.map)
+        return cls(localizer, make_estimator(fusion_cfg, height), cfg, baseline)
 
     # ---- outputs --------------------------------------------------------------------------------
     def on_state(self, callback: Callable[[FusedState], None]) -> None:

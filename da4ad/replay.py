@@ -16,6 +16,7 @@ import csv
 import json
 import logging
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -93,7 +94,7 @@ def main(log_path: str | Path, map_path: str | Path, out_dir: str | Path,
     topics = config.topics
     reader = LogReader(log_path, recover=recover, bad_messages="report")
     channels = reader.channels()
-    image_topics = {topics.image.format(camera=c): c for c in config.cameras}
+    image_topics = [topics.image.format(camera=c) for c in config.cameras]
     missing = [t for t in image_topics if t not in channels]
     if missing:
         raise LogError(f"{log_path}: camera topic(s) {', '.join(missing)} not in the log "
@@ -157,42 +158,25 @@ def main(log_path: str | Path, map_path: str | Path, out_dir: str | Path,
 
         pipe.on_state(on_state)
         pipe.on_measurement(on_measurement)
-        pending: dict[int, dict[str, CameraFrame]] = {}
-        n_imu = sum(info.topics[t].message_count for t in [topics.imu] if t in info.topics)
+        n_imu = info.topics[topics.imu].message_count
         bar = tqdm(total=n_imu, desc="replay", unit="imu", leave=False, mininterval=0.5,
                    disable=not progress)
+
+        def on_imu(msg: ImuSample) -> None:
+            nonlocal last_gyro, first_ns, last_ns
+            last_gyro = np.asarray(msg.angular_velocity, float)
+            first_ns = msg.stamp_ns if first_ns is None else first_ns
+            last_ns = msg.stamp_ns
+            bar.update(1)
+
+        def on_truth(msg: PoseStamped) -> None:
+            truth.append(msg)
+            fused.write_odometry(topics.ground_truth, msg)
+            fox.truth(msg)
+
         try:
-            for topic, msg in reader.messages(wanted, start_ns, end_ns):
-                stamp = getattr(msg, "stamp_ns", None)
-                if stamp is not None:
-                    first_ns = stamp if first_ns is None else first_ns
-                    last_ns = stamp if last_ns is None else max(last_ns, stamp)
-                if isinstance(msg, DecodeFailure):
-                    if topic in image_topics:
-                        pipe.feed_unusable_frame(msg.stamp_ns, f"undecodable image on {topic}")
-                    else:
-                        pipe.counters.na_reasons[f"undecodable message on {topic}"] = \
-                            pipe.counters.na_reasons.get(f"undecodable message on {topic}", 0) + 1
-                    continue
-                if isinstance(msg, ImuSample):
-                    # Rig epochs complete once the IMU has passed their stamp.
-                    for t, group in _frame_groups(pending, msg.stamp_ns):
-                        _feed_group(pipe, group, config.cameras, fox)
-                    last_gyro = np.asarray(msg.angular_velocity, float)
-                    pipe.feed_imu(msg)
-                    bar.update(1)
-                elif isinstance(msg, CameraFrame):
-                    pending.setdefault(msg.stamp_ns, {})[image_topics[topic]] = msg
-                    if len(pending[msg.stamp_ns]) == len(config.cameras):
-                        _feed_group(pipe, pending.pop(msg.stamp_ns), config.cameras, fox)
-                elif isinstance(msg, GnssFix):
-                    pipe.feed_gnss(msg)
-                elif isinstance(msg, PoseStamped) and topic == topics.ground_truth:
-                    truth.append(msg)
-                    fused.write_odometry(topics.ground_truth, msg)
-                    fox.truth(msg)
-            for _, group in _frame_groups(pending, None):
-                _feed_group(pipe, group, config.cameras, fox)
+            feed_log(pipe, reader.messages(wanted, start_ns, end_ns), config, on_imu=on_imu,
+                     on_truth=on_truth, on_frames=lambda fr: [fox.image(f) for f in fr])
             pipe.close()
         except KeyboardInterrupt:
             interrupted = True
@@ -214,12 +198,46 @@ def main(log_path: str | Path, map_path: str | Path, out_dir: str | Path,
     return metrics
 
 
-def _feed_group(pipe: Pipeline, group: dict[str, CameraFrame], cameras: list[str],
-                fox: "FoxgloveOutput") -> None:
-    frames = [group[c] for c in cameras if c in group]
-    pipe.feed_frames(frames, missing=len(cameras) - len(frames))
-    for f in frames:
-        fox.image(f)
+def feed_log(pipe: Pipeline, messages: Iterable[tuple[str, object]], config: ReplayConfig,
+             on_imu: Callable[[ImuSample], None] | None = None,
+             on_truth: Callable[[PoseStamped], None] | None = None,
+             on_frames: Callable[[list[CameraFrame]], None] | None = None) -> None:
+    """Drive ``pipe`` with a log's (topic, record) stream in time order. Camera frames of one stamp form a rig epoch, fed once every camera has
+    delivered or the IMU has passed the stamp (then the missing cameras are counted). Ground
+    truth goes only to ``on_truth``, never to the pipeline."""
+    topics = config.topics
+    image_topics = {topics.image.format(camera=c): c for c in config.cameras}
+    pending: dict[int, dict[str, CameraFrame]] = {}
+
+    def feed(group: dict[str, CameraFrame]) -> None:
+        frames = [group[c] for c in config.cameras if c in group]
+        pipe.feed_frames(frames, missing=len(config.cameras) - len(frames))
+        if on_frames is not None:
+            on_frames(frames)
+
+    for topic, msg in messages:
+        if isinstance(msg, DecodeFailure):
+            if topic in image_topics:
+                pipe.feed_unusable_frame(msg.stamp_ns, f"undecodable image on {topic}")
+            else:
+                key = f"undecodable message on {topic}"
+                pipe.counters.na_reasons[key] = pipe.counters.na_reasons.get(key, 0) + 1
+        elif isinstance(msg, ImuSample):
+            for _, group in _frame_groups(pending, msg.stamp_ns):
+                feed(group)
+            pipe.feed_imu(msg)
+            if on_imu is not None:
+                on_imu(msg)
+        elif isinstance(msg, CameraFrame):
+            pending.setdefault(msg.stamp_ns, {})[image_topics[topic]] = msg
+            if len(pending[msg.stamp_ns]) == len(config.cameras):
+                feed(pending.pop(msg.stamp_ns))
+        elif isinstance(msg, GnssFix):
+            pipe.feed_gnss(msg)
+        elif isinstance(msg, PoseStamped) and topic == topics.ground_truth and on_truth is not None:
+            on_truth(msg)
+    for _, group in _frame_groups(pending, None):
+        feed(group)
 
 
 def _map_positions(pipe: Pipeline) -> np.ndarray:

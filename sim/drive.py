@@ -34,6 +34,8 @@ from .trajectory import Trajectory, drive
 
 log = logging.getLogger(__name__)
 
+NEAR_RADIUS_M = 150.0  # dynamic objects farther than this are not drawn (beyond the tiles drawn)
+
 
 @dataclass
 class TrialSummary:
@@ -73,16 +75,21 @@ def trial_trajectory(cfg: SimConfig, world: World, index: int) -> Trajectory:
     return drive(world.route, cfg.drive, cfg.trial_seed(index), start_ns=start)
 
 
-def _fingerprint(cfg: SimConfig, index: int, cameras: list[str], duration_s: float | None) -> str:
-    blob = json.dumps([cfg.model_dump(mode="json"), index, cameras, duration_s], sort_keys=True)
+def _fingerprint(cfg: SimConfig, index: int, cameras: list[str], duration_s: float | None,
+                 segment: tuple[float, float] | None = None) -> str:
+    parts = [cfg.model_dump(mode="json"), index, cameras, duration_s] + ([list(segment)] if segment else [])
+    blob = json.dumps(parts, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 def simulate_trial(cfg: SimConfig, world: World, index: int, out_path: Path,
                    cameras: list[str] | None = None, duration_s: float | None = None,
-                   renderer: Renderer | None = None, progress: bool = True) -> TrialSummary:
+                   renderer: Renderer | None = None, progress: bool = True,
+                   segment: tuple[float, float] | None = None) -> TrialSummary:
     """Simulate trial ``index`` into ``out_path`` (written to a temporary name, renamed at the end;
-    Ctrl-C leaves a valid log of everything written so far)."""
+    Ctrl-C leaves a valid log of everything written so far). ``segment`` (u0, u1): only the part
+    of the drive between these fractions of the route's length; ``duration_s`` then counts from
+    the segment's start."""
     if not 0 <= index < len(cfg.trials):
         raise ConfigError(f"trials: no trial {index}; the config has {len(cfg.trials)} (0..{len(cfg.trials) - 1})")
     trial = cfg.trials[index]
@@ -90,21 +97,23 @@ def simulate_trial(cfg: SimConfig, world: World, index: int, out_path: Path,
     condition = load_condition(trial.condition)
     infos = cfg.camera_infos(cameras)
     traj = trial_trajectory(cfg, world, index)
-    t_end = traj.end_ns if duration_s is None else min(traj.end_ns, traj.start_ns + int(duration_s * 1e9))
-    scene = world.town.trial_scene(seed, condition)
+    t_begin, t_end = segment_times(traj, segment)
+    if duration_s is not None:
+        t_end = min(t_end, t_begin + int(duration_s * 1e9))
+    scene = world.town.trial_scene(seed, condition, ego=traj)
     renderer = renderer or Renderer(world.town, infos)
     lidar = Lidar(cfg.lidar, renderer) if (trial.lidar or index == 0) else None
     rng_frames = np.random.SeedSequence([seed, 1])
     t0_wall = time.perf_counter()
 
     imu_t, gyro, accel, _ = simulate_imu_arrays(traj, cfg.imu.rate_hz, cfg.imu.noise, seed + 1)
-    keep = imu_t <= t_end
+    keep = (imu_t >= t_begin) & (imu_t <= t_end)
     imu_t, gyro, accel = imu_t[keep], gyro[keep], accel[keep]
-    gt_t = np.arange(traj.start_ns, t_end + 1, int(round(1e9 / cfg.ground_truth_rate_hz)), dtype=np.int64)
-    cam_t = np.arange(traj.start_ns, t_end + 1, int(round(1e9 / cfg.camera_rate_hz)), dtype=np.int64)
-    lidar_t = np.arange(traj.start_ns, t_end + 1, int(round(1e9 / cfg.lidar_rate_hz)), dtype=np.int64) \
+    gt_t = np.arange(t_begin, t_end + 1, int(round(1e9 / cfg.ground_truth_rate_hz)), dtype=np.int64)
+    cam_t = np.arange(t_begin, t_end + 1, int(round(1e9 / cfg.camera_rate_hz)), dtype=np.int64)
+    lidar_t = np.arange(t_begin, t_end + 1, int(round(1e9 / cfg.lidar_rate_hz)), dtype=np.int64) \
         if lidar is not None else np.zeros(0, np.int64)
-    gnss = [f for f in simulate_gnss(traj, cfg.gnss, seed + 2) if f.stamp_ns <= t_end] if cfg.gnss.enabled else []
+    gnss = [f for f in simulate_gnss(traj, cfg.gnss, seed + 2) if t_begin <= f.stamp_ns <= t_end] if cfg.gnss.enabled else []
     gt = traj.sample(gt_t)
 
     # One time-ordered schedule of (stamp, kind, index); ties keep the order of `kinds`.
@@ -124,8 +133,8 @@ def simulate_trial(cfg: SimConfig, world: World, index: int, out_path: Path,
         writer.write_metadata("da4ad.trial", {
             "index": str(index), "name": trial.name, "condition": trial.condition, "seed": str(seed),
             "route_length_m": f"{world.route.length_m:.1f}", "cameras": ",".join(i.name for i in infos),
-            "fingerprint": _fingerprint(cfg, index, [i.name for i in infos], duration_s)})
-        writer.write_tf_static(cfg.static_transforms(infos), stamp_ns=int(traj.start_ns))
+            "fingerprint": _fingerprint(cfg, index, [i.name for i in infos], duration_s, segment)})
+        writer.write_tf_static(cfg.static_transforms(infos), stamp_ns=int(t_begin))
         bar = tqdm(total=len(cam_t), desc=f"trial {index} {trial.name}", unit="frame",
                    disable=not progress, leave=False)
         for j in order:
@@ -141,13 +150,16 @@ def simulate_trial(cfg: SimConfig, world: World, index: int, out_path: Path,
                 counts["gnss"] += 1
             elif kind == "lidar":
                 T = traj.pose_matrix(int(lidar_t[i]))
-                scan = lidar.scan(T, int(lidar_t[i]), scene.instances_at(int(lidar_t[i])), seed + 3 + i)
+                scan = lidar.scan(T, int(lidar_t[i]), scene.instances_at(int(lidar_t[i]), near_xy=T[:2, 3],
+                                                                          radius_m=NEAR_RADIUS_M),
+                                  seed + 3 + i, condition=condition)
                 writer.write_lidar(topics.lidar, scan)
                 counts["lidar"] += 1
             else:
                 t = int(cam_t[i])
                 T = traj.pose_matrix(t)
-                views = renderer.render(T, condition, scene.instances_at(t), int(frame_seeds[i]))
+                views = renderer.render(T, condition, scene.instances_at(t, near_xy=T[:2, 3], radius_m=NEAR_RADIUS_M),
+                                        int(frame_seeds[i]))
                 for info in infos:
                     rgb, _depth = views[info.name]
                     writer.write_camera_info(topics.camera_info.format(camera=info.name), info, t)
@@ -156,10 +168,25 @@ def simulate_trial(cfg: SimConfig, world: World, index: int, out_path: Path,
                 counts["camera"] += len(infos)
                 bar.update(1)
         bar.close()
-    end_s = traj.sample(np.array([t_end]))
+    ends = traj.sample(np.array([t_begin, t_end]))
     return TrialSummary(index, trial.name, trial.condition, seed, str(out_path),
-                        (t_end - traj.start_ns) / 1e9, float(end_s.u[0]), counts,
+                        (t_end - t_begin) / 1e9, float(ends.u[1] - ends.u[0]), counts,
                         out_path.stat().st_size, time.perf_counter() - t0_wall)
+
+
+def segment_times(traj: Trajectory, segment: tuple[float, float] | None) -> tuple[int, int]:
+    """(first, last) stamp ns of the drive between route fractions segment = (u0, u1)."""
+    if segment is None:
+        return traj.start_ns, traj.end_ns
+    u0, u1 = segment
+    if not 0.0 <= u0 < u1 <= 1.0:
+        raise ConfigError(f"segment: expected 0 <= u0 < u1 <= 1 (fractions of the route), got {segment}")
+    t = np.arange(traj.start_ns, traj.end_ns + 1, 10_000_000, dtype=np.int64)
+    u = traj.sample(t).u / traj.route.length_m
+    inside = np.flatnonzero((u >= u0) & (u <= u1))
+    if not len(inside):
+        raise ConfigError(f"segment: the drive never enters route fraction {segment}")
+    return int(t[inside[0]]), int(t[inside[-1]])
 
 
 def _gt_record(gt, i: int) -> PoseStamped:
@@ -169,7 +196,7 @@ def _gt_record(gt, i: int) -> PoseStamped:
 
 def main(cfg: SimConfig, out_dir: Path, trials: list[int] | None = None,
          cameras: list[str] | None = None, duration_s: float | None = None,
-         progress: bool = True) -> Path:
+         progress: bool = True, segment: tuple[float, float] | None = None) -> Path:
     """Simulate the selected trials (default: all) into ``out_dir``; returns the manifest path.
     Logs that already exist with the same settings (fingerprint in their metadata) are kept."""
     out_dir = Path(out_dir)
@@ -185,7 +212,7 @@ def main(cfg: SimConfig, out_dir: Path, trials: list[int] | None = None,
             raise ConfigError(f"--trials: no trial {index}; the config has {len(cfg.trials)} (0..{len(cfg.trials) - 1})")
         trial = cfg.trials[index]
         path = out_dir / f"{index:02d}_{trial.name}.mcap"
-        fp = _fingerprint(cfg, index, cam_names, duration_s)
+        fp = _fingerprint(cfg, index, cam_names, duration_s, segment)
         existing = _existing_summary(manifest_path, index, fp)
         if existing is not None and path.exists():
             log.info("trial %d: %s exists with the same settings, skipped", index, path.name)
@@ -194,11 +221,11 @@ def main(cfg: SimConfig, out_dir: Path, trials: list[int] | None = None,
             continue
         if renderer is None:
             renderer = Renderer(world.town, cfg.camera_infos(cam_names))
-        s = simulate_trial(cfg, world, index, path, cam_names, duration_s, renderer, progress)
+        s = simulate_trial(cfg, world, index, path, cam_names, duration_s, renderer, progress, segment)
         s.fingerprint = fp
         summaries.append(s)
-        _write_manifest(manifest_path, cfg, world, cam_names, duration_s, summaries)
-    _write_manifest(manifest_path, cfg, world, cam_names, duration_s, summaries)
+        _write_manifest(manifest_path, cfg, world, cam_names, duration_s, summaries, segment)
+    _write_manifest(manifest_path, cfg, world, cam_names, duration_s, summaries, segment)
     return manifest_path
 
 
@@ -217,7 +244,8 @@ def _existing_summary(manifest: Path, index: int, fp: str) -> TrialSummary | Non
 
 
 def _write_manifest(path: Path, cfg: SimConfig, world: World, cameras: list[str],
-                    duration_s: float | None, summaries: list[TrialSummary]) -> None:
+                    duration_s: float | None, summaries: list[TrialSummary],
+                    segment: tuple[float, float] | None = None) -> None:
     trials = []
     for s in summaries:
         d = {k: getattr(s, k) for k in TrialSummary.__dataclass_fields__}
@@ -230,6 +258,7 @@ def _write_manifest(path: Path, cfg: SimConfig, world: World, cameras: list[str]
         "intersections": len(world.route.intersections),
         "cameras": cameras,
         "duration_s": duration_s,
+        "segment": list(segment) if segment else None,
         "datum_lla": list(cfg.datum_lla),
         "topics": cfg.topics.model_dump(),
         "trials": trials,

@@ -1,0 +1,72 @@
+"""Pipeline stage: ``da4ad tune LOG... --map MAP.db --out CONFIG``.
+
+Each log (with ground truth) is streamed once through the pipeline with the base config to get
+its DA4AD measurements (priors from the filter, as in a replay); then the fusion-only search of
+:func:`da4ad.fusion.tuning.tune` (R inflation, IMU densities, gate) runs on those recorded inputs
+many times, minimizing horizontal error while keeping NEES consistent, and the tuned fusion config
+is written with a short report as its header.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from da4ad.fusion.config import load_fusion_config
+from da4ad.fusion.dataset import Dataset, Truth
+from da4ad.fusion.tuning import TuneReport, save_config, tune
+from da4ad.io.errors import LogError
+from da4ad.io.reader import LogReader
+from da4ad.io.records import GnssFix, ImuSample, PoseStamped, VisualMeasurement
+
+from .pipeline import MapHeightMap, Pipeline, ReplayConfig, preset_path
+from .replay import feed_log
+
+log = logging.getLogger(__name__)
+
+
+def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
+                   weights: str | Path | None = None) -> Dataset:
+    """One log's IMU, GNSS, ground truth and DA4AD measurements (from a streaming pass)."""
+    topics = config.topics
+    reader = LogReader(log_path, bad_messages="report")
+    channels = reader.channels()
+    if topics.ground_truth not in channels:
+        raise LogError(f"{log_path}: tuning needs ground truth on {topics.ground_truth}")
+    wanted = [topics.imu, *(topics.image.format(camera=c) for c in config.cameras),
+              topics.ground_truth] + ([topics.gnss] if topics.gnss in channels else [])
+    pipe = Pipeline.from_config(config, map_path, weights)
+    imu: list[ImuSample] = []
+    gnss: list[GnssFix] = []
+    truth: list[PoseStamped] = []
+    meas: list[VisualMeasurement] = []
+    pipe.on_measurement(meas.append)
+
+    def messages():
+        for topic, msg in reader.messages(wanted):
+            if isinstance(msg, ImuSample):
+                imu.append(msg)
+            elif isinstance(msg, GnssFix):
+                gnss.append(msg)
+            yield topic, msg
+
+    feed_log(pipe, messages(), config, on_truth=truth.append)
+    pipe.close()
+    delays = [m.timings.get("total_ms", 0.0) for m in meas]
+    height = MapHeightMap.from_map(pipe.localizer.map)
+    return Dataset(imu, meas, Truth.from_poses(truth), gnss if config.gnss else [], height,
+                   visual_delay_ns=int(np.mean(delays) * 1e6) if delays else 0, name=log_path.name)
+
+
+def main(logs: list[Path], map_path: Path, out_path: Path, config: ReplayConfig,
+         weights: str | Path | None = None) -> tuple[Path, TuneReport]:
+    """Tune the fusion config named by ``config.fusion`` on ``logs``; write it to ``out_path``."""
+    base = load_fusion_config(preset_path("fusion", config.fusion))
+    datasets = []
+    for path in logs:
+        log.info("recording DA4AD measurements of %s", path)
+        datasets.append(record_dataset(Path(path), map_path, config, weights))
+    tuned, report = tune(datasets, base)
+    return save_config(tuned, out_path, header=report.text()), report
