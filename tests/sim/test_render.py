@@ -9,22 +9,11 @@ from da4ad.io.errors import InputError
 from da4ad.io.records import CameraInfo
 from da4ad.sim.conditions import Condition, load_condition
 from da4ad.sim.render import Renderer, camera_info, projection_matrix
-from da4ad.sim.route import RouteConfig, build_route
 from da4ad.sim.textures import LAYER
-from da4ad.sim.town import Material, TownConfig, build_town, quad_chunk, town_from_mesh
+from da4ad.sim.town import Material, TownConfig, quad_chunk, town_from_mesh
 from da4ad.sim.trajectory import DriveConfig, drive
 
-SMALL = TownConfig(texture_size=64, radius_m=80.0)
-
-
-@pytest.fixture(scope="module")
-def route():
-    return build_route(RouteConfig(length_m=300.0), 3)
-
-
-@pytest.fixture(scope="module")
-def town(route):
-    return build_town(route, SMALL, 3)
+SMALL = TownConfig(texture_size=64, radius_m=80.0)  # the town of conftest.py
 
 
 @pytest.fixture(scope="module")

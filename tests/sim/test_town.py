@@ -7,24 +7,13 @@ import pytest
 
 from da4ad.io.errors import ConfigError
 from da4ad.sim.conditions import Condition, condition_names, kelvin_to_rgb, load_condition
-from da4ad.sim.route import RouteConfig, build_route
 from da4ad.sim.textures import LAYERS, build_textures
 from da4ad.sim.town import (CAR_KINDS, GROUP_FOLIAGE, N_CLASSES, N_GROUPS, PERSON_KIND, Material,
                             TownConfig, block_outline, build_town, material_class,
                             object_templates, offset_closed, points_in_polygon, polygon_area)
 from da4ad.sim.trajectory import DriveConfig, drive
 
-SMALL = TownConfig(texture_size=64, radius_m=80.0)
-
-
-@pytest.fixture(scope="module")
-def route():
-    return build_route(RouteConfig(length_m=300.0), 3)
-
-
-@pytest.fixture(scope="module")
-def town(route):
-    return build_town(route, SMALL, 3)
+SMALL = TownConfig(texture_size=64, radius_m=80.0)  # the town of conftest.py
 
 
 def test_same_seed_same_town_other_seed_other_town(route, town):
