@@ -63,6 +63,9 @@ class ReplayConfig(StrictModel):
     estimator: Literal["eskf", "smoother"] | None = None  # overrides fusion's estimator
     cameras: list[str] = ["front"]
     gnss: bool = True  # feed GNSS fixes to the estimator (and the bootstrap prior)
+    gnss_init_after_s: float = Field(5.0, ge=0.0)  # s: GNSS may start the filter only this long after
+    # the first fix; before that DA4AD (bootstrapped from GNSS + map heading) starts it with a yaw
+    # it measures, instead of a heading from noisy GNSS motion
     bootstrap_max_distance_m: float = Field(15.0, gt=0.0)  # m, map frame near the first GNSS fix
     latency: LatencyConfig = LatencyConfig()
     max_camera_gap_factor: float = Field(1.5, gt=1.0)  # a frame gap over this x period = missing frames
@@ -174,6 +177,7 @@ class Pipeline:
         self._pending: deque[tuple[int, VisualMeasurement]] = deque()
         self._meas_callbacks: list[Callable[[VisualMeasurement], None]] = []
         self._last_gnss: GnssFix | None = None
+        self._first_gnss_ns: int | None = None
         self._last_frame_ns: int | None = None
         self._period_ns: int | None = None
         self._newest_imu_ns: int | None = None
@@ -209,7 +213,11 @@ class Pipeline:
             self.counters.na_reasons["gnss fix with NaN"] = self.counters.na_reasons.get("gnss fix with NaN", 0) + 1
             return
         self._last_gnss = fix
-        if self.config.gnss:
+        if self._first_gnss_ns is None:
+            self._first_gnss_ns = fix.stamp_ns
+        waiting = (self.estimator.latest() is None and
+                   fix.stamp_ns - self._first_gnss_ns < self.config.gnss_init_after_s * 1e9)
+        if self.config.gnss and not waiting:
             self.estimator.feed_gnss(fix)
 
     def feed_frames(self, frames: list[CameraFrame], missing: int = 0) -> VisualMeasurement:

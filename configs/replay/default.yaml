@@ -4,6 +4,7 @@ localizer: localizer       # preset in configs/visual_meas/ or a YAML path
 estimator: null            # eskf | smoother: overrides the fusion preset's choice; null keeps it
 cameras: [front]           # camera names in the log (rig: [front, front_left, front_right])
 gnss: true                 # fuse GNSS fixes (also used for the bootstrap prior before init)
+gnss_init_after_s: 5.0     # s after the first fix before GNSS alone may start the filter (DA4AD first)
 bootstrap_max_distance_m: 15.0   # m, nearest map frame to the first GNSS fix
 latency:
   mode: measured           # measured (DA4AD's own time) | fixed | none
