@@ -35,7 +35,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     cfg = load_sim_config(args.config, {"seed": args.seed} if args.seed is not None else None)
     manifest = simulate(cfg, Path(args.out_dir), args.trials, args.cameras, args.duration,
-                        progress=not args.quiet)
+                        progress=not args.quiet, segment=args.segment)
     from da4ad.demo import format_manifest
     print(format_manifest(manifest))
     return 0
@@ -58,6 +58,132 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _float_pair(text: str) -> tuple[float, float]:
+    try:
+        a, b = (float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected two comma-separated numbers like 0.05,0.05; got {text!r}") from None
+    return a, b
+
+
+def _cameras_arg(names: list[str] | None) -> list[str] | None:
+    """--cameras: names, or the set name rig3."""
+    if names == ["rig3"]:
+        return ["front", "front_left", "front_right"]
+    return names
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import shlex
+
+    from da4ad.visual_meas.train import load_train_config
+    from da4ad.visual_meas.train import main as train
+
+    overrides: dict = {}
+    if args.iterations is not None:
+        overrides["iterations"] = args.iterations
+    if args.device is not None:
+        overrides["device"] = args.device
+    conf = load_train_config(args.config, overrides)
+    parts = ["da4ad", "train", args.data_dir, "--out", args.out]
+    for flag, value in (("--config", args.config), ("--work-dir", args.work_dir),
+                        ("--iterations", args.iterations), ("--device", args.device)):
+        if value is not None:
+            parts += [flag, str(value)]
+    out = train(conf, Path(args.data_dir), Path(args.out), args.work_dir, args.resume,
+                command=" ".join(shlex.quote(x) for x in parts), progress=not args.quiet)
+    print(f"weights: {out} (+ {out.with_suffix('.json').name})")
+    return 0
+
+
+def cmd_build_map(args: argparse.Namespace) -> int:
+    from da4ad.visual_meas.mapping import load_mapping_config, read_report
+    from da4ad.visual_meas.mapping import main as build_map
+
+    overrides: dict = {}
+    if args.cameras:
+        overrides["cameras"] = _cameras_arg(args.cameras)
+    if args.keypoints:
+        overrides["keypoints"] = args.keypoints
+    if args.spacing is not None:
+        overrides["spacing_m"] = args.spacing
+    conf = load_mapping_config(args.config, overrides)
+    out = build_map(conf, Path(args.mapping_log), Path(args.out), args.weights, overwrite=args.overwrite,
+                    progress=not args.quiet)
+    print(read_report(out).text())
+    return 0
+
+
+def cmd_localize(args: argparse.Namespace) -> int:
+    import json
+
+    from da4ad.visual_meas.evaluate import DriftConfig, localize_log
+
+    drift: dict = {"mode": args.prior_mode, "seed": args.seed}
+    if args.prior_drift is not None:
+        drift["sigma_m"], drift["sigma_deg"] = args.prior_drift
+    if args.tau is not None:
+        drift["tau_s"] = None if args.tau <= 0 else args.tau
+    path = localize_log(Path(args.log), Path(args.map), Path(args.out), _cameras_arg(args.cameras),
+                        DriftConfig(**drift), args.config, args.weights, args.stride, progress=not args.quiet)
+    s = json.loads(path.read_text())
+    a = s["accuracy"]
+    print(f"{s['frames']} frames, N/A {a['na_pct']:.1f} %, horizontal RMS {a['horizontal_rms']:.3f} m, "
+          f"lateral RMS {a['lateral_rms']:.3f} m, yaw RMS {a['yaw_rms_deg']:.3f} deg; "
+          f"prior error RMS {s['prior_error_rms_m']:.2f} m -> {path.parent}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from da4ad.visual_meas.evaluate import load_evaluate_config
+    from da4ad.visual_meas.evaluate import main as evaluate
+
+    overrides: dict = {}
+    if args.frame_stride is not None:
+        overrides["frame_stride"] = args.frame_stride
+    if args.trials is not None:
+        overrides["trials"] = args.trials
+    if args.max_frames_per_trial is not None:
+        overrides["max_frames_per_trial"] = args.max_frames_per_trial
+    if args.no_table2:
+        overrides["table2"] = False
+    conf = load_evaluate_config(args.config, overrides)
+    path = evaluate(conf, Path(args.data_dir), Path(args.map), Path(args.out), args.weights, args.map_fps,
+                    progress=not args.quiet)
+    print(f"tables: {path} and {path.with_suffix('.md')}")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from da4ad.pipeline import load_replay_config
+    from da4ad.replay import main as replay
+
+    overrides: dict = {}
+    if args.estimator:
+        overrides["estimator"] = args.estimator
+    if args.cameras:
+        overrides["cameras"] = _cameras_arg(args.cameras)
+    if args.baseline:
+        overrides["outputs"] = {"baseline": True}
+    cfg = load_replay_config(args.config, overrides)
+    metrics = replay(Path(args.log), Path(args.map), Path(args.out), cfg, args.weights,
+                     args.start, args.end, args.recover, progress=not args.quiet)
+    print((metrics.parent / "report.md").read_text())
+    return 0
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from da4ad.pipeline import load_replay_config
+    from da4ad.tune import main as tune
+
+    overrides = {"fusion": args.base} if args.base else None
+    cfg = load_replay_config(args.config, overrides)
+    out, report = tune([Path(p) for p in args.logs], Path(args.map), Path(args.out), cfg, args.weights)
+    print(report.text())
+    print(f"tuned config: {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="da4ad", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"da4ad-fusion {__version__}")
@@ -70,6 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trials", type=_int_list, help="trial indices, e.g. 0,1 (default: all)")
     p.add_argument("--duration", type=float, help="seconds per trial (default: the whole route)")
     p.add_argument("--cameras", type=_name_list, help="camera names or a set, e.g. front or rig3")
+    p.add_argument("--segment", type=_float_pair, metavar="U0,U1",
+                   help="only this part of the route, as fractions of its length (e.g. 0.7,1.0)")
     p.add_argument("--seed", type=int, help="override the config's seed")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_simulate)
@@ -83,6 +211,82 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
     p.add_argument("--quick", action="store_true", help="a short clip instead of the whole route")
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("train", help="train the DA4AD network on simulated trials (then calibrate it)")
+    p.add_argument("data_dir", help="a simulated data folder (manifest.json + trial logs)")
+    p.add_argument("--out", required=True, help="weights file to write (.safetensors; a .json lands beside it)")
+    p.add_argument("--config", help="training YAML (default: the packaged configs/visual_meas/train.yaml)")
+    p.add_argument("--work-dir", help="cache, checkpoints and loss log (default: DATA_DIR/da4ad_train/OUT stem)")
+    p.add_argument("--resume", action="store_true", help="continue from the work folder's checkpoint")
+    p.add_argument("--iterations", type=int, help="override the config's iterations")
+    p.add_argument("--device", help="cpu, cuda or auto (override the config)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("build-map", help="build the DA4AD map database from the mapping trial's log")
+    p.add_argument("mapping_log", help="the mapping trial's MCAP (with LiDAR)")
+    p.add_argument("--out", required=True, help="map database to write (SQLite)")
+    p.add_argument("--config", help="mapping YAML (default: the packaged configs/visual_meas/mapping.yaml)")
+    p.add_argument("--cameras", type=_name_list, help="camera names or rig3 (default: the config's)")
+    p.add_argument("--keypoints", choices=["wfps", "fps", "topk", "random"], help="keypoint selection")
+    p.add_argument("--spacing", type=float, help="metres between map frames")
+    p.add_argument("--weights", help="network weights (default: the shipped ones)")
+    p.add_argument("--overwrite", action="store_true", help="replace a file at OUT that is not a map")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_build_map)
+
+    p = sub.add_parser("localize", help="visual-only DA4AD over a log with a drifting prior")
+    p.add_argument("log", help="an online trial's MCAP (ground truth gives the prior and the errors)")
+    p.add_argument("--map", required=True, help="map database")
+    p.add_argument("--out", required=True, help="output folder: localize.csv and summary.json")
+    p.add_argument("--cameras", type=_name_list, help="camera names or rig3 (default: the map's first)")
+    p.add_argument("--prior-drift", type=_float_pair, metavar="M,DEG",
+                   help="random-walk density of the prior error, m/sqrt(s),deg/sqrt(s) (default 0.05,0.05)")
+    p.add_argument("--prior-mode", choices=["random_walk", "chained"], default="random_walk",
+                   help="ground truth + drifting error, or the previous estimate + noisy increments")
+    p.add_argument("--tau", type=float, help="Gauss-Markov time constant of the drift, s (0: pure random walk)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the prior error")
+    p.add_argument("--stride", type=int, default=1, help="localize every n-th frame")
+    p.add_argument("--config", help="localizer YAML (default: the packaged configs/visual_meas/localizer.yaml)")
+    p.add_argument("--weights", help="network weights (default: the shipped ones)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_localize)
+
+    p = sub.add_parser("evaluate", help="Tables 1 and 2 on the held-out segment of the online trials")
+    p.add_argument("data_dir", help="a simulated data folder (manifest.json + trial logs)")
+    p.add_argument("--map", required=True, help="map database (WFPS; with the rig for the 3-camera rows)")
+    p.add_argument("--out", required=True, help="output folder: evaluation.json/.md and per-frame CSVs")
+    p.add_argument("--map-fps", help="FPS map for Table 2 (default: built into OUT)")
+    p.add_argument("--config", help="evaluation YAML (default: the packaged configs/visual_meas/evaluate.yaml)")
+    p.add_argument("--weights", help="network weights (default: the shipped ones)")
+    p.add_argument("--trials", type=_int_list, help="online trials, e.g. 1,2 (default: all but 0)")
+    p.add_argument("--frame-stride", type=int, help="every n-th held-out frame")
+    p.add_argument("--max-frames-per-trial", type=int, help="cap per trial")
+    p.add_argument("--no-table2", action="store_true", help="skip the WFPS/FPS x weighted/reduce table")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_evaluate)
+    p = sub.add_parser("replay", help="fuse a log (IMU + DA4AD + GNSS) against a map: fused.mcap, fused.tum, report")
+    p.add_argument("log", help="an online trial's MCAP")
+    p.add_argument("--map", required=True, help="map database (from build-map)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--config", help="replay YAML (default: the packaged configs/replay/default.yaml)")
+    p.add_argument("--estimator", choices=["eskf", "smoother"], help="override the config's estimator")
+    p.add_argument("--cameras", type=_name_list, help="camera names or rig3 (default: the config's)")
+    p.add_argument("--start", type=float, help="seconds after the log's start to begin")
+    p.add_argument("--end", type=float, help="seconds after the log's start to stop")
+    p.add_argument("--recover", action="store_true", help="salvage what a damaged log holds")
+    p.add_argument("--baseline", action="store_true", help="also score the SIFT + PnP baseline")
+    p.add_argument("--weights", help="network weights (default: the shipped ones)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_replay)
+    p = sub.add_parser("tune", help="search the fusion noise parameters on logs with ground truth")
+    p.add_argument("logs", nargs="+", help="online trials' MCAP files (with ground truth)")
+    p.add_argument("--map", required=True, help="map database")
+    p.add_argument("--out", required=True, help="tuned fusion YAML to write")
+    p.add_argument("--config", help="replay YAML (default: the packaged one)")
+    p.add_argument("--base", help="base fusion preset or YAML (default: the replay config's)")
+    p.add_argument("--weights", help="network weights (default: the shipped ones)")
+    p.set_defaults(func=cmd_tune)
     return parser
 
 

@@ -12,6 +12,7 @@ level's estimate:
 
 1. every keypoint is projected into every online camera under every candidate
    (tensors (B, M, N), no Python loop over keypoints or candidates; a loop over the <= 3 cameras);
+   with ``KeypointSet.camera`` set, each keypoint only into the camera it was mapped by;
 2. the camera's descriptor map at scale s is sampled bilinearly there (``grid_sample``,
    ``align_corners=False``, pixel-centre convention of :mod:`.geometry`);
 3. cost scalar per keypoint and candidate: the total L2 distance ||f_online - f_map||_2;
@@ -102,6 +103,10 @@ class KeypointSet:
     descriptors: torch.Tensor
     weights: torch.Tensor | None
     mask: torch.Tensor
+    # (B, N) int64: the index of the one online camera each keypoint is matched in (its map
+    # camera), or -1 for every camera; None = every keypoint in every camera. Skipping the
+    # cameras a keypoint cannot reach saves most of the multi-camera matching time.
+    camera: torch.Tensor | None = None
 
     @staticmethod
     def stack(points_world: Sequence[np.ndarray | torch.Tensor],
@@ -290,22 +295,34 @@ class WFM(nn.Module):
         cell = self.cell_nets[level]
         zero = torch.zeros((), dtype=dtype, device=p_body.device)
         cost_sum, count = None, None
-        for cam in cameras:
+        for ci, cam in enumerate(cameras):
             fmap = cam.descriptors.get(scale)
             if fmap is None:
                 raise InputError(f"WFM: camera {cam.info.name!r} has no descriptor map at scale {scale}")
             if fmap.shape[0] != B or fmap.shape[1] != kps.descriptors.shape[-1]:
                 raise InputError(f"WFM: camera {cam.info.name!r} scale {scale}: descriptor map "
                                  f"{tuple(fmap.shape)} does not fit B={B}, D={kps.descriptors.shape[-1]}")
-            grid, ok = project_candidates_to_grid(p_body, offsets, cam.info, float(self.conf["min_depth_m"]))
-            ok = ok & kps.mask[:, None, :]  # (B, M, N)
+            cols = None  # keypoint columns matched in this camera (None: all)
+            pb, des, mask = p_body, kps.descriptors, kps.mask
+            if kps.camera is not None:
+                mine = (kps.camera == ci) | (kps.camera < 0)  # (B, N)
+                if bool(mine.all()):
+                    pass  # every keypoint belongs here: the plain path
+                else:
+                    cols = torch.nonzero(mine.any(0)).flatten()
+                    pb, des, mask = pb[:, cols], des[:, cols], (mask & mine)[:, cols]
+            grid, ok = project_candidates_to_grid(pb, offsets, cam.info, float(self.conf["min_depth_m"]))
+            ok = ok & mask[:, None, :]  # (B, M, N)
             f_on = sample_at_grid(fmap, grid)  # (B, D, M, N)
-            diff = f_on - kps.descriptors.permute(0, 2, 1)[:, :, None, :]
+            diff = f_on - des.permute(0, 2, 1)[:, :, None, :]
             # in place when no gradient is recorded: the (B, D, M, N) temporaries dominate the
             # CPU time through allocation alone (measured 4.2 -> 1.2 ms for M N = 170k)
             sq = diff.square_() if not diff.requires_grad else diff * diff
             dist = torch.sqrt(sq.sum(1) + float(self.conf["distance_eps"]))  # (B, M, N)
             c = torch.where(ok, cell(dist), zero)
+            if cols is not None:  # back to all N columns (zero cost, invalid elsewhere)
+                c = c.new_zeros(B, c.shape[1], N).index_copy(2, cols, c)
+                ok = ok.new_zeros(B, ok.shape[1], N).index_copy(2, cols, ok)
             cost_sum = c if cost_sum is None else cost_sum + c
             count = ok.to(dtype) if count is None else count + ok.to(dtype)
         valid = count > 0

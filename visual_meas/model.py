@@ -116,8 +116,10 @@ class LFE(nn.Module):
         self.register_buffer("mean", torch.tensor(conf["mean"], dtype=torch.float32).view(1, 3, 1, 1))
         self.register_buffer("std", torch.tensor(conf["std"], dtype=torch.float32).view(1, 3, 1, 1))
 
-    def forward(self, image: torch.Tensor) -> dict[int, tuple[torch.Tensor, torch.Tensor]]:
-        """image (B, 3, H, W) in [0, 1] -> {s: (desc (B, D, H/s, W/s), heat (B, 1, H/s, W/s))}."""
+    def forward(self, image: torch.Tensor, with_heat: bool = True) -> dict[int, tuple[torch.Tensor, torch.Tensor]]:
+        """image (B, 3, H, W) in [0, 1] -> {s: (desc (B, D, H/s, W/s), heat (B, 1, H/s, W/s))}.
+        with_heat=False skips the attention heads (online localization needs descriptors only;
+        about 10 % of the time) and returns None in place of each heat map."""
         if image.ndim != 4 or image.shape[1] != 3 or image.shape[2] % 8 or image.shape[3] % 8:
             raise InputError(f"LFE input: expected (B, 3, H, W) with H, W divisible by 8, got {tuple(image.shape)}")
         x = (image - self.mean) / self.std
@@ -136,7 +138,7 @@ class LFE(nn.Module):
                 # x / |x| via rsqrt of a channel sum: F.normalize's strided norm is ~50x slower
                 # on CPU for NCHW maps with few channels.
                 desc = desc * torch.rsqrt((desc * desc).sum(1, keepdim=True).clamp_min(1e-12))
-            heat = torch.sigmoid(self.heat_heads[str(s)](levels[s]))
+            heat = torch.sigmoid(self.heat_heads[str(s)](levels[s])) if with_heat else None
             out[s] = (desc, heat)
         return out
 

@@ -1,0 +1,115 @@
+"""Per-frame DA4AD latency per stage (LFE, matching, total) on CPU (2 threads) and, when present,
+on a GPU: one camera and a three-camera rig, 64 map keypoints per camera and scale.
+
+    python bench/da4ad_latency.py [--map MAP.db --log LOG.mcap] [--weights W] [--frames N]
+
+With a map and a log the localizer runs on the log's first frames at ground-truth priors
+perturbed by 0.5 m / 0.5 deg; without them on a synthetic map frame (random 3-D keypoints and a
+textured image: the same tensor sizes, so the same time). Prints median / p95 ms per stage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from da4ad.io.records import CameraFrame, CameraInfo
+from da4ad.visual_meas.dataset import offset_transform
+from da4ad.visual_meas.localizer import Localizer, LocalizerConfig, default_weights_path, save_network
+from da4ad.visual_meas.mapdb import MapDB, MapKeypoints
+from da4ad.visual_meas.matching import WFM
+from da4ad.visual_meas.model import LFE
+
+R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+RIG = {"front": 0.0, "front_left": 60.0, "front_right": -60.0}
+
+
+def rig_camera(name: str, yaw_deg: float) -> CameraInfo:
+    """The default 384 x 192 camera (fx = 192) at a mounting yaw."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("ZY", [yaw_deg, 5.0], degrees=True).as_matrix() @ R_BODY_OPTICAL
+    T[:3, 3] = (1.5, 0.0, 1.6)
+    return CameraInfo(name, 384, 192, np.array([[192.0, 0, 191.5], [0, 192.0, 95.5], [0, 0, 1]]), T)
+
+
+def synthetic(tmp: Path, cams: list[CameraInfo], n: int = 64) -> tuple[Path, list[list[CameraFrame]], list[np.ndarray]]:
+    """A one-frame map with n keypoints per camera and scale, and textured frames."""
+    rng = np.random.default_rng(0)
+    T = np.eye(4)
+    kps: dict[int, MapKeypoints] = {}
+    for s in (2, 4, 8):
+        pts, des, ci = [], [], []
+        for k, cam in enumerate(cams):
+            a = math.radians(RIG[cam.name]) + rng.uniform(-0.6, 0.6, n)
+            r = rng.uniform(5.0, 30.0, n)
+            pts.append(np.column_stack([r * np.cos(a), r * np.sin(a), rng.uniform(-1.0, 4.0, n)]))
+            d = rng.normal(size=(n, 8))
+            des.append(d / np.linalg.norm(d, axis=1, keepdims=True))
+            ci.append(np.full(n, k))
+        kps[s] = MapKeypoints(np.concatenate(pts), np.concatenate(des).astype(np.float32),
+                              np.ones(n * len(cams), np.float32), np.concatenate(ci))
+    path = tmp / f"map_{len(cams)}.db"
+    with MapDB.create(path, overwrite=True) as db:
+        db.add_frame(0, T, cams, kps)
+    img = np.kron(rng.integers(0, 255, (24, 48, 3)).astype(np.uint8), np.ones((8, 8, 1), np.uint8))
+    frames = [[CameraFrame(0, c.name, img, c) for c in cams]]
+    return path, frames, [offset_transform(np.array([0.3, -0.2, 0.005]))]
+
+
+def run(loc: Localizer, frames: list[list[CameraFrame]], priors: list[np.ndarray], n: int) -> dict[str, tuple[float, float]]:
+    """median and p95 ms per timing key over n calls (after 3 warm-up calls)."""
+    times: dict[str, list[float]] = {}
+    for i in range(n + 3):
+        m = loc.localize(frames[i % len(frames)], priors[i % len(priors)])
+        if i >= 3:
+            for k, v in m.timings.items():
+                times.setdefault(k, []).append(v)
+    return {k: (float(np.median(v)), float(np.quantile(v, 0.95))) for k, v in times.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--map")
+    ap.add_argument("--log")
+    ap.add_argument("--weights")
+    ap.add_argument("--frames", type=int, default=30)
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    tmp = Path(tempfile.mkdtemp())
+    try:
+        weights = Path(args.weights) if args.weights else default_weights_path()
+    except Exception:  # no shipped weights yet: untrained ones time the same
+        weights = tmp / "w.safetensors"
+        save_network(weights, LFE(), WFM())
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    for rig in (["front"], list(RIG)):
+        if args.map and args.log:
+            from da4ad.visual_meas.frames import posed_frames
+            pfs = []
+            for k, pf in enumerate(posed_frames(args.log, rig)):
+                if k % 10 == 0:
+                    pfs.append(pf)
+                if len(pfs) >= 10:
+                    break
+            frames = [pf.camera_frames() for pf in pfs]
+            priors = [pf.T_world_body @ offset_transform(np.array([0.5, -0.5, math.radians(0.5)])) for pf in pfs]
+            map_path = Path(args.map)
+        else:
+            map_path, frames, priors = synthetic(tmp, [rig_camera(c, RIG[c]) for c in rig])
+        for dev in devices:
+            conf = LocalizerConfig(na_max_std=[], device=dev, max_map_yaw_diff_deg=180.0)
+            with Localizer(map_path, weights, conf) as loc:
+                res = run(loc, frames, priors, args.frames)
+            cells = "  ".join(f"{k.replace('_ms', '')} {res[k][0]:.1f}/{res[k][1]:.1f}"
+                              for k in ("lfe_ms", "match_ms", "total_ms") if k in res)
+            print(f"{len(rig)} camera(s) on {dev}{'' if dev != 'cpu' else ' (2 threads)'}: {cells}  ms median/p95")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,58 @@
+# da4ad train: the default model (visual_meas/train.py). Units in comments. Budget: <= 60 min on 2 CPU cores.
+seed: 0                      # pairs, keypoints and augmentation derive from it (same seed: same weights)
+iterations: 6000             # optimizer steps (about 0.27 s each on 2 free cores)
+batch_size: 1                # pairs per step (one camera per step)
+data:                        # the training cache (read once from the logs)
+  cameras: [front]           # cameras whose images become pairs (map camera = online camera)
+  map_spacing_m: 3.0         # m between map frames (as build-map)
+  online_spacing_m: 2.0      # m between cached online frames per trial
+  trials: null               # online trials (null: every trial but 0)
+  split:                     # held out for evaluation, never trained on
+    held_out_fraction: 0.3   # the last 30 % of the route by arc length, in every trial
+    held_out_margin_m: 60.0  # m, training frames end this far before the held-out segment
+  visibility:                # LiDAR z-buffer (as build-map)
+    min_depth_m: 1.0
+    max_depth_m: 80.0
+    cell_px: 4
+    window_cells: 3
+    depth_tolerance_m: 0.3
+    depth_tolerance_rel: 0.05
+sampler:                     # how a pair is drawn
+  prior_range_m: 1.6         # m, truth offsets uniform in +-this (inside the +-2 m coarse grid)
+  prior_range_deg: 1.6       # deg, truth yaw offsets uniform in +-this (coarse grid +-2 deg)
+  keypoints_per_scale: 64    # M keypoints (FPS) per scale, as online
+  num_candidates: 1024       # K random LiDAR candidates before FPS
+  max_map_distance_m: 10.0   # m, pairs need a map frame this near the prior
+  min_candidates: 64         # map frames with fewer visible LiDAR pixels are skipped
+  brightness: 0.15           # online image gain jitter +- (photometric augmentation)
+  contrast: 0.15             # online image contrast jitter +-
+optim:
+  lr: 1.0e-3                 # Adam learning rate after warm-up
+  min_lr: 2.0e-5             # cosine decay floor
+  warmup: 100                # iterations of linear warm-up
+  weight_decay: 0.0
+  grad_clip: 10.0            # max global gradient norm
+loss:                        # the paper's eqs. 3-5 at every cascade level
+  alpha: 1.0                 # absolute loss weight
+  beta: 1.0                  # concentration loss weight
+  C: 1.0                     # similarity hinge constant
+  similarity_weight: 1.0     # scales the similarity loss (paper: 1)
+  yaw_in_degrees: true       # yaw terms in degrees (balances them with the metre terms)
+lfe: {}                      # overrides of visual_meas/model.py default_conf
+wfm: {}                      # overrides of visual_meas/matching.py default_conf (levels, cost_gain, ...)
+marginalization: weighted    # training: attention-weighted average (the paper; reduce online)
+init_weights: null           # fine-tune from these weights instead of training from scratch
+checkpoint_every: 250        # iterations between checkpoints
+log_every: 10                # iterations per CSV row (averaged)
+num_threads: 2               # torch CPU threads
+device: cpu                  # cpu | cuda | auto (GPU when present)
+calibration:                 # covariance factor fitted after training (training segment only)
+  frames: 300                # pairs localized for the fit (0: skip)
+  method: quantile           # mean | median | quantile (95 % of the training NEES under chi2_95(3))
+  seed_offset: 1000003       # calibration pairs come from seed + this
+mapping:                     # the calibration map (as build-map; cameras follow data.cameras)
+  spacing_m: 3.0
+  keypoints: wfps
+  keypoints_per_scale: 64
+  num_candidates: 1024
+  sift: false

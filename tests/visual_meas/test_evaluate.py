@@ -1,0 +1,108 @@
+"""evaluate writes Tables 1 and 2 (JSON, markdown, per-frame CSVs) on the held-out part of a
+simulated clip; localize writes its CSV and summary; the drifting prior's statistics; the CLI
+parses the new subcommands."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from da4ad.cli import build_parser
+from da4ad.visual_meas.dataset import RouteCoordinate, SplitConfig
+from da4ad.visual_meas.evaluate import (DriftConfig, EvaluateConfig, drift_step, localize_log, main)
+from da4ad.visual_meas.frames import ground_truth_track
+
+
+@pytest.fixture(scope="module")
+def evaluation(sim_data, sim_map, fresh_weights_file, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval")
+    conf = EvaluateConfig(frame_stride=4, split=SplitConfig(held_out_fraction=0.5, held_out_margin_m=0.0),
+                          methods=["da4ad_1cam", "sift_1cam"], localizer={"na_max_std": []})
+    path = main(conf, sim_data, sim_map, out, fresh_weights_file, progress=False)
+    return out, json.loads(path.read_text())
+
+
+def test_evaluate_writes_the_tables(evaluation, sim_data) -> None:
+    out, res = evaluation
+    assert (out / "evaluation.md").is_file() and (out / "map_fps.db").is_file()
+    md = (out / "evaluation.md").read_text()
+    for heading in ("Table 1", "Table 2", "NEES", "Latency", "WFPS + reduce", "FPS + weighted", "SIFT + PnP, 1 camera"):
+        assert heading in md
+    for col in ("N/A %", "horiz RMS", "<0.1m %", "long RMS", "lat RMS", "yaw RMS°", "<0.6° %"):
+        assert col in md
+    methods = res["methods"]
+    assert set(methods) == {"da4ad_1cam", "sift_1cam", "table2_wfps_reduce", "table2_wfps_weighted",
+                            "table2_fps_reduce", "table2_fps_weighted"}
+    n = res["frames"]
+    assert n >= 2
+    for name, m in methods.items():
+        assert set(m["rows"]) == {"afternoon", "overall"}
+        assert m["rows"]["overall"]["frames"] == n
+        rows = list(csv.DictReader(open(out / f"frames_{name}.csv")))
+        assert len(rows) == n
+    # every evaluated frame lies on the held-out segment of the route
+    route = RouteCoordinate(ground_truth_track(sim_data / "00_map_noon.mcap"))
+    rows = list(csv.DictReader(open(out / "frames_da4ad_1cam.csv")))
+    s = route.arc_length(np.array([[float(r["gt_x"]), float(r["gt_y"])] for r in rows]),
+                         np.array([float(r["gt_yaw"]) for r in rows]))
+    assert np.all(s >= res["held_out"]["start_m"])
+    # the one-camera DA4AD row is the WFPS + reduce row of Table 2 (the same run)
+    assert methods["table2_wfps_reduce"]["rows"] == methods["da4ad_1cam"]["rows"]
+    # priors are shared by every method: same true offsets frame by frame
+    a = list(csv.DictReader(open(out / "frames_sift_1cam.csv")))
+    assert [r["true_dx"] for r in a] == [r["true_dx"] for r in rows]
+    assert res["maps"]["main"]["mb_per_km_da4ad"] > 0
+
+
+def test_localize_log(sim_data, sim_map, fresh_weights_file, tmp_path) -> None:
+    path = localize_log(sim_data / "01_afternoon.mcap", sim_map, tmp_path, ["front"],
+                        DriftConfig(sigma_m=0.1, tau_s=None), {"na_max_std": []}, fresh_weights_file, stride=3,
+                        progress=False)
+    s = json.loads(path.read_text())
+    rows = list(csv.DictReader(open(tmp_path / "localize.csv")))
+    assert s["frames"] == len(rows) >= 5 and s["cameras"] == ["front"]
+    assert "horizontal_rms" in s["accuracy"] and s["latency_ms"]["total_ms"]["n"] == len(rows)
+    # the prior error drifts: consecutive true offsets differ, by a random-walk step
+    dx = np.array([float(r["true_dx"]) for r in rows])
+    assert np.all(np.diff(dx) != 0.0) and np.abs(np.diff(dx)).max() < 0.5
+    chained = localize_log(sim_data / "01_afternoon.mcap", sim_map, tmp_path / "c", ["front"],
+                           DriftConfig(mode="chained"), {"na_max_std": []}, fresh_weights_file, stride=3,
+                           progress=False)
+    assert json.loads(chained.read_text())["drift"]["mode"] == "chained"
+
+
+def test_drift_statistics() -> None:
+    rng = np.random.default_rng(0)
+    gm = DriftConfig(sigma_m=0.05, sigma_deg=0.05, tau_s=20.0)
+    e, xs = np.zeros(3), []
+    for _ in range(20000):
+        e = drift_step(e, 0.1, gm, rng)
+        xs.append(e.copy())
+    xs = np.array(xs)[2000:]
+    # stationary std of a Gauss-Markov process: sigma * sqrt(tau / 2)
+    assert xs[:, 0].std() == pytest.approx(0.05 * math.sqrt(10.0), rel=0.15)
+    rw = DriftConfig(sigma_m=0.05, tau_s=None)
+    ends = []
+    for k in range(400):
+        r = np.random.default_rng(k)
+        e = np.zeros(3)
+        for _ in range(100):
+            e = drift_step(e, 0.1, rw, r)
+        ends.append(e[0])
+    assert np.std(ends) == pytest.approx(0.05 * math.sqrt(10.0), rel=0.15)  # sigma * sqrt(t)
+
+
+def test_cli_parses_the_new_commands() -> None:
+    p = build_parser()
+    a = p.parse_args(["train", "DATA", "--out", "w.safetensors", "--resume", "--iterations", "5"])
+    assert a.resume and a.iterations == 5 and a.func.__name__ == "cmd_train"
+    a = p.parse_args(["build-map", "log.mcap", "--out", "m.db", "--cameras", "rig3", "--keypoints", "fps"])
+    assert a.cameras == ["rig3"] and a.keypoints == "fps" and a.func.__name__ == "cmd_build_map"
+    a = p.parse_args(["localize", "log.mcap", "--map", "m.db", "--out", "d", "--prior-drift", "0.1,0.2"])
+    assert a.prior_drift == (0.1, 0.2) and a.func.__name__ == "cmd_localize"
+    a = p.parse_args(["evaluate", "DATA", "--map", "m.db", "--out", "d", "--trials", "1,2", "--no-table2"])
+    assert a.trials == [1, 2] and a.no_table2 and a.func.__name__ == "cmd_evaluate"

@@ -1,0 +1,136 @@
+"""Training: the cache and pair sampler on a simulated clip, two iterations with checkpoints and
+a deterministic resume after an interruption, the weights' JSON (held-out rule, command,
+calibration), and the learning-rate schedule."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import da4ad.visual_meas.train as train_mod
+from da4ad.io.errors import InputError
+from da4ad.visual_meas.dataset import DataConfig, PairSampler, SamplerConfig, TrainingCache, build_cache, offset_transform
+from da4ad.visual_meas.geometry import project_world_points
+from da4ad.visual_meas.localizer import load_network, read_sidecar
+from da4ad.visual_meas.train import OptimConfig, learning_rate, load_train_config
+
+
+def _tiny(iterations: int = 2, calibration_frames: int = 0):
+    return load_train_config(None, {
+        "iterations": iterations, "checkpoint_every": 1, "log_every": 1,
+        "data": {"map_spacing_m": 1.0, "online_spacing_m": 1.0,
+                 "split": {"held_out_fraction": 0.1, "held_out_margin_m": 0.0}},
+        "sampler": {"keypoints_per_scale": 16, "num_candidates": 256, "prior_range_m": 1.0},
+        "calibration": {"frames": calibration_frames},
+        "mapping": {"spacing_m": 1.0, "keypoints_per_scale": 16, "num_candidates": 256}})
+
+
+def _state(path) -> dict[str, torch.Tensor]:
+    lfe, wfm, _ = load_network(path)
+    return {**{"lfe." + k: v for k, v in lfe.state_dict().items()}, **{"wfm." + k: v for k, v in wfm.state_dict().items()}}
+
+
+def test_cache_and_pairs(sim_data, tmp_path) -> None:
+    conf = _tiny()
+    cache_dir = build_cache(sim_data, conf.data, tmp_path / "cache", progress=False)
+    cache = TrainingCache(cache_dir)
+    meta = cache.meta
+    assert meta["map"]["frames"] >= 3 and cache.n_online >= 3
+    # only the training segment is cached
+    assert max(meta["map"]["arc_length_m"]) < meta["training_end_m"]
+    assert all(max(o["arc_length_m"]) < meta["training_end_m"] for o in meta["online"])
+    stamp = (cache_dir / "cache.json").stat().st_mtime_ns
+    build_cache(sim_data, conf.data, cache_dir, progress=False)  # same settings: kept
+    assert (cache_dir / "cache.json").stat().st_mtime_ns == stamp
+
+    sampler = PairSampler(cache, conf.sampler, (2, 4, 8), seed=5)
+    a, b = sampler.pair(3, 0), sampler.pair(3, 0)
+    np.testing.assert_array_equal(a.online, b.online)
+    np.testing.assert_array_equal(a.T_world_prior, b.T_world_prior)
+    c = sampler.pair(4, 0)
+    assert not np.array_equal(a.truth, c.truth)
+    # the truth offset maps the prior onto the online frame's ground truth, within the range
+    slot, fr = cache.online_slot[a.online_index], cache.online_frame[a.online_index]
+    np.testing.assert_allclose(a.T_world_prior @ offset_transform(a.truth), cache.online_poses[slot][fr], atol=1e-9)
+    assert np.all(np.abs(a.truth[:2]) <= 1.0) and abs(np.degrees(a.truth[2])) <= conf.sampler.prior_range_deg
+    # the map frame is the one nearest to the PRIOR
+    d = np.linalg.norm(cache.map_poses[:, :2, 3] - a.T_world_prior[:2, 3], axis=1)
+    assert a.map_index == int(np.argmin(d))
+    # keypoints: LiDAR candidates of that map frame, reprojecting onto their pixels
+    for s, (uv, pw) in a.keypoints.items():
+        assert len(uv) == 16
+        uv2, _, ok = project_world_points(pw, cache.map_poses[a.map_index], a.camera)
+        assert ok.all() and np.abs(uv2 - uv).max() < 0.05
+
+
+def test_two_iterations_and_deterministic_resume(sim_data, tmp_path, monkeypatch) -> None:
+    conf = _tiny(iterations=2, calibration_frames=6)
+    full = train_mod.main(conf, sim_data, tmp_path / "a" / "w.safetensors", tmp_path / "a" / "w.work",
+                          command="da4ad train X --out w", progress=False)
+    rows_a = list(csv.DictReader(open(tmp_path / "a" / "w.work" / "loss_log.csv")))
+    assert [int(r["iteration"]) for r in rows_a] == [1, 2]
+    assert all(np.isfinite(float(r["total"])) for r in rows_a)
+
+    # an interruption after the first iteration's checkpoint, then --resume
+    real_step, calls = train_mod.training_step, {"n": 0}
+
+    def interrupted(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real_step(*args, **kwargs)
+
+    monkeypatch.setattr(train_mod, "training_step", interrupted)
+    out_b = tmp_path / "b" / "w.safetensors"
+    with pytest.raises(KeyboardInterrupt):
+        train_mod.main(conf, sim_data, out_b, tmp_path / "b" / "w.work", progress=False)
+    assert json.loads((tmp_path / "b" / "w.work" / "checkpoint.json").read_text())["iteration"] == 1
+    assert not out_b.exists()
+    monkeypatch.setattr(train_mod, "training_step", real_step)
+    train_mod.main(conf, sim_data, out_b, tmp_path / "b" / "w.work", resume=True, progress=False)
+    sa, sb = _state(full), _state(out_b)
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        torch.testing.assert_close(sa[k], sb[k], rtol=0, atol=0, msg=k)
+    rows_b = list(csv.DictReader(open(tmp_path / "b" / "w.work" / "loss_log.csv")))
+    assert [r["total"] for r in rows_b] == [r["total"] for r in rows_a]
+
+    stamp = full.stat().st_mtime_ns  # the same config on the same data: the weights are kept
+    train_mod.main(conf, sim_data, full, tmp_path / "a" / "w.work", progress=False)
+    assert full.stat().st_mtime_ns == stamp
+    info = read_sidecar(full)
+    assert info["command"] == "da4ad train X --out w"
+    assert info["held_out"]["held_out_fraction"] == 0.1 and "arc length" in info["held_out"]["rule"]
+    assert info["training"]["iterations"] == 2 and info["training"]["train_s"] > 0
+    cal = info["calibration"]
+    assert cal["factor"] > 0 and cal["samples"] >= 1 and "nees_after" in cal
+    # a different seed gives different weights (the seed is really used)
+    other = train_mod.main(conf.model_copy(update={"seed": 1, "calibration": conf.calibration.model_copy(update={"frames": 0})}),
+                           sim_data, tmp_path / "c" / "w.safetensors", tmp_path / "c" / "w.work", progress=False)
+    assert any(not torch.equal(sa[k], v) for k, v in _state(other).items())
+
+
+def test_resume_without_checkpoint_fails(sim_data, tmp_path) -> None:
+    with pytest.raises(InputError, match="no checkpoint"):
+        train_mod.main(_tiny(1), sim_data, tmp_path / "w.safetensors", tmp_path / "w.work", resume=True, progress=False)
+
+
+def test_learning_rate_schedule() -> None:
+    c = OptimConfig(lr=1e-3, min_lr=1e-5, warmup=10)
+    lrs = [learning_rate(c, i, 100) for i in range(100)]
+    assert lrs[0] == pytest.approx(1e-4) and lrs[9] == pytest.approx(1e-3)
+    assert all(a >= b for a, b in zip(lrs[10:], lrs[11:]))  # monotone decay after warm-up
+    assert lrs[-1] == pytest.approx(1e-5, rel=0.05)
+
+
+def test_data_config_rejects_trial_zero(sim_data, tmp_path) -> None:
+    with pytest.raises(InputError, match="mapping run"):
+        build_cache(sim_data, DataConfig(trials=[0]), tmp_path / "x", progress=False)
+    with pytest.raises(InputError, match="no manifest"):
+        build_cache(tmp_path, DataConfig(), tmp_path / "y", progress=False)
+    with pytest.raises(ValueError):
+        SamplerConfig(keypoints_per_scale=0)

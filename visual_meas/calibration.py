@@ -1,0 +1,154 @@
+"""Covariance calibration of the DA4AD measurement: NEES, a scalar factor, consistency reports.
+
+The probability volume of the matcher is a softmax of learned costs: its spread has the right
+shape but not the right size (and collapses to a single node when the net is very sure). The
+localizer therefore reports ``k * (C + floor)`` with C the 3x3 covariance of the final volume,
+a quantization floor, and a factor k fitted here on TRAINING data, so that on held-out data the
+normalized estimation error squared
+
+    NEES = e^T P^-1 e,   e = (dx_err, dy_err, dyaw_err) in the prior's body frame (m, m, rad)
+
+follows chi-square with 3 degrees of freedom (Bar-Shalom). Fits (``method``):
+
+- "mean":     k = mean(NEES_raw) / 3, so that the average NEES is 3 (the ANEES criterion);
+  sensitive to a few gross errors.
+- "median":   k = median(NEES_raw) / median(chi2(3)) = median / 2.366; robust, but the tail may stay
+  overconfident.
+- "quantile": k = q95(NEES_raw) / chi2.ppf(0.95, 3) = q95 / 7.815, so that 95 % of the training
+  frames pass the 95 % gate a filter applies (default: what a Kalman filter's gating needs).
+
+Scaling P by k scales every NEES by 1/k, so each fit is one closed-form statistic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.stats import chi2
+
+from da4ad.io.errors import InputError
+
+METHODS = ("mean", "median", "quantile")
+DOF = 3
+
+
+def wrap(a: np.ndarray) -> np.ndarray:
+    """Angles wrapped to [-pi, pi)."""
+    return (np.asarray(a, dtype=np.float64) + np.pi) % (2 * np.pi) - np.pi
+
+
+def offset_errors(estimated: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(N, 3) estimated minus true offsets (m, m, rad), yaw wrapped; inputs (N, 3) in the same
+    (prior body) frame."""
+    e = np.asarray(estimated, dtype=np.float64) - np.asarray(truth, dtype=np.float64)
+    if e.ndim != 2 or e.shape[1] != 3:
+        raise InputError(f"offset_errors: expected (N, 3) offsets, got {e.shape}")
+    e[:, 2] = wrap(e[:, 2])
+    return e
+
+
+def nees(errors: np.ndarray, covariances: np.ndarray) -> np.ndarray:
+    """e_i^T P_i^-1 e_i for errors (N, n) and covariances (N, n, n) (symmetric positive
+    definite; InputError otherwise). Returns (N,)."""
+    e = np.asarray(errors, dtype=np.float64)
+    P = np.asarray(covariances, dtype=np.float64)
+    if e.ndim != 2 or P.shape != (e.shape[0], e.shape[1], e.shape[1]):
+        raise InputError(f"nees: errors (N, n) and covariances (N, n, n) expected, got {e.shape} and {P.shape}")
+    if not (np.all(np.isfinite(e)) and np.all(np.isfinite(P))):
+        raise InputError("nees: non-finite errors or covariances")
+    try:
+        L = np.linalg.cholesky(0.5 * (P + np.swapaxes(P, 1, 2)))
+    except np.linalg.LinAlgError:
+        raise InputError("nees: a covariance is not positive definite") from None
+    z = np.linalg.solve(L, e[..., None])[..., 0]  # L z = e, so NEES = |z|^2
+    return np.einsum("ni,ni->n", z, z)
+
+
+def fit_factor(errors: np.ndarray, covariances: np.ndarray, method: str = "quantile",
+               dof: int = DOF) -> float:
+    """The factor k for which NEES of (errors, k * covariances) meets the method's target
+    (module docstring). errors (N, n), covariances (N, n, n); N >= 1."""
+    if method not in METHODS:
+        raise ValueError(f"calibration method {method!r} is not one of {METHODS}")
+    raw = nees(errors, covariances)
+    if raw.size == 0:
+        raise InputError("fit_factor: no samples")
+    if method == "mean":
+        k = float(np.mean(raw)) / dof
+    elif method == "median":
+        k = float(np.median(raw)) / float(chi2.median(dof))
+    else:
+        k = float(np.quantile(raw, 0.95)) / float(chi2.ppf(0.95, dof))
+    return max(k, 1e-12)
+
+
+@dataclass(frozen=True)
+class NeesReport:
+    """Consistency of NEES samples against chi2(dof).
+
+    n: samples; mean (ANEES) and median; anees_bounds: the two-sided 95 % interval of the mean of
+    n chi2(dof) samples; inside_95_pct: share of samples in the two-sided 95 % interval of one
+    chi2(dof) sample (ideal 95 %); below_gate_pct: share under the one-sided 95 % gate
+    chi2.ppf(0.95) (ideal 95 %); consistent: ANEES inside its bounds."""
+
+    n: int
+    dof: int
+    mean: float
+    median: float
+    anees_bounds: tuple[float, float]
+    sample_bounds: tuple[float, float]
+    inside_95_pct: float
+    below_gate_pct: float
+    consistent: bool
+
+    def as_dict(self) -> dict:
+        """JSON-ready."""
+        return asdict(self)
+
+    def text(self) -> str:
+        """One line."""
+        lo, hi = self.anees_bounds
+        return (f"NEES n={self.n}: mean {self.mean:.2f} (95 % bounds {lo:.2f}..{hi:.2f}, "
+                f"{'consistent' if self.consistent else 'NOT consistent'}), median {self.median:.2f}, "
+                f"{self.inside_95_pct:.1f} % inside [{self.sample_bounds[0]:.3f}, {self.sample_bounds[1]:.2f}], "
+                f"{self.below_gate_pct:.1f} % under the 95 % gate")
+
+
+def nees_report(values: np.ndarray, dof: int = DOF) -> NeesReport:
+    """:class:`NeesReport` of NEES values (N,)."""
+    v = np.asarray(values, dtype=np.float64)
+    n = int(v.size)
+    if n == 0:
+        nan = float("nan")
+        return NeesReport(0, dof, nan, nan, (nan, nan), (nan, nan), nan, nan, False)
+    lo, hi = chi2.ppf(0.025, dof), chi2.ppf(0.975, dof)
+    a_lo, a_hi = chi2.ppf(0.025, n * dof) / n, chi2.ppf(0.975, n * dof) / n
+    mean = float(np.mean(v))
+    return NeesReport(n, dof, mean, float(np.median(v)), (float(a_lo), float(a_hi)), (float(lo), float(hi)),
+                      float(100 * np.mean((v >= lo) & (v <= hi))),
+                      float(100 * np.mean(v <= chi2.ppf(0.95, dof))), bool(a_lo <= mean <= a_hi))
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A fitted factor with the NEES of the fitting samples before and after it."""
+
+    factor: float
+    method: str
+    samples: int
+    before: NeesReport
+    after: NeesReport
+
+    def as_dict(self) -> dict:
+        """JSON-ready (the weights' JSON stores it under "calibration")."""
+        return {"factor": self.factor, "method": self.method, "samples": self.samples,
+                "nees_before": self.before.as_dict(), "nees_after": self.after.as_dict()}
+
+
+def calibrate(errors: np.ndarray, covariances: np.ndarray, method: str = "quantile") -> Calibration:
+    """Fit the factor on (errors (N, 3), uncalibrated covariances (N, 3, 3)) and report NEES
+    before and after."""
+    k = fit_factor(errors, covariances, method)
+    raw = nees(errors, covariances)
+    return Calibration(k, method, int(raw.size), nees_report(raw), nees_report(raw / k))

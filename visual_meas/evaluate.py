@@ -1,0 +1,479 @@
+"""Pipeline stages ``evaluate`` (the paper's Tables 1 and 2 on our held-out data) and ``localize``
+(a visual-only run over one log with a drifting prior).
+
+evaluate: ``main(conf, data_dir, map_path, out_dir) -> Path`` reads the held-out segment (the
+last 30 % of the route by arc length, the split of the weights' JSON) of trials 1..n, every
+``frame_stride``-th camera frame, draws one prior per frame (ground truth composed with a seeded
+uniform offset inside the coarse search range; the same prior for every method) and runs
+
+- DA4AD with one camera and with three cameras (when the map and logs hold the rig),
+- the SIFT + PnP baseline with one and three cameras (the paper's HFNet++SIFT row),
+- Table 2: WFPS / FPS maps x weighted / reduce marginalization, one camera (the FPS map is
+  built from the mapping log unless given).
+
+It writes ``evaluation.json`` (every row, per condition and overall, NEES before/after
+calibration, latency per stage, map sizes), ``evaluation.md`` (the tables) and one CSV of
+per-frame results per method, and returns the JSON's path. Errors are split into longitudinal
+and lateral in the ground truth's body frame (:mod:`da4ad.metrics`).
+
+localize: :func:`localize_log` runs the localizer over every camera frame of a log with a prior
+from ground truth plus a drifting error (a Gauss-Markov / random-walk process, like integrated
+IMU increments; or the paper's chained prior: the previous estimate plus the noisy ground-truth
+increment) and writes ``localize.csv`` and ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import time
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import Field
+from tqdm import tqdm
+
+from da4ad.io.config import StrictModel, load_config, packaged_config
+from da4ad.io.errors import InputError
+from da4ad.io.records import VisualMeasurement
+from da4ad.io.topics import TopicConfig
+from da4ad.metrics import AccuracyRow, accuracy_row, markdown_table
+
+from .calibration import nees, nees_report
+from .dataset import RouteCoordinate, SplitConfig, offset_transform, read_manifest
+from .frames import PosedFrame, ground_truth_track, posed_frames
+from .localizer import Localizer, compose_offset, default_weights_path, load_localizer_config, prior_vector, read_sidecar
+from .mapdb import MapDB
+
+log = logging.getLogger(__name__)
+
+RIG3 = ["front", "front_left", "front_right"]
+
+
+class PriorConfig(StrictModel):
+    """Per-frame prior errors of the evaluation: uniform offsets (in the truth's body frame)."""
+
+    range_m: float = Field(1.0, ge=0.0)  # m, dx and dy uniform in +-this
+    range_deg: float = Field(1.0, ge=0.0)  # deg, dyaw uniform in +-this
+
+
+class EvaluateConfig(StrictModel):
+    """``da4ad evaluate`` settings (configs/visual_meas/evaluate.yaml documents every key)."""
+
+    trials: list[int] | None = None  # online trials (None: every trial but 0)
+    frame_stride: int = Field(5, ge=1)  # every n-th camera frame of the held-out segment (10 Hz logs)
+    max_frames_per_trial: int | None = Field(None, ge=1)  # cap per trial (None: all)
+    seed: int = 0  # prior offsets
+    prior: PriorConfig = PriorConfig()
+    split: SplitConfig | None = None  # None: the split recorded in the weights' JSON
+    one_camera: str = "front"  # the camera of the one-camera rows
+    rig: list[str] = RIG3  # the cameras of the three-camera rows
+    methods: list[Literal["da4ad_1cam", "da4ad_3cam", "sift_1cam", "sift_3cam"]] = [
+        "da4ad_1cam", "da4ad_3cam", "sift_1cam", "sift_3cam"]
+    table2: bool = True  # WFPS/FPS x weighted/reduce (one camera)
+    localizer: dict[str, Any] = {}  # overrides of configs/visual_meas/localizer.yaml
+    baseline: dict[str, Any] = {}  # overrides of baseline.default_conf
+
+
+def load_evaluate_config(path: str | Path | None = None, overrides: dict | None = None) -> EvaluateConfig:
+    """The packaged configs/visual_meas/evaluate.yaml or a user file, with overrides on top."""
+    return load_config(EvaluateConfig, path or packaged_config("visual_meas/evaluate.yaml"), overrides)
+
+
+# ---- per-frame records --------------------------------------------------------------------------
+
+@dataclass
+class FrameResult:
+    """One method on one frame: world (x, y, yaw) estimate and truth, the measurement, NEES."""
+
+    trial: int
+    condition: str
+    stamp_ns: int
+    truth: np.ndarray
+    prior: np.ndarray
+    truth_offset: np.ndarray
+    m: VisualMeasurement
+    estimate: np.ndarray
+    nees: float = float("nan")
+
+
+@dataclass
+class MethodRun:
+    """Every frame of one method."""
+
+    name: str
+    results: list[FrameResult] = field(default_factory=list)
+
+    def rows(self) -> dict[str, AccuracyRow]:
+        """Table 1 rows: one per condition (in trial order) and "overall"."""
+        out: dict[str, AccuracyRow] = {}
+        conds = list(dict.fromkeys(r.condition for r in self.results))
+        for c in conds + ["overall"]:
+            sel = [r for r in self.results if c == "overall" or r.condition == c]
+            out[c] = accuracy_row(np.array([r.estimate for r in sel]), np.array([r.truth for r in sel]),
+                                  np.array([r.m.available for r in sel]))
+        return out
+
+    def latency(self) -> dict[str, dict[str, float]]:
+        """median / mean / p95 (ms) per timing key over frames where the stage ran."""
+        keys = sorted({k for r in self.results for k in r.m.timings})
+        out = {}
+        for k in keys:
+            v = np.array([r.m.timings[k] for r in self.results if k in r.m.timings])
+            out[k] = {"median": float(np.median(v)), "mean": float(np.mean(v)), "p95": float(np.quantile(v, 0.95)),
+                      "n": int(v.size)}
+        return out
+
+    def na_reasons(self) -> dict[str, int]:
+        """N/A frames per reason (numbers stripped so that reasons group)."""
+        c = Counter(r.m.reason.split(" (")[0] for r in self.results if not r.m.available)
+        return dict(c.most_common())
+
+
+def frame_result(trial: int, condition: str, T_true: np.ndarray, T_prior: np.ndarray, truth_offset: np.ndarray,
+                 m: VisualMeasurement) -> FrameResult:
+    """Estimate and NEES of one measurement against the truth."""
+    est = prior_vector(compose_offset(T_prior, m.offset)) if m.available else prior_vector(T_prior)
+    r = FrameResult(trial, condition, int(m.stamp_ns), prior_vector(T_true), prior_vector(T_prior), truth_offset, m, est)
+    if m.available and np.all(np.isfinite(m.covariance)):
+        e = m.offset - truth_offset
+        e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi
+        try:
+            r.nees = float(nees(e[None], m.covariance[None])[0])
+        except InputError:
+            r.nees = float("nan")
+    return r
+
+
+CSV_FIELDS = ["trial", "condition", "stamp_ns", "available", "reason", "x", "y", "yaw", "gt_x", "gt_y", "gt_yaw",
+              "prior_x", "prior_y", "prior_yaw", "dx", "dy", "dyaw", "true_dx", "true_dy", "true_dyaw",
+              "err_long_m", "err_lat_m", "err_yaw_deg", "std_x_m", "std_y_m", "std_yaw_deg", "corr_xy", "corr_xyaw",
+              "corr_yyaw", "nees", "lfe_ms", "match_ms", "total_ms"]
+
+
+def write_csv(path: Path, results: list[FrameResult]) -> None:
+    """Per-frame results as CSV (errors in the truth's body frame)."""
+    from da4ad.metrics import body_frame_errors
+
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, CSV_FIELDS)
+        w.writeheader()
+        for r in results:
+            e = body_frame_errors(r.estimate[None], r.truth[None])[0]
+            C = r.m.covariance
+            sd = np.sqrt(np.abs(np.diag(C))) if np.all(np.isfinite(C)) else np.full(3, np.nan)
+            corr = lambda i, j: C[i, j] / (sd[i] * sd[j]) if np.all(np.isfinite(sd)) and sd[i] * sd[j] > 0 else float("nan")  # noqa: E731
+            w.writerow({
+                "trial": r.trial, "condition": r.condition, "stamp_ns": r.stamp_ns, "available": int(r.m.available),
+                "reason": r.m.reason, "x": r.estimate[0], "y": r.estimate[1], "yaw": r.estimate[2],
+                "gt_x": r.truth[0], "gt_y": r.truth[1], "gt_yaw": r.truth[2], "prior_x": r.prior[0],
+                "prior_y": r.prior[1], "prior_yaw": r.prior[2], "dx": r.m.offset[0], "dy": r.m.offset[1],
+                "dyaw": r.m.offset[2], "true_dx": r.truth_offset[0], "true_dy": r.truth_offset[1],
+                "true_dyaw": r.truth_offset[2], "err_long_m": e[0], "err_lat_m": e[1],
+                "err_yaw_deg": math.degrees(e[2]), "std_x_m": sd[0], "std_y_m": sd[1],
+                "std_yaw_deg": math.degrees(sd[2]), "corr_xy": corr(0, 1), "corr_xyaw": corr(0, 2),
+                "corr_yyaw": corr(1, 2), "nees": r.nees, "lfe_ms": r.m.timings.get("lfe_ms", ""),
+                "match_ms": r.m.timings.get("match_ms", ""), "total_ms": r.m.timings.get("total_ms", "")})
+
+
+# ---- held-out frames ------------------------------------------------------------------------------
+
+def held_out_frames(log_path: Path, cameras: list[str], route: RouteCoordinate, split: SplitConfig,
+                    stride: int, max_frames: int | None, topics: TopicConfig = TopicConfig()) -> Iterator[PosedFrame]:
+    """Every stride-th frame of a log inside the held-out segment (arc length >= its start)."""
+    track = ground_truth_track(log_path, topics)
+    s0 = route.held_out_start_m(split)
+    # the first stamp on the held-out segment: frames are read from there on
+    t = np.arange(track.start_ns, track.end_ns, 100_000_000, dtype=np.int64)
+    pos, rot = track.interpolate(t)
+    yaw = rot.as_euler("ZYX")[:, 0]
+    s = route.arc_length(pos[:, :2], yaw)
+    inside = np.flatnonzero(s >= s0)
+    if inside.size == 0:
+        return
+    start = int(t[inside[0]])
+    n = 0
+    for k, pf in enumerate(posed_frames(log_path, cameras, topics, 0.0, start_ns=start)):
+        if k % stride:
+            continue
+        T = pf.T_world_body
+        if route.arc_length(T[None, :2, 3], [math.atan2(T[1, 0], T[0, 0])])[0] < s0:
+            continue
+        yield pf
+        n += 1
+        if max_frames is not None and n >= max_frames:
+            return
+
+
+def draw_prior(T_true: np.ndarray, rng: np.random.Generator, conf: PriorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(T_world_prior, truth offset (3,)) with T_true = T_prior @ T(truth), truth uniform."""
+    d = np.array([rng.uniform(-conf.range_m, conf.range_m), rng.uniform(-conf.range_m, conf.range_m),
+                  math.radians(rng.uniform(-conf.range_deg, conf.range_deg))])
+    return T_true @ np.linalg.inv(offset_transform(d)), d
+
+
+def map_cameras(map_path: str | Path) -> list[str]:
+    """Camera names of a map's first frame."""
+    with MapDB.open(map_path) as db:
+        ids = db.frame_ids()
+        if not ids:
+            raise InputError(f"{map_path}: the map has no frames")
+        return [c.name for c in db.frame(ids[0]).cameras]
+
+
+# ---- evaluate ---------------------------------------------------------------------------------------
+
+def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_dir: str | Path,
+         weights: str | Path | None = None, map_fps: str | Path | None = None,
+         topics: TopicConfig = TopicConfig(), progress: bool = True) -> Path:
+    """Run every method on the held-out frames; write evaluation.json / .md and per-method CSVs."""
+    from .baseline import SiftBaseline
+    from .mapping import load_mapping_config, read_report, report_dict
+    from .mapping import main as build_map
+
+    data_dir, map_path, out_dir = Path(data_dir), Path(map_path), Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    weights = Path(weights) if weights is not None else default_weights_path()
+    info = read_sidecar(weights)
+    split = conf.split or SplitConfig(**info.get("train_config", {}).get("data", {}).get("split", {}))
+    manifest, trials = read_manifest(data_dir)
+    route = RouteCoordinate(ground_truth_track([t for t in trials if t.index == 0][0].path, topics))
+    online = [t for t in trials if t.index != 0 and (conf.trials is None or t.index in conf.trials)]
+    if not online:
+        raise InputError(f"{data_dir}: no online trial to evaluate (trials {conf.trials})")
+    log_cams = list(manifest.get("cameras", [conf.one_camera]))
+    mcams = map_cameras(map_path)
+    has_rig = all(c in log_cams for c in conf.rig) and all(c in mcams for c in conf.rig)
+    methods = [m for m in conf.methods if has_rig or not m.endswith("3cam")]
+    skipped = [m for m in conf.methods if m not in methods]
+    if skipped:
+        log.warning("no three-camera rig in the logs/map: %s skipped", skipped)
+    read_cams = conf.rig if has_rig else [conf.one_camera]
+
+    lconf = load_localizer_config(None, conf.localizer)
+    runs: dict[str, MethodRun] = {}
+    locs: dict[str, tuple[Localizer, list[str], str | None]] = {}
+    db = MapDB.open(map_path)
+    if "da4ad_1cam" in methods:
+        locs["da4ad_1cam"] = (Localizer(db, weights, lconf.model_copy(update={"cameras": [conf.one_camera]})),
+                              [conf.one_camera], None)
+    if "da4ad_3cam" in methods:
+        locs["da4ad_3cam"] = (Localizer(db, weights, lconf.model_copy(update={"cameras": list(conf.rig)})),
+                              list(conf.rig), None)
+    sift = SiftBaseline.load(map_path, conf.baseline) if any(m.startswith("sift") for m in methods) else None
+    fps_db = None
+    if conf.table2:
+        if map_fps is None:
+            mapping_log = [t for t in trials if t.index == 0][0].path
+            with MapDB.open(map_path) as mdb:
+                mconf = dict(mdb.meta.get("config", {}))
+            mconf.update({"keypoints": "fps", "cameras": [conf.one_camera], "sift": False})
+            map_fps = build_map(load_mapping_config(None, mconf), mapping_log, out_dir / "map_fps.db", weights,
+                                topics, progress=progress)
+        fps_db = MapDB.open(map_fps)
+        base = lconf.model_copy(update={"cameras": [conf.one_camera]})
+        one = locs.get("da4ad_1cam", (Localizer(db, weights, base), [conf.one_camera], None))[0]
+        fps_loc = Localizer(fps_db, weights, base)
+        locs["table2_wfps_reduce"] = (one, [conf.one_camera], "reduce")
+        locs["table2_wfps_weighted"] = (one, [conf.one_camera], "weighted")
+        locs["table2_fps_reduce"] = (fps_loc, [conf.one_camera], "reduce")
+        locs["table2_fps_weighted"] = (fps_loc, [conf.one_camera], "weighted")
+    for name in [*methods, *(k for k in locs if k.startswith("table2"))]:
+        runs[name] = MethodRun(name)
+
+    t_start = time.perf_counter()
+    total = 0
+    for t in online:
+        frames = held_out_frames(t.path, read_cams, route, split, conf.frame_stride, conf.max_frames_per_trial, topics)
+        for k, pf in enumerate(tqdm(frames, desc=f"evaluate trial {t.index} {t.name}", unit="frame",
+                                    disable=not progress, leave=False)):
+            rng = np.random.default_rng([conf.seed, t.index, k])
+            T_prior, d = draw_prior(pf.T_world_body, rng, conf.prior)
+            cf = {f.camera: f for f in pf.camera_frames()}
+            for name, (loc, cams, marg) in locs.items():
+                if name in ("table2_wfps_reduce",) and "da4ad_1cam" in runs:
+                    continue  # the same run as da4ad_1cam (filled in below)
+                m = loc.localize([cf[c] for c in cams], T_prior, marg)
+                runs[name].results.append(frame_result(t.index, t.condition, pf.T_world_body, T_prior, d, m))
+            for name in ("sift_1cam", "sift_3cam"):
+                if name in runs and sift is not None:
+                    cams = [conf.one_camera] if name == "sift_1cam" else list(conf.rig)
+                    m = sift.localize([cf[c] for c in cams], T_prior)
+                    runs[name].results.append(frame_result(t.index, t.condition, pf.T_world_body, T_prior, d, m))
+            total += 1
+    if "table2_wfps_reduce" in runs and "da4ad_1cam" in runs:
+        runs["table2_wfps_reduce"].results = runs["da4ad_1cam"].results
+    wall = time.perf_counter() - t_start
+    db.close()
+    if fps_db is not None:
+        fps_db.close()
+    if total == 0:
+        raise InputError(f"{data_dir}: no held-out frame found (held-out segment from "
+                         f"{route.held_out_start_m(split):.0f} m of {route.length_m:.0f} m)")
+
+    # ---- outputs ----
+    for name, run in runs.items():
+        write_csv(out_dir / f"frames_{name}.csv", run.results)
+    k_cal = float(info.get("calibration", {}).get("factor", 1.0)) if lconf.calibration_factor is None \
+        else float(lconf.calibration_factor)
+    result: dict[str, Any] = {
+        "data_dir": str(data_dir), "map": str(map_path), "map_fps": str(map_fps) if map_fps else None,
+        "weights": str(weights), "config": conf.model_dump(mode="json"),
+        "held_out": {"start_m": route.held_out_start_m(split), "route_length_m": route.length_m,
+                     "split": split.model_dump()},
+        "frames": total, "wall_s": wall, "calibration_factor": k_cal, "skipped_methods": skipped,
+        "maps": {"main": report_dict(read_report(map_path))}, "methods": {}}
+    if map_fps:
+        result["maps"]["fps"] = report_dict(read_report(map_fps))
+    for name, run in runs.items():
+        v = np.array([r.nees for r in run.results if r.m.available and np.isfinite(r.nees)])
+        entry = {"rows": {c: row.as_dict() for c, row in run.rows().items()}, "latency_ms": run.latency(),
+                 "na_reasons": run.na_reasons()}
+        if name.startswith(("da4ad", "table2")):
+            entry["nees_calibrated"] = nees_report(v).as_dict()
+            entry["nees_uncalibrated"] = nees_report(v * k_cal).as_dict()
+        else:
+            entry["nees"] = nees_report(v).as_dict()
+        result["methods"][name] = entry
+    json_path = out_dir / "evaluation.json"
+    json_path.write_text(json.dumps(result, indent=2, default=_json_default))
+    md = markdown_report(result, runs)
+    (out_dir / "evaluation.md").write_text(md)
+    print(md)
+    return json_path
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o).__name__)
+
+
+LABELS = {"da4ad_1cam": "DA4AD, 1 camera", "da4ad_3cam": "DA4AD, 3 cameras", "sift_1cam": "SIFT + PnP, 1 camera",
+          "sift_3cam": "SIFT + PnP, 3 cameras", "table2_wfps_reduce": "WFPS + reduce",
+          "table2_wfps_weighted": "WFPS + weighted", "table2_fps_reduce": "FPS + reduce",
+          "table2_fps_weighted": "FPS + weighted"}
+
+
+def markdown_report(result: dict, runs: dict[str, MethodRun]) -> str:
+    """The tables as markdown: Table 1 overall, Table 1 per condition per method, Table 2,
+    NEES and latency."""
+    lines = [f"# DA4AD evaluation on the held-out segment ({result['frames']} frames, route from "
+             f"{result['held_out']['start_m']:.0f} m of {result['held_out']['route_length_m']:.0f} m)", ""]
+    main_rows = {LABELS[n]: r.rows()["overall"] for n, r in runs.items() if not n.startswith("table2")}
+    lines += ["## Table 1: overall", "", markdown_table(main_rows), ""]
+    for n, r in runs.items():
+        if n.startswith("table2"):
+            continue
+        lines += [f"### {LABELS[n]}, per condition", "", markdown_table(r.rows()), ""]
+    t2 = {LABELS[n]: r.rows()["overall"] for n, r in runs.items() if n.startswith("table2")}
+    if t2:
+        lines += ["## Table 2: keypoint selection x marginalization (1 camera)", "", markdown_table(t2), ""]
+    lines += ["## Consistency (NEES of the calibrated 3x3 covariance, chi2(3))", "",
+              "| method | frames | mean NEES | 95 % bounds of the mean | median | inside [0.216, 9.35] % | "
+              "under 7.81 % | mean NEES uncalibrated |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for n, e in result["methods"].items():
+        rep = e.get("nees_calibrated") or e.get("nees")
+        unc = e.get("nees_uncalibrated", {}).get("mean", float("nan"))
+        lo, hi = rep["anees_bounds"]
+        lines.append(f"| {LABELS[n]} | {rep['n']} | {rep['mean']:.2f} | {lo:.2f}..{hi:.2f} | {rep['median']:.2f} | "
+                     f"{rep['inside_95_pct']:.1f} | {rep['below_gate_pct']:.1f} | {unc:.2f} |")
+    lines += ["", "## Latency per frame (ms, median / p95)", "", "| method | LFE | matching | total |",
+              "|---|---:|---:|---:|"]
+    for n, e in result["methods"].items():
+        lat = e["latency_ms"]
+        cell = lambda k: f"{lat[k]['median']:.1f} / {lat[k]['p95']:.1f}" if k in lat else "-"  # noqa: E731
+        lines.append(f"| {LABELS[n]} | {cell('lfe_ms')} | {cell('match_ms')} | {cell('total_ms')} |")
+    maps = result.get("maps", {})
+    if maps:
+        lines += ["", "## Maps", ""]
+        for k, m in maps.items():
+            lines.append(f"- {k}: {m['frames']} frames over {m['route_length_m']:.0f} m; DA4AD "
+                         f"{m['mb_per_km_da4ad']:.2f} MB/km, SIFT table {m['mb_per_km_sift']:.2f} MB/km, "
+                         f"file {m['bytes_total'] / 1e6:.2f} MB")
+    return "\n".join(lines) + "\n"
+
+
+# ---- localize ---------------------------------------------------------------------------------------
+
+class DriftConfig(StrictModel):
+    """The prior of a visual-only run."""
+
+    mode: Literal["random_walk", "chained"] = "random_walk"  # see the module docstring
+    sigma_m: float = Field(0.05, ge=0.0)  # m/sqrt(s), random-walk density of dx and dy
+    sigma_deg: float = Field(0.05, ge=0.0)  # deg/sqrt(s), random-walk density of dyaw
+    tau_s: float | None = Field(120.0, gt=0.0)  # s, Gauss-Markov time constant (None: pure random walk)
+    initial_m: float = Field(0.3, ge=0.0)  # m, std of the initial dx, dy
+    initial_deg: float = Field(0.3, ge=0.0)  # deg, std of the initial dyaw
+    seed: int = 0
+
+
+def drift_step(e: np.ndarray, dt: float, conf: DriftConfig, rng: np.random.Generator) -> np.ndarray:
+    """One step of the prior error (dx, dy, dyaw) process over dt seconds."""
+    q = np.array([conf.sigma_m, conf.sigma_m, math.radians(conf.sigma_deg)])
+    w = rng.normal(size=3) * q * math.sqrt(max(dt, 0.0))
+    if conf.tau_s is None:
+        return e + w
+    a = math.exp(-dt / conf.tau_s)
+    # exact discretization of a first-order Gauss-Markov process with the same short-term density
+    return a * e + w * math.sqrt((1 - a * a) * conf.tau_s / (2 * max(dt, 1e-9))) if dt > 0 else e
+
+
+def localize_log(log_path: str | Path, map_path: str | Path, out_dir: str | Path, cameras: list[str] | None = None,
+                 drift: DriftConfig = DriftConfig(), config: dict | str | Path | None = None,
+                 weights: str | Path | None = None, stride: int = 1, topics: TopicConfig = TopicConfig(),
+                 progress: bool = True) -> Path:
+    """Visual-only localization over a log; writes localize.csv and summary.json into out_dir and
+    returns the summary's path."""
+    log_path, out_dir = Path(log_path), Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cams = cameras or map_cameras(map_path)[:1]
+    loc = Localizer(map_path, weights, config)
+    rng = np.random.default_rng(drift.seed)
+    e = np.array([rng.normal() * drift.initial_m, rng.normal() * drift.initial_m,
+                  math.radians(rng.normal() * drift.initial_deg)])
+    results: list[FrameResult] = []
+    last_t: int | None = None
+    last_T: np.ndarray | None = None
+    last_est: np.ndarray | None = None
+    for k, pf in enumerate(tqdm(posed_frames(log_path, cams, topics), desc=f"localize {log_path.name}",
+                                unit="frame", disable=not progress)):
+        if k % stride:
+            continue
+        T_true = pf.T_world_body
+        dt = 0.0 if last_t is None else (pf.stamp_ns - last_t) / 1e9
+        if drift.mode == "random_walk" or last_T is None or last_est is None:
+            if last_t is not None:
+                e = drift_step(e, dt, drift, rng)
+            T_prior = T_true @ np.linalg.inv(offset_transform(e))
+        else:
+            # chained: the previous estimate moved by the ground-truth increment plus noise
+            inc = np.linalg.inv(last_T) @ T_true
+            noise = drift_step(np.zeros(3), dt, drift.model_copy(update={"tau_s": None}), rng)
+            T_prior = last_est @ inc @ offset_transform(noise)
+        d = prior_vector(np.linalg.inv(T_prior) @ T_true)
+        m = loc.localize(pf.camera_frames(), T_prior)
+        results.append(frame_result(0, "", T_true, T_prior, d, m))
+        last_t, last_T = pf.stamp_ns, T_true
+        last_est = compose_offset(T_prior, m.offset) if m.available else T_prior
+    loc.close()
+    if not results:
+        raise InputError(f"{log_path}: no frames of cameras {cams}")
+    write_csv(out_dir / "localize.csv", results)
+    run = MethodRun("localize", results)
+    v = np.array([r.nees for r in results if r.m.available and np.isfinite(r.nees)])
+    summary = {"log": str(log_path), "map": str(map_path), "cameras": cams, "drift": drift.model_dump(),
+               "frames": len(results), "accuracy": run.rows()["overall"].as_dict(), "nees": nees_report(v).as_dict(),
+               "latency_ms": run.latency(), "na_reasons": run.na_reasons(),
+               "prior_error_rms_m": float(np.sqrt(np.mean([np.sum(r.truth_offset[:2] ** 2) for r in results])))}
+    path = out_dir / "summary.json"
+    path.write_text(json.dumps(summary, indent=2, default=_json_default))
+    return path

@@ -1,0 +1,469 @@
+"""Online DA4AD localization: one call per camera frame (or rig of frames) against the map.
+
+``Localizer(map, weights, config).localize(frames, prior) -> VisualMeasurement``:
+
+1. image check: a camera whose image is nearly constant (lens covered, black frame) or mostly
+   saturated is dropped; N/A when no usable camera is left;
+2. map query: the map frame nearest to the prior's position with a similar heading, one indexed
+   R-tree query (:meth:`~.mapdb.MapDB.nearest_frames`); N/A when none is within
+   ``max_map_distance_m``; the last few frames are cached (consecutive frames share them);
+3. keypoint check: map keypoints of the usable cameras projected at the prior; N/A when fewer
+   than ``min_keypoints`` land in an image at some scale;
+4. LFE inference on the online images (one batch), descriptor maps only;
+5. WFM cascade (reduce average online, as in the paper) -> offset (dx, dy, dyaw) in the prior's
+   body frame;
+6. uncertainty: per-axis variances of the final marginals (the paper) and the full 3x3 of the
+   final probability volume (with correlations), plus a quantization floor (cell^2 / 12 of the
+   final grid) and an optional extra floor, times the calibration factor fitted on training data
+   (:mod:`.calibration`; shipped in the weights' JSON);
+7. N/A when a level's marginal standard deviation exceeds its configured limit (the paper's
+   check on the variance of P(dz)).
+
+Timings per stage (ms) come back in the measurement.
+
+The network's weights: one safetensors file with the LFE (``lfe.*``) and the WFM per-cell nets
+(``wfm.*``), their confs in the metadata, and a JSON beside it (same stem) with the calibration
+factor, the training config, the held-out split and the exact command that produced them.
+Nothing is unpickled.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections import OrderedDict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from pydantic import Field
+from scipy.spatial.transform import Rotation
+
+from da4ad.io.config import StrictModel, load_config, packaged_config
+from da4ad.io.errors import ConfigError, InputError
+from da4ad.io.records import CameraFrame, CameraInfo, VisualMeasurement
+
+from .mapdb import MapDB, MapFrame
+from .matching import WFM, KeypointSet, OnlineCamera
+from .model import LFE
+
+log = logging.getLogger(__name__)
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+DEFAULT_WEIGHTS = "da4ad_default.safetensors"
+
+
+# ---- weights ---------------------------------------------------------------------------------------
+
+def default_weights_path() -> Path:
+    """The shipped default weights (InputError when the package carries none)."""
+    path = WEIGHTS_DIR / DEFAULT_WEIGHTS
+    if not path.is_file():
+        raise InputError(f"{path}: the shipped DA4AD weights are missing; train them with `da4ad train`")
+    return path
+
+
+def sidecar_path(weights: str | Path) -> Path:
+    """The JSON beside a weights file: same name, suffix .json."""
+    return Path(weights).with_suffix(".json")
+
+
+def read_sidecar(weights: str | Path) -> dict[str, Any]:
+    """The weights' JSON (calibration, training config, command); {} when there is none."""
+    path = sidecar_path(weights)
+    if not path.is_file():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise InputError(f"{path}: not a readable weights JSON ({err})") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: expected a JSON object")
+    return data
+
+
+def write_sidecar(weights: str | Path, data: dict[str, Any]) -> Path:
+    """Write (replace) the weights' JSON."""
+    path = sidecar_path(weights)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=_json_default))
+    tmp.replace(path)
+    return path
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, (np.ndarray, tuple)):
+        return list(o)
+    raise TypeError(f"not JSON-serializable: {type(o).__name__}")
+
+
+def save_network(path: str | Path, lfe: LFE, wfm: WFM, extra_tensors: dict[str, torch.Tensor] | None = None) -> Path:
+    """Write LFE + WFM weights (and e.g. optimizer moments) as one safetensors file; the confs go
+    into its metadata. Written to a temporary name and renamed."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    state = {f"lfe.{k}": v for k, v in lfe.state_dict().items()}
+    state.update({f"wfm.{k}": v for k, v in wfm.state_dict().items()})
+    state.update(extra_tensors or {})
+    state = {k: v.detach().contiguous().cpu() for k, v in state.items()}
+    meta = {"lfe_conf": json.dumps(lfe.conf, default=_json_default),
+            "wfm_conf": json.dumps(wfm.conf, default=_json_default), "format": "da4ad-network-1"}
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(state, str(tmp), metadata=meta)
+    tmp.replace(path)
+    return path
+
+
+def read_tensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """All tensors and the metadata of a safetensors file; anything else (a pickle included) is
+    refused with an InputError naming the file."""
+    from safetensors import SafetensorError, safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: weights file not found")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return {k: f.get_tensor(k) for k in f.keys()}, dict(f.metadata() or {})
+    except (SafetensorError, OSError, ValueError) as err:
+        raise InputError(f"{path}: not a safetensors weights file ({err})") from None
+
+
+def load_network(path: str | Path, device: torch.device | str = "cpu") -> tuple[LFE, WFM, dict[str, Any]]:
+    """(LFE, WFM, sidecar JSON) in eval mode from a weights file written by :func:`save_network`."""
+    state, meta = read_tensors(path)
+    try:
+        lfe_conf = json.loads(meta["lfe_conf"])
+        wfm_conf = json.loads(meta["wfm_conf"])
+    except (KeyError, json.JSONDecodeError):
+        raise InputError(f"{path}: metadata lacks valid 'lfe_conf' / 'wfm_conf' (not DA4AD network weights)") from None
+    wfm_conf["levels"] = tuple(wfm_conf["levels"])
+    lfe, wfm = LFE(lfe_conf), WFM(wfm_conf)
+    for name, module in (("lfe", lfe), ("wfm", wfm)):
+        sub = {k[len(name) + 1:]: v for k, v in state.items() if k.startswith(name + ".")}
+        try:
+            module.load_state_dict(sub)
+        except RuntimeError as err:
+            raise InputError(f"{path}: {name} weights do not fit its conf ({str(err).splitlines()[0]})") from None
+    return lfe.to(device).eval(), wfm.to(device).eval(), read_sidecar(path)
+
+
+# ---- config ------------------------------------------------------------------------------------------
+
+class StdLimit(StrictModel):
+    """Per-axis standard deviation limits (None: no limit on that axis)."""
+
+    x_m: float | None = Field(None, gt=0.0)  # m, longitudinal
+    y_m: float | None = Field(None, gt=0.0)  # m, lateral
+    yaw_deg: float | None = Field(None, gt=0.0)  # deg
+
+    def values(self) -> tuple[float, float, float]:
+        """(x m, y m, yaw rad), inf where unlimited."""
+        return (self.x_m or math.inf, self.y_m or math.inf,
+                math.radians(self.yaw_deg) if self.yaw_deg else math.inf)
+
+
+class LocalizerConfig(StrictModel):
+    """Online settings (configs/visual_meas/localizer.yaml documents every key)."""
+
+    cameras: list[str] | None = None  # use only these of the frames given (None: all given)
+    max_map_distance_m: float = Field(10.0, gt=0.0)  # m, N/A beyond: no map frame near the prior
+    max_map_yaw_diff_deg: float = Field(45.0, gt=0.0, le=180.0)  # deg, map frame heading vs prior
+    min_keypoints: int = Field(12, ge=1)  # per scale, projecting into the online images at the prior
+    min_image_std: float = Field(3.0, ge=0.0)  # grey levels (0-255): below, the image is blank
+    max_saturated_fraction: float = Field(0.95, gt=0.0, le=1.0)  # pixels at <= 2 or >= 253
+    marginalization: Literal["reduce", "weighted"] = "reduce"  # online: the paper's reduce average
+    own_camera_only: bool = True  # match a keypoint only in the camera that mapped it
+    # Limits on each cascade level's marginal std (raw, before calibration), coarse to fine: the
+    # paper's N/A check. A flat or bimodal coarse volume means the match failed.
+    na_max_std: list[StdLimit] = [StdLimit(x_m=0.8, y_m=0.6, yaw_deg=1.1)]
+    extra_floor: StdLimit = StdLimit()  # added std floor per axis, before calibration
+    calibration_factor: float | None = Field(None, gt=0.0)  # None: the weights' JSON (1.0 if none)
+    num_threads: int = Field(2, ge=1)  # torch CPU threads
+    device: str = "cpu"  # "cpu", "cuda" or "auto"
+    map_cache_frames: int = Field(4, ge=1)  # decoded map frames kept
+
+
+def load_localizer_config(path: str | Path | None = None, overrides: dict | None = None) -> LocalizerConfig:
+    """The packaged configs/visual_meas/localizer.yaml or a user file, with overrides on top."""
+    return load_config(LocalizerConfig, path or packaged_config("visual_meas/localizer.yaml"), overrides)
+
+
+def yaw_of(T: np.ndarray) -> float:
+    """Heading (rad) of a pose's body x axis in the world xy plane."""
+    return float(math.atan2(T[1, 0], T[0, 0]))
+
+
+def prior_vector(T_world_body: np.ndarray) -> np.ndarray:
+    """(x, y, yaw) of a pose (m, m, rad)."""
+    return np.array([T_world_body[0, 3], T_world_body[1, 3], yaw_of(T_world_body)])
+
+
+def compose_offset(T_world_prior: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """T_world_prior @ T(dx, dy, dyaw): the pose an offset in the prior's body frame stands for."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("z", float(offset[2])).as_matrix()
+    T[:2, 3] = offset[:2]
+    return np.asarray(T_world_prior, dtype=np.float64) @ T
+
+
+def image_problem(image: np.ndarray, min_std: float, max_saturated: float) -> str:
+    """"" when the image is usable, else why not (nearly constant, or mostly saturated)."""
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        return f"image is not (H, W, 3) uint8 RGB ({img.shape} {img.dtype})"
+    g = img[::2, ::2].mean(axis=2)  # every other pixel: enough for the statistics, 4x cheaper
+    if float(g.std()) < min_std:
+        return f"image nearly constant (grey std {float(g.std()):.1f} < {min_std})"
+    sat = float(np.mean((g <= 2) | (g >= 253)))
+    if sat > max_saturated:
+        return f"image saturated ({100 * sat:.0f} % of pixels at black or white)"
+    return ""
+
+
+class Localizer:
+    """DA4AD against a map database.
+
+    map: a MapDB or its path; weights: a weights file (default: the shipped one) or a
+    (LFE, WFM, sidecar) tuple from :func:`load_network`; config: a LocalizerConfig, a dict of
+    overrides of the packaged default, or a YAML path.
+    """
+
+    def __init__(self, map: MapDB | str | Path, weights: str | Path | tuple | None = None,
+                 config: LocalizerConfig | dict | str | Path | None = None) -> None:
+        if isinstance(config, LocalizerConfig):
+            self.config = config
+        elif isinstance(config, dict):
+            self.config = load_localizer_config(None, config)
+        else:
+            self.config = load_localizer_config(config)
+        cfg = self.config
+        torch.set_num_threads(cfg.num_threads)
+        from .mapping import resolve_device
+        self.device = resolve_device(cfg.device)
+        self._own_map = not isinstance(map, MapDB)
+        self.map = MapDB.open(map) if self._own_map else map
+        if isinstance(weights, tuple):
+            self.lfe, self.wfm, self.weights_info = weights
+            self.lfe, self.wfm = self.lfe.to(self.device).eval(), self.wfm.to(self.device).eval()
+        else:
+            path = Path(weights) if weights is not None else default_weights_path()
+            self.lfe, self.wfm, self.weights_info = load_network(path, self.device)
+        missing = [s for s in (int(lv["scale"]) for lv in self.wfm.levels) if s not in self.lfe.scales]
+        if missing:
+            raise ConfigError(f"weights: matcher levels use scales {missing} the LFE does not output")
+        if cfg.calibration_factor is not None:
+            self.calibration_factor = float(cfg.calibration_factor)
+        else:
+            self.calibration_factor = float(self.weights_info.get("calibration", {}).get("factor", 1.0))
+        if len(cfg.na_max_std) > len(self.wfm.levels):
+            raise ConfigError(f"na_max_std: {len(cfg.na_max_std)} entries, the matcher has {len(self.wfm.levels)} levels")
+        self._na = [np.array(s.values()) for s in cfg.na_max_std]
+        gx, gy, gyaw = self.wfm.grid(len(self.wfm.levels) - 1, torch.float64)
+        cells = np.array([float(g[1] - g[0]) for g in (gx, gy, gyaw)])
+        extra = np.array([v if math.isfinite(v) else 0.0 for v in cfg.extra_floor.values()])
+        self.floor = cells ** 2 / 12.0 + extra ** 2  # (3,) variances: quantization + extra
+        self._cache: OrderedDict[tuple, tuple] = OrderedDict()
+
+    @classmethod
+    def from_package(cls, map: MapDB | str | Path, config: LocalizerConfig | dict | str | Path | None = None
+                     ) -> "Localizer":
+        """The shipped default weights and their calibration factor."""
+        return cls(map, default_weights_path(), config)
+
+    def close(self) -> None:
+        """Close the map when this object opened it."""
+        if self._own_map:
+            self.map.close()
+
+    def __enter__(self) -> "Localizer":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- the call ---------------------------------------------------------------------------------
+
+    def localize(self, frames: Sequence[CameraFrame], prior: np.ndarray,
+                 marginalization: str | None = None) -> VisualMeasurement:
+        """Localize the body at the frames' stamp.
+
+        frames: one CameraFrame per camera (same stamp; each with its CameraInfo); prior (4, 4)
+        T_world_body, the predicted pose. Returns a VisualMeasurement with offset (3,) (dx, dy,
+        dyaw) in the prior's body frame (m, m, rad), covariance (3, 3) calibrated, marginals
+        {"x", "y", "yaw", "x_grid", "y_grid", "yaw_grid" (final level, absolute offsets),
+        "variance" (3,) calibrated per-axis marginal variances, "covariance_raw" (3, 3),
+        "std_levels" (levels, 3) raw marginal stds}, available + reason, timings (ms).
+        """
+        t_start = time.perf_counter()
+        cfg = self.config
+        T_prior = np.asarray(prior, dtype=np.float64)
+        if T_prior.shape != (4, 4) or not np.all(np.isfinite(T_prior)):
+            raise InputError(f"localize: prior must be a finite (4, 4) T_world_body, got shape {T_prior.shape}")
+        frames = list(frames)
+        if not frames:
+            raise InputError("localize: no camera frame given")
+        if cfg.cameras is not None:
+            frames = [f for f in frames if f.camera in cfg.cameras]
+        stamp = int(frames[0].stamp_ns) if frames else 0
+        prior3 = prior_vector(T_prior)
+        names = tuple(f.camera for f in frames)
+        timings: dict[str, float] = {}
+
+        def na(reason: str) -> VisualMeasurement:
+            timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
+            return VisualMeasurement.unavailable(stamp, prior3, reason, names, timings)
+
+        if not frames:
+            return na(f"no frame of the configured cameras {cfg.cameras}")
+        for f in frames:
+            if f.info is None:
+                raise InputError(f"localize: frame of camera {f.camera!r} carries no CameraInfo")
+        # 1. images
+        problems = {f.camera: image_problem(f.image, cfg.min_image_std, cfg.max_saturated_fraction) for f in frames}
+        usable = [f for f in frames if not problems[f.camera]]
+        timings["image_check_ms"] = (time.perf_counter() - t_start) * 1e3
+        if not usable:
+            return na("unusable image: " + "; ".join(f"{c}: {p}" for c, p in problems.items()))
+        # 2. map frame
+        t = time.perf_counter()
+        found = self.map.nearest_frames(float(T_prior[0, 3]), float(T_prior[1, 3]), k=1,
+                                        max_distance_m=cfg.max_map_distance_m, yaw=float(prior3[2]),
+                                        max_yaw_diff_rad=math.radians(cfg.max_map_yaw_diff_deg))
+        timings["map_query_ms"] = (time.perf_counter() - t) * 1e3
+        if not found:
+            return na(f"no map frame within {cfg.max_map_distance_m:g} m and "
+                      f"{cfg.max_map_yaw_diff_deg:g} deg of the prior")
+        mf = found[0]
+        # 3. keypoints
+        t = time.perf_counter()
+        kps, counts = self._keypoints(mf, usable, T_prior)
+        timings["keypoints_ms"] = (time.perf_counter() - t) * 1e3
+        few = {s: n for s, n in counts.items() if n < cfg.min_keypoints}
+        if kps is None or few:
+            shown = few or counts
+            return na("too few map keypoints project into the image ("
+                      + ", ".join(f"s={s}: {n}" for s, n in sorted(shown.items()))
+                      + f"; need {cfg.min_keypoints})")
+        # 4. LFE
+        t = time.perf_counter()
+        from .mapping import images_to_tensor
+        with torch.inference_mode():
+            x = images_to_tensor([f.image for f in usable], self.device)
+            out = self.lfe(x, with_heat=False)
+            online = [OnlineCamera(f.info, {s: out[s][0][i:i + 1] for s in out}) for i, f in enumerate(usable)]
+            if self.device.type == "cuda":
+                torch.cuda.synchronize()
+            timings["lfe_ms"] = (time.perf_counter() - t) * 1e3
+            # 5. matching
+            t = time.perf_counter()
+            T_t = torch.as_tensor(T_prior, device=self.device)[None]
+            res = self.wfm(kps, online, T_t, marginalization or cfg.marginalization)
+            if self.device.type == "cuda":
+                torch.cuda.synchronize()
+            timings["match_ms"] = (time.perf_counter() - t) * 1e3
+        # 6. uncertainty
+        t = time.perf_counter()
+        final = res.levels[-1]
+        offset = final.offset[0].double().cpu().numpy()
+        offset[2] = (offset[2] + math.pi) % (2 * math.pi) - math.pi
+        cov_raw = final.covariance[0].double().cpu().numpy()
+        cov_raw = 0.5 * (cov_raw + cov_raw.T)
+        k = self.calibration_factor
+        cov = k * (cov_raw + np.diag(self.floor))
+        var_marg = k * (final.marginal_variances[0].double().cpu().numpy() + self.floor)
+        stds = np.stack([np.sqrt(np.maximum(lv.marginal_variances[0].double().cpu().numpy(), 0.0))
+                         for lv in res.levels])
+        marginals = {
+            "x": final.marginals[0][0].double().cpu().numpy(), "y": final.marginals[1][0].double().cpu().numpy(),
+            "yaw": final.marginals[2][0].double().cpu().numpy(),
+            "x_grid": final.axes[0][0].double().cpu().numpy(), "y_grid": final.axes[1][0].double().cpu().numpy(),
+            "yaw_grid": final.axes[2][0].double().cpu().numpy(),
+            "variance": var_marg, "covariance_raw": cov_raw, "std_levels": stds,
+        }
+        timings["uncertainty_ms"] = (time.perf_counter() - t) * 1e3
+        timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
+        # 7. the paper's N/A check
+        for li, lim in enumerate(self._na):
+            over = stds[li] > lim
+            if np.any(over):
+                axes = ", ".join(f"{a} {v:.3g}{u} > {m:.3g}{u}" for a, v, m, u, o in zip(
+                    ("x", "y", "yaw"), _display(stds[li]), _display(lim), ("m", "m", "deg"), over) if o)
+                mm = VisualMeasurement(stamp, prior3, offset, cov, False,
+                                       f"variance over the limit at level {li} ({axes})", names, marginals, timings)
+                return mm
+        return VisualMeasurement(stamp, prior3, offset, cov, True, "", names, marginals, timings)
+
+    # ---- map keypoints -----------------------------------------------------------------------------
+
+    def _keypoints(self, mf: MapFrame, frames: list[CameraFrame], T_prior: np.ndarray
+                   ) -> tuple[dict[int, KeypointSet] | None, dict[int, int]]:
+        """KeypointSets of the map frame for the online cameras, and per scale the number of
+        keypoints that land in an online image at the prior (the N/A check's count)."""
+        cfg = self.config
+        names = [f.camera for f in frames]
+        map_names = [c.name for c in mf.cameras]
+        key = (mf.id, tuple(names))
+        cached = self._cache.get(key)
+        if cached is None:
+            sets: dict[int, tuple] = {}
+            for s, kp in mf.keypoints.items():
+                # keypoints of map cameras the rig does not have are dropped; with
+                # own_camera_only each one is matched in its own camera only
+                map_cam = [map_names[i] for i in kp.camera_index]
+                cam_idx = np.array([names.index(n) if n in names else -1 for n in map_cam], dtype=np.int64)
+                keep = cam_idx >= 0 if cfg.own_camera_only else np.ones(len(kp), bool)
+                sets[s] = (kp.points_world[keep], kp.descriptors[keep], kp.weights[keep], cam_idx[keep])
+            cached = sets
+            self._cache[key] = cached
+            while len(self._cache) > cfg.map_cache_frames:
+                self._cache.popitem(last=False)
+        else:
+            self._cache.move_to_end(key)
+        counts: dict[int, int] = {}
+        out: dict[int, KeypointSet] = {}
+        infos: list[CameraInfo] = [f.info for f in frames]  # type: ignore[misc]
+        for s in (int(lv["scale"]) for lv in self.wfm.levels):
+            if s not in cached:
+                counts[s] = 0
+                continue
+            pts, des, w, ci = cached[s]
+            seen = np.zeros(len(pts), bool)
+            for i, info in enumerate(infos):
+                sel = ci == i if cfg.own_camera_only else np.ones(len(pts), bool)
+                if np.any(sel):
+                    seen[np.flatnonzero(sel)[in_image(pts[sel], T_prior, info)]] = True
+            counts[s] = int(seen.sum())
+            ks = KeypointSet.stack([pts], [des], [w], device=self.device)
+            if cfg.own_camera_only and len(infos) > 1:
+                ks.camera = torch.as_tensor(ci, device=self.device)[None]
+            out[s] = ks
+        if not out:
+            return None, counts
+        return out, counts
+
+
+def in_image(points_world: np.ndarray, T_world_body: np.ndarray, camera: CameraInfo, min_depth_m: float = 0.5
+             ) -> np.ndarray:
+    """(N,) bool: world points (N, 3) m in front of the camera (depth > min_depth_m) and inside
+    its image from the body pose T_world_body (4, 4). Plain numpy (the keypoint check runs per
+    frame on a few hundred points, where torch's call overhead dominates)."""
+    T_cw = np.linalg.inv(np.asarray(T_world_body, dtype=np.float64) @ np.asarray(camera.T_body_camera, dtype=np.float64))
+    pc = points_world @ T_cw[:3, :3].T + T_cw[:3, 3]
+    z = pc[:, 2]
+    h = pc @ np.asarray(camera.K, dtype=np.float64).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = h[:, 0] / z, h[:, 1] / z
+    return (z > min_depth_m) & (u >= -0.5) & (u < camera.width - 0.5) & (v >= -0.5) & (v < camera.height - 0.5)
+
+
+def _display(v: np.ndarray) -> np.ndarray:
+    """(x m, y m, yaw rad) -> (x m, y m, yaw deg) for messages."""
+    return np.array([v[0], v[1], math.degrees(v[2]) if math.isfinite(v[2]) else math.inf])

@@ -1,0 +1,405 @@
+"""Pipeline stage ``build-map``: the DA4AD map database from the mapping trial's log.
+
+``main(conf, mapping_log, out, weights) -> Path`` (hloc style; a map already built with the same
+settings, weights and log is kept). For map frames every ``spacing_m`` metres of travel:
+
+1. the LiDAR scan nearest in time (world coordinates, from the log's ground truth and
+   /tf_static) is projected into each camera; a coarse z-buffer (:func:`visible_lidar_points`)
+   drops points that the camera cannot see although the LiDAR, mounted elsewhere, did (the
+   surface behind a pole, a parked car, a tree trunk), and a one-pixel buffer keeps the nearest
+   point per pixel: the survivors are the AKS candidates;
+2. LFE inference on the frame's images (all cameras in one batch);
+3. per scale s in {2, 4, 8}: the attention heatmap sampled at the candidates is the weight of
+   WFPS (paper eq. 2; FPS / top-K / random as presets for the ablations), K random candidates
+   first, M keypoints kept per camera;
+4. keypoints' 3-D world points, descriptors (float16 in the file) and attention weights, the
+   frame's pose and cameras go to :class:`~.mapdb.MapDB`;
+5. the SIFT baseline's features of the same frame (with the same visible LiDAR points) go to
+   their own table of the same file (:mod:`.baseline`).
+
+The size of the DA4AD part is recorded (meta ``da4ad_bytes``) before the SIFT table is added,
+so the MB/km figure of the learned map does not include the baseline's features.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from pydantic import Field
+from scipy.ndimage import minimum_filter
+from tqdm import tqdm
+
+from da4ad.io.config import StrictModel, load_config, packaged_config
+from da4ad.io.errors import InputError, MapError
+from da4ad.io.records import CameraInfo
+from da4ad.io.topics import TopicConfig
+
+from .frames import posed_frames
+from .geometry import project_world_points, sample_at_pixels
+from .keypoints import select_keypoints
+from .mapdb import MapDB, MapKeypoints
+from .model import LFE
+
+log = logging.getLogger(__name__)
+
+
+class VisibilityConfig(StrictModel):
+    """The coarse z-buffer that decides which LiDAR points a camera sees."""
+
+    min_depth_m: float = Field(1.0, gt=0.0)  # m, nearer points are dropped (car body, noise)
+    max_depth_m: float = Field(80.0, gt=0.0)  # m, farther points are dropped (few pixels, weak geometry)
+    cell_px: int = Field(4, ge=1)  # px, edge of a z-buffer cell (about the LiDAR's beam gap)
+    window_cells: int = Field(3, ge=1)  # cells, the min-filter window (odd): occluders this wide count
+    depth_tolerance_m: float = Field(0.3, ge=0.0)  # m, a point survives when depth <= nearest + tol
+    depth_tolerance_rel: float = Field(0.05, ge=0.0)  # plus this fraction of the nearest depth
+
+
+class MappingConfig(StrictModel):
+    """``build-map`` settings (configs/visual_meas/mapping.yaml documents every key)."""
+
+    spacing_m: float = Field(3.0, gt=0.0)  # m of travel between map frames
+    cameras: list[str] = ["front"]  # cameras stored per map frame
+    keypoints: Literal["wfps", "fps", "topk", "random"] = "wfps"  # AKS method (paper: WFPS)
+    keypoints_per_scale: int = Field(64, ge=1)  # M per camera and scale
+    num_candidates: int = Field(1024, ge=1)  # K random candidates before (W)FPS
+    keypoint_space: Literal["pixel", "world"] = "pixel"  # distance of (W)FPS
+    visibility: VisibilityConfig = VisibilityConfig()
+    sift: bool = True  # also store the SIFT baseline's features
+    sift_features: int = Field(400, ge=10)  # SIFT features kept per map image (strongest with LiDAR depth)
+    seed: int = 0  # keypoint selection seed (per frame and scale streams derive from it)
+    num_threads: int = Field(2, ge=1)  # torch CPU threads
+    device: str = "cpu"  # "cpu", "cuda" or "auto"
+    max_frames: int | None = Field(None, ge=1)  # stop after this many map frames (tests)
+    start_s: float | None = None  # s after the log's start: map only [start_s, end_s)
+    end_s: float | None = None
+
+
+PRESETS: dict[str, dict] = {
+    "wfps": {"keypoints": "wfps"},  # the paper's map generation
+    "fps": {"keypoints": "fps"},  # Table 2 ablation (no attention in the selection)
+    "topk": {"keypoints": "topk"},  # top-K ablation
+    "rig3": {"cameras": ["front", "front_left", "front_right"]},
+}
+
+
+def load_mapping_config(path: str | Path | None = None, overrides: dict | None = None) -> MappingConfig:
+    """The packaged configs/visual_meas/mapping.yaml or a user file, with overrides on top."""
+    return load_config(MappingConfig, path or packaged_config("visual_meas/mapping.yaml"), overrides)
+
+
+def resolve_device(device: str) -> torch.device:
+    """"auto" -> cuda when available, else cpu; other names as given (InputError if unusable)."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError(f"device {device!r}: CUDA is not available here")
+    return torch.device(device)
+
+
+# ---- LiDAR visibility ---------------------------------------------------------------------------
+
+def visible_lidar_points(points_world: np.ndarray, T_world_body: np.ndarray, camera: CameraInfo,
+                         conf: VisibilityConfig = VisibilityConfig()
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The LiDAR points a camera sees, with a z-buffer against occlusion.
+
+    points_world (N, 3) world m; T_world_body (4, 4) the image's body pose. A point projected
+    into the image is kept when its depth is at most ``nearest + max(tol_m, rel * nearest)``, with
+    ``nearest`` the smallest depth of any point within the ``window_cells`` x ``window_cells``
+    neighbourhood of ``cell_px`` pixel cells around it: a sparse LiDAR leaves gaps of a few pixels
+    between its points on a foreground surface, through which background points seen from the
+    LiDAR's viewpoint would otherwise show. Of several survivors in one pixel the nearest is kept.
+    Returns uv (M, 2) float64 pixels, points (M, 3) float64 world m, depth (M,) m.
+    """
+    pw = np.asarray(points_world, dtype=np.float64)
+    if pw.ndim != 2 or pw.shape[1] != 3:
+        raise InputError(f"visible_lidar_points: points must be (N, 3), got {pw.shape}")
+    empty = (np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0))
+    if len(pw) == 0:
+        return empty
+    uv, depth, valid = project_world_points(pw, T_world_body, camera, conf.min_depth_m)
+    valid &= depth <= conf.max_depth_m
+    uv, depth, pw = uv[valid], depth[valid], pw[valid]
+    if len(pw) == 0:
+        return empty
+    c = int(conf.cell_px)
+    hc, wc = -(-camera.height // c), -(-camera.width // c)
+    cell = np.clip(np.floor((uv + 0.5) / c).astype(np.int64), 0, [wc - 1, hc - 1])
+    zbuf = np.full(hc * wc, np.inf)
+    np.minimum.at(zbuf, cell[:, 1] * wc + cell[:, 0], depth)
+    near = minimum_filter(zbuf.reshape(hc, wc), size=int(conf.window_cells), mode="nearest")
+    z0 = near[cell[:, 1], cell[:, 0]]
+    keep = depth <= z0 + np.maximum(conf.depth_tolerance_m, conf.depth_tolerance_rel * z0)
+    uv, depth, pw = uv[keep], depth[keep], pw[keep]
+    # one point per pixel: the nearest
+    pix = np.floor(uv + 0.5).astype(np.int64)
+    flat = pix[:, 1] * camera.width + pix[:, 0]
+    order = np.lexsort((depth, flat))
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = flat[order][1:] != flat[order][:-1]
+    sel = order[first]
+    return uv[sel], pw[sel], depth[sel]
+
+
+# ---- keypoints of one map frame ------------------------------------------------------------------
+
+def images_to_tensor(images: list[np.ndarray], device: torch.device | str = "cpu") -> torch.Tensor:
+    """RGB uint8 images, each (H, W, 3) -> (B, 3, H, W) float32 in [0, 1]."""
+    arr = np.stack([np.asarray(im) for im in images])
+    if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8:
+        raise InputError(f"images: expected (H, W, 3) uint8 RGB each, got {arr.shape} {arr.dtype}")
+    return torch.from_numpy(arr).to(device).permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def sample_features(lfe_out: dict[int, tuple[torch.Tensor, torch.Tensor]], scale: int, uv: torch.Tensor,
+                    width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Descriptors and attention at full-resolution pixels of one scale's maps.
+
+    lfe_out: {s: (desc (B, D, h, w), heat (B, 1, h, w))}; uv (B, N, 2) pixels -> (desc (B, N, D),
+    heat (B, N)). Bilinear, the same sampling the matcher applies to the online maps.
+    """
+    desc, heat = lfe_out[scale]
+    d = sample_at_pixels(desc, uv, width, height).permute(0, 2, 1)
+    w = sample_at_pixels(heat, uv, width, height)[:, 0]
+    return d, w
+
+
+def frame_keypoints(lfe_out: dict[int, tuple[torch.Tensor, torch.Tensor]], candidates: list[tuple[np.ndarray, np.ndarray]],
+                    cameras: list[CameraInfo], conf: MappingConfig, seed: tuple[int, ...]
+                    ) -> dict[int, MapKeypoints]:
+    """AKS + descriptor sampling for one map frame.
+
+    lfe_out: the LFE output of the frame's images, batch index = camera position; candidates:
+    per camera (uv (N_c, 2) px, points_world (N_c, 3) m). seed: the frame's seed tuple (a numpy
+    stream per scale and camera derives from it). Returns {scale: MapKeypoints} with all cameras'
+    keypoints together (camera_index = camera position).
+    """
+    out: dict[int, MapKeypoints] = {}
+    for scale in sorted(lfe_out):
+        pts, des, wts, cis = [], [], [], []
+        for ci, (cam, (uv, pw)) in enumerate(zip(cameras, candidates)):
+            if len(uv) == 0:
+                continue
+            dev = lfe_out[scale][0].device
+            uv_t = torch.as_tensor(uv, dtype=torch.float32, device=dev)[None]
+            # the attention heatmap at every candidate: the weights of WFPS / top-K
+            heat = sample_at_pixels(lfe_out[scale][1][ci:ci + 1], uv_t, cam.width, cam.height)[0, 0]
+            rng = np.random.default_rng([*seed, scale, ci])
+            sel = select_keypoints(uv, pw, conf.keypoints_per_scale, conf.keypoints,
+                                   heat.cpu().double().numpy(), conf.num_candidates, rng, conf.keypoint_space)
+            one = {s: (lfe_out[s][0][ci:ci + 1], lfe_out[s][1][ci:ci + 1]) for s in (scale,)}
+            d, w = sample_features(one, scale, uv_t[:, sel], cam.width, cam.height)
+            pts.append(pw[sel])
+            des.append(d[0].cpu().numpy())
+            wts.append(w[0].cpu().numpy())
+            cis.append(np.full(len(sel), ci, dtype=np.int64))
+        if pts:
+            out[scale] = MapKeypoints(np.concatenate(pts), np.concatenate(des).astype(np.float32),
+                                      np.concatenate(wts).astype(np.float32), np.concatenate(cis))
+    return out
+
+
+# ---- the stage -------------------------------------------------------------------------------------
+
+@dataclass
+class MapReport:
+    """What ``build-map`` wrote: frames, route length, sizes (whole file, DA4AD part, SIFT part),
+    MB/km of each, keypoints per scale, wall time."""
+
+    path: str
+    frames: int
+    route_length_m: float
+    bytes_total: int
+    bytes_da4ad: int
+    bytes_sift: int
+    mb_per_km_total: float
+    mb_per_km_da4ad: float
+    mb_per_km_sift: float
+    keypoints_per_scale: dict[int, int]
+    wall_s: float
+    skipped: bool = False
+
+    def text(self) -> str:
+        """A few lines for the terminal."""
+        kp = ", ".join(f"s={s}: {n}" for s, n in sorted(self.keypoints_per_scale.items()))
+        return (f"map {self.path}: {self.frames} frames over {self.route_length_m:.0f} m"
+                f"{' (kept, same settings)' if self.skipped else f' in {self.wall_s:.1f} s'}\n"
+                f"  DA4AD {self.bytes_da4ad / 1e6:.2f} MB = {self.mb_per_km_da4ad:.2f} MB/km; "
+                f"SIFT baseline {self.bytes_sift / 1e6:.2f} MB = {self.mb_per_km_sift:.2f} MB/km; "
+                f"file {self.bytes_total / 1e6:.2f} MB\n  keypoints {kp}")
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _fingerprint(conf: MappingConfig, log_path: Path, weights_sha: str) -> str:
+    st = log_path.stat()
+    blob = json.dumps([conf.model_dump(mode="json", exclude={"num_threads", "device"}),
+                       log_path.name, st.st_size, weights_sha], sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def read_report(path: str | Path, skipped: bool = False) -> MapReport:
+    """The size report of an existing map built by :func:`main`."""
+    with MapDB.open(path) as db:
+        meta = db.meta
+        stats = db.stats()
+    route = float(meta.get("route_length_m", stats.route_length_m))
+    per_km = lambda b: b / 1e6 / (route / 1e3) if route > 0 else float("nan")  # noqa: E731
+    da4ad = int(meta.get("da4ad_bytes", stats.bytes_total))
+    sift = max(stats.bytes_total - da4ad, 0) if meta.get("sift") else 0
+    return MapReport(str(path), stats.frames, route, stats.bytes_total, da4ad, sift, per_km(stats.bytes_total),
+                     per_km(da4ad), per_km(sift), stats.keypoints_per_scale, float(meta.get("wall_s", 0.0)), skipped)
+
+
+def main(conf: MappingConfig, mapping_log: str | Path, out: str | Path, weights: str | Path | None = None,
+         topics: TopicConfig = TopicConfig(), overwrite: bool = False, progress: bool = True) -> Path:
+    """Build the map of ``mapping_log`` into ``out`` (SQLite) with the LFE of ``weights`` (default:
+    the shipped weights). Returns ``out``. A map at ``out`` with the same fingerprint (settings,
+    weights, log) is kept; one with another fingerprint is replaced (MapError without overwrite
+    when it is not a map we built)."""
+    from .localizer import default_weights_path, load_network  # the weights' reader lives there
+
+    mapping_log, out = Path(mapping_log), Path(out)
+    if not mapping_log.is_file():
+        raise InputError(f"{mapping_log}: mapping log not found")
+    weights = Path(weights) if weights is not None else default_weights_path()
+    weights_sha = file_sha256(weights)
+    fp = _fingerprint(conf, mapping_log, weights_sha)
+    if out.exists():
+        try:
+            with MapDB.open(out) as db:
+                old = db.meta
+        except MapError:
+            if not overwrite:
+                raise MapError(f"{out}: exists and is not a DA4AD map; remove it or pass overwrite") from None
+            old = {}
+        if old.get("fingerprint") == fp and old.get("complete", False):
+            log.info("%s: map exists with the same settings, kept", out)
+            return out
+    torch.set_num_threads(conf.num_threads)
+    device = resolve_device(conf.device)
+    lfe, _, _ = load_network(weights)
+    meta = {"fingerprint": fp, "mapping_log": mapping_log.name, "weights_sha256": weights_sha,
+            "weights": weights.name}
+
+    def inputs():
+        for pf in _map_frames(conf, mapping_log, topics):
+            cams = [pf.cameras[c] for c in conf.cameras]
+            cands = [visible_lidar_points(pf.lidar_world, pf.T_world_body, cam, conf.visibility)[:2] for cam in cams]
+            yield MapInputFrame(pf.stamp_ns, pf.T_world_body, [pf.images[c] for c in conf.cameras], cams, cands)
+
+    write_map(inputs(), conf, out, lfe, device, meta, progress, source=str(mapping_log))
+    log.info("%s", read_report(out).text())
+    return out
+
+
+@dataclass
+class MapInputFrame:
+    """One map frame's inputs: stamp_ns, T_world_body (4, 4) ground truth, images (H, W, 3)
+    uint8 per camera, their CameraInfos, and per camera the visible LiDAR candidates (uv (N, 2)
+    px, points_world (N, 3) m)."""
+
+    stamp_ns: int
+    T_world_body: np.ndarray
+    images: list[np.ndarray]
+    cameras: list[CameraInfo]
+    candidates: list[tuple[np.ndarray, np.ndarray]]
+
+
+def write_map(frames: Iterable[MapInputFrame], conf: MappingConfig, out: str | Path, lfe: LFE,
+              device: torch.device | str = "cpu", meta: dict | None = None, progress: bool = True,
+              source: str = "") -> Path:
+    """Run LFE + AKS over map frames and write the map (and the SIFT table) to ``out``, through
+    a temporary file renamed at the end. Returns out."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".partial")
+    if tmp.exists():
+        tmp.unlink()
+    lfe = lfe.to(device).eval()
+    t0 = time.perf_counter()
+    meta = {**(meta or {}), "config": conf.model_dump(mode="json"), "complete": False,
+            "descriptor_dim": int(lfe.conf["descriptor_dim"]), "scales": list(lfe.scales)}
+    sift = None
+    if conf.sift:
+        from .baseline import SiftBaseline
+        sift = SiftBaseline({"max_map_features": conf.sift_features})
+    route_m, last_xy, n = 0.0, None, 0
+    bar = tqdm(desc=f"build-map {out.name}", unit="frame", disable=not progress, leave=False)
+    with MapDB.create(tmp, meta) as db:
+        for idx, fr in enumerate(frames):
+            with torch.inference_mode():
+                lfe_out = lfe(images_to_tensor(fr.images, device))
+            kps = frame_keypoints(lfe_out, fr.candidates, fr.cameras, conf, (conf.seed, idx))
+            fid = db.add_frame(fr.stamp_ns, fr.T_world_body, fr.cameras, kps)
+            if sift is not None:
+                sift.add(sift.map_frame_multi(fid, fr.images, fr.cameras, fr.T_world_body,
+                                              [c[1] for c in fr.candidates]))
+            xy = fr.T_world_body[:2, 3]
+            if last_xy is not None:
+                route_m += float(np.linalg.norm(xy - last_xy))
+            last_xy = xy
+            n += 1
+            bar.update(1)
+        bar.close()
+        if n == 0:
+            raise MapError(f"{source or out}: no map frame (no images of cameras {conf.cameras} with a "
+                           f"LiDAR scan nearby)")
+        # each frame stands for one spacing of route: the path between the first and the last
+        # frame plus one spacing
+        db.set_meta("route_length_m", route_m + conf.spacing_m)
+        db.commit()
+        db.set_meta("da4ad_bytes", db.stats().bytes_total)
+        db.set_meta("sift", sift is not None)
+        db.set_meta("wall_s", time.perf_counter() - t0)
+    if sift is not None:
+        sift.save(tmp)
+    with MapDB.open(tmp, writable=True) as db:
+        db.set_meta("complete", True)
+    os.replace(tmp, out)
+    return out
+
+
+def _map_frames(conf: MappingConfig, log_path: Path, topics: TopicConfig):
+    """The log's map frames (PosedFrame with LiDAR), limited by start_s / end_s / max_frames."""
+    start_ns = end_ns = None
+    if conf.start_s is not None or conf.end_s is not None:
+        from .frames import ground_truth_track
+        t0 = ground_truth_track(log_path, topics).start_ns
+        start_ns = None if conf.start_s is None else t0 + int(conf.start_s * 1e9)
+        end_ns = None if conf.end_s is None else t0 + int(conf.end_s * 1e9)
+    count = 0
+    for pf in posed_frames(log_path, list(conf.cameras), topics, conf.spacing_m, with_lidar=True,
+                           start_ns=start_ns, end_ns=end_ns):
+        missing = [c for c in conf.cameras if c not in pf.cameras]
+        if missing:
+            raise InputError(f"{log_path}: cameras {missing} have no CameraInfo in the log")
+        yield pf
+        count += 1
+        if conf.max_frames is not None and count >= conf.max_frames:
+            return
+
+
+def report_dict(report: MapReport) -> dict:
+    """The report as JSON-ready data."""
+    d = asdict(report)
+    d["keypoints_per_scale"] = {str(k): v for k, v in report.keypoints_per_scale.items()}
+    return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in d.items()}

@@ -1,0 +1,439 @@
+"""Pipeline stage ``train``: DA4AD end to end on the simulated trials, then covariance calibration.
+
+``main(conf, data_dir, out, work_dir, resume) -> Path`` (the weights file):
+
+1. the training cache (:func:`~.dataset.build_cache`, kept when up to date): map frames of trial
+   0 and online frames of trials 1..n of the TRAINING segment only; the held-out segment (last
+   30 % of the route by arc length, every trial) is never read;
+2. iterations: a batch of pairs (:class:`~.dataset.PairSampler`, pair i a pure function of the
+   seed and i), LFE over the map and online images in one forward pass, map descriptors and
+   attention sampled at the FPS keypoints (with gradients), the WFM cascade with the
+   attention-WEIGHTED average (the paper's training mode), the losses of eqs. 3-5 at every level
+   (:func:`~.losses.cascade_losses`), Adam with warm-up and cosine decay, gradient clipping;
+3. a CSV loss log, a tqdm progress bar, checkpoints (safetensors: weights and Adam moments;
+   JSON: iteration, elapsed time) every ``checkpoint_every`` iterations and at the end;
+   ``resume`` continues from the checkpoint and, since pair i depends on (seed, i) only and the
+   schedule on i only, ends with the weights an uninterrupted run would have;
+4. calibration: a map of the cached training map frames (WFPS, as build-map), the localizer on
+   ``calibration.frames`` fresh training-segment pairs, the factor fitted (:mod:`.calibration`);
+5. the weights (safetensors) and their JSON: configs, the held-out rule and its arc lengths, the
+   data used, the loss history, timing, the calibration and the exact command.
+
+CPU by default with ``torch.set_num_threads(num_threads)``; ``device: auto`` uses a GPU when
+present. Deterministic on one device and thread count.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import os
+import shutil
+import time
+
+# Before torch loads OpenMP: worker threads sleep instead of spinning at barriers. On a shared
+# machine (another process holding a core) spinning threads fight for it: one training step
+# measured 6.0 s with the default (active) policy and 0.44 s with PASSIVE, 2 threads each.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from pydantic import Field
+from tqdm import tqdm
+
+from da4ad.io.config import StrictModel, load_config, packaged_config
+from da4ad.io.errors import InputError
+from da4ad.io.records import CameraFrame
+
+from .calibration import calibrate, offset_errors
+from .dataset import DataConfig, Pair, PairSampler, SamplerConfig, TrainingCache, build_cache, cache_fingerprint
+from .localizer import Localizer, load_localizer_config, read_sidecar, read_tensors, save_network, write_sidecar
+from .losses import DEG_PER_RAD, cascade_losses
+from .mapdb import MapDB
+from .mapping import MapInputFrame, MappingConfig, images_to_tensor, resolve_device, sample_features, write_map
+from .matching import WFM, KeypointSet, OnlineCamera
+from .model import LFE
+
+log = logging.getLogger(__name__)
+
+
+class OptimConfig(StrictModel):
+    """Optimizer and schedule."""
+
+    lr: float = Field(1e-3, gt=0.0)  # Adam learning rate after warm-up
+    min_lr: float = Field(2e-5, ge=0.0)  # cosine decay floor at the last iteration
+    warmup: int = Field(100, ge=0)  # iterations of linear warm-up
+    weight_decay: float = Field(0.0, ge=0.0)  # L2 (Adam's weight_decay)
+    grad_clip: float = Field(10.0, gt=0.0)  # max global gradient norm
+
+
+class LossConfig(StrictModel):
+    """Weights of the paper's losses (eqs. 3-5) at every cascade level."""
+
+    alpha: float = Field(1.0, ge=0.0)  # absolute loss weight (eq. 3)
+    beta: float = Field(1.0, ge=0.0)  # concentration loss weight (eq. 4)
+    C: float = 1.0  # similarity hinge constant (eq. 5)
+    similarity_weight: float = Field(1.0, ge=0.0)  # scales eq. 5 (the paper: 1)
+    yaw_in_degrees: bool = True  # yaw terms in degrees (balances them with the metre terms)
+
+
+class CalibrationConfig(StrictModel):
+    """The covariance calibration after training."""
+
+    frames: int = Field(300, ge=0)  # training-segment pairs localized for the fit (0: skip)
+    method: Literal["mean", "median", "quantile"] = "quantile"  # see calibration.py
+    seed_offset: int = 1_000_003  # pairs drawn from seed + this (not the training stream)
+
+
+class TrainConfig(StrictModel):
+    """``da4ad train`` settings (configs/visual_meas/train.yaml documents every key)."""
+
+    seed: int = 0  # pairs, keypoints and augmentation derive from it
+    iterations: int = Field(6000, ge=1)
+    batch_size: int = Field(1, ge=1)  # pairs per iteration
+    data: DataConfig = DataConfig()
+    sampler: SamplerConfig = SamplerConfig()
+    optim: OptimConfig = OptimConfig()
+    loss: LossConfig = LossConfig()
+    lfe: dict[str, Any] = {}  # overrides of model.default_conf
+    wfm: dict[str, Any] = {}  # overrides of matching.default_conf (levels, cost_gain, ...)
+    marginalization: Literal["weighted", "reduce"] = "weighted"  # training: the paper's weighted average
+    init_weights: str | None = None  # start from these weights (fine-tuning) instead of scratch
+    checkpoint_every: int = Field(250, ge=1)  # iterations
+    log_every: int = Field(10, ge=1)  # iterations between CSV rows (averages over the interval)
+    num_threads: int = Field(2, ge=1)  # torch CPU threads
+    device: str = "cpu"  # "cpu", "cuda" or "auto" (GPU when present)
+    calibration: CalibrationConfig = CalibrationConfig()
+    mapping: MappingConfig = MappingConfig(sift=False)  # the calibration map (as build-map, no SIFT)
+
+
+def load_train_config(path: str | Path | None = None, overrides: dict | None = None) -> TrainConfig:
+    """The packaged configs/visual_meas/train.yaml or a user file, with overrides on top."""
+    return load_config(TrainConfig, path or packaged_config("visual_meas/train.yaml"), overrides)
+
+
+def learning_rate(conf: OptimConfig, iteration: int, total: int) -> float:
+    """Warm-up then cosine decay; a pure function of the iteration (so resume needs no state)."""
+    if iteration < conf.warmup:
+        return conf.lr * (iteration + 1) / conf.warmup
+    span = max(total - conf.warmup, 1)
+    t = min(max(iteration - conf.warmup, 0) / span, 1.0)
+    return conf.min_lr + 0.5 * (conf.lr - conf.min_lr) * (1.0 + math.cos(math.pi * t))
+
+
+def build_networks(conf: TrainConfig) -> tuple[LFE, WFM]:
+    """Fresh (seeded) or ``init_weights`` networks."""
+    if conf.init_weights:
+        from .localizer import load_network
+        lfe, wfm, _ = load_network(conf.init_weights)
+        return lfe, wfm
+    wfm_conf = dict(conf.wfm)
+    if "levels" in wfm_conf:
+        wfm_conf["levels"] = tuple(dict(lv) for lv in wfm_conf["levels"])
+    return LFE(dict(conf.lfe)), WFM(wfm_conf)
+
+
+# ---- one step ---------------------------------------------------------------------------------------
+
+def batch_tensors(pairs: list[Pair], scales: tuple[int, ...], device: torch.device
+                  ) -> tuple[torch.Tensor, dict[int, tuple[torch.Tensor, list[np.ndarray]]], torch.Tensor, torch.Tensor]:
+    """Images (2B, 3, H, W) (map images first, then online), per scale (uv (B, M, 2) padded,
+    per-sample world points), T_world_prior (B, 4, 4) float64, truth (B, 3)."""
+    B = len(pairs)
+    imgs = images_to_tensor([p.map_image for p in pairs] + [p.online for p in pairs], device)
+    kp: dict[int, tuple[torch.Tensor, list[np.ndarray]]] = {}
+    for s in scales:
+        M = max(len(p.keypoints[s][0]) for p in pairs)
+        uv = torch.zeros(B, M, 2, device=device)
+        for b, p in enumerate(pairs):
+            u = torch.as_tensor(p.keypoints[s][0], device=device)
+            uv[b, :len(u)] = u
+        kp[s] = (uv, [p.keypoints[s][1] for p in pairs])
+    T = torch.as_tensor(np.stack([p.T_world_prior for p in pairs]), dtype=torch.float64, device=device)
+    truth = torch.as_tensor(np.stack([p.truth for p in pairs]), dtype=torch.float32, device=device)
+    return imgs, kp, T, truth
+
+
+def training_step(lfe: LFE, wfm: WFM, pairs: list[Pair], conf: TrainConfig, device: torch.device
+                  ) -> dict[str, torch.Tensor]:
+    """Forward pass and losses of one batch (one camera). Returns the loss dict of
+    :func:`~.losses.cascade_losses` (``"total"`` is what is minimized)."""
+    cam = pairs[0].camera
+    B = len(pairs)
+    scales = tuple(sorted({int(lv["scale"]) for lv in wfm.levels}))
+    imgs, kp, T, truth = batch_tensors(pairs, scales, device)
+    out = lfe(imgs)
+    map_out = {s: (out[s][0][:B], out[s][1][:B]) for s in scales}
+    online = [OnlineCamera(cam, {s: out[s][0][B:] for s in scales})]
+    keypoints = {}
+    for s in scales:
+        uv, pts = kp[s]
+        d, w = sample_features(map_out, s, uv, cam.width, cam.height)
+        lens = [len(p) for p in pts]
+        keypoints[s] = KeypointSet.stack(pts, [d[b, :n] for b, n in enumerate(lens)],
+                                         [w[b, :n] for b, n in enumerate(lens)], device=device)
+    res = wfm(keypoints, online, T, conf.marginalization)
+    lc = conf.loss
+    losses = cascade_losses(wfm, res, keypoints, online, T, truth, lc.alpha, lc.beta, lc.C,
+                            DEG_PER_RAD if lc.yaw_in_degrees else 1.0)
+    if lc.similarity_weight != 1.0:
+        losses["total"] = losses["total"] + (lc.similarity_weight - 1.0) * losses["similarity"]
+    with torch.no_grad():
+        e = (res.offset - truth).abs()
+        losses["err_x_m"], losses["err_y_m"], losses["err_yaw_deg"] = e[:, 0].mean(), e[:, 1].mean(), e[:, 2].mean() * DEG_PER_RAD
+    return losses
+
+
+# ---- checkpoints ----------------------------------------------------------------------------------
+
+def _optimizer_tensors(opt: torch.optim.Adam, params: list[torch.nn.Parameter]) -> tuple[dict, dict]:
+    tensors, steps = {}, {}
+    for i, p in enumerate(params):
+        st = opt.state.get(p)
+        if not st:
+            continue
+        tensors[f"optim.{i}.exp_avg"] = st["exp_avg"]
+        tensors[f"optim.{i}.exp_avg_sq"] = st["exp_avg_sq"]
+        steps[str(i)] = float(st["step"])
+    return tensors, steps
+
+
+def save_checkpoint(work: Path, lfe: LFE, wfm: WFM, opt: torch.optim.Adam, params: list, iteration: int,
+                    elapsed_s: float) -> None:
+    """checkpoint.safetensors (weights + Adam moments) and checkpoint.json (iteration, time)."""
+    tensors, steps = _optimizer_tensors(opt, params)
+    save_network(work / "checkpoint.safetensors", lfe, wfm, tensors)
+    tmp = work / "checkpoint.json.tmp"
+    tmp.write_text(json.dumps({"iteration": iteration, "elapsed_s": elapsed_s, "adam_steps": steps}))
+    tmp.replace(work / "checkpoint.json")
+
+
+def load_checkpoint(work: Path, lfe: LFE, wfm: WFM, opt: torch.optim.Adam, params: list,
+                    device: torch.device) -> tuple[int, float]:
+    """Restore a checkpoint into the networks and optimizer; returns (iteration, elapsed_s)."""
+    state_path, info_path = work / "checkpoint.safetensors", work / "checkpoint.json"
+    if not (state_path.is_file() and info_path.is_file()):
+        raise InputError(f"{work}: no checkpoint to resume from (checkpoint.safetensors / .json)")
+    tensors, _ = read_tensors(state_path)
+    info = json.loads(info_path.read_text())
+    lfe.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("lfe.")})
+    wfm.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("wfm.")})
+    for i, p in enumerate(params):
+        if f"optim.{i}.exp_avg" in tensors:
+            opt.state[p] = {"step": torch.tensor(info["adam_steps"][str(i)]),
+                            "exp_avg": tensors[f"optim.{i}.exp_avg"].to(device),
+                            "exp_avg_sq": tensors[f"optim.{i}.exp_avg_sq"].to(device)}
+    return int(info["iteration"]), float(info["elapsed_s"])
+
+
+LOG_FIELDS = ["iteration", "lr", "total", "absolute", "concentration", "similarity",
+              "level0_total", "level1_total", "level2_total", "err_x_m", "err_y_m", "err_yaw_deg", "elapsed_s"]
+
+
+def _truncate_log(path: Path, iteration: int) -> None:
+    """Keep the CSV rows up to ``iteration`` (a resume rewrites what came after the checkpoint)."""
+    if not path.is_file():
+        return
+    with open(path, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= iteration]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, LOG_FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+
+
+# ---- the stage --------------------------------------------------------------------------------------
+
+def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str | Path | None = None,
+         resume: bool = False, command: str = "", progress: bool = True) -> Path:
+    """Train, calibrate and write the weights to ``out`` (+ its JSON). work_dir (default:
+    ``DATA_DIR/da4ad_train/<out stem>``, beside the data it derives from and never inside the
+    package) holds the cache, checkpoints and the CSV loss log."""
+    out = Path(out)
+    work = Path(work_dir) if work_dir is not None else Path(data_dir) / "da4ad_train" / out.stem
+    work.mkdir(parents=True, exist_ok=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.is_file() and not resume:
+        info = read_sidecar(out)
+        if info.get("train_config") == conf.model_dump(mode="json") and \
+                info.get("data", {}).get("cache_fingerprint") == cache_fingerprint(data_dir, conf.data):
+            log.info("%s: trained with the same config on the same data, kept", out)
+            return out
+    torch.set_num_threads(conf.num_threads)
+    device = resolve_device(conf.device)
+    t_cache = time.perf_counter()
+    build_cache(data_dir, conf.data, work / "cache", progress=progress)
+    cache = TrainingCache(work / "cache")
+    cache_s = time.perf_counter() - t_cache
+
+    lfe, wfm = build_networks(conf)
+    lfe, wfm = lfe.to(device).train(), wfm.to(device).train()
+    params = [p for p in list(lfe.parameters()) + list(wfm.parameters()) if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=conf.optim.lr, weight_decay=conf.optim.weight_decay)
+    scales = tuple(sorted({int(lv["scale"]) for lv in wfm.levels}))
+    sampler = PairSampler(cache, conf.sampler, scales, conf.seed, conf.data.cameras)
+    log_path = work / "loss_log.csv"
+    start, elapsed = 0, 0.0
+    if resume:
+        start, elapsed = load_checkpoint(work, lfe, wfm, opt, params, device)
+        _truncate_log(log_path, start)
+    elif log_path.exists():
+        log_path.unlink()
+    (work / "train_config.json").write_text(json.dumps(conf.model_dump(mode="json"), indent=2))
+
+    new_log = not log_path.exists()
+    f_log = open(log_path, "a", newline="")
+    writer = csv.DictWriter(f_log, LOG_FIELDS)
+    if new_log:
+        writer.writeheader()
+    acc: dict[str, float] = {}
+    n_acc = 0
+    history: list[dict] = []
+    t0 = time.perf_counter() - elapsed
+    cpu0 = time.process_time()
+    bar = tqdm(total=conf.iterations, initial=start, desc="train", unit="it", disable=not progress)
+    try:
+        for it in range(start, conf.iterations):
+            lr = learning_rate(conf.optim, it, conf.iterations)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            cam_slot = sampler.camera_for(it)
+            pairs = [sampler.pair(it, cam_slot, b) for b in range(conf.batch_size)]
+            losses = training_step(lfe, wfm, pairs, conf, device)
+            opt.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            torch.nn.utils.clip_grad_norm_(params, conf.optim.grad_clip)
+            opt.step()
+            for k in LOG_FIELDS[2:-1]:
+                if k in losses:
+                    acc[k] = acc.get(k, 0.0) + float(losses[k].detach())
+            n_acc += 1
+            done = it + 1
+            if done % conf.log_every == 0 or done == conf.iterations:
+                row = {"iteration": done, "lr": lr, "elapsed_s": round(time.perf_counter() - t0, 2),
+                       **{k: v / n_acc for k, v in acc.items()}}
+                writer.writerow(row)
+                f_log.flush()
+                bar.set_postfix(loss=f"{row['total']:.2f}", ex=f"{row['err_x_m']:.2f}",
+                                ey=f"{row['err_y_m']:.2f}", eyaw=f"{row['err_yaw_deg']:.2f}")
+                acc, n_acc = {}, 0
+            if done % conf.checkpoint_every == 0 or done == conf.iterations:
+                save_checkpoint(work, lfe, wfm, opt, params, done, time.perf_counter() - t0)
+            bar.update(1)
+    finally:
+        bar.close()
+        f_log.close()
+    train_s = time.perf_counter() - t0
+    # CPU seconds of this process (all threads) during this session's iterations: on a shared
+    # machine wall time overstates what the run needs; cpu_s / num_threads is the dedicated time
+    train_cpu_s = time.process_time() - cpu0
+    with open(log_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    step = max(1, len(rows) // 20)
+    history = [{k: float(v) for k, v in r.items()} for r in rows[::step]] + ([{k: float(v) for k, v in rows[-1].items()}] if rows else [])
+
+    lfe.eval()
+    wfm.eval()
+    tmp_weights = work / "weights.safetensors"
+    save_network(tmp_weights, lfe, wfm)
+    calib: dict[str, Any] = {}
+    t_cal = time.perf_counter()
+    if conf.calibration.frames > 0:
+        cal, cal_stats = run_calibration(lfe, wfm, cache, conf, work, device, progress)
+        calib = {**cal.as_dict(), "training_segment_errors": cal_stats}
+        log.info("calibration factor %.3g (%s on %d frames)", calib["factor"], calib["method"], calib["samples"])
+    cal_s = time.perf_counter() - t_cal
+
+    shutil.copyfile(tmp_weights, out.with_name(out.name + ".tmp"))
+    out.with_name(out.name + ".tmp").replace(out)
+    meta = cache.meta
+    sidecar = {
+        "format": "da4ad-network-1",
+        "command": command,
+        "train_config": conf.model_dump(mode="json"),
+        "lfe_conf": lfe.conf, "wfm_conf": wfm.conf,
+        "held_out": {
+            "rule": "the last held_out_fraction of the route by arc length (trial 0's ground-truth path), in "
+                    "every trial; training frames (map and online) end held_out_margin_m before it",
+            "held_out_fraction": conf.data.split.held_out_fraction,
+            "held_out_margin_m": conf.data.split.held_out_margin_m,
+            "route_length_m": meta["route_length_m"], "held_out_start_m": meta["held_out_start_m"],
+            "training_end_m": meta["training_end_m"]},
+        "data": {"data_dir": str(data_dir), "cache_fingerprint": meta["fingerprint"],
+                 "map_frames": meta["map"]["frames"],
+                 "online": [{k: o[k] for k in ("trial", "name", "condition", "frames")} for o in meta["online"]]},
+        "training": {"iterations": conf.iterations, "batch_size": conf.batch_size, "device": str(device),
+                     "num_threads": conf.num_threads, "cache_s": round(cache_s, 1), "train_s": round(train_s, 1),
+                     "train_cpu_s_this_session": round(train_cpu_s, 1),
+                     "calibration_s": round(cal_s, 1), "resumed": bool(resume),
+                     "final": history[-1] if history else {}, "history": history},
+        "calibration": calib,
+    }
+    write_sidecar(out, sidecar)
+    return out
+
+
+def run_calibration(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainConfig, work: Path,
+                    device: torch.device, progress: bool = True):
+    """Map of the cached training map frames, the localizer (factor 1) on fresh training pairs,
+    and the fitted :class:`~.calibration.Calibration`."""
+    map_path = work / "calibration_map.db"
+    mconf = conf.mapping.model_copy(update={"cameras": list(cache.camera_order), "sift": False})
+
+    def frames():
+        for m in range(len(cache.map_poses)):
+            cams = [cache.cameras[c] for c in cache.camera_order]
+            yield MapInputFrame(int(cache.meta["map"]["stamps"][m]), cache.map_poses[m],
+                                [np.asarray(cache.map_images[m, k]) for k in range(len(cams))], cams,
+                                [cache.candidates(m, k) for k in range(len(cams))])
+
+    write_map(frames(), mconf, map_path, lfe, device, {"purpose": "calibration"}, progress)
+    sampler = PairSampler(cache, conf.sampler.model_copy(update={"brightness": 0.0, "contrast": 0.0}),
+                          tuple(sorted({int(lv["scale"]) for lv in wfm.levels})),
+                          conf.seed + conf.calibration.seed_offset, conf.data.cameras)
+    errors, covs, available, level_stds = [], [], [], []
+    with MapDB.open(map_path) as db:
+        # the packaged online settings, factor 1 and N/A limits kept aside: every frame yields
+        # its raw covariance; the fit uses the frames the online check would accept
+        lconf = load_localizer_config(None, {"calibration_factor": 1.0, "device": str(device),
+                                             "num_threads": conf.num_threads})
+        limits = lconf.na_max_std
+        loc = Localizer(db, (lfe, wfm, {}), lconf.model_copy(update={"na_max_std": []}))
+        check = [np.array(lim.values()) for lim in limits]
+        for i in tqdm(range(conf.calibration.frames), desc="calibrate", disable=not progress, leave=False):
+            p = sampler.pair(i, sampler.camera_for(i))
+            frame = CameraFrame(0, p.camera.name, p.online, p.camera)
+            vm = loc.localize([frame], p.T_world_prior)
+            if "std_levels" not in vm.marginals:  # N/A before matching (no map frame, image)
+                continue
+            stds = vm.marginals["std_levels"]
+            level_stds.append(stds)
+            available.append(all(np.all(stds[li] <= lim) for li, lim in enumerate(check)))
+            errors.append(offset_errors(vm.offset[None], p.truth[None])[0])
+            covs.append(vm.covariance)  # factor 1: raw volume covariance + floor
+    if not errors:
+        raise InputError("calibration: no calibration frame reached the matcher")
+    ok = np.array(available)
+    err = np.array(errors)
+    stats = {"frames": len(ok), "available_pct": float(100 * ok.mean()),
+             "rms_x_m": float(np.sqrt(np.mean(err[ok, 0] ** 2))) if ok.any() else float("nan"),
+             "rms_y_m": float(np.sqrt(np.mean(err[ok, 1] ** 2))) if ok.any() else float("nan"),
+             "rms_yaw_deg": float(np.degrees(np.sqrt(np.mean(err[ok, 2] ** 2)))) if ok.any() else float("nan"),
+             "rms_x_all_m": float(np.sqrt(np.mean(err[:, 0] ** 2))), "rms_y_all_m": float(np.sqrt(np.mean(err[:, 1] ** 2))),
+             "rms_yaw_all_deg": float(np.degrees(np.sqrt(np.mean(err[:, 2] ** 2)))),
+             # quantiles (50, 90, 99 %) of each level's marginal std (m, m, deg): where the N/A
+             # limits of configs/visual_meas/localizer.yaml sit in the training distribution
+             "std_quantiles": {f"level{li}": {q: [float(v) for v in np.quantile(
+                 np.array(level_stds)[:, li] * [1.0, 1.0, 180.0 / np.pi], float(q) / 100, axis=0)]
+                 for q in ("50", "90", "99")} for li in range(len(level_stds[0]))}}
+    log.info("calibration frames (training segment): %s", stats)
+    if ok.sum() < max(10, 0.1 * len(ok)):
+        log.warning("calibration: only %d of %d frames pass the N/A check; fitting on all of them",
+                    int(ok.sum()), len(ok))
+        ok[:] = True
+    return calibrate(err[ok], np.array(covs)[ok], conf.calibration.method), stats
+
