@@ -29,14 +29,8 @@ import csv
 import json
 import logging
 import math
-import os
 import shutil
 import time
-
-# Before torch loads OpenMP: worker threads sleep instead of spinning at barriers. On a shared
-# machine (another process holding a core) spinning threads fight for it: one training step
-# measured 6.0 s with the default (active) policy and 0.44 s with PASSIVE, 2 threads each.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 from pathlib import Path
 from typing import Any, Literal
 

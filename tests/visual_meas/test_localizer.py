@@ -198,5 +198,6 @@ def test_shipped_weights_localize_a_held_out_clip(held_out) -> None:
             e = m.offset - truth
             errs.append((math.hypot(e[0], e[1]), abs(math.degrees(e[2]))))
     errs = np.array(errs)
-    # loose bounds: the prior errs by 0.5-0.7 m and 0.4-0.8 deg; the network must remove most of it
-    assert np.all(errs[:, 0] < 0.25) and np.all(errs[:, 1] < 0.4), errs
+    # loose bounds (measured: about 0.01 m and 0.03 deg): the prior errs by 0.5-0.7 m and
+    # 0.4-0.8 deg, and the network must remove nearly all of it
+    assert np.all(errs[:, 0] < 0.1) and np.all(errs[:, 1] < 0.25), errs

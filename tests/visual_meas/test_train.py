@@ -86,6 +86,9 @@ def test_two_iterations_and_deterministic_resume(sim_data, tmp_path, monkeypatch
 
     monkeypatch.setattr(train_mod, "training_step", interrupted)
     out_b = tmp_path / "b" / "w.safetensors"
+    for run in ("b", "c"):  # the later runs share run a's cache (same logs and settings: kept)
+        (tmp_path / run / "w.work").mkdir(parents=True)
+        (tmp_path / run / "w.work" / "cache").symlink_to(tmp_path / "a" / "w.work" / "cache")
     with pytest.raises(KeyboardInterrupt):
         train_mod.main(conf, sim_data, out_b, tmp_path / "b" / "w.work", progress=False)
     assert json.loads((tmp_path / "b" / "w.work" / "checkpoint.json").read_text())["iteration"] == 1
