@@ -149,7 +149,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         overrides["table2"] = False
     conf = load_evaluate_config(args.config, overrides)
     path = evaluate(conf, Path(args.data_dir), Path(args.map), Path(args.out), args.weights, args.map_fps,
-                    progress=not args.quiet)
+                    progress=not args.quiet, route_log=args.route_log)
     print(f"tables: {path} and {path.with_suffix('.md')}")
     return 0
 
@@ -263,6 +263,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame-stride", type=int, help="every n-th held-out frame")
     p.add_argument("--max-frames-per-trial", type=int, help="cap per trial")
     p.add_argument("--no-table2", action="store_true", help="skip the WFPS/FPS x weighted/reduce table")
+    p.add_argument("--route-log", help="log whose ground truth defines the route's arc length (default: "
+                   "DATA_DIR's trial 0; name the full route's mapping log for --segment data)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_evaluate)
     p = sub.add_parser("replay", help="fuse a log (IMU + DA4AD + GNSS) against a map: fused.mcap, fused.tum, report")

@@ -231,8 +231,12 @@ def map_cameras(map_path: str | Path) -> list[str]:
 
 def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_dir: str | Path,
          weights: str | Path | None = None, map_fps: str | Path | None = None,
-         topics: TopicConfig = TopicConfig(), progress: bool = True) -> Path:
-    """Run every method on the held-out frames; write evaluation.json / .md and per-method CSVs."""
+         topics: TopicConfig = TopicConfig(), progress: bool = True, route_log: str | Path | None = None) -> Path:
+    """Run every method on the held-out frames; write evaluation.json / .md and per-method CSVs.
+
+    route_log: the log whose ground truth defines the route's arc length (default: the data's
+    trial 0). Data simulated for a part of the route only (``da4ad simulate --segment``) must
+    name the full route's mapping log here, or the held-out share would be taken of the part."""
     from .baseline import SiftBaseline
     from .mapping import load_mapping_config, read_report, report_dict
     from .mapping import main as build_map
@@ -243,7 +247,8 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
     info = read_sidecar(weights)
     split = conf.split or SplitConfig(**info.get("train_config", {}).get("data", {}).get("split", {}))
     manifest, trials = read_manifest(data_dir)
-    route = RouteCoordinate(ground_truth_track([t for t in trials if t.index == 0][0].path, topics))
+    route_ref = Path(route_log) if route_log is not None else [t for t in trials if t.index == 0][0].path
+    route = RouteCoordinate(ground_truth_track(route_ref, topics))
     online = [t for t in trials if t.index != 0 and (conf.trials is None or t.index in conf.trials)]
     if not online:
         raise InputError(f"{data_dir}: no online trial to evaluate (trials {conf.trials})")
@@ -326,7 +331,7 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
         "data_dir": str(data_dir), "map": str(map_path), "map_fps": str(map_fps) if map_fps else None,
         "weights": str(weights), "config": conf.model_dump(mode="json"),
         "held_out": {"start_m": route.held_out_start_m(split), "route_length_m": route.length_m,
-                     "split": split.model_dump()},
+                     "split": split.model_dump(), "route_log": str(route_ref)},
         "frames": total, "wall_s": wall, "calibration_factor": k_cal, "skipped_methods": skipped,
         "maps": {"main": report_dict(read_report(map_path))}, "methods": {}}
     if map_fps:

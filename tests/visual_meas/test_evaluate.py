@@ -56,6 +56,7 @@ def test_evaluate_writes_the_tables(evaluation, sim_data) -> None:
     a = list(csv.DictReader(open(out / "frames_sift_1cam.csv")))
     assert [r["true_dx"] for r in a] == [r["true_dx"] for r in rows]
     assert res["maps"]["main"]["mb_per_km_da4ad"] > 0
+    assert res["held_out"]["route_log"].endswith("00_map_noon.mcap")  # the default route reference
 
 
 def test_localize_log(sim_data, sim_map, fresh_weights_file, tmp_path) -> None:
