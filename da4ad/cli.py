@@ -184,6 +184,23 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stamp_list(text: str) -> list[int]:
+    try:
+        return [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated int ns stamps like 1773144087200000000; "
+                                         f"got {text!r}") from None
+
+
+def cmd_visualize(args: argparse.Namespace) -> int:
+    from da4ad.visual_meas.visualize import main as visualize
+
+    paths = visualize(Path(args.log), Path(args.map), Path(args.out), args.frames, args.camera, args.weights,
+                      args.config, stamps=args.stamps, map_log=args.map_log, seed=args.seed)
+    print(f"{len(paths)} figures in {Path(args.out)}: " + ", ".join(p.name for p in paths))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="da4ad", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"da4ad-fusion {__version__}")
@@ -289,6 +306,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--base", help="base fusion preset or YAML (default: the replay config's)")
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
     p.set_defaults(func=cmd_tune)
+    p = sub.add_parser("visualize", help="the paper's Figure 4 for a few online frames: images, heatmaps, "
+                       "descriptor PCA, keypoints, the localizer's marginals (PNG)")
+    p.add_argument("log", help="an online trial's MCAP (its ground truth gives the prior and the truth)")
+    p.add_argument("--map", required=True, help="map database (from build-map)")
+    p.add_argument("--out", required=True, help="output folder for the PNGs")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--frames", type=int, default=4, help="frames evenly spaced over the log (default 4)")
+    which.add_argument("--stamps", type=_stamp_list, help="comma-separated stamps (int ns): the first frame at "
+                       "or after each")
+    p.add_argument("--camera", default="front", help="camera name (default: front)")
+    p.add_argument("--map-log", help="the mapping log for the map images (default: found beside the map or LOG)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the prior offsets")
+    p.add_argument("--config", help="localizer YAML (default: the packaged configs/visual_meas/localizer.yaml)")
+    p.add_argument("--weights", help="network weights (default: the shipped ones)")
+    p.set_defaults(func=cmd_visualize)
     return parser
 
 
