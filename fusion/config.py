@@ -74,7 +74,7 @@ class InitialSigmas(StrictModel):
     position_xy: PositiveFloat = 0.5  # m
     position_z: PositiveFloat = 0.3  # m
     velocity_static: PositiveFloat = 0.05  # m/s, when the alignment found the vehicle at rest
-    velocity_moving: PositiveFloat = 1.0  # m/s, velocity from two fixes
+    velocity_moving: PositiveFloat = 1.0  # m/s, velocity not fitted from fixes (vertical, given starts)
     roll_pitch_static: PositiveFloat = 0.005  # rad, gravity-aligned at rest
     roll_pitch_moving: PositiveFloat = 0.03  # rad, accelerations bias the gravity direction
     yaw: PositiveFloat = 0.05  # rad, when the fix has no yaw covariance (GNSS heading)
@@ -94,7 +94,10 @@ class InitConfig(StrictModel):
     static_max_speed: PositiveFloat = 0.5  # m/s; two fixes farther apart than this (+ 3 sigma) = moving
     max_fix_interval_s: PositiveFloat = 0.5  # s between consecutive fixes of the start
     fixes: Annotated[int, Field(ge=1, le=10)] = 3  # consistent fixes needed (>= 2 unless static)
-    max_init_acceleration: PositiveFloat = 4.0  # m/s^2, slack of the fix consistency test
+    max_init_acceleration: PositiveFloat = 4.0  # m/s^2, slack of the fix consistency test (and
+    # the acceleration uncertainty of the velocity fit without a height map)
+    acceleration_sigma: PositiveFloat = 0.3  # m/s^2, error of the IMU acceleration that
+    # compensates the velocity fit on a mapped road (its slope, the accelerometer bias)
     max_init_yaw_rate: PositiveFloat = 1.0  # rad/s, slack of the fix consistency test
     min_speed_for_heading: PositiveFloat = 1.0  # m/s; GNSS-only heading needs this speed
     initial_height: float = 0.0  # m, z when neither a height map nor GNSS gives one

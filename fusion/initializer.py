@@ -9,8 +9,10 @@ from the two fixes.
 Static alignment (the vehicle at rest over the window): roll and pitch from the mean specific
 force f = R^T (0, 0, g) = g (-sin(pitch), cos(pitch) sin(roll), cos(pitch) cos(roll)), the gyro
 bias from the mean rate, the velocity zero. In-motion alignment: roll and pitch from the same
-mean (biased by the vehicle's own acceleration, hence a looser sigma), the velocity from two
-fixes a short interval apart, and for GNSS-only starts the yaw from the direction of motion.
+mean (biased by the vehicle's own acceleration, hence a looser sigma) or, on a mapped road, from
+the road's slope under the car; the horizontal velocity from a weighted least-squares fit through
+the start fixes (the IMU's acceleration removed when the road gives the attitude), with the fit's
+covariance; for GNSS-only starts the yaw from the direction of motion.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from da4ad.io.records import GnssFix, VisualMeasurement
 
 from .config import FusionConfig, InitConfig
 from .history import ImuLog
-from .so3 import rotation_from_quaternion, rotation_from_rpy
+from .so3 import rotation_from_quaternion, rotation_from_rpy, rpy_of
 from .state import (BASE_DIM, GRAVITY_DIM, IDX_BA, IDX_BG, IDX_G, IDX_TH, IDX_V,
                     State)
 from .updaters.height import HeightMap, road_at
@@ -105,31 +107,131 @@ def consistent(fixes: list[Fix], config: InitConfig) -> bool:
     return True
 
 
-def initial_state(fix: Fix, previous: Fix | None, alignment: Alignment, config: FusionConfig,
-                  height_map: HeightMap | None) -> State | None:
-    """The first state at ``fix.stamp_ns``, or None when the alignment needs another fix
-    (moving without a recent previous fix, or a GNSS start without a heading yet)."""
+def road_attitude(height_map: HeightMap, x: float, y: float, yaw: float) -> tuple[float, float]:
+    """(roll, pitch) rad of a body with heading ``yaw`` resting on the road at (x, y): body z
+    along the road normal, body x in the road plane above the heading (ZYX Euler angles, so the
+    yaw stays ``yaw``)."""
+    _, grad = road_at(height_map, x, y)
+    z = np.array([-grad[0], -grad[1], 1.0])
+    z /= np.linalg.norm(z)
+    c, s = math.cos(yaw), math.sin(yaw)
+    xb = np.array([c, s, c * grad[0] + s * grad[1]])  # climbs the road's slope along the heading
+    xb /= np.linalg.norm(xb)
+    roll, pitch, _ = rpy_of(np.column_stack([xb, np.cross(z, xb), z]))
+    return float(roll), float(pitch)
+
+
+class OutlierFix(Exception):
+    """A start fix off the smooth motion of the others (raised inside the initializer only)."""
+
+    def __init__(self, fix: Fix) -> None:
+        super().__init__("start fix off the fitted motion")
+        self.fix = fix
+
+
+@dataclass(frozen=True, slots=True)
+class VelocityFit:
+    """Horizontal velocity (2,) m/s world at the newest fix and its covariance (2, 2); the fix
+    that fits worst (index) and its residual in sigmas (position noise plus the acceleration
+    uncertainty over its time offset)."""
+
+    velocity: np.ndarray
+    covariance: np.ndarray
+    worst: int
+    worst_sigmas: float
+
+
+def _line_fit(tau: np.ndarray, q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                    float, float, float]:
+    """Weighted LS line q = c + v (tau - tau_bar): (c (2,), v (2,), tau_bar, sum w, Sxx)."""
+    sw = float(w.sum())
+    tau_bar = float(w @ tau) / sw
+    c = w @ q / sw
+    sxx = float(w @ (tau - tau_bar) ** 2)
+    return c, ((w * (tau - tau_bar)) @ (q - c)) / sxx, tau_bar, sw, sxx
+
+
+def fit_velocity(fixes: list[Fix], acceleration: np.ndarray, acceleration_sigma: float,
+                 fallback_sigma: float) -> VelocityFit:
+    """Weighted least squares of the fixes' horizontal positions against time, the known
+    horizontal acceleration (2,) m/s^2 world removed (p_i - a tau_i^2 / 2 = p0 + v tau_i with
+    tau_i = t_i - t_newest), so v is the velocity at the newest fix. Its variance: the fit's
+    1 / sum w (tau - mean tau)^2 per axis plus the acceleration error times its lever on the
+    slope, sum w (tau - mean tau) tau^2 / (2 sum w (tau - mean tau)^2). Outliers: each fix against the line through the others (leave-one-out, so one
+    bad fix cannot hide by tilting the fit), in sigmas of its own noise, the prediction's and
+    the acceleration error's. Fixes without a covariance weigh as ``fallback_sigma`` (m).
+    Needs >= 2 fixes (>= 3 for the outlier score, else 0)."""
+    t_new = fixes[-1].stamp_ns
+    tau = np.array([(f.stamp_ns - t_new) * 1e-9 for f in fixes])
+    var = np.array([0.5 * float(np.trace(f.position_cov[:2, :2])) for f in fixes])
+    var = np.where(np.isfinite(var) & (var > 0.0), var, fallback_sigma ** 2)
+    w = 1.0 / var
+    q = np.array([f.position[:2] for f in fixes]) - 0.5 * np.outer(tau ** 2, acceleration)
+    _, velocity, tau_bar, _, sxx = _line_fit(tau, q, w)
+    lever = 0.5 * float((w * (tau - tau_bar)) @ tau ** 2) / sxx
+    v_var = 1.0 / sxx + (acceleration_sigma * lever) ** 2
+    sigmas = np.zeros(len(fixes))
+    if len(fixes) >= 3:
+        for i in range(len(fixes)):
+            keep = np.arange(len(fixes)) != i
+            c, v, tb, sw, sx = _line_fit(tau[keep], q[keep], w[keep])
+            predicted_var = var[i] + 1.0 / sw + (tau[i] - tb) ** 2 / sx
+            miss = float(np.linalg.norm(q[i] - c - v * (tau[i] - tb)))
+            spread = float(np.ptp(tau[keep]) + abs(tau[i] - tb))
+            sigmas[i] = miss / (math.sqrt(2.0 * predicted_var) +
+                                0.5 * acceleration_sigma * spread ** 2)
+    worst = int(np.argmax(sigmas))
+    return VelocityFit(velocity, v_var * np.eye(2), worst, float(sigmas[worst]))
+
+
+def initial_state(fixes: list[Fix], alignment: Alignment, config: FusionConfig,
+                  height_map: HeightMap | None,
+                  mean_accel: np.ndarray | None = None) -> State | None:
+    """The first state at the newest fix's stamp, or None when the alignment needs another
+    fix (moving with a single fix, or a GNSS start without a heading yet).
+
+    fixes: consistent start fixes, oldest first; mean_accel (3,) m/s^2: the mean body
+    accelerometer reading over their span (compensates the velocity fit for acceleration;
+    None: zero acceleration assumed, with max_init_acceleration as its uncertainty)."""
     ic = config.init
     sig = ic.sigmas
+    fix = fixes[-1]
     velocity = np.zeros(3)
+    velocity_cov: np.ndarray | None = None
     static = alignment.static
+    roll, pitch = alignment.roll, alignment.pitch
     if ic.alignment != "static":
-        # An IMU cannot tell rest from cruising straight: two fixes decide (and give v).
-        if previous is None:
+        # An IMU cannot tell rest from cruising straight: the fixes decide (and give v).
+        if len(fixes) < 2:
             return None
-        dt = (fix.stamp_ns - previous.stamp_ns) * 1e-9
-        if not 0.0 < dt <= ic.max_fix_interval_s:
+        span = (fix.stamp_ns - fixes[0].stamp_ns) * 1e-9
+        if not 0.0 < span <= ic.max_fix_interval_s * (len(fixes) - 1):
             return None
-        dp = fix.position[:2] - previous.position[:2]
-        noise = math.sqrt(max(float(np.trace(fix.position_cov[:2, :2]) +
-                                    np.trace(previous.position_cov[:2, :2])), 0.0))
-        if not math.isfinite(noise):
-            noise = 2.0 * sig.position_xy
-        if float(np.linalg.norm(dp)) > ic.static_max_speed * dt + 3.0 * noise:
+        yaw_guess = fix.yaw if fix.yaw is not None else math.atan2(
+            *(fix.position[:2] - fixes[0].position[:2])[::-1])
+        accel = np.zeros(2)
+        accel_sigma = ic.max_init_acceleration
+        if height_map is not None and mean_accel is not None:
+            # In motion the accelerometer mean mixes gravity with the car's acceleration; on a
+            # mapped road the road gives roll and pitch, and then the IMU gives the acceleration.
+            r_road, p_road = road_attitude(height_map, float(fix.position[0]),
+                                           float(fix.position[1]), yaw_guess)
+            R_road = rotation_from_rpy(r_road, p_road, yaw_guess)
+            accel = (R_road @ mean_accel)[:2]  # gravity is vertical: no horizontal part
+            accel_sigma = ic.acceleration_sigma
+        fitted = fit_velocity(fixes, accel, accel_sigma, 2.0 * sig.position_xy)
+        if len(fixes) > 2 and fitted.worst_sigmas > 3.0:
+            raise OutlierFix(fixes[fitted.worst])
+        noise = math.sqrt(float(np.trace(fitted.covariance)))
+        if float(np.linalg.norm(fitted.velocity)) > ic.static_max_speed + 3.0 * noise:
             static = False
         if not static:
-            velocity[:2] = dp / dt
-    alignment = Alignment(static, alignment.roll, alignment.pitch, alignment.mean_gyro,
+            velocity[:2] = fitted.velocity
+            velocity_cov = fitted.covariance
+            if height_map is not None:
+                roll, pitch = road_attitude(height_map, float(fix.position[0]),
+                                            float(fix.position[1]), yaw_guess)
+    alignment = Alignment(static, roll, pitch, alignment.mean_gyro,
                           alignment.accel_std, alignment.gyro_max)
     yaw = fix.yaw
     if yaw is None:  # GNSS: heading from the motion
@@ -173,6 +275,9 @@ def initial_state(fix: Fix, previous: Fix | None, alignment: Alignment, config: 
     P[IDX_TH, IDX_TH] += R.T @ np.diag([rp ** 2, rp ** 2, 0.0]) @ R
     sv = sig.velocity_static if alignment.static else sig.velocity_moving
     P[IDX_V, IDX_V] = sv ** 2 * np.eye(3)
+    if velocity_cov is not None:  # fitted horizontal velocity; vertical follows the road
+        vxy = slice(IDX_V.start, IDX_V.start + 2)
+        P[vxy, vxy] = velocity_cov
     P[IDX_BA, IDX_BA] = sig.accel_bias ** 2 * np.eye(3)
     if alignment.static:
         bg = alignment.mean_gyro.copy()
@@ -247,8 +352,13 @@ class Initializer:
             return None
         rd = imu.readings[sel]
         alignment = align(rd[:, :3], rd[:, 3:], ic)
-        previous = fixes[-2] if len(fixes) > 1 else None
-        state = initial_state(fix, previous, alignment, self.config, self.height_map)
+        span = (t >= fixes[0].stamp_ns) & (t <= fix.stamp_ns)
+        mean_accel = imu.readings[span, 3:].mean(axis=0) if span.any() else None
+        try:
+            state = initial_state(fixes, alignment, self.config, self.height_map, mean_accel)
+        except OutlierFix as out:  # drop it and wait for the next fix
+            self._drop(out.fix)
+            return None
         if state is None:
             self._drop(fixes[0])
             return None

@@ -35,7 +35,10 @@ init:                                  # first state and alignment
   fixes: 3                             # consistent fixes before starting (an outlier among
                                        # them is caught by the smooth-motion test); >= 2 unless
                                        # alignment is static
-  max_init_acceleration: 4.0           # m/s^2, slack of that test
+  max_init_acceleration: 4.0           # m/s^2, slack of that test (and the acceleration
+                                       # uncertainty of the velocity fit without a height map)
+  acceleration_sigma: 0.3              # m/s^2, error of the IMU acceleration compensating the
+                                       # velocity fit on a mapped road (slope, accel bias)
   max_init_yaw_rate: 1.0               # rad/s, slack of that test
   min_speed_for_heading: 1.0           # m/s; a GNSS-only start needs this speed for the heading
   initial_height: 0.0                  # m, z when neither a height map nor GNSS gives one
@@ -43,7 +46,7 @@ init:                                  # first state and alignment
     position_xy: 0.5                   # m (when the fix has no covariance)
     position_z: 0.3                    # m
     velocity_static: 0.05              # m/s
-    velocity_moving: 1.0               # m/s
+    velocity_moving: 1.0               # m/s (vertical; given starts); horizontal: fitted
     roll_pitch_static: 0.005           # rad
     roll_pitch_moving: 0.03            # rad
     yaw: 0.05                          # rad (GNSS heading from motion)

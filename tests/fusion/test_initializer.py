@@ -1,0 +1,102 @@
+"""In-motion initialization: the velocity fit through the start fixes, its outlier test and
+covariance, and roll / pitch from the road under the car."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from da4ad.fusion.initializer import Fix, fit_velocity, road_attitude
+from da4ad.fusion.so3 import rotation_from_rpy
+
+
+def fixes_along(t_s: np.ndarray, p0: np.ndarray, v0: np.ndarray, a: np.ndarray,
+                sigma: float, rng: np.random.Generator | None = None) -> list[Fix]:
+    """Fixes of a constant-acceleration track at times t_s (s), each with std sigma (m)."""
+    out = []
+    for t in t_s:
+        p = p0 + v0 * t + 0.5 * a * t * t
+        if rng is not None:
+            p = p + rng.normal(0.0, sigma, 2)
+        out.append(Fix(int(round(t * 1e9)), np.array([p[0], p[1], math.nan]),
+                       np.diag([sigma ** 2, sigma ** 2, math.nan])))
+    return out
+
+
+class TiltedPlane:
+    """z = gx x + gy y (a HeightMap)."""
+
+    def __init__(self, gx: float, gy: float) -> None:
+        self.g = (gx, gy)
+
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return self.g[0] * np.asarray(x) + self.g[1] * np.asarray(y)
+
+    def gradient(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.full(np.shape(x), self.g[0]), np.full(np.shape(y), self.g[1])
+
+
+def test_fit_is_exact_on_noise_free_accelerating_fixes():
+    t = np.arange(5) * 0.1
+    a = np.array([1.5, -0.7])
+    v0 = np.array([9.0, 2.0])
+    fit = fit_velocity(fixes_along(t, np.array([3.0, 4.0]), v0, a, 0.05), a, 0.3, 1.0)
+    np.testing.assert_allclose(fit.velocity, v0 + a * t[-1], atol=1e-9)  # at the newest fix
+    assert fit.worst_sigmas < 1e-6
+    # Without the acceleration the constant-velocity fit is off by a * (t_new - mean t).
+    cv = fit_velocity(fixes_along(t, np.zeros(2), v0, a, 0.05), np.zeros(2), 4.0, 1.0)
+    np.testing.assert_allclose(cv.velocity, v0 + a * t.mean(), atol=1e-9)
+
+
+def test_two_fixes_give_the_difference_quotient():
+    fixes = fixes_along(np.array([0.0, 0.1]), np.zeros(2), np.array([10.0, 0.0]), np.zeros(2), 0.05)
+    fit = fit_velocity(fixes, np.zeros(2), 0.0, 1.0)
+    np.testing.assert_allclose(fit.velocity, [10.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(fit.covariance, np.eye(2) * 2 * 0.05 ** 2 / 0.01, rtol=1e-9)
+
+
+@pytest.mark.parametrize("bad", [0, 2, 4])
+def test_one_gross_fix_is_found_wherever_it_sits(bad):
+    rng = np.random.default_rng(3)
+    fixes = fixes_along(np.arange(5) * 0.1, np.zeros(2), np.array([10.0, 0.0]), np.zeros(2),
+                        0.05, rng)
+    shifted = fixes[bad].position.copy()
+    shifted[0] += 1.1  # DA4AD's worst start-up error on the demo log: 1.1 m along the road
+    fixes[bad] = Fix(fixes[bad].stamp_ns, shifted, fixes[bad].position_cov)
+    fit = fit_velocity(fixes, np.zeros(2), 0.3, 1.0)
+    assert fit.worst == bad
+    assert fit.worst_sigmas > 3.0
+
+
+def test_velocity_covariance_is_consistent_and_clean_fixes_pass():
+    """Monte Carlo with position noise and an acceleration error drawn from the claimed sigma:
+    the NEES of the fitted velocity is chi2(2) on average; clean fixes rarely look like
+    outliers."""
+    rng = np.random.default_rng(11)
+    a_true = np.array([0.8, 0.0])
+    tau = np.array([0.0, 0.1, 0.25, 0.3])  # unevenly spaced (a missed frame)
+    runs = 500
+    nees, worst = [], []
+    for _ in range(runs):
+        fixes = fixes_along(tau, np.zeros(2), np.array([8.0, 1.0]), a_true, 0.05, rng)
+        fit = fit_velocity(fixes, a_true + rng.normal(0.0, 0.5, 2), 0.5, 1.0)
+        e = fit.velocity - (np.array([8.0, 1.0]) + a_true * tau[-1])
+        nees.append(float(e @ np.linalg.solve(fit.covariance, e)))
+        worst.append(fit.worst_sigmas)
+    lo, hi = chi2.ppf([0.025, 0.975], 2 * runs) / runs
+    assert lo < np.mean(nees) < hi
+    assert np.mean(np.array(worst) > 3.0) < 0.02
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7, -2.5])
+def test_road_attitude_puts_the_body_z_on_the_road_normal(yaw):
+    plane = TiltedPlane(0.06, -0.03)
+    roll, pitch = road_attitude(plane, 10.0, -4.0, yaw)
+    R = rotation_from_rpy(roll, pitch, yaw)
+    normal = np.array([-0.06, 0.03, 1.0]) / np.linalg.norm([-0.06, 0.03, 1.0])
+    np.testing.assert_allclose(R[:, 2], normal, atol=1e-12)  # body z on the road normal
+    x_body = R[:, 0]  # in the road plane, pointing along the heading
+    assert abs(math.remainder(math.atan2(x_body[1], x_body[0]) - yaw, 2 * math.pi)) < 1e-12
