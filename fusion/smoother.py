@@ -5,15 +5,37 @@ at least every ``smoother.max_keyframe_interval_s``. Between keyframes a Combine
 (preintegrated IMU with bias random walk); on a keyframe the DA4AD 3-DoF factor (x, y, yaw),
 GNSS and the road-plane / non-holonomic factors, each a ``gtsam.CustomFactor`` whose error and
 Jacobians come from the very updaters the ESKF uses (so both estimators share one measurement
-model), gated against the IMU prediction with the same chi-square gates.
+model), gated with the same chi-square gates.
 ``gtsam.IncrementalFixedLagSmoother`` (ISAM2, QR by default) keeps ``smoother.lag_s`` seconds.
 
 Outputs: the causal estimate at every IMU epoch (keyframe estimates right after their update,
 IMU epochs in between predicted from the previous keyframe with the ESKF's propagator), and
-``smoothed_trajectory()``: each keyframe's estimate as it leaves the window (or at the end).
-Covariances come from ISAM2's joint marginal of the keyframe's pose, velocity and bias.
-Latency: measurements are applied in time order; one arriving after its keyframe was built
-is dropped (counted), so set ``time.processing_delay_s`` to the localizer's latency.
+``smoothed_trajectory()``: each keyframe's estimate as it leaves the window (or the current
+one while it is inside). Covariances come from ISAM2's joint marginal of the keyframe's pose,
+velocity and bias.
+
+Latency. A measurement newer than the newest keyframe waits in a queue and becomes a keyframe
+in time order (``time.processing_delay_s`` holds keyframe building back by that much). A late
+one, at a stamp t the keyframes already passed, is inserted into the window:
+
+- t equals a keyframe's stamp: its factor joins that keyframe, gated against the keyframe's
+  current (smoothed) estimate and joint marginal;
+- k_a < t < k_b: the CombinedImuFactor k_a -> k_b is removed from the graph (its index, from
+  ISAM2's ``newFactorsIndices``, is kept per keyframe) and replaced by k_a -> t -> k_b, both
+  preintegrated again from the IMU log; the new keyframe t (X, V, B with timestamp t) gets the
+  measurement and the pseudo factors an in-order keyframe would get (a rejected or N/A one
+  still makes the IMU-only keyframe, as in order). The gate is against k_a's current smoothed
+  estimate and joint marginal propagated to t with the ESKF's propagator.
+
+So the window ends up with the factors in-order processing would have built (plus the IMU-only
+keyframes built while the measurement was in flight). Keyframe keys are an insertion counter,
+not time-ordered; the keyframe list stays sorted by stamp. A measurement before the oldest
+keyframe, before the oldest keyframe still in ISAM2's window (k_a marginalized), or older than
+``time.max_measurement_delay_s`` behind the newest IMU sample is dropped and counted
+(``measurements_too_old``); each insertion counts in ``rewinds`` (and the IMU samples
+preintegrated again in ``reprocessed_samples``). Causal outputs already emitted stay as they
+were; the smoothed trajectory and every later output reflect the late measurement (the newest
+keyframe's estimate is refreshed after the insertion).
 """
 
 from __future__ import annotations
@@ -33,7 +55,7 @@ from .config import FusionConfig, load_fusion_config
 from .estimator import Diagnostics, EpochCallback, status_of
 from .history import ImuIntake, ImuLog, Verdict
 from .initializer import Initializer, given_state, gnss_fix, visual_fix
-from .propagator import Propagator, PropagatorOptions
+from .propagator import PropagationBlock, Propagator, PropagatorOptions
 from .state import IDX_BA, IDX_BG, IDX_P, IDX_TH, IDX_V, State
 from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult
 from .updaters.gnss import GnssUpdater
@@ -48,13 +70,35 @@ def _ns(seconds: float) -> int:
 
 @dataclass(slots=True)
 class _Keyframe:
-    """A keyframe: index, stamp, the IMU reading there, and its current state estimate."""
+    """A keyframe: key index k (X(k), V(k), B(k); an insertion counter, not time-ordered),
+    stamp (int ns), the IMU reading there (6,) (gyro rad/s, accel m/s^2), its current state
+    estimate, the accepted absolute updates up to it, and the index in the smoother's graph of
+    the CombinedImuFactor that ends here (None for the first keyframe)."""
 
     k: int
     stamp_ns: int
     reading: np.ndarray
     state: State
     absolute_updates: int
+    imu_factor: int | None = None
+
+
+@dataclass(slots=True)
+class _Segment:
+    """IMU from a keyframe state to t1: stamps (N,) of the samples in (t0, t1] plus t1, the
+    readings (N+1, 6) from t0 on, mask (N,) of true IMU epochs, the ESKF propagation block
+    (states at the stamps) and the gtsam preintegration over the same midpoints."""
+
+    stamps: np.ndarray
+    readings: np.ndarray
+    mask: np.ndarray
+    block: PropagationBlock
+    pim: gtsam.PreintegratedCombinedMeasurements
+
+    @property
+    def end(self) -> State:
+        """The predicted state at t1 (with its propagated covariance)."""
+        return self.block.state(-1)
 
 
 def _to_gtsam_tangent(H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -88,31 +132,36 @@ class FixedLagSmoother:
         self._init = Initializer(c, height_map)
         self._hold_ns = _ns(c.time.processing_delay_s)
         self._history_ns = _ns(c.time.history_s)
+        self._max_delay_ns = _ns(c.time.max_measurement_delay_s)
         self._max_kf_ns = _ns(c.smoother.max_keyframe_interval_s)
         self._pending: list[tuple[int, int, str, object]] = []  # (stamp, seq, kind, payload)
         self._seq = 0
         self._results: list[UpdateResult] = []
-        self._keyframes: list[_Keyframe] = []
-        self._kf_stamps: list[int] = []
-        self._smoothed: dict[int, FusedState] = {}
+        self._keyframes: list[_Keyframe] = []  # sorted by stamp
+        self._kf_stamps: list[int] = []  # their stamps (for bisect)
+        self._next_k = 0  # never reset: keys (and _smoothed entries) stay unique across resets
+        self._smoothed: dict[int, FusedState] = {}  # final estimates of keyframes that left
         self._emitted_ns = -(1 << 62)
         self._params = self._imu_params()
         self._smoother: gtsam.IncrementalFixedLagSmoother | None = None
 
     # ------------------------------------------------------------------ streaming API
     def add_callback(self, callback: EpochCallback) -> None:
+        """Call ``callback(FusedState)`` once per fused IMU epoch (in time order)."""
         self._callbacks.append(callback)
 
     @property
     def diagnostics(self) -> Diagnostics:
+        """A snapshot of the counters."""
         return self._diag.copy()
 
     def update_results(self) -> list[UpdateResult]:
+        """The outcome (with NIS) of every measurement used so far, in processing order."""
         return list(self._results)
 
     def feed_imu(self, sample: ImuSample) -> None:
         """One IMU sample (checks as in the ESKF; late samples before the newest keyframe are
-        dropped, since keyframes are final)."""
+        dropped: the IMU factors up to it are built)."""
         oldest = self._kf_stamps[-1] if self._kf_stamps else None
         verdict, t, reading = self._intake.check(self._imu, sample, oldest, self._diag)
         if verdict == Verdict.DROP:
@@ -129,6 +178,7 @@ class FixedLagSmoother:
             self._advance(t - self._hold_ns)
 
     def feed_visual(self, meas: VisualMeasurement) -> None:
+        """One DA4AD result at its own stamp (late ones inside the window are inserted)."""
         check_shapes(meas)
         self._diag.visual_received += 1
         if not meas.available:
@@ -144,6 +194,7 @@ class FixedLagSmoother:
         self._queue(int(meas.stamp_ns), "visual", meas)
 
     def feed_gnss(self, fix: GnssFix) -> None:
+        """One GNSS fix at its own stamp (late ones inside the window are inserted)."""
         self._diag.gnss_received += 1
         if fix.status < 0:
             self._diag.gnss_not_available += 1
@@ -183,7 +234,19 @@ class FixedLagSmoother:
             self._emitted_ns = outs[-1].stamp_ns
         self._emit(outs)
 
+    def refine(self, iterations: int = 1) -> None:
+        """Run ``iterations`` more ISAM2 steps over the window without new factors: each
+        relinearizes the variables whose step exceeds ``smoother.relinearize_threshold`` and
+        solves again (Gauss-Newton towards the window's optimum). The newest keyframe's
+        estimate is refreshed; emitted outputs stay."""
+        if self._smoother is None or iterations < 1:
+            return
+        for _ in range(iterations):
+            self._smoother.update()
+        self._refresh([self._keyframes[-1]])
+
     def latest(self) -> FusedState | None:
+        """The newest estimate (flushes), None before initialization."""
         if not self._keyframes:
             return None
         self.flush()
@@ -193,8 +256,9 @@ class FixedLagSmoother:
         return self.state_at(t)
 
     def state_at(self, stamp_ns: int) -> FusedState:
-        """The estimate at ``stamp_ns``: the latest (smoothed) estimate of the keyframe at or
-        before it, propagated through the IMU log."""
+        """The estimate at ``stamp_ns``: the stored estimate of the keyframe at or before it
+        (refreshed when it leaves the window or, for the newest, after a late measurement),
+        propagated through the IMU log."""
         if not self._keyframes:
             raise InputError(f"state_at({stamp_ns}): the smoother is not initialized yet")
         t = int(stamp_ns)
@@ -211,9 +275,11 @@ class FixedLagSmoother:
         return self._fused(state, kf.absolute_updates)
 
     def smoothed_trajectory(self) -> list[FusedState]:
-        """Every keyframe's smoothed estimate (final for those that left the window)."""
-        self._record_window()
-        return [self._smoothed[k] for k in sorted(self._smoothed)]
+        """Every keyframe's smoothed estimate in time order: final for those that left the
+        window, the current one (not frozen: a later call may differ) for those inside it."""
+        out = dict(self._smoothed)
+        out.update(self._window_estimates())
+        return sorted(out.values(), key=lambda s: s.stamp_ns)
 
     # ------------------------------------------------------------------ internals
     def _imu_params(self) -> gtsam.PreintegrationCombinedParams:
@@ -227,6 +293,8 @@ class FixedLagSmoother:
         return p
 
     def _reset(self) -> None:
+        # Keep what the old window knew before it goes (a reset is a new timeline).
+        self._smoothed.update(self._window_estimates())
         self._smoother = None
         self._keyframes.clear()
         self._kf_stamps.clear()
@@ -234,11 +302,18 @@ class FixedLagSmoother:
         self._init.clear()
 
     def _queue(self, t: int, kind: str, payload: object) -> None:
-        if t <= self._kf_stamps[-1] or t < self._kf_stamps[0]:
+        """A measurement after init: queued when newer than the newest keyframe, else
+        inserted into the window (or dropped when too old, see the module doc)."""
+        newest = self._imu.newest
+        if newest is not None and newest - t > self._max_delay_ns:
             self._diag.measurements_too_old += 1
             return
-        heapq.heappush(self._pending, (t, self._seq, kind, payload))
-        self._seq += 1
+        if t > self._kf_stamps[-1]:
+            heapq.heappush(self._pending, (t, self._seq, kind, payload))
+            self._seq += 1
+            return
+        if not self._late(t, kind, payload):
+            self._diag.measurements_too_old += 1
 
     def _try_start(self) -> None:
         state = self._init.try_start(self._imu)
@@ -252,25 +327,25 @@ class FixedLagSmoother:
         params.relinearizeSkip = sc.relinearize_skip
         params.setRelinearizeThreshold(sc.relinearize_threshold)
         self._smoother = gtsam.IncrementalFixedLagSmoother(sc.lag_s, params)
+        k = self._new_key()
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         pose, vel, bias = _to_gtsam(state)
         T = _pose_tangent_map(state.R)
-        graph.add(gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Gaussian.Covariance(
+        graph.add(gtsam.PriorFactorPose3(X(k), pose, gtsam.noiseModel.Gaussian.Covariance(
             T @ state.P[:9, :9][np.ix_(_POSE_IDX, _POSE_IDX)] @ T.T)))
-        graph.add(gtsam.PriorFactorVector(V(0), vel, gtsam.noiseModel.Gaussian.Covariance(
+        graph.add(gtsam.PriorFactorVector(V(k), vel, gtsam.noiseModel.Gaussian.Covariance(
             state.P[IDX_V, IDX_V])))
-        graph.add(gtsam.PriorFactorConstantBias(B(0), bias, gtsam.noiseModel.Gaussian.Covariance(
+        graph.add(gtsam.PriorFactorConstantBias(B(k), bias, gtsam.noiseModel.Gaussian.Covariance(
             state.P[9:15, 9:15])))
-        values.insert(X(0), pose)
-        values.insert(V(0), vel)
-        values.insert(B(0), bias)
-        ts = state.stamp_ns * 1e-9
-        self._smoother.update(graph, values, {X(0): ts, V(0): ts, B(0): ts})
+        values.insert(X(k), pose)
+        values.insert(V(k), vel)
+        values.insert(B(k), bias)
+        self._smoother.update(graph, values, _stamps(k, state.stamp_ns))
         reading = self._imu.reading_at(state.stamp_ns)
         if reading is None:
             reading = np.concatenate([np.zeros(3), -state.R.T @ state.g])
-        kf = _Keyframe(0, state.stamp_ns, reading, state, 0)
+        kf = _Keyframe(k, state.stamp_ns, reading, state, 0)
         self._keyframes.append(kf)
         self._kf_stamps.append(state.stamp_ns)
         self._diag.initializations += 1
@@ -278,6 +353,11 @@ class FixedLagSmoother:
         if self._imu.contains(state.stamp_ns):
             self._emit([self._fused(state, 0)])
         self._advance(None if self._imu.newest is None else self._imu.newest - self._hold_ns)
+
+    def _new_key(self) -> int:
+        k = self._next_k
+        self._next_k += 1
+        return k
 
     def _advance(self, limit_ns: int | None) -> None:
         """Build keyframes in time order while the IMU covers them (up to ``limit_ns``)."""
@@ -321,24 +401,25 @@ class FixedLagSmoother:
         block = self.propagator.propagate(kf.state, stamps, readings[:, :3], readings[:, 3:])
         return [block.state(i) for i in range(len(stamps))]
 
-    def _keyframe(self, t1: int, measurements: list[tuple[str, object]]) -> None:
-        """Preintegrate to t1, gate and add the factors, update the smoother, emit."""
-        assert self._smoother is not None
-        last = self._keyframes[-1]
-        k = last.k + 1
-        stamps, readings, mask = self._readings(last.stamp_ns, last.reading, t1)
-        block = self.propagator.propagate(last.state, stamps, readings[:, :3], readings[:, 3:])
-        predicted = block.state(-1)
-        pim = gtsam.PreintegratedCombinedMeasurements(self._params, _to_gtsam(last.state)[2])
-        dt = np.diff(np.concatenate([[last.stamp_ns], stamps])) * 1e-9
+    def _segment(self, start: State, t0: int, r0: np.ndarray, t1: int) -> _Segment:
+        """Propagate ``start`` (at t0, reading r0) to t1 and preintegrate the same IMU span
+        (midpoint readings) with the start's bias as the linearization point."""
+        stamps, readings, mask = self._readings(t0, r0, t1)
+        block = self.propagator.propagate(start, stamps, readings[:, :3], readings[:, 3:])
+        pim = gtsam.PreintegratedCombinedMeasurements(self._params, _to_gtsam(start)[2])
+        dt = np.diff(np.concatenate([[t0], stamps])) * 1e-9
         mid = 0.5 * (readings[:-1] + readings[1:])
         for j in range(len(dt)):
             if dt[j] > 0:
                 pim.integrateMeasurement(mid[j, 3:], mid[j, :3], float(dt[j]))
-        graph = gtsam.NonlinearFactorGraph()
-        graph.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
-        results: list[UpdateResult] = []
-        accepted_absolute = 0
+        return _Segment(stamps, readings, mask, block, pim)
+
+    def _absolute_factors(self, graph: gtsam.NonlinearFactorGraph, k: int, predicted: State,
+                          measurements: list[tuple[str, object]],
+                          results: list[UpdateResult]) -> int:
+        """Gate DA4AD / GNSS measurements against ``predicted`` and add the accepted ones on
+        keyframe k; returns how many were accepted."""
+        accepted = 0
         for kind, payload in measurements:
             if kind == "visual" and not payload.available:  # type: ignore[attr-defined]
                 continue  # an IMU-only keyframe
@@ -349,45 +430,142 @@ class FixedLagSmoother:
                     results.append(payload)
                     continue
             if self._add_factor(graph, k, updater, predicted, payload, results):
-                accepted_absolute += 1
+                accepted += 1
+        return accepted
+
+    def _pseudo_factors(self, graph: gtsam.NonlinearFactorGraph, k: int, t: int,
+                        predicted: State, reading: np.ndarray,
+                        results: list[UpdateResult]) -> None:
+        """The road-height, level and non-holonomic factors every keyframe gets (reading (6,)
+        is the IMU reading at t, for the body rate)."""
         c = self.config
         if c.height.enabled:
-            self._add_factor(graph, k, self.height, predicted, t1, results)
+            self._add_factor(graph, k, self.height, predicted, t, results)
             if c.height.level_enabled:
-                self._add_factor(graph, k, self.level, predicted, t1, results)
+                self._add_factor(graph, k, self.level, predicted, t, results)
         if c.nonholonomic.enabled:
-            self._add_factor(graph, k, self.nonholonomic, predicted,
-                             BodyRate(t1, readings[-1, :3]), results)
-        values = gtsam.Values()
-        pose, vel, bias = _to_gtsam(predicted)
-        values.insert(X(k), pose)
-        values.insert(V(k), vel)
-        values.insert(B(k), bias)
-        ts = t1 * 1e-9
-        self._record_leaving(ts - c.smoother.lag_s)
-        self._smoother.update(graph, values, {X(k): ts, V(k): ts, B(k): ts})
+            self._add_factor(graph, k, self.nonholonomic, predicted, BodyRate(t, reading[:3]),
+                             results)
+
+    def _keyframe(self, t1: int, measurements: list[tuple[str, object]]) -> None:
+        """Preintegrate to t1, gate and add the factors, update the smoother, emit."""
+        assert self._smoother is not None
+        last = self._keyframes[-1]
+        k = self._new_key()
+        seg = self._segment(last.state, last.stamp_ns, last.reading, t1)
+        predicted = seg.end
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(_imu_factor(last.k, k, seg.pim))  # graph index 0: its index is tracked
+        results: list[UpdateResult] = []
+        accepted = self._absolute_factors(graph, k, predicted, measurements, results)
+        self._pseudo_factors(graph, k, t1, predicted, seg.readings[-1], results)
+        values = _values(k, predicted)
+        self._record_leaving(t1 * 1e-9 - self.config.smoother.lag_s)
+        self._smoother.update(graph, values, _stamps(k, t1))
+        imu_factor = int(self._smoother.getISAM2Result().getNewFactorsIndices()[0])
         estimate = self._smoother.calculateEstimate()
-        state = self._state_from(estimate, k, t1, self._joint_covariance(estimate, k))
-        for r in results:
-            self._diag.count(r)
-        self._results.extend(results)
-        kf = _Keyframe(k, t1, readings[-1], state, last.absolute_updates + accepted_absolute)
+        state = self._state_from(estimate, k, t1, self._joint_covariances(estimate, [k])[0])
+        self._commit(results)
+        kf = _Keyframe(k, t1, seg.readings[-1], state, last.absolute_updates + accepted,
+                       imu_factor)
         self._keyframes.append(kf)
         self._kf_stamps.append(t1)
         self._prune()
         # Causal outputs: the epochs before t1 as predicted, t1 as updated.
         outs = []
-        for i in np.flatnonzero(mask & (stamps > self._emitted_ns)):
-            s = state if int(stamps[i]) == t1 else block.state(int(i))
+        for i in np.flatnonzero(seg.mask & (seg.stamps > self._emitted_ns)):
+            s = state if int(seg.stamps[i]) == t1 else seg.block.state(int(i))
             outs.append(self._fused(s, kf.absolute_updates if s is state else
                                     last.absolute_updates))
         if outs:
             self._emitted_ns = outs[-1].stamp_ns
         self._emit(outs)
 
+    def _late(self, t: int, kind: str, payload: object) -> bool:
+        """Insert a measurement at t <= the newest keyframe into the window (module doc);
+        False when it is too old for that (nothing changed)."""
+        assert self._smoother is not None
+        i = bisect.bisect_left(self._kf_stamps, t)
+        if i == len(self._kf_stamps) or (self._kf_stamps[i] != t and i == 0):
+            return False
+        window = self._smoother.timestamps()
+        estimate = self._smoother.calculateEstimate()
+        results: list[UpdateResult] = []
+        if self._kf_stamps[i] == t:  # onto an existing keyframe
+            kf = self._keyframes[i]
+            if X(kf.k) not in window:
+                return False
+            current = self._state_from(estimate, kf.k, t,
+                                       self._joint_covariances(estimate, [kf.k])[0])
+            graph = gtsam.NonlinearFactorGraph()
+            accepted = self._absolute_factors(graph, kf.k, current, [(kind, payload)], results)
+            self._commit(results)
+            if not graph.size():
+                return True  # N/A, invalid or rejected: nothing joins the graph
+            self._smoother.update(graph, gtsam.Values(), {})
+            first, touched = i, [kf]
+        else:  # split the IMU factor k_a -> k_b at t
+            a, b = self._keyframes[i - 1], self._keyframes[i]
+            if X(a.k) not in window or b.imu_factor is None:
+                return False
+            self._check_imu_factor(b.imu_factor, a.k, b.k)
+            start = self._state_from(estimate, a.k, a.stamp_ns,
+                                     self._joint_covariances(estimate, [a.k])[0])
+            k = self._new_key()
+            seg_a = self._segment(start, a.stamp_ns, a.reading, t)
+            predicted = seg_a.end
+            reading_t = seg_a.readings[-1]
+            seg_b = self._segment(predicted, t, reading_t, b.stamp_ns)
+            graph = gtsam.NonlinearFactorGraph()
+            graph.add(_imu_factor(a.k, k, seg_a.pim))  # graph index 0
+            graph.add(_imu_factor(k, b.k, seg_b.pim))  # graph index 1
+            accepted = self._absolute_factors(graph, k, predicted, [(kind, payload)], results)
+            self._pseudo_factors(graph, k, t, predicted, reading_t, results)
+            self._smoother.update(graph, _values(k, predicted), _stamps(k, t), [b.imu_factor])
+            new_indices = self._smoother.getISAM2Result().getNewFactorsIndices()
+            kf = _Keyframe(k, t, reading_t, predicted, a.absolute_updates, int(new_indices[0]))
+            b.imu_factor = int(new_indices[1])
+            self._keyframes.insert(i, kf)
+            self._kf_stamps.insert(i, t)
+            self._diag.reprocessed_samples += int(seg_a.mask.sum() + seg_b.mask.sum())
+            first, touched = i, [a, kf]
+            self._commit(results)
+        for later in self._keyframes[first:]:
+            later.absolute_updates += accepted
+        self._diag.rewinds += 1
+        self._refresh(touched + [self._keyframes[-1]])
+        return True
+
+    def _check_imu_factor(self, index: int, ka: int, kb: int) -> None:
+        """The graph slot we are about to remove must hold the IMU factor k_a -> k_b."""
+        assert self._smoother is not None
+        factor = self._smoother.getFactors().at(index)
+        want = [X(ka), V(ka), X(kb), V(kb), B(ka), B(kb)]
+        if factor is None or list(factor.keys()) != want:
+            raise RuntimeError(f"smoother: graph slot {index} does not hold the IMU factor "
+                               f"{ka} -> {kb} (gtsam factor indexing changed?)")
+
+    def _refresh(self, keyframes: list[_Keyframe]) -> None:
+        """Re-read the current estimate and joint marginal of these keyframes (those in the
+        window), so later outputs and ``state_at`` start from it."""
+        assert self._smoother is not None
+        estimate = self._smoother.calculateEstimate()
+        unique = {id(kf): kf for kf in keyframes if estimate.exists(X(kf.k))}
+        live = list(unique.values())
+        if not live:
+            return
+        for kf, P in zip(live, self._joint_covariances(estimate, [kf.k for kf in live])):
+            kf.state = self._state_from(estimate, kf.k, kf.stamp_ns, P)
+
+    def _commit(self, results: list[UpdateResult]) -> None:
+        for r in results:
+            self._diag.count(r)
+        self._results.extend(results)
+
     def _add_factor(self, graph: gtsam.NonlinearFactorGraph, k: int, updater: BaseUpdater,
                     predicted: State, measurement: object, results: list[UpdateResult]) -> bool:
-        """Gate against the IMU prediction, then add the updater's model as a CustomFactor."""
+        """Gate against ``predicted`` (mean and covariance), then add the updater's model as a
+        CustomFactor on keyframe k; True for an accepted absolute (DA4AD / GNSS) factor."""
         lin = updater.linearize(predicted, measurement)
         if isinstance(lin, UpdateResult):
             results.append(lin)
@@ -403,26 +581,34 @@ class FixedLagSmoother:
                                      _error_function(updater, measurement, predicted)))
         return updater.kind in ("visual", "gnss")
 
-    def _joint_covariance(self, estimate: gtsam.Values, k: int) -> np.ndarray:
-        """Joint marginal of (X, V, B) of keyframe k as our 15x15 error covariance."""
+    def _joint_covariances(self, estimate: gtsam.Values, ks: list[int]) -> list[np.ndarray]:
+        """Joint marginals of (X, V, B) of keyframes ``ks`` as our 15x15 error covariances
+        (one batch marginalization of the window for all of them)."""
         assert self._smoother is not None
         try:
             marg = gtsam.Marginals(self._smoother.getFactors(), estimate)
-            J = marg.jointMarginalCovariance(gtsam.KeyVector([X(k), V(k), B(k)])).fullMatrix()
+            Js = [marg.jointMarginalCovariance(gtsam.KeyVector([X(k), V(k), B(k)])).fullMatrix()
+                  for k in ks]
         except RuntimeError:
-            J = np.zeros((15, 15))
-            J[:6, :6] = self._smoother.marginalCovariance(X(k))
-            J[6:9, 6:9] = self._smoother.marginalCovariance(V(k))
-            J[9:, 9:] = self._smoother.marginalCovariance(B(k))
-        R = estimate.atPose3(X(k)).rotation().matrix()
-        # gtsam order [omega, v_body, vel, ba, bg] -> ours [dp_world, dv, dtheta, dba, dbg].
-        T = np.zeros((15, 15))
-        T[IDX_P, 3:6] = R
-        T[IDX_TH, 0:3] = np.eye(3)
-        T[IDX_V, 6:9] = np.eye(3)
-        T[9:15, 9:15] = np.eye(6)
-        P = T @ J @ T.T
-        return 0.5 * (P + P.T)
+            Js = []
+            for k in ks:
+                J = np.zeros((15, 15))
+                J[:6, :6] = self._smoother.marginalCovariance(X(k))
+                J[6:9, 6:9] = self._smoother.marginalCovariance(V(k))
+                J[9:, 9:] = self._smoother.marginalCovariance(B(k))
+                Js.append(J)
+        out = []
+        for k, J in zip(ks, Js):
+            R = estimate.atPose3(X(k)).rotation().matrix()
+            # gtsam order [omega, v_body, vel, ba, bg] -> ours [dp_world, dv, dtheta, dba, dbg].
+            T = np.zeros((15, 15))
+            T[IDX_P, 3:6] = R
+            T[IDX_TH, 0:3] = np.eye(3)
+            T[IDX_V, 6:9] = np.eye(3)
+            T[9:15, 9:15] = np.eye(6)
+            P = T @ J @ T.T
+            out.append(0.5 * (P + P.T))
+        return out
 
     def _state_from(self, estimate: gtsam.Values, k: int, t: int, P: np.ndarray) -> State:
         pose = estimate.atPose3(X(k))
@@ -436,28 +622,31 @@ class FixedLagSmoother:
         """Store the final smoothed estimate of the keyframes about to leave the window."""
         if self._smoother is None:
             return
-        estimate = None
-        for kf in self._keyframes:
-            if kf.stamp_ns * 1e-9 < horizon_s and kf.k not in self._smoothed:
-                if estimate is None:
-                    estimate = self._smoother.calculateEstimate()
-                if not estimate.exists(X(kf.k)):
-                    continue
-                P = self._joint_covariance(estimate, kf.k)
-                state = self._state_from(estimate, kf.k, kf.stamp_ns, P)
-                kf.state = state
-                self._smoothed[kf.k] = self._fused(state, kf.absolute_updates)
-
-    def _record_window(self) -> None:
-        """Smoothed estimates of the keyframes still in the window (current values)."""
-        if self._smoother is None:
+        leaving = [kf for kf in self._keyframes if kf.stamp_ns * 1e-9 < horizon_s and
+                   kf.k not in self._smoothed]
+        if not leaving:
             return
         estimate = self._smoother.calculateEstimate()
+        leaving = [kf for kf in leaving if estimate.exists(X(kf.k))]
+        if not leaving:
+            return
+        for kf, P in zip(leaving, self._joint_covariances(estimate, [kf.k for kf in leaving])):
+            kf.state = self._state_from(estimate, kf.k, kf.stamp_ns, P)
+            self._smoothed[kf.k] = self._fused(kf.state, kf.absolute_updates)
+
+    def _window_estimates(self) -> dict[int, FusedState]:
+        """Current estimates of the keyframes still in the window (covariance: the one stored
+        with the keyframe), by key."""
+        if self._smoother is None:
+            return {}
+        estimate = self._smoother.calculateEstimate()
+        out = {}
         for kf in self._keyframes:
             if kf.k in self._smoothed or not estimate.exists(X(kf.k)):
                 continue
             state = self._state_from(estimate, kf.k, kf.stamp_ns, kf.state.P)
-            self._smoothed[kf.k] = self._fused(state, kf.absolute_updates)
+            out[kf.k] = self._fused(state, kf.absolute_updates)
+        return out
 
     def _prune(self) -> None:
         horizon = self._kf_stamps[-1] - max(self._history_ns,
@@ -499,6 +688,27 @@ def _to_gtsam(state: State) -> tuple[gtsam.Pose3, np.ndarray, gtsam.imuBias.Cons
             gtsam.imuBias.ConstantBias(state.ba.copy(), state.bg.copy()))
 
 
+def _values(k: int, state: State) -> gtsam.Values:
+    """Initial values of keyframe k's X, V, B from a state."""
+    values = gtsam.Values()
+    pose, vel, bias = _to_gtsam(state)
+    values.insert(X(k), pose)
+    values.insert(V(k), vel)
+    values.insert(B(k), bias)
+    return values
+
+
+def _stamps(k: int, stamp_ns: int) -> dict[int, float]:
+    """The KeyTimestampMap entries (seconds) of keyframe k's variables."""
+    ts = stamp_ns * 1e-9
+    return {X(k): ts, V(k): ts, B(k): ts}
+
+
+def _imu_factor(ka: int, kb: int, pim: gtsam.PreintegratedCombinedMeasurements
+                ) -> gtsam.CombinedImuFactor:
+    return gtsam.CombinedImuFactor(X(ka), V(ka), X(kb), V(kb), B(ka), B(kb), pim)
+
+
 def _error_function(updater: BaseUpdater, measurement: object, template: State):
     """A CustomFactor error over (X, V, B): e = h(x) - z = -residual of the updater's model;
     Jacobians from the updater's H mapped to gtsam's tangents (dp_world = R v_body)."""
@@ -522,4 +732,3 @@ def _error_function(updater: BaseUpdater, measurement: object, template: State):
         return -lin.residual
 
     return error
-
