@@ -53,9 +53,9 @@ def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
             yield topic, msg
 
     feed_log(pipe, messages(), config, on_truth=truth.append)
+    height = MapHeightMap.from_map(pipe.localizer.map)  # before close() shuts the map
     pipe.close()
     delays = [m.timings.get("total_ms", 0.0) for m in meas]
-    height = MapHeightMap.from_map(pipe.localizer.map)
     return Dataset(imu, meas, Truth.from_poses(truth), gnss if config.gnss else [], height,
                    visual_delay_ns=int(np.mean(delays) * 1e6) if delays else 0, name=log_path.name)
 

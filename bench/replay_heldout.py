@@ -1,0 +1,78 @@
+"""Full replays (DA4AD + ESKF) of the held-out route segment of every online trial: the fused
+Table 1 per condition (issue 5, section 5), beside DA4AD visual-only, with NEES and the
+real-time factor.
+
+Each trial's window starts where its ground truth enters the held-out segment (the split
+recorded with the shipped weights: the last 30 % of the route by arc length) and runs to the
+log's end. Data: ``da4ad simulate DATA --trials 0-9`` (whole route) and ``da4ad build-map
+DATA/00_map_noon.mcap --out MAP``.
+
+    .venv/bin/python bench/replay_heldout.py DATA --map MAP --out OUT [--trials 1,5,9]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from da4ad.io.reader import LogReader
+from da4ad.pipeline import load_replay_config
+from da4ad.replay import main as replay
+from da4ad.visual_meas.dataset import RouteCoordinate, SplitConfig, read_manifest
+from da4ad.visual_meas.frames import ground_truth_track
+from da4ad.visual_meas.localizer import default_weights_path, read_sidecar
+
+
+def held_out_start_s(log: Path, route: RouteCoordinate, start_m: float) -> float:
+    """Seconds after the log's first message when the car enters the held-out part."""
+    track = ground_truth_track(log)
+    yaw = track.rotations.as_euler("ZYX")[:, 0]
+    s = route.arc_length(track.positions[:, :2], yaw)
+    inside = np.flatnonzero(s >= start_m)
+    if not inside.size:
+        raise SystemExit(f"{log}: never enters the held-out segment")
+    return float((track.stamps[inside[0]] - (LogReader(log).summary().start_ns or 0)) * 1e-9)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("data_dir", type=Path)
+    ap.add_argument("--map", required=True, type=Path)
+    ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--trials", help="e.g. 1,5,9 (default: every online trial)")
+    args = ap.parse_args()
+    _, trials = read_manifest(args.data_dir)
+    split = SplitConfig(**read_sidecar(default_weights_path()).get("train_config", {})
+                        .get("data", {}).get("split", {}))
+    route = RouteCoordinate(ground_truth_track([t for t in trials if t.index == 0][0].path))
+    start_m = route.held_out_start_m(split)
+    wanted = None if args.trials is None else {int(x) for x in args.trials.split(",")}
+    config = load_replay_config(None, {"outputs": {"foxglove": False, "plots": False}})
+    rows = []
+    for trial in trials:
+        if trial.index == 0 or (wanted is not None and trial.index not in wanted):
+            continue
+        start = held_out_start_s(trial.path, route, start_m)
+        metrics = json.loads(replay(trial.path, args.map, args.out / trial.path.stem, config,
+                                    start_s=start, progress=False).read_text())
+        rows.append((trial.condition, start, metrics))
+        fused, vis = metrics["table1"]["fused"], metrics["table1"]["DA4AD (visual only)"]
+        print(f"{trial.condition:11s} from {start:5.1f} s: fused RMS {fused['horizontal_rms']:.3f} "
+              f"max {fused['horizontal_max']:.3f} m; visual RMS {vis['horizontal_rms']:.3f} "
+              f"N/A {vis['na_pct']:.1f} %; RTF {metrics['real_time_factor']:.2f}x", flush=True)
+    print("\n| condition | log s | DA4AD N/A % | DA4AD RMS m | fused RMS m | fused max m | fused lat RMS m "
+          "| fused yaw RMS ° | fused NEES | inside 95 % bounds % | real-time factor |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for cond, _, m in rows:
+        f, v = m["table1"]["fused"], m["table1"]["DA4AD (visual only)"]
+        print(f"| {cond} | {m['log_span_s']:.0f} | {v['na_pct']:.1f} | {v['horizontal_rms']:.3f} | "
+              f"{f['horizontal_rms']:.3f} | {f['horizontal_max']:.3f} | {f['lateral_rms']:.3f} | "
+              f"{f['yaw_rms_deg']:.3f} | {m['fused_nees']['mean']:.2f} | "
+              f"{m['fused_nees']['inside_95pct_bounds_pct']:.1f} | {m['real_time_factor']:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
