@@ -1,5 +1,6 @@
-"""Per-frame DA4AD latency per stage (LFE, matching, total) on CPU (2 threads) and, when present,
-on a GPU: one camera and a three-camera rig, 64 map keypoints per camera and scale.
+"""Per-frame DA4AD latency per stage (LFE, matching, total) on CPU (1 and 2 torch threads, same
+run) and, when present, on a GPU: one camera and a three-camera rig, 64 map keypoints per camera
+and scale.
 
     python bench/da4ad_latency.py [--map MAP.db --log LOG.mcap] [--weights W] [--frames N]
 
@@ -80,7 +81,6 @@ def main() -> None:
     ap.add_argument("--weights")
     ap.add_argument("--frames", type=int, default=30)
     args = ap.parse_args()
-    torch.set_num_threads(2)
     tmp = Path(tempfile.mkdtemp())
     try:
         weights = Path(args.weights) if args.weights else default_weights_path()
@@ -102,13 +102,15 @@ def main() -> None:
             map_path = Path(args.map)
         else:
             map_path, frames, priors = synthetic(tmp, [rig_camera(c, RIG[c]) for c in rig])
-        for dev in devices:
-            conf = LocalizerConfig(na_max_std=[], device=dev, max_map_yaw_diff_deg=180.0)
+        for dev, threads in [("cpu", 1), ("cpu", 2)] + [(d, 1) for d in devices if d != "cpu"]:
+            conf = LocalizerConfig(na_max_std=[], device=dev, max_map_yaw_diff_deg=180.0,
+                                   num_threads=threads)
             with Localizer(map_path, weights, conf) as loc:
                 res = run(loc, frames, priors, args.frames)
             cells = "  ".join(f"{k.replace('_ms', '')} {res[k][0]:.1f}/{res[k][1]:.1f}"
                               for k in ("lfe_ms", "match_ms", "total_ms") if k in res)
-            print(f"{len(rig)} camera(s) on {dev}{'' if dev != 'cpu' else ' (2 threads)'}: {cells}  ms median/p95")
+            where = f"{threads} thread{'s' * (threads > 1)}" if dev == "cpu" else "GPU"
+            print(f"{len(rig)} camera(s) on {dev} ({where}): {cells}  ms median/p95", flush=True)
 
 
 if __name__ == "__main__":
