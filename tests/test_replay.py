@@ -172,9 +172,11 @@ def test_ctrl_c_leaves_valid_outputs(world, tmp_path):
     proc = subprocess.Popen(DA4AD + ["replay", str(world["online"]), "--map", str(world["map"]),
                                      "--out", str(out), "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 120
-    while not (out / "fused.mcap.partial").exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.2)
-    time.sleep(3.0)
+    tum = out / "fused.tum.partial"  # fused epochs are being written: mid-replay
+    while not (tum.exists() and tum.stat().st_size > 0) and proc.poll() is None and \
+            time.time() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the replay ended before it could be interrupted"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err.decode()[-2000:]
