@@ -15,9 +15,17 @@ follows chi-square with 3 degrees of freedom (Bar-Shalom). Fits (``method``):
 - "median":   k = median(NEES_raw) / median(chi2(3)) = median / 2.366; robust, but the tail may stay
   overconfident.
 - "quantile": k = q95(NEES_raw) / chi2.ppf(0.95, 3) = q95 / 7.815, so that 95 % of the training
-  frames pass the 95 % gate a filter applies (default: what a Kalman filter's gating needs).
+  frames pass the 95 % gate a filter applies.
 
-Scaling P by k scales every NEES by 1/k, so each fit is one closed-form statistic.
+Scaling P by k scales every NEES by 1/k, so each of these fits is one closed-form statistic.
+
+- "spread" (default): a per-frame factor k_i = k (s_i / s_ref)^b, s_i the geometric mean of the
+  per-axis standard deviations of C_i (m, m, rad) and s_ref their training median, the ratio
+  clipped to the training range (no extrapolation). On our data the volume's spread ranks the
+  frames well but is compressed: held-out errors grow about like s^3.5 while s itself spans a
+  factor 3, so one factor over-covers the sharp frames and under-covers the wide ones. (log k, b)
+  maximize the Gaussian likelihood of the training errors, sum_i -(3 log k_i + NEES_raw_i / k_i),
+  which is convex in them and makes the mean calibrated NEES exactly 3 on the fitting frames.
 """
 
 from __future__ import annotations
@@ -25,11 +33,12 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from scipy.optimize import minimize
 from scipy.stats import chi2
 
 from da4ad.io.errors import InputError
 
-METHODS = ("mean", "median", "quantile")
+METHODS = ("mean", "median", "quantile", "spread")
 DOF = 3
 
 
@@ -69,8 +78,8 @@ def fit_factor(errors: np.ndarray, covariances: np.ndarray, method: str = "quant
                dof: int = DOF) -> float:
     """The factor k for which NEES of (errors, k * covariances) meets the method's target
     (module docstring). errors (N, n), covariances (N, n, n); N >= 1."""
-    if method not in METHODS:
-        raise ValueError(f"calibration method {method!r} is not one of {METHODS}")
+    if method not in METHODS or method == "spread":
+        raise ValueError(f"calibration method {method!r} is not one of {METHODS[:-1]} (spread: fit_spread)")
     raw = nees(errors, covariances)
     if raw.size == 0:
         raise InputError("fit_factor: no samples")
@@ -130,25 +139,98 @@ def nees_report(values: np.ndarray, dof: int = DOF) -> NeesReport:
                       float(100 * np.mean(v <= chi2.ppf(0.95, dof))), bool(a_lo <= mean <= a_hi))
 
 
+def spread(covariances: np.ndarray) -> np.ndarray:
+    """(N,) geometric mean of the per-axis standard deviations of covariances (N, 3, 3)."""
+    d = np.diagonal(np.asarray(covariances, dtype=np.float64), axis1=1, axis2=2)
+    if np.any(~np.isfinite(d)) or np.any(d <= 0.0):
+        raise InputError("spread: covariances need finite positive diagonals")
+    return np.exp(0.5 * np.mean(np.log(d), axis=1))
+
+
+@dataclass(frozen=True)
+class SpreadModel:
+    """k_i = factor * clip(s_i / reference, low, high) ** slope (see the module docstring)."""
+
+    slope: float
+    reference: float
+    low: float
+    high: float
+
+    def scale(self, covariances: np.ndarray) -> np.ndarray:
+        """(N,) multipliers of the base factor for covariances (N, 3, 3)."""
+        ratio = np.clip(spread(covariances) / self.reference, self.low, self.high)
+        return ratio ** self.slope
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def fit_spread(errors: np.ndarray, covariances: np.ndarray, dof: int = DOF,
+               clip_quantiles: tuple[float, float] = (0.01, 0.99)) -> tuple[float, SpreadModel]:
+    """Maximum-likelihood (factor, SpreadModel) on errors (N, 3) and uncalibrated covariances
+    (N, 3, 3), N >= 2; the ratio range comes from the samples' own quantiles."""
+    raw = nees(errors, covariances)
+    if raw.size < 2:
+        raise InputError("fit_spread: need at least two samples")
+    s = spread(covariances)
+    ref = float(np.median(s))
+    low, high = (float(q) for q in np.quantile(s / ref, clip_quantiles))
+    x = np.log(np.clip(s / ref, low, high))
+
+    def negative_log_likelihood(p: np.ndarray) -> tuple[float, np.ndarray]:
+        logk = p[0] + p[1] * x
+        r = raw * np.exp(-logk)
+        g = dof - r  # d/dlogk of dof log k + raw / k
+        return float(np.sum(dof * logk + r)), np.array([g.sum(), (g * x).sum()])
+
+    start = np.array([np.log(max(np.mean(raw) / dof, 1e-12)), 0.0])
+    res = minimize(negative_log_likelihood, start, jac=True, method="BFGS")
+    a, b = (float(v) for v in res.x)
+    return float(np.exp(a)), SpreadModel(b, ref, low, high)
+
+
 @dataclass(frozen=True)
 class Calibration:
-    """A fitted factor with the NEES of the fitting samples before and after it."""
+    """A fitted factor (and, for "spread", its per-frame model) with the NEES of the fitting
+    samples before and after it."""
 
     factor: float
     method: str
     samples: int
     before: NeesReport
     after: NeesReport
+    spread: SpreadModel | None = None
+
+    def factors(self, covariances: np.ndarray) -> np.ndarray:
+        """(N,) per-frame factors for uncalibrated covariances (N, 3, 3)."""
+        base = np.full(len(covariances), self.factor)
+        return base if self.spread is None else base * self.spread.scale(covariances)
 
     def as_dict(self) -> dict:
         """JSON-ready (the weights' JSON stores it under "calibration")."""
-        return {"factor": self.factor, "method": self.method, "samples": self.samples,
-                "nees_before": self.before.as_dict(), "nees_after": self.after.as_dict()}
+        out = {"factor": self.factor, "method": self.method, "samples": self.samples,
+               "nees_before": self.before.as_dict(), "nees_after": self.after.as_dict()}
+        if self.spread is not None:
+            out["spread"] = self.spread.as_dict()
+        return out
 
 
-def calibrate(errors: np.ndarray, covariances: np.ndarray, method: str = "quantile") -> Calibration:
-    """Fit the factor on (errors (N, 3), uncalibrated covariances (N, 3, 3)) and report NEES
+def calibrate(errors: np.ndarray, covariances: np.ndarray, method: str = "spread") -> Calibration:
+    """Fit the calibration on (errors (N, 3), uncalibrated covariances (N, 3, 3)) and report NEES
     before and after."""
-    k = fit_factor(errors, covariances, method)
     raw = nees(errors, covariances)
+    if method == "spread":
+        k, model = fit_spread(errors, covariances)
+        cal = Calibration(k, method, int(raw.size), nees_report(raw), nees_report(raw), model)
+        return Calibration(k, method, int(raw.size), nees_report(raw),
+                           nees_report(raw / cal.factors(covariances)), model)
+    k = fit_factor(errors, covariances, method)
     return Calibration(k, method, int(raw.size), nees_report(raw), nees_report(raw / k))
+
+
+def calibration_from_dict(d: dict) -> tuple[float, SpreadModel | None]:
+    """(factor, spread model or None) from a weights JSON's "calibration" entry ({}: factor 1)."""
+    sp = d.get("spread")
+    model = None if sp is None else SpreadModel(float(sp["slope"]), float(sp["reference"]),
+                                                float(sp["low"]), float(sp["high"]))
+    return float(d.get("factor", 1.0)), model

@@ -337,12 +337,15 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
     if map_fps:
         result["maps"]["fps"] = report_dict(read_report(map_fps))
     for name, run in runs.items():
-        v = np.array([r.nees for r in run.results if r.m.available and np.isfinite(r.nees)])
+        used = [r for r in run.results if r.m.available and np.isfinite(r.nees)]
+        v = np.array([r.nees for r in used])
+        # per-frame factors (the spread model); a fixed factor where the localizer gave none
+        k_frames = np.array([float(r.m.marginals.get("calibration_factor", k_cal)) for r in used])
         entry = {"rows": {c: row.as_dict() for c, row in run.rows().items()}, "latency_ms": run.latency(),
                  "na_reasons": run.na_reasons()}
         if name.startswith(("da4ad", "table2")):
             entry["nees_calibrated"] = nees_report(v).as_dict()
-            entry["nees_uncalibrated"] = nees_report(v * k_cal).as_dict()
+            entry["nees_uncalibrated"] = nees_report(v * k_frames).as_dict()
         else:
             entry["nees"] = nees_report(v).as_dict()
         result["methods"][name] = entry

@@ -44,9 +44,10 @@ from pydantic import Field
 from scipy.spatial.transform import Rotation
 
 from da4ad.io.config import StrictModel, load_config, packaged_config
-from da4ad.io.errors import ConfigError, InputError
+from da4ad.io.errors import ConfigError, InputError, MapError
 from da4ad.io.records import CameraFrame, CameraInfo, VisualMeasurement
 
+from .calibration import calibration_from_dict
 from .mapdb import MapDB, MapFrame
 from .matching import WFM, KeypointSet, OnlineCamera
 from .model import LFE
@@ -256,13 +257,15 @@ class Localizer:
         else:
             path = Path(weights) if weights is not None else default_weights_path()
             self.lfe, self.wfm, self.weights_info = load_network(path, self.device)
+            self._check_map_weights(path)
         missing = [s for s in (int(lv["scale"]) for lv in self.wfm.levels) if s not in self.lfe.scales]
         if missing:
             raise ConfigError(f"weights: matcher levels use scales {missing} the LFE does not output")
-        if cfg.calibration_factor is not None:
-            self.calibration_factor = float(cfg.calibration_factor)
+        if cfg.calibration_factor is not None:  # a fixed factor: no per-frame spread model
+            self.calibration_factor, self.spread_model = float(cfg.calibration_factor), None
         else:
-            self.calibration_factor = float(self.weights_info.get("calibration", {}).get("factor", 1.0))
+            self.calibration_factor, self.spread_model = calibration_from_dict(
+                self.weights_info.get("calibration", {}))
         if len(cfg.na_max_std) > len(self.wfm.levels):
             raise ConfigError(f"na_max_std: {len(cfg.na_max_std)} entries, the matcher has {len(self.wfm.levels)} levels")
         self._na = [np.array(s.values()) for s in cfg.na_max_std]
@@ -271,6 +274,20 @@ class Localizer:
         extra = np.array([v if math.isfinite(v) else 0.0 for v in cfg.extra_floor.values()])
         self.floor = cells ** 2 / 12.0 + extra ** 2  # (3,) variances: quantization + extra
         self._cache: OrderedDict[tuple, tuple] = OrderedDict()
+
+    def _check_map_weights(self, path: Path) -> None:
+        """The map's descriptors come from one network: localizing with another one matches
+        unrelated descriptors and gives confident nonsense, so refuse it (MapError)."""
+        from .mapping import file_sha256
+        meta = self.map.meta
+        built_with = meta.get("weights_sha256")
+        if built_with is not None and built_with != file_sha256(path):
+            where = self.map.path
+            if self._own_map:
+                self.map.close()
+            raise MapError(f"{where}: built with other weights ({meta.get('weights', '?')}, "
+                           f"sha256 {built_with[:12]}) than {path} ({file_sha256(path)[:12]}); rebuild the "
+                           f"map with `da4ad build-map ... --weights {path}`")
 
     @classmethod
     def from_package(cls, map: MapDB | str | Path, config: LocalizerConfig | dict | str | Path | None = None
@@ -376,8 +393,11 @@ class Localizer:
         offset[2] = (offset[2] + math.pi) % (2 * math.pi) - math.pi
         cov_raw = final.covariance[0].double().cpu().numpy()
         cov_raw = 0.5 * (cov_raw + cov_raw.T)
+        cov = cov_raw + np.diag(self.floor)
         k = self.calibration_factor
-        cov = k * (cov_raw + np.diag(self.floor))
+        if self.spread_model is not None:  # per-frame factor from the volume's spread
+            k *= float(self.spread_model.scale(cov[None])[0])
+        cov = k * cov
         var_marg = k * (final.marginal_variances[0].double().cpu().numpy() + self.floor)
         stds = np.stack([np.sqrt(np.maximum(lv.marginal_variances[0].double().cpu().numpy(), 0.0))
                          for lv in res.levels])
@@ -387,6 +407,7 @@ class Localizer:
             "x_grid": final.axes[0][0].double().cpu().numpy(), "y_grid": final.axes[1][0].double().cpu().numpy(),
             "yaw_grid": final.axes[2][0].double().cpu().numpy(),
             "variance": var_marg, "covariance_raw": cov_raw, "std_levels": stds,
+            "calibration_factor": k,
         }
         timings["uncertainty_ms"] = (time.perf_counter() - t) * 1e3
         timings["total_ms"] = (time.perf_counter() - t_start) * 1e3

@@ -79,7 +79,7 @@ class CalibrationConfig(StrictModel):
     """The covariance calibration after training."""
 
     frames: int = Field(300, ge=0)  # training-segment pairs localized for the fit (0: skip)
-    method: Literal["mean", "median", "quantile"] = "quantile"  # see calibration.py
+    method: Literal["mean", "median", "quantile", "spread"] = "spread"  # see calibration.py
     seed_offset: int = 1_000_003  # pairs drawn from seed + this (not the training stream)
 
 

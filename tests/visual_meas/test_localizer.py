@@ -149,6 +149,39 @@ def test_calibration_factor_on_gaussian_samples(method: str) -> None:
     assert rep.mean == pytest.approx(3.0, rel=0.1) and abs(rep.inside_95_pct - 95.0) < 2.5
 
 
+def test_spread_calibration_recovers_a_power_law_and_is_consistent_held_out() -> None:
+    """Errors whose true covariance is k0 (s / s_ref)^b0 times the claimed one (the claimed
+    spread too compressed, as our network's): the fit recovers k0 and b0, the calibrated NEES
+    is chi2(3) on fresh samples, and a single factor is not."""
+    def draw(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        rng = np.random.default_rng(seed)
+        scale = np.exp(rng.uniform(-0.6, 0.6, n))  # claimed spreads over a factor 3.3
+        base = np.diag([0.06 ** 2, 0.05 ** 2, 0.002 ** 2])
+        P = base[None] * (scale ** 2)[:, None, None]
+        true = P * (2.0 * scale ** 3.0)[:, None, None]  # k0 = 2 at the reference, b0 = 3
+        e = (np.linalg.cholesky(true) @ rng.normal(size=(n, 3, 1)))[..., 0]
+        return e, P
+
+    e, P = draw(6000, 5)
+    cal = calibrate(e, P, "spread")
+    ref = float(np.exp(np.mean(np.log([0.06, 0.05, 0.002]))))  # the spread at scale 1
+    assert cal.spread is not None and cal.spread.slope == pytest.approx(3.0, abs=0.15)
+    k_at_scale_1 = cal.factor * (ref / cal.spread.reference) ** cal.spread.slope
+    assert k_at_scale_1 == pytest.approx(2.0, rel=0.1)
+    assert cal.after.mean == pytest.approx(3.0, abs=1e-6)  # the likelihood fit's stationarity
+    e2, P2 = draw(3000, 6)
+    rep = nees_report(nees(e2, cal.factors(P2)[:, None, None] * P2))
+    assert rep.consistent and abs(rep.inside_95_pct - 95.0) < 2.0
+    flat = calibrate(e, P, "mean")
+    flat_rep = nees_report(nees(e2, flat.factor * P2))
+    assert abs(flat_rep.inside_95_pct - 95.0) > 10.0  # one factor cannot cover both ends
+    # outside the fitted range the ratio is clipped: no extrapolation
+    huge = P2[:1] * 1e6
+    assert cal.factors(huge)[0] == pytest.approx(cal.factor * cal.spread.high ** cal.spread.slope)
+    d = cal.as_dict()
+    assert d["method"] == "spread" and set(d["spread"]) == {"slope", "reference", "low", "high"}
+
+
 def test_nees_matches_definition_and_bounds() -> None:
     e, P = _gaussian_samples(50, 1.0, 3)
     ref = np.array([ei @ np.linalg.solve(Pi, ei) for ei, Pi in zip(e, P)])

@@ -134,3 +134,19 @@ def test_map_report_and_skip(built_map, fresh_weights_file) -> None:
         main(conf, log, out.with_name("other.db"), fresh_weights_file, progress=False)
     with pytest.raises(InputError, match="not found"):
         main(conf, log.with_name("missing.mcap"), out, fresh_weights_file, progress=False)
+
+
+def test_localizer_refuses_a_map_built_with_other_weights(sim_map, fresh_weights_file, tmp_path) -> None:
+    """The map's descriptors come from one network: another network's localizer is refused with
+    a one-line MapError naming the map and the fix; the map's own weights load."""
+    from da4ad.visual_meas.localizer import Localizer
+    Localizer(sim_map, fresh_weights_file, {"num_threads": 1}).close()
+    other = tmp_path / "other.safetensors"
+    other.write_bytes(fresh_weights_file.read_bytes())
+    side = fresh_weights_file.with_suffix(".json")
+    if side.exists():
+        other.with_suffix(".json").write_text(side.read_text())
+    Localizer(sim_map, other, {"num_threads": 1}).close()  # same bytes: same network
+    with pytest.raises(MapError, match=r"built with other weights.*rebuild the map") as err:
+        Localizer(sim_map, None, {"num_threads": 1})  # the shipped weights
+    assert str(sim_map) in str(err.value) and "\n" not in str(err.value)
