@@ -1,6 +1,6 @@
 # da4ad train: the default model (visual_meas/train.py). Units in comments. Budget: <= 60 min on 2 CPU cores.
 seed: 0                      # pairs, keypoints and augmentation derive from it (same seed: same weights)
-iterations: 6000             # optimizer steps (about 0.27 s each on 2 free cores)
+iterations: 10000            # optimizer steps (about 0.27 s each on 2 free cores)
 batch_size: 1                # pairs per step (one camera per step)
 data:                        # the training cache (read once from the logs)
   cameras: [front]           # cameras whose images become pairs (map camera = online camera)
@@ -48,7 +48,8 @@ num_threads: 2               # torch CPU threads
 device: cpu                  # cpu | cuda | auto (GPU when present)
 calibration:                 # covariance factor fitted after training (training segment only)
   frames: 300                # pairs localized for the fit (0: skip)
-  method: quantile           # mean | median | quantile (95 % of the training NEES under chi2_95(3))
+  method: spread             # spread (per-frame factor from the volume's spread, likelihood fit) |
+                             # mean | median | quantile (95 % of the training NEES under chi2_95(3))
   seed_offset: 1000003       # calibration pairs come from seed + this
 mapping:                     # the calibration map (as build-map; cameras follow data.cameras)
   spacing_m: 3.0
