@@ -7,7 +7,6 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -167,22 +166,27 @@ def test_each_fault_is_counted_and_nothing_crashes(world, tmp_path):
     assert "undecodable images: 1" in report and "imu gaps" in report
 
 
-def test_ctrl_c_leaves_valid_outputs(world, tmp_path):
+def test_ctrl_c_leaves_valid_outputs(world, tmp_path, monkeypatch, capsys):
+    """A real SIGINT delivered mid-replay (after 3000 log messages, so the run is deterministic
+    however fast the machine): exit code 130, one line, and valid outputs of what was processed."""
+    from da4ad import cli
+    from da4ad.io.reader import LogReader as Reader
+    original = Reader.messages
+
+    def messages(self, *args, **kwargs):
+        for k, item in enumerate(original(self, *args, **kwargs)):
+            if k == 3000:
+                signal.raise_signal(signal.SIGINT)  # Python's handler: KeyboardInterrupt here
+            yield item
+
+    monkeypatch.setattr(Reader, "messages", messages)
     out = tmp_path / "out"
-    proc = subprocess.Popen(DA4AD + ["replay", str(world["online"]), "--map", str(world["map"]),
-                                     "--out", str(out), "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    deadline = time.time() + 120
-    tum = out / "fused.tum.partial"  # fused epochs are being written: mid-replay
-    while not (tum.exists() and tum.stat().st_size > 0) and proc.poll() is None and \
-            time.time() < deadline:
-        time.sleep(0.05)
-    assert proc.poll() is None, "the replay ended before it could be interrupted"
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err.decode()[-2000:]
-    assert b"interrupted" in err
+    rc = cli.main(["replay", str(world["online"]), "--map", str(world["map"]), "--out", str(out), "-q"])
+    assert rc == 130
+    assert "interrupted" in capsys.readouterr().err
     m = json.loads((out / "metrics.json").read_text())
     assert m["info"]["interrupted"] is True and m["fused_epochs"] > 0
+    assert m["log_span_s"] < 13.0  # stopped before the log's end (14 s)
     assert LogReader(out / "fused.mcap").summary().topics[FUSED_TOPIC].message_count > 0
     assert (out / "fused.tum").read_text().count("\n") > 0
 
