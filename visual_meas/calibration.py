@@ -221,9 +221,8 @@ def calibrate(errors: np.ndarray, covariances: np.ndarray, method: str = "spread
     raw = nees(errors, covariances)
     if method == "spread":
         k, model = fit_spread(errors, covariances)
-        cal = Calibration(k, method, int(raw.size), nees_report(raw), nees_report(raw), model)
         return Calibration(k, method, int(raw.size), nees_report(raw),
-                           nees_report(raw / cal.factors(covariances)), model)
+                           nees_report(raw / (k * model.scale(covariances))), model)
     k = fit_factor(errors, covariances, method)
     return Calibration(k, method, int(raw.size), nees_report(raw), nees_report(raw / k))
 
