@@ -167,7 +167,7 @@ def test_each_fault_is_counted_and_nothing_crashes(world, tmp_path):
 
 
 def test_ctrl_c_leaves_valid_outputs(world, tmp_path, monkeypatch, capsys):
-    """A real SIGINT delivered mid-replay (after 3000 log messages, so the run is deterministic
+    """A real SIGINT delivered mid-replay (after 1000 log messages, so the run is deterministic
     however fast the machine): exit code 130, one line, and valid outputs of what was processed."""
     from da4ad import cli
     from da4ad.io.reader import LogReader as Reader
@@ -175,13 +175,18 @@ def test_ctrl_c_leaves_valid_outputs(world, tmp_path, monkeypatch, capsys):
 
     def messages(self, *args, **kwargs):
         for k, item in enumerate(original(self, *args, **kwargs)):
-            if k == 3000:
+            if k == 1000:
                 signal.raise_signal(signal.SIGINT)  # Python's handler: KeyboardInterrupt here
             yield item
 
     monkeypatch.setattr(Reader, "messages", messages)
+    # Python's own Ctrl-C behaviour, whatever an earlier test or library left installed
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     out = tmp_path / "out"
-    rc = cli.main(["replay", str(world["online"]), "--map", str(world["map"]), "--out", str(out), "-q"])
+    try:
+        rc = cli.main(["replay", str(world["online"]), "--map", str(world["map"]), "--out", str(out), "-q"])
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert rc == 130
     assert "interrupted" in capsys.readouterr().err
     m = json.loads((out / "metrics.json").read_text())
