@@ -11,8 +11,13 @@ the error state (the right Jacobian Jr enters the gyro-bias column), so the nume
 the integrator matches it to rounding; the tests check it. The process noise comes from the
 continuous densities: white acceleration noise sigma_a (m/s^2/sqrt(Hz)) gives
 Q_vv = sigma_a^2 dt, Q_pv = sigma_a^2 dt^2 / 2, Q_pp = sigma_a^2 dt^3 / 3; white rate noise gives
-Q_thth = sigma_g^2 dt; bias random walks give sigma_w^2 dt. The covariance then runs the
-recursion P <- F P F^T + Q per sample, so P is available at every IMU epoch.
+Q_thth = sigma_g^2 dt; bias random walks give sigma_w^2 dt.
+
+The covariance at the end of a block is what N steps of P <- F P F^T + Q give, evaluated as
+P_N = Phi_{N<-0} P_0 Phi_{N<-0}^T + sum_j (Phi_{N<-j+1} L_j)(Phi_{N<-j+1} L_j)^T with the
+transitions Phi from a log-depth scan of the step matrices and Q_j = L_j L_j^T in square-root form
+(one large product for the whole noise sum instead of N small ones); the covariances of the
+epochs inside a block run the recursion itself, on demand.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .config import ImuNoiseConfig, PropagationConfig
-from .so3 import exp_and_right_jacobian, skew
+from .so3 import exp_and_right_jacobian
 from .state import (BASE_DIM, GRAVITY_DIM, IDX_BA, IDX_BG, IDX_G, IDX_P, IDX_TH, IDX_V,
                     NOM_BA, NOM_BG, NOM_G, NOM_P, NOM_R, NOM_V, NOMINAL_SIZE, State)
 
@@ -60,9 +65,8 @@ class PropagationBlock:
 
     stamps (N,) int ns; P_end (n, n) the covariance after the last step; the nominal states
     come from the segment's integration (``nominal``: packed (N, 24) rows, layout NOM_*,
-    built on first use). The per-epoch covariances are computed on demand
-    (:meth:`covariances`) from the start covariance and the segment, exactly as the step
-    recursion would.
+    built on first use); F (N, n, n) the step transition matrices. The per-epoch covariances
+    are computed on demand (:meth:`covariances`) by the step recursion from the start.
     """
 
     stamps: np.ndarray
@@ -70,7 +74,7 @@ class PropagationBlock:
     propagator: "Propagator"
     start: State
     segment: "Segment"
-    potentials: "Potentials"
+    F: np.ndarray
     R_end: np.ndarray
     _covs: np.ndarray | None = None
     _nominal: np.ndarray | None = None
@@ -94,8 +98,8 @@ class PropagationBlock:
     def covariances(self) -> np.ndarray:
         """(N, n, n) covariance after each step (cached; the last equals P_end)."""
         if self._covs is None:
-            self._covs = self.propagator.epoch_covariances(self.start.P, self.segment,
-                                                           self.potentials)
+            self._covs = self.propagator.epoch_covariances(self.start.P, self.F,
+                                                           self.segment.dt)
         return self._covs
 
     def state(self, i: int) -> State:
@@ -123,16 +127,17 @@ class Propagator:
         n = options.dim
         sa2 = options.accelerometer_noise_density ** 2
         # Q(dt) = dt Q1 + dt^2 Q2 + dt^3 Q3 (constant matrices, isotropic noise).
-        self._Q1 = np.zeros((n, n))
-        self._Q2 = np.zeros((n, n))
-        self._Q3 = np.zeros((n, n))
-        self._Q1[IDX_V, IDX_V] = sa2 * _EYE3
-        self._Q2[IDX_P, IDX_V] = 0.5 * sa2 * _EYE3
-        self._Q2[IDX_V, IDX_P] = 0.5 * sa2 * _EYE3
-        self._Q3[IDX_P, IDX_P] = sa2 / 3.0 * _EYE3
-        self._Q1[IDX_TH, IDX_TH] = options.gyroscope_noise_density ** 2 * _EYE3
-        self._Q1[IDX_BA, IDX_BA] = options.accelerometer_random_walk ** 2 * _EYE3
-        self._Q1[IDX_BG, IDX_BG] = options.gyroscope_random_walk ** 2 * _EYE3
+        Q1 = np.zeros((n, n))
+        Q2 = np.zeros((n, n))
+        Q3 = np.zeros((n, n))
+        Q1[IDX_V, IDX_V] = sa2 * _EYE3
+        Q2[IDX_P, IDX_V] = 0.5 * sa2 * _EYE3
+        Q2[IDX_V, IDX_P] = 0.5 * sa2 * _EYE3
+        Q3[IDX_P, IDX_P] = sa2 / 3.0 * _EYE3
+        Q1[IDX_TH, IDX_TH] = options.gyroscope_noise_density ** 2 * _EYE3
+        Q1[IDX_BA, IDX_BA] = options.accelerometer_random_walk ** 2 * _EYE3
+        Q1[IDX_BG, IDX_BG] = options.gyroscope_random_walk ** 2 * _EYE3
+        self._Q123 = np.stack([Q1, Q2, Q3]).reshape(3, n * n)
         # Square-root factor columns: sqrt(dt) * (base + dt * base_p) (see noise_factors).
         self._sqrt_base = np.zeros((1, 1, n))
         self._sqrt_base_p = np.zeros((1, 1, n))
@@ -144,12 +149,22 @@ class Propagator:
         self._sqrt_base[0, 0, IDX_BG] = options.gyroscope_random_walk
         self._mix = 0.5 * np.sqrt(3.0) * sa
         c0, cm, c1, d0, dm = self._weights()
-        self._bias_weights = np.array([[c0, cm, c1], [d0, dm, 0.0]])
+        # Rows: blocks [p,th], [p,ba], [p,bg], [v,th], [v,ba], [v,bg]; columns: the terms
+        # R0 [a0]x, Rm [am]x Am, R1 [a1]x A1, Rm [am]x Bm, R1 [a1]x B1, R0, Rm, R1 (see
+        # step_jacobians); the p rows are scaled by -dt^2, the v rows by -dt.
+        self._block_weights = np.array([
+            [d0, dm, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, d0, dm, 0.0],
+            [0.0, 0.0, 0.0, dm, 0.0, 0.0, 0.0, 0.0],
+            [c0, cm, c1, 0.0, 0.0, 0.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, c0, cm, c1],
+            [0.0, 0.0, 0.0, cm, c1, 0.0, 0.0, 0.0]])
 
     def process_noise(self, dt: np.ndarray) -> np.ndarray:
         """Discrete process noise Q for step lengths dt (N,) s -> (N, n, n)."""
-        dt = np.asarray(dt, dtype=float)[:, None, None]
-        return dt * self._Q1 + dt * dt * self._Q2 + dt ** 3 * self._Q3
+        dt = np.asarray(dt, dtype=float)
+        n = self.options.dim
+        return ((dt[:, None] ** _POWERS_123) @ self._Q123).reshape(dt.shape[0], n, n)
 
 
     def integrate(self, state: State, dt: np.ndarray, gyro: np.ndarray,
@@ -163,73 +178,75 @@ class Propagator:
         dtc = dt[:, None]
         a_hat = accel - state.ba
         a_mid = 0.5 * (a_hat[:-1] + a_hat[1:])
-        phi = (gyro[:-1] + gyro[1:] - 2.0 * state.bg) * (0.5 * dtc)
-        phi2 = np.concatenate([phi, 0.5 * phi])
-        E, Jr = exp_and_right_jacobian(phi2)
+        w = gyro - state.bg
+        phi = (w[:-1] + w[1:]) * (0.5 * dtc)
+        E, Jr = exp_and_right_jacobian(np.concatenate([phi, 0.5 * phi]))
         dR, dR_half = E[:N], E[N:]
-        # Prefix product dR_0 ... dR_k by a Hillis-Steele scan: log2(N) batched products.
+        # Prefix product R_0 dR_0 ... dR_k by a Hillis-Steele scan: log2(N) batched products.
         cum = dR.copy()
+        cum[0] = state.R @ dR[0]
         shift = 1
         while shift < N:
             cum[shift:] = cum[:-shift] @ cum[shift:]
             shift *= 2
         R = np.empty((N + 1, 3, 3))
         R[0] = state.R
-        R[1:] = state.R @ cum
+        R[1:] = cum
         Rm = R[:-1] @ dR_half
-        s_all = (R @ a_hat[:, :, None])[:, :, 0]  # world specific force at the nodes
-        sm = (Rm @ a_mid[:, :, None])[:, :, 0]  # ... and at the step middles
+        # R [a]x and R a at the nodes and the step middles in one product; the second is
+        # the world specific force, plus g the world acceleration f.
+        RSa = np.concatenate([R, Rm]) @ (np.concatenate([a_hat, a_mid]) @ _SKEW_AND_VECTOR
+                                         ).reshape(2 * N + 1, 3, 4)
+        RSa[:, :, 3] += state.g
+        f_all, fm = RSa[:N + 1, :, 3], RSa[N + 1:, :, 3]
         c0, cm, c1, d0, dm = self._weights()
         if c0:
-            dvs = dtc * (c0 * (s_all[:-1] + s_all[1:]) + cm * sm)
-            dps = (dtc * dtc) * (d0 * s_all[:-1] + dm * sm)
+            dv = dtc * (c0 * (f_all[:-1] + f_all[1:]) + cm * fm)
+            dp = (dtc * dtc) * (d0 * f_all[:-1] + dm * fm)
         else:
-            dvs = dtc * sm
-            dps = (dm * dtc * dtc) * sm
-        g = state.g
-        tv = _prefix(np.concatenate([dtc, dvs], axis=1))  # t_n and sum of dvs, (N+1, 4)
-        t = tv[:, 0]
-        v = tv[:, 1:] + state.v + t[:, None] * g
+            dv = dtc * fm
+            dp = (dm * dtc * dtc) * fm
         node = np.empty((N + 1, 7))
-        node[:, 0] = t
-        node[:, 4:] = v
-        # p_{k+1} = p_k + v_k dt + dps_k + g dt^2 / 2
-        node[:, 1:4] = _prefix(v[:-1] * dtc + dps + (0.5 * dtc * dtc) * g) + state.p
-        return Segment(dt, node, R, Rm, dR, dR_half, Jr, a_hat, a_mid, dvs, dps, g)
+        node[:, [0, 4, 5, 6]] = _prefix(np.concatenate([dtc, dv], axis=1))  # t_n, sum of dv
+        v = node[:, 4:]
+        v += state.v
+        # p_{k+1} = p_k + v_k dt + dp_k
+        node[:, 1:4] = _prefix(v[:-1] * dtc + dp) + state.p
+        return Segment(dt, node, R, Rm, dR, dR_half, Jr, RSa[:, :, :3])
 
     def step_jacobians(self, seg: "Segment") -> np.ndarray:
         """Per-step transition matrices F_k (N, n, n): the exact Jacobian of one integration
-        step with respect to the error state (reference path; propagation uses the closed
-        form of their products, :meth:`transitions`)."""
+        step with respect to the error state (local angular error).
+
+        With A = dR^T (the rotation of the angular error over the step), B = -Jr(phi) dt (its
+        gyro-bias column; half step: -Jr(phi/2) dt/2) and the world specific force
+        f = R a at the step start, middle and end, d f / d dtheta_0 = -R [a]x A and
+        d f / d dbg = -R [a]x B; the quadrature weights of the scheme combine them."""
         N = seg.dt.shape[0]
         n = self.options.dim
         dt3 = seg.dt[:, None, None]
-        c0, cm, c1, d0, dm = self._weights()
-        R0, R1, Rm = seg.R[:-1], seg.R[1:], seg.Rm
-        A1 = np.swapaxes(seg.dR, 1, 2)  # dtheta_1 = dR^T dtheta_0 - Jr(phi) dt dbg
-        B1 = -seg.Jr[:N] * dt3
-        Am = np.swapaxes(seg.dR_half, 1, 2)
-        Bm = -seg.Jr[N:] * (0.5 * dt3)
-        RmS = Rm @ skew(seg.a_mid)
-        R1S = R1 @ skew(seg.a_hat[1:])
-        Fth_0 = -R0 @ skew(seg.a_hat[:-1])  # d f / d dtheta_0 at the step start, middle, end
-        Fth_m = -RmS @ Am
-        Fth_1 = -R1S @ A1
-        Fbg_m = -RmS @ Bm
-        Fbg_1 = -R1S @ B1
-        F = np.broadcast_to(np.eye(n), (N, n, n)).copy()
+        RS = seg.RS
+        R0S, R1S, RmS = RS[:N], RS[1:N + 1], RS[N + 1:]
+        A1 = np.swapaxes(seg.dR, 1, 2)
+        B = seg.Jr * np.concatenate([-dt3, -0.5 * dt3])  # B1 (full step), Bm (half step)
+        B1 = B[:N]
+        # RmS Am, R1S A1, RmS Bm, R1S B1 in one product
+        prod = np.concatenate([RmS, R1S, RmS, R1S]) @ np.concatenate(
+            [np.swapaxes(seg.dR_half, 1, 2), A1, B[N:], B1])
+        # The six blocks [p, v] x [th, ba, bg] are fixed combinations of eight terms, scaled
+        # per step by -dt^2 (p rows) or -dt (v rows): one product for all of them.
+        terms = np.concatenate([R0S, prod, seg.R[:-1], seg.Rm, seg.R[1:]]).reshape(8, N * 9)
+        blocks = (self._block_weights @ terms).reshape(6, N, 9)
+        blocks *= -(seg.dt ** _BLOCK_POWERS)[:, :, None]
+        F = _identity_stack(N, n)
+        F5 = F.reshape(N, n // 3, 3, n // 3, 3)  # [row block, row, column block, column]
+        F5[:, 0:2, :, 2:5, :] = blocks.reshape(2, 3, N, 3, 3).transpose(2, 0, 3, 1, 4)
         F[:, IDX_P, IDX_V] = dt3 * _EYE3
-        F[:, IDX_V, IDX_TH] = dt3 * (c0 * Fth_0 + cm * Fth_m + c1 * Fth_1)
-        F[:, IDX_V, IDX_BA] = -dt3 * (c0 * R0 + cm * Rm + c1 * R1)
-        F[:, IDX_V, IDX_BG] = dt3 * (cm * Fbg_m + c1 * Fbg_1)
-        F[:, IDX_P, IDX_TH] = dt3 * dt3 * (d0 * Fth_0 + dm * Fth_m)
-        F[:, IDX_P, IDX_BA] = -dt3 * dt3 * (d0 * R0 + dm * Rm)
-        F[:, IDX_P, IDX_BG] = dt3 * dt3 * dm * Fbg_m
         F[:, IDX_TH, IDX_TH] = A1
         F[:, IDX_TH, IDX_BG] = B1
         if n == GRAVITY_DIM:  # both schemes weigh g by dt in v and dt^2/2 in p
             F[:, IDX_V, IDX_G] = dt3 * _EYE3
-            F[:, IDX_P, IDX_G] = 0.5 * dt3 * dt3 * _EYE3
+            F[:, IDX_P, IDX_G] = 0.5 * (dt3 * dt3) * _EYE3
         return F
 
     def _weights(self) -> tuple[float, float, float, float, float]:
@@ -237,89 +254,6 @@ class Propagator:
         if self.options.integration == "rk4":
             return 1.0 / 6.0, 4.0 / 6.0, 1.0 / 6.0, 1.0 / 6.0, 2.0 / 6.0
         return 0.0, 1.0, 0.0, 0.0, 0.5
-
-    def potentials(self, seg: "Segment") -> "Potentials":
-        """Prefix sums over the steps from which the transition between any two nodes follows.
-
-        With b_kj = v_k - v_j - g tau and a_kj = p_k - p_j - v_j tau - g tau^2 / 2
-        (tau = t_k - t_j), the product F_{k-1} ... F_j has the blocks
-            [p,v] = tau I, [p,th] = -[a]x R_j, [v,th] = -[b]x R_j, [th,th] = R_k^T R_j,
-            [v,ba] = Va_k - Va_j, [p,ba] = Pa_k - Pa_j - tau Va_j, [th,bg] = R_k^T (G_k - G_j),
-            [v,bg] = W_k - W_j + [b]x G_j, [p,bg] = X_k - X_j - tau W_j + [a]x G_j
-        (and tau I, tau^2/2 I for gravity), where, summing over steps i < n,
-            G_n = sum R_{i+1} B_i, Va_n = sum Va_i, Pa_n = sum (dt_i Va_{i} + Pa_i),
-            W_n = sum (Vg_i - [dvs_i]x G_i), X_n = sum (dt_i W_i + Pg_i - [dps_i]x G_i),
-        with the per-step blocks Va_i, Pa_i, Vg_i, Pg_i, B_i of :meth:`step_jacobians` and the
-        specific-force increments dvs_i, dps_i. This telescoping comes from the world-frame
-        form of the attitude columns: F_i's [v,th] block times R_i^T is -[dvs_i]x.
-        """
-        N = seg.dt.shape[0]
-        dt3 = seg.dt[:, None, None]
-        c0, cm, c1, d0, dm = self._weights()
-        R0, R1, Rm = seg.R[:-1], seg.R[1:], seg.Rm
-        B = seg.Jr * np.concatenate([-dt3, -0.5 * dt3])  # B1 (full step), Bm (half step)
-        S = skew(np.concatenate([seg.a_mid, seg.dvs, seg.dps] + ([seg.a_hat[1:]] if c1 else [])))
-        if c1:  # RK4 also needs the end-of-step rotation term
-            Fbg = -(np.stack([Rm, R1]) @ S.reshape(4, N, 3, 3)[_MID_END]) @ B.reshape(2, N, 3, 3)[_HALF_FULL]
-            Fbg_m = Fbg[0]
-            Vg = dt3 * (cm * Fbg_m + c1 * Fbg[1])
-            # Va = -dt (c0 R0 + cm Rm + c1 R1), Pa = -dt^2 (d0 R0 + dm Rm) in one product
-            VP = (self._bias_weights @ np.stack([R0, Rm, R1]).reshape(3, N * 9)).reshape(2, N, 3, 3)
-            Va = -dt3 * VP[0]
-            Pa = -(dt3 * dt3) * VP[1]
-        else:
-            Fbg_m = -(Rm @ S[:N]) @ B[N:]
-            Vg = dt3 * Fbg_m
-            Va = -dt3 * Rm
-            Pa = -(dm * dt3 * dt3) * Rm
-        Pg = (dm * dt3 * dt3) * Fbg_m
-        packed = np.empty((N + 1, 45))  # columns: G, Va, Pa, W, X (3x3 each, row-major)
-        packed[:, :18] = _prefix(np.concatenate([(R1 @ B[:N]).reshape(N, 9), Va.reshape(N, 9)],
-                                                axis=1))
-        pot = packed.reshape(N + 1, 5, 3, 3)
-        G, cVa = pot[:, 0], pot[:, 1]
-        SG = S[N:3 * N].reshape(2, N, 3, 3) @ G[:-1]  # [dvs]x G, [dps]x G
-        packed[:, 18:36] = _prefix(np.concatenate([(dt3 * cVa[:-1] + Pa).reshape(N, 9),
-                                                   (Vg - SG[0]).reshape(N, 9)], axis=1))
-        packed[:, 36:] = _prefix((dt3 * pot[:-1, 3] + Pg - SG[1]).reshape(N, 9))
-        return Potentials(pot)
-
-    def transitions(self, seg: "Segment", pot: "Potentials", k: np.ndarray,
-                    j: np.ndarray) -> np.ndarray:
-        """Phi_{k<-j} = F_{k-1} ... F_j for node index arrays k, j (M,) -> (M, n, n).
-
-        Closed form of :meth:`potentials`; valid for k < j too (then it is the inverse map,
-        because every block is a difference of node potentials)."""
-        n = self.options.dim
-        M = k.shape[0]
-        nj = seg.node[j]
-        d = seg.node[k] - nj  # tau, p_k - p_j, v_k - v_j
-        tau = d[:, :1]
-        t3 = tau[:, :, None]
-        g = seg.g
-        b = d[:, 4:] - tau * g
-        a = d[:, 1:4] - nj[:, 4:] * tau - (0.5 * tau * tau) * g
-        Sab = skew(np.concatenate([a, b]))
-        Pj = pot.all[j]
-        dP = pot.all[k] - Pj  # dG, dVa, dPa, dW, dX
-        Rj = seg.R[j]
-        # [a]x R_j, [a]x G_j, [b]x R_j, [b]x G_j in one batched product.
-        prod = Sab[_quad_index(M)] @ np.concatenate([Rj, Pj[:, 0], Rj, Pj[:, 0]])
-        th = seg.R[k].transpose(0, 2, 1)[_pair_stack(M)] @ np.concatenate([Rj, dP[:, 0]])
-        Phi = _identity_stack(M, n)
-        Phi[:, IDX_P, IDX_V] = t3 * _EYE3
-        Phi[:, IDX_P, IDX_TH] = -prod[:M]
-        Phi[:, IDX_V, IDX_TH] = -prod[2 * M:3 * M]
-        Phi[:, IDX_TH, IDX_TH] = th[:M]
-        Phi[:, IDX_V, IDX_BA] = dP[:, 1]
-        Phi[:, IDX_P, IDX_BA] = dP[:, 2] - t3 * Pj[:, 1]
-        Phi[:, IDX_TH, IDX_BG] = th[M:]
-        Phi[:, IDX_V, IDX_BG] = dP[:, 3] + prod[3 * M:]
-        Phi[:, IDX_P, IDX_BG] = dP[:, 4] - t3 * Pj[:, 3] + prod[M:2 * M]
-        if n == GRAVITY_DIM:
-            Phi[:, IDX_V, IDX_G] = t3 * _EYE3
-            Phi[:, IDX_P, IDX_G] = (0.5 * t3 * t3) * _EYE3
-        return Phi
 
     def noise_factors(self, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Square-root factors of Q: Phi Q_k Phi^T = (Phi L_k)(Phi L_k)^T for any Phi.
@@ -339,8 +273,7 @@ class Propagator:
         gyro, accel: (N+1, 3), reading 0 at the state's own time. Returns the N nominal
         states and the covariance after the last step,
             P_N = Phi_{N<-0} P_0 Phi_{N<-0}^T + sum_j Phi_{N<-j+1} Q_j Phi_{N<-j+1}^T,
-        which equals N steps of the recursion P <- F P F^T + Q (evaluated as one batch instead
-        of a loop). The covariances of the intermediate epochs are computed on demand by
+        which equals N steps of the recursion P <- F P F^T + Q. The covariances of the intermediate epochs are computed on demand by
         :meth:`PropagationBlock.covariances`. ``state`` itself is not modified.
         """
         stamps = np.asarray(stamps, dtype=np.int64)
@@ -349,45 +282,50 @@ class Propagator:
         dt[0] = (stamps[0] - state.stamp_ns) * 1e-9
         dt[1:] = (stamps[1:] - stamps[:-1]) * 1e-9
         seg = self.integrate(state, dt, gyro, accel)
-        pot = self.potentials(seg)
-        k_idx, j_idx = _end_pairs(N)
-        Phi = self.transitions(seg, pot, k_idx, j_idx)  # Phi_{N<-0}, then Phi_{N<-j+1}
+        F = self.step_jacobians(seg)
         n = state.dim
+        # Suffix products Phi_{N<-j} = F_{N-1} ... F_j for all j by a Hillis-Steele scan
+        # (log2(N) batched products: numpy's per-call cost dominates at these sizes).
+        S = F.copy()
+        shift = 1
+        while shift < N:
+            S[:-shift] = S[shift:] @ S[:-shift]
+            shift *= 2
+        after = np.concatenate([S[1:], _EYE[n][None]])  # Phi_{N<-j+1}, j = 0 .. N-1
         scale, mix = self.noise_factors(dt)
-        BL = Phi[1:] * scale
-        BL[:, :, IDX_P] += Phi[1:, :, IDX_V] * mix
+        BL = after * scale
+        BL[:, :, IDX_P] += after[:, :, IDX_V] * mix
         BL = BL.transpose(1, 0, 2).reshape(n, N * n)
-        P = Phi[0] @ state.P @ Phi[0].T + BL @ BL.T
+        P = S[0] @ state.P @ S[0].T + BL @ BL.T
         P += P.T
         P *= 0.5
         R_last = seg.R[-1]
         # One orthonormalization step on the last rotation keeps rounding from accumulating.
         R_end = 1.5 * R_last - 0.5 * R_last @ R_last.T @ R_last
-        return PropagationBlock(stamps, P, self, state, seg, pot, R_end)
+        return PropagationBlock(stamps, P, self, state, seg, F, R_end)
 
-    def epoch_covariances(self, P0: np.ndarray, seg: "Segment", pot: "Potentials") -> np.ndarray:
-        """Covariances after every step (N, n, n):
-            P_k = Phi_{k<-0} (P_0 + sum_{j<k} Phi_{0<-j+1} Q_j Phi_{0<-j+1}^T) Phi_{k<-0}^T."""
-        N = seg.dt.shape[0]
-        n = P0.shape[0]
-        nodes, zeros = _pair_indices(N)
-        both = self.transitions(seg, pot, np.concatenate([nodes, zeros]),
-                                np.concatenate([zeros, nodes]))
-        fwd, back = both[:N], both[N:]
-        scale, mix = self.noise_factors(seg.dt)
-        BL = back * scale
-        BL[:, :, IDX_P] += back[:, :, IDX_V] * mix
-        noise = BL @ BL.transpose(0, 2, 1)
-        noise = _prefix(noise.reshape(N, n * n))[1:].reshape(N, n, n) + P0
-        covs = fwd @ noise @ fwd.transpose(0, 2, 1)
+    def epoch_covariances(self, P0: np.ndarray, F: np.ndarray, dt: np.ndarray) -> np.ndarray:
+        """Covariances after every step (N, n, n) by the recursion P <- F P F^T + Q."""
+        Q = self.process_noise(dt)
+        covs = np.empty_like(Q)
+        P = P0
+        for k in range(dt.shape[0]):
+            P = F[k] @ P @ F[k].T
+            P += Q[k]
+            covs[k] = P
         covs += covs.transpose(0, 2, 1)
         covs *= 0.5
         return covs
 
 
-_MID_END = np.array([0, 3])  # rows a_mid and a_hat[1:] of the stacked skew matrices
-_HALF_FULL = np.array([1, 0])  # Bm then B1
-_CACHE: dict[tuple, Any] = {}  # small constant arrays per batch size (index sets, L, I)
+_POWERS_123 = np.arange(1.0, 4.0)
+# a @ _SKEW_AND_VECTOR, reshaped (3, 4), is [[a]x | a] (skew matrix and the vector beside it).
+_SKEW_AND_VECTOR = np.zeros((3, 12))
+_SKEW_AND_VECTOR[[0, 0, 1, 1, 2, 2], [9, 6, 2, 8, 4, 1]] = [1.0, -1.0, 1.0, -1.0, 1.0, -1.0]
+_SKEW_AND_VECTOR[[0, 1, 2], [3, 7, 11]] = 1.0
+_BLOCK_POWERS = np.array([[2.0], [2.0], [2.0], [1.0], [1.0], [1.0]])  # dt^2 (p rows), dt (v)
+_EYE = {BASE_DIM: np.eye(BASE_DIM), GRAVITY_DIM: np.eye(GRAVITY_DIM)}
+_CACHE: dict[tuple, Any] = {}  # small constant arrays per batch size (prefix sums, I)
 
 
 def _cached(key: tuple, make: Callable[[], Any]) -> Any:
@@ -409,29 +347,9 @@ def _prefix(x: np.ndarray) -> np.ndarray:
     return _cached(("prefix", N), lambda: np.tril(np.ones((N + 1, N)), -1)) @ x
 
 
-def _quad_index(M: int) -> np.ndarray:
-    """Rows [0..M, 0..M, M..2M, M..2M] of a (2M, ...) stack."""
-    return _cached(("quad", M), lambda: np.r_[0:M, 0:M, M:2 * M, M:2 * M])
-
-
-def _pair_stack(M: int) -> np.ndarray:
-    """Rows [0..M, 0..M] of an (M, ...) stack."""
-    return _cached(("pair", M), lambda: np.r_[0:M, 0:M])
-
-
 def _identity_stack(M: int, n: int) -> np.ndarray:
     """A fresh (M, n, n) stack of identities (copied from a cached template)."""
     return _cached(("eye", M, n), lambda: np.tile(np.eye(n), (M, 1, 1))).copy()
-
-
-def _end_pairs(N: int) -> tuple[np.ndarray, np.ndarray]:
-    """Node pairs (N, 0), (N, 1), ..., (N, N): the transitions to the end of a segment."""
-    return _cached(("end", N), lambda: (np.full(N + 1, N), np.arange(N + 1)))
-
-
-def _pair_indices(N: int) -> tuple[np.ndarray, np.ndarray]:
-    """(1..N, zeros(N)) node indices: transitions from the start, and back to it."""
-    return _cached(("start", N), lambda: (np.arange(1, N + 1), np.zeros(N, dtype=np.int64)))
 
 
 @dataclass(slots=True)
@@ -439,9 +357,8 @@ class Segment:
     """Nominal integration of N steps; node 0 is the start. Shapes: dt (N,) s, node (N+1, 7)
     rows (t s since node 0, p m, v m/s), R (N+1, 3, 3), Rm / dR / dR_half (N, 3, 3) (rotation
     at the step middles, step increment, half increment), Jr (2N, 3, 3) right Jacobians of the
-    full then the half step rotations, a_hat (N+1, 3) and a_mid (N, 3) bias-corrected
-    specific force (body), dvs / dps (N, 3) the world specific-force parts of the velocity and
-    position increments, g (3,)."""
+    full then the half step rotations, RS (2N+1, 3, 3) R [a]x with the bias-corrected specific
+    force a (body) at the nodes, then at the step middles."""
 
     dt: np.ndarray
     node: np.ndarray
@@ -450,11 +367,7 @@ class Segment:
     dR: np.ndarray
     dR_half: np.ndarray
     Jr: np.ndarray
-    a_hat: np.ndarray
-    a_mid: np.ndarray
-    dvs: np.ndarray
-    dps: np.ndarray
-    g: np.ndarray
+    RS: np.ndarray
 
     @property
     def t(self) -> np.ndarray:
@@ -467,31 +380,3 @@ class Segment:
     @property
     def v(self) -> np.ndarray:
         return self.node[:, 4:7]
-
-
-@dataclass(slots=True)
-class Potentials:
-    """Node potentials of :meth:`Propagator.potentials`, packed: all (N+1, 5, 3, 3) holds
-    G, Va, Pa, W, X per node."""
-
-    all: np.ndarray
-
-    @property
-    def G(self) -> np.ndarray:
-        return self.all[:, 0]
-
-    @property
-    def Va(self) -> np.ndarray:
-        return self.all[:, 1]
-
-    @property
-    def Pa(self) -> np.ndarray:
-        return self.all[:, 2]
-
-    @property
-    def W(self) -> np.ndarray:
-        return self.all[:, 3]
-
-    @property
-    def X(self) -> np.ndarray:
-        return self.all[:, 4]

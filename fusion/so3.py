@@ -91,35 +91,37 @@ def right_jacobian(phi: np.ndarray) -> np.ndarray:
     return np.eye(3) - c1[..., None, None] * K + c2[..., None, None] * (K @ K)
 
 
+# Taylor coefficients in t^2 (t = |phi|) of Exp = I + x K + y K^2 and Jr = I + x' K + y' K^2:
+# columns sinc t, (1 - cos t)/t^2, -(1 - cos t)/t^2, (t - sin t)/t^3; rows the powers t^0..t^6.
+_SERIES = np.array([[1.0, 0.5, -0.5, 1.0 / 6.0],
+                    [-1.0 / 6.0, -1.0 / 24.0, 1.0 / 24.0, -1.0 / 120.0],
+                    [1.0 / 120.0, 1.0 / 720.0, -1.0 / 720.0, 1.0 / 5040.0],
+                    [-1.0 / 5040.0, -1.0 / 40320.0, 1.0 / 40320.0, -1.0 / 362880.0]])
+_POWERS = np.arange(4.0)
+_EYE_FLAT = np.eye(3).reshape(9)
+_ONES3 = np.ones(3)
+
+
 def exp_and_right_jacobian(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exp(phi) and Jr(phi) together for rotation vectors phi (N, 3) -> two (N, 3, 3).
 
     Both are I + x [phi]x + y [phi]x^2 with shared coefficients (Exp: x = sin t / t,
     y = (1 - cos t)/t^2; Jr: x = -(1 - cos t)/t^2, y = (t - sin t)/t^3), so one skew matrix and
-    one square serve both; IMU steps (t < 0.05 rad) use the Taylor series, exact to rounding.
-    Larger angles go through scipy's exponential and :func:`right_jacobian`.
+    one square serve both; IMU steps (t < 0.05 rad) use the Taylor series to t^6 (exact to
+    rounding, no 0/0), all four coefficients from one small product. Larger angles go through
+    scipy's exponential and :func:`right_jacobian`.
     """
     phi = np.asarray(phi, dtype=float)
-    t2 = np.einsum("ij,ij->i", phi, phi)
-    if t2.size and t2.max() >= 0.05 ** 2:
+    N = phi.shape[0]
+    t2 = np.square(phi) @ _ONES3
+    if N and t2.max() >= 0.05 ** 2:
         return exp_so3(phi), right_jacobian(phi)
     K = skew(phi)
-    K2 = K @ K
-    if t2.max() < 1.0e-4:  # t < 0.01 rad (an IMU step): the t^6 terms are below 2e-16
-        sinc = 1.0 + t2 * (-1.0 / 6.0 + t2 / 120.0)
-        c1 = 0.5 + t2 * (-1.0 / 24.0 + t2 / 720.0)
-        c2 = 1.0 / 6.0 + t2 * (-1.0 / 120.0 + t2 / 5040.0)
-    else:
-        sinc = 1.0 + t2 * (-1.0 / 6.0 + t2 * (1.0 / 120.0 - t2 / 5040.0))
-        c1 = 0.5 + t2 * (-1.0 / 24.0 + t2 * (1.0 / 720.0 - t2 / 40320.0))
-        c2 = 1.0 / 6.0 + t2 * (-1.0 / 120.0 + t2 * (1.0 / 5040.0 - t2 / 362880.0))
-    c1 = c1[:, None, None]
-    c1K2 = c1 * K2
-    exp = c1K2 + sinc[:, None, None] * K
-    exp += _EYE3
-    jr = c2[:, None, None] * K2 - c1 * K
-    jr += _EYE3
-    return exp, jr
+    KK = np.concatenate([K.reshape(N, 1, 9), (K @ K).reshape(N, 1, 9)], axis=1)
+    coef = (t2[:, None] ** _POWERS) @ _SERIES  # (N, 4): the (x, y) pairs of Exp and Jr
+    out = coef.reshape(N, 2, 2) @ KK  # (N, 2, 9)
+    out += _EYE_FLAT
+    return out[:, 0].reshape(N, 3, 3), out[:, 1].reshape(N, 3, 3)
 
 
 def yaw_of(R: np.ndarray) -> np.ndarray | float:

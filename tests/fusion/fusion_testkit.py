@@ -3,11 +3,11 @@ turned into fusion datasets, and a fusion config matched to the simulated IMU.""
 
 from __future__ import annotations
 
-import math
 from functools import lru_cache
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from da4ad.fusion.config import FusionConfig, load_fusion_config
 from da4ad.fusion.dataset import Dataset, Truth
@@ -105,6 +105,6 @@ def skew_np(v: np.ndarray) -> np.ndarray:
 
 
 def angle_between(R1: np.ndarray, R2: np.ndarray) -> float:
-    """Rotation angle (rad) of R1^T R2."""
-    c = (np.trace(R1.T @ R2) - 1.0) / 2.0
-    return math.acos(max(-1.0, min(1.0, c)))
+    """Rotation angle (rad) of R1^T R2 (scipy's rotation-vector norm: acos of the trace would
+    resolve nothing below about 2e-8 rad)."""
+    return float(Rotation.from_matrix(R1.T @ R2).magnitude())

@@ -1,4 +1,4 @@
-"""IMU propagation: exact kinematics, the step Jacobian F, its closed-form products, Q, the reset."""
+"""IMU propagation: exact kinematics, the step Jacobian F, the block covariance, Q, the reset."""
 
 from __future__ import annotations
 
@@ -132,9 +132,9 @@ def test_step_jacobian_matches_numeric(scheme, gravity):
 
 @pytest.mark.parametrize("scheme", ["rk4", "midpoint"])
 @pytest.mark.parametrize("gravity", [False, True])
-def test_closed_form_transitions_and_covariance_equal_the_recursion(scheme, gravity):
-    """The batched closed form equals prod F_k and the recursion P <- F P F^T + Q at every
-    epoch; backward transitions are the inverses."""
+def test_block_covariance_equals_the_recursion(scheme, gravity):
+    """The block's end covariance (backward transitions, square-root noise sum) and its
+    on-demand epoch covariances equal the recursion P <- F P F^T + Q at every epoch."""
     n = 40
     t_ns, gyro, accel, R0 = moving_segment(n)
     dim = GRAVITY_DIM if gravity else BASE_DIM
@@ -145,26 +145,16 @@ def test_closed_form_transitions_and_covariance_equal_the_recursion(scheme, grav
                      bg=[1e-3, -2e-3, 5e-4])
     x0.P = A @ A.T + 1e-4 * np.eye(dim)
     dt = np.diff(t_ns) * 1e-9
-    seg = prop.integrate(x0, dt, gyro, accel)
-    F = prop.step_jacobians(seg)
+    F = prop.step_jacobians(prop.integrate(x0, dt, gyro, accel))
     Q = prop.process_noise(dt)
-    pot = prop.potentials(seg)
     blk = prop.propagate(x0, t_ns[1:], gyro, accel)
     covs = blk.covariances()
     P = x0.P.copy()
-    Phi = np.eye(dim)
     for k in range(n):
         P = F[k] @ P @ F[k].T + Q[k]
-        Phi = F[k] @ Phi
         np.testing.assert_allclose(covs[k], P, rtol=1e-10, atol=1e-14)
     np.testing.assert_allclose(blk.P_end, P, rtol=1e-10, atol=1e-14)
-    closed = prop.transitions(seg, pot, np.array([n, 0, 25]), np.array([0, n, 7]))
-    np.testing.assert_allclose(closed[0], Phi, atol=1e-12)
-    np.testing.assert_allclose(closed[1] @ closed[0], np.eye(dim), atol=1e-12)
-    Phi_7_25 = np.eye(dim)
-    for k in range(7, 25):
-        Phi_7_25 = F[k] @ Phi_7_25
-    np.testing.assert_allclose(closed[2], Phi_7_25, atol=1e-12)
+    assert np.abs(blk.P_end - x0.P).max() > 1e-3  # the segment changed P materially
 
 
 def test_process_noise_from_densities():
