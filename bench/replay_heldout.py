@@ -16,25 +16,20 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
 from da4ad.io.reader import LogReader
 from da4ad.pipeline import load_replay_config
 from da4ad.replay import main as replay
-from da4ad.visual_meas.dataset import RouteCoordinate, SplitConfig, read_manifest
+from da4ad.visual_meas.dataset import RouteCoordinate, first_stamp_at, read_manifest, weights_split
 from da4ad.visual_meas.frames import ground_truth_track
 from da4ad.visual_meas.localizer import default_weights_path, read_sidecar
 
 
 def held_out_start_s(log: Path, route: RouteCoordinate, start_m: float) -> float:
     """Seconds after the log's first message when the car enters the held-out part."""
-    track = ground_truth_track(log)
-    yaw = track.rotations.as_euler("ZYX")[:, 0]
-    s = route.arc_length(track.positions[:, :2], yaw)
-    inside = np.flatnonzero(s >= start_m)
-    if not inside.size:
+    t = first_stamp_at(log, route, start_m)
+    if t is None:
         raise SystemExit(f"{log}: never enters the held-out segment")
-    return float((track.stamps[inside[0]] - (LogReader(log).summary().start_ns or 0)) * 1e-9)
+    return float((t - (LogReader(log).summary().start_ns or 0)) * 1e-9)
 
 
 def main() -> None:
@@ -45,8 +40,7 @@ def main() -> None:
     ap.add_argument("--trials", help="e.g. 1,5,9 (default: every online trial)")
     args = ap.parse_args()
     _, trials = read_manifest(args.data_dir)
-    split = SplitConfig(**read_sidecar(default_weights_path()).get("train_config", {})
-                        .get("data", {}).get("split", {}))
+    split = weights_split(read_sidecar(default_weights_path()))
     route = RouteCoordinate(ground_truth_track([t for t in trials if t.index == 0][0].path))
     start_m = route.held_out_start_m(split)
     wanted = None if args.trials is None else {int(x) for x in args.trials.split(",")}

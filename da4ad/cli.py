@@ -96,6 +96,29 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    import shlex
+
+    from da4ad.visual_meas.localizer import default_weights_path
+    from da4ad.visual_meas.train import load_train_config, recalibrate
+
+    conf = load_train_config(args.config, {"device": args.device} if args.device else None)
+    weights = Path(args.weights) if args.weights else default_weights_path()
+    parts = ["da4ad", "calibrate", args.data_dir]
+    for flag, value in (("--weights", args.weights), ("--out", args.out), ("--config", args.config),
+                        ("--work-dir", args.work_dir), ("--device", args.device)):
+        if value is not None:
+            parts += [flag, str(value)]
+    out = recalibrate(conf, Path(args.data_dir), weights, args.out, args.work_dir,
+                      command=" ".join(shlex.quote(x) for x in parts), progress=not args.quiet)
+    from da4ad.visual_meas.localizer import read_sidecar
+    cal = read_sidecar(out)["calibration"]
+    print(f"calibration of {out}: {cal['method']} on {cal['samples']} {cal['segment']} frames "
+          f"(route {cal['segment_m'][0]:.0f}-{cal['segment_m'][1]:.0f} m), base factor {cal['factor']:.3g}; "
+          f"NEES mean {cal['nees_before']['mean']:.2f} -> {cal['nees_after']['mean']:.2f}")
+    return 0
+
+
 def cmd_build_map(args: argparse.Namespace) -> int:
     from da4ad.visual_meas.mapping import load_mapping_config, read_report
     from da4ad.visual_meas.mapping import main as build_map
@@ -178,7 +201,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
     overrides = {"fusion": args.base} if args.base else None
     cfg = load_replay_config(args.config, overrides)
-    out, report = tune([Path(p) for p in args.logs], Path(args.map), Path(args.out), cfg, args.weights)
+    out, report = tune([Path(p) for p in args.logs], Path(args.map), Path(args.out), cfg, args.weights,
+                       args.start_s, args.end_s)
     print(report.text())
     print(f"tuned config: {out}")
     return 0
@@ -239,6 +263,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", help="cpu, cuda or auto (override the config)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("calibrate", help="fit the covariance calibration of trained weights anew "
+                                         "(on the validation strip; the network is unchanged)")
+    p.add_argument("data_dir", help="the simulated data folder the weights were trained on")
+    p.add_argument("--weights", help="weights to calibrate (default: the shipped ones)")
+    p.add_argument("--out", help="weights file to write with the new calibration (default: update the "
+                                 "weights' own JSON)")
+    p.add_argument("--config", help="training YAML whose data and calibration blocks apply (default: "
+                                    "the packaged configs/visual_meas/train.yaml)")
+    p.add_argument("--work-dir", help="calibration cache and map (default: DATA_DIR/da4ad_train/OUT stem)")
+    p.add_argument("--device", help="cpu, cuda or auto (override the config)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("build-map", help="build the DA4AD map database from the mapping trial's log")
     p.add_argument("mapping_log", help="the mapping trial's MCAP (with LiDAR)")
@@ -305,6 +342,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="replay YAML (default: the packaged one)")
     p.add_argument("--base", help="base fusion preset or YAML (default: the replay config's)")
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
+    p.add_argument("--start-s", type=float, help="use each log from this many seconds after its start")
+    p.add_argument("--end-s", type=float, help="... up to this many seconds (e.g. the training segment only)")
     p.set_defaults(func=cmd_tune)
     p = sub.add_parser("visualize", help="the paper's Figure 4 for a few online frames: images, heatmaps, "
                        "descriptor PCA, keypoints, the localizer's marginals (PNG)")

@@ -13,7 +13,6 @@ metrics of what was processed.
 from __future__ import annotations
 
 import csv
-import json
 import logging
 import time
 from collections.abc import Callable, Iterable

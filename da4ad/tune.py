@@ -28,10 +28,15 @@ log = logging.getLogger(__name__)
 
 
 def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
-                   weights: str | Path | None = None) -> Dataset:
-    """One log's IMU, GNSS, ground truth and DA4AD measurements (from a streaming pass)."""
+                   weights: str | Path | None = None, start_s: float | None = None,
+                   end_s: float | None = None) -> Dataset:
+    """One log's IMU, GNSS, ground truth and DA4AD measurements (from a streaming pass) in the
+    window [start_s, end_s) s after its first message (default: all of it)."""
     topics = config.topics
     reader = LogReader(log_path, bad_messages="report")
+    t0 = reader.summary().start_ns or 0
+    start_ns = None if start_s is None else t0 + int(round(start_s * 1e9))
+    end_ns = None if end_s is None else t0 + int(round(end_s * 1e9))
     channels = reader.channels()
     if topics.ground_truth not in channels:
         raise LogError(f"{log_path}: tuning needs ground truth on {topics.ground_truth}")
@@ -45,7 +50,7 @@ def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
     pipe.on_measurement(meas.append)
 
     def messages():
-        for topic, msg in reader.messages(wanted):
+        for topic, msg in reader.messages(wanted, start_ns, end_ns):
             if isinstance(msg, ImuSample):
                 imu.append(msg)
             elif isinstance(msg, GnssFix):
@@ -53,6 +58,9 @@ def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
             yield topic, msg
 
     feed_log(pipe, messages(), config, on_truth=truth.append)
+    if not imu or not truth:
+        pipe.close()
+        raise LogError(f"{log_path}: no IMU or ground truth in the window {start_s}..{end_s} s")
     height = MapHeightMap.from_map(pipe.localizer.map)  # before close() shuts the map
     pipe.close()
     delays = [m.timings.get("total_ms", 0.0) for m in meas]
@@ -61,12 +69,14 @@ def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
 
 
 def main(logs: list[Path], map_path: Path, out_path: Path, config: ReplayConfig,
-         weights: str | Path | None = None) -> tuple[Path, TuneReport]:
-    """Tune the fusion config named by ``config.fusion`` on ``logs``; write it to ``out_path``."""
+         weights: str | Path | None = None, start_s: float | None = None,
+         end_s: float | None = None) -> tuple[Path, TuneReport]:
+    """Tune the fusion config named by ``config.fusion`` on ``logs`` (each in the window
+    [start_s, end_s) s after its first message); write it to ``out_path``."""
     base = load_fusion_config(preset_path("fusion", config.fusion))
     datasets = []
     for path in logs:
         log.info("recording DA4AD measurements of %s", path)
-        datasets.append(record_dataset(Path(path), map_path, config, weights))
+        datasets.append(record_dataset(Path(path), map_path, config, weights, start_s, end_s))
     tuned, report = tune(datasets, base)
     return save_config(tuned, out_path, header=report.text()), report

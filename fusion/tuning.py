@@ -31,7 +31,7 @@ class TuneSpace:
     """Values tried per parameter: multipliers of the base config's visual inflation and IMU
     noise densities, absolute gate probabilities (visual gate), and the number of rounds."""
 
-    inflation: tuple[float, ...] = (0.5, 0.7, 1.0, 1.4, 2.0, 3.0)
+    inflation: tuple[float, ...] = (0.5, 0.7, 1.0, 1.4, 2.0, 3.0, 4.5, 7.0, 10.0)
     accelerometer_noise_scale: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
     gyroscope_noise_scale: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
     gate_probability: tuple[float, ...] = (0.99, 0.999, 0.9999)

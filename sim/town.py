@@ -1523,7 +1523,6 @@ class _Block:
         rng, cfg = self.rng, self.cfg
         L = side["length"]
         s = float(rng.uniform(0, 4))
-        inner = self.inner
         while s < L - 6:
             w = float(rng.uniform(*cfg.building_width_m))
             if s + w > L:

@@ -18,7 +18,9 @@ The held-out split (never trained on, used by evaluation): the last ``held_out_f
 route by arc length, in every trial. Arc length is measured along trial 0's ground-truth path;
 other trials' frames are projected onto it (nearest point of similar heading). Training frames,
 map and online, end ``held_out_margin_m`` before the held-out segment starts, so that no training
-image looks into it.
+image looks into it. That margin strip is the *validation* segment: never trained on and never
+evaluated, it is where the covariance calibration is fitted (errors on frames the network has
+seen are optimistic).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import Field
@@ -48,6 +51,7 @@ from .mapping import VisibilityConfig, visible_lidar_points
 log = logging.getLogger(__name__)
 
 CACHE_VERSION = 1
+MAX_MAP_LEAD_M = 12.0  # m, map frames a validation cache keeps before its strip (nearest-frame search: 10 m)
 
 
 class SplitConfig(StrictModel):
@@ -152,10 +156,39 @@ def route_coordinate(data_dir: str | Path, topics: TopicConfig = TopicConfig()) 
 
 # ---- the cache -------------------------------------------------------------------------------------
 
-def _fingerprint(conf: DataConfig, trials: list[TrialLog]) -> str:
-    blob = json.dumps([CACHE_VERSION, conf.model_dump(mode="json"),
-                       [(t.index, t.path.name, t.path.stat().st_size) for t in trials]], sort_keys=True)
+def _fingerprint(conf: DataConfig, trials: list[TrialLog], segment: str = "training",
+                 spacing: float | None = None) -> str:
+    parts: list = [CACHE_VERSION, conf.model_dump(mode="json"),
+                   [(t.index, t.path.name, t.path.stat().st_size) for t in trials]]
+    if segment != "training" or (spacing is not None and spacing != conf.online_spacing_m):
+        parts.append([segment, spacing])  # the training cache keeps its old fingerprint
+    blob = json.dumps(parts, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def first_stamp_at(log: str | Path, route: "RouteCoordinate", s: float,
+                   topics: TopicConfig = TopicConfig()) -> int | None:
+    """The first stamp (int ns, on a 10 Hz grid from the ground truth's start) at which a trial
+    has reached arc length ``s`` m of the route; None when it never does."""
+    track = ground_truth_track(log, topics)
+    t = np.arange(track.start_ns, track.end_ns, 100_000_000, dtype=np.int64)
+    pos, rot = track.interpolate(t)
+    inside = np.flatnonzero(route.arc_length(pos[:, :2], rot.as_euler("ZYX")[:, 0]) >= s)
+    return int(t[inside[0]]) if inside.size else None
+
+
+def weights_split(info: dict) -> SplitConfig:
+    """The held-out split a weights' JSON records (``train_config.data.split``; defaults when absent)."""
+    return SplitConfig(**info.get("train_config", {}).get("data", {}).get("split", {}))
+
+
+def _read_from(log: Path, route: "RouteCoordinate", s: float, topics: TopicConfig) -> int | None:
+    """Where to start reading a log for frames from arc length ``s``: a second before the trial
+    gets there (None: from the start)."""
+    if s <= 0.0:
+        return None
+    t = first_stamp_at(log, route, s, topics)
+    return None if t is None else t - 1_000_000_000
 
 
 def _camera_dict(info: CameraInfo) -> dict:
@@ -184,14 +217,33 @@ def cache_fingerprint(data_dir: str | Path, conf: DataConfig) -> str:
     return _fingerprint(conf, _used_trials(Path(data_dir), conf)[0])
 
 
+Segment = Literal["training", "validation"]
+
+
+def segment_range(route: "RouteCoordinate", split: SplitConfig, segment: Segment) -> tuple[float, float]:
+    """Arc-length range [begin, end) m of the online frames of a cache segment: ``training`` from
+    the route start to the training end; ``validation`` the margin strip between the training
+    end and the held-out start (never trained on, never evaluated: the calibration's frames)."""
+    if segment == "training":
+        return 0.0, route.training_end_m(split)
+    begin, end = route.training_end_m(split), route.held_out_start_m(split)
+    if end - begin <= 0.0:
+        raise InputError("split.held_out_margin_m is 0: there is no validation strip to calibrate on")
+    return begin, end
+
+
 def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
-                topics: TopicConfig = TopicConfig(), progress: bool = True) -> Path:
-    """Read the training segment of every trial into ``cache_dir`` (kept when its fingerprint
-    matches). Returns cache_dir."""
+                topics: TopicConfig = TopicConfig(), progress: bool = True,
+                segment: Segment = "training", online_spacing_m: float | None = None) -> Path:
+    """Read one segment of every trial into ``cache_dir`` (kept when its fingerprint matches):
+    online frames with arc length in :func:`segment_range` (every ``online_spacing_m``, default
+    the config's), map frames of trial 0 from MAX_MAP_LEAD_M before it to its end.
+    Returns cache_dir."""
     data_dir, cache_dir = Path(data_dir), Path(cache_dir)
     used, online_ids = _used_trials(data_dir, conf)
     by_index = {t.index: t for t in used}
-    fp = _fingerprint(conf, used)
+    spacing = conf.online_spacing_m if online_spacing_m is None else float(online_spacing_m)
+    fp = _fingerprint(conf, used, segment, spacing)
     meta_path = cache_dir / "cache.json"
     if meta_path.is_file():
         try:
@@ -205,15 +257,19 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
         meta_path.unlink()  # incomplete until the new cache.json is written last
 
     route = RouteCoordinate(ground_truth_track(by_index[0].path, topics))
-    s_end = route.training_end_m(conf.split)
+    s_begin, s_end = segment_range(route, conf.split, segment)
     cams = list(conf.cameras)
     cameras: dict[str, dict] = {}
 
     # map frames of trial 0 with their candidates
     imgs, poses, stamps, arcs, uvs, xyzs, counts = [], [], [], [], [], [], []
     bar = tqdm(desc="cache map frames", unit="frame", disable=not progress, leave=False)
-    for pf in posed_frames(by_index[0].path, cams, topics, conf.map_spacing_m, with_lidar=True):
+    map_begin = s_begin - MAX_MAP_LEAD_M if s_begin > 0.0 else 0.0
+    for pf in posed_frames(by_index[0].path, cams, topics, conf.map_spacing_m, with_lidar=True,
+                           start_ns=_read_from(by_index[0].path, route, map_begin, topics)):
         s = float(route.arc_length(pf.T_world_body[None, :2, 3], [math.atan2(pf.T_world_body[1, 0], pf.T_world_body[0, 0])])[0])
+        if s < map_begin:
+            continue
         if s >= s_end:
             break
         for c in cams:
@@ -229,7 +285,8 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
         bar.update(1)
     bar.close()
     if not imgs:
-        raise LogError(f"{by_index[0].path}: no map frame with LiDAR in the training segment (s < {s_end:.0f} m)")
+        raise LogError(f"{by_index[0].path}: no map frame with LiDAR in the {segment} segment "
+                       f"({map_begin:.0f} m <= s < {s_end:.0f} m)")
     np.save(cache_dir / "map_images.npy", np.stack(imgs))
     np.save(cache_dir / "map_poses.npy", np.stack(poses))
     np.save(cache_dir / "cand_uv.npy", np.concatenate(uvs))
@@ -243,9 +300,12 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
         t = by_index[i]
         imgs, poses, stamps, arcs = [], [], [], []
         bar = tqdm(desc=f"cache trial {i} {t.name}", unit="frame", disable=not progress, leave=False)
-        for pf in posed_frames(t.path, cams, topics, conf.online_spacing_m):
+        for pf in posed_frames(t.path, cams, topics, spacing,
+                               start_ns=_read_from(t.path, route, s_begin, topics)):
             T = pf.T_world_body
             s = float(route.arc_length(T[None, :2, 3], [math.atan2(T[1, 0], T[0, 0])])[0])
+            if s < s_begin:
+                continue
             if s >= s_end:
                 # the route is driven once from start to end: past s_end only held-out frames follow
                 break
@@ -256,15 +316,16 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
             bar.update(1)
         bar.close()
         if not imgs:
-            log.warning("trial %d: no frame in the training segment", i)
+            log.warning("trial %d: no frame in the %s segment", i, segment)
             continue
         np.save(cache_dir / f"online_{i:02d}_images.npy", np.stack(imgs))
         np.save(cache_dir / f"online_{i:02d}_poses.npy", np.stack(poses))
         online.append({"trial": i, "name": t.name, "condition": t.condition, "frames": len(imgs),
                        "stamps": stamps, "arc_length_m": arcs})
     if not online:
-        raise LogError(f"{data_dir}: no online frame in the training segment of trials {online_ids}")
+        raise LogError(f"{data_dir}: no online frame in the {segment} segment of trials {online_ids}")
     meta = {"version": CACHE_VERSION, "fingerprint": fp, "config": conf.model_dump(mode="json"),
+            "segment": segment, "online_spacing_m": spacing, "begin_m": s_begin, "end_m": s_end,
             "cameras": cameras, "camera_order": cams, "route_length_m": route.length_m,
             "held_out_start_m": route.held_out_start_m(conf.split), "training_end_m": s_end,
             "map": map_info, "online": online}

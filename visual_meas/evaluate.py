@@ -46,7 +46,7 @@ from da4ad.io.topics import TopicConfig
 from da4ad.metrics import AccuracyRow, accuracy_row, markdown_table
 
 from .calibration import nees, nees_report
-from .dataset import RouteCoordinate, SplitConfig, offset_transform, read_manifest
+from .dataset import RouteCoordinate, SplitConfig, first_stamp_at, offset_transform, read_manifest, weights_split
 from .frames import PosedFrame, ground_truth_track, posed_frames
 from .localizer import Localizer, compose_offset, default_weights_path, load_localizer_config, prior_vector, read_sidecar
 from .mapdb import MapDB
@@ -187,17 +187,10 @@ def write_csv(path: Path, results: list[FrameResult]) -> None:
 def held_out_frames(log_path: Path, cameras: list[str], route: RouteCoordinate, split: SplitConfig,
                     stride: int, max_frames: int | None, topics: TopicConfig = TopicConfig()) -> Iterator[PosedFrame]:
     """Every stride-th frame of a log inside the held-out segment (arc length >= its start)."""
-    track = ground_truth_track(log_path, topics)
     s0 = route.held_out_start_m(split)
-    # the first stamp on the held-out segment: frames are read from there on
-    t = np.arange(track.start_ns, track.end_ns, 100_000_000, dtype=np.int64)
-    pos, rot = track.interpolate(t)
-    yaw = rot.as_euler("ZYX")[:, 0]
-    s = route.arc_length(pos[:, :2], yaw)
-    inside = np.flatnonzero(s >= s0)
-    if inside.size == 0:
+    start = first_stamp_at(log_path, route, s0, topics)  # frames are read from there on
+    if start is None:
         return
-    start = int(t[inside[0]])
     n = 0
     for k, pf in enumerate(posed_frames(log_path, cameras, topics, 0.0, start_ns=start)):
         if k % stride:
@@ -245,7 +238,7 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
     out_dir.mkdir(parents=True, exist_ok=True)
     weights = Path(weights) if weights is not None else default_weights_path()
     info = read_sidecar(weights)
-    split = conf.split or SplitConfig(**info.get("train_config", {}).get("data", {}).get("split", {}))
+    split = conf.split or weights_split(info)
     manifest, trials = read_manifest(data_dir)
     route_ref = Path(route_log) if route_log is not None else [t for t in trials if t.index == 0][0].path
     route = RouteCoordinate(ground_truth_track(route_ref, topics))

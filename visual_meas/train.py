@@ -14,8 +14,11 @@
    JSON: iteration, elapsed time) every ``checkpoint_every`` iterations and at the end;
    ``resume`` continues from the checkpoint and, since pair i depends on (seed, i) only and the
    schedule on i only, ends with the weights an uninterrupted run would have;
-4. calibration: a map of the cached training map frames (WFPS, as build-map), the localizer on
-   ``calibration.frames`` fresh training-segment pairs, the factor fitted (:mod:`.calibration`);
+4. calibration (:func:`run_calibration`, also alone as :func:`recalibrate`): a map of the cached
+   map frames of ``calibration.segment`` (the training segment, or the validation strip: the
+   margin between the training end and the held-out start, never trained on, never evaluated;
+   WFPS, as build-map), the localizer on ``calibration.frames`` fresh pairs there, the factor
+   fitted (:mod:`.calibration`);
 5. the weights (safetensors) and their JSON: configs, the held-out rule and its arc lengths, the
    data used, the loss history, timing, the calibration and the exact command.
 
@@ -78,8 +81,11 @@ class LossConfig(StrictModel):
 class CalibrationConfig(StrictModel):
     """The covariance calibration after training."""
 
-    frames: int = Field(300, ge=0)  # training-segment pairs localized for the fit (0: skip)
+    frames: int = Field(300, ge=0)  # pairs localized for the fit (0: skip)
     method: Literal["mean", "median", "quantile", "spread"] = "spread"  # see calibration.py
+    segment: Literal["training", "validation"] = "training"  # where the pairs come from: the
+    # training segment or the margin strip before the held-out segment (never trained on)
+    spacing_m: float = Field(1.0, gt=0.0)  # m between cached online frames of the validation strip
     seed_offset: int = 1_000_003  # pairs drawn from seed + this (not the training stream)
 
 
@@ -337,9 +343,7 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
     calib: dict[str, Any] = {}
     t_cal = time.perf_counter()
     if conf.calibration.frames > 0:
-        cal, cal_stats = run_calibration(lfe, wfm, cache, conf, work, device, progress)
-        calib = {**cal.as_dict(), "training_segment_errors": cal_stats}
-        log.info("calibration factor %.3g (%s on %d frames)", calib["factor"], calib["method"], calib["samples"])
+        calib = calibration_record(lfe, wfm, data_dir, conf, work, device, progress)
     cal_s = time.perf_counter() - t_cal
 
     shutil.copyfile(tmp_weights, out.with_name(out.name + ".tmp"))
@@ -371,10 +375,58 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
     return out
 
 
+def calibration_record(lfe: LFE, wfm: WFM, data_dir: str | Path, conf: TrainConfig, work: Path,
+                       device: torch.device, progress: bool = True) -> dict[str, Any]:
+    """Build (or keep) the cache of ``calibration.segment``, fit there, and return the sidecar's
+    ``calibration`` entry (factor, spread model, the frames' errors and N/A statistics)."""
+    c = conf.calibration
+    if c.segment == "training":
+        cache_dir = work / "cache"
+        build_cache(data_dir, conf.data, cache_dir, progress=progress)
+    else:
+        cache_dir = work / "calibration_cache"
+        build_cache(data_dir, conf.data, cache_dir, progress=progress, segment="validation",
+                    online_spacing_m=c.spacing_m)
+    cache = TrainingCache(cache_dir)
+    cal, stats = run_calibration(lfe, wfm, cache, conf, work, device, progress)
+    log.info("calibration factor %.3g (%s on %d %s frames)", cal.factor, cal.method, cal.samples, c.segment)
+    return {**cal.as_dict(), "segment": c.segment,
+            "segment_m": [round(cache.meta.get("begin_m", 0.0), 1),
+                          round(cache.meta.get("end_m", cache.meta["training_end_m"]), 1)],
+            "segment_errors": stats}
+
+
+def recalibrate(conf: TrainConfig, data_dir: str | Path, weights: str | Path, out: str | Path | None = None,
+                work_dir: str | Path | None = None, command: str = "", progress: bool = True) -> Path:
+    """Fit the covariance calibration of existing weights anew (``da4ad calibrate``) and write it
+    into the sidecar JSON of ``out`` (default: the weights' own); the network is not changed."""
+    weights = Path(weights)
+    out = Path(out) if out is not None else weights
+    work = Path(work_dir) if work_dir is not None else Path(data_dir) / "da4ad_train" / out.stem
+    work.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(conf.num_threads)
+    device = resolve_device(conf.device)
+    from .localizer import load_network
+    lfe, wfm, _ = load_network(weights, device)
+    lfe.eval()
+    wfm.eval()
+    sidecar = read_sidecar(weights)
+    t = time.perf_counter()
+    calib = calibration_record(lfe, wfm, data_dir, conf, work, device, progress)
+    calib["recalibrated"] = {"command": command, "seconds": round(time.perf_counter() - t, 1),
+                             "previous": {k: sidecar.get("calibration", {}).get(k) for k in ("factor", "method", "segment")}}
+    if out != weights:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(weights, out.with_name(out.name + ".tmp"))
+        out.with_name(out.name + ".tmp").replace(out)
+    write_sidecar(out, {**sidecar, "calibration": calib})
+    return out
+
+
 def run_calibration(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainConfig, work: Path,
                     device: torch.device, progress: bool = True):
-    """Map of the cached training map frames, the localizer (factor 1) on fresh training pairs,
-    and the fitted :class:`~.calibration.Calibration`."""
+    """Map of the cache's map frames, the localizer (factor 1) on fresh pairs of its online
+    frames, and the fitted :class:`~.calibration.Calibration` with the frames' statistics."""
     map_path = work / "calibration_map.db"
     mconf = conf.mapping.model_copy(update={"cameras": list(cache.camera_order), "sift": False})
 
@@ -424,7 +476,7 @@ def run_calibration(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainConfig,
              "std_quantiles": {f"level{li}": {q: [float(v) for v in np.quantile(
                  np.array(level_stds)[:, li] * [1.0, 1.0, 180.0 / np.pi], float(q) / 100, axis=0)]
                  for q in ("50", "90", "99")} for li in range(len(level_stds[0]))}}
-    log.info("calibration frames (training segment): %s", stats)
+    log.info("calibration frames (%s): %s", cache.meta.get("segment", "training"), stats)
     if ok.sum() < max(10, 0.1 * len(ok)):
         log.warning("calibration: only %d of %d frames pass the N/A check; fitting on all of them",
                     int(ok.sum()), len(ok))

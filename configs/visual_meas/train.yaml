@@ -46,10 +46,15 @@ checkpoint_every: 250        # iterations between checkpoints
 log_every: 10                # iterations per CSV row (averaged)
 num_threads: 2               # torch CPU threads
 device: cpu                  # cpu | cuda | auto (GPU when present)
-calibration:                 # covariance factor fitted after training (training segment only)
+calibration:                 # covariance factor fitted after training (alone: da4ad calibrate)
   frames: 300                # pairs localized for the fit (0: skip)
   method: spread             # spread (per-frame factor from the volume's spread, likelihood fit) |
-                             # mean | median | quantile (95 % of the training NEES under chi2_95(3))
+                             # mean | median | quantile (95 % of the fitting NEES under chi2_95(3))
+  segment: training          # training: fresh pairs of the training segment (frames seen in training:
+                             # optimistic) | validation: the held_out_margin_m strip before the held-out
+                             # segment (never trained on, never evaluated; 60 m, not representative here:
+                             # held-out NEES 0.92 with it vs 4.38, README)
+  spacing_m: 1.0             # m between the validation strip's cached online frames
   seed_offset: 1000003       # calibration pairs come from seed + this
 mapping:                     # the calibration map (as build-map; cameras follow data.cameras)
   spacing_m: 3.0

@@ -13,10 +13,12 @@ import torch
 
 import da4ad.visual_meas.train as train_mod
 from da4ad.io.errors import InputError
-from da4ad.visual_meas.dataset import DataConfig, PairSampler, SamplerConfig, TrainingCache, build_cache, offset_transform
+from da4ad.visual_meas.dataset import (MAX_MAP_LEAD_M, DataConfig, PairSampler, SamplerConfig, TrainingCache,
+                                      build_cache, offset_transform)
 from da4ad.visual_meas.geometry import project_world_points
 from da4ad.visual_meas.localizer import load_network, read_sidecar
-from da4ad.visual_meas.train import OptimConfig, learning_rate, load_train_config
+from da4ad.visual_meas.train import OptimConfig, learning_rate, load_train_config, recalibrate
+from vm_sim import fresh_weights
 
 
 def _tiny(iterations: int = 2, calibration_frames: int = 0):
@@ -25,7 +27,7 @@ def _tiny(iterations: int = 2, calibration_frames: int = 0):
         "data": {"map_spacing_m": 1.0, "online_spacing_m": 1.0,
                  "split": {"held_out_fraction": 0.1, "held_out_margin_m": 0.0}},
         "sampler": {"keypoints_per_scale": 16, "num_candidates": 256, "prior_range_m": 1.0},
-        "calibration": {"frames": calibration_frames},
+        "calibration": {"frames": calibration_frames, "segment": "training"},
         "mapping": {"spacing_m": 1.0, "keypoints_per_scale": 16, "num_candidates": 256}})
 
 
@@ -115,6 +117,47 @@ def test_two_iterations_and_deterministic_resume(sim_data, tmp_path, monkeypatch
     other = train_mod.main(conf.model_copy(update={"seed": 1, "calibration": conf.calibration.model_copy(update={"frames": 0})}),
                            sim_data, tmp_path / "c" / "w.safetensors", tmp_path / "c" / "w.work", progress=False)
     assert any(not torch.equal(sa[k], v) for k, v in _state(other).items())
+
+
+def test_validation_strip_cache_and_recalibrate(sim_data, tmp_path) -> None:
+    """The calibration's frames come from the margin strip between the training end and the
+    held-out start (disjoint from both); recalibrating leaves the network untouched and records
+    the fit in the new weights' JSON."""
+    conf = load_train_config(None, {
+        "data": {"map_spacing_m": 1.0, "online_spacing_m": 1.0,
+                 "split": {"held_out_fraction": 0.2, "held_out_margin_m": 3.0}},
+        "sampler": {"keypoints_per_scale": 16, "num_candidates": 256, "prior_range_m": 1.0},
+        "calibration": {"frames": 6, "segment": "validation", "spacing_m": 0.5},
+        "mapping": {"spacing_m": 1.0, "keypoints_per_scale": 16, "num_candidates": 256}})
+    train = TrainingCache(build_cache(sim_data, conf.data, tmp_path / "train", progress=False)).meta
+    val = TrainingCache(build_cache(sim_data, conf.data, tmp_path / "val", progress=False,
+                                    segment="validation", online_spacing_m=0.5)).meta
+    assert val["segment"] == "validation" and val["online_spacing_m"] == 0.5
+    assert val["begin_m"] == pytest.approx(train["training_end_m"])
+    assert val["end_m"] == pytest.approx(train["held_out_start_m"]) and val["end_m"] - val["begin_m"] == pytest.approx(3.0)
+    arcs = [a for o in val["online"] for a in o["arc_length_m"]]
+    assert len(arcs) >= 2 and min(arcs) >= val["begin_m"] and max(arcs) < val["end_m"]
+    assert all(max(o["arc_length_m"]) < train["training_end_m"] for o in train["online"])  # disjoint
+    assert min(val["map"]["arc_length_m"]) >= val["begin_m"] - MAX_MAP_LEAD_M
+    assert max(val["map"]["arc_length_m"]) < val["end_m"]
+    assert val["fingerprint"] != train["fingerprint"]
+
+    weights = fresh_weights(tmp_path / "w.safetensors", calibration_factor=1.0)
+    out = recalibrate(conf, sim_data, weights, tmp_path / "w2.safetensors", tmp_path / "work",
+                      command="da4ad calibrate X", progress=False)
+    sa, sb = _state(weights), _state(out)
+    for k in sa:
+        torch.testing.assert_close(sa[k], sb[k], rtol=0, atol=0, msg=k)
+    cal = read_sidecar(out)["calibration"]
+    assert cal["segment"] == "validation" and cal["samples"] >= 1 and cal["factor"] > 0
+    assert cal["segment_m"] == [round(val["begin_m"], 1), round(val["end_m"], 1)]
+    assert cal["recalibrated"]["command"] == "da4ad calibrate X"
+    assert cal["recalibrated"]["previous"]["factor"] == 1.0
+    assert read_sidecar(weights)["calibration"] == {"factor": 1.0}  # the input is left alone
+
+    no_margin = conf.data.model_copy(update={"split": conf.data.split.model_copy(update={"held_out_margin_m": 0.0})})
+    with pytest.raises(InputError, match="no validation strip"):
+        build_cache(sim_data, no_margin, tmp_path / "none", progress=False, segment="validation")
 
 
 def test_resume_without_checkpoint_fails(sim_data, tmp_path) -> None:
