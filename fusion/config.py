@@ -115,7 +115,9 @@ class VisualConfig(StrictModel):
     """The DA4AD 3-DoF measurement: x, y, yaw = prior composed with the offset."""
 
     enabled: bool = True
-    inflation: PositiveFloat = 1.0  # multiplies the covariance rotated into the world
+    # multiplies the covariance rotated into the world: DA4AD's errors are correlated over
+    # consecutive frames (the same scene), which the filter would otherwise average as white
+    inflation: PositiveFloat = 3.0
     variance_floor: NonNegativeVector3 = (1.0e-4, 1.0e-4, 1.0e-6)  # m^2, m^2, rad^2 (diagonal)
     gate: GateConfig = GateConfig()
 

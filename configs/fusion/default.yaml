@@ -56,7 +56,10 @@ init:                                  # first state and alignment
 
 visual:                                # DA4AD: absolute x, y, yaw = prior composed with offset
   enabled: true                        # fuse DA4AD results
-  inflation: 1.0                       # multiplies the covariance rotated into the world
+  inflation: 3.0                       # multiplies the covariance rotated into the world: DA4AD's
+                                       # errors are correlated over consecutive frames, the filter
+                                       # treats them as white (da4ad tune on 4 training-segment
+                                       # windows, README); synthetic white measurements: 1
   variance_floor: [1.0e-4, 1.0e-4, 1.0e-6]   # m^2, m^2, rad^2 (diagonal of R)
   gate:                                # chi-square gate of this measurement type
     enabled: true                      # apply the chi-square gate (false: accept every measurement)

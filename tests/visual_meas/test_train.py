@@ -180,3 +180,32 @@ def test_data_config_rejects_trial_zero(sim_data, tmp_path) -> None:
         build_cache(tmp_path, DataConfig(), tmp_path / "y", progress=False)
     with pytest.raises(ValueError):
         SamplerConfig(keypoints_per_scale=0)
+
+
+def test_calibrate_cli(sim_data, tmp_path, capsys) -> None:
+    """``da4ad calibrate`` prints what it fitted; a split without a validation strip is a one-line
+    error naming the setting."""
+    import yaml
+
+    from da4ad.cli import main as cli_main
+
+    conf = {"data": {"map_spacing_m": 1.0, "online_spacing_m": 1.0,
+                     "split": {"held_out_fraction": 0.2, "held_out_margin_m": 3.0}},
+            "sampler": {"keypoints_per_scale": 16, "num_candidates": 256, "prior_range_m": 1.0},
+            "calibration": {"frames": 4, "segment": "validation"},
+            "mapping": {"spacing_m": 1.0, "keypoints_per_scale": 16, "num_candidates": 256}}
+    (tmp_path / "train.yaml").write_text(yaml.safe_dump(conf))
+    weights = fresh_weights(tmp_path / "w.safetensors", calibration_factor=1.0)
+    args = ["calibrate", str(sim_data), "--weights", str(weights), "--config", str(tmp_path / "train.yaml"), "-q"]
+    assert cli_main(args + ["--out", str(tmp_path / "o.safetensors"), "--work-dir", str(tmp_path / "work")]) == 0
+    out = capsys.readouterr().out
+    assert "validation frames" in out and "base factor" in out
+    assert read_sidecar(tmp_path / "o.safetensors")["calibration"]["segment"] == "validation"
+
+    conf["data"]["split"]["held_out_margin_m"] = 0.0
+    (tmp_path / "bad.yaml").write_text(yaml.safe_dump(conf))
+    bad = ["calibrate", str(sim_data), "--weights", str(weights), "--config", str(tmp_path / "bad.yaml"),
+           "--out", str(tmp_path / "b.safetensors"), "--work-dir", str(tmp_path / "work2"), "-q"]
+    assert cli_main(bad) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "held_out_margin_m" in err[0]
