@@ -73,45 +73,46 @@ def _cameras_arg(names: list[str] | None) -> list[str] | None:
     return names
 
 
-def cmd_train(args: argparse.Namespace) -> int:
+def _given(**values: object) -> dict:
+    """Config overrides from the options given on the command line (None: not given)."""
+    return {k: v for k, v in values.items() if v is not None}
+
+
+def _command_line(words: list[str], args: argparse.Namespace, flags: tuple[str, ...]) -> str:
+    """The exact command (recorded in the weights' JSON): ``words``, then every given flag."""
     import shlex
 
+    parts = list(words)
+    for flag in flags:
+        value = getattr(args, flag.lstrip("-").replace("-", "_"))
+        if value is not None:
+            parts += [flag, str(value)]
+    return " ".join(shlex.quote(x) for x in parts)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
     from da4ad.visual_meas.train import load_train_config
     from da4ad.visual_meas.train import main as train
 
-    overrides: dict = {}
-    if args.iterations is not None:
-        overrides["iterations"] = args.iterations
-    if args.device is not None:
-        overrides["device"] = args.device
-    conf = load_train_config(args.config, overrides)
-    parts = ["da4ad", "train", args.data_dir, "--out", args.out]
-    for flag, value in (("--config", args.config), ("--work-dir", args.work_dir),
-                        ("--iterations", args.iterations), ("--device", args.device)):
-        if value is not None:
-            parts += [flag, str(value)]
+    conf = load_train_config(args.config, _given(iterations=args.iterations, device=args.device))
+    command = _command_line(["da4ad", "train", args.data_dir, "--out", args.out], args,
+                            ("--config", "--work-dir", "--iterations", "--device"))
     out = train(conf, Path(args.data_dir), Path(args.out), args.work_dir, args.resume,
-                command=" ".join(shlex.quote(x) for x in parts), progress=not args.quiet)
+                command=command, progress=not args.quiet)
     print(f"weights: {out} (+ {out.with_suffix('.json').name})")
     return 0
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    import shlex
-
-    from da4ad.visual_meas.localizer import default_weights_path
+    from da4ad.visual_meas.localizer import default_weights_path, read_sidecar
     from da4ad.visual_meas.train import load_train_config, recalibrate
 
-    conf = load_train_config(args.config, {"device": args.device} if args.device else None)
+    conf = load_train_config(args.config, _given(device=args.device))
     weights = Path(args.weights) if args.weights else default_weights_path()
-    parts = ["da4ad", "calibrate", args.data_dir]
-    for flag, value in (("--weights", args.weights), ("--out", args.out), ("--config", args.config),
-                        ("--work-dir", args.work_dir), ("--device", args.device)):
-        if value is not None:
-            parts += [flag, str(value)]
-    out = recalibrate(conf, Path(args.data_dir), weights, args.out, args.work_dir,
-                      command=" ".join(shlex.quote(x) for x in parts), progress=not args.quiet)
-    from da4ad.visual_meas.localizer import read_sidecar
+    command = _command_line(["da4ad", "calibrate", args.data_dir], args,
+                            ("--weights", "--out", "--config", "--work-dir", "--device"))
+    out = recalibrate(conf, Path(args.data_dir), weights, args.out, args.work_dir, command=command,
+                      progress=not args.quiet)
     cal = read_sidecar(out)["calibration"]
     print(f"calibration of {out}: {cal['method']} on {cal['samples']} {cal['segment']} frames "
           f"(route {cal['segment_m'][0]:.0f}-{cal['segment_m'][1]:.0f} m), base factor {cal['factor']:.3g}; "
@@ -123,14 +124,8 @@ def cmd_build_map(args: argparse.Namespace) -> int:
     from da4ad.visual_meas.mapping import load_mapping_config, read_report
     from da4ad.visual_meas.mapping import main as build_map
 
-    overrides: dict = {}
-    if args.cameras:
-        overrides["cameras"] = _cameras_arg(args.cameras)
-    if args.keypoints:
-        overrides["keypoints"] = args.keypoints
-    if args.spacing is not None:
-        overrides["spacing_m"] = args.spacing
-    conf = load_mapping_config(args.config, overrides)
+    conf = load_mapping_config(args.config, _given(cameras=_cameras_arg(args.cameras) or None,
+                                                   keypoints=args.keypoints or None, spacing_m=args.spacing))
     out = build_map(conf, Path(args.mapping_log), Path(args.out), args.weights, overwrite=args.overwrite,
                     progress=not args.quiet)
     print(read_report(out).text())
@@ -161,16 +156,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from da4ad.visual_meas.evaluate import load_evaluate_config
     from da4ad.visual_meas.evaluate import main as evaluate
 
-    overrides: dict = {}
-    if args.frame_stride is not None:
-        overrides["frame_stride"] = args.frame_stride
-    if args.trials is not None:
-        overrides["trials"] = args.trials
-    if args.max_frames_per_trial is not None:
-        overrides["max_frames_per_trial"] = args.max_frames_per_trial
-    if args.no_table2:
-        overrides["table2"] = False
-    conf = load_evaluate_config(args.config, overrides)
+    conf = load_evaluate_config(args.config, _given(
+        frame_stride=args.frame_stride, trials=args.trials, max_frames_per_trial=args.max_frames_per_trial,
+        table2=False if args.no_table2 else None))
     path = evaluate(conf, Path(args.data_dir), Path(args.map), Path(args.out), args.weights, args.map_fps,
                     progress=not args.quiet, route_log=args.route_log)
     print(f"tables: {path} and {path.with_suffix('.md')}")
@@ -181,14 +169,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from da4ad.pipeline import load_replay_config
     from da4ad.replay import main as replay
 
-    overrides: dict = {}
-    if args.estimator:
-        overrides["estimator"] = args.estimator
-    if args.cameras:
-        overrides["cameras"] = _cameras_arg(args.cameras)
-    if args.baseline:
-        overrides["outputs"] = {"baseline": True}
-    cfg = load_replay_config(args.config, overrides)
+    cfg = load_replay_config(args.config, _given(
+        estimator=args.estimator or None, cameras=_cameras_arg(args.cameras) or None,
+        outputs={"baseline": True} if args.baseline else None))
     metrics = replay(Path(args.log), Path(args.map), Path(args.out), cfg, args.weights,
                      args.start, args.end, args.recover, progress=not args.quiet)
     print((metrics.parent / "report.md").read_text())
@@ -199,8 +182,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from da4ad.pipeline import load_replay_config
     from da4ad.tune import main as tune
 
-    overrides = {"fusion": args.base} if args.base else None
-    cfg = load_replay_config(args.config, overrides)
+    cfg = load_replay_config(args.config, _given(fusion=args.base or None))
     out, report = tune([Path(p) for p in args.logs], Path(args.map), Path(args.out), cfg, args.weights,
                        args.start_s, args.end_s)
     print(report.text())
