@@ -8,7 +8,8 @@
    15-state with F given. Targets from the issue: <= 10 us, i.e. <= 6.25x gtsam (1.6 us) and
    <= 1.79x filterpy (5.6 us) on the issue's machine.
 2. A fusion-only replay of precomputed measurements: real-time factor with and without
-   per-epoch outputs (FusedState with covariance at every IMU epoch), the smoother on a clip.
+   per-epoch outputs (FusedState with covariance at every IMU epoch), with the IMU fed per
+   sample and as array batches between DA4AD arrivals, the smoother on a clip.
 
 The propagation blocks of one replay are recorded and re-timed in isolation, interleaved with
 the references; each figure is the best of --repeats rounds (the machine is shared; the best
@@ -70,6 +71,23 @@ def feed(f: Eskf, ds: Dataset) -> None:
     f.flush()
 
 
+def feed_batched(f: Eskf, ds: Dataset, arrays: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+    """Arrival-order replay with the IMU samples between two DA4AD arrivals as one array batch
+    (feed_imu_batch: what a host with a buffered IMU driver does; the same outputs)."""
+    t, gyro, accel = arrays
+    vis, delay = ds.visual, ds.visual_delay_ns
+    arrival = np.array([m.stamp_ns + delay for m in vis], dtype=np.int64)
+    cut = np.searchsorted(t, arrival, side="left")  # measurement j arrives before sample cut[j]
+    lo = 0
+    for j, hi in enumerate(cut.tolist()):
+        if hi > lo:
+            f.feed_imu_batch(t[lo:hi], gyro[lo:hi], accel[lo:hi])
+            lo = hi
+        f.feed_visual(vis[j])
+    f.feed_imu_batch(t[lo:], gyro[lo:], accel[lo:])
+    f.flush()
+
+
 def clock(fn) -> tuple[float, float]:
     w0, c0 = time.perf_counter(), time.process_time()
     fn()
@@ -87,6 +105,7 @@ def main() -> None:
     n = len(ds.imu)
     acc = np.array([s.linear_acceleration for s in ds.imu])
     gyr = np.array([s.angular_velocity for s in ds.imu])
+    t_imu = np.array([s.stamp_ns for s in ds.imu], dtype=np.int64)
     dt = 1.0 / 200.0
     params = gtsam.PreintegrationCombinedParams.MakeSharedU(cfg.propagation.gravity)
     params.setAccelerometerCovariance(np.eye(3) * cfg.imu.accelerometer_noise_density ** 2)
@@ -139,6 +158,9 @@ def main() -> None:
         f.add_callback(outputs.append)
         w, c = clock(lambda: feed(f, ds))
         keep("replay_outputs", w, c)
+        f = Eskf(cfg, ds.height_map)
+        w, c = clock(lambda: feed_batched(f, ds, (t_imu, gyr, acc)))
+        keep("replay_batched", w, c)
 
     us = {k: (v[0] * 1e6, v[1] * 1e6) for k, v in best.items()}
     p, g, fp = us["propagate"], us["gtsam"], us["filterpy"]
@@ -155,8 +177,9 @@ def main() -> None:
     print(f"  ratio ours / filterpy {p[0] / fp[0]:.2f} (target <= {10 / 5.6:.2f})")
     print(f"  -> on the issue's machine (gtsam 1.6 us): ours ~ {1.6 * p[0] / g[0]:.1f} us/sample; "
           f"(filterpy 5.6 us): ~ {5.6 * p[0] / fp[0]:.1f} us/sample (target 10)")
-    for name, label in (("replay", "no outputs collected"),
-                        ("replay_outputs", "a FusedState per IMU epoch")):
+    for name, label in (("replay", "feed_imu per sample, no outputs collected"),
+                        ("replay_outputs", "feed_imu per sample, a FusedState per IMU epoch"),
+                        ("replay_batched", "feed_imu_batch between DA4AD arrivals, no outputs")):
         w, c = best[name]
         print(f"fusion-only replay ({label}): {args.seconds / w:6.1f}x real time wall "
               f"({args.seconds / c:.1f}x CPU), {w / n * 1e6:.1f} us per IMU sample all-in "

@@ -85,7 +85,9 @@ class RunResult:
 def run_dataset(estimator: Estimator, dataset: Dataset,
                 on_input: Callable[[object], None] | None = None) -> RunResult:
     """Feed ``dataset`` to ``estimator`` in arrival order (IMU at its stamp, measurements at
-    stamp + delay; ties: IMU first) and collect every fused epoch."""
+    stamp + delay; ties: IMU first) and collect every fused epoch. The IMU samples between two
+    measurement arrivals go in as one batch (``feed_imu_batch``, the same result) unless
+    ``on_input`` wants to see every input."""
     outputs: list[FusedState] = []
     estimator.add_callback(outputs.append)
     streams = [
@@ -94,10 +96,28 @@ def run_dataset(estimator: Estimator, dataset: Dataset,
         ((g.stamp_ns + dataset.gnss_delay_ns, 2, i, g) for i, g in enumerate(dataset.gnss)),
     ]
     feed = (estimator.feed_imu, estimator.feed_visual, estimator.feed_gnss)
-    for _, kind, _, item in heapq.merge(*streams, key=lambda e: (e[0], e[1], e[2])):
+    t = np.array([s.stamp_ns for s in dataset.imu], dtype=np.int64)
+    gyro = np.array([s.angular_velocity for s in dataset.imu], dtype=float).reshape(-1, 3)
+    accel = np.array([s.linear_acceleration for s in dataset.imu], dtype=float).reshape(-1, 3)
+    first = None  # first IMU index of the pending batch
+
+    def push(end: int) -> None:
+        if first is not None:
+            estimator.feed_imu_batch(t[first:end], gyro[first:end], accel[first:end])
+
+    last = 0
+    for _, kind, i, item in heapq.merge(*streams, key=lambda e: (e[0], e[1], e[2])):
         if on_input is not None:
             on_input(item)
-        feed[kind](item)  # type: ignore[operator]
+            feed[kind](item)  # type: ignore[operator]
+        elif kind == 0:
+            first = i if first is None else first
+            last = i + 1
+        else:
+            push(last)
+            first = None
+            feed[kind](item)  # type: ignore[operator]
+    push(last)
     estimator.flush()
     return RunResult(outputs, estimator.diagnostics, estimator.update_results())
 

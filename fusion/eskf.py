@@ -28,7 +28,8 @@ from da4ad.io.records import FilterStatus, FusedState, GnssFix, ImuSample, Visua
 
 from .config import FusionConfig, load_fusion_config
 from .estimator import Diagnostics, EpochCallback, status_of
-from .history import Aux, ImuIntake, ImuLog, MeasurementLog, Record, Verdict, interpolate
+from .history import (Aux, ImuIntake, ImuLog, MeasurementLog, Record, Verdict, imu_batch,
+                      interpolate, samples_of)
 from .initializer import Fix, Initializer, given_state, gnss_fix, visual_fix
 from .propagator import Propagator, PropagatorOptions
 from .so3 import quaternion_from_rotation, yaw_and_jacobian, yaw_of
@@ -136,6 +137,24 @@ class Eskf:
             self._try_initialize()
         elif self._pending_imu >= self.config.propagation.batch_size:
             self._run(t - self._hold_ns, partial=False)
+
+    def feed_imu_batch(self, stamps_ns: np.ndarray, angular_velocity: np.ndarray,
+                       linear_acceleration: np.ndarray) -> None:
+        """IMU samples as arrays: stamps (N,) int ns, angular_velocity (N, 3) rad/s,
+        linear_acceleration (N, 3) m/s^2 (body). The same result as N feed_imu calls; a batch
+        of plain appends after initialization (finite, increasing, newer, no jump) is taken
+        in one step instead of sample by sample."""
+        t, readings = imu_batch(stamps_ns, angular_velocity, linear_acceleration)
+        if t.shape[0] == 0:
+            return
+        if not self._records or not self._intake.check_batch(self._imu, t, readings, self._diag):
+            for sample in samples_of(t, readings):
+                self.feed_imu(sample)
+            return
+        self._imu.extend(t, readings)
+        self._pending_imu += t.shape[0]
+        if self._pending_imu >= self.config.propagation.batch_size:
+            self._run(int(t[-1]) - self._hold_ns, partial=False)
 
     def feed_visual(self, meas: VisualMeasurement) -> None:
         """One DA4AD result. N/A: counted, predict only. Late results rewind."""

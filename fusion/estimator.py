@@ -79,6 +79,10 @@ class Estimator(Protocol):
     def feed_imu(self, sample: ImuSample) -> None:
         """One IMU sample (body frame)."""
 
+    def feed_imu_batch(self, stamps_ns: np.ndarray, angular_velocity: np.ndarray,
+                       linear_acceleration: np.ndarray) -> None:
+        """IMU samples as arrays (N,) ns, (N, 3) rad/s, (N, 3) m/s^2: the same as N feed_imu."""
+
     def feed_visual(self, meas: VisualMeasurement) -> None:
         """One DA4AD result (N/A results are counted and predict only)."""
 

@@ -74,6 +74,27 @@ class ImuLog:
         self._d[self._end] = reading
         self._end += 1
 
+    def extend(self, stamps_ns: np.ndarray, readings: np.ndarray) -> None:
+        """Add samples (N,) int ns with readings (N, 6), all newer than every stored one and
+        strictly increasing (the caller checked)."""
+        n = stamps_ns.shape[0]
+        if self._end + n > self._t.shape[0]:
+            self._grow(self._end - self._start + n)
+        self._t[self._end:self._end + n] = stamps_ns
+        self._d[self._end:self._end + n] = readings
+        self._end += n
+
+    def _grow(self, needed: int) -> None:
+        """Move the live samples to the front of arrays with room for ``needed`` samples (twice
+        that when the current ones are too small)."""
+        n = self._end - self._start
+        cap = self._t.shape[0] if needed <= self._t.shape[0] else 2 * needed
+        t = np.empty(cap, dtype=np.int64)
+        d = np.empty((cap, 6))
+        t[:n] = self._t[self._start:self._end]
+        d[:n] = self._d[self._start:self._end]
+        self._t, self._d, self._start, self._end = t, d, 0, n
+
     def contains(self, stamp_ns: int) -> bool:
         """True when a sample with exactly this stamp is stored."""
         t = self.times
@@ -185,6 +206,42 @@ class ImuIntake:
             diag.imu_gaps += 1
             diag.max_imu_gap_s = max(diag.max_imu_gap_s, gap * 1e-9)
         return Verdict.APPEND, t, reading
+
+    def check_batch(self, log: ImuLog, stamps: np.ndarray, readings: np.ndarray, diag: Any) -> bool:
+        """True (and the batch counted as received, its gaps counted) when every sample would
+        be a plain APPEND: finite, strictly increasing, newer than the stored ones, no jump.
+        False leaves everything untouched: feed the samples one by one."""
+        newest = log.newest
+        if newest is None or not np.isfinite(readings).all():
+            return False
+        gaps = np.diff(stamps, prepend=newest)
+        if gaps.min() <= 0 or gaps.max() > self.max_jump_ns:
+            return False
+        diag.imu_received += stamps.shape[0]
+        long = gaps > self.max_gap_ns
+        if long.any():
+            diag.imu_gaps += int(long.sum())
+            diag.max_imu_gap_s = max(diag.max_imu_gap_s, float(gaps.max()) * 1e-9)
+        self._stale = 0
+        return True
+
+
+def imu_batch(stamps_ns: np.ndarray, angular_velocity: np.ndarray, linear_acceleration: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Checked arrays of a batch of IMU samples: (stamps (N,) int64 ns, readings (N, 6) gyro
+    then accel); InputError on wrong shapes."""
+    t = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+    w = np.asarray(angular_velocity, dtype=float)
+    a = np.asarray(linear_acceleration, dtype=float)
+    if w.shape != (t.shape[0], 3) or a.shape != (t.shape[0], 3):
+        raise InputError(f"IMU batch: expected angular_velocity and linear_acceleration of shape "
+                         f"({t.shape[0]}, 3) for {t.shape[0]} stamps, got {w.shape} and {a.shape}")
+    return t, np.concatenate([w, a], axis=1)
+
+
+def samples_of(stamps: np.ndarray, readings: np.ndarray) -> list[ImuSample]:
+    """The batch as ImuSample records (the per-sample path)."""
+    return [ImuSample(int(t), r[:3], r[3:]) for t, r in zip(stamps.tolist(), readings)]
 
 
 def interpolate(t0: int, r0: np.ndarray, t1: int, r1: np.ndarray, t: int) -> np.ndarray:

@@ -53,7 +53,7 @@ from da4ad.io.records import FilterStatus, FusedState, GnssFix, ImuSample, Visua
 
 from .config import FusionConfig, load_fusion_config
 from .estimator import Diagnostics, EpochCallback, status_of
-from .history import ImuIntake, ImuLog, Verdict
+from .history import ImuIntake, ImuLog, Verdict, imu_batch, samples_of
 from .initializer import Initializer, given_state, gnss_fix, visual_fix
 from .propagator import PropagationBlock, Propagator, PropagatorOptions
 from .state import IDX_BA, IDX_BG, IDX_P, IDX_TH, IDX_V, State
@@ -176,6 +176,13 @@ class FixedLagSmoother:
             self._try_start()
         else:
             self._advance(t - self._hold_ns)
+
+    def feed_imu_batch(self, stamps_ns: np.ndarray, angular_velocity: np.ndarray,
+                       linear_acceleration: np.ndarray) -> None:
+        """IMU samples as arrays (see Eskf.feed_imu_batch), taken one by one (the smoother
+        builds its factors per sample)."""
+        for sample in samples_of(*imu_batch(stamps_ns, angular_velocity, linear_acceleration)):
+            self.feed_imu(sample)
 
     def feed_visual(self, meas: VisualMeasurement) -> None:
         """One DA4AD result at its own stamp (late ones inside the window are inserted)."""

@@ -142,6 +142,62 @@ def test_duplicate_out_of_order_and_nan_imu_samples(drive):
     same_state(ref.latest(), f.latest())
 
 
+def feed_batched(f: Eskf, imu, visual, delay_ns=0):
+    """As feed_all, with the IMU samples between two measurement arrivals as one batch."""
+    j, batch = 0, []
+
+    def push():
+        if batch:
+            f.feed_imu_batch(np.array([s.stamp_ns for s in batch]),
+                             np.array([s.angular_velocity for s in batch]),
+                             np.array([s.linear_acceleration for s in batch]))
+            batch.clear()
+
+    for s in imu:
+        while j < len(visual) and visual[j].stamp_ns + delay_ns < s.stamp_ns:
+            push()
+            f.feed_visual(visual[j])
+            j += 1
+        batch.append(s)
+    push()
+    for m in visual[j:]:
+        f.feed_visual(m)
+    f.flush()
+
+
+def test_imu_batches_give_the_per_sample_result(drive):
+    """Arrays of IMU samples (clean batches in one step; batches with a NaN, a duplicate or an
+    out-of-order sample sample by sample) give the outputs and counters of feed_imu calls (all
+    but the rewind counts: the processing runs at other moments)."""
+    ds, _ = drive
+    imu = list(ds.imu[:1400])
+    imu[700], imu[701] = imu[701], imu[700]  # one late sample
+    imu.insert(900, imu[899])  # one duplicate
+    imu.insert(1000, ImuSample(imu[999].stamp_ns + 1, np.array([np.nan, 0.0, 0.0]),
+                               imu[999].linear_acceleration))
+    imu = imu[:600] + imu[640:]  # a 0.2 s gap
+    vis = [m for m in ds.visual if m.stamp_ns < imu[-1].stamp_ns]
+    runs = []
+    for feed in (feed_all, feed_batched):
+        f = Eskf(matched_config(), ds.height_map)
+        outs = []
+        f.add_callback(outs.append)
+        feed(f, imu, vis, delay_ns=30_000_000)
+        runs.append((f, outs))
+    (a, oa), (b, ob) = runs
+    assert [o.stamp_ns for o in oa] == [o.stamp_ns for o in ob] and len(oa) > 1000
+    for x, y in zip(oa[::50] + oa[-1:], ob[::50] + ob[-1:]):
+        same_state(x, y)
+    da, db = a.diagnostics.as_dict(), b.diagnostics.as_dict()
+    for key in ("rewinds", "reprocessed_samples"):  # batches are processed at other moments
+        da.pop(key), db.pop(key)
+    assert da == db
+    assert da["imu_gaps"] == 1 and da["imu_duplicates"] == 1 and da["imu_nonfinite"] == 1
+    assert da["imu_out_of_order"] == 1
+    with pytest.raises(InputError, match=r"shape \(3, 3\)"):
+        b.feed_imu_batch(np.arange(3), np.zeros((3, 3)), np.zeros((2, 3)))
+
+
 def test_imu_gap_is_bridged_and_counted(drive):
     ds, _ = drive
     imu = ds.imu[:600] + ds.imu[640:1200]  # 0.2 s without IMU
