@@ -1,6 +1,6 @@
 # da4ad train: the default model (visual_meas/train.py). Units in comments. Budget: <= 60 min on 2 CPU cores.
 seed: 0                      # pairs, keypoints and augmentation derive from it (same seed: same weights)
-iterations: 10000            # optimizer steps (about 0.27 s each on 2 free cores)
+iterations: 18000            # optimizer steps (0.14 s each on 2 free cores, measured: about 43 min)
 batch_size: 1                # pairs per step (one camera per step)
 data:                        # the training cache (read once from the logs)
   cameras: [front]           # cameras whose images become pairs (map camera = online camera)

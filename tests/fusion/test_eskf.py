@@ -198,6 +198,24 @@ def test_imu_batches_give_the_per_sample_result(drive):
         b.feed_imu_batch(np.arange(3), np.zeros((3, 3)), np.zeros((2, 3)))
 
 
+def test_imu_log_extend_grows_and_keeps_order():
+    """Batches appended past the capacity (live samples moved, arrays doubled) read back as
+    the samples given; pruning then extending keeps the order."""
+    from da4ad.fusion.history import ImuLog
+
+    log = ImuLog(capacity=8)
+    t = np.arange(1, 31, dtype=np.int64) * 5_000_000
+    r = np.arange(30 * 6, dtype=float).reshape(30, 6)
+    log.extend(t[:5], r[:5])
+    log.append(int(t[5]), r[5].tolist())
+    log.extend(t[6:20], r[6:20])  # past the capacity: grows
+    log.prune_before(int(t[10]))  # keeps the last sample before it
+    log.extend(t[20:], r[20:])
+    np.testing.assert_array_equal(log.times, t[9:])
+    np.testing.assert_array_equal(log.readings, r[9:])
+    assert log.newest == int(t[-1]) and log.oldest == int(t[9])
+
+
 def test_imu_gap_is_bridged_and_counted(drive):
     ds, _ = drive
     imu = ds.imu[:600] + ds.imu[640:1200]  # 0.2 s without IMU
