@@ -53,12 +53,14 @@ class ImuLog:
     def oldest(self) -> int | None:
         return int(self._t[self._start]) if self._end > self._start else None
 
-    def _make_room(self) -> None:
-        n = self._end - self._start
-        if self._end < self._t.shape[0]:
+    def _make_room(self, extra: int = 1) -> None:
+        """Room for ``extra`` more samples at the end: the live samples move to the front of
+        new arrays, doubled while they would be more than half full."""
+        if self._end + extra <= self._t.shape[0]:
             return
+        n = self._end - self._start
         cap = self._t.shape[0]
-        if n > cap // 2:
+        while n + extra > cap // 2:
             cap *= 2
         t = np.empty(cap, dtype=np.int64)
         d = np.empty((cap, 6))
@@ -68,8 +70,7 @@ class ImuLog:
 
     def append(self, stamp_ns: int, reading: list[float]) -> None:
         """Add a sample newer than every stored one; reading = 6 floats (gyro, accel)."""
-        if self._end == self._t.shape[0]:
-            self._make_room()
+        self._make_room()
         self._t[self._end] = stamp_ns
         self._d[self._end] = reading
         self._end += 1
@@ -78,22 +79,10 @@ class ImuLog:
         """Add samples (N,) int ns with readings (N, 6), all newer than every stored one and
         strictly increasing (the caller checked)."""
         n = stamps_ns.shape[0]
-        if self._end + n > self._t.shape[0]:
-            self._grow(self._end - self._start + n)
+        self._make_room(n)
         self._t[self._end:self._end + n] = stamps_ns
         self._d[self._end:self._end + n] = readings
         self._end += n
-
-    def _grow(self, needed: int) -> None:
-        """Move the live samples to the front of arrays with room for ``needed`` samples (twice
-        that when the current ones are too small)."""
-        n = self._end - self._start
-        cap = self._t.shape[0] if needed <= self._t.shape[0] else 2 * needed
-        t = np.empty(cap, dtype=np.int64)
-        d = np.empty((cap, 6))
-        t[:n] = self._t[self._start:self._end]
-        d[:n] = self._d[self._start:self._end]
-        self._t, self._d, self._start, self._end = t, d, 0, n
 
     def contains(self, stamp_ns: int) -> bool:
         """True when a sample with exactly this stamp is stored."""

@@ -48,7 +48,8 @@ from da4ad.io.records import CameraFrame
 
 from .calibration import calibrate, offset_errors
 from .dataset import DataConfig, Pair, PairSampler, SamplerConfig, TrainingCache, build_cache, cache_fingerprint
-from .localizer import Localizer, load_localizer_config, read_sidecar, read_tensors, save_network, write_sidecar
+from .localizer import (Localizer, load_localizer_config, load_network, read_sidecar, read_tensors, save_network,
+                        write_sidecar)
 from .losses import DEG_PER_RAD, cascade_losses
 from .mapdb import MapDB
 from .mapping import MapInputFrame, MappingConfig, images_to_tensor, resolve_device, sample_features, write_map
@@ -128,7 +129,6 @@ def learning_rate(conf: OptimConfig, iteration: int, total: int) -> float:
 def build_networks(conf: TrainConfig) -> tuple[LFE, WFM]:
     """Fresh (seeded) or ``init_weights`` networks."""
     if conf.init_weights:
-        from .localizer import load_network
         lfe, wfm, _ = load_network(conf.init_weights)
         return lfe, wfm
     wfm_conf = dict(conf.wfm)
@@ -254,8 +254,7 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
     ``DATA_DIR/da4ad_train/<out stem>``, beside the data it derives from and never inside the
     package) holds the cache, checkpoints and the CSV loss log."""
     out = Path(out)
-    work = Path(work_dir) if work_dir is not None else Path(data_dir) / "da4ad_train" / out.stem
-    work.mkdir(parents=True, exist_ok=True)
+    work = _work_dir(data_dir, out, work_dir)
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.is_file() and not resume:
         info = read_sidecar(out)
@@ -346,8 +345,7 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
         calib = calibration_record(lfe, wfm, data_dir, conf, work, device, progress)
     cal_s = time.perf_counter() - t_cal
 
-    shutil.copyfile(tmp_weights, out.with_name(out.name + ".tmp"))
-    out.with_name(out.name + ".tmp").replace(out)
+    _copy_atomic(tmp_weights, out)
     meta = cache.meta
     sidecar = {
         "format": "da4ad-network-1",
@@ -373,6 +371,20 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
     }
     write_sidecar(out, sidecar)
     return out
+
+
+def _work_dir(data_dir: str | Path, out: Path, work_dir: str | Path | None) -> Path:
+    """The work folder (created): ``work_dir``, default DATA_DIR/da4ad_train/<out stem>."""
+    work = Path(work_dir) if work_dir is not None else Path(data_dir) / "da4ad_train" / out.stem
+    work.mkdir(parents=True, exist_ok=True)
+    return work
+
+
+def _copy_atomic(src: Path, dst: Path) -> None:
+    """Copy through a temporary beside ``dst`` so a reader never sees half a weights file."""
+    tmp = dst.with_name(dst.name + ".tmp")
+    shutil.copyfile(src, tmp)
+    tmp.replace(dst)
 
 
 def calibration_record(lfe: LFE, wfm: WFM, data_dir: str | Path, conf: TrainConfig, work: Path,
@@ -402,11 +414,9 @@ def recalibrate(conf: TrainConfig, data_dir: str | Path, weights: str | Path, ou
     into the sidecar JSON of ``out`` (default: the weights' own); the network is not changed."""
     weights = Path(weights)
     out = Path(out) if out is not None else weights
-    work = Path(work_dir) if work_dir is not None else Path(data_dir) / "da4ad_train" / out.stem
-    work.mkdir(parents=True, exist_ok=True)
+    work = _work_dir(data_dir, out, work_dir)
     torch.set_num_threads(conf.num_threads)
     device = resolve_device(conf.device)
-    from .localizer import load_network
     lfe, wfm, _ = load_network(weights, device)
     lfe.eval()
     wfm.eval()
@@ -417,8 +427,7 @@ def recalibrate(conf: TrainConfig, data_dir: str | Path, weights: str | Path, ou
                              "previous": {k: sidecar.get("calibration", {}).get(k) for k in ("factor", "method", "segment")}}
     if out != weights:
         out.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(weights, out.with_name(out.name + ".tmp"))
-        out.with_name(out.name + ".tmp").replace(out)
+        _copy_atomic(weights, out)
     write_sidecar(out, {**sidecar, "calibration": calib})
     return out
 
