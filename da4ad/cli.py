@@ -158,7 +158,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     conf = load_evaluate_config(args.config, _given(
         frame_stride=args.frame_stride, trials=args.trials, max_frames_per_trial=args.max_frames_per_trial,
-        table2=False if args.no_table2 else None))
+        table2=False if args.no_table2 else None, methods=args.methods,
+        prior={"mode": args.prior} if args.prior else None))
     path = evaluate(conf, Path(args.data_dir), Path(args.map), Path(args.out), args.weights, args.map_fps,
                     progress=not args.quiet, route_log=args.route_log)
     print(f"tables: {path} and {path.with_suffix('.md')}")
@@ -299,6 +300,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame-stride", type=int, help="every n-th held-out frame")
     p.add_argument("--max-frames-per-trial", type=int, help="cap per trial")
     p.add_argument("--no-table2", action="store_true", help="skip the WFPS/FPS x weighted/reduce table")
+    p.add_argument("--methods", type=_name_list, help="e.g. da4ad_1cam,sift_1cam (default: the config's)")
+    p.add_argument("--prior", choices=["chained", "uniform"],
+                   help="chained: the paper's (previous estimate + increment); uniform: +-1 m offsets per frame")
     p.add_argument("--route-log", help="log whose ground truth defines the route's arc length (default: "
                    "DATA_DIR's trial 0; name the full route's mapping log for --segment data)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

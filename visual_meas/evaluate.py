@@ -3,8 +3,10 @@
 
 evaluate: ``main(conf, data_dir, map_path, out_dir) -> Path`` reads the held-out segment (the
 last 30 % of the route by arc length, the split of the weights' JSON) of trials 1..n, every
-``frame_stride``-th camera frame, draws one prior per frame (ground truth composed with a seeded
-uniform offset inside the coarse search range; the same prior for every method) and runs
+``frame_stride``-th camera frame, gives each frame a prior (by default ground truth composed
+with a seeded uniform offset inside the coarse search range, the same for every method; or the
+paper's protocol: each method's previous estimate moved by the ground-truth increment plus
+noise; :class:`PriorConfig`) and runs
 
 - DA4AD with one camera and with three cameras (when the map and logs hold the rig),
 - the SIFT + PnP baseline with one and three cameras (the paper's HFNet++SIFT row),
@@ -30,7 +32,7 @@ import logging
 import math
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -57,10 +59,21 @@ RIG3 = ["front", "front_left", "front_right"]
 
 
 class PriorConfig(StrictModel):
-    """Per-frame prior errors of the evaluation: uniform offsets (in the truth's body frame)."""
+    """The prior of every evaluated frame.
 
+    uniform (default): every frame takes ground truth composed with a uniform offset (in the
+    truth's body frame), the same for every method: each frame tests the whole coarse search
+    range on its own.
+    chained (the paper's protocol, its section 4.1): each method's own previous estimate (its
+    prior where it said N/A) moved by the ground-truth increment and a white-noise offset, as
+    an INS would predict it; the first frame of each trial takes a uniform offset.
+    """
+
+    mode: Literal["uniform", "chained"] = "uniform"
     range_m: float = Field(1.0, ge=0.0)  # m, dx and dy uniform in +-this
     range_deg: float = Field(1.0, ge=0.0)  # deg, dyaw uniform in +-this
+    sigma_m: float = Field(0.05, ge=0.0)  # m/sqrt(s), increment noise density of dx, dy (chained)
+    sigma_deg: float = Field(0.05, ge=0.0)  # deg/sqrt(s), increment noise density of dyaw (chained)
 
 
 class EvaluateConfig(StrictModel):
@@ -211,6 +224,20 @@ def draw_prior(T_true: np.ndarray, rng: np.random.Generator, conf: PriorConfig) 
     return T_true @ np.linalg.inv(offset_transform(d)), d
 
 
+def increment_noise(dt: float, sigma_m: float, sigma_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """White noise (dx m, dy m, dyaw rad) over dt seconds for densities sigma_m (m/sqrt(s)) and
+    sigma_deg (deg/sqrt(s))."""
+    q = np.array([sigma_m, sigma_m, math.radians(sigma_deg)])
+    return rng.normal(size=3) * q * math.sqrt(max(dt, 0.0))
+
+
+def chained_prior(T_estimate: np.ndarray, T_true_before: np.ndarray, T_true: np.ndarray,
+                  noise: np.ndarray) -> np.ndarray:
+    """The paper's prior (4x4 T_world_prior): the previous estimate moved by the ground-truth
+    increment since then, times a noise offset (dx, dy, dyaw) in the prior's body frame."""
+    return T_estimate @ np.linalg.inv(T_true_before) @ T_true @ offset_transform(noise)
+
+
 def map_cameras(map_path: str | Path) -> list[str]:
     """Camera names of a map's first frame."""
     with MapDB.open(map_path) as db:
@@ -287,23 +314,41 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
 
     t_start = time.perf_counter()
     total = 0
+    pc = conf.prior
     for t in online:
         frames = held_out_frames(t.path, read_cams, route, split, conf.frame_stride, conf.max_frames_per_trial, topics)
+        last_estimate: dict[str, np.ndarray] = {}  # method -> its estimate (T_world_body) at the previous frame
+        last_truth, last_ns = None, 0
         for k, pf in enumerate(tqdm(frames, desc=f"evaluate trial {t.index} {t.name}", unit="frame",
                                     disable=not progress, leave=False)):
             rng = np.random.default_rng([conf.seed, t.index, k])
-            T_prior, d = draw_prior(pf.T_world_body, rng, conf.prior)
+            T_true = pf.T_world_body
+            T_uniform, d_uniform = draw_prior(T_true, rng, pc)
+            # drawn on every frame, so the noise is the same for every method
+            noise = increment_noise((pf.stamp_ns - last_ns) * 1e-9, pc.sigma_m, pc.sigma_deg, rng)
+
+            def prior_of(name: str) -> tuple[np.ndarray, np.ndarray]:
+                if pc.mode == "uniform" or name not in last_estimate or last_truth is None:
+                    return T_uniform, d_uniform
+                T_prior = chained_prior(last_estimate[name], last_truth, T_true, noise)
+                return T_prior, prior_vector(np.linalg.inv(T_prior) @ T_true)
+
+            def record(name: str, localize: Callable[[np.ndarray], VisualMeasurement]) -> None:
+                T_prior, d = prior_of(name)
+                m = localize(T_prior)
+                runs[name].results.append(frame_result(t.index, t.condition, T_true, T_prior, d, m))
+                last_estimate[name] = compose_offset(T_prior, m.offset) if m.available else T_prior
+
             cf = {f.camera: f for f in pf.camera_frames()}
             for name, (loc, cams, marg) in locs.items():
                 if name in ("table2_wfps_reduce",) and "da4ad_1cam" in runs:
                     continue  # the same run as da4ad_1cam (filled in below)
-                m = loc.localize([cf[c] for c in cams], T_prior, marg)
-                runs[name].results.append(frame_result(t.index, t.condition, pf.T_world_body, T_prior, d, m))
+                record(name, lambda T, loc=loc, cams=cams, marg=marg: loc.localize([cf[c] for c in cams], T, marg))
             for name in ("sift_1cam", "sift_3cam"):
                 if name in runs and sift is not None:
                     cams = [conf.one_camera] if name == "sift_1cam" else list(conf.rig)
-                    m = sift.localize([cf[c] for c in cams], T_prior)
-                    runs[name].results.append(frame_result(t.index, t.condition, pf.T_world_body, T_prior, d, m))
+                    record(name, lambda T, cams=cams: sift.localize([cf[c] for c in cams], T))
+            last_truth, last_ns = T_true, int(pf.stamp_ns)
             total += 1
     if "table2_wfps_reduce" in runs and "da4ad_1cam" in runs:
         runs["table2_wfps_reduce"].results = runs["da4ad_1cam"].results
@@ -419,8 +464,7 @@ class DriftConfig(StrictModel):
 
 def drift_step(e: np.ndarray, dt: float, conf: DriftConfig, rng: np.random.Generator) -> np.ndarray:
     """One step of the prior error (dx, dy, dyaw) process over dt seconds."""
-    q = np.array([conf.sigma_m, conf.sigma_m, math.radians(conf.sigma_deg)])
-    w = rng.normal(size=3) * q * math.sqrt(max(dt, 0.0))
+    w = increment_noise(dt, conf.sigma_m, conf.sigma_deg, rng)
     if conf.tau_s is None:
         return e + w
     a = math.exp(-dt / conf.tau_s)
@@ -457,9 +501,8 @@ def localize_log(log_path: str | Path, map_path: str | Path, out_dir: str | Path
             T_prior = T_true @ np.linalg.inv(offset_transform(e))
         else:
             # chained: the previous estimate moved by the ground-truth increment plus noise
-            inc = np.linalg.inv(last_T) @ T_true
-            noise = drift_step(np.zeros(3), dt, drift.model_copy(update={"tau_s": None}), rng)
-            T_prior = last_est @ inc @ offset_transform(noise)
+            noise = increment_noise(dt, drift.sigma_m, drift.sigma_deg, rng)
+            T_prior = chained_prior(last_est, last_T, T_true, noise)
         d = prior_vector(np.linalg.inv(T_prior) @ T_true)
         m = loc.localize(pf.camera_frames(), T_prior)
         results.append(frame_result(0, "", T_true, T_prior, d, m))

@@ -13,7 +13,9 @@ import pytest
 
 from da4ad.cli import build_parser
 from da4ad.visual_meas.dataset import RouteCoordinate, SplitConfig
-from da4ad.visual_meas.evaluate import (DriftConfig, EvaluateConfig, drift_step, localize_log, main)
+from da4ad.visual_meas.evaluate import (DriftConfig, EvaluateConfig, PriorConfig, chained_prior, drift_step,
+                                        localize_log, main)
+from da4ad.visual_meas.localizer import compose_offset, prior_vector
 from da4ad.visual_meas.frames import ground_truth_track
 
 
@@ -21,7 +23,8 @@ from da4ad.visual_meas.frames import ground_truth_track
 def evaluation(sim_data, sim_map, fresh_weights_file, tmp_path_factory):
     out = tmp_path_factory.mktemp("eval")
     conf = EvaluateConfig(frame_stride=4, split=SplitConfig(held_out_fraction=0.5, held_out_margin_m=0.0),
-                          methods=["da4ad_1cam", "sift_1cam"], localizer={"na_max_std": []})
+                          methods=["da4ad_1cam", "sift_1cam"], localizer={"na_max_std": []},
+                          prior=PriorConfig(mode="uniform"))
     path = main(conf, sim_data, sim_map, out, fresh_weights_file, progress=False)
     return out, json.loads(path.read_text())
 
@@ -57,6 +60,48 @@ def test_evaluate_writes_the_tables(evaluation, sim_data) -> None:
     assert [r["true_dx"] for r in a] == [r["true_dx"] for r in rows]
     assert res["maps"]["main"]["mb_per_km_da4ad"] > 0
     assert res["held_out"]["route_log"].endswith("00_map_noon.mcap")  # the default route reference
+
+
+def _se2(x: float, y: float, yaw: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    T[:2, 3] = [x, y]
+    return T
+
+
+def test_chained_prior_kinematics() -> None:
+    # the previous estimate is off by e in its body frame; the truth moves 10 m ahead and turns
+    T0, T1 = _se2(5.0, -2.0, 0.3), _se2(5.0 + 10 * math.cos(0.3), -2.0 + 10 * math.sin(0.3), 0.5)
+    e = np.array([0.2, -0.1, math.radians(1.0)])
+    est = compose_offset(T0, e)
+    prior = chained_prior(est, T0, T1, np.zeros(3))
+    # the estimate moves by the body-frame increment (10 m ahead, 0.2 rad left), its error with it
+    np.testing.assert_allclose(prior, compose_offset(est, np.array([10.0, 0.0, 0.2])), atol=1e-12)
+    np.testing.assert_allclose(prior_vector(chained_prior(T0, T0, T1, np.zeros(3))), prior_vector(T1), atol=1e-12)
+    # the noise is an offset in the prior's body frame
+    n = np.array([0.05, 0.02, 0.01])
+    np.testing.assert_allclose(chained_prior(T0, T0, T1, n), compose_offset(T1, n), atol=1e-12)
+
+
+def test_evaluate_chained_prior(sim_data, sim_map, fresh_weights_file, tmp_path) -> None:
+    conf = EvaluateConfig(frame_stride=4, split=SplitConfig(held_out_fraction=0.5, held_out_margin_m=0.0),
+                          methods=["da4ad_1cam", "sift_1cam"], table2=False, localizer={"na_max_std": []},
+                          prior=PriorConfig(mode="chained", sigma_m=0.0, sigma_deg=0.0))
+    res = json.loads(main(conf, sim_data, sim_map, tmp_path, fresh_weights_file, progress=False).read_text())
+    assert res["config"]["prior"]["mode"] == "chained" and res["frames"] >= 3
+    for name in ("da4ad_1cam", "sift_1cam"):
+        rows = list(csv.DictReader(open(tmp_path / f"frames_{name}.csv")))
+        v = lambda r, *keys: np.array([float(r[k]) for k in keys])  # noqa: E731
+        for a, b in zip(rows, rows[1:]):
+            # noise-free: the prior is the previous estimate moved by the true increment (planar
+            # check of the 3-D composition: the simulated roads tilt by a few degrees at most)
+            expect = prior_vector(chained_prior(_se2(*v(a, "x", "y", "yaw")), _se2(*v(a, "gt_x", "gt_y", "gt_yaw")),
+                                                _se2(*v(b, "gt_x", "gt_y", "gt_yaw")), np.zeros(3)))
+            np.testing.assert_allclose(v(b, "prior_x", "prior_y"), expect[:2], atol=5e-3)
+            assert abs(float(b["prior_yaw"]) - expect[2]) < 1e-3
+    # each method follows its own estimates: after the shared first frame the priors part
+    da, sf = (list(csv.DictReader(open(tmp_path / f"frames_{n}.csv"))) for n in ("da4ad_1cam", "sift_1cam"))
+    assert da[0]["prior_x"] == sf[0]["prior_x"] and any(a["prior_x"] != b["prior_x"] for a, b in zip(da, sf))
 
 
 def test_localize_log(sim_data, sim_map, fresh_weights_file, tmp_path) -> None:
@@ -107,3 +152,6 @@ def test_cli_parses_the_new_commands() -> None:
     assert a.prior_drift == (0.1, 0.2) and a.func.__name__ == "cmd_localize"
     a = p.parse_args(["evaluate", "DATA", "--map", "m.db", "--out", "d", "--trials", "1,2", "--no-table2"])
     assert a.trials == [1, 2] and a.no_table2 and a.func.__name__ == "cmd_evaluate"
+    a = p.parse_args(["evaluate", "DATA", "--map", "m.db", "--out", "d", "--prior", "chained",
+                      "--methods", "da4ad_1cam,sift_1cam"])
+    assert a.prior == "chained" and a.methods == ["da4ad_1cam", "sift_1cam"]
