@@ -107,10 +107,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from da4ad.visual_meas.localizer import default_weights_path, read_sidecar
     from da4ad.visual_meas.train import load_train_config, recalibrate
 
-    conf = load_train_config(args.config, _given(device=args.device))
+    cal_data = str(Path(args.calibration_data).resolve()) if args.calibration_data else None
+    conf = load_train_config(args.config, _given(
+        device=args.device, calibration={"data_dir": cal_data} if cal_data else None))
     weights = Path(args.weights) if args.weights else default_weights_path()
     command = _command_line(["da4ad", "calibrate", args.data_dir], args,
-                            ("--weights", "--out", "--config", "--work-dir", "--device"))
+                            ("--calibration-data", "--weights", "--out", "--config", "--work-dir", "--device"))
     out = recalibrate(conf, Path(args.data_dir), weights, args.out, args.work_dir, command=command,
                       progress=not args.quiet)
     cal = read_sidecar(out)["calibration"]
@@ -250,6 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("calibrate", help="fit the covariance calibration of trained weights anew "
                                          "(on the validation strip; the network is unchanged)")
     p.add_argument("data_dir", help="the simulated data folder the weights were trained on")
+    p.add_argument("--calibration-data", help="a simulated data folder never trained on (another town, e.g. "
+                   "da4ad simulate CAL --seed 11 --duration 60): fit on its whole route instead")
     p.add_argument("--weights", help="weights to calibrate (default: the shipped ones)")
     p.add_argument("--out", help="weights file to write with the new calibration (default: update the "
                                  "weights' own JSON)")

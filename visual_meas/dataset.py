@@ -217,15 +217,18 @@ def cache_fingerprint(data_dir: str | Path, conf: DataConfig) -> str:
     return _fingerprint(conf, _used_trials(Path(data_dir), conf)[0])
 
 
-Segment = Literal["training", "validation"]
+Segment = Literal["training", "validation", "all"]
 
 
 def segment_range(route: "RouteCoordinate", split: SplitConfig, segment: Segment) -> tuple[float, float]:
     """Arc-length range [begin, end) m of the online frames of a cache segment: ``training`` from
     the route start to the training end; ``validation`` the margin strip between the training
-    end and the held-out start (never trained on, never evaluated: the calibration's frames)."""
+    end and the held-out start (never trained on, never evaluated); ``all`` the whole route (a
+    calibration data set of its own: another town, never trained on)."""
     if segment == "training":
         return 0.0, route.training_end_m(split)
+    if segment == "all":
+        return 0.0, route.length_m
     begin, end = route.training_end_m(split), route.held_out_start_m(split)
     if end - begin <= 0.0:
         raise InputError("split.held_out_margin_m is 0: there is no validation strip to calibrate on")

@@ -16,8 +16,9 @@
    schedule on i only, ends with the weights an uninterrupted run would have;
 4. calibration (:func:`run_calibration`, also alone as :func:`recalibrate`): a map of the cached
    map frames of ``calibration.segment`` (the training segment, or the validation strip: the
-   margin between the training end and the held-out start, never trained on, never evaluated;
-   WFPS, as build-map), the localizer on ``calibration.frames`` fresh pairs there, the factor
+   margin between the training end and the held-out start, never trained on, never evaluated)
+   or of the whole route of ``calibration.data_dir`` (a data set of its own: another town,
+   never trained on; WFPS, as build-map), the localizer on ``calibration.frames`` fresh pairs there, the factor
    fitted (:mod:`.calibration`);
 5. the weights (safetensors) and their JSON: configs, the held-out rule and its arc lengths, the
    data used, the loss history, timing, the calibration and the exact command.
@@ -86,6 +87,8 @@ class CalibrationConfig(StrictModel):
     method: Literal["mean", "median", "quantile", "spread"] = "spread"  # see calibration.py
     segment: Literal["training", "validation"] = "training"  # where the pairs come from: the
     # training segment or the margin strip before the held-out segment (never trained on)
+    data_dir: str | None = None  # a calibration data set of its own (another town, never trained
+    # on): when given, the pairs come from its whole route and ``segment`` is not used
     spacing_m: float = Field(1.0, gt=0.0)  # m between cached online frames of the validation strip
     seed_offset: int = 1_000_003  # pairs drawn from seed + this (not the training stream)
 
@@ -392,17 +395,18 @@ def calibration_record(lfe: LFE, wfm: WFM, data_dir: str | Path, conf: TrainConf
     """Build (or keep) the cache of ``calibration.segment``, fit there, and return the sidecar's
     ``calibration`` entry (factor, spread model, the frames' errors and N/A statistics)."""
     c = conf.calibration
-    if c.segment == "training":
+    segment = "all" if c.data_dir is not None else c.segment
+    if segment == "training":
         cache_dir = work / "cache"
         build_cache(data_dir, conf.data, cache_dir, progress=progress)
     else:
-        cache_dir = work / "calibration_cache"
-        build_cache(data_dir, conf.data, cache_dir, progress=progress, segment="validation",
-                    online_spacing_m=c.spacing_m)
+        cache_dir = work / ("calibration_cache" if segment == "validation" else "calibration_data_cache")
+        build_cache(c.data_dir or data_dir, conf.data.model_copy(update={"trials": None}), cache_dir,
+                    progress=progress, segment=segment, online_spacing_m=c.spacing_m)
     cache = TrainingCache(cache_dir)
     cal, stats = run_calibration(lfe, wfm, cache, conf, work, device, progress)
-    log.info("calibration factor %.3g (%s on %d %s frames)", cal.factor, cal.method, cal.samples, c.segment)
-    return {**cal.as_dict(), "segment": c.segment,
+    log.info("calibration factor %.3g (%s on %d %s frames)", cal.factor, cal.method, cal.samples, segment)
+    return {**cal.as_dict(), "segment": segment, "data_dir": c.data_dir,
             "segment_m": [round(cache.meta.get("begin_m", 0.0), 1),
                           round(cache.meta.get("end_m", cache.meta["training_end_m"]), 1)],
             "segment_errors": stats}

@@ -47,7 +47,7 @@ log_every: 10                # iterations per CSV row (averaged)
 num_threads: 2               # torch CPU threads
 device: cpu                  # cpu | cuda | auto (GPU when present)
 calibration:                 # covariance factor fitted after training (alone: da4ad calibrate)
-  frames: 300                # pairs localized for the fit (0: skip)
+  frames: 600                # pairs localized for the fit (0: skip)
   method: spread             # spread (per-frame factor from the volume's spread, likelihood fit) |
                              # mean | median | quantile (95 % of the fitting NEES under chi2_95(3))
   segment: training          # training: fresh pairs of the training segment (frames seen in training:

@@ -209,3 +209,13 @@ def test_calibrate_cli(sim_data, tmp_path, capsys) -> None:
     assert cli_main(bad) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "held_out_margin_m" in err[0]
+
+    # a calibration data set of its own: its whole route, whatever the split says
+    good = ["calibrate", str(sim_data), "--calibration-data", str(sim_data), "--weights", str(weights),
+            "--config", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "c.safetensors"),
+            "--work-dir", str(tmp_path / "work3"), "-q"]
+    assert cli_main(good) == 0
+    assert "all frames" in capsys.readouterr().out
+    cal = read_sidecar(tmp_path / "c.safetensors")["calibration"]
+    assert cal["segment"] == "all" and cal["data_dir"] == str(sim_data.resolve()) and cal["samples"] >= 1
+    assert cal["segment_m"][0] == 0.0 and "--calibration-data" in cal["recalibrated"]["command"]
