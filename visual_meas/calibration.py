@@ -19,6 +19,13 @@ follows chi-square with 3 degrees of freedom (Bar-Shalom). Fits (``method``):
 
 Scaling P by k scales every NEES by 1/k, so each of these fits is one closed-form statistic.
 
+Frames the network was trained on give optimistic errors (on our data the training-segment fit
+shrinks the volume covariance five-fold while held-out frames need about none), so the factor
+should come from frames it never saw: a calibration data set of its own (another simulated town,
+``da4ad calibrate --calibration-data``). With "spread", the shape of the model (its slope) is
+then fitted on the many training-segment frames and only the base factor on the calibration
+data (:func:`rescale`).
+
 - "spread" (default): a per-frame factor k_i = k (s_i / s_ref)^b, s_i the geometric mean of the
   per-axis standard deviations of C_i (m, m, rad) and s_ref their training median, the ratio
   clipped to the training range (no extrapolation). On our data the volume's spread ranks the
@@ -225,6 +232,19 @@ def calibrate(errors: np.ndarray, covariances: np.ndarray, method: str = "spread
                            nees_report(raw / (k * model.scale(covariances))), model)
     k = fit_factor(errors, covariances, method)
     return Calibration(k, method, int(raw.size), nees_report(raw), nees_report(raw / k))
+
+
+def rescale(errors: np.ndarray, covariances: np.ndarray, model: SpreadModel, dof: int = DOF) -> Calibration:
+    """A "spread" calibration with the shape of ``model`` kept (slope, reference, clip range:
+    how the error grows with the volume's spread) and only its base factor fitted on (errors
+    (N, 3), uncalibrated covariances (N, 3, 3)): the maximum-likelihood k with the slope fixed,
+    k = mean(NEES_raw_i / scale_i) / dof (the generalization gap, from frames never trained on)."""
+    raw = nees(errors, covariances)
+    if raw.size == 0:
+        raise InputError("rescale: no samples")
+    sc = model.scale(covariances)
+    k = max(float(np.mean(raw / sc)) / dof, 1e-12)
+    return Calibration(k, "spread", int(raw.size), nees_report(raw), nees_report(raw / (k * sc)), model)
 
 
 def calibration_from_dict(d: dict) -> tuple[float, SpreadModel | None]:

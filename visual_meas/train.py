@@ -14,7 +14,7 @@
    JSON: iteration, elapsed time) every ``checkpoint_every`` iterations and at the end;
    ``resume`` continues from the checkpoint and, since pair i depends on (seed, i) only and the
    schedule on i only, ends with the weights an uninterrupted run would have;
-4. calibration (:func:`run_calibration`, also alone as :func:`recalibrate`): a map of the cached
+4. calibration (:func:`calibration_record`, also alone as :func:`recalibrate`): a map of the cached
    map frames of ``calibration.segment`` (the training segment, or the validation strip: the
    margin between the training end and the held-out start, never trained on, never evaluated)
    or of the whole route of ``calibration.data_dir`` (a data set of its own: another town,
@@ -47,7 +47,7 @@ from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.errors import InputError
 from da4ad.io.records import CameraFrame
 
-from .calibration import calibrate, offset_errors
+from .calibration import calibrate, offset_errors, rescale
 from .dataset import DataConfig, Pair, PairSampler, SamplerConfig, TrainingCache, build_cache, cache_fingerprint
 from .localizer import (Localizer, load_localizer_config, load_network, read_sidecar, read_tensors, save_network,
                         write_sidecar)
@@ -392,24 +392,40 @@ def _copy_atomic(src: Path, dst: Path) -> None:
 
 def calibration_record(lfe: LFE, wfm: WFM, data_dir: str | Path, conf: TrainConfig, work: Path,
                        device: torch.device, progress: bool = True) -> dict[str, Any]:
-    """Build (or keep) the cache of ``calibration.segment``, fit there, and return the sidecar's
-    ``calibration`` entry (factor, spread model, the frames' errors and N/A statistics)."""
+    """Build (or keep) the cache of ``calibration.segment`` (or of the whole route of
+    ``calibration.data_dir``), fit there, and return the sidecar's ``calibration`` entry (factor,
+    spread model, the frames' errors and N/A statistics). With calibration data and the spread
+    method the model's shape comes from ``calibration.segment`` and its factor from the
+    calibration data (:func:`~.calibration.rescale`)."""
     c = conf.calibration
+
+    def samples(segment: str) -> tuple[TrainingCache, np.ndarray, np.ndarray, dict]:
+        if segment == "training":
+            cache_dir = work / "cache"
+            build_cache(data_dir, conf.data, cache_dir, progress=progress)
+        else:
+            cache_dir = work / ("calibration_cache" if segment == "validation" else "calibration_data_cache")
+            build_cache(c.data_dir if segment == "all" else data_dir, conf.data.model_copy(update={"trials": None}),
+                        cache_dir, progress=progress, segment=segment, online_spacing_m=c.spacing_m)
+        cache = TrainingCache(cache_dir)
+        return (cache, *calibration_samples(lfe, wfm, cache, conf, work, device, progress))
+
     segment = "all" if c.data_dir is not None else c.segment
-    if segment == "training":
-        cache_dir = work / "cache"
-        build_cache(data_dir, conf.data, cache_dir, progress=progress)
+    cache, err, covs, stats = samples(segment)
+    extra: dict[str, Any] = {}
+    if segment == "all" and c.method == "spread":
+        _, shape_err, shape_covs, shape_stats = samples(c.segment)
+        shape = calibrate(shape_err, shape_covs, "spread")
+        cal = rescale(err, covs, shape.spread)
+        extra["spread_shape"] = {"segment": c.segment, "samples": shape.samples, "factor": shape.factor,
+                                 "nees_before": shape.before.as_dict(), "segment_errors": shape_stats}
     else:
-        cache_dir = work / ("calibration_cache" if segment == "validation" else "calibration_data_cache")
-        build_cache(c.data_dir or data_dir, conf.data.model_copy(update={"trials": None}), cache_dir,
-                    progress=progress, segment=segment, online_spacing_m=c.spacing_m)
-    cache = TrainingCache(cache_dir)
-    cal, stats = run_calibration(lfe, wfm, cache, conf, work, device, progress)
+        cal = calibrate(err, covs, c.method)
     log.info("calibration factor %.3g (%s on %d %s frames)", cal.factor, cal.method, cal.samples, segment)
     return {**cal.as_dict(), "segment": segment, "data_dir": c.data_dir,
             "segment_m": [round(cache.meta.get("begin_m", 0.0), 1),
                           round(cache.meta.get("end_m", cache.meta["training_end_m"]), 1)],
-            "segment_errors": stats}
+            "segment_errors": stats, **extra}
 
 
 def recalibrate(conf: TrainConfig, data_dir: str | Path, weights: str | Path, out: str | Path | None = None,
@@ -436,10 +452,11 @@ def recalibrate(conf: TrainConfig, data_dir: str | Path, weights: str | Path, ou
     return out
 
 
-def run_calibration(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainConfig, work: Path,
-                    device: torch.device, progress: bool = True):
+def calibration_samples(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainConfig, work: Path,
+                        device: torch.device, progress: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
     """Map of the cache's map frames, the localizer (factor 1) on fresh pairs of its online
-    frames, and the fitted :class:`~.calibration.Calibration` with the frames' statistics."""
+    frames: the errors (N, 3) and uncalibrated covariances (N, 3, 3) of the frames the online
+    N/A check accepts, and the frames' statistics."""
     map_path = work / "calibration_map.db"
     mconf = conf.mapping.model_copy(update={"cameras": list(cache.camera_order), "sift": False})
 
@@ -494,5 +511,5 @@ def run_calibration(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainConfig,
         log.warning("calibration: only %d of %d frames pass the N/A check; fitting on all of them",
                     int(ok.sum()), len(ok))
         ok[:] = True
-    return calibrate(err[ok], np.array(covs)[ok], conf.calibration.method), stats
+    return err[ok], np.array(covs)[ok], stats
 

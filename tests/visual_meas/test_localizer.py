@@ -12,7 +12,7 @@ from scipy.stats import chi2
 
 from da4ad.io.errors import InputError
 from da4ad.io.records import CameraFrame
-from da4ad.visual_meas.calibration import calibrate, fit_factor, nees, nees_report
+from da4ad.visual_meas.calibration import calibrate, fit_factor, nees, nees_report, rescale
 from da4ad.visual_meas.localizer import Localizer, LocalizerConfig, image_problem, load_network, read_tensors
 from da4ad.visual_meas.mapdb import MapDB, MapKeypoints
 from vm_sim import fresh_weights
@@ -180,6 +180,21 @@ def test_spread_calibration_recovers_a_power_law_and_is_consistent_held_out() ->
     assert cal.factors(huge)[0] == pytest.approx(cal.factor * cal.spread.high ** cal.spread.slope)
     d = cal.as_dict()
     assert d["method"] == "spread" and set(d["spread"]) == {"slope", "reference", "low", "high"}
+
+    # frames never trained on: the same shape, errors 2.5x the variance (the generalization gap);
+    # rescale keeps the fitted shape and finds the new factor from 800 of them
+    def unseen(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        e_u, P_u = draw(n, seed)
+        return e_u * np.sqrt(2.5), P_u
+
+    e3, P3 = unseen(800, 7)
+    re = rescale(e3, P3, cal.spread)
+    assert re.spread == cal.spread and re.factor == pytest.approx(2.5 * cal.factor, rel=0.12)
+    assert re.after.mean == pytest.approx(3.0, abs=1e-9)
+    e4, P4 = unseen(3000, 8)
+    rep = nees_report(nees(e4, re.factors(P4)[:, None, None] * P4))
+    assert rep.mean == pytest.approx(3.0, rel=0.1) and abs(rep.inside_95_pct - 95.0) < 2.5
+    assert nees_report(nees(e4, cal.factors(P4)[:, None, None] * P4)).mean > 6.0  # the old factor
 
 
 def test_nees_matches_definition_and_bounds() -> None:

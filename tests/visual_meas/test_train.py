@@ -210,12 +210,17 @@ def test_calibrate_cli(sim_data, tmp_path, capsys) -> None:
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "held_out_margin_m" in err[0]
 
-    # a calibration data set of its own: its whole route, whatever the split says
+    # a calibration data set of its own: the factor from its whole route, the spread's shape from
+    # the training segment (no validation strip needed)
+    conf["calibration"]["segment"] = "training"
+    (tmp_path / "own.yaml").write_text(yaml.safe_dump(conf))
     good = ["calibrate", str(sim_data), "--calibration-data", str(sim_data), "--weights", str(weights),
-            "--config", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "c.safetensors"),
+            "--config", str(tmp_path / "own.yaml"), "--out", str(tmp_path / "c.safetensors"),
             "--work-dir", str(tmp_path / "work3"), "-q"]
     assert cli_main(good) == 0
     assert "all frames" in capsys.readouterr().out
     cal = read_sidecar(tmp_path / "c.safetensors")["calibration"]
     assert cal["segment"] == "all" and cal["data_dir"] == str(sim_data.resolve()) and cal["samples"] >= 1
     assert cal["segment_m"][0] == 0.0 and "--calibration-data" in cal["recalibrated"]["command"]
+    assert cal["method"] == "spread" and cal["spread_shape"]["segment"] == "training"
+    assert cal["spread_shape"]["samples"] >= 1
