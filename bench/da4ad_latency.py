@@ -74,6 +74,23 @@ def run(loc: Localizer, frames: list[list[CameraFrame]], priors: list[np.ndarray
     return {k: (float(np.median(v)), float(np.quantile(v, 0.95))) for k, v in times.items()}
 
 
+def log_frames(log: str, cameras: list[str]) -> list:
+    """Every 10th posed frame of ``log`` (10 at most); [] when the log lacks a camera."""
+    from da4ad.io.errors import LogError
+    from da4ad.visual_meas.frames import posed_frames
+
+    pfs = []
+    try:
+        for k, pf in enumerate(posed_frames(log, cameras)):
+            if k % 10 == 0:
+                pfs.append(pf)
+            if len(pfs) >= 10:
+                break
+    except LogError:
+        return []
+    return pfs
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--map")
@@ -89,18 +106,14 @@ def main() -> None:
         save_network(weights, LFE(), WFM())
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     for rig in (["front"], list(RIG)):
-        if args.map and args.log:
-            from da4ad.visual_meas.frames import posed_frames
-            pfs = []
-            for k, pf in enumerate(posed_frames(args.log, rig)):
-                if k % 10 == 0:
-                    pfs.append(pf)
-                if len(pfs) >= 10:
-                    break
+        pfs = log_frames(args.log, rig) if args.map and args.log else []
+        if pfs:
             frames = [pf.camera_frames() for pf in pfs]
             priors = [pf.T_world_body @ offset_transform(np.array([0.5, -0.5, math.radians(0.5)])) for pf in pfs]
             map_path = Path(args.map)
         else:
+            if args.map and args.log:
+                print(f"{args.log}: no {'+'.join(rig)} images; {len(rig)} camera(s) timed on a synthetic frame")
             map_path, frames, priors = synthetic(tmp, [rig_camera(c, RIG[c]) for c in rig])
         for dev, threads in [("cpu", 1), ("cpu", 2)] + [(d, 1) for d in devices if d != "cpu"]:
             conf = LocalizerConfig(na_max_std=[], device=dev, max_map_yaw_diff_deg=180.0,
