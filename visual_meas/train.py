@@ -404,8 +404,10 @@ def calibration_record(lfe: LFE, wfm: WFM, data_dir: str | Path, conf: TrainConf
             cache_dir = work / "cache"
             build_cache(data_dir, conf.data, cache_dir, progress=progress)
         else:
-            cache_dir = work / ("calibration_cache" if segment == "validation" else "calibration_data_cache")
-            build_cache(c.data_dir if segment == "all" else data_dir, conf.data.model_copy(update={"trials": None}),
+            own = segment == "all"  # the calibration data set: its own trials, whatever data.trials says
+            cache_dir = work / ("calibration_data_cache" if own else "calibration_cache")
+            build_cache(c.data_dir if own else data_dir,
+                        conf.data.model_copy(update={"trials": None}) if own else conf.data,
                         cache_dir, progress=progress, segment=segment, online_spacing_m=c.spacing_m)
         cache = TrainingCache(cache_dir)
         return (cache, *calibration_samples(lfe, wfm, cache, conf, work, device, progress))
