@@ -30,7 +30,7 @@ from .config import FusionConfig, load_fusion_config
 from .estimator import Diagnostics, EpochCallback, status_of
 from .history import (Aux, ImuIntake, ImuLog, MeasurementLog, Record, Verdict, imu_batch,
                       interpolate, samples_of)
-from .initializer import Fix, Initializer, given_state, gnss_fix, visual_fix
+from .initializer import Initializer, admit_gnss, given_state, visual_fix
 from .propagator import Propagator, PropagatorOptions
 from .so3 import quaternion_from_rotation, yaw_and_jacobian, yaw_of
 from .state import (BASE_DIM, GRAVITY_DIM, IDX_TH, IDX_V, NOM_BA, NOM_BG, NOM_P, NOM_R,
@@ -165,9 +165,8 @@ class Eskf:
             return
         if not self._records:
             self._diag.measurements_before_init += 1
-            fix = visual_fix(self.visual, meas)
-            if fix is not None:
-                self._offer_fix(fix)
+            if self._init.offer(visual_fix(self.visual, meas)):
+                self._try_initialize()
             return
         if not self.config.visual.enabled:
             self._diag.skipped["visual"] += 1
@@ -181,15 +180,7 @@ class Eskf:
 
     def feed_gnss(self, fix: GnssFix) -> None:
         """One GNSS fix (ENU position and covariance); status < 0 (no fix) is counted."""
-        self._diag.gnss_received += 1
-        if fix.status < 0:
-            self._diag.gnss_not_available += 1
-            return
-        if not self._records:
-            self._diag.measurements_before_init += 1
-            start = gnss_fix(fix)
-            if start is not None:
-                self._offer_fix(start)
+        if not admit_gnss(fix, self._diag, self._init, bool(self._records), self._try_initialize):
             return
         if not self.config.gnss.enabled:
             self._diag.skipped["gnss"] += 1
@@ -275,11 +266,6 @@ class Eskf:
         self._t1s.clear()
         self._log.clear()
         self._init.clear()
-
-    def _offer_fix(self, fix: Fix) -> None:
-        if self.config.init.mode == "auto":
-            self._init.add(fix)
-            self._try_initialize()
 
     def _try_initialize(self) -> None:
         state = self._init.try_start(self._imu)

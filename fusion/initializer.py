@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -26,6 +27,7 @@ from da4ad.io.errors import InputError
 from da4ad.io.records import GnssFix, VisualMeasurement
 
 from .config import FusionConfig, InitConfig
+from .estimator import Diagnostics
 from .history import ImuLog
 from .so3 import rotation_from_quaternion, rotation_from_rpy, rpy_of
 from .state import (BASE_DIM, GRAVITY_DIM, IDX_BA, IDX_BG, IDX_G, IDX_TH, IDX_V,
@@ -311,6 +313,23 @@ def gnss_fix(fix: GnssFix) -> Fix | None:
     return Fix(int(fix.stamp_ns), pos.copy(), cov.copy(), None, None, "gnss")
 
 
+def admit_gnss(fix: GnssFix, diag: Diagnostics, init: "Initializer", started: bool,
+               try_start: Callable[[], None]) -> bool:
+    """The intake of a GNSS fix common to both estimators: counted; without a fix (status < 0)
+    dropped; before the start offered as a start fix (``try_start`` called when kept). True when
+    the started estimator should use it."""
+    diag.gnss_received += 1
+    if fix.status < 0:
+        diag.gnss_not_available += 1
+        return False
+    if not started:
+        diag.measurements_before_init += 1
+        if init.offer(gnss_fix(fix)):
+            try_start()
+        return False
+    return True
+
+
 class Initializer:
     """Collects start fixes and, once the IMU covers them, produces the first state."""
 
@@ -321,6 +340,14 @@ class Initializer:
 
     def clear(self) -> None:
         self.fixes.clear()
+
+    def offer(self, fix: Fix | None) -> bool:
+        """A start fix that arrived before initialization: kept when init.mode is auto ("given"
+        waits for an explicit initialize()); True when kept, i.e. worth trying to start now."""
+        if fix is None or self.config.init.mode != "auto":
+            return False
+        self.add(fix)
+        return True
 
     def add(self, fix: Fix) -> None:
         """Keep a fix (time-sorted, the newest few)."""

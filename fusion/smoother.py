@@ -54,7 +54,7 @@ from da4ad.io.records import FilterStatus, FusedState, GnssFix, ImuSample, Visua
 from .config import FusionConfig, load_fusion_config
 from .estimator import Diagnostics, EpochCallback, status_of
 from .history import ImuIntake, ImuLog, Verdict, imu_batch, samples_of
-from .initializer import Initializer, given_state, gnss_fix, visual_fix
+from .initializer import Initializer, admit_gnss, given_state, visual_fix
 from .propagator import PropagationBlock, Propagator, PropagatorOptions
 from .state import IDX_BA, IDX_BG, IDX_P, IDX_TH, IDX_V, State
 from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult
@@ -193,27 +193,15 @@ class FixedLagSmoother:
         if not self._keyframes:
             if meas.available:
                 self._diag.measurements_before_init += 1
-                fix = visual_fix(self.visual, meas)
-                if fix is not None and self.config.init.mode == "auto":
-                    self._init.add(fix)
+                if self._init.offer(visual_fix(self.visual, meas)):
                     self._try_start()
             return
         self._queue(int(meas.stamp_ns), "visual", meas)
 
     def feed_gnss(self, fix: GnssFix) -> None:
         """One GNSS fix at its own stamp (late ones inside the window are inserted)."""
-        self._diag.gnss_received += 1
-        if fix.status < 0:
-            self._diag.gnss_not_available += 1
-            return
-        if not self._keyframes:
-            self._diag.measurements_before_init += 1
-            start = gnss_fix(fix)
-            if start is not None and self.config.init.mode == "auto":
-                self._init.add(start)
-                self._try_start()
-            return
-        self._queue(int(fix.stamp_ns), "gnss", fix)
+        if admit_gnss(fix, self._diag, self._init, bool(self._keyframes), self._try_start):
+            self._queue(int(fix.stamp_ns), "gnss", fix)
 
     def initialize(self, stamp_ns: int, position: np.ndarray, orientation: np.ndarray,
                    velocity: np.ndarray | None = None,
