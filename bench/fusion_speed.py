@@ -31,7 +31,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "fusion"))
 
-from da4ad.fusion.dataset import Dataset, run_dataset  # noqa: E402
+from da4ad.fusion.dataset import Dataset, feed_dataset, run_dataset  # noqa: E402
 from da4ad.fusion.eskf import Eskf  # noqa: E402
 from da4ad.fusion.propagator import Propagator  # noqa: E402
 from da4ad.fusion.smoother import FixedLagSmoother  # noqa: E402
@@ -60,32 +60,18 @@ class Recorder:
 
 
 def feed(f: Eskf, ds: Dataset) -> None:
-    """Arrival-order replay without collecting outputs."""
-    j = 0
-    vis, delay = ds.visual, ds.visual_delay_ns
-    for s in ds.imu:
-        while j < len(vis) and vis[j].stamp_ns + delay <= s.stamp_ns:
-            f.feed_visual(vis[j])
-            j += 1
-        f.feed_imu(s)
-    f.flush()
+    """Arrival-order replay with feed_imu per sample, no outputs collected."""
+    feed_dataset(f, ds, on_input=_ignore)
 
 
-def feed_batched(f: Eskf, ds: Dataset, arrays: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
-    """Arrival-order replay with the IMU samples between two DA4AD arrivals as one array batch
+def feed_batched(f: Eskf, ds: Dataset) -> None:
+    """The same replay with the IMU samples between two DA4AD arrivals as one array batch
     (feed_imu_batch: what a host with a buffered IMU driver does; the same outputs)."""
-    t, gyro, accel = arrays
-    vis, delay = ds.visual, ds.visual_delay_ns
-    arrival = np.array([m.stamp_ns + delay for m in vis], dtype=np.int64)
-    cut = np.searchsorted(t, arrival, side="left")  # measurement j arrives before sample cut[j]
-    lo = 0
-    for j, hi in enumerate(cut.tolist()):
-        if hi > lo:
-            f.feed_imu_batch(t[lo:hi], gyro[lo:hi], accel[lo:hi])
-            lo = hi
-        f.feed_visual(vis[j])
-    f.feed_imu_batch(t[lo:], gyro[lo:], accel[lo:])
-    f.flush()
+    feed_dataset(f, ds)
+
+
+def _ignore(_: object) -> None:
+    pass
 
 
 def clock(fn) -> tuple[float, float]:
@@ -105,7 +91,6 @@ def main() -> None:
     n = len(ds.imu)
     acc = np.array([s.linear_acceleration for s in ds.imu])
     gyr = np.array([s.angular_velocity for s in ds.imu])
-    t_imu = np.array([s.stamp_ns for s in ds.imu], dtype=np.int64)
     dt = 1.0 / 200.0
     params = gtsam.PreintegrationCombinedParams.MakeSharedU(cfg.propagation.gravity)
     params.setAccelerometerCovariance(np.eye(3) * cfg.imu.accelerometer_noise_density ** 2)
@@ -159,7 +144,7 @@ def main() -> None:
         w, c = clock(lambda: feed(f, ds))
         keep("replay_outputs", w, c)
         f = Eskf(cfg, ds.height_map)
-        w, c = clock(lambda: feed_batched(f, ds, (t_imu, gyr, acc)))
+        w, c = clock(lambda: feed_batched(f, ds))
         keep("replay_batched", w, c)
 
     us = {k: (v[0] * 1e6, v[1] * 1e6) for k, v in best.items()}

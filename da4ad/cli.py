@@ -250,7 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("calibrate", help="fit the covariance calibration of trained weights anew "
-                                         "(on the validation strip; the network is unchanged)")
+                                         "(the network is unchanged)")
     p.add_argument("data_dir", help="the simulated data folder the weights were trained on")
     p.add_argument("--calibration-data", help="a simulated data folder never trained on (another town, e.g. "
                    "da4ad simulate CAL --seed 11 --duration 60): fit on its whole route instead")

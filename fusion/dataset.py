@@ -84,12 +84,19 @@ class RunResult:
 
 def run_dataset(estimator: Estimator, dataset: Dataset,
                 on_input: Callable[[object], None] | None = None) -> RunResult:
-    """Feed ``dataset`` to ``estimator`` in arrival order (IMU at its stamp, measurements at
-    stamp + delay; ties: IMU first) and collect every fused epoch. The IMU samples between two
-    measurement arrivals go in as one batch (``feed_imu_batch``, the same result) unless
-    ``on_input`` wants to see every input."""
+    """:func:`feed_dataset` with every fused epoch collected."""
     outputs: list[FusedState] = []
     estimator.add_callback(outputs.append)
+    feed_dataset(estimator, dataset, on_input)
+    return RunResult(outputs, estimator.diagnostics, estimator.update_results())
+
+
+def feed_dataset(estimator: Estimator, dataset: Dataset,
+                 on_input: Callable[[object], None] | None = None) -> None:
+    """Feed ``dataset`` to ``estimator`` in arrival order (IMU at its stamp, measurements at
+    stamp + delay; ties: IMU first), then flush. The IMU samples between two measurement
+    arrivals go in as one batch (``feed_imu_batch``, the same result) unless ``on_input`` wants
+    to see every input."""
     streams = [
         ((s.stamp_ns, 0, i, s) for i, s in enumerate(dataset.imu)),
         ((m.stamp_ns + dataset.visual_delay_ns, 1, i, m) for i, m in enumerate(dataset.visual)),
@@ -119,7 +126,6 @@ def run_dataset(estimator: Estimator, dataset: Dataset,
             feed[kind](item)  # type: ignore[operator]
     push(last)
     estimator.flush()
-    return RunResult(outputs, estimator.diagnostics, estimator.update_results())
 
 
 @dataclass(frozen=True)
