@@ -170,12 +170,20 @@ CSV_FIELDS = ["trial", "condition", "stamp_ns", "available", "reason", "x", "y",
               "corr_yyaw", "nees", "lfe_ms", "match_ms", "total_ms"]
 
 
+def level_fields(levels: int) -> list[str]:
+    """CSV columns of each cascade level (coarse first): its estimate and raw marginal stds."""
+    return [f"level{i}_{k}" for i in range(levels)
+            for k in ("dx", "dy", "dyaw", "std_x_m", "std_y_m", "std_yaw_deg")]
+
+
 def write_csv(path: Path, results: list[FrameResult]) -> None:
-    """Per-frame results as CSV (errors in the truth's body frame)."""
+    """Per-frame results as CSV (errors in the truth's body frame), with each cascade level's
+    estimate and raw stds where the frame reached the matcher."""
     from da4ad.metrics import body_frame_errors
 
+    levels = max((len(r.m.marginals["std_levels"]) for r in results if "std_levels" in r.m.marginals), default=0)
     with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, CSV_FIELDS)
+        w = csv.DictWriter(f, CSV_FIELDS + level_fields(levels), restval="")
         w.writeheader()
         for r in results:
             e = body_frame_errors(r.estimate[None], r.truth[None])[0]
@@ -192,7 +200,16 @@ def write_csv(path: Path, results: list[FrameResult]) -> None:
                 "err_yaw_deg": math.degrees(e[2]), "std_x_m": sd[0], "std_y_m": sd[1],
                 "std_yaw_deg": math.degrees(sd[2]), "corr_xy": corr(0, 1), "corr_xyaw": corr(0, 2),
                 "corr_yyaw": corr(1, 2), "nees": r.nees, "lfe_ms": r.m.timings.get("lfe_ms", ""),
-                "match_ms": r.m.timings.get("match_ms", ""), "total_ms": r.m.timings.get("total_ms", "")})
+                "match_ms": r.m.timings.get("match_ms", ""), "total_ms": r.m.timings.get("total_ms", ""),
+                **_level_values(r.m.marginals)})
+
+
+def _level_values(marginals: dict) -> dict[str, float]:
+    if "std_levels" not in marginals:  # N/A before matching
+        return {}
+    sd, off = marginals["std_levels"], marginals["offset_levels"]
+    rows = np.column_stack([off[:, :2], off[:, 2:], sd[:, :2], np.degrees(sd[:, 2:])])
+    return dict(zip(level_fields(len(sd)), rows.ravel().tolist()))
 
 
 # ---- held-out frames ------------------------------------------------------------------------------

@@ -183,7 +183,9 @@ class LocalizerConfig(StrictModel):
     marginalization: Literal["reduce", "weighted"] = "reduce"  # online: the paper's reduce average
     own_camera_only: bool = True  # match a keypoint only in the camera that mapped it
     # Limits on each cascade level's marginal std (raw, before calibration), coarse to fine: the
-    # paper's N/A check. A flat or bimodal coarse volume means the match failed.
+    # paper's N/A check. A flat or bimodal coarse volume means the match failed; a flat middle
+    # level means the coarse level's basin was wrong, and the fine level is then confidently off
+    # (the localizer_strict preset checks it too).
     na_max_std: list[StdLimit] = [StdLimit(x_m=0.8, y_m=0.6, yaw_deg=1.1)]
     extra_floor: StdLimit = StdLimit()  # added std floor per axis, before calibration
     calibration_factor: float | None = Field(None, gt=0.0)  # None: the weights' JSON (1.0 if none)
@@ -317,7 +319,8 @@ class Localizer:
         dyaw) in the prior's body frame (m, m, rad), covariance (3, 3) calibrated, marginals
         {"x", "y", "yaw", "x_grid", "y_grid", "yaw_grid" (final level, absolute offsets),
         "variance" (3,) calibrated per-axis marginal variances, "covariance_raw" (3, 3),
-        "std_levels" (levels, 3) raw marginal stds}, available + reason, timings (ms).
+        "std_levels" (levels, 3) raw marginal stds, "offset_levels" (levels, 3) each cascade
+        level's estimate}, available + reason, timings (ms).
         """
         t_start = time.perf_counter()
         cfg = self.config
@@ -401,19 +404,20 @@ class Localizer:
         var_marg = k * (final.marginal_variances[0].double().cpu().numpy() + self.floor)
         stds = np.stack([np.sqrt(np.maximum(lv.marginal_variances[0].double().cpu().numpy(), 0.0))
                          for lv in res.levels])
+        offsets = np.stack([lv.offset[0].double().cpu().numpy() for lv in res.levels])
         marginals = {
             "x": final.marginals[0][0].double().cpu().numpy(), "y": final.marginals[1][0].double().cpu().numpy(),
             "yaw": final.marginals[2][0].double().cpu().numpy(),
             "x_grid": final.axes[0][0].double().cpu().numpy(), "y_grid": final.axes[1][0].double().cpu().numpy(),
             "yaw_grid": final.axes[2][0].double().cpu().numpy(),
             "variance": var_marg, "covariance_raw": cov_raw, "std_levels": stds,
+            "offset_levels": offsets,
             "calibration_factor": k,
         }
         timings["uncertainty_ms"] = (time.perf_counter() - t) * 1e3
         timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
         # 7. the paper's N/A check
-        for li, lim in enumerate(self._na):
-            over = stds[li] > lim
+        for li, (lim, over) in enumerate(zip(self._na, over_limits(stds, self._na))):
             if np.any(over):
                 axes = ", ".join(f"{a} {v:.3g}{u} > {m:.3g}{u}" for a, v, m, u, o in zip(
                     ("x", "y", "yaw"), _display(stds[li]), _display(lim), ("m", "m", "deg"), over) if o)
@@ -469,6 +473,18 @@ class Localizer:
         if not out:
             return None, counts
         return out, counts
+
+
+def over_limits(std_levels: np.ndarray, limits: Sequence[np.ndarray]) -> np.ndarray:
+    """The paper's N/A check: which raw marginal stds exceed their level's limit.
+
+    std_levels (..., levels, 3) (m, m, rad), coarse first; limits: one (3,) per checked level
+    (coarse first, inf: unchecked axis; fewer than the levels: the finer ones unchecked).
+    Returns bool (..., len(limits), 3); a frame is N/A when any entry is True."""
+    n = len(limits)
+    if n == 0:
+        return np.zeros((*np.shape(std_levels)[:-2], 0, 3), dtype=bool)
+    return np.asarray(std_levels)[..., :n, :] > np.stack(limits)
 
 
 def in_image(points_world: np.ndarray, T_world_body: np.ndarray, camera: CameraInfo, min_depth_m: float = 0.5

@@ -49,7 +49,7 @@ from da4ad.io.records import CameraFrame
 
 from .calibration import calibrate, offset_errors, rescale
 from .dataset import DataConfig, Pair, PairSampler, SamplerConfig, TrainingCache, build_cache, cache_fingerprint
-from .localizer import (Localizer, load_localizer_config, load_network, read_sidecar, read_tensors, save_network,
+from .localizer import (Localizer, load_localizer_config, load_network, over_limits, read_sidecar, read_tensors, save_network,
                         write_sidecar)
 from .losses import DEG_PER_RAD, cascade_losses
 from .mapdb import MapDB
@@ -473,7 +473,7 @@ def calibration_samples(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainCon
     sampler = PairSampler(cache, conf.sampler.model_copy(update={"brightness": 0.0, "contrast": 0.0}),
                           tuple(sorted({int(lv["scale"]) for lv in wfm.levels})),
                           conf.seed + conf.calibration.seed_offset, conf.data.cameras)
-    errors, covs, available, level_stds = [], [], [], []
+    errors, covs, level_stds = [], [], []
     with MapDB.open(map_path) as db:
         # the packaged online settings, factor 1 and N/A limits kept aside: every frame yields
         # its raw covariance; the fit uses the frames the online check would accept
@@ -482,21 +482,20 @@ def calibration_samples(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainCon
         limits = lconf.na_max_std
         loc = Localizer(db, (lfe, wfm, {}), lconf.model_copy(update={"na_max_std": []}))
         check = [np.array(lim.values()) for lim in limits]
+        matched_levels = len(wfm.levels)
         for i in tqdm(range(conf.calibration.frames), desc="calibrate", disable=not progress, leave=False):
             p = sampler.pair(i, sampler.camera_for(i))
             frame = CameraFrame(0, p.camera.name, p.online, p.camera)
             vm = loc.localize([frame], p.T_world_prior)
             if "std_levels" not in vm.marginals:  # N/A before matching (no map frame, image)
                 continue
-            stds = vm.marginals["std_levels"]
-            level_stds.append(stds)
-            available.append(all(np.all(stds[li] <= lim) for li, lim in enumerate(check)))
+            level_stds.append(vm.marginals["std_levels"])
             errors.append(offset_errors(vm.offset[None], p.truth[None])[0])
             covs.append(vm.covariance)  # factor 1: raw volume covariance + floor
     if not errors:
         raise InputError("calibration: no calibration frame reached the matcher")
-    ok = np.array(available)
-    err = np.array(errors)
+    err, stds = np.array(errors), np.array(level_stds)
+    ok = ~over_limits(stds, check).any(axis=(-2, -1))
     stats = {"frames": len(ok), "available_pct": float(100 * ok.mean()),
              "rms_x_m": float(np.sqrt(np.mean(err[ok, 0] ** 2))) if ok.any() else float("nan"),
              "rms_y_m": float(np.sqrt(np.mean(err[ok, 1] ** 2))) if ok.any() else float("nan"),
@@ -507,7 +506,8 @@ def calibration_samples(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainCon
              # limits of configs/visual_meas/localizer.yaml sit in the training distribution
              "std_quantiles": {f"level{li}": {q: [float(v) for v in np.quantile(
                  np.array(level_stds)[:, li] * [1.0, 1.0, 180.0 / np.pi], float(q) / 100, axis=0)]
-                 for q in ("50", "90", "99")} for li in range(len(level_stds[0]))}}
+                 for q in ("50", "90", "99")} for li in range(len(level_stds[0]))},
+             "middle_level_sweep": middle_level_sweep(err, stds, check) if matched_levels > 1 else []}
     log.info("calibration frames (%s): %s", cache.meta.get("segment", "training"), stats)
     if ok.sum() < max(10, 0.1 * len(ok)):
         log.warning("calibration: only %d of %d frames pass the N/A check; fitting on all of them",
@@ -515,3 +515,27 @@ def calibration_samples(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainCon
         ok[:] = True
     return err[ok], np.array(covs)[ok], stats
 
+
+MIDDLE_LEVEL_LIMITS_M = (0.16, 0.18, 0.20, 0.22, 0.24, 0.26, 0.28, 0.30, 0.35, math.inf)
+
+
+def middle_level_sweep(errors: np.ndarray, std_levels: np.ndarray, limits: list[np.ndarray],
+                       candidates_m: tuple[float, ...] = MIDDLE_LEVEL_LIMITS_M) -> list[dict[str, float]]:
+    """What the N/A check keeps of the calibration frames for each candidate x and y limit (m)
+    on the middle cascade level, the other limits as configured: available %, horizontal /
+    lateral RMS (m), yaw RMS (deg) and max horizontal error (m) of the accepted frames.
+    errors (N, 3) (m, m, rad), std_levels (N, levels, 3): every frame that reached the matcher.
+    The packaged limit is the loosest one whose accepted frames meet the accuracy targets on the
+    calibration town (configs/visual_meas/localizer.yaml)."""
+    rows = []
+    for c in candidates_m:
+        lims = [np.array(v, dtype=float) for v in limits] + [np.full(3, math.inf)] * max(0, 2 - len(limits))
+        lims[1] = np.array([c, c, lims[1][2]])
+        ok = ~over_limits(std_levels, lims).any(axis=(-2, -1))
+        e = errors[ok]
+        h = np.hypot(e[:, 0], e[:, 1])
+        rms = (lambda v: float(np.sqrt(np.mean(v ** 2))) if len(v) else float("nan"))  # noqa: E731
+        rows.append({"limit_m": c if math.isfinite(c) else None, "available_pct": float(100 * ok.mean()),
+                     "rms_m": rms(h), "lateral_rms_m": rms(e[:, 1]), "yaw_rms_deg": math.degrees(rms(e[:, 2])),
+                     "max_m": float(h.max()) if len(h) else float("nan")})
+    return rows

@@ -53,6 +53,13 @@ def test_evaluate_writes_the_tables(evaluation, sim_data) -> None:
     s = route.arc_length(np.array([[float(r["gt_x"]), float(r["gt_y"])] for r in rows]),
                          np.array([float(r["gt_yaw"]) for r in rows]))
     assert np.all(s >= res["held_out"]["start_m"])
+    # each cascade level's estimate and raw std where the frame reached the matcher; the final
+    # level's estimate is the frame's offset
+    matched = [r for r in rows if r["level2_std_x_m"] != ""]
+    assert matched
+    for r in matched:
+        assert float(r["level2_dx"]) == pytest.approx(float(r["dx"]), abs=1e-6)
+        assert float(r["level0_std_x_m"]) > 0
     # the one-camera DA4AD row is the WFPS + reduce row of Table 2 (the same run)
     assert methods["table2_wfps_reduce"]["rows"] == methods["da4ad_1cam"]["rows"]
     # priors are shared by every method: same true offsets frame by frame

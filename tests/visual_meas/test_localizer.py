@@ -13,7 +13,8 @@ from scipy.stats import chi2
 from da4ad.io.errors import InputError
 from da4ad.io.records import CameraFrame
 from da4ad.visual_meas.calibration import calibrate, fit_factor, nees, nees_report, rescale
-from da4ad.visual_meas.localizer import Localizer, LocalizerConfig, image_problem, load_network, read_tensors
+from da4ad.visual_meas.localizer import (Localizer, LocalizerConfig, image_problem, load_network, over_limits,
+                                         read_tensors)
 from da4ad.visual_meas.mapdb import MapDB, MapKeypoints
 from vm_sim import fresh_weights
 from vm_synthetic import camera, pose, scene_points, unit_descriptors
@@ -59,7 +60,8 @@ def test_measurement_fields_and_calibrated_covariance(synthetic_map) -> None:
     for ax in ("x", "y", "yaw"):
         p, g = m.marginals[ax], m.marginals[ax + "_grid"]
         assert p.shape == g.shape == (11,) and p.sum() == pytest.approx(1.0, abs=1e-5)
-    assert m.marginals["std_levels"].shape == (3, 3)
+    assert m.marginals["std_levels"].shape == m.marginals["offset_levels"].shape == (3, 3)
+    np.testing.assert_allclose(m.marginals["offset_levels"][-1, :2], m.offset[:2], atol=1e-6)  # final level
     for k in ("map_query_ms", "lfe_ms", "match_ms", "total_ms"):
         assert m.timings[k] >= 0.0
     assert m.timings["total_ms"] >= m.timings["lfe_ms"] + m.timings["match_ms"]
@@ -249,3 +251,26 @@ def test_shipped_weights_localize_a_held_out_clip(held_out) -> None:
     # loose bounds (measured: about 0.01 m and 0.03 deg): the prior errs by 0.5-0.7 m and
     # 0.4-0.8 deg, and the network must remove nearly all of it
     assert np.all(errs[:, 0] < 0.1) and np.all(errs[:, 1] < 0.25), errs
+
+
+def test_over_limits_per_level_and_axis() -> None:
+    stds = np.array([[[0.5, 0.7, 0.01], [0.1, 0.3, 0.01], [9.0, 9.0, 9.0]],
+                     [[0.5, 0.5, 0.01], [0.1, 0.1, 0.01], [9.0, 9.0, 9.0]]])  # (2 frames, 3 levels, 3)
+    limits = [np.array([0.8, 0.6, np.inf]), np.array([0.24, 0.24, np.inf])]  # the finest level unchecked
+    over = over_limits(stds, limits)
+    assert over.shape == (2, 2, 3)
+    assert over[0].tolist() == [[False, True, False], [False, True, False]]
+    assert not over[1].any()
+    assert over_limits(stds[0], limits).tolist() == over[0].tolist()  # one frame
+    assert over_limits(stds, []).shape == (2, 0, 3)
+
+
+def test_strict_preset_adds_only_the_middle_level_check() -> None:
+    from da4ad.pipeline import preset_path
+    from da4ad.visual_meas.localizer import load_localizer_config
+    base = load_localizer_config()
+    strict = load_localizer_config(preset_path("visual_meas", "localizer_strict"))
+    assert len(base.na_max_std) == 1 and len(strict.na_max_std) == 2
+    assert strict.na_max_std[0] == base.na_max_std[0]
+    assert strict.na_max_std[1].values()[:2] == (0.24, 0.24)
+    assert strict.model_dump(exclude={"na_max_std"}) == base.model_dump(exclude={"na_max_std"})

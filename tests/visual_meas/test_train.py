@@ -154,6 +154,9 @@ def test_validation_strip_cache_and_recalibrate(sim_data, tmp_path) -> None:
     assert cal["recalibrated"]["command"] == "da4ad calibrate X"
     assert cal["recalibrated"]["previous"]["factor"] == 1.0
     assert read_sidecar(weights)["calibration"] == {"factor": 1.0}  # the input is left alone
+    sweep = cal["segment_errors"]["middle_level_sweep"]
+    assert [r["limit_m"] for r in sweep] == [*train_mod.MIDDLE_LEVEL_LIMITS_M[:-1], None]
+    assert [r["available_pct"] for r in sweep] == sorted(r["available_pct"] for r in sweep)  # looser keeps more
 
     no_margin = conf.data.model_copy(update={"split": conf.data.split.model_copy(update={"held_out_margin_m": 0.0})})
     with pytest.raises(InputError, match="no validation strip"):
@@ -224,3 +227,23 @@ def test_calibrate_cli(sim_data, tmp_path, capsys) -> None:
     assert cal["segment_m"][0] == 0.0 and "--calibration-data" in cal["recalibrated"]["command"]
     assert cal["method"] == "spread" and cal["spread_shape"]["segment"] == "training"
     assert cal["spread_shape"]["samples"] >= 1
+
+
+def test_middle_level_sweep() -> None:
+    """Frames whose middle level is flat (std 0.3 m) are the gross errors: a middle-level limit
+    below 0.3 m rejects exactly them; the coarse limit still applies at every candidate."""
+    rng = np.random.default_rng(0)
+    n = 200
+    stds = np.full((n, 3, 3), 0.05)
+    stds[:, 0] = [0.3, 0.3, 0.01]
+    err = rng.normal(0.0, 0.02, (n, 3))
+    bad = np.arange(n) % 10 == 0  # 10 %: a flat middle level and a 1 m error
+    stds[bad, 1, :2] = 0.3
+    err[bad, 0] = 1.0
+    stds[1, 0, 0] = 0.9  # one frame over the coarse limit
+    coarse = [np.array([0.8, 0.6, 0.02])]
+    rows = {r["limit_m"]: r for r in train_mod.middle_level_sweep(err, stds, coarse, (0.2, 0.35, np.inf))}
+    assert rows[0.2]["available_pct"] == pytest.approx(100 * (n - bad.sum() - 1) / n)
+    assert rows[0.2]["rms_m"] < 0.05 and rows[0.2]["max_m"] < 0.2
+    assert rows[0.35]["available_pct"] == rows[None]["available_pct"] == pytest.approx(100 * (n - 1) / n)
+    assert rows[None]["max_m"] > 1.0

@@ -1,0 +1,10 @@
+# The strict N/A preset (`localizer: localizer_strict` in a replay config, or `localizer:
+# {na_max_std: ...}` in an evaluate config): localizer.yaml's check plus one on the middle cascade
+# level. Keys not given take the schema defaults of visual_meas/localizer.py (= localizer.yaml).
+# Fewer frames available, far fewer gross errors (README, "The N/A check").
+na_max_std:
+  - {x_m: 0.8, y_m: 0.6, yaw_deg: 1.1}   # coarse (+-2 m grid), as localizer.yaml
+  - {x_m: 0.24, y_m: 0.24}   # middle (+-0.5 m grid; flat, it has a std of 0.29 m): the loosest limit
+                             # whose accepted frames have RMS <= 0.10 m on the calibration town
+                             # (`da4ad calibrate` records the sweep: segment_errors.middle_level_sweep)
+num_threads: 1               # as localizer.yaml
