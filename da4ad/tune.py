@@ -16,7 +16,7 @@ import numpy as np
 
 from da4ad.fusion.config import load_fusion_config
 from da4ad.fusion.dataset import Dataset, Truth
-from da4ad.fusion.tuning import TuneReport, save_config, tune
+from da4ad.fusion.tuning import TuneReport, TuneSpace, save_config, tune
 from da4ad.io.errors import LogError
 from da4ad.io.reader import LogReader
 from da4ad.io.records import GnssFix, ImuSample, PoseStamped, VisualMeasurement
@@ -70,13 +70,15 @@ def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
 
 def main(logs: list[Path], map_path: Path, out_path: Path, config: ReplayConfig,
          weights: str | Path | None = None, start_s: float | None = None,
-         end_s: float | None = None) -> tuple[Path, TuneReport]:
+         end_s: float | None = None, keep_imu: bool = False) -> tuple[Path, TuneReport]:
     """Tune the fusion config named by ``config.fusion`` on ``logs`` (each in the window
-    [start_s, end_s) s after its first message); write it to ``out_path``."""
+    [start_s, end_s) s after its first message); write it to ``out_path``. keep_imu: search
+    only the DA4AD inflation and gate, the IMU densities stay the base's (a datasheet's)."""
     base = load_fusion_config(preset_path("fusion", config.fusion))
     datasets = []
     for path in logs:
         log.info("recording DA4AD measurements of %s", path)
         datasets.append(record_dataset(Path(path), map_path, config, weights, start_s, end_s))
-    tuned, report = tune(datasets, base)
+    space = TuneSpace(accelerometer_noise_scale=(1.0,), gyroscope_noise_scale=(1.0,)) if keep_imu else None
+    tuned, report = tune(datasets, base, space)
     return save_config(tuned, out_path, header=report.text()), report

@@ -224,14 +224,16 @@ def test_readme_library_example_runs_as_written(world, tmp_path):
 
 
 def test_tune_on_a_log_writes_a_loadable_config(world, tmp_path):
-    """`da4ad tune` end to end on the online clip: one DA4AD pass, the fusion-only search, a
-    tuned YAML that loads as a fusion config and carries its report as a header."""
+    """`da4ad tune --keep-imu` end to end on the online clip: one DA4AD pass, the fusion-only
+    search over the DA4AD inflation and gate, a tuned YAML that loads as a fusion config, keeps
+    the IMU densities and carries its report as a header."""
     from da4ad.fusion.config import load_fusion_config
     out = tmp_path / "tuned.yaml"
     proc = subprocess.run(DA4AD + ["tune", str(world["online"]), "--map", str(world["map"]),
-                                   "--out", str(out)], capture_output=True, text=True, timeout=600)
+                                   "--out", str(out), "--keep-imu"], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     tuned = load_fusion_config(out)
     header = [ln for ln in out.read_text().splitlines() if ln.startswith("#")]
     assert any("NEES" in ln for ln in header) and any("RMS" in ln for ln in header)
     assert tuned.visual.inflation > 0 and 0.0 < tuned.visual.gate.probability < 1.0
+    assert tuned.imu == load_fusion_config().imu
