@@ -7,6 +7,8 @@ bounds of the ANEES are chi2.ppf((1 -+ p) / 2, M n) / M.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from scipy.stats import chi2
 
@@ -52,3 +54,31 @@ def pose2_errors(est_xy: np.ndarray, est_yaw: np.ndarray, true_xy: np.ndarray,
     e[:, :2] = np.asarray(true_xy) - np.asarray(est_xy)
     e[:, 2] = wrap_angle(np.asarray(true_yaw) - np.asarray(est_yaw))
     return e
+
+
+def autocorrelation(sequences: Sequence[tuple[np.ndarray, np.ndarray]], lags_s: Sequence[float],
+                    tolerance: float = 0.25) -> np.ndarray:
+    """Sample autocorrelation per column at each lag, pooled over sequences.
+
+    sequences: (values (N, k), stamps (N,) int ns increasing) each, e.g. one log's normalized
+    measurement errors; a pair counts when its stamps are ``lag`` apart within ``tolerance`` x
+    the smallest lag (gaps leave pairs out, sequences never pair with each other). The mean and
+    variance are those of all values. Returns (len(lags), k); nan where fewer than 3 pairs."""
+    values = [np.asarray(v, dtype=float).reshape(len(v), -1) for v, _ in sequences]
+    if not values or sum(len(v) for v in values) < 2:
+        raise ValueError("autocorrelation: need at least two values")
+    pooled = np.concatenate(values)
+    mu, var = pooled.mean(axis=0), pooled.var(axis=0)
+    tol_ns = tolerance * min(lags_s) * 1e9
+    out = np.full((len(lags_s), pooled.shape[1]), np.nan)
+    for li, lag in enumerate(lags_s):
+        products, count = np.zeros(pooled.shape[1]), 0
+        for v, (_, t) in zip(values, sequences):
+            t = np.asarray(t, dtype=np.int64)
+            j = np.clip(np.searchsorted(t, t + int(round(lag * 1e9))), 0, len(t) - 1)
+            ok = np.abs(t[j] - t - lag * 1e9) <= tol_ns
+            products += ((v[ok] - mu) * (v[j[ok]] - mu)).sum(axis=0)
+            count += int(ok.sum())
+        if count >= 3:
+            out[li] = products / count / var
+    return out

@@ -4,7 +4,8 @@ alignment from the IMU.
 An IMU alone cannot tell rest from driving straight at constant speed, so (unless
 ``init.alignment`` is forced to static) the first state waits for a second fix: the IMU window
 must look static *and* the fixes must not move for a static start; otherwise the velocity comes
-from the two fixes.
+from the fixes. Zero velocity (with its tight static sigma) needs fixes that prove the car slow;
+fixes too noisy to tell give their fitted velocity with the fit's covariance.
 
 Static alignment (the vehicle at rest over the window): roll and pitch from the mean specific
 force f = R^T (0, 0, g) = g (-sin(pitch), cos(pitch) sin(roll), cos(pitch) cos(roll)), the gyro
@@ -225,14 +226,18 @@ def initial_state(fixes: list[Fix], alignment: Alignment, config: FusionConfig,
         if len(fixes) > 2 and fitted.worst_sigmas > 3.0:
             raise OutlierFix(fixes[fitted.worst])
         noise = math.sqrt(float(np.trace(fitted.covariance)))
-        if float(np.linalg.norm(fitted.velocity)) > ic.static_max_speed + 3.0 * noise:
+        speed = float(np.linalg.norm(fitted.velocity))
+        if speed > ic.static_max_speed + 3.0 * noise:
             static = False
-        if not static:
+        if not static or speed + 3.0 * noise > ic.static_max_speed:
+            # Moving, or fixes too noisy to tell rest from cruising straight (which the IMU
+            # cannot tell either): the fitted velocity with its covariance. Zero velocity with
+            # the tight static sigma is for a start the fixes prove slow.
             velocity[:2] = fitted.velocity
             velocity_cov = fitted.covariance
-            if height_map is not None:
-                roll, pitch = road_attitude(height_map, float(fix.position[0]),
-                                            float(fix.position[1]), yaw_guess)
+        if not static and height_map is not None:
+            roll, pitch = road_attitude(height_map, float(fix.position[0]),
+                                        float(fix.position[1]), yaw_guess)
     alignment = Alignment(static, roll, pitch, alignment.mean_gyro,
                           alignment.accel_std, alignment.gyro_max)
     yaw = fix.yaw

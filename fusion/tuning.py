@@ -7,6 +7,10 @@ when the mean (x, y, yaw) NEES per degree of freedom leaves [1 / nees_tolerance,
 nees_tolerance] (a consistent filter has 1; real data often needs a wide tolerance, Monte-Carlo
 simulation a tight one). Search: coordinate descent over log-spaced multipliers, a few rounds,
 every configuration evaluated at most once, deterministic.
+
+The report also gives the autocorrelation of DA4AD's own errors (normalized by their claimed
+std, in the truth's body frame) at a few lags: white errors have none, and what they have is
+why the filter needs the inflation of R.
 """
 
 from __future__ import annotations
@@ -16,14 +20,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+import numpy as np
 import yaml
 
 from da4ad.io.config import deep_merge, validate
 from da4ad.io.errors import ConfigError, InputError
 
 from .config import FusionConfig
-from .dataset import Dataset, evaluate, run_dataset
+from .consistency import autocorrelation
+from .dataset import Dataset, evaluate, run_dataset, visual_errors
 from .eskf import Eskf
+from .so3 import yaw_of
+from .updaters.visual import absolute_pose
 
 
 @dataclass(frozen=True)
@@ -59,6 +67,8 @@ class TuneReport:
     datasets: list[str] = field(default_factory=list)
     nees_tolerance: float = 2.0
     tuned_values: dict[str, float] = field(default_factory=dict)
+    # lag s -> autocorrelation of DA4AD's normalized (longitudinal, lateral, yaw) errors
+    visual_autocorrelation: dict[float, tuple[float, float, float]] = field(default_factory=dict)
 
     def text(self) -> str:
         """A short human-readable report (parameters as multipliers of the base config, the
@@ -74,6 +84,11 @@ class TuneReport:
                  f"baseline  {fmt(self.baseline)}", f"best      {fmt(self.best)}",
                  f"evaluations: {len(self.evaluated)}"]
         lines += [f"tuned {k}: {v:g}" for k, v in self.tuned_values.items()]
+        if self.visual_autocorrelation:
+            lines.append("DA4AD errors / their std (longitudinal, lateral, yaw), autocorrelation "
+                         "(white: 0): " + "; ".join(
+                             f"{lag:g} s: " + ", ".join(f"{v:.2f}" for v in r)
+                             for lag, r in self.visual_autocorrelation.items()))
         return "\n".join(lines)
 
 
@@ -163,8 +178,45 @@ def tune(datasets: Sequence[Dataset], base_config: FusionConfig,
               "imu.accelerometer_noise_density": tuned.imu.accelerometer_noise_density,
               "imu.gyroscope_noise_density": tuned.imu.gyroscope_noise_density}
     report = TuneReport(baseline, best, order, [d.name for d in datasets], nees_tolerance,
-                        values)
+                        values, visual_error_autocorrelation(datasets))
     return tuned, report
+
+
+AUTOCORRELATION_LAGS_S = (0.1, 0.5, 2.0)
+
+
+def normalized_visual_errors(dataset: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    """(stamps (N,) ns, errors (N, 3)) of the dataset's available DA4AD measurements inside the
+    truth span: truth minus measurement in the truth's body frame (longitudinal m, lateral m,
+    yaw rad), each divided by its claimed std (the measurement's own covariance, rotated)."""
+    err = visual_errors(dataset.visual, dataset.truth)
+    covs = {m.stamp_ns: absolute_pose(m)[1] for m in dataset.visual if m.available}
+    C = np.array([covs[int(t)] for t in err.stamps_ns])
+    yaw = yaw_of(dataset.truth.at(err.stamps_ns)[1])
+    rot = np.zeros_like(C)  # blockdiag(Rz(yaw), 1): body -> world
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
+    rot[:, 2, 2] = 1.0
+    e = np.einsum("nji,nj->ni", rot, err.errors)  # Rz^T e
+    Cb = np.einsum("nji,njk,nkl->nil", rot, C, rot)
+    return err.stamps_ns, e / np.sqrt(np.diagonal(Cb, axis1=1, axis2=2))
+
+
+def visual_error_autocorrelation(datasets: Sequence[Dataset],
+                                 lags_s: Sequence[float] = AUTOCORRELATION_LAGS_S
+                                 ) -> dict[float, tuple[float, float, float]]:
+    """lag s -> autocorrelation (longitudinal, lateral, yaw) of :func:`normalized_visual_errors`
+    pooled over datasets; {} when they hold fewer than two available measurements."""
+    seqs = []
+    for ds in datasets:
+        try:
+            t, e = normalized_visual_errors(ds)
+        except InputError:  # no available measurement inside the truth
+            continue
+        seqs.append((e, t))
+    if sum(len(e) for e, _ in seqs) < 2:
+        return {}
+    ac = autocorrelation(seqs, lags_s)
+    return {float(lag): tuple(float(v) for v in row) for lag, row in zip(lags_s, ac)}
 
 
 def save_config(config: FusionConfig, path: str | Path, header: str = "") -> Path:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from da4ad.fusion.consistency import anees_bounds, chi2_interval, gate
+from da4ad.fusion.consistency import anees_bounds, autocorrelation, chi2_interval, gate
 from da4ad.fusion.dataset import evaluate, run_dataset, visual_errors
 from da4ad.fusion.eskf import Eskf
 from da4ad.fusion.synthetic import SyntheticVisualOptions
@@ -93,3 +93,23 @@ def test_fused_error_well_below_measurement_error(monte_carlo):
         fused = float(np.sqrt(np.mean(np.sum(ev.errors[keep, :2] ** 2, axis=1))))
         ratios.append(fused / meas.horizontal_rms)
     assert max(ratios) <= 0.7, ratios
+
+
+def test_autocorrelation_of_ar1_white_and_separate_sequences():
+    rng = np.random.default_rng(0)
+    n, rho = 20000, 0.7
+    x = np.empty((n, 2))
+    x[0] = rng.normal(size=2)
+    for k in range(1, n):  # column 0: AR(1) with rho per 0.1 s step; column 1 replaced by white
+        x[k] = rho * x[k - 1] + np.sqrt(1 - rho ** 2) * rng.normal(size=2)
+    x[:, 1] = rng.normal(size=n)
+    t = np.arange(n, dtype=np.int64) * 100_000_000
+    keep = (np.arange(n) % 50) < 40  # gaps: pairs across them are left out
+    ac = autocorrelation([(x[keep], t[keep])], (0.1, 0.5))
+    assert ac[0, 0] == pytest.approx(rho, abs=0.03) and ac[1, 0] == pytest.approx(rho ** 5, abs=0.04)
+    assert abs(ac[0, 1]) < 0.03 and abs(ac[1, 1]) < 0.03
+    # two constant sequences of opposite sign: perfectly correlated within each, never paired
+    a = (np.ones((10, 1)), t[:10])
+    b = (-np.ones((10, 1)), t[:10])
+    assert autocorrelation([a, b], (0.1,))[0, 0] == pytest.approx(1.0)
+    assert np.isnan(autocorrelation([(x[:3], t[:3])], (2.0,))).all()  # no pair 2 s apart

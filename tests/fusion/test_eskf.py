@@ -7,6 +7,7 @@ import dataclasses
 import math
 
 import numpy as np
+from scipy.stats import chi2
 import pytest
 
 from da4ad.fusion.dataset import evaluate, run_dataset
@@ -315,7 +316,9 @@ def test_state_at_between_epochs_and_limits(drive):
 
 
 def test_static_alignment_at_the_start(drive):
-    """The drive starts at rest: roll / pitch from gravity, gyro bias from the mean rate."""
+    """The drive starts at rest: roll / pitch from gravity, gyro bias from the mean rate. Three
+    DA4AD fixes over 0.2 s cannot prove the car slower than static_max_speed (cruising straight
+    looks the same to the IMU), so the velocity is their fit, consistent with zero."""
     ds, traj = drive
     f, outs = run_clip(ds, ds.imu[:100])
     first = outs[0]
@@ -323,7 +326,9 @@ def test_static_alignment_at_the_start(drive):
     truth = traj.sample(np.array([first.stamp_ns])).rotation.as_matrix()[0]
     tilt = np.arccos(np.clip((np.trace(R.T @ truth) - 1) / 2, -1, 1))
     assert tilt < 0.01  # roll / pitch within ~0.5 deg (yaw from the fix)
-    assert np.linalg.norm(first.velocity) < 0.05
+    v, Pv = first.velocity[:2], first.covariance[3:5, 3:5]
+    assert float(v @ np.linalg.solve(Pv, v)) < chi2.ppf(0.999, 2)  # the truth is at rest
+    assert np.linalg.norm(v) < 0.5
     assert np.sqrt(first.covariance[12, 12]) == pytest.approx(
         matched_config().init.sigmas.gyro_bias_static)
 

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from da4ad.fusion.initializer import Fix, fit_velocity, road_attitude
+from da4ad.fusion.config import load_fusion_config
+from da4ad.fusion.initializer import Alignment, Fix, fit_velocity, initial_state, road_attitude
 from da4ad.fusion.so3 import rotation_from_rpy
+from da4ad.fusion.state import IDX_V
 
 
 def fixes_along(t_s: np.ndarray, p0: np.ndarray, v0: np.ndarray, a: np.ndarray,
@@ -24,6 +26,12 @@ def fixes_along(t_s: np.ndarray, p0: np.ndarray, v0: np.ndarray, a: np.ndarray,
         out.append(Fix(int(round(t * 1e9)), np.array([p[0], p[1], math.nan]),
                        np.diag([sigma ** 2, sigma ** 2, math.nan])))
     return out
+
+
+def with_yaw(fixes: list[Fix], yaw: float, sigma_yaw: float = 0.01) -> list[Fix]:
+    """The fixes as DA4AD fixes: with a yaw and an (x, y, yaw) covariance."""
+    return [Fix(f.stamp_ns, f.position, f.position_cov, yaw,
+                np.diag([f.position_cov[0, 0], f.position_cov[1, 1], sigma_yaw ** 2])) for f in fixes]
 
 
 class TiltedPlane:
@@ -100,3 +108,37 @@ def test_road_attitude_puts_the_body_z_on_the_road_normal(yaw):
     np.testing.assert_allclose(R[:, 2], normal, atol=1e-12)  # body z on the road normal
     x_body = R[:, 0]  # in the road plane, pointing along the heading
     assert abs(math.remainder(math.atan2(x_body[1], x_body[0]) - yaw, 2 * math.pi)) < 1e-12
+
+
+@pytest.mark.parametrize("sigma", [0.05, 0.35])
+def test_cruising_start_with_noisy_fixes_keeps_the_fitted_velocity(sigma):
+    """Straight at a constant 8.5 m/s the IMU window looks static. With fixes too noisy to prove
+    the car slow or moving (0.35 m std over 0.2 s), the start must not claim zero velocity with
+    the tight static sigma (a replay started so drifted 8.5 m/s, 37 m, while claiming 0.2 m): the
+    velocity is the fit's, with its covariance, consistent with the truth."""
+    cfg = load_fusion_config()
+    v_true = np.array([0.0, 8.5])
+    fixes = with_yaw(fixes_along(np.array([0.0, 0.1, 0.2]), np.array([10.0, 5.0]), v_true, np.zeros(2),
+                                 sigma, np.random.default_rng(4)), math.pi / 2)
+    static_imu = Alignment(True, 0.0, 0.0, np.zeros(3), 0.01, 0.001)
+    state = initial_state(fixes, static_imu, cfg, None)
+    Pv = state.P[IDX_V, IDX_V][:2, :2]
+    e = state.v[:2] - v_true
+    assert float(e @ np.linalg.solve(Pv, e)) < chi2.ppf(0.999, 2)
+    assert np.linalg.norm(state.v[:2]) > 3.0
+
+
+def test_start_at_rest_zero_velocity_only_when_the_fixes_prove_it():
+    """At rest with a static-looking IMU: fixes that bound the speed under static_max_speed give
+    zero velocity with the static sigma; the default acceleration slack (4 m/s^2) leaves the
+    bound looser, and the start keeps the fitted velocity (near zero) with its covariance."""
+    static_imu = Alignment(True, 0.0, 0.0, np.zeros(3), 0.01, 0.001)
+    fixes = with_yaw(fixes_along(np.linspace(0.0, 1.0, 3), np.array([10.0, 5.0]), np.zeros(2), np.zeros(2),
+                                 0.01), 0.3)
+    proven = load_fusion_config(overrides={"init": {"max_init_acceleration": 0.05}})
+    state = initial_state(fixes, static_imu, proven, None)
+    np.testing.assert_allclose(state.v, 0.0)
+    np.testing.assert_allclose(np.sqrt(np.diag(state.P[IDX_V, IDX_V])), proven.init.sigmas.velocity_static)
+    loose = initial_state(fixes, static_imu, load_fusion_config(), None)
+    Pv = loose.P[IDX_V, IDX_V][:2, :2]
+    assert np.linalg.norm(loose.v[:2]) < 0.1 and np.sqrt(Pv[0, 0]) > 0.5

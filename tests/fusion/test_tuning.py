@@ -3,11 +3,12 @@ loads; bad input is refused."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from da4ad.fusion.config import load_fusion_config
 from da4ad.fusion.synthetic import SyntheticVisualOptions
-from da4ad.fusion.tuning import TuneSpace, save_config, tune
+from da4ad.fusion.tuning import TuneSpace, normalized_visual_errors, save_config, tune
 from da4ad.io.errors import InputError
 from fusion_testkit import drive_dataset, matched_config
 
@@ -26,6 +27,11 @@ def test_tune_restores_consistency_and_saves(tmp_path):
     assert tuned.visual.inflation >= 0.5
     assert len(report.evaluated) == 4  # every candidate once, the repeat round from the cache
     assert "horizontal RMS" in report.text() and ds.name in report.text()
+    # the synthetic measurements are white with their claimed covariance: no autocorrelation
+    # beyond sampling noise (about 90 measurements: 1 / sqrt(n) = 0.1)
+    assert list(report.visual_autocorrelation) == [0.1, 0.5, 2.0]
+    assert all(abs(v) < 0.4 for row in report.visual_autocorrelation.values() for v in row)
+    assert "autocorrelation" in report.text()
     path = save_config(tuned, tmp_path / "tuned.yaml", header=report.text())
     assert load_fusion_config(path) == tuned
 
@@ -38,3 +44,12 @@ def test_tune_refuses_bad_input():
         tune([ds], load_fusion_config(), nees_tolerance=0.5)
     with pytest.raises(InputError, match="inflation"):
         tune([ds], load_fusion_config(), TuneSpace(inflation=()))
+
+
+def test_normalized_visual_errors_are_unit_white():
+    """Synthetic DA4AD errors are drawn from the claimed covariance: divided by their std in the
+    truth's body frame they have unit variance."""
+    ds, _ = drive_dataset(60.0, seed=5, visual=SyntheticVisualOptions(outliers=0), clip_s=60.0)
+    t, e = normalized_visual_errors(ds)
+    assert e.shape == (len(t), 3) and len(t) > 300
+    np.testing.assert_allclose(np.var(e, axis=0), 1.0, atol=0.2)
