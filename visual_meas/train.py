@@ -505,8 +505,8 @@ def calibration_samples(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainCon
              # quantiles (50, 90, 99 %) of each level's marginal std (m, m, deg): where the N/A
              # limits of configs/visual_meas/localizer.yaml sit in the training distribution
              "std_quantiles": {f"level{li}": {q: [float(v) for v in np.quantile(
-                 np.array(level_stds)[:, li] * [1.0, 1.0, 180.0 / np.pi], float(q) / 100, axis=0)]
-                 for q in ("50", "90", "99")} for li in range(len(level_stds[0]))},
+                 stds[:, li] * [1.0, 1.0, 180.0 / np.pi], float(q) / 100, axis=0)]
+                 for q in ("50", "90", "99")} for li in range(stds.shape[1])},
              "middle_level_sweep": middle_level_sweep(err, stds, check) if matched_levels > 1 else []}
     log.info("calibration frames (%s): %s", cache.meta.get("segment", "training"), stats)
     if ok.sum() < max(10, 0.1 * len(ok)):
@@ -525,8 +525,8 @@ def middle_level_sweep(errors: np.ndarray, std_levels: np.ndarray, limits: list[
     on the middle cascade level, the other limits as configured: available %, horizontal /
     lateral RMS (m), yaw RMS (deg) and max horizontal error (m) of the accepted frames.
     errors (N, 3) (m, m, rad), std_levels (N, levels, 3): every frame that reached the matcher.
-    The packaged limit is the loosest one whose accepted frames meet the accuracy targets on the
-    calibration town (configs/visual_meas/localizer.yaml)."""
+    The strict preset's limit (configs/visual_meas/localizer_strict.yaml) is the loosest one
+    whose accepted frames meet the RMS and lateral targets on the calibration town."""
     rows = []
     for c in candidates_m:
         lims = [np.array(v, dtype=float) for v in limits] + [np.full(3, math.inf)] * max(0, 2 - len(limits))
