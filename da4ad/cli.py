@@ -335,7 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-s", type=float, help="use each log from this many seconds after its start")
     p.add_argument("--end-s", type=float, help="... up to this many seconds (e.g. the training segment only)")
     p.add_argument("--keep-imu", action="store_true",
-                   help="search only the DA4AD inflation and gate; keep the IMU densities (datasheet values)")
+                   help="search only the DA4AD inflation and gate; keep the base config's IMU densities")
     p.set_defaults(func=cmd_tune)
     p = sub.add_parser("visualize", help="the paper's Figure 4 for a few online frames: images, heatmaps, "
                        "descriptor PCA, keypoints, the localizer's marginals (PNG)")

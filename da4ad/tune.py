@@ -73,12 +73,11 @@ def main(logs: list[Path], map_path: Path, out_path: Path, config: ReplayConfig,
          end_s: float | None = None, keep_imu: bool = False) -> tuple[Path, TuneReport]:
     """Tune the fusion config named by ``config.fusion`` on ``logs`` (each in the window
     [start_s, end_s) s after its first message); write it to ``out_path``. keep_imu: search
-    only the DA4AD inflation and gate, the IMU densities stay the base's (a datasheet's)."""
+    only the DA4AD inflation and gate, the IMU densities stay the base config's."""
     base = load_fusion_config(preset_path("fusion", config.fusion))
     datasets = []
     for path in logs:
         log.info("recording DA4AD measurements of %s", path)
         datasets.append(record_dataset(Path(path), map_path, config, weights, start_s, end_s))
-    space = TuneSpace(accelerometer_noise_scale=(1.0,), gyroscope_noise_scale=(1.0,)) if keep_imu else None
-    tuned, report = tune(datasets, base, space)
+    tuned, report = tune(datasets, base, TuneSpace().keeping_imu() if keep_imu else None)
     return save_config(tuned, out_path, header=report.text()), report

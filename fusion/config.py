@@ -73,7 +73,8 @@ class InitialSigmas(StrictModel):
 
     position_xy: PositiveFloat = 0.5  # m
     position_z: PositiveFloat = 0.3  # m
-    velocity_static: PositiveFloat = 0.05  # m/s, when the alignment found the vehicle at rest
+    velocity_static: PositiveFloat = 0.05  # m/s, at rest: the IMU looks static and the start fixes
+    # bound the speed under static_max_speed (else the fitted velocity and its covariance)
     velocity_moving: PositiveFloat = 1.0  # m/s, velocity not fitted from fixes (vertical, given starts)
     roll_pitch_static: PositiveFloat = 0.005  # rad, gravity-aligned at rest
     roll_pitch_moving: PositiveFloat = 0.03  # rad, accelerations bias the gravity direction
@@ -91,7 +92,8 @@ class InitConfig(StrictModel):
     alignment_window_s: PositiveFloat = 0.5  # s of IMU averaged for gravity / gyro bias
     static_accel_std: PositiveFloat = 0.05  # m/s^2; accel std below this (and gyro below) = at rest
     static_gyro_max: PositiveFloat = 0.01  # rad/s
-    static_max_speed: PositiveFloat = 0.5  # m/s; two fixes farther apart than this (+ 3 sigma) = moving
+    static_max_speed: PositiveFloat = 0.5  # m/s; fitted speed above this + 3 sigma = moving; zero
+    # velocity only when speed + 3 sigma stays under it (fixes that cannot tell: the fit)
     max_fix_interval_s: PositiveFloat = 0.5  # s between consecutive fixes of the start
     fixes: Annotated[int, Field(ge=1, le=10)] = 3  # consistent fixes needed (>= 2 unless static)
     max_init_acceleration: PositiveFloat = 4.0  # m/s^2, slack of the fix consistency test (and

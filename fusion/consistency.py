@@ -61,24 +61,31 @@ def autocorrelation(sequences: Sequence[tuple[np.ndarray, np.ndarray]], lags_s: 
     """Sample autocorrelation per column at each lag, pooled over sequences.
 
     sequences: (values (N, k), stamps (N,) int ns increasing) each, e.g. one log's normalized
-    measurement errors; a pair counts when its stamps are ``lag`` apart within ``tolerance`` x
-    the smallest lag (gaps leave pairs out, sequences never pair with each other). The mean and
-    variance are those of all values. Returns (len(lags), k); nan where fewer than 3 pairs."""
-    values = [np.asarray(v, dtype=float).reshape(len(v), -1) for v, _ in sequences]
-    if not values or sum(len(v) for v in values) < 2:
+    measurement errors; each value pairs with the value whose stamp is nearest to its own plus
+    ``lag``, when that is within ``tolerance`` x the smallest lag (stamps may jitter; gaps leave
+    pairs out; sequences never pair with each other). The mean and variance are those of all
+    values. Returns (len(lags), k); nan where fewer than 3 pairs or a column is constant."""
+    if not lags_s or min(lags_s) <= 0.0:
+        raise ValueError(f"autocorrelation: lags must be positive, got {list(lags_s)}")
+    seqs = [(np.asarray(v, dtype=float).reshape(len(v), -1), np.asarray(t, dtype=np.int64))
+            for v, t in sequences if len(v)]
+    if sum(len(v) for v, _ in seqs) < 2:
         raise ValueError("autocorrelation: need at least two values")
-    pooled = np.concatenate(values)
+    pooled = np.concatenate([v for v, _ in seqs])
     mu, var = pooled.mean(axis=0), pooled.var(axis=0)
     tol_ns = tolerance * min(lags_s) * 1e9
     out = np.full((len(lags_s), pooled.shape[1]), np.nan)
     for li, lag in enumerate(lags_s):
         products, count = np.zeros(pooled.shape[1]), 0
-        for v, (_, t) in zip(values, sequences):
-            t = np.asarray(t, dtype=np.int64)
-            j = np.clip(np.searchsorted(t, t + int(round(lag * 1e9))), 0, len(t) - 1)
-            ok = np.abs(t[j] - t - lag * 1e9) <= tol_ns
+        for v, t in seqs:
+            target = t + int(round(lag * 1e9))
+            hi = np.clip(np.searchsorted(t, target), 1, len(t) - 1) if len(t) > 1 else np.zeros(len(t), int)
+            lo = np.maximum(hi - 1, 0)
+            j = np.where(np.abs(t[lo] - target) <= np.abs(t[hi] - target), lo, hi)  # the nearest
+            ok = (np.abs(t[j] - target) <= tol_ns) & (j != np.arange(len(t)))
             products += ((v[ok] - mu) * (v[j[ok]] - mu)).sum(axis=0)
             count += int(ok.sum())
         if count >= 3:
-            out[li] = products / count / var
+            with np.errstate(divide="ignore", invalid="ignore"):
+                out[li] = np.where(var > 0.0, products / count / np.where(var > 0.0, var, 1.0), np.nan)
     return out

@@ -193,21 +193,31 @@ def evaluate(outputs: list[FusedState], truth: Truth, start_ns: int | None = Non
                       np.array([int(o.status) for o in outs]))
 
 
-def visual_errors(visual: list[VisualMeasurement], truth: Truth,
-                  skip: set[int] | frozenset[int] = frozenset()) -> MeasurementErrors:
-    """The measurements' own errors (prior composed with offset vs truth), leaving out N/A
-    results, indices in ``skip`` and stamps outside the truth span."""
+def visual_poses(visual: list[VisualMeasurement], truth: Truth,
+                 skip: set[int] | frozenset[int] = frozenset()
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The measurements' own world poses: (stamps (N,) int ns, z (N, 3) = (x m, y m, yaw rad),
+    their covariances (N, 3, 3) before inflation and floor), leaving out N/A results, indices
+    in ``skip`` and stamps outside the truth span; InputError when none is left."""
     from .updaters.visual import absolute_pose
-    rows, stamps = [], []
+    rows, covs, stamps = [], [], []
     for i, m in enumerate(visual):
         if not m.available or i in skip or not (
                 truth.stamps_ns[0] <= m.stamp_ns <= truth.stamps_ns[-1]):
             continue
-        rows.append(absolute_pose(m)[0])
+        z, C = absolute_pose(m)
+        rows.append(z)
+        covs.append(C)
         stamps.append(m.stamp_ns)
     if not rows:
         raise InputError("visual_errors: no available measurement inside the truth span")
-    t = np.array(stamps, dtype=np.int64)
-    z = np.array(rows)
+    return np.array(stamps, dtype=np.int64), np.array(rows), np.array(covs)
+
+
+def visual_errors(visual: list[VisualMeasurement], truth: Truth,
+                  skip: set[int] | frozenset[int] = frozenset()) -> MeasurementErrors:
+    """The measurements' own errors (prior composed with offset vs truth) over
+    :func:`visual_poses`."""
+    t, z, _ = visual_poses(visual, truth, skip)
     tp, tR = truth.at(t)
     return MeasurementErrors(t, pose2_errors(z[:, :2], z[:, 2], tp[:, :2], yaw_of(tR)))

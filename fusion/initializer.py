@@ -251,6 +251,7 @@ def initial_state(fixes: list[Fix], alignment: Alignment, config: FusionConfig,
     x, y = float(fix.position[0]), float(fix.position[1])
     z = float(fix.position[2])
     z_var = float(fix.position_cov[2, 2])
+    grad = None  # the road's slope (dz/dx, dz/dy) under the car
     if height_map is not None:
         z_road, grad = road_at(height_map, x, y)
         z = z_road + config.height.body_height
@@ -285,6 +286,10 @@ def initial_state(fixes: list[Fix], alignment: Alignment, config: FusionConfig,
     if velocity_cov is not None:  # fitted horizontal velocity; vertical follows the road
         vxy = slice(IDX_V.start, IDX_V.start + 2)
         P[vxy, vxy] = velocity_cov
+        if grad is not None:  # v_z = grad . v_xy carries the fit's uncertainty too
+            vz = IDX_V.start + 2
+            P[vz, vxy] = P[vxy, vz] = grad @ velocity_cov
+            P[vz, vz] += float(grad @ velocity_cov @ grad)
     P[IDX_BA, IDX_BA] = sig.accel_bias ** 2 * np.eye(3)
     if alignment.static:
         bg = alignment.mean_gyro.copy()

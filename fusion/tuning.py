@@ -27,11 +27,10 @@ from da4ad.io.config import deep_merge, validate
 from da4ad.io.errors import ConfigError, InputError
 
 from .config import FusionConfig
-from .consistency import autocorrelation
-from .dataset import Dataset, evaluate, run_dataset, visual_errors
+from .consistency import autocorrelation, pose2_errors
+from .dataset import Dataset, evaluate, run_dataset, visual_poses
 from .eskf import Eskf
 from .so3 import yaw_of
-from .updaters.visual import absolute_pose
 
 
 @dataclass(frozen=True)
@@ -44,6 +43,10 @@ class TuneSpace:
     gyroscope_noise_scale: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
     gate_probability: tuple[float, ...] = (0.99, 0.999, 0.9999)
     rounds: int = 2
+
+    def keeping_imu(self) -> "TuneSpace":
+        """This space with the IMU densities held at the base config's (x1)."""
+        return TuneSpace(self.inflation, (1.0,), (1.0,), self.gate_probability, self.rounds)
 
 
 @dataclass(frozen=True)
@@ -68,7 +71,7 @@ class TuneReport:
     nees_tolerance: float = 2.0
     tuned_values: dict[str, float] = field(default_factory=dict)
     # lag s -> autocorrelation of DA4AD's normalized (longitudinal, lateral, yaw) errors
-    visual_autocorrelation: dict[float, tuple[float, float, float]] = field(default_factory=dict)
+    visual_autocorrelation: dict[float, tuple[float, ...]] = field(default_factory=dict)
 
     def text(self) -> str:
         """A short human-readable report (parameters as multipliers of the base config, the
@@ -177,8 +180,10 @@ def tune(datasets: Sequence[Dataset], base_config: FusionConfig,
               "visual.gate.probability": tuned.visual.gate.probability,
               "imu.accelerometer_noise_density": tuned.imu.accelerometer_noise_density,
               "imu.gyroscope_noise_density": tuned.imu.gyroscope_noise_density}
-    report = TuneReport(baseline, best, order, [d.name for d in datasets], nees_tolerance,
-                        values, visual_error_autocorrelation(datasets))
+    report = TuneReport(baseline=baseline, best=best, evaluated=order,
+                        datasets=[d.name for d in datasets], nees_tolerance=nees_tolerance,
+                        tuned_values=values,
+                        visual_autocorrelation=visual_error_autocorrelation(datasets))
     return tuned, report
 
 
@@ -189,21 +194,21 @@ def normalized_visual_errors(dataset: Dataset) -> tuple[np.ndarray, np.ndarray]:
     """(stamps (N,) ns, errors (N, 3)) of the dataset's available DA4AD measurements inside the
     truth span: truth minus measurement in the truth's body frame (longitudinal m, lateral m,
     yaw rad), each divided by its claimed std (the measurement's own covariance, rotated)."""
-    err = visual_errors(dataset.visual, dataset.truth)
-    covs = {m.stamp_ns: absolute_pose(m)[1] for m in dataset.visual if m.available}
-    C = np.array([covs[int(t)] for t in err.stamps_ns])
-    yaw = yaw_of(dataset.truth.at(err.stamps_ns)[1])
+    t, z, C = visual_poses(dataset.visual, dataset.truth)
+    tp, tR = dataset.truth.at(t)
+    yaw = yaw_of(tR)
+    e = pose2_errors(z[:, :2], z[:, 2], tp[:, :2], yaw)
     rot = np.zeros_like(C)  # blockdiag(Rz(yaw), 1): body -> world
     rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
     rot[:, 2, 2] = 1.0
-    e = np.einsum("nji,nj->ni", rot, err.errors)  # Rz^T e
-    Cb = np.einsum("nji,njk,nkl->nil", rot, C, rot)
-    return err.stamps_ns, e / np.sqrt(np.diagonal(Cb, axis1=1, axis2=2))
+    e_body = np.einsum("nji,nj->ni", rot, e)  # Rz^T e
+    C_body = np.einsum("nji,njk,nkl->nil", rot, C, rot)
+    return t, e_body / np.sqrt(np.diagonal(C_body, axis1=1, axis2=2))
 
 
 def visual_error_autocorrelation(datasets: Sequence[Dataset],
                                  lags_s: Sequence[float] = AUTOCORRELATION_LAGS_S
-                                 ) -> dict[float, tuple[float, float, float]]:
+                                 ) -> dict[float, tuple[float, ...]]:
     """lag s -> autocorrelation (longitudinal, lateral, yaw) of :func:`normalized_visual_errors`
     pooled over datasets; {} when they hold fewer than two available measurements."""
     seqs = []

@@ -171,7 +171,8 @@ CSV_FIELDS = ["trial", "condition", "stamp_ns", "available", "reason", "x", "y",
 
 
 def level_fields(levels: int) -> list[str]:
-    """CSV columns of each cascade level (coarse first): its estimate and raw marginal stds."""
+    """CSV columns of each cascade level (coarse first): its estimate (dx, dy m, dyaw rad, in
+    the prior's body frame, yaw wrapped) and raw marginal stds (m, m, deg)."""
     return [f"level{i}_{k}" for i in range(levels)
             for k in ("dx", "dy", "dyaw", "std_x_m", "std_y_m", "std_yaw_deg")]
 
@@ -204,11 +205,14 @@ def write_csv(path: Path, results: list[FrameResult]) -> None:
                 **_level_values(r.m.marginals)})
 
 
-def _level_values(marginals: dict) -> dict[str, float]:
-    if "std_levels" not in marginals:  # N/A before matching
+def _level_values(marginals: dict[str, np.ndarray]) -> dict[str, float]:
+    """The :func:`level_fields` values of one frame's marginals ({} when it never reached the
+    matcher)."""
+    if "std_levels" not in marginals:
         return {}
-    sd, off = marginals["std_levels"], marginals["offset_levels"]
-    rows = np.column_stack([off[:, :2], off[:, 2:], sd[:, :2], np.degrees(sd[:, 2:])])
+    sd, off = marginals["std_levels"], marginals["offset_levels"].copy()
+    off[:, 2] = (off[:, 2] + math.pi) % (2 * math.pi) - math.pi
+    rows = np.column_stack([off, sd[:, :2], np.degrees(sd[:, 2:])])
     return dict(zip(level_fields(len(sd)), rows.ravel().tolist()))
 
 

@@ -480,11 +480,14 @@ def over_limits(std_levels: np.ndarray, limits: Sequence[np.ndarray]) -> np.ndar
 
     std_levels (..., levels, 3) (m, m, rad), coarse first; limits: one (3,) per checked level
     (coarse first, inf: unchecked axis; fewer than the levels: the finer ones unchecked).
-    Returns bool (..., len(limits), 3); a frame is N/A when any entry is True."""
+    Returns bool (..., len(limits), 3); a frame is N/A when any entry is True (a NaN std too)."""
+    stds = np.asarray(std_levels, dtype=float)
     n = len(limits)
+    if n > stds.shape[-2]:
+        raise ValueError(f"N/A check: {n} level limits for {stds.shape[-2]} cascade levels")
     if n == 0:
-        return np.zeros((*np.shape(std_levels)[:-2], 0, 3), dtype=bool)
-    return np.asarray(std_levels)[..., :n, :] > np.stack(limits)
+        return np.zeros((*stds.shape[:-2], 0, 3), dtype=bool)
+    return ~(stds[..., :n, :] <= np.stack(limits))
 
 
 def in_image(points_world: np.ndarray, T_world_body: np.ndarray, camera: CameraInfo, min_depth_m: float = 0.5

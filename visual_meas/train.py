@@ -44,13 +44,13 @@ from pydantic import Field
 from tqdm import tqdm
 
 from da4ad.io.config import StrictModel, load_config, packaged_config
-from da4ad.io.errors import InputError
+from da4ad.io.errors import ConfigError, InputError
 from da4ad.io.records import CameraFrame
 
 from .calibration import calibrate, offset_errors, rescale
 from .dataset import DataConfig, Pair, PairSampler, SamplerConfig, TrainingCache, build_cache, cache_fingerprint
-from .localizer import (Localizer, load_localizer_config, load_network, over_limits, read_sidecar, read_tensors, save_network,
-                        write_sidecar)
+from .localizer import (Localizer, load_localizer_config, load_network, over_limits, read_sidecar, read_tensors,
+                        save_network, write_sidecar)
 from .losses import DEG_PER_RAD, cascade_losses
 from .mapdb import MapDB
 from .mapping import MapInputFrame, MappingConfig, images_to_tensor, resolve_device, sample_features, write_map
@@ -482,7 +482,8 @@ def calibration_samples(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainCon
         limits = lconf.na_max_std
         loc = Localizer(db, (lfe, wfm, {}), lconf.model_copy(update={"na_max_std": []}))
         check = [np.array(lim.values()) for lim in limits]
-        matched_levels = len(wfm.levels)
+        if len(check) > len(wfm.levels):
+            raise ConfigError(f"localizer na_max_std: {len(check)} entries, the matcher has {len(wfm.levels)} levels")
         for i in tqdm(range(conf.calibration.frames), desc="calibrate", disable=not progress, leave=False):
             p = sampler.pair(i, sampler.camera_for(i))
             frame = CameraFrame(0, p.camera.name, p.online, p.camera)
@@ -497,17 +498,16 @@ def calibration_samples(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainCon
     err, stds = np.array(errors), np.array(level_stds)
     ok = ~over_limits(stds, check).any(axis=(-2, -1))
     stats = {"frames": len(ok), "available_pct": float(100 * ok.mean()),
-             "rms_x_m": float(np.sqrt(np.mean(err[ok, 0] ** 2))) if ok.any() else float("nan"),
-             "rms_y_m": float(np.sqrt(np.mean(err[ok, 1] ** 2))) if ok.any() else float("nan"),
-             "rms_yaw_deg": float(np.degrees(np.sqrt(np.mean(err[ok, 2] ** 2)))) if ok.any() else float("nan"),
-             "rms_x_all_m": float(np.sqrt(np.mean(err[:, 0] ** 2))), "rms_y_all_m": float(np.sqrt(np.mean(err[:, 1] ** 2))),
-             "rms_yaw_all_deg": float(np.degrees(np.sqrt(np.mean(err[:, 2] ** 2)))),
+             "rms_x_m": _rms(err[ok, 0]), "rms_y_m": _rms(err[ok, 1]), "rms_yaw_deg": math.degrees(_rms(err[ok, 2])),
+             "rms_x_all_m": _rms(err[:, 0]), "rms_y_all_m": _rms(err[:, 1]),
+             "rms_yaw_all_deg": math.degrees(_rms(err[:, 2])),
              # quantiles (50, 90, 99 %) of each level's marginal std (m, m, deg): where the N/A
              # limits of configs/visual_meas/localizer.yaml sit in the training distribution
              "std_quantiles": {f"level{li}": {q: [float(v) for v in np.quantile(
                  stds[:, li] * [1.0, 1.0, 180.0 / np.pi], float(q) / 100, axis=0)]
                  for q in ("50", "90", "99")} for li in range(stds.shape[1])},
-             "middle_level_sweep": middle_level_sweep(err, stds, check) if matched_levels > 1 else []}
+             # a middle level exists between the coarse and the final one with >= 3 levels
+             "middle_level_sweep": middle_level_sweep(err, stds, check) if stds.shape[1] >= 3 else []}
     log.info("calibration frames (%s): %s", cache.meta.get("segment", "training"), stats)
     if ok.sum() < max(10, 0.1 * len(ok)):
         log.warning("calibration: only %d of %d frames pass the N/A check; fitting on all of them",
@@ -520,22 +520,28 @@ MIDDLE_LEVEL_LIMITS_M = (0.16, 0.18, 0.20, 0.22, 0.24, 0.26, 0.28, 0.30, 0.35, m
 
 
 def middle_level_sweep(errors: np.ndarray, std_levels: np.ndarray, limits: list[np.ndarray],
-                       candidates_m: tuple[float, ...] = MIDDLE_LEVEL_LIMITS_M) -> list[dict[str, float]]:
+                       candidates_m: tuple[float, ...] = MIDDLE_LEVEL_LIMITS_M) -> list[dict[str, float | None]]:
     """What the N/A check keeps of the calibration frames for each candidate x and y limit (m)
-    on the middle cascade level, the other limits as configured: available %, horizontal /
-    lateral RMS (m), yaw RMS (deg) and max horizontal error (m) of the accepted frames.
-    errors (N, 3) (m, m, rad), std_levels (N, levels, 3): every frame that reached the matcher.
-    The strict preset's limit (configs/visual_meas/localizer_strict.yaml) is the loosest one
-    whose accepted frames meet the RMS and lateral targets on the calibration town."""
-    rows = []
+    on cascade level 1 (the middle of three), the other limits as configured: available %,
+    horizontal / lateral RMS (m), yaw RMS (deg) and max horizontal error (m) of the accepted
+    frames (NaN where none is). errors (N, 3) (m, m, rad), std_levels (N, levels >= 2, 3): every
+    frame that reached the matcher. The strict preset's limit
+    (configs/visual_meas/localizer_strict.yaml) is the loosest one whose accepted frames meet the
+    RMS and lateral targets on the calibration town."""
+    lims = [np.array(v, dtype=float) for v in limits] + [np.full(3, math.inf)] * max(0, 2 - len(limits))
+    yaw_limit = lims[1][2]
+    rows: list[dict[str, float | None]] = []
     for c in candidates_m:
-        lims = [np.array(v, dtype=float) for v in limits] + [np.full(3, math.inf)] * max(0, 2 - len(limits))
-        lims[1] = np.array([c, c, lims[1][2]])
+        lims[1] = np.array([c, c, yaw_limit])
         ok = ~over_limits(std_levels, lims).any(axis=(-2, -1))
         e = errors[ok]
         h = np.hypot(e[:, 0], e[:, 1])
-        rms = (lambda v: float(np.sqrt(np.mean(v ** 2))) if len(v) else float("nan"))  # noqa: E731
         rows.append({"limit_m": c if math.isfinite(c) else None, "available_pct": float(100 * ok.mean()),
-                     "rms_m": rms(h), "lateral_rms_m": rms(e[:, 1]), "yaw_rms_deg": math.degrees(rms(e[:, 2])),
-                     "max_m": float(h.max()) if len(h) else float("nan")})
+                     "rms_m": _rms(h), "lateral_rms_m": _rms(e[:, 1]), "yaw_rms_deg": math.degrees(_rms(e[:, 2])),
+                     "max_m": float(h.max()) if len(h) else math.nan})
     return rows
+
+
+def _rms(v: np.ndarray) -> float:
+    """Root mean square; NaN for no values."""
+    return float(np.sqrt(np.mean(v ** 2))) if len(v) else math.nan

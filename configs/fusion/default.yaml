@@ -30,7 +30,8 @@ init:                                  # first state and alignment
   alignment_window_s: 0.5              # s of IMU averaged for gravity direction and gyro bias
   static_accel_std: 0.05               # m/s^2; below this accel std (and gyro below) = at rest
   static_gyro_max: 0.01                # rad/s
-  static_max_speed: 0.5                # m/s; fixes moving faster (beyond 3 sigma) = not at rest
+  static_max_speed: 0.5                # m/s; fitted speed above this + 3 sigma = moving; zero velocity
+                                       # only when speed + 3 sigma stays under it (else the fit)
   max_fix_interval_s: 0.5              # s between consecutive fixes of the start
   fixes: 3                             # consistent fixes before starting (an outlier among
                                        # them is caught by the smooth-motion test); >= 2 unless
@@ -45,7 +46,7 @@ init:                                  # first state and alignment
   sigmas:                              # initial standard deviations
     position_xy: 0.5                   # m (when the fix has no covariance)
     position_z: 0.3                    # m
-    velocity_static: 0.05              # m/s
+    velocity_static: 0.05              # m/s, a start the fixes prove at rest
     velocity_moving: 1.0               # m/s (vertical; given starts); horizontal: fitted
     roll_pitch_static: 0.005           # rad
     roll_pitch_moving: 0.03            # rad

@@ -1,6 +1,7 @@
 # The strict N/A preset (`localizer: localizer_strict` in a replay config, or `localizer:
 # {na_max_std: ...}` in an evaluate config): localizer.yaml's check plus one on the middle cascade
-# level. Keys not given take the schema defaults of visual_meas/localizer.py (= localizer.yaml).
+# level. Keys not given take the schema defaults of visual_meas/localizer.py, which equal
+# localizer.yaml's except num_threads (repeated below; tests/visual_meas/test_localizer.py checks).
 # Fewer frames available, far fewer gross errors (README, "The N/A check").
 na_max_std:
   - {x_m: 0.8, y_m: 0.6, yaw_deg: 1.1}   # coarse (+-2 m grid), as localizer.yaml

@@ -95,7 +95,7 @@ def test_fused_error_well_below_measurement_error(monte_carlo):
     assert max(ratios) <= 0.7, ratios
 
 
-def test_autocorrelation_of_ar1_white_and_separate_sequences():
+def test_autocorrelation_of_ar1_white_jittered_and_separate_sequences():
     rng = np.random.default_rng(0)
     n, rho = 20000, 0.7
     x = np.empty((n, 2))
@@ -103,13 +103,23 @@ def test_autocorrelation_of_ar1_white_and_separate_sequences():
     for k in range(1, n):  # column 0: AR(1) with rho per 0.1 s step; column 1 replaced by white
         x[k] = rho * x[k - 1] + np.sqrt(1 - rho ** 2) * rng.normal(size=2)
     x[:, 1] = rng.normal(size=n)
-    t = np.arange(n, dtype=np.int64) * 100_000_000
-    keep = (np.arange(n) % 50) < 40  # gaps: pairs across them are left out
-    ac = autocorrelation([(x[keep], t[keep])], (0.1, 0.5))
+    t = np.arange(n, dtype=np.int64) * 100_000_000 + rng.integers(-5_000_000, 5_000_001, n)  # +-5 ms
+    ac = autocorrelation([(x, t)], (0.1, 0.5))
     assert ac[0, 0] == pytest.approx(rho, abs=0.03) and ac[1, 0] == pytest.approx(rho ** 5, abs=0.04)
     assert abs(ac[0, 1]) < 0.03 and abs(ac[1, 1]) < 0.03
+    # pairs go by stamp, not by index: blocks of two equal values, the sign flipping from block
+    # to block, one frame missing between blocks (an index-based estimate gives about 0 at one
+    # step and the sign flip is invisible)
+    k = np.arange(3000)
+    stamps = (k // 2 * 3 + k % 2) * 100_000_000
+    v = np.where((k // 2) % 2 == 0, 1.0, -1.0)[:, None]
+    ac = autocorrelation([(v, stamps)], (0.1, 0.2))
+    assert ac[0, 0] == pytest.approx(1.0) and ac[1, 0] == pytest.approx(-1.0)
     # two constant sequences of opposite sign: perfectly correlated within each, never paired
-    a = (np.ones((10, 1)), t[:10])
-    b = (-np.ones((10, 1)), t[:10])
+    a = (np.ones((10, 1)), t[:10] - t[0])
+    b = (-np.ones((10, 1)), t[:10] - t[0])
     assert autocorrelation([a, b], (0.1,))[0, 0] == pytest.approx(1.0)
     assert np.isnan(autocorrelation([(x[:3], t[:3])], (2.0,))).all()  # no pair 2 s apart
+    assert np.isnan(autocorrelation([(np.ones((10, 1)), t[:10])], (0.1,))).all()  # constant
+    with pytest.raises(ValueError, match="positive"):
+        autocorrelation([(x, t)], ())

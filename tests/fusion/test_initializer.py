@@ -115,7 +115,8 @@ def test_cruising_start_with_noisy_fixes_keeps_the_fitted_velocity(sigma):
     """Straight at a constant 8.5 m/s the IMU window looks static. With fixes too noisy to prove
     the car slow or moving (0.35 m std over 0.2 s), the start must not claim zero velocity with
     the tight static sigma (a replay started so drifted 8.5 m/s, 37 m, while claiming 0.2 m): the
-    velocity is the fit's, with its covariance, consistent with the truth."""
+    velocity is the fit's, with its covariance, consistent with the truth. (0.35 m exercises that
+    case; 0.05 m fixes prove motion outright.)"""
     cfg = load_fusion_config()
     v_true = np.array([0.0, 8.5])
     fixes = with_yaw(fixes_along(np.array([0.0, 0.1, 0.2]), np.array([10.0, 5.0]), v_true, np.zeros(2),
@@ -142,3 +143,19 @@ def test_start_at_rest_zero_velocity_only_when_the_fixes_prove_it():
     loose = initial_state(fixes, static_imu, load_fusion_config(), None)
     Pv = loose.P[IDX_V, IDX_V][:2, :2]
     assert np.linalg.norm(loose.v[:2]) < 0.1 and np.sqrt(Pv[0, 0]) > 0.5
+
+
+def test_fitted_start_on_a_slope_carries_the_fit_into_the_vertical_velocity():
+    """On a mapped road v_z = grad . v_xy: its variance and its correlation with v_xy follow."""
+    cfg = load_fusion_config()
+    plane = TiltedPlane(0.05, -0.02)
+    fixes = with_yaw(fixes_along(np.array([0.0, 0.1, 0.2]), np.array([10.0, 5.0]), np.array([0.0, 8.5]),
+                                 np.zeros(2), 0.35, np.random.default_rng(4)), math.pi / 2)
+    static_imu = Alignment(True, 0.0, 0.0, np.zeros(3), 0.01, 0.001)
+    state = initial_state(fixes, static_imu, cfg, plane, np.array([0.0, 0.0, 9.80665]))
+    P = state.P[IDX_V, IDX_V]
+    g = np.array(plane.g)
+    np.testing.assert_allclose(state.v[2], g @ state.v[:2])
+    np.testing.assert_allclose(P[2, :2], g @ P[:2, :2])
+    assert P[2, 2] >= g @ P[:2, :2] @ g
+    assert np.all(np.linalg.eigvalsh(P) > 0)

@@ -46,10 +46,20 @@ def test_tune_refuses_bad_input():
         tune([ds], load_fusion_config(), TuneSpace(inflation=()))
 
 
-def test_normalized_visual_errors_are_unit_white():
+def test_normalized_visual_errors_have_unit_variance():
     """Synthetic DA4AD errors are drawn from the claimed covariance: divided by their std in the
     truth's body frame they have unit variance."""
     ds, _ = drive_dataset(60.0, seed=5, visual=SyntheticVisualOptions(outliers=0), clip_s=60.0)
     t, e = normalized_visual_errors(ds)
     assert e.shape == (len(t), 3) and len(t) > 300
     np.testing.assert_allclose(np.var(e, axis=0), 1.0, atol=0.2)
+
+
+def test_keeping_imu_evaluates_no_other_imu_density():
+    ds, _ = drive_dataset(30.0, seed=21, clip_s=5.0)
+    space = TuneSpace(inflation=(1.0, 2.0), gate_probability=(0.999,), rounds=1).keeping_imu()
+    tuned, report = tune([ds], matched_config(), space)
+    for cand in report.evaluated:
+        p = dict(cand.params)
+        assert p["accelerometer_noise_scale"] == p["gyroscope_noise_scale"] == 1.0
+    assert tuned.imu == matched_config().imu

@@ -263,6 +263,11 @@ def test_over_limits_per_level_and_axis() -> None:
     assert not over[1].any()
     assert over_limits(stds[0], limits).tolist() == over[0].tolist()  # one frame
     assert over_limits(stds, []).shape == (2, 0, 3)
+    nan = stds.copy()
+    nan[1, 1, 0] = np.nan
+    assert over_limits(nan, limits)[1].tolist() == [[False, False, False], [True, False, False]]
+    with pytest.raises(ValueError, match="2 level limits for 1 cascade levels"):
+        over_limits(stds[:, :1], limits)
 
 
 def test_strict_preset_adds_only_the_middle_level_check() -> None:
