@@ -79,7 +79,7 @@ def autocorrelation(sequences: Sequence[tuple[np.ndarray, np.ndarray]], lags_s: 
         products, count = np.zeros(pooled.shape[1]), 0
         for v, t in seqs:
             target = t + int(round(lag * 1e9))
-            hi = np.clip(np.searchsorted(t, target), 1, len(t) - 1) if len(t) > 1 else np.zeros(len(t), int)
+            hi = np.minimum(np.searchsorted(t, target), len(t) - 1)
             lo = np.maximum(hi - 1, 0)
             j = np.where(np.abs(t[lo] - target) <= np.abs(t[hi] - target), lo, hi)  # the nearest
             ok = (np.abs(t[j] - target) <= tol_ns) & (j != np.arange(len(t)))

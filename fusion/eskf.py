@@ -30,7 +30,7 @@ from .config import FusionConfig, load_fusion_config
 from .estimator import Diagnostics, EpochCallback, status_of
 from .history import (Aux, ImuIntake, ImuLog, MeasurementLog, Record, Verdict, imu_batch,
                       interpolate, samples_of)
-from .initializer import Initializer, admit_gnss, given_state, visual_fix
+from .initializer import Initializer, admit_gnss, admit_visual, given_state
 from .propagator import Propagator, PropagatorOptions
 from .so3 import quaternion_from_rotation, yaw_and_jacobian, yaw_of
 from .state import (BASE_DIM, GRAVITY_DIM, IDX_TH, IDX_V, NOM_BA, NOM_BG, NOM_P, NOM_R,
@@ -159,14 +159,8 @@ class Eskf:
     def feed_visual(self, meas: VisualMeasurement) -> None:
         """One DA4AD result. N/A: counted, predict only. Late results rewind."""
         check_shapes(meas)
-        self._diag.visual_received += 1
-        if not meas.available:
-            self._diag.visual_not_available += 1
-            return
-        if not self._records:
-            self._diag.measurements_before_init += 1
-            if self._init.offer(visual_fix(self.visual, meas)):
-                self._try_initialize()
+        if not admit_visual(meas, self.visual, self._diag, self._init, bool(self._records),
+                            self._try_initialize) or not meas.available:
             return
         if not self.config.visual.enabled:
             self._diag.skipped["visual"] += 1

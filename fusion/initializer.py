@@ -323,6 +323,23 @@ def gnss_fix(fix: GnssFix) -> Fix | None:
     return Fix(int(fix.stamp_ns), pos.copy(), cov.copy(), None, None, "gnss")
 
 
+def admit_visual(meas: VisualMeasurement, updater: VisualUpdater, diag: Diagnostics,
+                 init: "Initializer", started: bool, try_start: Callable[[], None]) -> bool:
+    """The intake of a DA4AD result common to both estimators: counted (N/A too); before the
+    start an available one is offered as a start fix (``try_start`` called when kept). True when
+    the started estimator should take it (N/A ones included: each estimator decides)."""
+    diag.visual_received += 1
+    if not meas.available:
+        diag.visual_not_available += 1
+    if started:
+        return True
+    if meas.available:
+        diag.measurements_before_init += 1
+        if init.offer(visual_fix(updater, meas)):
+            try_start()
+    return False
+
+
 def admit_gnss(fix: GnssFix, diag: Diagnostics, init: "Initializer", started: bool,
                try_start: Callable[[], None]) -> bool:
     """The intake of a GNSS fix common to both estimators: counted; without a fix (status < 0)

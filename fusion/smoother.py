@@ -54,7 +54,7 @@ from da4ad.io.records import FilterStatus, FusedState, GnssFix, ImuSample, Visua
 from .config import FusionConfig, load_fusion_config
 from .estimator import Diagnostics, EpochCallback, status_of
 from .history import ImuIntake, ImuLog, Verdict, imu_batch, samples_of
-from .initializer import Initializer, admit_gnss, given_state, visual_fix
+from .initializer import Initializer, admit_gnss, admit_visual, given_state
 from .propagator import PropagationBlock, Propagator, PropagatorOptions
 from .state import IDX_BA, IDX_BG, IDX_P, IDX_TH, IDX_V, State
 from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult
@@ -187,16 +187,8 @@ class FixedLagSmoother:
     def feed_visual(self, meas: VisualMeasurement) -> None:
         """One DA4AD result at its own stamp (late ones inside the window are inserted)."""
         check_shapes(meas)
-        self._diag.visual_received += 1
-        if not meas.available:
-            self._diag.visual_not_available += 1
-        if not self._keyframes:
-            if meas.available:
-                self._diag.measurements_before_init += 1
-                if self._init.offer(visual_fix(self.visual, meas)):
-                    self._try_start()
-            return
-        self._queue(int(meas.stamp_ns), "visual", meas)
+        if admit_visual(meas, self.visual, self._diag, self._init, bool(self._keyframes), self._try_start):
+            self._queue(int(meas.stamp_ns), "visual", meas)
 
     def feed_gnss(self, fix: GnssFix) -> None:
         """One GNSS fix at its own stamp (late ones inside the window are inserted)."""

@@ -22,6 +22,7 @@ from typing import Any, Sequence
 
 import numpy as np
 import yaml
+from scipy.spatial.transform import Rotation
 
 from da4ad.io.config import deep_merge, validate
 from da4ad.io.errors import ConfigError, InputError
@@ -198,9 +199,7 @@ def normalized_visual_errors(dataset: Dataset) -> tuple[np.ndarray, np.ndarray]:
     tp, tR = dataset.truth.at(t)
     yaw = yaw_of(tR)
     e = pose2_errors(z[:, :2], z[:, 2], tp[:, :2], yaw)
-    rot = np.zeros_like(C)  # blockdiag(Rz(yaw), 1): body -> world
-    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
-    rot[:, 2, 2] = 1.0
+    rot = Rotation.from_euler("z", yaw[:, None]).as_matrix()  # blockdiag(Rz(yaw), 1) on (x, y, yaw): body -> world
     e_body = np.einsum("nji,nj->ni", rot, e)  # Rz^T e
     C_body = np.einsum("nji,njk,nkl->nil", rot, C, rot)
     return t, e_body / np.sqrt(np.diagonal(C_body, axis1=1, axis2=2))
