@@ -113,6 +113,20 @@ class GateConfig(StrictModel):
     probability: Probability = 0.999  # the gate is chi2.ppf(probability, dof)
 
 
+class VisualErrorConfig(StrictModel):
+    """DA4AD's correlated error as a first-order Gauss-Markov state (ESKF only).
+
+    DA4AD's errors persist over consecutive frames (the same map frame, the same scene): the
+    measured pose is truth + J (b + w), J = blockdiag(Rz(prior yaw), 1), with b (longitudinal,
+    lateral, yaw in the prior's body frame) estimated in the filter,
+    db/dt = -b / correlation_time + noise, stationary std ``sigma``, and w white with the
+    measurement's own covariance (times ``visual.inflation``)."""
+
+    enabled: bool = False
+    sigma: PositiveVector3 = (0.03, 0.03, 0.001)  # m, m, rad: stationary std of b per axis
+    correlation_time_s: PositiveFloat = 1.0  # s, e^-1 time of b's autocorrelation
+
+
 class VisualConfig(StrictModel):
     """The DA4AD 3-DoF measurement: x, y, yaw = prior composed with the offset."""
 
@@ -122,6 +136,7 @@ class VisualConfig(StrictModel):
     inflation: PositiveFloat = 3.0
     variance_floor: NonNegativeVector3 = (1.0e-4, 1.0e-4, 1.0e-6)  # m^2, m^2, rad^2 (diagonal)
     gate: GateConfig = GateConfig()
+    error_state: VisualErrorConfig = VisualErrorConfig()
 
 
 class GnssConfig(StrictModel):

@@ -33,8 +33,7 @@ from .history import (Aux, ImuIntake, ImuLog, MeasurementLog, Record, Verdict, i
 from .initializer import Initializer, admit_gnss, admit_visual, given_state
 from .propagator import Propagator, PropagatorOptions
 from .so3 import quaternion_from_rotation, yaw_and_jacobian, yaw_of
-from .state import (BASE_DIM, GRAVITY_DIM, IDX_TH, IDX_V, NOM_BA, NOM_BG, NOM_P, NOM_R,
-                    NOM_V, State)
+from .state import BASE_DIM, IDX_TH, IDX_V, NOM_BA, NOM_BG, NOM_P, NOM_R, NOM_V, State
 from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult, gate_and_update
 from .updaters.gnss import GnssUpdater
 from .updaters.height import HeightMap, HeightUpdater, LevelUpdater, road_model
@@ -63,8 +62,9 @@ class Eskf:
         self.config = config if config is not None else load_fusion_config()
         c = self.config
         self.height_map = height_map
-        self.propagator = Propagator(PropagatorOptions.from_config(c.imu, c.propagation))
-        self.dim = GRAVITY_DIM if c.propagation.estimate_gravity else BASE_DIM
+        self.propagator = Propagator(PropagatorOptions.from_config(c.imu, c.propagation,
+                                                                   c.visual.error_state))
+        self.dim = self.propagator.options.dim
         self.visual = VisualUpdater(c.visual)
         self.gnss = GnssUpdater(c.gnss)
         road = road_model(c.height, height_map)
@@ -186,7 +186,7 @@ class Eskf:
                    covariance: np.ndarray | None = None) -> None:
         """Start (or restart) from a given pose: position (3,) m world, orientation (4,)
         quaternion (x, y, z, w) of T_world_body, velocity (3,) m/s world (default 0),
-        covariance (15, 15) or (18, 18) over the error state (default from init.sigmas)."""
+        covariance (15, 15) or the full error state (15, 18 or 21) (default from init.sigmas)."""
         state = given_state(self.config, stamp_ns, position, orientation, velocity, covariance)
         self._reset_records()
         self._start(state)
@@ -434,8 +434,9 @@ class Eskf:
 
     def _reinit_from(self, state: State, payload: object) -> State:
         """Reset the pose to an absolute measurement the gate kept rejecting (Apollo-style
-        reinitialization); velocity rotates with the yaw change, biases are kept, the
-        correlations of the reset components are dropped."""
+        reinitialization); velocity rotates with the yaw change, the IMU biases are kept, the
+        correlations of the reset components are dropped; DA4AD's error, if estimated, restarts
+        at zero with its stationary covariance."""
         s = state.copy()
         P = s.P
         sig = self.config.init.sigmas
@@ -463,6 +464,12 @@ class Eskf:
             P[:, :m] = 0.0
             P[:m, :m] = np.asarray(payload.covariance, dtype=float)[:m, :m] * self.gnss.inflation
         P[IDX_V, IDX_V] += sig.velocity_moving ** 2 * np.eye(3)
+        if s.vb is not None:
+            vb = s.idx_vb
+            s.vb = np.zeros(3)
+            P[vb, :] = 0.0
+            P[:, vb] = 0.0
+            P[vb, vb] = np.diag(np.square(self.config.visual.error_state.sigma))
         s.P = 0.5 * (P + P.T)
         return s
 

@@ -31,7 +31,7 @@ from .config import FusionConfig, InitConfig
 from .estimator import Diagnostics
 from .history import ImuLog
 from .so3 import rotation_from_quaternion, rotation_from_rpy, rpy_of
-from .state import (BASE_DIM, GRAVITY_DIM, IDX_BA, IDX_BG, IDX_G, IDX_TH, IDX_V,
+from .state import (BASE_DIM, IDX_BA, IDX_BG, IDX_G, IDX_TH, IDX_V, error_dim,
                     State)
 from .updaters.height import HeightMap, road_at
 from .updaters.visual import VisualUpdater
@@ -263,7 +263,7 @@ def initial_state(fixes: list[Fix], alignment: Alignment, config: FusionConfig,
     if not math.isfinite(z_var):
         z_var = sig.position_z ** 2
 
-    n = GRAVITY_DIM if config.propagation.estimate_gravity else BASE_DIM
+    n = BASE_DIM
     P = np.zeros((n, n))
     yaw_axis = R.T @ np.array([0.0, 0.0, 1.0])  # a world-z rotation in the local error
     if fix.pose_cov is not None and np.isfinite(fix.pose_cov).all():
@@ -298,10 +298,25 @@ def initial_state(fixes: list[Fix], alignment: Alignment, config: FusionConfig,
         bg = np.zeros(3)
         P[IDX_BG, IDX_BG] = sig.gyro_bias ** 2 * np.eye(3)
     g = np.array([0.0, 0.0, -config.propagation.gravity])
-    if n == GRAVITY_DIM:
-        P[IDX_G, IDX_G] = config.propagation.gravity_sigma ** 2 * np.eye(3)
+    P, vb = augment(P, config)
     return State(int(fix.stamp_ns), np.array([x, y, z]), velocity, R, np.zeros(3), bg, g,
-                 0.5 * (P + P.T))
+                 0.5 * (P + P.T), vb)
+
+
+def augment(P: np.ndarray, config: FusionConfig) -> tuple[np.ndarray, np.ndarray | None]:
+    """A (15, 15) start covariance extended by the optional blocks the config asks for, each at
+    its prior (gravity: propagation.gravity_sigma; DA4AD's error: its stationary
+    visual.error_state.sigma, uncorrelated), and the start's vb (zeros, or None when off)."""
+    ve = config.visual.error_state
+    n = error_dim(config.propagation.estimate_gravity, ve.enabled)
+    out = np.zeros((n, n))
+    out[:BASE_DIM, :BASE_DIM] = P
+    if config.propagation.estimate_gravity:
+        out[IDX_G, IDX_G] = config.propagation.gravity_sigma ** 2 * np.eye(3)
+    if not ve.enabled:
+        return out, None
+    out[n - 3:, n - 3:] = np.diag(np.square(ve.sigma))
+    return out, np.zeros(3)
 
 
 def visual_fix(updater: VisualUpdater, meas: VisualMeasurement) -> Fix | None:
@@ -424,8 +439,9 @@ def given_state(config: FusionConfig, stamp_ns: int, position: np.ndarray,
                 orientation: np.ndarray, velocity: np.ndarray | None = None,
                 covariance: np.ndarray | None = None) -> State:
     """The first state from a given pose: position (3,) m world, orientation (4,) quaternion
-    (x, y, z, w) of T_world_body, velocity (3,) m/s world (default 0), covariance (15, 15) or
-    (18, 18) when gravity is estimated (default from init.sigmas). InputError when malformed."""
+    (x, y, z, w) of T_world_body, velocity (3,) m/s world (default 0), covariance (15, 15)
+    (the optional blocks at their priors) or over the full error state (default from
+    init.sigmas). InputError when malformed."""
     position = np.asarray(position, dtype=float)
     orientation = np.asarray(orientation, dtype=float)
     if position.shape != (3,) or orientation.shape != (4,) or \
@@ -434,21 +450,21 @@ def given_state(config: FusionConfig, stamp_ns: int, position: np.ndarray,
                          "finite quaternion (x, y, z, w)")
     v = np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float)
     R = rotation_from_quaternion(orientation / np.linalg.norm(orientation))
-    dim = GRAVITY_DIM if config.propagation.estimate_gravity else BASE_DIM
-    gravity_var = config.propagation.gravity_sigma ** 2
+    dim = error_dim(config.propagation.estimate_gravity, config.visual.error_state.enabled)
     if covariance is None:
         s = config.init.sigmas
         sig = [s.position_xy] * 2 + [s.position_z] + [s.velocity_moving] * 3 + \
             [s.roll_pitch_moving] * 2 + [s.yaw] + [s.accel_bias] * 3 + [s.gyro_bias] * 3
-        P = np.diag(np.square(sig + [math.sqrt(gravity_var)] * (dim - BASE_DIM)))
+        P, vb = augment(np.diag(np.square(sig)), config)
     else:
         P = np.array(covariance, dtype=float)
-        if P.shape == (BASE_DIM, BASE_DIM) and dim == GRAVITY_DIM:
-            P = np.pad(P, (0, 3))
-            P[IDX_G, IDX_G] = gravity_var * np.eye(3)
+        if P.shape == (BASE_DIM, BASE_DIM) and np.isfinite(P).all():
+            P, vb = augment(P, config)
+        else:
+            vb = None if not config.visual.error_state.enabled else np.zeros(3)
         if P.shape != (dim, dim) or not np.isfinite(P).all():
-            raise InputError(f"initialize: covariance must be finite ({dim}, {dim}), got "
-                             f"{P.shape}")
+            raise InputError(f"initialize: covariance must be finite ({BASE_DIM}, {BASE_DIM}) "
+                             f"or ({dim}, {dim}), got {P.shape}")
     g = np.array([0.0, 0.0, -config.propagation.gravity])
     return State(int(stamp_ns), position.copy(), v, R, np.zeros(3), np.zeros(3), g,
-                 0.5 * (P + P.T))
+                 0.5 * (P + P.T), vb)

@@ -117,6 +117,8 @@ class FixedLagSmoother:
         c = self.config
         if c.propagation.estimate_gravity:
             raise InputError("smoother: propagation.estimate_gravity is not supported (use eskf)")
+        if c.visual.error_state.enabled:
+            raise InputError("smoother: visual.error_state is not supported (use eskf)")
         self.height_map = height_map
         self.propagator = Propagator(PropagatorOptions.from_config(c.imu, c.propagation))
         self.visual = VisualUpdater(c.visual)

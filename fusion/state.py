@@ -4,10 +4,12 @@ Nominal state (Sola 2017): position p (3,) m world ENU, velocity v (3,) m/s worl
 orientation R (3, 3) of T_world_body (body FLU; kept as a matrix because propagation composes
 rotations per IMU sample, exported as a quaternion (x, y, z, w)), accelerometer bias ba (3,)
 m/s^2 and gyroscope bias bg (3,) rad/s in the body frame, gravity g (3,) m/s^2 world (fixed
-unless estimated).
+unless estimated), and optionally DA4AD's correlated error vb (3,) = (longitudinal m, lateral m,
+yaw rad) in the body frame of the measurement's prior (``visual.error_state``; None when off).
 
-Error state [dp, dv, dtheta, dba, dbg (, dg)]: 15 or 18 dims, with the local angular error
-R_true = R Exp(dtheta). P is the covariance of that error state.
+Error state [dp, dv, dtheta, dba, dbg (, dg) (, dvb)]: 15, 18 or 21 dims, with the local angular
+error R_true = R Exp(dtheta). P is the covariance of that error state; dvb, when present, is
+always the last three entries.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ IDX_BG = slice(12, 15)
 IDX_G = slice(15, 18)
 BASE_DIM = 15
 GRAVITY_DIM = 18
+VISUAL_ERROR_DIM = 3
 
 # Layout of a packed nominal vector (history rows): p, v, R row-major, ba, bg, g.
 NOM_P = slice(0, 3)
@@ -37,7 +40,13 @@ NOM_R = slice(6, 15)
 NOM_BA = slice(15, 18)
 NOM_BG = slice(18, 21)
 NOM_G = slice(21, 24)
+NOM_VB = slice(24, 27)  # present only when the state carries DA4AD's error
 NOMINAL_SIZE = 24
+
+
+def error_dim(estimate_gravity: bool, visual_error: bool) -> int:
+    """Error-state dimension for the optional blocks (gravity, DA4AD's error)."""
+    return (GRAVITY_DIM if estimate_gravity else BASE_DIM) + (VISUAL_ERROR_DIM if visual_error else 0)
 
 
 @dataclass(slots=True)
@@ -52,27 +61,33 @@ class State:
     bg: np.ndarray
     g: np.ndarray
     P: np.ndarray
+    vb: np.ndarray | None = None
 
     @property
     def dim(self) -> int:
-        """Error-state dimension: 15, or 18 when gravity is estimated."""
+        """Error-state dimension: 15, plus 3 when gravity is estimated, plus 3 with vb."""
         return int(self.P.shape[0])
+
+    @property
+    def has_gravity(self) -> bool:
+        """Whether dg is part of the error state (IDX_G)."""
+        return self.dim - (0 if self.vb is None else VISUAL_ERROR_DIM) == GRAVITY_DIM
+
+    @property
+    def idx_vb(self) -> slice:
+        """The error-state slice of DA4AD's error (the last three; meaningful when vb is set)."""
+        return slice(self.dim - VISUAL_ERROR_DIM, self.dim)
 
     def copy(self) -> "State":
         """A deep copy (arrays copied)."""
         return State(self.stamp_ns, self.p.copy(), self.v.copy(), self.R.copy(), self.ba.copy(),
-                     self.bg.copy(), self.g.copy(), self.P.copy())
+                     self.bg.copy(), self.g.copy(), self.P.copy(),
+                     None if self.vb is None else self.vb.copy())
 
     def pack(self) -> np.ndarray:
-        """The nominal state as one (24,) row (layout NOM_*)."""
-        return np.concatenate([self.p, self.v, self.R.reshape(9), self.ba, self.bg, self.g])
-
-    @staticmethod
-    def unpack(stamp_ns: int, row: np.ndarray, P: np.ndarray) -> "State":
-        """Inverse of :meth:`pack` (copies)."""
-        row = np.array(row, dtype=float)
-        return State(int(stamp_ns), row[NOM_P], row[NOM_V], row[NOM_R].reshape(3, 3),
-                     row[NOM_BA], row[NOM_BG], row[NOM_G], np.array(P, dtype=float))
+        """The nominal state as one row: (24,), or (27,) with vb (layout NOM_*)."""
+        parts = [self.p, self.v, self.R.reshape(9), self.ba, self.bg, self.g]
+        return np.concatenate(parts if self.vb is None else parts + [self.vb])
 
     def to_fused(self, status: FilterStatus) -> FusedState:
         """The io record (15x15 covariance: the gravity block, if any, is left out)."""

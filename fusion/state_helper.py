@@ -25,12 +25,14 @@ def inject(state: State, dx: np.ndarray) -> None:
     state.R = state.R @ exp_single(dx[IDX_TH])
     state.ba = state.ba + dx[IDX_BA]
     state.bg = state.bg + dx[IDX_BG]
-    if state.dim > IDX_G.start:
+    if state.has_gravity:
         state.g = state.g + dx[IDX_G]
+    if state.vb is not None:
+        state.vb = state.vb + dx[state.idx_vb]
 
 
 def reset_jacobian(dtheta: np.ndarray, dim: int) -> np.ndarray:
-    """ESKF reset Jacobian G = diag(I, I, I - [dtheta/2]x, I, I(, I)) (dim, dim) (Sola eq. 287)."""
+    """ESKF reset Jacobian G = diag(I, I, I - [dtheta/2]x, I, I(, I)(, I)) (dim, dim) (Sola eq. 287)."""
     G = np.eye(dim)
     G[IDX_TH, IDX_TH] -= skew(0.5 * np.asarray(dtheta, dtype=float))
     return G

@@ -4,7 +4,10 @@ on simulated drives (no simulator import here: truth comes in as arrays).
 Each measurement: a prior = truth perturbed (what the filter would have predicted), the offset
 = the exact truth-minus-prior in the prior's body frame plus noise drawn from the claimed
 covariance (so the claim is honest), a fraction marked N/A, a few gross outliers (a large
-extra error the covariance does not claim), and optional N/A gaps (stretches of N/A).
+extra error the covariance does not claim), optional N/A gaps (stretches of N/A), and an
+optional correlated error: a first-order Gauss-Markov process in the prior's body frame, the
+same for consecutive measurements, which the per-measurement covariance does not claim (what
+``visual.error_state`` models).
 """
 
 from __future__ import annotations
@@ -25,7 +28,9 @@ class SyntheticVisualOptions:
     prior's body frame; sigma_scale_jitter: per-measurement log-normal scale of the claim;
     prior_sigma m / prior_yaw_sigma rad: the prior's error; na_fraction: share marked N/A;
     outliers: how many gross outliers (outlier_m m horizontal, outlier_yaw rad);
-    na_gaps: (start_s, duration_s) stretches (relative to the first stamp) that are all N/A."""
+    na_gaps: (start_s, duration_s) stretches (relative to the first stamp) that are all N/A;
+    correlated_sigma (m, m, rad) and correlation_time_s s: the Gauss-Markov error added on top
+    (stationary std per axis; zeros: none)."""
 
     sigma_long: float = 0.05
     sigma_lat: float = 0.03
@@ -38,6 +43,8 @@ class SyntheticVisualOptions:
     outlier_m: float = 3.0
     outlier_yaw: float = math.radians(5.0)
     na_gaps: tuple[tuple[float, float], ...] = ()
+    correlated_sigma: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    correlation_time_s: float = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,6 +74,8 @@ def synthetic_visual(stamps_ns: np.ndarray, positions: np.ndarray, rotations: np
     base[0, 2] = base[2, 0] = rho
     L = np.linalg.cholesky(base)
     noise = (rng.normal(size=(N, 3)) @ L.T) * np.sqrt(scale)[:, None]
+    noise += gauss_markov(stamps_ns, np.asarray(o.correlated_sigma, dtype=float),
+                          o.correlation_time_s, rng)
     na = rng.random(N) < o.na_fraction
     t0 = int(stamps_ns[0]) if N else 0
     for start, duration in o.na_gaps:
@@ -93,3 +102,19 @@ def synthetic_visual(stamps_ns: np.ndarray, positions: np.ndarray, rotations: np
         out.append(VisualMeasurement(int(stamps_ns[k]), prior[k].copy(), offset,
                                      base * scale[k]))
     return SyntheticVisual(out, outliers)
+
+
+def gauss_markov(stamps_ns: np.ndarray, sigma: np.ndarray, tau_s: float,
+                 rng: np.random.Generator) -> np.ndarray:
+    """(N, 3) samples of a stationary first-order Gauss-Markov process at ``stamps_ns`` (N,):
+    std sigma (3,) per axis, autocorrelation exp(-|dt| / tau_s); exact at any spacing."""
+    N = len(stamps_ns)
+    if N == 0 or not np.any(sigma):  # no draws: the other streams stay as without it
+        return np.zeros((N, 3))
+    draws = rng.normal(size=(N, 3)) * sigma
+    a = np.exp(-np.diff(np.asarray(stamps_ns, dtype=np.int64)) * 1e-9 / tau_s)
+    out = np.empty((N, 3))
+    out[0] = draws[0]
+    for k in range(1, N):  # a recursion over measurements (10 Hz), not a hot loop
+        out[k] = a[k - 1] * out[k - 1] + math.sqrt(1.0 - a[k - 1] ** 2) * draws[k]
+    return out

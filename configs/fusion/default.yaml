@@ -65,6 +65,12 @@ visual:                                # DA4AD: absolute x, y, yaw = prior compo
   gate:                                # chi-square gate of this measurement type
     enabled: true                      # apply the chi-square gate (false: accept every measurement)
     probability: 0.999                 # gate = chi2.ppf(probability, 3) = 16.27
+  error_state:                         # DA4AD's correlated error as a Gauss-Markov state (eskf only):
+                                       # measured = truth + Rz(prior yaw) (b + w); b estimated,
+                                       # db/dt = -b / correlation_time + noise; w white (R above)
+    enabled: false                     # true: 18 (21 with gravity) error states
+    sigma: [0.03, 0.03, 0.001]         # m longitudinal, m lateral, rad yaw: stationary std of b
+    correlation_time_s: 1.0            # s, e^-1 time of b's autocorrelation
 
 gnss:                                  # GNSS position (ENU) with its covariance
   enabled: true                        # fuse GNSS results

@@ -11,6 +11,9 @@ known constant, so only the offset's uncertainty counts), then a variance floor.
 The prediction is h(x) = (p_x, p_y, yaw(R)); with the local angular error R = R_hat Exp(dtheta)
 the Jacobian is exact: rows e_x, e_y on dp and the yaw row of :func:`so3.yaw_jacobian` on
 dtheta (not just (0, 0, 1), which holds only on level ground).
+
+With DA4AD's correlated error b in the state (``visual.error_state``: longitudinal, lateral, yaw
+in the prior's body frame), the prediction is h(x) + J b: the b columns of H are J itself.
 """
 
 from __future__ import annotations
@@ -34,9 +37,9 @@ def absolute_pose(meas: VisualMeasurement) -> tuple[np.ndarray, np.ndarray]:
     inflation and floor."""
     px, py, pyaw = (float(v) for v in meas.prior)
     dx, dy, dyaw = (float(v) for v in meas.offset)
-    c, s = math.cos(pyaw), math.sin(pyaw)
+    J = prior_rotation(pyaw)
+    c, s = J[0, 0], J[1, 0]
     z = np.array([px + c * dx - s * dy, py + s * dx + c * dy, wrap_angle(pyaw + dyaw)])
-    J = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     C = J @ np.asarray(meas.covariance, dtype=float) @ J.T
     return z, 0.5 * (C + C.T)
 
@@ -77,7 +80,8 @@ class VisualUpdater(BaseUpdater):
         zr = self.measurement(meas)
         if zr is None:
             return UpdateResult(self.kind, meas.stamp_ns, Outcome.INVALID)
-        return PreparedPose2(int(meas.stamp_ns), zr[0], zr[1], meas)
+        return PreparedPose2(int(meas.stamp_ns), zr[0], zr[1], meas,
+                             prior_rotation(float(meas.prior[2])))
 
     def linearize(self, state: State, meas: "VisualMeasurement | PreparedPose2"
                   ) -> Linearization | UpdateResult:
@@ -85,17 +89,30 @@ class VisualUpdater(BaseUpdater):
         prepared = meas if isinstance(meas, PreparedPose2) else self.prepare(meas)
         if isinstance(prepared, UpdateResult):
             return prepared
-        return linearize_pose2(self.kind, prepared.stamp_ns, state, prepared.z, prepared.R)
+        lin = linearize_pose2(self.kind, prepared.stamp_ns, state, prepared.z, prepared.R)
+        if state.vb is not None:  # z = h(x) + J b + w
+            J = prepared.J
+            lin.H[:, state.idx_vb] = J
+            np.subtract(lin.residual, J @ state.vb, out=lin.residual)
+        return lin
 
 
 @dataclass(frozen=True, slots=True)
 class PreparedPose2:
-    """A checked world-frame (x, y, yaw) measurement z (3,) with covariance R (3, 3)."""
+    """A checked world-frame (x, y, yaw) measurement z (3,) with covariance R (3, 3); J (3, 3)
+    takes the prior's body frame (dx, dy, dyaw) to the world."""
 
     stamp_ns: int
     z: np.ndarray
     R: np.ndarray
     source: VisualMeasurement
+    J: np.ndarray
+
+
+def prior_rotation(prior_yaw: float) -> np.ndarray:
+    """J = blockdiag(Rz(prior_yaw), 1) (3, 3): body-frame (dx, dy, dyaw) -> world."""
+    c, s = math.cos(prior_yaw), math.sin(prior_yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def linearize_pose2(kind: str, stamp_ns: int, state: State, z: np.ndarray,

@@ -5,6 +5,8 @@ measurement error. bench/fusion_consistency.py runs the full version (M = 50).""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -93,6 +95,34 @@ def test_fused_error_well_below_measurement_error(monte_carlo):
         fused = float(np.sqrt(np.mean(np.sum(ev.errors[keep, :2] ** 2, axis=1))))
         ratios.append(fused / meas.horizontal_rms)
     assert max(ratios) <= 0.7, ratios
+
+
+def test_correlated_errors_are_consistent_with_the_error_state():
+    """DA4AD-like errors that persist over frames: a Gauss-Markov part (0.05 / 0.04 m, 0.1 deg,
+    1 s) on top of the claimed white noise. The white model is far overconfident; with
+    visual.error_state matched to that process the ANEES is inside the chi-square bounds and
+    the fused error is lower."""
+    sigma, tau = (0.05, 0.04, math.radians(0.1)), 1.0
+    opts = SyntheticVisualOptions(na_fraction=0.1, outliers=0, correlated_sigma=sigma,
+                                  correlation_time_s=tau)
+    configs = {"white": matched_config(),
+               "error state": matched_config(visual={"error_state": {
+                   "enabled": True, "sigma": list(sigma), "correlation_time_s": tau}})}
+    runs = 6
+    anees, rms = {}, {}
+    for name, cfg in configs.items():
+        nees, err = [], []
+        for r in range(runs):
+            ds, _ = drive_dataset(30.0, seed=200 + r, visual=opts, traj_seed=7, clip_s=30.0)
+            ev = evaluate(run_dataset(Eskf(cfg, ds.height_map), ds).outputs, ds.truth)
+            nees.append(ev.pose2_nees[600:5800])  # after 3 s
+            err.append(ev.errors[600:5800, :2])
+        anees[name] = float(np.mean(nees))
+        rms[name] = float(np.sqrt(np.mean(np.sum(np.concatenate(err) ** 2, axis=1))))
+    lo, hi = anees_bounds(3, runs)
+    assert anees["white"] > 3 * hi, anees
+    assert lo < anees["error state"] < hi, anees
+    assert rms["error state"] < 0.9 * rms["white"], rms
 
 
 def test_autocorrelation_of_ar1_white_jittered_and_separate_sequences():

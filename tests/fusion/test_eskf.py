@@ -12,9 +12,11 @@ import pytest
 
 from da4ad.fusion.dataset import evaluate, run_dataset
 from da4ad.fusion.eskf import Eskf
+from da4ad.fusion.estimator import make_estimator
 from da4ad.fusion.so3 import quaternion_from_rotation, rotation_from_quaternion, yaw_of
 from da4ad.fusion.synthetic import SyntheticVisualOptions
 from da4ad.fusion.updaters import Outcome
+from da4ad.fusion.updaters.visual import PreparedPose2
 from da4ad.io.errors import InputError
 from da4ad.io.records import FilterStatus, GnssFix, ImuSample, VisualMeasurement
 from fusion_testkit import drive_dataset, matched_config
@@ -73,12 +75,18 @@ def test_one_output_per_imu_epoch_and_accuracy(drive):
     assert res.diagnostics.accepted["visual"] > 80
 
 
-def test_lagged_measurements_give_the_in_order_result(drive):
+ERROR_STATE = {"error_state": {"enabled": True, "sigma": [0.03, 0.02, 1e-3],
+                               "correlation_time_s": 0.8}}
+
+
+@pytest.mark.parametrize("error_state", [False, True])
+def test_lagged_measurements_give_the_in_order_result(drive, error_state):
     """80 ms late DA4AD results rewind the history and re-propagate: the final estimate and
-    the history equal in-order processing."""
+    the history equal in-order processing (also with DA4AD's error in the state)."""
     ds, _ = drive
     imu, vis = ds.imu[:1600], [m for m in ds.visual if m.stamp_ns < ds.imu[1600].stamp_ns]
-    cfg = matched_config(propagation={"batch_size": 4})
+    cfg = matched_config(propagation={"batch_size": 4},
+                         visual=ERROR_STATE if error_state else {})
     in_order = Eskf(cfg, ds.height_map)
     feed_all(in_order, imu, vis, delay_ns=0)
     lagged = Eskf(cfg, ds.height_map)
@@ -93,6 +101,11 @@ def test_lagged_measurements_give_the_in_order_result(drive):
     b = [(r.kind, r.stamp_ns, r.outcome) for r in lagged.update_results()]
     assert a == b
     assert in_order.diagnostics.accepted == lagged.diagnostics.accepted
+    if error_state:
+        a, b = in_order._records[-1].end, lagged._records[-1].end
+        assert in_order.dim == 18 and np.abs(a.vb).max() > 1e-4  # estimated, not idle
+        np.testing.assert_allclose(a.vb, b.vb, atol=1e-9)
+        np.testing.assert_allclose(a.P, b.P, atol=1e-9, rtol=1e-7)
 
 
 def test_not_available_means_predict_only(drive):
@@ -389,3 +402,34 @@ def test_estimated_gravity_runs_the_18_state_filter(drive):
     assert ev.horizontal_rms < 0.05
     g = f._records[-1].end.g
     assert abs(np.linalg.norm(g) - 9.80665) < abs(9.78 - 9.80665)  # pulled towards the truth
+
+
+def test_error_state_with_estimated_gravity_and_a_given_start(drive):
+    """Gravity and DA4AD's error together: 21 error states, 15 x 15 outputs; a given 15 x 15
+    start covariance gets both blocks at their priors; a reinitialization restarts DA4AD's
+    error at zero with its stationary covariance; the smoother refuses the option."""
+    ds, traj = drive
+    cfg = matched_config(init={"mode": "given"}, propagation={"estimate_gravity": True},
+                         visual=ERROR_STATE)
+    f = Eskf(cfg, ds.height_map)
+    s = traj.sample(np.array([ds.imu[49].stamp_ns]))
+    feed_all(f, ds.imu[:50], [])
+    P15 = np.eye(15) * 0.01
+    f.initialize(int(s.t_ns[0]), s.position[0], s.rotation.as_quat()[0], s.velocity[0], P15)
+    start = f._records[0].end
+    assert f.dim == 21 and start.P.shape == (21, 21) and np.all(start.vb == 0.0)
+    np.testing.assert_allclose(np.diag(start.P)[15:18], 0.02 ** 2)  # gravity_sigma
+    np.testing.assert_allclose(np.diag(start.P)[18:], np.square([0.03, 0.02, 1e-3]))
+    feed_all(f, ds.imu[50:1200], [m for m in ds.visual
+                                  if ds.imu[50].stamp_ns < m.stamp_ns < ds.imu[1199].stamp_ns])
+    out = f.latest()
+    assert out.covariance.shape == (15, 15)
+    assert evaluate([out], ds.truth).horizontal_rms < 0.1
+    end = f._records[-1].end
+    moved = f._reinit_from(end, PreparedPose2(end.stamp_ns, np.array([*end.p[:2], 0.3]),
+                                              np.eye(3) * 0.01, ds.visual[0], np.eye(3)))
+    assert np.all(moved.vb == 0.0)
+    np.testing.assert_allclose(moved.P[18:, 18:], np.diag(np.square([0.03, 0.02, 1e-3])))
+    assert np.abs(moved.P[18:, :18]).max() == 0.0
+    with pytest.raises(InputError, match="visual.error_state"):
+        make_estimator(matched_config(estimator="smoother", visual=ERROR_STATE), ds.height_map)

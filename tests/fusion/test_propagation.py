@@ -16,8 +16,13 @@ from fusion_testkit import G_WORLD, ConstantTwist, angle_between, trajectory
 RATE = 200.0
 
 
-def options(scheme: str = "rk4", gravity: bool = False) -> PropagatorOptions:
-    return PropagatorOptions(2e-3, 1.7e-4, 3e-4, 2e-5, scheme, gravity)
+VB_SIGMA = (0.04, 0.03, 2e-3)  # m, m, rad: DA4AD's Gauss-Markov error when in the state
+VB_TAU = 0.05  # s, short so that one 5 ms step decays it visibly
+
+
+def options(scheme: str = "rk4", gravity: bool = False, vb: bool = False) -> PropagatorOptions:
+    return PropagatorOptions(2e-3, 1.7e-4, 3e-4, 2e-5, scheme, gravity,
+                             VB_SIGMA if vb else None, VB_TAU)
 
 
 def run(prop: Propagator, state: State, t_ns: np.ndarray, gyro: np.ndarray,
@@ -33,11 +38,11 @@ def run(prop: Propagator, state: State, t_ns: np.ndarray, gyro: np.ndarray,
     return state
 
 
-def start_state(p, v, R, dim=BASE_DIM, ba=None, bg=None) -> State:
+def start_state(p, v, R, dim=BASE_DIM, ba=None, bg=None, vb=None) -> State:
     return State(0, np.array(p, float), np.array(v, float), np.array(R, float),
                  np.zeros(3) if ba is None else np.array(ba, float),
                  np.zeros(3) if bg is None else np.array(bg, float), G_WORLD.copy(),
-                 np.eye(dim) * 1e-6)
+                 np.eye(dim) * 1e-6, None if vb is None else np.array(vb, float))
 
 
 @pytest.mark.parametrize("scheme", ["rk4", "midpoint"])
@@ -79,11 +84,17 @@ def test_curved_drive_matches_simulator_truth(scheme):
 
 
 def error_between(a: State, b: State) -> np.ndarray:
-    """Error state of b relative to a: [dp, dv, Log(Ra^T Rb), dba, dbg, (dg)]."""
+    """Error state of b relative to a: [dp, dv, Log(Ra^T Rb), dba, dbg, (dg), (dvb)]."""
     out = [b.p - a.p, b.v - a.v, log_so3(a.R.T @ b.R), b.ba - a.ba, b.bg - a.bg]
-    if a.dim == GRAVITY_DIM:
+    if a.has_gravity:
         out.append(b.g - a.g)
+    if a.vb is not None:
+        out.append(b.vb - a.vb)
     return np.concatenate(out)
+
+
+# The optional error-state blocks: (estimate gravity, DA4AD's error in the state).
+EXTRAS = [(False, False), (True, False), (False, True), (True, True)]
 
 
 def perturbed(state: State, dx: np.ndarray) -> State:
@@ -103,15 +114,15 @@ def moving_segment(n: int = 12):
 
 
 @pytest.mark.parametrize("scheme", ["rk4", "midpoint"])
-@pytest.mark.parametrize("gravity", [False, True])
-def test_step_jacobian_matches_numeric(scheme, gravity):
+@pytest.mark.parametrize("gravity,vb", EXTRAS)
+def test_step_jacobian_matches_numeric(scheme, gravity, vb):
     """Every block of F: central differences of the discrete integrator w.r.t. each error
     component (local angular error) agree with the analytic F to 1e-7."""
     t_ns, gyro, accel, R0 = moving_segment(1)
-    dim = GRAVITY_DIM if gravity else BASE_DIM
-    prop = Propagator(options(scheme, gravity))
+    prop = Propagator(options(scheme, gravity, vb))
+    dim = prop.options.dim
     x0 = start_state([1.0, 2.0, 0.5], [8.0, -1.0, 0.3], R0, dim, ba=[0.02, -0.01, 0.03],
-                     bg=[1e-3, -2e-3, 5e-4])
+                     bg=[1e-3, -2e-3, 5e-4], vb=[0.05, -0.02, 1e-3] if vb else None)
     dt = np.diff(t_ns) * 1e-9
     F = prop.step_jacobians(prop.integrate(x0, dt, gyro, accel))[0]
 
@@ -131,18 +142,18 @@ def test_step_jacobian_matches_numeric(scheme, gravity):
 
 
 @pytest.mark.parametrize("scheme", ["rk4", "midpoint"])
-@pytest.mark.parametrize("gravity", [False, True])
-def test_block_covariance_equals_the_recursion(scheme, gravity):
+@pytest.mark.parametrize("gravity,vb", EXTRAS)
+def test_block_covariance_equals_the_recursion(scheme, gravity, vb):
     """The block's end covariance (backward transitions, square-root noise sum) and its
     on-demand epoch covariances equal the recursion P <- F P F^T + Q at every epoch."""
     n = 40
     t_ns, gyro, accel, R0 = moving_segment(n)
-    dim = GRAVITY_DIM if gravity else BASE_DIM
-    prop = Propagator(options(scheme, gravity))
+    prop = Propagator(options(scheme, gravity, vb))
+    dim = prop.options.dim
     rng = np.random.default_rng(0)
     A = rng.normal(size=(dim, dim)) * 0.05
     x0 = start_state([1.0, 2.0, 0.5], [8.0, -1.0, 0.3], R0, dim, ba=[0.02, -0.01, 0.03],
-                     bg=[1e-3, -2e-3, 5e-4])
+                     bg=[1e-3, -2e-3, 5e-4], vb=[0.05, -0.02, 1e-3] if vb else None)
     x0.P = A @ A.T + 1e-4 * np.eye(dim)
     dt = np.diff(t_ns) * 1e-9
     F = prop.step_jacobians(prop.integrate(x0, dt, gyro, accel))
@@ -155,6 +166,32 @@ def test_block_covariance_equals_the_recursion(scheme, gravity):
         np.testing.assert_allclose(covs[k], P, rtol=1e-10, atol=1e-14)
     np.testing.assert_allclose(blk.P_end, P, rtol=1e-10, atol=1e-14)
     assert np.abs(blk.P_end - x0.P).max() > 1e-3  # the segment changed P materially
+
+
+def test_visual_error_decays_and_keeps_its_stationary_covariance():
+    """DA4AD's Gauss-Markov error: the nominal decays by exp(-T / tau) over a block (and at
+    every epoch inside it); started at its stationary covariance, its block stays there and
+    stays uncorrelated with the rest."""
+    n = 40
+    t_ns, gyro, accel, R0 = moving_segment(n)
+    prop = Propagator(options(vb=True))
+    vb0 = np.array([0.05, -0.02, 1e-3])
+    x0 = start_state([1.0, 2.0, 0.5], [8.0, -1.0, 0.3], R0, prop.options.dim, vb=vb0)
+    x0.P[15:, 15:] = np.diag(np.square(VB_SIGMA))
+    blk = prop.propagate(x0, t_ns[1:], gyro, accel)
+    T = (t_ns[1:] - t_ns[0]) * 1e-9
+    end = blk.state(-1)
+    np.testing.assert_allclose(end.vb, vb0 * np.exp(-T[-1] / VB_TAU), rtol=1e-12)
+    np.testing.assert_allclose(blk.state(7).vb, vb0 * np.exp(-T[7] / VB_TAU), rtol=1e-12)
+    np.testing.assert_allclose(blk.nominal[:, 24:], np.exp(-T / VB_TAU)[:, None] * vb0,
+                               rtol=1e-12)
+    assert end.vb[0] < 0.05 * vb0[0]  # four correlation times: nearly gone
+    np.testing.assert_allclose(end.P[15:, 15:], np.diag(np.square(VB_SIGMA)), rtol=1e-10)
+    assert np.abs(end.P[15:, :15]).max() == 0.0
+    # The IMU part is untouched by the extra block.
+    blk15 = Propagator(options()).propagate(
+        start_state([1.0, 2.0, 0.5], [8.0, -1.0, 0.3], R0), t_ns[1:], gyro, accel)
+    np.testing.assert_allclose(end.P[:15, :15], blk15.P_end, rtol=1e-12, atol=1e-18)
 
 
 def test_process_noise_from_densities():

@@ -79,6 +79,24 @@ def test_visual_jacobian_numeric():
                    lambda s: np.array([s.p[0], s.p[1], yaw_of(s.R)]))
 
 
+def test_visual_jacobian_numeric_with_the_error_state():
+    """With DA4AD's correlated error b (prior body frame) in the state, h = pose + J b: the b
+    columns are J = blockdiag(Rz(prior yaw), 1), and the residual subtracts J b."""
+    base = tilted_state()
+    vb = np.array([0.04, -0.03, 2e-3])
+    state = State(0, base.p, base.v, base.R, base.ba, base.bg, base.g, np.eye(BASE_DIM + 3) * 0.01,
+                  vb)
+    up = VisualUpdater(VisualConfig())
+    meas = visual_meas([3.1, -2.1, 0.69], [0.1, 0.05, 0.01])
+    c, s = math.cos(0.69), math.sin(0.69)
+    J = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    check_jacobian(up, meas, state,
+                   lambda st: np.array([st.p[0], st.p[1], yaw_of(st.R)]) + J @ st.vb)
+    lin = up.linearize(state, meas)
+    plain = up.linearize(base, meas)
+    np.testing.assert_allclose(lin.residual, plain.residual - J @ vb, atol=1e-15)
+
+
 def test_yaw_residual_wraps_across_pi():
     state = tilted_state(yaw=math.pi - 0.01)
     state.R = rotation_from_rpy(0.0, 0.0, math.pi - 0.01)
