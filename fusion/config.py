@@ -78,7 +78,7 @@ class InitialSigmas(StrictModel):
     velocity_moving: PositiveFloat = 1.0  # m/s, velocity not fitted from fixes (vertical, given starts)
     roll_pitch_static: PositiveFloat = 0.005  # rad, gravity-aligned at rest
     roll_pitch_moving: PositiveFloat = 0.03  # rad, accelerations bias the gravity direction
-    yaw: PositiveFloat = 0.05  # rad, when the fix has no yaw covariance (GNSS heading)
+    yaw: PositiveFloat = 0.05  # rad, given starts without a covariance
     accel_bias: PositiveFloat = 0.05  # m/s^2
     gyro_bias: PositiveFloat = 2.0e-3  # rad/s
     gyro_bias_static: PositiveFloat = 5.0e-4  # rad/s, after averaging the gyro at rest
@@ -101,7 +101,8 @@ class InitConfig(StrictModel):
     acceleration_sigma: PositiveFloat = 0.3  # m/s^2, error of the IMU acceleration that
     # compensates the velocity fit on a mapped road (its slope, the accelerometer bias)
     max_init_yaw_rate: PositiveFloat = 1.0  # rad/s, slack of the fix consistency test
-    min_speed_for_heading: PositiveFloat = 1.0  # m/s; GNSS-only heading needs this speed
+    min_speed_for_heading: PositiveFloat = 1.0  # m/s; a GNSS-only heading needs the fitted
+    # speed above this by 3 sigma (the heading's variance then comes from the fit)
     initial_height: float = 0.0  # m, z when neither a height map nor GNSS gives one
     sigmas: InitialSigmas = InitialSigmas()
 
@@ -113,17 +114,22 @@ class GateConfig(StrictModel):
     probability: Probability = 0.999  # the gate is chi2.ppf(probability, dof)
 
 
+Fraction = Annotated[float, Field(ge=0.0, lt=1.0)]
+
+
 class VisualErrorConfig(StrictModel):
     """DA4AD's correlated error as a first-order Gauss-Markov state (ESKF only).
 
-    DA4AD's errors persist over consecutive frames (the same map frame, the same scene): the
-    measured pose is truth + J (b + w), J = blockdiag(Rz(prior yaw), 1), with b (longitudinal,
-    lateral, yaw in the prior's body frame) estimated in the filter,
-    db/dt = -b / correlation_time + noise, stationary std ``sigma``, and w white with the
-    measurement's own covariance (times ``visual.inflation``)."""
+    DA4AD's errors persist over consecutive frames (the same map frame, the same scene), and
+    they scale with its own uncertainty. With C the measurement's covariance (prior body frame,
+    times visual.inflation), L its Cholesky factor and D = diag(correlated_fraction), the
+    offset error is L (sqrt(D) b + sqrt(1 - D) n): b (3,) unitless, a unit-variance
+    Gauss-Markov process estimated in the filter (db/dt = -b / correlation_time + noise), n
+    white. The per-frame variances stay those of C; only their persistence is modelled."""
 
     enabled: bool = False
-    sigma: PositiveVector3 = (0.03, 0.03, 0.001)  # m, m, rad: stationary std of b per axis
+    correlated_fraction: tuple[Fraction, Fraction, Fraction] = (0.5, 0.5, 0.5)  # share of
+    # each axis' variance (longitudinal, lateral, yaw) that persists from frame to frame
     correlation_time_s: PositiveFloat = 1.0  # s, e^-1 time of b's autocorrelation
 
 

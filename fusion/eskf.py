@@ -469,7 +469,7 @@ class Eskf:
             s.vb = np.zeros(3)
             P[vb, :] = 0.0
             P[:, vb] = 0.0
-            P[vb, vb] = np.diag(np.square(self.config.visual.error_state.sigma))
+            P[vb, vb] = np.eye(3)
         s.P = 0.5 * (P + P.T)
         return s
 

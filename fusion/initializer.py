@@ -240,12 +240,10 @@ def initial_state(fixes: list[Fix], alignment: Alignment, config: FusionConfig,
                                         float(fix.position[1]), yaw_guess)
     alignment = Alignment(static, roll, pitch, alignment.mean_gyro,
                           alignment.accel_std, alignment.gyro_max)
-    yaw = fix.yaw
-    if yaw is None:  # GNSS: heading from the motion
-        speed = float(np.linalg.norm(velocity[:2]))
-        if alignment.static or speed < ic.min_speed_for_heading:
-            return None
-        yaw = math.atan2(velocity[1], velocity[0])
+    start_heading = heading(fixes, velocity[:2], velocity_cov, alignment, config)
+    if start_heading is None:
+        return None
+    yaw, yaw_var = start_heading
     R = rotation_from_rpy(alignment.roll, alignment.pitch, yaw)
 
     x, y = float(fix.position[0]), float(fix.position[1])
@@ -272,7 +270,7 @@ def initial_state(fixes: list[Fix], alignment: Alignment, config: FusionConfig,
         C = np.zeros((3, 3))
         pc = np.asarray(fix.position_cov, dtype=float)[:2, :2]
         C[:2, :2] = pc if np.isfinite(pc).all() else sig.position_xy ** 2 * np.eye(2)
-        C[2, 2] = sig.yaw ** 2
+        C[2, 2] = yaw_var
     T = np.zeros((n, 3))  # (dx, dy, dyaw) -> error state
     T[0, 0] = 1.0
     T[1, 1] = 1.0
@@ -303,10 +301,40 @@ def initial_state(fixes: list[Fix], alignment: Alignment, config: FusionConfig,
                  0.5 * (P + P.T), vb)
 
 
+def heading(fixes: list[Fix], velocity: np.ndarray, velocity_cov: np.ndarray | None,
+            alignment: Alignment, config: FusionConfig) -> tuple[float, float] | None:
+    """(yaw rad, its variance rad^2) at the newest fix, or None when nothing gives one yet.
+
+    The newest fix's own yaw (DA4AD) if it has one; else the newest fix with a yaw among the
+    others, carried forward by the gyro (the mean rate of the alignment window, its error the
+    gyro-bias sigma over the time between); else (GNSS only) the direction of the fitted
+    velocity (2,) m/s, only once the speed exceeds init.min_speed_for_heading by 3 sigma of its
+    fit, with the variance the fit gives it across the motion (fixes 0.6 m apart at 5 Hz make
+    a standing car look as if it drove at several m/s in a random direction)."""
+    fix = fixes[-1]
+    if fix.yaw is not None:
+        return fix.yaw, float(fix.pose_cov[2, 2]) if fix.pose_cov is not None \
+            else config.init.sigmas.yaw ** 2
+    with_yaw = [f for f in fixes if f.yaw is not None]
+    if with_yaw:
+        f = with_yaw[-1]
+        dt = (fix.stamp_ns - f.stamp_ns) * 1e-9
+        var = float(f.pose_cov[2, 2]) if f.pose_cov is not None else config.init.sigmas.yaw ** 2
+        yaw = f.yaw + float(alignment.mean_gyro[2]) * dt
+        return math.remainder(yaw, 2.0 * math.pi), var + (config.init.sigmas.gyro_bias * dt) ** 2
+    if alignment.static or velocity_cov is None:
+        return None
+    speed = float(np.linalg.norm(velocity))
+    if speed - 3.0 * math.sqrt(float(np.trace(velocity_cov))) < config.init.min_speed_for_heading:
+        return None
+    across = np.array([-velocity[1], velocity[0]]) / speed
+    return math.atan2(velocity[1], velocity[0]), float(across @ velocity_cov @ across) / speed ** 2
+
+
 def augment(P: np.ndarray, config: FusionConfig) -> tuple[np.ndarray, np.ndarray | None]:
     """A (15, 15) start covariance extended by the optional blocks the config asks for, each at
-    its prior (gravity: propagation.gravity_sigma; DA4AD's error: its stationary
-    visual.error_state.sigma, uncorrelated), and the start's vb (zeros, or None when off)."""
+    its prior (gravity: propagation.gravity_sigma; DA4AD's error: its stationary unit
+    variance, uncorrelated), and the start's vb (zeros, or None when off)."""
     ve = config.visual.error_state
     n = error_dim(config.propagation.estimate_gravity, ve.enabled)
     out = np.zeros((n, n))
@@ -315,7 +343,7 @@ def augment(P: np.ndarray, config: FusionConfig) -> tuple[np.ndarray, np.ndarray
         out[IDX_G, IDX_G] = config.propagation.gravity_sigma ** 2 * np.eye(3)
     if not ve.enabled:
         return out, None
-    out[n - 3:, n - 3:] = np.diag(np.square(ve.sigma))
+    out[n - 3:, n - 3:] = np.eye(3)
     return out, np.zeros(3)
 
 
@@ -324,7 +352,9 @@ def visual_fix(updater: VisualUpdater, meas: VisualMeasurement) -> Fix | None:
     zr = updater.measurement(meas)
     if zr is None:
         return None
-    z, C = zr
+    z, C, G = zr
+    if G is not None:  # a start fix carries the whole error, the persistent part too
+        C = C + G @ G.T
     return Fix(int(meas.stamp_ns), np.array([z[0], z[1], math.nan]),
                np.diag([C[0, 0], C[1, 1], math.nan]), float(z[2]), C, "visual")
 

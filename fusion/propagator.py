@@ -40,8 +40,8 @@ _EYE3 = np.eye(3)
 @dataclass(frozen=True, slots=True)
 class PropagatorOptions:
     """Noise densities (see ImuNoiseConfig for units), scheme, and the error dimension;
-    visual_error_sigma (m, m, rad) and visual_error_time_s (s): DA4AD's Gauss-Markov error
-    (None: not in the state)."""
+    visual_error_sigma (stationary std per axis, in the state's units) and visual_error_time_s
+    (s): DA4AD's Gauss-Markov error (None: not in the state)."""
 
     accelerometer_noise_density: float
     gyroscope_noise_density: float
@@ -60,7 +60,7 @@ class PropagatorOptions:
         return PropagatorOptions(imu.accelerometer_noise_density, imu.gyroscope_noise_density,
                                  imu.accelerometer_random_walk, imu.gyroscope_random_walk,
                                  prop.integration, prop.estimate_gravity,
-                                 tuple(visual_error.sigma) if on else None,  # type: ignore[union-attr]
+                                 (1.0, 1.0, 1.0) if on else None,  # unitless, unit variance
                                  visual_error.correlation_time_s if on else 1.0)  # type: ignore[union-attr]
 
     @property

@@ -4,8 +4,9 @@ Nominal state (Sola 2017): position p (3,) m world ENU, velocity v (3,) m/s worl
 orientation R (3, 3) of T_world_body (body FLU; kept as a matrix because propagation composes
 rotations per IMU sample, exported as a quaternion (x, y, z, w)), accelerometer bias ba (3,)
 m/s^2 and gyroscope bias bg (3,) rad/s in the body frame, gravity g (3,) m/s^2 world (fixed
-unless estimated), and optionally DA4AD's correlated error vb (3,) = (longitudinal m, lateral m,
-yaw rad) in the body frame of the measurement's prior (``visual.error_state``; None when off).
+unless estimated), and optionally DA4AD's correlated error vb (3,): unitless, in units of the
+measurement's own std along (longitudinal, lateral, yaw) of its prior's body frame
+(``visual.error_state``; None when off).
 
 Error state [dp, dv, dtheta, dba, dbg (, dg) (, dvb)]: 15, 18 or 21 dims, with the local angular
 error R_true = R Exp(dtheta). P is the covariance of that error state; dvb, when present, is

@@ -5,9 +5,10 @@ Each measurement: a prior = truth perturbed (what the filter would have predicte
 = the exact truth-minus-prior in the prior's body frame plus noise drawn from the claimed
 covariance (so the claim is honest), a fraction marked N/A, a few gross outliers (a large
 extra error the covariance does not claim), optional N/A gaps (stretches of N/A), and an
-optional correlated error: a first-order Gauss-Markov process in the prior's body frame, the
-same for consecutive measurements, which the per-measurement covariance does not claim (what
-``visual.error_state`` models).
+optional correlated share of the noise: per axis a fraction f of each measurement's claimed
+variance comes from a unit-variance first-order Gauss-Markov process that persists over
+consecutive measurements (what ``visual.error_state`` models), the rest is white; the claim
+stays the measurement's variance.
 """
 
 from __future__ import annotations
@@ -29,8 +30,8 @@ class SyntheticVisualOptions:
     prior_sigma m / prior_yaw_sigma rad: the prior's error; na_fraction: share marked N/A;
     outliers: how many gross outliers (outlier_m m horizontal, outlier_yaw rad);
     na_gaps: (start_s, duration_s) stretches (relative to the first stamp) that are all N/A;
-    correlated_sigma (m, m, rad) and correlation_time_s s: the Gauss-Markov error added on top
-    (stationary std per axis; zeros: none)."""
+    correlated_fraction (3,) in [0, 1) and correlation_time_s s: the persistent share of the
+    noise per axis (zeros: white)."""
 
     sigma_long: float = 0.05
     sigma_lat: float = 0.03
@@ -43,7 +44,7 @@ class SyntheticVisualOptions:
     outlier_m: float = 3.0
     outlier_yaw: float = math.radians(5.0)
     na_gaps: tuple[tuple[float, float], ...] = ()
-    correlated_sigma: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    correlated_fraction: tuple[float, float, float] = (0.0, 0.0, 0.0)
     correlation_time_s: float = 1.0
 
 
@@ -73,9 +74,11 @@ def synthetic_visual(stamps_ns: np.ndarray, positions: np.ndarray, rotations: np
     rho = 0.3 * o.sigma_long * o.sigma_yaw
     base[0, 2] = base[2, 0] = rho
     L = np.linalg.cholesky(base)
-    noise = (rng.normal(size=(N, 3)) @ L.T) * np.sqrt(scale)[:, None]
-    noise += gauss_markov(stamps_ns, np.asarray(o.correlated_sigma, dtype=float),
-                          o.correlation_time_s, rng)
+    f = np.asarray(o.correlated_fraction, dtype=float)
+    unit = rng.normal(size=(N, 3))
+    if np.any(f):  # no extra draws for white noise: its stream stays as it was
+        unit = np.sqrt(1.0 - f) * unit + np.sqrt(f) * gauss_markov(stamps_ns, o.correlation_time_s, rng)
+    noise = (unit @ L.T) * np.sqrt(scale)[:, None]
     na = rng.random(N) < o.na_fraction
     t0 = int(stamps_ns[0]) if N else 0
     for start, duration in o.na_gaps:
@@ -104,14 +107,13 @@ def synthetic_visual(stamps_ns: np.ndarray, positions: np.ndarray, rotations: np
     return SyntheticVisual(out, outliers)
 
 
-def gauss_markov(stamps_ns: np.ndarray, sigma: np.ndarray, tau_s: float,
-                 rng: np.random.Generator) -> np.ndarray:
+def gauss_markov(stamps_ns: np.ndarray, tau_s: float, rng: np.random.Generator) -> np.ndarray:
     """(N, 3) samples of a stationary first-order Gauss-Markov process at ``stamps_ns`` (N,):
-    std sigma (3,) per axis, autocorrelation exp(-|dt| / tau_s); exact at any spacing."""
+    unit variance per axis, autocorrelation exp(-|dt| / tau_s); exact at any spacing."""
     N = len(stamps_ns)
-    if N == 0 or not np.any(sigma):  # no draws: the other streams stay as without it
-        return np.zeros((N, 3))
-    draws = rng.normal(size=(N, 3)) * sigma
+    if N == 0:
+        return np.zeros((0, 3))
+    draws = rng.normal(size=(N, 3))
     a = np.exp(-np.diff(np.asarray(stamps_ns, dtype=np.int64)) * 1e-9 / tau_s)
     out = np.empty((N, 3))
     out[0] = draws[0]

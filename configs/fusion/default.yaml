@@ -41,7 +41,8 @@ init:                                  # first state and alignment
   acceleration_sigma: 0.3              # m/s^2, error of the IMU acceleration compensating the
                                        # velocity fit on a mapped road (slope, accel bias)
   max_init_yaw_rate: 1.0               # rad/s, slack of that test
-  min_speed_for_heading: 1.0           # m/s; a GNSS-only start needs this speed for the heading
+  min_speed_for_heading: 1.0           # m/s; a GNSS-only start needs the fitted speed above this
+                                       # by 3 sigma (its heading variance comes from the fit)
   initial_height: 0.0                  # m, z when neither a height map nor GNSS gives one
   sigmas:                              # initial standard deviations
     position_xy: 0.5                   # m (when the fix has no covariance)
@@ -50,7 +51,7 @@ init:                                  # first state and alignment
     velocity_moving: 1.0               # m/s (vertical; given starts); horizontal: fitted
     roll_pitch_static: 0.005           # rad
     roll_pitch_moving: 0.03            # rad
-    yaw: 0.05                          # rad (GNSS heading from motion)
+    yaw: 0.05                          # rad, given starts without a covariance
     accel_bias: 0.05                   # m/s^2
     gyro_bias: 2.0e-3                  # rad/s
     gyro_bias_static: 5.0e-4           # rad/s after averaging the gyro at rest
@@ -66,10 +67,12 @@ visual:                                # DA4AD: absolute x, y, yaw = prior compo
     enabled: true                      # apply the chi-square gate (false: accept every measurement)
     probability: 0.999                 # gate = chi2.ppf(probability, 3) = 16.27
   error_state:                         # DA4AD's correlated error as a Gauss-Markov state (eskf only):
-                                       # measured = truth + Rz(prior yaw) (b + w); b estimated,
-                                       # db/dt = -b / correlation_time + noise; w white (R above)
+                                       # offset error = L (sqrt(f) b + sqrt(1 - f) n), L L^T the
+                                       # inflated covariance, b (unitless, unit variance) estimated,
+                                       # db/dt = -b / correlation_time + noise, n white
     enabled: false                     # true: 18 (21 with gravity) error states
-    sigma: [0.03, 0.03, 0.001]         # m longitudinal, m lateral, rad yaw: stationary std of b
+    correlated_fraction: [0.5, 0.5, 0.5]   # f: share of DA4AD's variance per axis (longitudinal,
+                                       # lateral, yaw) that persists from frame to frame, in [0, 1)
     correlation_time_s: 1.0            # s, e^-1 time of b's autocorrelation
 
 gnss:                                  # GNSS position (ENU) with its covariance

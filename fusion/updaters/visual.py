@@ -12,8 +12,10 @@ The prediction is h(x) = (p_x, p_y, yaw(R)); with the local angular error R = R_
 the Jacobian is exact: rows e_x, e_y on dp and the yaw row of :func:`so3.yaw_jacobian` on
 dtheta (not just (0, 0, 1), which holds only on level ground).
 
-With DA4AD's correlated error b in the state (``visual.error_state``: longitudinal, lateral, yaw
-in the prior's body frame), the prediction is h(x) + J b: the b columns of H are J itself.
+With DA4AD's correlated error b in the state (``visual.error_state``, unitless), the inflated
+body-frame covariance C = L L^T splits per axis by the correlated fractions f: the prediction is
+h(x) + G b with G = J L sqrt(f) (the b columns of H), and R = J L (1 - f) L^T J^T (then the
+floor) covers the white rest, so the per-frame variances are those of C.
 """
 
 from __future__ import annotations
@@ -61,16 +63,34 @@ class VisualUpdater(BaseUpdater):
         super().__init__(config.gate)
         self.inflation = config.inflation
         self.floor = np.asarray(config.variance_floor, dtype=float)
+        es = config.error_state
+        f = np.asarray(es.correlated_fraction, dtype=float)
+        self._split = (np.sqrt(f), np.sqrt(1.0 - f)) if es.enabled else None
 
-    def measurement(self, meas: VisualMeasurement) -> tuple[np.ndarray, np.ndarray] | None:
-        """(z, R) in the world with inflation and floor; None when not usable."""
+    def measurement(self, meas: VisualMeasurement
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
+        """(z, R, G): the pose in the world, the covariance of its white error with inflation
+        and floor, and the map of DA4AD's correlated error state into z (None when not in the
+        state); None when not usable."""
         z, C = absolute_pose(meas)
         if not (np.isfinite(z).all() and np.isfinite(C).all()):
             return None
-        R = floor_diagonal(C * self.inflation, self.floor)
+        G = None
+        if self._split is not None:
+            try:  # the world-frame factor J L of the inflated covariance, split per body axis
+                JL = prior_rotation(float(meas.prior[2])) @ np.linalg.cholesky(
+                    np.asarray(meas.covariance, dtype=float) * self.inflation)
+            except np.linalg.LinAlgError:
+                return None
+            G = JL * self._split[0]
+            white = JL * self._split[1]
+            C = white @ white.T
+        else:
+            C = C * self.inflation
+        R = floor_diagonal(C, self.floor)
         if np.linalg.eigvalsh(R)[0] <= 0.0:
             return None
-        return z, R
+        return z, R, G
 
     def prepare(self, meas: VisualMeasurement) -> "PreparedPose2 | UpdateResult":
         """Check and compose a measurement once (the filter may re-linearize it on rewinds)."""
@@ -80,8 +100,7 @@ class VisualUpdater(BaseUpdater):
         zr = self.measurement(meas)
         if zr is None:
             return UpdateResult(self.kind, meas.stamp_ns, Outcome.INVALID)
-        return PreparedPose2(int(meas.stamp_ns), zr[0], zr[1], meas,
-                             prior_rotation(float(meas.prior[2])))
+        return PreparedPose2(int(meas.stamp_ns), zr[0], zr[1], meas, zr[2])
 
     def linearize(self, state: State, meas: "VisualMeasurement | PreparedPose2"
                   ) -> Linearization | UpdateResult:
@@ -90,23 +109,22 @@ class VisualUpdater(BaseUpdater):
         if isinstance(prepared, UpdateResult):
             return prepared
         lin = linearize_pose2(self.kind, prepared.stamp_ns, state, prepared.z, prepared.R)
-        if state.vb is not None:  # z = h(x) + J b + w
-            J = prepared.J
-            lin.H[:, state.idx_vb] = J
-            np.subtract(lin.residual, J @ state.vb, out=lin.residual)
+        if state.vb is not None and prepared.G is not None:  # z = h(x) + G b + w
+            lin.H[:, state.idx_vb] = prepared.G
+            np.subtract(lin.residual, prepared.G @ state.vb, out=lin.residual)
         return lin
 
 
 @dataclass(frozen=True, slots=True)
 class PreparedPose2:
-    """A checked world-frame (x, y, yaw) measurement z (3,) with covariance R (3, 3); J (3, 3)
-    takes the prior's body frame (dx, dy, dyaw) to the world."""
+    """A checked world-frame (x, y, yaw) measurement z (3,) with the covariance R (3, 3) of its
+    white error; G (3, 3) maps DA4AD's correlated error state into z (None: not modelled)."""
 
     stamp_ns: int
     z: np.ndarray
     R: np.ndarray
     source: VisualMeasurement
-    J: np.ndarray
+    G: np.ndarray | None = None
 
 
 def prior_rotation(prior_yaw: float) -> np.ndarray:

@@ -5,7 +5,6 @@ measurement error. bench/fusion_consistency.py runs the full version (M = 50).""
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
@@ -98,16 +97,17 @@ def test_fused_error_well_below_measurement_error(monte_carlo):
 
 
 def test_correlated_errors_are_consistent_with_the_error_state():
-    """DA4AD-like errors that persist over frames: a Gauss-Markov part (0.05 / 0.04 m, 0.1 deg,
-    1 s) on top of the claimed white noise. The white model is far overconfident; with
+    """DA4AD-like errors that persist over frames: 70 / 60 / 80 % of each axis' claimed
+    variance from a Gauss-Markov process of 1 s. The white model is far overconfident; with
     visual.error_state matched to that process the ANEES is inside the chi-square bounds and
     the fused error is lower."""
-    sigma, tau = (0.05, 0.04, math.radians(0.1)), 1.0
-    opts = SyntheticVisualOptions(na_fraction=0.1, outliers=0, correlated_sigma=sigma,
+    fraction, tau = (0.7, 0.6, 0.8), 1.0
+    opts = SyntheticVisualOptions(na_fraction=0.1, outliers=0, correlated_fraction=fraction,
                                   correlation_time_s=tau)
     configs = {"white": matched_config(),
                "error state": matched_config(visual={"error_state": {
-                   "enabled": True, "sigma": list(sigma), "correlation_time_s": tau}})}
+                   "enabled": True, "correlated_fraction": list(fraction),
+                   "correlation_time_s": tau}})}
     runs = 6
     anees, rms = {}, {}
     for name, cfg in configs.items():
@@ -120,7 +120,7 @@ def test_correlated_errors_are_consistent_with_the_error_state():
         anees[name] = float(np.mean(nees))
         rms[name] = float(np.sqrt(np.mean(np.sum(np.concatenate(err) ** 2, axis=1))))
     lo, hi = anees_bounds(3, runs)
-    assert anees["white"] > 3 * hi, anees
+    assert anees["white"] > 2 * hi, anees  # about 14 against a bound of 5.3
     assert lo < anees["error state"] < hi, anees
     assert rms["error state"] < 0.9 * rms["white"], rms
 

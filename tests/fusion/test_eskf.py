@@ -75,7 +75,7 @@ def test_one_output_per_imu_epoch_and_accuracy(drive):
     assert res.diagnostics.accepted["visual"] > 80
 
 
-ERROR_STATE = {"error_state": {"enabled": True, "sigma": [0.03, 0.02, 1e-3],
+ERROR_STATE = {"error_state": {"enabled": True, "correlated_fraction": [0.5, 0.4, 0.6],
                                "correlation_time_s": 0.8}}
 
 
@@ -419,7 +419,7 @@ def test_error_state_with_estimated_gravity_and_a_given_start(drive):
     start = f._records[0].end
     assert f.dim == 21 and start.P.shape == (21, 21) and np.all(start.vb == 0.0)
     np.testing.assert_allclose(np.diag(start.P)[15:18], 0.02 ** 2)  # gravity_sigma
-    np.testing.assert_allclose(np.diag(start.P)[18:], np.square([0.03, 0.02, 1e-3]))
+    np.testing.assert_allclose(np.diag(start.P)[18:], 1.0)  # unit variance
     feed_all(f, ds.imu[50:1200], [m for m in ds.visual
                                   if ds.imu[50].stamp_ns < m.stamp_ns < ds.imu[1199].stamp_ns])
     out = f.latest()
@@ -429,7 +429,7 @@ def test_error_state_with_estimated_gravity_and_a_given_start(drive):
     moved = f._reinit_from(end, PreparedPose2(end.stamp_ns, np.array([*end.p[:2], 0.3]),
                                               np.eye(3) * 0.01, ds.visual[0], np.eye(3)))
     assert np.all(moved.vb == 0.0)
-    np.testing.assert_allclose(moved.P[18:, 18:], np.diag(np.square([0.03, 0.02, 1e-3])))
+    np.testing.assert_allclose(moved.P[18:, 18:], np.eye(3))
     assert np.abs(moved.P[18:, :18]).max() == 0.0
     with pytest.raises(InputError, match="visual.error_state"):
         make_estimator(matched_config(estimator="smoother", visual=ERROR_STATE), ds.height_map)

@@ -159,3 +159,40 @@ def test_fitted_start_on_a_slope_carries_the_fit_into_the_vertical_velocity():
     np.testing.assert_allclose(P[2, :2], g @ P[:2, :2])
     assert P[2, 2] >= g @ P[:2, :2] @ g
     assert np.all(np.linalg.eigvalsh(P) > 0)
+
+
+def test_heading_at_rest_comes_from_the_da4ad_fix_not_from_gnss_noise():
+    """A car standing (a moving-looking IMU window) with DA4AD fixes (yaw 0.3 rad) interleaved
+    with GNSS fixes of 0.58 m std at 5 Hz, the newest a GNSS one: GNSS noise looks like metres
+    per second of motion in a random direction (a replay started 117 deg off so and reported
+    VALID). The heading must be the DA4AD yaw carried forward by the gyro, with its variance
+    grown by the gyro-bias sigma over the gap; a GNSS-only start waits for real motion."""
+    cfg = load_fusion_config()
+    rng = np.random.default_rng(9)
+    moving_imu = Alignment(False, 0.0, 0.0, np.array([0.0, 0.0, 0.02]), 0.2, 0.05)
+    gnss = fixes_along(np.array([0.0, 0.2, 0.4]), np.array([10.0, 5.0]), np.zeros(2), np.zeros(2),
+                       0.58, rng)
+    da4ad = with_yaw(fixes_along(np.array([0.1, 0.3]), np.array([10.0, 5.0]), np.zeros(2),
+                                 np.zeros(2), 0.1, rng), 0.3, 0.004)
+    mixed = sorted(gnss + da4ad, key=lambda f: f.stamp_ns)
+    state = initial_state(mixed[-3:], moving_imu, cfg, None)  # DA4AD, GNSS, GNSS... newest GNSS
+    yaw = math.atan2(state.R[1, 0], state.R[0, 0])
+    assert abs(yaw - (0.3 + 0.02 * 0.1)) < 1e-9
+    P_yaw = state.P[8, 8]  # the world-z angular error (level start)
+    np.testing.assert_allclose(P_yaw, 0.004 ** 2 + (cfg.init.sigmas.gyro_bias * 0.1) ** 2, rtol=1e-9)
+    # GNSS only and standing: noise is no heading.
+    assert initial_state(gnss, moving_imu, cfg, None) is None
+    starts = 0
+    for seed in range(200):
+        r = np.random.default_rng(seed)
+        standing = fixes_along(np.array([0.0, 0.2, 0.4]), np.zeros(2), np.zeros(2), np.zeros(2),
+                               0.58, r)
+        starts += initial_state(standing, moving_imu, cfg, None) is not None
+    assert starts <= 2  # speed - 3 sigma above min_speed_for_heading: almost never by chance
+    # Driving at 10 m/s with the same fixes: the heading from the motion, its variance from the fit.
+    driving = fixes_along(np.array([0.0, 0.2, 0.4, 0.6]), np.zeros(2), np.array([6.0, 8.0]),
+                          np.zeros(2), 0.58, np.random.default_rng(1))
+    s = initial_state(driving[-3:], moving_imu, cfg, None)
+    assert s is not None
+    err = math.remainder(math.atan2(s.R[1, 0], s.R[0, 0]) - math.atan2(8.0, 6.0), 2 * math.pi)
+    assert err ** 2 / s.P[8, 8] < chi2.ppf(0.999, 1) and math.sqrt(s.P[8, 8]) > 0.03

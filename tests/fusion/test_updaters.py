@@ -80,21 +80,31 @@ def test_visual_jacobian_numeric():
 
 
 def test_visual_jacobian_numeric_with_the_error_state():
-    """With DA4AD's correlated error b (prior body frame) in the state, h = pose + J b: the b
-    columns are J = blockdiag(Rz(prior yaw), 1), and the residual subtracts J b."""
+    """With DA4AD's correlated error b (unitless) in the state, h = pose + G b with
+    G = J L sqrt(f) (J = blockdiag(Rz(prior yaw), 1), L L^T = inflation x C); R is the white
+    rest, so R + G G^T is the whole inflated covariance in the world."""
     base = tilted_state()
-    vb = np.array([0.04, -0.03, 2e-3])
+    vb = np.array([0.8, -1.2, 0.5])
     state = State(0, base.p, base.v, base.R, base.ba, base.bg, base.g, np.eye(BASE_DIM + 3) * 0.01,
                   vb)
-    up = VisualUpdater(VisualConfig())
-    meas = visual_meas([3.1, -2.1, 0.69], [0.1, 0.05, 0.01])
+    f = np.array([0.5, 0.3, 0.7])
+    config = VisualConfig(inflation=2.0, variance_floor=(0.0, 0.0, 0.0),
+                          error_state={"enabled": True, "correlated_fraction": tuple(f)})
+    up = VisualUpdater(config)
+    C = np.array([[0.05 ** 2, 2e-4, 1e-5], [2e-4, 0.03 ** 2, -5e-6], [1e-5, -5e-6, 0.002 ** 2]])
+    meas = visual_meas([3.1, -2.1, 0.69], [0.1, 0.05, 0.01], C)
     c, s = math.cos(0.69), math.sin(0.69)
     J = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    G = J @ np.linalg.cholesky(2.0 * C) * np.sqrt(f)
     check_jacobian(up, meas, state,
-                   lambda st: np.array([st.p[0], st.p[1], yaw_of(st.R)]) + J @ st.vb)
+                   lambda st: np.array([st.p[0], st.p[1], yaw_of(st.R)]) + G @ st.vb)
     lin = up.linearize(state, meas)
-    plain = up.linearize(base, meas)
-    np.testing.assert_allclose(lin.residual, plain.residual - J @ vb, atol=1e-15)
+    np.testing.assert_allclose(lin.H[:, 15:], G, atol=1e-15)
+    np.testing.assert_allclose(lin.R + G @ G.T, J @ (2.0 * C) @ J.T, atol=1e-15)
+    plain = VisualUpdater(VisualConfig(inflation=2.0, variance_floor=(0.0, 0.0, 0.0)))
+    ref = plain.linearize(base, meas)
+    np.testing.assert_allclose(lin.residual, ref.residual - G @ vb, atol=1e-15)
+    np.testing.assert_allclose(ref.R, J @ (2.0 * C) @ J.T, atol=1e-15)
 
 
 def test_yaw_residual_wraps_across_pi():
