@@ -187,7 +187,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
     cfg = load_replay_config(args.config, _given(fusion=args.base or None))
     out, report = tune([Path(p) for p in args.logs], Path(args.map), Path(args.out), cfg, args.weights,
-                       args.start_s, args.end_s, args.keep_imu)
+                       args.start_s, args.end_s, args.keep_imu, args.error_state)
     print(report.text())
     print(f"tuned config: {out}")
     return 0
@@ -336,6 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--end-s", type=float, help="... up to this many seconds (e.g. the training segment only)")
     p.add_argument("--keep-imu", action="store_true",
                    help="search only the DA4AD inflation and gate; keep the base config's IMU densities")
+    p.add_argument("--error-state", action="store_true",
+                   help="also search DA4AD's correlated error state (visual.error_state: fraction, time)")
     p.set_defaults(func=cmd_tune)
     p = sub.add_parser("visualize", help="the paper's Figure 4 for a few online frames: images, heatmaps, "
                        "descriptor PCA, keypoints, the localizer's marginals (PNG)")

@@ -70,14 +70,17 @@ def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
 
 def main(logs: list[Path], map_path: Path, out_path: Path, config: ReplayConfig,
          weights: str | Path | None = None, start_s: float | None = None,
-         end_s: float | None = None, keep_imu: bool = False) -> tuple[Path, TuneReport]:
+         end_s: float | None = None, keep_imu: bool = False,
+         error_state: bool = False) -> tuple[Path, TuneReport]:
     """Tune the fusion config named by ``config.fusion`` on ``logs`` (each in the window
     [start_s, end_s) s after its first message); write it to ``out_path``. keep_imu: search
-    only the DA4AD inflation and gate, the IMU densities stay the base config's."""
+    only the DA4AD inflation and gate, the IMU densities stay the base config's; error_state:
+    search DA4AD's correlated error state too (its fraction, 0 = off, and correlation time)."""
     base = load_fusion_config(preset_path("fusion", config.fusion))
     datasets = []
     for path in logs:
         log.info("recording DA4AD measurements of %s", path)
         datasets.append(record_dataset(Path(path), map_path, config, weights, start_s, end_s))
-    tuned, report = tune(datasets, base, TuneSpace().keeping_imu() if keep_imu else None)
+    space = TuneSpace().keeping_imu() if keep_imu else TuneSpace()
+    tuned, report = tune(datasets, base, space.with_error_state() if error_state else space)
     return save_config(tuned, out_path, header=report.text()), report

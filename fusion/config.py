@@ -128,9 +128,9 @@ class VisualErrorConfig(StrictModel):
     white. The per-frame variances stay those of C; only their persistence is modelled."""
 
     enabled: bool = False
-    correlated_fraction: tuple[Fraction, Fraction, Fraction] = (0.5, 0.5, 0.5)  # share of
+    correlated_fraction: tuple[Fraction, Fraction, Fraction] = (0.3, 0.3, 0.3)  # share of
     # each axis' variance (longitudinal, lateral, yaw) that persists from frame to frame
-    correlation_time_s: PositiveFloat = 1.0  # s, e^-1 time of b's autocorrelation
+    correlation_time_s: PositiveFloat = 0.5  # s, e^-1 time of b's autocorrelation
 
 
 class VisualConfig(StrictModel):
@@ -138,7 +138,8 @@ class VisualConfig(StrictModel):
 
     enabled: bool = True
     # multiplies the covariance rotated into the world: DA4AD's errors are correlated over
-    # consecutive frames (the same scene), which the filter would otherwise average as white
+    # consecutive frames (the same scene), which the white model would average away (3.0);
+    # configs/fusion/default.yaml models them (error_state) and inflates by 2.1
     inflation: PositiveFloat = 3.0
     variance_floor: NonNegativeVector3 = (1.0e-4, 1.0e-4, 1.0e-6)  # m^2, m^2, rad^2 (diagonal)
     gate: GateConfig = GateConfig()

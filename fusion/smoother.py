@@ -118,7 +118,8 @@ class FixedLagSmoother:
         if c.propagation.estimate_gravity:
             raise InputError("smoother: propagation.estimate_gravity is not supported (use eskf)")
         if c.visual.error_state.enabled:
-            raise InputError("smoother: visual.error_state is not supported (use eskf)")
+            raise InputError("smoother: visual.error_state is not supported (use eskf, or the "
+                             "smoother preset, which models DA4AD's errors as white)")
         self.height_map = height_map
         self.propagator = Propagator(PropagatorOptions.from_config(c.imu, c.propagation))
         self.visual = VisualUpdater(c.visual)

@@ -10,13 +10,15 @@ every configuration evaluated at most once, deterministic.
 
 The report also gives the autocorrelation of DA4AD's own errors (normalized by their claimed
 std, in the truth's body frame) at a few lags: white errors have none, and what they have is
-why the filter needs the inflation of R.
+why the filter needs the inflation of R, or, better, DA4AD's correlated error in the state
+(``visual.error_state``: its correlated fraction, one for the three axes, and its correlation
+time join the search with :meth:`TuneSpace.with_error_state`; fraction 0 is the state off).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -44,10 +46,17 @@ class TuneSpace:
     gyroscope_noise_scale: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
     gate_probability: tuple[float, ...] = (0.99, 0.999, 0.9999)
     rounds: int = 2
+    correlated_fraction: tuple[float, ...] = ()  # () : visual.error_state left as in the base
+    correlation_time_s: tuple[float, ...] = ()
 
     def keeping_imu(self) -> "TuneSpace":
         """This space with the IMU densities held at the base config's (x1)."""
-        return TuneSpace(self.inflation, (1.0,), (1.0,), self.gate_probability, self.rounds)
+        return replace(self, accelerometer_noise_scale=(1.0,), gyroscope_noise_scale=(1.0,))
+
+    def with_error_state(self) -> "TuneSpace":
+        """This space plus DA4AD's correlated error state: fractions (0: off) and times (s)."""
+        return replace(self, correlated_fraction=(0.0, 0.3, 0.5, 0.7, 0.85),
+                       correlation_time_s=(0.5, 1.0, 2.0, 4.0))
 
 
 @dataclass(frozen=True)
@@ -78,7 +87,7 @@ class TuneReport:
         """A short human-readable report (parameters as multipliers of the base config, the
         gate as a probability; then the tuned config's values)."""
         def fmt(c: Candidate) -> str:
-            p = ", ".join(f"{k}={v:g}" if k == "gate_probability" else f"{k} x{v:g}"
+            p = ", ".join(f"{k} x{v:g}" if k in _MULTIPLIERS else f"{k}={v:g}"
                           for k, v in c.params)
             return (f"{p}: horizontal RMS {c.horizontal_rms:.4f} m, NEES/dof "
                     f"{c.nees_per_dof:.2f}{'' if c.consistent else ' (inconsistent)'}")
@@ -96,6 +105,9 @@ class TuneReport:
         return "\n".join(lines)
 
 
+_MULTIPLIERS = ("inflation", "accelerometer_noise_scale", "gyroscope_noise_scale")
+
+
 def _apply(base: FusionConfig, params: dict[str, float]) -> FusionConfig:
     """The base config with the candidate's parameters."""
     imu = base.imu
@@ -107,6 +119,11 @@ def _apply(base: FusionConfig, params: dict[str, float]) -> FusionConfig:
                 "gyroscope_noise_density":
                 imu.gyroscope_noise_density * params["gyroscope_noise_scale"]},
     }
+    if "correlated_fraction" in params:
+        f = params["correlated_fraction"]
+        override["visual"]["error_state"] = {
+            "enabled": f > 0.0, "correlation_time_s": params["correlation_time_s"],
+            **({"correlated_fraction": [f] * 3} if f > 0.0 else {})}
     return validate(FusionConfig, deep_merge(base.model_dump(), override), "tuning candidate")
 
 
@@ -146,6 +163,16 @@ def tune(datasets: Sequence[Dataset], base_config: FusionConfig,
         "gyroscope_noise_scale": space.gyroscope_noise_scale,
         "gate_probability": space.gate_probability,
     }
+    es = base_config.visual.error_state
+    current = {"inflation": 1.0, "accelerometer_noise_scale": 1.0,
+               "gyroscope_noise_scale": 1.0,
+               "gate_probability": base_config.visual.gate.probability}
+    if space.correlated_fraction or space.correlation_time_s:
+        # First: whether DA4AD's errors persist decides how far R must be inflated at all.
+        grid = {"correlated_fraction": space.correlated_fraction,
+                "correlation_time_s": space.correlation_time_s, **grid}
+        current["correlated_fraction"] = float(np.mean(es.correlated_fraction)) if es.enabled else 0.0
+        current["correlation_time_s"] = es.correlation_time_s
     for name, values in grid.items():
         if not values:
             raise InputError(f"tune: the search space for {name} is empty")
@@ -161,9 +188,6 @@ def tune(datasets: Sequence[Dataset], base_config: FusionConfig,
             order.append(cache[key])
         return cache[key]
 
-    current = {"inflation": 1.0, "accelerometer_noise_scale": 1.0,
-               "gyroscope_noise_scale": 1.0,
-               "gate_probability": base_config.visual.gate.probability}
     baseline = evaluate_params(current)
     best = baseline
     for _ in range(space.rounds):
@@ -181,6 +205,10 @@ def tune(datasets: Sequence[Dataset], base_config: FusionConfig,
               "visual.gate.probability": tuned.visual.gate.probability,
               "imu.accelerometer_noise_density": tuned.imu.accelerometer_noise_density,
               "imu.gyroscope_noise_density": tuned.imu.gyroscope_noise_density}
+    if "correlated_fraction" in current:
+        e = tuned.visual.error_state
+        values["visual.error_state.correlated_fraction"] = e.correlated_fraction[0] if e.enabled else 0.0
+        values["visual.error_state.correlation_time_s"] = e.correlation_time_s
     report = TuneReport(baseline=baseline, best=best, evaluated=order,
                         datasets=[d.name for d in datasets], nees_tolerance=nees_tolerance,
                         tuned_values=values,

@@ -58,10 +58,10 @@ init:                                  # first state and alignment
 
 visual:                                # DA4AD: absolute x, y, yaw = prior composed with offset
   enabled: true                        # fuse DA4AD results
-  inflation: 3.0                       # multiplies the covariance rotated into the world: DA4AD's
-                                       # errors are correlated over consecutive frames, the filter
-                                       # treats them as white (da4ad tune on 4 training-segment
-                                       # windows, README); synthetic white measurements: 1
+  inflation: 2.1                       # multiplies DA4AD's covariance (unitless): with error_state
+                                       # below, `da4ad tune --keep-imu --error-state` on the second
+                                       # town (README); 3 for the white model (error_state off);
+                                       # synthetic white measurements: 1
   variance_floor: [1.0e-4, 1.0e-4, 1.0e-6]   # m^2, m^2, rad^2 (diagonal of R)
   gate:                                # chi-square gate of this measurement type
     enabled: true                      # apply the chi-square gate (false: accept every measurement)
@@ -70,10 +70,10 @@ visual:                                # DA4AD: absolute x, y, yaw = prior compo
                                        # offset error = L (sqrt(f) b + sqrt(1 - f) n), L L^T the
                                        # inflated covariance, b (unitless, unit variance) estimated,
                                        # db/dt = -b / correlation_time + noise, n white
-    enabled: false                     # true: 18 (21 with gravity) error states
-    correlated_fraction: [0.5, 0.5, 0.5]   # f: share of DA4AD's variance per axis (longitudinal,
+    enabled: true                      # 18 (21 with gravity) error states; false: the white model
+    correlated_fraction: [0.3, 0.3, 0.3]   # f: share of DA4AD's variance per axis (longitudinal,
                                        # lateral, yaw) that persists from frame to frame, in [0, 1)
-    correlation_time_s: 1.0            # s, e^-1 time of b's autocorrelation
+    correlation_time_s: 0.5            # s, e^-1 time of b's autocorrelation
 
 gnss:                                  # GNSS position (ENU) with its covariance
   enabled: true                        # fuse GNSS results

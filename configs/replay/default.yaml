@@ -2,6 +2,7 @@
 fusion: default            # preset in configs/fusion/ (default | smoother ...) or a YAML path
 localizer: localizer       # preset in configs/visual_meas/ or a YAML path
 estimator: null            # eskf | smoother: overrides the fusion preset's choice; null keeps it
+                           # (the smoother needs a preset without visual.error_state: fusion: smoother)
 cameras: [front]           # camera names in the log (rig: [front, front_left, front_right])
 gnss: true                 # fuse GNSS fixes (also used for the bootstrap prior before init)
 gnss_init_after_s: 5.0     # s after the first fix before GNSS alone may start the filter (DA4AD first)

@@ -13,9 +13,9 @@ the Jacobian is exact: rows e_x, e_y on dp and the yaw row of :func:`so3.yaw_jac
 dtheta (not just (0, 0, 1), which holds only on level ground).
 
 With DA4AD's correlated error b in the state (``visual.error_state``, unitless), the inflated
-body-frame covariance C = L L^T splits per axis by the correlated fractions f: the prediction is
-h(x) + G b with G = J L sqrt(f) (the b columns of H), and R = J L (1 - f) L^T J^T (then the
-floor) covers the white rest, so the per-frame variances are those of C.
+body-frame covariance C = L L^T (Cholesky) splits by the correlated fractions f on L's columns
+(longitudinal first): the prediction is h(x) + G b with G = J L sqrt(f) (the b columns of H),
+and R = J L (1 - f) L^T J^T (then the floor) covers the white rest, so R + G G^T = J C J^T.
 """
 
 from __future__ import annotations

@@ -429,6 +429,7 @@ def test_error_state_with_estimated_gravity_and_a_given_start(drive):
     moved = f._reinit_from(end, PreparedPose2(end.stamp_ns, np.array([*end.p[:2], 0.3]),
                                               np.eye(3) * 0.01, ds.visual[0], np.eye(3)))
     assert np.all(moved.vb == 0.0)
+    np.testing.assert_allclose(moved.P[:2, :2], np.eye(2) * 1.01)  # R + G G^T: the whole error
     np.testing.assert_allclose(moved.P[18:, 18:], np.eye(3))
     assert np.abs(moved.P[18:, :18]).max() == 0.0
     with pytest.raises(InputError, match="visual.error_state"):

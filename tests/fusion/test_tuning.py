@@ -3,6 +3,8 @@ loads; bad input is refused."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -63,3 +65,22 @@ def test_keeping_imu_evaluates_no_other_imu_density():
         p = dict(cand.params)
         assert p["accelerometer_noise_scale"] == p["gyroscope_noise_scale"] == 1.0
     assert tuned.imu == matched_config().imu
+
+
+def test_tune_turns_on_the_error_state_for_correlated_errors(tmp_path):
+    """Measurements whose errors persist (70 % of the variance, 1 s): the search with the error
+    state picks it over the white model (fraction 0), which is overconfident, and the saved
+    config carries it."""
+    opts = SyntheticVisualOptions(na_fraction=0.1, outliers=0, correlated_fraction=(0.7, 0.7, 0.7),
+                                  correlation_time_s=1.0)
+    ds, _ = drive_dataset(30.0, seed=23, visual=opts, clip_s=20.0)
+    space = replace(TuneSpace(inflation=(1.0,), gate_probability=(0.999,), rounds=1).keeping_imu()
+                    .with_error_state(), correlated_fraction=(0.0, 0.7), correlation_time_s=(1.0,))
+    tuned, report = tune([ds], matched_config(), space)
+    assert dict(report.baseline.params)["correlated_fraction"] == 0.0
+    assert not report.baseline.consistent and report.baseline.nees_per_dof > 2.0
+    assert dict(report.best.params)["correlated_fraction"] == 0.7 and report.best.consistent
+    assert report.best.horizontal_rms < report.baseline.horizontal_rms
+    assert tuned.visual.error_state.enabled and tuned.visual.error_state.correlated_fraction == (0.7,) * 3
+    assert "visual.error_state.correlated_fraction: 0.7" in report.text()
+    assert load_fusion_config(save_config(tuned, tmp_path / "t.yaml")) == tuned
