@@ -127,7 +127,7 @@ class VisualErrorConfig(StrictModel):
     Gauss-Markov process estimated in the filter (db/dt = -b / correlation_time + noise), n
     white. The per-frame variances stay those of C; only their persistence is modelled."""
 
-    enabled: bool = False
+    enabled: bool = True
     correlated_fraction: tuple[Fraction, Fraction, Fraction] = (0.3, 0.3, 0.3)  # share of
     # each axis' variance (longitudinal, lateral, yaw) that persists from frame to frame
     correlation_time_s: PositiveFloat = 0.5  # s, e^-1 time of b's autocorrelation
@@ -137,10 +137,9 @@ class VisualConfig(StrictModel):
     """The DA4AD 3-DoF measurement: x, y, yaw = prior composed with the offset."""
 
     enabled: bool = True
-    # multiplies the covariance rotated into the world: DA4AD's errors are correlated over
-    # consecutive frames (the same scene), which the white model would average away (3.0);
-    # configs/fusion/default.yaml models them (error_state) and inflates by 2.1
-    inflation: PositiveFloat = 3.0
+    # multiplies the covariance rotated into the world (with error_state; the white model,
+    # error_state off, needs about 3: it would otherwise average DA4AD's correlated errors away)
+    inflation: PositiveFloat = 2.1
     variance_floor: NonNegativeVector3 = (1.0e-4, 1.0e-4, 1.0e-6)  # m^2, m^2, rad^2 (diagonal)
     gate: GateConfig = GateConfig()
     error_state: VisualErrorConfig = VisualErrorConfig()

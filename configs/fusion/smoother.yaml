@@ -2,6 +2,11 @@
 # given here take the defaults of fusion/default.yaml's schema (see that file for units).
 estimator: smoother
 
+visual:
+  inflation: 3.0                       # the white model's inflation of DA4AD's covariance
+  error_state:
+    enabled: false                     # the smoother has no DA4AD error state (eskf only)
+
 time:
   processing_delay_s: 0.1              # s; keyframes wait this long for late DA4AD results
                                        # (a result arriving after its keyframe is dropped)

@@ -108,10 +108,13 @@ class VisualUpdater(BaseUpdater):
         prepared = meas if isinstance(meas, PreparedPose2) else self.prepare(meas)
         if isinstance(prepared, UpdateResult):
             return prepared
-        lin = linearize_pose2(self.kind, prepared.stamp_ns, state, prepared.z, prepared.R)
-        if state.vb is not None and prepared.G is not None:  # z = h(x) + G b + w
-            lin.H[:, state.idx_vb] = prepared.G
-            np.subtract(lin.residual, prepared.G @ state.vb, out=lin.residual)
+        G, R = prepared.G, prepared.R
+        if G is not None and state.vb is None:  # a state without b: the whole error is white
+            R = R + G @ G.T
+        lin = linearize_pose2(self.kind, prepared.stamp_ns, state, prepared.z, R)
+        if G is not None and state.vb is not None:  # z = h(x) + G b + w
+            lin.H[:, state.idx_vb] = G
+            np.subtract(lin.residual, G @ state.vb, out=lin.residual)
         return lin
 
 

@@ -105,6 +105,8 @@ def test_visual_jacobian_numeric_with_the_error_state():
     ref = plain.linearize(base, meas)
     np.testing.assert_allclose(lin.residual, ref.residual - G @ vb, atol=1e-15)
     np.testing.assert_allclose(ref.R, J @ (2.0 * C) @ J.T, atol=1e-15)
+    # A state without the error block (a 15-state filter given this config) takes it all as white.
+    np.testing.assert_allclose(up.linearize(base, meas).R, J @ (2.0 * C) @ J.T, atol=1e-15)
 
 
 def test_yaw_residual_wraps_across_pi():
