@@ -337,7 +337,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-imu", action="store_true",
                    help="search only the DA4AD inflation and gate; keep the base config's IMU densities")
     p.add_argument("--error-state", action="store_true",
-                   help="also search DA4AD's correlated error state (visual.error_state: fraction, time)")
+                   help="also search the correlated-error states of DA4AD and GNSS "
+                        "(visual.error_state, gnss.error_state: fraction, time)")
     p.set_defaults(func=cmd_tune)
     p = sub.add_parser("visualize", help="the paper's Figure 4 for a few online frames: images, heatmaps, "
                        "descriptor PCA, keypoints, the localizer's marginals (PNG)")

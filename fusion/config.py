@@ -117,19 +117,20 @@ class GateConfig(StrictModel):
 Fraction = Annotated[float, Field(ge=0.0, lt=1.0)]
 
 
-class VisualErrorConfig(StrictModel):
-    """DA4AD's correlated error as a first-order Gauss-Markov state (ESKF only).
+class CorrelatedErrorConfig(StrictModel):
+    """A measurement's correlated error as first-order Gauss-Markov states (ESKF only).
 
-    DA4AD's errors persist over consecutive frames (the same map frame, the same scene), and
-    they scale with its own uncertainty. With C the measurement's covariance (prior body frame,
-    times visual.inflation), L its Cholesky factor and D = diag(correlated_fraction), the
-    offset error is L (sqrt(D) b + sqrt(1 - D) n): b (3,) unitless, a unit-variance
-    Gauss-Markov process estimated in the filter (db/dt = -b / correlation_time + noise), n
-    white. The per-frame variances stay those of C; only their persistence is modelled."""
+    DA4AD's errors persist over consecutive frames (the same map frame, the same scene), a GNSS
+    receiver's over tens of seconds (atmosphere, multipath), and both scale with the sensor's
+    own uncertainty. With C the measurement's covariance (DA4AD: its prior's body frame; GNSS:
+    ENU; times the inflation), L its Cholesky factor and D = diag(correlated_fraction), the
+    error is L (sqrt(D) b + sqrt(1 - D) n): b unitless, a unit-variance Gauss-Markov process
+    estimated in the filter (db/dt = -b / correlation_time + noise), n white. The per-fix
+    covariance stays C; only its persistence is modelled."""
 
     enabled: bool = True
     correlated_fraction: tuple[Fraction, Fraction, Fraction] = (0.3, 0.3, 0.3)  # share of
-    # each axis' variance (longitudinal, lateral, yaw) that persists from frame to frame
+    # each axis' variance (DA4AD: longitudinal, lateral, yaw; GNSS: x, y, z) that persists
     correlation_time_s: PositiveFloat = 0.5  # s, e^-1 time of b's autocorrelation
 
 
@@ -142,7 +143,7 @@ class VisualConfig(StrictModel):
     inflation: PositiveFloat = 2.1
     variance_floor: NonNegativeVector3 = (1.0e-4, 1.0e-4, 1.0e-6)  # m^2, m^2, rad^2 (diagonal)
     gate: GateConfig = GateConfig()
-    error_state: VisualErrorConfig = VisualErrorConfig()
+    error_state: CorrelatedErrorConfig = CorrelatedErrorConfig()
 
 
 class GnssConfig(StrictModel):
@@ -154,6 +155,8 @@ class GnssConfig(StrictModel):
     inflation: PositiveFloat = 1.0
     variance_floor: NonNegativeVector3 = (1.0e-4, 1.0e-4, 1.0e-4)  # m^2
     gate: GateConfig = GateConfig()
+    error_state: CorrelatedErrorConfig = CorrelatedErrorConfig(
+        enabled=False, correlated_fraction=(0.25, 0.25, 0.1), correlation_time_s=60.0)
 
 
 class HeightConfig(StrictModel):
@@ -232,6 +235,17 @@ class FusionConfig(StrictModel):
     status: StatusConfig = StatusConfig()
     reinit: ReinitConfig = ReinitConfig()
     smoother: SmootherConfig = SmootherConfig()
+
+    def correlated_errors(self) -> tuple[tuple[str, int, float], ...]:
+        """(measurement kind, states, correlation time s) of each correlated-error block of the
+        ESKF state, in layout order: DA4AD's (3), then GNSS's (2, or 3 with use_z)."""
+        blocks = []
+        if self.visual.error_state.enabled:
+            blocks.append(("visual", 3, self.visual.error_state.correlation_time_s))
+        if self.gnss.error_state.enabled:
+            blocks.append(("gnss", 3 if self.gnss.use_z else 2,
+                           self.gnss.error_state.correlation_time_s))
+        return tuple(blocks)
 
 
 def load_fusion_config(path: str | Path | None = None,

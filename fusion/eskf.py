@@ -62,11 +62,13 @@ class Eskf:
         self.config = config if config is not None else load_fusion_config()
         c = self.config
         self.height_map = height_map
-        self.propagator = Propagator(PropagatorOptions.from_config(c.imu, c.propagation,
-                                                                   c.visual.error_state))
+        self.propagator = Propagator(PropagatorOptions.from_config(c))
         self.dim = self.propagator.options.dim
-        self.visual = VisualUpdater(c.visual)
-        self.gnss = GnssUpdater(c.gnss)
+        offsets, k = {}, 0  # where each measurement's correlated errors sit in ce
+        for kind, n, _ in c.correlated_errors():
+            offsets[kind], k = k, k + n
+        self.visual = VisualUpdater(c.visual, offsets.get("visual", 0))
+        self.gnss = GnssUpdater(c.gnss, offsets.get("gnss", 0))
         road = road_model(c.height, height_map)
         self.height = HeightUpdater(c.height, road=road)
         self.level = LevelUpdater(c.height, road=road)
@@ -435,8 +437,8 @@ class Eskf:
     def _reinit_from(self, state: State, payload: object) -> State:
         """Reset the pose to an absolute measurement the gate kept rejecting (Apollo-style
         reinitialization); velocity rotates with the yaw change, the IMU biases are kept, the
-        correlations of the reset components are dropped; DA4AD's error, if estimated, restarts
-        at zero with its stationary covariance."""
+        correlations of the reset components are dropped; the measurements' correlated errors,
+        if estimated, restart at zero with their stationary (unit) covariance."""
         s = state.copy()
         P = s.P
         sig = self.config.init.sigmas
@@ -466,12 +468,12 @@ class Eskf:
             P[:, :m] = 0.0
             P[:m, :m] = np.asarray(payload.covariance, dtype=float)[:m, :m] * self.gnss.inflation
         P[IDX_V, IDX_V] += sig.velocity_moving ** 2 * np.eye(3)
-        if s.vb is not None:
-            vb = s.idx_vb
-            s.vb = np.zeros(3)
-            P[vb, :] = 0.0
-            P[:, vb] = 0.0
-            P[vb, vb] = np.eye(3)
+        if s.ce is not None:
+            ce = s.idx_ce
+            s.ce = np.zeros(len(s.ce))
+            P[ce, :] = 0.0
+            P[:, ce] = 0.0
+            P[ce, ce] = np.eye(len(s.ce))
         s.P = 0.5 * (P + P.T)
         return s
 

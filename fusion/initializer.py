@@ -296,9 +296,9 @@ def initial_state(fixes: list[Fix], alignment: Alignment, config: FusionConfig,
         bg = np.zeros(3)
         P[IDX_BG, IDX_BG] = sig.gyro_bias ** 2 * np.eye(3)
     g = np.array([0.0, 0.0, -config.propagation.gravity])
-    P, vb = augment(P, config)
+    P, ce = augment(P, config)
     return State(int(fix.stamp_ns), np.array([x, y, z]), velocity, R, np.zeros(3), bg, g,
-                 0.5 * (P + P.T), vb)
+                 0.5 * (P + P.T), ce)
 
 
 def heading(fixes: list[Fix], velocity: np.ndarray, velocity_cov: np.ndarray | None,
@@ -333,18 +333,18 @@ def heading(fixes: list[Fix], velocity: np.ndarray, velocity_cov: np.ndarray | N
 
 def augment(P: np.ndarray, config: FusionConfig) -> tuple[np.ndarray, np.ndarray | None]:
     """A (15, 15) start covariance extended by the optional blocks the config asks for, each at
-    its prior (gravity: propagation.gravity_sigma; DA4AD's error: its stationary unit
-    variance, uncorrelated), and the start's vb (zeros, or None when off)."""
-    ve = config.visual.error_state
-    n = error_dim(config.propagation.estimate_gravity, ve.enabled)
+    its prior (gravity: propagation.gravity_sigma; the correlated measurement errors: their
+    stationary unit variance, uncorrelated), and the start's ce (zeros, or None without)."""
+    k = sum(n for _, n, _ in config.correlated_errors())
+    n = error_dim(config.propagation.estimate_gravity, k)
     out = np.zeros((n, n))
     out[:BASE_DIM, :BASE_DIM] = P
     if config.propagation.estimate_gravity:
         out[IDX_G, IDX_G] = config.propagation.gravity_sigma ** 2 * np.eye(3)
-    if not ve.enabled:
+    if not k:
         return out, None
-    out[n - 3:, n - 3:] = np.eye(3)
-    return out, np.zeros(3)
+    out[n - k:, n - k:] = np.eye(k)
+    return out, np.zeros(k)
 
 
 def visual_fix(updater: VisualUpdater, meas: VisualMeasurement) -> Fix | None:
@@ -480,21 +480,22 @@ def given_state(config: FusionConfig, stamp_ns: int, position: np.ndarray,
                          "finite quaternion (x, y, z, w)")
     v = np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float)
     R = rotation_from_quaternion(orientation / np.linalg.norm(orientation))
-    dim = error_dim(config.propagation.estimate_gravity, config.visual.error_state.enabled)
+    k = sum(n for _, n, _ in config.correlated_errors())
+    dim = error_dim(config.propagation.estimate_gravity, k)
     if covariance is None:
         s = config.init.sigmas
         sig = [s.position_xy] * 2 + [s.position_z] + [s.velocity_moving] * 3 + \
             [s.roll_pitch_moving] * 2 + [s.yaw] + [s.accel_bias] * 3 + [s.gyro_bias] * 3
-        P, vb = augment(np.diag(np.square(sig)), config)
+        P, ce = augment(np.diag(np.square(sig)), config)
     else:
         P = np.array(covariance, dtype=float)
         if P.shape == (BASE_DIM, BASE_DIM) and np.isfinite(P).all():
-            P, vb = augment(P, config)
+            P, ce = augment(P, config)
         else:
-            vb = None if not config.visual.error_state.enabled else np.zeros(3)
+            ce = np.zeros(k) if k else None
         if P.shape != (dim, dim) or not np.isfinite(P).all():
             raise InputError(f"initialize: covariance must be finite ({BASE_DIM}, {BASE_DIM}) "
                              f"or ({dim}, {dim}), got {P.shape}")
     g = np.array([0.0, 0.0, -config.propagation.gravity])
     return State(int(stamp_ns), position.copy(), v, R, np.zeros(3), np.zeros(3), g,
-                 0.5 * (P + P.T), vb)
+                 0.5 * (P + P.T), ce)

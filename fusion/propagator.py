@@ -11,9 +11,9 @@ the error state (the right Jacobian Jr enters the gyro-bias column), so the nume
 the integrator matches it to rounding; the tests check it. The process noise comes from the
 continuous densities: white acceleration noise sigma_a (m/s^2/sqrt(Hz)) gives
 Q_vv = sigma_a^2 dt, Q_pv = sigma_a^2 dt^2 / 2, Q_pp = sigma_a^2 dt^3 / 3; white rate noise gives
-Q_thth = sigma_g^2 dt; bias random walks give sigma_w^2 dt. DA4AD's correlated error b, when in
-the state, is a first-order Gauss-Markov process: b_{k+1} = exp(-dt / tau) b_k + w_k with
-Var(w_k) = sigma_b^2 (1 - exp(-2 dt / tau)), exact for any step length.
+Q_thth = sigma_g^2 dt; bias random walks give sigma_w^2 dt. The measurements' correlated errors
+ce, when in the state, are unit-variance first-order Gauss-Markov processes:
+b_{k+1} = exp(-dt / tau) b_k + w_k with Var(w_k) = 1 - exp(-2 dt / tau), exact at any step.
 
 The covariance at the end of a block is what N steps of P <- F P F^T + Q give, evaluated as
 P_N = Phi_{N<-0} P_0 Phi_{N<-0}^T + sum_j (Phi_{N<-j+1} L_j)(Phi_{N<-j+1} L_j)^T with the
@@ -29,10 +29,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .config import ImuNoiseConfig, PropagationConfig, VisualErrorConfig
+from .config import FusionConfig
 from .so3 import exp_and_right_jacobian
-from .state import (BASE_DIM, IDX_BA, IDX_BG, IDX_G, IDX_P, IDX_TH, IDX_V, NOM_BA, NOM_BG,
-                    NOM_G, NOM_P, NOM_R, NOM_V, NOM_VB, NOMINAL_SIZE, State, error_dim)
+from .state import (IDX_BA, IDX_BG, IDX_G, IDX_P, IDX_TH, IDX_V, NOM_BA, NOM_BG,
+                    NOM_CE, NOM_G, NOM_P, NOM_R, NOM_V, NOMINAL_SIZE, State, error_dim)
 
 _EYE3 = np.eye(3)
 
@@ -40,8 +40,7 @@ _EYE3 = np.eye(3)
 @dataclass(frozen=True, slots=True)
 class PropagatorOptions:
     """Noise densities (see ImuNoiseConfig for units), scheme, and the error dimension;
-    visual_error_sigma (stationary std per axis, in the state's units) and visual_error_time_s
-    (s): DA4AD's Gauss-Markov error (None: not in the state)."""
+    error_times_s: the correlation time (s) of each correlated-error state (unit variance)."""
 
     accelerometer_noise_density: float
     gyroscope_noise_density: float
@@ -49,24 +48,22 @@ class PropagatorOptions:
     gyroscope_random_walk: float
     integration: str = "rk4"
     estimate_gravity: bool = False
-    visual_error_sigma: tuple[float, float, float] | None = None
-    visual_error_time_s: float = 1.0
+    error_times_s: tuple[float, ...] = ()
 
     @staticmethod
-    def from_config(imu: ImuNoiseConfig, prop: PropagationConfig,
-                    visual_error: VisualErrorConfig | None = None) -> "PropagatorOptions":
-        """Options from the typed config blocks."""
-        on = visual_error is not None and visual_error.enabled
+    def from_config(config: FusionConfig, correlated_errors: bool = True) -> "PropagatorOptions":
+        """Options from a fusion config (correlated_errors False: the ESKF's extra blocks off)."""
+        imu, prop = config.imu, config.propagation
+        times = tuple(tau for _, n, tau in config.correlated_errors() for _ in range(n)) \
+            if correlated_errors else ()
         return PropagatorOptions(imu.accelerometer_noise_density, imu.gyroscope_noise_density,
                                  imu.accelerometer_random_walk, imu.gyroscope_random_walk,
-                                 prop.integration, prop.estimate_gravity,
-                                 (1.0, 1.0, 1.0) if on else None,  # unitless, unit variance
-                                 visual_error.correlation_time_s if on else 1.0)  # type: ignore[union-attr]
+                                 prop.integration, prop.estimate_gravity, times)
 
     @property
     def dim(self) -> int:
         """Error-state dimension."""
-        return error_dim(self.estimate_gravity, self.visual_error_sigma is not None)
+        return error_dim(self.estimate_gravity, len(self.error_times_s))
 
 
 @dataclass(slots=True)
@@ -94,10 +91,10 @@ class PropagationBlock:
         """(N, 24) packed nominal rows after each step (cached)."""
         if self._nominal is None:
             seg, N = self.segment, self.stamps.shape[0]
-            vb = self.start.vb
-            nom = np.empty((N, NOMINAL_SIZE + (0 if vb is None else 3)))
-            if vb is not None:
-                nom[:, NOM_VB] = self.propagator.visual_error_decay(seg.t[1:])[:, None] * vb
+            ce = self.start.ce
+            nom = np.empty((N, NOMINAL_SIZE + (0 if ce is None else len(ce))))
+            if ce is not None:
+                nom[:, NOM_CE] = self.propagator.error_decay(seg.t[1:]) * ce
             nom[:, NOM_P] = seg.p[1:]
             nom[:, NOM_V] = seg.v[1:]
             nom[:, NOM_R] = seg.R[1:].reshape(N, 9)
@@ -121,15 +118,14 @@ class PropagationBlock:
         if i < 0:
             i += N
         seg, st = self.segment, self.start
-        vb = None if st.vb is None else \
-            st.vb * float(self.propagator.visual_error_decay(seg.t[i + 1:i + 2])[0])
+        ce = None if st.ce is None else st.ce * self.propagator.error_decay(seg.t[i + 1:i + 2])[0]
         if i == N - 1:
             return State(int(self.stamps[i]), seg.p[N].copy(), seg.v[N].copy(),
                          self.R_end.copy(), st.ba.copy(), st.bg.copy(), st.g.copy(),
-                         self.P_end.copy(), vb)
+                         self.P_end.copy(), ce)
         return State(int(self.stamps[i]), seg.p[i + 1].copy(), seg.v[i + 1].copy(),
                      seg.R[i + 1].copy(), st.ba.copy(), st.bg.copy(), st.g.copy(),
-                     self.covariances()[i].copy(), vb)
+                     self.covariances()[i].copy(), ce)
 
 
 class Propagator:
@@ -163,8 +159,10 @@ class Propagator:
         self._sqrt_base[0, 0, IDX_BA] = options.accelerometer_random_walk
         self._sqrt_base[0, 0, IDX_BG] = options.gyroscope_random_walk
         self._mix = 0.5 * np.sqrt(3.0) * sa
-        self._vb = None if options.visual_error_sigma is None else slice(n - 3, n)
-        self._vb_sigma2 = np.square(np.asarray(options.visual_error_sigma or (0.0,) * 3))
+        k = len(options.error_times_s)
+        self._ce = slice(n - k, n) if k else None
+        self._ce_idx = np.arange(n - k, n)
+        self._inv_tau = 1.0 / np.asarray(options.error_times_s, dtype=float)
         c0, cm, c1, d0, dm = self._weights()
         # Rows: blocks [p,th], [p,ba], [p,bg], [v,th], [v,ba], [v,bg]; columns: the terms
         # R0 [a0]x, Rm [am]x Am, R1 [a1]x A1, Rm [am]x Bm, R1 [a1]x B1, R0, Rm, R1 (see
@@ -182,14 +180,14 @@ class Propagator:
         dt = np.asarray(dt, dtype=float)
         n = self.options.dim
         Q = ((dt[:, None] ** _POWERS_123) @ self._Q123).reshape(dt.shape[0], n, n)
-        if self._vb is not None:
-            k = np.arange(self._vb.start, n)
-            Q[:, k, k] = self._vb_sigma2 * (1.0 - self.visual_error_decay(dt)[:, None] ** 2)
+        if self._ce is not None:
+            k = self._ce_idx
+            Q[:, k, k] = 1.0 - self.error_decay(dt) ** 2
         return Q
 
-    def visual_error_decay(self, t: np.ndarray) -> np.ndarray:
-        """exp(-t / tau) for times t (N,) s: how much of DA4AD's error survives t."""
-        return np.exp(-np.asarray(t, dtype=float) / self.options.visual_error_time_s)
+    def error_decay(self, t: np.ndarray) -> np.ndarray:
+        """exp(-t / tau) (N, K) for times t (N,) s: how much of each correlated error survives t."""
+        return np.exp(-np.asarray(t, dtype=float)[:, None] * self._inv_tau)
 
 
     def integrate(self, state: State, dt: np.ndarray, gyro: np.ndarray,
@@ -264,16 +262,17 @@ class Propagator:
         blocks = (self._block_weights @ terms).reshape(6, N, 9)
         blocks *= -(seg.dt ** _BLOCK_POWERS)[:, :, None]
         F = _identity_stack(N, n)
-        F5 = F.reshape(N, n // 3, 3, n // 3, 3)  # [row block, row, column block, column]
-        F5[:, 0:2, :, 2:5, :] = blocks.reshape(2, 3, N, 3, 3).transpose(2, 0, 3, 1, 4)
+        # blocks: [row block (p, v), column block (th, ba, bg), step, row, column]
+        F[:, 0:6, 6:15] = blocks.reshape(2, 3, N, 3, 3).transpose(2, 0, 3, 1, 4).reshape(N, 6, 9)
         F[:, IDX_P, IDX_V] = dt3 * _EYE3
         F[:, IDX_TH, IDX_TH] = A1
         F[:, IDX_TH, IDX_BG] = B1
         if self.options.estimate_gravity:  # both schemes weigh g by dt in v and dt^2/2 in p
             F[:, IDX_V, IDX_G] = dt3 * _EYE3
             F[:, IDX_P, IDX_G] = 0.5 * (dt3 * dt3) * _EYE3
-        if self._vb is not None:
-            F[:, self._vb, self._vb] = self.visual_error_decay(seg.dt)[:, None, None] * _EYE3
+        if self._ce is not None:
+            k = self._ce_idx
+            F[:, k, k] = self.error_decay(seg.dt)
         return F
 
     def _weights(self) -> tuple[float, float, float, float, float]:
@@ -291,9 +290,8 @@ class Propagator:
         l11 = sigma_a sqrt(dt^3/3), l21 = sigma_a sqrt(3 dt)/2, l22 = sigma_a sqrt(dt)/2)."""
         sdt = np.sqrt(dt)[:, None, None]
         scale = sdt * (self._sqrt_base + dt[:, None, None] * self._sqrt_base_p)
-        if self._vb is not None:
-            scale[:, 0, self._vb] = np.sqrt(
-                self._vb_sigma2 * (1.0 - self.visual_error_decay(dt)[:, None] ** 2))
+        if self._ce is not None:
+            scale[:, 0, self._ce] = np.sqrt(1.0 - self.error_decay(dt) ** 2)
         return scale, self._mix * sdt
 
     def propagate(self, state: State, stamps: np.ndarray, gyro: np.ndarray,
@@ -321,7 +319,7 @@ class Propagator:
         while shift < N:
             S[:-shift] = S[shift:] @ S[:-shift]
             shift *= 2
-        after = np.concatenate([S[1:], _EYE[n][None]])  # Phi_{N<-j+1}, j = 0 .. N-1
+        after = np.concatenate([S[1:], _identity_stack(1, n)])  # Phi_{N<-j+1}, j = 0 .. N-1
         scale, mix = self.noise_factors(dt)
         BL = after * scale
         BL[:, :, IDX_P] += after[:, :, IDX_V] * mix
@@ -354,7 +352,6 @@ _SKEW_AND_VECTOR = np.zeros((3, 12))
 _SKEW_AND_VECTOR[[0, 0, 1, 1, 2, 2], [9, 6, 2, 8, 4, 1]] = [1.0, -1.0, 1.0, -1.0, 1.0, -1.0]
 _SKEW_AND_VECTOR[[0, 1, 2], [3, 7, 11]] = 1.0
 _BLOCK_POWERS = np.array([[2.0], [2.0], [2.0], [1.0], [1.0], [1.0]])  # dt^2 (p rows), dt (v)
-_EYE = {n: np.eye(n) for n in (BASE_DIM, BASE_DIM + 3, BASE_DIM + 6)}
 _CACHE: dict[tuple, Any] = {}  # small constant arrays per batch size (prefix sums, I)
 
 

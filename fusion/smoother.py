@@ -117,11 +117,12 @@ class FixedLagSmoother:
         c = self.config
         if c.propagation.estimate_gravity:
             raise InputError("smoother: propagation.estimate_gravity is not supported (use eskf)")
-        if c.visual.error_state.enabled:
-            raise InputError("smoother: visual.error_state is not supported (use eskf, or the "
-                             "smoother preset, which models DA4AD's errors as white)")
+        for name in ("visual", "gnss"):
+            if getattr(c, name).error_state.enabled:
+                raise InputError(f"smoother: {name}.error_state is not supported (use eskf, or the "
+                                 f"smoother preset, which models the measurement errors as white)")
         self.height_map = height_map
-        self.propagator = Propagator(PropagatorOptions.from_config(c.imu, c.propagation))
+        self.propagator = Propagator(PropagatorOptions.from_config(c))
         self.visual = VisualUpdater(c.visual)
         self.gnss = GnssUpdater(c.gnss)
         road = road_model(c.height, height_map)

@@ -27,8 +27,8 @@ def inject(state: State, dx: np.ndarray) -> None:
     state.bg = state.bg + dx[IDX_BG]
     if state.has_gravity:
         state.g = state.g + dx[IDX_G]
-    if state.vb is not None:
-        state.vb = state.vb + dx[state.idx_vb]
+    if state.ce is not None:
+        state.ce = state.ce + dx[state.idx_ce]
 
 
 def reset_jacobian(dtheta: np.ndarray, dim: int) -> np.ndarray:

@@ -11,8 +11,9 @@ every configuration evaluated at most once, deterministic.
 The report also gives the autocorrelation of DA4AD's own errors (normalized by their claimed
 std, in the truth's body frame) at a few lags: white errors have none, and what they have is
 why the filter needs the inflation of R, or, better, DA4AD's correlated error in the state
-(``visual.error_state``: its correlated fraction, one for the three axes, and its correlation
-time join the search with :meth:`TuneSpace.with_error_state`; fraction 0 is the state off).
+(``visual.error_state``, and the same for GNSS, ``gnss.error_state``: each one's correlated
+fraction, one for all axes, and correlation time join the search with
+:meth:`TuneSpace.with_error_state`; fraction 0 is that state off).
 """
 
 from __future__ import annotations
@@ -46,17 +47,23 @@ class TuneSpace:
     gyroscope_noise_scale: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
     gate_probability: tuple[float, ...] = (0.99, 0.999, 0.9999)
     rounds: int = 2
-    correlated_fraction: tuple[float, ...] = ()  # () : visual.error_state left as in the base
-    correlation_time_s: tuple[float, ...] = ()
+    # () : visual.error_state / gnss.error_state left as in the base config
+    visual_correlated_fraction: tuple[float, ...] = ()
+    visual_correlation_time_s: tuple[float, ...] = ()
+    gnss_correlated_fraction: tuple[float, ...] = ()
+    gnss_correlation_time_s: tuple[float, ...] = ()
 
     def keeping_imu(self) -> "TuneSpace":
         """This space with the IMU densities held at the base config's (x1)."""
         return replace(self, accelerometer_noise_scale=(1.0,), gyroscope_noise_scale=(1.0,))
 
     def with_error_state(self) -> "TuneSpace":
-        """This space plus DA4AD's correlated error state: fractions (0: off) and times (s)."""
-        return replace(self, correlated_fraction=(0.0, 0.3, 0.5, 0.7, 0.85),
-                       correlation_time_s=(0.5, 1.0, 2.0, 4.0))
+        """This space plus DA4AD's and GNSS's correlated error states: fractions (0: off) and
+        times (s)."""
+        return replace(self, visual_correlated_fraction=(0.0, 0.3, 0.5, 0.7, 0.85),
+                       visual_correlation_time_s=(0.5, 1.0, 2.0, 4.0),
+                       gnss_correlated_fraction=(0.0, 0.1, 0.25, 0.5),
+                       gnss_correlation_time_s=(20.0, 60.0, 120.0))
 
 
 @dataclass(frozen=True)
@@ -106,6 +113,7 @@ class TuneReport:
 
 
 _MULTIPLIERS = ("inflation", "accelerometer_noise_scale", "gyroscope_noise_scale")
+_CORRELATED = ("visual", "gnss")  # measurement types with an error_state
 
 
 def _apply(base: FusionConfig, params: dict[str, float]) -> FusionConfig:
@@ -119,11 +127,12 @@ def _apply(base: FusionConfig, params: dict[str, float]) -> FusionConfig:
                 "gyroscope_noise_density":
                 imu.gyroscope_noise_density * params["gyroscope_noise_scale"]},
     }
-    if "correlated_fraction" in params:
-        f = params["correlated_fraction"]
-        override["visual"]["error_state"] = {
-            "enabled": f > 0.0, "correlation_time_s": params["correlation_time_s"],
-            **({"correlated_fraction": [f] * 3} if f > 0.0 else {})}
+    for kind in _CORRELATED:
+        if f"{kind}_correlated_fraction" in params:
+            f = params[f"{kind}_correlated_fraction"]
+            override.setdefault(kind, {})["error_state"] = {
+                "enabled": f > 0.0, "correlation_time_s": params[f"{kind}_correlation_time_s"],
+                **({"correlated_fraction": [f] * 3} if f > 0.0 else {})}
     return validate(FusionConfig, deep_merge(base.model_dump(), override), "tuning candidate")
 
 
@@ -163,16 +172,22 @@ def tune(datasets: Sequence[Dataset], base_config: FusionConfig,
         "gyroscope_noise_scale": space.gyroscope_noise_scale,
         "gate_probability": space.gate_probability,
     }
-    es = base_config.visual.error_state
     current = {"inflation": 1.0, "accelerometer_noise_scale": 1.0,
                "gyroscope_noise_scale": 1.0,
                "gate_probability": base_config.visual.gate.probability}
-    if space.correlated_fraction or space.correlation_time_s:
-        # First: whether DA4AD's errors persist decides how far R must be inflated at all.
-        grid = {"correlated_fraction": space.correlated_fraction,
-                "correlation_time_s": space.correlation_time_s, **grid}
-        current["correlated_fraction"] = float(np.mean(es.correlated_fraction)) if es.enabled else 0.0
-        current["correlation_time_s"] = es.correlation_time_s
+    first: dict[str, tuple[float, ...]] = {}
+    for kind in _CORRELATED:
+        fractions = getattr(space, f"{kind}_correlated_fraction")
+        times = getattr(space, f"{kind}_correlation_time_s")
+        if fractions or times:
+            es = getattr(base_config, kind).error_state
+            first[f"{kind}_correlated_fraction"] = fractions
+            first[f"{kind}_correlation_time_s"] = times
+            current[f"{kind}_correlated_fraction"] = \
+                float(np.mean(es.correlated_fraction)) if es.enabled else 0.0
+            current[f"{kind}_correlation_time_s"] = es.correlation_time_s
+    # First: whether the errors persist decides how far R must be inflated at all.
+    grid = {**first, **grid}
     for name, values in grid.items():
         if not values:
             raise InputError(f"tune: the search space for {name} is empty")
@@ -205,10 +220,12 @@ def tune(datasets: Sequence[Dataset], base_config: FusionConfig,
               "visual.gate.probability": tuned.visual.gate.probability,
               "imu.accelerometer_noise_density": tuned.imu.accelerometer_noise_density,
               "imu.gyroscope_noise_density": tuned.imu.gyroscope_noise_density}
-    if "correlated_fraction" in current:
-        e = tuned.visual.error_state
-        values["visual.error_state.correlated_fraction"] = e.correlated_fraction[0] if e.enabled else 0.0
-        values["visual.error_state.correlation_time_s"] = e.correlation_time_s
+    for kind in _CORRELATED:
+        if f"{kind}_correlated_fraction" in current:
+            e = getattr(tuned, kind).error_state
+            values[f"{kind}.error_state.correlated_fraction"] = \
+                e.correlated_fraction[0] if e.enabled else 0.0
+            values[f"{kind}.error_state.correlation_time_s"] = e.correlation_time_s
     report = TuneReport(baseline=baseline, best=best, evaluated=order,
                         datasets=[d.name for d in datasets], nees_tolerance=nees_tolerance,
                         tuned_values=values,

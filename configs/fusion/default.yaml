@@ -84,6 +84,12 @@ gnss:                                  # GNSS position (ENU) with its covariance
   gate:                                # chi-square gate of this measurement type
     enabled: true                      # apply the chi-square gate (false: accept every measurement)
     probability: 0.999                 # gate = chi2.ppf(probability, dof)
+  error_state:                         # the receiver's slowly wandering error (atmosphere, multipath)
+                                       # as Gauss-Markov states, as for DA4AD above (eskf only)
+    enabled: false                     # true: 2 more error states (3 with use_z)
+    correlated_fraction: [0.25, 0.25, 0.1]   # share of the fix covariance per axis (x, y, z) that
+                                       # persists, in [0, 1)
+    correlation_time_s: 60.0           # s, e^-1 time of its autocorrelation
 
 height:                                # road-plane pseudo-measurements
   enabled: true                        # apply the height pseudo-measurement

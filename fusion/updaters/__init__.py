@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
-from ..config import GateConfig
+from ..config import CorrelatedErrorConfig, GateConfig
 from ..state import State
 from ..state_helper import ekf_update, spd_solve
 
@@ -80,6 +80,35 @@ class Gate:
             return False, math.inf, S
         accepted = (not self.enabled) or nis <= self.threshold(lin.residual.shape[0])
         return accepted, nis, S
+
+
+class CorrelatedError:
+    """A measurement's persistent share of error (``error_state`` of its config): a factor F of
+    its covariance (F F^T = C, m x m) splits into G = F sqrt(f), the map of its m unit-variance
+    Gauss-Markov states (at ``offset`` in the state's ce block) into the measurement, and the
+    white rest W = F (1 - f) F^T, so that G G^T + W = C (see CorrelatedErrorConfig)."""
+
+    def __init__(self, config: CorrelatedErrorConfig, offset: int, rows: int) -> None:
+        f = np.asarray(config.correlated_fraction[:rows], dtype=float)
+        self.enabled = config.enabled
+        self.offset, self.rows = offset, rows
+        self._on, self._off = np.sqrt(f), np.sqrt(1.0 - f)
+
+    def split(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(G (m, m), W (m, m)) from a factor F (m, m) of the measurement's covariance."""
+        white = F * self._off
+        return F * self._on, white @ white.T
+
+    def apply(self, lin: Linearization, state: State, G: np.ndarray) -> None:
+        """z = h(x) + G b + w: G into H's columns of b and G b out of the residual, in place; a
+        state without these states (a filter with error_state off) takes G G^T into R."""
+        k = self.offset
+        if state.ce is None or len(state.ce) < k + self.rows:
+            lin.R = lin.R + G @ G.T
+            return
+        start = state.idx_ce.start + k
+        lin.H[:, start:start + self.rows] = G
+        np.subtract(lin.residual, G @ state.ce[k:k + self.rows], out=lin.residual)
 
 
 def floor_diagonal(R: np.ndarray, floor: tuple[float, ...] | np.ndarray) -> np.ndarray:

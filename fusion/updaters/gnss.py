@@ -2,7 +2,8 @@
 
 h(x) = p + R l (l: antenna position in the body frame); with R = R_hat Exp(dtheta),
 dh/ddp = I and dh/ddtheta = -R [l]x. The fix's own covariance (ENU, m^2) times the inflation,
-floored, is R.
+floored, is R; with the receiver's correlated error in the state (``gnss.error_state``) its
+persistent share moves into the state (:class:`CorrelatedError`) and R keeps the white rest.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from da4ad.io.records import GnssFix
 from ..config import GnssConfig
 from ..so3 import skew
 from ..state import IDX_P, IDX_TH, State
-from . import BaseUpdater, Linearization, Outcome, UpdateResult, floor_diagonal
+from . import BaseUpdater, CorrelatedError, Linearization, Outcome, UpdateResult, floor_diagonal
 
 
 class GnssUpdater(BaseUpdater):
@@ -23,12 +24,14 @@ class GnssUpdater(BaseUpdater):
 
     kind = "gnss"
 
-    def __init__(self, config: GnssConfig) -> None:
+    def __init__(self, config: GnssConfig, error_offset: int = 0) -> None:
+        """error_offset: where the receiver's correlated errors sit in the state's ce block."""
         super().__init__(config.gate)
         self.rows = 3 if config.use_z else 2
         self.lever_arm = np.asarray(config.lever_arm, dtype=float)
         self.inflation = config.inflation
         self.floor = np.asarray(config.variance_floor, dtype=float)
+        self.error = CorrelatedError(config.error_state, error_offset, self.rows)
 
     def linearize(self, state: State, fix: GnssFix) -> Linearization | UpdateResult:
         """Residual, Jacobian and covariance at ``state``, or the no-fix / invalid outcome."""
@@ -40,7 +43,14 @@ class GnssUpdater(BaseUpdater):
         if fix.status < 0:
             return UpdateResult(self.kind, fix.stamp_ns, Outcome.NOT_AVAILABLE)
         m = self.rows
-        R = floor_diagonal(cov[:m, :m] * self.inflation, self.floor)
+        C = 0.5 * (cov[:m, :m] + cov[:m, :m].T) * self.inflation
+        G = None
+        if self.error.enabled and np.isfinite(C).all():
+            try:
+                G, C = self.error.split(np.linalg.cholesky(C))
+            except np.linalg.LinAlgError:
+                return UpdateResult(self.kind, fix.stamp_ns, Outcome.INVALID)
+        R = floor_diagonal(C, self.floor)
         if not (np.isfinite(pos[:m]).all() and np.isfinite(R).all()) or \
                 np.linalg.eigvalsh(0.5 * (R + R.T))[0] <= 0.0:
             return UpdateResult(self.kind, fix.stamp_ns, Outcome.INVALID)
@@ -49,4 +59,7 @@ class GnssUpdater(BaseUpdater):
         H[:, IDX_P] = np.eye(3)[:m]
         H[:, IDX_TH] = (-state.R @ skew(self.lever_arm))[:m]
         r = pos[:m] - (state.p + Rl)[:m]
-        return Linearization(self.kind, fix.stamp_ns, r, H, 0.5 * (R + R.T))
+        lin = Linearization(self.kind, fix.stamp_ns, r, H, 0.5 * (R + R.T))
+        if G is not None:
+            self.error.apply(lin, state, G)
+        return lin

@@ -31,7 +31,7 @@ from da4ad.io.records import VisualMeasurement
 from ..config import VisualConfig
 from ..so3 import wrap_angle, yaw_and_jacobian
 from ..state import IDX_TH, State
-from . import BaseUpdater, Linearization, Outcome, UpdateResult, floor_diagonal
+from . import BaseUpdater, CorrelatedError, Linearization, Outcome, UpdateResult, floor_diagonal
 
 
 def absolute_pose(meas: VisualMeasurement) -> tuple[np.ndarray, np.ndarray]:
@@ -59,13 +59,12 @@ class VisualUpdater(BaseUpdater):
 
     kind = "visual"
 
-    def __init__(self, config: VisualConfig) -> None:
+    def __init__(self, config: VisualConfig, error_offset: int = 0) -> None:
+        """error_offset: where DA4AD's correlated errors sit in the state's ce block."""
         super().__init__(config.gate)
         self.inflation = config.inflation
         self.floor = np.asarray(config.variance_floor, dtype=float)
-        es = config.error_state
-        f = np.asarray(es.correlated_fraction, dtype=float)
-        self._split = (np.sqrt(f), np.sqrt(1.0 - f)) if es.enabled else None
+        self.error = CorrelatedError(config.error_state, error_offset, 3)
 
     def measurement(self, meas: VisualMeasurement
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
@@ -76,15 +75,13 @@ class VisualUpdater(BaseUpdater):
         if not (np.isfinite(z).all() and np.isfinite(C).all()):
             return None
         G = None
-        if self._split is not None:
+        if self.error.enabled:
             try:  # the world-frame factor J L of the inflated covariance, split per body axis
                 JL = prior_rotation(float(meas.prior[2])) @ np.linalg.cholesky(
                     np.asarray(meas.covariance, dtype=float) * self.inflation)
             except np.linalg.LinAlgError:
                 return None
-            G = JL * self._split[0]
-            white = JL * self._split[1]
-            C = white @ white.T
+            G, C = self.error.split(JL)
         else:
             C = C * self.inflation
         R = floor_diagonal(C, self.floor)
@@ -108,13 +105,9 @@ class VisualUpdater(BaseUpdater):
         prepared = meas if isinstance(meas, PreparedPose2) else self.prepare(meas)
         if isinstance(prepared, UpdateResult):
             return prepared
-        G, R = prepared.G, prepared.R
-        if G is not None and state.vb is None:  # a state without b: the whole error is white
-            R = R + G @ G.T
-        lin = linearize_pose2(self.kind, prepared.stamp_ns, state, prepared.z, R)
-        if G is not None and state.vb is not None:  # z = h(x) + G b + w
-            lin.H[:, state.idx_vb] = G
-            np.subtract(lin.residual, G @ state.vb, out=lin.residual)
+        lin = linearize_pose2(self.kind, prepared.stamp_ns, state, prepared.z, prepared.R)
+        if prepared.G is not None:
+            self.error.apply(lin, state, prepared.G)
         return lin
 
 

@@ -153,3 +153,39 @@ def test_autocorrelation_of_ar1_white_jittered_and_separate_sequences():
     assert np.isnan(autocorrelation([(np.ones((10, 1)), t[:10])], (0.1,))).all()  # constant
     with pytest.raises(ValueError, match="positive"):
         autocorrelation([(x, t)], ())
+
+
+def test_gnss_error_state_carries_da4ad_gaps():
+    """GNSS fixes with the simulator's wandering bias (0.3 m, 60 s, beside 0.5 m white noise) and
+    an 8 s DA4AD N/A stretch: the white model averages the fixes into a confident wrong answer;
+    with gnss.error_state (the simulator's persistent share, 26 %, 60 s) the bias is learnt
+    while DA4AD is there, so through the stretch the error is smaller and inside its own
+    covariance."""
+    import dataclasses
+
+    from da4ad.sim.gnss import GnssConfig as SimGnss, simulate_gnss
+
+    opts = SyntheticVisualOptions(na_fraction=0.0, outliers=0, na_gaps=((14.0, 8.0),))
+    sim = SimGnss(enabled=True, outage_rate_per_min=0.0)
+    gnss = {"lever_arm": list(sim.lever_arm_m)}
+    configs = {"white": matched_config(gnss=gnss),
+               "error state": matched_config(gnss={**gnss, "error_state": {
+                   "enabled": True, "correlated_fraction": [0.26, 0.26, 0.08],
+                   "correlation_time_s": 60.0}})}
+    err = {name: [] for name in configs}
+    nees = {name: [] for name in configs}
+    for r in range(4):
+        ds, traj = drive_dataset(30.0, seed=300 + r, visual=opts, traj_seed=7, clip_s=24.0)
+        fixes = [f for f in simulate_gnss(traj, sim, seed=400 + r) if f.stamp_ns <= ds.imu[-1].stamp_ns]
+        ds = dataclasses.replace(ds, gnss=fixes)
+        for name, cfg in configs.items():
+            ev = evaluate(run_dataset(Eskf(cfg, ds.height_map), ds).outputs, ds.truth)
+            rel = (ev.stamps_ns - ds.visual[0].stamp_ns) * 1e-9
+            gap = (rel > 16.0) & (rel < 22.0)
+            err[name].append(ev.errors[gap, :2])
+            nees[name].append(ev.pose2_nees[gap])
+    rms = {k: float(np.sqrt(np.mean(np.sum(np.concatenate(v) ** 2, axis=1)))) for k, v in err.items()}
+    mean_nees = {k: float(np.mean(np.concatenate(v))) for k, v in nees.items()}
+    assert rms["error state"] < 0.8 * rms["white"], rms
+    # ideal 3; measured: white 6.7, error state 3.6
+    assert 1.5 < mean_nees["error state"] < 4.5 < mean_nees["white"], mean_nees

@@ -103,8 +103,8 @@ def test_lagged_measurements_give_the_in_order_result(drive, error_state):
     assert in_order.diagnostics.accepted == lagged.diagnostics.accepted
     if error_state:
         a, b = in_order._records[-1].end, lagged._records[-1].end
-        assert in_order.dim == 18 and np.abs(a.vb).max() > 1e-4  # estimated, not idle
-        np.testing.assert_allclose(a.vb, b.vb, atol=1e-9)
+        assert in_order.dim == 18 and np.abs(a.ce).max() > 1e-4  # estimated, not idle
+        np.testing.assert_allclose(a.ce, b.ce, atol=1e-9)
         np.testing.assert_allclose(a.P, b.P, atol=1e-9, rtol=1e-7)
 
 
@@ -417,7 +417,7 @@ def test_error_state_with_estimated_gravity_and_a_given_start(drive):
     P15 = np.eye(15) * 0.01
     f.initialize(int(s.t_ns[0]), s.position[0], s.rotation.as_quat()[0], s.velocity[0], P15)
     start = f._records[0].end
-    assert f.dim == 21 and start.P.shape == (21, 21) and np.all(start.vb == 0.0)
+    assert f.dim == 21 and start.P.shape == (21, 21) and np.all(start.ce == 0.0)
     np.testing.assert_allclose(np.diag(start.P)[15:18], 0.02 ** 2)  # gravity_sigma
     np.testing.assert_allclose(np.diag(start.P)[18:], 1.0)  # unit variance
     feed_all(f, ds.imu[50:1200], [m for m in ds.visual
@@ -428,7 +428,7 @@ def test_error_state_with_estimated_gravity_and_a_given_start(drive):
     end = f._records[-1].end
     moved = f._reinit_from(end, PreparedPose2(end.stamp_ns, np.array([*end.p[:2], 0.3]),
                                               np.eye(3) * 0.01, ds.visual[0], np.eye(3)))
-    assert np.all(moved.vb == 0.0)
+    assert np.all(moved.ce == 0.0)
     np.testing.assert_allclose(moved.P[:2, :2], np.eye(2) * 1.01)  # R + G G^T: the whole error
     np.testing.assert_allclose(moved.P[18:, 18:], np.eye(3))
     assert np.abs(moved.P[18:, :18]).max() == 0.0

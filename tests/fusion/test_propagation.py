@@ -16,13 +16,13 @@ from fusion_testkit import G_WORLD, ConstantTwist, angle_between, trajectory
 RATE = 200.0
 
 
-VB_SIGMA = (0.04, 0.03, 2e-3)  # m, m, rad: DA4AD's Gauss-Markov error when in the state
-VB_TAU = 0.05  # s, short so that one 5 ms step decays it visibly
+# Correlation times of correlated-error states (unit variance), when in the state: short, so
+# that one 5 ms step decays them visibly; five of them (DA4AD's three, GNSS's two).
+CE_TAUS = (0.05, 0.03, 0.08, 0.5, 2.0)
 
 
-def options(scheme: str = "rk4", gravity: bool = False, vb: bool = False) -> PropagatorOptions:
-    return PropagatorOptions(2e-3, 1.7e-4, 3e-4, 2e-5, scheme, gravity,
-                             VB_SIGMA if vb else None, VB_TAU)
+def options(scheme: str = "rk4", gravity: bool = False, ce: bool = False) -> PropagatorOptions:
+    return PropagatorOptions(2e-3, 1.7e-4, 3e-4, 2e-5, scheme, gravity, CE_TAUS if ce else ())
 
 
 def run(prop: Propagator, state: State, t_ns: np.ndarray, gyro: np.ndarray,
@@ -38,11 +38,11 @@ def run(prop: Propagator, state: State, t_ns: np.ndarray, gyro: np.ndarray,
     return state
 
 
-def start_state(p, v, R, dim=BASE_DIM, ba=None, bg=None, vb=None) -> State:
+def start_state(p, v, R, dim=BASE_DIM, ba=None, bg=None, ce=None) -> State:
     return State(0, np.array(p, float), np.array(v, float), np.array(R, float),
                  np.zeros(3) if ba is None else np.array(ba, float),
                  np.zeros(3) if bg is None else np.array(bg, float), G_WORLD.copy(),
-                 np.eye(dim) * 1e-6, None if vb is None else np.array(vb, float))
+                 np.eye(dim) * 1e-6, None if ce is None else np.array(ce, float))
 
 
 @pytest.mark.parametrize("scheme", ["rk4", "midpoint"])
@@ -84,17 +84,18 @@ def test_curved_drive_matches_simulator_truth(scheme):
 
 
 def error_between(a: State, b: State) -> np.ndarray:
-    """Error state of b relative to a: [dp, dv, Log(Ra^T Rb), dba, dbg, (dg), (dvb)]."""
+    """Error state of b relative to a: [dp, dv, Log(Ra^T Rb), dba, dbg, (dg), (dce)]."""
     out = [b.p - a.p, b.v - a.v, log_so3(a.R.T @ b.R), b.ba - a.ba, b.bg - a.bg]
     if a.has_gravity:
         out.append(b.g - a.g)
-    if a.vb is not None:
-        out.append(b.vb - a.vb)
+    if a.ce is not None:
+        out.append(b.ce - a.ce)
     return np.concatenate(out)
 
 
-# The optional error-state blocks: (estimate gravity, DA4AD's error in the state).
+# The optional error-state blocks: (estimate gravity, correlated measurement errors).
 EXTRAS = [(False, False), (True, False), (False, True), (True, True)]
+CE0 = np.array([0.9, -1.4, 0.3, 0.7, -0.5])  # correlated errors at the start (unitless)
 
 
 def perturbed(state: State, dx: np.ndarray) -> State:
@@ -114,15 +115,15 @@ def moving_segment(n: int = 12):
 
 
 @pytest.mark.parametrize("scheme", ["rk4", "midpoint"])
-@pytest.mark.parametrize("gravity,vb", EXTRAS)
-def test_step_jacobian_matches_numeric(scheme, gravity, vb):
+@pytest.mark.parametrize("gravity,ce", EXTRAS)
+def test_step_jacobian_matches_numeric(scheme, gravity, ce):
     """Every block of F: central differences of the discrete integrator w.r.t. each error
     component (local angular error) agree with the analytic F to 1e-7."""
     t_ns, gyro, accel, R0 = moving_segment(1)
-    prop = Propagator(options(scheme, gravity, vb))
+    prop = Propagator(options(scheme, gravity, ce))
     dim = prop.options.dim
     x0 = start_state([1.0, 2.0, 0.5], [8.0, -1.0, 0.3], R0, dim, ba=[0.02, -0.01, 0.03],
-                     bg=[1e-3, -2e-3, 5e-4], vb=[0.05, -0.02, 1e-3] if vb else None)
+                     bg=[1e-3, -2e-3, 5e-4], ce=CE0 if ce else None)
     dt = np.diff(t_ns) * 1e-9
     F = prop.step_jacobians(prop.integrate(x0, dt, gyro, accel))[0]
 
@@ -142,18 +143,18 @@ def test_step_jacobian_matches_numeric(scheme, gravity, vb):
 
 
 @pytest.mark.parametrize("scheme", ["rk4", "midpoint"])
-@pytest.mark.parametrize("gravity,vb", EXTRAS)
-def test_block_covariance_equals_the_recursion(scheme, gravity, vb):
+@pytest.mark.parametrize("gravity,ce", EXTRAS)
+def test_block_covariance_equals_the_recursion(scheme, gravity, ce):
     """The block's end covariance (backward transitions, square-root noise sum) and its
     on-demand epoch covariances equal the recursion P <- F P F^T + Q at every epoch."""
     n = 40
     t_ns, gyro, accel, R0 = moving_segment(n)
-    prop = Propagator(options(scheme, gravity, vb))
+    prop = Propagator(options(scheme, gravity, ce))
     dim = prop.options.dim
     rng = np.random.default_rng(0)
     A = rng.normal(size=(dim, dim)) * 0.05
     x0 = start_state([1.0, 2.0, 0.5], [8.0, -1.0, 0.3], R0, dim, ba=[0.02, -0.01, 0.03],
-                     bg=[1e-3, -2e-3, 5e-4], vb=[0.05, -0.02, 1e-3] if vb else None)
+                     bg=[1e-3, -2e-3, 5e-4], ce=CE0 if ce else None)
     x0.P = A @ A.T + 1e-4 * np.eye(dim)
     dt = np.diff(t_ns) * 1e-9
     F = prop.step_jacobians(prop.integrate(x0, dt, gyro, accel))
@@ -168,25 +169,25 @@ def test_block_covariance_equals_the_recursion(scheme, gravity, vb):
     assert np.abs(blk.P_end - x0.P).max() > 1e-3  # the segment changed P materially
 
 
-def test_visual_error_decays_and_keeps_its_stationary_covariance():
-    """DA4AD's Gauss-Markov error: the nominal decays by exp(-T / tau) over a block (and at
-    every epoch inside it); started at its stationary covariance, its block stays there and
-    stays uncorrelated with the rest."""
+def test_correlated_errors_decay_and_keep_their_stationary_covariance():
+    """The correlated-error states (unit-variance Gauss-Markov, one tau each): the nominal
+    decays by exp(-T / tau) over a block (and at every epoch inside it); started at the
+    stationary covariance, the block stays there and uncorrelated with the rest."""
     n = 40
     t_ns, gyro, accel, R0 = moving_segment(n)
-    prop = Propagator(options(vb=True))
-    vb0 = np.array([0.05, -0.02, 1e-3])
-    x0 = start_state([1.0, 2.0, 0.5], [8.0, -1.0, 0.3], R0, prop.options.dim, vb=vb0)
-    x0.P[15:, 15:] = np.diag(np.square(VB_SIGMA))
+    prop = Propagator(options(ce=True))
+    x0 = start_state([1.0, 2.0, 0.5], [8.0, -1.0, 0.3], R0, prop.options.dim, ce=CE0)
+    x0.P[15:, 15:] = np.eye(len(CE_TAUS))
     blk = prop.propagate(x0, t_ns[1:], gyro, accel)
     T = (t_ns[1:] - t_ns[0]) * 1e-9
     end = blk.state(-1)
-    np.testing.assert_allclose(end.vb, vb0 * np.exp(-T[-1] / VB_TAU), rtol=1e-12)
-    np.testing.assert_allclose(blk.state(7).vb, vb0 * np.exp(-T[7] / VB_TAU), rtol=1e-12)
-    np.testing.assert_allclose(blk.nominal[:, 24:], np.exp(-T / VB_TAU)[:, None] * vb0,
-                               rtol=1e-12)
-    assert end.vb[0] < 0.05 * vb0[0]  # four correlation times: nearly gone
-    np.testing.assert_allclose(end.P[15:, 15:], np.diag(np.square(VB_SIGMA)), rtol=1e-10)
+    decay = np.exp(-T[:, None] / np.array(CE_TAUS))
+    np.testing.assert_allclose(end.ce, CE0 * decay[-1], rtol=1e-12)
+    np.testing.assert_allclose(blk.state(7).ce, CE0 * decay[7], rtol=1e-12)
+    np.testing.assert_allclose(blk.nominal[:, 24:], decay * CE0, rtol=1e-12)
+    assert abs(end.ce[1]) < 0.01 * abs(CE0[1])  # six correlation times: nearly gone
+    assert abs(end.ce[4]) > 0.9 * abs(CE0[4])  # a tenth of one: nearly all left
+    np.testing.assert_allclose(end.P[15:, 15:], np.eye(len(CE_TAUS)), rtol=1e-10)
     assert np.abs(end.P[15:, :15]).max() == 0.0
     # The IMU part is untouched by the extra block.
     blk15 = Propagator(options()).propagate(

@@ -75,11 +75,14 @@ def test_tune_turns_on_the_error_state_for_correlated_errors(tmp_path):
                                   correlation_time_s=1.0)
     ds, _ = drive_dataset(30.0, seed=23, visual=opts, clip_s=20.0)
     space = replace(TuneSpace(inflation=(1.0,), gate_probability=(0.999,), rounds=1).keeping_imu()
-                    .with_error_state(), correlated_fraction=(0.0, 0.7), correlation_time_s=(1.0,))
+                    .with_error_state(), visual_correlated_fraction=(0.0, 0.7),
+                    visual_correlation_time_s=(1.0,), gnss_correlated_fraction=(),
+                    gnss_correlation_time_s=())
     tuned, report = tune([ds], matched_config(), space)
-    assert dict(report.baseline.params)["correlated_fraction"] == 0.0
+    assert dict(report.baseline.params)["visual_correlated_fraction"] == 0.0
+    assert "gnss_correlated_fraction" not in dict(report.baseline.params)
     assert not report.baseline.consistent and report.baseline.nees_per_dof > 2.0
-    assert dict(report.best.params)["correlated_fraction"] == 0.7 and report.best.consistent
+    assert dict(report.best.params)["visual_correlated_fraction"] == 0.7 and report.best.consistent
     assert report.best.horizontal_rms < report.baseline.horizontal_rms
     assert tuned.visual.error_state.enabled and tuned.visual.error_state.correlated_fraction == (0.7,) * 3
     assert "visual.error_state.correlated_fraction: 0.7" in report.text()

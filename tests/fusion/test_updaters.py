@@ -84,9 +84,9 @@ def test_visual_jacobian_numeric_with_the_error_state():
     G = J L sqrt(f) (J = blockdiag(Rz(prior yaw), 1), L L^T = inflation x C); R is the white
     rest, so R + G G^T is the whole inflated covariance in the world."""
     base = tilted_state()
-    vb = np.array([0.8, -1.2, 0.5])
+    ce = np.array([0.8, -1.2, 0.5])
     state = State(0, base.p, base.v, base.R, base.ba, base.bg, base.g, np.eye(BASE_DIM + 3) * 0.01,
-                  vb)
+                  ce)
     f = np.array([0.5, 0.3, 0.7])
     config = VisualConfig(inflation=2.0, variance_floor=(0.0, 0.0, 0.0),
                           error_state={"enabled": True, "correlated_fraction": tuple(f)})
@@ -97,13 +97,14 @@ def test_visual_jacobian_numeric_with_the_error_state():
     J = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     G = J @ np.linalg.cholesky(2.0 * C) * np.sqrt(f)
     check_jacobian(up, meas, state,
-                   lambda st: np.array([st.p[0], st.p[1], yaw_of(st.R)]) + G @ st.vb)
+                   lambda st: np.array([st.p[0], st.p[1], yaw_of(st.R)]) + G @ st.ce)
     lin = up.linearize(state, meas)
     np.testing.assert_allclose(lin.H[:, 15:], G, atol=1e-15)
     np.testing.assert_allclose(lin.R + G @ G.T, J @ (2.0 * C) @ J.T, atol=1e-15)
-    plain = VisualUpdater(VisualConfig(inflation=2.0, variance_floor=(0.0, 0.0, 0.0)))
+    plain = VisualUpdater(VisualConfig(inflation=2.0, variance_floor=(0.0, 0.0, 0.0),
+                                       error_state={"enabled": False}))
     ref = plain.linearize(base, meas)
-    np.testing.assert_allclose(lin.residual, ref.residual - G @ vb, atol=1e-15)
+    np.testing.assert_allclose(lin.residual, ref.residual - G @ ce, atol=1e-15)
     np.testing.assert_allclose(ref.R, J @ (2.0 * C) @ J.T, atol=1e-15)
     # A state without the error block (a 15-state filter given this config) takes it all as white.
     np.testing.assert_allclose(up.linearize(base, meas).R, J @ (2.0 * C) @ J.T, atol=1e-15)
@@ -121,6 +122,26 @@ def test_yaw_residual_wraps_across_pi():
     # The estimate moved towards the measurement across +-pi, not the long way round.
     yaw = float(yaw_of(state.R))
     assert abs(abs(yaw) - math.pi) < 0.01
+
+
+def test_gnss_jacobian_numeric_with_its_error_state_behind_da4ads():
+    """GNSS's correlated errors (x, y) sit behind DA4AD's three in ce (error_offset 3):
+    h = p + R l + G ce[3:5] with G = L sqrt(f), L L^T the fix covariance x inflation; R the rest."""
+    base = tilted_state()
+    ce = np.array([0.8, -1.2, 0.5, 0.4, -0.9])
+    state = State(0, base.p, base.v, base.R, base.ba, base.bg, base.g, np.eye(BASE_DIM + 5) * 0.01,
+                  ce)
+    cfg = GnssConfig(lever_arm=(1.2, -0.3, 1.5), inflation=1.5, variance_floor=(0.0, 0.0, 0.0),
+                     error_state={"enabled": True, "correlated_fraction": (0.3, 0.2, 0.1)})
+    up = GnssUpdater(cfg, error_offset=3)
+    cov = np.array([[0.34, 0.05, 0.0], [0.05, 0.30, 0.0], [0.0, 0.0, 1.1]])
+    fix = GnssFix(0, np.array([4.0, -1.0, 2.5]), cov)
+    G = np.linalg.cholesky(1.5 * cov[:2, :2]) * np.sqrt([0.3, 0.2])
+    check_jacobian(up, fix, state, lambda s: (s.p + s.R @ np.array(cfg.lever_arm))[:2] + G @ s.ce[3:])
+    lin = up.linearize(state, fix)
+    np.testing.assert_allclose(lin.H[:, 18:], G, atol=1e-15)
+    assert np.all(lin.H[:, 15:18] == 0.0)  # DA4AD's states are not GNSS's
+    np.testing.assert_allclose(lin.R + G @ G.T, 1.5 * cov[:2, :2], atol=1e-15)
 
 
 def test_gnss_lever_arm_jacobian_numeric():
