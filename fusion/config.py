@@ -138,11 +138,11 @@ class VisualConfig(StrictModel):
     """The DA4AD 3-DoF measurement: x, y, yaw = prior composed with the offset."""
 
     enabled: bool = True
-    # multiplies the covariance rotated into the world (with error_state; the white model,
+    # multiplies the covariance rotated into the world (with the error states; the white model,
     # error_state off, needs about 3: it would otherwise average DA4AD's correlated errors away)
-    inflation: PositiveFloat = 2.1
+    inflation: PositiveFloat = 2.94
     variance_floor: NonNegativeVector3 = (1.0e-4, 1.0e-4, 1.0e-6)  # m^2, m^2, rad^2 (diagonal)
-    gate: GateConfig = GateConfig()
+    gate: GateConfig = GateConfig(probability=0.9999)
     error_state: CorrelatedErrorConfig = CorrelatedErrorConfig()
 
 
@@ -156,7 +156,7 @@ class GnssConfig(StrictModel):
     variance_floor: NonNegativeVector3 = (1.0e-4, 1.0e-4, 1.0e-4)  # m^2
     gate: GateConfig = GateConfig()
     error_state: CorrelatedErrorConfig = CorrelatedErrorConfig(
-        enabled=False, correlated_fraction=(0.25, 0.25, 0.1), correlation_time_s=60.0)
+        correlated_fraction=(0.5, 0.5, 0.5), correlation_time_s=60.0)
 
 
 class HeightConfig(StrictModel):

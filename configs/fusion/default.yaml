@@ -58,14 +58,14 @@ init:                                  # first state and alignment
 
 visual:                                # DA4AD: absolute x, y, yaw = prior composed with offset
   enabled: true                        # fuse DA4AD results
-  inflation: 2.1                       # multiplies DA4AD's covariance (unitless): with error_state
-                                       # below, `da4ad tune --keep-imu --error-state` on the second
+  inflation: 2.94                      # multiplies DA4AD's covariance (unitless): with the error
+                                       # states, `da4ad tune --keep-imu --error-state` on the second
                                        # town (README); 3 for the white model (error_state off);
                                        # synthetic white measurements: 1
   variance_floor: [1.0e-4, 1.0e-4, 1.0e-6]   # m^2, m^2, rad^2 (diagonal of R)
   gate:                                # chi-square gate of this measurement type
     enabled: true                      # apply the chi-square gate (false: accept every measurement)
-    probability: 0.999                 # gate = chi2.ppf(probability, 3) = 16.27
+    probability: 0.9999                # gate = chi2.ppf(probability, 3) = 21.11 (tuned with the above)
   error_state:                         # DA4AD's correlated error as a Gauss-Markov state (eskf only):
                                        # offset error = L (sqrt(f) b + sqrt(1 - f) n), L L^T the
                                        # inflated covariance, b (unitless, unit variance) estimated,
@@ -86,9 +86,9 @@ gnss:                                  # GNSS position (ENU) with its covariance
     probability: 0.999                 # gate = chi2.ppf(probability, dof)
   error_state:                         # the receiver's slowly wandering error (atmosphere, multipath)
                                        # as Gauss-Markov states, as for DA4AD above (eskf only)
-    enabled: false                     # true: 2 more error states (3 with use_z)
-    correlated_fraction: [0.25, 0.25, 0.1]   # share of the fix covariance per axis (x, y, z) that
-                                       # persists, in [0, 1)
+    enabled: true                      # 2 more error states (3 with use_z); false: white fixes
+    correlated_fraction: [0.5, 0.5, 0.5]   # share of the fix covariance per axis (x, y, z) that
+                                       # persists, in [0, 1) (tuned with the DA4AD values)
     correlation_time_s: 60.0           # s, e^-1 time of its autocorrelation
 
 height:                                # road-plane pseudo-measurements

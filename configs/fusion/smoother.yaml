@@ -2,10 +2,16 @@
 # given here take the defaults of fusion/default.yaml's schema (see that file for units).
 estimator: smoother
 
-visual:
+visual:                                # the smoother models measurement errors as white:
   inflation: 3.0                       # the white model's inflation of DA4AD's covariance
+  gate:
+    probability: 0.999
   error_state:
-    enabled: false                     # the smoother has no DA4AD error state (eskf only)
+    enabled: false                     # no correlated-error states in the smoother (eskf only)
+
+gnss:
+  error_state:
+    enabled: false
 
 time:
   processing_delay_s: 0.1              # s; keyframes wait this long for late DA4AD results

@@ -50,11 +50,12 @@ class ConstantTwist:
 
 def matched_config(**overrides: Any) -> FusionConfig:
     """The default fusion config with the IMU model of the simulator's default ImuNoise and no
-    DA4AD inflation and no correlated-error state (the synthetic measurements are white with
-    exactly their claimed covariance)."""
+    DA4AD inflation, the 99.9 % DA4AD gate and no correlated-error states (the synthetic
+    measurements are white with exactly their claimed covariance)."""
     noise = ImuNoise()
     base: dict[str, Any] = {
-        "visual": {"inflation": 1.0, "error_state": {"enabled": False}},
+        "visual": {"inflation": 1.0, "gate": {"probability": 0.999}, "error_state": {"enabled": False}},
+        "gnss": {"error_state": {"enabled": False}},
         "imu": {"accelerometer_noise_density": noise.accelerometer_noise_density,
                 "gyroscope_noise_density": noise.gyroscope_noise_density,
                 "accelerometer_random_walk": noise.accelerometer_random_walk,
