@@ -316,7 +316,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--map", required=True, help="map database (from build-map)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--config", help="replay YAML (default: the packaged configs/replay/default.yaml)")
-    p.add_argument("--estimator", choices=["eskf", "smoother"], help="override the config's estimator")
+    p.add_argument("--estimator", choices=["eskf", "smoother"],
+                   help="override the config's estimator (smoother with the default preset: the "
+                        "smoother preset, which models the measurement errors as white)")
     p.add_argument("--cameras", type=_name_list, help="camera names or rig3 (default: the config's)")
     p.add_argument("--start", type=float, help="seconds after the log's start to begin")
     p.add_argument("--end", type=float, help="seconds after the log's start to stop")

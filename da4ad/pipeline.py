@@ -86,9 +86,12 @@ def load_replay_config(path: str | Path | None = None, overrides: dict | None = 
 
 
 def resolve_configs(config: ReplayConfig) -> tuple[FusionConfig, LocalizerConfig]:
-    """The fusion and localizer configs a replay config names (estimator override applied)."""
+    """The fusion and localizer configs a replay config names (estimator override applied; the
+    smoother over the default preset takes the smoother preset, its white-error twin: the
+    default's correlated-error states are ESKF-only)."""
     overrides = {"estimator": config.estimator} if config.estimator else None
-    fusion = load_fusion_config(preset_path("fusion", config.fusion), overrides)
+    name = "smoother" if config.estimator == "smoother" and config.fusion == "default" else config.fusion
+    fusion = load_fusion_config(preset_path("fusion", name), overrides)
     return fusion, load_localizer_config(preset_path("visual_meas", config.localizer))
 
 

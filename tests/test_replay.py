@@ -237,3 +237,24 @@ def test_tune_on_a_log_writes_a_loadable_config(world, tmp_path):
     assert any("NEES" in ln for ln in header) and any("RMS" in ln for ln in header)
     assert tuned.visual.inflation > 0 and 0.0 < tuned.visual.gate.probability < 1.0
     assert tuned.imu == load_fusion_config().imu
+
+
+def test_smoother_override_of_the_default_preset_takes_the_smoother_preset(tmp_path):
+    """`da4ad replay --estimator smoother` with the default preset: the default's correlated-error
+    states are ESKF-only, so the override takes the smoother preset (white errors); a custom
+    preset with them is refused in one line naming the key."""
+    from da4ad.fusion.config import load_fusion_config
+    from da4ad.fusion.estimator import make_estimator
+    from da4ad.fusion.smoother import FixedLagSmoother
+    from da4ad.io.config import packaged_config
+    from da4ad.io.errors import InputError
+    from da4ad.pipeline import load_replay_config, resolve_configs
+    fusion, _ = resolve_configs(load_replay_config(None, {"estimator": "smoother"}))
+    assert fusion == load_fusion_config(packaged_config("fusion/smoother.yaml"))
+    assert not fusion.visual.error_state.enabled and not fusion.gnss.error_state.enabled
+    assert isinstance(make_estimator(fusion), FixedLagSmoother)
+    own = tmp_path / "mine.yaml"
+    own.write_text("visual:\n  inflation: 2.0\n")  # error states on: the schema's defaults
+    fusion, _ = resolve_configs(load_replay_config(None, {"estimator": "smoother", "fusion": str(own)}))
+    with pytest.raises(InputError, match="visual.error_state is not supported"):
+        make_estimator(fusion)
