@@ -9,8 +9,8 @@
    <= 1.79x filterpy (5.6 us) on the issue's machine.
 2. A fusion-only replay of precomputed measurements: real-time factor with and without
    per-epoch outputs (FusedState with covariance at every IMU epoch), with the IMU fed per
-   sample and as array batches between DA4AD arrivals, the same with DA4AD's correlated-error
-   state (18 error states, the default config's model), the smoother on a clip.
+   sample and as array batches between DA4AD arrivals, the same with DA4AD's and GNSS's
+   correlated-error states (20 error states, the default config's model), the smoother on a clip.
 
 The propagation blocks of one replay are recorded and re-timed in isolation, interleaved with
 the references; each figure is the best of --repeats rounds (the machine is shared; the best
@@ -89,7 +89,8 @@ def main() -> None:
     args = ap.parse_args()
     ds, _ = drive_dataset(60.0, seed=1, clip_s=args.seconds)
     cfg = matched_config()
-    cfg18 = matched_config(visual={"error_state": {"enabled": True}})
+    cfg20 = matched_config(visual={"error_state": {"enabled": True}},
+                           gnss={"error_state": {"enabled": True}})
     n = len(ds.imu)
     acc = np.array([s.linear_acceleration for s in ds.imu])
     gyr = np.array([s.angular_velocity for s in ds.imu])
@@ -148,9 +149,9 @@ def main() -> None:
         f = Eskf(cfg, ds.height_map)
         w, c = clock(lambda: feed_batched(f, ds))
         keep("replay_batched", w, c)
-        f = Eskf(cfg18, ds.height_map)
+        f = Eskf(cfg20, ds.height_map)
         w, c = clock(lambda: feed_batched(f, ds))
-        keep("replay_batched_18", w, c)
+        keep("replay_batched_20", w, c)
 
     us = {k: (v[0] * 1e6, v[1] * 1e6) for k, v in best.items()}
     p, g, fp = us["propagate"], us["gtsam"], us["filterpy"]
@@ -170,7 +171,7 @@ def main() -> None:
     for name, label in (("replay", "feed_imu per sample, no outputs collected"),
                         ("replay_outputs", "feed_imu per sample, a FusedState per IMU epoch"),
                         ("replay_batched", "feed_imu_batch between DA4AD arrivals, no outputs"),
-                        ("replay_batched_18", "the same with DA4AD's error state (18 states)")):
+                        ("replay_batched_20", "the same with the correlated-error states (20)")):
         w, c = best[name]
         print(f"fusion-only replay ({label}): {args.seconds / w:6.1f}x real time wall "
               f"({args.seconds / c:.1f}x CPU), {w / n * 1e6:.1f} us per IMU sample all-in "
