@@ -188,7 +188,8 @@ class Eskf:
                    covariance: np.ndarray | None = None) -> None:
         """Start (or restart) from a given pose: position (3,) m world, orientation (4,)
         quaternion (x, y, z, w) of T_world_body, velocity (3,) m/s world (default 0),
-        covariance (15, 15) or the full error state (15, 18 or 21) (default from init.sigmas)."""
+        covariance (15, 15), (18, 18) with gravity, or over the full error state (the missing
+        blocks at their priors; default from init.sigmas)."""
         state = given_state(self.config, stamp_ns, position, orientation, velocity, covariance)
         self._reset_records()
         self._start(state)

@@ -332,14 +332,16 @@ def heading(fixes: list[Fix], velocity: np.ndarray, velocity_cov: np.ndarray | N
 
 
 def augment(P: np.ndarray, config: FusionConfig) -> tuple[np.ndarray, np.ndarray | None]:
-    """A (15, 15) start covariance extended by the optional blocks the config asks for, each at
-    its prior (gravity: propagation.gravity_sigma; the correlated measurement errors: their
-    stationary unit variance, uncorrelated), and the start's ce (zeros, or None without)."""
+    """A (15, 15) start covariance, or one with gravity (18, 18) when it is estimated, extended by
+    the optional blocks the config asks for and it lacks, each at its prior (gravity:
+    propagation.gravity_sigma; the correlated measurement errors: their stationary unit
+    variance, uncorrelated), and the start's ce (zeros, or None without)."""
     k = sum(n for _, n, _ in config.correlated_errors())
     n = error_dim(config.propagation.estimate_gravity, k)
+    m = P.shape[0]
     out = np.zeros((n, n))
-    out[:BASE_DIM, :BASE_DIM] = P
-    if config.propagation.estimate_gravity:
+    out[:m, :m] = P
+    if config.propagation.estimate_gravity and m == BASE_DIM:
         out[IDX_G, IDX_G] = config.propagation.gravity_sigma ** 2 * np.eye(3)
     if not k:
         return out, None
@@ -489,13 +491,14 @@ def given_state(config: FusionConfig, stamp_ns: int, position: np.ndarray,
         P, ce = augment(np.diag(np.square(sig)), config)
     else:
         P = np.array(covariance, dtype=float)
-        if P.shape == (BASE_DIM, BASE_DIM) and np.isfinite(P).all():
+        base = dim - k  # 15, or 18 with gravity
+        if P.shape in ((BASE_DIM, BASE_DIM), (base, base)) and np.isfinite(P).all():
             P, ce = augment(P, config)
         else:
             ce = np.zeros(k) if k else None
         if P.shape != (dim, dim) or not np.isfinite(P).all():
-            raise InputError(f"initialize: covariance must be finite ({BASE_DIM}, {BASE_DIM}) "
-                             f"or ({dim}, {dim}), got {P.shape}")
+            raise InputError(f"initialize: covariance must be finite ({BASE_DIM}, {BASE_DIM}), "
+                             f"({base}, {base}) or ({dim}, {dim}), got {P.shape}")
     g = np.array([0.0, 0.0, -config.propagation.gravity])
     return State(int(stamp_ns), position.copy(), v, R, np.zeros(3), np.zeros(3), g,
                  0.5 * (P + P.T), ce)

@@ -420,6 +420,12 @@ def test_error_state_with_estimated_gravity_and_a_given_start(drive):
     assert f.dim == 21 and start.P.shape == (21, 21) and np.all(start.ce == 0.0)
     np.testing.assert_allclose(np.diag(start.P)[15:18], 0.02 ** 2)  # gravity_sigma
     np.testing.assert_allclose(np.diag(start.P)[18:], 1.0)  # unit variance
+    P18 = np.eye(18) * 0.02  # with gravity, without DA4AD's block: that block at its prior
+    f18 = Eskf(cfg, ds.height_map)
+    f18.initialize(int(s.t_ns[0]), s.position[0], s.rotation.as_quat()[0], s.velocity[0], P18)
+    P = f18._records[0].end.P
+    np.testing.assert_allclose(P[:18, :18], P18)
+    np.testing.assert_allclose(P[18:, 18:], np.eye(3))
     feed_all(f, ds.imu[50:1200], [m for m in ds.visual
                                   if ds.imu[50].stamp_ns < m.stamp_ns < ds.imu[1199].stamp_ns])
     out = f.latest()
