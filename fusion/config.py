@@ -247,6 +247,10 @@ class FusionConfig(StrictModel):
                            self.gnss.error_state.correlation_time_s))
         return tuple(blocks)
 
+    def correlated_error_count(self) -> int:
+        """How many correlated-error states the ESKF carries (the sum over the blocks)."""
+        return sum(n for _, n, _ in self.correlated_errors())
+
 
 def load_fusion_config(path: str | Path | None = None,
                        overrides: dict[str, Any] | None = None) -> FusionConfig:

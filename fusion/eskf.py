@@ -444,9 +444,7 @@ class Eskf:
         P = s.P
         sig = self.config.init.sigmas
         if isinstance(payload, PreparedPose2):
-            z, C = payload.z, payload.R
-            if payload.G is not None:  # the whole error: the persistent part too
-                C = C + payload.G @ payload.G.T
+            z, C = payload.z, payload.whole_R
             dyaw = float(z[2]) - float(yaw_of(s.R))
             c, sn = math.cos(dyaw), math.sin(dyaw)
             Rz = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])

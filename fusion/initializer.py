@@ -34,6 +34,7 @@ from .so3 import rotation_from_quaternion, rotation_from_rpy, rpy_of
 from .state import (BASE_DIM, IDX_BA, IDX_BG, IDX_G, IDX_TH, IDX_V, error_dim,
                     State)
 from .updaters.height import HeightMap, road_at
+from .updaters import UpdateResult
 from .updaters.visual import VisualUpdater
 
 
@@ -305,16 +306,13 @@ def heading(fixes: list[Fix], velocity: np.ndarray, velocity_cov: np.ndarray | N
             alignment: Alignment, config: FusionConfig) -> tuple[float, float] | None:
     """(yaw rad, its variance rad^2) at the newest fix, or None when nothing gives one yet.
 
-    The newest fix's own yaw (DA4AD) if it has one; else the newest fix with a yaw among the
-    others, carried forward by the gyro (the mean rate of the alignment window, its error the
-    gyro-bias sigma over the time between); else (GNSS only) the direction of the fitted
+    The newest fix with a yaw (DA4AD) among them, carried forward to the newest fix by the gyro
+    (the mean rate of the alignment window, its error the gyro-bias sigma over the time
+    between; nothing when it is the newest); else (GNSS only) the direction of the fitted
     velocity (2,) m/s, only once the speed exceeds init.min_speed_for_heading by 3 sigma of its
     fit, with the variance the fit gives it across the motion (fixes 0.6 m apart at 5 Hz make
     a standing car look as if it drove at several m/s in a random direction)."""
     fix = fixes[-1]
-    if fix.yaw is not None:
-        return fix.yaw, float(fix.pose_cov[2, 2]) if fix.pose_cov is not None \
-            else config.init.sigmas.yaw ** 2
     with_yaw = [f for f in fixes if f.yaw is not None]
     if with_yaw:
         f = with_yaw[-1]
@@ -336,7 +334,7 @@ def augment(P: np.ndarray, config: FusionConfig) -> tuple[np.ndarray, np.ndarray
     the optional blocks the config asks for and it lacks, each at its prior (gravity:
     propagation.gravity_sigma; the correlated measurement errors: their stationary unit
     variance, uncorrelated), and the start's ce (zeros, or None without)."""
-    k = sum(n for _, n, _ in config.correlated_errors())
+    k = config.correlated_error_count()
     n = error_dim(config.propagation.estimate_gravity, k)
     m = P.shape[0]
     out = np.zeros((n, n))
@@ -351,12 +349,10 @@ def augment(P: np.ndarray, config: FusionConfig) -> tuple[np.ndarray, np.ndarray
 
 def visual_fix(updater: VisualUpdater, meas: VisualMeasurement) -> Fix | None:
     """A DA4AD result as a start fix (x, y, yaw with its world covariance), None if unusable."""
-    zr = updater.measurement(meas)
-    if zr is None:
+    prepared = updater.prepare(meas)
+    if isinstance(prepared, UpdateResult):  # N/A or unusable
         return None
-    z, C, G = zr
-    if G is not None:  # a start fix carries the whole error, the persistent part too
-        C = C + G @ G.T
+    z, C = prepared.z, prepared.whole_R  # a start fix carries the whole error
     return Fix(int(meas.stamp_ns), np.array([z[0], z[1], math.nan]),
                np.diag([C[0, 0], C[1, 1], math.nan]), float(z[2]), C, "visual")
 
@@ -482,7 +478,7 @@ def given_state(config: FusionConfig, stamp_ns: int, position: np.ndarray,
                          "finite quaternion (x, y, z, w)")
     v = np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float)
     R = rotation_from_quaternion(orientation / np.linalg.norm(orientation))
-    k = sum(n for _, n, _ in config.correlated_errors())
+    k = config.correlated_error_count()
     dim = error_dim(config.propagation.estimate_gravity, k)
     if covariance is None:
         s = config.init.sigmas

@@ -319,7 +319,7 @@ class Propagator:
         while shift < N:
             S[:-shift] = S[shift:] @ S[:-shift]
             shift *= 2
-        after = np.concatenate([S[1:], _identity_stack(1, n)])  # Phi_{N<-j+1}, j = 0 .. N-1
+        after = np.concatenate([S[1:], _cached(("eye1", n), lambda: np.eye(n)[None])])  # Phi_{N<-j+1}
         scale, mix = self.noise_factors(dt)
         BL = after * scale
         BL[:, :, IDX_P] += after[:, :, IDX_V] * mix

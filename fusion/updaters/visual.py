@@ -66,7 +66,7 @@ class VisualUpdater(BaseUpdater):
         self.floor = np.asarray(config.variance_floor, dtype=float)
         self.error = CorrelatedError(config.error_state, error_offset, 3)
 
-    def measurement(self, meas: VisualMeasurement
+    def _measurement(self, meas: VisualMeasurement
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
         """(z, R, G): the pose in the world, the covariance of its white error with inflation
         and floor, and the map of DA4AD's correlated error state into z (None when not in the
@@ -94,7 +94,7 @@ class VisualUpdater(BaseUpdater):
         check_shapes(meas)
         if not meas.available:
             return UpdateResult(self.kind, meas.stamp_ns, Outcome.NOT_AVAILABLE)
-        zr = self.measurement(meas)
+        zr = self._measurement(meas)
         if zr is None:
             return UpdateResult(self.kind, meas.stamp_ns, Outcome.INVALID)
         return PreparedPose2(int(meas.stamp_ns), zr[0], zr[1], meas, zr[2])
@@ -121,6 +121,11 @@ class PreparedPose2:
     R: np.ndarray
     source: VisualMeasurement
     G: np.ndarray | None = None
+
+    @property
+    def whole_R(self) -> np.ndarray:
+        """The covariance of the whole error (3, 3), the persistent part too: R + G G^T."""
+        return self.R if self.G is None else self.R + self.G @ self.G.T
 
 
 def prior_rotation(prior_yaw: float) -> np.ndarray:
