@@ -95,10 +95,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     from da4ad.visual_meas.train import main as train
 
     conf = load_train_config(args.config, _given(iterations=args.iterations, device=args.device))
-    command = _command_line(["da4ad", "train", args.data_dir, "--out", args.out], args,
+    command = _command_line(["da4ad", "train", *args.data_dir, "--out", args.out], args,
                             ("--config", "--work-dir", "--iterations", "--device"))
-    out = train(conf, Path(args.data_dir), Path(args.out), args.work_dir, args.resume,
-                command=command, progress=not args.quiet)
+    out = train(conf, Path(args.data_dir[0]), Path(args.out), args.work_dir, args.resume,
+                command=command, progress=not args.quiet, extra_data=[Path(d) for d in args.data_dir[1:]])
     print(f"weights: {out} (+ {out.with_suffix('.json').name})")
     return 0
 
@@ -239,7 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("train", help="train the DA4AD network on simulated trials (then calibrate it)")
-    p.add_argument("data_dir", help="a simulated data folder (manifest.json + trial logs)")
+    p.add_argument("data_dir", nargs="+", help="simulated data folders (manifest.json + trial logs); the "
+                   "first one's training segment calibrates, more folders (other towns) add their training "
+                   "segments to the pairs")
     p.add_argument("--out", required=True, help="weights file to write (.safetensors; a .json lands beside it)")
     p.add_argument("--config", help="training YAML (default: the packaged configs/visual_meas/train.yaml)")
     p.add_argument("--work-dir", help="cache, checkpoints and loss log (default: DATA_DIR/da4ad_train/OUT stem)")

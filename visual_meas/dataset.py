@@ -31,7 +31,7 @@ import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Sequence
 
 import numpy as np
 from pydantic import Field
@@ -345,7 +345,8 @@ class Pair:
     online, map_image: (H, W, 3) uint8 RGB; camera: their CameraInfo (one camera, both sides);
     keypoints {s: (uv (M, 2) float32 map-image pixels, points_world (M, 3) float64 m)};
     T_world_prior (4, 4); truth (3,) (dx, dy, dyaw) with T_world_true = T_world_prior @ T(truth);
-    online_index, map_index: frame indices in the cache; trial: the online trial.
+    online_index, map_index: frame indices in the cache; trial: the online trial; source: the
+    cache (data folder) it comes from, in the sampler's order.
     """
 
     online: np.ndarray
@@ -357,6 +358,7 @@ class Pair:
     online_index: int
     map_index: int
     trial: int
+    source: int = 0
 
 
 class SamplerConfig(StrictModel):
@@ -439,28 +441,43 @@ def offset_transform(offset: np.ndarray) -> np.ndarray:
 
 
 class PairSampler:
-    """Pair ``i`` of a training run, a pure function of (seed, i) and the cache."""
+    """Pair ``i`` of a training run, a pure function of (seed, i) and the caches.
 
-    def __init__(self, cache: TrainingCache, conf: SamplerConfig, scales: tuple[int, ...], seed: int,
-                 cameras: list[str] | None = None) -> None:
-        self.cache, self.conf, self.scales, self.seed = cache, conf, tuple(scales), int(seed)
-        cams = cameras or cache.camera_order
-        for c in cams:
-            if c not in cache.camera_order:
-                raise InputError(f"cameras: {c!r} is not in the training cache ({cache.camera_order})")
-        self.camera_slots = [cache.camera_order.index(c) for c in cams]
+    Several caches (towns) pool their online frames: pair i draws one of all their frames
+    uniformly and pairs it with a map frame of the same cache. With one cache the draws are
+    those of a single-town run."""
 
-    def camera_for(self, i: int) -> int:
-        """The camera slot of batch i (one camera per batch: the matcher takes one CameraInfo)."""
-        return self.camera_slots[int(np.random.default_rng([self.seed, i, 7]).integers(len(self.camera_slots)))]
+    def __init__(self, caches: TrainingCache | Sequence[TrainingCache], conf: SamplerConfig,
+                 scales: tuple[int, ...], seed: int, cameras: list[str] | None = None) -> None:
+        self.caches = [caches] if isinstance(caches, TrainingCache) else list(caches)
+        if not self.caches:
+            raise InputError("no training cache to draw pairs from")
+        self.conf, self.scales, self.seed = conf, tuple(scales), int(seed)
+        self.cameras = list(cameras or self.caches[0].camera_order)
+        for cache in self.caches:
+            for c in self.cameras:
+                if c not in cache.camera_order:
+                    raise InputError(f"cameras: {c!r} is not in the training cache {cache.dir} "
+                                     f"({cache.camera_order})")
+        # the flat index of each cache's first online frame, then the total
+        self._first = np.cumsum([0] + [cache.n_online for cache in self.caches])
 
-    def pair(self, i: int, camera_slot: int, sub: int = 0) -> Pair:
-        """Sample ``sub`` of batch ``i``: deterministic in (seed, i, sub)."""
+    def camera_for(self, i: int) -> str:
+        """The camera of batch i (one camera per batch: the matcher takes one CameraInfo)."""
+        return self.cameras[int(np.random.default_rng([self.seed, i, 7]).integers(len(self.cameras)))]
+
+    def pair(self, i: int, camera: str | None = None, sub: int = 0) -> Pair:
+        """Sample ``sub`` of batch ``i`` (camera: default :meth:`camera_for`): deterministic in
+        (seed, i, sub)."""
         rng = np.random.default_rng([self.seed, i, sub])
-        c, cache = self.conf, self.cache
-        cam_name = cache.camera_order[camera_slot]
+        c = self.conf
+        cam_name = self.camera_for(i) if camera is None else camera
         for _ in range(100):  # redraw when no map frame is near or it has too few candidates
-            j = int(rng.integers(cache.n_online))
+            j = int(rng.integers(self._first[-1]))
+            source = int(np.searchsorted(self._first, j, side="right")) - 1
+            cache = self.caches[source]
+            j -= int(self._first[source])
+            camera_slot = cache.camera_order.index(cam_name)
             slot, fr = int(cache.online_slot[j]), int(cache.online_frame[j])
             T_true = cache.online_poses[slot][fr]
             truth = np.array([rng.uniform(-c.prior_range_m, c.prior_range_m),
@@ -480,9 +497,9 @@ class PairSampler:
             online = np.asarray(cache.online_images[slot][fr, camera_slot])
             online = self._augment(online, rng)
             return Pair(online, np.asarray(cache.map_images[m, camera_slot]), cache.cameras[cam_name], kps,
-                        T_prior, truth, j, m, int(cache.online_trial[j]))
-        raise InputError(f"{cache.dir}: no usable pair found in 100 draws (map frames too far or too "
-                         f"few LiDAR candidates)")
+                        T_prior, truth, j, m, int(cache.online_trial[j]), source)
+        raise InputError(f"{', '.join(str(c.dir) for c in self.caches)}: no usable pair found in 100 "
+                         f"draws (map frames too far or too few LiDAR candidates)")
 
     def _augment(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Seeded gain and contrast jitter of the online image (uint8 in, uint8 out)."""

@@ -1,10 +1,12 @@
 """Pipeline stage ``train``: DA4AD end to end on the simulated trials, then covariance calibration.
 
-``main(conf, data_dir, out, work_dir, resume) -> Path`` (the weights file):
+``main(conf, data_dir, out, work_dir, resume, extra_data) -> Path`` (the weights file):
 
 1. the training cache (:func:`~.dataset.build_cache`, kept when up to date): map frames of trial
    0 and online frames of trials 1..n of the TRAINING segment only; the held-out segment (last
-   30 % of the route by arc length, every trial) is never read;
+   30 % of the route by arc length, every trial) is never read. ``extra_data``: more data
+   folders (other towns), each cached the same way (its own held-out segment never read) and
+   pooled with the first one's frames;
 2. iterations: a batch of pairs (:class:`~.dataset.PairSampler`, pair i a pure function of the
    seed and i), LFE over the map and online images in one forward pass, map descriptors and
    attention sampled at the FPS keypoints (with gradients), the WFM cascade with the
@@ -252,24 +254,28 @@ def _truncate_log(path: Path, iteration: int) -> None:
 # ---- the stage --------------------------------------------------------------------------------------
 
 def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str | Path | None = None,
-         resume: bool = False, command: str = "", progress: bool = True) -> Path:
+         resume: bool = False, command: str = "", progress: bool = True,
+         extra_data: list[str | Path] | tuple = ()) -> Path:
     """Train, calibrate and write the weights to ``out`` (+ its JSON). work_dir (default:
     ``DATA_DIR/da4ad_train/<out stem>``, beside the data it derives from and never inside the
-    package) holds the cache, checkpoints and the CSV loss log."""
+    package) holds the caches (``cache`` for data_dir, ``cache_extra_<k>`` for extra_data[k]),
+    checkpoints and the CSV loss log. The calibration and the held-out record use data_dir."""
     out = Path(out)
     work = _work_dir(data_dir, out, work_dir)
     out.parent.mkdir(parents=True, exist_ok=True)
+    sources = [Path(data_dir), *(Path(d) for d in extra_data)]
+    cache_dirs = [work / "cache"] + [work / f"cache_extra_{k}" for k in range(len(sources) - 1)]
     if out.is_file() and not resume:
         info = read_sidecar(out)
         if info.get("train_config") == conf.model_dump(mode="json") and \
-                info.get("data", {}).get("cache_fingerprint") == cache_fingerprint(data_dir, conf.data):
+                _data_fingerprints(info) == [cache_fingerprint(d, conf.data) for d in sources]:
             log.info("%s: trained with the same config on the same data, kept", out)
             return out
     torch.set_num_threads(conf.num_threads)
     device = resolve_device(conf.device)
     t_cache = time.perf_counter()
-    build_cache(data_dir, conf.data, work / "cache", progress=progress)
-    cache = TrainingCache(work / "cache")
+    caches = [TrainingCache(build_cache(d, conf.data, c, progress=progress)) for d, c in zip(sources, cache_dirs)]
+    cache = caches[0]
     cache_s = time.perf_counter() - t_cache
 
     lfe, wfm = build_networks(conf)
@@ -277,7 +283,7 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
     params = [p for p in list(lfe.parameters()) + list(wfm.parameters()) if p.requires_grad]
     opt = torch.optim.Adam(params, lr=conf.optim.lr, weight_decay=conf.optim.weight_decay)
     scales = tuple(sorted({int(lv["scale"]) for lv in wfm.levels}))
-    sampler = PairSampler(cache, conf.sampler, scales, conf.seed, conf.data.cameras)
+    sampler = PairSampler(caches, conf.sampler, scales, conf.seed, conf.data.cameras)
     log_path = work / "loss_log.csv"
     start, elapsed = 0, 0.0
     if resume:
@@ -303,8 +309,8 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
             lr = learning_rate(conf.optim, it, conf.iterations)
             for g in opt.param_groups:
                 g["lr"] = lr
-            cam_slot = sampler.camera_for(it)
-            pairs = [sampler.pair(it, cam_slot, b) for b in range(conf.batch_size)]
+            camera = sampler.camera_for(it)
+            pairs = [sampler.pair(it, camera, b) for b in range(conf.batch_size)]
             losses = training_step(lfe, wfm, pairs, conf, device)
             opt.zero_grad(set_to_none=True)
             losses["total"].backward()
@@ -362,9 +368,8 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
             "held_out_margin_m": conf.data.split.held_out_margin_m,
             "route_length_m": meta["route_length_m"], "held_out_start_m": meta["held_out_start_m"],
             "training_end_m": meta["training_end_m"]},
-        "data": {"data_dir": str(data_dir), "cache_fingerprint": meta["fingerprint"],
-                 "map_frames": meta["map"]["frames"],
-                 "online": [{k: o[k] for k in ("trial", "name", "condition", "frames")} for o in meta["online"]]},
+        "data": {**_data_record(data_dir, cache),
+                 "extra": [_data_record(d, c) for d, c in zip(sources[1:], caches[1:])]},
         "training": {"iterations": conf.iterations, "batch_size": conf.batch_size, "device": str(device),
                      "num_threads": conf.num_threads, "cache_s": round(cache_s, 1), "train_s": round(train_s, 1),
                      "train_cpu_s_this_session": round(train_cpu_s, 1),
@@ -374,6 +379,20 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
     }
     write_sidecar(out, sidecar)
     return out
+
+
+def _data_record(data_dir: str | Path, cache: TrainingCache) -> dict[str, Any]:
+    """What the weights' JSON records of one training data folder."""
+    meta = cache.meta
+    return {"data_dir": str(data_dir), "cache_fingerprint": meta["fingerprint"], "map_frames": meta["map"]["frames"],
+            "route_length_m": meta["route_length_m"], "training_end_m": meta["training_end_m"],
+            "online": [{k: o[k] for k in ("trial", "name", "condition", "frames")} for o in meta["online"]]}
+
+
+def _data_fingerprints(info: dict) -> list[str | None]:
+    """The cache fingerprints of the data folders a weights' JSON records, first folder first."""
+    data = info.get("data", {})
+    return [data.get("cache_fingerprint")] + [d.get("cache_fingerprint") for d in data.get("extra", [])]
 
 
 def _work_dir(data_dir: str | Path, out: Path, work_dir: str | Path | None) -> Path:
@@ -485,7 +504,7 @@ def calibration_samples(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainCon
         if len(check) > len(wfm.levels):
             raise ConfigError(f"localizer na_max_std: {len(check)} entries, the matcher has {len(wfm.levels)} levels")
         for i in tqdm(range(conf.calibration.frames), desc="calibrate", disable=not progress, leave=False):
-            p = sampler.pair(i, sampler.camera_for(i))
+            p = sampler.pair(i)
             frame = CameraFrame(0, p.camera.name, p.online, p.camera)
             vm = loc.localize([frame], p.T_world_prior)
             if "std_levels" not in vm.marginals:  # N/A before matching (no map frame, image)

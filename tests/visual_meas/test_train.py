@@ -50,10 +50,10 @@ def test_cache_and_pairs(sim_data, tmp_path) -> None:
     assert (cache_dir / "cache.json").stat().st_mtime_ns == stamp
 
     sampler = PairSampler(cache, conf.sampler, (2, 4, 8), seed=5)
-    a, b = sampler.pair(3, 0), sampler.pair(3, 0)
+    a, b = sampler.pair(3), sampler.pair(3, "front")
     np.testing.assert_array_equal(a.online, b.online)
     np.testing.assert_array_equal(a.T_world_prior, b.T_world_prior)
-    c = sampler.pair(4, 0)
+    c = sampler.pair(4)
     assert not np.array_equal(a.truth, c.truth)
     # the truth offset maps the prior onto the online frame's ground truth, within the range
     slot, fr = cache.online_slot[a.online_index], cache.online_frame[a.online_index]
@@ -67,6 +67,31 @@ def test_cache_and_pairs(sim_data, tmp_path) -> None:
         assert len(uv) == 16
         uv2, _, ok = project_world_points(pw, cache.map_poses[a.map_index], a.camera)
         assert ok.all() and np.abs(uv2 - uv).max() < 0.05
+
+
+def test_pairs_pool_several_towns(sim_data, tmp_path) -> None:
+    """Two caches (here of one folder at two frame spacings, as two towns would be) pool their
+    online frames: pairs come from both, each with its own cache's map frame and ground truth; one
+    cache alone draws what a one-town sampler draws."""
+    conf = _tiny()
+    one = TrainingCache(build_cache(sim_data, conf.data, tmp_path / "t1", progress=False))
+    two = TrainingCache(build_cache(sim_data, conf.data.model_copy(update={"online_spacing_m": 0.4,
+                                                                           "map_spacing_m": 0.7}),
+                                    tmp_path / "t2", progress=False))
+    assert one.n_online != two.n_online
+    pooled = PairSampler([one, two], conf.sampler, (2, 4, 8), seed=5)
+    pairs = [pooled.pair(i) for i in range(40)]
+    assert {p.source for p in pairs} == {0, 1}
+    for p in pairs:
+        cache = (one, two)[p.source]
+        slot, fr = cache.online_slot[p.online_index], cache.online_frame[p.online_index]
+        np.testing.assert_allclose(p.T_world_prior @ offset_transform(p.truth), cache.online_poses[slot][fr], atol=1e-9)
+        np.testing.assert_array_equal(p.map_image, cache.map_images[p.map_index, 0])
+    alone, listed = PairSampler(one, conf.sampler, (2, 4, 8), seed=5), PairSampler([one], conf.sampler, (2, 4, 8), seed=5)
+    for i in range(5):
+        np.testing.assert_array_equal(alone.pair(i).online, listed.pair(i).online)
+    with pytest.raises(InputError, match="not in the training cache"):
+        PairSampler([one, two], conf.sampler, (2, 4, 8), seed=5, cameras=["rear"])
 
 
 def test_two_iterations_and_deterministic_resume(sim_data, tmp_path, monkeypatch) -> None:
@@ -117,6 +142,29 @@ def test_two_iterations_and_deterministic_resume(sim_data, tmp_path, monkeypatch
     other = train_mod.main(conf.model_copy(update={"seed": 1, "calibration": conf.calibration.model_copy(update={"frames": 0})}),
                            sim_data, tmp_path / "c" / "w.safetensors", tmp_path / "c" / "w.work", progress=False)
     assert any(not torch.equal(sa[k], v) for k, v in _state(other).items())
+
+
+def test_train_on_two_data_folders(sim_data, tmp_path, capsys) -> None:
+    """``da4ad train A B``: B's training segment is cached beside A's and recorded in the JSON;
+    the same command again keeps the weights."""
+    import yaml
+
+    from da4ad.cli import main as cli_main
+
+    conf = _tiny(iterations=1, calibration_frames=0).model_dump(mode="json")
+    (tmp_path / "train.yaml").write_text(yaml.safe_dump(conf))
+    out = tmp_path / "w.safetensors"
+    argv = ["train", str(sim_data), str(sim_data), "--out", str(out), "--config", str(tmp_path / "train.yaml"),
+            "--work-dir", str(tmp_path / "work"), "-q"]
+    assert cli_main(argv) == 0
+    info = read_sidecar(out)
+    assert (tmp_path / "work" / "cache_extra_0" / "cache.json").is_file()
+    assert [d["data_dir"] for d in info["data"]["extra"]] == [str(sim_data)]
+    assert info["data"]["extra"][0]["cache_fingerprint"] == info["data"]["cache_fingerprint"]
+    assert info["command"].startswith(f"da4ad train {sim_data} {sim_data} --out")
+    stamp = out.stat().st_mtime_ns
+    assert cli_main(argv) == 0
+    assert out.stat().st_mtime_ns == stamp
 
 
 def test_validation_strip_cache_and_recalibrate(sim_data, tmp_path) -> None:
