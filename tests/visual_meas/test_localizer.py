@@ -216,18 +216,25 @@ def test_nees_matches_definition_and_bounds() -> None:
 # ---- the shipped weights on a held-out clip ---------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def held_out(tmp_path_factory: pytest.TempPathFactory):
-    """Map and online frames rendered on the held-out segment (85 % of the route), the map built
-    with the shipped weights."""
-    from da4ad.visual_meas.localizer import default_weights_path, load_network
-    from da4ad.visual_meas.mapping import MappingConfig, write_map
+def held_out_frames():
+    """Map inputs and online frames rendered on the held-out segment (85 % of the route)."""
     from vm_sim import held_out_clip
 
-    maps, online = held_out_clip()
-    lfe, _, _ = load_network(default_weights_path())
+    return held_out_clip()
+
+
+@pytest.fixture(scope="module", params=["da4ad_default", "da4ad_two_towns"])
+def held_out(request, held_out_frames, tmp_path_factory: pytest.TempPathFactory):
+    """(map built with one of the shipped weights, online frames, those weights)."""
+    from da4ad.visual_meas.localizer import WEIGHTS_DIR, load_network
+    from da4ad.visual_meas.mapping import MappingConfig, write_map
+
+    maps, online = held_out_frames
+    weights = WEIGHTS_DIR / f"{request.param}.safetensors"
+    lfe, _, _ = load_network(weights)
     path = write_map(maps, MappingConfig(spacing_m=3.0, sift=False), tmp_path_factory.mktemp("held") / "map.db",
                      lfe, progress=False)
-    return path, online
+    return path, online, weights
 
 
 OFFSETS = [(0.6, -0.4, math.radians(0.8)), (-0.5, 0.3, math.radians(-0.6)), (0.3, 0.5, math.radians(0.4))]
@@ -235,10 +242,12 @@ OFFSETS = [(0.6, -0.4, math.radians(0.8)), (-0.5, 0.3, math.radians(-0.6)), (0.3
 
 def test_shipped_weights_localize_a_held_out_clip(held_out) -> None:
     from da4ad.visual_meas.dataset import offset_transform
+    from da4ad.visual_meas.localizer import default_weights_path
 
-    path, online = held_out
+    path, online, weights = held_out
     errs = []
-    with Localizer.from_package(path) as loc:
+    loc = Localizer.from_package(path) if weights == default_weights_path() else Localizer(path, weights)
+    with loc:
         assert loc.calibration_factor > 0 and loc.weights_info["held_out"]["held_out_fraction"] == 0.3
         for pf, truth in zip(online, OFFSETS):
             truth = np.array(truth)
