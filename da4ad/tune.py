@@ -75,7 +75,8 @@ def main(logs: list[Path], map_path: Path, out_path: Path, config: ReplayConfig,
     """Tune the fusion config named by ``config.fusion`` on ``logs`` (each in the window
     [start_s, end_s) s after its first message); write it to ``out_path``. keep_imu: search
     only the DA4AD inflation and gate, the IMU densities stay the base config's; error_state:
-    search DA4AD's correlated error state too (its fraction, 0 = off, and correlation time)."""
+    search DA4AD's and GNSS's correlated-error states too (each one's fraction, 0 = off, and
+    correlation time: :meth:`~da4ad.fusion.tuning.TuneSpace.with_error_state`)."""
     base = load_fusion_config(preset_path("fusion", config.fusion))
     datasets = []
     for path in logs:
