@@ -7,7 +7,7 @@ recorded with the shipped weights: the last 30 % of the route by arc length) and
 log's end. Data: ``da4ad simulate DATA --trials 0-9`` (whole route) and ``da4ad build-map
 DATA/00_map_noon.mcap --out MAP``.
 
-    .venv/bin/python bench/replay_heldout.py DATA --map MAP --out OUT [--trials 1,5,9]
+    .venv/bin/python bench/replay_heldout.py DATA --map MAP --out OUT [--trials 1,5,9] [--weights W]
 """
 
 from __future__ import annotations
@@ -38,9 +38,11 @@ def main() -> None:
     ap.add_argument("--map", required=True, type=Path)
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--trials", help="e.g. 1,5,9 (default: every online trial)")
+    ap.add_argument("--weights", type=Path, help="network weights (default: the shipped ones; the map must be "
+                    "built with them)")
     args = ap.parse_args()
     _, trials = read_manifest(args.data_dir)
-    split = weights_split(read_sidecar(default_weights_path()))
+    split = weights_split(read_sidecar(args.weights or default_weights_path()))
     route = RouteCoordinate(ground_truth_track([t for t in trials if t.index == 0][0].path))
     start_m = route.held_out_start_m(split)
     wanted = None if args.trials is None else {int(x) for x in args.trials.split(",")}
@@ -50,7 +52,7 @@ def main() -> None:
         if trial.index == 0 or (wanted is not None and trial.index not in wanted):
             continue
         start = held_out_start_s(trial.path, route, start_m)
-        metrics = json.loads(replay(trial.path, args.map, args.out / trial.path.stem, config,
+        metrics = json.loads(replay(trial.path, args.map, args.out / trial.path.stem, config, args.weights,
                                     start_s=start, progress=False).read_text())
         rows.append((trial.condition, start, metrics))
         fused, vis = metrics["table1"]["fused"], metrics["table1"]["DA4AD (visual only)"]

@@ -26,6 +26,11 @@ should come from frames it never saw: a calibration data set of its own (another
 then fitted on the many training-segment frames and only the base factor on the calibration
 data (:func:`rescale`).
 
+The same frames choose the N/A limits (the paper's variance check, per cascade level):
+:func:`na_rule_rows` scores a grid of candidate limits on them, and :func:`choose_na_rule` takes
+the most accurate rule among those that keep as many frames as the configured one. The factor is
+then fitted on the frames that rule accepts.
+
 - "spread" (default): a per-frame factor k_i = k (s_i / s_ref)^b, s_i the geometric mean of the
   per-axis standard deviations of C_i (m, m, rad) and s_ref their training median, the ratio
   clipped to the training range (no extrapolation). On our data the volume's spread ranks the
@@ -37,6 +42,7 @@ data (:func:`rescale`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -253,3 +259,57 @@ def calibration_from_dict(d: dict) -> tuple[float, SpreadModel | None]:
     model = None if sp is None else SpreadModel(float(sp["slope"]), float(sp["reference"]),
                                                 float(sp["low"]), float(sp["high"]))
     return float(d.get("factor", 1.0)), model
+
+
+# ---- the N/A limits -------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class AccuracyScales:
+    """How an N/A rule's kept frames are scored: the sum of their horizontal, lateral (m) and yaw
+    (deg) RMS, each over its scale (the issue's one-camera targets: 0.10 m, 0.05 m, 0.10 deg)."""
+
+    rms_m: float = 0.10
+    lateral_rms_m: float = 0.05
+    yaw_rms_deg: float = 0.10
+
+    def score(self, row: dict[str, float]) -> float:
+        """Lower is more accurate; NaN when the rule keeps nothing."""
+        return (row["rms_m"] / self.rms_m + row["lateral_rms_m"] / self.lateral_rms_m
+                + row["yaw_rms_deg"] / self.yaw_rms_deg)
+
+
+def na_rule_rows(errors: np.ndarray, std_levels: np.ndarray, rules: np.ndarray) -> list[dict[str, float]]:
+    """What each candidate N/A rule keeps of a set of frames.
+
+    errors (N, 3) estimated minus true offsets (m, m, rad) of every frame that reached the
+    matcher; std_levels (N, L, 3) their raw marginal stds per cascade level (m, m, rad);
+    rules (M, L, 3) std limits per level (inf: unchecked). A frame is kept when every std is at
+    most its limit (a NaN std fails). Returns per rule: available_pct, rms_m (horizontal),
+    lateral_rms_m, yaw_rms_deg, max_m (NaN where a rule keeps nothing)."""
+    e = np.asarray(errors, dtype=np.float64)
+    s = np.asarray(std_levels, dtype=np.float64)
+    r = np.asarray(rules, dtype=np.float64)
+    if s.ndim != 3 or r.ndim != 3 or s.shape[1:] != r.shape[1:] or e.shape != (s.shape[0], 3):
+        raise ValueError(f"na_rule_rows: errors (N, 3), stds (N, L, 3) and rules (M, L, 3) expected, "
+                         f"got {e.shape}, {s.shape}, {r.shape}")
+    keep = np.all(s[None] <= r[:, None], axis=(2, 3)).astype(np.float64)  # (M, N); NaN <= x is False
+    count = keep.sum(axis=1)
+    h2 = e[:, 0] ** 2 + e[:, 1] ** 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms = np.sqrt(keep @ np.stack([h2, e[:, 1] ** 2, e[:, 2] ** 2], axis=1) / count[:, None])
+    worst = np.where(keep > 0, np.sqrt(h2)[None], -np.inf).max(axis=1)
+    return [{"available_pct": float(100.0 * c / max(len(e), 1)), "rms_m": float(q[0]), "lateral_rms_m": float(q[1]),
+             "yaw_rms_deg": float(np.degrees(q[2])), "max_m": float(w) if c else math.nan}
+            for c, q, w in zip(count, rms, worst)]
+
+
+def choose_na_rule(rows: list[dict[str, float]], scales: AccuracyScales, min_available_pct: float) -> int | None:
+    """Index of the most accurate rule (lowest :meth:`AccuracyScales.score`) among those that keep
+    at least ``min_available_pct`` % of the frames, or None when none does."""
+    best: int | None = None
+    for i, r in enumerate(rows):
+        score = scales.score(r)
+        if r["available_pct"] >= min_available_pct and np.isfinite(score) and (
+                best is None or score < scales.score(rows[best])):
+            best = i
+    return best

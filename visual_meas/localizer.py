@@ -16,14 +16,15 @@
    final probability volume (with correlations), plus a quantization floor (cell^2 / 12 of the
    final grid) and an optional extra floor, times the calibration factor fitted on training data
    (:mod:`.calibration`; shipped in the weights' JSON);
-7. N/A when a level's marginal standard deviation exceeds its configured limit (the paper's
-   check on the variance of P(dz)).
+7. N/A when a level's marginal standard deviation exceeds its limit (the paper's check on the
+   variance of P(dz)): the config's ``na_max_std``, else the limits ``da4ad calibrate`` chose for
+   the weights (their JSON), else DEFAULT_NA_MAX_STD (the coarse level only).
 
 Timings per stage (ms) come back in the measurement.
 
 The network's weights: one safetensors file with the LFE (``lfe.*``) and the WFM per-cell nets
 (``wfm.*``), their confs in the metadata, and a JSON beside it (same stem) with the calibration
-factor, the training config, the held-out split and the exact command that produced them.
+factor and N/A limits, the training config, the held-out split and the exact command that produced them.
 Nothing is unpickled.
 """
 
@@ -184,14 +185,25 @@ class LocalizerConfig(StrictModel):
     own_camera_only: bool = True  # match a keypoint only in the camera that mapped it
     # Limits on each cascade level's marginal std (raw, before calibration), coarse to fine: the
     # paper's N/A check. A flat or bimodal coarse volume means the match failed; a flat middle
-    # level means the coarse level's basin was wrong, and the fine level is then confidently off
-    # (the localizer_strict preset checks it too).
-    na_max_std: list[StdLimit] = [StdLimit(x_m=0.8, y_m=0.6, yaw_deg=1.1)]
+    # level means the coarse level's basin was wrong, and the fine level is then confidently off.
+    # None: the limits `da4ad calibrate` chose for the weights (their JSON), else DEFAULT_NA_MAX_STD.
+    na_max_std: list[StdLimit] | None = None
     extra_floor: StdLimit = StdLimit()  # added std floor per axis, before calibration
     calibration_factor: float | None = Field(None, gt=0.0)  # None: the weights' JSON (1.0 if none)
     num_threads: int = Field(2, ge=1)  # torch CPU threads
     device: str = "cpu"  # "cpu", "cuda" or "auto"
     map_cache_frames: int = Field(4, ge=1)  # decoded map frames kept
+
+
+# The N/A check for weights whose JSON names no limits: the coarse level only, at about the 95th
+# percentiles of good training frames.
+DEFAULT_NA_MAX_STD = (StdLimit(x_m=0.8, y_m=0.6, yaw_deg=1.1),)
+
+
+def na_limits_from_dict(entries: Sequence[dict | None]) -> list[StdLimit]:
+    """StdLimits from a weights JSON's ``calibration.na_max_std`` (per level {x_m, y_m, yaw_deg}, null:
+    unchecked)."""
+    return [StdLimit(**(e or {})) for e in entries]
 
 
 def load_localizer_config(path: str | Path | None = None, overrides: dict | None = None) -> LocalizerConfig:
@@ -268,14 +280,30 @@ class Localizer:
         else:
             self.calibration_factor, self.spread_model = calibration_from_dict(
                 self.weights_info.get("calibration", {}))
-        if len(cfg.na_max_std) > len(self.wfm.levels):
-            raise ConfigError(f"na_max_std: {len(cfg.na_max_std)} entries, the matcher has {len(self.wfm.levels)} levels")
-        self._na = [np.array(s.values()) for s in cfg.na_max_std]
+        self.na_limits, self.na_source = self._resolve_na_limits()
+        if len(self.na_limits) > len(self.wfm.levels):
+            raise ConfigError(f"na_max_std ({self.na_source}): {len(self.na_limits)} entries, the matcher has "
+                              f"{len(self.wfm.levels)} levels")
+        self._na = [np.array(s.values()) for s in self.na_limits]
         gx, gy, gyaw = self.wfm.grid(len(self.wfm.levels) - 1, torch.float64)
         cells = np.array([float(g[1] - g[0]) for g in (gx, gy, gyaw)])
         extra = np.array([v if math.isfinite(v) else 0.0 for v in cfg.extra_floor.values()])
         self.floor = cells ** 2 / 12.0 + extra ** 2  # (3,) variances: quantization + extra
         self._cache: OrderedDict[tuple, tuple] = OrderedDict()
+
+    def _resolve_na_limits(self) -> tuple[list[StdLimit], str]:
+        """The N/A limits and where they come from: "config", "weights" (the JSON's
+        calibration.na_max_std) or "default" (DEFAULT_NA_MAX_STD)."""
+        if self.config.na_max_std is not None:
+            return list(self.config.na_max_std), "config"
+        chosen = self.weights_info.get("calibration", {}).get("na_max_std")
+        if chosen is not None:
+            try:
+                return na_limits_from_dict(chosen), "weights"
+            except (TypeError, ValueError) as err:
+                raise InputError(f"weights JSON: calibration.na_max_std is not a list of "
+                                 f"{{x_m, y_m, yaw_deg}} limits ({str(err).splitlines()[0]})") from None
+        return list(DEFAULT_NA_MAX_STD), "default"
 
     def _check_map_weights(self, path: Path) -> None:
         """The map's descriptors come from one network: localizing with another one matches

@@ -20,8 +20,10 @@
    map frames of ``calibration.segment`` (the training segment, or the validation strip: the
    margin between the training end and the held-out start, never trained on, never evaluated)
    or of the whole route of ``calibration.data_dir`` (a data set of its own: another town,
-   never trained on; WFPS, as build-map), the localizer on ``calibration.frames`` fresh pairs there, the factor
-   fitted (:mod:`.calibration`);
+   never trained on; WFPS, as build-map), the localizer on ``calibration.frames`` fresh pairs there;
+   on frames never trained on, the N/A limits chosen (``calibration.na_search``: of a grid, the
+   most accurate rule that keeps as many frames as the configured check; applied with
+   ``na_search.apply``), then the factor fitted on the frames the limits accept (:mod:`.calibration`);
 5. the weights (safetensors) and their JSON: configs, the held-out rule and its arc lengths, the
    data used, the loss history, timing, the calibration and the exact command.
 
@@ -32,6 +34,7 @@ present. Deterministic on one device and thread count.
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import logging
 import math
@@ -42,17 +45,17 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from pydantic import Field
+from pydantic import Field, PositiveFloat
 from tqdm import tqdm
 
 from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.errors import ConfigError, InputError
 from da4ad.io.records import CameraFrame
 
-from .calibration import calibrate, offset_errors, rescale
+from .calibration import AccuracyScales, calibrate, choose_na_rule, na_rule_rows, offset_errors, rescale
 from .dataset import DataConfig, Pair, PairSampler, SamplerConfig, TrainingCache, build_cache, cache_fingerprint
-from .localizer import (Localizer, load_localizer_config, load_network, over_limits, read_sidecar, read_tensors,
-                        save_network, write_sidecar)
+from .localizer import (DEFAULT_NA_MAX_STD, Localizer, load_localizer_config, load_network, over_limits,
+                        read_sidecar, read_tensors, save_network, write_sidecar)
 from .losses import DEG_PER_RAD, cascade_losses
 from .mapdb import MapDB
 from .mapping import MapInputFrame, MappingConfig, images_to_tensor, resolve_device, sample_features, write_map
@@ -82,6 +85,49 @@ class LossConfig(StrictModel):
     yaw_in_degrees: bool = True  # yaw terms in degrees (balances them with the metre terms)
 
 
+class NaSearchConfig(StrictModel):
+    """The grid of N/A limits ``da4ad calibrate`` scores on calibration frames never trained on
+    (null in a list: that level unchecked). Of the rules that keep at least as many frames as the
+    configured check (less ``availability_slack_pct``), the most accurate one is chosen
+    (accuracy: the sum of the kept frames' horizontal, lateral and yaw RMS, each over its scale)
+    and recorded; with ``apply`` it goes into the weights' JSON (``calibration.na_max_std``)."""
+
+    enabled: bool = True  # run the search and record it (calibration.na_search in the JSON)
+    apply: bool = False  # also write the chosen limits (calibration.na_max_std, which the localizer then
+    # takes) and fit the factor on the frames they accept; off: the configured check stays (README:
+    # in closed loop the chosen rule let the wet road diverge)
+    # factors on the coarse limits of localizer.DEFAULT_NA_MAX_STD
+    coarse_scales: list[PositiveFloat | None] = Field([1.0, 1.2, 1.5, None], min_length=1)
+    middle_m: list[PositiveFloat | None] = Field([0.20, 0.22, 0.24, 0.26, 0.28, 0.30, None],
+                                                 min_length=1)  # m, x and y of the middle level(s)
+    middle_yaw_deg: list[PositiveFloat | None] = Field([0.4, 0.5, 0.6, None], min_length=1)  # deg
+    fine_m: list[PositiveFloat | None] = Field([0.08, 0.09, 0.10, None], min_length=1)  # m, x and y, final level
+    availability_slack_pct: float = Field(0.0, ge=0.0, le=100.0)  # points of availability a rule may give up
+    rms_scale_m: float = Field(0.10, gt=0.0)  # accuracy scales: horizontal RMS, m
+    lateral_scale_m: float = Field(0.05, gt=0.0)  # lateral RMS, m
+    yaw_scale_deg: float = Field(0.10, gt=0.0)  # yaw RMS, deg
+
+    def rules(self, levels: int) -> np.ndarray:
+        """(M, levels, 3) candidate limits (m, m, rad; inf: unchecked): coarse x candidates,
+        the middle levels (x = y, yaw), the final level (x = y)."""
+        def inf(v: float | None) -> float:
+            return math.inf if v is None else float(v)
+        coarse = np.array(DEFAULT_NA_MAX_STD[0].values())
+        out = []
+        for c, m, my, f in itertools.product(self.coarse_scales, self.middle_m, self.middle_yaw_deg, self.fine_m):
+            rule = np.full((levels, 3), math.inf)
+            rule[0] = coarse * inf(c)
+            rule[1:levels - 1] = [inf(m), inf(m), math.radians(inf(my))]
+            if levels > 1:
+                rule[levels - 1, :2] = inf(f)
+            out.append(rule)
+        return np.unique(np.array(out), axis=0)  # fewer levels: duplicate rules collapse
+
+    def scales(self) -> AccuracyScales:
+        """The accuracy score's scales."""
+        return AccuracyScales(self.rms_scale_m, self.lateral_scale_m, self.yaw_scale_deg)
+
+
 class CalibrationConfig(StrictModel):
     """The covariance calibration after training."""
 
@@ -93,6 +139,7 @@ class CalibrationConfig(StrictModel):
     # on): when given, the pairs come from its whole route and ``segment`` is not used
     spacing_m: float = Field(1.0, gt=0.0)  # m between cached online frames of the validation strip
     seed_offset: int = 1_000_003  # pairs drawn from seed + this (not the training stream)
+    na_search: NaSearchConfig = NaSearchConfig()  # N/A limits chosen on frames never trained on
 
 
 class TrainConfig(StrictModel):
@@ -412,13 +459,14 @@ def _copy_atomic(src: Path, dst: Path) -> None:
 def calibration_record(lfe: LFE, wfm: WFM, data_dir: str | Path, conf: TrainConfig, work: Path,
                        device: torch.device, progress: bool = True) -> dict[str, Any]:
     """Build (or keep) the cache of ``calibration.segment`` (or of the whole route of
-    ``calibration.data_dir``), fit there, and return the sidecar's ``calibration`` entry (factor,
-    spread model, the frames' errors and N/A statistics). With calibration data and the spread
-    method the model's shape comes from ``calibration.segment`` and its factor from the
-    calibration data (:func:`~.calibration.rescale`)."""
+    ``calibration.data_dir``), choose the N/A limits there when its frames were never trained on
+    (``calibration.na_search``), fit on the frames they accept, and return the sidecar's
+    ``calibration`` entry (factor, spread model, N/A limits, the frames' errors and N/A
+    statistics). With calibration data and the spread method the model's shape comes from
+    ``calibration.segment`` and its factor from the calibration data (:func:`~.calibration.rescale`)."""
     c = conf.calibration
 
-    def samples(segment: str) -> tuple[TrainingCache, np.ndarray, np.ndarray, dict]:
+    def samples(segment: str) -> tuple[TrainingCache, np.ndarray, np.ndarray, np.ndarray]:
         if segment == "training":
             cache_dir = work / "cache"
             build_cache(data_dir, conf.data, cache_dir, progress=progress)
@@ -432,17 +480,29 @@ def calibration_record(lfe: LFE, wfm: WFM, data_dir: str | Path, conf: TrainConf
         return (cache, *calibration_samples(lfe, wfm, cache, conf, work, device, progress))
 
     segment = "all" if c.data_dir is not None else c.segment
-    cache, err, covs, stats = samples(segment)
-    extra: dict[str, Any] = {}
+    cache, err, covs, stds = samples(segment)
+    limits, search = _configured_na_limits(len(wfm.levels)), None
+    if segment != "training" and c.na_search.enabled:  # frames never trained on choose the limits
+        chosen, search = choose_na_limits(err, stds, c.na_search, limits)
+        search["applied"] = c.na_search.apply
+        limits = chosen if c.na_search.apply else limits
+    ok = _accepted(stds, limits)
+    stats = segment_statistics(err, stds, ok)
+    log.info("calibration frames (%s): %s", cache.meta.get("segment", "training"), stats)
+    extra: dict[str, Any] = {} if search is None else {"na_search": search}
     if segment == "all" and c.method == "spread":
-        _, shape_err, shape_covs, shape_stats = samples(c.segment)
-        shape = calibrate(shape_err, shape_covs, "spread")
-        cal = rescale(err, covs, shape.spread)
+        _, shape_err, shape_covs, shape_stds = samples(c.segment)
+        shape_ok = _accepted(shape_stds, limits)
+        shape = calibrate(*_fit_frames(shape_err, shape_covs, shape_ok), "spread")
+        cal = rescale(*_fit_frames(err, covs, ok), shape.spread)
         extra["spread_shape"] = {"segment": c.segment, "samples": shape.samples, "factor": shape.factor,
-                                 "nees_before": shape.before.as_dict(), "segment_errors": shape_stats}
+                                 "nees_before": shape.before.as_dict(),
+                                 "segment_errors": segment_statistics(shape_err, shape_stds, shape_ok)}
     else:
-        cal = calibrate(err, covs, c.method)
+        cal = calibrate(*_fit_frames(err, covs, ok), c.method)
     log.info("calibration factor %.3g (%s on %d %s frames)", cal.factor, cal.method, cal.samples, segment)
+    if search is not None and c.na_search.apply:  # the limits the localizer takes for these weights
+        extra["na_max_std"] = limits_record(limits)
     return {**cal.as_dict(), "segment": segment, "data_dir": c.data_dir,
             "segment_m": [round(cache.meta.get("begin_m", 0.0), 1),
                           round(cache.meta.get("end_m", cache.meta["training_end_m"]), 1)],
@@ -465,7 +525,8 @@ def recalibrate(conf: TrainConfig, data_dir: str | Path, weights: str | Path, ou
     t = time.perf_counter()
     calib = calibration_record(lfe, wfm, data_dir, conf, work, device, progress)
     calib["recalibrated"] = {"command": command, "seconds": round(time.perf_counter() - t, 1),
-                             "previous": {k: sidecar.get("calibration", {}).get(k) for k in ("factor", "method", "segment")}}
+                             "previous": {k: sidecar.get("calibration", {}).get(k)
+                                          for k in ("factor", "method", "segment", "na_max_std")}}
     if out != weights:
         out.parent.mkdir(parents=True, exist_ok=True)
         _copy_atomic(weights, out)
@@ -474,10 +535,10 @@ def recalibrate(conf: TrainConfig, data_dir: str | Path, weights: str | Path, ou
 
 
 def calibration_samples(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainConfig, work: Path,
-                        device: torch.device, progress: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Map of the cache's map frames, the localizer (factor 1) on fresh pairs of its online
-    frames: the errors (N, 3) and uncalibrated covariances (N, 3, 3) of the frames the online
-    N/A check accepts, and the frames' statistics."""
+                        device: torch.device, progress: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Map of the cache's map frames, the localizer (factor 1, no N/A check) on fresh pairs of its
+    online frames: the errors (N, 3) (m, m, rad), uncalibrated covariances (N, 3, 3) and raw
+    marginal stds per cascade level (N, levels, 3) of every frame that reached the matcher."""
     map_path = work / "calibration_map.db"
     mconf = conf.mapping.model_copy(update={"cameras": list(cache.camera_order), "sift": False})
 
@@ -494,15 +555,11 @@ def calibration_samples(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainCon
                           conf.seed + conf.calibration.seed_offset, conf.data.cameras)
     errors, covs, level_stds = [], [], []
     with MapDB.open(map_path) as db:
-        # the packaged online settings, factor 1 and N/A limits kept aside: every frame yields
-        # its raw covariance; the fit uses the frames the online check would accept
+        # the packaged online settings with factor 1 and no N/A check: every frame yields its raw
+        # covariance; the caller applies the N/A limits
         lconf = load_localizer_config(None, {"calibration_factor": 1.0, "device": str(device),
-                                             "num_threads": conf.num_threads})
-        limits = lconf.na_max_std
-        loc = Localizer(db, (lfe, wfm, {}), lconf.model_copy(update={"na_max_std": []}))
-        check = [np.array(lim.values()) for lim in limits]
-        if len(check) > len(wfm.levels):
-            raise ConfigError(f"localizer na_max_std: {len(check)} entries, the matcher has {len(wfm.levels)} levels")
+                                             "num_threads": conf.num_threads, "na_max_std": []})
+        loc = Localizer(db, (lfe, wfm, {}), lconf)
         for i in tqdm(range(conf.calibration.frames), desc="calibrate", disable=not progress, leave=False):
             p = sampler.pair(i)
             frame = CameraFrame(0, p.camera.name, p.online, p.camera)
@@ -514,51 +571,88 @@ def calibration_samples(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainCon
             covs.append(vm.covariance)  # factor 1: raw volume covariance + floor
     if not errors:
         raise InputError("calibration: no calibration frame reached the matcher")
-    err, stds = np.array(errors), np.array(level_stds)
-    ok = ~over_limits(stds, check).any(axis=(-2, -1))
-    stats = {"frames": len(ok), "available_pct": float(100 * ok.mean()),
-             "rms_x_m": _rms(err[ok, 0]), "rms_y_m": _rms(err[ok, 1]), "rms_yaw_deg": math.degrees(_rms(err[ok, 2])),
-             "rms_x_all_m": _rms(err[:, 0]), "rms_y_all_m": _rms(err[:, 1]),
-             "rms_yaw_all_deg": math.degrees(_rms(err[:, 2])),
-             # quantiles (50, 90, 99 %) of each level's marginal std (m, m, deg): where the N/A
-             # limits of configs/visual_meas/localizer.yaml sit in the training distribution
-             "std_quantiles": {f"level{li}": {q: [float(v) for v in np.quantile(
-                 stds[:, li] * [1.0, 1.0, 180.0 / np.pi], float(q) / 100, axis=0)]
-                 for q in ("50", "90", "99")} for li in range(stds.shape[1])},
-             # a middle level exists between the coarse and the final one with >= 3 levels
-             "middle_level_sweep": middle_level_sweep(err, stds, check) if stds.shape[1] >= 3 else []}
-    log.info("calibration frames (%s): %s", cache.meta.get("segment", "training"), stats)
+    return np.array(errors), np.array(covs), np.array(level_stds)
+
+
+def _configured_na_limits(levels: int) -> list[np.ndarray]:
+    """The packaged localizer config's N/A limits (its null: DEFAULT_NA_MAX_STD) as (3,) arrays."""
+    configured = load_localizer_config().na_max_std
+    check = [np.array(lim.values()) for lim in (DEFAULT_NA_MAX_STD if configured is None else configured)]
+    if len(check) > levels:
+        raise ConfigError(f"localizer na_max_std: {len(check)} entries, the matcher has {levels} levels")
+    return check
+
+
+def _accepted(stds: np.ndarray, limits: list[np.ndarray]) -> np.ndarray:
+    """(N,) bool: the frames whose stds (N, levels, 3) pass the N/A limits."""
+    return ~over_limits(stds, limits).any(axis=(-2, -1))
+
+
+def choose_na_limits(errors: np.ndarray, stds: np.ndarray, search: NaSearchConfig,
+                     configured: list[np.ndarray]) -> tuple[list[np.ndarray], dict[str, Any]]:
+    """Score the search's grid on the frames (errors (N, 3), stds (N, levels, 3)) and return the
+    chosen limits, one (3,) per level (the configured ones, padded, when no candidate keeps as
+    many frames, at least max(10, 10 %) of them, and is more accurate), with a record for the
+    JSON: the configured and the chosen rule's figures and the most accurate candidates."""
+    levels = stds.shape[1]
+    base = np.full((1, levels, 3), math.inf)
+    for li, lim in enumerate(configured):
+        base[0, li] = lim
+    rules = np.concatenate([base, search.rules(levels)])  # 0: the configured rule
+    rows = na_rule_rows(errors, stds, rules)
+    scales = search.scales()
+    floor = max(rows[0]["available_pct"] - search.availability_slack_pct,
+                100.0 * max(10, 0.1 * len(errors)) / max(len(errors), 1))  # too few frames: no fit either
+
+    def entry(i: int) -> dict[str, Any]:
+        return {"na_max_std": limits_record(list(rules[i])), "score": scales.score(rows[i]), **rows[i]}
+
+    kept = sorted((i for i in range(1, len(rows))
+                   if rows[i]["available_pct"] >= floor and np.isfinite(scales.score(rows[i]))),
+                  key=lambda i: scales.score(rows[i]))
+    pick = choose_na_rule(rows, scales, floor)
+    if pick is None:
+        log.warning("N/A search: no rule keeps %.0f %% of the %d calibration frames; keeping the configured "
+                    "limits", floor, len(errors))
+        pick = 0
+    record = {"frames": int(len(errors)), "candidates": int(len(rules) - 1), "min_available_pct": floor,
+              "scales": {"rms_m": search.rms_scale_m, "lateral_rms_m": search.lateral_scale_m,
+                         "yaw_rms_deg": search.yaw_scale_deg},
+              "configured": entry(0), "chosen": entry(pick), "best": [entry(i) for i in kept[:12]]}
+    log.info("N/A search: %s", record["chosen"])
+    # every level kept (null: unchecked), so the localizer checks exactly what was scored here
+    return list(rules[pick]), record
+
+
+def limits_record(limits: list[np.ndarray]) -> list[dict[str, float | None]]:
+    """JSON form of per-level limits (m, m, rad; inf: unchecked) as StdLimit fields (m, m, deg;
+    null: unchecked), to 6 significant digits."""
+    def val(v: float, deg: bool = False) -> float | None:
+        return float(f"{math.degrees(v) if deg else v:.6g}") if math.isfinite(v) else None
+    return [{"x_m": val(lim[0]), "y_m": val(lim[1]), "yaw_deg": val(lim[2], True)} for lim in limits]
+
+
+def segment_statistics(err: np.ndarray, stds: np.ndarray, ok: np.ndarray) -> dict[str, Any]:
+    """Availability and errors of calibration frames (errors (N, 3), stds (N, levels, 3), ok (N,)
+    the frames the N/A limits accept), with the quantiles of each level's std."""
+    return {"frames": len(ok), "available_pct": float(100 * ok.mean()),
+            "rms_x_m": _rms(err[ok, 0]), "rms_y_m": _rms(err[ok, 1]), "rms_yaw_deg": math.degrees(_rms(err[ok, 2])),
+            "rms_x_all_m": _rms(err[:, 0]), "rms_y_all_m": _rms(err[:, 1]),
+            "rms_yaw_all_deg": math.degrees(_rms(err[:, 2])),
+            # quantiles (50, 90, 99 %) of each level's marginal std (m, m, deg): where the N/A
+            # limits sit in the distribution
+            "std_quantiles": {f"level{li}": {q: [float(v) for v in np.quantile(
+                stds[:, li] * [1.0, 1.0, 180.0 / np.pi], float(q) / 100, axis=0)]
+                for q in ("50", "90", "99")} for li in range(stds.shape[1])}}
+
+
+def _fit_frames(err: np.ndarray, covs: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The frames the fit uses: those the N/A limits accept (all, with a warning, when too few)."""
     if ok.sum() < max(10, 0.1 * len(ok)):
         log.warning("calibration: only %d of %d frames pass the N/A check; fitting on all of them",
                     int(ok.sum()), len(ok))
-        ok[:] = True
-    return err[ok], np.array(covs)[ok], stats
-
-
-MIDDLE_LEVEL_LIMITS_M = (0.16, 0.18, 0.20, 0.22, 0.24, 0.26, 0.28, 0.30, 0.35, math.inf)
-
-
-def middle_level_sweep(errors: np.ndarray, std_levels: np.ndarray, limits: list[np.ndarray],
-                       candidates_m: tuple[float, ...] = MIDDLE_LEVEL_LIMITS_M) -> list[dict[str, float | None]]:
-    """What the N/A check keeps of the calibration frames for each candidate x and y limit (m)
-    on cascade level 1 (the middle of three), the other limits as configured: available %,
-    horizontal / lateral RMS (m), yaw RMS (deg) and max horizontal error (m) of the accepted
-    frames (NaN where none is). errors (N, 3) (m, m, rad), std_levels (N, levels >= 2, 3): every
-    frame that reached the matcher. The strict preset's limit
-    (configs/visual_meas/localizer_strict.yaml) is the loosest one whose accepted frames meet the
-    RMS and lateral targets on the calibration town."""
-    lims = [np.array(v, dtype=float) for v in limits] + [np.full(3, math.inf)] * max(0, 2 - len(limits))
-    yaw_limit = lims[1][2]
-    rows: list[dict[str, float | None]] = []
-    for c in candidates_m:
-        lims[1] = np.array([c, c, yaw_limit])
-        ok = ~over_limits(std_levels, lims).any(axis=(-2, -1))
-        e = errors[ok]
-        h = np.hypot(e[:, 0], e[:, 1])
-        rows.append({"limit_m": c if math.isfinite(c) else None, "available_pct": float(100 * ok.mean()),
-                     "rms_m": _rms(h), "lateral_rms_m": _rms(e[:, 1]), "yaw_rms_deg": math.degrees(_rms(e[:, 2])),
-                     "max_m": float(h.max()) if len(h) else math.nan})
-    return rows
+        return err, covs
+    return err[ok], covs[ok]
 
 
 def _rms(v: np.ndarray) -> float:

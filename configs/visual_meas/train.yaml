@@ -56,6 +56,21 @@ calibration:                 # covariance factor fitted after training (alone: d
                              # held-out NEES 0.92 with it vs 4.38, README)
   spacing_m: 1.0             # m between the validation strip's cached online frames
   seed_offset: 1000003       # calibration pairs come from seed + this
+  na_search:                 # N/A limits chosen on calibration frames never trained on (calibration data
+                             # or the validation strip; not on training frames): of this grid, the most
+                             # accurate rule that keeps as many frames as localizer.yaml's check
+    enabled: true            # search and record it (weights JSON: calibration.na_search)
+    apply: false             # true: the localizer takes the chosen limits (calibration.na_max_std) and the
+                             # factor is fitted under them; off by default: in closed loop the chosen rule
+                             # let the wet road diverge (README, "The N/A check")
+    coarse_scales: [1.0, 1.2, 1.5, null]   # x the coarse limits 0.8 m, 0.6 m, 1.1 deg (null: unchecked)
+    middle_m: [0.20, 0.22, 0.24, 0.26, 0.28, 0.30, null]   # m, x and y of the middle level(s)
+    middle_yaw_deg: [0.4, 0.5, 0.6, null]  # deg, middle level(s)
+    fine_m: [0.08, 0.09, 0.10, null]       # m, x and y of the final level
+    availability_slack_pct: 0.0  # points of availability a rule may give up against the configured check
+    rms_scale_m: 0.10        # accuracy = horizontal RMS / this + lateral RMS / lateral_scale_m + yaw RMS /
+    lateral_scale_m: 0.05    # yaw_scale_deg over the kept frames (the issue's one-camera targets)
+    yaw_scale_deg: 0.10
 mapping:                     # the calibration map (as build-map; cameras follow data.cameras)
   spacing_m: 3.0
   keypoints: wfps

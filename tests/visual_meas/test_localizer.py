@@ -13,7 +13,7 @@ from scipy.stats import chi2
 from da4ad.io.errors import InputError
 from da4ad.io.records import CameraFrame
 from da4ad.visual_meas.calibration import calibrate, fit_factor, nees, nees_report, rescale
-from da4ad.visual_meas.localizer import (Localizer, LocalizerConfig, image_problem, load_network, over_limits,
+from da4ad.visual_meas.localizer import (DEFAULT_NA_MAX_STD, Localizer, LocalizerConfig, image_problem, load_network, over_limits,
                                          read_tensors)
 from da4ad.visual_meas.mapdb import MapDB, MapKeypoints
 from vm_sim import fresh_weights
@@ -284,7 +284,29 @@ def test_strict_preset_adds_only_the_middle_level_check() -> None:
     from da4ad.visual_meas.localizer import load_localizer_config
     base = load_localizer_config()
     strict = load_localizer_config(preset_path("visual_meas", "localizer_strict"))
-    assert len(base.na_max_std) == 1 and len(strict.na_max_std) == 2
-    assert strict.na_max_std[0] == base.na_max_std[0]
+    assert base.na_max_std is None and len(strict.na_max_std) == 2  # the default: the weights' limits
+    assert strict.na_max_std[0] == DEFAULT_NA_MAX_STD[0]
     assert strict.na_max_std[1].values()[:2] == (0.24, 0.24)
     assert strict.model_dump(exclude={"na_max_std"}) == base.model_dump(exclude={"na_max_std"})
+
+
+def test_na_limits_from_config_weights_or_default(synthetic_map, tmp_path) -> None:
+    """The N/A limits: an explicit config list wins; null takes the weights' JSON
+    (calibration.na_max_std, chosen by da4ad calibrate); without one, DEFAULT_NA_MAX_STD; a
+    malformed JSON entry is a one-line InputError."""
+    from da4ad.visual_meas.localizer import write_sidecar
+    path = synthetic_map[0]
+    weights = fresh_weights(tmp_path / "w.safetensors", calibration_factor=1.0)
+    with Localizer(path, weights) as loc:
+        assert loc.na_source == "default" and loc.na_limits == list(DEFAULT_NA_MAX_STD)
+    write_sidecar(weights, {"calibration": {"factor": 1.0, "na_max_std": [
+        {"x_m": None, "y_m": None, "yaw_deg": None}, {"x_m": 0.26, "y_m": 0.26, "yaw_deg": 0.5}]}})
+    with Localizer(path, weights) as loc:
+        assert loc.na_source == "weights" and len(loc.na_limits) == 2
+        assert loc.na_limits[0].values() == (math.inf,) * 3
+        assert loc.na_limits[1].values() == pytest.approx((0.26, 0.26, math.radians(0.5)))
+    with Localizer(path, weights, {"na_max_std": [{"x_m": 0.5}]}) as loc:
+        assert loc.na_source == "config" and loc.na_limits[0].values()[0] == 0.5
+    write_sidecar(weights, {"calibration": {"factor": 1.0, "na_max_std": [{"x_m": -1.0}]}})
+    with pytest.raises(InputError, match="calibration.na_max_std"):
+        Localizer(path, weights)

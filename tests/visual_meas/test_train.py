@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 
 import numpy as np
 import pytest
@@ -16,8 +17,10 @@ from da4ad.io.errors import InputError
 from da4ad.visual_meas.dataset import (MAX_MAP_LEAD_M, DataConfig, PairSampler, SamplerConfig, TrainingCache,
                                       build_cache, offset_transform)
 from da4ad.visual_meas.geometry import project_world_points
-from da4ad.visual_meas.localizer import load_network, read_sidecar
-from da4ad.visual_meas.train import OptimConfig, learning_rate, load_train_config, recalibrate
+from da4ad.visual_meas.calibration import AccuracyScales, choose_na_rule, na_rule_rows
+from da4ad.visual_meas.localizer import Localizer, load_network, over_limits, read_sidecar
+from da4ad.visual_meas.mapdb import MapDB
+from da4ad.visual_meas.train import NaSearchConfig, OptimConfig, learning_rate, load_train_config, recalibrate
 from vm_sim import fresh_weights
 
 
@@ -202,9 +205,11 @@ def test_validation_strip_cache_and_recalibrate(sim_data, tmp_path) -> None:
     assert cal["recalibrated"]["command"] == "da4ad calibrate X"
     assert cal["recalibrated"]["previous"]["factor"] == 1.0
     assert read_sidecar(weights)["calibration"] == {"factor": 1.0}  # the input is left alone
-    sweep = cal["segment_errors"]["middle_level_sweep"]
-    assert [r["limit_m"] for r in sweep] == [*train_mod.MIDDLE_LEVEL_LIMITS_M[:-1], None]
-    assert [r["available_pct"] for r in sweep] == sorted(r["available_pct"] for r in sweep)  # looser keeps more
+    search = cal["na_search"]  # frames never trained on choose N/A limits: recorded, not applied by default
+    assert search["candidates"] == len(NaSearchConfig().rules(len(load_network(out)[1].levels)))
+    assert search["applied"] is False and "na_max_std" not in cal
+    assert search["frames"] < 10 and search["chosen"] == search["configured"]  # a rule must keep 10 frames
+    assert search["configured"]["na_max_std"][0] == {"x_m": 0.8, "y_m": 0.6, "yaw_deg": 1.1}
 
     no_margin = conf.data.model_copy(update={"split": conf.data.split.model_copy(update={"held_out_margin_m": 0.0})})
     with pytest.raises(InputError, match="no validation strip"):
@@ -264,6 +269,7 @@ def test_calibrate_cli(sim_data, tmp_path, capsys) -> None:
     # a calibration data set of its own: the factor from its whole route, the spread's shape from
     # the training segment (no validation strip needed)
     conf["calibration"]["segment"] = "training"
+    conf["calibration"]["na_search"] = {"apply": True}  # the chosen N/A limits go into the JSON
     (tmp_path / "own.yaml").write_text(yaml.safe_dump(conf))
     good = ["calibrate", str(sim_data), "--calibration-data", str(sim_data), "--weights", str(weights),
             "--config", str(tmp_path / "own.yaml"), "--out", str(tmp_path / "c.safetensors"),
@@ -275,23 +281,82 @@ def test_calibrate_cli(sim_data, tmp_path, capsys) -> None:
     assert cal["segment_m"][0] == 0.0 and "--calibration-data" in cal["recalibrated"]["command"]
     assert cal["method"] == "spread" and cal["spread_shape"]["segment"] == "training"
     assert cal["spread_shape"]["samples"] >= 1
+    assert cal["na_search"]["applied"] is True and cal["na_max_std"] == cal["na_search"]["chosen"]["na_max_std"]
+    with MapDB.open(tmp_path / "work3" / "calibration_map.db") as db, \
+            Localizer(db, tmp_path / "c.safetensors") as loc:  # the localizer takes them
+        assert loc.na_source == "weights"
+        assert train_mod.limits_record([np.array(v.values()) for v in loc.na_limits]) == cal["na_max_std"]
 
 
-def test_middle_level_sweep() -> None:
-    """Frames whose middle level is flat (std 0.3 m) are the gross errors: a middle-level limit
-    below 0.3 m rejects exactly them; the coarse limit still applies at every candidate."""
+def test_na_search_takes_the_most_accurate_rule_keeping_as_many_frames() -> None:
+    """Frames whose middle level is flat (std 0.3 m) are the gross errors. With a coarse limit
+    looser than the configured one the grid keeps as many frames as the configured check while
+    rejecting exactly them: that rule is chosen; the record lists it and the configured rule.
+    When no candidate is more accurate at that availability, or no rule keeps 10 % of the
+    frames, the configured limits stay."""
     rng = np.random.default_rng(0)
     n = 200
     stds = np.full((n, 3, 3), 0.05)
     stds[:, 0] = [0.3, 0.3, 0.01]
     err = rng.normal(0.0, 0.02, (n, 3))
+    err[:, 2] *= 0.01  # rad
     bad = np.arange(n) % 10 == 0  # 10 %: a flat middle level and a 1 m error
     stds[bad, 1, :2] = 0.3
     err[bad, 0] = 1.0
-    stds[1, 0, 0] = 0.9  # one frame over the coarse limit
-    coarse = [np.array([0.8, 0.6, 0.02])]
-    rows = {r["limit_m"]: r for r in train_mod.middle_level_sweep(err, stds, coarse, (0.2, 0.35, np.inf))}
-    assert rows[0.2]["available_pct"] == pytest.approx(100 * (n - bad.sum() - 1) / n)
-    assert rows[0.2]["rms_m"] < 0.05 and rows[0.2]["max_m"] < 0.2
-    assert rows[0.35]["available_pct"] == rows[None]["available_pct"] == pytest.approx(100 * (n - 1) / n)
-    assert rows[None]["max_m"] > 1.0
+    over = np.flatnonzero(~bad)[:bad.sum()]
+    stds[over, 0, 0] = 0.9  # as many good frames over the configured coarse limit (0.8 m) only
+    search = NaSearchConfig()
+    rules = search.rules(3)
+    assert rules.shape == (4 * 7 * 4 * 4, 3, 3)
+    configured = [np.array([0.8, 0.6, math.radians(1.1)])]
+    limits, record = train_mod.choose_na_limits(err, stds, search, configured)
+    chosen, base = record["chosen"], record["configured"]
+    assert base["available_pct"] == pytest.approx(90.0) and base["max_m"] > 1.0  # the gross errors pass
+    assert chosen["available_pct"] == pytest.approx(90.0) and chosen["rms_m"] < 0.05 and chosen["max_m"] < 0.2
+    ok = ~over_limits(stds, limits).any(axis=(-2, -1))
+    assert ok.tolist() == (~bad).tolist()
+    assert limits[0][0] > 0.9 and limits[1][0] < 0.3 and chosen["na_max_std"] == train_mod.limits_record(limits)
+    assert len(limits) == 3  # every level recorded (null: unchecked): the localizer checks what was scored
+    assert record["candidates"] == len(rules) and record["best"][0]["score"] == chosen["score"] < base["score"]
+    assert record["min_available_pct"] == pytest.approx(90.0)
+
+    flat = stds.copy()
+    flat[:, 1, :2] = 0.3  # every middle level flat: no candidate both keeps 90 % and beats the coarse check
+    flat[:, 0, 0] = 0.5
+    flat[bad, 0, 0] = 0.9
+    coarse_only = search.model_copy(update={"coarse_scales": [1.0]})
+    limits, record = train_mod.choose_na_limits(err, flat, coarse_only, configured)
+    assert np.array_equal(limits[0], configured[0]) and np.isinf(limits[1:]).all()
+    assert record["chosen"]["na_max_std"] == record["configured"]["na_max_std"]
+
+    blank = np.full_like(stds, np.nan)  # no frame passes any rule (a broken network): configured limits
+    limits, record = train_mod.choose_na_limits(err, blank, search, configured)
+    assert np.array_equal(limits[0], configured[0]) and record["chosen"]["available_pct"] == 0.0
+    assert record["best"] == [] and record["min_available_pct"] == pytest.approx(10.0)
+
+
+def test_na_rule_rows_and_grids() -> None:
+    err = np.array([[0.3, 0.4, 0.0], [0.0, 1.0, 0.01], [2.0, 0.0, 0.0]])
+    stds = np.array([[[0.1, 0.1, 0.1]], [[0.2, 0.2, 0.2]], [[np.nan, 0.1, 0.1]]])
+    rows = na_rule_rows(err, stds, np.array([[[0.15, np.inf, np.inf]], [[np.inf] * 3], [[0.01, 1, 1]]]))
+    assert rows[0]["available_pct"] == pytest.approx(100 / 3) and rows[0]["rms_m"] == pytest.approx(0.5)
+    assert rows[1]["available_pct"] == pytest.approx(200 / 3)  # a NaN std fails every limit
+    assert rows[1]["rms_m"] == pytest.approx(math.sqrt((0.25 + 1.0) / 2))
+    assert rows[1]["yaw_rms_deg"] == pytest.approx(math.degrees(0.01 / math.sqrt(2)))
+    assert rows[1]["max_m"] == pytest.approx(1.0)
+    assert rows[2]["available_pct"] == 0.0 and math.isnan(rows[2]["rms_m"]) and math.isnan(rows[2]["max_m"])
+    scales = AccuracyScales(rms_m=0.1, lateral_rms_m=0.1, yaw_rms_deg=1.0)
+    assert scales.score(rows[1]) == pytest.approx(10 * rows[1]["rms_m"] + 10 * rows[1]["lateral_rms_m"]
+                                                  + rows[1]["yaw_rms_deg"])
+    assert choose_na_rule(rows, scales, 0.0) == 0  # the most accurate of all (row 2 keeps nothing)
+    assert choose_na_rule(rows, scales, 50.0) == 1  # the only one keeping half the frames
+    assert choose_na_rule(rows, scales, 90.0) is None
+    with pytest.raises(ValueError, match="rules"):
+        na_rule_rows(err, stds, np.ones((1, 2, 3)))
+    two = NaSearchConfig(coarse_scales=[1.0], middle_m=[0.2, None], middle_yaw_deg=[None], fine_m=[0.1, None]).rules(2)
+    assert two.shape == (2, 2, 3)  # no middle level: its candidates collapse
+    assert np.isinf(two[:, 1, 2]).all() and sorted(two[:, 1, 0].tolist()) == [0.1, math.inf]
+    with pytest.raises(ValueError):
+        NaSearchConfig(middle_m=[-0.1])
+    with pytest.raises(ValueError):
+        NaSearchConfig(fine_m=[])
