@@ -133,8 +133,7 @@ class VisualMeasurement:
     offset: (3,) (dx longitudinal, dy lateral, dyaw) in the body frame of the prior (m, m, rad):
         the estimated pose is prior composed with offset.
     covariance: (3, 3) of the offset, in the prior's body frame (m^2, m rad, rad^2).
-    available: False when the N/A check fired; reason says why ("" when available, or why the
-        covariance of an available but weak answer was widened).
+    available: False when the N/A check fired; reason says why ("" when available).
     marginals: optional per-axis distributions {"x": (n,), "y": (n,), "yaw": (n,)} and their
         support {"x_grid": ...}; timings: milliseconds per stage.
     """

@@ -18,10 +18,7 @@
    (:mod:`.calibration`; shipped in the weights' JSON);
 7. N/A when a level's marginal standard deviation exceeds its limit (the paper's check on the
    variance of P(dz)): the config's ``na_max_std``, else the limits ``da4ad calibrate`` chose for
-   the weights (their JSON), else DEFAULT_NA_MAX_STD (the coarse level only);
-8. a weak answer when a level's std exceeds its ``weak_max_std`` limit (config, else the
-   weights' JSON, else none): available, with the middle level's marginal variances as the
-   covariance (its basin was unsure, so the final level's sharp peak may sit in the wrong place).
+   the weights (their JSON), else DEFAULT_NA_MAX_STD (the coarse level only).
 
 Timings per stage (ms) come back in the measurement.
 
@@ -191,10 +188,6 @@ class LocalizerConfig(StrictModel):
     # level means the coarse level's basin was wrong, and the fine level is then confidently off.
     # None: the limits `da4ad calibrate` chose for the weights (their JSON), else DEFAULT_NA_MAX_STD.
     na_max_std: list[StdLimit] | None = None
-    # Limits past which an answer that passed the N/A check is weak: still available, but with
-    # the middle level's marginal variances (level -2, raw) as its covariance instead of the final
-    # level's. None: the weights' JSON (calibration.weak_max_std), else no weak answers.
-    weak_max_std: list[StdLimit] | None = None
     extra_floor: StdLimit = StdLimit()  # added std floor per axis, before calibration
     calibration_factor: float | None = Field(None, gt=0.0)  # None: the weights' JSON (1.0 if none)
     num_threads: int = Field(2, ge=1)  # torch CPU threads
@@ -287,37 +280,30 @@ class Localizer:
         else:
             self.calibration_factor, self.spread_model = calibration_from_dict(
                 self.weights_info.get("calibration", {}))
-        self.na_limits, self.na_source = self._resolve_limits("na_max_std", list(DEFAULT_NA_MAX_STD))
-        self.weak_limits, self.weak_source = self._resolve_limits("weak_max_std", [])
-        levels = len(self.wfm.levels)
-        for key, lims, source in (("na_max_std", self.na_limits, self.na_source),
-                                  ("weak_max_std", self.weak_limits, self.weak_source)):
-            if len(lims) > levels:
-                raise ConfigError(f"{key} ({source}): {len(lims)} entries, the matcher has {levels} levels")
-        if self.weak_limits and levels < 2:
-            raise ConfigError(f"weak_max_std ({self.weak_source}): weak answers need a cascade of two or more levels")
+        self.na_limits, self.na_source = self._resolve_na_limits()
+        if len(self.na_limits) > len(self.wfm.levels):
+            raise ConfigError(f"na_max_std ({self.na_source}): {len(self.na_limits)} entries, the matcher has "
+                              f"{len(self.wfm.levels)} levels")
         self._na = [np.array(s.values()) for s in self.na_limits]
-        self._weak = [np.array(s.values()) for s in self.weak_limits]
         gx, gy, gyaw = self.wfm.grid(len(self.wfm.levels) - 1, torch.float64)
         cells = np.array([float(g[1] - g[0]) for g in (gx, gy, gyaw)])
         extra = np.array([v if math.isfinite(v) else 0.0 for v in cfg.extra_floor.values()])
         self.floor = cells ** 2 / 12.0 + extra ** 2  # (3,) variances: quantization + extra
         self._cache: OrderedDict[tuple, tuple] = OrderedDict()
 
-    def _resolve_limits(self, key: str, default: list[StdLimit]) -> tuple[list[StdLimit], str]:
-        """The std limits of ``key`` (na_max_std, weak_max_std) and where they come from: "config",
-        "weights" (the JSON's calibration.<key>) or "default"."""
-        configured = getattr(self.config, key)
-        if configured is not None:
-            return list(configured), "config"
-        chosen = self.weights_info.get("calibration", {}).get(key)
+    def _resolve_na_limits(self) -> tuple[list[StdLimit], str]:
+        """The N/A limits and where they come from: "config", "weights" (the JSON's
+        calibration.na_max_std) or "default" (DEFAULT_NA_MAX_STD)."""
+        if self.config.na_max_std is not None:
+            return list(self.config.na_max_std), "config"
+        chosen = self.weights_info.get("calibration", {}).get("na_max_std")
         if chosen is not None:
             try:
                 return na_limits_from_dict(chosen), "weights"
             except (TypeError, ValueError) as err:
-                raise InputError(f"weights JSON: calibration.{key} is not a list of "
+                raise InputError(f"weights JSON: calibration.na_max_std is not a list of "
                                  f"{{x_m, y_m, yaw_deg}} limits ({str(err).splitlines()[0]})") from None
-        return default, "default"
+        return list(DEFAULT_NA_MAX_STD), "default"
 
     def _check_map_weights(self, path: Path) -> None:
         """The map's descriptors come from one network: localizing with another one matches
@@ -459,20 +445,13 @@ class Localizer:
         timings["uncertainty_ms"] = (time.perf_counter() - t) * 1e3
         timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
         # 7. the paper's N/A check
-        over = _first_over(stds, self._na)
-        if over:
-            return VisualMeasurement(stamp, prior3, offset, cov, False, f"variance over the limit at {over}",
-                                     names, marginals, timings)
-        # 8. a weak answer: a later level failed its weak limit (its basin was unsure), so the
-        # final level's confident spread is not to be trusted; the middle level's spread is
-        weak = _first_over(stds, self._weak)
-        if weak:
-            src = len(stds) - 2
-            cov = np.diag(stds[src] ** 2 + self.floor)
-            marginals["variance"] = np.diag(cov).copy()
-            return VisualMeasurement(stamp, prior3, offset, cov, True,
-                                     f"weak: variance over the weak limit at {weak}; covariance of level {src}",
-                                     names, marginals, timings)
+        for li, (lim, over) in enumerate(zip(self._na, over_limits(stds, self._na))):
+            if np.any(over):
+                axes = ", ".join(f"{a} {v:.3g}{u} > {m:.3g}{u}" for a, v, m, u, o in zip(
+                    ("x", "y", "yaw"), _display(stds[li]), _display(lim), ("m", "m", "deg"), over) if o)
+                mm = VisualMeasurement(stamp, prior3, offset, cov, False,
+                                       f"variance over the limit at level {li} ({axes})", names, marginals, timings)
+                return mm
         return VisualMeasurement(stamp, prior3, offset, cov, True, "", names, marginals, timings)
 
     # ---- map keypoints -----------------------------------------------------------------------------
@@ -522,16 +501,6 @@ class Localizer:
         if not out:
             return None, counts
         return out, counts
-
-
-def _first_over(stds: np.ndarray, limits: list[np.ndarray]) -> str:
-    """"level i (x 0.31 m > 0.24 m, ...)" for the first level whose raw stds (levels, 3) exceed
-    their limits, "" when none does."""
-    for li, (lim, over) in enumerate(zip(limits, over_limits(stds, limits))):
-        if np.any(over):
-            return f"level {li} (" + ", ".join(f"{a} {v:.3g}{u} > {m:.3g}{u}" for a, v, m, u, o in zip(
-                ("x", "y", "yaw"), _display(stds[li]), _display(lim), ("m", "m", "deg"), over) if o) + ")"
-    return ""
 
 
 def over_limits(std_levels: np.ndarray, limits: Sequence[np.ndarray]) -> np.ndarray:

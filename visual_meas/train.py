@@ -23,8 +23,7 @@
    never trained on; WFPS, as build-map), the localizer on ``calibration.frames`` fresh pairs there;
    on frames never trained on, the N/A limits chosen (``calibration.na_search``: of a grid, the
    most accurate rule that keeps as many frames as the configured check; applied with
-   ``na_search.apply`` as the N/A check or as the weak-answer limits), then the factor fitted on
-   the frames the limits accept (:mod:`.calibration`);
+   ``na_search.apply``), then the factor fitted on the frames the limits accept (:mod:`.calibration`);
 5. the weights (safetensors) and their JSON: configs, the held-out rule and its arc lengths, the
    data used, the loss history, timing, the calibration and the exact command.
 
@@ -91,15 +90,12 @@ class NaSearchConfig(StrictModel):
     (null in a list: that level unchecked). Of the rules that keep at least as many frames as the
     configured check (less ``availability_slack_pct``), the most accurate one is chosen
     (accuracy: the sum of the kept frames' horizontal, lateral and yaw RMS, each over its scale)
-    and recorded; with ``apply`` it goes into the weights' JSON (``calibration.na_max_std`` or
-    ``calibration.weak_max_std``)."""
+    and recorded; with ``apply`` it goes into the weights' JSON (``calibration.na_max_std``)."""
 
     enabled: bool = True  # run the search and record it (calibration.na_search in the JSON)
-    # "na_max_std": write the chosen limits as the N/A check (calibration.na_max_std, which the
-    # localizer then takes); "weak_max_std": as the weak-answer limits (frames past them stay
-    # available with the middle level's covariance); either way the factor is fitted on the frames
-    # they accept. "none": recorded only, the configured check stays (README, "The N/A check")
-    apply: Literal["none", "na_max_std", "weak_max_std"] = "none"
+    apply: bool = False  # also write the chosen limits (calibration.na_max_std, which the localizer then
+    # takes) and fit the factor on the frames they accept; off: the configured check stays (README:
+    # in closed loop the chosen rule let the wet road diverge)
     # factors on the coarse limits of localizer.DEFAULT_NA_MAX_STD
     coarse_scales: list[PositiveFloat | None] = Field([1.0, 1.2, 1.5, None], min_length=1)
     middle_m: list[PositiveFloat | None] = Field([0.20, 0.22, 0.24, 0.26, 0.28, 0.30, None],
@@ -485,26 +481,18 @@ def calibration_record(lfe: LFE, wfm: WFM, data_dir: str | Path, conf: TrainConf
 
     segment = "all" if c.data_dir is not None else c.segment
     cache, err, covs, stds = samples(segment)
-    configured = _configured_na_limits(len(wfm.levels))
-    limits, search = configured, None
+    limits, search = _configured_na_limits(len(wfm.levels)), None
     if segment != "training" and c.na_search.enabled:  # frames never trained on choose the limits
-        chosen, search = choose_na_limits(err, stds, c.na_search, configured)
+        chosen, search = choose_na_limits(err, stds, c.na_search, limits)
         search["applied"] = c.na_search.apply
-        limits = configured if c.na_search.apply == "none" else chosen
-    # the factor is fitted on the answers the localizer will give the final level's covariance:
-    # those within the N/A limits and, with weak-answer limits, within those too
-    fit_limits = [limits, configured] if c.na_search.apply == "weak_max_std" and search is not None else [limits]
-
-    def strong(level_stds: np.ndarray) -> np.ndarray:
-        return np.logical_and.reduce([_accepted(level_stds, lim) for lim in fit_limits])
-
-    ok = strong(stds)
+        limits = chosen if c.na_search.apply else limits
+    ok = _accepted(stds, limits)
     stats = segment_statistics(err, stds, ok)
     log.info("calibration frames (%s): %s", cache.meta.get("segment", "training"), stats)
     extra: dict[str, Any] = {} if search is None else {"na_search": search}
     if segment == "all" and c.method == "spread":
         _, shape_err, shape_covs, shape_stds = samples(c.segment)
-        shape_ok = strong(shape_stds)
+        shape_ok = _accepted(shape_stds, limits)
         shape = calibrate(*_fit_frames(shape_err, shape_covs, shape_ok), "spread")
         cal = rescale(*_fit_frames(err, covs, ok), shape.spread)
         extra["spread_shape"] = {"segment": c.segment, "samples": shape.samples, "factor": shape.factor,
@@ -513,8 +501,8 @@ def calibration_record(lfe: LFE, wfm: WFM, data_dir: str | Path, conf: TrainConf
     else:
         cal = calibrate(*_fit_frames(err, covs, ok), c.method)
     log.info("calibration factor %.3g (%s on %d %s frames)", cal.factor, cal.method, cal.samples, segment)
-    if search is not None and c.na_search.apply != "none":  # what the localizer takes for these weights
-        extra[c.na_search.apply] = limits_record(limits)
+    if search is not None and c.na_search.apply:  # the limits the localizer takes for these weights
+        extra["na_max_std"] = limits_record(limits)
     return {**cal.as_dict(), "segment": segment, "data_dir": c.data_dir,
             "segment_m": [round(cache.meta.get("begin_m", 0.0), 1),
                           round(cache.meta.get("end_m", cache.meta["training_end_m"]), 1)],

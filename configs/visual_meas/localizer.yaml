@@ -12,9 +12,6 @@ na_max_std: null             # the paper's N/A check: raw marginal std limits pe
                              # levels unchecked); null: the limits the weights' JSON names
                              # (calibration.na_max_std: `da4ad calibrate` with na_search.apply), else
                              # that coarse-only check (localizer.DEFAULT_NA_MAX_STD; the shipped weights)
-weak_max_std: null           # limits past which an answer that passed the N/A check is weak: available, with
-                             # the middle level's raw marginal variances as its covariance; null: the
-                             # weights' JSON (calibration.weak_max_std), else none (the shipped weights)
 extra_floor: {x_m: null, y_m: null, yaw_deg: null}  # extra std floor per axis (m, m, deg), before calibration
 calibration_factor: null     # covariance factor; null: the one fitted in training (weights JSON)
 num_threads: 1               # torch CPU threads (2 OpenMP threads on a busy 2-core machine: 1.3 s per LFE pass instead of 35 ms, measured)

@@ -60,9 +60,9 @@ calibration:                 # covariance factor fitted after training (alone: d
                              # or the validation strip; not on training frames): of this grid, the most
                              # accurate rule that keeps as many frames as localizer.yaml's check
     enabled: true            # search and record it (weights JSON: calibration.na_search)
-    apply: none              # none: recorded only | na_max_std: the localizer's N/A check | weak_max_std: its
-                             # weak-answer limits (available, middle level's covariance); both fit the
-                             # factor on the frames the chosen limits accept (README, "The N/A check")
+    apply: false             # true: the localizer takes the chosen limits (calibration.na_max_std) and the
+                             # factor is fitted under them; off by default: in closed loop the chosen rule
+                             # let the wet road diverge (README, "The N/A check")
     coarse_scales: [1.0, 1.2, 1.5, null]   # x the coarse limits 0.8 m, 0.6 m, 1.1 deg (null: unchecked)
     middle_m: [0.20, 0.22, 0.24, 0.26, 0.28, 0.30, null]   # m, x and y of the middle level(s)
     middle_yaw_deg: [0.4, 0.5, 0.6, null]  # deg, middle level(s)

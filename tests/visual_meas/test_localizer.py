@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from da4ad.io.errors import ConfigError, InputError
+from da4ad.io.errors import InputError
 from da4ad.io.records import CameraFrame
 from da4ad.visual_meas.calibration import calibrate, fit_factor, nees, nees_report, rescale
 from da4ad.visual_meas.localizer import (DEFAULT_NA_MAX_STD, Localizer, LocalizerConfig, image_problem, load_network, over_limits,
@@ -107,29 +107,6 @@ def test_na_variance_threshold(synthetic_map) -> None:
         m = loc.localize([CameraFrame(0, "front", _textured(), cam)], poses[0])
     assert not m.available and "variance over the limit at level 0" in m.reason
     assert np.all(np.isfinite(m.covariance))  # the measurement still says what it saw
-
-
-def test_weak_answer_takes_the_middle_levels_variances(synthetic_map) -> None:
-    """Past a weak limit the answer stays available (same offset), but its covariance becomes the
-    middle level's raw marginal variances plus the floor, and the reason says so; without weak
-    limits the same frame keeps the final level's calibrated covariance."""
-    path, weights, cam, poses = synthetic_map
-    frame = [CameraFrame(0, "front", _textured(), cam)]
-    with Localizer(path, weights, LocalizerConfig(na_max_std=[])) as loc:
-        plain = loc.localize(frame, poses[0])
-    weak_cfg = LocalizerConfig(na_max_std=[], weak_max_std=[{}, {}, {"x_m": 1e-6}])
-    with Localizer(path, weights, weak_cfg) as loc:
-        assert loc.weak_source == "config"
-        m = loc.localize(frame, poses[0])
-        floor = loc.floor
-    assert plain.available and plain.reason == ""
-    assert m.available and m.reason.startswith("weak: variance over the weak limit at level 2")
-    np.testing.assert_array_equal(m.offset, plain.offset)
-    middle = plain.marginals["std_levels"][1]
-    np.testing.assert_allclose(m.covariance, np.diag(middle ** 2 + floor), rtol=1e-12)
-    assert np.all(np.linalg.eigvalsh(m.covariance) > 0)
-    with pytest.raises(ConfigError, match="weak_max_std"):
-        Localizer(path, weights, LocalizerConfig(weak_max_std=[{}] * 4))
 
 
 def test_bad_inputs(synthetic_map, tmp_path) -> None:
@@ -330,11 +307,6 @@ def test_na_limits_from_config_weights_or_default(synthetic_map, tmp_path) -> No
         assert loc.na_limits[1].values() == pytest.approx((0.26, 0.26, math.radians(0.5)))
     with Localizer(path, weights, {"na_max_std": [{"x_m": 0.5}]}) as loc:
         assert loc.na_source == "config" and loc.na_limits[0].values()[0] == 0.5
-        assert loc.weak_source == "default" and loc.weak_limits == []
-    write_sidecar(weights, {"calibration": {"factor": 1.0, "weak_max_std": [{}, {"x_m": 0.24, "y_m": 0.24}]}})
-    with Localizer(path, weights) as loc:
-        assert loc.weak_source == "weights" and loc.weak_limits[1].values()[:2] == (0.24, 0.24)
-        assert loc.na_source == "default"
     write_sidecar(weights, {"calibration": {"factor": 1.0, "na_max_std": [{"x_m": -1.0}]}})
     with pytest.raises(InputError, match="calibration.na_max_std"):
         Localizer(path, weights)

@@ -207,7 +207,7 @@ def test_validation_strip_cache_and_recalibrate(sim_data, tmp_path) -> None:
     assert read_sidecar(weights)["calibration"] == {"factor": 1.0}  # the input is left alone
     search = cal["na_search"]  # frames never trained on choose N/A limits: recorded, not applied by default
     assert search["candidates"] == len(NaSearchConfig().rules(len(load_network(out)[1].levels)))
-    assert search["applied"] == "none" and "na_max_std" not in cal and "weak_max_std" not in cal
+    assert search["applied"] is False and "na_max_std" not in cal
     assert search["frames"] < 10 and search["chosen"] == search["configured"]  # a rule must keep 10 frames
     assert search["configured"]["na_max_std"][0] == {"x_m": 0.8, "y_m": 0.6, "yaw_deg": 1.1}
 
@@ -269,7 +269,7 @@ def test_calibrate_cli(sim_data, tmp_path, capsys) -> None:
     # a calibration data set of its own: the factor from its whole route, the spread's shape from
     # the training segment (no validation strip needed)
     conf["calibration"]["segment"] = "training"
-    conf["calibration"]["na_search"] = {"apply": "weak_max_std"}  # the chosen limits go into the JSON
+    conf["calibration"]["na_search"] = {"apply": True}  # the chosen N/A limits go into the JSON
     (tmp_path / "own.yaml").write_text(yaml.safe_dump(conf))
     good = ["calibrate", str(sim_data), "--calibration-data", str(sim_data), "--weights", str(weights),
             "--config", str(tmp_path / "own.yaml"), "--out", str(tmp_path / "c.safetensors"),
@@ -281,12 +281,11 @@ def test_calibrate_cli(sim_data, tmp_path, capsys) -> None:
     assert cal["segment_m"][0] == 0.0 and "--calibration-data" in cal["recalibrated"]["command"]
     assert cal["method"] == "spread" and cal["spread_shape"]["segment"] == "training"
     assert cal["spread_shape"]["samples"] >= 1
-    assert cal["na_search"]["applied"] == "weak_max_std" and "na_max_std" not in cal
-    assert cal["weak_max_std"] == cal["na_search"]["chosen"]["na_max_std"]
+    assert cal["na_search"]["applied"] is True and cal["na_max_std"] == cal["na_search"]["chosen"]["na_max_std"]
     with MapDB.open(tmp_path / "work3" / "calibration_map.db") as db, \
             Localizer(db, tmp_path / "c.safetensors") as loc:  # the localizer takes them
-        assert loc.weak_source == "weights" and loc.na_source == "default"
-        assert train_mod.limits_record([np.array(v.values()) for v in loc.weak_limits]) == cal["weak_max_std"]
+        assert loc.na_source == "weights"
+        assert train_mod.limits_record([np.array(v.values()) for v in loc.na_limits]) == cal["na_max_std"]
 
 
 def test_na_search_takes_the_most_accurate_rule_keeping_as_many_frames() -> None:
