@@ -395,6 +395,9 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
         "maps": {"main": report_dict(read_report(map_path))}, "methods": {}}
     if map_fps:
         result["maps"]["fps"] = report_dict(read_report(map_fps))
+    if locs:  # the N/A limits the DA4AD rows ran with, and where they came from (config, weights, default)
+        loc0 = next(iter(locs.values()))[0]
+        result["na_check"] = {"na_max_std": [lim.model_dump() for lim in loc0.na_limits], "source": loc0.na_source}
     for name, run in runs.items():
         used = [r for r in run.results if r.m.available and np.isfinite(r.nees)]
         v = np.array([r.nees for r in used])

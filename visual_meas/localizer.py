@@ -17,14 +17,16 @@
    final grid) and an optional extra floor, times the calibration factor fitted on training data
    (:mod:`.calibration`; shipped in the weights' JSON);
 7. N/A when a level's marginal standard deviation exceeds its limit (the paper's check on the
-   variance of P(dz)): the config's ``na_max_std``, else the limits ``da4ad calibrate`` chose for
-   the weights (their JSON), else DEFAULT_NA_MAX_STD (the coarse level only).
+   variance of P(dz)): the config's ``na_max_std``, else the limits the weights' JSON names
+   (``da4ad calibrate`` with ``calibration.na_search.apply``), else DEFAULT_NA_MAX_STD (the coarse
+   level only).
 
 Timings per stage (ms) come back in the measurement.
 
 The network's weights: one safetensors file with the LFE (``lfe.*``) and the WFM per-cell nets
 (``wfm.*``), their confs in the metadata, and a JSON beside it (same stem) with the calibration
-factor and N/A limits, the training config, the held-out split and the exact command that produced them.
+factor (and N/A limits when chosen), the training config, the held-out split and the exact
+command that produced them.
 Nothing is unpickled.
 """
 
@@ -186,7 +188,8 @@ class LocalizerConfig(StrictModel):
     # Limits on each cascade level's marginal std (raw, before calibration), coarse to fine: the
     # paper's N/A check. A flat or bimodal coarse volume means the match failed; a flat middle
     # level means the coarse level's basin was wrong, and the fine level is then confidently off.
-    # None: the limits `da4ad calibrate` chose for the weights (their JSON), else DEFAULT_NA_MAX_STD.
+    # None: the limits the weights' JSON names (calibration.na_max_std, from `da4ad calibrate` with
+    # calibration.na_search.apply), else DEFAULT_NA_MAX_STD.
     na_max_std: list[StdLimit] | None = None
     extra_floor: StdLimit = StdLimit()  # added std floor per axis, before calibration
     calibration_factor: float | None = Field(None, gt=0.0)  # None: the weights' JSON (1.0 if none)

@@ -40,6 +40,7 @@ def test_evaluate_writes_the_tables(evaluation, sim_data) -> None:
     methods = res["methods"]
     assert set(methods) == {"da4ad_1cam", "sift_1cam", "table2_wfps_reduce", "table2_wfps_weighted",
                             "table2_fps_reduce", "table2_fps_weighted"}
+    assert res["na_check"] == {"na_max_std": [], "source": "config"}  # the limits the rows ran with
     n = res["frames"]
     assert n >= 2
     for name, m in methods.items():
