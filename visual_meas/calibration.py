@@ -27,9 +27,9 @@ then fitted on the many training-segment frames and only the base factor on the 
 data (:func:`rescale`).
 
 The same frames choose the N/A limits (the paper's variance check, per cascade level):
-:func:`na_rule_rows` scores a grid of candidate limits on them, and :func:`choose_na_rule` takes
-the most accurate rule among those that keep as many frames as the configured one. The factor is
-then fitted on the frames that rule accepts.
+:func:`na_rule_rows` scores a grid of candidate limits on them, and :func:`rank_na_rules` ranks
+those that keep as many frames as the configured one, most accurate first. With the search applied,
+the factor is then fitted on the frames the first one accepts.
 
 - "spread" (default): a per-frame factor k_i = k (s_i / s_ref)^b, s_i the geometric mean of the
   per-axis standard deviations of C_i (m, m, rad) and s_ref their training median, the ratio
@@ -303,13 +303,9 @@ def na_rule_rows(errors: np.ndarray, std_levels: np.ndarray, rules: np.ndarray) 
             for c, q, w in zip(count, rms, worst)]
 
 
-def choose_na_rule(rows: list[dict[str, float]], scales: AccuracyScales, min_available_pct: float) -> int | None:
-    """Index of the most accurate rule (lowest :meth:`AccuracyScales.score`) among those that keep
-    at least ``min_available_pct`` % of the frames, or None when none does."""
-    best: int | None = None
-    for i, r in enumerate(rows):
-        score = scales.score(r)
-        if r["available_pct"] >= min_available_pct and np.isfinite(score) and (
-                best is None or score < scales.score(rows[best])):
-            best = i
-    return best
+def rank_na_rules(rows: list[dict[str, float]], scales: AccuracyScales, min_available_pct: float) -> list[int]:
+    """Indices of the rules that keep at least ``min_available_pct`` % of the frames (and some),
+    most accurate first (lowest :meth:`AccuracyScales.score`; ties: the lower index)."""
+    scores = [scales.score(r) for r in rows]
+    eligible = [i for i, r in enumerate(rows) if r["available_pct"] >= min_available_pct and np.isfinite(scores[i])]
+    return sorted(eligible, key=lambda i: scores[i])

@@ -203,12 +203,6 @@ class LocalizerConfig(StrictModel):
 DEFAULT_NA_MAX_STD = (StdLimit(x_m=0.8, y_m=0.6, yaw_deg=1.1),)
 
 
-def na_limits_from_dict(entries: Sequence[dict | None]) -> list[StdLimit]:
-    """StdLimits from a weights JSON's ``calibration.na_max_std`` (per level {x_m, y_m, yaw_deg}, null:
-    unchecked)."""
-    return [StdLimit(**(e or {})) for e in entries]
-
-
 def load_localizer_config(path: str | Path | None = None, overrides: dict | None = None) -> LocalizerConfig:
     """The packaged configs/visual_meas/localizer.yaml or a user file, with overrides on top."""
     return load_config(LocalizerConfig, path or packaged_config("visual_meas/localizer.yaml"), overrides)
@@ -302,7 +296,7 @@ class Localizer:
         chosen = self.weights_info.get("calibration", {}).get("na_max_std")
         if chosen is not None:
             try:
-                return na_limits_from_dict(chosen), "weights"
+                return [StdLimit(**(level or {})) for level in chosen], "weights"  # null: level unchecked
             except (TypeError, ValueError) as err:
                 raise InputError(f"weights JSON: calibration.na_max_std is not a list of "
                                  f"{{x_m, y_m, yaw_deg}} limits ({str(err).splitlines()[0]})") from None

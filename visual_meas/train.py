@@ -52,7 +52,7 @@ from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.errors import ConfigError, InputError
 from da4ad.io.records import CameraFrame
 
-from .calibration import AccuracyScales, calibrate, choose_na_rule, na_rule_rows, offset_errors, rescale
+from .calibration import AccuracyScales, calibrate, na_rule_rows, offset_errors, rank_na_rules, rescale
 from .dataset import DataConfig, Pair, PairSampler, SamplerConfig, TrainingCache, build_cache, cache_fingerprint
 from .localizer import (DEFAULT_NA_MAX_STD, Localizer, load_localizer_config, load_network, over_limits,
                         read_sidecar, read_tensors, save_network, write_sidecar)
@@ -607,14 +607,12 @@ def choose_na_limits(errors: np.ndarray, stds: np.ndarray, search: NaSearchConfi
     def entry(i: int) -> dict[str, Any]:
         return {"na_max_std": limits_record(list(rules[i])), "score": scales.score(rows[i]), **rows[i]}
 
-    kept = sorted((i for i in range(1, len(rows))
-                   if rows[i]["available_pct"] >= floor and np.isfinite(scales.score(rows[i]))),
-                  key=lambda i: scales.score(rows[i]))
-    pick = choose_na_rule(rows, scales, floor)
-    if pick is None:
+    ranked = rank_na_rules(rows, scales, floor)  # the configured rule (0) wins ties
+    if not ranked:
         log.warning("N/A search: no rule keeps %.0f %% of the %d calibration frames; keeping the configured "
                     "limits", floor, len(errors))
-        pick = 0
+    pick = ranked[0] if ranked else 0
+    kept = [i for i in ranked if i != 0]
     record = {"frames": int(len(errors)), "candidates": int(len(rules) - 1), "min_available_pct": floor,
               "scales": {"rms_m": search.rms_scale_m, "lateral_rms_m": search.lateral_scale_m,
                          "yaw_rms_deg": search.yaw_scale_deg},

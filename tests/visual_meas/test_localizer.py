@@ -13,8 +13,8 @@ from scipy.stats import chi2
 from da4ad.io.errors import InputError
 from da4ad.io.records import CameraFrame
 from da4ad.visual_meas.calibration import calibrate, fit_factor, nees, nees_report, rescale
-from da4ad.visual_meas.localizer import (DEFAULT_NA_MAX_STD, Localizer, LocalizerConfig, image_problem, load_network, over_limits,
-                                         read_tensors)
+from da4ad.visual_meas.localizer import (DEFAULT_NA_MAX_STD, Localizer, LocalizerConfig, image_problem, load_network,
+                                         over_limits, read_tensors)
 from da4ad.visual_meas.mapdb import MapDB, MapKeypoints
 from vm_sim import fresh_weights
 from vm_synthetic import camera, pose, scene_points, unit_descriptors

@@ -17,7 +17,7 @@ from da4ad.io.errors import InputError
 from da4ad.visual_meas.dataset import (MAX_MAP_LEAD_M, DataConfig, PairSampler, SamplerConfig, TrainingCache,
                                       build_cache, offset_transform)
 from da4ad.visual_meas.geometry import project_world_points
-from da4ad.visual_meas.calibration import AccuracyScales, choose_na_rule, na_rule_rows
+from da4ad.visual_meas.calibration import AccuracyScales, na_rule_rows, rank_na_rules
 from da4ad.visual_meas.localizer import Localizer, load_network, over_limits, read_sidecar
 from da4ad.visual_meas.mapdb import MapDB
 from da4ad.visual_meas.train import NaSearchConfig, OptimConfig, learning_rate, load_train_config, recalibrate
@@ -348,9 +348,10 @@ def test_na_rule_rows_and_grids() -> None:
     scales = AccuracyScales(rms_m=0.1, lateral_rms_m=0.1, yaw_rms_deg=1.0)
     assert scales.score(rows[1]) == pytest.approx(10 * rows[1]["rms_m"] + 10 * rows[1]["lateral_rms_m"]
                                                   + rows[1]["yaw_rms_deg"])
-    assert choose_na_rule(rows, scales, 0.0) == 0  # the most accurate of all (row 2 keeps nothing)
-    assert choose_na_rule(rows, scales, 50.0) == 1  # the only one keeping half the frames
-    assert choose_na_rule(rows, scales, 90.0) is None
+    assert rank_na_rules(rows, scales, 0.0) == [0, 1]  # most accurate first; row 2 keeps nothing
+    assert rank_na_rules(rows, scales, 50.0) == [1]  # the only one keeping half the frames
+    assert rank_na_rules(rows, scales, 90.0) == []
+    assert rank_na_rules([rows[1], rows[1]], scales, 0.0) == [0, 1]  # ties: the lower index first
     with pytest.raises(ValueError, match="rules"):
         na_rule_rows(err, stds, np.ones((1, 2, 3)))
     two = NaSearchConfig(coarse_scales=[1.0], middle_m=[0.2, None], middle_yaw_deg=[None], fine_m=[0.1, None]).rules(2)
