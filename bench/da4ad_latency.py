@@ -1,6 +1,6 @@
 """Per-frame DA4AD latency per stage (LFE, matching, total) on CPU (1 and 2 torch threads, same
-run) and, when present, on a GPU: one camera and a three-camera rig, 64 map keypoints per camera
-and scale.
+run; the LFE in float32 and, where the CPU has native bfloat16, in bfloat16) and, when present,
+on a GPU: one camera and a three-camera rig, 64 map keypoints per camera and scale.
 
     python bench/da4ad_latency.py [--map MAP.db --log LOG.mcap] [--weights W] [--frames N]
 
@@ -25,7 +25,7 @@ from da4ad.visual_meas.dataset import offset_transform
 from da4ad.visual_meas.localizer import Localizer, LocalizerConfig, default_weights_path, save_network
 from da4ad.visual_meas.mapdb import MapDB, MapKeypoints
 from da4ad.visual_meas.matching import WFM
-from da4ad.visual_meas.model import LFE
+from da4ad.visual_meas.model import LFE, native_bf16
 
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 RIG = {"front": 0.0, "front_left": 60.0, "front_right": -60.0}
@@ -104,7 +104,10 @@ def main() -> None:
     except Exception:  # no shipped weights yet: untrained ones time the same
         weights = tmp / "w.safetensors"
         save_network(weights, LFE(), WFM())
-    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    # float32 on 1 and 2 threads, bfloat16 beside it where the CPU has it natively, then a GPU
+    precisions = ["float32"] + (["bfloat16"] if native_bf16() else [])
+    runs = [("cpu", t, p) for t in (1, 2) for p in precisions]
+    runs += [("cuda", 1, p) for p in ("float32", "bfloat16") if torch.cuda.is_available()]
     for rig in (["front"], list(RIG)):
         pfs = log_frames(args.log, rig) if args.map and args.log else []
         if pfs:
@@ -115,15 +118,16 @@ def main() -> None:
             if args.map and args.log:
                 print(f"{args.log}: no {'+'.join(rig)} images; {len(rig)} camera(s) timed on a synthetic frame")
             map_path, frames, priors = synthetic(tmp, [rig_camera(c, RIG[c]) for c in rig])
-        for dev, threads in [("cpu", 1), ("cpu", 2)] + [(d, 1) for d in devices if d != "cpu"]:
+        for dev, threads, precision in runs:
             conf = LocalizerConfig(na_max_std=[], device=dev, max_map_yaw_diff_deg=180.0,
-                                   num_threads=threads)
+                                   num_threads=threads, lfe_precision=precision)
             with Localizer(map_path, weights, conf) as loc:
                 res = run(loc, frames, priors, args.frames)
             cells = "  ".join(f"{k.replace('_ms', '')} {res[k][0]:.1f}/{res[k][1]:.1f}"
                               for k in ("lfe_ms", "match_ms", "total_ms") if k in res)
             where = f"{threads} thread{'s' * (threads > 1)}" if dev == "cpu" else "GPU"
-            print(f"{len(rig)} camera(s) on {dev} ({where}): {cells}  ms median/p95", flush=True)
+            print(f"{len(rig)} camera(s) on {dev} ({where}, LFE {precision}): {cells}  ms median/p95",
+                  flush=True)
 
 
 if __name__ == "__main__":

@@ -78,7 +78,7 @@ class ReplayRecord:
                    wall_s, log_span_s,
                    {"log": log_path, "map": map_path, "interrupted": interrupted,
                     "cameras": config.cameras, "estimator": pipe.estimator.__class__.__name__,
-                    "latency_mode": config.latency.mode},
+                    "latency_mode": config.latency.mode, "lfe_precision": pipe.localizer.lfe_precision},
                    np.array([b.stamp_ns for b in base], np.int64), base_est,
                    np.array([b.available for b in base], bool))
 
@@ -198,7 +198,8 @@ def report_markdown(m: dict[str, Any], rows: dict[str, AccuracyRow]) -> str:
     info = m["info"]
     lines = [f"# Replay report: {Path(info['log']).name}", "",
              f"map `{info['map']}`, cameras {', '.join(info['cameras'])}, estimator {info['estimator']},"
-             f" latency {info['latency_mode']}" + (" — **interrupted** (partial results)" if info["interrupted"] else ""),
+             f" latency {info['latency_mode']}, LFE {info.get('lfe_precision', 'float32')}"
+             + (" — **interrupted** (partial results)" if info["interrupted"] else ""),
              "", "## Accuracy (Table 1 columns)", "", markdown_table(rows) if rows else "(no ground truth in the log)",
              "", "## Consistency", ""]
     if "fused_nees" in m:

@@ -398,6 +398,7 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
     if locs:  # the N/A limits the DA4AD rows ran with, and where they came from (config, weights, default)
         loc0 = next(iter(locs.values()))[0]
         result["na_check"] = {"na_max_std": [lim.model_dump() for lim in loc0.na_limits], "source": loc0.na_source}
+        result["lfe_precision"] = loc0.lfe_precision  # float32 or bfloat16 (lfe_precision auto resolved)
     for name, run in runs.items():
         used = [r for r in run.results if r.m.available and np.isfinite(r.nees)]
         v = np.array([r.nees for r in used])
@@ -456,7 +457,8 @@ def markdown_report(result: dict, runs: dict[str, MethodRun]) -> str:
         lo, hi = rep["anees_bounds"]
         lines.append(f"| {LABELS[n]} | {rep['n']} | {rep['mean']:.2f} | {lo:.2f}..{hi:.2f} | {rep['median']:.2f} | "
                      f"{rep['inside_95_pct']:.1f} | {rep['below_gate_pct']:.1f} | {unc:.2f} |")
-    lines += ["", "## Latency per frame (ms, median / p95)", "", "| method | LFE | matching | total |",
+    lines += ["", "## Latency per frame (ms, median / p95)", "",
+              f"LFE in {result.get('lfe_precision', 'float32')}.", "", "| method | LFE | matching | total |",
               "|---|---:|---:|---:|"]
     for n, e in result["methods"].items():
         lat = e["latency_ms"]

@@ -53,7 +53,7 @@ from da4ad.io.records import CameraFrame, CameraInfo, VisualMeasurement
 from .calibration import calibration_from_dict
 from .mapdb import MapDB, MapFrame
 from .matching import WFM, KeypointSet, OnlineCamera
-from .model import LFE
+from .model import LFE, resolve_precision
 
 log = logging.getLogger(__name__)
 
@@ -195,6 +195,10 @@ class LocalizerConfig(StrictModel):
     calibration_factor: float | None = Field(None, gt=0.0)  # None: the weights' JSON (1.0 if none)
     num_threads: int = Field(2, ge=1)  # torch CPU threads
     device: str = "cpu"  # "cpu", "cuda" or "auto"
+    # The LFE's arithmetic: bfloat16 runs its layers under torch.autocast (on CPUs with native
+    # bf16, AMX or AVX512-BF16, 1.4-1.7x faster; the same accuracy, README); matching stays
+    # float32. auto: bfloat16 where the CPU has it natively, float32 elsewhere.
+    lfe_precision: Literal["auto", "float32", "bfloat16"] = "auto"
     map_cache_frames: int = Field(4, ge=1)  # decoded map frames kept
 
 
@@ -260,6 +264,7 @@ class Localizer:
         torch.set_num_threads(cfg.num_threads)
         from .mapping import resolve_device
         self.device = resolve_device(cfg.device)
+        self.lfe_precision = resolve_precision(cfg.lfe_precision, self.device, "lfe_precision")
         self._own_map = not isinstance(map, MapDB)
         self.map = MapDB.open(map) if self._own_map else map
         if isinstance(weights, tuple):
@@ -402,7 +407,7 @@ class Localizer:
         from .mapping import images_to_tensor
         with torch.inference_mode():
             x = images_to_tensor([f.image for f in usable], self.device)
-            out = self.lfe(x, with_heat=False)
+            out = self.lfe(x, with_heat=False, precision=self.lfe_precision)
             online = [OnlineCamera(f.info, {s: out[s][0][i:i + 1] for s in out}) for i, f in enumerate(usable)]
             if self.device.type == "cuda":
                 torch.cuda.synchronize()

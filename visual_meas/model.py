@@ -29,6 +29,7 @@ the cost.
 from __future__ import annotations
 
 import json
+import logging
 import time
 from pathlib import Path
 from typing import Any
@@ -38,6 +39,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from da4ad.io.errors import InputError
+
+log = logging.getLogger(__name__)
 
 default_conf: dict[str, Any] = {
     # Output widths of encoder stages 1..4 (stage k has stride 2^(k-1)). Small on purpose: one
@@ -67,6 +70,30 @@ default_conf: dict[str, Any] = {
 
 NORMS = ("batch", "group", "none")
 SCALES = (2, 4, 8)
+PRECISIONS = ("float32", "bfloat16")  # the LFE's arithmetic (forward's precision)
+
+
+def native_bf16() -> bool:
+    """Whether torch's CPU kernels have native bfloat16 here (oneDNN with AMX or AVX512-BF16)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a torch build without oneDNN
+        return False
+
+
+def resolve_precision(precision: str, device: torch.device, key: str) -> str:
+    """The LFE precision a setting ``key`` stands for: "auto" is bfloat16 on a CPU with native
+    bfloat16 and float32 elsewhere (a GPU included); bfloat16 on a CPU that would only emulate
+    it is kept, with a warning (slower than float32)."""
+    native = device.type == "cpu" and native_bf16()
+    if precision == "auto":
+        return "bfloat16" if native else "float32"
+    if precision not in PRECISIONS:
+        raise ValueError(f"{key}: {precision!r} is not one of {('auto',) + PRECISIONS}")
+    if precision == "bfloat16" and device.type == "cpu" and not native:
+        log.warning("%s bfloat16: this CPU has no native bfloat16 (AMX or AVX512-BF16); the LFE runs "
+                    "emulated, slower than float32", key)
+    return precision
 
 
 class LFE(nn.Module):
@@ -116,12 +143,21 @@ class LFE(nn.Module):
         self.register_buffer("mean", torch.tensor(conf["mean"], dtype=torch.float32).view(1, 3, 1, 1))
         self.register_buffer("std", torch.tensor(conf["std"], dtype=torch.float32).view(1, 3, 1, 1))
 
-    def forward(self, image: torch.Tensor, with_heat: bool = True) -> dict[int, tuple[torch.Tensor, torch.Tensor]]:
+    def forward(self, image: torch.Tensor, with_heat: bool = True, precision: str = "float32"
+                ) -> dict[int, tuple[torch.Tensor, torch.Tensor]]:
         """image (B, 3, H, W) in [0, 1] -> {s: (desc (B, D, H/s, W/s), heat (B, 1, H/s, W/s))}.
         with_heat=False skips the attention heads (online localization needs descriptors only;
-        about 10 % of the time) and returns None in place of each heat map."""
+        about 10 % of the time) and returns None in place of each heat map. precision
+        "bfloat16" runs the layers under torch.autocast (fast on CPUs with AMX or AVX512-BF16);
+        the maps come back float32 either way, and the weights stay float32."""
         if image.ndim != 4 or image.shape[1] != 3 or image.shape[2] % 8 or image.shape[3] % 8:
             raise InputError(f"LFE input: expected (B, 3, H, W) with H, W divisible by 8, got {tuple(image.shape)}")
+        if precision not in PRECISIONS:
+            raise InputError(f"LFE precision: {precision!r} is not one of {PRECISIONS}")
+        if precision == "bfloat16":
+            with torch.autocast(image.device.type, torch.bfloat16):
+                out = self.forward(image, with_heat)
+            return {s: (d.float(), None if h is None else h.float()) for s, (d, h) in out.items()}
         x = (image - self.mean) / self.std
         feats = []  # encoder outputs at strides 1, 2, 4, 8
         for stage in self.encoder:

@@ -60,7 +60,7 @@ from .losses import DEG_PER_RAD, cascade_losses
 from .mapdb import MapDB
 from .mapping import MapInputFrame, MappingConfig, images_to_tensor, resolve_device, sample_features, write_map
 from .matching import WFM, KeypointSet, OnlineCamera
-from .model import LFE
+from .model import LFE, resolve_precision
 
 log = logging.getLogger(__name__)
 
@@ -160,6 +160,7 @@ class TrainConfig(StrictModel):
     log_every: int = Field(10, ge=1)  # iterations between CSV rows (averages over the interval)
     num_threads: int = Field(2, ge=1)  # torch CPU threads
     device: str = "cpu"  # "cpu", "cuda" or "auto" (GPU when present)
+    precision: Literal["float32", "bfloat16"] = "float32"  # the LFE's arithmetic (model.LFE.forward)
     calibration: CalibrationConfig = CalibrationConfig()
     mapping: MappingConfig = MappingConfig(sift=False)  # the calibration map (as build-map, no SIFT)
 
@@ -218,7 +219,7 @@ def training_step(lfe: LFE, wfm: WFM, pairs: list[Pair], conf: TrainConfig, devi
     B = len(pairs)
     scales = tuple(sorted({int(lv["scale"]) for lv in wfm.levels}))
     imgs, kp, T, truth = batch_tensors(pairs, scales, device)
-    out = lfe(imgs)
+    out = lfe(imgs, precision=conf.precision)
     map_out = {s: (out[s][0][:B], out[s][1][:B]) for s in scales}
     online = [OnlineCamera(cam, {s: out[s][0][B:] for s in scales})]
     keypoints = {}
@@ -320,6 +321,7 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
             return out
     torch.set_num_threads(conf.num_threads)
     device = resolve_device(conf.device)
+    resolve_precision(conf.precision, device, "precision")  # warns where bfloat16 is emulated
     t_cache = time.perf_counter()
     caches = [TrainingCache(build_cache(d, conf.data, c, progress=progress)) for d, c in zip(sources, cache_dirs)]
     cache = caches[0]

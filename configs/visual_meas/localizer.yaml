@@ -16,4 +16,7 @@ extra_floor: {x_m: null, y_m: null, yaw_deg: null}  # extra std floor per axis (
 calibration_factor: null     # covariance factor; null: the one fitted in training (weights JSON)
 num_threads: 1               # torch CPU threads (2 OpenMP threads on a busy 2-core machine: 1.3 s per LFE pass instead of 35 ms, measured)
 device: cpu                  # cpu | cuda | auto
+lfe_precision: auto          # auto | float32 | bfloat16: bfloat16 runs the LFE under torch.autocast (CPUs with
+                             # AMX / AVX512-BF16: 1.4-1.7x faster, same accuracy; matching stays float32);
+                             # auto: bfloat16 where the CPU has it natively, else float32 (README, "Latency")
 map_cache_frames: 4          # decoded map frames kept in memory

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from da4ad.io.errors import InputError
+from da4ad.io.errors import ConfigError, InputError
 from da4ad.io.records import CameraFrame
 from da4ad.visual_meas.calibration import calibrate, fit_factor, nees, nees_report, rescale
 from da4ad.visual_meas.localizer import (DEFAULT_NA_MAX_STD, Localizer, LocalizerConfig, image_problem, load_network,
@@ -116,6 +116,8 @@ def test_bad_inputs(synthetic_map, tmp_path) -> None:
             loc.localize([CameraFrame(0, "front", _textured(), cam)], np.eye(3))
         with pytest.raises(InputError, match="no camera frame"):
             loc.localize([], poses[0])
+    with pytest.raises(ConfigError, match="lfe_precision"):
+        Localizer(path, weights, {"lfe_precision": "float16"})
     bad = tmp_path / "evil.safetensors"
     bad.write_bytes(b"\x80\x04\x95 a pickle that would run code")
     with pytest.raises(InputError, match="not a safetensors"):
@@ -247,7 +249,9 @@ def test_shipped_weights_localize_a_held_out_clip(held_out) -> None:
     path, online, weights = held_out
     errs = []
     loc = Localizer.from_package(path) if weights == default_weights_path() else Localizer(path, weights)
-    with loc:
+    f32 = Localizer(path, weights, {"lfe_precision": "float32"})
+    bf16 = Localizer(path, weights, {"lfe_precision": "bfloat16"})
+    with loc, f32, bf16:
         assert loc.calibration_factor > 0 and loc.weights_info["held_out"]["held_out_fraction"] == 0.3
         for pf, truth in zip(online, OFFSETS):
             truth = np.array(truth)
@@ -256,6 +260,12 @@ def test_shipped_weights_localize_a_held_out_clip(held_out) -> None:
             assert m.available, m.reason
             e = m.offset - truth
             errs.append((math.hypot(e[0], e[1]), abs(math.degrees(e[2]))))
+            # the LFE in bfloat16 gives the same answer as in float32 to well inside a fine cell
+            # (0.03 m, 0.06 deg; held-out frames: median 0.4 mm, 99th percentile 8 mm, README)
+            ma, mb = f32.localize(pf.camera_frames(), prior), bf16.localize(pf.camera_frames(), prior)
+            assert ma.available and mb.available, (ma.reason, mb.reason)
+            d = mb.offset - ma.offset
+            assert math.hypot(d[0], d[1]) < 0.01 and abs(math.degrees(d[2])) < 0.02, d
     errs = np.array(errs)
     # loose bounds (measured: about 0.01 m and 0.03 deg): the prior errs by 0.5-0.7 m and
     # 0.4-0.8 deg, and the network must remove nearly all of it

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from da4ad.io.errors import InputError
-from da4ad.visual_meas.model import LFE, count_parameters, load_lfe, load_weights, save_weights
+from da4ad.visual_meas.model import LFE, count_parameters, load_lfe, load_weights, resolve_precision, save_weights
 
 
 @pytest.fixture(scope="module")
@@ -64,6 +64,37 @@ def test_same_seed_same_weights_and_parameter_count() -> None:
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
     assert 100_000 < count_parameters(a) < 1_000_000
+
+
+def test_bfloat16_forward_returns_float32_maps_near_the_float32_ones(model: LFE) -> None:
+    x = torch.rand(1, 3, 64, 128, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        ref, low = model(x), model(x, precision="bfloat16")
+    assert all(p.dtype == torch.float32 for p in model.parameters())  # the weights stay float32
+    for s, (desc, heat) in low.items():
+        assert desc.dtype == heat.dtype == torch.float32
+        # unit descriptors: bfloat16 keeps about 3 significant digits through 17 layers
+        assert float((desc - ref[s][0]).norm(dim=1).max()) < 0.05
+        assert float((heat - ref[s][1]).abs().max()) < 0.1
+        assert not torch.equal(desc, ref[s][0])  # it really ran in lower precision
+    with pytest.raises(InputError, match="precision"):
+        model(x, precision="float16")
+
+
+def test_auto_precision_follows_the_cpu(monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    from da4ad.visual_meas import model as model_module
+
+    cpu = torch.device("cpu")
+    for native, expected in ((True, "bfloat16"), (False, "float32")):
+        monkeypatch.setattr(model_module, "native_bf16", lambda native=native: native)
+        assert resolve_precision("auto", cpu, "k") == expected
+        assert resolve_precision("float32", cpu, "k") == "float32"
+    with caplog.at_level("WARNING"):  # asked for explicitly on a CPU without it: kept, with a warning
+        assert resolve_precision("bfloat16", cpu, "lfe_precision") == "bfloat16"
+    assert "lfe_precision bfloat16" in caplog.text and "emulated" in caplog.text
+    assert resolve_precision("auto", torch.device("cuda"), "k") == "float32"  # GPUs: float32 unless asked
+    with pytest.raises(ValueError, match="k: 'half'"):
+        resolve_precision("half", cpu, "k")
 
 
 def test_bad_conf_and_input() -> None:
