@@ -8,6 +8,7 @@ log's end. Data: ``da4ad simulate DATA --trials 0-9`` (whole route) and ``da4ad 
 DATA/00_map_noon.mcap --out MAP``.
 
     .venv/bin/python bench/replay_heldout.py DATA --map MAP --out OUT [--trials 1,5,9] [--weights W]
+        [--localizer PRESET_OR_YAML]
 """
 
 from __future__ import annotations
@@ -40,13 +41,18 @@ def main() -> None:
     ap.add_argument("--trials", help="e.g. 1,5,9 (default: every online trial)")
     ap.add_argument("--weights", type=Path, help="network weights (default: the shipped ones; the map must be "
                     "built with them)")
+    ap.add_argument("--localizer", help="localizer preset in configs/visual_meas/ or a YAML path (default: the "
+                    "replay config's), e.g. one with lfe_precision: float32")
     args = ap.parse_args()
     _, trials = read_manifest(args.data_dir)
     split = weights_split(read_sidecar(args.weights or default_weights_path()))
     route = RouteCoordinate(ground_truth_track([t for t in trials if t.index == 0][0].path))
     start_m = route.held_out_start_m(split)
     wanted = None if args.trials is None else {int(x) for x in args.trials.split(",")}
-    config = load_replay_config(None, {"outputs": {"foxglove": False, "plots": False}})
+    overrides: dict = {"outputs": {"foxglove": False, "plots": False}}
+    if args.localizer:
+        overrides["localizer"] = args.localizer
+    config = load_replay_config(None, overrides)
     rows = []
     for trial in trials:
         if trial.index == 0 or (wanted is not None and trial.index not in wanted):
