@@ -196,7 +196,7 @@ class LocalizerConfig(StrictModel):
     num_threads: int = Field(2, ge=1)  # torch CPU threads
     device: str = "cpu"  # "cpu", "cuda" or "auto"
     # The LFE's arithmetic: bfloat16 runs its layers under torch.autocast (on CPUs with native
-    # bf16, AMX or AVX512-BF16, 1.4-1.7x faster; the same accuracy, README); matching stays
+    # bf16, AMX or AVX512-BF16, 1.35-2x faster; the same accuracy, README); matching stays
     # float32. auto: bfloat16 where the CPU has it natively, float32 elsewhere.
     lfe_precision: Literal["auto", "float32", "bfloat16"] = "auto"
     map_cache_frames: int = Field(4, ge=1)  # decoded map frames kept

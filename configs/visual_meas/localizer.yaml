@@ -17,6 +17,6 @@ calibration_factor: null     # covariance factor; null: the one fitted in traini
 num_threads: 1               # torch CPU threads (2 OpenMP threads on a busy 2-core machine: 1.3 s per LFE pass instead of 35 ms, measured)
 device: cpu                  # cpu | cuda | auto
 lfe_precision: auto          # auto | float32 | bfloat16: bfloat16 runs the LFE under torch.autocast (CPUs with
-                             # AMX / AVX512-BF16: 1.4-1.7x faster, same accuracy; matching stays float32);
-                             # auto: bfloat16 where the CPU has it natively, else float32 (README, "Latency")
+                             # AMX / AVX512-BF16: 1.35-2x faster, same accuracy; matching stays float32);
+                             # auto: bfloat16 where the CPU has it natively, else float32 (README, "The LFE in bfloat16")
 map_cache_frames: 4          # decoded map frames kept in memory
