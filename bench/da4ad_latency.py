@@ -3,6 +3,7 @@ run; the LFE in float32 and, where the CPU has native bfloat16, in bfloat16) and
 on a GPU: one camera and a three-camera rig, 64 map keypoints per camera and scale.
 
     python bench/da4ad_latency.py [--map MAP.db --log LOG.mcap] [--weights W] [--frames N]
+        [--system-malloc]
 
 With a map and a log the localizer runs on the log's first frames at ground-truth priors
 perturbed by 0.5 m / 0.5 deg; without them on a synthetic map frame (random 3-D keypoints and a
@@ -21,6 +22,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from da4ad.io.records import CameraFrame, CameraInfo
+from da4ad.runtime import retain_freed_memory
 from da4ad.visual_meas.dataset import offset_transform
 from da4ad.visual_meas.localizer import Localizer, LocalizerConfig, default_weights_path, save_network
 from da4ad.visual_meas.mapdb import MapDB, MapKeypoints
@@ -97,7 +99,11 @@ def main() -> None:
     ap.add_argument("--log")
     ap.add_argument("--weights")
     ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--system-malloc", action="store_true",
+                    help="leave glibc's malloc thresholds alone (the CLI raises them: da4ad/runtime.py)")
     args = ap.parse_args()
+    if not args.system_malloc:
+        retain_freed_memory()
     tmp = Path(tempfile.mkdtemp())
     try:
         weights = Path(args.weights) if args.weights else default_weights_path()

@@ -8,7 +8,7 @@ log's end. Data: ``da4ad simulate DATA --trials 0-9`` (whole route) and ``da4ad 
 DATA/00_map_noon.mcap --out MAP``.
 
     .venv/bin/python bench/replay_heldout.py DATA --map MAP --out OUT [--trials 1,5,9] [--weights W]
-        [--localizer PRESET_OR_YAML]
+        [--localizer PRESET_OR_YAML] [--system-malloc]
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from pathlib import Path
 from da4ad.io.reader import LogReader
 from da4ad.pipeline import load_replay_config
 from da4ad.replay import main as replay
+from da4ad.runtime import retain_freed_memory
 from da4ad.visual_meas.dataset import RouteCoordinate, first_stamp_at, read_manifest, weights_split
 from da4ad.visual_meas.frames import ground_truth_track
 from da4ad.visual_meas.localizer import default_weights_path, read_sidecar
@@ -43,7 +44,11 @@ def main() -> None:
                     "built with them)")
     ap.add_argument("--localizer", help="localizer preset in configs/visual_meas/ or a YAML path (default: the "
                     "replay config's), e.g. one with lfe_precision: float32")
+    ap.add_argument("--system-malloc", action="store_true",
+                    help="leave glibc's malloc thresholds alone (the CLI raises them: da4ad/runtime.py)")
     args = ap.parse_args()
+    if not args.system_malloc:
+        retain_freed_memory()  # as the CLI does
     _, trials = read_manifest(args.data_dir)
     split = weights_split(read_sidecar(args.weights or default_weights_path()))
     route = RouteCoordinate(ground_truth_track([t for t in trials if t.index == 0][0].path))

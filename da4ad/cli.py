@@ -14,6 +14,7 @@ from typing import Callable, Sequence
 
 from da4ad import __version__
 from da4ad.io.errors import Da4adError
+from da4ad.runtime import retain_freed_memory
 
 Command = Callable[[argparse.Namespace], int]
 
@@ -368,6 +369,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     func: Command = args.func
+    retain_freed_memory()  # fewer page faults per frame in torch's hot loops (da4ad/runtime.py)
     try:
         return func(args)
     except Da4adError as err:
