@@ -47,7 +47,7 @@ log_every: 10                # iterations per CSV row (averaged)
 num_threads: 2               # torch CPU threads
 device: cpu                  # cpu | cuda | auto (GPU when present)
 precision: float32           # float32 | bfloat16: the LFE under torch.autocast (weights and Adam float32); on
-                             # CPUs with AMX / AVX512-BF16 a step is 1.7x faster (README, "The shipped DA4AD weights")
+                             # CPUs with AMX / AVX512-BF16 a step is 1.1-1.7x faster (README, "The shipped DA4AD weights")
 calibration:                 # covariance factor fitted after training (alone: da4ad calibrate)
   frames: 600                # pairs localized for the fit (0: skip)
   method: spread             # spread (per-frame factor from the volume's spread, likelihood fit) |
