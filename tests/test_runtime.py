@@ -4,6 +4,7 @@ mapped and faulted in again (counted as minor page faults in a fresh interpreter
 from __future__ import annotations
 
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -11,7 +12,7 @@ import sys
 import pytest
 
 SCRIPT = """
-import json, resource, sys
+import json, resource
 import numpy as np
 from da4ad.runtime import retain_freed_memory
 
@@ -51,8 +52,6 @@ def test_freed_memory_is_reused_instead_of_faulted_in_again() -> None:
 
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc malloc only")
 def test_the_environment_wins() -> None:
-    import os
-
     r = _run({**os.environ, "MALLOC_TRIM_THRESHOLD_": "131072"})
     assert not r["applied"]
     assert r["after"] >= HUGE_PAGES, r  # glibc's own behaviour, untouched

@@ -205,9 +205,11 @@ def test_conf_and_input_errors() -> None:
         WFM({"levels": (WFM().levels[0],)})(kp, online, T, marginalization="sum")
 
 
-def test_gradients_reach_lfe_and_cell_nets() -> None:
-    """Training path: LFE on map and online images, map descriptors/attention sampled at the
-    keypoints' map pixels, weighted marginalization, the three losses at every level."""
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_gradients_reach_lfe_and_cell_nets(precision: str) -> None:
+    """Training path: LFE on map and online images (float32, or under bfloat16 autocast as
+    train.precision does), map descriptors/attention sampled at the keypoints' map pixels,
+    weighted marginalization, the three losses at every level."""
     torch.manual_seed(0)
     W, H = 128, 64
     cam = camera(width=W, height=H)
@@ -216,7 +218,7 @@ def test_gradients_reach_lfe_and_cell_nets() -> None:
     rng = np.random.default_rng(0)
     g = torch.Generator().manual_seed(0)
     imgs = torch.rand(4, 3, H, W, generator=g)  # map 0, map 1, online 0, online 1
-    out = lfe(imgs)
+    out = lfe(imgs, precision=precision)
     priors, truths, kps = [], [], {s: ([], [], []) for s in (2, 4, 8)}
     for b in range(2):
         T_map = pose(10.0 * b, 0.0, 0.0, 0.3 * b)
@@ -243,7 +245,7 @@ def test_gradients_reach_lfe_and_cell_nets() -> None:
     for name in ("encoder.0.0.0.weight", "top.weight", "lateral.2.weight", "desc_heads.2.2.weight",
                  "desc_heads.8.0.weight", "heat_heads.2.2.weight", "heat_heads.8.2.bias"):
         grad = named[name].grad
-        assert grad is not None and float(grad.abs().sum()) > 0, name
+        assert grad is not None and grad.dtype == torch.float32 and float(grad.abs().sum()) > 0, name
     for level, net in enumerate(wfm.cell_nets):
         for name, p in net.named_parameters():
             assert p.grad is not None and float(p.grad.abs().sum()) > 0, (level, name)
