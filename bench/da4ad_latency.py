@@ -113,7 +113,8 @@ def main() -> None:
     # float32 on 1 and 2 threads, bfloat16 beside it where the CPU has it natively, then a GPU
     precisions = ["float32"] + (["bfloat16"] if native_bf16() else [])
     runs = [("cpu", t, p) for t in (1, 2) for p in precisions]
-    runs += [("cuda", 1, p) for p in ("float32", "bfloat16") if torch.cuda.is_available()]
+    if torch.cuda.is_available():
+        runs += [("cuda", 1, p) for p in ("float32", "bfloat16") if p == "float32" or torch.cuda.is_bf16_supported()]
     for rig in (["front"], list(RIG)):
         pfs = log_frames(args.log, rig) if args.map and args.log else []
         if pfs:

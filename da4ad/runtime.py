@@ -1,47 +1,63 @@
 """Process-level settings for the CPU hot loops: glibc malloc keeps freed memory for reuse.
 
 Each DA4AD frame allocates and frees tens of MB of tensor temporaries (the LFE's activations,
-the (B, D, M, N) cost-volume samples). glibc serves blocks above its mmap threshold with fresh
-mappings and returns freed memory at the heap top to the OS, so every frame touches new pages
-again: about 7000-8500 minor page faults per one-camera frame on the 2-core machine, a quarter
-of its CPU time (README, "The LFE in bfloat16, and the latency per frame"). Raising the two
-thresholds keeps that memory in the process and the faults go to about 30 per frame.
+the (B, D, M, N) cost-volume samples). With its default, self-adjusting thresholds glibc returns
+the freed memory at the heap top to the OS between frames, so every frame faults its pages in
+again: 8600-9600 minor page faults per one-camera frame on the 2-core machine, a quarter of its
+CPU time (README, "The LFE in bfloat16 (`lfe_precision`), and the latency per frame"). Fixing
+the two thresholds keeps that memory in the process: 0-12 faults per frame.
 
-The CLI calls :func:`retain_freed_memory` once at start. A host stack embedding the library
-decides for its own process: call it, or set ``MALLOC_MMAP_THRESHOLD_`` and
-``MALLOC_TRIM_THRESHOLD_`` in the environment (which this function then leaves alone).
+The CLI calls :func:`retain_freed_memory` once at start, before torch starts its threads
+(mallopt is not thread-safe). A host stack embedding the library decides for its own process:
+call it early, or set the thresholds itself (``MALLOC_MMAP_THRESHOLD_`` /
+``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES=glibc.malloc.*``), which this function then
+leaves alone, as it leaves a preloaded jemalloc or tcmalloc alone.
 """
 
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 import platform
 
 # mallopt parameter numbers of glibc's malloc.h
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
-MMAP_THRESHOLD_BYTES = 64 << 20  # blocks up to this come from the heap (reused), not fresh mappings
+# Blocks up to this come from the heap (and are reused) instead of fresh mappings; 32 MiB is the
+# largest value every glibc accepts on 64-bit (older ones refuse more).
+MMAP_THRESHOLD_BYTES = 32 << 20
 TRIM_THRESHOLD_BYTES = 256 << 20  # free memory at the heap top kept up to this before returning it
 _ENV = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
+_TUNABLES = ("glibc.malloc.mmap_threshold", "glibc.malloc.trim_threshold")
+_OTHER_ALLOCATORS = ("jemalloc", "tcmalloc", "mimalloc")
 
 
 def retain_freed_memory(mmap_threshold_bytes: int = MMAP_THRESHOLD_BYTES,
                         trim_threshold_bytes: int = TRIM_THRESHOLD_BYTES) -> bool:
     """Set glibc's mmap and trim thresholds for this process (see the module docstring).
 
-    Returns True when set; False where the C library is not glibc, or where the environment
-    already sets either threshold (the user's choice wins). The resident memory stays near the
-    peak of one frame's temporaries instead of falling back between frames.
+    Returns True when both are set. False, changing nothing: not Linux with glibc; the user set
+    either threshold (environment or GLIBC_TUNABLES) or preloaded another allocator; glibc
+    refused the mmap threshold. The resident memory then stays near the peak of one frame's
+    temporaries instead of falling back between frames.
     """
+    for value in (mmap_threshold_bytes, trim_threshold_bytes):
+        if not 0 < int(value) < 2 ** 31:
+            raise ValueError(f"retain_freed_memory: thresholds must be in (0, 2^31) bytes, got {value}")
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         return False
-    if any(name in os.environ for name in _ENV):
+    tunables = os.environ.get("GLIBC_TUNABLES", "")
+    preload = os.environ.get("LD_PRELOAD", "")
+    if any(n in os.environ for n in _ENV) or any(t in tunables for t in _TUNABLES) \
+            or any(a in preload for a in _OTHER_ALLOCATORS):
         return False
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-    except OSError:
+        mallopt = ctypes.CDLL(None).mallopt  # the C library already loaded into this process
+    except (OSError, AttributeError):
         return False
-    return bool(libc.mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold_bytes))) and \
-        bool(libc.mallopt(_M_TRIM_THRESHOLD, int(trim_threshold_bytes)))
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    # the trim threshold only after the mmap threshold took: a trim threshold alone would also
+    # freeze glibc's self-adjusting mmap threshold at its 128 KiB start
+    if not mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold_bytes)):
+        return False
+    return bool(mallopt(_M_TRIM_THRESHOLD, int(trim_threshold_bytes)))

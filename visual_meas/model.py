@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import logging
+import platform
 import time
 from pathlib import Path
 from typing import Any
@@ -38,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from da4ad.io.errors import InputError
+from da4ad.io.errors import ConfigError, InputError
 
 log = logging.getLogger(__name__)
 
@@ -74,25 +75,32 @@ PRECISIONS = ("float32", "bfloat16")  # the LFE's arithmetic (forward's precisio
 
 
 def native_bf16() -> bool:
-    """Whether torch's CPU kernels have native bfloat16 here (oneDNN with AMX or AVX512-BF16)."""
+    """Whether this CPU computes bfloat16 natively: on x86 AMX or AVX512-BF16 (oneDNN would also
+    take plain AVX512, emulating it, slower than float32); elsewhere oneDNN's own check."""
     try:
+        if platform.machine().lower() in ("x86_64", "amd64", "i686", "x86"):
+            return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
         return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):  # a torch build without oneDNN
+    except (AttributeError, RuntimeError):  # a torch build without these checks or without oneDNN
         return False
 
 
 def resolve_precision(precision: str, device: torch.device, key: str) -> str:
     """The LFE precision a setting ``key`` stands for: "auto" is bfloat16 on a CPU with native
-    bfloat16 and float32 elsewhere (a GPU included); bfloat16 on a CPU that would only emulate
-    it is kept, with a warning (slower than float32)."""
-    native = device.type == "cpu" and native_bf16()
+    bfloat16 and float32 elsewhere (a GPU included). An explicit bfloat16 on a CPU that would
+    only emulate it is kept, with a warning (slower than float32); on a GPU without bfloat16 it
+    is a ConfigError naming the key."""
     if precision == "auto":
-        return "bfloat16" if native else "float32"
+        return "bfloat16" if device.type == "cpu" and native_bf16() else "float32"
     if precision not in PRECISIONS:
-        raise ValueError(f"{key}: {precision!r} is not one of {('auto',) + PRECISIONS}")
-    if precision == "bfloat16" and device.type == "cpu" and not native:
-        log.warning("%s bfloat16: this CPU has no native bfloat16 (AMX or AVX512-BF16); the LFE runs "
-                    "emulated, slower than float32", key)
+        raise ConfigError(f"{key}: {precision!r} is not one of {('auto',) + PRECISIONS}")
+    if precision == "bfloat16":
+        if device.type == "cpu" and not native_bf16():
+            log.warning("%s bfloat16: this CPU has no native bfloat16 (AMX or AVX512-BF16); the LFE runs "
+                        "emulated, slower than float32", key)
+        elif device.type == "cuda" and not torch.cuda.is_bf16_supported():
+            raise ConfigError(f"{key}: bfloat16, but the GPU {torch.cuda.get_device_name(device)} has no "
+                              "bfloat16; use float32 or auto")
     return precision
 
 
@@ -148,34 +156,34 @@ class LFE(nn.Module):
         """image (B, 3, H, W) in [0, 1] -> {s: (desc (B, D, H/s, W/s), heat (B, 1, H/s, W/s))}.
         with_heat=False skips the attention heads (online localization needs descriptors only;
         about 10 % of the time) and returns None in place of each heat map. precision
-        "bfloat16" runs the layers under torch.autocast (fast on CPUs with AMX or AVX512-BF16);
-        the maps come back float32 either way, and the weights stay float32."""
+        "bfloat16" runs the layers under torch.autocast (fast on CPUs with AMX or AVX512-BF16)
+        and the descriptor normalization and the sigmoid in float32 after it; "float32" runs
+        everything in float32, also inside a caller's autocast. The maps come back float32 either
+        way, and the weights stay float32."""
         if image.ndim != 4 or image.shape[1] != 3 or image.shape[2] % 8 or image.shape[3] % 8:
             raise InputError(f"LFE input: expected (B, 3, H, W) with H, W divisible by 8, got {tuple(image.shape)}")
         if precision not in PRECISIONS:
             raise InputError(f"LFE precision: {precision!r} is not one of {PRECISIONS}")
-        if precision == "bfloat16":
-            with torch.autocast(image.device.type, torch.bfloat16):
-                out = self.forward(image, with_heat)
-            return {s: (d.float(), None if h is None else h.float()) for s, (d, h) in out.items()}
-        x = (image - self.mean) / self.std
-        feats = []  # encoder outputs at strides 1, 2, 4, 8
-        for stage in self.encoder:
-            x = stage(x)
-            feats.append(x)
-        levels = {8: self.top(feats[3])}
-        for s, enc in ((4, feats[2]), (2, feats[1])):
-            up = F.interpolate(levels[2 * s], size=enc.shape[-2:], mode="bilinear", align_corners=False)
-            levels[s] = 0.5 * (up + self.lateral[str(s)](enc))  # the paper's element-wise average
+        with torch.autocast(image.device.type, torch.bfloat16, enabled=precision == "bfloat16"):
+            x = (image - self.mean) / self.std
+            feats = []  # encoder outputs at strides 1, 2, 4, 8
+            for stage in self.encoder:
+                x = stage(x)
+                feats.append(x)
+            levels = {8: self.top(feats[3])}
+            for s, enc in ((4, feats[2]), (2, feats[1])):
+                up = F.interpolate(levels[2 * s], size=enc.shape[-2:], mode="bilinear", align_corners=False)
+                levels[s] = 0.5 * (up + self.lateral[str(s)](enc))  # the paper's element-wise average
+            heads = {s: (self.desc_heads[str(s)](levels[s]),
+                         self.heat_heads[str(s)](levels[s]) if with_heat else None) for s in self.scales}
         out = {}
-        for s in self.scales:
-            desc = self.desc_heads[str(s)](levels[s])
+        for s, (desc, heat) in heads.items():
+            desc = desc.float()
             if self.conf["normalize_descriptors"]:
                 # x / |x| via rsqrt of a channel sum: F.normalize's strided norm is ~50x slower
                 # on CPU for NCHW maps with few channels.
                 desc = desc * torch.rsqrt((desc * desc).sum(1, keepdim=True).clamp_min(1e-12))
-            heat = torch.sigmoid(self.heat_heads[str(s)](levels[s])) if with_heat else None
-            out[s] = (desc, heat)
+            out[s] = (desc, None if heat is None else torch.sigmoid(heat.float()))
         return out
 
 

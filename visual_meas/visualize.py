@@ -214,7 +214,7 @@ def frame_panels(loc: Localizer, pf: PosedFrame, camera: str, T_prior: np.ndarra
     frame = [f for f in pf.camera_frames() if f.camera == camera]
     m = loc.localize(frame, T_prior)
     with torch.inference_mode():
-        out = loc.lfe(images_to_tensor([image], loc.device), with_heat=True)
+        out = loc.lfe(images_to_tensor([image], loc.device), with_heat=True, precision=loc.lfe_precision)
     heat, pca = {}, {}
     for s in SCALES:
         if s not in out:

@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch import nn
 
-from da4ad.io.errors import InputError
+from da4ad.io.errors import ConfigError, InputError
 from da4ad.visual_meas.model import LFE, count_parameters, load_lfe, load_weights, resolve_precision, save_weights
 
 
@@ -73,12 +73,17 @@ def test_bfloat16_forward_returns_float32_maps_near_the_float32_ones(model: LFE)
     assert all(p.dtype == torch.float32 for p in model.parameters())  # the weights stay float32
     for s, (desc, heat) in low.items():
         assert desc.dtype == heat.dtype == torch.float32
-        # unit descriptors: bfloat16 keeps about 3 significant digits through 17 layers
+        # unit descriptors (normalized in float32): bfloat16 keeps about 3 significant digits
+        # through 17 layers
+        torch.testing.assert_close(desc.norm(dim=1), torch.ones_like(desc[:, 0]), atol=1e-5, rtol=0)
         assert float((desc - ref[s][0]).norm(dim=1).max()) < 0.05
         assert float((heat - ref[s][1]).abs().max()) < 0.1
         assert not torch.equal(desc, ref[s][0])  # it really ran in lower precision
     with pytest.raises(InputError, match="precision"):
         model(x, precision="float16")
+    with torch.no_grad(), torch.autocast("cpu", torch.bfloat16):  # a caller's autocast: float32 is float32
+        inner = model(x)
+    assert all(torch.equal(inner[s][0], ref[s][0]) for s in ref)
 
 
 def test_auto_precision_follows_the_cpu(monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
@@ -93,7 +98,7 @@ def test_auto_precision_follows_the_cpu(monkeypatch: pytest.MonkeyPatch, caplog:
         assert resolve_precision("bfloat16", cpu, "lfe_precision") == "bfloat16"
     assert "lfe_precision bfloat16" in caplog.text and "emulated" in caplog.text
     assert resolve_precision("auto", torch.device("cuda"), "k") == "float32"  # GPUs: float32 unless asked
-    with pytest.raises(ValueError, match="k: 'half'"):
+    with pytest.raises(ConfigError, match="k: 'half'"):
         resolve_precision("half", cpu, "k")
 
 
