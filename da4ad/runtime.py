@@ -5,7 +5,7 @@ the (B, D, M, N) cost-volume samples). With its default, self-adjusting threshol
 the freed memory at the heap top to the OS between frames, so every frame faults its pages in
 again: 8600-9600 minor page faults per one-camera frame on the 2-core machine, a quarter of its
 CPU time (README, "The LFE in bfloat16 (`lfe_precision`), and the latency per frame"). Fixing
-the two thresholds keeps that memory in the process: 0-12 faults per frame.
+the two thresholds keeps that memory in the process: 0-23 faults per frame.
 
 The CLI calls :func:`retain_freed_memory` once at start, before torch starts its threads
 (mallopt is not thread-safe). A host stack embedding the library decides for its own process:
