@@ -207,6 +207,27 @@ class LocalizerConfig(StrictModel):
 DEFAULT_NA_MAX_STD = (StdLimit(x_m=0.8, y_m=0.6, yaw_deg=1.1),)
 
 
+def resolve_na_limits(configured: list[StdLimit] | None, weights_info: dict[str, Any], levels: int
+                      ) -> tuple[list[StdLimit], str]:
+    """The N/A limits a localizer checks and where they come from: the config's (``configured``,
+    "config"), else the weights' JSON (calibration.na_max_std, "weights"), else
+    DEFAULT_NA_MAX_STD ("default"). ConfigError when there are more than the matcher's
+    ``levels``; InputError when the JSON's entry is malformed."""
+    if configured is not None:
+        limits, source = list(configured), "config"
+    elif (chosen := weights_info.get("calibration", {}).get("na_max_std")) is not None:
+        try:
+            limits, source = [StdLimit(**(level or {})) for level in chosen], "weights"  # null: level unchecked
+        except (TypeError, ValueError) as err:
+            raise InputError(f"weights JSON: calibration.na_max_std is not a list of "
+                             f"{{x_m, y_m, yaw_deg}} limits ({str(err).splitlines()[0]})") from None
+    else:
+        limits, source = list(DEFAULT_NA_MAX_STD), "default"
+    if len(limits) > levels:
+        raise ConfigError(f"na_max_std ({source}): {len(limits)} entries, the matcher has {levels} levels")
+    return limits, source
+
+
 def load_localizer_config(path: str | Path | None = None, overrides: dict | None = None) -> LocalizerConfig:
     """The packaged configs/visual_meas/localizer.yaml or a user file, with overrides on top."""
     return load_config(LocalizerConfig, path or packaged_config("visual_meas/localizer.yaml"), overrides)
@@ -282,30 +303,13 @@ class Localizer:
         else:
             self.calibration_factor, self.spread_model = calibration_from_dict(
                 self.weights_info.get("calibration", {}))
-        self.na_limits, self.na_source = self._resolve_na_limits()
-        if len(self.na_limits) > len(self.wfm.levels):
-            raise ConfigError(f"na_max_std ({self.na_source}): {len(self.na_limits)} entries, the matcher has "
-                              f"{len(self.wfm.levels)} levels")
+        self.na_limits, self.na_source = resolve_na_limits(cfg.na_max_std, self.weights_info, len(self.wfm.levels))
         self._na = [np.array(s.values()) for s in self.na_limits]
         gx, gy, gyaw = self.wfm.grid(len(self.wfm.levels) - 1, torch.float64)
         cells = np.array([float(g[1] - g[0]) for g in (gx, gy, gyaw)])
         extra = np.array([v if math.isfinite(v) else 0.0 for v in cfg.extra_floor.values()])
         self.floor = cells ** 2 / 12.0 + extra ** 2  # (3,) variances: quantization + extra
         self._cache: OrderedDict[tuple, tuple] = OrderedDict()
-
-    def _resolve_na_limits(self) -> tuple[list[StdLimit], str]:
-        """The N/A limits and where they come from: "config", "weights" (the JSON's
-        calibration.na_max_std) or "default" (DEFAULT_NA_MAX_STD)."""
-        if self.config.na_max_std is not None:
-            return list(self.config.na_max_std), "config"
-        chosen = self.weights_info.get("calibration", {}).get("na_max_std")
-        if chosen is not None:
-            try:
-                return [StdLimit(**(level or {})) for level in chosen], "weights"  # null: level unchecked
-            except (TypeError, ValueError) as err:
-                raise InputError(f"weights JSON: calibration.na_max_std is not a list of "
-                                 f"{{x_m, y_m, yaw_deg}} limits ({str(err).splitlines()[0]})") from None
-        return list(DEFAULT_NA_MAX_STD), "default"
 
     def _check_map_weights(self, path: Path) -> None:
         """The map's descriptors come from one network: localizing with another one matches

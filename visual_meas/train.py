@@ -49,13 +49,13 @@ from pydantic import Field, PositiveFloat
 from tqdm import tqdm
 
 from da4ad.io.config import StrictModel, load_config, packaged_config
-from da4ad.io.errors import ConfigError, InputError
+from da4ad.io.errors import InputError
 from da4ad.io.records import CameraFrame
 
 from .calibration import AccuracyScales, calibrate, na_rule_rows, offset_errors, rank_na_rules, rescale
 from .dataset import DataConfig, Pair, PairSampler, SamplerConfig, TrainingCache, build_cache, cache_fingerprint
 from .localizer import (DEFAULT_NA_MAX_STD, Localizer, load_localizer_config, load_network, over_limits,
-                        read_sidecar, read_tensors, save_network, write_sidecar)
+                        read_sidecar, read_tensors, resolve_na_limits, save_network, write_sidecar)
 from .losses import DEG_PER_RAD, cascade_losses
 from .mapdb import MapDB
 from .mapping import MapInputFrame, MappingConfig, images_to_tensor, resolve_device, sample_features, write_map
@@ -577,12 +577,10 @@ def calibration_samples(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainCon
 
 
 def _configured_na_limits(levels: int) -> list[np.ndarray]:
-    """The packaged localizer config's N/A limits (its null: DEFAULT_NA_MAX_STD) as (3,) arrays."""
-    configured = load_localizer_config().na_max_std
-    check = [np.array(lim.values()) for lim in (DEFAULT_NA_MAX_STD if configured is None else configured)]
-    if len(check) > levels:
-        raise ConfigError(f"localizer na_max_std: {len(check)} entries, the matcher has {levels} levels")
-    return check
+    """The packaged localizer config's N/A limits (its null: DEFAULT_NA_MAX_STD) as (3,) arrays;
+    the JSON of the weights being calibrated is not consulted (its limits are what is chosen)."""
+    limits, _ = resolve_na_limits(load_localizer_config().na_max_std, {}, levels)
+    return [np.array(lim.values()) for lim in limits]
 
 
 def _accepted(stds: np.ndarray, limits: list[np.ndarray]) -> np.ndarray:
