@@ -60,6 +60,37 @@ class Recorder:
         Propagator.propagate = self._orig  # type: ignore[method-assign]
 
 
+class StageTimer:
+    """Wall time spent inside the propagation and the measurement updates of a replay (the
+    rest is bookkeeping: history, rewinds, IMU buffering, outputs): where a replay's time goes."""
+
+    STAGES = (("propagation", Propagator, "propagate"), ("updates", Eskf, "_update_at"))
+
+    def __init__(self) -> None:
+        self.seconds = {name: 0.0 for name, _, _ in self.STAGES}
+        self._orig = [getattr(owner, attr) for _, owner, attr in self.STAGES]
+
+    def __enter__(self) -> "StageTimer":
+        for (name, owner, attr), orig in zip(self.STAGES, self._orig):
+            setattr(owner, attr, self._timed(name, orig))
+        return self
+
+    def _timed(self, name: str, orig):
+        seconds = self.seconds
+
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return orig(*args, **kwargs)
+            finally:
+                seconds[name] += time.perf_counter() - t0
+        return timed
+
+    def __exit__(self, *exc: object) -> None:
+        for (_, owner, attr), orig in zip(self.STAGES, self._orig):
+            setattr(owner, attr, orig)
+
+
 def feed(f: Eskf, ds: Dataset) -> None:
     """Arrival-order replay with feed_imu per sample, no outputs collected."""
     feed_dataset(f, ds, on_input=_ignore)
@@ -152,6 +183,9 @@ def main() -> None:
         f = Eskf(cfg20, ds.height_map)
         w, c = clock(lambda: feed_batched(f, ds))
         keep("replay_batched_20", w, c)
+    f = Eskf(cfg, ds.height_map)
+    with StageTimer() as stages:  # one more batched replay, timed by stage
+        w_staged, _ = clock(lambda: feed_batched(f, ds))
 
     us = {k: (v[0] * 1e6, v[1] * 1e6) for k, v in best.items()}
     p, g, fp = us["propagate"], us["gtsam"], us["filterpy"]
@@ -176,6 +210,14 @@ def main() -> None:
         print(f"fusion-only replay ({label}): {args.seconds / w:6.1f}x real time wall "
               f"({args.seconds / c:.1f}x CPU), {w / n * 1e6:.1f} us per IMU sample all-in "
               f"(target >= 500x)")
+    shares = {k: v / w_staged for k, v in stages.seconds.items()}
+    epochs = len(ds.visual)
+    print(f"where a batched replay's time goes ({w_staged / epochs * 1e6:.0f} us per 10 Hz "
+          f"epoch; 500x leaves {1e6 / (500 * epochs / args.seconds):.0f}): "
+          + ", ".join(f"{k} {v:.0%} ({stages.seconds[k] / epochs * 1e6:.0f} us)"
+                      for k, v in shares.items())
+          + f", bookkeeping {1 - sum(shares.values()):.0%}; propagation alone would cap the "
+          f"replay at {args.seconds / stages.seconds['propagation']:.0f}x real time")
     clip, _ = drive_dataset(60.0, seed=1, clip_s=args.smoother_seconds)
     sm = FixedLagSmoother(matched_config(estimator="smoother",
                                          time={"processing_delay_s": 0.1}), clip.height_map)
