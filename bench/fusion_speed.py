@@ -2,7 +2,9 @@
 
 1. IMU propagation, microseconds per sample averaged over a replay of a simulated drive (200 Hz
    IMU, 10 Hz DA4AD arriving 30 ms late): the time spent in Propagator.propagate (nominal state
-   at every sample, covariance exact at each segment end) divided by the samples propagated.
+   at every sample, covariance exact at each segment end) divided by the IMU samples of the
+   replay (so the re-propagation after a late measurement's rewind and the extra node at each
+   measurement stamp count against it; per propagated step it is printed too).
    References on the same samples: gtsam's PreintegratedCombinedMeasurements.
    integrateMeasurement (C++ through its Python binding) and filterpy's EKF predict on a
    15-state with F given. Targets from the issue: <= 10 us, i.e. <= 6.25x gtsam (1.6 us) and
@@ -14,9 +16,10 @@
 
 The propagation blocks of one replay are recorded and re-timed in isolation, interleaved with
 the references; each figure is the best of --repeats rounds (the machine is shared; the best
-round is the least disturbed). CPU time is printed beside wall time.
+round is the least disturbed; the replays take the best of --repeats // 3). CPU time is printed
+beside wall time.
 
-    .venv/bin/python bench/fusion_speed.py [--seconds 60] [--repeats 3]
+    .venv/bin/python bench/fusion_speed.py [--seconds 60] [--repeats 9]
 """
 
 from __future__ import annotations
@@ -119,6 +122,7 @@ def main() -> None:
     ap.add_argument("--smoother-seconds", type=float, default=20.0)
     args = ap.parse_args()
     ds, _ = drive_dataset(60.0, seed=1, clip_s=args.seconds)
+    span_s = (ds.imu[-1].stamp_ns - ds.imu[0].stamp_ns) * 1e-9  # what "real time" is
     cfg = matched_config()
     cfg20 = matched_config(visual={"error_state": {"enabled": True}},
                            gnss={"error_state": {"enabled": True}})
@@ -141,7 +145,7 @@ def main() -> None:
 
     with Recorder() as rec:  # the propagation blocks of one replay, to re-time in isolation
         feed(Eskf(cfg, ds.height_map), ds)
-    samples = sum(len(c[2]) for c in rec.calls)
+    steps = sum(len(c[2]) for c in rec.calls)  # propagated steps: samples, nodes, re-runs
     pim = gtsam.PreintegratedCombinedMeasurements(params, gtsam.imuBias.ConstantBias())
     ekf = ExtendedKalmanFilter(dim_x=15, dim_z=3)
     ekf.F = F
@@ -163,7 +167,7 @@ def main() -> None:
 
     for _ in range(args.repeats):  # short interleaved rounds: the least disturbed one counts
         w, c = clock(run_ours)
-        keep("propagate", w / samples, c / samples)
+        keep("propagate", w / n, c / n)
         w, c = clock(run_gtsam)
         keep("gtsam", w / n, c / n)
         w, c = clock(run_filterpy)
@@ -189,11 +193,11 @@ def main() -> None:
 
     us = {k: (v[0] * 1e6, v[1] * 1e6) for k, v in best.items()}
     p, g, fp = us["propagate"], us["gtsam"], us["filterpy"]
-    print(f"IMU propagation over a {args.seconds:.0f} s replay ({samples} samples propagated in "
-          f"{len(rec.calls)} batches, 200 Hz IMU, 10 Hz DA4AD; best of {args.repeats} "
-          f"interleaved rounds):")
+    print(f"IMU propagation over a {span_s:.0f} s replay ({n} IMU samples; {steps} steps "
+          f"propagated in {len(rec.calls)} batches, rewinds and measurement nodes included; "
+          f"200 Hz IMU, 10 Hz DA4AD; best of {args.repeats} interleaved rounds):")
     print(f"  ours (rk4, covariance exact per segment) {p[0]:6.2f} us/sample wall "
-          f"({p[1]:.2f} CPU)")
+          f"({p[1]:.2f} CPU; {p[0] * n / steps:.2f} per propagated step)")
     print(f"  gtsam integrateMeasurement               {g[0]:6.2f} us/sample wall "
           f"({g[1]:.2f} CPU)")
     print(f"  filterpy EKF predict (15-state, F given) {fp[0]:6.2f} us/sample wall "
@@ -207,23 +211,24 @@ def main() -> None:
                         ("replay_batched", "feed_imu_batch between DA4AD arrivals, no outputs"),
                         ("replay_batched_20", "the same with the correlated-error states (20)")):
         w, c = best[name]
-        print(f"fusion-only replay ({label}): {args.seconds / w:6.1f}x real time wall "
-              f"({args.seconds / c:.1f}x CPU), {w / n * 1e6:.1f} us per IMU sample all-in "
+        print(f"fusion-only replay ({label}): {span_s / w:6.1f}x real time wall "
+              f"({span_s / c:.1f}x CPU), {w / n * 1e6:.1f} us per IMU sample all-in "
               f"(target >= 500x)")
     shares = {k: v / w_staged for k, v in stages.seconds.items()}
     epochs = len(ds.visual)
     print(f"where a batched replay's time goes ({w_staged / epochs * 1e6:.0f} us per 10 Hz "
-          f"epoch; 500x leaves {1e6 / (500 * epochs / args.seconds):.0f}): "
+          f"epoch; 500x leaves {1e6 / (500 * epochs / span_s):.0f}): "
           + ", ".join(f"{k} {v:.0%} ({stages.seconds[k] / epochs * 1e6:.0f} us)"
                       for k, v in shares.items())
           + f", bookkeeping {1 - sum(shares.values()):.0%}; propagation alone would cap the "
-          f"replay at {args.seconds / stages.seconds['propagation']:.0f}x real time")
+          f"replay at {span_s / stages.seconds['propagation']:.0f}x real time")
     clip, _ = drive_dataset(60.0, seed=1, clip_s=args.smoother_seconds)
+    clip_s = (clip.imu[-1].stamp_ns - clip.imu[0].stamp_ns) * 1e-9
     sm = FixedLagSmoother(matched_config(estimator="smoother",
                                          time={"processing_delay_s": 0.1}), clip.height_map)
     w, c = clock(lambda: run_dataset(sm, clip))
-    print(f"smoother replay ({args.smoother_seconds:.0f} s clip, lag "
-          f"{cfg.smoother.lag_s} s): {args.smoother_seconds / w:.1f}x real time wall")
+    print(f"smoother replay ({clip_s:.0f} s clip, lag "
+          f"{cfg.smoother.lag_s} s): {clip_s / w:.1f}x real time wall")
 
 
 def _state(cfg):

@@ -168,7 +168,6 @@ class HeightConfig(StrictModel):
     level_enabled: bool = True
     level_sigma: PositiveFloat = 0.02  # rad, roll / pitch relative to the road plane
     plane_height: float = 0.0  # m, road height when no height function is given
-    gradient_step: PositiveFloat = 0.5  # m, central-difference step of the map height gradient
     interval_s: PositiveFloat = 0.2  # s between pseudo-updates when no absolute measurement comes
     gate: GateConfig = GateConfig(probability=0.9999)
 
@@ -216,7 +215,7 @@ class SmootherConfig(StrictModel):
     relinearize_threshold: PositiveFloat = 0.01  # ISAM2 relinearization threshold (tangent units)
     relinearize_skip: Annotated[int, Field(ge=1)] = 1
     factorization: Literal["QR", "CHOLESKY"] = "QR"  # QR avoids IndeterminateSystem early on
-    integration_covariance: PositiveFloat = 1.0e-8  # m^2/s^4/Hz, preintegration's integration noise
+    integration_covariance: PositiveFloat = 1.0e-8  # m^2/s, gtsam adds it x dt to the position
     max_keyframe_interval_s: PositiveFloat = 0.5  # s; an IMU-only keyframe after this long
 
 

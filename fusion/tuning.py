@@ -33,7 +33,7 @@ from da4ad.io.errors import ConfigError, InputError
 from .config import FusionConfig
 from .consistency import autocorrelation, pose2_errors
 from .dataset import Dataset, evaluate, run_dataset, visual_poses
-from .eskf import Eskf
+from .estimator import make_estimator
 from .so3 import yaw_of
 
 
@@ -138,10 +138,11 @@ def _apply(base: FusionConfig, params: dict[str, float]) -> FusionConfig:
 
 def score_config(config: FusionConfig, datasets: Sequence[Dataset], start_s: float,
                  nees_tolerance: float) -> tuple[float, float, float, bool]:
-    """(score, mean horizontal RMS m, mean NEES per dof, consistent) of a config."""
+    """(score, mean horizontal RMS m, mean NEES per dof, consistent) of a config, run with the
+    estimator it names (``estimator``: the ESKF, or the smoother, 5-10x slower)."""
     rms, nees = [], []
     for ds in datasets:
-        res = run_dataset(Eskf(config, ds.height_map), ds)
+        res = run_dataset(make_estimator(config, ds.height_map), ds)
         if not res.outputs:
             return math.inf, math.inf, math.inf, False
         start = res.outputs[0].stamp_ns + int(round(start_s * 1e9))

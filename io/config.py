@@ -2,10 +2,17 @@
 
 Every layer declares its config as a subclass of :class:`StrictModel`; :func:`load_config` is the
 one place that turns a YAML file into such a model, and the one place that words the error.
+
+A YAML file is validated in pydantic's strict JSON mode: YAML's scalars are JSON's, so a
+sequence still fills a tuple and an integer a float, but a quoted number, a 1 for a boolean
+and a NaN or infinity are errors instead of being coerced (``inflation: "2.0"`` is a typo the
+user should hear about, not a silent float).
 """
 
 from __future__ import annotations
 
+import datetime
+import json
 from importlib import resources
 from pathlib import Path
 from typing import Any, TypeVar
@@ -21,7 +28,8 @@ M = TypeVar("M", bound=BaseModel)
 class StrictModel(BaseModel):
     """Base for every config block: unknown keys and wrong types are errors, not silence."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True,
+                              allow_inf_nan=False)
 
 
 def packaged_config(relative: str) -> Path:
@@ -53,9 +61,14 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
 
 
 def validate(model: type[M], data: dict[str, Any], source: str) -> M:
-    """Validate ``data`` into ``model``; the error names the source, the dotted key and the reason."""
+    """Validate ``data`` (YAML-shaped: mappings, sequences, scalars) into ``model`` strictly (see
+    the module docstring); the error names the source, the dotted key and the reason."""
     try:
-        return model.model_validate(data)
+        text = json.dumps(data, default=_json_value)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{source}: {err}") from None
+    try:
+        return model.model_validate_json(text, strict=True)
     except ValidationError as err:
         first = err.errors()[0]
         key = ".".join(str(part) for part in first["loc"]) or "<top level>"
@@ -68,6 +81,18 @@ def validate(model: type[M], data: dict[str, Any], source: str) -> M:
                 reason += f" (got {first['input']!r})"
         more = f" (+{len(err.errors()) - 1} more)" if len(err.errors()) > 1 else ""
         raise ConfigError(f"{source}: {key}: {reason}{more}") from None
+
+
+def _json_value(value: Any) -> Any:
+    """JSON form of the few non-JSON scalars a config may hold: YAML dates (kept as their text,
+    so a date where a number belongs is an error) and numpy values from a caller's overrides."""
+    if isinstance(value, (datetime.date, datetime.datetime)):
+        return value.isoformat()
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"{type(value).__name__} value {value!r} is not a YAML scalar")
 
 
 def load_config(model: type[M], path: str | Path, overrides: dict[str, Any] | None = None) -> M:

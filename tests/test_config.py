@@ -18,6 +18,8 @@ class Inner(StrictModel):
 class Outer(StrictModel):
     name: str = "x"
     inner: Inner = Inner()
+    enabled: bool = True
+    lever_arm: tuple[float, float, float] = (0.0, 0.0, 0.0)  # m
 
 
 def write(tmp_path: Path, text: str) -> Path:
@@ -35,12 +37,32 @@ def test_loads_and_overrides(tmp_path):
     ("inner: {sigmaa: 1}\n", r"c\.yaml: inner\.sigmaa: unknown key"),
     ("inner: {sigma: -1}\n", r"c\.yaml: inner\.sigma: .*greater than or equal to 0"),
     ("inner: {sigma: abc}\n", r"c\.yaml: inner\.sigma: .*'abc'"),
+    # strict: a quoted number, a 1 for a boolean, NaN / inf and a date are not coerced
+    ("inner: {sigma: '2.0'}\n", r"c\.yaml: inner\.sigma: Input should be a valid number"),
+    ("enabled: 1\n", r"c\.yaml: enabled: Input should be a valid boolean"),
+    ("enabled: 'yes'\n", r"c\.yaml: enabled: Input should be a valid boolean"),
+    ("lever_arm: [0.1, .nan, 0]\n", r"c\.yaml: lever_arm\.1: Input should be a finite number"),
+    ("inner: {sigma: .inf}\n", r"c\.yaml: inner\.sigma: Input should be a finite number"),
+    ("inner: {sigma: 2026-12-14}\n", r"c\.yaml: inner\.sigma: Input should be a valid number"),
+    ("lever_arm: [0.1, 0.2]\n", r"c\.yaml: lever_arm\.2: Field required"),
     ("- a\n- b\n", r"c\.yaml: expected a mapping"),
     ("a: [\n", r"c\.yaml: not valid YAML at line"),
 ])
 def test_errors_name_file_and_key(tmp_path, text, match):
     with pytest.raises(ConfigError, match=match):
         load_config(Outer, write(tmp_path, text))
+
+
+def test_yaml_shapes_fill_their_types(tmp_path):
+    """Strict, yet YAML's own shapes still fit: a sequence fills a tuple, an integer a float,
+    and numpy values in a caller's overrides are plain numbers."""
+    import numpy as np
+    cfg = load_config(Outer, write(tmp_path, "lever_arm: [1, 0.5, -2]\ninner: {sigma: 3}\n"),
+                      {"enabled": np.bool_(False), "name": "b"})
+    assert cfg.lever_arm == (1.0, 0.5, -2.0) and isinstance(cfg.inner.sigma, float)
+    assert cfg.enabled is False
+    cfg = load_config(Outer, write(tmp_path, "name: a\n"), {"lever_arm": np.array([1.0, 2.0, 3.0])})
+    assert cfg.lever_arm == (1.0, 2.0, 3.0)
 
 
 def test_missing_file(tmp_path):

@@ -98,7 +98,6 @@ height:                                # road-plane pseudo-measurements
   level_enabled: true                  # body z axis along the road normal
   level_sigma: 0.02                    # rad
   plane_height: 0.0                    # m, road height when no height map is given
-  gradient_step: 0.5                   # m, central difference of a plain height function
   interval_s: 0.2                      # s between pseudo-updates without absolute measurements
                                        # (they also come with every absolute measurement)
   gate:                                # chi-square gate of this measurement type
@@ -133,5 +132,5 @@ smoother:                              # used when estimator: smoother
   relinearize_threshold: 0.01          # ISAM2 relinearization threshold
   relinearize_skip: 1                  # relinearize every n-th update
   factorization: QR                    # QR | CHOLESKY (QR avoids IndeterminateSystem early on)
-  integration_covariance: 1.0e-8       # m^2/s^4/Hz, preintegration's integration noise
+  integration_covariance: 1.0e-8       # m^2/s, gtsam adds it x dt to the position
   max_keyframe_interval_s: 0.5         # s; IMU-only keyframes when no measurement comes

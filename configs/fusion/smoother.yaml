@@ -15,12 +15,13 @@ gnss:
 
 time:
   processing_delay_s: 0.1              # s; keyframes wait this long for late DA4AD results
-                                       # (a result arriving after its keyframe is dropped)
+                                       # (a later one is inserted into the window, at its
+                                       # own stamp; older than the window: dropped, counted)
 
 smoother:
   lag_s: 2.0                           # s of keyframes in the window
   relinearize_threshold: 0.01          # ISAM2 relinearization threshold (tangent units)
   relinearize_skip: 1                  # relinearize every update
   factorization: QR                    # QR | CHOLESKY (QR avoids IndeterminateSystem early on)
-  integration_covariance: 1.0e-8       # m^2/s^4/Hz, preintegration's integration noise
+  integration_covariance: 1.0e-8       # m^2/s, gtsam adds it x dt to the position
   max_keyframe_interval_s: 0.5         # s; IMU-only keyframes when no measurement comes

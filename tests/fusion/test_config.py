@@ -62,6 +62,13 @@ def write(tmp_path: Path, text: str) -> Path:
     ("propagation:\n  batch_size: many\n", "propagation.batch_size"),
     ("time:\n  history_s: 0.5\n  max_measurement_delay_s: 1.0\n", "time"),
     ("estimator: ukf\n", "estimator"),
+    # wrong types are not coerced, and a NaN or an infinity is no lever arm or height
+    ("visual:\n  inflation: '2.0'\n", "visual.inflation"),
+    ("visual:\n  enabled: 'yes'\n", "visual.enabled"),
+    ("propagation:\n  estimate_gravity: 1\n", "propagation.estimate_gravity"),
+    ("gnss:\n  lever_arm: [0.0, .nan, 1.5]\n", "gnss.lever_arm.1"),
+    ("height:\n  body_height: .inf\n", "height.body_height"),
+    ("init:\n  initial_height: .nan\n", "init.initial_height"),
 ])
 def test_bad_values_name_key_and_file(tmp_path, text, key):
     path = write(tmp_path, text)

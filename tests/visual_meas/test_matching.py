@@ -34,11 +34,26 @@ def _err(level, truth: np.ndarray) -> np.ndarray:
 
 
 def test_cascade_recovers_known_offset(runs: list) -> None:
-    # coarse cell 0.4 m / 0.4 deg; fine cell 0.03 m / 0.06 deg (one s = 2 feature cell is 0.6 deg)
+    # coarse cell 0.4 m / 0.4 deg; fine cell 0.03 m / 0.06 deg (one s = 2 feature cell is 0.6 deg).
+    # The untrained cell net (slope cost_gain 100) leaves these volumes flat in yaw (fine std
+    # 0.14-0.16 deg): the expectation is pulled toward the window's centre, up to 1.4 fine cells.
     for truth, res in runs:
         coarse, fine = _err(res.levels[0], truth), _err(res.levels[-1], truth)
         assert np.all(np.abs(coarse[:2]) <= 0.2) and abs(coarse[2]) <= 0.4, coarse  # half a coarse cell
-        assert np.all(np.abs(fine[:2]) <= 0.02) and abs(fine[2]) <= 0.1, fine  # 2/3 of a fine cell
+        assert np.all(np.abs(fine[:2]) <= 0.02) and abs(fine[2]) <= 0.1, fine  # 2/3 of a fine cell in x, y
+
+
+def test_cascade_recovers_known_offset_within_one_fine_cell() -> None:
+    """Identical map and online descriptors, a known offset: with volumes as sharp as a trained
+    matcher's (cost slope 300 instead of the untrained 100) the cascade lands within one fine cell
+    (0.03 m, 0.06 deg) on every axis of all four scenes."""
+    wfm = WFM({"cost_gain": 300.0})
+    for seed, truth in enumerate(TRUTHS):
+        kp, online, T = make_scene(seed, truth)
+        with torch.no_grad():
+            res = wfm(kp, online, T)
+        fine = _err(res.levels[-1], np.array(truth))
+        assert np.all(np.abs(fine[:2]) <= 0.03) and abs(fine[2]) <= 0.06, (seed, fine)
 
 
 def test_cascade_refines(runs: list) -> None:
@@ -158,6 +173,45 @@ def test_several_cameras_share_one_volume() -> None:
     torch.testing.assert_close(lv.cost, (nl * left.cost + nr * right.cost) / (nl + nr))
 
 
+def test_keypoints_match_only_in_their_own_camera() -> None:
+    """KeypointSet.camera (the online default, own_camera_only): a keypoint tagged with camera c
+    is matched in camera c alone, one tagged -1 in every camera; the shared volume still finds
+    the offset. Checked against each camera's costs computed on its own."""
+    import dataclasses
+
+    truth = (0.6, -0.3, 0.7 * DEG)
+    cams = (camera("front"), camera("left", 70.0), camera("right", -70.0))
+    kp, online, T = make_scene(3, truth, n=128, cams=cams, yaw_centres_deg=(75.0, -75.0), yaw_span_deg=18.0)
+    T_true = true_pose(T[0].numpy(), truth)
+    g = torch.linspace(-0.3, 0.3, 5)
+    offsets = (torch.as_tensor(truth, dtype=torch.float32) + torch.stack(
+        [g, -g, 0.02 * g], 1))[None]  # (1, 5, 3): candidates through the truth
+    wfm = WFM()
+    own = {}
+    for s, kps in kp.items():
+        pts = kps.points_world[0].numpy()
+        seen = np.stack([project_world_points(pts, T_true, c)[2] for c in cams])  # (3, N)
+        tag = np.where(seen[1], 1, np.where(seen[2], 2, -1))
+        tag[::7] = -1  # some keypoints in every camera, as a map without camera ids has
+        own[s] = dataclasses.replace(kps, camera=torch.as_tensor(tag)[None])
+        assert (tag == 1).sum() > 10 and (tag == 2).sum() > 10
+    with torch.no_grad():
+        cost, valid = wfm.keypoint_costs(0, own[8], online, T, offsets)
+        every, every_ok = wfm.keypoint_costs(0, kp[8], online, T, offsets)
+        tag = own[8].camera[0]
+        for ci in (1, 2):
+            alone, alone_ok = wfm.keypoint_costs(0, kp[8], online[ci:ci + 1], T, offsets)
+            cols = tag == ci
+            torch.testing.assert_close(cost[..., cols], alone[..., cols])
+            assert torch.equal(valid[..., cols], alone_ok[..., cols])
+        cols = tag < 0
+        torch.testing.assert_close(cost[..., cols], every[..., cols])
+        assert torch.equal(valid[..., cols], every_ok[..., cols])
+        res = wfm(own, online, T)
+    e = _err(res.levels[-1], np.array(truth))
+    assert np.all(np.abs(e[:2]) <= 0.03) and abs(e[2]) <= 0.1, e
+
+
 def test_batch_with_padding_equals_single_runs() -> None:
     kp_a, on_a, T_a = make_scene(0, TRUTHS[0], n=96)
     kp_b, on_b, T_b = make_scene(1, TRUTHS[1], n=48)
@@ -205,11 +259,16 @@ def test_conf_and_input_errors() -> None:
         WFM({"levels": (WFM().levels[0],)})(kp, online, T, marginalization="sum")
 
 
-@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
-def test_gradients_reach_lfe_and_cell_nets(precision: str) -> None:
+@pytest.mark.parametrize("precision, loss", [("float32", "total"), ("bfloat16", "total"),
+                                             ("float32", "absolute"), ("float32", "concentration"),
+                                             ("float32", "similarity")])
+def test_gradients_reach_lfe_and_cell_nets(precision: str, loss: str) -> None:
     """Training path: LFE on map and online images (float32, or under bfloat16 autocast as
     train.precision does), map descriptors/attention sampled at the keypoints' map pixels,
-    weighted marginalization, the three losses at every level."""
+    weighted marginalization, the three losses at every level; each loss alone reaches the
+    encoder, the descriptor heads and every cell net. The attention heads learn through the
+    weighted marginalization (eqs. 3-4); eq. 5 scores each keypoint's own cost at the truth and
+    does not involve them."""
     torch.manual_seed(0)
     W, H = 128, 64
     cam = camera(width=W, height=H)
@@ -240,12 +299,15 @@ def test_gradients_reach_lfe_and_cell_nets(precision: str) -> None:
     losses = cascade_losses(wfm, res, keypoints, online, T, truth)
     assert set(losses) >= {"absolute", "concentration", "similarity", "total", "level0_total"}
     assert all(torch.isfinite(v) for v in losses.values())
-    losses["total"].backward()
+    losses[loss].backward()
     named = dict(lfe.named_parameters())
+    heat = ("heat_heads.2.2.weight", "heat_heads.8.2.bias")
     for name in ("encoder.0.0.0.weight", "top.weight", "lateral.2.weight", "desc_heads.2.2.weight",
-                 "desc_heads.8.0.weight", "heat_heads.2.2.weight", "heat_heads.8.2.bias"):
+                 "desc_heads.8.0.weight") + (heat if loss != "similarity" else ()):
         grad = named[name].grad
         assert grad is not None and grad.dtype == torch.float32 and float(grad.abs().sum()) > 0, name
+    if loss == "similarity":
+        assert all(named[name].grad is None or float(named[name].grad.abs().sum()) == 0 for name in heat)
     for level, net in enumerate(wfm.cell_nets):
         for name, p in net.named_parameters():
             assert p.grad is not None and float(p.grad.abs().sum()) > 0, (level, name)

@@ -147,6 +147,23 @@ def test_two_iterations_and_deterministic_resume(sim_data, tmp_path, monkeypatch
     assert any(not torch.equal(sa[k], v) for k, v in _state(other).items())
 
 
+def test_training_lowers_the_loss(sim_data, tmp_path, monkeypatch) -> None:
+    """The training loop (optimizer, schedule, clipping) on a tiny config fits one fixed batch:
+    within 8 iterations the absolute loss (eq. 3) and the offset errors fall, not only the
+    similarity term (eq. 5), which the per-cell net's last bias can lower alone."""
+    real_pair = PairSampler.pair
+    monkeypatch.setattr(PairSampler, "pair", lambda self, it, camera=None, b=0: real_pair(self, 0, camera, b))
+    conf = _tiny(iterations=8).model_copy(update={
+        "checkpoint_every": 100,
+        "optim": OptimConfig(lr=2e-4, min_lr=2e-4, warmup=0)})
+    train_mod.main(conf, sim_data, tmp_path / "w.safetensors", tmp_path / "work", progress=False)
+    rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(open(tmp_path / "work" / "loss_log.csv"))]
+    first, last = rows[0], rows[-1]
+    assert last["total"] < 0.8 * first["total"]
+    assert last["absolute"] < 0.5 * first["absolute"]
+    assert last["err_x_m"] + last["err_y_m"] < 0.5 * (first["err_x_m"] + first["err_y_m"])
+
+
 def test_train_on_two_data_folders(sim_data, tmp_path, capsys) -> None:
     """``da4ad train A B``: B's training segment is cached beside A's and recorded in the JSON;
     the same command again keeps the weights."""
