@@ -17,6 +17,14 @@ Interpretations (the paper leaves them open):
   that the true pose projects into an online image (the others have no corresponding point).
 - Reductions: eq. 5 sums over keypoints as written; every loss is then averaged over the batch.
   :func:`cascade_losses` applies the three losses at every cascade level and sums the levels.
+
+A property of eq. 5 as written: a constant shift of the per-cell net's output meets it without
+changing the probability volume (the softmax ignores the shift). Training finds that shift
+first: the shipped weights' last biases are -30 to -32 (the cost at distance 0), so a true pair
+pays the hinge only past a descriptor distance of about 0.7-1.4 (by level; unit descriptors are
+at most 2 apart), and the similarity term fell from 7828 to 0.4
+within the first 1800 of 18000 iterations (0.99 at the end); from then on the descriptors learn
+mainly through eqs. 3-4.
 """
 
 from __future__ import annotations
