@@ -3,8 +3,9 @@
 1. IMU propagation, microseconds per sample averaged over a replay of a simulated drive (200 Hz
    IMU, 10 Hz DA4AD arriving 30 ms late): the time spent in Propagator.propagate (nominal state
    at every sample, covariance exact at each segment end) divided by the IMU samples of the
-   replay (so the re-propagation after a late measurement's rewind and the extra node at each
-   measurement stamp count against it; per propagated step it is printed too).
+   replay. The time includes the re-propagation after a late measurement's rewind and the
+   extra node at each measurement stamp; the samples before the filter is aligned are not
+   propagated. The figure per propagated step is printed beside it.
    References on the same samples: gtsam's PreintegratedCombinedMeasurements.
    integrateMeasurement (C++ through its Python binding) and filterpy's EKF predict on a
    15-state with F given. Targets from the issue: <= 10 us, i.e. <= 6.25x gtsam (1.6 us) and
@@ -187,15 +188,20 @@ def main() -> None:
         f = Eskf(cfg20, ds.height_map)
         w, c = clock(lambda: feed_batched(f, ds))
         keep("replay_batched_20", w, c)
-    f = Eskf(cfg, ds.height_map)
-    with StageTimer() as stages:  # one more batched replay, timed by stage
-        w_staged, _ = clock(lambda: feed_batched(f, ds))
+    staged: list[tuple[float, dict[str, float]]] = []
+    for _ in range(max(1, args.repeats // 3)):  # batched replays timed by stage: the fastest
+        f = Eskf(cfg, ds.height_map)
+        with StageTimer() as timer:
+            w, _ = clock(lambda: feed_batched(f, ds))
+        staged.append((w, timer.seconds))
+    w_staged, stage_s = min(staged, key=lambda run: run[0])
 
     us = {k: (v[0] * 1e6, v[1] * 1e6) for k, v in best.items()}
     p, g, fp = us["propagate"], us["gtsam"], us["filterpy"]
     print(f"IMU propagation over a {span_s:.0f} s replay ({n} IMU samples; {steps} steps "
-          f"propagated in {len(rec.calls)} batches, rewinds and measurement nodes included; "
-          f"200 Hz IMU, 10 Hz DA4AD; best of {args.repeats} interleaved rounds):")
+          f"propagated in {len(rec.calls)} batches: re-runs after rewinds and measurement nodes "
+          f"in, the samples before alignment out; 200 Hz IMU, 10 Hz DA4AD; best of "
+          f"{args.repeats} interleaved rounds):")
     print(f"  ours (rk4, covariance exact per segment) {p[0]:6.2f} us/sample wall "
           f"({p[1]:.2f} CPU; {p[0] * n / steps:.2f} per propagated step)")
     print(f"  gtsam integrateMeasurement               {g[0]:6.2f} us/sample wall "
@@ -214,14 +220,14 @@ def main() -> None:
         print(f"fusion-only replay ({label}): {span_s / w:6.1f}x real time wall "
               f"({span_s / c:.1f}x CPU), {w / n * 1e6:.1f} us per IMU sample all-in "
               f"(target >= 500x)")
-    shares = {k: v / w_staged for k, v in stages.seconds.items()}
+    shares = {k: v / w_staged for k, v in stage_s.items()}
     epochs = len(ds.visual)
-    print(f"where a batched replay's time goes ({w_staged / epochs * 1e6:.0f} us per 10 Hz "
-          f"epoch; 500x leaves {1e6 / (500 * epochs / span_s):.0f}): "
-          + ", ".join(f"{k} {v:.0%} ({stages.seconds[k] / epochs * 1e6:.0f} us)"
-                      for k, v in shares.items())
-          + f", bookkeeping {1 - sum(shares.values()):.0%}; propagation alone would cap the "
-          f"replay at {span_s / stages.seconds['propagation']:.0f}x real time")
+    print(f"where a batched replay's time goes (fastest of {len(staged)}: {w_staged / epochs * 1e6:.0f} "
+          f"us per 10 Hz epoch; 500x leaves {1e6 / (500 * epochs / span_s):.0f}): "
+          + ", ".join(f"{k} {v:.0%} ({stage_s[k] / epochs * 1e6:.0f} us)" for k, v in shares.items())
+          + f", the rest (history, rewinds, IMU buffer, feeding the inputs) "
+          f"{1 - sum(shares.values()):.0%}; propagation as timed in the replay would alone cap it "
+          f"at {span_s / stage_s['propagation']:.0f}x real time")
     clip, _ = drive_dataset(60.0, seed=1, clip_s=args.smoother_seconds)
     clip_s = (clip.imu[-1].stamp_ns - clip.imu[0].stamp_ns) * 1e-9
     sm = FixedLagSmoother(matched_config(estimator="smoother",

@@ -11,12 +11,15 @@ the quantity, probabilities in (0, 1), times in seconds (converted to int ns by 
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from pydantic import Field, model_validator
 
 from da4ad.io.config import StrictModel, load_config, packaged_config
+
+log = logging.getLogger(__name__)
 
 PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegativeFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
@@ -170,6 +173,17 @@ class HeightConfig(StrictModel):
     plane_height: float = 0.0  # m, road height when no height function is given
     interval_s: PositiveFloat = 0.2  # s between pseudo-updates when no absolute measurement comes
     gate: GateConfig = GateConfig(probability=0.9999)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _drop_retired_keys(cls, data: Any) -> Any:
+        # gradient_step (m) was never read (a FunctionHeightMap takes its own step); configs that
+        # da4ad tune wrote before its removal still carry it: accepted, ignored, warned about.
+        if isinstance(data, dict) and "gradient_step" in data:
+            log.warning("height.gradient_step is no longer a config key (it had no effect): "
+                        "ignored; remove it from the file")
+            data = {k: v for k, v in data.items() if k != "gradient_step"}
+        return data
 
 
 class NonholonomicConfig(StrictModel):

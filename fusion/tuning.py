@@ -180,6 +180,9 @@ def tune(datasets: Sequence[Dataset], base_config: FusionConfig,
     for kind in _CORRELATED:
         fractions = getattr(space, f"{kind}_correlated_fraction")
         times = getattr(space, f"{kind}_correlation_time_s")
+        if (fractions or times) and base_config.estimator == "smoother":
+            raise ConfigError("tune: the smoother has no correlated-error states to search "
+                              "(--error-state); tune an ESKF config, or leave --error-state out")
         if fractions or times:
             es = getattr(base_config, kind).error_state
             first[f"{kind}_correlated_fraction"] = fractions

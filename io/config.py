@@ -1,10 +1,12 @@
-"""Typed YAML configs: ``yaml.safe_load`` into pydantic models that forbid unknown keys.
+"""Typed YAML configs: YAML read with a safe loader into pydantic models that forbid unknown keys.
 
 Every layer declares its config as a subclass of :class:`StrictModel`; :func:`load_config` is the
 one place that turns a YAML file into such a model, and the one place that words the error.
 
-A YAML file is validated in pydantic's strict JSON mode: YAML's scalars are JSON's, so a
-sequence still fills a tuple and an integer a float, but a quoted number, a 1 for a boolean
+YAML is read with ``yaml.safe_load``'s loader plus YAML 1.2's float syntax (PyYAML follows
+YAML 1.1, where ``1e-8`` without a dot, or ``1.0e8`` without an exponent sign, is a string),
+then validated in pydantic's strict JSON mode: a sequence fills a tuple and an integer a float,
+but a quoted number, a 1 for a boolean, a float where a count belongs (``iterations: 2.0e4``)
 and a NaN or infinity are errors instead of being coerced (``inflation: "2.0"`` is a typo the
 user should hear about, not a silent float).
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import re
 from importlib import resources
 from pathlib import Path
 from typing import Any, TypeVar
@@ -32,6 +35,16 @@ class StrictModel(BaseModel):
                               allow_inf_nan=False)
 
 
+class _Loader(yaml.SafeLoader):
+    """``yaml.safe_load``'s loader (no tags that build objects), with YAML 1.2 floats."""
+
+
+_Loader.add_implicit_resolver(  # what YAML 1.1's float pattern misses: 1e-8, 1.0e8, 2E3
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."))
+
+
 def packaged_config(relative: str) -> Path:
     """Path of a config shipped in the package, e.g. ``packaged_config("sim/default.yaml")``."""
     path = Path(str(resources.files("da4ad.configs").joinpath(relative)))
@@ -41,14 +54,14 @@ def packaged_config(relative: str) -> Path:
 
 
 def read_yaml(path: str | Path) -> dict[str, Any]:
-    """Read a YAML mapping with ``yaml.safe_load``; a missing file or non-mapping is a ConfigError."""
+    """Read a YAML mapping (safe loader, YAML 1.2 floats); a missing file or non-mapping is a ConfigError."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as err:
         raise ConfigError(f"{path}: cannot read config ({err.strerror or err})") from None
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_Loader)  # noqa: S506 (a SafeLoader subclass)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""

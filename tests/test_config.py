@@ -53,6 +53,14 @@ def test_errors_name_file_and_key(tmp_path, text, match):
         load_config(Outer, write(tmp_path, text))
 
 
+@pytest.mark.parametrize("text, value", [("1e-3", 1e-3), ("1e3", 1e3), ("1.5e3", 1.5e3), ("2E-2", 2e-2),
+                                         (".5e1", 5.0), ("1.0e-8", 1e-8), ("3", 3.0)])
+def test_exponents_without_a_dot_are_numbers(tmp_path, text, value):
+    """YAML 1.2 floats: PyYAML alone (YAML 1.1) reads 1e-3 and 1.5e3 as strings, which the strict
+    validation would refuse."""
+    assert load_config(Outer, write(tmp_path, f"inner: {{sigma: {text}}}\n")).inner.sigma == value
+
+
 def test_yaml_shapes_fill_their_types(tmp_path):
     """Strict, yet YAML's own shapes still fit: a sequence fills a tuple, an integer a float,
     and numpy values in a caller's overrides are plain numbers."""

@@ -78,6 +78,14 @@ def test_bad_values_name_key_and_file(tmp_path, text, key):
     assert str(path) in msg and f": {key}:" in msg, msg
 
 
+def test_retired_key_of_old_tuned_configs_is_ignored(tmp_path, caplog):
+    """height.gradient_step (never read) is gone; a tuned config an earlier da4ad tune wrote
+    still loads, with a warning naming the key."""
+    cfg = load_fusion_config(write(tmp_path, "height:\n  gradient_step: 0.5\n  sigma: 0.07\n"))
+    assert cfg.height.sigma == 0.07 and "gradient_step" not in cfg.height.model_dump()
+    assert "height.gradient_step" in caplog.text
+
+
 def test_missing_file_and_overrides(tmp_path):
     with pytest.raises(ConfigError, match="cannot read"):
         load_fusion_config(tmp_path / "nope.yaml")

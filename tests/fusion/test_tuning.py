@@ -11,7 +11,8 @@ import pytest
 from da4ad.fusion.config import load_fusion_config
 from da4ad.fusion.synthetic import SyntheticVisualOptions
 from da4ad.fusion.tuning import TuneSpace, normalized_visual_errors, save_config, tune
-from da4ad.io.errors import InputError
+from da4ad.io.config import packaged_config
+from da4ad.io.errors import ConfigError, InputError
 from fusion_testkit import drive_dataset, matched_config
 
 
@@ -46,6 +47,10 @@ def test_tune_refuses_bad_input():
         tune([ds], load_fusion_config(), nees_tolerance=0.5)
     with pytest.raises(InputError, match="inflation"):
         tune([ds], load_fusion_config(), TuneSpace(inflation=()))
+    # the smoother preset is tuned with the smoother, which has no correlated-error states
+    smoother = load_fusion_config(packaged_config("fusion/smoother.yaml"))
+    with pytest.raises(ConfigError, match="smoother has no correlated-error states"):
+        tune([ds], smoother, TuneSpace().with_error_state())
 
 
 def test_normalized_visual_errors_have_unit_variance():

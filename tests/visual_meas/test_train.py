@@ -152,12 +152,17 @@ def test_training_lowers_the_loss(sim_data, tmp_path, monkeypatch) -> None:
     within 8 iterations the absolute loss (eq. 3) and the offset errors fall, not only the
     similarity term (eq. 5), which the per-cell net's last bias can lower alone."""
     real_pair = PairSampler.pair
-    monkeypatch.setattr(PairSampler, "pair", lambda self, it, camera=None, b=0: real_pair(self, 0, camera, b))
+
+    def batch_zero(self, it, *args, **kwargs):  # every iteration draws iteration 0's pairs
+        return real_pair(self, 0, *args, **kwargs)
+
+    monkeypatch.setattr(PairSampler, "pair", batch_zero)
     conf = _tiny(iterations=8).model_copy(update={
         "checkpoint_every": 100,
         "optim": OptimConfig(lr=2e-4, min_lr=2e-4, warmup=0)})
     train_mod.main(conf, sim_data, tmp_path / "w.safetensors", tmp_path / "work", progress=False)
-    rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(open(tmp_path / "work" / "loss_log.csv"))]
+    with open(tmp_path / "work" / "loss_log.csv") as f:
+        rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
     first, last = rows[0], rows[-1]
     assert last["total"] < 0.8 * first["total"]
     assert last["absolute"] < 0.5 * first["absolute"]
