@@ -66,7 +66,7 @@ class Recorder:
 
 class StageTimer:
     """Wall time spent inside the propagation and the measurement updates of a replay (the
-    rest is bookkeeping: history, rewinds, IMU buffering, outputs): where a replay's time goes."""
+    rest: history, rewinds, the IMU buffer, feeding the inputs): where a replay's time goes."""
 
     STAGES = (("propagation", Propagator, "propagate"), ("updates", Eskf, "_update_at"))
 

@@ -260,13 +260,13 @@ def test_shipped_weights_localize_a_held_out_clip(held_out) -> None:
             assert m.available, m.reason
             e = m.offset - truth
             errs.append((math.hypot(e[0], e[1]), abs(math.degrees(e[2]))))
-            # the LFE in bfloat16 gives the same answer as in float32 to inside a fine cell (0.03 m,
-            # 0.06 deg; held-out frames: median 0.4 mm, 99th percentile 8 mm, README; the bound
-            # leaves room for other CPUs' kernels)
+            # the LFE in bfloat16 gives the same answer as in float32 to well inside a fine cell
+            # (0.03 m, 0.06 deg; on this clip at most 0.4 mm and 0.001 deg, measured; held-out
+            # frames: median 0.4 mm, 99th percentile 8 mm, README)
             ma, mb = f32.localize(pf.camera_frames(), prior), bf16.localize(pf.camera_frames(), prior)
             assert ma.available and mb.available, (ma.reason, mb.reason)
             d = mb.offset - ma.offset
-            assert math.hypot(d[0], d[1]) < 0.02 and abs(math.degrees(d[2])) < 0.04, d
+            assert math.hypot(d[0], d[1]) < 0.01 and abs(math.degrees(d[2])) < 0.02, d
     errs = np.array(errs)
     # loose bounds (measured: about 0.01 m and 0.03 deg): the prior errs by 0.5-0.7 m and
     # 0.4-0.8 deg, and the network must remove nearly all of it
