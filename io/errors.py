@@ -26,3 +26,8 @@ class MapError(Da4adError):
 
 class InputError(Da4adError):
     """A bad argument or record handed to a library call (wrong shape, NaN, wrong units)."""
+
+
+class OutputError(Da4adError):
+    """An output file or folder cannot be written (no space, no permission, a folder another run
+    holds); no partial file is left under its final name."""

@@ -1,32 +1,36 @@
 """Log writers: ROS 2 profile MCAP (:class:`LogWriter`), Foxglove protobuf MCAP
 (:class:`FoxgloveWriter`) and TUM trajectories (:class:`TumWriter`).
 
-All write to ``<path>.partial`` and rename to ``<path>`` when closed, so a reader never sees a
-half-written file under the final name.
+Every writer writes through :class:`~da4ad.io.outputs.AtomicFile`: a unique temporary name in
+the target folder (``.{name}.{pid}.{token}.partial``), fsync and rename to the final name when
+closed (fsync of the folder after it), so a reader never sees a half-written file under the final
+name and two writers of one path never share a temporary file. Give a writer a staged file of an
+:class:`~da4ad.io.outputs.OutputSet` (``LogWriter(outputs.open("fused.mcap"))``) and the rename
+happens with the rest of the set at its commit.
 
 Interruptions. Leaving the ``with`` block by an exception (KeyboardInterrupt from Ctrl-C
 included) still finishes the file (summary, indexes, footer), marks it incomplete and renames it:
 the result is a valid log holding every message written before the interruption. The exception
 then propagates. To make that safe against a Ctrl-C that lands *inside* a write (which could
-otherwise leave the MCAP writer's chunk and index out of step), the writers install a SIGINT
-handler while open (main thread only) that defers the KeyboardInterrupt until the write in
-progress has finished; outside a write, Ctrl-C raises at once as usual. A hard kill (SIGKILL, power
-loss) leaves ``<path>.partial`` behind, which ``LogReader(..., recover=True)`` salvages.
+otherwise leave the MCAP writer's chunk and index out of step), the writers hold the process's
+SIGINT guard (:data:`~da4ad.io.outputs.SIGINT_GUARD`, main thread only) while open, which defers
+the KeyboardInterrupt until the write in progress has finished; outside a write, Ctrl-C raises at
+once as usual. A hard kill (SIGKILL, power loss) leaves only the hidden temporary file, which
+``LogReader(..., recover=True)`` salvages. An OS failure (disk full, file too large) is an
+OutputError naming the file, and the temporary file is removed: no partial file under the final
+name, none left behind.
 
 Every MCAP file we write carries the metadata record ``da4ad.log`` with ``complete`` = ``"true"`` or
-``"false"`` (plus ``messages`` and, when incomplete, ``reason``), and ``da4ad.datum`` (lat, lon,
-h of the ENU origin) when the writer was given a datum.
+``"false"`` (plus ``messages``, when incomplete ``reason``, and what the caller adds with
+``close(info=...)``), and ``da4ad.datum`` (lat, lon, h of the ENU origin) when the writer was
+given a datum.
 """
 
 from __future__ import annotations
 
-import os
-import signal
-import threading
 from pathlib import Path
-from contextlib import contextmanager
-from types import FrameType, TracebackType
-from typing import Any, Callable, Iterator
+from types import TracebackType
+from typing import Callable
 
 import numpy as np
 from google.protobuf.message import Message as ProtobufMessage
@@ -34,96 +38,25 @@ from mcap.writer import CompressionType, Writer as McapWriter
 
 from . import ros_convert as C
 from . import schemas as S
-from .errors import InputError, LogError
+from .errors import InputError, LogError, OutputError
 from .geodesy import DATUM_METADATA, Datum, enu_to_geodetic
+from .outputs import PARTIAL_SUFFIX, SIGINT_GUARD as _GUARD, AtomicFile
 from .records import (CameraFrame, CameraInfo, GnssFix, ImuSample, LidarScan, PoseStamped,
                       StaticTransform)
 
 LOG_METADATA = "da4ad.log"
 TF_STATIC_TOPIC = "/tf_static"
-PARTIAL_SUFFIX = ".partial"
 LIBRARY = "da4ad-fusion io"
 
-
-# --------------------------------------------------------------------------- deferred SIGINT
-
-class _SigintGuard:
-    """Process-wide: while any writer is open, Ctrl-C inside a critical section is deferred to
-    the end of that section. Reference counted so several open writers share one handler."""
-
-    def __init__(self) -> None:
-        self._users = 0
-        self._depth = 0
-        self._pending = False
-        self._previous: Any = None
-        self._lock = threading.Lock()
-
-    def acquire(self) -> bool:
-        """Install the handler (first user, main thread only); True when installed."""
-        if threading.current_thread() is not threading.main_thread():
-            return False
-        with self._lock:
-            if self._users == 0:
-                self._previous = signal.getsignal(signal.SIGINT)
-                signal.signal(signal.SIGINT, self._handler)
-            self._users += 1
-        return True
-
-    def release(self) -> None:
-        with self._lock:
-            self._users -= 1
-            if self._users == 0:
-                signal.signal(signal.SIGINT, self._previous
-                              if self._previous is not None else signal.default_int_handler)
-                self._previous = None
-
-    def _handler(self, signum: int, frame: FrameType | None) -> None:
-        if self._depth > 0:
-            self._pending = True
-            return
-        previous = self._previous
-        if callable(previous):
-            previous(signum, frame)
-        elif previous != signal.SIG_IGN:
-            raise KeyboardInterrupt
-
-    @contextmanager
-    def critical(self) -> Iterator[None]:
-        """A section a Ctrl-C must not cut in two; the interrupt is raised after it. Only the
-        main thread defers (Python runs signal handlers there)."""
-        if threading.current_thread() is not threading.main_thread():
-            yield
-            return
-        self._depth += 1
-        try:
-            yield
-        finally:
-            self._depth -= 1
-        if self._depth == 0 and self._pending:
-            self._pending = False
-            raise KeyboardInterrupt
+Target = str | Path | AtomicFile  # a final path, or a (staged) AtomicFile opened "wb" / "w"
 
 
-_GUARD = _SigintGuard()
-
-
-def _partial_path(path: Path) -> Path:
-    return path.with_name(path.name + PARTIAL_SUFFIX)
-
-
-def _commit(f: Any, partial: Path, final: Path, what: str) -> None:
-    """Flush, fsync and close ``f`` (open on ``partial``), then rename ``partial`` to ``final``;
-    an OS failure is a LogError. The file is closed in every case."""
-    try:
-        f.flush()
-        os.fsync(f.fileno())
-        f.close()
-        os.replace(partial, final)
-    except OSError as err:
-        raise LogError(f"{final}: cannot finish {what} ({err.strerror or err})") from None
-    finally:
-        if not f.closed:
-            f.close()
+def _target(path: Target, mode: str, encoding: str | None = None) -> AtomicFile:
+    if isinstance(path, AtomicFile):
+        if path.file is None or path.state != "open":
+            raise InputError(f"{path.path}: the writer needs an open AtomicFile (mode {mode!r})")
+        return path
+    return AtomicFile(path, mode, encoding=encoding, newline="\n" if mode == "w" else None)
 
 
 # --------------------------------------------------------------------------- MCAP writers
@@ -133,24 +66,22 @@ _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
 
 
 class _McapFile:
-    """What both MCAP writers share: the temp name, the SIGINT guard, CRCs, the ``da4ad.log``
-    record, finish + rename on close (also when the ``with`` block is left by an exception)."""
+    """What both MCAP writers share: the atomic temp file, the SIGINT guard, CRCs, the
+    ``da4ad.log`` record, finish + rename on close (also when the ``with`` block is left by an
+    exception), OS failures as OutputError with the temp file removed."""
 
-    def __init__(self, path: str | Path, profile: str, chunk_size: int, compression: str,
+    def __init__(self, path: Target, profile: str, chunk_size: int, compression: str,
                  metadata: dict[str, dict[str, str]]) -> None:
-        self.path = Path(path)
-        self.partial_path = _partial_path(self.path)
         kind = type(self).__name__
         if compression not in _COMPRESSION:
             raise InputError(f"{kind}: compression must be one of {sorted(_COMPRESSION)}, got "
                              f"{compression!r}")
         if chunk_size <= 0:
             raise InputError(f"{kind}: chunk_size must be > 0 bytes, got {chunk_size}")
-        try:
-            self._stream = open(self.partial_path, "wb")
-        except OSError as err:
-            raise LogError(f"{self.partial_path}: cannot create log "
-                           f"({err.strerror or err})") from None
+        self._file = _target(path, "wb")
+        self.path = self._file.path
+        self.partial_path = self._file.temp_path
+        self._stream = self._file.file
         self._writer = McapWriter(self._stream, chunk_size=chunk_size,
                                   compression=_COMPRESSION[compression], enable_crcs=True,
                                   enable_data_crcs=True)
@@ -164,6 +95,8 @@ class _McapFile:
                 self._writer.start(profile=profile, library=LIBRARY)
                 for name, values in metadata.items():
                     self._writer.add_metadata(name, values)
+        except OSError as err:
+            raise self._fail(err) from None
         except BaseException:
             self._abandon()
             raise
@@ -176,29 +109,46 @@ class _McapFile:
         reason = "" if exc_type is None else exc_type.__name__
         self.close(complete=exc_type is None, reason=reason)
 
-    def close(self, complete: bool = True, reason: str = "") -> Path:
-        """Write ``da4ad.log``, finish the MCAP (summary, footer), rename to the final name.
-        Idempotent; returns the final path."""
+    def close(self, complete: bool = True, reason: str = "", info: dict[str, str] | None = None
+              ) -> Path:
+        """Write ``da4ad.log`` (``complete``, ``messages``, ``reason`` when incomplete, plus
+        ``info``: str -> str), finish the MCAP (summary, footer), fsync and rename to the final
+        name (or stage it in its OutputSet). Idempotent; returns the final path."""
         if self._closed:
             return self.path
+        record = {"complete": "true" if complete else "false", "messages": str(self.message_count)}
+        if not complete:
+            record["reason"] = reason or "interrupted"
+        for k, v in (info or {}).items():
+            if not isinstance(k, str) or not isinstance(v, str):
+                raise InputError(f"{self.path}: close info must be str -> str, got "
+                                 f"{type(k).__name__} -> {type(v).__name__} for {k!r}")
+            record.setdefault(k, v)
         self._closed = True
         try:
             with _GUARD.critical():
-                info = {"complete": "true" if complete else "false",
-                        "messages": str(self.message_count)}
-                if not complete:
-                    info["reason"] = reason or "interrupted"
-                self._writer.add_metadata(LOG_METADATA, info)
-                self._writer.finish()
-                _commit(self._stream, self.partial_path, self.path, "log")
+                try:
+                    self._writer.add_metadata(LOG_METADATA, record)
+                    self._writer.finish()
+                except OSError as err:
+                    raise self._fail(err, "finish") from None
+                self._file.commit()
+        except BaseException:
+            self._file.abort()  # no-op once committed
+            raise
         finally:
-            self._stream.close()
             self._release()
         return self.path
 
+    def _fail(self, err: OSError, what: str = "write") -> OutputError:
+        """After an OS failure: drop the temp file, release; the OutputError to raise."""
+        self._closed = True
+        self._release()
+        return self._file.fail(err, what)
+
     def _abandon(self) -> None:
         self._closed = True
-        self._stream.close()
+        self._file.abort()
         self._release()
 
     def _release(self) -> None:
@@ -233,7 +183,10 @@ class _McapFile:
     def _add(self, channel_for: Callable[[], int], log_time: int, data: bytes) -> None:
         """Add one encoded message; channel registration and the add are one critical section."""
         with _GUARD.critical():
-            self._writer.add_message(channel_for(), log_time, data, log_time)
+            try:
+                self._writer.add_message(channel_for(), log_time, data, log_time)
+            except OSError as err:
+                raise self._fail(err) from None
             self.message_count += 1
 
     def write_metadata(self, name: str, values: dict[str, str]) -> None:
@@ -246,7 +199,10 @@ class _McapFile:
                 raise InputError(f"{self.path}: metadata {name}: values must be str -> str, got "
                                  f"{type(k).__name__} -> {type(v).__name__} for {k!r}")
         with _GUARD.critical():
-            self._writer.add_metadata(name, dict(values))
+            try:
+                self._writer.add_metadata(name, dict(values))
+            except OSError as err:
+                raise self._fail(err) from None
 
 
 class LogWriter(_McapFile):
@@ -257,7 +213,8 @@ class LogWriter(_McapFile):
     free; one topic carries one type (writing another type to it is an InputError).
 
     Args:
-        path: final file name; data goes to ``<path>.partial`` until :meth:`close`.
+        path: the final file name (data goes to a unique hidden temporary name beside it until
+            :meth:`close`), or a staged AtomicFile of an OutputSet (``outputs.open(name)``).
         datum: (lat deg, lon deg, h m) of the ENU origin; needed to write GnssFix records whose
             latitude is NaN (their ENU position is converted) and stored as ``da4ad.datum``.
         chunk_size: bytes of uncompressed messages per chunk (the unit recover salvages).
@@ -270,7 +227,7 @@ class LogWriter(_McapFile):
             w.write_imu("/imu", sample, gyro_var=1e-6, accel_var=1e-4)
     """
 
-    def __init__(self, path: str | Path, datum: Datum | tuple[float, float, float] | None = None,
+    def __init__(self, path: Target, datum: Datum | tuple[float, float, float] | None = None,
                  *, chunk_size: int = 1 << 20, compression: str = "zstd") -> None:
         self.datum = Datum.coerce(datum)
         self._static_written: dict[tuple[str, str], np.ndarray] = {}
@@ -384,7 +341,7 @@ class FoxgloveWriter(_McapFile):
             w.write("/camera/front", compressed_image_pb, stamp_ns)
     """
 
-    def __init__(self, path: str | Path, *, chunk_size: int = 1 << 20,
+    def __init__(self, path: Target, *, chunk_size: int = 1 << 20,
                  compression: str = "zstd") -> None:
         super().__init__(path, "", chunk_size, compression, {})
 
@@ -420,18 +377,16 @@ def format_tum_line(stamp_ns: int, position: np.ndarray, orientation: np.ndarray
 
 
 class TumWriter:
-    """Streaming TUM trajectory file for evo: one line per pose, flushed per line, written to
-    ``<path>.partial`` and renamed on close (also when the ``with`` block is left by an
-    exception or Ctrl-C, as for LogWriter)."""
+    """Streaming TUM trajectory file for evo: one line per pose, flushed per line, written under
+    a unique temporary name and renamed on close (also when the ``with`` block is left by an
+    exception or Ctrl-C, as for LogWriter). ``path``: the final name or a staged AtomicFile of an
+    OutputSet opened in text mode ``"w"``."""
 
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        self.partial_path = _partial_path(self.path)
-        try:
-            self._file = open(self.partial_path, "w", encoding="ascii", newline="\n")
-        except OSError as err:
-            raise LogError(f"{self.partial_path}: cannot create TUM file "
-                           f"({err.strerror or err})") from None
+    def __init__(self, path: Target) -> None:
+        self._target = _target(path, "w", encoding="ascii")
+        self.path = self._target.path
+        self.partial_path = self._target.temp_path
+        self._file = self._target.file
         self._closed = False
         self.count = 0
         self._guarded = _GUARD.acquire()
@@ -449,8 +404,13 @@ class TumWriter:
             raise LogError(f"{self.path}: write after the TUM file was closed")
         line = format_tum_line(stamp_ns, position, orientation)
         with _GUARD.critical():
-            self._file.write(line)
-            self._file.flush()
+            try:
+                self._file.write(line)
+                self._file.flush()
+            except OSError as err:
+                self._closed = True
+                self._release()
+                raise self._target.fail(err) from None
             self.count += 1
 
     def write_pose(self, pose: PoseStamped) -> None:
@@ -458,19 +418,22 @@ class TumWriter:
         self.write(pose.stamp_ns, pose.position, pose.orientation)
 
     def close(self) -> Path:
-        """Close and rename to the final name; idempotent."""
+        """fsync, close and rename to the final name (or stage it); idempotent."""
         if self._closed:
             return self.path
         self._closed = True
         try:
             with _GUARD.critical():
-                _commit(self._file, self.partial_path, self.path, "TUM file")
+                self._target.commit()
         finally:
-            if self._guarded:
-                self._guarded = False
-                _GUARD.release()
+            self._release()
         return self.path
 
+    def _release(self) -> None:
+        if self._guarded:
+            self._guarded = False
+            _GUARD.release()
 
-__all__ = ["LogWriter", "FoxgloveWriter", "TumWriter", "format_tum_line", "LOG_METADATA", "TF_STATIC_TOPIC",
-           "PARTIAL_SUFFIX"]
+
+__all__ = ["LogWriter", "FoxgloveWriter", "TumWriter", "Target", "format_tum_line", "LOG_METADATA",
+           "TF_STATIC_TOPIC", "PARTIAL_SUFFIX"]
