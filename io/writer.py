@@ -40,7 +40,7 @@ from . import ros_convert as C
 from . import schemas as S
 from .errors import InputError, LogError, OutputError
 from .geodesy import DATUM_METADATA, Datum, enu_to_geodetic
-from .outputs import PARTIAL_SUFFIX, SIGINT_GUARD as _GUARD, AtomicFile
+from .outputs import PARTIAL_SUFFIX, SIGINT_GUARD as _GUARD, AtomicFile, as_atomic
 from .records import (CameraFrame, CameraInfo, GnssFix, ImuSample, LidarScan, PoseStamped,
                       StaticTransform)
 
@@ -49,14 +49,6 @@ TF_STATIC_TOPIC = "/tf_static"
 LIBRARY = "da4ad-fusion io"
 
 Target = str | Path | AtomicFile  # a final path, or a (staged) AtomicFile opened "wb" / "w"
-
-
-def _target(path: Target, mode: str, encoding: str | None = None) -> AtomicFile:
-    if isinstance(path, AtomicFile):
-        if path.file is None or path.state != "open":
-            raise InputError(f"{path.path}: the writer needs an open AtomicFile (mode {mode!r})")
-        return path
-    return AtomicFile(path, mode, encoding=encoding, newline="\n" if mode == "w" else None)
 
 
 # --------------------------------------------------------------------------- MCAP writers
@@ -78,7 +70,7 @@ class _McapFile:
                              f"{compression!r}")
         if chunk_size <= 0:
             raise InputError(f"{kind}: chunk_size must be > 0 bytes, got {chunk_size}")
-        self._file = _target(path, "wb")
+        self._file = as_atomic(path, "wb")
         self.path = self._file.path
         self.partial_path = self._file.temp_path
         self._stream = self._file.file
@@ -237,23 +229,25 @@ class LogWriter(_McapFile):
     def __enter__(self) -> "LogWriter":
         return self
 
-    def _write(self, topic: str, typename: str, stamp_ns: int, encode: Callable[[], bytes]
-               ) -> None:
+    def _write(self, topic: str, typename: str, stamp_ns: int, encode: Callable[[], bytes],
+               log_time_ns: int | None = None) -> None:
         self._check_open(f"write to {topic}")
         data = encode()  # encode first: bad input leaves the file untouched
+        log_time = stamp_ns if log_time_ns is None else C.check_stamp(log_time_ns, f"{topic} log time")
         self._add(lambda: self._channel(topic, typename, S.SCHEMA_ENCODING_ROS2,
                                         S.MESSAGE_ENCODING_CDR,
                                         lambda: S.ros2_msgdef(typename).encode()),
-                  stamp_ns, data)
+                  log_time, data)
 
     # -- typed writes (stamp = header stamp = log time)
 
-    def write_imu(self, topic: str, sample: ImuSample, gyro_var: float, accel_var: float
-                  ) -> None:
+    def write_imu(self, topic: str, sample: ImuSample, gyro_var: float, accel_var: float,
+                  log_time_ns: int | None = None) -> None:
         """sensor_msgs/Imu; gyro_var (rad/s)^2 and accel_var (m/s^2)^2 fill the diagonal
-        covariances; orientation is marked unknown."""
+        covariances; orientation is marked unknown. ``log_time_ns``: the MCAP log time when it
+        differs from the header stamp (a recorder's arrival time under a driver's clock step)."""
         self._write(topic, S.IMU, int(sample.stamp_ns),
-                    lambda: C.encode_imu(sample, gyro_var, accel_var))
+                    lambda: C.encode_imu(sample, gyro_var, accel_var), log_time_ns)
 
     def write_image(self, topic: str, frame: CameraFrame, jpeg_quality: int = 90,
                     fmt: str = "jpeg") -> None:
@@ -383,7 +377,7 @@ class TumWriter:
     OutputSet opened in text mode ``"w"``."""
 
     def __init__(self, path: Target) -> None:
-        self._target = _target(path, "w", encoding="ascii")
+        self._target = as_atomic(path, "w", encoding="ascii", newline="\n")
         self.path = self._target.path
         self.partial_path = self._target.temp_path
         self._file = self._target.file

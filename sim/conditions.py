@@ -113,10 +113,27 @@ def kelvin_to_rgb(temperature_k: float) -> np.ndarray:
     return lin / lin.max()
 
 
+def preset_names(folder: str) -> list[str]:
+    """Names of the packaged presets ``configs/<folder>/*.yaml``, sorted."""
+    root = resources.files("da4ad.configs").joinpath(folder)
+    return sorted(Path(str(p)).stem for p in root.iterdir() if str(p).endswith(".yaml"))
+
+
+def preset_path(folder: str, name_or_path: str | Path, what: str) -> Path:
+    """The file of a packaged preset by name (``configs/<folder>/<name>.yaml``) or a YAML file
+    by path; an unknown name is a ConfigError starting with ``what`` and listing the valid ones."""
+    text = str(name_or_path)
+    if text.endswith((".yaml", ".yml")) or "/" in text:
+        return Path(text)
+    valid = preset_names(folder)
+    if text not in valid:
+        raise ConfigError(f"{what}: unknown preset; valid: {', '.join(valid)}")
+    return packaged_config(f"{folder}/{text}.yaml")
+
+
 def condition_names() -> list[str]:
     """Names of the packaged presets (``configs/sim/conditions/*.yaml``), sorted."""
-    root = resources.files("da4ad.configs").joinpath(_PRESET_DIR)
-    return sorted(Path(str(p)).stem for p in root.iterdir() if str(p).endswith(".yaml"))
+    return preset_names(_PRESET_DIR)
 
 
 def load_condition(name_or_path: str | Path, overrides: dict | None = None) -> Condition:
@@ -125,14 +142,7 @@ def load_condition(name_or_path: str | Path, overrides: dict | None = None) -> C
     The preset's ``name`` field defaults to the preset name. Unknown names raise ConfigError
     listing the valid ones; bad keys/values raise ConfigError naming the file and key.
     """
-    text = str(name_or_path)
-    if text.endswith((".yaml", ".yml")) or "/" in text:
-        path = Path(text)
-    else:
-        valid = condition_names()
-        if text not in valid:
-            raise ConfigError(f"condition {text!r}: unknown preset; valid: {', '.join(valid)}")
-        path = packaged_config(f"{_PRESET_DIR}/{text}.yaml")
+    path = preset_path(_PRESET_DIR, name_or_path, f"condition {str(name_or_path)!r}")
     data = read_yaml(path)
     data.setdefault("name", path.stem)
     if overrides:

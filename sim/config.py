@@ -13,11 +13,12 @@ import numpy as np
 from pydantic import Field
 from scipy.spatial.transform import Rotation
 
-from da4ad.io.config import StrictModel, load_config, packaged_config
+from da4ad.io.config import StrictModel, deep_merge, packaged_config, read_yaml, validate
 from da4ad.io.errors import ConfigError
 from da4ad.io.records import CameraInfo, StaticTransform
 from da4ad.io.topics import TopicConfig
 
+from .faults import FaultsConfig, load_fault_preset, resolve_fault_refs
 from .gnss import GnssConfig
 from .imu import ImuConfig
 from .lidar import LidarConfig
@@ -62,6 +63,7 @@ class TrialConfig(StrictModel):
     condition: str  # a preset in configs/sim/conditions/
     lidar: bool = True  # record the LiDAR (always on for the mapping trial)
     days_after_first: float = Field(0.0, ge=0.0)  # when it was driven (the paper: 14 weeks)
+    faults: FaultsConfig | None = None  # this trial's sensor faults (None: the config's ``faults``)
 
 
 class SimConfig(StrictModel):
@@ -71,6 +73,8 @@ class SimConfig(StrictModel):
     drive: DriveConfig = DriveConfig()
     imu: ImuConfig = ImuConfig()
     gnss: GnssConfig = GnssConfig()
+    # sensor faults of every trial: a preset of configs/sim/faults/ (see sim/faults.py)
+    faults: FaultsConfig = Field(default_factory=lambda: load_fault_preset("realistic"))
     lidar: LidarConfig = LidarConfig()
     camera_rate_hz: float = Field(10.0, gt=0.0, le=60.0)  # Hz
     lidar_rate_hz: float = Field(10.0, gt=0.0, le=30.0)  # Hz, scans per second (one revolution each)
@@ -108,11 +112,21 @@ class SimConfig(StrictModel):
         tfs += [StaticTransform("base_link", c.frame_id, c.T_body_camera) for c in cameras]
         return tfs
 
+    def trial_faults(self, index: int) -> FaultsConfig:
+        """Trial ``index``'s faults: its own, else the config's."""
+        own = self.trials[index].faults
+        return self.faults if own is None else own
+
     def trial_seed(self, index: int) -> int:
         """Per-trial seed derived from the global seed (independent streams per trial)."""
         return int(np.random.SeedSequence([self.seed, index]).generate_state(1)[0])
 
 
 def load_sim_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> SimConfig:
-    """The packaged default, or a user file; ``overrides`` is a nested dict merged on top."""
-    return load_config(SimConfig, path or packaged_config("sim/default.yaml"), overrides)
+    """The packaged default, or a user file; ``overrides`` is a nested dict merged on top.
+    ``faults`` (top level and per trial) may name a preset: it is resolved before validation."""
+    path = path or packaged_config("sim/default.yaml")
+    data = read_yaml(path)
+    if overrides:
+        data = deep_merge(data, overrides)
+    return validate(SimConfig, resolve_fault_refs(data, str(path)), str(path))

@@ -3,7 +3,10 @@
 ``main(config, out_dir, ...) -> Path`` (hloc style) writes ``<out_dir>/<index>_<name>.mcap`` per
 trial and ``manifest.json``; a trial whose log already exists with the same settings is skipped.
 Messages are written in time order: IMU and ground truth at their rates, each camera frame with its
-CameraInfo, LiDAR scans, GNSS fixes, and /tf_static first. Header stamp = measurement time = log time.
+CameraInfo, LiDAR scans, GNSS fixes, and /tf_static first. Header stamp = measurement time = log time,
+except where the trial's sensor faults (sim/faults.py) say otherwise: an IMU clock step offsets
+header stamps (log time keeps the true arrival), a camera latency stamps images after their
+exposure. The truth of the faults goes to the ``da4ad.faults`` metadata record and the manifest.
 """
 
 from __future__ import annotations
@@ -24,7 +27,9 @@ from da4ad.io.writer import LogWriter
 
 from .conditions import load_condition
 from .config import SimConfig
-from .gnss import simulate_gnss
+from .faults import FAULTS_METADATA, FaultsConfig, apply_exposure, apply_gnss_faults, apply_imu_faults, \
+    camera_plan, draw_schedule
+from .gnss import simulate_gnss_track
 from .imu import simulate_imu_arrays
 from .lidar import Lidar
 from .render import Renderer
@@ -53,6 +58,7 @@ class TrialSummary:
     wall_s: float = 0.0
     skipped: bool = False
     fingerprint: str = ""
+    faults: dict = field(default_factory=dict)  # FaultSchedule.truth(): the faults of this log
 
 
 @dataclass
@@ -77,7 +83,14 @@ def trial_trajectory(cfg: SimConfig, world: World, index: int) -> Trajectory:
 
 def _fingerprint(cfg: SimConfig, index: int, cameras: list[str], duration_s: float | None,
                  segment: tuple[float, float] | None = None) -> str:
-    parts = [cfg.model_dump(mode="json"), index, cameras, duration_s] + ([list(segment)] if segment else [])
+    dump = cfg.model_dump(mode="json")
+    # Without faults the fingerprint is the one from before fault schedules existed (same bytes).
+    if not FaultsConfig.model_validate(dump["faults"]).active:
+        dump.pop("faults")
+    for trial in dump["trials"]:
+        if trial["faults"] is None:
+            trial.pop("faults")
+    parts = [dump, index, cameras, duration_s] + ([list(segment)] if segment else [])
     blob = json.dumps(parts, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -106,22 +119,29 @@ def simulate_trial(cfg: SimConfig, world: World, index: int, out_path: Path,
     rng_frames = np.random.SeedSequence([seed, 1])
     t0_wall = time.perf_counter()
 
+    cam_t = np.arange(t_begin, t_end + 1, int(round(1e9 / cfg.camera_rate_hz)), dtype=np.int64)  # exposures
+    faults = cfg.trial_faults(index)
+    schedule = draw_schedule(faults, seed, (t_begin, t_end), traj.start_ns, int(round(1e9 / cfg.imu.rate_hz)),
+                             cam_t)
     imu_t, gyro, accel, _ = simulate_imu_arrays(traj, cfg.imu.rate_hz, cfg.imu.noise, seed + 1)
-    keep = (imu_t >= t_begin) & (imu_t <= t_end)
-    imu_t, gyro, accel = imu_t[keep], gyro[keep], accel[keep]
+    imu = apply_imu_faults(imu_t, gyro, accel, schedule)
+    keep = (imu.true_ns >= t_begin) & (imu.true_ns <= t_end)
+    imu_t, imu_log, gyro, accel = imu.stamp_ns[keep], imu.log_ns[keep], imu.gyro[keep], imu.accel[keep]
     gt_t = np.arange(t_begin, t_end + 1, int(round(1e9 / cfg.ground_truth_rate_hz)), dtype=np.int64)
-    cam_t = np.arange(t_begin, t_end + 1, int(round(1e9 / cfg.camera_rate_hz)), dtype=np.int64)
+    camera = camera_plan(cam_t, schedule)
+    cam_i = np.flatnonzero(camera.keep)
     lidar_t = np.arange(t_begin, t_end + 1, int(round(1e9 / cfg.lidar_rate_hz)), dtype=np.int64) \
         if lidar is not None else np.zeros(0, np.int64)
-    gnss = [f for f in simulate_gnss(traj, cfg.gnss, seed + 2) if t_begin <= f.stamp_ns <= t_end] if cfg.gnss.enabled else []
+    gnss = [f for f in apply_gnss_faults(simulate_gnss_track(traj, cfg.gnss, seed + 2), schedule).fixes()
+            if t_begin <= f.stamp_ns <= t_end] if cfg.gnss.enabled else []
     gt = traj.sample(gt_t)
 
-    # One time-ordered schedule of (stamp, kind, index); ties keep the order of `kinds`.
+    # One time-ordered schedule of (log time, kind, index); ties keep the order of `kinds`.
     kinds = ["imu", "gt", "gnss", "lidar", "camera"]
-    stamps = [imu_t, gt_t, np.array([f.stamp_ns for f in gnss], np.int64), lidar_t, cam_t]
+    stamps = [imu_log, gt_t, np.array([f.stamp_ns for f in gnss], np.int64), lidar_t, camera.stamp_ns[cam_i]]
     sched_t = np.concatenate(stamps)
     sched_k = np.concatenate([np.full(len(s), k) for k, s in enumerate(stamps)])
-    sched_i = np.concatenate([np.arange(len(s)) for s in stamps])
+    sched_i = np.concatenate([np.arange(len(s)) for s in stamps[:-1]] + [cam_i])
     order = np.lexsort((sched_i, sched_k, sched_t))
     counts = dict.fromkeys(["imu", "ground_truth", "gnss", "lidar", "camera"], 0)
     topics = cfg.topics
@@ -134,13 +154,16 @@ def simulate_trial(cfg: SimConfig, world: World, index: int, out_path: Path,
             "index": str(index), "name": trial.name, "condition": trial.condition, "seed": str(seed),
             "route_length_m": f"{world.route.length_m:.1f}", "cameras": ",".join(i.name for i in infos),
             "fingerprint": _fingerprint(cfg, index, [i.name for i in infos], duration_s, segment)})
+        if faults.active:
+            writer.write_metadata(FAULTS_METADATA, schedule.metadata())
         writer.write_tf_static(cfg.static_transforms(infos), stamp_ns=int(t_begin))
         bar = tqdm(total=len(cam_t), desc=f"trial {index} {trial.name}", unit="frame",
                    disable=not progress, leave=False)
         for j in order:
             kind, i = kinds[sched_k[j]], int(sched_i[j])
             if kind == "imu":
-                writer.write_imu(topics.imu, ImuSample(int(imu_t[i]), gyro[i], accel[i]), gyro_var, accel_var)
+                writer.write_imu(topics.imu, ImuSample(int(imu_t[i]), gyro[i], accel[i]), gyro_var, accel_var,
+                                 log_time_ns=int(imu_log[i]))
                 counts["imu"] += 1
             elif kind == "gt":
                 writer.write_odometry(topics.ground_truth, _gt_record(gt, i))
@@ -156,22 +179,22 @@ def simulate_trial(cfg: SimConfig, world: World, index: int, out_path: Path,
                 writer.write_lidar(topics.lidar, scan)
                 counts["lidar"] += 1
             else:
-                t = int(cam_t[i])
+                t, stamp = int(cam_t[i]), int(camera.stamp_ns[i])  # exposure, header stamp
                 T = traj.pose_matrix(t)
                 views = renderer.render(T, condition, scene.instances_at(t, near_xy=T[:2, 3], radius_m=NEAR_RADIUS_M),
                                         int(frame_seeds[i]))
                 for info in infos:
-                    rgb, _depth = views[info.name]
-                    writer.write_camera_info(topics.camera_info.format(camera=info.name), info, t)
+                    rgb = apply_exposure(views[info.name][0], float(camera.gain[i]))
+                    writer.write_camera_info(topics.camera_info.format(camera=info.name), info, stamp)
                     writer.write_image(topics.image.format(camera=info.name),
-                                       CameraFrame(t, info.name, rgb, info), cfg.jpeg_quality)
+                                       CameraFrame(stamp, info.name, rgb, info), cfg.jpeg_quality)
                 counts["camera"] += len(infos)
                 bar.update(1)
         bar.close()
     ends = traj.sample(np.array([t_begin, t_end]))
     return TrialSummary(index, trial.name, trial.condition, seed, str(out_path),
                         (t_end - t_begin) / 1e9, float(ends.u[1] - ends.u[0]), counts,
-                        out_path.stat().st_size, time.perf_counter() - t0_wall)
+                        out_path.stat().st_size, time.perf_counter() - t0_wall, faults=schedule.truth())
 
 
 def segment_times(traj: Trajectory, segment: tuple[float, float] | None) -> tuple[int, int]:

@@ -6,6 +6,8 @@ The bias is a first-order Gauss-Markov process per axis (std ``bias_std_m``, cor
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from pydantic import Field
 
@@ -17,7 +19,7 @@ from .trajectory import Trajectory
 
 class GnssConfig(StrictModel):
     enabled: bool = False
-    rate_hz: float = Field(5.0, gt=0.0, le=20.0)  # fix rate (1-10 Hz typical)
+    rate_hz: float = Field(5.0, gt=0.0, le=20.0)  # Hz, fix rate (receivers give 1, 5 or 10)
     horizontal_std_m: float = Field(0.5, gt=0.0)  # white noise std per horizontal axis
     vertical_std_m: float = Field(1.0, gt=0.0)
     bias_std_m: float = Field(0.3, ge=0.0)  # Gauss-Markov bias std per axis
@@ -27,8 +29,27 @@ class GnssConfig(StrictModel):
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 1.5)  # antenna in the body frame (FLU)
 
 
-def simulate_gnss(traj: Trajectory, cfg: GnssConfig, seed: int) -> list[GnssFix]:
-    """Fixes with ENU position and covariance (latitude/longitude are filled by the log writer)."""
+@dataclass(frozen=True)
+class GnssTrack:
+    """A receiver's fixes before the log: true times t_ns (N,), antenna truth (N, 3) ENU m,
+    reported position (N, 3), reported covariance (N, 3, 3) m^2, NavSatStatus (N,), and keep
+    (N,) False where the receiver gives no fix."""
+
+    t_ns: np.ndarray
+    truth: np.ndarray
+    position: np.ndarray
+    covariance: np.ndarray
+    status: np.ndarray
+    keep: np.ndarray
+
+    def fixes(self) -> list[GnssFix]:
+        """The kept fixes (ENU position and covariance; latitude/longitude filled by the writer)."""
+        return [GnssFix(int(self.t_ns[k]), self.position[k], self.covariance[k].copy(), status=int(self.status[k]))
+                for k in np.flatnonzero(self.keep)]
+
+
+def simulate_gnss_track(traj: Trajectory, cfg: GnssConfig, seed: int) -> GnssTrack:
+    """Every fix time of the drive with its truth, measurement, covariance and outage mask."""
     rng = np.random.default_rng(seed)
     period = 1.0 / cfg.rate_hz
     t_s = np.arange(0.0, traj.duration_s, period)
@@ -47,5 +68,10 @@ def simulate_gnss(traj: Trajectory, cfg: GnssConfig, seed: int) -> list[GnssFix]
     n_out = rng.poisson(cfg.outage_rate_per_min * traj.duration_s / 60.0)
     for start in rng.uniform(0.0, traj.duration_s, n_out):
         keep &= ~((t_s >= start) & (t_s < start + rng.uniform(*cfg.outage_duration_s)))
-    cov = np.diag(std**2 + cfg.bias_std_m**2)
-    return [GnssFix(int(t), p, cov.copy()) for t, p, k in zip(t_ns, meas, keep) if k]
+    cov = np.broadcast_to(np.diag(std**2 + cfg.bias_std_m**2), (len(t_s), 3, 3)).copy()
+    return GnssTrack(t_ns, antenna, meas, cov, np.zeros(len(t_s), np.int64), keep)
+
+
+def simulate_gnss(traj: Trajectory, cfg: GnssConfig, seed: int) -> list[GnssFix]:
+    """Fixes with ENU position and covariance (latitude/longitude are filled by the log writer)."""
+    return simulate_gnss_track(traj, cfg, seed).fixes()

@@ -42,6 +42,11 @@ gnss:
   outage_rate_per_min: 0.5    # outages per minute
   outage_duration_s: [2.0, 10.0]  # s
 
+faults: realistic             # sensor faults of every trial: a preset of configs/sim/faults/
+                              # (ideal: none; realistic: a real car's IMU errors; imu_*, gnss_*,
+                              # camera_*: one fault class each), or {preset: NAME, severity:
+                              # low|medium|high, ...overrides}; a trial may set its own faults:
+
 camera_rate_hz: 10.0          # Hz
 lidar_rate_hz: 2.0            # Hz, scans logged per second (a 10 Hz sensor decimated: logs stay ~1 MB/s)
 lidar:
