@@ -38,6 +38,56 @@ class ImuNoiseConfig(StrictModel):
     gyroscope_noise_density: PositiveFloat = 1.7e-4  # rad/s/sqrt(Hz)
     accelerometer_random_walk: PositiveFloat = 3.0e-4  # m/s^3/sqrt(Hz)
     gyroscope_random_walk: PositiveFloat = 2.0e-5  # rad/s^2/sqrt(Hz)
+    # the IMU's mounting: body FLU <- IMU frame (ZYX Euler angles, yaw about z first) and the
+    # IMU's position in the body frame; readings are turned into the body frame before fusion
+    rotation_rpy_deg: Vector3 = (0.0, 0.0, 0.0)  # deg, roll, pitch, yaw of the IMU in the body
+    lever_arm: Vector3 = (0.0, 0.0, 0.0)  # m, IMU origin in the body frame (FLU)
+
+
+class ImuChecksConfig(StrictModel):
+    """Checks of every IMU sample at the intake: impossible values, spikes, stuck or
+    interpolated data (a driver filling a drop-out), clock steps. Samples the checks call
+    degraded are kept but propagated with white noise ``degraded_noise_scale`` times the
+    densities, so that the covariance covers what the filter could not see."""
+
+    enabled: bool = True
+    accelerometer_range: PositiveFloat = 160.0  # m/s^2 per axis; beyond it a sample is rejected
+    gyroscope_range: PositiveFloat = 35.0  # rad/s per axis
+    spike_accel: PositiveFloat = 50.0  # m/s^2; a jump this large from the previous sample that
+    # the next sample does not confirm is a spike (dropped)
+    spike_gyro: PositiveFloat = 5.0  # rad/s, the same for the gyro
+    stuck_samples: Annotated[int, Field(ge=2, le=1000)] = 3  # identical readings in a row = stuck
+    collinear_samples: Annotated[int, Field(ge=3, le=1000)] = 4  # samples exactly on one line
+    # (accelerometer or gyro, all three axes) = a driver's interpolation
+    collinear_tolerance: PositiveFloat = 1.0e-9  # relative; float rounding, far below sensor noise
+    degraded_noise_scale: Annotated[float, Field(ge=1.0, allow_inf_nan=False)] = 300.0  # x the
+    # white-noise densities over degraded samples and over gaps longer than time.max_imu_gap_s
+    max_reorder_s: PositiveFloat = 0.05  # s; an older sample within this of the newest is
+    # inserted (out of order), an older one starts a clock-step check
+    clock_step_confirm: Annotated[int, Field(ge=1, le=1000)] = 3  # samples in a row that
+    # confirm a backward clock step
+
+
+class HealthConfig(StrictModel):
+    """Consistency checks of the running estimate and what to do when they fail."""
+
+    nis_window: Annotated[int, Field(ge=2, le=1000)] = 10  # absolute measurements per NIS window
+    nis_probability: Probability = 0.999  # the window's mean NIS above chi2.ppf(p, n dof) / n
+    # marks the estimate inconsistent (status capped at NOT_STABLE)
+    suspect_after_rejections: Annotated[int, Field(ge=1)] = 3  # rejections in a row that cap
+    # the status at NOT_STABLE
+    recovery_fix_window_s: PositiveFloat = 10.0  # s of recent absolute fixes used to re-anchor
+    # position and velocity in a recovery
+    recovery_tilt_sigma: PositiveFloat = 0.05  # rad, roll / pitch std after a recovery that
+    # could not re-level from the accelerometer
+    recovery_velocity_sigma: PositiveFloat = 2.0  # m/s, velocity std when the fixes give none
+    max_recoveries: Annotated[int, Field(ge=0)] = 2  # recoveries without a good stretch between
+    # them before a full re-initialization
+    visual_disagreement_window: Annotated[int, Field(ge=2)] = 20  # DA4AD results compared with
+    # the GNSS-held estimate when DA4AD keeps failing while GNSS passes
+    visual_standdown_s: PositiveFloat = 30.0  # s DA4AD stays out after it was judged wrong
+    # (a wrong map); its results are still compared, not fused
+    not_started_warning_s: PositiveFloat = 10.0  # s of IMU data without a start before a warning
 
 
 class PropagationConfig(StrictModel):
@@ -97,7 +147,7 @@ class InitConfig(StrictModel):
     static_gyro_max: PositiveFloat = 0.01  # rad/s
     static_max_speed: PositiveFloat = 0.5  # m/s; fitted speed above this + 3 sigma = moving; zero
     # velocity only when speed + 3 sigma stays under it (fixes that cannot tell: the fit)
-    max_fix_interval_s: PositiveFloat = 0.5  # s between consecutive fixes of the start
+    max_fix_interval_s: PositiveFloat = 1.5  # s between consecutive fixes of the start (1 Hz GNSS)
     fixes: Annotated[int, Field(ge=1, le=10)] = 3  # consistent fixes needed (>= 2 unless static)
     max_init_acceleration: PositiveFloat = 4.0  # m/s^2, slack of the fix consistency test (and
     # the acceleration uncertainty of the velocity fit without a height map)
@@ -238,6 +288,8 @@ class FusionConfig(StrictModel):
 
     estimator: Literal["eskf", "smoother"] = "eskf"
     imu: ImuNoiseConfig = ImuNoiseConfig()
+    imu_checks: ImuChecksConfig = ImuChecksConfig()
+    health: HealthConfig = HealthConfig()
     propagation: PropagationConfig = PropagationConfig()
     time: TimeConfig = TimeConfig()
     init: InitConfig = InitConfig()

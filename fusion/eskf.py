@@ -18,6 +18,7 @@ an epoch is first processed (the causal estimate); ``state_at`` answers with the
 from __future__ import annotations
 
 import bisect
+import logging
 import math
 from dataclasses import replace
 
@@ -27,13 +28,16 @@ from da4ad.io.errors import InputError
 from da4ad.io.records import FilterStatus, FusedState, GnssFix, ImuSample, VisualMeasurement
 
 from .config import FusionConfig, load_fusion_config
-from .estimator import Diagnostics, EpochCallback, status_of
-from .history import (Aux, ImuIntake, ImuLog, MeasurementLog, Record, Verdict, imu_batch,
-                      interpolate, samples_of)
-from .initializer import Initializer, admit_gnss, admit_visual, given_state
+from .estimator import Diagnostics, EpochCallback, log_event, status_of
+from .history import (Aux, ImuIntake, ImuLog, Intake, MeasurementLog, Record, Verdict,
+                      imu_batch, interpolate, samples_of)
+from .initializer import (Fix, Initializer, admit_gnss, admit_visual, align, fit_velocity,
+                          given_state, gnss_fix, visual_fix)
+from .mounting import ImuMount
 from .propagator import Propagator, PropagatorOptions
-from .so3 import quaternion_from_rotation, yaw_and_jacobian, yaw_of
-from .state import BASE_DIM, IDX_TH, IDX_V, NOM_BA, NOM_BG, NOM_P, NOM_R, NOM_V, State
+from .so3 import quaternion_from_rotation, rotation_from_rpy, rpy_of, yaw_and_jacobian, yaw_of
+from .state import (BASE_DIM, IDX_BA, IDX_TH, IDX_V, NOM_BA, NOM_BG, NOM_P, NOM_R, NOM_V,
+                    State)
 from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult, gate_and_update
 from .updaters.gnss import GnssUpdater
 from .updaters.height import HeightMap, HeightUpdater, LevelUpdater, road_model
@@ -43,6 +47,7 @@ from .updaters.visual import PreparedPose2, VisualUpdater, check_shapes
 _MAX_SEGMENT = 256  # IMU samples per propagation batch at most (bounds memory per record)
 _ABSOLUTE = ("visual", "gnss")
 _STATUS = tuple(FilterStatus(i) for i in range(4))
+log = logging.getLogger("da4ad.fusion")
 
 
 def _ns(seconds: float) -> int:
@@ -91,9 +96,17 @@ class Eskf:
         self._archived: list[UpdateResult] = []
         self._emitted_ns = -(1 << 62)
         self._pending_imu = 0
-        self._intake = ImuIntake(self._max_gap_ns, self._max_jump_ns)
+        self._intake = ImuIntake(self._max_gap_ns, self._max_jump_ns, c.imu_checks)
+        self._mount = ImuMount.from_config(c.imu)
         self._out_pending: list[tuple[Record, np.ndarray]] = []
         self._init = Initializer(c, height_map)
+        self._recent: list[Fix] = []  # absolute fixes of the last health.recovery_fix_window_s
+        self._recent_ns = _ns(c.health.recovery_fix_window_s)
+        self._last_status: int | None = None
+        self._waiting_since: int | None = None  # first IMU stamp without a start
+        self._warned_at: int | None = None
+        self._restart = False  # a failed recovery asked for a new start
+        self._seen: dict[str, int] = {}  # newest stamp of each event kind (rewinds re-run them)
 
     # ------------------------------------------------------------------ streaming API
     def add_callback(self, callback: EpochCallback) -> None:
@@ -117,13 +130,19 @@ class Eskf:
     def feed_imu(self, sample: ImuSample) -> None:
         """One IMU sample. Non-finite samples are rejected, duplicates dropped, late samples
         inserted (rewinding when already processed past), gaps counted, jumps reset."""
-        verdict, t, reading = self._intake.check(self._imu, sample,
-                                              self._t1s[0] if self._records else None,
-                                              self._diag)
+        if not self._mount.identity:
+            sample = self._mount.to_body(sample)
+        for action in self._intake.check(self._imu, sample,
+                                         self._t1s[0] if self._records else None, self._diag):
+            self._take(action)
+
+    def _take(self, action: Intake) -> None:
+        """Apply one verdict of the IMU intake."""
+        verdict, t, reading, scale = action.verdict, action.stamp_ns, action.reading, action.scale
         if verdict == Verdict.DROP:
             return
         if verdict == Verdict.INSERT:
-            self._imu.insert(t, reading)
+            self._imu.insert(t, reading, scale)
             if self._records and t <= self._t1s[-1]:
                 self._rewind(t)
             else:
@@ -131,12 +150,15 @@ class Eskf:
             return
         if verdict == Verdict.JUMP:
             self._time_jump()
-        self._imu.append(t, reading)
+        self._imu.append(t, reading, scale)
         self._pending_imu += 1
         if not self._records:
             ic = self.config.init
-            self._imu.prune_before(t - _ns(ic.alignment_window_s + ic.max_fix_interval_s + 1.0))
+            self._imu.prune_before(t - _ns(ic.alignment_window_s + ic.max_fix_interval_s *
+                                           max(ic.fixes, 2) + 1.0))
             self._try_initialize()
+            if not self._records:
+                self._waiting(t)
         elif self._pending_imu >= self.config.propagation.batch_size:
             self._run(t - self._hold_ns, partial=False)
 
@@ -149,6 +171,8 @@ class Eskf:
         t, readings = imu_batch(stamps_ns, angular_velocity, linear_acceleration)
         if t.shape[0] == 0:
             return
+        if not self._mount.identity:
+            readings = self._mount.batch_to_body(t, readings)
         if not self._records or not self._intake.check_batch(self._imu, t, readings, self._diag):
             for sample in samples_of(t, readings):
                 self.feed_imu(sample)
@@ -172,6 +196,7 @@ class Eskf:
             self._diag.count(prepared)
             self._archived.append(prepared)
             return
+        self._remember(visual_fix(self.visual, meas))
         self._add_measurement(int(meas.stamp_ns), "visual", prepared)
 
     def feed_gnss(self, fix: GnssFix) -> None:
@@ -181,6 +206,7 @@ class Eskf:
         if not self.config.gnss.enabled:
             self._diag.skipped["gnss"] += 1
             return
+        self._remember(gnss_fix(fix))
         self._add_measurement(int(fix.stamp_ns), "gnss", fix)
 
     def initialize(self, stamp_ns: int, position: np.ndarray, orientation: np.ndarray,
@@ -204,6 +230,8 @@ class Eskf:
         if not self._records:
             return None
         self._run()
+        if not self._records:  # the processing ended in a reset (divergence or failed recovery)
+            return None
         rec = self._records[-1]
         return self._fused(rec.end, rec.end_aux)
 
@@ -214,6 +242,9 @@ class Eskf:
         if not self._records:
             raise InputError(f"state_at({stamp_ns}): the filter is not initialized yet")
         self._run()
+        if not self._records:
+            raise InputError(f"state_at({stamp_ns}): the filter was reset while processing "
+                             f"(see diagnostics.event_log) and is not initialized yet")
         t = int(stamp_ns)
         last = self._records[-1]
         if t >= last.t1:
@@ -250,11 +281,44 @@ class Eskf:
         if t <= self._t1s[-1]:
             self._rewind(t)
 
+    def _new(self, kind: str, stamp_ns: int) -> bool:
+        """True the first time an event of ``kind`` happens at or after ``stamp_ns`` (a rewind
+        re-runs the segments: their events are counted and logged once)."""
+        if stamp_ns <= self._seen.get(kind, -(1 << 62)):
+            return False
+        self._seen[kind] = stamp_ns
+        return True
+
+    def _remember(self, fix: Fix | None) -> None:
+        """Keep an absolute fix for a recovery (the newest health.recovery_fix_window_s)."""
+        if fix is None:
+            return
+        self._recent.append(fix)
+        if len(self._recent) > 1 and fix.stamp_ns < self._recent[-2].stamp_ns:
+            self._recent.sort(key=lambda f: f.stamp_ns)
+        horizon = self._recent[-1].stamp_ns - self._recent_ns
+        while self._recent[0].stamp_ns < horizon:
+            self._recent.pop(0)
+
+    def _waiting(self, t: int) -> None:
+        """Not started at IMU stamp ``t``: warn (with the initializer's reason) every
+        health.not_started_warning_s of data without a start."""
+        if self._waiting_since is None:
+            self._waiting_since = self._warned_at = t
+            return
+        assert self._warned_at is not None
+        if t - self._warned_at >= _ns(self.config.health.not_started_warning_s):
+            self._warned_at = t
+            log_event(self._diag, "not_started",
+                      f"not initialized after {(t - self._waiting_since) * 1e-9:.1f} s of IMU "
+                      f"data: {self._init.reason}", logging.WARNING, t)
+
     def _time_jump(self) -> None:
         """A jump beyond time.max_time_jump_s: forget everything, wait for a new start."""
         self._reset_records()
         self._imu = ImuLog()
         self._pending_imu = 0
+        self._recent.clear()
 
     def _reset_records(self) -> None:
         for rec in self._records:
@@ -267,6 +331,15 @@ class Eskf:
     def _try_initialize(self) -> None:
         state = self._init.try_start(self._imu)
         if state is not None:
+            if self._waiting_since is not None:
+                log_event(self._diag, "initialized",
+                          f"initialized at {state.stamp_ns} ns after "
+                          f"{(state.stamp_ns - self._waiting_since) * 1e-9:.1f} s of waiting",
+                          logging.INFO, state.stamp_ns)
+            else:
+                log_event(self._diag, "initialized", f"initialized at {state.stamp_ns} ns",
+                          logging.INFO, state.stamp_ns)
+            self._waiting_since = self._warned_at = None
             self._start(state)
 
     def _start(self, state: State) -> None:
@@ -279,6 +352,7 @@ class Eskf:
         at_epoch = self._imu.contains(t)  # the start is an IMU epoch: it is an output too
         rec = Record(t, t, state, aux, None, reading[None, :], state, aux,
                      np.array([at_epoch]))
+        self._emit_status(t, int(self._fused(state, aux).status), "initialized")
         self._records.append(rec)
         self._t1s.append(t)
         self._diag.initializations += 1
@@ -349,6 +423,7 @@ class Eskf:
                 and hi - i < self.config.propagation.batch_size:
             return False  # only the newest samples are left: wait for more (fewer, longer batches)
         stamps = times[i:hi]
+        scales = self._imu.scales[i:hi + 1 if interp else hi]
         readings = np.empty((hi - i + 2 if interp else hi - i + 1, 6))
         readings[0] = rec.readings[-1]
         readings[1:hi - i + 1] = self._imu.readings[i:hi]
@@ -360,18 +435,28 @@ class Eskf:
                                        self._imu.readings[hi], t_meas)
             stamps = np.append(stamps, t_meas)
             mask[-1] = False
-        block = self.propagator.propagate(state, stamps, readings[:, :3], readings[:, 3:])
+        block = self.propagator.propagate(state, stamps, readings[:, :3], readings[:, 3:],
+                                          scales)
         end = block.state(-1)
         t_end = end.stamp_ns
         new_aux, results, end = self._update_at(end, aux, readings[-1], ptr, t_end)
         self._diag.imu_used += int(mask.sum())
         new = Record(t_cur, t_end, state, aux, block, readings, end, new_aux, mask, results)
-        if not self._healthy(end):
-            self._diag.divergence_resets += 1
+        healthy = self._healthy(end)
+        if not healthy or self._restart:
+            if not healthy and self._new("divergence_reset", t_end):
+                self._diag.divergence_resets += 1
+                log_event(self._diag, "divergence_reset",
+                          f"diverged at {t_end} ns ({self._divergence_reason(end)}): back to "
+                          f"NOT_INIT, restarting from the newest fixes", logging.ERROR, t_end)
             for result in results:
                 self._diag.count(result)
             self._archived.extend(results)
+            self._restart = False
             self._reset_records()
+            self._emit_status(t_end, int(FilterStatus.NOT_INIT), "reset")
+            for fix in self._recent:  # a new start from what just came, not from scratch
+                self._init.add(fix)
             return False
         self._records.append(new)
         self._t1s.append(t_end)
@@ -389,6 +474,8 @@ class Eskf:
         payloads: list[object] = []
         results: list[UpdateResult] = []
         absolute_seen = False
+        health = aux.health
+        hc = self.config.health
         while ptr < len(log) and log[ptr].stamp_ns == t_end:
             entry = log[ptr]
             ptr += 1
@@ -397,6 +484,12 @@ class Eskf:
             lin = updater.linearize(state, entry.payload)  # type: ignore[arg-type]
             if isinstance(lin, UpdateResult):
                 results.append(lin)
+            elif entry.kind == "visual" and health.visual_down(t_end):
+                # stood down (judged wrong): compared with the estimate, not fused
+                _, nis, _ = updater.gate.check(lin, state.P)
+                results.append(UpdateResult("visual", t_end, Outcome.SKIPPED, nis,
+                                            lin.residual.shape[0]))
+                self._diag.visual_standdown_skipped += 1
             else:
                 items.append((updater, lin))
                 payloads.append(entry.payload)
@@ -420,29 +513,105 @@ class Eskf:
             aux = replace(aux, last_pseudo_ns=t_end)
         state, gated = gate_and_update(state, items)
         results.extend(gated)
+        if not absolute_seen:
+            return aux, results, state
         accepted_abs = sum(1 for g in gated[:n_absolute] if g.outcome == Outcome.ACCEPTED)
         rejected = [p for p, g in zip(payloads, gated[:n_absolute])
                     if g.outcome == Outcome.REJECTED]
+        streak = self.config.reinit.max_consecutive_rejections
+        health = health.observe(results, hc, streak)
         if accepted_abs:
             aux = replace(aux, rejections_in_row=0,
                           absolute_updates=aux.absolute_updates + accepted_abs,
-                          last_absolute_ns=t_end)
+                          last_absolute_ns=t_end, health=health)
         elif rejected:
-            aux = replace(aux, rejections_in_row=aux.rejections_in_row + len(rejected))
-            if aux.rejections_in_row >= self.config.reinit.max_consecutive_rejections:
-                state = self._reinit_from(state, rejected[-1])
-                aux = Aux(0, 0, t_end, t_end)
-                self._diag.reinitializations += 1
+            n = aux.rejections_in_row + len(rejected)
+            if n >= hc.suspect_after_rejections > aux.rejections_in_row and \
+                    self._new("rejection_streak", t_end):
+                log_event(self._diag, "rejection_streak",
+                          f"{n} absolute measurements rejected in a row at {t_end} ns "
+                          f"(newest NIS {[g.nis for g in gated[:n_absolute]][-1]:.1f}, "
+                          f"{[g.kind for g in gated[:n_absolute]][-1]}): status capped",
+                          logging.WARNING, t_end)
+            aux = replace(aux, rejections_in_row=n, health=health)
+            if n >= streak:
+                return self._recover(state, aux, rejected[-1], t_end, results)
+        else:
+            aux = replace(aux, health=health)
+        if health.visual_wrong(hc) and not health.visual_down(t_end):
+            until = t_end + _ns(hc.visual_standdown_s)
+            if self._new("visual_standdown", t_end):
+                self._diag.visual_standdowns += 1
+                log_event(self._diag, "visual_standdown",
+                          f"DA4AD disagrees with GNSS + IMU beyond its covariance at {t_end} ns "
+                          f"(a wrong or changed map?): not fused for {hc.visual_standdown_s:g} s",
+                          logging.WARNING, t_end)
+            aux = replace(aux, health=health.stand_down_visual(until))
+        for kind in ("visual", "gnss"):
+            if self._window_flag(kind, aux, t_end):
+                self._diag.inconsistent_windows += 1
         return aux, results, state
 
-    def _reinit_from(self, state: State, payload: object) -> State:
-        """Reset the pose to an absolute measurement the gate kept rejecting (Apollo-style
-        reinitialization); velocity rotates with the yaw change, the IMU biases are kept, the
+    def _window_flag(self, kind: str, aux: Aux, t_end: int) -> bool:
+        """The NIS window of ``kind`` is inconsistent now and was not one measurement ago
+        (counted and logged once per entry into the inconsistent state)."""
+        hc = self.config.health
+        if not aux.health.inconsistent(kind, hc):
+            return False
+        window = aux.health.visual if kind == "visual" else aux.health.gnss
+        previous = (window[:-1])[-hc.nis_window:]
+        if len(previous) >= hc.nis_window:
+            from .health import window_bound
+            if sum(e[0] for e in previous) > window_bound(sum(e[1] for e in previous),
+                                                          hc.nis_probability):
+                return False
+        if not self._new("nis_window_" + kind, t_end):
+            return False
+        log_event(self._diag, "nis_window",
+                  f"{kind}: the newest {hc.nis_window} NIS sum above its "
+                  f"{hc.nis_probability:g} chi-square bound at {t_end} ns: status capped",
+                  logging.WARNING, t_end)
+        return True
+
+    def _recover(self, state: State, aux: Aux, payload: object, t_end: int,
+                 results: list[UpdateResult]) -> tuple[Aux, list[UpdateResult], State]:
+        """A rejection streak: re-anchor position, velocity and tilt and go on, or, after
+        health.max_recoveries without a good stretch, ask for a full re-initialization."""
+        hc = self.config.health
+        if aux.health.recoveries_in_row >= hc.max_recoveries:
+            if self._new("full_reinit", t_end):
+                self._diag.full_reinitializations += 1
+                log_event(self._diag, "full_reinit",
+                      f"{aux.health.recoveries_in_row} recoveries at {t_end} ns did not "
+                          f"hold: full re-initialization from the newest fixes", logging.ERROR,
+                          t_end)
+            self._restart = True
+            return aux, results, state
+        state, what = self._reinit_from(state, payload)
+        if self._new("recovery", t_end):
+            self._diag.reinitializations += 1
+            self._diag.recoveries += 1
+            log_event(self._diag, "recovery",
+                      f"{aux.rejections_in_row} absolute measurements rejected in a row at "
+                      f"{t_end} ns: re-anchored {what}, covariance inflated", logging.WARNING,
+                      t_end)
+        aux = Aux(0, 0, t_end, t_end, aux.health.recovered())
+        return aux, results, state
+
+    def _reinit_from(self, state: State, payload: object) -> tuple[State, str]:
+        """Re-anchor on an absolute measurement the gate kept rejecting: the pose (position, and
+        yaw from DA4AD) from it, the velocity from the recent fixes (zero at rest by the IMU,
+        else a fit through them; else kept with health.recovery_velocity_sigma), roll and pitch
+        from the accelerometer when the IMU is at low dynamics (else kept with
+        health.recovery_tilt_sigma), the IMU biases kept with their initial sigmas; the
         correlations of the reset components are dropped; the measurements' correlated errors,
-        if estimated, restart at zero with their stationary (unit) covariance."""
+        if estimated, restart at zero with their stationary (unit) covariance. Returns the
+        state and what was re-anchored (for the log)."""
         s = state.copy()
         P = s.P
         sig = self.config.init.sigmas
+        hc = self.config.health
+        what = ["position"]
         if isinstance(payload, PreparedPose2):
             z, C = payload.z, payload.whole_R
             dyaw = float(z[2]) - float(yaw_of(s.R))
@@ -458,6 +627,7 @@ class Eskf:
             P[0:2, 0:2] = C[:2, :2]
             axis = s.R.T @ np.array([0.0, 0.0, 1.0])
             P[IDX_TH, IDX_TH] = keep_th + np.outer(axis, axis) * C[2, 2]
+            what.append("yaw")
         else:
             assert isinstance(payload, GnssFix)
             m = self.gnss.rows
@@ -466,7 +636,48 @@ class Eskf:
             P[:m, :] = 0.0
             P[:, :m] = 0.0
             P[:m, :m] = np.asarray(payload.covariance, dtype=float)[:m, :m] * self.gnss.inflation
-        P[IDX_V, IDX_V] += sig.velocity_moving ** 2 * np.eye(3)
+        t = s.stamp_ns
+        ic = self.config.init
+        window = self._imu.times >= t - _ns(ic.alignment_window_s)
+        window &= self._imu.times <= t
+        alignment = None
+        if int(window.sum()) >= 2:
+            rd = self._imu.readings[window]
+            alignment = align(rd[:, :3], rd[:, 3:], ic.model_copy(update={"alignment": "auto"}))
+        P[IDX_V, :] = 0.0
+        P[:, IDX_V] = 0.0
+        fixes = [f for f in self._recent if f.stamp_ns <= t]
+        span = (fixes[-1].stamp_ns - fixes[0].stamp_ns) * 1e-9 if len(fixes) >= 2 else 0.0
+        if alignment is not None and alignment.static:
+            s.v = np.zeros(3)
+            P[IDX_V, IDX_V] = sig.velocity_static ** 2 * np.eye(3)
+            what.append("velocity (at rest)")
+        elif span >= 0.5:
+            fit = fit_velocity(fixes[-5:], np.zeros(2), ic.max_init_acceleration,
+                               2.0 * sig.position_xy)
+            s.v = np.array([fit.velocity[0], fit.velocity[1], 0.0])
+            P[IDX_V, IDX_V] = sig.velocity_moving ** 2 * np.eye(3)
+            P[IDX_V.start:IDX_V.start + 2, IDX_V.start:IDX_V.start + 2] = fit.covariance
+            what.append("velocity (fitted to the fixes)")
+        else:
+            P[IDX_V, IDX_V] = hc.recovery_velocity_sigma ** 2 * np.eye(3)
+        if alignment is not None and alignment.accel_std < 10 * ic.static_accel_std and \
+                alignment.gyro_max < 10 * ic.static_gyro_max:
+            _, _, yaw = rpy_of(s.R)
+            s.R = rotation_from_rpy(alignment.roll, alignment.pitch, float(yaw))
+            tilt = sig.roll_pitch_moving
+            what.append("tilt (accelerometer)")
+        else:
+            tilt = hc.recovery_tilt_sigma
+        _, jy, jz = yaw_and_jacobian(s.R)
+        jac = np.array([jy, jz])
+        yaw_var = float(jac @ P[IDX_TH.start + 1:IDX_TH.stop, IDX_TH.start + 1:IDX_TH.stop] @ jac)
+        P[IDX_TH, :] = 0.0
+        P[:, IDX_TH] = 0.0
+        axis = s.R.T @ np.array([0.0, 0.0, 1.0])
+        P[IDX_TH, IDX_TH] = s.R.T @ np.diag([tilt ** 2, tilt ** 2, 0.0]) @ s.R + \
+            np.outer(axis, axis) * max(yaw_var, 1e-8)
+        P[IDX_BA, IDX_BA] = np.maximum(P[IDX_BA, IDX_BA], sig.accel_bias ** 2 * np.eye(3))
         if s.ce is not None:
             ce = s.idx_ce
             s.ce = np.zeros(len(s.ce))
@@ -474,7 +685,18 @@ class Eskf:
             P[:, ce] = 0.0
             P[ce, ce] = np.eye(len(s.ce))
         s.P = 0.5 * (P + P.T)
-        return s
+        return s, ", ".join(what)
+
+    def _divergence_reason(self, state: State) -> str:
+        """Why _healthy said no (for the log)."""
+        P = state.P
+        if not math.isfinite(float(P.sum()) + float(state.p.sum()) + float(state.v.sum())):
+            return "non-finite state"
+        rc = self.config.reinit
+        std = math.sqrt(max(P[0, 0], P[1, 1]))
+        return (f"horizontal std {std:.1f} m, limits reinit.divergence_position_std "
+                f"{rc.divergence_position_std:g} m / divergence_yaw_std "
+                f"{rc.divergence_yaw_std:g} rad")
 
     def _healthy(self, state: State) -> bool:
         """False when the state is non-finite or its covariance beyond the divergence bounds."""
@@ -514,7 +736,36 @@ class Eskf:
 
     # ------------------------------------------------------------------ internals: output
     def _stable(self, aux: Aux) -> bool:
-        return aux.absolute_updates >= self.config.status.stable_after_updates
+        """Enough absolute updates since the (re)start and none of the consistency checks
+        failing (a rejection streak, an inconsistent NIS window): else NOT_STABLE at most."""
+        hc = self.config.health
+        return aux.absolute_updates >= self.config.status.stable_after_updates and \
+            aux.rejections_in_row < hc.suspect_after_rejections and \
+            not aux.health.inconsistent("gnss", hc) and \
+            not (aux.health.inconsistent("visual", hc) and not aux.health.visual_down(
+                aux.last_pseudo_ns))
+
+    def _emit_status(self, stamp_ns: int, status: int, reason: str) -> None:
+        """Log a change of the emitted status with its reason."""
+        if status == self._last_status:
+            return
+        old = "none" if self._last_status is None else FilterStatus(self._last_status).name
+        self._last_status = status
+        self._diag.status_changes += 1
+        log_event(self._diag, "status", f"status {old} -> {FilterStatus(status).name} at "
+                  f"{stamp_ns} ns ({reason})", logging.INFO, stamp_ns)
+
+    def _status_reason(self, status: int, aux: Aux) -> str:
+        hc = self.config.health
+        if aux.rejections_in_row >= hc.suspect_after_rejections:
+            return f"{aux.rejections_in_row} rejections in a row"
+        for kind in ("gnss", "visual"):
+            if aux.health.inconsistent(kind, hc):
+                return f"{kind} NIS window above its bound"
+        if aux.absolute_updates < self.config.status.stable_after_updates:
+            return f"{aux.absolute_updates} absolute updates since the start"
+        return "covariance against status.*" if status != int(FilterStatus.VALID) else \
+            "covariance within status.valid_*"
 
     def _fused(self, state: State, aux: Aux) -> FusedState:
         status = status_of(self.config.status, state.P[None], state.R[None], self._stable(aux))
@@ -563,6 +814,13 @@ class Eskf:
         P = np.concatenate(covs)
         R = nom[:, NOM_R].reshape(-1, 3, 3)
         status = status_of(self.config.status, P, R, np.concatenate(stable))
+        changes = np.flatnonzero(np.diff(status, prepend=-1 if self._last_status is None
+                                         else self._last_status))
+        if changes.shape[0]:
+            ends = [rec.end_aux for rec, idx in pending for _ in range(idx.shape[0])]
+            for k in changes.tolist():
+                self._emit_status(int(t[k]), int(status[k]),
+                                  self._status_reason(int(status[k]), ends[k]))
         quats = quaternion_from_rotation(R)
         P15 = np.ascontiguousarray(P[:, :BASE_DIM, :BASE_DIM])
         for k in range(t.shape[0]):

@@ -3,8 +3,9 @@ per-epoch status rule, and the factory the replay calls to pick one by config.""
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field, fields
-from typing import Callable, Protocol, runtime_checkable
+from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -16,7 +17,10 @@ from .state import IDX_TH
 from .updaters import Outcome, UpdateResult
 from .updaters.height import HeightMap
 
+log = logging.getLogger("da4ad.fusion")
+
 EpochCallback = Callable[[FusedState], None]
+EVENT_LOG_SIZE = 1000  # the newest events kept in Diagnostics.event_log
 MEASUREMENT_KINDS = ("visual", "gnss", "height", "level", "nonholonomic")
 
 
@@ -34,6 +38,13 @@ class Diagnostics:
     imu_gaps: int = 0  # intervals longer than time.max_imu_gap_s (bridged)
     max_imu_gap_s: float = 0.0
     time_jumps: int = 0  # jumps beyond time.max_time_jump_s: the filter was reset
+    imu_out_of_range: int = 0  # beyond imu_checks.*_range: dropped
+    imu_spikes: int = 0  # isolated jumps the next sample did not confirm: dropped
+    imu_stuck: int = 0  # samples in a run of identical readings (degraded)
+    imu_interpolated: int = 0  # samples in a run on one straight line (degraded)
+    imu_degraded: int = 0  # samples propagated with the degraded noise scale (stuck, on a line)
+    clock_steps: int = 0  # clock steps back within time.max_time_jump_s
+    imu_step_overlap: int = 0  # samples dropped because a clock step made them repeat time
     visual_received: int = 0
     visual_not_available: int = 0  # DA4AD said N/A: predict only
     gnss_received: int = 0
@@ -43,6 +54,13 @@ class Diagnostics:
     rewinds: int = 0  # late measurements / samples that rewound the history
     reprocessed_samples: int = 0  # IMU samples propagated again because of rewinds
     reinitializations: int = 0  # after too many consecutive rejections
+    recoveries: int = 0  # re-anchored position, velocity and tilt after a rejection streak or
+    # an inconsistent NIS window
+    full_reinitializations: int = 0  # recoveries that failed: back to NOT_INIT and a new start
+    inconsistent_windows: int = 0  # NIS windows above their chi-square bound
+    visual_standdowns: int = 0  # DA4AD judged wrong (disagrees with GNSS + IMU): not fused
+    visual_standdown_skipped: int = 0  # DA4AD results compared but not fused while stood down
+    status_changes: int = 0  # changes of the emitted status
     divergence_resets: int = 0  # covariance beyond the divergence bounds: back to NOT_INIT
     initializations: int = 0
     epochs: int = 0  # fused outputs emitted (one per IMU epoch)
@@ -50,6 +68,8 @@ class Diagnostics:
     rejected: dict[str, int] = field(default_factory=lambda: dict.fromkeys(MEASUREMENT_KINDS, 0))
     invalid: dict[str, int] = field(default_factory=lambda: dict.fromkeys(MEASUREMENT_KINDS, 0))
     skipped: dict[str, int] = field(default_factory=lambda: dict.fromkeys(MEASUREMENT_KINDS, 0))
+    events: dict[str, int] = field(default_factory=dict)  # logged events per kind
+    event_log: list[dict[str, Any]] = field(default_factory=list)  # the newest events
 
     def count(self, result: UpdateResult, sign: int = 1) -> None:
         """Add (or with sign -1 remove) one update outcome."""
@@ -63,13 +83,34 @@ class Diagnostics:
         out = Diagnostics()
         for f in fields(self):
             value = getattr(self, f.name)
-            setattr(out, f.name, dict(value) if isinstance(value, dict) else value)
+            setattr(out, f.name, dict(value) if isinstance(value, dict) else
+                    list(value) if isinstance(value, list) else value)
         return out
 
     def as_dict(self) -> dict[str, object]:
         """Plain dict (for metrics.json)."""
-        return {f.name: (dict(getattr(self, f.name)) if isinstance(getattr(self, f.name), dict)
-                         else getattr(self, f.name)) for f in fields(self)}
+        out: dict[str, object] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = dict(value) if isinstance(value, dict) else \
+                [dict(v) for v in value] if isinstance(value, list) else value
+        return out
+
+
+def log_event(diag: Diagnostics, kind: str, message: str, level: int = logging.INFO,
+              stamp_ns: int | None = None, every: int = 1) -> None:
+    """Count an estimator event in ``diag.events``, keep it in ``diag.event_log`` (the newest
+    EVENT_LOG_SIZE) and log it through ``logging`` (logger da4ad.fusion); with ``every`` > 1
+    only the first and every n-th of a kind are logged and kept (noisy per-sample events)."""
+    n = diag.events.get(kind, 0) + 1
+    diag.events[kind] = n
+    if every > 1 and (n - 1) % every:
+        return
+    suffix = f" ({n} so far)" if every > 1 and n > 1 else ""
+    diag.event_log.append({"kind": kind, "stamp_ns": stamp_ns, "message": message + suffix})
+    if len(diag.event_log) > EVENT_LOG_SIZE:
+        del diag.event_log[:len(diag.event_log) - EVENT_LOG_SIZE]
+    log.log(level, "%s%s", message, suffix)
 
 
 @runtime_checkable

@@ -5,6 +5,7 @@ filter and re-propagate (robot_localization's smooth_lagged_data)."""
 from __future__ import annotations
 
 import bisect
+import logging
 import math
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -15,13 +16,18 @@ import numpy as np
 from da4ad.io.errors import InputError
 from da4ad.io.records import ImuSample
 
+from .config import ImuChecksConfig
+from .estimator import log_event
+from .health import Health
 from .propagator import PropagationBlock
 from .state import State
 from .updaters import UpdateResult
 
 
 class ImuLog:
-    """Time-sorted IMU samples: stamps (int64 ns) and readings (6,) = (gyro rad/s, accel m/s^2).
+    """Time-sorted IMU samples: stamps (int64 ns), readings (6,) = (gyro rad/s, accel m/s^2) and
+    a white-noise scale per sample (1 for a good sample; ImuChecksConfig.degraded_noise_scale
+    for the step ending at a degraded sample or a gap).
 
     Appending is O(1) amortized (a growing array), insertion of a late sample O(n) (rare);
     pruning drops the oldest samples."""
@@ -29,6 +35,7 @@ class ImuLog:
     def __init__(self, capacity: int = 4096) -> None:
         self._t = np.empty(capacity, dtype=np.int64)
         self._d = np.empty((capacity, 6))
+        self._s = np.empty(capacity)
         self._start = 0
         self._end = 0
 
@@ -44,6 +51,11 @@ class ImuLog:
     def readings(self) -> np.ndarray:
         """(n, 6) gyro, accel, a view."""
         return self._d[self._start:self._end]
+
+    @property
+    def scales(self) -> np.ndarray:
+        """(n,) white-noise scale of the step ending at each sample, a view."""
+        return self._s[self._start:self._end]
 
     @property
     def newest(self) -> int | None:
@@ -64,24 +76,29 @@ class ImuLog:
             cap *= 2
         t = np.empty(cap, dtype=np.int64)
         d = np.empty((cap, 6))
+        sc = np.empty(cap)
         t[:n] = self._t[self._start:self._end]
         d[:n] = self._d[self._start:self._end]
-        self._t, self._d, self._start, self._end = t, d, 0, n
+        sc[:n] = self._s[self._start:self._end]
+        self._t, self._d, self._s, self._start, self._end = t, d, sc, 0, n
 
-    def append(self, stamp_ns: int, reading: list[float]) -> None:
+    def append(self, stamp_ns: int, reading: list[float], scale: float = 1.0) -> None:
         """Add a sample newer than every stored one; reading = 6 floats (gyro, accel)."""
         self._make_room()
         self._t[self._end] = stamp_ns
         self._d[self._end] = reading
+        self._s[self._end] = scale
         self._end += 1
 
-    def extend(self, stamps_ns: np.ndarray, readings: np.ndarray) -> None:
+    def extend(self, stamps_ns: np.ndarray, readings: np.ndarray,
+               scales: np.ndarray | None = None) -> None:
         """Add samples (N,) int ns with readings (N, 6), all newer than every stored one and
-        strictly increasing (the caller checked)."""
+        strictly increasing (the caller checked); scales (N,) default 1."""
         n = stamps_ns.shape[0]
         self._make_room(n)
         self._t[self._end:self._end + n] = stamps_ns
         self._d[self._end:self._end + n] = readings
+        self._s[self._end:self._end + n] = 1.0 if scales is None else scales
         self._end += n
 
     def contains(self, stamp_ns: int) -> bool:
@@ -90,14 +107,16 @@ class ImuLog:
         i = int(np.searchsorted(t, stamp_ns))
         return i < t.shape[0] and int(t[i]) == stamp_ns
 
-    def insert(self, stamp_ns: int, reading: list[float]) -> None:
+    def insert(self, stamp_ns: int, reading: list[float], scale: float = 1.0) -> None:
         """Add a sample anywhere in time order (a late, out-of-order sample)."""
         self._make_room()
         i = self._start + int(np.searchsorted(self.times, stamp_ns))
         self._t[i + 1:self._end + 1] = self._t[i:self._end].copy()
         self._d[i + 1:self._end + 1] = self._d[i:self._end].copy()
+        self._s[i + 1:self._end + 1] = self._s[i:self._end].copy()
         self._t[i] = stamp_ns
         self._d[i] = reading
+        self._s[i] = scale
         self._end += 1
 
     def prune_before(self, stamp_ns: int) -> None:
@@ -134,26 +153,65 @@ class Verdict(IntEnum):
 
     APPEND = 0  # newer than everything: append
     INSERT = 1  # late but inside the history: insert in time order
-    DROP = 2  # NaN, duplicate or too old: counted and dropped
+    DROP = 2  # NaN, impossible, spike, duplicate or too old: counted and dropped
     JUMP = 3  # the clock jumped: reset, then append
 
 
+@dataclass(frozen=True, slots=True)
+class Intake:
+    """One action of the intake: what to do with a sample, its stamp, reading (6 floats) and
+    the white-noise scale of the step that ends at it."""
+
+    verdict: Verdict
+    stamp_ns: int
+    reading: list[float]
+    scale: float = 1.0
+
+
 class ImuIntake:
-    """Checks of incoming IMU samples shared by the estimators (counts go to ``diag``).
+    """Checks of incoming IMU samples shared by the estimators (counts go to ``diag``, events
+    to the log).
 
-    A forward gap beyond max_jump_ns is a jump; one stale sample (older than the history or
-    than max_jump_ns before the newest) is dropped, ``confirm`` stale samples in a row are a
-    clock that jumped back (the last one starts the new timeline)."""
+    Per sample: non-finite or beyond the configured range: dropped; a jump from the previous
+    sample beyond spike_* that the next sample does not confirm: a spike, dropped (a confirmed
+    one is a real step: both kept); identical readings (stuck) or readings exactly on the line
+    through their neighbours (a driver's interpolation of a drop-out) for several samples in a
+    row, and the first sample after a gap longer than max_gap: kept, degraded (propagated with
+    the degraded noise scale). Time: a forward gap beyond max_jump is a jump (reset); an older
+    sample within max_reorder of the newest is inserted; older ones are stale: one alone is
+    dropped, ``clock_step_confirm`` in a row are a clock step back, a reset when it is beyond
+    max_jump, else the samples that overlap the time already seen are dropped (counted apart)
+    until the clock passes the newest sample again."""
 
-    def __init__(self, max_gap_ns: int, max_jump_ns: int, confirm: int = 10) -> None:
+    def __init__(self, max_gap_ns: int, max_jump_ns: int, checks: ImuChecksConfig | None = None,
+                 name: str = "imu") -> None:
         self.max_gap_ns = max_gap_ns
         self.max_jump_ns = max_jump_ns
-        self.confirm = confirm
+        self.checks = checks if checks is not None else ImuChecksConfig()
+        self.max_reorder_ns = int(round(self.checks.max_reorder_s * 1e9))
+        self.name = name
         self._stale = 0
+        self._overlap = False  # after a clock step back: dropping samples until time passes
+        self._held: Intake | None = None  # a suspected spike, waiting for the next sample
+        self._stuck = 0
+        self._collinear = 0
+
+    @property
+    def confirm(self) -> int:
+        return self.checks.clock_step_confirm
+
+    def reset(self) -> None:
+        """Forget the run counters (a new timeline)."""
+        self._stale = 0
+        self._overlap = False
+        self._held = None
+        self._stuck = 0
+        self._collinear = 0
 
     def check(self, log: ImuLog, sample: ImuSample, oldest_allowed: int | None,
-              diag: Any) -> tuple[Verdict, int, list[float]]:
-        """(verdict, stamp, reading: 6 floats gyro then accel); InputError on wrong shapes."""
+              diag: Any) -> list[Intake]:
+        """The actions for one sample, in order (usually one; none while a suspected spike is
+        held; two when the next sample confirms it); InputError on wrong shapes."""
         w, a = sample.angular_velocity, sample.linear_acceleration
         if not (isinstance(w, np.ndarray) and isinstance(a, np.ndarray)):
             w, a = np.asarray(w, dtype=float), np.asarray(a, dtype=float)
@@ -165,53 +223,175 @@ class ImuIntake:
         reading = w.tolist() + a.tolist()
         if not math.isfinite(sum(reading)):
             diag.imu_nonfinite += 1
-            return Verdict.DROP, t, reading
+            return []
+        ck = self.checks
+        if ck.enabled and (max(abs(x) for x in reading[:3]) > ck.gyroscope_range or
+                           max(abs(x) for x in reading[3:]) > ck.accelerometer_range):
+            diag.imu_out_of_range += 1
+            log_event(diag, "imu_out_of_range", f"{self.name}: sample at {t} ns beyond the "
+                      f"configured range (imu_checks.*_range): dropped", logging.WARNING,
+                      every=100)
+            return []
         if log._end == log._start:
-            return Verdict.APPEND, t, reading
+            return [Intake(Verdict.APPEND, t, reading)]
         newest = int(log._t[log._end - 1])
+        if self._held is not None and t > self._held.stamp_ns:
+            newest = self._held.stamp_ns
         if t <= newest:
-            if log.contains(t):
-                diag.imu_duplicates += 1
-                return Verdict.DROP, t, reading
-            oldest = log.oldest
-            if (oldest is not None and t < oldest) or newest - t > self.max_jump_ns or \
-                    (oldest_allowed is not None and t <= oldest_allowed):
-                self._stale += 1
-                if self._stale < self.confirm:
-                    diag.imu_too_old += 1
-                    return Verdict.DROP, t, reading
-                diag.imu_too_old -= self.confirm - 1  # they were the new timeline
-                diag.time_jumps += 1
-                self._stale = 0
-                return Verdict.JUMP, t, reading
-            diag.imu_out_of_order += 1
-            return Verdict.INSERT, t, reading
+            return self._older(log, t, reading, newest, oldest_allowed, diag)
+        if self._overlap:
+            self._overlap = False
+            log_event(diag, "clock_step", f"{self.name}: clock back past the newest sample at "
+                      f"{t} ns: resumed", logging.INFO)
         self._stale = 0
         gap = t - newest
         if gap > self.max_jump_ns:
             diag.time_jumps += 1
-            return Verdict.JUMP, t, reading
+            log_event(diag, "time_jump", f"{self.name}: clock jumped {gap * 1e-9:.3f} s forward "
+                      f"at {t} ns (time.max_time_jump_s): reset", logging.WARNING)
+            self.reset()
+            return [Intake(Verdict.JUMP, t, reading)]
+        scale = 1.0
         if gap > self.max_gap_ns:
             diag.imu_gaps += 1
             diag.max_imu_gap_s = max(diag.max_imu_gap_s, gap * 1e-9)
-        return Verdict.APPEND, t, reading
+            scale = ck.degraded_noise_scale if ck.enabled else 1.0
+        if not ck.enabled:
+            return [Intake(Verdict.APPEND, t, reading)]
+        held, self._held = self._held, None
+        prev = np.asarray(held.reading if held is not None else log._d[log._end - 1])
+        r = np.asarray(reading)
+        jump = np.abs(r - prev)
+        if held is None and (jump[:3].max() > ck.spike_gyro or jump[3:].max() > ck.spike_accel):
+            self._held = Intake(Verdict.APPEND, t, reading, scale)
+            return []
+        out: list[Intake] = []
+        if held is not None:
+            base = np.asarray(log._d[log._end - 1])
+            back = np.abs(r - base)
+            if back[:3].max() <= ck.spike_gyro and back[3:].max() <= ck.spike_accel:
+                diag.imu_spikes += 1
+                log_event(diag, "imu_spike", f"{self.name}: spike at {held.stamp_ns} ns "
+                          f"(imu_checks.spike_*): dropped", logging.WARNING, every=100)
+                prev = base
+            else:  # the next sample confirms the step: a real change, both kept
+                out.append(held)
+        scale = max(scale, self._degraded(log, held, t, r, prev, diag))
+        out.append(Intake(Verdict.APPEND, t, reading, scale))
+        return out
+
+    def _degraded(self, log: ImuLog, held: Intake | None, t: int, r: np.ndarray,
+                  prev: np.ndarray, diag: Any) -> float:
+        """The noise scale from the stuck / interpolation runs, updated with this sample."""
+        ck = self.checks
+        if held is not None or log._end - log._start < 2:
+            self._stuck = self._collinear = 0
+            return 1.0
+        same = (r[:3] == prev[:3]).all() or (r[3:] == prev[3:]).all()
+        self._stuck = self._stuck + 1 if same else 0
+        t1, t0 = int(log._t[log._end - 1]), int(log._t[log._end - 2])
+        r1, r0 = log._d[log._end - 1], log._d[log._end - 2]
+        mid = interpolate(t0, r0, t, r, t1)
+        tol = ck.collinear_tolerance * (1.0 + np.abs(r1))
+        off = np.abs(r1 - mid) <= tol
+        line = bool(off[:3].all() or off[3:].all())
+        self._collinear = self._collinear + 1 if line else 0
+        scale = 1.0
+        if self._stuck + 1 >= ck.stuck_samples:
+            diag.imu_stuck += 1
+            if self._stuck + 1 == ck.stuck_samples:
+                log_event(diag, "imu_stuck", f"{self.name}: {ck.stuck_samples} identical "
+                          f"readings up to {t} ns: degraded", logging.WARNING, every=20)
+            scale = ck.degraded_noise_scale
+        if self._collinear + 2 >= ck.collinear_samples:
+            diag.imu_interpolated += 1
+            if self._collinear + 2 == ck.collinear_samples:
+                log_event(diag, "imu_interpolated", f"{self.name}: {ck.collinear_samples} "
+                          f"samples on a straight line up to {t} ns (a filled drop-out): degraded",
+                          logging.WARNING, every=20)
+            scale = ck.degraded_noise_scale
+        if scale > 1.0:
+            diag.imu_degraded += 1
+        return scale
+
+    def _older(self, log: ImuLog, t: int, reading: list[float], newest: int,
+               oldest_allowed: int | None, diag: Any) -> list[Intake]:
+        """A sample not newer than the newest one."""
+        if log.contains(t) or (self._held is not None and self._held.stamp_ns == t):
+            if self._overlap:
+                diag.imu_step_overlap += 1
+            else:
+                diag.imu_duplicates += 1
+            return []
+        oldest = log.oldest
+        stale = (oldest is not None and t < oldest) or newest - t > self.max_reorder_ns or             (oldest_allowed is not None and t <= oldest_allowed)
+        if not stale:
+            diag.imu_out_of_order += 1
+            return [Intake(Verdict.INSERT, t, reading)]
+        if self._overlap:
+            diag.imu_step_overlap += 1
+            return []
+        self._stale += 1
+        if self._stale < self.confirm:
+            diag.imu_too_old += 1
+            return []
+        diag.imu_too_old -= self.confirm - 1  # they were the new timeline
+        diag.imu_step_overlap += self.confirm - 1
+        self._stale = 0
+        step = newest - t
+        if step > self.max_jump_ns:
+            diag.time_jumps += 1
+            log_event(diag, "time_jump", f"{self.name}: clock stepped {step * 1e-9:.3f} s back "
+                      f"at {t} ns (beyond time.max_time_jump_s): reset", logging.WARNING)
+            self.reset()
+            return [Intake(Verdict.JUMP, t, reading)]
+        diag.clock_steps += 1
+        diag.imu_step_overlap += 1
+        self._overlap = True
+        log_event(diag, "clock_step", f"{self.name}: clock stepped {step * 1e-9:.3f} s back at "
+                  f"{t} ns: samples before the newest one are dropped until it passes",
+                  logging.WARNING)
+        return []
 
     def check_batch(self, log: ImuLog, stamps: np.ndarray, readings: np.ndarray, diag: Any) -> bool:
         """True (and the batch counted as received, its gaps counted) when every sample would
-        be a plain APPEND: finite, strictly increasing, newer than the stored ones, no jump.
-        False leaves everything untouched: feed the samples one by one."""
+        be a plain APPEND with nothing to flag: finite, in range, no spike, not stuck or on a
+        line, strictly increasing, newer than the stored ones, no jump or long gap. False
+        leaves everything untouched: feed the samples one by one."""
         newest = log.newest
-        if newest is None or not np.isfinite(readings).all():
+        if newest is None or self._held is not None or self._overlap or \
+                not np.isfinite(readings).all():
             return False
         gaps = np.diff(stamps, prepend=newest)
         if gaps.min() <= 0 or gaps.max() > self.max_jump_ns:
             return False
+        ck = self.checks
+        if ck.enabled:
+            if gaps.max() > self.max_gap_ns or len(log) < 2:
+                return False
+            if np.abs(readings[:, :3]).max() > ck.gyroscope_range or \
+                    np.abs(readings[:, 3:]).max() > ck.accelerometer_range:
+                return False
+            ext = np.concatenate([log.readings[-2:], readings])
+            text = np.concatenate([log.times[-2:], stamps])
+            jump = np.abs(np.diff(ext[1:], axis=0))
+            if jump[:, :3].max() > ck.spike_gyro or jump[:, 3:].max() > ck.spike_accel:
+                return False
+            same = (ext[2:] == ext[1:-1])
+            if same[:, :3].all(axis=1).any() or same[:, 3:].all(axis=1).any():
+                return False
+            w = ((text[1:-1] - text[:-2]) / (text[2:] - text[:-2]))[:, None]
+            mid = (1.0 - w) * ext[:-2] + w * ext[2:]
+            on = np.abs(ext[1:-1] - mid) <= ck.collinear_tolerance * (1.0 + np.abs(ext[1:-1]))
+            if on[:, :3].all(axis=1).any() or on[:, 3:].all(axis=1).any():
+                return False
         diag.imu_received += stamps.shape[0]
         long = gaps > self.max_gap_ns
         if long.any():
             diag.imu_gaps += int(long.sum())
             diag.max_imu_gap_s = max(diag.max_imu_gap_s, float(gaps.max()) * 1e-9)
         self._stale = 0
+        self._stuck = self._collinear = 0
         return True
 
 
@@ -243,12 +423,14 @@ def interpolate(t0: int, r0: np.ndarray, t1: int, r1: np.ndarray, t: int) -> np.
 class Aux:
     """Bookkeeping that must rewind with the state: consecutive rejections of absolute
     measurements, accepted absolute updates since (re)initialization, the time of the last
-    pseudo-update and of the last accepted absolute update (int ns)."""
+    pseudo-update and of the last accepted absolute update (int ns), and the consistency
+    bookkeeping (:class:`Health`)."""
 
     rejections_in_row: int
     absolute_updates: int
     last_pseudo_ns: int
     last_absolute_ns: int
+    health: Health = Health()
 
 
 @dataclass(slots=True)

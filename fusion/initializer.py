@@ -223,6 +223,14 @@ def initial_state(fixes: list[Fix], alignment: Alignment, config: FusionConfig,
             R_road = rotation_from_rpy(r_road, p_road, yaw_guess)
             accel = (R_road @ mean_accel)[:2]  # gravity is vertical: no horizontal part
             accel_sigma = ic.acceleration_sigma
+        elif mean_accel is not None:
+            # No map: take the road as level; the unknown tilt leaks gravity into the
+            # horizontal (g sin(tilt)), which joins the acceleration's uncertainty.
+            R_level = rotation_from_rpy(0.0, 0.0, yaw_guess)
+            f = R_level @ mean_accel
+            accel = f[:2]
+            accel_sigma = math.hypot(ic.acceleration_sigma,
+                                     config.propagation.gravity * sig.roll_pitch_moving)
         fitted = fit_velocity(fixes, accel, accel_sigma, 2.0 * sig.position_xy)
         if len(fixes) > 2 and fitted.worst_sigmas > 3.0:
             raise OutlierFix(fixes[fitted.worst])
@@ -407,9 +415,11 @@ class Initializer:
         self.config = config
         self.height_map = height_map
         self.fixes: list[Fix] = []
+        self.reason = "no absolute fix yet (DA4AD or GNSS)"  # why the last try did not start
 
     def clear(self) -> None:
         self.fixes.clear()
+        self.reason = "no absolute fix yet (DA4AD or GNSS)"
 
     def offer(self, fix: Fix | None) -> bool:
         """A start fix that arrived before initialization: kept when init.mode is auto ("given"
@@ -437,9 +447,14 @@ class Initializer:
         need = max(ic.fixes, 1 if ic.alignment == "static" else 2)
         usable = [f for f in self.fixes if f.stamp_ns <= newest]
         if len(usable) < need:
+            self.reason = f"{len(usable)} of init.fixes = {need} start fixes"
             return None
         fixes = usable[-need:]
         if not consistent(fixes, ic):
+            gaps = np.diff([f.stamp_ns for f in fixes]) * 1e-9
+            self.reason = (f"start fixes {gaps.max():.2f} s apart, over init.max_fix_interval_s "
+                           f"= {ic.max_fix_interval_s:g} s" if gaps.max() > ic.max_fix_interval_s
+                           else "start fixes not consistent with smooth motion (an outlier)")
             self._drop(fixes[0])  # an outlier or a stale fix: wait for the next one
             return None
         fix = fixes[-1]
@@ -454,9 +469,13 @@ class Initializer:
         try:
             state = initial_state(fixes, alignment, self.config, self.height_map, mean_accel)
         except OutlierFix as out:  # drop it and wait for the next fix
+            self.reason = "a start fix off the fitted motion (dropped)"
             self._drop(out.fix)
             return None
         if state is None:
+            self.reason = ("GNSS only and the fitted speed not yet above "
+                           f"init.min_speed_for_heading = {ic.min_speed_for_heading:g} m/s by 3 "
+                           "sigma (no heading)")
             self._drop(fixes[0])
             return None
         self.fixes.clear()

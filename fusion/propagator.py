@@ -83,6 +83,7 @@ class PropagationBlock:
     segment: "Segment"
     F: np.ndarray
     R_end: np.ndarray
+    scales: np.ndarray | None = None
     _covs: np.ndarray | None = None
     _nominal: np.ndarray | None = None
 
@@ -109,7 +110,7 @@ class PropagationBlock:
         """(N, n, n) covariance after each step (cached; the last equals P_end)."""
         if self._covs is None:
             self._covs = self.propagator.epoch_covariances(self.start.P, self.F,
-                                                           self.segment.dt)
+                                                           self.segment.dt, self.scales)
         return self._covs
 
     def state(self, i: int) -> State:
@@ -149,6 +150,10 @@ class Propagator:
         Q1[IDX_BA, IDX_BA] = options.accelerometer_random_walk ** 2 * _EYE3
         Q1[IDX_BG, IDX_BG] = options.gyroscope_random_walk ** 2 * _EYE3
         self._Q123 = np.stack([Q1, Q2, Q3]).reshape(3, n * n)
+        W1 = Q1.copy()  # the white-noise part (what a degraded sample's scale multiplies)
+        W1[IDX_BA, IDX_BA] = 0.0
+        W1[IDX_BG, IDX_BG] = 0.0
+        self._W123 = np.stack([W1, Q2, Q3]).reshape(3, n * n)
         # Square-root factor columns: sqrt(dt) * (base + dt * base_p) (see noise_factors).
         self._sqrt_base = np.zeros((1, 1, n))
         self._sqrt_base_p = np.zeros((1, 1, n))
@@ -175,11 +180,16 @@ class Propagator:
             [0.0, 0.0, 0.0, 0.0, 0.0, c0, cm, c1],
             [0.0, 0.0, 0.0, cm, c1, 0.0, 0.0, 0.0]])
 
-    def process_noise(self, dt: np.ndarray) -> np.ndarray:
-        """Discrete process noise Q for step lengths dt (N,) s -> (N, n, n)."""
+    def process_noise(self, dt: np.ndarray, scales: np.ndarray | None = None) -> np.ndarray:
+        """Discrete process noise Q for step lengths dt (N,) s -> (N, n, n); scales (N,)
+        multiply the white-noise densities of each step (degraded samples; default 1)."""
         dt = np.asarray(dt, dtype=float)
         n = self.options.dim
-        Q = ((dt[:, None] ** _POWERS_123) @ self._Q123).reshape(dt.shape[0], n, n)
+        powers = dt[:, None] ** _POWERS_123
+        Q = (powers @ self._Q123).reshape(dt.shape[0], n, n)
+        if scales is not None and (scales != 1.0).any():
+            extra = (scales ** 2 - 1.0)[:, None, None]
+            Q += extra * (powers @ self._W123).reshape(dt.shape[0], n, n)
         if self._ce is not None:
             k = self._ce_idx
             Q[:, k, k] = 1.0 - self.error_decay(dt) ** 2
@@ -281,8 +291,10 @@ class Propagator:
             return 1.0 / 6.0, 4.0 / 6.0, 1.0 / 6.0, 1.0 / 6.0, 2.0 / 6.0
         return 0.0, 1.0, 0.0, 0.0, 0.5
 
-    def noise_factors(self, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Square-root factors of Q: Phi Q_k Phi^T = (Phi L_k)(Phi L_k)^T for any Phi.
+    def noise_factors(self, dt: np.ndarray, scales: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """Square-root factors of Q: Phi Q_k Phi^T = (Phi L_k)(Phi L_k)^T for any Phi; scales
+        (N,) multiply the white-noise columns of each step (see process_noise).
 
         Returns (scale (N, 1, n), mix (N, 1, 1)) with Phi L_k = Phi * scale, plus
         mix * Phi[:, :, v] added to the p columns (the Cholesky factor of the 2x2 block
@@ -290,15 +302,23 @@ class Propagator:
         l11 = sigma_a sqrt(dt^3/3), l21 = sigma_a sqrt(3 dt)/2, l22 = sigma_a sqrt(dt)/2)."""
         sdt = np.sqrt(dt)[:, None, None]
         scale = sdt * (self._sqrt_base + dt[:, None, None] * self._sqrt_base_p)
+        mix = self._mix * sdt
+        if scales is not None and (scales != 1.0).any():
+            s = scales[:, None]
+            scale[:, 0, IDX_P] *= s
+            scale[:, 0, IDX_V] *= s
+            scale[:, 0, IDX_TH] *= s
+            mix = mix * s[:, :, None]
         if self._ce is not None:
             scale[:, 0, self._ce] = np.sqrt(1.0 - self.error_decay(dt) ** 2)
-        return scale, self._mix * sdt
+        return scale, mix
 
     def propagate(self, state: State, stamps: np.ndarray, gyro: np.ndarray,
-                  accel: np.ndarray) -> PropagationBlock:
+                  accel: np.ndarray, scales: np.ndarray | None = None) -> PropagationBlock:
         """Propagate ``state`` through readings at ``stamps`` (N,) int ns (all > state time).
 
-        gyro, accel: (N+1, 3), reading 0 at the state's own time. Returns the N nominal
+        gyro, accel: (N+1, 3), reading 0 at the state's own time; scales (N,): the white-noise
+        scale of each step (degraded samples and gaps; None: all 1). Returns the N nominal
         states and the covariance after the last step,
             P_N = Phi_{N<-0} P_0 Phi_{N<-0}^T + sum_j Phi_{N<-j+1} Q_j Phi_{N<-j+1}^T,
         which equals N steps of the recursion P <- F P F^T + Q. The covariances of the intermediate epochs are computed on demand by
@@ -320,7 +340,9 @@ class Propagator:
             S[:-shift] = S[shift:] @ S[:-shift]
             shift *= 2
         after = np.concatenate([S[1:], _cached(("eye1", n), lambda: np.eye(n)[None])])  # Phi_{N<-j+1}
-        scale, mix = self.noise_factors(dt)
+        if scales is not None and not (scales != 1.0).any():
+            scales = None
+        scale, mix = self.noise_factors(dt, scales)
         BL = after * scale
         BL[:, :, IDX_P] += after[:, :, IDX_V] * mix
         BL = BL.transpose(1, 0, 2).reshape(n, N * n)
@@ -330,11 +352,12 @@ class Propagator:
         R_last = seg.R[-1]
         # One orthonormalization step on the last rotation keeps rounding from accumulating.
         R_end = 1.5 * R_last - 0.5 * R_last @ R_last.T @ R_last
-        return PropagationBlock(stamps, P, self, state, seg, F, R_end)
+        return PropagationBlock(stamps, P, self, state, seg, F, R_end, scales)
 
-    def epoch_covariances(self, P0: np.ndarray, F: np.ndarray, dt: np.ndarray) -> np.ndarray:
+    def epoch_covariances(self, P0: np.ndarray, F: np.ndarray, dt: np.ndarray,
+                          scales: np.ndarray | None = None) -> np.ndarray:
         """Covariances after every step (N, n, n) by the recursion P <- F P F^T + Q."""
-        Q = self.process_noise(dt)
+        Q = self.process_noise(dt, scales)
         covs = np.empty_like(Q)
         P = P0
         for k in range(dt.shape[0]):

@@ -132,7 +132,7 @@ class FixedLagSmoother:
         self._callbacks = list(callbacks or [])
         self._diag = Diagnostics()
         self._imu = ImuLog()
-        self._intake = ImuIntake(_ns(c.time.max_imu_gap_s), _ns(c.time.max_time_jump_s))
+        self._intake = ImuIntake(_ns(c.time.max_imu_gap_s), _ns(c.time.max_time_jump_s), c.imu_checks)
         self._init = Initializer(c, height_map)
         self._hold_ns = _ns(c.time.processing_delay_s)
         self._history_ns = _ns(c.time.history_s)
@@ -167,19 +167,20 @@ class FixedLagSmoother:
         """One IMU sample (checks as in the ESKF; late samples before the newest keyframe are
         dropped: the IMU factors up to it are built)."""
         oldest = self._kf_stamps[-1] if self._kf_stamps else None
-        verdict, t, reading = self._intake.check(self._imu, sample, oldest, self._diag)
-        if verdict == Verdict.DROP:
-            return
-        if verdict == Verdict.JUMP:
-            self._reset()
-        if verdict == Verdict.INSERT:
-            self._imu.insert(t, reading)
-        else:
-            self._imu.append(t, reading)
-        if not self._keyframes:
-            self._try_start()
-        else:
-            self._advance(t - self._hold_ns)
+        for action in self._intake.check(self._imu, sample, oldest, self._diag):
+            verdict, t, reading = action.verdict, action.stamp_ns, action.reading
+            if verdict == Verdict.DROP:
+                continue
+            if verdict == Verdict.JUMP:
+                self._reset()
+            if verdict == Verdict.INSERT:
+                self._imu.insert(t, reading, action.scale)
+            else:
+                self._imu.append(t, reading, action.scale)
+            if not self._keyframes:
+                self._try_start()
+            else:
+                self._advance(t - self._hold_ns)
 
     def feed_imu_batch(self, stamps_ns: np.ndarray, angular_velocity: np.ndarray,
                        linear_acceleration: np.ndarray) -> None:

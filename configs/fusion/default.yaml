@@ -7,6 +7,36 @@ imu:                                   # continuous-time noise model (Kalibr / O
   gyroscope_noise_density: 1.7e-4      # rad/s/sqrt(Hz)   white noise on the body rate
   accelerometer_random_walk: 3.0e-4    # m/s^3/sqrt(Hz)   accelerometer bias random walk
   gyroscope_random_walk: 2.0e-5        # rad/s^2/sqrt(Hz) gyroscope bias random walk
+  rotation_rpy_deg: [0.0, 0.0, 0.0]    # deg, the IMU's roll, pitch, yaw in the body frame (FLU)
+  lever_arm: [0.0, 0.0, 0.0]           # m, the IMU's position in the body frame
+
+imu_checks:                            # every IMU sample at the intake
+  enabled: true                        # false: only NaN, duplicates, order and time jumps
+  accelerometer_range: 160.0           # m/s^2 per axis; beyond it: dropped (impossible)
+  gyroscope_range: 35.0                # rad/s per axis
+  spike_accel: 50.0                    # m/s^2 jump from the previous sample, not confirmed by
+                                       # the next: a spike (dropped)
+  spike_gyro: 5.0                      # rad/s, the same for the gyro
+  stuck_samples: 3                     # identical readings in a row: stuck (degraded)
+  collinear_samples: 4                 # samples exactly on one line (accel or gyro, 3 axes):
+                                       # a driver's interpolation of a drop-out (degraded)
+  collinear_tolerance: 1.0e-9          # relative; rounding, far below any sensor's noise
+  degraded_noise_scale: 300.0          # x the white-noise densities over degraded samples and
+                                       # over gaps longer than time.max_imu_gap_s
+  max_reorder_s: 0.05                  # s; an older sample within this of the newest is inserted
+  clock_step_confirm: 3                # stale samples in a row that make a clock step back
+
+health:                                # the estimate's own consistency checks and recovery
+  nis_window: 10                       # absolute measurements per NIS window (per sensor)
+  nis_probability: 0.999               # window NIS sum above chi2.ppf(p, its dof): inconsistent
+  suspect_after_rejections: 3          # rejections in a row that cap the status at NOT_STABLE
+  recovery_fix_window_s: 10.0          # s of recent fixes that re-anchor position and velocity
+  recovery_tilt_sigma: 0.05            # rad, roll / pitch std when the accelerometer cannot re-level
+  recovery_velocity_sigma: 2.0         # m/s, velocity std when the fixes give no velocity
+  max_recoveries: 2                    # recoveries without a good stretch before a new start
+  visual_disagreement_window: 20       # DA4AD results compared with the GNSS-held estimate
+  visual_standdown_s: 30.0             # s DA4AD is compared, not fused, once judged wrong
+  not_started_warning_s: 10.0          # s of IMU data without a start before each warning
 
 propagation:                           # nominal integration, gravity, batching
   integration: rk4                     # midpoint | rk4 (Simpson on the world acceleration)
@@ -32,7 +62,7 @@ init:                                  # first state and alignment
   static_gyro_max: 0.01                # rad/s
   static_max_speed: 0.5                # m/s; fitted speed above this + 3 sigma = moving; zero velocity
                                        # only when speed + 3 sigma stays under it (else the fit)
-  max_fix_interval_s: 0.5              # s between consecutive fixes of the start
+  max_fix_interval_s: 1.5              # s between consecutive fixes of the start (1 Hz GNSS)
   fixes: 3                             # consistent fixes before starting (an outlier among
                                        # them is caught by the smooth-motion test); >= 2 unless
                                        # alignment is static

@@ -432,7 +432,7 @@ def test_error_state_with_estimated_gravity_and_a_given_start(drive):
     assert out.covariance.shape == (15, 15)
     assert evaluate([out], ds.truth).horizontal_rms < 0.1
     end = f._records[-1].end
-    moved = f._reinit_from(end, PreparedPose2(end.stamp_ns, np.array([*end.p[:2], 0.3]),
+    moved, _ = f._reinit_from(end, PreparedPose2(end.stamp_ns, np.array([*end.p[:2], 0.3]),
                                               np.eye(3) * 0.01, ds.visual[0], np.eye(3)))
     assert np.all(moved.ce == 0.0)
     np.testing.assert_allclose(moved.P[:2, :2], np.eye(2) * 1.01)  # R + G G^T: the whole error
