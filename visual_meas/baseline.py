@@ -10,7 +10,6 @@ cameras; covariance from the reprojection Jacobian. N/A when too few inliers or 
 
 from __future__ import annotations
 
-import sqlite3
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +24,7 @@ from da4ad.io.errors import MapError
 from da4ad.io.records import CameraFrame, CameraInfo, VisualMeasurement
 
 from .geometry import project_world_points
+from .mapdb import SQL_ERRORS, check_integrity, connect
 
 default_conf = {
     "n_features": 1000,  # SIFT keypoints detected per image
@@ -146,7 +146,7 @@ class SiftBaseline:
     # ---- storage (its own table in the map's SQLite file) ----------------------------------
     def save(self, path: str | Path) -> None:
         """Write the features into the ``sift_frames`` table of an SQLite file (the map's)."""
-        db = sqlite3.connect(str(path))
+        db = connect(path, "rwc")
         try:
             with db:
                 db.execute("CREATE TABLE IF NOT EXISTS sift_frames (frame_id INTEGER PRIMARY KEY, "
@@ -163,16 +163,26 @@ class SiftBaseline:
         if not Path(path).is_file():
             raise MapError(f"{path}: no such map file")
         base = cls(conf)
+        db = connect(path, "ro")
         try:
-            db = sqlite3.connect(f"file:{Path(path).resolve()}?mode=ro", uri=True)
+            try:
+                tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            except SQL_ERRORS as err:
+                raise MapError(f"{path}: not a map database ({err})") from None
+            if "sift_frames" not in tables:
+                raise MapError(f"{path}: no SIFT baseline table (build the map with sift: true)")
+            check_integrity(db, path)
             try:
                 rows = db.execute("SELECT frame_id, x, y, z, points, descriptors FROM sift_frames "
                                   "ORDER BY frame_id").fetchall()
-            finally:
-                db.close()
-        except sqlite3.DatabaseError as err:
-            raise MapError(f"{path}: no SIFT baseline table ({err})") from None
+            except SQL_ERRORS as err:
+                raise MapError(f"{path}: map file damaged ({err}) reading sift_frames") from None
+        finally:
+            db.close()
         for fid, x, y, z, pts, desc in rows:
+            if not (isinstance(pts, bytes) and isinstance(desc, bytes) and len(pts) % 4 == 0
+                    and all(isinstance(v, float) for v in (x, y, z))):
+                raise MapError(f"{path}: sift_frames row {fid}: malformed values (map damaged?)")
             p = np.frombuffer(pts, "<f4")
             d = np.frombuffer(desc, np.uint8)
             if p.size % 3 or d.size % 128 or p.size // 3 != d.size // 128:

@@ -20,6 +20,16 @@ Schema (version :data:`SCHEMA_VERSION`)::
                                                       descriptors (count, D) float16,
                                                       weights (count,) float16
     frames_rtree(id, min_x, max_x, min_y, max_y)      SQLite R-tree (a point box per frame)
+    frame_checksums(frame_id, crc32)                  CRC-32 of everything a frame read returns
+                                                      (its row, cameras and keypoint rows)
+
+Opening checks the file before anything is read from it: a read-only SQLite URI built from the
+resolved path (``Path.as_uri``, so ``%``, ``#`` or ``?`` in a file name are that file's name and
+never URI syntax), the schema version, every table and column of the schema, and SQLite's
+``PRAGMA integrity_check`` (page structure: zeroed or garbled pages; indexes against their
+tables), and the R-tree against the frames' positions. Page contents SQLite cannot judge (a flipped bit inside a descriptor blob) are caught by the frame's CRC when the frame is
+read. Any damage, and any SQLite error while reading, is a one-line MapError naming the file.
+Maps written before the checksum table existed still open (their frames are read unchecked).
 
 Without SQLite's R-tree module the map still works: a B-tree index on frames(x, y) answers the
 same box query, and a RuntimeWarning says so.
@@ -32,8 +42,11 @@ from __future__ import annotations
 import json
 import math
 import sqlite3
+import struct
 import warnings
-from collections.abc import Mapping, Sequence
+import zlib
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -63,8 +76,80 @@ _SCHEMA = (
     "CREATE TABLE keypoints (frame_id INTEGER NOT NULL, scale INTEGER NOT NULL, camera_id INTEGER NOT NULL, "
     "count INTEGER NOT NULL, points BLOB NOT NULL, descriptors BLOB NOT NULL, weights BLOB NOT NULL)",
     "CREATE UNIQUE INDEX keypoints_frame ON keypoints (frame_id, scale, camera_id)",
+    "CREATE TABLE frame_checksums (frame_id INTEGER PRIMARY KEY, crc32 INTEGER NOT NULL)",
 )
 _RTREE_SCHEMA = "CREATE VIRTUAL TABLE frames_rtree USING rtree(id, min_x, max_x, min_y, max_y)"
+_OPTIONAL_TABLES = frozenset({"frame_checksums"})  # absent from maps written before it existed
+# What reading a damaged file can raise: SQLite's errors, and a text value that is no longer UTF-8
+SQL_ERRORS = (sqlite3.DatabaseError, UnicodeDecodeError)
+
+
+def sqlite_uri(path: str | Path, mode: str = "ro") -> str:
+    """The SQLite URI of a file path: absolute, percent-encoded (``map%41.db`` and ``map#1.db``
+    name those files), with ``mode`` ro (read-only), rw or rwc (create)."""
+    if mode not in ("ro", "rw", "rwc"):
+        raise ValueError(f"sqlite_uri: mode must be ro, rw or rwc, got {mode!r}")
+    return f"{Path(path).resolve().as_uri()}?mode={mode}"
+
+
+def connect(path: str | Path, mode: str = "ro") -> sqlite3.Connection:
+    """An SQLite connection to the file at ``path`` through :func:`sqlite_uri` (mode ro never
+    creates a file); MapError naming the path when SQLite cannot open it."""
+    try:
+        return sqlite3.connect(sqlite_uri(path, mode), uri=True)
+    except sqlite3.Error as err:
+        raise MapError(f"{path}: cannot open map ({err})") from None
+
+
+def check_integrity(con: sqlite3.Connection, path: str | Path) -> None:
+    """SQLite's ``PRAGMA integrity_check`` (every page's structure, and every index against its
+    table); MapError naming the file and SQLite's first complaint when the file is damaged."""
+    try:
+        rows = con.execute("PRAGMA integrity_check(5)").fetchall()
+    except SQL_ERRORS as err:
+        raise MapError(f"{path}: map file damaged ({err})") from None
+    if [r[0] for r in rows] != ["ok"]:
+        first = str(rows[0][0]).splitlines()[0] if rows else "no result"
+        raise MapError(f"{path}: map file damaged (SQLite integrity_check: {first}"
+                       f"{f'; +{len(rows) - 1} more' if len(rows) > 1 else ''})")
+
+
+def _expected_columns() -> dict[str, list[str]]:
+    """table -> column names of the schema this code writes (from an in-memory copy)."""
+    con = sqlite3.connect(":memory:")
+    try:
+        for stmt in _SCHEMA:
+            con.execute(stmt)
+        tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")]
+        return {t: [r[1] for r in con.execute(f"PRAGMA table_info({t})")] for t in tables}
+    finally:
+        con.close()
+
+
+_COLUMNS = _expected_columns()
+
+
+def _crc(values: Iterable[object]) -> int:
+    """CRC-32 of a sequence of SQLite values, each tagged with its type (a damaged record
+    header that turns a blob into text changes the sum)."""
+    crc = 0
+    for v in values:
+        if v is None:
+            part = b"n"
+        elif isinstance(v, bool) or isinstance(v, int):
+            part = b"i" + struct.pack("<q", int(v))
+        elif isinstance(v, float):
+            part = b"f" + struct.pack("<d", v)
+        elif isinstance(v, str):
+            b = v.encode("utf-8", "surrogatepass")
+            part = b"s" + struct.pack("<Q", len(b)) + b
+        elif isinstance(v, (bytes, bytearray, memoryview)):
+            b = bytes(v)
+            part = b"b" + struct.pack("<Q", len(b)) + b
+        else:
+            part = b"?" + repr(v).encode()
+        crc = zlib.crc32(part, crc)
+    return crc
 
 
 def rtree_available() -> bool:
@@ -148,6 +233,7 @@ class MapDB:
         self._writable = writable
         self._dim: int | None = None
         self._camera_ids: dict[tuple, int] = {}
+        self._has_checksums: bool | None = None
 
     # ---- opening ---------------------------------------------------------------------------
 
@@ -166,7 +252,7 @@ class MapDB:
         if use_rtree is None and not rtree:
             _warn_no_rtree(path)
         try:
-            con = sqlite3.connect(str(path))
+            con = sqlite3.connect(sqlite_uri(path, "rwc"), uri=True)
         except sqlite3.Error as err:
             raise MapError(f"{path}: cannot create map ({err})") from None
         con.execute(f"PRAGMA page_size = {PAGE_SIZE}")
@@ -192,33 +278,73 @@ class MapDB:
     @classmethod
     def open(cls, path: str | Path, writable: bool = False) -> "MapDB":
         """Open an existing map (read-only unless writable). MapError when the file is missing,
-        not a map, or of another schema version."""
+        not a map, of another schema version, or damaged (see the module docstring)."""
         path = Path(path)
         if not path.is_file():
             raise MapError(f"{path}: map file not found")
-        uri = f"file:{path.resolve()}?mode={'rw' if writable else 'ro'}"
+        con = connect(path, "rw" if writable else "ro")
         try:
-            con = sqlite3.connect(uri, uri=True)
-            row = con.execute("SELECT version FROM schema_version").fetchone()
-        except sqlite3.DatabaseError as err:
-            raise MapError(f"{path}: not a DA4AD map database ({err})") from None
-        if row is None:
+            rtree = cls._check_file(con, path)
+            db = cls(con, path, rtree, writable)
+            dim = db.meta.get("descriptor_dim")
+            if dim is not None and (not isinstance(dim, int) or isinstance(dim, bool) or dim < 1):
+                raise MapError(f"{path}: meta descriptor_dim must be a positive integer, got {dim!r}")
+            db._dim = dim
+        except BaseException:
             con.close()
-            raise MapError(f"{path}: schema_version table is empty")
-        if int(row[0]) != SCHEMA_VERSION:
-            con.close()
-            raise MapError(f"{path}: map schema version {int(row[0])}, this code reads version {SCHEMA_VERSION}")
-        rtree = False  # a map built without the R-tree (use_rtree=False) just uses the B-tree
-        if con.execute("SELECT 1 FROM sqlite_master WHERE name = 'frames_rtree'").fetchone() is not None:
-            try:
-                con.execute("SELECT id FROM frames_rtree LIMIT 1").fetchall()
-                rtree = True
-            except sqlite3.OperationalError:  # built with the R-tree, read where SQLite lacks it
-                _warn_no_rtree(path)
-        db = cls(con, path, rtree, writable)
-        dim = db.meta.get("descriptor_dim")
-        db._dim = int(dim) if dim is not None else None
+            raise
         return db
+
+    @staticmethod
+    def _check_file(con: sqlite3.Connection, path: Path) -> bool:
+        """The checks on open (version, schema, page structure); returns whether the R-tree is usable."""
+        try:
+            tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            if "schema_version" not in tables:
+                raise MapError(f"{path}: not a DA4AD map database (no schema_version table)")
+            row = con.execute("SELECT version FROM schema_version").fetchone()
+        except SQL_ERRORS as err:
+            raise MapError(f"{path}: not a DA4AD map database, or damaged ({err})") from None
+        if row is None:
+            raise MapError(f"{path}: schema_version table is empty")
+        if not isinstance(row[0], int) or row[0] != SCHEMA_VERSION:
+            raise MapError(f"{path}: map schema version {row[0]!r}, this code reads version {SCHEMA_VERSION}")
+        try:
+            for table, columns in _COLUMNS.items():
+                if table not in tables:
+                    if table in _OPTIONAL_TABLES:
+                        continue
+                    raise MapError(f"{path}: not a complete DA4AD map (table {table} missing)")
+                have = [r[1] for r in con.execute(f"PRAGMA table_info({table})")]
+                if have != columns:
+                    raise MapError(f"{path}: table {table} has columns {have}, expected {columns}")
+        except SQL_ERRORS as err:
+            raise MapError(f"{path}: map file damaged ({err})") from None
+        check_integrity(con, path)
+        if "frames_rtree" not in tables:  # a map built without the R-tree (use_rtree=False): B-tree
+            return False
+        try:
+            con.execute("SELECT id FROM frames_rtree LIMIT 1").fetchall()
+        except sqlite3.OperationalError:  # built with the R-tree, read where SQLite lacks it
+            _warn_no_rtree(path)
+            return False
+        except SQL_ERRORS as err:
+            raise MapError(f"{path}: map file damaged ({err})") from None
+        try:  # the R-tree's own structure, and one box around each frame's position
+            check = con.execute("SELECT rtreecheck('frames_rtree')").fetchone()[0]
+            n_frames = con.execute("SELECT count(*) FROM frames").fetchone()[0]
+            n_boxes = con.execute("SELECT count(*) FROM frames_rtree").fetchone()[0]
+            n_match = con.execute(
+                "SELECT count(*) FROM frames f JOIN frames_rtree r ON r.id = f.id WHERE r.min_x <= f.x "
+                "AND r.max_x >= f.x AND r.min_y <= f.y AND r.max_y >= f.y").fetchone()[0]
+        except SQL_ERRORS as err:
+            raise MapError(f"{path}: map file damaged ({err})") from None
+        if check != "ok":
+            raise MapError(f"{path}: map file damaged (R-tree: {str(check).splitlines()[0]})")
+        if not n_frames == n_boxes == n_match:
+            raise MapError(f"{path}: map file damaged (the R-tree holds {n_boxes} boxes, {n_match} of them "
+                           f"around the positions of the {n_frames} frames)")
+        return True
 
     def __enter__(self) -> "MapDB":
         return self
@@ -228,28 +354,46 @@ class MapDB:
 
     def commit(self) -> None:
         """Commit pending writes."""
-        self._con.commit()
+        with self._writing("commit"):
+            self._con.commit()
 
     def close(self) -> None:
         """Commit (when writable) and close."""
         if self._con is not None:
-            if self._writable:
-                self._con.commit()
-            self._con.close()
-            self._con = None  # type: ignore[assignment]
+            con, self._con = self._con, None  # type: ignore[assignment]
+            try:
+                if self._writable:
+                    with self._writing("commit"):
+                        con.commit()
+            finally:
+                con.close()
+
+    @contextmanager
+    def _writing(self, what: str) -> Iterator[None]:
+        """SQLite errors of a write (disk full, a read-only file) as MapError naming the file."""
+        try:
+            yield
+        except sqlite3.Error as err:
+            raise MapError(f"{self.path}: cannot write map ({what}: {err})") from None
 
     # ---- writing ---------------------------------------------------------------------------
 
     def set_meta(self, key: str, value: Any) -> None:
         """Store or replace one meta value (JSON-serializable)."""
         self._need_writable()
-        self._con.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", (key, json.dumps(value)))
+        with self._writing(f"meta {key!r}"):
+            self._con.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", (key, json.dumps(value)))
 
     def add_frame(self, stamp_ns: int, T_world_body: np.ndarray, cameras: Sequence[CameraInfo],
                   keypoints: Mapping[int, MapKeypoints]) -> int:
         """Add one map frame; returns its id. T_world_body (4, 4); cameras: the frame's cameras
         (keypoints' camera_index refers to this order); keypoints {scale: MapKeypoints}."""
         self._need_writable()
+        with self._writing("add_frame"):
+            return self._add_frame(stamp_ns, T_world_body, cameras, keypoints)
+
+    def _add_frame(self, stamp_ns: int, T_world_body: np.ndarray, cameras: Sequence[CameraInfo],
+                   keypoints: Mapping[int, MapKeypoints]) -> int:
         T = np.asarray(T_world_body, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise InputError(f"{self.path}: add_frame: T_world_body must be a finite (4, 4), got {T.shape}")
@@ -280,7 +424,29 @@ class MapDB:
                              des[sel].astype("<f2").tobytes(), w[sel].astype("<f2").tobytes()))
         self._con.executemany("INSERT INTO keypoints (frame_id, scale, camera_id, count, points, descriptors, "
                               "weights) VALUES (?, ?, ?, ?, ?, ?, ?)", rows)
+        if not self._checksummed:  # a map written before checksums, opened writable: kept as it was
+            return fid
+        frame_row = self._rows("SELECT stamp_ns, x, y, z, yaw, cos_yaw, sin_yaw, pose FROM frames WHERE id = ?",
+                               (fid,))[0]
+        self._con.execute("INSERT INTO frame_checksums (frame_id, crc32) VALUES (?, ?)",
+                          (fid, self._frame_crc(frame_row, self._camera_rows(fid), self._keypoint_rows(fid))))
         return fid
+
+    # the rows a frame read returns, in a fixed order, and their checksum
+    def _camera_rows(self, fid: int) -> list[tuple]:
+        return self._rows(
+            "SELECT c.id, c.name, c.width, c.height, c.K, c.T_body_camera, c.distortion, c.frame_id FROM "
+            "frame_cameras fc JOIN cameras c ON c.id = fc.camera_id WHERE fc.frame_id = ? ORDER BY fc.position",
+            (fid,), f"the cameras of frame {fid}")
+
+    def _keypoint_rows(self, fid: int) -> list[tuple]:
+        return self._rows("SELECT scale, camera_id, count, points, descriptors, weights FROM keypoints "
+                          "WHERE frame_id = ? ORDER BY scale, camera_id", (fid,), f"the keypoints of frame {fid}")
+
+    @staticmethod
+    def _frame_crc(frame_row: tuple, cameras: list[tuple], keypoints: list[tuple]) -> int:
+        return _crc([*frame_row, len(cameras), *(v for r in cameras for v in r),
+                     len(keypoints), *(v for r in keypoints for v in r)])
 
     def _check_keypoints(self, scale: int, kp: MapKeypoints, n_cams: int
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -322,19 +488,32 @@ class MapDB:
         if not self._writable:
             raise MapError(f"{self.path}: map opened read-only")
 
+    def _rows(self, sql: str, args: Sequence[object] = (), what: str = "") -> list[tuple]:
+        """All rows of a query; an SQLite error (a damaged page met while reading) is a MapError."""
+        try:
+            return self._con.execute(sql, tuple(args)).fetchall()
+        except SQL_ERRORS as err:
+            raise MapError(f"{self.path}: map file damaged ({err}){' reading ' + what if what else ''}") from None
+
     # ---- reading ---------------------------------------------------------------------------
 
     @property
     def meta(self) -> dict[str, Any]:
         """All meta values (decoded JSON)."""
-        return {k: json.loads(v) for k, v in self._con.execute("SELECT key, value FROM meta")}
+        out: dict[str, Any] = {}
+        for key, value in self._rows("SELECT key, value FROM meta", what="meta"):
+            try:
+                out[str(key)] = json.loads(value)
+            except (TypeError, ValueError):
+                raise MapError(f"{self.path}: meta {key!r} is not valid JSON (map damaged?)") from None
+        return out
 
     def __len__(self) -> int:
-        return int(self._con.execute("SELECT count(*) FROM frames").fetchone()[0])
+        return int(self._rows("SELECT count(*) FROM frames", what="frames")[0][0])
 
     def frame_ids(self) -> list[int]:
         """All frame ids in stamp order."""
-        return [int(r[0]) for r in self._con.execute("SELECT id FROM frames ORDER BY stamp_ns, id")]
+        return [int(r[0]) for r in self._rows("SELECT id FROM frames ORDER BY stamp_ns, id", what="frames")]
 
     def nearest_frames(self, x: float, y: float, k: int = 1, max_distance_m: float | None = 10.0,
                        yaw: float | None = None, max_yaw_diff_rad: float | None = None) -> list[MapFrame]:
@@ -360,28 +539,49 @@ class MapDB:
             args += [math.cos(yaw), math.sin(yaw), math.cos(max_yaw_diff_rad)]
         sql = ("SELECT f.id, (f.x - ?) * (f.x - ?) + (f.y - ?) * (f.y - ?) AS d2 FROM frames f"
                + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY d2, f.id LIMIT ?")
-        rows = self._con.execute(sql, [x, x, y, y, *args, int(k)]).fetchall()
+        rows = self._rows(sql, [x, x, y, y, *args, int(k)], "the nearest frames")
         return [self.frame(int(fid), distance_m=math.sqrt(max(d2, 0.0))) for fid, d2 in rows]
 
     def frame(self, frame_id: int, distance_m: float = float("nan")) -> MapFrame:
-        """One frame by id, with its cameras and keypoints. MapError when absent or corrupt."""
-        row = self._con.execute("SELECT stamp_ns, pose FROM frames WHERE id = ?", (int(frame_id),)).fetchone()
-        if row is None:
+        """One frame by id, with its cameras and keypoints. MapError when absent or corrupt
+        (its checksum disagrees, or a value has the wrong type or size)."""
+        fid = int(frame_id)
+        found = self._rows("SELECT stamp_ns, x, y, z, yaw, cos_yaw, sin_yaw, pose FROM frames WHERE id = ?",
+                           (fid,), f"frame {fid}")
+        if not found:
             raise MapError(f"{self.path}: no map frame with id {frame_id}")
-        T = self._array(row[1], "<f8", (4, 4), f"frames.pose of frame {frame_id}")
-        cams = self._con.execute(
-            "SELECT c.id, c.name, c.width, c.height, c.K, c.T_body_camera, c.distortion, c.frame_id FROM "
-            "frame_cameras fc JOIN cameras c ON c.id = fc.camera_id WHERE fc.frame_id = ? ORDER BY fc.position",
-            (int(frame_id),)).fetchall()
+        row = found[0]
+        cams = self._camera_rows(fid)
+        kp_rows = self._keypoint_rows(fid)
+        if self._checksummed:
+            stored = self._rows("SELECT crc32 FROM frame_checksums WHERE frame_id = ?", (fid,),
+                                f"the checksum of frame {fid}")
+            if not stored:
+                raise MapError(f"{self.path}: frame {fid} has no checksum (map damaged or edited)")
+            if stored[0][0] != self._frame_crc(row, cams, kp_rows):
+                raise MapError(f"{self.path}: frame {fid}: content checksum mismatch (map file damaged)")
+        try:
+            return self._decode_frame(fid, row, cams, kp_rows, distance_m)
+        except (TypeError, ValueError) as err:  # an unchecked map with a damaged value
+            raise MapError(f"{self.path}: frame {fid}: malformed values ({err})") from None
+
+    @property
+    def _checksummed(self) -> bool:
+        if self._has_checksums is None:
+            self._has_checksums = bool(self._rows(
+                "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'frame_checksums'"))
+        return self._has_checksums
+
+    def _decode_frame(self, frame_id: int, row: tuple, cams: list[tuple], kp_rows: list[tuple],
+                      distance_m: float) -> MapFrame:
+        T = self._array(row[7], "<f8", (4, 4), f"frames.pose of frame {frame_id}")
         cam_pos = {int(c[0]): i for i, c in enumerate(cams)}
-        cameras = tuple(CameraInfo(name, int(w), int(h), self._array(K, "<f8", (3, 3), "cameras.K"),
+        cameras = tuple(CameraInfo(str(name), int(w), int(h), self._array(K, "<f8", (3, 3), "cameras.K"),
                                    self._array(Tb, "<f8", (4, 4), "cameras.T_body_camera"),
-                                   np.frombuffer(dist, dtype="<f8").copy(), fr)
+                                   self._array(dist, "<f8", None, "cameras.distortion"), str(fr))
                         for _, name, w, h, K, Tb, dist, fr in cams)
         parts: dict[int, list[tuple]] = {}
-        for scale, cid, n, pts, des, w in self._con.execute(
-                "SELECT scale, camera_id, count, points, descriptors, weights FROM keypoints WHERE frame_id = ? "
-                "ORDER BY scale, camera_id", (int(frame_id),)):
+        for scale, cid, n, pts, des, w in kp_rows:
             where = f"keypoints of frame {frame_id} scale {scale}"
             if cid not in cam_pos:
                 raise MapError(f"{self.path}: {where}: camera {cid} not among the frame's cameras")
@@ -394,8 +594,14 @@ class MapDB:
         keypoints = {s: MapKeypoints(*(np.concatenate(a) for a in zip(*rows))) for s, rows in parts.items()}
         return MapFrame(int(frame_id), int(row[0]), T, cameras, keypoints, distance_m)
 
-    def _array(self, blob: bytes, dtype: str, shape: tuple[int, ...], what: str) -> np.ndarray:
+    def _array(self, blob: object, dtype: str, shape: tuple[int, ...] | None, what: str) -> np.ndarray:
+        """A blob as an array of ``shape`` (None: 1-D, any length); MapError when it is not one."""
+        size = np.dtype(dtype).itemsize
+        if not isinstance(blob, bytes) or len(blob) % size:
+            raise MapError(f"{self.path}: {what}: not a blob of {dtype} values (map damaged?)")
         a = np.frombuffer(blob, dtype=dtype)
+        if shape is None:
+            return a.copy()
         if a.size != int(np.prod(shape)):
             raise MapError(f"{self.path}: {what}: {a.size} values, expected {int(np.prod(shape))}")
         return a.reshape(shape).copy()
@@ -403,18 +609,18 @@ class MapDB:
     def stats(self, route_length_m: float | None = None) -> MapStats:
         """The size report: bytes in total and per km of route (see :class:`MapStats`)."""
         frames = len(self)
-        per_scale = {int(s): int(n) for s, n in self._con.execute(
-            "SELECT scale, sum(count) FROM keypoints GROUP BY scale ORDER BY scale")}
-        kp_bytes = int(self._con.execute(
-            "SELECT coalesce(sum(length(points) + length(descriptors) + length(weights)), 0) FROM keypoints"
-        ).fetchone()[0])
-        page_count = int(self._con.execute("PRAGMA page_count").fetchone()[0])
-        page_size = int(self._con.execute("PRAGMA page_size").fetchone()[0])
+        per_scale = {int(s): int(n) for s, n in self._rows(
+            "SELECT scale, sum(count) FROM keypoints GROUP BY scale ORDER BY scale", what="keypoints")}
+        kp_bytes = int(self._rows(
+            "SELECT coalesce(sum(length(points) + length(descriptors) + length(weights)), 0) FROM keypoints",
+            what="keypoints")[0][0])
+        page_count = int(self._rows("PRAGMA page_count")[0][0])
+        page_size = int(self._rows("PRAGMA page_size")[0][0])
         total = page_count * page_size
         if route_length_m is None:
             route_length_m = self.meta.get("route_length_m")
         if route_length_m is None:
-            xy = np.array(self._con.execute("SELECT x, y FROM frames ORDER BY stamp_ns, id").fetchall(), dtype=float)
+            xy = np.array(self._rows("SELECT x, y FROM frames ORDER BY stamp_ns, id", what="frames"), dtype=float)
             route_length_m = float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
         route_length_m = float(route_length_m)
         mb_per_km = total / 1e6 / (route_length_m / 1000.0) if route_length_m > 0 else float("nan")
