@@ -27,11 +27,10 @@ skipped and counted in ``skipped_messages``.
 
 from __future__ import annotations
 
-import io as _stdio
 import logging
 import os
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterable, Iterator
 
@@ -39,15 +38,14 @@ import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import UnsupportedCompressionError
-from mcap.opcode import Opcode
 from mcap.reader import FOOTER_SIZE, SeekingReader
-from mcap.records import (Channel, Chunk, DataEnd, Footer, McapRecord, Message, MessageIndex,
-                          Metadata, Schema, Statistics)
-from mcap.stream_reader import (MAGIC_SIZE, CRCValidationError, StreamReader, breakup_chunk,
-                                read_magic)
+from mcap.records import (Channel, Footer, McapRecord, Message, MessageIndex, Metadata, Schema,
+                          Statistics)
+from mcap.stream_reader import MAGIC_SIZE, CRCValidationError, StreamReader, read_magic
 from mcap.summary import Summary
 
 from . import ros_convert as C
+from . import salvage as SV
 from .errors import Da4adError, LogError, SchemaError
 from .geodesy import DATUM_METADATA, Datum
 from .records import CameraInfo, DecodeFailure, StaticTransform
@@ -56,18 +54,9 @@ from .writer import LOG_METADATA, TF_STATIC_TOPIC
 log = logging.getLogger(__name__)
 
 MAGIC = b"\x89MCAP0\r\n"
-_COMPRESSIONS = frozenset({"", "zstd", "lz4"})  # mcap 1.6 reads any other name as uncompressed
+_COMPRESSIONS = SV.COMPRESSIONS  # mcap 1.6 reads any other name as uncompressed
 _TF_DECODERS = (C.decode_tf, C.decode_fox_frame_transform, C.decode_fox_frame_transforms)
-
-
-class _Damage(Exception):
-    """Internal: the data section is damaged at byte ``offset``; ``reason`` is the one-line text
-    (it names the offset itself)."""
-
-    def __init__(self, offset: int, reason: str) -> None:
-        super().__init__(reason)
-        self.offset = offset
-        self.reason = reason
+Damage = SV.Damage
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,6 +77,7 @@ class _Index:
 
     summary: Summary
     channels: dict[int, _Chan]
+    view: SV.SummaryView
 
 
 class _IndexedReader(SeekingReader):
@@ -134,6 +124,8 @@ class LogInfo:
     end_ns: int | None
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     recovery_note: str = ""
+    faults: tuple[Damage, ...] = ()  # damage found (see LogReader.faults)
+    verified: bool = False  # every chunk was read and its CRC checked
 
     @property
     def duration_s(self) -> float:
@@ -142,10 +134,53 @@ class LogInfo:
         return (self.end_ns - self.start_ns) / C.NS
 
     @property
-    def complete(self) -> bool | None:
+    def writer_complete(self) -> bool | None:
         """From our ``da4ad.log`` metadata: False for an interrupted writer, None if absent."""
         flag = self.metadata.get(LOG_METADATA, {}).get("complete")
         return None if flag is None else flag == "true"
+
+    @property
+    def complete(self) -> bool | None:
+        """False when damage lost data or the writer was interrupted; else the writer's flag
+        (None when the log has no ``da4ad.log`` metadata)."""
+        if any(d.loses_data for d in self.faults):
+            return False
+        return self.writer_complete
+
+    @property
+    def damage_summary(self) -> str:
+        """What the damage amounts to, in a few words ("" when none lost data)."""
+        return damage_summary([d for d in self.faults if d.loses_data])
+
+
+def damage_summary(faults: list[Damage]) -> str:
+    """e.g. "1 damaged chunk at byte 1324646, ~2.7 s lost"; "" for no faults."""
+    if not faults:
+        return ""
+    parts = []
+    chunks = [d for d in faults if d.kind in (SV.CHUNK, SV.INDEX)
+              or (d.kind == SV.GAP and d.chunks)]
+    n_chunks = sum(max(1, d.chunks) for d in chunks)
+    others = [d for d in faults if d not in chunks]
+    at = ", ".join(str(d.offset) for d in chunks[:3]) + (", ..." if len(chunks) > 3 else "")
+    if chunks:
+        parts.append(f"{n_chunks} damaged chunk{'s' * (n_chunks > 1)} at "
+                     f"byte{'s' * (len(chunks) > 1)} {at}")
+    for d in others[:2]:
+        parts.append({SV.TRUNCATED: f"truncated at byte {d.offset}",
+                      SV.UNFINISHED: f"unfinished writer, records end at byte {d.offset}",
+                      SV.GAP: f"unreadable bytes {d.offset}..{d.end}",
+                      SV.DATA_CRC: "data section CRC mismatch outside the chunks",
+                      SV.ORPHANS: f"{d.messages_lost} messages on lost channels"
+                      }.get(d.kind, f"{d.kind} damage at byte {d.offset}"))
+    if len(others) > 2:
+        parts.append(f"{len(others) - 2} more damaged regions")
+    lost_s = [d.lost_s for d in faults if d.lost_s is not None]
+    lost_n = [d.messages_lost for d in faults if d.messages_lost is not None]
+    lost = [f"{sum(lost_n)} messages"] * bool(lost_n) + [f"~{sum(lost_s):.1f} s"] * bool(lost_s)
+    if lost:
+        parts.append(" and ".join(lost) + " lost")
+    return ", ".join(parts)
 
 
 def format_info(info: LogInfo) -> str:
@@ -153,13 +188,23 @@ def format_info(info: LogInfo) -> str:
     def t(ns: int | None) -> str:
         return "-" if ns is None else f"{ns / C.NS:.3f}"
 
-    complete = {True: "yes", False: "NO (interrupted writer)", None: "unknown"}[info.complete]
+    damage = info.damage_summary
+    if damage:
+        why = "interrupted writer; " if info.writer_complete is False else ""
+        complete = f"no ({why}{damage})"
+    else:
+        complete = {True: "yes", False: "NO (interrupted writer)",
+                    None: "unknown"}[info.writer_complete]
+    if not info.verified and complete == "yes":
+        complete += " (chunk CRCs not checked)"
     lines = [f"{info.path}",
              f"  size {info.size_bytes / 1e6:.2f} MB, {info.message_count} messages, "
              f"{len(info.topics)} topics, span {info.duration_s:.3f} s "
              f"[{t(info.start_ns)} .. {t(info.end_ns)}], complete: {complete}"]
     if info.recovery_note:
         lines.append(f"  recovered: {info.recovery_note}")
+    for d in info.faults:
+        lines.append(f"  damage: {d.describe()}")
     width = max([len(tp) for tp in info.topics] + [5])
     swidth = max([len(ti.schema_name) for ti in info.topics.values()] + [6])
     lines.append(f"  {'topic':<{width}}  {'schema':<{swidth}}  {'enc':<8}  {'count':>8}  "
@@ -181,13 +226,6 @@ def _why(err: BaseException) -> str:
     """An exception as a short text (mcap's EndOfFile carries no message)."""
     text = str(err).splitlines()[0] if str(err) else ""
     return text or type(err).__name__
-
-
-def _opcode_name(op: int) -> str:
-    try:
-        return Opcode(op).name.lower()
-    except ValueError:
-        return f"unknown (opcode {op:#04x})"
 
 
 def _chunk_fault(err: BaseException) -> str:
@@ -227,8 +265,9 @@ class LogReader:
 
     Args:
         path: the .mcap file.
-        recover: read damaged or unfinished files in file order, keeping every complete,
-            CRC-valid chunk up to the first damage (see module docstring).
+        recover: read damaged or unfinished files in file order, salvaging every intact chunk
+            before and after each damaged region (see module docstring); what was lost is in
+            ``faults``.
         datum: ENU origin for GnssFix.position; default: the log's ``da4ad.datum`` metadata.
         bad_messages: what a message that does not decode does: "raise" a LogError (default;
             recover mode skips instead), "skip" it (counted in ``skipped_messages``), or
@@ -236,7 +275,8 @@ class LogReader:
             that frame N/A and go on.
 
     Raises LogError at construction for a missing, empty, non-MCAP, truncated, unfinished or
-    corrupt-summary file (in recover mode only for missing, empty or non-MCAP files).
+    corrupt-summary file, or one where a chunk index points at something that is not its chunk
+    (zeroed or overwritten); in recover mode only for missing, empty or non-MCAP files.
     """
 
     def __init__(self, path: str | Path, recover: bool = False, *,
@@ -255,6 +295,8 @@ class LogReader:
         self._metadata: dict[str, dict[str, str]] | None = None
         self._static: list[StaticTransform] | None = None
         self._camera_infos: dict[str, CameraInfo] | None = None
+        self._faults: dict[int, Damage] = {}
+        self._summary_damage: Damage | None = None
         try:
             self.size = self.path.stat().st_size
         except OSError as err:
@@ -271,6 +313,10 @@ class LogReader:
         except LogError:
             if not recover:
                 raise  # recover mode reads the data section without the index
+            if self._summary_damage is not None:
+                self._note([self._summary_damage])
+        if self._index is not None:
+            self._check_chunk_records(self._index)
 
     def __enter__(self) -> "LogReader":
         return self
@@ -288,7 +334,39 @@ class LogReader:
         hint = "" if self.recover else " (open with recover=True to salvage complete chunks)"
         return LogError(f"{self.path}: {where}{hint}")
 
+    # -- faults
+
+    @property
+    def faults(self) -> list[Damage]:
+        """Every damaged region met so far, by byte offset: at open (an unreadable summary, a
+        chunk index pointing at something else), by ``messages()``, ``summary()`` and
+        ``verify()``; in normal mode also the damage a LogError was raised for. Each is a
+        :class:`~da4ad.io.salvage.Damage` (offset, end, kind, reason, chunks, messages_lost,
+        lost_by_topic, start_ns, end_ns, lost_s); ``Damage.as_dict()`` is JSON-ready."""
+        return [self._faults[k] for k in sorted(self._faults)]
+
+    def _note(self, damages: Iterable[Damage]) -> None:
+        """Keep damage found by a pass; one per offset (a later find of a walk that read the
+        chunks replaces the open-time check's, which saw only the headers)."""
+        for d in damages:
+            old = self._faults.get(d.offset)
+            if old is None or old.kind in (SV.INDEX, SV.SUMMARY) or d.kind == old.kind:
+                self._faults[d.offset] = d
+
+    def _map(self, f: BinaryIO) -> Any:
+        try:
+            return SV.memory_map(f)
+        except (OSError, ValueError) as err:
+            raise LogError(f"{self.path}: cannot map the log into memory ({err})") from None
+
     # -- index
+
+    def _summary_error(self, offset: int, text: str) -> LogError:
+        """The LogError for an unreadable summary section (the footer was found), remembered
+        as a fault for recover mode."""
+        self._summary_damage = Damage(offset, self.size, SV.SUMMARY, f"{text} (the data section "
+                                      "is read in file order instead)")
+        return self._error(text)
 
     def _read_index(self) -> _Index | None:
         """Footer and summary section (parsed by mcap, CRC-checked here) -> channels, chunk
@@ -305,18 +383,24 @@ class LogReader:
                 except Exception:  # no closing magic or no footer: diagnosed below
                     footer = None
             if not isinstance(footer, Footer):
-                raise self._error("no MCAP footer" if self.recover else self._diagnose_end(f))
+                why = self._diagnose_end(f)
+                if self.recover and why.startswith("corrupt MCAP: a footer"):
+                    self._summary_damage = Damage(footer_at, self.size, SV.SUMMARY,
+                                                  f"{why} (the data section is read in file "
+                                                  "order instead)")
+                raise self._error(why)
             if footer.summary_start == 0:
                 return None
             if not MAGIC_SIZE <= footer.summary_start <= footer_at:
-                raise self._error(f"corrupt MCAP footer: summary start {footer.summary_start} "
-                                  "outside the file")
+                raise self._summary_error(footer_at, f"corrupt MCAP footer: summary start "
+                                                     f"{footer.summary_start} outside the file")
             if footer.summary_crc != 0:
                 # the CRC covers the summary section and the footer up to its crc field
                 f.seek(footer.summary_start)
                 crc = zlib.crc32(f.read(footer_at + 1 + 8 + 16 - footer.summary_start))
                 if crc != footer.summary_crc:
-                    raise self._error("corrupt MCAP: the summary section fails its CRC check")
+                    raise self._summary_error(footer.summary_start, "corrupt MCAP: the summary "
+                                                                    "section fails its CRC check")
             try:
                 f.seek(0)
                 summary = SeekingReader(f).get_summary()
@@ -324,7 +408,8 @@ class LogReader:
                     raise ValueError("the footer names no summary")
                 return self._check_summary(summary, footer.summary_start)
             except Exception as err:  # any parse failure of the summary is corruption
-                raise self._error(f"corrupt MCAP summary ({_why(err)})") from None
+                raise self._summary_error(footer.summary_start,
+                                          f"corrupt MCAP summary ({_why(err)})") from None
 
     def _check_summary(self, summary: Summary, summary_start: int) -> _Index:
         """What mcap takes on trust: schema ids, chunk extents, channel ids, compressions."""
@@ -338,103 +423,107 @@ class LogReader:
             unknown = sorted(set(ci.message_index_offsets) - chans.keys())
             if unknown:
                 raise ValueError(f"{where} names unknown channel id(s) {unknown}")
-        return _Index(summary, chans)
+        chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+        view = SV.SummaryView(chunks, summary_start, {c.id: c.topic for c in chans.values()})
+        return _Index(summary, chans, view)
+
+    def _check_chunk_records(self, index: _Index) -> None:
+        """At open: the record at each chunk index's offset must be that chunk (its header is
+        read, not its data). Normal mode: a LogError naming the first bad one; recover mode:
+        faults, and reading in file order salvages the rest."""
+        if not index.view.chunks:
+            return
+        with self._open() as f:
+            mm = self._map(f)
+            try:
+                bad = SV.check_indexed_chunks(mm, index.view)
+                if not bad:
+                    return
+                walk = SV.RecordWalk(mm, view=index.view, resync=True)
+                damages = [walk.lost(SV.INDEX, ci.chunk_start_offset,
+                                     ci.chunk_start_offset + ci.chunk_length, why)
+                           for ci, why in bad]
+            finally:
+                mm.close()
+        self._note(damages)
+        if not self.recover:
+            more = f" ({len(bad)} damaged chunks in all)" if len(bad) > 1 else ""
+            raise self._error(damages[0].describe() + more)
 
     def _diagnose_end(self, f: BinaryIO) -> str:
-        """Why the file has no valid footer: where mcap's StreamReader stops reading it (an
-        error path: it reads the file once, without decompressing chunks)."""
-        f.seek(0)
-        pos = MAGIC_SIZE
-        footer_at: int | None = None
+        """Why the file has no valid footer: where a walk of its records stops (an error path:
+        it reads the file once, without decompressing chunks)."""
+        mm = self._map(f)
         try:
-            for rec in StreamReader(f, emit_chunks=True).records:  # structure only, no CRCs
-                if isinstance(rec, Footer):
-                    footer_at = pos
-                pos = f.tell()
-        except Exception as err:
-            if footer_at is None:
-                return self._damage_at(f, pos, err).reason
-        if footer_at is not None and footer_at + FOOTER_SIZE + MAGIC_SIZE != self.size:
+            walk = SV.RecordWalk(mm, read_chunks=False)
+            try:
+                for _ in walk.records():
+                    pass
+            except SV.DamageFound as found:
+                return found.damage.reason
+            return self._after_data_end(mm, walk)
+        finally:
+            mm.close()
+
+    def _after_data_end(self, mm: Any, walk: SV.RecordWalk) -> str:
+        """The data section ended cleanly: what is wrong with the summary and footer after it."""
+        pos = walk.end
+        footer_at: int | None = None
+        while pos < self.size:
+            if self.size - pos < 9:
+                return (f"truncated MCAP: the file ends at byte {self.size} inside the record "
+                        f"header at byte {pos} (after the data section)")
+            op, length = SV.record_header(mm, pos)
+            if pos + 9 + length > self.size:
+                return (f"truncated MCAP: the {SV.opcode_name(op)} at byte {pos} needs {length} "
+                        f"bytes but the file ends at byte {self.size}")
+            if op == 0x02:  # footer
+                footer_at = pos
+                break
+            pos += 9 + length
+        if footer_at is None:
+            return (f"truncated MCAP: the summary section ends at byte {self.size} without a "
+                    "footer")
+        if footer_at + FOOTER_SIZE + MAGIC_SIZE != self.size:
             return f"corrupt MCAP: a footer at byte {footer_at} is not at the end of the file"
         return "corrupt MCAP: the footer is not followed by the closing magic"
 
-    def _damage_at(self, f: BinaryIO, pos: int, err: BaseException) -> _Damage:
-        """Name the damage mcap met reading the top-level record at byte ``pos``."""
-        if isinstance(err, CRCValidationError) and isinstance(err.record, DataEnd):
-            return _Damage(pos, "corrupt MCAP: the data section fails its CRC check (damage "
-                                "outside the chunks)")
-        f.seek(pos)
-        head = f.read(9)
-        if not head:
-            return _Damage(pos, f"unfinished MCAP: the records end cleanly at byte {pos} with "
-                                "no summary or footer (unfinished writer)")
-        if len(head) < 9:
-            return _Damage(pos, f"truncated MCAP: the file ends at byte {self.size} inside the "
-                                f"record header at byte {pos}")
-        fields = ReadDataStream(_stdio.BytesIO(head))
-        op, length = fields.read1(), fields.read8()
-        name = _opcode_name(op)
-        if pos + 9 + length > self.size:
-            return _Damage(pos, f"truncated MCAP: the {name} record at byte {pos} needs {length} "
-                                f"bytes but the file ends at byte {self.size}")
-        return _Damage(pos, f"corrupt MCAP: bad {name} record at byte {pos} ({_why(err)})")
-
     # -- file-order reading (recover mode, files without a summary or chunk index)
-
-    def _records(self, f: BinaryIO, chunks: bool) -> Iterator[tuple[int, McapRecord]]:
-        """``(offset, record)`` of the data section in file order, read by mcap's StreamReader
-        with CRC validation; ``offset`` is the top-level record's (the chunk's for the records
-        inside one). A chunk's records come only after its CRC held; chunks are skipped whole
-        when not ``chunks``. Ends at DataEnd (its data-section CRC checked); raises _Damage."""
-        f.seek(0)
-        records = StreamReader(f, emit_chunks=True, validate_crcs=True).records
-        pos = MAGIC_SIZE
-        while True:
-            try:
-                rec = next(records)
-            except StopIteration:
-                return
-            except Exception as err:  # EndOfFile, struct.error, CRCValidationError, bad UTF-8
-                raise self._damage_at(f, pos, err) from None
-            if isinstance(rec, Chunk):
-                if chunks:
-                    try:
-                        if rec.compression not in _COMPRESSIONS:
-                            raise UnsupportedCompressionError(rec.compression)
-                        inner = breakup_chunk(rec, validate_crc=True)
-                    except Exception as err:  # zstd, lz4, CRC, struct, EndOfFile: damage
-                        raise _Damage(pos, f"corrupt chunk at byte {pos}: {_chunk_fault(err)}"
-                                      ) from None
-                    for item in inner:
-                        yield pos, item
-            elif isinstance(rec, (DataEnd, Footer)):
-                return
-            else:
-                yield pos, rec
-            pos = f.tell()
 
     def _scan(self, wanted_topics: set[str] | None, start_ns: int | None, end_ns: int | None,
               on_channel: Callable[[_Chan], None] | None = None, read_messages: bool = True,
-              on_metadata: Callable[[Metadata], None] | None = None,
-              on_damage: Callable[[_Damage], None] | None = None
+              on_metadata: Callable[[Metadata], None] | None = None, resync: bool = False
               ) -> Iterator[tuple[int, _Chan, bytes]]:
-        """(log time, channel, data) of the wanted messages in [start_ns, end_ns), file order.
-        On damage: calls ``on_damage`` and stops (recover) or raises LogError."""
+        """(log time, channel, data) of the wanted messages in [start_ns, end_ns), file order,
+        by a RecordWalk. On damage: a LogError naming it, or with ``resync`` the walk goes on
+        after it; the damage found goes to ``faults`` either way."""
         schemas: dict[int, Schema] = {}
-        chans: dict[int, _Chan] = {}
+        index = self._index
+        chans: dict[int, _Chan] = {} if index is None else dict(index.channels)
+        if on_channel is not None:
+            for ch in chans.values():
+                on_channel(ch)
+        orphans: dict[int, list[int]] = {}  # channel id -> [count, first offset, last offset]
         lo = -1 if start_ns is None else start_ns
         hi = (1 << 64) if end_ns is None else end_ns
         with self._open() as f:
+            mm = self._map(f)
+            walk = SV.RecordWalk(mm, view=None if index is None else index.view, resync=resync,
+                                 read_chunks=read_messages)
             try:
-                for pos, rec in self._records(f, read_messages):
+                for pos, rec in walk.records():
                     kind = type(rec)
                     if kind is Message:
-                        if not read_messages:
-                            continue
                         ch = chans.get(rec.channel_id)
                         if ch is None:
-                            raise _Damage(pos, f"corrupt MCAP: a message at byte {pos} is on "
-                                               f"unknown channel id {rec.channel_id}")
+                            if not resync:
+                                raise self._error(f"corrupt MCAP: a message in the record at "
+                                                  f"byte {pos} is on unknown channel id "
+                                                  f"{rec.channel_id}")
+                            entry = orphans.setdefault(rec.channel_id, [0, pos, pos])
+                            entry[0] += 1
+                            entry[2] = pos
+                            continue
                         if ((wanted_topics is None or ch.topic in wanted_topics)
                                 and lo <= rec.log_time < hi):
                             yield rec.log_time, ch, rec.data
@@ -444,16 +533,25 @@ class LogReader:
                         try:
                             ch = _chan_from(rec, schemas)
                         except ValueError as err:
-                            raise _Damage(pos, f"corrupt MCAP at byte {pos}: {err}") from None
+                            if not resync:
+                                raise self._error(f"corrupt MCAP at byte {pos}: {err}") from None
+                            continue  # its messages become orphans
                         chans[rec.id] = ch
                         if on_channel is not None:
                             on_channel(ch)
                     elif kind is Metadata and on_metadata is not None:
                         on_metadata(rec)
-            except _Damage as dmg:
-                if on_damage is None:
-                    raise self._error(dmg.reason) from None
-                on_damage(dmg)
+            except SV.DamageFound as found:
+                self._note([found.damage])
+                raise self._error(found.damage.reason) from None
+            finally:
+                self._note(walk.damages)
+                self._note(Damage(first, last, SV.ORPHANS,
+                                  f"{n} messages from byte {first} on are on channel id {cid}, "
+                                  "whose Channel record was lost to damage", messages_lost=n,
+                                  lost_by_topic={f"channel {cid}": n})
+                           for cid, (n, first, last) in orphans.items())
+                mm.close()
 
     # -- indexed, time-ordered iteration
 
@@ -474,17 +572,25 @@ class LogReader:
                     if ch is not None:  # another channel on a wanted topic
                         yield msg.log_time, ch, msg.data
             except Exception as err:  # only mcap raises here: the chunk it was reading
-                raise self._error(self._chunk_damage(index, f.tell(), err)) from None
+                damage = self._chunk_damage(f, index, f.tell(), err)
+                self._note([damage])
+                raise self._error(damage.reason) from None
 
-    @staticmethod
-    def _chunk_damage(index: _Index, at: int, err: BaseException) -> str:
-        """The fault text for a chunk mcap's seeking reader failed on. mcap reads a chunk whole
+    def _chunk_damage(self, f: BinaryIO, index: _Index, at: int, err: BaseException) -> Damage:
+        """The damage of a chunk mcap's seeking reader failed on. mcap reads a chunk whole
         before taking it apart, so the file position ``at`` lies inside or at the end of the
         chunk at fault."""
-        for ci in index.summary.chunk_indexes:
-            if ci.chunk_start_offset < at <= ci.chunk_start_offset + ci.chunk_length:
-                return f"corrupt chunk at byte {ci.chunk_start_offset}: {_chunk_fault(err)}"
-        return f"corrupt MCAP data near byte {at} ({_why(err)})"
+        mm = self._map(f)
+        try:
+            walk = SV.RecordWalk(mm, view=index.view, resync=True)
+            for ci in index.view.chunks:
+                start, end = ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length
+                if start < at <= end:
+                    return walk.lost(SV.CHUNK, start, end, f"corrupt chunk at byte {start}: "
+                                                           f"{_chunk_fault(err)}")
+            return walk.lost(SV.GAP, at, at, f"corrupt MCAP data near byte {at} ({_why(err)})")
+        finally:
+            mm.close()
 
     # -- public API
 
@@ -495,7 +601,7 @@ class LogReader:
             return {c.topic: (c.schema_name, c.message_encoding) for c in index.channels.values()}
         found: dict[str, tuple[str, str]] = {}
         for _ in self._scan(set(), None, None, on_channel=lambda ch: found.setdefault(
-                ch.topic, (ch.schema_name, ch.message_encoding)), on_damage=lambda d: None):
+                ch.topic, (ch.schema_name, ch.message_encoding)), resync=True):
             pass
         return found
 
@@ -658,24 +764,36 @@ class LogReader:
         self.recovery_note = ""
         decoders: dict[int, tuple[C.Decoder, bool]] = {}
         seen_topics: set[str] = set()
-        damage: list[_Damage] = []
         ctx = C.DecodeContext(str(self.path), self.datum)
         yield from self._decode_stream(
             self._scan(None, start_ns, end_ns, on_channel=lambda ch: self._linear_channel(
-                ch, wanted_topics, decoders, seen_topics), on_damage=damage.append),
+                ch, wanted_topics, decoders, seen_topics), resync=True),
             decoders, ctx, counting=True)
         note = f"kept {self.recovered_messages} messages"
         if self.skipped_messages:
             note += f", skipped {self.skipped_messages} undecodable"
-        if damage:
-            note += f", stopped at byte {damage[0].offset}: {damage[0].reason}"
-        else:
-            note += ", file intact"
+        note += self._loss_note()
         if wanted_topics is not None and wanted_topics - seen_topics:
             note += f"; topics never seen: {', '.join(sorted(wanted_topics - seen_topics))}"
         self.recovery_note = note
-        if damage or self.skipped_messages:
+        if self._faults or self.skipped_messages:
             log.warning("%s: recover: %s", self.path, note)
+
+    def _loss_note(self) -> str:
+        """The damage part of a recovery note: ", file intact", or each region skipped and
+        where reading stopped, with what was lost."""
+        note = ""
+        lossless = [d for d in self.faults if not d.loses_data]
+        lossy = [d for d in self.faults if d.loses_data]
+        for d in lossless:
+            note += f", {d.reason}" if d.kind == SV.SUMMARY else f", harmless damage: {d.describe()}"
+        for d in lossy:
+            if d.kind in (SV.DATA_CRC, SV.ORPHANS):
+                note += f", {d.describe()}"
+            else:
+                note += (f", skipped bytes {d.offset}..{d.end}: " if d.resumed
+                         else f", stopped at byte {d.offset}: ") + d.describe()
+        return note + ("" if lossy else ", file intact")
 
     # -- metadata, transforms, cameras
 
@@ -710,7 +828,7 @@ class LogReader:
             for _ in self._scan(set(), None, None, read_messages=False,
                                 on_metadata=lambda md: found.__setitem__(md.name,
                                                                          dict(md.metadata)),
-                                on_damage=(lambda d: None) if self.recover else None):
+                                resync=self.recover):
                 pass
         self._metadata = found
         return dict(found)
@@ -752,8 +870,7 @@ class LogReader:
         if self._index is not None:
             return list(self._index.channels.values())
         chans: list[_Chan] = []
-        for _ in self._scan(set(), None, None, on_channel=chans.append,
-                            on_damage=lambda d: None):
+        for _ in self._scan(set(), None, None, on_channel=chans.append, resync=True):
             pass
         return chans
 
@@ -777,8 +894,7 @@ class LogReader:
                 if select(ch) and (dec := self._decoder(ch)) is not None:
                     decoders[ch.id] = (dec, True)
 
-            raw = self._scan(None, None, None, on_channel=on_channel,
-                             on_damage=(lambda d: None) if self.recover else None)
+            raw = self._scan(None, None, None, on_channel=on_channel, resync=self.recover)
         saved = (self.recovered_messages, self.skipped_messages)
         try:
             yield from self._decode_stream(raw, decoders, ctx, counting=False)
@@ -787,20 +903,48 @@ class LogReader:
 
     # -- summary
 
-    def summary(self) -> LogInfo:
+    def summary(self, verify: bool = False) -> LogInfo:
         """Topics, counts, rates, span, size, metadata: from the summary section (fast), or by a
-        scan of the file in recover mode (when the summary is unreadable) and for files without
-        a summary."""
+        scan of the file for files without a summary and in recover mode when the summary is
+        unreadable or damage lost data (the counts are then those of the messages that can be
+        read). ``faults`` and ``complete`` of the result say what was lost.
+
+        verify: first read every chunk (decompression, size and CRC checks) and check the data
+        section's CRC; in normal mode any damage is then a LogError naming the first.
+        """
         index = self._index
         stats = None if index is None else index.summary.statistics
-        if (index is not None and stats is not None
+        scanned: LogInfo | None = None
+        if verify:
+            scanned = self._summary_scan(resync=True)
+            if self._faults and not self.recover:
+                raise self._error(self._faults_text())
+        lossy = any(d.loses_data for d in self._faults.values())
+        if (index is not None and stats is not None and not lossy
                 and (index.summary.chunk_indexes or stats.message_count == 0)):
             try:
-                return self._summary_indexed(index, stats)
+                info = self._summary_indexed(index, stats)
             except LogError:
                 if not self.recover:
                     raise  # recover: a damaged message index or metadata record -> a scan
-        return self._summary_scan()
+            else:
+                return replace(info, faults=tuple(self.faults), verified=verify)
+        if scanned is None:
+            scanned = self._summary_scan(resync=self.recover)
+        return replace(scanned, faults=tuple(self.faults), verified=True)
+
+    def verify(self) -> list[Damage]:
+        """Read every chunk (decompression, size and CRC checks) and check the data section's
+        CRC, without decoding messages; returns ``faults`` (never raises for damage)."""
+        for _ in self._scan(set(), None, None, resync=True):
+            pass
+        return self.faults
+
+    def _faults_text(self) -> str:
+        """The first fault, one line, and how many there are."""
+        faults = self.faults
+        more = f" ({len(faults)} damaged regions in all)" if len(faults) > 1 else ""
+        return faults[0].describe() + more
 
     def _summary_indexed(self, index: _Index, stats: Statistics) -> LogInfo:
         """The LogInfo from the summary's statistics, channel spans from the message indexes."""
@@ -850,15 +994,14 @@ class LogReader:
                               f"of channel {cid}")
         return [t for t, _offset in rec.records]
 
-    def _summary_scan(self) -> LogInfo:
+    def _summary_scan(self, resync: bool) -> LogInfo:
         counts: dict[int, list[int]] = {}
         chans: dict[int, _Chan] = {}
-        damage: list[_Damage] = []
         metadata: dict[str, dict[str, str]] = {}
         for log_time, ch, _data in self._scan(
                 None, None, None, on_channel=lambda c: chans.__setitem__(c.id, c),
                 on_metadata=lambda md: metadata.__setitem__(md.name, dict(md.metadata)),
-                on_damage=damage.append if self.recover else None):
+                resync=resync):
             entry = counts.get(ch.id)
             if entry is None:
                 counts[ch.id] = [1, log_time, log_time]
@@ -873,11 +1016,7 @@ class LogReader:
         total = sum(c[0] for c in counts.values())
         starts = [c[1] for c in counts.values()]
         ends = [c[2] for c in counts.values()]
-        note = ""
-        if self.recover:
-            note = f"scanned {total} messages" + (
-                f", stopped at byte {damage[0].offset}: {damage[0].reason}" if damage
-                else ", file intact")
+        note = f"scanned {total} messages{self._loss_note()}" if self.recover else ""
         self._metadata = metadata if self._metadata is None else self._metadata
         return LogInfo(self.path, self.size, topics, total, min(starts) if starts else None,
                        max(ends) if ends else None, dict(metadata), note)

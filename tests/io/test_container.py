@@ -31,10 +31,11 @@ def test_lz4_chunk_damage_is_named(tmp_path, h) -> None:
     with pytest.raises(LogError) as err:
         next(it)
     assert str(err.value).startswith(f"{bad}: corrupt chunk at byte {offset}: chunk ")
-    rec = LogReader(bad, recover=True)
-    assert len(list(rec.messages())) == rec.recovered_messages == kept
-    assert rec.recovery_note.startswith(f"kept {kept} messages, stopped at byte {offset}: "
-                                        f"corrupt chunk at byte {offset}: chunk ")
+    rec = LogReader(bad, recover=True)  # every chunk but the damaged one is salvaged
+    assert len(list(rec.messages())) == rec.recovered_messages == N - _n
+    assert rec.recovery_note.startswith(f"kept {N - _n} messages, skipped bytes {offset}.."
+                                        f"{offset + length}: corrupt chunk at byte {offset}: "
+                                        "chunk ")
 
 
 def test_queries_read_only_the_chunks_they_need(tmp_path, h) -> None:

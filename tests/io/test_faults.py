@@ -97,10 +97,15 @@ def test_bit_flipped_chunk(tmp_path, h, compression) -> None:
         assert "fails its CRC check" in str(err.value)
     assert len(got) == kept
 
-    rec = LogReader(bad, recover=True)
-    salvaged = list(rec.messages())
-    assert len(salvaged) == rec.recovered_messages == kept
-    assert f"stopped at byte {offset}" in rec.recovery_note
+    rec = LogReader(bad, recover=True)  # every other chunk is salvaged
+    salvaged = [r.stamp_ns for _t, r in rec.messages()]
+    lost = {s.stamp_ns for s in samples[kept:kept + _n]}
+    assert salvaged == [s.stamp_ns for s in samples if s.stamp_ns not in lost]
+    assert rec.recovered_messages == N - _n
+    assert f"skipped bytes {offset}..{offset + length}: corrupt chunk at byte {offset}" in \
+        rec.recovery_note
+    assert [(d.offset, d.end, d.kind, d.messages_lost) for d in rec.faults] == [
+        (offset, offset + length, "chunk", _n)]
 
 
 def test_bit_flipped_summary(tmp_path, h) -> None:
@@ -113,7 +118,10 @@ def test_bit_flipped_summary(tmp_path, h) -> None:
         LogReader(bad)
     rec = LogReader(bad, recover=True)
     assert len(list(rec.messages())) == N  # the data section is intact
-    assert rec.recovery_note == f"kept {N} messages, file intact"
+    assert rec.recovery_note == (f"kept {N} messages, corrupt MCAP: the summary section fails "
+                                 "its CRC check (the data section is read in file order "
+                                 "instead), file intact")
+    assert [d.kind for d in rec.faults] == ["summary"] and not rec.faults[0].loses_data
 
 
 def test_unfinished_file_and_recover(tmp_path, h) -> None:
