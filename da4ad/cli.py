@@ -46,10 +46,11 @@ def cmd_info(args: argparse.Namespace) -> int:
     from da4ad.io.reader import LogReader, format_info
 
     reader = LogReader(args.log, recover=args.recover)
-    print(format_info(reader.summary()))
+    info = reader.summary(verify=not args.no_verify)
+    print(format_info(info))
     if args.recover and reader.recovery_note:
         print(reader.recovery_note)
-    return 0
+    return 1 if info.damage_summary else 0  # damage that lost data
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -231,7 +232,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("info", help="topics, message counts, rates and time span of a log")
     p.add_argument("log", help="an MCAP file")
-    p.add_argument("--recover", action="store_true", help="salvage what a damaged file holds")
+    p.add_argument("--recover", action="store_true",
+                   help="report what a damaged file holds and what was lost (exit 1 when "
+                        "damage lost data) instead of an error naming the first damage")
+    p.add_argument("--no-verify", action="store_true",
+                   help="trust the summary: skip reading every chunk to check its CRC (damage "
+                        "inside chunks then goes unseen)")
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("demo", help="the end-to-end demo on the embedded default")

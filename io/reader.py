@@ -331,7 +331,7 @@ class LogReader:
             raise LogError(f"{self.path}: cannot open log ({err.strerror or err})") from None
 
     def _error(self, where: str) -> LogError:
-        hint = "" if self.recover else " (open with recover=True to salvage complete chunks)"
+        hint = "" if self.recover else " (--recover / recover=True salvages the intact chunks)"
         return LogError(f"{self.path}: {where}{hint}")
 
     # -- faults
@@ -400,7 +400,10 @@ class LogReader:
                 crc = zlib.crc32(f.read(footer_at + 1 + 8 + 16 - footer.summary_start))
                 if crc != footer.summary_crc:
                     raise self._summary_error(footer.summary_start, "corrupt MCAP: the summary "
-                                                                    "section fails its CRC check")
+                                                                    "section fails its CRC check "
+                                                                    f"(it starts at byte "
+                                                                    f"{footer.summary_start} per "
+                                                                    "the footer)")
             try:
                 f.seek(0)
                 summary = SeekingReader(f).get_summary()
@@ -509,7 +512,8 @@ class LogReader:
         with self._open() as f:
             mm = self._map(f)
             walk = SV.RecordWalk(mm, view=None if index is None else index.view, resync=resync,
-                                 read_chunks=read_messages)
+                                 read_chunks=read_messages,
+                                 messages=wanted_topics is None or bool(wanted_topics))
             try:
                 for pos, rec in walk.records():
                     kind = type(rec)
@@ -1016,7 +1020,10 @@ class LogReader:
         total = sum(c[0] for c in counts.values())
         starts = [c[1] for c in counts.values()]
         ends = [c[2] for c in counts.values()]
-        note = f"scanned {total} messages{self._loss_note()}" if self.recover else ""
+        intact = not any(d.loses_data for d in self._faults.values())
+        note = (f"scanned {total} messages" + (", file intact" if intact else
+                                               f"; {len(self._faults)} damaged region(s) listed below")
+                if self.recover else "")
         self._metadata = metadata if self._metadata is None else self._metadata
         return LogInfo(self.path, self.size, topics, total, min(starts) if starts else None,
                        max(ends) if ends else None, dict(metadata), note)

@@ -222,7 +222,11 @@ def _decompress(head: ChunkHead, data: Any) -> bytes:
     """The chunk's records as bytes; ChunkFault unless they are exactly the stated size."""
     want = head.uncompressed_size
     try:
-        if head.compression == "zstd":
+        if head.compression == "zstd" and zstandard.frame_content_size(data) == want:
+            # the frame states the size the chunk header does (at most _MAX_UNCOMPRESSED):
+            # one allocation of that size, one call
+            out = zstandard.ZstdDecompressor().decompress(data, max_output_size=want)
+        elif head.compression == "zstd":  # no or another stated size: bounded pieces
             parts: list[bytes] = []
             got = 0
             with zstandard.ZstdDecompressor().stream_reader(data) as r:
@@ -260,11 +264,13 @@ def _parse(cls: type, body: bytes) -> McapRecord:
     return cls.read(ReadDataStream(BytesIO(body)))
 
 
-def decode_chunk(buf: Any, head: ChunkHead, strict_times: bool = False) -> list[McapRecord]:
+def decode_chunk(buf: Any, head: ChunkHead, strict_times: bool = False,
+                 messages: bool = True) -> list[McapRecord]:
     """Schema, Channel and Message records of a chunk, its data checked (size, CRC) and each
     record's length checked against what is left; ChunkFault when anything fails.
     strict_times: every message's log time must lie in the chunk's stated span (the extra
-    evidence a chunk without CRC needs to be trusted as a resynchronization point)."""
+    evidence a chunk without CRC needs to be trusted as a resynchronization point).
+    messages: False checks the message records but leaves them out of the result."""
     out = _decompress(head, buf[head.data_at:head.data_at + head.data_len])
     records: list[McapRecord] = []
     p, n = 0, len(out)
@@ -284,8 +290,10 @@ def decode_chunk(buf: Any, head: ChunkHead, strict_times: bool = False) -> list[
                 cid, seq, log_time, pub_time = _MESSAGE_FIXED.unpack_from(out, body_at)
                 if strict_times and not head.start_ns <= log_time <= head.end_ns:
                     raise ValueError(f"log time {log_time} outside the chunk's span")
-                records.append(Message(cid, log_time, out[body_at + _MESSAGE_FIXED.size:end],
-                                       pub_time, seq))
+                if messages:
+                    records.append(Message(cid, log_time,
+                                           out[body_at + _MESSAGE_FIXED.size:end], pub_time,
+                                           seq))
             elif op == Opcode.SCHEMA:
                 records.append(_parse(Schema, out[body_at:end]))
             elif op == Opcode.CHANNEL:
@@ -361,19 +369,21 @@ class RecordWalk:
         view: the summary, when it is intact; the walk then stops at the summary's start.
         resync: go on after damage (recover mode) instead of raising DamageFound.
         read_chunks: decompress and take chunks apart (False: skip them by their length).
+        messages: yield the Message records (False: chunks are still checked whole).
 
     ``damages`` holds what was found; ``records()`` yields ``(offset, record)`` for Schema,
     Channel, Message and Metadata records (``offset`` is the chunk's for records inside one).
     """
 
     def __init__(self, buf: Any, *, view: SummaryView | None = None, resync: bool = False,
-                 read_chunks: bool = True) -> None:
+                 read_chunks: bool = True, messages: bool = True) -> None:
         self.buf = buf
         self.size = len(buf)
         self.view = view
         self.limit = self.size if view is None else min(view.data_end, self.size)
         self.resync = resync
         self.read_chunks = read_chunks
+        self.messages = messages
         self.damages: list[Damage] = []
         self.data_end_reached = False
         self.end = MAGIC_SIZE  # where the walk stopped (after the DataEnd record, if met)
@@ -528,11 +538,16 @@ class RecordWalk:
                             resume = self._skip(GAP, pos, f"corrupt chunk at byte {pos}: {head}")
                         else:
                             records: list[McapRecord] | None = None
-                            if self._verified is not None and self._verified[0] == pos:
+                            if not self.read_chunks:
+                                pass
+                            elif self._verified is not None and self._verified[0] == pos:
                                 records = self._verified[1]
-                            elif self.read_chunks:
+                                if not self.messages:
+                                    records = [r for r in records if not isinstance(r, Message)]
+                            else:
                                 try:
-                                    records = decode_chunk(buf, head)
+                                    records = decode_chunk(buf, head,
+                                                           messages=self.messages)
                                 except ChunkFault as err:
                                     what = f"corrupt chunk at byte {pos}: {err}"
                                     if not self._plausible(end):

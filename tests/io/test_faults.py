@@ -73,7 +73,9 @@ def test_truncated_file(tmp_path, h, caplog) -> None:
     assert "recover: kept" in caplog.text
     info = reader.summary()  # the summary is gone: a scan
     assert info.message_count == kept and info.topics[h.TOPIC_IMU].message_count == kept
-    assert "stopped at byte" in info.recovery_note
+    assert info.recovery_note == f"scanned {kept} messages; 1 damaged region(s) listed below"
+    assert info.complete is False and [(d.kind, d.offset, d.resumed) for d in info.faults] == [
+        ("truncated", offset, False)]
 
 
 @pytest.mark.parametrize("compression", ["zstd", "none"])
@@ -118,9 +120,10 @@ def test_bit_flipped_summary(tmp_path, h) -> None:
         LogReader(bad)
     rec = LogReader(bad, recover=True)
     assert len(list(rec.messages())) == N  # the data section is intact
+    summary_at = rec.faults[0].offset
     assert rec.recovery_note == (f"kept {N} messages, corrupt MCAP: the summary section fails "
-                                 "its CRC check (the data section is read in file order "
-                                 "instead), file intact")
+                                 f"its CRC check (it starts at byte {summary_at} per the footer) "
+                                 "(the data section is read in file order instead), file intact")
     assert [d.kind for d in rec.faults] == ["summary"] and not rec.faults[0].loses_data
 
 
