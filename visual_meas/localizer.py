@@ -53,7 +53,7 @@ from da4ad.io.records import CameraFrame, CameraInfo, VisualMeasurement
 from .calibration import calibration_from_dict
 from .mapdb import MapDB, MapFrame
 from .matching import WFM, KeypointSet, OnlineCamera
-from .model import LFE, resolve_precision
+from .model import LFE, LfeConf, resolve_precision, validated_conf
 
 log = logging.getLogger(__name__)
 
@@ -118,7 +118,7 @@ def save_network(path: str | Path, lfe: LFE, wfm: WFM, extra_tensors: dict[str, 
     state.update(extra_tensors or {})
     state = {k: v.detach().contiguous().cpu() for k, v in state.items()}
     meta = {"lfe_conf": json.dumps(lfe.conf, default=_json_default),
-            "wfm_conf": json.dumps(wfm.conf, default=_json_default), "format": "da4ad-network-1"}
+            "wfm_conf": json.dumps(wfm.conf, default=_json_default), "format": NETWORK_FORMAT}
     tmp = path.with_name(path.name + ".tmp")
     save_file(state, str(tmp), metadata=meta)
     tmp.replace(path)
@@ -140,16 +140,59 @@ def read_tensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, s
         raise InputError(f"{path}: not a safetensors weights file ({err})") from None
 
 
+NETWORK_FORMAT = "da4ad-network-1"  # the metadata "format" save_network writes
+
+
+class WfmLevelConf(StrictModel):
+    """One cascade level of the WFM conf in a weights file (matching.default_conf documents it)."""
+
+    scale: int  # an LFE scale
+    n_x: int = Field(ge=2, le=64)  # grid nodes per axis
+    n_y: int = Field(ge=2, le=64)
+    n_yaw: int = Field(ge=2, le=64)
+    range_x_m: float = Field(gt=0.0, le=100.0)  # m, half-width
+    range_y_m: float = Field(gt=0.0, le=100.0)  # m
+    range_yaw_deg: float = Field(gt=0.0, le=180.0)  # deg
+
+
+class WfmConf(StrictModel):
+    """The WFM conf a weights file carries in its metadata: every key required, types strict."""
+
+    levels: list[WfmLevelConf] = Field(min_length=1, max_length=8)
+    marginalization: Literal["weighted", "reduce"]
+    cell_net: Literal["conv3d", "identity"]
+    cost_gain: float = Field(gt=0.0)
+    min_depth_m: float = Field(ge=0.0)  # m
+    detach_centres: bool
+    distance_eps: float = Field(gt=0.0)
+    init_seed: int = Field(ge=0)
+
+
 def load_network(path: str | Path, device: torch.device | str = "cpu") -> tuple[LFE, WFM, dict[str, Any]]:
-    """(LFE, WFM, sidecar JSON) in eval mode from a weights file written by :func:`save_network`."""
+    """(LFE, WFM, sidecar JSON) in eval mode from a weights file written by :func:`save_network`.
+    Every metadata field is validated first (format, :class:`~.model.LfeConf`,
+    :class:`WfmConf`); every network tensor must be finite floating point. InputError naming the
+    file and the field otherwise."""
+    path = Path(path)
     state, meta = read_tensors(path)
-    try:
-        lfe_conf = json.loads(meta["lfe_conf"])
-        wfm_conf = json.loads(meta["wfm_conf"])
-    except (KeyError, json.JSONDecodeError):
-        raise InputError(f"{path}: metadata lacks valid 'lfe_conf' / 'wfm_conf' (not DA4AD network weights)") from None
+    unknown = sorted(set(meta) - {"format", "lfe_conf", "wfm_conf"})
+    if unknown:
+        raise InputError(f"{path}: metadata {unknown[0]!r}: unknown field (DA4AD weights carry format, "
+                         "lfe_conf and wfm_conf)")
+    if meta.get("format") != NETWORK_FORMAT:
+        got = "missing" if "format" not in meta else f"{meta['format']!r}"
+        raise InputError(f"{path}: metadata 'format': expected {NETWORK_FORMAT!r}, got {got} "
+                         "(not DA4AD network weights)")
+    lfe_conf = validated_conf(LfeConf, meta.get("lfe_conf"), path, "lfe_conf")
+    wfm_conf = validated_conf(WfmConf, meta.get("wfm_conf"), path, "wfm_conf")
     wfm_conf["levels"] = tuple(wfm_conf["levels"])
-    lfe, wfm = LFE(lfe_conf), WFM(wfm_conf)
+    for name, tensor in state.items():
+        if name.startswith(("lfe.", "wfm.")) and tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            raise InputError(f"{path}: tensor {name!r} holds NaN or infinite values")
+    try:
+        lfe, wfm = LFE(lfe_conf), WFM(wfm_conf)
+    except ValueError as err:
+        raise InputError(f"{path}: metadata: {err}") from None
     for name, module in (("lfe", lfe), ("wfm", wfm)):
         sub = {k[len(name) + 1:]: v for k, v in state.items() if k.startswith(name + ".")}
         try:
