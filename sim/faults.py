@@ -360,8 +360,8 @@ def place_events(n: int, duration_s: tuple[float, float], lo_ns: int, hi_ns: int
             log.warning("%s: a %.1f s event shortened to %.1f s to fit its share of the clip",
                         what, d / 1e9, slot / 1e9)
             d = slot
-        start = lo_ns + k * slot + rng.uniform(0.0, slot - d)
-        out.append((int(start), int(start + d)))
+        start = int(round(k * slot + rng.uniform(0.0, slot - d)))  # ns after lo_ns (exact ints)
+        out.append((lo_ns + start, lo_ns + start + int(round(d))))
     return out
 
 
