@@ -79,17 +79,19 @@ class ReferenceOptions:
     init_window_s: float = 1.0  # s of accelerometer averaged for roll / pitch before the start
     init_accel_allowance: float = 1.5  # m/s^2, acceleration slack of the velocity from fixes
     min_speed_for_heading: float = 1.0  # m/s; heading from the velocity above this (3 sigma)
-    static_accel_std: float = 0.05  # m/s^2; accel std below this (and gyro below) = at rest
+    static_accel_std: float = 0.05  # m/s^2; accel std below this (and gyro below) = steady
     static_gyro_max: float = 0.01  # rad/s
-    sigma_roll_pitch_static: float = 0.01  # rad, start at rest
+    sigma_roll_pitch_static: float = 0.01  # rad, steady start (gravity alone on the accel)
     sigma_roll_pitch_moving: float = 0.1  # rad, start in motion
     sigma_yaw_loose: float = math.pi  # rad, start without a heading
     sigma_yaw_floor: float = 0.02  # rad, added to the heading-from-velocity sigma
     sigma_position_prior: float = 100.0  # m; the start's newest fix is a GPS factor of its own
     sigma_velocity_z: float = 0.5  # m/s, start
+    sigma_velocity_rest: float = 0.05  # m/s, a steady start whose fixes show no speed
+    rest_chi2: float = 9.21  # chi-square (2 dof, 99 %) of the fixes' horizontal velocity at rest
     sigma_accel_bias: float = 0.05  # m/s^2, start
     sigma_gyro_bias: float = 2.0e-3  # rad/s, start
-    sigma_gyro_bias_static: float = 5.0e-4  # rad/s, start at rest (gyro mean as prior)
+    sigma_gyro_bias_static: float = 5.0e-4  # rad/s, steady start (gyro mean as prior)
     relinearize_threshold: float = 0.01  # iSAM2 relinearization threshold (tangent units)
     extra_iterations: int = 1  # extra iSAM2 updates after each keyframe
     factorization: str = "QR"  # QR | CHOLESKY (may find a loose start indeterminate)
@@ -168,7 +170,7 @@ class GtsamReference:
         self.imu_factor_count = 0
         self.skipped_fixes = 0
         self.fixes_without_covariance = 0
-        self.start_mode = ""  # "static" | "moving" | "no heading" once started
+        self.start_mode = ""  # "at rest" | "moving" | "no heading" once started
         self._t = np.zeros(0, np.int64)
         self._gyro = np.zeros((0, 3))
         self._accel = np.zeros((0, 3))
@@ -228,7 +230,8 @@ class GtsamReference:
         interval = int(round(o.keyframe_interval_s * 1e9))
         for stamp, pos, cov in usable:
             if not self._keyframes:
-                pending = [p for p in pending if stamp - p[0] <= o.init_max_interval_s * 1e9]
+                pending = [p for p in pending
+                           if 0 < stamp - p[0] <= o.init_max_interval_s * 1e9]
                 pending.append((stamp, pos, cov))
                 if len(pending) >= o.init_fixes:
                     self._start(pending)
@@ -276,27 +279,35 @@ class GtsamReference:
             sel = self._t <= t1
             sel[: max(0, int(sel.sum()) - 2)] = False
         acc, gyr = self._accel[sel], self._gyro[sel]
-        static = bool(acc.std(axis=0).max() < o.static_accel_std
+        # Steady: the IMU shows no dynamics (at rest, or a constant velocity on a straight).
+        steady = bool(acc.std(axis=0).max() < o.static_accel_std
                       and np.abs(gyr).max() < o.static_gyro_max)
         speed = float(np.hypot(v[0], v[1]))
+        # At rest: steady, and the fixes' horizontal velocity consistent with zero (chi-square).
+        Cv_fix = (C0[:2, :2] + C1[:2, :2]) / T ** 2
+        rest_nis = float(v[:2] @ np.linalg.solve(Cv_fix, v[:2]))
         # Heading: the velocity's direction, its sigma from the velocity's (horizontal) std.
         sv = math.sqrt(max(Cv[0, 0], Cv[1, 1]))
-        if speed > o.min_speed_for_heading + 3 * sv:
+        if steady and rest_nis < o.rest_chi2:
+            v, Cv = np.zeros(3), np.eye(3) * o.sigma_velocity_rest ** 2
+            yaw, s_yaw = 0.0, o.sigma_yaw_loose
+            self.start_mode = "at rest"
+        elif speed > o.min_speed_for_heading + 3 * sv:
             yaw, s_yaw = math.atan2(v[1], v[0]), math.atan2(sv, speed) + o.sigma_yaw_floor
-            self.start_mode = "static" if static else "moving"
+            self.start_mode = "moving"
         else:
             yaw, s_yaw = 0.0, o.sigma_yaw_loose
             self.start_mode = "no heading"
         f = acc.mean(axis=0)
-        if not static:  # centripetal w x v_body (a car moves along its x axis)
+        if not steady:  # centripetal w x v_body (a car moves along its x axis)
             f = f - np.cross(gyr.mean(axis=0), np.array([speed, 0.0, 0.0]))
         roll = math.atan2(f[1], f[2])
         pitch = math.atan2(-f[0], math.hypot(f[1], f[2]))
         R = gtsam.Rot3.Ypr(yaw, pitch, roll)
-        s_rp = o.sigma_roll_pitch_static if static else o.sigma_roll_pitch_moving
+        s_rp = o.sigma_roll_pitch_static if steady else o.sigma_roll_pitch_moving
         pose = gtsam.Pose3(R, p1 - R.matrix() @ self._lever)
-        bg = gyr.mean(axis=0) if static else np.zeros(3)
-        s_bg = o.sigma_gyro_bias_static if static else o.sigma_gyro_bias
+        bg = gyr.mean(axis=0) if steady else np.zeros(3)
+        s_bg = o.sigma_gyro_bias_static if steady else o.sigma_gyro_bias
         bias = gtsam.imuBias.ConstantBias(np.zeros(3), bg)
         # Pose3 tangent order: rotation (body frame) then translation (body frame).
         Rm = R.matrix()

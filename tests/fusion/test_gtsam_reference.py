@@ -71,6 +71,7 @@ def test_withheld_fixes_scored_and_never_in_the_graph() -> None:
     assert len(held) == len(fixes) // 5 and not {f.stamp_ns for f in held} & {
         f.stamp_ns for f in fed}
     ref = G.GtsamReference(_options()).run(t, gyro, accel, fed)
+    assert ref.start_mode == "at rest"  # the drive stands still for its first seconds
     # Every fed fix but the start's older one is a GPS factor, in iSAM2's graph too; no withheld.
     assert ref.gps_factor_count == len(fed) - 1
     assert ref.graph_gps_factors == ref.gps_factor_count
@@ -187,6 +188,11 @@ def test_bad_inputs() -> None:
     ref = G.GtsamReference(_options()).run(t, gyro, accel, nofix)
     assert ref.fixes_without_covariance == 1 and ref.skipped_fixes == 1
     assert ref.gps_factor_count == len(fixes) - 1
+    # A second fix at a keyframe's stamp is one more factor on that keyframe.
+    twice = fixes + [GnssFix(fixes[6].stamp_ns, fixes[6].position + 0.1, fixes[6].covariance)]
+    ref2 = G.GtsamReference(_options()).run(t, gyro, accel, twice)
+    assert ref2.gps_factor_count == ref2.graph_gps_factors == len(fixes)
+    np.testing.assert_array_equal(ref2.keyframe_stamps_ns, ref.keyframe_stamps_ns)
 
 
 def test_reference_on_log(tmp_path: Path) -> None:
