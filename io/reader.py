@@ -353,6 +353,15 @@ class LogReader:
             if old is None or old.kind in (SV.INDEX, SV.SUMMARY) or d.kind == old.kind:
                 self._faults[d.offset] = d
 
+    def _index_faults_read_intact(self, intact: set[int]) -> None:
+        """A chunk whose header disagrees with its chunk index but whose data a walk read
+        intact (size and CRC hold) lost nothing: its fault says so."""
+        for off, d in list(self._faults.items()):
+            if d.kind == SV.INDEX and off in intact and d.loses_data:
+                self._faults[off] = replace(
+                    d, reason=f"{d.reason}; its data is intact and was read", chunks=0,
+                    messages_lost=0, lost_by_topic={}, start_ns=None, end_ns=None)
+
     def _map(self, f: BinaryIO) -> Any:
         try:
             return SV.memory_map(f)
@@ -383,9 +392,9 @@ class LogReader:
                 except Exception:  # no closing magic or no footer: diagnosed below
                     footer = None
             if not isinstance(footer, Footer):
-                why = self._diagnose_end(f)
-                if self.recover and why.startswith("corrupt MCAP: a footer"):
-                    self._summary_damage = Damage(footer_at, self.size, SV.SUMMARY,
+                why, data_end = self._diagnose_end(f)
+                if data_end is not None:  # the data section is whole: only the end is lost
+                    self._summary_damage = Damage(data_end, self.size, SV.SUMMARY,
                                                   f"{why} (the data section is read in file "
                                                   "order instead)")
                 raise self._error(why)
@@ -453,9 +462,10 @@ class LogReader:
             more = f" ({len(bad)} damaged chunks in all)" if len(bad) > 1 else ""
             raise self._error(damages[0].describe() + more)
 
-    def _diagnose_end(self, f: BinaryIO) -> str:
+    def _diagnose_end(self, f: BinaryIO) -> tuple[str, int | None]:
         """Why the file has no valid footer: where a walk of its records stops (an error path:
-        it reads the file once, without decompressing chunks)."""
+        it reads the file once, without decompressing chunks); and where the data section
+        ends when it is whole (the damage is then after it)."""
         mm = self._map(f)
         try:
             walk = SV.RecordWalk(mm, read_chunks=False)
@@ -463,8 +473,8 @@ class LogReader:
                 for _ in walk.records():
                     pass
             except SV.DamageFound as found:
-                return found.damage.reason
-            return self._after_data_end(mm, walk)
+                return found.damage.reason, None
+            return self._after_data_end(mm, walk), walk.end
         finally:
             mm.close()
 
@@ -487,6 +497,9 @@ class LogReader:
         if footer_at is None:
             return (f"truncated MCAP: the summary section ends at byte {self.size} without a "
                     "footer")
+        if footer_at + FOOTER_SIZE + MAGIC_SIZE > self.size:
+            return (f"truncated MCAP: the file ends at byte {self.size} inside the closing magic "
+                    f"after the footer at byte {footer_at}")
         if footer_at + FOOTER_SIZE + MAGIC_SIZE != self.size:
             return f"corrupt MCAP: a footer at byte {footer_at} is not at the end of the file"
         return "corrupt MCAP: the footer is not followed by the closing magic"
@@ -550,6 +563,7 @@ class LogReader:
                 raise self._error(found.damage.reason) from None
             finally:
                 self._note(walk.damages)
+                self._index_faults_read_intact(walk.intact_chunks)
                 self._note(Damage(first, last, SV.ORPHANS,
                                   f"{n} messages from byte {first} on are on channel id {cid}, "
                                   "whose Channel record was lost to damage", messages_lost=n,

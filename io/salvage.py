@@ -105,10 +105,10 @@ class Damage:
 
     @property
     def loses_data(self) -> bool:
-        """False for damage that loses no message (an unreadable summary: the data section is
-        read in file order instead)."""
-        return self.kind != SUMMARY and not (self.kind == GAP and self.messages_lost == 0
-                                             and self.span_from == "index")
+        """False for damage that loses no message: an unreadable summary (the data section is
+        read in file order instead), or bytes the summary shows to hold no chunk."""
+        return self.kind != SUMMARY and not (self.span_from == "index" and self.chunks == 0
+                                             and self.messages_lost == 0)
 
     def describe(self) -> str:
         """One line: the reason, then what was lost."""
@@ -387,6 +387,7 @@ class RecordWalk:
         self.damages: list[Damage] = []
         self.data_end_reached = False
         self.end = MAGIC_SIZE  # where the walk stopped (after the DataEnd record, if met)
+        self.intact_chunks: set[int] = set()  # offsets of the chunks read and found intact
         self._last_ns: int | None = None  # end time of the last intact chunk (or message)
         self._pending: list[int] = []  # damages waiting for the next intact log time
         self._verified: tuple[int, list[McapRecord]] | None = None  # a resync's decoded chunk
@@ -558,6 +559,7 @@ class RecordWalk:
                             self._verified = None
                             if resume is None:
                                 if records is not None:
+                                    self.intact_chunks.add(pos)
                                     for rec in records:
                                         yield pos, rec
                                 if head.start_ns or head.end_ns:
