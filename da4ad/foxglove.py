@@ -4,7 +4,6 @@ trajectories with the covariance ellipse, the camera image and error plots at on
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,7 @@ from google.protobuf.timestamp_pb2 import Timestamp
 
 import cv2
 
+from da4ad.io.outputs import AtomicFile, as_atomic, json_text
 from da4ad.io.records import CameraFrame, PoseStamped
 from da4ad.io.writer import FoxgloveWriter
 
@@ -102,8 +102,9 @@ class FoxgloveOutput:
                          CompressedImage(timestamp=_stamp(f.stamp_ns), frame_id=f"camera_{f.camera}",
                                          data=jpg.tobytes(), format="jpeg"), f.stamp_ns)
 
-    def finish(self, layout_path: Path, cameras: list[str]) -> Path:
-        """Write the layout JSON (Foxglove: Layouts > Import from file)."""
+    def finish(self, layout_path: Path | AtomicFile, cameras: list[str]) -> Path:
+        """Write the layout JSON (Foxglove: Layouts > Import from file) through an AtomicFile
+        (``layout_path``: the final name or a staged file of the run's OutputSet)."""
         layout = {
             "configById": {
                 "3D!fused": {"followTf": "base_link", "topics": {
@@ -120,5 +121,6 @@ class FoxgloveOutput:
                        "splitPercentage": 60},
             "globalVariables": {}, "userNodes": {},
         }
-        layout_path.write_text(json.dumps(layout, indent=2))
-        return layout_path
+        with as_atomic(layout_path, "wb") as target:
+            target.write(json_text(layout).encode())
+        return target.path

@@ -1,7 +1,9 @@
 """Replay plots (PNG, matplotlib Agg): pure functions of arrays, no estimator inside.
 
 Times are seconds since the start of the replay; errors are in the ground truth's body frame
-(longitudinal, lateral) and degrees for yaw.
+(longitudinal, lateral) and degrees for yaw. Each figure is written through
+:class:`~da4ad.io.outputs.AtomicFile` (``path``: a final name, or a staged file of an OutputSet
+opened "wb"): an interrupted or failed savefig leaves no PNG under the final name.
 """
 
 from __future__ import annotations
@@ -13,9 +15,29 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from da4ad.io.outputs import AtomicFile, as_atomic  # noqa: E402
+
+DPI = 110  # dots per inch of every PNG
 
 
-def trajectory_plot(path: Path, truth_xy: np.ndarray, fused_xy: np.ndarray,
+def save_png(fig: Figure, path: Path | AtomicFile) -> Path:
+    """Save ``fig`` as PNG through an AtomicFile (committed when saved, removed when savefig
+    fails or is interrupted) and close it; returns the final path."""
+    target = as_atomic(path, "wb")
+    try:
+        with target:
+            try:
+                fig.savefig(target.file, format="png", dpi=DPI)
+            except OSError as err:
+                raise target.fail(err) from None
+    finally:
+        plt.close(fig)
+    return target.path
+
+
+def trajectory_plot(path: Path | AtomicFile, truth_xy: np.ndarray, fused_xy: np.ndarray,
                     meas_xy: np.ndarray | None = None, map_xy: np.ndarray | None = None,
                     title: str = "") -> Path:
     """Top-down view: map frames (grey), ground truth, fused track, visual measurements."""
@@ -33,12 +55,10 @@ def trajectory_plot(path: Path, truth_xy: np.ndarray, fused_xy: np.ndarray,
     ax.legend(loc="best")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_png(fig, path)
 
 
-def error_plot(path: Path, t: np.ndarray, errors: np.ndarray, sigmas: np.ndarray,
+def error_plot(path: Path | AtomicFile, t: np.ndarray, errors: np.ndarray, sigmas: np.ndarray,
                meas_t: np.ndarray | None = None, meas_errors: np.ndarray | None = None) -> Path:
     """Longitudinal, lateral (m) and yaw (deg) errors over time with the +-3 sigma bounds.
     errors, sigmas: (N, 3) with yaw in radians; meas_*: the visual measurements' errors."""
@@ -58,12 +78,10 @@ def error_plot(path: Path, t: np.ndarray, errors: np.ndarray, sigmas: np.ndarray
     axes[0].legend(loc="upper right", ncol=3)
     axes[-1].set_xlabel("time [s]")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_png(fig, path)
 
 
-def availability_plot(path: Path, meas_t: np.ndarray, available: np.ndarray, accepted: np.ndarray,
+def availability_plot(path: Path | AtomicFile, meas_t: np.ndarray, available: np.ndarray, accepted: np.ndarray,
                       status_t: np.ndarray, status: np.ndarray) -> Path:
     """DA4AD availability (available / N/A / rejected by the gate) and the filter status."""
     fig, (a0, a1) = plt.subplots(2, 1, figsize=(10, 3.5), sharex=True)
@@ -80,12 +98,10 @@ def availability_plot(path: Path, meas_t: np.ndarray, available: np.ndarray, acc
     for a in (a0, a1):
         a.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_png(fig, path)
 
 
-def cdf_plot(path: Path, curves: dict[str, np.ndarray], xlabel: str = "horizontal error [m]") -> Path:
+def cdf_plot(path: Path | AtomicFile, curves: dict[str, np.ndarray], xlabel: str = "horizontal error [m]") -> Path:
     """Empirical CDFs of error magnitudes, one curve per name."""
     fig, ax = plt.subplots(figsize=(6, 4))
     for name, err in curves.items():
@@ -101,6 +117,4 @@ def cdf_plot(path: Path, curves: dict[str, np.ndarray], xlabel: str = "horizonta
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_png(fig, path)

@@ -16,7 +16,7 @@ import csv
 import logging
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,14 +26,15 @@ from tqdm import tqdm
 from da4ad.fusion.so3 import yaw_jacobian
 from da4ad.fusion.state import IDX_P, IDX_TH
 from da4ad.io.errors import LogError
-from da4ad.io.reader import LogReader
+from da4ad.io.outputs import SIGINT_GUARD, AtomicFile, OutputSet, sigint_noted
+from da4ad.io.reader import LogInfo, LogReader
 from da4ad.io.records import (CameraFrame, DecodeFailure, FusedState, GnssFix, ImuSample,
                               PoseStamped, VisualMeasurement)
 from da4ad.io.writer import FoxgloveWriter, LogWriter, TumWriter
 
 from .foxglove import FoxgloveOutput
 from .pipeline import Pipeline, ReplayConfig, measured_pose, world_covariance
-from .report import ReplayRecord, write_report
+from .report import PLOT_FILES, ReplayRecord, interruption_reason, write_report
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +42,9 @@ FUSED_TOPIC = "/da4ad/odometry"
 VISUAL_TOPIC = "/da4ad/visual_pose"
 DIAG_TOPIC = "/diagnostics"
 UNMEASURED_VAR = 1.0e6  # variance written for pose axes DA4AD does not measure (z, roll, pitch)
+# every file a replay writes into OUT: replaced as one set (da4ad.io.outputs.OutputSet)
+REPLAY_OUTPUTS = ("fused.mcap", "fused_foxglove.mcap", "foxglove_layout.json", "fused.tum",
+                  "measurements.csv", "metrics.json", "report.md", *PLOT_FILES)
 
 
 def pose_covariance_6x6(P: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -89,7 +93,6 @@ def main(log_path: str | Path, map_path: str | Path, out_dir: str | Path,
     """Replay ``log_path`` against ``map_path`` into ``out_dir``; returns the metrics.json path.
     start_s / end_s: seconds after the log's first message (a window of the log)."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     topics = config.topics
     reader = LogReader(log_path, recover=recover, bad_messages="report")
     channels = reader.channels()
@@ -117,84 +120,121 @@ def main(log_path: str | Path, map_path: str | Path, out_dir: str | Path,
     t_wall0 = time.perf_counter()
     first_ns: int | None = None
     last_ns: int | None = None
-    interrupted = False
-    with LogWriter(out / "fused.mcap", datum=reader.datum) as fused, \
-            TumWriter(out / "fused.tum") as tum, \
-            FoxgloveWriter(out / "fused_foxglove.mcap") as fox_file:
-        fox = FoxgloveOutput(fox_file, enabled=config.outputs.foxglove,
-                             images=config.outputs.foxglove_images)
-        fused.write_tf_static(reader.static_transforms())
+    written = 0  # fused epochs written to fused.mcap / fused.tum
+    seen_imu = 0  # IMU samples processed
+    stage: str | None = None  # where a Ctrl-C stopped the run
+    # /tf_static at the start of what is replayed (never 0: a timeline would start in 1970)
+    tf_ns = _data_start_ns(info, wanted, start_ns)
+    transforms = [replace(t, stamp_ns=tf_ns) for t in reader.static_transforms()]
+    with OutputSet(out, owned=REPLAY_OUTPUTS) as outputs, sigint_noted() as late:
+        with LogWriter(outputs.open("fused.mcap"), datum=reader.datum) as fused, \
+                TumWriter(outputs.open("fused.tum", "w", encoding="ascii", newline="\n")) as tum, \
+                FoxgloveWriter(outputs.open("fused_foxglove.mcap")) as fox_file:
+            fox = FoxgloveOutput(fox_file, enabled=config.outputs.foxglove,
+                                 images=config.outputs.foxglove_images)
+            if transforms:
+                fused.write_tf_static(transforms, stamp_ns=tf_ns)
 
-        def on_state(s: FusedState) -> None:
-            rec.add_state(s)
-            if len(rec.t) % every:
-                return
-            R = Rotation.from_quat(s.orientation).as_matrix()
-            pose = PoseStamped(s.stamp_ns, s.position, s.orientation, "map", "base_link",
-                               s.velocity, last_gyro - s.gyro_bias, pose_covariance_6x6(s.covariance, R))
-            fused.write_odometry(FUSED_TOPIC, pose)
-            tum.write(s.stamp_ns, s.position, s.orientation)
-            fox.odometry(pose)
+            def on_state(s: FusedState) -> None:
+                nonlocal written
+                rec.add_state(s)
+                if len(rec.t) % every:
+                    return
+                R = Rotation.from_quat(s.orientation).as_matrix()
+                pose = PoseStamped(s.stamp_ns, s.position, s.orientation, "map", "base_link",
+                                   s.velocity, last_gyro - s.gyro_bias, pose_covariance_6x6(s.covariance, R))
+                fused.write_odometry(FUSED_TOPIC, pose)
+                tum.write(s.stamp_ns, s.position, s.orientation)
+                fox.odometry(pose)
+                written += 1
 
-        def on_measurement(m: VisualMeasurement) -> None:
-            rec.meas.append(m)
-            values = {"available": str(m.available).lower(), "reason": m.reason,
-                      "cameras": ",".join(m.cameras)}
-            values.update({k: f"{v:.2f}" for k, v in m.timings.items()})
-            fused.write_diagnostics(DIAG_TOPIC, m.stamp_ns, "da4ad/visual", 0 if m.available else 1,
-                                    "ok" if m.available else m.reason, values)
-            if m.available:
-                x, y, yaw = measured_pose(m)
-                C = world_covariance(m)
-                cov = np.diag([0, 0, UNMEASURED_VAR, UNMEASURED_VAR, UNMEASURED_VAR, 0]).astype(float)
-                idx = [0, 1, 5]
-                cov[np.ix_(idx, idx)] = C
-                z = float(pipe.estimator.latest().position[2]) if pipe.estimator.latest() else 0.0
-                q = Rotation.from_euler("z", yaw).as_quat()
-                p = PoseStamped(m.stamp_ns, np.array([x, y, z]), q, "map", "base_link", covariance=cov)
-                fused.write_pose_with_covariance(VISUAL_TOPIC, p)
-                fox.measurement(p)
+            def on_measurement(m: VisualMeasurement) -> None:
+                rec.meas.append(m)
+                values = {"available": str(m.available).lower(), "reason": m.reason,
+                          "cameras": ",".join(m.cameras)}
+                values.update({k: f"{v:.2f}" for k, v in m.timings.items()})
+                fused.write_diagnostics(DIAG_TOPIC, m.stamp_ns, "da4ad/visual", 0 if m.available else 1,
+                                        "ok" if m.available else m.reason, values)
+                if m.available:
+                    x, y, yaw = measured_pose(m)
+                    C = world_covariance(m)
+                    cov = np.diag([0, 0, UNMEASURED_VAR, UNMEASURED_VAR, UNMEASURED_VAR, 0]).astype(float)
+                    idx = [0, 1, 5]
+                    cov[np.ix_(idx, idx)] = C
+                    z = float(pipe.estimator.latest().position[2]) if pipe.estimator.latest() else 0.0
+                    q = Rotation.from_euler("z", yaw).as_quat()
+                    p = PoseStamped(m.stamp_ns, np.array([x, y, z]), q, "map", "base_link", covariance=cov)
+                    fused.write_pose_with_covariance(VISUAL_TOPIC, p)
+                    fox.measurement(p)
 
-        pipe.on_state(on_state)
-        pipe.on_measurement(on_measurement)
-        n_imu = info.topics[topics.imu].message_count
-        bar = tqdm(total=n_imu, desc="replay", unit="imu", leave=False, mininterval=0.5,
-                   disable=not progress)
+            pipe.on_state(on_state)
+            pipe.on_measurement(on_measurement)
+            n_imu = info.topics[topics.imu].message_count
+            bar = tqdm(total=n_imu, desc="replay", unit="imu", leave=False, mininterval=0.5,
+                       disable=not progress)
 
-        def on_imu(msg: ImuSample) -> None:
-            nonlocal last_gyro, first_ns, last_ns
-            last_gyro = np.asarray(msg.angular_velocity, float)
-            first_ns = msg.stamp_ns if first_ns is None else first_ns
-            last_ns = msg.stamp_ns
-            bar.update(1)
+            def on_imu(msg: ImuSample) -> None:
+                nonlocal last_gyro, first_ns, last_ns, seen_imu
+                seen_imu += 1
+                last_gyro = np.asarray(msg.angular_velocity, float)
+                first_ns = msg.stamp_ns if first_ns is None else first_ns
+                last_ns = msg.stamp_ns
+                bar.update(1)
 
-        def on_truth(msg: PoseStamped) -> None:
-            truth.append(msg)
-            fused.write_odometry(topics.ground_truth, msg)
-            fox.truth(msg)
+            def on_truth(msg: PoseStamped) -> None:
+                truth.append(msg)
+                fused.write_odometry(topics.ground_truth, msg)
+                fox.truth(msg)
 
+            try:
+                with SIGINT_GUARD.interruptible():  # the one stage Ctrl-C cuts short at once
+                    feed_log(pipe, reader.messages(wanted, start_ns, end_ns), config, on_imu=on_imu,
+                             on_truth=on_truth, on_frames=lambda fr: [fox.image(f) for f in fr])
+                    pipe.close()
+            except KeyboardInterrupt:
+                stage = "processing"
+                log.warning("interrupted: writing the outputs of what was processed so far")
+                pipe.localizer.close()
+            finally:
+                bar.close()
+            # From here on a Ctrl-C is noted (``late``), never cuts a file short: it skips the
+            # plots not yet drawn; metrics.json and report.md are always written.
+            fox.finish(outputs.open("foxglove_layout.json"), config.cameras)
+            done = {"epochs": str(written), "imu_samples": str(seen_imu),
+                    "last_imu_ns": str(last_ns if last_ns is not None else "")}
+            reason = "" if stage is None else (f"interrupted (SIGINT) during processing after "
+                                               f"{seen_imu} of {n_imu} IMU samples")
+            for w in (fused, fox_file):
+                w.close(complete=stage is None, reason=reason, info=done)
+        wall = time.perf_counter() - t_wall0
+        _write_measurements_csv(outputs.open("measurements.csv", "w", newline=""), rec.meas)
+        record = ReplayRecord.build(rec, truth, pipe, wall_s=wall,
+                                    log_span_s=((last_ns or 0) - (first_ns or 0)) / 1e9,
+                                    log_path=str(log_path), map_path=str(map_path),
+                                    interrupted=stage is not None, config=config)
+        record.info["interrupted_stage"] = stage
+        # damaged log regions met (recover mode: skipped; io.salvage.Damage.as_dict())
+        record.counters["log_damage"] = [d.as_dict() for d in reader.faults]
         try:
-            feed_log(pipe, reader.messages(wanted, start_ns, end_ns), config, on_imu=on_imu,
-                     on_truth=on_truth, on_frames=lambda fr: [fox.image(f) for f in fr])
-            pipe.close()
-        except KeyboardInterrupt:
-            interrupted = True
-            log.warning("interrupted: closing the outputs of what was processed so far")
-            pipe.localizer.close()
-        finally:
-            bar.close()
-        fox.finish(out / "foxglove_layout.json", config.cameras)
-    wall = time.perf_counter() - t_wall0
-    _write_measurements_csv(out / "measurements.csv", rec.meas)
-    record = ReplayRecord.build(rec, truth, pipe, wall_s=wall,
-                                log_span_s=((last_ns or 0) - (first_ns or 0)) / 1e9,
-                                log_path=str(log_path), map_path=str(map_path),
-                                interrupted=interrupted, config=config)
-    metrics = write_report(out, record, plots_enabled=config.outputs.plots,
-                           map_xy=_map_positions(pipe))
+            write_report(outputs, record, plots_enabled=config.outputs.plots,
+                         map_xy=_map_positions(pipe))
+        except KeyboardInterrupt:  # metrics.json and report.md are written: say where it came
+            stage = record.info.get("interrupted_stage")  # "plots" if it cut them short, else
+            # None (a Ctrl-C while the files were written: they are complete)
+        outputs.commit(complete=stage is None,
+                       reason=interruption_reason(stage, len(rec.t), record.log_span_s))
+        interrupted = stage is not None or late.received  # a Ctrl-C in the commit included
     if interrupted:
         raise KeyboardInterrupt
-    return metrics
+    return out / "metrics.json"
+
+
+def _data_start_ns(info: LogInfo, topics: list[str], start_ns: int | None) -> int:
+    """The first log time of the replayed topics (or the window's start when later)."""
+    firsts = [info.topics[t].first_ns for t in topics
+              if t in info.topics and info.topics[t].first_ns is not None]
+    t0 = min(firsts) if firsts else (info.start_ns or 0)
+    return t0 if start_ns is None else max(t0, start_ns)
 
 
 def feed_log(pipe: Pipeline, messages: Iterable[tuple[str, object]], config: ReplayConfig,
@@ -247,16 +287,13 @@ def _map_positions(pipe: Pipeline) -> np.ndarray:
         return np.zeros((0, 2))
 
 
-def _write_measurements_csv(path: Path, meas: list[VisualMeasurement]) -> None:
-    tmp = path.with_suffix(".csv.partial")
-    with tmp.open("w", newline="") as f:
-        w = csv.writer(f)
+def _write_measurements_csv(target: AtomicFile, meas: list[VisualMeasurement]) -> None:
+    """One row per camera epoch into ``target`` (a text AtomicFile, committed here)."""
+    with target:
+        w = csv.writer(target)
         w.writerow(["stamp_ns", "available", "reason", "prior_x", "prior_y", "prior_yaw",
                     "dx", "dy", "dyaw", "var_dx", "var_dy", "var_dyaw", "total_ms"])
         for m in meas:
             var = np.diag(m.covariance) if m.available else [np.nan] * 3
             w.writerow([m.stamp_ns, int(m.available), m.reason, *np.round(m.prior, 6),
                         *np.round(m.offset, 6), *var, round(m.timings.get("total_ms", float("nan")), 3)])
-    tmp.replace(path)
-
-

@@ -8,7 +8,6 @@ updates. Plus latency per stage, the real-time factor, the status shares and eve
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -16,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.stats import chi2
 
+from da4ad.io.outputs import SIGINT_GUARD, AtomicFile, Outputs, as_outputs, sigint_noted
 from da4ad.io.poses import PoseTrack
 from da4ad.io.records import FilterStatus, PoseStamped
 from da4ad.metrics import AccuracyRow, accuracy_row, body_frame_errors, markdown_table
@@ -167,30 +167,90 @@ def _json_safe(o: Any) -> Any:
     return o
 
 
-def write_report(out: Path, r: ReplayRecord, plots_enabled: bool = True,
+REPORT_FILES = ("metrics.json", "report.md")
+PLOT_FILES = ("trajectory.png", "errors.png", "availability.png", "error_cdf.png")
+
+
+def write_report(out: Path | Outputs, r: ReplayRecord, plots_enabled: bool = True,
                  map_xy: np.ndarray | None = None) -> Path:
-    """metrics.json, report.md and (optionally) the PNG plots into ``out``; returns metrics.json."""
-    metrics, rows, arrays = compute_metrics(r)
-    if plots_enabled and "fused_t" in arrays:
-        t0 = arrays["fused_t"][0]
-        meas_t = (r.meas_t - t0) / 1e9
-        plots.trajectory_plot(out / "trajectory.png", arrays["truth_xy"], arrays["fused_xy"],
-                              r.meas_est[r.meas_available][:, :2], map_xy)
-        plots.error_plot(out / "errors.png", (arrays["fused_t"] - t0) / 1e9, arrays["fused_err"],
-                         arrays["fused_sig"], meas_t, arrays.get("meas_err"))
-        plots.availability_plot(out / "availability.png", meas_t, r.meas_available, r.meas_accepted,
-                                (r.t - t0) / 1e9, r.status)
-        curves = {"fused": np.hypot(*arrays["fused_err"][:, :2].T)}
-        if "meas_err" in arrays:
-            curves["DA4AD (visual only)"] = np.hypot(*arrays["meas_err"][:, :2].T)
-        plots.cdf_plot(out / "error_cdf.png", curves)
-        metrics["plots"] = ["trajectory.png", "errors.png", "availability.png", "error_cdf.png"]
-    path = out / "metrics.json"
-    tmp = path.with_suffix(".json.partial")
-    tmp.write_text(json.dumps(_json_safe(metrics), indent=2))
-    tmp.replace(path)
-    (out / "report.md").write_text(report_markdown(metrics, rows))
-    return path
+    """The PNG plots (optionally), then metrics.json and report.md into ``out`` (a folder, or the
+    run's OutputSet, where they are staged for its commit); returns metrics.json's path.
+
+    Interruptions. A Ctrl-C while the plots are drawn stops the plotting (the plot being drawn is
+    absent, never truncated; one before the plots skips them), marks the run interrupted at stage
+    "plots", still writes metrics.json and report.md (a Ctrl-C while the numbers are computed or
+    the files are written does not cut them short: it acts after them), and then raises
+    KeyboardInterrupt.
+    ``r.info["interrupted"]`` / ``["interrupted_stage"]`` set by the caller (a replay interrupted
+    while it processed the log) are reported the same way, without raising: metrics.json has
+    ``complete``, ``interrupted``, ``interrupted_stage`` and ``reason`` at its top level."""
+    outputs = as_outputs(out)
+    with sigint_noted() as note:
+        metrics, rows, arrays = compute_metrics(r)
+        stopped = False
+        if plots_enabled and "fused_t" in arrays:
+            metrics["plots"], stopped = _write_plots(outputs, r, arrays, map_xy)
+        info = metrics["info"]
+        if stopped and not info.get("interrupted"):
+            info["interrupted"] = True
+            info["interrupted_stage"] = "plots"
+        interrupted = bool(info.get("interrupted"))
+        stage = info.get("interrupted_stage") or ("processing" if interrupted else None)
+        metrics.update(complete=not interrupted, interrupted=interrupted, interrupted_stage=stage,
+                       reason=interruption_reason(stage, metrics["fused_epochs"], r.log_span_s))
+        outputs.write_json("metrics.json", _json_safe(metrics))
+        outputs.write_text("report.md", report_markdown(metrics, rows))
+    if stopped or note.received:  # a Ctrl-C that came while the files were written acts now
+        raise KeyboardInterrupt
+    return outputs.path("metrics.json")
+
+
+def interruption_reason(stage: str | None, fused_epochs: int, log_span_s: float) -> str:
+    """What metrics.json says of an interrupted run ("" for a complete one)."""
+    if stage is None:
+        return ""
+    return (f"interrupted (SIGINT) during {stage}: {fused_epochs} fused epochs over "
+            f"{log_span_s:.1f} s of log were processed"
+            + ("; the plots not finished are absent" if stage == "plots" else ""))
+
+
+def _write_plots(outputs: Outputs, r: ReplayRecord, arrays: dict[str, np.ndarray],
+                 map_xy: np.ndarray | None) -> tuple[list[str], bool]:
+    """The four plots, each committed when whole; (names written, stopped by Ctrl-C). Ctrl-C
+    raises at once in here (also one noted before: then no plot is drawn)."""
+    done: list[str] = []
+    target: AtomicFile | None = None
+    try:
+        with SIGINT_GUARD.interruptible():
+            t0 = arrays["fused_t"][0]
+            meas_t = (r.meas_t - t0) / 1e9
+            curves = {"fused": np.hypot(*arrays["fused_err"][:, :2].T)}
+            if "meas_err" in arrays:
+                curves["DA4AD (visual only)"] = np.hypot(*arrays["meas_err"][:, :2].T)
+            jobs = [
+                ("trajectory.png", plots.trajectory_plot,
+                 (arrays["truth_xy"], arrays["fused_xy"], r.meas_est[r.meas_available][:, :2], map_xy)),
+                ("errors.png", plots.error_plot,
+                 ((arrays["fused_t"] - t0) / 1e9, arrays["fused_err"], arrays["fused_sig"], meas_t,
+                  arrays.get("meas_err"))),
+                ("availability.png", plots.availability_plot,
+                 (meas_t, r.meas_available, r.meas_accepted, (r.t - t0) / 1e9, r.status)),
+                ("error_cdf.png", plots.cdf_plot, (curves,)),
+            ]
+            for name, plot, args in jobs:
+                target = outputs.open(name, "wb")
+                plot(target, *args)
+                done.append(name)
+                target = None
+    except KeyboardInterrupt:
+        if target is not None:
+            target.abort()
+        return done, True
+    except BaseException:
+        if target is not None:
+            target.abort()
+        raise
+    return done, False
 
 
 def report_markdown(m: dict[str, Any], rows: dict[str, AccuracyRow]) -> str:
@@ -199,7 +259,8 @@ def report_markdown(m: dict[str, Any], rows: dict[str, AccuracyRow]) -> str:
     lines = [f"# Replay report: {Path(info['log']).name}", "",
              f"map `{info['map']}`, cameras {', '.join(info['cameras'])}, estimator {info['estimator']},"
              f" latency {info['latency_mode']}, LFE {info.get('lfe_precision', 'float32')}"
-             + (" — **interrupted** (partial results)" if info["interrupted"] else ""),
+             + (f" — **incomplete**: {m.get('reason') or 'interrupted'} (partial results)"
+                if info["interrupted"] else ""),
              "", "## Accuracy (Table 1 columns)", "", markdown_table(rows) if rows else "(no ground truth in the log)",
              "", "## Consistency", ""]
     if "fused_nees" in m:

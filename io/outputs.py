@@ -71,14 +71,24 @@ _TEMP_RE = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.(?P<token>[0-9a-f]{8})\.p
 
 # --------------------------------------------------------------------------- deferred SIGINT
 
+class SigintNote:
+    """Set by :meth:`_SigintGuard.noted`: whether a Ctrl-C came during the section."""
+
+    def __init__(self) -> None:
+        self.received = False
+
+
 class _SigintGuard:
     """Process-wide: while any user holds it, Ctrl-C inside a critical section is deferred to the
-    end of that section. Reference counted so several open writers and sets share one handler."""
+    end of that section; inside a noted section it is only recorded; inside an interruptible
+    section (nested in either) it raises at once. Reference counted so several open writers and
+    sets share one handler."""
 
     def __init__(self) -> None:
         self._users = 0
         self._depth = 0
         self._pending = False
+        self._notes: list[SigintNote] = []
         self._previous: Any = None
         self._lock = threading.Lock()
 
@@ -105,6 +115,8 @@ class _SigintGuard:
     def _handler(self, signum: int, frame: FrameType | None) -> None:
         if self._depth > 0:
             self._pending = True
+            for note in self._notes:
+                note.received = True
             return
         previous = self._previous
         if callable(previous):
@@ -128,6 +140,41 @@ class _SigintGuard:
             self._pending = False
             raise KeyboardInterrupt
 
+    @contextmanager
+    def noted(self) -> Iterator[SigintNote]:
+        """A section a Ctrl-C never leaves: it is recorded in the yielded note (and in every
+        enclosing note) instead of raised; an enclosing critical section still raises it."""
+        note = SigintNote()
+        if threading.current_thread() is not threading.main_thread():
+            yield note
+            return
+        self._depth += 1
+        self._notes.append(note)
+        try:
+            yield note
+        finally:
+            self._notes.remove(note)
+            self._depth -= 1
+            if self._depth == 0:
+                self._pending = False  # consumed by the note
+
+    @contextmanager
+    def interruptible(self) -> Iterator[None]:
+        """Inside a noted or critical section: a stretch where Ctrl-C raises KeyboardInterrupt at
+        once (and at entry, when one is pending); critical sections nested in it still defer."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        depth, notes = self._depth, self._notes
+        self._depth, self._notes = 0, []
+        try:
+            if self._pending:
+                self._pending = False
+                raise KeyboardInterrupt
+            yield
+        finally:
+            self._depth, self._notes = depth, notes
+
 
 SIGINT_GUARD = _SigintGuard()
 
@@ -140,6 +187,19 @@ def deferred_sigint() -> Iterator[None]:
     try:
         with SIGINT_GUARD.critical():
             yield
+    finally:
+        if guarded:
+            SIGINT_GUARD.release()
+
+
+@contextmanager
+def sigint_noted() -> Iterator[SigintNote]:
+    """A noted section (:meth:`_SigintGuard.noted`) with the handler installed for its
+    duration: a Ctrl-C inside it sets ``note.received`` and raises nothing."""
+    guarded = SIGINT_GUARD.acquire()
+    try:
+        with SIGINT_GUARD.noted() as note:
+            yield note
     finally:
         if guarded:
             SIGINT_GUARD.release()
@@ -346,6 +406,17 @@ class AtomicFile:
             log.warning("%s: cannot remove %s: %s", self.path, self.temp_path.name, err.strerror)
 
 
+def as_atomic(target: "str | Path | AtomicFile", mode: str = "wb", *, encoding: str | None = None,
+              newline: str | None = None) -> AtomicFile:
+    """``target`` itself when it is an open AtomicFile (e.g. staged in an OutputSet), else a new
+    AtomicFile for that final path."""
+    if isinstance(target, AtomicFile):
+        if target.file is None or target.state != "open":
+            raise InputError(f"{target.path}: expected an open AtomicFile (mode {mode!r})")
+        return target
+    return AtomicFile(target, mode, encoding=encoding, newline=newline)
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically; returns ``path``."""
     with AtomicFile(path, "wb") as f:
@@ -361,7 +432,14 @@ def atomic_write_text(path: str | Path, text: str, encoding: str = "utf-8") -> P
 def atomic_write_json(path: str | Path, data: Any, indent: int | None = 2,
                       default: Callable[[Any], Any] | None = None) -> Path:
     """Write ``data`` as JSON (``allow_nan=False``: NaN is not JSON) to ``path`` atomically."""
-    return atomic_write_text(path, json.dumps(data, indent=indent, default=default, allow_nan=False) + "\n")
+    return atomic_write_text(path, json_text(data, indent, default))
+
+
+def json_text(data: Any, indent: int | None = 2, default: Callable[[Any], Any] | None = None
+              ) -> str:
+    """The JSON text every JSON output gets: ``allow_nan=False`` (NaN is not JSON), a final
+    newline."""
+    return json.dumps(data, indent=indent, default=default, allow_nan=False) + "\n"
 
 
 def atomic_copy(src: str | Path, dst: str | Path) -> Path:
@@ -536,7 +614,70 @@ def _read_json_path(path: Path) -> dict[str, Any] | None:
 
 # --------------------------------------------------------------------------- a run's set of files
 
-class OutputSet:
+class Outputs:
+    """Where a run's files go, by name: :meth:`open` an AtomicFile, or use the helpers below.
+    :class:`Folder` commits each file on its own; :class:`OutputSet` stages them for one commit."""
+
+    folder: Path
+
+    def open(self, name: str, mode: str | None = "wb", *, encoding: str | None = None,
+             newline: str | None = None) -> AtomicFile:
+        raise NotImplementedError
+
+    def path(self, name: str) -> Path:
+        """The final path of ``name`` in the folder."""
+        if not _plain(name):
+            raise InputError(f"{self.folder}: output name must be a plain file name without a "
+                             f"leading dot, got {name!r}")
+        return self.folder / name
+
+    @contextmanager
+    def temp_path(self, name: str) -> Iterator[Path]:
+        """For a library that writes by file name: a temporary path committed as ``name`` when
+        the block ends normally, removed when it is left by an exception."""
+        with self.open(name, None) as f:
+            try:
+                yield f.temp_path
+            except OSError as err:
+                raise f.fail(err) from None
+
+    def write_bytes(self, name: str, data: bytes) -> Path:
+        with self.open(name, "wb") as f:
+            f.write(data)
+        return self.folder / name
+
+    def write_text(self, name: str, text: str, encoding: str = "utf-8") -> Path:
+        return self.write_bytes(name, text.encode(encoding))
+
+    def write_json(self, name: str, data: Any, indent: int | None = 2,
+                   default: Callable[[Any], Any] | None = None) -> Path:
+        """JSON as :func:`json_text` writes it."""
+        return self.write_text(name, json_text(data, indent, default))
+
+    def copy(self, src: str | Path, name: str) -> Path:
+        with self.temp_path(name) as tmp:
+            shutil.copyfile(src, tmp)
+        return self.folder / name
+
+
+class Folder(Outputs):
+    """A plain folder: every file is renamed into place when it is committed, on its own (no
+    lock, no set). For library callers that hand a folder path."""
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder)
+
+    def open(self, name: str, mode: str | None = "wb", *, encoding: str | None = None,
+             newline: str | None = None) -> AtomicFile:
+        return AtomicFile(self.path(name), mode, encoding=encoding, newline=newline)
+
+
+def as_outputs(out: "str | Path | Outputs") -> Outputs:
+    """An Outputs for ``out``: itself, or a :class:`Folder` of a path."""
+    return out if isinstance(out, Outputs) else Folder(out)
+
+
+class OutputSet(Outputs):
     """The files one run writes into ``folder``, committed together (see the module docstring).
 
     Args:
@@ -577,12 +718,18 @@ class OutputSet:
         self._open: dict[str, list[AtomicFile]] = {}
         self._guarded = False
         self._entered = False
+        self._created: list[Path] = []
         for name in self.owned:
             self._check_name(name)
 
     # -- lifetime
 
     def __enter__(self) -> "OutputSet":
+        self._created = []  # folders this set creates (deepest first): removed again on abort
+        parent = self.folder
+        while not parent.exists() and parent != parent.parent:
+            self._created.append(parent)
+            parent = parent.parent
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
         except OSError as err:
@@ -594,6 +741,7 @@ class OutputSet:
             self._recover()
         except BaseException:
             self.lock.release()
+            self._remove_created()
             raise
         self._guarded = SIGINT_GUARD.acquire()
         self._entered = True
@@ -609,6 +757,8 @@ class OutputSet:
                     self.abort()
         finally:
             self._close()
+            if not self.committed:
+                self._remove_created()
 
     def _close(self) -> None:
         if self._guarded:
@@ -617,11 +767,16 @@ class OutputSet:
         self.lock.release()
         self._entered = False
 
+    def _remove_created(self) -> None:
+        """A run that committed nothing leaves no folder it created (when they are empty)."""
+        for folder in self._created:
+            try:
+                folder.rmdir()
+            except OSError:
+                return
+
     def _check_name(self, name: str) -> None:
-        if (not isinstance(name, str) or not name or Path(name).name != name or name.startswith(".")
-                or name in (".", "..")):
-            raise InputError(f"{self.folder}: output name must be a plain file name without a "
-                             f"leading dot, got {name!r}")
+        self.path(name)
 
     def _check_usable(self, name: str) -> None:
         if not self._entered:
@@ -631,11 +786,6 @@ class OutputSet:
         self._check_name(name)
 
     # -- staging files
-
-    def path(self, name: str) -> Path:
-        """The final path of ``name`` in the folder."""
-        self._check_name(name)
-        return self.folder / name
 
     def open(self, name: str, mode: str | None = "wb", *, encoding: str | None = None,
              newline: str | None = None) -> AtomicFile:
@@ -659,34 +809,6 @@ class OutputSet:
         if f in opened:
             opened.remove(f)
 
-    @contextmanager
-    def temp_path(self, name: str) -> Iterator[Path]:
-        """For a library that writes by file name: a temporary path staged as ``name`` when the
-        block ends normally, removed when it is left by an exception."""
-        with self.open(name, None) as f:
-            try:
-                yield f.temp_path
-            except OSError as err:
-                raise f.fail(err) from None
-
-    def write_bytes(self, name: str, data: bytes) -> Path:
-        with self.open(name, "wb") as f:
-            f.write(data)
-        return self.folder / name
-
-    def write_text(self, name: str, text: str, encoding: str = "utf-8") -> Path:
-        return self.write_bytes(name, text.encode(encoding))
-
-    def write_json(self, name: str, data: Any, indent: int | None = 2,
-                   default: Callable[[Any], Any] | None = None) -> Path:
-        return self.write_text(name, json.dumps(data, indent=indent, default=default,
-                                                allow_nan=False) + "\n")
-
-    def copy(self, src: str | Path, name: str) -> Path:
-        with self.temp_path(name) as tmp:
-            shutil.copyfile(src, tmp)
-        return self.folder / name
-
     @property
     def staged(self) -> list[str]:
         """Names staged so far (sorted)."""
@@ -702,7 +824,7 @@ class OutputSet:
         if not self._entered:
             raise OutputError(f"{self.folder}: the output set is not open (use it in a with block)")
         if self.committed:
-            return [self.folder / n for n in self.staged]
+            raise OutputError(f"{self.folder}: the output set was already committed")
         with SIGINT_GUARD.critical():
             for name, files in list(self._open.items()):
                 for f in list(files):
@@ -723,11 +845,16 @@ class OutputSet:
                        "manifest": manifest if self.write_manifest else None}
             try:
                 atomic_write_json(self.journal_path, journal)
-                self._apply(journal)
             except OutputError:
-                self.abort()
+                self.abort()  # nothing moved: the earlier set stays
                 raise
             self.committed = True
+            self._staged.clear()
+            try:
+                self._apply(journal)
+            except OutputError as err:  # the journal stands: the next run completes the commit
+                raise OutputError(f"{err} (the commit of {self.folder} is completed by the next "
+                                  f"run into it)") from None
         return [self.folder / n for n in sorted(new)]
 
     def abort(self) -> None:
@@ -791,6 +918,16 @@ class OutputSet:
                         "(%s)", self.folder, len(removed), ", ".join(p.name for p in removed))
 
 
+def recover_folder(folder: str | Path, owned: Iterable[str] = (), label: str = "da4ad") -> None:
+    """Take the folder's lock and do what :class:`OutputSet` does on entry (complete a commit a
+    killed run left, remove stale temporary files), then release it; writes nothing else."""
+    outputs = OutputSet(folder, owned=owned, label=label)
+    if not outputs.folder.is_dir():
+        return
+    with outputs.lock:
+        outputs._recover()
+
+
 def _plain(name: str, hidden: bool = False) -> bool:
     return (isinstance(name, str) and bool(name) and Path(name).name == name
             and name not in (".", "..") and (hidden or not name.startswith(".")))
@@ -805,7 +942,7 @@ def _unlink_quiet(path: Path) -> None:
         log.warning("%s: cannot remove: %s", path, err.strerror)
 
 
-__all__ = ["AtomicFile", "FolderLock", "OutputSet", "SIGINT_GUARD", "PARTIAL_SUFFIX",
-           "atomic_copy", "atomic_path", "atomic_write_bytes", "atomic_write_json",
-           "atomic_write_text", "deferred_sigint", "fsync_dir", "output_error", "parse_temp_name",
+__all__ = ["AtomicFile", "Folder", "FolderLock", "OutputSet", "Outputs", "as_outputs", "SIGINT_GUARD", "PARTIAL_SUFFIX",
+           "as_atomic", "atomic_copy", "atomic_path", "atomic_write_bytes", "atomic_write_json",
+           "atomic_write_text", "deferred_sigint", "json_text", "recover_folder", "sigint_noted", "SigintNote", "fsync_dir", "output_error", "parse_temp_name",
            "remove_stale_temps", "temp_path_for"]

@@ -40,7 +40,7 @@ from . import ros_convert as C
 from . import schemas as S
 from .errors import InputError, LogError, OutputError
 from .geodesy import DATUM_METADATA, Datum, enu_to_geodetic
-from .outputs import PARTIAL_SUFFIX, SIGINT_GUARD as _GUARD, AtomicFile
+from .outputs import PARTIAL_SUFFIX, SIGINT_GUARD as _GUARD, AtomicFile, as_atomic
 from .records import (CameraFrame, CameraInfo, GnssFix, ImuSample, LidarScan, PoseStamped,
                       StaticTransform)
 
@@ -49,14 +49,6 @@ TF_STATIC_TOPIC = "/tf_static"
 LIBRARY = "da4ad-fusion io"
 
 Target = str | Path | AtomicFile  # a final path, or a (staged) AtomicFile opened "wb" / "w"
-
-
-def _target(path: Target, mode: str, encoding: str | None = None) -> AtomicFile:
-    if isinstance(path, AtomicFile):
-        if path.file is None or path.state != "open":
-            raise InputError(f"{path.path}: the writer needs an open AtomicFile (mode {mode!r})")
-        return path
-    return AtomicFile(path, mode, encoding=encoding, newline="\n" if mode == "w" else None)
 
 
 # --------------------------------------------------------------------------- MCAP writers
@@ -78,7 +70,7 @@ class _McapFile:
                              f"{compression!r}")
         if chunk_size <= 0:
             raise InputError(f"{kind}: chunk_size must be > 0 bytes, got {chunk_size}")
-        self._file = _target(path, "wb")
+        self._file = as_atomic(path, "wb")
         self.path = self._file.path
         self.partial_path = self._file.temp_path
         self._stream = self._file.file
@@ -385,7 +377,7 @@ class TumWriter:
     OutputSet opened in text mode ``"w"``."""
 
     def __init__(self, path: Target) -> None:
-        self._target = _target(path, "w", encoding="ascii")
+        self._target = as_atomic(path, "w", encoding="ascii", newline="\n")
         self.path = self._target.path
         self.partial_path = self._target.temp_path
         self._file = self._target.file
