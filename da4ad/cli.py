@@ -2,15 +2,21 @@
 
 Errors a user can cause (Da4adError) print as one line ``da4ad: error: ...`` and exit 2; Ctrl-C
 exits 130 after the outputs written so far have been closed validly.
+
+Arguments are checked before any work or output: every numeric option by its argparse type
+(finite, in range; a bad one is one line ``da4ad COMMAND: error: argument ...`` and exit 2),
+then the order of time windows and the existence of every input file or folder (one line
+``da4ad: error: ...``, exit 2), so that a bad command line leaves nothing behind.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, NoReturn, Sequence
 
 from da4ad import __version__
 from da4ad.io.errors import Da4adError
@@ -19,11 +25,47 @@ from da4ad.runtime import retain_freed_memory
 Command = Callable[[argparse.Namespace], int]
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its error on one line (the usage is one ``--help`` away)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _ranged(integer: bool = False, ge: float | None = None, gt: float | None = None,
+            unit: str = "") -> Callable[[str], float | int]:
+    """An argparse type: a finite number (an integer when ``integer``) >= ``ge`` / > ``gt``."""
+    kind = "an integer" if integer else "a finite number"
+    bound = f" >= {ge:g}" if ge is not None else f" > {gt:g}" if gt is not None else ""
+    expected = f"expected {kind}{' of ' + unit if unit else ''}{bound}"
+
+    def parse(text: str) -> float | int:
+        try:
+            value: float | int = int(text) if integer else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{expected}, got {text!r}") from None
+        if not math.isfinite(value) or (ge is not None and value < ge) or (gt is not None and value <= gt):
+            raise argparse.ArgumentTypeError(f"{expected}, got {text!r}")
+        return value
+
+    parse.__name__ = "integer" if integer else "number"
+    return parse
+
+
+_count = _ranged(integer=True, ge=1)  # strides, frames, iterations
+_seed = _ranged(integer=True, ge=0)  # numpy's seeds are non-negative
+_seconds = _ranged(ge=0.0, unit="seconds")
+_positive_seconds = _ranged(gt=0.0, unit="seconds")
+
+
 def _int_list(text: str) -> list[int]:
     try:
-        return [int(part) for part in text.split(",") if part.strip()]
+        values = [int(part) for part in text.split(",") if part.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated trial indices like 0,1,4; got {text!r}") from None
+    if not values or min(values) < 0 or len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(f"expected distinct trial indices >= 0 like 0,1,4; got {text!r}")
+    return values
 
 
 def _name_list(text: str) -> list[str]:
@@ -65,6 +107,24 @@ def _float_pair(text: str) -> tuple[float, float]:
         a, b = (float(part) for part in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected two comma-separated numbers like 0.05,0.05; got {text!r}") from None
+    if not (math.isfinite(a) and math.isfinite(b)):
+        raise argparse.ArgumentTypeError(f"expected two finite numbers, got {text!r}")
+    return a, b
+
+
+def _drift_pair(text: str) -> tuple[float, float]:
+    """--prior-drift M,DEG: two finite densities >= 0."""
+    a, b = _float_pair(text)
+    if a < 0 or b < 0:
+        raise argparse.ArgumentTypeError(f"expected two densities >= 0 like 0.05,0.05; got {text!r}")
+    return a, b
+
+
+def _segment(text: str) -> tuple[float, float]:
+    """--segment U0,U1: fractions of the route, 0 <= U0 < U1 <= 1."""
+    a, b = _float_pair(text)
+    if not 0.0 <= a < b <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected fractions 0 <= U0 < U1 <= 1 like 0.7,1.0; got {text!r}")
     return a, b
 
 
@@ -197,10 +257,53 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
 def _stamp_list(text: str) -> list[int]:
     try:
-        return [int(part) for part in text.split(",") if part.strip()]
+        values = [int(part) for part in text.split(",") if part.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated int ns stamps like 1773144087200000000; "
                                          f"got {text!r}") from None
+    if not values or min(values) < 0:
+        raise argparse.ArgumentTypeError(f"expected stamps >= 0 (int ns) like 1773144087200000000; got {text!r}")
+    return values
+
+
+# Inputs each command reads: (argument dest, "file" | "dir"), checked to exist before any work.
+_INPUTS: dict[str, tuple[tuple[str, str], ...]] = {
+    "simulate": (("config", "file"),),
+    "train": (("data_dir", "dir"), ("config", "file")),
+    "calibrate": (("data_dir", "dir"), ("calibration_data", "dir"), ("weights", "file"), ("config", "file")),
+    "build-map": (("mapping_log", "file"), ("config", "file"), ("weights", "file")),
+    "localize": (("log", "file"), ("map", "file"), ("config", "file"), ("weights", "file")),
+    "evaluate": (("data_dir", "dir"), ("map", "file"), ("map_fps", "file"), ("config", "file"),
+                 ("weights", "file"), ("route_log", "file")),
+    "replay": (("log", "file"), ("map", "file"), ("config", "file"), ("weights", "file")),
+    "tune": (("logs", "file"), ("map", "file"), ("config", "file"), ("weights", "file")),
+    "visualize": (("log", "file"), ("map", "file"), ("map_log", "file"), ("config", "file"),
+                  ("weights", "file")),
+}
+# Time windows: (start dest, end dest, the flags as the user typed them).
+_WINDOWS = {"replay": ("start", "end", "--start", "--end"), "tune": ("start_s", "end_s", "--start-s", "--end-s")}
+
+
+def check_arguments(args: argparse.Namespace) -> str:
+    """"" when the parsed arguments can be run, else the one-line reason: a time window that
+    ends before it starts (in seconds, as typed), or an input file or folder that is missing."""
+    window = _WINDOWS.get(args.command)
+    if window is not None:
+        start, end = getattr(args, window[0]), getattr(args, window[1])
+        if start is not None and end is not None and end <= start:
+            return f"{window[3]} {end:g} s is not after {window[2]} {start:g} s"
+    for dest, kind in _INPUTS.get(args.command, ()):
+        value = getattr(args, dest, None)
+        for item in value if isinstance(value, list) else [value]:
+            if item is None:
+                continue
+            path, flag = Path(item), dest.upper() if dest in ("log", "logs", "data_dir", "mapping_log") \
+                else "--" + dest.replace("_", "-")
+            if kind == "file" and not path.is_file():
+                return f"{path}: {'not a file' if path.exists() else 'no such file'} ({flag})"
+            if kind == "dir" and not path.is_dir():
+                return f"{path}: {'not a folder' if path.exists() else 'no such folder'} ({flag})"
+    return ""
 
 
 def cmd_visualize(args: argparse.Namespace) -> int:
@@ -213,7 +316,7 @@ def cmd_visualize(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="da4ad", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="da4ad", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"da4ad-fusion {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -222,11 +325,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out_dir", help="output folder: one .mcap per trial and manifest.json")
     p.add_argument("--config", help="simulator YAML (default: the packaged configs/sim/default.yaml)")
     p.add_argument("--trials", type=_int_list, help="trial indices, e.g. 0,1 (default: all)")
-    p.add_argument("--duration", type=float, help="seconds per trial (default: the whole route)")
+    p.add_argument("--duration", type=_positive_seconds, help="seconds per trial (default: the whole route)")
     p.add_argument("--cameras", type=_name_list, help="camera names or a set, e.g. front or rig3")
-    p.add_argument("--segment", type=_float_pair, metavar="U0,U1",
+    p.add_argument("--segment", type=_segment, metavar="U0,U1",
                    help="only this part of the route, as fractions of its length (e.g. 0.7,1.0)")
-    p.add_argument("--seed", type=int, help="override the config's seed")
+    p.add_argument("--seed", type=_seed, help="override the config's seed")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_simulate)
 
@@ -253,7 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="training YAML (default: the packaged configs/visual_meas/train.yaml)")
     p.add_argument("--work-dir", help="cache, checkpoints and loss log (default: DATA_DIR/da4ad_train/OUT stem)")
     p.add_argument("--resume", action="store_true", help="continue from the work folder's checkpoint")
-    p.add_argument("--iterations", type=int, help="override the config's iterations")
+    p.add_argument("--iterations", type=_count, help="override the config's iterations")
     p.add_argument("--device", help="cpu, cuda or auto (override the config)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
@@ -279,7 +382,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="mapping YAML (default: the packaged configs/visual_meas/mapping.yaml)")
     p.add_argument("--cameras", type=_name_list, help="camera names or rig3 (default: the config's)")
     p.add_argument("--keypoints", choices=["wfps", "fps", "topk", "random"], help="keypoint selection")
-    p.add_argument("--spacing", type=float, help="metres between map frames")
+    p.add_argument("--spacing", type=_ranged(gt=0.0, unit="metres"), help="metres between map frames")
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
     p.add_argument("--overwrite", action="store_true", help="replace a file at OUT that is not a map")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -290,13 +393,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--map", required=True, help="map database")
     p.add_argument("--out", required=True, help="output folder: localize.csv and summary.json")
     p.add_argument("--cameras", type=_name_list, help="camera names or rig3 (default: the map's first)")
-    p.add_argument("--prior-drift", type=_float_pair, metavar="M,DEG",
+    p.add_argument("--prior-drift", type=_drift_pair, metavar="M,DEG",
                    help="random-walk density of the prior error, m/sqrt(s),deg/sqrt(s) (default 0.05,0.05)")
     p.add_argument("--prior-mode", choices=["random_walk", "chained"], default="random_walk",
                    help="ground truth + drifting error, or the previous estimate + noisy increments")
-    p.add_argument("--tau", type=float, help="Gauss-Markov time constant of the drift, s (0: pure random walk)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the prior error")
-    p.add_argument("--stride", type=int, default=1, help="localize every n-th frame")
+    p.add_argument("--tau", type=_ranged(unit="seconds"),
+                   help="Gauss-Markov time constant of the drift, s (0: pure random walk)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the prior error")
+    p.add_argument("--stride", type=_count, default=1, help="localize every n-th frame")
     p.add_argument("--config", help="localizer YAML (default: the packaged configs/visual_meas/localizer.yaml)")
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -310,8 +414,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="evaluation YAML (default: the packaged configs/visual_meas/evaluate.yaml)")
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
     p.add_argument("--trials", type=_int_list, help="online trials, e.g. 1,2 (default: all but 0)")
-    p.add_argument("--frame-stride", type=int, help="every n-th held-out frame")
-    p.add_argument("--max-frames-per-trial", type=int, help="cap per trial")
+    p.add_argument("--frame-stride", type=_count, help="every n-th held-out frame")
+    p.add_argument("--max-frames-per-trial", type=_count, help="cap per trial")
     p.add_argument("--no-table2", action="store_true", help="skip the WFPS/FPS x weighted/reduce table")
     p.add_argument("--methods", type=_name_list, help="e.g. da4ad_1cam,sift_1cam (default: the config's)")
     p.add_argument("--prior", choices=["chained", "uniform"],
@@ -329,8 +433,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override the config's estimator (smoother with the default preset: the "
                         "smoother preset, which models the measurement errors as white)")
     p.add_argument("--cameras", type=_name_list, help="camera names or rig3 (default: the config's)")
-    p.add_argument("--start", type=float, help="seconds after the log's start to begin")
-    p.add_argument("--end", type=float, help="seconds after the log's start to stop")
+    p.add_argument("--start", type=_seconds, help="seconds after the log's start to begin")
+    p.add_argument("--end", type=_positive_seconds, help="seconds after the log's start to stop")
     p.add_argument("--recover", action="store_true", help="salvage what a damaged log holds")
     p.add_argument("--baseline", action="store_true", help="also score the SIFT + PnP baseline")
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
@@ -343,8 +447,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="replay YAML (default: the packaged one)")
     p.add_argument("--base", help="base fusion preset or YAML (default: the replay config's)")
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
-    p.add_argument("--start-s", type=float, help="use each log from this many seconds after its start")
-    p.add_argument("--end-s", type=float, help="... up to this many seconds (e.g. the training segment only)")
+    p.add_argument("--start-s", type=_seconds, help="use each log from this many seconds after its start")
+    p.add_argument("--end-s", type=_positive_seconds,
+                   help="... up to this many seconds (e.g. the training segment only)")
     p.add_argument("--keep-imu", action="store_true",
                    help="search only the DA4AD inflation and gate; keep the base config's IMU densities")
     p.add_argument("--error-state", action="store_true",
@@ -357,12 +462,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--map", required=True, help="map database (from build-map)")
     p.add_argument("--out", required=True, help="output folder for the PNGs")
     which = p.add_mutually_exclusive_group()
-    which.add_argument("--frames", type=int, default=4, help="frames evenly spaced over the log (default 4)")
+    which.add_argument("--frames", type=_count, default=4, help="frames evenly spaced over the log (default 4)")
     which.add_argument("--stamps", type=_stamp_list, help="comma-separated stamps (int ns): the first frame at "
                        "or after each")
     p.add_argument("--camera", default="front", help="camera name (default: front)")
     p.add_argument("--map-log", help="the mapping log for the map images (default: found beside the map or LOG)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the prior offsets")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the prior offsets")
     p.add_argument("--config", help="localizer YAML (default: the packaged configs/visual_meas/localizer.yaml)")
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
     p.set_defaults(func=cmd_visualize)
@@ -375,6 +480,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     func: Command = args.func
+    problem = check_arguments(args)
+    if problem:
+        print(f"da4ad: error: {problem}", file=sys.stderr)
+        return 2
     retain_freed_memory()  # fewer page faults per frame in torch's hot loops (da4ad/runtime.py)
     try:
         return func(args)

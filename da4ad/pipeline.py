@@ -18,8 +18,9 @@ pitch): a car on a mapped road points along it. No global state; logging through
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -32,8 +33,8 @@ from scipy.spatial.transform import Rotation
 from da4ad.fusion.config import FusionConfig, load_fusion_config
 from da4ad.fusion.estimator import Estimator, make_estimator
 from da4ad.io.config import StrictModel, load_config, packaged_config
-from da4ad.io.errors import InputError
-from da4ad.io.records import CameraFrame, FusedState, GnssFix, ImuSample, VisualMeasurement
+from da4ad.io.errors import InputError, LogError
+from da4ad.io.records import CameraFrame, CameraInfo, FusedState, GnssFix, ImuSample, VisualMeasurement
 from da4ad.io.topics import TopicConfig
 from da4ad.visual_meas.baseline import SiftBaseline
 from da4ad.visual_meas.localizer import Localizer, LocalizerConfig, load_localizer_config
@@ -71,6 +72,45 @@ class ReplayConfig(StrictModel):
     max_camera_gap_factor: float = Field(1.5, gt=1.0)  # a frame gap over this x period = missing frames
     topics: TopicConfig = TopicConfig()
     outputs: OutputConfig = OutputConfig()
+
+
+def log_window(log_path: str | Path, start_ns: int | None, end_ns: int | None,
+               start_s: float | None, end_s: float | None) -> tuple[int | None, int | None]:
+    """[start, end) log times (ns) of a window given in seconds after the first message of a log
+    spanning [start_ns, end_ns]; None where not given. InputError for a non-finite, negative or
+    empty window (in seconds); LogError naming the log's span when the window starts past its end."""
+    for name, value in (("start", start_s), ("end", end_s)):
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise InputError(f"{log_path}: window {name} must be a finite number of seconds >= 0, got {value}")
+    if start_s is not None and end_s is not None and end_s <= start_s:
+        raise InputError(f"{log_path}: window end {end_s:g} s is not after its start {start_s:g} s")
+    if start_s is None and end_s is None:
+        return None, None
+    if start_ns is None or end_ns is None:
+        raise LogError(f"{log_path}: the log holds no messages; no window of it can be replayed")
+    span_s = (end_ns - start_ns) / 1e9
+    if start_s is not None and start_s >= span_s:
+        raise LogError(f"{log_path}: the window starts at {start_s:g} s, past the log's end (the log spans "
+                       f"0 to {span_s:.3f} s)")
+    return (None if start_s is None else start_ns + int(round(start_s * 1e9)),
+            None if end_s is None else start_ns + int(round(end_s * 1e9)))
+
+
+def check_camera_inputs(log_path: str | Path, channels: Mapping[str, object],
+                        camera_infos: Mapping[str, CameraInfo], config: ReplayConfig) -> None:
+    """Every configured camera has a camera_info in the log and a mounting (a /tf_static
+    transform base_link -> its frame); LogError naming the log and the topic otherwise."""
+    topics = config.topics
+    for cam in config.cameras:
+        info = camera_infos.get(cam)
+        if info is None:
+            topic = topics.camera_info.format(camera=cam)
+            state = "has no readable message" if topic in channels else "is not in the log"
+            raise LogError(f"{log_path}: topic {topic} (camera_info of camera {cam!r}) {state}")
+        if not np.all(np.isfinite(np.asarray(info.T_body_camera, dtype=float))):
+            state = "has no transform" if topics.tf_static in channels else "is not in the log, so there is no transform"
+            raise LogError(f"{log_path}: topic {topics.tf_static} {state} base_link -> {info.frame_id} "
+                           f"(the mounting of camera {cam!r})")
 
 
 def preset_path(kind: str, name_or_path: str) -> Path:
@@ -119,6 +159,13 @@ def world_covariance(meas: VisualMeasurement) -> np.ndarray:
     return J @ meas.covariance @ J.T
 
 
+def _prior3(prior: np.ndarray | None) -> np.ndarray:
+    """(x, y, yaw) of a prior T_world_body (zeros when there is none)."""
+    if prior is None:
+        return np.zeros(3)
+    return np.array([prior[0, 3], prior[1, 3], np.arctan2(prior[1, 0], prior[0, 0])])
+
+
 class MapHeightMap:
     """Road height from the map: a plane fitted to the body positions of the nearest map frames
     (the mapping car rode on the road), its slope as the gradient. Satisfies fusion's HeightMap."""
@@ -161,6 +208,7 @@ class PipelineCounters:
     camera_epochs: int = 0
     missing_camera_frames: int = 0  # frames absent from the stream (gaps) or from a rig epoch
     undecodable_images: int = 0
+    image_mismatches: int = 0  # frames skipped: size, encoding or colour unlike their camera_info / stream
     no_prior: int = 0  # camera epochs before any prior existed (no GNSS fix yet, no estimate)
     prior_errors: int = 0  # the estimator could not give a prior at the frame time
     na_reasons: dict[str, int] = field(default_factory=dict)
@@ -184,6 +232,7 @@ class Pipeline:
         self._last_frame_ns: int | None = None
         self._period_ns: int | None = None
         self._newest_imu_ns: int | None = None
+        self._streams: dict[str, tuple[str, bool]] = {}  # camera -> (encoding, grey) of its first usable image
 
     @classmethod
     def from_config(cls, config: ReplayConfig | str | Path | None, map_path: str | Path,
@@ -233,8 +282,16 @@ class Pipeline:
         self.counters.camera_epochs += 1
         self._count_gaps(stamp)
         self.counters.missing_camera_frames += missing
+        problems = [(f, self._image_mismatch(f)) for f in frames]
+        bad = [f"{f.camera}: {why}" for f, why in problems if why]
+        self.counters.image_mismatches += len(bad)
+        frames = [f for f, why in problems if not why]
         prior, why = self._prior(stamp)
-        if prior is None:
+        if not frames:
+            meas = VisualMeasurement.unavailable(
+                stamp, _prior3(prior), "image does not match its camera (" + "; ".join(bad) + ")",
+                tuple(f.camera for f, _ in problems))
+        elif prior is None:
             meas = VisualMeasurement.unavailable(stamp, np.zeros(3), why, tuple(f.camera for f in frames))
         else:
             meas = self.localizer.localize(frames, prior)
@@ -249,9 +306,7 @@ class Pipeline:
         self.counters.undecodable_images += 1
         self._count_gaps(stamp_ns)
         prior, _ = self._prior(stamp_ns)
-        p3 = np.zeros(3) if prior is None else np.array(
-            [prior[0, 3], prior[1, 3], np.arctan2(prior[1, 0], prior[0, 0])])
-        meas = VisualMeasurement.unavailable(stamp_ns, p3, reason)
+        meas = VisualMeasurement.unavailable(stamp_ns, _prior3(prior), reason)
         self._emit(meas)
         return meas
 
@@ -265,6 +320,26 @@ class Pipeline:
         self.localizer.close()
 
     # ---- internals ------------------------------------------------------------------------------
+    def _image_mismatch(self, frame: CameraFrame) -> str:
+        """"" when the frame may be used with its CameraInfo, else why not: its size is not the
+        camera_info's (intrinsics for another resolution), or its encoding or colour differs from
+        the first usable image of its camera (a grey or re-encoded frame in a colour stream)."""
+        info = frame.info
+        if info is None:
+            return "no camera_info for this camera"
+        img = np.asarray(frame.image)
+        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            return f"image is not 8-bit RGB ({img.shape} {img.dtype})"
+        if img.shape[:2] != (int(info.height), int(info.width)):
+            return f"image {img.shape[1]}x{img.shape[0]}, camera_info {info.width}x{info.height}"
+        grey = bool(np.array_equal(img[..., 0], img[..., 1]) and np.array_equal(img[..., 1], img[..., 2]))
+        first = self._streams.setdefault(frame.camera, (frame.encoding, grey))
+        if frame.encoding and first[0] and frame.encoding != first[0]:
+            return f"encoding {frame.encoding!r}, the camera's stream is {first[0]!r}"
+        if grey and not first[1]:
+            return "grey image, the camera's stream is colour"
+        return ""
+
     def _count_gaps(self, stamp: int) -> None:
         """Missing frames: gaps over max_camera_gap_factor x the camera period (the smallest
         interval seen so far)."""

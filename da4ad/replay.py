@@ -33,7 +33,8 @@ from da4ad.io.records import (CameraFrame, DecodeFailure, FusedState, GnssFix, I
 from da4ad.io.writer import FoxgloveWriter, LogWriter, TumWriter
 
 from .foxglove import FoxgloveOutput
-from .pipeline import Pipeline, ReplayConfig, measured_pose, world_covariance
+from .pipeline import (Pipeline, ReplayConfig, check_camera_inputs, log_window, measured_pose,
+                       world_covariance)
 from .report import PLOT_FILES, ReplayRecord, interruption_reason, write_report
 
 log = logging.getLogger(__name__)
@@ -103,14 +104,13 @@ def main(log_path: str | Path, map_path: str | Path, out_dir: str | Path,
                        f"(cameras {config.cameras}); it has: {', '.join(sorted(channels))}")
     if topics.imu not in channels:
         raise LogError(f"{log_path}: IMU topic {topics.imu} not in the log")
+    check_camera_inputs(log_path, channels, reader.camera_infos(), config)
     wanted = [topics.imu, *image_topics]
     has_gnss = topics.gnss in channels
     has_truth = topics.ground_truth in channels
     wanted += [topics.gnss] * has_gnss + [topics.ground_truth] * has_truth
     info = reader.summary()
-    t0_log = info.start_ns or 0
-    start_ns = None if start_s is None else t0_log + int(start_s * 1e9)
-    end_ns = None if end_s is None else t0_log + int(end_s * 1e9)
+    start_ns, end_ns = log_window(log_path, info.start_ns, info.end_ns, start_s, end_s)
 
     pipe = Pipeline.from_config(config, map_path, weights)
     rec = Recorder()

@@ -21,7 +21,7 @@ from da4ad.io.errors import LogError
 from da4ad.io.reader import LogReader
 from da4ad.io.records import GnssFix, ImuSample, PoseStamped, VisualMeasurement
 
-from .pipeline import MapHeightMap, Pipeline, ReplayConfig, preset_path
+from .pipeline import MapHeightMap, Pipeline, ReplayConfig, check_camera_inputs, log_window, preset_path
 from .replay import feed_log
 
 log = logging.getLogger(__name__)
@@ -34,12 +34,12 @@ def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
     window [start_s, end_s) s after its first message (default: all of it)."""
     topics = config.topics
     reader = LogReader(log_path, bad_messages="report")
-    t0 = reader.summary().start_ns or 0
-    start_ns = None if start_s is None else t0 + int(round(start_s * 1e9))
-    end_ns = None if end_s is None else t0 + int(round(end_s * 1e9))
+    info = reader.summary()
+    start_ns, end_ns = log_window(log_path, info.start_ns, info.end_ns, start_s, end_s)
     channels = reader.channels()
     if topics.ground_truth not in channels:
         raise LogError(f"{log_path}: tuning needs ground truth on {topics.ground_truth}")
+    check_camera_inputs(log_path, channels, reader.camera_infos(), config)
     wanted = [topics.imu, *(topics.image.format(camera=c) for c in config.cameras),
               topics.ground_truth] + ([topics.gnss] if topics.gnss in channels else [])
     pipe = Pipeline.from_config(config, map_path, weights)

@@ -61,12 +61,15 @@ class CameraInfo:
 
 @dataclass(frozen=True, slots=True)
 class CameraFrame:
-    """One image. image: (H, W, 3) uint8 RGB; camera: the CameraInfo.name it came from."""
+    """One image. image: (H, W, 3) uint8 RGB; camera: the CameraInfo.name it came from;
+    encoding: how the log stored it (a CompressedImage's format, a RawImage's encoding; "" when
+    not from a log)."""
 
     stamp_ns: int
     camera: str
     image: np.ndarray
     info: CameraInfo | None = None
+    encoding: str = ""
 
 
 @dataclass(frozen=True, slots=True)

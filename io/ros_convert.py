@@ -565,16 +565,17 @@ def _decode_image_bytes(buf: np.ndarray | bytes, what: str) -> np.ndarray:
 
 
 def _camera_frame(stamp: int, frame_id: str, image: np.ndarray,
-                  ctx: DecodeContext) -> CameraFrame:
+                  ctx: DecodeContext, encoding: str = "") -> CameraFrame:
     name = camera_name_from_frame(frame_id)
-    return CameraFrame(stamp, name, image, ctx.camera_infos.get(name))
+    return CameraFrame(stamp, name, image, ctx.camera_infos.get(name), encoding)
 
 
 def decode_compressed_image(data: bytes, log_time: int, ctx: DecodeContext) -> CameraFrame:
     """sensor_msgs/CompressedImage -> CameraFrame with an RGB uint8 (H, W, 3) image."""
     msg = _deserialize(data, S.COMPRESSED_IMAGE)
     image = _decode_image_bytes(msg.data, "CompressedImage")
-    return _camera_frame(_header_stamp(msg.header, log_time), msg.header.frame_id, image, ctx)
+    return _camera_frame(_header_stamp(msg.header, log_time), msg.header.frame_id, image, ctx,
+                         str(msg.format))
 
 
 def camera_info_record(name: str, frame_id: str, width: int, height: int, K: np.ndarray,
@@ -690,7 +691,8 @@ def _fox_parse(data: bytes, name: str) -> Any:
 def decode_fox_compressed_image(data: bytes, log_time: int, ctx: DecodeContext) -> CameraFrame:
     msg = _fox_parse(data, S.FOXGLOVE_COMPRESSED_IMAGE)
     image = _decode_image_bytes(msg.data, "foxglove.CompressedImage")
-    return _camera_frame(_fox_stamp(msg.timestamp, log_time), msg.frame_id, image, ctx)
+    return _camera_frame(_fox_stamp(msg.timestamp, log_time), msg.frame_id, image, ctx,
+                         str(msg.format))
 
 
 _RAW_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8UC1": 1, "8UC3": 3}
@@ -719,7 +721,7 @@ def decode_fox_raw_image(data: bytes, log_time: int, ctx: DecodeContext) -> Came
     elif ch == 1:
         img = np.repeat(img, 3, axis=2)
     return _camera_frame(_fox_stamp(msg.timestamp, log_time), msg.frame_id,
-                         np.ascontiguousarray(img), ctx)
+                         np.ascontiguousarray(img), ctx, enc)
 
 
 def decode_fox_location_fix(data: bytes, log_time: int, ctx: DecodeContext) -> GnssFix:

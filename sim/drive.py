@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -223,16 +224,19 @@ def main(cfg: SimConfig, out_dir: Path, trials: list[int] | None = None,
     """Simulate the selected trials (default: all) into ``out_dir``; returns the manifest path.
     Logs that already exist with the same settings (fingerprint in their metadata) are kept."""
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     trials = list(range(len(cfg.trials))) if trials is None else trials
     cam_names = cfg.resolve_cameras(cameras)
+    for index in trials:
+        if not 0 <= index < len(cfg.trials):
+            raise ConfigError(f"--trials: no trial {index}; the config has {len(cfg.trials)} (0..{len(cfg.trials) - 1})")
+    if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
+        raise ConfigError(f"--duration: expected a finite number of seconds > 0, got {duration_s}")
+    out_dir.mkdir(parents=True, exist_ok=True)  # only once the arguments are known to be good
     world = build_world(cfg)
     renderer = None
     summaries: list[TrialSummary] = []
     manifest_path = out_dir / "manifest.json"
     for index in trials:
-        if not 0 <= index < len(cfg.trials):
-            raise ConfigError(f"--trials: no trial {index}; the config has {len(cfg.trials)} (0..{len(cfg.trials) - 1})")
         trial = cfg.trials[index]
         path = out_dir / f"{index:02d}_{trial.name}.mcap"
         fp = _fingerprint(cfg, index, cam_names, duration_s, segment)

@@ -283,7 +283,6 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
     from .mapping import main as build_map
 
     data_dir, map_path, out_dir = Path(data_dir), Path(map_path), Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     weights = Path(weights) if weights is not None else default_weights_path()
     info = read_sidecar(weights)
     split = conf.split or weights_split(info)
@@ -313,6 +312,7 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
         locs["da4ad_3cam"] = (Localizer(db, weights, lconf.model_copy(update={"cameras": list(conf.rig)})),
                               list(conf.rig), None)
     sift = SiftBaseline.load(map_path, conf.baseline) if any(m.startswith("sift") for m in methods) else None
+    out_dir.mkdir(parents=True, exist_ok=True)  # only once every input has been read and checked
     fps_db = None
     if conf.table2:
         if map_fps is None:
@@ -505,7 +505,6 @@ def localize_log(log_path: str | Path, map_path: str | Path, out_dir: str | Path
     """Visual-only localization over a log; writes localize.csv and summary.json into out_dir and
     returns the summary's path."""
     log_path, out_dir = Path(log_path), Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     cams = cameras or map_cameras(map_path)[:1]
     loc = Localizer(map_path, weights, config)
     rng = np.random.default_rng(drift.seed)
@@ -537,6 +536,7 @@ def localize_log(log_path: str | Path, map_path: str | Path, out_dir: str | Path
     loc.close()
     if not results:
         raise InputError(f"{log_path}: no frames of cameras {cams}")
+    out_dir.mkdir(parents=True, exist_ok=True)  # only once the log has been read
     write_csv(out_dir / "localize.csv", results)
     run = MethodRun("localize", results)
     v = np.array([r.nees for r in results if r.m.available and np.isfinite(r.nees)])
