@@ -297,6 +297,7 @@ class LogReader:
         self._camera_infos: dict[str, CameraInfo] | None = None
         self._faults: dict[int, Damage] = {}
         self._summary_damage: Damage | None = None
+        self._warned: set[int] = set()
         try:
             self.size = self.path.stat().st_size
         except OSError as err:
@@ -352,6 +353,16 @@ class LogReader:
             old = self._faults.get(d.offset)
             if old is None or old.kind in (SV.INDEX, SV.SUMMARY) or d.kind == old.kind:
                 self._faults[d.offset] = d
+
+    def _warn(self, d: Damage) -> None:
+        """A warning (stderr under the CLI) the first time a message-reading pass meets a
+        damaged region, so it shows where in the stream the data goes missing."""
+        if d.offset in self._warned or not d.loses_data:
+            return
+        self._warned.add(d.offset)
+        where = (f"skipped bytes {d.offset}..{d.end}" if d.resumed
+                 else f"stopped at byte {d.offset}")
+        log.warning("%s: damaged log: %s: %s", self.path, where, d.describe())
 
     def _index_faults_read_intact(self, intact: set[int]) -> None:
         """A chunk whose header disagrees with its chunk index but whose data a walk read
@@ -524,9 +535,10 @@ class LogReader:
         hi = (1 << 64) if end_ns is None else end_ns
         with self._open() as f:
             mm = self._map(f)
+            reading = wanted_topics is None or bool(wanted_topics)
             walk = SV.RecordWalk(mm, view=None if index is None else index.view, resync=resync,
-                                 read_chunks=read_messages,
-                                 messages=wanted_topics is None or bool(wanted_topics))
+                                 read_chunks=read_messages, messages=reading,
+                                 on_damage=self._warn if reading and read_messages else None)
             try:
                 for pos, rec in walk.records():
                     kind = type(rec)
@@ -795,7 +807,12 @@ class LogReader:
             note += f"; topics never seen: {', '.join(sorted(wanted_topics - seen_topics))}"
         self.recovery_note = note
         if self._faults or self.skipped_messages:
-            log.warning("%s: recover: %s", self.path, note)
+            lossy = sum(d.loses_data for d in self._faults.values())
+            log.warning("%s: recover: kept %d messages%s%s", self.path, self.recovered_messages,
+                        f", skipped {self.skipped_messages} undecodable"
+                        if self.skipped_messages else "",
+                        f"; {lossy} damaged region(s) (see above)" if lossy else
+                        self._loss_note())
 
     def _loss_note(self) -> str:
         """The damage part of a recovery note: ", file intact", or each region skipped and
@@ -932,9 +949,8 @@ class LogReader:
         """
         index = self._index
         stats = None if index is None else index.summary.statistics
-        scanned: LogInfo | None = None
         if verify:
-            scanned = self._summary_scan(resync=True)
+            self.verify()
             if self._faults and not self.recover:
                 raise self._error(self._faults_text())
         lossy = any(d.loses_data for d in self._faults.values())
@@ -947,8 +963,7 @@ class LogReader:
                     raise  # recover: a damaged message index or metadata record -> a scan
             else:
                 return replace(info, faults=tuple(self.faults), verified=verify)
-        if scanned is None:
-            scanned = self._summary_scan(resync=self.recover)
+        scanned = self._summary_scan(resync=self.recover)
         return replace(scanned, faults=tuple(self.faults), verified=True)
 
     def verify(self) -> list[Damage]:

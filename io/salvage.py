@@ -33,7 +33,7 @@ import struct
 import zlib
 from dataclasses import dataclass, field, replace
 from io import BytesIO
-from typing import Any, BinaryIO, Iterator, Sequence
+from typing import Any, BinaryIO, Callable, Iterator, Sequence
 
 import lz4.frame
 import zstandard
@@ -271,7 +271,8 @@ def decode_chunk(buf: Any, head: ChunkHead, strict_times: bool = False,
     strict_times: every message's log time must lie in the chunk's stated span (the extra
     evidence a chunk without CRC needs to be trusted as a resynchronization point).
     messages: False checks the message records but leaves them out of the result."""
-    out = _decompress(head, buf[head.data_at:head.data_at + head.data_len])
+    with memoryview(buf)[head.data_at:head.data_at + head.data_len] as data:  # no copy
+        out = _decompress(head, data)
     records: list[McapRecord] = []
     p, n = 0, len(out)
     while p < n:
@@ -370,13 +371,16 @@ class RecordWalk:
         resync: go on after damage (recover mode) instead of raising DamageFound.
         read_chunks: decompress and take chunks apart (False: skip them by their length).
         messages: yield the Message records (False: chunks are still checked whole).
+        on_damage: called with each damage as it is met (with resync; its neighbour span may
+            be completed later in ``damages``).
 
     ``damages`` holds what was found; ``records()`` yields ``(offset, record)`` for Schema,
     Channel, Message and Metadata records (``offset`` is the chunk's for records inside one).
     """
 
     def __init__(self, buf: Any, *, view: SummaryView | None = None, resync: bool = False,
-                 read_chunks: bool = True, messages: bool = True) -> None:
+                 read_chunks: bool = True, messages: bool = True,
+                 on_damage: Callable[[Damage], None] | None = None) -> None:
         self.buf = buf
         self.size = len(buf)
         self.view = view
@@ -384,6 +388,7 @@ class RecordWalk:
         self.resync = resync
         self.read_chunks = read_chunks
         self.messages = messages
+        self.on_damage = on_damage
         self.damages: list[Damage] = []
         self.data_end_reached = False
         self.end = MAGIC_SIZE  # where the walk stopped (after the DataEnd record, if met)
@@ -423,6 +428,8 @@ class RecordWalk:
             d = replace(d, start_ns=self._last_ns, span_from="neighbours")
             self._pending.append(len(self.damages))
         self.damages.append(d)
+        if self.on_damage is not None:
+            self.on_damage(d)
 
     def _intact(self, first_ns: int, last_ns: int) -> None:
         """Log times read intact: they close the span of the damage before them."""
@@ -598,7 +605,8 @@ class RecordWalk:
                                 self._intact(rec.log_time, rec.log_time)
                     if resume is None:
                         if crc is not None:
-                            crc = zlib.crc32(buf[pos:end], crc)
+                            with memoryview(buf)[pos:end] as record:
+                                crc = zlib.crc32(record, crc)
                         pos = end
                         continue
                 if resume is None:
