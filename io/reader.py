@@ -7,22 +7,28 @@ ImuSample, CameraFrame, CameraInfo, LidarScan, GnssFix, PoseStamped, StaticTrans
 channels, the decoder chosen by schema name and encoding (see :mod:`da4ad.io.ros_convert` for the
 conventions: header stamps, camera names from ``camera_<name>`` frame ids, twist frames).
 
-The MCAP container is read by the ``mcap`` library (1.6): its seeking reader
-(``SeekingReader.iter_messages(topics, starting_at, ending_before, log_time_order=True)``, chunk
-CRCs validated) selects the chunks a query needs through the summary's chunk index and merges
-them by log time; ``iter_metadata`` reads the metadata; its ``StreamReader`` (CRCs validated)
-reads files in file order. This module adds what mcap leaves out: the summary section's CRC
-check, a diagnosis of where a damaged file stops, and the mapping of every mcap, ``struct``,
+The MCAP container is read by the ``mcap`` library (1.6) where the file is indexed: its seeking
+reader (``SeekingReader.iter_messages(topics, starting_at, ending_before, log_time_order=True)``,
+chunk CRCs validated) selects the chunks a query needs through the summary's chunk index and
+merges them by log time; ``iter_metadata`` reads the metadata. Files read in file order (recover
+mode, files without a summary or chunk index) go through :class:`~da4ad.io.salvage.RecordWalk`,
+which parses the records itself so that it can go on past damage. This module adds what mcap
+leaves out: the summary section's CRC check, a check at open that each chunk index points at its
+chunk, a diagnosis of where a damaged file stops, and the mapping of every mcap, ``struct``,
 ``zstandard`` or lz4 exception onto one LogError line naming the file, the byte offset and what
-is wrong.
+was expected there.
 
-Faults. Empty file, not an MCAP, truncated, unfinished (no footer), corrupt summary or chunk (CRC,
-decompression, bad record) -> LogError at open or when the iteration reaches the damage.
-``recover=True`` reads in *file order* without the index (our writer writes in time order, so for
-our logs that is time order too), keeps every complete chunk whose CRC holds, stops at the first
-damage, and reports ``recovered_messages`` / ``recovery_note`` (also as a logging warning). A
-message that does not decode is a LogError naming topic and log time; in recover mode it is
-skipped and counted in ``skipped_messages``.
+Faults. Empty file, not an MCAP, truncated, unfinished (no footer), corrupt summary, a chunk
+index pointing at something that is not its chunk (zeroed, overwritten) -> LogError at open,
+before any message; a chunk whose CRC, decompression or records fail -> LogError when the
+iteration reaches it (``summary(verify=True)`` reads every chunk first). ``recover=True`` reads
+in *file order* (our writer writes in time order, so for our logs that is time order too) and
+salvages every intact chunk before and after each damaged region (resynchronizing on the next
+chunk that verifies). Every damaged region met is a :class:`~da4ad.io.salvage.Damage` in
+``LogReader.faults`` (byte offsets, reason, chunks and messages lost per topic, the log-time span
+lost); a pass that reads messages warns of each when it meets it, and ``recovered_messages`` /
+``recovery_note`` sum up. A message that does not decode is a LogError naming topic and log
+time; in recover mode it is skipped and counted in ``skipped_messages``.
 """
 
 from __future__ import annotations

@@ -577,10 +577,15 @@ class RecordWalk:
                         if crc is not None and length >= 4:
                             (stored,) = _U32.unpack_from(buf, pos + 9)
                             if stored != 0 and stored != crc:
-                                self._record(self.lost(
-                                    DATA_CRC, pos, end, f"corrupt MCAP: the data section fails "
-                                    f"its CRC check (damage outside the chunks): stored "
-                                    f"{stored:#010x}, computed {crc:#010x}"))
+                                d = self.lost(DATA_CRC, pos, end, f"corrupt MCAP: the data "
+                                              f"section fails its CRC check (damage outside the "
+                                              f"chunks): stored {stored:#010x}, computed "
+                                              f"{crc:#010x}")
+                                if self.view is not None and all(
+                                        ci.chunk_start_offset in self.intact_chunks
+                                        for ci in self.view.chunks):  # no indexed chunk lost
+                                    d = replace(d, messages_lost=0, span_from="index")
+                                self._record(d)
                         return
                     elif op == Opcode.FOOTER:
                         return

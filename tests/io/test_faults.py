@@ -13,7 +13,7 @@ from mcap.writer import Writer
 
 from da4ad.io import schemas as S
 from da4ad.io.errors import LogError, SchemaError
-from da4ad.io.reader import LogReader
+from da4ad.io.reader import LogReader, format_info
 from da4ad.io.records import DecodeFailure, ImuSample
 from da4ad.io.ros_convert import encode_imu
 from da4ad.io.writer import LogWriter
@@ -296,3 +296,100 @@ def test_bad_messages_can_be_reported_and_the_stream_goes_on(tmp_path, h) -> Non
     assert [t for t, _ in skipping.messages()] == ["/imu", "/imu3"]
     with pytest.raises(ValueError, match="bad_messages"):
         LogReader(path, bad_messages="ignore")
+
+
+# --------------------------------------------------------------------------- the faults API
+
+def test_damage_records_are_json_ready_one_line_and_name_what_was_lost(tmp_path, h) -> None:
+    import json
+
+    path, samples, table = imu_file(tmp_path, h)
+    offset, length, n = table[5]
+    data = bytearray(path.read_bytes())
+    data[offset:offset + length] = bytes(length)
+    bad = tmp_path / "zeroed.mcap"
+    bad.write_bytes(bytes(data))
+    rec = LogReader(bad, recover=True)
+    assert len(list(rec.messages())) == N - n
+    (d,) = rec.faults
+    before = sum(k for _o, _l, k in table[:5])
+    first, last = samples[before].stamp_ns, samples[before + n - 1].stamp_ns
+    assert (d.start_ns, d.end_ns, d.lost_s) == (first, last, (last - first) / 1e9)
+    assert d.lost_by_topic == {h.TOPIC_IMU: n} and d.messages_lost == n and d.loses_data
+    assert json.loads(json.dumps(d.as_dict())) == d.as_dict()
+    assert d.as_dict()["offset"] == offset and d.as_dict()["kind"] == "gap"
+    assert "\n" not in d.describe() and d.describe().startswith(d.reason)
+    assert f"{n} messages lost ({h.TOPIC_IMU} {n})" in d.describe()
+
+
+def test_a_log_error_leaves_its_damage_in_faults(tmp_path, h) -> None:
+    """Normal mode: the damage a LogError was raised for is in ``faults`` too (what a replay
+    that stops on it puts in its metrics)."""
+    path, _samples, table = imu_file(tmp_path, h)
+    offset, length, n = table[3]
+    data = bytearray(path.read_bytes())
+    data[offset + length // 2] ^= 0x04
+    bad = tmp_path / "flip.mcap"
+    bad.write_bytes(bytes(data))
+    reader = LogReader(bad)
+    assert reader.faults == []
+    with pytest.raises(LogError, match=f"corrupt chunk at byte {offset}: "):
+        list(reader.messages())
+    (d,) = reader.faults
+    assert (d.kind, d.offset, d.end, d.messages_lost) == ("chunk", offset, offset + length, n)
+
+
+def test_verify_on_an_intact_file(tmp_path, h) -> None:
+    path, _samples, _table = imu_file(tmp_path, h)
+    reader = LogReader(path)
+    assert reader.verify() == []
+    info = reader.summary(verify=True)
+    assert info.verified and info.complete is True and info.faults == ()
+    assert "complete: yes\n" in format_info(info) + "\n"
+    assert "complete: yes (chunk CRCs not checked)" in format_info(LogReader(path).summary())
+
+
+def test_a_chunk_header_that_disagrees_with_its_index(tmp_path, h) -> None:
+    """A flipped bit in a chunk header's start time: the data (CRC) is intact. Normal mode
+    refuses the file at open; recover keeps every message and calls the damage harmless."""
+    path, _samples, table = imu_file(tmp_path, h)
+    offset = table[4][0]
+    data = bytearray(path.read_bytes())
+    data[offset + 9 + 2] ^= 0x01  # message_start_time, third byte
+    bad = tmp_path / "header.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(LogError, match=f"corrupt chunk at byte {offset}: its message start time "
+                                       r"is \d+, the chunk index says \d+"):
+        LogReader(bad)
+    rec = LogReader(bad, recover=True)
+    assert len(list(rec.messages())) == N
+    index, data_crc = rec.faults  # the header is outside the chunk CRC, inside the data CRC
+    assert index.kind == "index" and index.reason.endswith("intact and was read")
+    assert data_crc.kind == "data-crc" and data_crc.messages_lost == 0
+    assert not index.loses_data and not data_crc.loses_data
+    assert rec.recovery_note.endswith("file intact")
+
+
+def test_resync_on_chunks_without_crc(tmp_path, h) -> None:
+    """A writer without CRCs: after a destroyed chunk header the next chunk is trusted only
+    because its records are well formed and their log times lie in its stated span."""
+    path = tmp_path / "nocrc.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=2048, enable_crcs=False)
+        w.start(profile="ros2", library="test")
+        sid = w.register_schema(S.IMU, "ros2msg", S.ros2_msgdef(S.IMU).encode())
+        cid = w.register_channel(h.TOPIC_IMU, "cdr", sid)
+        for i in range(300):
+            w.add_message(cid, h.T0 + i * 5_000_000, good_imu(h, i * 5_000_000),
+                          h.T0 + i * 5_000_000)
+        w.finish()
+    table = h.chunk_table(path)
+    offset, _length, n = table[4]
+    data = bytearray(path.read_bytes())
+    data[offset:offset + 9] = b"\xff" * 9  # opcode and length gone
+    bad = tmp_path / "nocrc_bad.mcap"
+    bad.write_bytes(bytes(data))
+    rec = LogReader(bad, recover=True)
+    assert len(list(rec.messages())) == 300 - n
+    (d,) = rec.faults
+    assert (d.offset, d.end, d.messages_lost) == (offset, table[5][0], n)
