@@ -93,7 +93,10 @@ class ReferenceOptions:
     sigma_gyro_bias: float = 2.0e-3  # rad/s, start
     sigma_gyro_bias_static: float = 5.0e-4  # rad/s, steady start (gyro mean as prior)
     relinearize_threshold: float = 0.01  # iSAM2 relinearization threshold (tangent units)
-    extra_iterations: int = 1  # extra iSAM2 updates after each keyframe
+    extra_iterations: int | None = None  # extra iSAM2 updates after each keyframe; None: one
+                                         # with huber_k (its reweighting), none without
+    lag_s: float | None = None  # s; None: iSAM2 over the whole clip; a number: gtsam's
+                                # IncrementalFixedLagSmoother (iSAM2 inside) over this window
     factorization: str = "QR"  # QR | CHOLESKY (may find a loose start indeterminate)
 
     def __post_init__(self) -> None:
@@ -103,6 +106,8 @@ class ReferenceOptions:
             raise InputError(f"factorization: expected CHOLESKY or QR, got {self.factorization!r}")
         if self.keyframe_interval_s <= 0 or self.init_window_s <= 0:
             raise InputError("keyframe_interval_s and init_window_s must be > 0 s")
+        if self.lag_s is not None and self.lag_s <= 0:
+            raise InputError(f"lag_s: expected > 0 s or None, got {self.lag_s}")
         if self.huber_k is not None and self.huber_k <= 0:
             raise InputError(f"huber_k: expected > 0 sigmas or None, got {self.huber_k}")
 
@@ -165,7 +170,7 @@ class GtsamReference:
         self._params = p
         self._lever = np.asarray(o.lever_arm, dtype=float)
         self._keyframes: list[Keyframe] = []
-        self._isam = gtsam.ISAM2()
+        self._isam: gtsam.ISAM2 | gtsam.IncrementalFixedLagSmoother = gtsam.ISAM2()
         self.gps_factor_count = 0
         self.imu_factor_count = 0
         self.skipped_fixes = 0
@@ -182,8 +187,10 @@ class GtsamReference:
 
     @property
     def graph_gps_factors(self) -> int:
-        """GPS factors in iSAM2's own factor graph (a check on ``gps_factor_count``)."""
-        graph = self._isam.getFactorsUnsafe()
+        """GPS factors in iSAM2's own factor graph (a check on ``gps_factor_count``; with
+        ``lag_s`` only those of the window)."""
+        graph = self._isam.getFactorsUnsafe() if isinstance(self._isam, gtsam.ISAM2) \
+            else self._isam.getFactors()
         return sum(isinstance(graph.at(i), gtsam.GPSFactorArm) for i in range(graph.size())
                    if graph.exists(i))
 
@@ -211,7 +218,8 @@ class GtsamReference:
         params.relinearizeSkip = 1
         if o.factorization == "QR":
             params.setFactorization("QR")
-        self._isam = gtsam.ISAM2(params)
+        self._isam = gtsam.ISAM2(params) if o.lag_s is None else \
+            gtsam.IncrementalFixedLagSmoother(o.lag_s, params)
         self._keyframes = []
         self.gps_factor_count = self.imu_factor_count = 0
         self.skipped_fixes = self.fixes_without_covariance = 0
@@ -331,8 +339,13 @@ class GtsamReference:
 
     def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int,
                 stamp: int, has_fix: bool) -> None:
-        self._isam.update(graph, values)
-        for _ in range(self.options.extra_iterations):
+        if isinstance(self._isam, gtsam.ISAM2):
+            self._isam.update(graph, values)
+        else:
+            t_s = (stamp - int(self._t[0])) * 1e-9
+            self._isam.update(graph, values, {key: t_s for key in values.keys()})
+        extra = self.options.extra_iterations
+        for _ in range(int(self.options.huber_k is not None) if extra is None else extra):
             self._isam.update()
         state = gtsam.NavState(self._isam.calculateEstimatePose3(X(k)),
                                self._isam.calculateEstimateVector(V(k)))
@@ -448,6 +461,7 @@ class WithheldScore:
     start_mode: str
     duration_s: float
     wall_s: float
+    cpu_s: float
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -468,7 +482,13 @@ class WithheldScore:
 
     @property
     def s_per_sim_minute(self) -> float:
+        """Wall seconds of the reference (graph and predictions, not the log reading) per
+        minute of data."""
         return self.wall_s / (self.duration_s / 60.0)
+
+    @property
+    def cpu_s_per_sim_minute(self) -> float:
+        return self.cpu_s / (self.duration_s / 60.0)
 
     def summary(self) -> dict[str, Any]:
         return {"scored": int(self.stamps_ns.size), "fed_fixes": self.fed_fixes,
@@ -477,7 +497,8 @@ class WithheldScore:
                 "horizontal_rms_m": self.horizontal_rms, "horizontal_max_m": self.horizontal_max,
                 "rms_3d_m": self.rms_3d, "withheld_fix_horizontal_rms_m": self.fix_horizontal_rms,
                 "duration_s": self.duration_s, "wall_s": self.wall_s,
-                "s_per_sim_minute": self.s_per_sim_minute, **self.extra}
+                "cpu_s": self.cpu_s, "s_per_sim_minute": self.s_per_sim_minute,
+                "cpu_s_per_sim_minute": self.cpu_s_per_sim_minute, **self.extra}
 
 
 def split_withheld(fixes: Sequence[GnssFix], withhold_every: int
@@ -498,11 +519,11 @@ def score_withheld(imu_t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
     """Withhold every ``withhold_every``-th fix, run the reference on the rest, and score its
     causal estimate at the withheld fixes (after its start, inside the truth span)."""
     fed, held = split_withheld(fixes, withhold_every)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     ref = GtsamReference(options).run(imu_t_ns, gyro, accel, fed)
     q = np.array([f.stamp_ns for f in held], dtype=np.int64)
     est = ref.estimate_at(q)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     ok = np.isfinite(est).all(axis=1) & (q >= truth.stamps_ns[0]) & (q <= truth.stamps_ns[-1])
     if not ok.any():
         raise InputError("score_withheld: no withheld fix after the reference's start inside "
@@ -514,7 +535,7 @@ def score_withheld(imu_t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
     t = np.asarray(imu_t_ns, dtype=np.int64)
     return WithheldScore(q[ok], tp - est[ok], fix_pos - antenna, len(fed), len(held),
                          ref.gps_factor_count, len(ref.keyframe_stamps_ns), ref.start_mode,
-                         (t[-1] - t[0]) * 1e-9, wall)
+                         (t[-1] - t[0]) * 1e-9, wall, cpu)
 
 
 # ---- MCAP logs -------------------------------------------------------------------------------
@@ -529,10 +550,15 @@ class LogInputs:
     truth: Truth
 
 
-def read_log(log_path: str | Path, topics: TopicConfig | None = None) -> LogInputs:
-    """IMU, GNSS and ground truth of an MCAP log (LogError when one of them is missing)."""
+def read_log(log_path: str | Path, topics: TopicConfig | None = None,
+             start_s: float | None = None, end_s: float | None = None) -> LogInputs:
+    """IMU, GNSS and ground truth of an MCAP log (LogError when one of them is missing);
+    start_s / end_s: a window, seconds after the log's first message."""
     topics = topics or TopicConfig()
     reader = LogReader(log_path)
+    t0 = reader.summary().start_ns or 0
+    start_ns = None if start_s is None else t0 + int(round(start_s * 1e9))
+    end_ns = None if end_s is None else t0 + int(round(end_s * 1e9))
     channels = reader.channels()
     for what, topic in (("IMU", topics.imu), ("GNSS", topics.gnss),
                         ("ground truth", topics.ground_truth)):
@@ -542,7 +568,8 @@ def read_log(log_path: str | Path, topics: TopicConfig | None = None) -> LogInpu
     imu: list[ImuSample] = []
     fixes: list[GnssFix] = []
     poses: list[PoseStamped] = []
-    for topic, rec in reader.messages([topics.imu, topics.gnss, topics.ground_truth]):
+    for topic, rec in reader.messages([topics.imu, topics.gnss, topics.ground_truth],
+                                      start_ns, end_ns):
         if topic == topics.imu:
             imu.append(rec)
         elif topic == topics.gnss:
@@ -561,9 +588,12 @@ def read_log(log_path: str | Path, topics: TopicConfig | None = None) -> LogInpu
 
 def reference_on_log(log_path: str | Path, withhold_every: int = 5, *,
                      options: ReferenceOptions | None = None,
-                     topics: TopicConfig | None = None) -> WithheldScore:
-    """The reference on one MCAP log (IMU + GNSS + ground truth), scored at withheld fixes."""
-    d = read_log(log_path, topics)
+                     topics: TopicConfig | None = None, start_s: float | None = None,
+                     end_s: float | None = None) -> WithheldScore:
+    """The reference on one MCAP log (IMU + GNSS + ground truth), scored at withheld fixes;
+    start_s / end_s: only this window (seconds after the log's first message); the fixes are
+    counted for withholding from the window's first."""
+    d = read_log(log_path, topics, start_s, end_s)
     score = score_withheld(d.imu_t_ns, d.gyro, d.accel, d.fixes, d.truth, withhold_every,
                            options=options)
     score.extra["log"] = str(log_path)
@@ -597,6 +627,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of --simulate")
     ap.add_argument("--gnss-rate", type=float, default=1.0, help="Hz, fixes of --simulate")
     ap.add_argument("--withhold-every", type=int, default=5)
+    ap.add_argument("--start", type=float, default=None, help="s after the log's first message")
+    ap.add_argument("--end", type=float, default=None, help="s after the log's first message")
+    ap.add_argument("--lag", type=float, default=None,
+                    help="s: a fixed-lag iSAM2 window instead of the whole clip")
     ap.add_argument("--huber", type=float, default=None, help="Huber k (sigmas) on GPS factors")
     ap.add_argument("--lever-arm", type=str, default=None,
                     help="m, antenna in the body frame 'x,y,z' (log default 0,0,0; --simulate: "
@@ -610,14 +644,16 @@ def main(argv: list[str] | None = None) -> int:
         if a.simulate is not None:
             d, sim_lever, noise = _simulated(a.simulate, a.seed, a.gnss_rate)
             opts = ReferenceOptions.from_noise(noise, lever_arm=lever or sim_lever,
-                                               huber_k=a.huber)
+                                               huber_k=a.huber, lag_s=a.lag)
             score = score_withheld(d.imu_t_ns, d.gyro, d.accel, d.fixes, d.truth,
                                    a.withhold_every, options=opts)
             score.extra["simulated"] = {"seconds": a.simulate, "seed": a.seed,
                                         "gnss_rate_hz": a.gnss_rate}
         else:
-            opts = ReferenceOptions(lever_arm=lever or (0.0, 0.0, 0.0), huber_k=a.huber)
-            score = reference_on_log(a.log, a.withhold_every, options=opts)
+            opts = ReferenceOptions(lever_arm=lever or (0.0, 0.0, 0.0), huber_k=a.huber,
+                                    lag_s=a.lag)
+            score = reference_on_log(a.log, a.withhold_every, options=opts, start_s=a.start,
+                                     end_s=a.end)
     except InputError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

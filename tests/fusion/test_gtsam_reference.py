@@ -148,6 +148,20 @@ def test_estimate_is_causal() -> None:
     assert np.isnan(before).all()  # no estimate before the start
 
 
+def test_fixed_lag_window_gives_the_same_estimate() -> None:
+    """gtsam's IncrementalFixedLagSmoother (lag_s) keeps only a window of the graph and gives
+    the full iSAM2's causal estimate to within a centimetre or two."""
+    t, gyro, accel, _, traj = _drive()
+    fixes = _fixes(traj, np.arange(traj.start_ns, traj.end_ns, int(1e9)), 0.5, seed=1)
+    fed, held = G.split_withheld(fixes, 5)
+    q = np.array([f.stamp_ns for f in held])
+    full = G.GtsamReference(_options()).run(t, gyro, accel, fed)
+    lag = G.GtsamReference(_options(lag_s=10.0)).run(t, gyro, accel, fed)
+    assert lag.gps_factor_count == full.gps_factor_count == full.graph_gps_factors
+    assert lag.graph_gps_factors <= 11  # the window's, at 1 Hz
+    np.testing.assert_allclose(lag.estimate_at(q), full.estimate_at(q), atol=0.03)
+
+
 def test_huber_limits_multipath() -> None:
     """A single 15 m multipath spike barely moves the Huber reference; after a 3 s jump it
     returns sooner than the Gaussian one (Huber does not redescend: a lasting jump still pulls)."""
@@ -234,5 +248,13 @@ def test_reference_on_log(tmp_path: Path) -> None:
     # In a steady turn heading trades against the longitudinal accelerometer bias: the error
     # stays near the fixes' own (0.42 m horizontal).
     assert score.horizontal_rms < 0.6
+    # A window [10 s, 25 s): the same as the arrays cut to it (the start now in motion).
+    window = G.reference_on_log(path, 5, options=_options(), start_s=10.0, end_s=25.0)
+    assert window.fed_fixes + window.withheld_fixes == 15  # fixes at 10 s, 11 s, ... 24 s
+    cut = (ts >= 10.0 - 1e-9) & (ts < 25.0 - 1e-9)
+    direct = G.score_withheld(t0 + np.round(ts[cut] * 1e9).astype(np.int64), gyro[cut],
+                              accel[cut], written[10:25], truth, 5, options=_options())
+    assert window.start_mode == direct.start_mode == "moving"
+    np.testing.assert_allclose(window.errors, direct.errors, atol=1e-4)
     with pytest.raises(LogError, match="GNSS topic /nope"):
         G.reference_on_log(path, options=_options(), topics=TopicConfig(gnss="/nope"))
