@@ -1,0 +1,74 @@
+"""bench/fault_matrix.py: a tiny run end to end (one fault class x one severity x ESKF, GNSS + IMU on a
+20 s clip), its checkpoint and resume, its recovery scoring, and one-line errors."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+import fault_matrix as FM  # noqa: E402  (bench/fault_matrix.py)
+
+TINY = ["--presets", "imu_spikes", "--severities", "high", "--estimators", "eskf", "--sensors", "gnss1",
+        "--seeds", "1", "--window-s", "15", "--warmup-s", "5", "--quiet-s", "3", "--no-references",
+        "--no-gtsam"]
+
+
+def test_tiny_matrix_runs_scores_checkpoints_and_resumes(tmp_path, capsys):
+    out, ckpt = tmp_path / "fm.json", tmp_path / "fm.runs.jsonl"
+    assert FM.main(TINY + ["--out", str(out), "--checkpoint", str(ckpt)]) == 0
+    doc = json.loads(out.read_text())
+    for key in ("commit", "date", "machine", "command", "definitions", "targets"):
+        assert key in doc
+    (row,) = doc["runs"]
+    assert row["key"] == "gnss1/eskf/imu_spikes/high/t1" and "error" not in row
+    assert row["clip"]["window_s"] == pytest.approx(15.0, abs=0.01)
+    assert row["clip"]["warmup_s"] == pytest.approx(5.0, abs=0.01)
+    assert row["epochs"] > 0.9 * 15 * 200 and row["emitted_share"] > 0.9
+    assert 0 < row["rms_m"] <= row["max_m"] < 5.0  # GNSS + IMU on a clean drive: metres at most
+    assert row["counts"]["initializations"] >= 1
+    # the spikes of the schedule (twenty at high) were seen and dropped at the intake
+    assert row["faults"]["kinds"] == {"spike": 20}
+    assert row["counts"]["imu_spikes"] >= 1
+    assert [t["status"] for t in doc["targets"]][-1] == "NOT MEASURED"  # no GTSAM run asked
+    printed = capsys.readouterr().out
+    assert "| gnss1 | eskf | imu_spikes | high | 1 |" in printed
+    lines = ckpt.read_text().splitlines()
+    assert len(lines) == 2 and json.loads(lines[1])["name"] == row["key"]
+    # --resume: nothing left to run, the same figures
+    assert FM.main(TINY + ["--out", str(out), "--checkpoint", str(ckpt), "--resume"]) == 0
+    assert "1 already in" in capsys.readouterr().out
+    again = json.loads(out.read_text())["runs"][0]
+    assert again["rms_m"] == row["rms_m"] and again["faults"] == row["faults"]
+    # other settings on --resume: a one-line error, not a mix of two benches
+    assert FM.main(TINY + ["--out", str(out), "--checkpoint", str(ckpt), "--resume",
+                           "--warmup-s", "6"]) == 2
+    assert "written with other settings" in capsys.readouterr().err
+
+
+def test_recovery_is_measured_from_the_fault_end():
+    t = np.arange(0, 20_000_000_000, 5_000_000, dtype=np.int64)  # 20 s at 200 Hz
+    err = np.full(t.size, 0.2)
+    err[(t >= 5e9) & (t < 8.5e9)] = 3.0  # lost from 5 s to 8.5 s, sigma 0.1 m
+    ep = FM.Epochs(t, err, np.full(t.size, 0.5), np.full(t.size, 0.3), np.full(t.size, 3))
+    assert FM.recovery_s(ep, 6_000_000_000, 200.0, int(t[-1])) == pytest.approx(2.5, abs=0.01)
+    assert FM.recovery_s(ep, 10_000_000_000, 200.0, int(t[-1])) == 0.0
+    err[t >= 15e9] = 3.0  # lost again for good
+    assert FM.recovery_s(ep, 16_000_000_000, 200.0, int(t[-1])) is None
+    gap = FM.Epochs(t[t < 5e9], err[t < 5e9], *(np.full(int((t < 5e9).sum()), v) for v in (0.5, 0.3, 3)))
+    assert FM.recovery_s(gap, 6_000_000_000, 200.0, int(t[-1])) is None  # nothing emitted after
+
+
+def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
+    assert FM.main(["--presets", "imu_nothing", "--out", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --presets: unknown 'imu_nothing'") and err.count("\n") == 1
+    assert FM.main(["--seeds", "1,x", "--out", str(tmp_path / "x.json")]) == 2
+    assert "--seeds" in capsys.readouterr().err
+    assert FM.main(["--seeds", "99", "--sensors", "gnss1", "--estimators", "eskf", "--presets",
+                    "imu_spikes", "--out", str(tmp_path / "x.json")]) == 2
+    assert "no trial 99" in capsys.readouterr().err
