@@ -325,8 +325,10 @@ class MapDB:
             return False
         try:
             con.execute("SELECT id FROM frames_rtree LIMIT 1").fetchall()
-        except sqlite3.OperationalError:  # built with the R-tree, read where SQLite lacks it
-            _warn_no_rtree(path)
+        except sqlite3.OperationalError as err:
+            if rtree_available():  # the module is there: the table's definition is damaged
+                raise MapError(f"{path}: map file damaged ({err})") from None
+            _warn_no_rtree(path)  # built with the R-tree, read where SQLite lacks it
             return False
         except SQL_ERRORS as err:
             raise MapError(f"{path}: map file damaged ({err})") from None
