@@ -200,9 +200,10 @@ def format_info(info: LogInfo) -> str:
         complete = f"no ({why}{damage})"
     else:
         complete = {True: "yes", False: "NO (interrupted writer)",
-                    None: "unknown"}[info.writer_complete]
-    if not info.verified and complete == "yes":
-        complete += " (chunk CRCs not checked)"
+                    None: "unknown (no da4ad.log metadata)"}[info.writer_complete]
+    if info.writer_complete is not False:
+        complete += (" (chunk CRCs not checked)" if not info.verified
+                     else "; every chunk verified" if info.writer_complete is None else "")
     lines = [f"{info.path}",
              f"  size {info.size_bytes / 1e6:.2f} MB, {info.message_count} messages, "
              f"{len(info.topics)} topics, span {info.duration_s:.3f} s "
