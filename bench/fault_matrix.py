@@ -762,8 +762,9 @@ def provenance(argv: Sequence[str]) -> dict[str, Any]:
                                   timeout=10).stdout.strip()
         except (OSError, subprocess.SubprocessError):
             return ""
-    return {"commit": git("rev-parse", "HEAD"), "dirty": bool(git("status", "--porcelain", "--",
-                                                                   "fusion", "sim", "bench")),
+    changed = git("status", "--porcelain", "--", "fusion", "sim", "bench", "configs")
+    return {"commit": git("rev-parse", "HEAD"),
+            "uncommitted": [line[3:] for line in changed.splitlines()],  # run on these edits
             "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
             "machine": {"node": platform.node(), "processor": platform.processor() or platform.machine(),
                         "cpus": os.cpu_count(), "python": platform.python_version()},
@@ -837,6 +838,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _main(args: argparse.Namespace, argv: list[str]) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("da4ad.fusion").setLevel(logging.ERROR)
+    from da4ad.fusion import eskf, smoother  # noqa: F401  (loaded once: every run forks this code)
+    prov = provenance(argv)  # at the start: the code the runs fork
     names = fault_classes()
     if args.quick:
         presets, severities = QUICK["presets"], QUICK["severities"]
@@ -912,7 +915,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             print(f"    {key}")
         if len(v["failing"]) > 20:
             print(f"    ... {len(v['failing']) - 20} more")
-    doc = {**provenance(argv), "options": options.key(),
+    doc = {**prov, "options": options.key(),
            "definitions": definitions(), "runs": rows, "gtsam_comparison": comparisons,
            "targets": verdicts, "wall_s": time.perf_counter() - began}
     args.out.parent.mkdir(parents=True, exist_ok=True)
