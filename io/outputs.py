@@ -66,7 +66,9 @@ from .errors import InputError, OutputError
 log = logging.getLogger(__name__)
 
 PARTIAL_SUFFIX = ".partial"
-_TEMP_RE = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.(?P<token>[0-9a-f]{8})\.partial$")
+# our temporary names, and the side files SQLite keeps beside one (a map being built)
+_TEMP_RE = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.(?P<token>[0-9a-f]{8})\.partial"
+                      r"(?:-journal|-wal|-shm)?$")
 
 
 # --------------------------------------------------------------------------- deferred SIGINT

@@ -23,6 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from da4ad.io.errors import ConfigError
+from da4ad.io.outputs import atomic_write_text
 from da4ad.io.records import CameraFrame, ImuSample, PoseStamped
 from da4ad.io.writer import LogWriter
 
@@ -290,6 +291,4 @@ def _write_manifest(path: Path, cfg: SimConfig, world: World, cameras: list[str]
         "topics": cfg.topics.model_dump(),
         "trials": trials,
     }
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(data, indent=2))

@@ -43,11 +43,12 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial.transform import Rotation
 
-from da4ad.io.config import StrictModel, load_config, packaged_config
-from da4ad.io.errors import ConfigError, InputError, MapError
+from da4ad.io.config import StrictModel, load_config, packaged_config, validate
+from da4ad.io.errors import ConfigError, Da4adError, InputError, MapError
+from da4ad.io.outputs import Outputs, atomic_path, atomic_write_text
 from da4ad.io.records import CameraFrame, CameraInfo, VisualMeasurement
 
 from .calibration import calibration_from_dict
@@ -90,13 +91,12 @@ def read_sidecar(weights: str | Path) -> dict[str, Any]:
     return data
 
 
-def write_sidecar(weights: str | Path, data: dict[str, Any]) -> Path:
-    """Write (replace) the weights' JSON."""
+def write_sidecar(weights: str | Path, data: dict[str, Any], outputs: Outputs | None = None) -> Path:
+    """Write (replace) the weights' JSON atomically (da4ad.io.outputs), staged in ``outputs``
+    (the OutputSet that also writes the weights) when given."""
     path = sidecar_path(weights)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default))
-    tmp.replace(path)
-    return path
+    text = json.dumps(data, indent=2, default=_json_default)
+    return atomic_write_text(path, text) if outputs is None else outputs.write_text(path.name, text)
 
 
 def _json_default(o: Any) -> Any:
@@ -119,9 +119,8 @@ def save_network(path: str | Path, lfe: LFE, wfm: WFM, extra_tensors: dict[str, 
     state = {k: v.detach().contiguous().cpu() for k, v in state.items()}
     meta = {"lfe_conf": json.dumps(lfe.conf, default=_json_default),
             "wfm_conf": json.dumps(wfm.conf, default=_json_default), "format": NETWORK_FORMAT}
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(state, str(tmp), metadata=meta)
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        save_file(state, str(tmp), metadata=meta)
     return path
 
 
@@ -199,7 +198,43 @@ def load_network(path: str | Path, device: torch.device | str = "cpu") -> tuple[
             module.load_state_dict(sub)
         except RuntimeError as err:
             raise InputError(f"{path}: {name} weights do not fit its conf ({str(err).splitlines()[0]})") from None
-    return lfe.to(device).eval(), wfm.to(device).eval(), read_sidecar(path)
+    info = read_sidecar(path)
+    check_sidecar(info, sidecar_path(path))
+    return lfe.to(device).eval(), wfm.to(device).eval(), info
+
+
+class SpreadEntry(StrictModel):
+    """The per-frame spread model in a weights JSON (calibration.SpreadModel)."""
+
+    slope: float
+    reference: float = Field(gt=0.0)
+    low: float = Field(gt=0.0)
+    high: float = Field(gt=0.0)
+
+
+class CalibrationEntry(BaseModel):
+    """What a localizer reads of a weights JSON's "calibration" entry (the rest is a record of
+    how it was fitted, not read back): checked before use."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True, allow_inf_nan=False)
+
+    factor: float = Field(1.0, gt=0.0)
+    spread: SpreadEntry | None = None
+    na_max_std: list[StdLimit | None] | None = None
+
+
+def check_sidecar(info: dict[str, Any], path: Path) -> None:
+    """A weights JSON's "calibration" entry is what a localizer can use (InputError naming the
+    file and the key otherwise)."""
+    cal = info.get("calibration")
+    if cal is None:
+        return
+    if not isinstance(cal, dict):
+        raise InputError(f"{path}: calibration must be a JSON object, got {type(cal).__name__}")
+    try:
+        validate(CalibrationEntry, cal, f"{path}: calibration")
+    except Da4adError as err:
+        raise InputError(str(err)) from None
 
 
 # ---- config ------------------------------------------------------------------------------------------

@@ -27,7 +27,6 @@ import hashlib
 import json
 import logging
 import math
-import os
 import time
 from dataclasses import asdict, dataclass
 from collections.abc import Iterable
@@ -42,6 +41,7 @@ from tqdm import tqdm
 
 from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.errors import InputError, MapError
+from da4ad.io.outputs import atomic_path, remove_stale_temps
 from da4ad.io.records import CameraInfo
 from da4ad.io.topics import TopicConfig
 
@@ -328,12 +328,18 @@ def write_map(frames: Iterable[MapInputFrame], conf: MappingConfig, out: str | P
               device: torch.device | str = "cpu", meta: dict | None = None, progress: bool = True,
               source: str = "") -> Path:
     """Run LFE + AKS over map frames and write the map (and the SIFT table) to ``out``, through
-    a temporary file renamed at the end. Returns out."""
+    a unique temporary file fsynced and renamed at the end (da4ad.io.outputs.atomic_path: a
+    failed or interrupted build leaves no map under ``out``). Returns out."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".partial")
-    if tmp.exists():
-        tmp.unlink()
+    remove_stale_temps(out)  # of builds that were killed
+    with atomic_path(out) as tmp:
+        _write_map_file(frames, conf, out, tmp, lfe, device, meta, progress, source)
+    return out
+
+
+def _write_map_file(frames: Iterable[MapInputFrame], conf: MappingConfig, out: Path, tmp: Path, lfe: LFE,
+                    device: torch.device | str, meta: dict | None, progress: bool, source: str) -> None:
     lfe = lfe.to(device).eval()
     t0 = time.perf_counter()
     meta = {**(meta or {}), "config": conf.model_dump(mode="json"), "complete": False,
@@ -374,8 +380,6 @@ def write_map(frames: Iterable[MapInputFrame], conf: MappingConfig, out: str | P
         sift.save(tmp)
     with MapDB.open(tmp, writable=True) as db:
         db.set_meta("complete", True)
-    os.replace(tmp, out)
-    return out
 
 
 def _map_frames(conf: MappingConfig, log_path: Path, topics: TopicConfig):

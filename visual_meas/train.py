@@ -38,7 +38,6 @@ import itertools
 import json
 import logging
 import math
-import shutil
 import time
 from pathlib import Path
 from typing import Any, Literal
@@ -50,6 +49,7 @@ from tqdm import tqdm
 
 from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.errors import InputError
+from da4ad.io.outputs import OutputSet, atomic_write_json
 from da4ad.io.records import CameraFrame
 
 from .calibration import AccuracyScales, calibrate, na_rule_rows, offset_errors, rank_na_rules, rescale
@@ -259,10 +259,11 @@ def save_checkpoint(work: Path, lfe: LFE, wfm: WFM, opt: torch.optim.Adam, param
                     elapsed_s: float) -> None:
     """checkpoint.safetensors (weights + Adam moments) and checkpoint.json (iteration, time)."""
     tensors, steps = _optimizer_tensors(opt, params)
-    save_network(work / "checkpoint.safetensors", lfe, wfm, tensors)
-    tmp = work / "checkpoint.json.tmp"
-    tmp.write_text(json.dumps({"iteration": iteration, "elapsed_s": elapsed_s, "adam_steps": steps}))
-    tmp.replace(work / "checkpoint.json")
+    with OutputSet(work, label="checkpoint", manifest=False) as outputs:  # the pair, as one set
+        with outputs.temp_path("checkpoint.safetensors") as tmp:
+            save_network(tmp, lfe, wfm, tensors)
+        outputs.write_json("checkpoint.json", {"iteration": iteration, "elapsed_s": elapsed_s,
+                                               "adam_steps": steps}, indent=None)
 
 
 def load_checkpoint(work: Path, lfe: LFE, wfm: WFM, opt: torch.optim.Adam, params: list,
@@ -340,7 +341,7 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
         _truncate_log(log_path, start)
     elif log_path.exists():
         log_path.unlink()
-    (work / "train_config.json").write_text(json.dumps(conf.model_dump(mode="json"), indent=2))
+    atomic_write_json(work / "train_config.json", conf.model_dump(mode="json"))
 
     new_log = not log_path.exists()
     f_log = open(log_path, "a", newline="")
@@ -403,7 +404,6 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
         calib = calibration_record(lfe, wfm, data_dir, conf, work, device, progress)
     cal_s = time.perf_counter() - t_cal
 
-    _copy_atomic(tmp_weights, out)
     meta = cache.meta
     sidecar = {
         "format": "da4ad-network-1",
@@ -426,8 +426,7 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
                      "final": history[-1] if history else {}, "history": history},
         "calibration": calib,
     }
-    write_sidecar(out, sidecar)
-    return out
+    return _write_weights(tmp_weights, out, sidecar, command)
 
 
 def _data_record(data_dir: str | Path, cache: TrainingCache) -> dict[str, Any]:
@@ -451,11 +450,15 @@ def _work_dir(data_dir: str | Path, out: Path, work_dir: str | Path | None) -> P
     return work
 
 
-def _copy_atomic(src: Path, dst: Path) -> None:
-    """Copy through a temporary beside ``dst`` so a reader never sees half a weights file."""
-    tmp = dst.with_name(dst.name + ".tmp")
-    shutil.copyfile(src, tmp)
-    tmp.replace(dst)
+def _write_weights(src: Path | None, out: Path, sidecar: dict[str, Any], command: str) -> Path:
+    """``src`` copied to ``out`` (None: ``out`` is kept) and the weights' JSON, committed as one
+    set (da4ad.io.outputs.OutputSet): a kill or a failure never pairs new weights with an old
+    JSON, and a second run writing the same weights is refused."""
+    with OutputSet(out.parent, label=out.name, manifest=False, command=command or None) as outputs:
+        if src is not None:
+            outputs.copy(src, out.name)
+        write_sidecar(out, sidecar, outputs)
+    return out
 
 
 def calibration_record(lfe: LFE, wfm: WFM, data_dir: str | Path, conf: TrainConfig, work: Path,
@@ -529,11 +532,8 @@ def recalibrate(conf: TrainConfig, data_dir: str | Path, weights: str | Path, ou
     calib["recalibrated"] = {"command": command, "seconds": round(time.perf_counter() - t, 1),
                              "previous": {k: sidecar.get("calibration", {}).get(k)
                                           for k in ("factor", "method", "segment", "na_max_std")}}
-    if out != weights:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        _copy_atomic(weights, out)
-    write_sidecar(out, {**sidecar, "calibration": calib})
-    return out
+    return _write_weights(weights if out != weights else None, out, {**sidecar, "calibration": calib},
+                          command)
 
 
 def calibration_samples(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainConfig, work: Path,
