@@ -56,6 +56,11 @@ NUMERIC = [
     ("visualize L --map M --out O --frames 0", "--frames", ">= 1"),
     ("visualize L --map M --out O --stamps -5", "--stamps", ">= 0"),
 ]
+NAMES = [
+    ("localize L --map M --out O --cameras front,front", "--cameras", "front given more than once"),
+    ("replay L --map M --out O --cameras ,", "--cameras", "expected comma-separated names"),
+    ("evaluate D --map M --out O --methods da4ad_1cam,da4ad_1cam", "--methods", "given more than once"),
+]
 
 
 @pytest.mark.parametrize("line, flag, expected", NUMERIC)
@@ -65,6 +70,14 @@ def test_numeric_options_are_checked_by_argparse(tmp_path, monkeypatch, capsys, 
     assert rc == 2 and len(err) == 1, err
     assert f"argument {flag}: expected" in err[0] and expected in err[0] and "Traceback" not in err[0]
     assert list(tmp_path.iterdir()) == []  # nothing created
+
+
+@pytest.mark.parametrize("line, flag, expected", NAMES)
+def test_name_lists_are_checked_by_argparse(tmp_path, monkeypatch, capsys, line, flag, expected):
+    monkeypatch.chdir(tmp_path)
+    rc, err = run(line.split(), capsys)
+    assert rc == 2 and len(err) == 1 and f"argument {flag}: " in err[0] and expected in err[0], err
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_window_order_is_in_seconds_and_before_any_output(input_clip, tmp_path, capsys):

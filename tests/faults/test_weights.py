@@ -134,3 +134,29 @@ def test_weights_are_never_unpickled(tmp_path):
     torch.save({"lfe.w": torch.zeros(1)}, tmp_path / "torch.safetensors")  # a torch (zip+pickle) file
     assert "not a safetensors weights file" in one_line_input_error(load_network, tmp_path / "torch.safetensors")
     assert not marker.exists()
+
+
+@pytest.mark.parametrize("calibration, field", [
+    (5, "calibration must be a JSON object, got int"),
+    ({"factor": -1.0}, "calibration: factor: Input should be greater than 0"),
+    ({"factor": "2"}, "calibration: factor: Input should be a valid number"),
+    ({"spread": {"reference": 1.0, "low": 0.5, "high": 2.0}}, "calibration: spread.slope: Field required"),
+    ({"spread": {"slope": 1.0, "reference": 0.0, "low": 0.5, "high": 2.0}}, "calibration: spread.reference: Input should be greater than 0"),
+    ({"na_max_std": [{"x_m": "wide"}]}, "calibration: na_max_std.0.x_m: Input should be a valid number"),
+])
+def test_crafted_weights_json_names_the_file_and_key(tmp_path, good, calibration, field):
+    """The JSON beside the weights: what the localizer reads of it (factor, spread model, N/A
+    limits) is checked when the weights load."""
+    path = crafted(tmp_path, good)
+    json_path = path.with_suffix(".json")
+    json_path.write_text(json.dumps({"calibration": calibration, "command": "da4ad train ..."}))
+    msg = one_line_input_error(load_network, path)
+    assert msg.startswith(f"{json_path}: ") and field in msg, msg
+
+
+def test_weights_json_with_a_full_calibration_record_loads(tmp_path, good):
+    path = crafted(tmp_path, good)
+    path.with_suffix(".json").write_text(json.dumps({"calibration": {
+        "factor": 0.5, "spread": {"slope": 0.8, "reference": 0.01, "low": 0.2, "high": 5.0},
+        "na_max_std": [{"x_m": 0.8, "y_m": 0.6, "yaw_deg": 1.1}, None], "method": "nees", "samples": 40}}))
+    assert load_network(path)[2]["calibration"]["factor"] == 0.5
