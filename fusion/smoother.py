@@ -36,12 +36,39 @@ keyframe, before the oldest keyframe still in ISAM2's window (k_a marginalized),
 preintegrated again in ``reprocessed_samples``). Causal outputs already emitted stay as they
 were; the smoothed trajectory and every later output reflect the late measurement (the newest
 keyframe's estimate is refreshed after the insertion).
+
+Degraded IMU data. The IMU intake is the ESKF's (:class:`ImuIntake`): a sample it calls degraded
+(stuck, on a driver's interpolation line, the first after a gap) carries a white-noise scale s,
+and the preintegration takes that step with s^2 times the accelerometer and gyro white-noise
+covariance (the ESKF's propagation does the same), so an IMU factor over a filled drop-out is as
+weak as the data in it.
+
+Health (as in the ESKF; per keyframe, in time order). Each keyframe carries the consistency
+bookkeeping after its outcomes: absolute measurements rejected in a row and the NIS windows
+(:class:`Health`). A streak of ``health.suspect_after_rejections`` or a NIS window above its
+chi-square bound caps the status at NOT_STABLE (the epochs a keyframe covers take its
+bookkeeping); DA4AD that keeps disagreeing with a GNSS-held estimate stands down. A streak of
+``reinit.max_consecutive_rejections`` is a recovery: re-anchoring inside ISAM2 would mean
+editing priors of marginalized variables, so the window restarts instead from a re-anchored
+state at that keyframe's stamp: the position (DA4AD: and yaw) from the rejected measurement,
+the velocity zero when the IMU is at rest, else fitted through the recent fixes, else kept with
+``health.recovery_velocity_sigma``; roll and pitch from the accelerometer at low dynamics, else
+kept with ``health.recovery_tilt_sigma``; yaw (GNSS) and the biases kept with their marginal
+variances (the accelerometer bias at least its initial sigma); no correlations (a new prior).
+A streak after ``health.max_recoveries`` recoveries without a good stretch, a keyframe beyond
+the divergence bounds (horizontal std over ``reinit.divergence_position_std``, yaw std over
+``reinit.divergence_yaw_std``, anything non-finite) or an ISAM2 failure resets to NOT_INIT:
+nothing of that keyframe's span is published, and the initializer starts again from the recent
+fixes. Every status change, streak, window, recovery and reset is logged (``log_event``) and
+counted in the diagnostics.
 """
 
 from __future__ import annotations
 
 import bisect
 import heapq
+import logging
+import math
 from dataclasses import dataclass
 
 import gtsam
@@ -51,29 +78,45 @@ from gtsam.symbol_shorthand import B, V, X
 from da4ad.io.errors import InputError
 from da4ad.io.records import FilterStatus, FusedState, GnssFix, ImuSample, VisualMeasurement
 
-from .config import FusionConfig, load_fusion_config
-from .estimator import Diagnostics, EpochCallback, status_of
+from .config import FusionConfig, InitConfig, load_fusion_config
+from .estimator import Diagnostics, EpochCallback, log_event, status_of
+from .health import Health
 from .history import ImuIntake, ImuLog, Verdict, imu_batch, samples_of
-from .initializer import Initializer, admit_gnss, admit_visual, given_state
+from .initializer import (Alignment, Fix, Initializer, admit_gnss, admit_visual, align,
+                          fit_velocity, given_state, gnss_fix, visual_fix)
+from .mounting import ImuMount
 from .propagator import PropagationBlock, Propagator, PropagatorOptions
-from .state import IDX_BA, IDX_BG, IDX_P, IDX_TH, IDX_V, State
+from .so3 import rotation_from_rpy, rpy_of, yaw_jacobian, yaw_of
+from .state import BASE_DIM, IDX_BA, IDX_BG, IDX_P, IDX_TH, IDX_V, State
 from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult
 from .updaters.gnss import GnssUpdater
 from .updaters.height import HeightMap, HeightUpdater, LevelUpdater, road_model
 from .updaters.nonholonomic import BodyRate, NonholonomicUpdater
-from .updaters.visual import VisualUpdater, check_shapes
+from .updaters.visual import PreparedPose2, VisualUpdater, check_shapes
+
+_ABSOLUTE = ("visual", "gnss")
 
 
 def _ns(seconds: float) -> int:
     return int(round(seconds * 1e9))
 
 
+@dataclass(frozen=True, slots=True)
+class _Checks:
+    """The consistency bookkeeping after a keyframe's outcomes: absolute measurements rejected
+    in a row and the NIS windows, recoveries and DA4AD stand-down (:class:`Health`)."""
+
+    rejections_in_row: int = 0
+    health: Health = Health()
+
+
 @dataclass(slots=True)
 class _Keyframe:
     """A keyframe: key index k (X(k), V(k), B(k); an insertion counter, not time-ordered),
     stamp (int ns), the IMU reading there (6,) (gyro rad/s, accel m/s^2), its current state
-    estimate, the accepted absolute updates up to it, and the index in the smoother's graph of
-    the CombinedImuFactor that ends here (None for the first keyframe)."""
+    estimate, the accepted absolute updates up to it (since the window's start), the index in
+    the smoother's graph of the CombinedImuFactor that ends here (None for the first keyframe)
+    and the health bookkeeping after it."""
 
     k: int
     stamp_ns: int
@@ -81,6 +124,7 @@ class _Keyframe:
     state: State
     absolute_updates: int
     imu_factor: int | None = None
+    checks: _Checks = _Checks()
 
 
 @dataclass(slots=True)
@@ -148,6 +192,11 @@ class FixedLagSmoother:
         self._emitted_ns = -(1 << 62)
         self._params = self._imu_params()
         self._smoother: gtsam.IncrementalFixedLagSmoother | None = None
+        self._mount = ImuMount.from_config(c.imu)
+        self._recent: list[Fix] = []  # absolute fixes of the newest health.recovery_fix_window_s
+        self._last_status: int | None = None  # of the newest emitted output (NOT_INIT: reset)
+        self._waiting_since: int | None = None  # first IMU stamp without a start
+        self._warned_at: int | None = None
 
     # ------------------------------------------------------------------ streaming API
     def add_callback(self, callback: EpochCallback) -> None:
@@ -164,40 +213,55 @@ class FixedLagSmoother:
         return list(self._results)
 
     def feed_imu(self, sample: ImuSample) -> None:
-        """One IMU sample (checks as in the ESKF; late samples before the newest keyframe are
-        dropped: the IMU factors up to it are built)."""
-        oldest = self._kf_stamps[-1] if self._kf_stamps else None
-        for action in self._intake.check(self._imu, sample, oldest, self._diag):
-            verdict, t, reading = action.verdict, action.stamp_ns, action.reading
-            if verdict == Verdict.DROP:
-                continue
-            if verdict == Verdict.JUMP:
-                self._reset()
-            if verdict == Verdict.INSERT:
-                self._imu.insert(t, reading, action.scale)
-            else:
-                self._imu.append(t, reading, action.scale)
-            if not self._keyframes:
-                self._try_start()
-            else:
-                self._advance(t - self._hold_ns)
+        """One IMU sample in the IMU's frame (turned into the body frame by the mounting
+        imu.rotation_rpy_deg / lever_arm). Checks as in the ESKF; late samples before the
+        newest keyframe are dropped (the IMU factors up to it are built); a time jump resets."""
+        if not self._mount.identity:
+            sample = self._mount.to_body(sample)
+        self._take(sample)
 
     def feed_imu_batch(self, stamps_ns: np.ndarray, angular_velocity: np.ndarray,
                        linear_acceleration: np.ndarray) -> None:
         """IMU samples as arrays (see Eskf.feed_imu_batch), taken one by one (the smoother
         builds its factors per sample)."""
-        for sample in samples_of(*imu_batch(stamps_ns, angular_velocity, linear_acceleration)):
-            self.feed_imu(sample)
+        t, readings = imu_batch(stamps_ns, angular_velocity, linear_acceleration)
+        if t.shape[0] and not self._mount.identity:
+            readings = self._mount.batch_to_body(t, readings)
+        for sample in samples_of(t, readings):
+            self._take(sample)
+
+    def _take(self, sample: ImuSample) -> None:
+        """A body-frame IMU sample through the intake checks."""
+        oldest = self._kf_stamps[-1] if self._kf_stamps else None
+        for action in self._intake.check(self._imu, sample, oldest, self._diag):
+            verdict, t, reading = action.verdict, action.stamp_ns, action.reading
+            if verdict == Verdict.DROP:
+                continue
+            if verdict == Verdict.JUMP:  # a new timeline: nothing of the old one carries over
+                self._reset()
+                self._imu = ImuLog()
+                self._recent.clear()
+            if verdict == Verdict.INSERT:
+                self._imu.insert(t, reading, action.scale)
+            else:
+                self._imu.append(t, reading, action.scale)
+            if self._keyframes:
+                self._advance(t - self._hold_ns)
+            else:
+                self._not_started(t)
 
     def feed_visual(self, meas: VisualMeasurement) -> None:
         """One DA4AD result at its own stamp (late ones inside the window are inserted)."""
         check_shapes(meas)
         if admit_visual(meas, self.visual, self._diag, self._init, bool(self._keyframes), self._try_start):
+            if meas.available:
+                self._remember(visual_fix(self.visual, meas))
             self._queue(int(meas.stamp_ns), "visual", meas)
 
     def feed_gnss(self, fix: GnssFix) -> None:
         """One GNSS fix at its own stamp (late ones inside the window are inserted)."""
         if admit_gnss(fix, self._diag, self._init, bool(self._keyframes), self._try_start):
+            self._remember(gnss_fix(fix))
             self._queue(int(fix.stamp_ns), "gnss", fix)
 
     def initialize(self, stamp_ns: int, position: np.ndarray, orientation: np.ndarray,
@@ -218,12 +282,12 @@ class FixedLagSmoother:
         newest = self._imu.newest
         if newest is None or newest <= max(kf.stamp_ns, self._emitted_ns):
             return
-        stamps, readings, mask = self._readings(kf.stamp_ns, kf.reading, newest)
-        block = self.propagator.propagate(kf.state, stamps, readings[:, :3], readings[:, 3:])
-        outs = [self._fused(block.state(int(i)), kf.absolute_updates)
+        stamps, readings, mask, scales = self._readings(kf.stamp_ns, kf.reading, newest)
+        block = self.propagator.propagate(kf.state, stamps, readings[:, :3], readings[:, 3:],
+                                          scales)
+        stable = self._capped(kf) is None
+        outs = [(self._fused(block.state(int(i)), stable), kf)
                 for i in np.flatnonzero(mask & (stamps > self._emitted_ns))]
-        if outs:
-            self._emitted_ns = outs[-1].stamp_ns
         self._emit(outs)
 
     def refine(self, iterations: int = 1) -> None:
@@ -238,10 +302,13 @@ class FixedLagSmoother:
         self._refresh([self._keyframes[-1]])
 
     def latest(self) -> FusedState | None:
-        """The newest estimate (flushes), None before initialization."""
+        """The newest estimate (flushes), None before initialization and when the processing
+        the flush triggers ends in a reset (divergence or failed recovery)."""
         if not self._keyframes:
             return None
         self.flush()
+        if not self._keyframes:
+            return None
         newest = self._imu.newest
         t = self._keyframes[-1].stamp_ns if newest is None else max(newest,
                                                                     self._keyframes[-1].stamp_ns)
@@ -252,7 +319,8 @@ class FixedLagSmoother:
         (refreshed when it leaves the window or, for the newest, after a late measurement),
         propagated through the IMU log."""
         if not self._keyframes:
-            raise InputError(f"state_at({stamp_ns}): the smoother is not initialized yet")
+            raise InputError(f"state_at({stamp_ns}): the smoother is not initialized yet (or "
+                             f"was reset: see diagnostics.event_log)")
         t = int(stamp_ns)
         i = bisect.bisect_right(self._kf_stamps, t) - 1
         if i < 0:
@@ -264,7 +332,7 @@ class FixedLagSmoother:
             raise InputError(f"state_at({t}): {(t - newest) * 1e-9:.3f} s past the newest IMU "
                              f"sample (limit time.max_extrapolation_s)")
         state = kf.state if t == kf.stamp_ns else self._predict(kf, t)[-1]
-        return self._fused(state, kf.absolute_updates)
+        return self._fused(state, self._capped(kf) is None)
 
     def smoothed_trajectory(self) -> list[FusedState]:
         """Every keyframe's smoothed estimate in time order: final for those that left the
@@ -274,24 +342,54 @@ class FixedLagSmoother:
         return sorted(out.values(), key=lambda s: s.stamp_ns)
 
     # ------------------------------------------------------------------ internals
-    def _imu_params(self) -> gtsam.PreintegrationCombinedParams:
+    def _imu_params(self, scale: float = 1.0) -> gtsam.PreintegrationCombinedParams:
+        """gtsam's preintegration parameters; ``scale`` multiplies the white-noise densities."""
         c = self.config
         p = gtsam.PreintegrationCombinedParams.MakeSharedU(c.propagation.gravity)
-        p.setAccelerometerCovariance(np.eye(3) * c.imu.accelerometer_noise_density ** 2)
-        p.setGyroscopeCovariance(np.eye(3) * c.imu.gyroscope_noise_density ** 2)
+        self._white_noise(p, scale)
         p.setIntegrationCovariance(np.eye(3) * c.smoother.integration_covariance)
         p.setBiasAccCovariance(np.eye(3) * c.imu.accelerometer_random_walk ** 2)
         p.setBiasOmegaCovariance(np.eye(3) * c.imu.gyroscope_random_walk ** 2)
         return p
 
+    def _white_noise(self, params: gtsam.PreintegrationCombinedParams, scale: float) -> None:
+        """Set the accelerometer and gyro white-noise covariances, densities times ``scale``."""
+        imu = self.config.imu
+        params.setAccelerometerCovariance(np.eye(3) * (imu.accelerometer_noise_density * scale) ** 2)
+        params.setGyroscopeCovariance(np.eye(3) * (imu.gyroscope_noise_density * scale) ** 2)
+
     def _reset(self) -> None:
         # Keep what the old window knew before it goes (a reset is a new timeline).
-        self._smoothed.update(self._window_estimates())
+        self._drop_window()
+        self._pending.clear()
+        self._init.clear()
+
+    def _drop_window(self, before_ns: int | None = None) -> None:
+        """Forget ISAM2 and the keyframes; their estimates (those before ``before_ns`` when
+        given: a new window takes over from there) stay in the smoothed trajectory."""
+        self._smoothed.update({k: e for k, e in self._window_estimates().items()
+                               if before_ns is None or e.stamp_ns < before_ns})
         self._smoother = None
         self._keyframes.clear()
         self._kf_stamps.clear()
-        self._pending.clear()
-        self._init.clear()
+
+    def _give_up(self, stamp_ns: int) -> None:
+        """Back to NOT_INIT (a divergence or a failed recovery at ``stamp_ns``): the window and
+        the queued measurements go, and the recent fixes (the queued ones among them) start the
+        initializer again, which keeps trying with every later fix."""
+        self._reset()
+        self._status_change(stamp_ns, int(FilterStatus.NOT_INIT), "reset")
+        for fix in self._recent:
+            self._init.add(fix)
+
+    def _remember(self, fix: Fix | None) -> None:
+        """Keep an absolute fix for a recovery or a new start (the newest
+        health.recovery_fix_window_s of them)."""
+        if fix is None:
+            return
+        bisect.insort(self._recent, fix, key=lambda f: f.stamp_ns)
+        horizon = self._recent[-1].stamp_ns - _ns(self.config.health.recovery_fix_window_s)
+        del self._recent[:bisect.bisect_left(self._recent, horizon, key=lambda f: f.stamp_ns)]
 
     def _queue(self, t: int, kind: str, payload: object) -> None:
         """A measurement after init: queued when newer than the newest keyframe, else
@@ -307,12 +405,43 @@ class FixedLagSmoother:
         if not self._late(t, kind, payload):
             self._diag.measurements_too_old += 1
 
+    def _not_started(self, t: int) -> None:
+        """No window at IMU stamp ``t``: keep only the IMU a start can use, try to start, and
+        warn (with the initializer's reason) every health.not_started_warning_s without one."""
+        ic = self.config.init
+        self._imu.prune_before(t - _ns(ic.alignment_window_s + ic.max_fix_interval_s *
+                                       max(ic.fixes, 2) + 1.0))
+        self._try_start()
+        if self._keyframes:
+            return
+        if self._waiting_since is None or self._warned_at is None:
+            self._waiting_since = self._warned_at = t
+        elif t - self._warned_at >= _ns(self.config.health.not_started_warning_s):
+            self._warned_at = t
+            log_event(self._diag, "not_started",
+                      f"smoother not initialized after {(t - self._waiting_since) * 1e-9:.1f} s "
+                      f"of IMU data: {self._init.reason}", logging.WARNING, t)
+
     def _try_start(self) -> None:
         state = self._init.try_start(self._imu)
-        if state is not None:
-            self._start(state)
+        if state is None:
+            return
+        waited = "" if self._waiting_since is None else \
+            f" after {(state.stamp_ns - self._waiting_since) * 1e-9:.1f} s of waiting"
+        log_event(self._diag, "initialized", f"smoother initialized at {state.stamp_ns} ns"
+                  f"{waited}", logging.INFO, state.stamp_ns)
+        self._waiting_since = self._warned_at = None
+        self._start(state)
 
     def _start(self, state: State) -> None:
+        """A new window from ``state``, then every keyframe the buffered IMU covers."""
+        self._begin(state, _Checks())
+        self._diag.initializations += 1
+        self._advance(None if self._imu.newest is None else self._imu.newest - self._hold_ns)
+
+    def _begin(self, state: State, checks: _Checks) -> None:
+        """A new ISAM2 window whose first keyframe is ``state`` (priors from its covariance),
+        with the health bookkeeping ``checks``; the state is an output when it is an IMU epoch."""
         sc = self.config.smoother
         params = gtsam.ISAM2Params()
         params.setFactorization(sc.factorization)
@@ -321,7 +450,6 @@ class FixedLagSmoother:
         self._smoother = gtsam.IncrementalFixedLagSmoother(sc.lag_s, params)
         k = self._new_key()
         graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
         pose, vel, bias = _to_gtsam(state)
         T = _pose_tangent_map(state.R)
         graph.add(gtsam.PriorFactorPose3(X(k), pose, gtsam.noiseModel.Gaussian.Covariance(
@@ -330,21 +458,16 @@ class FixedLagSmoother:
             state.P[IDX_V, IDX_V])))
         graph.add(gtsam.PriorFactorConstantBias(B(k), bias, gtsam.noiseModel.Gaussian.Covariance(
             state.P[9:15, 9:15])))
-        values.insert(X(k), pose)
-        values.insert(V(k), vel)
-        values.insert(B(k), bias)
-        self._smoother.update(graph, values, _stamps(k, state.stamp_ns))
+        self._smoother.update(graph, _values(k, state), _stamps(k, state.stamp_ns))
         reading = self._imu.reading_at(state.stamp_ns)
         if reading is None:
             reading = np.concatenate([np.zeros(3), -state.R.T @ state.g])
-        kf = _Keyframe(k, state.stamp_ns, reading, state, 0)
+        kf = _Keyframe(k, state.stamp_ns, reading, state, 0, checks=checks)
         self._keyframes.append(kf)
         self._kf_stamps.append(state.stamp_ns)
-        self._diag.initializations += 1
-        self._emitted_ns = max(self._emitted_ns, state.stamp_ns - 1)
-        if self._imu.contains(state.stamp_ns):
-            self._emit([self._fused(state, 0)])
-        self._advance(None if self._imu.newest is None else self._imu.newest - self._hold_ns)
+        if state.stamp_ns > self._emitted_ns and self._imu.contains(state.stamp_ns):
+            self._emit([(self._fused(state, self._capped(kf) is None), kf)])
+        self._emitted_ns = max(self._emitted_ns, state.stamp_ns)
 
     def _new_key(self) -> int:
         k = self._next_k
@@ -369,49 +492,67 @@ class FixedLagSmoother:
                 batch.append(heapq.heappop(self._pending))
             self._keyframe(t_next, [(kind, payload) for _, _, kind, payload in batch])
 
-    def _readings(self, t0: int, r0: np.ndarray, t1: int) -> tuple[np.ndarray, np.ndarray,
-                                                                   np.ndarray]:
-        """Stamps (N,) of the IMU samples in (t0, t1] plus t1 itself, and readings (N+1, 6)
-        from t0 on (interpolated at t1 when it falls between samples), mask of IMU epochs."""
+    def _readings(self, t0: int, r0: np.ndarray, t1: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Stamps (N,) of the IMU samples in (t0, t1] plus t1 itself, readings (N+1, 6) from t0
+        on (interpolated at t1 when it falls between samples), the mask (N,) of IMU epochs and
+        the white-noise scale (N,) of each step (that of the sample whose step holds it)."""
         times = self._imu.times
         i0 = int(np.searchsorted(times, t0, side="right"))
         i1 = int(np.searchsorted(times, t1, side="right"))
-        stamps = times[i0:i1]
+        stamps = times[i0:i1].copy()
+        scales = self._imu.scales[i0:i1].copy()
         readings = [r0[None], self._imu.readings[i0:i1]]
         mask = np.ones(i1 - i0, dtype=bool)
         if i1 == i0 or int(times[i1 - 1]) != t1:
             r1 = self._imu.reading_at(t1)
             assert r1 is not None
             stamps = np.append(stamps, t1)
+            scales = np.append(scales, self._imu.scales[i1] if i1 < times.shape[0] else 1.0)
             readings.append(r1[None])
             mask = np.append(mask, False)
-        return stamps, np.concatenate(readings), mask
+        return stamps, np.concatenate(readings), mask, scales
 
     def _predict(self, kf: _Keyframe, t1: int) -> list[State]:
         """States at the IMU epochs in (kf, t1] (and t1), predicted from the keyframe."""
-        stamps, readings, _ = self._readings(kf.stamp_ns, kf.reading, t1)
-        block = self.propagator.propagate(kf.state, stamps, readings[:, :3], readings[:, 3:])
+        stamps, readings, _, scales = self._readings(kf.stamp_ns, kf.reading, t1)
+        block = self.propagator.propagate(kf.state, stamps, readings[:, :3], readings[:, 3:],
+                                          scales)
         return [block.state(i) for i in range(len(stamps))]
 
     def _segment(self, start: State, t0: int, r0: np.ndarray, t1: int) -> _Segment:
         """Propagate ``start`` (at t0, reading r0) to t1 and preintegrate the same IMU span
-        (midpoint readings) with the start's bias as the linearization point."""
-        stamps, readings, mask = self._readings(t0, r0, t1)
-        block = self.propagator.propagate(start, stamps, readings[:, :3], readings[:, 3:])
-        pim = gtsam.PreintegratedCombinedMeasurements(self._params, _to_gtsam(start)[2])
+        (midpoint readings) with the start's bias as the linearization point; a degraded step
+        (white-noise scale s != 1) with s^2 times the accelerometer and gyro white-noise
+        covariance in both."""
+        stamps, readings, mask, scales = self._readings(t0, r0, t1)
+        block = self.propagator.propagate(start, stamps, readings[:, :3], readings[:, 3:],
+                                          scales)
+        degraded = bool((scales != 1.0).any())
+        # gtsam reads the params at each integration step: a degraded span gets its own copy,
+        # whose white noise follows the steps' scales.
+        params = self._imu_params() if degraded else self._params
+        pim = gtsam.PreintegratedCombinedMeasurements(params, _to_gtsam(start)[2])
         dt = np.diff(np.concatenate([[t0], stamps])) * 1e-9
         mid = 0.5 * (readings[:-1] + readings[1:])
+        current = 1.0
         for j in range(len(dt)):
-            if dt[j] > 0:
-                pim.integrateMeasurement(mid[j, 3:], mid[j, :3], float(dt[j]))
+            if dt[j] <= 0:
+                continue
+            if degraded and scales[j] != current:
+                current = float(scales[j])
+                self._white_noise(params, current)
+            pim.integrateMeasurement(mid[j, 3:], mid[j, :3], float(dt[j]))
         return _Segment(stamps, readings, mask, block, pim)
 
     def _absolute_factors(self, graph: gtsam.NonlinearFactorGraph, k: int, predicted: State,
-                          measurements: list[tuple[str, object]],
-                          results: list[UpdateResult]) -> int:
+                          measurements: list[tuple[str, object]], results: list[UpdateResult],
+                          checks: _Checks) -> tuple[int, list[object]]:
         """Gate DA4AD / GNSS measurements against ``predicted`` and add the accepted ones on
-        keyframe k; returns how many were accepted."""
+        keyframe k (DA4AD standing down per ``checks``: compared, not fused); returns how many
+        were accepted and the rejected ones (prepared)."""
         accepted = 0
+        rejected: list[object] = []
         for kind, payload in measurements:
             if kind == "visual" and not payload.available:  # type: ignore[attr-defined]
                 continue  # an IMU-only keyframe
@@ -421,9 +562,26 @@ class FixedLagSmoother:
                 if isinstance(payload, UpdateResult):
                     results.append(payload)
                     continue
+                if checks.health.visual_down(predicted.stamp_ns):
+                    self._compare_only(predicted, payload, results)
+                    continue
             if self._add_factor(graph, k, updater, predicted, payload, results):
                 accepted += 1
-        return accepted
+            elif results and results[-1].outcome == Outcome.REJECTED:
+                rejected.append(payload)
+        return accepted, rejected
+
+    def _compare_only(self, predicted: State, payload: object,
+                      results: list[UpdateResult]) -> None:
+        """A DA4AD result while DA4AD stands down: its NIS against ``predicted``, not fused."""
+        lin = self.visual.linearize(predicted, payload)  # type: ignore[arg-type]
+        if isinstance(lin, UpdateResult):
+            results.append(lin)
+            return
+        _, nis, _ = self.visual.gate.check(lin, predicted.P)
+        results.append(UpdateResult("visual", lin.stamp_ns, Outcome.SKIPPED, nis,
+                                    lin.residual.shape[0]))
+        self._diag.visual_standdown_skipped += 1
 
     def _pseudo_factors(self, graph: gtsam.NonlinearFactorGraph, k: int, t: int,
                         predicted: State, reading: np.ndarray,
@@ -440,7 +598,8 @@ class FixedLagSmoother:
                              results)
 
     def _keyframe(self, t1: int, measurements: list[tuple[str, object]]) -> None:
-        """Preintegrate to t1, gate and add the factors, update the smoother, emit."""
+        """Preintegrate to t1, gate and add the factors, judge the outcomes (recover, or give
+        up), update the smoother, check for divergence, emit."""
         assert self._smoother is not None
         last = self._keyframes[-1]
         k = self._new_key()
@@ -449,29 +608,185 @@ class FixedLagSmoother:
         graph = gtsam.NonlinearFactorGraph()
         graph.add(_imu_factor(last.k, k, seg.pim))  # graph index 0: its index is tracked
         results: list[UpdateResult] = []
-        accepted = self._absolute_factors(graph, k, predicted, measurements, results)
+        accepted, rejected = self._absolute_factors(graph, k, predicted, measurements, results,
+                                                    last.checks)
         self._pseudo_factors(graph, k, t1, predicted, seg.readings[-1], results)
+        checks, action = self._judge(last.checks, results, t1)
+        if action is not None:
+            self._commit(results)
+            if action == "recover":  # the span up to t1 as predicted, t1 from the new window
+                self._emit_span(seg, last, None, None)
+            self._act(action, checks, predicted, rejected[-1])
+            return
         values = _values(k, predicted)
         self._record_leaving(t1 * 1e-9 - self.config.smoother.lag_s)
-        self._smoother.update(graph, values, _stamps(k, t1))
-        imu_factor = int(self._smoother.getISAM2Result().getNewFactorsIndices()[0])
-        estimate = self._smoother.calculateEstimate()
-        state = self._state_from(estimate, k, t1, self._joint_covariances(estimate, [k])[0])
+        try:
+            self._smoother.update(graph, values, _stamps(k, t1))
+            imu_factor = int(self._smoother.getISAM2Result().getNewFactorsIndices()[0])
+            estimate = self._smoother.calculateEstimate()
+            state = self._state_from(estimate, k, t1, self._joint_covariances(estimate, [k])[0])
+            reason = self._divergence(state)
+        except RuntimeError as err:  # gtsam's IndeterminateSystemException and kin
+            reason = f"ISAM2 failed: {err}".splitlines()[0]
         self._commit(results)
+        if reason is not None:
+            self._diverged(t1, reason)
+            return
         kf = _Keyframe(k, t1, seg.readings[-1], state, last.absolute_updates + accepted,
-                       imu_factor)
+                       imu_factor, checks)
         self._keyframes.append(kf)
         self._kf_stamps.append(t1)
         self._prune()
-        # Causal outputs: the epochs before t1 as predicted, t1 as updated.
+        self._emit_span(seg, last, state, kf)  # the epochs before t1 as predicted, t1 updated
+
+    def _emit_span(self, seg: _Segment, last: _Keyframe, state: State | None,
+                   kf: _Keyframe | None) -> None:
+        """Emit the segment's new IMU epochs: those before its end as predicted from ``last``
+        (with its bookkeeping), its end (when an epoch) as ``state`` of ``kf`` (None: not)."""
+        stable_last = self._capped(last) is None
         outs = []
         for i in np.flatnonzero(seg.mask & (seg.stamps > self._emitted_ns)):
-            s = state if int(seg.stamps[i]) == t1 else seg.block.state(int(i))
-            outs.append(self._fused(s, kf.absolute_updates if s is state else
-                                    last.absolute_updates))
-        if outs:
-            self._emitted_ns = outs[-1].stamp_ns
+            if i == len(seg.stamps) - 1 and kf is not None and state is not None:
+                outs.append((self._fused(state, self._capped(kf) is None), kf))
+            elif i < len(seg.stamps) - 1:
+                outs.append((self._fused(seg.block.state(int(i)), stable_last), last))
         self._emit(outs)
+
+    def _judge(self, before: _Checks, results: list[UpdateResult], t: int
+               ) -> tuple[_Checks, str | None]:
+        """The bookkeeping after the outcomes ``results`` at ``t`` (each check logged and counted
+        when it starts to fail) and what it asks for: None, "recover" (a streak of
+        reinit.max_consecutive_rejections rejections) or "reinit" (such a streak after
+        health.max_recoveries recoveries without a good stretch between them)."""
+        hc, rc = self.config.health, self.config.reinit
+        absolute = [r for r in results if r.kind in _ABSOLUTE]
+        if not absolute:
+            return before, None
+        health = before.health.observe(results, hc, rc.max_consecutive_rejections)
+        accepted = sum(r.outcome == Outcome.ACCEPTED for r in absolute)
+        rejected = [r for r in absolute if r.outcome == Outcome.REJECTED]
+        n = 0 if accepted else before.rejections_in_row + len(rejected)
+        if n >= hc.suspect_after_rejections > before.rejections_in_row:
+            log_event(self._diag, "rejection_streak",
+                      f"smoother: {n} absolute measurements rejected in a row at {t} ns (newest "
+                      f"NIS {rejected[-1].nis:.1f}, {rejected[-1].kind}): status capped",
+                      logging.WARNING, t)
+        for kind in _ABSOLUTE:
+            if health.inconsistent(kind, hc) and not before.health.inconsistent(kind, hc):
+                self._diag.inconsistent_windows += 1
+                log_event(self._diag, "nis_window",
+                          f"smoother: {kind}: the newest {hc.nis_window} NIS sum above its "
+                          f"{hc.nis_probability:g} chi-square bound at {t} ns: status capped",
+                          logging.WARNING, t)
+        if health.visual_wrong(hc) and not health.visual_down(t):
+            self._diag.visual_standdowns += 1
+            log_event(self._diag, "visual_standdown",
+                      f"smoother: DA4AD disagrees with GNSS + IMU beyond its covariance at {t} "
+                      f"ns (a wrong or changed map?): not fused for {hc.visual_standdown_s:g} s",
+                      logging.WARNING, t)
+            health = health.stand_down_visual(t + _ns(hc.visual_standdown_s))
+        checks = _Checks(n, health)
+        if not rejected or n < rc.max_consecutive_rejections:
+            return checks, None
+        return checks, "recover" if health.recoveries_in_row < hc.max_recoveries else "reinit"
+
+    def _act(self, action: str, checks: _Checks, state: State, payload: object) -> None:
+        """What a rejection streak at ``state``'s stamp t asks for (``payload``: the newest
+        rejected measurement): "recover", a new window from t (module doc; the measurements
+        the old window held after t are not carried over), one more recovery in the row; or
+        "reinit", back to NOT_INIT."""
+        t = state.stamp_ns
+        if action == "reinit":
+            self._diag.full_reinitializations += 1
+            log_event(self._diag, "full_reinit",
+                      f"smoother: {checks.health.recoveries_in_row} recoveries before {t} ns did "
+                      f"not hold: full re-initialization from the newest fixes", logging.ERROR, t)
+            self._give_up(t)
+            return
+        state, what = self._reanchored(state, payload)
+        self._diag.recoveries += 1
+        self._diag.reinitializations += 1
+        log_event(self._diag, "recovery",
+                  f"smoother: {checks.rejections_in_row} absolute measurements rejected in a row "
+                  f"at {t} ns: window restarted from a re-anchored {what}, covariance inflated",
+                  logging.WARNING, t)
+        self._drop_window(before_ns=t)
+        self._begin(state, _Checks(0, checks.health.recovered()))
+
+    def _reanchored(self, state: State, payload: object) -> tuple[State, str]:
+        """The restart state of a recovery (module doc) from the predicted ``state`` and the
+        rejected measurement ``payload`` (a GnssFix or a PreparedPose2); returns it and what
+        was re-anchored (for the log). The covariance is a new prior without correlations."""
+        c = self.config
+        ic, sig, hc = c.init, c.init.sigmas, c.health
+        s = state.copy()
+        t = s.stamp_ns
+        old = state.P
+        J = yaw_jacobian(state.R)
+        pose = np.zeros((3, 3))  # (x, y, yaw)
+        pose[2, 2] = max(float(J @ old[IDX_TH, IDX_TH] @ J), 1e-8)
+        z_var = old[2, 2]
+        what = ["position"]
+        if isinstance(payload, PreparedPose2):
+            z = payload.z
+            dyaw = math.remainder(float(z[2]) - float(yaw_of(s.R)), 2.0 * math.pi)
+            Rz = rotation_from_rpy(0.0, 0.0, dyaw)
+            s.R, s.v = Rz @ s.R, Rz @ s.v
+            s.p = np.array([z[0], z[1], s.p[2]])
+            pose = payload.whole_R.copy()
+            what.append("yaw")
+        else:
+            lin = self.gnss.linearize(state, payload)  # type: ignore[arg-type]
+            assert isinstance(lin, Linearization)  # it was gated, so it linearizes
+            m = lin.residual.shape[0]
+            s.p = s.p.copy()
+            s.p[:m] += lin.residual  # the antenna onto the fix
+            pose[:2, :2] = lin.R[:2, :2]
+            if m == 3:
+                z_var = lin.R[2, 2]
+        alignment = recovery_alignment(self._imu, t, ic)
+        P = np.zeros((BASE_DIM, BASE_DIM))
+        v, v_cov, how = recovery_velocity(alignment, [f for f in self._recent if f.stamp_ns <= t],
+                                          c)
+        P[IDX_V, IDX_V] = v_cov
+        if v is not None:
+            s.v = v
+            what.append(f"velocity ({how})")
+        tilt = hc.recovery_tilt_sigma
+        if alignment is not None and alignment.accel_std < 10 * ic.static_accel_std and \
+                alignment.gyro_max < 10 * ic.static_gyro_max:
+            _, _, yaw = rpy_of(s.R)
+            s.R = rotation_from_rpy(alignment.roll, alignment.pitch, float(yaw))
+            tilt = sig.roll_pitch_static if alignment.static else sig.roll_pitch_moving
+            what.append("tilt (accelerometer)")
+        T = np.zeros((BASE_DIM, 3))  # (x, y, yaw) -> the error state
+        T[0, 0] = T[1, 1] = 1.0
+        T[IDX_TH, 2] = s.R.T @ np.array([0.0, 0.0, 1.0])
+        P += T @ pose @ T.T
+        P[2, 2] = z_var
+        P[IDX_TH, IDX_TH] += s.R.T @ np.diag([tilt ** 2, tilt ** 2, 0.0]) @ s.R
+        bias = old[9:15, 9:15].copy()
+        ba = np.diag(bias)[:3]
+        bias[:3, :3] += np.diag(np.maximum(sig.accel_bias ** 2 - ba, 0.0))
+        P[9:15, 9:15] = bias
+        s.P = 0.5 * (P + P.T)
+        return s, ", ".join(what)
+
+    def _divergence(self, state: State) -> str | None:
+        """Why ``state`` counts as diverged (non-finite, or its horizontal or yaw std beyond
+        reinit.divergence_*), None when it does not (the ESKF's bounds)."""
+        P = state.P
+        if not all(np.isfinite(x).all() for x in (state.p, state.v, state.R, P)):
+            return "non-finite state"
+        rc = self.config.reinit
+        J = yaw_jacobian(state.R)
+        pos_std = math.sqrt(max(float(np.linalg.eigvalsh(P[:2, :2])[-1]), 0.0))
+        yaw_std = math.sqrt(max(float(J @ P[IDX_TH, IDX_TH] @ J), 0.0))
+        if pos_std < rc.divergence_position_std and yaw_std < rc.divergence_yaw_std:
+            return None
+        return (f"horizontal std {pos_std:.1f} m, yaw std {yaw_std:.2f} rad; limits "
+                f"reinit.divergence_position_std {rc.divergence_position_std:g} m, "
+                f"divergence_yaw_std {rc.divergence_yaw_std:g} rad")
 
     def _late(self, t: int, kind: str, payload: object) -> bool:
         """Insert a measurement at t <= the newest keyframe into the window (module doc);
@@ -490,11 +805,15 @@ class FixedLagSmoother:
             current = self._state_from(estimate, kf.k, t,
                                        self._joint_covariances(estimate, [kf.k])[0])
             graph = gtsam.NonlinearFactorGraph()
-            accepted = self._absolute_factors(graph, kf.k, current, [(kind, payload)], results)
+            accepted, rejected = self._absolute_factors(graph, kf.k, current, [(kind, payload)],
+                                                        results, kf.checks)
             self._commit(results)
+            if self._late_verdict(results, current, rejected):
+                return True
             if not graph.size():
                 return True  # N/A, invalid or rejected: nothing joins the graph
-            self._smoother.update(graph, gtsam.Values(), {})
+            if not self._update_or_give_up(t, graph, gtsam.Values(), {}):
+                return True
             first, touched = i, [kf]
         else:  # split the IMU factor k_a -> k_b at t
             a, b = self._keyframes[i - 1], self._keyframes[i]
@@ -511,22 +830,65 @@ class FixedLagSmoother:
             graph = gtsam.NonlinearFactorGraph()
             graph.add(_imu_factor(a.k, k, seg_a.pim))  # graph index 0
             graph.add(_imu_factor(k, b.k, seg_b.pim))  # graph index 1
-            accepted = self._absolute_factors(graph, k, predicted, [(kind, payload)], results)
+            accepted, rejected = self._absolute_factors(graph, k, predicted, [(kind, payload)],
+                                                        results, a.checks)
             self._pseudo_factors(graph, k, t, predicted, reading_t, results)
-            self._smoother.update(graph, _values(k, predicted), _stamps(k, t), [b.imu_factor])
+            self._commit(results)
+            if self._late_verdict(results, predicted, rejected):
+                return True
+            if not self._update_or_give_up(t, graph, _values(k, predicted), _stamps(k, t),
+                                           [b.imu_factor]):
+                return True
             new_indices = self._smoother.getISAM2Result().getNewFactorsIndices()
-            kf = _Keyframe(k, t, reading_t, predicted, a.absolute_updates, int(new_indices[0]))
+            kf = _Keyframe(k, t, reading_t, predicted, a.absolute_updates, int(new_indices[0]),
+                           a.checks)
             b.imu_factor = int(new_indices[1])
             self._keyframes.insert(i, kf)
             self._kf_stamps.insert(i, t)
             self._diag.reprocessed_samples += int(seg_a.mask.sum() + seg_b.mask.sum())
             first, touched = i, [a, kf]
-            self._commit(results)
         for later in self._keyframes[first:]:
             later.absolute_updates += accepted
         self._diag.rewinds += 1
         self._refresh(touched + [self._keyframes[-1]])
         return True
+
+    def _late_verdict(self, results: list[UpdateResult], state: State,
+                      rejected: list[object]) -> bool:
+        """A late measurement's outcomes (at ``state``, its stamp) join the newest keyframe's
+        bookkeeping; True when they end a rejection streak in a recovery (the new window is
+        rebuilt over the buffered IMU) or a reset: the measurement needs nothing more."""
+        newest = self._keyframes[-1]
+        newest.checks, action = self._judge(newest.checks, results, state.stamp_ns)
+        if action is None:
+            return False
+        self._act(action, newest.checks, state, rejected[-1])
+        if self._keyframes and self._imu.newest is not None:
+            self._advance(self._imu.newest - self._hold_ns)
+        return True
+
+    def _update_or_give_up(self, t: int, graph: gtsam.NonlinearFactorGraph,
+                           values: gtsam.Values, stamps: dict[int, float],
+                           remove: list[int] | None = None) -> bool:
+        """One ISAM2 update for a late measurement at ``t``; False (and reset) when ISAM2 fails."""
+        assert self._smoother is not None
+        try:
+            if remove is None:
+                self._smoother.update(graph, values, stamps)
+            else:
+                self._smoother.update(graph, values, stamps, remove)
+            return True
+        except RuntimeError as err:
+            self._diverged(t, f"ISAM2 failed: {err}".splitlines()[0])
+            return False
+
+    def _diverged(self, t: int, reason: str) -> None:
+        """Count and log a divergence at ``t``, then back to NOT_INIT."""
+        self._diag.divergence_resets += 1
+        log_event(self._diag, "divergence_reset",
+                  f"smoother diverged at {t} ns ({reason}): back to NOT_INIT, restarting from "
+                  f"the newest fixes", logging.ERROR, t)
+        self._give_up(t)
 
     def _check_imu_factor(self, index: int, ka: int, kb: int) -> None:
         """The graph slot we are about to remove must hold the IMU factor k_a -> k_b."""
@@ -624,7 +986,7 @@ class FixedLagSmoother:
             return
         for kf, P in zip(leaving, self._joint_covariances(estimate, [kf.k for kf in leaving])):
             kf.state = self._state_from(estimate, kf.k, kf.stamp_ns, P)
-            self._smoothed[kf.k] = self._fused(kf.state, kf.absolute_updates)
+            self._smoothed[kf.k] = self._fused(kf.state, self._capped(kf) is None)
 
     def _window_estimates(self) -> dict[int, FusedState]:
         """Current estimates of the keyframes still in the window (covariance: the one stored
@@ -637,7 +999,7 @@ class FixedLagSmoother:
             if kf.k in self._smoothed or not estimate.exists(X(kf.k)):
                 continue
             state = self._state_from(estimate, kf.k, kf.stamp_ns, kf.state.P)
-            out[kf.k] = self._fused(state, kf.absolute_updates)
+            out[kf.k] = self._fused(state, self._capped(kf) is None)
         return out
 
     def _prune(self) -> None:
@@ -651,17 +1013,81 @@ class FixedLagSmoother:
             del self._kf_stamps[:n]
         self._imu.prune_before(self._kf_stamps[0])
 
-    def _fused(self, state: State, absolute_updates: int) -> FusedState:
-        stable = absolute_updates >= self.config.status.stable_after_updates
+    def _capped(self, kf: _Keyframe) -> str | None:
+        """Why the status is capped at NOT_STABLE over keyframe kf's span (too few absolute
+        updates since the window's start, a rejection streak, a NIS window above its bound),
+        None when nothing caps it."""
+        hc = self.config.health
+        checks = kf.checks
+        if checks.rejections_in_row >= hc.suspect_after_rejections:
+            return f"{checks.rejections_in_row} absolute measurements rejected in a row"
+        for kind in _ABSOLUTE:
+            if checks.health.inconsistent(kind, hc) and not (
+                    kind == "visual" and checks.health.visual_down(kf.stamp_ns)):
+                return f"the {kind} NIS window above its bound"
+        if kf.absolute_updates < self.config.status.stable_after_updates:
+            return f"{kf.absolute_updates} absolute updates since the start"
+        return None
+
+    def _fused(self, state: State, stable: bool) -> FusedState:
         status = status_of(self.config.status, state.P[None], state.R[None], stable)
         return state.to_fused(FilterStatus(int(status[0])))
 
-    def _emit(self, outs: list[FusedState]) -> None:
+    def _status_change(self, stamp_ns: int, status: int, reason: str) -> None:
+        """Log and count a change of the published status."""
+        if status == self._last_status:
+            return
+        old = "none" if self._last_status is None else FilterStatus(self._last_status).name
+        self._last_status = status
+        self._diag.status_changes += 1
+        log_event(self._diag, "status", f"smoother: status {old} -> {FilterStatus(status).name} "
+                  f"at {stamp_ns} ns ({reason})", logging.INFO, stamp_ns)
+
+    def _emit(self, outs: list[tuple[FusedState, _Keyframe]]) -> None:
+        """Publish outputs (each with the keyframe whose bookkeeping gave its status)."""
+        if not outs:
+            return
+        self._emitted_ns = outs[-1][0].stamp_ns
         self._diag.epochs += len(outs)
         self._diag.imu_used += len(outs)
-        for o in outs:
+        for o, kf in outs:
+            if int(o.status) != self._last_status:
+                capped = self._capped(kf)
+                self._status_change(o.stamp_ns, int(o.status), capped if capped is not None else
+                                    "covariance within status.valid_*" if
+                                    o.status == FilterStatus.VALID else "covariance against status.*")
             for cb in self._callbacks:
                 cb(o)
+
+
+def recovery_alignment(imu: ImuLog, t: int, config: InitConfig) -> Alignment | None:
+    """The IMU's verdict (at rest or not, roll and pitch) over init.alignment_window_s up to
+    ``t`` for a recovery, from its good samples (degraded ones say nothing of the attitude);
+    None with fewer than two."""
+    times = imu.times
+    window = (times >= t - _ns(config.alignment_window_s)) & (times <= t) & (imu.scales == 1.0)
+    if int(window.sum()) < 2:
+        return None
+    rd = imu.readings[window]
+    return align(rd[:, :3], rd[:, 3:], config.model_copy(update={"alignment": "auto"}))
+
+
+def recovery_velocity(alignment: Alignment | None, fixes: list[Fix], config: FusionConfig
+                      ) -> tuple[np.ndarray | None, np.ndarray, str]:
+    """The velocity (3,) m/s world of a recovery and its covariance (3, 3): zero when the IMU
+    is at rest; else fitted through the newest fixes (oldest first, at least 0.5 s spanned;
+    vertical zero); else None (keep the estimate's) with health.recovery_velocity_sigma.
+    The third value says which (for the log)."""
+    ic, sig = config.init, config.init.sigmas
+    if alignment is not None and alignment.static:
+        return np.zeros(3), sig.velocity_static ** 2 * np.eye(3), "at rest"
+    if len(fixes) >= 2 and fixes[-1].stamp_ns - fixes[0].stamp_ns >= _ns(0.5):
+        fit = fit_velocity(fixes[-5:], np.zeros(2), ic.max_init_acceleration,
+                           2.0 * sig.position_xy)
+        cov = sig.velocity_moving ** 2 * np.eye(3)
+        cov[:2, :2] = fit.covariance
+        return np.array([fit.velocity[0], fit.velocity[1], 0.0]), cov, "fitted to the fixes"
+    return None, config.health.recovery_velocity_sigma ** 2 * np.eye(3), "kept"
 
 
 _POSE_IDX = np.r_[IDX_TH, IDX_P]  # our (dtheta, dp) rows in gtsam's Pose3 order
