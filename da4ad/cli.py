@@ -82,7 +82,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from da4ad.sim.config import load_sim_config
     from da4ad.sim.drive import main as simulate
 
-    cfg = load_sim_config(args.config, {"seed": args.seed} if args.seed is not None else None)
+    overrides: dict = {} if args.seed is None else {"seed": args.seed}
+    if args.faults:
+        preset, _, severity = args.faults.partition(":")
+        overrides["faults"] = {"preset": preset, **({"severity": severity} if severity else {})}
+    cfg = load_sim_config(args.config, overrides or None)
     manifest = simulate(cfg, Path(args.out_dir), args.trials, args.cameras, args.duration,
                         progress=not args.quiet, segment=args.segment)
     from da4ad.demo import format_manifest
@@ -336,6 +340,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--segment", type=_segment, metavar="U0,U1",
                    help="only this part of the route, as fractions of its length (e.g. 0.7,1.0)")
     p.add_argument("--seed", type=_seed, help="override the config's seed")
+    p.add_argument("--faults", metavar="PRESET[:SEVERITY]",
+                   help="sensor faults: a preset of configs/sim/faults/ (ideal, realistic, imu_stuck, gnss_outage, "
+                        "...) at low|medium|high (default medium), instead of the config's faults (trials with "
+                        "their own faults keep them)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_simulate)
 
