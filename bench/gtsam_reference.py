@@ -93,8 +93,8 @@ class ReferenceOptions:
     sigma_gyro_bias: float = 2.0e-3  # rad/s, start
     sigma_gyro_bias_static: float = 5.0e-4  # rad/s, steady start (gyro mean as prior)
     relinearize_threshold: float = 0.01  # iSAM2 relinearization threshold (tangent units)
-    extra_iterations: int | None = None  # extra iSAM2 updates after each keyframe; None: one
-                                         # with huber_k (its reweighting), none without
+    extra_iterations: int = 1  # extra iSAM2 updates after each keyframe (a heading that is
+                               # still converging, the Huber reweighting need them)
     lag_s: float | None = None  # s; None: iSAM2 over the whole clip; a number: gtsam's
                                 # IncrementalFixedLagSmoother (iSAM2 inside) over this window
     factorization: str = "QR"  # QR | CHOLESKY (may find a loose start indeterminate)
@@ -186,11 +186,16 @@ class GtsamReference:
         return list(self._keyframes)
 
     @property
-    def graph_gps_factors(self) -> int:
-        """GPS factors in iSAM2's own factor graph (a check on ``gps_factor_count``; with
-        ``lag_s`` only those of the window)."""
-        graph = self._isam.getFactorsUnsafe() if isinstance(self._isam, gtsam.ISAM2) \
+    def graph(self) -> gtsam.NonlinearFactorGraph:
+        """iSAM2's own factor graph (with ``lag_s``: the window's, with the marginals of what
+        left it); removed slots are null."""
+        return self._isam.getFactorsUnsafe() if isinstance(self._isam, gtsam.ISAM2) \
             else self._isam.getFactors()
+
+    @property
+    def graph_gps_factors(self) -> int:
+        """GPS factors in :attr:`graph` (a check on ``gps_factor_count``)."""
+        graph = self.graph
         return sum(isinstance(graph.at(i), gtsam.GPSFactorArm) for i in range(graph.size())
                    if graph.exists(i))
 
@@ -344,8 +349,7 @@ class GtsamReference:
         else:
             t_s = (stamp - int(self._t[0])) * 1e-9
             self._isam.update(graph, values, {key: t_s for key in values.keys()})
-        extra = self.options.extra_iterations
-        for _ in range(int(self.options.huber_k is not None) if extra is None else extra):
+        for _ in range(self.options.extra_iterations):
             self._isam.update()
         state = gtsam.NavState(self._isam.calculateEstimatePose3(X(k)),
                                self._isam.calculateEstimateVector(V(k)))

@@ -10,8 +10,10 @@ from functools import lru_cache
 from pathlib import Path
 from types import ModuleType
 
+import gtsam
 import numpy as np
 import pytest
+from gtsam.symbol_shorthand import B, V, X
 from scipy.spatial.transform import Rotation
 
 from da4ad.fusion.dataset import Truth
@@ -88,6 +90,29 @@ def test_withheld_fixes_scored_and_never_in_the_graph() -> None:
     assert np.sqrt(np.mean(err[settled] ** 2)) < 0.5
     assert err.max() < 2.5  # the start from rest (heading from the first metres of motion)
     assert 0.35 < score.fix_horizontal_rms < 1.1  # the withheld fixes' own noise (0.71 m)
+
+
+def test_causal_estimate_is_the_batch_optimum_of_its_data() -> None:
+    """Each keyframe's recorded state is the optimum (batch Levenberg-Marquardt) of the graph
+    cut at that keyframe: iSAM2's current best, not a partly converged one."""
+    t, gyro, accel, _, traj = _drive()
+    fixes = _fixes(traj, np.arange(traj.start_ns, traj.end_ns, int(1e9)), 0.5, seed=1)
+    ref = G.GtsamReference(_options()).run(t, gyro, accel, G.split_withheld(fixes, 5)[0])
+    graph, final = ref.graph, ref._isam.calculateEstimate()
+    for k in (6, 9, 25, len(ref.keyframes) - 1):  # in the heading's convergence, and later
+        cut = gtsam.NonlinearFactorGraph()
+        for i in range(graph.size()):
+            f = graph.at(i)
+            if f is not None and max(gtsam.Symbol(key).index() for key in f.keys()) <= k:
+                cut.add(f)
+        init = gtsam.Values()
+        for j in range(k + 1):
+            init.insert(X(j), final.atPose3(X(j)))
+            init.insert(V(j), final.atVector(V(j)))
+            init.insert(B(j), final.atConstantBias(B(j)))
+        best = gtsam.LevenbergMarquardtOptimizer(cut, init).optimize()
+        np.testing.assert_allclose(ref.keyframes[k].state.position(),
+                                   best.atPose3(X(k)).translation(), atol=2e-3)
 
 
 def test_without_fixes_it_is_pure_ins() -> None:
