@@ -72,6 +72,7 @@ def _ordered(value: tuple[float, float]) -> tuple[float, float]:
 
 Range = Annotated[tuple[Annotated[float, Field(ge=0.0)], Annotated[float, Field(ge=0.0)]],
                   AfterValidator(_ordered)]
+Std = tuple[Annotated[float, Field(gt=0.0)], Annotated[float, Field(gt=0.0)]]  # m, (horizontal, vertical)
 
 
 # --------------------------------------------------------------------------- config
@@ -146,9 +147,9 @@ class RtkSpec(StrictModel):
     fixed_hold_s: Range = (30.0, 90.0)  # s, how long a fixed spell lasts
     float_hold_s: Range = (5.0, 20.0)  # s
     single_hold_s: Range = (5.0, 15.0)  # s
-    fixed_std_m: tuple[float, float] = (0.02, 0.03)  # m, (horizontal, vertical) noise std
-    float_std_m: tuple[float, float] = (0.3, 0.5)  # m
-    single_std_m: tuple[float, float] = (1.5, 3.0)  # m
+    fixed_std_m: Std = (0.02, 0.03)  # m, (horizontal, vertical) noise std, also the reported one
+    float_std_m: Std = (0.3, 0.5)  # m
+    single_std_m: Std = (1.5, 3.0)  # m
 
 
 class GnssFaults(StrictModel):

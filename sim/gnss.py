@@ -2,6 +2,8 @@
 
 The bias is a first-order Gauss-Markov process per axis (std ``bias_std_m``, correlation time
 ``bias_time_s``); outages are intervals with no fix at all, as under trees or between buildings.
+:func:`simulate_gnss_track` keeps every fix time with its truth, for sim/faults.py to apply a
+receiver's faults (multipath, RTK modes, long outages, over-optimistic covariances) on top.
 """
 
 from __future__ import annotations

@@ -4,7 +4,9 @@ Ideal readings: gyro = body angular rate; accelerometer = specific force R^T (a 
 g = (0, 0, -9.80665) m/s^2 in world ENU. Errors (a datasheet-style noise model): white noise with
 density sigma per sqrt(Hz) becomes a per-sample std of sigma * sqrt(rate); bias random walk with
 density sigma_w advances by sigma_w * sqrt(dt) per sample; optional scale factor and
-misalignment (a fixed 3x3 (I + S + M) applied before bias and noise).
+misalignment (a fixed 3x3 (I + S + M) applied before bias and noise). A real sensor's faults
+(scale factor and misalignment drawn per trial, bias instability, drop-outs, stuck and garbage
+samples, stamp jitter and clock steps) are applied on top of these arrays by sim/faults.py.
 """
 
 from __future__ import annotations

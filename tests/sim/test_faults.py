@@ -184,6 +184,15 @@ def test_missing_dropouts_leave_a_gap_in_the_stream(traj):
         assert not np.any((out.true_ns >= e.start_ns) & (out.true_ns < e.end_ns))
 
 
+def test_mixed_dropouts_are_either_kind(traj):
+    faults = _inline(imu={"dropouts": {"count": 8, "duration_s": [0.1, 0.2], "fill": "mixed"}})
+    (t, _g, _a), sched, out = _imu(traj, faults)
+    kinds = [e.kind for e in sched.of("imu")]
+    assert len(kinds) == 8 and {"dropout_interpolated", "dropout_missing"} == set(kinds)
+    lost = sum(e.params["samples"] for e in sched.of("imu", "dropout_missing"))
+    assert len(out.true_ns) == len(t) - lost
+
+
 def test_stuck_spells_repeat_one_sample(traj):
     faults = _inline(imu={"stuck": {"count": 2, "duration_s": [0.2, 0.3]}})
     (t, _g, _a), sched, out = _imu(traj, faults)
@@ -480,6 +489,7 @@ def test_trial_faults_override_the_config(tmp_path):
     ({"faults": {"gnss": {"rtk": {"start_mode": "ppp"}}}}, "faults.gnss.rtk.start_mode"),
     ({"faults": {"gnss": {"multipath": {"offset_m": [3.0]}}}}, "faults.gnss.multipath.offset_m"),
     ({"faults": {"gnss": {"overoptimistic": {"factor": "5"}}}}, "faults.gnss.overoptimistic.factor"),
+    ({"faults": {"gnss": {"rtk": {"fixed_std_m": [0.0, 0.03]}}}}, "faults.gnss.rtk.fixed_std_m.0"),
     ({"faults": {"camera": {"drop_probability": 1.0}}}, "faults.camera.drop_probability"),
     ({"faults": {"camera": {"exposure_jumps": {"gain": 2.0}}}}, "faults.camera.exposure_jumps.gain: unknown key"),
     ({"faults": {"quiet_start_s": -1.0}}, "faults.quiet_start_s"),
@@ -491,6 +501,17 @@ def test_every_fault_key_is_validated(override, message):
         load_sim_config(None, override)
     assert message in str(err.value) and "default.yaml" in str(err.value)
     assert "\n" not in str(err.value)
+
+
+def test_cli_takes_a_preset_and_severity(tmp_path, capsys):
+    from da4ad.cli import main
+
+    assert main(["simulate", str(tmp_path / "out"), "--faults", "imu_stuck:extreme", "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "faults.severity: expected one of low, medium, high, got 'extreme'" in err and err.count("\n") == 1
+    assert main(["simulate", str(tmp_path / "out"), "--faults", "nope", "-q"]) == 2
+    assert "unknown preset; valid: camera_drops" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 def test_a_bad_preset_file_names_its_file_and_key(tmp_path):
