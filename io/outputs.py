@@ -31,8 +31,10 @@ folder (a replay's fused.mcap, fused.tum, metrics.json, plots ...):
 
 Ctrl-C. :data:`SIGINT_GUARD` defers a KeyboardInterrupt that lands inside a critical section
 (a write that must not be cut in two, a commit) to the end of that section; outside one, Ctrl-C
-raises at once as usual. Only the main thread installs the handler (Python runs signal handlers
-there).
+raises at once as usual. A noted section (:func:`sigint_noted`: a run's closing stage, where
+metrics and reports must still be written) only records a Ctrl-C, and an interruptible stretch
+inside it (``SIGINT_GUARD.interruptible()``: the processing, the plots) raises at once again.
+Only the main thread installs the handler (Python runs signal handlers there).
 
 Errors. Every OS failure (no space, file too large, no permission, a read-only file system) is an
 :class:`~da4ad.io.errors.OutputError` with one line naming the file; no partial file is left under

@@ -27,11 +27,7 @@ from da4ad.io import outputs as O
 from da4ad.io.errors import LogError, OutputError
 from da4ad.io.outputs import AtomicFile, FolderLock, OutputSet, recover_folder
 from da4ad.io.reader import LogReader
-from da4ad.io.records import ImuSample
-from da4ad.io.writer import LogWriter, TumWriter
 from da4ad.replay import FUSED_TOPIC, REPLAY_OUTPUTS
-
-import numpy as np
 
 END_S = "2.0"  # seconds of the online clip each replay processes
 PLOTS = ["trajectory.png", "errors.png", "availability.png", "error_cdf.png"]
