@@ -39,6 +39,7 @@ from __future__ import annotations
 import json
 import logging
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -46,7 +47,7 @@ from pydantic import AfterValidator, Field
 from scipy.signal import lfilter
 
 from da4ad.io.config import StrictModel, deep_merge, read_yaml, validate
-from da4ad.io.errors import ConfigError
+from da4ad.io.errors import ConfigError, LogError
 
 from .conditions import preset_names, preset_path
 from .gnss import GnssTrack
@@ -331,6 +332,20 @@ class FaultSchedule:
         """The ``da4ad.faults`` MCAP metadata record (str -> str)."""
         return {"preset": self.config.preset, "severity": self.config.severity,
                 "schedule": json.dumps(self.truth(), separators=(",", ":"))}
+
+
+def read_fault_truth(log_path: str | Path) -> dict[str, Any] | None:
+    """The fault truth (:meth:`FaultSchedule.truth`) a simulated log carries in its
+    ``da4ad.faults`` metadata; None for a log without faults (the ideal preset)."""
+    from da4ad.io.reader import LogReader
+
+    record = LogReader(log_path).metadata().get(FAULTS_METADATA)
+    if record is None:
+        return None
+    try:
+        return json.loads(record["schedule"])
+    except (KeyError, json.JSONDecodeError) as err:
+        raise LogError(f"{log_path}: metadata {FAULTS_METADATA}: no readable schedule ({err})") from None
 
 
 def _rng(seed: int, stream: str) -> np.random.Generator:

@@ -19,7 +19,7 @@ from da4ad.sim.config import load_sim_config
 from da4ad.sim.drive import World, simulate_trial, trial_trajectory
 from da4ad.sim.faults import (FAULTS_METADATA, RTK_STATUS, SEVERITIES, FaultsConfig, apply_exposure,
                               apply_gnss_faults, apply_imu_faults, camera_plan, draw_schedule,
-                              fault_preset_names, load_fault_preset)
+                              fault_preset_names, load_fault_preset, read_fault_truth)
 from da4ad.sim.gnss import GnssConfig, simulate_gnss, simulate_gnss_track
 from da4ad.sim.imu import simulate_imu_arrays
 from da4ad.sim.render import Renderer
@@ -118,7 +118,7 @@ def test_ideal_log_holds_exactly_the_fault_free_imu_and_gnss(tmp_path, world, re
     assert all(m.status.status == 0 for m in gmsgs)
     enu = [f.position for _topic, f in LogReader(path).messages(cfg.topics.gnss)]
     np.testing.assert_allclose(enu, [f.position for f in fixes], atol=1e-6)  # through lat/lon
-    assert FAULTS_METADATA not in LogReader(path).metadata()
+    assert FAULTS_METADATA not in LogReader(path).metadata() and read_fault_truth(path) is None
     assert summary.faults["preset"] == "ideal" and summary.faults["events"] == []
 
 
@@ -253,7 +253,7 @@ def test_imu_faults_in_the_written_log(tmp_path, world, renderer):
     stamps, logs, msgs = _read(path, cfg.topics.imu)
     gyro, accel = _imu_arrays(msgs)
     truth = json.loads(LogReader(path).metadata()[FAULTS_METADATA]["schedule"])
-    assert truth == summary.faults and truth["preset"] == "inline"
+    assert truth == summary.faults == read_fault_truth(path) and truth["preset"] == "inline"
     kinds = {e["kind"]: e for e in truth["events"]}
     assert set(kinds) == {"dropout_interpolated", "garbage", "clock_step"}
     assert np.all(np.diff(logs) > 0)  # the recorder's clock
@@ -419,6 +419,19 @@ def test_same_seed_same_log_other_seed_other_faults(tmp_path, world, renderer):
     one = draw_schedule(faults_cfg, 1, (0, int(100e9)), 0, PERIOD_NS, np.zeros(0, np.int64)).truth()
     two = draw_schedule(faults_cfg, 2, (0, int(100e9)), 0, PERIOD_NS, np.zeros(0, np.int64)).truth()
     assert one["events"] != two["events"]
+
+
+def test_manifest_holds_each_trials_truth(tmp_path):
+    from da4ad.sim.drive import main as simulate
+
+    cfg = load_sim_config(None, {"route": {"length_m": 300.0}, "town": {"texture_size": 64, "radius_m": 80.0},
+                                 "cameras": TINY_CAMERA, "camera_sets": {},
+                                 "faults": dict(SHORT, preset="gnss_multipath", severity="low")})
+    manifest = json.loads(simulate(cfg, tmp_path, trials=[1], duration_s=6.0, progress=False).read_text())
+    (trial,) = manifest["trials"]
+    truth = read_fault_truth(tmp_path / trial["path"])
+    assert trial["faults"] == truth and truth["preset"] == "gnss_multipath" and truth["severity"] == "low"
+    assert [e["kind"] for e in truth["events"]] == ["multipath", "multipath"]
 
 
 def test_each_fault_class_has_its_own_random_stream(traj):
