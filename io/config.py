@@ -38,7 +38,8 @@ from .errors import ConfigError
 
 M = TypeVar("M", bound=BaseModel)
 
-MAX_CONFIG_BYTES = 1 << 20  # bytes: far above any real config, far below what could exhaust memory
+MAX_CONFIG_BYTES = 128 << 10  # bytes: ten times the largest real config; bounds the parse time
+# (PyYAML's pure-Python parser reads dense flow lists at about 10-75 us per byte)
 MAX_EXPANDED_NODES = 100_000  # values a document stands for with every alias expanded
 MAX_DEPTH = 64  # nesting levels of mappings and sequences
 # Keys whose value lists cameras (names, or mappings with a ``name``); ``camera_sets`` holds
@@ -79,6 +80,18 @@ class _Loader(yaml.SafeLoader):
                     pass
         return super().construct_mapping(node, deep=deep)
 
+    # Nesting is bounded while scanning: PyYAML's scanner and composer take time quadratic in the
+    # depth (1600 nested brackets: 6 s) and recurse once per level.
+    def fetch_flow_collection_start(self, TokenClass: type) -> None:
+        if self.flow_level >= MAX_DEPTH:
+            raise _ConfigProblem(f"nested deeper than {MAX_DEPTH} levels (line {self.get_mark().line + 1})")
+        super().fetch_flow_collection_start(TokenClass)
+
+    def add_indent(self, column: int) -> bool:
+        if len(self.indents) >= MAX_DEPTH:
+            raise _ConfigProblem(f"nested deeper than {MAX_DEPTH} levels (line {self.get_mark().line + 1})")
+        return super().add_indent(column)
+
 
 _Loader.add_implicit_resolver(  # what YAML 1.1's float pattern misses: 1e-8, 1.0e8, 2E3
     "tag:yaml.org,2002:float",
@@ -92,6 +105,7 @@ def _check_expansion(root: yaml.Node) -> None:
     Shared (aliased) nodes are counted once per use but visited once: linear in the graph."""
     size: dict[int, int] = {}
     on_path: set[int] = set()
+    shared = False  # a node reached twice: an alias
     # iterative post-order walk: (node, depth, children pushed?)
     stack: list[tuple[yaml.Node, int, bool]] = [(root, 1, False)]
     while stack:
@@ -101,11 +115,13 @@ def _check_expansion(root: yaml.Node) -> None:
             on_path.discard(key)
             total = 1 + sum(size[id(c)] for c in _children(node))
             if total > MAX_EXPANDED_NODES:
-                raise _ConfigProblem(f"expands to more than {MAX_EXPANDED_NODES} values (an alias "
-                                     f"bomb?): refused (line {node.start_mark.line + 1})")
+                what = ("expands to more than {} values through its aliases (an alias bomb?)" if shared
+                        else "holds more than {} values, too many for a config")
+                raise _ConfigProblem(what.format(MAX_EXPANDED_NODES) + f"; refused (line {node.start_mark.line + 1})")
             size[key] = total
             continue
         if key in size:
+            shared = True
             continue
         if key in on_path:
             raise _ConfigProblem(f"an alias refers to its own anchor (line {node.start_mark.line + 1})")
@@ -117,7 +133,11 @@ def _check_expansion(root: yaml.Node) -> None:
             continue
         on_path.add(key)
         stack.append((node, depth, True))
-        stack.extend((c, depth + 1, False) for c in children if id(c) not in size)
+        for c in children:
+            if id(c) in size:
+                shared = True
+            else:
+                stack.append((c, depth + 1, False))
 
 
 def _children(node: yaml.Node) -> list[yaml.Node]:

@@ -67,10 +67,23 @@ def test_recursive_alias_and_deep_nesting(tmp_path):
     assert "c.yaml" in msg and "own anchor" in msg
     deep = "x: " + "[" * (MAX_DEPTH + 5) + "]" * (MAX_DEPTH + 5) + "\n"
     assert "deeper than" in one_line_error(read_yaml, write(tmp_path, deep))
-    deeper = "x: " + "[" * 20_000 + "]" * 20_000 + "\n"  # past Python's recursion limit in PyYAML
-    t0 = time.perf_counter()
-    assert "c.yaml" in one_line_error(read_yaml, write(tmp_path, deeper))
-    assert time.perf_counter() - t0 < 5.0
+    # as deep as the size cap allows, flow and block: refused while scanning (PyYAML alone takes
+    # time quadratic in the depth, then recurses past Python's limit)
+    for deeper in ("x: " + "[" * (MAX_CONFIG_BYTES // 2 - 8) + "]" * (MAX_CONFIG_BYTES // 2 - 8) + "\n",
+                   "- " * (MAX_CONFIG_BYTES // 2 - 4) + "x\n",
+                   "".join(" " * i + f"k{i}:\n" for i in range(400)) + " " * 400 + "v\n"):
+        t0 = time.perf_counter()
+        assert "deeper than" in one_line_error(read_yaml, write(tmp_path, deeper))
+        assert time.perf_counter() - t0 < 1.0
+
+
+def test_too_many_values_without_aliases(tmp_path, monkeypatch):
+    import da4ad.io.config as config
+
+    monkeypatch.setattr(config, "MAX_EXPANDED_NODES", 1000)
+    msg = one_line_error(read_yaml, write(tmp_path, "x: [" + ", ".join(["1"] * 1200) + "]\n"))
+    assert "holds more than 1000 values, too many for a config" in msg and "alias" not in msg
+    assert read_yaml(write(tmp_path, "x: [" + ", ".join(["1"] * 900) + "]\n"))["x"] == [1] * 900
 
 
 def test_oversized_file(tmp_path):
