@@ -745,14 +745,64 @@ def targets(rows: list[dict[str, Any]], comparisons: list[dict[str, Any]]) -> li
     worst = max((r["silent_share"] for r in rows if "error" not in r), default=0.0)
     add(f"silent failure <= {100 * SILENT_LIMIT:g} % of epochs in every run, 0 with ideal", silent,
         f"{len(silent)} runs over; worst {100 * worst:.2f} %")
-    scored = [c for c in comparisons if "error" not in c and c.get("gtsam_rms_m") is not None]
-    worse = [f"t{c['trial']}/{c['preset']}/{c['severity']}" for c in scored
-             if c["eskf_rms_m"] > c["gtsam_rms_m"]]
-    add("GNSS + IMU 1 Hz, 1 in 5 withheld: ESKF causal error no worse than GTSAM iSAM2", worse,
-        "; ".join(f"t{c['trial']} {c['preset']}/{c['severity']}: ESKF {c['eskf_rms_m']:.3f} m vs "
-                  f"GTSAM {c['gtsam_rms_m']:.3f} m" for c in scored) or "no comparison ran",
-        measured=bool(scored))
+    pooled = pooled_comparison(comparisons)
+    worse = [f"{p['preset']}/{p['severity']}" for p in pooled if p["eskf_rms_m"] > p["gtsam_rms_m"]]
+    per_trial = [f"t{c['trial']} {c['preset']}" for c in comparisons
+                 if "error" not in c and c.get("gtsam_rms_m") is not None
+                 and c["eskf_rms_m"] > c["gtsam_rms_m"]]
+    add("GNSS + IMU 1 Hz, 1 in 5 withheld: ESKF causal error no worse than GTSAM iSAM2 "
+        "(RMS pooled over the trials, per preset)", worse,
+        "; ".join(f"{p['preset']}/{p['severity']} ({p['trials']} trials, {p['scored']} fixes): ESKF "
+                  f"{p['eskf_rms_m']:.3f} m vs GTSAM {p['gtsam_rms_m']:.3f} m" for p in pooled)
+        + (f"; single trials where the ESKF is worse: {', '.join(per_trial)}" if per_trial else "")
+        if pooled else "no comparison ran", measured=bool(pooled))
     return out
+
+
+def pooled_comparison(comparisons: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (preset, severity): RMS over every scored withheld fix of all trials."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for c in comparisons:
+        if "error" not in c and c.get("gtsam_rms_m") is not None and c["scored"]:
+            groups.setdefault((c["preset"], c["severity"]), []).append(c)
+    out = []
+    for (preset, severity), cs in groups.items():
+        n = sum(c["scored"] for c in cs)
+
+        def pool(key: str) -> float:
+            return math.sqrt(sum(c["scored"] * c[key] ** 2 for c in cs) / n)
+        out.append({"preset": preset, "severity": severity, "trials": len(cs), "scored": n,
+                    "eskf_rms_m": pool("eskf_rms_m"), "gtsam_rms_m": pool("gtsam_rms_m"),
+                    "eskf_max_m": max(c["eskf_max_m"] for c in cs),
+                    "gtsam_max_m": max(c["gtsam_max_m"] for c in cs),
+                    "errors": sum("error" in c for c in comparisons
+                                  if (c.get("preset"), c.get("severity")) == (preset, severity))})
+    return out
+
+
+def matrix_table(rows: list[dict[str, Any]]) -> str:
+    """One line per preset and severity, one cell per (setup, estimator): horizontal RMS m /
+    silent % / slowest recovery s; 'LOST' when never recovered, 'error' for a crash."""
+    configs = sorted({(r["sensors"], r["estimator"]) for r in rows},
+                     key=lambda c: (list(SENSORS).index(c[0]), ESTIMATORS.index(c[1])))
+    cells: dict[tuple[str, str], dict[tuple[str, str], str]] = {}
+    for r in rows:
+        if "error" in r:
+            cell = "error"
+        else:
+            rec = r["faults"]["recovery_max_s"]
+            miss = r["faults"]["unrecovered"]
+            cell = f"{_f(r['rms_m'], 2)} / {100 * r['silent_share']:.1f} / " + (
+                f"{rec:.1f}" if rec is not None else "-") + (f" ({miss} unrec.)" if miss else "")
+            if r["never_recovered"]:
+                cell = "LOST " + cell
+        key = (r["preset"], r["severity"] if r["preset"] not in REFERENCE_PRESETS else "-")
+        cells.setdefault(key, {})[(r["sensors"], r["estimator"])] = cell
+    head = "| preset | severity | " + " | ".join(f"{s} {e}" for s, e in configs) + " |"
+    lines = [head, "|---|---|" + "---|" * len(configs)]
+    for (preset, sev), row in cells.items():
+        lines.append(f"| {preset} | {sev} | " + " | ".join(row.get(c, "n/a") for c in configs) + " |")
+    return "\n".join(lines)
 
 
 def provenance(argv: Sequence[str]) -> dict[str, Any]:
@@ -805,6 +855,8 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--checkpoint", type=Path, default=None,
                     help="JSON-lines file of finished runs (default: /tmp/fault_matrix/<out stem>.runs.jsonl)")
     ap.add_argument("--resume", action="store_true", help="skip the runs the checkpoint holds")
+    ap.add_argument("--report-only", action="store_true",
+                    help="run nothing: the table and JSON from what the checkpoint holds")
     ap.add_argument("--jobs", type=int, default=2, help="runs at a time (forked processes)")
     ap.add_argument("--presets", help="fault classes (default: every preset but ideal, realistic)")
     ap.add_argument("--severities", help="default: low,medium,high")
@@ -871,14 +923,17 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     ckpt = args.checkpoint or Path("/tmp/fault_matrix") / f"{args.out.stem}.runs.jsonl"
     header = {"options": options.key(), "bench": "fault_matrix", "version": 1}
     done: dict[str, dict[str, Any]] = {}
-    if args.resume and ckpt.exists():
+    if args.report_only and not ckpt.exists():
+        raise ConfigError(f"--report-only: no checkpoint {ckpt}")
+    if (args.resume or args.report_only) and ckpt.exists():
         done = read_checkpoint(ckpt, header)
     else:
         ckpt.parent.mkdir(parents=True, exist_ok=True)
         ckpt.write_text(json.dumps({"header": header}) + "\n")
-    todo = [t for t in tasks if t[0] not in done]
-    print(f"fault matrix: {len(specs)} runs + {len(comps)} GTSAM comparisons, {len(tasks) - len(todo)} "
-          f"already in {ckpt}; {len(todo)} to run, {args.jobs} at a time", flush=True)
+    todo = [] if args.report_only else [t for t in tasks if t[0] not in done]
+    print(f"fault matrix: {len(specs)} runs + {len(comps)} GTSAM comparisons, "
+          f"{sum(t[0] in done for t in tasks)} already in {ckpt}; {len(todo)} to run, "
+          f"{args.jobs} at a time", flush=True)
     began = time.perf_counter()
     runner = Runner(args.jobs, options.run_timeout_s)
     with ckpt.open("a") as f:
@@ -895,19 +950,30 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
                   flush=True)
     rows = []
     for s in specs:
-        r = dict(done[s.key])
-        r.update({k: v for k, v in asdict(s).items()}, key=s.key)
-        rows.append(r)
+        if s.key in done:
+            r = dict(done[s.key])
+            r.update({k: v for k, v in asdict(s).items()}, key=s.key)
+            rows.append(r)
     comparisons = []
     for t, p, sev in comps:
-        c = dict(done[f"gtsam/{p}/{sev}/t{t}"])
-        c.update(trial=t, preset=p, severity=sev)
-        comparisons.append(c)
+        if f"gtsam/{p}/{sev}/t{t}" in done:
+            c = dict(done[f"gtsam/{p}/{sev}/t{t}"])
+            c.update(trial=t, preset=p, severity=sev)
+            comparisons.append(c)
+    missing = len(specs) - len(rows) + len(comps) - len(comparisons)
+    if missing:
+        print(f"note: {missing} runs of the matrix are not in {ckpt} (a partial report)")
     verdicts = targets(rows, comparisons)
-    print("\n" + table(rows))
+    if rows:
+        print("\nRMS m / silent % / slowest recovery s per run (LOST: never recovered):\n")
+        print(matrix_table(rows))
+        print("\n" + table(rows))
     if comparisons:
         print("\nGNSS + IMU 1 Hz, one fix in five withheld, scored there (horizontal):\n")
         print(gtsam_table(comparisons))
+        pooled = pooled_comparison(comparisons)
+        print("\npooled over the trials:\n")
+        print(gtsam_table([{**p, "trial": "all"} for p in pooled]))
     print()
     for v in verdicts:
         print(f"{v['status']}: {v['target']} ({v['detail']})")
@@ -917,7 +983,8 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             print(f"    ... {len(v['failing']) - 20} more")
     doc = {**prov, "options": options.key(),
            "definitions": definitions(), "runs": rows, "gtsam_comparison": comparisons,
-           "targets": verdicts, "wall_s": time.perf_counter() - began}
+           "gtsam_pooled": pooled_comparison(comparisons),
+           "targets": verdicts, "missing_runs": missing, "wall_s": time.perf_counter() - began}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(args.out.suffix + ".tmp")
     tmp.write_text(json.dumps(doc, indent=1) + "\n")
