@@ -52,9 +52,12 @@ bookkeeping); DA4AD that keeps disagreeing with a GNSS-held estimate stands down
 editing priors of marginalized variables, so the window restarts instead from a re-anchored
 state at that keyframe's stamp: the position (DA4AD: and yaw) from the rejected measurement,
 the velocity zero when the IMU is at rest, else fitted through the recent fixes, else kept with
-``health.recovery_velocity_sigma``; roll and pitch from the accelerometer at low dynamics, else
-kept with ``health.recovery_tilt_sigma``; yaw (GNSS) and the biases kept with their marginal
-variances (the accelerometer bias at least its initial sigma); no correlations (a new prior).
+``health.recovery_velocity_sigma``; with GNSS (no yaw in the fix) and a fitted speed above
+``init.min_speed_for_heading`` the yaw of the direction of motion (forward), its variance the
+fit's across-track velocity variance over the speed squared (a wide prior the window narrows),
+else the yaw kept; roll and pitch from the accelerometer at low dynamics, else kept with
+``health.recovery_tilt_sigma``; the biases kept with their marginal covariance (the
+accelerometer bias at least its initial sigma); no correlations (a new prior).
 A streak after ``health.max_recoveries`` recoveries without a good stretch, a keyframe beyond
 the divergence bounds (horizontal std over ``reinit.divergence_position_std``, yaw std over
 ``reinit.divergence_yaw_std``, anything non-finite) or an ISAM2 failure resets to NOT_INIT:
@@ -278,6 +281,8 @@ class FixedLagSmoother:
         if not self._keyframes:
             return
         self._advance(None)
+        if not self._keyframes:  # the processing ended in a reset
+            return
         kf = self._keyframes[-1]
         newest = self._imu.newest
         if newest is None or newest <= max(kf.stamp_ns, self._emitted_ns):
@@ -373,14 +378,17 @@ class FixedLagSmoother:
         self._keyframes.clear()
         self._kf_stamps.clear()
 
-    def _give_up(self, stamp_ns: int) -> None:
+    def _give_up(self, stamp_ns: int, diverged: bool) -> None:
         """Back to NOT_INIT (a divergence or a failed recovery at ``stamp_ns``): the window and
         the queued measurements go, and the recent fixes (the queued ones among them) start the
-        initializer again, which keeps trying with every later fix."""
+        initializer again, which keeps trying with every later fix. After a divergence only the
+        fixes after ``stamp_ns`` count (a start from the older ones would dead-reckon into the
+        same divergence); after a failed recovery all do (the fixes it kept rejecting)."""
         self._reset()
         self._status_change(stamp_ns, int(FilterStatus.NOT_INIT), "reset")
         for fix in self._recent:
-            self._init.add(fix)
+            if not diverged or fix.stamp_ns > stamp_ns:
+                self._init.add(fix)
 
     def _remember(self, fix: Fix | None) -> None:
         """Keep an absolute fix for a recovery or a new start (the newest
@@ -426,8 +434,9 @@ class FixedLagSmoother:
         state = self._init.try_start(self._imu)
         if state is None:
             return
-        waited = "" if self._waiting_since is None else \
-            f" after {(state.stamp_ns - self._waiting_since) * 1e-9:.1f} s of waiting"
+        newest = self._imu.newest
+        waited = "" if self._waiting_since is None or newest is None else \
+            f" after {(newest - self._waiting_since) * 1e-9:.1f} s of IMU data without a start"
         log_event(self._diag, "initialized", f"smoother initialized at {state.stamp_ns} ns"
                   f"{waited}", logging.INFO, state.stamp_ns)
         self._waiting_since = self._warned_at = None
@@ -701,7 +710,7 @@ class FixedLagSmoother:
             log_event(self._diag, "full_reinit",
                       f"smoother: {checks.health.recoveries_in_row} recoveries before {t} ns did "
                       f"not hold: full re-initialization from the newest fixes", logging.ERROR, t)
-            self._give_up(t)
+            self._give_up(t, diverged=False)
             return
         state, what = self._reanchored(state, payload)
         self._diag.recoveries += 1
@@ -738,11 +747,8 @@ class FixedLagSmoother:
         else:
             lin = self.gnss.linearize(state, payload)  # type: ignore[arg-type]
             assert isinstance(lin, Linearization)  # it was gated, so it linearizes
-            m = lin.residual.shape[0]
-            s.p = s.p.copy()
-            s.p[:m] += lin.residual  # the antenna onto the fix
             pose[:2, :2] = lin.R[:2, :2]
-            if m == 3:
+            if self.gnss.rows == 3:
                 z_var = lin.R[2, 2]
         alignment = recovery_alignment(self._imu, t, ic)
         P = np.zeros((BASE_DIM, BASE_DIM))
@@ -752,6 +758,15 @@ class FixedLagSmoother:
         if v is not None:
             s.v = v
             what.append(f"velocity ({how})")
+        speed = float(np.hypot(s.v[0], s.v[1]))
+        if how == "fitted to the fixes" and not isinstance(payload, PreparedPose2) and \
+                speed > ic.min_speed_for_heading:
+            # GNSS gives no yaw: that of the fitted motion (forward), as wide as the fit makes it
+            across = np.array([-s.v[1], s.v[0]]) / speed
+            dyaw = math.remainder(math.atan2(s.v[1], s.v[0]) - float(yaw_of(s.R)), 2.0 * math.pi)
+            s.R = rotation_from_rpy(0.0, 0.0, dyaw) @ s.R
+            pose[2, 2] = max(pose[2, 2], float(across @ v_cov[:2, :2] @ across) / speed ** 2)
+            what.append("yaw (direction of motion)")
         tilt = hc.recovery_tilt_sigma
         if alignment is not None and alignment.accel_std < 10 * ic.static_accel_std and \
                 alignment.gyro_max < 10 * ic.static_gyro_max:
@@ -759,6 +774,11 @@ class FixedLagSmoother:
             s.R = rotation_from_rpy(alignment.roll, alignment.pitch, float(yaw))
             tilt = sig.roll_pitch_static if alignment.static else sig.roll_pitch_moving
             what.append("tilt (accelerometer)")
+        if not isinstance(payload, PreparedPose2):  # the antenna onto the fix (final attitude)
+            m = self.gnss.rows
+            s.p = s.p.copy()
+            s.p[:m] = np.asarray(payload.position, dtype=float)[:m] - \
+                (s.R @ self.gnss.lever_arm)[:m]  # type: ignore[attr-defined]
         T = np.zeros((BASE_DIM, 3))  # (x, y, yaw) -> the error state
         T[0, 0] = T[1, 1] = 1.0
         T[IDX_TH, 2] = s.R.T @ np.array([0.0, 0.0, 1.0])
@@ -888,7 +908,7 @@ class FixedLagSmoother:
         log_event(self._diag, "divergence_reset",
                   f"smoother diverged at {t} ns ({reason}): back to NOT_INIT, restarting from "
                   f"the newest fixes", logging.ERROR, t)
-        self._give_up(t)
+        self._give_up(t, diverged=True)
 
     def _check_imu_factor(self, index: int, ka: int, kb: int) -> None:
         """The graph slot we are about to remove must hold the IMU factor k_a -> k_b."""
