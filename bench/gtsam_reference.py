@@ -18,12 +18,15 @@ interpolation of the samples at its midpoint (the mean of two neighbouring sampl
 sample interval), sub-intervals split at keyframe and query stamps.
 
 Start. From the first ``init_fixes`` fixes no more than ``init_max_interval_s`` apart: position
-from the newest (antenna lever arm removed), velocity from the difference of the first and the
-newest (its covariance from the fixes' covariances and an acceleration allowance), heading from
-the velocity's direction when the speed clears ``min_speed_for_heading`` by three sigma, else a
-loose yaw prior; roll and pitch from the accelerometer mean over the last ``init_window_s``
-(centripetal term w x v removed; a tight prior at rest, a loose one in motion); at rest the gyro
-mean is the gyroscope bias's prior mean.
+from the newest (its own GPS factor; the pose prior's position is loose), velocity from the
+difference of the first and the newest (its covariance from the fixes' covariances and an
+acceleration allowance). Roll and pitch from the accelerometer mean over the last
+``init_window_s`` (the centripetal term w x v removed in motion). A steady IMU (accelerometer std
+and gyro under their thresholds) gives tight roll / pitch and the gyro mean as the gyroscope
+bias's prior; steady with the fixes' velocity consistent with zero (chi-square) is a start at
+rest: zero velocity, loose yaw. Otherwise heading from the velocity's direction when the speed
+clears ``min_speed_for_heading`` by three sigma, else a loose yaw prior. iSAM2 uses QR (a loose
+yaw makes Cholesky find the system indeterminate).
 
 Causality. iSAM2 is updated at each keyframe as the data arrive; the state each keyframe gets
 then (before any later data) is recorded. ``estimate_at(t)`` takes the newest keyframe at or
@@ -31,7 +34,11 @@ before t and predicts it forward to t by the preintegrated IMU from that keyfram
 that keyframe's bias: it uses only data up to t. A withheld fix is never given to the graph
 (``gps_factor_count`` counts the GPS factors added).
 
+``lag_s`` swaps iSAM2 over the whole clip for gtsam's IncrementalFixedLagSmoother (iSAM2 over a
+window, the rest marginalized): a bounded cost per keyframe on long or 5-10 Hz clips.
+
     .venv/bin/python bench/gtsam_reference.py LOG.mcap [--withhold-every 5] [--huber 2.0]
+        [--lever-arm 0,0,1.5] [--start S --end S] [--lag S] [--json OUT]
     .venv/bin/python bench/gtsam_reference.py --simulate 120 [--seed 0]   # no log, sim arrays
 """
 
@@ -331,7 +338,8 @@ class GtsamReference:
         Cv = Cv.copy()
         Cv[2, 2] = max(Cv[2, 2], o.sigma_velocity_z ** 2)
         graph = gtsam.NonlinearFactorGraph()
-        graph.add(gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Gaussian.Covariance(pose_cov)))
+        graph.add(gtsam.PriorFactorPose3(X(0), pose,
+                                         gtsam.noiseModel.Gaussian.Covariance(pose_cov)))
         graph.add(gtsam.PriorFactorVector(V(0), v, gtsam.noiseModel.Gaussian.Covariance(Cv)))
         graph.add(gtsam.PriorFactorConstantBias(B(0), bias, gtsam.noiseModel.Diagonal.Sigmas(
             np.r_[np.full(3, o.sigma_accel_bias), np.full(3, s_bg)])))
@@ -436,7 +444,8 @@ class GtsamReference:
 
 
 def run_reference(imu_t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
-                  fixes: Iterable[GnssFix], query_stamps_ns: Sequence[int] | np.ndarray | None = None,
+                  fixes: Iterable[GnssFix],
+                  query_stamps_ns: Sequence[int] | np.ndarray | None = None,
                   *, options: ReferenceOptions | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Run the reference; (stamps (N,) int ns, causal positions (N, 3) m of the body origin)
     at ``query_stamps_ns``, or at its keyframes (each as estimated at its own stamp) when
