@@ -708,8 +708,10 @@ class FixedLagSmoother:
         if action == "reinit":
             self._diag.full_reinitializations += 1
             log_event(self._diag, "full_reinit",
-                      f"smoother: {checks.health.recoveries_in_row} recoveries before {t} ns did "
-                      f"not hold: full re-initialization from the newest fixes", logging.ERROR, t)
+                      f"smoother: {checks.rejections_in_row} absolute measurements rejected in a "
+                      f"row at {t} ns after {checks.health.recoveries_in_row} recoveries "
+                      f"(health.max_recoveries): full re-initialization from the newest fixes",
+                      logging.ERROR, t)
             self._give_up(t, diverged=False)
             return
         state, what = self._reanchored(state, payload)

@@ -250,3 +250,50 @@ def test_degraded_steps_are_preintegrated_with_the_inflated_noise():
     # the predicted means do not depend on the noise
     np.testing.assert_allclose(mixed.end.p, clean.end.p)
     np.testing.assert_allclose(mixed.pim.deltaPij(), clean.pim.deltaPij())
+
+
+@pytest.mark.slow
+def test_a_streak_after_max_recoveries_reinitializes_from_the_fixes(caplog):
+    """With health.max_recoveries = 0 the first streak is a failed recovery: back to NOT_INIT,
+    logged, and a new start at once from the recent fixes (the rejected ones among them)."""
+    ds, _ = gnss_clip(45.0, DROPOUTS)
+    caplog.set_level(logging.INFO, logger="da4ad.fusion")
+    r = run_dataset(FixedLagSmoother(smoother_config(imu_checks={"enabled": False},
+                                                     health={"max_recoveries": 0})), ds)
+    d = r.diagnostics
+    assert d.full_reinitializations == 1 and d.recoveries == 0 and d.initializations == 2
+    assert d.events["full_reinit"] == 1 and d.divergence_resets == 0
+    assert any(rec.levelno == logging.ERROR and "full re-initialization" in rec.getMessage()
+               for rec in caplog.records)
+    assert any(e["kind"] == "status" and "-> NOT_INIT" in e["message"] for e in d.event_log)
+    reinit = event_stamps(d, "full_reinit")[0]
+    restart = event_stamps(d, "initialized")[1]
+    assert reinit <= restart < reinit + int(3e9)  # the fixes it kept rejecting start it again
+    t, err, std, status = errors(r.outputs, ds.truth)
+    assert np.all(np.diff(t) > 0)
+    streak = event_stamps(d, "rejection_streak")[0]
+    assert (status[(t >= streak) & (t <= restart)] == int(FilterStatus.NOT_STABLE)).all()
+    again = t > restart + int(3e9)
+    assert again.any() and float(np.sqrt(np.mean(err[again] ** 2))) < 2.0
+
+
+def test_a_clock_step_back_starts_a_new_imu_log():
+    """A backward step beyond time.max_time_jump_s resets: the old samples go with the old
+    timeline (the IMU log stays in time order) and the smoother waits for a new start."""
+    sm = FixedLagSmoother(smoother_config())
+    twist = ConstantTwist(np.array([5.0, 0.0, 0.0]), np.zeros(3), np.zeros(3), np.eye(3))
+    rng = np.random.default_rng(11)
+    stamps = np.arange(0, int(3e9), int(5e6))
+    gyro, accel = twist.imu(stamps * 1e-9)
+    noise = rng.normal(0.0, 1e-3, (len(stamps), 6))
+    sm.feed_imu_batch(stamps[:200], gyro[:200] + noise[:200, :3], accel[:200] + noise[:200, 3:])
+    p, v, R = twist.pose(0.5)
+    sm.initialize(int(stamps[100]), p, np.array([0.0, 0.0, 0.0, 1.0]), v)
+    assert sm.latest() is not None
+    back = stamps[200:] - int(2e9)  # the clock steps 2 s back and goes on from there
+    sm.feed_imu_batch(back, gyro[200:] + noise[200:, :3], accel[200:] + noise[200:, 3:])
+    d = sm.diagnostics
+    assert d.time_jumps == 1 and d.events["time_jump"] == 1
+    assert sm.latest() is None  # reset; no fix to start again from
+    times = sm._imu.times
+    assert len(times) > 0 and np.all(np.diff(times) > 0) and int(times[0]) >= int(back[0])
