@@ -37,6 +37,7 @@ from da4ad.io.errors import InputError, LogError
 from da4ad.io.records import CameraFrame, CameraInfo, FusedState, GnssFix, ImuSample, VisualMeasurement
 from da4ad.io.topics import TopicConfig
 from da4ad.visual_meas.baseline import SiftBaseline
+from da4ad.visual_meas.frames import check_log_cameras
 from da4ad.visual_meas.localizer import Localizer, LocalizerConfig, load_localizer_config
 
 log = logging.getLogger(__name__)
@@ -100,17 +101,7 @@ def check_camera_inputs(log_path: str | Path, channels: Mapping[str, object],
                         camera_infos: Mapping[str, CameraInfo], config: ReplayConfig) -> None:
     """Every configured camera has a camera_info in the log and a mounting (a /tf_static
     transform base_link -> its frame); LogError naming the log and the topic otherwise."""
-    topics = config.topics
-    for cam in config.cameras:
-        info = camera_infos.get(cam)
-        if info is None:
-            topic = topics.camera_info.format(camera=cam)
-            state = "has no readable message" if topic in channels else "is not in the log"
-            raise LogError(f"{log_path}: topic {topic} (camera_info of camera {cam!r}) {state}")
-        if not np.all(np.isfinite(np.asarray(info.T_body_camera, dtype=float))):
-            state = "has no transform" if topics.tf_static in channels else "is not in the log, so there is no transform"
-            raise LogError(f"{log_path}: topic {topics.tf_static} {state} base_link -> {info.frame_id} "
-                           f"(the mounting of camera {cam!r})")
+    check_log_cameras(log_path, channels, camera_infos, config.cameras, config.topics)
 
 
 def preset_path(kind: str, name_or_path: str) -> Path:

@@ -43,13 +43,14 @@ from tqdm import tqdm
 
 from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.errors import InputError
+from da4ad.io.reader import LogReader
 from da4ad.io.records import VisualMeasurement
 from da4ad.io.topics import TopicConfig
 from da4ad.metrics import AccuracyRow, accuracy_row, markdown_table
 
 from .calibration import nees, nees_report
 from .dataset import RouteCoordinate, SplitConfig, first_stamp_at, offset_transform, read_manifest, weights_split
-from .frames import PosedFrame, ground_truth_track, posed_frames
+from .frames import PosedFrame, check_log_cameras, ground_truth_track, posed_frames
 from .localizer import Localizer, compose_offset, default_weights_path, load_localizer_config, prior_vector, read_sidecar
 from .mapdb import MapDB
 
@@ -506,6 +507,8 @@ def localize_log(log_path: str | Path, map_path: str | Path, out_dir: str | Path
     returns the summary's path."""
     log_path, out_dir = Path(log_path), Path(out_dir)
     cams = cameras or map_cameras(map_path)[:1]
+    reader = LogReader(log_path)
+    check_log_cameras(log_path, reader.channels(), reader.camera_infos(), cams, topics)
     loc = Localizer(map_path, weights, config)
     rng = np.random.default_rng(drift.seed)
     e = np.array([rng.normal() * drift.initial_m, rng.normal() * drift.initial_m,

@@ -10,7 +10,7 @@ replay input.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -45,6 +45,23 @@ def ground_truth_track(log: str | Path, topics: TopicConfig = TopicConfig(), rec
     if len(poses) < 2:
         raise LogError(f"{log}: topic {topics.ground_truth} holds {len(poses)} poses; ground truth needed")
     return PoseTrack.from_poses(poses)
+
+
+def check_log_cameras(log: str | Path, channels: Mapping[str, object], camera_infos: Mapping[str, CameraInfo],
+                      cameras: list[str], topics: TopicConfig = TopicConfig()) -> None:
+    """Every camera in ``cameras`` has a camera_info in the log (``camera_infos``: what the
+    reader found) and a mounting (a /tf_static transform base_link -> its frame); LogError
+    naming the log and the topic otherwise."""
+    for cam in cameras:
+        info = camera_infos.get(cam)
+        if info is None:
+            topic = topics.camera_info.format(camera=cam)
+            state = "has no readable message" if topic in channels else "is not in the log"
+            raise LogError(f"{log}: topic {topic} (camera_info of camera {cam!r}) {state}")
+        if not np.all(np.isfinite(np.asarray(info.T_body_camera, dtype=float))):
+            state = "has no transform" if topics.tf_static in channels else "is not in the log, so there is no transform"
+            raise LogError(f"{log}: topic {topics.tf_static} {state} base_link -> {info.frame_id} "
+                           f"(the mounting of camera {cam!r})")
 
 
 def posed_frames(log: str | Path, cameras: list[str], topics: TopicConfig = TopicConfig(),

@@ -223,6 +223,12 @@ class CalibrationEntry(BaseModel):
     na_max_std: list[StdLimit | None] | None = None
 
 
+class _Sidecar(BaseModel):
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+    calibration: CalibrationEntry
+
+
 def check_sidecar(info: dict[str, Any], path: Path) -> None:
     """A weights JSON's "calibration" entry is what a localizer can use (InputError naming the
     file and the key otherwise)."""
@@ -232,7 +238,7 @@ def check_sidecar(info: dict[str, Any], path: Path) -> None:
     if not isinstance(cal, dict):
         raise InputError(f"{path}: calibration must be a JSON object, got {type(cal).__name__}")
     try:
-        validate(CalibrationEntry, cal, f"{path}: calibration")
+        validate(_Sidecar, {"calibration": cal}, str(path))  # errors name calibration.<key>
     except Da4adError as err:
         raise InputError(str(err)) from None
 
@@ -341,6 +347,15 @@ def image_problem(image: np.ndarray, min_std: float, max_saturated: float) -> st
     if sat > max_saturated:
         return f"image saturated ({100 * sat:.0f} % of pixels at black or white)"
     return ""
+
+
+def size_problem(image: np.ndarray, info: CameraInfo) -> str:
+    """"" when the image has its CameraInfo's size, else the mismatch (intrinsics for another image)."""
+    shape = np.shape(image)
+    if len(shape) >= 2 and tuple(shape[:2]) == (int(info.height), int(info.width)):
+        return ""
+    size = f"{shape[1]}x{shape[0]}" if len(shape) >= 2 else f"of shape {shape}"
+    return f"image {size} does not match its camera_info ({info.width}x{info.height})"
 
 
 class Localizer:
@@ -458,8 +473,9 @@ class Localizer:
         for f in frames:
             if f.info is None:
                 raise InputError(f"localize: frame of camera {f.camera!r} carries no CameraInfo")
-        # 1. images
-        problems = {f.camera: image_problem(f.image, cfg.min_image_std, cfg.max_saturated_fraction) for f in frames}
+        # 1. images (each of its camera_info's size: other intrinsics would be silently wrong)
+        problems = {f.camera: size_problem(f.image, f.info)
+                    or image_problem(f.image, cfg.min_image_std, cfg.max_saturated_fraction) for f in frames}
         usable = [f for f in frames if not problems[f.camera]]
         timings["image_check_ms"] = (time.perf_counter() - t_start) * 1e3
         if not usable:

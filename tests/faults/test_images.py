@@ -99,7 +99,28 @@ def test_missing_camera_info_or_tf_static_names_log_and_topic(input_clip, tmp_pa
         log = tmp_path / f"no_{topic.strip('/').replace('/', '_')}.mcap"
         rewrite(input_clip["online"], log, lambda t, k, data, drop=topic: None if t == drop else data)
         out = tmp_path / "out"
-        rc, err = _cli_error(["replay", str(log), "--map", str(input_clip["map"]), "--out", str(out), "-q"], capsys)
-        assert rc == 2 and len(err) == 1, err
-        assert err[0].startswith(f"da4ad: error: {log}: topic {topic} ") and "not in the log" in err[0]
-        assert not out.exists()
+        for command in ("replay", "localize"):
+            rc, err = _cli_error([command, str(log), "--map", str(input_clip["map"]), "--out", str(out), "-q"],
+                                 capsys)
+            assert rc == 2 and len(err) == 1, err
+            assert err[0].startswith(f"da4ad: error: {log}: topic {topic} ") and "not in the log" in err[0]
+            assert not out.exists()
+
+
+def test_the_localizer_refuses_an_image_of_another_size(input_clip):
+    """Any Localizer user (localize, evaluate, visualize, a host stack): a frame whose image is not
+    its camera_info's size is N/A with the reason, never matched with those intrinsics."""
+    from da4ad.io.reader import LogReader
+    from da4ad.io.records import CameraFrame
+    from da4ad.visual_meas.localizer import Localizer
+
+    frame = next(rec for _, rec in LogReader(input_clip["online"]).messages([IMAGE]))
+    truth = next(rec for _, rec in LogReader(input_clip["online"]).messages(["/ground_truth/odometry"]))
+    prior = np.eye(4)
+    prior[:3, 3] = truth.position
+    with Localizer(input_clip["map"]) as loc:
+        big = CameraFrame(frame.stamp_ns, frame.camera, cv2.resize(frame.image, (640, 480)), frame.info)
+        m = loc.localize([big], prior)
+        assert not m.available
+        assert m.reason == "unusable image: front: image 640x480 does not match its camera_info (384x192)"
+        assert loc.localize([frame], prior).reason != m.reason  # the true-size frame passes the check

@@ -138,11 +138,11 @@ def test_weights_are_never_unpickled(tmp_path):
 
 @pytest.mark.parametrize("calibration, field", [
     (5, "calibration must be a JSON object, got int"),
-    ({"factor": -1.0}, "calibration: factor: Input should be greater than 0"),
-    ({"factor": "2"}, "calibration: factor: Input should be a valid number"),
-    ({"spread": {"reference": 1.0, "low": 0.5, "high": 2.0}}, "calibration: spread.slope: Field required"),
-    ({"spread": {"slope": 1.0, "reference": 0.0, "low": 0.5, "high": 2.0}}, "calibration: spread.reference: Input should be greater than 0"),
-    ({"na_max_std": [{"x_m": "wide"}]}, "calibration: na_max_std.0.x_m: Input should be a valid number"),
+    ({"factor": -1.0}, "calibration.factor: Input should be greater than 0"),
+    ({"factor": "2"}, "calibration.factor: Input should be a valid number"),
+    ({"spread": {"reference": 1.0, "low": 0.5, "high": 2.0}}, "calibration.spread.slope: Field required"),
+    ({"spread": {"slope": 1.0, "reference": 0.0, "low": 0.5, "high": 2.0}}, "calibration.spread.reference: Input should be greater than 0"),
+    ({"na_max_std": [{"x_m": "wide"}]}, "calibration.na_max_std.0.x_m: Input should be a valid number"),
 ])
 def test_crafted_weights_json_names_the_file_and_key(tmp_path, good, calibration, field):
     """The JSON beside the weights: what the localizer reads of it (factor, spread model, N/A
