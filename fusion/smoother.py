@@ -43,14 +43,16 @@ and the preintegration takes that step with s^2 times the accelerometer and gyro
 covariance (the ESKF's propagation does the same), so an IMU factor over a filled drop-out is as
 weak as the data in it.
 
-Health (as in the ESKF; per keyframe, in time order). Each keyframe carries the consistency
-bookkeeping after its outcomes: absolute measurements rejected in a row and the NIS windows
-(:class:`Health`). A streak of ``health.suspect_after_rejections`` or a NIS window above its
+Health (as in the ESKF; per keyframe). Each keyframe carries the consistency bookkeeping after
+its outcomes: absolute measurements rejected in a row and the NIS windows (:class:`Health`); a
+late measurement's outcome joins the newest keyframe's. A streak of ``health.suspect_after_rejections`` or a NIS window above its
 chi-square bound caps the status at NOT_STABLE (the epochs a keyframe covers take its
 bookkeeping); DA4AD that keeps disagreeing with a GNSS-held estimate stands down. A streak of
 ``reinit.max_consecutive_rejections`` is a recovery: re-anchoring inside ISAM2 would mean
 editing priors of marginalized variables, so the window restarts instead from a re-anchored
-state at that keyframe's stamp: the position (DA4AD: and yaw) from the rejected measurement,
+state at the stamp of the measurement that completed the streak (for a late one the new window
+is rebuilt from there over the buffered IMU; measurements the old window held after that stamp
+are not carried over): the position (DA4AD: and yaw) from the rejected measurement,
 the velocity zero when the IMU is at rest, else fitted through the recent fixes, else kept with
 ``health.recovery_velocity_sigma``; with GNSS (no yaw in the fix) and a fitted speed above
 ``init.min_speed_for_heading`` the yaw of the direction of motion (forward), its variance the
@@ -62,7 +64,7 @@ A streak after ``health.max_recoveries`` recoveries without a good stretch, a ke
 the divergence bounds (horizontal std over ``reinit.divergence_position_std``, yaw std over
 ``reinit.divergence_yaw_std``, anything non-finite) or an ISAM2 failure resets to NOT_INIT:
 nothing of that keyframe's span is published, and the initializer starts again from the recent
-fixes. Every status change, streak, window, recovery and reset is logged (``log_event``) and
+fixes (after a divergence only from those after it). Every status change, streak, window, recovery and reset is logged (``log_event``) and
 counted in the diagnostics.
 """
 
