@@ -30,8 +30,9 @@ Per run: fused horizontal RMS and max over the window, the share of epochs emitt
 failure (epochs with status VALID or OK whose true horizontal error exceeds 3 sigma and
 SILENT_MIN_M; sigma: the square root of the larger eigenvalue of the horizontal covariance) as
 a share of the epochs, time to recover after each fault event ends (from the schedule's truth:
-the first epoch from which the error stays within max(3 sigma, SILENT_MIN_M) for RECOVERY_HOLD_S
-with the estimator emitting), never-recovered (in the window's last END_S: the estimator
+the epoch from which the error stays within max(3 sigma, SILENT_MIN_M) until the next fault
+starts or the window ends, the estimator emitting all the while; a permanent fault such as a
+bias step is thus judged to the window's end), never-recovered (in the window's last END_S: the estimator
 emitted for less than half of it, or more than half of its epochs are over that bound), the
 estimator's event counts. References per configuration: the ``ideal`` preset and the
 ``realistic`` one (no fault events). GNSS + IMU at 1 Hz with one fix in five withheld: the
@@ -96,7 +97,7 @@ HELD_OUT_FRACTION = 0.3  # the held-out part: the last 30 % of the route (the sh
 REFERENCE_PRESETS = ("ideal", "realistic")
 ESTIMATORS = ("eskf", "smoother")
 SILENT_MIN_M = 0.5  # m, a silent failure's error is over 3 sigma and over this
-RECOVERY_HOLD_S = 1.0  # s the error must stay within the bound to count as recovered
+MAX_GAP_S = 0.1  # s between emitted epochs beyond which the estimator counts as not emitting
 END_S = 1.0  # s at the window's end judged for never-recovered
 RECOVERY_LIMIT_S = 10.0  # s, the issue's recovery target after a fault ends
 LONG_OUTAGE_S = 100.0  # s; a GNSS outage at least this long (the issue's 120 s) gets:
@@ -386,27 +387,24 @@ def epochs_in(outputs: list[FusedState], truth: Truth, window_ns: tuple[int, int
     return Epochs(t, err, np.maximum(3.0 * sigma, SILENT_MIN_M), 3.0 * sigma, status)
 
 
-def recovery_s(ep: Epochs, end_ns: int, rate_hz: float, stop_ns: int) -> float | None:
-    """Seconds from ``end_ns`` to the first epoch from which the error stays within its bound
-    for RECOVERY_HOLD_S (the estimator emitting at least half of that span's epochs, or up to
-    ``stop_ns``); None when that never happens before ``stop_ns``."""
-    hold = int(RECOVERY_HOLD_S * 1e9)
-    i0 = int(np.searchsorted(ep.t, end_ns))
-    if i0 >= ep.t.size:
+def recovery_s(ep: Epochs, end_ns: int, stop_ns: int) -> float | None:
+    """Seconds from ``end_ns`` to the epoch from which the error stays within its bound up to
+    ``stop_ns`` (the next fault's start, or the window's end), the estimator emitting all the
+    while (a gap over MAX_GAP_S between epochs counts as over the bound); 0 when it never left
+    the bound; None when it is not back by ``stop_ns``."""
+    gap = int(MAX_GAP_S * 1e9)
+    i0, i1 = int(np.searchsorted(ep.t, end_ns)), int(np.searchsorted(ep.t, stop_ns, side="right"))
+    if i0 >= i1 or stop_ns - int(ep.t[i1 - 1]) > gap:
+        return None  # nothing emitted after the end, or not emitting at the stop
+    t = ep.t[i0:i1]
+    bad = ep.bad[i0:i1] | (np.diff(np.concatenate([[end_ns], t])) > gap)
+    last = np.flatnonzero(bad)
+    if last.size == 0:
+        return 0.0
+    k = int(last[-1]) + 1
+    if k >= t.size:
         return None
-    bad = np.concatenate([[0], np.cumsum(ep.bad.astype(np.int64))])
-    t = ep.t[i0:]
-    j = np.searchsorted(ep.t, np.minimum(t + hold, stop_ns), side="right")
-    idx = np.arange(i0, ep.t.size)
-    span = (np.minimum(t + hold, stop_ns) - t) * 1e-9
-    enough = (j - idx) >= 0.5 * span * rate_hz
-    clean = (bad[j] - bad[idx]) == 0
-    ok = np.flatnonzero(clean & enough & ~ep.bad[i0:])
-    if ok.size == 0:
-        return None
-    lag = (int(t[ok[0]]) - end_ns) * 1e-9
-    # within the bound from the first epoch after the end (the next IMU epoch): never lost
-    return 0.0 if ok[0] == 0 and lag <= 2.0 / rate_hz else lag
+    return (int(t[k]) - end_ns) * 1e-9
 
 
 def fault_events(schedule: FaultSchedule) -> list[FaultEvent]:
@@ -433,56 +431,85 @@ COUNTERS = ("initializations", "recoveries", "full_reinitializations", "divergen
             "measurements_too_old")
 
 
-def score(outputs: list[FusedState], clip: Clip, diagnostics: Any) -> dict[str, Any]:
-    """The per-run figures (see the module docstring)."""
-    w0, w1 = clip.window_ns
-    ep = epochs_in(outputs, clip.truth, clip.window_ns)
-    expected = (w1 - w0) * 1e-9 * clip.imu_rate_hz
+def score_epochs(ep: Epochs, events: list[tuple[str, int, int, float]], window_ns: tuple[int, int],
+                 rate_hz: float) -> dict[str, Any]:
+    """The per-run figures from the window's epochs and the fault events (kind, start ns,
+    end ns, recovery limit s); see the module docstring."""
+    w0, w1 = window_ns
     n = int(ep.t.size)
-    out: dict[str, Any] = {"epochs": n, "emitted_share": min(1.0, n / max(expected, 1.0))}
+    out: dict[str, Any] = {"epochs": n, "emitted_share": min(1.0, n / max((w1 - w0) * 1e-9 * rate_hz, 1.0))}
     if n:
-        out["rms_m"] = float(np.sqrt(np.mean(ep.err ** 2)))
-        out["max_m"] = float(ep.err.max())
         vouch = ep.status >= int(FilterStatus.OK)
         silent = vouch & (ep.err > ep.three_sigma) & (ep.err > SILENT_MIN_M)
-        out["silent_share"] = float(silent.mean())
-        out["silent_epochs"] = int(silent.sum())
-        out["valid_ok_share"] = float(vouch.mean())
-        out["over_bound_share"] = float(ep.bad.mean())
+        out.update(rms_m=float(np.sqrt(np.mean(ep.err ** 2))), max_m=float(ep.err.max()),
+                   silent_share=float(silent.mean()), silent_epochs=int(silent.sum()),
+                   valid_ok_share=float(vouch.mean()), over_bound_share=float(ep.bad.mean()))
     else:
         out.update(rms_m=None, max_m=None, silent_share=0.0, silent_epochs=0, valid_ok_share=0.0,
                    over_bound_share=None)
     end0 = w1 - int(END_S * 1e9)
     last = ep.t >= end0
-    emitted_end = int(last.sum()) >= 0.5 * END_S * clip.imu_rate_hz
+    emitted_end = int(last.sum()) >= 0.5 * END_S * rate_hz
     out["never_recovered"] = bool(not emitted_end or ep.bad[last].mean() > 0.5)
-    events = []
-    for e in fault_events(clip.schedule):
-        if e.end_ns > end0:
-            continue
-        r = recovery_s(ep, e.end_ns, clip.imu_rate_hz, w1)
-        lim = recovery_limit_s(e)
-        events.append({"kind": e.kind, "start_s": (e.start_ns - w0) * 1e-9,
-                       "duration_s": (e.end_ns - e.start_ns) * 1e-9, "recovery_s": r,
-                       "limit_s": lim, "met": r is not None and r <= lim})
-    out["faults"] = {"events": len(events),
-                     "recovery_max_s": max((ev["recovery_s"] for ev in events
-                                            if ev["recovery_s"] is not None), default=None),
-                     "unrecovered": sum(ev["recovery_s"] is None for ev in events),
-                     "late": sum(not ev["met"] for ev in events)}
+    starts = np.array(sorted(e[1] for e in events), dtype=np.int64)
+    gap = int(MAX_GAP_S * 1e9)
+    rows = []
+    for kind, start, end, limit in events:
+        later = starts[starts >= max(end, start + 1)]
+        stop = int(later[0]) if later.size else w1
+        continued = stop - end < gap or any(a < end < b for _, a, b, _ in events)
+        if end > end0 or continued:
+            continue  # too close to the window's end, or another fault goes on at its end
+        r = recovery_s(ep, end, stop)
+        rows.append({"kind": kind, "start_s": (start - w0) * 1e-9, "duration_s": (end - start) * 1e-9,
+                     "recovery_s": r, "limit_s": limit, "met": r is not None and r <= limit})
     kinds: dict[str, int] = {}
-    for ev in events:
+    for ev in rows:
         kinds[ev["kind"]] = kinds.get(ev["kind"], 0) + 1
-    out["faults"]["kinds"] = kinds
-    # the slowest few recoveries in full (frame drops are many: not each one)
-    out["faults"]["slowest"] = sorted(events, key=lambda ev: -1e9 if ev["recovery_s"] is None
-                                      else -ev["recovery_s"])[:5]
-    d = diagnostics
-    out["counts"] = {k: int(getattr(d, k)) for k in COUNTERS}
-    out["counts"]["rejected"] = {k: int(v) for k, v in d.rejected.items() if v}
-    out["counts"]["accepted"] = {k: int(v) for k, v in d.accepted.items() if v}
-    out["events"] = {k: int(v) for k, v in sorted(d.events.items())}
+    out["faults"] = {"events": len(rows),
+                     "recovery_max_s": max((ev["recovery_s"] for ev in rows if ev["recovery_s"] is not None),
+                                           default=None),
+                     "unrecovered": sum(ev["recovery_s"] is None for ev in rows),
+                     "late": sum(not ev["met"] for ev in rows), "kinds": kinds,
+                     # the slowest few in full (frame drops are many: not each one)
+                     "slowest": sorted(rows, key=lambda ev: -1e18 if ev["recovery_s"] is None
+                                       else -ev["recovery_s"])[:5]}
     return out
+
+
+def run_events(schedule: FaultSchedule) -> list[tuple[str, int, int, float]]:
+    return [(e.kind, int(e.start_ns), int(e.end_ns), recovery_limit_s(e)) for e in fault_events(schedule)]
+
+
+def counts_of(diagnostics: Any) -> dict[str, Any]:
+    """The estimator's counters and event counts of one run."""
+    d = diagnostics
+    counts: dict[str, Any] = {k: int(getattr(d, k)) for k in COUNTERS}
+    counts["rejected"] = {k: int(v) for k, v in d.rejected.items() if v}
+    counts["accepted"] = {k: int(v) for k, v in d.accepted.items() if v}
+    return {"counts": counts, "events": {k: int(v) for k, v in sorted(d.events.items())}}
+
+
+def save_epochs(path: Path, ep: Epochs, events: list[tuple[str, int, int, float]],
+                window_ns: tuple[int, int], rate_hz: float) -> None:
+    """What :func:`score_epochs` needs, so that a run can be scored again without running it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, t=ep.t, err=ep.err.astype(np.float32), three_sigma=ep.three_sigma.astype(np.float32),
+                        status=ep.status.astype(np.int8), window=np.array(window_ns, np.int64),
+                        rate=np.array(rate_hz), ev_kind=np.array([e[0] for e in events], dtype=str),
+                        ev_t=np.array([[e[1], e[2]] for e in events], np.int64).reshape(-1, 2),
+                        ev_limit=np.array([e[3] for e in events], float))
+    tmp.replace(path)
+
+
+def rescore(path: Path) -> dict[str, Any]:
+    """:func:`score_epochs` again from a file of :func:`save_epochs`."""
+    z = np.load(path)
+    err, ts = z["err"].astype(float), z["three_sigma"].astype(float)
+    ep = Epochs(z["t"], err, np.maximum(ts, SILENT_MIN_M), ts, z["status"].astype(int))
+    events = [(str(k), int(a), int(b), float(lim)) for k, (a, b), lim in zip(z["ev_kind"], z["ev_t"], z["ev_limit"])]
+    return score_epochs(ep, events, (int(z["window"][0]), int(z["window"][1])), float(z["rate"]))
 
 
 def clip_info(clip: Clip) -> dict[str, Any]:
@@ -497,8 +524,8 @@ def clip_info(clip: Clip) -> dict[str, Any]:
             "schedule_events": len(sched.events)}
 
 
-def run_one(spec: RunSpec, options: BenchOptions) -> dict[str, Any]:
-    """Build, run and score one cell."""
+def run_one(spec: RunSpec, options: BenchOptions, epochs_dir: Path | None = None) -> dict[str, Any]:
+    """Build, run and score one cell (its epochs saved under ``epochs_dir`` when given)."""
     sensors = SENSORS[spec.sensors]
     lever = tuple(sim_config().gnss.lever_arm_m)
     config = fusion_config(sensors, spec.estimator, lever)
@@ -508,9 +535,18 @@ def run_one(spec: RunSpec, options: BenchOptions) -> dict[str, Any]:
     est = make_estimator(config, clip.height_map)
     outputs = feed(est, clip, visual_delay_ns=int(round(options.visual_delay_s * 1e9)))
     wall = time.perf_counter() - t0
+    ep = epochs_in(outputs, clip.truth, clip.window_ns)
+    events = run_events(clip.schedule)
+    if epochs_dir is not None:
+        save_epochs(epochs_file(epochs_dir, spec.key), ep, events, clip.window_ns, clip.imu_rate_hz)
     row = {"key": spec.key, **asdict(spec), "clip": clip_info(clip), "wall_s": wall}
-    row.update(score(outputs, clip, est.diagnostics))
+    row.update(score_epochs(ep, events, clip.window_ns, clip.imu_rate_hz))
+    row.update(counts_of(est.diagnostics))
     return row
+
+
+def epochs_file(epochs_dir: Path, key: str) -> Path:
+    return epochs_dir / (key.replace("/", "__") + ".npz")
 
 
 # --------------------------------------------------------------------------- GTSAM reference
@@ -831,6 +867,12 @@ def _csv(value: str | None, valid: Sequence[str], what: str) -> list[str]:
     return items
 
 
+def kind_of(name: str) -> str:
+    """'setup/estimator' of a run, 'gtsam' for a comparison (runs of a kind cost alike)."""
+    parts = name.split("/")
+    return "gtsam" if parts[0] == "gtsam" else "/".join(parts[:2])
+
+
 def _trials(value: str, what: str) -> list[int]:
     try:
         trials = [int(x) for x in value.split(",") if x.strip()]
@@ -857,6 +899,9 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--resume", action="store_true", help="skip the runs the checkpoint holds")
     ap.add_argument("--report-only", action="store_true",
                     help="run nothing: the table and JSON from what the checkpoint holds")
+    ap.add_argument("--rescore", action="store_true",
+                    help="with --resume / --report-only: score the finished runs again from their "
+                         "saved epochs (<checkpoint>.epochs/)")
     ap.add_argument("--jobs", type=int, default=2, help="runs at a time (forked processes)")
     ap.add_argument("--presets", help="fault classes (default: every preset but ideal, realistic)")
     ap.add_argument("--severities", help="default: low,medium,high")
@@ -918,15 +963,25 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     # the cheap comparisons first, then the ESKF runs, then the smoother's (slowest)
     tasks: list[tuple[str, Any, tuple]] = [(f"gtsam/{p}/{sev}/t{t}", gtsam_comparison,
                                             (t, p, sev, options)) for t, p, sev in comps]
-    tasks += [(s.key, run_one, (s, options)) for e in ESTIMATORS for s in specs if s.estimator == e]
-
     ckpt = args.checkpoint or Path("/tmp/fault_matrix") / f"{args.out.stem}.runs.jsonl"
+    epochs_dir = ckpt.with_suffix(".epochs")
+    tasks += [(s.key, run_one, (s, options, epochs_dir)) for e in ESTIMATORS for s in specs
+              if s.estimator == e]
+
     header = {"options": options.key(), "bench": "fault_matrix", "version": 1}
     done: dict[str, dict[str, Any]] = {}
     if args.report_only and not ckpt.exists():
         raise ConfigError(f"--report-only: no checkpoint {ckpt}")
     if (args.resume or args.report_only) and ckpt.exists():
         done = read_checkpoint(ckpt, header)
+        if args.rescore:
+            n = 0
+            for name in list(done):
+                f = epochs_file(epochs_dir, name)
+                if "error" not in done[name] and f.exists():
+                    done[name] = {**done[name], **rescore(f)}
+                    n += 1
+            print(f"rescored {n} runs from {epochs_dir}")
     else:
         ckpt.parent.mkdir(parents=True, exist_ok=True)
         ckpt.write_text(json.dumps({"header": header}) + "\n")
@@ -936,6 +991,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
           f"{args.jobs} at a time", flush=True)
     began = time.perf_counter()
     runner = Runner(args.jobs, options.run_timeout_s)
+    cost: dict[str, list[float]] = {}  # wall s of the finished runs per kind (for the eta)
     with ckpt.open("a") as f:
         for k, (name, result) in enumerate(runner.run(todo), 1):
             done[name] = result
@@ -946,8 +1002,12 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
                 f"RMS {_f(result.get('rms_m'), 3)} m, silent {100 * result.get('silent_share', 0):.2f} %, "
                 f"never recovered {result.get('never_recovered')}" if "rms_m" in result else
                 f"ESKF {_f(result.get('eskf_rms_m'), 3)} m, GTSAM {_f(result.get('gtsam_rms_m'), 3)} m")
-            print(f"[{k}/{len(todo)} {el:.0f} s, eta {el / k * (len(todo) - k):.0f} s] {name}: {brief}",
-                  flush=True)
+            kind = kind_of(name)
+            cost.setdefault(kind, []).append(float(result.get("wall_s") or el / k))
+            left = [kind_of(t[0]) for t in todo[k:]]
+            mean = el / k
+            eta = sum(np.mean(cost[c]) if c in cost else mean for c in left) / args.jobs
+            print(f"[{k}/{len(todo)} {el:.0f} s, eta {eta:.0f} s] {name}: {brief}", flush=True)
     rows = []
     for s in specs:
         if s.key in done:
@@ -1001,9 +1061,12 @@ def definitions() -> dict[str, str]:
         "sigma": "square root of the larger eigenvalue of the output's horizontal covariance",
         "silent_failure": f"epochs with status VALID or OK, horizontal error > 3 sigma and > "
                           f"{SILENT_MIN_M} m, as a share of the window's emitted epochs",
-        "recovery": f"from a fault event's end (schedule truth) to the first epoch from which the "
-                    f"error stays <= max(3 sigma, {SILENT_MIN_M} m) for {RECOVERY_HOLD_S} s with the "
-                    f"estimator emitting; RTK fixed spells are not faults",
+        "recovery": f"from a fault event's end (schedule truth) to the epoch from which the "
+                    f"error stays <= max(3 sigma, {SILENT_MIN_M} m) until the next fault event starts "
+                    f"or the window ends, the estimator emitting (no gap over {MAX_GAP_S} s); RTK "
+                    f"fixed spells are not faults; a permanent fault (bias step) is judged to the "
+                    f"window's end; limit {RECOVERY_LIMIT_S:g} s, {LONG_OUTAGE_LIMIT_S:g} s after an "
+                    f"outage of >= {LONG_OUTAGE_S:g} s",
         "never_recovered": f"in the window's last {END_S} s the estimator emitted less than half "
                            f"of the epochs, or more than half were over max(3 sigma, {SILENT_MIN_M} m); "
                            "a crashed or hung run counts too",

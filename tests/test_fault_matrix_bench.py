@@ -31,8 +31,10 @@ def test_tiny_matrix_runs_scores_checkpoints_and_resumes(tmp_path, capsys):
     assert row["epochs"] > 0.9 * 15 * 200 and row["emitted_share"] > 0.9
     assert 0 < row["rms_m"] <= row["max_m"] < 5.0  # GNSS + IMU on a clean drive: metres at most
     assert row["counts"]["initializations"] >= 1
-    # the spikes of the schedule (twenty at high) were seen and dropped at the intake
-    assert row["faults"]["kinds"] == {"spike": 20}
+    # the spikes of the schedule (twenty at high) were seen and dropped at the intake; those
+    # closer than MAX_GAP_S to the next are not scored apart
+    assert row["clip"]["schedule_events"] == 20
+    assert set(row["faults"]["kinds"]) == {"spike"} and 10 <= row["faults"]["events"] <= 20
     assert row["counts"]["imu_spikes"] >= 1
     assert [t["status"] for t in doc["targets"]][-1] == "NOT MEASURED"  # no GTSAM run asked
     printed = capsys.readouterr().out
@@ -44,23 +46,42 @@ def test_tiny_matrix_runs_scores_checkpoints_and_resumes(tmp_path, capsys):
     assert "1 already in" in capsys.readouterr().out
     again = json.loads(out.read_text())["runs"][0]
     assert again["rms_m"] == row["rms_m"] and again["faults"] == row["faults"]
+    # the saved epochs score the same again (float32 errors)
+    again = FM.rescore(FM.epochs_file(ckpt.with_suffix(".epochs"), row["key"]))
+    assert again["rms_m"] == pytest.approx(row["rms_m"], rel=1e-5)
+    assert again["faults"]["events"] == row["faults"]["events"]
+    assert again["silent_epochs"] == row["silent_epochs"]
     # other settings on --resume: a one-line error, not a mix of two benches
     assert FM.main(TINY + ["--out", str(out), "--checkpoint", str(ckpt), "--resume",
                            "--warmup-s", "6"]) == 2
     assert "written with other settings" in capsys.readouterr().err
 
 
-def test_recovery_is_measured_from_the_fault_end():
+def test_recovery_is_measured_from_the_fault_end_to_the_next_fault():
     t = np.arange(0, 20_000_000_000, 5_000_000, dtype=np.int64)  # 20 s at 200 Hz
     err = np.full(t.size, 0.2)
-    err[(t >= 5e9) & (t < 8.5e9)] = 3.0  # lost from 5 s to 8.5 s, sigma 0.1 m
+    err[(t >= 5e9) & (t < 8.5e9)] = 3.0  # lost from 5 s to 8.5 s; bound 0.5 m
     ep = FM.Epochs(t, err, np.full(t.size, 0.5), np.full(t.size, 0.3), np.full(t.size, 3))
-    assert FM.recovery_s(ep, 6_000_000_000, 200.0, int(t[-1])) == pytest.approx(2.5, abs=0.01)
-    assert FM.recovery_s(ep, 10_000_000_000, 200.0, int(t[-1])) == 0.0
-    err[t >= 15e9] = 3.0  # lost again for good
-    assert FM.recovery_s(ep, 16_000_000_000, 200.0, int(t[-1])) is None
-    gap = FM.Epochs(t[t < 5e9], err[t < 5e9], *(np.full(int((t < 5e9).sum()), v) for v in (0.5, 0.3, 3)))
-    assert FM.recovery_s(gap, 6_000_000_000, 200.0, int(t[-1])) is None  # nothing emitted after
+    end = int(t[-1])
+    assert FM.recovery_s(ep, 6_000_000_000, end) == pytest.approx(2.5, abs=0.01)
+    assert FM.recovery_s(ep, 10_000_000_000, end) == 0.0
+    err[(t >= 12e9) & (t < 12.5e9)] = 3.0  # lost again later, before the next fault
+    assert FM.recovery_s(ep, 10_000_000_000, end) == pytest.approx(2.5, abs=0.01)
+    assert FM.recovery_s(ep, 10_000_000_000, 11_000_000_000) == 0.0  # the next fault at 11 s
+    err[t >= 15e9] = 3.0  # lost for good
+    assert FM.recovery_s(ep, 13_000_000_000, end) is None
+    gap = FM.Epochs(*(a[(t < 5e9) | (t > 6e9)] for a in (t, err, ep.bound, ep.three_sigma, ep.status)))
+    assert FM.recovery_s(gap, 4_000_000_000, 10_000_000_000) == pytest.approx(2.0 + 2.5, abs=0.01)
+    # the per-run figures: one 1 s fault at 4 s (back at 8.5 s), a bias-step-like event at
+    # 11 s (lost at 12 s and for good at 15 s: judged to the window's end), RMS and silence
+    events = [("outage", 3_000_000_000, 4_000_000_000, 10.0), ("bias_step", 11_000_000_000,
+                                                               11_000_000_000, 10.0)]
+    out = FM.score_epochs(ep, events, (0, end + 1), 200.0)
+    assert out["never_recovered"] and out["faults"]["events"] == 2
+    slow = {ev["kind"]: ev["recovery_s"] for ev in out["faults"]["slowest"]}
+    assert slow["outage"] == pytest.approx(4.5, abs=0.01) and slow["bias_step"] is None
+    assert out["faults"]["late"] == 1 and out["faults"]["unrecovered"] == 1
+    assert out["silent_share"] == pytest.approx(float((err > 0.5).mean()), abs=1e-9)
 
 
 def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
