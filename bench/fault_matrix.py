@@ -201,6 +201,7 @@ def trial_drive(trial: int) -> Trajectory:
     return drive(sim_route(), cfg.drive, cfg.trial_seed(trial), start_ns=start)
 
 
+@lru_cache(maxsize=None)
 def preset_faults(preset: str, severity: str, options: BenchOptions) -> FaultsConfig:
     faults = load_fault_preset(preset, severity)
     if options.quiet_s is not None:
@@ -311,7 +312,8 @@ def build_clip(trial: int, preset: str, severity: str, sensors: SensorSetup,
 
 # --------------------------------------------------------------------------- estimators
 
-def fusion_config(sensors: SensorSetup, estimator: str, lever_arm: Sequence[float]) -> FusionConfig:
+@lru_cache(maxsize=None)
+def fusion_config(sensors: SensorSetup, estimator: str, lever_arm: tuple[float, ...]) -> FusionConfig:
     """The shipped preset of the setup (default.yaml with DA4AD, gnss_imu.yaml without), with
     the smoother preset on top for the smoother and the sim receiver's lever arm."""
     over: dict[str, Any] = {}
@@ -960,6 +962,16 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     specs = matrix(trials, presets, severities, estimators, sensors, not args.no_references)
     comps = [(t, p, "medium" if p in REFERENCE_PRESETS else "high") for p in gtsam_presets
              for t in gtsam_trials]
+    # every config read once here too: the runs fork this code and these configs, whatever
+    # changes on disk while the bench runs
+    lever = tuple(sim_config().gnss.lever_arm_m)
+    for spec in specs:
+        fusion_config(SENSORS[spec.sensors], spec.estimator, lever)
+        fusion_config(SENSORS[spec.sensors], "eskf", lever)
+        preset_faults(spec.preset, spec.severity, options)
+    for _, p, sev in comps:
+        fusion_config(SENSORS["gnss1"], "eskf", lever)
+        preset_faults(p, sev, options)
     # the cheap comparisons first, then the ESKF runs, then the smoother's (slowest)
     tasks: list[tuple[str, Any, tuple]] = [(f"gtsam/{p}/{sev}/t{t}", gtsam_comparison,
                                             (t, p, sev, options)) for t, p, sev in comps]
