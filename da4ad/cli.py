@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Callable, NoReturn, Sequence
 
 from da4ad import __version__
-from da4ad.io.errors import Da4adError
+from da4ad.io.errors import Da4adError, InputError
 from da4ad.runtime import retain_freed_memory
 
 Command = Callable[[argparse.Namespace], int]
@@ -247,7 +247,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     cfg = load_replay_config(args.config, _given(
         estimator=args.estimator or None, cameras=_cameras_arg(args.cameras) or None,
         outputs={"baseline": True} if args.baseline else None))
-    metrics = replay(Path(args.log), Path(args.map), Path(args.out), cfg, args.weights,
+    if args.map is None and args.baseline:
+        raise InputError("--baseline needs --map (the SIFT baseline localizes against the map)")
+    metrics = replay(Path(args.log), Path(args.map) if args.map else None, Path(args.out), cfg,
+                     args.weights,
                      args.start, args.end, args.recover, progress=not args.quiet)
     print((metrics.parent / "report.md").read_text())
     return 0
@@ -440,7 +443,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_evaluate)
     p = sub.add_parser("replay", help="fuse a log (IMU + DA4AD + GNSS) against a map: fused.mcap, fused.tum, report")
     p.add_argument("log", help="an online trial's MCAP")
-    p.add_argument("--map", required=True, help="map database (from build-map)")
+    p.add_argument("--map", help="map database (from build-map); without it: GNSS + IMU only "
+                                 "(the fusion preset gnss_imu)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--config", help="replay YAML (default: the packaged configs/replay/default.yaml)")
     p.add_argument("--estimator", choices=["eskf", "smoother"],

@@ -33,7 +33,7 @@ from scipy.spatial.transform import Rotation
 from da4ad.fusion.config import FusionConfig, load_fusion_config
 from da4ad.fusion.estimator import Estimator, make_estimator
 from da4ad.io.config import StrictModel, load_config, packaged_config
-from da4ad.io.errors import InputError, LogError
+from da4ad.io.errors import ConfigError, InputError, LogError
 from da4ad.io.records import CameraFrame, CameraInfo, FusedState, GnssFix, ImuSample, VisualMeasurement
 from da4ad.io.topics import TopicConfig
 from da4ad.visual_meas.baseline import SiftBaseline
@@ -116,12 +116,40 @@ def load_replay_config(path: str | Path | None = None, overrides: dict | None = 
     return load_config(ReplayConfig, path or packaged_config("replay/default.yaml"), overrides)
 
 
-def resolve_configs(config: ReplayConfig) -> tuple[FusionConfig, LocalizerConfig]:
+MAPLESS_FUSION = "gnss_imu"  # the fusion preset of a replay without a map (GNSS + IMU)
+
+
+def with_imu_mount(config: FusionConfig, T_body_imu: np.ndarray) -> FusionConfig:
+    """``config`` with the IMU mounting of a transform T_body_imu (4, 4) (rotation as ZYX
+    Euler angles, lever arm), unless the config gives a mounting of its own (kept, logged)."""
+    imu = config.imu
+    if any(imu.rotation_rpy_deg) or any(imu.lever_arm):
+        log.info("IMU mounting from the fusion config (imu.rotation_rpy_deg / lever_arm); the "
+                 "log's /tf_static transform is not used")
+        return config
+    T = np.asarray(T_body_imu, dtype=float)
+    yaw, pitch, roll = Rotation.from_matrix(T[:3, :3]).as_euler("ZYX", degrees=True)
+    rpy = tuple(0.0 if abs(a) < 1e-9 else float(a) for a in (roll, pitch, yaw))
+    arm = tuple(float(v) for v in T[:3, 3])
+    if not any(rpy) and not any(arm):
+        return config
+    log.info("IMU mounting from /tf_static: rpy %s deg, lever arm %s m", rpy, arm)
+    return config.model_copy(update={"imu": imu.model_copy(
+        update={"rotation_rpy_deg": rpy, "lever_arm": arm})})
+
+
+def resolve_configs(config: ReplayConfig, mapless: bool = False
+                    ) -> tuple[FusionConfig, LocalizerConfig]:
     """The fusion and localizer configs a replay config names (estimator override applied; the
     smoother over the default preset takes the smoother preset, its white-error twin: the
-    default's correlated-error states are ESKF-only)."""
+    default's correlated-error states are ESKF-only). ``mapless``: no map, so the default
+    preset becomes the GNSS + IMU one (MAPLESS_FUSION)."""
     overrides = {"estimator": config.estimator} if config.estimator else None
     name = "smoother" if config.estimator == "smoother" and config.fusion == "default" else config.fusion
+    if mapless and config.fusion == "default":
+        name = MAPLESS_FUSION
+        if config.estimator == "smoother":  # the correlated-error states are ESKF-only
+            overrides = {"estimator": "smoother", "gnss": {"error_state": {"enabled": False}}}
     fusion = load_fusion_config(preset_path("fusion", name), overrides)
     return fusion, load_localizer_config(preset_path("visual_meas", config.localizer))
 
@@ -208,7 +236,7 @@ class PipelineCounters:
 class Pipeline:
     """DA4AD + estimator for one vehicle. Build with :meth:`from_config` or from parts."""
 
-    def __init__(self, localizer: Localizer, estimator: Estimator, config: ReplayConfig,
+    def __init__(self, localizer: Localizer | None, estimator: Estimator, config: ReplayConfig,
                  baseline: "SiftBaseline | None" = None) -> None:
         self.localizer = localizer
         self.baseline = baseline
@@ -226,10 +254,22 @@ class Pipeline:
         self._streams: dict[str, tuple[str, bool]] = {}  # camera -> (encoding, grey) of its first usable image
 
     @classmethod
-    def from_config(cls, config: ReplayConfig | str | Path | None, map_path: str | Path,
-                    weights: str | Path | None = None) -> "Pipeline":
+    def from_config(cls, config: ReplayConfig | str | Path | None, map_path: str | Path | None,
+                    weights: str | Path | None = None,
+                    T_body_imu: np.ndarray | None = None) -> "Pipeline":
+        """A pipeline for the config; ``map_path`` None: no map, so no DA4AD and no road
+        height (the GNSS + IMU preset unless the config names another fusion preset).
+        ``T_body_imu`` (4, 4): the IMU's mounting from the log's /tf_static, used unless the
+        fusion config sets imu.rotation_rpy_deg / imu.lever_arm itself."""
         cfg = config if isinstance(config, ReplayConfig) else load_replay_config(config)
-        fusion_cfg, loc_cfg = resolve_configs(cfg)
+        fusion_cfg, loc_cfg = resolve_configs(cfg, mapless=map_path is None)
+        if T_body_imu is not None:
+            fusion_cfg = with_imu_mount(fusion_cfg, T_body_imu)
+        if map_path is None:
+            if fusion_cfg.visual.enabled:
+                raise ConfigError(f"fusion preset {cfg.fusion!r}: visual.enabled is true but no "
+                                  f"map was given (replay without --map fuses GNSS + IMU only)")
+            return cls(None, make_estimator(fusion_cfg, None), cfg, None)
         localizer = Localizer(map_path, weights, loc_cfg)
         baseline = SiftBaseline.load(map_path) if cfg.outputs.baseline else None
         height = MapHeightMap.from_map(localizer.map)
@@ -258,7 +298,7 @@ class Pipeline:
         self._last_gnss = fix
         if self._first_gnss_ns is None:
             self._first_gnss_ns = fix.stamp_ns
-        waiting = (self.estimator.latest() is None and
+        waiting = (self.localizer is not None and self.estimator.latest() is None and
                    fix.stamp_ns - self._first_gnss_ns < self.config.gnss_init_after_s * 1e9)
         if self.config.gnss and not waiting:
             self.estimator.feed_gnss(fix)
@@ -269,6 +309,8 @@ class Pipeline:
         after its latency, to the estimator)."""
         if not frames:
             raise InputError("feed_frames: no frame given")
+        if self.localizer is None:
+            raise InputError("feed_frames: this pipeline has no map (GNSS + IMU only)")
         stamp = int(frames[0].stamp_ns)
         self.counters.camera_epochs += 1
         self._count_gaps(stamp)
@@ -308,7 +350,8 @@ class Pipeline:
 
     def close(self) -> None:
         self.flush()
-        self.localizer.close()
+        if self.localizer is not None:
+            self.localizer.close()
 
     # ---- internals ------------------------------------------------------------------------------
     def _image_mismatch(self, frame: CameraFrame) -> str:
@@ -354,6 +397,9 @@ class Pipeline:
         if fix is None:
             self.counters.no_prior += 1
             return None, "no prior: the estimator is not initialized and no GNSS fix arrived yet"
+        if self.localizer is None:
+            self.counters.no_prior += 1
+            return None, "no prior: the estimator is not initialized and there is no map"
         frames = self.localizer.map.nearest_frames(float(fix.position[0]), float(fix.position[1]), k=1,
                                                    max_distance_m=self.config.bootstrap_max_distance_m)
         if not frames:

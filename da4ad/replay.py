@@ -29,7 +29,7 @@ from da4ad.io.errors import LogError
 from da4ad.io.outputs import SIGINT_GUARD, AtomicFile, OutputSet, sigint_noted
 from da4ad.io.reader import LogInfo, LogReader
 from da4ad.io.records import (CameraFrame, DecodeFailure, FusedState, GnssFix, ImuSample,
-                              PoseStamped, VisualMeasurement)
+                              PoseStamped, StaticTransform, VisualMeasurement)
 from da4ad.io.writer import FoxgloveWriter, LogWriter, TumWriter
 
 from .foxglove import FoxgloveOutput
@@ -87,24 +87,30 @@ def _frame_groups(pending: dict[int, dict[str, CameraFrame]], before_ns: int | N
     return [(t, pending.pop(t)) for t in done]
 
 
-def main(log_path: str | Path, map_path: str | Path, out_dir: str | Path,
+def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
          config: ReplayConfig, weights: str | Path | None = None,
          start_s: float | None = None, end_s: float | None = None, recover: bool = False,
          progress: bool = True) -> Path:
     """Replay ``log_path`` against ``map_path`` into ``out_dir``; returns the metrics.json path.
-    start_s / end_s: seconds after the log's first message (a window of the log)."""
+    start_s / end_s: seconds after the log's first message (a window of the log). ``map_path``
+    None: GNSS + IMU only (no images read; the fusion preset gnss_imu unless the config names
+    another)."""
     out = Path(out_dir)
     topics = config.topics
     reader = LogReader(log_path, recover=recover, bad_messages="report")
     channels = reader.channels()
-    image_topics = [topics.image.format(camera=c) for c in config.cameras]
+    image_topics = [topics.image.format(camera=c) for c in config.cameras] if map_path else []
     missing = [t for t in image_topics if t not in channels]
     if missing:
         raise LogError(f"{log_path}: camera topic(s) {', '.join(missing)} not in the log "
                        f"(cameras {config.cameras}); it has: {', '.join(sorted(channels))}")
     if topics.imu not in channels:
         raise LogError(f"{log_path}: IMU topic {topics.imu} not in the log")
-    check_camera_inputs(log_path, channels, reader.camera_infos(), config)
+    if map_path is not None:
+        check_camera_inputs(log_path, channels, reader.camera_infos(), config)
+    elif topics.gnss not in channels:
+        raise LogError(f"{log_path}: no map and no GNSS topic {topics.gnss}: nothing absolute to "
+                       f"fuse (it has: {', '.join(sorted(channels))})")
     wanted = [topics.imu, *image_topics]
     has_gnss = topics.gnss in channels
     has_truth = topics.ground_truth in channels
@@ -112,7 +118,9 @@ def main(log_path: str | Path, map_path: str | Path, out_dir: str | Path,
     info = reader.summary()
     start_ns, end_ns = log_window(log_path, info.start_ns, info.end_ns, start_s, end_s)
 
-    pipe = Pipeline.from_config(config, map_path, weights)
+    statics = reader.static_transforms()
+    pipe = Pipeline.from_config(config, map_path, weights,
+                                T_body_imu=imu_mount(statics, reader.messages([topics.imu])))
     rec = Recorder()
     truth: list[PoseStamped] = []
     every = config.outputs.odometry_every
@@ -125,7 +133,7 @@ def main(log_path: str | Path, map_path: str | Path, out_dir: str | Path,
     stage: str | None = None  # where a Ctrl-C stopped the run
     # /tf_static at the start of what is replayed (never 0: a timeline would start in 1970)
     tf_ns = _data_start_ns(info, wanted, start_ns)
-    transforms = [replace(t, stamp_ns=tf_ns) for t in reader.static_transforms()]
+    transforms = [replace(t, stamp_ns=tf_ns) for t in statics]
     with OutputSet(out, owned=REPLAY_OUTPUTS) as outputs, sigint_noted() as late:
         with LogWriter(outputs.open("fused.mcap"), datum=reader.datum) as fused, \
                 TumWriter(outputs.open("fused.tum", "w", encoding="ascii", newline="\n")) as tum, \
@@ -194,7 +202,8 @@ def main(log_path: str | Path, map_path: str | Path, out_dir: str | Path,
             except KeyboardInterrupt:
                 stage = "processing"
                 log.warning("interrupted: writing the outputs of what was processed so far")
-                pipe.localizer.close()
+                if pipe.localizer is not None:
+                    pipe.localizer.close()
             finally:
                 bar.close()
             # From here on a Ctrl-C is noted (``late``), never cuts a file short: it skips the
@@ -210,7 +219,8 @@ def main(log_path: str | Path, map_path: str | Path, out_dir: str | Path,
         _write_measurements_csv(outputs.open("measurements.csv", "w", newline=""), rec.meas)
         record = ReplayRecord.build(rec, truth, pipe, wall_s=wall,
                                     log_span_s=((last_ns or 0) - (first_ns or 0)) / 1e9,
-                                    log_path=str(log_path), map_path=str(map_path),
+                                    log_path=str(log_path),
+                                    map_path="" if map_path is None else str(map_path),
                                     interrupted=stage is not None, config=config)
         record.info["interrupted_stage"] = stage
         # damaged log regions met (recover mode: skipped; io.salvage.Damage.as_dict())
@@ -227,6 +237,19 @@ def main(log_path: str | Path, map_path: str | Path, out_dir: str | Path,
     if interrupted:
         raise KeyboardInterrupt
     return out / "metrics.json"
+
+
+def imu_mount(transforms: list[StaticTransform], imu_messages: Iterable[tuple[str, object]]
+              ) -> np.ndarray | None:
+    """T_body_imu (4, 4) from /tf_static: the transform base_link -> the frame of the log's first
+    IMU sample, None when the log has none (or the IMU is in base_link)."""
+    first = next((m for _, m in imu_messages if isinstance(m, ImuSample)), None)
+    if first is None or first.frame_id == "base_link":
+        return None
+    for t in transforms:
+        if t.parent == "base_link" and t.child == first.frame_id:
+            return np.asarray(t.T_parent_child, dtype=float)
+    return None
 
 
 def _data_start_ns(info: LogInfo, topics: list[str], start_ns: int | None) -> int:
@@ -280,6 +303,8 @@ def feed_log(pipe: Pipeline, messages: Iterable[tuple[str, object]], config: Rep
 
 
 def _map_positions(pipe: Pipeline) -> np.ndarray:
+    if pipe.localizer is None:
+        return np.zeros((0, 2))
     try:
         ids = pipe.localizer.map.frame_ids()
         return np.array([pipe.localizer.map.frame(i).T_world_body[:2, 3] for i in ids]) if ids else np.zeros((0, 2))

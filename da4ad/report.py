@@ -78,7 +78,7 @@ class ReplayRecord:
                    wall_s, log_span_s,
                    {"log": log_path, "map": map_path, "interrupted": interrupted,
                     "cameras": config.cameras, "estimator": pipe.estimator.__class__.__name__,
-                    "latency_mode": config.latency.mode, "lfe_precision": pipe.localizer.lfe_precision},
+                    "latency_mode": config.latency.mode, "lfe_precision": pipe.localizer.lfe_precision if pipe.localizer else None},
                    np.array([b.stamp_ns for b in base], np.int64), base_est,
                    np.array([b.available for b in base], bool))
 

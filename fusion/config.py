@@ -74,6 +74,9 @@ class HealthConfig(StrictModel):
     nis_window: Annotated[int, Field(ge=2, le=1000)] = 10  # absolute measurements per NIS window
     nis_probability: Probability = 0.999  # the window's mean NIS above chi2.ppf(p, n dof) / n
     # marks the estimate inconsistent (status capped at NOT_STABLE)
+    gnss_checks_before_ok: Annotated[int, Field(ge=0, le=1000)] = 5  # while GNSS fixes arrive,
+    # the status waits for this many of them checked against the estimate (since a start or a
+    # recovery) before OK / VALID
     suspect_after_rejections: Annotated[int, Field(ge=1)] = 3  # rejections in a row that cap
     # the status at NOT_STABLE
     recovery_fix_window_s: PositiveFloat = 10.0  # s of recent absolute fixes used to re-anchor
@@ -85,6 +88,12 @@ class HealthConfig(StrictModel):
     # them before a full re-initialization
     visual_disagreement_window: Annotated[int, Field(ge=2)] = 20  # DA4AD results compared with
     # the GNSS-held estimate when DA4AD keeps failing while GNSS passes
+    gnss_disagreement_s: PositiveFloat = 30.0  # s of GNSS fixes that, disagreeing with a
+    # DA4AD-held estimate for that long, stand DA4AD down (longer than a multipath episode)
+    gnss_disagreement_share: Probability = 0.75  # share of those fixes with a NIS above its
+    # 95 % point that counts as disagreement
+    visual_resume_window: Annotated[int, Field(ge=2)] = 100  # compared DA4AD results that
+    # must agree with the estimate (80 %, and their NIS sum) before a stood-down DA4AD is fused
     visual_standdown_s: PositiveFloat = 30.0  # s DA4AD stays out after it was judged wrong
     # (a wrong map); its results are still compared, not fused
     not_started_warning_s: PositiveFloat = 10.0  # s of IMU data without a start before a warning
@@ -153,6 +162,8 @@ class InitConfig(StrictModel):
     # the acceleration uncertainty of the velocity fit without a height map)
     acceleration_sigma: PositiveFloat = 0.3  # m/s^2, error of the IMU acceleration that
     # compensates the velocity fit on a mapped road (its slope, the accelerometer bias)
+    acceleration_sigma_unmapped: PositiveFloat = 0.8  # m/s^2, the same without a height map
+    # (the road taken as level: its grade and the body's tilt leak gravity into the horizontal)
     max_init_yaw_rate: PositiveFloat = 1.0  # rad/s, slack of the fix consistency test
     min_speed_for_heading: PositiveFloat = 1.0  # m/s; a GNSS-only heading needs the fitted
     # speed above this by 3 sigma (the heading's variance then comes from the fit)

@@ -47,6 +47,7 @@ from .updaters.visual import PreparedPose2, VisualUpdater, check_shapes
 _MAX_SEGMENT = 256  # IMU samples per propagation batch at most (bounds memory per record)
 _ABSOLUTE = ("visual", "gnss")
 _STATUS = tuple(FilterStatus(i) for i in range(4))
+_GNSS_CHECK_NS = 2_000_000_000  # GNSS fixes this recent make the status wait for their checks
 log = logging.getLogger("da4ad.fusion")
 
 
@@ -538,7 +539,7 @@ class Eskf:
                 return self._recover(state, aux, rejected[-1], t_end, results)
         else:
             aux = replace(aux, health=health)
-        if health.visual_wrong(hc) and not health.visual_down(t_end):
+        if not health.visual_down(t_end) and health.visual_wrong(hc):
             until = t_end + _ns(hc.visual_standdown_s)
             if self._new("visual_standdown", t_end):
                 self._diag.visual_standdowns += 1
@@ -547,10 +548,30 @@ class Eskf:
                           f"(a wrong or changed map?): not fused for {hc.visual_standdown_s:g} s",
                           logging.WARNING, t_end)
             aux = replace(aux, health=health.stand_down_visual(until))
+            state = self._forget_visual(state)
         for kind in ("visual", "gnss"):
             if self._window_flag(kind, aux, t_end):
                 self._diag.inconsistent_windows += 1
         return aux, results, state
+
+    def _forget_visual(self, state: State) -> State:
+        """DA4AD stands down: what it taught the estimate is suspect. The horizontal position
+        covariance grows by the newest GNSS fix's (what GNSS alone would claim), and the
+        correlated errors restart at zero with their unit prior (GNSS's had absorbed the
+        disagreement as a receiver bias)."""
+        s = state.copy()
+        P = s.P
+        fix = next((f for f in reversed(self._recent) if f.source == "gnss"), None)
+        if fix is not None and np.isfinite(fix.position_cov[:2, :2]).all():
+            P[0:2, 0:2] += np.asarray(fix.position_cov, dtype=float)[:2, :2] * self.gnss.inflation
+        if s.ce is not None:
+            ce = s.idx_ce
+            s.ce = np.zeros(len(s.ce))
+            P[ce, :] = 0.0
+            P[:, ce] = 0.0
+            P[ce, ce] = np.eye(len(s.ce))
+        s.P = 0.5 * (P + P.T)
+        return s
 
     def _window_flag(self, kind: str, aux: Aux, t_end: int) -> bool:
         """The NIS window of ``kind`` is inconsistent now and was not one measurement ago
@@ -570,7 +591,7 @@ class Eskf:
         log_event(self._diag, "nis_window",
                   f"{kind}: the newest {hc.nis_window} NIS sum above its "
                   f"{hc.nis_probability:g} chi-square bound at {t_end} ns: status capped",
-                  logging.WARNING, t_end)
+                  logging.WARNING, t_end, every=20)
         return True
 
     def _recover(self, state: State, aux: Aux, payload: object, t_end: int,
@@ -737,8 +758,13 @@ class Eskf:
     # ------------------------------------------------------------------ internals: output
     def _stable(self, aux: Aux) -> bool:
         """Enough absolute updates since the (re)start and none of the consistency checks
-        failing (a rejection streak, an inconsistent NIS window): else NOT_STABLE at most."""
+        failing (a rejection streak, an inconsistent NIS window), and, while GNSS fixes arrive,
+        health.gnss_checks_before_ok of them checked against the estimate: else NOT_STABLE."""
         hc = self.config.health
+        t = aux.last_pseudo_ns  # the record's time, to a pseudo-update interval
+        if len(aux.health.gnss) < hc.gnss_checks_before_ok and self.config.gnss.enabled and any(
+                f.source == "gnss" and abs(f.stamp_ns - t) < _GNSS_CHECK_NS for f in self._recent):
+            return False  # GNSS is arriving: not OK before it could cross-check the estimate
         return aux.absolute_updates >= self.config.status.stable_after_updates and \
             aux.rejections_in_row < hc.suspect_after_rejections and \
             not aux.health.inconsistent("gnss", hc) and \

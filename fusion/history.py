@@ -317,15 +317,16 @@ class ImuIntake:
     def _older(self, log: ImuLog, t: int, reading: list[float], newest: int,
                oldest_allowed: int | None, diag: Any) -> list[Intake]:
         """A sample not newer than the newest one."""
-        if log.contains(t) or (self._held is not None and self._held.stamp_ns == t):
-            if self._overlap:
-                diag.imu_step_overlap += 1
-            else:
-                diag.imu_duplicates += 1
-            return []
         oldest = log.oldest
-        stale = (oldest is not None and t < oldest) or newest - t > self.max_reorder_ns or             (oldest_allowed is not None and t <= oldest_allowed)
+        stale = (oldest is not None and t < oldest) or newest - t > self.max_reorder_ns or (
+            oldest_allowed is not None and t <= oldest_allowed)
         if not stale:
+            if log.contains(t) or (self._held is not None and self._held.stamp_ns == t):
+                if self._overlap:  # time a clock step repeats
+                    diag.imu_step_overlap += 1
+                else:
+                    diag.imu_duplicates += 1
+                return []
             diag.imu_out_of_order += 1
             return [Intake(Verdict.INSERT, t, reading)]
         if self._overlap:

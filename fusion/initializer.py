@@ -38,6 +38,9 @@ from .updaters import UpdateResult
 from .updaters.visual import VisualUpdater
 
 
+_MAX_START_FIXES = 64  # start fixes kept at most (a 10 Hz receiver over the start window)
+
+
 @dataclass(frozen=True, slots=True)
 class Fix:
     """An absolute fix for initialization.
@@ -224,13 +227,12 @@ def initial_state(fixes: list[Fix], alignment: Alignment, config: FusionConfig,
             accel = (R_road @ mean_accel)[:2]  # gravity is vertical: no horizontal part
             accel_sigma = ic.acceleration_sigma
         elif mean_accel is not None:
-            # No map: take the road as level; the unknown tilt leaks gravity into the
-            # horizontal (g sin(tilt)), which joins the acceleration's uncertainty.
+            # No map: take the road as level; the unknown grade and tilt leak gravity into
+            # the horizontal (g sin(tilt)), which joins the acceleration's uncertainty.
             R_level = rotation_from_rpy(0.0, 0.0, yaw_guess)
             f = R_level @ mean_accel
             accel = f[:2]
-            accel_sigma = math.hypot(ic.acceleration_sigma,
-                                     config.propagation.gravity * sig.roll_pitch_moving)
+            accel_sigma = ic.acceleration_sigma_unmapped
         fitted = fit_velocity(fixes, accel, accel_sigma, 2.0 * sig.position_xy)
         if len(fixes) > 2 and fitted.worst_sigmas > 3.0:
             raise OutlierFix(fixes[fitted.worst])
@@ -247,6 +249,10 @@ def initial_state(fixes: list[Fix], alignment: Alignment, config: FusionConfig,
         if not static and height_map is not None:
             roll, pitch = road_attitude(height_map, float(fix.position[0]),
                                         float(fix.position[1]), yaw_guess)
+        elif not static:
+            # In motion the accelerometer mean tilts by the car's own acceleration (a / g);
+            # a car's body stays near level (road grades within roll_pitch_moving).
+            roll, pitch = 0.0, 0.0
     alignment = Alignment(static, roll, pitch, alignment.mean_gyro,
                           alignment.accel_std, alignment.gyro_max)
     start_heading = heading(fixes, velocity[:2], velocity_cov, alignment, config)
@@ -429,11 +435,23 @@ class Initializer:
         self.add(fix)
         return True
 
+    def _window_ns(self) -> int:
+        """The span of start fixes used together: init.fixes - 1 intervals of at most
+        init.max_fix_interval_s (fast receivers give more fixes in it, and a better fit)."""
+        ic = self.config.init
+        return int(round(ic.max_fix_interval_s * max(ic.fixes - 1, 1) * 1e9))
+
     def add(self, fix: Fix) -> None:
-        """Keep a fix (time-sorted, the newest few)."""
+        """Keep a fix (time-sorted; those of the newest window, at most _MAX_START_FIXES)."""
         self.fixes.append(fix)
-        self.fixes.sort(key=lambda f: f.stamp_ns)
-        del self.fixes[:-max(self.config.init.fixes, 2) - 2]
+        if len(self.fixes) > 1 and fix.stamp_ns < self.fixes[-2].stamp_ns:
+            self.fixes.sort(key=lambda f: f.stamp_ns)
+        keep = max(self.config.init.fixes, 2) + 2
+        horizon = self.fixes[-1].stamp_ns - self._window_ns()
+        old = 0
+        while old < len(self.fixes) - keep and self.fixes[old].stamp_ns < horizon:
+            old += 1
+        del self.fixes[:max(old, len(self.fixes) - _MAX_START_FIXES)]
 
     def _drop(self, fix: Fix) -> None:
         self.fixes = [f for f in self.fixes if f is not fix]
@@ -449,7 +467,10 @@ class Initializer:
         if len(usable) < need:
             self.reason = f"{len(usable)} of init.fixes = {need} start fixes"
             return None
-        fixes = usable[-need:]
+        horizon = usable[-1].stamp_ns - self._window_ns()
+        fixes = [f for f in usable if f.stamp_ns >= horizon]
+        if len(fixes) < need:
+            fixes = usable[-need:]
         if not consistent(fixes, ic):
             gaps = np.diff([f.stamp_ns for f in fixes]) * 1e-9
             self.reason = (f"start fixes {gaps.max():.2f} s apart, over init.max_fix_interval_s "
@@ -476,8 +497,7 @@ class Initializer:
             self.reason = ("GNSS only and the fitted speed not yet above "
                            f"init.min_speed_for_heading = {ic.min_speed_for_heading:g} m/s by 3 "
                            "sigma (no heading)")
-            self._drop(fixes[0])
-            return None
+            return None  # the window keeps filling: more fixes, a tighter fit
         self.fixes.clear()
         return state
 

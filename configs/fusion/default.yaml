@@ -29,12 +29,19 @@ imu_checks:                            # every IMU sample at the intake
 health:                                # the estimate's own consistency checks and recovery
   nis_window: 10                       # absolute measurements per NIS window (per sensor)
   nis_probability: 0.999               # window NIS sum above chi2.ppf(p, its dof): inconsistent
+  gnss_checks_before_ok: 5             # while fixes arrive, OK / VALID wait for this many of them
+                                       # checked against the estimate (after a start or recovery)
   suspect_after_rejections: 3          # rejections in a row that cap the status at NOT_STABLE
   recovery_fix_window_s: 10.0          # s of recent fixes that re-anchor position and velocity
   recovery_tilt_sigma: 0.05            # rad, roll / pitch std when the accelerometer cannot re-level
   recovery_velocity_sigma: 2.0         # m/s, velocity std when the fixes give no velocity
   max_recoveries: 2                    # recoveries without a good stretch before a new start
   visual_disagreement_window: 20       # DA4AD results compared with the GNSS-held estimate
+  gnss_disagreement_s: 30.0            # s of fixes disagreeing with a DA4AD-held estimate (longer
+                                       # than a multipath episode) that stand DA4AD down
+  gnss_disagreement_share: 0.75        # share of them with a NIS above its 95 % point
+  visual_resume_window: 100            # compared DA4AD results that must agree (80 % and their
+                                       # NIS sum) before a stood-down DA4AD is fused again
   visual_standdown_s: 30.0             # s DA4AD is compared, not fused, once judged wrong
   not_started_warning_s: 10.0          # s of IMU data without a start before each warning
 
@@ -70,6 +77,8 @@ init:                                  # first state and alignment
                                        # uncertainty of the velocity fit without a height map)
   acceleration_sigma: 0.3              # m/s^2, error of the IMU acceleration compensating the
                                        # velocity fit on a mapped road (slope, accel bias)
+  acceleration_sigma_unmapped: 0.8     # m/s^2, the same without a height map (the road taken
+                                       # as level: grade and tilt leak gravity into the fit)
   max_init_yaw_rate: 1.0               # rad/s, slack of that test
   min_speed_for_heading: 1.0           # m/s; a GNSS-only start needs the fitted speed above this
                                        # by 3 sigma (its heading variance comes from the fit)

@@ -1,0 +1,329 @@
+"""Real sensor faults against the ESKF: each is detected (counted, logged) and survived.
+
+The clips are GNSS + IMU drives from the simulator (no images): the IMU with its noise, the GNSS
+receiver at 1 Hz unless said, faults written in the way a driver would deliver them."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+import pytest
+
+from da4ad.fusion.config import load_fusion_config
+from da4ad.fusion.dataset import Dataset, Truth, evaluate, run_dataset
+from da4ad.fusion.eskf import Eskf
+from da4ad.fusion.synthetic import SyntheticVisualOptions, synthetic_visual
+from da4ad.io.config import packaged_config
+from da4ad.io.errors import ConfigError, InputError
+from da4ad.io.records import FilterStatus, GnssFix, ImuSample
+from da4ad.sim.faults import interpolate_gap
+from da4ad.sim.gnss import GnssConfig, simulate_gnss
+from da4ad.sim.imu import ImuNoise, simulate_imu_arrays
+from fusion_testkit import height_map, trajectory
+
+GNSS_IMU = packaged_config("fusion/gnss_imu.yaml")
+
+
+def clip(duration_s: float, seed: int, rate_hz: float = 1.0,
+         interpolated: tuple[tuple[float, float], ...] = ()) -> tuple[Dataset, object, np.ndarray]:
+    """A GNSS + IMU dataset; ``interpolated`` (t0, t1) s stretches of the IMU replaced by the
+    straight line between the samples around them (gyro and accelerometer). Also returns the
+    trajectory and the IMU arrays (t, gyro, accel) for further faults."""
+    traj = trajectory(duration_s, seed)
+    t, g, a, _ = simulate_imu_arrays(traj, 200.0, ImuNoise(), seed)
+    x = np.concatenate([g, a], axis=1)
+    for t0, t1 in interpolated:
+        i0, i1 = np.searchsorted(t, traj.start_ns + np.array([int(t0 * 1e9), int(t1 * 1e9)]))
+        x = interpolate_gap(t, x, int(i0), int(i1))
+    imu = [ImuSample(int(t[k]), x[k, :3], x[k, 3:]) for k in range(len(t))]
+    fixes = simulate_gnss(traj, GnssConfig(enabled=True, rate_hz=rate_hz,
+                                           outage_rate_per_min=0.0), seed + 5)
+    tt = np.arange(traj.start_ns, traj.end_ns, int(0.01e9))
+    s = traj.sample(tt)
+    return Dataset(imu, [], Truth(tt, s.position, s.rotation.as_quat()), gnss=fixes), traj, x
+
+
+def errors(outputs, truth):
+    """(stamps ns, horizontal error m, horizontal std m, status) per output."""
+    t = np.array([o.stamp_ns for o in outputs])
+    p = np.array([o.position for o in outputs])
+    tp, _ = truth.at(t)
+    err = np.linalg.norm(p[:, :2] - tp[:, :2], axis=1)
+    cov = np.array([o.covariance[:2, :2] for o in outputs])
+    std = np.sqrt(np.linalg.eigvalsh(cov)[:, -1])
+    status = np.array([int(o.status) for o in outputs])
+    return t, err, std, status
+
+
+def silent_share(outputs, truth) -> float:
+    """Share of epochs reported VALID or OK whose true horizontal error exceeds 3 sigma and
+    0.5 m (a silent failure)."""
+    _, err, std, status = errors(outputs, truth)
+    bad = (status >= int(FilterStatus.OK)) & (err > 3 * std) & (err > 0.5)
+    return float(bad.mean())
+
+
+@pytest.fixture(scope="module")
+def dropouts():
+    """The real car's case: 1.5 s accelerometer + gyro drop-outs filled by interpolation while
+    driving, 1 Hz GNSS only."""
+    return clip(90.0, 3, interpolated=((20.0, 21.5), (40.0, 41.5), (60.0, 61.5)))
+
+
+def test_interpolated_dropouts_with_sparse_fixes_never_lose_the_filter(dropouts, caplog):
+    ds, traj, _ = dropouts
+    caplog.set_level(logging.WARNING, logger="da4ad.fusion")
+    r = run_dataset(Eskf(load_fusion_config(GNSS_IMU)), ds)
+    d = r.diagnostics
+    assert d.imu_interpolated > 3 * 250  # the three stretches seen (300 samples each)
+    assert d.events["imu_interpolated"] == 3
+    assert any("straight line" in m for m in caplog.messages)
+    assert d.divergence_resets == 0 and d.full_reinitializations == 0 and d.initializations == 1
+    t, err, std, _ = errors(r.outputs, ds.truth)
+    assert evaluate(r.outputs, ds.truth).horizontal_rms < 1.5
+    for end in (21.5, 41.5, 61.5):  # back under 3 sigma within 10 s of each drop-out's end
+        after = (t > traj.start_ns + int((end + 10.0) * 1e9)) & \
+            (t < traj.start_ns + int((end + 15.0) * 1e9))
+        assert (err[after] < np.maximum(3 * std[after], 0.5)).all()
+    assert silent_share(r.outputs, ds.truth) <= 0.005
+    # Without the intake checks the same filter trusts the straight lines and loses the car
+    # (the failure the checks exist for).
+    off = load_fusion_config(GNSS_IMU, overrides={"imu_checks": {"enabled": False}})
+    bad = run_dataset(Eskf(off), ds)
+    assert evaluate(bad.outputs, ds.truth).horizontal_rms > 3 * evaluate(r.outputs,
+                                                                          ds.truth).horizontal_rms
+
+
+@pytest.mark.parametrize("rate_hz", [1.0, 5.0, 10.0])
+def test_gnss_only_start_in_motion_at_every_receiver_rate(rate_hz):
+    ds, traj, _ = clip(30.0, 4, rate_hz=rate_hz)
+    r = run_dataset(Eskf(load_fusion_config(GNSS_IMU)), ds)
+    assert r.diagnostics.initializations == 1 and r.diagnostics.recoveries == 0
+    first = r.outputs[0]
+    assert (first.stamp_ns - traj.start_ns) * 1e-9 < 10.0  # the car starts moving after 2 s
+    assert evaluate(r.outputs, ds.truth).horizontal_rms < 1.0
+    assert silent_share(r.outputs, ds.truth) <= 0.005
+
+
+def test_gnss_only_start_at_rest_from_1hz_fixes(caplog):
+    """12 s standing still, then driving, 1 Hz fixes: GNSS cannot give a heading at rest, so the
+    filter waits, says why, and starts within a few seconds of the car moving."""
+    from da4ad.sim.route import RouteConfig, build_route
+    from da4ad.sim.trajectory import DriveConfig, drive
+
+    route = build_route(RouteConfig(length_m=600.0), 4)
+    traj = drive(route, DriveConfig(start_still_s=12.0), 5)
+    t, g, a, _ = simulate_imu_arrays(traj, 200.0, ImuNoise(), 4)
+    keep = t <= traj.start_ns + int(30e9)
+    fixes = simulate_gnss(traj, GnssConfig(enabled=True, rate_hz=1.0, outage_rate_per_min=0.0), 9)
+    tt = np.arange(traj.start_ns, traj.start_ns + int(30.02e9), int(0.01e9))
+    ts = traj.sample(tt)
+    ds = Dataset([ImuSample(int(t[k]), g[k], a[k]) for k in np.flatnonzero(keep)], [],
+                 Truth(tt, ts.position, ts.rotation.as_quat()),
+                 gnss=[f for f in fixes if f.stamp_ns <= tt[-1]])
+    caplog.set_level(logging.WARNING, logger="da4ad.fusion")
+    r = run_dataset(Eskf(load_fusion_config(GNSS_IMU)), ds)
+    assert r.diagnostics.initializations == 1
+    assert any("not initialized after 10.0 s" in m and "heading" in m for m in caplog.messages)
+    start_s = (r.outputs[0].stamp_ns - traj.start_ns) * 1e-9
+    assert 12.0 < start_s < 18.0
+    # the fixes' own horizontal error is about 0.8 m RMS (0.5 m white + 0.3 m bias per axis)
+    assert evaluate(r.outputs, ds.truth).horizontal_rms < 1.5
+    assert silent_share(r.outputs, ds.truth) <= 0.005
+
+
+def test_start_from_da4ad_alone():
+    traj = trajectory(20.0, 5)
+    t, g, a, _ = simulate_imu_arrays(traj, 200.0, ImuNoise(), 5)
+    cam = np.arange(traj.start_ns + int(0.05e9), traj.end_ns, int(0.1e9))
+    s = traj.sample(cam)
+    vis = synthetic_visual(cam, s.position, s.rotation.as_matrix(),
+                           SyntheticVisualOptions(na_fraction=0.0, outliers=0), seed=6)
+    tt = np.arange(traj.start_ns, traj.end_ns, int(0.01e9))
+    ts = traj.sample(tt)
+    ds = Dataset([ImuSample(int(t[k]), g[k], a[k]) for k in range(len(t))], vis.measurements,
+                 Truth(tt, ts.position, ts.rotation.as_quat()), height_map=height_map(traj))
+    cfg = load_fusion_config(overrides={"gnss": {"enabled": False}})
+    r = run_dataset(Eskf(cfg, ds.height_map), ds)
+    assert r.diagnostics.initializations == 1
+    assert (r.outputs[0].stamp_ns - traj.start_ns) * 1e-9 < 1.0
+    assert evaluate(r.outputs, ds.truth).horizontal_rms < 0.1
+
+
+def _with_samples(ds: Dataset, edit) -> Dataset:
+    imu = list(ds.imu)
+    edit(imu)
+    return dataclasses.replace(ds, imu=imu)
+
+
+@pytest.fixture(scope="module")
+def clean():
+    ds, traj, x = clip(40.0, 6, rate_hz=5.0)
+    r = run_dataset(Eskf(load_fusion_config(GNSS_IMU)), ds)
+    return ds, traj, r
+
+
+def test_finite_garbage_sample_is_dropped_and_counted(clean):
+    ds, _, ref = clean
+    k = 4000
+
+    def garbage(imu):
+        s = imu[k]
+        imu[k] = ImuSample(s.stamp_ns, np.array([0.0, 0.0, 1e30]), s.linear_acceleration)
+
+    r = run_dataset(Eskf(load_fusion_config(GNSS_IMU)), _with_samples(ds, garbage))
+    assert r.diagnostics.imu_out_of_range == 1
+    rms, ref_rms = (evaluate(x.outputs, ds.truth).horizontal_rms for x in (r, ref))
+    assert rms < ref_rms + 0.02
+    assert silent_share(r.outputs, ds.truth) == 0.0
+
+
+def test_isolated_spike_is_dropped_but_a_confirmed_step_is_kept(clean):
+    ds, _, ref = clean
+    k = 5000
+
+    def spike(imu):
+        s = imu[k]
+        imu[k] = ImuSample(s.stamp_ns, s.angular_velocity,
+                           s.linear_acceleration + np.array([80.0, 0.0, 0.0]))
+
+    r = run_dataset(Eskf(load_fusion_config(GNSS_IMU)), _with_samples(ds, spike))
+    assert r.diagnostics.imu_spikes == 1
+    assert evaluate(r.outputs, ds.truth).horizontal_rms < \
+        evaluate(ref.outputs, ds.truth).horizontal_rms + 0.02
+    # Two samples in a row far from the previous one: a real change, not dropped.
+    f = Eskf(load_fusion_config(GNSS_IMU))
+    base = ds.imu[:3]
+    for s in base:
+        f.feed_imu(s)
+    for j in range(3, 6):
+        s = ds.imu[j]
+        f.feed_imu(ImuSample(s.stamp_ns, s.angular_velocity, s.linear_acceleration + 60.0))
+    assert f.diagnostics.imu_spikes == 0
+    assert len(f._imu) == 6
+
+
+def test_stuck_samples_are_degraded(clean):
+    ds, _, _ = clean
+
+    def stuck(imu):
+        for j in range(6001, 6101):  # 0.5 s of the same reading, stamps advancing
+            imu[j] = ImuSample(imu[j].stamp_ns, imu[6000].angular_velocity,
+                               imu[6000].linear_acceleration)
+
+    r = run_dataset(Eskf(load_fusion_config(GNSS_IMU)), _with_samples(ds, stuck))
+    assert r.diagnostics.imu_stuck >= 98 and r.diagnostics.events["imu_stuck"] == 1
+    assert r.diagnostics.imu_degraded >= 98
+    assert silent_share(r.outputs, ds.truth) <= 0.005
+
+
+def test_clock_step_back_is_counted_and_its_repeats_dropped(clean):
+    ds, traj, ref = clean
+    k, step = 4000, int(0.5e9)
+
+    def back(imu):
+        for j in range(k, len(imu)):
+            imu[j] = dataclasses.replace(imu[j], stamp_ns=imu[j].stamp_ns - step)
+
+    r = run_dataset(Eskf(load_fusion_config(GNSS_IMU)), _with_samples(ds, back))
+    d = r.diagnostics
+    assert d.clock_steps == 1 and d.time_jumps == 0
+    assert d.imu_step_overlap == 100  # 0.5 s of repeated time at 200 Hz
+    assert d.imu_too_old == 0 and d.imu_out_of_order == 0 and d.imu_duplicates == 0
+    # the IMU now runs 0.5 s behind the GNSS clock: the fixes disagree by the distance driven
+    # in 0.5 s; the filter keeps going, re-anchors, and never reports it confidently
+    assert d.divergence_resets == 0 and r.outputs[-1].stamp_ns > ds.imu[-1].stamp_ns - step - int(1e9)
+    assert silent_share(r.outputs, ds.truth) <= 0.005
+
+
+def test_clock_step_back_beyond_the_jump_limit_resets(clean):
+    ds, _, _ = clean
+    k, step = 4000, int(2e9)  # time.max_time_jump_s is 1 s
+
+    def back(imu):
+        for j in range(k, len(imu)):
+            imu[j] = dataclasses.replace(imu[j], stamp_ns=imu[j].stamp_ns - step)
+
+    r = run_dataset(Eskf(load_fusion_config(GNSS_IMU)), _with_samples(ds, back))
+    assert r.diagnostics.time_jumps == 1 and r.diagnostics.clock_steps == 0
+
+
+def test_wrong_map_makes_da4ad_stand_down(caplog):
+    """DA4AD results from a map of another place: each one a plausible pose, off the truth by a
+    slowly wandering 1-2 m; GNSS (5 Hz) is right. DA4AD must stop being fused, and no epoch may be
+    VALID/OK with an error beyond its covariance."""
+    traj = trajectory(80.0, 7)
+    t, g, a, _ = simulate_imu_arrays(traj, 200.0, ImuNoise(), 7)
+    cam = np.arange(traj.start_ns + int(0.05e9), traj.end_ns, int(0.1e9))
+    s = traj.sample(cam)
+    tau = (cam - cam[0]) * 1e-9
+    off = np.stack([1.5 * np.cos(tau / 7.0), 1.2 * np.sin(tau / 5.0), np.zeros_like(tau)], 1)
+    vis = synthetic_visual(cam, s.position + off, s.rotation.as_matrix(),
+                           SyntheticVisualOptions(na_fraction=0.0, outliers=0), seed=8)
+    fixes = simulate_gnss(traj, GnssConfig(enabled=True, rate_hz=5.0, outage_rate_per_min=0.0),
+                          9)
+    tt = np.arange(traj.start_ns, traj.end_ns, int(0.01e9))
+    ts = traj.sample(tt)
+    ds = Dataset([ImuSample(int(t[k]), g[k], a[k]) for k in range(len(t))], vis.measurements,
+                 Truth(tt, ts.position, ts.rotation.as_quat()), gnss=fixes,
+                 height_map=height_map(traj))
+    caplog.set_level(logging.WARNING, logger="da4ad.fusion")
+    r = run_dataset(Eskf(load_fusion_config(), ds.height_map), ds)
+    d = r.diagnostics
+    assert d.visual_standdowns >= 1 and d.visual_standdown_skipped > 100
+    assert any("DA4AD disagrees" in m for m in caplog.messages)
+    # once stood down: GNSS-level accuracy, not DA4AD's 1-2 m offsets; never confidently wrong
+    late = [o for o in r.outputs if o.stamp_ns > traj.start_ns + int(45e9)]
+    assert evaluate(late, ds.truth).horizontal_rms < 0.8
+    assert silent_share(r.outputs, ds.truth) <= 0.005
+
+
+def test_divergence_reset_then_state_queries_do_not_crash(clean, caplog):
+    """A covariance past reinit.divergence_position_std resets the filter inside the processing
+    that state_at / latest trigger: they answer (None / a clear InputError), the reset is logged,
+    and the filter starts again from the newest fixes."""
+    ds, traj, _ = clean
+    cfg = load_fusion_config(GNSS_IMU, overrides={"reinit": {"divergence_position_std": 0.6}})
+    f = Eskf(cfg)
+    caplog.set_level(logging.INFO, logger="da4ad.fusion")
+    fixes = iter(ds.gnss)
+    nxt = next(fixes)
+    for s in ds.imu[:6000]:
+        while nxt is not None and nxt.stamp_ns <= s.stamp_ns:
+            f.feed_gnss(nxt)
+            nxt = next(fixes, None)
+        f.feed_imu(s)
+        if f.diagnostics.initializations and s.stamp_ns % int(0.5e9) == 0:
+            try:
+                f.state_at(s.stamp_ns)
+            except InputError as err:
+                assert "reset" in str(err) or "not initialized" in str(err)
+            f.latest()
+    d = f.diagnostics
+    assert d.divergence_resets >= 1
+    assert d.initializations >= 2  # started again after the reset
+    assert any("diverged" in m for m in caplog.messages)
+    assert d.events["status"] >= 2
+
+
+def test_new_config_keys_are_validated():
+    for bad in ({"imu_checks": {"stuck_samples": 1}}, {"imu_checks": {"degraded_noise_scale": 0.5}},
+                {"imu_checks": {"unknown": 1}}, {"health": {"nis_window": "10"}},
+                {"health": {"nis_probability": 1.5}}, {"imu": {"lever_arm": [0, 0]}}):
+        with pytest.raises(ConfigError):
+            load_fusion_config(overrides=bad)
+
+
+def test_imu_mounted_upside_down_is_turned_into_the_body_frame(clean):
+    """An IMU rotated 180 deg about x (its z down): the readings in its frame, the mounting in
+    the config; the fused result equals the body-frame run."""
+    ds, _, ref = clean
+    flip = np.diag([1.0, -1.0, -1.0])
+    imu = [ImuSample(s.stamp_ns, flip @ s.angular_velocity, flip @ s.linear_acceleration)
+           for s in ds.imu]
+    cfg = load_fusion_config(GNSS_IMU, overrides={"imu": {"rotation_rpy_deg": [180.0, 0.0, 0.0]}})
+    r = run_dataset(Eskf(cfg), dataclasses.replace(ds, imu=imu))
+    a, b = r.outputs[-1], ref.outputs[-1]
+    np.testing.assert_allclose(a.position, b.position, atol=1e-3)  # rounding of Rx(pi), 40 s
