@@ -51,6 +51,18 @@ _GNSS_CHECK_NS = 2_000_000_000  # GNSS fixes this recent make the status wait fo
 log = logging.getLogger("da4ad.fusion")
 
 
+def _restart_error_states(s: State, P: np.ndarray) -> None:
+    """Set ``s.P`` from P (symmetrized) with the correlated measurement errors, if estimated,
+    back at zero with their stationary unit covariance and no correlations."""
+    if s.ce is not None:
+        ce = s.idx_ce
+        s.ce = np.zeros(len(s.ce))
+        P[ce, :] = 0.0
+        P[:, ce] = 0.0
+        P[ce, ce] = np.eye(len(s.ce))
+    s.P = 0.5 * (P + P.T)
+
+
 def _ns(seconds: float) -> int:
     return int(round(seconds * 1e9))
 
@@ -564,13 +576,7 @@ class Eskf:
         fix = next((f for f in reversed(self._recent) if f.source == "gnss"), None)
         if fix is not None and np.isfinite(fix.position_cov[:2, :2]).all():
             P[0:2, 0:2] += np.asarray(fix.position_cov, dtype=float)[:2, :2] * self.gnss.inflation
-        if s.ce is not None:
-            ce = s.idx_ce
-            s.ce = np.zeros(len(s.ce))
-            P[ce, :] = 0.0
-            P[:, ce] = 0.0
-            P[ce, ce] = np.eye(len(s.ce))
-        s.P = 0.5 * (P + P.T)
+        _restart_error_states(s, P)
         return s
 
     def _window_flag(self, kind: str, aux: Aux, t_end: int) -> bool:
@@ -699,13 +705,7 @@ class Eskf:
         P[IDX_TH, IDX_TH] = s.R.T @ np.diag([tilt ** 2, tilt ** 2, 0.0]) @ s.R + \
             np.outer(axis, axis) * max(yaw_var, 1e-8)
         P[IDX_BA, IDX_BA] = np.maximum(P[IDX_BA, IDX_BA], sig.accel_bias ** 2 * np.eye(3))
-        if s.ce is not None:
-            ce = s.idx_ce
-            s.ce = np.zeros(len(s.ce))
-            P[ce, :] = 0.0
-            P[:, ce] = 0.0
-            P[ce, ce] = np.eye(len(s.ce))
-        s.P = 0.5 * (P + P.T)
+        _restart_error_states(s, P)
         return s, ", ".join(what)
 
     def _divergence_reason(self, state: State) -> str:
