@@ -143,13 +143,11 @@ def resolve_configs(config: ReplayConfig, mapless: bool = False
     """The fusion and localizer configs a replay config names (estimator override applied; the
     smoother over the default preset takes the smoother preset, its white-error twin: the
     default's correlated-error states are ESKF-only). ``mapless``: no map, so the default
-    preset becomes the GNSS + IMU one (MAPLESS_FUSION)."""
+    preset becomes the GNSS + IMU one (MAPLESS_FUSION, or its smoother twin)."""
     overrides = {"estimator": config.estimator} if config.estimator else None
     name = "smoother" if config.estimator == "smoother" and config.fusion == "default" else config.fusion
     if mapless and config.fusion == "default":
-        name = MAPLESS_FUSION
-        if config.estimator == "smoother":  # the correlated-error states are ESKF-only
-            overrides = {"estimator": "smoother", "gnss": {"error_state": {"enabled": False}}}
+        name = MAPLESS_FUSION + ("_smoother" if config.estimator == "smoother" else "")
     fusion = load_fusion_config(preset_path("fusion", name), overrides)
     return fusion, load_localizer_config(preset_path("visual_meas", config.localizer))
 

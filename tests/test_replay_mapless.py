@@ -72,3 +72,13 @@ def test_imu_mounting_from_tf_static_reaches_the_fusion_config():
     assert cfg.imu.lever_arm == (0.2, 0.0, 0.4)
     own = load_fusion_config(overrides={"imu": {"rotation_rpy_deg": [0.0, 0.0, 90.0]}})
     assert with_imu_mount(own, found).imu.rotation_rpy_deg == (0.0, 0.0, 90.0)  # the config wins
+
+
+def test_mapless_presets_resolve():
+    from da4ad.pipeline import resolve_configs
+
+    eskf, _ = resolve_configs(load_replay_config(None), mapless=True)
+    assert eskf.estimator == "eskf" and not eskf.visual.enabled and not eskf.height.enabled
+    smoother, _ = resolve_configs(load_replay_config(None, {"estimator": "smoother"}), mapless=True)
+    assert smoother.estimator == "smoother" and not smoother.visual.enabled
+    assert not smoother.gnss.error_state.enabled and smoother.gnss.inflation == 3.0
