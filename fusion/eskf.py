@@ -181,16 +181,19 @@ class Eskf:
         linear_acceleration (N, 3) m/s^2 (body). The same result as N feed_imu calls; a batch
         of plain appends after initialization (finite, increasing, newer, no jump) is taken
         in one step instead of sample by sample."""
-        t, readings = imu_batch(stamps_ns, angular_velocity, linear_acceleration)
+        t, raw = imu_batch(stamps_ns, angular_velocity, linear_acceleration)
         if t.shape[0] == 0:
             return
-        if not self._mount.identity:
-            readings = self._mount.batch_to_body(t, readings)
-        if not self._records or not self._intake.check_batch(self._imu, t, readings, self._diag):
-            for sample in samples_of(t, readings):
+        shifted = t + self._intake.offset_ns  # after a clock step back: re-timed
+        mount_state = self._mount.state
+        readings = raw if self._mount.identity else self._mount.batch_to_body(t, raw)
+        if not self._records or not self._intake.check_batch(self._imu, shifted, readings,
+                                                             self._diag):
+            self._mount.state = mount_state  # the samples go through it one by one instead
+            for sample in samples_of(t, raw):
                 self.feed_imu(sample)
             return
-        self._imu.extend(t, readings)
+        self._imu.extend(shifted, readings)
         self._pending_imu += t.shape[0]
         if self._pending_imu >= self.config.propagation.batch_size:
             self._run(int(t[-1]) - self._hold_ns, partial=False)

@@ -43,8 +43,8 @@ class Diagnostics:
     imu_stuck: int = 0  # samples in a run of identical readings (degraded)
     imu_interpolated: int = 0  # samples in a run on one straight line (degraded)
     imu_degraded: int = 0  # samples propagated with the degraded noise scale (stuck, on a line)
-    clock_steps: int = 0  # clock steps back within time.max_time_jump_s
-    imu_step_overlap: int = 0  # samples dropped because a clock step made them repeat time
+    clock_steps: int = 0  # clock steps back within time.max_time_jump_s: the stream re-timed
+    imu_step_overlap: int = 0  # samples dropped while a clock step back was being confirmed
     visual_received: int = 0
     visual_not_available: int = 0  # DA4AD said N/A: predict only
     gnss_received: int = 0

@@ -180,8 +180,9 @@ class ImuIntake:
     the degraded noise scale). Time: a forward gap beyond max_jump is a jump (reset); an older
     sample within max_reorder of the newest is inserted; older ones are stale: one alone is
     dropped, ``clock_step_confirm`` in a row are a clock step back, a reset when it is beyond
-    max_jump, else the samples that overlap the time already seen are dropped (counted apart)
-    until the clock passes the newest sample again."""
+    max_jump, else the stream is re-timed: every later stamp shifted so that the stream goes on
+    one sample period after the newest sample (the stale samples before the confirmation are
+    dropped, counted apart)."""
 
     def __init__(self, max_gap_ns: int, max_jump_ns: int, checks: ImuChecksConfig | None = None,
                  name: str = "imu") -> None:
@@ -191,10 +192,15 @@ class ImuIntake:
         self.max_reorder_ns = int(round(self.checks.max_reorder_s * 1e9))
         self.name = name
         self._stale = 0
-        self._overlap = False  # after a clock step back: dropping samples until time passes
+        self._offset_ns = 0  # added to every stamp after a clock step back (re-timing)
         self._held: Intake | None = None  # a suspected spike, waiting for the next sample
         self._stuck = 0
         self._collinear = 0
+
+    @property
+    def offset_ns(self) -> int:
+        """What the intake adds to incoming stamps (clock steps back re-timed)."""
+        return self._offset_ns
 
     @property
     def confirm(self) -> int:
@@ -203,7 +209,7 @@ class ImuIntake:
     def reset(self) -> None:
         """Forget the run counters (a new timeline)."""
         self._stale = 0
-        self._overlap = False
+        self._offset_ns = 0
         self._held = None
         self._stuck = 0
         self._collinear = 0
@@ -219,7 +225,7 @@ class ImuIntake:
             raise InputError(f"ImuSample at {sample.stamp_ns} ns: expected angular_velocity and "
                              f"linear_acceleration of shape (3,), got {w.shape} and {a.shape}")
         diag.imu_received += 1
-        t = int(sample.stamp_ns)
+        t = int(sample.stamp_ns) + self._offset_ns
         reading = w.tolist() + a.tolist()
         if not math.isfinite(sum(reading)):
             diag.imu_nonfinite += 1
@@ -239,10 +245,6 @@ class ImuIntake:
             newest = self._held.stamp_ns
         if t <= newest:
             return self._older(log, t, reading, newest, oldest_allowed, diag)
-        if self._overlap:
-            self._overlap = False
-            log_event(diag, "clock_step", f"{self.name}: clock back past the newest sample at "
-                      f"{t} ns: resumed", logging.INFO)
         self._stale = 0
         gap = t - newest
         if gap > self.max_jump_ns:
@@ -322,16 +324,10 @@ class ImuIntake:
             oldest_allowed is not None and t <= oldest_allowed)
         if not stale:
             if log.contains(t) or (self._held is not None and self._held.stamp_ns == t):
-                if self._overlap:  # time a clock step repeats
-                    diag.imu_step_overlap += 1
-                else:
-                    diag.imu_duplicates += 1
+                diag.imu_duplicates += 1
                 return []
             diag.imu_out_of_order += 1
             return [Intake(Verdict.INSERT, t, reading)]
-        if self._overlap:
-            diag.imu_step_overlap += 1
-            return []
         self._stale += 1
         if self._stale < self.confirm:
             diag.imu_too_old += 1
@@ -346,13 +342,17 @@ class ImuIntake:
                       f"at {t} ns (beyond time.max_time_jump_s): reset", logging.WARNING)
             self.reset()
             return [Intake(Verdict.JUMP, t, reading)]
+        # time cannot go back: the driver's clock stepped. Re-time the stream so that it goes
+        # on one sample period after the newest sample (the samples meant to continue it).
+        times = log.times
+        period = int(times[-1] - times[-2]) if times.shape[0] >= 2 else self.max_reorder_ns
+        shift = step + max(period, 1)
+        self._offset_ns += shift
         diag.clock_steps += 1
-        diag.imu_step_overlap += 1
-        self._overlap = True
         log_event(diag, "clock_step", f"{self.name}: clock stepped {step * 1e-9:.3f} s back at "
-                  f"{t} ns: samples before the newest one are dropped until it passes",
+                  f"{t} ns: the stamps from here on are re-timed by +{shift * 1e-9:.3f} s",
                   logging.WARNING)
-        return []
+        return [Intake(Verdict.APPEND, t + shift, reading)]
 
     def check_batch(self, log: ImuLog, stamps: np.ndarray, readings: np.ndarray, diag: Any) -> bool:
         """True (and the batch counted as received, its gaps counted) when every sample would
@@ -360,7 +360,7 @@ class ImuIntake:
         line, strictly increasing, newer than the stored ones, no jump or long gap. False
         leaves everything untouched: feed the samples one by one."""
         newest = log.newest
-        if newest is None or self._held is not None or self._overlap or \
+        if newest is None or self._held is not None or \
                 not np.isfinite(readings).all():
             return False
         gaps = np.diff(stamps, prepend=newest)

@@ -34,6 +34,15 @@ class ImuMount:
         R = np.eye(3) if not any(imu.rotation_rpy_deg) else rotation_from_rpy(roll, pitch, yaw)
         return ImuMount(R, np.asarray(imu.lever_arm, dtype=float))
 
+    @property
+    def state(self) -> tuple[int, np.ndarray] | None:
+        """The previous sample's (stamp, body rate) the lever-arm term differentiates against."""
+        return self._prev
+
+    @state.setter
+    def state(self, value: tuple[int, np.ndarray] | None) -> None:
+        self._prev = value
+
     def batch_to_body(self, stamps_ns: np.ndarray, readings: np.ndarray) -> np.ndarray:
         """Readings (N, 6) (gyro rad/s, accel m/s^2, IMU frame) at stamps (N,) ns -> body."""
         w = readings[:, :3] @ self.R.T

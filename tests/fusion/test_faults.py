@@ -219,7 +219,7 @@ def test_stuck_samples_are_degraded(clean):
     assert silent_share(r.outputs, ds.truth) <= 0.005
 
 
-def test_clock_step_back_is_counted_and_its_repeats_dropped(clean):
+def test_clock_step_back_is_counted_and_re_timed(clean):
     ds, traj, ref = clean
     k, step = 4000, int(0.5e9)
 
@@ -230,11 +230,11 @@ def test_clock_step_back_is_counted_and_its_repeats_dropped(clean):
     r = run_dataset(Eskf(load_fusion_config(GNSS_IMU)), _with_samples(ds, back))
     d = r.diagnostics
     assert d.clock_steps == 1 and d.time_jumps == 0
-    assert d.imu_step_overlap == 100  # 0.5 s of repeated time at 200 Hz
+    assert d.imu_step_overlap == 2  # the stale samples before the step was confirmed
     assert d.imu_too_old == 0 and d.imu_out_of_order == 0 and d.imu_duplicates == 0
-    # the IMU now runs 0.5 s behind the GNSS clock: the fixes disagree by the distance driven
-    # in 0.5 s; the filter keeps going, re-anchors, and never reports it confidently
-    assert d.divergence_resets == 0 and r.outputs[-1].stamp_ns > ds.imu[-1].stamp_ns - step - int(1e9)
+    # re-timed: the stream goes on where it was, as good as the clean run
+    assert evaluate(r.outputs, ds.truth).horizontal_rms < \
+        evaluate(ref.outputs, ds.truth).horizontal_rms + 0.05
     assert silent_share(r.outputs, ds.truth) <= 0.005
 
 
