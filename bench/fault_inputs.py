@@ -16,7 +16,7 @@ duplicate keys, camera lists, invalid UTF-8, bad numeric arguments, missing inpu
 their camera, missing camera_info or /tf_static, crafted weights, the /tf_static timeline) and
 more of each kind: truncations at several offsets, random files as logs, maps, configs and
 weights, wrong types and unknown keys, negative and NaN values in configs, directories given as
-files, unreadable files (the child drops to the user ``nobody`` when the bench runs as root), and
+files, unreadable files (a bench run as root drops CAP_DAC_OVERRIDE in the child), and
 the other commands' outputs (simulate, build-map, localize) under faults. Each case builds its
 faulty input in its own folder and runs ``python -m da4ad.cli ARGS`` with a timeout (a hang);
 signals at a named stage come from a small hook module loaded before ``da4ad.cli.main`` in the
@@ -66,7 +66,6 @@ import json
 import math
 import os
 import platform
-import pwd
 import re
 import shlex
 import shutil
@@ -459,7 +458,7 @@ class Run:
     stage: str | None = None  # hook stages ("processing:300", "plots", ...; "+"-joined)
     action: str = "int"  # int (SIGINT) | kill (SIGKILL) at the stage
     fsize: int | None = None  # RLIMIT_FSIZE of the child, bytes
-    as_nobody: bool = False  # run as the user nobody (permissions; only when the bench is root)
+    modes_bind: bool = False  # file modes bind the command (as root: without CAP_DAC_OVERRIDE)
     earlier: bool = False  # out starts as a copy of the clean run's folder
     no_out: bool = False  # an error must leave no output folder
     must_count: tuple[str, ...] = ()  # metrics.json faults that must be > 0 on success
@@ -473,6 +472,8 @@ class Run:
     then: list[str] | None = None  # a follow-up run into out (after a kill): must succeed, whole
     check: Callable[[Path], list[str]] | None = None  # extra problems found after the run
     unchanged: tuple[Path, ...] = ()  # files the run must not change
+    require: tuple[str, ...] = ()  # files out must hold after a success or an interruption (replays:
+    # REPLAY_CORE, or INTERRUPTED_REPLAY after exit 130)
 
 
 @dataclass(frozen=True)
@@ -499,6 +500,7 @@ class Row:
     epochs: int | None = None
     faults_counted: dict[str, Any] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # degraded results that counted faults explain
     wall_s: float = 0.0
 
 
@@ -576,30 +578,21 @@ HOOKS = textwrap.dedent('''
 ''')
 
 # Runs a command with a file size limit (SIGXFSZ ignored: writes past it fail with EFBIG) and/or
-# as another user, by exec: the limits hold for the command itself.
+# without root's permission override (CAP_DAC_OVERRIDE and CAP_DAC_READ_SEARCH dropped from the
+# bounding set, so that file modes bind root too), by exec: the limits hold for the command itself.
 LIMITED_EXEC = textwrap.dedent('''
-    import os, resource, signal, sys
-    fsize, uid, gid, argv = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4:]
+    import ctypes, os, resource, signal, sys
+    fsize, drop_dac, argv = int(sys.argv[1]), sys.argv[2] == "1", sys.argv[3:]
     if fsize > 0:
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
-    if uid >= 0:
-        os.setgroups([])
-        os.setgid(gid)
-        os.setuid(uid)
+    if drop_dac:
+        libc = ctypes.CDLL(None, use_errno=True)
+        for cap in (1, 2):  # CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH
+            if libc.prctl(24, cap, 0, 0, 0) != 0:  # PR_CAPBSET_DROP
+                raise SystemExit(f"limited_exec: cannot drop capability {cap}: errno {ctypes.get_errno()}")
     os.execv(argv[0], argv)
 ''')
-
-
-def nobody() -> tuple[int, int] | None:
-    """(uid, gid) of the user nobody when this process may switch to it (root), else None."""
-    if os.geteuid() != 0:
-        return None
-    try:
-        pw = pwd.getpwnam("nobody")
-    except KeyError:
-        return None
-    return pw.pw_uid, pw.pw_gid
 
 
 @dataclass
@@ -610,6 +603,21 @@ class Proc:
     wall_s: float
 
 
+_RUNNING: set[subprocess.Popen] = set()  # children alive: killed if the bench itself stops
+_RUNNING_LOCK = threading.Lock()
+
+
+def kill_running() -> None:
+    """SIGKILL the process group of every child still running (each was started in its own)."""
+    with _RUNNING_LOCK:
+        for proc in list(_RUNNING):
+            if proc.poll() is None:
+                try:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+
+
 class Launch:
     """One child process of a case, its stdout/stderr in files of the case folder."""
 
@@ -617,22 +625,18 @@ class Launch:
         cmd = [PY, "-m", "da4ad.cli", *argv]
         if run.stage and not plain:
             cmd = [PY, str(case_dir.parent.parent / "hook_run.py"), run.stage, run.action, *argv]
-        user = nobody() if run.as_nobody and not plain else None
+        drop_dac = run.modes_bind and not plain and os.geteuid() == 0
         fsize = 0 if plain or not run.fsize else run.fsize
-        if fsize or user:
-            uid, gid = user or (-1, -1)
-            cmd = [PY, "-c", LIMITED_EXEC, str(fsize), str(uid), str(gid), *cmd]
+        if fsize or drop_dac:
+            cmd = [PY, "-c", LIMITED_EXEC, str(fsize), "1" if drop_dac else "0", *cmd]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        if user:
-            mpl = case_dir / ".mpl"
-            mpl.mkdir(exist_ok=True)
-            mpl.chmod(0o777)
-            env.update(MPLCONFIGDIR=str(mpl), HOME=str(mpl))
         self.out_path, self.err_path = case_dir / f"{tag}.stdout", case_dir / f"{tag}.stderr"
         self.t0 = time.perf_counter()
         with open(self.out_path, "wb") as o, open(self.err_path, "wb") as e:
             self.proc = subprocess.Popen(cmd, stdout=o, stderr=e, stdin=subprocess.DEVNULL, cwd=case_dir,
                                          env=env, start_new_session=True)
+        with _RUNNING_LOCK:
+            _RUNNING.add(self.proc)
 
     def wait(self, timeout_s: float) -> Proc:
         try:
@@ -641,6 +645,8 @@ class Launch:
             os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait()
             rc = None
+        with _RUNNING_LOCK:
+            _RUNNING.discard(self.proc)
         wall = time.perf_counter() - self.t0
         return Proc(rc, self.out_path.read_text(errors="replace"), self.err_path.read_text(errors="replace"),
                     wall)
@@ -904,8 +910,6 @@ def run_case(case: Case, world: World, work: Path, timeout_s: float) -> Row:
     except Exception as err:  # a case that cannot be built is the bench's bug: shown as such
         return Row(case.name, case.group, "", None, "crash", False, [], f"bench: cannot build the case: "
                    f"{type(err).__name__}: {err}", "n/a", problems=["the bench could not build this case"])
-    if run.as_nobody:
-        case_dir.chmod(0o777)
     before: dict[str, str] = {}
     if run.earlier and run.out is not None:
         shutil.copytree(world.clean.out, run.out)
@@ -939,6 +943,7 @@ def run_case(case: Case, world: World, work: Path, timeout_s: float) -> Row:
             problems.append(f"the first run exited {p1.rc}: {' / '.join(message_lines(p1.stderr)[-2:])[:200]}")
     kill = run.action == "kill" and run.stage is not None
     outputs, rms, epochs, faults = "n/a", None, None, {}
+    notes: list[str] = []
     if run.out is not None:
         ins = inspect(run.out, allow_temps=kill)
         problems += ins.problems
@@ -966,13 +971,26 @@ def run_case(case: Case, world: World, work: Path, timeout_s: float) -> Row:
                 clean_rms = world.clean.rms_m
                 if proc.rc in run.ok_codes and not ins.metrics.get("interrupted"):
                     if not math.isfinite(rms) or rms > clean_rms + RMS_BOUND_M:
-                        if not faults:
-                            problems.append(f"fused RMS {rms:.3f} m vs the clean run's {clean_rms:.3f} m "
-                                            "with no fault counted")
+                        (notes if faults else problems).append(
+                            f"fused RMS {rms:.3f} m vs the clean run's {clean_rms:.3f} m"
+                            + ("" if faults else " with no fault counted"))
                     need = window_imu(world.clip, *run.window)
-                    if epochs is not None and epochs < MIN_COVERAGE * need and not faults:
-                        problems.append(f"{epochs} fused epochs of {need} IMU samples in the window, "
-                                        "no fault counted")
+                    if epochs is not None and epochs < MIN_COVERAGE * need:
+                        (notes if faults else problems).append(
+                            f"{epochs} fused epochs of {need} IMU samples in the window"
+                            + ("" if faults else ", no fault counted"))
+        required = run.require
+        if not required and run.argv[:1] == ["replay"]:  # every replay: its files, whole or interrupted
+            required = INTERRUPTED_REPLAY if proc.rc == 130 else REPLAY_CORE
+        if proc.rc in (*run.ok_codes, 130) and ins.exists:
+            missing = [n for n in required if n not in ins.files]
+            if missing:
+                problems.append(f"missing after the run: {', '.join(missing)}")
+        if proc.rc == 130 and ins.metrics is not None and ins.metrics.get("complete"):
+            clean = world._cache.get("clean")
+            if clean is not None and run.window == (None, None) and (epochs or 0) < clean.epochs:
+                problems.append(f"metrics.json says complete with {epochs} of the clean run's {clean.epochs} "
+                                "fused epochs")
     if run.check is not None and proc.rc is not None:
         problems += run.check(case_dir)
     for path, digest in unchanged.items():
@@ -993,8 +1011,8 @@ def run_case(case: Case, world: World, work: Path, timeout_s: float) -> Row:
     outcome, message = classify(run.expect, proc.rc, proc.stderr, run.needles, problems, run.ok_codes, kill)
     clean_rms = world.clean.rms_m if rms is not None else None
     return Row(case.name, case.group, command_text(run, work), proc.rc, outcome, outcome in run.expect,
-               list(run.expect), message, outputs, rms, clean_rms, epochs, faults, problems,
-               round(time.perf_counter() - t0, 1))
+               list(run.expect), message, outputs + (" (degraded)" if notes else ""), rms, clean_rms, epochs,
+               faults, problems, notes, round(time.perf_counter() - t0, 1))
 
 
 def slug(name: str) -> str:
@@ -1011,8 +1029,8 @@ def command_text(run: Run, work: Path) -> str:
         extras.append(f"SIGINT {run.sigint_delay_s:g} s after {run.sigint_on} appears")
     if run.fsize:
         extras.append(f"RLIMIT_FSIZE {run.fsize} B")
-    if run.as_nobody:
-        extras.append("as nobody")
+    if run.modes_bind:
+        extras.append("file modes binding (root's override dropped)")
     if run.earlier:
         extras.append("over an earlier run's folder")
     if run.alongside:
@@ -1025,8 +1043,12 @@ def command_text(run: Run, work: Path) -> str:
 CASES: list[Case] = []
 
 
-def add(name: str, group: str, needs: str = "clip") -> Callable[[Callable[[World, Path], Run]], Callable[[World, Path], Run]]:
-    def register(build: Callable[[World, Path], Run]) -> Callable[[World, Path], Run]:
+Build = Callable[[World, Path], Run]
+
+
+def add(name: str, group: str, needs: str = "clip") -> Callable[[Build], Build]:
+    """Register a case: ``build(world, case_dir) -> Run`` makes its inputs and says what it runs."""
+    def register(build: Build) -> Build:
         CASES.append(Case(name, group, build, needs))
         return build
     return register
@@ -1045,6 +1067,13 @@ def rp(w: World, d: Path, *extra: str, log: Path | None = None, map_path: Path |
 
 
 # ---- outputs: concurrent runs, signals, kills, full disks
+
+# what a replay writes whole (plots aside: none without fused epochs), and what an interrupted one
+# must still write (issue 18: metrics.json and report.md for what was processed)
+REPLAY_CORE = ("fused.mcap", "fused_foxglove.mcap", "foxglove_layout.json", "fused.tum", "measurements.csv",
+               "metrics.json", "report.md")
+INTERRUPTED_REPLAY = ("metrics.json", "report.md")
+
 
 @add("outputs: clean replay", "outputs", "clean")
 def _(w: World, d: Path) -> Run:
@@ -1109,12 +1138,14 @@ def _(w: World, d: Path) -> Run:
 for _limit in (20_000, 100_000, 200_000, 600_000):
     @add(f"outputs: disk full (RLIMIT_FSIZE {_limit} B), fresh folder", "outputs")
     def _(w: World, d: Path, limit: int = _limit) -> Run:
-        return Run(rp(w, d), d / "out", ("error",), needles=("cannot write",), fsize=limit, no_out=True)
+        return Run(rp(w, d), d / "out", ("error",), needles=(str(d / "out"), "File too large"), fsize=limit,
+                   no_out=True)
 
 
 @add("outputs: disk full (RLIMIT_FSIZE 200000 B) over an earlier run", "outputs", "clean")
 def _(w: World, d: Path) -> Run:
-    return Run(rp(w, d), d / "out", ("error",), needles=("cannot write",), fsize=200_000, earlier=True)
+    return Run(rp(w, d), d / "out", ("error",), needles=(str(d / "out"), "File too large"), fsize=200_000,
+               earlier=True)
 
 
 @add("outputs: --out is an existing file", "outputs")
@@ -1123,13 +1154,13 @@ def _(w: World, d: Path) -> Run:
     return Run(rp(w, d), None, ("error",), needles=(str(target),), unchanged=(target,))
 
 
-@add("outputs: --out inside a read-only folder (as nobody)", "outputs")
+@add("outputs: --out inside a read-only folder (mode 555)", "outputs")
 def _(w: World, d: Path) -> Run:
     ro = d / "ro"
     ro.mkdir()
     ro.chmod(0o555)
     return Run(replay(w.clip.online, ro / "out", map_path=w.clip.map), ro / "out", ("error",),
-               needles=(str(ro / "out"),), as_nobody=True, no_out=True)
+               needles=(str(ro / "out"),), modes_bind=True, no_out=True)
 
 
 @add("outputs: --out with missing parent folders", "outputs")
@@ -1147,7 +1178,7 @@ def _(w: World, d: Path) -> Run:
 @add("outputs: simulate, disk full (RLIMIT_FSIZE 300000 B)", "outputs", "none")
 def _(w: World, d: Path) -> Run:
     return Run(["simulate", str(d / "sim"), "--trials", "1", "--duration", "2", "-q"], d / "sim",
-               ("error",), needles=("cannot write",), fsize=300_000)
+               ("error",), needles=(str(d / "sim"), "File too large"), fsize=300_000)
 
 
 @add("outputs: build-map", "outputs")
@@ -1160,7 +1191,7 @@ def _(w: World, d: Path) -> Run:
 def _(w: World, d: Path) -> Run:
     (d / "maps").mkdir()
     return Run(["build-map", str(w.clip.mapping), "--out", str(d / "maps" / "map.db"), "-q"], d / "maps",
-               ("error",), needles=("cannot write",), fsize=100_000)
+               ("error",), needles=(str(d / "maps" / "map.db"),), fsize=100_000)
 
 
 @add("outputs: build-map SIGKILL at processing:200, then a rerun", "outputs")
@@ -1380,12 +1411,12 @@ def _(w: World, d: Path) -> Run:
     return Run(rp(w, d, log=w.clip.map), d / "out", ("error",), needles=(str(w.clip.map),), no_out=True)
 
 
-@add("log: unreadable (mode 000, as nobody), replay", "log")
+@add("log: unreadable (mode 000), replay", "log")
 def _(w: World, d: Path) -> Run:
     bad = d / "locked.mcap"
     shutil.copyfile(w.clip.online, bad)
     bad.chmod(0o000)
-    return Run(rp(w, d, log=bad), d / "out", ("error",), needles=(str(bad),), as_nobody=True, no_out=True)
+    return Run(rp(w, d, log=bad), d / "out", ("error",), needles=(str(bad),), modes_bind=True, no_out=True)
 
 
 @add("log: the IMU topic dropped, replay", "log")
@@ -1625,12 +1656,12 @@ def _(w: World, d: Path) -> Run:
                no_out=True)
 
 
-@add("map: unreadable (mode 000, as nobody), replay", "map")
+@add("map: unreadable (mode 000), replay", "map")
 def _(w: World, d: Path) -> Run:
     bad = d / "locked.db"
     shutil.copyfile(w.clip.map, bad)
     bad.chmod(0o000)
-    return Run(rp(w, d, map_path=bad), d / "out", ("error",), needles=(str(bad),), as_nobody=True, no_out=True)
+    return Run(rp(w, d, map_path=bad), d / "out", ("error",), needles=(str(bad),), modes_bind=True, no_out=True)
 
 
 @add("map: zeroed mid-file, localize", "map")
@@ -1650,46 +1681,52 @@ def _(w: World, d: Path) -> Run:
 
 # ---- configs (replay --config unless named)
 
-_REPLAY_CONFIGS: list[tuple[str, Callable[[], str | bytes], tuple[str, ...]]] = [
-    ("billion-laughs YAML (nested aliases)", billion_laughs, ("alias",)),
-    ("duplicate keys", lambda: "gnss: true\ngnss: false\n", ("'gnss'",)),
-    ("cameras: []", lambda: "cameras: []\n", ("cameras",)),
-    ("the same camera nine times", lambda: "cameras: [" + ", ".join(["front"] * 9) + "]\n", ("cameras",)),
-    ("empty file", lambda: "", ("empty",)),
-    ("only a comment", lambda: "# nothing here\n", ("empty",)),
-    ("invalid UTF-8", lambda: b"gnss: true  # caf\xe9\n", ("byte",)),
-    ("unknown key", lambda: "gnsss: true\n", ("gnsss",)),
-    ("unknown nested key", lambda: "latency:\n  mdoe: fixed\n", ("mdoe",)),
-    ("wrong type (gnss: maybe)", lambda: "gnss: maybe\n", ("gnss",)),
-    ("wrong type (gnss_init_after_s: soon)", lambda: "gnss_init_after_s: soon\n", ("gnss_init_after_s",)),
-    ("wrong type (cameras: front)", lambda: "cameras: 5\n", ("cameras",)),
-    ("negative bootstrap_max_distance_m", lambda: "bootstrap_max_distance_m: -5\n", ("bootstrap_max_distance_m",)),
-    ("NaN gnss_init_after_s", lambda: "gnss_init_after_s: .nan\n", ("gnss_init_after_s",)),
-    ("infinite latency.fixed_ms", lambda: "latency: {mode: fixed, fixed_ms: .inf}\n", ("fixed_ms",)),
-    ("negative latency.scale", lambda: "latency:\n  scale: -1.0\n", ("scale",)),
-    ("outputs.odometry_every: 0", lambda: "outputs:\n  odometry_every: 0\n", ("odometry_every",)),
-    ("estimator: kalman", lambda: "estimator: kalman\n", ("estimator",)),
-    ("fusion: a preset that does not exist", lambda: "fusion: no_such_preset\n", ("no_such_preset",)),
-    ("localizer: a preset that does not exist", lambda: "localizer: no_such_localizer\n", ("no_such_localizer",)),
-    ("topics.imu: a topic the log lacks", lambda: "topics:\n  imu: /no/such/imu\n", ("/no/such/imu",)),
-    ("a top-level list", lambda: "- gnss\n- true\n", ("mapping",)),
-    ("a YAML syntax error", lambda: "cameras: [front\ngnss: true\n", ("line",)),
-    ("tabs for indentation", lambda: "latency:\n\tscale: 1.0\n", ("line",)),
-    ("a recursive alias", lambda: "cameras: &a [front, *a]\n", ("alias",)),
-    ("nesting 200 deep", lambda: "x: " + "[" * 200 + "]" * 200 + "\n", ("deeper",)),
-    ("larger than the size cap (200 kB)", lambda: "gnss: true\n" + "#" * 200_000 + "\n", ("larger",)),
-    ("a !!python/object tag", lambda: "gnss: !!python/object/apply:os.system ['true']\n", ("gnss",)),
-    ("random bytes", lambda: random_bytes(2000, SEED + 7), ()),
+# (label, the config text, what the message must name, whether it must name the config file too:
+# not when the fault shows only in the log it is checked against, "{log}" standing for the log)
+_REPLAY_CONFIGS: list[tuple[str, Callable[[], str | bytes], tuple[str, ...], bool]] = [
+    ("billion-laughs YAML (nested aliases)", billion_laughs, ("alias",), True),
+    ("duplicate keys", lambda: "gnss: true\ngnss: false\n", ("'gnss'",), True),
+    ("cameras: []", lambda: "cameras: []\n", ("cameras",), True),
+    ("the same camera nine times", lambda: "cameras: [" + ", ".join(["front"] * 9) + "]\n", ("cameras",), True),
+    ("empty file", lambda: "", ("empty",), True),
+    ("only a comment", lambda: "# nothing here\n", ("empty",), True),
+    ("invalid UTF-8", lambda: b"gnss: true  # caf\xe9\n", ("byte",), True),
+    ("unknown key", lambda: "gnsss: true\n", ("gnsss",), True),
+    ("unknown nested key", lambda: "latency:\n  mdoe: fixed\n", ("mdoe",), True),
+    ("wrong type (gnss: maybe)", lambda: "gnss: maybe\n", ("gnss",), True),
+    ("wrong type (gnss_init_after_s: soon)", lambda: "gnss_init_after_s: soon\n", ("gnss_init_after_s",), True),
+    ("wrong type (cameras: 5)", lambda: "cameras: 5\n", ("cameras",), True),
+    ("negative bootstrap_max_distance_m", lambda: "bootstrap_max_distance_m: -5\n", ("bootstrap_max_distance_m",),
+     True),
+    ("NaN gnss_init_after_s", lambda: "gnss_init_after_s: .nan\n", ("gnss_init_after_s",), True),
+    ("infinite latency.fixed_ms", lambda: "latency: {mode: fixed, fixed_ms: .inf}\n", ("fixed_ms",), True),
+    ("negative latency.scale", lambda: "latency:\n  scale: -1.0\n", ("scale",), True),
+    ("outputs.odometry_every: 0", lambda: "outputs:\n  odometry_every: 0\n", ("odometry_every",), True),
+    ("estimator: kalman", lambda: "estimator: kalman\n", ("estimator",), True),
+    ("fusion: a preset that does not exist", lambda: "fusion: no_such_preset\n", ("fusion/no_such_preset",), False),
+    ("localizer: a preset that does not exist", lambda: "localizer: no_such_localizer\n",
+     ("visual_meas/no_such_localizer",), False),
+    ("topics.imu: a topic the log lacks", lambda: "topics:\n  imu: /no/such/imu\n", ("{log}", "/no/such/imu"), False),
+    ("a top-level list", lambda: "- gnss\n- true\n", ("mapping",), True),
+    ("a YAML syntax error", lambda: "cameras: [front\ngnss: true\n", ("line",), True),
+    ("tabs for indentation", lambda: "latency:\n\tscale: 1.0\n", ("line",), True),
+    ("a recursive alias", lambda: "cameras: &a [front, *a]\n", ("alias",), True),
+    ("nesting 200 deep", lambda: "x: " + "[" * 200 + "]" * 200 + "\n", ("deeper",), True),
+    ("larger than the size cap (200 kB)", lambda: "gnss: true\n" + "#" * 200_000 + "\n", ("larger",), True),
+    ("a !!python/object tag", lambda: "gnss: !!python/object/apply:os.system ['true']\n", ("line 1",), True),
+    ("random bytes", lambda: random_bytes(2000, SEED + 7), (), True),
     ("a 10000-element camera list", lambda: "cameras: [" + ", ".join(f"c{i}" for i in range(10_000)) + "]\n",
-     ("cameras",)),
+     ("{log}", "camera topic"), False),
 ]
 
-for _label, _text, _needles in _REPLAY_CONFIGS:
+for _label, _text, _needles, _names_config in _REPLAY_CONFIGS:
     @add(f"config: {_label}", "config")
-    def _(w: World, d: Path, text: Callable[[], str | bytes] = _text, needles: tuple[str, ...] = _needles) -> Run:
+    def _(w: World, d: Path, text: Callable[[], str | bytes] = _text, needles: tuple[str, ...] = _needles,
+          names_config: bool = _names_config) -> Run:
         cfg = write(d / "bad.yaml", text())
-        return Run(rp(w, d, "--config", str(cfg)), d / "out", ("error",), needles=(str(cfg), *needles),
-                   no_out=True)
+        named = tuple(n.replace("{log}", str(w.clip.online)) for n in needles)
+        return Run(rp(w, d, "--config", str(cfg)), d / "out", ("error",),
+                   needles=((str(cfg),) if names_config else ()) + named, no_out=True)
 
 
 _FUSION_EDITS: list[tuple[str, str, str, str]] = [
@@ -1740,11 +1777,11 @@ def _(w: World, d: Path) -> Run:
                needles=(str(d / "missing.yaml"),), no_out=True)
 
 
-@add("config: unreadable (mode 000, as nobody)", "config")
+@add("config: unreadable (mode 000)", "config")
 def _(w: World, d: Path) -> Run:
     cfg = write(d / "locked.yaml", "gnss: true\n")
     cfg.chmod(0o000)
-    return Run(rp(w, d, "--config", str(cfg)), d / "out", ("error",), needles=(str(cfg),), as_nobody=True,
+    return Run(rp(w, d, "--config", str(cfg)), d / "out", ("error",), needles=(str(cfg),), modes_bind=True,
                no_out=True)
 
 
@@ -1852,7 +1889,8 @@ _ARGUMENTS: list[tuple[str, Callable[[World, Path], list[str]], tuple[str, ...],
 
 for _label, _argv, _needles, _names_log in _ARGUMENTS:
     @add(f"args: {_label}", "args", "none" if _label.startswith(("simulate", "an unknown")) else "clip")
-    def _(w: World, d: Path, argv: Any = _argv, needles: tuple[str, ...] = _needles, names_log: bool = _names_log) -> Run:
+    def _(w: World, d: Path, argv: Any = _argv, needles: tuple[str, ...] = _needles,
+          names_log: bool = _names_log) -> Run:
         words = argv(w, d)
         extra = (str(w.clip.online),) if names_log else ()
         return Run(words, d / "out", ("error",), needles=(*needles, *extra), no_out=True)
@@ -2009,13 +2047,13 @@ def _(w: World, d: Path) -> Run:
                needles=(str(d / "dir.safetensors"),), no_out=True)
 
 
-@add("weights: unreadable (mode 000, as nobody)", "weights")
+@add("weights: unreadable (mode 000)", "weights")
 def _(w: World, d: Path) -> Run:
     bad = d / "locked.safetensors"
     shutil.copyfile(w.weights, bad)
     shutil.copyfile(w.weights.with_suffix(".json"), bad.with_suffix(".json"))
     bad.chmod(0o000)
-    return Run(rp(w, d, "--weights", str(bad)), d / "out", ("error",), needles=(str(bad),), as_nobody=True,
+    return Run(rp(w, d, "--weights", str(bad)), d / "out", ("error",), needles=(str(bad),), modes_bind=True,
                no_out=True)
 
 
@@ -2029,8 +2067,10 @@ def _(w: World, d: Path) -> Run:
 # --------------------------------------------------------------------------- table, JSON, main
 
 def fmt_rms(row: Row) -> str:
-    if row.rms_m is None:
+    if row.rms_m is None or row.clean_rms_m is None:
         return ""
+    if not math.isfinite(row.rms_m):
+        return f"no fused epoch vs {row.clean_rms_m:.3f} m"
     return f"{row.rms_m:.3f} vs {row.clean_rms_m:.3f} m"
 
 
@@ -2053,6 +2093,7 @@ def summarize(rows: list[Row]) -> dict[str, Any]:
     errors = [r for r in rows if r.outcome in ("error", "bad_error")]
     return {"cases": len(rows), "outcomes": counts,
             "as_expected": sum(r.as_expected for r in rows),
+            "degraded": [r.case for r in rows if r.notes],
             "unexpected": [r.case for r in rows if not r.as_expected],
             "targets": {"silent_wrong": counts["silent_wrong"], "traceback": counts["traceback"],
                         "hang": counts["hang"],
@@ -2100,8 +2141,14 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def _terminate(signum: int, frame: Any) -> None:
+    raise SystemExit(f"fault_inputs: stopped by signal {signum}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _terminate)
     cases = [c for c in CASES if not args.only or any(s in c.name for s in args.only)]
     if args.list:
         print("\n".join(f"{c.group:8s} {c.name}" for c in cases))
@@ -2113,6 +2160,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if len(set(names)) != len(names):
         raise SystemExit("fault_inputs: two cases share a name")
     out_json = args.out or (args.work / "fault_inputs.json" if args.only else DEFAULT_OUT)
+    # Children get SIGINT as the default (Python's KeyboardInterrupt) even when this bench runs in
+    # the background (nohup ... &), where the shell starts it with SIGINT ignored, which exec keeps.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     args.work.mkdir(parents=True, exist_ok=True)
     (args.work / "hook_run.py").write_text(HOOKS)
     world = World(args.work / "world", reuse=args.reuse_world, timeout_s=args.timeout_s)
@@ -2129,7 +2179,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"world ready in {time.perf_counter() - t0:.0f} s; {len(cases)} cases, {args.jobs} at a time",
           flush=True)
     rows: list[Row] = []
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+    pool = ThreadPoolExecutor(max_workers=args.jobs)
+    try:
         futures = [pool.submit(run_case, c, world, args.work, args.timeout_s) for c in cases]
         for c, fut in zip(cases, futures):
             row = fut.result()
@@ -2137,6 +2188,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             flag = "" if row.as_expected else "   <-- NOT AS EXPECTED"
             print(f"[{len(rows)}/{len(cases)}] {row.outcome:12s} exit {row.exit_code!s:>4}  {row.wall_s:5.1f} s  "
                   f"{c.name}{flag}", flush=True)
+    except BaseException:  # Ctrl-C or SIGTERM of the bench: no case process left running
+        pool.shutdown(wait=False, cancel_futures=True)
+        kill_running()
+        raise
+    pool.shutdown()
     summary = summarize(rows)
     print()
     print(table(rows))
@@ -2150,6 +2206,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not r.as_expected:
             print(f"NOT AS EXPECTED: {r.case}: {r.outcome} (exit {r.exit_code}): {r.message[:300]}"
                   + (f"; problems: {'; '.join(r.problems)}" if r.problems else ""))
+    for r in rows:
+        if r.notes:
+            print(f"degraded (faults counted: {r.faults_counted}): {r.case}: {'; '.join(r.notes)}")
     clean = world._cache.get("clean")
     doc = {**meta, "settings": {"clip_s": CLIP_S, "timeout_s": args.timeout_s, "rms_bound_m": RMS_BOUND_M,
                                 "min_coverage": MIN_COVERAGE, "jobs": args.jobs, "seed": SEED,
