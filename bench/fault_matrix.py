@@ -342,14 +342,16 @@ def feed(est: Estimator, clip: Clip, gnss: list[GnssFix] | None = None,
     for t, kind, i in arrivals:
         end = int(np.searchsorted(imu_at, t, side="right"))
         if end > start:
-            est.feed_imu_batch(clip.imu_stamp_ns[start:end], clip.gyro[start:end], clip.accel[start:end])
+            est.feed_imu_batch(clip.imu_stamp_ns[start:end], clip.gyro[start:end], clip.accel[start:end],
+                               imu_at[start:end])
             start = end
         if kind == 1:
             est.feed_visual(clip.visual[i])
         else:
             est.feed_gnss(fixes[i])
     if start < imu_at.size:
-        est.feed_imu_batch(clip.imu_stamp_ns[start:], clip.gyro[start:], clip.accel[start:])
+        est.feed_imu_batch(clip.imu_stamp_ns[start:], clip.gyro[start:], clip.accel[start:],
+                           imu_at[start:])
     est.flush()
     return outputs
 
@@ -687,9 +689,12 @@ class Runner:
 
 # --------------------------------------------------------------------------- checkpoint
 
-def read_checkpoint(path: Path, header: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """The finished entries of a checkpoint written with the same header (else ConfigError)."""
+def read_checkpoint(path: Path, header: dict[str, Any]) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]]:
+    """The finished entries of a checkpoint written with the same header (else ConfigError),
+    and the provenance of each session that ran some of them (with its wall time when it
+    ended)."""
     done: dict[str, dict[str, Any]] = {}
+    sessions: list[dict[str, Any]] = []
     with path.open() as f:
         for n, line in enumerate(f, 1):
             line = line.strip()
@@ -706,8 +711,13 @@ def read_checkpoint(path: Path, header: dict[str, Any]) -> dict[str, dict[str, A
                     raise ConfigError(f"{path}: written with other settings ({entry.get('header')}); "
                                       f"drop --resume or give another --checkpoint")
                 continue
-            done[entry["name"]] = entry["result"]
-    return done
+            if "provenance" in entry:
+                sessions.append(dict(entry["provenance"]))
+            elif "session_wall_s" in entry and sessions:
+                sessions[-1]["wall_s"] = entry["session_wall_s"]
+            elif "name" in entry:
+                done[entry["name"]] = entry["result"]
+    return done, sessions
 
 
 # --------------------------------------------------------------------------- report
@@ -847,16 +857,16 @@ def provenance(argv: Sequence[str]) -> dict[str, Any]:
     def git(*args: str) -> str:
         try:
             return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True,
-                                  timeout=10).stdout.strip()
+                                  timeout=10).stdout
         except (OSError, subprocess.SubprocessError):
             return ""
     changed = git("status", "--porcelain", "--", "fusion", "sim", "bench", "configs")
-    return {"commit": git("rev-parse", "HEAD"),
-            "uncommitted": [line[3:] for line in changed.splitlines()],  # run on these edits
+    return {"commit": git("rev-parse", "HEAD").strip(),
+            "uncommitted": [line[3:] for line in changed.splitlines() if line.strip()],  # these edits
             "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
             "machine": {"node": platform.node(), "processor": platform.processor() or platform.machine(),
                         "cpus": os.cpu_count(), "python": platform.python_version()},
-            "command": " ".join([Path(sys.executable).name, *argv])}
+            "command": " ".join(["python", str(Path(__file__).resolve().relative_to(ROOT)), *argv])}
 
 
 def _csv(value: str | None, valid: Sequence[str], what: str) -> list[str]:
@@ -982,10 +992,11 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
 
     header = {"options": options.key(), "bench": "fault_matrix", "version": 1}
     done: dict[str, dict[str, Any]] = {}
+    sessions: list[dict[str, Any]] = []
     if args.report_only and not ckpt.exists():
         raise ConfigError(f"--report-only: no checkpoint {ckpt}")
     if (args.resume or args.report_only) and ckpt.exists():
-        done = read_checkpoint(ckpt, header)
+        done, sessions = read_checkpoint(ckpt, header)
         if args.rescore:
             n = 0
             for name in list(done):
@@ -1005,6 +1016,9 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     runner = Runner(args.jobs, options.run_timeout_s)
     cost: dict[str, list[float]] = {}  # wall s of the finished runs per kind (for the eta)
     with ckpt.open("a") as f:
+        if todo:
+            f.write(json.dumps({"provenance": prov}) + "\n")
+            sessions.append(dict(prov))
         for k, (name, result) in enumerate(runner.run(todo), 1):
             done[name] = result
             f.write(json.dumps({"name": name, "result": result}) + "\n")
@@ -1053,10 +1067,17 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             print(f"    {key}")
         if len(v["failing"]) > 20:
             print(f"    ... {len(v['failing']) - 20} more")
-    doc = {**prov, "options": options.key(),
+    if todo:
+        with ckpt.open("a") as f:
+            f.write(json.dumps({"session_wall_s": time.perf_counter() - began}) + "\n")
+        sessions[-1]["wall_s"] = time.perf_counter() - began
+    # the runs' provenance: the first session that ran them (all sessions listed)
+    doc = {**(sessions[0] if sessions else {}), "sessions": sessions, "report": prov,
+           "options": options.key(),
            "definitions": definitions(), "runs": rows, "gtsam_comparison": comparisons,
            "gtsam_pooled": pooled_comparison(comparisons),
-           "targets": verdicts, "missing_runs": missing, "wall_s": time.perf_counter() - began}
+           "targets": verdicts, "missing_runs": missing,
+           "wall_s": sum(x.get("wall_s", 0.0) for x in sessions)}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(args.out.suffix + ".tmp")
     tmp.write_text(json.dumps(doc, indent=1) + "\n")

@@ -24,6 +24,10 @@ def test_tiny_matrix_runs_scores_checkpoints_and_resumes(tmp_path, capsys):
     doc = json.loads(out.read_text())
     for key in ("commit", "date", "machine", "command", "definitions", "targets"):
         assert key in doc
+    assert doc["command"].startswith("python bench/fault_matrix.py --presets imu_spikes")
+    root = Path(__file__).resolve().parents[1]
+    assert all((root / p).exists() or (root / p).parent.exists() for p in doc["uncommitted"])
+    assert len(doc["sessions"]) == 1 and doc["wall_s"] > 0
     (row,) = doc["runs"]
     assert row["key"] == "gnss1/eskf/imu_spikes/high/t1" and "error" not in row
     assert row["clip"]["window_s"] == pytest.approx(15.0, abs=0.01)
@@ -40,11 +44,15 @@ def test_tiny_matrix_runs_scores_checkpoints_and_resumes(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "| gnss1 | eskf | imu_spikes | high | 1 |" in printed
     lines = ckpt.read_text().splitlines()
-    assert len(lines) == 2 and json.loads(lines[1])["name"] == row["key"]
+    kinds = [next(iter(json.loads(line))) for line in lines]
+    assert kinds == ["header", "provenance", "name", "session_wall_s"]
+    assert json.loads(lines[2])["name"] == row["key"]
     # --resume: nothing left to run, the same figures
     assert FM.main(TINY + ["--out", str(out), "--checkpoint", str(ckpt), "--resume"]) == 0
     assert "1 already in" in capsys.readouterr().out
-    again = json.loads(out.read_text())["runs"][0]
+    resumed = json.loads(out.read_text())
+    assert len(resumed["sessions"]) == 1 and resumed["date"] == doc["date"]  # nothing ran again
+    again = resumed["runs"][0]
     assert again["rms_m"] == row["rms_m"] and again["faults"] == row["faults"]
     # the saved epochs score the same again (float32 errors)
     again = FM.rescore(FM.epochs_file(ckpt.with_suffix(".epochs"), row["key"]))
