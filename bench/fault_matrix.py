@@ -98,6 +98,7 @@ REFERENCE_PRESETS = ("ideal", "realistic")
 ESTIMATORS = ("eskf", "smoother")
 SILENT_MIN_M = 0.5  # m, a silent failure's error is over 3 sigma and over this
 MAX_GAP_S = 0.1  # s between emitted epochs beyond which the estimator counts as not emitting
+STOP_LAG_S = 0.5  # s before the next fault (or the window's end) whose epochs may be missing
 END_S = 1.0  # s at the window's end judged for never-recovered
 RECOVERY_LIMIT_S = 10.0  # s, the issue's recovery target after a fault ends
 LONG_OUTAGE_S = 100.0  # s; a GNSS outage at least this long (the issue's 120 s) gets:
@@ -394,12 +395,14 @@ def epochs_in(outputs: list[FusedState], truth: Truth, window_ns: tuple[int, int
 def recovery_s(ep: Epochs, end_ns: int, stop_ns: int) -> float | None:
     """Seconds from ``end_ns`` to the epoch from which the error stays within its bound up to
     ``stop_ns`` (the next fault's start, or the window's end), the estimator emitting all the
-    while (a gap over MAX_GAP_S between epochs counts as over the bound); 0 when it never left
-    the bound; None when it is not back by ``stop_ns``."""
+    while (a gap over MAX_GAP_S between epochs counts as over the bound, the last STOP_LAG_S
+    before ``stop_ns`` may be missing: outputs lag the input by a processing batch, which a
+    reset at the next fault may drop); 0 when it never left the bound; None when it is not
+    back by ``stop_ns``."""
     gap = int(MAX_GAP_S * 1e9)
     i0, i1 = int(np.searchsorted(ep.t, end_ns)), int(np.searchsorted(ep.t, stop_ns, side="right"))
-    if i0 >= i1 or stop_ns - int(ep.t[i1 - 1]) > gap:
-        return None  # nothing emitted after the end, or not emitting at the stop
+    if i0 >= i1 or stop_ns - int(ep.t[i1 - 1]) > int(STOP_LAG_S * 1e9):
+        return None  # nothing emitted after the end, or not emitting before the stop
     t = ep.t[i0:i1]
     bad = ep.bad[i0:i1] | (np.diff(np.concatenate([[end_ns], t])) > gap)
     last = np.flatnonzero(bad)

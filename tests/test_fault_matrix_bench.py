@@ -80,6 +80,11 @@ def test_recovery_is_measured_from_the_fault_end_to_the_next_fault():
     assert FM.recovery_s(ep, 13_000_000_000, end) is None
     gap = FM.Epochs(*(a[(t < 5e9) | (t > 6e9)] for a in (t, err, ep.bound, ep.three_sigma, ep.status)))
     assert FM.recovery_s(gap, 4_000_000_000, 10_000_000_000) == pytest.approx(2.0 + 2.5, abs=0.01)
+    # outputs stop 0.2 s before the next fault (a batch a reset dropped): still back at 8.5 s;
+    # stopping 1 s before it: not known to be back
+    cut = FM.Epochs(*(a[t < 9.6e9] for a in (t, err, ep.bound, ep.three_sigma, ep.status)))
+    assert FM.recovery_s(cut, 6_000_000_000, 9_800_000_000) == pytest.approx(2.5, abs=0.01)
+    assert FM.recovery_s(gap, 4_000_000_000, 6_000_000_000) is None
     # the per-run figures: one 1 s fault at 4 s (back at 8.5 s), a bias-step-like event at
     # 11 s (lost at 12 s and for good at 15 s: judged to the window's end), RMS and silence
     events = [("outage", 3_000_000_000, 4_000_000_000, 10.0), ("bias_step", 11_000_000_000,
