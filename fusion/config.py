@@ -53,9 +53,9 @@ class ImuChecksConfig(StrictModel):
     enabled: bool = True
     accelerometer_range: PositiveFloat = 160.0  # m/s^2 per axis; beyond it a sample is rejected
     gyroscope_range: PositiveFloat = 35.0  # rad/s per axis
-    spike_accel: PositiveFloat = 50.0  # m/s^2; a jump this large from the previous sample that
+    spike_accel: PositiveFloat = 20.0  # m/s^2; a jump this large from the previous sample that
     # the next sample does not confirm is a spike (dropped)
-    spike_gyro: PositiveFloat = 5.0  # rad/s, the same for the gyro
+    spike_gyro: PositiveFloat = 1.0  # rad/s, the same for the gyro
     stuck_samples: Annotated[int, Field(ge=2, le=1000)] = 3  # identical readings in a row = stuck
     collinear_samples: Annotated[int, Field(ge=3, le=1000)] = 4  # samples exactly on one line
     # (accelerometer or gyro, all three axes) = a driver's interpolation
@@ -65,7 +65,9 @@ class ImuChecksConfig(StrictModel):
     max_reorder_s: PositiveFloat = 0.05  # s; an older sample within this of the newest is
     # inserted (out of order), an older one starts a clock-step check
     clock_step_confirm: Annotated[int, Field(ge=1, le=1000)] = 3  # samples in a row that
-    # confirm a backward clock step
+    # confirm a clock step
+    clock_step_min_s: PositiveFloat = 0.1  # s; a change of header minus receive (log) time
+    # beyond this, confirmed, is a clock step of the driver (re-timed)
 
 
 class HealthConfig(StrictModel):
@@ -77,6 +79,10 @@ class HealthConfig(StrictModel):
     gnss_checks_before_ok: Annotated[int, Field(ge=0, le=1000)] = 5  # while GNSS fixes arrive,
     # the status waits for this many of them checked against the estimate (since a start or a
     # recovery) before OK / VALID
+    reopen_biases: bool = True  # a NIS window (its accepted results) far above its bound grows
+    # the IMU biases' covariance by init.sigmas (accel_bias, gyro_bias): they may have stepped
+    reopen_biases_probability: Probability = 0.9999  # "far above": the window's NIS sum
+    # beyond chi2.ppf(this, its dof)
     suspect_after_rejections: Annotated[int, Field(ge=1)] = 3  # rejections in a row that cap
     # the status at NOT_STABLE
     recovery_fix_window_s: PositiveFloat = 10.0  # s of recent absolute fixes used to re-anchor

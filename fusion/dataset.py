@@ -106,11 +106,15 @@ def feed_dataset(estimator: Estimator, dataset: Dataset,
     t = np.array([s.stamp_ns for s in dataset.imu], dtype=np.int64)
     gyro = np.array([s.angular_velocity for s in dataset.imu], dtype=float).reshape(-1, 3)
     accel = np.array([s.linear_acceleration for s in dataset.imu], dtype=float).reshape(-1, 3)
+    rx = None  # the receive (log) times, when every sample has one
+    if dataset.imu and all(s.receive_ns is not None for s in dataset.imu):
+        rx = np.array([s.receive_ns for s in dataset.imu], dtype=np.int64)
     first = None  # first IMU index of the pending batch
 
     def push(end: int) -> None:
         if first is not None:
-            estimator.feed_imu_batch(t[first:end], gyro[first:end], accel[first:end])
+            estimator.feed_imu_batch(t[first:end], gyro[first:end], accel[first:end],
+                                     None if rx is None else rx[first:end])
 
     last = 0
     for _, kind, i, item in heapq.merge(*streams, key=lambda e: (e[0], e[1], e[2])):

@@ -36,7 +36,7 @@ from .initializer import (Fix, Initializer, admit_gnss, admit_visual, align, fit
 from .mounting import ImuMount
 from .propagator import Propagator, PropagatorOptions
 from .so3 import quaternion_from_rotation, rotation_from_rpy, rpy_of, yaw_and_jacobian, yaw_of
-from .state import (BASE_DIM, IDX_BA, IDX_TH, IDX_V, NOM_BA, NOM_BG, NOM_P, NOM_R, NOM_V,
+from .state import (BASE_DIM, IDX_BA, IDX_BG, IDX_TH, IDX_V, NOM_BA, NOM_BG, NOM_P, NOM_R, NOM_V,
                     State)
 from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult, gate_and_update
 from .updaters.gnss import GnssUpdater
@@ -176,7 +176,8 @@ class Eskf:
             self._run(t - self._hold_ns, partial=False)
 
     def feed_imu_batch(self, stamps_ns: np.ndarray, angular_velocity: np.ndarray,
-                       linear_acceleration: np.ndarray) -> None:
+                       linear_acceleration: np.ndarray,
+                       receive_ns: np.ndarray | None = None) -> None:
         """IMU samples as arrays: stamps (N,) int ns, angular_velocity (N, 3) rad/s,
         linear_acceleration (N, 3) m/s^2 (body). The same result as N feed_imu calls; a batch
         of plain appends after initialization (finite, increasing, newer, no jump) is taken
@@ -188,9 +189,9 @@ class Eskf:
         mount_state = self._mount.state
         readings = raw if self._mount.identity else self._mount.batch_to_body(t, raw)
         if not self._records or not self._intake.check_batch(self._imu, shifted, readings,
-                                                             self._diag):
+                                                             self._diag, receive_ns):
             self._mount.state = mount_state  # the samples go through it one by one instead
-            for sample in samples_of(t, raw):
+            for sample in samples_of(t, raw, receive_ns):
                 self.feed_imu(sample)
             return
         self._imu.extend(shifted, readings)
@@ -535,7 +536,14 @@ class Eskf:
         rejected = [p for p, g in zip(payloads, gated[:n_absolute])
                     if g.outcome == Outcome.REJECTED]
         streak = self.config.reinit.max_consecutive_rejections
+        before = health
         health = health.observe(results, hc, streak)
+        p = hc.reopen_biases_probability
+        settled = aux.absolute_updates >= 2 * hc.nis_window  # past the start's transient
+        if hc.reopen_biases and settled and any(
+                health.inconsistent(k, hc, p, accepted_only=True) and
+                not before.inconsistent(k, hc, p, accepted_only=True) for k in ("visual", "gnss")):
+            state = self._reopen_biases(state)
         if accepted_abs:
             aux = replace(aux, rejections_in_row=0,
                           absolute_updates=aux.absolute_updates + accepted_abs,
@@ -569,6 +577,16 @@ class Eskf:
                 self._diag.inconsistent_windows += 1
         return aux, results, state
 
+    def _reopen_biases(self, state: State) -> State:
+        """A NIS window turned inconsistent: the model is off, and the IMU biases are what
+        drifts unseen (a bias step, temperature). Their covariance grows by the initial sigmas,
+        so that the next updates can move them."""
+        s = state.copy()
+        sig = self.config.init.sigmas
+        s.P[IDX_BA, IDX_BA] += sig.accel_bias ** 2 * np.eye(3)
+        s.P[IDX_BG, IDX_BG] += sig.gyro_bias ** 2 * np.eye(3)
+        return s
+
     def _forget_visual(self, state: State) -> State:
         """DA4AD stands down: what it taught the estimate is suspect. The horizontal position
         covariance grows by the newest GNSS fix's (what GNSS alone would claim), and the
@@ -600,7 +618,7 @@ class Eskf:
         log_event(self._diag, "nis_window",
                   f"{kind}: the newest {hc.nis_window} NIS sum above its "
                   f"{hc.nis_probability:g} chi-square bound at {t_end} ns: status capped",
-                  logging.WARNING, t_end, every=20)
+                  logging.INFO, t_end, every=20)
         return True
 
     def _recover(self, state: State, aux: Aux, payload: object, t_end: int,
@@ -632,8 +650,9 @@ class Eskf:
         """Re-anchor on an absolute measurement the gate kept rejecting: the pose (position, and
         yaw from DA4AD) from it, the velocity from the recent fixes (zero at rest by the IMU,
         else a fit through them; else kept with health.recovery_velocity_sigma), roll and pitch
-        from the accelerometer when the IMU is at low dynamics (else kept with
-        health.recovery_tilt_sigma), the IMU biases kept with their initial sigmas; the
+        from the accelerometer when the IMU is at rest (moving, the car's own acceleration
+        tilts the mean: kept with health.recovery_tilt_sigma), the IMU biases kept with their
+        initial sigmas; the
         correlations of the reset components are dropped; the measurements' correlated errors,
         if estimated, restart at zero with their stationary (unit) covariance. Returns the
         state and what was re-anchored (for the log)."""
@@ -691,8 +710,7 @@ class Eskf:
             what.append("velocity (fitted to the fixes)")
         else:
             P[IDX_V, IDX_V] = hc.recovery_velocity_sigma ** 2 * np.eye(3)
-        if alignment is not None and alignment.accel_std < 10 * ic.static_accel_std and \
-                alignment.gyro_max < 10 * ic.static_gyro_max:
+        if alignment is not None and alignment.static:  # moving, the mean tilts by a / g
             _, _, yaw = rpy_of(s.R)
             s.R = rotation_from_rpy(alignment.roll, alignment.pitch, float(yaw))
             tilt = sig.roll_pitch_moving

@@ -121,8 +121,10 @@ class Estimator(Protocol):
         """One IMU sample (body frame)."""
 
     def feed_imu_batch(self, stamps_ns: np.ndarray, angular_velocity: np.ndarray,
-                       linear_acceleration: np.ndarray) -> None:
-        """IMU samples as arrays (N,) ns, (N, 3) rad/s, (N, 3) m/s^2: the same as N feed_imu."""
+                       linear_acceleration: np.ndarray,
+                       receive_ns: np.ndarray | None = None) -> None:
+        """IMU samples as arrays (N,) ns, (N, 3) rad/s, (N, 3) m/s^2 and optionally their
+        receive (log) times (N,) ns: the same as N feed_imu."""
 
     def feed_visual(self, meas: VisualMeasurement) -> None:
         """One DA4AD result (N/A results are counted and predict only)."""

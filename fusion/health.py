@@ -81,15 +81,22 @@ class Health:
                        recoveries_in_row=rec, accepted_since_recovery=since,
                        gnss_long=tuple(long), visual_down_until_ns=down)
 
-    def inconsistent(self, kind: str, config: HealthConfig) -> bool:
+    def inconsistent(self, kind: str, config: HealthConfig,
+                     probability: float | None = None, accepted_only: bool = False) -> bool:
         """True when the newest nis_window results of ``kind`` (at least three, so a fresh start
-        is checked too) sum to a NIS above the chi-square bound of their summed dof."""
-        window = (self.visual if kind == "visual" else self.gnss)[-config.nis_window:]
+        is checked too; with ``accepted_only`` those the gate let through: rejected outliers
+        aside) sum to a NIS above the chi-square bound of their summed dof (at
+        ``probability``, default health.nis_probability)."""
+        window = (self.visual if kind == "visual" else self.gnss)
+        if accepted_only:
+            window = tuple(e for e in window if e[2])
+        window = window[-config.nis_window:]
         if len(window) < min(3, config.nis_window):
             return False
         nis = sum(e[0] for e in window)
         dof = sum(e[1] for e in window)
-        return nis > window_bound(dof, config.nis_probability)
+        return nis > window_bound(dof, config.nis_probability if probability is None
+                                  else probability)
 
     def visual_wrong(self, config: HealthConfig) -> bool:
         """DA4AD disagrees with GNSS + IMU, either way round: (a) a full window of DA4AD results

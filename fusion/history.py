@@ -192,7 +192,10 @@ class ImuIntake:
         self.max_reorder_ns = int(round(self.checks.max_reorder_s * 1e9))
         self.name = name
         self._stale = 0
-        self._offset_ns = 0  # added to every stamp after a clock step back (re-timing)
+        self._offset_ns = 0  # added to every stamp after a clock step (re-timing)
+        self.clock_step_min_ns = int(round(self.checks.clock_step_min_s * 1e9))
+        self._lag_ns: int | None = None  # header minus receive time, when samples carry it
+        self._step_held: list[ImuSample] = []  # samples of a suspected clock step
         self._held: Intake | None = None  # a suspected spike, waiting for the next sample
         self._stuck = 0
         self._collinear = 0
@@ -210,14 +213,56 @@ class ImuIntake:
         """Forget the run counters (a new timeline)."""
         self._stale = 0
         self._offset_ns = 0
+        self._lag_ns = None
+        self._step_held = []
         self._held = None
         self._stuck = 0
         self._collinear = 0
 
     def check(self, log: ImuLog, sample: ImuSample, oldest_allowed: int | None,
               diag: Any) -> list[Intake]:
-        """The actions for one sample, in order (usually one; none while a suspected spike is
-        held; two when the next sample confirms it); InputError on wrong shapes."""
+        """The actions for one sample, in order (usually one; none while a suspected spike or a
+        suspected clock step is held; more when the held ones are released); InputError on
+        wrong shapes.
+
+        With the sample's receive time (the recorder's log time) a clock step shows as a
+        change of header minus receive time that the next samples confirm: those samples are
+        held and, once clock_step_confirm of them agree, re-timed by the step, forward or
+        back (a single late arrival is released as it came)."""
+        rx = sample.receive_ns
+        if rx is None or not self.checks.enabled:
+            return self._check(log, sample, oldest_allowed, diag)
+        d = int(sample.stamp_ns) + self._offset_ns - int(rx)
+        if self._lag_ns is None:
+            self._lag_ns = d
+        dev = d - self._lag_ns
+        if abs(dev) <= self.clock_step_min_ns:
+            self._lag_ns += dev // 64  # follow a slowly drifting recorder delay
+            out: list[Intake] = []
+            for held in self._step_held:  # a late arrival, not a step
+                out += self._check(log, held, oldest_allowed, diag)
+            self._step_held = []
+            return out + self._check(log, sample, oldest_allowed, diag)
+        self._step_held.append(sample)
+        devs = [int(s.stamp_ns) + self._offset_ns - int(s.receive_ns) - self._lag_ns
+                for s in self._step_held]  # type: ignore[operator]
+        if len(devs) < self.confirm or max(devs) - min(devs) > self.clock_step_min_ns:
+            return []
+        shift = -int(np.median(devs))
+        self._offset_ns += shift
+        diag.clock_steps += 1
+        log_event(diag, "clock_step", f"{self.name}: header stamps stepped {-shift * 1e-9:+.3f} s "
+                  f"against the receive time at {sample.stamp_ns} ns: re-timed by "
+                  f"{shift * 1e-9:+.3f} s", logging.WARNING)
+        held, self._step_held = self._step_held, []
+        out = []
+        for s in held:
+            out += self._check(log, s, oldest_allowed, diag)
+        return out
+
+    def _check(self, log: ImuLog, sample: ImuSample, oldest_allowed: int | None,
+               diag: Any) -> list[Intake]:
+        """check() on the header stamp (plus the re-timing offset)."""
         w, a = sample.angular_velocity, sample.linear_acceleration
         if not (isinstance(w, np.ndarray) and isinstance(a, np.ndarray)):
             w, a = np.asarray(w, dtype=float), np.asarray(a, dtype=float)
@@ -354,13 +399,14 @@ class ImuIntake:
                   logging.WARNING)
         return [Intake(Verdict.APPEND, t + shift, reading)]
 
-    def check_batch(self, log: ImuLog, stamps: np.ndarray, readings: np.ndarray, diag: Any) -> bool:
+    def check_batch(self, log: ImuLog, stamps: np.ndarray, readings: np.ndarray, diag: Any,
+                    receive_ns: np.ndarray | None = None) -> bool:
         """True (and the batch counted as received, its gaps counted) when every sample would
         be a plain APPEND with nothing to flag: finite, in range, no spike, not stuck or on a
         line, strictly increasing, newer than the stored ones, no jump or long gap. False
         leaves everything untouched: feed the samples one by one."""
         newest = log.newest
-        if newest is None or self._held is not None or \
+        if newest is None or self._held is not None or self._step_held or \
                 not np.isfinite(readings).all():
             return False
         gaps = np.diff(stamps, prepend=newest)
@@ -386,6 +432,15 @@ class ImuIntake:
             on = np.abs(ext[1:-1] - mid) <= ck.collinear_tolerance * (1.0 + np.abs(ext[1:-1]))
             if on[:, :3].all(axis=1).any() or on[:, 3:].all(axis=1).any():
                 return False
+            if receive_ns is not None:  # no clock step in it, the recorder delay followed
+                if self._lag_ns is None:
+                    return False
+                lag = self._lag_ns
+                for d in (stamps - np.asarray(receive_ns, dtype=np.int64)).tolist():
+                    if abs(d - lag) > self.clock_step_min_ns:
+                        return False
+                    lag += (d - lag) // 64
+                self._lag_ns = lag
         diag.imu_received += stamps.shape[0]
         long = gaps > self.max_gap_ns
         if long.any():
@@ -409,9 +464,13 @@ def imu_batch(stamps_ns: np.ndarray, angular_velocity: np.ndarray, linear_accele
     return t, np.concatenate([w, a], axis=1)
 
 
-def samples_of(stamps: np.ndarray, readings: np.ndarray) -> list[ImuSample]:
-    """The batch as ImuSample records (the per-sample path)."""
-    return [ImuSample(int(t), r[:3], r[3:]) for t, r in zip(stamps.tolist(), readings)]
+def samples_of(stamps: np.ndarray, readings: np.ndarray,
+               receive_ns: np.ndarray | None = None) -> list[ImuSample]:
+    """The batch as ImuSample records (the per-sample path); receive_ns (N,) their log times."""
+    if receive_ns is None:
+        return [ImuSample(int(t), r[:3], r[3:]) for t, r in zip(stamps.tolist(), readings)]
+    return [ImuSample(int(t), r[:3], r[3:], "imu", int(rx))
+            for t, r, rx in zip(stamps.tolist(), readings, np.asarray(receive_ns).tolist())]
 
 
 def interpolate(t0: int, r0: np.ndarray, t1: int, r1: np.ndarray, t: int) -> np.ndarray:

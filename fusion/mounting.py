@@ -10,6 +10,7 @@ body rates (zero for the first sample).
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -65,4 +66,4 @@ class ImuMount:
         if reading.shape != (6,):
             return sample  # the intake names the wrong shape
         body = self.batch_to_body(np.array([sample.stamp_ns]), reading[None])[0]
-        return ImuSample(int(sample.stamp_ns), body[:3], body[3:])
+        return replace(sample, angular_velocity=body[:3], linear_acceleration=body[3:])

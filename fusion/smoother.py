@@ -226,13 +226,14 @@ class FixedLagSmoother:
         self._take(sample)
 
     def feed_imu_batch(self, stamps_ns: np.ndarray, angular_velocity: np.ndarray,
-                       linear_acceleration: np.ndarray) -> None:
+                       linear_acceleration: np.ndarray,
+                       receive_ns: np.ndarray | None = None) -> None:
         """IMU samples as arrays (see Eskf.feed_imu_batch), taken one by one (the smoother
         builds its factors per sample)."""
         t, readings = imu_batch(stamps_ns, angular_velocity, linear_acceleration)
         if t.shape[0] and not self._mount.identity:
             readings = self._mount.batch_to_body(t, readings)
-        for sample in samples_of(t, readings):
+        for sample in samples_of(t, readings, receive_ns):
             self._take(sample)
 
     def _take(self, sample: ImuSample) -> None:
@@ -688,7 +689,7 @@ class FixedLagSmoother:
                 log_event(self._diag, "nis_window",
                           f"smoother: {kind}: the newest {hc.nis_window} NIS sum above its "
                           f"{hc.nis_probability:g} chi-square bound at {t} ns: status capped",
-                          logging.WARNING, t)
+                          logging.INFO, t, every=20)
         if health.visual_wrong(hc) and not health.visual_down(t):
             self._diag.visual_standdowns += 1
             log_event(self._diag, "visual_standdown",
@@ -772,8 +773,7 @@ class FixedLagSmoother:
             pose[2, 2] = max(pose[2, 2], float(across @ v_cov[:2, :2] @ across) / speed ** 2)
             what.append("yaw (direction of motion)")
         tilt = hc.recovery_tilt_sigma
-        if alignment is not None and alignment.accel_std < 10 * ic.static_accel_std and \
-                alignment.gyro_max < 10 * ic.static_gyro_max:
+        if alignment is not None and alignment.static:  # moving, the mean tilts by a / g
             _, _, yaw = rpy_of(s.R)
             s.R = rotation_from_rpy(alignment.roll, alignment.pitch, float(yaw))
             tilt = sig.roll_pitch_static if alignment.static else sig.roll_pitch_moving

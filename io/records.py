@@ -37,6 +37,7 @@ class ImuSample:
     angular_velocity: np.ndarray
     linear_acceleration: np.ndarray
     frame_id: str = "imu"
+    receive_ns: int | None = None  # when it was recorded (the MCAP log time), None if unknown
 
 
 @dataclass(frozen=True, slots=True)

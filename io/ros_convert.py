@@ -508,11 +508,11 @@ def decode_imu(data: bytes, log_time: int, ctx: DecodeContext) -> ImuSample:
         if slen >= 1 and start + 296 <= len(data) <= start + 299 and data[15 + slen] == 0:
             vals = np.frombuffer(data, "<f8", 37, start)
             return ImuSample(_stamp_ns(sec, nsec, log_time), vals[13:16].copy(),
-                             vals[25:28].copy(), data[16:15 + slen].decode("utf-8"))
+                             vals[25:28].copy(), data[16:15 + slen].decode("utf-8"), log_time)
     msg = _deserialize(data, S.IMU)
     w, a = msg.angular_velocity, msg.linear_acceleration
     return ImuSample(_header_stamp(msg.header, log_time), np.array([w.x, w.y, w.z]),
-                     np.array([a.x, a.y, a.z]), msg.header.frame_id)
+                     np.array([a.x, a.y, a.z]), msg.header.frame_id, log_time)
 
 
 def _odometry_record(stamp: int, frame: str, child: str, vals: np.ndarray) -> PoseStamped:

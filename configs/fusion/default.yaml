@@ -14,9 +14,9 @@ imu_checks:                            # every IMU sample at the intake
   enabled: true                        # false: only NaN, duplicates, order and time jumps
   accelerometer_range: 160.0           # m/s^2 per axis; beyond it: dropped (impossible)
   gyroscope_range: 35.0                # rad/s per axis
-  spike_accel: 50.0                    # m/s^2 jump from the previous sample, not confirmed by
+  spike_accel: 20.0                    # m/s^2 jump from the previous sample, not confirmed by
                                        # the next: a spike (dropped)
-  spike_gyro: 5.0                      # rad/s, the same for the gyro
+  spike_gyro: 1.0                      # rad/s, the same for the gyro
   stuck_samples: 3                     # identical readings in a row: stuck (degraded)
   collinear_samples: 4                 # samples exactly on one line (accel or gyro, 3 axes):
                                        # a driver's interpolation of a drop-out (degraded)
@@ -24,13 +24,18 @@ imu_checks:                            # every IMU sample at the intake
   degraded_noise_scale: 300.0          # x the white-noise densities over degraded samples and
                                        # over gaps longer than time.max_imu_gap_s
   max_reorder_s: 0.05                  # s; an older sample within this of the newest is inserted
-  clock_step_confirm: 3                # stale samples in a row that make a clock step back
+  clock_step_confirm: 3                # samples in a row that confirm a clock step
+  clock_step_min_s: 0.1                # s; header minus receive (log) time changing by more,
+                                       # confirmed: the driver's clock stepped (re-timed)
 
 health:                                # the estimate's own consistency checks and recovery
   nis_window: 10                       # absolute measurements per NIS window (per sensor)
   nis_probability: 0.999               # window NIS sum above chi2.ppf(p, its dof): inconsistent
   gnss_checks_before_ok: 5             # while fixes arrive, OK / VALID wait for this many of them
                                        # checked against the estimate (after a start or recovery)
+  reopen_biases: true                  # a NIS window (accepted results) far above its bound grows
+                                       # the IMU biases' covariance by init.sigmas (a step)
+  reopen_biases_probability: 0.9999    # far above: beyond chi2.ppf(this, the window's dof)
   suspect_after_rejections: 3          # rejections in a row that cap the status at NOT_STABLE
   recovery_fix_window_s: 10.0          # s of recent fixes that re-anchor position and velocity
   recovery_tilt_sigma: 0.05            # rad, roll / pitch std when the accelerometer cannot re-level

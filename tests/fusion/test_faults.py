@@ -327,3 +327,63 @@ def test_imu_mounted_upside_down_is_turned_into_the_body_frame(clean):
     r = run_dataset(Eskf(cfg), dataclasses.replace(ds, imu=imu))
     a, b = r.outputs[-1], ref.outputs[-1]
     np.testing.assert_allclose(a.position, b.position, atol=1e-3)  # rounding of Rx(pi), 40 s
+
+
+@pytest.mark.parametrize("step_s", [2.0, -0.5])
+def test_clock_step_against_the_receive_time_is_re_timed(clean, step_s):
+    """Samples carrying their receive (log) time: a step of the header stamps, forward beyond
+    time.max_time_jump_s or back, is seen against it and re-timed; no reset, no lost time."""
+    ds, _, ref = clean
+    k, step = 4000, int(step_s * 1e9)
+    imu = [dataclasses.replace(s, receive_ns=s.stamp_ns + 2_000_000,
+                               stamp_ns=s.stamp_ns + (step if j >= k else 0))
+           for j, s in enumerate(ds.imu)]
+    r = run_dataset(Eskf(load_fusion_config(GNSS_IMU)), dataclasses.replace(ds, imu=imu))
+    d = r.diagnostics
+    assert d.clock_steps == 1 and d.time_jumps == 0 and d.imu_step_overlap == 0
+    assert d.events["clock_step"] == 1
+    # forward: the same run as without the step; back: the dataset feeds the fixes by the IMU's
+    # header stamps, so after the step they arrive 0.5 s late (rewinds): as accurate
+    if step_s > 0:
+        np.testing.assert_allclose(r.outputs[-1].position, ref.outputs[-1].position, atol=1e-6)
+    assert evaluate(r.outputs, ds.truth).horizontal_rms < \
+        evaluate(ref.outputs, ds.truth).horizontal_rms + 0.05
+    # the batch path (receive times as an array) gives the same
+    f = Eskf(load_fusion_config(GNSS_IMU))
+    t = np.array([s.stamp_ns for s in imu])
+    rx = np.array([s.receive_ns for s in imu])
+    g = np.array([s.angular_velocity for s in imu])
+    a = np.array([s.linear_acceleration for s in imu])
+    fixes = iter(ds.gnss)
+    nxt = next(fixes)
+    lo = 0
+    for hi in range(100, len(imu) + 100, 100):
+        while nxt is not None and nxt.stamp_ns <= rx[min(hi, len(imu)) - 1] - 2_000_000:
+            f.feed_gnss(nxt)
+            nxt = next(fixes, None)
+        f.feed_imu_batch(t[lo:hi], g[lo:hi], a[lo:hi], rx[lo:hi])
+        lo = hi
+    assert f.diagnostics.clock_steps == 1 and f.diagnostics.time_jumps == 0
+
+
+def test_accelerometer_bias_step_reopens_the_bias_estimate(clean):
+    """A 0.3 m/s^2 step of the x accelerometer bias mid-drive (5 Hz GNSS): the NIS window goes
+    far above its bound, the bias covariance re-opens, and the filter follows the new bias;
+    without the re-opening it does worse."""
+    ds, _, _ = clean
+    k = 4000
+
+    def step(imu):
+        for j in range(k, len(imu)):
+            s = imu[j]
+            imu[j] = ImuSample(s.stamp_ns, s.angular_velocity,
+                               s.linear_acceleration + np.array([0.3, 0.0, 0.0]))
+
+    stepped = _with_samples(ds, step)
+    r = run_dataset(Eskf(load_fusion_config(GNSS_IMU)), stepped)
+    off = run_dataset(Eskf(load_fusion_config(GNSS_IMU, overrides={"health": {"reopen_biases": False}})),
+                      stepped)
+    rms, rms_off = (evaluate(x.outputs, ds.truth).horizontal_rms for x in (r, off))
+    assert rms < rms_off
+    assert silent_share(r.outputs, ds.truth) <= 0.005
+    assert abs(r.outputs[-1].accel_bias[0] - 0.3) < 0.1
