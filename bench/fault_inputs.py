@@ -35,7 +35,8 @@ Outcomes.
 - ``interrupted``: exit 130 after SIGINT (or the SIGKILL of a kill case), every file under a
   final name valid, metrics.json saying what was done; a kill case's next run into the folder
   exits 0 with a valid, complete set and no temporary file left.
-- ``bad_error``: exit 2 but the message is not one line, does not name what it must, or the run
+- ``bad_error``: exit 2 but the message is not one line (or one of more than ``MAX_MESSAGE_CHARS``
+  characters), does not name what it must, or the run
   left outputs behind (or changed an earlier set).
 - ``silent_wrong``: a success (or interrupted) exit with invalid or inconsistent outputs, a fault
   not counted, an RMS or coverage far off the clean run without a fault counted, or a bad input
@@ -92,6 +93,8 @@ TIMEOUT_S = 120.0  # s a case may run before it counts as a hang
 RMS_BOUND_M = 0.25  # m a graceful replay's fused horizontal RMS may exceed the clean run's by
 MIN_COVERAGE = 0.75  # fused epochs / IMU samples in the replayed window (the clean run: ~0.95)
 SEED = 18  # every random byte of every faulty input derives from it
+MAX_MESSAGE_CHARS = 1000  # an error line longer than this is not a readable one-line message
+KEPT_MESSAGE_CHARS = 2000  # characters of a message kept in the JSON
 
 IMU = "/imu/data"
 IMAGE = "/camera/front/image/compressed"
@@ -102,16 +105,17 @@ FUSED = "/da4ad/odometry"
 OUTCOMES = ("error", "graceful", "interrupted", "bad_error", "silent_wrong", "traceback", "hang", "crash")
 GOOD = ("error", "graceful", "interrupted")
 DEFINITIONS = {
-    "error": "exit 2, one message line starting with 'da4ad' naming the file/key/topic/offset the case "
-             "names, no traceback, outputs valid or absent (absent for input errors), an earlier set untouched",
+    "error": f"exit 2, one message line (at most {MAX_MESSAGE_CHARS} characters) starting with 'da4ad' naming "
+             "the file/key/topic/offset the case names, no traceback, outputs valid or absent (absent for input "
+             "errors), an earlier set untouched",
     "graceful": f"success exit, outputs valid and consistent, the fault counted where the case names a "
                 f"counter; replays: fused horizontal RMS within {RMS_BOUND_M} m of the clean run's and "
                 f">= {MIN_COVERAGE:.0%} of the window's IMU epochs fused, unless a counted fault explains it",
     "interrupted": "exit 130 after SIGINT (or killed by SIGKILL in a kill case), every file under a final "
                    "name valid, metrics.json saying what was processed; after a kill the next run into "
                    "the folder completes with a valid set and no temporary file",
-    "bad_error": "exit 2 with a message of several lines, or not naming what it must, or outputs left "
-                 "behind / an earlier set changed",
+    "bad_error": "exit 2 with a message of several lines or of an unreadable length, or not naming what it "
+                 "must, or outputs left behind / an earlier set changed",
     "silent_wrong": "success or interrupted exit with invalid or inconsistent outputs, a fault not "
                     "counted, an RMS or coverage far off the clean run with no fault counted, or a bad "
                     "input accepted",
@@ -690,6 +694,8 @@ def classify(expect: Sequence[str], rc: int | None, stderr: str, needles: Sequen
             problems.append(f"{len(lines)} message lines on stderr")
         elif not lines[0].startswith("da4ad"):
             problems.append("the message does not start with 'da4ad'")
+        elif len(lines[0]) > MAX_MESSAGE_CHARS:
+            problems.append(f"a message line of {len(lines[0])} characters")
         for needle in needles:
             if needle not in message:
                 problems.append(f"the message does not name {needle!r}")
@@ -1010,6 +1016,8 @@ def run_case(case: Case, world: World, work: Path, timeout_s: float) -> Row:
             problems.append("follow-up run: metrics.json not complete")
     outcome, message = classify(run.expect, proc.rc, proc.stderr, run.needles, problems, run.ok_codes, kill)
     clean_rms = world.clean.rms_m if rms is not None else None
+    if len(message) > KEPT_MESSAGE_CHARS:
+        message = message[:KEPT_MESSAGE_CHARS] + f" ... [{len(message)} characters in all]"
     return Row(case.name, case.group, command_text(run, work), proc.rc, outcome, outcome in run.expect,
                list(run.expect), message, outputs + (" (degraded)" if notes else ""), rms, clean_rms, epochs,
                faults, problems, notes, round(time.perf_counter() - t0, 1))
@@ -2115,12 +2123,12 @@ def provenance(argv: Sequence[str]) -> dict[str, Any]:
     def git(*args: str) -> str:
         try:
             return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True,
-                                  timeout=10).stdout.strip()
+                                  timeout=10).stdout
         except (OSError, subprocess.SubprocessError):
             return ""
-    changed = git("status", "--porcelain", "--untracked-files=no")
-    return {"commit": git("rev-parse", "HEAD"),
-            "uncommitted": [line[3:] for line in changed.splitlines()],
+    changed = git("status", "--porcelain", "--untracked-files=no")  # "XY path" lines
+    return {"commit": git("rev-parse", "HEAD").strip(),
+            "uncommitted": [line[3:] for line in changed.splitlines() if len(line) > 3],
             "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
             "machine": {"node": platform.node(), "processor": platform.processor() or platform.machine(),
                         "cpus": os.cpu_count(), "python": platform.python_version()},
@@ -2147,8 +2155,20 @@ def _terminate(signum: int, frame: Any) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _terminate)
+    if threading.current_thread() is not threading.main_thread():
+        return run_bench(args, argv)
+    # SIGTERM stops the bench and its cases; children get SIGINT as the default (Python's
+    # KeyboardInterrupt) even when the bench runs in the background (nohup ... &), where the shell
+    # starts it with SIGINT ignored, which exec keeps. Both restored on return (a test's process).
+    previous = signal.signal(signal.SIGTERM, _terminate), signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return run_bench(args, argv)
+    finally:
+        signal.signal(signal.SIGTERM, previous[0])
+        signal.signal(signal.SIGINT, previous[1])
+
+
+def run_bench(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     cases = [c for c in CASES if not args.only or any(s in c.name for s in args.only)]
     if args.list:
         print("\n".join(f"{c.group:8s} {c.name}" for c in cases))
@@ -2160,9 +2180,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if len(set(names)) != len(names):
         raise SystemExit("fault_inputs: two cases share a name")
     out_json = args.out or (args.work / "fault_inputs.json" if args.only else DEFAULT_OUT)
-    # Children get SIGINT as the default (Python's KeyboardInterrupt) even when this bench runs in
-    # the background (nohup ... &), where the shell starts it with SIGINT ignored, which exec keeps.
-    signal.signal(signal.SIGINT, signal.default_int_handler)
     args.work.mkdir(parents=True, exist_ok=True)
     (args.work / "hook_run.py").write_text(HOOKS)
     world = World(args.work / "world", reuse=args.reuse_world, timeout_s=args.timeout_s)
@@ -2174,7 +2191,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         world.tiny
     if needs & {"clip", "clean"}:
         world.clip
-    if needs & {"clip", "clean"}:
         world.clean
     print(f"world ready in {time.perf_counter() - t0:.0f} s; {len(cases)} cases, {args.jobs} at a time",
           flush=True)

@@ -22,6 +22,7 @@ TRACEBACK = ("Traceback (most recent call last):\n  File \"x.py\", line 1, in <m
     (("error",), 2, "INFO da4ad.fusion: started\n" + ERROR, ("cameras",), [], "error"),  # log lines aside
     (("error",), 2, ERROR, ("byte",), [], "bad_error"),  # does not name what it must
     (("error",), 2, ERROR + "usage: da4ad ...\n", (), [], "bad_error"),  # two lines
+    (("error",), 2, "da4ad: error: x.mcap: topics " + "/t, " * 400 + "\n", ("x.mcap",), [], "bad_error"),  # unreadable
     (("error",), 2, ERROR, (), ["the refused run left out/ behind (3 files)"], "bad_error"),
     (("error",), 0, "", (), [], "silent_wrong"),  # a bad input accepted
     (("graceful",), 0, "", (), [], "graceful"),
