@@ -315,15 +315,17 @@ def build_clip(trial: int, preset: str, severity: str, sensors: SensorSetup,
 
 @lru_cache(maxsize=None)
 def fusion_config(sensors: SensorSetup, estimator: str, lever_arm: tuple[float, ...]) -> FusionConfig:
-    """The shipped preset of the setup (default.yaml with DA4AD, gnss_imu.yaml without), with
-    the smoother preset on top for the smoother and the sim receiver's lever arm."""
+    """The shipped preset of the setup, as a replay takes it: default.yaml with DA4AD (the
+    smoother preset on top for the smoother), gnss_imu.yaml without (gnss_imu_smoother.yaml
+    for the smoother); the sim receiver's lever arm."""
     over: dict[str, Any] = {}
-    if estimator == "smoother":
-        over = read_yaml(packaged_config("fusion/smoother.yaml"))
-    elif estimator != "eskf":
+    if estimator not in ("eskf", "smoother"):
         raise ConfigError(f"--estimators: unknown estimator {estimator!r}; valid: {', '.join(ESTIMATORS)}")
+    if estimator == "smoother" and sensors.visual:
+        over = read_yaml(packaged_config("fusion/smoother.yaml"))
     over = deep_merge(over, {"gnss": {"lever_arm": [float(x) for x in lever_arm]}})
-    path = None if sensors.visual else packaged_config("fusion/gnss_imu.yaml")
+    path = None if sensors.visual else packaged_config(
+        "fusion/gnss_imu_smoother.yaml" if estimator == "smoother" else "fusion/gnss_imu.yaml")
     return load_fusion_config(path, overrides=over)
 
 
