@@ -473,6 +473,7 @@ class Run:
     sigint_on: str | None = None  # a real SIGINT once this glob exists under out ...
     sigint_delay_s: float = 0.0  # ... and this many seconds have passed
     alongside: list[str] | None = None  # a first run into out; this one starts once it holds the lock
+    # (the first pauses after 300 log messages until this one has exited)
     then: list[str] | None = None  # a follow-up run into out (after a kill): must succeed, whole
     check: Callable[[Path], list[str]] | None = None  # extra problems found after the run
     unchanged: tuple[Path, ...] = ()  # files the run must not change
@@ -519,13 +520,22 @@ HOOKS = textwrap.dedent('''
         os.kill(os.getpid(), signal.SIGKILL if action == "kill" else signal.SIGINT)
 
     for stage in stages:
-        if stage.startswith("processing"):  # after N log messages
+        if stage.startswith(("processing", "hold")):  # after N log messages: the signal, or
+            # (hold:N:PATH) a pause until PATH exists (at most 300 s), the output folder held
+            import time
             from da4ad.io.reader import LogReader
-            n, real = int(stage.split(":")[1]), LogReader.messages
-            def messages(self, *a, _n=n, _real=real, **k):
+            parts = stage.split(":", 2)
+            n, real = int(parts[1]), LogReader.messages
+            def act(_parts=parts):
+                if _parts[0] == "processing":
+                    return hit()
+                t0 = time.monotonic()
+                while not os.path.exists(_parts[2]) and time.monotonic() - t0 < 300:
+                    time.sleep(0.05)
+            def messages(self, *a, _n=n, _real=real, _act=act, **k):
                 for i, item in enumerate(_real(self, *a, **k)):
                     if i == _n:
-                        hit()
+                        _act()
                     yield item
             LogReader.messages = messages
         elif stage == "closing":  # the log processed, the Foxglove file closing
@@ -625,10 +635,13 @@ def kill_running() -> None:
 class Launch:
     """One child process of a case, its stdout/stderr in files of the case folder."""
 
-    def __init__(self, run: Run, argv: list[str], case_dir: Path, tag: str, plain: bool = False) -> None:
+    def __init__(self, run: Run, argv: list[str], case_dir: Path, tag: str, plain: bool = False,
+                 stage: str | None = None) -> None:
+        """``plain``: without the case's stage hooks and limits; ``stage``: these hooks instead."""
         cmd = [PY, "-m", "da4ad.cli", *argv]
-        if run.stage and not plain:
-            cmd = [PY, str(case_dir.parent.parent / "hook_run.py"), run.stage, run.action, *argv]
+        stages = stage or (None if plain else run.stage)
+        if stages:
+            cmd = [PY, str(case_dir.parent.parent / "hook_run.py"), stages, run.action, *argv]
         drop_dac = run.modes_bind and not plain and os.geteuid() == 0
         fsize = 0 if plain or not run.fsize else run.fsize
         if fsize or drop_dac:
@@ -923,8 +936,9 @@ def run_case(case: Case, world: World, work: Path, timeout_s: float) -> Row:
     unchanged = {p: sha(p) for p in run.unchanged if p.exists()}
     problems: list[str] = []
     first: Launch | None = None
+    release = case_dir / "release_first"  # the first run holds its folder until this exists
     if run.alongside is not None:
-        first = Launch(run, run.alongside, case_dir, "first", plain=True)
+        first = Launch(run, run.alongside, case_dir, "first", plain=True, stage=f"hold:300:{release}")
         lock = (run.out or case_dir) / LOCK
         deadline = time.perf_counter() + timeout_s
         while not (lock.exists() and lock.stat().st_size > 0):
@@ -944,6 +958,7 @@ def run_case(case: Case, world: World, work: Path, timeout_s: float) -> Row:
             time.sleep(0.02)
     proc = launch.wait(timeout_s)
     if first is not None:
+        release.touch()
         p1 = first.wait(timeout_s)
         if p1.rc != 0 or "Traceback" in p1.stderr:
             problems.append(f"the first run exited {p1.rc}: {' / '.join(message_lines(p1.stderr)[-2:])[:200]}")
