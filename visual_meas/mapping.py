@@ -348,8 +348,18 @@ def _write_map_file(frames: Iterable[MapInputFrame], conf: MappingConfig, out: P
     if conf.sift:
         from .baseline import SiftBaseline
         sift = SiftBaseline({"max_map_features": conf.sift_features})
-    route_m, last_xy, n = 0.0, None, 0
     bar = tqdm(desc=f"build-map {out.name}", unit="frame", disable=not progress, leave=False)
+    try:
+        _fill_map(frames, conf, out, tmp, lfe, device, meta, sift, bar, t0, source)
+    except MapError as err:  # name the map the user asked for, not its temporary file
+        raise MapError(str(err).replace(str(tmp), str(out))) from None
+
+
+def _fill_map(frames: Iterable[MapInputFrame], conf: MappingConfig, out: Path, tmp: Path, lfe: LFE,
+              device: torch.device | str, meta: dict, sift: "SiftBaseline | None", bar: tqdm,
+              t0: float, source: str) -> None:
+    """The map's frames and meta into the new database at ``tmp`` (see _write_map_file)."""
+    route_m, last_xy, n = 0.0, None, 0
     with MapDB.create(tmp, meta) as db:
         for idx, fr in enumerate(frames):
             with torch.inference_mode():
