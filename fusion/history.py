@@ -293,11 +293,7 @@ class ImuIntake:
         self._stale = 0
         gap = t - newest
         if gap > self.max_jump_ns:
-            diag.time_jumps += 1
-            log_event(diag, "time_jump", f"{self.name}: clock jumped {gap * 1e-9:.3f} s forward "
-                      f"at {t} ns (time.max_time_jump_s): reset", logging.WARNING)
-            self.reset()
-            return [Intake(Verdict.JUMP, t, reading)]
+            return self._jump(t, reading, gap, "forward", diag)
         scale = 1.0
         if gap > self.max_gap_ns:
             diag.imu_gaps += 1
@@ -382,11 +378,7 @@ class ImuIntake:
         self._stale = 0
         step = newest - t
         if step > self.max_jump_ns:
-            diag.time_jumps += 1
-            log_event(diag, "time_jump", f"{self.name}: clock stepped {step * 1e-9:.3f} s back "
-                      f"at {t} ns (beyond time.max_time_jump_s): reset", logging.WARNING)
-            self.reset()
-            return [Intake(Verdict.JUMP, t, reading)]
+            return self._jump(t, reading, step, "back", diag)
         # time cannot go back: the driver's clock stepped. Re-time the stream so that it goes
         # on one sample period after the newest sample (the samples meant to continue it).
         times = log.times
@@ -398,6 +390,15 @@ class ImuIntake:
                   f"{t} ns: the stamps from here on are re-timed by +{shift * 1e-9:.3f} s",
                   logging.WARNING)
         return [Intake(Verdict.APPEND, t + shift, reading)]
+
+    def _jump(self, t: int, reading: list[float], size_ns: int, way: str,
+              diag: Any) -> list[Intake]:
+        """A jump beyond time.max_time_jump_s: counted, logged, a new timeline (reset)."""
+        diag.time_jumps += 1
+        log_event(diag, "time_jump", f"{self.name}: clock jumped {size_ns * 1e-9:.3f} s {way} "
+                  f"at {t} ns (beyond time.max_time_jump_s): reset", logging.WARNING)
+        self.reset()
+        return [Intake(Verdict.JUMP, t, reading)]
 
     def check_batch(self, log: ImuLog, stamps: np.ndarray, readings: np.ndarray, diag: Any,
                     receive_ns: np.ndarray | None = None) -> bool:
