@@ -3,8 +3,8 @@
 ``LogReader(path).messages(topics, start_ns, end_ns)`` yields ``(topic, record)`` in log-time
 order, one chunk (about 1 MiB) in memory at a time, decoding only the topics asked for. Records:
 ImuSample, CameraFrame, CameraInfo, LidarScan, GnssFix, PoseStamped, StaticTransform and
-:class:`~da4ad.io.ros_convert.Diagnostic`, from ROS 2 (ros2msg/cdr) or Foxglove (protobuf)
-channels, the decoder chosen by schema name and encoding (see :mod:`da4ad.io.ros_convert` for the
+:class:`~da4ad.io.codec_base.Diagnostic`, from ROS 2 (ros2msg/cdr) or Foxglove (protobuf)
+channels, the decoder chosen by schema name and encoding (see :mod:`da4ad.io.codecs` for the
 conventions: header stamps, camera names from ``camera_<name>`` frame ids, twist frames).
 
 The MCAP container is read by the ``mcap`` library (1.6) where the file is indexed: its seeking
@@ -50,7 +50,8 @@ from mcap.records import (Channel, Footer, McapRecord, Message, MessageIndex, Me
 from mcap.stream_reader import MAGIC_SIZE, CRCValidationError, StreamReader, read_magic
 from mcap.summary import Summary
 
-from . import ros_convert as C
+from . import codec_base as B
+from . import codecs as C
 from . import salvage as SV
 from .errors import Da4adError, LogError, SchemaError
 from .geodesy import DATUM_METADATA, Datum
@@ -61,7 +62,7 @@ log = logging.getLogger(__name__)
 
 MAGIC = b"\x89MCAP0\r\n"
 _COMPRESSIONS = SV.COMPRESSIONS  # mcap 1.6 reads any other name as uncompressed
-_TF_DECODERS = (C.decode_tf, C.decode_fox_frame_transform, C.decode_fox_frame_transforms)
+_TF_DECODERS = C.TF_DECODERS
 Damage = SV.Damage
 
 
@@ -114,7 +115,7 @@ class TopicInfo:
         """Mean rate (count - 1) / span; 0.0 with fewer than two messages or a zero span."""
         if self.message_count < 2 or self.first_ns is None or self.last_ns is None:
             return 0.0
-        span = (self.last_ns - self.first_ns) / C.NS
+        span = (self.last_ns - self.first_ns) / B.NS
         return (self.message_count - 1) / span if span > 0 else 0.0
 
 
@@ -137,7 +138,7 @@ class LogInfo:
     def duration_s(self) -> float:
         if self.start_ns is None or self.end_ns is None:
             return 0.0
-        return (self.end_ns - self.start_ns) / C.NS
+        return (self.end_ns - self.start_ns) / B.NS
 
     @property
     def writer_complete(self) -> bool | None:
@@ -192,7 +193,7 @@ def damage_summary(faults: list[Damage]) -> str:
 def format_info(info: LogInfo) -> str:
     """Human-readable summary: file, size, span, completeness, one line per topic, metadata."""
     def t(ns: int | None) -> str:
-        return "-" if ns is None else f"{ns / C.NS:.3f}"
+        return "-" if ns is None else f"{ns / B.NS:.3f}"
 
     damage = info.damage_summary
     if damage:
@@ -672,7 +673,7 @@ class LogReader:
             {cid: (dec, True) for cid, (dec, _) in plan.items()}, ctx, counting=False)
 
     def _plan(self, chans: list[_Chan], wanted_topics: set[str] | None
-              ) -> dict[int, tuple[C.Decoder, _Chan]]:
+              ) -> dict[int, tuple[B.Decoder, _Chan]]:
         """channel id -> (decoder, channel) for the requested topics; raises for missing topics
         and unknown schemas on requested topics."""
         by_topic: dict[str, list[_Chan]] = {}
@@ -683,7 +684,7 @@ class LogReader:
             if missing:
                 raise LogError(f"{self.path}: topic(s) {', '.join(missing)} not in the log "
                                f"(it has: {', '.join(sorted(by_topic)) or 'none'})")
-        plan: dict[int, tuple[C.Decoder, _Chan]] = {}
+        plan: dict[int, tuple[B.Decoder, _Chan]] = {}
         skipped = []
         for ch in chans:
             if wanted_topics is not None and ch.topic not in wanted_topics:
@@ -700,7 +701,7 @@ class LogReader:
                         ", ".join(skipped))
         return plan
 
-    def _decoder(self, ch: _Chan) -> C.Decoder | None:
+    def _decoder(self, ch: _Chan) -> B.Decoder | None:
         return C.decoder_for(ch.topic, ch.schema_name, ch.schema_encoding, ch.message_encoding,
                              ch.schema_data, str(self.path))
 
@@ -710,10 +711,10 @@ class LogReader:
                            f"{ch.schema_encoding or '-'}, message encoding "
                            f"{ch.message_encoding or '-'}); cannot decode it")
 
-    def _context(self, schema_names: set[str]) -> C.DecodeContext:
+    def _context(self, schema_names: set[str]) -> B.DecodeContext:
         """A fresh decode context; static transforms and camera infos preloaded when the
         requested channels need them (CameraInfo extrinsics, CameraFrame.info)."""
-        ctx = C.DecodeContext(str(self.path), self.datum)
+        ctx = B.DecodeContext(str(self.path), self.datum)
         if schema_names & (C.IMAGE_SCHEMAS | C.CAMERA_INFO_SCHEMAS):
             for tf in self.static_transforms():
                 ctx.add_transform(tf)
@@ -722,7 +723,7 @@ class LogReader:
         return ctx
 
     def _decode_stream(self, raw: Iterable[tuple[int, _Chan, bytes]],
-                       decoders: dict[int, tuple[C.Decoder, bool]], ctx: C.DecodeContext,
+                       decoders: dict[int, tuple[B.Decoder, bool]], ctx: B.DecodeContext,
                        counting: bool) -> Iterator[tuple[str, Any]]:
         """Decode raw messages into (topic, record); decode errors -> LogError (recover: skip).
 
@@ -763,8 +764,8 @@ class LogReader:
     def _messages_linear(self, wanted_topics: set[str] | None, start_ns: int | None,
                          end_ns: int | None) -> Iterator[tuple[str, Any]]:
         """A finished file without a summary: file order, channels resolved as they appear."""
-        decoders: dict[int, tuple[C.Decoder, bool]] = {}
-        ctx = C.DecodeContext(str(self.path), self.datum)
+        decoders: dict[int, tuple[B.Decoder, bool]] = {}
+        ctx = B.DecodeContext(str(self.path), self.datum)
         seen: set[str] = set()
         yield from self._decode_stream(
             self._scan(None, start_ns, end_ns, on_channel=lambda ch: self._linear_channel(
@@ -774,7 +775,7 @@ class LogReader:
                            "not in the log")
 
     def _linear_channel(self, ch: _Chan, wanted_topics: set[str] | None,
-                        decoders: dict[int, tuple[C.Decoder, bool]], seen: set[str]) -> None:
+                        decoders: dict[int, tuple[B.Decoder, bool]], seen: set[str]) -> None:
         """Register a channel met by a linear scan. Static transforms and camera infos are
         always decoded (not emitted unless asked for): a linear scan has no index to preload
         them, and our writer puts them before the images."""
@@ -799,9 +800,9 @@ class LogReader:
         self.recovered_messages = 0
         self.skipped_messages = 0
         self.recovery_note = ""
-        decoders: dict[int, tuple[C.Decoder, bool]] = {}
+        decoders: dict[int, tuple[B.Decoder, bool]] = {}
         seen_topics: set[str] = set()
-        ctx = C.DecodeContext(str(self.path), self.datum)
+        ctx = B.DecodeContext(str(self.path), self.datum)
         yield from self._decode_stream(
             self._scan(None, start_ns, end_ns, on_channel=lambda ch: self._linear_channel(
                 ch, wanted_topics, decoders, seen_topics), resync=True),
@@ -891,7 +892,7 @@ class LogReader:
         """camera name -> its first CameraInfo (T_body_camera from /tf_static)."""
         if self._camera_infos is not None:
             return dict(self._camera_infos)
-        ctx = C.DecodeContext(str(self.path), None)
+        ctx = B.DecodeContext(str(self.path), None)
         for tf in self.static_transforms():
             ctx.add_transform(tf)
         infos: dict[str, CameraInfo] = {}
@@ -917,14 +918,14 @@ class LogReader:
         return chans
 
     def _raw_records(self, select: Callable[[_Chan], bool],
-                     ctx: C.DecodeContext | None = None) -> Iterator[tuple[str, Any]]:
+                     ctx: B.DecodeContext | None = None) -> Iterator[tuple[str, Any]]:
         """Decoded records of the channels ``select`` picks, time-ordered when indexed, in file
         order otherwise (recover mode stops quietly at damage)."""
-        ctx = ctx or C.DecodeContext(str(self.path), None)
+        ctx = ctx or B.DecodeContext(str(self.path), None)
         index = self._index if not self.recover else None
         if index is not None and not index.summary.chunk_indexes:
             index = None  # an unchunked file: only a scan finds its messages
-        decoders: dict[int, tuple[C.Decoder, bool]] = {}
+        decoders: dict[int, tuple[B.Decoder, bool]] = {}
         if index is not None:
             chans = {c.id: c for c in index.channels.values() if select(c)}
             decoders = {cid: (dec, True) for cid, c in chans.items()
@@ -1101,7 +1102,7 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         try:
             sec, _, frac = parts[0].partition(".")
             frac = (frac + "000000000")[:9]
-            stamps.append(int(sec) * C.NS + int(frac))
+            stamps.append(int(sec) * B.NS + int(frac))
             rows.append([float(v) for v in parts[1:]])
         except ValueError:
             raise LogError(f"{path}:{lineno}: not a number in {line!r}") from None

@@ -36,7 +36,8 @@ import numpy as np
 from google.protobuf.message import Message as ProtobufMessage
 from mcap.writer import CompressionType, Writer as McapWriter
 
-from . import ros_convert as C
+from . import codec_base as B
+from . import ros2_codec as C
 from . import schemas as S
 from .errors import InputError, LogError, OutputError
 from .geodesy import DATUM_METADATA, Datum, enu_to_geodetic
@@ -233,7 +234,7 @@ class LogWriter(_McapFile):
                log_time_ns: int | None = None) -> None:
         self._check_open(f"write to {topic}")
         data = encode()  # encode first: bad input leaves the file untouched
-        log_time = stamp_ns if log_time_ns is None else C.check_stamp(log_time_ns, f"{topic} log time")
+        log_time = stamp_ns if log_time_ns is None else B.check_stamp(log_time_ns, f"{topic} log time")
         self._add(lambda: self._channel(topic, typename, S.SCHEMA_ENCODING_ROS2,
                                         S.MESSAGE_ENCODING_CDR,
                                         lambda: S.ros2_msgdef(typename).encode()),
@@ -263,11 +264,11 @@ class LogWriter(_McapFile):
         self._write(topic, S.CAMERA_INFO, int(stamp_ns),
                     lambda: C.encode_camera_info(info, stamp_ns))
         if publish_tf:
-            key = (C.BODY_FRAME, info.frame_id)
+            key = (B.BODY_FRAME, info.frame_id)
             T = np.asarray(info.T_body_camera, dtype=np.float64)
             done = self._static_written.get(key)
             if done is None or not np.array_equal(done, T):
-                self.write_tf_static([StaticTransform(C.BODY_FRAME, info.frame_id, T,
+                self.write_tf_static([StaticTransform(B.BODY_FRAME, info.frame_id, T,
                                                       int(stamp_ns))], stamp_ns=int(stamp_ns))
 
     def write_lidar(self, topic: str, scan: LidarScan) -> None:
@@ -285,7 +286,7 @@ class LogWriter(_McapFile):
                     raise InputError(f"write_gnss {topic}: GnssFix has no latitude/longitude "
                                      "and the LogWriter has no datum to convert its ENU "
                                      "position")
-                p = C.as_vector(fix.position, 3, f"write_gnss {topic}: GnssFix.position")
+                p = B.as_vector(fix.position, 3, f"write_gnss {topic}: GnssFix.position")
                 lat, lon, alt = (float(v) for v in enu_to_geodetic(p, self.datum))
             return C.encode_navsatfix(fix, lat, lon, alt)
         self._write(topic, S.NAV_SAT_FIX, int(fix.stamp_ns), encode)
@@ -293,7 +294,7 @@ class LogWriter(_McapFile):
     def write_odometry(self, topic: str, pose: PoseStamped,
                        twist_covariance: np.ndarray | None = None) -> None:
         """nav_msgs/Odometry: pose, 6x6 pose covariance (None -> zeros, "unknown"), twist
-        (absent -> zeros) and optional 6x6 twist covariance (see ros_convert.encode_odometry)."""
+        (absent -> zeros) and optional 6x6 twist covariance (see ros2_codec.encode_odometry)."""
         self._write(topic, S.ODOMETRY, int(pose.stamp_ns),
                     lambda: C.encode_odometry(pose, twist_covariance))
 
@@ -316,7 +317,7 @@ class LogWriter(_McapFile):
         if not transforms:
             raise InputError(f"{self.path}: write_tf_static needs at least one transform")
         log_time = max(int(t.stamp_ns) for t in transforms) if stamp_ns is None else stamp_ns
-        C.check_stamp(log_time, "write_tf_static")
+        B.check_stamp(log_time, "write_tf_static")
         self._write(TF_STATIC_TOPIC, S.TF_MESSAGE, int(log_time),
                     lambda: C.encode_tf(list(transforms)))
         for t in transforms:
@@ -349,7 +350,7 @@ class FoxgloveWriter(_McapFile):
         if not isinstance(message, ProtobufMessage):
             raise InputError(f"{self.path}: {topic}: expected a protobuf message, got "
                              f"{type(message).__name__}")
-        log_time = C.check_stamp(stamp_ns, f"{topic} message")
+        log_time = B.check_stamp(stamp_ns, f"{topic} message")
         data = message.SerializeToString()
         cls = type(message)
         self._add(lambda: self._channel(topic, cls.DESCRIPTOR.full_name, S.ENCODING_PROTOBUF,
@@ -363,11 +364,11 @@ class FoxgloveWriter(_McapFile):
 def format_tum_line(stamp_ns: int, position: np.ndarray, orientation: np.ndarray) -> str:
     """``t x y z qx qy qz qw``: t in seconds with exactly 9 decimals (integer arithmetic, no
     float rounding), the rest with 9 decimals (m, unit quaternion x y z w)."""
-    stamp = C.check_stamp(stamp_ns, "TUM line")
-    p = C.as_vector(position, 3, "TUM position")
-    q = C.as_vector(orientation, 4, "TUM orientation")
+    stamp = B.check_stamp(stamp_ns, "TUM line")
+    p = B.as_vector(position, 3, "TUM position")
+    q = B.as_vector(orientation, 4, "TUM orientation")
     nums = " ".join(f"{v:.9f}" for v in (*p, *q))
-    return f"{stamp // C.NS}.{stamp % C.NS:09d} {nums}\n"
+    return f"{stamp // B.NS}.{stamp % B.NS:09d} {nums}\n"
 
 
 class TumWriter:

@@ -17,7 +17,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from da4ad.io.reader import LogReader
 from da4ad.io.records import ImuSample
-from da4ad.io.ros_convert import encode_imu
+from da4ad.io.ros2_codec import encode_imu
 from da4ad.pipeline import load_replay_config
 from da4ad.replay import FUSED_TOPIC, VISUAL_TOPIC, main as replay
 from da4ad.sim.config import load_sim_config

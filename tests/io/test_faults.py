@@ -15,7 +15,7 @@ from da4ad.io import schemas as S
 from da4ad.io.errors import LogError, SchemaError
 from da4ad.io.reader import LogReader, format_info
 from da4ad.io.records import DecodeFailure, ImuSample
-from da4ad.io.ros_convert import encode_imu
+from da4ad.io.ros2_codec import encode_imu
 from da4ad.io.writer import LogWriter
 
 N = 600  # IMU messages in ~4 KiB chunks: about 12 chunks

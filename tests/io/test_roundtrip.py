@@ -12,7 +12,7 @@ from da4ad.io.geodesy import Datum, enu_to_geodetic, geodetic_to_enu
 from da4ad.io.reader import LogReader, format_info
 from da4ad.io.records import (CameraFrame, GnssFix, ImuSample, LidarScan, PoseStamped,
                               StaticTransform, CameraInfo)
-from da4ad.io.ros_convert import Diagnostic
+from da4ad.io.codec_base import Diagnostic
 from da4ad.io.writer import LogWriter
 
 
@@ -266,7 +266,7 @@ def test_files_without_summary_are_read_by_a_scan(tmp_path, h, chunked) -> None:
     """Other writers may leave out the summary (or chunking): read in file order by a scan."""
     from mcap.writer import IndexType, Writer
 
-    from da4ad.io.ros_convert import encode_imu
+    from da4ad.io.ros2_codec import encode_imu
     path = tmp_path / "nosummary.mcap"
     with open(path, "wb") as f:
         w = Writer(f, use_chunking=chunked, index_types=IndexType.NONE, repeat_schemas=False,
@@ -303,10 +303,11 @@ def test_other_chunk_compressions(tmp_path, h, compression) -> None:
 def test_fast_cdr_paths_agree_with_rosbags(frame) -> None:
     """The struct encoders/decoders of Imu and Odometry against rosbags' generated CDR, for
     frame ids of every alignment."""
-    from da4ad.io import ros_convert as C
+    from da4ad.io import ros2_codec as C
+    from da4ad.io.codec_base import DecodeContext
 
     store = S.typestore()
-    ctx = C.DecodeContext("test")
+    ctx = DecodeContext("test")
     rng = np.random.default_rng(len(frame))
     s = ImuSample(1_234_567_890_123, rng.normal(size=3), rng.normal(size=3), frame)
     raw = C.encode_imu(s, 0.5, 0.25)
@@ -345,7 +346,7 @@ def test_fast_cdr_paths_agree_with_rosbags(frame) -> None:
 
 
 def test_quat_rotate_matches_scipy() -> None:
-    from da4ad.io.ros_convert import quat_rotate
+    from da4ad.io.codec_base import quat_rotate
 
     rng = np.random.default_rng(2)
     rots = Rotation.random(200, random_state=3)

@@ -1,112 +1,45 @@
-"""Typed records <-> message bytes: ROS 2 CDR (write and read) and Foxglove protobuf (read).
+"""Typed records <-> ROS 2 messages (CDR): one encoder per type we write, one decoder per
+schema we read.
 
-One encoder per ROS 2 type we write and one decoder per schema we read. Encoders and decoders
-are plain functions; the decoders get a :class:`DecodeContext` holding what a single message
-cannot know by itself (the log's datum for GNSS, the static transforms for camera extrinsics,
-the latest CameraInfo per camera for CameraFrame.info).
+Encoders and decoders are plain functions; the decoders get a
+:class:`~da4ad.io.codec_base.DecodeContext` holding what a single message cannot know by itself
+(the log's datum for GNSS, the static transforms for camera extrinsics, the latest CameraInfo per
+camera for CameraFrame.info).
 
 Hot paths: ``sensor_msgs/msg/Imu`` and ``nav_msgs/msg/Odometry`` are encoded and decoded with
 ``struct`` directly (fixed layout after the strings, little-endian CDR); every other type goes
 through rosbags' generated CDR (de)serializers. The fast decoders check the exact byte length and
 fall back to rosbags on anything unexpected (big-endian CDR, trailing data).
 
-Conventions at the ROS boundary:
-- Header stamp = record ``stamp_ns`` (int ns); on reading, a zero header stamp is replaced by the
-  MCAP log time (foreign drivers leave stamps empty) except for transforms.
+Conventions at the ROS boundary (and those of :mod:`da4ad.io.codec_base`):
 - Cameras: frames are written with ``header.frame_id = CameraInfo.frame_id`` (by default
-  ``camera_<name>``); on reading, the camera name is the frame_id without its ``camera_`` prefix
-  (the whole frame_id when it has none). ``T_body_camera`` is not part of
-  ``sensor_msgs/CameraInfo``: it travels on ``/tf_static`` (``base_link`` -> camera frame) and the
-  reader resolves it from there (NaN (4, 4) with a warning when the tree lacks it).
+  ``camera_<name>``). ``T_body_camera`` is not part of ``sensor_msgs/CameraInfo``: it travels on
+  ``/tf_static`` (``base_link`` -> camera frame) and the reader resolves it from there (NaN (4, 4)
+  with a warning when the tree lacks it).
 - Odometry: ROS gives the twist in ``child_frame_id``; our PoseStamped keeps linear velocity in
   ``frame_id`` (world), so the writer rotates it into the body and the reader rotates it back.
-- Covariances: an all-zero ROS covariance means "unknown" and reads back as None; an unknown
-  NavSatFix covariance (type 0) reads back as NaN (3, 3).
+- Covariances: an all-zero ROS covariance means "unknown" and reads back as None.
 """
 
 from __future__ import annotations
 
-import logging
 import struct
-from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .errors import InputError, LogError, SchemaError
-from .geodesy import Datum, geodetic_to_enu
+from . import schemas as S
+from .codec_base import (BODY_FRAME, CAMERA_PREFIX, NS, DecodeContext, Decoder, Diagnostic,
+                         as_rigid, as_unit_quaternion, as_vector, camera_frame,
+                         camera_name_from_frame, check_stamp, decode_image_bytes, gnss_record,
+                         quat_rotate, stamp_or_log_time, transform_matrix)
+from .errors import InputError
 from .records import (CameraFrame, CameraInfo, GnssFix, ImuSample, LidarScan, PoseStamped,
                       StaticTransform)
-from . import schemas as S
 
-log = logging.getLogger(__name__)
-
-NS = 1_000_000_000
-MAX_STAMP_NS = (2**31) * NS - 1  # builtin_interfaces/Time.sec is int32
-WORLD_FRAME = "map"
-BODY_FRAME = "base_link"
-CAMERA_PREFIX = "camera_"
 _CDR_LE = b"\x00\x01\x00\x00"  # encapsulation header: CDR, little-endian, no options
-
-
-@dataclass(frozen=True, slots=True)
-class Diagnostic:
-    """One diagnostic_msgs/DiagnosticStatus. level: 0 OK, 1 WARN, 2 ERROR, 3 STALE."""
-
-    stamp_ns: int
-    name: str
-    level: int
-    message: str
-    values: dict[str, str]
-    hardware_id: str = ""
-
-
-# --------------------------------------------------------------------------- small helpers
-
-def check_stamp(stamp_ns: int, what: str) -> int:
-    """An int ns stamp that ROS Time and MCAP log time can both hold, else InputError."""
-    if isinstance(stamp_ns, (bool, float)) or not isinstance(stamp_ns, (int, np.integer)):
-        raise InputError(f"{what}: stamp_ns must be an int (ns), got {type(stamp_ns).__name__}")
-    value = int(stamp_ns)
-    if not 0 <= value <= MAX_STAMP_NS:
-        raise InputError(f"{what}: stamp_ns must be in [0, {MAX_STAMP_NS}] ns, got {value}")
-    return value
-
-
-def as_vector(value: Any, n: int, what: str, dtype: Any = np.float64) -> np.ndarray:
-    """``value`` as a flat (n,) array of ``dtype``, else InputError naming ``what``."""
-    try:
-        arr = np.asarray(value, dtype=dtype)
-    except (TypeError, ValueError):
-        raise InputError(f"{what}: expected {n} numbers, got {type(value).__name__}") from None
-    if arr.size != n:
-        raise InputError(f"{what}: expected {n} values, got shape {arr.shape}")
-    return arr.reshape(n)
-
-
-def as_unit_quaternion(q: Any, what: str) -> np.ndarray:
-    """(4,) quaternion (x, y, z, w) of norm 1 within 1e-6, else InputError. Not renormalized,
-    so it round-trips bit for bit."""
-    arr = as_vector(q, 4, what)
-    norm = float(np.linalg.norm(arr))
-    if not abs(norm - 1.0) < 1e-6:
-        raise InputError(f"{what}: expected a unit quaternion (x, y, z, w), norm is {norm:.6g}")
-    return arr
-
-
-def as_rigid(T: Any, what: str) -> np.ndarray:
-    """(4, 4) rigid transform (orthonormal rotation, det +1, last row 0 0 0 1), else InputError."""
-    arr = np.asarray(T, dtype=np.float64)
-    if arr.shape != (4, 4):
-        raise InputError(f"{what}: expected a (4, 4) transform, got shape {arr.shape}")
-    R = arr[:3, :3]
-    if (not np.all(np.isfinite(arr)) or not np.allclose(arr[3], [0, 0, 0, 1], atol=1e-9)
-            or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0):
-        raise InputError(f"{what}: not a rigid transform (rotation must be orthonormal with "
-                         "det +1, last row 0 0 0 1)")
-    return arr
 
 
 def _stamp_pair(stamp_ns: int) -> tuple[int, int]:
@@ -143,48 +76,7 @@ def _cdr_string(text: str, what: str) -> bytes:
     return raw + b"\x00"
 
 
-def transform_matrix(translation: np.ndarray, quaternion_xyzw: np.ndarray) -> np.ndarray:
-    """(4, 4) T from a translation (3,) m and a quaternion (x, y, z, w)."""
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(quaternion_xyzw).as_matrix()
-    T[:3, 3] = translation
-    return T
-
-
-def quat_rotate(q: np.ndarray, v: np.ndarray, inverse: bool = False) -> np.ndarray:
-    """Rotate v (3,) by the quaternion q (x, y, z, w) (normalized here), or by its inverse.
-
-    The same as ``Rotation.from_quat(q).apply(v)`` (tested to 1e-15), written out on floats
-    because scipy's per-call overhead (about 24 us) dominated Odometry encoding and decoding at
-    100+ Hz; a zero quaternion (no orientation) leaves v unchanged.
-    """
-    x, y, z, w = (float(c) for c in q)
-    n = (x * x + y * y + z * z + w * w) ** 0.5
-    vx, vy, vz = (float(c) for c in v)
-    if n == 0.0:
-        return np.array([vx, vy, vz])
-    x, y, z, w = x / n, y / n, z / n, w / n
-    if inverse:
-        x, y, z = -x, -y, -z
-    # v' = v + w t + u x t with t = 2 u x v (u the vector part)
-    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
-    return np.array([vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz),
-                     vz + w * tz + (x * ty - y * tx)])
-
-
-def camera_name_from_frame(frame_id: str) -> str:
-    """``camera_front`` -> ``front``; a frame id without the prefix is the name itself."""
-    return frame_id[len(CAMERA_PREFIX):] if frame_id.startswith(CAMERA_PREFIX) else frame_id
-
-
 # --------------------------------------------------------------------------- encoders (write)
-
-@dataclass(frozen=True, slots=True)
-class _FastLayout:
-    """struct layout of a CDR message: fixed numbers after one or two header strings."""
-
-    pack: Callable[..., bytes]
-    size: int
 
 
 def _imu_struct(frame: bytes) -> struct.Struct:
@@ -429,61 +321,9 @@ def encode_diagnostics(stamp_ns: int, name: str, level: int, message: str,
 
 # --------------------------------------------------------------------------- decoders (read)
 
-@dataclass(slots=True)
-class DecodeContext:
-    """What decoding needs beyond one message. ``static``: (parent, child) -> StaticTransform;
-    ``camera_infos``: camera name -> latest CameraInfo; ``datum``: ENU origin or None."""
-
-    source: str
-    datum: Datum | None = None
-    static: dict[tuple[str, str], StaticTransform] = field(default_factory=dict)
-    camera_infos: dict[str, CameraInfo] = field(default_factory=dict)
-    _warned: set[str] = field(default_factory=set)
-
-    def warn_once(self, key: str, text: str) -> None:
-        if key not in self._warned:
-            self._warned.add(key)
-            log.warning("%s: %s", self.source, text)
-
-    def add_transform(self, tf: StaticTransform) -> None:
-        self.static[(tf.parent, tf.child)] = tf
-
-    def lookup(self, target: str, source: str) -> np.ndarray | None:
-        """T_target_source (4, 4) through the static tree (edges usable both ways), or None."""
-        if target == source:
-            return np.eye(4)
-        edges: dict[str, list[tuple[str, np.ndarray]]] = {}
-        for (parent, child), tf in self.static.items():
-            edges.setdefault(parent, []).append((child, tf.T_parent_child))
-            edges.setdefault(child, []).append((parent, np.linalg.inv(tf.T_parent_child)))
-        # breadth-first from target; T accumulates T_target_node
-        frontier: list[tuple[str, np.ndarray]] = [(target, np.eye(4))]
-        seen = {target}
-        while frontier:
-            nxt = []
-            for node, T in frontier:
-                for other, T_node_other in edges.get(node, []):
-                    if other in seen:
-                        continue
-                    T_other = T @ T_node_other
-                    if other == source:
-                        return T_other
-                    seen.add(other)
-                    nxt.append((other, T_other))
-            frontier = nxt
-        return None
-
-
-Decoder = Callable[[bytes, int, DecodeContext], Any]
-
-
-def _stamp_ns(sec: int, nsec: int, log_time: int) -> int:
-    stamp = int(sec) * NS + int(nsec)
-    return stamp if stamp != 0 else log_time
-
 
 def _header_stamp(header: Any, log_time: int) -> int:
-    return _stamp_ns(header.stamp.sec, header.stamp.nanosec, log_time)
+    return stamp_or_log_time(header.stamp.sec, header.stamp.nanosec, log_time)
 
 
 def _deserialize(data: bytes, typename: str) -> Any:
@@ -507,7 +347,7 @@ def decode_imu(data: bytes, log_time: int, ctx: DecodeContext) -> ImuSample:
         start = 4 + end + (-end) % 8
         if slen >= 1 and start + 296 <= len(data) <= start + 299 and data[15 + slen] == 0:
             vals = np.frombuffer(data, "<f8", 37, start)
-            return ImuSample(_stamp_ns(sec, nsec, log_time), vals[13:16].copy(),
+            return ImuSample(stamp_or_log_time(sec, nsec, log_time), vals[13:16].copy(),
                              vals[25:28].copy(), data[16:15 + slen].decode("utf-8"), log_time)
     msg = _deserialize(data, S.IMU)
     w, a = msg.angular_velocity, msg.linear_acceleration
@@ -535,7 +375,7 @@ def decode_odometry(data: bytes, log_time: int, ctx: DecodeContext) -> PoseStamp
             if (clen >= 1 and start + 680 <= len(data) <= start + 683
                     and data[15 + slen] == 0 and data[o2 + 3 + clen] == 0):
                 vals = np.frombuffer(data, "<f8", 85, start)
-                return _odometry_record(_stamp_ns(sec, nsec, log_time),
+                return _odometry_record(stamp_or_log_time(sec, nsec, log_time),
                                         data[16:15 + slen].decode("utf-8"),
                                         data[o2 + 4:o2 + 3 + clen].decode("utf-8"), vals)
     msg = _deserialize(data, S.ODOMETRY)
@@ -556,25 +396,11 @@ def decode_pose_with_covariance(data: bytes, log_time: int, ctx: DecodeContext) 
                        covariance=_covariance6(msg.pose.covariance))
 
 
-def _decode_image_bytes(buf: np.ndarray | bytes, what: str) -> np.ndarray:
-    arr = np.frombuffer(buf, dtype=np.uint8) if isinstance(buf, (bytes, bytearray)) else buf
-    bgr = cv2.imdecode(np.ascontiguousarray(arr, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"{what}: OpenCV cannot decode the image data ({arr.size} bytes)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
-def _camera_frame(stamp: int, frame_id: str, image: np.ndarray,
-                  ctx: DecodeContext, encoding: str = "") -> CameraFrame:
-    name = camera_name_from_frame(frame_id)
-    return CameraFrame(stamp, name, image, ctx.camera_infos.get(name), encoding)
-
-
 def decode_compressed_image(data: bytes, log_time: int, ctx: DecodeContext) -> CameraFrame:
     """sensor_msgs/CompressedImage -> CameraFrame with an RGB uint8 (H, W, 3) image."""
     msg = _deserialize(data, S.COMPRESSED_IMAGE)
-    image = _decode_image_bytes(msg.data, "CompressedImage")
-    return _camera_frame(_header_stamp(msg.header, log_time), msg.header.frame_id, image, ctx,
+    image = decode_image_bytes(msg.data, "CompressedImage")
+    return camera_frame(_header_stamp(msg.header, log_time), msg.header.frame_id, image, ctx,
                          str(msg.format))
 
 
@@ -633,24 +459,10 @@ def decode_pointcloud(data: bytes, log_time: int, ctx: DecodeContext) -> LidarSc
                      msg.header.frame_id)
 
 
-def _gnss_record(stamp: int, frame_id: str, lat: float, lon: float, alt: float,
-                 cov9: Any, cov_type: int, status: int, ctx: DecodeContext) -> GnssFix:
-    if ctx.datum is None:
-        ctx.warn_once("datum", "no datum (metadata da4ad.datum) and none given: GnssFix.position "
-                      "is NaN")
-        position = np.full(3, np.nan)
-    else:
-        position = geodetic_to_enu(lat, lon, alt, ctx.datum)
-    cov = (np.full((3, 3), np.nan) if int(cov_type) == 0
-           else np.array(cov9, dtype=np.float64).reshape(3, 3))
-    return GnssFix(stamp, position, cov, float(lat), float(lon), float(alt), int(status),
-                   frame_id)
-
-
 def decode_navsatfix(data: bytes, log_time: int, ctx: DecodeContext) -> GnssFix:
     """sensor_msgs/NavSatFix -> GnssFix (ENU position through the datum)."""
     msg = _deserialize(data, S.NAV_SAT_FIX)
-    return _gnss_record(_header_stamp(msg.header, log_time), msg.header.frame_id, msg.latitude,
+    return gnss_record(_header_stamp(msg.header, log_time), msg.header.frame_id, msg.latitude,
                         msg.longitude, msg.altitude, msg.position_covariance,
                         msg.position_covariance_type, msg.status.status, ctx)
 
@@ -676,89 +488,6 @@ def decode_diagnostics(data: bytes, log_time: int, ctx: DecodeContext) -> tuple[
                  for st in msg.status)
 
 
-# Foxglove protobuf ----------------------------------------------------------------------------
-
-def _fox_stamp(ts: Any, log_time: int) -> int:
-    return _stamp_ns(ts.seconds, ts.nanos, log_time)
-
-
-def _fox_parse(data: bytes, name: str) -> Any:
-    msg = S.FOXGLOVE_TYPES[name]()
-    msg.ParseFromString(data)
-    return msg
-
-
-def decode_fox_compressed_image(data: bytes, log_time: int, ctx: DecodeContext) -> CameraFrame:
-    msg = _fox_parse(data, S.FOXGLOVE_COMPRESSED_IMAGE)
-    image = _decode_image_bytes(msg.data, "foxglove.CompressedImage")
-    return _camera_frame(_fox_stamp(msg.timestamp, log_time), msg.frame_id, image, ctx,
-                         str(msg.format))
-
-
-_RAW_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8UC1": 1, "8UC3": 3}
-
-
-def decode_fox_raw_image(data: bytes, log_time: int, ctx: DecodeContext) -> CameraFrame:
-    """foxglove.RawImage (8-bit encodings: rgb8, bgr8, rgba8, bgra8, mono8) -> RGB (H, W, 3)."""
-    msg = _fox_parse(data, S.FOXGLOVE_RAW_IMAGE)
-    enc = msg.encoding
-    if enc not in _RAW_CHANNELS:
-        raise ValueError(f"unsupported RawImage encoding {enc!r} (supported: "
-                         f"{sorted(_RAW_CHANNELS)})")
-    ch, h, w = _RAW_CHANNELS[enc], int(msg.height), int(msg.width)
-    step = int(msg.step) or w * ch
-    if step < w * ch or len(msg.data) < h * step:
-        raise ValueError(f"RawImage data has {len(msg.data)} bytes, expected {h} rows of "
-                         f"{step} bytes for {w}x{h} {enc}")
-    rows = np.frombuffer(msg.data, np.uint8, h * step).reshape(h, step)[:, :w * ch]
-    img = rows.reshape(h, w, ch)
-    if enc in ("bgr8", "8UC3"):
-        img = img[:, :, ::-1]
-    elif enc == "rgba8":
-        img = img[:, :, :3]
-    elif enc == "bgra8":
-        img = img[:, :, 2::-1]
-    elif ch == 1:
-        img = np.repeat(img, 3, axis=2)
-    return _camera_frame(_fox_stamp(msg.timestamp, log_time), msg.frame_id,
-                         np.ascontiguousarray(img), ctx, enc)
-
-
-def decode_fox_location_fix(data: bytes, log_time: int, ctx: DecodeContext) -> GnssFix:
-    msg = _fox_parse(data, S.FOXGLOVE_LOCATION_FIX)
-    cov = list(msg.position_covariance)
-    cov_type = int(msg.position_covariance_type) if len(cov) == 9 else 0
-    # foxglove.LocationFix has no fix status: a message is a fix (0)
-    return _gnss_record(_fox_stamp(msg.timestamp, log_time), msg.frame_id, msg.latitude,
-                        msg.longitude, msg.altitude, cov if len(cov) == 9 else np.zeros(9),
-                        cov_type, 0, ctx)
-
-
-def decode_fox_pose_in_frame(data: bytes, log_time: int, ctx: DecodeContext) -> PoseStamped:
-    msg = _fox_parse(data, S.FOXGLOVE_POSE_IN_FRAME)
-    p, q = msg.pose.position, msg.pose.orientation
-    return PoseStamped(_fox_stamp(msg.timestamp, log_time), np.array([p.x, p.y, p.z]),
-                       np.array([q.x, q.y, q.z, q.w]), msg.frame_id, BODY_FRAME)
-
-
-def _fox_transform(msg: Any) -> StaticTransform:
-    t, r = msg.translation, msg.rotation
-    T = transform_matrix(np.array([t.x, t.y, t.z]), np.array([r.x, r.y, r.z, r.w]))
-    return StaticTransform(msg.parent_frame_id, msg.child_frame_id, T,
-                           int(msg.timestamp.seconds) * NS + int(msg.timestamp.nanos))
-
-
-def decode_fox_frame_transform(data: bytes, log_time: int,
-                               ctx: DecodeContext) -> tuple[StaticTransform, ...]:
-    return (_fox_transform(_fox_parse(data, S.FOXGLOVE_FRAME_TRANSFORM)),)
-
-
-def decode_fox_frame_transforms(data: bytes, log_time: int,
-                                ctx: DecodeContext) -> tuple[StaticTransform, ...]:
-    msg = _fox_parse(data, S.FOXGLOVE_FRAME_TRANSFORMS)
-    return tuple(_fox_transform(t) for t in msg.transforms)
-
-
 ROS2_DECODERS: dict[str, Decoder] = {
     S.IMU: decode_imu,
     S.COMPRESSED_IMAGE: decode_compressed_image,
@@ -770,49 +499,3 @@ ROS2_DECODERS: dict[str, Decoder] = {
     S.TF_MESSAGE: decode_tf,
     S.DIAGNOSTIC_ARRAY: decode_diagnostics,
 }
-
-FOXGLOVE_DECODERS: dict[str, Decoder] = {
-    S.FOXGLOVE_COMPRESSED_IMAGE: decode_fox_compressed_image,
-    S.FOXGLOVE_RAW_IMAGE: decode_fox_raw_image,
-    S.FOXGLOVE_LOCATION_FIX: decode_fox_location_fix,
-    S.FOXGLOVE_POSE_IN_FRAME: decode_fox_pose_in_frame,
-    S.FOXGLOVE_FRAME_TRANSFORM: decode_fox_frame_transform,
-    S.FOXGLOVE_FRAME_TRANSFORMS: decode_fox_frame_transforms,
-}
-
-IMAGE_SCHEMAS = frozenset({S.COMPRESSED_IMAGE, S.FOXGLOVE_COMPRESSED_IMAGE, S.FOXGLOVE_RAW_IMAGE})
-CAMERA_INFO_SCHEMAS = frozenset({S.CAMERA_INFO})
-TRANSFORM_SCHEMAS = frozenset({S.TF_MESSAGE, S.FOXGLOVE_FRAME_TRANSFORM,
-                               S.FOXGLOVE_FRAME_TRANSFORMS})
-
-
-def decoder_for(topic: str, schema_name: str, schema_encoding: str, message_encoding: str,
-                schema_data: bytes, source: str) -> Decoder | None:
-    """The decoder for a channel, None when we do not know its schema.
-
-    A ros2msg schema whose text differs in layout from the standard definition of its type is
-    a SchemaError (decoding it with the standard layout would give wrong numbers).
-    """
-    if message_encoding == S.MESSAGE_ENCODING_CDR and schema_encoding == S.SCHEMA_ENCODING_ROS2:
-        decoder = ROS2_DECODERS.get(schema_name)
-        if decoder is None:
-            return None
-        try:
-            text = schema_data.decode("utf-8")
-        except UnicodeDecodeError:
-            text = ""
-        if not S.schema_matches_standard(schema_name, text):
-            raise SchemaError(f"{source}: topic {topic}: schema {schema_name} differs from the "
-                              "standard ROS 2 definition; cannot decode it")
-        return decoder
-    if message_encoding == S.ENCODING_PROTOBUF and schema_encoding == S.ENCODING_PROTOBUF:
-        return FOXGLOVE_DECODERS.get(schema_name)
-    return None
-
-
-def decode_error(source: str, topic: str, log_time: int, schema_name: str,
-                 err: BaseException) -> LogError:
-    """The one-line LogError for a message that does not decode."""
-    reason = str(err).splitlines()[0] if str(err) else type(err).__name__
-    return LogError(f"{source}: {topic} at log time {log_time} ns: cannot decode {schema_name} "
-                    f"message: {reason}")
