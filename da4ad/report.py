@@ -128,6 +128,8 @@ def compute_metrics(r: ReplayRecord) -> tuple[dict[str, Any], dict[str, Accuracy
         ok, tr = _truth3(r.truth, r.baseline_t)
         rows["SIFT+PnP baseline (visual only)"] = accuracy_row(np.nan_to_num(r.baseline_est[ok]), tr,
                                                                r.baseline_available[ok])
+        sel = r.baseline_available[ok]  # the error CDF's baseline curve (answered frames)
+        arrays["baseline_err"] = body_frame_errors(r.baseline_est[ok][sel], tr[sel])
     if r.truth is not None and len(r.t):
         ok, tr = _truth3(r.truth, r.t)
         valid = r.status[ok] != int(FilterStatus.NOT_INIT)
@@ -227,6 +229,8 @@ def _write_plots(outputs: Outputs, r: ReplayRecord, arrays: dict[str, np.ndarray
             curves = {"fused": np.hypot(*arrays["fused_err"][:, :2].T)}
             if "meas_err" in arrays:
                 curves["DA4AD (visual only)"] = np.hypot(*arrays["meas_err"][:, :2].T)
+            if "baseline_err" in arrays:
+                curves["SIFT+PnP baseline (visual only)"] = np.hypot(*arrays["baseline_err"][:, :2].T)
             jobs = [
                 ("trajectory.png", plots.trajectory_plot,
                  (arrays["truth_xy"], arrays["fused_xy"], r.meas_est[r.meas_available][:, :2], map_xy)),
