@@ -7,10 +7,10 @@ is validated (unknown keys and wrong types are errors naming the key and the fil
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 from scipy.spatial.transform import Rotation
 
 from da4ad.io.config import StrictModel, deep_merge, packaged_config, read_yaml, validate
@@ -18,9 +18,11 @@ from da4ad.io.errors import ConfigError
 from da4ad.io.records import CameraInfo, StaticTransform
 from da4ad.io.topics import TopicConfig
 
+from .conditions import preset_path
 from .faults import FaultsConfig, load_fault_preset, resolve_fault_refs
 from .gnss import GnssConfig
 from .imu import ImuConfig
+from .lens import DISTORTION_SIZES, LensModel, check_distortion, fx_for_hfov
 from .lidar import LidarConfig
 from .route import RouteConfig
 from .town import TownConfig
@@ -30,30 +32,72 @@ from .trajectory import DriveConfig
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
+ImageEncoding = Literal["jpeg", "png", "rgb8", "bgr8", "mono8", "bayer_rggb8", "bayer_bggr8", "bayer_gbrg8",
+                        "bayer_grbg8"]
+COMPRESSED_ENCODINGS = ("jpeg", "png")  # sensor_msgs/CompressedImage; the others are sensor_msgs/Image
+CAMERA_PRESET_DIR = "sim/cameras"  # configs/sim/cameras/<name>.yaml: camera models (keys of CameraConfig)
+# Keys a camera entry had no form for before lenses existed; left out of the trial fingerprint while
+# at their defaults (the default config's logs keep their bytes).
+LENS_KEYS = ("hfov_deg", "distortion_model", "distortion", "encoding")
+
+
 class CameraConfig(StrictModel):
-    """A pinhole camera and its mounting on the car."""
+    """A camera: its image (size, intrinsics, lens, encoding) and its mounting on the car."""
 
     name: str
     width: int = Field(384, gt=0)  # pixels; multiples of 8 keep the network's scales exact
     height: int = Field(192, gt=0)
     fx: float = Field(192.0, gt=0.0)  # pixels
     fy: float = Field(192.0, gt=0.0)
+    # deg, horizontal field of view between the left and right image edges through the lens (middle
+    # row); sets fx = fy from it (give it or fx / fy, not both)
+    hfov_deg: float | None = Field(None, gt=0.0, lt=180.0)
     cx: float | None = None  # pixels; default (width - 1) / 2: pixel centres at integers
     cy: float | None = None
+    # lens model, as sensor_msgs/CameraInfo names it: plumb_bob | rational_polynomial | equidistant
+    distortion_model: LensModel = "plumb_bob"
+    # unitless, ROS D order: plumb_bob k1 k2 p1 p2 k3; rational_polynomial k1 k2 p1 p2 k3 k4 k5 k6;
+    # equidistant k1 k2 k3 k4 (OpenCV fisheye); empty: no distortion
+    distortion: tuple[float, ...] = ()
+    # jpeg | png: sensor_msgs/CompressedImage on topics.image (quality: jpeg_quality); rgb8 | bgr8 |
+    # mono8 | bayer_rggb8 | bayer_bggr8 | bayer_gbrg8 | bayer_grbg8: sensor_msgs/Image on raw_image_topic
+    encoding: ImageEncoding = "jpeg"
     position_m: tuple[float, float, float] = (1.5, 0.0, 1.6)  # in the body frame (FLU)
     yaw_deg: float = 0.0  # mounting yaw, positive to the left
     pitch_deg: float = 5.0  # mounting pitch, positive looks down
     roll_deg: float = 0.0
 
+    @model_validator(mode="after")
+    def _check_lens(self) -> "CameraConfig":
+        if self.hfov_deg is not None and {"fx", "fy"} & self.model_fields_set:
+            raise ValueError(f"camera {self.name}: give hfov_deg or fx / fy, not both")
+        if self.distortion:
+            try:
+                check_distortion(self.distortion_model, np.array(self.distortion), f"camera {self.name}")
+            except ConfigError as err:
+                raise ValueError(str(err)) from None
+        return self
+
+    @property
+    def raw(self) -> bool:
+        """True when the camera writes sensor_msgs/Image (not CompressedImage)."""
+        return self.encoding not in COMPRESSED_ENCODINGS
+
     def info(self) -> CameraInfo:
+        size = DISTORTION_SIZES[self.distortion_model]
+        D = np.array(self.distortion, dtype=np.float64) if self.distortion else np.zeros(size)
+        fx, fy = self.fx, self.fy
+        if self.hfov_deg is not None:
+            fx = fy = fx_for_hfov(self.width, self.hfov_deg, self.distortion_model, D)
         cx = (self.width - 1) / 2 if self.cx is None else self.cx
         cy = (self.height - 1) / 2 if self.cy is None else self.cy
-        K = np.array([[self.fx, 0.0, cx], [0.0, self.fy, cy], [0.0, 0.0, 1.0]])
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
         mount = Rotation.from_euler("ZYX", [self.yaw_deg, self.pitch_deg, self.roll_deg], degrees=True)
         T = np.eye(4)
         T[:3, :3] = mount.as_matrix() @ R_BODY_OPTICAL
         T[:3, 3] = self.position_m
-        return CameraInfo(self.name, self.width, self.height, K, T)
+        model = {} if self.distortion_model == "plumb_bob" else {"distortion_model": self.distortion_model}
+        return CameraInfo(self.name, self.width, self.height, K, T, D, **model)
 
 
 class TrialConfig(StrictModel):
@@ -84,6 +128,7 @@ class SimConfig(StrictModel):
     camera_sets: dict[str, list[str]] = {}  # named rigs, e.g. {"rig3": [front, front_left, front_right]}
     default_cameras: list[str] = ["front"]
     topics: TopicConfig = TopicConfig()
+    raw_image_topic: str = "/camera/{camera}/image_raw"  # sensor_msgs/Image topic of a camera with a raw encoding
     datum_lla: tuple[float, float, float] = (39.9042, 116.4074, 50.0)  # ENU origin (deg, deg, m)
     start_utc_ns: int = 1_772_366_400_000_000_000  # the first trial's start (2026-03-01T12:00Z)
     trials: list[TrialConfig] = Field(min_length=1)
@@ -93,6 +138,18 @@ class SimConfig(StrictModel):
         names = self.resolve_cameras(names)
         by_name = {c.name: c for c in self.cameras}
         return [by_name[n].info() for n in names]
+
+    def camera(self, name: str) -> CameraConfig:
+        """The camera called ``name`` (a ConfigError listing the known ones otherwise)."""
+        for c in self.cameras:
+            if c.name == name:
+                return c
+        raise ConfigError(f"cameras: unknown camera {name!r}; known: {sorted(c.name for c in self.cameras)}")
+
+    def image_topic(self, camera: str) -> str:
+        """The image topic of camera ``camera``: ``topics.image`` for jpeg / png, else ``raw_image_topic``."""
+        template = self.raw_image_topic if self.camera(camera).raw else self.topics.image
+        return template.format(camera=camera)
 
     def resolve_cameras(self, names: list[str] | None) -> list[str]:
         names = list(names or self.default_cameras)
@@ -129,4 +186,35 @@ def load_sim_config(path: str | Path | None = None, overrides: dict[str, Any] | 
     data = read_yaml(path)
     if overrides:
         data = deep_merge(data, overrides)
-    return validate(SimConfig, resolve_fault_refs(data, str(path)), str(path))
+    data = resolve_camera_refs(resolve_fault_refs(data, str(path)), str(path))
+    return validate(SimConfig, data, str(path))
+
+
+def load_camera_preset(name: str, where: str = "camera preset") -> dict[str, Any]:
+    """The keys of a camera model preset (``configs/sim/cameras/<name>.yaml``, or a YAML file by
+    path): CameraConfig keys other than ``name``, unvalidated (the camera entry is validated whole)."""
+    path = preset_path(CAMERA_PRESET_DIR, name, f"{where} {name!r}")
+    data = read_yaml(path)
+    for key in ("name", "preset"):
+        if key in data:
+            raise ConfigError(f"{path}: {key}: a camera preset holds the camera's model, not its {key}")
+    return data
+
+
+def resolve_camera_refs(data: dict[str, Any], source: str) -> dict[str, Any]:
+    """The sim config mapping ``data`` with every ``cameras[i].preset`` replaced by the preset's keys
+    (the entry's own keys win over the preset's)."""
+    cameras = data.get("cameras")
+    if not isinstance(cameras, list) or not any(isinstance(c, dict) and "preset" in c for c in cameras):
+        return data
+    resolved = []
+    for i, cam in enumerate(cameras):
+        if isinstance(cam, dict) and "preset" in cam:
+            own = dict(cam)
+            name = own.pop("preset")
+            if not isinstance(name, str):
+                raise ConfigError(f"{source}: cameras.{i}.preset: expected a preset name of "
+                                  f"configs/sim/cameras/ or a YAML path, got {name!r}")
+            cam = deep_merge(load_camera_preset(name, f"{source}: cameras.{i}.preset"), own)
+        resolved.append(cam)
+    return dict(data, cameras=resolved)

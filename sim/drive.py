@@ -7,6 +7,9 @@ CameraInfo, LiDAR scans, GNSS fixes, and /tf_static first. Header stamp = measur
 except where the trial's sensor faults (sim/faults.py) say otherwise: an IMU clock step offsets
 header stamps (log time keeps the true arrival), a camera latency stamps images after their
 exposure. The truth of the faults goes to the ``da4ad.faults`` metadata record and the manifest.
+Each camera's images go out in its ``encoding`` (sim/config.py): sensor_msgs/CompressedImage (jpeg,
+png) on ``topics.image``, sensor_msgs/Image (rgb8, bgr8, mono8, bayer_*8) on ``raw_image_topic``; its
+CameraInfo carries its lens (distortion_model, D).
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from da4ad.io.records import CameraFrame, ImuSample, PoseStamped
 from da4ad.io.writer import LogWriter
 
 from .conditions import load_condition
-from .config import SimConfig
+from .config import LENS_KEYS, CameraConfig, SimConfig
 from .faults import FAULTS_METADATA, FaultsConfig, apply_exposure, apply_gnss_faults, apply_imu_faults, \
     camera_plan, draw_schedule
 from .gnss import simulate_gnss_track
@@ -92,6 +95,16 @@ def _fingerprint(cfg: SimConfig, index: int, cameras: list[str], duration_s: flo
     for trial in dump["trials"]:
         if trial["faults"] is None:
             trial.pop("faults")
+    # Likewise keys that came with lenses, raw images and sensor profiles, while at their defaults.
+    lens_defaults = CameraConfig(name="_").model_dump(mode="json")
+    for camera in dump["cameras"]:
+        for key in LENS_KEYS:
+            if camera[key] == lens_defaults[key]:
+                camera.pop(key)
+    if dump["raw_image_topic"] == SimConfig.model_fields["raw_image_topic"].default:
+        dump.pop("raw_image_topic")
+    if not dump["topics"].get("camera_topics", True):
+        dump["topics"].pop("camera_topics")
     parts = [dump, index, cameras, duration_s] + ([list(segment)] if segment else [])
     blob = json.dumps(parts, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -111,6 +124,8 @@ def simulate_trial(cfg: SimConfig, world: World, index: int, out_path: Path,
     seed = cfg.trial_seed(index)
     condition = load_condition(trial.condition)
     infos = cfg.camera_infos(cameras)
+    cam_cfgs = [cfg.camera(i.name) for i in infos]
+    image_topics = [cfg.image_topic(i.name) for i in infos]
     traj = trial_trajectory(cfg, world, index)
     t_begin, t_end = segment_times(traj, segment)
     if duration_s is not None:
@@ -185,11 +200,14 @@ def simulate_trial(cfg: SimConfig, world: World, index: int, out_path: Path,
                 T = traj.pose_matrix(t)
                 views = renderer.render(T, condition, scene.instances_at(t, near_xy=T[:2, 3], radius_m=NEAR_RADIUS_M),
                                         int(frame_seeds[i]))
-                for info in infos:
+                for info, cam_cfg, image_topic in zip(infos, cam_cfgs, image_topics):
                     rgb = apply_exposure(views[info.name][0], float(camera.gain[i]))
                     writer.write_camera_info(topics.camera_info.format(camera=info.name), info, stamp)
-                    writer.write_image(topics.image.format(camera=info.name),
-                                       CameraFrame(stamp, info.name, rgb, info), cfg.jpeg_quality)
+                    frame = CameraFrame(stamp, info.name, rgb, info)
+                    if cam_cfg.raw:
+                        writer.write_raw_image(image_topic, frame, cam_cfg.encoding)
+                    else:
+                        writer.write_image(image_topic, frame, cfg.jpeg_quality, cam_cfg.encoding)
                 counts["camera"] += len(infos)
                 bar.update(1)
         bar.close()

@@ -26,6 +26,13 @@ the sample at (u, v) = (c, r); i.e. the OpenGL window coordinate is (u + 0.5, v 
 returned depth is the optical-frame z (metres) of the surface seen through that pixel centre,
 +inf where only sky is seen. Depth is rendered as a float32 colour target from the
 perspective-correct interpolated view z, so it is exact up to float rounding.
+
+Lenses: a camera whose CameraInfo has distortion (``plumb_bob``, ``rational_polynomial``,
+``equidistant``; see sim/lens.py) is rasterized as its covering pinhole (same optical frame, every
+ray of the lens inside it) and the HDR image is resampled through the lens (``cv2.remap``, tables
+computed once per camera) before post-processing, so exposure, vignetting (by each pixel's field
+angle) and noise act on the sensor's pixels. Its depth is the pinhole depth at the nearest pinhole
+pixel to each output pixel's ray. A camera without distortion takes none of this.
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ from da4ad.io.errors import InputError
 from da4ad.io.records import CameraInfo
 
 from .conditions import Condition, kelvin_to_rgb
+from .lens import LensMap, has_lens, lens_map
 from .textures import LAYER
 from .town import (CLASS_BUILDING, CLASS_GROUND, CLASS_OBJECT, CLASS_OTHER, GROUP_BRANCH,
                    GROUP_DETAIL, GROUP_FOLIAGE, GROUP_FOLIAGE_FAR, GROUP_MAIN, MATERIAL_PROPS,
@@ -66,6 +74,8 @@ class RenderConfig(StrictModel):
     detail_radius_m: float = Field(75.0, gt=1.0)  # small static details (markings, poles, signs)
     branch_radius_m: float = Field(110.0, gt=1.0)  # bare branches (when crowns are sparse)
     foliage_lod_m: float = Field(25.0, ge=0.0)  # beyond this, tiles use low-polygon crowns
+    # unitless: pixel density of a distorted camera's covering pinhole render relative to its fx, fy
+    lens_render_scale: float = Field(1.0, gt=0.0, le=4.0)
 
 
 MAX_MATERIALS = 24
@@ -492,12 +502,13 @@ def _display(x: np.ndarray) -> np.ndarray:
 
 @dataclass
 class _CameraTarget:
-    info: CameraInfo
+    info: CameraInfo  # what is rasterized: the camera, or its covering pinhole when it has a lens
     fbo: moderngl.Framebuffer  # HDR colour + optical z + depth buffer
     color: moderngl.Texture  # RGBA16F linear HDR
     depth: moderngl.Texture  # R32F optical z
     proj: np.ndarray
-    falloff: np.ndarray  # (H, W, 1) float32: 1 - cos^4 of the pixel's field angle
+    falloff: np.ndarray  # (H, W, 1) float32 of the output image: 1 - cos^4 of the pixel's field angle
+    lens: LensMap | None = None  # a distorted camera: its output pixels in the pinhole render
 
 
 class Renderer:
@@ -576,18 +587,21 @@ class Renderer:
     # -- resources --------------------------------------------------------------------------
     def _target(self, cam: CameraInfo) -> _CameraTarget:
         ctx = self.ctx
-        W, H = int(cam.width), int(cam.height)
-        if W <= 0 or H <= 0 or np.asarray(cam.K).shape != (3, 3):
+        if int(cam.width) <= 0 or int(cam.height) <= 0 or np.asarray(cam.K).shape != (3, 3):
             raise InputError(f"camera {cam.name}: needs positive width/height and a 3x3 K")
+        lens = lens_map(cam, self.cfg.lens_render_scale) if has_lens(cam) else None
+        if lens is not None:
+            cam = lens.pinhole
+        W, H = int(cam.width), int(cam.height)
         color = ctx.texture((W, H), 4, dtype="f2")
         depth = ctx.texture((W, H), 1, dtype="f4")
         fbo = ctx.framebuffer([color, depth], ctx.depth_renderbuffer((W, H)))
         K = np.asarray(cam.K, float)
         u, v = np.meshgrid(np.arange(W), np.arange(H))
         r2 = ((u - K[0, 2]) / K[0, 0]) ** 2 + ((v - K[1, 2]) / K[1, 1]) ** 2
-        fall = (1.0 - 1.0 / (1.0 + r2) ** 2).astype(np.float32)[..., None]
+        fall = (1.0 - 1.0 / (1.0 + r2) ** 2).astype(np.float32)[..., None] if lens is None else lens.falloff
         return _CameraTarget(cam, fbo, color, depth,
-                             projection_matrix(cam, self.cfg.near_m, self.cfg.far_m), fall)
+                             projection_matrix(cam, self.cfg.near_m, self.cfg.far_m), fall, lens)
 
     def _program(self, kind: str, defines: tuple[tuple[str, str], ...]) -> moderngl.Program:
         key = (kind, defines)
@@ -973,6 +987,8 @@ class Renderer:
             ctx.depth_func = "<"
             rgb = self._post(condition, tgt, np.random.default_rng([int(frame_seed) & 0xFFFFFFFF, ci]))
             depth = np.frombuffer(tgt.depth.read(), np.float32).reshape(H, W).copy()
+            if tgt.lens is not None:
+                depth = tgt.lens.apply(depth, cv2.INTER_NEAREST)
             out[name] = (rgb, depth)
         self.last_stats = stats
         return out
@@ -1010,6 +1026,9 @@ class Renderer:
         hdr = np.frombuffer(tgt.fbo.read(components=3, attachment=0, dtype="f4"),
                             np.float32).reshape(H, W, 3)
         hdr = np.clip(hdr, 0.0, _HDR_MAX)  # also maps NaN to 0
+        if tgt.lens is not None:  # through the lens first: the sensor's pixels take the rest
+            hdr = tgt.lens.apply(hdr)
+            H, W = hdr.shape[:2]
         gain = self.exposure_gain(cond, hdr)
         x = hdr * np.float32(gain)
         glow = None
