@@ -6,7 +6,8 @@ Conventions at the log boundary:
   log time (foreign drivers leave stamps empty) except for transforms.
 - Cameras: on reading, the camera name is the frame_id without its ``camera_`` prefix (the whole
   frame_id when it has none).
-- GNSS: an unknown NavSatFix covariance (type 0) reads back as NaN (3, 3).
+- GNSS: an unknown NavSatFix covariance (type 0) reads back as NaN (3, 3); the type is kept
+  (GnssFix.covariance_type).
 """
 
 from __future__ import annotations
@@ -86,6 +87,33 @@ def as_rigid(T: Any, what: str) -> np.ndarray:
         raise InputError(f"{what}: not a rigid transform (rotation must be orthonormal with "
                          "det +1, last row 0 0 0 1)")
     return arr
+
+
+# sensor_msgs/CameraInfo distortion models -> number of D coefficients
+DISTORTION_SIZES: dict[str, int] = {"plumb_bob": 5, "rational_polynomial": 8, "equidistant": 4}
+
+
+def check_distortion(model: str, coefficients: Any, what: str,
+                     error: type[Exception] = ValueError) -> np.ndarray:
+    """D as a finite float64 (n,) array for ``model`` (see :data:`DISTORTION_SIZES`), else
+    ``error`` naming ``what``. An empty D means no distortion (zeros of the model's length),
+    as camera drivers write it for an ideal lens."""
+    if model not in DISTORTION_SIZES:
+        raise error(f"{what}: unknown distortion_model {model!r} (supported: "
+                    f"{', '.join(DISTORTION_SIZES)})")
+    n = DISTORTION_SIZES[model]
+    try:
+        D = np.asarray(coefficients, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise error(f"{what}: distortion must be numbers, got {type(coefficients).__name__}"
+                    ) from None
+    if D.size == 0:
+        return np.zeros(n)
+    if D.size != n:
+        raise error(f"{what}: distortion_model {model} takes {n} coefficients (D), got {D.size}")
+    if not np.all(np.isfinite(D)):
+        raise error(f"{what}: distortion coefficients must be finite, got {D.tolist()}")
+    return D
 
 
 def transform_matrix(translation: np.ndarray, quaternion_xyzw: np.ndarray) -> np.ndarray:
@@ -191,13 +219,23 @@ def camera_frame(stamp: int, frame_id: str, image: np.ndarray,
 
 def gnss_record(stamp: int, frame_id: str, lat: float, lon: float, alt: float,
                 cov9: Any, cov_type: int, status: int, ctx: DecodeContext) -> GnssFix:
+    """A GnssFix in ENU through ``ctx.datum`` (NaN position without one); covariance type as
+    sensor_msgs/NavSatFix: 0 -> NaN (3, 3), 2 -> the diagonal only, 1 and 3 -> as given."""
     if ctx.datum is None:
         ctx.warn_once("datum", "no datum (metadata da4ad.datum) and none given: GnssFix.position "
                       "is NaN")
         position = np.full(3, np.nan)
     else:
         position = geodetic_to_enu(lat, lon, alt, ctx.datum)
-    cov = (np.full((3, 3), np.nan) if int(cov_type) == 0
-           else np.array(cov9, dtype=np.float64).reshape(3, 3))
+    kind = int(cov_type)
+    if kind not in (0, 1, 2, 3):
+        raise ValueError(f"NavSatFix position_covariance_type must be 0 unknown, 1 "
+                         f"approximated, 2 diagonal known or 3 known, got {kind}")
+    if kind == 0:
+        cov = np.full((3, 3), np.nan)
+    else:
+        cov = np.array(cov9, dtype=np.float64).reshape(3, 3)
+        if kind == 2:  # only the variances are known
+            cov = np.diag(np.diag(cov))
     return GnssFix(stamp, position, cov, float(lat), float(lon), float(alt), int(status),
-                   frame_id)
+                   frame_id, kind)

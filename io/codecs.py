@@ -11,7 +11,8 @@ from .foxglove_codec import (FOXGLOVE_DECODERS, decode_fox_frame_transform,
 from .ros2_codec import ROS2_DECODERS, decode_tf
 
 
-IMAGE_SCHEMAS = frozenset({S.COMPRESSED_IMAGE, S.FOXGLOVE_COMPRESSED_IMAGE, S.FOXGLOVE_RAW_IMAGE})
+IMAGE_SCHEMAS = frozenset({S.COMPRESSED_IMAGE, S.IMAGE, S.FOXGLOVE_COMPRESSED_IMAGE,
+                           S.FOXGLOVE_RAW_IMAGE})
 CAMERA_INFO_SCHEMAS = frozenset({S.CAMERA_INFO})
 TRANSFORM_SCHEMAS = frozenset({S.TF_MESSAGE, S.FOXGLOVE_FRAME_TRANSFORM,
                                S.FOXGLOVE_FRAME_TRANSFORMS})

@@ -9,6 +9,7 @@ import numpy as np
 from . import schemas as S
 from .codec_base import (BODY_FRAME, NS, DecodeContext, Decoder, camera_frame,
                          decode_image_bytes, gnss_record, stamp_or_log_time, transform_matrix)
+from .images import raw_to_rgb
 from .records import CameraFrame, GnssFix, PoseStamped, StaticTransform
 
 
@@ -29,33 +30,13 @@ def decode_fox_compressed_image(data: bytes, log_time: int, ctx: DecodeContext) 
                          str(msg.format))
 
 
-_RAW_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8UC1": 1, "8UC3": 3}
-
-
 def decode_fox_raw_image(data: bytes, log_time: int, ctx: DecodeContext) -> CameraFrame:
-    """foxglove.RawImage (8-bit encodings: rgb8, bgr8, rgba8, bgra8, mono8) -> RGB (H, W, 3)."""
+    """foxglove.RawImage -> RGB (H, W, 3); the encodings of :mod:`da4ad.io.images`
+    (little-endian: the message has no byte-order field)."""
     msg = _fox_parse(data, S.FOXGLOVE_RAW_IMAGE)
-    enc = msg.encoding
-    if enc not in _RAW_CHANNELS:
-        raise ValueError(f"unsupported RawImage encoding {enc!r} (supported: "
-                         f"{sorted(_RAW_CHANNELS)})")
-    ch, h, w = _RAW_CHANNELS[enc], int(msg.height), int(msg.width)
-    step = int(msg.step) or w * ch
-    if step < w * ch or len(msg.data) < h * step:
-        raise ValueError(f"RawImage data has {len(msg.data)} bytes, expected {h} rows of "
-                         f"{step} bytes for {w}x{h} {enc}")
-    rows = np.frombuffer(msg.data, np.uint8, h * step).reshape(h, step)[:, :w * ch]
-    img = rows.reshape(h, w, ch)
-    if enc in ("bgr8", "8UC3"):
-        img = img[:, :, ::-1]
-    elif enc == "rgba8":
-        img = img[:, :, :3]
-    elif enc == "bgra8":
-        img = img[:, :, 2::-1]
-    elif ch == 1:
-        img = np.repeat(img, 3, axis=2)
-    return camera_frame(_fox_stamp(msg.timestamp, log_time), msg.frame_id,
-                         np.ascontiguousarray(img), ctx, enc)
+    image = raw_to_rgb(msg.data, msg.width, msg.height, msg.step, str(msg.encoding))
+    return camera_frame(_fox_stamp(msg.timestamp, log_time), msg.frame_id, image, ctx,
+                        str(msg.encoding))
 
 
 def decode_fox_location_fix(data: bytes, log_time: int, ctx: DecodeContext) -> GnssFix:

@@ -42,9 +42,12 @@ class ImuSample:
 
 @dataclass(frozen=True, slots=True)
 class CameraInfo:
-    """Pinhole intrinsics and mounting of one camera.
+    """Intrinsics, lens distortion and mounting of one camera.
 
-    K: (3, 3) pixels; T_body_camera: (4, 4) maps camera-optical coordinates into the body frame.
+    K: (3, 3) pixels; T_body_camera: (4, 4) maps camera-optical coordinates into the body frame;
+    distortion: (n,) coefficients in sensor_msgs/CameraInfo D order for ``distortion_model``:
+    "plumb_bob" (k1 k2 p1 p2 k3, n = 5), "rational_polynomial" (k1 k2 p1 p2 k3 k4 k5 k6, n = 8)
+    or "equidistant" (k1 k2 k3 k4, n = 4, OpenCV fisheye); all zeros: no distortion.
     """
 
     name: str
@@ -54,6 +57,7 @@ class CameraInfo:
     T_body_camera: np.ndarray
     distortion: np.ndarray = field(default_factory=lambda: np.zeros(5))
     frame_id: str = ""
+    distortion_model: str = "plumb_bob"
 
     def __post_init__(self) -> None:
         if not self.frame_id:
@@ -63,8 +67,8 @@ class CameraInfo:
 @dataclass(frozen=True, slots=True)
 class CameraFrame:
     """One image. image: (H, W, 3) uint8 RGB; camera: the CameraInfo.name it came from;
-    encoding: how the log stored it (a CompressedImage's format, a RawImage's encoding; "" when
-    not from a log)."""
+    encoding: how the log stored it (a CompressedImage's format, an Image's or RawImage's
+    encoding such as "bgr8" or "bayer_rggb8"; "" when not from a log)."""
 
     stamp_ns: int
     camera: str
@@ -75,20 +79,25 @@ class CameraFrame:
 
 @dataclass(frozen=True, slots=True)
 class LidarScan:
-    """One LiDAR sweep in the LiDAR frame. points: (N, 3) float32 m; intensity: (N,) float32;
-    ring: (N,) uint16 beam index."""
+    """One LiDAR sweep in the LiDAR frame. points: (N, 3) float32 m; intensity: (N,) float32
+    (zeros when the cloud has none); ring: (N,) uint16 beam index (zeros when the cloud has
+    none); point_time: (N,) float64 s of each point relative to stamp_ns, or None when the cloud
+    carries no per-point time."""
 
     stamp_ns: int
     points: np.ndarray
     intensity: np.ndarray
     ring: np.ndarray
     frame_id: str = "lidar"
+    point_time: np.ndarray | None = None
 
 
 @dataclass(frozen=True, slots=True)
 class GnssFix:
     """A GNSS fix. position: (3,) world ENU m (converted from lat/lon/alt with the log's datum);
-    covariance: (3, 3) m^2 in ENU; latitude/longitude degrees, altitude m (WGS84)."""
+    covariance: (3, 3) m^2 in ENU (NaN when covariance_type is 0); latitude/longitude degrees,
+    altitude m (WGS84); covariance_type as sensor_msgs/NavSatFix: 0 unknown, 1 approximated,
+    2 diagonal known, 3 known."""
 
     stamp_ns: int
     position: np.ndarray
@@ -98,6 +107,7 @@ class GnssFix:
     altitude: float = float("nan")
     status: int = 0  # sensor_msgs/NavSatStatus: -1 no fix, 0 fix, 1 SBAS, 2 GBAS
     frame_id: str = "gnss"
+    covariance_type: int = 2
 
 
 @dataclass(frozen=True, slots=True)

@@ -33,9 +33,11 @@ from scipy.spatial.transform import Rotation
 from . import schemas as S
 from .codec_base import (BODY_FRAME, CAMERA_PREFIX, NS, DecodeContext, Decoder, Diagnostic,
                          as_rigid, as_unit_quaternion, as_vector, camera_frame,
-                         camera_name_from_frame, check_stamp, decode_image_bytes, gnss_record,
-                         quat_rotate, stamp_or_log_time, transform_matrix)
+                         camera_name_from_frame, check_distortion, check_stamp,
+                         decode_image_bytes, gnss_record, quat_rotate, stamp_or_log_time,
+                         transform_matrix)
 from .errors import InputError
+from .images import RAW_ENCODINGS, raw_to_rgb, rgb_to_raw
 from .records import (CameraFrame, CameraInfo, GnssFix, ImuSample, LidarScan, PoseStamped,
                       StaticTransform)
 
@@ -187,13 +189,22 @@ def encode_pose_with_covariance(pose: PoseStamped) -> bytes:
     return _serialize(msg, S.POSE_WITH_COVARIANCE_STAMPED)
 
 
-def encode_compressed_image(frame: CameraFrame, quality: int = 90, fmt: str = "jpeg") -> bytes:
-    """sensor_msgs/CompressedImage, JPEG (lossy, ``quality`` 1-100) or PNG (lossless)."""
-    stamp = check_stamp(frame.stamp_ns, f"CameraFrame {frame.camera}")
+def _rgb_image(frame: CameraFrame) -> np.ndarray:
     img = np.asarray(frame.image)
     if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
         raise InputError(f"CameraFrame {frame.camera}: image must be (H, W, 3) uint8 RGB, got "
                          f"{img.dtype} {img.shape}")
+    return img
+
+
+def _frame_id(frame: CameraFrame) -> str:
+    return frame.info.frame_id if frame.info is not None else CAMERA_PREFIX + frame.camera
+
+
+def encode_compressed_image(frame: CameraFrame, quality: int = 90, fmt: str = "jpeg") -> bytes:
+    """sensor_msgs/CompressedImage, JPEG (lossy, ``quality`` 1-100) or PNG (lossless)."""
+    stamp = check_stamp(frame.stamp_ns, f"CameraFrame {frame.camera}")
+    img = _rgb_image(frame)
     if fmt == "jpeg":
         if not 1 <= int(quality) <= 100:
             raise InputError(f"write_image: jpeg_quality must be in [1, 100], got {quality}")
@@ -205,24 +216,36 @@ def encode_compressed_image(frame: CameraFrame, quality: int = 90, fmt: str = "j
         raise InputError(f"write_image: format must be 'jpeg' or 'png', got {fmt!r}")
     if not ok:
         raise InputError(f"CameraFrame {frame.camera}: OpenCV could not encode the image")
-    frame_id = frame.info.frame_id if frame.info is not None else CAMERA_PREFIX + frame.camera
-    msg = _msg(S.COMPRESSED_IMAGE, header=_header(stamp, frame_id), format=fmt,
+    msg = _msg(S.COMPRESSED_IMAGE, header=_header(stamp, _frame_id(frame)), format=fmt,
                data=np.asarray(buf, dtype=np.uint8).reshape(-1))
     return _serialize(msg, S.COMPRESSED_IMAGE)
 
 
+def encode_image(frame: CameraFrame, encoding: str) -> bytes:
+    """sensor_msgs/Image (uncompressed) from an RGB uint8 (H, W, 3) frame, in one of
+    :data:`da4ad.io.images.RAW_ENCODINGS` (little-endian, unpadded rows; mono and Bayer
+    converted as :mod:`da4ad.io.images` describes)."""
+    stamp = check_stamp(frame.stamp_ns, f"CameraFrame {frame.camera}")
+    img = _rgb_image(frame)
+    if encoding not in RAW_ENCODINGS:
+        raise InputError(f"CameraFrame {frame.camera}: cannot write image encoding {encoding!r} "
+                         f"(supported: {', '.join(RAW_ENCODINGS)})")
+    data, step = rgb_to_raw(img, encoding)
+    msg = _msg(S.IMAGE, header=_header(stamp, _frame_id(frame)), height=int(img.shape[0]),
+               width=int(img.shape[1]), encoding=encoding, is_bigendian=0, step=step,
+               data=np.frombuffer(data, np.uint8))
+    return _serialize(msg, S.IMAGE)
+
+
 def encode_camera_info(info: CameraInfo, stamp_ns: int) -> bytes:
-    """sensor_msgs/CameraInfo: K, D (plumb_bob for 5 coefficients, rational_polynomial for 8),
-    R = I, P = [K | 0]. The extrinsics go on /tf_static, not here."""
+    """sensor_msgs/CameraInfo: K, distortion_model and D (length as the model asks), R = I,
+    P = [K | 0]. The extrinsics go on /tf_static, not here."""
     stamp = check_stamp(stamp_ns, f"CameraInfo {info.name}")
     K = np.asarray(info.K, dtype=np.float64)
     if K.shape != (3, 3):
         raise InputError(f"CameraInfo {info.name}: K must be (3, 3), got shape {K.shape}")
-    D = np.asarray(info.distortion, dtype=np.float64).reshape(-1)
-    model = {5: "plumb_bob", 8: "rational_polynomial"}.get(D.size, "")
-    if not model:
-        raise InputError(f"CameraInfo {info.name}: distortion must have 5 or 8 coefficients, "
-                         f"got {D.size}")
+    D = check_distortion(info.distortion_model, info.distortion, f"CameraInfo {info.name}",
+                         InputError)
     if int(info.width) <= 0 or int(info.height) <= 0:
         raise InputError(f"CameraInfo {info.name}: width and height must be > 0")
     P = np.zeros((3, 4))
@@ -230,8 +253,9 @@ def encode_camera_info(info: CameraInfo, stamp_ns: int) -> bytes:
     roi = _msg("sensor_msgs/msg/RegionOfInterest", x_offset=0, y_offset=0, height=0, width=0,
                do_rectify=False)
     msg = _msg(S.CAMERA_INFO, header=_header(stamp, info.frame_id), height=int(info.height),
-               width=int(info.width), distortion_model=model, d=D, k=K.reshape(9),
-               r=np.eye(3).reshape(9), p=P.reshape(12), binning_x=0, binning_y=0, roi=roi)
+               width=int(info.width), distortion_model=info.distortion_model, d=D,
+               k=K.reshape(9), r=np.eye(3).reshape(9), p=P.reshape(12), binning_x=0,
+               binning_y=0, roi=roi)
     return _serialize(msg, S.CAMERA_INFO)
 
 
@@ -270,9 +294,14 @@ def encode_pointcloud(scan: LidarScan) -> bytes:
 
 
 def encode_navsatfix(fix: GnssFix, lat: float, lon: float, alt: float) -> bytes:
-    """sensor_msgs/NavSatFix with the ENU covariance (type KNOWN), service GPS."""
+    """sensor_msgs/NavSatFix with the ENU covariance and the record's covariance_type (type 0
+    unknown writes zeros), service GPS."""
     stamp = check_stamp(fix.stamp_ns, "GnssFix")
-    cov = np.asarray(fix.covariance, dtype=np.float64)
+    kind = int(fix.covariance_type)
+    if kind not in (0, 1, 2, 3):
+        raise InputError(f"GnssFix: covariance_type must be 0 unknown, 1 approximated, "
+                         f"2 diagonal known or 3 known, got {kind}")
+    cov = np.zeros((3, 3)) if kind == 0 else np.asarray(fix.covariance, dtype=np.float64)
     if cov.shape != (3, 3):
         raise InputError(f"GnssFix: covariance must be (3, 3) m^2 ENU, got shape {cov.shape}")
     status = int(fix.status)
@@ -281,7 +310,7 @@ def encode_navsatfix(fix: GnssFix, lat: float, lon: float, alt: float) -> bytes:
     msg = _msg(S.NAV_SAT_FIX, header=_header(stamp, fix.frame_id),
                status=_msg("sensor_msgs/msg/NavSatStatus", status=status, service=1),
                latitude=float(lat), longitude=float(lon), altitude=float(alt),
-               position_covariance=cov.reshape(9), position_covariance_type=3)
+               position_covariance=cov.reshape(9), position_covariance_type=kind)
     return _serialize(msg, S.NAV_SAT_FIX)
 
 
@@ -396,16 +425,35 @@ def decode_pose_with_covariance(data: bytes, log_time: int, ctx: DecodeContext) 
                        covariance=_covariance6(msg.pose.covariance))
 
 
+_COMPRESSED_MAGIC = {"jpeg": b"\xff\xd8\xff", "png": b"\x89PNG\r\n\x1a\n"}
+
+
 def decode_compressed_image(data: bytes, log_time: int, ctx: DecodeContext) -> CameraFrame:
-    """sensor_msgs/CompressedImage -> CameraFrame with an RGB uint8 (H, W, 3) image."""
+    """sensor_msgs/CompressedImage (JPEG or PNG, told apart by their signatures whatever the
+    ``format`` string says) -> CameraFrame with an RGB uint8 (H, W, 3) image."""
     msg = _deserialize(data, S.COMPRESSED_IMAGE)
+    head = bytes(np.asarray(msg.data[:8], dtype=np.uint8))
+    if not any(head.startswith(magic) for magic in _COMPRESSED_MAGIC.values()):
+        raise ValueError(f"unsupported CompressedImage format {msg.format!r}: the data is "
+                         f"neither JPEG nor PNG (supported: {', '.join(_COMPRESSED_MAGIC)})")
     image = decode_image_bytes(msg.data, "CompressedImage")
     return camera_frame(_header_stamp(msg.header, log_time), msg.header.frame_id, image, ctx,
-                         str(msg.format))
+                        str(msg.format))
+
+
+def decode_image(data: bytes, log_time: int, ctx: DecodeContext) -> CameraFrame:
+    """sensor_msgs/Image -> CameraFrame with an RGB uint8 (H, W, 3) image (encodings, row
+    padding and byte order as :mod:`da4ad.io.images` describes)."""
+    msg = _deserialize(data, S.IMAGE)
+    image = raw_to_rgb(msg.data, msg.width, msg.height, msg.step, str(msg.encoding),
+                       bool(msg.is_bigendian))
+    return camera_frame(_header_stamp(msg.header, log_time), msg.header.frame_id, image, ctx,
+                        str(msg.encoding))
 
 
 def camera_info_record(name: str, frame_id: str, width: int, height: int, K: np.ndarray,
-                       D: np.ndarray, ctx: DecodeContext) -> CameraInfo:
+                       D: np.ndarray, ctx: DecodeContext,
+                       distortion_model: str = "plumb_bob") -> CameraInfo:
     """A CameraInfo with T_body_camera resolved from the static transforms in ``ctx``."""
     T = ctx.lookup(BODY_FRAME, frame_id)
     if T is None:
@@ -413,15 +461,20 @@ def camera_info_record(name: str, frame_id: str, width: int, height: int, K: np.
                       f"CameraInfo {name!r} gets a NaN T_body_camera")
         T = np.full((4, 4), np.nan)
     return CameraInfo(name, int(width), int(height), np.array(K, dtype=np.float64).reshape(3, 3),
-                      T, np.array(D, dtype=np.float64), frame_id)
+                      T, np.array(D, dtype=np.float64), frame_id, distortion_model)
 
 
 def decode_camera_info(data: bytes, log_time: int, ctx: DecodeContext) -> CameraInfo:
-    """sensor_msgs/CameraInfo -> CameraInfo; also remembered in ctx for later CameraFrames."""
+    """sensor_msgs/CameraInfo -> CameraInfo; also remembered in ctx for later CameraFrames.
+
+    The distortion model must be one of DISTORTION_SIZES with a D of its length (an empty D is
+    no distortion); an empty model name is read as plumb_bob when D is empty or 5 long."""
     msg = _deserialize(data, S.CAMERA_INFO)
     frame_id = msg.header.frame_id
-    info = camera_info_record(camera_name_from_frame(frame_id), frame_id, msg.width, msg.height,
-                              msg.k, msg.d, ctx)
+    name = camera_name_from_frame(frame_id)
+    model = str(msg.distortion_model) or ("plumb_bob" if len(msg.d) in (0, 5) else "")
+    D = check_distortion(model, msg.d, f"CameraInfo {frame_id!r}")
+    info = camera_info_record(name, frame_id, msg.width, msg.height, msg.k, D, ctx, model)
     ctx.camera_infos[info.name] = info
     return info
 
@@ -491,6 +544,7 @@ def decode_diagnostics(data: bytes, log_time: int, ctx: DecodeContext) -> tuple[
 ROS2_DECODERS: dict[str, Decoder] = {
     S.IMU: decode_imu,
     S.COMPRESSED_IMAGE: decode_compressed_image,
+    S.IMAGE: decode_image,
     S.CAMERA_INFO: decode_camera_info,
     S.POINT_CLOUD2: decode_pointcloud,
     S.NAV_SAT_FIX: decode_navsatfix,

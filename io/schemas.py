@@ -38,17 +38,19 @@ ENCODING_PROTOBUF = "protobuf"
 # The ROS 2 types we write and read.
 IMU = "sensor_msgs/msg/Imu"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+IMAGE = "sensor_msgs/msg/Image"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
 NAV_SAT_FIX = "sensor_msgs/msg/NavSatFix"
 ODOMETRY = "nav_msgs/msg/Odometry"
 POSE_WITH_COVARIANCE_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 
-ROS2_TYPES: tuple[str, ...] = (IMU, COMPRESSED_IMAGE, CAMERA_INFO, POINT_CLOUD2, NAV_SAT_FIX,
-                               ODOMETRY, POSE_WITH_COVARIANCE_STAMPED, TF_MESSAGE,
-                               DIAGNOSTIC_ARRAY)
+ROS2_TYPES: tuple[str, ...] = (IMU, COMPRESSED_IMAGE, IMAGE, CAMERA_INFO, POINT_CLOUD2,
+                               NAV_SAT_FIX, ODOMETRY, POSE_WITH_COVARIANCE_STAMPED, POSE_STAMPED,
+                               TF_MESSAGE, DIAGNOSTIC_ARRAY)
 
 # The Foxglove protobuf schemas the reader decodes, by schema name.
 FOXGLOVE_COMPRESSED_IMAGE = "foxglove.CompressedImage"

@@ -80,7 +80,7 @@ def test_mcap_ros2_decoder_reads_our_log(full_log, h) -> None:
     _n, _m, fix = seen[h.TOPIC_GNSS][0]
     enu = geodetic_to_enu(fix.latitude, fix.longitude, fix.altitude, h.DATUM)
     np.testing.assert_allclose(enu, want[h.TOPIC_GNSS][0].position, atol=1e-6)
-    assert fix.position_covariance_type == 3
+    assert fix.position_covariance_type == want[h.TOPIC_GNSS][0].covariance_type
 
     _n, _m, diag = seen[h.TOPIC_DIAG][2]
     ref = want[h.TOPIC_DIAG][2]

@@ -232,7 +232,7 @@ def test_writer_rejects_bad_records(tmp_path, h) -> None:
             w.write_tf_static([StaticTransform("a", "b", np.ones((4, 4)))])
         with pytest.raises(InputError, match="level must be"):
             w.write_diagnostics("/diag", h.T0, "x", 7, "", {})
-        with pytest.raises(InputError, match="5 or 8 coefficients"):
+        with pytest.raises(InputError, match="plumb_bob takes 5 coefficients"):
             w.write_camera_info("/ci", CameraInfo("c", 4, 4, np.eye(3), np.eye(4),
                                                   np.zeros(3)), h.T0)
         w.write_imu("/imu", ImuSample(h.T0, np.zeros(3), np.zeros(3)), 0.0, 0.0)
