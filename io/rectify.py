@@ -35,7 +35,7 @@ rectifies a camera into it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -69,7 +69,7 @@ TRAINED_VIEW = NetworkView(384, 192, 90.0)
 
 def distortion_model(info: CameraInfo) -> str:
     """The CameraInfo's lens model, checked against :data:`MODELS`."""
-    model = getattr(info, "distortion_model", "plumb_bob") or "plumb_bob"
+    model = info.distortion_model or "plumb_bob"
     if model not in MODELS:
         raise InputError(f"camera {info.name}: distortion_model {model!r} is not supported "
                          f"(supported: {', '.join(MODELS)})")
@@ -224,10 +224,8 @@ class Rectifier:
             return
         hfov = widest_hfov_deg(source, width, height) if hfov is None else float(hfov)
         K = pinhole_K(width, height, hfov)
-        virtual = replace(source, width=width, height=height, K=K, distortion=np.zeros(5))
-        if "distortion_model" in {f.name for f in fields(CameraInfo)}:
-            virtual = replace(virtual, distortion_model="plumb_bob")
-        self.virtual = virtual
+        self.virtual = replace(source, width=width, height=height, K=K, distortion=np.zeros(5),
+                               distortion_model="plumb_bob")
         self._maps = self._build_maps(lens, K, width, height)
 
     @staticmethod
