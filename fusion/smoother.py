@@ -93,7 +93,7 @@ from .mounting import ImuMount
 from .propagator import PropagationBlock, Propagator, PropagatorOptions
 from .so3 import rotation_from_rpy, rpy_of, yaw_jacobian, yaw_of
 from .state import BASE_DIM, IDX_BA, IDX_BG, IDX_P, IDX_TH, IDX_V, State
-from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult
+from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult, normalized_innovation
 from .updaters.gnss import GnssUpdater
 from .updaters.height import HeightMap, HeightUpdater, LevelUpdater, road_model
 from .updaters.nonholonomic import BodyRate, NonholonomicUpdater
@@ -948,10 +948,11 @@ class FixedLagSmoother:
         if isinstance(lin, UpdateResult):
             results.append(lin)
             return False
-        ok, nis, _ = updater.gate.check(lin, predicted.P)
+        ok, nis, S = updater.gate.check(lin, predicted.P)
         dof = lin.residual.shape[0]
         results.append(UpdateResult(updater.kind, lin.stamp_ns,
-                                    Outcome.ACCEPTED if ok else Outcome.REJECTED, nis, dof))
+                                    Outcome.ACCEPTED if ok else Outcome.REJECTED, nis, dof,
+                                    normalized_innovation(lin.residual, S)))
         if not ok:
             return False
         graph.add(gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(lin.R),

@@ -33,13 +33,16 @@ class Outcome(IntEnum):
 
 @dataclass(frozen=True, slots=True)
 class UpdateResult:
-    """The outcome of one measurement: kind, stamp (int ns), outcome, NIS and its dof."""
+    """The outcome of one measurement: kind, stamp (int ns), outcome, NIS and its dof, and the
+    normalized innovation (residual_i / sqrt(S_ii) per row, for whiteness checks; () when the
+    measurement was not gated)."""
 
     kind: str
     stamp_ns: int
     outcome: Outcome
     nis: float = math.nan
     dof: int = 0
+    innovation: tuple[float, ...] = ()
 
 
 @dataclass(slots=True)
@@ -120,6 +123,13 @@ def floor_diagonal(R: np.ndarray, floor: tuple[float, ...] | np.ndarray) -> np.n
     return R
 
 
+def normalized_innovation(residual: np.ndarray, S: np.ndarray) -> tuple[float, ...]:
+    """residual_i / sqrt(S_ii) per row (nan where S_ii is not positive)."""
+    d = np.diagonal(S)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return tuple(np.where(d > 0.0, residual / np.sqrt(np.where(d > 0.0, d, 1.0)), np.nan).tolist())
+
+
 def _block_nis(S: np.ndarray, r: np.ndarray) -> float:
     try:
         return float(r @ spd_solve(S, r))
@@ -164,7 +174,8 @@ def gate_and_update(state: State, items: list[tuple["BaseUpdater", Linearization
         ok = math.isfinite(value) and (not updater.gate.enabled or
                                        value <= updater.gate.threshold(k))
         results.append(UpdateResult(updater.kind, lin.stamp_ns,
-                                    Outcome.ACCEPTED if ok else Outcome.REJECTED, value, k))
+                                    Outcome.ACCEPTED if ok else Outcome.REJECTED, value, k,
+                                    normalized_innovation(lin.residual, Sbd[i:i + k, i:i + k])))
         if ok:
             rows.extend(range(i, i + k))
     if not rows:
@@ -178,7 +189,7 @@ def gate_and_update(state: State, items: list[tuple["BaseUpdater", Linearization
             ekf_update(out, H[idx], r[idx], Rb[np.ix_(idx, idx)], S[np.ix_(idx, idx)],
                        PHt[:, idx])
     except np.linalg.LinAlgError:  # the accepted blocks together are singular: apply none
-        return state, [UpdateResult(u.kind, u.stamp_ns, Outcome.INVALID, u.nis, u.dof)
+        return state, [UpdateResult(u.kind, u.stamp_ns, Outcome.INVALID, u.nis, u.dof, u.innovation)
                        if u.outcome == Outcome.ACCEPTED else u for u in results]
     return out, results
 
@@ -222,7 +233,8 @@ class BaseUpdater:
         """Gate one linearization and apply it when accepted."""
         accepted, nis, S = self.gate.check(lin, state.P)
         dof = lin.residual.shape[0]
+        innovation = normalized_innovation(lin.residual, S)
         if not accepted:
-            return UpdateResult(self.kind, lin.stamp_ns, Outcome.REJECTED, nis, dof)
+            return UpdateResult(self.kind, lin.stamp_ns, Outcome.REJECTED, nis, dof, innovation)
         ekf_update(state, lin.H, lin.residual, lin.R, S)
-        return UpdateResult(self.kind, lin.stamp_ns, Outcome.ACCEPTED, nis, dof)
+        return UpdateResult(self.kind, lin.stamp_ns, Outcome.ACCEPTED, nis, dof, innovation)
