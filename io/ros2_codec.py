@@ -38,6 +38,7 @@ from .codec_base import (BODY_FRAME, CAMERA_PREFIX, NS, DecodeContext, Decoder, 
                          transform_matrix)
 from .errors import InputError
 from .images import RAW_ENCODINGS, raw_to_rgb, rgb_to_raw
+from .pointcloud import Field, cloud_layout, decode_cloud
 from .records import (CameraFrame, CameraInfo, GnssFix, ImuSample, LidarScan, PoseStamped,
                       StaticTransform)
 
@@ -259,15 +260,10 @@ def encode_camera_info(info: CameraInfo, stamp_ns: int) -> bytes:
     return _serialize(msg, S.CAMERA_INFO)
 
 
-# PointCloud2 layout we write: x, y, z, intensity float32, ring uint16, 18 bytes per point.
-_CLOUD_DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "ring"],
-                         "formats": ["<f4", "<f4", "<f4", "<f4", "<u2"],
-                         "offsets": [0, 4, 8, 12, 16], "itemsize": 18})
-_POINTFIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
-
-
 def encode_pointcloud(scan: LidarScan) -> bytes:
-    """sensor_msgs/PointCloud2 (height 1, unordered): x, y, z, intensity float32 + ring uint16."""
+    """sensor_msgs/PointCloud2 (height 1, unordered) in the layout of
+    :func:`da4ad.io.pointcloud.cloud_layout`: x, y, z, intensity float32 + ring uint16, and
+    time float64 (s after the stamp) when the scan has point_time."""
     stamp = check_stamp(scan.stamp_ns, "LidarScan")
     pts = np.asarray(scan.points)
     if pts.ndim != 2 or pts.shape[1] != 3:
@@ -278,16 +274,22 @@ def encode_pointcloud(scan: LidarScan) -> bytes:
     if intensity.size != n or ring.size != n:
         raise InputError(f"LidarScan: intensity and ring must have N={n} values, got "
                          f"{intensity.size} and {ring.size}")
-    cloud = np.empty(n, dtype=_CLOUD_DTYPE)
+    times = None if scan.point_time is None else np.asarray(scan.point_time).reshape(-1)
+    if times is not None and (times.size != n or not np.all(np.isfinite(times))):
+        raise InputError(f"LidarScan: point_time must hold N={n} finite values (s), got "
+                         f"{times.size}")
+    dtype, layout = cloud_layout(times is not None)
+    cloud = np.empty(n, dtype=dtype)
     cloud["x"], cloud["y"], cloud["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
     cloud["intensity"] = intensity
     cloud["ring"] = ring
-    fields = [_msg("sensor_msgs/msg/PointField", name=name, offset=off, datatype=dt, count=1)
-              for name, off, dt in (("x", 0, 7), ("y", 4, 7), ("z", 8, 7),
-                                    ("intensity", 12, 7), ("ring", 16, 4))]
+    if times is not None:
+        cloud["time"] = times
+    fields = [_msg("sensor_msgs/msg/PointField", name=f.name, offset=f.offset,
+                   datatype=f.datatype, count=1) for f in layout]
     msg = _msg(S.POINT_CLOUD2, header=_header(stamp, scan.frame_id), height=1, width=n,
-               fields=fields, is_bigendian=False, point_step=_CLOUD_DTYPE.itemsize,
-               row_step=_CLOUD_DTYPE.itemsize * n,
+               fields=fields, is_bigendian=False, point_step=dtype.itemsize,
+               row_step=dtype.itemsize * n,
                data=cloud.view(np.uint8).reshape(-1),
                is_dense=bool(np.all(np.isfinite(pts))))
     return _serialize(msg, S.POINT_CLOUD2)
@@ -425,6 +427,14 @@ def decode_pose_with_covariance(data: bytes, log_time: int, ctx: DecodeContext) 
                        covariance=_covariance6(msg.pose.covariance))
 
 
+def decode_pose_stamped(data: bytes, log_time: int, ctx: DecodeContext) -> PoseStamped:
+    """geometry_msgs/PoseStamped -> PoseStamped (child frame: base_link; no covariance)."""
+    msg = _deserialize(data, S.POSE_STAMPED)
+    p, q = msg.pose.position, msg.pose.orientation
+    return PoseStamped(_header_stamp(msg.header, log_time), np.array([p.x, p.y, p.z]),
+                       np.array([q.x, q.y, q.z, q.w]), msg.header.frame_id, BODY_FRAME)
+
+
 _COMPRESSED_MAGIC = {"jpeg": b"\xff\xd8\xff", "png": b"\x89PNG\r\n\x1a\n"}
 
 
@@ -480,36 +490,17 @@ def decode_camera_info(data: bytes, log_time: int, ctx: DecodeContext) -> Camera
 
 
 def decode_pointcloud(data: bytes, log_time: int, ctx: DecodeContext) -> LidarScan:
-    """sensor_msgs/PointCloud2 -> LidarScan; needs float x, y, z; intensity and ring are optional
-    (zeros when absent) and cast to float32 / uint16."""
+    """sensor_msgs/PointCloud2 with any field layout -> LidarScan (see
+    :mod:`da4ad.io.pointcloud`: optional intensity, ring and per-point time; organized clouds
+    flattened, NaN points dropped)."""
     msg = _deserialize(data, S.POINT_CLOUD2)
-    endian = ">" if msg.is_bigendian else "<"
-    names, formats, offsets = [], [], []
-    for f in msg.fields:
-        if f.datatype not in _POINTFIELD_TYPES:
-            raise ValueError(f"PointCloud2 field {f.name!r} has unknown datatype {f.datatype}")
-        names.append(f.name)
-        base = endian + _POINTFIELD_TYPES[f.datatype]
-        formats.append(base if f.count <= 1 else (base, (f.count,)))
-        offsets.append(f.offset)
-    for required in ("x", "y", "z"):
-        if required not in names:
-            raise ValueError(f"PointCloud2 lacks field {required!r} (has {names})")
-    step, width, height = int(msg.point_step), int(msg.width), int(msg.height)
-    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
-    raw = np.asarray(msg.data, dtype=np.uint8)
-    if raw.size < height * msg.row_step or msg.row_step < width * step:
-        raise ValueError(f"PointCloud2 data has {raw.size} bytes, expected {height} rows of "
-                         f"{msg.row_step} bytes with {width} points of {step} bytes")
-    rows = raw[:height * msg.row_step].reshape(height, msg.row_step)[:, :width * step]
-    cloud = np.ascontiguousarray(rows).reshape(-1).view(dtype)
-    points = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=1).astype(np.float32)
-    n = points.shape[0]
-    intensity = (cloud["intensity"].astype(np.float32) if "intensity" in names
-                 else np.zeros(n, np.float32))
-    ring = cloud["ring"].astype(np.uint16) if "ring" in names else np.zeros(n, np.uint16)
-    return LidarScan(_header_stamp(msg.header, log_time), points, intensity, ring,
-                     msg.header.frame_id)
+    stamp = _header_stamp(msg.header, log_time)
+    fields = [Field(str(f.name), int(f.offset), int(f.datatype), int(f.count))
+              for f in msg.fields]
+    arrays = decode_cloud(fields, msg.data, msg.width, msg.height, msg.point_step,
+                          msg.row_step, bool(msg.is_bigendian), stamp)
+    return LidarScan(stamp, arrays.points, arrays.intensity, arrays.ring, msg.header.frame_id,
+                     arrays.point_time)
 
 
 def decode_navsatfix(data: bytes, log_time: int, ctx: DecodeContext) -> GnssFix:
@@ -550,6 +541,7 @@ ROS2_DECODERS: dict[str, Decoder] = {
     S.NAV_SAT_FIX: decode_navsatfix,
     S.ODOMETRY: decode_odometry,
     S.POSE_WITH_COVARIANCE_STAMPED: decode_pose_with_covariance,
+    S.POSE_STAMPED: decode_pose_stamped,
     S.TF_MESSAGE: decode_tf,
     S.DIAGNOSTIC_ARRAY: decode_diagnostics,
 }
