@@ -257,6 +257,11 @@ class LogWriter(_McapFile):
         self._write(topic, S.COMPRESSED_IMAGE, int(frame.stamp_ns),
                     lambda: C.encode_compressed_image(frame, jpeg_quality, fmt))
 
+    def write_raw_image(self, topic: str, frame: CameraFrame, encoding: str = "rgb8") -> None:
+        """sensor_msgs/Image (uncompressed) of an RGB (H, W, 3) uint8 frame in ``encoding`` (rgb8,
+        bgr8, mono8, bayer_rggb8 ...: ros2_codec.encode_image). header.frame_id as write_image."""
+        self._write(topic, S.IMAGE, int(frame.stamp_ns), lambda: C.encode_image(frame, encoding))
+
     def write_camera_info(self, topic: str, info: CameraInfo, stamp_ns: int,
                           publish_tf: bool = True) -> None:
         """sensor_msgs/CameraInfo; with ``publish_tf`` also T_body_camera on /tf_static

@@ -96,8 +96,7 @@ class CameraConfig(StrictModel):
         T = np.eye(4)
         T[:3, :3] = mount.as_matrix() @ R_BODY_OPTICAL
         T[:3, 3] = self.position_m
-        model = {} if self.distortion_model == "plumb_bob" else {"distortion_model": self.distortion_model}
-        return CameraInfo(self.name, self.width, self.height, K, T, D, **model)
+        return CameraInfo(self.name, self.width, self.height, K, T, D, distortion_model=self.distortion_model)
 
 
 class TrialConfig(StrictModel):
@@ -147,7 +146,10 @@ class SimConfig(StrictModel):
         raise ConfigError(f"cameras: unknown camera {name!r}; known: {sorted(c.name for c in self.cameras)}")
 
     def image_topic(self, camera: str) -> str:
-        """The image topic of camera ``camera``: ``topics.image`` for jpeg / png, else ``raw_image_topic``."""
+        """The image topic of camera ``camera``: its ``topics.camera_topics`` entry if it has one, else
+        ``topics.image`` for jpeg / png and ``raw_image_topic`` for raw encodings."""
+        if camera in self.topics.camera_topics:
+            return self.topics.image_topic(camera)
         template = self.raw_image_topic if self.camera(camera).raw else self.topics.image
         return template.format(camera=camera)
 

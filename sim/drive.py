@@ -99,7 +99,7 @@ def _fingerprint(cfg: SimConfig, index: int, cameras: list[str], duration_s: flo
     lens_defaults = CameraConfig(name="_").model_dump(mode="json")
     for camera in dump["cameras"]:
         for key in LENS_KEYS:
-            if camera[key] == lens_defaults[key]:
+            if camera[key] == lens_defaults[key] or (key == "distortion" and not any(camera[key])):
                 camera.pop(key)
     if dump["raw_image_topic"] == SimConfig.model_fields["raw_image_topic"].default:
         dump.pop("raw_image_topic")

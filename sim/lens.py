@@ -35,11 +35,6 @@ MAX_RESIDUAL_PX = 0.01  # pixels: a ray that reprojects farther from its pixel m
 _CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
 
 
-def lens_model(info: CameraInfo) -> str:
-    """The camera's distortion model name (``plumb_bob`` for records without one)."""
-    return str(getattr(info, "distortion_model", "plumb_bob") or "plumb_bob")
-
-
 def check_distortion(model: str, coefficients: np.ndarray, what: str) -> np.ndarray:
     """The coefficients as float64 (N,) for ``model``; a ConfigError naming ``what`` otherwise."""
     if model not in DISTORTION_SIZES:
@@ -74,7 +69,7 @@ def project_points(K: np.ndarray, D: np.ndarray, model: str, points: np.ndarray)
 
 def project(info: CameraInfo, points: np.ndarray) -> np.ndarray:
     """(N, 2) pixel coordinates of optical-frame points (N, 3) (z > 0) through the camera's lens."""
-    return project_points(info.K, info.distortion, lens_model(info), points)
+    return project_points(info.K, info.distortion, info.distortion_model, points)
 
 
 def pixel_rays(info: CameraInfo) -> np.ndarray:
@@ -86,7 +81,7 @@ def pixel_rays(info: CameraInfo) -> np.ndarray:
     uv = np.stack([u, v], -1).reshape(-1, 1, 2)
     K = np.asarray(info.K, dtype=np.float64)
     D = np.asarray(info.distortion, dtype=np.float64).reshape(-1)
-    if lens_model(info) == "equidistant":
+    if info.distortion_model == "equidistant":
         xy = cv2.fisheye.undistortPoints(uv, K, D, criteria=_CRITERIA)
     else:
         xy = cv2.undistortPoints(uv, K, D, criteria=_CRITERIA)
@@ -99,7 +94,7 @@ def pixel_rays(info: CameraInfo) -> np.ndarray:
     worst = int(np.argmax(np.linalg.norm(back - uv.reshape(-1, 2), axis=1)))
     err = float(np.linalg.norm(back[worst] - uv.reshape(-1, 2)[worst]))
     if err > MAX_RESIDUAL_PX:
-        raise ConfigError(f"camera {info.name}: the {lens_model(info)} distortion {D.tolist()} has no inverse at "
+        raise ConfigError(f"camera {info.name}: the {info.distortion_model} distortion {D.tolist()} has no inverse at "
                           f"pixel (u, v) = ({worst % W}, {worst // W}) (reprojects {err:.2f} px off): the lens "
                           f"folds over inside the image; weaker distortion or a smaller image")
     return xy.reshape(H, W, 2)
@@ -156,7 +151,7 @@ def lens_map(info: CameraInfo, scale: float = 1.0, margin_px: int = 2) -> LensMa
                           f"{MAX_RENDER_PX} per edge); a smaller lens render scale or field of view")
     Kp = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     pinhole = CameraInfo(info.name, W, H, Kp, np.asarray(info.T_body_camera, float), np.zeros(5),
-                         info.frame_id)
+                         info.frame_id, "plumb_bob")
     map_x = (rays[..., 0] * fx + cx).astype(np.float32)
     map_y = (rays[..., 1] * fy + cy).astype(np.float32)
     r2 = (rays ** 2).sum(-1)
