@@ -100,6 +100,8 @@ def cmd_info(args: argparse.Namespace) -> int:
     reader = LogReader(args.log, recover=args.recover)
     info = reader.summary(verify=not args.no_verify)
     print(format_info(info))
+    if getattr(args, "profile_obj", None) is not None:
+        print(f"profile {args.profile}: every topic it names is in the log")
     if args.recover and reader.recovery_note:
         print(reader.recovery_note)
     return 1 if info.damage_summary else 0  # damage that lost data
@@ -201,7 +203,7 @@ def cmd_build_map(args: argparse.Namespace) -> int:
     conf = load_mapping_config(args.config, _given(cameras=_cameras_arg(args.cameras) or None,
                                                    keypoints=args.keypoints or None, spacing_m=args.spacing))
     out = build_map(conf, Path(args.mapping_log), Path(args.out), args.weights, overwrite=args.overwrite,
-                    progress=not args.quiet)
+                    progress=not args.quiet, **_topics_kw(args))
     print(read_report(out).text())
     return 0
 
@@ -217,7 +219,8 @@ def cmd_localize(args: argparse.Namespace) -> int:
     if args.tau is not None:
         drift["tau_s"] = None if args.tau <= 0 else args.tau
     path = localize_log(Path(args.log), Path(args.map), Path(args.out), _cameras_arg(args.cameras),
-                        DriftConfig(**drift), args.config, args.weights, args.stride, progress=not args.quiet)
+                        DriftConfig(**drift), args.config, args.weights, args.stride, progress=not args.quiet,
+                        **_topics_kw(args))
     s = json.loads(path.read_text())
     a = s["accuracy"]
     print(f"{s['frames']} frames, N/A {a['na_pct']:.1f} %, horizontal RMS {a['horizontal_rms']:.3f} m, "
@@ -235,7 +238,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         table2=False if args.no_table2 else None, methods=args.methods,
         prior={"mode": args.prior} if args.prior else None))
     path = evaluate(conf, Path(args.data_dir), Path(args.map), Path(args.out), args.weights, args.map_fps,
-                    progress=not args.quiet, route_log=args.route_log)
+                    progress=not args.quiet, route_log=args.route_log, **_topics_kw(args))
     print(f"tables: {path} and {path.with_suffix('.md')}")
     return 0
 
@@ -251,7 +254,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise InputError("--baseline needs --map (the SIFT baseline localizes against the map)")
     metrics = replay(Path(args.log), Path(args.map) if args.map else None, Path(args.out), cfg,
                      args.weights,
-                     args.start, args.end, args.recover, progress=not args.quiet)
+                     args.start, args.end, args.recover, progress=not args.quiet, **_profile_kw(args))
     print((metrics.parent / "report.md").read_text())
     return 0
 
@@ -261,6 +264,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from da4ad.tune import main as tune
 
     cfg = load_replay_config(args.config, _given(fusion=args.base or None))
+    if getattr(args, "profile_obj", None) is not None:  # the logs' topics as the replay config's
+        cfg = cfg.model_copy(update={"topics": args.profile_obj.topic_config()})
     out, report = tune([Path(p) for p in args.logs], Path(args.map), Path(args.out), cfg, args.weights,
                        args.start_s, args.end_s, args.keep_imu, args.error_state)
     print(report.text())
@@ -285,6 +290,7 @@ _INPUTS: dict[str, tuple[tuple[str, str], ...]] = {
     "train": (("data_dir", "dir"), ("config", "file")),
     "calibrate": (("data_dir", "dir"), ("calibration_data", "dir"), ("weights", "file"), ("config", "file")),
     "build-map": (("mapping_log", "file"), ("config", "file"), ("weights", "file")),
+    "profile": (("log", "file"),),
     "localize": (("log", "file"), ("map", "file"), ("config", "file"), ("weights", "file")),
     "evaluate": (("data_dir", "dir"), ("map", "file"), ("map_fps", "file"), ("config", "file"),
                  ("weights", "file"), ("route_log", "file")),
@@ -297,6 +303,61 @@ _INPUTS: dict[str, tuple[tuple[str, str], ...]] = {
 _WINDOWS = {"replay": ("start", "end", "--start", "--end"), "tune": ("start_s", "end_s", "--start-s", "--end-s")}
 
 
+# Commands that read logs take --profile: (argument dest, "file" | "dir") of what they read.
+_PROFILED: dict[str, tuple[tuple[str, str], ...]] = {
+    "info": (("log", "file"),),
+    "train": (("data_dir", "dir"),),
+    "calibrate": (("data_dir", "dir"), ("calibration_data", "dir")),
+    "build-map": (("mapping_log", "file"),),
+    "localize": (("log", "file"),),
+    "evaluate": (("data_dir", "dir"), ("route_log", "file")),
+    "replay": (("log", "file"),),
+    "tune": (("logs", "file"),),
+    "visualize": (("log", "file"), ("map_log", "file")),
+}
+
+
+def _profile_kw(args: argparse.Namespace) -> dict:
+    """``{"profile": SensorProfile}`` when --profile was given, else {} (the library's default:
+    the simulator's profile)."""
+    profile = getattr(args, "profile_obj", None)
+    return {} if profile is None else {"profile": profile}
+
+
+def _topics_kw(args: argparse.Namespace) -> dict:
+    """``{"topics": TopicConfig}`` of --profile for the stage readers that take topic names,
+    else {} (their default: the simulator's names)."""
+    profile = getattr(args, "profile_obj", None)
+    return {} if profile is None else {"topics": profile.topic_config()}
+
+
+def load_checked_profile(args: argparse.Namespace) -> None:
+    """Load --profile (a ConfigError naming the file and the key) and check it against every log
+    the command reads (an InputError naming the log, the profile key and the topic) into
+    ``args.profile_obj`` (None without --profile), before any work or output."""
+    args.profile_obj = None
+    if getattr(args, "profile", None) is None:
+        return
+    from da4ad.io.profile import load_profile
+
+    profile = load_profile(args.profile)
+    for log in _logs_read(args):
+        profile.check_log(log, recover=bool(getattr(args, "recover", False)))
+    args.profile_obj = profile
+
+
+def _logs_read(args: argparse.Namespace) -> list[Path]:
+    """The logs a command reads: its log arguments, and the .mcap files of its data folders."""
+    logs: list[Path] = []
+    for dest, kind in _PROFILED.get(args.command, ()):
+        value = getattr(args, dest, None)
+        for item in value if isinstance(value, list) else [value]:
+            if item is None:
+                continue
+            logs += sorted(Path(item).glob("*.mcap")) if kind == "dir" else [Path(item)]
+    return logs
+
+
 def check_arguments(args: argparse.Namespace) -> str:
     """"" when the parsed arguments can be run, else the one-line reason: a time window that
     ends before it starts (in seconds, as typed), or an input file or folder that is missing."""
@@ -305,7 +366,8 @@ def check_arguments(args: argparse.Namespace) -> str:
         start, end = getattr(args, window[0]), getattr(args, window[1])
         if start is not None and end is not None and end <= start:
             return f"{window[3]} {end:g} s is not after {window[2]} {start:g} s"
-    for dest, kind in _INPUTS.get(args.command, ()):
+    inputs = _INPUTS.get(args.command, ()) + ((("profile", "file"),) if args.command in _PROFILED else ())
+    for dest, kind in inputs:
         value = getattr(args, dest, None)
         for item in value if isinstance(value, list) else [value]:
             if item is None:
@@ -319,11 +381,23 @@ def check_arguments(args: argparse.Namespace) -> str:
     return ""
 
 
+def cmd_profile(args: argparse.Namespace) -> int:
+    from da4ad.inspect_log import format_inspection
+    from da4ad.inspect_log import main as write_profile
+
+    out, _profile, ins, guess = write_profile(Path(args.log), Path(args.out), recover=args.recover)
+    print(format_inspection(ins))
+    for note in guess.notes:
+        print(f"note: {note}")
+    print(f"profile: {out}")
+    return 0
+
+
 def cmd_visualize(args: argparse.Namespace) -> int:
     from da4ad.visual_meas.visualize import main as visualize
 
     paths = visualize(Path(args.log), Path(args.map), Path(args.out), args.frames, args.camera, args.weights,
-                      args.config, stamps=args.stamps, map_log=args.map_log, seed=args.seed)
+                      args.config, stamps=args.stamps, map_log=args.map_log, seed=args.seed, **_topics_kw(args))
     print(f"{len(paths)} figures in {Path(args.out)}: " + ", ".join(p.name for p in paths))
     return 0
 
@@ -489,6 +563,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="localizer YAML (default: the packaged configs/visual_meas/localizer.yaml)")
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
     p.set_defaults(func=cmd_visualize)
+
+    p = sub.add_parser("profile", help="inspect a log (schemas, rates, frame ids, tf trees, image encodings, "
+                       "NavSatFix covariance types) and write a best-guess sensor profile")
+    p.add_argument("log", help="an MCAP file (any ROS 2 log)")
+    p.add_argument("--out", required=True, help="profile YAML to write (commented; check the notes at its top)")
+    p.add_argument("--recover", action="store_true", help="inspect what a damaged file holds")
+    p.set_defaults(func=cmd_profile)
+    for name, sp in sub.choices.items():
+        if name in _PROFILED:
+            sp.add_argument("--profile", help="sensor profile YAML: where the topics and frames are in the "
+                                              "log(s) (default: the simulator's, configs/profiles/sim.yaml; "
+                                              "write one with da4ad profile LOG --out FILE)")
     return parser
 
 
@@ -504,6 +590,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     retain_freed_memory()  # fewer page faults per frame in torch's hot loops (da4ad/runtime.py)
     try:
+        load_checked_profile(args)
         return func(args)
     except Da4adError as err:
         print(f"da4ad: error: {err}", file=sys.stderr)

@@ -218,7 +218,7 @@ class PoseSource(StrictModel):
     topic: str | None = "/ground_truth/odometry"  # None with kind tf: the profile's tf_topic
     parent_frame: str = "map"  # the world frame the poses are given in (ENU)
     child_frame: str | None = "base_link"  # the frame posed; None: the profile's body_frame
-    required: bool = True  # False: a log without the topic passes the profile's check
+    required: bool = False  # True: a log without the topic fails the profile's check
 
     @model_validator(mode="after")
     def _topic(self) -> "PoseSource":
@@ -238,13 +238,13 @@ class SensorProfile(StrictModel):
     imu: ImuProfile = ImuProfile()
     gnss: GnssProfile = GnssProfile()
     lidar: LidarProfile = LidarProfile()
-    cameras: list[CameraProfile] = [SIM_CAMERAS]
+    cameras: list[CameraProfile] | None = [SIM_CAMERAS]  # None: the log has no cameras
     mapping_pose: PoseSource | None = PoseSource()  # poses a map is built from; None: no such source
     truth_pose: PoseSource | None = PoseSource()  # poses results are scored against; None: no truth
 
     @model_validator(mode="after")
     def _one_pattern(self) -> "SensorProfile":
-        if sum(c.is_pattern for c in self.cameras) > 1:
+        if sum(c.is_pattern for c in self.cameras or []) > 1:
             raise ValueError(f"cameras: at most one pattern entry (name {CAMERA_PLACEHOLDER!r})")
         for key, src in (("mapping_pose", self.mapping_pose), ("truth_pose", self.truth_pose)):
             if src is not None and src.kind == "tf" and src.topic is None and self.tf_topic is None:
@@ -253,12 +253,16 @@ class SensorProfile(StrictModel):
 
     # -- cameras
 
+    @property
+    def _cams(self) -> list[CameraProfile]:
+        return self.cameras or []
+
     def camera_names(self, topics: Iterable[str]) -> list[str]:
         """Every camera the profile names, in profile order; a pattern entry adds the cameras
         whose image topics ``topics`` (a log's) hold, sorted by name."""
         topics = list(topics)
         out: list[str] = []
-        for c in self.cameras:
+        for c in self._cams:
             if c.is_pattern:
                 found = sorted({n for t in topics if (n := c.match(t)) is not None})
                 out += [n for n in found if n not in out and not self._explicit(n)]
@@ -267,7 +271,7 @@ class SensorProfile(StrictModel):
         return out
 
     def _explicit(self, name: str) -> CameraProfile | None:
-        return next((c for c in self.cameras if not c.is_pattern and c.name == name), None)
+        return next((c for c in self._cams if not c.is_pattern and c.name == name), None)
 
     def camera(self, name: str) -> CameraProfile:
         """The entry of camera ``name`` (a pattern filled in); InputError when the profile
@@ -275,16 +279,16 @@ class SensorProfile(StrictModel):
         explicit = self._explicit(name)
         if explicit is not None:
             return explicit
-        pattern = next((c for c in self.cameras if c.is_pattern), None)
+        pattern = next((c for c in self._cams if c.is_pattern), None)
         if pattern is None:
             raise InputError(f"cameras: no camera {name!r} in the profile (it names: "
-                             f"{', '.join(c.name for c in self.cameras) or 'none'})")
+                             f"{', '.join(c.name for c in self._cams) or 'none'})")
         return pattern.for_name(name)
 
     def topic_config(self) -> TopicConfig:
         """The topic names as the stage readers take them (io/topics.py)."""
         base = TopicConfig()
-        pattern = next((c for c in self.cameras if c.is_pattern), None)
+        pattern = next((c for c in self._cams if c.is_pattern), None)
         truth = self.truth_pose or self.mapping_pose
         return TopicConfig(
             imu=self.imu.topic or base.imu,
@@ -295,7 +299,7 @@ class SensorProfile(StrictModel):
             ground_truth=(truth.topic or self.tf_topic or base.ground_truth) if truth else base.ground_truth,
             tf_static=self.tf_static_topic or base.tf_static,
             camera_topics={c.name: (c.image_topic, c.camera_info_topic)
-                           for c in self.cameras if not c.is_pattern})
+                           for c in self._cams if not c.is_pattern})
 
     # -- fusion
 
@@ -333,10 +337,10 @@ class SensorProfile(StrictModel):
         names = list(cameras) if cameras is not None else self.camera_names(topics)
         for name in names:
             cam = self.camera(name)
-            i = next((k for k, c in enumerate(self.cameras) if c.name == name), None)
+            i = next((k for k, c in enumerate(self._cams) if c.name == name), None)
             if i is None:
-                i = next(k for k, c in enumerate(self.cameras) if c.is_pattern)
-            key = f"cameras.{i}" + (f" ({name})" if self.cameras[i].is_pattern else "")
+                i = next(k for k, c in enumerate(self._cams) if c.is_pattern)
+            key = f"cameras.{i}" + (f" ({name})" if self._cams[i].is_pattern else "")
             need.append((f"{key}.image_topic", cam.image_topic, IMAGE_SCHEMAS, True))
             if cam.camera_info_topic is not None:
                 need.append((f"{key}.camera_info_topic", cam.camera_info_topic, CAMERA_INFO_SCHEMAS, True))

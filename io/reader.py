@@ -672,6 +672,20 @@ class LogReader:
                                end_ns),
             {cid: (dec, True) for cid, (dec, _) in plan.items()}, ctx, counting=False)
 
+    def raw_messages(self, topic: str) -> Iterator[tuple[int, str, bytes]]:
+        """``(log time, schema name, message bytes)`` of one topic, undecoded, in the order of
+        :meth:`messages`: for inspecting messages of any type (``da4ad profile``). A topic
+        missing from the log is a LogError."""
+        chans = [ch for ch in self._all_channels() if ch.topic == topic]
+        if not chans:
+            raise LogError(f"{self.path}: topic {topic} not in the log")
+        index = None if self.recover else self._index
+        if index is None or not index.summary.chunk_indexes:
+            raw = self._scan({topic}, None, None, resync=self.recover)
+        else:
+            raw = self._iter_indexed(index, {ch.id: ch for ch in chans}, None, None)
+        return ((log_time, ch.schema_name, data) for log_time, ch, data in raw)
+
     def _plan(self, chans: list[_Chan], wanted_topics: set[str] | None
               ) -> dict[int, tuple[B.Decoder, _Chan]]:
         """channel id -> (decoder, channel) for the requested topics; raises for missing topics

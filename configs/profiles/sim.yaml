@@ -26,7 +26,7 @@ lidar:
   required: false  # only the mapping trial records it; only build-map reads it
   frame_id: lidar  # null: the messages' frame_id
   extrinsics: null  # T_body_lidar override, as imu.extrinsics
-cameras:  # one entry per camera; name "{camera}" is a pattern: every camera whose topics match
+cameras:  # null: no cameras; one entry per camera; name "{camera}" is a pattern: every camera whose topics match
   - name: "{camera}"
     image_topic: /camera/{camera}/image/compressed  # sensor_msgs/msg/CompressedImage or Image
     camera_info_topic: /camera/{camera}/camera_info  # sensor_msgs/msg/CameraInfo
@@ -39,10 +39,10 @@ mapping_pose:  # the poses a map is built from
   topic: /ground_truth/odometry
   parent_frame: map  # the world frame (ENU) of the poses
   child_frame: base_link  # the frame posed; null: body_frame
-  required: true  # false: a log without the topic passes the profile's check
+  required: false  # true: a log without the topic fails the check (online drives may lack it)
 truth_pose:  # the poses results are scored against; null: the log has no truth
   kind: odometry
   topic: /ground_truth/odometry
   parent_frame: map
   child_frame: base_link
-  required: true
+  required: false

@@ -37,7 +37,7 @@ cameras:
     intrinsics: {width: 1280, height: 720, fx: 900.0, fy: 900.0, cx: 640.0, cy: 360.0,
                  distortion_model: equidistant, distortion: [0.1, 0.0, 0.0, 0.0]}
     extrinsics: {xyz_m: [1.5, 0.0, 1.4], rpy_deg: [-90.0, 0.0, -90.0]}
-mapping_pose: {kind: odometry, topic: /localization/reference, parent_frame: map}
+mapping_pose: {kind: odometry, topic: /localization/reference, parent_frame: map, required: true}
 truth_pose: null
 """
 
