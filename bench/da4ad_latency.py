@@ -24,10 +24,11 @@ from scipy.spatial.transform import Rotation
 from da4ad.io.records import CameraFrame, CameraInfo
 from da4ad.runtime import retain_freed_memory
 from da4ad.visual_meas.dataset import offset_transform
-from da4ad.visual_meas.localizer import Localizer, LocalizerConfig, default_weights_path, save_network
+from da4ad.visual_meas.localizer import Localizer, LocalizerConfig
 from da4ad.visual_meas.mapdb import MapDB, MapKeypoints
 from da4ad.visual_meas.matching import WFM
 from da4ad.visual_meas.model import LFE, native_bf16
+from da4ad.visual_meas.network import default_weights_path, save_network
 
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 RIG = {"front": 0.0, "front_left": 60.0, "front_right": -60.0}

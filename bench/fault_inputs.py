@@ -197,7 +197,7 @@ class World:
 
     @property
     def weights(self) -> Path:
-        from da4ad.visual_meas.localizer import default_weights_path
+        from da4ad.visual_meas.network import default_weights_path
         return default_weights_path()
 
     @property

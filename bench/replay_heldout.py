@@ -23,7 +23,7 @@ from da4ad.replay import main as replay
 from da4ad.runtime import retain_freed_memory
 from da4ad.visual_meas.dataset import RouteCoordinate, first_stamp_at, read_manifest, weights_split
 from da4ad.visual_meas.frames import ground_truth_track
-from da4ad.visual_meas.localizer import default_weights_path, read_sidecar
+from da4ad.visual_meas.network import default_weights_path, read_sidecar
 
 
 def held_out_start_s(log: Path, route: RouteCoordinate, start_m: float) -> float:

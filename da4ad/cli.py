@@ -178,8 +178,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from da4ad.visual_meas.localizer import default_weights_path, read_sidecar
-    from da4ad.visual_meas.train import load_train_config, recalibrate
+    from da4ad.visual_meas.calibrate import recalibrate
+    from da4ad.visual_meas.network import default_weights_path, read_sidecar
+    from da4ad.visual_meas.train import load_train_config
 
     cal_data = str(Path(args.calibration_data).resolve()) if args.calibration_data else None
     conf = load_train_config(args.config, _given(

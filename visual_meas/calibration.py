@@ -43,13 +43,17 @@ the factor is then fitted on the frames the first one accepts.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
+from pydantic import Field
 from scipy.optimize import minimize
 from scipy.stats import chi2
 
-from da4ad.io.errors import InputError
+from da4ad.io.config import StrictModel
+from da4ad.io.errors import ConfigError, InputError
 
 METHODS = ("mean", "median", "quantile", "spread")
 DOF = 3
@@ -262,6 +266,60 @@ def calibration_from_dict(d: dict) -> tuple[float, SpreadModel | None]:
 
 
 # ---- the N/A limits -------------------------------------------------------------------------------
+
+class StdLimit(StrictModel):
+    """Per-axis standard deviation limits (None: no limit on that axis)."""
+
+    x_m: float | None = Field(None, gt=0.0)  # m, longitudinal
+    y_m: float | None = Field(None, gt=0.0)  # m, lateral
+    yaw_deg: float | None = Field(None, gt=0.0)  # deg
+
+    def values(self) -> tuple[float, float, float]:
+        """(x m, y m, yaw rad), inf where unlimited."""
+        return (self.x_m or math.inf, self.y_m or math.inf,
+                math.radians(self.yaw_deg) if self.yaw_deg else math.inf)
+
+
+# The N/A check for weights whose JSON names no limits: the coarse level only, at about the 95th
+# percentiles of good training frames.
+DEFAULT_NA_MAX_STD = (StdLimit(x_m=0.8, y_m=0.6, yaw_deg=1.1),)
+
+
+def resolve_na_limits(configured: list[StdLimit] | None, weights_info: dict[str, Any], levels: int
+                      ) -> tuple[list[StdLimit], str]:
+    """The N/A limits a localizer checks and where they come from: the config's (``configured``,
+    "config"), else the weights' JSON (calibration.na_max_std, "weights"), else
+    DEFAULT_NA_MAX_STD ("default"). ConfigError when there are more than the matcher's
+    ``levels``; InputError when the JSON's entry is malformed."""
+    if configured is not None:
+        limits, source = list(configured), "config"
+    elif (chosen := weights_info.get("calibration", {}).get("na_max_std")) is not None:
+        try:
+            limits, source = [StdLimit(**(level or {})) for level in chosen], "weights"  # null: level unchecked
+        except (TypeError, ValueError) as err:
+            raise InputError(f"weights JSON: calibration.na_max_std is not a list of "
+                             f"{{x_m, y_m, yaw_deg}} limits ({str(err).splitlines()[0]})") from None
+    else:
+        limits, source = list(DEFAULT_NA_MAX_STD), "default"
+    if len(limits) > levels:
+        raise ConfigError(f"na_max_std ({source}): {len(limits)} entries, the matcher has {levels} levels")
+    return limits, source
+
+
+def over_limits(std_levels: np.ndarray, limits: Sequence[np.ndarray]) -> np.ndarray:
+    """The paper's N/A check: which raw marginal stds exceed their level's limit.
+
+    std_levels (..., levels, 3) (m, m, rad), coarse first; limits: one (3,) per checked level
+    (coarse first, inf: unchecked axis; fewer than the levels: the finer ones unchecked).
+    Returns bool (..., len(limits), 3); a frame is N/A when any entry is True (a NaN std too)."""
+    stds = np.asarray(std_levels, dtype=float)
+    n = len(limits)
+    if n > stds.shape[-2]:
+        raise ValueError(f"N/A check: {n} level limits for {stds.shape[-2]} cascade levels")
+    if n == 0:
+        return np.zeros((*stds.shape[:-2], 0, 3), dtype=bool)
+    return ~(stds[..., :n, :] <= np.stack(limits))
+
 
 @dataclass(frozen=True)
 class AccuracyScales:

@@ -51,8 +51,9 @@ from da4ad.metrics import AccuracyRow, accuracy_row, markdown_table
 from .calibration import nees, nees_report
 from .dataset import RouteCoordinate, SplitConfig, first_stamp_at, offset_transform, read_manifest, weights_split
 from .frames import PosedFrame, check_log_cameras, ground_truth_track, posed_frames
-from .localizer import Localizer, compose_offset, default_weights_path, load_localizer_config, prior_vector, read_sidecar
+from .localizer import Localizer, compose_offset, load_localizer_config, prior_vector
 from .mapdb import MapDB
+from .network import default_weights_path, read_sidecar
 
 log = logging.getLogger(__name__)
 

@@ -18,245 +18,42 @@
    (:mod:`.calibration`; shipped in the weights' JSON);
 7. N/A when a level's marginal standard deviation exceeds its limit (the paper's check on the
    variance of P(dz)): the config's ``na_max_std``, else the limits the weights' JSON names
-   (``da4ad calibrate`` with ``calibration.na_search.apply``), else DEFAULT_NA_MAX_STD (the coarse
-   level only).
+   (``da4ad calibrate`` with ``calibration.na_search.apply``), else
+   :data:`~.calibration.DEFAULT_NA_MAX_STD` (the coarse level only).
 
-Timings per stage (ms) come back in the measurement.
-
-The network's weights: one safetensors file with the LFE (``lfe.*``) and the WFM per-cell nets
-(``wfm.*``), their confs in the metadata, and a JSON beside it (same stem) with the calibration
-factor (and N/A limits when chosen), the training config, the held-out split and the exact
-command that produced them.
-Nothing is unpickled.
+Timings per stage (ms) come back in the measurement. The network and its JSON are read by
+:mod:`.network`; the N/A limits and the calibration model come from :mod:`.calibration`.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 from scipy.spatial.transform import Rotation
 
-from da4ad.io.config import StrictModel, load_config, packaged_config, validate
-from da4ad.io.errors import ConfigError, Da4adError, InputError, MapError
-from da4ad.io.outputs import Outputs, atomic_path, atomic_write_text
+from da4ad.io.config import StrictModel, load_config, packaged_config
+from da4ad.io.errors import ConfigError, InputError, MapError
 from da4ad.io.records import CameraFrame, CameraInfo, VisualMeasurement
 
-from .calibration import calibration_from_dict
+from .calibration import StdLimit, calibration_from_dict, over_limits, resolve_na_limits
 from .mapdb import MapDB, MapFrame
-from .matching import WFM, KeypointSet, OnlineCamera
-from .model import LFE, LfeConf, resolve_precision, validated_conf
+from .matching import KeypointSet, OnlineCamera
+from .model import resolve_precision
+from .network import default_weights_path, file_sha256, images_to_tensor, load_network, resolve_device
 
 log = logging.getLogger(__name__)
 
-WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-DEFAULT_WEIGHTS = "da4ad_default.safetensors"
-
-
-# ---- weights ---------------------------------------------------------------------------------------
-
-def default_weights_path() -> Path:
-    """The shipped default weights (InputError when the package carries none)."""
-    path = WEIGHTS_DIR / DEFAULT_WEIGHTS
-    if not path.is_file():
-        raise InputError(f"{path}: the shipped DA4AD weights are missing; train them with `da4ad train`")
-    return path
-
-
-def sidecar_path(weights: str | Path) -> Path:
-    """The JSON beside a weights file: same name, suffix .json."""
-    return Path(weights).with_suffix(".json")
-
-
-def read_sidecar(weights: str | Path) -> dict[str, Any]:
-    """The weights' JSON (calibration, training config, command); {} when there is none."""
-    path = sidecar_path(weights)
-    if not path.is_file():
-        return {}
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise InputError(f"{path}: not a readable weights JSON ({err})") from None
-    if not isinstance(data, dict):
-        raise InputError(f"{path}: expected a JSON object")
-    return data
-
-
-def write_sidecar(weights: str | Path, data: dict[str, Any], outputs: Outputs | None = None) -> Path:
-    """Write (replace) the weights' JSON atomically (da4ad.io.outputs), staged in ``outputs``
-    (the OutputSet that also writes the weights) when given."""
-    path = sidecar_path(weights)
-    text = json.dumps(data, indent=2, default=_json_default)
-    return atomic_write_text(path, text) if outputs is None else outputs.write_text(path.name, text)
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, (np.ndarray, tuple)):
-        return list(o)
-    raise TypeError(f"not JSON-serializable: {type(o).__name__}")
-
-
-def save_network(path: str | Path, lfe: LFE, wfm: WFM, extra_tensors: dict[str, torch.Tensor] | None = None) -> Path:
-    """Write LFE + WFM weights (and e.g. optimizer moments) as one safetensors file; the confs go
-    into its metadata. Written to a temporary name and renamed."""
-    from safetensors.torch import save_file
-
-    path = Path(path)
-    state = {f"lfe.{k}": v for k, v in lfe.state_dict().items()}
-    state.update({f"wfm.{k}": v for k, v in wfm.state_dict().items()})
-    state.update(extra_tensors or {})
-    state = {k: v.detach().contiguous().cpu() for k, v in state.items()}
-    meta = {"lfe_conf": json.dumps(lfe.conf, default=_json_default),
-            "wfm_conf": json.dumps(wfm.conf, default=_json_default), "format": NETWORK_FORMAT}
-    with atomic_path(path) as tmp:
-        save_file(state, str(tmp), metadata=meta)
-    return path
-
-
-def read_tensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    """All tensors and the metadata of a safetensors file; anything else (a pickle included) is
-    refused with an InputError naming the file."""
-    from safetensors import SafetensorError, safe_open
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: weights file not found")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            return {k: f.get_tensor(k) for k in f.keys()}, dict(f.metadata() or {})
-    except (SafetensorError, OSError, ValueError) as err:
-        raise InputError(f"{path}: not a safetensors weights file ({err})") from None
-
-
-NETWORK_FORMAT = "da4ad-network-1"  # the metadata "format" save_network writes
-
-
-class WfmLevelConf(StrictModel):
-    """One cascade level of the WFM conf in a weights file (matching.default_conf documents it)."""
-
-    scale: int  # an LFE scale
-    n_x: int = Field(ge=2, le=64)  # grid nodes per axis
-    n_y: int = Field(ge=2, le=64)
-    n_yaw: int = Field(ge=2, le=64)
-    range_x_m: float = Field(gt=0.0, le=100.0)  # m, half-width
-    range_y_m: float = Field(gt=0.0, le=100.0)  # m
-    range_yaw_deg: float = Field(gt=0.0, le=180.0)  # deg
-
-
-class WfmConf(StrictModel):
-    """The WFM conf a weights file carries in its metadata: every key required, types strict."""
-
-    levels: list[WfmLevelConf] = Field(min_length=1, max_length=8)
-    marginalization: Literal["weighted", "reduce"]
-    cell_net: Literal["conv3d", "identity"]
-    cost_gain: float = Field(gt=0.0)
-    min_depth_m: float = Field(ge=0.0)  # m
-    detach_centres: bool
-    distance_eps: float = Field(gt=0.0)
-    init_seed: int = Field(ge=0)
-
-
-def load_network(path: str | Path, device: torch.device | str = "cpu") -> tuple[LFE, WFM, dict[str, Any]]:
-    """(LFE, WFM, sidecar JSON) in eval mode from a weights file written by :func:`save_network`.
-    Every metadata field is validated first (format, :class:`~.model.LfeConf`,
-    :class:`WfmConf`); every network tensor must be finite floating point. InputError naming the
-    file and the field otherwise."""
-    path = Path(path)
-    state, meta = read_tensors(path)
-    unknown = sorted(set(meta) - {"format", "lfe_conf", "wfm_conf"})
-    if unknown:
-        raise InputError(f"{path}: metadata {unknown[0]!r}: unknown field (DA4AD weights carry format, "
-                         "lfe_conf and wfm_conf)")
-    if meta.get("format") != NETWORK_FORMAT:
-        got = "missing" if "format" not in meta else f"{meta['format']!r}"
-        raise InputError(f"{path}: metadata 'format': expected {NETWORK_FORMAT!r}, got {got} "
-                         "(not DA4AD network weights)")
-    lfe_conf = validated_conf(LfeConf, meta.get("lfe_conf"), path, "lfe_conf")
-    wfm_conf = validated_conf(WfmConf, meta.get("wfm_conf"), path, "wfm_conf")
-    wfm_conf["levels"] = tuple(wfm_conf["levels"])
-    for name, tensor in state.items():
-        if name.startswith(("lfe.", "wfm.")) and tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
-            raise InputError(f"{path}: tensor {name!r} holds NaN or infinite values")
-    try:
-        lfe, wfm = LFE(lfe_conf), WFM(wfm_conf)
-    except ValueError as err:
-        raise InputError(f"{path}: metadata: {err}") from None
-    for name, module in (("lfe", lfe), ("wfm", wfm)):
-        sub = {k[len(name) + 1:]: v for k, v in state.items() if k.startswith(name + ".")}
-        try:
-            module.load_state_dict(sub)
-        except RuntimeError as err:
-            raise InputError(f"{path}: {name} weights do not fit its conf ({str(err).splitlines()[0]})") from None
-    info = read_sidecar(path)
-    check_sidecar(info, sidecar_path(path))
-    return lfe.to(device).eval(), wfm.to(device).eval(), info
-
-
-class SpreadEntry(StrictModel):
-    """The per-frame spread model in a weights JSON (calibration.SpreadModel)."""
-
-    slope: float
-    reference: float = Field(gt=0.0)
-    low: float = Field(gt=0.0)
-    high: float = Field(gt=0.0)
-
-
-class CalibrationEntry(BaseModel):
-    """What a localizer reads of a weights JSON's "calibration" entry (the rest is a record of
-    how it was fitted, not read back): checked before use."""
-
-    model_config = ConfigDict(extra="ignore", frozen=True, allow_inf_nan=False)
-
-    factor: float = Field(1.0, gt=0.0)
-    spread: SpreadEntry | None = None
-    na_max_std: list[StdLimit | None] | None = None
-
-
-class _Sidecar(BaseModel):
-    model_config = ConfigDict(extra="ignore", frozen=True)
-
-    calibration: CalibrationEntry
-
-
-def check_sidecar(info: dict[str, Any], path: Path) -> None:
-    """A weights JSON's "calibration" entry is what a localizer can use (InputError naming the
-    file and the key otherwise)."""
-    cal = info.get("calibration")
-    if cal is None:
-        return
-    if not isinstance(cal, dict):
-        raise InputError(f"{path}: calibration must be a JSON object, got {type(cal).__name__}")
-    try:
-        validate(_Sidecar, {"calibration": cal}, str(path))  # errors name calibration.<key>
-    except Da4adError as err:
-        raise InputError(str(err)) from None
-
 
 # ---- config ------------------------------------------------------------------------------------------
-
-class StdLimit(StrictModel):
-    """Per-axis standard deviation limits (None: no limit on that axis)."""
-
-    x_m: float | None = Field(None, gt=0.0)  # m, longitudinal
-    y_m: float | None = Field(None, gt=0.0)  # m, lateral
-    yaw_deg: float | None = Field(None, gt=0.0)  # deg
-
-    def values(self) -> tuple[float, float, float]:
-        """(x m, y m, yaw rad), inf where unlimited."""
-        return (self.x_m or math.inf, self.y_m or math.inf,
-                math.radians(self.yaw_deg) if self.yaw_deg else math.inf)
-
 
 class LocalizerConfig(StrictModel):
     """Online settings (configs/visual_meas/localizer.yaml documents every key)."""
@@ -284,32 +81,6 @@ class LocalizerConfig(StrictModel):
     # float32. auto: bfloat16 where the CPU has it natively, float32 elsewhere.
     lfe_precision: Literal["auto", "float32", "bfloat16"] = "auto"
     map_cache_frames: int = Field(4, ge=1)  # decoded map frames kept
-
-
-# The N/A check for weights whose JSON names no limits: the coarse level only, at about the 95th
-# percentiles of good training frames.
-DEFAULT_NA_MAX_STD = (StdLimit(x_m=0.8, y_m=0.6, yaw_deg=1.1),)
-
-
-def resolve_na_limits(configured: list[StdLimit] | None, weights_info: dict[str, Any], levels: int
-                      ) -> tuple[list[StdLimit], str]:
-    """The N/A limits a localizer checks and where they come from: the config's (``configured``,
-    "config"), else the weights' JSON (calibration.na_max_std, "weights"), else
-    DEFAULT_NA_MAX_STD ("default"). ConfigError when there are more than the matcher's
-    ``levels``; InputError when the JSON's entry is malformed."""
-    if configured is not None:
-        limits, source = list(configured), "config"
-    elif (chosen := weights_info.get("calibration", {}).get("na_max_std")) is not None:
-        try:
-            limits, source = [StdLimit(**(level or {})) for level in chosen], "weights"  # null: level unchecked
-        except (TypeError, ValueError) as err:
-            raise InputError(f"weights JSON: calibration.na_max_std is not a list of "
-                             f"{{x_m, y_m, yaw_deg}} limits ({str(err).splitlines()[0]})") from None
-    else:
-        limits, source = list(DEFAULT_NA_MAX_STD), "default"
-    if len(limits) > levels:
-        raise ConfigError(f"na_max_std ({source}): {len(limits)} entries, the matcher has {levels} levels")
-    return limits, source
 
 
 def load_localizer_config(path: str | Path | None = None, overrides: dict | None = None) -> LocalizerConfig:
@@ -362,7 +133,7 @@ class Localizer:
     """DA4AD against a map database.
 
     map: a MapDB or its path; weights: a weights file (default: the shipped one) or a
-    (LFE, WFM, sidecar) tuple from :func:`load_network`; config: a LocalizerConfig, a dict of
+    (LFE, WFM, sidecar) tuple from :func:`~.network.load_network`; config: a LocalizerConfig, a dict of
     overrides of the packaged default, or a YAML path.
     """
 
@@ -375,8 +146,6 @@ class Localizer:
         else:
             self.config = load_localizer_config(config)
         cfg = self.config
-        torch.set_num_threads(cfg.num_threads)
-        from .mapping import resolve_device
         self.device = resolve_device(cfg.device)
         self.lfe_precision = resolve_precision(cfg.lfe_precision, self.device, "lfe_precision")
         self._own_map = not isinstance(map, MapDB)
@@ -407,7 +176,6 @@ class Localizer:
     def _check_map_weights(self, path: Path) -> None:
         """The map's descriptors come from one network: localizing with another one matches
         unrelated descriptors and gives confident nonsense, so refuse it (MapError)."""
-        from .mapping import file_sha256
         meta = self.map.meta
         built_with = meta.get("weights_sha256")
         if built_with is not None and built_with != file_sha256(path):
@@ -502,7 +270,6 @@ class Localizer:
                       + f"; need {cfg.min_keypoints})")
         # 4. LFE
         t = time.perf_counter()
-        from .mapping import images_to_tensor
         with torch.inference_mode():
             x = images_to_tensor([f.image for f in usable], self.device)
             out = self.lfe(x, with_heat=False, precision=self.lfe_precision)
@@ -601,21 +368,6 @@ class Localizer:
         if not out:
             return None, counts
         return out, counts
-
-
-def over_limits(std_levels: np.ndarray, limits: Sequence[np.ndarray]) -> np.ndarray:
-    """The paper's N/A check: which raw marginal stds exceed their level's limit.
-
-    std_levels (..., levels, 3) (m, m, rad), coarse first; limits: one (3,) per checked level
-    (coarse first, inf: unchecked axis; fewer than the levels: the finer ones unchecked).
-    Returns bool (..., len(limits), 3); a frame is N/A when any entry is True (a NaN std too)."""
-    stds = np.asarray(std_levels, dtype=float)
-    n = len(limits)
-    if n > stds.shape[-2]:
-        raise ValueError(f"N/A check: {n} level limits for {stds.shape[-2]} cascade levels")
-    if n == 0:
-        return np.zeros((*stds.shape[:-2], 0, 3), dtype=bool)
-    return ~(stds[..., :n, :] <= np.stack(limits))
 
 
 def in_image(points_world: np.ndarray, T_world_body: np.ndarray, camera: CameraInfo, min_depth_m: float = 0.5

@@ -29,7 +29,7 @@ import logging
 import math
 import time
 from dataclasses import asdict, dataclass
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Literal
 
@@ -43,13 +43,15 @@ from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.errors import InputError, MapError
 from da4ad.io.outputs import atomic_path, remove_stale_temps
 from da4ad.io.records import CameraInfo
+from da4ad.io.profile import SensorProfile
 from da4ad.io.topics import TopicConfig
 
-from .frames import posed_frames
+from .frames import LogSensors, PosedFrame, posed_frames, resolve_profile
 from .geometry import project_world_points, sample_at_pixels
 from .keypoints import select_keypoints
 from .mapdb import MapDB, MapKeypoints
 from .model import LFE
+from .network import default_weights_path, file_sha256, images_to_tensor, load_network, resolve_device
 
 log = logging.getLogger(__name__)
 
@@ -98,15 +100,6 @@ def load_mapping_config(path: str | Path | None = None, overrides: dict | None =
     return load_config(MappingConfig, path or packaged_config("visual_meas/mapping.yaml"), overrides)
 
 
-def resolve_device(device: str) -> torch.device:
-    """"auto" -> cuda when available, else cpu; other names as given (InputError if unusable)."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError(f"device {device!r}: CUDA is not available here")
-    return torch.device(device)
-
-
 # ---- LiDAR visibility ---------------------------------------------------------------------------
 
 def visible_lidar_points(points_world: np.ndarray, T_world_body: np.ndarray, camera: CameraInfo,
@@ -153,14 +146,6 @@ def visible_lidar_points(points_world: np.ndarray, T_world_body: np.ndarray, cam
 
 
 # ---- keypoints of one map frame ------------------------------------------------------------------
-
-def images_to_tensor(images: list[np.ndarray], device: torch.device | str = "cpu") -> torch.Tensor:
-    """RGB uint8 images, each (H, W, 3) -> (B, 3, H, W) float32 in [0, 1]."""
-    arr = np.stack([np.asarray(im) for im in images])
-    if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8:
-        raise InputError(f"images: expected (H, W, 3) uint8 RGB each, got {arr.shape} {arr.dtype}")
-    return torch.from_numpy(arr).to(device).permute(0, 3, 1, 2).float().div_(255.0)
-
 
 def sample_features(lfe_out: dict[int, tuple[torch.Tensor, torch.Tensor]], scale: int, uv: torch.Tensor,
                     width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -240,19 +225,15 @@ class MapReport:
                 f"file {self.bytes_total / 1e6:.2f} MB\n  keypoints {kp}")
 
 
-def file_sha256(path: str | Path) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _fingerprint(conf: MappingConfig, log_path: Path, weights_sha: str) -> str:
+def _fingerprint(conf: MappingConfig, log_path: Path, weights_sha: str,
+                 profile: SensorProfile | None = None) -> str:
+    """The map's settings, log and weights; a profile other than the packaged one too."""
     st = log_path.stat()
-    blob = json.dumps([conf.model_dump(mode="json", exclude={"num_threads", "device"}),
-                       log_path.name, st.st_size, weights_sha], sort_keys=True)
+    parts: list = [conf.model_dump(mode="json", exclude={"num_threads", "device"}),
+                   log_path.name, st.st_size, weights_sha]
+    if profile is not None and profile != resolve_profile(None):
+        parts.append(profile.model_dump(mode="json"))
+    blob = json.dumps(parts, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -270,19 +251,20 @@ def read_report(path: str | Path, skipped: bool = False) -> MapReport:
 
 
 def main(conf: MappingConfig, mapping_log: str | Path, out: str | Path, weights: str | Path | None = None,
-         topics: TopicConfig = TopicConfig(), overwrite: bool = False, progress: bool = True) -> Path:
+         topics: TopicConfig = TopicConfig(), overwrite: bool = False, progress: bool = True,
+         profile: SensorProfile | None = None) -> Path:
     """Build the map of ``mapping_log`` into ``out`` (SQLite) with the LFE of ``weights`` (default:
     the shipped weights). Returns ``out``. A map at ``out`` with the same fingerprint (settings,
     weights, log) is kept; one with another fingerprint is replaced (MapError without overwrite
-    when it is not a map we built)."""
-    from .localizer import default_weights_path, load_network  # the weights' reader lives there
-
+    when it is not a map we built). ``profile``: where the cameras, the LiDAR and the mapping
+    poses are in the log (None: the simulator's, renamed by ``topics``); images are rectified
+    into the network's view, their virtual pinhole stored with the map frame."""
     mapping_log, out = Path(mapping_log), Path(out)
     if not mapping_log.is_file():
         raise InputError(f"{mapping_log}: mapping log not found")
     weights = Path(weights) if weights is not None else default_weights_path()
     weights_sha = file_sha256(weights)
-    fp = _fingerprint(conf, mapping_log, weights_sha)
+    fp = _fingerprint(conf, mapping_log, weights_sha, profile)
     if out.exists():
         try:
             with MapDB.open(out) as db:
@@ -294,14 +276,13 @@ def main(conf: MappingConfig, mapping_log: str | Path, out: str | Path, weights:
         if old.get("fingerprint") == fp and old.get("complete", False):
             log.info("%s: map exists with the same settings, kept", out)
             return out
-    torch.set_num_threads(conf.num_threads)
     device = resolve_device(conf.device)
     lfe, _, _ = load_network(weights)
     meta = {"fingerprint": fp, "mapping_log": mapping_log.name, "weights_sha256": weights_sha,
             "weights": weights.name}
 
     def inputs():
-        for pf in _map_frames(conf, mapping_log, topics):
+        for pf in _map_frames(conf, mapping_log, topics, profile):
             cams = [pf.cameras[c] for c in conf.cameras]
             cands = [visible_lidar_points(pf.lidar_world, pf.T_world_body, cam, conf.visibility)[:2] for cam in cams]
             yield MapInputFrame(pf.stamp_ns, pf.T_world_body, [pf.images[c] for c in conf.cameras], cams, cands)
@@ -392,17 +373,19 @@ def _fill_map(frames: Iterable[MapInputFrame], conf: MappingConfig, out: Path, t
         db.set_meta("complete", True)
 
 
-def _map_frames(conf: MappingConfig, log_path: Path, topics: TopicConfig):
-    """The log's map frames (PosedFrame with LiDAR), limited by start_s / end_s / max_frames."""
+def _map_frames(conf: MappingConfig, log_path: Path, topics: TopicConfig,
+                profile: SensorProfile | None = None) -> Iterator[PosedFrame]:
+    """The log's map frames (PosedFrame with LiDAR, posed by the profile's mapping poses),
+    limited by start_s / end_s / max_frames."""
+    sensors = LogSensors.open(log_path, profile, topics=topics)
     start_ns = end_ns = None
     if conf.start_s is not None or conf.end_s is not None:
-        from .frames import ground_truth_track
-        t0 = ground_truth_track(log_path, topics).start_ns
+        t0 = sensors.pose_track("mapping").start_ns
         start_ns = None if conf.start_s is None else t0 + int(conf.start_s * 1e9)
         end_ns = None if conf.end_s is None else t0 + int(conf.end_s * 1e9)
     count = 0
     for pf in posed_frames(log_path, list(conf.cameras), topics, conf.spacing_m, with_lidar=True,
-                           start_ns=start_ns, end_ns=end_ns):
+                           start_ns=start_ns, end_ns=end_ns, sensors=sensors):
         missing = [c for c in conf.cameras if c not in pf.cameras]
         if missing:
             raise InputError(f"{log_path}: cameras {missing} have no CameraInfo in the log")

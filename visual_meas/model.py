@@ -2,7 +2,7 @@
 heads at scales 2, 4 and 8, as in the paper's section "Local Feature Embedding".
 
 Read top-down: ``default_conf`` (every key commented), then :class:`LFE` (the whole network),
-then its building blocks, then the safe weight I/O (safetensors, never pickle).
+then its building blocks. Weights files (safetensors, never pickle) are :mod:`.network`'s.
 
 Architecture (paper, Fig. 3a; channel widths are ours, chosen for speed on 2 CPU cores):
 
@@ -28,21 +28,16 @@ the cost.
 
 from __future__ import annotations
 
-import json
 import logging
 import platform
 import time
-from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pydantic import Field, field_validator
-
-from da4ad.io.config import StrictModel, validate
-from da4ad.io.errors import ConfigError, Da4adError, InputError
+from da4ad.io.errors import ConfigError, InputError
 
 log = logging.getLogger(__name__)
 
@@ -74,8 +69,6 @@ default_conf: dict[str, Any] = {
 
 NORMS = ("batch", "group", "none")
 SCALES = (2, 4, 8)
-_Channels = Annotated[int, Field(ge=1, le=4096)]
-_Positive = Annotated[float, Field(gt=0.0)]
 PRECISIONS = ("float32", "bfloat16")  # the LFE's arithmetic (forward's precision)
 
 
@@ -255,85 +248,3 @@ def measure_latency(model: LFE, height: int = 192, width: int = 384, batch: int 
             times.append((time.perf_counter() - t0) * 1e3)
     times.sort()
     return {"median_ms": times[len(times) // 2], "best_ms": times[0]}
-
-
-# ---- weights: safetensors only (no pickle, so loading a file cannot run code) -----------------
-
-def save_weights(module: nn.Module, path: str | Path, conf: dict[str, Any] | None = None) -> None:
-    """Write module.state_dict() as safetensors, with conf (JSON) in the metadata."""
-    from safetensors.torch import save_file
-
-    state = {k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()}
-    save_file(state, str(path), metadata={"conf": json.dumps(conf or {}, default=list)})
-
-
-class LfeConf(StrictModel):
-    """The LFE conf a weights file carries in its metadata, validated before a network is built
-    from it (``default_conf`` documents each key): every key required, types strict, sizes bounded."""
-
-    encoder_channels: tuple[_Channels, _Channels, _Channels, _Channels]  # channels per encoder stage
-    decoder_channels: _Channels
-    head_channels: _Channels
-    descriptor_dim: int = Field(ge=1, le=1024)  # D
-    scales: list[Literal[SCALES]] = Field(min_length=1, max_length=len(SCALES))  # distinct
-    norm: Literal[NORMS]
-    normalize_descriptors: bool
-    mean: tuple[float, float, float]  # per RGB channel, on the 0..1 scale
-    std: tuple[_Positive, _Positive, _Positive]  # per RGB channel
-    init_seed: int = Field(ge=0)
-
-    @field_validator("scales")
-    @classmethod
-    def _distinct(cls, scales: list[int]) -> list[int]:
-        if len(set(scales)) != len(scales):
-            raise ValueError(f"scales must be distinct, got {scales}")
-        return scales
-
-
-def validated_conf(model: type[StrictModel], text: str | None, path: Path, field: str) -> dict[str, Any]:
-    """The JSON text of metadata ``field`` of weights ``path`` validated by ``model``, as a dict;
-    InputError naming the file and the field (and the key inside it) otherwise."""
-    if text is None:
-        raise InputError(f"{path}: metadata {field!r} missing (not DA4AD weights)")
-    try:
-        data = json.loads(text)
-    except (json.JSONDecodeError, RecursionError):
-        raise InputError(f"{path}: metadata {field!r} is not valid JSON") from None
-    if not isinstance(data, dict):
-        raise InputError(f"{path}: metadata {field!r} must be a JSON object, got {type(data).__name__}")
-    try:
-        return validate(model, data, f"{path}: metadata {field}").model_dump()
-    except Da4adError as err:
-        raise InputError(str(err)) from None
-
-
-def load_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """Read (state_dict, conf) written by :func:`save_weights`. Anything that is not a
-    safetensors file (a pickle included) is refused with an InputError naming the file; so is
-    a metadata conf that is not a valid :class:`LfeConf`."""
-    from safetensors import SafetensorError, safe_open
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: weights file not found")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            state = {k: f.get_tensor(k) for k in f.keys()}
-            meta = f.metadata() or {}
-    except (SafetensorError, OSError, ValueError) as err:
-        raise InputError(f"{path}: not a safetensors weights file ({err})") from None
-    return state, validated_conf(LfeConf, meta.get("conf"), path, "conf")
-
-
-def load_lfe(path: str | Path) -> LFE:
-    """An eval-mode LFE rebuilt from its conf and weights in a safetensors file."""
-    state, conf = load_weights(path)
-    try:
-        model = LFE(conf)
-    except ValueError as err:
-        raise InputError(f"{path}: metadata conf: {err}") from None
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as err:
-        raise InputError(f"{path}: weights do not fit the LFE conf ({str(err).splitlines()[0]})") from None
-    return model.eval()

@@ -46,7 +46,7 @@ from .frames import PosedFrame, ground_truth_track, posed_frames
 from .geometry import project_world_points
 from .localizer import Localizer, LocalizerConfig, prior_vector
 from .mapdb import MapDB, MapFrame
-from .mapping import images_to_tensor
+from .network import images_to_tensor
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

@@ -14,9 +14,9 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from da4ad.io.errors import InputError
-from da4ad.visual_meas.localizer import load_network, save_network
 from da4ad.visual_meas.matching import WFM
-from da4ad.visual_meas.model import LFE, load_lfe, load_weights, save_weights
+from da4ad.visual_meas.model import LFE
+from da4ad.visual_meas.network import load_network, save_network
 
 
 @pytest.fixture(scope="module")
@@ -78,6 +78,7 @@ def _set(sub: str, value, *keys):
     (_del("levels", "wfm_conf"), "metadata wfm_conf: levels: Field required"),
     (_set("lfe_conf", "8", "descriptor_dim"), "metadata lfe_conf: descriptor_dim: Input should be a valid integer"),
     (_set("lfe_conf", 8.5, "descriptor_dim"), "metadata lfe_conf: descriptor_dim: Input should be a valid integer"),
+    (_set("lfe_conf", -1, "descriptor_dim"), "metadata lfe_conf: descriptor_dim: Input should be greater than or equal to 1"),
     (_set("lfe_conf", [8, 16, 32, 10**9], "encoder_channels"), "metadata lfe_conf: encoder_channels.3: Input should be less than or equal to 4096"),
     (_set("lfe_conf", [8, 16, 32], "encoder_channels"), "metadata lfe_conf: encoder_channels.3: Field required"),
     (_set("lfe_conf", [2, 2], "scales"), "metadata lfe_conf: scales: Value error, scales must be distinct"),
@@ -107,18 +108,6 @@ def test_non_finite_tensor_and_shape_mismatch(tmp_path, good):
     # a conf that no longer fits the tensors (a valid conf, other widths)
     path = crafted(tmp_path, good, edit_meta=_set("lfe_conf", 16, "decoder_channels"))
     assert "lfe weights do not fit its conf" in one_line_input_error(load_network, path)
-
-
-def test_lfe_only_weights(tmp_path):
-    m = LFE()
-    save_weights(m, tmp_path / "lfe.safetensors", m.conf)
-    assert load_lfe(tmp_path / "lfe.safetensors").conf["descriptor_dim"] == 8
-    save_file({"w": torch.zeros(2)}, str(tmp_path / "bad.safetensors"),
-              metadata={"conf": json.dumps({**m.conf, "descriptor_dim": -1})})
-    msg = one_line_input_error(load_weights, tmp_path / "bad.safetensors")
-    assert "bad.safetensors: metadata conf: descriptor_dim: Input should be greater than or equal to 1" in msg
-    save_file({"w": torch.zeros(2)}, str(tmp_path / "none.safetensors"))
-    assert "metadata 'conf' missing" in one_line_input_error(load_weights, tmp_path / "none.safetensors")
 
 
 def test_weights_are_never_unpickled(tmp_path):

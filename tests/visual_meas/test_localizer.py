@@ -12,10 +12,11 @@ from scipy.stats import chi2
 
 from da4ad.io.errors import ConfigError, InputError
 from da4ad.io.records import CameraFrame
-from da4ad.visual_meas.calibration import calibrate, fit_factor, nees, nees_report, rescale
-from da4ad.visual_meas.localizer import (DEFAULT_NA_MAX_STD, Localizer, LocalizerConfig, image_problem, load_network,
-                                         over_limits, read_tensors)
+from da4ad.visual_meas.calibration import (DEFAULT_NA_MAX_STD, calibrate, fit_factor, nees, nees_report, over_limits,
+                                           rescale)
+from da4ad.visual_meas.localizer import Localizer, LocalizerConfig, image_problem
 from da4ad.visual_meas.mapdb import MapDB, MapKeypoints
+from da4ad.visual_meas.network import load_network, read_tensors
 from vm_sim import fresh_weights
 from vm_synthetic import camera, pose, scene_points, unit_descriptors
 
@@ -228,7 +229,7 @@ def held_out_frames():
 @pytest.fixture(scope="module", params=["da4ad_default", "da4ad_two_towns"])
 def held_out(request, held_out_frames, tmp_path_factory: pytest.TempPathFactory):
     """(map built with one of the shipped weights, online frames, those weights)."""
-    from da4ad.visual_meas.localizer import WEIGHTS_DIR, load_network
+    from da4ad.visual_meas.network import WEIGHTS_DIR, load_network
     from da4ad.visual_meas.mapping import MappingConfig, write_map
 
     maps, online = held_out_frames
@@ -244,7 +245,7 @@ OFFSETS = [(0.6, -0.4, math.radians(0.8)), (-0.5, 0.3, math.radians(-0.6)), (0.3
 
 def test_shipped_weights_localize_a_held_out_clip(held_out) -> None:
     from da4ad.visual_meas.dataset import offset_transform
-    from da4ad.visual_meas.localizer import default_weights_path
+    from da4ad.visual_meas.network import default_weights_path
 
     path, online, weights = held_out
     errs = []
@@ -305,7 +306,7 @@ def test_na_limits_from_config_weights_or_default(synthetic_map, tmp_path) -> No
     """The N/A limits: an explicit config list wins; null takes the weights' JSON
     (calibration.na_max_std, chosen by da4ad calibrate); without one, DEFAULT_NA_MAX_STD; a
     malformed JSON entry is a one-line InputError."""
-    from da4ad.visual_meas.localizer import write_sidecar
+    from da4ad.visual_meas.network import write_sidecar
     path = synthetic_map[0]
     weights = fresh_weights(tmp_path / "w.safetensors", calibration_factor=1.0)
     with Localizer(path, weights) as loc:

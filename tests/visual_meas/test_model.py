@@ -8,7 +8,9 @@ import torch
 from torch import nn
 
 from da4ad.io.errors import ConfigError, InputError
-from da4ad.visual_meas.model import LFE, count_parameters, load_lfe, load_weights, resolve_precision, save_weights
+from da4ad.visual_meas.matching import WFM
+from da4ad.visual_meas.model import LFE, count_parameters, resolve_precision
+from da4ad.visual_meas.network import load_network, save_network
 
 
 @pytest.fixture(scope="module")
@@ -115,8 +117,7 @@ def test_bad_conf_and_input() -> None:
 
 def test_weights_round_trip(tmp_path: Path) -> None:
     m = LFE({"norm": "group", "decoder_channels": 16}).eval()
-    save_weights(m, tmp_path / "lfe.safetensors", m.conf)
-    m2 = load_lfe(tmp_path / "lfe.safetensors")
+    m2, _, _ = load_network(save_network(tmp_path / "net.safetensors", m, WFM()))
     x = torch.rand(1, 3, 64, 64, generator=torch.Generator().manual_seed(2))
     with torch.no_grad():
         a, b = m(x), m2(x)
@@ -139,7 +140,7 @@ def test_pickle_carrying_code_is_refused(tmp_path: Path) -> None:
     evil = tmp_path / "evil.safetensors"
     evil.write_bytes(pickle.dumps({"w": _Payload(marker)}))
     with pytest.raises(InputError, match="not a safetensors"):
-        load_weights(evil)
+        load_network(evil)
     with pytest.raises(InputError, match="not found"):
-        load_weights(tmp_path / "missing.safetensors")
+        load_network(tmp_path / "missing.safetensors")
     assert not marker.exists()

@@ -12,15 +12,18 @@ import numpy as np
 import pytest
 import torch
 
+import da4ad.visual_meas.calibrate as calibrate_mod
 import da4ad.visual_meas.train as train_mod
 from da4ad.io.errors import InputError
+from da4ad.visual_meas.calibrate import NaSearchConfig, recalibrate
+from da4ad.visual_meas.calibration import AccuracyScales, na_rule_rows, over_limits, rank_na_rules
 from da4ad.visual_meas.dataset import (MAX_MAP_LEAD_M, DataConfig, PairSampler, SamplerConfig, TrainingCache,
                                       build_cache, offset_transform)
 from da4ad.visual_meas.geometry import project_world_points
-from da4ad.visual_meas.calibration import AccuracyScales, na_rule_rows, rank_na_rules
-from da4ad.visual_meas.localizer import Localizer, load_network, over_limits, read_sidecar
+from da4ad.visual_meas.localizer import Localizer
 from da4ad.visual_meas.mapdb import MapDB
-from da4ad.visual_meas.train import NaSearchConfig, OptimConfig, learning_rate, load_train_config, recalibrate
+from da4ad.visual_meas.network import load_network, read_sidecar
+from da4ad.visual_meas.train import OptimConfig, learning_rate, load_train_config
 from vm_sim import fresh_weights
 
 
@@ -307,7 +310,7 @@ def test_calibrate_cli(sim_data, tmp_path, capsys) -> None:
     with MapDB.open(tmp_path / "work3" / "calibration_map.db") as db, \
             Localizer(db, tmp_path / "c.safetensors") as loc:  # the localizer takes them
         assert loc.na_source == "weights"
-        assert train_mod.limits_record([np.array(v.values()) for v in loc.na_limits]) == cal["na_max_std"]
+        assert calibrate_mod.limits_record([np.array(v.values()) for v in loc.na_limits]) == cal["na_max_std"]
 
 
 def test_na_search_takes_the_most_accurate_rule_keeping_as_many_frames() -> None:
@@ -331,13 +334,13 @@ def test_na_search_takes_the_most_accurate_rule_keeping_as_many_frames() -> None
     rules = search.rules(3)
     assert rules.shape == (4 * 7 * 4 * 4, 3, 3)
     configured = [np.array([0.8, 0.6, math.radians(1.1)])]
-    limits, record = train_mod.choose_na_limits(err, stds, search, configured)
+    limits, record = calibrate_mod.choose_na_limits(err, stds, search, configured)
     chosen, base = record["chosen"], record["configured"]
     assert base["available_pct"] == pytest.approx(90.0) and base["max_m"] > 1.0  # the gross errors pass
     assert chosen["available_pct"] == pytest.approx(90.0) and chosen["rms_m"] < 0.05 and chosen["max_m"] < 0.2
     ok = ~over_limits(stds, limits).any(axis=(-2, -1))
     assert ok.tolist() == (~bad).tolist()
-    assert limits[0][0] > 0.9 and limits[1][0] < 0.3 and chosen["na_max_std"] == train_mod.limits_record(limits)
+    assert limits[0][0] > 0.9 and limits[1][0] < 0.3 and chosen["na_max_std"] == calibrate_mod.limits_record(limits)
     assert len(limits) == 3  # every level recorded (null: unchecked): the localizer checks what was scored
     assert record["candidates"] == len(rules) and record["best"][0]["score"] == chosen["score"] < base["score"]
     assert record["min_available_pct"] == pytest.approx(90.0)
@@ -347,12 +350,12 @@ def test_na_search_takes_the_most_accurate_rule_keeping_as_many_frames() -> None
     flat[:, 0, 0] = 0.5
     flat[bad, 0, 0] = 0.9
     coarse_only = search.model_copy(update={"coarse_scales": [1.0]})
-    limits, record = train_mod.choose_na_limits(err, flat, coarse_only, configured)
+    limits, record = calibrate_mod.choose_na_limits(err, flat, coarse_only, configured)
     assert np.array_equal(limits[0], configured[0]) and np.isinf(limits[1:]).all()
     assert record["chosen"]["na_max_std"] == record["configured"]["na_max_std"]
 
     blank = np.full_like(stds, np.nan)  # no frame passes any rule (a broken network): configured limits
-    limits, record = train_mod.choose_na_limits(err, blank, search, configured)
+    limits, record = calibrate_mod.choose_na_limits(err, blank, search, configured)
     assert np.array_equal(limits[0], configured[0]) and record["chosen"]["available_pct"] == 0.0
     assert record["best"] == [] and record["min_available_pct"] == pytest.approx(10.0)
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from da4ad.visual_meas.localizer import save_network, write_sidecar
+from da4ad.visual_meas.network import save_network, write_sidecar
 from da4ad.visual_meas.matching import WFM
 from da4ad.visual_meas.model import LFE
 
