@@ -1,0 +1,246 @@
+"""Renders the docs' result tables from the bench outputs in docs/results/*.json.
+
+    python bench/render_results.py            # rewrite every block in README.md and docs/*.md
+    python bench/render_results.py --check    # exit 1 and name the blocks that differ
+
+A block is the text between ``<!-- results:NAME -->`` and ``<!-- /results -->``; NAME is one
+of RENDERERS. Its body is replaced by what the renderer makes of the JSON, so no figure in the
+docs is typed by hand. Every block ends with the stamp of the JSON it came from (commit, date,
+machine, command). A JSON that is missing renders as a line saying which bench writes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import statistics
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "docs" / "results"
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+BLOCK = re.compile(r"(<!-- results:(?P<name>[a-z0-9_]+) -->\n)(?P<body>.*?)(<!-- /results -->)", re.S)
+
+# Targets the project set itself (the issues'), checked against the JSON that measures them:
+# (name, JSON file, how to read the measured value, comparison, limit, unit).
+DEMO_TARGETS: list[tuple[str, Callable[[dict[str, Any]], float | None], str, float, str]] = [
+    ("fused horizontal RMS", lambda d: _row(d, "fused", "horizontal_rms"), "<=", 0.05, "m"),
+    ("fused horizontal max", lambda d: _row(d, "fused", "horizontal_max"), "<=", 0.5, "m"),
+    ("DA4AD (1 camera) N/A", lambda d: _row(d, "DA4AD (visual only)", "na_pct"), "<=", 1.0, "%"),
+    ("DA4AD (1 camera) horizontal RMS", lambda d: _row(d, "DA4AD (visual only)", "horizontal_rms"), "<=", 0.10, "m"),
+    ("DA4AD (1 camera) lateral RMS", lambda d: _row(d, "DA4AD (visual only)", "lateral_rms"), "<=", 0.05, "m"),
+    ("DA4AD (1 camera) yaw RMS", lambda d: _row(d, "DA4AD (visual only)", "yaw_rms_deg"), "<=", 0.10, "deg"),
+    ("DA4AD RMS below the SIFT + PnP baseline's", lambda d: _ratio(d), ">=", 3.0, "x"),
+    ("DA4AD map size (1 camera)", lambda d: (d.get("map_mb_per_km") or {}).get("da4ad"), "<=", 5.0, "MB/km"),
+]
+# Targets no bench writes JSON for yet: (target, the bench that prints it).
+UNMEASURED_TARGETS = [
+    ("DA4AD latency per frame, 1 camera on 2 cores <= 60 ms", "bench/da4ad_latency.py"),
+    ("fusion-only replay >= 500x real time", "bench/fusion_speed.py"),
+    ("IMU propagation <= 6.25x gtsam's preintegration, <= 1.79x filterpy's predict", "bench/fusion_speed.py"),
+    ("DA4AD on the held-out segment (9 conditions): 1 camera and 3 cameras", "da4ad evaluate"),
+    ("ESKF consistency (Monte-Carlo ANEES inside its 95 % band)", "bench/fusion_consistency.py"),
+    ("demo data simulated in <= 3 min", "bench/sim_demo_data.py"),
+]
+
+
+def _row(d: dict[str, Any], method: str, key: str) -> float | None:
+    return ((d.get("table1") or {}).get(method) or {}).get(key)
+
+
+def _ratio(d: dict[str, Any]) -> float | None:
+    base, ours = _row(d, "SIFT+PnP baseline (visual only)", "horizontal_rms"), _row(d, "DA4AD (visual only)", "horizontal_rms")
+    return None if not base or not ours else base / ours
+
+
+def _f(x: Any, digits: int) -> str:
+    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{digits}f}"
+
+
+def load(name: str) -> dict[str, Any] | None:
+    path = RESULTS / f"{name}.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def stamp(d: dict[str, Any], what: str) -> str:
+    """One line: which commit, when, where and how the figures were measured."""
+    m = d.get("machine") or {}
+    dirty = d.get("uncommitted") or []
+    return (f"*{what}: measured at commit `{str(d.get('commit', '?'))[:7]}`"
+            + (f" with {len(dirty)} uncommitted file{'s' if len(dirty) != 1 else ''}" if dirty else "")
+            + f", {str(d.get('date', '?'))[:10]}, on `{m.get('node', '?')}` ({m.get('cpus', '?')} CPUs), "
+            f"`{d.get('command', '?')}`; source `docs/results/{what}.json`.*")
+
+
+def missing(name: str, bench: str) -> str:
+    return f"*Not measured yet: `docs/results/{name}.json` is written by `{bench}`.*"
+
+
+# ----------------------------------------------------------------------------- renderers
+
+def demo_cost() -> str:
+    d = load("demo")
+    if d is None:
+        return missing("demo", "python bench/demo_results.py")
+    st, disk = d["stage_s"], d["disk_bytes"]
+    return (f"`make demo`: **{d['wall_s'] / 60:.1f} min** ({d['wall_s_is']}: simulate "
+            f"{st['simulate'] / 60:.1f} min, build-map {st['build-map'] / 60:.1f} min, replay "
+            f"{st['replay'] / 60:.1f} min at {d['real_time_factor']:.2f}x real time) and "
+            f"**{disk['total'] / 1e6:.0f} MB** on disk (logs {disk['logs'] / 1e6:.0f} MB, map "
+            f"{disk['map.db'] / 1e6:.0f} MB, replay outputs {disk['replay'] / 1e6:.0f} MB), plus the "
+            f"virtual environment. " + stamp(d, "demo"))
+
+
+def demo_table() -> str:
+    d = load("demo")
+    if d is None:
+        return missing("demo", "python bench/demo_results.py")
+    lines = ["| method | epochs | N/A % | horiz RMS m | horiz max m | <0.1 m % | long RMS m | lat RMS m "
+             "| yaw RMS deg | <0.1 deg % |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, r in d["table1"].items():
+        lines.append(f"| {name} | {r['frames']} | {_f(r['na_pct'], 1)} | {_f(r['horizontal_rms'], 3)} | "
+                     f"{_f(r['horizontal_max'], 3)} | {_f(r['under_0_1m_pct'], 1)} | "
+                     f"{_f(r['longitudinal_rms'], 3)} | {_f(r['lateral_rms'], 3)} | "
+                     f"{_f(r['yaw_rms_deg'], 3)} | {_f(r['under_0_1deg_pct'], 1)} |")
+    lines += ["", f"Online trial: {d['online_condition']}, {d['driven_m']:.0f} m of the route's "
+              f"held-out segment ({d['log_span_s']:.0f} s of log), one front camera, latency "
+              f"`{d['latency_mode']}`, LFE {d['lfe_precision']}. Fused NEES over (x, y, yaw): mean "
+              f"{_f(d['fused_nees_mean'], 2)} (consistent: 3), {_f(d['fused_nees_inside_95pct_bounds_pct'], 1)} % "
+              f"of epochs inside the chi2(3) 95 % bounds. " + stamp(d, "demo")]
+    return "\n".join(lines)
+
+
+def targets() -> str:
+    """The targets not met, from every JSON that measures one; then those no JSON measures."""
+    return _targets(met_line=False)
+
+
+def targets_met() -> str:
+    """Every target a JSON measures, met or not, and those no JSON measures."""
+    return _targets(met_line=True)
+
+
+def _targets(met_line: bool) -> str:
+    lines = ["| target | measured | source |", "|---|---|---|"]
+    met: list[str] = []
+    demo = load("demo")
+    if demo is not None:
+        for name, get, op, limit, unit in DEMO_TARGETS:
+            v = get(demo)
+            ok = v is not None and (v <= limit if op == "<=" else v >= limit)
+            label = f"{name} {op} {limit:g} {unit}"
+            if ok:
+                met.append(label)
+            else:
+                lines.append(f"| {label} | {_f(v, 3)} {unit} (demo trial) | demo `{demo['commit'][:7]}` |")
+    for src, key in (("fault_matrix", "targets"), ("fault_inputs", None)):
+        d = load(src)
+        if d is None:
+            continue
+        if key:
+            for t in d[key]:
+                if t["status"] == "PASS":
+                    met.append(t["target"])
+                else:
+                    lines.append(f"| {t['target']} | {t['status']}: {t['detail']} | {src} `{d['commit'][:7]}` |")
+        else:
+            for k, v in d["summary"]["targets"].items():
+                if isinstance(v, int) and v > 0:
+                    lines.append(f"| {k.replace('_', ' ')}: 0 cases | {v} | {src} `{d['commit'][:7]}` |")
+                elif isinstance(v, int):
+                    met.append(f"{k.replace('_', ' ')}: 0 cases")
+    if met_line:
+        lines += ["", "Met: " + ("; ".join(met) if met else "none") + "."]
+    lines += ["", "Not measured by a bench JSON yet: " + "; ".join(f"{t} (`{b}`)" for t, b in UNMEASURED_TARGETS) + "."]
+    return "\n".join(lines)
+
+
+def fault_matrix() -> str:
+    d = load("fault_matrix")
+    if d is None:
+        return missing("fault_matrix", "python bench/fault_matrix.py")
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in d["runs"]:
+        groups.setdefault((r["sensors"], r["estimator"]), []).append(r)
+    lines = ["| setup | estimator | runs | never recovered | late recovery | silent > 0.5 % | median RMS m "
+             "| worst RMS m | worst silent % |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for (sensors, est), rs in groups.items():
+        ok = [r for r in rs if "error" not in r]
+        lines.append(
+            f"| {sensors} | {est} | {len(rs)} | {sum(r.get('never_recovered', True) for r in rs)} | "
+            f"{sum(1 for r in ok if r['faults']['late'])} | {sum(1 for r in ok if r['silent_share'] > 0.005)} | "
+            f"{_f(statistics.median(r['rms_m'] for r in ok) if ok else None, 3)} | "
+            f"{_f(max((r['rms_m'] for r in ok), default=None), 2)} | "
+            f"{_f(100 * max((r['silent_share'] for r in ok), default=0.0), 1)} |")
+    lines += ["", "| target | status | detail |", "|---|---|---|"]
+    lines += [f"| {t['target']} | {t['status']} | {t['detail']} |" for t in d["targets"]]
+    if d.get("gtsam_pooled"):
+        lines += ["", "| GNSS + IMU 1 Hz, 1 fix in 5 withheld: preset | trials | scored fixes | ESKF RMS m "
+                  "| GTSAM iSAM2 RMS m | ESKF max m | GTSAM max m |", "|---|---:|---:|---:|---:|---:|---:|"]
+        lines += [f"| {p['preset']}/{p['severity']} | {p['trials']} | {p['scored']} | {_f(p['eskf_rms_m'], 3)} | "
+                  f"{_f(p['gtsam_rms_m'], 3)} | {_f(p['eskf_max_m'], 2)} | {_f(p['gtsam_max_m'], 2)} |"
+                  for p in d["gtsam_pooled"]]
+    return "\n".join(lines + ["", stamp(d, "fault_matrix")])
+
+
+def fault_inputs() -> str:
+    d = load("fault_inputs")
+    if d is None:
+        return missing("fault_inputs", "python bench/fault_inputs.py")
+    s = d["summary"]
+    lines = ["| outcome | cases |", "|---|---:|"] + [f"| {k} | {v} |" for k, v in s["outcomes"].items()]
+    lines += ["", f"{s['as_expected']} of {s['cases']} cases as expected; errors with one line naming the "
+              f"input: {s['targets']['errors_one_line_naming']}."]
+    if s.get("unexpected"):
+        lines += ["", "Not as expected: " + "; ".join(f"`{c}`" for c in s["unexpected"]) + "."]
+    return "\n".join(lines + ["", stamp(d, "fault_inputs")])
+
+
+RENDERERS: dict[str, Callable[[], str]] = {
+    "demo_cost": demo_cost, "demo_table": demo_table, "targets": targets, "targets_met": targets_met,
+    "fault_matrix": fault_matrix, "fault_inputs": fault_inputs,
+}
+
+
+def blocks(text: str) -> list[tuple[str, str]]:
+    """(name, body) of every results block in ``text``."""
+    return [(m["name"], m["body"]) for m in BLOCK.finditer(text)]
+
+
+def render(name: str) -> str:
+    """A block's body (ends with a newline)."""
+    if name not in RENDERERS:
+        raise SystemExit(f"results block {name!r}: unknown; known: {', '.join(RENDERERS)}")
+    return RENDERERS[name]().rstrip("\n") + "\n"
+
+
+def update(text: str) -> str:
+    """``text`` with every block's body rendered anew."""
+    return BLOCK.sub(lambda m: m.group(1) + render(m["name"]) + m.group(4), text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--check", action="store_true", help="change nothing; exit 1 if a block differs")
+    ap.add_argument("files", nargs="*", type=Path, help="markdown files (default: README.md and docs/*.md)")
+    args = ap.parse_args(argv)
+    stale = []
+    for path in args.files or DOCS:
+        text = path.read_text()
+        new = update(text)
+        if new != text:
+            stale.append(path)
+            if not args.check:
+                path.write_text(new)
+    for path in stale:
+        print(f"{path.relative_to(ROOT) if path.is_relative_to(ROOT) else path}: "
+              + ("results blocks differ from docs/results/*.json" if args.check else "rendered"))
+    return 1 if args.check and stale else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
