@@ -224,6 +224,9 @@ class GnssConfig(StrictModel):
     lever_arm: Vector3 = (0.0, 0.0, 0.0)  # m, antenna position in the body frame (FLU)
     inflation: PositiveFloat = 1.0
     variance_floor: NonNegativeVector3 = (1.0e-4, 1.0e-4, 1.0e-4)  # m^2
+    # m, 1-sigma per axis (east, north, up) of a fix whose receiver gives no covariance
+    # (sensor_msgs/NavSatFix covariance_type 0, unknown)
+    unknown_covariance_sigma: PositiveVector3 = (3.0, 3.0, 6.0)
     gate: GateConfig = GateConfig()
     error_state: CorrelatedErrorConfig = CorrelatedErrorConfig(
         correlated_fraction=(0.5, 0.5, 0.5), correlation_time_s=60.0)

@@ -39,7 +39,7 @@ from .so3 import quaternion_from_rotation, rotation_from_rpy, rpy_of, yaw_and_ja
 from .state import (BASE_DIM, IDX_BA, IDX_BG, IDX_TH, IDX_V, NOM_BA, NOM_BG, NOM_P, NOM_R, NOM_V,
                     State)
 from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult, gate_and_update
-from .updaters.gnss import GnssUpdater
+from .updaters.gnss import GnssUpdater, with_known_covariance
 from .updaters.height import HeightMap, HeightUpdater, LevelUpdater, road_model
 from .updaters.nonholonomic import BodyRate, NonholonomicUpdater
 from .updaters.visual import PreparedPose2, VisualUpdater, check_shapes
@@ -218,6 +218,7 @@ class Eskf:
 
     def feed_gnss(self, fix: GnssFix) -> None:
         """One GNSS fix (ENU position and covariance); status < 0 (no fix) is counted."""
+        fix = with_known_covariance(fix, self.config.gnss)
         if not admit_gnss(fix, self._diag, self._init, bool(self._records), self._try_initialize):
             return
         if not self.config.gnss.enabled:

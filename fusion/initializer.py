@@ -18,6 +18,7 @@ covariance; for GNSS-only starts the yaw from the direction of motion.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Callable
@@ -28,7 +29,7 @@ from da4ad.io.errors import InputError
 from da4ad.io.records import GnssFix, VisualMeasurement
 
 from .config import FusionConfig, InitConfig
-from .estimator import Diagnostics
+from .estimator import Diagnostics, log_event
 from .history import ImuLog
 from .so3 import rotation_from_quaternion, rotation_from_rpy, rpy_of
 from .state import (BASE_DIM, IDX_BA, IDX_BG, IDX_G, IDX_TH, IDX_V, error_dim,
@@ -405,6 +406,10 @@ def admit_gnss(fix: GnssFix, diag: Diagnostics, init: "Initializer", started: bo
     diag.gnss_received += 1
     if fix.status < 0:
         diag.gnss_not_available += 1
+        if diag.gnss_not_available == 1:
+            log_event(diag, "gnss_no_fix", f"GNSS fix at {fix.stamp_ns} ns has no fix (status "
+                      f"{fix.status}): not used; later ones are counted in gnss_not_available",
+                      logging.WARNING, int(fix.stamp_ns))
         return False
     if not started:
         diag.measurements_before_init += 1

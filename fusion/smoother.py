@@ -94,7 +94,7 @@ from .propagator import PropagationBlock, Propagator, PropagatorOptions
 from .so3 import rotation_from_rpy, rpy_of, yaw_jacobian, yaw_of
 from .state import BASE_DIM, IDX_BA, IDX_BG, IDX_P, IDX_TH, IDX_V, State
 from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult, normalized_innovation
-from .updaters.gnss import GnssUpdater
+from .updaters.gnss import GnssUpdater, with_known_covariance
 from .updaters.height import HeightMap, HeightUpdater, LevelUpdater, road_model
 from .updaters.nonholonomic import BodyRate, NonholonomicUpdater
 from .updaters.visual import PreparedPose2, VisualUpdater, check_shapes
@@ -266,6 +266,7 @@ class FixedLagSmoother:
 
     def feed_gnss(self, fix: GnssFix) -> None:
         """One GNSS fix at its own stamp (late ones inside the window are inserted)."""
+        fix = with_known_covariance(fix, self.config.gnss)
         if admit_gnss(fix, self._diag, self._init, bool(self._keyframes), self._try_start):
             self._remember(gnss_fix(fix))
             self._queue(int(fix.stamp_ns), "gnss", fix)

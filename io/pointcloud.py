@@ -7,10 +7,11 @@ Reading takes what a LiDAR driver may write:
 - ``ring`` (optional, any integer type holding 0..65535) -> uint16, zeros when absent;
 - per-point time (optional) under the first of :data:`TIME_FIELDS` present, any numeric type,
   returned as float64 seconds relative to the header stamp. Integer fields are nanoseconds after
-  the stamp (as Ouster's ``t`` and Livox's ``offset_time``); float fields are tried, in order, as
-  relative seconds (Velodyne's ``time``), relative nanoseconds, absolute seconds (Hesai and
-  Robosense ``timestamp``) and absolute nanoseconds (Livox ``timestamp``), and the first whose
-  times all fall within :data:`MAX_SWEEP_S` of the stamp is taken; none fitting is an error;
+  the stamp (as Ouster's ``t`` and Livox's ``offset_time``); float fields are read in seconds if that
+  puts every point within :data:`MAX_SWEEP_S` of the stamp, either as relative seconds
+  (Velodyne's ``time``) or absolute ones (Hesai and Robosense ``timestamp``), the reading closer
+  to the stamp winning; else in nanoseconds, relative or absolute (Livox ``timestamp``), the same
+  way; none fitting is an error;
 - organized clouds (height > 1) are flattened row by row, and points with a non-finite
   coordinate (the holes of an organized cloud) are dropped with their attributes;
 - ``is_bigendian``, ``point_step`` and ``row_step`` padding are honoured.
@@ -63,20 +64,21 @@ def _relative_times(values: np.ndarray, datatype: int, stamp_ns: int, name: str)
         raise ValueError(f"PointCloud2 time field {name!r} holds non-finite values")
     if v.size == 0:
         return v
-    candidates: list[tuple[str, Any]] = [("nanoseconds after the stamp", lambda: v * 1e-9)]
+    # groups of readings, tried in order; within a group the one closest to the stamp wins
+    groups: list[list[tuple[str, np.ndarray]]] = [[("nanoseconds after the stamp", v * 1e-9)]]
     if datatype in _FLOAT:
-        stamp_s = stamp_ns * 1e-9
-        candidates = [("seconds after the stamp", lambda: v), candidates[0],
-                      ("absolute seconds", lambda: v - stamp_s),
-                      ("absolute nanoseconds", lambda: (v - float(stamp_ns)) * 1e-9)]
-    for _what, rel in candidates:
-        out = rel()
-        if float(np.max(np.abs(out))) <= MAX_SWEEP_S:
-            return np.asarray(out, dtype=np.float64)
+        groups = [[("seconds after the stamp", v), ("absolute seconds", v - stamp_ns * 1e-9)],
+                  [("nanoseconds after the stamp", v * 1e-9),
+                   ("absolute nanoseconds", (v - float(stamp_ns)) * 1e-9)]]
+    for group in groups:
+        fits = [(float(np.max(np.abs(rel))), rel) for _what, rel in group
+                if float(np.max(np.abs(rel))) <= MAX_SWEEP_S]
+        if fits:
+            return min(fits, key=lambda f: f[0])[1]
+    tried = ", ".join(what for group in groups for what, _rel in group)
     raise ValueError(f"PointCloud2 time field {name!r} ({POINTFIELD_NAMES[datatype]}, values "
                      f"{float(v.min()):.6g} .. {float(v.max()):.6g}) is within {MAX_SWEEP_S} s "
-                     f"of the stamp ({stamp_ns} ns) read as none of: "
-                     f"{', '.join(w for w, _ in candidates)}")
+                     f"of the stamp ({stamp_ns} ns) read as none of: {tried}")
 
 
 def decode_cloud(fields: Sequence[Field], data: Any, width: int, height: int, point_step: int,

@@ -125,6 +125,8 @@ gnss:                                  # GNSS position (ENU) with its covariance
   lever_arm: [0.0, 0.0, 0.0]           # m, antenna in the body frame (FLU)
   inflation: 1.0                       # multiplies the fix covariance (unitless)
   variance_floor: [1.0e-4, 1.0e-4, 1.0e-4]   # m^2
+  unknown_covariance_sigma: [3.0, 3.0, 6.0]  # m, 1-sigma (east, north, up) of a fix without a
+                                       # covariance (NavSatFix covariance_type 0, unknown)
   gate:                                # chi-square gate of this measurement type
     enabled: true                      # apply the chi-square gate (false: accept every measurement)
     probability: 0.999                 # gate = chi2.ppf(probability, dof)

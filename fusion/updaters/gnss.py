@@ -2,11 +2,14 @@
 
 h(x) = p + R l (l: antenna position in the body frame); with R = R_hat Exp(dtheta),
 dh/ddp = I and dh/ddtheta = -R [l]x. The fix's own covariance (ENU, m^2) times the inflation,
-floored, is R; with the receiver's correlated error in the state (``gnss.error_state``) its
+floored, is R (a fix without one, NavSatFix covariance_type 0, takes
+``gnss.unknown_covariance_sigma``: :func:`with_known_covariance`); with the receiver's correlated error in the state (``gnss.error_state``) its
 persistent share moves into the state (:class:`CorrelatedError`) and R keeps the white rest.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 
@@ -17,6 +20,18 @@ from ..config import GnssConfig
 from ..so3 import skew
 from ..state import IDX_P, IDX_TH, State
 from . import BaseUpdater, CorrelatedError, Linearization, Outcome, UpdateResult, floor_diagonal
+
+
+COVARIANCE_UNKNOWN = 0  # sensor_msgs/NavSatFix position_covariance_type
+
+
+def with_known_covariance(fix: GnssFix, config: GnssConfig) -> GnssFix:
+    """``fix`` itself, or, when its covariance is unknown (covariance_type 0), a copy carrying
+    the configured default: diag(unknown_covariance_sigma^2) m^2 ENU."""
+    if int(fix.covariance_type) != COVARIANCE_UNKNOWN:
+        return fix
+    sigma = np.asarray(config.unknown_covariance_sigma, dtype=float)
+    return replace(fix, covariance=np.diag(sigma**2))
 
 
 class GnssUpdater(BaseUpdater):
