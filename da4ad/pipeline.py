@@ -21,7 +21,7 @@ import logging
 import math
 from collections import deque
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -35,9 +35,12 @@ from da4ad.fusion.estimator import Estimator, make_estimator
 from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.errors import ConfigError, InputError, LogError
 from da4ad.io.records import CameraFrame, CameraInfo, FusedState, GnssFix, ImuSample, VisualMeasurement
+from da4ad.io.profile import SensorProfile
+from da4ad.io.rectify import Rectifier
 from da4ad.io.topics import TopicConfig
+from da4ad.runtime import configure_process
 from da4ad.visual_meas.baseline import SiftBaseline
-from da4ad.visual_meas.frames import check_log_cameras
+from da4ad.visual_meas.frames import check_log_cameras, network_rectifier, same_calibration
 from da4ad.visual_meas.localizer import Localizer, LocalizerConfig, load_localizer_config
 
 log = logging.getLogger(__name__)
@@ -98,10 +101,11 @@ def log_window(log_path: str | Path, start_ns: int | None, end_ns: int | None,
 
 
 def check_camera_inputs(log_path: str | Path, channels: Mapping[str, object],
-                        camera_infos: Mapping[str, CameraInfo], config: ReplayConfig) -> None:
-    """Every configured camera has a camera_info in the log and a mounting (a /tf_static
-    transform base_link -> its frame); LogError naming the log and the topic otherwise."""
-    check_log_cameras(log_path, channels, camera_infos, config.cameras, config.topics)
+                        camera_infos: Mapping[str, CameraInfo], config: ReplayConfig,
+                        profile: SensorProfile | None = None) -> None:
+    """Every configured camera has a calibration and a mounting (tf body_frame -> its frame, or
+    the profile's); LogError naming the log and the topic otherwise."""
+    check_log_cameras(log_path, channels, camera_infos, config.cameras, config.topics, profile)
 
 
 def preset_path(kind: str, name_or_path: str) -> Path:
@@ -138,17 +142,34 @@ def with_imu_mount(config: FusionConfig, T_body_imu: np.ndarray) -> FusionConfig
         update={"rotation_rpy_deg": rpy, "lever_arm": arm})})
 
 
-def resolve_configs(config: ReplayConfig, mapless: bool = False
-                    ) -> tuple[FusionConfig, LocalizerConfig]:
+def with_gnss_lever_arm(config: FusionConfig, lever_arm: np.ndarray) -> FusionConfig:
+    """``config`` with the GNSS antenna at ``lever_arm`` (3,) m in the body frame (from tf),
+    unless the config gives a lever arm of its own (kept, logged)."""
+    gnss = config.gnss
+    if any(gnss.lever_arm):
+        log.info("GNSS lever arm from the fusion config (gnss.lever_arm); the log's tf is not used")
+        return config
+    arm = tuple(float(v) for v in np.asarray(lever_arm, dtype=float))
+    if not any(arm):
+        return config
+    log.info("GNSS lever arm from tf: %s m", arm)
+    return config.model_copy(update={"gnss": gnss.model_copy(update={"lever_arm": arm})})
+
+
+def resolve_configs(config: ReplayConfig, mapless: bool = False,
+                    profile: SensorProfile | None = None) -> tuple[FusionConfig, LocalizerConfig]:
     """The fusion and localizer configs a replay config names (estimator override applied; the
     smoother over the default preset takes the smoother preset, its white-error twin: the
     default's correlated-error states are ESKF-only). ``mapless``: no map, so the default
-    preset becomes the GNSS + IMU one (MAPLESS_FUSION, or its smoother twin)."""
-    overrides = {"estimator": config.estimator} if config.estimator else None
+    preset becomes the GNSS + IMU one (MAPLESS_FUSION, or its smoother twin). ``profile``: its
+    noise and mounting overrides go on top of the fusion config."""
+    overrides = dict(profile.fusion_overrides()) if profile is not None else {}
+    if config.estimator:
+        overrides["estimator"] = config.estimator
     name = "smoother" if config.estimator == "smoother" and config.fusion == "default" else config.fusion
     if mapless and config.fusion == "default":
         name = MAPLESS_FUSION + ("_smoother" if config.estimator == "smoother" else "")
-    fusion = load_fusion_config(preset_path("fusion", name), overrides)
+    fusion = load_fusion_config(preset_path("fusion", name), overrides or None)
     return fusion, load_localizer_config(preset_path("visual_meas", config.localizer))
 
 
@@ -250,24 +271,32 @@ class Pipeline:
         self._period_ns: int | None = None
         self._newest_imu_ns: int | None = None
         self._streams: dict[str, tuple[str, bool]] = {}  # camera -> (encoding, grey) of its first usable image
+        self._rectifiers: dict[str, Rectifier] = {}  # camera -> its rectifier into the network's view
 
     @classmethod
     def from_config(cls, config: ReplayConfig | str | Path | None, map_path: str | Path | None,
                     weights: str | Path | None = None,
-                    T_body_imu: np.ndarray | None = None) -> "Pipeline":
+                    T_body_imu: np.ndarray | None = None,
+                    gnss_lever_arm: np.ndarray | None = None,
+                    profile: SensorProfile | None = None) -> "Pipeline":
         """A pipeline for the config; ``map_path`` None: no map, so no DA4AD and no road
         height (the GNSS + IMU preset unless the config names another fusion preset).
-        ``T_body_imu`` (4, 4): the IMU's mounting from the log's /tf_static, used unless the
-        fusion config sets imu.rotation_rpy_deg / imu.lever_arm itself."""
+        ``T_body_imu`` (4, 4): the IMU's mounting from the log's tf, used unless the fusion
+        config (or the profile) sets imu.rotation_rpy_deg / imu.lever_arm itself;
+        ``gnss_lever_arm`` (3,) m: the antenna from tf, likewise unless gnss.lever_arm is set;
+        ``profile``: its noise and mounting overrides go on top of the fusion config."""
         cfg = config if isinstance(config, ReplayConfig) else load_replay_config(config)
-        fusion_cfg, loc_cfg = resolve_configs(cfg, mapless=map_path is None)
+        fusion_cfg, loc_cfg = resolve_configs(cfg, mapless=map_path is None, profile=profile)
         if T_body_imu is not None:
             fusion_cfg = with_imu_mount(fusion_cfg, T_body_imu)
+        if gnss_lever_arm is not None:
+            fusion_cfg = with_gnss_lever_arm(fusion_cfg, gnss_lever_arm)
         if map_path is None:
             if fusion_cfg.visual.enabled:
                 raise ConfigError(f"fusion preset {cfg.fusion!r}: visual.enabled is true but no "
                                   f"map was given (replay without --map fuses GNSS + IMU only)")
             return cls(None, make_estimator(fusion_cfg, None), cfg, None)
+        configure_process(loc_cfg.num_threads)  # the localizer's torch CPU threads (da4ad/runtime.py)
         localizer = Localizer(map_path, weights, loc_cfg)
         baseline = SiftBaseline.load(map_path) if cfg.outputs.baseline else None
         height = MapHeightMap.from_map(localizer.map)
@@ -290,7 +319,8 @@ class Pipeline:
         self._release(self._newest_imu_ns)
 
     def feed_gnss(self, fix: GnssFix) -> None:
-        if not (np.all(np.isfinite(fix.position)) and np.all(np.isfinite(fix.covariance))):
+        unknown = int(fix.covariance_type) == 0  # no covariance: the estimator's configured default
+        if not (np.all(np.isfinite(fix.position)) and (unknown or np.all(np.isfinite(fix.covariance)))):
             self.counters.na_reasons["gnss fix with NaN"] = self.counters.na_reasons.get("gnss fix with NaN", 0) + 1
             return
         self._last_gnss = fix
@@ -316,7 +346,7 @@ class Pipeline:
         problems = [(f, self._image_mismatch(f)) for f in frames]
         bad = [f"{f.camera}: {why}" for f, why in problems if why]
         self.counters.image_mismatches += len(bad)
-        frames = [f for f, why in problems if not why]
+        frames = [self._rectified(f) for f, why in problems if not why]
         prior, why = self._prior(stamp)
         if not frames:
             meas = VisualMeasurement.unavailable(
@@ -352,10 +382,27 @@ class Pipeline:
             self.localizer.close()
 
     # ---- internals ------------------------------------------------------------------------------
+    def _rectified(self, frame: CameraFrame) -> CameraFrame:
+        """The frame (checked against its raw CameraInfo) rectified into the network's view, the
+        virtual pinhole's CameraInfo in place of the raw one (remap tables built once per camera
+        and calibration; the identity for a camera that already is that pinhole)."""
+        info = frame.info
+        assert info is not None  # _image_mismatch passed it
+        rect = self._rectifiers.get(frame.camera)
+        if rect is None or not same_calibration(rect.source, info):
+            rect = self._rectifiers[frame.camera] = network_rectifier(info)
+        out = rect.frame(frame)
+        if out.info is not None and out.info.T_body_camera is not info.T_body_camera:
+            out = replace(out, info=replace(out.info, T_body_camera=info.T_body_camera))
+        return out
+
     def _image_mismatch(self, frame: CameraFrame) -> str:
-        """"" when the frame may be used with its CameraInfo, else why not: its size is not the
-        camera_info's (intrinsics for another resolution), or its encoding or colour differs from
-        the first usable image of its camera (a grey or re-encoded frame in a colour stream)."""
+        """"" when the frame may be used with its raw CameraInfo (before rectification), else why
+        not: its size is not the camera_info's (intrinsics for another resolution), or its
+        encoding or colour differs from the first usable image of its camera (a grey or
+        re-encoded frame in a colour stream). Every encoding the readers decode (CompressedImage
+        jpeg / png, Image rgb8 / bgr8 / rgba8 / bgra8 / mono8 / mono16 / Bayer) arrives as 8-bit
+        RGB; a mono stream is grey from its first frame on."""
         info = frame.info
         if info is None:
             return "no camera_info for this camera"
