@@ -209,3 +209,42 @@ def test_profile_refuses_a_missing_log_and_writes_nothing(tmp_path, capsys):
     assert cli(["profile", str(tmp_path / "missing.mcap"), "--out", str(out)]) == 2
     assert "missing.mcap: no such file (LOG)" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_profile_reaches_the_library_calls(sim_log, tmp_path, monkeypatch):
+    """--profile goes to the library as the SensorProfile object (profile=) where the function
+    takes one, as its topic names (topics=) where it takes those."""
+    import da4ad.replay
+    import da4ad.visual_meas.evaluate
+    import da4ad.visual_meas.mapping
+
+    seen: dict[str, dict] = {}
+
+    class Stop(Exception):
+        pass
+
+    def spy(name):
+        def call(*args, **kwargs):
+            seen[name] = kwargs
+            raise Stop
+        return call
+
+    monkeypatch.setattr(da4ad.visual_meas.mapping, "main", spy("build-map"))
+    monkeypatch.setattr(da4ad.replay, "main", spy("replay"))
+    monkeypatch.setattr(da4ad.visual_meas.evaluate, "localize_log", spy("localize"))
+    prof_path = tmp_path / "renamed.yaml"
+    prof_path.write_text("gnss: {topic: /gnss/fix, required: true}\n")
+    expected = load_profile(prof_path)
+    runs = {"build-map": ["build-map", str(sim_log), "--out", str(tmp_path / "m.db")],
+            "replay": ["replay", str(sim_log), "--out", str(tmp_path / "r")],
+            "localize": ["localize", str(sim_log), "--map", str(sim_log), "--out", str(tmp_path / "l")]}
+    for name, argv in runs.items():
+        with pytest.raises(Stop):
+            cli([*argv, "--profile", str(prof_path)])
+        if name == "localize":
+            assert seen[name]["topics"] == expected.topic_config()
+        else:
+            assert seen[name]["profile"] == expected
+        with pytest.raises(Stop):
+            cli(argv)  # without --profile: the library's default
+        assert "profile" not in seen[name] and "topics" not in seen[name]
