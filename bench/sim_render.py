@@ -18,7 +18,8 @@ from da4ad.sim.conditions import load_condition
 from da4ad.sim.lidar import Lidar, LidarConfig
 from da4ad.sim.render import Renderer, camera_info
 from da4ad.sim.route import RouteConfig, build_route
-from da4ad.sim.town import TownConfig, build_town
+from da4ad.sim.town.build import build_town
+from da4ad.sim.town.config import TownConfig
 from da4ad.sim.trajectory import DriveConfig, drive
 
 

@@ -1,7 +1,7 @@
 """Appearance conditions of one trial: light, weather, season, traffic, camera effects.
 
 A :class:`Condition` is plain data (a pydantic StrictModel): the renderer reads the lighting,
-weather and lens fields, the town's :meth:`~da4ad.sim.town.Town.trial_scene` reads the densities
+weather and lens fields, the town's :meth:`~da4ad.sim.town.build.Town.trial_scene` reads the densities
 of parked cars, moving traffic and pedestrians. Presets live one per file in
 ``configs/sim/conditions/<name>.yaml`` and are loaded with :func:`load_condition`.
 

@@ -25,7 +25,7 @@ from .imu import ImuConfig
 from .lens import DISTORTION_SIZES, LensModel, check_distortion, fx_for_hfov
 from .lidar import LidarConfig
 from .route import RouteConfig
-from .town import TownConfig
+from .town.config import TownConfig
 from .trajectory import DriveConfig
 
 # Camera optical (x right, y down, z forward) -> body FLU (x forward, y left, z up).

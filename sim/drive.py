@@ -39,7 +39,7 @@ from .imu import simulate_imu_arrays
 from .lidar import Lidar
 from .render import Renderer
 from .route import Route, build_route
-from .town import Town, build_town
+from .town.build import Town, build_town
 from .trajectory import Trajectory, drive
 
 log = logging.getLogger(__name__)

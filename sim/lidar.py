@@ -28,7 +28,7 @@ from da4ad.io.records import LidarScan
 
 from .conditions import Condition
 from .render import Renderer
-from .town import Instance
+from .town.records import Instance
 
 
 class LidarConfig(StrictModel):

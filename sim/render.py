@@ -52,9 +52,11 @@ from da4ad.io.records import CameraInfo
 from .conditions import Condition, kelvin_to_rgb
 from .lens import LensMap, has_lens, lens_map
 from .textures import LAYER
-from .town import (CLASS_BUILDING, CLASS_GROUND, CLASS_OBJECT, CLASS_OTHER, GROUP_BRANCH,
-                   GROUP_DETAIL, GROUP_FOLIAGE, GROUP_FOLIAGE_FAR, GROUP_MAIN, MATERIAL_PROPS,
-                   LOD_SUFFIX, PERSON_PIVOTS, VERTEX_FORMAT, Instance, Material, Town)
+from .town.build import Town
+from .town.mesh import (CLASS_BUILDING, CLASS_GROUND, CLASS_OBJECT, CLASS_OTHER, GROUP_BRANCH, GROUP_DETAIL,
+                        GROUP_FOLIAGE, GROUP_FOLIAGE_FAR, GROUP_MAIN, MATERIAL_PROPS, VERTEX_FORMAT, Material)
+from .town.objects import LOD_SUFFIX, PERSON_PIVOTS
+from .town.records import Instance
 
 
 class RenderConfig(StrictModel):
@@ -512,7 +514,7 @@ class _CameraTarget:
 
 
 class Renderer:
-    """Renders camera images + depth of a :class:`~da4ad.sim.town.Town` (one GL context)."""
+    """Renders camera images + depth of a :class:`~da4ad.sim.town.build.Town` (one GL context)."""
 
     def __init__(self, town: Town, cameras: list[CameraInfo], config: RenderConfig | None = None,
                  ctx: moderngl.Context | None = None) -> None:

@@ -6,7 +6,8 @@ from __future__ import annotations
 import pytest
 
 from da4ad.sim.route import RouteConfig, build_route
-from da4ad.sim.town import TownConfig, build_town
+from da4ad.sim.town.build import build_town
+from da4ad.sim.town.config import TownConfig
 
 SMALL = TownConfig(texture_size=64, radius_m=80.0)
 

@@ -22,7 +22,9 @@ from da4ad.sim.drive import _fingerprint, build_world, simulate_trial
 from da4ad.sim.lens import fx_for_hfov, has_lens, lens_map, pixel_rays, project
 from da4ad.sim.render import Renderer
 from da4ad.sim.textures import LAYER
-from da4ad.sim.town import Material, TownConfig, quad_chunk, town_from_mesh
+from da4ad.sim.town.build import town_from_mesh
+from da4ad.sim.town.config import TownConfig
+from da4ad.sim.town.mesh import Material, quad_chunk
 
 LENSES = {  # (model, D): strong enough to move the corners by tens of pixels
     "plumb_bob": [-0.3, 0.05, 0.001, -0.0005, 0.0],

@@ -11,7 +11,10 @@ from da4ad.sim.lidar import Lidar, LidarConfig
 from da4ad.sim.render import Renderer, camera_info
 from da4ad.sim.route import RouteConfig, build_route
 from da4ad.sim.textures import LAYER
-from da4ad.sim.town import Instance, Material, TownConfig, build_town, quad_chunk, town_from_mesh
+from da4ad.sim.town.build import build_town, town_from_mesh
+from da4ad.sim.town.config import TownConfig
+from da4ad.sim.town.mesh import Material, quad_chunk
+from da4ad.sim.town.records import Instance
 from da4ad.sim.trajectory import DriveConfig, drive
 
 HALF, TOP = 20.0, 10.0  # the test room: |x|, |y| <= 20 m, floor z = 0, ceiling z = 10

@@ -10,7 +10,9 @@ from da4ad.io.records import CameraInfo
 from da4ad.sim.conditions import Condition, load_condition
 from da4ad.sim.render import Renderer, camera_info, projection_matrix
 from da4ad.sim.textures import LAYER
-from da4ad.sim.town import Material, TownConfig, quad_chunk, town_from_mesh
+from da4ad.sim.town.build import town_from_mesh
+from da4ad.sim.town.config import TownConfig
+from da4ad.sim.town.mesh import Material, quad_chunk
 from da4ad.sim.trajectory import DriveConfig, drive
 
 SMALL = TownConfig(texture_size=64, radius_m=80.0)  # the town of conftest.py
@@ -168,6 +170,6 @@ def test_dynamic_objects_differ_between_trials(renderer, town, ego):
 def test_bad_inputs_are_reported(renderer):
     with pytest.raises(InputError, match="T_world_body"):
         renderer.render(np.eye(3), Condition(), [], 0)
-    from da4ad.sim.town import Instance
+    from da4ad.sim.town.records import Instance
     with pytest.raises(InputError, match="unknown kind"):
         renderer.render(np.eye(4), Condition(), [Instance("tank", np.eye(4), (1, 1, 1))], 0)

@@ -8,9 +8,11 @@ import pytest
 from da4ad.io.errors import ConfigError
 from da4ad.sim.conditions import Condition, condition_names, kelvin_to_rgb, load_condition
 from da4ad.sim.textures import LAYERS, build_textures
-from da4ad.sim.town import (CAR_KINDS, GROUP_FOLIAGE, N_CLASSES, N_GROUPS, PERSON_KIND, Material,
-                            TownConfig, block_outline, build_town, material_class,
-                            object_templates, offset_closed, points_in_polygon, polygon_area)
+from da4ad.sim.town.build import build_town
+from da4ad.sim.town.config import TownConfig
+from da4ad.sim.town.mesh import GROUP_FOLIAGE, N_CLASSES, N_GROUPS, Material, material_class
+from da4ad.sim.town.objects import CAR_KINDS, PERSON_KIND, object_templates
+from da4ad.sim.town.streets import block_outline, offset_closed, points_in_polygon, polygon_area
 from da4ad.sim.trajectory import DriveConfig, drive
 
 SMALL = TownConfig(texture_size=64, radius_m=80.0)  # the town of conftest.py
