@@ -21,7 +21,7 @@ from typing import Callable, NoReturn, Sequence
 
 from da4ad import __version__
 from da4ad.io.errors import Da4adError, InputError
-from da4ad.runtime import configure_process
+from da4ad.runtime import retain_freed_memory
 
 Command = Callable[[argparse.Namespace], int]
 
@@ -172,7 +172,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     conf = load_train_config(args.config, _given(iterations=args.iterations, device=args.device))
     command = _command_line(["da4ad", "train", *args.data_dir, "--out", args.out], args,
                             ("--config", "--work-dir", "--iterations", "--device"))
-    configure_process(conf.num_threads)  # the stage's torch CPU threads
     out = train(conf, Path(args.data_dir[0]), Path(args.out), args.work_dir, args.resume,
                 command=command, progress=not args.quiet, extra_data=[Path(d) for d in args.data_dir[1:]])
     print(f"weights: {out} (+ {out.with_suffix('.json').name})")
@@ -190,7 +189,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     weights = Path(args.weights) if args.weights else default_weights_path()
     command = _command_line(["da4ad", "calibrate", args.data_dir], args,
                             ("--calibration-data", "--weights", "--out", "--config", "--work-dir", "--device"))
-    configure_process(conf.num_threads)  # the stage's torch CPU threads
     out = recalibrate(conf, Path(args.data_dir), weights, args.out, args.work_dir, command=command,
                       progress=not args.quiet)
     cal = read_sidecar(out)["calibration"]
@@ -206,7 +204,6 @@ def cmd_build_map(args: argparse.Namespace) -> int:
 
     conf = load_mapping_config(args.config, _given(cameras=_cameras_arg(args.cameras) or None,
                                                    keypoints=args.keypoints or None, spacing_m=args.spacing))
-    configure_process(conf.num_threads)  # the stage's torch CPU threads
     out = build_map(conf, Path(args.mapping_log), Path(args.out), args.weights, overwrite=args.overwrite,
                     progress=not args.quiet, **_profile_kw(args))
     print(read_report(out).text())
@@ -225,7 +222,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
         drift["tau_s"] = None if args.tau <= 0 else args.tau
     path = localize_log(Path(args.log), Path(args.map), Path(args.out), _cameras_arg(args.cameras),
                         DriftConfig(**drift), args.config, args.weights, args.stride, progress=not args.quiet,
-                        **_profile_kw(args))
+                        **_topics_kw(args))
     s = json.loads(path.read_text())
     a = s["accuracy"]
     print(f"{s['frames']} frames, N/A {a['na_pct']:.1f} %, horizontal RMS {a['horizontal_rms']:.3f} m, "
@@ -272,8 +269,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if getattr(args, "profile_obj", None) is not None:  # the logs' topics as the replay config's
         cfg = cfg.model_copy(update={"topics": args.profile_obj.topic_config()})
     out, report = tune([Path(p) for p in args.logs], Path(args.map), Path(args.out), cfg, args.weights,
-                       args.start_s, args.end_s, args.keep_imu, args.error_state,
-                       no_truth=args.no_truth, check=[Path(p) for p in args.check or []], seed=args.seed)
+                       args.start_s, args.end_s, args.keep_imu, args.error_state)
     print(report.text())
     print(f"tuned config: {out}")
     return 0
@@ -301,7 +297,7 @@ _INPUTS: dict[str, tuple[tuple[str, str], ...]] = {
     "evaluate": (("data_dir", "dir"), ("map", "file"), ("map_fps", "file"), ("config", "file"),
                  ("weights", "file"), ("route_log", "file")),
     "replay": (("log", "file"), ("map", "file"), ("config", "file"), ("weights", "file")),
-    "tune": (("logs", "file"), ("check", "file"), ("map", "file"), ("config", "file"), ("weights", "file")),
+    "tune": (("logs", "file"), ("map", "file"), ("config", "file"), ("weights", "file")),
     "visualize": (("log", "file"), ("map", "file"), ("map_log", "file"), ("config", "file"),
                   ("weights", "file")),
 }
@@ -318,7 +314,7 @@ _PROFILED: dict[str, tuple[tuple[str, str], ...]] = {
     "localize": (("log", "file"),),
     "evaluate": (("data_dir", "dir"), ("route_log", "file")),
     "replay": (("log", "file"),),
-    "tune": (("logs", "file"), ("check", "file")),
+    "tune": (("logs", "file"),),
     "visualize": (("log", "file"), ("map_log", "file")),
 }
 
@@ -538,9 +534,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_replay)
-    p = sub.add_parser("tune", help="search the fusion noise parameters on logs with ground truth "
-                       "(or without: --no-truth)")
-    p.add_argument("logs", nargs="+", help="online trials' MCAP files (with ground truth, unless --no-truth)")
+    p = sub.add_parser("tune", help="search the fusion noise parameters on logs with ground truth")
+    p.add_argument("logs", nargs="+", help="online trials' MCAP files (with ground truth)")
     p.add_argument("--map", required=True, help="map database")
     p.add_argument("--out", required=True, help="tuned fusion YAML to write")
     p.add_argument("--config", help="replay YAML (default: the packaged one)")
@@ -554,13 +549,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--error-state", action="store_true",
                    help="also search the correlated-error states of DA4AD and GNSS "
                         "(visual.error_state, gnss.error_state: fraction, time)")
-    p.add_argument("--no-truth", action="store_true",
-                   help="the logs need no ground truth: tune from each sensor's NIS and the whiteness "
-                        "of its innovations alone")
-    p.add_argument("--check", nargs="+", metavar="LOG",
-                   help="with --no-truth: logs with ground truth on which the base and the tuned "
-                        "config are scored (horizontal RMS, NEES)")
-    p.add_argument("--seed", type=_seed, default=0, help="with --no-truth: seed of the search order")
     p.set_defaults(func=cmd_tune)
     p = sub.add_parser("visualize", help="the paper's Figure 4 for a few online frames: images, heatmaps, "
                        "descriptor PCA, keypoints, the localizer's marginals (PNG)")
@@ -602,7 +590,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if problem:
         print(f"da4ad: error: {problem}", file=sys.stderr)
         return 2
-    configure_process()  # OpenMP wait policy and malloc before torch loads (da4ad/runtime.py)
+    retain_freed_memory()  # fewer page faults per frame in torch's hot loops (da4ad/runtime.py)
     try:
         load_checked_profile(args)
         return func(args)
