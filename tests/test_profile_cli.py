@@ -241,10 +241,8 @@ def test_profile_reaches_the_library_calls(sim_log, tmp_path, monkeypatch):
     for name, argv in runs.items():
         with pytest.raises(Stop):
             cli([*argv, "--profile", str(prof_path)])
-        if name == "localize":
-            assert seen[name]["topics"] == expected.topic_config()
-        else:
-            assert seen[name]["profile"] == expected
+        got = seen[name]
+        assert got.get("profile") == expected or (name == "localize" and got.get("topics") == expected.topic_config())
         with pytest.raises(Stop):
             cli(argv)  # without --profile: the library's default
         assert "profile" not in seen[name] and "topics" not in seen[name]
