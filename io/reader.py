@@ -14,9 +14,9 @@ merges them by log time; ``iter_metadata`` reads the metadata. Files read in fil
 mode, files without a summary or chunk index) go through :class:`~da4ad.io.salvage.RecordWalk`,
 which parses the records itself so that it can go on past damage. This module adds what mcap
 leaves out: the summary section's CRC check, a check at open that each chunk index points at its
-chunk, a diagnosis of where a damaged file stops, and the mapping of every mcap, ``struct``,
-``zstandard`` or lz4 exception onto one LogError line naming the file, the byte offset and what
-was expected there.
+chunk, and the mapping of every mcap, ``struct``, ``zstandard`` or lz4 exception onto one
+LogError line naming the file, the byte offset and what was expected there (the diagnosis of
+what is damaged, and the record of it, are :mod:`~da4ad.io.salvage`'s).
 
 Faults. Empty file, not an MCAP, truncated, unfinished (no footer), corrupt summary, a chunk
 index pointing at something that is not its chunk (zeroed, overwritten) -> LogError at open,
@@ -41,13 +41,11 @@ from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterable, Iterator
 
 import numpy as np
-import zstandard
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import UnsupportedCompressionError
 from mcap.reader import FOOTER_SIZE, SeekingReader
 from mcap.records import (Channel, Footer, McapRecord, Message, MessageIndex, Metadata, Schema,
                           Statistics)
-from mcap.stream_reader import MAGIC_SIZE, CRCValidationError, StreamReader, read_magic
+from mcap.stream_reader import MAGIC_SIZE, StreamReader, read_magic
 from mcap.summary import Summary
 
 from . import codec_base as B
@@ -157,37 +155,7 @@ class LogInfo:
     @property
     def damage_summary(self) -> str:
         """What the damage amounts to, in a few words ("" when none lost data)."""
-        return damage_summary([d for d in self.faults if d.loses_data])
-
-
-def damage_summary(faults: list[Damage]) -> str:
-    """e.g. "1 damaged chunk at byte 1324646, ~2.7 s lost"; "" for no faults."""
-    if not faults:
-        return ""
-    parts = []
-    chunks = [d for d in faults if d.kind in (SV.CHUNK, SV.INDEX)
-              or (d.kind == SV.GAP and d.chunks)]
-    n_chunks = sum(max(1, d.chunks) for d in chunks)
-    others = [d for d in faults if d not in chunks]
-    at = ", ".join(str(d.offset) for d in chunks[:3]) + (", ..." if len(chunks) > 3 else "")
-    if chunks:
-        parts.append(f"{n_chunks} damaged chunk{'s' * (n_chunks > 1)} at "
-                     f"byte{'s' * (len(chunks) > 1)} {at}")
-    for d in others[:2]:
-        parts.append({SV.TRUNCATED: f"truncated at byte {d.offset}",
-                      SV.UNFINISHED: f"unfinished writer, records end at byte {d.offset}",
-                      SV.GAP: f"unreadable bytes {d.offset}..{d.end}",
-                      SV.DATA_CRC: "data section CRC mismatch outside the chunks",
-                      SV.ORPHANS: f"{d.messages_lost} messages on lost channels"
-                      }.get(d.kind, f"{d.kind} damage at byte {d.offset}"))
-    if len(others) > 2:
-        parts.append(f"{len(others) - 2} more damaged regions")
-    lost_s = [d.lost_s for d in faults if d.lost_s is not None]
-    lost_n = [d.messages_lost for d in faults if d.messages_lost is not None]
-    lost = [f"{sum(lost_n)} messages"] * bool(lost_n) + [f"~{sum(lost_s):.1f} s"] * bool(lost_s)
-    if lost:
-        parts.append(" and ".join(lost) + " lost")
-    return ", ".join(parts)
+        return SV.damage_summary([d for d in self.faults if d.loses_data])
 
 
 def format_info(info: LogInfo) -> str:
@@ -229,25 +197,6 @@ def format_info(info: LogInfo) -> str:
 
 
 # --------------------------------------------------------------------------- mcap boundary
-
-def _why(err: BaseException) -> str:
-    """An exception as a short text (mcap's EndOfFile carries no message)."""
-    text = str(err).splitlines()[0] if str(err) else ""
-    return text or type(err).__name__
-
-
-def _chunk_fault(err: BaseException) -> str:
-    """What is wrong with a chunk mcap failed to read (the CRC, the decompression or a record)."""
-    if isinstance(err, CRCValidationError):
-        return (f"chunk fails its CRC check (stored {err.expected:#010x}, computed "
-                f"{err.actual:#010x})")
-    # lz4.frame raises RuntimeError on bad input
-    if isinstance(err, (zstandard.ZstdError, RuntimeError, UnsupportedCompressionError)):
-        return f"chunk does not decompress ({_why(err)})"
-    if isinstance(err, KeyError):  # the seeking reader looks each message's channel up
-        return f"chunk holds a message on channel id {err.args[0]}, unknown to the summary"
-    return f"chunk holds a bad record ({_why(err)})"  # struct.error, EndOfFile, bad UTF-8
-
 
 def _chan_from(channel: Channel, schemas: dict[int, Schema]) -> _Chan:
     schema = schemas.get(channel.schema_id)
@@ -303,7 +252,7 @@ class LogReader:
         self._metadata: dict[str, dict[str, str]] | None = None
         self._static: list[StaticTransform] | None = None
         self._camera_infos: dict[str, CameraInfo] | None = None
-        self._faults: dict[int, Damage] = {}
+        self._damage = SV.FaultLog()
         self._summary_damage: Damage | None = None
         self._warned: set[int] = set()
         try:
@@ -323,7 +272,7 @@ class LogReader:
             if not recover:
                 raise  # recover mode reads the data section without the index
             if self._summary_damage is not None:
-                self._note([self._summary_damage])
+                self._damage.note([self._summary_damage])
         if self._index is not None:
             self._check_chunk_records(self._index)
 
@@ -352,15 +301,7 @@ class LogReader:
         ``verify()``; in normal mode also the damage a LogError was raised for. Each is a
         :class:`~da4ad.io.salvage.Damage` (offset, end, kind, reason, chunks, messages_lost,
         lost_by_topic, start_ns, end_ns, lost_s); ``Damage.as_dict()`` is JSON-ready."""
-        return [self._faults[k] for k in sorted(self._faults)]
-
-    def _note(self, damages: Iterable[Damage]) -> None:
-        """Keep damage found by a pass; one per offset (a later find of a walk that read the
-        chunks replaces the open-time check's, which saw only the headers)."""
-        for d in damages:
-            old = self._faults.get(d.offset)
-            if old is None or old.kind in (SV.INDEX, SV.SUMMARY) or d.kind == old.kind:
-                self._faults[d.offset] = d
+        return self._damage.faults
 
     def _warn(self, d: Damage) -> None:
         """A warning (stderr under the CLI) the first time a message-reading pass meets a
@@ -371,15 +312,6 @@ class LogReader:
         where = (f"skipped bytes {d.offset}..{d.end}" if d.resumed
                  else f"stopped at byte {d.offset}")
         log.warning("%s: damaged log: %s: %s", self.path, where, d.describe())
-
-    def _index_faults_read_intact(self, intact: set[int]) -> None:
-        """A chunk whose header disagrees with its chunk index but whose data a walk read
-        intact (size and CRC hold) lost nothing: its fault says so."""
-        for off, d in list(self._faults.items()):
-            if d.kind == SV.INDEX and off in intact and d.loses_data:
-                self._faults[off] = replace(
-                    d, reason=f"{d.reason}; its data is intact and was read", chunks=0,
-                    messages_lost=0, lost_by_topic={}, start_ns=None, end_ns=None)
 
     def _map(self, f: BinaryIO) -> Any:
         try:
@@ -440,7 +372,7 @@ class LogReader:
                 return self._check_summary(summary, footer.summary_start)
             except Exception as err:  # any parse failure of the summary is corruption
                 raise self._summary_error(footer.summary_start,
-                                          f"corrupt MCAP summary ({_why(err)})") from None
+                                          f"corrupt MCAP summary ({SV.why(err)})") from None
 
     def _check_summary(self, summary: Summary, summary_start: int) -> _Index:
         """What mcap takes on trust: schema ids, chunk extents, channel ids, compressions."""
@@ -467,61 +399,24 @@ class LogReader:
         with self._open() as f:
             mm = self._map(f)
             try:
-                bad = SV.check_indexed_chunks(mm, index.view)
-                if not bad:
-                    return
-                walk = SV.RecordWalk(mm, view=index.view, resync=True)
-                damages = [walk.lost(SV.INDEX, ci.chunk_start_offset,
-                                     ci.chunk_start_offset + ci.chunk_length, why)
-                           for ci, why in bad]
+                damages = SV.indexed_chunk_damage(mm, index.view)
             finally:
                 mm.close()
-        self._note(damages)
+        if not damages:
+            return
+        self._damage.note(damages)
         if not self.recover:
-            more = f" ({len(bad)} damaged chunks in all)" if len(bad) > 1 else ""
+            more = f" ({len(damages)} damaged chunks in all)" if len(damages) > 1 else ""
             raise self._error(damages[0].describe() + more)
 
     def _diagnose_end(self, f: BinaryIO) -> tuple[str, int | None]:
-        """Why the file has no valid footer: where a walk of its records stops (an error path:
-        it reads the file once, without decompressing chunks); and where the data section
-        ends when it is whole (the damage is then after it)."""
+        """Why the file has no valid footer, and where its data section ends when whole
+        (:func:`~da4ad.io.salvage.diagnose_end`)."""
         mm = self._map(f)
         try:
-            walk = SV.RecordWalk(mm, read_chunks=False)
-            try:
-                for _ in walk.records():
-                    pass
-            except SV.DamageFound as found:
-                return found.damage.reason, None
-            return self._after_data_end(mm, walk), walk.end
+            return SV.diagnose_end(mm, FOOTER_SIZE)
         finally:
             mm.close()
-
-    def _after_data_end(self, mm: Any, walk: SV.RecordWalk) -> str:
-        """The data section ended cleanly: what is wrong with the summary and footer after it."""
-        pos = walk.end
-        footer_at: int | None = None
-        while pos < self.size:
-            if self.size - pos < 9:
-                return (f"truncated MCAP: the file ends at byte {self.size} inside the record "
-                        f"header at byte {pos} (after the data section)")
-            op, length = SV.record_header(mm, pos)
-            if pos + 9 + length > self.size:
-                return (f"truncated MCAP: the {SV.opcode_name(op)} at byte {pos} needs {length} "
-                        f"bytes but the file ends at byte {self.size}")
-            if op == 0x02:  # footer
-                footer_at = pos
-                break
-            pos += 9 + length
-        if footer_at is None:
-            return (f"truncated MCAP: the summary section ends at byte {self.size} without a "
-                    "footer")
-        if footer_at + FOOTER_SIZE + MAGIC_SIZE > self.size:
-            return (f"truncated MCAP: the file ends at byte {self.size} inside the closing magic "
-                    f"after the footer at byte {footer_at}")
-        if footer_at + FOOTER_SIZE + MAGIC_SIZE != self.size:
-            return f"corrupt MCAP: a footer at byte {footer_at} is not at the end of the file"
-        return "corrupt MCAP: the footer is not followed by the closing magic"
 
     # -- file-order reading (recover mode, files without a summary or chunk index)
 
@@ -579,12 +474,12 @@ class LogReader:
                     elif kind is Metadata and on_metadata is not None:
                         on_metadata(rec)
             except SV.DamageFound as found:
-                self._note([found.damage])
+                self._damage.note([found.damage])
                 raise self._error(found.damage.reason) from None
             finally:
-                self._note(walk.damages)
-                self._index_faults_read_intact(walk.intact_chunks)
-                self._note(Damage(first, last, SV.ORPHANS,
+                self._damage.note(walk.damages)
+                self._damage.read_intact(walk.intact_chunks)
+                self._damage.note(Damage(first, last, SV.ORPHANS,
                                   f"{n} messages from byte {first} on are on channel id {cid}, "
                                   "whose Channel record was lost to damage", messages_lost=n,
                                   lost_by_topic={f"channel {cid}": n})
@@ -611,22 +506,15 @@ class LogReader:
                         yield msg.log_time, ch, msg.data
             except Exception as err:  # only mcap raises here: the chunk it was reading
                 damage = self._chunk_damage(f, index, f.tell(), err)
-                self._note([damage])
+                self._damage.note([damage])
                 raise self._error(damage.reason) from None
 
     def _chunk_damage(self, f: BinaryIO, index: _Index, at: int, err: BaseException) -> Damage:
-        """The damage of a chunk mcap's seeking reader failed on. mcap reads a chunk whole
-        before taking it apart, so the file position ``at`` lies inside or at the end of the
-        chunk at fault."""
+        """The damage of the chunk mcap's seeking reader failed on at file position ``at``
+        (:func:`~da4ad.io.salvage.chunk_damage`)."""
         mm = self._map(f)
         try:
-            walk = SV.RecordWalk(mm, view=index.view, resync=True)
-            for ci in index.view.chunks:
-                start, end = ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length
-                if start < at <= end:
-                    return walk.lost(SV.CHUNK, start, end, f"corrupt chunk at byte {start}: "
-                                                           f"{_chunk_fault(err)}")
-            return walk.lost(SV.GAP, at, at, f"corrupt MCAP data near byte {at} ({_why(err)})")
+            return SV.chunk_damage(mm, index.view, at, err)
         finally:
             mm.close()
 
@@ -824,33 +712,17 @@ class LogReader:
         note = f"kept {self.recovered_messages} messages"
         if self.skipped_messages:
             note += f", skipped {self.skipped_messages} undecodable"
-        note += self._loss_note()
+        note += self._damage.loss_note()
         if wanted_topics is not None and wanted_topics - seen_topics:
             note += f"; topics never seen: {', '.join(sorted(wanted_topics - seen_topics))}"
         self.recovery_note = note
-        if self._faults or self.skipped_messages:
-            lossy = sum(d.loses_data for d in self._faults.values())
+        if self._damage.faults or self.skipped_messages:
+            lossy = sum(d.loses_data for d in self._damage.faults)
             log.warning("%s: recover: kept %d messages%s%s", self.path, self.recovered_messages,
                         f", skipped {self.skipped_messages} undecodable"
                         if self.skipped_messages else "",
                         f"; {lossy} damaged region(s) (see above)" if lossy else
-                        self._loss_note())
-
-    def _loss_note(self) -> str:
-        """The damage part of a recovery note: ", file intact", or each region skipped and
-        where reading stopped, with what was lost."""
-        note = ""
-        lossless = [d for d in self.faults if not d.loses_data]
-        lossy = [d for d in self.faults if d.loses_data]
-        for d in lossless:
-            note += f", {d.reason}" if d.kind == SV.SUMMARY else f", harmless damage: {d.describe()}"
-        for d in lossy:
-            if d.kind in (SV.DATA_CRC, SV.ORPHANS):
-                note += f", {d.describe()}"
-            else:
-                note += (f", skipped bytes {d.offset}..{d.end}: " if d.resumed
-                         else f", stopped at byte {d.offset}: ") + d.describe()
-        return note + ("" if lossy else ", file intact")
+                        self._damage.loss_note())
 
     # -- metadata, transforms, cameras
 
@@ -879,7 +751,7 @@ class LogReader:
                     if not self.recover:
                         mi = index.summary.metadata_indexes[read]  # mcap reads them in order
                         raise self._error(f"corrupt metadata record {mi.name!r} at byte "
-                                          f"{mi.offset} ({_why(err)})") from None
+                                          f"{mi.offset} ({SV.why(err)})") from None
                     index = None  # recover: take what a scan finds before the damage
         if index is None:  # no summary, or recover mode with an unreadable one: walk the file
             for _ in self._scan(set(), None, None, read_messages=False,
@@ -973,9 +845,9 @@ class LogReader:
         stats = None if index is None else index.summary.statistics
         if verify:
             self.verify()
-            if self._faults and not self.recover:
-                raise self._error(self._faults_text())
-        lossy = any(d.loses_data for d in self._faults.values())
+            if self._damage.faults and not self.recover:
+                raise self._error(self._damage.text())
+        lossy = self._damage.loses_data
         if (index is not None and stats is not None and not lossy
                 and (index.summary.chunk_indexes or stats.message_count == 0)):
             try:
@@ -994,12 +866,6 @@ class LogReader:
         for _ in self._scan(set(), None, None, resync=True):
             pass
         return self.faults
-
-    def _faults_text(self) -> str:
-        """The first fault, one line, and how many there are."""
-        faults = self.faults
-        more = f" ({len(faults)} damaged regions in all)" if len(faults) > 1 else ""
-        return faults[0].describe() + more
 
     def _summary_indexed(self, index: _Index, stats: Statistics) -> LogInfo:
         """The LogInfo from the summary's statistics, channel spans from the message indexes."""
@@ -1043,7 +909,7 @@ class LogReader:
         try:
             rec = _one_record(f, offset)
         except Exception as err:  # EndOfFile, struct.error, RecordLengthLimitExceeded
-            raise self._error(f"corrupt message index at byte {offset} ({_why(err)})") from None
+            raise self._error(f"corrupt message index at byte {offset} ({SV.why(err)})") from None
         if not isinstance(rec, MessageIndex) or rec.channel_id != cid:
             raise self._error(f"corrupt message index at byte {offset}: not the message index "
                               f"of channel {cid}")
@@ -1071,9 +937,9 @@ class LogReader:
         total = sum(c[0] for c in counts.values())
         starts = [c[1] for c in counts.values()]
         ends = [c[2] for c in counts.values()]
-        intact = not any(d.loses_data for d in self._faults.values())
+        intact = not self._damage.loses_data
         note = (f"scanned {total} messages" + (", file intact" if intact else
-                                               f"; {len(self._faults)} damaged region(s) listed below")
+                                               f"; {len(self._damage.faults)} damaged region(s) listed below")
                 if self.recover else "")
         self._metadata = metadata if self._metadata is None else self._metadata
         return LogInfo(self.path, self.size, topics, total, min(starts) if starts else None,

@@ -23,7 +23,15 @@ lost; otherwise the span lost is bounded by the intact chunks around the damage.
 
 :func:`check_indexed_chunks` is the cheap check done at open: the record header at each chunk
 index's offset must be that chunk (opcode, length, times, sizes, compression), which finds a
-zeroed or overwritten chunk without reading any chunk data.
+zeroed or overwritten chunk without reading any chunk data (:func:`indexed_chunk_damage` turns
+its finds into Damage).
+
+Diagnosis for the reader's other paths: :func:`diagnose_end` says why a file has no valid footer
+(where its records stop, or what is wrong after an intact data section), :func:`chunk_damage`
+names the chunk mcap's seeking reader failed on (:func:`chunk_fault` maps mcap's, zstandard's and
+lz4's exceptions onto what is wrong with it). :class:`FaultLog` keeps the damage a reader's
+passes meet (one per byte offset) and words it: :func:`damage_summary` in a few words,
+``FaultLog.loss_note`` for a recovery note.
 """
 
 from __future__ import annotations
@@ -33,13 +41,15 @@ import struct
 import zlib
 from dataclasses import dataclass, field, replace
 from io import BytesIO
-from typing import Any, BinaryIO, Callable, Iterator, Sequence
+from typing import Any, BinaryIO, Callable, Iterable, Iterator, Sequence
 
 import lz4.frame
 import zstandard
 from mcap.data_stream import ReadDataStream
+from mcap.exceptions import UnsupportedCompressionError
 from mcap.opcode import Opcode
 from mcap.records import Channel, ChunkIndex, McapRecord, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError
 
 NS = 1_000_000_000
 MAGIC_SIZE = 8
@@ -625,3 +635,175 @@ class RecordWalk:
 
 __all__ = ["Damage", "DamageFound", "SummaryView", "RecordWalk", "check_indexed_chunks",
            "count_messages", "decode_chunk", "chunk_head", "memory_map", "KINDS"]
+
+
+# --------------------------------------------------------------------------- diagnosis
+
+def why(err: BaseException) -> str:
+    """An exception as a short text (mcap's EndOfFile carries no message)."""
+    text = str(err).splitlines()[0] if str(err) else ""
+    return text or type(err).__name__
+
+
+def chunk_fault(err: BaseException) -> str:
+    """What is wrong with a chunk mcap failed to read (the CRC, the decompression or a record)."""
+    if isinstance(err, CRCValidationError):
+        return (f"chunk fails its CRC check (stored {err.expected:#010x}, computed "
+                f"{err.actual:#010x})")
+    # lz4.frame raises RuntimeError on bad input
+    if isinstance(err, (zstandard.ZstdError, RuntimeError, UnsupportedCompressionError)):
+        return f"chunk does not decompress ({why(err)})"
+    if isinstance(err, KeyError):  # the seeking reader looks each message's channel up
+        return f"chunk holds a message on channel id {err.args[0]}, unknown to the summary"
+    return f"chunk holds a bad record ({why(err)})"  # struct.error, EndOfFile, bad UTF-8
+
+
+def indexed_chunk_damage(buf: Any, view: SummaryView) -> list[Damage]:
+    """The check at open (:func:`check_indexed_chunks`) as damage: one INDEX Damage, with what
+    the summary says it held, per chunk index whose offset does not hold that chunk."""
+    bad = check_indexed_chunks(buf, view)
+    if not bad:
+        return []
+    walk = RecordWalk(buf, view=view, resync=True)
+    return [walk.lost(INDEX, ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length, why)
+            for ci, why in bad]
+
+
+def chunk_damage(buf: Any, view: SummaryView, at: int, err: BaseException) -> Damage:
+    """The damage of a chunk mcap's seeking reader failed on with ``err``. mcap reads a chunk
+    whole before taking it apart, so the file position ``at`` lies inside or at the end of the
+    chunk at fault."""
+    walk = RecordWalk(buf, view=view, resync=True)
+    for ci in view.chunks:
+        start, end = ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length
+        if start < at <= end:
+            return walk.lost(CHUNK, start, end, f"corrupt chunk at byte {start}: "
+                                                f"{chunk_fault(err)}")
+    return walk.lost(GAP, at, at, f"corrupt MCAP data near byte {at} ({why(err)})")
+
+
+def diagnose_end(buf: Any, footer_size: int) -> tuple[str, int | None]:
+    """Why a file has no valid footer: where a walk of its records stops (an error path: it
+    reads the file once, without decompressing chunks); and where the data section ends when it
+    is whole (the damage is then after it). ``footer_size``: a Footer record's bytes."""
+    walk = RecordWalk(buf, read_chunks=False)
+    try:
+        for _ in walk.records():
+            pass
+    except DamageFound as found:
+        return found.damage.reason, None
+    return _after_data_end(buf, walk.end, footer_size), walk.end
+
+
+def _after_data_end(buf: Any, pos: int, footer_size: int) -> str:
+    """The data section ended cleanly at ``pos``: what is wrong with the summary and footer
+    after it."""
+    size = len(buf)
+    footer_at: int | None = None
+    while pos < size:
+        if size - pos < 9:
+            return (f"truncated MCAP: the file ends at byte {size} inside the record "
+                    f"header at byte {pos} (after the data section)")
+        op, length = record_header(buf, pos)
+        if pos + 9 + length > size:
+            return (f"truncated MCAP: the {opcode_name(op)} at byte {pos} needs {length} "
+                    f"bytes but the file ends at byte {size}")
+        if op == 0x02:  # footer
+            footer_at = pos
+            break
+        pos += 9 + length
+    if footer_at is None:
+        return f"truncated MCAP: the summary section ends at byte {size} without a footer"
+    if footer_at + footer_size + MAGIC_SIZE > size:
+        return (f"truncated MCAP: the file ends at byte {size} inside the closing magic "
+                f"after the footer at byte {footer_at}")
+    if footer_at + footer_size + MAGIC_SIZE != size:
+        return f"corrupt MCAP: a footer at byte {footer_at} is not at the end of the file"
+    return "corrupt MCAP: the footer is not followed by the closing magic"
+
+
+# --------------------------------------------------------------------------- what was lost
+
+def damage_summary(faults: list[Damage]) -> str:
+    """e.g. "1 damaged chunk at byte 1324646, ~2.7 s lost"; "" for no faults."""
+    if not faults:
+        return ""
+    parts = []
+    chunks = [d for d in faults if d.kind in (CHUNK, INDEX)
+              or (d.kind == GAP and d.chunks)]
+    n_chunks = sum(max(1, d.chunks) for d in chunks)
+    others = [d for d in faults if d not in chunks]
+    at = ", ".join(str(d.offset) for d in chunks[:3]) + (", ..." if len(chunks) > 3 else "")
+    if chunks:
+        parts.append(f"{n_chunks} damaged chunk{'s' * (n_chunks > 1)} at "
+                     f"byte{'s' * (len(chunks) > 1)} {at}")
+    for d in others[:2]:
+        parts.append({TRUNCATED: f"truncated at byte {d.offset}",
+                      UNFINISHED: f"unfinished writer, records end at byte {d.offset}",
+                      GAP: f"unreadable bytes {d.offset}..{d.end}",
+                      DATA_CRC: "data section CRC mismatch outside the chunks",
+                      ORPHANS: f"{d.messages_lost} messages on lost channels"
+                      }.get(d.kind, f"{d.kind} damage at byte {d.offset}"))
+    if len(others) > 2:
+        parts.append(f"{len(others) - 2} more damaged regions")
+    lost_s = [d.lost_s for d in faults if d.lost_s is not None]
+    lost_n = [d.messages_lost for d in faults if d.messages_lost is not None]
+    lost = [f"{sum(lost_n)} messages"] * bool(lost_n) + [f"~{sum(lost_s):.1f} s"] * bool(lost_s)
+    if lost:
+        parts.append(" and ".join(lost) + " lost")
+    return ", ".join(parts)
+
+
+class FaultLog:
+    """The damage a reader's passes met, one Damage per byte offset."""
+
+    def __init__(self) -> None:
+        self._by_offset: dict[int, Damage] = {}
+
+    @property
+    def faults(self) -> list[Damage]:
+        """Every damaged region, by byte offset."""
+        return [self._by_offset[k] for k in sorted(self._by_offset)]
+
+    @property
+    def loses_data(self) -> bool:
+        return any(d.loses_data for d in self._by_offset.values())
+
+    def note(self, damages: Iterable[Damage]) -> None:
+        """Keep damage found by a pass; one per offset (a later find of a walk that read the
+        chunks replaces the open-time check's, which saw only the headers)."""
+        for d in damages:
+            old = self._by_offset.get(d.offset)
+            if old is None or old.kind in (INDEX, SUMMARY) or d.kind == old.kind:
+                self._by_offset[d.offset] = d
+
+    def read_intact(self, intact: set[int]) -> None:
+        """A chunk whose header disagrees with its chunk index but whose data a walk read
+        intact (size and CRC hold) lost nothing: its fault says so."""
+        for off, d in list(self._by_offset.items()):
+            if d.kind == INDEX and off in intact and d.loses_data:
+                self._by_offset[off] = replace(
+                    d, reason=f"{d.reason}; its data is intact and was read", chunks=0,
+                    messages_lost=0, lost_by_topic={}, start_ns=None, end_ns=None)
+
+    def loss_note(self) -> str:
+        """The damage part of a recovery note: ", file intact", or each region skipped and
+        where reading stopped, with what was lost."""
+        note = ""
+        lossless = [d for d in self.faults if not d.loses_data]
+        lossy = [d for d in self.faults if d.loses_data]
+        for d in lossless:
+            note += f", {d.reason}" if d.kind == SUMMARY else f", harmless damage: {d.describe()}"
+        for d in lossy:
+            if d.kind in (DATA_CRC, ORPHANS):
+                note += f", {d.describe()}"
+            else:
+                note += (f", skipped bytes {d.offset}..{d.end}: " if d.resumed
+                         else f", stopped at byte {d.offset}: ") + d.describe()
+        return note + ("" if lossy else ", file intact")
+
+    def text(self) -> str:
+        """The first fault, one line, and how many there are."""
+        faults = self.faults
+        more = f" ({len(faults)} damaged regions in all)" if len(faults) > 1 else ""
+        return faults[0].describe() + more
