@@ -269,7 +269,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if getattr(args, "profile_obj", None) is not None:  # the logs' topics as the replay config's
         cfg = cfg.model_copy(update={"topics": args.profile_obj.topic_config()})
     out, report = tune([Path(p) for p in args.logs], Path(args.map), Path(args.out), cfg, args.weights,
-                       args.start_s, args.end_s, args.keep_imu, args.error_state)
+                       args.start_s, args.end_s, args.keep_imu, args.error_state,
+                       no_truth=args.no_truth, check=[Path(p) for p in args.check or []], seed=args.seed)
     print(report.text())
     print(f"tuned config: {out}")
     return 0
@@ -297,7 +298,7 @@ _INPUTS: dict[str, tuple[tuple[str, str], ...]] = {
     "evaluate": (("data_dir", "dir"), ("map", "file"), ("map_fps", "file"), ("config", "file"),
                  ("weights", "file"), ("route_log", "file")),
     "replay": (("log", "file"), ("map", "file"), ("config", "file"), ("weights", "file")),
-    "tune": (("logs", "file"), ("map", "file"), ("config", "file"), ("weights", "file")),
+    "tune": (("logs", "file"), ("check", "file"), ("map", "file"), ("config", "file"), ("weights", "file")),
     "visualize": (("log", "file"), ("map", "file"), ("map_log", "file"), ("config", "file"),
                   ("weights", "file")),
 }
@@ -314,7 +315,7 @@ _PROFILED: dict[str, tuple[tuple[str, str], ...]] = {
     "localize": (("log", "file"),),
     "evaluate": (("data_dir", "dir"), ("route_log", "file")),
     "replay": (("log", "file"),),
-    "tune": (("logs", "file"),),
+    "tune": (("logs", "file"), ("check", "file")),
     "visualize": (("log", "file"), ("map_log", "file")),
 }
 
@@ -534,8 +535,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", help="network weights (default: the shipped ones)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_replay)
-    p = sub.add_parser("tune", help="search the fusion noise parameters on logs with ground truth")
-    p.add_argument("logs", nargs="+", help="online trials' MCAP files (with ground truth)")
+    p = sub.add_parser("tune", help="search the fusion noise parameters on logs with ground truth "
+                       "(or without: --no-truth)")
+    p.add_argument("logs", nargs="+", help="online trials' MCAP files (with ground truth, unless --no-truth)")
     p.add_argument("--map", required=True, help="map database")
     p.add_argument("--out", required=True, help="tuned fusion YAML to write")
     p.add_argument("--config", help="replay YAML (default: the packaged one)")
@@ -549,6 +551,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--error-state", action="store_true",
                    help="also search the correlated-error states of DA4AD and GNSS "
                         "(visual.error_state, gnss.error_state: fraction, time)")
+    p.add_argument("--no-truth", action="store_true",
+                   help="the logs need no ground truth: tune from each sensor's NIS and the whiteness "
+                        "of its innovations alone")
+    p.add_argument("--check", nargs="+", metavar="LOG",
+                   help="with --no-truth: logs with ground truth on which the base and the tuned "
+                        "config are scored (horizontal RMS, NEES)")
+    p.add_argument("--seed", type=_seed, default=0, help="with --no-truth: seed of the search order")
     p.set_defaults(func=cmd_tune)
     p = sub.add_parser("visualize", help="the paper's Figure 4 for a few online frames: images, heatmaps, "
                        "descriptor PCA, keypoints, the localizer's marginals (PNG)")

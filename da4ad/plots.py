@@ -251,3 +251,58 @@ def cdf_figure(curves: dict[str, np.ndarray], xlabel: str = "horizontal error [m
 def cdf_plot(path: Path | AtomicFile, curves: dict[str, np.ndarray], xlabel: str = "horizontal error [m]") -> Path:
     """:func:`cdf_figure` written as PNG."""
     return save_png(cdf_figure(curves, xlabel), path)
+
+
+def covariance_figure(t: np.ndarray, sigmas: np.ndarray) -> Figure:
+    """The fused estimate's own sigmas over time (needs no truth): x and y (m, world) and yaw
+    (deg); sigmas (N, 3) with yaw in radians; a log scale (they span decades)."""
+    fig = Figure(figsize=(10, 5))
+    FigureCanvasAgg(fig)
+    a0, a1 = fig.subplots(2, 1, sharex=True)
+    a0.semilogy(t, sigmas[:, 0], c="tab:blue", lw=0.9, label="σx (east)")
+    a0.semilogy(t, sigmas[:, 1], c="tab:green", lw=0.9, label="σy (north)")
+    a0.set_ylabel("position σ [m]")
+    a0.legend(loc="upper right", ncol=2)
+    a1.semilogy(t, np.degrees(sigmas[:, 2]), c="tab:purple", lw=0.9)
+    a1.set_ylabel("yaw σ [deg]")
+    a1.set_xlabel("time [s]")
+    a0.set_title("fused covariance over time")
+    for a in (a0, a1):
+        a.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    return fig
+
+
+def covariance_plot(path: Path | AtomicFile, t: np.ndarray, sigmas: np.ndarray) -> Path:
+    """:func:`covariance_figure` written as PNG."""
+    return save_png(covariance_figure(t, sigmas), path)
+
+
+def nis_figure(series: dict[str, tuple[np.ndarray, np.ndarray, int]], probability: float = 0.95) -> Figure:
+    """NIS over time per sensor (kind -> (time s, NIS, dof)) with its two-sided chi-square band
+    at ``probability`` and the expected value (the dof); a log scale (outliers span decades)."""
+    from scipy.stats import chi2
+
+    fig = Figure(figsize=(10, 2.2 * max(len(series), 1) + 0.6))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(max(len(series), 1), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, (kind, (t, nis, dof)) in zip(axes, series.items()):
+        lo, hi = chi2.ppf([0.5 * (1 - probability), 0.5 * (1 + probability)], dof)
+        ax.semilogy(t, np.maximum(nis, 1e-6), ".", ms=2.5, c="tab:blue", label=f"{kind} NIS")
+        ax.axhspan(lo, hi, color="tab:green", alpha=0.12, label=f"{100 * probability:.0f} % band")
+        ax.axhline(dof, c="tab:green", lw=0.8, ls="--", label=f"dof {dof}")
+        ax.set_ylabel(f"{kind} NIS")
+        ax.legend(loc="upper right", ncol=3, fontsize=8)
+        ax.grid(alpha=0.3)
+    if not series:
+        axes[0].text(0.5, 0.5, "no gated measurement", ha="center", va="center",
+                     transform=axes[0].transAxes)
+    axes[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    return fig
+
+
+def nis_plot(path: Path | AtomicFile, series: dict[str, tuple[np.ndarray, np.ndarray, int]],
+             probability: float = 0.95) -> Path:
+    """:func:`nis_figure` written as PNG."""
+    return save_png(nis_figure(series, probability), path)

@@ -4,8 +4,10 @@
 estimator, each camera epoch through DA4AD (prior = the estimator's prediction at the frame
 time, the measurement applied at the frame time after its latency), GNSS when configured. Ground
 truth is never an input: it is copied to the output and used to score. Outputs in OUT/:
-fused.mcap (ROS 2), fused_foxglove.mcap + foxglove_layout.json, fused.tum, measurements.csv,
-metrics.json, report.md and plots. Faults (missing or undecodable frames, IMU gaps, NaNs, a prior
+fused.mcap (ROS 2), fused_foxglove.mcap + foxglove_layout.json, fused.tum, truth.tum (when the log
+has ground truth), measurements.csv, metrics.json, report.md and plots. A log without ground truth
+is replayed the same way; its report holds what needs no truth (NIS, innovations, covariance,
+status, DA4AD / GNSS agreement) and says that it has none. Faults (missing or undecodable frames, IMU gaps, NaNs, a prior
 off the map) are counted, never fatal; Ctrl-C closes every output validly and still writes the
 metrics of what was processed.
 """
@@ -27,6 +29,7 @@ from da4ad.fusion.so3 import yaw_jacobian
 from da4ad.fusion.state import IDX_P, IDX_TH
 from da4ad.io.errors import LogError
 from da4ad.io.outputs import SIGINT_GUARD, AtomicFile, OutputSet, sigint_noted
+from da4ad.io.poses import PoseTrack
 from da4ad.io.reader import LogInfo, LogReader
 from da4ad.io.records import (CameraFrame, DecodeFailure, FusedState, GnssFix, ImuSample,
                               PoseStamped, StaticTransform, VisualMeasurement)
@@ -45,7 +48,7 @@ DIAG_TOPIC = "/diagnostics"
 UNMEASURED_VAR = 1.0e6  # variance written for pose axes DA4AD does not measure (z, roll, pitch)
 # every file a replay writes into OUT: replaced as one set (da4ad.io.outputs.OutputSet)
 REPLAY_OUTPUTS = ("fused.mcap", "fused_foxglove.mcap", "foxglove_layout.json", "fused.tum",
-                  "measurements.csv", "metrics.json", "report.md", *PLOT_FILES)
+                  "truth.tum", "measurements.csv", "metrics.json", "report.md", *PLOT_FILES)
 
 
 def pose_covariance_6x6(P: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -123,6 +126,7 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
                                 T_body_imu=imu_mount(statics, reader.messages([topics.imu])))
     rec = Recorder()
     truth: list[PoseStamped] = []
+    gnss: list[GnssFix] = []
     every = config.outputs.odometry_every
     last_gyro = np.zeros(3)
     t_wall0 = time.perf_counter()
@@ -197,7 +201,8 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
             try:
                 with SIGINT_GUARD.interruptible():  # the one stage Ctrl-C cuts short at once
                     feed_log(pipe, reader.messages(wanted, start_ns, end_ns), config, on_imu=on_imu,
-                             on_truth=on_truth, on_frames=lambda fr: [fox.image(f) for f in fr])
+                             on_truth=on_truth, on_frames=lambda fr: [fox.image(f) for f in fr],
+                             on_gnss=gnss.append)
                     pipe.close()
             except KeyboardInterrupt:
                 stage = "processing"
@@ -217,11 +222,17 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
                 w.close(complete=stage is None, reason=reason, info=done)
         wall = time.perf_counter() - t_wall0
         _write_measurements_csv(outputs.open("measurements.csv", "w", newline=""), rec.meas)
-        record = ReplayRecord.build(rec, truth, pipe, wall_s=wall,
-                                    log_span_s=((last_ns or 0) - (first_ns or 0)) / 1e9,
-                                    log_path=str(log_path),
-                                    map_path="" if map_path is None else str(map_path),
-                                    interrupted=stage is not None, config=config)
+        if len(truth) >= 2:
+            with TumWriter(outputs.open("truth.tum", "w", encoding="ascii", newline="\n")) as gt:
+                for p in sorted(truth, key=lambda p: p.stamp_ns):
+                    gt.write(p.stamp_ns, p.position, p.orientation)
+        record = build_record(rec, truth, gnss, pipe, wall_s=wall,
+                              log_span_s=((last_ns or 0) - (first_ns or 0)) / 1e9,
+                              log_path=str(log_path),
+                              map_path="" if map_path is None else str(map_path),
+                              interrupted=stage is not None, config=config,
+                              truth_source=topics.ground_truth if has_truth else
+                              "no ground-truth pose source in the log")
         record.info["interrupted_stage"] = stage
         # damaged log regions met (recover mode: skipped; io.salvage.Damage.as_dict())
         record.counters["log_damage"] = [d.as_dict() for d in reader.faults]
@@ -237,6 +248,60 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
     if interrupted:
         raise KeyboardInterrupt
     return out / "metrics.json"
+
+
+def build_record(rec: Recorder, truth: list[PoseStamped], gnss: list[GnssFix], pipe: Pipeline,
+                 wall_s: float, log_span_s: float, log_path: str, map_path: str,
+                 interrupted: bool, config: ReplayConfig, truth_source: str = "") -> ReplayRecord:
+    """The plain-data record of a run for :func:`da4ad.report.write_report`: the fused epochs,
+    DA4AD's camera epochs, every gated update (NIS, dof, normalized innovation), the GNSS fixes,
+    the ground truth (None with fewer than two poses), counters and the estimator's
+    diagnostics as values."""
+    meas = rec.meas
+    avail = np.array([m.available for m in meas], bool)
+    nan3 = np.full((3, 3), np.nan)
+    est = np.array([measured_pose(m) if m.available else [np.nan] * 3 for m in meas]).reshape(-1, 3)
+    meas_cov = np.array([world_covariance(m) if m.available else nan3 for m in meas]).reshape(-1, 3, 3)
+    updates = [u for u in pipe.estimator.update_results() if u.dof > 0]
+    results = {u.stamp_ns: u for u in updates if u.kind == "visual"}
+    accepted = np.array([m.stamp_ns in results and results[m.stamp_ns].outcome.name == "ACCEPTED"
+                         for m in meas], bool)
+    nis = np.array([results[m.stamp_ns].nis if m.stamp_ns in results else np.nan for m in meas])
+    innovation = np.full((len(updates), 3), np.nan)
+    for i, u in enumerate(updates):
+        innovation[i, :len(u.innovation[:3])] = u.innovation[:3]
+    stages = sorted({k for m in meas for k in m.timings})
+    base = pipe.baseline_measurements
+    base_est = np.array([measured_pose(b) if b.available else [np.nan] * 3 for b in base]).reshape(-1, 3)
+    lever = getattr(getattr(getattr(pipe.estimator, "config", None), "gnss", None), "lever_arm", (0.0, 0.0, 0.0))
+    return ReplayRecord(
+        t=np.array(rec.t, np.int64),
+        est=np.column_stack([np.array(rec.xyz).reshape(-1, 3)[:, :2], np.array(rec.yaw)])
+        if rec.t else np.zeros((0, 3)),
+        cov3=np.array(rec.cov3).reshape(-1, 3, 3), status=np.array(rec.status, int),
+        est_z=np.array(rec.xyz).reshape(-1, 3)[:, 2] if rec.t else np.zeros(0),
+        meas_t=np.array([m.stamp_ns for m in meas], np.int64), meas_est=est, meas_available=avail,
+        meas_accepted=accepted, meas_nis=nis, meas_cov=meas_cov,
+        meas_reason=tuple("" if m.available else m.reason for m in meas),
+        timings={k: np.array([m.timings.get(k, np.nan) for m in meas]) for k in stages},
+        truth=PoseTrack.from_poses(truth) if len(truth) >= 2 else None,
+        upd_kind=tuple(u.kind for u in updates), upd_t=np.array([u.stamp_ns for u in updates], np.int64),
+        upd_outcome=np.array([int(u.outcome) for u in updates], int),
+        upd_nis=np.array([u.nis for u in updates], float), upd_dof=np.array([u.dof for u in updates], int),
+        upd_innovation=innovation,
+        gnss_t=np.array([g.stamp_ns for g in gnss], np.int64),
+        gnss_xyz=np.array([g.position for g in gnss], float).reshape(-1, 3),
+        gnss_cov=np.array([g.covariance for g in gnss], float).reshape(-1, 3, 3),
+        gnss_status=np.array([g.status for g in gnss], int),
+        gnss_lever_arm=np.asarray(lever, float),
+        counters=dict(vars(pipe.counters)), diagnostics=pipe.estimator.diagnostics.as_dict(),
+        wall_s=wall_s, log_span_s=log_span_s,
+        info={"log": log_path, "map": map_path, "interrupted": interrupted,
+              "cameras": config.cameras, "estimator": pipe.estimator.__class__.__name__,
+              "latency_mode": config.latency.mode, "truth_source": truth_source,
+              "lfe_precision": pipe.localizer.lfe_precision if pipe.localizer else None},
+        baseline_t=np.array([b.stamp_ns for b in base], np.int64), baseline_est=base_est,
+        baseline_available=np.array([b.available for b in base], bool))
 
 
 def imu_mount(transforms: list[StaticTransform], imu_messages: Iterable[tuple[str, object]]
@@ -263,7 +328,8 @@ def _data_start_ns(info: LogInfo, topics: list[str], start_ns: int | None) -> in
 def feed_log(pipe: Pipeline, messages: Iterable[tuple[str, object]], config: ReplayConfig,
              on_imu: Callable[[ImuSample], None] | None = None,
              on_truth: Callable[[PoseStamped], None] | None = None,
-             on_frames: Callable[[list[CameraFrame]], None] | None = None) -> None:
+             on_frames: Callable[[list[CameraFrame]], None] | None = None,
+             on_gnss: Callable[[GnssFix], None] | None = None) -> None:
     """Drive ``pipe`` with a log's (topic, record) stream in time order. Camera frames of one stamp form a rig epoch, fed once every camera has
     delivered or the IMU has passed the stamp (then the missing cameras are counted). Ground
     truth goes only to ``on_truth``, never to the pipeline."""
@@ -296,6 +362,8 @@ def feed_log(pipe: Pipeline, messages: Iterable[tuple[str, object]], config: Rep
                 feed(pending.pop(msg.stamp_ns))
         elif isinstance(msg, GnssFix):
             pipe.feed_gnss(msg)
+            if on_gnss is not None:
+                on_gnss(msg)
         elif isinstance(msg, PoseStamped) and topic == topics.ground_truth and on_truth is not None:
             on_truth(msg)
     for _, group in _frame_groups(pending, None):

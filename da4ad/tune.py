@@ -5,6 +5,12 @@ its DA4AD measurements (priors from the filter, as in a replay); then the fusion
 :func:`da4ad.fusion.tuning.tune` (R inflation, IMU densities, gate) runs on those recorded inputs
 many times, minimizing horizontal error while keeping NEES consistent, and the tuned fusion config
 is written with a short report as its header.
+
+``da4ad tune LOG... --no-truth --map MAP.db --out CONFIG [--check LOG...]``: the logs need no
+ground truth (any truth they hold is not read); the same parameters are searched from each
+sensor's NIS and the whiteness of its innovations alone
+(:func:`da4ad.fusion.tuning.tune_no_truth`, seeded), and the tuned model is scored against the
+truth of the ``--check`` logs (horizontal RMS and NEES, base config vs tuned).
 """
 
 from __future__ import annotations
@@ -16,8 +22,8 @@ import numpy as np
 
 from da4ad.fusion.config import load_fusion_config
 from da4ad.fusion.dataset import Dataset, Truth
-from da4ad.fusion.tuning import TuneReport, TuneSpace, save_config, tune
-from da4ad.io.errors import LogError
+from da4ad.fusion.tuning import NoTruthReport, TuneReport, TuneSpace, save_config, tune, tune_no_truth
+from da4ad.io.errors import InputError, LogError
 from da4ad.io.reader import LogReader
 from da4ad.io.records import GnssFix, ImuSample, PoseStamped, VisualMeasurement
 
@@ -29,23 +35,25 @@ log = logging.getLogger(__name__)
 
 def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
                    weights: str | Path | None = None, start_s: float | None = None,
-                   end_s: float | None = None) -> Dataset:
+                   end_s: float | None = None, truth: bool = True) -> Dataset:
     """One log's IMU, GNSS, ground truth and DA4AD measurements (from a streaming pass) in the
-    window [start_s, end_s) s after its first message (default: all of it)."""
+    window [start_s, end_s) s after its first message (default: all of it). truth False: the
+    ground truth is neither needed nor read (the dataset's truth is None)."""
     topics = config.topics
     reader = LogReader(log_path, bad_messages="report")
     info = reader.summary()
     start_ns, end_ns = log_window(log_path, info.start_ns, info.end_ns, start_s, end_s)
     channels = reader.channels()
-    if topics.ground_truth not in channels:
-        raise LogError(f"{log_path}: tuning needs ground truth on {topics.ground_truth}")
+    if truth and topics.ground_truth not in channels:
+        raise LogError(f"{log_path}: tuning needs ground truth on {topics.ground_truth} "
+                       f"(or --no-truth: tune from NIS alone)")
     check_camera_inputs(log_path, channels, reader.camera_infos(), config)
-    wanted = [topics.imu, *(topics.image.format(camera=c) for c in config.cameras),
-              topics.ground_truth] + ([topics.gnss] if topics.gnss in channels else [])
+    wanted = [topics.imu, *(topics.image.format(camera=c) for c in config.cameras)] + \
+        [topics.ground_truth] * truth + ([topics.gnss] if topics.gnss in channels else [])
     pipe = Pipeline.from_config(config, map_path, weights)
     imu: list[ImuSample] = []
     gnss: list[GnssFix] = []
-    truth: list[PoseStamped] = []
+    poses: list[PoseStamped] = []
     meas: list[VisualMeasurement] = []
     pipe.on_measurement(meas.append)
 
@@ -57,31 +65,45 @@ def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
                 gnss.append(msg)
             yield topic, msg
 
-    feed_log(pipe, messages(), config, on_truth=truth.append)
-    if not imu or not truth:
+    feed_log(pipe, messages(), config, on_truth=poses.append)
+    if not imu or (truth and not poses):
         pipe.close()
-        raise LogError(f"{log_path}: no IMU or ground truth in the window {start_s}..{end_s} s")
+        raise LogError(f"{log_path}: no IMU{' or ground truth' if truth else ''} in the window "
+                       f"{start_s}..{end_s} s")
     height = MapHeightMap.from_map(pipe.localizer.map)  # before close() shuts the map
     pipe.close()
     delays = [m.timings.get("total_ms", 0.0) for m in meas]
-    return Dataset(imu, meas, Truth.from_poses(truth), gnss if config.gnss else [], height,
+    return Dataset(imu, meas, Truth.from_poses(poses) if truth else None, gnss if config.gnss else [], height,
                    visual_delay_ns=int(np.mean(delays) * 1e6) if delays else 0, name=log_path.name)
 
 
 def main(logs: list[Path], map_path: Path, out_path: Path, config: ReplayConfig,
          weights: str | Path | None = None, start_s: float | None = None,
          end_s: float | None = None, keep_imu: bool = False,
-         error_state: bool = False) -> tuple[Path, TuneReport]:
+         error_state: bool = False, no_truth: bool = False, check: list[Path] | None = None,
+         seed: int = 0) -> tuple[Path, TuneReport | NoTruthReport]:
     """Tune the fusion config named by ``config.fusion`` on ``logs`` (each in the window
     [start_s, end_s) s after its first message); write it to ``out_path``. keep_imu: search
     only the DA4AD inflation and gate, the IMU densities stay the base config's; error_state:
     search DA4AD's and GNSS's correlated-error states too (each one's fraction, 0 = off, and
-    correlation time: :meth:`~da4ad.fusion.tuning.TuneSpace.with_error_state`)."""
+    correlation time: :meth:`~da4ad.fusion.tuning.TuneSpace.with_error_state`); no_truth: tune
+    from NIS and innovation whiteness without reading any truth (``seed`` orders the search),
+    then score base and tuned config on the ``check`` logs' truth."""
+    if check and not no_truth:
+        raise InputError("--check goes with --no-truth (a tune with truth scores its own logs)")
     base = load_fusion_config(preset_path("fusion", config.fusion))
     datasets = []
     for path in logs:
         log.info("recording DA4AD measurements of %s", path)
-        datasets.append(record_dataset(Path(path), map_path, config, weights, start_s, end_s))
+        datasets.append(record_dataset(Path(path), map_path, config, weights, start_s, end_s,
+                                       truth=not no_truth))
     space = TuneSpace().keeping_imu() if keep_imu else TuneSpace()
-    tuned, report = tune(datasets, base, space.with_error_state() if error_state else space)
+    space = space.with_error_state() if error_state else space
+    report: TuneReport | NoTruthReport
+    if no_truth:
+        checks = [record_dataset(Path(p), map_path, config, weights, start_s, end_s)
+                  for p in check or []]
+        tuned, report = tune_no_truth(datasets, base, space, seed=seed, check=checks)
+    else:
+        tuned, report = tune(datasets, base, space)
     return save_config(tuned, out_path, header=report.text()), report

@@ -65,7 +65,7 @@ class Dataset:
 
     imu: list[ImuSample]
     visual: list[VisualMeasurement]
-    truth: Truth
+    truth: Truth | None  # None: a log without ground truth (tuned from NIS alone)
     gnss: list[GnssFix] = field(default_factory=list)
     height_map: HeightMap | None = None
     visual_delay_ns: int = 0

@@ -1,6 +1,9 @@
 """Noise-model tuning: search R inflation, IMU densities and gate probabilities that minimize
 the horizontal error while keeping the filter consistent (NEES), on datasets with ground truth
-(simulated drives or logs turned into :class:`Dataset`). ``da4ad tune`` calls :func:`tune`.
+(simulated drives or logs turned into :class:`Dataset`). ``da4ad tune`` calls :func:`tune`;
+``da4ad tune --no-truth`` calls :func:`tune_no_truth`, which needs no truth: it scores the same
+parameters by each sensor's NIS against its chi-square band and the whiteness of its normalized
+innovations (:func:`no_truth_objective`), and checks the result on datasets that have truth.
 
 Objective of a candidate: the mean over datasets of the fused horizontal RMS, times a penalty
 when the mean (x, y, yaw) NEES per degree of freedom leaves [1 / nees_tolerance,
@@ -21,17 +24,18 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
 
 from da4ad.io.config import deep_merge, validate
 from da4ad.io.errors import ConfigError, InputError
 
 from .config import FusionConfig
-from .consistency import autocorrelation, pose2_errors
+from .consistency import autocorrelation, pose2_errors, whiteness, whiteness_excess
 from .dataset import Dataset, evaluate, run_dataset, visual_poses
 from .estimator import make_estimator
 from .so3 import yaw_of
@@ -142,6 +146,8 @@ def score_config(config: FusionConfig, datasets: Sequence[Dataset], start_s: flo
     estimator it names (``estimator``: the ESKF, or the smoother, 5-10x slower)."""
     rms, nees = [], []
     for ds in datasets:
+        if ds.truth is None:
+            raise InputError(f"tune: {ds.name} has no ground truth (tune it with --no-truth)")
         res = run_dataset(make_estimator(config, ds.height_map), ds)
         if not res.outputs:
             return math.inf, math.inf, math.inf, False
@@ -157,16 +163,9 @@ def score_config(config: FusionConfig, datasets: Sequence[Dataset], start_s: flo
     return score, h, n, consistent
 
 
-def tune(datasets: Sequence[Dataset], base_config: FusionConfig,
-         space: TuneSpace | None = None, nees_tolerance: float = 2.0,
-         start_s: float = 2.0) -> tuple[FusionConfig, TuneReport]:
-    """Search the noise parameters on ``datasets`` (each with truth); returns the best config
-    and the report. start_s: seconds after the first output left out of the scores."""
-    if not datasets:
-        raise InputError("tune: no datasets given")
-    if nees_tolerance < 1.0:
-        raise InputError(f"tune: nees_tolerance must be >= 1, got {nees_tolerance}")
-    space = space or TuneSpace()
+def search_grid(space: TuneSpace, base_config: FusionConfig
+                ) -> tuple[dict[str, tuple[float, ...]], dict[str, float]]:
+    """(values tried per parameter, in search order; the base config's starting point)."""
     grid: dict[str, tuple[float, ...]] = {
         "inflation": space.inflation,
         "accelerometer_noise_scale": space.accelerometer_noise_scale,
@@ -195,6 +194,56 @@ def tune(datasets: Sequence[Dataset], base_config: FusionConfig,
     for name, values in grid.items():
         if not values:
             raise InputError(f"tune: the search space for {name} is empty")
+    return grid, current
+
+
+def coordinate_descent(grid: dict[str, tuple[float, ...]], start: dict[str, float],
+                       evaluate: Callable[[dict[str, float]], Any], rounds: int,
+                       order: Callable[[int], list[str]] | None = None) -> Any:
+    """Coordinate descent over ``grid`` from ``start``: each round tries every value of each
+    parameter (in ``order(round)``, default the grid's) with the others at the best so far;
+    stops after ``rounds`` or a round without improvement. ``evaluate`` returns a candidate
+    with ``score`` and ``params`` (lower is better); returns the best."""
+    best = evaluate(start)
+    current = dict(start)
+    for k in range(rounds):
+        improved = False
+        for name in (order(k) if order is not None else list(grid)):
+            for value in grid[name]:
+                cand = evaluate({**current, name: value})
+                if cand.score < best.score - 1e-12:
+                    best, improved = cand, True
+            current = dict(best.params)
+        if not improved:
+            break
+    return best
+
+
+def tuned_values(tuned: FusionConfig, params: dict[str, float]) -> dict[str, float]:
+    """The tuned config's searched values, by config key."""
+    values = {"visual.inflation": tuned.visual.inflation,
+              "visual.gate.probability": tuned.visual.gate.probability,
+              "imu.accelerometer_noise_density": tuned.imu.accelerometer_noise_density,
+              "imu.gyroscope_noise_density": tuned.imu.gyroscope_noise_density}
+    for kind in _CORRELATED:
+        if f"{kind}_correlated_fraction" in params:
+            e = getattr(tuned, kind).error_state
+            values[f"{kind}.error_state.correlated_fraction"] = \
+                e.correlated_fraction[0] if e.enabled else 0.0
+            values[f"{kind}.error_state.correlation_time_s"] = e.correlation_time_s
+    return values
+
+
+def tune(datasets: Sequence[Dataset], base_config: FusionConfig,
+         space: TuneSpace | None = None, nees_tolerance: float = 2.0,
+         start_s: float = 2.0) -> tuple[FusionConfig, TuneReport]:
+    """Search the noise parameters on ``datasets`` (each with truth); returns the best config
+    and the report. start_s: seconds after the first output left out of the scores."""
+    if not datasets:
+        raise InputError("tune: no datasets given")
+    if nees_tolerance < 1.0:
+        raise InputError(f"tune: nees_tolerance must be >= 1, got {nees_tolerance}")
+    grid, current = search_grid(space or TuneSpace(), base_config)
     cache: dict[tuple[tuple[str, float], ...], Candidate] = {}
     order: list[Candidate] = []
 
@@ -208,28 +257,9 @@ def tune(datasets: Sequence[Dataset], base_config: FusionConfig,
         return cache[key]
 
     baseline = evaluate_params(current)
-    best = baseline
-    for _ in range(space.rounds):
-        improved = False
-        for name, values in grid.items():
-            for value in values:
-                cand = evaluate_params({**current, name: value})
-                if cand.score < best.score - 1e-12:
-                    best, improved = cand, True
-            current = dict(best.params)
-        if not improved:
-            break
+    best = coordinate_descent(grid, current, evaluate_params, (space or TuneSpace()).rounds)
     tuned = _apply(base_config, dict(best.params))
-    values = {"visual.inflation": tuned.visual.inflation,
-              "visual.gate.probability": tuned.visual.gate.probability,
-              "imu.accelerometer_noise_density": tuned.imu.accelerometer_noise_density,
-              "imu.gyroscope_noise_density": tuned.imu.gyroscope_noise_density}
-    for kind in _CORRELATED:
-        if f"{kind}_correlated_fraction" in current:
-            e = getattr(tuned, kind).error_state
-            values[f"{kind}.error_state.correlated_fraction"] = \
-                e.correlated_fraction[0] if e.enabled else 0.0
-            values[f"{kind}.error_state.correlation_time_s"] = e.correlation_time_s
+    values = tuned_values(tuned, dict(best.params))
     report = TuneReport(baseline=baseline, best=best, evaluated=order,
                         datasets=[d.name for d in datasets], nees_tolerance=nees_tolerance,
                         tuned_values=values,
@@ -244,6 +274,8 @@ def normalized_visual_errors(dataset: Dataset) -> tuple[np.ndarray, np.ndarray]:
     """(stamps (N,) ns, errors (N, 3)) of the dataset's available DA4AD measurements inside the
     truth span: truth minus measurement in the truth's body frame (longitudinal m, lateral m,
     yaw rad), each divided by its claimed std (the measurement's own covariance, rotated)."""
+    if dataset.truth is None:
+        raise InputError(f"{dataset.name}: no ground truth to measure DA4AD's errors against")
     t, z, C = visual_poses(dataset.visual, dataset.truth)
     tp, tR = dataset.truth.at(t)
     yaw = yaw_of(tR)
@@ -270,6 +302,191 @@ def visual_error_autocorrelation(datasets: Sequence[Dataset],
         return {}
     ac = autocorrelation(seqs, lags_s)
     return {float(lag): tuple(float(v) for v in row) for lag, row in zip(lags_s, ac)}
+
+
+# ---- tuning without ground truth ------------------------------------------------------------
+
+NO_TRUTH_KINDS = ("visual", "gnss")  # the sensors whose NIS the no-truth objective scores
+NIS_PROBABILITY = 0.95  # two-sided band of the no-truth objective's per-result NIS
+NIS_WINSOR_PROBABILITY = 0.999  # each NIS clipped at this chi-square point (outliers bounded)
+OUTSIDE_WEIGHT = 2.0  # objective weight of the share outside the band beyond 1 - probability
+WHITENESS_WEIGHT = 5.0  # objective weight of the innovations' autocorrelation beyond the band
+WHITENESS_LAGS = 5  # lags (in results) of the whiteness term
+MIN_RESULTS = 10  # a sensor with fewer gated results in a dataset is not scored there
+
+
+@dataclass(frozen=True)
+class SensorScore:
+    """One sensor's no-truth figures over the datasets: results, mean NIS per dof (each NIS
+    clipped at its NIS_WINSOR_PROBABILITY point), the share outside the per-result band (%),
+    the whiteness excess of its normalized innovations, and its objective term."""
+
+    count: int
+    nis_per_dof: float
+    outside_pct: float
+    whiteness_excess: float
+    term: float
+
+
+@dataclass(frozen=True)
+class NoTruthCandidate:
+    """One evaluated setting of the no-truth search: parameters, score (lower is better; 0 is a
+    perfectly consistent, white filter) and the per-sensor figures."""
+
+    params: tuple[tuple[str, float], ...]
+    score: float
+    sensors: tuple[tuple[str, SensorScore], ...]
+
+
+@dataclass(frozen=True)
+class CheckRow:
+    """A log with truth scored with the base and the tuned config: horizontal RMS m and
+    mean (x, y, yaw) NEES per dof (1 when consistent)."""
+
+    dataset: str
+    rms_before: float
+    rms_after: float
+    nees_per_dof_before: float
+    nees_per_dof_after: float
+
+
+@dataclass
+class NoTruthReport:
+    """What the no-truth search did, and the tuned model on the check logs (with truth)."""
+
+    baseline: NoTruthCandidate
+    best: NoTruthCandidate
+    evaluated: list[NoTruthCandidate] = field(default_factory=list)
+    datasets: list[str] = field(default_factory=list)
+    seed: int = 0
+    tuned_values: dict[str, float] = field(default_factory=dict)
+    check: list[CheckRow] = field(default_factory=list)
+
+    def text(self) -> str:
+        """A short human-readable report."""
+        def fmt(c: NoTruthCandidate) -> str:
+            p = ", ".join(f"{k} x{v:g}" if k in _MULTIPLIERS else f"{k}={v:g}" for k, v in c.params)
+            per = "; ".join(f"{k}: NIS/dof {v.nis_per_dof:.2f}, outside {v.outside_pct:.1f} %, "
+                            f"whiteness excess {v.whiteness_excess:.3f}" for k, v in c.sensors)
+            return f"{p}: score {c.score:.3f} ({per or 'no sensor scored'})"
+        lines = [f"tuned without truth (NIS and innovation whiteness) on {len(self.datasets)} "
+                 f"dataset(s): {', '.join(self.datasets)}; seed {self.seed}",
+                 f"objective per sensor: |ln(NIS/dof)| + {OUTSIDE_WEIGHT:g} x (share outside the "
+                 f"{100 * NIS_PROBABILITY:.0f} % band - {100 * (1 - NIS_PROBABILITY):.0f} %) + "
+                 f"{WHITENESS_WEIGHT:g} x whiteness excess (lags 1..{WHITENESS_LAGS})",
+                 f"baseline  {fmt(self.baseline)}", f"best      {fmt(self.best)}",
+                 f"evaluations: {len(self.evaluated)}"]
+        lines += [f"tuned {k}: {v:g}" for k, v in self.tuned_values.items()]
+        for row in self.check:
+            lines.append(f"check on {row.dataset} (truth): horizontal RMS {row.rms_before:.4f} -> "
+                         f"{row.rms_after:.4f} m, NEES/dof {row.nees_per_dof_before:.2f} -> "
+                         f"{row.nees_per_dof_after:.2f}")
+        return "\n".join(lines)
+
+
+def sensor_score(results: Sequence[Any], kind: str, start_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(NIS (N,), dof (N,), normalized innovations (N, dof_max)) of the gated results of one
+    kind at or after ``start_ns``, in time order."""
+    sel = [r for r in results if r.kind == kind and r.dof > 0 and r.stamp_ns >= start_ns
+           and math.isfinite(r.nis)]
+    sel.sort(key=lambda r: r.stamp_ns)
+    dof = np.array([r.dof for r in sel], dtype=int)
+    width = int(dof.max()) if len(dof) else 0
+    inn = np.full((len(sel), width), np.nan)
+    for i, r in enumerate(sel):
+        inn[i, :len(r.innovation[:width])] = r.innovation[:width]
+    return np.array([r.nis for r in sel], dtype=float), dof, inn
+
+
+def no_truth_objective(per_dataset: Sequence[Sequence[Any]], start_ns: Sequence[int],
+                       kinds: Sequence[str] = NO_TRUTH_KINDS
+                       ) -> tuple[float, tuple[tuple[str, SensorScore], ...]]:
+    """(score, per-sensor figures) of update results (one list per dataset, each scored from
+    its ``start_ns`` on): per sensor |ln(mean clipped NIS / dof)| + OUTSIDE_WEIGHT x the share
+    of results outside their two-sided band beyond 1 - NIS_PROBABILITY + WHITENESS_WEIGHT x the
+    whiteness excess of the normalized innovations (per dataset, weighted by results), the
+    mean over the sensors scored; inf when none is."""
+    out: list[tuple[str, SensorScore]] = []
+    for kind in kinds:
+        nis_all, dof_all, excess, weights = [], [], [], []
+        for results, t0 in zip(per_dataset, start_ns):
+            nis, dof, inn = sensor_score(results, kind, t0)
+            if len(nis) < MIN_RESULTS:
+                continue
+            nis_all.append(np.minimum(nis, chi2.ppf(NIS_WINSOR_PROBABILITY, dof)))
+            dof_all.append(dof)
+            w = whiteness(inn, WHITENESS_LAGS, NIS_PROBABILITY)
+            e = whiteness_excess(w)
+            if math.isfinite(e):
+                excess.append(e)
+                weights.append(len(nis))
+        if not nis_all:
+            continue
+        nis, dof = np.concatenate(nis_all), np.concatenate(dof_all)
+        ratio = float(nis.sum() / dof.sum())
+        lo = chi2.ppf(0.5 * (1 - NIS_PROBABILITY), dof)
+        hi = chi2.ppf(0.5 * (1 + NIS_PROBABILITY), dof)
+        outside = float(np.mean((nis < lo) | (nis > hi)))
+        white = float(np.average(excess, weights=weights)) if excess else 0.0
+        term = abs(math.log(max(ratio, 1e-12))) + OUTSIDE_WEIGHT * max(outside - (1 - NIS_PROBABILITY), 0.0) \
+            + WHITENESS_WEIGHT * white
+        out.append((kind, SensorScore(len(nis), ratio, 100.0 * outside, white, term)))
+    if not out:
+        return math.inf, ()
+    return float(np.mean([s.term for _, s in out])), tuple(out)
+
+
+def score_config_no_truth(config: FusionConfig, datasets: Sequence[Dataset], start_s: float,
+                          kinds: Sequence[str] = NO_TRUTH_KINDS
+                          ) -> tuple[float, tuple[tuple[str, SensorScore], ...]]:
+    """:func:`no_truth_objective` of a config run on ``datasets`` (truth never read)."""
+    per, starts = [], []
+    for ds in datasets:
+        res = run_dataset(make_estimator(config, ds.height_map), ds)
+        if not res.outputs:
+            return math.inf, ()
+        per.append(res.update_results)
+        starts.append(res.outputs[0].stamp_ns + int(round(start_s * 1e9)))
+    return no_truth_objective(per, starts, kinds)
+
+
+def tune_no_truth(datasets: Sequence[Dataset], base_config: FusionConfig,
+                  space: TuneSpace | None = None, seed: int = 0, start_s: float = 2.0,
+                  kinds: Sequence[str] = NO_TRUTH_KINDS,
+                  check: Sequence[Dataset] = ()) -> tuple[FusionConfig, NoTruthReport]:
+    """Search the noise parameters of :func:`tune` on ``datasets`` without their truth, from
+    NIS and innovation whiteness alone (:func:`no_truth_objective`): coordinate descent over
+    the same grid, the parameters visited in an order drawn from ``seed`` each round (every
+    setting evaluated once; the same seed gives the same result). ``check``: datasets with
+    truth on which the base and the tuned config are scored (RMS, NEES) for the report."""
+    if not datasets:
+        raise InputError("tune --no-truth: no datasets given")
+    space = space or TuneSpace()
+    grid, current = search_grid(space, base_config)
+    rng = np.random.default_rng(seed)
+    orders = [list(rng.permutation(list(grid))) for _ in range(space.rounds)]
+    cache: dict[tuple[tuple[str, float], ...], NoTruthCandidate] = {}
+    evaluated: list[NoTruthCandidate] = []
+
+    def evaluate_params(params: dict[str, float]) -> NoTruthCandidate:
+        key = tuple(sorted(params.items()))
+        if key not in cache:
+            score, sensors = score_config_no_truth(_apply(base_config, params), datasets, start_s, kinds)
+            cache[key] = NoTruthCandidate(key, score, sensors)
+            evaluated.append(cache[key])
+        return cache[key]
+
+    baseline = evaluate_params(current)
+    best = coordinate_descent(grid, current, evaluate_params, space.rounds,
+                              order=lambda k: [str(n) for n in orders[k]])
+    tuned = _apply(base_config, dict(best.params))
+    rows = []
+    for ds in check:
+        _, h0, n0, _ = score_config(base_config, [ds], start_s, 2.0)
+        _, h1, n1, _ = score_config(tuned, [ds], start_s, 2.0)
+        rows.append(CheckRow(ds.name, h0, h1, n0, n1))
+    return tuned, NoTruthReport(baseline, best, evaluated, [d.name for d in datasets], seed,
+                                tuned_values(tuned, dict(best.params)), rows)
 
 
 def save_config(config: FusionConfig, path: str | Path, header: str = "") -> Path:
