@@ -1,15 +1,22 @@
-"""Process-level settings for the CPU hot loops: glibc malloc keeps freed memory for reuse.
+"""Process-level settings for the CPU hot loops, applied only where the CLI or a host asks:
+:func:`configure_process` (OpenMP's wait policy, glibc malloc keeping freed memory for reuse,
+torch's CPU thread count). Importing the library changes none of them.
 
-Each DA4AD frame allocates and frees tens of MB of tensor temporaries (the LFE's activations,
+OpenMP wait policy: PASSIVE (unless the environment says otherwise) lets torch's worker threads
+sleep at barriers instead of spinning; on a shared machine, with another process holding a core,
+spinning threads fight over it. OpenMP reads it when torch loads, so it is set before torch is
+imported (the CLI imports torch lazily, after :func:`configure_process`).
+
+Malloc: each DA4AD frame allocates and frees tens of MB of tensor temporaries (the LFE's activations,
 the (B, D, M, N) cost-volume samples). With its default, self-adjusting thresholds glibc returns
 the freed memory at the heap top to the OS between frames, so every frame faults its pages in
 again: 8600-9600 minor page faults per one-camera frame on the 2-core machine, a quarter of its
 CPU time (README, "The LFE in bfloat16 (`lfe_precision`), and the latency per frame"). Fixing
 the two thresholds keeps that memory in the process: 0-23 faults per frame.
 
-The CLI calls :func:`retain_freed_memory` once at start, before torch starts its threads
-(mallopt is not thread-safe). A host stack embedding the library decides for its own process:
-call it early, or set the thresholds itself (``MALLOC_MMAP_THRESHOLD_`` /
+The CLI calls :func:`configure_process` once at start, before torch starts its threads
+(mallopt is not thread-safe), and again with a stage's configured ``num_threads``. A host
+stack embedding the library decides for its own process: call it early, or set the thresholds itself (``MALLOC_MMAP_THRESHOLD_`` /
 ``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES=glibc.malloc.*``), which this function then
 leaves alone, as it leaves a preloaded jemalloc or tcmalloc alone.
 """
@@ -19,6 +26,7 @@ from __future__ import annotations
 import ctypes
 import os
 import platform
+import sys
 
 # mallopt parameter numbers of glibc's malloc.h
 _M_TRIM_THRESHOLD = -1
@@ -61,3 +69,25 @@ def retain_freed_memory(mmap_threshold_bytes: int = MMAP_THRESHOLD_BYTES,
     if not mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold_bytes)):
         return False
     return bool(mallopt(_M_TRIM_THRESHOLD, int(trim_threshold_bytes)))
+
+
+_malloc_configured = False
+
+
+def configure_process(num_threads: int | None = None) -> None:
+    """The process-wide settings the CLI (or a host that wants them) asks for: OpenMP's wait
+    policy PASSIVE unless ``OMP_WAIT_POLICY`` is set (effective when torch is not imported yet),
+    glibc's malloc thresholds once per process (:func:`retain_freed_memory`), and, when
+    ``num_threads`` is given, torch's CPU thread count (a stage config's ``num_threads``)."""
+    global _malloc_configured
+    if num_threads is not None and int(num_threads) < 1:
+        raise ValueError(f"configure_process: num_threads must be >= 1, got {num_threads}")
+    if "torch" not in sys.modules:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    if not _malloc_configured:
+        retain_freed_memory()
+        _malloc_configured = True
+    if num_threads is not None:
+        import torch
+
+        torch.set_num_threads(int(num_threads))
