@@ -277,13 +277,14 @@ class LogWriter(_McapFile):
                                                       int(stamp_ns))], stamp_ns=int(stamp_ns))
 
     def write_lidar(self, topic: str, scan: LidarScan) -> None:
-        """sensor_msgs/PointCloud2: x, y, z, intensity float32 + ring uint16 per point."""
+        """sensor_msgs/PointCloud2: x, y, z, intensity float32 + ring uint16 per point (and time
+        float64, s after the stamp, when the scan has point_time)."""
         self._write(topic, S.POINT_CLOUD2, int(scan.stamp_ns), lambda: C.encode_pointcloud(scan))
 
     def write_gnss(self, topic: str, fix: GnssFix) -> None:
         """sensor_msgs/NavSatFix. Latitude/longitude/altitude are the record's when finite,
         else converted from its ENU position with the writer's datum (InputError without one).
-        The covariance is written as given (ENU m^2, type KNOWN)."""
+        The covariance is written as given (ENU m^2) with the record's covariance_type."""
         def encode() -> bytes:
             lat, lon, alt = fix.latitude, fix.longitude, fix.altitude
             if not (np.isfinite(lat) and np.isfinite(lon) and np.isfinite(alt)):
