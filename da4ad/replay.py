@@ -17,7 +17,7 @@ from __future__ import annotations
 import csv
 import logging
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -33,11 +33,13 @@ from da4ad.io.poses import PoseTrack
 from da4ad.io.reader import LogInfo, LogReader
 from da4ad.io.records import (CameraFrame, DecodeFailure, FusedState, GnssFix, ImuSample,
                               PoseStamped, StaticTransform, VisualMeasurement)
+from da4ad.io.profile import SensorProfile
+from da4ad.io.topics import TopicConfig
 from da4ad.io.writer import FoxgloveWriter, LogWriter, TumWriter
+from da4ad.visual_meas.frames import LogSensors
 
 from .foxglove import FoxgloveOutput
-from .pipeline import (Pipeline, ReplayConfig, check_camera_inputs, log_window, measured_pose,
-                       world_covariance)
+from .pipeline import Pipeline, ReplayConfig, log_window, measured_pose, world_covariance
 from .report import PLOT_FILES, ReplayRecord, interruption_reason, write_report
 
 log = logging.getLogger(__name__)
@@ -45,6 +47,7 @@ log = logging.getLogger(__name__)
 FUSED_TOPIC = "/da4ad/odometry"
 VISUAL_TOPIC = "/da4ad/visual_pose"
 DIAG_TOPIC = "/diagnostics"
+TRUTH_TOPIC = TopicConfig().ground_truth  # the ground truth copied into fused.mcap (body poses)
 UNMEASURED_VAR = 1.0e6  # variance written for pose axes DA4AD does not measure (z, roll, pitch)
 # every file a replay writes into OUT: replaced as one set (da4ad.io.outputs.OutputSet)
 REPLAY_OUTPUTS = ("fused.mcap", "fused_foxglove.mcap", "foxglove_layout.json", "fused.tum",
@@ -93,37 +96,44 @@ def _frame_groups(pending: dict[int, dict[str, CameraFrame]], before_ns: int | N
 def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
          config: ReplayConfig, weights: str | Path | None = None,
          start_s: float | None = None, end_s: float | None = None, recover: bool = False,
-         progress: bool = True) -> Path:
+         progress: bool = True, profile: SensorProfile | None = None) -> Path:
     """Replay ``log_path`` against ``map_path`` into ``out_dir``; returns the metrics.json path.
     start_s / end_s: seconds after the log's first message (a window of the log). ``map_path``
     None: GNSS + IMU only (no images read; the fusion preset gnss_imu unless the config names
-    another)."""
+    another). ``profile``: where the sensors are in the log (None: the simulator's profile, its
+    topics renamed by ``config.topics``)."""
     out = Path(out_dir)
-    topics = config.topics
     reader = LogReader(log_path, recover=recover, bad_messages="report")
-    channels = reader.channels()
-    image_topics = [topics.image.format(camera=c) for c in config.cameras] if map_path else []
+    sensors = LogSensors.open(log_path, profile, reader, topics=config.topics)
+    prof = sensors.profile
+    channels = sensors.channels
+    image_topics = [sensors.image_topic(c) for c in config.cameras] if map_path else []
     missing = [t for t in image_topics if t not in channels]
     if missing:
         raise LogError(f"{log_path}: camera topic(s) {', '.join(missing)} not in the log "
                        f"(cameras {config.cameras}); it has: {', '.join(sorted(channels))}")
-    if topics.imu not in channels:
-        raise LogError(f"{log_path}: IMU topic {topics.imu} not in the log")
+    imu_topic = prof.imu.topic
+    if imu_topic is None or imu_topic not in channels:
+        raise LogError(f"{log_path}: IMU topic {imu_topic} not in the log")
+    gnss_topic = prof.gnss.topic
+    has_gnss = gnss_topic is not None and gnss_topic in channels
     if map_path is not None:
-        check_camera_inputs(log_path, channels, reader.camera_infos(), config)
-    elif topics.gnss not in channels:
-        raise LogError(f"{log_path}: no map and no GNSS topic {topics.gnss}: nothing absolute to "
+        sensors.check_cameras(config.cameras)
+    elif not has_gnss:
+        raise LogError(f"{log_path}: no map and no GNSS topic {gnss_topic}: nothing absolute to "
                        f"fuse (it has: {', '.join(sorted(channels))})")
-    wanted = [topics.imu, *image_topics]
-    has_gnss = topics.gnss in channels
-    has_truth = topics.ground_truth in channels
-    wanted += [topics.gnss] * has_gnss + [topics.ground_truth] * has_truth
+    wanted = [imu_topic, *image_topics] + [gnss_topic] * has_gnss  # type: ignore[list-item]
+    has_truth = sensors.has_poses("truth")
+    truth_src = sensors.pose_source("truth") if has_truth else None
+    truth_topic = sensors.pose_topic(truth_src) if truth_src is not None else None
+    if truth_src is not None and truth_src.kind != "tf":
+        wanted.append(truth_topic)  # type: ignore[arg-type]
     info = reader.summary()
     start_ns, end_ns = log_window(log_path, info.start_ns, info.end_ns, start_s, end_s)
 
-    statics = reader.static_transforms()
-    pipe = Pipeline.from_config(config, map_path, weights,
-                                T_body_imu=imu_mount(statics, reader.messages([topics.imu])))
+    statics = sensors.static_transforms
+    pipe = Pipeline.from_config(config, map_path, weights, T_body_imu=sensors.imu_mount(),
+                                gnss_lever_arm=sensors.gnss_lever_arm(), profile=prof)
     rec = Recorder()
     truth: list[PoseStamped] = []
     gnss: list[GnssFix] = []
@@ -181,7 +191,7 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
 
             pipe.on_state(on_state)
             pipe.on_measurement(on_measurement)
-            n_imu = info.topics[topics.imu].message_count
+            n_imu = info.topics[imu_topic].message_count
             bar = tqdm(total=n_imu, desc="replay", unit="imu", leave=False, mininterval=0.5,
                        disable=not progress)
 
@@ -195,14 +205,18 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
 
             def on_truth(msg: PoseStamped) -> None:
                 truth.append(msg)
-                fused.write_odometry(topics.ground_truth, msg)
+                fused.write_odometry(TRUTH_TOPIC, msg)
                 fox.truth(msg)
 
             try:
                 with SIGINT_GUARD.interruptible():  # the one stage Ctrl-C cuts short at once
-                    feed_log(pipe, reader.messages(wanted, start_ns, end_ns), config, on_imu=on_imu,
+                    messages = reader.messages(wanted, start_ns, end_ns)
+                    if truth_src is not None and truth_src.kind == "tf":  # poses of a tf chain
+                        messages = _merged(messages, truth_topic or "",
+                                           sensors.poses("truth", start_ns, end_ns))
+                    feed_log(pipe, messages, config, on_imu=on_imu,
                              on_truth=on_truth, on_frames=lambda fr: [fox.image(f) for f in fr],
-                             on_gnss=gnss.append)
+                             on_gnss=gnss.append, sensors=sensors)
                     pipe.close()
             except KeyboardInterrupt:
                 stage = "processing"
@@ -231,7 +245,7 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
                               log_path=str(log_path),
                               map_path="" if map_path is None else str(map_path),
                               interrupted=stage is not None, config=config,
-                              truth_source=topics.ground_truth if has_truth else
+                              truth_source=str(truth_topic or "tf") if has_truth else
                               "no ground-truth pose source in the log")
         record.info["interrupted_stage"] = stage
         # damaged log regions met (recover mode: skipped; io.salvage.Damage.as_dict())
@@ -329,12 +343,21 @@ def feed_log(pipe: Pipeline, messages: Iterable[tuple[str, object]], config: Rep
              on_imu: Callable[[ImuSample], None] | None = None,
              on_truth: Callable[[PoseStamped], None] | None = None,
              on_frames: Callable[[list[CameraFrame]], None] | None = None,
-             on_gnss: Callable[[GnssFix], None] | None = None) -> None:
+             on_gnss: Callable[[GnssFix], None] | None = None,
+             sensors: LogSensors | None = None) -> None:
     """Drive ``pipe`` with a log's (topic, record) stream in time order. Camera frames of one stamp form a rig epoch, fed once every camera has
     delivered or the IMU has passed the stamp (then the missing cameras are counted). Ground
-    truth goes only to ``on_truth``, never to the pipeline."""
+    truth goes only to ``on_truth``, never to the pipeline. ``sensors``: the log's profile
+    (camera names by topic, raw calibrations and mountings, camera latency, truth poses of the
+    body frame); None: the simulator's names of ``config.topics``."""
     topics = config.topics
-    image_topics = {topics.image.format(camera=c): c for c in config.cameras}
+    truth_src = sensors.pose_source("truth") if sensors is not None and sensors.has_poses("truth") else None
+    if sensors is not None:
+        image_topics = {sensors.image_topic(c): c for c in config.cameras}
+        truth_topic = None if truth_src is None else sensors.pose_topic(truth_src)
+    else:
+        image_topics = {topics.image_topic(c): c for c in config.cameras}
+        truth_topic = topics.ground_truth
     pending: dict[int, dict[str, CameraFrame]] = {}
 
     def feed(group: dict[str, CameraFrame]) -> None:
@@ -357,6 +380,10 @@ def feed_log(pipe: Pipeline, messages: Iterable[tuple[str, object]], config: Rep
             if on_imu is not None:
                 on_imu(msg)
         elif isinstance(msg, CameraFrame):
+            if topic not in image_topics:
+                continue
+            if sensors is not None:
+                msg = sensors.camera_frame(image_topics[topic], msg)
             pending.setdefault(msg.stamp_ns, {})[image_topics[topic]] = msg
             if len(pending[msg.stamp_ns]) == len(config.cameras):
                 feed(pending.pop(msg.stamp_ns))
@@ -364,10 +391,35 @@ def feed_log(pipe: Pipeline, messages: Iterable[tuple[str, object]], config: Rep
             pipe.feed_gnss(msg)
             if on_gnss is not None:
                 on_gnss(msg)
-        elif isinstance(msg, PoseStamped) and topic == topics.ground_truth and on_truth is not None:
+        elif isinstance(msg, PoseStamped) and topic == truth_topic and on_truth is not None:
+            if sensors is not None and truth_src is not None:
+                msg = sensors.body_pose(truth_src, msg)
             on_truth(msg)
     for _, group in _frame_groups(pending, None):
         feed(group)
+
+
+def _merged(messages: Iterable[tuple[str, object]], topic: str, poses: list[PoseStamped]
+            ) -> Iterator[tuple[str, object]]:
+    """The log's (topic, record) stream with ``poses`` (stamp order) put in by stamp, each
+    before the first record at or after it, on ``topic``."""
+    k = 0
+    for item in messages:
+        stamp = getattr(item[1], "stamp_ns", None)
+        while k < len(poses) and stamp is not None and poses[k].stamp_ns <= stamp:
+            yield topic, poses[k]
+            k += 1
+        yield item
+    for p in poses[k:]:
+        yield topic, p
+
+
+def _no_truth(profile: SensorProfile) -> str:
+    """Why a replay has no ground truth, in a few words."""
+    src = profile.truth_pose
+    if src is None:
+        return "no truth_pose in the sensor profile"
+    return f"no {src.topic or profile.tf_topic} topic in the log"
 
 
 def _map_positions(pipe: Pipeline) -> np.ndarray:

@@ -43,14 +43,14 @@ from tqdm import tqdm
 
 from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.errors import InputError
-from da4ad.io.reader import LogReader
 from da4ad.io.records import VisualMeasurement
+from da4ad.io.profile import SensorProfile
 from da4ad.io.topics import TopicConfig
 from da4ad.metrics import AccuracyRow, accuracy_row, markdown_table
 
 from .calibration import nees, nees_report
 from .dataset import RouteCoordinate, SplitConfig, first_stamp_at, offset_transform, read_manifest, weights_split
-from .frames import PosedFrame, check_log_cameras, ground_truth_track, posed_frames
+from .frames import LogSensors, PosedFrame, ground_truth_track, posed_frames
 from .localizer import Localizer, compose_offset, load_localizer_config, prior_vector
 from .mapdb import MapDB
 from .network import default_weights_path, read_sidecar
@@ -503,13 +503,14 @@ def drift_step(e: np.ndarray, dt: float, conf: DriftConfig, rng: np.random.Gener
 def localize_log(log_path: str | Path, map_path: str | Path, out_dir: str | Path, cameras: list[str] | None = None,
                  drift: DriftConfig = DriftConfig(), config: dict | str | Path | None = None,
                  weights: str | Path | None = None, stride: int = 1, topics: TopicConfig = TopicConfig(),
-                 progress: bool = True) -> Path:
+                 progress: bool = True, profile: SensorProfile | None = None) -> Path:
     """Visual-only localization over a log; writes localize.csv and summary.json into out_dir and
-    returns the summary's path."""
+    returns the summary's path. ``profile``: where the cameras and the truth poses are in the log
+    (None: the simulator's, renamed by ``topics``)."""
     log_path, out_dir = Path(log_path), Path(out_dir)
     cams = cameras or map_cameras(map_path)[:1]
-    reader = LogReader(log_path)
-    check_log_cameras(log_path, reader.channels(), reader.camera_infos(), cams, topics)
+    sensors = LogSensors.open(log_path, profile, topics=topics)
+    sensors.check_cameras(cams)
     loc = Localizer(map_path, weights, config)
     rng = np.random.default_rng(drift.seed)
     e = np.array([rng.normal() * drift.initial_m, rng.normal() * drift.initial_m,
@@ -518,7 +519,8 @@ def localize_log(log_path: str | Path, map_path: str | Path, out_dir: str | Path
     last_t: int | None = None
     last_T: np.ndarray | None = None
     last_est: np.ndarray | None = None
-    for k, pf in enumerate(tqdm(posed_frames(log_path, cams, topics), desc=f"localize {log_path.name}",
+    for k, pf in enumerate(tqdm(posed_frames(log_path, cams, topics, poses="truth", sensors=sensors),
+                                desc=f"localize {log_path.name}",
                                 unit="frame", disable=not progress)):
         if k % stride:
             continue

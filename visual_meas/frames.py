@@ -29,7 +29,7 @@ from typing import Literal
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from da4ad.io.errors import InputError, LogError
+from da4ad.io.errors import ConfigError, LogError
 from da4ad.io.poses import PoseTrack
 from da4ad.io.profile import CameraProfile, Extrinsics, PoseSource, SensorProfile, load_profile
 from da4ad.io.reader import LogReader
@@ -127,8 +127,12 @@ class LogSensors:
              recover: bool = False) -> "LogSensors":
         """The profile (None: the packaged one, renamed by ``topics``) on the log; reads its
         static transforms (the dynamic ones when a lookup or a pose source needs them)."""
-        reader = reader or LogReader(log_path, recover=recover)
         prof = resolve_profile(profile, topics)
+        if prof.time_source != "header":
+            raise ConfigError(f"{log_path}: sensor profile time_source: {prof.time_source!r} is not "
+                              "supported by the log readers yet (records carry header stamps); use "
+                              "time_source: header")
+        reader = reader or LogReader(log_path, recover=recover)
         channels = reader.channels()
         statics: list[StaticTransform] = []
         if prof.tf_static_topic is not None and prof.tf_static_topic in channels:
