@@ -222,7 +222,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
         drift["tau_s"] = None if args.tau <= 0 else args.tau
     path = localize_log(Path(args.log), Path(args.map), Path(args.out), _cameras_arg(args.cameras),
                         DriftConfig(**drift), args.config, args.weights, args.stride, progress=not args.quiet,
-                        **_topics_kw(args))
+                        **_profile_kw(args))
     s = json.loads(path.read_text())
     a = s["accuracy"]
     print(f"{s['frames']} frames, N/A {a['na_pct']:.1f} %, horizontal RMS {a['horizontal_rms']:.3f} m, "
