@@ -21,6 +21,7 @@ demo: $(STAMP)
 	$(BIN)/da4ad demo
 
 test: $(STAMP)
+	$(BIN)/python tools/typecheck.py
 	$(BIN)/python -m pytest
 
 clean:
