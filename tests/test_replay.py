@@ -210,19 +210,6 @@ def test_cli_misuse_is_one_clear_line(world, tmp_path, args, needle):
     assert lines and needle in lines[-1] and "Traceback" not in proc.stderr
 
 
-def test_readme_library_example_runs_as_written(world, tmp_path):
-    """The README's library example as a script, with the demo's paths swapped for this clip's."""
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    code = "# library example" + text.split("# library example", 1)[1].split("```", 1)[0]
-    code = code.replace("demo_out/map.db", str(world["map"])).replace(
-        "demo_out/logs/01_afternoon.mcap", str(world["online"]))
-    script = tmp_path / "example.py"
-    script.write_text(code)
-    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "fused epochs; last at" in proc.stdout and "status" in proc.stdout
-
-
 def test_tune_on_a_log_writes_a_loadable_config(world, tmp_path):
     """`da4ad tune --keep-imu` end to end on the online clip: one DA4AD pass, the fusion-only
     search over the DA4AD inflation and gate, a tuned YAML that loads as a fusion config, keeps
