@@ -353,8 +353,9 @@ def _json_safe(o: Any) -> Any:
 
 
 REPORT_FILES = ("metrics.json", "report.md")
-TRUTH_PLOT_FILES = ("trajectory.png", "errors.png", "error_cdf.png")  # drawn when truth exists
-PLOT_FILES = (*TRUTH_PLOT_FILES, "availability.png", "covariance.png", "nis.png")
+# in the order they are drawn; trajectory, errors and error_cdf only when truth exists
+PLOT_FILES = ("trajectory.png", "errors.png", "availability.png", "error_cdf.png", "covariance.png",
+              "nis.png")
 
 
 def write_report(out: Path | Outputs, r: ReplayRecord, plots_enabled: bool = True,
@@ -445,6 +446,7 @@ def _write_plots(outputs: Outputs, r: ReplayRecord, arrays: dict[str, np.ndarray
                 ("covariance.png", plots.covariance_plot, ((r.t - t0) / 1e9, sig)),
                 ("nis.png", plots.nis_plot, (_nis_series(r, t0), NIS_PROBABILITY)),
             ]
+            jobs.sort(key=lambda job: PLOT_FILES.index(job[0]))
             for name, plot, args in jobs:
                 target = outputs.open(name, "wb")
                 plot(target, *args)
