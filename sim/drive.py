@@ -189,6 +189,7 @@ def simulate_trial(cfg: SimConfig, world: World, index: int, out_path: Path,
                 writer.write_gnss(topics.gnss, gnss[i])
                 counts["gnss"] += 1
             elif kind == "lidar":
+                assert lidar is not None  # lidar_t is empty without a lidar
                 T = traj.pose_matrix(int(lidar_t[i]))
                 scan = lidar.scan(T, int(lidar_t[i]), scene.instances_at(int(lidar_t[i]), near_xy=T[:2, 3],
                                                                           radius_m=NEAR_RADIUS_M),

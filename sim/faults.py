@@ -416,7 +416,8 @@ def draw_schedule(cfg: FaultsConfig, seed: int, window_ns: tuple[int, int], imu_
                   durations: tuple[float, float] | None = None) -> tuple[list[tuple[int, int]], np.random.Generator]:
         rng = _rng(seed, stream)
         n = _event_count(spec.count, spec.per_minute, span_s, rng)
-        return place_events(n, durations or getattr(spec, "duration_s", (0.0, 0.0)), lo, hi, rng,
+        span = durations if durations is not None else getattr(spec, "duration_s", (0.0, 0.0))
+        return place_events(n, span, lo, hi, rng,
                             f"faults.{stream}"), rng
 
     # IMU
@@ -461,9 +462,9 @@ def draw_schedule(cfg: FaultsConfig, seed: int, window_ns: tuple[int, int], imu_
     # GNSS
     spans, rng = intervals(gnss.multipath, "gnss.multipath")
     for a, b in spans:
-        size, heading = rng.uniform(*gnss.multipath.offset_m), rng.uniform(0.0, 2 * np.pi)
+        jump, heading = rng.uniform(*gnss.multipath.offset_m), rng.uniform(0.0, 2 * np.pi)
         events.append(FaultEvent("gnss", "multipath", a, b,
-                                 {"offset_m": [size * np.cos(heading), size * np.sin(heading), 0.0]}))
+                                 {"offset_m": [jump * np.cos(heading), jump * np.sin(heading), 0.0]}))
     spans, _ = intervals(gnss.outages, "gnss.outages")
     events += [FaultEvent("gnss", "outage", a, b) for a, b in spans]
     spans, rng = intervals(gnss.overoptimistic, "gnss.overoptimistic")
@@ -501,7 +502,8 @@ def _rtk_timeline(spec: RtkSpec, t0: int, t1: int, quiet_until: int, rng: np.ran
     each next mode is one of the other two, at random."""
     holds = {"fixed": spec.fixed_hold_s, "float": spec.float_hold_s, "single": spec.single_hold_s}
     stds = {"fixed": spec.fixed_std_m, "float": spec.float_std_m, "single": spec.single_std_m}
-    out, t, mode = [], t0, spec.start_mode
+    out: list[FaultEvent] = []
+    t, mode = t0, str(spec.start_mode)
     while t <= t1:
         end = t + max(int(rng.uniform(*holds[mode]) * 1e9), 1)
         if not out:

@@ -37,6 +37,7 @@ pixel to each output pixel's ray. A camera without distortion takes none of this
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import cv2
@@ -412,7 +413,15 @@ void main() {
 """
 
 
-def _program_source(body: str, defines: dict[str, str | int | float]) -> str:
+def _uniform(prog: moderngl.Program, name: str) -> moderngl.Uniform:
+    """The uniform ``name`` of ``prog`` (a program's other members are blocks, attributes, varyings)."""
+    member = prog[name]
+    if not isinstance(member, moderngl.Uniform):
+        raise TypeError(f"shader member {name!r} is a {type(member).__name__}, not a uniform")
+    return member
+
+
+def _program_source(body: str, defines: Mapping[str, str | int | float]) -> str:
     head = ["#version 330", _MAT_DEFINES, f"#define MAXMAT {MAX_MATERIALS}",
             f"#define NOISE_LAYER {float(LAYER['noise'])}", f"#define SNOW_LAYER {float(LAYER['snow'])}"]
     head += ["#define CLASS_GROUND 0", "#define CLASS_BUILDING 1", "#define CLASS_OTHER 2",
@@ -520,7 +529,8 @@ class Renderer:
                  ctx: moderngl.Context | None = None) -> None:
         self.town = town
         self.cfg = config or RenderConfig()
-        self.ctx = ctx or moderngl.create_standalone_context(backend="egl")
+        # The stubs type each keyword setting as a dict; moderngl takes backend as a string.
+        self.ctx = ctx or moderngl.create_standalone_context(backend="egl")  # type: ignore[arg-type]
         with self.ctx:
             self._init_resources(town, cameras)
 
@@ -584,7 +594,7 @@ class Renderer:
         self.ground_z = float(np.median(mesh.bounds[:, 0, 2]))
         self.last_stats: dict[str, float] = {}
         self._noise_pool: np.ndarray | None = None
-        self._members: dict[int, dict[str, object]] = {}
+        self._members: dict[int, dict[str, moderngl.Uniform]] = {}
 
     # -- resources --------------------------------------------------------------------------
     def _target(self, cam: CameraInfo) -> _CameraTarget:
@@ -626,13 +636,13 @@ class Renderer:
                 piv = np.zeros((5, 3), np.float32)
                 for b, p in PERSON_PIVOTS.items():
                     piv[b] = p
-                prog["u_pivots"].write(piv.tobytes())
+                _uniform(prog, "u_pivots").write(piv.tobytes())
             arr = np.zeros(MAX_MATERIALS, np.float32)
             for name, idx in (("u_snow_aff", 0), ("u_wet_aff", 1), ("u_refl", 2)):
                 if name in prog:
                     for m, props in MATERIAL_PROPS.items():
                         arr[int(m)] = props[idx]
-                    prog[name].write(arr.tobytes())
+                    _uniform(prog, name).write(arr.tobytes())
         return self._programs[key]
 
     def _vao(self, prog_key: tuple, source: str) -> moderngl.VertexArray:
@@ -727,8 +737,8 @@ class Renderer:
         out = {}
         for kind, idx in groups.items():
             rows = np.empty((len(idx), 20), np.float32)
-            for n, k in enumerate(idx):
-                inst = instances[k]
+            for n, i in enumerate(idx):
+                inst = instances[i]
                 rows[n, 0:12] = inst.T_world_object[:3, :4].ravel()
                 rows[n, 12:15] = inst.color
                 rows[n, 15] = inst.phase
@@ -823,13 +833,13 @@ class Renderer:
             foliage = group in (GROUP_FOLIAGE, GROUP_FOLIAGE_FAR) and cond.foliage_density < 0.95
             key = ("depth", base + ((("FOLIAGE", "1"),) if foliage else ()))
             prog = self._program(*key)
-            prog["u_vp"].write(vp.T.astype(np.float32).tobytes())
+            _uniform(prog, "u_vp").write(vp.T.astype(np.float32).tobytes())
             if "u_density" in prog:
                 prog["u_density"] = float(cond.foliage_density)
             if view_z is not None and "u_view_z" in prog:
-                prog["u_view_z"].write(view_z.astype(np.float32).tobytes())
+                _uniform(prog, "u_view_z").write(view_z.astype(np.float32).tobytes())
             if origin is not None and "u_origin" in prog:
-                prog["u_origin"].write(origin.astype(np.float32).tobytes())
+                _uniform(prog, "u_origin").write(origin.astype(np.float32).tobytes())
             self.tex.use(0)
             tris += self._draw_static(key, tl, group)
         return tris
@@ -894,7 +904,7 @@ class Renderer:
         # Member lookup by name is a linear scan in moderngl: cache each program's uniforms.
         members = self._members.get(id(prog))
         if members is None:
-            members = self._members[id(prog)] = {k: prog[k] for k in prog}
+            members = self._members[id(prog)] = {k: m for k in prog if isinstance(m := prog[k], moderngl.Uniform)}
         for k, v in vals.items():
             u = members.get(k)
             if u is not None:
@@ -983,7 +993,7 @@ class Renderer:
             inv_p = np.linalg.inv(tgt.proj)
             # World ray direction for NDC (x, y) on the far plane, as a 3x3 on (x, y, 1).
             M = inv_p[:3, [0, 1, 3]] + inv_p[:3, [2]] * np.array([[0, 0, 1]])
-            sp["u_ray"].write((T_wc[:3, :3] @ M).T.astype(np.float32).tobytes())
+            _uniform(sp, "u_ray").write((T_wc[:3, :3] @ M).T.astype(np.float32).tobytes())
             self._apply_uniforms(sp, uni)
             self.sky_vao.render(moderngl.TRIANGLES)
             ctx.depth_func = "<"
@@ -1092,10 +1102,10 @@ class Renderer:
                                             detail_radius_m=detail_radius_m)
             key_l = ("depth", (("LIDAR", "1"), ("INSTANCED", "1")))
             prog = self._program(*key_l)
-            prog["u_vp"].write(vp.T.astype(np.float32).tobytes())
-            prog["u_view_z"].write(view[2].astype(np.float32).tobytes())
+            _uniform(prog, "u_vp").write(vp.T.astype(np.float32).tobytes())
+            _uniform(prog, "u_view_z").write(view[2].astype(np.float32).tobytes())
             if "u_origin" in prog:
-                prog["u_origin"].write(T[:3, 3].astype(np.float32).tobytes())
+                _uniform(prog, "u_origin").write(T[:3, 3].astype(np.float32).tobytes())
             tris += self._draw_instances(key_l, groups, vp)
             out[v] = np.frombuffer(self._lidar_tex.read(), np.float32).reshape(H, W, 2)
         self.last_stats = {"lidar_triangles": tris}

@@ -217,7 +217,8 @@ def build_route(cfg: RouteConfig, seed: int) -> Route:
             v0, v1 = node - pts[k - 1], pts[k + 1] - node
             turn = int(np.sign(v0[0] * v1[1] - v0[1] * v1[0]))
         intersections.append(Intersection(float(s[near]), node.copy(), arms, turn))
-    phase = tuple(float(p) for p in rng.uniform(0, 2 * np.pi, 2))
+    p0, p1 = rng.uniform(0, 2 * np.pi, 2)
+    phase = (float(p0), float(p1))
     return Route(cfg, seed, s, xy, heading, curvature, normal, tuple(intersections), gx, gy, phase)
 
 

@@ -459,7 +459,7 @@ def bark(rng: np.random.Generator, s: int) -> np.ndarray:
 
 def leaves(rng: np.random.Generator, s: int, dense: bool = False) -> np.ndarray:
     """Grey-green leaves (tinted per tree by the season's palette); alpha = leaf coverage."""
-    lum = np.zeros((s, s), np.float32)
+    lum: np.ndarray = np.zeros((s, s), np.float32)
     cover = np.zeros((s, s), np.float32)
     n = 900 if not dense else 1400
     for _ in range(n):

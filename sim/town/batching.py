@@ -5,6 +5,7 @@ templates (trees, bushes, signs, street furniture) they copy.
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
 
 from ..textures import LAYER
@@ -27,15 +28,16 @@ class Collector:
         self.raw: list[tuple[np.ndarray, bool]] = []
         self.placed: dict[str, list[tuple[np.ndarray, np.ndarray, float]]] = {}
 
-    def quad(self, P: np.ndarray, UV: np.ndarray, layer: int, mat: Material,
+    def quad(self, corners: ArrayLike, uv: ArrayLike, layer: int, mat: Material,
              tint: tuple | np.ndarray = (1.0, 1.0, 1.0), aux: float | np.ndarray = 0.0,
              T: np.ndarray | None = None, detail: bool = False) -> None:
-        P = np.asarray(P, np.float64).reshape(-1, 4, 3)
+        """Quads ``corners`` (..., 4, 3) with texture coordinates ``uv`` (..., 4, 2), moved by T."""
+        P = np.asarray(corners, np.float64).reshape(-1, 4, 3)
         if T is not None:
             P = P @ T[:3, :3].T + T[:3, 3]
         m = len(P)
         self.P.append(P)
-        self.UV.append(np.asarray(UV, np.float64).reshape(m, 4, 2))
+        self.UV.append(np.asarray(uv, np.float64).reshape(m, 4, 2))
         self.layer.append(np.full(m, layer))
         self.mat.append(np.full(m, int(mat)))
         t = np.asarray(tint, np.float64)

@@ -107,7 +107,7 @@ class Block:
         return sides
 
     @staticmethod
-    def _at(side: dict, key: str, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _at(side: dict, key: str, s: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points (N,2) and unit CCW tangents (N,2) of a side chain at arc lengths s (N,)."""
         pts, S = side[key], side["s"]
         s = np.clip(np.atleast_1d(np.asarray(s, float)), 0, S[-1])
@@ -307,7 +307,7 @@ class Block:
         zg = zb + g_h
         # Street facade: ground floor and upper storeys (v = 0 at the top of each band).
         col.quad([[*A, zb], [*B, zb], [*B, zg], [*A, zg]],
-                 [[0, g_h / cfg.ground_floor_m], [ng, g_h / cfg.ground_floor_m], [ng, 0], [0, 0]],
+                 [[0, g_h / cfg.ground_floor_m], [ng, g_h / cfg.ground_floor_m], [ng, 0.0], [0.0, 0.0]],
                  LAYER[ground], Material.FACADE, tint, bhash)
         col.quad([[*A, zg], [*B, zg], [*B, top], [*A, top]], [[0, n_up], [nb, n_up], [nb, 0], [0, 0]],
                  LAYER[style], Material.FACADE, tint, bhash + 1.0)
@@ -319,17 +319,17 @@ class Block:
             if windows_on_sides and ww > 5:
                 nbs = max(1, int(round(ww / 3.0)))
                 v_b = n_up + g_h / cfg.storey_m
-                col.quad(P, [[0, v_b], [nbs, v_b], [nbs, 0], [0, 0]], LAYER[style],
+                col.quad(P, [[0, v_b], [nbs, v_b], [nbs, 0.0], [0.0, 0.0]], LAYER[style],
                          Material.FACADE, tint, bhash + 2.0)
             else:
                 layer = "brick_plain" if style.startswith("brick") else "side_wall"
                 tu, tv = TILE_M[layer]
-                col.quad(P, [[0, (top - zb) / tv], [ww / tu, (top - zb) / tv], [ww / tu, 0], [0, 0]],
+                col.quad(P, [[0, (top - zb) / tv], [ww / tu, (top - zb) / tv], [ww / tu, 0.0], [0.0, 0.0]],
                          LAYER[layer], Material.WALL, tint if layer == "side_wall" else (1, 1, 1))
         # Roof (CCW seen from above).
-        P = np.array([[*B, top], [*C, top], [*D, top], [*A, top]])
+        roof = np.array([[*B, top], [*C, top], [*D, top], [*A, top]])
         tu, tv = TILE_M["roof"]
-        col.quad(P, np.stack([P[:, 0] / tu, -P[:, 1] / tv], -1), LAYER["roof"], Material.ROOF)
+        col.quad(roof, np.stack([roof[:, 0] / tu, -roof[:, 1] / tv], -1), LAYER["roof"], Material.ROOF)
         u = (B - A) / w
         nin = np.array([-u[1], u[0]])
         yaw = float(np.arctan2(u[1], u[0]))
@@ -375,7 +375,7 @@ class Block:
             col.quad(top_q[::-1], uvt[::-1], LAYER["awning"], Material.AWNING, tint, T=T0,
                      detail=True)
             col.quad([[x0, -dep, zc - 0.3], [x0 + sw, -dep, zc - 0.3], [x0 + sw, -dep, zc],
-                      [x0, -dep, zc]], [[0, 1], [sw, 1], [sw, 0.88], [0, 0.88]], LAYER["awning"],
+                      [x0, -dep, zc]], [[0.0, 1.0], [sw, 1.0], [sw, 0.88], [0.0, 0.88]], LAYER["awning"],
                      Material.AWNING, tint, T=T0, detail=True)
         if rng.random() < 0.3:  # a projecting blade sign, two-sided
             cell = int(rng.integers(16))

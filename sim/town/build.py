@@ -296,8 +296,8 @@ def _ground_skirt(route: Route, cfg: TownConfig, cells: list) -> np.ndarray:
     y1 = gy[ci[:, 1] + 1].max() + cfg.skirt_margin_m
     xs = np.arange(x0, x1 + g, g)
     ys = np.arange(y0, y1 + g, g)
-    X, Y = np.meshgrid(xs[:-1], ys[:-1], indexing="ij")
-    X, Y = X.ravel(), Y.ravel()
+    xg, yg = np.meshgrid(xs[:-1], ys[:-1], indexing="ij")
+    X, Y = xg.ravel(), yg.ravel()
     corners = np.stack([np.stack([X, Y], -1), np.stack([X + g, Y], -1),
                         np.stack([X + g, Y + g], -1), np.stack([X, Y + g], -1)], 1)
     # Inside the built cells the road and the blocks cover the ground: skip those skirt cells

@@ -38,8 +38,8 @@ def _uv_region(name: str, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 def car_template(kind: str) -> np.ndarray:
     """A low-poly car (about 100 triangles) with atlas-mapped paint, glass, lamps and wheels.
     aux: 0 everywhere (the instance colour tints paint, alpha 1 in the atlas)."""
-    prof, width, wr, belt = _CAR_SHAPES[kind]
-    prof = np.array(prof, float)
+    outline, width, wr, belt = _CAR_SHAPES[kind]
+    prof = np.array(outline, float)
     lay, mat = LAYER["car"], Material.CAR
     hw = width / 2
     xmin, xmax = prof[:, 0].min(), prof[:, 0].max()
@@ -105,17 +105,18 @@ def car_template(kind: str) -> np.ndarray:
             y_out = side * (hw + 0.005)
             y_in = side * (hw - 0.24)
             rim = np.stack([wx + wr * np.cos(ang), wr + wr * np.sin(ang)], -1)
-            tris, uvs = [], []
+            disc: list[list[list[float]]] = []
+            disc_uv: list[np.ndarray] = []
             for k in range(n):
                 p0 = [wx, y_out, wr]
                 p1 = [rim[k, 0], y_out, rim[k, 1]]
                 p2 = [rim[k + 1, 0], y_out, rim[k + 1, 1]]
-                tris.append([p0, p1, p2] if side < 0 else [p0, p2, p1])
-                uvs.append(_uv_region("tyre", np.array([0.5, 0.5 + 0.5 * np.cos(ang[k]),
+                disc.append([p0, p1, p2] if side < 0 else [p0, p2, p1])
+                disc_uv.append(_uv_region("tyre", np.array([0.5, 0.5 + 0.5 * np.cos(ang[k]),
                                                         0.5 + 0.5 * np.cos(ang[k + 1])]),
                                       np.array([0.5, 0.5 - 0.5 * np.sin(ang[k]),
                                                 0.5 - 0.5 * np.sin(ang[k + 1])])))
-            chunks.append(tri_chunk(np.array(tris), np.array(uvs), lay, mat))
+            chunks.append(tri_chunk(np.array(disc), np.array(disc_uv), lay, mat))
             quads = []
             for k in range(n):
                 if np.sin((ang[k] + ang[k + 1]) / 2) > 0:
@@ -176,8 +177,8 @@ LOD_SUFFIX = "_lod"  # far-distance version of a template: kind + LOD_SUFFIX
 def car_lod_template(kind: str) -> np.ndarray:
     """The far version of a car: lower body and cabin as two boxes (18 triangles), paint and
     window regions of the atlas, no wheels."""
-    prof, width, _, belt = _CAR_SHAPES[kind]
-    prof = np.array(prof, float)
+    outline, width, _, belt = _CAR_SHAPES[kind]
+    prof = np.array(outline, float)
     hw = width / 2
     x0, x1 = prof[:, 0].min(), prof[:, 0].max()
     z0, z1 = prof[:, 1].min(), prof[:, 1].max()

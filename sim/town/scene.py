@@ -166,7 +166,7 @@ class Scene:
         of near_xy (much faster: pass the camera position and the render radius)."""
         t = (int(t_ns) - self.start_ns) / 1e9
         c = None if near_xy is None or radius_m is None else np.asarray(near_xy, float)[:2]
-        if c is None:
+        if c is None or radius_m is None:  # c is None whenever radius_m is
             out = list(self.parked)
         else:
             d = np.hypot(self._parked_xy[:, 0] - c[0], self._parked_xy[:, 1] - c[1]) \
@@ -214,7 +214,7 @@ class Scene:
 
     def _leaders_at(self, t: float) -> list[Instance]:
         active = [(n, ep) for n, ep in enumerate(self.leaders) if ep[0] <= t <= ep[1]]
-        if not active:
+        if not active or self.ego is None:  # leaders exist only with an ego
             return []
         route = self.town.route
         u_e = float(self.ego.sample(self.start_ns + int(round(t * 1e9))).u[0])  # once per call
@@ -247,7 +247,7 @@ class Scene:
                          uid=400_000 + int(k)) for n, k in enumerate(idx)]
 
 
-def ground_poses(route: Route, x: np.ndarray, y: np.ndarray, yaw: np.ndarray,
+def ground_poses(route: Route, x: np.ndarray | float, y: np.ndarray | float, yaw: np.ndarray | float,
                  scale: np.ndarray | float = 1.0) -> np.ndarray:
     """(N,4,4) object poses standing on the terrain at (x, y) heading yaw, tilted with it."""
     x, y, yaw = (np.atleast_1d(np.asarray(v, float)) for v in (x, y, yaw))
