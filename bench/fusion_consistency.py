@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "fusion"))
 
-from da4ad.fusion.consistency import anees_bounds, chi2_interval  # noqa: E402
+from da4ad.core.consistency import anees_bounds, chi2_interval  # noqa: E402
 from da4ad.fusion.dataset import evaluate, run_dataset, visual_errors  # noqa: E402
 from da4ad.fusion.eskf import Eskf  # noqa: E402
 from da4ad.fusion.smoother import FixedLagSmoother  # noqa: E402

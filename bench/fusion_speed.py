@@ -238,7 +238,7 @@ def main() -> None:
 
 
 def _state(cfg):
-    from da4ad.fusion.so3 import rotation_from_rpy
+    from da4ad.core.so3 import rotation_from_rpy
     from da4ad.fusion.state import State
     return State(0, np.zeros(3), np.array([10.0, 0.0, 0.0]), rotation_from_rpy(0.01, 0.02, 0.3),
                  np.zeros(3), np.zeros(3), np.array([0.0, 0.0, -cfg.propagation.gravity]),

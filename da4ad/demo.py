@@ -16,7 +16,7 @@ import json
 import time
 from pathlib import Path
 
-from da4ad.metrics import AccuracyRow, markdown_table
+from da4ad.core.metrics import AccuracyRow, markdown_table
 from da4ad.pipeline import load_replay_config
 from da4ad.replay import main as replay
 from da4ad.sim.config import load_sim_config

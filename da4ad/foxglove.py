@@ -39,7 +39,7 @@ from da4ad.io.outputs import AtomicFile, as_atomic, json_text
 from da4ad.io.poses import PoseTrack
 from da4ad.io.records import CameraFrame, CameraInfo, PoseStamped
 from da4ad.io.writer import FoxgloveWriter
-from da4ad.metrics import body_frame_errors
+from da4ad.core.metrics import body_frame_errors
 
 ODOM = "/fox/odometry"
 TRUTH = "/fox/ground_truth"

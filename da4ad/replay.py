@@ -25,7 +25,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from da4ad.fusion.so3 import yaw_jacobian
+from da4ad.core.so3 import yaw_jacobian
 from da4ad.fusion.state import IDX_P, IDX_TH
 from da4ad.io.errors import LogError
 from da4ad.io.outputs import SIGINT_GUARD, AtomicFile, OutputSet, sigint_noted

@@ -6,7 +6,7 @@ reasons, NIS per sensor against its chi-square band (per result, windowed and ov
 normalized innovations' statistics and whiteness, GNSS residuals against the fused track, the
 covariance over time, the status timeline with the estimator's events, and the agreement of
 DA4AD and GNSS within their covariances. With ground truth it adds accuracy, the paper's
-Table 1 (da4ad.metrics) for the DA4AD measurements alone (at camera epochs) and for the fused
+Table 1 (da4ad.core.metrics) for the DA4AD measurements alone (at camera epochs) and for the fused
 output (at every IMU epoch), and the NEES of the fused (x, y, yaw), errors and covariance both in
 the world frame (da4ad.fusion.consistency.pose2_nees).
 """
@@ -20,11 +20,11 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
-from da4ad.fusion.consistency import nis_summary, pose2_nees, whiteness
+from da4ad.core.consistency import nis_summary, pose2_nees, whiteness
 from da4ad.io.outputs import SIGINT_GUARD, AtomicFile, Outputs, as_outputs, sigint_noted
 from da4ad.io.poses import PoseTrack
 from da4ad.io.records import FilterStatus
-from da4ad.metrics import AccuracyRow, accuracy_row, body_frame_errors, markdown_table
+from da4ad.core.metrics import AccuracyRow, accuracy_row, body_frame_errors, markdown_table
 
 from . import plots
 

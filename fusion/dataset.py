@@ -19,9 +19,9 @@ from scipy.spatial.transform import Rotation, Slerp
 from da4ad.io.errors import InputError
 from da4ad.io.records import FusedState, GnssFix, ImuSample, PoseStamped, VisualMeasurement
 
-from .consistency import nees, pose2_errors
+from da4ad.core.consistency import nees, pose2_errors
 from .estimator import Diagnostics, Estimator
-from .so3 import rotation_from_quaternion, yaw_jacobian, yaw_of
+from da4ad.core.so3 import rotation_from_quaternion, yaw_jacobian, yaw_of
 from .state import IDX_TH
 from .updaters.height import HeightMap
 

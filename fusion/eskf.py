@@ -35,7 +35,7 @@ from .initializer import (Fix, Initializer, admit_gnss, admit_visual, align, fit
                           given_state, gnss_fix, visual_fix)
 from .mounting import ImuMount
 from .propagator import Propagator, PropagatorOptions
-from .so3 import quaternion_from_rotation, rotation_from_rpy, rpy_of, yaw_and_jacobian, yaw_of
+from da4ad.core.so3 import quaternion_from_rotation, rotation_from_rpy, rpy_of, yaw_and_jacobian, yaw_of
 from .state import (BASE_DIM, IDX_BA, IDX_BG, IDX_TH, IDX_V, NOM_BA, NOM_BG, NOM_P, NOM_R, NOM_V,
                     State)
 from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult, gate_and_update

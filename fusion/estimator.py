@@ -12,7 +12,7 @@ import numpy as np
 from da4ad.io.records import FilterStatus, FusedState, GnssFix, ImuSample, VisualMeasurement
 
 from .config import FusionConfig, StatusConfig
-from .so3 import yaw_jacobian
+from da4ad.core.so3 import yaw_jacobian
 from .state import IDX_TH
 from .updaters import Outcome, UpdateResult
 from .updaters.height import HeightMap

@@ -31,7 +31,7 @@ from da4ad.io.records import GnssFix, VisualMeasurement
 from .config import FusionConfig, InitConfig
 from .estimator import Diagnostics, log_event
 from .history import ImuLog
-from .so3 import rotation_from_quaternion, rotation_from_rpy, rpy_of
+from da4ad.core.so3 import rotation_from_quaternion, rotation_from_rpy, rpy_of
 from .state import (BASE_DIM, IDX_BA, IDX_BG, IDX_G, IDX_TH, IDX_V, error_dim,
                     State)
 from .updaters.height import HeightMap, road_at

@@ -17,7 +17,7 @@ import numpy as np
 from da4ad.io.records import ImuSample
 
 from .config import ImuNoiseConfig
-from .so3 import rotation_from_rpy
+from da4ad.core.so3 import rotation_from_rpy
 
 
 class ImuMount:

@@ -30,7 +30,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .config import FusionConfig
-from .so3 import exp_and_right_jacobian
+from da4ad.core.so3 import exp_and_right_jacobian
 from .state import (IDX_BA, IDX_BG, IDX_G, IDX_P, IDX_TH, IDX_V, NOM_BA, NOM_BG,
                     NOM_CE, NOM_G, NOM_P, NOM_R, NOM_V, NOMINAL_SIZE, State, error_dim)
 

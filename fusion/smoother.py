@@ -91,7 +91,7 @@ from .initializer import (Alignment, Fix, Initializer, admit_gnss, admit_visual,
                           fit_velocity, given_state, gnss_fix, visual_fix)
 from .mounting import ImuMount
 from .propagator import PropagationBlock, Propagator, PropagatorOptions
-from .so3 import rotation_from_rpy, rpy_of, yaw_jacobian, yaw_of
+from da4ad.core.so3 import rotation_from_rpy, rpy_of, yaw_jacobian, yaw_of
 from .state import BASE_DIM, IDX_BA, IDX_BG, IDX_P, IDX_TH, IDX_V, State
 from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult, normalized_innovation
 from .updaters.gnss import GnssUpdater, with_known_covariance

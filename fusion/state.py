@@ -22,7 +22,7 @@ import numpy as np
 
 from da4ad.io.records import FilterStatus, FusedState
 
-from .so3 import quaternion_from_rotation
+from da4ad.core.so3 import quaternion_from_rotation
 
 # Error-state layout.
 IDX_P = slice(0, 3)

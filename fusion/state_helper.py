@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import lapack
 
-from .so3 import exp_single, skew
+from da4ad.core.so3 import exp_single, skew
 from .state import IDX_BA, IDX_BG, IDX_G, IDX_P, IDX_TH, IDX_V, State
 
 

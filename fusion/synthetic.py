@@ -20,7 +20,7 @@ import numpy as np
 
 from da4ad.io.records import VisualMeasurement
 
-from .so3 import wrap_angle, yaw_of
+from da4ad.core.so3 import wrap_angle, yaw_of
 
 
 @dataclass(frozen=True, slots=True)

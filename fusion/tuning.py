@@ -35,10 +35,10 @@ from da4ad.io.config import deep_merge, validate
 from da4ad.io.errors import ConfigError, InputError
 
 from .config import FusionConfig
-from .consistency import autocorrelation, pose2_errors, whiteness, whiteness_excess
+from da4ad.core.consistency import autocorrelation, pose2_errors, whiteness, whiteness_excess
 from .dataset import Dataset, evaluate, run_dataset, visual_poses
 from .estimator import make_estimator
-from .so3 import yaw_of
+from da4ad.core.so3 import yaw_of
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from da4ad.metrics import accuracy_row, body_frame_errors, markdown_table, wrap_angle
+from da4ad.core.metrics import accuracy_row, body_frame_errors, markdown_table, wrap_angle
 
 
 def test_body_frame_split_is_longitudinal_and_lateral():

@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from scipy.spatial.transform import Rotation
 
-from da4ad.fusion.consistency import whiteness
+from da4ad.core.consistency import whiteness
 from da4ad.fusion.dataset import run_dataset
 from da4ad.fusion.eskf import Eskf
 from da4ad.fusion.synthetic import SyntheticVisualOptions

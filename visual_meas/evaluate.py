@@ -16,7 +16,7 @@ noise; :class:`PriorConfig`) and runs
 It writes ``evaluation.json`` (every row, per condition and overall, NEES before/after
 calibration, latency per stage, map sizes), ``evaluation.md`` (the tables) and one CSV of
 per-frame results per method, and returns the JSON's path. Errors are split into longitudinal
-and lateral in the ground truth's body frame (:mod:`da4ad.metrics`).
+and lateral in the ground truth's body frame (:mod:`da4ad.core.metrics`).
 
 localize: :func:`localize_log` runs the localizer over every camera frame of a log with a prior
 from ground truth plus a drifting error (a Gauss-Markov / random-walk process, like integrated
@@ -46,7 +46,7 @@ from da4ad.io.errors import InputError
 from da4ad.io.records import VisualMeasurement
 from da4ad.io.profile import SensorProfile
 from da4ad.io.topics import TopicConfig
-from da4ad.metrics import AccuracyRow, accuracy_row, markdown_table
+from da4ad.core.metrics import AccuracyRow, accuracy_row, markdown_table
 
 from .calibration import nees, nees_report
 from .dataset import RouteCoordinate, SplitConfig, first_stamp_at, offset_transform, read_manifest, weights_split
@@ -182,7 +182,7 @@ def level_fields(levels: int) -> list[str]:
 def write_csv(path: Path, results: list[FrameResult]) -> None:
     """Per-frame results as CSV (errors in the truth's body frame), with each cascade level's
     estimate and raw stds where the frame reached the matcher."""
-    from da4ad.metrics import body_frame_errors
+    from da4ad.core.metrics import body_frame_errors
 
     levels = max((len(r.m.marginals["std_levels"]) for r in results if "std_levels" in r.m.marginals), default=0)
     with open(path, "w", newline="") as f:

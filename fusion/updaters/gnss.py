@@ -17,7 +17,7 @@ from da4ad.io.errors import InputError
 from da4ad.io.records import GnssFix
 
 from ..config import GnssConfig
-from ..so3 import skew
+from da4ad.core.so3 import skew
 from ..state import IDX_P, IDX_TH, State
 from . import BaseUpdater, CorrelatedError, Linearization, Outcome, UpdateResult, floor_diagonal
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import NonholonomicConfig
-from ..so3 import skew
+from da4ad.core.so3 import skew
 from ..state import IDX_BG, IDX_TH, IDX_V, State
 from . import BaseUpdater, Linearization, Outcome, UpdateResult
 

@@ -29,7 +29,7 @@ from da4ad.io.errors import InputError
 from da4ad.io.records import VisualMeasurement
 
 from ..config import VisualConfig
-from ..so3 import wrap_angle, yaw_and_jacobian
+from da4ad.core.so3 import wrap_angle, yaw_and_jacobian
 from ..state import IDX_TH, State
 from . import BaseUpdater, CorrelatedError, Linearization, Outcome, UpdateResult, floor_diagonal
 

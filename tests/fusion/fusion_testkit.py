@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from da4ad.fusion.config import FusionConfig, load_fusion_config
 from da4ad.fusion.dataset import Dataset, Truth
-from da4ad.fusion.so3 import right_jacobian, skew
+from da4ad.core.so3 import right_jacobian, skew
 from da4ad.fusion.synthetic import SyntheticVisualOptions, synthetic_visual
 from da4ad.fusion.updaters.height import FunctionHeightMap
 from da4ad.io.records import ImuSample
@@ -32,7 +32,7 @@ class ConstantTwist:
 
     def pose(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(p (3,), v world (3,), R (3, 3)) at t seconds."""
-        from da4ad.fusion.so3 import exp_so3
+        from da4ad.core.so3 import exp_so3
         phi = self.w * t_s
         R = self.R0 @ exp_so3(phi)
         Jl = right_jacobian(phi).T
@@ -41,7 +41,7 @@ class ConstantTwist:
 
     def imu(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(gyro (N, 3), accel (N, 3)): w, and the specific force w x v_b + R^T (0, 0, g)."""
-        from da4ad.fusion.so3 import exp_so3
+        from da4ad.core.so3 import exp_so3
         n = len(t_s)
         R = self.R0 @ exp_so3(self.w[None] * np.asarray(t_s)[:, None])
         f = np.cross(self.w, self.v)[None] - np.einsum("nji,j->ni", R, G_WORLD)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from da4ad.fusion.consistency import anees_bounds, autocorrelation, chi2_interval, gate
+from da4ad.core.consistency import anees_bounds, autocorrelation, chi2_interval, gate
 from da4ad.fusion.dataset import evaluate, run_dataset, visual_errors
 from da4ad.fusion.eskf import Eskf
 from da4ad.fusion.synthetic import SyntheticVisualOptions

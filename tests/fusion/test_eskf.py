@@ -13,7 +13,7 @@ import pytest
 from da4ad.fusion.dataset import evaluate, run_dataset
 from da4ad.fusion.eskf import Eskf
 from da4ad.fusion.estimator import make_estimator
-from da4ad.fusion.so3 import quaternion_from_rotation, rotation_from_quaternion, yaw_of
+from da4ad.core.so3 import quaternion_from_rotation, rotation_from_quaternion, yaw_of
 from da4ad.fusion.synthetic import SyntheticVisualOptions
 from da4ad.fusion.updaters import Outcome
 from da4ad.fusion.updaters.visual import PreparedPose2

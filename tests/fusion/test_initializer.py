@@ -11,7 +11,7 @@ from scipy.stats import chi2
 
 from da4ad.fusion.config import load_fusion_config
 from da4ad.fusion.initializer import Alignment, Fix, fit_velocity, initial_state, road_attitude
-from da4ad.fusion.so3 import rotation_from_rpy
+from da4ad.core.so3 import rotation_from_rpy
 from da4ad.fusion.state import IDX_V
 
 

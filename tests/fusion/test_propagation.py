@@ -7,7 +7,7 @@ import pytest
 from filterpy.common import Q_continuous_white_noise
 
 from da4ad.fusion.propagator import Propagator, PropagatorOptions
-from da4ad.fusion.so3 import exp_so3, log_so3, right_jacobian
+from da4ad.core.so3 import exp_so3, log_so3, right_jacobian
 from da4ad.fusion.state import BASE_DIM, IDX_TH, State
 from da4ad.fusion.state_helper import inject, reset_jacobian
 from da4ad.sim.imu import ideal_imu, imu_times

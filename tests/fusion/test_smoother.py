@@ -15,7 +15,7 @@ from da4ad.fusion.config import FusionConfig, GnssConfig, NonholonomicConfig, Vi
 from da4ad.fusion.dataset import Dataset, RunResult, evaluate, run_dataset
 from da4ad.fusion.estimator import Estimator, make_estimator
 from da4ad.fusion.smoother import FixedLagSmoother, _error_function, _to_gtsam
-from da4ad.fusion.so3 import rotation_from_rpy
+from da4ad.core.so3 import rotation_from_rpy
 from da4ad.fusion.state import BASE_DIM, State
 from da4ad.fusion.synthetic import SyntheticVisualOptions
 from da4ad.fusion.updaters import Outcome

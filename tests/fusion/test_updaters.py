@@ -11,7 +11,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.stats import chi2
 
 from da4ad.fusion.config import GateConfig, GnssConfig, HeightConfig, NonholonomicConfig, VisualConfig
-from da4ad.fusion.so3 import rotation_from_rpy, yaw_jacobian, yaw_of
+from da4ad.core.so3 import rotation_from_rpy, yaw_jacobian, yaw_of
 from da4ad.fusion.state import BASE_DIM, State
 from da4ad.fusion.state_helper import ekf_update, inject
 from da4ad.fusion.updaters import Gate, Linearization, Outcome, floor_diagonal
@@ -261,7 +261,7 @@ def test_joseph_update_matches_filterpy_on_a_linear_case():
 
 
 def test_fast_rotation_helpers_match_scipy():
-    from da4ad.fusion.so3 import exp_single, exp_so3, yaw_and_jacobian
+    from da4ad.core.so3 import exp_single, exp_so3, yaw_and_jacobian
     rng = np.random.default_rng(4)
     for scale in (1e-9, 1e-3, 5e-3, 0.3, 2.5):
         phi = rng.normal(size=3) * scale

@@ -11,10 +11,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angles wrapped to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+from .so3 import wrap_angle
 
 
 @dataclass(frozen=True)
