@@ -270,7 +270,7 @@ def _decompress(head: ChunkHead, data: Any) -> bytes:
     return out
 
 
-def _parse(cls: type, body: bytes) -> McapRecord:
+def _parse(cls: type[Schema] | type[Channel] | type[Metadata], body: bytes) -> McapRecord:
     return cls.read(ReadDataStream(BytesIO(body)))
 
 
@@ -604,9 +604,8 @@ class RecordWalk:
                         try:
                             if op == Opcode.MESSAGE:
                                 cid, seq, log_time, pub_time = _MESSAGE_FIXED.unpack_from(body)
-                                rec: McapRecord = Message(cid, log_time,
-                                                          body[_MESSAGE_FIXED.size:], pub_time,
-                                                          seq)
+                                rec = Message(cid, log_time,
+                                              body[_MESSAGE_FIXED.size:], pub_time, seq)
                             else:
                                 rec = _parse({Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel,
                                               Opcode.METADATA: Metadata}[Opcode(op)], body)

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 from pathlib import Path
 from types import TracebackType
-from typing import Callable
+from typing import IO, Any, Callable
 
 import numpy as np
 from google.protobuf.message import Message as ProtobufMessage
@@ -58,6 +58,13 @@ _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}
 
 
+def _open_stream(target: AtomicFile, kind: str) -> IO[Any]:
+    """The open stream of ``target``; a staged file reserved without one cannot be written."""
+    if target.file is None:
+        raise OutputError(f"{kind}: {target.path} has no open stream (staged without a mode)")
+    return target.file
+
+
 class _McapFile:
     """What both MCAP writers share: the atomic temp file, the SIGINT guard, CRCs, the
     ``da4ad.log`` record, finish + rename on close (also when the ``with`` block is left by an
@@ -74,7 +81,7 @@ class _McapFile:
         self._file = as_atomic(path, "wb")
         self.path = self._file.path
         self.partial_path = self._file.temp_path
-        self._stream = self._file.file
+        self._stream = _open_stream(self._file, kind)
         self._writer = McapWriter(self._stream, chunk_size=chunk_size,
                                   compression=_COMPRESSION[compression], enable_crcs=True,
                                   enable_data_crcs=True)
@@ -387,7 +394,7 @@ class TumWriter:
         self._target = as_atomic(path, "w", encoding="ascii", newline="\n")
         self.path = self._target.path
         self.partial_path = self._target.temp_path
-        self._file = self._target.file
+        self._file = _open_stream(self._target, "TumWriter")
         self._closed = False
         self.count = 0
         self._guarded = _GUARD.acquire()

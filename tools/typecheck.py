@@ -12,6 +12,7 @@ move it; absent or empty means no error is accepted), 1 on any other error, 2 wh
 cannot be built.
 
     python tools/typecheck.py              # check
+    python tools/typecheck.py --all        # check, printing the accepted errors too
     python tools/typecheck.py --baseline   # rewrite the baseline from the current errors
 """
 
@@ -135,8 +136,11 @@ def read_baseline() -> Counter[str]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--baseline", action="store_true", help="rewrite the accepted baseline from the current errors")
+    ap.add_argument("--all", action="store_true", help="print every error, the accepted ones too")
     args = ap.parse_args(argv)
     lines, _ = run_mypy()
+    if args.all:
+        print("\n".join(lines))
     errors = [(line, key) for line in lines if (key := error_key(line)) is not None]
     found = Counter(key for _, key in errors)
     if args.baseline:

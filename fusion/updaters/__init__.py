@@ -169,7 +169,7 @@ def gate_and_update(state: State, items: list[tuple["BaseUpdater", Linearization
         nis = np.array([_block_nis(Sbd[i:i + k, i:i + k], r[i:i + k])
                         for i, k in zip(starts, sizes)])
     results = []
-    rows = []
+    rows: list[int] = []
     for (updater, lin), i, k, value in zip(items, starts, sizes, nis.tolist()):
         ok = math.isfinite(value) and (not updater.gate.enabled or
                                        value <= updater.gate.threshold(k))
