@@ -21,7 +21,7 @@ from typing import Callable, NoReturn, Sequence
 
 from da4ad import __version__
 from da4ad.io.errors import Da4adError, InputError
-from da4ad.runtime import retain_freed_memory
+from da4ad.runtime import configure_process
 
 Command = Callable[[argparse.Namespace], int]
 
@@ -172,6 +172,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     conf = load_train_config(args.config, _given(iterations=args.iterations, device=args.device))
     command = _command_line(["da4ad", "train", *args.data_dir, "--out", args.out], args,
                             ("--config", "--work-dir", "--iterations", "--device"))
+    configure_process(conf.num_threads)  # the stage's torch CPU threads
     out = train(conf, Path(args.data_dir[0]), Path(args.out), args.work_dir, args.resume,
                 command=command, progress=not args.quiet, extra_data=[Path(d) for d in args.data_dir[1:]])
     print(f"weights: {out} (+ {out.with_suffix('.json').name})")
@@ -189,6 +190,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     weights = Path(args.weights) if args.weights else default_weights_path()
     command = _command_line(["da4ad", "calibrate", args.data_dir], args,
                             ("--calibration-data", "--weights", "--out", "--config", "--work-dir", "--device"))
+    configure_process(conf.num_threads)  # the stage's torch CPU threads
     out = recalibrate(conf, Path(args.data_dir), weights, args.out, args.work_dir, command=command,
                       progress=not args.quiet)
     cal = read_sidecar(out)["calibration"]
@@ -204,6 +206,7 @@ def cmd_build_map(args: argparse.Namespace) -> int:
 
     conf = load_mapping_config(args.config, _given(cameras=_cameras_arg(args.cameras) or None,
                                                    keypoints=args.keypoints or None, spacing_m=args.spacing))
+    configure_process(conf.num_threads)  # the stage's torch CPU threads
     out = build_map(conf, Path(args.mapping_log), Path(args.out), args.weights, overwrite=args.overwrite,
                     progress=not args.quiet, **_profile_kw(args))
     print(read_report(out).text())
@@ -599,7 +602,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if problem:
         print(f"da4ad: error: {problem}", file=sys.stderr)
         return 2
-    retain_freed_memory()  # fewer page faults per frame in torch's hot loops (da4ad/runtime.py)
+    configure_process()  # OpenMP wait policy and malloc before torch loads (da4ad/runtime.py)
     try:
         load_checked_profile(args)
         return func(args)

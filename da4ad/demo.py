@@ -19,6 +19,7 @@ from pathlib import Path
 from da4ad.core.metrics import AccuracyRow, markdown_table
 from da4ad.pipeline import load_replay_config
 from da4ad.replay import main as replay
+from da4ad.runtime import configure_process
 from da4ad.sim.config import load_sim_config
 from da4ad.sim.drive import main as simulate
 from da4ad.visual_meas.mapping import load_mapping_config, read_report
@@ -56,7 +57,9 @@ def run_demo(out: Path, quick: bool = False, online_trial: int = 1) -> Path:
     trials = {t["index"]: out / "logs" / t["path"] for t in json.loads(manifest.read_text())["trials"]}
 
     t1 = time.perf_counter()
-    map_path = build_map(load_mapping_config(), trials[0], out / "map.db")
+    mapping = load_mapping_config()
+    configure_process(mapping.num_threads)  # the stage's torch CPU threads (da4ad/runtime.py)
+    map_path = build_map(mapping, trials[0], out / "map.db")
     timings["build-map"] = time.perf_counter() - t1
     print(read_report(map_path).text())
 

@@ -7,18 +7,18 @@ sleep at barriers instead of spinning; on a shared machine, with another process
 spinning threads fight over it. OpenMP reads it when torch loads, so it is set before torch is
 imported (the CLI imports torch lazily, after :func:`configure_process`).
 
-Malloc: each DA4AD frame allocates and frees tens of MB of tensor temporaries (the LFE's activations,
-the (B, D, M, N) cost-volume samples). With its default, self-adjusting thresholds glibc returns
-the freed memory at the heap top to the OS between frames, so every frame faults its pages in
-again: 8600-9600 minor page faults per one-camera frame on the 2-core machine, a quarter of its
+Malloc: each DA4AD frame allocates and frees tens of MB of tensor temporaries (the LFE's
+activations, the (B, D, M, N) cost-volume samples). With its default, self-adjusting thresholds
+glibc returns the freed memory at the heap top to the OS between frames, so every frame faults
+its pages in again: 8600-9600 minor page faults per one-camera frame on the 2-core machine, a quarter of its
 CPU time (README, "The LFE in bfloat16 (`lfe_precision`), and the latency per frame"). Fixing
 the two thresholds keeps that memory in the process: 0-23 faults per frame.
 
 The CLI calls :func:`configure_process` once at start, before torch starts its threads
 (mallopt is not thread-safe), and again with a stage's configured ``num_threads``. A host
-stack embedding the library decides for its own process: call it early, or set the thresholds itself (``MALLOC_MMAP_THRESHOLD_`` /
-``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES=glibc.malloc.*``), which this function then
-leaves alone, as it leaves a preloaded jemalloc or tcmalloc alone.
+stack embedding the library decides for its own process: call it early, or set the thresholds
+itself (``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES=glibc.malloc.*``),
+which this function then leaves alone, as it leaves a preloaded jemalloc or tcmalloc alone.
 """
 
 from __future__ import annotations

@@ -297,7 +297,7 @@ class SmootherConfig(StrictModel):
 
     lag_s: PositiveFloat = 2.0  # s of keyframes kept in the window
     relinearize_threshold: PositiveFloat = 0.01  # ISAM2 relinearization threshold (tangent units)
-    relinearize_skip: Annotated[int, Field(ge=1)] = 1
+    relinearize_skip: Annotated[int, Field(ge=1)] = 1  # updates between relinearizations (1: every one)
     factorization: Literal["QR", "CHOLESKY"] = "QR"  # QR avoids IndeterminateSystem early on
     integration_covariance: PositiveFloat = 1.0e-8  # m^2/s, gtsam adds it x dt to the position
     max_keyframe_interval_s: PositiveFloat = 0.5  # s; an IMU-only keyframe after this long
@@ -345,4 +345,4 @@ def load_fusion_config(path: str | Path | None = None,
     variance, inconsistent thresholds).
     """
     return load_config(FusionConfig, packaged_config(DEFAULT_CONFIG) if path is None else path,
-                       overrides)
+                       overrides, allow_empty=True)

@@ -98,7 +98,7 @@ class NaSearchConfig(StrictModel):
 class CalibrationConfig(StrictModel):
     """The covariance calibration after training."""
 
-    frames: int = Field(300, ge=0)  # pairs localized for the fit (0: skip)
+    frames: int = Field(600, ge=0)  # pairs localized for the fit (0: skip)
     method: Literal["mean", "median", "quantile", "spread"] = "spread"  # see calibration.py
     segment: Literal["training", "validation"] = "training"  # where the pairs come from: the
     # training segment or the margin strip before the held-out segment (never trained on)

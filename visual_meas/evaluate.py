@@ -79,7 +79,7 @@ class PriorConfig(StrictModel):
 
 
 class EvaluateConfig(StrictModel):
-    """``da4ad evaluate`` settings (configs/visual_meas/evaluate.yaml documents every key)."""
+    """``da4ad evaluate`` settings: the defaults (configs/visual_meas/evaluate.yaml holds deviations)."""
 
     trials: list[int] | None = None  # online trials (None: every trial but 0)
     frame_stride: int = Field(5, ge=1)  # every n-th camera frame of the held-out segment (10 Hz logs)
@@ -92,13 +92,14 @@ class EvaluateConfig(StrictModel):
     methods: list[Literal["da4ad_1cam", "da4ad_3cam", "sift_1cam", "sift_3cam"]] = [
         "da4ad_1cam", "da4ad_3cam", "sift_1cam", "sift_3cam"]
     table2: bool = True  # WFPS/FPS x weighted/reduce (one camera)
-    localizer: dict[str, Any] = {}  # overrides of configs/visual_meas/localizer.yaml
+    localizer: dict[str, Any] = {}  # overrides of the packaged localizer config (LocalizerConfig keys)
     baseline: dict[str, Any] = {}  # overrides of baseline.default_conf
 
 
 def load_evaluate_config(path: str | Path | None = None, overrides: dict | None = None) -> EvaluateConfig:
     """The packaged configs/visual_meas/evaluate.yaml or a user file, with overrides on top."""
-    return load_config(EvaluateConfig, path or packaged_config("visual_meas/evaluate.yaml"), overrides)
+    return load_config(EvaluateConfig, path or packaged_config("visual_meas/evaluate.yaml"), overrides,
+                       allow_empty=True)
 
 
 # ---- per-frame records --------------------------------------------------------------------------

@@ -56,7 +56,7 @@ log = logging.getLogger(__name__)
 # ---- config ------------------------------------------------------------------------------------------
 
 class LocalizerConfig(StrictModel):
-    """Online settings (configs/visual_meas/localizer.yaml documents every key)."""
+    """Online settings: the defaults (configs/visual_meas/localizer.yaml holds deviations)."""
 
     cameras: list[str] | None = None  # use only these of the frames given (None: all given)
     max_map_distance_m: float = Field(10.0, gt=0.0)  # m, N/A beyond: no map frame near the prior
@@ -74,18 +74,19 @@ class LocalizerConfig(StrictModel):
     na_max_std: list[StdLimit] | None = None
     extra_floor: StdLimit = StdLimit()  # added std floor per axis, before calibration
     calibration_factor: float | None = Field(None, gt=0.0)  # None: the weights' JSON (1.0 if none)
-    num_threads: int = Field(2, ge=1)  # torch CPU threads
+    num_threads: int = Field(1, ge=1)  # torch CPU threads: the CLI or the host applies them, never the Localizer
     device: str = "cpu"  # "cpu", "cuda" or "auto"
-    # The LFE's arithmetic: bfloat16 runs its layers under torch.autocast (on CPUs with native
-    # bf16, AMX or AVX512-BF16, 1.35-2x faster; the same accuracy, README); matching stays
-    # float32. auto: bfloat16 where the CPU has it natively, float32 elsewhere.
+    # The LFE's arithmetic: bfloat16 runs its layers under torch.autocast (faster on CPUs with
+    # native bf16, AMX or AVX512-BF16; docs/latency.md); matching stays float32. auto: bfloat16
+    # where the CPU has it natively, float32 elsewhere.
     lfe_precision: Literal["auto", "float32", "bfloat16"] = "auto"
     map_cache_frames: int = Field(4, ge=1)  # decoded map frames kept
 
 
 def load_localizer_config(path: str | Path | None = None, overrides: dict | None = None) -> LocalizerConfig:
     """The packaged configs/visual_meas/localizer.yaml or a user file, with overrides on top."""
-    return load_config(LocalizerConfig, path or packaged_config("visual_meas/localizer.yaml"), overrides)
+    return load_config(LocalizerConfig, path or packaged_config("visual_meas/localizer.yaml"), overrides,
+                       allow_empty=True)
 
 
 def yaw_of(T: np.ndarray) -> float:

@@ -68,7 +68,7 @@ class VisibilityConfig(StrictModel):
 
 
 class MappingConfig(StrictModel):
-    """``build-map`` settings (configs/visual_meas/mapping.yaml documents every key)."""
+    """``build-map`` settings: the defaults (configs/visual_meas/mapping.yaml holds deviations)."""
 
     spacing_m: float = Field(3.0, gt=0.0)  # m of travel between map frames
     cameras: list[str] = ["front"]  # cameras stored per map frame
@@ -80,7 +80,7 @@ class MappingConfig(StrictModel):
     sift: bool = True  # also store the SIFT baseline's features
     sift_features: int = Field(400, ge=10)  # SIFT features kept per map image (strongest with LiDAR depth)
     seed: int = 0  # keypoint selection seed (per frame and scale streams derive from it)
-    num_threads: int = Field(2, ge=1)  # torch CPU threads
+    num_threads: int = Field(1, ge=1)  # torch CPU threads: the CLI applies them (da4ad.runtime), not build-map
     device: str = "cpu"  # "cpu", "cuda" or "auto"
     max_frames: int | None = Field(None, ge=1)  # stop after this many map frames (tests)
     start_s: float | None = None  # s after the log's start: map only [start_s, end_s)
@@ -97,7 +97,8 @@ PRESETS: dict[str, dict] = {
 
 def load_mapping_config(path: str | Path | None = None, overrides: dict | None = None) -> MappingConfig:
     """The packaged configs/visual_meas/mapping.yaml or a user file, with overrides on top."""
-    return load_config(MappingConfig, path or packaged_config("visual_meas/mapping.yaml"), overrides)
+    return load_config(MappingConfig, path or packaged_config("visual_meas/mapping.yaml"), overrides,
+                       allow_empty=True)
 
 
 # ---- LiDAR visibility ---------------------------------------------------------------------------

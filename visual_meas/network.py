@@ -67,7 +67,8 @@ def file_sha256(path: str | Path) -> str:
 
 class LfeConf(StrictModel):
     """The LFE conf a weights file carries in its metadata, validated before a network is built
-    from it (:data:`~.model.default_conf` documents each key): every key required, types strict, sizes bounded."""
+    from it (:data:`~.model.default_conf` documents each key): every key required, types strict,
+    sizes bounded."""
 
     encoder_channels: tuple[_Channels, _Channels, _Channels, _Channels]  # channels per encoder stage
     decoder_channels: _Channels

@@ -33,11 +33,11 @@ import logging
 import math
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
-from pydantic import Field
+from pydantic import Field, field_validator, model_serializer
 from tqdm import tqdm
 
 from da4ad.io.config import StrictModel, load_config, packaged_config
@@ -49,9 +49,9 @@ from .dataset import DataConfig, Pair, PairSampler, SamplerConfig, TrainingCache
 from .losses import DEG_PER_RAD, cascade_losses
 from .mapping import MappingConfig, sample_features
 from .matching import WFM, KeypointSet, OnlineCamera
-from .model import LFE, resolve_precision
-from .network import (NETWORK_FORMAT, images_to_tensor, load_network, read_sidecar, read_tensors, resolve_device,
-                      save_network, write_network_files)
+from .model import LFE, NORMS, SCALES, resolve_precision
+from .network import (NETWORK_FORMAT, WfmLevelConf, images_to_tensor, load_network, read_sidecar, read_tensors,
+                      resolve_device, save_network, write_network_files)
 
 log = logging.getLogger(__name__)
 
@@ -76,23 +76,81 @@ class LossConfig(StrictModel):
     yaw_in_degrees: bool = True  # yaw terms in degrees (balances them with the metre terms)
 
 
+_Width = Annotated[int, Field(ge=1, le=4096)]  # channels
+
+
+class _Overrides(StrictModel):
+    """Overrides of a network's ``default_conf``: a key left None keeps the default (which that
+    module documents); only the keys given are written back (the dump of no override is {})."""
+
+    @model_serializer(mode="wrap")
+    def _given_only(self, handler: Any) -> dict[str, Any]:
+        return {k: v for k, v in handler(self).items() if v is not None}
+
+    def conf(self) -> dict[str, Any]:
+        """The keys given, as the network's conf dict takes them."""
+        return {k: v for k, v in self.model_dump().items() if v is not None}
+
+
+class LfeOverrides(_Overrides):
+    """Overrides of model.default_conf (the LFE's architecture)."""
+
+    encoder_channels: tuple[_Width, _Width, _Width, _Width] | None = None  # channels of stages 1..4
+    decoder_channels: _Width | None = None  # channels of every decoder level
+    head_channels: _Width | None = None  # hidden channels of each head
+    descriptor_dim: int | None = Field(None, ge=1, le=1024)  # D
+    scales: list[Literal[SCALES]] | None = Field(None, min_length=1, max_length=len(SCALES))  # distinct
+    norm: Literal[NORMS] | None = None  # normalization after each encoder conv
+    normalize_descriptors: bool | None = None  # per-pixel L2 normalization of descriptors
+    mean: tuple[float, float, float] | None = None  # input normalization per RGB channel (0..1 scale)
+    std: tuple[float, float, float] | None = None  # per RGB channel, > 0
+    init_seed: int | None = Field(None, ge=0)  # weight initialization seed
+
+    @field_validator("scales")
+    @classmethod
+    def _distinct(cls, scales: list[int] | None) -> list[int] | None:
+        if scales is not None and len(set(scales)) != len(scales):
+            raise ValueError(f"scales must be distinct, got {scales}")
+        return scales
+
+    @field_validator("std")
+    @classmethod
+    def _positive(cls, std: tuple[float, float, float] | None) -> tuple[float, float, float] | None:
+        if std is not None and min(std) <= 0.0:
+            raise ValueError(f"std must be > 0 per channel, got {std}")
+        return std
+
+
+class WfmOverrides(_Overrides):
+    """Overrides of matching.default_conf (the cascade and its per-cell nets)."""
+
+    levels: list[WfmLevelConf] | None = Field(None, min_length=1, max_length=8)  # coarse to fine
+    marginalization: Literal["weighted", "reduce"] | None = None  # default of a call that names none
+    cell_net: Literal["conv3d", "identity"] | None = None  # per-cell net
+    cost_gain: float | None = Field(None, gt=0.0)  # slope of the initial cost map
+    min_depth_m: float | None = Field(None, ge=0.0)  # m, nearer keypoints count as behind the camera
+    detach_centres: bool | None = None  # no gradients through a level's inherited centre
+    distance_eps: float | None = Field(None, gt=0.0)  # under the distance's square root
+    init_seed: int | None = Field(None, ge=0)  # per-cell nets' initialization seed
+
+
 class TrainConfig(StrictModel):
-    """``da4ad train`` settings (configs/visual_meas/train.yaml documents every key)."""
+    """``da4ad train`` settings: the defaults (configs/visual_meas/train.yaml holds deviations)."""
 
     seed: int = 0  # pairs, keypoints and augmentation derive from it
-    iterations: int = Field(6000, ge=1)
+    iterations: int = Field(18000, ge=1)  # optimizer steps
     batch_size: int = Field(1, ge=1)  # pairs per iteration
     data: DataConfig = DataConfig()
     sampler: SamplerConfig = SamplerConfig()
     optim: OptimConfig = OptimConfig()
     loss: LossConfig = LossConfig()
-    lfe: dict[str, Any] = {}  # overrides of model.default_conf
-    wfm: dict[str, Any] = {}  # overrides of matching.default_conf (levels, cost_gain, ...)
+    lfe: LfeOverrides = LfeOverrides()  # overrides of model.default_conf
+    wfm: WfmOverrides = WfmOverrides()  # overrides of matching.default_conf (levels, cost_gain, ...)
     marginalization: Literal["weighted", "reduce"] = "weighted"  # training: the paper's weighted average
     init_weights: str | None = None  # start from these weights (fine-tuning) instead of scratch
     checkpoint_every: int = Field(250, ge=1)  # iterations
     log_every: int = Field(10, ge=1)  # iterations between CSV rows (averages over the interval)
-    num_threads: int = Field(2, ge=1)  # torch CPU threads
+    num_threads: int = Field(2, ge=1)  # torch CPU threads: the CLI applies them (da4ad.runtime), not train
     device: str = "cpu"  # "cpu", "cuda" or "auto" (GPU when present)
     precision: Literal["float32", "bfloat16"] = "float32"  # the LFE's arithmetic (model.LFE.forward)
     calibration: CalibrationConfig = CalibrationConfig()
@@ -101,7 +159,8 @@ class TrainConfig(StrictModel):
 
 def load_train_config(path: str | Path | None = None, overrides: dict | None = None) -> TrainConfig:
     """The packaged configs/visual_meas/train.yaml or a user file, with overrides on top."""
-    return load_config(TrainConfig, path or packaged_config("visual_meas/train.yaml"), overrides)
+    return load_config(TrainConfig, path or packaged_config("visual_meas/train.yaml"), overrides,
+                       allow_empty=True)
 
 
 def learning_rate(conf: OptimConfig, iteration: int, total: int) -> float:
@@ -118,10 +177,10 @@ def build_networks(conf: TrainConfig) -> tuple[LFE, WFM]:
     if conf.init_weights:
         lfe, wfm, _ = load_network(conf.init_weights)
         return lfe, wfm
-    wfm_conf = dict(conf.wfm)
+    wfm_conf = conf.wfm.conf()
     if "levels" in wfm_conf:
-        wfm_conf["levels"] = tuple(dict(lv) for lv in wfm_conf["levels"])
-    return LFE(dict(conf.lfe)), WFM(wfm_conf)
+        wfm_conf["levels"] = tuple(wfm_conf["levels"])
+    return LFE(conf.lfe.conf()), WFM(wfm_conf)
 
 
 # ---- one step ---------------------------------------------------------------------------------------

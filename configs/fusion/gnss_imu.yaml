@@ -1,5 +1,5 @@
 # GNSS + IMU without a map: no DA4AD, no road height map, the height from GNSS. Only the
-# deviations from default.yaml (every other key keeps its default there).
+# deviations from the defaults of FusionConfig (fusion/config.py).
 visual:
   enabled: false                       # no map: no DA4AD
   error_state:

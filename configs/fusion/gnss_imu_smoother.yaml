@@ -1,5 +1,6 @@
 # GNSS + IMU without a map on the GTSAM fixed-lag smoother: the gnss_imu deviations, the
-# smoother's white measurement model. Keys not given here take the defaults of default.yaml.
+# smoother's white measurement model. Keys not given here take the
+# defaults of FusionConfig (fusion/config.py).
 estimator: smoother
 
 visual:

@@ -5,45 +5,35 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from pydantic import BaseModel
-
 from da4ad.fusion.config import FusionConfig, load_fusion_config
 from da4ad.fusion.estimator import make_estimator
-from da4ad.io.config import packaged_config, read_yaml
+from da4ad.io.config import packaged_config
 from da4ad.io.errors import ConfigError
 
 PRESETS = ["fusion/default.yaml", "fusion/smoother.yaml"]
 
 
 @pytest.mark.parametrize("preset", PRESETS)
-def test_presets_load_and_cover_every_key(preset):
-    path = packaged_config(preset)
-    cfg = load_fusion_config(path)
-    assert isinstance(cfg, FusionConfig)
-    # Every key of the model is spelled out in the default file (documented with units).
-    if preset.endswith("default.yaml"):
-        data = read_yaml(path)
-
-        def keys(model, prefix=""):
-            for name, field in type(model).model_fields.items():
-                value = getattr(model, name)
-                if isinstance(value, BaseModel):
-                    yield from keys(value, prefix + name + ".")
-                else:
-                    yield prefix + name
-
-        for dotted in keys(cfg):
-            node = data
-            for part in dotted.split("."):
-                assert part in node, f"{dotted} missing from {preset}"
-                node = node[part]
+def test_presets_load(preset):
+    """The packaged presets load (each holds only deviations from the model's defaults:
+    tests/test_config_defaults.py)."""
+    assert isinstance(load_fusion_config(packaged_config(preset)), FusionConfig)
 
 
-def test_default_text_has_units_in_comments():
-    text = packaged_config("fusion/default.yaml").read_text()
-    for line in text.splitlines():
-        if any(k in line for k in ("noise_density:", "random_walk:", "sigma:", "_s:")):
-            assert "#" in line, line
+def test_default_preset_is_the_model_defaults():
+    assert load_fusion_config() == FusionConfig()
+
+
+def test_noise_fields_have_units_in_comments():
+    """The defaults live in fusion/config.py: its noise and time fields carry their units."""
+    import da4ad.fusion.config as config_module
+    lines = Path(config_module.__file__).read_text().splitlines()
+    for i, line in enumerate(lines):
+        name, _, rest = line.strip().partition(":")
+        value = rest.partition(" = ")[2]
+        noise_or_time = name.endswith("_s") or any(k in name for k in ("noise_density", "random_walk", "sigma"))
+        if line.startswith("    ") and value and not value[:1].isupper() and noise_or_time:
+            assert "#" in line or lines[i - 1].strip().startswith("#"), line  # on it or just above
 
 
 def write(tmp_path: Path, text: str) -> Path:
