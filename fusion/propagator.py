@@ -20,14 +20,23 @@ P_N = Phi_{N<-0} P_0 Phi_{N<-0}^T + sum_j (Phi_{N<-j+1} L_j)(Phi_{N<-j+1} L_j)^T
 transitions Phi from a log-depth scan of the step matrices and Q_j = L_j L_j^T in square-root form
 (one large product for the whole noise sum instead of N small ones); the covariances of the
 epochs inside a block run the recursion itself, on demand.
+
+That is the numpy path. When numba is installed (``backend`` "auto" or "numba") the whole block
+(the same integration, the same F and Q, the recursion P <- F P F^T + Q at every step, with the
+rows of F that are not the identity only) runs as one compiled loop instead: one call per
+block, every epoch's covariance included. Both give the per-sample recursion's result to
+rounding (tested); "loops" runs that loop as plain Python (slow: for the tests).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
+
+from da4ad.io.errors import ConfigError
 
 from .config import FusionConfig
 from da4ad.core.so3 import exp_and_right_jacobian
@@ -40,7 +49,9 @@ _EYE3 = np.eye(3)
 @dataclass(frozen=True, slots=True)
 class PropagatorOptions:
     """Noise densities (see ImuNoiseConfig for units), scheme, and the error dimension;
-    error_times_s: the correlation time (s) of each correlated-error state (unit variance)."""
+    error_times_s: the correlation time (s) of each correlated-error state (unit variance);
+    backend: "auto" (the compiled loop when numba is installed, else numpy), "numba", "numpy"
+    or "loops" (the compiled loop's source run as plain Python; see the module docstring)."""
 
     accelerometer_noise_density: float
     gyroscope_noise_density: float
@@ -49,6 +60,7 @@ class PropagatorOptions:
     integration: str = "rk4"
     estimate_gravity: bool = False
     error_times_s: tuple[float, ...] = ()
+    backend: str = "auto"
 
     @staticmethod
     def from_config(config: FusionConfig, correlated_errors: bool = True) -> "PropagatorOptions":
@@ -81,7 +93,7 @@ class PropagationBlock:
     propagator: "Propagator"
     start: State
     segment: "Segment"
-    F: np.ndarray
+    F: np.ndarray | None
     R_end: np.ndarray
     scales: np.ndarray | None = None
     _covs: np.ndarray | None = None
@@ -109,6 +121,7 @@ class PropagationBlock:
     def covariances(self) -> np.ndarray:
         """(N, n, n) covariance after each step (cached; the last equals P_end)."""
         if self._covs is None:
+            assert self.F is not None  # the compiled path fills _covs itself
             self._covs = self.propagator.epoch_covariances(self.start.P, self.F,
                                                            self.segment.dt, self.scales)
         return self._covs
@@ -135,7 +148,11 @@ class Propagator:
     def __init__(self, options: PropagatorOptions) -> None:
         if options.integration not in ("midpoint", "rk4"):
             raise ValueError(f"integration must be 'midpoint' or 'rk4', got {options.integration!r}")
+        if options.backend not in _BACKENDS:
+            raise ConfigError(f"propagator backend must be one of {_BACKENDS}, got "
+                              f"{options.backend!r}")
         self.options = options
+        self._kernel = _kernel(options.backend)
         n = options.dim
         sa2 = options.accelerometer_noise_density ** 2
         # Q(dt) = dt Q1 + dt^2 Q2 + dt^3 Q3 (constant matrices, isotropic noise).
@@ -169,6 +186,10 @@ class Propagator:
         self._ce_idx = np.arange(n - k, n)
         self._inv_tau = 1.0 / np.asarray(options.error_times_s, dtype=float)
         c0, cm, c1, d0, dm = self._weights()
+        self._coef = np.array([c0, cm, c1, d0, dm, options.accelerometer_noise_density,
+                               options.gyroscope_noise_density,
+                               options.accelerometer_random_walk, options.gyroscope_random_walk,
+                               1.0 if options.estimate_gravity else 0.0])
         # Rows: blocks [p,th], [p,ba], [p,bg], [v,th], [v,ba], [v,bg]; columns: the terms
         # R0 [a0]x, Rm [am]x Am, R1 [a1]x A1, Rm [am]x Bm, R1 [a1]x B1, R0, Rm, R1 (see
         # step_jacobians); the p rows are scaled by -dt^2, the v rows by -dt.
@@ -259,6 +280,8 @@ class Propagator:
         n = self.options.dim
         dt3 = seg.dt[:, None, None]
         RS = seg.RS
+        assert RS is not None and seg.dR is not None and seg.dR_half is not None and \
+            seg.Jr is not None and seg.Rm is not None, "a segment of integrate()"
         R0S, R1S, RmS = RS[:N], RS[1:N + 1], RS[N + 1:]
         A1 = np.swapaxes(seg.dR, 1, 2)
         B = seg.Jr * np.concatenate([-dt3, -0.5 * dt3])  # B1 (full step), Bm (half step)
@@ -324,7 +347,11 @@ class Propagator:
         which equals N steps of the recursion P <- F P F^T + Q. The covariances of the intermediate epochs are computed on demand by
         :meth:`PropagationBlock.covariances`. ``state`` itself is not modified.
         """
-        stamps = np.asarray(stamps, dtype=np.int64)
+        stamps = np.ascontiguousarray(stamps, dtype=np.int64)
+        if scales is not None and not (scales != 1.0).any():
+            scales = None
+        if self._kernel is not None:
+            return self._propagate_compiled(state, stamps, gyro, accel, scales)
         N = stamps.shape[0]
         dt = np.empty(N)
         dt[0] = (stamps[0] - state.stamp_ns) * 1e-9
@@ -340,8 +367,6 @@ class Propagator:
             S[:-shift] = S[shift:] @ S[:-shift]
             shift *= 2
         after = np.concatenate([S[1:], _cached(("eye1", n), lambda: np.eye(n)[None])])  # Phi_{N<-j+1}
-        if scales is not None and not (scales != 1.0).any():
-            scales = None
         scale, mix = self.noise_factors(dt, scales)
         BL = after * scale
         BL[:, :, IDX_P] += after[:, :, IDX_V] * mix
@@ -349,10 +374,29 @@ class Propagator:
         P = S[0] @ state.P @ S[0].T + BL @ BL.T
         P += P.T
         P *= 0.5
-        R_last = seg.R[-1]
-        # One orthonormalization step on the last rotation keeps rounding from accumulating.
-        R_end = 1.5 * R_last - 0.5 * R_last @ R_last.T @ R_last
-        return PropagationBlock(stamps, P, self, state, seg, F, R_end, scales)
+        return PropagationBlock(stamps, P, self, state, seg, F, _orthonormalized(seg.R[-1]),
+                                scales)
+
+    def _propagate_compiled(self, state: State, stamps: np.ndarray, gyro: np.ndarray,
+                            accel: np.ndarray, scales: np.ndarray | None) -> PropagationBlock:
+        """propagate() by the one-call loop (``self._kernel``): every epoch's covariance."""
+        N = stamps.shape[0]
+        n = state.P.shape[0]
+        node = np.empty((N + 1, 7))
+        R = np.empty((N + 1, 3, 3))
+        covs = np.empty((N, n, n))
+        R_end = np.empty((3, 3))
+        c = np.ascontiguousarray
+        s = _cached(("ones", N), lambda: np.ones(N)) if scales is None else \
+            c(scales, dtype=float)
+        self._kernel(state.pack(), c(state.P, dtype=float), int(state.stamp_ns), stamps,
+                     c(gyro, dtype=float), c(accel, dtype=float), s, self._coef,
+                     self._inv_tau, node, R, covs, R_end)
+        dt = np.empty(N)
+        dt[0] = (stamps[0] - state.stamp_ns) * 1e-9
+        dt[1:] = (stamps[1:] - stamps[:-1]) * 1e-9
+        return PropagationBlock(stamps, covs[-1], self, state, Segment(dt, node, R), None,
+                                R_end, scales, covs)
 
     def epoch_covariances(self, P0: np.ndarray, F: np.ndarray, dt: np.ndarray,
                           scales: np.ndarray | None = None) -> np.ndarray:
@@ -413,11 +457,11 @@ class Segment:
     dt: np.ndarray
     node: np.ndarray
     R: np.ndarray
-    Rm: np.ndarray
-    dR: np.ndarray
-    dR_half: np.ndarray
-    Jr: np.ndarray
-    RS: np.ndarray
+    Rm: np.ndarray | None = None  # the rest: numpy path only (what step_jacobians reads)
+    dR: np.ndarray | None = None
+    dR_half: np.ndarray | None = None
+    Jr: np.ndarray | None = None
+    RS: np.ndarray | None = None
 
     @property
     def t(self) -> np.ndarray:
@@ -430,3 +474,246 @@ class Segment:
     @property
     def v(self) -> np.ndarray:
         return self.node[:, 4:7]
+
+
+def _orthonormalized(R: np.ndarray) -> np.ndarray:
+    """One orthonormalization step on a block's last rotation (keeps rounding from
+    accumulating over blocks)."""
+    return 1.5 * R - 0.5 * R @ R.T @ R
+
+
+_BACKENDS = ("auto", "numba", "numpy", "loops")
+_COMPILED: dict[str, Any] = {}
+
+
+def _kernel(backend: str) -> Callable[..., None] | None:
+    """The one-call block loop for ``backend`` (None: the numpy path); numba compiles it on
+    first use (cached on disk beside this module where it can write)."""
+    if backend == "numpy":
+        return None
+    if backend == "loops":
+        return _propagate_loops
+    if "numba" not in _COMPILED:
+        try:
+            import numba
+        except ImportError:
+            _COMPILED["numba"] = None
+        else:
+            _COMPILED["numba"] = numba.njit(cache=True, nogil=True)(_propagate_loops)
+    kernel = _COMPILED["numba"]
+    if kernel is None and backend == "numba":
+        raise ConfigError("propagator backend 'numba' asked for, but numba is not installed "
+                          "(pip install numba, or backend 'auto' / 'numpy')")
+    return kernel
+
+
+def _propagate_loops(x0, P0, t0, stamps, gyro, accel, scales, coef, inv_tau,
+                     node, R, covs, R_end):
+    """The whole block in plain loops (compiled by numba when installed; also runs as plain
+    Python): from the packed nominal x0 (layout NOM_*) and P0 at t0 (int ns) through readings
+    at stamps (N,) int ns, the nominal integration into node (N+1, 7) and R (N+1, 3, 3), the
+    orthonormalized last rotation into R_end (3, 3), and the covariance recursion
+    P <- F P F^T + Q into covs (N, n, n) (each stored symmetrized; the recursion goes on with
+    the product itself, as Propagator.epoch_covariances does). F P takes the nine rows of F
+    that are not the identity, skipping its zeros; the inner loops run along rows (the same
+    sums in the same order as a dot product, but vectorizable). coef: c0, cm, c1, d0, dm,
+    sigma_a, sigma_g, sigma_wa, sigma_wg, gravity (1.0 when dg is in the error state);
+    inv_tau (K,) 1 / correlation times."""
+    N = stamps.shape[0]
+    n = P0.shape[0]
+    K = inv_tau.shape[0]
+    c0, cm, c1, d0, dm = coef[0], coef[1], coef[2], coef[3], coef[4]
+    sa2, sg2 = coef[5] * coef[5], coef[6] * coef[6]
+    swa2, swg2 = coef[7] * coef[7], coef[8] * coef[8]
+    gravity = coef[9] > 0.5
+    E = np.empty((2, 3, 3))  # Exp of the full and the half step
+    J = np.empty((2, 3, 3))  # Jr of the full and the half step
+    Kx = np.empty((3, 3))
+    KK = np.empty((3, 3))
+    S0 = np.empty((3, 3))  # R_k [a_k]x, R_{k+1} [a_{k+1}]x, R_m [a_m]x
+    S1 = np.empty((3, 3))
+    Sm = np.empty((3, 3))
+    Rm = np.empty((3, 3))
+    T1 = np.empty((3, 3))
+    T2 = np.empty((3, 3))
+    T3 = np.empty((3, 3))
+    T4 = np.empty((3, 3))
+    F = np.zeros((9, n))  # the rows of F that are not the identity (p, v, theta)
+    Ft = np.zeros((n, 9))  # the same, transposed
+    M = np.empty((n, n))
+    work = np.empty((2, n, n))  # the recursion's P (unsymmetrized), alternating
+    decay = np.empty(K)
+    a0 = np.empty(3)
+    a1 = np.empty(3)
+    am = np.empty(3)
+    ph = np.empty(3)
+    f0 = np.empty(3)
+    f1 = np.empty(3)
+    fm = np.empty(3)
+    ba = x0[15:18]
+    bg = x0[18:21]
+    g = x0[21:24]
+    for i in range(3):
+        for j in range(3):
+            R[0, i, j] = x0[6 + 3 * i + j]
+    node[0, 0] = 0.0
+    for i in range(3):
+        node[0, 1 + i] = x0[i]
+        node[0, 4 + i] = x0[3 + i]
+    P = P0
+    prev = t0
+    for k in range(N):
+        h = (stamps[k] - prev) * 1e-9
+        prev = stamps[k]
+        s2 = scales[k] * scales[k]
+        for i in range(3):
+            a0[i] = accel[k, i] - ba[i]
+            a1[i] = accel[k + 1, i] - ba[i]
+            am[i] = 0.5 * (a0[i] + a1[i])
+            ph[i] = ((gyro[k, i] - bg[i]) + (gyro[k + 1, i] - bg[i])) * (0.5 * h)
+        for half in range(2):
+            x, y, z = ph[0], ph[1], ph[2]
+            if half == 1:
+                x, y, z = 0.5 * x, 0.5 * y, 0.5 * z
+            t2 = x * x + y * y + z * z
+            if t2 < 0.0025:  # the Taylor series to t^6 (exact to rounding, no 0/0)
+                ex = 1.0 + t2 * (-1.0 / 6.0 + t2 * (1.0 / 120.0 - t2 / 5040.0))
+                ey = 0.5 + t2 * (-1.0 / 24.0 + t2 * (1.0 / 720.0 - t2 / 40320.0))
+                jx = -ey
+                jy = 1.0 / 6.0 + t2 * (-1.0 / 120.0 + t2 * (1.0 / 5040.0 - t2 / 362880.0))
+            else:
+                t = math.sqrt(t2)
+                ex = math.sin(t) / t
+                ey = (1.0 - math.cos(t)) / t2
+                jx = -ey
+                jy = (t - math.sin(t)) / (t2 * t)
+            Kx[0, 0], Kx[0, 1], Kx[0, 2] = 0.0, -z, y
+            Kx[1, 0], Kx[1, 1], Kx[1, 2] = z, 0.0, -x
+            Kx[2, 0], Kx[2, 1], Kx[2, 2] = -y, x, 0.0
+            for i in range(3):
+                for j in range(3):
+                    KK[i, j] = Kx[i, 0] * Kx[0, j] + Kx[i, 1] * Kx[1, j] + Kx[i, 2] * Kx[2, j]
+            for i in range(3):
+                for j in range(3):
+                    eye = 1.0 if i == j else 0.0
+                    E[half, i, j] = eye + ex * Kx[i, j] + ey * KK[i, j]
+                    J[half, i, j] = eye + jx * Kx[i, j] + jy * KK[i, j]
+        # rotations: R_{k+1} = R_k dR, R_m = R_k dR_half
+        for i in range(3):
+            for j in range(3):
+                acc1 = 0.0
+                accm = 0.0
+                for l in range(3):
+                    acc1 += R[k, i, l] * E[0, l, j]
+                    accm += R[k, i, l] * E[1, l, j]
+                R[k + 1, i, j] = acc1
+                Rm[i, j] = accm
+        # R [a]x (column j of R [a]x is R (e_j x a)... written out) and R a + g
+        for i in range(3):
+            r0, r1, rm = R[k, i], R[k + 1, i], Rm[i]
+            S0[i, 0] = r0[1] * a0[2] - r0[2] * a0[1]
+            S0[i, 1] = r0[2] * a0[0] - r0[0] * a0[2]
+            S0[i, 2] = r0[0] * a0[1] - r0[1] * a0[0]
+            S1[i, 0] = r1[1] * a1[2] - r1[2] * a1[1]
+            S1[i, 1] = r1[2] * a1[0] - r1[0] * a1[2]
+            S1[i, 2] = r1[0] * a1[1] - r1[1] * a1[0]
+            Sm[i, 0] = rm[1] * am[2] - rm[2] * am[1]
+            Sm[i, 1] = rm[2] * am[0] - rm[0] * am[2]
+            Sm[i, 2] = rm[0] * am[1] - rm[1] * am[0]
+            f0[i] = r0[0] * a0[0] + r0[1] * a0[1] + r0[2] * a0[2] + g[i]
+            f1[i] = r1[0] * a1[0] + r1[1] * a1[1] + r1[2] * a1[2] + g[i]
+            fm[i] = rm[0] * am[0] + rm[1] * am[1] + rm[2] * am[2] + g[i]
+        node[k + 1, 0] = node[k, 0] + h
+        for i in range(3):
+            dv = h * (c0 * (f0[i] + f1[i]) + cm * fm[i])
+            dp = (h * h) * (d0 * f0[i] + dm * fm[i])
+            node[k + 1, 1 + i] = node[k, 1 + i] + node[k, 4 + i] * h + dp
+            node[k + 1, 4 + i] = node[k, 4 + i] + dv
+        # the terms of F: Sm dRh^T, S1 dR^T, Sm Bm, S1 B1 (B = -Jr dt, half: -Jr(phi/2) dt/2)
+        for i in range(3):
+            for j in range(3):
+                u1 = 0.0
+                u2 = 0.0
+                u3 = 0.0
+                u4 = 0.0
+                for l in range(3):
+                    u1 += Sm[i, l] * E[1, j, l]
+                    u2 += S1[i, l] * E[0, j, l]
+                    u3 += Sm[i, l] * J[1, l, j]
+                    u4 += S1[i, l] * J[0, l, j]
+                T1[i, j] = u1
+                T2[i, j] = u2
+                T3[i, j] = u3 * (-0.5 * h)
+                T4[i, j] = u4 * (-h)
+        hh = h * h
+        for i in range(3):
+            for j in range(3):
+                F[i, 6 + j] = -hh * (d0 * S0[i, j] + dm * T1[i, j])
+                F[i, 9 + j] = -hh * (d0 * R[k, i, j] + dm * Rm[i, j])
+                F[i, 12 + j] = -hh * (dm * T3[i, j])
+                F[3 + i, 6 + j] = -h * (c0 * S0[i, j] + cm * T1[i, j] + c1 * T2[i, j])
+                F[3 + i, 9 + j] = -h * (c0 * R[k, i, j] + cm * Rm[i, j] + c1 * R[k + 1, i, j])
+                F[3 + i, 12 + j] = -h * (cm * T3[i, j] + c1 * T4[i, j])
+                F[6 + i, 6 + j] = E[0, j, i]
+                F[6 + i, 12 + j] = -h * J[0, i, j]
+                F[i, 3 + j] = h if i == j else 0.0
+                F[i, j] = 1.0 if i == j else 0.0
+                F[3 + i, 3 + j] = 1.0 if i == j else 0.0
+                if gravity:
+                    F[3 + i, 15 + j] = h if i == j else 0.0
+                    F[i, 15 + j] = 0.5 * hh if i == j else 0.0
+        for j in range(K):
+            decay[j] = math.exp(-h * inv_tau[j])
+        for i in range(9):
+            for j in range(n):
+                Ft[j, i] = F[i, j]
+        # M = F P: the first nine rows from F, the others P's rows (the ce rows decayed)
+        for i in range(9):
+            for j in range(n):
+                M[i, j] = 0.0
+            for l in range(n):
+                f = F[i, l]
+                if f != 0.0:
+                    for j in range(n):
+                        M[i, j] += f * P[l, j]
+        for i in range(9, n):
+            d = decay[i - n + K] if i >= n - K else 1.0
+            for j in range(n):
+                M[i, j] = d * P[i, j]
+        # Pn = M F^T: the first nine columns from F, the others M's columns (decayed)
+        Pn = work[k % 2]
+        for i in range(n):
+            for j in range(9):
+                Pn[i, j] = 0.0
+            for l in range(n):
+                m = M[i, l]
+                for j in range(9):
+                    Pn[i, j] += m * Ft[l, j]
+            for j in range(9, n):
+                d = decay[j - n + K] if j >= n - K else 1.0
+                Pn[i, j] = M[i, j] * d
+        # + Q: white acceleration (p, v), rate, bias random walks, the ce's exact discrete noise
+        qa = s2 * sa2
+        for i in range(3):
+            Pn[i, i] += qa * hh * h / 3.0
+            Pn[i, 3 + i] += qa * hh * 0.5
+            Pn[3 + i, i] += qa * hh * 0.5
+            Pn[3 + i, 3 + i] += qa * h
+            Pn[6 + i, 6 + i] += s2 * sg2 * h
+            Pn[9 + i, 9 + i] += swa2 * h
+            Pn[12 + i, 12 + i] += swg2 * h
+        for j in range(K):
+            Pn[n - K + j, n - K + j] += 1.0 - decay[j] * decay[j]
+        out = covs[k]
+        for i in range(n):
+            for j in range(n):
+                out[i, j] = (Pn[i, j] + Pn[j, i]) * 0.5
+        P = Pn
+    # one orthonormalization step on the last rotation: 1.5 R - 0.5 R R^T R
+    for i in range(3):
+        for j in range(3):
+            KK[i, j] = R[N, 0, i] * R[N, 0, j] + R[N, 1, i] * R[N, 1, j] + R[N, 2, i] * R[N, 2, j]
+    for i in range(3):
+        for j in range(3):
+            R_end[i, j] = 1.5 * R[N, i, j] - 0.5 * (R[N, i, 0] * KK[0, j] + R[N, i, 1] * KK[1, j]
+                                                    + R[N, i, 2] * KK[2, j])
