@@ -279,6 +279,18 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_batch(args: argparse.Namespace) -> int:
+    from da4ad.batch import BatchOptions, run_batch
+
+    opts = BatchOptions(args.batch_command, Path(args.out), Path(args.map) if args.map else None,
+                        Path(args.config) if args.config else None,
+                        Path(args.weights) if args.weights else None, workers=args.workers,
+                        address=args.address, max_retries=args.max_retries, use_ray=not args.no_ray,
+                        progress=not args.quiet, compare=Path(args.compare) if args.compare else None)
+    data = run_batch(args.logs, opts)
+    return 1 if data["counts"]["failed"] else 0
+
+
 def _stamp_list(text: str) -> list[int]:
     try:
         values = [int(part) for part in text.split(",") if part.strip()]
@@ -562,6 +574,28 @@ def build_parser() -> argparse.ArgumentParser:
                         "config are scored (horizontal RMS, NEES)")
     p.add_argument("--seed", type=_seed, default=0, help="with --no-truth: seed of the search order")
     p.set_defaults(func=cmd_tune)
+    p = sub.add_parser("batch", help="one command over many logs (a folder, a glob or a manifest), one task "
+                       "per log on Ray (or a process pool), skipping what an earlier run completed; "
+                       "fleet.json and the fleet report")
+    p.add_argument("batch_command", choices=["replay", "evaluate", "localize", "tune"], metavar="COMMAND",
+                   help="replay, evaluate, localize or tune (each log on its own)")
+    p.add_argument("logs", nargs="+", metavar="LOGS",
+                   help="MCAP files, folders, glob patterns or manifests (.txt: a path a line; .json: a "
+                        "list); data folders for evaluate")
+    p.add_argument("--out", required=True, help="fleet folder: one folder per log (LOGSTEM-KEY), fleet.json, "
+                                                "fleet_report.md/.json/.png")
+    p.add_argument("--map", help="map database (replay without it: GNSS + IMU)")
+    p.add_argument("--config", help="the command's YAML (default: its packaged one)")
+    p.add_argument("--weights", help="network weights (default: the shipped ones)")
+    p.add_argument("--workers", type=_count, default=2, help="tasks at once on this machine (default 2)")
+    p.add_argument("--address", help="a running Ray cluster (e.g. auto, or HEAD:6379) instead of Ray in "
+                                     "this process")
+    p.add_argument("--max-retries", type=_ranged(integer=True, ge=0), default=1,
+                   help="times a failed task is tried again (default 1)")
+    p.add_argument("--no-ray", action="store_true", help="a local process pool even when Ray is installed")
+    p.add_argument("--compare", help="an earlier fleet.json: which logs got better or worse")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_batch)
     p = sub.add_parser("visualize", help="the paper's Figure 4 for a few online frames: images, heatmaps, "
                        "descriptor PCA, keypoints, the localizer's marginals (PNG)")
     p.add_argument("log", help="an online trial's MCAP (its ground truth gives the prior and the truth)")
