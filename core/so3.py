@@ -124,10 +124,10 @@ def exp_and_right_jacobian(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return out[:, 0].reshape(N, 3, 3), out[:, 1].reshape(N, 3, 3)
 
 
-def yaw_of(R: np.ndarray) -> np.ndarray | float:
-    """Yaw (ZYX Euler, rad) of T_world_body rotation matrices (..., 3, 3)."""
+def yaw_of(R: np.ndarray) -> np.ndarray:
+    """Yaw (ZYX Euler, rad) of T_world_body rotation matrices (..., 3, 3) -> (...) (0-d for one)."""
     R = np.asarray(R)
-    return np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    return np.asarray(np.arctan2(R[..., 1, 0], R[..., 0, 0]))
 
 
 def yaw_jacobian(R: np.ndarray) -> np.ndarray:

@@ -13,12 +13,14 @@ Times are seconds since the start of the replay; errors are in the ground truth'
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from da4ad.io.errors import OutputError
 from da4ad.io.outputs import AtomicFile, as_atomic
 
 DPI = 110  # dots per inch of every PNG
@@ -44,6 +46,8 @@ def save_png(fig: Figure, path: Path | AtomicFile) -> Path:
     target = as_atomic(path, "wb")
     with target:
         try:
+            if target.file is None:
+                raise OutputError(f"{target.path}: no open stream to save the figure to (staged without a mode)")
             fig.savefig(target.file, format="png", dpi=DPI)
         except OSError as err:
             raise target.fail(err) from None
@@ -115,11 +119,13 @@ def trajectory_figure(truth_xy: np.ndarray, fused_xy: np.ndarray, meas_xy: np.nd
 
 
 INSET_SIZE = 0.36  # the inset's side as a fraction of the main axes
-_CORNERS = (((0.62, 0.02), "lower right"), ((0.02, 0.02), "lower left"),
-            ((0.62, 0.62), "upper right"), ((0.02, 0.62), "upper left"))
+Corner = Literal["lower right", "lower left", "upper right", "upper left"]  # a legend loc
+_CORNERS: tuple[tuple[tuple[float, float], Corner], ...] = (
+    ((0.62, 0.02), "lower right"), ((0.02, 0.02), "lower left"),
+    ((0.62, 0.62), "upper right"), ((0.02, 0.62), "upper left"))
 
 
-def _emptiest_corners(ax: Axes, xy: np.ndarray) -> list[tuple[tuple[float, float, float, float], str]]:
+def _emptiest_corners(ax: Axes, xy: np.ndarray) -> list[tuple[tuple[float, float, float, float], Corner]]:
     """The axes' four corner boxes ordered by how few of ``xy`` they cover (in axes fractions)."""
     pts = ax.transAxes.inverted().transform(ax.transData.transform(xy)) if len(xy) else np.zeros((0, 2))
     ranked = []

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import heapq
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
@@ -82,6 +82,16 @@ class RunResult:
     update_results: list
 
 
+def _feed_one(estimator: Estimator, item: ImuSample | VisualMeasurement | GnssFix) -> None:
+    """One input to the estimator's entry for its kind."""
+    if isinstance(item, ImuSample):
+        estimator.feed_imu(item)
+    elif isinstance(item, VisualMeasurement):
+        estimator.feed_visual(item)
+    else:
+        estimator.feed_gnss(item)
+
+
 def run_dataset(estimator: Estimator, dataset: Dataset,
                 on_input: Callable[[object], None] | None = None) -> RunResult:
     """:func:`feed_dataset` with every fused epoch collected."""
@@ -97,12 +107,11 @@ def feed_dataset(estimator: Estimator, dataset: Dataset,
     stamp + delay; ties: IMU first), then flush. The IMU samples between two measurement
     arrivals go in as one batch (``feed_imu_batch``, the same result) unless ``on_input`` wants
     to see every input."""
-    streams = [
+    streams: list[Iterator[tuple[int, int, int, ImuSample | VisualMeasurement | GnssFix]]] = [
         ((s.stamp_ns, 0, i, s) for i, s in enumerate(dataset.imu)),
         ((m.stamp_ns + dataset.visual_delay_ns, 1, i, m) for i, m in enumerate(dataset.visual)),
         ((g.stamp_ns + dataset.gnss_delay_ns, 2, i, g) for i, g in enumerate(dataset.gnss)),
     ]
-    feed = (estimator.feed_imu, estimator.feed_visual, estimator.feed_gnss)
     t = np.array([s.stamp_ns for s in dataset.imu], dtype=np.int64)
     gyro = np.array([s.angular_velocity for s in dataset.imu], dtype=float).reshape(-1, 3)
     accel = np.array([s.linear_acceleration for s in dataset.imu], dtype=float).reshape(-1, 3)
@@ -120,14 +129,14 @@ def feed_dataset(estimator: Estimator, dataset: Dataset,
     for _, kind, i, item in heapq.merge(*streams, key=lambda e: (e[0], e[1], e[2])):
         if on_input is not None:
             on_input(item)
-            feed[kind](item)  # type: ignore[operator]
+            _feed_one(estimator, item)
         elif kind == 0:
             first = i if first is None else first
             last = i + 1
         else:
             push(last)
             first = None
-            feed[kind](item)  # type: ignore[operator]
+            _feed_one(estimator, item)
     push(last)
     estimator.flush()
 

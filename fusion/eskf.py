@@ -499,7 +499,7 @@ class Eskf:
             ptr += 1
             absolute_seen = True
             updater = self.visual if entry.kind == "visual" else self.gnss
-            lin = updater.linearize(state, entry.payload)  # type: ignore[arg-type]
+            lin = updater.linearize(state, entry.payload)
             if isinstance(lin, UpdateResult):
                 results.append(lin)
             elif entry.kind == "visual" and health.visual_down(t_end):
@@ -522,12 +522,12 @@ class Eskf:
                     pseudo.append((self.level, t_end))
             if c.nonholonomic.enabled:
                 pseudo.append((self.nonholonomic, BodyRate(t_end, reading[:3])))
-            for updater, meas in pseudo:
-                lin = updater.linearize(state, meas)  # type: ignore[arg-type]
+            for pseudo_updater, meas in pseudo:
+                lin = pseudo_updater.linearize(state, meas)
                 if isinstance(lin, UpdateResult):
                     results.append(lin)
                 else:
-                    items.append((updater, lin))
+                    items.append((pseudo_updater, lin))
             aux = replace(aux, last_pseudo_ns=t_end)
         state, gated = gate_and_update(state, items)
         results.extend(gated)

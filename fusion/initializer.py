@@ -328,12 +328,12 @@ def heading(fixes: list[Fix], velocity: np.ndarray, velocity_cov: np.ndarray | N
     fit, with the variance the fit gives it across the motion (fixes 0.6 m apart at 5 Hz make
     a standing car look as if it drove at several m/s in a random direction)."""
     fix = fixes[-1]
-    with_yaw = [f for f in fixes if f.yaw is not None]
+    with_yaw = [(f, f.yaw) for f in fixes if f.yaw is not None]
     if with_yaw:
-        f = with_yaw[-1]
+        f, f_yaw = with_yaw[-1]
         dt = (fix.stamp_ns - f.stamp_ns) * 1e-9
         var = float(f.pose_cov[2, 2]) if f.pose_cov is not None else config.init.sigmas.yaw ** 2
-        yaw = f.yaw + float(alignment.mean_gyro[2]) * dt
+        yaw = f_yaw + float(alignment.mean_gyro[2]) * dt
         return math.remainder(yaw, 2.0 * math.pi), var + (config.init.sigmas.gyro_bias * dt) ** 2
     if alignment.static or velocity_cov is None:
         return None

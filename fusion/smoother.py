@@ -74,7 +74,9 @@ import bisect
 import heapq
 import logging
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import SupportsFloat, SupportsIndex, SupportsInt
 
 import gtsam
 import numpy as np
@@ -100,6 +102,10 @@ from .updaters.nonholonomic import BodyRate, NonholonomicUpdater
 from .updaters.visual import PreparedPose2, VisualUpdater, check_shapes
 
 _ABSOLUTE = ("visual", "gnss")
+
+# A KeyTimestampMap (key -> seconds) as the gtsam stubs type it: Mapping is invariant in its
+# key, so a dict[int, float] would not match the stubs' key union.
+KeyTimes = Mapping[SupportsInt | SupportsIndex, SupportsFloat | SupportsIndex]
 
 
 def _ns(seconds: float) -> int:
@@ -751,7 +757,8 @@ class FixedLagSmoother:
             pose = payload.whole_R.copy()
             what.append("yaw")
         else:
-            lin = self.gnss.linearize(state, payload)  # type: ignore[arg-type]
+            assert isinstance(payload, GnssFix)  # a rejected absolute measurement: fix or pose
+            lin = self.gnss.linearize(state, payload)
             assert isinstance(lin, Linearization)  # it was gated, so it linearizes
             pose[:2, :2] = lin.R[:2, :2]
             if self.gnss.rows == 3:
@@ -782,8 +789,7 @@ class FixedLagSmoother:
         if not isinstance(payload, PreparedPose2):  # the antenna onto the fix (final attitude)
             m = self.gnss.rows
             s.p = s.p.copy()
-            s.p[:m] = np.asarray(payload.position, dtype=float)[:m] - \
-                (s.R @ self.gnss.lever_arm)[:m]  # type: ignore[attr-defined]
+            s.p[:m] = np.asarray(payload.position, dtype=float)[:m] - (s.R @ self.gnss.lever_arm)[:m]
         T = np.zeros((BASE_DIM, 3))  # (x, y, yaw) -> the error state
         T[0, 0] = T[1, 1] = 1.0
         T[IDX_TH, 2] = s.R.T @ np.array([0.0, 0.0, 1.0])
@@ -893,7 +899,7 @@ class FixedLagSmoother:
         return True
 
     def _update_or_give_up(self, t: int, graph: gtsam.NonlinearFactorGraph,
-                           values: gtsam.Values, stamps: dict[int, float],
+                           values: gtsam.Values, stamps: KeyTimes,
                            remove: list[int] | None = None) -> bool:
         """One ISAM2 update for a late measurement at ``t``; False (and reset) when ISAM2 fails."""
         assert self._smoother is not None
@@ -1142,7 +1148,7 @@ def _values(k: int, state: State) -> gtsam.Values:
     return values
 
 
-def _stamps(k: int, stamp_ns: int) -> dict[int, float]:
+def _stamps(k: int, stamp_ns: int) -> KeyTimes:
     """The KeyTimestampMap entries (seconds) of keyframe k's variables."""
     ts = stamp_ns * 1e-9
     return {X(k): ts, V(k): ts, B(k): ts}

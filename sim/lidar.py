@@ -36,7 +36,7 @@ class LidarConfig(StrictModel):
 
     beams: int = Field(32, ge=1, le=256)  # lasers (rings)
     vertical_fov_deg: tuple[float, float] = (-25.0, 15.0)  # lowest / highest beam elevation
-    azimuth_steps: int = Field(1800, ge=36, le=8192)  # firings per revolution
+    azimuth_steps: int = Field(1024, ge=36, le=8192)  # firings per revolution
     max_range_m: float = Field(100.0, gt=1.0)
     min_range_m: float = Field(0.5, ge=0.0)
     range_noise_std_m: float = Field(0.02, ge=0.0)  # m, Gaussian range noise
@@ -118,7 +118,7 @@ class Lidar:
         self.fu32, self.fv32 = self.fu.astype(np.float32), self.fv.astype(np.float32)
         self.inv_qz = (1.0 / self.qz).astype(np.float32)
         self.directions32 = self.directions.astype(np.float32)
-        self.last_stats: dict[str, float] = {}
+        self.last_stats: dict[str, int] = {}
 
     def scan(self, T_world_body: np.ndarray, t_ns: int, instances: list[Instance], seed: int,
              condition: Condition | None = None) -> LidarScan:

@@ -592,7 +592,7 @@ class Renderer:
             self.tile_grid[keys[:, 0] - self.grid_origin[0], keys[:, 1] - self.grid_origin[1]] = \
                 np.arange(len(keys))
         self.ground_z = float(np.median(mesh.bounds[:, 0, 2]))
-        self.last_stats: dict[str, float] = {}
+        self.last_stats: dict[str, int] = {}
         self._noise_pool: np.ndarray | None = None
         self._members: dict[int, dict[str, moderngl.Uniform]] = {}
 
