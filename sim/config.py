@@ -1,7 +1,8 @@
 """The simulator's top-level config: route, town, drive, sensors, topics and the trial list.
 
-Loaded from ``configs/sim/default.yaml`` (packaged) or a user file with the same keys; every key
-is validated (unknown keys and wrong types are errors naming the key and the file).
+The models' defaults are the default synthetic world (one source of defaults, units beside each
+key); ``configs/sim/default.yaml`` (packaged) and a user file hold only what differs from them.
+Every key is validated (unknown keys and wrong types are errors naming the key and the file).
 """
 
 from __future__ import annotations
@@ -109,28 +110,56 @@ class TrialConfig(StrictModel):
     faults: FaultsConfig | None = None  # this trial's sensor faults (None: the config's ``faults``)
 
 
+def _default_cameras() -> list[CameraConfig]:
+    """The default rig: a front camera and two looking 60 deg to either side (CameraConfig's
+    image: 384 x 192 pixels, fx = fy = 192 pixels)."""
+    return [CameraConfig(name="front"),
+            CameraConfig(name="front_left", position_m=(1.4, 0.3, 1.6), yaw_deg=60.0),
+            CameraConfig(name="front_right", position_m=(1.4, -0.3, 1.6), yaw_deg=-60.0)]
+
+
+# The default drives: trial 0 maps the route at noon; the others are driven weeks later in other
+# light, weather and seasons (conditions of configs/sim/conditions/), without the LiDAR.
+DEFAULT_TRIALS: tuple[tuple[str, str, float], ...] = (  # (name, condition, days after the first)
+    ("map_noon", "noon", 0.0), ("afternoon", "afternoon", 9.0), ("sunset", "sunset", 19.0),
+    ("overcast", "overcast", 30.0), ("autumn", "autumn", 41.0), ("wet", "wet", 52.0), ("fog", "fog", 63.0),
+    ("foggy_lens", "foggy_lens", 74.0), ("snow", "snow", 86.0), ("night", "night", 98.0))
+
+
+def _default_trials() -> list[TrialConfig]:
+    return [TrialConfig(name=name, condition=condition, days_after_first=days, lidar=i == 0)
+            for i, (name, condition, days) in enumerate(DEFAULT_TRIALS)]
+
+
 class SimConfig(StrictModel):
-    seed: int = 7
+    """The synthetic world and its drives; the defaults: the route driven 10 times (trial 0 maps
+    it), one front camera at 10 Hz, a 32-beam LiDAR, a 200 Hz IMU, 5 Hz GNSS."""
+
+    seed: int = 7  # everything derives from it: same seed, same logs
     route: RouteConfig = RouteConfig()
     town: TownConfig = TownConfig()
     drive: DriveConfig = DriveConfig()
     imu: ImuConfig = ImuConfig()
     gnss: GnssConfig = GnssConfig()
-    # sensor faults of every trial: a preset of configs/sim/faults/ (see sim/faults.py)
+    # sensor faults of every trial: a preset of configs/sim/faults/ (ideal: none; realistic: a real
+    # car's IMU errors; imu_*, gnss_*, camera_*: one fault class each), or {preset: NAME, severity:
+    # low | medium | high, ...overrides} (see sim/faults.py); a trial may set its own faults
     faults: FaultsConfig = Field(default_factory=lambda: load_fault_preset("realistic"))
     lidar: LidarConfig = LidarConfig()
     camera_rate_hz: float = Field(10.0, gt=0.0, le=60.0)  # Hz
-    lidar_rate_hz: float = Field(10.0, gt=0.0, le=30.0)  # Hz, scans per second (one revolution each)
-    ground_truth_rate_hz: float = Field(100.0, gt=0.0)
-    jpeg_quality: int = Field(90, ge=10, le=100)
-    cameras: list[CameraConfig] = Field(min_length=1)
-    camera_sets: dict[str, list[str]] = {}  # named rigs, e.g. {"rig3": [front, front_left, front_right]}
-    default_cameras: list[str] = ["front"]
+    # Hz, scans logged per second (one revolution each): a 10 Hz sensor decimated, to keep logs small
+    lidar_rate_hz: float = Field(2.0, gt=0.0, le=30.0)
+    ground_truth_rate_hz: float = Field(100.0, gt=0.0)  # Hz
+    jpeg_quality: int = Field(90, ge=10, le=100)  # the encoder's quality of jpeg images
+    cameras: list[CameraConfig] = Field(default_factory=_default_cameras, min_length=1)
+    # named rigs: a set's name may stand for its cameras (--cameras rig3)
+    camera_sets: dict[str, list[str]] = {"rig3": ["front", "front_left", "front_right"]}
+    default_cameras: list[str] = ["front"]  # the cameras a trial records when none are named
     topics: TopicConfig = TopicConfig()
     raw_image_topic: str = "/camera/{camera}/image_raw"  # sensor_msgs/Image topic of a camera with a raw encoding
     datum_lla: tuple[float, float, float] = (39.9042, 116.4074, 50.0)  # ENU origin (deg, deg, m)
     start_utc_ns: int = 1_772_366_400_000_000_000  # the first trial's start (2026-03-01T12:00Z)
-    trials: list[TrialConfig] = Field(min_length=1)
+    trials: list[TrialConfig] = Field(default_factory=_default_trials, min_length=1)  # trial 0 maps
 
     def camera_infos(self, names: list[str] | None = None) -> list[CameraInfo]:
         """CameraInfos for camera names or a named set (default: ``default_cameras``)."""
@@ -182,10 +211,11 @@ class SimConfig(StrictModel):
 
 
 def load_sim_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> SimConfig:
-    """The packaged default, or a user file; ``overrides`` is a nested dict merged on top.
-    ``faults`` (top level and per trial) may name a preset: it is resolved before validation."""
+    """The packaged default (the models' defaults and its deviations), or a user file (an empty
+    one: every default); ``overrides`` is a nested dict merged on top. ``faults`` (top level and
+    per trial) may name a preset: it is resolved before validation."""
     path = path or packaged_config("sim/default.yaml")
-    data = read_yaml(path)
+    data = read_yaml(path, allow_empty=True)
     if overrides:
         data = deep_merge(data, overrides)
     data = resolve_camera_refs(resolve_fault_refs(data, str(path)), str(path))

@@ -20,7 +20,7 @@ from .trajectory import Trajectory
 
 
 class GnssConfig(StrictModel):
-    enabled: bool = False
+    enabled: bool = True  # write fixes on topics.gnss
     rate_hz: float = Field(5.0, gt=0.0, le=20.0)  # Hz, fix rate (receivers give 1, 5 or 10)
     horizontal_std_m: float = Field(0.5, gt=0.0)  # white noise std per horizontal axis
     vertical_std_m: float = Field(1.0, gt=0.0)

@@ -1,16 +1,21 @@
 """One source of defaults: the typed config models hold them; a packaged preset holds only its
 deviations from them.
 
-Every YAML file under configs/ loads with its own loader. For the presets whose loader is a plain
-``load_config(Model, path)`` (visual_meas, fusion) each key the file sets is a deviation: taking it
-out must change the loaded config (a key that repeats a default fails the test), and the test
-lists the deviations each preset holds. The replay, simulator and profile presets are loaded
-(their loaders resolve preset names first) and their deviations are listed, not yet enforced.
+Every YAML file under configs/ loads with its own loader, and every preset but the sensor profile
+is held to the rule: each key it sets must be a deviation, i.e. taking it out (a copy of the file
+without it, loaded by the same loader) changes what loads. A key that repeats a default fails the
+test; for the top-level presets (PINNED) the test also lists the deviations each holds. Loaders
+that resolve names first (the simulator's fault presets with their ``base`` and ``severities``,
+camera presets, the replay's fusion and localizer presets) are run as they are, so a deviation is
+judged on what a run gets.
+The packaged sensor profile (configs/profiles/sim.yaml) is exempt: it is the worked example of a
+profile, every key written out for a user to copy and edit.
 """
 
 from __future__ import annotations
 
 import copy
+import json
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -19,28 +24,64 @@ import pytest
 from pydantic import BaseModel
 
 from da4ad.io.config import packaged_config, read_yaml, validate
+from da4ad.io.errors import ConfigError
 
 CONFIGS = packaged_config("visual_meas/localizer.yaml").parents[1]
+EXEMPT = {"profiles/sim.yaml"}  # a worked example, every key written out (module docstring)
 
 
-def _visual_meas(name: str) -> tuple[type[BaseModel], Callable[[Path], BaseModel]]:
-    from da4ad.visual_meas.evaluate import EvaluateConfig, load_evaluate_config
-    from da4ad.visual_meas.localizer import LocalizerConfig, load_localizer_config
-    from da4ad.visual_meas.mapping import MappingConfig, load_mapping_config
-    from da4ad.visual_meas.train import TrainConfig, load_train_config
+def _visual_meas(name: str) -> Callable[[Path], Any]:
+    from da4ad.visual_meas.evaluate import load_evaluate_config
+    from da4ad.visual_meas.localizer import load_localizer_config
+    from da4ad.visual_meas.mapping import load_mapping_config
+    from da4ad.visual_meas.train import load_train_config
     if name.startswith("localizer"):
-        return LocalizerConfig, load_localizer_config
-    return {"mapping": (MappingConfig, load_mapping_config), "train": (TrainConfig, load_train_config),
-            "evaluate": (EvaluateConfig, load_evaluate_config)}[name]
+        return load_localizer_config
+    return {"mapping": load_mapping_config, "train": load_train_config, "evaluate": load_evaluate_config}[name]
 
 
-def _fusion(name: str) -> tuple[type[BaseModel], Callable[[Path], BaseModel]]:
-    from da4ad.fusion.config import FusionConfig, load_fusion_config
-    return FusionConfig, load_fusion_config
+def _fault_levels(path: Path) -> Callable[[Path], Any]:
+    """A fault preset at every severity the packaged file has (medium and its ``severities``)."""
+    from da4ad.sim.faults import SEVERITIES, load_fault_preset
+    levels = read_yaml(path).get("severities", {})
+    names = [lv for lv in SEVERITIES if lv == "medium" or lv in levels]
+    return lambda p: [load_fault_preset(str(p), lv) for lv in names]
 
 
-# presets whose every key must be a deviation from the model's defaults, and the deviations each holds
-STRICT: dict[str, list[str]] = {
+def _camera_preset(p: Path) -> Any:
+    from da4ad.sim.config import CameraConfig, load_camera_preset
+    return validate(CameraConfig, dict(load_camera_preset(str(p)), name="preset"), str(p))
+
+
+def loader(rel: str) -> Callable[[Path], Any]:
+    """The function that loads preset ``configs/<rel>`` (or a file like it) as a run would."""
+    folder, name = rel.split("/")[0], Path(rel).stem
+    if folder == "visual_meas":
+        return _visual_meas(name)
+    if folder == "fusion":
+        from da4ad.fusion.config import load_fusion_config
+        return load_fusion_config
+    if folder == "replay":
+        from da4ad.pipeline import load_replay_config
+        return load_replay_config
+    if rel == "sim/default.yaml":
+        from da4ad.sim.config import load_sim_config
+        return load_sim_config
+    if rel.startswith("sim/conditions/"):
+        from da4ad.sim.conditions import load_condition
+        return load_condition
+    if rel.startswith("sim/faults/"):
+        return _fault_levels(CONFIGS / rel)
+    if rel.startswith("sim/cameras/"):
+        return _camera_preset
+    if folder == "profiles":
+        from da4ad.io.profile import load_profile
+        return load_profile
+    raise AssertionError(f"configs/{rel}: no loader known to this test; add it")
+
+
+# presets and the deviations each holds (every key of each must be one)
+PINNED: dict[str, list[str]] = {
     "visual_meas/localizer.yaml": [],
     "visual_meas/localizer_strict.yaml": ["na_max_std"],
     "visual_meas/mapping.yaml": [],
@@ -52,31 +93,12 @@ STRICT: dict[str, list[str]] = {
                              "gnss.error_state.enabled", "time.processing_delay_s"],
     "fusion/gnss_imu_smoother.yaml": ["estimator", "visual.enabled", "visual.error_state.enabled", "gnss.use_z",
                                       "gnss.inflation", "gnss.error_state.enabled", "height.enabled"],
+    "replay/default.yaml": [],
+    "sim/default.yaml": [],
 }
-
-
-def _load_other(rel: str) -> BaseModel | dict[str, Any]:
-    """Presets with loaders of their own (names resolved before validation)."""
-    path = CONFIGS / rel
-    if rel.startswith("replay/"):
-        from da4ad.pipeline import load_replay_config
-        return load_replay_config(path)
-    if rel == "sim/default.yaml":
-        from da4ad.sim.config import load_sim_config
-        return load_sim_config(path)
-    if rel.startswith("sim/conditions/"):
-        from da4ad.sim.conditions import load_condition
-        return load_condition(path)
-    if rel.startswith("sim/faults/"):
-        from da4ad.sim.faults import load_fault_preset
-        return load_fault_preset(path.stem)
-    if rel.startswith("sim/cameras/"):
-        from da4ad.sim.config import load_camera_preset
-        return load_camera_preset(path.stem)
-    if rel.startswith("profiles/"):
-        from da4ad.io.profile import load_profile
-        return load_profile(path)
-    raise AssertionError(f"configs/{rel}: no loader known to this test; add it")
+# folders of presets that are nothing but their deviations (a condition, a fault class, a lens):
+# every key of each must be one, what they are is not pinned here
+RULE_ONLY = ("sim/conditions/", "sim/faults/", "sim/cameras/")
 
 
 def _leaves(data: Any, prefix: str = "") -> Iterator[str]:
@@ -102,15 +124,35 @@ def _without(data: dict[str, Any], dotted: str) -> dict[str, Any]:
     return out
 
 
-def deviations(model: type[BaseModel], path: Path) -> tuple[list[str], list[str]]:
-    """(deviations, repeats) of a preset: the keys whose removal changes the loaded config, and
-    those whose removal does not (they repeat a default)."""
+def _plain(value: Any) -> Any:
+    if isinstance(value, BaseModel):
+        return value.model_dump(mode="json")
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def deviations(load: Callable[[Path], Any], path: Path, scratch: Path) -> tuple[list[str], list[str]]:
+    """(deviations, repeats) of the preset at ``path``: the keys whose removal changes what
+    ``load`` gives (a copy of the file under ``scratch``, same name, JSON being YAML), and those
+    whose removal does not (they repeat a default). A removal that makes the file fail to load
+    is a deviation (the key has no default)."""
     data = read_yaml(path, allow_empty=True)
-    full = validate(model, data, str(path)).model_dump(mode="json")
+    scratch.mkdir(parents=True, exist_ok=True)
+    copy_path = scratch / path.name
+
+    def loaded(d: dict[str, Any]) -> Any:
+        copy_path.write_text(json.dumps(d))
+        try:
+            return _plain(load(copy_path))
+        except ConfigError as err:
+            return ("ConfigError", str(err))
+
+    full = loaded(data)
+    assert not isinstance(full, tuple), f"{path}: {full[1]}"
     dev, rep = [], []
     for leaf in _leaves(data):
-        same = validate(model, _without(data, leaf), str(path)).model_dump(mode="json") == full
-        (rep if same else dev).append(leaf)
+        (rep if loaded(_without(data, leaf)) == full else dev).append(leaf)
     return dev, rep
 
 
@@ -120,26 +162,32 @@ def _all_presets() -> list[str]:
 
 @pytest.mark.parametrize("rel", _all_presets())
 def test_every_packaged_preset_loads(rel: str) -> None:
-    folder, name = rel.split("/")[0], Path(rel).stem
-    if folder in ("visual_meas", "fusion"):
-        model, loader = (_visual_meas if folder == "visual_meas" else _fusion)(name)
-        assert isinstance(loader(CONFIGS / rel), model)
-    else:
-        assert _load_other(rel) is not None
+    assert loader(rel)(CONFIGS / rel) is not None
 
 
-@pytest.mark.parametrize("rel", sorted(STRICT))
-def test_preset_holds_only_deviations(rel: str) -> None:
-    folder, name = rel.split("/")[0], Path(rel).stem
-    model, _ = (_visual_meas if folder == "visual_meas" else _fusion)(name)
-    dev, rep = deviations(model, CONFIGS / rel)
+def _held_to_rule() -> list[str]:
+    return sorted(set(PINNED) | {r for r in _all_presets() if r.startswith(RULE_ONLY)})
+
+
+@pytest.mark.parametrize("rel", _held_to_rule())
+def test_preset_holds_only_deviations(rel: str, tmp_path: Path) -> None:
+    dev, rep = deviations(loader(rel), CONFIGS / rel, tmp_path)
     assert not rep, f"configs/{rel} repeats model defaults (not deviations): {rep}"
-    assert dev == STRICT[rel], f"configs/{rel}: deviations {dev}"
+    if rel in PINNED:
+        assert dev == PINNED[rel], f"configs/{rel}: deviations {dev}"
 
 
-def test_every_strict_folder_preset_is_listed() -> None:
-    """A new visual_meas or fusion preset is held to the rule too."""
-    assert sorted(r for r in _all_presets() if r.split("/")[0] in ("visual_meas", "fusion")) == sorted(STRICT)
+def test_every_preset_is_held_to_the_rule() -> None:
+    """A new preset is held to the rule too (pinned or in a RULE_ONLY folder), unless exempt."""
+    assert sorted(set(_all_presets()) - EXEMPT) == _held_to_rule()
+
+
+def test_a_repeated_default_is_found(tmp_path: Path) -> None:
+    """The check itself: a preset that repeats one default and changes another reports both."""
+    from da4ad.sim.conditions import Condition, load_condition
+    preset = tmp_path / "probe.yaml"
+    preset.write_text(f"cloud_cover: {Condition().cloud_cover}\nfog_density: 0.01\n")
+    assert deviations(load_condition, preset, tmp_path / "scratch") == (["fog_density"], ["cloud_cover"])
 
 
 def test_localizer_default_config_is_the_packaged_one() -> None:

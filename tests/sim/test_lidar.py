@@ -137,7 +137,7 @@ def test_no_returns_from_the_sky_and_paint_is_bright(route):
     # pixel's depth: at most about one view pixel, ~0.15 m at these ranges).
     assert p[:, 2].max() + 1.9 < 6.0 + 0.2
     assert (p[:, 2] + 1.9 > 6.0 + 0.01).mean() < 0.005
-    assert len(p) < 32 * 1800 * 0.95  # the upper beams see sky
+    assert len(p) < li.cfg.beams * li.cfg.azimuth_steps * 0.95  # the upper beams see sky
     floor = np.abs(p[:, 2] + 1.9) < 0.02
     paint = floor & (p[:, 0] < -1.0)
     asphalt = floor & (p[:, 0] > 1.0)

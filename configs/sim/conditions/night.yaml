@@ -13,7 +13,6 @@ night: true                       # lights on
 street_light_intensity: 8.0       # linear radiance at 1 m
 street_light_color_temperature_k: 2400.0  # K, sodium-like
 headlight_intensity: 25.0         # linear radiance at 1 m on axis
-window_light_fraction: 0.35       # 0..1
 fog_color: [0.02, 0.022, 0.03]    # linear RGB (haze colour)
 traffic_density_per_km: 3.0       # cars per km per direction
 pedestrian_density_per_km: 4.0    # pedestrians per km

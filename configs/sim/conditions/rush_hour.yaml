@@ -1,5 +1,4 @@
 # Rush hour: noon light with dense parking, traffic and pedestrians (heavy occlusion).
-sun_azimuth_deg: 200.0            # deg
 sun_elevation_deg: 45.0           # deg
 parked_car_density: 0.9           # 0..1
 traffic_density_per_km: 20.0      # cars per km per direction

@@ -10,4 +10,3 @@ sky_zenith_color: [0.10, 0.16, 0.42]   # linear RGB
 sky_horizon_color: [0.95, 0.55, 0.30]  # linear RGB, orange glow
 cloud_cover: 0.35                 # 0..1
 fog_color: [0.8, 0.55, 0.4]       # linear RGB (haze takes the horizon colour)
-exposure_ev: 0.0                  # stops

@@ -1,6 +1,5 @@
 # Wet road after rain: dark asphalt with specular sheen and puddles mirroring the grey sky,
 # overcast light, no shadows.
-sun_azimuth_deg: 200.0            # deg
 sun_elevation_deg: 35.0           # deg
 sun_intensity: 0.4                # weak sun through thin clouds
 shadow_strength: 0.25             # 0..1

@@ -3,8 +3,7 @@
 base: realistic
 imu:
   garbage:
-    count: 3                      # garbage samples per trial
-    values: [1.0e30, -1.0e30]     # written values (rad/s or m/s^2), one drawn per sample
+    count: 3                      # garbage samples per trial (values: GarbageSpec's default)
 severities:
   low: {imu: {garbage: {count: 1}}}
   high: {imu: {garbage: {count: 10, values: [1.0e30, -1.0e30, 3.4e38, 1.0e10]}}}

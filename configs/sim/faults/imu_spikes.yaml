@@ -4,8 +4,7 @@ base: realistic
 imu:
   spikes:
     count: 5                  # spikes per trial
-    gyro_rad_s: [2.0, 5.0]    # rad/s, spike size on a gyro axis
-    accel_mps2: [20.0, 50.0]  # m/s^2, spike size on an accelerometer axis
+    gyro_rad_s: [2.0, 5.0]    # rad/s, spike size on a gyro axis (accel_mps2: SpikeSpec's default)
 severities:
   low: {imu: {spikes: {count: 2, gyro_rad_s: [0.5, 1.0], accel_mps2: [5.0, 10.0]}}}
   high: {imu: {spikes: {count: 20, gyro_rad_s: [5.0, 20.0], accel_mps2: [50.0, 150.0]}}}
