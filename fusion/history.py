@@ -190,6 +190,9 @@ class ImuIntake:
         self.max_jump_ns = max_jump_ns
         self.checks = checks if checks is not None else ImuChecksConfig()
         self.max_reorder_ns = int(round(self.checks.max_reorder_s * 1e9))
+        ck = self.checks  # per-axis limits (gyro x, y, z, accel x, y, z) for check_batch
+        self._range_limits = np.array([ck.gyroscope_range] * 3 + [ck.accelerometer_range] * 3)
+        self._spike_limits = np.array([ck.spike_gyro] * 3 + [ck.spike_accel] * 3)
         self.name = name
         self._stale = 0
         self._offset_ns = 0  # added to every stamp after a clock step (re-timing)
@@ -410,28 +413,31 @@ class ImuIntake:
         if newest is None or self._held is not None or self._step_held or \
                 not np.isfinite(readings).all():
             return False
-        gaps = np.diff(stamps, prepend=newest)
-        if gaps.min() <= 0 or gaps.max() > self.max_jump_ns:
+        m = stamps.shape[0]
+        gaps = np.empty(m, dtype=np.int64)
+        gaps[0] = stamps[0] - newest
+        np.subtract(stamps[1:], stamps[:-1], out=gaps[1:])
+        gap_max = int(gaps.max())
+        if int(gaps.min()) <= 0 or gap_max > self.max_jump_ns:
             return False
         ck = self.checks
         if ck.enabled:
-            if gaps.max() > self.max_gap_ns or len(log) < 2:
+            if gap_max > self.max_gap_ns or len(log) < 2:
                 return False
-            if np.abs(readings[:, :3]).max() > ck.gyroscope_range or \
-                    np.abs(readings[:, 3:]).max() > ck.accelerometer_range:
+            # per axis: gyro x, y, z then accel x, y, z against their limits, in few calls
+            if (np.abs(readings).max(axis=0) > self._range_limits).any():
                 return False
             ext = np.concatenate([log.readings[-2:], readings])
+            step = np.abs(ext[2:] - ext[1:-1])  # from the newest stored sample on
+            if (step.max(axis=0) > self._spike_limits).any():
+                return False
+            if (step == 0.0).reshape(m, 2, 3).all(axis=2).any():  # a sensor's reading repeated
+                return False
             text = np.concatenate([log.times[-2:], stamps])
-            jump = np.abs(np.diff(ext[1:], axis=0))
-            if jump[:, :3].max() > ck.spike_gyro or jump[:, 3:].max() > ck.spike_accel:
-                return False
-            same = (ext[2:] == ext[1:-1])
-            if same[:, :3].all(axis=1).any() or same[:, 3:].all(axis=1).any():
-                return False
             w = ((text[1:-1] - text[:-2]) / (text[2:] - text[:-2]))[:, None]
             mid = (1.0 - w) * ext[:-2] + w * ext[2:]
             on = np.abs(ext[1:-1] - mid) <= ck.collinear_tolerance * (1.0 + np.abs(ext[1:-1]))
-            if on[:, :3].all(axis=1).any() or on[:, 3:].all(axis=1).any():
+            if on.reshape(m, 2, 3).all(axis=2).any():
                 return False
             if receive_ns is not None:  # no clock step in it, the recorder delay followed
                 if self._lag_ns is None:
