@@ -95,10 +95,11 @@ def select_keypoints(pixels: np.ndarray, points_world: np.ndarray, num_keypoints
     if method == "random":
         return cand[:num_keypoints].astype(np.int64)
     if method == "topk":
+        assert weights is not None  # checked above for wfps and topk
         order = np.argsort(-weights[cand], kind="stable")
         return cand[order[:num_keypoints]].astype(np.int64)
     coords = pixels[cand] if space == "pixel" else points_world[cand]
-    w = weights[cand] if method == "wfps" else None
+    w = weights[cand] if method == "wfps" and weights is not None else None
     return cand[farthest_point_sampling(coords, num_keypoints, w)]
 
 

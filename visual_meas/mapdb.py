@@ -406,7 +406,8 @@ class MapDB:
         cur = self._con.execute(
             "INSERT INTO frames (stamp_ns, x, y, z, yaw, cos_yaw, sin_yaw, pose) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
             (int(stamp_ns), x, y, z, yaw, math.cos(yaw), math.sin(yaw), T.astype("<f8").tobytes()))
-        fid = int(cur.lastrowid)
+        fid = cur.lastrowid
+        assert fid is not None  # an INSERT sets it
         if self._rtree:
             self._con.execute("INSERT INTO frames_rtree (id, min_x, max_x, min_y, max_y) VALUES (?, ?, ?, ?, ?)",
                               (fid, x, x, y, y))
@@ -523,7 +524,8 @@ class MapDB:
         full scan), nearest first; with yaw and max_yaw_diff_rad only frames whose heading is
         within that wrapped angle of yaw. One indexed query selects them (R-tree box, or the
         B-tree fallback); an empty list when none qualifies."""
-        where, args = [], []
+        where: list[str] = []
+        args: list[float] = []
         if max_distance_m is not None:
             r = float(max_distance_m)
             box = (x - r, x + r, y - r, y + r)

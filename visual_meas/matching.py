@@ -325,6 +325,7 @@ class WFM(nn.Module):
                 ok = ok.new_zeros(B, ok.shape[1], N).index_copy(2, cols, ok)
             cost_sum = c if cost_sum is None else cost_sum + c
             count = ok.to(dtype) if count is None else count + ok.to(dtype)
+        assert cost_sum is not None and count is not None  # cameras is not empty (checked above)
         valid = count > 0
         return cost_sum / count.clamp_min(1.0), valid
 
@@ -362,27 +363,36 @@ class CellNet(nn.Module):
         self.net = nn.Sequential(nn.Conv3d(1, 8, 1, 1), nn.ReLU(), nn.Conv3d(8, 8, 1, 1), nn.ReLU(),
                                  nn.Conv3d(8, 1, 1, 1))
         g = torch.Generator().manual_seed(seed)
-        c1, c2, c3 = self.net[0], self.net[2], self.net[4]
+        (w1, b1), (w2, b2), (w3, b3) = self._layers()
         with torch.no_grad():
-            c1.weight.copy_((1.0 + 0.1 * torch.rand(8, generator=g)).view(8, 1, 1, 1, 1))
-            c1.bias.copy_(torch.linspace(0.05, 0.5, 8) + 0.05 * torch.rand(8, generator=g))
-            c2.weight.copy_((0.5 * torch.eye(8) + 0.05 * torch.rand(8, 8, generator=g)).view(8, 8, 1, 1, 1))
-            c2.bias.zero_()
-            c3.weight.copy_((0.1 * (1.0 + torch.rand(8, generator=g))).view(1, 8, 1, 1, 1))
-            c3.bias.zero_()
+            w1.copy_((1.0 + 0.1 * torch.rand(8, generator=g)).view(8, 1, 1, 1, 1))
+            b1.copy_(torch.linspace(0.05, 0.5, 8) + 0.05 * torch.rand(8, generator=g))
+            w2.copy_((0.5 * torch.eye(8) + 0.05 * torch.rand(8, 8, generator=g)).view(8, 8, 1, 1, 1))
+            b2.zero_()
+            w3.copy_((0.1 * (1.0 + torch.rand(8, generator=g))).view(1, 8, 1, 1, 1))
+            b3.zero_()
             probe = self(torch.tensor([0.0, 2.0]))
-            c3.weight.mul_(2.0 * gain / float(probe[1] - probe[0]))
-            c3.bias.copy_(-self(torch.tensor([0.0])))
+            w3.mul_(2.0 * gain / float(probe[1] - probe[0]))
+            b3.copy_(-self(torch.tensor([0.0])))
+
+    def _layers(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(weight, bias) of the three Conv3d layers (Sequential's items are typed as Module)."""
+        out = []
+        for i in (0, 2, 4):
+            conv = self.net[i]
+            assert isinstance(conv, nn.Conv3d) and conv.bias is not None
+            out.append((conv.weight, conv.bias))
+        return out
 
     def forward(self, dist: torch.Tensor) -> torch.Tensor:
         """dist (...) -> cost (...), evaluated as the per-cell matrix products that a 1x1x1
         Conv3D is (same weights, same result as :meth:`forward_conv3d`; about 14x faster on CPU
         than oneDNN's conv3d on these thin volumes)."""
-        c1, c2, c3 = self.net[0], self.net[2], self.net[4]
+        (w1, b1), (w2, b2), (w3, b3) = self._layers()
         x = dist.reshape(1, -1)  # channels first: (8, L) products are 7x faster than (L, 8)
-        h = torch.addmm(c1.bias[:, None], c1.weight.view(8, 1), x).relu_()  # relu_ is autograd-safe
-        h = torch.addmm(c2.bias[:, None], c2.weight.view(8, 8), h).relu_()
-        return torch.addmm(c3.bias[:, None], c3.weight.view(1, 8), h).reshape(dist.shape)
+        h = torch.addmm(b1[:, None], w1.view(8, 1), x).relu_()  # relu_ is autograd-safe
+        h = torch.addmm(b2[:, None], w2.view(8, 8), h).relu_()
+        return torch.addmm(b3[:, None], w3.view(1, 8), h).reshape(dist.shape)
 
     def forward_conv3d(self, dist: torch.Tensor) -> torch.Tensor:
         """The literal Conv3D evaluation (reference for :meth:`forward`)."""
