@@ -283,7 +283,10 @@ def write_tiny_log(path: Path, seconds: float = 3.0, seed: int = SEED) -> Path:
 def rewrite(src: Path, dst: Path, edit: Callable[[str, int, bytes], bytes | None] | None = None,
             chunk_size: int = 1 << 20, compression: str = "zstd") -> Path:
     """Copy a log message by message with the mcap library; ``edit(topic, index, data)`` (index:
-    the message's number on its topic) may change a message or drop it (None)."""
+    the message's number on its topic) may change a message or drop it (None). Metadata records
+    keep their place: those the source has before its first chunk (the writer's datum) come before
+    the messages, the rest (the writer's closing ``da4ad.log``) after them, so a cut copy loses
+    what a cut original loses."""
     from mcap.reader import make_reader
     from mcap.writer import CompressionType, Writer
 
@@ -293,6 +296,14 @@ def rewrite(src: Path, dst: Path, edit: Callable[[str, int, bytes], bytes | None
         reader = make_reader(f)
         w = Writer(g, chunk_size=chunk_size, compression=CompressionType[compression.upper()])
         w.start(profile="ros2", library="bench/fault_inputs")
+        summary = reader.get_summary()
+        first_chunk = min((c.chunk_start_offset for c in summary.chunk_indexes), default=0) if summary else 0
+        head = {m.offset for m in summary.metadata_indexes if m.offset < first_chunk} if summary else set()
+        records = list(zip((m.offset for m in summary.metadata_indexes), reader.iter_metadata())) \
+            if summary else []
+        for offset, record in records:
+            if offset in head:
+                w.add_metadata(record.name, record.metadata)
         schemas: dict[int, int] = {}
         channels: dict[int, int] = {}
         for schema, channel, message in reader.iter_messages(log_time_order=True):
@@ -307,8 +318,9 @@ def rewrite(src: Path, dst: Path, edit: Callable[[str, int, bytes], bytes | None
                 channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
                                                           schemas[schema.id])
             w.add_message(channels[channel.id], message.log_time, data, message.publish_time)
-        for record in reader.iter_metadata():
-            w.add_metadata(record.name, record.metadata)
+        for offset, record in records:
+            if offset not in head:
+                w.add_metadata(record.name, record.metadata)
         w.finish()
     return dst
 

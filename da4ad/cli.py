@@ -1,7 +1,8 @@
 """The ``da4ad`` command line: argument parsing only; each subcommand calls a library function.
 
 Errors a user can cause (Da4adError) print as one line ``da4ad: error: ...`` and exit 2; Ctrl-C
-exits 130 after the outputs written so far have been closed validly.
+exits 130 after the outputs written so far have been closed validly; SIGTERM is handled the same
+way and exits 143.
 
 Arguments are checked before any work or output: every numeric option by its argparse type
 (finite, in range; a bad one is one line ``da4ad COMMAND: error: argument ...`` and exit 2),
@@ -21,6 +22,7 @@ from typing import Callable, NoReturn, Sequence
 
 from da4ad import __version__
 from da4ad.io.errors import Da4adError, InputError
+from da4ad.io.outputs import handle_sigterm, interrupt_exit_code, interrupt_name
 from da4ad.runtime import configure_process
 
 Command = Callable[[argparse.Namespace], int]
@@ -638,14 +640,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     configure_process()  # OpenMP wait policy and malloc before torch loads (da4ad/runtime.py)
     try:
-        load_checked_profile(args)
-        return func(args)
+        with handle_sigterm():  # SIGTERM as Ctrl-C: through the outputs' guard (da4ad/io/outputs.py)
+            load_checked_profile(args)
+            return func(args)
     except Da4adError as err:
         print(f"da4ad: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("da4ad: interrupted; outputs written so far are closed and valid", file=sys.stderr)
-        return 130
+        print(f"da4ad: interrupted ({interrupt_name()}); outputs written so far are closed and valid "
+              "(an unfinished one is marked incomplete)", file=sys.stderr)
+        return interrupt_exit_code()
 
 
 if __name__ == "__main__":

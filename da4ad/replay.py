@@ -27,8 +27,8 @@ from tqdm import tqdm
 
 from da4ad.core.so3 import yaw_jacobian
 from da4ad.fusion.state import IDX_P, IDX_TH
-from da4ad.io.errors import LogError
-from da4ad.io.outputs import SIGINT_GUARD, AtomicFile, OutputSet, sigint_noted
+from da4ad.io.errors import LogError, listing
+from da4ad.io.outputs import SIGINT_GUARD, AtomicFile, OutputSet, interrupt_name, sigint_noted
 from da4ad.io.poses import PoseTrack
 from da4ad.io.reader import LogInfo, LogReader
 from da4ad.io.records import (CameraFrame, DecodeFailure, FusedState, GnssFix, ImuSample,
@@ -110,8 +110,8 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
     image_topics = [sensors.image_topic(c) for c in config.cameras] if map_path else []
     missing = [t for t in image_topics if t not in channels]
     if missing:
-        raise LogError(f"{log_path}: camera topic(s) {', '.join(missing)} not in the log "
-                       f"(cameras {config.cameras}); it has: {', '.join(sorted(channels))}")
+        raise LogError(f"{log_path}: camera topic(s) {listing(missing)} not in the log "
+                       f"(cameras {listing(config.cameras)}); it has: {listing(sorted(channels))}")
     imu_topic = prof.imu.topic
     if imu_topic is None or imu_topic not in channels:
         raise LogError(f"{log_path}: IMU topic {imu_topic} not in the log")
@@ -230,7 +230,7 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
             fox.finish(outputs.open("foxglove_layout.json"), config.cameras)
             done = {"epochs": str(written), "imu_samples": str(seen_imu),
                     "last_imu_ns": str(last_ns if last_ns is not None else "")}
-            reason = "" if stage is None else (f"interrupted (SIGINT) during processing after "
+            reason = "" if stage is None else (f"interrupted ({interrupt_name()}) during processing after "
                                                f"{seen_imu} of {n_imu} IMU samples")
             for w in (fused, fox_file):
                 w.close(complete=stage is None, reason=reason, info=done)

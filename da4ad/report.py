@@ -21,7 +21,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from da4ad.core.consistency import nis_summary, pose2_nees, whiteness
-from da4ad.io.outputs import SIGINT_GUARD, AtomicFile, Outputs, as_outputs, sigint_noted
+from da4ad.io.outputs import SIGINT_GUARD, AtomicFile, Outputs, as_outputs, interrupt_name, sigint_noted
 from da4ad.io.poses import PoseTrack
 from da4ad.io.records import FilterStatus
 from da4ad.core.metrics import AccuracyRow, accuracy_row, body_frame_errors, markdown_table
@@ -396,7 +396,7 @@ def interruption_reason(stage: str | None, fused_epochs: int, log_span_s: float)
     """What metrics.json says of an interrupted run ("" for a complete one)."""
     if stage is None:
         return ""
-    return (f"interrupted (SIGINT) during {stage}: {fused_epochs} fused epochs over "
+    return (f"interrupted ({interrupt_name()}) during {stage}: {fused_epochs} fused epochs over "
             f"{log_span_s:.1f} s of log were processed"
             + ("; the plots not finished are absent" if stage == "plots" else ""))
 

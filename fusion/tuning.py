@@ -33,6 +33,7 @@ from scipy.stats import chi2
 
 from da4ad.io.config import deep_merge, validate
 from da4ad.io.errors import ConfigError, InputError
+from da4ad.io.outputs import atomic_write_text
 
 from .config import FusionConfig
 from da4ad.core.consistency import autocorrelation, pose2_errors, whiteness, whiteness_excess
@@ -495,8 +496,4 @@ def save_config(config: FusionConfig, path: str | Path, header: str = "") -> Pat
     text = "".join(f"# {line}\n" for line in header.splitlines())
     text += "# Units as in configs/fusion/default.yaml.\n"
     text += yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
-    try:
-        path.write_text(text, encoding="utf-8")
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot write config ({err.strerror or err})") from None
-    return path
+    return atomic_write_text(path, text)  # temp name, fsync, rename; OS failures: OutputError

@@ -34,7 +34,7 @@ from typing import Any, TypeVar
 import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from .errors import ConfigError
+from .errors import ConfigError, listing
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -233,8 +233,8 @@ def _check_camera_list(values: list[Any] | tuple[Any, ...], source: str, key: st
                      if isinstance(n, str))
     repeated = [n for n, count in counts.items() if count > 1]
     if repeated:
-        raise ConfigError(f"{source}: {key}: " + ", ".join(f"camera {n!r} listed {counts[n]} times"
-                                                            for n in repeated) + " (name each camera once)")
+        raise ConfigError(f"{source}: {key}: " + listing(f"camera {n!r} listed {counts[n]} times"
+                                                         for n in repeated) + " (name each camera once)")
 
 
 def validate(model: type[M], data: dict[str, Any], source: str) -> M:

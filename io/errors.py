@@ -3,6 +3,8 @@ carries a one-line message naming the file, field or topic at fault and what was
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 
 class Da4adError(Exception):
     """Base class: the CLI prints ``str(err)`` on one line and exits non-zero."""
@@ -31,3 +33,16 @@ class InputError(Da4adError):
 class OutputError(Da4adError):
     """An output file or folder cannot be written (no space, no permission, a folder another run
     holds); no partial file is left under its final name."""
+
+
+LISTED = 8  # items an error message names before it says how many more there are
+
+
+def listing(items: Iterable[object], limit: int = LISTED, sep: str = ", ") -> str:
+    """``items`` (any iterable; each shown by ``str``) joined by ``sep`` for a one-line message:
+    the first ``limit`` of them, then ``... and N more`` when there are more, so an error naming a
+    list stays readable whatever the list's length."""
+    shown = [str(item) for item in items]
+    if len(shown) <= limit:
+        return sep.join(shown)
+    return sep.join(shown[:limit]) + f"{sep}... and {len(shown) - limit} more"

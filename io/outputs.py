@@ -36,6 +36,12 @@ metrics and reports must still be written) only records a Ctrl-C, and an interru
 inside it (``SIGINT_GUARD.interruptible()``: the processing, the plots) raises at once again.
 Only the main thread installs the handler (Python runs signal handlers there).
 
+SIGTERM. :func:`handle_sigterm` (the CLI installs it for the length of a command) routes SIGTERM
+into the same guard: it is deferred, noted or raised as a KeyboardInterrupt exactly as Ctrl-C,
+so a terminated run closes its outputs valid or marks them incomplete. :func:`interrupt_name`
+says which signal the latest interruption was ("SIGINT" or "SIGTERM") for messages and
+reasons, :func:`interrupt_exit_code` the exit status it calls for (130 or 143).
+
 Errors. Every OS failure (no space, file too large, no permission, a read-only file system) is an
 :class:`~da4ad.io.errors.OutputError` with one line naming the file; no partial file is left under
 a final name.
@@ -92,6 +98,7 @@ class _SigintGuard:
         self._users = 0
         self._depth = 0
         self._pending = False
+        self.signal: int = signal.SIGINT  # the latest interruption's signal
         self._notes: list[SigintNote] = []
         self._previous: Any = None
         self._lock = threading.Lock()
@@ -117,11 +124,14 @@ class _SigintGuard:
                 self._previous = None
 
     def _handler(self, signum: int, frame: FrameType | None) -> None:
+        self.signal = signum
         if self._depth > 0:
             self._pending = True
             for note in self._notes:
                 note.received = True
             return
+        if signum != signal.SIGINT:  # SIGTERM (handle_sigterm): an interrupt like Ctrl-C
+            raise KeyboardInterrupt
         previous = self._previous
         if callable(previous):
             previous(signum, frame)
@@ -181,6 +191,38 @@ class _SigintGuard:
 
 
 SIGINT_GUARD = _SigintGuard()
+
+
+@contextmanager
+def handle_sigterm() -> Iterator[None]:
+    """For the block (main thread only; elsewhere a no-op): SIGTERM goes through
+    :data:`SIGINT_GUARD` as Ctrl-C does (deferred inside a critical section, noted inside a noted
+    one, else a KeyboardInterrupt at once); the earlier SIGTERM handler is restored after it. A
+    SIGTERM the process ignores stays ignored."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.getsignal(signal.SIGTERM)
+    if previous == signal.SIG_IGN:
+        yield
+        return
+    SIGINT_GUARD.signal = signal.SIGINT
+    signal.signal(signal.SIGTERM, SIGINT_GUARD._handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
+
+def interrupt_name() -> str:
+    """The latest interruption's signal: "SIGTERM" or "SIGINT" (Ctrl-C)."""
+    return "SIGTERM" if SIGINT_GUARD.signal == signal.SIGTERM else "SIGINT"
+
+
+def interrupt_exit_code() -> int:
+    """The exit status of a command the latest interruption stopped: 128 + the signal (130 for
+    SIGINT, 143 for SIGTERM)."""
+    return 128 + int(SIGINT_GUARD.signal)
 
 
 @contextmanager
@@ -947,6 +989,6 @@ def _unlink_quiet(path: Path) -> None:
 
 
 __all__ = ["AtomicFile", "Folder", "FolderLock", "OutputSet", "Outputs", "as_outputs", "SIGINT_GUARD", "PARTIAL_SUFFIX",
-           "as_atomic", "atomic_copy", "atomic_path", "atomic_write_bytes", "atomic_write_json",
+           "as_atomic", "atomic_copy", "handle_sigterm", "interrupt_exit_code", "interrupt_name", "atomic_path", "atomic_write_bytes", "atomic_write_json",
            "atomic_write_text", "deferred_sigint", "json_text", "recover_folder", "sigint_noted", "SigintNote", "fsync_dir", "output_error", "parse_temp_name",
            "remove_stale_temps", "temp_path_for"]

@@ -51,7 +51,7 @@ from mcap.summary import Summary
 from . import codec_base as B
 from . import codecs as C
 from . import salvage as SV
-from .errors import Da4adError, LogError, SchemaError
+from .errors import Da4adError, LogError, SchemaError, listing
 from .geodesy import DATUM_METADATA, Datum
 from .records import CameraInfo, DecodeFailure, StaticTransform
 from .writer import LOG_METADATA, TF_STATIC_TOPIC
@@ -584,8 +584,8 @@ class LogReader:
         if wanted_topics is not None:
             missing = sorted(wanted_topics - by_topic.keys())
             if missing:
-                raise LogError(f"{self.path}: topic(s) {', '.join(missing)} not in the log "
-                               f"(it has: {', '.join(sorted(by_topic)) or 'none'})")
+                raise LogError(f"{self.path}: topic(s) {listing(missing)} not in the log "
+                               f"(it has: {listing(sorted(by_topic)) or 'none'})")
         plan: dict[int, tuple[B.Decoder, _Chan]] = {}
         skipped = []
         for ch in chans:
@@ -673,7 +673,7 @@ class LogReader:
             self._scan(None, start_ns, end_ns, on_channel=lambda ch: self._linear_channel(
                 ch, wanted_topics, decoders, seen)), decoders, ctx, counting=False)
         if wanted_topics is not None and wanted_topics - seen:
-            raise LogError(f"{self.path}: topic(s) {', '.join(sorted(wanted_topics - seen))} "
+            raise LogError(f"{self.path}: topic(s) {listing(sorted(wanted_topics - seen))} "
                            "not in the log")
 
     def _linear_channel(self, ch: _Chan, wanted_topics: set[str] | None,

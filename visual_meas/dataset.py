@@ -40,6 +40,7 @@ from tqdm import tqdm
 
 from da4ad.io.config import StrictModel
 from da4ad.io.errors import InputError, LogError
+from da4ad.io.outputs import AtomicFile, atomic_write_text
 from da4ad.io.poses import PoseTrack
 from da4ad.io.records import CameraInfo
 from da4ad.io.topics import TopicConfig
@@ -290,11 +291,11 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
     if not imgs:
         raise LogError(f"{by_index[0].path}: no map frame with LiDAR in the {segment} segment "
                        f"({map_begin:.0f} m <= s < {s_end:.0f} m)")
-    np.save(cache_dir / "map_images.npy", np.stack(imgs))
-    np.save(cache_dir / "map_poses.npy", np.stack(poses))
-    np.save(cache_dir / "cand_uv.npy", np.concatenate(uvs))
-    np.save(cache_dir / "cand_xyz.npy", np.concatenate(xyzs))
-    np.save(cache_dir / "cand_offsets.npy", np.concatenate([[0], np.cumsum(counts)]).astype(np.int64))
+    _save_npy(cache_dir / "map_images.npy", np.stack(imgs))
+    _save_npy(cache_dir / "map_poses.npy", np.stack(poses))
+    _save_npy(cache_dir / "cand_uv.npy", np.concatenate(uvs))
+    _save_npy(cache_dir / "cand_xyz.npy", np.concatenate(xyzs))
+    _save_npy(cache_dir / "cand_offsets.npy", np.concatenate([[0], np.cumsum(counts)]).astype(np.int64))
     map_info = {"frames": len(imgs), "stamps": stamps, "arc_length_m": arcs}
     del imgs
 
@@ -321,8 +322,8 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
         if not imgs:
             log.warning("trial %d: no frame in the %s segment", i, segment)
             continue
-        np.save(cache_dir / f"online_{i:02d}_images.npy", np.stack(imgs))
-        np.save(cache_dir / f"online_{i:02d}_poses.npy", np.stack(poses))
+        _save_npy(cache_dir / f"online_{i:02d}_images.npy", np.stack(imgs))
+        _save_npy(cache_dir / f"online_{i:02d}_poses.npy", np.stack(poses))
         online.append({"trial": i, "name": t.name, "condition": t.condition, "frames": len(imgs),
                        "stamps": stamps, "arc_length_m": arcs})
     if not online:
@@ -332,7 +333,7 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
             "cameras": cameras, "camera_order": cams, "route_length_m": route.length_m,
             "held_out_start_m": route.held_out_start_m(conf.split), "training_end_m": s_end,
             "map": map_info, "online": online}
-    meta_path.write_text(json.dumps(meta))
+    atomic_write_text(meta_path, json.dumps(meta))  # last: the cache is complete from here on
     return cache_dir
 
 
@@ -348,6 +349,13 @@ class Pair:
     online_index, map_index: frame indices in the cache; trial: the online trial; source: the
     cache (data folder) it comes from, in the sampler's order.
     """
+def _save_npy(path: Path, array: np.ndarray) -> None:
+    """``np.save`` through an AtomicFile (temporary name, fsync, rename; an OS failure is an
+    OutputError naming the file)."""
+    with AtomicFile(path, "wb") as f:
+        np.save(f, array)
+
+
 
     online: np.ndarray
     map_image: np.ndarray

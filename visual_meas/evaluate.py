@@ -43,6 +43,7 @@ from tqdm import tqdm
 
 from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.errors import InputError
+from da4ad.io.outputs import AtomicFile, atomic_write_text
 from da4ad.io.records import VisualMeasurement
 from da4ad.io.profile import SensorProfile
 from da4ad.io.topics import TopicConfig
@@ -186,7 +187,7 @@ def write_csv(path: Path, results: list[FrameResult]) -> None:
     from da4ad.core.metrics import body_frame_errors
 
     levels = max((len(r.m.marginals["std_levels"]) for r in results if "std_levels" in r.m.marginals), default=0)
-    with open(path, "w", newline="") as f:
+    with AtomicFile(path, "w", newline="") as f:  # temp name, fsync, rename (da4ad.io.outputs)
         w = csv.DictWriter(f, CSV_FIELDS + level_fields(levels), restval="")
         w.writeheader()
         for r in results:
@@ -418,7 +419,8 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
     json_path = out_dir / "evaluation.json"
     json_path.write_text(json.dumps(result, indent=2, default=_json_default))
     md = markdown_report(result, runs)
-    (out_dir / "evaluation.md").write_text(md)
+    atomic_write_text(out_dir / "evaluation.md", md)
+    atomic_write_text(json_path, json.dumps(result, indent=2, default=_json_default))
     print(md)
     return json_path
 
@@ -552,5 +554,5 @@ def localize_log(log_path: str | Path, map_path: str | Path, out_dir: str | Path
                "latency_ms": run.latency(), "na_reasons": run.na_reasons(),
                "prior_error_rms_m": float(np.sqrt(np.mean([np.sum(r.truth_offset[:2] ** 2) for r in results])))}
     path = out_dir / "summary.json"
-    path.write_text(json.dumps(summary, indent=2, default=_json_default))
+    atomic_write_text(path, json.dumps(summary, indent=2, default=_json_default))
     return path

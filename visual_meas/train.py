@@ -42,7 +42,7 @@ from tqdm import tqdm
 
 from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.errors import InputError
-from da4ad.io.outputs import OutputSet, atomic_write_json
+from da4ad.io.outputs import AtomicFile, OutputSet, atomic_write_json
 
 from .calibrate import CalibrationConfig, calibration_record, work_folder
 from .dataset import DataConfig, Pair, PairSampler, SamplerConfig, TrainingCache, build_cache, cache_fingerprint
@@ -287,7 +287,7 @@ def _truncate_log(path: Path, iteration: int) -> None:
         return
     with open(path, newline="") as f:
         rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= iteration]
-    with open(path, "w", newline="") as f:
+    with AtomicFile(path, "w", newline="") as f:  # temp name, fsync, rename: the old log or the cut one
         w = csv.DictWriter(f, LOG_FIELDS)
         w.writeheader()
         w.writerows(rows)

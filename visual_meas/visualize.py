@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from da4ad.io.errors import InputError
+from da4ad.io.outputs import atomic_write_bytes
 from da4ad.io.records import CameraInfo, VisualMeasurement
 from da4ad.io.topics import TopicConfig
 
@@ -372,8 +373,10 @@ def write_png(fig: Figure, path: Path) -> None:
     level: measured on these figures, 636 KB against about 450 KB)."""
     fig.canvas.draw()
     rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9]):
-        raise InputError(f"{path}: cannot write the PNG (is the folder writable?)")
+    ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    if not ok:
+        raise InputError(f"{path}: OpenCV cannot encode the figure as PNG")
+    atomic_write_bytes(path, png.tobytes())  # temp name, fsync, rename (da4ad.io.outputs)
 
 
 def _result_text(ax: Axes, p: FramePanels) -> None:

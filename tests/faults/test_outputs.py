@@ -130,12 +130,12 @@ def one_line_error(stderr: str, needle: str) -> str:
     return lines[0]
 
 
-# Hooks that stop a run at a named stage: `hit()` sends this process SIGINT or SIGKILL.
+# Hooks that stop a run at a named stage: `hit()` sends this process SIGINT, SIGTERM or SIGKILL.
 HOOKS = textwrap.dedent('''
     import os, signal, sys
     def install(stage, action):
         def hit():
-            os.kill(os.getpid(), signal.SIGKILL if action == "kill" else signal.SIGINT)
+            os.kill(os.getpid(), {"kill": signal.SIGKILL, "term": signal.SIGTERM}.get(action, signal.SIGINT))
         if stage.startswith("processing"):  # after N log messages
             from da4ad.io.reader import LogReader
             n, real = int(stage.split(":")[1]), LogReader.messages
@@ -193,8 +193,8 @@ HOOKS = textwrap.dedent('''
 
 def run_cli(args: list[str], stage: str | None = None, action: str = "int", limit_bytes: int | None = None,
             timeout: float = 300) -> subprocess.CompletedProcess:
-    """``da4ad ARGS`` in a subprocess, stopped at ``stage`` by ``action`` (int: SIGINT, kill:
-    SIGKILL), with files limited to ``limit_bytes`` (RLIMIT_FSIZE, SIGXFSZ ignored: writes past it
+    """``da4ad ARGS`` in a subprocess, stopped at ``stage`` by ``action`` (int: SIGINT, term:
+    SIGTERM, kill: SIGKILL), with files limited to ``limit_bytes`` (RLIMIT_FSIZE, SIGXFSZ ignored: writes past it
     fail with EFBIG as on a full disk)."""
     code = HOOKS + textwrap.dedent(f'''
         if {stage!r} is not None:
@@ -213,8 +213,9 @@ def run_cli(args: list[str], stage: str | None = None, action: str = "int", limi
                           preexec_fn=limit)
 
 
-def run_in_process(args: list[str], stage: str, monkeypatch) -> int:
-    """``da4ad.cli.main(ARGS)`` here, with a real SIGINT at ``stage`` (the hooks above)."""
+def run_in_process(args: list[str], stage: str, monkeypatch, action: str = "int") -> int:
+    """``da4ad.cli.main(ARGS)`` here, with a real SIGINT (or SIGTERM: ``action`` "term") at
+    ``stage`` (the hooks above)."""
     from da4ad import cli
     namespace: dict = {}
     exec(HOOKS, namespace)  # noqa: S102 - the hook code of this module
@@ -226,7 +227,7 @@ def run_in_process(args: list[str], stage: str, monkeypatch) -> int:
                       (matplotlib.figure.Figure, "savefig"), (R, "report_markdown"),
                       (OutputSet, "_apply")]:
         monkeypatch.setattr(obj, attr, getattr(obj, attr))
-    namespace["install"](stage, "int")
+    namespace["install"](stage, action)
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return cli.main(args)
@@ -476,6 +477,60 @@ def test_sigint_at_each_stage(clip, earlier, tmp_path, monkeypatch, capsys, stag
     else:  # Ctrl-C while the last files were written: they were finished first, then it acted
         assert m["complete"] is True and m["interrupted"] is False and manifest["complete"] is True
         assert record["complete"] == "true" and m["plots"] == PLOTS
+
+
+@pytest.mark.parametrize("stage", ["processing:300", "plots", "commit"])
+def test_sigterm_at_each_stage(clip, earlier, tmp_path, monkeypatch, capsys, stage):
+    """SIGTERM is handled as Ctrl-C: exit 143 with one line naming SIGTERM, every output valid,
+    one set, no temporary file or lock left, and what is incomplete says so (with SIGTERM as
+    the reason)."""
+    out = tmp_path / "out"
+    shutil.copytree(earlier, out)
+    rc = run_in_process(replay_args(clip, out), stage, monkeypatch, "term")
+    err = capsys.readouterr().err
+    assert rc == 143 and "Traceback" not in err
+    assert [ln for ln in err.splitlines() if ln.startswith("da4ad")] == [
+        "da4ad: interrupted (SIGTERM); outputs written so far are closed and valid (an unfinished one is "
+        "marked incomplete)"]
+    snap = check_folder(out)
+    assert temps(out) == [] and not (out / ".da4ad.lock").exists()
+    assert all(snap[n] != sha(earlier / n) for n in ["metrics.json", "report.md"])  # the new run's set
+    m = json.loads((out / "metrics.json").read_text())
+    record = fused_log_record(out)
+    if stage.startswith("processing"):
+        assert m["complete"] is False and m["interrupted_stage"] == "processing"
+        assert "(SIGTERM) during processing" in m["reason"] and "(SIGTERM)" in record["reason"]
+        assert record["complete"] == "false" and "**incomplete**" in (out / "report.md").read_text()
+    elif stage == "plots":
+        assert m["complete"] is False and m["interrupted_stage"] == "plots" and "(SIGTERM)" in m["reason"]
+        assert record["complete"] == "true"
+    else:  # in the commit: deferred to its end, the set is whole
+        assert m["complete"] is True and record["complete"] == "true"
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # the CLI put the handler back
+
+
+@pytest.mark.slow
+def test_sigterm_from_outside_a_real_process(clip, tmp_path):
+    """``kill PID`` (SIGTERM) from another process while a replay runs: exit 143, one line, and
+    every file under a final name whole (valid, or marked incomplete); no temporary file left."""
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "da4ad.cli", *replay_args(clip, out)[:-2]],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline:  # fused epochs are being written
+        tum = [p for p in out.glob(".fused.tum.*") if O.parse_temp_name(p.name)] if out.is_dir() else []
+        if tum and tum[0].stat().st_size > 0:  # the first buffer of poses flushed
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM)
+    _stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 143, stderr[-3000:]
+    assert "Traceback" not in stderr and "interrupted (SIGTERM)" in stderr
+    check_folder(out)
+    assert temps(out) == [] and not (out / ".da4ad.lock").exists()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["interrupted"] is True and "SIGTERM" in m["reason"]
+    assert json.loads((out / ".da4ad.outputs.json").read_text())["complete"] is False
 
 
 @pytest.mark.slow
