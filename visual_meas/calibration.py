@@ -52,16 +52,13 @@ from pydantic import Field
 from scipy.optimize import minimize
 from scipy.stats import chi2
 
+from da4ad.core.consistency import nees as consistency_nees
+from da4ad.core.so3 import wrap_angle
 from da4ad.io.config import StrictModel
 from da4ad.io.errors import ConfigError, InputError
 
 METHODS = ("mean", "median", "quantile", "spread")
 DOF = 3
-
-
-def wrap(a: np.ndarray) -> np.ndarray:
-    """Angles wrapped to [-pi, pi)."""
-    return (np.asarray(a, dtype=np.float64) + np.pi) % (2 * np.pi) - np.pi
 
 
 def offset_errors(estimated: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -70,25 +67,23 @@ def offset_errors(estimated: np.ndarray, truth: np.ndarray) -> np.ndarray:
     e = np.asarray(estimated, dtype=np.float64) - np.asarray(truth, dtype=np.float64)
     if e.ndim != 2 or e.shape[1] != 3:
         raise InputError(f"offset_errors: expected (N, 3) offsets, got {e.shape}")
-    e[:, 2] = wrap(e[:, 2])
+    e[:, 2] = wrap_angle(e[:, 2])
     return e
 
 
 def nees(errors: np.ndarray, covariances: np.ndarray) -> np.ndarray:
-    """e_i^T P_i^-1 e_i for errors (N, n) and covariances (N, n, n) (symmetric positive
-    definite; InputError otherwise). Returns (N,)."""
+    """e_i^T P_i^-1 e_i for errors (N, n) and covariances (N, n, n), checked first: finite, the
+    right shapes, symmetric positive definite (InputError otherwise). Returns (N,)."""
     e = np.asarray(errors, dtype=np.float64)
     P = np.asarray(covariances, dtype=np.float64)
     if e.ndim != 2 or P.shape != (e.shape[0], e.shape[1], e.shape[1]):
         raise InputError(f"nees: errors (N, n) and covariances (N, n, n) expected, got {e.shape} and {P.shape}")
     if not (np.all(np.isfinite(e)) and np.all(np.isfinite(P))):
         raise InputError("nees: non-finite errors or covariances")
-    try:
-        L = np.linalg.cholesky(0.5 * (P + np.swapaxes(P, 1, 2)))
-    except np.linalg.LinAlgError:
-        raise InputError("nees: a covariance is not positive definite") from None
-    z = np.linalg.solve(L, e[..., None])[..., 0]  # L z = e, so NEES = |z|^2
-    return np.einsum("ni,ni->n", z, z)
+    P = 0.5 * (P + np.swapaxes(P, 1, 2))
+    if len(P) and np.min(np.linalg.eigvalsh(P)) <= 0.0:
+        raise InputError("nees: a covariance is not positive definite")
+    return consistency_nees(e, P)
 
 
 def fit_factor(errors: np.ndarray, covariances: np.ndarray, method: str = "quantile",

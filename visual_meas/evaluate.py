@@ -48,11 +48,12 @@ from da4ad.io.records import VisualMeasurement
 from da4ad.io.profile import SensorProfile
 from da4ad.io.topics import TopicConfig
 from da4ad.core.metrics import AccuracyRow, accuracy_row, markdown_table
+from da4ad.core.se2 import compose_offset_matrix, planar_pose
 
 from .calibration import nees, nees_report
 from .dataset import RouteCoordinate, SplitConfig, first_stamp_at, offset_transform, read_manifest, weights_split
 from .frames import LogSensors, PosedFrame, ground_truth_track, posed_frames
-from .localizer import Localizer, compose_offset, load_localizer_config, prior_vector
+from .localizer import Localizer, load_localizer_config
 from .mapdb import MapDB
 from .network import default_weights_path, read_sidecar
 
@@ -156,8 +157,8 @@ class MethodRun:
 def frame_result(trial: int, condition: str, T_true: np.ndarray, T_prior: np.ndarray, truth_offset: np.ndarray,
                  m: VisualMeasurement) -> FrameResult:
     """Estimate and NEES of one measurement against the truth."""
-    est = prior_vector(compose_offset(T_prior, m.offset)) if m.available else prior_vector(T_prior)
-    r = FrameResult(trial, condition, int(m.stamp_ns), prior_vector(T_true), prior_vector(T_prior), truth_offset, m, est)
+    est = planar_pose(compose_offset_matrix(T_prior, m.offset)) if m.available else planar_pose(T_prior)
+    r = FrameResult(trial, condition, int(m.stamp_ns), planar_pose(T_true), planar_pose(T_prior), truth_offset, m, est)
     if m.available and np.all(np.isfinite(m.covariance)):
         e = m.offset - truth_offset
         e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi
@@ -356,13 +357,13 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
                 if pc.mode == "uniform" or name not in last_estimate or last_truth is None:
                     return T_uniform, d_uniform
                 T_prior = chained_prior(last_estimate[name], last_truth, T_true, noise)
-                return T_prior, prior_vector(np.linalg.inv(T_prior) @ T_true)
+                return T_prior, planar_pose(np.linalg.inv(T_prior) @ T_true)
 
             def record(name: str, localize: Callable[[np.ndarray], VisualMeasurement]) -> None:
                 T_prior, d = prior_of(name)
                 m = localize(T_prior)
                 runs[name].results.append(frame_result(t.index, t.condition, T_true, T_prior, d, m))
-                last_estimate[name] = compose_offset(T_prior, m.offset) if m.available else T_prior
+                last_estimate[name] = compose_offset_matrix(T_prior, m.offset) if m.available else T_prior
 
             cf = {f.camera: f for f in pf.camera_frames()}
             for name, (loc, cams, marg) in locs.items():
@@ -537,11 +538,11 @@ def localize_log(log_path: str | Path, map_path: str | Path, out_dir: str | Path
             # chained: the previous estimate moved by the ground-truth increment plus noise
             noise = increment_noise(dt, drift.sigma_m, drift.sigma_deg, rng)
             T_prior = chained_prior(last_est, last_T, T_true, noise)
-        d = prior_vector(np.linalg.inv(T_prior) @ T_true)
+        d = planar_pose(np.linalg.inv(T_prior) @ T_true)
         m = loc.localize(pf.camera_frames(), T_prior)
         results.append(frame_result(0, "", T_true, T_prior, d, m))
         last_t, last_T = pf.stamp_ns, T_true
-        last_est = compose_offset(T_prior, m.offset) if m.available else T_prior
+        last_est = compose_offset_matrix(T_prior, m.offset) if m.available else T_prior
     loc.close()
     if not results:
         raise InputError(f"{log_path}: no frames of cameras {cams}")

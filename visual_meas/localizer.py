@@ -38,8 +38,9 @@ from typing import Literal
 import numpy as np
 import torch
 from pydantic import Field
-from scipy.spatial.transform import Rotation
 
+from da4ad.core.se2 import planar_pose
+from da4ad.core.so3 import wrap_angle
 from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.errors import ConfigError, InputError, MapError
 from da4ad.io.records import CameraFrame, CameraInfo, VisualMeasurement
@@ -87,24 +88,6 @@ def load_localizer_config(path: str | Path | None = None, overrides: dict | None
     """The packaged configs/visual_meas/localizer.yaml or a user file, with overrides on top."""
     return load_config(LocalizerConfig, path or packaged_config("visual_meas/localizer.yaml"), overrides,
                        allow_empty=True)
-
-
-def yaw_of(T: np.ndarray) -> float:
-    """Heading (rad) of a pose's body x axis in the world xy plane."""
-    return float(math.atan2(T[1, 0], T[0, 0]))
-
-
-def prior_vector(T_world_body: np.ndarray) -> np.ndarray:
-    """(x, y, yaw) of a pose (m, m, rad)."""
-    return np.array([T_world_body[0, 3], T_world_body[1, 3], yaw_of(T_world_body)])
-
-
-def compose_offset(T_world_prior: np.ndarray, offset: np.ndarray) -> np.ndarray:
-    """T_world_prior @ T(dx, dy, dyaw): the pose an offset in the prior's body frame stands for."""
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("z", float(offset[2])).as_matrix()
-    T[:2, 3] = offset[:2]
-    return np.asarray(T_world_prior, dtype=np.float64) @ T
 
 
 def image_problem(image: np.ndarray, min_std: float, max_saturated: float) -> str:
@@ -229,7 +212,7 @@ class Localizer:
         if cfg.cameras is not None:
             frames = [f for f in frames if f.camera in cfg.cameras]
         stamp = int(frames[0].stamp_ns) if frames else 0
-        prior3 = prior_vector(T_prior)
+        prior3 = planar_pose(T_prior)
         names = tuple(f.camera for f in frames)
         timings: dict[str, float] = {}
 
@@ -289,7 +272,7 @@ class Localizer:
         t = time.perf_counter()
         final = res.levels[-1]
         offset = final.offset[0].double().cpu().numpy()
-        offset[2] = (offset[2] + math.pi) % (2 * math.pi) - math.pi
+        offset[2] = wrap_angle(offset[2])
         cov_raw = final.covariance[0].double().cpu().numpy()
         cov_raw = 0.5 * (cov_raw + cov_raw.T)
         cov = cov_raw + np.diag(self.floor)

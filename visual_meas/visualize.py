@@ -37,15 +37,16 @@ import cv2
 import numpy as np
 import torch
 
-from da4ad.io.errors import InputError
+from da4ad.core.se2 import planar_pose
 from da4ad.io.outputs import atomic_write_bytes
+from da4ad.io.errors import InputError
 from da4ad.io.records import CameraInfo, VisualMeasurement
 from da4ad.io.topics import TopicConfig
 
 from .evaluate import PriorConfig, draw_prior, map_cameras
 from .frames import PosedFrame, ground_truth_track, posed_frames
 from .geometry import project_world_points
-from .localizer import Localizer, LocalizerConfig, prior_vector
+from .localizer import Localizer, LocalizerConfig
 from .mapdb import MapDB, MapFrame
 from .network import images_to_tensor
 
@@ -225,7 +226,7 @@ def frame_panels(loc: Localizer, pf: PosedFrame, camera: str, T_prior: np.ndarra
         pca[s] = pca_colours(desc[0].float().cpu().numpy())
     # the map frame the localizer matched against: the same query and limits as Localizer.localize
     cfg: LocalizerConfig = loc.config
-    prior3 = prior_vector(T_prior)
+    prior3 = planar_pose(T_prior)
     found = loc.map.nearest_frames(float(T_prior[0, 3]), float(T_prior[1, 3]), k=1,
                                    max_distance_m=cfg.max_map_distance_m, yaw=float(prior3[2]),
                                    max_yaw_diff_rad=math.radians(cfg.max_map_yaw_diff_deg))

@@ -15,7 +15,7 @@ from da4ad.cli import build_parser
 from da4ad.visual_meas.dataset import RouteCoordinate, SplitConfig
 from da4ad.visual_meas.evaluate import (DriftConfig, EvaluateConfig, PriorConfig, chained_prior, drift_step,
                                         localize_log, main)
-from da4ad.visual_meas.localizer import compose_offset, prior_vector
+from da4ad.core.se2 import compose_offset_matrix, planar_pose
 from da4ad.visual_meas.frames import ground_truth_track
 
 
@@ -81,14 +81,14 @@ def test_chained_prior_kinematics() -> None:
     # the previous estimate is off by e in its body frame; the truth moves 10 m ahead and turns
     T0, T1 = _se2(5.0, -2.0, 0.3), _se2(5.0 + 10 * math.cos(0.3), -2.0 + 10 * math.sin(0.3), 0.5)
     e = np.array([0.2, -0.1, math.radians(1.0)])
-    est = compose_offset(T0, e)
+    est = compose_offset_matrix(T0, e)
     prior = chained_prior(est, T0, T1, np.zeros(3))
     # the estimate moves by the body-frame increment (10 m ahead, 0.2 rad left), its error with it
-    np.testing.assert_allclose(prior, compose_offset(est, np.array([10.0, 0.0, 0.2])), atol=1e-12)
-    np.testing.assert_allclose(prior_vector(chained_prior(T0, T0, T1, np.zeros(3))), prior_vector(T1), atol=1e-12)
+    np.testing.assert_allclose(prior, compose_offset_matrix(est, np.array([10.0, 0.0, 0.2])), atol=1e-12)
+    np.testing.assert_allclose(planar_pose(chained_prior(T0, T0, T1, np.zeros(3))), planar_pose(T1), atol=1e-12)
     # the noise is an offset in the prior's body frame
     n = np.array([0.05, 0.02, 0.01])
-    np.testing.assert_allclose(chained_prior(T0, T0, T1, n), compose_offset(T1, n), atol=1e-12)
+    np.testing.assert_allclose(chained_prior(T0, T0, T1, n), compose_offset_matrix(T1, n), atol=1e-12)
 
 
 def test_evaluate_chained_prior(sim_data, sim_map, fresh_weights_file, tmp_path) -> None:
@@ -103,7 +103,7 @@ def test_evaluate_chained_prior(sim_data, sim_map, fresh_weights_file, tmp_path)
         for a, b in zip(rows, rows[1:]):
             # noise-free: the prior is the previous estimate moved by the true increment (planar
             # check of the 3-D composition: the simulated roads tilt by a few degrees at most)
-            expect = prior_vector(chained_prior(_se2(*v(a, "x", "y", "yaw")), _se2(*v(a, "gt_x", "gt_y", "gt_yaw")),
+            expect = planar_pose(chained_prior(_se2(*v(a, "x", "y", "yaw")), _se2(*v(a, "gt_x", "gt_y", "gt_yaw")),
                                                 _se2(*v(b, "gt_x", "gt_y", "gt_yaw")), np.zeros(3)))
             np.testing.assert_allclose(v(b, "prior_x", "prior_y"), expect[:2], atol=5e-3)
             assert abs(float(b["prior_yaw"]) - expect[2]) < 1e-3
