@@ -60,15 +60,19 @@ def provenance(argv: Sequence[str]) -> dict[str, Any]:
     return {**fault_inputs_provenance(argv), "command": " ".join(["python", "bench/foreign_logs.py", *argv])}
 
 
-# the diagnostic replay: da4ad.replay.main with the datum given to its LogReader
+# the diagnostic replay: da4ad.replay.main with the datum given to the LogReader it opens
 DATUM_REPLAY = """
 import functools, sys
 import da4ad.replay as R
+import da4ad.visual_meas.frames as F
 from da4ad.io.profile import load_profile
 from da4ad.io.reader import LogReader
 from da4ad.pipeline import load_replay_config
 log, map_db, prof, out = sys.argv[1:5]
-R.LogReader = functools.partial(LogReader, datum=tuple(float(v) for v in sys.argv[5:8]))
+with_datum = functools.partial(LogReader, datum=tuple(float(v) for v in sys.argv[5:8]))
+for module in (R, F):  # wherever the replay opens its reader
+    if hasattr(module, "LogReader"):
+        module.LogReader = with_datum
 R.main(log, map_db, out, load_replay_config(None), profile=load_profile(prof), progress=False)
 """
 
