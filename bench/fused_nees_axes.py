@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from da4ad.core.so3 import wrap_angle
 from da4ad.io.reader import LogReader
 
 SINCE_BINS_S = ((0.0, 0.5), (0.5, 2.0), (2.0, 5.0), (5.0, np.inf))
@@ -35,7 +36,7 @@ def read_run(out: Path, every: int) -> tuple[np.ndarray, np.ndarray, np.ndarray,
         raise SystemExit(f"{out}: no fused epoch with ground truth at the same stamp")
     e_pos = np.array([est[t].position[:2] for t in stamps]) - np.array([gt[t].position[:2] for t in stamps])
     yaw = [Rotation.from_quat([d[t].orientation for t in stamps]).as_euler("ZYX")[:, 0] for d in (est, gt)]
-    e_yaw = (yaw[0] - yaw[1] + np.pi) % (2 * np.pi) - np.pi
+    e_yaw = wrap_angle(yaw[0] - yaw[1])
     C6 = np.array([np.asarray(est[t].covariance).reshape(6, 6) for t in stamps])
     C = C6[:, [0, 1, 5]][:, :, [0, 1, 5]]
     with open(out / "measurements.csv", newline="") as f:

@@ -40,6 +40,7 @@ from da4ad.io.poses import PoseTrack
 from da4ad.io.records import CameraFrame, CameraInfo, PoseStamped
 from da4ad.io.writer import FoxgloveWriter
 from da4ad.core.metrics import body_frame_errors
+from da4ad.core.so3 import yaw_of
 
 ODOM = "/fox/odometry"
 TRUTH = "/fox/ground_truth"
@@ -178,9 +179,9 @@ class FoxgloveOutput:
             return 0
         tp, tr = track.interpolate(stamps[pick])
         Rt = tr.as_matrix()
-        truth3 = np.column_stack([tp[:, :2], np.arctan2(Rt[:, 1, 0], Rt[:, 0, 0])])
+        truth3 = np.column_stack([tp[:, :2], yaw_of(Rt)])
         Rf = Rotation.from_quat(np.array([self._fused[i][2] for i in pick])).as_matrix()
-        est3 = np.column_stack([np.array([self._fused[i][1][:2] for i in pick]), np.arctan2(Rf[:, 1, 0], Rf[:, 0, 0])])
+        est3 = np.column_stack([np.array([self._fused[i][1][:2] for i in pick]), yaw_of(Rf)])
         err = body_frame_errors(est3, truth3)
         cls = pose_error_class()
         for row, i, yaw in zip(err, pick, truth3[:, 2]):

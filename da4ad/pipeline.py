@@ -30,6 +30,7 @@ from pydantic import Field
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from da4ad.core.se2 import body_to_world_covariance, compose_offset, planar_pose, pose_matrix
 from da4ad.fusion.config import FusionConfig, load_fusion_config
 from da4ad.fusion.estimator import Estimator, make_estimator
 from da4ad.io.config import StrictModel, load_config, packaged_config
@@ -173,35 +174,21 @@ def resolve_configs(config: ReplayConfig, mapless: bool = False,
     return fusion, load_localizer_config(preset_path("visual_meas", config.localizer))
 
 
-def pose_matrix(position: np.ndarray, orientation: np.ndarray) -> np.ndarray:
-    """T_world_body (4, 4) from a position (3,) and a quaternion (x, y, z, w)."""
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(orientation).as_matrix()
-    T[:3, 3] = position
-    return T
-
-
 def measured_pose(meas: VisualMeasurement) -> np.ndarray:
     """(x, y, yaw) world of an available measurement: prior composed with the offset."""
-    x, y, yaw = meas.prior
-    dx, dy, dyaw = meas.offset
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([x + c * dx - s * dy, y + s * dx + c * dy,
-                     (yaw + dyaw + np.pi) % (2 * np.pi) - np.pi])
+    return compose_offset(meas.prior, meas.offset)
 
 
 def world_covariance(meas: VisualMeasurement) -> np.ndarray:
     """The measurement's (x, y, yaw) covariance rotated from the prior's body frame into the world."""
-    c, s = np.cos(meas.prior[2]), np.sin(meas.prior[2])
-    J = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return J @ meas.covariance @ J.T
+    return body_to_world_covariance(meas.covariance, float(meas.prior[2]))
 
 
 def _prior3(prior: np.ndarray | None) -> np.ndarray:
     """(x, y, yaw) of a prior T_world_body (zeros when there is none)."""
     if prior is None:
         return np.zeros(3)
-    return np.array([prior[0, 3], prior[1, 3], np.arctan2(prior[1, 0], prior[0, 0])])
+    return planar_pose(prior)
 
 
 class MapHeightMap:

@@ -25,7 +25,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from da4ad.core.so3 import yaw_jacobian
+from da4ad.core.so3 import yaw_jacobian, yaw_of
 from da4ad.fusion.state import IDX_P, IDX_TH
 from da4ad.io.errors import LogError, listing
 from da4ad.io.outputs import SIGINT_GUARD, AtomicFile, OutputSet, interrupt_name, sigint_noted
@@ -81,7 +81,7 @@ class Recorder:
         J[2, IDX_TH] = yaw_jacobian(R)
         self.t.append(s.stamp_ns)
         self.xyz.append(np.asarray(s.position, float))
-        self.yaw.append(float(np.arctan2(R[1, 0], R[0, 0])))
+        self.yaw.append(float(yaw_of(R)))
         self.cov3.append(J @ s.covariance @ J.T)
         self.status.append(int(s.status))
 

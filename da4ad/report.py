@@ -25,6 +25,7 @@ from da4ad.io.outputs import SIGINT_GUARD, AtomicFile, Outputs, as_outputs, inte
 from da4ad.io.poses import PoseTrack
 from da4ad.io.records import FilterStatus
 from da4ad.core.metrics import AccuracyRow, accuracy_row, body_frame_errors, markdown_table
+from da4ad.core.so3 import yaw_of
 
 from . import plots
 
@@ -88,7 +89,7 @@ def _truth3(track: PoseTrack, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return ok, np.zeros((0, 3))
     p, r = track.interpolate(t[ok])
     R = r.as_matrix()
-    return ok, np.column_stack([p[:, :2], np.arctan2(R[:, 1, 0], R[:, 0, 0])])
+    return ok, np.column_stack([p[:, :2], yaw_of(R)])
 
 
 def _stats(x: np.ndarray) -> dict[str, float]:

@@ -20,6 +20,7 @@ from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from da4ad.core.so3 import wrap_angle
 from da4ad.io.errors import MapError
 from da4ad.io.records import CameraFrame, CameraInfo, VisualMeasurement
 
@@ -308,5 +309,5 @@ class SiftBaseline:
         except np.linalg.LinAlgError:
             cov = np.full((3, 3), np.inf)
         x = sol.x.copy()
-        x[2] = (x[2] + np.pi) % (2 * np.pi) - np.pi
+        x[2] = wrap_angle(x[2])
         return x, cov, err

@@ -38,6 +38,7 @@ from pydantic import Field
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
+from da4ad.core.so3 import wrap_angle, yaw_of
 from da4ad.io.config import StrictModel
 from da4ad.io.errors import InputError, LogError
 from da4ad.io.outputs import AtomicFile, atomic_write_text
@@ -132,7 +133,7 @@ class RouteCoordinate:
         k = min(16, len(self.s))
         _, idx = self._tree.query(xy, k=k)
         idx = idx.reshape(len(xy), k)
-        dyaw = np.abs((self.heading[idx] - yaw[:, None] + np.pi) % (2 * np.pi) - np.pi)
+        dyaw = np.abs(wrap_angle(self.heading[idx] - yaw[:, None]))
         ok = dyaw < math.radians(60.0)
         first = np.where(ok.any(1), ok.argmax(1), 0)  # nearest first; fall back to the nearest
         return self.s[idx[np.arange(len(xy)), first]]
@@ -271,7 +272,7 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
     map_begin = s_begin - MAX_MAP_LEAD_M if s_begin > 0.0 else 0.0
     for pf in posed_frames(by_index[0].path, cams, topics, conf.map_spacing_m, with_lidar=True,
                            start_ns=_read_from(by_index[0].path, route, map_begin, topics)):
-        s = float(route.arc_length(pf.T_world_body[None, :2, 3], [math.atan2(pf.T_world_body[1, 0], pf.T_world_body[0, 0])])[0])
+        s = float(route.arc_length(pf.T_world_body[None, :2, 3], [float(yaw_of(pf.T_world_body[:3, :3]))])[0])
         if s < map_begin:
             continue
         if s >= s_end:
@@ -307,7 +308,7 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
         for pf in posed_frames(t.path, cams, topics, spacing,
                                start_ns=_read_from(t.path, route, s_begin, topics)):
             T = pf.T_world_body
-            s = float(route.arc_length(T[None, :2, 3], [math.atan2(T[1, 0], T[0, 0])])[0])
+            s = float(route.arc_length(T[None, :2, 3], [float(yaw_of(T[:3, :3]))])[0])
             if s < s_begin:
                 continue
             if s >= s_end:
@@ -430,7 +431,7 @@ class TrainingCache:
         """Index of the map frame nearest to a pose's position with a heading within max_yaw_rad."""
         k = min(8, len(self.map_poses))
         dist, idx = self._map_tree.query(T[:2, 3], k=k)
-        yaw = math.atan2(T[1, 0], T[0, 0])
+        yaw = float(yaw_of(T[:3, :3]))
         for d, i in zip(np.atleast_1d(dist), np.atleast_1d(idx)):
             if d > max_distance_m:
                 return None

@@ -49,6 +49,7 @@ from da4ad.io.profile import SensorProfile
 from da4ad.io.topics import TopicConfig
 from da4ad.core.metrics import AccuracyRow, accuracy_row, markdown_table
 from da4ad.core.se2 import compose_offset_matrix, planar_pose
+from da4ad.core.so3 import yaw_of
 
 from .calibration import nees, nees_report
 from .dataset import RouteCoordinate, SplitConfig, first_stamp_at, offset_transform, read_manifest, weights_split
@@ -235,7 +236,7 @@ def held_out_frames(log_path: Path, cameras: list[str], route: RouteCoordinate, 
         if k % stride:
             continue
         T = pf.T_world_body
-        if route.arc_length(T[None, :2, 3], [math.atan2(T[1, 0], T[0, 0])])[0] < s0:
+        if route.arc_length(T[None, :2, 3], [float(yaw_of(T[:3, :3]))])[0] < s0:
             continue
         yield pf
         n += 1

@@ -53,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from da4ad.core.so3 import yaw_of
 from da4ad.io.errors import InputError, MapError
 from da4ad.io.records import CameraInfo
 
@@ -402,7 +403,7 @@ class MapDB:
         if not cameras:
             raise InputError(f"{self.path}: add_frame: at least one camera needed")
         x, y, z = (float(v) for v in T[:3, 3])
-        yaw = math.atan2(T[1, 0], T[0, 0])
+        yaw = float(yaw_of(T[:3, :3]))
         cur = self._con.execute(
             "INSERT INTO frames (stamp_ns, x, y, z, yaw, cos_yaw, sin_yaw, pose) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
             (int(stamp_ns), x, y, z, yaw, math.cos(yaw), math.sin(yaw), T.astype("<f8").tobytes()))
