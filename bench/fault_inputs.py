@@ -32,7 +32,7 @@ Outcomes.
   valid, the fault counted where the case names the counter, and for replays the fused
   horizontal RMS within ``RMS_BOUND_M`` of the clean run's and at least ``MIN_COVERAGE`` of the
   window's IMU epochs fused, unless metrics.json counts a fault that explains it.
-- ``interrupted``: exit 130 after SIGINT (or the SIGKILL of a kill case), every file under a
+- ``interrupted``: exit 130 after SIGINT, 143 after SIGTERM (or the SIGKILL of a kill case), every file under a
   final name valid, metrics.json saying what was done; a kill case's next run into the folder
   exits 0 with a valid, complete set and no temporary file left.
 - ``bad_error``: exit 2 but the message is not one line (or one of more than ``MAX_MESSAGE_CHARS``
@@ -95,6 +95,7 @@ MIN_COVERAGE = 0.75  # fused epochs / IMU samples in the replayed window (the cl
 SEED = 18  # every random byte of every faulty input derives from it
 MAX_MESSAGE_CHARS = 1000  # an error line longer than this is not a readable one-line message
 KEPT_MESSAGE_CHARS = 2000  # characters of a message kept in the JSON
+INTERRUPTED_CODES = (130, 143)  # exits after SIGINT, SIGTERM
 
 IMU = "/imu/data"
 IMAGE = "/camera/front/image/compressed"
@@ -111,7 +112,7 @@ DEFINITIONS = {
     "graceful": f"success exit, outputs valid and consistent, the fault counted where the case names a "
                 f"counter; replays: fused horizontal RMS within {RMS_BOUND_M} m of the clean run's and "
                 f">= {MIN_COVERAGE:.0%} of the window's IMU epochs fused, unless a counted fault explains it",
-    "interrupted": "exit 130 after SIGINT (or killed by SIGKILL in a kill case), every file under a final "
+    "interrupted": "exit 130 after SIGINT or 143 after SIGTERM (or killed by SIGKILL in a kill case), every file under a final "
                    "name valid, metrics.json saying what was processed; after a kill the next run into "
                    "the folder completes with a valid set and no temporary file",
     "bad_error": "exit 2 with a message of several lines or of an unreadable length, or not naming what it "
@@ -281,12 +282,13 @@ def write_tiny_log(path: Path, seconds: float = 3.0, seed: int = SEED) -> Path:
 # --------------------------------------------------------------------------- faulty inputs
 
 def rewrite(src: Path, dst: Path, edit: Callable[[str, int, bytes], bytes | None] | None = None,
-            chunk_size: int = 1 << 20, compression: str = "zstd") -> Path:
+            chunk_size: int = 1 << 20, compression: str = "zstd", metadata_last: bool = False) -> Path:
     """Copy a log message by message with the mcap library; ``edit(topic, index, data)`` (index:
     the message's number on its topic) may change a message or drop it (None). Metadata records
     keep their place: those the source has before its first chunk (the writer's datum) come before
     the messages, the rest (the writer's closing ``da4ad.log``) after them, so a cut copy loses
-    what a cut original loses."""
+    what a cut original loses. ``metadata_last``: every metadata record after the messages (as
+    a tool that copies them last lays a file out)."""
     from mcap.reader import make_reader
     from mcap.writer import CompressionType, Writer
 
@@ -298,7 +300,8 @@ def rewrite(src: Path, dst: Path, edit: Callable[[str, int, bytes], bytes | None
         w.start(profile="ros2", library="bench/fault_inputs")
         summary = reader.get_summary()
         first_chunk = min((c.chunk_start_offset for c in summary.chunk_indexes), default=0) if summary else 0
-        head = {m.offset for m in summary.metadata_indexes if m.offset < first_chunk} if summary else set()
+        head = {m.offset for m in summary.metadata_indexes if m.offset < first_chunk} \
+            if summary and not metadata_last else set()
         records = list(zip((m.offset for m in summary.metadata_indexes), reader.iter_metadata())) \
             if summary else []
         for offset, record in records:
@@ -472,7 +475,7 @@ class Run:
     expect: tuple[str, ...] = ("error",)
     needles: tuple[str, ...] = ()  # strings an error line must hold (file, key, topic, offset)
     stage: str | None = None  # hook stages ("processing:300", "plots", ...; "+"-joined)
-    action: str = "int"  # int (SIGINT) | kill (SIGKILL) at the stage
+    action: str = "int"  # int (SIGINT) | term (SIGTERM) | kill (SIGKILL) at the stage
     fsize: int | None = None  # RLIMIT_FSIZE of the child, bytes
     modes_bind: bool = False  # file modes bind the command (as root: without CAP_DAC_OVERRIDE)
     earlier: bool = False  # out starts as a copy of the clean run's folder
@@ -482,15 +485,17 @@ class Run:
     rms: bool = False  # compare fused.tum with the clip's ground truth
     ok_codes: tuple[int, ...] = (0,)  # success exits
     stdout_needles: tuple[str, ...] = ()  # a success must print these
-    sigint_on: str | None = None  # a real SIGINT once this glob exists under out ...
+    sigint_on: str | None = None  # a real SIGINT (or ``sig``) once this glob exists under out ...
     sigint_delay_s: float = 0.0  # ... and this many seconds have passed
+    sig: int = signal.SIGINT  # the signal sigint_on sends (SIGINT or SIGTERM)
+    held: Path | None = None  # a damaged log: coverage counts the IMU samples it still holds
     alongside: list[str] | None = None  # a first run into out; this one starts once it holds the lock
     # (the first pauses after 300 log messages until this one has exited)
     then: list[str] | None = None  # a follow-up run into out (after a kill): must succeed, whole
     check: Callable[[Path], list[str]] | None = None  # extra problems found after the run
     unchanged: tuple[Path, ...] = ()  # files the run must not change
     require: tuple[str, ...] = ()  # files out must hold after a success or an interruption (replays:
-    # REPLAY_CORE, or INTERRUPTED_REPLAY after exit 130)
+    # REPLAY_CORE, or INTERRUPTED_REPLAY after exit 130 / 143)
 
 
 @dataclass(frozen=True)
@@ -523,13 +528,13 @@ class Row:
 
 HOOKS = textwrap.dedent('''
     """Stops a da4ad command at named stages (bench/fault_inputs.py):
-    python hook_run.py STAGES ACTION ARGS... ; STAGES "+"-joined; ACTION int (SIGINT) | kill."""
+    python hook_run.py STAGES ACTION ARGS... ; STAGES "+"-joined; ACTION int (SIGINT) | term | kill."""
     import os, signal, sys
 
     stages, action, argv = sys.argv[1].split("+"), sys.argv[2], sys.argv[3:]
 
     def hit():
-        os.kill(os.getpid(), signal.SIGKILL if action == "kill" else signal.SIGINT)
+        os.kill(os.getpid(), {"kill": signal.SIGKILL, "term": signal.SIGTERM}.get(action, signal.SIGINT))
 
     for stage in stages:
         if stage.startswith(("processing", "hold")):  # after N log messages: the signal, or
@@ -712,7 +717,7 @@ def classify(expect: Sequence[str], rc: int | None, stderr: str, needles: Sequen
     message = lines[0] if len(lines) == 1 else " / ".join(lines[:3])
     if kill and rc == -signal.SIGKILL:
         return ("interrupted" if not problems else "silent_wrong"), message
-    if rc == 130:
+    if rc in INTERRUPTED_CODES:
         return ("interrupted" if not problems else "silent_wrong"), message
     if rc == 2:
         if len(lines) != 1:
@@ -924,6 +929,13 @@ def counted_faults(m: dict[str, Any], clean: dict[str, Any] | None) -> dict[str,
     return out
 
 
+def held_imu(log: Path) -> int:
+    """IMU samples a damaged log still holds (what da4ad's recover reader salvages)."""
+    from da4ad.io.reader import LogReader
+
+    return sum(1 for _ in LogReader(log, recover=True).messages([IMU]))
+
+
 def window_imu(clip: Clip, start_s: float | None, end_s: float | None) -> int:
     t0 = int(clip.imu_ns[0])
     lo = t0 + int((start_s or 0.0) * 1e9)
@@ -965,7 +977,7 @@ def run_case(case: Case, world: World, work: Path, timeout_s: float) -> Row:
             if list(run.out.glob(run.sigint_on)):
                 time.sleep(run.sigint_delay_s)
                 if launch.proc.poll() is None:
-                    os.kill(launch.proc.pid, signal.SIGINT)
+                    os.kill(launch.proc.pid, run.sig)
                 break
             time.sleep(0.02)
     proc = launch.wait(timeout_s)
@@ -999,7 +1011,7 @@ def run_case(case: Case, world: World, work: Path, timeout_s: float) -> Row:
                 if not ins.metrics.get("faults", {}).get(key):
                     problems.append(f"fault not counted: metrics.json faults.{key} = "
                                     f"{ins.metrics.get('faults', {}).get(key)!r}")
-            if run.rms and (run.out / "fused.tum").exists() and proc.rc in (*run.ok_codes, 130):
+            if run.rms and (run.out / "fused.tum").exists() and proc.rc in (*run.ok_codes, *INTERRUPTED_CODES):
                 rms, _ = world.clip.truth.horizontal_rms(run.out / "fused.tum")
                 clean_rms = world.clean.rms_m
                 if proc.rc in run.ok_codes and not ins.metrics.get("interrupted"):
@@ -1008,18 +1020,20 @@ def run_case(case: Case, world: World, work: Path, timeout_s: float) -> Row:
                             f"fused RMS {rms:.3f} m vs the clean run's {clean_rms:.3f} m"
                             + ("" if faults else " with no fault counted"))
                     need = window_imu(world.clip, *run.window)
+                    if run.held is not None:  # what a damaged log still holds is what can be fused
+                        need = min(need, held_imu(run.held))
                     if epochs is not None and epochs < MIN_COVERAGE * need:
                         (notes if faults else problems).append(
                             f"{epochs} fused epochs of {need} IMU samples in the window"
                             + ("" if faults else ", no fault counted"))
         required = run.require
         if not required and run.argv[:1] == ["replay"]:  # every replay: its files, whole or interrupted
-            required = INTERRUPTED_REPLAY if proc.rc == 130 else REPLAY_CORE
-        if proc.rc in (*run.ok_codes, 130) and ins.exists:
+            required = INTERRUPTED_REPLAY if proc.rc in INTERRUPTED_CODES else REPLAY_CORE
+        if proc.rc in (*run.ok_codes, *INTERRUPTED_CODES) and ins.exists:
             missing = [n for n in required if n not in ins.files]
             if missing:
                 problems.append(f"missing after the run: {', '.join(missing)}")
-        if proc.rc == 130 and ins.metrics is not None and ins.metrics.get("complete"):
+        if proc.rc in INTERRUPTED_CODES and ins.metrics is not None and ins.metrics.get("complete"):
             clean = world._cache.get("clean")
             if clean is not None and run.window == (None, None) and (epochs or 0) < clean.epochs:
                 problems.append(f"metrics.json says complete with {epochs} of the clean run's {clean.epochs} "
@@ -1059,9 +1073,9 @@ def command_text(run: Run, work: Path) -> str:
     text = " ".join(shlex.quote(w) for w in words).replace(str(work) + "/", "")
     extras = []
     if run.stage:
-        extras.append(f"{'SIGKILL' if run.action == 'kill' else 'SIGINT'} at {run.stage}")
+        extras.append(f"{ {'kill': 'SIGKILL', 'term': 'SIGTERM'}.get(run.action, 'SIGINT')} at {run.stage}")
     if run.sigint_on:
-        extras.append(f"SIGINT {run.sigint_delay_s:g} s after {run.sigint_on} appears")
+        extras.append(f"{signal.Signals(run.sig).name} {run.sigint_delay_s:g} s after {run.sigint_on} appears")
     if run.fsize:
         extras.append(f"RLIMIT_FSIZE {run.fsize} B")
     if run.modes_bind:
@@ -1140,6 +1154,36 @@ def _(w: World, d: Path) -> Run:
 def _(w: World, d: Path) -> Run:
     return Run(rp(w, d), d / "out", ("interrupted", "graceful"), sigint_on=".fused.mcap.*.partial",
                sigint_delay_s=1.0, rms=True)
+
+
+def says_sigterm(out: Path) -> Callable[[Path], list[str]]:
+    """Problems of a SIGTERM case: the message and the incomplete files must name SIGTERM."""
+    def check(case_dir: Path) -> list[str]:
+        problems = []
+        err = (case_dir / "run.stderr").read_text() if (case_dir / "run.stderr").exists() else ""
+        if "interrupted (SIGTERM)" not in err:
+            problems.append("stderr does not say interrupted (SIGTERM)")
+        try:
+            m = json.loads((out / "metrics.json").read_text())
+        except (OSError, ValueError):
+            m = None  # missing or unreadable: the output checks say so
+        if isinstance(m, dict) and m.get("interrupted") and "SIGTERM" not in str(m.get("reason")):
+            problems.append(f"metrics.json reason {m.get('reason')!r} does not name SIGTERM")
+        return problems
+    return check
+
+
+@add("outputs: SIGTERM while processing (a real signal)", "outputs", "clean")
+def _(w: World, d: Path) -> Run:
+    return Run(rp(w, d), d / "out", ("interrupted", "graceful"), sigint_on=".fused.mcap.*.partial",
+               sigint_delay_s=1.0, sig=signal.SIGTERM, rms=True, check=says_sigterm(d / "out"))
+
+
+for _stage in ("processing:300", "plots", "commit"):
+    @add(f"outputs: SIGTERM at {_stage}, over an earlier run", "outputs", "clean")
+    def _(w: World, d: Path, stage: str = _stage) -> Run:
+        return Run(rp(w, d), d / "out", ("interrupted",), stage=stage, action="term", earlier=True,
+                   check=says_sigterm(d / "out"))
 
 
 for _stage in ("processing:300", "closing", "plots", "report", "commit", "processing:300+plots"):
@@ -1293,14 +1337,14 @@ def _(w: World, d: Path) -> Run:
 def _(w: World, d: Path) -> Run:
     off, n = _mid(w.clip.chunked)
     bad = damaged(w.clip.chunked, d / "zeroed.mcap", zero(off, off + n))
-    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), must_count=("log_damage",), rms=True)
+    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), must_count=("log_damage",), rms=True, held=bad)
 
 
 @add("log: zeroed chunk of the simulator's own log (2 chunks), replay --recover", "log", "clean")
 def _(w: World, d: Path) -> Run:
     off, n = chunks(w.clip.online)[-1]
     bad = damaged(w.clip.online, d / "zeroed.mcap", zero(off, off + n))
-    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), must_count=("log_damage",), rms=True)
+    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), must_count=("log_damage",), rms=True, held=bad)
 
 
 @add("log: two zeroed chunks, replay --recover", "log", "clean")
@@ -1308,7 +1352,7 @@ def _(w: World, d: Path) -> Run:
     rows = chunks(w.clip.chunked)
     (a, na), (b, nb) = rows[3], rows[-4]
     bad = damaged(w.clip.chunked, d / "zeroed2.mcap", lambda x: (zero(a, a + na)(x), zero(b, b + nb)(x)) and None)
-    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), must_count=("log_damage",), rms=True)
+    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), must_count=("log_damage",), rms=True, held=bad)
 
 
 @add("log: first chunk zeroed, replay --recover", "log", "clean")
@@ -1316,14 +1360,14 @@ def _(w: World, d: Path) -> Run:
     off, n = chunks(w.clip.chunked)[0]
     bad = damaged(w.clip.chunked, d / "zeroed_first.mcap", zero(off, off + n))
     return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful", "error"), must_count=("log_damage",),
-               needles=(str(bad),), rms=True)
+               needles=(str(bad),), rms=True, held=bad)
 
 
 @add("log: last chunk zeroed, replay --recover", "log", "clean")
 def _(w: World, d: Path) -> Run:
     off, n = chunks(w.clip.chunked)[-1]
     bad = damaged(w.clip.chunked, d / "zeroed_last.mcap", zero(off, off + n))
-    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), must_count=("log_damage",), rms=True)
+    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), must_count=("log_damage",), rms=True, held=bad)
 
 
 @add("log: byte flips in a chunk, replay", "log")
@@ -1337,7 +1381,7 @@ def _(w: World, d: Path) -> Run:
 def _(w: World, d: Path) -> Run:
     off, n = _mid(w.clip.chunked)
     bad = damaged(w.clip.chunked, d / "flipped.mcap", flips(range(off + n // 2, off + n // 2 + 40, 8)))
-    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), must_count=("log_damage",), rms=True)
+    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), must_count=("log_damage",), rms=True, held=bad)
 
 
 @add("log: one bit flipped in an uncompressed chunk, replay", "log")
@@ -1353,7 +1397,7 @@ def _(w: World, d: Path) -> Run:
     plain = rewrite(w.clip.online, d / "plain.mcap", chunk_size=64_000, compression="none")
     off, n = _mid(plain)
     bad = damaged(plain, d / "bit.mcap", flips([off + n // 2], mask=0x01))
-    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), must_count=("log_damage",), rms=True)
+    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), must_count=("log_damage",), rms=True, held=bad)
 
 
 for _frac in (0.1, 0.5, 0.9, 0.99):
@@ -1368,14 +1412,23 @@ for _frac in (0.1, 0.5, 0.9, 0.99):
         src = w.clip.chunked
         bad = damaged(src, d / "cut.mcap", cut(int(src.stat().st_size * frac)))
         return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful", "error"), needles=(str(bad),),
-                   must_count=("log_damage",) if frac < 0.95 else (), rms=True)
+                   must_count=("log_damage",) if frac < 0.95 else (), rms=True, held=bad)
+
+
+@add("log: truncated at 50%, its metadata (datum) written after the messages, replay --recover", "log", "clean")
+def _(w: World, d: Path) -> Run:
+    last = rewrite(w.clip.online, d / "metadata_last.mcap", chunk_size=64_000, metadata_last=True)
+    bad = damaged(last, d / "cut.mcap", cut(int(last.stat().st_size * 0.5)))
+    # the datum is lost with the file's end: GNSS fixes have no ENU position (counted), nothing is fused
+    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful", "error"), needles=(str(bad),),
+               must_count=("log_damage",), rms=True, held=bad)
 
 
 @add("log: summary section cut off, replay --recover", "log", "clean")
 def _(w: World, d: Path) -> Run:
     src = w.clip.chunked
     bad = damaged(src, d / "nosummary.mcap", cut(summary_start(src)))
-    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), rms=True)
+    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), rms=True, held=bad)
 
 
 @add("log: summary section zeroed, replay", "log", "clean")
@@ -1391,7 +1444,7 @@ def _(w: World, d: Path) -> Run:
 def _(w: World, d: Path) -> Run:
     off, _n = _mid(w.clip.chunked)
     bad = damaged(w.clip.chunked, d / "garbage_inside.mcap", insert(off, random_bytes(1000, SEED)))
-    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), rms=True)
+    return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), rms=True, held=bad)
 
 
 @add("log: 1 kB of garbage between two chunks, replay", "log")
@@ -1986,6 +2039,97 @@ def _(w: World, d: Path) -> Run:
     bad = rewrite(w.clip.online, d / "info640.mcap", edit)
     return Run(rp(w, d, log=bad), d / "out", ("graceful", "error"), needles=(str(bad), INFO),
                must_count=("image_mismatches",), rms=True, no_out=True)
+
+
+# ---- foreign logs through a sensor profile: what a profile names must be there, one line naming it
+
+PROFILE = ROOT / "configs" / "profiles" / "sim.yaml"
+
+
+def edited_profile(d: Path, *pairs: tuple[str, str]) -> Path:
+    """The packaged sensor profile with each (old, new) text replaced once."""
+    text = PROFILE.read_text()
+    for old, new in pairs:
+        assert text.count(old) == 1, old
+        text = text.replace(old, new)
+    return write(d / "profile.yaml", text)
+
+
+def raw_image_log(src: Path, dst: Path, encoding: str) -> Path:
+    """A copy of ``src`` with its front camera as sensor_msgs/msg/Image on /camera/front/image
+    (the JPEG decoded to BGR, 3 bytes a pixel) whose encoding field says ``encoding``."""
+    import cv2
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    Image = store.types["sensor_msgs/msg/Image"]
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        w = Writer(g)
+        w.start(profile="ros2", library="bench/fault_inputs")
+        for record in reader.iter_metadata():
+            w.add_metadata(record.name, record.metadata)
+        channels: dict[int, int] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=True):
+            data = message.data
+            if channel.topic == IMAGE:
+                jpeg = store.deserialize_cdr(data, "sensor_msgs/msg/CompressedImage")
+                bgr = cv2.imdecode(np.frombuffer(bytes(jpeg.data), np.uint8), cv2.IMREAD_COLOR)
+                h, wd = bgr.shape[:2]
+                data = bytes(store.serialize_cdr(Image(header=jpeg.header, height=h, width=wd, encoding=encoding,
+                                                       is_bigendian=0, step=wd * 3,
+                                                       data=bgr.reshape(-1)), "sensor_msgs/msg/Image"))
+            if channel.id not in channels:
+                if channel.topic == IMAGE:
+                    text, _ = store.generate_msgdef("sensor_msgs/msg/Image")
+                    sid = w.register_schema("sensor_msgs/msg/Image", "ros2msg", text.encode())
+                    channels[channel.id] = w.register_channel("/camera/front/image", "cdr", sid)
+                else:
+                    sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                    channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
+            w.add_message(channels[channel.id], message.log_time, data, message.publish_time)
+        w.finish()
+    return dst
+
+
+@add("profile: a required IMU topic the log lacks, replay --profile", "profile")
+def _(w: World, d: Path) -> Run:
+    prof = edited_profile(d, ("topic: /imu/data", "topic: /imu/missing"))
+    return Run(rp(w, d, "--profile", str(prof)), d / "out", ("error",), needles=(str(w.clip.online), "/imu/missing"),
+               no_out=True)
+
+
+@add("profile: a camera frame missing from the tf tree, replay --profile", "profile")
+def _(w: World, d: Path) -> Run:
+    prof = edited_profile(d, ("frame_id: camera_{camera}  #", "frame_id: camera_{camera}_x  #"))
+    return Run(rp(w, d, "--profile", str(prof)), d / "out", ("error",), needles=(str(w.clip.online), "camera_front_x"),
+               no_out=True)
+
+
+@add("profile: CameraInfo plumb_bob with 3 distortion coefficients, replay", "profile")
+def _(w: World, d: Path) -> Run:
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+
+    def edit(t: str, k: int, x: bytes) -> bytes:
+        if t != INFO:
+            return x
+        msg = store.deserialize_cdr(x, "sensor_msgs/msg/CameraInfo")
+        msg.distortion_model, msg.d = "plumb_bob", np.zeros(3)
+        return bytes(store.serialize_cdr(msg, "sensor_msgs/msg/CameraInfo"))
+    bad = rewrite(w.clip.online, d / "d3.mcap", edit)
+    return Run(rp(w, d, log=bad), d / "out", ("error",), needles=(str(bad), INFO), no_out=True)
+
+
+@add("profile: sensor_msgs/Image of an unsupported encoding (nv21), replay --profile", "profile")
+def _(w: World, d: Path) -> Run:
+    bad = raw_image_log(w.clip.online, d / "nv21.mcap", "nv21")
+    prof = edited_profile(d, ("image_topic: /camera/{camera}/image/compressed", "image_topic: /camera/{camera}/image"))
+    return Run(rp(w, d, "--profile", str(prof), log=bad), d / "out", ("error", "graceful"),
+               needles=(str(bad), "nv21"), must_count=("undecodable_images",), rms=True, no_out=True)
 
 
 # ---- weights
