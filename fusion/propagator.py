@@ -507,8 +507,10 @@ def _kernel(backend: str) -> Callable[..., None] | None:
     return kernel
 
 
-def _propagate_loops(x0, P0, t0, stamps, gyro, accel, scales, coef, inv_tau,
-                     node, R, covs, R_end):
+def _propagate_loops(x0: np.ndarray, P0: np.ndarray, t0: int, stamps: np.ndarray,
+                     gyro: np.ndarray, accel: np.ndarray, scales: np.ndarray, coef: np.ndarray,
+                     inv_tau: np.ndarray, node: np.ndarray, R: np.ndarray, covs: np.ndarray,
+                     R_end: np.ndarray) -> None:
     """The whole block in plain loops (compiled by numba when installed; also runs as plain
     Python): from the packed nominal x0 (layout NOM_*) and P0 at t0 (int ns) through readings
     at stamps (N,) int ns, the nominal integration into node (N+1, 7) and R (N+1, 3, 3), the
