@@ -8,12 +8,20 @@ on a GPU: one camera and a three-camera rig, 64 map keypoints per camera and sca
 With a map and a log the localizer runs on the log's first frames at ground-truth priors
 perturbed by 0.5 m / 0.5 deg; without them on a synthetic map frame (random 3-D keypoints and a
 textured image: the same tensor sizes, so the same time). Prints median / p95 ms per stage.
+``--record``: also writes the median total per camera epoch of the packaged localizer's setting
+(CPU, its thread count and LFE precision) for one camera and the rig into the weights' JSON as
+``latency`` (``total_ms`` per camera count, with the machine, date and command): the figure a
+replay's ``latency.mode: fixed`` takes (da4ad/pipeline.py, docs/latency.md).
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import math
+import os
+import platform
+import sys
 import tempfile
 from pathlib import Path
 
@@ -27,8 +35,8 @@ from da4ad.visual_meas.dataset import offset_transform
 from da4ad.visual_meas.localizer import Localizer, LocalizerConfig
 from da4ad.visual_meas.mapdb import MapDB, MapKeypoints
 from da4ad.visual_meas.matching import WFM
-from da4ad.visual_meas.model import LFE, native_bf16
-from da4ad.visual_meas.network import default_weights_path, save_network
+from da4ad.visual_meas.model import LFE, native_bf16, resolve_precision
+from da4ad.visual_meas.network import default_weights_path, read_sidecar, save_network, write_sidecar
 
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 RIG = {"front": 0.0, "front_left": 60.0, "front_right": -60.0}
@@ -102,7 +110,12 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--system-malloc", action="store_true",
                     help="leave glibc's malloc thresholds alone (the CLI raises them: da4ad/runtime.py)")
+    ap.add_argument("--record", action="store_true",
+                    help="write the packaged localizer setting's median total per camera epoch into the "
+                         "weights' JSON (latency.total_ms), the figure replay's latency mode fixed takes")
     args = ap.parse_args()
+    if args.record and not args.weights:
+        raise SystemExit("--record needs --weights (name the weights whose JSON takes the figure)")
     if not args.system_malloc:
         retain_freed_memory()
     tmp = Path(tempfile.mkdtemp())
@@ -114,6 +127,10 @@ def main() -> None:
     # float32 on 1 and 2 threads, bfloat16 beside it where the CPU has it natively, then a GPU
     precisions = ["float32"] + (["bfloat16"] if native_bf16() else [])
     runs = [("cpu", t, p) for t in (1, 2) for p in precisions]
+    packaged = LocalizerConfig()  # the setting a replay runs with: its figure is the one recorded
+    recorded_run = ("cpu", packaged.num_threads, resolve_precision(packaged.lfe_precision, torch.device("cpu"),
+                                                                   "lfe_precision"))
+    recorded: dict[str, float] = {}
     if torch.cuda.is_available():
         runs += [("cuda", 1, p) for p in ("float32", "bfloat16") if p == "float32" or torch.cuda.is_bf16_supported()]
     for rig in (["front"], list(RIG)):
@@ -136,6 +153,17 @@ def main() -> None:
             where = f"{threads} thread{'s' * (threads > 1)}" if dev == "cpu" else "GPU"
             print(f"{len(rig)} camera(s) on {dev} ({where}, LFE {precision}): {cells}  ms median/p95",
                   flush=True)
+            if (dev, threads, precision) == recorded_run and "total_ms" in res:
+                recorded[str(len(rig))] = round(res["total_ms"][0], 2)
+    if args.record:
+        info = read_sidecar(weights)
+        info["latency"] = {"total_ms": recorded, "device": "cpu", "num_threads": recorded_run[1],
+                           "lfe_precision": recorded_run[2], "frames": args.frames,
+                           "source": "log" if args.map and args.log else "synthetic",
+                           "machine": f"{platform.node()} ({os.cpu_count()} CPUs, {platform.processor() or platform.machine()})",
+                           "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                           "command": " ".join(["python", *sys.argv])}
+        print(f"latency.total_ms {recorded} -> {write_sidecar(weights, info)}")
 
 
 if __name__ == "__main__":

@@ -176,7 +176,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                             ("--config", "--work-dir", "--iterations", "--device"))
     configure_process(conf.num_threads)  # the stage's torch CPU threads
     out = train(conf, Path(args.data_dir[0]), Path(args.out), args.work_dir, args.resume,
-                command=command, progress=not args.quiet, extra_data=[Path(d) for d in args.data_dir[1:]])
+                command=command, progress=not args.quiet, extra_data=[Path(d) for d in args.data_dir[1:]],
+                **_profile_kw(args))
     print(f"weights: {out} (+ {out.with_suffix('.json').name})")
     return 0
 
@@ -194,7 +195,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                             ("--calibration-data", "--weights", "--out", "--config", "--work-dir", "--device"))
     configure_process(conf.num_threads)  # the stage's torch CPU threads
     out = recalibrate(conf, Path(args.data_dir), weights, args.out, args.work_dir, command=command,
-                      progress=not args.quiet)
+                      progress=not args.quiet, **_profile_kw(args))
     cal = read_sidecar(out)["calibration"]
     print(f"calibration of {out}: {cal['method']} on {cal['samples']} {cal['segment']} frames "
           f"(route {cal['segment_m'][0]:.0f}-{cal['segment_m'][1]:.0f} m), base factor {cal['factor']:.3g}; "
@@ -245,7 +246,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         table2=False if args.no_table2 else None, methods=args.methods,
         prior={"mode": args.prior} if args.prior else None))
     path = evaluate(conf, Path(args.data_dir), Path(args.map), Path(args.out), args.weights, args.map_fps,
-                    progress=not args.quiet, route_log=args.route_log, **_topics_kw(args))
+                    progress=not args.quiet, route_log=args.route_log, **_profile_kw(args))
     print(f"tables: {path} and {path.with_suffix('.md')}")
     return 0
 
@@ -271,11 +272,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from da4ad.tune import main as tune
 
     cfg = load_replay_config(args.config, _given(fusion=args.base or None))
-    if getattr(args, "profile_obj", None) is not None:  # the logs' topics as the replay config's
-        cfg = cfg.model_copy(update={"topics": args.profile_obj.topic_config()})
     out, report = tune([Path(p) for p in args.logs], Path(args.map), Path(args.out), cfg, args.weights,
                        args.start_s, args.end_s, args.keep_imu, args.error_state,
-                       no_truth=args.no_truth, check=[Path(p) for p in args.check or []], seed=args.seed)
+                       no_truth=args.no_truth, check=[Path(p) for p in args.check or []], seed=args.seed,
+                       **_profile_kw(args))
     print(report.text())
     print(f"tuned config: {out}")
     return 0
@@ -344,13 +344,6 @@ def _profile_kw(args: argparse.Namespace) -> dict:
     return {} if profile is None else {"profile": profile}
 
 
-def _topics_kw(args: argparse.Namespace) -> dict:
-    """``{"topics": TopicConfig}`` of --profile for the stage readers that take topic names,
-    else {} (their default: the simulator's names)."""
-    profile = getattr(args, "profile_obj", None)
-    return {} if profile is None else {"topics": profile.topic_config()}
-
-
 def load_checked_profile(args: argparse.Namespace) -> None:
     """Load --profile (a ConfigError naming the file and the key) and check it against every log
     the command reads (an InputError naming the log, the profile key and the topic) into
@@ -417,7 +410,7 @@ def cmd_visualize(args: argparse.Namespace) -> int:
     from da4ad.visual_meas.visualize import main as visualize
 
     paths = visualize(Path(args.log), Path(args.map), Path(args.out), args.frames, args.camera, args.weights,
-                      args.config, stamps=args.stamps, map_log=args.map_log, seed=args.seed, **_topics_kw(args))
+                      args.config, stamps=args.stamps, map_log=args.map_log, seed=args.seed, **_profile_kw(args))
     print(f"{len(paths)} figures in {Path(args.out)}: " + ", ".join(p.name for p in paths))
     return 0
 

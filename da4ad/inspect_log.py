@@ -266,7 +266,7 @@ def _cameras(ins: LogInspection, comments: dict[str, str], notes: list[str]) -> 
             notes.append(f"camera {name}: frame {frame} is not in the tf trees: give cameras.{i}.extrinsics")
         comments[f"cameras.{i}.frame_id"] = "the images' header frame_id" + (
             "" if frame in ins.frames() else " (not in tf!)")
-        comments[f"cameras.{i}.latency_s"] = "unknown from the log: null = the replay config's"
+        comments[f"cameras.{i}.latency_s"] = "unknown from the log: null = none (the stamps taken as exposure times)"
         cams.append({"name": name, "image_topic": img.topic, "camera_info_topic": info.topic,
                      "frame_id": frame, "intrinsics": None, "extrinsics": None, "latency_s": None})
     for info in infos:
@@ -352,7 +352,7 @@ def guess_profile(ins: LogInspection) -> Guess:
     antenna = gnss.frame_id() if gnss is not None else None
     data["gnss"] = {"topic": gnss.topic if gnss else None, "required": gnss is not None,
                     "antenna_frame": antenna if antenna in frames else None, "lever_arm_m": None,
-                    "unknown_covariance_sigma_m": 5.0, "noise": None}
+                    "unknown_covariance_sigma_m": None, "noise": None}
     if gnss is not None:
         cov = gnss.details.get("covariance_type", Counter())
         status = gnss.details.get("status", Counter())
@@ -362,7 +362,9 @@ def guess_profile(ins: LogInspection) -> Guess:
                                    f"the fixes' frame {antenna or '(empty)'} is not in tf: lever arm from "
                                    "lever_arm_m or the fusion config")
         if "0" in cov:
-            c["gnss.unknown_covariance_sigma_m"] = "fixes here have covariance type 0 (unknown): this std is used"
+            c["gnss.unknown_covariance_sigma_m"] = ("fixes here have covariance type 0 (unknown): null takes the "
+                                                    "fusion config's gnss.unknown_covariance_sigma; set [e, n, u] m "
+                                                    "for this receiver")
     else:
         c["gnss.topic"] = "no sensor_msgs/msg/NavSatFix topic in the log"
 

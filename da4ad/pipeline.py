@@ -9,7 +9,8 @@ in; fused states and DA4AD measurements out.
 
 Each camera epoch: the estimator's predicted pose at the frame time is DA4AD's prior; the
 measurement is handed to the estimator only once the IMU stream has passed frame time plus its
-processing latency (measured, or fixed by config), as it would on a car, and the estimator applies
+processing latency (fixed by default: the weights' measured figure or the config's; measured
+per frame as an option), as it would on a car, and the estimator applies
 it at the frame time (rewinding its history). Before the estimator is initialized the prior is
 bootstrapped from the newest GNSS fix (x, y) and the nearest map frame (heading, height, roll,
 pitch): a car on a mapped road points along it. No global state; logging through ``logging``.
@@ -41,16 +42,59 @@ from da4ad.io.rectify import Rectifier
 from da4ad.io.topics import TopicConfig
 from da4ad.runtime import configure_process
 from da4ad.visual_meas.baseline import SiftBaseline
-from da4ad.visual_meas.frames import check_log_cameras, network_rectifier, same_calibration
+from da4ad.visual_meas.frames import (ImageCheck, check_log_cameras, mismatch_reason, network_rectifier,
+                                      same_calibration)
 from da4ad.visual_meas.localizer import Localizer, LocalizerConfig, load_localizer_config
 
 log = logging.getLogger(__name__)
 
 
+DEFAULT_LATENCY_MS = 50.0  # ms, mode fixed when neither the config nor the weights give a figure
+WEIGHTS_LATENCY_KEY = "latency"  # the weights' JSON: {"total_ms": {"<cameras>": ms per camera epoch}, ...}
+
+
 class LatencyConfig(StrictModel):
-    mode: Literal["measured", "fixed", "none"] = "measured"  # how long DA4AD takes on the car
-    fixed_ms: float = Field(50.0, ge=0.0)  # ms, with mode: fixed
-    scale: float = Field(1.0, gt=0.0)  # measured latency times this (e.g. a slower target CPU)
+    """How long a DA4AD result takes to arrive after its frame (docs/latency.md)."""
+
+    # fixed: every result fixed_ms after its frame (the replay depends only on its inputs);
+    # measured: after the time DA4AD took on this machine, times scale (depends on the machine's
+    # speed at that moment); none: as soon as the frame is read
+    mode: Literal["fixed", "measured", "none"] = "fixed"
+    # ms, with mode fixed; None: the weights' measured figure for the replay's number of cameras
+    # (their JSON's latency.total_ms, times scale), else DEFAULT_LATENCY_MS
+    fixed_ms: float | None = Field(None, ge=0.0, allow_inf_nan=False)
+    scale: float = Field(1.0, gt=0.0)  # a measured latency times this (e.g. a slower target CPU: > 1)
+
+
+def weights_latency_ms(weights_info: Mapping[str, object], cameras: int, source: str = "weights"
+                       ) -> float | None:
+    """The per-frame DA4AD time (ms) the weights' JSON records for ``cameras`` cameras
+    (``latency.total_ms["<cameras>"]``), None when it records none. InputError naming the file
+    (``source``) and the key for a malformed entry."""
+    entry = weights_info.get(WEIGHTS_LATENCY_KEY)
+    if entry is None:
+        return None
+    key = f"{WEIGHTS_LATENCY_KEY}.total_ms"
+    table = entry.get("total_ms") if isinstance(entry, dict) else None
+    if not isinstance(table, dict):
+        raise InputError(f"{source}: {key} must be a mapping of camera count -> ms, got {table!r}")
+    value = table.get(str(cameras))
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+        raise InputError(f"{source}: {key}.{cameras} must be a finite number of ms >= 0, got {value!r}")
+    return float(value)
+
+
+def fixed_latency_ms(config: LatencyConfig, weights_info: Mapping[str, object], cameras: int,
+                     source: str = "weights") -> tuple[float, str]:
+    """(ms, where it came from: "config", "weights" or "default") of mode fixed."""
+    if config.fixed_ms is not None:
+        return float(config.fixed_ms), "config"
+    measured = weights_latency_ms(weights_info, cameras, source)
+    if measured is not None:
+        return measured * config.scale, "weights"
+    return DEFAULT_LATENCY_MS, "default"
 
 
 class OutputConfig(StrictModel):
@@ -62,12 +106,14 @@ class OutputConfig(StrictModel):
 
 
 class ReplayConfig(StrictModel):
-    """configs/replay/default.yaml documents every key."""
+    """``da4ad replay`` settings: the defaults (configs/replay/default.yaml holds deviations)."""
 
     fusion: str = "default"  # a preset in configs/fusion/ or a YAML path
     localizer: str = "localizer"  # a preset in configs/visual_meas/ or a YAML path
-    estimator: Literal["eskf", "smoother"] | None = None  # overrides fusion's estimator
-    cameras: list[str] = ["front"]
+    # eskf | smoother: overrides the fusion preset's choice; None keeps it (the smoother needs a
+    # preset without visual.error_state: fusion default becomes smoother)
+    estimator: Literal["eskf", "smoother"] | None = None
+    cameras: list[str] = ["front"]  # camera names in the log (a rig: [front, front_left, front_right])
     gnss: bool = True  # feed GNSS fixes to the estimator (and the bootstrap prior)
     gnss_init_after_s: float = Field(5.0, ge=0.0)  # s: GNSS may start the filter only this long after
     # the first fix; before that DA4AD (bootstrapped from GNSS + map heading) starts it with a yaw
@@ -75,7 +121,7 @@ class ReplayConfig(StrictModel):
     bootstrap_max_distance_m: float = Field(15.0, gt=0.0)  # m, map frame near the first GNSS fix
     latency: LatencyConfig = LatencyConfig()
     max_camera_gap_factor: float = Field(1.5, gt=1.0)  # a frame gap over this x period = missing frames
-    topics: TopicConfig = TopicConfig()
+    topics: TopicConfig = TopicConfig()  # as `da4ad simulate` writes them (a sensor profile: any log's)
     outputs: OutputConfig = OutputConfig()
 
 
@@ -118,7 +164,10 @@ def preset_path(kind: str, name_or_path: str) -> Path:
 
 
 def load_replay_config(path: str | Path | None = None, overrides: dict | None = None) -> ReplayConfig:
-    return load_config(ReplayConfig, path or packaged_config("replay/default.yaml"), overrides)
+    """The packaged configs/replay/default.yaml (the model's defaults and its deviations) or a user
+    file, with ``overrides`` on top."""
+    return load_config(ReplayConfig, path or packaged_config("replay/default.yaml"), overrides,
+                       allow_empty=True)
 
 
 MAPLESS_FUSION = "gnss_imu"  # the fusion preset of a replay without a map (GNSS + IMU)
@@ -257,7 +306,8 @@ class Pipeline:
         self._last_frame_ns: int | None = None
         self._period_ns: int | None = None
         self._newest_imu_ns: int | None = None
-        self._streams: dict[str, tuple[str, bool]] = {}  # camera -> (encoding, grey) of its first usable image
+        self._check = ImageCheck()  # the frames' size, encoding and colour against their camera
+        self.latency_ms, self.latency_source = self._latency()  # mode fixed: its delay (ms)
         self._rectifiers: dict[str, Rectifier] = {}  # camera -> its rectifier into the network's view
 
     @classmethod
@@ -331,14 +381,13 @@ class Pipeline:
         self._count_gaps(stamp)
         self.counters.missing_camera_frames += missing
         problems = [(f, self._image_mismatch(f)) for f in frames]
-        bad = [f"{f.camera}: {why}" for f, why in problems if why]
+        bad = {f.camera: why for f, why in problems if why}
         self.counters.image_mismatches += len(bad)
         frames = [self._rectified(f) for f, why in problems if not why]
         prior, why = self._prior(stamp)
         if not frames:
-            meas = VisualMeasurement.unavailable(
-                stamp, _prior3(prior), "image does not match its camera (" + "; ".join(bad) + ")",
-                tuple(f.camera for f, _ in problems))
+            meas = VisualMeasurement.unavailable(stamp, _prior3(prior), mismatch_reason(bad),
+                                                 tuple(f.camera for f, _ in problems))
         elif prior is None:
             meas = VisualMeasurement.unavailable(stamp, np.zeros(3), why, tuple(f.camera for f in frames))
         else:
@@ -369,6 +418,16 @@ class Pipeline:
             self.localizer.close()
 
     # ---- internals ------------------------------------------------------------------------------
+    def _latency(self) -> tuple[float | None, str]:
+        """(ms, source) of mode fixed (:func:`fixed_latency_ms`); (None, mode) otherwise."""
+        lat = self.config.latency
+        if lat.mode != "fixed":
+            return None, lat.mode
+        info = self.localizer.weights_info if self.localizer is not None else {}
+        ms, source = fixed_latency_ms(lat, info, len(self.config.cameras))
+        log.info("DA4AD latency: fixed %.1f ms (%s)", ms, source)
+        return ms, source
+
     def _rectified(self, frame: CameraFrame) -> CameraFrame:
         """The frame (checked against its raw CameraInfo) rectified into the network's view, the
         virtual pinhole's CameraInfo in place of the raw one (remap tables built once per camera
@@ -384,27 +443,9 @@ class Pipeline:
         return out
 
     def _image_mismatch(self, frame: CameraFrame) -> str:
-        """"" when the frame may be used with its raw CameraInfo (before rectification), else why
-        not: its size is not the camera_info's (intrinsics for another resolution), or its
-        encoding or colour differs from the first usable image of its camera (a grey or
-        re-encoded frame in a colour stream). Every encoding the readers decode (CompressedImage
-        jpeg / png, Image rgb8 / bgr8 / rgba8 / bgra8 / mono8 / mono16 / Bayer) arrives as 8-bit
-        RGB; a mono stream is grey from its first frame on."""
-        info = frame.info
-        if info is None:
-            return "no camera_info for this camera"
-        img = np.asarray(frame.image)
-        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-            return f"image is not 8-bit RGB ({img.shape} {img.dtype})"
-        if img.shape[:2] != (int(info.height), int(info.width)):
-            return f"image {img.shape[1]}x{img.shape[0]}, camera_info {info.width}x{info.height}"
-        grey = bool(np.array_equal(img[..., 0], img[..., 1]) and np.array_equal(img[..., 1], img[..., 2]))
-        first = self._streams.setdefault(frame.camera, (frame.encoding, grey))
-        if frame.encoding and first[0] and frame.encoding != first[0]:
-            return f"encoding {frame.encoding!r}, the camera's stream is {first[0]!r}"
-        if grey and not first[1]:
-            return "grey image, the camera's stream is colour"
-        return ""
+        """"" when the frame may be used with its raw CameraInfo, else why not
+        (:class:`~da4ad.visual_meas.frames.ImageCheck`, the check ``da4ad localize`` makes too)."""
+        return self._check(frame)
 
     def _count_gaps(self, stamp: int) -> None:
         """Missing frames: gaps over max_camera_gap_factor x the camera period (the smallest
@@ -451,7 +492,7 @@ class Pipeline:
         if lat.mode == "none":
             delay_ns = 0
         elif lat.mode == "fixed":
-            delay_ns = int(lat.fixed_ms * 1e6)
+            delay_ns = int(round((self.latency_ms or 0.0) * 1e6))
         else:
             delay_ns = int(meas.timings.get("total_ms", 0.0) * lat.scale * 1e6)
         self._pending.append((meas.stamp_ns + delay_ns, meas))

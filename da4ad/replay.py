@@ -30,13 +30,13 @@ from da4ad.fusion.state import IDX_P, IDX_TH
 from da4ad.io.errors import LogError, listing
 from da4ad.io.outputs import SIGINT_GUARD, AtomicFile, OutputSet, interrupt_name, sigint_noted
 from da4ad.io.poses import PoseTrack
-from da4ad.io.reader import LogInfo, LogReader
+from da4ad.io.reader import LogInfo
 from da4ad.io.records import (CameraFrame, DecodeFailure, FusedState, GnssFix, ImuSample,
-                              PoseStamped, StaticTransform, VisualMeasurement)
+                              PoseStamped, VisualMeasurement)
 from da4ad.io.profile import SensorProfile
 from da4ad.io.topics import TopicConfig
 from da4ad.io.writer import FoxgloveWriter, LogWriter, TumWriter
-from da4ad.visual_meas.frames import LogSensors
+from da4ad.visual_meas.frames import LogSensors, open_reader, resolve_profile
 
 from .foxglove import FoxgloveOutput
 from .pipeline import Pipeline, ReplayConfig, log_window, measured_pose, world_covariance
@@ -103,9 +103,9 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
     another). ``profile``: where the sensors are in the log (None: the simulator's profile, its
     topics renamed by ``config.topics``)."""
     out = Path(out_dir)
-    reader = LogReader(log_path, recover=recover, bad_messages="report")
-    sensors = LogSensors.open(log_path, profile, reader, topics=config.topics)
-    prof = sensors.profile
+    prof = resolve_profile(profile, config.topics)
+    reader = open_reader(log_path, prof, recover=recover, bad_messages="report")
+    sensors = LogSensors.open(log_path, prof, reader)
     channels = sensors.channels
     image_topics = [sensors.image_topic(c) for c in config.cameras] if map_path else []
     missing = [t for t in image_topics if t not in channels]
@@ -212,7 +212,7 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
                 with SIGINT_GUARD.interruptible():  # the one stage Ctrl-C cuts short at once
                     messages = reader.messages(wanted, start_ns, end_ns)
                     if truth_src is not None and truth_src.kind == "tf":  # poses of a tf chain
-                        messages = _merged(messages, truth_topic or "",
+                        messages = merged_poses(messages, truth_topic or "",
                                            sensors.poses("truth", start_ns, end_ns))
                     feed_log(pipe, messages, config, on_imu=on_imu,
                              on_truth=on_truth, on_frames=lambda fr: [fox.image(f) for f in fr],
@@ -245,8 +245,7 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
                               log_path=str(log_path),
                               map_path="" if map_path is None else str(map_path),
                               interrupted=stage is not None, config=config,
-                              truth_source=str(truth_topic or "tf") if has_truth else
-                              "no ground-truth pose source in the log")
+                              truth_source=str(truth_topic or "tf") if has_truth else no_truth_reason(prof))
         record.info["interrupted_stage"] = stage
         # damaged log regions met (recover mode: skipped; io.salvage.Damage.as_dict())
         record.counters["log_damage"] = [d.as_dict() for d in reader.faults]
@@ -312,23 +311,11 @@ def build_record(rec: Recorder, truth: list[PoseStamped], gnss: list[GnssFix], p
         wall_s=wall_s, log_span_s=log_span_s,
         info={"log": log_path, "map": map_path, "interrupted": interrupted,
               "cameras": config.cameras, "estimator": pipe.estimator.__class__.__name__,
-              "latency_mode": config.latency.mode, "truth_source": truth_source,
+              "latency_mode": config.latency.mode, "latency_fixed_ms": pipe.latency_ms,
+              "latency_source": pipe.latency_source, "truth_source": truth_source,
               "lfe_precision": pipe.localizer.lfe_precision if pipe.localizer else None},
         baseline_t=np.array([b.stamp_ns for b in base], np.int64), baseline_est=base_est,
         baseline_available=np.array([b.available for b in base], bool))
-
-
-def imu_mount(transforms: list[StaticTransform], imu_messages: Iterable[tuple[str, object]]
-              ) -> np.ndarray | None:
-    """T_body_imu (4, 4) from /tf_static: the transform base_link -> the frame of the log's first
-    IMU sample, None when the log has none (or the IMU is in base_link)."""
-    first = next((m for _, m in imu_messages if isinstance(m, ImuSample)), None)
-    if first is None or first.frame_id == "base_link":
-        return None
-    for t in transforms:
-        if t.parent == "base_link" and t.child == first.frame_id:
-            return np.asarray(t.T_parent_child, dtype=float)
-    return None
 
 
 def _data_start_ns(info: LogInfo, topics: list[str], start_ns: int | None) -> int:
@@ -399,7 +386,7 @@ def feed_log(pipe: Pipeline, messages: Iterable[tuple[str, object]], config: Rep
         feed(group)
 
 
-def _merged(messages: Iterable[tuple[str, object]], topic: str, poses: list[PoseStamped]
+def merged_poses(messages: Iterable[tuple[str, object]], topic: str, poses: list[PoseStamped]
             ) -> Iterator[tuple[str, object]]:
     """The log's (topic, record) stream with ``poses`` (stamp order) put in by stamp, each
     before the first record at or after it, on ``topic``."""
@@ -414,7 +401,7 @@ def _merged(messages: Iterable[tuple[str, object]], topic: str, poses: list[Pose
         yield topic, p
 
 
-def _no_truth(profile: SensorProfile) -> str:
+def no_truth_reason(profile: SensorProfile) -> str:
     """Why a replay has no ground truth, in a few words."""
     src = profile.truth_pose
     if src is None:

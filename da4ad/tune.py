@@ -24,33 +24,42 @@ from da4ad.fusion.config import load_fusion_config
 from da4ad.fusion.dataset import Dataset, Truth
 from da4ad.fusion.tuning import NoTruthReport, TuneReport, TuneSpace, save_config, tune, tune_no_truth
 from da4ad.io.errors import InputError, LogError
-from da4ad.io.reader import LogReader
+from da4ad.io.profile import SensorProfile
 from da4ad.io.records import GnssFix, ImuSample, PoseStamped, VisualMeasurement
+from da4ad.visual_meas.frames import LogSensors, open_reader, resolve_profile
 
-from .pipeline import MapHeightMap, Pipeline, ReplayConfig, check_camera_inputs, log_window, preset_path
-from .replay import feed_log
+from .pipeline import MapHeightMap, Pipeline, ReplayConfig, log_window, preset_path
+from .replay import feed_log, merged_poses, no_truth_reason
 
 log = logging.getLogger(__name__)
 
 
 def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
                    weights: str | Path | None = None, start_s: float | None = None,
-                   end_s: float | None = None, truth: bool = True) -> Dataset:
+                   end_s: float | None = None, truth: bool = True,
+                   profile: SensorProfile | None = None) -> Dataset:
     """One log's IMU, GNSS, ground truth and DA4AD measurements (from a streaming pass) in the
     window [start_s, end_s) s after its first message (default: all of it). truth False: the
-    ground truth is neither needed nor read (the dataset's truth is None)."""
-    topics = config.topics
-    reader = LogReader(log_path, bad_messages="report")
+    ground truth is neither needed nor read (the dataset's truth is None). ``profile``: where
+    the sensors and the truth poses are in the log (None: the simulator's, renamed by
+    ``config.topics``)."""
+    prof = resolve_profile(profile, config.topics)
+    reader = open_reader(log_path, prof, bad_messages="report")
+    sensors = LogSensors.open(log_path, prof, reader)
     info = reader.summary()
     start_ns, end_ns = log_window(log_path, info.start_ns, info.end_ns, start_s, end_s)
-    channels = reader.channels()
-    if truth and topics.ground_truth not in channels:
-        raise LogError(f"{log_path}: tuning needs ground truth on {topics.ground_truth} "
-                       f"(or --no-truth: tune from NIS alone)")
-    check_camera_inputs(log_path, channels, reader.camera_infos(), config)
-    wanted = [topics.imu, *(topics.image.format(camera=c) for c in config.cameras)] + \
-        [topics.ground_truth] * truth + ([topics.gnss] if topics.gnss in channels else [])
-    pipe = Pipeline.from_config(config, map_path, weights)
+    channels = sensors.channels
+    truth_src = sensors.pose_source("truth") if truth and sensors.has_poses("truth") else None
+    if truth and truth_src is None:
+        raise LogError(f"{log_path}: tuning needs ground truth ({no_truth_reason(prof)}; or --no-truth: "
+                       f"tune from NIS alone)")
+    sensors.check_cameras(config.cameras)
+    truth_topic = sensors.pose_topic(truth_src) if truth_src is not None else ""
+    wanted = [prof.imu.topic or "", *(sensors.image_topic(c) for c in config.cameras)] + \
+        [truth_topic] * (truth_src is not None and truth_src.kind != "tf") + \
+        ([prof.gnss.topic] if prof.gnss.topic in channels else [])
+    pipe = Pipeline.from_config(config, map_path, weights, T_body_imu=sensors.imu_mount(),
+                                gnss_lever_arm=sensors.gnss_lever_arm(), profile=prof)
     imu: list[ImuSample] = []
     gnss: list[GnssFix] = []
     poses: list[PoseStamped] = []
@@ -58,37 +67,50 @@ def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
     pipe.on_measurement(meas.append)
 
     def messages():
-        for topic, msg in reader.messages(wanted, start_ns, end_ns):
+        stream = reader.messages(wanted, start_ns, end_ns)
+        if truth_src is not None and truth_src.kind == "tf":  # poses of a tf chain
+            stream = merged_poses(stream, truth_topic, sensors.poses("truth", start_ns, end_ns))
+        for topic, msg in stream:
             if isinstance(msg, ImuSample):
                 imu.append(msg)
             elif isinstance(msg, GnssFix):
                 gnss.append(msg)
             yield topic, msg
 
-    feed_log(pipe, messages(), config, on_truth=poses.append)
+    feed_log(pipe, messages(), config, on_truth=poses.append, sensors=sensors)
     if not imu or (truth and not poses):
         pipe.close()
         raise LogError(f"{log_path}: no IMU{' or ground truth' if truth else ''} in the window "
                        f"{start_s}..{end_s} s")
     height = MapHeightMap.from_map(pipe.localizer.map)  # before close() shuts the map
     pipe.close()
-    delays = [m.timings.get("total_ms", 0.0) for m in meas]
     return Dataset(imu, meas, Truth.from_poses(poses) if truth else None, gnss if config.gnss else [], height,
-                   visual_delay_ns=int(np.mean(delays) * 1e6) if delays else 0, name=log_path.name)
+                   visual_delay_ns=_visual_delay_ns(pipe, meas), name=log_path.name)
+
+
+def _visual_delay_ns(pipe: Pipeline, meas: list[VisualMeasurement]) -> int:
+    """DA4AD's delay in the tuning runs, as the replay config has it (``latency.mode``): the
+    fixed figure, the mean of the measured times (times scale), or none."""
+    lat = pipe.config.latency
+    if lat.mode == "fixed":
+        return int(round((pipe.latency_ms or 0.0) * 1e6))
+    delays = [m.timings.get("total_ms", 0.0) for m in meas]
+    return int(np.mean(delays) * lat.scale * 1e6) if delays and lat.mode == "measured" else 0
 
 
 def main(logs: list[Path], map_path: Path, out_path: Path, config: ReplayConfig,
          weights: str | Path | None = None, start_s: float | None = None,
          end_s: float | None = None, keep_imu: bool = False,
          error_state: bool = False, no_truth: bool = False, check: list[Path] | None = None,
-         seed: int = 0) -> tuple[Path, TuneReport | NoTruthReport]:
+         seed: int = 0, profile: SensorProfile | None = None) -> tuple[Path, TuneReport | NoTruthReport]:
     """Tune the fusion config named by ``config.fusion`` on ``logs`` (each in the window
     [start_s, end_s) s after its first message); write it to ``out_path``. keep_imu: search
     only the DA4AD inflation and gate, the IMU densities stay the base config's; error_state:
     search DA4AD's and GNSS's correlated-error states too (each one's fraction, 0 = off, and
     correlation time: :meth:`~da4ad.fusion.tuning.TuneSpace.with_error_state`); no_truth: tune
     from NIS and innovation whiteness without reading any truth (``seed`` orders the search),
-    then score base and tuned config on the ``check`` logs' truth."""
+    then score base and tuned config on the ``check`` logs' truth; profile: where the sensors
+    are in every log (None: the simulator's, renamed by ``config.topics``)."""
     if check and not no_truth:
         raise InputError("--check goes with --no-truth (a tune with truth scores its own logs)")
     base = load_fusion_config(preset_path("fusion", config.fusion))
@@ -96,12 +118,12 @@ def main(logs: list[Path], map_path: Path, out_path: Path, config: ReplayConfig,
     for path in logs:
         log.info("recording DA4AD measurements of %s", path)
         datasets.append(record_dataset(Path(path), map_path, config, weights, start_s, end_s,
-                                       truth=not no_truth))
+                                       truth=not no_truth, profile=profile))
     space = TuneSpace().keeping_imu() if keep_imu else TuneSpace()
     space = space.with_error_state() if error_state else space
     report: TuneReport | NoTruthReport
     if no_truth:
-        checks = [record_dataset(Path(p), map_path, config, weights, start_s, end_s)
+        checks = [record_dataset(Path(p), map_path, config, weights, start_s, end_s, profile=profile)
                   for p in check or []]
         tuned, report = tune_no_truth(datasets, base, space, seed=seed, check=checks)
     else:

@@ -25,10 +25,10 @@ from __future__ import annotations
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from scipy.spatial.transform import Rotation
 
 from .config import StrictModel, load_config, packaged_config
@@ -39,6 +39,8 @@ PACKAGED_PROFILE = "profiles/sim.yaml"
 CAMERA_PLACEHOLDER = "{camera}"
 
 Vector3 = tuple[float, float, float]
+PositiveVector3 = tuple[Annotated[float, Field(gt=0.0)], Annotated[float, Field(gt=0.0)],
+                        Annotated[float, Field(gt=0.0)]]
 
 # The message types each kind of topic may carry (ROS 2 names; Foxglove protobuf where the
 # package reads one). ROS 1 style names (pkg/Type) are compared as pkg/msg/Type.
@@ -140,9 +142,20 @@ class GnssProfile(StrictModel):
     required: bool = False  # False: a log without the topic passes the profile's check
     antenna_frame: str | None = None  # the antenna's tf frame (lever arm from tf); None: not from tf
     lever_arm_m: Vector3 | None = None  # m, antenna in the body frame (FLU); None: from tf
-    # m, the standard deviation per axis for fixes whose covariance type is 0 (unknown)
-    unknown_covariance_sigma_m: float = Field(5.0, gt=0.0)
+    # m, 1-sigma (east, north, up; one number: the same on every axis) of fixes whose covariance
+    # type is 0 (unknown): the fusion config's gnss.unknown_covariance_sigma; None: the fusion config's
+    unknown_covariance_sigma_m: PositiveVector3 | None = None
     noise: GnssNoise | None = None
+
+    @field_validator("unknown_covariance_sigma_m", mode="before")
+    @classmethod
+    def _sigma_triple(cls, value: Any) -> Any:
+        """One number stands for the same sigma on every axis."""
+        if isinstance(value, (str, bool)):
+            raise ValueError(f"expected a sigma in m (a number) or three (east, north, up), got {value!r}")
+        if isinstance(value, (int, float)):
+            return (value, value, value)
+        return tuple(value) if isinstance(value, list) else value
 
 
 class LidarProfile(StrictModel):
@@ -161,7 +174,9 @@ class CameraProfile(StrictModel):
     frame_id: str | None = None  # None: the messages' header frame_id
     intrinsics: Intrinsics | None = None  # None: from the CameraInfo
     extrinsics: Extrinsics | None = None  # T_body_camera; None: from tf (body_frame -> frame_id)
-    latency_s: float | None = None  # s, exposure to header stamp; None: the replay config's
+    # s, from exposure to the header stamp, taken off every frame's stamp; None: none known (the
+    # stamps are exposure times, as 0)
+    latency_s: float | None = None
 
     @model_validator(mode="after")
     def _pattern(self) -> "CameraProfile":
@@ -318,6 +333,8 @@ class SensorProfile(StrictModel):
                          for k, v in self.gnss.noise.model_dump().items() if v is not None})
         if self.gnss.lever_arm_m is not None:
             gnss["lever_arm"] = list(self.gnss.lever_arm_m)
+        if self.gnss.unknown_covariance_sigma_m is not None:
+            gnss["unknown_covariance_sigma"] = list(self.gnss.unknown_covariance_sigma_m)
         return {k: v for k, v in (("imu", imu), ("gnss", gnss)) if v}
 
     # -- checks

@@ -5,7 +5,8 @@ order, one chunk (about 1 MiB) in memory at a time, decoding only the topics ask
 ImuSample, CameraFrame, CameraInfo, LidarScan, GnssFix, PoseStamped, StaticTransform and
 :class:`~da4ad.io.codec_base.Diagnostic`, from ROS 2 (ros2msg/cdr) or Foxglove (protobuf)
 channels, the decoder chosen by schema name and encoding (see :mod:`da4ad.io.codecs` for the
-conventions: header stamps, camera names from ``camera_<name>`` frame ids, twist frames).
+conventions: header stamps, camera names from ``camera_<name>`` frame ids, twist frames);
+``LogReader(path, time_source="log")`` stamps every record with its MCAP log time instead.
 
 The MCAP container is read by the ``mcap`` library (1.6) where the file is indexed: its seeking
 reader (``SeekingReader.iter_messages(topics, starting_at, ending_before, log_time_order=True)``,
@@ -62,6 +63,7 @@ MAGIC = b"\x89MCAP0\r\n"
 _COMPRESSIONS = SV.COMPRESSIONS  # mcap 1.6 reads any other name as uncompressed
 _TF_DECODERS = C.TF_DECODERS
 Damage = SV.Damage
+TIME_SOURCES = ("header", "log")  # what a record's stamp_ns is (LogReader's time_source)
 
 
 @dataclass(frozen=True, slots=True)
@@ -230,6 +232,10 @@ class LogReader:
             recover mode skips instead), "skip" it (counted in ``skipped_messages``), or
             "report" it as a ``(topic, DecodeFailure)`` pair (counted too), so a replay can mark
             that frame N/A and go on.
+        time_source: the time a record carries in ``stamp_ns``: "header" (default) the
+            message's header stamp (the log time where the stamp is zero), or "log" the MCAP log
+            time of every message (when the recorder's clock is the one to trust: header stamps
+            from unsynchronized sensor clocks). Record order is log-time order either way.
 
     Raises LogError at construction for a missing, empty, non-MCAP, truncated, unfinished or
     corrupt-summary file, or one where a chunk index points at something that is not its chunk
@@ -238,11 +244,14 @@ class LogReader:
 
     def __init__(self, path: str | Path, recover: bool = False, *,
                  datum: Datum | tuple[float, float, float] | None = None,
-                 bad_messages: str = "raise") -> None:
+                 bad_messages: str = "raise", time_source: str = "header") -> None:
         self.path = Path(path)
         self.recover = recover
         if bad_messages not in ("raise", "skip", "report"):
             raise ValueError(f"bad_messages must be 'raise', 'skip' or 'report', got {bad_messages!r}")
+        if time_source not in TIME_SOURCES:
+            raise ValueError(f"time_source must be 'header' or 'log', got {time_source!r}")
+        self.time_source = time_source
         self.bad_messages = "skip" if recover and bad_messages == "raise" else bad_messages
         self._datum_override = Datum.coerce(datum)
         self.recovered_messages = 0
@@ -653,6 +662,8 @@ class LogReader:
                 continue
             if counting and emit:
                 self.recovered_messages += 1
+            if self.time_source == "log":
+                out = tuple(_at(r, log_time) for r in out) if type(out) is tuple else _at(out, log_time)
             if type(out) is tuple:
                 if dec in _TF_DECODERS:
                     for item in out:
@@ -944,6 +955,13 @@ class LogReader:
         self._metadata = metadata if self._metadata is None else self._metadata
         return LogInfo(self.path, self.size, topics, total, min(starts) if starts else None,
                        max(ends) if ends else None, dict(metadata), note)
+
+
+def _at(record: Any, log_time: int) -> Any:
+    """``record`` stamped with the message's log time (records without a stamp unchanged)."""
+    if getattr(record, "stamp_ns", log_time) == log_time:
+        return record
+    return replace(record, stamp_ns=int(log_time))
 
 
 def _opt(fn: Callable[[int, int], int], a: int | None, b: int | None) -> int | None:

@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -60,27 +62,36 @@ def _renamed(msg: object) -> object:
     return dataclasses.replace(msg, **changes)
 
 
-def rename_log(src: Path, dst: Path) -> Path:
-    """Copy a log with its topics (TOPICS) and frame ids (FRAMES) renamed."""
+Edit = Callable[[str, str, int, Any], tuple[str, int, Any]]
+
+
+def rewrite_log(src: Path, dst: Path, edit: Edit) -> Path:
+    """Copy a log message by message through rosbags' typestore: ``edit(schema, topic, log_time,
+    message) -> (topic, log_time, message)``."""
     with open(src, "rb") as f, open(dst, "wb") as g:
         reader = make_reader(f)
         w = Writer(g)
         w.start(profile="ros2", library="test_profile_pipeline")
         schemas: dict[int, int] = {}
-        channels: dict[int, int] = {}
+        channels: dict[tuple[int, str], int] = {}
         for schema, channel, message in reader.iter_messages(log_time_order=True):
             msg = STORE.deserialize_cdr(message.data, schema.name)
-            data = bytes(STORE.serialize_cdr(_renamed(msg), schema.name))
+            topic, log_time, msg = edit(schema.name, channel.topic, message.log_time, msg)
+            data = bytes(STORE.serialize_cdr(msg, schema.name))
             if schema.id not in schemas:
                 schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-            if channel.id not in channels:
-                channels[channel.id] = w.register_channel(TOPICS.get(channel.topic, channel.topic),
-                                                          channel.message_encoding, schemas[schema.id])
-            w.add_message(channels[channel.id], message.log_time, data, message.publish_time)
+            if (channel.id, topic) not in channels:
+                channels[(channel.id, topic)] = w.register_channel(topic, channel.message_encoding, schemas[schema.id])
+            w.add_message(channels[(channel.id, topic)], log_time, data, log_time)
         for record in reader.iter_metadata():
             w.add_metadata(record.name, record.metadata)
         w.finish()
     return dst
+
+
+def rename_log(src: Path, dst: Path) -> Path:
+    """Copy a log with its topics (TOPICS) and frame ids (FRAMES) renamed."""
+    return rewrite_log(src, dst, lambda _schema, topic, t, msg: (TOPICS.get(topic, topic), t, _renamed(msg)))
 
 
 @pytest.fixture(scope="module")
@@ -97,6 +108,15 @@ def clip(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return {"root": root, "mapping": mapping, "online": online,
             "mapping_renamed": rename_log(mapping, root / "mapping_renamed.mcap"),
             "online_renamed": rename_log(online, root / "online_renamed.mcap")}
+
+
+MAP_CONF = MappingConfig(spacing_m=1.0, keypoints_per_scale=16, num_candidates=256, sift=False, max_frames=6)
+FAST = {"outputs": {"plots": False, "foxglove": False}}
+
+
+@pytest.fixture(scope="module")
+def native_map(clip: dict[str, Path]) -> Path:
+    return build_map(MAP_CONF, clip["mapping"], clip["root"] / "native.db", progress=False)
 
 
 def _profile(**changes: object) -> SensorProfile:
@@ -179,11 +199,10 @@ def test_missing_tf_frame_is_one_line_naming_the_frames(clip):
     assert str(clip["online_renamed"]) in text and "camera 'front'" in text
 
 
-def test_packaged_profile_equals_no_profile_and_renamed_log_fuses_the_same(clip):
+def test_packaged_profile_equals_no_profile_and_renamed_log_fuses_the_same(clip, native_map):
     root = clip["root"]
-    conf = MappingConfig(spacing_m=1.0, keypoints_per_scale=16, num_candidates=256, sift=False, max_frames=6)
-    map_native = build_map(conf, clip["mapping"], root / "native.db", progress=False)
-    map_renamed = build_map(conf, clip["mapping_renamed"], root / "renamed.db", progress=False,
+    map_native = native_map
+    map_renamed = build_map(MAP_CONF, clip["mapping_renamed"], root / "renamed.db", progress=False,
                             profile=_profile())
     from da4ad.visual_meas.mapdb import MapDB
     with MapDB.open(map_native) as a, MapDB.open(map_renamed) as b:
@@ -193,7 +212,7 @@ def test_packaged_profile_equals_no_profile_and_renamed_log_fuses_the_same(clip)
             np.testing.assert_array_equal(fa.T_world_body, fb.T_world_body)
             for s in fa.keypoints:
                 np.testing.assert_allclose(fa.keypoints[s].points_world, fb.keypoints[s].points_world, atol=1e-9)
-    cfg = load_replay_config(None, {"latency": {"mode": "fixed"}, "outputs": {"plots": False, "foxglove": False}})
+    cfg = load_replay_config(None, {"latency": {"mode": "fixed"}, **FAST})
     runs = {
         "none": (clip["online"], map_native, None),
         "packaged": (clip["online"], map_native, load_profile(None)),
@@ -243,8 +262,145 @@ def test_imu_mounting_and_gnss_lever_arm_from_tf(clip):
         LogSensors.open(clip["online_renamed"], missing).gnss_lever_arm()
 
 
-def test_log_time_source_is_refused_in_one_line(clip):
-    from da4ad.io.errors import ConfigError
+OFFSET_NS = 150_000_000  # a recorder that stamps headers this long before it logs the message
 
-    with pytest.raises(ConfigError, match="time_source: 'log'"):
-        LogSensors.open(clip["online_renamed"], _profile(time_source="log"))
+
+def _header_ns(msg: Any) -> int | None:
+    """The header stamp (ns) of a rosbags message (a TFMessage's first transform's), or None."""
+    head = getattr(msg, "header", None)
+    if head is None and getattr(msg, "transforms", None):
+        head = msg.transforms[0].header
+    return None if head is None else int(head.stamp.sec) * 1_000_000_000 + int(head.stamp.nanosec)
+
+
+def _shift_headers(msg: Any, by_ns: int) -> Any:
+    """A rosbags message with every header stamp (recursively) moved by ``by_ns``."""
+    if isinstance(msg, list):
+        return [_shift_headers(m, by_ns) for m in msg]
+    if not dataclasses.is_dataclass(msg):
+        return msg
+    changes = {}
+    for f in dataclasses.fields(msg):
+        v = getattr(msg, f.name)
+        if f.name == "stamp" and hasattr(v, "nanosec"):
+            t = int(v.sec) * 1_000_000_000 + int(v.nanosec) + by_ns
+            changes[f.name] = dataclasses.replace(v, sec=t // 1_000_000_000, nanosec=t % 1_000_000_000)
+        elif dataclasses.is_dataclass(v) or (isinstance(v, list) and v and dataclasses.is_dataclass(v[0])):
+            changes[f.name] = _shift_headers(v, by_ns)
+    return dataclasses.replace(msg, **changes)
+
+
+def _at_header(offset_ns: int) -> Edit:
+    """Log time := the header stamp; then the header stamps moved by ``offset_ns``."""
+    def edit(_schema: str, topic: str, t: int, msg: Any) -> tuple[str, int, Any]:
+        stamp = _header_ns(msg)
+        t = t if not stamp else stamp
+        return topic, t, _shift_headers(msg, offset_ns) if offset_ns else msg
+    return edit
+
+
+def test_log_time_source_replays_a_log_whose_headers_carry_a_recorder_offset(clip, native_map):
+    """The same drive twice: log time = header stamp, and header stamps OFFSET_NS before the log
+    time. With time_source: log the second replays byte for byte as the first does with header
+    stamps; its header stamps themselves are off by the offset."""
+    root = clip["root"]
+    same = rewrite_log(clip["online"], root / "at_header.mcap", _at_header(0))
+    early = rewrite_log(clip["online"], root / "early_headers.mcap", _at_header(-OFFSET_NS))
+    by_log = load_profile(None).model_copy(update={"time_source": "log"})
+    from da4ad.io.reader import LogReader
+    header = [r.stamp_ns for _, r in LogReader(early).messages(["/imu/data"])][:5]
+    logged = [r.stamp_ns for _, r in LogReader(early, time_source="log").messages(["/imu/data"])][:5]
+    assert [a - b for a, b in zip(logged, header)] == [OFFSET_NS] * 5
+    cfg = load_replay_config(None, FAST)
+    replay(same, native_map, root / "out_header", cfg, progress=False)
+    replay(early, native_map, root / "out_log", cfg, progress=False, profile=by_log)
+    a, b = ((root / d / "fused.tum").read_bytes() for d in ("out_header", "out_log"))
+    assert len(a) > 1000 and a == b
+    frames = list(posed_frames(early, ["front"], profile=by_log, poses="truth"))
+    assert frames and [f.stamp_ns for f in frames] == [f.stamp_ns for f in posed_frames(same, ["front"], poses="truth")]
+
+
+def test_a_reader_of_another_time_source_is_refused(clip):
+    from da4ad.io.reader import LogReader
+
+    with pytest.raises(ValueError, match="time_source"):
+        LogSensors.open(clip["online"], load_profile(None).model_copy(update={"time_source": "log"}),
+                        LogReader(clip["online"]))
+
+
+def test_replay_is_reproducible_by_default(clip, native_map):
+    """Default latency (mode fixed): two replays of the same clip give the same bytes."""
+    root = clip["root"]
+    cfg = load_replay_config(None, FAST)
+    assert cfg.latency.mode == "fixed"
+    outs = [replay(clip["online"], native_map, root / f"again_{k}", cfg, progress=False) for k in range(2)]
+    a, b = ((o.parent / "fused.tum").read_bytes() for o in outs)
+    assert len(a) > 1000 and a == b
+    info = json.loads(outs[0].read_text())["info"]
+    assert info["latency_mode"] == "fixed" and info["latency_source"] in ("weights", "default")
+
+
+def _odd_frames(grey: int, png: int) -> Edit:
+    """Frame ``grey`` of the front camera made grey (still JPEG), frame ``png`` re-encoded PNG."""
+    import cv2
+
+    seen = {"n": 0}
+
+    def edit(schema: str, topic: str, t: int, msg: Any) -> tuple[str, int, Any]:
+        if schema != "sensor_msgs/msg/CompressedImage":
+            return topic, t, msg
+        k = seen["n"]
+        seen["n"] += 1
+        if k not in (grey, png):
+            return topic, t, msg
+        bgr = cv2.imdecode(np.asarray(msg.data, np.uint8), cv2.IMREAD_COLOR)
+        if k == grey:
+            bgr = cv2.cvtColor(cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR)
+        ext, fmt = (".jpg", msg.format) if k == grey else (".png", "png")
+        data = np.frombuffer(cv2.imencode(ext, bgr)[1].tobytes(), np.uint8)
+        return topic, t, dataclasses.replace(msg, data=data, format=fmt)
+    return edit
+
+
+def test_localize_and_replay_reject_the_same_grey_and_png_frames(clip, native_map):
+    """One image check for both paths: a grey frame and a PNG frame in a colour JPEG stream are
+    N/A with the same reason in `da4ad localize` and in a replay."""
+    import csv
+
+    from da4ad.visual_meas.evaluate import localize_log
+
+    root = clip["root"]
+    odd = rewrite_log(clip["online"], root / "odd_frames.mcap", _odd_frames(grey=5, png=9))
+    summary = json.loads(localize_log(odd, native_map, root / "loc_odd", ["front"], progress=False).read_text())
+    rows = list(csv.DictReader(open(root / "loc_odd" / "localize.csv")))
+    metrics = replay(odd, native_map, root / "out_odd", load_replay_config(None, FAST), progress=False)
+    replayed = list(csv.DictReader(open(metrics.parent / "measurements.csv")))
+    reasons = {"front: grey image, the camera's stream is colour", "front: encoding 'png', the camera's stream is 'jpeg'"}
+
+    def mismatched(table: list[dict[str, str]]) -> dict[str, str]:
+        return {r["stamp_ns"]: r["reason"] for r in table if r["reason"].startswith("image does not match")}
+
+    for table in (rows, replayed):
+        got = mismatched(table)
+        assert {g[len("image does not match its camera ("):-1] for g in got.values()} == reasons
+    assert mismatched(rows) == mismatched(replayed)
+    assert summary["na_reasons"]["image does not match its camera"] == 2
+    assert json.loads(metrics.read_text())["faults"]["image_mismatches"] == 2
+
+
+def test_training_cache_reads_a_renamed_log_through_its_profile(clip):
+    """The dataset's readers take the profile: the renamed mapping log gives the same route
+    stamps as the native one; a profile other than the simulator's changes the cache's
+    fingerprint, the packaged one does not."""
+    from da4ad.visual_meas.dataset import (DataConfig, RouteCoordinate, TrialLog, _fingerprint,
+                                           first_stamp_at)
+    from da4ad.visual_meas.frames import ground_truth_track
+
+    route = RouteCoordinate(ground_truth_track(clip["mapping"], kind="mapping"))
+    s = 0.5 * route.length_m
+    native = first_stamp_at(clip["mapping"], route, s, kind="mapping")
+    renamed = first_stamp_at(clip["mapping_renamed"], route, s, profile=_profile(), kind="mapping")
+    assert native is not None and native == renamed
+    trials, conf = [TrialLog(0, "mapping", "noon", clip["mapping"])], DataConfig()
+    assert _fingerprint(conf, trials) == _fingerprint(conf, trials, profile=load_profile(None))
+    assert _fingerprint(conf, trials) != _fingerprint(conf, trials, profile=_profile())

@@ -53,23 +53,38 @@ def test_cli_replay_without_map(online):
     assert not (root / "x").exists()
 
 
-def test_imu_mounting_from_tf_static_reaches_the_fusion_config():
+def test_imu_mounting_from_tf_static_reaches_the_fusion_config(tmp_path):
+    """The IMU's mounting read by LogSensors from /tf_static (a profile whose IMU frame is the
+    frame of the log's samples), applied to the fusion config unless the config gives its own."""
     from da4ad.fusion.config import load_fusion_config
+    from da4ad.io.profile import load_profile
     from da4ad.io.records import ImuSample, StaticTransform
+    from da4ad.io.writer import LogWriter
     from da4ad.pipeline import with_imu_mount
-    from da4ad.replay import imu_mount
+    from da4ad.visual_meas.frames import LogSensors
 
     T = np.eye(4)
     T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # upside down: 180 deg about x
     T[:3, 3] = [0.2, 0.0, 0.4]
     tfs = [StaticTransform("base_link", "lidar", np.eye(4)), StaticTransform("base_link", "imu_link", T)]
-    sample = ImuSample(0, np.zeros(3), np.array([0.0, 0.0, -9.8]), frame_id="imu_link")
-    found = imu_mount(tfs, iter([("/imu", sample)]))
-    np.testing.assert_array_equal(found, T)
-    assert imu_mount(tfs, iter([("/imu", ImuSample(0, np.zeros(3), np.zeros(3), "base_link"))])) is None
+
+    def log(name: str, frame: str) -> object:
+        path = tmp_path / name
+        with LogWriter(path) as w:
+            w.write_tf_static(tfs, stamp_ns=1_000_000_000)
+            for k in range(3):
+                w.write_imu("/imu/data", ImuSample(1_000_000_000 + k * 10_000_000, np.zeros(3),
+                                                   np.array([0.0, 0.0, -9.8]), frame_id=frame), 1e-6, 1e-4)
+        return path
+
+    base = load_profile(None)
+    from_messages = base.model_copy(update={"imu": base.imu.model_copy(update={"frame_id": None})})
+    found = LogSensors.open(log("mounted.mcap", "imu_link"), from_messages).imu_mount()
+    np.testing.assert_allclose(found, T, atol=1e-12)
+    assert LogSensors.open(log("body.mcap", "base_link"), from_messages).imu_mount() is None
     cfg = with_imu_mount(load_fusion_config(), found)
     np.testing.assert_allclose(cfg.imu.rotation_rpy_deg, (180.0, 0.0, 0.0), atol=1e-9)
-    assert cfg.imu.lever_arm == (0.2, 0.0, 0.4)
+    np.testing.assert_allclose(cfg.imu.lever_arm, (0.2, 0.0, 0.4), atol=1e-12)
     own = load_fusion_config(overrides={"imu": {"rotation_rpy_deg": [0.0, 0.0, 90.0]}})
     assert with_imu_mount(own, found).imu.rotation_rpy_deg == (0.0, 0.0, 90.0)  # the config wins
 

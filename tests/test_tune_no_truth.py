@@ -92,7 +92,7 @@ def test_tune_main_no_truth_reads_no_truth_and_checks_on_the_check_logs(drive, t
     from da4ad.pipeline import load_replay_config
     calls = []
 
-    def fake_record(path, map_path, config, weights=None, start_s=None, end_s=None, truth=True):
+    def fake_record(path, map_path, config, weights=None, start_s=None, end_s=None, truth=True, profile=None):
         calls.append((Path(path).name, truth))
         return drive if truth else replace(drive, truth=None, name=Path(path).name)
 

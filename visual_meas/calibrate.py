@@ -32,6 +32,7 @@ from tqdm import tqdm
 
 from da4ad.io.config import StrictModel
 from da4ad.io.errors import InputError
+from da4ad.io.profile import SensorProfile
 from da4ad.io.records import CameraFrame
 
 from .calibration import (DEFAULT_NA_MAX_STD, AccuracyScales, calibrate, na_rule_rows, offset_errors, over_limits,
@@ -120,7 +121,8 @@ def work_folder(data_dir: str | Path, out: Path, work_dir: str | Path | None) ->
 
 
 def calibration_record(lfe: LFE, wfm: WFM, data_dir: str | Path, conf: TrainConfig, work: Path,
-                       device: torch.device, progress: bool = True) -> dict[str, Any]:
+                       device: torch.device, progress: bool = True,
+                       profile: SensorProfile | None = None) -> dict[str, Any]:
     """Build (or keep) the cache of ``calibration.segment`` (or of the whole route of
     ``calibration.data_dir``), choose the N/A limits there when its frames were never trained on
     (``calibration.na_search``), fit on the frames they accept, and return the sidecar's
@@ -132,13 +134,14 @@ def calibration_record(lfe: LFE, wfm: WFM, data_dir: str | Path, conf: TrainConf
     def samples(segment: str) -> tuple[TrainingCache, np.ndarray, np.ndarray, np.ndarray]:
         if segment == "training":
             cache_dir = work / "cache"
-            build_cache(data_dir, conf.data, cache_dir, progress=progress)
+            build_cache(data_dir, conf.data, cache_dir, progress=progress, profile=profile)
         else:
             own = segment == "all"  # the calibration data set: its own trials, whatever data.trials says
             cache_dir = work / ("calibration_data_cache" if own else "calibration_cache")
             build_cache(c.data_dir if own else data_dir,
                         conf.data.model_copy(update={"trials": None}) if own else conf.data,
-                        cache_dir, progress=progress, segment=segment, online_spacing_m=c.spacing_m)
+                        cache_dir, progress=progress, segment=segment, online_spacing_m=c.spacing_m,
+                        profile=profile)
         cache = TrainingCache(cache_dir)
         return (cache, *calibration_samples(lfe, wfm, cache, conf, work, device, progress))
 
@@ -173,9 +176,11 @@ def calibration_record(lfe: LFE, wfm: WFM, data_dir: str | Path, conf: TrainConf
 
 
 def recalibrate(conf: TrainConfig, data_dir: str | Path, weights: str | Path, out: str | Path | None = None,
-                work_dir: str | Path | None = None, command: str = "", progress: bool = True) -> Path:
+                work_dir: str | Path | None = None, command: str = "", progress: bool = True,
+                profile: SensorProfile | None = None) -> Path:
     """Fit the covariance calibration of existing weights anew (``da4ad calibrate``) and write it
-    into the sidecar JSON of ``out`` (default: the weights' own); the network is not changed."""
+    into the sidecar JSON of ``out`` (default: the weights' own); the network is not changed.
+    ``profile``: where the sensors and poses are in the logs (None: the simulator's)."""
     weights = Path(weights)
     out = Path(out) if out is not None else weights
     work = work_folder(data_dir, out, work_dir)
@@ -185,7 +190,7 @@ def recalibrate(conf: TrainConfig, data_dir: str | Path, weights: str | Path, ou
     wfm.eval()
     sidecar = read_sidecar(weights)
     t = time.perf_counter()
-    calib = calibration_record(lfe, wfm, data_dir, conf, work, device, progress)
+    calib = calibration_record(lfe, wfm, data_dir, conf, work, device, progress, profile)
     calib["recalibrated"] = {"command": command, "seconds": round(time.perf_counter() - t, 1),
                              "previous": {k: sidecar.get("calibration", {}).get(k)
                                           for k in ("factor", "method", "segment", "na_max_std")}}

@@ -44,9 +44,10 @@ from da4ad.io.errors import InputError, LogError
 from da4ad.io.outputs import AtomicFile, atomic_write_text
 from da4ad.io.poses import PoseTrack
 from da4ad.io.records import CameraInfo
+from da4ad.io.profile import SensorProfile, load_profile
 from da4ad.io.topics import TopicConfig
 
-from .frames import ground_truth_track, posed_frames
+from .frames import PoseKind, ground_truth_track, posed_frames
 from .keypoints import select_keypoints
 from .mapping import VisibilityConfig, visible_lidar_points
 
@@ -147,32 +148,36 @@ class RouteCoordinate:
         return self.held_out_start_m(split) - split.held_out_margin_m
 
 
-def route_coordinate(data_dir: str | Path, topics: TopicConfig = TopicConfig()) -> RouteCoordinate:
-    """The route coordinate of a data folder (trial 0's ground truth)."""
+def route_coordinate(data_dir: str | Path, topics: TopicConfig = TopicConfig(),
+                     profile: SensorProfile | None = None) -> RouteCoordinate:
+    """The route coordinate of a data folder (trial 0's poses: the profile's mapping_pose)."""
     _, trials = read_manifest(data_dir)
     mapping = [t for t in trials if t.index == 0]
     if not mapping:
         raise InputError(f"{data_dir}: the manifest has no trial 0 (the mapping run)")
-    return RouteCoordinate(ground_truth_track(mapping[0].path, topics))
+    return RouteCoordinate(ground_truth_track(mapping[0].path, topics, profile=profile, kind="mapping"))
 
 
 # ---- the cache -------------------------------------------------------------------------------------
 
 def _fingerprint(conf: DataConfig, trials: list[TrialLog], segment: str = "training",
-                 spacing: float | None = None) -> str:
+                 spacing: float | None = None, profile: SensorProfile | None = None) -> str:
     parts: list = [CACHE_VERSION, conf.model_dump(mode="json"),
                    [(t.index, t.path.name, t.path.stat().st_size) for t in trials]]
     if segment != "training" or (spacing is not None and spacing != conf.online_spacing_m):
         parts.append([segment, spacing])  # the training cache keeps its old fingerprint
+    if profile is not None and profile != load_profile(None):
+        parts.append(profile.model_dump(mode="json"))  # another log layout: other frames
     blob = json.dumps(parts, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 def first_stamp_at(log: str | Path, route: "RouteCoordinate", s: float,
-                   topics: TopicConfig = TopicConfig()) -> int | None:
-    """The first stamp (int ns, on a 10 Hz grid from the ground truth's start) at which a trial
-    has reached arc length ``s`` m of the route; None when it never does."""
-    track = ground_truth_track(log, topics)
+                   topics: TopicConfig = TopicConfig(), profile: SensorProfile | None = None,
+                   kind: PoseKind = "truth") -> int | None:
+    """The first stamp (int ns, on a 10 Hz grid from the start of the profile's ``kind`` pose
+    source) at which a trial has reached arc length ``s`` m of the route; None when it never does."""
+    track = ground_truth_track(log, topics, profile=profile, kind=kind)
     t = np.arange(track.start_ns, track.end_ns, 100_000_000, dtype=np.int64)
     pos, rot = track.interpolate(t)
     inside = np.flatnonzero(route.arc_length(pos[:, :2], rot.as_euler("ZYX")[:, 0]) >= s)
@@ -184,12 +189,13 @@ def weights_split(info: dict) -> SplitConfig:
     return SplitConfig(**info.get("train_config", {}).get("data", {}).get("split", {}))
 
 
-def _read_from(log: Path, route: "RouteCoordinate", s: float, topics: TopicConfig) -> int | None:
+def _read_from(log: Path, route: "RouteCoordinate", s: float, topics: TopicConfig,
+               profile: SensorProfile | None, kind: PoseKind) -> int | None:
     """Where to start reading a log for frames from arc length ``s``: a second before the trial
     gets there (None: from the start)."""
     if s <= 0.0:
         return None
-    t = first_stamp_at(log, route, s, topics)
+    t = first_stamp_at(log, route, s, topics, profile, kind)
     return None if t is None else t - 1_000_000_000
 
 
@@ -214,9 +220,10 @@ def _used_trials(data_dir: Path, conf: DataConfig) -> tuple[list[TrialLog], list
     return [by_index[0]] + [by_index[i] for i in online_ids], list(online_ids)
 
 
-def cache_fingerprint(data_dir: str | Path, conf: DataConfig) -> str:
-    """The fingerprint a cache of these logs and settings carries (without building it)."""
-    return _fingerprint(conf, _used_trials(Path(data_dir), conf)[0])
+def cache_fingerprint(data_dir: str | Path, conf: DataConfig, profile: SensorProfile | None = None) -> str:
+    """The fingerprint a cache of these logs, settings and sensor profile carries (without
+    building it)."""
+    return _fingerprint(conf, _used_trials(Path(data_dir), conf)[0], profile=profile)
 
 
 Segment = Literal["training", "validation", "all"]
@@ -239,16 +246,19 @@ def segment_range(route: "RouteCoordinate", split: SplitConfig, segment: Segment
 
 def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
                 topics: TopicConfig = TopicConfig(), progress: bool = True,
-                segment: Segment = "training", online_spacing_m: float | None = None) -> Path:
+                segment: Segment = "training", online_spacing_m: float | None = None,
+                profile: SensorProfile | None = None) -> Path:
     """Read one segment of every trial into ``cache_dir`` (kept when its fingerprint matches):
     online frames with arc length in :func:`segment_range` (every ``online_spacing_m``, default
-    the config's), map frames of trial 0 from MAX_MAP_LEAD_M before it to its end.
+    the config's), map frames of trial 0 from MAX_MAP_LEAD_M before it to its end. ``profile``:
+    where the sensors and poses are in the logs (None: the simulator's, renamed by ``topics``);
+    trial 0 is posed by its mapping_pose, the online trials by their truth_pose.
     Returns cache_dir."""
     data_dir, cache_dir = Path(data_dir), Path(cache_dir)
     used, online_ids = _used_trials(data_dir, conf)
     by_index = {t.index: t for t in used}
     spacing = conf.online_spacing_m if online_spacing_m is None else float(online_spacing_m)
-    fp = _fingerprint(conf, used, segment, spacing)
+    fp = _fingerprint(conf, used, segment, spacing, profile)
     meta_path = cache_dir / "cache.json"
     if meta_path.is_file():
         try:
@@ -261,7 +271,7 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
     if meta_path.exists():
         meta_path.unlink()  # incomplete until the new cache.json is written last
 
-    route = RouteCoordinate(ground_truth_track(by_index[0].path, topics))
+    route = RouteCoordinate(ground_truth_track(by_index[0].path, topics, profile=profile, kind="mapping"))
     s_begin, s_end = segment_range(route, conf.split, segment)
     cams = list(conf.cameras)
     cameras: dict[str, dict] = {}
@@ -271,7 +281,8 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
     bar = tqdm(desc="cache map frames", unit="frame", disable=not progress, leave=False)
     map_begin = s_begin - MAX_MAP_LEAD_M if s_begin > 0.0 else 0.0
     for pf in posed_frames(by_index[0].path, cams, topics, conf.map_spacing_m, with_lidar=True,
-                           start_ns=_read_from(by_index[0].path, route, map_begin, topics)):
+                           start_ns=_read_from(by_index[0].path, route, map_begin, topics, profile, "mapping"),
+                           profile=profile, poses="mapping"):
         s = float(route.arc_length(pf.T_world_body[None, :2, 3], [float(yaw_of(pf.T_world_body[:3, :3]))])[0])
         if s < map_begin:
             continue
@@ -306,7 +317,8 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
         imgs, poses, stamps, arcs = [], [], [], []
         bar = tqdm(desc=f"cache trial {i} {t.name}", unit="frame", disable=not progress, leave=False)
         for pf in posed_frames(t.path, cams, topics, spacing,
-                               start_ns=_read_from(t.path, route, s_begin, topics)):
+                               start_ns=_read_from(t.path, route, s_begin, topics, profile, "truth"),
+                               profile=profile, poses="truth"):
             T = pf.T_world_body
             s = float(route.arc_length(T[None, :2, 3], [float(yaw_of(T[:3, :3]))])[0])
             if s < s_begin:

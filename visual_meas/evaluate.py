@@ -53,7 +53,7 @@ from da4ad.core.so3 import yaw_of
 
 from .calibration import nees, nees_report
 from .dataset import RouteCoordinate, SplitConfig, first_stamp_at, offset_transform, read_manifest, weights_split
-from .frames import LogSensors, PosedFrame, ground_truth_track, posed_frames
+from .frames import ImageCheck, LogSensors, PosedFrame, ground_truth_track, mismatch_reason, posed_frames
 from .localizer import Localizer, load_localizer_config
 from .mapdb import MapDB
 from .network import default_weights_path, read_sidecar
@@ -225,14 +225,17 @@ def _level_values(marginals: dict[str, np.ndarray]) -> dict[str, float]:
 # ---- held-out frames ------------------------------------------------------------------------------
 
 def held_out_frames(log_path: Path, cameras: list[str], route: RouteCoordinate, split: SplitConfig,
-                    stride: int, max_frames: int | None, topics: TopicConfig = TopicConfig()) -> Iterator[PosedFrame]:
-    """Every stride-th frame of a log inside the held-out segment (arc length >= its start)."""
+                    stride: int, max_frames: int | None, topics: TopicConfig = TopicConfig(),
+                    profile: SensorProfile | None = None) -> Iterator[PosedFrame]:
+    """Every stride-th frame of a log inside the held-out segment (arc length >= its start),
+    posed by the profile's truth_pose."""
     s0 = route.held_out_start_m(split)
-    start = first_stamp_at(log_path, route, s0, topics)  # frames are read from there on
+    start = first_stamp_at(log_path, route, s0, topics, profile)  # frames are read from there on
     if start is None:
         return
     n = 0
-    for k, pf in enumerate(posed_frames(log_path, cameras, topics, 0.0, start_ns=start)):
+    for k, pf in enumerate(posed_frames(log_path, cameras, topics, 0.0, start_ns=start, profile=profile,
+                                        poses="truth")):
         if k % stride:
             continue
         T = pf.T_world_body
@@ -278,12 +281,15 @@ def map_cameras(map_path: str | Path) -> list[str]:
 
 def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_dir: str | Path,
          weights: str | Path | None = None, map_fps: str | Path | None = None,
-         topics: TopicConfig = TopicConfig(), progress: bool = True, route_log: str | Path | None = None) -> Path:
+         topics: TopicConfig = TopicConfig(), progress: bool = True, route_log: str | Path | None = None,
+         profile: SensorProfile | None = None) -> Path:
     """Run every method on the held-out frames; write evaluation.json / .md and per-method CSVs.
 
-    route_log: the log whose ground truth defines the route's arc length (default: the data's
+    route_log: the log whose mapping poses define the route's arc length (default: the data's
     trial 0). Data simulated for a part of the route only (``da4ad simulate --segment``) must
-    name the full route's mapping log here, or the held-out share would be taken of the part."""
+    name the full route's mapping log here, or the held-out share would be taken of the part.
+    profile: where the sensors and poses are in the logs (None: the simulator's, renamed by
+    ``topics``); the online trials are scored against its truth_pose."""
     from .baseline import SiftBaseline
     from .mapping import load_mapping_config, read_report, report_dict
     from .mapping import main as build_map
@@ -294,7 +300,7 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
     split = conf.split or weights_split(info)
     manifest, trials = read_manifest(data_dir)
     route_ref = Path(route_log) if route_log is not None else [t for t in trials if t.index == 0][0].path
-    route = RouteCoordinate(ground_truth_track(route_ref, topics))
+    route = RouteCoordinate(ground_truth_track(route_ref, topics, profile=profile, kind="mapping"))
     online = [t for t in trials if t.index != 0 and (conf.trials is None or t.index in conf.trials)]
     if not online:
         raise InputError(f"{data_dir}: no online trial to evaluate (trials {conf.trials})")
@@ -327,7 +333,7 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
                 mconf = dict(mdb.meta.get("config", {}))
             mconf.update({"keypoints": "fps", "cameras": [conf.one_camera], "sift": False})
             map_fps = build_map(load_mapping_config(None, mconf), mapping_log, out_dir / "map_fps.db", weights,
-                                topics, progress=progress)
+                                topics, progress=progress, profile=profile)
         fps_db = MapDB.open(map_fps)
         base = lconf.model_copy(update={"cameras": [conf.one_camera]})
         one = locs.get("da4ad_1cam", (Localizer(db, weights, base), [conf.one_camera], None))[0]
@@ -343,7 +349,8 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
     total = 0
     pc = conf.prior
     for t in online:
-        frames = held_out_frames(t.path, read_cams, route, split, conf.frame_stride, conf.max_frames_per_trial, topics)
+        frames = held_out_frames(t.path, read_cams, route, split, conf.frame_stride, conf.max_frames_per_trial,
+                                 topics, profile)
         last_estimate: dict[str, np.ndarray] = {}  # method -> its estimate (T_world_body) at the previous frame
         last_truth, last_ns = None, 0
         for k, pf in enumerate(tqdm(frames, desc=f"evaluate trial {t.index} {t.name}", unit="frame",
@@ -524,9 +531,9 @@ def localize_log(log_path: str | Path, map_path: str | Path, out_dir: str | Path
     last_t: int | None = None
     last_T: np.ndarray | None = None
     last_est: np.ndarray | None = None
-    for k, pf in enumerate(tqdm(posed_frames(log_path, cams, topics, poses="truth", sensors=sensors),
-                                desc=f"localize {log_path.name}",
-                                unit="frame", disable=not progress)):
+    # the frames' size, encoding and colour checked as a replay checks them (Pipeline)
+    frames = posed_frames(log_path, cams, topics, poses="truth", sensors=sensors, check=ImageCheck())
+    for k, pf in enumerate(tqdm(frames, desc=f"localize {log_path.name}", unit="frame", disable=not progress)):
         if k % stride:
             continue
         T_true = pf.T_world_body
@@ -540,7 +547,11 @@ def localize_log(log_path: str | Path, map_path: str | Path, out_dir: str | Path
             noise = increment_noise(dt, drift.sigma_m, drift.sigma_deg, rng)
             T_prior = chained_prior(last_est, last_T, T_true, noise)
         d = planar_pose(np.linalg.inv(T_prior) @ T_true)
-        m = loc.localize(pf.camera_frames(), T_prior)
+        if pf.images:
+            m = loc.localize(pf.camera_frames(), T_prior)
+        else:  # every camera's frame rejected: N/A, as a replay has it
+            m = VisualMeasurement.unavailable(pf.stamp_ns, planar_pose(T_prior), mismatch_reason(pf.rejected),
+                                              tuple(pf.rejected))
         results.append(frame_result(0, "", T_true, T_prior, d, m))
         last_t, last_T = pf.stamp_ns, T_true
         last_est = compose_offset_matrix(T_prior, m.offset) if m.available else T_prior

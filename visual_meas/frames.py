@@ -29,7 +29,7 @@ from typing import Literal
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from da4ad.io.errors import ConfigError, LogError
+from da4ad.io.errors import LogError
 from da4ad.io.poses import PoseTrack
 from da4ad.io.profile import CameraProfile, Extrinsics, PoseSource, SensorProfile, load_profile
 from da4ad.io.reader import LogReader
@@ -74,6 +74,13 @@ def resolve_profile(profile: SensorProfile | None = None, topics: TopicConfig | 
         "tf_static_topic": topics.tf_static, "cameras": cams, **poses})
 
 
+def open_reader(log_path: str | Path, profile: SensorProfile, recover: bool = False,
+                bad_messages: str = "raise") -> LogReader:
+    """A reader of the log whose records carry the profile's time (``time_source``: header
+    stamps, or the MCAP log time of every message)."""
+    return LogReader(log_path, recover=recover, bad_messages=bad_messages, time_source=profile.time_source)
+
+
 def network_rectifier(info: CameraInfo, view: NetworkView = TRAINED_VIEW) -> Rectifier:
     """The rectifier of a camera into the network's view; a pinhole of the view's size within
     HFOV_TOLERANCE_DEG of its field of view is the identity (keeps its intrinsics bit for bit)."""
@@ -90,13 +97,52 @@ def same_calibration(a: CameraInfo, b: CameraInfo) -> bool:
                       and np.array_equal(a.K, b.K) and np.array_equal(a.distortion, b.distortion))
 
 
+class ImageCheck:
+    """Whether a camera's frames may be used with their raw CameraInfo (before rectification):
+    the one check of replay (Pipeline) and ``da4ad localize``. Holds, per camera, the encoding
+    and colour of its first usable frame; call it on each frame in stream order."""
+
+    def __init__(self) -> None:
+        self._streams: dict[str, tuple[str, bool]] = {}  # camera -> (encoding, grey) of its first usable image
+
+    def __call__(self, frame: CameraFrame) -> str:
+        """"" when the frame may be used, else why not: no CameraInfo, not 8-bit RGB, its size
+        is not the CameraInfo's (intrinsics for another resolution), or its encoding or colour
+        differs from the first usable image of its camera (a grey or re-encoded frame in a colour
+        stream). Every encoding the readers decode (CompressedImage jpeg / png, Image rgb8 /
+        bgr8 / rgba8 / bgra8 / mono8 / mono16 / Bayer) arrives as 8-bit RGB; a mono stream is
+        grey from its first frame on."""
+        info = frame.info
+        if info is None:
+            return "no camera_info for this camera"
+        img = np.asarray(frame.image)
+        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            return f"image is not 8-bit RGB ({img.shape} {img.dtype})"
+        if img.shape[:2] != (int(info.height), int(info.width)):
+            return f"image {img.shape[1]}x{img.shape[0]}, camera_info {info.width}x{info.height}"
+        grey = bool(np.array_equal(img[..., 0], img[..., 1]) and np.array_equal(img[..., 1], img[..., 2]))
+        first = self._streams.setdefault(frame.camera, (frame.encoding, grey))
+        if frame.encoding and first[0] and frame.encoding != first[0]:
+            return f"encoding {frame.encoding!r}, the camera's stream is {first[0]!r}"
+        if grey and not first[1]:
+            return "grey image, the camera's stream is colour"
+        return ""
+
+
+def mismatch_reason(problems: Mapping[str, str]) -> str:
+    """The N/A reason of a camera epoch whose frames all failed :class:`ImageCheck`
+    (camera -> why)."""
+    return "image does not match its camera (" + "; ".join(f"{c}: {why}" for c, why in problems.items()) + ")"
+
+
 # ---- one log's sensors ------------------------------------------------------------------------
 
 @dataclass
 class CameraSource:
     """One camera of a log: its topics, its frame, its raw calibration with the mounting
     (``info``: the log's CameraInfo or the profile's intrinsics; T_body_camera from the profile
-    or tf, the static part only when the chain moves), the latency subtracted from its stamps."""
+    or tf, the static part only when the chain moves), the latency subtracted from its stamps
+    (the profile's ``latency_s``; None there: 0, the stamps are exposure times)."""
 
     name: str
     image_topic: str
@@ -128,11 +174,10 @@ class LogSensors:
         """The profile (None: the packaged one, renamed by ``topics``) on the log; reads its
         static transforms (the dynamic ones when a lookup or a pose source needs them)."""
         prof = resolve_profile(profile, topics)
-        if prof.time_source != "header":
-            raise ConfigError(f"{log_path}: sensor profile time_source: {prof.time_source!r} is not "
-                              "supported by the log readers yet (records carry header stamps); use "
-                              "time_source: header")
-        reader = reader or LogReader(log_path, recover=recover)
+        reader = reader or open_reader(log_path, prof, recover=recover)
+        if reader.time_source != prof.time_source:
+            raise ValueError(f"{log_path}: the reader's time_source {reader.time_source!r} is not the "
+                             f"profile's {prof.time_source!r} (open it with open_reader)")
         channels = reader.channels()
         statics: list[StaticTransform] = []
         if prof.tf_static_topic is not None and prof.tf_static_topic in channels:
@@ -390,13 +435,15 @@ class LogSensors:
 @dataclass
 class PosedFrame:
     """stamp_ns; T_world_body (4, 4) ground truth; images camera -> (H, W, 3) uint8 RGB;
-    cameras camera -> CameraInfo; lidar_world (N, 3) float64 world m, or None."""
+    cameras camera -> CameraInfo; lidar_world (N, 3) float64 world m, or None; rejected camera
+    -> why its frame failed the :class:`ImageCheck` (those cameras have no image here)."""
 
     stamp_ns: int
     T_world_body: np.ndarray
     images: dict[str, np.ndarray] = field(default_factory=dict)
     cameras: dict[str, CameraInfo] = field(default_factory=dict)
     lidar_world: np.ndarray | None = None
+    rejected: dict[str, str] = field(default_factory=dict)
 
     def camera_frames(self) -> list[CameraFrame]:
         return [CameraFrame(self.stamp_ns, n, img, self.cameras[n]) for n, img in self.images.items()]
@@ -422,9 +469,11 @@ def posed_frames(log: str | Path, cameras: list[str], topics: TopicConfig = Topi
                  spacing_m: float = 0.0, with_lidar: bool = False, max_lidar_dt_ns: int = 300_000_000,
                  start_ns: int | None = None, end_ns: int | None = None, recover: bool = False,
                  profile: SensorProfile | None = None, poses: PoseKind = "mapping",
-                 sensors: LogSensors | None = None) -> Iterator[PosedFrame]:
+                 sensors: LogSensors | None = None, check: ImageCheck | None = None) -> Iterator[PosedFrame]:
     """Frames holding one image per camera in ``cameras`` (rectified into the network's view),
-    at least ``spacing_m`` of travel apart, posed by the profile's ``poses`` source."""
+    at least ``spacing_m`` of travel apart, posed by the profile's ``poses`` source. ``check``:
+    each frame goes through it first (in stream order); a frame it rejects is left out of
+    ``images`` and named in ``rejected`` (a frame may then hold no image)."""
     sensors = sensors or LogSensors.open(log, profile, topics=topics, recover=recover)
     truth = sensors.pose_track(poses)
     sensors.check_cameras(cameras)
@@ -456,9 +505,12 @@ def posed_frames(log: str | Path, cameras: list[str], topics: TopicConfig = Topi
             if lidar is None:
                 return None
         last_xy = T[:2, 3].copy()
-        group = {c: sensors.rectified(f) for c, f in group.items()}
+        rejected: dict[str, str] = {}
+        if check is not None:
+            rejected = {c: why for c, f in group.items() if (why := check(f))}
+        group = {c: sensors.rectified(f) for c, f in group.items() if c not in rejected}
         return PosedFrame(stamp, T, {c: f.image for c, f in group.items()},
-                          {c: f.info for c, f in group.items() if f.info is not None}, lidar)
+                          {c: f.info for c, f in group.items() if f.info is not None}, lidar, rejected)
 
     for topic, rec in sensors.reader.messages(wanted, start_ns=start_ns, end_ns=end_ns):
         if isinstance(rec, LidarScan):

@@ -43,6 +43,7 @@ from tqdm import tqdm
 from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.errors import InputError
 from da4ad.io.outputs import AtomicFile, OutputSet, atomic_write_json
+from da4ad.io.profile import SensorProfile
 
 from .calibrate import CalibrationConfig, calibration_record, work_folder
 from .dataset import DataConfig, Pair, PairSampler, SamplerConfig, TrainingCache, build_cache, cache_fingerprint
@@ -297,11 +298,12 @@ def _truncate_log(path: Path, iteration: int) -> None:
 
 def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str | Path | None = None,
          resume: bool = False, command: str = "", progress: bool = True,
-         extra_data: list[str | Path] | tuple = ()) -> Path:
+         extra_data: list[str | Path] | tuple = (), profile: SensorProfile | None = None) -> Path:
     """Train, calibrate and write the weights to ``out`` (+ its JSON). work_dir (default:
     ``DATA_DIR/da4ad_train/<out stem>``, beside the data it derives from and never inside the
     package) holds the caches (``cache`` for data_dir, ``cache_extra_<k>`` for extra_data[k]),
-    checkpoints and the CSV loss log. The calibration and the held-out record use data_dir."""
+    checkpoints and the CSV loss log. The calibration and the held-out record use data_dir.
+    profile: where the sensors and poses are in every folder's logs (None: the simulator's)."""
     out = Path(out)
     work = work_folder(data_dir, out, work_dir)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -310,13 +312,14 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
     if out.is_file() and not resume:
         info = read_sidecar(out)
         if info.get("train_config") == conf.model_dump(mode="json") and \
-                _data_fingerprints(info) == [cache_fingerprint(d, conf.data) for d in sources]:
+                _data_fingerprints(info) == [cache_fingerprint(d, conf.data, profile) for d in sources]:
             log.info("%s: trained with the same config on the same data, kept", out)
             return out
     device = resolve_device(conf.device)
     resolve_precision(conf.precision, device, "precision")  # warns where bfloat16 is emulated
     t_cache = time.perf_counter()
-    caches = [TrainingCache(build_cache(d, conf.data, c, progress=progress)) for d, c in zip(sources, cache_dirs)]
+    caches = [TrainingCache(build_cache(d, conf.data, c, progress=progress, profile=profile))
+              for d, c in zip(sources, cache_dirs)]
     cache = caches[0]
     cache_s = time.perf_counter() - t_cache
 
@@ -393,7 +396,7 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
     calib: dict[str, Any] = {}
     t_cal = time.perf_counter()
     if conf.calibration.frames > 0:
-        calib = calibration_record(lfe, wfm, data_dir, conf, work, device, progress)
+        calib = calibration_record(lfe, wfm, data_dir, conf, work, device, progress, profile)
     cal_s = time.perf_counter() - t_cal
 
     meta = cache.meta

@@ -40,6 +40,7 @@ import torch
 from da4ad.core.se2 import planar_pose
 from da4ad.io.outputs import atomic_write_bytes
 from da4ad.io.errors import InputError
+from da4ad.io.profile import SensorProfile
 from da4ad.io.records import CameraInfo, VisualMeasurement
 from da4ad.io.topics import TopicConfig
 
@@ -194,17 +195,19 @@ class FramePanels:
     notes: list[str] = field(default_factory=list)
 
 
-def read_map_image(mapping_log: Path, camera: str, stamp_ns: int, topics: TopicConfig = TopicConfig()
-                   ) -> np.ndarray | None:
+def read_map_image(mapping_log: Path, camera: str, stamp_ns: int, topics: TopicConfig = TopicConfig(),
+                   profile: SensorProfile | None = None) -> np.ndarray | None:
     """The mapping log's image of ``camera`` at exactly ``stamp_ns`` (the map frame's stamp), or
-    None when the log has none there."""
-    pf = next(posed_frames(mapping_log, [camera], topics, start_ns=int(stamp_ns), end_ns=int(stamp_ns) + 1), None)
+    None when the log has none there. ``profile``: where the sensors are in the log (None: the
+    simulator's, renamed by ``topics``)."""
+    pf = next(posed_frames(mapping_log, [camera], topics, start_ns=int(stamp_ns), end_ns=int(stamp_ns) + 1,
+                           profile=profile, poses="mapping"), None)
     return None if pf is None else pf.images.get(camera)
 
 
 def frame_panels(loc: Localizer, pf: PosedFrame, camera: str, T_prior: np.ndarray, truth_offset: np.ndarray,
                  mapping_log: Path | None, log_name: str = "", t_rel_s: float = 0.0, keypoint_method: str = "wfps",
-                 topics: TopicConfig = TopicConfig()) -> FramePanels:
+                 topics: TopicConfig = TopicConfig(), profile: SensorProfile | None = None) -> FramePanels:
     """Localize one posed frame and gather what its figure shows.
 
     loc: an open Localizer; pf: the online frame (ground truth pose, image of ``camera`` with
@@ -241,7 +244,7 @@ def frame_panels(loc: Localizer, pf: PosedFrame, camera: str, T_prior: np.ndarra
             map_kp = keypoints_in_view(mf, mf.T_world_body, map_cam, camera)
             online_kp = keypoints_in_view(mf, pf.T_world_body, info, camera)
             if mapping_log is not None:
-                map_image = read_map_image(mapping_log, camera, mf.stamp_ns, topics)
+                map_image = read_map_image(mapping_log, camera, mf.stamp_ns, topics, profile)
                 if map_image is None:
                     notes.append(f"{mapping_log.name} has no {camera} image at the map frame's stamp")
                 else:
@@ -411,10 +414,12 @@ def _result_text(ax: Axes, p: FramePanels) -> None:
 
 # ---- the stage ------------------------------------------------------------------------------------------
 
-def online_frame(log: Path, camera: str, stamp_ns: int, topics: TopicConfig = TopicConfig()) -> PosedFrame:
-    """The first camera frame of ``log`` at or after stamp_ns (within FRAME_WINDOW_NS)."""
-    pf = next(posed_frames(log, [camera], topics, start_ns=int(stamp_ns), end_ns=int(stamp_ns) + FRAME_WINDOW_NS),
-              None)
+def online_frame(log: Path, camera: str, stamp_ns: int, topics: TopicConfig = TopicConfig(),
+                 profile: SensorProfile | None = None) -> PosedFrame:
+    """The first camera frame of ``log`` at or after stamp_ns (within FRAME_WINDOW_NS), posed by
+    the profile's truth_pose."""
+    pf = next(posed_frames(log, [camera], topics, start_ns=int(stamp_ns), end_ns=int(stamp_ns) + FRAME_WINDOW_NS,
+                           profile=profile, poses="truth"), None)
     if pf is None:
         raise InputError(f"{log}: no {camera} camera frame with ground truth within "
                          f"{FRAME_WINDOW_NS / 1e9:g} s after stamp {int(stamp_ns)}")
@@ -424,7 +429,8 @@ def online_frame(log: Path, camera: str, stamp_ns: int, topics: TopicConfig = To
 def main(log: str | Path, map_path: str | Path, out_dir: str | Path, frames: int = 4, camera: str = "front",
          weights: str | Path | None = None, config: LocalizerConfig | dict | str | Path | None = None,
          stamps: Sequence[int] | None = None, map_log: str | Path | None = None, seed: int = 0,
-         dpi: int = DEFAULT_DPI, topics: TopicConfig = TopicConfig()) -> list[Path]:
+         dpi: int = DEFAULT_DPI, topics: TopicConfig = TopicConfig(),
+         profile: SensorProfile | None = None) -> list[Path]:
     """Write one Figure-4 PNG per selected online frame of ``log`` into ``out_dir``.
 
     frames: how many, evenly spaced in time over the log's ground truth (ignored with
@@ -432,7 +438,8 @@ def main(log: str | Path, map_path: str | Path, out_dir: str | Path, frames: int
     and map camera; weights / config: the Localizer's (default: the shipped weights and the
     packaged localizer.yaml); map_log: the mapping log for panel (b) (default: found from the
     map's meta); seed: the priors' offsets (uniform +-1 m, +-1 deg, as in ``evaluate``); dpi:
-    the PNGs are FIGSIZE_IN x dpi pixels. Returns the PNG paths, in time order."""
+    the PNGs are FIGSIZE_IN x dpi pixels; profile: where the sensors and poses are in both logs
+    (None: the simulator's, renamed by ``topics``). Returns the PNG paths, in time order."""
     log, map_path, out_dir = Path(log), Path(map_path), Path(out_dir)
     if not log.is_file():
         raise InputError(f"{log}: online log not found")
@@ -449,7 +456,7 @@ def main(log: str | Path, map_path: str | Path, out_dir: str | Path, frames: int
                         "the map keypoints on a blank canvas (give map_log / --map-log)", map_path,
                         meta.get("mapping_log"))
     method = str(meta.get("config", {}).get("keypoints", "wfps"))
-    track = ground_truth_track(log, topics)
+    track = ground_truth_track(log, topics, profile=profile)
     if stamps is not None:
         targets = sorted(int(s) for s in stamps)
         if not targets:
@@ -460,11 +467,11 @@ def main(log: str | Path, map_path: str | Path, out_dir: str | Path, frames: int
     written: list[Path] = []
     with Localizer(map_path, weights, config) as loc:
         for target in targets:
-            pf = online_frame(log, camera, target, topics)
+            pf = online_frame(log, camera, target, topics, profile)
             rng = np.random.default_rng([int(seed), int(pf.stamp_ns)])
             T_prior, d = draw_prior(pf.T_world_body, rng, PriorConfig())
             panels = frame_panels(loc, pf, camera, T_prior, d, source, log.name,
-                                  (pf.stamp_ns - track.start_ns) / 1e9, method, topics)
+                                  (pf.stamp_ns - track.start_ns) / 1e9, method, topics, profile)
             path = draw_figure(panels, out_dir / f"figure4_{log.stem}_{camera}_{pf.stamp_ns}.png", dpi)
             written.append(path)
             m = panels.measurement

@@ -19,7 +19,9 @@ gnss:
   antenna_frame: null  # the antenna's tf frame (lever arm from tf); null: not from tf (the
   # simulator's antenna is at the body origin; lever_arm_m or the fusion config's lever arm)
   lever_arm_m: null  # [x, y, z] m, antenna in the body frame: overrides tf and the fusion config
-  unknown_covariance_sigma_m: 5.0  # m, std per axis of fixes with covariance type 0 (unknown)
+  # m, 1-sigma [east, north, up] (one number: every axis) of fixes with covariance type 0
+  # (unknown); null: the fusion config's gnss.unknown_covariance_sigma
+  unknown_covariance_sigma_m: null
   noise: null  # {inflation (factor), variance_floor: [e, n, u] (m^2)}: override the fusion config's
 lidar:
   topic: /lidar/points  # sensor_msgs/msg/PointCloud2; null: no LiDAR (a map needs one)
@@ -33,7 +35,7 @@ cameras:  # null: no cameras; one entry per camera; name "{camera}" is a pattern
     frame_id: camera_{camera}  # the optical frame (x right, y down, z forward); null: the messages'
     intrinsics: null  # {width, height (px), fx, fy, cx, cy (px), distortion_model, distortion}
     extrinsics: null  # T_body_camera override (of the optical frame), as imu.extrinsics
-    latency_s: null  # s, exposure to header stamp; null: the replay config's latency
+    latency_s: null  # s, exposure to header stamp, taken off the stamps; null: none (stamps = exposure)
 mapping_pose:  # the poses a map is built from
   kind: odometry  # odometry | pose | pose_with_covariance | tf
   topic: /ground_truth/odometry
