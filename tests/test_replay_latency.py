@@ -4,6 +4,7 @@ a log (the library gets the SensorProfile object)."""
 
 from __future__ import annotations
 
+import sqlite3
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -102,6 +103,9 @@ def test_profile_reaches_every_command_that_reads_a_log(tmp_path, monkeypatch):
     log = tmp_path / "a.mcap"
     with LogWriter(log) as w:
         w.write_metadata("x", {"y": "z"})
+    mapdb = tmp_path / "m.db"  # an SQLite file: the CLI checks a map's first bytes before any stage
+    with sqlite3.connect(mapdb) as db:
+        db.execute("CREATE TABLE t (x)")
     data = tmp_path / "data"
     data.mkdir()
     weights = tmp_path / "w.safetensors"
@@ -126,9 +130,9 @@ def test_profile_reaches_every_command_that_reads_a_log(tmp_path, monkeypatch):
     prof_path.write_text("tf_static_topic: null\nimu: {required: false}\ncameras: null\n")
     expected = load_profile(prof_path)
     out = str(tmp_path / "o")
-    runs = {"evaluate": ["evaluate", str(data), "--map", str(log), "--out", out],
-            "visualize": ["visualize", str(log), "--map", str(log), "--out", out],
-            "tune": ["tune", str(log), "--map", str(log), "--out", str(tmp_path / "t.yaml")],
+    runs = {"evaluate": ["evaluate", str(data), "--map", str(mapdb), "--out", out],
+            "visualize": ["visualize", str(log), "--map", str(mapdb), "--out", out],
+            "tune": ["tune", str(log), "--map", str(mapdb), "--out", str(tmp_path / "t.yaml")],
             "train": ["train", str(data), "--out", str(tmp_path / "w2.safetensors")],
             "calibrate": ["calibrate", str(data), "--weights", str(weights)]}
     for name, argv in runs.items():
