@@ -250,7 +250,7 @@ def _fillet(poly: np.ndarray, node_idx: list[int], radius: float, step: float) -
         centre = corner - u0 * r + sgn * np.array([-u0[1], u0[0]]) * r
         a0 = np.arctan2(*(corner - u0 * r - centre)[::-1])
         a1 = np.arctan2(*(corner + u1 * r - centre)[::-1])
-        da = wrap_angle(a1 - a0)
+        da = float(wrap_angle(a1 - a0))
         n_arc = max(int(abs(da) * r / step), 2)
         ang = a0 + da * np.arange(n_arc) / n_arc
         result.append(centre + r * np.stack([np.cos(ang), np.sin(ang)], -1))
