@@ -262,7 +262,8 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
               f"{_fmt(r['visual_na_pct'], 1):>8}{_fmt(ratio, 2) if ratio is not None else '-':>8}")
     return {**provenance(argv), "wall_s": time.perf_counter() - t_start,
             "duration_s_per_trial": args.duration, "segment": list(SEGMENT), "trials": list(TRIALS),
-            "gnss_rate_hz": FK.GNSS_RATE_HZ, "foreign_camera_preset": FK.CAMERA_PRESET, "foreign_hfov_deg": FK.HFOV_DEG,
+            "gnss_rate_hz": FK.GNSS_RATE_HZ, "foreign_camera_preset": FK.CAMERA_PRESET,
+            "foreign_hfov_deg": FK.foreign_sim_config(True).camera(FK.SIM_CAMERA).hfov_deg,
             "foreign_topics": FK.FOREIGN_TOPICS, "target_ratio": TARGET_RATIO,
             "runs": runs, "stage_s": stages.times, "stages_kept": stages.kept,
             "all_within_target": all(runs[e]["within_target"] for e in args.variants)}

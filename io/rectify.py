@@ -3,20 +3,36 @@
 A :class:`Rectifier` is built once per camera from its CameraInfo (K, ``distortion_model``
 ``plumb_bob`` / ``rational_polynomial`` / ``equidistant``, D, size) and a requested output
 size and horizontal field of view. The virtual camera is a pinhole without distortion, square
-pixels (fx = fy) and the principal point at (width / 2, height / 2) (the simulator's convention,
-``sim.render.camera_info``); it keeps the source's name, frame id and mounting (no rotation: the
-optical axis stays where it is). The remap tables are computed once, by OpenCV
-(``cv2.initUndistortRectifyMap``, or ``cv2.fisheye.initUndistortRectifyMap`` for
-``equidistant``), as float maps converted to OpenCV's fixed-point form (``cv2.convertMaps``,
-1/32 pixel steps) for a faster bilinear ``cv2.remap``.
+pixels (fx = fy) and the principal point at the image centre, ((width - 1) / 2, (height - 1) / 2):
+pixel centres on integers, the image spanning -0.5 to width - 0.5, as OpenCV, ROS and the
+simulator's renderer and camera configs (``sim.config.CameraConfig``) place them; it keeps the
+source's name, frame id and mounting (no rotation: the optical axis stays where it is). The
+remap tables are computed once, by OpenCV (``cv2.initUndistortRectifyMap``, or
+``cv2.fisheye.initUndistortRectifyMap`` for ``equidistant``), as float maps converted to
+OpenCV's fixed-point form (``cv2.convertMaps``, 1/32 pixel steps) for a faster bilinear
+``cv2.remap``.
 
-Field of view. Given (``hfov_deg``), the virtual camera has exactly it, and output pixels whose
-ray falls outside the source image are black. Not given, it is the widest horizontal field of view
-for which every output pixel's ray lands inside the source image (no black border anywhere):
-found by bisection on the half-angle, testing the output image's border pixels and a coarse
-interior grid projected through the lens model (``cv2.projectPoints`` /
-``cv2.fisheye.projectPoints``). OpenCV's own ``getOptimalNewCameraMatrix(alpha=0)`` answers a
-different question (the same size, an off-centre principal point, fx != fy), hence the search.
+Band limit. Shrinking a sharp image with one bilinear lookup per output pixel aliases: detail finer
+than the output's pixels folds into false texture, which the network never saw (the simulator
+renders the network's size directly, its textures mipmapped). Where the source has more than one
+pixel per output pixel, the remap therefore samples an N x N finer grid of each output pixel (the
+virtual camera at N times the size) and ``cv2.resize`` with ``INTER_AREA`` averages each N x N
+block (a box filter of the output pixel's footprint; bench/rectify_quality.py compares this with
+pre-shrinking the source against the simulator's own render). N (``supersample``) is the source's
+largest linear pixel density per output pixel over the view, rounded up, at most
+:data:`MAX_SUPERSAMPLE`: barrel lenses are densest on the axis, pincushion ones at the edges; the
+density is measured through the lens model from pixel-sized steps of the output rays.
+
+Field of view. Given (``hfov_deg``), the virtual camera has exactly it (edge to edge of the
+image), and output pixels whose footprint falls outside the source image are black (in part, at
+the border's edge); ``outside_share`` is the share of output pixels not fully covered, and
+:meth:`Rectifier.for_network` logs a warning once per camera when it is not zero. Not given, it
+is the widest horizontal field of view for which every output pixel's whole footprint lands
+inside the source image (no black border anywhere): found by bisection on the half-angle,
+testing the output image's outer edge and a coarse interior grid projected through the lens
+model (``cv2.projectPoints`` / ``cv2.fisheye.projectPoints``). OpenCV's own
+``getOptimalNewCameraMatrix(alpha=0)`` answers a different question (the same size, an
+off-centre principal point, fx != fy), hence the search.
 
 Lens models fold back: past some field angle the radial part of a strong barrel distortion
 (``k1 < 0``) maps rays further out to pixels further in, which would paint a mirrored ghost of
@@ -24,17 +40,22 @@ the image into the border. The radius where the radial part stops increasing is 
 model (sampled with the same OpenCV projection, tangential terms left out), and rays beyond it
 count as outside the source image: black with a given field of view, out of the search without.
 
-Identity. A camera without distortion whose size is the one asked for (and whose field of view is
-the one asked for, when one is) already is the pinhole asked for: the Rectifier keeps its
-CameraInfo as ``virtual`` and ``apply`` returns the image itself, bit for bit.
+Identity. A camera without distortion whose size is the one asked for (and, when a field of view
+is asked for, whose fx and fy are its focal length within :data:`FOCAL_TOLERANCE` and whose
+principal point is within half a pixel of the image centre) already is the pinhole asked for: the
+Rectifier keeps its CameraInfo as ``virtual`` and ``apply`` returns the image itself, bit for bit.
+Resampling such an image would only blur it (a half-pixel bilinear shift is a low-pass filter),
+while its own K describes it exactly.
 
 The network's input: :data:`TRAINED_VIEW` is the view of the shipped weights (they were trained on
-the simulator's default camera, ``configs/sim/default.yaml``); :meth:`Rectifier.for_network`
-rectifies a camera into it.
+the simulator's default camera, ``sim.config.CameraConfig``'s defaults);
+:meth:`Rectifier.for_network` rectifies a camera into it.
 """
 
 from __future__ import annotations
 
+import logging
+import math
 from dataclasses import dataclass, replace
 
 import cv2
@@ -43,6 +64,8 @@ import numpy as np
 from .errors import InputError
 from .records import CameraFrame, CameraInfo
 
+log = logging.getLogger(__name__)
+
 MODELS = ("plumb_bob", "rational_polynomial", "equidistant")
 _LENGTHS = {"plumb_bob": (5,), "rational_polynomial": (8,), "equidistant": (4,)}
 _FOLD_SAMPLES = 20_000  # field angles sampled from 0 to MAX_HALF_ANGLE_DEG for the fold radius
@@ -50,20 +73,26 @@ MAX_HALF_ANGLE_DEG = 89.5  # deg: a pinhole's half field of view stays below 90
 _GRID_STEP = 16  # px: the interior grid the field-of-view search tests beside the border
 _BISECTIONS = 40
 _EDGE_MARGIN_PX = 1.0 / 16  # px: clear of the edge by more than a fixed-point map step (1/32)
+MAX_SUPERSAMPLE = 4  # the finest sub-grid per output pixel edge (N x N samples averaged)
+FOCAL_TOLERANCE = 2e-4  # relative: a pinhole this close to the focal length asked for is kept
+_DENSITY_GRID = 9  # output rays per image edge at which the source's pixel density is measured
+_WARNED: set[tuple] = set()  # cameras whose black border for_network has logged
 
 
 @dataclass(frozen=True, slots=True)
 class NetworkView:
-    """The image a network takes: width, height (px) and horizontal field of view (deg) of a
-    pinhole with square pixels and the principal point at the image centre."""
+    """The image a network takes: width, height (px) and horizontal field of view (deg, edge to
+    edge) of a pinhole with square pixels and the principal point at the image centre
+    ((width - 1) / 2, (height - 1) / 2)."""
 
     width: int
     height: int
     hfov_deg: float
 
 
-# The simulator's default camera (configs/sim/default.yaml: 384 x 192 px, fx = 192 px, so
-# hfov = 2 atan(192 / 192)), on which the shipped weights were trained (tests check the two agree).
+# The simulator's default camera (sim.config.CameraConfig: 384 x 192 px, fx = 192 px, centre
+# (191.5, 95.5), so hfov = 2 atan(192 / 192)), on which the shipped weights were trained (tests
+# check the two agree).
 TRAINED_VIEW = NetworkView(384, 192, 90.0)
 
 
@@ -101,17 +130,37 @@ def _intrinsics(info: CameraInfo) -> np.ndarray:
 
 
 def hfov_deg(info: CameraInfo) -> float:
-    """The horizontal field of view (deg) of a pinhole CameraInfo: both edges from its cx."""
+    """The horizontal field of view (deg) of a pinhole CameraInfo: between the image's edges
+    (u = -0.5 and u = width - 0.5, pixel centres on integers) seen from its cx."""
     K = _intrinsics(info)
-    left = np.arctan(K[0, 2] / K[0, 0])
-    right = np.arctan((info.width - K[0, 2]) / K[0, 0])
+    left = np.arctan((K[0, 2] + 0.5) / K[0, 0])
+    right = np.arctan((info.width - 0.5 - K[0, 2]) / K[0, 0])
     return float(np.degrees(left + right))
 
 
+def focal_px(width: int, hfov: float) -> float:
+    """The focal length (px) of a centred pinhole ``width`` px wide with ``hfov`` (deg)."""
+    return float((width / 2.0) / np.tan(np.radians(hfov) / 2.0))
+
+
 def pinhole_K(width: int, height: int, hfov: float) -> np.ndarray:
-    """K (3, 3) of the virtual pinhole: fx = fy from the field of view (deg), centre (W/2, H/2)."""
-    f = (width / 2.0) / np.tan(np.radians(hfov) / 2.0)
-    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+    """K (3, 3) of the virtual pinhole: fx = fy from the field of view (deg), centre
+    ((W - 1) / 2, (H - 1) / 2)."""
+    f = focal_px(width, hfov)
+    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+
+def _is_view(info: CameraInfo, width: int, height: int, hfov: float | None) -> bool:
+    """The undistorted ``info`` already is the pinhole asked for (module docstring: Identity)."""
+    if (info.width, info.height) != (width, height):
+        return False
+    if hfov is None:
+        return True
+    K = _intrinsics(info)
+    f = focal_px(width, hfov)
+    return bool(abs(K[0, 0] - f) <= FOCAL_TOLERANCE * f and abs(K[1, 1] - f) <= FOCAL_TOLERANCE * f
+                and K[0, 1] == 0.0 and abs(K[0, 2] - (width - 1) / 2.0) <= 0.5
+                and abs(K[1, 2] - (height - 1) / 2.0) <= 0.5)
 
 
 class _Lens:
@@ -166,20 +215,40 @@ class _Lens:
 
 
 def _test_pixels(width: int, height: int) -> np.ndarray:
-    """(N, 2) pixel centres: the whole border and a coarse interior grid."""
-    u = np.arange(width, dtype=np.float64)
-    v = np.arange(height, dtype=np.float64)
-    border = np.concatenate([np.column_stack([u, np.zeros_like(u)]),
-                             np.column_stack([u, np.full_like(u, height - 1)]),
-                             np.column_stack([np.zeros_like(v), v]),
-                             np.column_stack([np.full_like(v, width - 1), v])])
-    gu, gv = np.meshgrid(u[::_GRID_STEP], v[::_GRID_STEP])
+    """(N, 2) image points: the image's outer edge (pixel footprints' outer sides, every half
+    pixel) and a coarse interior grid of pixel centres."""
+    u = np.arange(-0.5, width, 0.5)
+    v = np.arange(-0.5, height, 0.5)
+    border = np.concatenate([np.column_stack([u, np.full_like(u, -0.5)]),
+                             np.column_stack([u, np.full_like(u, height - 0.5)]),
+                             np.column_stack([np.full_like(v, -0.5), v]),
+                             np.column_stack([np.full_like(v, width - 0.5), v])])
+    gu, gv = np.meshgrid(np.arange(0, width, _GRID_STEP, dtype=np.float64),
+                         np.arange(0, height, _GRID_STEP, dtype=np.float64))
     return np.concatenate([border, np.column_stack([gu.ravel(), gv.ravel()])])
+
+
+def source_density(lens: "_Lens", K: np.ndarray, width: int, height: int) -> float:
+    """The largest linear density of source pixels per output pixel over the virtual view (K,
+    width x height): source distance covered by one-pixel steps along u and v of the output,
+    on a grid of output points before the fold; 0 when none lands in the source."""
+    u, v = np.meshgrid(np.linspace(0.0, width - 1.0, _DENSITY_GRID),
+                       np.linspace(0.0, height - 1.0, _DENSITY_GRID))
+    base = np.column_stack([u.ravel(), v.ravel()])
+    rays = [(base + step - K[:2, 2]) / np.diag(K)[:2] for step in ([0.0, 0.0], [0.5, 0.0], [0.0, 0.5])]
+    keep = lens.inside(rays[0])
+    if not keep.any():
+        return 0.0
+    px = [lens.project(r[keep]) for r in rays]
+    du = np.linalg.norm(px[1] - px[0], axis=1) * 2.0
+    dv = np.linalg.norm(px[2] - px[0], axis=1) * 2.0
+    return float(max(du.max(), dv.max()))
 
 
 def widest_hfov_deg(info: CameraInfo, width: int, height: int) -> float:
     """The widest horizontal field of view (deg) of a ``width`` x ``height`` virtual pinhole
-    whose every pixel's ray lands inside the camera's image (see the module docstring)."""
+    whose every pixel's whole footprint lands inside the camera's image (see the module
+    docstring)."""
     lens = _Lens(info)
     pixels = _test_pixels(width, height)
 
@@ -203,22 +272,32 @@ def widest_hfov_deg(info: CameraInfo, width: int, height: int) -> float:
 
 class Rectifier:
     """One camera rectified into a virtual pinhole (module docstring). Build it with
-    :meth:`for_camera` or :meth:`for_network`; ``apply`` remaps images of that camera."""
+    :meth:`for_camera` or :meth:`for_network`; ``apply`` remaps images of that camera.
+
+    ``supersample``: samples per output pixel edge (None: from the source's pixel density, see
+    the module docstring; 1: one bilinear lookup per output pixel). After construction
+    ``supersample`` holds the factor used and ``outside_share`` the share of output pixels
+    (at least in part) outside the source image (0 for the identity)."""
 
     def __init__(self, source: CameraInfo, width: int, height: int,
-                 hfov: float | None = None) -> None:
+                 hfov: float | None = None, supersample: int | None = None) -> None:
         if int(width) != width or int(height) != height or width <= 0 or height <= 0:
             raise InputError(f"camera {source.name}: rectified size must be positive integers, "
                              f"got {width}x{height}")
         if hfov is not None and not 0.0 < hfov < 2.0 * MAX_HALF_ANGLE_DEG:
             raise InputError(f"camera {source.name}: hfov_deg must be in (0, "
                              f"{2.0 * MAX_HALF_ANGLE_DEG:g}), got {hfov}")
+        if supersample is not None and (int(supersample) != supersample
+                                        or not 1 <= supersample <= MAX_SUPERSAMPLE):
+            raise InputError(f"camera {source.name}: supersample must be an integer in 1.."
+                             f"{MAX_SUPERSAMPLE}, got {supersample}")
         width, height = int(width), int(height)
         lens = _Lens(source)
         self.source = source
-        self.identity = (not lens.distorted and (source.width, source.height) == (width, height)
-                         and (hfov is None or abs(hfov_deg(source) - hfov) < 1e-6))
+        self.identity = not lens.distorted and _is_view(source, width, height, hfov)
         self._maps: tuple[np.ndarray, np.ndarray] | None = None
+        self.supersample = 1
+        self.outside_share = 0.0
         if self.identity:
             self.virtual = source
             return
@@ -226,36 +305,64 @@ class Rectifier:
         K = pinhole_K(width, height, hfov)
         self.virtual = replace(source, width=width, height=height, K=K, distortion=np.zeros(5),
                                distortion_model="plumb_bob")
-        self._maps = self._build_maps(lens, K, width, height)
+        if supersample is None:
+            density = source_density(lens, K, width, height)
+            supersample = min(MAX_SUPERSAMPLE, max(1, math.ceil(density - 1e-6)))
+        self.supersample = int(supersample)
+        self._maps, self.outside_share = self._build_maps(lens, K, width, height, self.supersample)
 
     @staticmethod
-    def _build_maps(lens: _Lens, K: np.ndarray, width: int, height: int
-                    ) -> tuple[np.ndarray, np.ndarray]:
+    def _build_maps(lens: _Lens, K: np.ndarray, width: int, height: int, n: int
+                    ) -> tuple[tuple[np.ndarray, np.ndarray], float]:
+        """The fixed-point maps onto the n x n finer grid of the output (the virtual camera at
+        n times the size: pixel centres (u + (2k + 1) / (2n) - 0.5)) and the share of output
+        pixels with a sample outside the source image."""
+        Kn = K.copy()
+        Kn[:2, :2] *= n
+        Kn[:2, 2] = (K[:2, 2] + 0.5) * n - 0.5
         init = (cv2.fisheye.initUndistortRectifyMap if lens.model == "equidistant"
                 else cv2.initUndistortRectifyMap)
-        mx, my = init(lens.K, lens.D, np.eye(3), K, (width, height), cv2.CV_32FC1)
+        mx, my = init(lens.K, lens.D, np.eye(3), Kn, (width * n, height * n), cv2.CV_32FC1)
         if np.isfinite(lens.fold_radius):  # rays past the fold: outside the source image
-            u, v = np.meshgrid(np.arange(width), np.arange(height))
-            past = np.hypot((u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]) >= lens.fold_radius
+            u, v = np.meshgrid(np.arange(width * n), np.arange(height * n))
+            past = np.hypot((u - Kn[0, 2]) / Kn[0, 0], (v - Kn[1, 2]) / Kn[1, 1]) >= lens.fold_radius
             mx[past] = -1.0
             my[past] = -1.0
-        return cv2.convertMaps(mx, my, cv2.CV_16SC2)
+        W, H = lens.info.width, lens.info.height
+        covered = (mx >= 0.0) & (mx <= W - 1) & (my >= 0.0) & (my <= H - 1)
+        whole = covered.reshape(height, n, width, n).all(axis=(1, 3))
+        return cv2.convertMaps(mx, my, cv2.CV_16SC2), float(1.0 - whole.mean())
 
     @classmethod
     def for_camera(cls, info: CameraInfo, width: int, height: int,
-                   hfov_deg: float | None = None) -> "Rectifier":
+                   hfov_deg: float | None = None, supersample: int | None = None) -> "Rectifier":
         """Rectify ``info`` into a ``width`` x ``height`` pinhole with ``hfov_deg`` (deg; None:
-        the widest without black borders)."""
-        return cls(info, width, height, hfov_deg)
+        the widest without black borders); ``supersample`` as in the class docstring."""
+        return cls(info, width, height, hfov_deg, supersample)
 
     @classmethod
     def for_network(cls, info: CameraInfo, view: NetworkView = TRAINED_VIEW) -> "Rectifier":
-        """Rectify ``info`` into the view a network takes (default: the shipped weights')."""
-        return cls(info, view.width, view.height, view.hfov_deg)
+        """Rectify ``info`` into the view a network takes (default: the shipped weights'); logs a
+        warning, once per camera calibration, when part of that view lies outside the camera's
+        image (black after rectification, where the network saw scene in training)."""
+        rect = cls(info, view.width, view.height, view.hfov_deg)
+        if rect.outside_share > 0.0:
+            key = (info.name, info.width, info.height, info.distortion_model,
+                   np.asarray(info.K, float).tobytes(), np.asarray(info.distortion, float).tobytes(), view)
+            if key not in _WARNED:
+                _WARNED.add(key)
+                log.warning("camera %s: %.1f %% of the network's %dx%d, %g deg view lies outside its "
+                            "%dx%d image (black after rectification; widest view without a black "
+                            "border %.1f deg): a lens with a wider field of view fits it",
+                            info.name, 100.0 * rect.outside_share, view.width, view.height,
+                            view.hfov_deg, info.width, info.height,
+                            widest_hfov_deg(info, view.width, view.height))
+        return rect
 
     def apply(self, image: np.ndarray) -> np.ndarray:
-        """The image (H, W) or (H, W, C) of the source camera, remapped (bilinear; black where
-        the source has nothing); the image itself when ``identity``."""
+        """The image (H, W) or (H, W, C) of the source camera, remapped (bilinear onto the
+        supersampled grid, then its N x N blocks averaged; black where the source has nothing);
+        the image itself when ``identity``."""
         shape = np.shape(image)
         if len(shape) not in (2, 3) or tuple(shape[:2]) != (self.source.height,
                                                            self.source.width):
@@ -263,8 +370,12 @@ class Rectifier:
                              f"its camera_info ({self.source.width}x{self.source.height})")
         if self._maps is None:
             return image
-        return cv2.remap(np.ascontiguousarray(image), self._maps[0], self._maps[1],
-                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        out = cv2.remap(np.ascontiguousarray(image), self._maps[0], self._maps[1],
+                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        if self.supersample > 1:
+            out = cv2.resize(out, (self.virtual.width, self.virtual.height),
+                             interpolation=cv2.INTER_AREA)
+        return out
 
     def frame(self, frame: CameraFrame) -> CameraFrame:
         """The frame rectified, carrying the virtual CameraInfo."""

@@ -19,7 +19,7 @@ What changes between the simulator's log and the foreign one (:func:`convert_log
 The source must be lossless (png or raw images): the foreign images are the source's pixels.
 
 :func:`foreign_sim_config` is the simulator's config for such a drive: the 1280 x 720 plumb_bob
-camera preset (widened to :data:`HFOV_DEG`) with lossless output, GNSS at 1 Hz. Used by tests/test_foreign_logs.py and
+camera preset with lossless output, GNSS at 1 Hz. Used by tests/test_foreign_logs.py and
 bench/foreign_logs.py.
 """
 
@@ -76,10 +76,6 @@ _POINTFIELD = {"<f8": 8, "<f4": 7}
 SIM_CAMERA = "front"
 CAMERA_PRESET = "plumb_bob_720p"
 GNSS_RATE_HZ = 1.0
-# deg through the lens, wider than the preset's: at 16:9 with this barrel distortion the lens must
-# span about 105 deg for its image to cover the network's 2:1, 90 deg view (io/rectify.py
-# TRAINED_VIEW) to the bottom corners; the preset's own 90 deg leaves the bottom of that view black
-HFOV_DEG = 110.0
 
 
 class ConvertError(RuntimeError):
@@ -88,11 +84,11 @@ class ConvertError(RuntimeError):
 
 def sim_overrides(foreign: bool) -> dict[str, Any]:
     """Simulator config overrides for a drive: GNSS at 1 Hz; ``foreign``: the front camera as
-    the 1280 x 720 plumb_bob preset at HFOV_DEG with lossless PNG output (the converter rewrites
-    it raw)."""
+    the 1280 x 720 plumb_bob preset (its field of view covers the network's view) with lossless
+    PNG output (the converter rewrites it raw)."""
     over: dict[str, Any] = {"gnss": {"rate_hz": GNSS_RATE_HZ}}
     if foreign:
-        over["cameras"] = [{"name": SIM_CAMERA, "preset": CAMERA_PRESET, "hfov_deg": HFOV_DEG, "encoding": "png"}]
+        over["cameras"] = [{"name": SIM_CAMERA, "preset": CAMERA_PRESET, "encoding": "png"}]
     return over
 
 

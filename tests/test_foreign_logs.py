@@ -26,7 +26,7 @@ WIDTH, HEIGHT = 256, 144  # the preset's 16:9 plumb_bob lens at a test size
 # a short route and a sparse LiDAR keep the world and the clip small
 TINY = {"drive": {"start_still_s": 0.0, "accel_mps2": 4.0}, "route": {"length_m": 400.0},
         "lidar": {"beams": 16, "azimuth_steps": 512},
-        "cameras": [{"name": FK.SIM_CAMERA, "preset": FK.CAMERA_PRESET, "hfov_deg": FK.HFOV_DEG, "encoding": "png",
+        "cameras": [{"name": FK.SIM_CAMERA, "preset": FK.CAMERA_PRESET, "encoding": "png",
                      "width": WIDTH, "height": HEIGHT}]}
 DURATION_S = 1.5
 

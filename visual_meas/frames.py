@@ -35,16 +35,13 @@ from da4ad.io.profile import CameraProfile, Extrinsics, PoseSource, SensorProfil
 from da4ad.io.reader import LogReader
 from da4ad.io.records import (CameraFrame, CameraInfo, GnssFix, ImuSample, LidarScan, PoseStamped,
                               StaticTransform)
-from da4ad.io.rectify import TRAINED_VIEW, NetworkView, Rectifier, hfov_deg
+from da4ad.io.rectify import TRAINED_VIEW, NetworkView, Rectifier
 from da4ad.io.tf_tree import TfError, TfTree
 from da4ad.io.topics import TopicConfig
 
 log = logging.getLogger(__name__)
 
 PoseKind = Literal["mapping", "truth"]
-# deg: a pinhole camera of the network's size this near the network's field of view keeps its own
-# intrinsics (the simulator's cameras: the principal point half a pixel off the centre)
-HFOV_TOLERANCE_DEG = 0.01
 
 
 # ---- the profile ------------------------------------------------------------------------------
@@ -82,12 +79,8 @@ def open_reader(log_path: str | Path, profile: SensorProfile, recover: bool = Fa
 
 
 def network_rectifier(info: CameraInfo, view: NetworkView = TRAINED_VIEW) -> Rectifier:
-    """The rectifier of a camera into the network's view; a pinhole of the view's size within
-    HFOV_TOLERANCE_DEG of its field of view is the identity (keeps its intrinsics bit for bit)."""
-    undistorted = not np.any(np.asarray(info.distortion, dtype=float))
-    if (undistorted and (info.width, info.height) == (view.width, view.height)
-            and abs(hfov_deg(info) - view.hfov_deg) < HFOV_TOLERANCE_DEG):
-        return Rectifier.for_camera(info, view.width, view.height, None)
+    """The rectifier of a camera into the network's view (Rectifier.for_network: a pinhole that
+    already is that view, the simulator's cameras among them, keeps its intrinsics bit for bit)."""
     return Rectifier.for_network(info, view)
 
 

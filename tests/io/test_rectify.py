@@ -1,10 +1,14 @@
 """Rectifier: known 3-D points imaged through a distorted lens (cv2.projectPoints /
 cv2.fisheye.projectPoints) land, after rectification, where the virtual pinhole's K projects them;
 the default field of view leaves no black border and is the widest that does; rays past the lens
-model's fold stay black; the identity is bit-exact; the maps are built once."""
+model's fold stay black; shrinking averages each output pixel's footprint (no aliasing); the
+virtual camera is the simulator's (principal point included); a view the camera does not cover
+is warned once; the identity is bit-exact; the maps are built once."""
 
 from __future__ import annotations
 
+import logging
+import re
 from dataclasses import replace
 
 import cv2
@@ -12,10 +16,10 @@ import numpy as np
 import pytest
 
 from da4ad.io import rectify as RM
-from da4ad.io.config import packaged_config, read_yaml
 from da4ad.io.errors import InputError
 from da4ad.io.records import CameraFrame, CameraInfo
 from da4ad.io.rectify import TRAINED_VIEW, Rectifier, hfov_deg, widest_hfov_deg
+from da4ad.sim.config import load_sim_config
 
 MOUNT = np.array([[0.0, 0.0, 1.0, 1.5], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 1.6],
                   [0.0, 0.0, 0.0, 1.0]])
@@ -78,7 +82,7 @@ def test_points_land_where_the_virtual_pinhole_projects_them(info: CameraInfo, h
     assert v.name == info.name and v.frame_id == info.frame_id and v.distortion_model == "plumb_bob"
     np.testing.assert_array_equal(v.T_body_camera, info.T_body_camera)
     assert not np.any(v.distortion) and v.K[0, 0] == v.K[1, 1]
-    assert (v.K[0, 2], v.K[1, 2]) == (96.0, 48.0)
+    assert (v.K[0, 2], v.K[1, 2]) == (95.5, 47.5)  # pixel centres on integers: (W - 1) / 2
     if hfov is not None:
         assert hfov_deg(v) == pytest.approx(hfov, abs=1e-9)
     points = points_in_view(v, 200, seed=1)
@@ -136,8 +140,14 @@ def test_rays_past_the_lens_models_fold_stay_black() -> None:
     u, v = np.meshgrid(np.arange(200), np.arange(200))
     r = np.hypot((u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1])
     r_fold = 1.0 / np.sqrt(-3 * k1)
-    assert np.all(out[r > r_fold * 1.001] == 0.0)
-    assert np.all(out[r < r_fold * 0.999] == 1.0)  # the source covers every ray before the fold
+    assert rect.supersample > 1
+    # an output pixel averages its footprint: the ones wholly past the fold are black, the ones
+    # wholly before it see the source (which covers every ray before the fold), one pixel
+    # between them is in part black
+    half = np.sqrt(0.5) / K[0, 0]  # the footprint's half diagonal as a ray radius
+    assert np.all(out[r - half > r_fold * 1.001] == 0.0)
+    assert np.all(out[r + half < r_fold * 0.999] == 1.0)
+    assert np.all((out[np.abs(r - r_fold) < half] < 1.0) | (r[np.abs(r - r_fold) < half] < r_fold))
     # without a field of view, the widest stays inside the fold
     assert np.tan(np.radians(widest_hfov_deg(info, 200, 200) / 2)) * np.sqrt(2) <= r_fold
 
@@ -182,14 +192,81 @@ def test_the_maps_are_computed_once(info: CameraInfo, name: str, monkeypatch) ->
 
 
 def test_for_network_gives_the_trained_view_which_is_the_simulators_camera() -> None:
-    cfg = read_yaml(packaged_config("sim/default.yaml"))
-    cam = next(c for c in cfg["cameras"] if c["name"] == cfg["default_cameras"][0])
-    assert (TRAINED_VIEW.width, TRAINED_VIEW.height) == (cam["width"], cam["height"])
-    assert TRAINED_VIEW.hfov_deg == pytest.approx(
-        np.degrees(2 * np.arctan(cam["width"] / 2 / cam["fx"])), abs=1e-9)
-    rect = Rectifier.for_network(PLUMB_BOB)
-    assert (rect.virtual.width, rect.virtual.height) == (TRAINED_VIEW.width, TRAINED_VIEW.height)
-    assert hfov_deg(rect.virtual) == pytest.approx(TRAINED_VIEW.hfov_deg, abs=1e-9)
+    """The shipped weights' view is the simulator's default camera, principal point included:
+    its images pass through for_network untouched (no half-pixel resampling), and a lens camera
+    is rectified onto exactly that K."""
+    sim = load_sim_config()
+    native = sim.camera(sim.resolve_cameras(None)[0]).info()
+    assert (TRAINED_VIEW.width, TRAINED_VIEW.height) == (native.width, native.height)
+    assert TRAINED_VIEW.hfov_deg == pytest.approx(hfov_deg(native), abs=1e-9)
+    rect = Rectifier.for_network(native)
+    assert rect.identity and rect.virtual is native
+    lens = Rectifier.for_network(PLUMB_BOB)
+    assert (lens.virtual.width, lens.virtual.height) == (TRAINED_VIEW.width, TRAINED_VIEW.height)
+    np.testing.assert_allclose(lens.virtual.K, native.K, rtol=0, atol=1e-9)
+    assert hfov_deg(lens.virtual) == pytest.approx(TRAINED_VIEW.hfov_deg, abs=1e-9)
+
+
+def test_the_camera_preset_covers_the_network_view_and_a_narrow_lens_is_warned_once(caplog) -> None:
+    """configs/sim/cameras/plumb_bob_720p.yaml fits the network's 2:1, 90 deg view without a
+    black border; the same lens at 90 deg does not, and for_network says so once per camera."""
+    preset = load_sim_config(None, {"cameras": [{"name": "front", "preset": "plumb_bob_720p"}]})
+    info = preset.camera("front").info()
+    with caplog.at_level(logging.WARNING, logger="da4ad.io.rectify"):
+        rect = Rectifier.for_network(info)
+    assert rect.outside_share == 0.0 and not caplog.records
+    assert rect.apply(np.full((info.height, info.width), 255, np.uint8)).min() == 255
+    narrow = load_sim_config(None, {"cameras": [{"name": "front", "preset": "plumb_bob_720p",
+                                                 "hfov_deg": 90.0}]}).camera("front").info()
+    with caplog.at_level(logging.WARNING, logger="da4ad.io.rectify"):
+        rect = Rectifier.for_network(narrow)
+        again = Rectifier.for_network(narrow)
+    out = rect.apply(np.full((narrow.height, narrow.width), 255, np.uint8))
+    black = float(np.mean(out < 255))
+    assert 0.01 < rect.outside_share == again.outside_share
+    assert black == pytest.approx(rect.outside_share, abs=0.01)
+    # the barrel pulls the middle of the top and bottom edges in: there (the near road at the
+    # bottom) the 16:9 image ends before the 2:1 view does
+    assert np.all(out[[0, -1], 150:234] < 255) and np.all(out[20:-20, 20:-20] == 255)
+    assert len(caplog.records) == 1
+    assert re.fullmatch(r"camera front: \d+\.\d % of the network's 384x192, 90 deg view lies "
+                        r"outside its 1280x720 image .*", caplog.records[0].getMessage())
+
+
+def test_shrinking_averages_the_output_pixels_footprint_instead_of_aliasing() -> None:
+    """A grating finer than the output's pixels (5 source px period, 4 source px per output
+    px: above the output's Nyquist limit) is mostly averaged away; one bilinear lookup per
+    pixel passes it nearly whole, folded into a false coarse pattern. Where the source is no
+    denser than the output, one lookup per pixel is kept."""
+    src = camera("plumb_bob", [0, 0, 0, 0, 0], width=768, height=384, K=(384.0, 384.0, 383.5, 191.5))
+    u = np.arange(src.width)
+    grating = np.repeat((127.5 + 120 * np.sin(2 * np.pi * u / 5.0))[None], src.height, 0)
+    img = np.repeat(grating.round().astype(np.uint8)[..., None], 3, axis=2)
+    rect = Rectifier.for_camera(src, 192, 96, 90.0)
+    assert rect.supersample == 4 and not rect.identity
+    plain = Rectifier.for_camera(src, 192, 96, 90.0, supersample=1)
+    inner = (slice(4, -4), slice(4, -4))
+    amplitude = img.std()
+    assert rect.apply(img)[inner].std() < 0.3 * amplitude  # a 4-sample box: 0.25
+    assert plain.apply(img)[inner].std() > 0.7 * amplitude  # aliased: 0.81 (a half-pixel lerp)
+    # pixels coarser than the output's (upsampling): one lookup
+    assert Rectifier.for_camera(src, 1536, 768, 90.0).supersample == 1
+    # a barrel lens is densest on the axis: the factor is its density there, rounded up
+    assert Rectifier.for_camera(PLUMB_BOB, 96, 48, 70.0).supersample == int(
+        np.ceil(PLUMB_BOB.K[1, 1] / Rectifier.for_camera(PLUMB_BOB, 96, 48, 70.0).virtual.K[0, 0]))
+
+
+def test_a_pinhole_half_a_pixel_off_centre_is_kept_as_it_is() -> None:
+    """The (W/2, H/2) principal point of another convention is within half a pixel of the
+    centre: resampling it would only blur it; its own K describes it exactly."""
+    info = camera("plumb_bob", [0, 0, 0, 0, 0], width=384, height=192, K=(192.0, 192.0, 192.0, 96.0))
+    assert Rectifier.for_network(info).identity
+    assert Rectifier.for_network(replace(info, K=np.array([[192.01, 0, 192], [0, 192.01, 96],
+                                                           [0, 0, 1.0]]))).identity
+    assert not Rectifier.for_network(replace(info, K=np.array([[192.0, 0, 193.0], [0, 192.0, 96],
+                                                               [0, 0, 1.0]]))).identity
+    assert not Rectifier.for_network(replace(info, K=np.array([[196.0, 0, 191.5], [0, 196.0, 95.5],
+                                                               [0, 0, 1.0]]))).identity
 
 
 def test_bad_input_is_a_one_line_error_naming_the_camera() -> None:
@@ -206,6 +283,8 @@ def test_bad_input_is_a_one_line_error_naming_the_camera() -> None:
         rect.apply(np.zeros((96, 192, 3), np.uint8))
     with pytest.raises(InputError, match="rectified size must be positive"):
         Rectifier.for_camera(PLUMB_BOB, 0, 96)
+    with pytest.raises(InputError, match="supersample must be an integer in 1..4, got 5"):
+        Rectifier(PLUMB_BOB, 192, 96, None, supersample=5)
     with pytest.raises(InputError, match="hfov_deg must be in"):
         Rectifier.for_camera(PLUMB_BOB, 192, 96, 180.0)
     with pytest.raises(InputError, match="optical axis does not land inside"):
