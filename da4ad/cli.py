@@ -275,9 +275,12 @@ def cmd_tune(args: argparse.Namespace) -> int:
     out, report = tune([Path(p) for p in args.logs], Path(args.map), Path(args.out), cfg, args.weights,
                        args.start_s, args.end_s, args.keep_imu, args.error_state,
                        no_truth=args.no_truth, check=[Path(p) for p in args.check or []], seed=args.seed,
+                       latency=args.latency, profile_out=Path(args.profile_out) if args.profile_out else None,
                        **_profile_kw(args))
     print(report.text())
     print(f"tuned config: {out}")
+    if args.profile_out:
+        print(f"profile with the camera latency: {args.profile_out}")
     return 0
 
 
@@ -568,6 +571,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --no-truth: logs with ground truth on which the base and the tuned "
                         "config are scored (horizontal RMS, NEES)")
     p.add_argument("--seed", type=_seed, default=0, help="with --no-truth: seed of the search order")
+    p.add_argument("--latency", action="store_true",
+                   help="first estimate a constant camera latency (exposure to stamp) on top of the "
+                        "profile's, and tune the noise with the DA4AD results re-stamped by it")
+    p.add_argument("--profile-out", metavar="PROFILE",
+                   help="with --latency: write the sensor profile (--profile's, or the simulator's) "
+                        "with cameras[].latency_s moved by the estimate")
     p.set_defaults(func=cmd_tune)
     p = sub.add_parser("batch", help="one command over many logs (a folder, a glob or a manifest), one task "
                        "per log on Ray (or a process pool), skipping what an earlier run completed; "

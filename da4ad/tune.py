@@ -11,19 +11,30 @@ ground truth (any truth they hold is not read); the same parameters are searched
 sensor's NIS and the whiteness of its innovations alone
 (:func:`da4ad.fusion.tuning.tune_no_truth`, seeded), and the tuned model is scored against the
 truth of the ``--check`` logs (horizontal RMS and NEES, base config vs tuned).
+
+``--latency`` (either form) first estimates a constant camera latency (exposure to stamp) from
+the recorded DA4AD measurements re-stamped by each candidate
+(:func:`da4ad.fusion.tuning.estimate_latency`), the noise search then runs on the re-stamped
+measurements; ``--profile-out PROFILE.yaml`` writes a copy of the sensor profile (the given one,
+or the simulator's) with the cameras' ``latency_s`` moved by the estimate
+(:func:`write_latency_profile`).
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from da4ad.fusion.config import load_fusion_config
 from da4ad.fusion.dataset import Dataset, Truth
-from da4ad.fusion.tuning import NoTruthReport, TuneReport, TuneSpace, save_config, tune, tune_no_truth
+from da4ad.fusion.tuning import (LatencyEstimate, LatencySearch, NoTruthReport, TuneReport, TuneSpace,
+                                 save_config, tune, tune_no_truth)
 from da4ad.io.errors import InputError, LogError
+from da4ad.io.outputs import atomic_write_text
 from da4ad.io.profile import SensorProfile
 from da4ad.io.records import GnssFix, ImuSample, PoseStamped, VisualMeasurement
 from da4ad.visual_meas.frames import LogSensors, open_reader, resolve_profile
@@ -102,7 +113,8 @@ def main(logs: list[Path], map_path: Path, out_path: Path, config: ReplayConfig,
          weights: str | Path | None = None, start_s: float | None = None,
          end_s: float | None = None, keep_imu: bool = False,
          error_state: bool = False, no_truth: bool = False, check: list[Path] | None = None,
-         seed: int = 0, profile: SensorProfile | None = None) -> tuple[Path, TuneReport | NoTruthReport]:
+         seed: int = 0, profile: SensorProfile | None = None, latency: bool = False,
+         profile_out: Path | None = None) -> tuple[Path, TuneReport | NoTruthReport]:
     """Tune the fusion config named by ``config.fusion`` on ``logs`` (each in the window
     [start_s, end_s) s after its first message); write it to ``out_path``. keep_imu: search
     only the DA4AD inflation and gate, the IMU densities stay the base config's; error_state:
@@ -110,9 +122,17 @@ def main(logs: list[Path], map_path: Path, out_path: Path, config: ReplayConfig,
     correlation time: :meth:`~da4ad.fusion.tuning.TuneSpace.with_error_state`); no_truth: tune
     from NIS and innovation whiteness without reading any truth (``seed`` orders the search),
     then score base and tuned config on the ``check`` logs' truth; profile: where the sensors
-    are in every log (None: the simulator's, renamed by ``config.topics``)."""
+    are in every log (None: the simulator's, renamed by ``config.topics``); latency: estimate
+    a constant camera latency first (:class:`~da4ad.fusion.tuning.LatencySearch`'s defaults);
+    profile_out: with latency, write the profile with the estimate there."""
     if check and not no_truth:
         raise InputError("--check goes with --no-truth (a tune with truth scores its own logs)")
+    if profile_out is not None and not latency:
+        raise InputError("--profile-out goes with --latency (it writes the estimated camera latency)")
+    if profile_out is not None and not Path(profile_out).parent.is_dir():
+        raise InputError(f"--profile-out {profile_out}: no folder {Path(profile_out).parent}")
+    if profile_out is not None and Path(profile_out).resolve() == Path(out_path).resolve():
+        raise InputError(f"--profile-out {profile_out} is the tuned config --out as well")
     base = load_fusion_config(preset_path("fusion", config.fusion))
     datasets = []
     for path in logs:
@@ -125,7 +145,40 @@ def main(logs: list[Path], map_path: Path, out_path: Path, config: ReplayConfig,
     if no_truth:
         checks = [record_dataset(Path(p), map_path, config, weights, start_s, end_s, profile=profile)
                   for p in check or []]
-        tuned, report = tune_no_truth(datasets, base, space, seed=seed, check=checks)
+        tuned, report = tune_no_truth(datasets, base, space, seed=seed, check=checks,
+                                      latency=LatencySearch() if latency else None)
     else:
-        tuned, report = tune(datasets, base, space)
-    return save_config(tuned, out_path, header=report.text()), report
+        tuned, report = tune(datasets, base, space, latency=LatencySearch() if latency else None)
+    out = save_config(tuned, out_path, header=report.text())
+    if profile_out is not None and report.latency is not None:
+        write_latency_profile(resolve_profile(profile, config.topics), report.latency, config.cameras,
+                              Path(profile_out), [Path(p).name for p in logs])
+    return out, report
+
+
+def latency_profile(profile: SensorProfile, latency_s: float, cameras: Sequence[str]) -> SensorProfile:
+    """``profile`` with ``latency_s`` (s) added to the ``latency_s`` of each camera entry that
+    ``cameras`` use (by name, or the pattern entry that stands for them): the measurements
+    were recorded with the profile's latencies taken off, so the estimate is on top of them."""
+    used = set(cameras)
+    entries = []
+    for c in profile.cameras or []:
+        if c.is_pattern or c.name in used:
+            c = c.model_copy(update={"latency_s": round((c.latency_s or 0.0) + latency_s, 6)})
+        entries.append(c)
+    return profile.model_copy(update={"cameras": entries if profile.cameras is not None else None})
+
+
+def write_latency_profile(profile: SensorProfile, estimate: LatencyEstimate, cameras: Sequence[str],
+                          path: Path, logs: Sequence[str] = ()) -> Path:
+    """Write ``profile`` with the adopted camera latency (:func:`latency_profile`; a latency
+    not adopted leaves the latencies as they were, and the header says why) as YAML, atomically;
+    it loads with :func:`~da4ad.io.profile.load_profile`."""
+    out = latency_profile(profile, estimate.applied_s, cameras)
+    head = [f"Sensor profile written by da4ad tune --latency{' on ' + ', '.join(logs) if logs else ''}; "
+            f"keys and units as in da4ad.io.profile.SensorProfile (configs/profiles/sim.yaml).",
+            *estimate.text().splitlines(),
+            "cameras[].latency_s: the given latency plus the adopted estimate (s)."]
+    text = "".join(f"# {line}\n" for line in head)
+    text += yaml.safe_dump(out.model_dump(mode="json"), sort_keys=False)
+    return atomic_write_text(path, text)

@@ -17,6 +17,12 @@ why the filter needs the inflation of R, or, better, DA4AD's correlated error in
 (``visual.error_state``, and the same for GNSS, ``gnss.error_state``: each one's correlated
 fraction, one for all axes, and correlation time join the search with
 :meth:`TuneSpace.with_error_state`; fraction 0 is that state off).
+
+A constant camera latency (exposure to stamp) can be estimated first (``latency=`` of
+:func:`tune` and :func:`tune_no_truth`, :func:`estimate_latency`): the recorded DA4AD
+measurements re-stamped by each candidate and replayed, a 1-D search scored with truth by the
+tune's objective and without by the pooled NIS; the estimate is adopted only when the
+objective resolves it.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
+from scipy.optimize import minimize_scalar
 from scipy.stats import chi2
 
 from da4ad.io.config import deep_merge, validate
@@ -94,6 +101,7 @@ class TuneReport:
     tuned_values: dict[str, float] = field(default_factory=dict)
     # lag s -> autocorrelation of DA4AD's normalized (longitudinal, lateral, yaw) errors
     visual_autocorrelation: dict[float, tuple[float, ...]] = field(default_factory=dict)
+    latency: "LatencyEstimate | None" = None  # the camera latency estimate (None: not searched)
 
     def text(self) -> str:
         """A short human-readable report (parameters as multipliers of the base config, the
@@ -114,6 +122,8 @@ class TuneReport:
                          "(white: 0): " + "; ".join(
                              f"{lag:g} s: " + ", ".join(f"{v:.2f}" for v in r)
                              for lag, r in self.visual_autocorrelation.items()))
+        if self.latency is not None:
+            lines.append(self.latency.text())
         return "\n".join(lines)
 
 
@@ -237,13 +247,22 @@ def tuned_values(tuned: FusionConfig, params: dict[str, float]) -> dict[str, flo
 
 def tune(datasets: Sequence[Dataset], base_config: FusionConfig,
          space: TuneSpace | None = None, nees_tolerance: float = 2.0,
-         start_s: float = 2.0) -> tuple[FusionConfig, TuneReport]:
+         start_s: float = 2.0, latency: LatencySearch | None = None
+         ) -> tuple[FusionConfig, TuneReport]:
     """Search the noise parameters on ``datasets`` (each with truth); returns the best config
-    and the report. start_s: seconds after the first output left out of the scores."""
+    and the report. start_s: seconds after the first output left out of the scores. latency:
+    first estimate a constant camera latency with the base config (:func:`estimate_latency`,
+    the same objective) and search the noise on the measurements re-stamped by it when it is
+    adopted (the report's ``latency``)."""
     if not datasets:
         raise InputError("tune: no datasets given")
     if nees_tolerance < 1.0:
         raise InputError(f"tune: nees_tolerance must be >= 1, got {nees_tolerance}")
+    lat = None
+    if latency is not None:
+        lat = estimate_latency(datasets, base_config, latency, truth=True, start_s=start_s,
+                               nees_tolerance=nees_tolerance)
+        datasets = [restamp_visual(d, lat.applied_s) for d in datasets]
     grid, current = search_grid(space or TuneSpace(), base_config)
     cache: dict[tuple[tuple[str, float], ...], Candidate] = {}
     order: list[Candidate] = []
@@ -264,7 +283,7 @@ def tune(datasets: Sequence[Dataset], base_config: FusionConfig,
     report = TuneReport(baseline=baseline, best=best, evaluated=order,
                         datasets=[d.name for d in datasets], nees_tolerance=nees_tolerance,
                         tuned_values=values,
-                        visual_autocorrelation=visual_error_autocorrelation(datasets))
+                        visual_autocorrelation=visual_error_autocorrelation(datasets), latency=lat)
     return tuned, report
 
 
@@ -362,6 +381,7 @@ class NoTruthReport:
     seed: int = 0
     tuned_values: dict[str, float] = field(default_factory=dict)
     check: list[CheckRow] = field(default_factory=list)
+    latency: "LatencyEstimate | None" = None  # the camera latency estimate (None: not searched)
 
     def text(self) -> str:
         """A short human-readable report."""
@@ -382,6 +402,8 @@ class NoTruthReport:
             lines.append(f"check on {row.dataset} (truth): horizontal RMS {row.rms_before:.4f} -> "
                          f"{row.rms_after:.4f} m, NEES/dof {row.nees_per_dof_before:.2f} -> "
                          f"{row.nees_per_dof_after:.2f}")
+        if self.latency is not None:
+            lines.append(self.latency.text())
         return "\n".join(lines)
 
 
@@ -453,15 +475,24 @@ def score_config_no_truth(config: FusionConfig, datasets: Sequence[Dataset], sta
 
 def tune_no_truth(datasets: Sequence[Dataset], base_config: FusionConfig,
                   space: TuneSpace | None = None, seed: int = 0, start_s: float = 2.0,
-                  kinds: Sequence[str] = NO_TRUTH_KINDS,
-                  check: Sequence[Dataset] = ()) -> tuple[FusionConfig, NoTruthReport]:
+                  kinds: Sequence[str] = NO_TRUTH_KINDS, check: Sequence[Dataset] = (),
+                  latency: LatencySearch | None = None) -> tuple[FusionConfig, NoTruthReport]:
     """Search the noise parameters of :func:`tune` on ``datasets`` without their truth, from
     NIS and innovation whiteness alone (:func:`no_truth_objective`): coordinate descent over
     the same grid, the parameters visited in an order drawn from ``seed`` each round (every
     setting evaluated once; the same seed gives the same result). ``check``: datasets with
-    truth on which the base and the tuned config are scored (RMS, NEES) for the report."""
+    truth on which the base and the tuned config are scored (RMS, NEES) for the report.
+    latency: first estimate a constant camera latency from the pooled NIS with the base config
+    (:func:`estimate_latency` without truth) and search the noise on the measurements
+    re-stamped by it when it is adopted; the check scores the base config at the recorded
+    stamps and the tuned one at the re-stamped ones."""
     if not datasets:
         raise InputError("tune --no-truth: no datasets given")
+    lat = None
+    if latency is not None:
+        lat = estimate_latency(datasets, base_config, latency, truth=False, start_s=start_s,
+                               kinds=kinds)
+        datasets = [restamp_visual(d, lat.applied_s) for d in datasets]
     space = space or TuneSpace()
     grid, current = search_grid(space, base_config)
     rng = np.random.default_rng(seed)
@@ -484,10 +515,194 @@ def tune_no_truth(datasets: Sequence[Dataset], base_config: FusionConfig,
     rows = []
     for ds in check:
         _, h0, n0, _ = score_config(base_config, [ds], start_s, 2.0)
-        _, h1, n1, _ = score_config(tuned, [ds], start_s, 2.0)
+        _, h1, n1, _ = score_config(tuned, [restamp_visual(ds, lat.applied_s if lat else 0.0)],
+                                    start_s, 2.0)
         rows.append(CheckRow(ds.name, h0, h1, n0, n1))
     return tuned, NoTruthReport(baseline, best, evaluated, [d.name for d in datasets], seed,
-                                tuned_values(tuned, dict(best.params)), rows)
+                                tuned_values(tuned, dict(best.params)), rows, lat)
+
+
+# ---- a constant camera latency ---------------------------------------------------------------
+
+LATENCY_RISE = 0.1  # with truth: the resolution is the latency change that raises the score this much (share)
+
+
+@dataclass(frozen=True)
+class LatencySearch:
+    """How :func:`estimate_latency` searches: a grid from lo_s to hi_s in steps of step_s (s),
+    then scipy's bounded Brent minimization (golden section with parabolic steps) within one
+    step either side of the grid's best, down to tol_s; the curvature is taken from the scores
+    half a step either side of the estimate. max_resolution_s: the widest resolution (s) an
+    estimate may have and still be adopted."""
+
+    lo_s: float = -0.2
+    hi_s: float = 0.2
+    step_s: float = 0.02
+    tol_s: float = 0.001
+    max_resolution_s: float = 0.01
+
+    def __post_init__(self) -> None:
+        if not (self.lo_s < self.hi_s and self.step_s > 0.0 and self.tol_s > 0.0
+                and self.max_resolution_s > 0.0):
+            raise InputError(f"latency search: need lo_s < hi_s and step_s, tol_s, max_resolution_s > 0, "
+                             f"got {self}")
+        if self.step_s > self.hi_s - self.lo_s:
+            raise InputError(f"latency search: step_s {self.step_s} s is wider than the range "
+                             f"{self.lo_s}..{self.hi_s} s")
+
+    def grid(self) -> np.ndarray:
+        """The coarse latencies (s), 0 among them when the range holds it."""
+        n = int(math.floor((self.hi_s - self.lo_s) / self.step_s + 1e-9))
+        g = self.lo_s + self.step_s * np.arange(n + 1)
+        if self.lo_s <= 0.0 <= self.hi_s:
+            g = np.union1d(g, [0.0])
+        return g
+
+
+@dataclass(frozen=True)
+class LatencyEstimate:
+    """A constant camera latency estimated from the recorded DA4AD measurements.
+
+    latency_s: the latency (s) found on top of the one the measurements were stamped with (the
+    profile's ``latency_s``): a measurement stamped t shows the scene at t - latency_s; adopted:
+    whether the tune used it (False: not identifiable, 0 used); objective: ``truth`` (the tune's
+    score: horizontal RMS with the NEES penalty) or ``nis`` (pooled NIS per dof,
+    :func:`pooled_nis`); score and score_at_zero: the objective at the estimate and at 0;
+    curvature: its second difference there (objective per s^2); resolution_s: the latency
+    change that moves the objective by what is significant (``nis``: a change of 1 in the
+    summed NIS, the likelihood's one sigma; ``truth``: a rise of LATENCY_RISE); evaluated:
+    (latency s, score) in evaluation order; warning: '' or one line saying why not adopted."""
+
+    latency_s: float
+    adopted: bool
+    objective: str
+    score: float
+    score_at_zero: float
+    curvature: float
+    resolution_s: float
+    evaluated: tuple[tuple[float, float], ...] = ()
+    warning: str = ""
+
+    @property
+    def applied_s(self) -> float:
+        """The latency the tune applied (s): the estimate when adopted, else 0."""
+        return self.latency_s if self.adopted else 0.0
+
+    def text(self) -> str:
+        """Report lines (ms)."""
+        what = "horizontal RMS with NEES penalty" if self.objective == "truth" else "pooled NIS/dof"
+        line = (f"camera latency (on top of the profile's): {1e3 * self.latency_s:+.1f} ms, resolution "
+                f"{1e3 * self.resolution_s:.1f} ms, {what} {self.score_at_zero:.4g} at 0 -> "
+                f"{self.score:.4g}, {len(self.evaluated)} evaluations: "
+                f"{'adopted' if self.adopted else 'not adopted (0 used)'}")
+        return line + (f"\nwarning: {self.warning}" if self.warning else "")
+
+
+def restamp_visual(dataset: Dataset, latency_s: float) -> Dataset:
+    """``dataset`` with every DA4AD measurement stamped ``latency_s`` earlier (the time its image
+    was taken when the camera stamps its frames that late) and arriving when it did (the delay
+    grows by the latency, never below 0).
+
+    Re-stamping is exact for the measured pose (prior composed with offset, in the world) and
+    its covariance, which is all the fusion uses: the prior, computed by the recording pass's
+    filter at the original stamp, only centred the localizer's search, so a latency that moves
+    the true pose far beyond the search window would have changed the measurements themselves,
+    which this does not model."""
+    d = int(round(latency_s * 1e9))
+    if d == 0:
+        return dataset
+    return replace(dataset, visual=[replace(m, stamp_ns=m.stamp_ns - d) for m in dataset.visual],
+                   visual_delay_ns=max(dataset.visual_delay_ns + d, 0))
+
+
+def pooled_nis(config: FusionConfig, datasets: Sequence[Dataset], start_s: float,
+               kinds: Sequence[str] = NO_TRUTH_KINDS) -> tuple[float, int]:
+    """(summed NIS / summed dof, summed dof) of the ``kinds`` results of a config run on
+    ``datasets`` (truth never read), each NIS clipped at its NIS_WINSOR_PROBABILITY point, from
+    ``start_s`` after the first output; a sensor with fewer than MIN_RESULTS results in a
+    dataset is left out there. With the noise model fixed, the summed NIS is -2 log of the
+    innovations' likelihood up to a constant: what a parameter that only moves measurements (a
+    latency) should minimize; the no-truth objective's |ln(NIS/dof)| would instead prefer a
+    latency whose errors offset another sensor's unmodelled bias. (inf, 0) when none scored."""
+    total, dof_sum = 0.0, 0
+    for ds in datasets:
+        res = run_dataset(make_estimator(config, ds.height_map), ds)
+        if not res.outputs:
+            return math.inf, 0
+        t0 = res.outputs[0].stamp_ns + int(round(start_s * 1e9))
+        for kind in kinds:
+            nis, dof, _ = sensor_score(res.update_results, kind, t0)
+            if len(nis) < MIN_RESULTS:
+                continue
+            total += float(np.minimum(nis, chi2.ppf(NIS_WINSOR_PROBABILITY, dof)).sum())
+            dof_sum += int(dof.sum())
+    return (total / dof_sum, dof_sum) if dof_sum else (math.inf, 0)
+
+
+def estimate_latency(datasets: Sequence[Dataset], config: FusionConfig,
+                     search: LatencySearch | None = None, truth: bool = True, start_s: float = 2.0,
+                     nees_tolerance: float = 2.0,
+                     kinds: Sequence[str] = NO_TRUTH_KINDS) -> LatencyEstimate:
+    """A constant camera latency common to ``datasets``: the DA4AD measurements re-stamped by
+    each candidate (:func:`restamp_visual`) and replayed with ``config``, scored with truth by
+    :func:`score_config` (the tune's objective) or without by :func:`pooled_nis`; a grid, then
+    Brent's method around its best (:class:`LatencySearch`; deterministic).
+
+    What identifies it: at speed v a latency moves the measured pose by v x latency along the
+    track, and by the yaw rate x latency in yaw. Truth sees that shift directly; without truth
+    only its changes do (with speed, heading, yaw rate) against the IMU's propagation, and its
+    whole size against GNSS fixes. On a drive at constant speed and yaw rate without GNSS the
+    shift is constant and the IMU cannot tell it: the objective is flat there, the resolution
+    wide, and the estimate is not adopted (the warning says so)."""
+    search = search or LatencySearch()
+    if not datasets:
+        raise InputError("latency estimate: no datasets given")
+    cache: dict[int, tuple[float, int]] = {}
+    order: list[tuple[float, float]] = []
+
+    def f(latency_s: float) -> float:
+        key = int(round(latency_s * 1e9))
+        if key not in cache:
+            shifted = [restamp_visual(d, key * 1e-9) for d in datasets]
+            if truth:
+                val, dof = score_config(config, shifted, start_s, nees_tolerance)[0], 0
+            else:
+                val, dof = pooled_nis(config, shifted, start_s, kinds)
+            cache[key] = (float(val), dof)
+            order.append((key * 1e-9, float(val)))
+        return cache[key][0]
+
+    grid = search.grid()
+    scores = np.array([f(float(x)) for x in grid])
+    objective = "truth" if truth else "nis"
+    at_zero = f(0.0)
+    if not np.isfinite(scores).any():
+        return LatencyEstimate(0.0, False, objective, math.inf, at_zero, math.nan, math.inf,
+                               tuple(order), "camera latency: no latency gave a finite objective "
+                               "(no fused output or no scored sensor): not estimated")
+    g = float(grid[int(np.nanargmin(np.where(np.isfinite(scores), scores, np.inf)))])
+    lo, hi = max(search.lo_s, g - search.step_s), min(search.hi_s, g + search.step_s)
+    minimize_scalar(f, bounds=(lo, hi), method="bounded", options={"xatol": search.tol_s})
+    best_key = min(cache, key=lambda k: cache[k][0])
+    x, f0 = best_key * 1e-9, cache[best_key][0]
+    h = 0.5 * search.step_s
+    curvature = (f(x + h) + f(x - h) - 2.0 * f0) / h ** 2
+    if not math.isfinite(curvature) or curvature <= 0.0:
+        resolution = math.inf
+    elif truth:
+        resolution = math.sqrt(2.0 * LATENCY_RISE * f0 / curvature)
+    else:
+        resolution = math.sqrt(2.0 / (curvature * max(cache[best_key][1], 1)))
+    warning = ""
+    if resolution > search.max_resolution_s:
+        warning = (f"camera latency only weakly identifiable: resolution {1e3 * resolution:.0f} ms > "
+                   f"{1e3 * search.max_resolution_s:.0f} ms (the objective barely changes with it; it "
+                   f"needs speed or heading changes, or GNSS, or truth): {1e3 * x:+.1f} ms not adopted")
+    elif min(x - search.lo_s, search.hi_s - x) < 2.0 * search.tol_s:
+        warning = (f"camera latency: the best, {1e3 * x:+.1f} ms, is at the edge of the search range "
+                   f"{1e3 * search.lo_s:+.0f}..{1e3 * search.hi_s:+.0f} ms: not adopted")
+    return LatencyEstimate(x, not warning, objective, f0, at_zero, curvature, resolution,
+                           tuple(order), warning)
 
 
 def save_config(config: FusionConfig, path: str | Path, header: str = "") -> Path:
