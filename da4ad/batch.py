@@ -320,7 +320,8 @@ def _one_line(err: BaseException) -> str:
 
 
 def _limit_threads(n: int = 1) -> None:
-    """One CPU thread per task (set before numpy / torch load in a fresh worker)."""
+    """One CPU thread per task in a pool worker (set before numpy / torch load; Ray sets
+    OMP_NUM_THREADS to a task's CPUs itself)."""
     for var in _THREAD_ENV:
         os.environ.setdefault(var, str(n))
     if "torch" in sys.modules:
@@ -396,7 +397,6 @@ def run_task(task: Task) -> dict[str, Any]:
     out: dict[str, Any] = {"host": socket.gethostname(), "pid": os.getpid(), "attempt": task.attempt}
     temp: Path | None = None
     try:
-        _limit_threads(1)
         st = os.stat(task.log)
         out.update(size=st.st_size, mtime_ns=st.st_mtime_ns)
         sha = task.log_sha256 or content_sha256(Path(task.log))
@@ -472,8 +472,8 @@ class RayEngine(_Engine):
                                   "log_to_driver": False}
             if address:
                 ray.init(address=address, **kw)
-            else:
-                ray.init(num_cpus=workers, **kw)
+            else:  # workers at the driver's priority (Ray's default niceness is 15)
+                ray.init(num_cpus=workers, _system_config={"worker_niceness": 0}, **kw)
         self.remote = ray.remote(run_task).options(num_cpus=1, max_retries=0, retry_exceptions=False)
         self.refs: dict[Any, Task] = {}
         cpus = int(ray.cluster_resources().get("CPU", 0))
@@ -703,7 +703,7 @@ def run_batch(items: Sequence[str | Path], opts: BatchOptions,
                             None if opts.weights is None else str(opts.weights),
                             None if opts.config is None else str(opts.config), digest,
                             fault=faults.get(str(path), ""))
-                prev = known.get(str(path))
+                prev = known.get(str(path)) if path.is_file() else None  # a data folder: hashed anew
                 st = path.stat()
                 if prev is not None and prev[:2] == (st.st_size, st.st_mtime_ns):
                     key = task_key(prev[2], digest)

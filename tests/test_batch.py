@@ -52,7 +52,8 @@ def ray_session():
         return
     import logging
 
-    ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
+    ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False,
+             _system_config={"worker_niceness": 0})
     yield ray
     ray.shutdown()
 
