@@ -26,6 +26,7 @@ from da4ad.io.outputs import AtomicFile
 from da4ad.io.profile import (CAMERA_INFO_SCHEMAS, GNSS_SCHEMAS, IMAGE_SCHEMAS, IMU_SCHEMAS,
                               LIDAR_SCHEMAS, POSE_SCHEMAS, TF_SCHEMAS, SensorProfile, load_profile,
                               normalize_schema)
+from da4ad.io.geodesy import DATUM_METADATA
 from da4ad.io.reader import LogReader
 
 SAMPLES = 20  # messages decoded per topic
@@ -76,6 +77,7 @@ class LogInspection:
     topics: dict[str, TopicReport]
     static_edges: list[tuple[str, str]]  # (parent, child) from /tf_static
     dynamic_edges: list[tuple[str, str]]  # (parent, child) from /tf
+    has_datum: bool = False  # the log's metadata holds a datum (da4ad.datum: the map frame's origin)
 
     def of(self, schemas: frozenset[str]) -> list[TopicReport]:
         return [r for r in self.topics.values() if r.schema in schemas]
@@ -173,7 +175,8 @@ def inspect_log(log_path: str | Path, recover: bool = False) -> LogInspection:
         except Exception as err:  # untrusted bytes: a message rosbags cannot take apart
             rep.problem = f"a message does not decode as {rep.schema} ({type(err).__name__}: {err})"
     duration = (info.end_ns - info.start_ns) / 1e9 if info.start_ns is not None and info.end_ns is not None else 0.0
-    return LogInspection(path, duration, topics, list(static), list(dynamic))
+    return LogInspection(path, duration, topics, list(static), list(dynamic),
+                         DATUM_METADATA in reader.metadata())
 
 
 # -- the guess
@@ -352,8 +355,16 @@ def guess_profile(ins: LogInspection) -> Guess:
     antenna = gnss.frame_id() if gnss is not None else None
     data["gnss"] = {"topic": gnss.topic if gnss else None, "required": gnss is not None,
                     "antenna_frame": antenna if antenna in frames else None, "lever_arm_m": None,
-                    "unknown_covariance_sigma_m": None, "noise": None}
+                    "unknown_covariance_sigma_m": None, "noise": None, "datum": None}
     if gnss is not None:
+        if ins.has_datum:
+            c["gnss.datum"] = "null: the log's datum metadata places the fixes"
+        else:
+            c["gnss.datum"] = ("no datum in the log: null takes the map's (build-map estimates it from the "
+                               "mapping poses); or {latitude: deg, longitude: deg, altitude: m} of the map "
+                               "frame's origin")
+            notes.append("GNSS needs a datum: from the map (build-map estimates it from the reference poses) "
+                         "or set gnss.datum")
         cov = gnss.details.get("covariance_type", Counter())
         status = gnss.details.get("status", Counter())
         c["gnss.topic"] = (f"{_rate(gnss)}; covariance types {dict(cov)}, status {dict(status)}"

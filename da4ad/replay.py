@@ -27,16 +27,18 @@ from tqdm import tqdm
 
 from da4ad.core.so3 import yaw_jacobian, yaw_of
 from da4ad.fusion.state import IDX_P, IDX_TH
-from da4ad.io.errors import LogError, listing
+from da4ad.io.datum import DatumChoice, first_valid_fix, resolve_datum
+from da4ad.io.errors import InputError, LogError, listing
 from da4ad.io.outputs import SIGINT_GUARD, AtomicFile, OutputSet, interrupt_name, sigint_noted
 from da4ad.io.poses import PoseTrack
-from da4ad.io.reader import LogInfo
+from da4ad.io.reader import LogInfo, LogReader
 from da4ad.io.records import (CameraFrame, DecodeFailure, FusedState, GnssFix, ImuSample,
                               PoseStamped, VisualMeasurement)
 from da4ad.io.profile import SensorProfile
 from da4ad.io.topics import TopicConfig
 from da4ad.io.writer import FoxgloveWriter, LogWriter, TumWriter
 from da4ad.visual_meas.frames import LogSensors, open_reader, resolve_profile
+from da4ad.visual_meas.mapdb import MapDB
 
 from .foxglove import FoxgloveOutput
 from .pipeline import Pipeline, ReplayConfig, log_window, measured_pose, world_covariance
@@ -105,6 +107,9 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
     out = Path(out_dir)
     prof = resolve_profile(profile, config.topics)
     reader = open_reader(log_path, prof, recover=recover, bad_messages="report")
+    datum = replay_datum(log_path, reader, prof, map_path, config.gnss)
+    if datum.source not in ("log", "none"):  # the fixes placed through the datum chosen
+        reader = open_reader(log_path, prof, recover=recover, bad_messages="report", datum=datum.datum)
     sensors = LogSensors.open(log_path, prof, reader)
     channels = sensors.channels
     image_topics = [sensors.image_topic(c) for c in config.cameras] if map_path else []
@@ -247,6 +252,7 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
                               interrupted=stage is not None, config=config,
                               truth_source=str(truth_topic or "tf") if has_truth else no_truth_reason(prof))
         record.info["interrupted_stage"] = stage
+        record.info["datum"] = datum.as_dict()
         # damaged log regions met (recover mode: skipped; io.salvage.Damage.as_dict())
         record.counters["log_damage"] = [d.as_dict() for d in reader.faults]
         try:
@@ -399,6 +405,37 @@ def merged_poses(messages: Iterable[tuple[str, object]], topic: str, poses: list
         yield item
     for p in poses[k:]:
         yield topic, p
+
+
+def replay_datum(log_path: str | Path, reader: LogReader, profile: SensorProfile,
+                 map_path: str | Path | None, use_gnss: bool = True) -> DatumChoice:
+    """The datum GNSS is placed through (io.datum.resolve_datum): the log's, the profile's
+    gnss.datum, the map's, or without a map the first valid fix (a local frame). Logged. A log
+    with GNSS, a map and no datum anywhere is an InputError when ``use_gnss`` (the replay could
+    not start: its prior comes from GNSS)."""
+    topic = profile.gnss.topic
+    has_gnss = topic is not None and topic in reader.channels()
+    map_datum = None
+    if map_path is not None:
+        with MapDB.open(map_path) as db:
+            map_datum = db.datum
+    pdatum = profile.gnss.datum.to_datum() if profile.gnss.datum is not None else None
+
+    def first() -> GnssFix | None:
+        return first_valid_fix(r for _, r in reader.messages([topic]))  # type: ignore[list-item]
+
+    choice = resolve_datum(str(log_path), log_datum=reader.datum, profile_datum=pdatum, map_datum=map_datum,
+                           map_name=str(map_path or ""),
+                           first_fix=first if map_path is None and has_gnss else None)
+    if not has_gnss:
+        return choice
+    if choice.datum is None and map_path is not None and use_gnss:
+        raise InputError(f"{log_path}: GNSS on {topic} needs a datum: the log has none (metadata "
+                         f"da4ad.datum), the profile no gnss.datum and map {map_path} holds none (build-map "
+                         "stores one: rebuild it, or set gnss.datum in the profile)")
+    level = logging.WARNING if choice.local or choice.datum is None else logging.INFO
+    log.log(level, "%s: GNSS datum: %s", log_path, choice.note)
+    return choice
 
 
 def no_truth_reason(profile: SensorProfile) -> str:

@@ -548,6 +548,8 @@ def report_markdown(m: dict[str, Any], rows: dict[str, AccuracyRow]) -> str:
              f"LFE {info.get('lfe_precision') or 'n/a'}"
              + (f" — **incomplete**: {m.get('reason') or 'interrupted'} (partial results)"
                 if info["interrupted"] else ""), ""]
+    if info.get("datum"):
+        lines += [f"GNSS datum ({info['datum']['source']}): {info['datum']['note']}", ""]
     if not m["ground_truth"]:
         lines += [f"**No ground truth** in the log ({info.get('truth_source', 'no truth topic')}): "
                   "accuracy and NEES cannot be scored; everything below is what the run knows "

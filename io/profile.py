@@ -33,6 +33,7 @@ from scipy.spatial.transform import Rotation
 
 from .config import StrictModel, load_config, packaged_config
 from .errors import InputError
+from .geodesy import Datum
 from .topics import TopicConfig
 
 PACKAGED_PROFILE = "profiles/sim.yaml"
@@ -137,6 +138,17 @@ class GnssNoise(StrictModel):
     variance_floor: Vector3 | None = None  # m^2, per axis (east, north, up)
 
 
+class GeodeticDatum(StrictModel):
+    """The geodetic position of the map frame's origin (WGS84): where ENU (0, 0, 0) is."""
+
+    latitude: float = Field(ge=-90.0, le=90.0)  # deg, WGS84
+    longitude: float = Field(ge=-180.0, le=180.0)  # deg, WGS84
+    altitude: float  # m, height above the WGS84 ellipsoid (as NavSatFix.altitude)
+
+    def to_datum(self) -> Datum:
+        return Datum(self.latitude, self.longitude, self.altitude)
+
+
 class GnssProfile(StrictModel):
     topic: str | None = "/gnss/fix"  # sensor_msgs/msg/NavSatFix; None: the log has no GNSS
     required: bool = False  # False: a log without the topic passes the profile's check
@@ -146,6 +158,9 @@ class GnssProfile(StrictModel):
     # type is 0 (unknown): the fusion config's gnss.unknown_covariance_sigma; None: the fusion config's
     unknown_covariance_sigma_m: PositiveVector3 | None = None
     noise: GnssNoise | None = None
+    # the map frame's origin; None: the log's datum metadata, else the map's (build-map stores or
+    # estimates one), else, without a map, the first fix as a local origin (io/datum.py)
+    datum: GeodeticDatum | None = None
 
     @field_validator("unknown_covariance_sigma_m", mode="before")
     @classmethod

@@ -17,6 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import foreign_testkit as FK  # noqa: E402  (tests/foreign_testkit.py)
 
 from da4ad.cli import main as cli  # noqa: E402
+from da4ad.io.geodesy import Datum, geodetic_to_enu  # noqa: E402
 from da4ad.io.profile import SensorProfile, load_profile, log_topics  # noqa: E402
 from da4ad.io.reader import LogReader  # noqa: E402
 from da4ad.io.records import CameraFrame, GnssFix, ImuSample, LidarScan, PoseStamped  # noqa: E402
@@ -24,8 +25,9 @@ from da4ad.io.topics import TopicConfig  # noqa: E402
 
 WIDTH, HEIGHT = 256, 144  # the preset's 16:9 plumb_bob lens at a test size
 # a short route and a sparse LiDAR keep the world and the clip small
+# GNSS at 10 Hz: enough fixes in the clip for build-map to estimate the datum
 TINY = {"drive": {"start_still_s": 0.0, "accel_mps2": 4.0}, "route": {"length_m": 400.0},
-        "lidar": {"beams": 16, "azimuth_steps": 512},
+        "lidar": {"beams": 16, "azimuth_steps": 512}, "gnss": {"rate_hz": 10.0},
         "cameras": [{"name": FK.SIM_CAMERA, "preset": FK.CAMERA_PRESET, "encoding": "png",
                      "width": WIDTH, "height": HEIGHT}]}
 DURATION_S = 1.5
@@ -175,28 +177,72 @@ def test_every_topic_decodes_through_the_profile_as_the_source_holds_it(logs, en
     np.testing.assert_allclose([p.position for p in poses], [p.position for p in truth], atol=1e-9)
 
 
-@pytest.mark.xfail(strict=True, reason="no datum in a foreign log: NavSatFix cannot be placed in the map "
-                   "frame (the sensor profile has no key for the map's geodetic origin)")
-def test_gnss_fixes_have_positions_through_the_profile(logs):
-    from da4ad.visual_meas.frames import LogSensors
+@pytest.fixture(scope="module")
+def foreign_map(logs: dict[str, Path]) -> Path:
+    """build-map on the bgr8 log through its written profile (the log has no datum: estimated)."""
+    map_db = logs["root"] / "map.db"
+    SensorProfile.model_validate(load_profile(logs["bgr8_profile"]).model_dump())  # as written, no edit
+    assert cli(["build-map", str(logs["bgr8"]), "--out", str(map_db), "--profile", str(logs["bgr8_profile"]),
+                "--spacing", "1.0", "-q"]) == 0
+    return map_db
 
-    sensors = LogSensors.open(logs["bgr8"], load_profile(logs["bgr8_profile"]))
+
+def _source_datum(logs: dict[str, Path]) -> Datum:
+    with LogReader(logs["source"]) as reader:
+        datum = reader.datum
+    assert datum is not None
+    return datum
+
+
+def test_build_map_estimates_the_datum_of_a_foreign_log(logs, foreign_map):
+    """No datum in the log or the profile: build-map fits one to the fixes against the reference
+    poses and stores it; it lands where the simulator's datum is, within the fixes' noise and bias."""
+    from da4ad.visual_meas.mapdb import MapDB
+    from da4ad.visual_meas.mapping import read_report
+
+    with MapDB.open(foreign_map) as db:
+        choice = db.datum
+    assert choice is not None and choice.source == "estimated"
+    est = MapDB.open(foreign_map).meta["datum"]["estimate"]
+    assert est["fixes"] >= 10 and est["rms_m"] < 3.0 * est["expected_rms_m"]
+    d = geodetic_to_enu(choice.datum.lat0, choice.datum.lon0, choice.datum.h0, _source_datum(logs))
+    # the simulator's antenna is above the body origin, the foreign tf puts it at the origin: the
+    # estimate takes that height into the datum (the replay places the fixes at the body origin too)
+    from da4ad.sim.gnss import GnssConfig
+
+    assert np.hypot(d[0], d[1]) < 1.5 and abs(d[2] - GnssConfig().lever_arm_m[2]) < 3.0
+    assert "estimated from" in read_report(foreign_map).text()
+
+
+def test_gnss_fixes_have_positions_through_the_profile(logs, foreign_map):
+    """The foreign log's fixes through the map's datum: where the simulator's own log puts them."""
+    from da4ad.replay import replay_datum
+    from da4ad.visual_meas.frames import LogSensors, open_reader
+
+    prof = load_profile(logs["bgr8_profile"])
+    choice = replay_datum(logs["bgr8"], open_reader(logs["bgr8"], prof), prof, foreign_map)
+    assert choice.source == "map" and choice.datum is not None
+    sensors = LogSensors.open(logs["bgr8"], prof, open_reader(logs["bgr8"], prof, datum=choice.datum))
     fixes = [r for _, r in sensors.reader.messages([FK.FOREIGN_TOPICS["gnss"]]) if isinstance(r, GnssFix)]
+    src = [r for r in _records(logs["source"], [TopicConfig().gnss])[TopicConfig().gnss] if isinstance(r, GnssFix)]
     assert fixes and all(np.all(np.isfinite(f.position)) for f in fixes)
+    off = np.array([f.position for f in fixes]) - np.array([f.position for f in src])
+    np.testing.assert_allclose(off - off.mean(axis=0), 0.0, atol=1e-3)  # one shift: the datum's error
+    assert np.hypot(*off.mean(axis=0)[:2]) < 1.5
 
 
-def test_build_map_and_replay_with_the_written_profile_run_to_the_end(logs, capsys):
+def test_build_map_and_replay_with_the_written_profile_run_to_the_end(logs, foreign_map, capsys):
     import json
 
-    root, log, prof = logs["root"], logs["bgr8"], logs["bgr8_profile"]
-    SensorProfile.model_validate(load_profile(prof).model_dump())  # as written, no edit
-    map_db = root / "map.db"
-    assert cli(["build-map", str(log), "--out", str(map_db), "--profile", str(prof), "--spacing", "1.0",
-                "-q"]) == 0
-    assert map_db.exists()
-    out = root / "replay"
-    assert cli(["replay", str(log), "--map", str(map_db), "--out", str(out), "--profile", str(prof),
-                "-q"]) == 0
+    out = logs["root"] / "replay"
+    assert cli(["replay", str(logs["bgr8"]), "--map", str(foreign_map), "--out", str(out), "--profile",
+                str(logs["bgr8_profile"]), "-q"]) == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m.get("complete", True) and (out / "fused.mcap").exists() and (out / "report.md").exists()
+    assert m["info"]["datum"]["source"] == "map" and "estimated by build-map" in m["info"]["datum"]["note"]
+    assert "GNSS datum (map)" in (out / "report.md").read_text()
+    g = m["gnss_residual"]  # GNSS fixes in the map frame, beside a fused track
+    assert g is not None and g["compared"] >= 5 and np.isfinite(g["horizontal_rms_m"])
+    tum = np.loadtxt(out / "fused.tum", ndmin=2)
+    assert len(tum) > 10 and np.isfinite(tum).all()
     capsys.readouterr()

@@ -30,6 +30,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from da4ad.io.errors import LogError
+from da4ad.io.geodesy import Datum
 from da4ad.io.poses import PoseTrack
 from da4ad.io.profile import CameraProfile, Extrinsics, PoseSource, SensorProfile, load_profile
 from da4ad.io.reader import LogReader
@@ -72,10 +73,12 @@ def resolve_profile(profile: SensorProfile | None = None, topics: TopicConfig | 
 
 
 def open_reader(log_path: str | Path, profile: SensorProfile, recover: bool = False,
-                bad_messages: str = "raise") -> LogReader:
+                bad_messages: str = "raise", datum: Datum | None = None) -> LogReader:
     """A reader of the log whose records carry the profile's time (``time_source``: header
-    stamps, or the MCAP log time of every message)."""
-    return LogReader(log_path, recover=recover, bad_messages=bad_messages, time_source=profile.time_source)
+    stamps, or the MCAP log time of every message); ``datum``: GNSS placed through it instead of
+    the log's metadata (io.datum.resolve_datum chooses it)."""
+    return LogReader(log_path, recover=recover, bad_messages=bad_messages, time_source=profile.time_source,
+                     datum=datum)
 
 
 def network_rectifier(info: CameraInfo, view: NetworkView = TRAINED_VIEW) -> Rectifier:

@@ -5,7 +5,7 @@ position so that the map frame nearest to a predicted pose is one indexed query.
 Schema (version :data:`SCHEMA_VERSION`)::
 
     schema_version(version)                           one row
-    meta(key PRIMARY KEY, value)                      JSON values (route length, scales, ...)
+    meta(key PRIMARY KEY, value)                      JSON values (route length, scales, datum, ...)
     cameras(id, name, width, height, K, T_body_camera, distortion, frame_id)
                                                       K 9 / T 16 / distortion n float64 blobs;
                                                       identical cameras are stored once
@@ -54,10 +54,12 @@ from typing import Any
 import numpy as np
 
 from da4ad.core.so3 import yaw_of
+from da4ad.io.datum import DatumChoice
 from da4ad.io.errors import InputError, MapError
 from da4ad.io.records import CameraInfo
 
 SCHEMA_VERSION = 1
+DATUM_META = "datum"  # meta key: the map frame's datum (DatumChoice.as_dict), absent in older maps
 # Measured on 333 frames x 3 scales x 128 keypoints: 4 KiB pages give a file 10.6 % larger than
 # its keypoint blobs; 8, 16, 32 and 64 KiB pages were no better (12-32 %).
 PAGE_SIZE = 4096
@@ -511,6 +513,18 @@ class MapDB:
             except (TypeError, ValueError):
                 raise MapError(f"{self.path}: meta {key!r} is not valid JSON (map damaged?)") from None
         return out
+
+    @property
+    def datum(self) -> DatumChoice | None:
+        """The geodetic origin of the map frame build-map stored (meta ``datum``: lat, lon, h and
+        where it came from), or None (a map without GNSS, or built before maps held one)."""
+        values = self.meta.get(DATUM_META)
+        if values is None:
+            return None
+        try:
+            return DatumChoice.from_dict(values, str(self.path))
+        except InputError as err:
+            raise MapError(str(err)) from None
 
     def __len__(self) -> int:
         return int(self._rows("SELECT count(*) FROM frames", what="frames")[0][0])

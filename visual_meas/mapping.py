@@ -40,16 +40,17 @@ from scipy.ndimage import minimum_filter
 from tqdm import tqdm
 
 from da4ad.io.config import StrictModel, load_config, packaged_config
+from da4ad.io.datum import DatumChoice, datum_from_track, resolve_datum
 from da4ad.io.errors import InputError, MapError
 from da4ad.io.outputs import atomic_path, remove_stale_temps
-from da4ad.io.records import CameraInfo
+from da4ad.io.records import CameraInfo, GnssFix
 from da4ad.io.profile import SensorProfile
 from da4ad.io.topics import TopicConfig
 
 from .frames import LogSensors, PosedFrame, posed_frames, resolve_profile
 from .geometry import project_world_points, sample_at_pixels
 from .keypoints import select_keypoints
-from .mapdb import MapDB, MapKeypoints
+from .mapdb import DATUM_META, MapDB, MapKeypoints
 from .model import LFE
 from .network import default_weights_path, file_sha256, images_to_tensor, load_network, resolve_device
 
@@ -215,6 +216,7 @@ class MapReport:
     keypoints_per_scale: dict[int, int]
     wall_s: float
     skipped: bool = False
+    datum: dict | None = None  # the map frame's datum (io.datum.DatumChoice.as_dict); None: none stored
 
     def text(self) -> str:
         """A few lines for the terminal."""
@@ -223,7 +225,9 @@ class MapReport:
                 f"{' (kept, same settings)' if self.skipped else f' in {self.wall_s:.1f} s'}\n"
                 f"  DA4AD {self.bytes_da4ad / 1e6:.2f} MB = {self.mb_per_km_da4ad:.2f} MB/km; "
                 f"SIFT baseline {self.bytes_sift / 1e6:.2f} MB = {self.mb_per_km_sift:.2f} MB/km; "
-                f"file {self.bytes_total / 1e6:.2f} MB\n  keypoints {kp}")
+                f"file {self.bytes_total / 1e6:.2f} MB\n  keypoints {kp}\n  datum: "
+                + (self.datum.get("note") or self.datum.get("source", "?") if self.datum else
+                   "none (GNSS in a replay needs the log's datum or the profile's gnss.datum)"))
 
 
 def _fingerprint(conf: MappingConfig, log_path: Path, weights_sha: str,
@@ -248,7 +252,8 @@ def read_report(path: str | Path, skipped: bool = False) -> MapReport:
     da4ad = int(meta.get("da4ad_bytes", stats.bytes_total))
     sift = max(stats.bytes_total - da4ad, 0) if meta.get("sift") else 0
     return MapReport(str(path), stats.frames, route, stats.bytes_total, da4ad, sift, per_km(stats.bytes_total),
-                     per_km(da4ad), per_km(sift), stats.keypoints_per_scale, float(meta.get("wall_s", 0.0)), skipped)
+                     per_km(da4ad), per_km(sift), stats.keypoints_per_scale, float(meta.get("wall_s", 0.0)), skipped,
+                     meta.get(DATUM_META))
 
 
 def main(conf: MappingConfig, mapping_log: str | Path, out: str | Path, weights: str | Path | None = None,
@@ -276,11 +281,23 @@ def main(conf: MappingConfig, mapping_log: str | Path, out: str | Path, weights:
             old = {}
         if old.get("fingerprint") == fp and old.get("complete", False):
             log.info("%s: map exists with the same settings, kept", out)
+            if DATUM_META not in old:  # built before maps held their datum
+                try:
+                    choice = mapping_datum(LogSensors.open(mapping_log, profile, topics=topics))
+                except InputError as err:
+                    log.warning("%s: the map keeps no datum: %s", out, err)
+                    return out
+                if choice.datum is not None:
+                    with MapDB.open(out, writable=True) as db:
+                        db.set_meta(DATUM_META, choice.as_dict())
             return out
     device = resolve_device(conf.device)
     lfe, _, _ = load_network(weights)
     meta = {"fingerprint": fp, "mapping_log": mapping_log.name, "weights_sha256": weights_sha,
             "weights": weights.name}
+    choice = mapping_datum(LogSensors.open(mapping_log, profile, topics=topics))
+    if choice.datum is not None:
+        meta[DATUM_META] = choice.as_dict()
 
     def inputs():
         for pf in _map_frames(conf, mapping_log, topics, profile):
@@ -372,6 +389,32 @@ def _fill_map(frames: Iterable[MapInputFrame], conf: MappingConfig, out: Path, t
         sift.save(tmp)
     with MapDB.open(tmp, writable=True) as db:
         db.set_meta("complete", True)
+
+
+def mapping_datum(sensors: LogSensors) -> DatumChoice:
+    """The datum of the map frame (the mapping poses' frame), in this order: the mapping log's
+    datum metadata, the profile's ``gnss.datum``, else estimated from the log's GNSS fixes
+    against the mapping poses (io.datum.datum_from_track; the antenna at the profile's
+    lever_arm_m, else from tf, else the body origin). A log without GNSS gives source "none"
+    (a map without a datum); too few or inconsistent fixes are an InputError."""
+    path, prof = sensors.path, sensors.profile
+    pdatum = prof.gnss.datum.to_datum() if prof.gnss.datum is not None else None
+    choice = resolve_datum(str(path), log_datum=sensors.reader.datum, profile_datum=pdatum)
+    gnss_topic = prof.gnss.topic
+    if choice.datum is None and gnss_topic is not None and gnss_topic in sensors.channels:
+        arm = (np.asarray(prof.gnss.lever_arm_m, float) if prof.gnss.lever_arm_m is not None
+               else sensors.gnss_lever_arm())
+        fixes = [r for _, r in sensors.reader.messages([gnss_topic]) if isinstance(r, GnssFix)]
+        est = datum_from_track(fixes, sensors.pose_track("mapping"), arm, f"{path}: {gnss_topic}")
+        for text in est.warnings():
+            log.warning("%s: datum estimate: %s", path, text)
+        where = "the antenna at the body origin" if arm is None else f"lever arm {np.round(arm, 3).tolist()} m"
+        choice = DatumChoice(est.datum, "estimated",
+                             f"estimated from {est.fixes} GNSS fixes against the mapping poses ({where}; "
+                             f"residual {est.rms_m:.2f} m RMS, yaw "
+                             + ("n/a" if est.yaw_deg is None else f"{est.yaw_deg:+.2f} deg") + ")", est)
+    log.info("%s: datum: %s", path, choice.note)
+    return choice
 
 
 def _map_frames(conf: MappingConfig, log_path: Path, topics: TopicConfig,

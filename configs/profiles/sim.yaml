@@ -23,6 +23,10 @@ gnss:
   # (unknown); null: the fusion config's gnss.unknown_covariance_sigma
   unknown_covariance_sigma_m: null
   noise: null  # {inflation (factor), variance_floor: [e, n, u] (m^2)}: override the fusion config's
+  # the map frame's origin {latitude (deg), longitude (deg), altitude (m, WGS84 ellipsoid)};
+  # null: the log's datum metadata (the simulator writes one), else the map's (build-map
+  # stores or estimates it), else, without a map, the first fix as a local origin
+  datum: null
 lidar:
   topic: /lidar/points  # sensor_msgs/msg/PointCloud2; null: no LiDAR (a map needs one)
   required: false  # only the mapping trial records it; only build-map reads it
