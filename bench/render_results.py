@@ -200,9 +200,47 @@ def fault_inputs() -> str:
     return "\n".join(lines + ["", stamp(d, "fault_inputs")])
 
 
+def foreign_logs() -> str:
+    d = load("foreign_logs")
+    if d is None:
+        return missing("foreign_logs", "python bench/foreign_logs.py")
+    runs, target = d["runs"], d.get("target_ratio")
+    lines = [f"The same drive ({d['duration_s_per_trial']:g} s of the mapping trial and of online trial "
+             f"{d['trials'][1]}, GNSS at {d['gnss_rate_hz']:g} Hz): the simulator's own log against rosbag2 MCAPs "
+             f"written by `rosbags` through the `{d['foreign_camera_preset']}` camera "
+             f"({_f(d.get('foreign_hfov_deg'), 0)} deg), each through the profile `da4ad profile` wrote.", "",
+             "| log | fused horizontal RMS m | fused max m | DA4AD horizontal RMS m | DA4AD N/A % "
+             f"| foreign / native (target <= {_f(target, 1)}) |", "|---|---:|---:|---:|---:|---:|"]
+    for label, r in runs.items():
+        name = ("native: the simulator's log" if label == "native" else f"diagnostic: {label}"
+                if r.get("diagnostic") else f"foreign: rosbags `{label}`")
+        ratio = r.get("ratio_to_native")
+        verdict = "" if label == "native" else (f"{_f(ratio, 2)}" + (" (met)" if r.get("within_target") else ""))
+        lines.append(f"| {name} | {_f(r.get('fused_horizontal_rms_m'), 3)} | {_f(r.get('fused_horizontal_max_m'), 3)} "
+                     f"| {_f(r.get('visual_horizontal_rms_m'), 3)} | {_f(r.get('visual_na_pct'), 1)} | "
+                     f"{verdict or '-'} |")
+    return "\n".join(lines + ["", stamp(d, "foreign_logs")])
+
+
+def rectify_quality() -> str:
+    d = load("rectify_quality")
+    if d is None:
+        return missing("rectify_quality", "python bench/rectify_quality.py")
+    lens, nat = d["lens_camera"], d["native_camera"]
+    lines = [f"{d['frames']} frames of trial {d['trial']} ({d['condition']}), rendered through the "
+             f"{lens['width']} x {lens['height']} lens and by the network's {nat['width']} x {nat['height']} "
+             f"camera; sensor noise {d['sensor_noise']}, automatic exposure {d.get('auto_exposure', 'on')}. "
+             "Sharpness: mean absolute Laplacian over the native render's (above 1: aliasing).", "",
+             "| resampling | PSNR dB | mean abs diff (8-bit) | sharpness | ms per image |", "|---|---:|---:|---:|---:|"]
+    lines += [f"| `{name}` | {_f(c['psnr_db'], 2)} | {_f(c['mad'], 2)} | {_f(c['sharpness'], 2)} | "
+              f"{_f(c['ms_per_image'], 1)} |" for name, c in d["candidates"].items()]
+    return "\n".join(lines + ["", stamp(d, "rectify_quality")])
+
+
 RENDERERS: dict[str, Callable[[], str]] = {
     "demo_cost": demo_cost, "demo_table": demo_table, "targets": targets, "targets_met": targets_met,
     "fault_matrix": fault_matrix, "fault_inputs": fault_inputs,
+    "foreign_logs": foreign_logs, "rectify_quality": rectify_quality,
 }
 
 

@@ -1,8 +1,9 @@
 # A real car's camera for logs written by other tools: 1280 x 720 through a barrel-distorted
 # plumb_bob lens, wide enough that the network's 2:1, 90 deg view (io/rectify.py TRAINED_VIEW)
-# lies inside its image after rectification, corners included (at 16:9 with this distortion the
-# lens needs about 105 deg across its middle row for that). Keys as in a `cameras:` entry;
-# use it as {name: front, preset: plumb_bob_720p, encoding: bgr8, ...overrides}.
+# lies inside its image after rectification, corners included (at 16:9 this barrel distortion
+# pulls the middle of the top and bottom edges in, so the lens spans more than the view).
+# Keys as in a `cameras:` entry; use it as {name: front, preset: plumb_bob_720p, encoding: bgr8,
+# ...overrides}.
 width: 1280                   # pixels
 height: 720                   # pixels
 hfov_deg: 110.0               # deg, edge to edge of the middle row, through the lens
