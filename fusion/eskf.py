@@ -20,8 +20,6 @@ from __future__ import annotations
 import bisect
 import logging
 import math
-from dataclasses import replace
-
 import numpy as np
 
 from da4ad.io.errors import InputError
@@ -29,8 +27,8 @@ from da4ad.io.records import FilterStatus, FusedState, GnssFix, ImuSample, Visua
 
 from .config import FusionConfig, load_fusion_config
 from .estimator import Diagnostics, EpochCallback, log_event, status_of
-from .history import (Aux, ImuIntake, ImuLog, Intake, MeasurementLog, Record, Verdict,
-                      imu_batch, interpolate, samples_of)
+from .history import (Aux, ImuIntake, ImuLog, Intake, MeasurementLog, Record, ResultArchive,
+                      Verdict, imu_batch, interpolate, samples_of)
 from .initializer import (Fix, Initializer, admit_gnss, admit_visual, align, fit_velocity,
                           given_state, gnss_fix, visual_fix)
 from .mounting import ImuMount
@@ -106,7 +104,7 @@ class Eskf:
         self._log = MeasurementLog()
         self._records: list[Record] = []
         self._t1s: list[int] = []  # end stamps of the records (for bisect)
-        self._archived: list[UpdateResult] = []
+        self._archived = ResultArchive()  # the results of the records let go
         self._emitted_ns = -(1 << 62)
         self._pending_imu = 0
         self._intake = ImuIntake(self._max_gap_ns, self._max_jump_ns, c.imu_checks)
@@ -138,7 +136,7 @@ class Eskf:
     def update_results(self) -> list[UpdateResult]:
         """Final outcome (with NIS) of every measurement and pseudo-measurement used so far."""
         live = [r for rec in self._records for r in rec.results]
-        return self._archived + live
+        return self._archived.results() + live
 
     def feed_imu(self, sample: ImuSample) -> None:
         """One IMU sample. Non-finite samples are rejected, duplicates dropped, late samples
@@ -528,7 +526,8 @@ class Eskf:
                     results.append(lin)
                 else:
                     items.append((pseudo_updater, lin))
-            aux = replace(aux, last_pseudo_ns=t_end)
+            aux = Aux(aux.rejections_in_row, aux.absolute_updates, t_end, aux.last_absolute_ns,
+                      aux.health)
         state, gated = gate_and_update(state, items)
         results.extend(gated)
         if not absolute_seen:
@@ -546,9 +545,7 @@ class Eskf:
                 not before.inconsistent(k, hc, p, accepted_only=True) for k in ("visual", "gnss")):
             state = self._reopen_biases(state)
         if accepted_abs:
-            aux = replace(aux, rejections_in_row=0,
-                          absolute_updates=aux.absolute_updates + accepted_abs,
-                          last_absolute_ns=t_end, health=health)
+            aux = Aux(0, aux.absolute_updates + accepted_abs, aux.last_pseudo_ns, t_end, health)
         elif rejected:
             n = aux.rejections_in_row + len(rejected)
             if n >= hc.suspect_after_rejections > aux.rejections_in_row and \
@@ -558,11 +555,12 @@ class Eskf:
                           f"(newest NIS {[g.nis for g in gated[:n_absolute]][-1]:.1f}, "
                           f"{[g.kind for g in gated[:n_absolute]][-1]}): status capped",
                           logging.WARNING, t_end)
-            aux = replace(aux, rejections_in_row=n, health=health)
+            aux = Aux(n, aux.absolute_updates, aux.last_pseudo_ns, aux.last_absolute_ns, health)
             if n >= streak:
                 return self._recover(state, aux, rejected[-1], t_end, results)
         else:
-            aux = replace(aux, health=health)
+            aux = Aux(aux.rejections_in_row, aux.absolute_updates, aux.last_pseudo_ns,
+                      aux.last_absolute_ns, health)
         if not health.visual_down(t_end) and health.visual_wrong(hc):
             until = t_end + _ns(hc.visual_standdown_s)
             if self._new("visual_standdown", t_end):
@@ -571,7 +569,8 @@ class Eskf:
                           f"DA4AD disagrees with GNSS + IMU beyond its covariance at {t_end} ns "
                           f"(a wrong or changed map?): not fused for {hc.visual_standdown_s:g} s",
                           logging.WARNING, t_end)
-            aux = replace(aux, health=health.stand_down_visual(until))
+            aux = Aux(aux.rejections_in_row, aux.absolute_updates, aux.last_pseudo_ns,
+                      aux.last_absolute_ns, health.stand_down_visual(until))
             state = self._forget_visual(state)
         for kind in ("visual", "gnss"):
             if self._window_flag(kind, aux, t_end):

@@ -21,7 +21,7 @@ from .estimator import log_event
 from .health import Health
 from .propagator import PropagationBlock
 from .state import State
-from .updaters import UpdateResult
+from .updaters import Outcome, UpdateResult
 
 
 class ImuLog:
@@ -484,6 +484,74 @@ def interpolate(t0: int, r0: np.ndarray, t1: int, r1: np.ndarray, t: int) -> np.
     """Linear interpolation of readings (6,) between stamps t0 < t1 at t."""
     w = (t - t0) / (t1 - t0)
     return (1.0 - w) * r0 + w * r1
+
+
+class ResultArchive:
+    """The update results of the records the history let go, kept as columns (kind and
+    outcome codes, stamp, NIS, dof, normalized innovation: about 45 bytes a result instead of a
+    few hundred as objects). Results collect in a short list and move into column chunks
+    ``chunk`` at a time; :meth:`results` gives them back as UpdateResults, equal to those
+    archived, in order."""
+
+    def __init__(self, chunk: int = 4096) -> None:
+        self.chunk = chunk
+        self._pending: list[UpdateResult] = []
+        self._chunks: list[tuple[np.ndarray, ...]] = []
+        self._kinds: list[str] = []  # code -> kind
+        self._codes: dict[str, int] = {}
+        self._count = 0
+
+    def __len__(self) -> int:
+        return self._count
+
+    def append(self, result: UpdateResult) -> None:
+        self._pending.append(result)
+        self._count += 1
+        if len(self._pending) >= self.chunk:
+            self._pack()
+
+    def extend(self, results: list[UpdateResult]) -> None:
+        self._pending.extend(results)
+        self._count += len(results)
+        if len(self._pending) >= self.chunk:
+            self._pack()
+
+    def _code(self, kind: str) -> int:
+        code = self._codes.get(kind)
+        if code is None:
+            code = self._codes[kind] = len(self._kinds)
+            self._kinds.append(kind)
+        return code
+
+    def _pack(self) -> None:
+        """Move the pending results into one chunk of columns."""
+        rs, self._pending = self._pending, []
+        n = len(rs)
+        width = max(len(r.innovation) for r in rs)
+        inn = np.full((n, width), np.nan)
+        lengths = np.zeros(n, dtype=np.int8)
+        for i, r in enumerate(rs):
+            if r.innovation:
+                inn[i, :len(r.innovation)] = r.innovation
+                lengths[i] = len(r.innovation)
+        self._chunks.append((
+            np.array([self._code(r.kind) for r in rs], dtype=np.int8),
+            np.array([r.stamp_ns for r in rs], dtype=np.int64),
+            np.array([int(r.outcome) for r in rs], dtype=np.int8),
+            np.array([r.nis for r in rs], dtype=float),
+            np.array([r.dof for r in rs], dtype=np.int16),
+            lengths, inn))
+
+    def results(self) -> list[UpdateResult]:
+        """Every archived result, oldest first."""
+        out: list[UpdateResult] = []
+        outcomes = {int(o): o for o in Outcome}
+        for kind, stamp, outcome, nis, dof, lengths, inn in self._chunks:
+            rows = inn.tolist()
+            for k, t, o, v, d, m, row in zip(kind.tolist(), stamp.tolist(), outcome.tolist(),
+                                              nis.tolist(), dof.tolist(), lengths.tolist(), rows):
+                out.append(UpdateResult(self._kinds[k], t, outcomes[o], v, d, tuple(row[:m])))
+        return out + self._pending
 
 
 @dataclass(frozen=True, slots=True)

@@ -11,6 +11,17 @@ from da4ad.core.so3 import exp_single, skew
 from .state import IDX_BA, IDX_BG, IDX_G, IDX_P, IDX_TH, IDX_V, State
 
 
+_EYE: dict[int, np.ndarray] = {}  # read-only identities by size (np.eye costs more than the math)
+
+
+def _eye(n: int) -> np.ndarray:
+    out = _EYE.get(n)
+    if out is None:
+        out = _EYE[n] = np.eye(n)
+        out.flags.writeable = False
+    return out
+
+
 def symmetrize(P: np.ndarray) -> np.ndarray:
     """(P + P^T) / 2, in place for a (n, n) array; returns P."""
     P += P.T
@@ -40,7 +51,8 @@ def reset_jacobian(dtheta: np.ndarray, dim: int) -> np.ndarray:
 
 def apply_reset(P: np.ndarray, dtheta: np.ndarray) -> None:
     """P <- G P G^T in place, touching only the angular rows / columns (G is I elsewhere)."""
-    Gth = np.eye(3) - skew(0.5 * np.asarray(dtheta, dtype=float))
+    x, y, z = (0.5 * float(d) for d in np.asarray(dtheta, dtype=float).tolist())
+    Gth = np.array([[1.0, z, -y], [-z, 1.0, x], [y, -x, 1.0]])  # I - [dtheta / 2]x
     P[IDX_TH, :] = Gth @ P[IDX_TH, :]
     P[:, IDX_TH] = P[:, IDX_TH] @ Gth.T
 
@@ -77,7 +89,7 @@ def ekf_update(state: State, H: np.ndarray, residual: np.ndarray, R: np.ndarray,
         S = H @ PHt + R
     K = spd_solve(S, PHt.T).T  # S symmetric positive definite: K = P H^T S^-1
     dx = K @ residual
-    IKH = np.eye(P.shape[0]) - K @ H
+    IKH = _eye(P.shape[0]) - K @ H
     P_new = IKH @ P @ IKH.T + K @ R @ K.T
     inject(state, dx)
     apply_reset(P_new, dx[IDX_TH])

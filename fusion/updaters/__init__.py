@@ -14,6 +14,7 @@ from enum import IntEnum
 from typing import Any
 
 import numpy as np
+from scipy.linalg import lapack
 from scipy.stats import chi2
 
 from ..config import CorrelatedErrorConfig, GateConfig
@@ -117,17 +118,48 @@ class CorrelatedError:
 def floor_diagonal(R: np.ndarray, floor: tuple[float, ...] | np.ndarray) -> np.ndarray:
     """R with its diagonal raised to at least ``floor`` (so an overconfident sensor cannot
     shrink the gate until everything is rejected)."""
-    R = R.copy()
-    idx = np.arange(R.shape[0])
-    R[idx, idx] = np.maximum(R[idx, idx], np.asarray(floor, dtype=float)[: R.shape[0]])
-    return R
+    m = R.shape[0]
+    out = np.array(R, dtype=float)
+    flat = out.reshape(-1)
+    flat[::m + 1] = np.maximum(flat[::m + 1], np.asarray(floor, dtype=float)[:m])
+    return out
+
+
+def positive_definite(R: np.ndarray) -> bool:
+    """True when the symmetric R (m, m) is positive definite (its Cholesky factor exists:
+    LAPACK's dpotrf, what the updates' solves need)."""
+    _, info = lapack.dpotrf(R)
+    return info == 0
 
 
 def normalized_innovation(residual: np.ndarray, S: np.ndarray) -> tuple[float, ...]:
     """residual_i / sqrt(S_ii) per row (nan where S_ii is not positive)."""
-    d = np.diagonal(S)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return tuple(np.where(d > 0.0, residual / np.sqrt(np.where(d > 0.0, d, 1.0)), np.nan).tolist())
+    return _normalized(residual.tolist(), np.diagonal(S).tolist())
+
+
+def _normalized(residual: list[float], variances: list[float]) -> tuple[float, ...]:
+    """normalized_innovation on plain floats (IEEE division and square root: the same values
+    as numpy's)."""
+    return tuple(x / math.sqrt(v) if v > 0.0 else math.nan for x, v in zip(residual, variances))
+
+
+_BLOCK_MASKS: dict[tuple[int, ...], tuple[np.ndarray, list[int]]] = {}
+
+
+def _block_mask(sizes: tuple[int, ...]) -> tuple[np.ndarray, list[int]]:
+    """(the (m, m) mask of the diagonal blocks of ``sizes``, their start rows), cached: the
+    filter's epochs repeat a few layouts."""
+    hit = _BLOCK_MASKS.get(sizes)
+    if hit is None:
+        m = sum(sizes)
+        mask = np.zeros((m, m), dtype=bool)
+        starts, i = [], 0
+        for k in sizes:
+            mask[i:i + k, i:i + k] = True
+            starts.append(i)
+            i += k
+        hit = _BLOCK_MASKS[sizes] = (mask, starts)
+    return hit
 
 
 def _block_nis(S: np.ndarray, r: np.ndarray) -> float:
@@ -149,33 +181,36 @@ def gate_and_update(state: State, items: list[tuple["BaseUpdater", Linearization
     if not items:
         return state, []
     lins = [lin for _, lin in items]
-    sizes = [lin.residual.shape[0] for lin in lins]
-    starts = np.cumsum([0] + sizes[:-1])
-    H = np.concatenate([lin.H for lin in lins]) if len(lins) > 1 else lins[0].H
-    r = np.concatenate([lin.residual for lin in lins]) if len(lins) > 1 else lins[0].residual
+    sizes = tuple(lin.residual.shape[0] for lin in lins)
+    mask, starts = _block_mask(sizes)
+    if len(lins) > 1:
+        H = np.concatenate([lin.H for lin in lins])
+        r = np.concatenate([lin.residual for lin in lins])
+    else:
+        H, r = lins[0].H, lins[0].residual
     m = r.shape[0]
     PHt = state.P @ H.T
     S = H @ PHt
     Rb = np.zeros((m, m))
-    Sbd = np.zeros((m, m))
     for lin, i, k in zip(lins, starts, sizes):
         Rb[i:i + k, i:i + k] = lin.R
     S += Rb
-    for i, k in zip(starts, sizes):
-        Sbd[i:i + k, i:i + k] = S[i:i + k, i:i + k]
+    Sbd = np.zeros((m, m))  # the blocks decouple: the NIS of each from one solve
+    np.copyto(Sbd, S, where=mask)
     try:
         nis = np.add.reduceat(r * spd_solve(Sbd, r), starts)
     except np.linalg.LinAlgError:  # a block is not positive definite: per block, to know which
         nis = np.array([_block_nis(Sbd[i:i + k, i:i + k], r[i:i + k])
                         for i, k in zip(starts, sizes)])
+    rl, dl = r.tolist(), np.diagonal(S).tolist()
     results = []
     rows: list[int] = []
     for (updater, lin), i, k, value in zip(items, starts, sizes, nis.tolist()):
-        ok = math.isfinite(value) and (not updater.gate.enabled or
-                                       value <= updater.gate.threshold(k))
+        gate = updater.gate
+        ok = math.isfinite(value) and (not gate.enabled or value <= gate.threshold(k))
         results.append(UpdateResult(updater.kind, lin.stamp_ns,
                                     Outcome.ACCEPTED if ok else Outcome.REJECTED, value, k,
-                                    normalized_innovation(lin.residual, Sbd[i:i + k, i:i + k])))
+                                    _normalized(rl[i:i + k], dl[i:i + k])))
         if ok:
             rows.extend(range(i, i + k))
     if not rows:

@@ -19,7 +19,8 @@ from da4ad.io.records import GnssFix
 from ..config import GnssConfig
 from da4ad.core.so3 import skew
 from ..state import IDX_P, IDX_TH, State
-from . import BaseUpdater, CorrelatedError, Linearization, Outcome, UpdateResult, floor_diagonal
+from . import (BaseUpdater, CorrelatedError, Linearization, Outcome, UpdateResult, floor_diagonal,
+               positive_definite)
 
 
 COVARIANCE_UNKNOWN = 0  # sensor_msgs/NavSatFix position_covariance_type
@@ -66,15 +67,15 @@ class GnssUpdater(BaseUpdater):
             except np.linalg.LinAlgError:
                 return UpdateResult(self.kind, fix.stamp_ns, Outcome.INVALID)
         R = floor_diagonal(C, self.floor)
-        if not (np.isfinite(pos[:m]).all() and np.isfinite(R).all()) or \
-                np.linalg.eigvalsh(0.5 * (R + R.T))[0] <= 0.0:
+        R = 0.5 * (R + R.T)
+        if not (np.isfinite(pos[:m]).all() and np.isfinite(R).all()) or not positive_definite(R):
             return UpdateResult(self.kind, fix.stamp_ns, Outcome.INVALID)
         Rl = state.R @ self.lever_arm
         H = np.zeros((m, state.dim))
         H[:, IDX_P] = np.eye(3)[:m]
         H[:, IDX_TH] = (-state.R @ skew(self.lever_arm))[:m]
         r = pos[:m] - (state.p + Rl)[:m]
-        lin = Linearization(self.kind, fix.stamp_ns, r, H, 0.5 * (R + R.T))
+        lin = Linearization(self.kind, fix.stamp_ns, r, H, R)
         if G is not None:
             self.error.apply(lin, state, G)
         return lin

@@ -31,7 +31,8 @@ from da4ad.io.records import VisualMeasurement
 from ..config import VisualConfig
 from da4ad.core.so3 import wrap_angle, yaw_and_jacobian
 from ..state import IDX_TH, State
-from . import BaseUpdater, CorrelatedError, Linearization, Outcome, UpdateResult, floor_diagonal
+from . import (BaseUpdater, CorrelatedError, Linearization, Outcome, UpdateResult, floor_diagonal,
+               positive_definite)
 
 
 def absolute_pose(meas: VisualMeasurement) -> tuple[np.ndarray, np.ndarray]:
@@ -65,6 +66,8 @@ class VisualUpdater(BaseUpdater):
         self.inflation = config.inflation
         self.floor = np.asarray(config.variance_floor, dtype=float)
         self.error = CorrelatedError(config.error_state, error_offset, 3)
+        self._last: tuple[VisualMeasurement | None, PreparedPose2 | UpdateResult | None] = \
+            (None, None)  # the newest prepared measurement (the filter asks twice)
 
     def _measurement(self, meas: VisualMeasurement
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
@@ -85,12 +88,20 @@ class VisualUpdater(BaseUpdater):
         else:
             C = C * self.inflation
         R = floor_diagonal(C, self.floor)
-        if np.linalg.eigvalsh(R)[0] <= 0.0:
+        if not positive_definite(R):
             return None
         return z, R, G
 
     def prepare(self, meas: VisualMeasurement) -> "PreparedPose2 | UpdateResult":
         """Check and compose a measurement once (the filter may re-linearize it on rewinds)."""
+        source, prepared = self._last
+        if meas is source and prepared is not None:  # records are frozen: the same result
+            return prepared
+        prepared = self._prepare(meas)
+        self._last = (meas, prepared)
+        return prepared
+
+    def _prepare(self, meas: VisualMeasurement) -> "PreparedPose2 | UpdateResult":
         check_shapes(meas)
         if not meas.available:
             return UpdateResult(self.kind, meas.stamp_ns, Outcome.NOT_AVAILABLE)
