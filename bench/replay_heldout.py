@@ -16,18 +16,19 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from da4ad.io.reader import LogReader
-from da4ad.pipeline import load_replay_config
-from da4ad.replay import main as replay
-from da4ad.runtime import retain_freed_memory
-from da4ad.visual_meas.dataset import RouteCoordinate, first_stamp_at, read_manifest, weights_split
-from da4ad.visual_meas.frames import ground_truth_track
-from da4ad.visual_meas.network import default_weights_path, read_sidecar
+from da4ad.runtime import configure_process
+
+if TYPE_CHECKING:
+    from da4ad.visual_meas.dataset import RouteCoordinate
 
 
 def held_out_start_s(log: Path, route: RouteCoordinate, start_m: float) -> float:
     """Seconds after the log's first message when the car enters the held-out part."""
+    from da4ad.io.reader import LogReader
+    from da4ad.visual_meas.dataset import first_stamp_at
+
     t = first_stamp_at(log, route, start_m)
     if t is None:
         raise SystemExit(f"{log}: never enters the held-out segment")
@@ -47,8 +48,14 @@ def main() -> None:
     ap.add_argument("--system-malloc", action="store_true",
                     help="leave glibc's malloc thresholds alone (the CLI raises them: da4ad/runtime.py)")
     args = ap.parse_args()
-    if not args.system_malloc:
-        retain_freed_memory()  # as the CLI does
+    # as the CLI does: OpenMP's wait policy and malloc before torch loads (the imports below)
+    configure_process(malloc=not args.system_malloc)
+    from da4ad.pipeline import load_replay_config
+    from da4ad.replay import main as replay
+    from da4ad.visual_meas.dataset import RouteCoordinate, read_manifest, weights_split
+    from da4ad.visual_meas.frames import ground_truth_track
+    from da4ad.visual_meas.network import default_weights_path, read_sidecar
+
     _, trials = read_manifest(args.data_dir)
     split = weights_split(read_sidecar(args.weights or default_weights_path()))
     route = RouteCoordinate(ground_truth_track([t for t in trials if t.index == 0][0].path))

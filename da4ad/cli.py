@@ -220,7 +220,9 @@ def cmd_localize(args: argparse.Namespace) -> int:
     import json
 
     from da4ad.visual_meas.evaluate import DriftConfig, localize_log
+    from da4ad.visual_meas.localizer import load_localizer_config
 
+    configure_process(load_localizer_config(args.config).num_threads)  # the localizer's torch CPU threads
     drift: dict = {"mode": args.prior_mode, "seed": args.seed}
     if args.prior_drift is not None:
         drift["sigma_m"], drift["sigma_deg"] = args.prior_drift
@@ -240,11 +242,13 @@ def cmd_localize(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from da4ad.visual_meas.evaluate import load_evaluate_config
     from da4ad.visual_meas.evaluate import main as evaluate
+    from da4ad.visual_meas.localizer import load_localizer_config
 
     conf = load_evaluate_config(args.config, _given(
         frame_stride=args.frame_stride, trials=args.trials, max_frames_per_trial=args.max_frames_per_trial,
         table2=False if args.no_table2 else None, methods=args.methods,
         prior={"mode": args.prior} if args.prior else None))
+    configure_process(load_localizer_config(None, conf.localizer).num_threads)  # the localizer's threads
     path = evaluate(conf, Path(args.data_dir), Path(args.map), Path(args.out), args.weights, args.map_fps,
                     progress=not args.quiet, route_log=args.route_log, **_profile_kw(args))
     print(f"tables: {path} and {path.with_suffix('.md')}")
@@ -252,6 +256,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    from da4ad.io.outputs import outputs_line
     from da4ad.pipeline import load_replay_config
     from da4ad.replay import main as replay
 
@@ -264,6 +269,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                      args.weights,
                      args.start, args.end, args.recover, progress=not args.quiet, **_profile_kw(args))
     print((metrics.parent / "report.md").read_text())
+    print(outputs_line(metrics.parent))  # what this replay committed into OUT
     return 0
 
 
@@ -310,6 +316,7 @@ def _stamp_list(text: str) -> list[int]:
 # Inputs each command reads: (argument dest, "file" | "dir"), checked to exist before any work.
 _INPUTS: dict[str, tuple[tuple[str, str], ...]] = {
     "simulate": (("config", "file"),),
+    "info": (("log", "file"),),
     "train": (("data_dir", "dir"), ("config", "file")),
     "calibrate": (("data_dir", "dir"), ("calibration_data", "dir"), ("weights", "file"), ("config", "file")),
     "build-map": (("mapping_log", "file"), ("config", "file"), ("weights", "file")),
@@ -394,7 +401,23 @@ def check_arguments(args: argparse.Namespace) -> str:
                 return f"{path}: {'not a file' if path.exists() else 'no such file'} ({flag})"
             if kind == "dir" and not path.is_dir():
                 return f"{path}: {'not a folder' if path.exists() else 'no such folder'} ({flag})"
+            check = _CONTENT.get(dest)
+            problem = check(path) if check is not None and kind == "file" else ""
+            if problem:
+                return f"{problem} ({flag})"
     return ""
+
+
+def _content_checks() -> dict[str, Callable[[Path], str]]:
+    from da4ad.io.filekind import map_problem, mcap_problem
+
+    logs = dict.fromkeys(("log", "logs", "mapping_log", "route_log", "map_log", "check"), mcap_problem)
+    return {**logs, "map": map_problem, "map_fps": map_problem}
+
+
+# Input files checked by their first bytes before any stage loads (da4ad/io/filekind.py): a log
+# that is no MCAP file, a map that is no SQLite database, named at once
+_CONTENT = _content_checks()
 
 
 def cmd_profile(args: argparse.Namespace) -> int:
@@ -410,8 +433,10 @@ def cmd_profile(args: argparse.Namespace) -> int:
 
 
 def cmd_visualize(args: argparse.Namespace) -> int:
+    from da4ad.visual_meas.localizer import load_localizer_config
     from da4ad.visual_meas.visualize import main as visualize
 
+    configure_process(load_localizer_config(args.config).num_threads)  # the localizer's torch CPU threads
     paths = visualize(Path(args.log), Path(args.map), Path(args.out), args.frames, args.camera, args.weights,
                       args.config, stamps=args.stamps, map_log=args.map_log, seed=args.seed, **_profile_kw(args))
     print(f"{len(paths)} figures in {Path(args.out)}: " + ", ".join(p.name for p in paths))

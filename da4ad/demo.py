@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from da4ad.core.metrics import AccuracyRow, markdown_table
+from da4ad.io.outputs import outputs_line
 from da4ad.pipeline import load_replay_config
 from da4ad.replay import main as replay
 from da4ad.runtime import configure_process
@@ -80,6 +81,5 @@ def run_demo(out: Path, quick: bool = False, online_trial: int = 1) -> Path:
           f"{m['real_time_factor']:.2f}x")
     print("stage wall times: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items())
           + f"; total {time.perf_counter() - t0:.0f} s")
-    print(f"outputs: {out / 'replay'} (fused.mcap, fused_foxglove.mcap + foxglove_layout.json, fused.tum,"
-          f" metrics.json, report.md, trajectory.png, errors.png, availability.png, error_cdf.png)")
+    print(outputs_line(out / "replay"))  # the files the replay committed (its output set's manifest)
     return metrics_path

@@ -10,9 +10,8 @@ imported (the CLI imports torch lazily, after :func:`configure_process`).
 Malloc: each DA4AD frame allocates and frees tens of MB of tensor temporaries (the LFE's
 activations, the (B, D, M, N) cost-volume samples). With its default, self-adjusting thresholds
 glibc returns the freed memory at the heap top to the OS between frames, so every frame faults
-its pages in again: 8600-9600 minor page faults per one-camera frame on the 2-core machine, a quarter of its
-CPU time (README, "The LFE in bfloat16 (`lfe_precision`), and the latency per frame"). Fixing
-the two thresholds keeps that memory in the process: 0-23 faults per frame.
+its pages in again, a large share of a frame's CPU time (docs/latency.md). Fixing the two
+thresholds keeps that memory in the process, and the page faults go away.
 
 The CLI calls :func:`configure_process` once at start, before torch starts its threads
 (mallopt is not thread-safe), and again with a stage's configured ``num_threads``. A host
@@ -74,17 +73,18 @@ def retain_freed_memory(mmap_threshold_bytes: int = MMAP_THRESHOLD_BYTES,
 _malloc_configured = False
 
 
-def configure_process(num_threads: int | None = None) -> None:
+def configure_process(num_threads: int | None = None, malloc: bool = True) -> None:
     """The process-wide settings the CLI (or a host that wants them) asks for: OpenMP's wait
     policy PASSIVE unless ``OMP_WAIT_POLICY`` is set (effective when torch is not imported yet),
-    glibc's malloc thresholds once per process (:func:`retain_freed_memory`), and, when
-    ``num_threads`` is given, torch's CPU thread count (a stage config's ``num_threads``)."""
+    glibc's malloc thresholds once per process (:func:`retain_freed_memory`; ``malloc`` False
+    leaves them alone), and, when ``num_threads`` is given, torch's CPU thread count (a stage
+    config's ``num_threads``)."""
     global _malloc_configured
     if num_threads is not None and int(num_threads) < 1:
         raise ValueError(f"configure_process: num_threads must be >= 1, got {num_threads}")
     if "torch" not in sys.modules:
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    if not _malloc_configured:
+    if malloc and not _malloc_configured:
         retain_freed_memory()
         _malloc_configured = True
     if num_threads is not None:

@@ -974,6 +974,21 @@ def recover_folder(folder: str | Path, owned: Iterable[str] = (), label: str = "
         outputs._recover()
 
 
+def committed_files(folder: str | Path, label: str = "da4ad") -> list[str]:
+    """The names of the files the last :class:`OutputSet` committed into ``folder`` (its
+    manifest ``.{label}.outputs.json``) that are there, sorted; [] when it has none."""
+    folder = Path(folder)
+    files = (_read_json_path(folder / f".{label}.outputs.json") or {}).get("files")
+    if not isinstance(files, list):
+        return []
+    return sorted(n for n in files if _plain(n) and (folder / n).is_file())
+
+
+def outputs_line(folder: str | Path, label: str = "da4ad") -> str:
+    """``outputs: FOLDER (file, file, ...)``: what the last run committed into ``folder``."""
+    return f"outputs: {folder} ({', '.join(committed_files(folder, label)) or 'none'})"
+
+
 def _plain(name: str, hidden: bool = False) -> bool:
     return (isinstance(name, str) and bool(name) and Path(name).name == name
             and name not in (".", "..") and (hidden or not name.startswith(".")))

@@ -62,8 +62,8 @@ class NaSearchConfig(StrictModel):
 
     enabled: bool = True  # run the search and record it (calibration.na_search in the JSON)
     apply: bool = False  # also write the chosen limits (calibration.na_max_std, which the localizer then
-    # takes) and fit the factor on the frames they accept; off: the configured check stays (README:
-    # in closed loop the chosen rule let the wet road diverge)
+    # takes) and fit the factor on the frames they accept; off: the configured check stays (why:
+    # docs/na-check.md and docs/decisions.md)
     # factors on the coarse limits of calibration.DEFAULT_NA_MAX_STD
     coarse_scales: list[PositiveFloat | None] = Field([1.0, 1.2, 1.5, None], min_length=1)
     middle_m: list[PositiveFloat | None] = Field([0.20, 0.22, 0.24, 0.26, 0.28, 0.30, None],

@@ -65,7 +65,8 @@ class SplitConfig(StrictModel):
 
 
 class DataConfig(StrictModel):
-    """What the training cache holds (configs/visual_meas/train.yaml documents every key)."""
+    """What the training cache holds (every key documented here, with its unit; the packaged
+    configs/visual_meas/train.yaml holds only deviations)."""
 
     cameras: list[str] = ["front"]  # cameras whose images become pairs (map camera = online camera)
     map_spacing_m: float = Field(3.0, gt=0.0)  # m between map frames (as build-map)

@@ -46,6 +46,7 @@ from da4ad.io.errors import InputError
 from da4ad.io.outputs import AtomicFile, atomic_write_text
 from da4ad.io.records import VisualMeasurement
 from da4ad.io.profile import SensorProfile
+from da4ad.io.progress import along_log
 from da4ad.io.topics import TopicConfig
 from da4ad.core.metrics import AccuracyRow, accuracy_row, markdown_table
 from da4ad.core.se2 import compose_offset_matrix, planar_pose
@@ -533,7 +534,8 @@ def localize_log(log_path: str | Path, map_path: str | Path, out_dir: str | Path
     last_est: np.ndarray | None = None
     # the frames' size, encoding and colour checked as a replay checks them (Pipeline)
     frames = posed_frames(log_path, cams, topics, poses="truth", sensors=sensors, check=ImageCheck())
-    for k, pf in enumerate(tqdm(frames, desc=f"localize {log_path.name}", unit="frame", disable=not progress)):
+    span = sensors.pose_track("truth")  # the bar: seconds of the log's truth, ending at its end
+    for k, pf in enumerate(along_log(frames, f"localize {log_path.name}", span.start_ns, span.end_ns, progress)):
         if k % stride:
             continue
         T_true = pf.T_world_body

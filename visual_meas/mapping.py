@@ -29,9 +29,9 @@ import logging
 import math
 import time
 from dataclasses import asdict, dataclass
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sized
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -45,6 +45,7 @@ from da4ad.io.errors import InputError, MapError
 from da4ad.io.outputs import atomic_path, remove_stale_temps
 from da4ad.io.records import CameraInfo, GnssFix
 from da4ad.io.profile import SensorProfile
+from da4ad.io.progress import SpanBar
 from da4ad.io.topics import TopicConfig
 
 from .frames import LogSensors, PosedFrame, posed_frames, resolve_profile
@@ -293,21 +294,23 @@ def main(conf: MappingConfig, mapping_log: str | Path, out: str | Path, weights:
             return out
     device = resolve_device(conf.device)
     lfe, _, _ = load_network(weights)
-    meta = {"fingerprint": fp, "mapping_log": mapping_log.name, "weights_sha256": weights_sha,
+    meta: dict[str, Any] = {"fingerprint": fp, "mapping_log": mapping_log.name, "weights_sha256": weights_sha,
             "weights": weights.name}
     choice = mapping_datum(LogSensors.open(mapping_log, profile, topics=topics))
     if choice.datum is not None:
         meta[DATUM_META] = choice.as_dict()
 
-    def inputs():
-        for pf in _map_frames(conf, mapping_log, topics, profile):
+    sensors = LogSensors.open(mapping_log, profile, topics=topics)
+    window = _map_window(conf, sensors)
+
+    def inputs() -> Iterator[MapInputFrame]:
+        for pf in _map_frames(conf, mapping_log, topics, sensors):
             cams = [pf.cameras[c] for c in conf.cameras]
             cands = [visible_lidar_points(pf.lidar_world, pf.T_world_body, cam, conf.visibility)[:2] for cam in cams]
             yield MapInputFrame(pf.stamp_ns, pf.T_world_body, [pf.images[c] for c in conf.cameras], cams, cands)
 
-    write_map(inputs(), conf, out, lfe, device, meta, progress, source=str(mapping_log))
-    log.info("%s", read_report(out).text())
-    return out
+    write_map(inputs(), conf, out, lfe, device, meta, progress, source=str(mapping_log), span_ns=window)
+    return out  # the summary: read_report(out) (the CLI prints it)
 
 
 @dataclass
@@ -325,20 +328,23 @@ class MapInputFrame:
 
 def write_map(frames: Iterable[MapInputFrame], conf: MappingConfig, out: str | Path, lfe: LFE,
               device: torch.device | str = "cpu", meta: dict | None = None, progress: bool = True,
-              source: str = "") -> Path:
+              source: str = "", span_ns: tuple[int, int] | None = None) -> Path:
     """Run LFE + AKS over map frames and write the map (and the SIFT table) to ``out``, through
     a unique temporary file fsynced and renamed at the end (da4ad.io.outputs.atomic_path: a
-    failed or interrupted build leaves no map under ``out``). Returns out."""
+    failed or interrupted build leaves no map under ``out``). Returns out. The progress bar
+    counts ``span_ns`` (start, end) in seconds of log when given (the frames' stamps move it),
+    else the frames (out of ``len(frames)`` when it has one)."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(out)  # of builds that were killed
     with atomic_path(out) as tmp:
-        _write_map_file(frames, conf, out, tmp, lfe, device, meta, progress, source)
+        _write_map_file(frames, conf, out, tmp, lfe, device, meta, progress, source, span_ns)
     return out
 
 
 def _write_map_file(frames: Iterable[MapInputFrame], conf: MappingConfig, out: Path, tmp: Path, lfe: LFE,
-                    device: torch.device | str, meta: dict | None, progress: bool, source: str) -> None:
+                    device: torch.device | str, meta: dict | None, progress: bool, source: str,
+                    span_ns: tuple[int, int] | None = None) -> None:
     lfe = lfe.to(device).eval()
     t0 = time.perf_counter()
     meta = {**(meta or {}), "config": conf.model_dump(mode="json"), "complete": False,
@@ -347,16 +353,32 @@ def _write_map_file(frames: Iterable[MapInputFrame], conf: MappingConfig, out: P
     if conf.sift:
         from .baseline import SiftBaseline
         sift = SiftBaseline({"max_map_features": conf.sift_features})
-    bar = tqdm(desc=f"build-map {out.name}", unit="frame", disable=not progress, leave=False)
+    desc = f"build-map {out.name}"
+    span = SpanBar(desc, *span_ns, enabled=progress) if span_ns is not None else None
+    count = None if span is not None else tqdm(total=len(frames) if isinstance(frames, Sized) else None,
+                                               desc=desc, unit="frame", disable=not progress, leave=False)
+
+    def step(fr: MapInputFrame) -> None:
+        if span is not None:
+            span.at(fr.stamp_ns)
+        elif count is not None:
+            count.update(1)
+
     try:
-        _fill_map(frames, conf, out, tmp, lfe, device, meta, sift, bar, t0, source)
+        _fill_map(frames, conf, out, tmp, lfe, device, meta, sift, step, t0, source)
+        if span is not None:
+            span.finish()  # the whole stretch of log was read: the bar ends at its total
     except MapError as err:  # name the map the user asked for, not its temporary file
         raise MapError(str(err).replace(str(tmp), str(out))) from None
+    finally:  # stopped early: the bar stays where it got
+        for bar in (span, count):
+            if bar is not None:
+                bar.close()
 
 
 def _fill_map(frames: Iterable[MapInputFrame], conf: MappingConfig, out: Path, tmp: Path, lfe: LFE,
-              device: torch.device | str, meta: dict, sift: "SiftBaseline | None", bar: tqdm,
-              t0: float, source: str) -> None:
+              device: torch.device | str, meta: dict, sift: "SiftBaseline | None",
+              step: Callable[[MapInputFrame], None], t0: float, source: str) -> None:
     """The map's frames and meta into the new database at ``tmp`` (see _write_map_file)."""
     route_m, last_xy, n = 0.0, None, 0
     with MapDB.create(tmp, meta) as db:
@@ -373,8 +395,7 @@ def _fill_map(frames: Iterable[MapInputFrame], conf: MappingConfig, out: Path, t
                 route_m += float(np.linalg.norm(xy - last_xy))
             last_xy = xy
             n += 1
-            bar.update(1)
-        bar.close()
+            step(fr)
         if n == 0:
             raise MapError(f"{source or out}: no map frame (no images of cameras {conf.cameras} with a "
                            f"LiDAR scan nearby)")
@@ -389,6 +410,16 @@ def _fill_map(frames: Iterable[MapInputFrame], conf: MappingConfig, out: Path, t
         sift.save(tmp)
     with MapDB.open(tmp, writable=True) as db:
         db.set_meta("complete", True)
+
+
+def _map_window(conf: MappingConfig, sensors: LogSensors) -> tuple[int, int]:
+    """(start, end) ns of the log the map is built from (its progress bar's span): the mapping
+    poses' span, cut by start_s / end_s (seconds after the poses' start)."""
+    track = sensors.pose_track("mapping")
+    t0, t1 = int(track.start_ns), int(track.end_ns)
+    start_ns = t0 if conf.start_s is None else min(t0 + int(conf.start_s * 1e9), t1)
+    end_ns = t1 if conf.end_s is None else min(t0 + int(conf.end_s * 1e9), t1)
+    return start_ns, max(end_ns, start_ns)
 
 
 def mapping_datum(sensors: LogSensors) -> DatumChoice:
@@ -418,10 +449,9 @@ def mapping_datum(sensors: LogSensors) -> DatumChoice:
 
 
 def _map_frames(conf: MappingConfig, log_path: Path, topics: TopicConfig,
-                profile: SensorProfile | None = None) -> Iterator[PosedFrame]:
+                sensors: LogSensors) -> Iterator[PosedFrame]:
     """The log's map frames (PosedFrame with LiDAR, posed by the profile's mapping poses),
     limited by start_s / end_s / max_frames."""
-    sensors = LogSensors.open(log_path, profile, topics=topics)
     start_ns = end_ns = None
     if conf.start_s is not None or conf.end_s is not None:
         t0 = sensors.pose_track("mapping").start_ns

@@ -60,8 +60,7 @@ default_conf: dict[str, Any] = {
     # (nodes from -range to +range inclusive), in m, m and degrees. Yaw ranges of the finer
     # levels are wider than their translation ranges: one cell is s / fx rad (2.4 deg at s = 8,
     # fx = 192), so the coarse level leaves about 0.3 deg of yaw error that a +-0.5 deg / +-0.15
-    # deg cascade cannot recover (measured on the synthetic test scenes: final yaw RMS 0.13 deg
-    # with +-0.5/+-0.15, 0.04 deg with +-1.0/+-0.3).
+    # deg cascade cannot recover.
     "levels": (
         {"scale": 8, "n_x": 11, "n_y": 11, "n_yaw": 11, "range_x_m": 2.0, "range_y_m": 2.0, "range_yaw_deg": 2.0},
         {"scale": 4, "n_x": 11, "n_y": 11, "n_yaw": 11, "range_x_m": 0.5, "range_y_m": 0.5, "range_yaw_deg": 1.0},
@@ -316,7 +315,7 @@ class WFM(nn.Module):
             f_on = sample_at_grid(fmap, grid)  # (B, D, M, N)
             diff = f_on - des.permute(0, 2, 1)[:, :, None, :]
             # in place when no gradient is recorded: the (B, D, M, N) temporaries dominate the
-            # CPU time through allocation alone (measured 4.2 -> 1.2 ms for M N = 170k)
+            # CPU time through allocation alone
             sq = diff.square_() if not diff.requires_grad else diff * diff
             dist = torch.sqrt(sq.sum(1) + float(self.conf["distance_eps"]))  # (B, M, N)
             c = torch.where(ok, cell(dist), zero)

@@ -42,8 +42,8 @@ from da4ad.io.errors import ConfigError, InputError
 log = logging.getLogger(__name__)
 
 default_conf: dict[str, Any] = {
-    # Output widths of encoder stages 1..4 (stage k has stride 2^(k-1)). Small on purpose: one
-    # 384x192 image must embed in about 20-40 ms on 2 CPU threads.
+    # Output widths of encoder stages 1..4 (stage k has stride 2^(k-1)). Small on purpose: every
+    # camera frame is embedded online on a car's CPU (docs/latency.md).
     "encoder_channels": (8, 16, 32, 64),
     # Width of every decoder level; laterals project encoder features to it so the element-wise
     # average of upsampled and lateral features is defined.
@@ -178,7 +178,7 @@ class LFE(nn.Module):
         for s, (desc, heat) in heads.items():
             desc = desc.float()
             if self.conf["normalize_descriptors"]:
-                # x / |x| via rsqrt of a channel sum: F.normalize's strided norm is ~50x slower
+                # x / |x| via rsqrt of a channel sum: F.normalize's strided norm is far slower
                 # on CPU for NCHW maps with few channels.
                 desc = desc * torch.rsqrt((desc * desc).sum(1, keepdim=True).clamp_min(1e-12))
             out[s] = (desc, None if heat is None else torch.sigmoid(heat.float()))

@@ -374,7 +374,7 @@ def draw_figure(p: FramePanels, path: str | Path, dpi: int = DEFAULT_DPI) -> Pat
 
 def write_png(fig: Figure, path: Path) -> None:
     """The figure's Agg canvas as an RGB PNG at zlib level 9 (matplotlib writes RGBA at a lower
-    level: measured on these figures, 636 KB against about 450 KB)."""
+    level: larger files)."""
     fig.canvas.draw()
     rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]
     ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9])
