@@ -137,7 +137,7 @@ def _targets(met_line: bool) -> str:
                 met.append(label)
             else:
                 lines.append(f"| {label} | {_f(v, 3)} {unit} (demo trial) | demo `{demo['commit'][:7]}` |")
-    for src, key in (("fault_matrix", "targets"), ("fault_inputs", None)):
+    for src, key in (("fault_matrix", "targets"), ("fleet", "targets"), ("fault_inputs", None)):
         d = load(src)
         if d is None:
             continue
@@ -237,10 +237,88 @@ def rectify_quality() -> str:
     return "\n".join(lines + ["", stamp(d, "rectify_quality")])
 
 
+# The plan for a fleet on a cluster (docs/fleet.md): its inputs, not measurements.
+FLEET_PLAN = {"logs": 10_000, "log_min": 30.0, "node_cpus": 16, "window_h": 8.0}
+
+
+def fleet() -> str:
+    d = load("fleet")
+    if d is None:
+        return missing("fleet", "python bench/fleet.py")
+    r, p, k, rep = d["ray"], d["pool"], d["killed_worker"], d["report"]
+    lines = ["| measured | value |", "|---|---:|",
+             f"| logs (simulated, {d['log_duration_s']:g} s each, {d['log_mb_mean']:.1f} MB) | {d['logs']} |",
+             f"| in this process, one after the other: total s (median per log s) | "
+             f"{d['in_process']['total_s']:.1f} ({d['in_process']['median_s']:.2f}) |",
+             f"| Ray, 1 worker: fleet s with fresh / warm workers, best of {len(r['w1']['warm_all_s'])} "
+             f"(+ Ray's start s) | {r['w1']['cold_s']:.1f} / {r['w1']['warm_s']:.1f} (+ {r['w1']['start_s']:.1f}) |",
+             f"| Ray, 2 workers: fleet s with fresh / warm workers, best of {len(r['w2']['warm_all_s'])} "
+             f"(+ Ray's start s) | {r['w2']['cold_s']:.1f} / {r['w2']['warm_s']:.1f} (+ {r['w2']['start_s']:.1f}) |",
+             f"| speed-up of 2 workers over 1: warm / fresh / with Ray's start | {r['speedup_2_over_1']:.2f}x / "
+             f"{r['speedup_2_over_1_cold']:.2f}x / {r['speedup_2_over_1_with_start']:.2f}x |",
+             f"| Ray's time per task beyond the task's own (the library call, as in-process), 1 warm "
+             f"worker, s | {r['overhead_per_task_s']:.3f} |",
+             f"| an empty Ray task's round trip, one at a time / all at once, ms | "
+             f"{r['noop_roundtrip']['serial_ms']:.2f} / {r['noop_roundtrip']['batched_ms']:.2f} |",
+             f"| process pool, 2 workers (fresh processes): fleet s | {p['w2']['fleet_s']:.1f} |",
+             f"| 1-minute load average of the machine, before / after | {d['load_average_1min']['before']:.1f} / "
+             f"{d['load_average_1min']['after']:.1f} |",
+             f"| a worker killed mid-task: the run (done / failed) | {k['first_counts']['done']} / "
+             f"{k['first_counts']['failed']} in {k['first_wall_s']:.1f} s |",
+             f"| ... final folders without their marker, temporary folders left | "
+             f"{len(k['final_folders_without_marker'])}, {len(k['temporary_folders_left'])} |",
+             f"| ... the rerun: done / skipped, s | {k['rerun_counts']['done']} / {k['rerun_counts']['skipped']}, "
+             f"{k['rerun_wall_s']:.1f} |",
+             f"| fleet report with the comparison: s (per log ms, the plot s) | {rep['s']:.2f} "
+             f"({rep['per_log_ms']:.1f}, {rep['fixed_s']:.2f}) |",
+             "", "| target | status | detail |", "|---|---|---|"]
+    lines += [f"| {t['target']} | {t['status']} | {t['detail']} |" for t in d["targets"]]
+    return "\n".join(lines + ["", stamp(d, "fleet")])
+
+
+def fleet_plan() -> str:
+    d = load("fleet")
+    if d is None:
+        return missing("fleet", "python bench/fleet.py")
+    P = FLEET_PLAN
+    log_s = P["log_min"] * 60
+    # a task's own time per second of log (1 warm worker, best pass; fixed per-log costs in)
+    cpu_per_log_s = d["ray"]["w1"]["warm_task_sum_s"] / d["log_span_s_total"]
+    task_s = log_s * cpu_per_log_s + max(d["ray"]["overhead_per_task_s"], 0.0)
+    cpu_h = P["logs"] * task_s / 3600
+    eff = d["ray"]["speedup_2_over_1"] / 2
+    nodes_ideal = math.ceil(cpu_h / (P["window_h"] * P["node_cpus"]))
+    nodes = math.ceil(cpu_h / (P["window_h"] * P["node_cpus"] * min(eff, 1.0)))
+    mb_per_s = d["log_mb_mean"] / d["log_duration_s"]
+    logs_tb = P["logs"] * log_s * mb_per_s / 1e6
+    hash_h = P["logs"] * log_s * mb_per_s / d["sha256_mb_s"] / 3600
+    rep = d["report"]
+    return "\n".join([
+        f"Inputs of the plan: {P['logs']:,} logs of {P['log_min']:g} min, nodes of {P['node_cpus']} CPUs, "
+        f"the fleet done in {P['window_h']:g} h (overnight). From the bench: a mapless replay task takes "
+        f"{cpu_per_log_s:.3f} s per second of log on one thread (its fixed per-log costs included, so an "
+        f"upper bound for long logs; wall time on a shared machine, so above its CPU time) plus "
+        f"{max(d['ray']['overhead_per_task_s'], 0.0):.3f} s of Ray per task; 2 workers on the bench's 2 cores "
+        f"ran at {100 * eff:.0f} % parallel efficiency (load average in the table above).", "",
+        "| quantity | value |", "|---|---:|",
+        f"| CPU time per log, s | {task_s:.0f} |",
+        f"| CPU time of the fleet, h | {cpu_h:,.0f} |",
+        f"| nodes for the window: at 100 % efficiency / at the bench's | {nodes_ideal} / {nodes} |",
+        f"| logs to read (at {mb_per_s:.2f} MB per s of log, camera at 1 Hz as in the bench) | {logs_tb:.1f} TB |",
+        f"| their SHA-256 for the keys, CPU h (at {d['sha256_mb_s']:.0f} MB/s; once per new log) | {hash_h:.1f} |",
+        f"| replay outputs (at {d['output_mb_per_log']:.2f} MB per {d['log_duration_s']:g} s log, scaled) | "
+        f"{P['logs'] * d['output_mb_per_log'] * log_s / d['log_duration_s'] / 1e6:.1f} TB |",
+        f"| the fleet report with its comparison ({rep['per_log_ms']:.1f} ms per log + {rep['fixed_s']:.1f} s "
+        f"for the plot) | {(P['logs'] * rep['per_log_ms'] / 1000 + rep['fixed_s']) / 60:.1f} min, "
+        f"{P['logs'] * rep['md_bytes'] / max(d['logs'], 1) / 1e6:.1f} MB of Markdown |",
+        "", stamp(d, "fleet")])
+
+
 RENDERERS: dict[str, Callable[[], str]] = {
     "demo_cost": demo_cost, "demo_table": demo_table, "targets": targets, "targets_met": targets_met,
     "fault_matrix": fault_matrix, "fault_inputs": fault_inputs,
     "foreign_logs": foreign_logs, "rectify_quality": rectify_quality,
+    "fleet": fleet, "fleet_plan": fleet_plan,
 }
 
 
