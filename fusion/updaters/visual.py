@@ -49,6 +49,9 @@ def absolute_pose(meas: VisualMeasurement) -> tuple[np.ndarray, np.ndarray]:
 
 def check_shapes(meas: VisualMeasurement) -> None:
     """Raise InputError when a VisualMeasurement has wrong shapes (a programming error)."""
+    if getattr(meas.prior, "shape", None) == (3,) and getattr(meas.offset, "shape", None) == (3,) \
+            and getattr(meas.covariance, "shape", None) == (3, 3):
+        return  # arrays of the right shapes (the usual case, without np.shape's conversions)
     for name, shape in (("prior", (3,)), ("offset", (3,)), ("covariance", (3, 3))):
         value = np.shape(getattr(meas, name))
         if value != shape:
