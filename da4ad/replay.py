@@ -106,10 +106,7 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
     topics renamed by ``config.topics``)."""
     out = Path(out_dir)
     prof = resolve_profile(profile, config.topics)
-    reader = open_reader(log_path, prof, recover=recover, bad_messages="report")
-    datum = replay_datum(log_path, reader, prof, map_path, config.gnss)
-    if datum.source not in ("log", "none"):  # the fixes placed through the datum chosen
-        reader = open_reader(log_path, prof, recover=recover, bad_messages="report", datum=datum.datum)
+    reader, datum = open_placed(log_path, prof, map_path, config.gnss, recover=recover)
     sensors = LogSensors.open(log_path, prof, reader)
     channels = sensors.channels
     image_topics = [sensors.image_topic(c) for c in config.cameras] if map_path else []
@@ -405,6 +402,17 @@ def merged_poses(messages: Iterable[tuple[str, object]], topic: str, poses: list
         yield item
     for p in poses[k:]:
         yield topic, p
+
+
+def open_placed(log_path: str | Path, profile: SensorProfile, map_path: str | Path | None,
+                use_gnss: bool = True, recover: bool = False) -> tuple[LogReader, DatumChoice]:
+    """A reader of the log (undecodable messages reported) whose GNSS fixes are placed through
+    the datum :func:`replay_datum` chooses, and that choice."""
+    reader = open_reader(log_path, profile, recover=recover, bad_messages="report")
+    choice = replay_datum(log_path, reader, profile, map_path, use_gnss)
+    if choice.source not in ("log", "none"):  # not the log's own: a reader placing fixes through it
+        reader = open_reader(log_path, profile, recover=recover, bad_messages="report", datum=choice.datum)
+    return reader, choice
 
 
 def replay_datum(log_path: str | Path, reader: LogReader, profile: SensorProfile,

@@ -37,10 +37,10 @@ from da4ad.io.errors import InputError, LogError
 from da4ad.io.outputs import atomic_write_text
 from da4ad.io.profile import SensorProfile
 from da4ad.io.records import GnssFix, ImuSample, PoseStamped, VisualMeasurement
-from da4ad.visual_meas.frames import LogSensors, open_reader, resolve_profile
+from da4ad.visual_meas.frames import LogSensors, resolve_profile
 
 from .pipeline import MapHeightMap, Pipeline, ReplayConfig, log_window, preset_path
-from .replay import feed_log, merged_poses, no_truth_reason
+from .replay import feed_log, merged_poses, no_truth_reason, open_placed
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +55,7 @@ def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
     the sensors and the truth poses are in the log (None: the simulator's, renamed by
     ``config.topics``)."""
     prof = resolve_profile(profile, config.topics)
-    reader = open_reader(log_path, prof, bad_messages="report")
+    reader, _ = open_placed(log_path, prof, map_path, config.gnss)
     sensors = LogSensors.open(log_path, prof, reader)
     info = reader.summary()
     start_ns, end_ns = log_window(log_path, info.start_ns, info.end_ns, start_s, end_s)

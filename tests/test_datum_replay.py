@@ -84,6 +84,15 @@ def test_the_map_stores_the_mapping_logs_datum(world):
         assert reader.datum is None and DATUM_METADATA not in reader.metadata()
 
 
+def test_da4ad_profile_notes_a_missing_datum(world):
+    from da4ad.inspect_log import guess_profile, inspect_log
+
+    note = "GNSS needs a datum: from the map (build-map estimates it from the reference poses) or set gnss.datum"
+    own, bare = (guess_profile(inspect_log(world[k])) for k in ("log", "bare"))
+    assert note not in own.notes and "datum metadata places" in own.comments["gnss.datum"]
+    assert note in bare.notes and bare.data["gnss"]["datum"] is None
+
+
 def test_a_log_with_its_own_datum_is_unchanged(world):
     plain, m = _replay(world, "plain", world["log"], world["map"])
     assert m["info"]["datum"]["source"] == "log"

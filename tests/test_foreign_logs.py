@@ -105,6 +105,10 @@ def test_profile_names_the_foreign_topics_and_fits_the_log(logs, enc):
     assert (prof.mapping_pose.topic, prof.mapping_pose.parent_frame, prof.mapping_pose.child_frame) == \
         (T["reference"], FK.WORLD, FK.BODY)
     assert prof.camera_names(log_topics(logs[enc])) == [FK.SIM_CAMERA]
+    # no datum metadata: the written profile says where GNSS gets one (gnss.datum left null)
+    assert prof.gnss.datum is None
+    assert "NOTE: GNSS needs a datum: from the map (build-map estimates it from the reference poses) or set " \
+        "gnss.datum" in logs[f"{enc}_profile"].read_text()
 
 
 @pytest.mark.parametrize("enc", FK.FOREIGN_ENCODINGS)
