@@ -8,7 +8,7 @@ covariance over time, the status timeline with the estimator's events, and the a
 DA4AD and GNSS within their covariances. With ground truth it adds accuracy, the paper's
 Table 1 (da4ad.core.metrics) for the DA4AD measurements alone (at camera epochs) and for the fused
 output (at every IMU epoch), and the NEES of the fused (x, y, yaw), errors and covariance both in
-the world frame (da4ad.fusion.consistency.pose2_nees).
+the world frame (da4ad.core.consistency.pose2_nees).
 """
 
 from __future__ import annotations

@@ -430,7 +430,7 @@ class LogReader:
     # -- file-order reading (recover mode, files without a summary or chunk index)
 
     def _scan(self, wanted_topics: set[str] | None, start_ns: int | None, end_ns: int | None,
-              on_channel: Callable[[_Chan], None] | None = None, read_messages: bool = True,
+              on_channel: Callable[[_Chan], object] | None = None, read_messages: bool = True,
               on_metadata: Callable[[Metadata], None] | None = None, resync: bool = False
               ) -> Iterator[tuple[int, _Chan, bytes]]:
         """(log time, channel, data) of the wanted messages in [start_ns, end_ns), file order,
@@ -440,8 +440,8 @@ class LogReader:
         index = self._index
         chans: dict[int, _Chan] = {} if index is None else dict(index.channels)
         if on_channel is not None:
-            for ch in chans.values():
-                on_channel(ch)
+            for known in chans.values():
+                on_channel(known)
         orphans: dict[int, list[int]] = {}  # channel id -> [count, first offset, last offset]
         lo = -1 if start_ns is None else start_ns
         hi = (1 << 64) if end_ns is None else end_ns
@@ -453,8 +453,7 @@ class LogReader:
                                  on_damage=self._warn if reading and read_messages else None)
             try:
                 for pos, rec in walk.records():
-                    kind = type(rec)
-                    if kind is Message:
+                    if type(rec) is Message:
                         ch = chans.get(rec.channel_id)
                         if ch is None:
                             if not resync:
@@ -468,9 +467,9 @@ class LogReader:
                         if ((wanted_topics is None or ch.topic in wanted_topics)
                                 and lo <= rec.log_time < hi):
                             yield rec.log_time, ch, rec.data
-                    elif kind is Schema:
+                    elif type(rec) is Schema:
                         schemas[rec.id] = rec
-                    elif kind is Channel and rec.id not in chans:
+                    elif type(rec) is Channel and rec.id not in chans:
                         try:
                             ch = _chan_from(rec, schemas)
                         except ValueError as err:
@@ -480,7 +479,7 @@ class LogReader:
                         chans[rec.id] = ch
                         if on_channel is not None:
                             on_channel(ch)
-                    elif kind is Metadata and on_metadata is not None:
+                    elif type(rec) is Metadata and on_metadata is not None:
                         on_metadata(rec)
             except SV.DamageFound as found:
                 self._damage.note([found.damage])
@@ -943,7 +942,7 @@ class LogReader:
                 entry[2] = max(entry[2], log_time)
         topics: dict[str, TopicInfo] = {}
         for cid, ch in chans.items():
-            n, first, last = counts.get(cid, [0, None, None])
+            n, first, last = counts.get(cid) or (0, None, None)
             _merge_topic(topics, ch, n, first, last)
         total = sum(c[0] for c in counts.values())
         starts = [c[1] for c in counts.values()]

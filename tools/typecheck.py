@@ -113,10 +113,15 @@ def run_mypy() -> tuple[list[str], int]:
         sys.stderr.write(stderr)
         sys.stderr.write(stdout)
         raise SystemExit(2)
-    lines = []
+    lines: list[str] = []
+    seen: set[str] = set()
     for line in stdout.splitlines():
         head, sep, rest = line.partition(":")
-        lines.append(to_source(head, prefixes) + sep + rest if sep else line)
+        line = to_source(head, prefixes) + sep + rest if sep else line
+        if line in seen:  # mypy can print a module's errors twice (once per pass over its cycle)
+            continue
+        seen.add(line)
+        lines.append(line)
     return lines, status
 
 

@@ -351,6 +351,13 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
     return cache_dir
 
 
+def _save_npy(path: Path, array: np.ndarray) -> None:
+    """``np.save`` through an AtomicFile (temporary name, fsync, rename; an OS failure is an
+    OutputError naming the file)."""
+    with AtomicFile(path, "wb") as f:
+        np.save(f, array)
+
+
 # ---- pairs -------------------------------------------------------------------------------------------
 
 @dataclass
@@ -363,13 +370,6 @@ class Pair:
     online_index, map_index: frame indices in the cache; trial: the online trial; source: the
     cache (data folder) it comes from, in the sampler's order.
     """
-def _save_npy(path: Path, array: np.ndarray) -> None:
-    """``np.save`` through an AtomicFile (temporary name, fsync, rename; an OS failure is an
-    OutputError naming the file)."""
-    with AtomicFile(path, "wb") as f:
-        np.save(f, array)
-
-
 
     online: np.ndarray
     map_image: np.ndarray

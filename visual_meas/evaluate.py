@@ -427,7 +427,6 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
             entry["nees"] = nees_report(v).as_dict()
         result["methods"][name] = entry
     json_path = out_dir / "evaluation.json"
-    json_path.write_text(json.dumps(result, indent=2, default=_json_default))
     md = markdown_report(result, runs)
     atomic_write_text(out_dir / "evaluation.md", md)
     atomic_write_text(json_path, json.dumps(result, indent=2, default=_json_default))

@@ -38,8 +38,8 @@ import numpy as np
 import torch
 
 from da4ad.core.se2 import planar_pose
-from da4ad.io.outputs import atomic_write_bytes
 from da4ad.io.errors import InputError
+from da4ad.io.outputs import atomic_write_bytes
 from da4ad.io.profile import SensorProfile
 from da4ad.io.records import CameraInfo, VisualMeasurement
 from da4ad.io.topics import TopicConfig
