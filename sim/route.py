@@ -239,7 +239,7 @@ def _fillet(poly: np.ndarray, node_idx: list[int], radius: float, step: float) -
         if abs(cross) < 1e-6 * np.linalg.norm(prev_dir) * np.linalg.norm(next_dir):
             result.append(pieces[k])
             continue
-        r = float(min(radius, 0.45 * np.linalg.norm(prev_dir), 0.45 * np.linalg.norm(next_dir)))
+        r = min(float(radius), 0.45 * float(np.linalg.norm(prev_dir)), 0.45 * float(np.linalg.norm(next_dir)))
         u0 = prev_dir / np.linalg.norm(prev_dir)
         u1 = next_dir / np.linalg.norm(next_dir)
         # Cut r (90-degree turns: tangent length = r) from both sides and join with an arc.
