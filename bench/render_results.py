@@ -314,11 +314,59 @@ def fleet_plan() -> str:
         "", stamp(d, "fleet")])
 
 
+def fusion_speed() -> str:
+    d = load("fusion_speed")
+    if d is None:
+        return missing("fusion_speed", "python bench/fusion_speed.py")
+    us, ref = d["propagation_us_per_sample"], d["propagation_us_per_sample"]["gtsam_combined"]
+    t, met, b = d["targets"], d["targets_met"], d["backend"]
+    span = d["replay_log_s"]
+
+    def yes(key: str) -> str:
+        return "met" if met.get(key) else "not met"
+
+    lines = [f"Propagation timed on the `Propagator.propagate` calls of one {span:.0f} s replay "
+             f"({d['imu_samples']} IMU samples at 200 Hz, DA4AD at 10 Hz arriving late), per IMU "
+             f"sample, beside gtsam's and filterpy's in the same rounds (best round; wall time on a "
+             f"shared machine, CPU time in the replays' column).", "",
+             "| quantity | measured | target |", "|---|---:|---:|"]
+    for k in [f"propagate_{x}" for x in d["backends"]] + ["gtsam_combined", "gtsam_imu", "filterpy"]:
+        label = {"gtsam_combined": "gtsam PreintegratedCombinedMeasurements",
+                 "gtsam_imu": "gtsam PreintegratedImuMeasurements",
+                 "filterpy": "filterpy EKF predict (15 states)"}.get(k, f"ours, `{k[10:]}` backend")
+        target = (f"<= {t['propagation_over_gtsam']:g}x gtsam ({yes('propagation_over_gtsam')})"
+                  if k == f"propagate_{b}" else "")
+        lines.append(f"| propagation per sample: {label} | {us[k]:.2f} us ({us[k] / ref:.2f}x gtsam, "
+                     f"{us[k] / us['filterpy']:.2f}x filterpy) | {target} |")
+    rows = [("batched", "fusion-only replay, IMU batched", "replay_x"),
+            ("batched_outputs", "the same with a FusedState per epoch", "replay_outputs_x"),
+            ("per_sample", "fusion-only replay, IMU per sample", None),
+            ("batched_20", "batched, 20-state model", None)]
+    for key, label, target in rows:
+        r = d["replays"].get(f"{key}_{b}")
+        if r is None:
+            continue
+        lines.append(f"| {label} | {r['real_time_x']:.0f}x real time ({span / r['cpu_s']:.0f}x by CPU "
+                     f"time) | " + (f">= {t[target]:g}x ({yes(target)})" if target else "") + " |")
+    st = d["stages_us_per_epoch"]
+    lines.append(f"| a 10 Hz epoch, batched: propagation / updates / the rest | "
+                 f"{st['propagation']:.0f} / {st['updates']:.0f} / {st['rest']:.0f} us | |")
+    sm = d["smoother"]
+    lines.append(f"| fixed-lag smoother ({sm['log_s']:.0f} s clip) | {sm['real_time_x']:.1f}x real time | "
+                 f">= {t['smoother_x']:g}x ({yes('smoother_x')}) |")
+    mem = d.get("memory")
+    if mem:
+        lines.append(f"| resident set of a streamed {mem['log_s'] / 3600:.0f} h replay: peak / growth "
+                     f"from the first {mem['rss_mb_marks'][0][0] / 60:.0f} min to the end | "
+                     f"{mem['rss_peak_mb']:.0f} MB / {mem['rss_growth_mb']:+.2f} MB | flat |")
+    return "\n".join(lines + ["", stamp(d, "fusion_speed")])
+
+
 RENDERERS: dict[str, Callable[[], str]] = {
     "demo_cost": demo_cost, "demo_table": demo_table, "targets": targets, "targets_met": targets_met,
     "fault_matrix": fault_matrix, "fault_inputs": fault_inputs,
     "foreign_logs": foreign_logs, "rectify_quality": rectify_quality,
-    "fleet": fleet, "fleet_plan": fleet_plan,
+    "fleet": fleet, "fleet_plan": fleet_plan, "fusion_speed": fusion_speed,
 }
 
 
