@@ -3,6 +3,7 @@ rosbags (its own MCAP writer and typestore) with other topic and frame names."""
 
 from __future__ import annotations
 
+import sqlite3
 from pathlib import Path
 
 import numpy as np
@@ -184,6 +185,14 @@ def test_profile_of_a_foreign_log_finds_its_topics(foreign_log, tmp_path, capsys
     assert "every topic it names is in the log" in capsys.readouterr().out
 
 
+def _sqlite_file(path: Path) -> Path:
+    """An SQLite file: the CLI checks a map's first bytes before any stage, so a spy or a
+    profile check needs a map argument that passes that check."""
+    with sqlite3.connect(path) as db:
+        db.execute("CREATE TABLE t (x)")
+    return path
+
+
 def test_a_profile_that_does_not_fit_is_one_line_before_any_output(foreign_log, sim_log, tmp_path, capsys):
     out_dir = tmp_path / "replay_out"
     # the simulator's profile on the foreign log: the IMU topic is missing
@@ -198,7 +207,7 @@ def test_a_profile_that_does_not_fit_is_one_line_before_any_output(foreign_log, 
     bad.write_text("imu: {topic: /imu/data, rate: 100}\n")
     assert cli(["build-map", str(sim_log), "--out", str(tmp_path / "m.db"), "--profile", str(bad)]) == 2
     assert capsys.readouterr().err.strip() == f"da4ad: error: {bad}: imu.rate: unknown key"
-    assert cli(["localize", str(sim_log), "--map", str(sim_log), "--out", str(out_dir),
+    assert cli(["localize", str(sim_log), "--map", str(_sqlite_file(tmp_path / "m0.db")), "--out", str(out_dir),
                 "--profile", str(tmp_path / "none.yaml")]) == 2
     assert "none.yaml: no such file (--profile)" in capsys.readouterr().err
     assert not out_dir.exists() and not (tmp_path / "m.db").exists()
@@ -237,7 +246,8 @@ def test_profile_reaches_the_library_calls(sim_log, tmp_path, monkeypatch):
     expected = load_profile(prof_path)
     runs = {"build-map": ["build-map", str(sim_log), "--out", str(tmp_path / "m.db")],
             "replay": ["replay", str(sim_log), "--out", str(tmp_path / "r")],
-            "localize": ["localize", str(sim_log), "--map", str(sim_log), "--out", str(tmp_path / "l")]}
+            "localize": ["localize", str(sim_log), "--map", str(_sqlite_file(tmp_path / "l.db")), "--out",
+                         str(tmp_path / "l")]}
     for name, argv in runs.items():
         with pytest.raises(Stop):
             cli([*argv, "--profile", str(prof_path)])
