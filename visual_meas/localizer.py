@@ -113,6 +113,13 @@ def size_problem(image: np.ndarray, info: CameraInfo) -> str:
     return f"image {size} does not match its camera_info ({info.width}x{info.height})"
 
 
+def frame_info(frame: CameraFrame) -> CameraInfo:
+    """The frame's CameraInfo (InputError when it carries none)."""
+    if frame.info is None:
+        raise InputError(f"localize: frame of camera {frame.camera!r} carries no CameraInfo")
+    return frame.info
+
+
 class Localizer:
     """DA4AD against a map database.
 
@@ -132,8 +139,11 @@ class Localizer:
         cfg = self.config
         self.device = resolve_device(cfg.device)
         self.lfe_precision = resolve_precision(cfg.lfe_precision, self.device, "lfe_precision")
-        self._own_map = not isinstance(map, MapDB)
-        self.map = MapDB.open(map) if self._own_map else map
+        self.map: MapDB
+        if isinstance(map, MapDB):
+            self.map, self._own_map = map, False
+        else:
+            self.map, self._own_map = MapDB.open(map), True
         if isinstance(weights, tuple):
             self.lfe, self.wfm, self.weights_info = weights
             self.lfe, self.wfm = self.lfe.to(self.device).eval(), self.wfm.to(self.device).eval()
@@ -155,7 +165,7 @@ class Localizer:
         cells = np.array([float(g[1] - g[0]) for g in (gx, gy, gyaw)])
         extra = np.array([v if math.isfinite(v) else 0.0 for v in cfg.extra_floor.values()])
         self.floor = cells ** 2 / 12.0 + extra ** 2  # (3,) variances: quantization + extra
-        self._cache: OrderedDict[tuple, tuple] = OrderedDict()
+        self._cache: OrderedDict[tuple, dict[int, tuple]] = OrderedDict()
 
     def _check_map_weights(self, path: Path) -> None:
         """The map's descriptors come from one network: localizing with another one matches
@@ -223,10 +233,9 @@ class Localizer:
         if not frames:
             return na(f"no frame of the configured cameras {cfg.cameras}")
         for f in frames:
-            if f.info is None:
-                raise InputError(f"localize: frame of camera {f.camera!r} carries no CameraInfo")
+            frame_info(f)  # each frame carries its CameraInfo
         # 1. images (each of its camera_info's size: other intrinsics would be silently wrong)
-        problems = {f.camera: size_problem(f.image, f.info)
+        problems = {f.camera: size_problem(f.image, frame_info(f))
                     or image_problem(f.image, cfg.min_image_std, cfg.max_saturated_fraction) for f in frames}
         usable = [f for f in frames if not problems[f.camera]]
         timings["image_check_ms"] = (time.perf_counter() - t_start) * 1e3
@@ -257,7 +266,7 @@ class Localizer:
         with torch.inference_mode():
             x = images_to_tensor([f.image for f in usable], self.device)
             out = self.lfe(x, with_heat=False, precision=self.lfe_precision)
-            online = [OnlineCamera(f.info, {s: out[s][0][i:i + 1] for s in out}) for i, f in enumerate(usable)]
+            online = [OnlineCamera(frame_info(f), {s: out[s][0][i:i + 1] for s in out}) for i, f in enumerate(usable)]
             if self.device.type == "cuda":
                 torch.cuda.synchronize()
             timings["lfe_ms"] = (time.perf_counter() - t) * 1e3
@@ -333,7 +342,7 @@ class Localizer:
             self._cache.move_to_end(key)
         counts: dict[int, int] = {}
         out: dict[int, KeypointSet] = {}
-        infos: list[CameraInfo] = [f.info for f in frames]  # type: ignore[misc]
+        infos = [frame_info(f) for f in frames]
         for s in (int(lv["scale"]) for lv in self.wfm.levels):
             if s not in cached:
                 counts[s] = 0

@@ -31,7 +31,7 @@ from __future__ import annotations
 import logging
 import platform
 import time
-from typing import Any
+from typing import Any, Literal, get_args
 
 import torch
 import torch.nn.functional as F
@@ -67,8 +67,10 @@ default_conf: dict[str, Any] = {
     "init_seed": 0,
 }
 
-NORMS = ("batch", "group", "none")
-SCALES = (2, 4, 8)
+Norm = Literal["batch", "group", "none"]
+Scale = Literal[2, 4, 8]
+NORMS: tuple[Norm, ...] = get_args(Norm)
+SCALES: tuple[Scale, ...] = get_args(Scale)
 PRECISIONS = ("float32", "bfloat16")  # the LFE's arithmetic (forward's precision)
 
 
@@ -110,6 +112,9 @@ class LFE(nn.Module):
     pixel when conf["normalize_descriptors"]) and heat (B, 1, H/s, W/s) in [0, 1].
     """
 
+    mean: torch.Tensor  # buffers (1, 3, 1, 1): the input normalization
+    std: torch.Tensor
+
     def __init__(self, conf: dict[str, Any] | None = None) -> None:
         super().__init__()
         self.conf = conf = {**default_conf, **(conf or {})}
@@ -139,18 +144,22 @@ class LFE(nn.Module):
             self.top = nn.Conv2d(c4, d, 1)  # the decoder's "2D convolutional layer" on stage 4
             self.lateral = nn.ModuleDict({"4": nn.Conv2d(c3, d, 1), "2": nn.Conv2d(c2, d, 1)})
             self.desc_heads = nn.ModuleDict({str(s): head(d, h, dim) for s in scales})
-            self.heat_heads = nn.ModuleDict({str(s): head(d, h, 1) for s in scales})
+            heat_heads = {str(s): head(d, h, 1) for s in scales}
+            self.heat_heads = nn.ModuleDict(heat_heads)
             for m in self.modules():
                 if isinstance(m, nn.Conv2d):
                     nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
-                    nn.init.zeros_(m.bias)
-            for hh in self.heat_heads.values():
-                nn.init.zeros_(hh[-1].bias)  # heat starts near sigmoid(0) = 0.5 everywhere
+                    if m.bias is not None:
+                        nn.init.zeros_(m.bias)
+            for hh in heat_heads.values():
+                out_conv = hh[-1]
+                if isinstance(out_conv, nn.Conv2d) and out_conv.bias is not None:
+                    nn.init.zeros_(out_conv.bias)  # heat starts near sigmoid(0) = 0.5 everywhere
         self.register_buffer("mean", torch.tensor(conf["mean"], dtype=torch.float32).view(1, 3, 1, 1))
         self.register_buffer("std", torch.tensor(conf["std"], dtype=torch.float32).view(1, 3, 1, 1))
 
     def forward(self, image: torch.Tensor, with_heat: bool = True, precision: str = "float32"
-                ) -> dict[int, tuple[torch.Tensor, torch.Tensor]]:
+                ) -> dict[int, tuple[torch.Tensor, torch.Tensor | None]]:
         """image (B, 3, H, W) in [0, 1] -> {s: (desc (B, D, H/s, W/s), heat (B, 1, H/s, W/s))}.
         with_heat=False skips the attention heads (online localization needs descriptors only;
         about 10 % of the time) and returns None in place of each heat map. precision

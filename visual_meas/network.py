@@ -27,7 +27,7 @@ from da4ad.io.outputs import Outputs, OutputSet, atomic_path, atomic_write_text
 
 from .calibration import StdLimit
 from .matching import WFM
-from .model import LFE, NORMS, SCALES
+from .model import LFE, SCALES, Norm, Scale
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 DEFAULT_WEIGHTS = "da4ad_default.safetensors"
@@ -74,8 +74,8 @@ class LfeConf(StrictModel):
     decoder_channels: _Channels
     head_channels: _Channels
     descriptor_dim: int = Field(ge=1, le=1024)  # D
-    scales: list[Literal[SCALES]] = Field(min_length=1, max_length=len(SCALES))  # distinct
-    norm: Literal[NORMS]
+    scales: list[Scale] = Field(min_length=1, max_length=len(SCALES))  # distinct
+    norm: Norm
     normalize_descriptors: bool
     mean: tuple[float, float, float]  # per RGB channel, on the 0..1 scale
     std: tuple[_Positive, _Positive, _Positive]  # per RGB channel

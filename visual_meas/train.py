@@ -50,7 +50,7 @@ from .dataset import DataConfig, Pair, PairSampler, SamplerConfig, TrainingCache
 from .losses import DEG_PER_RAD, cascade_losses
 from .mapping import MappingConfig, sample_features
 from .matching import WFM, KeypointSet, OnlineCamera
-from .model import LFE, NORMS, SCALES, resolve_precision
+from .model import LFE, SCALES, Norm, Scale, resolve_precision
 from .network import (NETWORK_FORMAT, WfmLevelConf, images_to_tensor, load_network, read_sidecar, read_tensors,
                       resolve_device, save_network, write_network_files)
 
@@ -100,8 +100,8 @@ class LfeOverrides(_Overrides):
     decoder_channels: _Width | None = None  # channels of every decoder level
     head_channels: _Width | None = None  # hidden channels of each head
     descriptor_dim: int | None = Field(None, ge=1, le=1024)  # D
-    scales: list[Literal[SCALES]] | None = Field(None, min_length=1, max_length=len(SCALES))  # distinct
-    norm: Literal[NORMS] | None = None  # normalization after each encoder conv
+    scales: list[Scale] | None = Field(None, min_length=1, max_length=len(SCALES))  # distinct
+    norm: Norm | None = None  # normalization after each encoder conv
     normalize_descriptors: bool | None = None  # per-pixel L2 normalization of descriptors
     mean: tuple[float, float, float] | None = None  # input normalization per RGB channel (0..1 scale)
     std: tuple[float, float, float] | None = None  # per RGB channel, > 0
