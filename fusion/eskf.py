@@ -112,6 +112,7 @@ class Eskf:
         self._out_pending: list[tuple[Record, np.ndarray]] = []
         self._init = Initializer(c, height_map)
         self._recent: list[Fix] = []  # absolute fixes of the last health.recovery_fix_window_s
+        self._recent_gnss: list[int] | None = None  # the stamps of its GNSS fixes (None: stale)
         self._recent_ns = _ns(c.health.recovery_fix_window_s)
         self._last_status: int | None = None
         self._waiting_since: int | None = None  # first IMU stamp without a start
@@ -310,6 +311,7 @@ class Eskf:
         if fix is None:
             return
         self._recent.append(fix)
+        self._recent_gnss = None
         if len(self._recent) > 1 and fix.stamp_ns < self._recent[-2].stamp_ns:
             self._recent.sort(key=lambda f: f.stamp_ns)
         horizon = self._recent[-1].stamp_ns - self._recent_ns
@@ -335,6 +337,7 @@ class Eskf:
         self._imu = ImuLog()
         self._pending_imu = 0
         self._recent.clear()
+        self._recent_gnss = None
 
     def _reset_records(self) -> None:
         for rec in self._records:
@@ -783,14 +786,22 @@ class Eskf:
         health.gnss_checks_before_ok of them checked against the estimate: else NOT_STABLE."""
         hc = self.config.health
         t = aux.last_pseudo_ns  # the record's time, to a pseudo-update interval
-        if len(aux.health.gnss) < hc.gnss_checks_before_ok and self.config.gnss.enabled and any(
-                f.source == "gnss" and abs(f.stamp_ns - t) < _GNSS_CHECK_NS for f in self._recent):
+        if len(aux.health.gnss) < hc.gnss_checks_before_ok and self.config.gnss.enabled and \
+                self._gnss_near(t):
             return False  # GNSS is arriving: not OK before it could cross-check the estimate
         return aux.absolute_updates >= self.config.status.stable_after_updates and \
             aux.rejections_in_row < hc.suspect_after_rejections and \
             not aux.health.inconsistent("gnss", hc) and \
             not (aux.health.inconsistent("visual", hc) and not aux.health.visual_down(
                 aux.last_pseudo_ns))
+
+    def _gnss_near(self, t: int) -> bool:
+        """A recent GNSS fix within _GNSS_CHECK_NS of ``t`` (either side, exclusive)."""
+        stamps = self._recent_gnss
+        if stamps is None:  # _recent is sorted by stamp
+            stamps = self._recent_gnss = [f.stamp_ns for f in self._recent if f.source == "gnss"]
+        i = bisect.bisect_right(stamps, t - _GNSS_CHECK_NS)
+        return i < len(stamps) and stamps[i] < t + _GNSS_CHECK_NS
 
     def _emit_status(self, stamp_ns: int, status: int, reason: str) -> None:
         """Log a change of the emitted status with its reason."""
@@ -870,9 +881,10 @@ class Eskf:
                                   self._status_reason(int(status[k]), ends[k]))
         quats = quaternion_from_rotation(R)
         P15 = np.ascontiguousarray(P[:, :BASE_DIM, :BASE_DIM])
-        for k in range(t.shape[0]):
-            row = nom[k]
-            fused = FusedState(int(t[k]), row[NOM_P], row[NOM_V], quats[k], row[NOM_BA],
-                               row[NOM_BG], P15[k], _STATUS[status[k]])
-            for cb in self._callbacks:
+        pos, vel, ba, bg = nom[:, NOM_P], nom[:, NOM_V], nom[:, NOM_BA], nom[:, NOM_BG]
+        callbacks = self._callbacks
+        for k, (stamp, code) in enumerate(zip(t.tolist(), status.tolist())):
+            fused = FusedState(stamp, pos[k], vel[k], quats[k], ba[k], bg[k], P15[k],
+                               _STATUS[code])
+            for cb in callbacks:
                 cb(fused)
