@@ -242,13 +242,13 @@ class ImuIntake:
         if abs(dev) <= self.clock_step_min_ns:
             self._lag_ns += dev // 64  # follow a slowly drifting recorder delay
             out: list[Intake] = []
-            for held in self._step_held:  # a late arrival, not a step
-                out += self._check(log, held, oldest_allowed, diag)
+            for waiting in self._step_held:  # a late arrival, not a step
+                out += self._check(log, waiting, oldest_allowed, diag)
             self._step_held = []
             return out + self._check(log, sample, oldest_allowed, diag)
         self._step_held.append(sample)
-        devs = [int(s.stamp_ns) + self._offset_ns - int(s.receive_ns) - self._lag_ns
-                for s in self._step_held]  # type: ignore[operator]
+        devs = [int(s.stamp_ns) + self._offset_ns - int(s_rx) - self._lag_ns
+                for s in self._step_held if (s_rx := s.receive_ns) is not None]  # all held ones have it
         if len(devs) < self.confirm or max(devs) - min(devs) > self.clock_step_min_ns:
             return []
         shift = -int(np.median(devs))
