@@ -40,8 +40,6 @@ DEMO_TARGETS: list[tuple[str, Callable[[dict[str, Any]], float | None], str, flo
 # Targets no bench writes JSON for yet: (target, the bench that prints it).
 UNMEASURED_TARGETS = [
     ("DA4AD latency per frame, 1 camera on 2 cores <= 60 ms", "bench/da4ad_latency.py"),
-    ("fusion-only replay >= 500x real time", "bench/fusion_speed.py"),
-    ("IMU propagation <= 6.25x gtsam's preintegration, <= 1.79x filterpy's predict", "bench/fusion_speed.py"),
     ("DA4AD on the held-out segment (9 conditions): 1 camera and 3 cameras", "da4ad evaluate"),
     ("ESKF consistency (Monte-Carlo ANEES inside its 95 % band)", "bench/fusion_consistency.py"),
     ("demo data simulated in <= 3 min", "bench/sim_demo_data.py"),
@@ -124,6 +122,23 @@ def targets_met() -> str:
     return _targets(met_line=True)
 
 
+def _speed_targets(d: dict[str, Any]) -> list[tuple[tuple[str, str], str]]:
+    """bench/fusion_speed.py's targets: ((key in targets_met, label), what was measured)."""
+    t, r = d["targets"], d["replays"]
+    backend = d.get("backend", "numba")
+
+    def x(name: str) -> str:
+        row = r.get(f"{name}_{backend}") or {}
+        return f"{_f(row.get('real_time_x'), 0)}x real time"
+    return [(("propagation_over_gtsam", f"IMU propagation <= {t['propagation_over_gtsam']:g}x gtsam's preintegration"),
+             f"{_f(d['propagation_over_gtsam'], 2)}x"),
+            (("replay_x", f"fusion-only replay >= {t['replay_x']:g}x real time"), x("batched")),
+            (("replay_outputs_x", f"fusion-only replay with a FusedState per epoch >= {t['replay_outputs_x']:g}x"),
+             x("batched_outputs")),
+            (("smoother_x", f"smoother >= {t['smoother_x']:g}x real time"),
+             f"{_f(d['smoother'].get('real_time_x'), 1)}x real time")]
+
+
 def _targets(met_line: bool) -> str:
     lines = ["| target | measured | source |", "|---|---|---|"]
     met: list[str] = []
@@ -137,6 +152,13 @@ def _targets(met_line: bool) -> str:
                 met.append(label)
             else:
                 lines.append(f"| {label} | {_f(v, 3)} {unit} (demo trial) | demo `{demo['commit'][:7]}` |")
+    speed = load("fusion_speed")
+    if speed is not None:
+        for label, got in _speed_targets(speed):
+            if speed["targets_met"].get(label[0]):
+                met.append(label[1])
+            else:
+                lines.append(f"| {label[1]} | {got} | fusion_speed `{speed['commit'][:7]}` |")
     for src, key in (("fault_matrix", "targets"), ("fleet", "targets"), ("fault_inputs", None)):
         d = load(src)
         if d is None:
