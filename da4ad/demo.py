@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 from da4ad.core.metrics import AccuracyRow, markdown_table
 from da4ad.io.outputs import outputs_line
@@ -46,6 +47,12 @@ def format_manifest(manifest_path: Path) -> str:
 DEMO_SEGMENT = (0.7, 1.0)  # the held-out part of the route (train.yaml: split.held_out_fraction)
 
 
+def _accuracy_row(row: dict[str, Any]) -> AccuracyRow:
+    """A Table 1 row of metrics.json (null: NaN)."""
+    values: dict[str, Any] = {f: (float("nan") if v is None else v) for f, v in row.items()}
+    return AccuracyRow(**values)
+
+
 def run_demo(out: Path, quick: bool = False, online_trial: int = 1) -> Path:
     """Run the demo into ``out``; returns the replay's metrics.json. ``quick``: 40 s clips."""
     t0 = time.perf_counter()
@@ -70,8 +77,7 @@ def run_demo(out: Path, quick: bool = False, online_trial: int = 1) -> Path:
     timings["replay"] = time.perf_counter() - t2
 
     m = json.loads(metrics_path.read_text())
-    rows = {k: AccuracyRow(**{f: (float("nan") if v is None else v) for f, v in row.items()})
-            for k, row in m["table1"].items()}
+    rows = {k: _accuracy_row(row) for k, row in m["table1"].items()}
     print("\nTable 1 on the online trial "
           f"({json.loads(manifest.read_text())['trials'][1]['condition']}, one camera):\n")
     print(markdown_table(rows))

@@ -33,7 +33,7 @@ from da4ad.fusion.config import load_fusion_config
 from da4ad.fusion.dataset import Dataset, Truth
 from da4ad.fusion.tuning import (LatencyEstimate, LatencySearch, NoTruthReport, TuneReport, TuneSpace,
                                  save_config, tune, tune_no_truth)
-from da4ad.io.errors import InputError, LogError
+from da4ad.io.errors import InputError, LogError, MapError
 from da4ad.io.outputs import atomic_write_text
 from da4ad.io.profile import SensorProfile
 from da4ad.io.records import GnssFix, ImuSample, PoseStamped, VisualMeasurement
@@ -68,7 +68,7 @@ def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
     truth_topic = sensors.pose_topic(truth_src) if truth_src is not None else ""
     wanted = [prof.imu.topic or "", *(sensors.image_topic(c) for c in config.cameras)] + \
         [truth_topic] * (truth_src is not None and truth_src.kind != "tf") + \
-        ([prof.gnss.topic] if prof.gnss.topic in channels else [])
+        ([gnss_topic] if (gnss_topic := prof.gnss.topic) is not None and gnss_topic in channels else [])
     pipe = Pipeline.from_config(config, map_path, weights, T_body_imu=sensors.imu_mount(),
                                 gnss_lever_arm=sensors.gnss_lever_arm(), profile=prof)
     imu: list[ImuSample] = []
@@ -93,6 +93,9 @@ def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
         pipe.close()
         raise LogError(f"{log_path}: no IMU{' or ground truth' if truth else ''} in the window "
                        f"{start_s}..{end_s} s")
+    if pipe.localizer is None:  # from_config localizes against map_path: never without it
+        pipe.close()
+        raise MapError(f"{map_path}: the pipeline opened no map")
     height = MapHeightMap.from_map(pipe.localizer.map)  # before close() shuts the map
     pipe.close()
     return Dataset(imu, meas, Truth.from_poses(poses) if truth else None, gnss if config.gnss else [], height,

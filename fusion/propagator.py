@@ -351,7 +351,7 @@ class Propagator:
         if scales is not None and not (scales != 1.0).any():
             scales = None
         if self._kernel is not None:
-            return self._propagate_compiled(state, stamps, gyro, accel, scales)
+            return self._propagate_compiled(self._kernel, state, stamps, gyro, accel, scales)
         N = stamps.shape[0]
         dt = np.empty(N)
         dt[0] = (stamps[0] - state.stamp_ns) * 1e-9
@@ -377,9 +377,10 @@ class Propagator:
         return PropagationBlock(stamps, P, self, state, seg, F, _orthonormalized(seg.R[-1]),
                                 scales)
 
-    def _propagate_compiled(self, state: State, stamps: np.ndarray, gyro: np.ndarray,
-                            accel: np.ndarray, scales: np.ndarray | None) -> PropagationBlock:
-        """propagate() by the one-call loop (``self._kernel``): every epoch's covariance."""
+    def _propagate_compiled(self, kernel: Callable[..., None], state: State, stamps: np.ndarray,
+                            gyro: np.ndarray, accel: np.ndarray, scales: np.ndarray | None) -> PropagationBlock:
+        """propagate() by the one-call loop (``kernel``, this propagator's ``self._kernel``): every
+        epoch's covariance."""
         N = stamps.shape[0]
         n = state.P.shape[0]
         node = np.empty((N + 1, 7))
@@ -389,7 +390,7 @@ class Propagator:
         c = np.ascontiguousarray
         s = _cached(("ones", N), lambda: np.ones(N)) if scales is None else \
             c(scales, dtype=float)
-        self._kernel(state.pack(), c(state.P, dtype=float), int(state.stamp_ns), stamps,
+        kernel(state.pack(), c(state.P, dtype=float), int(state.stamp_ns), stamps,
                      c(gyro, dtype=float), c(accel, dtype=float), s, self._coef,
                      self._inv_tau, node, R, covs, R_end)
         dt = np.empty(N)

@@ -11,6 +11,7 @@ cameras; covariance from the reprojection Jacobian. N/A when too few inliers or 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -73,7 +74,7 @@ class SiftBaseline:
         if unknown:
             raise ValueError(f"unknown baseline option(s) {sorted(unknown)}; valid: {sorted(default_conf)}")
         self.conf = {**default_conf, **(conf or {})}
-        self.sift = cv2.SIFT_create(nfeatures=self.conf["n_features"])
+        self.sift = cv2.SIFT.create(nfeatures=self.conf["n_features"])
         self.matcher = cv2.BFMatcher(cv2.NORM_L2)
         self.frames: list[SiftMapFrame] = []
         self._tree: cKDTree | None = None
@@ -115,7 +116,7 @@ class SiftBaseline:
         pts = (ray * z[:, None]) @ T_wc[:3, :3].T + T_wc[:3, 3]
         des = np.clip(desc[has], 0, 255).astype(np.uint8)
         if len(pts) > c["max_map_features"]:  # the strongest responses (map size)
-            keep = np.argsort([-kps[i].response for i in np.flatnonzero(has)], kind="stable")[:c["max_map_features"]]
+            keep = np.argsort([-kps[int(i)].response for i in np.flatnonzero(has)], kind="stable")[:c["max_map_features"]]
             pts, des = pts[keep], des[keep]
         return SiftMapFrame(frame_id, T_world_body[:3, 3].copy(), pts.astype(np.float32), des)
 
@@ -243,8 +244,8 @@ class SiftBaseline:
             return VisualMeasurement.unavailable(stamp, prior3, "implausible jump from the prior", names, timings)
         return VisualMeasurement(stamp, prior3, offset, cov, True, "", names, {}, timings)
 
-    def _match(self, kps: list, desc: np.ndarray, map_pts: np.ndarray, map_desc: np.ndarray, cam: CameraInfo,
-               T_world_prior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _match(self, kps: Sequence[cv2.KeyPoint], desc: np.ndarray, map_pts: np.ndarray, map_desc: np.ndarray,
+               cam: CameraInfo, T_world_prior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ratio-test matches (online index, map index), RootSIFT descriptors. With
         ``guided_radius_px`` the candidates of an online keypoint are the map features whose
         projection at the prior lies within that radius (the prior is good to a few metres and

@@ -37,7 +37,7 @@ from da4ad.io.records import CameraFrame
 
 from .calibration import (DEFAULT_NA_MAX_STD, AccuracyScales, calibrate, na_rule_rows, offset_errors, over_limits,
                           rank_na_rules, rescale, resolve_na_limits)
-from .dataset import PairSampler, TrainingCache, build_cache
+from .dataset import PairSampler, Segment, TrainingCache, build_cache
 from .localizer import Localizer, load_localizer_config
 from .mapdb import MapDB
 from .mapping import MapInputFrame, write_map
@@ -131,22 +131,21 @@ def calibration_record(lfe: LFE, wfm: WFM, data_dir: str | Path, conf: TrainConf
     ``calibration.segment`` and its factor from the calibration data (:func:`~.calibration.rescale`)."""
     c = conf.calibration
 
-    def samples(segment: str) -> tuple[TrainingCache, np.ndarray, np.ndarray, np.ndarray]:
+    def samples(segment: Segment, source: str | Path) -> tuple[TrainingCache, np.ndarray, np.ndarray, np.ndarray]:
         if segment == "training":
             cache_dir = work / "cache"
-            build_cache(data_dir, conf.data, cache_dir, progress=progress, profile=profile)
+            build_cache(source, conf.data, cache_dir, progress=progress, profile=profile)
         else:
             own = segment == "all"  # the calibration data set: its own trials, whatever data.trials says
             cache_dir = work / ("calibration_data_cache" if own else "calibration_cache")
-            build_cache(c.data_dir if own else data_dir,
-                        conf.data.model_copy(update={"trials": None}) if own else conf.data,
+            build_cache(source, conf.data.model_copy(update={"trials": None}) if own else conf.data,
                         cache_dir, progress=progress, segment=segment, online_spacing_m=c.spacing_m,
                         profile=profile)
         cache = TrainingCache(cache_dir)
         return (cache, *calibration_samples(lfe, wfm, cache, conf, work, device, progress))
 
-    segment = "all" if c.data_dir is not None else c.segment
-    cache, err, covs, stds = samples(segment)
+    segment: Segment = "all" if c.data_dir is not None else c.segment
+    cache, err, covs, stds = samples(segment, c.data_dir if c.data_dir is not None else data_dir)
     limits, search = _configured_na_limits(len(wfm.levels)), None
     if segment != "training" and c.na_search.enabled:  # frames never trained on choose the limits
         chosen, search = choose_na_limits(err, stds, c.na_search, limits)
@@ -157,9 +156,11 @@ def calibration_record(lfe: LFE, wfm: WFM, data_dir: str | Path, conf: TrainConf
     log.info("calibration frames (%s): %s", cache.meta.get("segment", "training"), stats)
     extra: dict[str, Any] = {} if search is None else {"na_search": search}
     if segment == "all" and c.method == "spread":
-        _, shape_err, shape_covs, shape_stds = samples(c.segment)
+        _, shape_err, shape_covs, shape_stds = samples(c.segment, data_dir)
         shape_ok = _accepted(shape_stds, limits)
         shape = calibrate(*_fit_frames(shape_err, shape_covs, shape_ok), "spread")
+        if shape.spread is None:  # calibrate's "spread" method always fits one
+            raise ValueError("calibrate: the spread fit returned no spread model")
         cal = rescale(*_fit_frames(err, covs, ok), shape.spread)
         extra["spread_shape"] = {"segment": c.segment, "samples": shape.samples, "factor": shape.factor,
                                  "nees_before": shape.before.as_dict(),
@@ -246,7 +247,7 @@ def _configured_na_limits(levels: int) -> list[np.ndarray]:
 
 def _accepted(stds: np.ndarray, limits: list[np.ndarray]) -> np.ndarray:
     """(N,) bool: the frames whose stds (N, levels, 3) pass the N/A limits."""
-    return ~over_limits(stds, limits).any(axis=(-2, -1))
+    return np.asarray(~over_limits(stds, limits).any(axis=(-2, -1)))
 
 
 def choose_na_limits(errors: np.ndarray, stds: np.ndarray, search: NaSearchConfig,

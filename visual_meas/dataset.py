@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Literal, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 from pydantic import Field
 from scipy.spatial import cKDTree
 from tqdm import tqdm
@@ -128,7 +129,7 @@ class RouteCoordinate:
         self.length_m = float(s_u[-1])
         self._tree = cKDTree(self.xy)
 
-    def arc_length(self, xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    def arc_length(self, xy: ArrayLike, yaw: ArrayLike) -> np.ndarray:
         """(N,) arc length (m) of positions xy (N, 2) with headings yaw (N,) rad."""
         xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))
         yaw = np.atleast_1d(np.asarray(yaw, dtype=np.float64))
@@ -291,7 +292,7 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
             break
         for c in cams:
             cameras.setdefault(c, _camera_dict(pf.cameras[c]))
-            uv, pw, _ = visible_lidar_points(pf.lidar_world, pf.T_world_body, pf.cameras[c], conf.visibility)
+            uv, pw, _ = visible_lidar_points(pf.lidar_points(), pf.T_world_body, pf.cameras[c], conf.visibility)
             uvs.append(uv.astype(np.float32))
             xyzs.append((pw - pf.T_world_body[:3, 3]).astype(np.float32))
             counts.append(len(uv))

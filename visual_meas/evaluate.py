@@ -378,11 +378,11 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
             for name, (loc, cams, marg) in locs.items():
                 if name in ("table2_wfps_reduce",) and "da4ad_1cam" in runs:
                     continue  # the same run as da4ad_1cam (filled in below)
-                record(name, lambda T, loc=loc, cams=cams, marg=marg: loc.localize([cf[c] for c in cams], T, marg))
+                record(name, lambda T: loc.localize([cf[c] for c in cams], T, marg))  # called at once: no late binding
             for name in ("sift_1cam", "sift_3cam"):
                 if name in runs and sift is not None:
-                    cams = [conf.one_camera] if name == "sift_1cam" else list(conf.rig)
-                    record(name, lambda T, cams=cams: sift.localize([cf[c] for c in cams], T))
+                    sift_cams = [conf.one_camera] if name == "sift_1cam" else list(conf.rig)
+                    record(name, lambda T: sift.localize([cf[c] for c in sift_cams], T))
             last_truth, last_ns = T_true, int(pf.stamp_ns)
             total += 1
     if "table2_wfps_reduce" in runs and "da4ad_1cam" in runs:

@@ -57,7 +57,7 @@ def resolve_profile(profile: SensorProfile | None = None, topics: TopicConfig | 
     if topics is None or topics == TopicConfig():
         return base
     cams: list[CameraProfile] = []
-    for c in base.cameras:
+    for c in base.cameras or []:
         if c.is_pattern:
             c = c.model_copy(update={"image_topic": topics.image, "camera_info_topic": topics.camera_info})
         cams.append(c)
@@ -317,7 +317,8 @@ class LogSensors:
 
     # -- IMU, GNSS, LiDAR
 
-    def _frame_of(self, frame: str | None, topic: str | None, kind: type) -> str | None:
+    def _frame_of(self, frame: str | None, topic: str | None, kind: type[ImuSample] | type[GnssFix]
+                  ) -> str | None:
         """``frame``, else the header frame of the first record of ``kind`` on ``topic`` (None
         when the log has none)."""
         if frame is None and topic is not None and topic in self.channels:
@@ -443,6 +444,12 @@ class PosedFrame:
 
     def camera_frames(self) -> list[CameraFrame]:
         return [CameraFrame(self.stamp_ns, n, img, self.cameras[n]) for n, img in self.images.items()]
+
+    def lidar_points(self) -> np.ndarray:
+        """lidar_world of a frame read ``with_lidar`` (ValueError for one read without)."""
+        if self.lidar_world is None:
+            raise ValueError(f"posed frame at {self.stamp_ns} ns has no LiDAR points (read it with_lidar)")
+        return self.lidar_world
 
 
 def ground_truth_track(log: str | Path, topics: TopicConfig = TopicConfig(), recover: bool = False,

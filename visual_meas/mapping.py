@@ -31,7 +31,7 @@ import time
 from dataclasses import asdict, dataclass
 from collections.abc import Callable, Iterable, Iterator, Sized
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
@@ -54,6 +54,9 @@ from .keypoints import select_keypoints
 from .mapdb import DATUM_META, MapDB, MapKeypoints
 from .model import LFE
 from .network import default_weights_path, file_sha256, images_to_tensor, load_network, resolve_device
+
+if TYPE_CHECKING:
+    from .baseline import SiftBaseline  # for the annotation; imported at run time only where a SIFT map is built
 
 log = logging.getLogger(__name__)
 
@@ -306,7 +309,7 @@ def main(conf: MappingConfig, mapping_log: str | Path, out: str | Path, weights:
     def inputs() -> Iterator[MapInputFrame]:
         for pf in _map_frames(conf, mapping_log, topics, sensors):
             cams = [pf.cameras[c] for c in conf.cameras]
-            cands = [visible_lidar_points(pf.lidar_world, pf.T_world_body, cam, conf.visibility)[:2] for cam in cams]
+            cands = [visible_lidar_points(pf.lidar_points(), pf.T_world_body, cam, conf.visibility)[:2] for cam in cams]
             yield MapInputFrame(pf.stamp_ns, pf.T_world_body, [pf.images[c] for c in conf.cameras], cams, cands)
 
     write_map(inputs(), conf, out, lfe, device, meta, progress, source=str(mapping_log), span_ns=window)
@@ -377,7 +380,7 @@ def _write_map_file(frames: Iterable[MapInputFrame], conf: MappingConfig, out: P
 
 
 def _fill_map(frames: Iterable[MapInputFrame], conf: MappingConfig, out: Path, tmp: Path, lfe: LFE,
-              device: torch.device | str, meta: dict, sift: "SiftBaseline | None",
+              device: torch.device | str, meta: dict, sift: SiftBaseline | None,
               step: Callable[[MapInputFrame], None], t0: float, source: str) -> None:
     """The map's frames and meta into the new database at ``tmp`` (see _write_map_file)."""
     route_m, last_xy, n = 0.0, None, 0

@@ -375,8 +375,13 @@ def draw_figure(p: FramePanels, path: str | Path, dpi: int = DEFAULT_DPI) -> Pat
 def write_png(fig: Figure, path: Path) -> None:
     """The figure's Agg canvas as an RGB PNG at zlib level 9 (matplotlib writes RGBA at a lower
     level: larger files)."""
-    fig.canvas.draw()
-    rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = fig.canvas
+    if not isinstance(canvas, FigureCanvasAgg):
+        raise TypeError(f"write_png: the figure needs an Agg canvas, it has {type(canvas).__name__}")
+    canvas.draw()
+    rgb = np.asarray(canvas.buffer_rgba())[..., :3]
     ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9])
     if not ok:
         raise InputError(f"{path}: OpenCV cannot encode the figure as PNG")
