@@ -420,18 +420,6 @@ def billion_laughs(levels: int = 9) -> str:
     return "\n".join(lines) + "\n"
 
 
-def packaged_text(rel: str) -> str:
-    return (ROOT / "configs" / rel).read_text()
-
-
-def edited_yaml(rel: str, old: str, new: str) -> str:
-    """A shipped config with one line's text replaced (raises if the text is not there)."""
-    text = packaged_text(rel)
-    if old not in text:
-        raise AssertionError(f"configs/{rel} holds no {old!r}")
-    return text.replace(old, new, 1)
-
-
 def crafted_weights(src: Path, dst: Path, edit_meta: Callable[[dict[str, Any]], None] | None = None,
                     edit_state: Callable[[dict[str, Any]], None] | None = None) -> Path:
     """A copy of a safetensors weights file with its metadata (``*_conf`` entries as JSON) or
@@ -1817,22 +1805,21 @@ for _label, _text, _needles, _names_config in _REPLAY_CONFIGS:
                    needles=((str(cfg),) if names_config else ()) + named, no_out=True)
 
 
-_FUSION_EDITS: list[tuple[str, str, str, str]] = [
-    ("negative accelerometer_noise_density", "accelerometer_noise_density: 2.0e-3",
-     "accelerometer_noise_density: -2.0e-3", "accelerometer_noise_density"),
-    ("NaN gyroscope_noise_density", "gyroscope_noise_density: 1.7e-4", "gyroscope_noise_density: .nan",
-     "gyroscope_noise_density"),
-    ("unknown key in imu", "  lever_arm: [0.0, 0.0, 0.0]", "  lever_arm: [0.0, 0.0, 0.0]\n  levr_arm: 1.0",
-     "levr_arm"),
-    ("lever_arm of two values", "  lever_arm: [0.0, 0.0, 0.0]", "  lever_arm: [0.0, 0.0]", "lever_arm"),
-    ("gravity as text", "gravity: 9.80665", "gravity: lots", "gravity"),
-    ("integration: euler", "integration: rk4", "integration: euler", "integration"),
+_FUSION_EDITS: list[tuple[str, str, str]] = [
+    # (case, a fusion YAML of deviations from the model's defaults, the key the error must name)
+    ("negative accelerometer_noise_density", "imu:\n  accelerometer_noise_density: -2.0e-3\n",
+     "accelerometer_noise_density"),
+    ("NaN gyroscope_noise_density", "imu:\n  gyroscope_noise_density: .nan\n", "gyroscope_noise_density"),
+    ("unknown key in imu", "imu:\n  lever_arm: [0.0, 0.0, 0.0]\n  levr_arm: 1.0\n", "levr_arm"),
+    ("lever_arm of two values", "imu:\n  lever_arm: [0.0, 0.0]\n", "lever_arm"),
+    ("gravity as text", "propagation:\n  gravity: lots\n", "gravity"),
+    ("integration: euler", "propagation:\n  integration: euler\n", "integration"),
 ]
 
-for _label, _old, _new, _key in _FUSION_EDITS:
+for _label, _text, _key in _FUSION_EDITS:
     @add(f"config: fusion YAML with {_label}", "config")
-    def _(w: World, d: Path, old: str = _old, new: str = _new, key: str = _key) -> Run:
-        fusion = write(d / "fusion.yaml", edited_yaml("fusion/default.yaml", old, new))
+    def _(w: World, d: Path, text: str = _text, key: str = _key) -> Run:
+        fusion = write(d / "fusion.yaml", text)
         cfg = write(d / "replay.yaml", f"fusion: {fusion}\n")
         return Run(rp(w, d, "--config", str(cfg)), d / "out", ("error",), needles=(str(fusion), key), no_out=True)
 
@@ -1896,8 +1883,7 @@ def _(w: World, d: Path) -> Run:
 
 @add("config: simulate --config with a negative IMU noise", "config", "none")
 def _(w: World, d: Path) -> Run:
-    cfg = write(d / "sim.yaml", edited_yaml("sim/default.yaml", "accelerometer_noise_density: 2.0e-3",
-                                            "accelerometer_noise_density: -2.0e-3"))
+    cfg = write(d / "sim.yaml", "imu:\n  noise:\n    accelerometer_noise_density: -2.0e-3\n")
     return Run(["simulate", str(d / "sim"), "--config", str(cfg), "--duration", "1", "-q"], d / "sim",
                ("error",), needles=(str(cfg), "accelerometer_noise_density"), no_out=True)
 

@@ -167,7 +167,7 @@ def load_replay_config(path: str | Path | None = None, overrides: dict | None = 
     """The packaged configs/replay/default.yaml (the model's defaults and its deviations) or a user
     file, with ``overrides`` on top."""
     return load_config(ReplayConfig, path or packaged_config("replay/default.yaml"), overrides,
-                       allow_empty=True)
+                       allow_empty="packaged")
 
 
 MAPLESS_FUSION = "gnss_imu"  # the fusion preset of a replay without a map (GNSS + IMU)

@@ -345,4 +345,4 @@ def load_fusion_config(path: str | Path | None = None,
     variance, inconsistent thresholds).
     """
     return load_config(FusionConfig, packaged_config(DEFAULT_CONFIG) if path is None else path,
-                       overrides, allow_empty=True)
+                       overrides, allow_empty="packaged")

@@ -29,7 +29,7 @@ import re
 from collections import Counter
 from importlib import resources
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError
@@ -156,10 +156,18 @@ def packaged_config(relative: str) -> Path:
     return path
 
 
-def read_yaml(path: str | Path, allow_empty: bool = False) -> dict[str, Any]:
+def is_packaged(path: str | Path) -> bool:
+    """Whether ``path`` is one of the configs shipped in the package (configs/)."""
+    root = Path(str(resources.files("da4ad.configs"))).resolve()
+    return Path(path).resolve().is_relative_to(root)
+
+
+def read_yaml(path: str | Path, allow_empty: bool | Literal["packaged"] = False) -> dict[str, Any]:
     """Read a YAML mapping (safe loader, YAML 1.2 floats, the bounds of the module docstring).
     A missing, oversized, non-UTF-8, invalid or non-mapping file is a ConfigError naming it; so
-    is an empty one unless ``allow_empty`` (then it reads as ``{}``: every default)."""
+    is an empty one unless ``allow_empty`` (then it reads as ``{}``: every default).
+    ``allow_empty="packaged"``: only a packaged preset may be empty (presets hold only their
+    deviations from the model's defaults); an empty file a user names is still an error."""
     path = Path(path)
     try:
         with path.open("rb") as f:
@@ -174,7 +182,7 @@ def read_yaml(path: str | Path, allow_empty: bool = False) -> dict[str, Any]:
         raise ConfigError(f"{path}: not valid UTF-8 at byte {err.start} ({err.reason})") from None
     data = _parse(text, path)
     if data is None:
-        if allow_empty:
+        if allow_empty is True or (allow_empty == "packaged" and is_packaged(path)):
             return {}
         raise ConfigError(f"{path}: empty config (no settings; pass no config file to use the defaults)")
     if not isinstance(data, dict):
@@ -274,7 +282,7 @@ def _json_value(value: Any) -> Any:
 
 
 def load_config(model: type[M], path: str | Path, overrides: dict[str, Any] | None = None,
-                allow_empty: bool = False) -> M:
+                allow_empty: bool | Literal["packaged"] = False) -> M:
     """Load a YAML file into ``model``; ``overrides`` (nested dict) win over the file's values.
     ``allow_empty``: an empty file means every default (else it is a ConfigError)."""
     data = read_yaml(path, allow_empty=allow_empty)

@@ -215,7 +215,7 @@ def load_sim_config(path: str | Path | None = None, overrides: dict[str, Any] | 
     one: every default); ``overrides`` is a nested dict merged on top. ``faults`` (top level and
     per trial) may name a preset: it is resolved before validation."""
     path = path or packaged_config("sim/default.yaml")
-    data = read_yaml(path, allow_empty=True)
+    data = read_yaml(path, allow_empty="packaged")
     if overrides:
         data = deep_merge(data, overrides)
     data = resolve_camera_refs(resolve_fault_refs(data, str(path)), str(path))

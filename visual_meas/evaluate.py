@@ -103,7 +103,7 @@ class EvaluateConfig(StrictModel):
 def load_evaluate_config(path: str | Path | None = None, overrides: dict | None = None) -> EvaluateConfig:
     """The packaged configs/visual_meas/evaluate.yaml or a user file, with overrides on top."""
     return load_config(EvaluateConfig, path or packaged_config("visual_meas/evaluate.yaml"), overrides,
-                       allow_empty=True)
+                       allow_empty="packaged")
 
 
 # ---- per-frame records --------------------------------------------------------------------------

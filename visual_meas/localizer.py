@@ -87,7 +87,7 @@ class LocalizerConfig(StrictModel):
 def load_localizer_config(path: str | Path | None = None, overrides: dict | None = None) -> LocalizerConfig:
     """The packaged configs/visual_meas/localizer.yaml or a user file, with overrides on top."""
     return load_config(LocalizerConfig, path or packaged_config("visual_meas/localizer.yaml"), overrides,
-                       allow_empty=True)
+                       allow_empty="packaged")
 
 
 def image_problem(image: np.ndarray, min_std: float, max_saturated: float) -> str:

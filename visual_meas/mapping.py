@@ -103,7 +103,7 @@ PRESETS: dict[str, dict] = {
 def load_mapping_config(path: str | Path | None = None, overrides: dict | None = None) -> MappingConfig:
     """The packaged configs/visual_meas/mapping.yaml or a user file, with overrides on top."""
     return load_config(MappingConfig, path or packaged_config("visual_meas/mapping.yaml"), overrides,
-                       allow_empty=True)
+                       allow_empty="packaged")
 
 
 # ---- LiDAR visibility ---------------------------------------------------------------------------

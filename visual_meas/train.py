@@ -161,7 +161,7 @@ class TrainConfig(StrictModel):
 def load_train_config(path: str | Path | None = None, overrides: dict | None = None) -> TrainConfig:
     """The packaged configs/visual_meas/train.yaml or a user file, with overrides on top."""
     return load_config(TrainConfig, path or packaged_config("visual_meas/train.yaml"), overrides,
-                       allow_empty=True)
+                       allow_empty="packaged")
 
 
 def learning_rate(conf: OptimConfig, iteration: int, total: int) -> float:
