@@ -124,12 +124,14 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
     elif not has_gnss:
         raise LogError(f"{log_path}: no map and no GNSS topic {gnss_topic}: nothing absolute to "
                        f"fuse (it has: {', '.join(sorted(channels))})")
-    wanted = [imu_topic, *image_topics] + [gnss_topic] * has_gnss  # type: ignore[list-item]
+    wanted = [imu_topic, *image_topics]
+    if has_gnss and gnss_topic is not None:
+        wanted.append(gnss_topic)
     has_truth = sensors.has_poses("truth")
     truth_src = sensors.pose_source("truth") if has_truth else None
     truth_topic = sensors.pose_topic(truth_src) if truth_src is not None else None
     if truth_src is not None and truth_src.kind != "tf":
-        wanted.append(truth_topic)  # type: ignore[arg-type]
+        wanted.append(sensors.pose_topic(truth_src))
     info = reader.summary()
     start_ns, end_ns = log_window(log_path, info.start_ns, info.end_ns, start_s, end_s)
 
@@ -185,7 +187,8 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
                     cov = np.diag([0, 0, UNMEASURED_VAR, UNMEASURED_VAR, UNMEASURED_VAR, 0]).astype(float)
                     idx = [0, 1, 5]
                     cov[np.ix_(idx, idx)] = C
-                    z = float(pipe.estimator.latest().position[2]) if pipe.estimator.latest() else 0.0
+                    latest = pipe.estimator.latest()
+                    z = float(latest.position[2]) if latest else 0.0
                     q = Rotation.from_euler("z", yaw).as_quat()
                     p = PoseStamped(m.stamp_ns, np.array([x, y, z]), q, "map", "base_link", covariance=cov)
                     fused.write_pose_with_covariance(VISUAL_TOPIC, p)
@@ -210,6 +213,10 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
                 fused.write_odometry(TRUTH_TOPIC, msg)
                 fox.truth(msg)
 
+            def on_frames(frames: list[CameraFrame]) -> None:
+                for f in frames:
+                    fox.image(f)
+
             try:
                 with SIGINT_GUARD.interruptible():  # the one stage Ctrl-C cuts short at once
                     messages = reader.messages(wanted, start_ns, end_ns)
@@ -217,7 +224,7 @@ def main(log_path: str | Path, map_path: str | Path | None, out_dir: str | Path,
                         messages = merged_poses(messages, truth_topic or "",
                                            sensors.poses("truth", start_ns, end_ns))
                     feed_log(pipe, messages, config, on_imu=on_imu,
-                             on_truth=on_truth, on_frames=lambda fr: [fox.image(f) for f in fr],
+                             on_truth=on_truth, on_frames=on_frames,
                              on_gnss=gnss.append, sensors=sensors)
                     pipe.close()
             except KeyboardInterrupt:
@@ -323,8 +330,7 @@ def build_record(rec: Recorder, truth: list[PoseStamped], gnss: list[GnssFix], p
 
 def _data_start_ns(info: LogInfo, topics: list[str], start_ns: int | None) -> int:
     """The first log time of the replayed topics (or the window's start when later)."""
-    firsts = [info.topics[t].first_ns for t in topics
-              if t in info.topics and info.topics[t].first_ns is not None]
+    firsts = [first for t in topics if t in info.topics and (first := info.topics[t].first_ns) is not None]
     t0 = min(firsts) if firsts else (info.start_ns or 0)
     return t0 if start_ns is None else max(t0, start_ns)
 

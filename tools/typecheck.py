@@ -6,14 +6,10 @@ symlinks in the package's real shape (``build/typecheck/da4ad/`` with links to `
 to each mapped folder), runs ``mypy -p da4ad`` on it with the ``[tool.mypy]`` settings of
 pyproject.toml, and prints each error under its path in the source tree.
 
-Exit status: 0 when mypy reports nothing beyond the accepted baseline (``tools/typecheck_baseline.txt``,
-one ``path: [code] message`` per line, line numbers left out so that edits elsewhere do not
-move it; absent or empty means no error is accepted), 1 on any other error, 2 when the layout
-cannot be built.
+Exit status: 0 when mypy reports no error, 1 on any error (each printed with its notes), 2 when
+the layout cannot be built or mypy itself fails.
 
-    python tools/typecheck.py              # check
-    python tools/typecheck.py --all        # check, printing the accepted errors too
-    python tools/typecheck.py --baseline   # rewrite the baseline from the current errors
+    python tools/typecheck.py
 """
 
 from __future__ import annotations
@@ -23,12 +19,10 @@ import os
 import re
 import sys
 import tomllib
-from collections import Counter
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 FARM = ROOT / "build" / "typecheck"
-BASELINE = ROOT / "tools" / "typecheck_baseline.txt"
 
 # mypy's one-line error form: path:line: error: message  [code]
 _ERROR = re.compile(r"^(?P<path>[^:]+):(?P<line>\d+)(?::\d+)?: error: (?P<msg>.*?)(?:  \[(?P<code>[a-z0-9-]+)\])?$")
@@ -125,53 +119,16 @@ def run_mypy() -> tuple[list[str], int]:
     return lines, status
 
 
-def error_key(line: str) -> str | None:
-    m = _ERROR.match(line)
-    if m is None:
-        return None
-    return f"{m['path']}: [{m['code'] or 'misc'}] {m['msg']}"
-
-
-def read_baseline() -> Counter[str]:
-    if not BASELINE.exists():
-        return Counter()
-    return Counter(l for l in BASELINE.read_text().splitlines() if l.strip() and not l.startswith("#"))
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--baseline", action="store_true", help="rewrite the accepted baseline from the current errors")
-    ap.add_argument("--all", action="store_true", help="print every error, the accepted ones too")
-    args = ap.parse_args(argv)
-    lines, _ = run_mypy()
-    if args.all:
-        print("\n".join(lines))
-    errors = [(line, key) for line in lines if (key := error_key(line)) is not None]
-    found = Counter(key for _, key in errors)
-    if args.baseline:
-        body = "".join(f"{k}\n" for k in sorted(found.elements()))
-        BASELINE.write_text("# mypy errors accepted for now (tools/typecheck.py --baseline); fix, then remove\n" + body)
-        print(f"typecheck: baseline written, {sum(found.values())} errors")
-        return 0
-    accepted = read_baseline()
-    budget = Counter(accepted)
-    new: list[str] = []
-    for line, key in errors:
-        if budget[key] > 0:
-            budget[key] -= 1
-        else:
-            new.append(line)
-    notes = {i for i, line in enumerate(lines) if ": note: " in line}
-    if new:
-        new_set = set(new)
-        for i, line in enumerate(lines):  # each new error with the notes that follow it
-            if line in new_set or (i in notes and i > 0 and lines[i - 1] in new_set):
-                print(line)
-        print(f"typecheck: {len(new)} new mypy error(s) ({len(errors)} in all, {sum(accepted.values())} accepted)")
+    ap.parse_args(argv)
+    lines, status = run_mypy()
+    errors = [line for line in lines if _ERROR.match(line)]
+    if errors or status != 0:
+        print("\n".join(lines))  # each error with the notes that follow it
+        print(f"typecheck: {len(errors)} mypy error(s)")
         return 1
-    fixed = sum(budget.values())
-    tail = f", {fixed} accepted error(s) now fixed: run tools/typecheck.py --baseline" if fixed else ""
-    print(f"typecheck: clean ({len(errors)} accepted in {BASELINE.name}{tail})" if accepted else "typecheck: clean")
+    print("typecheck: clean")
     return 0
 
 
