@@ -15,11 +15,6 @@
 5. print the fused horizontal RMS of each, side by side, and the foreign / native ratio (the
    target: at most 1.3), and write the figures with their provenance to the JSON.
 
-``--datum-out-of-band`` adds a diagnostic replay of each foreign pair with the simulator's datum
-(the map frame's geodetic origin) handed to the log reader, which a foreign log cannot carry and
-a sensor profile has no key for: not the product path, reported apart, it shows what the rest of
-the path gives once GNSS fixes can be placed in the map frame.
-
 Each stage runs as a CLI subprocess (its output in WORK/logs/STAGE.log); with ``--resume`` the
 stages whose outputs exist are kept (the simulator keeps its own logs when their settings match).
 """
@@ -58,23 +53,6 @@ class BenchError(RuntimeError):
 def provenance(argv: Sequence[str]) -> dict[str, Any]:
     """Commit, uncommitted files, date, machine (bench/fault_inputs.py's) and this command."""
     return {**fault_inputs_provenance(argv), "command": " ".join(["python", "bench/foreign_logs.py", *argv])}
-
-
-# the diagnostic replay: da4ad.replay.main with the datum given to the LogReader it opens
-DATUM_REPLAY = """
-import functools, sys
-import da4ad.replay as R
-import da4ad.visual_meas.frames as F
-from da4ad.io.profile import load_profile
-from da4ad.io.reader import LogReader
-from da4ad.pipeline import load_replay_config
-log, map_db, prof, out = sys.argv[1:5]
-with_datum = functools.partial(LogReader, datum=tuple(float(v) for v in sys.argv[5:8]))
-for module in (R, F):  # wherever the replay opens its reader
-    if hasattr(module, "LogReader"):
-        module.LogReader = with_datum
-R.main(log, map_db, out, load_replay_config(None), profile=load_profile(prof), progress=False)
-"""
 
 
 class Stages:
@@ -224,25 +202,10 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
         pipeline(enc, logs["mapping"], logs["online"], folder, (profiles["mapping"], profiles["online"]))
         runs[enc]["profiles"] = {role: str(p) for role, p in profiles.items()}
         runs[enc]["log_bytes"] = {role: log.stat().st_size for role, log in logs.items()}
-        if args.datum_out_of_band:
-            from da4ad.io.reader import LogReader
-
-            with LogReader(source[1]) as reader:
-                datum = reader.datum
-            if datum is None:
-                raise BenchError(f"{source[1]}: the simulator's log has no datum")
-            label = f"{enc}+datum"
-            out = folder / "replay_datum"
-            stages.cli(f"replay_{label}", [str(logs["online"]), str(folder / "map.db"), str(profiles["online"]),
-                                           str(out), *(repr(float(v)) for v in datum.as_tuple())],
-                       [out / "metrics.json"], python=("-c", DATUM_REPLAY))
-            runs[label] = {"diagnostic": "the datum handed to the reader out of band (not the product path)",
-                           "mapping_log": str(logs["mapping"]), "online_log": str(logs["online"]),
-                           **_metrics(out / "metrics.json")}
 
     base = runs["native"]["fused_horizontal_rms_m"]
     table = []
-    labels = [*args.variants] + [f"{e}+datum" for e in args.variants if f"{e}+datum" in runs]
+    labels = [*args.variants]
     for enc in labels:
         rms = runs[enc]["fused_horizontal_rms_m"]
         ratio = rms / base if (rms is not None and base) else None
@@ -256,8 +219,6 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
         r = runs[label]
         ratio = r.get("ratio_to_native")
         name = "native (simulator)" if label == "native" else f"foreign rosbags {label}"
-        if label.endswith("+datum"):
-            name = f"  diagnostic: {label}"
         print(f"  {name:<28}{_fmt(r['fused_horizontal_rms_m'], 4):>12}{_fmt(r['visual_horizontal_rms_m'], 4):>13}"
               f"{_fmt(r['visual_na_pct'], 1):>8}{_fmt(ratio, 2) if ratio is not None else '-':>8}")
     return {**provenance(argv), "wall_s": time.perf_counter() - t_start,
@@ -308,8 +269,6 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--duration", type=_duration, default=20.0, help="seconds of each trial (default 20)")
     p.add_argument("--variants", type=_variants, default=list(FK.FOREIGN_ENCODINGS),
                    help="image encodings of the foreign pairs (default: bgr8,bayer_rggb8)")
-    p.add_argument("--datum-out-of-band", action="store_true",
-                   help="also replay each foreign pair with the datum given to the reader (diagnostic)")
     p.add_argument("--resume", action="store_true", help="keep the finished stages of an earlier run in WORK")
     p.add_argument("--json", type=Path, default=DEFAULT_JSON, help="figures to write (default: docs/results/)")
     return p.parse_args(argv)
