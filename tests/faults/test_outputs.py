@@ -204,6 +204,10 @@ def run_cli(args: list[str], stage: str | None = None, action: str = "int", limi
     ''')
 
     def limit() -> None:
+        # the child starts as from a terminal: SIGINT at its default and no signal blocked,
+        # whatever the test process (pytest and the libraries it loaded) did to its own
+        signal.pthread_sigmask(signal.SIG_SETMASK, [])
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
         if limit_bytes is not None:
             import resource
             signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
