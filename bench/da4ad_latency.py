@@ -17,10 +17,7 @@ replay's ``latency.mode: fixed`` takes (da4ad/pipeline.py, docs/latency.md).
 from __future__ import annotations
 
 import argparse
-import datetime
 import math
-import os
-import platform
 import sys
 import tempfile
 from pathlib import Path
@@ -32,11 +29,13 @@ from scipy.spatial.transform import Rotation
 from da4ad.io.records import CameraFrame, CameraInfo
 from da4ad.runtime import retain_freed_memory
 from da4ad.visual_meas.dataset import offset_transform
-from da4ad.visual_meas.localizer import Localizer, LocalizerConfig
+from da4ad.visual_meas.config import LocalizerConfig
+from da4ad.visual_meas.localizer import Localizer
 from da4ad.visual_meas.mapdb import MapDB, MapKeypoints
 from da4ad.visual_meas.matching import WFM
 from da4ad.visual_meas.model import LFE, native_bf16, resolve_precision
 from da4ad.visual_meas.network import default_weights_path, read_sidecar, save_network, write_sidecar
+from provenance import command, machine, now  # bench/provenance.py
 
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 RIG = {"front": 0.0, "front_left": 60.0, "front_right": -60.0}
@@ -160,9 +159,8 @@ def main() -> None:
         info["latency"] = {"total_ms": recorded, "device": "cpu", "num_threads": recorded_run[1],
                            "lfe_precision": recorded_run[2], "frames": args.frames,
                            "source": "log" if args.map and args.log else "synthetic",
-                           "machine": f"{platform.node()} ({os.cpu_count()} CPUs, {platform.processor() or platform.machine()})",
-                           "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                           "command": " ".join(["python", *sys.argv])}
+                           "machine": "{node} ({cpus} CPUs, {processor})".format(**machine()),
+                           "date": now().isoformat(timespec="seconds"), "command": command(__file__, sys.argv[1:])}
         print(f"latency.total_ms {recorded} -> {write_sidecar(weights, info)}")
 
 

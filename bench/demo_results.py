@@ -19,22 +19,16 @@ import argparse
 import datetime as dt
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from provenance import git, provenance  # bench/provenance.py
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_JSON = ROOT / "docs" / "results" / "demo.json"
-
-
-def _git(cwd: Path, *args: str) -> str:
-    try:
-        return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, timeout=10).stdout
-    except (OSError, subprocess.SubprocessError):
-        return ""
 
 
 def _du(path: Path) -> int:
@@ -42,11 +36,6 @@ def _du(path: Path) -> int:
     if path.is_file():
         return path.stat().st_size
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
-
-
-def _machine() -> dict[str, Any]:
-    return {"node": platform.node(), "processor": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(), "python": platform.python_version()}
 
 
 def collect(out: Path) -> dict[str, Any]:
@@ -92,10 +81,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=DEFAULT_JSON)
     args = ap.parse_args(argv)
     argv = sys.argv[1:] if argv is None else argv
+    # a run here: this checkout, now, this command; a collected folder: its checkout, its replay's time
+    checkout: Path = ROOT
+    date: dt.datetime | None = None
+    command: str | None = None
     if args.collect is not None:
         out = args.collect.resolve()
         figures = collect(out)
-        checkout = Path(_git(out, "rev-parse", "--show-toplevel").strip() or out)
+        checkout = Path(git("rev-parse", "--show-toplevel", cwd=out).strip() or out)
         wall, how = sum(v for v in figures["stage_s"].values() if v), "the sum of the stage times the folder records"
         date = dt.datetime.fromtimestamp((out / "replay" / "metrics.json").stat().st_mtime, dt.timezone.utc)
         command = "make demo (collected: python bench/demo_results.py --collect DIR)"
@@ -109,12 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         if rc != 0:
             raise SystemExit(f"da4ad demo exited {rc}")
         figures = collect(out)
-        checkout, date = ROOT, dt.datetime.now(dt.timezone.utc)
-        command = " ".join(["python bench/demo_results.py", *argv])
-    changed = _git(checkout, "status", "--porcelain", "--untracked-files=no")
-    result = {"commit": _git(checkout, "rev-parse", "HEAD").strip(),
-              "uncommitted": [line[3:] for line in changed.splitlines() if line.strip()],
-              "date": date.isoformat(timespec="seconds"), "machine": _machine(), "command": command,
+    result = {**provenance(__file__, argv, cwd=checkout, date=date, command_line=command),
               "wall_s": wall, "wall_s_is": how, **figures}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=1) + "\n")

@@ -61,12 +61,10 @@ from __future__ import annotations
 
 import argparse
 import csv
-import datetime as dt
 import hashlib
 import json
 import math
 import os
-import platform
 import re
 import shlex
 import shutil
@@ -83,6 +81,8 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
+
+from provenance import provenance  # bench/provenance.py
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "docs" / "results" / "fault_inputs.json"
@@ -218,7 +218,7 @@ class World:
             shutil.rmtree(folder, ignore_errors=True)
             from da4ad.sim.config import load_sim_config
             from da4ad.sim.drive import main as simulate
-            from da4ad.visual_meas.mapping import load_mapping_config
+            from da4ad.visual_meas.config import load_mapping_config
             from da4ad.visual_meas.mapping import main as build_map
 
             cfg = load_sim_config(None, {"drive": {"start_still_s": 0.0, "accel_mps2": 4.0}})
@@ -2276,22 +2276,6 @@ def finite(data: Any) -> Any:
     return data
 
 
-def provenance(argv: Sequence[str]) -> dict[str, Any]:
-    def git(*args: str) -> str:
-        try:
-            return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True,
-                                  timeout=10).stdout
-        except (OSError, subprocess.SubprocessError):
-            return ""
-    changed = git("status", "--porcelain", "--untracked-files=no")  # "XY path" lines
-    return {"commit": git("rev-parse", "HEAD").strip(),
-            "uncommitted": [line[3:] for line in changed.splitlines() if len(line) > 3],
-            "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-            "machine": {"node": platform.node(), "processor": platform.processor() or platform.machine(),
-                        "cpus": os.cpu_count(), "python": platform.python_version()},
-            "command": " ".join(["python", "bench/fault_inputs.py", *argv])}
-
-
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="fault_inputs", description=__doc__.splitlines()[0])
     p.add_argument("--jobs", type=int, default=2, choices=[1, 2], help="cases run at once (at most 2)")
@@ -2340,7 +2324,7 @@ def run_bench(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     args.work.mkdir(parents=True, exist_ok=True)
     (args.work / "hook_run.py").write_text(HOOKS)
     world = World(args.work / "world", reuse=args.reuse_world, timeout_s=args.timeout_s)
-    meta = provenance(sys.argv[1:] if argv is None else list(argv))
+    meta = provenance(__file__, sys.argv[1:] if argv is None else list(argv))
     t0 = time.perf_counter()
     # the world first (serially), so that the cases' timing is theirs
     needs = {c.needs for c in cases}

@@ -52,14 +52,10 @@ JSON-lines checkpoint as it ends; ``--resume`` skips the runs already there.
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import json
 import logging
 import math
 import multiprocessing as mp
-import os
-import platform
-import subprocess
 import sys
 import time
 import traceback
@@ -72,6 +68,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from provenance import provenance  # noqa: E402  (bench/provenance.py)
 from da4ad.fusion.config import FusionConfig, load_fusion_config  # noqa: E402
 from da4ad.fusion.dataset import Truth  # noqa: E402
 from da4ad.fusion.estimator import Estimator, make_estimator  # noqa: E402
@@ -858,22 +855,6 @@ def matrix_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def provenance(argv: Sequence[str]) -> dict[str, Any]:
-    def git(*args: str) -> str:
-        try:
-            return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True,
-                                  timeout=10).stdout
-        except (OSError, subprocess.SubprocessError):
-            return ""
-    changed = git("status", "--porcelain", "--", "fusion", "sim", "bench", "configs")
-    return {"commit": git("rev-parse", "HEAD").strip(),
-            "uncommitted": [line[3:] for line in changed.splitlines() if line.strip()],  # these edits
-            "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-            "machine": {"node": platform.node(), "processor": platform.processor() or platform.machine(),
-                        "cpus": os.cpu_count(), "python": platform.python_version()},
-            "command": " ".join(["python", str(Path(__file__).resolve().relative_to(ROOT)), *argv])}
-
-
 def _csv(value: str | None, valid: Sequence[str], what: str) -> list[str]:
     if value is None:
         return list(valid)
@@ -953,7 +934,8 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("da4ad.fusion").setLevel(logging.ERROR)
     from da4ad.fusion import eskf, smoother  # noqa: F401  (loaded once: every run forks this code)
-    prov = provenance(argv)  # at the start: the code the runs fork
+    # at the start: the code the runs fork (edits and new files under the folders it runs)
+    prov = provenance(__file__, argv, paths=("fusion", "sim", "bench", "configs"), untracked=True)
     names = fault_classes()
     if args.quick:
         presets, severities = QUICK["presets"], QUICK["severities"]

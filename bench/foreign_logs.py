@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT / "bench"))
 import foreign_testkit as FK  # noqa: E402  (tests/foreign_testkit.py)
-from fault_inputs import provenance as fault_inputs_provenance  # noqa: E402  (bench/fault_inputs.py)
+from provenance import provenance  # noqa: E402  (bench/provenance.py)
 
 DEFAULT_JSON = ROOT / "docs" / "results" / "foreign_logs.json"
 DEFAULT_WORK = Path("/tmp/da4ad_foreign_logs")
@@ -48,11 +48,6 @@ PY = sys.executable
 
 class BenchError(RuntimeError):
     """A stage failed: one line naming it and its log."""
-
-
-def provenance(argv: Sequence[str]) -> dict[str, Any]:
-    """Commit, uncommitted files, date, machine (bench/fault_inputs.py's) and this command."""
-    return {**fault_inputs_provenance(argv), "command": " ".join(["python", "bench/foreign_logs.py", *argv])}
 
 
 class Stages:
@@ -221,7 +216,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
         name = "native (simulator)" if label == "native" else f"foreign rosbags {label}"
         print(f"  {name:<28}{_fmt(r['fused_horizontal_rms_m'], 4):>12}{_fmt(r['visual_horizontal_rms_m'], 4):>13}"
               f"{_fmt(r['visual_na_pct'], 1):>8}{_fmt(ratio, 2) if ratio is not None else '-':>8}")
-    return {**provenance(argv), "wall_s": time.perf_counter() - t_start,
+    return {**provenance(__file__, argv), "wall_s": time.perf_counter() - t_start,
             "duration_s_per_trial": args.duration, "segment": list(SEGMENT), "trials": list(TRIALS),
             "gnss_rate_hz": FK.GNSS_RATE_HZ, "foreign_camera_preset": FK.CAMERA_PRESET,
             "foreign_hfov_deg": FK.foreign_sim_config(True).camera(FK.SIM_CAMERA).hfov_deg,

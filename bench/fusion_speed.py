@@ -51,19 +51,13 @@ from da4ad.fusion.smoother import FixedLagSmoother  # noqa: E402
 from da4ad.fusion.synthetic import SyntheticVisualOptions, synthetic_visual  # noqa: E402
 from da4ad.sim.imu import ImuNoise, simulate_imu_arrays  # noqa: E402
 from da4ad.sim.trajectory import demo_trajectory  # noqa: E402
-from fault_inputs import provenance as fault_inputs_provenance  # noqa: E402  (bench/fault_inputs.py)
+from provenance import provenance  # noqa: E402  (bench/provenance.py)
 from fusion_testkit import drive_dataset, height_map, matched_config  # noqa: E402
 
 DEFAULT_OUT = ROOT / "docs" / "results" / "fusion_speed.json"
 TARGETS = {"propagation_over_gtsam": 1.5, "replay_x": 500.0, "replay_outputs_x": 300.0,
            "smoother_x": 20.0}
 MARK_S = 600.0  # log seconds between two resident-set samples of the long replay
-
-
-def provenance(argv: Sequence[str]) -> dict[str, Any]:
-    """Commit, uncommitted files, date, machine (bench/fault_inputs.py's) and this command."""
-    return {**fault_inputs_provenance(argv),
-            "command": " ".join(["python", "bench/fusion_speed.py", *argv])}
 
 
 def backends() -> list[str]:
@@ -221,7 +215,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                     help="log length of the streamed memory replay (0: skip)")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON to write")
     args = ap.parse_args(argv)
-    prov = provenance(argv)
+    prov = provenance(__file__, argv)
     names = backends()
     default = names[0]
     ds, _ = drive_dataset(60.0, seed=1, clip_s=args.seconds)

@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT / "bench"))
 import foreign_testkit as FK  # noqa: E402  (tests/foreign_testkit.py)
-from fault_inputs import provenance as fault_inputs_provenance  # noqa: E402  (bench/fault_inputs.py)
+from provenance import provenance  # noqa: E402  (bench/provenance.py)
 
 DEFAULT_JSON = ROOT / "docs" / "results" / "rectify_quality.json"
 SEGMENT = (0.7, 1.0)  # as bench/foreign_logs.py drives it
@@ -183,8 +183,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.frames < 1:
         p.error("--frames must be >= 1")
-    result = {**fault_inputs_provenance(argv),
-              "command": " ".join(["python", "bench/rectify_quality.py", *argv]), **run(args.frames)}
+    result = {**provenance(__file__, argv), **run(args.frames)}
     print(f"\n  {'candidate':<14}{'PSNR dB':>9}{'MAD':>7}{'sharp':>7}{'ms':>7}")
     for name, r in result["candidates"].items():
         print(f"  {name:<14}{r['psnr_db']:>9.2f}{r['mad']:>7.2f}{r['sharpness']:>7.2f}{r['ms_per_image']:>7.1f}")
