@@ -255,10 +255,10 @@ def _config_digest(opts: BatchOptions) -> dict[str, Any]:
         return {"replay": replay_cfg.model_dump(mode="json"), "fusion": fusion.model_dump(mode="json"),
                 "localizer": localizer.model_dump(mode="json")}
     if opts.command == "localize":
-        from da4ad.visual_meas.localizer import load_localizer_config
+        from da4ad.visual_meas.config import load_localizer_config
 
         return {"localizer": load_localizer_config(cfg).model_dump(mode="json")}
-    from da4ad.visual_meas.evaluate import load_evaluate_config
+    from da4ad.visual_meas.config import load_evaluate_config
 
     return {"evaluate": load_evaluate_config(cfg).model_dump(mode="json")}
 
@@ -343,7 +343,7 @@ def _run_command(task: Task, temp: Path) -> None:
         assert map_path is not None
         localize_log(log_path, map_path, temp, config=task.config, weights=task.weights, progress=False)
     elif task.command == "evaluate":
-        from da4ad.visual_meas.evaluate import load_evaluate_config
+        from da4ad.visual_meas.config import load_evaluate_config
         from da4ad.visual_meas.evaluate import main as evaluate
 
         assert map_path is not None

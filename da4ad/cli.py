@@ -168,7 +168,7 @@ def _command_line(words: list[str], args: argparse.Namespace, flags: tuple[str, 
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from da4ad.visual_meas.train import load_train_config
+    from da4ad.visual_meas.config import load_train_config
     from da4ad.visual_meas.train import main as train
 
     conf = load_train_config(args.config, _given(iterations=args.iterations, device=args.device))
@@ -185,7 +185,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from da4ad.visual_meas.calibrate import recalibrate
     from da4ad.visual_meas.network import default_weights_path, read_sidecar
-    from da4ad.visual_meas.train import load_train_config
+    from da4ad.visual_meas.config import load_train_config
 
     cal_data = str(Path(args.calibration_data).resolve()) if args.calibration_data else None
     conf = load_train_config(args.config, _given(
@@ -204,7 +204,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_build_map(args: argparse.Namespace) -> int:
-    from da4ad.visual_meas.mapping import load_mapping_config, read_report
+    from da4ad.visual_meas.config import load_mapping_config
+    from da4ad.visual_meas.mapping import read_report
     from da4ad.visual_meas.mapping import main as build_map
 
     conf = load_mapping_config(args.config, _given(cameras=_cameras_arg(args.cameras) or None,
@@ -219,8 +220,8 @@ def cmd_build_map(args: argparse.Namespace) -> int:
 def cmd_localize(args: argparse.Namespace) -> int:
     import json
 
-    from da4ad.visual_meas.evaluate import DriftConfig, localize_log
-    from da4ad.visual_meas.localizer import load_localizer_config
+    from da4ad.visual_meas.config import DriftConfig, load_localizer_config
+    from da4ad.visual_meas.evaluate import localize_log
 
     configure_process(load_localizer_config(args.config).num_threads)  # the localizer's torch CPU threads
     drift: dict = {"mode": args.prior_mode, "seed": args.seed}
@@ -240,9 +241,8 @@ def cmd_localize(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from da4ad.visual_meas.evaluate import load_evaluate_config
+    from da4ad.visual_meas.config import load_evaluate_config, load_localizer_config
     from da4ad.visual_meas.evaluate import main as evaluate
-    from da4ad.visual_meas.localizer import load_localizer_config
 
     conf = load_evaluate_config(args.config, _given(
         frame_stride=args.frame_stride, trials=args.trials, max_frames_per_trial=args.max_frames_per_trial,
@@ -433,7 +433,7 @@ def cmd_profile(args: argparse.Namespace) -> int:
 
 
 def cmd_visualize(args: argparse.Namespace) -> int:
-    from da4ad.visual_meas.localizer import load_localizer_config
+    from da4ad.visual_meas.config import load_localizer_config
     from da4ad.visual_meas.visualize import main as visualize
 
     configure_process(load_localizer_config(args.config).num_threads)  # the localizer's torch CPU threads

@@ -24,7 +24,8 @@ from da4ad.replay import main as replay
 from da4ad.runtime import configure_process
 from da4ad.sim.config import load_sim_config
 from da4ad.sim.drive import main as simulate
-from da4ad.visual_meas.mapping import load_mapping_config, read_report
+from da4ad.visual_meas.config import load_mapping_config
+from da4ad.visual_meas.mapping import read_report
 from da4ad.visual_meas.mapping import main as build_map
 
 

@@ -42,9 +42,10 @@ from da4ad.io.rectify import Rectifier
 from da4ad.io.topics import TopicConfig
 from da4ad.runtime import configure_process
 from da4ad.visual_meas.baseline import SiftBaseline
+from da4ad.visual_meas.config import LocalizerConfig, load_localizer_config
 from da4ad.visual_meas.frames import (ImageCheck, check_log_cameras, mismatch_reason, network_rectifier,
                                       same_calibration)
-from da4ad.visual_meas.localizer import Localizer, LocalizerConfig, load_localizer_config
+from da4ad.visual_meas.localizer import Localizer
 
 log = logging.getLogger(__name__)
 

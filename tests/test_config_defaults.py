@@ -31,10 +31,8 @@ EXEMPT = {"profiles/sim.yaml"}  # a worked example, every key written out (modul
 
 
 def _visual_meas(name: str) -> Callable[[Path], Any]:
-    from da4ad.visual_meas.evaluate import load_evaluate_config
-    from da4ad.visual_meas.localizer import load_localizer_config
-    from da4ad.visual_meas.mapping import load_mapping_config
-    from da4ad.visual_meas.train import load_train_config
+    from da4ad.visual_meas.config import (load_evaluate_config, load_localizer_config, load_mapping_config,
+                                          load_train_config)
     if name.startswith("localizer"):
         return load_localizer_config
     return {"mapping": load_mapping_config, "train": load_train_config, "evaluate": load_evaluate_config}[name]
@@ -191,5 +189,5 @@ def test_a_repeated_default_is_found(tmp_path: Path) -> None:
 
 
 def test_localizer_default_config_is_the_packaged_one() -> None:
-    from da4ad.visual_meas.localizer import LocalizerConfig, load_localizer_config
+    from da4ad.visual_meas.config import LocalizerConfig, load_localizer_config
     assert load_localizer_config() == LocalizerConfig()

@@ -21,7 +21,8 @@ from da4ad.replay import main as replay
 from da4ad.sim.config import load_sim_config
 from da4ad.sim.drive import main as simulate
 from da4ad.visual_meas.mapdb import DATUM_META, MapDB
-from da4ad.visual_meas.mapping import load_mapping_config, main as build_map, read_report
+from da4ad.visual_meas.config import load_mapping_config
+from da4ad.visual_meas.mapping import main as build_map, read_report
 
 DURATION_S = 3.0
 

@@ -115,7 +115,7 @@ def test_library_example_runs_on_a_tiny_world(tmp_path: Path, monkeypatch, capsy
     """The example itself, unchanged, on a 6 s clip laid out as the demo lays out its outputs."""
     from da4ad.sim.config import load_sim_config
     from da4ad.sim.drive import main as simulate
-    from da4ad.visual_meas.mapping import load_mapping_config
+    from da4ad.visual_meas.config import load_mapping_config
     from da4ad.visual_meas.mapping import main as build_map
 
     demo = tmp_path / "demo_out"

@@ -21,8 +21,8 @@ from da4ad.io.profile import SensorProfile, load_profile
 from da4ad.io.records import CameraInfo, PoseStamped, StaticTransform
 from da4ad.pipeline import load_replay_config
 from da4ad.replay import main as replay
+from da4ad.visual_meas.config import MappingConfig
 from da4ad.visual_meas.frames import LogSensors, network_rectifier, posed_frames
-from da4ad.visual_meas.mapping import MappingConfig
 from da4ad.visual_meas.mapping import main as build_map
 
 STORE = get_typestore(Stores.ROS2_HUMBLE)
@@ -392,8 +392,8 @@ def test_training_cache_reads_a_renamed_log_through_its_profile(clip):
     """The dataset's readers take the profile: the renamed mapping log gives the same route
     stamps as the native one; a profile other than the simulator's changes the cache's
     fingerprint, the packaged one does not."""
-    from da4ad.visual_meas.dataset import (DataConfig, RouteCoordinate, TrialLog, _fingerprint,
-                                           first_stamp_at)
+    from da4ad.visual_meas.config import DataConfig
+    from da4ad.visual_meas.dataset import RouteCoordinate, TrialLog, _fingerprint, first_stamp_at
     from da4ad.visual_meas.frames import ground_truth_track
 
     route = RouteCoordinate(ground_truth_track(clip["mapping"], kind="mapping"))

@@ -22,7 +22,7 @@ from da4ad.pipeline import load_replay_config
 from da4ad.replay import FUSED_TOPIC, VISUAL_TOPIC, main as replay
 from da4ad.sim.config import load_sim_config
 from da4ad.sim.drive import main as simulate
-from da4ad.visual_meas.mapping import load_mapping_config
+from da4ad.visual_meas.config import load_mapping_config
 from da4ad.visual_meas.mapping import main as build_map
 
 DA4AD = [sys.executable, "-m", "da4ad.cli"]

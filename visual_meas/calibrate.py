@@ -18,96 +18,32 @@ weights (:func:`recalibrate`, ``da4ad calibrate``):
 
 from __future__ import annotations
 
-import itertools
 import logging
 import math
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
-from pydantic import Field, PositiveFloat
 from tqdm import tqdm
 
-from da4ad.io.config import StrictModel
 from da4ad.io.errors import InputError
 from da4ad.io.profile import SensorProfile
 from da4ad.io.records import CameraFrame
 
-from .calibration import (DEFAULT_NA_MAX_STD, AccuracyScales, calibrate, na_rule_rows, offset_errors, over_limits,
-                          rank_na_rules, rescale, resolve_na_limits)
+from .calibration import (calibrate, na_rule_rows, offset_errors, over_limits, rank_na_rules, rescale,
+                          resolve_na_limits)
+from .config import NaSearchConfig, TrainConfig, load_localizer_config
 from .dataset import PairSampler, Segment, TrainingCache, build_cache
-from .localizer import Localizer, load_localizer_config
+from .localizer import Localizer
 from .mapdb import MapDB
 from .mapping import MapInputFrame, write_map
 from .matching import WFM
 from .model import LFE
 from .network import load_network, read_sidecar, resolve_device, write_network_files
 
-if TYPE_CHECKING:  # the train config carries the calibration's settings; train imports this module
-    from .train import TrainConfig
-
 log = logging.getLogger(__name__)
-
-
-# ---- config ------------------------------------------------------------------------------------------
-
-class NaSearchConfig(StrictModel):
-    """The grid of N/A limits ``da4ad calibrate`` scores on calibration frames never trained on
-    (null in a list: that level unchecked). Of the rules that keep at least as many frames as the
-    configured check (less ``availability_slack_pct``), the most accurate one is chosen
-    (accuracy: the sum of the kept frames' horizontal, lateral and yaw RMS, each over its scale)
-    and recorded; with ``apply`` it goes into the weights' JSON (``calibration.na_max_std``)."""
-
-    enabled: bool = True  # run the search and record it (calibration.na_search in the JSON)
-    apply: bool = False  # also write the chosen limits (calibration.na_max_std, which the localizer then
-    # takes) and fit the factor on the frames they accept; off: the configured check stays (why:
-    # docs/na-check.md and docs/decisions.md)
-    # factors on the coarse limits of calibration.DEFAULT_NA_MAX_STD
-    coarse_scales: list[PositiveFloat | None] = Field([1.0, 1.2, 1.5, None], min_length=1)
-    middle_m: list[PositiveFloat | None] = Field([0.20, 0.22, 0.24, 0.26, 0.28, 0.30, None],
-                                                 min_length=1)  # m, x and y of the middle level(s)
-    middle_yaw_deg: list[PositiveFloat | None] = Field([0.4, 0.5, 0.6, None], min_length=1)  # deg
-    fine_m: list[PositiveFloat | None] = Field([0.08, 0.09, 0.10, None], min_length=1)  # m, x and y, final level
-    availability_slack_pct: float = Field(0.0, ge=0.0, le=100.0)  # points of availability a rule may give up
-    rms_scale_m: float = Field(0.10, gt=0.0)  # accuracy scales: horizontal RMS, m
-    lateral_scale_m: float = Field(0.05, gt=0.0)  # lateral RMS, m
-    yaw_scale_deg: float = Field(0.10, gt=0.0)  # yaw RMS, deg
-
-    def rules(self, levels: int) -> np.ndarray:
-        """(M, levels, 3) candidate limits (m, m, rad; inf: unchecked): coarse x candidates,
-        the middle levels (x = y, yaw), the final level (x = y)."""
-        def inf(v: float | None) -> float:
-            return math.inf if v is None else float(v)
-        coarse = np.array(DEFAULT_NA_MAX_STD[0].values())
-        out = []
-        for c, m, my, f in itertools.product(self.coarse_scales, self.middle_m, self.middle_yaw_deg, self.fine_m):
-            rule = np.full((levels, 3), math.inf)
-            rule[0] = coarse * inf(c)
-            rule[1:levels - 1] = [inf(m), inf(m), math.radians(inf(my))]
-            if levels > 1:
-                rule[levels - 1, :2] = inf(f)
-            out.append(rule)
-        return np.unique(np.array(out), axis=0)  # fewer levels: duplicate rules collapse
-
-    def scales(self) -> AccuracyScales:
-        """The accuracy score's scales."""
-        return AccuracyScales(self.rms_scale_m, self.lateral_scale_m, self.yaw_scale_deg)
-
-
-class CalibrationConfig(StrictModel):
-    """The covariance calibration after training."""
-
-    frames: int = Field(600, ge=0)  # pairs localized for the fit (0: skip)
-    method: Literal["mean", "median", "quantile", "spread"] = "spread"  # see calibration.py
-    segment: Literal["training", "validation"] = "training"  # where the pairs come from: the
-    # training segment or the margin strip before the held-out segment (never trained on)
-    data_dir: str | None = None  # a calibration data set of its own (another town, never trained
-    # on): when given, the pairs come from its whole route and ``segment`` is not used
-    spacing_m: float = Field(1.0, gt=0.0)  # m between cached online frames of the validation strip
-    seed_offset: int = 1_000_003  # pairs drawn from seed + this (not the training stream)
-    na_search: NaSearchConfig = NaSearchConfig()  # N/A limits chosen on frames never trained on
 
 
 

@@ -48,14 +48,14 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-from pydantic import Field
 from scipy.optimize import minimize
 from scipy.stats import chi2
 
 from da4ad.core.consistency import nees as consistency_nees
 from da4ad.core.so3 import wrap_angle
-from da4ad.io.config import StrictModel
 from da4ad.io.errors import ConfigError, InputError
+
+from .config import DEFAULT_NA_MAX_STD, AccuracyScales, StdLimit
 
 METHODS = ("mean", "median", "quantile", "spread")
 DOF = 3
@@ -262,23 +262,6 @@ def calibration_from_dict(d: dict) -> tuple[float, SpreadModel | None]:
 
 # ---- the N/A limits -------------------------------------------------------------------------------
 
-class StdLimit(StrictModel):
-    """Per-axis standard deviation limits (None: no limit on that axis)."""
-
-    x_m: float | None = Field(None, gt=0.0)  # m, longitudinal
-    y_m: float | None = Field(None, gt=0.0)  # m, lateral
-    yaw_deg: float | None = Field(None, gt=0.0)  # deg
-
-    def values(self) -> tuple[float, float, float]:
-        """(x m, y m, yaw rad), inf where unlimited."""
-        return (self.x_m or math.inf, self.y_m or math.inf,
-                math.radians(self.yaw_deg) if self.yaw_deg else math.inf)
-
-
-# The N/A check for weights whose JSON names no limits: the coarse level only, at about the 95th
-# percentiles of good training frames.
-DEFAULT_NA_MAX_STD = (StdLimit(x_m=0.8, y_m=0.6, yaw_deg=1.1),)
-
 
 def resolve_na_limits(configured: list[StdLimit] | None, weights_info: dict[str, Any], levels: int
                       ) -> tuple[list[StdLimit], str]:
@@ -314,21 +297,6 @@ def over_limits(std_levels: np.ndarray, limits: Sequence[np.ndarray]) -> np.ndar
     if n == 0:
         return np.zeros((*stds.shape[:-2], 0, 3), dtype=bool)
     return ~(stds[..., :n, :] <= np.stack(limits))
-
-
-@dataclass(frozen=True)
-class AccuracyScales:
-    """How an N/A rule's kept frames are scored: the sum of their horizontal, lateral (m) and yaw
-    (deg) RMS, each over its scale (the issue's one-camera targets: 0.10 m, 0.05 m, 0.10 deg)."""
-
-    rms_m: float = 0.10
-    lateral_rms_m: float = 0.05
-    yaw_rms_deg: float = 0.10
-
-    def score(self, row: dict[str, float]) -> float:
-        """Lower is more accurate; NaN when the rule keeps nothing."""
-        return (row["rms_m"] / self.rms_m + row["lateral_rms_m"] / self.lateral_rms_m
-                + row["yaw_rms_deg"] / self.yaw_rms_deg)
 
 
 def na_rule_rows(errors: np.ndarray, std_levels: np.ndarray, rules: np.ndarray) -> list[dict[str, float]]:

@@ -35,12 +35,10 @@ from typing import Literal, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
-from pydantic import Field
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from da4ad.core.so3 import wrap_angle, yaw_of
-from da4ad.io.config import StrictModel
 from da4ad.io.errors import InputError, LogError
 from da4ad.io.outputs import AtomicFile, atomic_write_text
 from da4ad.io.poses import PoseTrack
@@ -48,33 +46,15 @@ from da4ad.io.records import CameraInfo
 from da4ad.io.profile import SensorProfile, load_profile
 from da4ad.io.topics import TopicConfig
 
+from .config import DataConfig, SamplerConfig, SplitConfig
 from .frames import PoseKind, ground_truth_track, posed_frames
 from .keypoints import select_keypoints
-from .mapping import VisibilityConfig, visible_lidar_points
+from .mapping import visible_lidar_points
 
 log = logging.getLogger(__name__)
 
 CACHE_VERSION = 1
 MAX_MAP_LEAD_M = 12.0  # m, map frames a validation cache keeps before its strip (nearest-frame search: 10 m)
-
-
-class SplitConfig(StrictModel):
-    """The held-out route segment."""
-
-    held_out_fraction: float = Field(0.3, ge=0.0, lt=1.0)  # last share of the route by arc length
-    held_out_margin_m: float = Field(60.0, ge=0.0)  # m, training frames end this far before it
-
-
-class DataConfig(StrictModel):
-    """What the training cache holds (every key documented here, with its unit; the packaged
-    configs/visual_meas/train.yaml holds only deviations)."""
-
-    cameras: list[str] = ["front"]  # cameras whose images become pairs (map camera = online camera)
-    map_spacing_m: float = Field(3.0, gt=0.0)  # m between map frames (as build-map)
-    online_spacing_m: float = Field(2.0, gt=0.0)  # m between cached online frames per trial
-    trials: list[int] | None = None  # online trials (None: every trial of the manifest but 0)
-    split: SplitConfig = SplitConfig()
-    visibility: VisibilityConfig = VisibilityConfig()
 
 
 # ---- manifest and route coordinate ------------------------------------------------------------
@@ -382,19 +362,6 @@ class Pair:
     map_index: int
     trial: int
     source: int = 0
-
-
-class SamplerConfig(StrictModel):
-    """How pairs are drawn."""
-
-    prior_range_m: float = Field(1.6, gt=0.0)  # m, truth offsets uniform in +-this (x and y)
-    prior_range_deg: float = Field(1.6, gt=0.0)  # deg, truth yaw offsets uniform in +-this
-    keypoints_per_scale: int = Field(64, ge=1)  # M, FPS picks per scale
-    num_candidates: int = Field(1024, ge=1)  # K random candidates before FPS
-    max_map_distance_m: float = Field(10.0, gt=0.0)  # m, no pair without a map frame this near
-    min_candidates: int = Field(64, ge=1)  # map frames with fewer visible LiDAR pixels are skipped
-    brightness: float = Field(0.15, ge=0.0)  # online image gain jitter +- (photometric augmentation)
-    contrast: float = Field(0.15, ge=0.0)  # online image contrast jitter +-
 
 
 class TrainingCache:

@@ -35,13 +35,11 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-from pydantic import Field
 from tqdm import tqdm
 
-from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.errors import InputError
 from da4ad.io.outputs import AtomicFile, atomic_write_text
 from da4ad.io.records import VisualMeasurement
@@ -53,57 +51,14 @@ from da4ad.core.se2 import compose_offset_matrix, planar_pose
 from da4ad.core.so3 import yaw_of
 
 from .calibration import nees, nees_report
-from .dataset import RouteCoordinate, SplitConfig, first_stamp_at, offset_transform, read_manifest, weights_split
+from .config import DriftConfig, EvaluateConfig, PriorConfig, SplitConfig, load_localizer_config, load_mapping_config
+from .dataset import RouteCoordinate, first_stamp_at, offset_transform, read_manifest, weights_split
 from .frames import ImageCheck, LogSensors, PosedFrame, ground_truth_track, mismatch_reason, posed_frames
-from .localizer import Localizer, load_localizer_config
+from .localizer import Localizer
 from .mapdb import MapDB
 from .network import default_weights_path, read_sidecar
 
 log = logging.getLogger(__name__)
-
-RIG3 = ["front", "front_left", "front_right"]
-
-
-class PriorConfig(StrictModel):
-    """The prior of every evaluated frame.
-
-    uniform (default): every frame takes ground truth composed with a uniform offset (in the
-    truth's body frame), the same for every method: each frame tests the whole coarse search
-    range on its own.
-    chained (the paper's protocol, its section 4.1): each method's own previous estimate (its
-    prior where it said N/A) moved by the ground-truth increment and a white-noise offset, as
-    an INS would predict it; the first frame of each trial takes a uniform offset.
-    """
-
-    mode: Literal["uniform", "chained"] = "uniform"
-    range_m: float = Field(1.0, ge=0.0)  # m, dx and dy uniform in +-this
-    range_deg: float = Field(1.0, ge=0.0)  # deg, dyaw uniform in +-this
-    sigma_m: float = Field(0.05, ge=0.0)  # m/sqrt(s), increment noise density of dx, dy (chained)
-    sigma_deg: float = Field(0.05, ge=0.0)  # deg/sqrt(s), increment noise density of dyaw (chained)
-
-
-class EvaluateConfig(StrictModel):
-    """``da4ad evaluate`` settings: the defaults (configs/visual_meas/evaluate.yaml holds deviations)."""
-
-    trials: list[int] | None = None  # online trials (None: every trial but 0)
-    frame_stride: int = Field(5, ge=1)  # every n-th camera frame of the held-out segment (10 Hz logs)
-    max_frames_per_trial: int | None = Field(None, ge=1)  # cap per trial (None: all)
-    seed: int = 0  # prior offsets
-    prior: PriorConfig = PriorConfig()
-    split: SplitConfig | None = None  # None: the split recorded in the weights' JSON
-    one_camera: str = "front"  # the camera of the one-camera rows
-    rig: list[str] = RIG3  # the cameras of the three-camera rows
-    methods: list[Literal["da4ad_1cam", "da4ad_3cam", "sift_1cam", "sift_3cam"]] = [
-        "da4ad_1cam", "da4ad_3cam", "sift_1cam", "sift_3cam"]
-    table2: bool = True  # WFPS/FPS x weighted/reduce (one camera)
-    localizer: dict[str, Any] = {}  # overrides of the packaged localizer config (LocalizerConfig keys)
-    baseline: dict[str, Any] = {}  # overrides of baseline.default_conf
-
-
-def load_evaluate_config(path: str | Path | None = None, overrides: dict | None = None) -> EvaluateConfig:
-    """The packaged configs/visual_meas/evaluate.yaml or a user file, with overrides on top."""
-    return load_config(EvaluateConfig, path or packaged_config("visual_meas/evaluate.yaml"), overrides,
-                       allow_empty="packaged")
 
 
 # ---- per-frame records --------------------------------------------------------------------------
@@ -292,7 +247,7 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
     profile: where the sensors and poses are in the logs (None: the simulator's, renamed by
     ``topics``); the online trials are scored against its truth_pose."""
     from .baseline import SiftBaseline
-    from .mapping import load_mapping_config, read_report, report_dict
+    from .mapping import read_report, report_dict
     from .mapping import main as build_map
 
     data_dir, map_path, out_dir = Path(data_dir), Path(map_path), Path(out_dir)
@@ -489,17 +444,6 @@ def markdown_report(result: dict, runs: dict[str, MethodRun]) -> str:
 
 
 # ---- localize ---------------------------------------------------------------------------------------
-
-class DriftConfig(StrictModel):
-    """The prior of a visual-only run."""
-
-    mode: Literal["random_walk", "chained"] = "random_walk"  # see the module docstring
-    sigma_m: float = Field(0.05, ge=0.0)  # m/sqrt(s), random-walk density of dx and dy
-    sigma_deg: float = Field(0.05, ge=0.0)  # deg/sqrt(s), random-walk density of dyaw
-    tau_s: float | None = Field(120.0, gt=0.0)  # s, Gauss-Markov time constant (None: pure random walk)
-    initial_m: float = Field(0.3, ge=0.0)  # m, std of the initial dx, dy
-    initial_deg: float = Field(0.3, ge=0.0)  # deg, std of the initial dyaw
-    seed: int = 0
 
 
 def drift_step(e: np.ndarray, dt: float, conf: DriftConfig, rng: np.random.Generator) -> np.ndarray:

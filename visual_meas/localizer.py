@@ -19,7 +19,7 @@
 7. N/A when a level's marginal standard deviation exceeds its limit (the paper's check on the
    variance of P(dz)): the config's ``na_max_std``, else the limits the weights' JSON names
    (``da4ad calibrate`` with ``calibration.na_search.apply``), else
-   :data:`~.calibration.DEFAULT_NA_MAX_STD` (the coarse level only).
+   :data:`~.config.DEFAULT_NA_MAX_STD` (the coarse level only).
 
 Timings per stage (ms) come back in the measurement. The network and its JSON are read by
 :mod:`.network`; the N/A limits and the calibration model come from :mod:`.calibration`.
@@ -33,61 +33,23 @@ import time
 from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import Field
 
 from da4ad.core.se2 import planar_pose
 from da4ad.core.so3 import wrap_angle
-from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.errors import ConfigError, InputError, MapError
 from da4ad.io.records import CameraFrame, CameraInfo, VisualMeasurement
 
-from .calibration import StdLimit, calibration_from_dict, over_limits, resolve_na_limits
+from .calibration import calibration_from_dict, over_limits, resolve_na_limits
+from .config import LocalizerConfig, load_localizer_config
 from .mapdb import MapDB, MapFrame
 from .matching import KeypointSet, OnlineCamera
 from .model import resolve_precision
 from .network import default_weights_path, file_sha256, images_to_tensor, load_network, resolve_device
 
 log = logging.getLogger(__name__)
-
-
-# ---- config ------------------------------------------------------------------------------------------
-
-class LocalizerConfig(StrictModel):
-    """Online settings: the defaults (configs/visual_meas/localizer.yaml holds deviations)."""
-
-    cameras: list[str] | None = None  # use only these of the frames given (None: all given)
-    max_map_distance_m: float = Field(10.0, gt=0.0)  # m, N/A beyond: no map frame near the prior
-    max_map_yaw_diff_deg: float = Field(45.0, gt=0.0, le=180.0)  # deg, map frame heading vs prior
-    min_keypoints: int = Field(12, ge=1)  # per scale, projecting into the online images at the prior
-    min_image_std: float = Field(3.0, ge=0.0)  # grey levels (0-255): below, the image is blank
-    max_saturated_fraction: float = Field(0.95, gt=0.0, le=1.0)  # pixels at <= 2 or >= 253
-    marginalization: Literal["reduce", "weighted"] = "reduce"  # online: the paper's reduce average
-    own_camera_only: bool = True  # match a keypoint only in the camera that mapped it
-    # Limits on each cascade level's marginal std (raw, before calibration), coarse to fine: the
-    # paper's N/A check. A flat or bimodal coarse volume means the match failed; a flat middle
-    # level means the coarse level's basin was wrong, and the fine level is then confidently off.
-    # None: the limits the weights' JSON names (calibration.na_max_std, from `da4ad calibrate` with
-    # calibration.na_search.apply), else DEFAULT_NA_MAX_STD.
-    na_max_std: list[StdLimit] | None = None
-    extra_floor: StdLimit = StdLimit()  # added std floor per axis, before calibration
-    calibration_factor: float | None = Field(None, gt=0.0)  # None: the weights' JSON (1.0 if none)
-    num_threads: int = Field(1, ge=1)  # torch CPU threads: the CLI or the host applies them, never the Localizer
-    device: str = "cpu"  # "cpu", "cuda" or "auto"
-    # The LFE's arithmetic: bfloat16 runs its layers under torch.autocast (faster on CPUs with
-    # native bf16, AMX or AVX512-BF16; docs/latency.md); matching stays float32. auto: bfloat16
-    # where the CPU has it natively, float32 elsewhere.
-    lfe_precision: Literal["auto", "float32", "bfloat16"] = "auto"
-    map_cache_frames: int = Field(4, ge=1)  # decoded map frames kept
-
-
-def load_localizer_config(path: str | Path | None = None, overrides: dict | None = None) -> LocalizerConfig:
-    """The packaged configs/visual_meas/localizer.yaml or a user file, with overrides on top."""
-    return load_config(LocalizerConfig, path or packaged_config("visual_meas/localizer.yaml"), overrides,
-                       allow_empty="packaged")
 
 
 def image_problem(image: np.ndarray, min_std: float, max_saturated: float) -> str:

@@ -31,15 +31,13 @@ import time
 from dataclasses import asdict, dataclass
 from collections.abc import Callable, Iterable, Iterator, Sized
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
-from pydantic import Field
 from scipy.ndimage import minimum_filter
 from tqdm import tqdm
 
-from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.datum import DatumChoice, datum_from_track, resolve_datum
 from da4ad.io.errors import InputError, MapError
 from da4ad.io.outputs import atomic_path, remove_stale_temps
@@ -48,6 +46,7 @@ from da4ad.io.profile import SensorProfile
 from da4ad.io.progress import SpanBar
 from da4ad.io.topics import TopicConfig
 
+from .config import MappingConfig, VisibilityConfig
 from .frames import LogSensors, PosedFrame, posed_frames, resolve_profile
 from .geometry import project_world_points, sample_at_pixels
 from .keypoints import select_keypoints
@@ -59,51 +58,6 @@ if TYPE_CHECKING:
     from .baseline import SiftBaseline  # for the annotation; imported at run time only where a SIFT map is built
 
 log = logging.getLogger(__name__)
-
-
-class VisibilityConfig(StrictModel):
-    """The coarse z-buffer that decides which LiDAR points a camera sees."""
-
-    min_depth_m: float = Field(1.0, gt=0.0)  # m, nearer points are dropped (car body, noise)
-    max_depth_m: float = Field(80.0, gt=0.0)  # m, farther points are dropped (few pixels, weak geometry)
-    cell_px: int = Field(4, ge=1)  # px, edge of a z-buffer cell (about the LiDAR's beam gap)
-    window_cells: int = Field(3, ge=1)  # cells, the min-filter window (odd): occluders this wide count
-    depth_tolerance_m: float = Field(0.3, ge=0.0)  # m, a point survives when depth <= nearest + tol
-    depth_tolerance_rel: float = Field(0.05, ge=0.0)  # plus this fraction of the nearest depth
-
-
-class MappingConfig(StrictModel):
-    """``build-map`` settings: the defaults (configs/visual_meas/mapping.yaml holds deviations)."""
-
-    spacing_m: float = Field(3.0, gt=0.0)  # m of travel between map frames
-    cameras: list[str] = ["front"]  # cameras stored per map frame
-    keypoints: Literal["wfps", "fps", "topk", "random"] = "wfps"  # AKS method (paper: WFPS)
-    keypoints_per_scale: int = Field(64, ge=1)  # M per camera and scale
-    num_candidates: int = Field(1024, ge=1)  # K random candidates before (W)FPS
-    keypoint_space: Literal["pixel", "world"] = "pixel"  # distance of (W)FPS
-    visibility: VisibilityConfig = VisibilityConfig()
-    sift: bool = True  # also store the SIFT baseline's features
-    sift_features: int = Field(400, ge=10)  # SIFT features kept per map image (strongest with LiDAR depth)
-    seed: int = 0  # keypoint selection seed (per frame and scale streams derive from it)
-    num_threads: int = Field(1, ge=1)  # torch CPU threads: the CLI applies them (da4ad.runtime), not build-map
-    device: str = "cpu"  # "cpu", "cuda" or "auto"
-    max_frames: int | None = Field(None, ge=1)  # stop after this many map frames (tests)
-    start_s: float | None = None  # s after the log's start: map only [start_s, end_s)
-    end_s: float | None = None
-
-
-PRESETS: dict[str, dict] = {
-    "wfps": {"keypoints": "wfps"},  # the paper's map generation
-    "fps": {"keypoints": "fps"},  # Table 2 ablation (no attention in the selection)
-    "topk": {"keypoints": "topk"},  # top-K ablation
-    "rig3": {"cameras": ["front", "front_left", "front_right"]},
-}
-
-
-def load_mapping_config(path: str | Path | None = None, overrides: dict | None = None) -> MappingConfig:
-    """The packaged configs/visual_meas/mapping.yaml or a user file, with overrides on top."""
-    return load_config(MappingConfig, path or packaged_config("visual_meas/mapping.yaml"), overrides,
-                       allow_empty="packaged")
 
 
 # ---- LiDAR visibility ---------------------------------------------------------------------------

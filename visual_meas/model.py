@@ -31,13 +31,15 @@ from __future__ import annotations
 import logging
 import platform
 import time
-from typing import Any, Literal, get_args
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from da4ad.io.errors import ConfigError, InputError
+
+from .config import NORMS, SCALES
 
 log = logging.getLogger(__name__)
 
@@ -67,10 +69,6 @@ default_conf: dict[str, Any] = {
     "init_seed": 0,
 }
 
-Norm = Literal["batch", "group", "none"]
-Scale = Literal[2, 4, 8]
-NORMS: tuple[Norm, ...] = get_args(Norm)
-SCALES: tuple[Scale, ...] = get_args(Scale)
 PRECISIONS = ("float32", "bfloat16")  # the LFE's arithmetic (forward's precision)
 
 

@@ -25,9 +25,9 @@ from da4ad.io.config import StrictModel, validate
 from da4ad.io.errors import Da4adError, InputError
 from da4ad.io.outputs import Outputs, OutputSet, atomic_path, atomic_write_text
 
-from .calibration import StdLimit
+from .config import SCALES, Norm, Scale, StdLimit, WfmLevelConf
 from .matching import WFM
-from .model import LFE, SCALES, Norm, Scale
+from .model import LFE
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 DEFAULT_WEIGHTS = "da4ad_default.safetensors"
@@ -193,18 +193,6 @@ def read_tensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, s
 
 
 NETWORK_FORMAT = "da4ad-network-1"  # the metadata "format" save_network writes
-
-
-class WfmLevelConf(StrictModel):
-    """One cascade level of the WFM conf in a weights file (matching.default_conf documents it)."""
-
-    scale: int  # an LFE scale
-    n_x: int = Field(ge=2, le=64)  # grid nodes per axis
-    n_y: int = Field(ge=2, le=64)
-    n_yaw: int = Field(ge=2, le=64)
-    range_x_m: float = Field(gt=0.0, le=100.0)  # m, half-width
-    range_y_m: float = Field(gt=0.0, le=100.0)  # m
-    range_yaw_deg: float = Field(gt=0.0, le=180.0)  # deg
 
 
 class WfmConf(StrictModel):

@@ -33,135 +33,27 @@ import logging
 import math
 import time
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
-from pydantic import Field, field_validator, model_serializer
 from tqdm import tqdm
 
-from da4ad.io.config import StrictModel, load_config, packaged_config
 from da4ad.io.errors import InputError
 from da4ad.io.outputs import AtomicFile, OutputSet, atomic_write_json
 from da4ad.io.profile import SensorProfile
 
-from .calibrate import CalibrationConfig, calibration_record, work_folder
-from .dataset import DataConfig, Pair, PairSampler, SamplerConfig, TrainingCache, build_cache, cache_fingerprint
+from .calibrate import calibration_record, work_folder
+from .config import OptimConfig, TrainConfig
+from .dataset import Pair, PairSampler, TrainingCache, build_cache, cache_fingerprint
 from .losses import DEG_PER_RAD, cascade_losses
-from .mapping import MappingConfig, sample_features
+from .mapping import sample_features
 from .matching import WFM, KeypointSet, OnlineCamera
-from .model import LFE, SCALES, Norm, Scale, resolve_precision
-from .network import (NETWORK_FORMAT, WfmLevelConf, images_to_tensor, load_network, read_sidecar, read_tensors,
+from .model import LFE, resolve_precision
+from .network import (NETWORK_FORMAT, images_to_tensor, load_network, read_sidecar, read_tensors,
                       resolve_device, save_network, write_network_files)
 
 log = logging.getLogger(__name__)
-
-
-class OptimConfig(StrictModel):
-    """Optimizer and schedule."""
-
-    lr: float = Field(1e-3, gt=0.0)  # Adam learning rate after warm-up
-    min_lr: float = Field(2e-5, ge=0.0)  # cosine decay floor at the last iteration
-    warmup: int = Field(100, ge=0)  # iterations of linear warm-up
-    weight_decay: float = Field(0.0, ge=0.0)  # L2 (Adam's weight_decay)
-    grad_clip: float = Field(10.0, gt=0.0)  # max global gradient norm
-
-
-class LossConfig(StrictModel):
-    """Weights of the paper's losses (eqs. 3-5) at every cascade level."""
-
-    alpha: float = Field(1.0, ge=0.0)  # absolute loss weight (eq. 3)
-    beta: float = Field(1.0, ge=0.0)  # concentration loss weight (eq. 4)
-    C: float = 1.0  # similarity hinge constant (eq. 5)
-    similarity_weight: float = Field(1.0, ge=0.0)  # scales eq. 5 (the paper: 1)
-    yaw_in_degrees: bool = True  # yaw terms in degrees (balances them with the metre terms)
-
-
-_Width = Annotated[int, Field(ge=1, le=4096)]  # channels
-
-
-class _Overrides(StrictModel):
-    """Overrides of a network's ``default_conf``: a key left None keeps the default (which that
-    module documents); only the keys given are written back (the dump of no override is {})."""
-
-    @model_serializer(mode="wrap")
-    def _given_only(self, handler: Any) -> dict[str, Any]:
-        return {k: v for k, v in handler(self).items() if v is not None}
-
-    def conf(self) -> dict[str, Any]:
-        """The keys given, as the network's conf dict takes them."""
-        return {k: v for k, v in self.model_dump().items() if v is not None}
-
-
-class LfeOverrides(_Overrides):
-    """Overrides of model.default_conf (the LFE's architecture)."""
-
-    encoder_channels: tuple[_Width, _Width, _Width, _Width] | None = None  # channels of stages 1..4
-    decoder_channels: _Width | None = None  # channels of every decoder level
-    head_channels: _Width | None = None  # hidden channels of each head
-    descriptor_dim: int | None = Field(None, ge=1, le=1024)  # D
-    scales: list[Scale] | None = Field(None, min_length=1, max_length=len(SCALES))  # distinct
-    norm: Norm | None = None  # normalization after each encoder conv
-    normalize_descriptors: bool | None = None  # per-pixel L2 normalization of descriptors
-    mean: tuple[float, float, float] | None = None  # input normalization per RGB channel (0..1 scale)
-    std: tuple[float, float, float] | None = None  # per RGB channel, > 0
-    init_seed: int | None = Field(None, ge=0)  # weight initialization seed
-
-    @field_validator("scales")
-    @classmethod
-    def _distinct(cls, scales: list[int] | None) -> list[int] | None:
-        if scales is not None and len(set(scales)) != len(scales):
-            raise ValueError(f"scales must be distinct, got {scales}")
-        return scales
-
-    @field_validator("std")
-    @classmethod
-    def _positive(cls, std: tuple[float, float, float] | None) -> tuple[float, float, float] | None:
-        if std is not None and min(std) <= 0.0:
-            raise ValueError(f"std must be > 0 per channel, got {std}")
-        return std
-
-
-class WfmOverrides(_Overrides):
-    """Overrides of matching.default_conf (the cascade and its per-cell nets)."""
-
-    levels: list[WfmLevelConf] | None = Field(None, min_length=1, max_length=8)  # coarse to fine
-    marginalization: Literal["weighted", "reduce"] | None = None  # default of a call that names none
-    cell_net: Literal["conv3d", "identity"] | None = None  # per-cell net
-    cost_gain: float | None = Field(None, gt=0.0)  # slope of the initial cost map
-    min_depth_m: float | None = Field(None, ge=0.0)  # m, nearer keypoints count as behind the camera
-    detach_centres: bool | None = None  # no gradients through a level's inherited centre
-    distance_eps: float | None = Field(None, gt=0.0)  # under the distance's square root
-    init_seed: int | None = Field(None, ge=0)  # per-cell nets' initialization seed
-
-
-class TrainConfig(StrictModel):
-    """``da4ad train`` settings: the defaults (configs/visual_meas/train.yaml holds deviations)."""
-
-    seed: int = 0  # pairs, keypoints and augmentation derive from it
-    iterations: int = Field(18000, ge=1)  # optimizer steps
-    batch_size: int = Field(1, ge=1)  # pairs per iteration
-    data: DataConfig = DataConfig()
-    sampler: SamplerConfig = SamplerConfig()
-    optim: OptimConfig = OptimConfig()
-    loss: LossConfig = LossConfig()
-    lfe: LfeOverrides = LfeOverrides()  # overrides of model.default_conf
-    wfm: WfmOverrides = WfmOverrides()  # overrides of matching.default_conf (levels, cost_gain, ...)
-    marginalization: Literal["weighted", "reduce"] = "weighted"  # training: the paper's weighted average
-    init_weights: str | None = None  # start from these weights (fine-tuning) instead of scratch
-    checkpoint_every: int = Field(250, ge=1)  # iterations
-    log_every: int = Field(10, ge=1)  # iterations between CSV rows (averages over the interval)
-    num_threads: int = Field(2, ge=1)  # torch CPU threads: the CLI applies them (da4ad.runtime), not train
-    device: str = "cpu"  # "cpu", "cuda" or "auto" (GPU when present)
-    precision: Literal["float32", "bfloat16"] = "float32"  # the LFE's arithmetic (model.LFE.forward)
-    calibration: CalibrationConfig = CalibrationConfig()
-    mapping: MappingConfig = MappingConfig(sift=False)  # the calibration map (as build-map, no SIFT)
-
-
-def load_train_config(path: str | Path | None = None, overrides: dict | None = None) -> TrainConfig:
-    """The packaged configs/visual_meas/train.yaml or a user file, with overrides on top."""
-    return load_config(TrainConfig, path or packaged_config("visual_meas/train.yaml"), overrides,
-                       allow_empty="packaged")
 
 
 def learning_rate(conf: OptimConfig, iteration: int, total: int) -> float:

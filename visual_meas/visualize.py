@@ -44,10 +44,11 @@ from da4ad.io.profile import SensorProfile
 from da4ad.io.records import CameraInfo, VisualMeasurement
 from da4ad.io.topics import TopicConfig
 
-from .evaluate import PriorConfig, draw_prior, map_cameras
+from .config import LocalizerConfig, PriorConfig
+from .evaluate import draw_prior, map_cameras
 from .frames import PosedFrame, ground_truth_track, posed_frames
 from .geometry import project_world_points
-from .localizer import Localizer, LocalizerConfig
+from .localizer import Localizer
 from .mapdb import MapDB, MapFrame
 from .network import images_to_tensor
 

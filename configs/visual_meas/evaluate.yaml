@@ -1,2 +1,2 @@
-# da4ad evaluate: deviations from the defaults of EvaluateConfig (visual_meas/evaluate.py, where
+# da4ad evaluate: deviations from the defaults of EvaluateConfig (visual_meas/config.py, where
 # every key is documented with its unit). None: the packaged evaluation uses those defaults.

@@ -1,2 +1,2 @@
-# build-map: deviations from the defaults of MappingConfig (visual_meas/mapping.py, where every
+# build-map: deviations from the defaults of MappingConfig (visual_meas/config.py, where every
 # key is documented with its unit). None: the packaged map is built with those defaults.

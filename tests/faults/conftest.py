@@ -13,7 +13,7 @@ def input_clip(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """3 s of the default route: trial 0 (mapping, LiDAR) and its map, trial 1 (online)."""
     from da4ad.sim.config import load_sim_config
     from da4ad.sim.drive import main as simulate
-    from da4ad.visual_meas.mapping import load_mapping_config
+    from da4ad.visual_meas.config import load_mapping_config
     from da4ad.visual_meas.mapping import main as build_map
 
     root = tmp_path_factory.mktemp("input_clip")

@@ -12,7 +12,7 @@ from da4ad.io.config import (MAX_CONFIG_BYTES, MAX_DEPTH, StrictModel, load_conf
 from da4ad.io.errors import ConfigError
 from da4ad.pipeline import ReplayConfig, load_replay_config
 from da4ad.sim.config import load_sim_config
-from da4ad.visual_meas.localizer import load_localizer_config
+from da4ad.visual_meas.config import load_localizer_config
 
 
 class Small(StrictModel):

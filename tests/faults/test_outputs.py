@@ -41,7 +41,7 @@ def clip(tmp_path_factory) -> dict[str, Path]:
     """A 6 s mapping trial with its map and a 6 s online trial (replays use its first 2 s)."""
     from da4ad.sim.config import load_sim_config
     from da4ad.sim.drive import main as simulate
-    from da4ad.visual_meas.mapping import load_mapping_config
+    from da4ad.visual_meas.config import load_mapping_config
     from da4ad.visual_meas.mapping import main as build_map
 
     root = tmp_path_factory.mktemp("outputs")

@@ -34,7 +34,8 @@ def fresh_weights_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def sim_map(sim_data: Path, fresh_weights_file: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A map (WFPS, 32 keypoints per scale, a frame per metre, SIFT table) of the clip's trial 0,
     built with the untrained weights."""
-    from da4ad.visual_meas.mapping import MappingConfig, main
+    from da4ad.visual_meas.config import MappingConfig
+    from da4ad.visual_meas.mapping import main
 
     conf = MappingConfig(spacing_m=1.0, keypoints_per_scale=32, num_candidates=512, sift_features=300)
     return main(conf, sim_data / "00_map_noon.mcap", tmp_path_factory.mktemp("simmap") / "map.db",

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from da4ad.cli import build_parser
-from da4ad.visual_meas.dataset import RouteCoordinate, SplitConfig
-from da4ad.visual_meas.evaluate import (DriftConfig, EvaluateConfig, PriorConfig, chained_prior, drift_step,
-                                        localize_log, main)
+from da4ad.visual_meas.config import DriftConfig, EvaluateConfig, PriorConfig, SplitConfig
+from da4ad.visual_meas.dataset import RouteCoordinate
+from da4ad.visual_meas.evaluate import chained_prior, drift_step, localize_log, main
 from da4ad.core.se2 import compose_offset_matrix, planar_pose
 from da4ad.visual_meas.frames import ground_truth_track
 

@@ -96,7 +96,8 @@ def held_out_arrays() -> dict[str, np.ndarray]:
     weights, read back frame by frame, and the online frames' images, poses and camera."""
     import tempfile
 
-    from da4ad.visual_meas.mapping import MappingConfig, write_map
+    from da4ad.visual_meas.config import MappingConfig
+    from da4ad.visual_meas.mapping import write_map
     from vm_sim import held_out_clip
 
     maps, online = held_out_clip()

@@ -12,9 +12,9 @@ from scipy.stats import chi2
 
 from da4ad.io.errors import ConfigError, InputError
 from da4ad.io.records import CameraFrame
-from da4ad.visual_meas.calibration import (DEFAULT_NA_MAX_STD, calibrate, fit_factor, nees, nees_report, over_limits,
-                                           rescale)
-from da4ad.visual_meas.localizer import Localizer, LocalizerConfig, image_problem
+from da4ad.visual_meas.calibration import calibrate, fit_factor, nees, nees_report, over_limits, rescale
+from da4ad.visual_meas.config import DEFAULT_NA_MAX_STD, LocalizerConfig
+from da4ad.visual_meas.localizer import Localizer, image_problem
 from da4ad.visual_meas.mapdb import MapDB, MapKeypoints
 from da4ad.visual_meas.network import load_network, read_tensors
 from vm_sim import fresh_weights
@@ -230,7 +230,8 @@ def held_out_frames():
 def held_out(request, held_out_frames, tmp_path_factory: pytest.TempPathFactory):
     """(map built with one of the shipped weights, online frames, those weights)."""
     from da4ad.visual_meas.network import WEIGHTS_DIR, load_network
-    from da4ad.visual_meas.mapping import MappingConfig, write_map
+    from da4ad.visual_meas.config import MappingConfig
+    from da4ad.visual_meas.mapping import write_map
 
     maps, online = held_out_frames
     weights = WEIGHTS_DIR / f"{request.param}.safetensors"
@@ -293,7 +294,7 @@ def test_over_limits_per_level_and_axis() -> None:
 
 def test_strict_preset_adds_only_the_middle_level_check() -> None:
     from da4ad.pipeline import preset_path
-    from da4ad.visual_meas.localizer import load_localizer_config
+    from da4ad.visual_meas.config import load_localizer_config
     base = load_localizer_config()
     strict = load_localizer_config(preset_path("visual_meas", "localizer_strict"))
     assert base.na_max_std is None and len(strict.na_max_std) == 2  # the default: the weights' limits

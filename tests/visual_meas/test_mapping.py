@@ -16,8 +16,8 @@ from da4ad.visual_meas.frames import posed_frames
 from da4ad.visual_meas.geometry import project_world_points
 from da4ad.visual_meas.network import images_to_tensor, load_network
 from da4ad.visual_meas.mapdb import MapDB
-from da4ad.visual_meas.mapping import (MappingConfig, VisibilityConfig, main, read_report,
-                                       sample_features, visible_lidar_points)
+from da4ad.visual_meas.config import MappingConfig, VisibilityConfig
+from da4ad.visual_meas.mapping import main, read_report, sample_features, visible_lidar_points
 from vm_synthetic import camera, pose
 
 

@@ -15,15 +15,16 @@ import torch
 import da4ad.visual_meas.calibrate as calibrate_mod
 import da4ad.visual_meas.train as train_mod
 from da4ad.io.errors import InputError
-from da4ad.visual_meas.calibrate import NaSearchConfig, recalibrate
-from da4ad.visual_meas.calibration import AccuracyScales, na_rule_rows, over_limits, rank_na_rules
-from da4ad.visual_meas.dataset import (MAX_MAP_LEAD_M, DataConfig, PairSampler, SamplerConfig, TrainingCache,
-                                      build_cache, offset_transform)
+from da4ad.visual_meas.calibrate import recalibrate
+from da4ad.visual_meas.calibration import na_rule_rows, over_limits, rank_na_rules
+from da4ad.visual_meas.config import (AccuracyScales, DataConfig, NaSearchConfig, OptimConfig, SamplerConfig,
+                                      load_train_config)
+from da4ad.visual_meas.dataset import MAX_MAP_LEAD_M, PairSampler, TrainingCache, build_cache, offset_transform
 from da4ad.visual_meas.geometry import project_world_points
 from da4ad.visual_meas.localizer import Localizer
 from da4ad.visual_meas.mapdb import MapDB
 from da4ad.visual_meas.network import load_network, read_sidecar
-from da4ad.visual_meas.train import OptimConfig, learning_rate, load_train_config
+from da4ad.visual_meas.train import learning_rate
 from vm_sim import fresh_weights
 
 

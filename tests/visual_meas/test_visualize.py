@@ -101,7 +101,8 @@ def test_figures_on_the_simulated_clip(sim_data: Path, sim_map: Path, fresh_weig
 
 def test_panels_use_the_mapping_log_and_fall_back_to_a_blank_canvas(sim_data: Path, sim_map: Path,
                                                                       fresh_weights_file: Path, tmp_path: Path) -> None:
-    from da4ad.visual_meas.evaluate import PriorConfig, draw_prior
+    from da4ad.visual_meas.config import PriorConfig
+    from da4ad.visual_meas.evaluate import draw_prior
     from da4ad.visual_meas.frames import posed_frames
     from da4ad.visual_meas.localizer import Localizer
     from da4ad.visual_meas.mapdb import MapDB
