@@ -84,6 +84,9 @@ import numpy as np
 
 from provenance import provenance  # bench/provenance.py
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from log_testkit import Message, rewrite_log, simulated_clip  # noqa: E402  (tests/log_testkit.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "docs" / "results" / "fault_inputs.json"
 DEFAULT_WORK = Path(tempfile.gettempdir()) / "fault_inputs" / "work"
@@ -216,17 +219,13 @@ class World:
         ready = folder / "ready.json"
         if not (self.reuse and ready.exists()):
             shutil.rmtree(folder, ignore_errors=True)
-            from da4ad.sim.config import load_sim_config
-            from da4ad.sim.drive import main as simulate
             from da4ad.visual_meas.config import load_mapping_config
             from da4ad.visual_meas.mapping import main as build_map
 
-            cfg = load_sim_config(None, {"drive": {"start_still_s": 0.0, "accel_mps2": 4.0}})
-            simulate(cfg, folder / "logs", [0, 1], ["front"], CLIP_S, progress=False)
-            mapping = sorted((folder / "logs").glob("00_*.mcap"))[0]
-            online = sorted((folder / "logs").glob("01_*.mcap"))[0]
+            logs = simulated_clip(folder, CLIP_S)
+            mapping, online = logs["mapping"], logs["online"]
             build_map(load_mapping_config(), mapping, folder / "map.db", progress=False)
-            rewrite(online, folder / "online_chunked.mcap", chunk_size=64_000)
+            rewrite_log(online, folder / "online_chunked.mcap", chunk_size=64_000)
             ready.write_text(json.dumps({"mapping": str(mapping), "online": str(online)}))
         paths = json.loads(ready.read_text())
         online = Path(paths["online"])
@@ -280,53 +279,6 @@ def write_tiny_log(path: Path, seconds: float = 3.0, seed: int = SEED) -> Path:
 
 
 # --------------------------------------------------------------------------- faulty inputs
-
-def rewrite(src: Path, dst: Path, edit: Callable[[str, int, bytes], bytes | None] | None = None,
-            chunk_size: int = 1 << 20, compression: str = "zstd", metadata_last: bool = False) -> Path:
-    """Copy a log message by message with the mcap library; ``edit(topic, index, data)`` (index:
-    the message's number on its topic) may change a message or drop it (None). Metadata records
-    keep their place: those the source has before its first chunk (the writer's datum) come before
-    the messages, the rest (the writer's closing ``da4ad.log``) after them, so a cut copy loses
-    what a cut original loses. ``metadata_last``: every metadata record after the messages (as
-    a tool that copies them last lays a file out)."""
-    from mcap.reader import make_reader
-    from mcap.writer import CompressionType, Writer
-
-    counts: dict[str, int] = {}
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        reader = make_reader(f)
-        w = Writer(g, chunk_size=chunk_size, compression=CompressionType[compression.upper()])
-        w.start(profile="ros2", library="bench/fault_inputs")
-        summary = reader.get_summary()
-        first_chunk = min((c.chunk_start_offset for c in summary.chunk_indexes), default=0) if summary else 0
-        head = {m.offset for m in summary.metadata_indexes if m.offset < first_chunk} \
-            if summary and not metadata_last else set()
-        records = list(zip((m.offset for m in summary.metadata_indexes), reader.iter_metadata())) \
-            if summary else []
-        for offset, record in records:
-            if offset in head:
-                w.add_metadata(record.name, record.metadata)
-        schemas: dict[int, int] = {}
-        channels: dict[int, int] = {}
-        for schema, channel, message in reader.iter_messages(log_time_order=True):
-            k = counts.get(channel.topic, 0)
-            counts[channel.topic] = k + 1
-            data = message.data if edit is None else edit(channel.topic, k, message.data)
-            if data is None:
-                continue
-            if schema.id not in schemas:
-                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-            if channel.id not in channels:
-                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
-                                                          schemas[schema.id])
-            w.add_message(channels[channel.id], message.log_time, data, message.publish_time)
-        for offset, record in records:
-            if offset not in head:
-                w.add_metadata(record.name, record.metadata)
-        w.finish()
-    return dst
-
 
 def chunks(path: Path) -> list[tuple[int, int]]:
     """(offset, length) of every chunk record, in file order, from the summary's chunk index."""
@@ -1374,7 +1326,7 @@ def _(w: World, d: Path) -> Run:
 
 @add("log: one bit flipped in an uncompressed chunk, replay", "log")
 def _(w: World, d: Path) -> Run:
-    plain = rewrite(w.clip.online, d / "plain.mcap", chunk_size=64_000, compression="none")
+    plain = rewrite_log(w.clip.online, d / "plain.mcap", chunk_size=64_000, compression="none")
     off, n = _mid(plain)
     bad = damaged(plain, d / "bit.mcap", flips([off + n // 2], mask=0x01))
     return Run(rp(w, d, log=bad), d / "out", ("error",), needles=(str(bad), "byte"), no_out=True)
@@ -1382,7 +1334,7 @@ def _(w: World, d: Path) -> Run:
 
 @add("log: one bit flipped in an uncompressed chunk, replay --recover", "log", "clean")
 def _(w: World, d: Path) -> Run:
-    plain = rewrite(w.clip.online, d / "plain.mcap", chunk_size=64_000, compression="none")
+    plain = rewrite_log(w.clip.online, d / "plain.mcap", chunk_size=64_000, compression="none")
     off, n = _mid(plain)
     bad = damaged(plain, d / "bit.mcap", flips([off + n // 2], mask=0x01))
     return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful",), must_count=("log_damage",), rms=True, held=bad)
@@ -1405,7 +1357,7 @@ for _frac in (0.1, 0.5, 0.9, 0.99):
 
 @add("log: truncated at 50%, its metadata (datum) written after the messages, replay --recover", "log", "clean")
 def _(w: World, d: Path) -> Run:
-    last = rewrite(w.clip.online, d / "metadata_last.mcap", chunk_size=64_000, metadata_last=True)
+    last = rewrite_log(w.clip.online, d / "metadata_last.mcap", chunk_size=64_000, metadata_last=True)
     bad = damaged(last, d / "cut.mcap", cut(int(last.stat().st_size * 0.5)))
     # the datum is lost with the file's end: GNSS fixes have no ENU position (counted), nothing is fused
     return Run(rp(w, d, "--recover", log=bad), d / "out", ("graceful", "error"), needles=(str(bad),),
@@ -1497,20 +1449,21 @@ def _(w: World, d: Path) -> Run:
 
 @add("log: the IMU topic dropped, replay", "log")
 def _(w: World, d: Path) -> Run:
-    bad = rewrite(w.clip.online, d / "no_imu.mcap", lambda t, k, x: None if t == IMU else x)
+    bad = rewrite_log(w.clip.online, d / "no_imu.mcap", lambda m: None if m.topic == IMU else m)
     return Run(rp(w, d, log=bad), d / "out", ("error",), needles=(str(bad), IMU), no_out=True)
 
 
 @add("log: the image topic dropped, replay", "log")
 def _(w: World, d: Path) -> Run:
-    bad = rewrite(w.clip.online, d / "no_images.mcap", lambda t, k, x: None if t == IMAGE else x)
+    bad = rewrite_log(w.clip.online, d / "no_images.mcap", lambda m: None if m.topic == IMAGE else m)
     return Run(rp(w, d, log=bad), d / "out", ("error",), needles=(str(bad), IMAGE), no_out=True)
 
 
 @add("log: IMU messages with garbage payloads, replay", "log", "clean")
 def _(w: World, d: Path) -> Run:
-    bad = rewrite(w.clip.online, d / "imu_garbage.mcap",
-                  lambda t, k, x: random_bytes(len(x), SEED + k) if t == IMU and 300 <= k < 310 else x)
+    bad = rewrite_log(w.clip.online, d / "imu_garbage.mcap",
+                      lambda m: replace(m, data=random_bytes(len(m.data), SEED + m.index))
+                      if m.topic == IMU and 300 <= m.index < 310 else m)
     return Run(rp(w, d, log=bad), d / "out", ("graceful", "error"), needles=(str(bad), IMU), rms=True)
 
 
@@ -1977,16 +1930,18 @@ for _kind, _counter in (("640x480", "image_mismatches"), ("grey", "image_mismatc
     @add(f"images: {_kind} images in a 384x192 log", "images", "clean")
     def _(w: World, d: Path, kind: str = _kind, counter: str = _counter) -> Run:
         change = image_change(kind)
-        bad = rewrite(w.clip.online, d / f"{kind}.mcap",
-                      lambda t, k, x: reencoded(x, change) if t == IMAGE and k in (5, 10, 15) else x)
+        bad = rewrite_log(w.clip.online, d / f"{kind}.mcap",
+                          lambda m: replace(m, data=reencoded(m.data, change))
+                          if m.topic == IMAGE and m.index in (5, 10, 15) else m)
         return Run(rp(w, d, log=bad), d / "out", ("graceful",), must_count=(counter,), rms=True)
 
 
 @add("images: 640x480, grey and PNG images together, localize", "images")
 def _(w: World, d: Path) -> Run:
     changes = {5: image_change("640x480"), 10: image_change("grey"), 15: image_change("png")}
-    bad = rewrite(w.clip.online, d / "mixed.mcap",
-                  lambda t, k, x: reencoded(x, changes[k]) if t == IMAGE and k in changes else x)
+    bad = rewrite_log(w.clip.online, d / "mixed.mcap",
+                      lambda m: replace(m, data=reencoded(m.data, changes[m.index]))
+                      if m.topic == IMAGE and m.index in changes else m)
 
     def check(_: Path) -> list[str]:
         path = d / "out" / "localize.csv"
@@ -2004,7 +1959,7 @@ for _topic in (INFO, TF):
     for _cmd in ("replay", "localize"):
         @add(f"images: no {_topic}, {_cmd}", "images")
         def _(w: World, d: Path, topic: str = _topic, cmd: str = _cmd) -> Run:
-            bad = rewrite(w.clip.online, d / "dropped.mcap", lambda t, k, x: None if t == topic else x)
+            bad = rewrite_log(w.clip.online, d / "dropped.mcap", lambda m: None if m.topic == topic else m)
             argv = [cmd, str(bad), "--map", str(w.clip.map), "--out", str(d / "out"), "-q"]
             return Run(argv, d / "out", ("error",), needles=(str(bad), topic), no_out=True)
 
@@ -2016,13 +1971,13 @@ def _(w: World, d: Path) -> Run:
     store = get_typestore(Stores.ROS2_HUMBLE)
     typename = "sensor_msgs/msg/CameraInfo"
 
-    def edit(t: str, k: int, x: bytes) -> bytes:
-        if t != INFO:
-            return x
-        msg = store.deserialize_cdr(x, typename)
+    def edit(m: Message) -> Message:
+        if m.topic != INFO:
+            return m
+        msg = store.deserialize_cdr(m.data, typename)
         msg.width, msg.height = 640, 480
-        return bytes(store.serialize_cdr(msg, typename))
-    bad = rewrite(w.clip.online, d / "info640.mcap", edit)
+        return replace(m, data=bytes(store.serialize_cdr(msg, typename)))
+    bad = rewrite_log(w.clip.online, d / "info640.mcap", edit)
     return Run(rp(w, d, log=bad), d / "out", ("graceful", "error"), needles=(str(bad), INFO),
                must_count=("image_mismatches",), rms=True, no_out=True)
 
@@ -2045,39 +2000,23 @@ def raw_image_log(src: Path, dst: Path, encoding: str) -> Path:
     """A copy of ``src`` with its front camera as sensor_msgs/msg/Image on /camera/front/image
     (the JPEG decoded to BGR, 3 bytes a pixel) whose encoding field says ``encoding``."""
     import cv2
-    from mcap.reader import make_reader
-    from mcap.writer import Writer
     from rosbags.typesys import Stores, get_typestore
 
     store = get_typestore(Stores.ROS2_HUMBLE)
     Image = store.types["sensor_msgs/msg/Image"]
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        reader = make_reader(f)
-        w = Writer(g)
-        w.start(profile="ros2", library="bench/fault_inputs")
-        for record in reader.iter_metadata():
-            w.add_metadata(record.name, record.metadata)
-        channels: dict[int, int] = {}
-        for schema, channel, message in reader.iter_messages(log_time_order=True):
-            data = message.data
-            if channel.topic == IMAGE:
-                jpeg = store.deserialize_cdr(data, "sensor_msgs/msg/CompressedImage")
-                bgr = cv2.imdecode(np.frombuffer(bytes(jpeg.data), np.uint8), cv2.IMREAD_COLOR)
-                h, wd = bgr.shape[:2]
-                data = bytes(store.serialize_cdr(Image(header=jpeg.header, height=h, width=wd, encoding=encoding,
-                                                       is_bigendian=0, step=wd * 3,
-                                                       data=bgr.reshape(-1)), "sensor_msgs/msg/Image"))
-            if channel.id not in channels:
-                if channel.topic == IMAGE:
-                    text, _ = store.generate_msgdef("sensor_msgs/msg/Image")
-                    sid = w.register_schema("sensor_msgs/msg/Image", "ros2msg", text.encode())
-                    channels[channel.id] = w.register_channel("/camera/front/image", "cdr", sid)
-                else:
-                    sid = w.register_schema(schema.name, schema.encoding, schema.data)
-                    channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
-            w.add_message(channels[channel.id], message.log_time, data, message.publish_time)
-        w.finish()
-    return dst
+    schema_text, _ = store.generate_msgdef("sensor_msgs/msg/Image")
+
+    def raw(m: Message) -> Message:
+        if m.topic != IMAGE:
+            return m
+        jpeg = store.deserialize_cdr(m.data, "sensor_msgs/msg/CompressedImage")
+        bgr = cv2.imdecode(np.frombuffer(bytes(jpeg.data), np.uint8), cv2.IMREAD_COLOR)
+        h, wd = bgr.shape[:2]
+        image = Image(header=jpeg.header, height=h, width=wd, encoding=encoding, is_bigendian=0, step=wd * 3,
+                      data=bgr.reshape(-1))
+        return replace(m, topic="/camera/front/image", data=bytes(store.serialize_cdr(image, "sensor_msgs/msg/Image")),
+                       schema="sensor_msgs/msg/Image", schema_encoding="ros2msg", schema_data=schema_text.encode())
+    return rewrite_log(src, dst, raw)
 
 
 @add("profile: a required IMU topic the log lacks, replay --profile", "profile")
@@ -2100,13 +2039,13 @@ def _(w: World, d: Path) -> Run:
 
     store = get_typestore(Stores.ROS2_HUMBLE)
 
-    def edit(t: str, k: int, x: bytes) -> bytes:
-        if t != INFO:
-            return x
-        msg = store.deserialize_cdr(x, "sensor_msgs/msg/CameraInfo")
+    def edit(m: Message) -> Message:
+        if m.topic != INFO:
+            return m
+        msg = store.deserialize_cdr(m.data, "sensor_msgs/msg/CameraInfo")
         msg.distortion_model, msg.d = "plumb_bob", np.zeros(3)
-        return bytes(store.serialize_cdr(msg, "sensor_msgs/msg/CameraInfo"))
-    bad = rewrite(w.clip.online, d / "d3.mcap", edit)
+        return replace(m, data=bytes(store.serialize_cdr(msg, "sensor_msgs/msg/CameraInfo")))
+    bad = rewrite_log(w.clip.online, d / "d3.mcap", edit)
     return Run(rp(w, d, log=bad), d / "out", ("error",), needles=(str(bad), INFO), no_out=True)
 
 

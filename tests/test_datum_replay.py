@@ -23,34 +23,9 @@ from da4ad.sim.drive import main as simulate
 from da4ad.visual_meas.mapdb import DATUM_META, MapDB
 from da4ad.visual_meas.config import load_mapping_config
 from da4ad.visual_meas.mapping import main as build_map, read_report
+from log_testkit import rewrite_log  # tests/log_testkit.py (importable: tests/conftest.py)
 
 DURATION_S = 3.0
-
-
-def _without_datum(src: Path, dst: Path) -> Path:
-    """A copy of the log without its da4ad.datum metadata record (as another tool writes it)."""
-    from mcap.reader import make_reader
-    from mcap.writer import Writer
-
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        reader = make_reader(f)
-        w = Writer(g)
-        w.start(profile="ros2", library="test")
-        schemas: dict[int, int] = {}
-        channels: dict[int, int] = {}
-        for schema, channel, message in reader.iter_messages(log_time_order=True):
-            if schema is not None and schema.id not in schemas:
-                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-            if channel.id not in channels:
-                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
-                                                          schemas.get(channel.schema_id, 0), dict(channel.metadata))
-            w.add_message(channels[channel.id], message.log_time, message.data, message.publish_time,
-                          message.sequence)
-        for record in reader.iter_metadata():
-            if record.name != DATUM_METADATA:
-                w.add_metadata(record.name, dict(record.metadata))
-        w.finish()
-    return dst
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +38,7 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     log = sorted((root / "logs").glob("00_*.mcap"))[0]
     conf = load_mapping_config(None, {"spacing_m": 1.0})
     map_path = build_map(conf, log, root / "map.db", progress=False)
-    bare = _without_datum(log, root / "bare.mcap")
+    bare = rewrite_log(log, root / "bare.mcap", drop_metadata={DATUM_METADATA})  # as another tool writes it
     return {"root": root, "log": log, "map": map_path, "bare": bare}
 
 

@@ -12,8 +12,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
-from mcap.writer import Writer
 from rosbags.typesys import Stores, get_typestore
 
 from da4ad.io.errors import LogError
@@ -24,6 +22,7 @@ from da4ad.replay import main as replay
 from da4ad.visual_meas.config import MappingConfig
 from da4ad.visual_meas.frames import LogSensors, network_rectifier, posed_frames
 from da4ad.visual_meas.mapping import main as build_map
+from log_testkit import Message, rewrite_log  # tests/log_testkit.py (importable: tests/conftest.py)
 
 STORE = get_typestore(Stores.ROS2_HUMBLE)
 FRAMES = {"base_link": "vehicle", "imu": "imu_link", "camera_front": "cam_front_optical",
@@ -65,49 +64,28 @@ def _renamed(msg: object) -> object:
 Edit = Callable[[str, str, int, Any], tuple[str, int, Any]]
 
 
-def rewrite_log(src: Path, dst: Path, edit: Edit) -> Path:
-    """Copy a log message by message through rosbags' typestore: ``edit(schema, topic, log_time,
-    message) -> (topic, log_time, message)``."""
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        reader = make_reader(f)
-        w = Writer(g)
-        w.start(profile="ros2", library="test_profile_pipeline")
-        schemas: dict[int, int] = {}
-        channels: dict[tuple[int, str], int] = {}
-        for schema, channel, message in reader.iter_messages(log_time_order=True):
-            msg = STORE.deserialize_cdr(message.data, schema.name)
-            topic, log_time, msg = edit(schema.name, channel.topic, message.log_time, msg)
-            data = bytes(STORE.serialize_cdr(msg, schema.name))
-            if schema.id not in schemas:
-                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-            if (channel.id, topic) not in channels:
-                channels[(channel.id, topic)] = w.register_channel(topic, channel.message_encoding, schemas[schema.id])
-            w.add_message(channels[(channel.id, topic)], log_time, data, log_time)
-        for record in reader.iter_metadata():
-            w.add_metadata(record.name, record.metadata)
-        w.finish()
-    return dst
+def rewrite_typed(src: Path, dst: Path, edit: Edit) -> Path:
+    """Copy a log message by message (tests/log_testkit.py) through rosbags' typestore:
+    ``edit(schema, topic, log_time, message) -> (topic, log_time, message)``."""
+    def typed(m: Message) -> Message:
+        topic, t, msg = edit(m.schema, m.topic, m.log_time, STORE.deserialize_cdr(m.data, m.schema))
+        return dataclasses.replace(m, topic=topic, log_time=t, publish_time=t,
+                                   data=bytes(STORE.serialize_cdr(msg, m.schema)))
+    return rewrite_log(src, dst, typed)
 
 
 def rename_log(src: Path, dst: Path) -> Path:
     """Copy a log with its topics (TOPICS) and frame ids (FRAMES) renamed."""
-    return rewrite_log(src, dst, lambda _schema, topic, t, msg: (TOPICS.get(topic, topic), t, _renamed(msg)))
+    return rewrite_typed(src, dst, lambda _schema, topic, t, msg: (TOPICS.get(topic, topic), t, _renamed(msg)))
 
 
 @pytest.fixture(scope="module")
-def clip(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """3 s of the default route (trial 0 with LiDAR, trial 1), each also renamed."""
-    from da4ad.sim.config import load_sim_config
-    from da4ad.sim.drive import main as simulate
-
+def clip(sim_clip: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The session's 3 s clip (trial 0 with LiDAR, trial 1; tests/conftest.py), each also renamed."""
     root = tmp_path_factory.mktemp("profile_clip")
-    cfg = load_sim_config(None, {"drive": {"start_still_s": 0.0, "accel_mps2": 4.0}})
-    simulate(cfg, root / "logs", [0, 1], ["front"], 3.0, progress=False)
-    mapping = sorted((root / "logs").glob("00_*.mcap"))[0]
-    online = sorted((root / "logs").glob("01_*.mcap"))[0]
-    return {"root": root, "mapping": mapping, "online": online,
-            "mapping_renamed": rename_log(mapping, root / "mapping_renamed.mcap"),
-            "online_renamed": rename_log(online, root / "online_renamed.mcap")}
+    return {"root": root, "mapping": sim_clip["mapping"], "online": sim_clip["online"],
+            "mapping_renamed": rename_log(sim_clip["mapping"], root / "mapping_renamed.mcap"),
+            "online_renamed": rename_log(sim_clip["online"], root / "online_renamed.mcap")}
 
 
 MAP_CONF = MappingConfig(spacing_m=1.0, keypoints_per_scale=16, num_candidates=256, sift=False, max_frames=6)
@@ -304,8 +282,8 @@ def test_log_time_source_replays_a_log_whose_headers_carry_a_recorder_offset(cli
     time. With time_source: log the second replays byte for byte as the first does with header
     stamps; its header stamps themselves are off by the offset."""
     root = clip["root"]
-    same = rewrite_log(clip["online"], root / "at_header.mcap", _at_header(0))
-    early = rewrite_log(clip["online"], root / "early_headers.mcap", _at_header(-OFFSET_NS))
+    same = rewrite_typed(clip["online"], root / "at_header.mcap", _at_header(0))
+    early = rewrite_typed(clip["online"], root / "early_headers.mcap", _at_header(-OFFSET_NS))
     by_log = load_profile(None).model_copy(update={"time_source": "log"})
     from da4ad.io.reader import LogReader
     header = [r.stamp_ns for _, r in LogReader(early).messages(["/imu/data"])][:5]
@@ -370,7 +348,7 @@ def test_localize_and_replay_reject_the_same_grey_and_png_frames(clip, native_ma
     from da4ad.visual_meas.evaluate import localize_log
 
     root = clip["root"]
-    odd = rewrite_log(clip["online"], root / "odd_frames.mcap", _odd_frames(grey=5, png=9))
+    odd = rewrite_typed(clip["online"], root / "odd_frames.mcap", _odd_frames(grey=5, png=9))
     summary = json.loads(localize_log(odd, native_map, root / "loc_odd", ["front"], progress=False).read_text())
     rows = list(csv.DictReader(open(root / "loc_odd" / "localize.csv")))
     metrics = replay(odd, native_map, root / "out_odd", load_replay_config(None, FAST), progress=False)

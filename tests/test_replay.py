@@ -3,6 +3,7 @@ metrics checked against evo, every fault of issue 5 injected once, Ctrl-C, and C
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import subprocess
@@ -12,7 +13,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
-from mcap.writer import Writer
 from mcap_ros2.decoder import DecoderFactory
 
 from da4ad.io.reader import LogReader
@@ -24,6 +24,7 @@ from da4ad.sim.config import load_sim_config
 from da4ad.sim.drive import main as simulate
 from da4ad.visual_meas.config import load_mapping_config
 from da4ad.visual_meas.mapping import main as build_map
+from log_testkit import Message, rewrite_log  # tests/log_testkit.py (importable: tests/conftest.py)
 
 DA4AD = [sys.executable, "-m", "da4ad.cli"]
 
@@ -111,51 +112,31 @@ def test_metrics_agree_with_evo_ape(replayed, world):
     assert result.stats["rmse"] == pytest.approx(ours, rel=0.05, abs=0.005)
 
 
-def _rewrite(src: Path, dst: Path, edit) -> None:
-    """Copy a log message by message with the mcap library (independently of our reader);
-    ``edit(topic, log_time, data) -> bytes | None`` may change or drop (None) each message."""
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        reader = make_reader(f)
-        w = Writer(g)
-        w.start(profile="ros2", library="test")
-        schemas: dict[int, int] = {}
-        channels: dict[int, int] = {}
-        for schema, channel, message in reader.iter_messages(log_time_order=True):
-            if schema.id not in schemas:
-                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-            if channel.id not in channels:
-                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding, schemas[schema.id])
-            data = edit(channel.topic, message.log_time, message.data)
-            if data is not None:
-                w.add_message(channels[channel.id], message.log_time, data, message.log_time)
-        for record in reader.iter_metadata():
-            w.add_metadata(record.name, record.metadata)
-        w.finish()
-
-
 def test_each_fault_is_counted_and_nothing_crashes(world, tmp_path):
     info = LogReader(world["online"]).summary()
     t0 = info.start_ns
     s = lambda sec: t0 + int(sec * 1e9)  # noqa: E731
     state = {"bad_image": False, "nan": False}
 
-    def edit(topic: str, t: int, data: bytes) -> bytes | None:
+    def edit(m: Message) -> Message | None:
+        topic, t = m.topic, m.log_time
         if topic.startswith("/camera/") and topic.endswith("compressed"):
             if s(4.0) <= t < s(5.0):
                 return None  # missing camera frames
             if t >= s(6.0) and not state["bad_image"]:
                 state["bad_image"] = True
-                return data[: len(data) // 3]  # an undecodable (truncated) JPEG
+                return dataclasses.replace(m, data=m.data[: len(m.data) // 3])  # an undecodable (truncated) JPEG
         if topic == "/imu/data":
             if s(7.0) <= t < s(7.3):
                 return None  # an IMU gap
             if t >= s(8.0) and not state["nan"]:
                 state["nan"] = True
-                return encode_imu(ImuSample(t, np.array([np.nan, 0, 0]), np.array([0, 0, 9.8])), 0.0, 0.0)
-        return data
+                nan = encode_imu(ImuSample(t, np.array([np.nan, 0, 0]), np.array([0, 0, 9.8])), 0.0, 0.0)
+                return dataclasses.replace(m, data=nan)
+        return m
 
     faulty = tmp_path / "faulty.mcap"
-    _rewrite(world["online"], faulty, edit)
+    rewrite_log(world["online"], faulty, edit)
     metrics = json.loads(replay(faulty, world["map"], tmp_path / "out", load_replay_config(), progress=False).read_text())
     f = metrics["faults"]
     assert f["missing_camera_frames"] >= 9

@@ -6,48 +6,22 @@ naming the log and the topic, before any output exists."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 from pathlib import Path
 
 import cv2
 import numpy as np
-from mcap.reader import make_reader
-from mcap.writer import Writer
 from rosbags.typesys import Stores, get_typestore
 
 from da4ad import cli
 from da4ad.pipeline import load_replay_config
 from da4ad.replay import main as replay
+from log_testkit import rewrite_log  # tests/log_testkit.py (importable: tests/conftest.py)
 
 IMAGE = "/camera/front/image/compressed"
 TYPE = "sensor_msgs/msg/CompressedImage"
 STORE = get_typestore(Stores.ROS2_HUMBLE)
-
-
-def rewrite(src: Path, dst: Path, edit) -> None:
-    """Copy a log with the mcap library; ``edit(topic, index, data) -> bytes | None`` may change or
-    drop (None) each message (index: the message's number on its topic)."""
-    counts: dict[str, int] = {}
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        reader = make_reader(f)
-        w = Writer(g)
-        w.start(profile="ros2", library="test")
-        schemas: dict[int, int] = {}
-        channels: dict[int, int] = {}
-        for schema, channel, message in reader.iter_messages(log_time_order=True):
-            k = counts.get(channel.topic, 0)
-            counts[channel.topic] = k + 1
-            data = edit(channel.topic, k, message.data)
-            if data is None:
-                continue
-            if schema.id not in schemas:
-                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-            if channel.id not in channels:
-                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding, schemas[schema.id])
-            w.add_message(channels[channel.id], message.log_time, data, message.log_time)
-        for record in reader.iter_metadata():
-            w.add_metadata(record.name, record.metadata)
-        w.finish()
 
 
 def reencoded(data: bytes, change) -> bytes:
@@ -73,8 +47,9 @@ CHANGES = {
 
 def test_mismatched_images_are_counted_and_skipped(input_clip, tmp_path):
     faulty = tmp_path / "faulty.mcap"
-    rewrite(input_clip["online"], faulty,
-            lambda topic, k, data: reencoded(data, CHANGES[k][1]) if topic == IMAGE and k in CHANGES else data)
+    rewrite_log(input_clip["online"], faulty,
+                lambda m: dataclasses.replace(m, data=reencoded(m.data, CHANGES[m.index][1]))
+                if m.topic == IMAGE and m.index in CHANGES else m)
     metrics = json.loads(replay(faulty, input_clip["map"], tmp_path / "out", load_replay_config(),
                                 progress=False).read_text())
     faults = metrics["faults"]
@@ -97,7 +72,7 @@ def _cli_error(args: list[str], capsys) -> tuple[int, list[str]]:
 def test_missing_camera_info_or_tf_static_names_log_and_topic(input_clip, tmp_path, capsys):
     for topic in ("/camera/front/camera_info", "/tf_static"):
         log = tmp_path / f"no_{topic.strip('/').replace('/', '_')}.mcap"
-        rewrite(input_clip["online"], log, lambda t, k, data, drop=topic: None if t == drop else data)
+        rewrite_log(input_clip["online"], log, lambda m, drop=topic: None if m.topic == drop else m)
         out = tmp_path / "out"
         for command in ("replay", "localize"):
             rc, err = _cli_error([command, str(log), "--map", str(input_clip["map"]), "--out", str(out), "-q"],
