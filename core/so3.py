@@ -1,6 +1,7 @@
 """Small SO(3) helpers the library does not offer, vectorized over leading axes.
 
-Rotations themselves (exp, log, quaternions) go through ``scipy.spatial.transform.Rotation``;
+Rotations themselves (exp, log, quaternions) go through ``scipy.spatial.transform.Rotation``
+(imported where used: wrap and yaw load without scipy.spatial, so configs validate quickly);
 what lives here is the algebra around them: the skew matrix, the right Jacobian, yaw and its
 exact derivative with respect to a local (body-side) angular error ``R = R_hat Exp(dtheta)``.
 """
@@ -10,7 +11,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 TWO_PI = 2.0 * np.pi
 _EYE3 = np.eye(3)
@@ -38,6 +38,8 @@ def skew(v: np.ndarray) -> np.ndarray:
 def exp_so3(phi: np.ndarray) -> np.ndarray:
     """Exp(phi) for rotation vectors phi (..., 3) rad -> rotation matrices (..., 3, 3)."""
     phi = np.asarray(phi, dtype=float)
+    from scipy.spatial.transform import Rotation
+
     flat = Rotation.from_rotvec(phi.reshape(-1, 3)).as_matrix()
     return flat.reshape(phi.shape[:-1] + (3, 3))
 
@@ -64,6 +66,8 @@ def exp_single(phi: np.ndarray) -> np.ndarray:
 def log_so3(R: np.ndarray) -> np.ndarray:
     """Log(R) for rotation matrices (..., 3, 3) -> rotation vectors (..., 3) rad."""
     R = np.asarray(R, dtype=float)
+    from scipy.spatial.transform import Rotation
+
     flat = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec()
     return flat.reshape(R.shape[:-2] + (3,))
 
@@ -159,22 +163,30 @@ def yaw_and_jacobian(R: np.ndarray) -> tuple[float, float, float]:
 def rotation_from_quaternion(q: np.ndarray) -> np.ndarray:
     """Quaternion(s) (..., 4) as (x, y, z, w) -> rotation matrices (..., 3, 3)."""
     q = np.asarray(q, dtype=float)
+    from scipy.spatial.transform import Rotation
+
     return Rotation.from_quat(q.reshape(-1, 4)).as_matrix().reshape(q.shape[:-1] + (3, 3))
 
 
 def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) -> quaternions (..., 4) (x, y, z, w), w >= 0."""
     R = np.asarray(R, dtype=float)
+    from scipy.spatial.transform import Rotation
+
     q = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat(canonical=True)
     return q.reshape(R.shape[:-2] + (4,))
 
 
 def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """T_world_body rotation from ZYX Euler angles (rad): R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    from scipy.spatial.transform import Rotation
+
     return Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_matrix()
 
 
 def rpy_of(R: np.ndarray) -> np.ndarray:
     """(roll, pitch, yaw) rad of a rotation matrix (3, 3) (ZYX Euler)."""
+    from scipy.spatial.transform import Rotation
+
     yaw, pitch, roll = Rotation.from_matrix(R).as_euler("ZYX")
     return np.array([roll, pitch, yaw])

@@ -83,13 +83,14 @@ def _name_list(text: str) -> list[str]:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from da4ad.sim.config import load_sim_config
-    from da4ad.sim.drive import main as simulate
 
     overrides: dict = {} if args.seed is None else {"seed": args.seed}
     if args.faults:
         preset, _, severity = args.faults.partition(":")
         overrides["faults"] = {"preset": preset, **({"severity": severity} if severity else {})}
     cfg = load_sim_config(args.config, overrides or None)
+    from da4ad.sim.drive import main as simulate  # the stage's imports, once the config loaded
+
     manifest = simulate(cfg, Path(args.out_dir), args.trials, args.cameras, args.duration,
                         progress=not args.quiet, segment=args.segment)
     from da4ad.demo import format_manifest
@@ -169,9 +170,10 @@ def _command_line(words: list[str], args: argparse.Namespace, flags: tuple[str, 
 
 def cmd_train(args: argparse.Namespace) -> int:
     from da4ad.visual_meas.config import load_train_config
-    from da4ad.visual_meas.train import main as train
 
     conf = load_train_config(args.config, _given(iterations=args.iterations, device=args.device))
+    from da4ad.visual_meas.train import main as train  # the stage's imports, once the config loaded
+
     command = _command_line(["da4ad", "train", *args.data_dir, "--out", args.out], args,
                             ("--config", "--work-dir", "--iterations", "--device"))
     configure_process(conf.num_threads)  # the stage's torch CPU threads
@@ -183,13 +185,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from da4ad.visual_meas.calibrate import recalibrate
-    from da4ad.visual_meas.network import default_weights_path, read_sidecar
     from da4ad.visual_meas.config import load_train_config
 
     cal_data = str(Path(args.calibration_data).resolve()) if args.calibration_data else None
     conf = load_train_config(args.config, _given(
         device=args.device, calibration={"data_dir": cal_data} if cal_data else None))
+    from da4ad.visual_meas.calibrate import recalibrate  # the stage's imports, once the config loaded
+    from da4ad.visual_meas.network import default_weights_path, read_sidecar
+
     weights = Path(args.weights) if args.weights else default_weights_path()
     command = _command_line(["da4ad", "calibrate", args.data_dir], args,
                             ("--calibration-data", "--weights", "--out", "--config", "--work-dir", "--device"))
@@ -205,11 +208,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 def cmd_build_map(args: argparse.Namespace) -> int:
     from da4ad.visual_meas.config import load_mapping_config
-    from da4ad.visual_meas.mapping import read_report
-    from da4ad.visual_meas.mapping import main as build_map
 
     conf = load_mapping_config(args.config, _given(cameras=_cameras_arg(args.cameras) or None,
                                                    keypoints=args.keypoints or None, spacing_m=args.spacing))
+    from da4ad.visual_meas.mapping import main as build_map, read_report  # once the config loaded
+
     configure_process(conf.num_threads)  # the stage's torch CPU threads
     out = build_map(conf, Path(args.mapping_log), Path(args.out), args.weights, overwrite=args.overwrite,
                     progress=not args.quiet, **_profile_kw(args))
@@ -221,9 +224,11 @@ def cmd_localize(args: argparse.Namespace) -> int:
     import json
 
     from da4ad.visual_meas.config import DriftConfig, load_localizer_config
-    from da4ad.visual_meas.evaluate import localize_log
 
-    configure_process(load_localizer_config(args.config).num_threads)  # the localizer's torch CPU threads
+    threads = load_localizer_config(args.config).num_threads
+    from da4ad.visual_meas.evaluate import localize_log  # the stage's imports, once the config loaded
+
+    configure_process(threads)  # the localizer's torch CPU threads
     drift: dict = {"mode": args.prior_mode, "seed": args.seed}
     if args.prior_drift is not None:
         drift["sigma_m"], drift["sigma_deg"] = args.prior_drift
@@ -242,13 +247,15 @@ def cmd_localize(args: argparse.Namespace) -> int:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from da4ad.visual_meas.config import load_evaluate_config, load_localizer_config
-    from da4ad.visual_meas.evaluate import main as evaluate
 
     conf = load_evaluate_config(args.config, _given(
         frame_stride=args.frame_stride, trials=args.trials, max_frames_per_trial=args.max_frames_per_trial,
         table2=False if args.no_table2 else None, methods=args.methods,
         prior={"mode": args.prior} if args.prior else None))
-    configure_process(load_localizer_config(None, conf.localizer).num_threads)  # the localizer's threads
+    threads = load_localizer_config(None, conf.localizer).num_threads
+    from da4ad.visual_meas.evaluate import main as evaluate  # the stage's imports, once the config loaded
+
+    configure_process(threads)  # the localizer's torch CPU threads
     path = evaluate(conf, Path(args.data_dir), Path(args.map), Path(args.out), args.weights, args.map_fps,
                     progress=not args.quiet, route_log=args.route_log, **_profile_kw(args))
     print(f"tables: {path} and {path.with_suffix('.md')}")
@@ -434,9 +441,11 @@ def cmd_profile(args: argparse.Namespace) -> int:
 
 def cmd_visualize(args: argparse.Namespace) -> int:
     from da4ad.visual_meas.config import load_localizer_config
-    from da4ad.visual_meas.visualize import main as visualize
 
-    configure_process(load_localizer_config(args.config).num_threads)  # the localizer's torch CPU threads
+    threads = load_localizer_config(args.config).num_threads
+    from da4ad.visual_meas.visualize import main as visualize  # the stage's imports, once the config loaded
+
+    configure_process(threads)  # the localizer's torch CPU threads
     paths = visualize(Path(args.log), Path(args.map), Path(args.out), args.frames, args.camera, args.weights,
                       args.config, stamps=args.stamps, map_log=args.map_log, seed=args.seed, **_profile_kw(args))
     print(f"{len(paths)} figures in {Path(args.out)}: " + ", ".join(p.name for p in paths))

@@ -12,7 +12,6 @@ from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
-from scipy.spatial.transform import Rotation
 
 from da4ad.io.config import StrictModel, deep_merge, packaged_config, read_yaml, validate
 from da4ad.io.errors import ConfigError
@@ -93,6 +92,8 @@ class CameraConfig(StrictModel):
         cx = (self.width - 1) / 2 if self.cx is None else self.cx
         cy = (self.height - 1) / 2 if self.cy is None else self.cy
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        from scipy.spatial.transform import Rotation  # here, not at import: the config loads without scipy
+
         mount = Rotation.from_euler("ZYX", [self.yaw_deg, self.pitch_deg, self.roll_deg], degrees=True)
         T = np.eye(4)
         T[:3, :3] = mount.as_matrix() @ R_BODY_OPTICAL

@@ -40,17 +40,18 @@ import json
 import logging
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 from pydantic import AfterValidator, Field
-from scipy.signal import lfilter
 
 from da4ad.io.config import StrictModel, deep_merge, read_yaml, validate
 from da4ad.io.errors import ConfigError, LogError
 
 from .conditions import preset_names, preset_path
-from .gnss import GnssTrack
+
+if TYPE_CHECKING:  # for the annotations; the schedules and their configs load without the simulator
+    from .gnss import GnssTrack
 
 log = logging.getLogger(__name__)
 
@@ -536,6 +537,8 @@ def gauss_markov(rng: np.random.Generator, n: int, dt_s: float, std: float, time
     phi = np.exp(-dt_s / time_s)
     b0 = rng.normal(0.0, std, 3)
     w = rng.normal(0.0, std * np.sqrt(1.0 - phi**2), (n, 3))
+    from scipy.signal import lfilter  # here, not at import: scipy.signal takes seconds to load
+
     out, _ = lfilter([1.0], [1.0, -phi], w, axis=0, zi=(phi * b0)[None, :])
     return out
 

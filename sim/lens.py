@@ -20,7 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-import cv2
 import numpy as np
 
 from da4ad.io.errors import ConfigError
@@ -32,7 +31,7 @@ DISTORTION_SIZES: dict[str, int] = {"plumb_bob": 5, "rational_polynomial": 8, "e
 MAX_RAY_ANGLE_DEG = 80.0  # the covering pinhole render holds rays up to this angle per image axis
 MAX_RENDER_PX = 8192  # largest covering pinhole render per edge (a GL texture limit everywhere)
 MAX_RESIDUAL_PX = 0.01  # pixels: a ray that reprojects farther from its pixel means no inverse there
-_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+_ITERATIONS, _EPS = 100, 1e-12  # cv2.undistortPoints' stopping criteria
 
 
 def check_distortion(model: str, coefficients: np.ndarray, what: str) -> np.ndarray:
@@ -60,6 +59,8 @@ def project_points(K: np.ndarray, D: np.ndarray, model: str, points: np.ndarray)
     K = np.asarray(K, dtype=np.float64)
     D = np.asarray(D, dtype=np.float64).reshape(-1)
     zero = np.zeros(3)
+    import cv2  # here, not at import: the sim config loads without OpenCV until a lens projects
+
     if model == "equidistant":
         uv, _ = cv2.fisheye.projectPoints(P, zero, zero, K, D)
     else:
@@ -81,10 +82,13 @@ def pixel_rays(info: CameraInfo) -> np.ndarray:
     uv = np.stack([u, v], -1).reshape(-1, 1, 2)
     K = np.asarray(info.K, dtype=np.float64)
     D = np.asarray(info.distortion, dtype=np.float64).reshape(-1)
+    import cv2
+
+    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, _ITERATIONS, _EPS)
     if info.distortion_model == "equidistant":
-        xy = cv2.fisheye.undistortPoints(uv, K, D, criteria=_CRITERIA)
+        xy = cv2.fisheye.undistortPoints(uv, K, D, criteria=criteria)
     else:
-        xy = cv2.undistortPoints(uv, K, D, criteria=_CRITERIA)
+        xy = cv2.undistortPoints(uv, K, D, criteria=criteria)
     xy = xy.reshape(-1, 2)
     limit = float(np.tan(np.radians(MAX_RAY_ANGLE_DEG)))
     if not np.isfinite(xy).all() or np.abs(xy).max() > limit:
@@ -127,8 +131,11 @@ class LensMap:
     map_y: np.ndarray
     falloff: np.ndarray
 
-    def apply(self, image: np.ndarray, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
-        """The pinhole render (its size, any channels) resampled into the camera's image."""
+    def apply(self, image: np.ndarray, interpolation: int = 1) -> np.ndarray:
+        """The pinhole render (its size, any channels) resampled into the camera's image
+        (``interpolation``: an OpenCV flag, 1 = cv2.INTER_LINEAR)."""
+        import cv2
+
         return cv2.remap(image, self.map_x, self.map_y, interpolation, borderMode=cv2.BORDER_REPLICATE)
 
 

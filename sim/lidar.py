@@ -18,17 +18,20 @@ and signs bright, asphalt dark) times an incidence-angle factor.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from pydantic import Field
-from scipy.spatial.transform import Rotation
 
 from da4ad.io.config import StrictModel
 from da4ad.io.errors import InputError
 from da4ad.io.records import LidarScan
 
 from .conditions import Condition
-from .render import Renderer
 from .town.records import Instance
+
+if TYPE_CHECKING:  # LidarConfig loads without the renderer (sim.config)
+    from .render import Renderer
 
 
 class LidarConfig(StrictModel):
@@ -54,6 +57,8 @@ class LidarConfig(StrictModel):
     def T_body_lidar(self) -> np.ndarray:
         """(4,4) maps LiDAR coordinates into the body frame."""
         T = np.eye(4)
+        from scipy.spatial.transform import Rotation  # here: the config loads without scipy
+
         T[:3, :3] = Rotation.from_euler("xyz", np.radians(self.rpy_deg)).as_matrix()
         T[:3, 3] = self.position_m
         return T
@@ -63,6 +68,8 @@ class Lidar:
     """Simulates :class:`~da4ad.io.records.LidarScan` s with a :class:`Renderer`'s geometry."""
 
     def __init__(self, config: LidarConfig, renderer: Renderer) -> None:
+        from .render import Renderer
+
         if not isinstance(renderer, Renderer):
             raise InputError("lidar: needs a Renderer (it owns the GL context and the geometry)")
         lo, hi = config.vertical_fov_deg

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydantic import Field
-from scipy.ndimage import gaussian_filter1d
 
 from da4ad.core.so3 import wrap_angle
 from da4ad.io.config import StrictModel
@@ -189,6 +188,8 @@ def build_route(cfg: RouteConfig, seed: int) -> Route:
     poly = _fillet(poly, node_index_s, cfg.corner_radius_m, step)
 
     sigma = cfg.smoothing_m / step
+    from scipy.ndimage import gaussian_filter1d  # here: RouteConfig loads without scipy (sim.config)
+
     poly = np.stack([gaussian_filter1d(poly[:, 0], sigma, mode="nearest"),
                      gaussian_filter1d(poly[:, 1], sigma, mode="nearest")], -1)
     # Resample by arc length at 1 m.

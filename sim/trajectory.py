@@ -12,16 +12,17 @@ position, and a 5-point stencil in u (error O(du^4), about 1e-12 rad/s) for the 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pydantic import Field
-from scipy.interpolate import make_interp_spline
-from scipy.ndimage import gaussian_filter1d
-from scipy.spatial.transform import Rotation
 
 from da4ad.io.config import StrictModel
 
 from .route import Route, RouteConfig, build_route
+
+if TYPE_CHECKING:  # DriveConfig loads without scipy (sim.config); the trajectory imports it where used
+    from scipy.spatial.transform import Rotation
 
 GRAVITY = 9.80665  # m/s^2, standard gravity; world gravity vector is (0, 0, -GRAVITY)
 
@@ -74,6 +75,8 @@ class Trajectory:
         off_xy = route.xy + route.normal * lateral_offset[:, None]
         z = route.ground_height(off_xy[:, 0], off_xy[:, 1])
         pts = np.column_stack([off_xy, z])
+        from scipy.interpolate import make_interp_spline
+
         self._spline = make_interp_spline(route.s, pts, k=5)
         self._d1 = self._spline.derivative(1)
         self._d2 = self._spline.derivative(2)
@@ -122,6 +125,8 @@ class Trajectory:
         W = np.einsum("nji,njk->nik", R, dR)  # R^T dR/du, skew
         omega_u = np.column_stack([W[:, 2, 1] - W[:, 1, 2], W[:, 0, 2] - W[:, 2, 0],
                                    W[:, 1, 0] - W[:, 0, 1]]) / 2
+        from scipy.spatial.transform import Rotation
+
         return TrajectorySample(t_ns, p, vel, acc, Rotation.from_matrix(R),
                                 omega_u * ud[:, None], u)
 
@@ -141,6 +146,8 @@ def _speed_phases(route: Route, offset: np.ndarray, cfg: DriveConfig, rng: np.ra
     u_end = route.length_m - cfg.end_margin_m
     # Curvature of the driving line (offset shrinks/enlarges radii), smoothed, gives curve limits.
     kappa = np.abs(route.curvature / np.maximum(1 - route.curvature * offset, 0.2))
+    from scipy.ndimage import gaussian_filter1d
+
     kappa = gaussian_filter1d(kappa, 5.0)
     v_lim = np.minimum(cruise, np.sqrt(cfg.lateral_accel_mps2 / np.maximum(kappa, 1e-6)))
     events: list[tuple[float, float, float, float]] = []  # (u_begin, u_end, v, dwell)
@@ -209,6 +216,8 @@ def _lateral_offset(route: Route, cfg: DriveConfig, rng: np.random.Generator) ->
         ramp = np.clip((route.s - u_c) / 60.0, 0.0, 1.0)
         off += (other - centre) * ramp**3 * (10 - 15 * ramp + 6 * ramp**2)
     if cfg.wander_m > 0:
+        from scipy.ndimage import gaussian_filter1d
+
         w = gaussian_filter1d(rng.standard_normal(route.s.shape), 40.0, mode="wrap")
         off += cfg.wander_m * w / max(w.std(), 1e-9)
     return off
