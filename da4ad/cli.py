@@ -88,6 +88,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.faults:
         preset, _, severity = args.faults.partition(":")
         overrides["faults"] = {"preset": preset, **({"severity": severity} if severity else {})}
+    if args.town_style:
+        overrides["town"] = {"style": args.town_style}
     cfg = load_sim_config(args.config, overrides or None)
     from da4ad.sim.drive import main as simulate  # the stage's imports, once the config loaded
 
@@ -466,7 +468,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", type=_name_list, help="camera names or a set, e.g. front or rig3")
     p.add_argument("--segment", type=_segment, metavar="U0,U1",
                    help="only this part of the route, as fractions of its length (e.g. 0.7,1.0)")
-    p.add_argument("--seed", type=_seed, help="override the config's seed")
+    p.add_argument("--seed", type=_seed, help="override the config's seed (the route's; the town's is seed + 1)")
+    p.add_argument("--town-style", metavar="STYLE",
+                   help="town style: a preset of configs/sim/towns/ (old_town, suburb, downtown, industrial), "
+                        "random (drawn from the town seed) or a YAML path, instead of the config's town.style")
     p.add_argument("--faults", metavar="PRESET[:SEVERITY]",
                    help="sensor faults: a preset of configs/sim/faults/ (ideal, realistic, imu_stuck, gnss_outage, "
                         "...) at low|medium|high (default medium), instead of the config's faults (trials with "

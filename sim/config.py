@@ -25,7 +25,7 @@ from .imu import ImuConfig
 from .lens import DISTORTION_SIZES, LensModel, check_distortion, fx_for_hfov
 from .lidar import LidarConfig
 from .route import RouteConfig
-from .town.config import TownConfig
+from .town.config import MapChanges, TownConfig, resolve_town_style
 from .trajectory import DriveConfig
 
 # Camera optical (x right, y down, z forward) -> body FLU (x forward, y left, z up).
@@ -109,6 +109,10 @@ class TrialConfig(StrictModel):
     lidar: bool = True  # record the LiDAR (always on for the mapping trial)
     days_after_first: float = Field(0.0, ge=0.0)  # when it was driven (the paper: 14 weeks)
     faults: FaultsConfig | None = None  # this trial's sensor faults (None: the config's ``faults``)
+    # the town's change since the mapping trial (sim/town/changes.py: repainted facades, removed and
+    # added signs, construction fences, moved parked cars, the change mask); None: the mapped town,
+    # parked cars drawn afresh for the trial
+    changes: MapChanges | None = None
 
 
 def _default_cameras() -> list[CameraConfig]:
@@ -220,7 +224,13 @@ def load_sim_config(path: str | Path | None = None, overrides: dict[str, Any] | 
     if overrides:
         data = deep_merge(data, overrides)
     data = resolve_camera_refs(resolve_fault_refs(data, str(path)), str(path))
+    data = resolve_town_style(data, str(path), town_seed(data.get("seed", SimConfig.model_fields["seed"].default)))
     return validate(SimConfig, data, str(path))
+
+
+def town_seed(seed: Any) -> int:
+    """The town's seed of a config's ``seed`` (the route takes the seed itself)."""
+    return seed + 1 if isinstance(seed, int) and not isinstance(seed, bool) else 0
 
 
 def load_camera_preset(name: str, where: str = "camera preset") -> dict[str, Any]:

@@ -9,7 +9,9 @@ header stamps (log time keeps the true arrival), a camera latency stamps images 
 exposure. The truth of the faults goes to the ``da4ad.faults`` metadata record and the manifest.
 Each camera's images go out in its ``encoding`` (sim/config.py): sensor_msgs/CompressedImage (jpeg,
 png) on ``topics.image``, sensor_msgs/Image (rgb8, bgr8, mono8, bayer_*8) on ``raw_image_topic``; its
-CameraInfo carries its lens (distortion_model, D).
+CameraInfo carries its lens (distortion_model, D). A trial with ``changes`` (sim/town/changes.py) drives
+the town as changed since the mapping trial, rendered by a renderer of its own; with ``changes.mask``
+each frame also writes ``/camera/<name>/change_mask`` (sensor_msgs/Image mono8, the change-mask bits).
 """
 
 from __future__ import annotations
@@ -40,11 +42,15 @@ from .lidar import Lidar
 from .render import Renderer
 from .route import Route, build_route
 from .town.build import Town, build_town
+from .town.config import STYLE_KEYS, TownConfig
+from .town.scene import MapTrial
 from .trajectory import Trajectory, drive
 
 log = logging.getLogger(__name__)
 
 NEAR_RADIUS_M = 150.0  # dynamic objects farther than this are not drawn (beyond the tiles drawn)
+# sensor_msgs/Image mono8 of a trial with ``changes.mask``: per pixel the change-mask bits (sim/town/changes.py)
+CHANGE_MASK_TOPIC = "/camera/{camera}/change_mask"
 
 
 @dataclass
@@ -64,6 +70,7 @@ class TrialSummary:
     skipped: bool = False
     fingerprint: str = ""
     faults: dict = field(default_factory=dict)  # FaultSchedule.truth(): the faults of this log
+    changes: dict = field(default_factory=dict)  # the map changes drawn for this trial (counts; empty: none)
 
 
 @dataclass
@@ -75,8 +82,8 @@ class World:
 
 
 def build_world(cfg: SimConfig) -> World:
-    route = build_route(cfg.route, cfg.seed)
-    return World(route, build_town(route, cfg.town, cfg.seed + 1))
+    town = build_town(build_route(cfg.route, cfg.seed), cfg.town, cfg.seed + 1)
+    return World(town.route, town)  # the route with the street widths of the town's style
 
 
 def trial_trajectory(cfg: SimConfig, world: World, index: int) -> Trajectory:
@@ -95,6 +102,12 @@ def _fingerprint(cfg: SimConfig, index: int, cameras: list[str], duration_s: flo
     for trial in dump["trials"]:
         if trial["faults"] is None:
             trial.pop("faults")
+        if trial["changes"] is None:  # likewise town styles and map changes
+            trial.pop("changes")
+    town_defaults = TownConfig().model_dump(mode="json")
+    for key in STYLE_KEYS:
+        if dump["town"][key] == town_defaults[key]:
+            dump["town"].pop(key)
     # Likewise keys that came with lenses, raw images and sensor profiles, while at their defaults.
     lens_defaults = CameraConfig(name="_").model_dump(mode="json")
     for camera in dump["cameras"]:
@@ -123,6 +136,8 @@ def simulate_trial(cfg: SimConfig, world: World, index: int, out_path: Path,
     trial = cfg.trials[index]
     seed = cfg.trial_seed(index)
     condition = load_condition(trial.condition)
+    if trial.changes is not None and index == 0:
+        raise ConfigError("trials.0.changes: the mapping trial is the map; changes belong to later trials")
     infos = cfg.camera_infos(cameras)
     cam_cfgs = [cfg.camera(i.name) for i in infos]
     image_topics = [cfg.image_topic(i.name) for i in infos]
@@ -130,7 +145,13 @@ def simulate_trial(cfg: SimConfig, world: World, index: int, out_path: Path,
     t_begin, t_end = segment_times(traj, segment)
     if duration_s is not None:
         t_end = min(t_end, t_begin + int(duration_s * 1e9))
-    scene = world.town.trial_scene(seed, condition, ego=traj)
+    town, map_trial, own_renderer = world.town, None, False
+    if trial.changes is not None:  # the town as this trial sees it, and a renderer of its own
+        town = world.town.changed(trial.changes, seed)
+        map_trial = MapTrial(cfg.trial_seed(0), load_condition(cfg.trials[0].condition), trial_trajectory(cfg, world, 0))
+        renderer, own_renderer = Renderer(town, infos), True
+    mask = trial.changes is not None and trial.changes.mask
+    scene = town.trial_scene(seed, condition, ego=traj, map_trial=map_trial)
     renderer = renderer or Renderer(world.town, infos)
     lidar = Lidar(cfg.lidar, renderer) if (trial.lidar or index == 0) else None
     rng_frames = np.random.SeedSequence([seed, 1])
@@ -209,13 +230,26 @@ def simulate_trial(cfg: SimConfig, world: World, index: int, out_path: Path,
                         writer.write_raw_image(image_topic, frame, cam_cfg.encoding)
                     else:
                         writer.write_image(image_topic, frame, cfg.jpeg_quality, cam_cfg.encoding)
+                if mask:
+                    bits = renderer.change_mask(
+                        T, condition, scene.instances_at(t, near_xy=T[:2, 3], radius_m=NEAR_RADIUS_M),
+                        scene.instances_at(t, near_xy=T[:2, 3], radius_m=NEAR_RADIUS_M, map_world=True))
+                    for info in infos:
+                        grey = np.repeat(bits[info.name][..., None], 3, -1)  # mono8 of equal channels: the bits
+                        writer.write_raw_image(CHANGE_MASK_TOPIC.format(camera=info.name),
+                                               CameraFrame(stamp, info.name, grey, info), "mono8")
+                    counts["change_mask"] = counts.get("change_mask", 0) + len(infos)
                 counts["camera"] += len(infos)
                 bar.update(1)
         bar.close()
+    if own_renderer:
+        renderer.release()
     ends = traj.sample(np.array([t_begin, t_end]))
+    drawn = dict(town.change.counts) if town.change is not None else {}
     return TrialSummary(index, trial.name, trial.condition, seed, str(out_path),
                         (t_end - t_begin) / 1e9, float(ends.u[1] - ends.u[0]), counts,
-                        out_path.stat().st_size, time.perf_counter() - t0_wall, faults=schedule.truth())
+                        out_path.stat().st_size, time.perf_counter() - t0_wall, faults=schedule.truth(),
+                        changes=drawn)
 
 
 def segment_times(traj: Trajectory, segment: tuple[float, float] | None) -> tuple[int, int]:

@@ -136,6 +136,9 @@ uniform vec3 u_pivots[5];
 uniform vec3 u_cam; uniform float u_fog;
 out vec3 v_world; out vec3 v_nrm; out vec2 v_uv; out float v_aux; out float v_fog;
 flat out vec3 v_tint; flat out float v_layer; flat out float v_mat; flat out vec4 v_cb;
+#ifdef MASK
+in float in_flag; uniform float u_flag; flat out float v_flag;
+#endif
 INSTANCE_GLSL
 void main() {
     vec3 p = in_pos; vec3 n = in_nrm; vec3 tint = in_tint;
@@ -145,10 +148,17 @@ void main() {
     if (mat == MAT_PERSON)
         tint = in_tint.r > 1.5 ? i_cb.rgb : (in_tint.r > 0.5 ? i_ca.rgb : vec3(1.0));
     else
-        tint = i_ca.rgb;
+        tint = i_ca.rgb * in_tint;  // cars' templates are untinted (1): their paint is the instance colour
     v_cb = i_cb;
 #else
     v_cb = vec4(0.0);
+#endif
+#ifdef MASK
+#ifdef INSTANCED
+    v_flag = u_flag;
+#else
+    v_flag = in_flag;
+#endif
 #endif
     v_world = p; v_nrm = n; v_uv = in_uv; v_tint = tint; v_aux = in_aux;
     v_layer = in_layer; v_mat = in_mat;
@@ -178,6 +188,10 @@ in vec3 v_world; in vec3 v_nrm; in vec2 v_uv; in float v_aux; in float v_fog;
 flat in vec3 v_tint; flat in float v_layer; flat in float v_mat; flat in vec4 v_cb;
 layout(location = 0) out vec4 o_col;
 layout(location = 1) out float o_depth;
+#ifdef MASK
+flat in float v_flag;
+layout(location = 2) out float o_flag;
+#endif
 const float SNOW_AFF[MAXMAT] = float[MAXMAT](SNOW_AFF_VALUES);
 
 float hash12(vec2 p) {
@@ -338,6 +352,9 @@ void main() {
     col = mix(u_fog_col, col, v_fog);  // fog and aerial haze
     o_col = vec4(col, 1.0);
     o_depth = dot(u_view_z, vec4(v_world, 1.0));  // exact: affine in the interpolated position
+#ifdef MASK
+    o_flag = v_flag;  // change-mask bits of the surface (sim/town/changes.py)
+#endif
 }
 """
 
@@ -520,6 +537,8 @@ class _CameraTarget:
     proj: np.ndarray
     falloff: np.ndarray  # (H, W, 1) float32 of the output image: 1 - cos^4 of the pixel's field angle
     lens: LensMap | None = None  # a distorted camera: its output pixels in the pinhole render
+    mask_fbo: moderngl.Framebuffer | None = None  # change mask: colour, optical z, flag (made on first use)
+    flag: moderngl.Texture | None = None  # R32F change-mask bits
 
 
 class Renderer:
@@ -595,6 +614,7 @@ class Renderer:
         self.last_stats: dict[str, int] = {}
         self._noise_pool: np.ndarray | None = None
         self._members: dict[int, dict[str, moderngl.Uniform]] = {}
+        self._flag_buffers: dict[str, tuple[moderngl.Buffer, moderngl.Buffer]] = {}
 
     # -- resources --------------------------------------------------------------------------
     def _target(self, cam: CameraInfo) -> _CameraTarget:
@@ -650,8 +670,10 @@ class Renderer:
         key = (prog_key, source)
         if key not in self._vaos:
             prog = self._program(*prog_key)
-            vbo = self.vbo if source == "static" else self.templates[source]
-            inst = self.identity_inst if source == "static" else self.inst_buf
+            static = source in ("static", "static_map")
+            vbo = self.vbo if source == "static" else (self._flag_buffers[source][0] if static
+                                                       else self.templates[source])
+            inst = self.identity_inst if static else self.inst_buf
             names = ["in_pos", "in_nrm", "in_uv", "in_layer", "in_mat", "in_tint", "in_aux"]
             fmt = VERTEX_FORMAT.split()
             # Unused attributes are skipped with padding so the stride stays 56 bytes.
@@ -665,6 +687,8 @@ class Renderer:
             content = [(vbo, " ".join(parts), *attrs)]
             if iattrs:
                 content.append((inst, " ".join(iparts) + " /i", *iattrs))
+            if static and "in_flag" in prog:
+                content.append((self._flag_buffers[source][1], "1f", "in_flag"))
             self._vaos[key] = self.ctx.vertex_array(prog, content)
         return self._vaos[key]
 
@@ -700,7 +724,7 @@ class Renderer:
         return vis[np.argsort(d, kind="stable")]
 
     def _draw_static(self, prog_key: tuple, tiles: np.ndarray, group: int,
-                     cls: int | None = None) -> int:
+                     cls: int | None = None, source: str = "static") -> int:
         """Draw one group (one shading class of it, or all) of the tiles, in tile order."""
         ranges = self.mesh.group_ranges(tiles, group) if cls is None else \
             self.mesh.ranges[tiles, group, cls]
@@ -713,8 +737,8 @@ class Renderer:
         cmd[:, 1] = 1
         cmd[:, 2] = ranges[:, 0]
         self.indirect.write(cmd.tobytes())
-        self._vao(prog_key, "static").render_indirect(self.indirect, moderngl.TRIANGLES,
-                                                     count=len(cmd))
+        self._vao(prog_key, source).render_indirect(self.indirect, moderngl.TRIANGLES,
+                                                    count=len(cmd))
         return int(ranges[:, 1].sum()) // 3
 
     def _instance_groups(self, instances: list[Instance], eye: np.ndarray, radius: float
@@ -928,75 +952,14 @@ class Renderer:
 
     def _render(self, T_wb: np.ndarray, condition: Condition, instances: list[Instance],
                 frame_seed: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        ctx = self.ctx
         eye_body = T_wb[:3, 3]
         self._update_shadows(condition, eye_body)
         groups = self._instance_groups(instances, eye_body, self.cfg.instance_radius_m)
-        flags = self._flags(condition)
-        dense = condition.foliage_density >= 0.95
         out = {}
         stats = {"triangles": 0, "tiles": 0}
         for ci, (name, tgt) in enumerate(self.targets.items()):
-            cam = tgt.info
-            T_wc = T_wb @ np.asarray(cam.T_body_camera, float)
-            view = np.linalg.inv(T_wc)
-            vp = tgt.proj @ view
-            eye = T_wc[:3, 3]
-            W, H = cam.width, cam.height
-            tgt.fbo.use()
-            ctx.viewport = (0, 0, W, H)
-            tgt.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-            ctx.enable(moderngl.DEPTH_TEST)
-            ctx.depth_func = "<"
-            ctx.front_face = "cw"  # image rows run down the framebuffer, which mirrors winding
-            self.tex.use(0)
-            self.shadow_tex.use(1)
-            tiles = self._visible_tiles(vp, eye, self.cfg.cull_radius_m)
-            d_tile = np.linalg.norm(self.tile_centre[tiles, :2] - eye[:2], axis=1) - \
-                self.tile_radius[tiles]
-            stats["tiles"] += len(tiles)
-            passes = [(GROUP_MAIN, tiles, flags, True),
-                      (GROUP_DETAIL, tiles[d_tile < self.cfg.detail_radius_m], flags, True)]
-            if condition.foliage_density < 0.9:
-                passes.append((GROUP_BRANCH, tiles[d_tile < self.cfg.branch_radius_m], flags, True))
-            if condition.foliage_density > 0.0:
-                # Full crowns are drawn opaque and back-face culled (cheap, early depth test);
-                # sparse crowns are alpha-cut and two-sided. Far tiles use low-polygon crowns.
-                ff = flags if dense else flags + (("FOLIAGE", "1"),)
-                near = d_tile < self.cfg.foliage_lod_m
-                passes.append((GROUP_FOLIAGE, tiles[near], ff, dense))
-                passes.append((GROUP_FOLIAGE_FAR, tiles[~near], ff, dense))
-            uni = self._scene_uniforms(condition, eye, T_wb)
-            uni["u_vp"] = vp.T.astype(np.float32).tobytes()
-            uni["u_view_z"] = view[2].astype(np.float32).tobytes()
-
-            def main_program(pass_flags: tuple) -> tuple:
-                key = ("main", pass_flags)
-                self._apply_uniforms(self._program(*key), uni)
-                return key
-
-            # Dynamic objects first: they are near and occlude (early depth rejection), then
-            # per group buildings, other objects, and the ground last (mostly hidden).
-            ctx.enable(moderngl.CULL_FACE)
-            stats["triangles"] += self._draw_instances(
-                main_program(flags + (("INSTANCED", "1"), ("CLASS", str(CLASS_OBJECT)))), groups, vp)
-            for group, tl, pass_flags, cull in passes:
-                (ctx.enable if cull else ctx.disable)(moderngl.CULL_FACE)
-                for cls in (CLASS_BUILDING, CLASS_OTHER, CLASS_GROUND):
-                    if self.mesh.ranges[tl, group, cls, 1].any():
-                        key = main_program(pass_flags + (("CLASS", str(cls)),))
-                        stats["triangles"] += self._draw_static(key, tl, group, cls)
-            # Sky behind everything (depth test at the far plane).
-            ctx.disable(moderngl.CULL_FACE)
-            ctx.depth_func = "<="
-            sp = self.sky_prog
-            inv_p = np.linalg.inv(tgt.proj)
-            # World ray direction for NDC (x, y) on the far plane, as a 3x3 on (x, y, 1).
-            M = inv_p[:3, [0, 1, 3]] + inv_p[:3, [2]] * np.array([[0, 0, 1]])
-            _uniform(sp, "u_ray").write((T_wc[:3, :3] @ M).T.astype(np.float32).tobytes())
-            self._apply_uniforms(sp, uni)
-            self.sky_vao.render(moderngl.TRIANGLES)
-            ctx.depth_func = "<"
+            self._draw_view(tgt, T_wb, condition, [(0, groups)], stats)
+            H, W = tgt.info.height, tgt.info.width
             rgb = self._post(condition, tgt, np.random.default_rng([int(frame_seed) & 0xFFFFFFFF, ci]))
             depth = np.frombuffer(tgt.depth.read(), np.float32).reshape(H, W).copy()
             if tgt.lens is not None:
@@ -1004,6 +967,136 @@ class Renderer:
             out[name] = (rgb, depth)
         self.last_stats = stats
         return out
+
+    def change_mask(self, T_world_body: np.ndarray, condition: Condition, instances: list[Instance],
+                    map_instances: list[Instance]) -> dict[str, np.ndarray]:
+        """The change mask of every camera at body pose ``T_world_body``: camera name -> (H, W) uint8
+        of change-mask bits (sim/town/changes.py): CHANGED_NOW where the surface seen belongs to
+        something the map did not see, CHANGED_MAP where the surface the map would show along that
+        pixel (its town, ``map_instances``: its parked cars and this trial's moving objects) has
+        changed or gone. The town must be a changed one (``Town.changed``); ``instances`` as for
+        :meth:`render`. Outside the mask the camera image equals the mapped town's render at the
+        same pose, condition and frame seed up to what crosses pixels: automatic exposure, lens
+        fog, the shadows changed objects cast."""
+        change = self.town.change
+        if change is None:
+            raise InputError("change mask: the renderer's town has no map changes (Town.changed)")
+        T_wb = np.asarray(T_world_body, float)
+        if T_wb.shape != (4, 4) or not np.isfinite(T_wb).all():
+            raise InputError("change mask: T_world_body must be a finite (4, 4) matrix")
+        with self.ctx:
+            if not self._flag_buffers:
+                per_vertex = lambda f: np.repeat(f.astype(np.float32), 3).tobytes()  # noqa: E731
+                self._flag_buffers["static"] = (self.vbo, self.ctx.buffer(per_vertex(change.now_flags)))
+                self._flag_buffers["static_map"] = (self.ctx.buffer(np.ascontiguousarray(change.map_vertices).tobytes()),
+                                                    self.ctx.buffer(per_vertex(change.map_flags)))
+            eye = T_wb[:3, 3]
+            self._update_shadows(condition, eye)
+            out = {}
+            stats = {"triangles": 0, "tiles": 0}
+            for name, tgt in self.targets.items():
+                bits = None
+                for source, objs in (("static", instances), ("static_map", map_instances)):
+                    by_flag: dict[int, list[Instance]] = {}
+                    for inst in objs:
+                        by_flag.setdefault(int(inst.changed), []).append(inst)
+                    groups = [(f, self._instance_groups(v, eye, self.cfg.instance_radius_m))
+                              for f, v in sorted(by_flag.items())]
+                    flag = self._draw_view(tgt, T_wb, condition, groups, stats, source, mask=True)
+                    bits = flag if bits is None else bits | flag
+                assert bits is not None
+                out[name] = bits if tgt.lens is None else tgt.lens.apply(bits, cv2.INTER_NEAREST)
+            return out
+
+    def _mask_target(self, tgt: _CameraTarget) -> moderngl.Framebuffer:
+        if tgt.mask_fbo is None:
+            W, H = int(tgt.info.width), int(tgt.info.height)
+            tgt.flag = self.ctx.texture((W, H), 1, dtype="f4")
+            tgt.mask_fbo = self.ctx.framebuffer([self.ctx.texture((W, H), 4, dtype="f2"),
+                                                 self.ctx.texture((W, H), 1, dtype="f4"), tgt.flag],
+                                                self.ctx.depth_renderbuffer((W, H)))
+        return tgt.mask_fbo
+
+    def _draw_view(self, tgt: _CameraTarget, T_wb: np.ndarray, condition: Condition,
+                   groups: list[tuple[int, dict[str, np.ndarray]]], stats: dict[str, int],
+                   source: str = "static", mask: bool = False) -> np.ndarray:
+        """Draw one camera's view into its target (the mask target with ``mask``): instance groups
+        (each with its change-mask bits), static tiles of ``source`` ("static"; "static_map": the
+        mapped town's mesh), and, without ``mask``, the sky. Returns the (H, W) uint8 bits with
+        ``mask``, else an empty array."""
+        ctx = self.ctx
+        flags = self._flags(condition) + ((("MASK", "1"),) if mask else ())
+        dense = condition.foliage_density >= 0.95
+        cam = tgt.info
+        T_wc = T_wb @ np.asarray(cam.T_body_camera, float)
+        view = np.linalg.inv(T_wc)
+        vp = tgt.proj @ view
+        eye = T_wc[:3, 3]
+        W, H = cam.width, cam.height
+        fbo = self._mask_target(tgt) if mask else tgt.fbo
+        fbo.use()
+        ctx.viewport = (0, 0, W, H)
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.depth_func = "<"
+        ctx.front_face = "cw"  # image rows run down the framebuffer, which mirrors winding
+        self.tex.use(0)
+        self.shadow_tex.use(1)
+        tiles = self._visible_tiles(vp, eye, self.cfg.cull_radius_m)
+        d_tile = np.linalg.norm(self.tile_centre[tiles, :2] - eye[:2], axis=1) - \
+            self.tile_radius[tiles]
+        stats["tiles"] += len(tiles)
+        passes = [(GROUP_MAIN, tiles, flags, True),
+                  (GROUP_DETAIL, tiles[d_tile < self.cfg.detail_radius_m], flags, True)]
+        if condition.foliage_density < 0.9:
+            passes.append((GROUP_BRANCH, tiles[d_tile < self.cfg.branch_radius_m], flags, True))
+        if condition.foliage_density > 0.0:
+            # Full crowns are drawn opaque and back-face culled (cheap, early depth test);
+            # sparse crowns are alpha-cut and two-sided. Far tiles use low-polygon crowns.
+            ff = flags if dense else flags + (("FOLIAGE", "1"),)
+            near = d_tile < self.cfg.foliage_lod_m
+            passes.append((GROUP_FOLIAGE, tiles[near], ff, dense))
+            passes.append((GROUP_FOLIAGE_FAR, tiles[~near], ff, dense))
+        uni = self._scene_uniforms(condition, eye, T_wb)
+        uni["u_vp"] = vp.T.astype(np.float32).tobytes()
+        uni["u_view_z"] = view[2].astype(np.float32).tobytes()
+
+        def main_program(pass_flags: tuple) -> tuple:
+            key = ("main", pass_flags)
+            self._apply_uniforms(self._program(*key), uni)
+            return key
+
+        # Dynamic objects first: they are near and occlude (early depth rejection), then
+        # per group buildings, other objects, and the ground last (mostly hidden).
+        ctx.enable(moderngl.CULL_FACE)
+        for bits, grp in groups:
+            key = main_program(flags + (("INSTANCED", "1"), ("CLASS", str(CLASS_OBJECT))))
+            if mask:
+                _uniform(self._program(*key), "u_flag").value = float(bits)
+            stats["triangles"] += self._draw_instances(key, grp, vp)
+        for group, tl, pass_flags, cull in passes:
+            (ctx.enable if cull else ctx.disable)(moderngl.CULL_FACE)
+            for cls in (CLASS_BUILDING, CLASS_OTHER, CLASS_GROUND):
+                if self.mesh.ranges[tl, group, cls, 1].any():
+                    key = main_program(pass_flags + (("CLASS", str(cls)),))
+                    stats["triangles"] += self._draw_static(key, tl, group, cls, source)
+        if mask:  # no sky: its pixels keep the cleared 0
+            ctx.disable(moderngl.CULL_FACE)
+            assert tgt.flag is not None
+            flag = np.frombuffer(tgt.flag.read(), np.float32).reshape(H, W)
+            return np.rint(flag).astype(np.uint8)
+        # Sky behind everything (depth test at the far plane).
+        ctx.disable(moderngl.CULL_FACE)
+        ctx.depth_func = "<="
+        sp = self.sky_prog
+        inv_p = np.linalg.inv(tgt.proj)
+        # World ray direction for NDC (x, y) on the far plane, as a 3x3 on (x, y, 1).
+        M = inv_p[:3, [0, 1, 3]] + inv_p[:3, [2]] * np.array([[0, 0, 1]])
+        _uniform(sp, "u_ray").write((T_wc[:3, :3] @ M).T.astype(np.float32).tobytes())
+        self._apply_uniforms(sp, uni)
+        self.sky_vao.render(moderngl.TRIANGLES)
+        ctx.depth_func = "<"
+        return np.zeros((0, 0), np.uint8)
 
     # -- post-processing ----------------------------------------------------------------------
     def exposure_gain(self, cond: Condition, hdr: np.ndarray) -> float:

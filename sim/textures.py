@@ -169,29 +169,30 @@ def _rect(img: np.ndarray, x0: float, y0: float, x1: float, y1: float, value) ->
 # Ground.
 
 
-def asphalt(rng: np.random.Generator, s: int) -> np.ndarray:
+def asphalt(rng: np.random.Generator, s: int, cracks: int = 5, patches: int = 1) -> np.ndarray:
+    """Asphalt: grain, aggregate stones, ``cracks`` random-walk cracks, ``patches`` repaired
+    rectangles with sealed seams, stains."""
     base = 0.34 + 0.05 * (fbm(rng, s, 4, 4) - 0.5)
     fine = 0.045 * grain(rng, s, 0.6) + 0.02 * grain(rng, s, 1.6)
     # Aggregate: sparse light and dark stones a few texels across.
     stones = rng.random((s, s)) < 0.012
     stone_val = np.where(rng.random((s, s)) < 0.5, 0.16, -0.12).astype(np.float32)
     agg = periodic_blur(np.where(stones, stone_val, 0.0).astype(np.float32), 0.7) * 2.5
-    cracks = _crack(rng, s, 5, s * 0.5, 0.35)
+    crack_map = _crack(rng, s, cracks, s * 0.5, 0.35)
     patch = np.zeros((s, s), np.float32)
-    for _ in range(1):  # a repaired rectangle, darker with a sealed seam
+    for _ in range(patches):  # repaired rectangles, darker with a sealed seam
         x0, y0 = rng.uniform(0, 0.7, 2)
         w, h = rng.uniform(0.12, 0.3, 2)
         _rect(patch, x0, y0, x0 + w, y0 + h, 1.0)
     seam = cv2.morphologyEx(patch, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8))
     stain = np.clip(fbm(rng, s, 8, 3) - 0.8, 0, 1) * 0.35
-    v = base + fine + agg - 0.04 * patch - 0.16 * cracks - 0.10 * seam - stain
+    v = base + fine + agg - 0.04 * patch - 0.16 * crack_map - 0.10 * seam - stain
     rgb = np.stack([v, v * 1.0, v * 1.03], -1)
-    return _to_u8(rgb, 1.0 - np.clip(cracks + seam, 0, 1))
+    return _to_u8(rgb, 1.0 - np.clip(crack_map + seam, 0, 1))
 
 
-def paving(rng: np.random.Generator, s: int) -> np.ndarray:
-    """Sidewalk: 0.5 m square slabs (8 per 4 m tile) with joints, per-slab shade, wear, cracks."""
-    n = 8
+def paving(rng: np.random.Generator, s: int, n: int = 8) -> np.ndarray:
+    """Sidewalk: square slabs (``n`` per 4 m tile edge) with joints, per-slab shade, wear, cracks."""
     cell = s // n
     shade = rng.normal(0.0, 0.035, (n, n)).astype(np.float32)
     idx = np.arange(s) // cell
@@ -301,8 +302,12 @@ def _window(rng: np.random.Generator, rgb: np.ndarray, alpha: np.ndarray, x0: fl
         rgb[sy + fw * 2:sy + fw * 3, X0 - fw:X1 + fw] *= 0.6
 
 
-def brick_windows(rng: np.random.Generator, s: int, variant: int) -> np.ndarray:
-    base = np.array([[0.55, 0.24, 0.16], [0.72, 0.6, 0.42]][variant], np.float32)
+BRICK_COLORS = ((0.55, 0.24, 0.16), (0.72, 0.6, 0.42))  # sRGB-ish base of the two brick facades
+
+
+def brick_windows(rng: np.random.Generator, s: int, variant: int,
+                  colors: tuple[tuple[float, float, float], ...] = BRICK_COLORS) -> np.ndarray:
+    base = np.array(colors[variant], np.float32)
     rgb = _brick_field(rng, s, rows=42, cols=14, base=base, var=0.04)
     alpha = np.ones((s, s), np.float32)
     grime = fbm(rng, s, 4, 3)[..., None]
@@ -731,14 +736,18 @@ def awning(rng: np.random.Generator, s: int) -> np.ndarray:
     return _to_u8(rgb, alpha)
 
 
-def build_textures(seed: int, size: int = 512) -> TextureSet:
-    """All layers, deterministic in ``seed``; ``size`` a power of two >= 64."""
+def build_textures(seed: int, size: int = 512, asphalt_cracks: int = 5, asphalt_patches: int = 1,
+                   paving_slabs: int = 8,
+                   brick_colors: tuple[tuple[float, float, float], ...] = BRICK_COLORS) -> TextureSet:
+    """All layers, deterministic in ``seed``; ``size`` a power of two >= 64. The other arguments
+    are the town style's texture families (TownConfig keys of the same names)."""
     if size < 64 or size & (size - 1):
         raise ValueError(f"texture size must be a power of two >= 64, got {size}")
     makers = {
-        "asphalt": asphalt, "paving": paving, "concrete": concrete, "grass": grass, "soil": soil,
-        "brick_windows_a": lambda r, s: brick_windows(r, s, 0),
-        "brick_windows_b": lambda r, s: brick_windows(r, s, 1),
+        "asphalt": lambda r, s: asphalt(r, s, asphalt_cracks, asphalt_patches),
+        "paving": lambda r, s: paving(r, s, paving_slabs), "concrete": concrete, "grass": grass, "soil": soil,
+        "brick_windows_a": lambda r, s: brick_windows(r, s, 0, brick_colors),
+        "brick_windows_b": lambda r, s: brick_windows(r, s, 1, brick_colors),
         "plaster_windows_a": lambda r, s: plaster_windows(r, s, 0),
         "plaster_windows_b": lambda r, s: plaster_windows(r, s, 1),
         "office_windows": office_windows,

@@ -72,6 +72,9 @@ def loader(rel: str) -> Callable[[Path], Any]:
         return _fault_levels(CONFIGS / rel)
     if rel.startswith("sim/cameras/"):
         return _camera_preset
+    if rel.startswith("sim/towns/"):
+        from da4ad.sim.town.config import styled_town
+        return lambda p: styled_town(str(p), 0)
     if folder == "profiles":
         from da4ad.io.profile import load_profile
         return load_profile
@@ -96,7 +99,7 @@ PINNED: dict[str, list[str]] = {
 }
 # folders of presets that are nothing but their deviations (a condition, a fault class, a lens):
 # every key of each must be one, what they are is not pinned here
-RULE_ONLY = ("sim/conditions/", "sim/faults/", "sim/cameras/")
+RULE_ONLY = ("sim/conditions/", "sim/faults/", "sim/cameras/", "sim/towns/")
 
 
 def _leaves(data: Any, prefix: str = "") -> Iterator[str]:

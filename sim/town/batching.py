@@ -25,13 +25,22 @@ class Collector:
         self.tint: list[np.ndarray] = []
         self.aux: list[np.ndarray] = []
         self.detail: list[np.ndarray] = []
+        self.obj: list[np.ndarray] = []
         self.raw: list[tuple[np.ndarray, bool]] = []
         self.placed: dict[str, list[tuple[np.ndarray, np.ndarray, float]]] = {}
+        self.placed_obj: dict[str, list[int]] = {}
+        self.objects: list[str] = []  # kind of each object id (index)
+
+    def new_object(self, kind: str) -> int:
+        """A new object id (buildings, sign posts: what a map change may alter)."""
+        self.objects.append(kind)
+        return len(self.objects) - 1
 
     def quad(self, corners: ArrayLike, uv: ArrayLike, layer: int, mat: Material,
              tint: tuple | np.ndarray = (1.0, 1.0, 1.0), aux: float | np.ndarray = 0.0,
-             T: np.ndarray | None = None, detail: bool = False) -> None:
-        """Quads ``corners`` (..., 4, 3) with texture coordinates ``uv`` (..., 4, 2), moved by T."""
+             T: np.ndarray | None = None, detail: bool = False, obj: int = -1) -> None:
+        """Quads ``corners`` (..., 4, 3) with texture coordinates ``uv`` (..., 4, 2), moved by T;
+        ``obj``: the object id they belong to (-1: none)."""
         P = np.asarray(corners, np.float64).reshape(-1, 4, 3)
         if T is not None:
             P = P @ T[:3, :3].T + T[:3, 3]
@@ -44,6 +53,7 @@ class Collector:
         self.tint.append(np.broadcast_to(t, (m, 3)) if t.ndim == 1 else t)
         self.aux.append(np.broadcast_to(np.asarray(aux, np.float64), (m,)))
         self.detail.append(np.full(m, detail))
+        self.obj.append(np.full(m, obj, np.int32))
 
     def box(self, lo: tuple, hi: tuple, layer: int, mat: Material, tint: tuple = (1.0, 1.0, 1.0),
             T: np.ndarray | None = None, faces: str = "xXyYzZ",
@@ -53,9 +63,10 @@ class Collector:
         self.quad(P, UV, layer, mat, tint, aux, T, detail)
 
     def place(self, key: str, T: np.ndarray, tint: tuple | np.ndarray = (1.0, 1.0, 1.0),
-              aux: float = float("nan")) -> None:
-        """A copy of template ``key``; aux nan keeps the template's aux."""
+              aux: float = float("nan"), obj: int = -1) -> None:
+        """A copy of template ``key``; aux nan keeps the template's aux; ``obj`` as for quad."""
         self.placed.setdefault(key, []).append((T, np.asarray(tint, np.float64), aux))
+        self.placed_obj.setdefault(key, []).append(obj)
 
     def add(self, chunk: np.ndarray, detail: bool = False) -> None:
         self.raw.append((chunk, detail))
@@ -84,6 +95,20 @@ class Collector:
                 a[:] = np.where(keep[:, None], a, aux[:, None])
                 ch[:, 13] = a.ravel()
             out.append((ch, key.startswith(DETAIL_TEMPLATES)))
+        return out
+
+    def chunk_objects(self, templates: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """Per chunk of :meth:`chunks` (same order), the object id of each triangle."""
+        out = [np.full(len(c) // 3, -1, np.int32) for c, _ in self.raw]
+        if self.P:
+            det = np.concatenate(self.detail)
+            obj = np.repeat(np.concatenate(self.obj), 2)  # two triangles per quad
+            for flag in (False, True):
+                m = det == flag
+                if m.any():
+                    out.append(obj[np.repeat(m, 2)])
+        for key in sorted(self.placed):
+            out.append(np.repeat(np.array(self.placed_obj[key], np.int32), len(templates[key]) // 3))
         return out
 
 

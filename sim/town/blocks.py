@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 from ..route import Route
 from ..textures import LAYER, TILE_M
 from .batching import Collector, N_BUSH_VARIANTS, N_TREE_VARIANTS
-from .config import TownConfig
+from .config import FACADES, TownConfig
 from .mesh import Material, tri_chunk, yaw_pose
 from .records import ParkingSpot
 from .streets import obb_overlap, offset_closed, points_in_polygon, subdivide_closed
@@ -75,7 +75,7 @@ class Block:
                           np.c_[rb[k1], zb[k1] + ch], np.c_[rb, zb + ch]], 1)
             tu, tv = TILE_M[layer]
             self.c.quad(P, np.stack([P[..., 0] / tu, -P[..., 1] / tv], -1), LAYER[layer], mat,
-                        detail=det)
+                        self.cfg.sidewalk_tint if mat == Material.SIDEWALK else (1.0, 1.0, 1.0), detail=det)
         # Courtyard: a fan from the centre (grass), 2 cm below the sidewalk level.
         c = self.centre
         zc = float(self.route.ground_height(c[0], c[1]))
@@ -286,15 +286,8 @@ class Block:
         n_up = int(rng.integers(cfg.storeys[0], cfg.storeys[1] + 1))
         g_h = cfg.ground_floor_m + 0.25
         top = zb + g_h + n_up * cfg.storey_m
-        style = str(rng.choice(["brick_windows_a", "brick_windows_b", "plaster_windows_a",
-                                "plaster_windows_b", "office_windows"],
-                               p=[0.22, 0.18, 0.25, 0.2, 0.15]))
-        if style.startswith("plaster"):
-            tint = np.clip(rng.uniform(0.6, 1.05, 3) * np.array([1.0, 0.95, 0.85]), 0, 1)
-        elif style == "office_windows":
-            tint = rng.uniform(0.8, 1.0, 3)
-        else:
-            tint = rng.uniform(0.85, 1.05, 3)
+        style = str(rng.choice(list(FACADES), p=cfg.facade_p))
+        tint = facade_tint(rng, style) * np.asarray(cfg.facade_tint)
         shop = rng.random() < (cfg.shop_probability if on_route else cfg.shop_probability * 0.6)
         if shop:
             ground = "shopfront_a" if rng.random() < 0.5 else "shopfront_b"
@@ -305,12 +298,13 @@ class Block:
         nb = max(1, int(round(w / TILE_M[style][0])))
         ng = max(1, int(round(w / TILE_M[ground][0])))
         zg = zb + g_h
+        obj = col.new_object("building")  # its facades: what a repaint changes
         # Street facade: ground floor and upper storeys (v = 0 at the top of each band).
         col.quad([[*A, zb], [*B, zb], [*B, zg], [*A, zg]],
                  [[0, g_h / cfg.ground_floor_m], [ng, g_h / cfg.ground_floor_m], [ng, 0.0], [0.0, 0.0]],
-                 LAYER[ground], Material.FACADE, tint, bhash)
+                 LAYER[ground], Material.FACADE, tint, bhash, obj=obj)
         col.quad([[*A, zg], [*B, zg], [*B, top], [*A, top]], [[0, n_up], [nb, n_up], [nb, 0], [0, 0]],
-                 LAYER[style], Material.FACADE, tint, bhash + 1.0)
+                 LAYER[style], Material.FACADE, tint, bhash + 1.0, obj=obj)
         # Side and back walls: windows on some, plain walls otherwise.
         windows_on_sides = rng.random() < 0.4
         for p0, p1 in ((B, C), (C, D), (D, A)):
@@ -320,7 +314,7 @@ class Block:
                 nbs = max(1, int(round(ww / 3.0)))
                 v_b = n_up + g_h / cfg.storey_m
                 col.quad(P, [[0, v_b], [nbs, v_b], [nbs, 0.0], [0.0, 0.0]], LAYER[style],
-                         Material.FACADE, tint, bhash + 2.0)
+                         Material.FACADE, tint, bhash + 2.0, obj=obj)
             else:
                 layer = "brick_plain" if style.startswith("brick") else "side_wall"
                 tu, tv = TILE_M[layer]
@@ -377,7 +371,7 @@ class Block:
             col.quad([[x0, -dep, zc - 0.3], [x0 + sw, -dep, zc - 0.3], [x0 + sw, -dep, zc],
                       [x0, -dep, zc]], [[0.0, 1.0], [sw, 1.0], [sw, 0.88], [0.0, 0.88]], LAYER["awning"],
                      Material.AWNING, tint, T=T0, detail=True)
-        if rng.random() < 0.3:  # a projecting blade sign, two-sided
+        if rng.random() < self.cfg.blade_sign_probability:  # a projecting blade sign, two-sided
             cell = int(rng.integers(16))
             cu, cv = (cell % 4) / 4, (cell // 4) / 4
             bx = float(rng.uniform(0.5, w - 0.5))
@@ -393,7 +387,8 @@ class Block:
         rng = self.rng
         lo, hi = self.inner.min(0), self.inner.max(0)
         deep = offset_closed(self.inner, 3.0)
-        for _ in range(int(rng.integers(2, 7))):
+        lo_n, hi_n = self.cfg.courtyard_plants
+        for _ in range(int(rng.integers(lo_n, hi_n + 1))):
             p = rng.uniform(lo, hi)
             if not points_in_polygon(p[None], deep)[0]:
                 continue
@@ -405,3 +400,12 @@ class Block:
                 z0 = float(self.z(p)) + self.curb_h
                 T = yaw_pose(p[0], p[1], z0 + 0.4, float(rng.uniform(0, 6.3)), rng.uniform(0.7, 1.3))
                 self.c.place(f"bush_{int(rng.integers(N_BUSH_VARIANTS))}", T, (0.25, 0.38, 0.15))
+
+
+def facade_tint(rng: np.random.Generator, style: str) -> np.ndarray:
+    """(3,) wall colour multiplier of a facade of family ``style`` (one of FACADES)."""
+    if style.startswith("plaster"):
+        return np.clip(rng.uniform(0.6, 1.05, 3) * np.array([1.0, 0.95, 0.85]), 0, 1)
+    if style == "office_windows":
+        return rng.uniform(0.8, 1.0, 3)
+    return rng.uniform(0.85, 1.05, 3)

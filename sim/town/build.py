@@ -4,7 +4,8 @@ markings and intersection furniture, the ground skirt, sorted into tiles) and
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -12,7 +13,7 @@ from scipy.spatial import cKDTree
 from da4ad.io.errors import InputError
 
 from ..conditions import Condition
-from ..route import Route
+from ..route import Route, RouteConfig
 from ..textures import LAYER, TILE_M, TextureSet, build_textures
 from ..trajectory import Trajectory
 from .batching import Collector, static_templates
@@ -23,7 +24,10 @@ from .mesh import (AUX_INTERSECTION, GROUP_BRANCH, GROUP_DETAIL, GROUP_FOLIAGE, 
                    Material, material_class, N_CLASSES, N_GROUPS, quad_chunk, tri_chunk, VERTEX_FLOATS)
 from .objects import object_templates
 from .records import ParkingSpot, StaticMesh
-from .scene import Scene
+from .scene import MapTrial, Scene
+
+if TYPE_CHECKING:
+    from .changes import ChangeSet, MapChanges
 from .streets import block_outline, polygon_area, simplify_polygon, Street
 
 
@@ -33,7 +37,10 @@ class Town:
 
     mesh: static triangles; textures: the texture array; street_lights: (L, 3) lamp positions
     (m, world ENU, just below the lamp head); parking: kerbside spots; sidewalk paths for
-    pedestrians are along the route at ``sidewalk_offsets``.
+    pedestrians are along the route at ``sidewalk_offsets``. route: the route the town was built
+    around, with the street widths of the town's style (drive on this one). objects: the kind of
+    each object id of ``mesh.objects`` ("building", "sign"). change: for a town of a later trial
+    (:meth:`changed`), what differs from the mapped town.
     """
 
     route: Route
@@ -46,6 +53,14 @@ class Town:
     streets: list[Street]
     templates: dict[str, np.ndarray] = field(default_factory=object_templates)
     stats: dict[str, float] = field(default_factory=dict)
+    objects: list[str] = field(default_factory=list)
+    change: "ChangeSet | None" = None
+
+    def changed(self, changes: "MapChanges", seed: int) -> "Town":
+        """This town as a later trial sees it: ``changes`` applied (deterministic in ``seed``); the
+        static mesh keeps its layout (same triangles, order and tiles), see sim/town/changes.py."""
+        from .changes import apply_changes
+        return apply_changes(self, changes, seed)
 
     def ground_height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Terrain (road surface) height z (m) at world (x, y)."""
@@ -56,20 +71,46 @@ class Town:
         return self.route.road_half_width_m
 
     def trial_scene(self, trial_seed: int, condition: Condition,
-                    ego: Trajectory | None = None) -> "Scene":
+                    ego: Trajectory | None = None, map_trial: "MapTrial | None" = None) -> "Scene":
         """Parked cars, moving cars and pedestrians of one trial (deterministic in the seed).
 
         With ``ego`` (the trial's trajectory), parked cars also use the route's right-hand
         kerb where the ego's lane leaves room, and traffic includes cars leading the ego in its
         lane and cross traffic at straight-through intersections timed not to meet the ego.
         Without it, nothing is placed where the ego may drive (the route's right half).
+        A town of a later trial (:meth:`changed`) takes ``map_trial`` (the mapping trial's seed,
+        condition and ego): its parked cars are the map's but for the share its changes re-draw,
+        and it places the changes' fences and new signs.
         """
-        return Scene(self, int(trial_seed), condition, ego)
+        return Scene(self, int(trial_seed), condition, ego, map_trial)
+
+
+def styled_route(route: Route, cfg: TownConfig, seed: int) -> Route:
+    """``route`` with the street widths of the town's style (lane width and sidewalk width drawn
+    from their ranges, deterministic in ``seed``); the route itself when the style sets none."""
+    if cfg.lane_width_m is None and cfg.lanes_per_direction is None and cfg.sidewalk_width_m is None:
+        return route
+    rng = np.random.default_rng([seed, 41])
+    keys: dict[str, float | int] = {}
+    if cfg.lane_width_m is not None:
+        keys["lane_width_m"] = float(rng.uniform(*cfg.lane_width_m))
+    if cfg.lanes_per_direction is not None:
+        keys["lanes_per_direction"] = cfg.lanes_per_direction
+    if cfg.sidewalk_width_m is not None:
+        keys["sidewalk_width_m"] = float(rng.uniform(*cfg.sidewalk_width_m))
+    rc = RouteConfig.model_validate({**route.config.model_dump(), **keys})
+    if rc.lanes_per_direction * rc.lane_width_m + rc.sidewalk_width_m + 8.0 > route.config.block_min_m / 2:
+        raise InputError(f"town style: streets {2 * rc.lanes_per_direction * rc.lane_width_m:.1f} m wide with "
+                         f"{rc.sidewalk_width_m:.1f} m sidewalks leave no room in {route.config.block_min_m:.0f} m "
+                         f"blocks (route.block_min_m)")
+    return replace(route, config=rc)
 
 
 def build_town(route: Route, config: TownConfig | None = None, seed: int = 0) -> Town:
-    """Build the static town around ``route`` (deterministic in ``seed``)."""
+    """Build the static town around ``route`` (deterministic in ``seed``); the town's
+    ``route`` carries the street widths of its style (:func:`styled_route`)."""
     cfg = config or TownConfig()
+    route = styled_route(route, cfg, seed)
     rng = np.random.default_rng([seed, 17])
     h = route.road_half_width_m
     rc = route.config
@@ -98,11 +139,15 @@ def build_town(route: Route, config: TownConfig | None = None, seed: int = 0) ->
     col.add(_ground_skirt(route, cfg, cells))
     lane_markings(route, col, streets, node_kind, h, rng)
     intersection_furniture(route, cfg, col, streets, nodes_xy, h, rng, templates)
-    parts = [(c, d) for c, d in col.chunks(templates) if len(c)]
-    verts = np.concatenate([c for c, _ in parts])
-    detail = np.concatenate([np.full(len(c) // 3, d) for c, d in parts])
-    mesh = _tile_sort(verts, detail, cfg.tile_m)
-    tex = build_textures(seed, cfg.texture_size)
+    chunks = col.chunks(templates)
+    objs = col.chunk_objects(templates)
+    parts = [(c, d, o) for (c, d), o in zip(chunks, objs) if len(c)]
+    verts = np.concatenate([c for c, _, _ in parts])
+    detail = np.concatenate([np.full(len(c) // 3, d) for c, d, _ in parts])
+    mesh = _tile_sort(verts, detail, cfg.tile_m, np.concatenate([o for _, _, o in parts]))
+    tex = build_textures(seed, cfg.texture_size, asphalt_cracks=cfg.asphalt_cracks,
+                         asphalt_patches=cfg.asphalt_patches, paving_slabs=cfg.paving_slabs,
+                         brick_colors=cfg.brick_colors)
     street_lights = np.array(lights) if lights else np.zeros((0, 3))
     mats = verts[::3, 9].astype(int)
     stats: dict[str, float] = {"triangles": mesh.triangles, "blocks": len(cells),
@@ -110,7 +155,10 @@ def build_town(route: Route, config: TownConfig | None = None, seed: int = 0) ->
                                "tiles": len(mesh.tiles)}
     for m in Material:
         stats[f"triangles_{m.name.lower()}"] = int((mats == m).sum())
-    return Town(route, cfg, seed, mesh, tex, street_lights, parking, streets, stats=stats)
+    for kind in sorted(set(col.objects)):
+        stats[f"{kind}s"] = col.objects.count(kind)
+    return Town(route, cfg, seed, mesh, tex, street_lights, parking, streets, stats=stats,
+                objects=list(col.objects))
 
 
 def town_from_mesh(route: Route, vertices: np.ndarray, seed: int = 0,
@@ -255,7 +303,7 @@ def _road_surface(route: Route, cfg: TownConfig, seg_a: np.ndarray, seg_b: np.nd
     gxv, gyv = route.ground_gradient(pos[..., 0], pos[..., 1])
     nrm = np.stack([-gxv, -gyv, np.ones_like(gxv)], -1)
     nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
-    return tri_chunk(pos, uv, LAYER["asphalt"], Material.ROAD, (1, 1, 1),
+    return tri_chunk(pos, uv, LAYER["asphalt"], Material.ROAD, cfg.road_tint,
                      aux[:, idx].reshape(-1, 3), nrm)
 
 
@@ -317,9 +365,10 @@ def _ground_skirt(route: Route, cfg: TownConfig, cells: list) -> np.ndarray:
     return quad_chunk(P, UV, LAYER["grass"], Material.GRASS, (0.95, 1.0, 0.9))
 
 
-def _tile_sort(verts: np.ndarray, detail: np.ndarray, tile_m: float) -> StaticMesh:
+def _tile_sort(verts: np.ndarray, detail: np.ndarray, tile_m: float,
+               objects: np.ndarray | None = None) -> StaticMesh:
     """Sort triangles by (tile, group, class) and record per-tile ranges and bounds.
-    detail: (V/3,) bool per triangle."""
+    detail: (V/3,) bool per triangle; objects: (V/3,) int object ids (None: all -1)."""
     tris = verts.reshape(-1, 3, VERTEX_FLOATS)
     mat = tris[:, 0, 9].astype(np.int64)
     # Trunks are thin: near-field detail like poles.
@@ -344,8 +393,9 @@ def _tile_sort(verts: np.ndarray, detail: np.ndarray, tile_m: float) -> StaticMe
     pts = tris[:, :, 0:3]
     bounds = np.stack([np.minimum.reduceat(pts.min(1), starts, axis=0),
                        np.maximum.reduceat(pts.max(1), starts, axis=0)], 1)
+    obj = np.full(len(tris), -1, np.int32) if objects is None else np.asarray(objects, np.int32)[order]
     return StaticMesh(np.ascontiguousarray(tris.reshape(-1, VERTEX_FLOATS)), keys, bounds,
-                      ranges.astype(np.int64))
+                      ranges.astype(np.int64), obj)
 
 
 def _lookup_rows(keys: np.ndarray, rows: np.ndarray) -> np.ndarray:

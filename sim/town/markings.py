@@ -163,6 +163,9 @@ def lane_markings(route: Route, col: Collector, streets: list[Street], node_kind
                     _local_poly(route, col, c2, fwd, _fix_winding(shape), white, lat)
 
 
+ROADSIDE_SIGNS = (2, 3, 4, 5, 6, 7, 8)  # atlas cells of speed limit, warning and parking signs
+
+
 def intersection_furniture(route: Route, cfg: TownConfig, col: Collector,
                            streets: list[Street], nodes_xy: dict, h: float,
                            rng: np.random.Generator, templates: dict[str, np.ndarray]) -> None:
@@ -191,15 +194,18 @@ def intersection_furniture(route: Route, cfg: TownConfig, col: Collector,
             yaw = float(np.arctan2(fwd[1], fwd[0]))  # local +x = fwd: plates face the traffic
             p = xy + v * (h + 3.5) + right * (h + 0.5)
             T = yaw_pose(p[0], p[1], float(route.ground_height(p[0], p[1])) + ch, yaw)
-            col.place("traffic_light" if signal else f"sign_{0 if rng.random() < 0.6 else 1}", T)
+            if signal:
+                col.place("traffic_light", T)
+            else:
+                col.place(f"sign_{0 if rng.random() < 0.6 else 1}", T, obj=col.new_object("sign"))
             if rng.random() < 0.5:  # street-name plate on the corner, facing across the arm
                 q = xy + v * (h + 1.0) - right * (h + sw * 0.5)
                 T = yaw_pose(q[0], q[1], float(route.ground_height(q[0], q[1])) + ch, yaw + np.pi / 2)
-                col.place(f"sign_{10 + int(rng.integers(6))}", T)
-            if rng.random() < 0.25:  # a speed limit / warning / parking sign further along
+                col.place(f"sign_{10 + int(rng.integers(6))}", T, obj=col.new_object("sign"))
+            if rng.random() < cfg.sign_probability:  # a speed limit / warning / parking sign further along
                 q = xy + v * (h + rng.uniform(20, 35)) + right * (h + 0.5)
                 T = yaw_pose(q[0], q[1], float(route.ground_height(q[0], q[1])) + ch, yaw)
-                col.place(f"sign_{int(rng.choice([2, 3, 4, 5, 6, 7, 8]))}", T)
+                col.place(f"sign_{int(rng.choice(list(ROADSIDE_SIGNS)))}", T, obj=col.new_object("sign"))
 
 
 def _traffic_light(h: float) -> np.ndarray:

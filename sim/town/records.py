@@ -6,6 +6,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# Change-mask bits (sim/town/changes.py): a surface the map did not see; a surface the map saw that
+# has changed or gone since.
+CHANGED_NOW = 1
+CHANGED_MAP = 2
+
 
 @dataclass(frozen=True)
 class ParkingSpot:
@@ -26,13 +31,16 @@ class StaticMesh:
     (V, 14) float32 (VERTEX_FORMAT). tiles: (T, 2) int tile coordinates; bounds: (T, 2, 3)
     AABB min/max (m); ranges: (T, N_GROUPS, N_CLASSES, 2) int (first vertex, vertex count)
     per tile, group (GROUP_*) and class (CLASS_*); a tile's classes are contiguous within a
-    group, so (ranges[t, g, 0, 0], ranges[t, g, :, 1].sum()) is the whole group.
+    group, so (ranges[t, g, 0, 0], ranges[t, g, :, 1].sum()) is the whole group. objects:
+    (V/3,) int32 per triangle, the id of the object it belongs to (buildings' facades and sign
+    posts, see :attr:`Town.objects <da4ad.sim.town.build.Town.objects>`), -1 for the rest.
     """
 
     vertices: np.ndarray
     tiles: np.ndarray
     bounds: np.ndarray
     ranges: np.ndarray
+    objects: np.ndarray | None = None
 
     def group_ranges(self, tiles: np.ndarray, group: int) -> np.ndarray:
         """(len(tiles), 2) (first vertex, count) of whole groups of the given tiles."""
@@ -51,7 +59,8 @@ class Instance:
     kind: template name (see :func:`~da4ad.sim.town.objects.object_templates`); T_world_object:
     (4,4) object frame (x forward, y left, z up, origin on the ground) to world; color / color2:
     linear RGB (car paint; shirt and trousers); phase: walk cycle (rad); lights: lamps lit; uid:
-    stable id.
+    stable id; changed: change-mask bits of the object (CHANGED_NOW: not in the map, CHANGED_MAP: in the map,
+    gone since; 0 otherwise).
     """
 
     kind: str
@@ -61,3 +70,4 @@ class Instance:
     phase: float = 0.0
     lights: bool = False
     uid: int = 0
+    changed: int = 0

@@ -4,16 +4,18 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from da4ad.io.errors import InputError
 
 from ..conditions import Condition
 from ..route import Route
 from ..trajectory import Trajectory
 from .objects import CAR_KINDS, PERSON_KIND
-from .records import Instance
+from .records import CHANGED_MAP, CHANGED_NOW, Instance, ParkingSpot
 
 if TYPE_CHECKING:
     from .build import Town
@@ -38,11 +40,24 @@ class _Mover:
     z_offset: float = 0.0  # m above the terrain (pedestrians walk on the raised sidewalk)
 
 
+@dataclass(frozen=True)
+class MapTrial:
+    """The mapping trial, as a later trial with map changes needs it: its seed, condition and ego."""
+
+    seed: int
+    condition: Condition
+    ego: Trajectory | None = None
+
+
 class Scene:
-    """The objects of one trial. Build with :meth:`Town.trial_scene`."""
+    """The objects of one trial. Build with :meth:`Town.trial_scene`.
+
+    In a changed town (``town.change``), ``parked`` holds this trial's parked cars (the map's where
+    kept, its own draw where re-drawn, flagged CHANGED_NOW) and the changes' fences and new signs;
+    ``map_parked`` the mapping trial's parked cars, flagged CHANGED_MAP where they are gone."""
 
     def __init__(self, town: Town, trial_seed: int, condition: Condition,
-                 ego: Trajectory | None) -> None:
+                 ego: Trajectory | None, map_trial: MapTrial | None = None) -> None:
         self.town = town
         self.condition = condition
         self.ego = ego
@@ -54,6 +69,13 @@ class Scene:
         self.horizon_s = ego.duration_s if ego is not None else route.length_m / 4.0
         self.lights_on = condition.night
         self.parked = self._parked(rng, condition, ego)
+        self.map_parked: list[Instance] | None = None
+        if town.change is not None:
+            if map_trial is None:
+                raise InputError("trial scene: a changed town needs the mapping trial (map_trial)")
+            map_cars = self._parked(np.random.default_rng([town.seed, map_trial.seed, 23]), map_trial.condition,
+                                    map_trial.ego)
+            self.parked, self.map_parked = self._changed_parked(trial_seed, map_cars, ego)
         n_km = route.length_m / 1000.0
         # Oncoming traffic in the inner left lane (the outer left lane holds parked cars).
         n_on = rng.poisson(condition.traffic_density_per_km * (n_km + self.horizon_s * 10 / 1000))
@@ -83,31 +105,66 @@ class Scene:
         self.leaders = self._leaders(rng, condition, ego)
         self.cross = self._cross_traffic(rng, condition, ego)
         self._parked_xy = np.array([p.T_world_object[:2, 3] for p in self.parked]).reshape(-1, 2)
+        self._map_xy = np.array([p.T_world_object[:2, 3] for p in self.map_parked or []]).reshape(-1, 2)
 
     # -- parked cars -------------------------------------------------------------------------
     def _parked(self, rng: np.random.Generator, cond: Condition, ego: Trajectory | None
                 ) -> list[Instance]:
         route = self.town.route
         out = []
+        density = cond.parked_car_density * self.town.config.parked_car_share
         for k, spot in enumerate(self.town.parking):
             r = rng.random()
             kind = CAR_KINDS[int(rng.choice(4, p=[0.4, 0.3, 0.2, 0.1]))]
             color = _car_colors(rng, 1)[0]
             jitter = rng.normal(0, [0.08, 0.05])
-            if r >= cond.parked_car_density:
+            if r >= density:
                 continue
-            if spot.route_side < 0:  # the ego's kerb: only where its lane leaves room
-                if ego is None:
-                    continue
-                m = np.abs(route.s - spot.route_u) < 12.0
-                if not (m.any() and ego.lateral_offset[m].min() > -route.road_half_width_m + 3.3):
-                    continue
+            if not self._spot_free(spot, ego):
+                continue
             yaw = spot.yaw + jitter[1]
             fx, fy = np.cos(spot.yaw), np.sin(spot.yaw)
             x = spot.x + jitter[0] * fx
             y = spot.y + jitter[0] * fy
             out.append(Instance(kind, _ground_pose(route, x, y, yaw), tuple(color), uid=k))
         return out
+
+    def _spot_free(self, spot: ParkingSpot, ego: Trajectory | None) -> bool:
+        """False on the ego's kerb (route_side < 0) where its lane leaves no room (always without an ego)."""
+        if spot.route_side >= 0:
+            return True
+        if ego is None:
+            return False
+        route = self.town.route
+        m = np.abs(route.s - spot.route_u) < 12.0
+        return bool(m.any() and ego.lateral_offset[m].min() > -route.road_half_width_m + 3.3)
+
+    def _changed_parked(self, trial_seed: int, map_cars: list[Instance], ego: Trajectory | None
+                        ) -> tuple[list[Instance], list[Instance]]:
+        """(this trial's parked cars and the changes' fixtures, the map's parked cars with their
+        change bits): per spot the map's car stays unless the spot is re-drawn (this trial's own
+        draw), closed by a fence, or where this ego leaves it no room."""
+        change = self.town.change
+        assert change is not None
+        own = {c.uid: c for c in self.parked}
+        mapped = {c.uid: c for c in map_cars}
+        redraw = np.random.default_rng([self.town.seed, trial_seed, 29]).random(len(self.town.parking)) < \
+            change.changes.moved_parked_cars
+        now: list[Instance] = []
+        was: list[Instance] = []
+        for k, spot in enumerate(self.town.parking):
+            m, o = mapped.get(k), own.get(k)
+            if k in change.closed_spots:
+                cur = None
+            elif redraw[k]:
+                cur = None if o is None else replace(o, changed=CHANGED_NOW)
+            else:
+                cur = m if (m is not None and self._spot_free(spot, ego)) else None
+            if cur is not None:
+                now.append(cur)
+            if m is not None:
+                was.append(m if cur is m else replace(m, changed=CHANGED_MAP))
+        return now + list(change.added), was
 
     # -- cars leading the ego ----------------------------------------------------------------
     def _leaders(self, rng: np.random.Generator, cond: Condition, ego: Trajectory | None
@@ -161,17 +218,21 @@ class Scene:
 
     # -- evaluation --------------------------------------------------------------------------
     def instances_at(self, t_ns: int, near_xy: np.ndarray | None = None,
-                     radius_m: float | None = None) -> list[Instance]:
+                     radius_m: float | None = None, map_world: bool = False) -> list[Instance]:
         """All objects at time t_ns; with near_xy (2,) and radius_m only those within radius_m
-        of near_xy (much faster: pass the camera position and the render radius)."""
+        of near_xy (much faster: pass the camera position and the render radius). ``map_world``
+        (a changed town only): the map's parked cars instead of this trial's and no fixtures of
+        the changes, the same moving objects: what this trial would see had nothing changed."""
         t = (int(t_ns) - self.start_ns) / 1e9
         c = None if near_xy is None or radius_m is None else np.asarray(near_xy, float)[:2]
+        if map_world and self.map_parked is None:
+            raise InputError("trial scene: map_world needs a changed town (Town.changed)")
+        parked, xy = (self.map_parked or [], self._map_xy) if map_world else (self.parked, self._parked_xy)
         if c is None or radius_m is None:  # c is None whenever radius_m is
-            out = list(self.parked)
+            out = list(parked)
         else:
-            d = np.hypot(self._parked_xy[:, 0] - c[0], self._parked_xy[:, 1] - c[1]) \
-                if len(self.parked) else np.zeros(0)
-            out = [self.parked[k] for k in np.flatnonzero(d < radius_m)]
+            d = np.hypot(xy[:, 0] - c[0], xy[:, 1] - c[1]) if len(parked) else np.zeros(0)
+            out = [parked[k] for k in np.flatnonzero(d < radius_m)]
         out += self._movers_at(self.oncoming, t, c, radius_m)
         out += self._movers_at(self.peds, t, c, radius_m)
         out += self._leaders_at(t)
