@@ -1,5 +1,7 @@
 """Shared helpers of the fusion tests: an analytic constant-twist trajectory, simulated drives
-turned into fusion datasets, and a fusion config matched to the simulated IMU."""
+turned into fusion datasets (with DA4AD measurements, or GNSS + IMU with a driver's filled
+drop-outs), a fusion config matched to the simulated IMU, and the horizontal errors and silent
+failures of a run against truth."""
 
 from __future__ import annotations
 
@@ -14,7 +16,9 @@ from da4ad.fusion.dataset import Dataset, Truth
 from da4ad.core.so3 import right_jacobian, skew
 from da4ad.fusion.synthetic import SyntheticVisualOptions, synthetic_visual
 from da4ad.fusion.updaters.height import FunctionHeightMap
-from da4ad.io.records import ImuSample
+from da4ad.io.records import FilterStatus, FusedState, ImuSample
+from da4ad.sim.faults import interpolate_gap
+from da4ad.sim.gnss import GnssConfig, simulate_gnss
 from da4ad.sim.imu import ImuNoise, simulate_imu_arrays
 from da4ad.sim.trajectory import GRAVITY, Trajectory, demo_trajectory
 
@@ -102,6 +106,53 @@ def drive_dataset(duration_s: float, seed: int, noise: ImuNoise | None = None,
                  visual_delay_ns=int(round(delay_s * 1e9)), name=f"drive{seed}")
     ds.outlier_indices = vis.outlier_indices  # type: ignore[attr-defined]
     return ds, traj
+
+
+def gnss_imu_drive(duration_s: float, seed: int, rate_hz: float = 1.0,
+                   interpolated: tuple[tuple[float, float], ...] = (), until_s: float | None = None,
+                   outage: tuple[float, float] | None = None) -> tuple[Dataset, Trajectory, np.ndarray]:
+    """A GNSS + IMU dataset of the simulated drive (no images): IMU at 200 Hz with its noise
+    (seeded), the ``interpolated`` (t0, t1) s stretches replaced by the straight line between the
+    samples around them (gyro and accelerometer, as a driver fills a drop-out); GNSS at
+    ``rate_hz`` (seed + 5) without the fixes of ``outage`` (t0, t1) s; truth at 100 Hz; only the
+    first ``until_s`` seconds when given. Also returns the trajectory and the whole drive's IMU
+    arrays (N, 6: gyro, accelerometer) for further faults."""
+    traj = trajectory(duration_s, seed)
+    t, gyro, accel, _ = simulate_imu_arrays(traj, 200.0, ImuNoise(), seed)
+    x = np.concatenate([gyro, accel], axis=1)
+    for t0, t1 in interpolated:
+        i0, i1 = np.searchsorted(t, traj.start_ns + np.array([int(t0 * 1e9), int(t1 * 1e9)]))
+        x = interpolate_gap(t, x, int(i0), int(i1))
+    end = traj.end_ns if until_s is None else traj.start_ns + int(until_s * 1e9)
+    imu = [ImuSample(int(t[k]), x[k, :3], x[k, 3:]) for k in np.flatnonzero(t <= end)]
+    cut = (0, -1) if outage is None else (traj.start_ns + int(outage[0] * 1e9), traj.start_ns + int(outage[1] * 1e9))
+    fixes = [f for f in simulate_gnss(traj, GnssConfig(enabled=True, rate_hz=rate_hz, outage_rate_per_min=0.0),
+                                      seed + 5)
+             if f.stamp_ns <= end and not cut[0] <= f.stamp_ns < cut[1]]
+    tt = np.arange(traj.start_ns, min(end + int(0.01e9), traj.end_ns), int(0.01e9))  # within the drive
+    s = traj.sample(tt)
+    return Dataset(imu, [], Truth(tt, s.position, s.rotation.as_quat()), gnss=fixes), traj, x
+
+
+def errors(outputs: list[FusedState], truth: Truth) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(stamps ns, horizontal error m, horizontal std m (the worst axis), status) per output."""
+    t = np.array([o.stamp_ns for o in outputs])
+    tp, _ = truth.at(t)
+    err = np.linalg.norm(np.array([o.position[:2] for o in outputs]) - tp[:, :2], axis=1)
+    std = np.sqrt(np.linalg.eigvalsh(np.array([o.covariance[:2, :2] for o in outputs]))[:, -1])
+    return t, err, std, np.array([int(o.status) for o in outputs])
+
+
+def silent(err: np.ndarray, std: np.ndarray, status: np.ndarray) -> float:
+    """Share of the epochs published VALID or OK with a true horizontal error over 3 sigma and
+    over 0.5 m (a silent failure)."""
+    return float(((status >= int(FilterStatus.OK)) & (err > 3 * std) & (err > 0.5)).mean())
+
+
+def silent_share(outputs: list[FusedState], truth: Truth) -> float:
+    """:func:`silent` of a run's outputs against truth."""
+    _, err, std, status = errors(outputs, truth)
+    return silent(err, std, status)
 
 
 def skew_np(v: np.ndarray) -> np.ndarray:

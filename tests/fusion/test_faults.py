@@ -18,51 +18,12 @@ from da4ad.fusion.synthetic import SyntheticVisualOptions, synthetic_visual
 from da4ad.io.config import packaged_config
 from da4ad.io.errors import ConfigError, InputError
 from da4ad.io.records import FilterStatus, GnssFix, ImuSample
-from da4ad.sim.faults import interpolate_gap
 from da4ad.sim.gnss import GnssConfig, simulate_gnss
 from da4ad.sim.imu import ImuNoise, simulate_imu_arrays
-from fusion_testkit import height_map, trajectory
+from fusion_testkit import errors, height_map, silent_share, trajectory
+from fusion_testkit import gnss_imu_drive as clip
 
 GNSS_IMU = packaged_config("fusion/gnss_imu.yaml")
-
-
-def clip(duration_s: float, seed: int, rate_hz: float = 1.0,
-         interpolated: tuple[tuple[float, float], ...] = ()) -> tuple[Dataset, object, np.ndarray]:
-    """A GNSS + IMU dataset; ``interpolated`` (t0, t1) s stretches of the IMU replaced by the
-    straight line between the samples around them (gyro and accelerometer). Also returns the
-    trajectory and the IMU arrays (t, gyro, accel) for further faults."""
-    traj = trajectory(duration_s, seed)
-    t, g, a, _ = simulate_imu_arrays(traj, 200.0, ImuNoise(), seed)
-    x = np.concatenate([g, a], axis=1)
-    for t0, t1 in interpolated:
-        i0, i1 = np.searchsorted(t, traj.start_ns + np.array([int(t0 * 1e9), int(t1 * 1e9)]))
-        x = interpolate_gap(t, x, int(i0), int(i1))
-    imu = [ImuSample(int(t[k]), x[k, :3], x[k, 3:]) for k in range(len(t))]
-    fixes = simulate_gnss(traj, GnssConfig(enabled=True, rate_hz=rate_hz,
-                                           outage_rate_per_min=0.0), seed + 5)
-    tt = np.arange(traj.start_ns, traj.end_ns, int(0.01e9))
-    s = traj.sample(tt)
-    return Dataset(imu, [], Truth(tt, s.position, s.rotation.as_quat()), gnss=fixes), traj, x
-
-
-def errors(outputs, truth):
-    """(stamps ns, horizontal error m, horizontal std m, status) per output."""
-    t = np.array([o.stamp_ns for o in outputs])
-    p = np.array([o.position for o in outputs])
-    tp, _ = truth.at(t)
-    err = np.linalg.norm(p[:, :2] - tp[:, :2], axis=1)
-    cov = np.array([o.covariance[:2, :2] for o in outputs])
-    std = np.sqrt(np.linalg.eigvalsh(cov)[:, -1])
-    status = np.array([int(o.status) for o in outputs])
-    return t, err, std, status
-
-
-def silent_share(outputs, truth) -> float:
-    """Share of epochs reported VALID or OK whose true horizontal error exceeds 3 sigma and
-    0.5 m (a silent failure)."""
-    _, err, std, status = errors(outputs, truth)
-    bad = (status >= int(FilterStatus.OK)) & (err > 3 * std) & (err > 0.5)
-    return float(bad.mean())
 
 
 @pytest.fixture(scope="module")

@@ -24,10 +24,9 @@ from da4ad.fusion.state import IDX_V, State
 from da4ad.io.config import deep_merge, packaged_config
 from da4ad.io.errors import InputError
 from da4ad.io.records import FilterStatus, FusedState, ImuSample
-from da4ad.sim.faults import interpolate_gap
 from da4ad.sim.gnss import GnssConfig, simulate_gnss
 from da4ad.sim.imu import ImuNoise, simulate_imu_arrays
-from fusion_testkit import ConstantTwist, G_WORLD, trajectory
+from fusion_testkit import ConstantTwist, G_WORLD, errors, gnss_imu_drive, silent, trajectory
 
 SEED = 3
 ANTENNA = (0.0, 0.0, 1.5)  # m, the simulated receiver's antenna in the body frame
@@ -45,40 +44,11 @@ def smoother_config(**overrides: object) -> FusionConfig:
 @lru_cache(maxsize=4)
 def gnss_clip(clip_s: float, filled: tuple[tuple[float, float], ...] = (),
               outage: tuple[float, float] | None = None) -> tuple[Dataset, int]:
-    """The first ``clip_s`` seconds of a simulated drive: IMU at 200 Hz with the stretches
-    ``filled`` (s from the start) replaced by the straight line between the samples around them,
-    1 Hz GNSS without the fixes of ``outage``. Returns the dataset and the drive's start (ns)."""
-    traj = trajectory(60.0, SEED)
-    t, gyro, accel, _ = simulate_imu_arrays(traj, 200.0, ImuNoise(), SEED)
-    x = np.concatenate([gyro, accel], axis=1)
-    for a, b in filled:
-        i0, i1 = np.searchsorted(t, traj.start_ns + np.array([int(a * 1e9), int(b * 1e9)]))
-        x = interpolate_gap(t, x, int(i0), int(i1))
-    end = traj.start_ns + int(clip_s * 1e9)
-    imu = [ImuSample(int(t[k]), x[k, :3], x[k, 3:]) for k in np.flatnonzero(t <= end)]
-    cut = (0, -1) if outage is None else tuple(traj.start_ns + int(v * 1e9) for v in outage)
-    fixes = [f for f in simulate_gnss(traj, GnssConfig(enabled=True, rate_hz=1.0,
-                                                       outage_rate_per_min=0.0), SEED + 5)
-             if f.stamp_ns <= end and not cut[0] <= f.stamp_ns < cut[1]]
-    tt = np.arange(traj.start_ns, end + int(0.01e9), int(0.01e9))
-    s = traj.sample(tt)
-    return Dataset(imu, [], Truth(tt, s.position, s.rotation.as_quat()), gnss=fixes), traj.start_ns
-
-
-def errors(outputs: list[FusedState], truth: Truth
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(stamps ns, horizontal error m, horizontal std m (worst axis), status) per output."""
-    t = np.array([o.stamp_ns for o in outputs])
-    tp, _ = truth.at(t)
-    err = np.linalg.norm(np.array([o.position[:2] for o in outputs]) - tp[:, :2], axis=1)
-    std = np.sqrt(np.linalg.eigvalsh(np.array([o.covariance[:2, :2] for o in outputs]))[:, -1])
-    return t, err, std, np.array([int(o.status) for o in outputs])
-
-
-def silent(err: np.ndarray, std: np.ndarray, status: np.ndarray) -> float:
-    """Share of the epochs published VALID or OK with a true horizontal error over 3 sigma and
-    over 0.5 m."""
-    return float(((status >= int(FilterStatus.OK)) & (err > 3 * std) & (err > 0.5)).mean())
+    """The first ``clip_s`` seconds of a 60 s simulated drive (fusion_testkit.gnss_imu_drive: 1 Hz
+    GNSS) with the IMU stretches ``filled`` (s from the start) interpolated and no fixes in
+    ``outage``. Returns the dataset and the drive's start (ns)."""
+    ds, traj, _ = gnss_imu_drive(60.0, SEED, interpolated=filled, until_s=clip_s, outage=outage)
+    return ds, traj.start_ns
 
 
 def event_stamps(diag, kind: str) -> list[int]:
