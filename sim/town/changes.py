@@ -29,6 +29,9 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.spatial import cKDTree
+
+from da4ad.io.errors import InputError
 
 from ..textures import LAYER, LAYERS
 from .batching import static_templates
@@ -178,3 +181,62 @@ def fence_template() -> np.ndarray:
                                LAYER["concrete"], Material.METAL, foot, faces="xXyYZ"))
     parts.append(contact_shadow(-3.0, 3.0, -1.0, 1.1))
     return np.concatenate(parts)
+
+
+def points_on_changed(points: np.ndarray, town: Town, map_parked: list[Instance], tol_m: float = 0.05) -> np.ndarray:
+    """(N,) bool: which world points (N, 3) (map keypoints, e.g.) lie within ``tol_m`` of something
+    the map saw that has changed or gone (CHANGED_MAP): a repainted facade, a removed sign (the
+    mapped town's triangles of ``town.change``), or a parked car of ``map_parked`` flagged so (its
+    template's box). ``town``: a changed town."""
+    change = town.change
+    if change is None:
+        raise InputError("changed points: the town has no map changes (Town.changed)")
+    P = np.asarray(points, float).reshape(-1, 3)
+    out = np.zeros(len(P), bool)
+    tris = change.map_vertices.reshape(-1, 3, change.map_vertices.shape[1])[
+        (change.map_flags & CHANGED_MAP) > 0, :, 0:3].astype(float)
+    if len(tris) and len(P):
+        centre = tris.mean(1)
+        reach = np.linalg.norm(tris - centre[:, None], axis=2).max(1)  # circumscribing radius about the centroid
+        tree = cKDTree(centre)
+        for i, cand in enumerate(tree.query_ball_point(P, float(reach.max()) + tol_m)):
+            if cand:
+                c = np.asarray(cand)
+                c = c[np.linalg.norm(centre[c] - P[i], axis=1) <= reach[c] + tol_m]
+                out[i] = bool(len(c)) and float(_point_triangle_distance(P[i], tris[c]).min()) <= tol_m
+    for inst in map_parked:
+        if not inst.changed & CHANGED_MAP:
+            continue
+        v = town.templates[inst.kind][:, 0:3]
+        lo, hi = v.min(0) - tol_m, v.max(0) + tol_m
+        local = (P - inst.T_world_object[:3, 3]) @ np.linalg.inv(inst.T_world_object[:3, :3]).T
+        out |= ((local >= lo) & (local <= hi)).all(1)
+    return out
+
+
+def _point_triangle_distance(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(M,) distance from point p (3,) to triangles (M, 3, 3): the closest point by region tests
+    (Ericson, Real-Time Collision Detection, 5.1.5), vectorized."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = (ab * ap).sum(1), (ac * ap).sum(1)
+    bp = p - b
+    d3, d4 = (ab * bp).sum(1), (ac * bp).sum(1)
+    cp = p - c
+    d5, d6 = (ab * cp).sum(1), (ac * cp).sum(1)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        denom = va + vb + vc
+        v, w = vb / denom, vc / denom
+        q = a + ab * v[:, None] + ac * w[:, None]  # inside the face
+        t_ab = d1 / (d1 - d3)
+        t_ac = d2 / (d2 - d6)
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+    q = np.where(((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0))[:, None], b + (c - b) * t_bc[:, None], q)
+    q = np.where(((vb <= 0) & (d2 >= 0) & (d6 <= 0))[:, None], a + ac * t_ac[:, None], q)
+    q = np.where(((vc <= 0) & (d1 >= 0) & (d3 <= 0))[:, None], a + ab * t_ab[:, None], q)
+    q = np.where(((d6 >= 0) & (d5 <= d6))[:, None], c, q)
+    q = np.where(((d3 >= 0) & (d4 <= d3))[:, None], b, q)
+    q = np.where(((d1 <= 0) & (d2 <= 0))[:, None], a, q)
+    q = np.where(np.isfinite(q), q, a)  # degenerate triangles: their first vertex
+    return np.linalg.norm(q - p, axis=1)

@@ -166,6 +166,15 @@ class Scene:
                 was.append(m if cur is m else replace(m, changed=CHANGED_MAP))
         return now + list(change.added), was
 
+    def map_points_changed(self, points: np.ndarray, tol_m: float = 0.05) -> np.ndarray:
+        """(N,) bool: which world points (N, 3), e.g. the map's keypoints, lie on something the map
+        saw that has changed or gone in this trial (a repainted facade, a removed sign, a parked car
+        of the map not there now), within ``tol_m`` (m). A changed town's scene only."""
+        from .changes import points_on_changed
+        if self.map_parked is None:
+            raise InputError("trial scene: map_points_changed needs a changed town (Town.changed)")
+        return points_on_changed(points, self.town, self.map_parked, tol_m)
+
     # -- cars leading the ego ----------------------------------------------------------------
     def _leaders(self, rng: np.random.Generator, cond: Condition, ego: Trajectory | None
                  ) -> list[tuple[float, float, float, float, str, np.ndarray]]:

@@ -240,3 +240,29 @@ def test_simulate_writes_the_change_mask(tmp_path):
     with pytest.raises(ConfigError, match="trials.0.changes"):
         bad = cfg.model_copy(update={"trials": [cfg.trials[1], cfg.trials[1]]})
         simulate_trial(bad, world, 0, tmp_path / "bad.mcap", duration_s=0.3, progress=False)
+
+
+def test_map_points_on_changed_objects_are_found(town, drives):
+    """The 3-D query a training stage labels map keypoints with: points on repainted facades and
+    removed signs (the mapped town's triangles), inside map parked cars gone since; not 1 m in front
+    of a facade, on intersections' asphalt, or inside a kept car."""
+    map_ego, ego = drives
+    cond = load_condition("noon")
+    changed = town.changed(CHANGES, 9)
+    scene = changed.trial_scene(6, cond, ego=ego, map_trial=MapTrial(5, cond, map_ego))
+    tris = changed.change.map_vertices.reshape(-1, 3, town.mesh.vertices.shape[1])
+    flagged = (changed.change.map_flags & CHANGED_MAP) > 0
+    facade = flagged & (tris[:, 0, 9] == Material.FACADE)
+    sign = flagged & (tris[:, 0, 9] == Material.SIGN)
+    on = np.concatenate([tris[facade, :, :3].mean(1), tris[sign, :, :3].mean(1)])
+    assert scene.map_points_changed(on).all()
+    front = tris[facade, :, :3].mean(1) + tris[facade, 0, 3:6] * 1.0
+    assert not scene.map_points_changed(front).any()
+    road = tris[(tris[:, 0, 9] == Material.ROAD) & (tris[:, 0, 13] == 99.0), :, :3].mean(1)
+    assert len(road) and not scene.map_points_changed(road + [0, 0, 0.01]).any()
+    gone = [p for p in scene.map_parked if p.changed & CHANGED_MAP]
+    kept = [p for p in scene.map_parked if not p.changed]
+    assert gone and kept
+    inside = lambda cars: np.array([(p.T_world_object @ [0.0, 0.0, 1.0, 1.0])[:3] for p in cars])  # noqa: E731
+    assert scene.map_points_changed(inside(gone)).all()
+    assert not scene.map_points_changed(inside(kept)).any()
