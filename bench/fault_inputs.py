@@ -145,7 +145,7 @@ class Truth:
 
     def horizontal_rms(self, tum: Path) -> tuple[float, int]:
         """(horizontal RMS in m, epochs compared) of a TUM file against this truth."""
-        from da4ad.io.reader import read_tum
+        from da4ad.io.tum import read_tum
 
         t, p, _ = read_tum(tum)
         inside = (t >= self.t_ns[0]) & (t <= self.t_ns[-1])
@@ -706,7 +706,7 @@ def check_file(path: Path) -> str:
             if n != info.message_count:
                 return f"{path.name}: the mcap library reads {n} messages, LogReader {info.message_count}"
         elif kind == ".tum":
-            from da4ad.io.reader import read_tum
+            from da4ad.io.tum import read_tum
 
             _, p, q = read_tum(path)
             if not (np.isfinite(p).all() and np.isfinite(q).all()):

@@ -101,7 +101,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from da4ad.io.reader import LogReader, format_info
+    from da4ad.io.loginfo import format_info
+    from da4ad.io.reader import LogReader
 
     reader = LogReader(args.log, recover=args.recover)
     info = reader.summary(verify=not args.no_verify)

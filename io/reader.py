@@ -17,7 +17,9 @@ which parses the records itself so that it can go on past damage. This module ad
 leaves out: the summary section's CRC check, a check at open that each chunk index points at its
 chunk, and the mapping of every mcap, ``struct``, ``zstandard`` or lz4 exception onto one
 LogError line naming the file, the byte offset and what was expected there (the diagnosis of
-what is damaged, and the record of it, are :mod:`~da4ad.io.salvage`'s).
+what is damaged, and the record of it, are :mod:`~da4ad.io.salvage`'s). Beside it: the mcap
+boundary (:mod:`.mcap_index`: channels, the checked summary), the choice of a decoder per channel
+(:mod:`.decode_plan`), what ``summary()`` returns (:mod:`.loginfo`) and TUM files (:mod:`.tum`).
 
 Faults. Empty file, not an MCAP, truncated, unfinished (no footer), corrupt summary, a chunk
 index pointing at something that is not its chunk (zeroed, overwritten) -> LogError at open,
@@ -37,25 +39,27 @@ from __future__ import annotations
 import logging
 import os
 import zlib
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterable, Iterator
 
-import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.reader import FOOTER_SIZE, SeekingReader
 from mcap.records import (Channel, Footer, McapRecord, Message, MessageIndex, Metadata, Schema,
                           Statistics)
-from mcap.stream_reader import MAGIC_SIZE, StreamReader, read_magic
+from mcap.stream_reader import MAGIC_SIZE, read_magic
 from mcap.summary import Summary
 
 from . import codec_base as B
 from . import codecs as C
 from . import salvage as SV
-from .errors import Da4adError, LogError, SchemaError, listing
+from .errors import Da4adError, LogError, listing
+from .decode_plan import channel_decoder, decode_plan, linear_channel, stamped_at
 from .geodesy import DATUM_METADATA, Datum
+from .loginfo import LogInfo, TopicInfo
+from .mcap_index import Chan, Index, IndexedReader, chan_from, one_record
 from .records import CameraInfo, DecodeFailure, StaticTransform
-from .writer import LOG_METADATA, TF_STATIC_TOPIC
+from .writer import TF_STATIC_TOPIC
 
 log = logging.getLogger(__name__)
 
@@ -64,157 +68,6 @@ _COMPRESSIONS = SV.COMPRESSIONS  # mcap 1.6 reads any other name as uncompressed
 _TF_DECODERS = C.TF_DECODERS
 Damage = SV.Damage
 TIME_SOURCES = ("header", "log")  # what a record's stamp_ns is (LogReader's time_source)
-
-
-@dataclass(frozen=True, slots=True)
-class _Chan:
-    """A channel with its schema resolved: what choosing a decoder needs."""
-
-    id: int
-    topic: str
-    message_encoding: str
-    schema_name: str
-    schema_encoding: str
-    schema_data: bytes
-
-
-@dataclass(slots=True)
-class _Index:
-    """The summary section as mcap parsed it, checked, with the channels resolved."""
-
-    summary: Summary
-    channels: dict[int, _Chan]
-    view: SV.SummaryView
-
-
-class _IndexedReader(SeekingReader):
-    """mcap's seeking reader over the summary read and checked once at open (mcap would re-read
-    it for every query, and never checks the summary CRC)."""
-
-    def __init__(self, stream: BinaryIO, summary: Summary) -> None:
-        super().__init__(stream, validate_crcs=True)
-        self._checked = summary
-
-    def get_summary(self) -> Summary:
-        return self._checked
-
-
-@dataclass(frozen=True, slots=True)
-class TopicInfo:
-    """One topic: schema name, message encoding, count, first/last log time (ns)."""
-
-    topic: str
-    schema_name: str
-    message_encoding: str
-    message_count: int
-    first_ns: int | None
-    last_ns: int | None
-
-    @property
-    def rate_hz(self) -> float:
-        """Mean rate (count - 1) / span; 0.0 with fewer than two messages or a zero span."""
-        if self.message_count < 2 or self.first_ns is None or self.last_ns is None:
-            return 0.0
-        span = (self.last_ns - self.first_ns) / B.NS
-        return (self.message_count - 1) / span if span > 0 else 0.0
-
-
-@dataclass(frozen=True, slots=True)
-class LogInfo:
-    """What ``da4ad info`` prints. Times are log times in ns; size in bytes."""
-
-    path: Path
-    size_bytes: int
-    topics: dict[str, TopicInfo]
-    message_count: int
-    start_ns: int | None
-    end_ns: int | None
-    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    recovery_note: str = ""
-    faults: tuple[Damage, ...] = ()  # damage found (see LogReader.faults)
-    verified: bool = False  # every chunk was read and its CRC checked
-
-    @property
-    def duration_s(self) -> float:
-        if self.start_ns is None or self.end_ns is None:
-            return 0.0
-        return (self.end_ns - self.start_ns) / B.NS
-
-    @property
-    def writer_complete(self) -> bool | None:
-        """From our ``da4ad.log`` metadata: False for an interrupted writer, None if absent."""
-        flag = self.metadata.get(LOG_METADATA, {}).get("complete")
-        return None if flag is None else flag == "true"
-
-    @property
-    def complete(self) -> bool | None:
-        """False when damage lost data or the writer was interrupted; else the writer's flag
-        (None when the log has no ``da4ad.log`` metadata)."""
-        if any(d.loses_data for d in self.faults):
-            return False
-        return self.writer_complete
-
-    @property
-    def damage_summary(self) -> str:
-        """What the damage amounts to, in a few words ("" when none lost data)."""
-        return SV.damage_summary([d for d in self.faults if d.loses_data])
-
-
-def format_info(info: LogInfo) -> str:
-    """Human-readable summary: file, size, span, completeness, one line per topic, metadata."""
-    def t(ns: int | None) -> str:
-        return "-" if ns is None else f"{ns / B.NS:.3f}"
-
-    damage = info.damage_summary
-    if damage:
-        why = "interrupted writer; " if info.writer_complete is False else ""
-        complete = f"no ({why}{damage})"
-    else:
-        complete = {True: "yes", False: "NO (interrupted writer)",
-                    None: "unknown (no da4ad.log metadata)"}[info.writer_complete]
-    if info.writer_complete is not False:
-        complete += (" (chunk CRCs not checked)" if not info.verified
-                     else "; every chunk verified" if info.writer_complete is None else "")
-    lines = [f"{info.path}",
-             f"  size {info.size_bytes / 1e6:.2f} MB, {info.message_count} messages, "
-             f"{len(info.topics)} topics, span {info.duration_s:.3f} s "
-             f"[{t(info.start_ns)} .. {t(info.end_ns)}], complete: {complete}"]
-    if info.recovery_note:
-        lines.append(f"  recovered: {info.recovery_note}")
-    for d in info.faults:
-        lines.append(f"  damage: {d.describe()}")
-    width = max([len(tp) for tp in info.topics] + [5])
-    swidth = max([len(ti.schema_name) for ti in info.topics.values()] + [6])
-    lines.append(f"  {'topic':<{width}}  {'schema':<{swidth}}  {'enc':<8}  {'count':>8}  "
-                 f"{'rate Hz':>8}  {'first s':>16}  {'last s':>16}")
-    for tp in sorted(info.topics):
-        ti = info.topics[tp]
-        lines.append(f"  {tp:<{width}}  {ti.schema_name:<{swidth}}  {ti.message_encoding:<8}  "
-                     f"{ti.message_count:>8}  {ti.rate_hz:>8.2f}  {t(ti.first_ns):>16}  "
-                     f"{t(ti.last_ns):>16}")
-    for name in sorted(info.metadata):
-        values = ", ".join(f"{k}={v}" for k, v in sorted(info.metadata[name].items()))
-        lines.append(f"  metadata {name}: {values}")
-    return "\n".join(lines)
-
-
-# --------------------------------------------------------------------------- mcap boundary
-
-def _chan_from(channel: Channel, schemas: dict[int, Schema]) -> _Chan:
-    schema = schemas.get(channel.schema_id)
-    if channel.schema_id != 0 and schema is None:
-        raise ValueError(f"channel {channel.topic} refers to unknown schema id "
-                         f"{channel.schema_id}")
-    return _Chan(channel.id, channel.topic, channel.message_encoding,
-                 schema.name if schema else "", schema.encoding if schema else "",
-                 bytes(schema.data) if schema else b"")
-
-
-def _one_record(f: BinaryIO, offset: int) -> McapRecord | None:
-    """The first record mcap's StreamReader yields from byte ``offset`` on (it skips record
-    types it does not know, so callers check the type)."""
-    f.seek(offset)
-    return next(StreamReader(f, skip_magic=True).records, None)
 
 
 # --------------------------------------------------------------------------- the reader
@@ -257,7 +110,7 @@ class LogReader:
         self.recovered_messages = 0
         self.skipped_messages = 0
         self.recovery_note = ""
-        self._index: _Index | None = None
+        self._index: Index | None = None
         self._metadata: dict[str, dict[str, str]] | None = None
         self._static: list[StaticTransform] | None = None
         self._camera_infos: dict[str, CameraInfo] | None = None
@@ -337,7 +190,7 @@ class LogReader:
                                       "is read in file order instead)")
         return self._error(text)
 
-    def _read_index(self) -> _Index | None:
+    def _read_index(self) -> Index | None:
         """Footer and summary section (parsed by mcap, CRC-checked here) -> channels, chunk
         index, statistics. None when the file is finished but has no summary (it is then read
         in file order)."""
@@ -348,7 +201,7 @@ class LogReader:
                 try:
                     f.seek(-MAGIC_SIZE, os.SEEK_END)
                     read_magic(ReadDataStream(f))
-                    footer = _one_record(f, footer_at)
+                    footer = one_record(f, footer_at)
                 except Exception:  # no closing magic or no footer: diagnosed below
                     footer = None
             if not isinstance(footer, Footer):
@@ -383,9 +236,9 @@ class LogReader:
                 raise self._summary_error(footer.summary_start,
                                           f"corrupt MCAP summary ({SV.why(err)})") from None
 
-    def _check_summary(self, summary: Summary, summary_start: int) -> _Index:
+    def _check_summary(self, summary: Summary, summary_start: int) -> Index:
         """What mcap takes on trust: schema ids, chunk extents, channel ids, compressions."""
-        chans = {cid: _chan_from(c, summary.schemas) for cid, c in summary.channels.items()}
+        chans = {cid: chan_from(c, summary.schemas) for cid, c in summary.channels.items()}
         for ci in summary.chunk_indexes:
             where = f"chunk index of the chunk at byte {ci.chunk_start_offset}"
             if ci.chunk_start_offset + ci.chunk_length > summary_start:
@@ -397,9 +250,9 @@ class LogReader:
                 raise ValueError(f"{where} names unknown channel id(s) {unknown}")
         chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
         view = SV.SummaryView(chunks, summary_start, {c.id: c.topic for c in chans.values()})
-        return _Index(summary, chans, view)
+        return Index(summary, chans, view)
 
-    def _check_chunk_records(self, index: _Index) -> None:
+    def _check_chunk_records(self, index: Index) -> None:
         """At open: the record at each chunk index's offset must be that chunk (its header is
         read, not its data). Normal mode: a LogError naming the first bad one; recover mode:
         faults, and reading in file order salvages the rest."""
@@ -430,15 +283,15 @@ class LogReader:
     # -- file-order reading (recover mode, files without a summary or chunk index)
 
     def _scan(self, wanted_topics: set[str] | None, start_ns: int | None, end_ns: int | None,
-              on_channel: Callable[[_Chan], object] | None = None, read_messages: bool = True,
+              on_channel: Callable[[Chan], object] | None = None, read_messages: bool = True,
               on_metadata: Callable[[Metadata], None] | None = None, resync: bool = False
-              ) -> Iterator[tuple[int, _Chan, bytes]]:
+              ) -> Iterator[tuple[int, Chan, bytes]]:
         """(log time, channel, data) of the wanted messages in [start_ns, end_ns), file order,
         by a RecordWalk. On damage: a LogError naming it, or with ``resync`` the walk goes on
         after it; the damage found goes to ``faults`` either way."""
         schemas: dict[int, Schema] = {}
         index = self._index
-        chans: dict[int, _Chan] = {} if index is None else dict(index.channels)
+        chans: dict[int, Chan] = {} if index is None else dict(index.channels)
         if on_channel is not None:
             for known in chans.values():
                 on_channel(known)
@@ -471,7 +324,7 @@ class LogReader:
                         schemas[rec.id] = rec
                     elif type(rec) is Channel and rec.id not in chans:
                         try:
-                            ch = _chan_from(rec, schemas)
+                            ch = chan_from(rec, schemas)
                         except ValueError as err:
                             if not resync:
                                 raise self._error(f"corrupt MCAP at byte {pos}: {err}") from None
@@ -496,8 +349,8 @@ class LogReader:
 
     # -- indexed, time-ordered iteration
 
-    def _iter_indexed(self, index: _Index, chans: dict[int, _Chan], start_ns: int | None,
-                      end_ns: int | None) -> Iterator[tuple[int, _Chan, bytes]]:
+    def _iter_indexed(self, index: Index, chans: dict[int, Chan], start_ns: int | None,
+                      end_ns: int | None) -> Iterator[tuple[int, Chan, bytes]]:
         """(log time, channel, data) of the channels ``chans`` in [start_ns, end_ns), by log
         time (ties in file order): mcap's seeking reader, which reads only the chunks that hold
         one of their topics and overlap the window, checks each chunk's CRC, and merges
@@ -505,7 +358,7 @@ class LogReader:
         topics = {ch.topic for ch in chans.values()}
         with self._open() as f:
             try:
-                messages = _IndexedReader(f, index.summary).iter_messages(
+                messages = IndexedReader(f, index.summary).iter_messages(
                     topics=topics, starting_at=start_ns, ending_before=end_ns,
                     log_time_order=True)
                 for _schema, channel, msg in messages:
@@ -517,7 +370,7 @@ class LogReader:
                 self._damage.note([damage])
                 raise self._error(damage.reason) from None
 
-    def _chunk_damage(self, f: BinaryIO, index: _Index, at: int, err: BaseException) -> Damage:
+    def _chunk_damage(self, f: BinaryIO, index: Index, at: int, err: BaseException) -> Damage:
         """The damage of the chunk mcap's seeking reader failed on at file position ``at``
         (:func:`~da4ad.io.salvage.chunk_damage`)."""
         mm = self._map(f)
@@ -561,7 +414,7 @@ class LogReader:
         index = self._index
         if index is None or not index.summary.chunk_indexes:  # no summary, or no chunks
             return self._messages_linear(wanted_topics, start_ns, end_ns)
-        plan = self._plan(list(index.channels.values()), wanted_topics)
+        plan = decode_plan(self.path, list(index.channels.values()), wanted_topics)
         ctx = self._context({ch.schema_name for _dec, ch in plan.values()})
         return self._decode_stream(
             self._iter_indexed(index, {cid: ch for cid, (_dec, ch) in plan.items()}, start_ns,
@@ -582,45 +435,6 @@ class LogReader:
             raw = self._iter_indexed(index, {ch.id: ch for ch in chans}, None, None)
         return ((log_time, ch.schema_name, data) for log_time, ch, data in raw)
 
-    def _plan(self, chans: list[_Chan], wanted_topics: set[str] | None
-              ) -> dict[int, tuple[B.Decoder, _Chan]]:
-        """channel id -> (decoder, channel) for the requested topics; raises for missing topics
-        and unknown schemas on requested topics."""
-        by_topic: dict[str, list[_Chan]] = {}
-        for ch in chans:
-            by_topic.setdefault(ch.topic, []).append(ch)
-        if wanted_topics is not None:
-            missing = sorted(wanted_topics - by_topic.keys())
-            if missing:
-                raise LogError(f"{self.path}: topic(s) {listing(missing)} not in the log "
-                               f"(it has: {listing(sorted(by_topic)) or 'none'})")
-        plan: dict[int, tuple[B.Decoder, _Chan]] = {}
-        skipped = []
-        for ch in chans:
-            if wanted_topics is not None and ch.topic not in wanted_topics:
-                continue
-            dec = self._decoder(ch)
-            if dec is None:
-                if wanted_topics is not None:
-                    raise self._schema_error(ch)
-                skipped.append(f"{ch.topic} ({ch.schema_name or 'no schema'})")
-                continue
-            plan[ch.id] = (dec, ch)
-        if skipped:
-            log.warning("%s: not decoding topics with unknown schemas: %s", self.path,
-                        ", ".join(skipped))
-        return plan
-
-    def _decoder(self, ch: _Chan) -> B.Decoder | None:
-        return C.decoder_for(ch.topic, ch.schema_name, ch.schema_encoding, ch.message_encoding,
-                             ch.schema_data, str(self.path))
-
-    def _schema_error(self, ch: _Chan) -> SchemaError:
-        return SchemaError(f"{self.path}: topic {ch.topic}: unknown schema "
-                           f"{ch.schema_name or '(none)'!r} (schema encoding "
-                           f"{ch.schema_encoding or '-'}, message encoding "
-                           f"{ch.message_encoding or '-'}); cannot decode it")
-
     def _context(self, schema_names: set[str]) -> B.DecodeContext:
         """A fresh decode context; static transforms and camera infos preloaded when the
         requested channels need them (CameraInfo extrinsics, CameraFrame.info)."""
@@ -632,7 +446,7 @@ class LogReader:
             ctx.camera_infos.update(self.camera_infos())
         return ctx
 
-    def _decode_stream(self, raw: Iterable[tuple[int, _Chan, bytes]],
+    def _decode_stream(self, raw: Iterable[tuple[int, Chan, bytes]],
                        decoders: dict[int, tuple[B.Decoder, bool]], ctx: B.DecodeContext,
                        counting: bool) -> Iterator[tuple[str, Any]]:
         """Decode raw messages into (topic, record); decode errors -> LogError (recover: skip).
@@ -662,7 +476,8 @@ class LogReader:
             if counting and emit:
                 self.recovered_messages += 1
             if self.time_source == "log":
-                out = tuple(_at(r, log_time) for r in out) if type(out) is tuple else _at(out, log_time)
+                out = (tuple(stamped_at(r, log_time) for r in out) if type(out) is tuple
+                       else stamped_at(out, log_time))
             if type(out) is tuple:
                 if dec in _TF_DECODERS:
                     for item in out:
@@ -680,32 +495,11 @@ class LogReader:
         ctx = B.DecodeContext(str(self.path), self.datum)
         seen: set[str] = set()
         yield from self._decode_stream(
-            self._scan(None, start_ns, end_ns, on_channel=lambda ch: self._linear_channel(
-                ch, wanted_topics, decoders, seen)), decoders, ctx, counting=False)
+            self._scan(None, start_ns, end_ns, on_channel=lambda ch: linear_channel(
+                self.path, ch, wanted_topics, decoders, seen)), decoders, ctx, counting=False)
         if wanted_topics is not None and wanted_topics - seen:
             raise LogError(f"{self.path}: topic(s) {listing(sorted(wanted_topics - seen))} "
                            "not in the log")
-
-    def _linear_channel(self, ch: _Chan, wanted_topics: set[str] | None,
-                        decoders: dict[int, tuple[B.Decoder, bool]], seen: set[str]) -> None:
-        """Register a channel met by a linear scan. Static transforms and camera infos are
-        always decoded (not emitted unless asked for): a linear scan has no index to preload
-        them, and our writer puts them before the images."""
-        seen.add(ch.topic)
-        emit = wanted_topics is None or ch.topic in wanted_topics
-        context = ((ch.topic == TF_STATIC_TOPIC and ch.schema_name in C.TRANSFORM_SCHEMAS)
-                   or ch.schema_name in C.CAMERA_INFO_SCHEMAS)
-        if not emit and not context:
-            return
-        dec = self._decoder(ch)
-        if dec is None:
-            if emit and wanted_topics is not None:
-                raise self._schema_error(ch)
-            if emit:
-                log.warning("%s: not decoding topic %s with unknown schema %r", self.path,
-                            ch.topic, ch.schema_name)
-            return
-        decoders[ch.id] = (dec, emit)
 
     def _messages_recover(self, wanted_topics: set[str] | None, start_ns: int | None,
                           end_ns: int | None) -> Iterator[tuple[str, Any]]:
@@ -716,8 +510,8 @@ class LogReader:
         seen_topics: set[str] = set()
         ctx = B.DecodeContext(str(self.path), self.datum)
         yield from self._decode_stream(
-            self._scan(None, start_ns, end_ns, on_channel=lambda ch: self._linear_channel(
-                ch, wanted_topics, decoders, seen_topics), resync=True),
+            self._scan(None, start_ns, end_ns, on_channel=lambda ch: linear_channel(
+                self.path, ch, wanted_topics, decoders, seen_topics), resync=True),
             decoders, ctx, counting=True)
         note = f"kept {self.recovered_messages} messages"
         if self.skipped_messages:
@@ -754,7 +548,7 @@ class LogReader:
         if index is not None:
             with self._open() as f:
                 try:
-                    for md in _IndexedReader(f, index.summary).iter_metadata():
+                    for md in IndexedReader(f, index.summary).iter_metadata():
                         found[md.name] = dict(md.metadata)
                         read += 1
                 except Exception as err:  # mcap's McapError, EndOfFile, struct.error, UTF-8
@@ -805,15 +599,15 @@ class LogReader:
         self._camera_infos = infos
         return dict(infos)
 
-    def _all_channels(self) -> list[_Chan]:
+    def _all_channels(self) -> list[Chan]:
         if self._index is not None:
             return list(self._index.channels.values())
-        chans: list[_Chan] = []
+        chans: list[Chan] = []
         for _ in self._scan(set(), None, None, on_channel=chans.append, resync=True):
             pass
         return chans
 
-    def _raw_records(self, select: Callable[[_Chan], bool],
+    def _raw_records(self, select: Callable[[Chan], bool],
                      ctx: B.DecodeContext | None = None) -> Iterator[tuple[str, Any]]:
         """Decoded records of the channels ``select`` picks, time-ordered when indexed, in file
         order otherwise (recover mode stops quietly at damage)."""
@@ -825,12 +619,12 @@ class LogReader:
         if index is not None:
             chans = {c.id: c for c in index.channels.values() if select(c)}
             decoders = {cid: (dec, True) for cid, c in chans.items()
-                        if (dec := self._decoder(c)) is not None}
-            raw: Iterable[tuple[int, _Chan, bytes]] = self._iter_indexed(
+                        if (dec := channel_decoder(self.path, c)) is not None}
+            raw: Iterable[tuple[int, Chan, bytes]] = self._iter_indexed(
                 index, {cid: chans[cid] for cid in decoders}, None, None)
         else:
-            def on_channel(ch: _Chan) -> None:
-                if select(ch) and (dec := self._decoder(ch)) is not None:
+            def on_channel(ch: Chan) -> None:
+                if select(ch) and (dec := channel_decoder(self.path, ch)) is not None:
                     decoders[ch.id] = (dec, True)
 
             raw = self._scan(None, None, None, on_channel=on_channel, resync=self.recover)
@@ -877,7 +671,7 @@ class LogReader:
             pass
         return self.faults
 
-    def _summary_indexed(self, index: _Index, stats: Statistics) -> LogInfo:
+    def _summary_indexed(self, index: Index, stats: Statistics) -> LogInfo:
         """The LogInfo from the summary's statistics, channel spans from the message indexes."""
         topics: dict[str, TopicInfo] = {}
         with self._open() as f:
@@ -890,7 +684,7 @@ class LogReader:
                        int(stats.message_start_time) if total else None,
                        int(stats.message_end_time) if total else None, self.metadata())
 
-    def _channel_span(self, f: BinaryIO, index: _Index, ch: _Chan
+    def _channel_span(self, f: BinaryIO, index: Index, ch: Chan
                       ) -> tuple[int | None, int | None]:
         """First and last log time of a channel from the message indexes of the chunks holding
         it (only the earliest and latest chunks are read)."""
@@ -917,7 +711,7 @@ class LogReader:
     def _index_times(self, f: BinaryIO, offset: int, cid: int) -> list[int]:
         """Log times of channel ``cid``'s MessageIndex record at ``offset`` (read by mcap)."""
         try:
-            rec = _one_record(f, offset)
+            rec = one_record(f, offset)
         except Exception as err:  # EndOfFile, struct.error, RecordLengthLimitExceeded
             raise self._error(f"corrupt message index at byte {offset} ({SV.why(err)})") from None
         if not isinstance(rec, MessageIndex) or rec.channel_id != cid:
@@ -927,7 +721,7 @@ class LogReader:
 
     def _summary_scan(self, resync: bool) -> LogInfo:
         counts: dict[int, list[int]] = {}
-        chans: dict[int, _Chan] = {}
+        chans: dict[int, Chan] = {}
         metadata: dict[str, dict[str, str]] = {}
         for log_time, ch, _data in self._scan(
                 None, None, None, on_channel=lambda c: chans.__setitem__(c.id, c),
@@ -956,18 +750,11 @@ class LogReader:
                        max(ends) if ends else None, dict(metadata), note)
 
 
-def _at(record: Any, log_time: int) -> Any:
-    """``record`` stamped with the message's log time (records without a stamp unchanged)."""
-    if getattr(record, "stamp_ns", log_time) == log_time:
-        return record
-    return replace(record, stamp_ns=int(log_time))
-
-
 def _opt(fn: Callable[[int, int], int], a: int | None, b: int | None) -> int | None:
     return b if a is None else a if b is None else fn(a, b)
 
 
-def _merge_topic(topics: dict[str, TopicInfo], ch: _Chan, count: int, first: int | None,
+def _merge_topic(topics: dict[str, TopicInfo], ch: Chan, count: int, first: int | None,
                  last: int | None) -> None:
     """Add a channel's numbers to its topic (several channels may share one topic)."""
     prev = topics.get(ch.topic)
@@ -978,33 +765,4 @@ def _merge_topic(topics: dict[str, TopicInfo], ch: _Chan, count: int, first: int
                                  last)
 
 
-def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Parse a TUM file: (stamps (N,) int64 ns, positions (N, 3) m, quaternions (N, 4) x y z w).
-
-    Stamps are parsed from the decimal text exactly (no float rounding of the seconds)."""
-    path = Path(path)
-    stamps, rows = [], []
-    try:
-        text = path.read_text(encoding="ascii")
-    except (OSError, UnicodeDecodeError) as err:
-        raise LogError(f"{path}: cannot read TUM file ({err})") from None
-    for lineno, line in enumerate(text.splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
-        if len(parts) != 8:
-            raise LogError(f"{path}:{lineno}: expected 8 columns 't x y z qx qy qz qw', "
-                           f"got {len(parts)}")
-        try:
-            sec, _, frac = parts[0].partition(".")
-            frac = (frac + "000000000")[:9]
-            stamps.append(int(sec) * B.NS + int(frac))
-            rows.append([float(v) for v in parts[1:]])
-        except ValueError:
-            raise LogError(f"{path}:{lineno}: not a number in {line!r}") from None
-    arr = np.array(rows, dtype=np.float64).reshape(-1, 7)
-    return np.array(stamps, dtype=np.int64), arr[:, :3], arr[:, 3:]
-
-
-__all__ = ["LogReader", "LogInfo", "TopicInfo", "format_info", "read_tum"]
+__all__ = ["LogReader"]

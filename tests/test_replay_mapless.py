@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from da4ad.io.reader import read_tum
+from da4ad.io.tum import read_tum
 from da4ad.pipeline import load_replay_config
 from da4ad.replay import main as replay
 from da4ad.sim.config import load_sim_config

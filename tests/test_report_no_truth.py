@@ -20,7 +20,7 @@ from da4ad.fusion.dataset import run_dataset
 from da4ad.fusion.eskf import Eskf
 from da4ad.fusion.synthetic import SyntheticVisualOptions
 from da4ad.io.poses import PoseTrack
-from da4ad.io.reader import read_tum
+from da4ad.io.tum import read_tum
 from da4ad.io.records import GnssFix
 from da4ad.pipeline import load_replay_config, measured_pose, world_covariance
 from da4ad.replay import FUSED_TOPIC, Recorder, main as replay

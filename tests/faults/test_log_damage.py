@@ -26,7 +26,8 @@ from mcap.stream_reader import breakup_chunk
 
 from da4ad import cli
 from da4ad.io.errors import Da4adError, LogError
-from da4ad.io.reader import LogReader, format_info
+from da4ad.io.loginfo import format_info
+from da4ad.io.reader import LogReader
 from da4ad.io.records import CameraFrame, CameraInfo, ImuSample, PoseStamped, StaticTransform
 from da4ad.io.writer import LogWriter
 

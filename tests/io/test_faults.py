@@ -13,7 +13,8 @@ from mcap.writer import Writer
 
 from da4ad.io import schemas as S
 from da4ad.io.errors import LogError, SchemaError
-from da4ad.io.reader import LogReader, format_info
+from da4ad.io.loginfo import format_info
+from da4ad.io.reader import LogReader
 from da4ad.io.records import DecodeFailure, ImuSample
 from da4ad.io.ros2_codec import encode_imu
 from da4ad.io.writer import LogWriter

@@ -9,7 +9,8 @@ from scipy.spatial.transform import Rotation
 from da4ad.io import schemas as S
 from da4ad.io.errors import InputError, LogError
 from da4ad.io.geodesy import Datum, enu_to_geodetic, geodetic_to_enu
-from da4ad.io.reader import LogReader, format_info
+from da4ad.io.loginfo import format_info
+from da4ad.io.reader import LogReader
 from da4ad.io.records import (CameraFrame, GnssFix, ImuSample, LidarScan, PoseStamped,
                               StaticTransform, CameraInfo)
 from da4ad.io.codec_base import Diagnostic

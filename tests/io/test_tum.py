@@ -8,7 +8,7 @@ from evo.tools.file_interface import read_tum_trajectory_file
 from scipy.spatial.transform import Rotation
 
 from da4ad.io.errors import LogError
-from da4ad.io.reader import read_tum
+from da4ad.io.tum import read_tum
 from da4ad.io.records import PoseStamped
 from da4ad.io.writer import TumWriter, format_tum_line
 
