@@ -69,6 +69,8 @@ class ChangeSet:
 def apply_changes(town: Town, changes: MapChanges, seed: int) -> Town:
     """The town ``town`` (a mapped town, not itself changed) as a trial with ``changes`` sees it,
     deterministic in (town seed, ``seed``)."""
+    if town.change is not None:
+        raise InputError("town.changed: this town is a changed one already; change the mapped town")
     rng = np.random.default_rng([town.seed, int(seed), 47])
     mesh = town.mesh
     objects = mesh.objects if mesh.objects is not None else np.full(mesh.triangles, -1, np.int32)

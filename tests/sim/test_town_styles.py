@@ -173,6 +173,8 @@ def test_changes_are_seeded_and_keep_the_mesh_layout(town):
     assert differ.any() and not (differ & (a.change.map_flags == 0)).any()
     none = town.changed(MapChanges(), 9)
     assert np.array_equal(none.mesh.vertices, town.mesh.vertices) and not none.change.map_flags.any()
+    with pytest.raises(Exception, match="changed one already"):
+        a.changed(CHANGES, 9)
 
 
 def test_parked_cars_stay_unless_re_drawn(town, drives):
