@@ -150,7 +150,9 @@ def calibration_samples(lfe: LFE, wfm: WFM, cache: TrainingCache, conf: TrainCon
                                 [np.asarray(cache.map_images[m, k]) for k in range(len(cams))], cams,
                                 [cache.candidates(m, k) for k in range(len(cams))])
 
-    write_map(frames(), mconf, map_path, lfe, device, {"purpose": "calibration"}, progress)
+    stamps = cache.meta["map"]["stamps"]  # the bar: seconds of the map frames' log, ending at the last
+    write_map(frames(), mconf, map_path, lfe, device, {"purpose": "calibration"}, progress,
+              span_ns=(int(stamps[0]), int(stamps[-1])))
     sampler = PairSampler(cache, conf.sampler.model_copy(update={"brightness": 0.0, "contrast": 0.0}),
                           tuple(sorted({int(lv["scale"]) for lv in wfm.levels})),
                           conf.seed + conf.calibration.seed_offset, conf.data.cameras)

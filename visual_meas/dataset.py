@@ -260,8 +260,8 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
 
     # map frames of trial 0 with their candidates
     imgs, poses, stamps, arcs, uvs, xyzs, counts = [], [], [], [], [], [], []
-    bar = tqdm(desc="cache map frames", unit="frame", disable=not progress, leave=False)
     map_begin = s_begin - MAX_MAP_LEAD_M if s_begin > 0.0 else 0.0
+    bar = _route_bar("cache map frames", map_begin, s_end, progress)
     for pf in posed_frames(by_index[0].path, cams, topics, conf.map_spacing_m, with_lidar=True,
                            start_ns=_read_from(by_index[0].path, route, map_begin, topics, profile, "mapping"),
                            profile=profile, poses="mapping"):
@@ -280,7 +280,8 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
         poses.append(pf.T_world_body)
         stamps.append(pf.stamp_ns)
         arcs.append(s)
-        bar.update(1)
+        _bar_to(bar, s - map_begin)
+    _bar_to(bar, bar.total)  # the segment is walked: the bar ends at its total
     bar.close()
     if not imgs:
         raise LogError(f"{by_index[0].path}: no map frame with LiDAR in the {segment} segment "
@@ -297,7 +298,7 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
     for i in online_ids:
         t = by_index[i]
         imgs, poses, stamps, arcs = [], [], [], []
-        bar = tqdm(desc=f"cache trial {i} {t.name}", unit="frame", disable=not progress, leave=False)
+        bar = _route_bar(f"cache trial {i} {t.name}", s_begin, s_end, progress)
         for pf in posed_frames(t.path, cams, topics, spacing,
                                start_ns=_read_from(t.path, route, s_begin, topics, profile, "truth"),
                                profile=profile, poses="truth"):
@@ -312,7 +313,8 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
             poses.append(T)
             stamps.append(pf.stamp_ns)
             arcs.append(s)
-            bar.update(1)
+            _bar_to(bar, s - s_begin)
+        _bar_to(bar, bar.total)
         bar.close()
         if not imgs:
             log.warning("trial %d: no frame in the %s segment", i, segment)
@@ -330,6 +332,20 @@ def build_cache(data_dir: str | Path, conf: DataConfig, cache_dir: str | Path,
             "map": map_info, "online": online}
     atomic_write_text(meta_path, json.dumps(meta))  # last: the cache is complete from here on
     return cache_dir
+
+
+def _route_bar(desc: str, begin_m: float, end_m: float, progress: bool) -> tqdm:
+    """A bar over the route's arc length [begin_m, end_m) in metres: a cache walks its segment of
+    the route once, so the total is known before the first frame (moved by :func:`_bar_to`)."""
+    return tqdm(total=max(end_m - begin_m, 0.0), desc=desc, disable=not progress, leave=False,
+                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} m of route [{elapsed}<{remaining}]")
+
+
+def _bar_to(bar: tqdm, position_m: float) -> None:
+    """Move the bar to ``position_m`` (never back, never past its total)."""
+    position_m = min(position_m, bar.total)
+    if position_m > bar.n:
+        bar.update(position_m - bar.n)
 
 
 def _save_npy(path: Path, array: np.ndarray) -> None:

@@ -38,13 +38,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from da4ad.io.errors import InputError
 from da4ad.io.outputs import AtomicFile, atomic_write_text
 from da4ad.io.records import VisualMeasurement
 from da4ad.io.profile import SensorProfile
-from da4ad.io.progress import along_log
+from da4ad.io.progress import SpanBar, along_log
 from da4ad.io.topics import TopicConfig
 from da4ad.core.metrics import AccuracyRow, accuracy_row, markdown_table
 from da4ad.core.se2 import compose_offset_matrix, planar_pose
@@ -182,25 +181,30 @@ def _level_values(marginals: dict[str, np.ndarray]) -> dict[str, float]:
 
 def held_out_frames(log_path: Path, cameras: list[str], route: RouteCoordinate, split: SplitConfig,
                     stride: int, max_frames: int | None, topics: TopicConfig = TopicConfig(),
-                    profile: SensorProfile | None = None) -> Iterator[PosedFrame]:
+                    profile: SensorProfile | None = None, progress: bool = False, desc: str = "held-out frames"
+                    ) -> Iterator[PosedFrame]:
     """Every stride-th frame of a log inside the held-out segment (arc length >= its start),
-    posed by the profile's truth_pose."""
+    posed by the profile's truth_pose. ``progress``: a bar over the seconds of log read, from the
+    segment's start to the end of the log's truth, ending there once the frames are done."""
     s0 = route.held_out_start_m(split)
     start = first_stamp_at(log_path, route, s0, topics, profile)  # frames are read from there on
     if start is None:
         return
+    end = ground_truth_track(log_path, topics, profile=profile).end_ns if progress else start
+    frames = posed_frames(log_path, cameras, topics, 0.0, start_ns=start, profile=profile, poses="truth")
     n = 0
-    for k, pf in enumerate(posed_frames(log_path, cameras, topics, 0.0, start_ns=start, profile=profile,
-                                        poses="truth")):
-        if k % stride:
-            continue
-        T = pf.T_world_body
-        if route.arc_length(T[None, :2, 3], [float(yaw_of(T[:3, :3]))])[0] < s0:
-            continue
-        yield pf
-        n += 1
-        if max_frames is not None and n >= max_frames:
-            return
+    with SpanBar(desc, start, end, progress) as bar:  # left by return or the end: at its total
+        for k, pf in enumerate(frames):
+            bar.at(pf.stamp_ns)
+            if k % stride:
+                continue
+            T = pf.T_world_body
+            if route.arc_length(T[None, :2, 3], [float(yaw_of(T[:3, :3]))])[0] < s0:
+                continue
+            yield pf
+            n += 1
+            if max_frames is not None and n >= max_frames:
+                return
 
 
 def draw_prior(T_true: np.ndarray, rng: np.random.Generator, conf: PriorConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -306,11 +310,10 @@ def main(conf: EvaluateConfig, data_dir: str | Path, map_path: str | Path, out_d
     pc = conf.prior
     for t in online:
         frames = held_out_frames(t.path, read_cams, route, split, conf.frame_stride, conf.max_frames_per_trial,
-                                 topics, profile)
+                                 topics, profile, progress, f"evaluate trial {t.index} {t.name}")
         last_estimate: dict[str, np.ndarray] = {}  # method -> its estimate (T_world_body) at the previous frame
         last_truth, last_ns = None, 0
-        for k, pf in enumerate(tqdm(frames, desc=f"evaluate trial {t.index} {t.name}", unit="frame",
-                                    disable=not progress, leave=False)):
+        for k, pf in enumerate(frames):
             rng = np.random.default_rng([conf.seed, t.index, k])
             T_true = pf.T_world_body
             T_uniform, d_uniform = draw_prior(T_true, rng, pc)
