@@ -76,7 +76,7 @@ from da4ad.io.outputs import (FolderLock, atomic_write_json, fsync_dir, parse_te
 
 log = logging.getLogger(__name__)
 
-COMMANDS = ("replay", "evaluate", "localize", "tune")
+COMMANDS = ("replay", "evaluate", "localize", "tune", "build-map")
 NEEDS_MAP = ("evaluate", "localize", "tune")  # replay without a map: GNSS + IMU
 MARKER = ".da4ad.batch.json"  # inside a task folder: it completed
 FLEET_JSON = "fleet.json"
@@ -84,7 +84,10 @@ FAULT_ENV = "DA4AD_BATCH_FAULT"
 FLEET_VERSION = 1
 # What each command writes that the fleet report reads (relative to the task folder).
 RESULT_FILE = {"replay": "metrics.json", "localize": "summary.json", "evaluate": "evaluation.json",
-               "tune": "tuned.yaml"}
+               "tune": "tuned.yaml", "build-map": "tile.db"}
+MAP_DB = "map.db"  # build-map: the merged map in the fleet folder
+PLAN_JSON = "plan.json"  # build-map: the drives' map frames (visual_meas.tiles.plan_map), keyed
+TILE_SIZE_M = 200.0  # m, build-map's default tile edge
 _THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 _REWRITE_S = 5.0  # fleet.json rewritten at most this often while tasks finish
 Status = Literal["done", "skipped", "failed"]
@@ -106,6 +109,7 @@ class BatchOptions:
     use_ray: bool = True
     progress: bool = True
     compare: Path | None = None  # an earlier fleet.json for the report's comparison
+    tile_size_m: float = TILE_SIZE_M  # build-map: edge of the square tiles, m
 
 
 @dataclass(frozen=True)
@@ -122,6 +126,7 @@ class Task:
     log_sha256: str = ""  # known from an earlier fleet.json (same size and mtime), else ""
     attempt: int = 1
     fault: str = ""  # a test hook (module docstring), "" for none
+    tile: dict[str, Any] | None = None  # build-map: key, logs and frames of the tile (``log`` is its name)
 
 
 @dataclass
@@ -247,6 +252,10 @@ def _config_digest(opts: BatchOptions) -> dict[str, Any]:
     """The resolved configs a command runs with (validated here: a bad config fails before any
     task), as JSON-able data."""
     cfg = None if opts.config is None else str(opts.config)
+    if opts.command == "build-map":
+        from da4ad.visual_meas.config import load_mapping_config
+
+        return {"mapping": load_mapping_config(cfg).model_dump(mode="json")}
     if opts.command in ("replay", "tune"):
         from da4ad.pipeline import load_replay_config, resolve_configs
 
@@ -349,18 +358,26 @@ def _run_command(task: Task, temp: Path) -> None:
         assert map_path is not None
         evaluate(load_evaluate_config(task.config), log_path, map_path, temp, task.weights, progress=False)
     elif task.command == "tune":
-        from da4ad.pipeline import load_replay_config
+        from da4ad.replay_config import load_replay_config
         from da4ad.tune import main as tune
 
         assert map_path is not None
         tune([log_path], map_path, temp / RESULT_FILE["tune"], load_replay_config(task.config), task.weights)
+    elif task.command == "build-map":
+        from da4ad.visual_meas.config import load_mapping_config
+        from da4ad.visual_meas.tiles import PlannedFrame, build_tile
+
+        assert task.tile is not None
+        build_tile(load_mapping_config(task.config), task.tile["logs"],
+                   [PlannedFrame(*f) for f in task.tile["frames"]], temp / RESULT_FILE["build-map"], task.log,
+                   task.weights)
     else:
         raise InputError(f"batch: unknown command {task.command!r}; known: {', '.join(COMMANDS)}")
 
 
 def _log_faults(task: Task) -> dict[str, Any] | None:
     """The log's own fault metadata (``da4ad.faults``: preset, severity, scheduled events), or None."""
-    if task.command == "evaluate":
+    if task.command in ("evaluate", "build-map"):
         return None
     try:
         from da4ad.io.reader import LogReader
@@ -389,18 +406,21 @@ def _fault_hook(task: Task, stage: str) -> None:
 
 
 def run_task(task: Task) -> dict[str, Any]:
-    """One log, in the worker process: hash it (unless known), skip it when its folder is
-    complete, else run the command into a temporary folder, write the marker and rename the folder
+    """One log (or one map tile), in the worker process: hash it (unless known), skip it when its
+    folder is complete, else run the command into a temporary folder, write the marker and rename the folder
     into place. Returns the entry's fields; every error becomes ``status: failed`` with its one
     line (nothing raises)."""
     t0 = time.perf_counter()
     out: dict[str, Any] = {"host": socket.gethostname(), "pid": os.getpid(), "attempt": task.attempt}
     temp: Path | None = None
     try:
-        st = os.stat(task.log)
-        out.update(size=st.st_size, mtime_ns=st.st_mtime_ns)
-        sha = task.log_sha256 or content_sha256(Path(task.log))
-        key = task_key(sha, task.inputs_digest)
+        if task.tile is not None:  # a map tile: keyed by the driver (its logs' hashes and frames)
+            sha, key = "", str(task.tile["key"])
+        else:
+            st = os.stat(task.log)
+            out.update(size=st.st_size, mtime_ns=st.st_mtime_ns)
+            sha = task.log_sha256 or content_sha256(Path(task.log))
+            key = task_key(sha, task.inputs_digest)
         name = folder_name(task.log, key)
         out.update(log_sha256=sha, key=key, name=name)
         final = Path(task.out_dir) / name
@@ -612,13 +632,14 @@ def _parse_fault(logs: Sequence[Path]) -> dict[str, str]:
 class Fleet:
     """The fleet's entries and fleet.json (rewritten as tasks finish, at most every few s)."""
 
-    def __init__(self, opts: BatchOptions, logs: Sequence[Path], inputs: dict[str, Any], digest: str,
+    def __init__(self, opts: BatchOptions, logs: Sequence[str | Path], inputs: dict[str, Any], digest: str,
                  engine: str) -> None:
         self.opts, self.inputs, self.digest, self.engine = opts, inputs, digest, engine
         self.entries = {str(p): Entry(str(p)) for p in logs}
         self.t0 = time.perf_counter()
         self.started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         self._written = 0.0
+        self.extra: dict[str, Any] = {}  # more top-level fields of fleet.json (build-map: its map)
 
     def apply(self, log_path: str, result: dict[str, Any]) -> None:
         e = self.entries[log_path]
@@ -643,7 +664,7 @@ class Fleet:
                 "workers": self.opts.workers, "address": self.opts.address,
                 "max_retries": self.opts.max_retries, "started": self.started,
                 "wall_s": time.perf_counter() - self.t0, "inputs": self.inputs, "inputs_digest": self.digest,
-                "counts": self.counts(), "logs": [asdict(e) for e in self.entries.values()]}
+                "counts": self.counts(), "logs": [asdict(e) for e in self.entries.values()], **self.extra}
 
     def write(self, force: bool = False) -> Path:
         path = self.opts.out_dir / FLEET_JSON
@@ -658,6 +679,8 @@ def _check(opts: BatchOptions) -> None:
         raise InputError(f"batch: unknown command {opts.command!r}; known: {', '.join(COMMANDS)}")
     if opts.command in NEEDS_MAP and opts.map_path is None:
         raise InputError(f"batch {opts.command} needs --map (a map database)")
+    if opts.command == "build-map" and opts.map_path is not None:
+        raise InputError(f"batch build-map takes no --map: it writes {MAP_DB} into --out")
     for flag, path in (("--map", opts.map_path), ("--config", opts.config), ("--weights", opts.weights),
                        ("--compare", opts.compare)):
         if path is not None and not Path(path).is_file():
@@ -667,24 +690,191 @@ def _check(opts: BatchOptions) -> None:
                          f"(got {opts.workers}, {opts.max_retries})")
 
 
+def _resolved(opts: BatchOptions) -> BatchOptions:
+    """The options with absolute paths (the workers may run elsewhere)."""
+    return replace(opts, out_dir=Path(opts.out_dir).resolve(),
+                   map_path=None if opts.map_path is None else Path(opts.map_path).resolve(),
+                   config=None if opts.config is None else Path(opts.config).resolve(),
+                   weights=None if opts.weights is None else Path(opts.weights).resolve())
+
+
+def _make_out_dir(folder: Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputError(f"{folder}: cannot create the output folder: {err.strerror}") from None
+
+
+def _run_tasks(engine: _Engine, tasks: Iterable[Task], fleet: Fleet, opts: BatchOptions, bar: Any) -> bool:
+    """Submit ``tasks``, resubmit a failed one up to ``max_retries`` times, record every result
+    in ``fleet`` (fleet.json rewritten as they finish); closes the bar and the engine. Returns
+    whether SIGINT stopped it (the unfinished entries are then failed)."""
+    interrupted = False
+    try:
+        for task in tasks:
+            engine.submit(task)
+        while engine.pending():
+            for task, result in engine.finished():
+                fleet.apply(task.log, result)
+                if result["status"] == "failed" and task.attempt <= opts.max_retries:
+                    log.info("%s: attempt %d failed (%s); retrying", task.log, task.attempt, result.get("error"))
+                    engine.submit(replace(task, attempt=task.attempt + 1))
+                    continue
+                fleet.finish(task.log, result["status"])
+                bar.update(1)
+            fleet.write()
+    except KeyboardInterrupt:
+        interrupted = True
+        for e in fleet.entries.values():
+            if e.status is None:
+                e.errors.append("interrupted (SIGINT) before the task finished")
+                fleet.finish(e.log, "failed")
+    finally:
+        bar.close()
+        engine.close(cancel=interrupted)
+    return interrupted
+
+
+def _log_hashes(logs: Sequence[Path], plan_file: Path) -> list[str]:
+    """The logs' SHA-256, reused from an earlier plan.json while a log's size and modification
+    time are unchanged."""
+    known: dict[str, Any] = {}
+    try:
+        known = {d["log"]: d for d in json.loads(plan_file.read_text()).get("log_files", [])}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        pass
+    out = []
+    for p in logs:
+        st, k = p.stat(), known.get(str(p)) or {}
+        same = (k.get("size"), k.get("mtime_ns")) == (st.st_size, st.st_mtime_ns) and k.get("sha256")
+        out.append(str(k["sha256"]) if same else content_sha256(p))
+    return out
+
+
+def run_build_map(items: Sequence[str | Path], opts: BatchOptions,
+                  say: Callable[[str], None] = print) -> dict[str, Any]:
+    """``batch build-map``: the mapping drives ``items`` name as one map, built in square tiles
+    of ``opts.tile_size_m`` (one task each) and merged into ``DIR/map.db``
+    (:mod:`da4ad.visual_meas.tiles`). The plan (the drives' map frames) is made here once and
+    kept in ``DIR/plan.json`` under its key; each tile's folder is keyed by its logs' hashes, its
+    frames and the inputs; the map is merged only from a complete set of tiles (a failed tile:
+    no map, exit status 1) and kept on a rerun whose tiles are the same. Returns fleet.json's
+    data (its entries are the tiles; ``map`` says what became of the map)."""
+    from tqdm import tqdm
+
+    from da4ad.visual_meas.config import load_mapping_config
+    from da4ad.visual_meas.mapdb import MapDB
+    from da4ad.visual_meas.mapping import read_report
+    from da4ad.visual_meas.tiles import MapPlan, assign_tiles, merge_tiles, plan_key, plan_map, tile_name
+
+    _check(opts)
+    if not opts.tile_size_m > 0:
+        raise InputError(f"batch build-map: --tile-size must be > 0 m (got {opts.tile_size_m})")
+    t0 = time.perf_counter()
+    logs = collect_logs(items, opts.command)
+    opts = _resolved(opts)
+    conf = load_mapping_config(opts.config)
+    digest, inputs = inputs_digest(opts)
+    _make_out_dir(opts.out_dir)
+    with FolderLock(opts.out_dir):
+        stale = remove_stale_temps(opts.out_dir)
+        if stale:
+            log.warning("%s: removed %d unfinished tile folder(s) of an earlier run", opts.out_dir, len(stale))
+        plan_file = opts.out_dir / PLAN_JSON
+        hashes = _log_hashes(logs, plan_file)
+        pkey = plan_key({"logs": hashes, "config_sha256": inputs["config_sha256"], "version": __version__})
+        try:
+            old = json.loads(plan_file.read_text())
+            plan = MapPlan.from_dict(old["plan"]) if old.get("key") == pkey else None
+        except (OSError, ValueError, KeyError, TypeError):
+            plan = None
+        t = time.perf_counter()
+        if plan is None or plan.logs != [str(p) for p in logs]:
+            plan = plan_map(conf, logs)
+        plan_s = time.perf_counter() - t
+        atomic_write_json(plan_file, {"key": pkey, "plan": plan.as_dict(), "log_files": [
+            {"log": str(p), "size": p.stat().st_size, "mtime_ns": p.stat().st_mtime_ns, "sha256": h}
+            for p, h in zip(logs, hashes)]})
+        tiles = assign_tiles(plan.frames, opts.tile_size_m)
+        names = [tile_name(t) for t in tiles]
+        faults = _parse_fault([Path(n) for n in names])
+        tasks = []
+        for name, frames in zip(names, tiles.values()):
+            spec: dict[str, Any] = {"logs": plan.logs, "frames": [[f.index, f.drive, f.stamp_ns, f.x, f.y] for f in frames]}
+            spec["key"] = plan_key({**spec, "log_sha256": hashes, "inputs": digest})
+            tasks.append(Task(opts.command, name, str(opts.out_dir), None,
+                              None if opts.weights is None else str(opts.weights),
+                              None if opts.config is None else str(opts.config), digest, fault=faults.get(name, ""),
+                              tile=spec))
+        engine = make_engine(opts)
+        say(f"batch build-map: {len(logs)} log(s), {len(plan.frames)} map frames in {len(tasks)} tiles of "
+            f"{opts.tile_size_m:g} m on {engine.label}")
+        fleet = Fleet(opts, names, inputs, digest, engine.label)
+        bar = tqdm(total=len(tasks), desc="batch build-map", unit="tile", disable=not opts.progress,
+                   dynamic_ncols=True)
+        todo = []
+        for task in tasks:  # a tile whose keyed folder is complete is not submitted
+            assert task.tile is not None
+            folder = opts.out_dir / folder_name(task.log, task.tile["key"])
+            if is_complete(folder):
+                fleet.apply(task.log, {"status": "skipped", "name": folder.name, "key": task.tile["key"],
+                                       "attempt": 0, **completed_fields(folder)})
+                fleet.finish(task.log, "skipped")
+                bar.update(1)
+            else:
+                todo.append(task)
+        interrupted = _run_tasks(engine, todo, fleet, opts, bar)
+        remove_stale_temps(opts.out_dir)
+        out = opts.out_dir / MAP_DB
+        mkey = plan_key({"tiles": sorted(t.tile["key"] for t in tasks if t.tile)})
+        result: dict[str, Any] = {"path": str(out), "frames": len(plan.frames), "tiles": len(tasks),
+                                  "tile_size_m": opts.tile_size_m, "key": mkey, "plan_s": plan_s}
+        failed = [e for e in fleet.entries.values() if e.status == "failed"]
+        if failed or interrupted:
+            result.update(status="failed", error=f"{len(failed)} of {len(tasks)} tiles failed: no map written")
+        else:
+            try:
+                with MapDB.open(out) as db:
+                    kept = db.meta.get("complete") and (db.meta.get("tiles") or {}).get("key") == mkey
+            except Da4adError:
+                kept = False
+            t = time.perf_counter()
+            if kept:
+                result["status"] = "kept"
+            else:
+                try:
+                    merge_tiles(plan, [opts.out_dir / fleet.entries[n].name / RESULT_FILE["build-map"] for n in names],
+                                out, conf, opts.weights, run={"tile_size_m": opts.tile_size_m, "tiles": len(tasks),
+                                                              "key": mkey, "engine": engine.label,
+                                                              "wall_s": time.perf_counter() - t0})
+                    result["status"] = "merged"
+                except Da4adError as err:
+                    result.update(status="failed", error=_one_line(err))
+            result["merge_s"] = time.perf_counter() - t
+        fleet.extra["map"] = result
+        path = fleet.write(force=True)
+        data = fleet.data()
+    _say_counts(data, say, " tiles", str(path))
+    say(read_report(out).text() if result["status"] in ("merged", "kept") else f"map: {result['error']}")
+    if interrupted:
+        raise KeyboardInterrupt
+    return data
+
+
 def run_batch(items: Sequence[str | Path], opts: BatchOptions,
               say: Callable[[str], None] = print) -> dict[str, Any]:
     """Run ``opts.command`` over the logs ``items`` name (:func:`collect_logs`) into
     ``opts.out_dir``; returns fleet.json's data (also written there, with the fleet report)."""
     from tqdm import tqdm
 
+    if opts.command == "build-map":
+        return run_build_map(items, opts, say)
     _check(opts)
     logs = collect_logs(items, opts.command)
-    opts = replace(opts, out_dir=Path(opts.out_dir).resolve(),
-                   map_path=None if opts.map_path is None else Path(opts.map_path).resolve(),
-                   config=None if opts.config is None else Path(opts.config).resolve(),
-                   weights=None if opts.weights is None else Path(opts.weights).resolve())
+    opts = _resolved(opts)
     digest, inputs = inputs_digest(opts)
     faults = _parse_fault(logs)
-    try:
-        opts.out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise OutputError(f"{opts.out_dir}: cannot create the output folder: {err.strerror}") from None
+    _make_out_dir(opts.out_dir)
     with FolderLock(opts.out_dir):
         stale = remove_stale_temps(opts.out_dir)
         if stale:
@@ -695,8 +885,9 @@ def run_batch(items: Sequence[str | Path], opts: BatchOptions,
         fleet = Fleet(opts, logs, inputs, digest, engine.label)
         bar = tqdm(total=len(logs), desc=f"batch {opts.command}", unit="log", disable=not opts.progress,
                    dynamic_ncols=True)
-        interrupted = False
-        try:
+
+        def tasks() -> Iterator[Task]:
+            """The logs' tasks; a log whose keyed folder is complete is recorded as skipped instead."""
             for path in logs:
                 task = Task(opts.command, str(path), str(opts.out_dir),
                             None if opts.map_path is None else str(opts.map_path),
@@ -717,39 +908,26 @@ def run_batch(items: Sequence[str | Path], opts: BatchOptions,
                         bar.update(1)
                         continue
                     task = replace(task, log_sha256=prev[2])
-                engine.submit(task)
-            while engine.pending():
-                for task, result in engine.finished():
-                    fleet.apply(task.log, result)
-                    if result["status"] == "failed" and task.attempt <= opts.max_retries:
-                        log.info("%s: attempt %d failed (%s); retrying", task.log, task.attempt,
-                                 result.get("error"))
-                        engine.submit(replace(task, attempt=task.attempt + 1))
-                        continue
-                    fleet.finish(task.log, result["status"])
-                    bar.update(1)
-                fleet.write()
-        except KeyboardInterrupt:
-            interrupted = True
-            for e in fleet.entries.values():
-                if e.status is None:
-                    e.errors.append("interrupted (SIGINT) before the task finished")
-                    fleet.finish(e.log, "failed")
-        finally:
-            bar.close()
-            engine.close(cancel=interrupted)
+                yield task
+
+        interrupted = _run_tasks(engine, tasks(), fleet, opts, bar)
         remove_stale_temps(opts.out_dir)  # of attempts whose worker was killed
         path = fleet.write(force=True)
         data = fleet.data()
         from da4ad.fleet_report import write_fleet_report
 
         report = write_fleet_report(opts.out_dir, data, compare_to=opts.compare)
-    c = data["counts"]
-    say(f"{c['done']} done, {c['skipped']} skipped, {c['failed']} failed of {c['total']} "
-        f"in {data['wall_s']:.1f} s: {path} and {report}")
-    for e in data["logs"]:
-        if e["status"] == "failed":
-            say(f"failed: {e['error'] if e['log'] in e['error'] else e['log'] + ': ' + e['error']}")
+    _say_counts(data, say, "", f"{path} and {report}")
     if interrupted:
         raise KeyboardInterrupt
     return data
+
+
+def _say_counts(data: dict[str, Any], say: Callable[[str], None], unit: str, written: str) -> None:
+    """The run's counts on one line, then a line per failed entry."""
+    c = data["counts"]
+    say(f"{c['done']} done, {c['skipped']} skipped, {c['failed']} failed of {c['total']}{unit} "
+        f"in {data['wall_s']:.1f} s: {written}")
+    for e in data["logs"]:
+        if e["status"] == "failed":
+            say(f"failed: {e['error'] if e['log'] in e['error'] else e['log'] + ': ' + e['error']}")

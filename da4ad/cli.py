@@ -307,9 +307,10 @@ def cmd_batch(args: argparse.Namespace) -> int:
                         Path(args.config) if args.config else None,
                         Path(args.weights) if args.weights else None, workers=args.workers,
                         address=args.address, max_retries=args.max_retries, use_ray=not args.no_ray,
-                        progress=not args.quiet, compare=Path(args.compare) if args.compare else None)
+                        progress=not args.quiet, compare=Path(args.compare) if args.compare else None,
+                        tile_size_m=args.tile_size)
     data = run_batch(args.logs, opts)
-    return 1 if data["counts"]["failed"] else 0
+    return 1 if data["counts"]["failed"] or (data.get("map") or {}).get("status") == "failed" else 0
 
 
 def _stamp_list(text: str) -> list[int]:
@@ -621,8 +622,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("batch", help="one command over many logs (a folder, a glob or a manifest), one task "
                        "per log on Ray (or a process pool), skipping what an earlier run completed; "
                        "fleet.json and the fleet report")
-    p.add_argument("batch_command", choices=["replay", "evaluate", "localize", "tune"], metavar="COMMAND",
-                   help="replay, evaluate, localize or tune (each log on its own)")
+    p.add_argument("batch_command", choices=["replay", "evaluate", "localize", "tune", "build-map"],
+                   metavar="COMMAND", help="replay, evaluate, localize or tune (each log on its own), or "
+                   "build-map (the logs as one map: a task per square tile, merged into OUT/map.db)")
     p.add_argument("logs", nargs="+", metavar="LOGS",
                    help="MCAP files, folders, glob patterns or manifests (.txt: a path a line; .json: a "
                         "list); data folders for evaluate")
@@ -638,6 +640,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="times a failed task is tried again (default 1)")
     p.add_argument("--no-ray", action="store_true", help="a local process pool even when Ray is installed")
     p.add_argument("--compare", help="an earlier fleet.json: which logs got better or worse")
+    p.add_argument("--tile-size", type=_ranged(gt=0.0, unit="metres"), default=200.0,
+                   help="build-map: edge of the square map tiles, m (default 200)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_batch)
     p = sub.add_parser("visualize", help="the paper's Figure 4 for a few online frames: images, heatmaps, "

@@ -162,6 +162,7 @@ class LogSensors:
     _tf_stamps: list[int] = field(default_factory=list)
     _cameras: dict[str, CameraSource] = field(default_factory=dict)
     _rectifiers: dict[str, Rectifier] = field(default_factory=dict)
+    _tracks: dict[str, PoseTrack] = field(default_factory=dict)
 
     @classmethod
     def open(cls, log_path: str | Path, profile: SensorProfile | None = None,
@@ -419,12 +420,15 @@ class LogSensors:
         return [PoseStamped(int(s), T[k, :3, 3].copy(), q[k], parent, self.body) for k, s in enumerate(t)]
 
     def pose_track(self, kind: PoseKind) -> PoseTrack:
-        """The body's poses of the ``kind`` source as an interpolating track."""
+        """The body's poses of the ``kind`` source as an interpolating track (read once)."""
+        if kind in self._tracks:
+            return self._tracks[kind]
         poses = self.poses(kind)
         if len(poses) < 2:
             raise LogError(f"{self.path}: topic {self.pose_topic(self.pose_source(kind))} holds "
                            f"{len(poses)} poses; {'mapping poses' if kind == 'mapping' else 'ground truth'} needed")
-        return PoseTrack.from_poses(poses)
+        self._tracks[kind] = PoseTrack.from_poses(poses)
+        return self._tracks[kind]
 
 
 # ---- posed frames -----------------------------------------------------------------------------

@@ -406,17 +406,9 @@ class MapDB:
             raise InputError(f"{self.path}: add_frame: at least one camera needed")
         x, y, z = (float(v) for v in T[:3, 3])
         yaw = float(yaw_of(T[:3, :3]))
-        cur = self._con.execute(
-            "INSERT INTO frames (stamp_ns, x, y, z, yaw, cos_yaw, sin_yaw, pose) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-            (int(stamp_ns), x, y, z, yaw, math.cos(yaw), math.sin(yaw), T.astype("<f8").tobytes()))
-        fid = cur.lastrowid
-        assert fid is not None  # an INSERT sets it
-        if self._rtree:
-            self._con.execute("INSERT INTO frames_rtree (id, min_x, max_x, min_y, max_y) VALUES (?, ?, ?, ?, ?)",
-                              (fid, x, x, y, y))
         cam_ids = [self._camera_id(c) for c in cameras]
-        self._con.executemany("INSERT INTO frame_cameras (frame_id, camera_id, position) VALUES (?, ?, ?)",
-                              [(fid, cid, i) for i, cid in enumerate(cam_ids)])
+        fid = self._insert_frame((int(stamp_ns), x, y, z, yaw, math.cos(yaw), math.sin(yaw),
+                                  T.astype("<f8").tobytes()), cam_ids)
         origin = T[:3, 3]
         rows = []
         for scale, kp in keypoints.items():
@@ -428,15 +420,60 @@ class MapDB:
                 rows.append((fid, int(scale), cam_ids[c], int(sel.sum()),
                              (pts[sel] - origin).astype("<f4").tobytes(),
                              des[sel].astype("<f2").tobytes(), w[sel].astype("<f2").tobytes()))
+        self._insert_keypoints(rows)
+        self._insert_checksum(fid)
+        return fid
+
+    def copy_frame(self, src: "MapDB", frame_id: int) -> int:
+        """Append frame ``frame_id`` of the map ``src`` unchanged: its row (stamp, position,
+        yaw, pose) and its keypoint blobs byte for byte, its keypoint rows in the order they were
+        written, its cameras (an identical camera already here is reused, as :meth:`add_frame`
+        does). The frame's checksum is verified in ``src`` and computed here. Returns its id here."""
+        self._need_writable()
+        fid = int(frame_id)
+        row, cams, _ = src._checked_rows(fid)
+        kp_rows = src._rows("SELECT scale, camera_id, count, points, descriptors, weights FROM keypoints "
+                            "WHERE frame_id = ? ORDER BY rowid", (fid,), f"the keypoints of frame {fid}")
+        dim = src._dim
+        with self._writing("copy_frame"):
+            if kp_rows and (dim is None or (self._dim is not None and dim != self._dim)):
+                raise InputError(f"{src.path}: frame {fid}: descriptor dimension {dim}, {self.path} holds {self._dim}")
+            if kp_rows and self._dim is None:
+                self._dim = dim
+                self.set_meta("descriptor_dim", dim)
+            ids = {int(c[0]): self._camera_id_of(tuple(c[1:])) for c in cams}
+            new = self._insert_frame(tuple(row), [ids[int(c[0])] for c in cams])
+            self._insert_keypoints([(new, scale, ids[int(cid)], n, pts, des, w) for scale, cid, n, pts, des, w in kp_rows])
+            self._insert_checksum(new)
+        return new
+
+    # the inserts of add_frame and copy_frame
+    def _insert_frame(self, row: tuple, cam_ids: Sequence[int]) -> int:
+        """The frames row (stamp_ns, x, y, z, yaw, cos_yaw, sin_yaw, pose), its R-tree box and
+        its cameras in order; returns its id."""
+        cur = self._con.execute(
+            "INSERT INTO frames (stamp_ns, x, y, z, yaw, cos_yaw, sin_yaw, pose) VALUES (?, ?, ?, ?, ?, ?, ?, ?)", row)
+        fid = cur.lastrowid
+        assert fid is not None  # an INSERT sets it
+        x, y = row[1], row[2]
+        if self._rtree:
+            self._con.execute("INSERT INTO frames_rtree (id, min_x, max_x, min_y, max_y) VALUES (?, ?, ?, ?, ?)",
+                              (fid, x, x, y, y))
+        self._con.executemany("INSERT INTO frame_cameras (frame_id, camera_id, position) VALUES (?, ?, ?)",
+                              [(fid, cid, i) for i, cid in enumerate(cam_ids)])
+        return fid
+
+    def _insert_keypoints(self, rows: Sequence[tuple]) -> None:
         self._con.executemany("INSERT INTO keypoints (frame_id, scale, camera_id, count, points, descriptors, "
                               "weights) VALUES (?, ?, ?, ?, ?, ?, ?)", rows)
+
+    def _insert_checksum(self, fid: int) -> None:
         if not self._checksummed:  # a map written before checksums, opened writable: kept as it was
-            return fid
+            return
         frame_row = self._rows("SELECT stamp_ns, x, y, z, yaw, cos_yaw, sin_yaw, pose FROM frames WHERE id = ?",
                                (fid,))[0]
         self._con.execute("INSERT INTO frame_checksums (frame_id, crc32) VALUES (?, ?)",
                           (fid, self._frame_crc(frame_row, self._camera_rows(fid), self._keypoint_rows(fid))))
-        return fid
 
     # the rows a frame read returns, in a fixed order, and their checksum
     def _camera_rows(self, fid: int) -> list[tuple]:
@@ -479,7 +516,11 @@ class MapDB:
     def _camera_id(self, cam: CameraInfo) -> int:
         blobs = (np.asarray(cam.K, dtype="<f8").tobytes(), np.asarray(cam.T_body_camera, dtype="<f8").tobytes(),
                  np.asarray(cam.distortion, dtype="<f8").tobytes())
-        key = (cam.name, int(cam.width), int(cam.height), *blobs, cam.frame_id)
+        return self._camera_id_of((cam.name, int(cam.width), int(cam.height), *blobs, cam.frame_id))
+
+    def _camera_id_of(self, key: tuple) -> int:
+        """The id of the camera row (name, width, height, K, T_body_camera, distortion, frame_id),
+        inserted when no identical row exists."""
         if key not in self._camera_ids:
             row = self._con.execute(
                 "SELECT id FROM cameras WHERE name = ? AND width = ? AND height = ? AND K = ? AND "
@@ -565,10 +606,19 @@ class MapDB:
         """One frame by id, with its cameras and keypoints. MapError when absent or corrupt
         (its checksum disagrees, or a value has the wrong type or size)."""
         fid = int(frame_id)
+        row, cams, kp_rows = self._checked_rows(fid)
+        try:
+            return self._decode_frame(fid, row, cams, kp_rows, distance_m)
+        except (TypeError, ValueError) as err:  # an unchecked map with a damaged value
+            raise MapError(f"{self.path}: frame {fid}: malformed values ({err})") from None
+
+    def _checked_rows(self, fid: int) -> tuple[tuple, list[tuple], list[tuple]]:
+        """A frame's row, camera rows and keypoint rows (the order of its checksum), checked
+        against its stored checksum; MapError when absent or corrupt."""
         found = self._rows("SELECT stamp_ns, x, y, z, yaw, cos_yaw, sin_yaw, pose FROM frames WHERE id = ?",
                            (fid,), f"frame {fid}")
         if not found:
-            raise MapError(f"{self.path}: no map frame with id {frame_id}")
+            raise MapError(f"{self.path}: no map frame with id {fid}")
         row = found[0]
         cams = self._camera_rows(fid)
         kp_rows = self._keypoint_rows(fid)
@@ -579,10 +629,7 @@ class MapDB:
                 raise MapError(f"{self.path}: frame {fid} has no checksum (map damaged or edited)")
             if stored[0][0] != self._frame_crc(row, cams, kp_rows):
                 raise MapError(f"{self.path}: frame {fid}: content checksum mismatch (map file damaged)")
-        try:
-            return self._decode_frame(fid, row, cams, kp_rows, distance_m)
-        except (TypeError, ValueError) as err:  # an unchecked map with a damaged value
-            raise MapError(f"{self.path}: frame {fid}: malformed values ({err})") from None
+        return row, cams, kp_rows
 
     @property
     def _checksummed(self) -> bool:

@@ -29,7 +29,7 @@ import logging
 import math
 import time
 from dataclasses import asdict, dataclass
-from collections.abc import Callable, Iterable, Iterator, Sized
+from collections.abc import Callable, Iterable, Iterator, Sequence, Sized
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -40,6 +40,7 @@ from tqdm import tqdm
 
 from da4ad.io.datum import DatumChoice, datum_from_track, resolve_datum
 from da4ad.io.errors import InputError, MapError
+from da4ad.io.geodesy import geodetic_to_enu
 from da4ad.io.outputs import atomic_path, remove_stale_temps
 from da4ad.io.records import CameraInfo, GnssFix
 from da4ad.io.profile import SensorProfile
@@ -58,6 +59,8 @@ if TYPE_CHECKING:
     from .baseline import SiftBaseline  # for the annotation; imported at run time only where a SIFT map is built
 
 log = logging.getLogger(__name__)
+
+DATUM_AGREE_M = 0.01  # m, the largest offset between two drives' datums taken as one map frame
 
 
 # ---- LiDAR visibility ---------------------------------------------------------------------------
@@ -188,16 +191,31 @@ class MapReport:
                    "none (GNSS in a replay needs the log's datum or the profile's gnss.datum)"))
 
 
-def _fingerprint(conf: MappingConfig, log_path: Path, weights_sha: str,
+def _fingerprint(conf: MappingConfig, logs: Sequence[Path], weights_sha: str,
                  profile: SensorProfile | None = None) -> str:
-    """The map's settings, log and weights; a profile other than the packaged one too."""
-    st = log_path.stat()
+    """The map's settings, logs (names and sizes) and weights; a profile other than the packaged one too."""
+    sizes = [p.stat().st_size for p in logs]
+    names = [p.name for p in logs]
     parts: list = [conf.model_dump(mode="json", exclude={"num_threads", "device"}),
-                   log_path.name, st.st_size, weights_sha]
+                   *((names[0], sizes[0]) if len(logs) == 1 else (names, sizes)), weights_sha]
     if profile is not None and profile != resolve_profile(None):
         parts.append(profile.model_dump(mode="json"))
     blob = json.dumps(parts, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def map_meta(conf: MappingConfig, logs: Sequence[str | Path], weights: Path, weights_sha: str,
+             profile: SensorProfile | None, datum: dict | None) -> dict[str, Any]:
+    """The meta a map of ``logs`` starts with: fingerprint, mapping log(s), weights, datum
+    (``DatumChoice.as_dict``, None: none stored)."""
+    paths = [Path(p) for p in logs]
+    meta: dict[str, Any] = {"fingerprint": _fingerprint(conf, paths, weights_sha, profile),
+                            "mapping_log": paths[0].name, "weights_sha256": weights_sha, "weights": weights.name}
+    if len(paths) > 1:
+        meta["mapping_logs"] = [p.name for p in paths]
+    if datum is not None:
+        meta[DATUM_META] = datum
+    return meta
 
 
 def read_report(path: str | Path, skipped: bool = False) -> MapReport:
@@ -214,21 +232,28 @@ def read_report(path: str | Path, skipped: bool = False) -> MapReport:
                      meta.get(DATUM_META))
 
 
-def main(conf: MappingConfig, mapping_log: str | Path, out: str | Path, weights: str | Path | None = None,
-         topics: TopicConfig = TopicConfig(), overwrite: bool = False, progress: bool = True,
-         profile: SensorProfile | None = None) -> Path:
+def main(conf: MappingConfig, mapping_log: str | Path | Sequence[str | Path], out: str | Path,
+         weights: str | Path | None = None, topics: TopicConfig = TopicConfig(), overwrite: bool = False,
+         progress: bool = True, profile: SensorProfile | None = None) -> Path:
     """Build the map of ``mapping_log`` into ``out`` (SQLite) with the LFE of ``weights`` (default:
     the shipped weights). Returns ``out``. A map at ``out`` with the same fingerprint (settings,
-    weights, log) is kept; one with another fingerprint is replaced (MapError without overwrite
+    weights, logs) is kept; one with another fingerprint is replaced (MapError without overwrite
     when it is not a map we built). ``profile``: where the cameras, the LiDAR and the mapping
     poses are in the log (None: the simulator's, renamed by ``topics``); images are rectified
-    into the network's view, their virtual pinhole stored with the map frame."""
-    mapping_log, out = Path(mapping_log), Path(out)
-    if not mapping_log.is_file():
-        raise InputError(f"{mapping_log}: mapping log not found")
+    into the network's view, their virtual pinhole stored with the map frame. Several logs
+    (drives of one area): their frames in the order given, the spacing restarting with each
+    drive; their datums must agree (:func:`drives_datum`). :mod:`.tiles` builds the same map
+    in parallel tiles."""
+    logs = [Path(mapping_log)] if isinstance(mapping_log, (str, Path)) else [Path(p) for p in mapping_log]
+    out = Path(out)
+    if not logs:
+        raise InputError(f"{out}: build-map needs a mapping log")
+    for path in logs:
+        if not path.is_file():
+            raise InputError(f"{path}: mapping log not found")
     weights = Path(weights) if weights is not None else default_weights_path()
     weights_sha = file_sha256(weights)
-    fp = _fingerprint(conf, mapping_log, weights_sha, profile)
+    fp = _fingerprint(conf, logs, weights_sha, profile)
     if out.exists():
         try:
             with MapDB.open(out) as db:
@@ -241,7 +266,7 @@ def main(conf: MappingConfig, mapping_log: str | Path, out: str | Path, weights:
             log.info("%s: map exists with the same settings, kept", out)
             if DATUM_META not in old:  # built before maps held their datum
                 try:
-                    choice = mapping_datum(LogSensors.open(mapping_log, profile, topics=topics))
+                    choice = drives_datum([LogSensors.open(p, profile, topics=topics) for p in logs])
                 except InputError as err:
                     log.warning("%s: the map keeps no datum: %s", out, err)
                     return out
@@ -251,23 +276,29 @@ def main(conf: MappingConfig, mapping_log: str | Path, out: str | Path, weights:
             return out
     device = resolve_device(conf.device)
     lfe, _, _ = load_network(weights)
-    meta: dict[str, Any] = {"fingerprint": fp, "mapping_log": mapping_log.name, "weights_sha256": weights_sha,
-            "weights": weights.name}
-    choice = mapping_datum(LogSensors.open(mapping_log, profile, topics=topics))
-    if choice.datum is not None:
-        meta[DATUM_META] = choice.as_dict()
-
-    sensors = LogSensors.open(mapping_log, profile, topics=topics)
-    window = _map_window(conf, sensors)
+    sensors = [LogSensors.open(p, profile, topics=topics) for p in logs]  # one per log: datum and frames
+    choice = drives_datum(sensors)
+    meta = map_meta(conf, logs, weights, weights_sha, profile, choice.as_dict() if choice.datum is not None else None)
 
     def inputs() -> Iterator[MapInputFrame]:
-        for pf in _map_frames(conf, mapping_log, topics, sensors):
-            cams = [pf.cameras[c] for c in conf.cameras]
-            cands = [visible_lidar_points(pf.lidar_points(), pf.T_world_body, cam, conf.visibility)[:2] for cam in cams]
-            yield MapInputFrame(pf.stamp_ns, pf.T_world_body, [pf.images[c] for c in conf.cameras], cams, cands)
+        index = 0
+        for drive, (path, s) in enumerate(zip(logs, sensors)):
+            for pf in map_frames(conf, path, topics, s):
+                yield map_input_frame(pf, conf, index, drive)
+                index += 1
 
-    write_map(inputs(), conf, out, lfe, device, meta, progress, source=str(mapping_log), span_ns=window)
+    write_map(inputs(), conf, out, lfe, device, meta, progress, source=", ".join(map(str, logs)),
+              span_ns=_map_window(conf, sensors[0]) if len(logs) == 1 else None)
     return out  # the summary: read_report(out) (the CLI prints it)
+
+
+def map_input_frame(pf: PosedFrame, conf: MappingConfig, index: int | None = None, drive: int = 0) -> MapInputFrame:
+    """A posed frame (read with LiDAR) as the map's input: the configured cameras' images and
+    CameraInfos, each camera's visible LiDAR points (:func:`visible_lidar_points`)."""
+    cams = [pf.cameras[c] for c in conf.cameras]
+    cands = [visible_lidar_points(pf.lidar_points(), pf.T_world_body, cam, conf.visibility)[:2] for cam in cams]
+    return MapInputFrame(pf.stamp_ns, pf.T_world_body, [pf.images[c] for c in conf.cameras], cams, cands,
+                         index, drive)
 
 
 @dataclass
@@ -281,27 +312,33 @@ class MapInputFrame:
     images: list[np.ndarray]
     cameras: list[CameraInfo]
     candidates: list[tuple[np.ndarray, np.ndarray]]
+    index: int | None = None  # the frame's index in the map (its keypoint seed); None: its position in the stream
+    drive: int = 0  # which drive (mapping log) it comes from: the route length restarts with each
 
 
 def write_map(frames: Iterable[MapInputFrame], conf: MappingConfig, out: str | Path, lfe: LFE,
               device: torch.device | str = "cpu", meta: dict | None = None, progress: bool = True,
-              source: str = "", span_ns: tuple[int, int] | None = None) -> Path:
+              source: str = "", span_ns: tuple[int, int] | None = None,
+              extra_meta: Callable[[], dict[str, Any]] | None = None) -> Path:
     """Run LFE + AKS over map frames and write the map (and the SIFT table) to ``out``, through
     a unique temporary file fsynced and renamed at the end (da4ad.io.outputs.atomic_path: a
     failed or interrupted build leaves no map under ``out``). Returns out. The progress bar
     counts ``span_ns`` (start, end) in seconds of log when given (the frames' stamps move it),
-    else the frames (out of ``len(frames)`` when it has one)."""
+    else the frames (out of ``len(frames)`` when it has one). ``extra_meta``: called once the
+    frames are in, its values stored as meta too. A frame's keypoint seed is (``conf.seed``,
+    its ``index``, else its position in ``frames``)."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(out)  # of builds that were killed
     with atomic_path(out) as tmp:
-        _write_map_file(frames, conf, out, tmp, lfe, device, meta, progress, source, span_ns)
+        _write_map_file(frames, conf, out, tmp, lfe, device, meta, progress, source, span_ns, extra_meta)
     return out
 
 
 def _write_map_file(frames: Iterable[MapInputFrame], conf: MappingConfig, out: Path, tmp: Path, lfe: LFE,
                     device: torch.device | str, meta: dict | None, progress: bool, source: str,
-                    span_ns: tuple[int, int] | None = None) -> None:
+                    span_ns: tuple[int, int] | None = None,
+                    extra_meta: Callable[[], dict[str, Any]] | None = None) -> None:
     lfe = lfe.to(device).eval()
     t0 = time.perf_counter()
     meta = {**(meta or {}), "config": conf.model_dump(mode="json"), "complete": False,
@@ -322,7 +359,7 @@ def _write_map_file(frames: Iterable[MapInputFrame], conf: MappingConfig, out: P
             count.update(1)
 
     try:
-        _fill_map(frames, conf, out, tmp, lfe, device, meta, sift, step, t0, source)
+        _fill_map(frames, conf, out, tmp, lfe, device, meta, sift, step, t0, source, extra_meta)
         if span is not None:
             span.finish()  # the whole stretch of log was read: the bar ends at its total
     except MapError as err:  # name the map the user asked for, not its temporary file
@@ -335,38 +372,48 @@ def _write_map_file(frames: Iterable[MapInputFrame], conf: MappingConfig, out: P
 
 def _fill_map(frames: Iterable[MapInputFrame], conf: MappingConfig, out: Path, tmp: Path, lfe: LFE,
               device: torch.device | str, meta: dict, sift: SiftBaseline | None,
-              step: Callable[[MapInputFrame], None], t0: float, source: str) -> None:
+              step: Callable[[MapInputFrame], None], t0: float, source: str,
+              extra_meta: Callable[[], dict[str, Any]] | None = None) -> None:
     """The map's frames and meta into the new database at ``tmp`` (see _write_map_file)."""
-    route_m, last_xy, n = 0.0, None, 0
+    xy: list[tuple[int, np.ndarray]] = []
     with MapDB.create(tmp, meta) as db:
         for idx, fr in enumerate(frames):
             with torch.inference_mode():
                 lfe_out = lfe(images_to_tensor(fr.images, device))
-            kps = frame_keypoints(lfe_out, fr.candidates, fr.cameras, conf, (conf.seed, idx))
+            seed = (conf.seed, idx if fr.index is None else fr.index)
+            kps = frame_keypoints(lfe_out, fr.candidates, fr.cameras, conf, seed)
             fid = db.add_frame(fr.stamp_ns, fr.T_world_body, fr.cameras, kps)
             if sift is not None:
                 sift.add(sift.map_frame_multi(fid, fr.images, fr.cameras, fr.T_world_body,
                                               [c[1] for c in fr.candidates]))
-            xy = fr.T_world_body[:2, 3]
-            if last_xy is not None:
-                route_m += float(np.linalg.norm(xy - last_xy))
-            last_xy = xy
-            n += 1
+            xy.append((fr.drive, fr.T_world_body[:2, 3]))
             step(fr)
-        if n == 0:
+        if not xy:
             raise MapError(f"{source or out}: no map frame (no images of cameras {conf.cameras} with a "
                            f"LiDAR scan nearby)")
-        # each frame stands for one spacing of route: the path between the first and the last
-        # frame plus one spacing
-        db.set_meta("route_length_m", route_m + conf.spacing_m)
+        db.set_meta("route_length_m", route_length(xy, conf.spacing_m))
         db.commit()
         db.set_meta("da4ad_bytes", db.stats().bytes_total)
         db.set_meta("sift", sift is not None)
         db.set_meta("wall_s", time.perf_counter() - t0)
+        for key, value in (extra_meta() if extra_meta is not None else {}).items():
+            db.set_meta(key, value)
     if sift is not None:
         sift.save(tmp)
     with MapDB.open(tmp, writable=True) as db:
         db.set_meta("complete", True)
+
+
+def route_length(frames_xy: Iterable[tuple[int, np.ndarray]], spacing_m: float) -> float:
+    """The route a map's frames stand for: per drive, the path from its first to its last frame
+    plus one spacing (each frame stands for one spacing of route). frames_xy: (drive, (2,)
+    position m) of the frames in map order."""
+    route_m, last = 0.0, dict[int, np.ndarray]()
+    for drive, xy in frames_xy:
+        if drive in last:
+            route_m += float(np.linalg.norm(xy - last[drive]))
+        last[drive] = xy
+    return route_m + spacing_m * len(last)
 
 
 def _map_window(conf: MappingConfig, sensors: LogSensors) -> tuple[int, int]:
@@ -405,21 +452,53 @@ def mapping_datum(sensors: LogSensors) -> DatumChoice:
     return choice
 
 
-def _map_frames(conf: MappingConfig, log_path: Path, topics: TopicConfig,
-                sensors: LogSensors) -> Iterator[PosedFrame]:
-    """The log's map frames (PosedFrame with LiDAR, posed by the profile's mapping poses),
-    limited by start_s / end_s / max_frames."""
+def drives_datum(sensors: Sequence[LogSensors]) -> DatumChoice:
+    """The map's datum from its drives (:func:`mapping_datum` of each): the first drive's that
+    has one; every other drive's datum must lie within ``DATUM_AGREE_M`` of it (one map frame),
+    else an InputError naming both logs."""
+    choices = [mapping_datum(s) for s in sensors]
+    k = next((i for i, c in enumerate(choices) if c.datum is not None), 0)
+    first = choices[k].datum
+    for s, c in zip(sensors, choices):
+        if first is None or c.datum is None:
+            continue
+        off = geodetic_to_enu(c.datum.lat0, c.datum.lon0, c.datum.h0, first)
+        if float(np.abs(off).max()) > DATUM_AGREE_M:
+            raise InputError(f"{s.path}: its datum lies {np.round(off, 3).tolist()} m (ENU) from the datum of "
+                             f"{sensors[k].path}: the drives are in different map frames (give them one datum: "
+                             f"the sensor profile's gnss.datum)")
+    return choices[k]
+
+
+def map_read_window(conf: MappingConfig, sensors: LogSensors) -> tuple[int | None, int | None]:
+    """(start, end) ns of log time the map's frames are read from: start_s / end_s after the
+    mapping poses' start (None: the log's own start / end)."""
     start_ns = end_ns = None
     if conf.start_s is not None or conf.end_s is not None:
         t0 = sensors.pose_track("mapping").start_ns
         start_ns = None if conf.start_s is None else t0 + int(conf.start_s * 1e9)
         end_ns = None if conf.end_s is None else t0 + int(conf.end_s * 1e9)
-    count = 0
-    for pf in posed_frames(log_path, list(conf.cameras), topics, conf.spacing_m, with_lidar=True,
+    return start_ns, end_ns
+
+
+def posed_map_frames(conf: MappingConfig, log_path: Path, topics: TopicConfig, sensors: LogSensors,
+                     spacing_m: float, start_ns: int | None, end_ns: int | None) -> Iterator[PosedFrame]:
+    """Posed frames of the configured cameras with LiDAR, ``spacing_m`` apart, from log times
+    [start_ns, end_ns); InputError when a camera has no CameraInfo."""
+    for pf in posed_frames(log_path, list(conf.cameras), topics, spacing_m, with_lidar=True,
                            start_ns=start_ns, end_ns=end_ns, sensors=sensors):
         missing = [c for c in conf.cameras if c not in pf.cameras]
         if missing:
             raise InputError(f"{log_path}: cameras {missing} have no CameraInfo in the log")
+        yield pf
+
+
+def map_frames(conf: MappingConfig, log_path: Path, topics: TopicConfig,
+               sensors: LogSensors) -> Iterator[PosedFrame]:
+    """The log's map frames (PosedFrame with LiDAR, posed by the profile's mapping poses, every
+    ``spacing_m`` of travel), limited by start_s / end_s / max_frames."""
+    count = 0
+    for pf in posed_map_frames(conf, log_path, topics, sensors, conf.spacing_m, *map_read_window(conf, sensors)):
         yield pf
         count += 1
         if conf.max_frames is not None and count >= conf.max_frames:
