@@ -88,7 +88,21 @@ def project_candidates_to_grid(points_body: torch.Tensor, offsets: torch.Tensor,
     candidate transform, K and the pixel-to-grid map folded into one 3x3 affine map per
     candidate so the (B, M, N) work is one batched matrix product and two divisions.
     """
-    dt, dev = points_body.dtype, points_body.device
+    dt = points_body.dtype
+    A, b = candidate_grid_maps(offsets, camera)
+    h = torch.matmul(points_body[:, None], A.to(dt).transpose(-1, -2)) + b.to(dt)[:, :, None, :]
+    z = h[..., 2]  # K's and to_grid's last rows are (0, 0, 1): the third coordinate is the depth
+    grid = h[..., :2] / torch.clamp_min(z, min_depth_m)[..., None]
+    valid = (z > min_depth_m) & (grid[..., 0] >= -1.0) & (grid[..., 0] < 1.0) \
+        & (grid[..., 1] >= -1.0) & (grid[..., 1] < 1.0)
+    return grid, valid
+
+
+def candidate_grid_maps(offsets: torch.Tensor, camera: CameraInfo) -> tuple[torch.Tensor, torch.Tensor]:
+    """The affine maps of :func:`project_candidates_to_grid`, float64: offsets (B, M, 3) ->
+    A (B, M, 3, 3), b (B, M, 3) with (h_x / h_z, h_y / h_z) the grid coordinates and h_z the
+    depth of a prior-body point p under each candidate, h = A p + b."""
+    dev = offsets.device
     _, R_cb, t_cb = camera_tensors(camera, torch.float64, dev)
     K = torch.as_tensor(np.asarray(camera.K, dtype=np.float64), device=dev)
     W, H = camera.width, camera.height
@@ -97,12 +111,7 @@ def project_candidates_to_grid(points_body: torch.Tensor, offsets: torch.Tensor,
     T = offset_matrix(offsets.to(torch.float64))
     A = (to_grid @ K @ R_cb) @ T[..., :3, :3].transpose(-1, -2)  # (B, M, 3, 3)
     b = (to_grid @ K @ t_cb) - (A @ T[..., :3, 3:4])[..., 0]  # (B, M, 3)
-    h = torch.matmul(points_body[:, None], A.to(dt).transpose(-1, -2)) + b.to(dt)[:, :, None, :]
-    z = h[..., 2]  # K's and to_grid's last rows are (0, 0, 1): the third coordinate is the depth
-    grid = h[..., :2] / torch.clamp_min(z, min_depth_m)[..., None]
-    valid = (z > min_depth_m) & (grid[..., 0] >= -1.0) & (grid[..., 0] < 1.0) \
-        & (grid[..., 1] >= -1.0) & (grid[..., 1] < 1.0)
-    return grid, valid
+    return A, b
 
 
 def sample_at_grid(fmap: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:

@@ -41,7 +41,8 @@ the map descriptors and attention weights through the cost, and the per-cell net
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -52,7 +53,7 @@ from torch import nn
 from da4ad.io.errors import InputError
 from da4ad.io.records import CameraInfo
 
-from .geometry import points_in_body, project_candidates_to_grid, sample_at_grid
+from .geometry import candidate_grid_maps, points_in_body, project_candidates_to_grid, sample_at_grid
 
 default_conf: dict[str, Any] = {
     # Cascade levels, coarse to fine. scale: the LFE scale whose keypoints and descriptor maps
@@ -87,6 +88,10 @@ default_conf: dict[str, Any] = {
 
 MARGINALIZATIONS = ("weighted", "reduce")
 CELL_NETS = ("conv3d", "identity")
+# How a level's volume is computed: "torch" (tensor ops, differentiable), "numba" (one compiled
+# loop over candidates and keypoints: the same sums without the (B, D, M, N) temporaries; CPU,
+# no gradient), "auto" (numba where it applies and numba is installed, else torch).
+BACKENDS = ("auto", "numba", "torch")
 LEVEL_KEYS = ("scale", "n_x", "n_y", "n_yaw", "range_x_m", "range_y_m", "range_yaw_deg")
 
 
@@ -193,12 +198,14 @@ class WFM(nn.Module):
     with descriptor maps at the level scales, T_world_prior (B, 4, 4) -> CascadeResult.
     """
 
-    def __init__(self, conf: dict[str, Any] | None = None) -> None:
+    def __init__(self, conf: dict[str, Any] | None = None, backend: str = "auto") -> None:
         super().__init__()
         self.conf = conf = {**default_conf, **(conf or {})}
         unknown = set(conf) - set(default_conf)
         if unknown:
             raise ValueError(f"WFM conf: unknown keys {sorted(unknown)}; valid: {sorted(default_conf)}")
+        check_choice("backend", backend, BACKENDS)
+        self.backend = backend  # BACKENDS; not part of the conf (the weights do not depend on it)
         check_choice("marginalization", conf["marginalization"], MARGINALIZATIONS)
         check_choice("cell_net", conf["cell_net"], CELL_NETS)
         if not conf["levels"]:
@@ -252,13 +259,9 @@ class WFM(nn.Module):
         rel = torch.stack(torch.meshgrid(gx, gy, gyaw, indexing="ij"), dim=-1).reshape(-1, 3)  # (M, 3)
         centre = centre.to(dtype)
         offsets = centre[:, None, :] + rel[None]  # (B, M, 3)
-        cost, valid = self.keypoint_costs(level, kps, cameras, T_world_prior, offsets)  # (B, M, N)
-
         w = kps.mask.to(dtype) if mode == "reduce" or kps.weights is None else kps.weights * kps.mask
-        W = torch.where(valid, w[:, None, :], torch.zeros((), dtype=dtype, device=w.device))  # (B, M, N)
-        total = W.sum(-1)  # (B, M)
+        vol_cost, total, visible = self.volume_costs(level, kps, cameras, T_world_prior, offsets, w)
         seen = total > 0
-        vol_cost = (W * cost).sum(-1) / total.clamp_min(torch.finfo(dtype).tiny)
         logits = torch.where(seen, -vol_cost, torch.full_like(vol_cost, -1e30))
         prob = torch.softmax(logits, dim=-1)  # all cells unseen -> all logits equal -> uniform
         B = prob.shape[0]
@@ -271,7 +274,79 @@ class WFM(nn.Module):
         var = torch.stack([(p * (g - m[:, None]) ** 2).sum(-1)
                            for p, g, m in zip((px, py, pyaw), (gx, gy, gyaw), mean_rel.unbind(-1))], dim=-1)
         return LevelResult(scale, centre, axes, prob3, (px, py, pyaw), centre + mean_rel, cov, var,
-                           vol_cost.reshape(B, *n), valid.sum(-1).reshape(B, *n))
+                           vol_cost.reshape(B, *n), visible.reshape(B, *n))
+
+    def volume_costs(self, level: int, kps: KeypointSet, cameras: Sequence[OnlineCamera],
+                     T_world_prior: torch.Tensor, offsets: torch.Tensor, w: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The marginalized cost of every candidate: offsets (B, M, 3), keypoint weights w (B, N)
+        (0 on padding) -> cost (B, M) (the w-weighted mean over the keypoints valid for the
+        candidate, 0 where none is), total (B, M) (their summed weight) and visible (B, M) int64
+        (their number). The numba backend where :meth:`uses_kernel`, else tensor ops."""
+        if self.uses_kernel(level, kps, cameras, offsets, w):
+            return self._volume_costs_kernel(level, kps, cameras, T_world_prior, offsets, w)
+        dtype = kps.descriptors.dtype
+        cost, valid = self.keypoint_costs(level, kps, cameras, T_world_prior, offsets)  # (B, M, N)
+        W = torch.where(valid, w[:, None, :], torch.zeros((), dtype=dtype, device=w.device))  # (B, M, N)
+        total = W.sum(-1)  # (B, M)
+        vol_cost = (W * cost).sum(-1) / total.clamp_min(torch.finfo(dtype).tiny)
+        return vol_cost, total, valid.sum(-1)
+
+    def uses_kernel(self, level: int, kps: KeypointSet, cameras: Sequence[OnlineCamera],
+                    offsets: torch.Tensor, w: torch.Tensor) -> bool:
+        """Whether :meth:`volume_costs` takes the compiled loop: backend numba or auto (auto: when
+        numba is installed), no gradient recorded, every tensor float32 on the CPU, the cameras'
+        maps of the level's scale of one size. Backend numba where it cannot apply is an
+        InputError."""
+        if self.backend == "torch":
+            return False
+        scale = int(self.levels[level]["scale"])
+        fmaps = [c.descriptors[scale] for c in cameras if scale in c.descriptors]
+        tensors = [kps.points_world, kps.descriptors, offsets, w, *fmaps]
+        grad = torch.is_grad_enabled() and any(t.requires_grad for t in [*tensors, *self.parameters()])
+        why = ("gradients are recorded" if grad
+               else "a tensor is not on the CPU" if any(t.device.type != "cpu" for t in tensors)
+               else "descriptors are not float32" if any(t.dtype != torch.float32 for t in [kps.descriptors, *fmaps])
+               else "the cameras' descriptor maps differ in size" if len({tuple(f.shape) for f in fmaps}) > 1
+               else "")
+        if why or _kernel() is None:
+            if self.backend == "numba":
+                raise InputError(f"WFM backend numba: {why or 'numba is not installed'} (use backend auto or torch)")
+            return False
+        return True
+
+    def _volume_costs_kernel(self, level: int, kps: KeypointSet, cameras: Sequence[OnlineCamera],
+                             T_world_prior: torch.Tensor, offsets: torch.Tensor, w: torch.Tensor
+                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`volume_costs` in one compiled loop (see :func:`_volume_loop`)."""
+        fmaps = self._camera_maps(level, kps, cameras, T_world_prior)
+        B, N, _ = kps.points_world.shape
+        p_body = points_in_body(kps.points_world, T_world_prior.to(torch.float64))
+        maps = [candidate_grid_maps(offsets, cam.info) for cam in cameras]
+        A = torch.stack([a for a, _ in maps]).numpy()  # (C, B, M, 3, 3) float64
+        b = torch.stack([v for _, v in maps]).numpy()  # (C, B, M, 3)
+        F = torch.stack(fmaps).permute(0, 1, 3, 4, 2).contiguous().numpy()  # (C, B, h, w, D): a sample's D together
+        cam_of = (kps.camera if kps.camera is not None else torch.full((B, N), -1)).to(torch.int64).numpy()
+        pieces = self.cell_nets[level].pieces()
+        M = offsets.shape[1]
+        cost, total = np.empty((B, M), np.float64), np.empty((B, M), np.float64)
+        visible = np.empty((B, M), np.int64)
+        kernel = _kernel()
+        assert kernel is not None  # uses_kernel checked it
+        c = np.ascontiguousarray
+        args = (c(p_body.numpy()), c(cam_of), c(kps.mask.numpy()), c(w.detach().double().numpy()), A, b, F,
+                c(kps.descriptors.detach().numpy()), float(self.conf["min_depth_m"]),
+                float(self.conf["distance_eps"]), *pieces, cost, total, visible)
+        # torch's thread count splits the candidates (the loop releases the GIL; each candidate's
+        # sums are the same whichever thread computes them)
+        threads = min(torch.get_num_threads(), B * M)
+        bounds = np.linspace(0, B * M, threads + 1).astype(int)
+        if threads > 1:
+            list(_pool(threads).map(lambda k: kernel(*args, int(bounds[k]), int(bounds[k + 1])), range(threads)))
+        else:
+            kernel(*args, 0, B * M)
+        dtype = kps.descriptors.dtype
+        return torch.from_numpy(cost).to(dtype), torch.from_numpy(total).to(dtype), torch.from_numpy(visible)
 
     def keypoint_costs(self, level: int, kps: KeypointSet, cameras: Sequence[OnlineCamera],
                        T_world_prior: torch.Tensor, offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -281,26 +356,17 @@ class WFM(nn.Module):
         cameras that see the keypoint; 0 where none does) and valid (B, M, N) bool (seen by at
         least one camera, and not padding). The similarity loss calls it with M = 1, the truth.
         """
-        if not cameras:
-            raise InputError("WFM: no online camera given")
+        fmaps = self._camera_maps(level, kps, cameras, T_world_prior)
         scale = int(self.levels[level]["scale"])
         dtype = kps.descriptors.dtype
         B, N, _ = kps.points_world.shape
-        if T_world_prior.shape != (B, 4, 4):
-            raise InputError(f"WFM: T_world_prior must be ({B}, 4, 4), got {tuple(T_world_prior.shape)}")
         # float64 for the world -> prior-body step (large ENU coordinates), float32 after it
         p_body = points_in_body(kps.points_world, T_world_prior.to(torch.float64)).to(dtype)
         offsets = offsets.to(dtype)
         cell = self.cell_nets[level]
         zero = torch.zeros((), dtype=dtype, device=p_body.device)
         cost_sum, count = None, None
-        for ci, cam in enumerate(cameras):
-            fmap = cam.descriptors.get(scale)
-            if fmap is None:
-                raise InputError(f"WFM: camera {cam.info.name!r} has no descriptor map at scale {scale}")
-            if fmap.shape[0] != B or fmap.shape[1] != kps.descriptors.shape[-1]:
-                raise InputError(f"WFM: camera {cam.info.name!r} scale {scale}: descriptor map "
-                                 f"{tuple(fmap.shape)} does not fit B={B}, D={kps.descriptors.shape[-1]}")
+        for ci, (cam, fmap) in enumerate(zip(cameras, fmaps)):
             cols = None  # keypoint columns matched in this camera (None: all)
             pb, des, mask = p_body, kps.descriptors, kps.mask
             if kps.camera is not None:
@@ -328,11 +394,129 @@ class WFM(nn.Module):
         valid = count > 0
         return cost_sum / count.clamp_min(1.0), valid
 
+    def _camera_maps(self, level: int, kps: KeypointSet, cameras: Sequence[OnlineCamera],
+                     T_world_prior: torch.Tensor) -> list[torch.Tensor]:
+        """Each camera's descriptor map at the level's scale, checked against the keypoints and
+        the prior (InputError naming what does not fit)."""
+        if not cameras:
+            raise InputError("WFM: no online camera given")
+        scale = int(self.levels[level]["scale"])
+        B, D = kps.points_world.shape[0], kps.descriptors.shape[-1]
+        if T_world_prior.shape != (B, 4, 4):
+            raise InputError(f"WFM: T_world_prior must be ({B}, 4, 4), got {tuple(T_world_prior.shape)}")
+        fmaps = []
+        for cam in cameras:
+            fmap = cam.descriptors.get(scale)
+            if fmap is None:
+                raise InputError(f"WFM: camera {cam.info.name!r} has no descriptor map at scale {scale}")
+            if fmap.shape[0] != B or fmap.shape[1] != D:
+                raise InputError(f"WFM: camera {cam.info.name!r} scale {scale}: descriptor map "
+                                 f"{tuple(fmap.shape)} does not fit B={B}, D={D}")
+            fmaps.append(fmap)
+        return fmaps
+
     def _keypoints(self, keypoints: dict[int, KeypointSet], scale: int) -> KeypointSet:
         kps = keypoints.get(scale)
         if kps is None:
             raise InputError(f"WFM: no map keypoints at scale {scale} (have {sorted(keypoints)})")
         return kps
+
+
+_COMPILED: dict[str, Callable[..., None] | None] = {}
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _kernel() -> Callable[..., None] | None:
+    """:func:`_volume_loop` compiled by numba (serial, releasing the GIL; cached on disk beside
+    this module where it can write), None when numba is not installed. Not numba's parallel
+    loops: their OpenMP threads beside torch's slow the LFE that runs after them many times."""
+    if "volume" not in _COMPILED:
+        try:
+            import numba
+        except ImportError:
+            _COMPILED["volume"] = None
+        else:
+            _COMPILED["volume"] = numba.njit(cache=True, nogil=True)(_volume_loop)
+    return _COMPILED["volume"]
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    """A thread pool of ``threads`` workers for the compiled loop (one per count, kept)."""
+    if threads not in _POOLS:
+        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="da4ad-wfm")
+    return _POOLS[threads]
+
+
+def _volume_loop(p_body: np.ndarray, cam_of: np.ndarray, mask: np.ndarray, w: np.ndarray, A: np.ndarray,
+                 b: np.ndarray, fmaps: np.ndarray, des: np.ndarray, min_depth: float, eps: float,
+                 breaks: np.ndarray, slopes: np.ndarray, intercepts: np.ndarray,
+                 cost: np.ndarray, total: np.ndarray, visible: np.ndarray, start: int, stop: int) -> None:
+    """One level's marginalized costs, the sums of :meth:`WFM.keypoint_costs` and
+    :meth:`WFM.volume_costs` per candidate in float64, without their (B, D, M, N) temporaries.
+
+    p_body (B, N, 3) prior-body points; cam_of (B, N) the camera each keypoint is matched in
+    (-1: every camera); mask (B, N) bool; w (B, N) keypoint weights; A (C, B, M, 3, 3), b
+    (C, B, M, 3) each camera's candidate grid maps (geometry.candidate_grid_maps); fmaps
+    (C, B, h, w, D) descriptor maps, channels last; des (B, N, D) map descriptors; the per-cell
+    net as the piecewise-linear map it is (:meth:`CellNet.pieces`): breaks (K,) ascending,
+    slopes and intercepts (K + 1,) of the pieces below, between and above them. Writes cost,
+    total (B, M) float64 and visible (B, M) of the candidates start..stop-1 (flat index
+    b * M + m). A keypoint is valid in a camera when its depth exceeds min_depth and its grid
+    coordinates lie in [-1, 1); its sample is grid_sample's (bilinear, align_corners=False,
+    border padding)."""
+    C, M = A.shape[0], A.shape[2]
+    N, D = p_body.shape[1], des.shape[2]
+    H, W = fmaps.shape[2], fmaps.shape[3]
+    K = breaks.shape[0]
+    tiny = 1.1754943508222875e-38  # float32's smallest normal, the torch path's clamp
+    csum = np.empty(N)
+    cnt = np.empty(N, np.int64)
+    for i in range(start, stop):
+        bi, m = i // M, i % M
+        csum[:] = 0.0
+        cnt[:] = 0
+        for c in range(C):
+            a00, a01, a02, a03 = A[c, bi, m, 0, 0], A[c, bi, m, 0, 1], A[c, bi, m, 0, 2], b[c, bi, m, 0]
+            a10, a11, a12, a13 = A[c, bi, m, 1, 0], A[c, bi, m, 1, 1], A[c, bi, m, 1, 2], b[c, bi, m, 1]
+            a20, a21, a22, a23 = A[c, bi, m, 2, 0], A[c, bi, m, 2, 1], A[c, bi, m, 2, 2], b[c, bi, m, 2]
+            for n in range(N):
+                if not mask[bi, n] or (cam_of[bi, n] >= 0 and cam_of[bi, n] != c):
+                    continue
+                x, y, z = p_body[bi, n, 0], p_body[bi, n, 1], p_body[bi, n, 2]
+                hz = a20 * x + a21 * y + a22 * z + a23
+                if not hz > min_depth:
+                    continue
+                gx = (a00 * x + a01 * y + a02 * z + a03) / hz
+                gy = (a10 * x + a11 * y + a12 * z + a13) / hz
+                if not (gx >= -1.0 and gx < 1.0 and gy >= -1.0 and gy < 1.0):
+                    continue
+                ix = min(max(((gx + 1.0) * W - 1.0) * 0.5, 0.0), W - 1.0)
+                iy = min(max(((gy + 1.0) * H - 1.0) * 0.5, 0.0), H - 1.0)
+                x0, y0 = int(math.floor(ix)), int(math.floor(iy))
+                tx, ty = ix - x0, iy - y0
+                x1, y1 = min(x0 + 1, W - 1), min(y0 + 1, H - 1)  # the weight there is 0 at the edge
+                w00, w01, w10, w11 = (1.0 - ty) * (1.0 - tx), (1.0 - ty) * tx, ty * (1.0 - tx), ty * tx
+                d2 = 0.0
+                for d in range(D):
+                    v = (w00 * fmaps[c, bi, y0, x0, d] + w01 * fmaps[c, bi, y0, x1, d]
+                         + w10 * fmaps[c, bi, y1, x0, d] + w11 * fmaps[c, bi, y1, x1, d])
+                    e = v - des[bi, n, d]
+                    d2 += e * e
+                dist = math.sqrt(d2 + eps)
+                piece = 0  # the number of breaks below dist, counted without branches
+                for k in range(K):
+                    piece += breaks[k] < dist
+                csum[n] += slopes[piece] * dist + intercepts[piece]
+                cnt[n] += 1
+        acc, tot, vis = 0.0, 0.0, 0
+        for n in range(N):
+            if cnt[n] > 0:
+                acc += w[bi, n] * (csum[n] / cnt[n])
+                tot += w[bi, n]
+                vis += 1
+        cost[bi, m] = acc / max(tot, tiny)
+        total[bi, m] = tot
+        visible[bi, m] = vis
 
 
 def check_choice(name: str, value: str, valid: tuple[str, ...]) -> None:
@@ -393,6 +577,45 @@ class CellNet(nn.Module):
         h = torch.addmm(b2[:, None], w2.view(8, 8), h).relu_()
         return torch.addmm(b3[:, None], w3.view(1, 8), h).reshape(dist.shape)
 
+    def pieces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The net as the piecewise-linear map it is (one input, ReLUs): breaks (K,) ascending,
+        the distances where a ReLU switches (layer 1's at -b1 / w1; layer 2's where one of its
+        inputs, linear between layer 1's breaks, crosses 0), and slopes, intercepts (K + 1,)
+        float64 of the pieces below, between and above them, each line through the net's values
+        at two points inside its piece."""
+        (w1, b1), (w2, b2), (w3, b3) = (tuple(t.detach().double().cpu().numpy().reshape(t.shape[0], -1)
+                                              for t in wb) for wb in self._layers())
+        w1, b1, b2, w3, b3 = w1[:, 0], b1[:, 0], b2[:, 0], w3[0], b3[0, 0]
+
+        def layer2_in(d: np.ndarray) -> np.ndarray:  # (len(d), 8)
+            return np.maximum(np.outer(d, w1) + b1, 0.0) @ w2.T + b2
+
+        def lines(edges: np.ndarray, f: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            """Per interval of [-inf, *edges, inf]: two inner points, and f's slope and intercept."""
+            lo, hi = np.concatenate([[-np.inf], edges]), np.concatenate([edges, [np.inf]])
+            with np.errstate(invalid="ignore"):  # where() evaluates the unbounded ends' branches too
+                a = np.where(np.isfinite(lo), np.where(np.isfinite(hi), lo + 0.25 * (hi - lo), lo + 1.0),
+                             np.where(np.isfinite(hi), hi - 2.0, 0.0))
+                c = np.where(np.isfinite(hi), np.where(np.isfinite(lo), lo + 0.75 * (hi - lo), hi - 1.0), a + 1.0)
+            fa, fc = f(a), f(c)
+            slope = (fc - fa) / (c - a)[:, None] if fa.ndim == 2 else (fc - fa) / (c - a)
+            return lo, hi, np.stack([slope, fa - slope * (a[:, None] if fa.ndim == 2 else a)])
+
+        with np.errstate(divide="ignore", invalid="ignore"):
+            k1 = -b1 / w1
+        k1 = np.unique(k1[np.isfinite(k1)])
+        lo, hi, (slope, icpt) = lines(k1, layer2_in)  # layer 2's inputs on each interval: (intervals, 8)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = -icpt / slope
+        inside = np.isfinite(z) & (z > lo[:, None]) & (z < hi[:, None])
+        breaks = np.unique(np.concatenate([k1, z[inside]]))
+
+        def net(d: np.ndarray) -> np.ndarray:
+            return np.maximum(layer2_in(d), 0.0) @ w3 + b3
+
+        _, _, (slopes, intercepts) = lines(breaks, net)
+        return breaks, slopes, intercepts
+
     def forward_conv3d(self, dist: torch.Tensor) -> torch.Tensor:
         """The literal Conv3D evaluation (reference for :meth:`forward`)."""
         return self.net(dist.reshape(1, 1, -1, 1, 1)).reshape(dist.shape)
@@ -408,3 +631,7 @@ class IdentityCell(nn.Module):
     def forward(self, dist: torch.Tensor) -> torch.Tensor:
         """dist (...) -> gain * dist (...)."""
         return self.gain * dist
+
+    def pieces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`CellNet.pieces` of gain * dist: no break, one piece."""
+        return np.zeros(0), np.array([float(self.gain)]), np.zeros(1)

@@ -183,7 +183,8 @@ def record(tmp: Path) -> dict[str, np.ndarray]:
 
 # ---- the test ------------------------------------------------------------------------------------
 
-def test_localizer_results_equal_the_recorded_ones(tmp_path: Path) -> None:
+@pytest.mark.parametrize("backend", ["auto", "torch"])  # auto: the compiled loop (numba is a dependency)
+def test_localizer_results_equal_the_recorded_ones(tmp_path: Path, backend: str) -> None:
     data = dict(np.load(DATA))
     assert str(data["weights_sha256"]) == file_sha256(default_weights_path()), (
         "the shipped weights changed since the data was recorded: rerun this file as a script")
@@ -193,6 +194,7 @@ def test_localizer_results_equal_the_recorded_ones(tmp_path: Path) -> None:
     for name, path, frames, prior in cases(data, tmp_path, net[0]):
         names.append(name)
         with Localizer(path, net, CONFIG) as loc:
+            loc.wfm.backend = backend
             got = outputs(loc, frames, prior)
         assert got["available"] == bool(data[f"{name}.available"]), name
         assert got["na"] == str(data[f"{name}.na"]), (name, got["na"])
@@ -210,7 +212,71 @@ def test_localizer_results_equal_the_recorded_ones(tmp_path: Path) -> None:
     assert sorted(names) == sorted(k[:-len(".available")] for k in data if k.endswith(".available"))
     decisions = {bool(data[f"{n}.available"]) for n in names}
     assert decisions == {True, False}, decisions
-    print("largest deviations from the recorded results:", worst)
+    print(f"backend {backend}: largest deviations from the recorded results:", worst)
+
+
+# ---- the compiled loop against the tensor ops, where the data file does not reach -------------
+
+def test_cell_net_pieces_are_the_net() -> None:
+    from da4ad.visual_meas.matching import WFM
+
+    for wfm in (WFM(), load_network(default_weights_path())[1]):
+        for cell in wfm.cell_nets:
+            breaks, slopes, intercepts = cell.pieces()
+            assert np.all(np.diff(breaks) > 0) and len(slopes) == len(intercepts) == len(breaks) + 1
+            d = np.concatenate([np.linspace(-1.0, 4.0, 20001), breaks, breaks + 1e-7, breaks - 1e-7])
+            k = np.searchsorted(breaks, d, side="left")
+            with torch.no_grad():
+                ref = cell.double()(torch.as_tensor(d)).numpy()
+            cell.float()
+            assert np.abs(slopes[k] * d + intercepts[k] - ref).max() < 1e-9 * max(1.0, np.abs(ref).max())
+
+
+@pytest.mark.parametrize("cell_net, marginalization, shared", [("conv3d", "weighted", False),
+                                                               ("identity", "reduce", True)])
+def test_compiled_volume_equals_the_tensor_ops(cell_net: str, marginalization: str, shared: bool) -> None:
+    """Two samples (padded keypoints), two cameras, attention weights, keypoints matched in every
+    camera (shared) or in their own; and the gradient path (tensor ops) where one is recorded."""
+    from da4ad.visual_meas.matching import WFM, KeypointSet, OnlineCamera
+
+    g = torch.Generator().manual_seed(3)
+    cams = [rig_camera("front", 0.0), rig_camera("front_left", 40.0)]
+    pts, des, wts = [], [], []
+    for n in (70, 50):
+        a = torch.rand(n, generator=g) * 1.6 - 0.4
+        r = 5.0 + 20.0 * torch.rand(n, generator=g)
+        pts.append(torch.stack([r * torch.cos(a) + 100.0, r * torch.sin(a) - 50.0, torch.rand(n, generator=g) * 3], 1))
+        des.append(torch.nn.functional.normalize(torch.randn(n, 8, generator=g), dim=1))
+        wts.append(torch.rand(n, generator=g))
+    kps = {s: KeypointSet.stack(pts, des, wts) for s in (2, 4, 8)}
+    if not shared:
+        for ks in kps.values():
+            ks.camera = (torch.arange(ks.mask.shape[1])[None] % 2).repeat(2, 1)
+    online = [OnlineCamera(c, {s: torch.nn.functional.normalize(torch.randn(2, 8, 192 // s, 384 // s, generator=g),
+                                                                dim=1) for s in (2, 4, 8)}) for c in cams]
+    T = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
+    T[:, 0, 3], T[:, 1, 3] = 100.3, -50.2
+    wfm = WFM({"cell_net": cell_net, "marginalization": marginalization})
+    centre = torch.tensor([[0.3, -0.2, 0.01], [-0.5, 0.4, -0.02]])
+    for level in range(len(wfm.levels)):  # each level around the same centre, both ways
+        with torch.no_grad():
+            wfm.backend = "numba"
+            a = wfm.match_level(level, kps, online, T, centre)
+            wfm.backend = "torch"
+            b = wfm.match_level(level, kps, online, T, centre)
+        assert torch.equal(a.visible, b.visible) and int(b.visible.min()) < int(b.visible.max())
+        assert torch.allclose(a.cost, b.cost, rtol=5e-5, atol=1e-4)  # the tensor ops sum in float32
+        d = (a.offset - b.offset).abs()  # random descriptors: flat volumes, the float32 sums move them most
+        assert float(d[:, :2].max()) < 1e-4 and float(d[:, 2].max()) < 1e-5, d
+        scale = b.covariance.abs().amax((1, 2), keepdim=True)
+        assert bool(((a.covariance - b.covariance).abs() <= 1e-4 * scale).all())
+        centre = b.offset
+    wfm.backend = "auto"  # a recorded gradient takes the tensor ops; backend numba refuses it
+    kps[8].descriptors.requires_grad_(True)
+    assert not wfm.uses_kernel(0, kps[8], online, T.new_zeros(2, 5, 3).float(), kps[8].mask.float())
+    wfm.backend = "numba"
+    with pytest.raises(Exception, match="backend numba: gradients are recorded"):
+        wfm(kps, online, T)
 
 
 if __name__ == "__main__":
