@@ -1,7 +1,8 @@
 """Fleet bench: ``da4ad batch replay`` over simulated short logs, on Ray and in a process pool.
 
-    python bench/fleet.py                 # 18 logs of 8 s; writes docs/results/fleet.json
+    python bench/fleet.py                 # 18 logs of 8 s and the map tiles; writes docs/results/fleet.json
     python bench/fleet.py --logs 4 --out /tmp/fleet.json   # a quick look
+    python bench/fleet.py --only tiles    # the map-tile section alone, merged into the JSON
 
 Measures (mapless GNSS + IMU replay, one task per log, one CPU thread per task):
 
@@ -19,7 +20,12 @@ Measures (mapless GNSS + IMU replay, one task per log, one CPU thread per task):
   folder): what the run records, that no folder without its completion marker sits under a final
   name, and the cost of the rerun, which completes only the missing log;
 - the fleet report over the fleet, compared against the 1-worker fleet (same inputs: no log may
-  change beyond noise), and its time per log.
+  change beyond noise), and its time per log;
+- map tiles (``batch build-map``): one simulated mapping drive (``--tiles-drive`` s, with LiDAR)
+  built sequentially in this process and as tiles of ``--tile-size`` m on Ray with 1 and 2
+  workers (fresh, then warm), each merged map compared with the sequential one table for table;
+  the wall times (plan, tiles, merge) and the speed-ups. Its figures go to the JSON's ``tiles``
+  object with their own provenance.
 
 The replays run with a fleet's config (``outputs: {plots: false, foxglove: false}``: no per-log
 PNGs or Foxglove file; the fleet report is the fleet's plot). The bench process is the driver;
@@ -32,15 +38,12 @@ renders them into docs/fleet.md.
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import json
 import logging
 import os
-import platform
 import shutil
 import signal
 import statistics
-import subprocess
 import sys
 import threading
 import time
@@ -48,6 +51,9 @@ from pathlib import Path
 from typing import Any, Sequence
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+from provenance import provenance  # noqa: E402  (bench/provenance.py)
+
 DEFAULT_OUT = ROOT / "docs" / "results" / "fleet.json"
 DEFAULT_WORK = Path("/tmp/da4ad_bench_fleet")
 CONDITIONS = ["afternoon", "sunset", "noon", "overcast", "wet", "autumn"]
@@ -55,21 +61,8 @@ CONDITIONS = ["afternoon", "sunset", "noon", "overcast", "wet", "autumn"]
 FAULTS = [None, {"preset": "imu_spikes", "severity": "low", "quiet_start_s": 1.0, "quiet_end_s": 1.0},
           {"preset": "ideal"}]
 SPEEDUP_TARGET = 1.7
-
-
-def provenance(argv: Sequence[str]) -> dict[str, Any]:
-    def git(*args: str) -> str:
-        try:
-            return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=10).stdout
-        except (OSError, subprocess.SubprocessError):
-            return ""
-    changed = git("status", "--porcelain", "--untracked-files=no")
-    return {"commit": git("rev-parse", "HEAD").strip(),
-            "uncommitted": [line[3:] for line in changed.splitlines() if len(line) > 3],
-            "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-            "machine": {"node": platform.node(), "processor": platform.processor() or platform.machine(),
-                        "cpus": os.cpu_count(), "python": platform.python_version()},
-            "command": " ".join(["python", "bench/fleet.py", *argv])}
+TILES_DRIVE_S = 20.0  # s, the mapping drive of the tile section
+TILE_SIZE_M = 40.0  # m, its tiles' edge
 
 
 def simulate_logs(folder: Path, n: int, duration_s: float, seed: int) -> list[Path]:
@@ -250,6 +243,86 @@ def report_cost(out: Path, compare_to: Path) -> dict[str, Any]:
             "comparison": rep["comparison"]["counts"], "md_bytes": (out / "fleet_report.md").stat().st_size}
 
 
+def mapping_drive(folder: Path, duration_s: float, seed: int) -> Path:
+    """One simulated mapping drive (trial 0: noon, with LiDAR, the front camera) of ``duration_s``
+    from the route's start, moving from the first second; the simulator keeps it on a rerun."""
+    from da4ad.sim.config import load_sim_config
+    from da4ad.sim.drive import main as simulate
+
+    cfg = load_sim_config(None, {"seed": seed, "drive": {"start_still_s": 0.0}})
+    simulate(cfg, folder, trials=[0], cameras=["front"], duration_s=duration_s, progress=False)
+    return sorted(folder.glob("00_*.mcap"))[0]
+
+
+def map_tiles(work: Path, duration_s: float, tile_size_m: float, seed: int) -> dict[str, Any]:
+    """The mapping drive built sequentially (``da4ad build-map``'s library call, in this process,
+    the config's torch threads) and as tiles (``batch build-map`` on Ray with 1 and with 2 workers,
+    each first with fresh workers, then again into a new folder with the same, warm ones); each
+    merged map compared with the sequential one table for table (:func:`map_differences`)."""
+    import ray
+    import torch
+
+    from da4ad.batch import MAP_DB, BatchOptions, run_batch
+    from da4ad.visual_meas.config import load_mapping_config
+    from da4ad.visual_meas.mapping import main as build_map
+    from da4ad.visual_meas.mapping import read_report
+    from da4ad.visual_meas.tiles import map_differences
+
+    folder = work / "tiles"
+    t = time.perf_counter()
+    log = mapping_drive(folder / "drive", duration_s, seed)
+    sim_s = time.perf_counter() - t
+    conf = load_mapping_config()
+    seq = folder / "sequential.db"
+    seq.unlink(missing_ok=True)
+    torch.set_num_threads(conf.num_threads)
+    t = time.perf_counter()
+    build_map(conf, log, seq, progress=False)
+    seq_s = time.perf_counter() - t
+    rep = read_report(seq)
+    print(f"tiles: sequential build-map of {rep.frames} frames over {rep.route_length_m:.0f} m: {seq_s:.1f} s",
+          flush=True)
+    runs: dict[str, Any] = {}
+    for workers in (1, 2):
+        t = time.perf_counter()
+        ray.init(num_cpus=workers, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False,
+                 _system_config={"worker_niceness": 0})
+        start = time.perf_counter() - t
+        try:
+            for label in ("fresh", "warm"):
+                out = folder / f"ray{workers}_{label}"
+                shutil.rmtree(out, ignore_errors=True)
+                t = time.perf_counter()
+                data = run_batch([log], BatchOptions("build-map", out, workers=workers, use_ray=True, progress=False,
+                                                     tile_size_m=tile_size_m), say=lambda _: None)
+                wall = time.perf_counter() - t
+                m = data["map"]
+                runs[f"w{workers}_{label}"] = {
+                    "wall_s": wall, "plan_s": m["plan_s"], "merge_s": m.get("merge_s"), "status": m["status"],
+                    "counts": data["counts"], "engine": data["engine"], "ray_start_s": start,
+                    "task_sum_s": sum(e["wall_s"] or 0.0 for e in data["logs"] if e["status"] == "done"),
+                    "differences": map_differences(seq, out / MAP_DB) if m["status"] == "merged" else ["not merged"]}
+                print(f"tiles: ray {workers} worker(s), {label}: {wall:.1f} s ({data['counts']['total']} tiles), "
+                      f"equal: {not runs[f'w{workers}_{label}']['differences']}", flush=True)
+        finally:
+            ray.shutdown()
+    w1, w2 = runs["w1_warm"], runs["w2_warm"]
+    equal = all(not r["differences"] for r in runs.values())
+    return {
+        "drive_s": duration_s, "simulate_s": sim_s, "log_mb": log.stat().st_size / 1e6, "route_m": rep.route_length_m,
+        "frames": rep.frames, "map_mb": rep.bytes_total / 1e6, "map_mb_per_km": rep.mb_per_km_total,
+        "mapping_config": conf.model_dump(mode="json"), "tile_size_m": tile_size_m, "tiles": w1["counts"]["total"],
+        "sequential_s": seq_s, "runs": runs, "equal": equal,
+        "speedup_2_over_1": w1["wall_s"] / w2["wall_s"],
+        "speedup_2_over_1_fresh": runs["w1_fresh"]["wall_s"] / runs["w2_fresh"]["wall_s"],
+        "speedup_2_over_sequential": seq_s / w2["wall_s"],
+        "targets": [{"target": "the merged map equals the sequential one (every table, byte for byte)",
+                     "status": "PASS" if equal else "FAIL",
+                     "detail": f"{len(runs)} tiled builds of {rep.frames} frames in {w1['counts']['total']} tiles of "
+                               f"{tile_size_m:g} m" + ("" if equal else f": {[r['differences'] for r in runs.values()]}")}],
+    }
+
+
 def targets(d: dict[str, Any]) -> list[dict[str, str]]:
     sp = d["ray"]["speedup_2_over_1"]
     k = d["killed_worker"]
@@ -280,12 +353,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=7, help="simulator seed")
     ap.add_argument("--work", type=Path, default=DEFAULT_WORK, help="work folder (logs and fleets)")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON to write")
+    ap.add_argument("--only", choices=["all", "tiles"], default="all",
+                    help="tiles: only the map-tile section, merged into the JSON at --out (its replay figures kept)")
+    ap.add_argument("--tiles-drive", type=float, default=TILES_DRIVE_S, help="seconds of the mapping drive (tiles)")
+    ap.add_argument("--tile-size", type=float, default=TILE_SIZE_M, help="tile edge, m (tiles)")
     args = ap.parse_args(args_list)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    meta = provenance(args_list)
+    meta = provenance(__file__, args_list)
     load_before = os.getloadavg()
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
+    if args.only == "tiles":
+        tiles = {**meta, "load_average_1min": {"before": load_before[0]},
+                 **map_tiles(work, args.tiles_drive, args.tile_size, args.seed)}
+        tiles["load_average_1min"]["after"] = os.getloadavg()[0]
+        d = json.loads(args.out.read_text()) if args.out.is_file() else {}
+        d["tiles"] = tiles
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(d, indent=2) + "\n")
+        print(json.dumps({k: tiles[k] for k in ("frames", "tiles", "sequential_s", "speedup_2_over_1", "equal")}))
+        print(f"wrote the tiles section of {args.out}")
+        return 0
     # a fleet's replay config: no per-log PNGs or Foxglove file (the fleet report is its plot)
     config = work / "fleet_replay.yaml"
     config.write_text("outputs: {plots: false, foxglove: false}\n")
@@ -333,6 +421,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "report": rep,
     }
     d["targets"] = targets(d)
+    tiles_meta = {**meta, "load_average_1min": {"before": os.getloadavg()[0]}}
+    d["tiles"] = {**tiles_meta, **map_tiles(work, args.tiles_drive, args.tile_size, args.seed)}
+    d["tiles"]["load_average_1min"]["after"] = os.getloadavg()[0]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(d, indent=2) + "\n")
     print(json.dumps({k: d[k] for k in ("in_process", "ray", "pool", "report", "targets")}, indent=1))

@@ -336,6 +336,74 @@ def fleet_plan() -> str:
         "", stamp(d, "fleet")])
 
 
+def fleet_tiles() -> str:
+    d = load("fleet")
+    t = (d or {}).get("tiles")
+    if t is None:
+        return missing("fleet", "python bench/fleet.py --only tiles")
+    r = t["runs"]
+
+    def row(w: int) -> str:
+        return (f"| tiled on Ray, {w} worker{'s' * (w > 1)}: s with fresh / warm workers (+ Ray's start s) | "
+                f"{r[f'w{w}_fresh']['wall_s']:.1f} / {r[f'w{w}_warm']['wall_s']:.1f} (+ {r[f'w{w}_fresh']['ray_start_s']:.1f}) |")
+    w2 = r["w2_warm"]
+    equal = sum(not x["differences"] for x in r.values())
+    lines = ["| measured | value |", "|---|---:|",
+             f"| mapping drive (simulated, {t['drive_s']:g} s with LiDAR, front camera, {t['log_mb']:.0f} MB) | "
+             f"{t['route_m']:.0f} m, {t['frames']} map frames |",
+             f"| tiles of {t['tile_size_m']:g} m | {t['tiles']} |",
+             f"| sequential build-map in this process: s (per frame) | {t['sequential_s']:.1f} "
+             f"({t['sequential_s'] / t['frames']:.2f}) |",
+             row(1), row(2),
+             f"| ... of the warm 2-worker build: the plan (a read of the drive) / the merge, s | "
+             f"{w2['plan_s']:.1f} / {w2['merge_s']:.2f} |",
+             f"| speed-up of 2 workers over 1: warm / fresh | {t['speedup_2_over_1']:.2f}x / "
+             f"{t['speedup_2_over_1_fresh']:.2f}x |",
+             f"| 2 warm workers against the sequential build | {t['speedup_2_over_sequential']:.2f}x |",
+             f"| merged maps equal to the sequential one (every table, byte for byte) | {equal} of {len(r)} |",
+             f"| 1-minute load average of the machine, before / after | {t['load_average_1min']['before']:.1f} / "
+             f"{t['load_average_1min']['after']:.1f} |"]
+    return "\n".join(lines + ["", stamp(t, "fleet")])
+
+
+# The plan for a 100 km map on a cluster (docs/fleet.md): its inputs, not measurements.
+MAP_PLAN = {"km": 100.0, "node_cpus": 16, "window_h": 1.0, "tile_m": 200.0}
+
+
+def fleet_tiles_plan() -> str:
+    d = load("fleet")
+    t = (d or {}).get("tiles")
+    if t is None:
+        return missing("fleet", "python bench/fleet.py --only tiles")
+    P = MAP_PLAN
+    km = t["route_m"] / 1000
+    w1, w2 = t["runs"]["w1_warm"], t["runs"]["w2_warm"]
+    per_frame = w1["task_sum_s"] / t["frames"]  # the tile tasks' own time, fixed per-tile costs in
+    frames = P["km"] * t["frames"] / km
+    cpu_h = frames * per_frame / 3600
+    eff = min(t["speedup_2_over_1"] / 2, 1.0)
+    nodes = math.ceil(cpu_h / (P["window_h"] * P["node_cpus"] * eff))
+    tiles = math.ceil(P["km"] * 1000 / P["tile_m"])
+    return "\n".join([
+        f"Inputs of the plan: a {P['km']:g} km map (one drive or several), nodes of {P['node_cpus']} CPUs, the "
+        f"tiles built in {P['window_h']:g} h, tiles of {P['tile_m']:g} m. From the bench: "
+        f"{t['frames'] / km:.0f} map frames per km (spacing {t['mapping_config']['spacing_m']:g} m), a tile task "
+        f"takes {per_frame:.2f} s per frame on one thread (its fixed costs included: an upper bound), 2 workers ran "
+        f"at {100 * eff:.0f} % parallel efficiency on the bench's shared 2 cores.", "",
+        "| quantity | value |", "|---|---:|",
+        f"| map frames | {frames:,.0f} |",
+        f"| tiles along the route (at least; a drive that turns crosses more) | {tiles:,} |",
+        f"| CPU time of the tiles, h | {cpu_h:,.1f} |",
+        f"| nodes for the window at the bench's efficiency | {nodes} |",
+        f"| the plan: one read of every drive, on the driver (at {w2['plan_s'] / km:.1f} s per km, fixed costs in) | "
+        f"{P['km'] * w2['plan_s'] / km / 60:.0f} min |",
+        f"| the merge, on one node (at {1000 * w2['merge_s'] / t['frames']:.1f} ms per frame) | "
+        f"{frames * w2['merge_s'] / t['frames'] / 60:.1f} min |",
+        f"| mapping logs to read (at {t['log_mb'] / km:.0f} MB per km) | {P['km'] * t['log_mb'] / km / 1000:.0f} GB |",
+        f"| the map (at {t['map_mb_per_km']:.1f} MB per km, SIFT table in) | {P['km'] * t['map_mb_per_km']:.0f} MB |",
+        "", stamp(t, "fleet")])
+
+
 def fusion_speed() -> str:
     d = load("fusion_speed")
     if d is None:
@@ -388,7 +456,8 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "demo_cost": demo_cost, "demo_table": demo_table, "targets": targets, "targets_met": targets_met,
     "fault_matrix": fault_matrix, "fault_inputs": fault_inputs,
     "foreign_logs": foreign_logs, "rectify_quality": rectify_quality,
-    "fleet": fleet, "fleet_plan": fleet_plan, "fusion_speed": fusion_speed,
+    "fleet": fleet, "fleet_plan": fleet_plan, "fleet_tiles": fleet_tiles, "fleet_tiles_plan": fleet_tiles_plan,
+    "fusion_speed": fusion_speed,
 }
 
 
