@@ -9,6 +9,7 @@ fresh interpreter (this test process has most of them loaded already).
 from __future__ import annotations
 
 import json
+import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -70,14 +71,24 @@ def _empty_log(path: Path) -> Path:
     return path
 
 
-@pytest.mark.parametrize("command", ["build-map", "simulate"])
+def _empty_map(path: Path) -> Path:
+    with sqlite3.connect(path) as db:  # an SQLite file: what the CLI's first-bytes check asks of a map
+        db.execute("CREATE TABLE t (x)")
+    return path
+
+
+@pytest.mark.parametrize("command", ["build-map", "simulate", "evaluate"])
 def test_cli_refuses_an_unknown_key_in_one_line_before_the_stage_loads(tmp_path: Path, command: str) -> None:
     bad = _bad_config(tmp_path)
     args = {"build-map": ["build-map", str(_empty_log(tmp_path / "map.mcap")), "--out", str(tmp_path / "map.db")],
-            "simulate": ["simulate", str(tmp_path / "sim")]}[command] + ["--config", str(bad)]
+            "simulate": ["simulate", str(tmp_path / "sim")],
+            "evaluate": ["evaluate", str(tmp_path), "--map", str(_empty_map(tmp_path / "in.db")),
+                         "--out", str(tmp_path / "sim")]}[command] + ["--config", str(bad)]
     out = subprocess.run([sys.executable, "-c", _CLI, ",".join(HEAVY), *args], capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 2, out.stderr
-    assert out.stderr.splitlines() == [f"da4ad: error: {bad}: localizer: unknown key"]
+    # evaluate's config holds a localizer section: the key inside it is named, in this file
+    key = "localizer: bogus_key" if command == "evaluate" else "localizer"
+    assert out.stderr.splitlines() == [f"da4ad: error: {bad}: {key}: unknown key"]
     assert out.stdout.splitlines()[-1] == ""  # no heavy module loaded
     assert not (tmp_path / "map.db").exists() and not (tmp_path / "sim").exists()

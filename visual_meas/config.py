@@ -17,7 +17,7 @@ from typing import Annotated, Any, Literal, get_args
 import numpy as np
 from pydantic import Field, PositiveFloat, field_validator, model_serializer
 
-from da4ad.io.config import StrictModel, load_config, packaged_config
+from da4ad.io.config import StrictModel, load_config, packaged_config, validate
 
 
 # ---- N/A limits and the accuracy score (calibration) ---------------------------------------------
@@ -402,9 +402,18 @@ class EvaluateConfig(StrictModel):
 
 
 def load_evaluate_config(path: str | Path | None = None, overrides: dict | None = None) -> EvaluateConfig:
-    """The packaged configs/visual_meas/evaluate.yaml or a user file, with overrides on top."""
-    return load_config(EvaluateConfig, path or packaged_config("visual_meas/evaluate.yaml"), overrides,
-                       allow_empty="packaged")
+    """The packaged configs/visual_meas/evaluate.yaml or a user file, with overrides on top; its
+    ``localizer`` overrides are checked as LocalizerConfig keys (an error names this file)."""
+    return _localizer_keys_checked(load_config(EvaluateConfig, path or packaged_config("visual_meas/evaluate.yaml"),
+                                               overrides, allow_empty="packaged"), path)
+
+
+def _localizer_keys_checked(conf: EvaluateConfig, path: str | Path | None) -> EvaluateConfig:
+    """``conf``, its ``localizer`` overrides validated as LocalizerConfig keys first, so that a bad
+    one is named in the evaluate config that holds it (not in the packaged localizer preset)."""
+    source = path or packaged_config("visual_meas/evaluate.yaml")
+    validate(LocalizerConfig, conf.localizer, f"{source}: localizer")
+    return conf
 
 
 class DriftConfig(StrictModel):
