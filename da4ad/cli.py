@@ -178,12 +178,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     from da4ad.visual_meas.train import main as train  # the stage's imports, once the config loaded
 
     command = _command_line(["da4ad", "train", *args.data_dir, "--out", args.out], args,
-                            ("--config", "--work-dir", "--iterations", "--device"))
-    configure_process(conf.num_threads)  # the stage's torch CPU threads
+                            ("--config", "--work-dir", "--iterations", "--device", "--nproc"))
+    configure_process(conf.num_threads)  # the stage's torch CPU threads (shared out by --nproc)
     out = train(conf, Path(args.data_dir[0]), Path(args.out), args.work_dir, args.resume,
                 command=command, progress=not args.quiet, extra_data=[Path(d) for d in args.data_dir[1:]],
-                **_profile_kw(args))
-    print(f"weights: {out} (+ {out.with_suffix('.json').name})")
+                nproc=args.nproc, **_profile_kw(args))
+    from da4ad.visual_meas.distributed import torchrun_env
+
+    if (torchrun_env() or (0,))[0] == 0:  # under torchrun, process 0 reports
+        print(f"weights: {out} (+ {out.with_suffix('.json').name})")
     return 0
 
 
@@ -506,6 +509,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from the work folder's checkpoint")
     p.add_argument("--iterations", type=_count, help="override the config's iterations")
     p.add_argument("--device", help="cpu, cuda or auto (override the config)")
+    p.add_argument("--nproc", type=_count, help="training processes on this machine (torch DDP: gloo on the CPU, "
+                   "NCCL with one GPU each), each computing its share of every batch "
+                   "(1 <= N <= batch_size; default 1, or torchrun's WORLD_SIZE under torchrun)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 

@@ -446,6 +446,18 @@ def offset_transform(offset: np.ndarray) -> np.ndarray:
     return T
 
 
+def batch_shard(batch_size: int, rank: int = 0, world_size: int = 1) -> range:
+    """The samples of a global batch of ``batch_size`` that process ``rank`` of ``world_size``
+    draws: contiguous, sizes differing by at most one (the first ``batch_size % world_size``
+    processes take one more); over the ranks a partition of ``range(batch_size)`` in order."""
+    if not 0 <= rank < world_size or world_size > batch_size:
+        raise InputError(f"batch_shard: rank {rank} of {world_size} processes for a batch of {batch_size} "
+                         "(every process needs at least one sample)")
+    base, extra = divmod(batch_size, world_size)
+    start = rank * base + min(rank, extra)
+    return range(start, start + base + (1 if rank < extra else 0))
+
+
 class PairSampler:
     """Pair ``i`` of a training run, a pure function of (seed, i) and the caches.
 
@@ -467,6 +479,12 @@ class PairSampler:
                                      f"({cache.camera_order})")
         # the flat index of each cache's first online frame, then the total
         self._first = np.cumsum([0] + [cache.n_online for cache in self.caches])
+
+    def batch(self, i: int, samples: Sequence[int] | range, camera: str | None = None) -> list[Pair]:
+        """The pairs ``samples`` of batch ``i`` (all of one camera, :meth:`camera_for` by default):
+        a process's shard of the global batch (:func:`batch_shard`) or the whole of it."""
+        cam = self.camera_for(i) if camera is None else camera
+        return [self.pair(i, cam, b) for b in samples]
 
     def camera_for(self, i: int) -> str:
         """The camera of batch i (one camera per batch: the matcher takes one CameraInfo)."""

@@ -13,16 +13,22 @@
    attention-WEIGHTED average (the paper's training mode), the losses of eqs. 3-5 at every level
    (:func:`~.losses.cascade_losses`), Adam with warm-up and cosine decay, gradient clipping;
 3. a CSV loss log, a tqdm progress bar, checkpoints (safetensors: weights and Adam moments;
-   JSON: iteration, elapsed time) every ``checkpoint_every`` iterations and at the end;
-   ``resume`` continues from the checkpoint and, since pair i depends on (seed, i) only and the
-   schedule on i only, ends with the weights an uninterrupted run would have;
+   JSON: iteration, elapsed time) every ``checkpoint_every`` iterations and at the end. The
+   log's rows wait in memory and are committed with each checkpoint, as one set
+   (:func:`save_checkpoint`): after a kill the work folder holds a checkpoint and the log up to
+   exactly its iteration, never a cut row or rows past it. ``resume`` continues from the
+   checkpoint and, since pair i depends on (seed, i) only and the schedule on i only, ends with
+   the weights (and the log) an uninterrupted run would have;
 4. calibration: the stage :mod:`.calibrate` (:func:`~.calibrate.calibration_record`, also alone as
    :func:`~.calibrate.recalibrate`, ``da4ad calibrate``) on ``calibration.frames`` fresh pairs;
 5. the weights (safetensors) and their JSON: configs, the held-out rule and its arc lengths, the
    data used, the loss history, timing, the calibration and the exact command.
 
 CPU by default (``num_threads`` is applied by the CLI, da4ad.runtime, not here); ``device: auto``
-uses a GPU when present. Deterministic on one device and thread count.
+uses a GPU when present. Deterministic on one device and thread count. Several processes
+(``nproc``, or torchrun): :mod:`.distributed` (each a shard of every global batch, DDP, batch
+norm over the global batch; process 0 writes), the same batches and, to float rounding, the
+same gradients and weights as one process; each process takes ``num_threads / nproc`` threads.
 """
 
 from __future__ import annotations
@@ -40,12 +46,14 @@ import torch
 from tqdm import tqdm
 
 from da4ad.io.errors import InputError
-from da4ad.io.outputs import AtomicFile, OutputSet, atomic_write_json
+from da4ad.io.outputs import OutputSet, atomic_write_json
 from da4ad.io.profile import SensorProfile
 
 from .calibrate import calibration_record, work_folder
 from .config import OptimConfig, TrainConfig
-from .dataset import Pair, PairSampler, TrainingCache, build_cache, cache_fingerprint
+from .dataset import Pair, PairSampler, TrainingCache, batch_shard, build_cache, cache_fingerprint
+from .distributed import (SINGLE, Ranks, barrier, check_nproc, data_parallel, finish, global_means, init, loss_weight,
+                          plain_batch_norm, process_device, spawn, sync_batch_norm, threads_per_process, torchrun_env)
 from .losses import DEG_PER_RAD, cascade_losses
 from .mapping import sample_features
 from .matching import WFM, KeypointSet, OnlineCamera
@@ -127,6 +135,31 @@ def training_step(lfe: LFE, wfm: WFM, pairs: list[Pair], conf: TrainConfig, devi
     return losses
 
 
+class Trainee(torch.nn.Module):
+    """The LFE and the WFM as one module whose forward is :func:`training_step` (the module
+    DistributedDataParallel wraps: every parameter that gets a gradient is inside it)."""
+
+    def __init__(self, lfe: LFE, wfm: WFM) -> None:
+        super().__init__()
+        self.lfe, self.wfm = lfe, wfm
+
+    def forward(self, pairs: list[Pair], conf: TrainConfig, device: torch.device) -> dict[str, torch.Tensor]:
+        """The loss dict of :func:`training_step` for ``pairs``."""
+        return training_step(self.lfe, self.wfm, pairs, conf, device)
+
+
+def batch_gradients(model: torch.nn.Module, pairs: list[Pair], conf: TrainConfig, device: torch.device,
+                    ranks: Ranks = SINGLE) -> dict[str, torch.Tensor]:
+    """Forward and backward of this process's shard ``pairs`` of a global batch of
+    ``conf.batch_size`` pairs through ``model`` (a :class:`Trainee`, or DDP around one): the loss
+    is weighted (:func:`~.distributed.loss_weight`) so that the gradients left in the parameters
+    (all-reduced by DDP) are those of the global batch mean. Returns the shard's loss dict."""
+    losses = model(pairs, conf, device)
+    weight = loss_weight(len(pairs), conf.batch_size, ranks)
+    (losses["total"] if weight == 1.0 else losses["total"] * weight).backward()
+    return losses
+
+
 # ---- checkpoints ----------------------------------------------------------------------------------
 
 def _optimizer_tensors(opt: torch.optim.Adam, params: list[torch.nn.Parameter]) -> tuple[dict, dict]:
@@ -141,15 +174,29 @@ def _optimizer_tensors(opt: torch.optim.Adam, params: list[torch.nn.Parameter]) 
     return tensors, steps
 
 
+LOG_FIELDS = ["iteration", "lr", "total", "absolute", "concentration", "similarity",
+              "level0_total", "level1_total", "level2_total", "err_x_m", "err_y_m", "err_yaw_deg", "elapsed_s"]
+LOG_NAME = "loss_log.csv"
+
+
 def save_checkpoint(work: Path, lfe: LFE, wfm: WFM, opt: torch.optim.Adam, params: list, iteration: int,
-                    elapsed_s: float) -> None:
-    """checkpoint.safetensors (weights + Adam moments) and checkpoint.json (iteration, time)."""
+                    elapsed_s: float, log_rows: list[dict[str, Any]] | None = None) -> None:
+    """checkpoint.safetensors (weights + Adam moments), checkpoint.json (iteration, time) and the
+    loss log (``log_rows``: every CSV row up to ``iteration``) committed as one set: after a kill
+    the folder holds the previous checkpoint with its own log, or this one with this log."""
     tensors, steps = _optimizer_tensors(opt, params)
-    with OutputSet(work, label="checkpoint", manifest=False) as outputs:  # the pair, as one set
+    with OutputSet(work, label="checkpoint", manifest=False) as outputs:  # the files, as one set
         with outputs.temp_path("checkpoint.safetensors") as tmp:
             save_network(tmp, lfe, wfm, tensors)
-        outputs.write_json("checkpoint.json", {"iteration": iteration, "elapsed_s": elapsed_s,
-                                               "adam_steps": steps}, indent=None)
+        info: dict[str, Any] = {"iteration": iteration, "elapsed_s": elapsed_s, "adam_steps": steps}
+        if log_rows is not None:
+            with outputs.open(LOG_NAME, "w", newline="") as f:
+                assert f.file is not None
+                writer = csv.DictWriter(f.file, LOG_FIELDS)
+                writer.writeheader()
+                writer.writerows(log_rows)
+            info["log_rows"] = len(log_rows)
+        outputs.write_json("checkpoint.json", info, indent=None)
 
 
 def load_checkpoint(work: Path, lfe: LFE, wfm: WFM, opt: torch.optim.Adam, params: list,
@@ -170,32 +217,75 @@ def load_checkpoint(work: Path, lfe: LFE, wfm: WFM, opt: torch.optim.Adam, param
     return int(info["iteration"]), float(info["elapsed_s"])
 
 
-LOG_FIELDS = ["iteration", "lr", "total", "absolute", "concentration", "similarity",
-              "level0_total", "level1_total", "level2_total", "err_x_m", "err_y_m", "err_yaw_deg", "elapsed_s"]
-
-
-def _truncate_log(path: Path, iteration: int) -> None:
-    """Keep the CSV rows up to ``iteration`` (a resume rewrites what came after the checkpoint)."""
+def committed_log(work: Path, iteration: int) -> list[dict[str, Any]]:
+    """The loss log's rows up to ``iteration`` (the checkpoint's: a resume rewrites what came
+    after it); [] without a log."""
+    path = work / LOG_NAME
     if not path.is_file():
-        return
+        return []
     with open(path, newline="") as f:
-        rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= iteration]
-    with AtomicFile(path, "w", newline="") as f:  # temp name, fsync, rename: the old log or the cut one
-        w = csv.DictWriter(f, LOG_FIELDS)
-        w.writeheader()
-        w.writerows(rows)
+        return [r for r in csv.DictReader(f) if int(r["iteration"]) <= iteration]
 
 
 # ---- the stage --------------------------------------------------------------------------------------
 
 def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str | Path | None = None,
          resume: bool = False, command: str = "", progress: bool = True,
-         extra_data: list[str | Path] | tuple = (), profile: SensorProfile | None = None) -> Path:
+         extra_data: list[str | Path] | tuple = (), profile: SensorProfile | None = None,
+         nproc: int | None = None) -> Path:
     """Train, calibrate and write the weights to ``out`` (+ its JSON). work_dir (default:
     ``DATA_DIR/da4ad_train/<out stem>``, beside the data it derives from and never inside the
     package) holds the caches (``cache`` for data_dir, ``cache_extra_<k>`` for extra_data[k]),
     checkpoints and the CSV loss log. The calibration and the held-out record use data_dir.
-    profile: where the sensors and poses are in every folder's logs (None: the simulator's)."""
+    profile: where the sensors and poses are in every folder's logs (None: the simulator's).
+
+    nproc: training processes (:mod:`.distributed`): None or 1 trains in this process (or, under
+    torchrun, in the processes torchrun started: nproc None or their number); more spawns that
+    many on this machine, each computing its shard of every global batch of ``batch_size`` pairs,
+    with the one-process run's batches, gradients and weights (to float rounding)."""
+    env = torchrun_env()
+    if env is not None and env[1] > 1:
+        rank, world, local = env
+        if nproc is not None and nproc != world:
+            raise InputError(f"--nproc {nproc}: torchrun started {world} processes (WORLD_SIZE); leave --nproc "
+                             "out under torchrun")
+        check_nproc(world, conf.batch_size)
+        torch.set_num_threads(threads_per_process(conf.num_threads, world))
+        ranks = init(rank, world, resolve_device(conf.device), "env://", "torchrun", local)
+        try:
+            return _train(conf, data_dir, out, work_dir, resume, command, progress, extra_data, profile, ranks)
+        finally:
+            finish(ranks)
+    n = 1 if nproc is None else int(nproc)
+    check_nproc(n, conf.batch_size)
+    if n == 1:
+        return _train(conf, data_dir, out, work_dir, resume, command, progress, extra_data, profile, SINGLE)
+    device = resolve_device(conf.device)
+    if device.type == "cuda" and torch.cuda.device_count() < n:
+        raise InputError(f"--nproc {n} with device {conf.device}: one GPU per process, this machine has "
+                         f"{torch.cuda.device_count()}")
+    spawn(_spawned, n, (conf, str(data_dir), str(out), None if work_dir is None else str(work_dir), resume,
+                        command, progress, [str(d) for d in extra_data], profile),
+          log_level=logging.getLogger().getEffectiveLevel())
+    return Path(out)
+
+
+def _spawned(rank: int, nproc: int, init_method: str, conf: TrainConfig, data_dir: str, out: str,
+             work_dir: str | None, resume: bool, command: str, progress: bool, extra_data: list[str],
+             profile: SensorProfile | None) -> None:
+    """One process of ``main(..., nproc)``: its share of the CPU threads, the process group, the loop."""
+    torch.set_num_threads(threads_per_process(conf.num_threads, nproc))
+    ranks = init(rank, nproc, resolve_device(conf.device), init_method, "spawn")
+    try:
+        _train(conf, data_dir, out, work_dir, resume, command, progress, extra_data, profile, ranks)
+    finally:
+        finish(ranks)
+
+
+def _train(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str | Path | None,
+           resume: bool, command: str, progress: bool, extra_data: list[str | Path] | tuple,
+           profile: SensorProfile | None, ranks: Ranks) -> Path:
+    """:func:`main` in one process of ``ranks`` (process 0 alone writes and calibrates)."""
     out = Path(out)
     work = work_folder(data_dir, out, work_dir)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -207,50 +297,48 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
                 _data_fingerprints(info) == [cache_fingerprint(d, conf.data, profile) for d in sources]:
             log.info("%s: trained with the same config on the same data, kept", out)
             return out
-    device = resolve_device(conf.device)
+    device = process_device(resolve_device(conf.device), ranks)
     resolve_precision(conf.precision, device, "precision")  # warns where bfloat16 is emulated
+    show = progress and ranks.main
     t_cache = time.perf_counter()
-    caches = [TrainingCache(build_cache(d, conf.data, c, progress=progress, profile=profile))
+    if not ranks.main:
+        barrier(ranks)  # process 0 builds the caches; the others then find them complete
+    caches = [TrainingCache(build_cache(d, conf.data, c, progress=show, profile=profile))
               for d, c in zip(sources, cache_dirs)]
+    if ranks.main:
+        barrier(ranks)
     cache = caches[0]
     cache_s = time.perf_counter() - t_cache
 
     lfe, wfm = build_networks(conf)
     lfe, wfm = lfe.to(device).train(), wfm.to(device).train()
+    lfe = sync_batch_norm(lfe, device, ranks)  # statistics over the global batch (BatchNorm2d alone: one process)
     params = [p for p in list(lfe.parameters()) + list(wfm.parameters()) if p.requires_grad]
     opt = torch.optim.Adam(params, lr=conf.optim.lr, weight_decay=conf.optim.weight_decay)
     scales = tuple(sorted({int(lv["scale"]) for lv in wfm.levels}))
     sampler = PairSampler(caches, conf.sampler, scales, conf.seed, conf.data.cameras)
-    log_path = work / "loss_log.csv"
+    shard = batch_shard(conf.batch_size, ranks.rank, ranks.world_size)
     start, elapsed = 0, 0.0
+    log_rows: list[dict[str, Any]] = []
     if resume:
         start, elapsed = load_checkpoint(work, lfe, wfm, opt, params, device)
-        _truncate_log(log_path, start)
-    elif log_path.exists():
-        log_path.unlink()
-    atomic_write_json(work / "train_config.json", conf.model_dump(mode="json"))
+        log_rows = committed_log(work, start)
+    if ranks.main:
+        atomic_write_json(work / "train_config.json", conf.model_dump(mode="json"))
+    model = data_parallel(Trainee(lfe, wfm), ranks)
 
-    new_log = not log_path.exists()
-    f_log = open(log_path, "a", newline="")
-    writer = csv.DictWriter(f_log, LOG_FIELDS)
-    if new_log:
-        writer.writeheader()
     acc: dict[str, float] = {}
     n_acc = 0
-    history: list[dict] = []
     t0 = time.perf_counter() - elapsed
     cpu0 = time.process_time()
-    bar = tqdm(total=conf.iterations, initial=start, desc="train", unit="it", disable=not progress)
+    bar = tqdm(total=conf.iterations, initial=start, desc="train", unit="it", disable=not show)
     try:
         for it in range(start, conf.iterations):
             lr = learning_rate(conf.optim, it, conf.iterations)
             for g in opt.param_groups:
                 g["lr"] = lr
-            camera = sampler.camera_for(it)
-            pairs = [sampler.pair(it, camera, b) for b in range(conf.batch_size)]
-            losses = training_step(lfe, wfm, pairs, conf, device)
             opt.zero_grad(set_to_none=True)
-            losses["total"].backward()
+            losses = batch_gradients(model, sampler.batch(it, shard), conf, device, ranks)
             torch.nn.utils.clip_grad_norm_(params, conf.optim.grad_clip)
             opt.step()
             for k in LOG_FIELDS[2:-1]:
@@ -259,27 +347,28 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
             n_acc += 1
             done = it + 1
             if done % conf.log_every == 0 or done == conf.iterations:
-                row = {"iteration": done, "lr": lr, "elapsed_s": round(time.perf_counter() - t0, 2),
-                       **{k: v / n_acc for k, v in acc.items()}}
-                writer.writerow(row)
-                f_log.flush()
+                means = global_means({k: v / n_acc for k, v in acc.items()}, len(shard), conf.batch_size,
+                                     ranks, device)
+                row = {"iteration": done, "lr": lr, "elapsed_s": round(time.perf_counter() - t0, 2), **means}
+                log_rows.append(row)  # on disk with the next checkpoint
                 bar.set_postfix(loss=f"{row['total']:.2f}", ex=f"{row['err_x_m']:.2f}",
                                 ey=f"{row['err_y_m']:.2f}", eyaw=f"{row['err_yaw_deg']:.2f}")
                 acc, n_acc = {}, 0
-            if done % conf.checkpoint_every == 0 or done == conf.iterations:
-                save_checkpoint(work, lfe, wfm, opt, params, done, time.perf_counter() - t0)
+            if ranks.main and (done % conf.checkpoint_every == 0 or done == conf.iterations):
+                save_checkpoint(work, lfe, wfm, opt, params, done, time.perf_counter() - t0, log_rows)
             bar.update(1)
     finally:
         bar.close()
-        f_log.close()
     train_s = time.perf_counter() - t0
     # CPU seconds of this process (all threads) during this session's iterations: on a shared
     # machine wall time overstates what the run needs; cpu_s / num_threads is the dedicated time
     train_cpu_s = time.process_time() - cpu0
-    with open(log_path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    step = max(1, len(rows) // 20)
-    history = [{k: float(v) for k, v in r.items()} for r in rows[::step]] + ([{k: float(v) for k, v in rows[-1].items()}] if rows else [])
+    if not ranks.main:
+        return out
+    lfe = plain_batch_norm(lfe)
+    step = max(1, len(log_rows) // 20)
+    history = [{k: float(v) for k, v in r.items()} for r in log_rows[::step]] + \
+        ([{k: float(v) for k, v in log_rows[-1].items()}] if log_rows else [])
 
     lfe.eval()
     wfm.eval()
@@ -292,6 +381,7 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
     cal_s = time.perf_counter() - t_cal
 
     meta = cache.meta
+    threads = torch.get_num_threads()
     sidecar = {
         "format": NETWORK_FORMAT,
         "command": command,
@@ -307,7 +397,9 @@ def main(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str
         "data": {**_data_record(data_dir, cache),
                  "extra": [_data_record(d, c) for d, c in zip(sources[1:], caches[1:])]},
         "training": {"iterations": conf.iterations, "batch_size": conf.batch_size, "device": str(device),
-                     "num_threads": conf.num_threads, "cache_s": round(cache_s, 1), "train_s": round(train_s, 1),
+                     "num_threads": conf.num_threads, "processes": ranks.record(threads),
+                     "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                     "cache_s": round(cache_s, 1), "train_s": round(train_s, 1),
                      "train_cpu_s_this_session": round(train_cpu_s, 1),
                      "calibration_s": round(cal_s, 1), "resumed": bool(resume),
                      "final": history[-1] if history else {}, "history": history},
