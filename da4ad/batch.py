@@ -1,5 +1,8 @@
 """Fleet runs: one command (replay, evaluate, localize, tune) over many logs, one task per log, on
-Ray or, without it, a local process pool. ``da4ad batch COMMAND LOGS... --out DIR``.
+Ray or, without it, a local process pool. ``da4ad batch COMMAND LOGS... --out DIR``. ``build-map``
+takes mapping drives instead and builds one map ``DIR/map.db`` from them, one task per square
+map tile (:func:`run_build_map`, :mod:`da4ad.visual_meas.tiles`); its tasks, keys, folders and
+retries are the ones below, with a tile in place of a log.
 
 Engines. By default ``ray.init()`` starts Ray inside this process on this machine (``--workers``
 CPUs, no dashboard, Ray's logging quiet); ``--address`` joins a running cluster instead::

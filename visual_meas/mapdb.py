@@ -31,6 +31,9 @@ tables), and the R-tree against the frames' positions. Page contents SQLite cann
 read. Any damage, and any SQLite error while reading, is a one-line MapError naming the file.
 Maps written before the checksum table existed still open (their frames are read unchecked).
 
+:meth:`MapDB.copy_frame` appends another map's frame unchanged (rows and blobs byte for byte):
+the merge of map tiles (visual_meas.tiles) is built on it.
+
 Without SQLite's R-tree module the map still works: a B-tree index on frames(x, y) answers the
 same box query, and a RuntimeWarning says so.
 

@@ -19,6 +19,9 @@ settings, weights and log is kept). For map frames every ``spacing_m`` metres of
 
 The size of the DA4AD part is recorded (meta ``da4ad_bytes``) before the SIFT table is added,
 so the MB/km figure of the learned map does not include the baseline's features.
+
+Several drives of one area make one map (their frames in the order given). :mod:`.tiles` builds
+the same map in parallel square tiles and merges them (``da4ad batch build-map``).
 """
 
 from __future__ import annotations
