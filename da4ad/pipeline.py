@@ -34,7 +34,7 @@ from scipy.spatial.transform import Rotation
 from da4ad.core.se2 import body_to_world_covariance, compose_offset, planar_pose, pose_matrix
 from da4ad.fusion.config import FusionConfig, load_fusion_config
 from da4ad.fusion.estimator import Estimator, make_estimator
-from da4ad.io.config import StrictModel, load_config, packaged_config
+from da4ad.io.config import StrictModel, load_preset, packaged_config
 from da4ad.io.errors import ConfigError, InputError, LogError
 from da4ad.io.records import CameraFrame, CameraInfo, FusedState, GnssFix, ImuSample, VisualMeasurement
 from da4ad.io.profile import SensorProfile
@@ -167,8 +167,7 @@ def preset_path(kind: str, name_or_path: str) -> Path:
 def load_replay_config(path: str | Path | None = None, overrides: dict | None = None) -> ReplayConfig:
     """The packaged configs/replay/default.yaml (the model's defaults and its deviations) or a user
     file, with ``overrides`` on top."""
-    return load_config(ReplayConfig, path or packaged_config("replay/default.yaml"), overrides,
-                       allow_empty="packaged")
+    return load_preset(ReplayConfig, path, "replay/default.yaml", overrides)
 
 
 MAPLESS_FUSION = "gnss_imu"  # the fusion preset of a replay without a map (GNSS + IMU)

@@ -1,6 +1,6 @@
 """Typed configs of the fusion layer, one block per component (OpenVINS-style options structs).
 
-Loaded from ``configs/fusion/*.yaml`` through :func:`da4ad.io.config.load_config`, which names the
+Loaded from ``configs/fusion/*.yaml`` through :func:`da4ad.io.config.load_preset`, which names the
 file and the dotted key in every error. Every model forbids unknown keys (``StrictModel``); noise
 densities, sigmas and variances are validated as positive / non-negative so that a negative
 variance is a ``ConfigError`` and not a NaN ten minutes into a replay.
@@ -17,7 +17,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field, model_validator
 
-from da4ad.io.config import StrictModel, load_config, packaged_config
+from da4ad.io.config import StrictModel, load_preset
 
 log = logging.getLogger(__name__)
 
@@ -344,5 +344,4 @@ def load_fusion_config(path: str | Path | None = None,
     Raises ConfigError naming the file and the dotted key (unknown key, wrong type, negative
     variance, inconsistent thresholds).
     """
-    return load_config(FusionConfig, packaged_config(DEFAULT_CONFIG) if path is None else path,
-                       overrides, allow_empty="packaged")
+    return load_preset(FusionConfig, path, DEFAULT_CONFIG, overrides)

@@ -29,7 +29,7 @@ import re
 from collections import Counter
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError
@@ -162,12 +162,10 @@ def is_packaged(path: str | Path) -> bool:
     return Path(path).resolve().is_relative_to(root)
 
 
-def read_yaml(path: str | Path, allow_empty: bool | Literal["packaged"] = False) -> dict[str, Any]:
+def read_yaml(path: str | Path, allow_empty: bool = False) -> dict[str, Any]:
     """Read a YAML mapping (safe loader, YAML 1.2 floats, the bounds of the module docstring).
     A missing, oversized, non-UTF-8, invalid or non-mapping file is a ConfigError naming it; so
-    is an empty one unless ``allow_empty`` (then it reads as ``{}``: every default).
-    ``allow_empty="packaged"``: only a packaged preset may be empty (presets hold only their
-    deviations from the model's defaults); an empty file a user names is still an error."""
+    is an empty one unless ``allow_empty`` (then it reads as ``{}``: every default)."""
     path = Path(path)
     try:
         with path.open("rb") as f:
@@ -182,7 +180,7 @@ def read_yaml(path: str | Path, allow_empty: bool | Literal["packaged"] = False)
         raise ConfigError(f"{path}: not valid UTF-8 at byte {err.start} ({err.reason})") from None
     data = _parse(text, path)
     if data is None:
-        if allow_empty is True or (allow_empty == "packaged" and is_packaged(path)):
+        if allow_empty:
             return {}
         raise ConfigError(f"{path}: empty config (no settings; pass no config file to use the defaults)")
     if not isinstance(data, dict):
@@ -282,13 +280,31 @@ def _json_value(value: Any) -> Any:
 
 
 def load_config(model: type[M], path: str | Path, overrides: dict[str, Any] | None = None,
-                allow_empty: bool | Literal["packaged"] = False) -> M:
+                allow_empty: bool = False) -> M:
     """Load a YAML file into ``model``; ``overrides`` (nested dict) win over the file's values.
     ``allow_empty``: an empty file means every default (else it is a ConfigError)."""
     data = read_yaml(path, allow_empty=allow_empty)
     if overrides:
         data = deep_merge(data, overrides)
     return validate(model, data, str(path))
+
+
+def read_preset(path: str | Path | None, preset: str) -> tuple[Path, dict[str, Any]]:
+    """The file a loader reads and its mapping: the user's ``path``, or the packaged preset
+    ``preset`` (e.g. ``"replay/default.yaml"``) when no ``path`` is given. A packaged preset may be
+    empty (presets hold only their deviations from the models' defaults, often none), also when
+    a user names one; an empty file of the user's own is a ConfigError (to use the defaults, the
+    user names no file)."""
+    source = Path(path) if path else packaged_config(preset)
+    return source, read_yaml(source, allow_empty=is_packaged(source))
+
+
+def load_preset(model: type[M], path: str | Path | None, preset: str,
+                overrides: dict[str, Any] | None = None) -> M:
+    """``model`` from the user's ``path`` or, when none is given, the packaged ``preset``
+    (:func:`read_preset`: only a packaged preset may be empty); ``overrides`` win over both."""
+    source, data = read_preset(path, preset)
+    return validate(model, deep_merge(data, overrides) if overrides else data, str(source))
 
 
 def deep_merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:

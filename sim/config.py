@@ -13,7 +13,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from da4ad.io.config import StrictModel, deep_merge, packaged_config, read_yaml, validate
+from da4ad.io.config import StrictModel, deep_merge, read_preset, read_yaml, validate
 from da4ad.io.errors import ConfigError
 from da4ad.io.records import CameraInfo, StaticTransform
 from da4ad.io.topics import TopicConfig
@@ -219,8 +219,7 @@ def load_sim_config(path: str | Path | None = None, overrides: dict[str, Any] | 
     """The packaged default (the models' defaults and its deviations), or a user file (an empty
     one: every default); ``overrides`` is a nested dict merged on top. ``faults`` (top level and
     per trial) may name a preset: it is resolved before validation."""
-    path = path or packaged_config("sim/default.yaml")
-    data = read_yaml(path, allow_empty="packaged")
+    path, data = read_preset(path, "sim/default.yaml")
     if overrides:
         data = deep_merge(data, overrides)
     data = resolve_camera_refs(resolve_fault_refs(data, str(path)), str(path))

@@ -17,7 +17,7 @@ from typing import Annotated, Any, Literal, get_args
 import numpy as np
 from pydantic import Field, PositiveFloat, field_validator, model_serializer
 
-from da4ad.io.config import StrictModel, load_config, packaged_config, validate
+from da4ad.io.config import StrictModel, load_preset, packaged_config, validate
 
 
 # ---- N/A limits and the accuracy score (calibration) ---------------------------------------------
@@ -107,8 +107,7 @@ class LocalizerConfig(StrictModel):
 
 def load_localizer_config(path: str | Path | None = None, overrides: dict | None = None) -> LocalizerConfig:
     """The packaged configs/visual_meas/localizer.yaml or a user file, with overrides on top."""
-    return load_config(LocalizerConfig, path or packaged_config("visual_meas/localizer.yaml"), overrides,
-                       allow_empty="packaged")
+    return load_preset(LocalizerConfig, path, "visual_meas/localizer.yaml", overrides)
 
 
 # ---- mapping (build-map) -------------------------------------------------------------------------
@@ -154,8 +153,7 @@ PRESETS: dict[str, dict] = {
 
 def load_mapping_config(path: str | Path | None = None, overrides: dict | None = None) -> MappingConfig:
     """The packaged configs/visual_meas/mapping.yaml or a user file, with overrides on top."""
-    return load_config(MappingConfig, path or packaged_config("visual_meas/mapping.yaml"), overrides,
-                       allow_empty="packaged")
+    return load_preset(MappingConfig, path, "visual_meas/mapping.yaml", overrides)
 
 
 # ---- training data (dataset) ---------------------------------------------------------------------
@@ -356,8 +354,7 @@ class TrainConfig(StrictModel):
 
 def load_train_config(path: str | Path | None = None, overrides: dict | None = None) -> TrainConfig:
     """The packaged configs/visual_meas/train.yaml or a user file, with overrides on top."""
-    return load_config(TrainConfig, path or packaged_config("visual_meas/train.yaml"), overrides,
-                       allow_empty="packaged")
+    return load_preset(TrainConfig, path, "visual_meas/train.yaml", overrides)
 
 
 # ---- evaluation (evaluate, localize) -------------------------------------------------------------
@@ -404,8 +401,7 @@ class EvaluateConfig(StrictModel):
 def load_evaluate_config(path: str | Path | None = None, overrides: dict | None = None) -> EvaluateConfig:
     """The packaged configs/visual_meas/evaluate.yaml or a user file, with overrides on top; its
     ``localizer`` overrides are checked as LocalizerConfig keys (an error names this file)."""
-    return _localizer_keys_checked(load_config(EvaluateConfig, path or packaged_config("visual_meas/evaluate.yaml"),
-                                               overrides, allow_empty="packaged"), path)
+    return _localizer_keys_checked(load_preset(EvaluateConfig, path, "visual_meas/evaluate.yaml", overrides), path)
 
 
 def _localizer_keys_checked(conf: EvaluateConfig, path: str | Path | None) -> EvaluateConfig:

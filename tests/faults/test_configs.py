@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from da4ad.io.config import (MAX_CONFIG_BYTES, MAX_DEPTH, StrictModel, load_config, read_yaml)
+from da4ad.io.config import (MAX_CONFIG_BYTES, MAX_DEPTH, StrictModel, load_config, load_preset, packaged_config,
+                             read_yaml)
 from da4ad.io.errors import ConfigError
 from da4ad.pipeline import ReplayConfig, load_replay_config
 from da4ad.sim.config import load_sim_config
@@ -114,6 +115,20 @@ def test_empty_config_is_an_error_unless_allowed(tmp_path, text):
     assert "empty config" in one_line_error(load_config, Small, path)
     assert load_config(Small, path, allow_empty=True) == Small()
     assert load_config(Small, write(tmp_path, "{}\n", "braces.yaml")) == Small()  # explicit: defaults
+
+
+def test_only_a_packaged_preset_may_be_empty(tmp_path):
+    """Presets hold only their deviations from the models' defaults (replay/default.yaml holds
+    none): empty, they load as the defaults, named or not; an empty file of the user's is an error."""
+    preset = packaged_config("replay/default.yaml")
+    assert read_yaml(preset, allow_empty=True) == {}  # the premise: this preset is empty
+    assert load_preset(Small, None, "replay/default.yaml") == Small()
+    assert load_preset(Small, preset, "sim/default.yaml", {"gain": 2.0}) == Small(gain=2.0)
+    mine = write(tmp_path, "# nothing set yet\n", "mine.yaml")
+    assert f"{mine}: empty config" in one_line_error(load_preset, Small, mine, "replay/default.yaml")
+    for loader in (load_replay_config, load_sim_config, load_localizer_config):
+        assert f"{mine}: empty config" in one_line_error(loader, mine)
+    assert load_replay_config(preset) == load_replay_config()  # a user may name an empty preset
 
 
 @pytest.mark.parametrize("text, match", [
