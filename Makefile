@@ -12,8 +12,14 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade "pip>=24" "setuptools>=68" wheel
 
+# setuptools announces every editable install of a package-dir layout ("Editable installation.
+# Please be careful with folders ..."): information, not a problem, so it is filtered by its
+# message; other warnings and every error still print. Then the numba IMU propagator is compiled
+# once into its cache (fusion/__pycache__), so the first replay does not compile it (a no-op
+# without numba: the numpy path needs no compiling).
 $(STAMP): $(BIN)/python pyproject.toml constraints.txt
-	$(BIN)/python -m pip install -q -c constraints.txt -e ".[test,fleet]"
+	PYTHONWARNINGS="ignore:Editable installation" $(BIN)/python -m pip install -q -c constraints.txt -e ".[test,fleet]"
+	$(BIN)/python -c "from da4ad.fusion.propagator import warm_up; warm_up()"
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -720,3 +720,19 @@ def _propagate_loops(x0: np.ndarray, P0: np.ndarray, t0: int, stamps: np.ndarray
         for j in range(3):
             R_end[i, j] = 1.5 * R[N, i, j] - 0.5 * (R[N, i, 0] * KK[0, j] + R[N, i, 1] * KK[1, j]
                                                     + R[N, i, 2] * KK[2, j])
+
+
+def warm_up() -> str:
+    """Compile the one-call loop into numba's on-disk cache (``__pycache__`` beside this module,
+    or ``NUMBA_CACHE_DIR``) by propagating one short block, so that the first replay after an
+    install loads the compiled loop instead of compiling it (``make install`` runs this once).
+    Returns the backend a replay's "auto" gets: "numba", or "numpy" where numba is missing."""
+    if _kernel("auto") is None:
+        return "numpy"
+    options = PropagatorOptions(2e-3, 1.7e-4, 3e-4, 2e-5)
+    state = State(0, np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3),
+                  np.array([0.0, 0.0, -9.81]), np.eye(options.dim) * 1e-4)
+    stamps = np.arange(1, 5, dtype=np.int64) * 5_000_000  # 200 Hz, the arguments' types of a replay
+    accel = np.tile([0.0, 0.0, 9.81], (5, 1))
+    Propagator(options).propagate(state, stamps, np.zeros((5, 3)), accel)
+    return "numba"
