@@ -227,8 +227,8 @@ class Localizer:
         t = time.perf_counter()
         with torch.inference_mode():
             x = images_to_tensor([f.image for f in usable], self.device)
-            out = self.lfe(x, with_heat=False, precision=self.lfe_precision)
-            online = [OnlineCamera(frame_info(f), {s: out[s][0][i:i + 1] for s in out}) for i, f in enumerate(usable)]
+            out = self.lfe.descriptors(x, precision=self.lfe_precision)
+            online = [OnlineCamera(frame_info(f), {s: out[s][i:i + 1] for s in out}) for i, f in enumerate(usable)]
             if self.device.type == "cuda":
                 torch.cuda.synchronize()
             timings["lfe_ms"] = (time.perf_counter() - t) * 1e3

@@ -31,6 +31,7 @@ from __future__ import annotations
 import logging
 import platform
 import time
+import warnings
 from typing import Any
 
 import torch
@@ -190,6 +191,50 @@ class LFE(nn.Module):
                 desc = desc * torch.rsqrt((desc * desc).sum(1, keepdim=True).clamp_min(1e-12))
             out[s] = (desc, None if heat is None else torch.sigmoid(heat.float()))
         return out
+
+
+    def descriptors(self, image: torch.Tensor, precision: str = "float32") -> dict[int, torch.Tensor]:
+        """forward(image, with_heat=False)'s descriptor maps {s: (B, D, H/s, W/s)}, for online
+        use (no gradient). On the CPU in float32 in eval mode through a frozen TorchScript graph
+        of forward, traced once per input shape and weights version: freezing folds each
+        batch norm into its conv and lets oneDNN fuse conv and ReLU (the same arithmetic,
+        rounded differently); elsewhere, or where tracing fails, forward itself."""
+        if image.device.type != "cpu" or precision != "float32" or self.training or image.ndim != 4:
+            return {s: d for s, (d, _) in self(image, with_heat=False, precision=precision).items()}
+        key = (tuple(image.shape), tuple(t._version for t in self.state_dict().values()))
+        graphs = self.__dict__.setdefault("_graphs", {})
+        if key not in graphs:
+            if len(graphs) >= 4:  # a few shapes (camera counts) kept; other weights retrace
+                graphs.pop(next(iter(graphs)))
+            graphs[key] = self._frozen(image)
+        graph = graphs[key]
+        if graph is None:
+            return {s: d for s, (d, _) in self(image, with_heat=False).items()}
+        return dict(zip(self.scales, graph(image)))
+
+    def _frozen(self, image: torch.Tensor) -> Any:
+        """The frozen, inference-optimized trace of the descriptor maps for ``image``'s shape
+        (None where TorchScript cannot trace or freeze it: forward is used then)."""
+        scales = self.scales
+
+        class Descriptors(nn.Module):
+            def __init__(self, lfe: LFE) -> None:
+                super().__init__()
+                self.lfe = lfe
+
+            def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+                out = self.lfe(x, with_heat=False)
+                return tuple(out[s][0] for s in scales)
+
+        try:
+            with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # TorchScript's deprecation and tracer warnings
+                example = torch.zeros(image.shape, dtype=image.dtype)
+                traced = torch.jit.trace(Descriptors(self).eval(), example, check_trace=False)
+                return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
+        except (RuntimeError, AttributeError) as err:  # a torch without TorchScript's freezing
+            log.warning("LFE: no frozen graph (%s); running forward", str(err).splitlines()[0] if str(err) else err)
+            return None
 
 
 def conv_norm_relu(cin: int, cout: int, stride: int, norm: str) -> nn.Sequential:

@@ -217,6 +217,27 @@ def test_localizer_results_equal_the_recorded_ones(tmp_path: Path, backend: str)
 
 # ---- the compiled loop against the tensor ops, where the data file does not reach -------------
 
+def test_lfe_frozen_graph_equals_forward() -> None:
+    from da4ad.visual_meas.model import LFE
+
+    lfe = LFE().eval()
+    x = torch.rand(2, 3, 64, 96, generator=torch.Generator().manual_seed(1))
+    with torch.inference_mode():
+        ref = lfe(x, with_heat=False)
+        for _ in range(2):  # traced on the first call, reused on the second
+            got = lfe.descriptors(x)
+            assert sorted(got) == sorted(ref)
+            for s in ref:
+                assert torch.allclose(got[s], ref[s][0], atol=1e-5)
+        assert len(lfe.__dict__["_graphs"]) == 1
+        with torch.no_grad():
+            lfe.desc_heads["8"][0].bias.add_(0.5)  # new weights: traced again
+        assert torch.allclose(lfe.descriptors(x)[8], lfe(x, with_heat=False)[8][0], atol=1e-5)
+        assert len(lfe.__dict__["_graphs"]) == 2
+        lfe.train()  # training mode (batch statistics): forward itself
+        assert torch.equal(lfe.descriptors(x)[4], lfe(x, with_heat=False)[4][0])
+
+
 def test_cell_net_pieces_are_the_net() -> None:
     from da4ad.visual_meas.matching import WFM
 
