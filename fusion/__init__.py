@@ -11,13 +11,32 @@ Typical use (a host stack's loop)::
     prior = f.state_at(frame.stamp_ns)             # the DA4AD prior for a camera frame
 """
 
-from .config import FusionConfig, load_fusion_config
-from .dataset import Dataset, Truth, evaluate, run_dataset
-from .eskf import Eskf
-from .estimator import Diagnostics, Estimator, make_estimator
-from .updaters import Outcome, UpdateResult
-from .updaters.height import FunctionHeightMap, HeightMap, PlaneHeightMap
+from __future__ import annotations
 
-__all__ = ["Dataset", "Diagnostics", "Eskf", "Estimator", "FunctionHeightMap", "FusionConfig",
-           "HeightMap", "Outcome", "PlaneHeightMap", "Truth", "UpdateResult", "evaluate",
-           "load_fusion_config", "make_estimator", "run_dataset"]
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .config import FusionConfig, load_fusion_config
+    from .dataset import Dataset, Truth, evaluate, run_dataset
+    from .eskf import Eskf
+    from .estimator import Diagnostics, Estimator, make_estimator
+    from .updaters import Outcome, UpdateResult
+    from .updaters.height import FunctionHeightMap, HeightMap, PlaneHeightMap
+
+# name -> the submodule defining it, imported on first use (importing da4ad.fusion.config, a
+# light module, then loads neither scipy nor the filter)
+_LAZY = {"FusionConfig": "config", "load_fusion_config": "config", "Dataset": "dataset", "Truth": "dataset",
+         "evaluate": "dataset", "run_dataset": "dataset", "Eskf": "eskf", "Diagnostics": "estimator",
+         "Estimator": "estimator", "make_estimator": "estimator", "Outcome": "updaters",
+         "UpdateResult": "updaters", "FunctionHeightMap": "updaters.height", "HeightMap": "updaters.height",
+         "PlaneHeightMap": "updaters.height"}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{module}"), name)
