@@ -52,7 +52,7 @@ import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar, cast
 
 import torch
 import torch.distributed as dist
@@ -64,6 +64,7 @@ from da4ad.io.errors import Da4adError, InputError
 log = logging.getLogger(__name__)
 
 Launcher = Literal["single", "spawn", "torchrun"]
+M = TypeVar("M", bound=nn.Module)
 TIMEOUT = datetime.timedelta(minutes=60)  # a collective waiting longer fails (cache building is inside one)
 STOP_GRACE_S = 20.0  # s, an interrupted or failed run's processes get this long to stop before SIGKILL
 
@@ -255,16 +256,16 @@ class DistributedBatchNorm2d(nn.BatchNorm2d):
         return y.to(x.dtype)
 
 
-def sync_batch_norm(module: nn.Module, device: torch.device, ranks: Ranks) -> nn.Module:
+def sync_batch_norm(module: M, device: torch.device, ranks: Ranks) -> M:
     """``module`` with every BatchNorm2d taking its statistics over all processes (unchanged for
     one process): torch's SyncBatchNorm on CUDA, :class:`DistributedBatchNorm2d` on the CPU (its
     own process group, apart from DDP's gradient all-reduces). Parameters and buffers are kept."""
     if not ranks.active:
         return module
     if device.type == "cuda":
-        return nn.SyncBatchNorm.convert_sync_batchnorm(module)
+        return cast(M, nn.SyncBatchNorm.convert_sync_batchnorm(module))
     group = dist.new_group(backend="gloo")
-    return _replace_batch_norm(module, group)
+    return cast(M, _replace_batch_norm(module, group))
 
 
 def _replace_batch_norm(module: nn.Module, group: Any) -> nn.Module:
@@ -279,7 +280,7 @@ def _replace_batch_norm(module: nn.Module, group: Any) -> nn.Module:
     return module
 
 
-def plain_batch_norm(module: nn.Module) -> nn.Module:
+def plain_batch_norm(module: M) -> M:
     """``module`` with every synchronized batch norm back to a plain BatchNorm2d (same state), for
     what follows training on one process (calibration, saving)."""
     if isinstance(module, (DistributedBatchNorm2d, nn.SyncBatchNorm)):
@@ -287,7 +288,7 @@ def plain_batch_norm(module: nn.Module) -> nn.Module:
                              module.track_running_stats)
         new.load_state_dict(module.state_dict())
         new.train(module.training)
-        return new.to(next((t.device for t in module.state_dict().values()), torch.device("cpu")))
+        return cast(M, new.to(next((t.device for t in module.state_dict().values()), torch.device("cpu"))))
     for name, child in module.named_children():
         setattr(module, name, plain_batch_norm(child))
     return module
@@ -308,9 +309,9 @@ def data_parallel(module: nn.Module, ranks: Ranks) -> nn.Module:
 # ---- the --nproc launcher -------------------------------------------------------------------------
 
 def spawn(fn: Callable[..., Any], nproc: int, args: tuple[Any, ...], log_level: int = logging.INFO) -> None:
-    """Run ``fn(ranks, *args)`` in ``nproc`` new processes of this machine, each joined into the
-    process group (gloo or NCCL by ``args``' device: ``fn`` calls :func:`init` itself through
-    ``init_method``, passed as the keyword ``init_method``). Returns when all have finished.
+    """Run ``fn(rank, nproc, init_method, *args)`` in ``nproc`` new processes of this machine
+    (start method spawn); ``fn`` joins the process group itself (:func:`init` with that
+    ``init_method``: a file store in a temporary folder). Returns when all have finished.
 
     A process that raises takes the others down (terminated after ``STOP_GRACE_S``); its error
     comes back as one line of the same Da4adError type (``process R of N: ...``; another
@@ -376,10 +377,10 @@ def _rank_error(folder: Path, nproc: int, err: Exception) -> Da4adError:
         except (OSError, ValueError):
             continue
     ours = [r for r in records if hasattr(errors_module, r[1].get("type", ""))]
-    rank, rec = (ours or records or [(None, None)])[0]
-    if rec is None:
+    if not (ours or records):
         index = getattr(err, "error_index", "?")
         return Da4adError(f"training process {index} of {nproc} ended without an error message ({err})")
+    rank, rec = (ours or records)[0]
     kind = getattr(errors_module, rec["type"], None)
     if isinstance(kind, type) and issubclass(kind, Da4adError):
         return kind(f"process {rank} of {nproc}: {rec['message']}")

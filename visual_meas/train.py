@@ -38,6 +38,7 @@ import json
 import logging
 import math
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -283,7 +284,7 @@ def _spawned(rank: int, nproc: int, init_method: str, conf: TrainConfig, data_di
 
 
 def _train(conf: TrainConfig, data_dir: str | Path, out: str | Path, work_dir: str | Path | None,
-           resume: bool, command: str, progress: bool, extra_data: list[str | Path] | tuple,
+           resume: bool, command: str, progress: bool, extra_data: Sequence[str | Path],
            profile: SensorProfile | None, ranks: Ranks) -> Path:
     """:func:`main` in one process of ``ranks`` (process 0 alone writes and calibrates)."""
     out = Path(out)
