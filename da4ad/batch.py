@@ -345,8 +345,8 @@ def _run_command(task: Task, temp: Path) -> None:
     log_path = Path(task.log)
     map_path = None if task.map_path is None else Path(task.map_path)
     if task.command == "replay":
-        from da4ad.pipeline import load_replay_config
         from da4ad.replay import main as replay
+        from da4ad.replay_config import load_replay_config
 
         replay(log_path, map_path, temp, load_replay_config(task.config), task.weights, progress=False)
     elif task.command == "localize":

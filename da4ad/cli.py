@@ -270,14 +270,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from da4ad.io.outputs import outputs_line
-    from da4ad.pipeline import load_replay_config
-    from da4ad.replay import main as replay
+    from da4ad.replay_config import load_replay_config
 
     cfg = load_replay_config(args.config, _given(
         estimator=args.estimator or None, cameras=_cameras_arg(args.cameras) or None,
         outputs={"baseline": True} if args.baseline else None))
     if args.map is None and args.baseline:
         raise InputError("--baseline needs --map (the SIFT baseline localizes against the map)")
+    from da4ad.replay import main as replay  # the stages' imports, once the config loaded
+
     metrics = replay(Path(args.log), Path(args.map) if args.map else None, Path(args.out), cfg,
                      args.weights,
                      args.start, args.end, args.recover, progress=not args.quiet, **_profile_kw(args))
@@ -287,10 +288,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    from da4ad.pipeline import load_replay_config
-    from da4ad.tune import main as tune
+    from da4ad.replay_config import load_replay_config
 
     cfg = load_replay_config(args.config, _given(fusion=args.base or None))
+    from da4ad.tune import main as tune  # the stages' imports, once the config loaded
+
     out, report = tune([Path(p) for p in args.logs], Path(args.map), Path(args.out), cfg, args.weights,
                        args.start_s, args.end_s, args.keep_imu, args.error_state,
                        no_truth=args.no_truth, check=[Path(p) for p in args.check or []], seed=args.seed,

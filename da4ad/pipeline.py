@@ -4,8 +4,12 @@ in; fused states and DA4AD measurements out.
     pipe = Pipeline.from_config("configs/replay/default.yaml", map_path="map.db")
     pipe.on_state(lambda s: ...)            # a FusedState per IMU epoch
     pipe.on_measurement(lambda m: ...)      # a VisualMeasurement per camera epoch
+    pipe.subscribe(sink)                    # or an object's on_imu / on_gnss / on_state / on_measurement / on_epoch
     for each sensor message: pipe.feed_imu(sample) / pipe.feed_frames([frame, ...]) / pipe.feed_gnss(fix)
     pipe.close()
+
+The replay's outputs are such subscribers (da4ad/sinks.py), fed from a log by
+:class:`da4ad.source.LogSource`; the pipeline itself writes nothing.
 
 Each camera epoch: the estimator's predicted pose at the frame time is DA4AD's prior; the
 measurement is handed to the estimator only once the IMU stream has passed frame time plus its
@@ -19,155 +23,31 @@ pitch): a car on a mapped road points along it. No global state; logging through
 from __future__ import annotations
 
 import logging
-import math
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import Any
 
 import numpy as np
-from pydantic import Field
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from da4ad.core.se2 import body_to_world_covariance, compose_offset, planar_pose, pose_matrix
 from da4ad.fusion.config import FusionConfig, load_fusion_config
 from da4ad.fusion.estimator import Estimator, make_estimator
-from da4ad.io.config import StrictModel, load_preset, packaged_config
-from da4ad.io.errors import ConfigError, InputError, LogError
-from da4ad.io.records import CameraFrame, CameraInfo, FusedState, GnssFix, ImuSample, VisualMeasurement
+from da4ad.io.errors import ConfigError, InputError
+from da4ad.io.records import CameraFrame, FusedState, GnssFix, ImuSample, VisualMeasurement
 from da4ad.io.profile import SensorProfile
 from da4ad.io.rectify import Rectifier
-from da4ad.io.topics import TopicConfig
 from da4ad.runtime import configure_process
-from da4ad.visual_meas.baseline import SiftBaseline
 from da4ad.visual_meas.config import LocalizerConfig, load_localizer_config
-from da4ad.visual_meas.frames import (ImageCheck, check_log_cameras, mismatch_reason, network_rectifier,
-                                      same_calibration)
+from da4ad.visual_meas.frames import ImageCheck, mismatch_reason, network_rectifier, same_calibration
 from da4ad.visual_meas.localizer import Localizer
 
+from .replay_config import ReplayConfig, fixed_latency_ms, load_replay_config, preset_path
+
 log = logging.getLogger(__name__)
-
-
-DEFAULT_LATENCY_MS = 50.0  # ms, mode fixed when neither the config nor the weights give a figure
-WEIGHTS_LATENCY_KEY = "latency"  # the weights' JSON: {"total_ms": {"<cameras>": ms per camera epoch}, ...}
-
-
-class LatencyConfig(StrictModel):
-    """How long a DA4AD result takes to arrive after its frame (docs/latency.md)."""
-
-    # fixed: every result fixed_ms after its frame (the replay depends only on its inputs);
-    # measured: after the time DA4AD took on this machine, times scale (depends on the machine's
-    # speed at that moment); none: as soon as the frame is read
-    mode: Literal["fixed", "measured", "none"] = "fixed"
-    # ms, with mode fixed; None: the weights' measured figure for the replay's number of cameras
-    # (their JSON's latency.total_ms, times scale), else DEFAULT_LATENCY_MS
-    fixed_ms: float | None = Field(None, ge=0.0, allow_inf_nan=False)
-    scale: float = Field(1.0, gt=0.0)  # a measured latency times this (e.g. a slower target CPU: > 1)
-
-
-def weights_latency_ms(weights_info: Mapping[str, object], cameras: int, source: str = "weights"
-                       ) -> float | None:
-    """The per-frame DA4AD time (ms) the weights' JSON records for ``cameras`` cameras
-    (``latency.total_ms["<cameras>"]``), None when it records none. InputError naming the file
-    (``source``) and the key for a malformed entry."""
-    entry = weights_info.get(WEIGHTS_LATENCY_KEY)
-    if entry is None:
-        return None
-    key = f"{WEIGHTS_LATENCY_KEY}.total_ms"
-    table = entry.get("total_ms") if isinstance(entry, dict) else None
-    if not isinstance(table, dict):
-        raise InputError(f"{source}: {key} must be a mapping of camera count -> ms, got {table!r}")
-    value = table.get(str(cameras))
-    if value is None:
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-        raise InputError(f"{source}: {key}.{cameras} must be a finite number of ms >= 0, got {value!r}")
-    return float(value)
-
-
-def fixed_latency_ms(config: LatencyConfig, weights_info: Mapping[str, object], cameras: int,
-                     source: str = "weights") -> tuple[float, str]:
-    """(ms, where it came from: "config", "weights" or "default") of mode fixed."""
-    if config.fixed_ms is not None:
-        return float(config.fixed_ms), "config"
-    measured = weights_latency_ms(weights_info, cameras, source)
-    if measured is not None:
-        return measured * config.scale, "weights"
-    return DEFAULT_LATENCY_MS, "default"
-
-
-class OutputConfig(StrictModel):
-    baseline: bool = False  # also run the SIFT + PnP baseline on every camera epoch (same prior; scored, never fused)
-    foxglove: bool = True  # write fused_foxglove.mcap + a layout JSON
-    foxglove_images: bool = True  # camera images in the Foxglove file
-    plots: bool = True  # PNG plots
-    odometry_every: int = Field(1, ge=1)  # write every n-th fused epoch to fused.mcap / .tum
-
-
-class ReplayConfig(StrictModel):
-    """``da4ad replay`` settings: the defaults (configs/replay/default.yaml holds deviations)."""
-
-    fusion: str = "default"  # a preset in configs/fusion/ or a YAML path
-    localizer: str = "localizer"  # a preset in configs/visual_meas/ or a YAML path
-    # eskf | smoother: overrides the fusion preset's choice; None keeps it (the smoother needs a
-    # preset without visual.error_state: fusion default becomes smoother)
-    estimator: Literal["eskf", "smoother"] | None = None
-    cameras: list[str] = ["front"]  # camera names in the log (a rig: [front, front_left, front_right])
-    gnss: bool = True  # feed GNSS fixes to the estimator (and the bootstrap prior)
-    gnss_init_after_s: float = Field(5.0, ge=0.0)  # s: GNSS may start the filter only this long after
-    # the first fix; before that DA4AD (bootstrapped from GNSS + map heading) starts it with a yaw
-    # it measures, instead of a heading from noisy GNSS motion
-    bootstrap_max_distance_m: float = Field(15.0, gt=0.0)  # m, map frame near the first GNSS fix
-    latency: LatencyConfig = LatencyConfig()
-    max_camera_gap_factor: float = Field(1.5, gt=1.0)  # a frame gap over this x period = missing frames
-    topics: TopicConfig = TopicConfig()  # as `da4ad simulate` writes them (a sensor profile: any log's)
-    outputs: OutputConfig = OutputConfig()
-
-
-def log_window(log_path: str | Path, start_ns: int | None, end_ns: int | None,
-               start_s: float | None, end_s: float | None) -> tuple[int | None, int | None]:
-    """[start, end) log times (ns) of a window given in seconds after the first message of a log
-    spanning [start_ns, end_ns]; None where not given. InputError for a non-finite, negative or
-    empty window (in seconds); LogError naming the log's span when the window starts past its end."""
-    for name, value in (("start", start_s), ("end", end_s)):
-        if value is not None and not (math.isfinite(value) and value >= 0):
-            raise InputError(f"{log_path}: window {name} must be a finite number of seconds >= 0, got {value}")
-    if start_s is not None and end_s is not None and end_s <= start_s:
-        raise InputError(f"{log_path}: window end {end_s:g} s is not after its start {start_s:g} s")
-    if start_s is None and end_s is None:
-        return None, None
-    if start_ns is None or end_ns is None:
-        raise LogError(f"{log_path}: the log holds no messages; no window of it can be replayed")
-    span_s = (end_ns - start_ns) / 1e9
-    if start_s is not None and start_s >= span_s:
-        raise LogError(f"{log_path}: the window starts at {start_s:g} s, past the log's end (the log spans "
-                       f"0 to {span_s:.3f} s)")
-    return (None if start_s is None else start_ns + int(round(start_s * 1e9)),
-            None if end_s is None else start_ns + int(round(end_s * 1e9)))
-
-
-def check_camera_inputs(log_path: str | Path, channels: Mapping[str, object],
-                        camera_infos: Mapping[str, CameraInfo], config: ReplayConfig,
-                        profile: SensorProfile | None = None) -> None:
-    """Every configured camera has a calibration and a mounting (tf body_frame -> its frame, or
-    the profile's); LogError naming the log and the topic otherwise."""
-    check_log_cameras(log_path, channels, camera_infos, config.cameras, config.topics, profile)
-
-
-def preset_path(kind: str, name_or_path: str) -> Path:
-    """A YAML path as given, or the packaged preset configs/<kind>/<name>.yaml."""
-    path = Path(name_or_path)
-    if path.suffix in (".yaml", ".yml"):
-        return path
-    return packaged_config(f"{kind}/{name_or_path}.yaml")
-
-
-def load_replay_config(path: str | Path | None = None, overrides: dict | None = None) -> ReplayConfig:
-    """The packaged configs/replay/default.yaml (the model's defaults and its deviations) or a user
-    file, with ``overrides`` on top."""
-    return load_preset(ReplayConfig, path, "replay/default.yaml", overrides)
 
 
 MAPLESS_FUSION = "gnss_imu"  # the fusion preset of a replay without a map (GNSS + IMU)
@@ -288,19 +168,36 @@ class PipelineCounters:
     na_reasons: dict[str, int] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class CameraEpoch:
+    """One camera epoch as the pipeline took it: ``frames`` as fed (raw calibration, the
+    mismatched ones included); ``localized`` the usable frames rectified into the network's
+    view that DA4AD localized from ``prior`` (T_world_body (4, 4)), empty when it did not run
+    (no usable frame or no prior); ``measurement`` DA4AD's result."""
+
+    frames: list[CameraFrame]
+    localized: list[CameraFrame]
+    prior: np.ndarray | None
+    measurement: VisualMeasurement
+
+
+# What a Pipeline emits, by the method name a subscriber defines to receive it (:meth:`Pipeline.subscribe`)
+EVENTS = ("on_imu", "on_gnss", "on_state", "on_measurement", "on_epoch")
+
+
 class Pipeline:
     """DA4AD + estimator for one vehicle. Build with :meth:`from_config` or from parts."""
 
-    def __init__(self, localizer: Localizer | None, estimator: Estimator, config: ReplayConfig,
-                 baseline: "SiftBaseline | None" = None) -> None:
+    def __init__(self, localizer: Localizer | None, estimator: Estimator, config: ReplayConfig) -> None:
         self.localizer = localizer
-        self.baseline = baseline
-        self.baseline_measurements: list[VisualMeasurement] = []
         self.estimator = estimator
         self.config = config
         self.counters = PipelineCounters()
         self._pending: deque[tuple[int, VisualMeasurement]] = deque()
         self._meas_callbacks: list[Callable[[VisualMeasurement], None]] = []
+        self._epoch_callbacks: list[Callable[[CameraEpoch], None]] = []
+        self._imu_callbacks: list[Callable[[ImuSample], None]] = []
+        self._gnss_callbacks: list[Callable[[GnssFix], None]] = []
         self._last_gnss: GnssFix | None = None
         self._first_gnss_ns: int | None = None
         self._last_frame_ns: int | None = None
@@ -332,12 +229,11 @@ class Pipeline:
             if fusion_cfg.visual.enabled:
                 raise ConfigError(f"fusion preset {cfg.fusion!r}: visual.enabled is true but no "
                                   f"map was given (replay without --map fuses GNSS + IMU only)")
-            return cls(None, make_estimator(fusion_cfg, None), cfg, None)
+            return cls(None, make_estimator(fusion_cfg, None), cfg)
         configure_process(loc_cfg.num_threads)  # the localizer's torch CPU threads (da4ad/runtime.py)
         localizer = Localizer(map_path, weights, loc_cfg)
-        baseline = SiftBaseline.load(map_path) if cfg.outputs.baseline else None
         height = MapHeightMap.from_map(localizer.map)
-        return cls(localizer, make_estimator(fusion_cfg, height), cfg, baseline)
+        return cls(localizer, make_estimator(fusion_cfg, height), cfg)
 
     # ---- outputs --------------------------------------------------------------------------------
     def on_state(self, callback: Callable[[FusedState], None]) -> None:
@@ -348,14 +244,42 @@ class Pipeline:
         """``callback(VisualMeasurement)`` once per camera epoch (N/A ones included)."""
         self._meas_callbacks.append(callback)
 
+    def on_epoch(self, callback: Callable[[CameraEpoch], None]) -> None:
+        """``callback(CameraEpoch)`` once per camera epoch fed with frames, after its measurement
+        went to the ``on_measurement`` callbacks."""
+        self._epoch_callbacks.append(callback)
+
+    def on_imu(self, callback: Callable[[ImuSample], None]) -> None:
+        """``callback(ImuSample)`` once per IMU sample, after the estimator took it."""
+        self._imu_callbacks.append(callback)
+
+    def on_gnss(self, callback: Callable[[GnssFix], None]) -> None:
+        """``callback(GnssFix)`` once per GNSS fix fed (the ones the estimator did not take included)."""
+        self._gnss_callbacks.append(callback)
+
+    def subscribe(self, subscriber: Any) -> None:
+        """Register each of ``subscriber``'s methods named in :data:`EVENTS` (a sink defines only
+        the events it writes)."""
+        for name in EVENTS:
+            method = getattr(subscriber, name, None)
+            if method is not None:
+                getattr(self, name)(method)
+
     # ---- inputs ---------------------------------------------------------------------------------
     def feed_imu(self, sample: ImuSample) -> None:
         self.estimator.feed_imu(sample)
         if self._newest_imu_ns is None or sample.stamp_ns > self._newest_imu_ns:
             self._newest_imu_ns = sample.stamp_ns
         self._release(self._newest_imu_ns)
+        for cb in self._imu_callbacks:
+            cb(sample)
 
     def feed_gnss(self, fix: GnssFix) -> None:
+        self._take_gnss(fix)
+        for cb in self._gnss_callbacks:
+            cb(fix)
+
+    def _take_gnss(self, fix: GnssFix) -> None:
         unknown = int(fix.covariance_type) == 0  # no covariance: the estimator's configured default
         if not (np.all(np.isfinite(fix.position)) and (unknown or np.all(np.isfinite(fix.covariance)))):
             self.counters.na_reasons["gnss fix with NaN"] = self.counters.na_reasons.get("gnss fix with NaN", 0) + 1
@@ -383,18 +307,22 @@ class Pipeline:
         problems = [(f, self._image_mismatch(f)) for f in frames]
         bad = {f.camera: why for f, why in problems if why}
         self.counters.image_mismatches += len(bad)
-        frames = [self._rectified(f) for f, why in problems if not why]
+        usable = [self._rectified(f) for f, why in problems if not why]
         prior, why = self._prior(stamp)
-        if not frames:
+        localized: list[CameraFrame] = []
+        if not usable:
             meas = VisualMeasurement.unavailable(stamp, _prior3(prior), mismatch_reason(bad),
                                                  tuple(f.camera for f, _ in problems))
         elif prior is None:
-            meas = VisualMeasurement.unavailable(stamp, np.zeros(3), why, tuple(f.camera for f in frames))
+            meas = VisualMeasurement.unavailable(stamp, np.zeros(3), why, tuple(f.camera for f in usable))
         else:
-            meas = self.localizer.localize(frames, prior)
-            if self.baseline is not None:
-                self.baseline_measurements.append(self.baseline.localize(frames, prior))
+            meas = self.localizer.localize(usable, prior)
+            localized = usable
         self._emit(meas)
+        if self._epoch_callbacks:
+            epoch = CameraEpoch(list(frames), localized, prior, meas)
+            for cb in self._epoch_callbacks:
+                cb(epoch)
         return meas
 
     def feed_unusable_frame(self, stamp_ns: int, reason: str) -> VisualMeasurement:

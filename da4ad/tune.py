@@ -37,10 +37,11 @@ from da4ad.io.errors import InputError, LogError, MapError
 from da4ad.io.outputs import atomic_write_text
 from da4ad.io.profile import SensorProfile
 from da4ad.io.records import GnssFix, ImuSample, PoseStamped, VisualMeasurement
-from da4ad.visual_meas.frames import LogSensors, resolve_profile
+from da4ad.visual_meas.frames import resolve_profile
 
-from .pipeline import MapHeightMap, Pipeline, ReplayConfig, log_window, preset_path
-from .replay import feed_log, merged_poses, no_truth_reason, open_placed
+from .pipeline import MapHeightMap, Pipeline
+from .replay_config import ReplayConfig, preset_path
+from .source import LogSource
 
 log = logging.getLogger(__name__)
 
@@ -54,41 +55,20 @@ def record_dataset(log_path: Path, map_path: Path, config: ReplayConfig,
     ground truth is neither needed nor read (the dataset's truth is None). ``profile``: where
     the sensors and the truth poses are in the log (None: the simulator's, renamed by
     ``config.topics``)."""
-    prof = resolve_profile(profile, config.topics)
-    reader, _ = open_placed(log_path, prof, map_path, config.gnss)
-    sensors = LogSensors.open(log_path, prof, reader)
-    info = reader.summary()
-    start_ns, end_ns = log_window(log_path, info.start_ns, info.end_ns, start_s, end_s)
-    channels = sensors.channels
-    truth_src = sensors.pose_source("truth") if truth and sensors.has_poses("truth") else None
-    if truth and truth_src is None:
-        raise LogError(f"{log_path}: tuning needs ground truth ({no_truth_reason(prof)}; or --no-truth: "
+    source = LogSource.open(log_path, config, map_path, profile, start_s=start_s, end_s=end_s, truth=truth)
+    if truth and source.truth is None:
+        raise LogError(f"{log_path}: tuning needs ground truth ({source.no_truth_reason()}; or --no-truth: "
                        f"tune from NIS alone)")
-    sensors.check_cameras(config.cameras)
-    truth_topic = sensors.pose_topic(truth_src) if truth_src is not None else ""
-    wanted = [prof.imu.topic or "", *(sensors.image_topic(c) for c in config.cameras)] + \
-        [truth_topic] * (truth_src is not None and truth_src.kind != "tf") + \
-        ([gnss_topic] if (gnss_topic := prof.gnss.topic) is not None and gnss_topic in channels else [])
-    pipe = Pipeline.from_config(config, map_path, weights, T_body_imu=sensors.imu_mount(),
-                                gnss_lever_arm=sensors.gnss_lever_arm(), profile=prof)
+    pipe = Pipeline.from_config(config, map_path, weights, T_body_imu=source.sensors.imu_mount(),
+                                gnss_lever_arm=source.sensors.gnss_lever_arm(), profile=source.profile)
     imu: list[ImuSample] = []
     gnss: list[GnssFix] = []
     poses: list[PoseStamped] = []
     meas: list[VisualMeasurement] = []
     pipe.on_measurement(meas.append)
-
-    def messages():
-        stream = reader.messages(wanted, start_ns, end_ns)
-        if truth_src is not None and truth_src.kind == "tf":  # poses of a tf chain
-            stream = merged_poses(stream, truth_topic, sensors.poses("truth", start_ns, end_ns))
-        for topic, msg in stream:
-            if isinstance(msg, ImuSample):
-                imu.append(msg)
-            elif isinstance(msg, GnssFix):
-                gnss.append(msg)
-            yield topic, msg
-
-    feed_log(pipe, messages(), config, on_truth=poses.append, sensors=sensors)
+    pipe.on_imu(imu.append)
+    pipe.on_gnss(gnss.append)
+    source.feed(pipe, on_truth=poses.append)
     if not imu or (truth and not poses):
         pipe.close()
         raise LogError(f"{log_path}: no IMU{' or ground truth' if truth else ''} in the window "

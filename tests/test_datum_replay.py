@@ -1,4 +1,4 @@
-"""The datum a replay places GNSS through (io/datum.py resolve_datum, da4ad.replay.replay_datum):
+"""The datum a replay places GNSS through (io/datum.py resolve_datum, da4ad.source.replay_datum):
 a log with its own datum replays byte for byte as before whatever the profile and the map say; the
 same log without its datum metadata takes the map's (stored by build-map) and replays the same;
 without a map the first fix is a local origin; no datum anywhere with a map is a one-line error."""

@@ -220,7 +220,7 @@ def test_build_map_estimates_the_datum_of_a_foreign_log(logs, foreign_map):
 
 def test_gnss_fixes_have_positions_through_the_profile(logs, foreign_map):
     """The foreign log's fixes through the map's datum: where the simulator's own log puts them."""
-    from da4ad.replay import replay_datum
+    from da4ad.source import replay_datum
     from da4ad.visual_meas.frames import LogSensors, open_reader
 
     prof = load_profile(logs["bgr8_profile"])

@@ -19,9 +19,10 @@ from da4ad.io.reader import LogReader
 from da4ad.io.records import ImuSample
 from da4ad.io.ros2_codec import encode_imu
 from da4ad.pipeline import load_replay_config
-from da4ad.replay import FUSED_TOPIC, VISUAL_TOPIC, main as replay
+from da4ad.replay import main as replay
 from da4ad.sim.config import load_sim_config
 from da4ad.sim.drive import main as simulate
+from da4ad.sinks import FUSED_TOPIC, VISUAL_TOPIC
 from da4ad.visual_meas.config import load_mapping_config
 from da4ad.visual_meas.mapping import main as build_map
 from log_testkit import Message, rewrite_log  # tests/log_testkit.py (importable: tests/conftest.py)

@@ -13,8 +13,9 @@ import pytest
 
 from da4ad.io.errors import InputError
 from da4ad.io.profile import SensorProfile, load_profile
-from da4ad.pipeline import (DEFAULT_LATENCY_MS, LatencyConfig, Pipeline, ReplayConfig, fixed_latency_ms,
-                            load_replay_config, resolve_configs)
+from da4ad.pipeline import Pipeline, resolve_configs
+from da4ad.replay_config import (DEFAULT_LATENCY_MS, LatencyConfig, ReplayConfig, fixed_latency_ms,
+                                 load_replay_config)
 
 MEASURED = {"latency": {"total_ms": {"1": 31.5, "3": 88.0}}}
 

@@ -23,10 +23,11 @@ from da4ad.io.poses import PoseTrack
 from da4ad.io.tum import read_tum
 from da4ad.io.records import GnssFix
 from da4ad.pipeline import load_replay_config, measured_pose, world_covariance
-from da4ad.replay import FUSED_TOPIC, Recorder, main as replay
+from da4ad.replay import main as replay
 from da4ad.report import ReplayRecord, compute_metrics, report_markdown, write_report
 from da4ad.sim.config import load_sim_config
 from da4ad.sim.drive import main as simulate
+from da4ad.sinks import FUSED_TOPIC, Recorder
 
 sys.path.insert(0, str(Path(__file__).parent / "fusion"))
 from fusion_testkit import drive_dataset, matched_config  # noqa: E402

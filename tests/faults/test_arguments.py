@@ -10,7 +10,7 @@ import pytest
 
 from da4ad import cli
 from da4ad.io.errors import InputError, LogError
-from da4ad.pipeline import log_window
+from da4ad.source import log_window
 
 
 def run(argv: list[str], capsys) -> tuple[int, list[str]]:

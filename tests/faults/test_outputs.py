@@ -27,7 +27,8 @@ from da4ad.io import outputs as O
 from da4ad.io.errors import LogError, OutputError
 from da4ad.io.outputs import AtomicFile, FolderLock, OutputSet, recover_folder
 from da4ad.io.reader import LogReader
-from da4ad.replay import FUSED_TOPIC, REPLAY_OUTPUTS
+from da4ad.replay import REPLAY_OUTPUTS
+from da4ad.sinks import FUSED_TOPIC
 from da4ad.report import PLOT_FILES
 
 END_S = "2.0"  # seconds of the online clip each replay processes
