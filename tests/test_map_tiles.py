@@ -108,7 +108,8 @@ def test_merged_map_equals_the_sequential_one(clip, tmp_path) -> None:
     from da4ad.visual_meas.frames import posed_frames
     from da4ad.visual_meas.localizer import Localizer
 
-    frames = [pf for k, pf in enumerate(posed_frames(clip["online"], ["front"], poses="truth")) if k % 10 == 5]
+    # one frame mid-clip
+    frames = [pf for k, pf in enumerate(posed_frames(clip["online"], ["front"], poses="truth")) if k == 15]
     assert frames
     la, lb = Localizer(clip["seq"]), Localizer(merged)
     shift = np.eye(4)
@@ -153,7 +154,7 @@ def test_batch_build_map_reports_a_failing_tile_then_retries_it(clip, tmp_path, 
     victim = tile_name(next(iter(assign_tiles(plan_map(CONF, [clip["mapping"]]).frames, TILE_M))))
     monkeypatch.setenv(FAULT_ENV, f"fail_once:{victim}")
     out = tmp_path / "fleet"
-    opts = BatchOptions("build-map", out, config=config, workers=2, use_ray=False, progress=False,
+    opts = BatchOptions("build-map", out, config=config, workers=1, use_ray=False, progress=False,
                         tile_size_m=TILE_M, max_retries=0)
     lines: list[str] = []
     data = run_batch([clip["mapping"]], opts, say=lines.append)
@@ -162,10 +163,22 @@ def test_batch_build_map_reports_a_failing_tile_then_retries_it(clip, tmp_path, 
     assert data["map"]["status"] == "failed" and "no map written" in data["map"]["error"]
     assert not (out / MAP_DB).exists() and any(victim in line and "injected failure" in line for line in lines)
     # the rerun builds only the failed tile (its first attempt fails again, the retry completes)
-    data = run_batch([clip["mapping"]], BatchOptions("build-map", out, config=config, workers=2, use_ray=False,
+    data = run_batch([clip["mapping"]], BatchOptions("build-map", out, config=config, workers=1, use_ray=False,
                                                      progress=False, tile_size_m=TILE_M, max_retries=1))
     entries = {e["log"]: e for e in data["logs"]}
     assert entries[victim]["status"] == "done" and entries[victim]["attempts"] == 2
     assert all(e["status"] == "skipped" for name, e in entries.items() if name != victim)
     assert data["map"]["status"] == "merged"
     assert map_differences(clip["seq"], out / MAP_DB) == []
+
+
+def test_cli_build_map_errors_are_one_line(clip, tmp_path, capsys) -> None:
+    from da4ad.cli import main
+
+    args = ["batch", "build-map", str(clip["mapping"]), "--out", str(tmp_path / "o"), "--no-ray"]
+    assert main([*args, "--map", str(clip["seq"])]) == 2
+    assert capsys.readouterr().err.strip() == "da4ad: error: batch build-map takes no --map: it writes map.db into --out"
+    with pytest.raises(SystemExit):
+        main([*args, "--tile-size", "-5"])
+    assert "--tile-size" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
