@@ -1,26 +1,35 @@
-"""Per-frame DA4AD latency per stage (LFE, matching, total) on CPU (1 and 2 torch threads, same
-run; the LFE in float32 and, where the CPU has native bfloat16, in bfloat16) and, when present,
-on a GPU: one camera and a three-camera rig, 64 map keypoints per camera and scale.
+"""Per-frame DA4AD latency per stage (LFE, matching, total) on CPU (1 and 2 torch threads, the
+LFE in float32 and, where the CPU has native bfloat16, in bfloat16) and, when present, on a GPU:
+one camera and a three-camera rig, 64 map keypoints per camera and scale; each beside a
+reference timed in the same run, frame by frame in turn: the same localizer on the code path
+before the speed work (the tensor-ops matching, WFM backend torch, and the eager LFE forward).
+The ratio (this version / reference) is what a loaded machine leaves stable.
 
     python bench/da4ad_latency.py [--map MAP.db --log LOG.mcap] [--weights W] [--frames N]
-        [--system-malloc]
+        [--out docs/results/da4ad_latency.json] [--system-malloc] [--record]
 
 With a map and a log the localizer runs on the log's first frames at ground-truth priors
-perturbed by 0.5 m / 0.5 deg; without them on a synthetic map frame (random 3-D keypoints and a
-textured image: the same tensor sizes, so the same time). Prints median / p95 ms per stage.
-``--record``: also writes the median total per camera epoch of the packaged localizer's setting
-(CPU, its thread count and LFE precision) for one camera and the rig into the weights' JSON as
-``latency`` (``total_ms`` per camera count, with the machine, date and command): the figure a
-replay's ``latency.mode: fixed`` takes (da4ad/pipeline.py, docs/latency.md).
+perturbed by 0.5 m / 0.5 deg (one camera; the rig on a synthetic frame when the log lacks its
+cameras); without them on a synthetic map frame (random 3-D keypoints and a textured image: the
+same tensor sizes, so the same time). Prints median / p95 ms per stage, the reference's median,
+the ratio and the load average around each run; writes them with the provenance stamp
+(bench/provenance.py) to ``--out``. ``--record``: also writes the median total per camera epoch
+of the packaged localizer's setting (CPU, its thread count and LFE precision) for one camera
+and the rig into the weights' JSON as ``latency`` (``total_ms`` per camera count, with the
+machine, load average, date and command): the figure a replay's ``latency.mode: fixed`` takes
+(docs/latency.md).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -35,7 +44,10 @@ from da4ad.visual_meas.mapdb import MapDB, MapKeypoints
 from da4ad.visual_meas.matching import WFM
 from da4ad.visual_meas.model import LFE, native_bf16, resolve_precision
 from da4ad.visual_meas.network import default_weights_path, read_sidecar, save_network, write_sidecar
-from provenance import command, machine, now  # bench/provenance.py
+from provenance import command, machine, now, provenance  # bench/provenance.py
+
+ROOT = Path(__file__).resolve().parents[1]
+TARGETS_MS = {"1": 30.0, "3": 80.0}  # issue 22: per frame on 2 threads, median
 
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 RIG = {"front": 0.0, "front_left": 60.0, "front_right": -60.0}
@@ -73,15 +85,29 @@ def synthetic(tmp: Path, cams: list[CameraInfo], n: int = 64) -> tuple[Path, lis
     return path, frames, [offset_transform(np.array([0.3, -0.2, 0.005]))]
 
 
-def run(loc: Localizer, frames: list[list[CameraFrame]], priors: list[np.ndarray], n: int) -> dict[str, tuple[float, float]]:
-    """median and p95 ms per timing key over n calls (after 3 warm-up calls)."""
-    times: dict[str, list[float]] = {}
+def reference(loc: Localizer) -> Localizer:
+    """``loc`` on the code path before the speed work: the tensor-ops matching and the eager
+    LFE forward (the same arithmetic, without the compiled loop and the frozen graph)."""
+    lfe = loc.lfe
+    loc.wfm.backend = "torch"
+    lfe.descriptors = lambda x, precision="float32": {  # type: ignore[method-assign]
+        s: d for s, (d, _) in lfe(x, with_heat=False, precision=precision).items()}
+    return loc
+
+
+def run(loc: Localizer, ref: Localizer, frames: list[list[CameraFrame]], priors: list[np.ndarray], n: int
+        ) -> tuple[dict[str, tuple[float, float]], dict[str, tuple[float, float]]]:
+    """(median, p95) ms per timing key of ``loc`` and of ``ref`` over n calls each, taken in
+    turn frame by frame (after 3 warm-up calls each), so that both see the same load."""
+    times: tuple[dict[str, list[float]], dict[str, list[float]]] = ({}, {})
     for i in range(n + 3):
-        m = loc.localize(frames[i % len(frames)], priors[i % len(priors)])
-        if i >= 3:
-            for k, v in m.timings.items():
-                times.setdefault(k, []).append(v)
-    return {k: (float(np.median(v)), float(np.quantile(v, 0.95))) for k, v in times.items()}
+        for which in ((loc, ref) if i % 2 == 0 else (ref, loc)):
+            m = which.localize(frames[i % len(frames)], priors[i % len(priors)])
+            if i >= 3:
+                for key, v in m.timings.items():
+                    times[0 if which is loc else 1].setdefault(key, []).append(v)
+    return tuple({k: (float(np.median(v)), float(np.quantile(v, 0.95))) for k, v in t.items()}  # type: ignore[return-value]
+                 for t in times)
 
 
 def log_frames(log: str, cameras: list[str]) -> list:
@@ -107,6 +133,8 @@ def main() -> None:
     ap.add_argument("--log")
     ap.add_argument("--weights")
     ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "da4ad_latency.json"),
+                    help="the JSON the figures go to ('' for none)")
     ap.add_argument("--system-malloc", action="store_true",
                     help="leave glibc's malloc thresholds alone (the CLI raises them: da4ad/runtime.py)")
     ap.add_argument("--record", action="store_true",
@@ -130,8 +158,11 @@ def main() -> None:
     recorded_run = ("cpu", packaged.num_threads, resolve_precision(packaged.lfe_precision, torch.device("cpu"),
                                                                    "lfe_precision"))
     recorded: dict[str, float] = {}
+    recorded_load: dict[str, list[float]] = {}
     if torch.cuda.is_available():
         runs += [("cuda", 1, p) for p in ("float32", "bfloat16") if p == "float32" or torch.cuda.is_bf16_supported()]
+    rows: list[dict[str, Any]] = []
+    sources = {}
     for rig in (["front"], list(RIG)):
         pfs = log_frames(args.log, rig) if args.map and args.log else []
         if pfs:
@@ -142,27 +173,52 @@ def main() -> None:
             if args.map and args.log:
                 print(f"{args.log}: no {'+'.join(rig)} images; {len(rig)} camera(s) timed on a synthetic frame")
             map_path, frames, priors = synthetic(tmp, [rig_camera(c, RIG[c]) for c in rig])
+        sources[str(len(rig))] = "log" if pfs else "synthetic"
         for dev, threads, precision in runs:
+            torch.set_num_threads(threads)
             conf = LocalizerConfig(na_max_std=[], device=dev, max_map_yaw_diff_deg=180.0,
                                    num_threads=threads, lfe_precision=precision)
-            with Localizer(map_path, weights, conf) as loc:
-                res = run(loc, frames, priors, args.frames)
+            load0 = os.getloadavg()[0]
+            with Localizer(map_path, weights, conf) as loc, reference(Localizer(map_path, weights, conf)) as ref:
+                res, base = run(loc, ref, frames, priors, args.frames)
+            load = [round(load0, 2), round(os.getloadavg()[0], 2)]
+            ratio = res["total_ms"][0] / base["total_ms"][0]
             cells = "  ".join(f"{k.replace('_ms', '')} {res[k][0]:.1f}/{res[k][1]:.1f}"
                               for k in ("lfe_ms", "match_ms", "total_ms") if k in res)
             where = f"{threads} thread{'s' * (threads > 1)}" if dev == "cpu" else "GPU"
-            print(f"{len(rig)} camera(s) on {dev} ({where}, LFE {precision}): {cells}  ms median/p95",
+            print(f"{len(rig)} camera(s) on {dev} ({where}, LFE {precision}): {cells}  ms median/p95; "
+                  f"reference total {base['total_ms'][0]:.1f} ms, ratio {ratio:.3f}; load average {load[0]}->{load[1]}",
                   flush=True)
-            if (dev, threads, precision) == recorded_run and "total_ms" in res:
+            rows.append({"cameras": len(rig), "source": sources[str(len(rig))], "device": dev,
+                         "threads": threads, "lfe_precision": precision,
+                         **{k: {"median": round(v[0], 2), "p95": round(v[1], 2)} for k, v in res.items()
+                            if k in ("lfe_ms", "match_ms", "total_ms")},
+                         "reference_total_ms": {"median": round(base["total_ms"][0], 2),
+                                                "p95": round(base["total_ms"][1], 2)},
+                         "reference_lfe_ms": round(base["lfe_ms"][0], 2),
+                         "reference_match_ms": round(base["match_ms"][0], 2),
+                         "ratio": round(ratio, 4), "load_average_1min": load})
+            if (dev, threads, precision) == recorded_run:
                 recorded[str(len(rig))] = round(res["total_ms"][0], 2)
+                recorded_load[str(len(rig))] = load
+    if args.out:
+        out = Path(args.out)
+        result = {**provenance(__file__, sys.argv[1:]), "frames": args.frames, "weights": weights.name,
+                  "keypoints_per_camera_and_scale": 64, "sources": sources,
+                  "reference": "the same localizer on the code path before the speed work (WFM backend torch, "
+                               "the eager LFE forward), timed in turn frame by frame in the same run",
+                  "targets_ms": {"threads": 2, **TARGETS_MS}, "runs": rows}
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"-> {out}")
     if args.record:
         info = read_sidecar(weights)
         info["latency"] = {"total_ms": recorded, "device": "cpu", "num_threads": recorded_run[1],
                            "lfe_precision": recorded_run[2], "frames": args.frames,
-                           "source": "log" if args.map and args.log else "synthetic",
+                           "source": sources.get("1", "synthetic"), "load_average_1min": recorded_load,
                            "machine": "{node} ({cpus} CPUs, {processor})".format(**machine()),
                            "date": now().isoformat(timespec="seconds"), "command": command(__file__, sys.argv[1:])}
         print(f"latency.total_ms {recorded} -> {write_sidecar(weights, info)}")
-
 
 if __name__ == "__main__":
     main()
