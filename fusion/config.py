@@ -90,6 +90,9 @@ class HealthConfig(StrictModel):
     recovery_tilt_sigma: PositiveFloat = 0.05  # rad, roll / pitch std after a recovery that
     # could not re-level from the accelerometer
     recovery_velocity_sigma: PositiveFloat = 2.0  # m/s, velocity std when the fixes give none
+    recovery_bias_scale: Annotated[float, Field(ge=1.0, le=100.0, allow_inf_nan=False)] = 5.0
+    # x init.sigmas.accel_bias / gyro_bias: the IMU bias std at least this after a recovery
+    # (a bias step is what a rejection streak of an IMU-held estimate most often means)
     max_recoveries: Annotated[int, Field(ge=0)] = 2  # recoveries without a good stretch between
     # them before a full re-initialization
     visual_disagreement_window: Annotated[int, Field(ge=2)] = 20  # DA4AD results compared with
@@ -103,6 +106,17 @@ class HealthConfig(StrictModel):
     visual_standdown_s: PositiveFloat = 30.0  # s DA4AD stays out after it was judged wrong
     # (a wrong map); its results are still compared, not fused
     not_started_warning_s: PositiveFloat = 10.0  # s of IMU data without a start before a warning
+    recovery_probation_s: PositiveFloat = 30.0  # s after a recovery, a restart after a failure
+    # or the end of a reinit.max_consecutive_rejections streak during which the status stays
+    # NOT_STABLE (the fixes re-anchored onto are unverified; longer than a multipath episode)
+    probation_cross_checks: Annotated[int, Field(ge=1, le=1000)] = 5  # accepted results of
+    # another absolute sensor (DA4AD after GNSS, GNSS after DA4AD) that end the probation early
+    gnss_jump_factor: Annotated[float, Field(gt=1.0, allow_inf_nan=False)] = 5.0  # x the gate:
+    # a GNSS rejection streak whose first NIS exceeds this begins with a jump (multipath)
+    gnss_jump_tolerance: Probability = 0.3  # share of the jump's size (or 3 sigmas of the fix
+    # and the prediction, m) the streak's residuals may move and still be one constant offset
+    gnss_jump_hold_s: PositiveFloat = 25.0  # s a jump's rejection streak must last before a
+    # recovery re-anchors onto it (longer than a multipath episode)
 
 
 class PropagationConfig(StrictModel):
@@ -301,6 +315,9 @@ class SmootherConfig(StrictModel):
     factorization: Literal["QR", "CHOLESKY"] = "QR"  # QR avoids IndeterminateSystem early on
     integration_covariance: PositiveFloat = 1.0e-8  # m^2/s, gtsam adds it x dt to the position
     max_keyframe_interval_s: PositiveFloat = 0.5  # s; an IMU-only keyframe after this long
+    gnss_independent_interval_s: NonNegativeFloat = 0.0  # s; the white GNSS model counts fixes
+    # this far apart as independent: a fix closer to the previous one gets its covariance times
+    # this over the interval (a receiver's error persists; 0: every fix independent)
 
 
 class FusionConfig(StrictModel):

@@ -27,6 +27,7 @@ from da4ad.io.records import FilterStatus, FusedState, GnssFix, ImuSample, Visua
 
 from .config import FusionConfig, load_fusion_config
 from .estimator import Diagnostics, EpochCallback, log_event, status_of
+from .health import Health, jump_check
 from .history import (Aux, ImuIntake, ImuLog, Intake, MeasurementLog, Record, ResultArchive,
                       Verdict, imu_batch, interpolate, samples_of)
 from .initializer import (Fix, Initializer, admit_gnss, admit_visual, align, fit_velocity,
@@ -118,6 +119,8 @@ class Eskf:
         self._waiting_since: int | None = None  # first IMU stamp without a start
         self._warned_at: int | None = None
         self._restart = False  # a failed recovery asked for a new start
+        self._failed_ns: int | None = None  # stamp of the newest reset after a failure (a new
+        # start from the recent fixes begins on probation)
         self._seen: dict[str, int] = {}  # newest stamp of each event kind (rewinds re-run them)
 
     # ------------------------------------------------------------------ streaming API
@@ -235,6 +238,7 @@ class Eskf:
         blocks at their priors; default from init.sigmas)."""
         state = given_state(self.config, stamp_ns, position, orientation, velocity, covariance)
         self._reset_records()
+        self._failed_ns = None  # a given pose is verified by whoever gives it
         self._start(state)
 
     def flush(self) -> None:
@@ -338,6 +342,7 @@ class Eskf:
         self._pending_imu = 0
         self._recent.clear()
         self._recent_gnss = None
+        self._failed_ns = None
 
     def _reset_records(self) -> None:
         for rec in self._records:
@@ -368,6 +373,10 @@ class Eskf:
         if reading is None:
             reading = np.concatenate([np.zeros(3), -state.R.T @ state.g])
         aux = Aux(0, 0, t, t)
+        if self._failed_ns is not None:  # a new start after a failure: on probation
+            kind = self._recent[-1].source if self._recent else "gnss"
+            aux = Aux(0, 0, t, t, Health().on_trial(kind, t, self.config.health))
+            self._failed_ns = None
         at_epoch = self._imu.contains(t)  # the start is an IMU epoch: it is an output too
         rec = Record(t, t, state, aux, None, reading[None, :], state, aux,
                      np.array([at_epoch]))
@@ -473,6 +482,7 @@ class Eskf:
             self._archived.extend(results)
             self._restart = False
             self._reset_records()
+            self._failed_ns = t_end
             self._emit_status(t_end, int(FilterStatus.NOT_INIT), "reset")
             for fix in self._recent:  # a new start from what just came, not from scratch
                 self._init.add(fix)
@@ -531,6 +541,7 @@ class Eskf:
                     items.append((pseudo_updater, lin))
             aux = Aux(aux.rejections_in_row, aux.absolute_updates, t_end, aux.last_absolute_ns,
                       aux.health)
+        predicted = state
         state, gated = gate_and_update(state, items)
         results.extend(gated)
         if not absolute_seen:
@@ -548,8 +559,22 @@ class Eskf:
                 not before.inconsistent(k, hc, p, accepted_only=True) for k in ("visual", "gnss")):
             state = self._reopen_biases(state)
         if accepted_abs:
+            if aux.rejections_in_row >= streak:  # re-acquired after a long streak: unverified
+                kind = next(g.kind for g in gated[:n_absolute] if g.outcome == Outcome.ACCEPTED)
+                health = health.on_trial(kind, t_end, hc)
+                if self._new("reacquired", t_end):
+                    log_event(self._diag, "reacquired",
+                              f"{kind} accepted at {t_end} ns after {aux.rejections_in_row} "
+                              f"rejections in a row: status NOT_STABLE for "
+                              f"{hc.recovery_probation_s:g} s unless cross-checked",
+                              logging.WARNING, t_end)
+            else:
+                health = health.streak_over()
             aux = Aux(0, aux.absolute_updates + accepted_abs, aux.last_pseudo_ns, t_end, health)
         elif rejected:
+            health = jump_check(health, self.gnss, predicted, rejected,
+                                [g for g in gated[:n_absolute] if g.outcome == Outcome.REJECTED],
+                                aux.rejections_in_row == 0, t_end, hc)
             n = aux.rejections_in_row + len(rejected)
             if n >= hc.suspect_after_rejections > aux.rejections_in_row and \
                     self._new("rejection_streak", t_end):
@@ -558,8 +583,19 @@ class Eskf:
                           f"(newest NIS {[g.nis for g in gated[:n_absolute]][-1]:.1f}, "
                           f"{[g.kind for g in gated[:n_absolute]][-1]}): status capped",
                           logging.WARNING, t_end)
+            if hc.reopen_biases and n >= hc.suspect_after_rejections > aux.rejections_in_row \
+                    and health.jump_since_ns < 0:
+                state = self._reopen_biases(state)  # the estimate drifts away: a bias step?
             aux = Aux(n, aux.absolute_updates, aux.last_pseudo_ns, aux.last_absolute_ns, health)
-            if n >= streak:
+            if n >= streak and health.jump_held(t_end, hc):
+                if self._new("gnss_jump_hold", t_end) and n == streak:
+                    log_event(self._diag, "gnss_jump_hold",
+                              f"{n} GNSS fixes rejected in a row at {t_end} ns, a constant "
+                              f"offset of {math.hypot(*health.jump_offset):.1f} m since "
+                              f"{health.jump_since_ns} ns (multipath?): not re-anchored before "
+                              f"it outlasts health.gnss_jump_hold_s = {hc.gnss_jump_hold_s:g} s",
+                              logging.WARNING, t_end)
+            elif n >= streak:
                 return self._recover(state, aux, rejected[-1], t_end, results)
         else:
             aux = Aux(aux.rejections_in_row, aux.absolute_updates, aux.last_pseudo_ns,
@@ -646,7 +682,8 @@ class Eskf:
                       f"{aux.rejections_in_row} absolute measurements rejected in a row at "
                       f"{t_end} ns: re-anchored {what}, covariance inflated", logging.WARNING,
                       t_end)
-        aux = Aux(0, 0, t_end, t_end, aux.health.recovered())
+        kind = "visual" if isinstance(payload, PreparedPose2) else "gnss"
+        aux = Aux(0, 0, t_end, t_end, aux.health.recovered(kind, t_end, hc))
         return aux, results, state
 
     def _reinit_from(self, state: State, payload: object) -> tuple[State, str]:
@@ -654,9 +691,10 @@ class Eskf:
         yaw from DA4AD) from it, the velocity from the recent fixes (zero at rest by the IMU,
         else a fit through them; else kept with health.recovery_velocity_sigma), roll and pitch
         from the accelerometer when the IMU is at rest (moving, the car's own acceleration
-        tilts the mean: kept with health.recovery_tilt_sigma), the IMU biases kept with their
-        initial sigmas; the
-        correlations of the reset components are dropped; the measurements' correlated errors,
+        tilts the mean: kept with health.recovery_tilt_sigma), the IMU biases kept, their
+        std at least health.recovery_bias_scale times their initial sigmas (a bias step is
+        what most often makes an IMU-held estimate drift away); the correlations of the reset
+        components are dropped; the measurements' correlated errors,
         if estimated, restart at zero with their stationary (unit) covariance. Returns the
         state and what was re-anchored (for the log)."""
         s = state.copy()
@@ -728,7 +766,11 @@ class Eskf:
         axis = s.R.T @ np.array([0.0, 0.0, 1.0])
         P[IDX_TH, IDX_TH] = s.R.T @ np.diag([tilt ** 2, tilt ** 2, 0.0]) @ s.R + \
             np.outer(axis, axis) * max(yaw_var, 1e-8)
-        P[IDX_BA, IDX_BA] = np.maximum(P[IDX_BA, IDX_BA], sig.accel_bias ** 2 * np.eye(3))
+        k = hc.recovery_bias_scale  # what drifted unseen is most likely a bias (a step)
+        for idx, sigma in ((IDX_BA, sig.accel_bias), (IDX_BG, sig.gyro_bias)):
+            var = np.diag(P[idx, idx]).copy()
+            grow = np.maximum((k * sigma) ** 2 - var, 0.0)
+            P[idx, idx] += np.diag(grow)
         _restart_error_states(s, P)
         return s, ", ".join(what)
 
@@ -791,6 +833,7 @@ class Eskf:
             return False  # GNSS is arriving: not OK before it could cross-check the estimate
         return aux.absolute_updates >= self.config.status.stable_after_updates and \
             aux.rejections_in_row < hc.suspect_after_rejections and \
+            not aux.health.on_probation(t, hc) and \
             not aux.health.inconsistent("gnss", hc) and \
             not (aux.health.inconsistent("visual", hc) and not aux.health.visual_down(
                 aux.last_pseudo_ns))
@@ -817,6 +860,9 @@ class Eskf:
         hc = self.config.health
         if aux.rejections_in_row >= hc.suspect_after_rejections:
             return f"{aux.rejections_in_row} rejections in a row"
+        if aux.health.on_probation(aux.last_pseudo_ns, hc):
+            return (f"probation: re-anchored onto {aux.health.probation_kind} fixes not yet "
+                    f"cross-checked")
         for kind in ("gnss", "visual"):
             if aux.health.inconsistent(kind, hc):
                 return f"{kind} NIS window above its bound"

@@ -58,8 +58,12 @@ the velocity zero when the IMU is at rest, else fitted through the recent fixes,
 ``init.min_speed_for_heading`` the yaw of the direction of motion (forward), its variance the
 fit's across-track velocity variance over the speed squared (a wide prior the window narrows),
 else the yaw kept; roll and pitch from the accelerometer at low dynamics, else kept with
-``health.recovery_tilt_sigma``; the biases kept with their marginal covariance (the
-accelerometer bias at least its initial sigma); no correlations (a new prior).
+``health.recovery_tilt_sigma``; the biases kept with their marginal covariance (each std at
+least ``health.recovery_bias_scale`` times its initial sigma); no correlations (a new prior).
+A GNSS streak that begins with a jump (multipath, :class:`Health`) re-anchors only once it
+outlasts ``health.gnss_jump_hold_s``; a recovery, a new start after a reset and a fix accepted
+after such a long streak begin a probation: NOT_STABLE for ``health.recovery_probation_s``
+unless the other absolute sensor confirms the estimate first.
 A streak after ``health.max_recoveries`` recoveries without a good stretch, a keyframe beyond
 the divergence bounds (horizontal std over ``reinit.divergence_position_std``, yaw std over
 ``reinit.divergence_yaw_std``, anything non-finite) or an ISAM2 failure resets to NOT_INIT:
@@ -75,7 +79,7 @@ import heapq
 import logging
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import SupportsFloat, SupportsIndex, SupportsInt
 
 import gtsam
@@ -87,7 +91,7 @@ from da4ad.io.records import FilterStatus, FusedState, GnssFix, ImuSample, Visua
 
 from .config import FusionConfig, InitConfig, load_fusion_config
 from .estimator import Diagnostics, EpochCallback, log_event, status_of
-from .health import Health
+from .health import Health, jump_check
 from .history import ImuIntake, ImuLog, Verdict, imu_batch, samples_of
 from .initializer import (Alignment, Fix, Initializer, admit_gnss, admit_visual, align,
                           fit_velocity, given_state, gnss_fix, visual_fix)
@@ -205,6 +209,7 @@ class FixedLagSmoother:
         self._smoother: gtsam.IncrementalFixedLagSmoother | None = None
         self._mount = ImuMount.from_config(c.imu)
         self._recent: list[Fix] = []  # absolute fixes of the newest health.recovery_fix_window_s
+        self._failed = False  # reset after a failure: the next start begins on probation
         self._last_status: int | None = None  # of the newest emitted output (NOT_INIT: reset)
         self._waiting_since: int | None = None  # first IMU stamp without a start
         self._warned_at: int | None = None
@@ -283,6 +288,7 @@ class FixedLagSmoother:
         """Start from a given pose (see Eskf.initialize)."""
         state = given_state(self.config, stamp_ns, position, orientation, velocity, covariance)
         self._reset()
+        self._failed = False  # a given pose is verified by whoever gives it
         self._start(state)
 
     def flush(self) -> None:
@@ -395,6 +401,7 @@ class FixedLagSmoother:
         fixes after ``stamp_ns`` count (a start from the older ones would dead-reckon into the
         same divergence); after a failed recovery all do (the fixes it kept rejecting)."""
         self._reset()
+        self._failed = True
         self._status_change(stamp_ns, int(FilterStatus.NOT_INIT), "reset")
         for fix in self._recent:
             if not diverged or fix.stamp_ns > stamp_ns:
@@ -454,7 +461,12 @@ class FixedLagSmoother:
 
     def _start(self, state: State) -> None:
         """A new window from ``state``, then every keyframe the buffered IMU covers."""
-        self._begin(state, _Checks())
+        checks = _Checks()
+        if self._failed:  # a new start after a failure: on probation
+            kind = self._recent[-1].source if self._recent else "gnss"
+            checks = _Checks(0, Health().on_trial(kind, state.stamp_ns, self.config.health))
+            self._failed = False
+        self._begin(state, checks)
         self._diag.initializations += 1
         self._advance(None if self._imu.newest is None else self._imu.newest - self._hold_ns)
 
@@ -584,11 +596,25 @@ class FixedLagSmoother:
                 if checks.health.visual_down(predicted.stamp_ns):
                     self._compare_only(predicted, payload, results)
                     continue
+            if kind == "gnss":
+                payload = self._decorrelated(payload)  # type: ignore[arg-type]
             if self._add_factor(graph, k, updater, predicted, payload, results):
                 accepted += 1
             elif results and results[-1].outcome == Outcome.REJECTED:
                 rejected.append(payload)
         return accepted, rejected
+
+    def _decorrelated(self, fix: GnssFix) -> GnssFix:
+        """The fix with its covariance times smoother.gnss_independent_interval_s over the
+        interval to the previous GNSS fix when that is shorter (the white model would otherwise
+        average a persistent receiver error away at a high fix rate)."""
+        interval = _ns(self.config.smoother.gnss_independent_interval_s)
+        t = int(fix.stamp_ns)
+        stamps = [f.stamp_ns for f in self._recent if f.source == "gnss" and f.stamp_ns < t]
+        if not interval or not stamps or t - stamps[-1] >= interval:
+            return fix
+        scale = interval / max(t - stamps[-1], 1)
+        return replace(fix, covariance=np.asarray(fix.covariance, dtype=float) * scale)
 
     def _compare_only(self, predicted: State, payload: object,
                       results: list[UpdateResult]) -> None:
@@ -630,7 +656,7 @@ class FixedLagSmoother:
         accepted, rejected = self._absolute_factors(graph, k, predicted, measurements, results,
                                                     last.checks)
         self._pseudo_factors(graph, k, t1, predicted, seg.readings[-1], results)
-        checks, action = self._judge(last.checks, results, t1)
+        checks, action = self._judge(last.checks, results, t1, predicted, rejected)
         if action is not None:
             self._commit(results)
             if action == "recover":  # the span up to t1 as predicted, t1 from the new window
@@ -671,7 +697,8 @@ class FixedLagSmoother:
                 outs.append((self._fused(seg.block.state(int(i)), stable_last), last))
         self._emit(outs)
 
-    def _judge(self, before: _Checks, results: list[UpdateResult], t: int
+    def _judge(self, before: _Checks, results: list[UpdateResult], t: int,
+               predicted: State | None = None, rejected_payloads: list[object] | None = None
                ) -> tuple[_Checks, str | None]:
         """The bookkeeping after the outcomes ``results`` at ``t`` (each check logged and counted
         when it starts to fail) and what it asks for: None, "recover" (a streak of
@@ -685,6 +712,18 @@ class FixedLagSmoother:
         accepted = sum(r.outcome == Outcome.ACCEPTED for r in absolute)
         rejected = [r for r in absolute if r.outcome == Outcome.REJECTED]
         n = 0 if accepted else before.rejections_in_row + len(rejected)
+        if accepted and before.rejections_in_row >= rc.max_consecutive_rejections:
+            kind = next(r.kind for r in absolute if r.outcome == Outcome.ACCEPTED)
+            health = health.on_trial(kind, t, hc)  # re-acquired after a long streak: unverified
+            log_event(self._diag, "reacquired",
+                      f"smoother: {kind} accepted at {t} ns after {before.rejections_in_row} "
+                      f"rejections in a row: status NOT_STABLE for {hc.recovery_probation_s:g} "
+                      f"s unless cross-checked", logging.WARNING, t)
+        elif accepted:
+            health = health.streak_over()
+        elif rejected and predicted is not None and rejected_payloads:
+            health = jump_check(health, self.gnss, predicted, rejected_payloads, rejected,
+                                before.rejections_in_row == 0, t, hc)
         if n >= hc.suspect_after_rejections > before.rejections_in_row:
             log_event(self._diag, "rejection_streak",
                       f"smoother: {n} absolute measurements rejected in a row at {t} ns (newest "
@@ -706,6 +745,15 @@ class FixedLagSmoother:
             health = health.stand_down_visual(t + _ns(hc.visual_standdown_s))
         checks = _Checks(n, health)
         if not rejected or n < rc.max_consecutive_rejections:
+            return checks, None
+        if health.jump_held(t, hc):
+            if n == rc.max_consecutive_rejections:
+                log_event(self._diag, "gnss_jump_hold",
+                          f"smoother: {n} GNSS fixes rejected in a row at {t} ns, a constant "
+                          f"offset of {math.hypot(*health.jump_offset):.1f} m since "
+                          f"{health.jump_since_ns} ns (multipath?): not re-anchored before it "
+                          f"outlasts health.gnss_jump_hold_s = {hc.gnss_jump_hold_s:g} s",
+                          logging.WARNING, t)
             return checks, None
         return checks, "recover" if health.recoveries_in_row < hc.max_recoveries else "reinit"
 
@@ -732,7 +780,8 @@ class FixedLagSmoother:
                   f"at {t} ns: window restarted from a re-anchored {what}, covariance inflated",
                   logging.WARNING, t)
         self._drop_window(before_ns=t)
-        self._begin(state, _Checks(0, checks.health.recovered()))
+        kind = "visual" if isinstance(payload, PreparedPose2) else "gnss"
+        self._begin(state, _Checks(0, checks.health.recovered(kind, t, self.config.health)))
 
     def _reanchored(self, state: State, payload: object) -> tuple[State, str]:
         """The restart state of a recovery (module doc) from the predicted ``state`` and the
@@ -797,8 +846,8 @@ class FixedLagSmoother:
         P[2, 2] = z_var
         P[IDX_TH, IDX_TH] += s.R.T @ np.diag([tilt ** 2, tilt ** 2, 0.0]) @ s.R
         bias = old[9:15, 9:15].copy()
-        ba = np.diag(bias)[:3]
-        bias[:3, :3] += np.diag(np.maximum(sig.accel_bias ** 2 - ba, 0.0))
+        floor = (hc.recovery_bias_scale * np.repeat([sig.accel_bias, sig.gyro_bias], 3)) ** 2
+        bias += np.diag(np.maximum(floor - np.diag(bias), 0.0))
         P[9:15, 9:15] = bias
         s.P = 0.5 * (P + P.T)
         return s, ", ".join(what)
@@ -890,7 +939,8 @@ class FixedLagSmoother:
         bookkeeping; True when they end a rejection streak in a recovery (the new window is
         rebuilt over the buffered IMU) or a reset: the measurement needs nothing more."""
         newest = self._keyframes[-1]
-        newest.checks, action = self._judge(newest.checks, results, state.stamp_ns)
+        newest.checks, action = self._judge(newest.checks, results, state.stamp_ns, state,
+                                            rejected)
         if action is None:
             return False
         self._act(action, newest.checks, state, rejected[-1])
@@ -1053,6 +1103,9 @@ class FixedLagSmoother:
         checks = kf.checks
         if checks.rejections_in_row >= hc.suspect_after_rejections:
             return f"{checks.rejections_in_row} absolute measurements rejected in a row"
+        if checks.health.on_probation(kf.stamp_ns, hc):
+            return (f"probation: re-anchored onto {checks.health.probation_kind} fixes not yet "
+                    f"cross-checked")
         for kind in _ABSOLUTE:
             if checks.health.inconsistent(kind, hc) and not (
                     kind == "visual" and checks.health.visual_down(kf.stamp_ns)):

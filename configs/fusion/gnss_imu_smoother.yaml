@@ -17,3 +17,7 @@ gnss:
 
 height:
   enabled: false                       # no road surface to constrain z or roll / pitch
+
+smoother:
+  gnss_independent_interval_s: 0.5     # s; closer fixes share the receiver's persistent error:
+                                       # their covariance grows by 0.5 s over the interval

@@ -348,3 +348,84 @@ def test_accelerometer_bias_step_reopens_the_bias_estimate(clean):
     assert rms < rms_off
     assert silent_share(r.outputs, ds.truth) <= 0.005
     assert abs(r.outputs[-1].accel_bias[0] - 0.3) < 0.1
+
+
+def _shifted_fixes(ds: Dataset, start_ns: int, t0: float, t1: float,
+                   offset: tuple[float, float]) -> Dataset:
+    """The dataset with the fixes of [t0, t1) s moved by a constant horizontal ``offset`` m
+    (a multipath jump: the receiver keeps its covariance)."""
+    a, b = start_ns + int(t0 * 1e9), start_ns + int(t1 * 1e9)
+    fixes = [dataclasses.replace(f, position=np.asarray(f.position) + np.array([*offset, 0.0]))
+             if a <= f.stamp_ns < b else f for f in ds.gnss]
+    return dataclasses.replace(ds, gnss=fixes)
+
+
+@pytest.fixture(scope="module")
+def multipath():
+    """A 25 m multipath jump lasting 15 s in a 1 Hz GNSS + IMU drive."""
+    ds, traj, _ = clip(70.0, 6)
+    return _shifted_fixes(ds, traj.start_ns, 20.0, 35.0, (18.0, -17.0)), traj
+
+
+def _in_truth(outputs, truth):
+    return [o for o in outputs if o.stamp_ns <= truth.stamps_ns[-1]]
+
+
+def test_multipath_jump_is_held_not_reanchored_onto(multipath, caplog):
+    """The gate rejects the jumped fixes; the streak begins with a jump and its residuals stay
+    one constant offset, so no recovery re-anchors onto them before health.gnss_jump_hold_s:
+    the filter dead-reckons (status capped), takes the good fixes back when the jump ends, and
+    then stays NOT_STABLE for the probation. With a hold shorter than the jump it re-anchors
+    onto the multipath and is off by the jump."""
+    ds, traj = multipath
+    caplog.set_level(logging.WARNING, logger="da4ad.fusion")
+    r = run_dataset(Eskf(load_fusion_config(GNSS_IMU)), ds)
+    d = r.diagnostics
+    assert d.events.get("gnss_jump_hold") == 1 and d.recoveries == 0
+    assert d.events.get("reacquired") == 1
+    assert any("constant offset" in m for m in caplog.messages)
+    t, err, std, status = errors(_in_truth(r.outputs, ds.truth), ds.truth)
+    rel = (t - traj.start_ns) * 1e-9
+    assert err[(rel > 20.0) & (rel < 35.0)].max() < 5.0  # never pulled onto the 25 m offset
+    assert (status[(rel > 22.0) & (rel < 35.0)] == int(FilterStatus.NOT_STABLE)).all()
+    after = rel > 45.0  # back within 10 s of the jump's end
+    assert (err[after] < np.maximum(3 * std[after], 0.5)).all()
+    assert silent_share(_in_truth(r.outputs, ds.truth), ds.truth) <= 0.005
+    short = run_dataset(Eskf(load_fusion_config(GNSS_IMU, overrides={
+        "health": {"gnss_jump_hold_s": 5.0}})), ds)
+    assert short.diagnostics.recoveries >= 1
+    _, err_short, _, _ = errors(_in_truth(short.outputs, ds.truth), ds.truth)
+    assert err_short.max() > 15.0
+
+
+def test_a_recovery_is_on_probation_until_cross_checked(dropouts):
+    """Without the intake checks the interpolated drop-outs make the fixes fail the gate in a
+    row and the filter re-anchors onto them: with GNSS alone nothing can cross-check those
+    fixes, so the status stays NOT_STABLE for health.recovery_probation_s after each
+    recovery (never VALID / OK), and is allowed back afterwards."""
+    ds, traj, _ = dropouts
+    cfg = load_fusion_config(GNSS_IMU, overrides={"imu_checks": {"enabled": False}})
+    r = run_dataset(Eskf(cfg), ds)
+    d = r.diagnostics
+    assert d.recoveries >= 1
+    stamps = [e["stamp_ns"] for e in d.event_log if e["kind"] in ("recovery", "reacquired")]
+    t, _, _, status = errors(r.outputs, ds.truth)
+    probation = int(cfg.health.recovery_probation_s * 1e9)
+    for s in stamps:
+        inside = (t >= s) & (t < s + probation)
+        assert inside.any() and (status[inside] == int(FilterStatus.NOT_STABLE)).all()
+    brief = run_dataset(Eskf(load_fusion_config(GNSS_IMU, overrides={
+        "imu_checks": {"enabled": False}, "health": {"recovery_probation_s": 1e-3}})), ds)
+    t, _, _, status = errors(brief.outputs, ds.truth)
+    assert any((status[(t >= s) & (t < s + probation)] >= int(FilterStatus.OK)).any()
+               for s in stamps)  # what keeps it NOT_STABLE is the probation
+
+
+def test_recovery_and_jump_config_keys_are_validated():
+    for bad in ({"health": {"recovery_probation_s": 0.0}},
+                {"health": {"probation_cross_checks": 0}},
+                {"health": {"gnss_jump_factor": 1.0}}, {"health": {"gnss_jump_tolerance": 1.0}},
+                {"health": {"gnss_jump_hold_s": -1.0}}, {"health": {"recovery_bias_scale": 0.5}},
+                {"smoother": {"gnss_independent_interval_s": -1.0}}):
+        with pytest.raises(ConfigError, match=next(iter(next(iter(bad.values())))) ):
+            load_fusion_config(overrides=bad)

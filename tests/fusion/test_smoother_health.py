@@ -267,3 +267,57 @@ def test_a_clock_step_back_starts_a_new_imu_log():
     assert sm.latest() is None  # reset; no fix to start again from
     times = sm._imu.times
     assert len(times) > 0 and np.all(np.diff(times) > 0) and int(times[0]) >= int(back[0])
+
+
+@pytest.mark.slow
+def test_fast_fixes_are_decorrelated_for_the_white_model():
+    """5 Hz fixes share the receiver's persistent error: with smoother.gnss_independent_interval_s
+    0.5 s (the gnss_imu_smoother preset) each fix counts for 0.4 of an independent one, the
+    covariance stays honest (no silent failure) and is wider than the one that takes every fix
+    as independent."""
+    traj = trajectory(60.0, SEED)
+    t, gyro, accel, _ = simulate_imu_arrays(traj, 200.0, ImuNoise(), SEED)
+    end = traj.start_ns + int(25e9)
+    imu = [ImuSample(int(t[k]), gyro[k], accel[k]) for k in np.flatnonzero(t <= end)]
+    fixes = [f for f in simulate_gnss(traj, GnssConfig(enabled=True, rate_hz=5.0,
+                                                       outage_rate_per_min=0.0), SEED + 5)
+             if f.stamp_ns <= end]
+    tt = np.arange(traj.start_ns, end + int(0.01e9), int(0.01e9))
+    s = traj.sample(tt)
+    ds = Dataset(imu, [], Truth(tt, s.position, s.rotation.as_quat()), gnss=fixes)
+    stds = []
+    for interval in (0.5, 0.0):  # the gnss_imu_smoother preset's, and every fix independent
+        cfg = load_fusion_config(packaged_config("fusion/gnss_imu_smoother.yaml"), overrides={
+            "gnss": {"lever_arm": list(ANTENNA)},
+            "smoother": {"gnss_independent_interval_s": interval}})
+        r = run_dataset(FixedLagSmoother(cfg), ds)
+        _, err, std, status = errors(r.outputs, ds.truth)
+        stds.append(float(np.median(std[len(std) // 2:])))
+        if interval:
+            assert silent(err, std, status) <= 0.005
+    assert stds[0] > 1.3 * stds[1]
+
+
+@pytest.mark.slow
+def test_a_multipath_jump_is_held_not_reanchored_onto():
+    """1 Hz fixes jump 25 m sideways for 12 s (the receiver keeps its covariance): the smoother
+    rejects them, sees one constant offset and holds (no recovery before
+    health.gnss_jump_hold_s), takes the good fixes back after the jump and keeps the status
+    NOT_STABLE for the probation that follows."""
+    import dataclasses
+
+    ds, start = gnss_clip(50.0)
+    a, b = start + int(15e9), start + int(27e9)
+    fixes = [dataclasses.replace(f, position=np.asarray(f.position) + np.array([18.0, -17.0, 0.0]))
+             if a <= f.stamp_ns < b else f for f in ds.gnss]
+    r = run_dataset(FixedLagSmoother(smoother_config()), dataclasses.replace(ds, gnss=fixes))
+    d = r.diagnostics
+    assert d.events.get("gnss_jump_hold") == 1 and d.recoveries == 0
+    assert d.events.get("reacquired") == 1
+    t, err, std, status = errors(r.outputs, ds.truth)
+    inside = (t >= a) & (t < b)
+    assert err[inside].max() < 0.6 * np.hypot(18.0, -17.0)  # dead-reckoned, not on the jump
+    back = event_stamps(d, "reacquired")[0]
+    probation = (t >= back) & (t < back + int(20e9))
+    assert probation.any() and (status[probation] == int(FilterStatus.NOT_STABLE)).all()
+    assert silent(err, std, status) <= 0.005
