@@ -429,3 +429,32 @@ def test_recovery_and_jump_config_keys_are_validated():
                 {"smoother": {"gnss_independent_interval_s": -1.0}}):
         with pytest.raises(ConfigError, match=next(iter(next(iter(bad.values())))) ):
             load_fusion_config(overrides=bad)
+
+
+def test_a_recovery_reopens_the_imu_biases():
+    """An IMU bias step (0.4 m/s^2 on x and y, 4 mrad/s about z) with 1 Hz fixes: the
+    estimate drifts off, the fixes
+    fail the gate in a row and a recovery re-anchors; with the biases opened to
+    health.recovery_bias_scale x their initial sigmas it learns the new bias and stays, with
+    them kept at the initial sigmas it drifts off again."""
+    ds, traj, _ = clip(70.0, 6)
+    k = int(np.searchsorted([s.stamp_ns for s in ds.imu], traj.start_ns + int(15e9)))
+
+    def step(imu):
+        for j in range(k, len(imu)):
+            s = imu[j]
+            imu[j] = ImuSample(s.stamp_ns, s.angular_velocity + np.array([0.0, 0.0, 4e-3]),
+                               s.linear_acceleration + np.array([0.4, 0.4, 0.0]))
+
+    stepped = _with_samples(ds, step)
+    rms = []
+    for scale in (5.0, 1.0):
+        r = run_dataset(Eskf(load_fusion_config(GNSS_IMU, overrides={
+            "health": {"recovery_bias_scale": scale}})), stepped)
+        assert r.diagnostics.recoveries >= 1
+        late = [o for o in _in_truth(r.outputs, ds.truth)
+                if o.stamp_ns > traj.start_ns + int(45e9)]
+        rms.append(evaluate(late, ds.truth).horizontal_rms)
+        if scale > 1.0:
+            assert silent_share(_in_truth(r.outputs, ds.truth), ds.truth) <= 0.005
+    assert rms[0] < 0.5 * rms[1]
