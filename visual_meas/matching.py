@@ -436,7 +436,10 @@ def _kernel() -> Callable[..., None] | None:
         except ImportError:
             _COMPILED["volume"] = None
         else:
-            _COMPILED["volume"] = numba.njit(cache=True, nogil=True)(_volume_loop)
+            # reassociated sums and fused multiply-adds (no NaN / infinity assumptions: the
+            # validity tests must see them)
+            fast = {"contract", "reassoc", "nsz", "arcp"}
+            _COMPILED["volume"] = numba.njit(cache=True, nogil=True, fastmath=fast)(_volume_loop)
     return _COMPILED["volume"]
 
 
@@ -479,6 +482,7 @@ def _volume_loop(p_body: np.ndarray, cam_of: np.ndarray, mask: np.ndarray, w: np
             a00, a01, a02, a03 = A[c, bi, m, 0, 0], A[c, bi, m, 0, 1], A[c, bi, m, 0, 2], b[c, bi, m, 0]
             a10, a11, a12, a13 = A[c, bi, m, 1, 0], A[c, bi, m, 1, 1], A[c, bi, m, 1, 2], b[c, bi, m, 1]
             a20, a21, a22, a23 = A[c, bi, m, 2, 0], A[c, bi, m, 2, 1], A[c, bi, m, 2, 2], b[c, bi, m, 2]
+            f = fmaps[c, bi]  # (h, w, D)
             for n in range(N):
                 if not mask[bi, n] or (cam_of[bi, n] >= 0 and cam_of[bi, n] != c):
                     continue
@@ -498,8 +502,7 @@ def _volume_loop(p_body: np.ndarray, cam_of: np.ndarray, mask: np.ndarray, w: np
                 w00, w01, w10, w11 = (1.0 - ty) * (1.0 - tx), (1.0 - ty) * tx, ty * (1.0 - tx), ty * tx
                 d2 = 0.0
                 for d in range(D):
-                    v = (w00 * fmaps[c, bi, y0, x0, d] + w01 * fmaps[c, bi, y0, x1, d]
-                         + w10 * fmaps[c, bi, y1, x0, d] + w11 * fmaps[c, bi, y1, x1, d])
+                    v = w00 * f[y0, x0, d] + w01 * f[y0, x1, d] + w10 * f[y1, x0, d] + w11 * f[y1, x1, d]
                     e = v - des[bi, n, d]
                     d2 += e * e
                 dist = math.sqrt(d2 + eps)
