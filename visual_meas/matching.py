@@ -327,7 +327,9 @@ class WFM(nn.Module):
         b = torch.stack([v for _, v in maps]).numpy()  # (C, B, M, 3)
         F = torch.stack(fmaps).permute(0, 1, 3, 4, 2).contiguous().numpy()  # (C, B, h, w, D): a sample's D together
         cam_of = (kps.camera if kps.camera is not None else torch.full((B, N), -1)).to(torch.int64).numpy()
-        pieces = self.cell_nets[level].pieces()
+        cell = self.cell_nets[level]
+        assert isinstance(cell, (CellNet, IdentityCell))  # ModuleList items are typed Module
+        pieces = cell.pieces()
         M = offsets.shape[1]
         cost, total = np.empty((B, M), np.float64), np.empty((B, M), np.float64)
         visible = np.empty((B, M), np.int64)
