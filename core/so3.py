@@ -169,12 +169,54 @@ def rotation_from_quaternion(q: np.ndarray) -> np.ndarray:
 
 
 def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) -> quaternions (..., 4) (x, y, z, w), w >= 0."""
+    """Rotation matrices (..., 3, 3) -> quaternions (..., 4) (x, y, z, w), w >= 0.
+
+    Small batches (a filter's per-epoch outputs) of matrices that scipy's
+    ``Rotation.from_matrix`` takes as orthogonal (the Gram matrix isclose to the identity, atol
+    1e-12) with a positive determinant go through scipy's arithmetic (Markley's method, then the
+    canonical sign) in plain floats, bit for bit and without scipy's per-call overhead; any other
+    batch goes through scipy itself (orthogonalized, or its error)."""
     R = np.asarray(R, dtype=float)
+    M = R.reshape(-1, 3, 3)
+    if 0 < M.shape[0] <= _SCALAR_QUATERNIONS:
+        quats = [_markley_scalar(m) for m in M.reshape(-1, 9).tolist()]
+        if None not in quats:
+            return np.array(quats).reshape(R.shape[:-2] + (4,))
     from scipy.spatial.transform import Rotation
 
-    q = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat(canonical=True)
+    q = Rotation.from_matrix(M).as_quat(canonical=True)
     return q.reshape(R.shape[:-2] + (4,))
+
+
+_SCALAR_QUATERNIONS = 32  # batches up to this many matrices: plain floats per matrix
+
+
+def _markley_scalar(m: list[float]) -> list[float] | None:
+    """scipy's from_matrix + as_quat(canonical=True) of one orthogonal row-major matrix (x, y, z,
+    w), the same operations in the same order; None when scipy must judge it (not orthogonal to
+    its tolerance, not finite, or det <= 0)."""
+    a, b, c, d, e, f, g, h, i = m
+    for u, v, w, x, y, z, one in ((a, b, c, a, b, c, 1.0), (a, b, c, d, e, f, 0.0),
+                                  (a, b, c, g, h, i, 0.0), (d, e, f, d, e, f, 1.0),
+                                  (d, e, f, g, h, i, 0.0), (g, h, i, g, h, i, 1.0)):
+        if not abs(u * x + v * y + w * z - one) <= 1e-12 + 1e-5 * one:
+            return None  # not orthogonal to scipy's tolerance, or not finite
+    if not a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) > 0.0:
+        return None
+    tr = a + e + i
+    if a >= e and a >= i and a >= tr:  # argmax: the first of equal maxima
+        q = [1.0 - tr + 2.0 * a, d + b, g + c, h - f]
+    elif e >= i and e >= tr:
+        q = [d + b, 1.0 - tr + 2.0 * e, h + f, c - g]
+    elif i >= tr:
+        q = [g + c, h + f, 1.0 - tr + 2.0 * i, d - b]
+    else:
+        q = [h - f, c - g, d - b, 1.0 + tr]
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    x, y, z, w = q[0] / n, q[1] / n, q[2] / n, q[3] / n
+    if w < 0 or (w == 0 and (x < 0 or (x == 0 and (y < 0 or (y == 0 and z < 0))))):
+        return [-x, -y, -z, -w]
+    return [x, y, z, w]
 
 
 def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:

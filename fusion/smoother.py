@@ -207,6 +207,9 @@ class FixedLagSmoother:
         self._emitted_ns = -(1 << 62)
         self._params = self._imu_params()
         self._smoother: gtsam.IncrementalFixedLagSmoother | None = None
+        # the window's joint marginals at the current estimate, built once per ISAM2 update
+        # (None: not built since the last update, or the window changed)
+        self._marginals: gtsam.Marginals | None = None
         self._mount = ImuMount.from_config(c.imu)
         self._recent: list[Fix] = []  # absolute fixes of the newest health.recovery_fix_window_s
         self._failed = False  # reset after a failure: the next start begins on probation
@@ -319,7 +322,7 @@ class FixedLagSmoother:
         if self._smoother is None or iterations < 1:
             return
         for _ in range(iterations):
-            self._smoother.update()
+            self._update()
         self._refresh([self._keyframes[-1]])
 
     def latest(self) -> FusedState | None:
@@ -391,6 +394,7 @@ class FixedLagSmoother:
         self._smoothed.update({k: e for k, e in self._window_estimates().items()
                                if before_ns is None or e.stamp_ns < before_ns})
         self._smoother = None
+        self._marginals = None
         self._keyframes.clear()
         self._kf_stamps.clear()
 
@@ -479,6 +483,7 @@ class FixedLagSmoother:
         params.relinearizeSkip = sc.relinearize_skip
         params.setRelinearizeThreshold(sc.relinearize_threshold)
         self._smoother = gtsam.IncrementalFixedLagSmoother(sc.lag_s, params)
+        self._marginals = None
         k = self._new_key()
         graph = gtsam.NonlinearFactorGraph()
         pose, vel, bias = _to_gtsam(state)
@@ -489,7 +494,7 @@ class FixedLagSmoother:
             state.P[IDX_V, IDX_V])))
         graph.add(gtsam.PriorFactorConstantBias(B(k), bias, gtsam.noiseModel.Gaussian.Covariance(
             state.P[9:15, 9:15])))
-        self._smoother.update(graph, _values(k, state), _stamps(k, state.stamp_ns))
+        self._update(graph, _values(k, state), _stamps(k, state.stamp_ns))
         reading = self._imu.reading_at(state.stamp_ns)
         if reading is None:
             reading = np.concatenate([np.zeros(3), -state.R.T @ state.g])
@@ -666,7 +671,7 @@ class FixedLagSmoother:
         values = _values(k, predicted)
         self._record_leaving(t1 * 1e-9 - self.config.smoother.lag_s)
         try:
-            self._smoother.update(graph, values, _stamps(k, t1))
+            self._update(graph, values, _stamps(k, t1))
             imu_factor = int(self._smoother.getISAM2Result().getNewFactorsIndices()[0])
             estimate = self._smoother.calculateEstimate()
             state = self._state_from(estimate, k, t1, self._joint_covariances(estimate, [k])[0])
@@ -955,9 +960,9 @@ class FixedLagSmoother:
         assert self._smoother is not None
         try:
             if remove is None:
-                self._smoother.update(graph, values, stamps)
+                self._update(graph, values, stamps)
             else:
-                self._smoother.update(graph, values, stamps, remove)
+                self._update(graph, values, stamps, remove)
             return True
         except RuntimeError as err:
             self._diverged(t, f"ISAM2 failed: {err}".splitlines()[0])
@@ -1017,12 +1022,21 @@ class FixedLagSmoother:
                                      _error_function(updater, measurement, predicted)))
         return updater.kind in ("visual", "gnss")
 
+    def _update(self, *args: object) -> None:
+        """One ISAM2 update of the window (the cached marginals go with it)."""
+        assert self._smoother is not None
+        self._marginals = None
+        self._smoother.update(*args)
+
     def _joint_covariances(self, estimate: gtsam.Values, ks: list[int]) -> list[np.ndarray]:
         """Joint marginals of (X, V, B) of keyframes ``ks`` as our 15x15 error covariances
-        (one batch marginalization of the window for all of them)."""
+        (one batch marginalization of the window, at ``estimate``: the current one, for all of
+        them, kept until the next ISAM2 update)."""
         assert self._smoother is not None
         try:
-            marg = gtsam.Marginals(self._smoother.getFactors(), estimate)
+            marg = self._marginals
+            if marg is None:
+                marg = self._marginals = gtsam.Marginals(self._smoother.getFactors(), estimate)
             Js = [marg.jointMarginalCovariance(gtsam.KeyVector([X(k), V(k), B(k)])).fullMatrix()
                   for k in ks]
         except RuntimeError:
