@@ -62,7 +62,7 @@ def main() -> None:
     t_start = time.perf_counter()
     # as the CLI does: OpenMP's wait policy and malloc before torch loads (the imports below)
     configure_process(malloc=not args.system_malloc)
-    from da4ad.pipeline import load_replay_config
+    from da4ad.replay_config import load_replay_config
     from da4ad.replay import main as replay
     from da4ad.visual_meas.dataset import RouteCoordinate, read_manifest, weights_split
     from da4ad.visual_meas.frames import ground_truth_track

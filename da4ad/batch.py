@@ -260,7 +260,8 @@ def _config_digest(opts: BatchOptions) -> dict[str, Any]:
 
         return {"mapping": load_mapping_config(cfg).model_dump(mode="json")}
     if opts.command in ("replay", "tune"):
-        from da4ad.pipeline import load_replay_config, resolve_configs
+        from da4ad.pipeline import resolve_configs
+        from da4ad.replay_config import load_replay_config
 
         replay_cfg = load_replay_config(cfg)
         fusion, localizer = resolve_configs(replay_cfg, mapless=opts.map_path is None)

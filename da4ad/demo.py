@@ -19,7 +19,7 @@ from typing import Any
 
 from da4ad.core.metrics import AccuracyRow, markdown_table
 from da4ad.io.outputs import outputs_line
-from da4ad.pipeline import load_replay_config
+from da4ad.replay_config import load_replay_config
 from da4ad.replay import main as replay
 from da4ad.runtime import configure_process
 from da4ad.sim.config import load_sim_config

@@ -21,7 +21,6 @@ from pathlib import Path
 
 from da4ad.io.datum import DatumChoice, first_valid_fix, resolve_datum
 from da4ad.io.errors import InputError, LogError, listing
-from da4ad.io.geodesy import Datum
 from da4ad.io.profile import PoseSource, SensorProfile
 from da4ad.io.loginfo import LogInfo
 from da4ad.io.reader import LogReader
@@ -67,7 +66,7 @@ class LogSource:
         reader = open_reader(log_path, prof, recover=recover, bad_messages="report")
         choice = replay_datum(log_path, reader, prof, map_path, config.gnss)
         if choice.source not in ("log", "none"):  # not the log's own: its fixes placed through it
-            place_fixes(reader, choice.datum)
+            reader.datum = choice.datum
         sensors = LogSensors.open(log_path, prof, reader)
         channels = sensors.channels
         cameras = list(config.cameras) if map_path is not None else []
@@ -167,12 +166,6 @@ class LogSource:
 
     def no_truth_reason(self) -> str:
         return no_truth_reason(self.profile)
-
-
-def place_fixes(reader: LogReader, datum: Datum | None) -> None:
-    """Place the GNSS fixes ``reader`` decodes from now on through ``datum`` instead of the log's
-    metadata (what ``LogReader(datum=...)`` does at construction, on the reader already open)."""
-    reader._datum_override = datum  # io/reader.py has no public setter
 
 
 def log_window(log_path: str | Path, start_ns: int | None, end_ns: int | None,

@@ -538,6 +538,12 @@ class LogReader:
         values = self.metadata().get(DATUM_METADATA)
         return None if values is None else Datum.from_metadata(values, str(self.path))
 
+    @datum.setter
+    def datum(self, datum: Datum | None) -> None:
+        """Place the GNSS fixes decoded from now on through ``datum`` (None: the log's own again),
+        as ``LogReader(datum=...)`` does at construction."""
+        self._datum_override = Datum.coerce(datum)
+
     def metadata(self) -> dict[str, dict[str, str]]:
         """name -> values of every MCAP metadata record (a later record of a name wins)."""
         if self._metadata is not None:

@@ -60,7 +60,7 @@ def loader(rel: str) -> Callable[[Path], Any]:
         from da4ad.fusion.config import load_fusion_config
         return load_fusion_config
     if folder == "replay":
-        from da4ad.pipeline import load_replay_config
+        from da4ad.replay_config import load_replay_config
         return load_replay_config
     if rel == "sim/default.yaml":
         from da4ad.sim.config import load_sim_config
@@ -93,7 +93,8 @@ PINNED: dict[str, list[str]] = {
     "fusion/smoother.yaml": ["estimator", "visual.inflation", "visual.gate.probability", "visual.error_state.enabled",
                              "gnss.error_state.enabled", "time.processing_delay_s"],
     "fusion/gnss_imu_smoother.yaml": ["estimator", "visual.enabled", "visual.error_state.enabled", "gnss.use_z",
-                                      "gnss.inflation", "gnss.error_state.enabled", "height.enabled"],
+                                      "gnss.inflation", "gnss.error_state.enabled", "height.enabled",
+                                      "smoother.gnss_independent_interval_s"],
     "replay/default.yaml": [],
     "sim/default.yaml": [],
 }

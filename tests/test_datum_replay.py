@@ -16,7 +16,7 @@ from da4ad.io.errors import InputError
 from da4ad.io.geodesy import DATUM_METADATA
 from da4ad.io.profile import SensorProfile
 from da4ad.io.reader import LogReader
-from da4ad.pipeline import load_replay_config
+from da4ad.replay_config import load_replay_config
 from da4ad.replay import main as replay
 from da4ad.sim.config import load_sim_config
 from da4ad.sim.drive import main as simulate

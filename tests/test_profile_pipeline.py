@@ -17,7 +17,7 @@ from rosbags.typesys import Stores, get_typestore
 from da4ad.io.errors import LogError
 from da4ad.io.profile import SensorProfile, load_profile
 from da4ad.io.records import CameraInfo, PoseStamped, StaticTransform
-from da4ad.pipeline import load_replay_config
+from da4ad.replay_config import load_replay_config
 from da4ad.replay import main as replay
 from da4ad.visual_meas.config import MappingConfig
 from da4ad.visual_meas.frames import LogSensors, network_rectifier, posed_frames
@@ -220,7 +220,8 @@ def test_camera_latency_is_taken_off_the_stamps(clip):
 
 
 def test_imu_mounting_and_gnss_lever_arm_from_tf(clip):
-    from da4ad.pipeline import load_replay_config, resolve_configs, with_gnss_lever_arm, with_imu_mount
+    from da4ad.pipeline import resolve_configs, with_gnss_lever_arm, with_imu_mount
+    from da4ad.replay_config import load_replay_config
 
     flip = np.diag([1.0, -1.0, -1.0, 1.0])  # 180 deg about x: an IMU mounted upside down
     flip[:3, 3] = [0.2, 0.0, 0.5]

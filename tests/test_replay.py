@@ -18,7 +18,7 @@ from mcap_ros2.decoder import DecoderFactory
 from da4ad.io.reader import LogReader
 from da4ad.io.records import ImuSample
 from da4ad.io.ros2_codec import encode_imu
-from da4ad.pipeline import load_replay_config
+from da4ad.replay_config import load_replay_config
 from da4ad.replay import main as replay
 from da4ad.sim.config import load_sim_config
 from da4ad.sim.drive import main as simulate
@@ -217,7 +217,8 @@ def test_smoother_override_of_the_default_preset_takes_the_smoother_preset(tmp_p
     from da4ad.fusion.smoother import FixedLagSmoother
     from da4ad.io.config import packaged_config
     from da4ad.io.errors import InputError
-    from da4ad.pipeline import load_replay_config, resolve_configs
+    from da4ad.pipeline import resolve_configs
+    from da4ad.replay_config import load_replay_config
     fusion, _ = resolve_configs(load_replay_config(None, {"estimator": "smoother"}))
     assert fusion == load_fusion_config(packaged_config("fusion/smoother.yaml"))
     assert not fusion.visual.error_state.enabled and not fusion.gnss.error_state.enabled

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from da4ad.io.tum import read_tum
-from da4ad.pipeline import load_replay_config
+from da4ad.replay_config import load_replay_config
 from da4ad.replay import main as replay
 from da4ad.sim.config import load_sim_config
 from da4ad.sim.drive import main as simulate

@@ -22,7 +22,8 @@ from da4ad.fusion.synthetic import SyntheticVisualOptions
 from da4ad.io.poses import PoseTrack
 from da4ad.io.tum import read_tum
 from da4ad.io.records import GnssFix
-from da4ad.pipeline import load_replay_config, measured_pose, world_covariance
+from da4ad.pipeline import measured_pose, world_covariance
+from da4ad.replay_config import load_replay_config
 from da4ad.replay import main as replay
 from da4ad.report import ReplayRecord, compute_metrics, report_markdown, write_report
 from da4ad.sim.config import load_sim_config

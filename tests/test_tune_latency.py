@@ -127,7 +127,7 @@ def test_tune_main_latency_writes_the_tuned_config_and_a_profile_that_loads(late
     from da4ad.fusion.config import load_fusion_config
     from da4ad.fusion.tuning import save_config
     from da4ad.io.profile import load_profile
-    from da4ad.pipeline import load_replay_config
+    from da4ad.replay_config import load_replay_config
 
     monkeypatch.setattr(T, "record_dataset", lambda path, *a, truth=True, **k: late80 if truth else
                         replace(late80, truth=None))

@@ -78,7 +78,7 @@ def test_tune_with_truth_refuses_a_dataset_without_and_check_needs_no_truth(driv
         tune([replace(drive, truth=None)], matched_config(), SPACE)
     with pytest.raises(InputError, match="no datasets"):
         tune_no_truth([], matched_config())
-    from da4ad.pipeline import load_replay_config
+    from da4ad.replay_config import load_replay_config
     from da4ad.tune import main
     with pytest.raises(InputError, match="--check goes with --no-truth"):
         main([tmp_path / "a.mcap"], tmp_path / "m.db", tmp_path / "o.yaml", load_replay_config(None),
@@ -89,7 +89,7 @@ def test_tune_main_no_truth_reads_no_truth_and_checks_on_the_check_logs(drive, t
     """da4ad.tune.main --no-truth: the tuned logs are recorded without truth, the --check logs
     with; the written config loads and carries the report (the check's RMS / NEES) as header."""
     import da4ad.tune as T
-    from da4ad.pipeline import load_replay_config
+    from da4ad.replay_config import load_replay_config
     calls = []
 
     def fake_record(path, map_path, config, weights=None, start_s=None, end_s=None, truth=True, profile=None):

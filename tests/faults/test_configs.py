@@ -11,7 +11,7 @@ import pytest
 from da4ad.io.config import (MAX_CONFIG_BYTES, MAX_DEPTH, StrictModel, load_config, load_preset, packaged_config,
                              read_yaml)
 from da4ad.io.errors import ConfigError
-from da4ad.pipeline import ReplayConfig, load_replay_config
+from da4ad.replay_config import ReplayConfig, load_replay_config
 from da4ad.sim.config import load_sim_config
 from da4ad.visual_meas.config import load_localizer_config
 

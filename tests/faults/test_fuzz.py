@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from da4ad.io.config import StrictModel, load_config, read_yaml
 from da4ad.io.errors import ConfigError, MapError
-from da4ad.pipeline import ReplayConfig
+from da4ad.replay_config import ReplayConfig
 from da4ad.visual_meas.mapdb import MapDB, MapKeypoints
 
 from da4ad.io.records import CameraInfo

@@ -15,7 +15,7 @@ import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
 from da4ad import cli
-from da4ad.pipeline import load_replay_config
+from da4ad.replay_config import load_replay_config
 from da4ad.replay import main as replay
 from log_testkit import rewrite_log  # tests/log_testkit.py (importable: tests/conftest.py)
 

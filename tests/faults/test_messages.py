@@ -13,7 +13,7 @@ from da4ad.io.errors import LISTED, ConfigError, LogError, listing
 from da4ad.io.reader import LogReader
 from da4ad.io.records import ImuSample
 from da4ad.io.writer import LogWriter
-from da4ad.pipeline import ReplayConfig
+from da4ad.replay_config import ReplayConfig
 
 
 def test_listing_caps_a_long_list() -> None:

@@ -293,7 +293,7 @@ def test_over_limits_per_level_and_axis() -> None:
 
 
 def test_strict_preset_adds_only_the_middle_level_check() -> None:
-    from da4ad.pipeline import preset_path
+    from da4ad.replay_config import preset_path
     from da4ad.visual_meas.config import load_localizer_config
     base = load_localizer_config()
     strict = load_localizer_config(preset_path("visual_meas", "localizer_strict"))
