@@ -189,6 +189,7 @@ def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
 
 
 _SCALAR_QUATERNIONS = 32  # batches up to this many matrices: plain floats per matrix
+_DIAG_TOL = 1e-12 + 1e-5  # np.isclose(x, 1.0, atol=1e-12): atol + rtol * 1
 
 
 def _markley_scalar(m: list[float]) -> list[float] | None:
@@ -196,11 +197,13 @@ def _markley_scalar(m: list[float]) -> list[float] | None:
     w), the same operations in the same order; None when scipy must judge it (not orthogonal to
     its tolerance, not finite, or det <= 0)."""
     a, b, c, d, e, f, g, h, i = m
-    for u, v, w, x, y, z, one in ((a, b, c, a, b, c, 1.0), (a, b, c, d, e, f, 0.0),
-                                  (a, b, c, g, h, i, 0.0), (d, e, f, d, e, f, 1.0),
-                                  (d, e, f, g, h, i, 0.0), (g, h, i, g, h, i, 1.0)):
-        if not abs(u * x + v * y + w * z - one) <= 1e-12 + 1e-5 * one:
-            return None  # not orthogonal to scipy's tolerance, or not finite
+    # the Gram matrix against the identity as np.isclose(atol=1e-12, rtol=1e-5) (NaN fails)
+    if not (abs(a * a + b * b + c * c - 1.0) <= _DIAG_TOL and
+            abs(d * d + e * e + f * f - 1.0) <= _DIAG_TOL and
+            abs(g * g + h * h + i * i - 1.0) <= _DIAG_TOL and
+            abs(a * d + b * e + c * f) <= 1e-12 and abs(a * g + b * h + c * i) <= 1e-12 and
+            abs(d * g + e * h + f * i) <= 1e-12):
+        return None
     if not a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) > 0.0:
         return None
     tr = a + e + i

@@ -927,10 +927,11 @@ class Eskf:
                                   self._status_reason(int(status[k]), ends[k]))
         quats = quaternion_from_rotation(R)
         P15 = np.ascontiguousarray(P[:, :BASE_DIM, :BASE_DIM])
-        pos, vel, ba, bg = nom[:, NOM_P], nom[:, NOM_V], nom[:, NOM_BA], nom[:, NOM_BG]
         callbacks = self._callbacks
-        for k, (stamp, code) in enumerate(zip(t.tolist(), status.tolist())):
-            fused = FusedState(stamp, pos[k], vel[k], quats[k], ba[k], bg[k], P15[k],
-                               _STATUS[code])
+        # iterating the arrays yields their row views (what indexing row k gives) in one call
+        for stamp, p, v, q, ba, bg, P_k, code in zip(
+                t.tolist(), nom[:, NOM_P], nom[:, NOM_V], quats, nom[:, NOM_BA], nom[:, NOM_BG],
+                P15, status.tolist()):
+            fused = FusedState(stamp, p, v, q, ba, bg, P_k, _STATUS[code])
             for cb in callbacks:
                 cb(fused)

@@ -97,7 +97,8 @@ from .initializer import (Alignment, Fix, Initializer, admit_gnss, admit_visual,
                           fit_velocity, given_state, gnss_fix, visual_fix)
 from .mounting import ImuMount
 from .propagator import PropagationBlock, Propagator, PropagatorOptions
-from da4ad.core.so3 import rotation_from_rpy, rpy_of, yaw_jacobian, yaw_of
+from da4ad.core.so3 import (quaternion_from_rotation, rotation_from_rpy, rpy_of, yaw_jacobian,
+                            yaw_of)
 from .state import BASE_DIM, IDX_BA, IDX_BG, IDX_P, IDX_TH, IDX_V, State
 from .updaters import BaseUpdater, Linearization, Outcome, UpdateResult, normalized_innovation
 from .updaters.gnss import GnssUpdater, with_known_covariance
@@ -310,9 +311,9 @@ class FixedLagSmoother:
         block = self.propagator.propagate(kf.state, stamps, readings[:, :3], readings[:, 3:],
                                           scales)
         stable = self._capped(kf) is None
-        outs = [(self._fused(block.state(int(i)), stable), kf)
-                for i in np.flatnonzero(mask & (stamps > self._emitted_ns))]
-        self._emit(outs)
+        idx = np.flatnonzero(mask & (stamps > self._emitted_ns)).tolist()
+        fused = self._fused_many([block.state(i) for i in idx], [stable] * len(idx))
+        self._emit([(o, kf) for o in fused])
 
     def refine(self, iterations: int = 1) -> None:
         """Run ``iterations`` more ISAM2 steps over the window without new factors: each
@@ -694,13 +695,20 @@ class FixedLagSmoother:
         """Emit the segment's new IMU epochs: those before its end as predicted from ``last``
         (with its bookkeeping), its end (when an epoch) as ``state`` of ``kf`` (None: not)."""
         stable_last = self._capped(last) is None
-        outs = []
-        for i in np.flatnonzero(seg.mask & (seg.stamps > self._emitted_ns)):
-            if i == len(seg.stamps) - 1 and kf is not None and state is not None:
-                outs.append((self._fused(state, self._capped(kf) is None), kf))
-            elif i < len(seg.stamps) - 1:
-                outs.append((self._fused(seg.block.state(int(i)), stable_last), last))
-        self._emit(outs)
+        states: list[State] = []
+        stable: list[bool] = []
+        keyframes: list[_Keyframe] = []
+        end = len(seg.stamps) - 1
+        for i in np.flatnonzero(seg.mask & (seg.stamps > self._emitted_ns)).tolist():
+            if i == end and kf is not None and state is not None:
+                states.append(state)
+                stable.append(self._capped(kf) is None)
+                keyframes.append(kf)
+            elif i < end:
+                states.append(seg.block.state(i))
+                stable.append(stable_last)
+                keyframes.append(last)
+        self._emit(list(zip(self._fused_many(states, stable), keyframes)))
 
     def _judge(self, before: _Checks, results: list[UpdateResult], t: int,
                predicted: State | None = None, rejected_payloads: list[object] | None = None
@@ -1131,6 +1139,17 @@ class FixedLagSmoother:
     def _fused(self, state: State, stable: bool) -> FusedState:
         status = status_of(self.config.status, state.P[None], state.R[None], stable)
         return state.to_fused(FilterStatus(int(status[0])))
+
+    def _fused_many(self, states: list[State], stable: list[bool]) -> list[FusedState]:
+        """``_fused`` of each state, the status and the quaternions in one batch."""
+        if not states:
+            return []
+        R = np.stack([st.R for st in states])
+        status = status_of(self.config.status, np.stack([st.P for st in states]), R,
+                           np.array(stable))
+        return [FusedState(st.stamp_ns, st.p.copy(), st.v.copy(), q, st.ba.copy(), st.bg.copy(),
+                           st.P[:BASE_DIM, :BASE_DIM].copy(), FilterStatus(code))
+                for st, q, code in zip(states, quaternion_from_rotation(R), status.tolist())]
 
     def _status_change(self, stamp_ns: int, status: int, reason: str) -> None:
         """Log and count a change of the published status."""
