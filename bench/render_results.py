@@ -39,7 +39,6 @@ DEMO_TARGETS: list[tuple[str, Callable[[dict[str, Any]], float | None], str, flo
 ]
 # Targets no bench writes JSON for yet: (target, the bench that prints it).
 UNMEASURED_TARGETS = [
-    ("DA4AD latency per frame, 1 camera on 2 cores <= 60 ms", "bench/da4ad_latency.py"),
     ("DA4AD on the held-out segment (9 conditions): 1 camera and 3 cameras", "da4ad evaluate"),
     ("ESKF consistency (Monte-Carlo ANEES inside its 95 % band)", "bench/fusion_consistency.py"),
     ("demo data simulated in <= 3 min", "bench/sim_demo_data.py"),
@@ -139,6 +138,25 @@ def _speed_targets(d: dict[str, Any]) -> list[tuple[tuple[str, str], str]]:
              f"{_f(d['smoother'].get('real_time_x'), 1)}x real time")]
 
 
+def _latency_targets(d: dict[str, Any]) -> list[tuple[str, bool, str]]:
+    """bench/da4ad_latency.py's targets: (label, met, what was measured), per camera count."""
+    t = d["targets_ms"]
+    out = []
+    for cams in ("1", "3"):
+        runs = {r["threads"]: r for r in d["runs"] if str(r["cameras"]) == cams and r.get("device", "cpu") == "cpu"}
+        run = runs.get(t["threads"])
+        if run is None or cams not in t:
+            continue
+        got = run["total_ms"]["median"]
+        others = "; ".join(f"{n} thread{'s' if n != 1 else ''}: {_f(r['total_ms']['median'], 1)} ms"
+                           for n, r in sorted(runs.items()) if n != t["threads"])
+        out.append((f"DA4AD per frame, {cams} camera{'s' if cams != '1' else ''} on {t['threads']} threads "
+                    f"<= {t[cams]:g} ms", got <= t[cams],
+                    f"{_f(got, 1)} ms median ({_f(run.get('ratio'), 2)}x the same-run reference"
+                    + (f"; {others}" if others else "") + ")"))
+    return out
+
+
 def _targets(met_line: bool) -> str:
     lines = ["| target | measured | source |", "|---|---|---|"]
     met: list[str] = []
@@ -159,6 +177,13 @@ def _targets(met_line: bool) -> str:
                 met.append(label[1])
             else:
                 lines.append(f"| {label[1]} | {got} | fusion_speed `{speed['commit'][:7]}` |")
+    latency = load("da4ad_latency")
+    if latency is not None:
+        for label, ok, got in _latency_targets(latency):
+            if ok:
+                met.append(label)
+            else:
+                lines.append(f"| {label} | {got} | da4ad_latency `{latency['commit'][:7]}` |")
     for src, key in (("fault_matrix", "targets"), ("fleet", "targets"), ("fault_inputs", None)):
         d = load(src)
         if d is None:
