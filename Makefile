@@ -14,12 +14,13 @@ $(BIN)/python:
 
 # setuptools announces every editable install of a package-dir layout ("Editable installation.
 # Please be careful with folders ..."): information, not a problem, so it is filtered by its
-# message; other warnings and every error still print. Then the numba IMU propagator is compiled
-# once into its cache (fusion/__pycache__), so the first replay does not compile it (a no-op
-# without numba: the numpy path needs no compiling).
+# message; other warnings and every error still print. Then the numba IMU propagator and DA4AD's
+# level loop are compiled once into their caches (fusion/__pycache__, visual_meas/__pycache__), so
+# the first replay does not compile them (a no-op without numba: the fallbacks need no compiling).
 $(STAMP): $(BIN)/python pyproject.toml constraints.txt
 	PYTHONWARNINGS="ignore:Editable installation" $(BIN)/python -m pip install -q -c constraints.txt -e ".[test,fleet]"
 	$(BIN)/python -c "from da4ad.fusion.propagator import warm_up; warm_up()"
+	$(BIN)/python -c "from da4ad.visual_meas.matching import warm_up; warm_up()"
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -445,6 +445,22 @@ def _kernel() -> Callable[..., None] | None:
     return _COMPILED["volume"]
 
 
+def warm_up() -> str:
+    """Compile the level loop into numba's on-disk cache (``__pycache__`` beside this module, or
+    ``NUMBA_CACHE_DIR``) by running it once on a tiny volume with the argument types of a real
+    match, so that the first localization after an install loads it instead of compiling it
+    (``make install`` runs this once). Returns the backend "auto" gets: "numba", or "torch"."""
+    kernel = _kernel()
+    if kernel is None:
+        return "torch"
+    B, N, M, C, h, w, D = 1, 2, 2, 1, 4, 4, 8
+    kernel(np.zeros((B, N, 3)), np.full((B, N), -1, np.int64), np.ones((B, N), bool), np.ones((B, N)),
+           np.zeros((C, B, M, 3, 3)), np.zeros((C, B, M, 3)), np.zeros((C, B, h, w, D), np.float32),
+           np.zeros((B, N, D), np.float32), 0.1, 1e-6, np.zeros(0), np.ones(1), np.zeros(1),
+           np.empty((B, M)), np.empty((B, M)), np.empty((B, M), np.int64), 0, B * M)
+    return "numba"
+
+
 def _pool(threads: int) -> ThreadPoolExecutor:
     """A thread pool of ``threads`` workers for the compiled loop (one per count, kept)."""
     if threads not in _POOLS:

@@ -238,6 +238,29 @@ def test_lfe_frozen_graph_equals_forward() -> None:
         assert torch.equal(lfe.descriptors(x)[4], lfe(x, with_heat=False)[4][0])
 
 
+def test_warm_up_compiles_what_a_match_calls() -> None:
+    """``make install``'s warm-up compiles the one specialization a real match then uses (no
+    second compile on the first localization)."""
+    from da4ad.visual_meas import matching
+
+    assert matching.warm_up() == "numba"
+    kernel = matching._kernel()
+    assert kernel is not None and len(kernel.signatures) == 1
+    cam = rig_camera("front", 0.0)
+    g = torch.Generator().manual_seed(5)
+    pts = torch.stack([torch.full((30,), 110.0), torch.rand(30, generator=g) * 6 - 53, torch.rand(30, generator=g)], 1)
+    kps = {s: matching.KeypointSet.stack([pts], [torch.nn.functional.normalize(torch.randn(30, 8, generator=g), dim=1)],
+                                         [torch.rand(30, generator=g)]) for s in (2, 4, 8)}
+    online = [matching.OnlineCamera(cam, {s: torch.randn(1, 8, 192 // s, 384 // s, generator=g) for s in (2, 4, 8)})]
+    T = torch.eye(4, dtype=torch.float64)[None].clone()
+    T[:, 0, 3], T[:, 1, 3] = 100.0, -50.0
+    wfm = matching.WFM()
+    wfm.backend = "numba"
+    with torch.no_grad():
+        wfm.match_level(0, kps, online, T, torch.zeros(1, 3))
+    assert len(kernel.signatures) == 1, kernel.signatures
+
+
 def test_cell_net_pieces_are_the_net() -> None:
     from da4ad.visual_meas.matching import WFM
 
