@@ -118,26 +118,32 @@ def feed_dataset(estimator: Estimator, dataset: Dataset,
     rx = None  # the receive (log) times, when every sample has one
     if dataset.imu and all(s.receive_ns is not None for s in dataset.imu):
         rx = np.array([s.receive_ns for s in dataset.imu], dtype=np.int64)
-    first = None  # first IMU index of the pending batch
-
-    def push(end: int) -> None:
-        if first is not None:
-            estimator.feed_imu_batch(t[first:end], gyro[first:end], accel[first:end],
-                                     None if rx is None else rx[first:end])
-
-    last = 0
-    for _, kind, i, item in heapq.merge(*streams, key=lambda e: (e[0], e[1], e[2])):
-        if on_input is not None:
+    key = lambda e: (e[0], e[1], e[2])  # noqa: E731
+    if on_input is not None:
+        for _, _, _, item in heapq.merge(*streams, key=key):
             on_input(item)
             _feed_one(estimator, item)
-        elif kind == 0:
-            first = i if first is None else first
-            last = i + 1
-        else:
-            push(last)
-            first = None
-            _feed_one(estimator, item)
-    push(last)
+        estimator.flush()
+        return
+
+    def push(start: int, end: int) -> None:
+        estimator.feed_imu_batch(t[start:end], gyro[start:end], accel[start:end],
+                                 None if rx is None else rx[start:end])
+
+    # The full merge's order without walking the IMU sample by sample: before a measurement
+    # arriving at a it emits the IMU samples while their stamp is <= a (ties: IMU first), i.e.
+    # up to the first whose running maximum stamp exceeds a; the measurements' own order is
+    # their two streams merged alone.
+    reach = np.maximum.accumulate(t) if t.shape[0] else t
+    done = 0  # IMU samples fed
+    for arrival, _, _, item in heapq.merge(*streams[1:], key=key):
+        end = max(done, int(np.searchsorted(reach, arrival, side="right")))
+        if end > done:
+            push(done, end)
+            done = end
+        _feed_one(estimator, item)
+    if done < t.shape[0]:
+        push(done, t.shape[0])
     estimator.flush()
 
 
