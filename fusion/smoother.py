@@ -967,10 +967,7 @@ class FixedLagSmoother:
         """One ISAM2 update for a late measurement at ``t``; False (and reset) when ISAM2 fails."""
         assert self._smoother is not None
         try:
-            if remove is None:
-                self._update(graph, values, stamps)
-            else:
-                self._update(graph, values, stamps, remove)
+            self._update(graph, values, stamps, remove)
             return True
         except RuntimeError as err:
             self._diverged(t, f"ISAM2 failed: {err}".splitlines()[0])
@@ -1030,11 +1027,19 @@ class FixedLagSmoother:
                                      _error_function(updater, measurement, predicted)))
         return updater.kind in ("visual", "gnss")
 
-    def _update(self, *args: object) -> None:
-        """One ISAM2 update of the window (the cached marginals go with it)."""
+    def _update(self, graph: gtsam.NonlinearFactorGraph | None = None,
+                values: gtsam.Values | None = None, stamps: KeyTimes | None = None,
+                remove: list[int] | None = None) -> None:
+        """One ISAM2 update of the window (without arguments: one more step without new
+        factors); the cached marginals go with it."""
         assert self._smoother is not None
         self._marginals = None
-        self._smoother.update(*args)
+        if graph is None or values is None or stamps is None:
+            self._smoother.update()
+        elif remove is None:
+            self._smoother.update(graph, values, stamps)
+        else:
+            self._smoother.update(graph, values, stamps, remove)
 
     def _joint_covariances(self, estimate: gtsam.Values, ks: list[int]) -> list[np.ndarray]:
         """Joint marginals of (X, V, B) of keyframes ``ks`` as our 15x15 error covariances
