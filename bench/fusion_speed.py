@@ -338,10 +338,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     sm = FixedLagSmoother(matched_config(estimator="smoother",
                                          time={"processing_delay_s": 0.1}), clip.height_map)
     sm.propagator = with_backend(sm.propagator.options, default)
-    w, _ = clock(lambda: run_dataset(sm, clip))
-    smoother = {"log_s": clip_s, "wall_s": w, "real_time_x": clip_s / w}
+    w, cpu = clock(lambda: run_dataset(sm, clip))
+    smoother = {"log_s": clip_s, "wall_s": w, "cpu_s": cpu, "real_time_x": clip_s / w}
     print(f"smoother replay ({clip_s:.0f} s clip, lag {cfg.smoother.lag_s} s): "
-          f"{clip_s / w:.1f}x real time wall (target >= {TARGETS['smoother_x']:.0f}x)")
+          f"{clip_s / w:.1f}x real time wall ({clip_s / cpu:.1f}x CPU; target >= "
+          f"{TARGETS['smoother_x']:.0f}x)")
 
     # 5. memory
     memory = None
