@@ -126,16 +126,20 @@ def _speed_targets(d: dict[str, Any]) -> list[tuple[tuple[str, str], str]]:
     t, r = d["targets"], d["replays"]
     backend = d.get("backend", "numba")
 
-    def x(name: str) -> str:
-        row = r.get(f"{name}_{backend}") or {}
-        return f"{_f(row.get('real_time_x'), 0)}x real time"
+    def x(row: dict[str, Any], log_s: float, digits: int = 0) -> str:
+        # wall time on a shared machine; the CPU time is the figure that compares across runs
+        cpu = f" ({_f(log_s / row['cpu_s'], digits)}x by CPU time)" if row.get("cpu_s") else ""
+        return f"{_f(row.get('real_time_x'), digits)}x real time{cpu}"
+
+    def replay(name: str) -> str:
+        return x(r.get(f"{name}_{backend}") or {}, d["replay_log_s"])
     return [(("propagation_over_gtsam", f"IMU propagation <= {t['propagation_over_gtsam']:g}x gtsam's preintegration"),
              f"{_f(d['propagation_over_gtsam'], 2)}x"),
-            (("replay_x", f"fusion-only replay >= {t['replay_x']:g}x real time"), x("batched")),
+            (("replay_x", f"fusion-only replay >= {t['replay_x']:g}x real time"), replay("batched")),
             (("replay_outputs_x", f"fusion-only replay with a FusedState per epoch >= {t['replay_outputs_x']:g}x"),
-             x("batched_outputs")),
+             replay("batched_outputs")),
             (("smoother_x", f"smoother >= {t['smoother_x']:g}x real time"),
-             f"{_f(d['smoother'].get('real_time_x'), 1)}x real time")]
+             x(d["smoother"], d["smoother"]["log_s"], 1))]
 
 
 def _latency_targets(d: dict[str, Any]) -> list[tuple[str, bool, str]]:
