@@ -481,9 +481,23 @@ def fusion_speed() -> str:
     return "\n".join(lines + ["", stamp(d, "fusion_speed")])
 
 
+def heldout_replays() -> str:
+    d = load("heldout_replays")
+    if d is None:
+        return missing("heldout_replays", "python bench/replay_heldout.py DATA --map MAP --out OUT --json ...")
+    lines = ["| condition | log s | DA4AD N/A % | DA4AD RMS m | fused RMS m | fused max m | fused lat RMS m "
+             "| fused yaw RMS deg | fused NEES | inside 95 % bounds % |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in d["trials"]:
+        lines.append(f"| {r['condition']} | {r['log_s']:.0f} | {_f(r['visual_na_pct'], 1)} | {_f(r['visual_rms_m'], 3)} | "
+                     f"{_f(r['fused_rms_m'], 3)} | {_f(r['fused_max_m'], 3)} | {_f(r['fused_lateral_rms_m'], 3)} | "
+                     f"{_f(r['fused_yaw_rms_deg'], 3)} | {_f(r['fused_nees_mean'], 2)} | "
+                     f"{_f(r['fused_nees_inside_95pct_pct'], 1)} |")
+    return "\n".join(lines + ["", stamp(d, "heldout_replays")])
+
+
 RENDERERS: dict[str, Callable[[], str]] = {
     "demo_cost": demo_cost, "demo_table": demo_table, "targets": targets, "targets_met": targets_met,
-    "fault_matrix": fault_matrix, "fault_inputs": fault_inputs,
+    "fault_matrix": fault_matrix, "fault_inputs": fault_inputs, "heldout_replays": heldout_replays,
     "foreign_logs": foreign_logs, "rectify_quality": rectify_quality,
     "fleet": fleet, "fleet_plan": fleet_plan, "fleet_tiles": fleet_tiles, "fleet_tiles_plan": fleet_tiles_plan,
     "fusion_speed": fusion_speed,
